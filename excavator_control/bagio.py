@@ -1,0 +1,105 @@
+"""rosbag2 writing with the ``rosbags`` library (no rclpy): messages of the loop's contract.
+
+Bags are MCAP by default (what ``ros2 bag`` uses in Jazzy), sqlite3 optionally,
+with message definitions embedded from the ROS 2 Jazzy type store.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+from rosbags.rosbag2 import StoragePlugin, Writer
+from rosbags.typesys import Stores, get_typestore
+
+from .interfaces import TOPIC_TYPES, split_ns
+
+TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
+_T = TYPESTORE.types
+Time = _T['builtin_interfaces/msg/Time']
+Duration = _T['builtin_interfaces/msg/Duration']
+Header = _T['std_msgs/msg/Header']
+JointState = _T['sensor_msgs/msg/JointState']
+Float64MultiArray = _T['std_msgs/msg/Float64MultiArray']
+MultiArrayLayout = _T['std_msgs/msg/MultiArrayLayout']
+MultiArrayDimension = _T['std_msgs/msg/MultiArrayDimension']
+JointTrajectory = _T['trajectory_msgs/msg/JointTrajectory']
+JointTrajectoryPoint = _T['trajectory_msgs/msg/JointTrajectoryPoint']
+Vector3Stamped = _T['geometry_msgs/msg/Vector3Stamped']
+Vector3 = _T['geometry_msgs/msg/Vector3']
+String = _T['std_msgs/msg/String']
+
+STORAGE = {'mcap': StoragePlugin.MCAP, 'sqlite3': StoragePlugin.SQLITE3}
+_EMPTY = np.zeros(0)
+
+
+def header(t_ns: int, frame_id: str = '') -> Any:
+    sec, nsec = split_ns(t_ns)
+    return Header(stamp=Time(sec=sec, nanosec=nsec), frame_id=frame_id)
+
+
+def joint_state(t_ns: int, names: Sequence[str], position: Sequence[float] | None = None,
+                velocity: Sequence[float] | None = None,
+                effort: Sequence[float] | None = None) -> Any:
+    def arr(v: Sequence[float] | None) -> np.ndarray:
+        return _EMPTY if v is None else np.asarray(v, dtype=np.float64)
+    return JointState(header=header(t_ns), name=list(names), position=arr(position),
+                      velocity=arr(velocity), effort=arr(effort))
+
+
+def float64_array(values: Sequence[float]) -> Any:
+    return Float64MultiArray(layout=MultiArrayLayout(dim=[], data_offset=0),
+                             data=np.asarray(values, dtype=np.float64))
+
+
+def vector3_stamped(t_ns: int, x: float, y: float, z: float) -> Any:
+    return Vector3Stamped(header=header(t_ns), vector=Vector3(x=x, y=y, z=z))
+
+
+def string(text: str) -> Any:
+    return String(data=text)
+
+
+def joint_trajectory(traj: Any) -> Any:
+    """A :class:`~excavator_control.trajectory.JointTrajectoryData` as a message."""
+    points = []
+    for i, t in enumerate(traj.times_ns):
+        sec, nsec = split_ns(t)
+        points.append(JointTrajectoryPoint(
+            positions=traj.positions[i].copy(), velocities=traj.velocities[i].copy(),
+            accelerations=traj.accelerations[i].copy(), effort=_EMPTY,
+            time_from_start=Duration(sec=sec, nanosec=nsec)))
+    return JointTrajectory(header=header(traj.start_ns), joint_names=list(traj.joint_names),
+                           points=points)
+
+
+class BagWriter:
+    """A rosbag2 bag of the loop's topics; ``write`` serialises, ``write_raw`` takes CDR."""
+
+    def __init__(self, path: Path | str, storage: str = 'mcap',
+                 topics: dict[str, str] | None = None) -> None:
+        if storage not in STORAGE:
+            raise ValueError(f'storage must be one of {list(STORAGE)}, got {storage!r}')
+        self.path = Path(path)
+        self._writer = Writer(self.path, version=9, storage_plugin=STORAGE[storage])
+        self._topics = dict(TOPIC_TYPES if topics is None else topics)
+        self._conns: dict[str, Any] = {}
+
+    def __enter__(self) -> 'BagWriter':
+        self._writer.open()
+        for topic, msgtype in self._topics.items():
+            self._conns[topic] = self._writer.add_connection(topic, msgtype, typestore=TYPESTORE)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self._writer.close()
+
+    def write(self, topic: str, t_ns: int, msg: Any) -> None:
+        data = TYPESTORE.serialize_cdr(msg, self._topics[topic])
+        self._writer.write(self._conns[topic], t_ns, data)
+
+    def write_raw(self, topic: str, t_ns: int, data: bytes) -> None:
+        self._writer.write(self._conns[topic], t_ns, data)

@@ -1,0 +1,65 @@
+"""The topic contract of the loop: names, ROS message types, and what each field carries.
+
+This is the contract a real machine's bridge implements (see README, "Interfaces").
+It names types as strings only, so offline tools (bag writer, analysis) and the
+nodes share it without importing rclpy.
+
+Time: every stamp is the plant's time (simulated, or the machine's clock), as
+integer nanoseconds in ``header.stamp``; :func:`stamp_seconds` is the one
+conversion to float seconds used everywhere, so the DDS loop and the offline
+run do the same arithmetic bit for bit.
+
+Derived signals are not published but computed by the analysis from the
+recording and the recorded configuration, the same way for offline and DDS
+runs: the tracking error e = θd - θ (from /joint_states and
+/controller/reference) and, for simulated runs, the true model error E
+(Eq. 4) from the recorded state, reference and the run's parameters.
+"""
+from __future__ import annotations
+
+JOINT_STATES = '/joint_states'                 # plant -> all: sensor_msgs/JointState
+COMMANDS = '/effort_controller/commands'       # controller -> plant: std_msgs/Float64MultiArray
+TRAJECTORY = '/planner/joint_trajectory'       # planner -> controller: trajectory_msgs/JointTrajectory
+REFERENCE = '/controller/reference'            # JointState: position θd, velocity θ̇d, effort θ̈d
+SLIDING = '/controller/sliding'                # JointState: position s, velocity ∫s dt, effort switching term
+GAINS = '/controller/gains'                    # JointState: position Ks, effort τm (nominal-model torque)
+SOIL = '/plant/soil_force'                     # geometry_msgs/Vector3Stamped: x F, y Ft, z Fn [N]
+RUN_CONFIG = '/run/config'                     # std_msgs/String, latched: the run's full ROS YAML
+CLOCK = '/clock'                               # rosgraph_msgs/Clock (lockstep)
+DIAGNOSTICS = '/diagnostics'                   # diagnostic_msgs/DiagnosticArray
+
+TOPIC_TYPES: dict[str, str] = {
+    JOINT_STATES: 'sensor_msgs/msg/JointState',
+    COMMANDS: 'std_msgs/msg/Float64MultiArray',
+    TRAJECTORY: 'trajectory_msgs/msg/JointTrajectory',
+    REFERENCE: 'sensor_msgs/msg/JointState',
+    SLIDING: 'sensor_msgs/msg/JointState',
+    GAINS: 'sensor_msgs/msg/JointState',
+    SOIL: 'geometry_msgs/msg/Vector3Stamped',
+    RUN_CONFIG: 'std_msgs/msg/String',
+}
+
+#: Topics recorded by default (the recorder and the offline run write these).
+RECORDED = tuple(TOPIC_TYPES)
+
+NS_PER_S = 1_000_000_000
+
+
+def stamp_seconds(sec: int, nanosec: int) -> float:
+    """The one conversion of a stamp to float seconds."""
+    return (sec * NS_PER_S + nanosec) / NS_PER_S
+
+
+def ns_seconds(ns: int) -> float:
+    """Integer nanoseconds to float seconds (same arithmetic as :func:`stamp_seconds`)."""
+    return ns / NS_PER_S
+
+
+def seconds_ns(t: float) -> int:
+    """Float seconds to integer nanoseconds, rounded to the nearest."""
+    return int(round(t * NS_PER_S))
+
+
+def split_ns(ns: int) -> tuple[int, int]:
+    """Integer nanoseconds to (sec, nanosec) of a builtin_interfaces/Time."""
+    return divmod(ns, NS_PER_S)

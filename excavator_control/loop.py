@@ -1,0 +1,82 @@
+"""Builders from a :class:`RunConfig` and the controller's per-state step.
+
+The controller node and the offline run both call :meth:`ControllerCore.step`
+for each state, so their arithmetic is the same, in the same order.
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+from excavator_plant.plant import PlantCore, PlantModel
+
+from .control import SlidingModeController, StepOutput
+from .interfaces import ns_seconds, seconds_ns
+from .model import ExcavatorModel, NominalModel
+from .params import ControllerParams, MachineParams, PlantParams, RunConfig, SoilParams, TaskParams
+from .soil import SoilLoad
+from .trajectory import JointTrajectoryData, Plan, TrajectorySampler, plan
+
+
+class ControllerCore:
+    """Reference sampling + control law for states stamped in integer nanoseconds."""
+
+    def __init__(self, law: SlidingModeController) -> None:
+        self.law = law
+        self.sampler: TrajectorySampler | None = None
+        self.last_ns: int | None = None
+
+    def set_trajectory(self, traj: JointTrajectoryData) -> None:
+        """Replace the trajectory (columns mapped by name to the controller's joints)."""
+        self.sampler = TrajectorySampler(traj.reorder(self.law.params.joints))
+
+    def reset(self) -> None:
+        self.law.reset()
+        self.last_ns = None
+
+    def step(self, t_ns: int, q: Sequence[float], qd: Sequence[float],
+             adapt: bool = True) -> tuple[StepOutput, tuple]:
+        """Answer the state at ``t_ns``; returns the law's output and (θd, θ̇d, θ̈d)."""
+        if self.sampler is None:
+            raise RuntimeError('no trajectory yet')
+        if self.last_ns is not None and t_ns < self.last_ns:
+            raise ValueError(f'state stamp went backwards: {t_ns} ns after {self.last_ns} ns')
+        dt = 0.0 if self.last_ns is None else ns_seconds(t_ns - self.last_ns)
+        ref = self.sampler.sample(t_ns)
+        out = self.law.update(ns_seconds(t_ns), dt, q, qd, ref[0], ref[1], ref[2], adapt=adapt)
+        self.last_ns = t_ns
+        return out, ref
+
+
+def soil_load(machine: MachineParams, soil: SoilParams, task: TaskParams,
+              scale: float = 1.0) -> SoilLoad | None:
+    return None if soil.form == 'none' else SoilLoad(machine, soil, task, scale)
+
+
+def build_controller(machine: MachineParams, soil: SoilParams, task: TaskParams,
+                     params: ControllerParams) -> ControllerCore:
+    """The controller of a run: nominal model, nominal soil torque and the law."""
+    nominal = NominalModel(ExcavatorModel(machine), params.nominal_d, params.nominal_c,
+                           params.nominal_g, params.nominal_b)
+    law = SlidingModeController(params, nominal, soil_load(machine, soil, task))
+    return ControllerCore(law)
+
+
+def build_plant(machine: MachineParams, soil: SoilParams, task: TaskParams,
+                params: PlantParams) -> PlantCore:
+    """The simulated excavator of a run."""
+    pm = PlantModel(ExcavatorModel(machine), soil_load(machine, soil, task, params.soil_scale))
+    return PlantCore(pm, params.initial_position, params.initial_velocity, params.substeps,
+                     params.max_rate)
+
+
+def build_plan(cfg: RunConfig) -> Plan:
+    return plan(cfg.machine, cfg.planner, cfg.controller.joints)
+
+
+def period_ns(cfg: RunConfig) -> int:
+    return seconds_ns(cfg.loop.period)
+
+
+def n_steps(cfg: RunConfig) -> int:
+    """Number of control steps of a run (states answered: t = 0 .. duration - period)."""
+    return int(round(cfg.loop.duration / cfg.loop.period))

@@ -1,0 +1,111 @@
+"""Offline closed loop: planner + controller + plant in one process, recorded like a DDS run.
+
+Uses the same core objects, in the same order, as the three nodes in lockstep:
+state k at t_k = k·period is published (and recorded), the controller answers
+it, the plant integrates the command over one period. States k = 0 .. N are
+answered, N = loop.duration / loop.period; the plant steps N times.
+
+``/joint_states`` effort is the torque held over the period that *ended* at the
+stamp (zero at the first state): the torque being applied when that state was
+measured.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from . import bagio
+from . import interfaces as itf
+from .loop import build_controller, build_plan, build_plant, n_steps, period_ns
+from .params import RunConfig
+from .trajectory import Plan
+
+
+@dataclass
+class RunLog:
+    """Arrays of one run, one row per answered state."""
+
+    joints: tuple[str, ...]
+    t_ns: np.ndarray
+    q: np.ndarray
+    qd: np.ndarray
+    effort: np.ndarray          # torque held up to t (what /joint_states carries)
+    tau: np.ndarray             # command answering the state at t
+    q_ref: np.ndarray
+    qd_ref: np.ndarray
+    qdd_ref: np.ndarray
+    s: np.ndarray
+    integral: np.ndarray
+    switching: np.ndarray
+    ks: np.ndarray
+    tau_m: np.ndarray
+    soil: np.ndarray            # F, Ft, Fn [N] at t (true force acting on the plant)
+
+    @property
+    def t(self) -> np.ndarray:
+        return self.t_ns / itf.NS_PER_S
+
+
+def simulate(cfg: RunConfig, plan_: Plan | None = None) -> tuple[RunLog, Plan]:
+    """Run the closed loop of ``cfg``; returns the log and the plan."""
+    pl = plan_ if plan_ is not None else build_plan(cfg)
+    ctrl = build_controller(cfg.machine, cfg.soil, cfg.planner, cfg.controller)
+    ctrl.set_trajectory(pl.trajectory)
+    plant = build_plant(cfg.machine, cfg.soil, cfg.planner, cfg.plant)
+    soil = plant.model.soil
+    n = n_steps(cfg) + 1
+    h_ns = period_ns(cfg)
+    rows: list[tuple] = []
+    for k in range(n):
+        t_ns = plant.t_ns
+        q, qd = plant.position, plant.velocity
+        applied = plant.applied
+        out, ref = ctrl.step(t_ns, q, qd)
+        f = soil.components(itf.ns_seconds(t_ns)) if soil is not None else (0.0, 0.0, 0.0)
+        rows.append((q, qd, applied, out.tau, ref[0], ref[1], ref[2], out.s, out.integral,
+                     out.switching, out.ks, out.tau_m, f))
+        if k < n - 1:
+            plant.step(out.tau, h_ns)
+    cols = [np.array(c, dtype=float) for c in zip(*rows)]
+    t_ns = np.arange(n, dtype=np.int64) * h_ns
+    return RunLog(cfg.controller.joints, t_ns, *cols), pl
+
+
+def write_bag(path: Path | str, cfg: RunConfig, log: RunLog, plan_: Plan,
+              storage: str = 'mcap') -> Path:
+    """Write the run with the topics and types the nodes publish."""
+    names = list(log.joints)
+    with bagio.BagWriter(path, storage) as bag:
+        bag.write(itf.RUN_CONFIG, 0, bagio.string(cfg.to_ros_yaml()))
+        bag.write(itf.TRAJECTORY, 0, bagio.joint_trajectory(plan_.trajectory))
+        js, rf, sl, gn = itf.JOINT_STATES, itf.REFERENCE, itf.SLIDING, itf.GAINS
+        for i, t in enumerate(log.t_ns.tolist()):
+            bag.write(js, t, bagio.joint_state(t, names, log.q[i], log.qd[i], log.effort[i]))
+            bag.write(itf.SOIL, t, bagio.vector3_stamped(t, *map(float, log.soil[i])))
+            bag.write(itf.COMMANDS, t, bagio.float64_array(log.tau[i]))
+            bag.write(rf, t, bagio.joint_state(t, names, log.q_ref[i], log.qd_ref[i],
+                                               log.qdd_ref[i]))
+            bag.write(sl, t, bagio.joint_state(t, names, log.s[i], log.integral[i],
+                                               log.switching[i]))
+            bag.write(gn, t, bagio.joint_state(t, names, log.ks[i], None, log.tau_m[i]))
+    return Path(path)
+
+
+def summary(log: RunLog, cfg: RunConfig, settle: float = 1.0) -> str:
+    """Short text summary of tracking errors (rad) and tip error (cm)."""
+    from .kinematics import tip
+    e = log.q_ref - log.q
+    late = log.t >= settle
+    rms = np.sqrt(np.mean(e**2, axis=0))
+    rms_late = np.sqrt(np.mean(e[late] ** 2, axis=0))
+    mx = np.max(np.abs(e), axis=0)
+    tip_e = [np.hypot(*np.subtract(tip(cfg.machine, a), tip(cfg.machine, b)))
+             for a, b in zip(log.q, log.q_ref)]
+    lines = [f'{"joint":<14}{"rms":>10}{"max":>10}{"rms>" + str(settle) + "s":>10}  [rad]']
+    for j, name in enumerate(log.joints):
+        lines.append(f'{name:<14}{rms[j]:>10.4g}{mx[j]:>10.4g}{rms_late[j]:>10.4g}')
+    lines.append(f'max tip error {100 * max(tip_e):.3g} cm '
+                 f'(after {settle} s: {100 * max(np.array(tip_e)[late]):.3g} cm)')
+    return '\n'.join(lines)

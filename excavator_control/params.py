@@ -1,0 +1,441 @@
+"""Parameters: one frozen dataclass per role, validated in one place.
+
+The dataclass field defaults are the *only* place where default values live.
+They are the values of the paper's Section 5 (Xu, Lv, Lu 2020) wherever the
+paper gives one; where the paper is silent the choice is documented in the
+field's ``doc`` metadata and in the README.
+
+Roles and the ROS node that owns them (YAML ``<node>: ros__parameters:``):
+
+=============  ===========  ===========================================
+section        node         dataclass
+=============  ===========  ===========================================
+``machine``    ``/**``      :class:`MachineParams` (shared)
+``soil``       ``/**``      :class:`SoilParams` (shared)
+``loop``       ``/**``      :class:`LoopParams` (shared)
+``planner``    planner      :class:`TaskParams`
+``controller`` controller   :class:`ControllerParams`
+``plant``      plant        :class:`PlantParams`
+=============  ===========  ===========================================
+
+Shared sections are written under ``/**`` in the YAML files, so every node
+reads the same values; inside a node they are declared as ``machine.a2`` etc.
+This module imports no rclpy: the nodes and the offline tools use it alike.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+import yaml
+
+JOINTS: tuple[str, str, str] = ('boom_joint', 'stick_joint', 'bucket_joint')
+
+
+
+def _config_dir() -> Path:
+    """config/ of the source tree, or share/excavator_control/config of an install."""
+    import os
+    import sys
+    env = os.environ.get('EXCAVATOR_CONFIG_DIR')
+    if env:
+        return Path(env)
+    src = Path(__file__).resolve().parent.parent / 'config'
+    if src.is_dir():
+        return src
+    for base in (Path(__file__).resolve().parents[4], Path(sys.prefix)):
+        cand = base / 'share' / 'excavator_control' / 'config'
+        if cand.is_dir():
+            return cand
+    return src
+
+
+CONFIG_DIR = _config_dir()
+
+
+class ParameterError(ValueError):
+    """A parameter has a wrong name, type or value; the message says which and why."""
+
+
+def _f(default: Any, doc: str, *, lo: float | None = None, hi: float | None = None,
+       lo_open: bool = False, choices: tuple[str, ...] | None = None,
+       allow_inf: bool = False, read_only: bool = False, unit: str = '') -> Any:
+    meta = dict(doc=doc, lo=lo, hi=hi, lo_open=lo_open, choices=choices,
+                allow_inf=allow_inf, read_only=read_only, unit=unit)
+    if isinstance(default, (list, tuple)):
+        return field(default=tuple(default), metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+def _check_number(where: str, v: Any, meta: Mapping[str, Any]) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise ParameterError(f'{where}: expected a number, got {type(v).__name__} {v!r}')
+    v = float(v)
+    if math.isnan(v) or (math.isinf(v) and not meta['allow_inf']):
+        raise ParameterError(f'{where}: must be finite, got {v}')
+    lo, hi = meta['lo'], meta['hi']
+    if lo is not None and (v < lo or (meta['lo_open'] and v == lo)):
+        rel = '>' if meta['lo_open'] else '>='
+        raise ParameterError(f'{where}: must be {rel} {lo}, got {v}')
+    if hi is not None and v > hi:
+        raise ParameterError(f'{where}: must be <= {hi}, got {v}')
+    return v
+
+
+def _coerce(section: str, f: dataclasses.Field, v: Any) -> Any:
+    """Check and convert one value against its field; raise ParameterError naming it."""
+    where = f'{section}.{f.name}'
+    meta = f.metadata
+    default = f.default
+    if isinstance(default, tuple):
+        if isinstance(v, (str, bytes)) or not hasattr(v, '__len__'):
+            raise ParameterError(f'{where}: expected a list of {len(default)} values, got {v!r}')
+        v = list(v)
+        if len(v) != len(default):
+            raise ParameterError(
+                f'{where}: expected {len(default)} values (one per joint), got {len(v)}')
+        if default and isinstance(default[0], str):
+            if not all(isinstance(x, str) for x in v):
+                raise ParameterError(f'{where}: expected strings, got {v!r}')
+            return tuple(v)
+        return tuple(_check_number(f'{where}[{i}]', x, meta) for i, x in enumerate(v))
+    if isinstance(default, bool):
+        if not isinstance(v, bool):
+            raise ParameterError(f'{where}: expected true or false, got {v!r}')
+        return v
+    if isinstance(default, int):
+        if isinstance(v, bool) or not isinstance(v, int):
+            if isinstance(v, float) and v.is_integer():
+                v = int(v)
+            else:
+                raise ParameterError(f'{where}: expected an integer, got {v!r}')
+        return int(_check_number(where, v, meta))
+    if isinstance(default, float):
+        return _check_number(where, v, meta)
+    if isinstance(default, str):
+        if not isinstance(v, str):
+            raise ParameterError(f'{where}: expected a string, got {v!r}')
+        if meta['choices'] and v not in meta['choices']:
+            raise ParameterError(f'{where}: must be one of {list(meta["choices"])}, got {v!r}')
+        return v
+    raise TypeError(f'unsupported field type for {where}')  # pragma: no cover
+
+
+class _Params:
+    """Mixin: validation on construction, conversion to and from flat dicts."""
+
+    SECTION = ''
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            object.__setattr__(self, f.name, _coerce(self.SECTION, f, getattr(self, f.name)))
+        self._check()
+
+    def _check(self) -> None:
+        """Cross-field checks; override."""
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any], base: '_Params | None' = None) -> Any:
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ParameterError(
+                f'{cls.SECTION}: unknown parameter(s) {unknown}; known: {sorted(names)}')
+        values = dataclasses.asdict(base) if base is not None else {}
+        values.update(d)
+        return cls(**values)
+
+    def to_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            out[f.name] = list(v) if isinstance(v, tuple) else v
+        return out
+
+    def replace(self, **changes: Any) -> Any:
+        return self.from_dict(changes, base=self)
+
+    @classmethod
+    def describe(cls) -> list[tuple[str, Any, Mapping[str, Any]]]:
+        """(name, default, metadata) of every field: used to declare ROS parameters."""
+        return [(f.name, f.default, f.metadata) for f in dataclasses.fields(cls)]
+
+
+@dataclass(frozen=True)
+class MachineParams(_Params):
+    """Geometry and inertia of boom, stick and bucket (paper Section 5, from its Refs. 26-27)."""
+
+    SECTION = 'machine'
+    a1: float = _f(0.05, 'offset O1->O2 (boom pivot) along x1', lo=0.0, unit='m')
+    a2: float = _f(5.16, 'boom length O2O3', lo=0.0, lo_open=True, unit='m')
+    a3: float = _f(2.59, 'stick length O3O4', lo=0.0, lo_open=True, unit='m')
+    a4: float = _f(1.33, 'bucket length O4K (tip K)', lo=0.0, lo_open=True, unit='m')
+    r2: float = _f(2.71, 'O2G2, boom centre of gravity distance', lo=0.0, unit='m')
+    r3: float = _f(0.64, 'O3G3, stick centre of gravity distance', lo=0.0, unit='m')
+    r4: float = _f(0.65, 'O4G4, bucket centre of gravity distance', lo=0.0, unit='m')
+    alpha2: float = _f(0.2566, 'angle G2 O2 O3', lo=-math.pi, hi=math.pi, unit='rad')
+    alpha3: float = _f(0.3316, 'angle G3 O3 O4', lo=-math.pi, hi=math.pi, unit='rad')
+    alpha4: float = _f(0.3944, 'angle G4 O4 K', lo=-math.pi, hi=math.pi, unit='rad')
+    m_boom: float = _f(1566.0, 'boom mass', lo=0.0, lo_open=True, unit='kg')
+    m_stick: float = _f(735.0, 'stick mass', lo=0.0, lo_open=True, unit='kg')
+    m_bucket: float = _f(432.0, 'bucket mass', lo=0.0, lo_open=True, unit='kg')
+    i_boom: float = _f(14250.6, 'boom moment of inertia about G2', lo=0.0, lo_open=True,
+                       unit='kg m^2')
+    i_stick: float = _f(727.7, 'stick moment of inertia about G3', lo=0.0, lo_open=True,
+                        unit='kg m^2')
+    i_bucket: float = _f(224.6, 'bucket moment of inertia about G4', lo=0.0, lo_open=True,
+                         unit='kg m^2')
+    b_boom: float = _f(0.0, 'viscous friction of the boom joint (paper gives no value: 0)',
+                       lo=0.0, unit='N m s/rad')
+    b_stick: float = _f(0.0, 'viscous friction of the stick joint (paper gives no value: 0)',
+                        lo=0.0, unit='N m s/rad')
+    b_bucket: float = _f(0.0, 'viscous friction of the bucket joint (paper gives no value: 0)',
+                         lo=0.0, unit='N m s/rad')
+    g: float = _f(9.8, 'gravity; z axis points up', lo=0.0, unit='m/s^2')
+
+
+@dataclass(frozen=True)
+class SoilParams(_Params):
+    """Soil force of Section 5: F(t) polynomial in kN over the dig, split by delta."""
+
+    SECTION = 'soil'
+    form: str = _f('paper', "soil torque: 'paper' (Eq. 1 as printed) or 'jacobian' (-J^T F)",
+                   choices=('paper', 'jacobian', 'none'))
+    coeffs_kn: tuple[float, ...] = _f(
+        (1.2752e-2, -6.2159e-1, 7.0881, -30.5077, 46.3161, -1.8052),
+        'F(t) polynomial coefficients in kN, highest power first (paper Section 5)')
+    delta: float = _f(0.1, 'angle of F to the task surface: Ft = F cos(delta), Fn = F sin(delta)',
+                      lo=-math.pi, hi=math.pi, unit='rad')
+    duration: float = _f(6.0, 'F(t) acts for 0 <= t - start_time <= duration, zero outside',
+                         lo=0.0, unit='s')
+    start_time: float = _f(0.0, 'time at which the dig (and F) starts', unit='s')
+
+
+@dataclass(frozen=True)
+class LoopParams(_Params):
+    """Timing of the closed loop, shared by every node."""
+
+    SECTION = 'loop'
+    period: float = _f(0.001, 'control period (ZOH torque over each period)', lo=1e-5,
+                       hi=1.0, unit='s', read_only=True)
+    duration: float = _f(7.0, 'length of a run: the 6 s dig plus 1 s hold', lo=0.0,
+                         lo_open=True, unit='s', read_only=True)
+    mode: str = _f('lockstep', "'lockstep': plant steps when the command arrives (sim time); "
+                   "'realtime': plant steps on a steady wall-clock timer",
+                   choices=('lockstep', 'realtime'), read_only=True)
+
+
+@dataclass(frozen=True)
+class TaskParams(_Params):
+    """Straight-line digging task of the bucket tip K (paper Section 3 and 5)."""
+
+    SECTION = 'planner'
+    start_x: float = _f(7.3, 'tip start x1', unit='m')
+    start_z: float = _f(-1.74, 'tip start z1 (z up)', unit='m')
+    end_x: float = _f(4.3, 'tip end x1', unit='m')
+    end_z: float = _f(-1.74, 'tip end z1 (z up)', unit='m')
+    slope: float = _f(0.0, 'slope k of the task surface; the line must lie on it', lo=-10.0,
+                      hi=10.0)
+    theta_dg: float = _f(math.pi / 6, 'digging angle (bucket bottom to surface)', unit='rad')
+    theta_b: float = _f(0.925, 'angle of bucket bottom to O4x4', unit='rad')
+    duration: float = _f(6.0, 'time to cover the line', lo=0.0, lo_open=True, unit='s')
+    start_time: float = _f(0.0, 'time the line starts (trajectory header.stamp)', lo=0.0,
+                           unit='s')
+    profile: str = _f('trapezoid', "tangential speed: 'trapezoid' (our reading of Fig. 4) or "
+                      "'quintic' (smooth)", choices=('trapezoid', 'quintic'))
+    accel_time: float = _f(1.0, 'trapezoid acceleration time (Fig. 4 not given: assumed)',
+                           lo=0.0, unit='s')
+    decel_time: float = _f(1.0, 'trapezoid deceleration time (Fig. 4 not given: assumed)',
+                           lo=0.0, unit='s')
+    reference: str = _f('fit', "what the controller tracks: 'fit' (fifth-order polynomials, "
+                        "as the paper) or 'ik' (exact IK path)", choices=('fit', 'ik'))
+    fit_order: int = _f(5, 'order of the polynomial fit per joint', lo=1, hi=9)
+    fit_samples: int = _f(601, 'IK samples the fit is made from', lo=10, hi=1_000_000)
+    point_period: float = _f(0.01, 'spacing of the JointTrajectory points', lo=1e-4, hi=1.0,
+                             unit='s')
+
+    def _check(self) -> None:
+        if self.accel_time + self.decel_time > self.duration:
+            raise ParameterError(
+                f'planner: accel_time + decel_time = {self.accel_time + self.decel_time} s '
+                f'exceeds duration {self.duration} s')
+        dx, dz = self.end_x - self.start_x, self.end_z - self.start_z
+        if math.hypot(dx, dz) == 0.0:
+            raise ParameterError('planner: start and end point are the same')
+        # the line has to lie on the task surface of slope k (Eq. 2 uses k for the attitude)
+        if abs(dz - self.slope * dx) > 1e-6 * max(1.0, math.hypot(dx, dz)):
+            raise ParameterError(
+                f'planner: the line ({self.start_x}, {self.start_z}) -> ({self.end_x}, '
+                f'{self.end_z}) has slope {dz / dx if dx else math.inf:.6g}, but slope k = '
+                f'{self.slope}')
+
+
+@dataclass(frozen=True)
+class ControllerParams(_Params):
+    """SMC / ASMC of paper Section 4 with the Section 5 gains, plus named options."""
+
+    SECTION = 'controller'
+    law: str = _f('smc', "'smc': Ks sign(s) with constant Ks; 'asmc': Ks Phi(s), "
+                  "dKs/dt = Gamma s Phi(s)", choices=('smc', 'asmc'))
+    joints: tuple[str, ...] = _f(JOINTS, 'order of the effort command values',
+                                 read_only=True)
+    lambda_: tuple[float, ...] = _f((5.0, 5.0, 5.0), 'Lambda, sliding surface s = de + Lambda e',
+                                    lo=0.0, lo_open=True, unit='1/s')
+    kp: tuple[float, ...] = _f((100.0, 100.0, 100.0), 'Kp', lo=0.0, unit='N m s/rad')
+    ki: tuple[float, ...] = _f((100.0, 100.0, 100.0), 'Ki', lo=0.0, unit='N m/rad')
+    ks: tuple[float, ...] = _f((20000.0, 1500.0, 1200.0), 'SMC switching gain Ks', lo=0.0,
+                               unit='N m')
+    gamma: tuple[float, ...] = _f((1.5e6, 1e5, 1e5), 'ASMC adaptation rate Gamma', lo=0.0)
+    ks0: tuple[float, ...] = _f((0.0, 0.0, 0.0), 'ASMC initial Ks (paper: 0)', lo=0.0,
+                                unit='N m')
+    sigmoid_slope: float = _f(1.0, 'Phi(s) = 2/(1+exp(-slope*s)) - 1 (paper: 1)', lo=0.0,
+                              lo_open=True)
+    leakage: float = _f(0.0, 'sigma-modification: dKs/dt -= leakage*(Ks - ks0) (paper: 0)',
+                        lo=0.0, unit='1/s')
+    ks_max: tuple[float, ...] = _f((math.inf,) * 3, 'upper bound of adaptive Ks (paper: none)',
+                                   lo=0.0, allow_inf=True, unit='N m')
+    integral_limit: tuple[float, ...] = _f((math.inf,) * 3, 'bound of |int s dt| (paper: none)',
+                                           lo=0.0, lo_open=True, allow_inf=True, unit='rad')
+    torque_limit: tuple[float, ...] = _f((math.inf,) * 3, 'per-joint |tau| limit (paper: none)',
+                                         lo=0.0, lo_open=True, allow_inf=True, unit='N m')
+    nominal_d: float = _f(0.9, 'D0 = nominal_d * D (paper: 0.9)', lo=0.0)
+    nominal_c: float = _f(0.9, 'C0 = nominal_c * C (paper: 0.9)', lo=0.0)
+    nominal_g: float = _f(0.9, 'G0 = nominal_g * G (paper: 0.9)', lo=0.0)
+    nominal_b: float = _f(0.0, 'B0 = nominal_b * B (paper: friction neglected, 0)', lo=0.0)
+    nominal_soil: float = _f(0.95, 'tau_L0 = nominal_soil * tau_L (paper: 0.95)', lo=0.0)
+
+
+@dataclass(frozen=True)
+class PlantParams(_Params):
+    """Simulated excavator: true model integrated with RK4 under a ZOH torque."""
+
+    SECTION = 'plant'
+    joints: tuple[str, ...] = _f(JOINTS, 'joint names published on /joint_states',
+                                 read_only=True)
+    initial_position: tuple[float, ...] = _f((0.1, -0.6, -1.2), 'initial joint angles (paper)',
+                                             lo=-2 * math.pi, hi=2 * math.pi, unit='rad',
+                                             read_only=True)
+    initial_velocity: tuple[float, ...] = _f((0.0, 0.0, 0.0), 'initial joint rates (at rest)',
+                                             lo=-10.0, hi=10.0, unit='rad/s', read_only=True)
+    substeps: int = _f(1, 'RK4 steps per control period', lo=1, hi=1000)
+    soil_scale: float = _f(1.0, 'true soil force = soil_scale * F(t)', lo=0.0)
+    max_rate: float = _f(50.0, 'a joint rate above this means divergence: the plant stops',
+                         lo=0.0, lo_open=True, unit='rad/s')
+
+
+SECTIONS: dict[str, type[_Params]] = {
+    'machine': MachineParams, 'soil': SoilParams, 'loop': LoopParams,
+    'planner': TaskParams, 'controller': ControllerParams, 'plant': PlantParams,
+}
+SHARED = ('machine', 'soil', 'loop')
+NODE_SECTIONS = {'planner': 'planner', 'controller': 'controller', 'plant': 'plant'}
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Every parameter of one closed-loop run."""
+
+    machine: MachineParams = field(default_factory=MachineParams)
+    soil: SoilParams = field(default_factory=SoilParams)
+    loop: LoopParams = field(default_factory=LoopParams)
+    planner: TaskParams = field(default_factory=TaskParams)
+    controller: ControllerParams = field(default_factory=ControllerParams)
+    plant: PlantParams = field(default_factory=PlantParams)
+    preset: str = ''
+
+    def to_dict(self) -> dict[str, dict[str, Any]]:
+        return {name: getattr(self, name).to_dict() for name in SECTIONS}
+
+    def to_ros_yaml(self) -> str:
+        """The whole configuration as a ROS 2 parameter file (``/**`` for shared sections)."""
+        shared = {name: getattr(self, name).to_dict() for name in SHARED}
+        doc: dict[str, Any] = {'/**': {'ros__parameters': shared}}
+        for node, section in NODE_SECTIONS.items():
+            doc[node] = {'ros__parameters': getattr(self, section).to_dict()}
+        head = f'# excavator_control run configuration (preset: {self.preset or "-"})\n'
+        return head + yaml.safe_dump(doc, sort_keys=False, default_flow_style=None)
+
+    def with_overrides(self, overrides: Mapping[str, Any]) -> 'RunConfig':
+        """Apply ``{'section.name': value}`` overrides, all or none."""
+        per: dict[str, dict[str, Any]] = {}
+        for key, value in overrides.items():
+            section, _, name = key.partition('.')
+            if section not in SECTIONS or not name:
+                raise ParameterError(
+                    f'{key!r}: expected section.name with section one of {list(SECTIONS)}')
+            per.setdefault(section, {})[name] = value
+        changes = {s: SECTIONS[s].from_dict(d, base=getattr(self, s)) for s, d in per.items()}
+        return dataclasses.replace(self, **changes)
+
+
+def _flatten(d: Mapping[str, Any], prefix: str = '') -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        key = f'{prefix}{k}'
+        if isinstance(v, Mapping):
+            out.update(_flatten(v, key + '.'))
+        else:
+            out[key] = v
+    return out
+
+
+def overrides_from_ros_yaml(doc: Mapping[str, Any]) -> dict[str, Any]:
+    """Turn a ROS 2 parameter file into ``{'section.name': value}``."""
+    out: dict[str, Any] = {}
+    if not isinstance(doc, Mapping):
+        raise ParameterError('parameter file: expected a mapping of node names')
+    for node, body in doc.items():
+        if not isinstance(body, Mapping) or 'ros__parameters' not in body:
+            raise ParameterError(f'parameter file: {node!r} has no ros__parameters')
+        params = _flatten(body['ros__parameters'] or {})
+        node_name = str(node).lstrip('/')
+        if node_name == '**':
+            for k, v in params.items():
+                if k.partition('.')[0] not in SHARED:
+                    raise ParameterError(
+                        f'parameter file: /** may only hold {list(SHARED)}, got {k!r}')
+                out[k] = v
+        elif node_name in NODE_SECTIONS:
+            for k, v in params.items():
+                if k.partition('.')[0] in SHARED:
+                    out[k] = v
+                else:
+                    out[f'{NODE_SECTIONS[node_name]}.{k}'] = v
+        else:
+            raise ParameterError(
+                f'parameter file: unknown node {node!r}; expected /** or {list(NODE_SECTIONS)}')
+    return out
+
+
+def preset_path(name: str) -> Path:
+    path = Path(name)
+    if path.suffix in ('.yaml', '.yml') and path.exists():
+        return path
+    path = CONFIG_DIR / f'{name}.yaml'
+    if not path.exists():
+        known = sorted(p.stem for p in CONFIG_DIR.glob('*.yaml'))
+        raise ParameterError(f'unknown preset {name!r}; known presets: {known}')
+    return path
+
+
+def load_preset(name: str, overrides: Mapping[str, Any] | None = None) -> RunConfig:
+    """Load ``config/<name>.yaml`` (or a path) on top of the defaults, then ``overrides``."""
+    path = preset_path(name)
+    doc = yaml.safe_load(path.read_text()) or {}
+    values = overrides_from_ros_yaml(doc)
+    values.update(overrides or {})
+    return RunConfig(preset=path.stem).with_overrides(values)
+
+
+def parse_set(items: list[str] | None) -> dict[str, Any]:
+    """Parse ``--set key=value`` items; values are YAML (numbers, lists, strings)."""
+    out: dict[str, Any] = {}
+    for item in items or []:
+        key, sep, raw = item.partition('=')
+        if not sep or not key:
+            raise ParameterError(f'--set {item!r}: expected key=value, e.g. controller.kp=[1,2,3]')
+        out[key.strip()] = yaml.safe_load(raw)
+    return out
