@@ -103,3 +103,80 @@ class BagWriter:
 
     def write_raw(self, topic: str, t_ns: int, data: bytes) -> None:
         self._writer.write(self._conns[topic], t_ns, data)
+
+
+# -- bulk encoding of fixed-layout messages ----------------------------------------------
+class _Template:
+    """CDR of one message type whose layout is fixed (same names, same array lengths).
+
+    The layout is taken from rosbags' own serializer: one message is serialised with
+    sentinel values and the byte offsets of those values are located, then N messages
+    are produced by writing the values into copies of that template with numpy. A test
+    checks the result equals ``TYPESTORE.serialize_cdr`` message for message.
+    """
+
+    _SEC, _NSEC = 0x5A3C1D2E, 0x3B2A1F0E
+
+    def __init__(self, msgtype: str, build: Any, n_doubles: int, stamped: bool) -> None:
+        sentinels = [float(np.float64(1.0e-300) * (i + 3)) for i in range(n_doubles)]
+        if stamped:
+            msg = build(self._SEC * NS + self._NSEC, sentinels)
+        else:
+            msg = build(None, sentinels)
+        data = bytes(TYPESTORE.serialize_cdr(msg, msgtype))
+        self.template = np.frombuffer(data, dtype=np.uint8)
+        self.offsets = [self._find(data, np.float64(v).tobytes()) for v in sentinels]
+        self.stamp = ((self._find(data, np.int32(self._SEC).tobytes()),
+                       self._find(data, np.uint32(self._NSEC).tobytes())) if stamped else None)
+
+    @staticmethod
+    def _find(data: bytes, needle: bytes) -> int:
+        i = data.find(needle)
+        if i < 0 or data.find(needle, i + 1) >= 0:
+            raise RuntimeError('cannot locate a field in the CDR template')
+        return i
+
+    def encode(self, t_ns: np.ndarray | None, values: np.ndarray) -> list[bytes]:
+        n = values.shape[0]
+        buf = np.tile(self.template, (n, 1))
+        vals = np.ascontiguousarray(values, dtype='<f8').view(np.uint8).reshape(n, -1, 8)
+        for i, off in enumerate(self.offsets):
+            buf[:, off:off + 8] = vals[:, i]
+        if self.stamp is not None and t_ns is not None:
+            sec, nsec = np.divmod(np.asarray(t_ns, dtype=np.int64), NS)
+            buf[:, self.stamp[0]:self.stamp[0] + 4] = sec.astype('<i4').view(np.uint8).reshape(n, 4)
+            buf[:, self.stamp[1]:self.stamp[1] + 4] = nsec.astype('<u4').view(np.uint8).reshape(
+                n, 4)
+        return [row.tobytes() for row in buf]
+
+
+NS = 1_000_000_000
+
+
+def encode_joint_states(t_ns: np.ndarray, names: Sequence[str], *columns: np.ndarray | None
+                        ) -> list[bytes]:
+    """CDR of JointState messages; ``columns`` = position, velocity, effort, each (n, len(names))
+    or None for an empty field."""
+    k = len(names)
+    present = [c is not None for c in columns] + [False] * (3 - len(columns))
+
+    def build(t: int | None, v: list[float]) -> Any:
+        it = iter(v)
+        cols = [[next(it) for _ in range(k)] if p else None for p in present]
+        return joint_state(t or 0, names, *cols)
+    tpl = _Template('sensor_msgs/msg/JointState', build, k * sum(present), True)
+    vals = np.hstack([np.asarray(c, dtype=float) for c in columns if c is not None])
+    return tpl.encode(t_ns, vals)
+
+
+def encode_vector3_stamped(t_ns: np.ndarray, xyz: np.ndarray) -> list[bytes]:
+    tpl = _Template('geometry_msgs/msg/Vector3Stamped',
+                    lambda t, v: vector3_stamped(t or 0, *v), 3, True)
+    return tpl.encode(t_ns, np.asarray(xyz, dtype=float))
+
+
+def encode_float64_arrays(values: np.ndarray) -> list[bytes]:
+    values = np.asarray(values, dtype=float)
+    tpl = _Template('std_msgs/msg/Float64MultiArray', lambda t, v: float64_array(v),
+                    values.shape[1], False)
+    return tpl.encode(None, values)

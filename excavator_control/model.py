@@ -122,18 +122,49 @@ class ExcavatorModel:
 
     def forward(self, q: Sequence[float], qd: Sequence[float], tau: Sequence[float],
                 tau_load: Sequence[float]) -> Vec3:
-        """θ̈ = D⁻¹ (τ - τ_L - C θ̇ - G - B)."""
-        (d11, d12, d13), (_, d22, d23), (_, _, d33) = self.inertia(q)
-        h, pp, q4c = self._cor_coeffs(q)
+        """θ̈ = D⁻¹ (τ - τ_L - C θ̇ - G - B).
+
+        The hot path of the plant: the same expressions as :meth:`inertia`,
+        :meth:`coriolis` and :meth:`gravity`, inlined so each sine and cosine is
+        taken once (a test checks it against those methods).
+        """
+        p = self.p
+        q2, q3, q4 = q
         v2, v3, v4 = qd
+        cos, sin = math.cos, math.sin
+        x3a = q3 + p.alpha3
+        x4a = q4 + p.alpha4
+        x34a = q3 + x4a
+        c3, s3 = cos(q3), sin(q3)
+        c3a, s3a = cos(x3a), sin(x3a)
+        c4a, s4a = cos(x4a), sin(x4a)
+        c34a, s34a = cos(x34a), sin(x34a)
+        a34 = self._mbu_a3_r4
+        a24 = self._mbu_a2_r4
+        a23 = self._mbu_a2_a3
+        a2r3 = self._mst_a2_r3
+        d33 = self._d33
+        d22 = self._d22c + 2.0 * a34 * c4a
+        d11 = (self._d11c + 2.0 * a34 * c4a + 2.0 * a2r3 * c3a + 2.0 * a23 * c3
+               + 2.0 * a24 * c34a)
+        d23 = d33 + a34 * c4a
+        d13 = d23 + a24 * c34a
+        d12 = d13 + (self._d12c - d33) + a2r3 * c3a + a23 * c3 + a34 * c4a
+        h = a2r3 * s3a + a23 * s3 + a24 * s34a
+        pp = a24 * s34a + a34 * s4a
+        q4c = a34 * s4a
         v23 = v2 + v3
         v234 = v23 + v4
-        # C θ̇ without building C
         cv2 = (-h * v3 - pp * v4) * v2 + (-h * v23 - pp * v4) * v3 - pp * v234 * v4
         cv3 = (h * v2 - q4c * v4) * v2 - q4c * v4 * v3 - q4c * v234 * v4
         cv4 = (pp * v2 + q4c * v3) * v2 + q4c * v23 * v3
-        g2, g3, g4 = self.gravity(q)
-        p = self.p
+        q23 = q2 + q3
+        c2 = cos(q2)
+        c23 = cos(q23)
+        g4 = self._g_bu * p.r4 * cos(q23 + x4a)
+        g3 = self._g_bu * p.a3 * c23 + g4 + self._g_st * p.r3 * cos(q2 + x3a)
+        g2 = self._g_bu * p.a2 * c2 + self._g_st * p.a2 * c2 + g3 + self._g_bo * p.r2 * cos(
+            q2 + p.alpha2)
         r2 = tau[0] - tau_load[0] - cv2 - g2 - p.b_boom * v2
         r3 = tau[1] - tau_load[1] - cv3 - g3 - p.b_stick * v3
         r4 = tau[2] - tau_load[2] - cv4 - g4 - p.b_bucket * v4

@@ -80,16 +80,21 @@ def write_bag(path: Path | str, cfg: RunConfig, log: RunLog, plan_: Plan,
     with bagio.BagWriter(path, storage) as bag:
         bag.write(itf.RUN_CONFIG, 0, bagio.string(cfg.to_ros_yaml()))
         bag.write(itf.TRAJECTORY, 0, bagio.joint_trajectory(plan_.trajectory))
-        js, rf, sl, gn = itf.JOINT_STATES, itf.REFERENCE, itf.SLIDING, itf.GAINS
-        for i, t in enumerate(log.t_ns.tolist()):
-            bag.write(js, t, bagio.joint_state(t, names, log.q[i], log.qd[i], log.effort[i]))
-            bag.write(itf.SOIL, t, bagio.vector3_stamped(t, *map(float, log.soil[i])))
-            bag.write(itf.COMMANDS, t, bagio.float64_array(log.tau[i]))
-            bag.write(rf, t, bagio.joint_state(t, names, log.q_ref[i], log.qd_ref[i],
-                                               log.qdd_ref[i]))
-            bag.write(sl, t, bagio.joint_state(t, names, log.s[i], log.integral[i],
-                                               log.switching[i]))
-            bag.write(gn, t, bagio.joint_state(t, names, log.ks[i], None, log.tau_m[i]))
+        t = log.t_ns
+        streams = [
+            (itf.JOINT_STATES, bagio.encode_joint_states(t, names, log.q, log.qd, log.effort)),
+            (itf.SOIL, bagio.encode_vector3_stamped(t, log.soil)),
+            (itf.REFERENCE, bagio.encode_joint_states(t, names, log.q_ref, log.qd_ref,
+                                                       log.qdd_ref)),
+            (itf.SLIDING, bagio.encode_joint_states(t, names, log.s, log.integral,
+                                                     log.switching)),
+            (itf.GAINS, bagio.encode_joint_states(t, names, log.ks, None, log.tau_m)),
+            (itf.COMMANDS, bagio.encode_float64_arrays(log.tau)),
+        ]
+        # per state, in the order the nodes publish: state and soil, then the controller's
+        for i, ti in enumerate(t.tolist()):
+            for topic, msgs in streams:
+                bag.write_raw(topic, ti, msgs[i])
     return Path(path)
 
 

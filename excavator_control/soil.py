@@ -80,12 +80,14 @@ class SoilLoad:
 
     def torque(self, q: Sequence[float], t: float) -> tuple[float, float, float]:
         """τ_L(θ, t) in the selected form."""
-        if self.form == 'none':
+        if self.form == 'none' or t < self._t0 or t > self._t1:
             return 0.0, 0.0, 0.0
+        f = self.force(t)
+        ft, fn = f * self._cd, f * self._sd
         if self.form == 'paper':
-            return paper_torque(self.machine, q, *self.components(t)[1:], self._dg, self._tb)
-        fx, fz = self.tip_force(t)
-        return jacobian_torque(self.machine, q, fx, fz)
+            return paper_torque(self.machine, q, ft, fn, self._dg, self._tb)
+        return jacobian_torque(self.machine, q, ft * self._fx_t + fn * self._fx_n,
+                               ft * self._fz_t + fn * self._fz_n)
 
 
 def paper_torque(p: MachineParams, q: Sequence[float], ft: float, fn: float, theta_dg: float,

@@ -41,17 +41,20 @@ def dynamics(t: float, x: Sequence[float], u: Sequence[float],
 
 def rk4_step(f, t: float, x: Sequence[float], u: Sequence[float], h: float,
              params: PlantModel) -> tuple[float, ...]:
-    """One classic Runge-Kutta step of size h with u held constant."""
-    k1 = f(t, x, u, params)
+    """One classic Runge-Kutta step of size h with u held constant (unrolled: hot path)."""
+    x0, x1, x2, x3, x4, x5 = x
     h2 = 0.5 * h
-    x2 = [x[i] + h2 * k1[i] for i in range(6)]
-    k2 = f(t + h2, x2, u, params)
-    x3 = [x[i] + h2 * k2[i] for i in range(6)]
-    k3 = f(t + h2, x3, u, params)
-    x4 = [x[i] + h * k3[i] for i in range(6)]
-    k4 = f(t + h, x4, u, params)
+    a0, a1, a2, a3, a4, a5 = f(t, x, u, params)
+    b0, b1, b2, b3, b4, b5 = f(t + h2, (x0 + h2 * a0, x1 + h2 * a1, x2 + h2 * a2,
+                                        x3 + h2 * a3, x4 + h2 * a4, x5 + h2 * a5), u, params)
+    c0, c1, c2, c3, c4, c5 = f(t + h2, (x0 + h2 * b0, x1 + h2 * b1, x2 + h2 * b2,
+                                        x3 + h2 * b3, x4 + h2 * b4, x5 + h2 * b5), u, params)
+    d0, d1, d2, d3, d4, d5 = f(t + h, (x0 + h * c0, x1 + h * c1, x2 + h * c2,
+                                       x3 + h * c3, x4 + h * c4, x5 + h * c5), u, params)
     h6 = h / 6.0
-    return tuple(x[i] + h6 * (k1[i] + 2.0 * (k2[i] + k3[i]) + k4[i]) for i in range(6))
+    return (x0 + h6 * (a0 + 2.0 * (b0 + c0) + d0), x1 + h6 * (a1 + 2.0 * (b1 + c1) + d1),
+            x2 + h6 * (a2 + 2.0 * (b2 + c2) + d2), x3 + h6 * (a3 + 2.0 * (b3 + c3) + d3),
+            x4 + h6 * (a4 + 2.0 * (b4 + c4) + d4), x5 + h6 * (a5 + 2.0 * (b5 + c5) + d5))
 
 
 class PlantCore:
