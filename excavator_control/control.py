@@ -23,7 +23,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Sequence
 
-from .model import NominalModel
+from .model import NominalModel, effective_inertia
 from .params import ControllerParams
 from .soil import SoilLoad
 
@@ -34,6 +34,7 @@ class ControllerState:
 
     integral: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
     ks: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    estimate: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
 
 
 @dataclass(frozen=True)
@@ -68,10 +69,11 @@ class SlidingModeController:
         """Reset ∫s to 0 and Ks to its initial value (SMC: Ks; ASMC: Ks0), or to ``state``."""
         p = self.params
         if state is not None:
-            self.state = ControllerState(list(state.integral), list(state.ks))
+            self.state = ControllerState(list(state.integral), list(state.ks),
+                                         list(state.estimate))
             return
         ks = p.ks if p.law == 'smc' else p.ks0
-        self.state = ControllerState([0.0, 0.0, 0.0], list(ks))
+        self.state = ControllerState([0.0, 0.0, 0.0], list(ks), [0.0, 0.0, 0.0])
 
     def update(self, t: float, dt: float, q: Sequence[float], qd: Sequence[float],
                q_d: Sequence[float], qd_d: Sequence[float], qdd_d: Sequence[float],
@@ -96,24 +98,33 @@ class SlidingModeController:
         st = self.state
         integral = st.integral
         ks = st.ks
+        est = st.estimate
         asmc = p.law == 'asmc'
-        half = 0.5 * p.sigmoid_slope
+        half = (0.5 * p.sigmoid_slope,) * 3
+        if asmc and p.slope_margin > 0.0 and dt > 0.0:
+            # discrete boundary layer: dt * Ks * slope / (2 D_eff) <= 1 / margin
+            d_eff = effective_inertia(self.nominal.inertia(q))
+            half = tuple(min(half[j], d_eff[j] / (p.slope_margin * dt * ks[j]))
+                         if ks[j] > 0.0 else half[j] for j in range(3))
         tau = [0.0, 0.0, 0.0]
         sw = [0.0, 0.0, 0.0]
         for j in range(3):
             sj = s[j]
-            phi = math.tanh(half * sj) if asmc else sign(sj)
+            phi = math.tanh(half[j] * sj) if asmc else sign(sj)
             if adapt:
                 lim = p.integral_limit[j]
                 ij = integral[j] + sj * dt
                 integral[j] = ij if -lim <= ij <= lim else math.copysign(lim, ij)
                 if asmc:
-                    kdot = p.gamma[j] * sj * phi
+                    kdot = p.gamma[j] * sj * phi if abs(sj) > p.dead_zone[j] else 0.0
                     if p.leakage:
                         kdot -= p.leakage * (ks[j] - p.ks0[j])
                     kj = ks[j] + dt * kdot
                     ks[j] = min(max(kj, 0.0), p.ks_max[j])
-            sw[j] = ks[j] * phi
+                    if p.estimate_gain[j] and half[j] * abs(sj) < p.estimate_window:
+                        # conditional integration: only near the layer (no wind-up in transients)
+                        est[j] += dt * p.estimate_gain[j] * ks[j] * phi
+            sw[j] = ks[j] * phi + est[j]
             tj = tau_m[j] + p.kp[j] * sj + p.ki[j] * integral[j] + sw[j]
             lim = p.torque_limit[j]
             tau[j] = tj if -lim <= tj <= lim else math.copysign(lim, tj)

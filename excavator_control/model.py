@@ -211,6 +211,11 @@ class NominalModel:
                  kb: float) -> None:
         self.model, self.kd, self.kc, self.kg, self.kb = model, kd, kc, kg, kb
 
+    def inertia(self, q: Sequence[float]) -> Mat3:
+        """D0(θ)."""
+        k = self.kd
+        return tuple(tuple(k * x for x in row) for row in self.model.inertia(q))  # type: ignore
+
     def inverse(self, q: Sequence[float], qd: Sequence[float], w: Sequence[float],
                 a: Sequence[float]) -> Vec3:
         """D0 a + C0(θ, θ̇) w + G0 + B0(θ̇)."""
@@ -228,6 +233,16 @@ class NominalModel:
                 + kc * (c[1][0] * w2 + c[1][1] * w3 + c[1][2] * w4) + kg * g[1] + kb * b[1],
                 kd * (d13 * a2 + d23 * a3 + d33 * a4)
                 + kc * (c[2][0] * w2 + c[2][1] * w3) + kg * g[2] + kb * b[2])
+
+
+def effective_inertia(d: Mat3) -> Vec3:
+    """1 / (D⁻¹)_jj: the inertia joint j sees with the other joints free."""
+    (d11, d12, d13), (_, d22, d23), (_, _, d33) = d
+    c11 = d22 * d33 - d23 * d23
+    c22 = d11 * d33 - d13 * d13
+    c33 = d11 * d22 - d12 * d12
+    det = d11 * c11 + d12 * (d13 * d23 - d12 * d33) + d13 * (d12 * d23 - d13 * d22)
+    return det / c11, det / c22, det / c33
 
 
 def model_error(true: ExcavatorModel, nominal: NominalModel, q: Sequence[float],

@@ -254,6 +254,9 @@ class TaskParams(_Params):
                         "as the paper) or 'ik' (exact IK path)", choices=('fit', 'ik'))
     fit_order: int = _f(5, 'order of the polynomial fit per joint', lo=1, hi=9)
     fit_samples: int = _f(601, 'IK samples the fit is made from', lo=10, hi=1_000_000)
+    end_blend: float = _f(0.0, 'if > 0, bring the reference to rest over this time after the '
+                          'line with a quintic from the end state (paper/default: 0, hold the '
+                          'final pose at once)', lo=0.0, hi=10.0, unit='s')
     point_period: float = _f(0.01, 'spacing of the JointTrajectory points', lo=1e-4, hi=1.0,
                              unit='s')
 
@@ -289,12 +292,23 @@ class ControllerParams(_Params):
     ks: tuple[float, ...] = _f((20000.0, 1500.0, 1200.0), 'SMC switching gain Ks', lo=0.0,
                                unit='N m')
     gamma: tuple[float, ...] = _f((1.5e6, 1e5, 1e5), 'ASMC adaptation rate Gamma', lo=0.0)
+    estimate_gain: tuple[float, ...] = _f((0.0, 0.0, 0.0), 'conditional integrator: a signed '
+                                          'estimate Ê of E with dÊ/dt = estimate_gain * Ks Phi(s), '
+                                          'added to the torque (paper: 0, off)', lo=0.0,
+                                          unit='1/s')
+    estimate_window: float = _f(4.0, 'Ê integrates only while slope*|s|/2 < estimate_window '
+                                '(within a few boundary-layer widths)', lo=0.0, lo_open=True)
     ks0: tuple[float, ...] = _f((0.0, 0.0, 0.0), 'ASMC initial Ks (paper: 0)', lo=0.0,
                                 unit='N m')
     sigmoid_slope: float = _f(1.0, 'Phi(s) = 2/(1+exp(-slope*s)) - 1 (paper: 1)', lo=0.0,
                               lo_open=True)
+    slope_margin: float = _f(0.0, 'if > 0, limit the sigmoid slope per step so the discrete '
+                             'loop gain dt*Ks*slope/(2*D_eff) <= 1/slope_margin (paper: 0, off)',
+                             lo=0.0)
     leakage: float = _f(0.0, 'sigma-modification: dKs/dt -= leakage*(Ks - ks0) (paper: 0)',
                         lo=0.0, unit='1/s')
+    dead_zone: tuple[float, ...] = _f((0.0, 0.0, 0.0), 'no adaptation of Ks while |s| <= '
+                                      'dead_zone (paper: 0)', lo=0.0, unit='rad/s')
     ks_max: tuple[float, ...] = _f((math.inf,) * 3, 'upper bound of adaptive Ks (paper: none)',
                                    lo=0.0, allow_inf=True, unit='N m')
     integral_limit: tuple[float, ...] = _f((math.inf,) * 3, 'bound of |int s dt| (paper: none)',

@@ -180,10 +180,28 @@ def plan(machine: MachineParams, task: TaskParams,
         pos, vel, acc = pl.fit(tp), pl.fit(tp, 1), pl.fit(tp, 2)
     else:
         pos, vel, acc = ik_path(machine, task, tp)
+    if task.end_blend > 0.0:
+        pos, vel, acc, times_ns = _blend_to_rest(pos, vel, acc, times_ns, period_ns,
+                                                 seconds_ns(task.end_blend))
     traj = JointTrajectoryData(tuple(joints), seconds_ns(task.start_time), times_ns,
                                np.ascontiguousarray(pos), np.ascontiguousarray(vel),
                                np.ascontiguousarray(acc))
     return Plan(task, phi, t, q, coeffs, fit_err, traj)
+
+
+def _blend_to_rest(pos: np.ndarray, vel: np.ndarray, acc: np.ndarray, times_ns: tuple[int, ...],
+                   period_ns: int, blend_ns: int):
+    """Append points of a quintic from the last (p, v, a) to rest at p + v·Tb/2 over Tb."""
+    tb = ns_seconds(blend_ns)
+    p0, v0, a0 = pos[-1], vel[-1], acc[-1]
+    p1 = p0 + 0.5 * tb * v0
+    extra = list(range(period_ns, blend_ns + 1, period_ns))
+    if not extra or extra[-1] != blend_ns:
+        extra.append(blend_ns)
+    rows = [hermite5(p0, v0, a0, p1, np.zeros(3), np.zeros(3), tb, x / blend_ns) for x in extra]
+    pe, ve, ae = (np.array([r[i] for r in rows]) for i in range(3))
+    return (np.vstack([pos, pe]), np.vstack([vel, ve]), np.vstack([acc, ae]),
+            times_ns + tuple(times_ns[-1] + x for x in extra))
 
 
 # -- the controller's side -------------------------------------------------------------
