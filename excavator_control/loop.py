@@ -63,10 +63,32 @@ def build_controller(machine: MachineParams, soil: SoilParams, task: TaskParams,
 
 def build_plant(machine: MachineParams, soil: SoilParams, task: TaskParams,
                 params: PlantParams) -> PlantCore:
-    """The simulated excavator of a run."""
-    pm = PlantModel(ExcavatorModel(machine), soil_load(machine, soil, task, params.soil_scale))
+    """The simulated excavator of a run (the true machine: machine × plant scales)."""
+    true = plant_machine(machine, params)
+    pm = PlantModel(ExcavatorModel(true), soil_load(true, soil, task, params.soil_scale))
     return PlantCore(pm, params.initial_position, params.initial_velocity, params.substeps,
                      params.max_rate)
+
+
+def plant_machine(machine: MachineParams, params: PlantParams) -> MachineParams:
+    """The true machine of the plant: masses and inertias scaled by the plant's factors."""
+    ms, js = params.mass_scale, params.inertia_scale
+    if ms == (1.0, 1.0, 1.0) and js == (1.0, 1.0, 1.0):
+        return machine
+    return machine.replace(m_boom=machine.m_boom * ms[0], m_stick=machine.m_stick * ms[1],
+                           m_bucket=machine.m_bucket * ms[2], i_boom=machine.i_boom * js[0],
+                           i_stick=machine.i_stick * js[1], i_bucket=machine.i_bucket * js[2])
+
+
+def measurement_noise(params: PlantParams, n: int):
+    """Noise added to the measured (q, q̇) of states 0..n-1, or None: (n, 3) arrays."""
+    if params.noise_q == 0.0 and params.noise_qd == 0.0:
+        return None
+    import numpy as np
+    rng = np.random.default_rng(params.noise_seed)
+    nq = rng.normal(size=(n, 3)) * params.noise_q
+    nqd = rng.normal(size=(n, 3)) * params.noise_qd
+    return nq, nqd
 
 
 def build_plan(cfg: RunConfig) -> Plan:

@@ -18,7 +18,8 @@ import numpy as np
 
 from . import bagio
 from . import interfaces as itf
-from .loop import build_controller, build_plan, build_plant, n_steps, period_ns
+from .loop import (build_controller, build_plan, build_plant, measurement_noise, n_steps,
+                   period_ns)
 from .params import RunConfig
 from .trajectory import Plan
 
@@ -57,10 +58,15 @@ def simulate(cfg: RunConfig, plan_: Plan | None = None) -> tuple[RunLog, Plan]:
     soil = plant.model.soil
     n = n_steps(cfg) + 1
     h_ns = period_ns(cfg)
+    noise = measurement_noise(cfg.plant, n)
     rows: list[tuple] = []
     for k in range(n):
         t_ns = plant.t_ns
         q, qd = plant.position, plant.velocity
+        if noise is not None:   # the controller (and the recording) see the measured state
+            nq, nqd = noise[0][k], noise[1][k]
+            q = (q[0] + float(nq[0]), q[1] + float(nq[1]), q[2] + float(nq[2]))
+            qd = (qd[0] + float(nqd[0]), qd[1] + float(nqd[1]), qd[2] + float(nqd[2]))
         applied = plant.applied
         out, ref = ctrl.step(t_ns, q, qd)
         f = soil.components(itf.ns_seconds(t_ns)) if soil is not None else (0.0, 0.0, 0.0)

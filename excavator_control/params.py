@@ -336,6 +336,17 @@ class PlantParams(_Params):
                                              lo=-10.0, hi=10.0, unit='rad/s', read_only=True)
     substeps: int = _f(1, 'RK4 steps per control period', lo=1, hi=1000)
     soil_scale: float = _f(1.0, 'true soil force = soil_scale * F(t)', lo=0.0)
+    mass_scale: tuple[float, ...] = _f((1.0, 1.0, 1.0), 'true masses of boom, stick, bucket = '
+                                       'mass_scale * machine masses (robustness studies)',
+                                       lo=0.0, lo_open=True)
+    inertia_scale: tuple[float, ...] = _f((1.0, 1.0, 1.0), 'true inertias = inertia_scale * '
+                                          'machine inertias (robustness studies)', lo=0.0,
+                                          lo_open=True)
+    noise_q: float = _f(0.0, 'std of Gaussian noise on the measured joint angles', lo=0.0,
+                        unit='rad')
+    noise_qd: float = _f(0.0, 'std of Gaussian noise on the measured joint rates', lo=0.0,
+                         unit='rad/s')
+    noise_seed: int = _f(0, 'seed of the measurement noise', lo=0)
     max_rate: float = _f(50.0, 'a joint rate above this means divergence: the plant stops',
                          lo=0.0, lo_open=True, unit='rad/s')
 
