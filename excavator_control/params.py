@@ -462,5 +462,17 @@ def parse_set(items: list[str] | None) -> dict[str, Any]:
         key, sep, raw = item.partition('=')
         if not sep or not key:
             raise ParameterError(f'--set {item!r}: expected key=value, e.g. controller.kp=[1,2,3]')
-        out[key.strip()] = yaml.safe_load(raw)
+        out[key.strip()] = _numbers(yaml.safe_load(raw))
     return out
+
+
+def _numbers(v: Any) -> Any:
+    """YAML 1.1 reads 1e-4 as a string: read such strings as numbers."""
+    if isinstance(v, list):
+        return [_numbers(x) for x in v]
+    if isinstance(v, str):
+        try:
+            return float(v)
+        except ValueError:
+            return v
+    return v
