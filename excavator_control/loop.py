@@ -14,7 +14,7 @@ from .interfaces import ns_seconds, seconds_ns
 from .model import ExcavatorModel, NominalModel
 from .params import ControllerParams, MachineParams, PlantParams, RunConfig, SoilParams, TaskParams
 from .soil import SoilLoad
-from .trajectory import JointTrajectoryData, Plan, TrajectorySampler, plan
+from .trajectory import JointTrajectoryData, Plan, TrajectorySampler, hermite5, plan
 
 
 class ControllerCore:
@@ -24,6 +24,7 @@ class ControllerCore:
         self.law = law
         self.sampler: TrajectorySampler | None = None
         self.last_ns: int | None = None
+        self._blend: tuple[int, int, tuple, tuple] | None = None
 
     def set_trajectory(self, traj: JointTrajectoryData) -> None:
         """Replace the trajectory (columns mapped by name to the controller's joints)."""
@@ -32,6 +33,51 @@ class ControllerCore:
     def reset(self) -> None:
         self.law.reset()
         self.last_ns = None
+        self._blend = None
+
+    def resync(self, t_ns: int, q: Sequence[float], qd: Sequence[float]) -> None:
+        """Re-synchronise the reference to the measured state (used when leaving HOLD).
+
+        The reference becomes plan + offset, the offset a quintic from
+        (θ − θd, θ̇ − θ̇d, 0) at ``t_ns`` to zero over ``resume_blend``: e = ė = 0 at
+        the first step, so s = 0 and the torque has no jump from the tracking terms.
+        The time since the last answered state is not integrated (∫s, Ks, Ê were frozen).
+        """
+        if self.sampler is None:
+            raise RuntimeError('no trajectory yet')
+        self.last_ns = None
+        dur = seconds_ns(self.law.params.resume_blend)
+        if dur <= 0:
+            self._blend = None
+            return
+        p, v, _ = self.sampler.sample(t_ns)
+        self._blend = (t_ns, dur, tuple(a - b for a, b in zip(q, p)),
+                       tuple(a - b for a, b in zip(qd, v)))
+
+    def _reference(self, t_ns: int) -> tuple:
+        ref = self.sampler.sample(t_ns)  # type: ignore[union-attr]
+        if self._blend is None:
+            return ref
+        t0, dur, d0, dv0 = self._blend
+        if t_ns >= t0 + dur:
+            self._blend = None
+            return ref
+        zero = (0.0, 0.0, 0.0)
+        u = max(0.0, (t_ns - t0) / dur)
+        op, ov, oa = hermite5(d0, dv0, zero, zero, zero, zero, ns_seconds(dur), u)
+        return (tuple(a + b for a, b in zip(ref[0], op)), tuple(a + b for a, b in zip(ref[1], ov)),
+                tuple(a + b for a, b in zip(ref[2], oa)))
+
+    def hold_torque(self, q: Sequence[float]) -> tuple[float, float, float] | None:
+        """The safe output in HOLD at pose q (None: publish nothing)."""
+        mode = self.law.params.hold_output
+        if mode == 'silent':
+            return None
+        if mode == 'zero':
+            return 0.0, 0.0, 0.0
+        g = self.law.nominal.model.gravity(q)
+        k = self.law.nominal.kg
+        return k * g[0], k * g[1], k * g[2]
 
     def step(self, t_ns: int, q: Sequence[float], qd: Sequence[float],
              adapt: bool = True) -> tuple[StepOutput, tuple]:
@@ -41,7 +87,7 @@ class ControllerCore:
         if self.last_ns is not None and t_ns < self.last_ns:
             raise ValueError(f'state stamp went backwards: {t_ns} ns after {self.last_ns} ns')
         dt = 0.0 if self.last_ns is None else ns_seconds(t_ns - self.last_ns)
-        ref = self.sampler.sample(t_ns)
+        ref = self._reference(t_ns)
         out = self.law.update(ns_seconds(t_ns), dt, q, qd, ref[0], ref[1], ref[2], adapt=adapt)
         self.last_ns = t_ns
         return out, ref

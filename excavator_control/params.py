@@ -315,11 +315,35 @@ class ControllerParams(_Params):
                                            lo=0.0, lo_open=True, allow_inf=True, unit='rad')
     torque_limit: tuple[float, ...] = _f((math.inf,) * 3, 'per-joint |tau| limit (paper: none)',
                                          lo=0.0, lo_open=True, allow_inf=True, unit='N m')
+    stale_periods: int = _f(3, 'HOLD when no valid /joint_states for this many periods '
+                            '(wall clock)', lo=1, hi=100000)
+    hold_output: str = _f('gravity', "torque in HOLD: 'gravity' (nominal G0 at the last "
+                          "measured pose), 'zero', or 'silent' (stop publishing; the machine's "
+                          "own watchdog acts)", choices=('gravity', 'zero', 'silent'))
+    resume_blend: float = _f(0.5, 'on leaving HOLD, blend the reference from the measured '
+                             'state back onto the plan over this time', lo=0.0, hi=10.0,
+                             unit='s')
+    position_min: tuple[float, ...] = _f((-2 * math.pi,) * 3, 'joint-angle lower limits: HOLD '
+                                         'beyond them', lo=-2 * math.pi, hi=2 * math.pi,
+                                         unit='rad')
+    position_max: tuple[float, ...] = _f((2 * math.pi,) * 3, 'joint-angle upper limits: HOLD '
+                                         'beyond them', lo=-2 * math.pi, hi=2 * math.pi,
+                                         unit='rad')
     nominal_d: float = _f(0.9, 'D0 = nominal_d * D (paper: 0.9)', lo=0.0)
     nominal_c: float = _f(0.9, 'C0 = nominal_c * C (paper: 0.9)', lo=0.0)
     nominal_g: float = _f(0.9, 'G0 = nominal_g * G (paper: 0.9)', lo=0.0)
     nominal_b: float = _f(0.0, 'B0 = nominal_b * B (paper: friction neglected, 0)', lo=0.0)
     nominal_soil: float = _f(0.95, 'tau_L0 = nominal_soil * tau_L (paper: 0.95)', lo=0.0)
+
+
+    def _check(self) -> None:
+        bad = [j for j in range(3) if self.position_min[j] >= self.position_max[j]]
+        if bad:
+            raise ParameterError(f'controller: position_min must be below position_max for '
+                                 f'joints {[self.joints[j] for j in bad]}')
+        if len(set(self.joints)) != len(self.joints):
+            raise ParameterError(f'controller.joints: names must be unique, got '
+                                 f'{list(self.joints)}')
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,79 @@
+"""The controller's supervisor: RUN / HOLD decisions, pure and clock-free.
+
+The node calls :meth:`Supervisor.on_state` for every *valid* state (after the
+message checks), :meth:`Supervisor.check` from its wall-clock watchdog timer, and
+:meth:`Supervisor.set_estop` from ``/emergency_stop``. ``now`` is always an
+argument (seconds of a steady clock), so tests step synthetic time.
+
+HOLD is entered at once on an emergency stop or a joint outside its limits, and
+when no valid state came for ``stale_periods`` control periods. In HOLD the
+controller commands the safe output (``ControllerParams.hold_output``) and
+freezes ∫s, Ks and Ê. HOLD is left only on a fresh valid state inside the
+limits with the emergency stop released; the controller then re-synchronises
+the reference (see :meth:`excavator_control.loop.ControllerCore.resync`).
+"""
+from __future__ import annotations
+
+from enum import Enum
+from typing import Sequence
+
+
+class Mode(str, Enum):
+    WAITING = 'waiting'     # no state yet (or no trajectory): nothing is commanded
+    RUN = 'run'
+    HOLD = 'hold'
+
+
+class Supervisor:
+    """Decides RUN or HOLD from state arrivals, limits and the emergency stop."""
+
+    def __init__(self, period: float, stale_periods: int, position_min: Sequence[float],
+                 position_max: Sequence[float]) -> None:
+        self.timeout = period * stale_periods
+        self.position_min = tuple(position_min)
+        self.position_max = tuple(position_max)
+        self.mode = Mode.WAITING
+        self.reason = 'no state yet'
+        self.estop = False
+        self.last_state: float | None = None
+        self.holds = 0
+
+    def _hold(self, reason: str) -> None:
+        if self.mode != Mode.HOLD:
+            self.holds += 1
+        self.mode = Mode.HOLD
+        self.reason = reason
+
+    def limit_violation(self, q: Sequence[float]) -> str | None:
+        for j, (lo, x, hi) in enumerate(zip(self.position_min, q, self.position_max)):
+            if not lo <= x <= hi:
+                return f'joint {j} at {x:.4g} rad outside its limits [{lo:.4g}, {hi:.4g}]'
+        return None
+
+    def set_estop(self, on: bool) -> None:
+        self.estop = on
+        if on:
+            self._hold('emergency stop')
+
+    def on_state(self, now: float, q: Sequence[float]) -> str:
+        """A valid state arrived: 'run', 'resume' (leaving HOLD: re-sync first) or 'hold'."""
+        self.last_state = now
+        if self.estop:
+            self._hold('emergency stop')
+            return 'hold'
+        bad = self.limit_violation(q)
+        if bad:
+            self._hold(bad)
+            return 'hold'
+        if self.mode == Mode.HOLD:
+            self.mode, self.reason = Mode.RUN, 'resumed'
+            return 'resume'
+        self.mode, self.reason = Mode.RUN, 'tracking'
+        return 'run'
+
+    def check(self, now: float) -> Mode:
+        """Watchdog: HOLD if the state is stale; returns the mode."""
+        if self.last_state is not None and now - self.last_state > self.timeout:
+            self._hold(f'no valid /joint_states for {now - self.last_state:.3f} s '
+                       f'(limit {self.timeout:.3f} s)')
+        return self.mode
