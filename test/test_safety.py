@@ -1,0 +1,96 @@
+"""Supervisor and re-synchronisation: synthetic time, no clock, no ROS."""
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from excavator_control.loop import build_controller, build_plan
+from excavator_control.params import ParameterError, load_preset
+from excavator_control.safety import Mode, Supervisor
+
+LIMITS = ((-1.0, -3.0, -3.0), (1.0, 0.0, 0.0))
+
+
+def make(period: float = 0.001, stale: int = 3) -> Supervisor:
+    return Supervisor(period, stale, *LIMITS)
+
+
+def test_waits_then_runs() -> None:
+    sup = make()
+    assert sup.check(0.0) == Mode.WAITING
+    assert sup.on_state(0.0, (0.1, -0.6, -1.2)) == 'run'
+    assert sup.mode == Mode.RUN
+
+
+@pytest.mark.parametrize('stale', [1, 3, 10])
+def test_stale_state_holds_after_the_configured_periods(stale: int) -> None:
+    sup = make(stale=stale)
+    sup.on_state(0.0, (0.1, -0.6, -1.2))
+    assert sup.check(stale * 0.001 - 1e-6) == Mode.RUN
+    assert sup.check(stale * 0.001 + 1e-6) == Mode.HOLD
+    assert 'no valid /joint_states' in sup.reason
+    # leaves HOLD only on a fresh valid state, and says so
+    assert sup.on_state(1.0, (0.1, -0.6, -1.2)) == 'resume'
+    assert sup.mode == Mode.RUN and sup.holds == 1
+
+
+def test_estop_holds_until_released() -> None:
+    sup = make()
+    sup.on_state(0.0, (0.1, -0.6, -1.2))
+    sup.set_estop(True)
+    assert sup.mode == Mode.HOLD and sup.reason == 'emergency stop'
+    assert sup.on_state(0.001, (0.1, -0.6, -1.2)) == 'hold'
+    sup.set_estop(False)
+    assert sup.mode == Mode.HOLD          # released, but no fresh state yet
+    assert sup.on_state(0.002, (0.1, -0.6, -1.2)) == 'resume'
+
+
+def test_joint_limit_holds() -> None:
+    sup = make()
+    assert sup.on_state(0.0, (1.5, -0.6, -1.2)) == 'hold'
+    assert 'joint 0' in sup.reason and 'outside its limits' in sup.reason
+
+
+def test_limits_must_be_ordered() -> None:
+    with pytest.raises(ParameterError, match='position_min must be below position_max'):
+        load_preset('paper_smc', {'controller.position_min': [1.0, 0.0, 0.0],
+                                  'controller.position_max': [0.0, 1.0, 1.0]})
+
+
+def _controller(**sets: object):
+    cfg = load_preset('paper_asmc', {f'controller.{k}': v for k, v in sets.items()})
+    core = build_controller(cfg.machine, cfg.soil, cfg.planner, cfg.controller)
+    core.set_trajectory(build_plan(cfg).trajectory)
+    return core
+
+
+def test_resync_zeroes_the_error_and_blends_back_onto_the_plan() -> None:
+    core = _controller(resume_blend=0.5)
+    t0 = 2_000_000_000
+    plan_p, plan_v, _ = core.sampler.sample(t0)
+    q = tuple(p + 0.05 for p in plan_p)
+    qd = tuple(v - 0.1 for v in plan_v)
+    core.resync(t0, q, qd)
+    out, ref = core.step(t0, q, qd)
+    assert max(map(abs, out.e)) < 1e-12 and max(map(abs, out.s)) < 1e-12
+    # halfway the offset is still there, after the blend it is gone
+    _, ref_mid = core.step(t0 + 250_000_000, q, qd)
+    assert abs(ref_mid[0][0] - core.sampler.sample(t0 + 250_000_000)[0][0]) > 1e-3
+    _, ref_end = core.step(t0 + 500_000_000, q, qd)
+    assert ref_end[0] == core.sampler.sample(t0 + 500_000_000)[0]
+
+
+@pytest.mark.parametrize('mode', ['gravity', 'zero', 'silent'])
+def test_hold_output(mode: str) -> None:
+    core = _controller(hold_output=mode)
+    q = (0.2, -0.7, -1.1)
+    out = core.hold_torque(q)
+    if mode == 'silent':
+        assert out is None
+    elif mode == 'zero':
+        assert out == (0.0, 0.0, 0.0)
+    else:
+        g = core.law.nominal.model.gravity(q)
+        assert out == pytest.approx(tuple(0.9 * x for x in g), rel=1e-15)
+        assert all(math.isfinite(x) for x in out)
