@@ -95,8 +95,8 @@ def _coerce(section: str, f: dataclasses.Field, v: Any) -> Any:
             raise ParameterError(f'{where}: expected a list of {len(default)} values, got {v!r}')
         v = list(v)
         if len(v) != len(default):
-            raise ParameterError(
-                f'{where}: expected {len(default)} values (one per joint), got {len(v)}')
+            what = ' (one per joint)' if len(default) == 3 else ''
+            raise ParameterError(f'{where}: expected {len(default)} values{what}, got {len(v)}')
         if default and isinstance(default[0], str):
             if not all(isinstance(x, str) for x in v):
                 raise ParameterError(f'{where}: expected strings, got {v!r}')
@@ -272,7 +272,7 @@ class TaskParams(_Params):
         if abs(dz - self.slope * dx) > 1e-6 * max(1.0, math.hypot(dx, dz)):
             raise ParameterError(
                 f'planner: the line ({self.start_x}, {self.start_z}) -> ({self.end_x}, '
-                f'{self.end_z}) has slope {dz / dx if dx else math.inf:.6g}, but slope k = '
+                f'{self.end_z}) has slope {(dz / dx if dx else math.inf) + 0.0:.6g}, but slope k = '
                 f'{self.slope}')
 
 

@@ -91,8 +91,12 @@ class PlantCore:
         h = ns_seconds(period_ns) / self.substeps
         x = self.x
         u = (float(tau[0]), float(tau[1]), float(tau[2]))
-        for i in range(self.substeps):
-            x = rk4_step(dynamics, t + i * h, x, u, h, self.model)
+        try:
+            for i in range(self.substeps):
+                x = rk4_step(dynamics, t + i * h, x, u, h, self.model)
+        except (ValueError, OverflowError, ZeroDivisionError) as exc:   # inf into sin/cos
+            raise PlantDiverged(f'integration failed at t = {ns_seconds(self.t_ns):.6f} s '
+                                f'under torque {list(u)}: {exc}') from exc
         if not all(math.isfinite(v) for v in x):
             raise PlantDiverged(f'state became non-finite at t = {ns_seconds(self.t_ns):.6f} s '
                                 f'under torque {list(u)}: {list(x)}')
