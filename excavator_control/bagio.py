@@ -144,9 +144,9 @@ class _Template:
             buf[:, off:off + 8] = vals[:, i]
         if self.stamp is not None and t_ns is not None:
             sec, nsec = np.divmod(np.asarray(t_ns, dtype=np.int64), NS)
-            buf[:, self.stamp[0]:self.stamp[0] + 4] = sec.astype('<i4').view(np.uint8).reshape(n, 4)
-            buf[:, self.stamp[1]:self.stamp[1] + 4] = nsec.astype('<u4').view(np.uint8).reshape(
-                n, 4)
+            i, j = self.stamp
+            buf[:, i:i + 4] = sec.astype('<i4').view(np.uint8).reshape(n, 4)
+            buf[:, j:j + 4] = nsec.astype('<u4').view(np.uint8).reshape(n, 4)
         return [row.tobytes() for row in buf]
 
 

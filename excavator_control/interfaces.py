@@ -19,10 +19,13 @@ from __future__ import annotations
 
 JOINT_STATES = '/joint_states'                 # plant -> all: sensor_msgs/JointState
 COMMANDS = '/effort_controller/commands'       # controller -> plant: std_msgs/Float64MultiArray
-TRAJECTORY = '/planner/joint_trajectory'       # planner -> controller: trajectory_msgs/JointTrajectory
+# planner -> controller: trajectory_msgs/JointTrajectory (reliable, transient_local)
+TRAJECTORY = '/planner/joint_trajectory'
 REFERENCE = '/controller/reference'            # JointState: position θd, velocity θ̇d, effort θ̈d
-SLIDING = '/controller/sliding'                # JointState: position s, velocity ∫s dt, effort switching term
-GAINS = '/controller/gains'                    # JointState: position Ks, effort τm (nominal-model torque)
+# JointState: position s, velocity ∫s dt, effort the compensation (switching) term
+SLIDING = '/controller/sliding'
+# JointState: position Ks, effort τm (the nominal-model torque)
+GAINS = '/controller/gains'
 SOIL = '/plant/soil_force'                     # geometry_msgs/Vector3Stamped: x F, y Ft, z Fn [N]
 RUN_CONFIG = '/run/config'                     # std_msgs/String, latched: the run's full ROS YAML
 CLOCK = '/clock'                               # rosgraph_msgs/Clock (lockstep)

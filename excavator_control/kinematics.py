@@ -31,8 +31,10 @@ def tip(p: MachineParams, q: Sequence[float]) -> tuple[float, float]:
     return joint_positions(p, q)[3]
 
 
-def tip_jacobian(p: MachineParams, q: Sequence[float]) -> tuple[tuple[float, float, float],
-                                                                 tuple[float, float, float]]:
+Row3 = tuple[float, float, float]
+
+
+def tip_jacobian(p: MachineParams, q: Sequence[float]) -> tuple[Row3, Row3]:
     """∂(x1, z1)/∂(θ2, θ3, θ4) of the tip K (rows x, z)."""
     q2, q3, q4 = q
     s2, c2 = math.sin(q2), math.cos(q2)

@@ -35,7 +35,6 @@ import yaml
 JOINTS: tuple[str, str, str] = ('boom_joint', 'stick_joint', 'bucket_joint')
 
 
-
 def _config_dir() -> Path:
     """config/ of the source tree, or share/excavator_control/config of an install."""
     import os
@@ -272,8 +271,8 @@ class TaskParams(_Params):
         if abs(dz - self.slope * dx) > 1e-6 * max(1.0, math.hypot(dx, dz)):
             raise ParameterError(
                 f'planner: the line ({self.start_x}, {self.start_z}) -> ({self.end_x}, '
-                f'{self.end_z}) has slope {(dz / dx if dx else math.inf) + 0.0:.6g}, but slope k = '
-                f'{self.slope}')
+                f'{self.end_z}) has slope {(dz / dx if dx else math.inf) + 0.0:.6g}, '
+                f'but slope k = {self.slope}')
 
 
 @dataclass(frozen=True)
@@ -292,10 +291,9 @@ class ControllerParams(_Params):
     ks: tuple[float, ...] = _f((20000.0, 1500.0, 1200.0), 'SMC switching gain Ks', lo=0.0,
                                unit='N m')
     gamma: tuple[float, ...] = _f((1.5e6, 1e5, 1e5), 'ASMC adaptation rate Gamma', lo=0.0)
-    estimate_gain: tuple[float, ...] = _f((0.0, 0.0, 0.0), 'conditional integrator: a signed '
-                                          'estimate Ê of E with dÊ/dt = estimate_gain * Ks Phi(s), '
-                                          'added to the torque (paper: 0, off)', lo=0.0,
-                                          unit='1/s')
+    estimate_gain: tuple[float, ...] = _f(
+        (0.0, 0.0, 0.0), 'conditional integrator: a signed estimate Ê of E with dÊ/dt = '
+        'estimate_gain * Ks Phi(s), added to the torque (paper: 0, off)', lo=0.0, unit='1/s')
     estimate_window: float = _f(4.0, 'Ê integrates only while slope*|s|/2 < estimate_window '
                                 '(within a few boundary-layer widths)', lo=0.0, lo_open=True)
     ks0: tuple[float, ...] = _f((0.0, 0.0, 0.0), 'ASMC initial Ks (paper: 0)', lo=0.0,
@@ -334,7 +332,6 @@ class ControllerParams(_Params):
     nominal_g: float = _f(0.9, 'G0 = nominal_g * G (paper: 0.9)', lo=0.0)
     nominal_b: float = _f(0.0, 'B0 = nominal_b * B (paper: friction neglected, 0)', lo=0.0)
     nominal_soil: float = _f(0.95, 'tau_L0 = nominal_soil * tau_L (paper: 0.95)', lo=0.0)
-
 
     def _check(self) -> None:
         bad = [j for j in range(3) if self.position_min[j] >= self.position_max[j]]

@@ -141,8 +141,8 @@ def test_dynamics_is_forward_with_soil() -> None:
     assert f[:3] == x[3:]
     np.testing.assert_allclose(f[3:], m.forward(x[:3], x[3:], u, soil.torque(x[:3], 2.5)),
                                rtol=1e-15)
-    assert dynamics(2.5, x, u, PlantModel(m, None))[3:] == m.forward(x[:3], x[3:], u,
-                                                                        (0.0, 0.0, 0.0))
+    expected = m.forward(x[:3], x[3:], u, (0.0, 0.0, 0.0))
+    assert dynamics(2.5, x, u, PlantModel(m, None))[3:] == expected
 
 
 def test_rk4_step_exact_for_cubic_in_time() -> None:

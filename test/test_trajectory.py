@@ -51,7 +51,6 @@ def test_fit_error_independent_recomputation(paper_plan: TR.Plan) -> None:
     np.testing.assert_allclose(paper_plan.fit_error, err, rtol=1e-6, atol=1e-10)
 
 
-
 def test_plan_phi_and_endpoints(paper_plan: TR.Plan) -> None:
     assert paper_plan.phi == pytest.approx(PHI, abs=1e-15)
     np.testing.assert_allclose(K.tip(P, paper_plan.q_ik[0]), (7.3, -1.74), atol=1e-9)
