@@ -23,6 +23,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     'analyze': ('excavator_control.analysis.cli', 'metrics, figures and a report from bags'),
     'bag': ('excavator_control.bagtools', 'bag utilities (recover a killed recording)'),
     'sweep': ('excavator_control.sweep', 'Monte Carlo robustness sweep of the controllers'),
+    'targets': ('excavator_control.targets', 'improved_asmc vs paper_smc targets at several '
+                'control periods, as one table'),
 }
 
 
