@@ -7,7 +7,8 @@ package_name = 'excavator_control'
 setup(
     name=package_name,
     version='0.1.0',
-    packages=['excavator_control', 'excavator_control.nodes', 'excavator_plant'],
+    packages=['excavator_control', 'excavator_control.analysis', 'excavator_control.nodes',
+              'excavator_plant'],
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),

@@ -1,0 +1,105 @@
+"""Benchmark: analysis of one paper run (``load_run`` + ``metrics``) must take <= 2 s.
+
+Writes the paper_smc run (1 kHz, loop.duration 7 s by default: the 6 s dig and the
+1 s hold, 7001 states, 42 008 messages) as an MCAP bag into a temporary directory,
+then times the analysis (best and median of ``--repeat`` runs, each from the bag
+on disk, fresh process state apart from imports) and, once, the figures + report.
+Prints the result and writes it into docs/BENCHMARKS.md between the markers
+``<!-- bench_analysis -->`` and ``<!-- /bench_analysis -->`` (the rest of the file
+is left as it is; the file is created if needed).
+
+    python bench/bench_analysis.py [--duration 7.0] [--repeat 5] [--no-write]
+
+Exit status 1 if the best analysis time exceeds the 2 s budget.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+os.environ.setdefault('MPLBACKEND', 'Agg')
+
+BUDGET_S = 2.0
+BEGIN, END = '<!-- bench_analysis -->', '<!-- /bench_analysis -->'
+
+
+def update_benchmarks(text: str, path: Path = ROOT / 'docs' / 'BENCHMARKS.md') -> None:
+    """Replace (or append) the bench_analysis section of docs/BENCHMARKS.md."""
+    block = f'{BEGIN}\n{text.rstrip()}\n{END}'
+    old = path.read_text() if path.exists() else '# Benchmarks\n'
+    if BEGIN in old and END in old:
+        head, rest = old.split(BEGIN, 1)
+        _, tail = rest.split(END, 1)
+        new = head + block + tail
+    else:
+        new = old.rstrip('\n') + '\n\n' + block + '\n'
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix('.md.tmp')
+    tmp.write_text(new)
+    os.replace(tmp, path)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument('--duration', type=float, default=7.0, help='loop.duration [s] (default 7)')
+    ap.add_argument('--repeat', type=int, default=5)
+    ap.add_argument('--no-write', action='store_true', help='do not update docs/BENCHMARKS.md')
+    args = ap.parse_args(argv)
+
+    from excavator_control.analysis import load_run, metrics, report
+    from excavator_control.offline import simulate, write_bag
+    from excavator_control.params import load_preset
+
+    cfg = load_preset('paper_smc', {'loop.duration': args.duration})
+    with tempfile.TemporaryDirectory() as tmp:
+        bag = Path(tmp) / 'bag'
+        log, plan = simulate(cfg)
+        write_bag(bag, cfg, log, plan)
+        size_mb = sum(p.stat().st_size for p in bag.iterdir()) / 1e6
+        times, t_load, t_metrics = [], [], []
+        for _ in range(args.repeat):
+            t0 = time.perf_counter()
+            run = load_run(bag)
+            t1 = time.perf_counter()
+            metrics(run)
+            t2 = time.perf_counter()
+            times.append(t2 - t0)
+            t_load.append(t1 - t0)
+            t_metrics.append(t2 - t1)
+        t0 = time.perf_counter()
+        report([bag], Path(tmp) / 'report')
+        t_report = time.perf_counter() - t0
+    best = min(times)
+    i = times.index(best)
+    ok = best <= BUDGET_S
+    text = (
+        '## Analysis of one run (`bench/bench_analysis.py`)\n\n'
+        f'paper_smc, 1 kHz, loop.duration {args.duration:g} s: {len(log.t_ns)} states, '
+        f'{6 * len(log.t_ns) + 2} messages, {size_mb:.1f} MB MCAP.\n\n'
+        '| step | time [s] |\n|---|---:|\n'
+        f'| `load_run` (read + decode + align) | {t_load[i]:.3f} |\n'
+        f'| `metrics` (incl. model error E per state) | {t_metrics[i]:.3f} |\n'
+        f'| **analysis total** (best of {args.repeat}; median '
+        f'{statistics.median(times):.3f}) | **{best:.3f}** |\n'
+        f'| figures + report.md (once, not in the budget) | {t_report:.2f} |\n\n'
+        f'Budget {BUDGET_S:g} s: {"met" if ok else "EXCEEDED"}. '
+        f'Python {platform.python_version()}, {platform.machine()}, '
+        f'{os.cpu_count()} CPU(s); {time.strftime("%Y-%m-%d")}.\n')
+    print(text)
+    if not args.no_write:
+        update_benchmarks(text)
+        print(f'written to {ROOT / "docs" / "BENCHMARKS.md"}')
+    return 0 if ok else 1
+
+
+if __name__ == '__main__':
+    sys.exit(main())

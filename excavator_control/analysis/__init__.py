@@ -1,0 +1,36 @@
+"""Analysis of recorded runs: metrics, the paper's figures and a report (rosbags only, no rclpy).
+
+Python API::
+
+    from excavator_control import analysis
+    run = analysis.load_run('runs/offline-paper_smc/bag')      # arrays, aligned by stamp
+    m = analysis.metrics(run, settle=1.0)                       # JSON-ready dict
+    m = analysis.metrics_for_bag('runs/offline-paper_smc/bag')
+    md = analysis.report(['runs/smc/bag', 'runs/asmc/bag'], 'runs/report',
+                         labels=['SMC', 'ASMC'])               # PNGs + report.md
+
+See :mod:`.reader` (alignment), :mod:`.metrics` (definitions), :mod:`.figures`
+and :mod:`.report`.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Sequence
+
+from .metrics import metrics, model_error, tip_error, tracking_error
+from .reader import BagError, Run, load_run
+
+__all__ = ['BagError', 'Run', 'load_run', 'metrics', 'metrics_for_bag', 'model_error',
+           'report', 'tip_error', 'tracking_error']
+
+
+def metrics_for_bag(bag: Path | str, settle: float = 1.0) -> dict[str, Any]:
+    """``metrics(load_run(bag), settle)``."""
+    return metrics(load_run(bag), settle)
+
+
+def report(bags: Sequence[Path | str], out_dir: Path | str,
+           labels: Sequence[str] | None = None, settle: float = 1.0) -> Path:
+    """Figures (PNG) and ``report.md`` comparing ``bags`` side by side; returns report.md."""
+    from .report import write_report
+    return write_report(bags, out_dir, labels=labels, settle=settle)

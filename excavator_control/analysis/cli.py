@@ -1,0 +1,73 @@
+"""``excavator analyze BAG… [--out DIR] [--json] [--settle 1.0] [--labels a,b]``.
+
+Without ``--out``: a metrics table on stdout. With ``--out DIR``: the figures,
+``metrics.json`` and ``report.md`` in DIR. ``--json``: the metrics as JSON on
+stdout instead of the table (an object for one bag, a list for several).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+
+def add_analyze_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument('bags', nargs='+', type=Path, metavar='BAG',
+                   help='bag directories (or run directories holding bag/)')
+    p.add_argument('--out', type=Path, default=None,
+                   help='write figures, metrics.json and report.md into this directory')
+    p.add_argument('--json', action='store_true', help='print the metrics as JSON on stdout')
+    p.add_argument('--settle', type=float, default=1.0,
+                   help='settling time [s]: "settled" metrics use t - t0 >= settle (default 1)')
+    p.add_argument('--labels', default=None,
+                   help='comma-separated labels, one per bag (default: preset names)')
+
+
+def _labels(text: str | None, n: int) -> list[str] | None:
+    if text is None:
+        return None
+    labels = [x.strip() for x in text.split(',')]
+    if len(labels) != n or not all(labels):
+        raise ValueError(f'--labels {text!r}: expected {n} non-empty comma-separated labels')
+    return labels
+
+
+def table(results: list[dict]) -> str:
+    from .report import PER_JOINT_ROWS, TIP_ROWS, _fmt
+    labels = [m['label'] for m in results]
+    w0 = max(len(t) for _, t, _, _ in PER_JOINT_ROWS) + 2
+    w = max(12, *(len(x) + 2 for x in labels))
+    out = [f'{"":<{w0}}' + ''.join(f'{x:>{w}}' for x in labels)]
+    for key, title in TIP_ROWS:
+        cells = [_fmt(m['tip'][key], 1, '.2f') for m in results]
+        out.append(f'{title:<{w0}}' + ''.join(f'{c:>{w}}' for c in cells))
+    for joint in results[0]['joints']:
+        out.append(joint)
+        for key, title, scale, spec in PER_JOINT_ROWS:
+            out.append(f'  {title:<{w0 - 2}}' + ''.join(
+                f'{_fmt(m["per_joint"][joint][key], scale, spec):>{w}}' for m in results))
+    for m in results:
+        for note in m['notes']:
+            out.append(f'note ({m["label"]}): {note}')
+    return '\n'.join(out)
+
+
+def run_analyze(args: argparse.Namespace) -> int:
+    from .metrics import metrics
+    from .report import load_runs, write_report
+    labels = _labels(args.labels, len(args.bags))
+    t0 = time.perf_counter()
+    if args.out is not None:
+        path = write_report(args.bags, args.out, labels=labels, settle=args.settle)
+        results = json.loads((args.out / 'metrics.json').read_text())
+        print(f'report written to {path} in {time.perf_counter() - t0:.2f} s', file=sys.stderr)
+    else:
+        runs = load_runs(args.bags, labels)
+        results = [metrics(r, args.settle) for r in runs]
+    if args.json:
+        print(json.dumps(results[0] if len(results) == 1 else results, indent=2))
+    else:
+        print(table(results))
+    return 0

@@ -1,0 +1,332 @@
+"""The paper's figures from recorded runs (one run or several overlaid), as PNG files.
+
+Analogues of Xu, Lv, Lu (2020): Fig. 6 (desired joint trajectories), Fig. 9
+(tracking θ vs θd), Fig. 10 (tracking errors), Fig. 11 (control torques, with
+a 0.1 s zoom that shows the chattering), Figs. 12–14 (true model error E vs
+the switching term, per joint), plus the switching gain Ks over time and the
+bucket-tip path in the x–z plane.
+
+Uses matplotlib's object API with the Agg canvas (no pyplot, no global state,
+no display needed).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+from .. import interfaces as itf
+from .metrics import model_error, tip_error, tip_positions, tracking_error
+from .reader import Run
+
+DPI = 130
+ZOOM_WIDTH_S = 0.1
+_JOINT_LABEL = {'boom_joint': 'boom θ₂', 'stick_joint': 'stick θ₃', 'bucket_joint': 'bucket θ₄'}
+_JOINT_SHORT = {'boom_joint': 'boom', 'stick_joint': 'stick', 'bucket_joint': 'bucket'}
+_SWITCH = {'smc': 'Ks·sign(s)', 'asmc': 'Ks·Φ(s)'}
+
+
+def joint_label(name: str) -> str:
+    return _JOINT_LABEL.get(name, name)
+
+
+def _short(name: str) -> str:
+    return _JOINT_SHORT.get(name, name)
+
+
+def _figure(width: float, height: float) -> Figure:
+    fig = Figure(figsize=(width, height), layout='constrained')
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _save(fig: Figure, path: Path) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=DPI)
+    return path
+
+
+def _legend(ax: Any, missing: str, **kw: Any) -> None:
+    """A legend, or a note that the data of this panel was not recorded."""
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(**kw)
+    else:
+        ax.text(0.5, 0.5, f'{missing} not recorded', transform=ax.transAxes, ha='center',
+                va='center', color='0.4')
+
+
+def _color(i: int) -> str:
+    return f'C{i % 10}'
+
+
+def _same_reference(runs: Sequence[Run]) -> bool:
+    r0 = runs[0]
+    return all(len(r) == len(r0) and np.array_equal(r.t_ns, r0.t_ns)
+               and np.allclose(r.q_ref, r0.q_ref, rtol=0, atol=1e-12) for r in runs[1:])
+
+
+def run_name(run: Run) -> str:
+    """The run's label, with its control law unless the label already says it."""
+    law = run.cfg.controller.law.upper()
+    return run.label if law in run.label.upper() else f'{run.label} ({law})'
+
+
+def _law(run: Run) -> str:
+    return _SWITCH.get(run.cfg.controller.law, 'switching term')
+
+
+def zoom_window(runs: Sequence[Run], width: float = ZOOM_WIDTH_S) -> tuple[float, float]:
+    """A ``width`` s window in the middle of the first run's dig."""
+    t = runs[0].t
+    task = runs[0].cfg.planner
+    mid = task.start_time + 0.5 * task.duration
+    if not (t[0] <= mid <= t[-1] - width):
+        mid = 0.5 * (t[0] + t[-1])
+    return mid, mid + width
+
+
+# -- Fig. 6 ------------------------------------------------------------------------------
+def fig06_desired(runs: Sequence[Run], path: Path) -> Path:
+    """Desired joint angles θd(t) and rates θ̇d(t) (the planner's trajectory)."""
+    fig = _figure(8.0, 6.0)
+    ax_q, ax_v = fig.subplots(2, 1, sharex=True)
+    shown: list[tuple[np.ndarray, np.ndarray]] = []
+    for i, run in enumerate(runs):
+        tr = run.trajectory
+        if tr is not None:
+            t, q, v = tr.t, tr.positions, tr.velocities
+        else:
+            t, q, v = run.t, run.q_ref, run.qd_ref
+        if any(len(q) == len(q0) and np.allclose(q, q0, atol=1e-12) for _, q0 in shown):
+            continue
+        shown.append((t, q))
+        style = '-' if len(shown) == 1 else '--'
+        suffix = '' if len(runs) == 1 or i == 0 and _same_reference(runs) else f' ({run.label})'
+        for j, name in enumerate(run.joints):
+            ax_q.plot(t, q[:, j], style, color=_color(j), label=joint_label(name) + suffix)
+            if v is not None:
+                ax_v.plot(t, v[:, j], style, color=_color(j), label=joint_label(name) + suffix)
+    ax_q.set_ylabel('desired angle θd [rad]')
+    ax_v.set_ylabel('desired rate θ̇d [rad/s]')
+    ax_v.set_xlabel('time t [s]')
+    for ax in (ax_q, ax_v):
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc='best', fontsize=8)
+    task = runs[0].cfg.planner
+    fig.suptitle('Desired joint trajectories of the straight-line dig '
+                 f'(slope k = {task.slope:g}; cf. paper Fig. 6)')
+    return _save(fig, path)
+
+
+# -- Fig. 9 / 10 ---------------------------------------------------------------------------
+def fig09_tracking(runs: Sequence[Run], path: Path) -> Path:
+    """θ(t) of each run against θd(t), one panel per joint."""
+    joints = runs[0].joints
+    fig = _figure(8.0, 7.5)
+    axes = fig.subplots(len(joints), 1, sharex=True)
+    same = _same_reference(runs)
+    for j, (ax, name) in enumerate(zip(axes, joints)):
+        for i, run in enumerate(runs):
+            if i == 0 or not same:
+                ax.plot(run.t, run.q_ref[:, j], '--', color='k', lw=1.1, zorder=3,
+                        label='desired θd' + ('' if same else f' ({run.label})'))
+        for i, run in enumerate(runs):
+            ax.plot(run.t, run.q[:, j], color=_color(i), lw=1.5, label=f'θ {run_name(run)}')
+        ax.set_ylabel(f'{joint_label(name)} [rad]')
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc='best', fontsize=8)
+    axes[-1].set_xlabel('time t [s]')
+    fig.suptitle('Joint angle tracking: actual θ vs desired θd (cf. paper Fig. 9)')
+    return _save(fig, path)
+
+
+def fig10_errors(runs: Sequence[Run], path: Path, settle: float = 1.0) -> Path:
+    """e = θd − θ (left) and |e| on a log scale (right), which separates small errors."""
+    joints = runs[0].joints
+    fig = _figure(11.0, 7.5)
+    axes = fig.subplots(len(joints), 2, sharex='col')
+    for j, name in enumerate(joints):
+        ax_all, ax_log = axes[j]
+        for i, run in enumerate(runs):
+            e = tracking_error(run)[:, j] * 1e3
+            ax_all.plot(run.t, e, color=_color(i), lw=1.1, label=run_name(run))
+            mag = np.abs(e)
+            ax_log.plot(run.t, np.where(mag > 0, mag, np.nan), color=_color(i), lw=1.0,
+                        label=run_name(run))
+        ax_log.set_yscale('log')
+        t0 = runs[0].t[0]
+        for ax in (ax_all, ax_log):
+            ax.axvline(t0 + settle, color='0.4', lw=0.8, ls=':')
+            ax.grid(True, alpha=0.3)
+        ax_all.axhline(0.0, color='k', lw=0.5)
+        ax_all.set_ylabel(f'{_short(name)} e [mrad]')
+        ax_log.set_ylabel(f'{_short(name)} |e| [mrad]')
+        ax_all.legend(loc='best', fontsize=8)
+    axes[0][0].set_title(f'e = θd − θ (dotted: settling time {settle:g} s)')
+    axes[0][1].set_title('|e| on a log scale')
+    axes[-1][0].set_xlabel('time t [s]')
+    axes[-1][1].set_xlabel('time t [s]')
+    fig.suptitle('Joint angle tracking errors (cf. paper Fig. 10)')
+    return _save(fig, path)
+
+
+# -- Fig. 11 ----------------------------------------------------------------------------------
+def fig11_torques(runs: Sequence[Run], path: Path,
+                  window: tuple[float, float] | None = None) -> Path:
+    """Control torque τ: whole run (left) and a 0.1 s zoom showing chattering (right)."""
+    joints = runs[0].joints
+    w0, w1 = window or zoom_window(runs)
+    fig = _figure(11.0, 7.5)
+    axes = fig.subplots(len(joints), 2, sharex='col')
+    for j, name in enumerate(joints):
+        ax_all, ax_zoom = axes[j]
+        for i, run in enumerate(runs):
+            if run.tau is None:
+                continue
+            tau = run.tau[:, j] / 1e3
+            ax_all.plot(run.t, tau, color=_color(i), lw=0.8, alpha=0.85, label=run_name(run))
+            zm = (run.t >= w0) & (run.t <= w1)
+            ax_zoom.plot(run.t[zm], tau[zm], color=_color(i), lw=1.0, drawstyle='steps-post',
+                         marker='.', ms=2.5, label=run_name(run))
+        if any(r.tau is not None for r in runs):
+            ax_all.axvspan(w0, w1, color='0.5', alpha=0.25, lw=0)
+        else:
+            ax_all.set_xlim(min(r.t[0] for r in runs), max(r.t[-1] for r in runs))
+            ax_zoom.set_xlim(w0, w1)
+        ax_all.set_ylabel(f'{_short(name)} τ [kN·m]')
+        for ax in (ax_all, ax_zoom):
+            ax.grid(True, alpha=0.3)
+        _legend(ax_all, itf.COMMANDS, loc='best', fontsize=8)
+    axes[0][0].set_title('whole run (grey band: zoom window)')
+    axes[0][1].set_title(f'zoom {w0:.2f}–{w1:.2f} s (torque held over each period)')
+    axes[-1][0].set_xlabel('time t [s]')
+    axes[-1][1].set_xlabel('time t [s]')
+    fig.suptitle('Control input torque (cf. paper Fig. 11)')
+    return _save(fig, path)
+
+
+# -- Figs. 12-14 ----------------------------------------------------------------------------------
+def smooth(x: np.ndarray, n: int) -> np.ndarray:
+    """Centred Hann-window average over ``n`` samples (renormalised at the ends)."""
+    if n <= 2:
+        return np.asarray(x, dtype=float).copy()
+    w = np.hanning(n + 2)[1:-1]
+    num = np.convolve(x, w, mode='same')
+    den = np.convolve(np.ones(len(x)), w, mode='same')
+    return num / den
+
+
+AVERAGE_S = 0.05
+
+
+def fig_compensation(runs: Sequence[Run], joint: int, path: Path, paper_fig: int) -> Path:
+    """True model error E vs the switching term that compensates it, one panel per run.
+
+    A chattering switching term (SMC) is drawn light, with its 50 ms (Hann) average
+    (the 'equivalent control' it effectively applies) on top.
+    """
+    name = runs[0].joints[joint]
+    fig = _figure(9.0, 2.0 + 2.6 * len(runs))
+    axes = fig.subplots(len(runs), 1, sharex=True, squeeze=False)[:, 0]
+    for i, (ax, run) in enumerate(zip(axes, runs)):
+        E = model_error(run)[:, joint] / 1e3
+        if run.switching is not None:
+            sw = run.switching[:, joint] / 1e3
+            chatter = run.cfg.controller.law == 'smc'
+            ax.plot(run.t, sw, color=_color(i), lw=0.6, alpha=0.35 if chatter else 0.9,
+                    label=f'switching term {_law(run)}')
+            if chatter and len(run) > 2:
+                n = max(1, int(round(AVERAGE_S / float(np.median(np.diff(run.t))))))
+                ax.plot(run.t, smooth(sw, n), color=_color(i), lw=1.4,
+                        label=f'{_law(run)} averaged over {AVERAGE_S * 1e3:g} ms (Hann)')
+        ax.plot(run.t, E, color='k', lw=1.4, label='true model error E')
+        ax.set_ylabel(f'{_short(name)} [kN·m]')
+        ax.set_title(run_name(run), fontsize=10, loc='left')
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc='upper right', fontsize=8, framealpha=0.9)
+    axes[-1].set_xlabel('time t [s]')
+    fig.suptitle(f'Compensation of the actual error E in the {_short(name)} '
+                 f'(cf. paper Fig. {paper_fig})')
+    return _save(fig, path)
+
+
+# -- Ks, tip ------------------------------------------------------------------------------------
+def fig_ks(runs: Sequence[Run], path: Path) -> Path:
+    """Switching gain Ks(t) per joint (constant for SMC, adapted for ASMC)."""
+    joints = runs[0].joints
+    fig = _figure(8.0, 7.0)
+    axes = fig.subplots(len(joints), 1, sharex=True)
+    for j, (ax, name) in enumerate(zip(axes, joints)):
+        for i, run in enumerate(runs):
+            if run.ks is not None:
+                ax.plot(run.t, run.ks[:, j] / 1e3, color=_color(i), lw=1.3,
+                        label=run_name(run))
+        ax.set_ylabel(f'{_short(name)} Ks [kN·m]')
+        ax.grid(True, alpha=0.3)
+        _legend(ax, itf.GAINS, loc='best', fontsize=8)
+        ax.set_ylim(bottom=0)
+    axes[-1].set_xlabel('time t [s]')
+    fig.suptitle('Switching gain Ks (ASMC: dKs/dt = Γ s Φ(s))')
+    return _save(fig, path)
+
+
+def fig_tip(runs: Sequence[Run], path: Path) -> Path:
+    """Bucket-tip path in the x–z plane (left) and tip position error over time (right)."""
+    fig = _figure(12.0, 5.0)
+    ax_p, ax_e = fig.subplots(1, 2, width_ratios=[1.5, 1.0])
+    same = _same_reference(runs)
+    for i, run in enumerate(runs):
+        actual, desired = tip_positions(run)
+        if i == 0 or not same:
+            ax_p.plot(desired[:, 0], desired[:, 1], '--', color='k', lw=1.2,
+                      label='desired (θd)' + ('' if same else f' {run.label}'))
+        ax_p.plot(actual[:, 0], actual[:, 1], color=_color(i), lw=1.3, label=run_name(run))
+        ax_p.plot(actual[0, 0], actual[0, 1], 'o', mfc='none', mec=_color(i), ms=6 + 3 * i)
+        ax_e.plot(run.t, tip_error(run) * 100.0, color=_color(i), lw=1.2, label=run_name(run))
+    task = runs[0].cfg.planner
+    ax_p.plot([task.start_x, task.end_x], [task.start_z, task.end_z], color='0.6', lw=4,
+              alpha=0.4, solid_capstyle='round', label='task line')
+    ax_p.set_xlabel('x₁ [m]')
+    ax_p.set_ylabel('z₁ [m] (up)')
+    ax_p.set_title('tip path (circle: start; axes not to scale)')
+    ax_p.grid(True, alpha=0.3)
+    ax_p.legend(loc='best', fontsize=8)
+    ax_e.set_xlabel('time t [s]')
+    ax_e.set_ylabel('tip error |K(θ) − K(θd)| [cm]')
+    ax_e.set_title('tip position error')
+    ax_e.grid(True, alpha=0.3)
+    ax_e.legend(loc='best', fontsize=8)
+    fig.suptitle('Bucket tip K in the x₁–z₁ plane')
+    return _save(fig, path)
+
+
+#: file name -> (title for the report, paper figure)
+FIGURES: dict[str, tuple[str, str]] = {
+    'fig06_desired.png': ('Desired joint trajectories', 'Fig. 6'),
+    'fig09_tracking.png': ('Tracking θ vs θd', 'Fig. 9'),
+    'fig10_errors.png': ('Tracking errors', 'Fig. 10'),
+    'fig11_torques.png': ('Control torques (with chattering zoom)', 'Fig. 11'),
+    'fig12_E_boom.png': ('E vs switching term, boom', 'Fig. 12'),
+    'fig13_E_stick.png': ('E vs switching term, stick', 'Fig. 13'),
+    'fig14_E_bucket.png': ('E vs switching term, bucket', 'Fig. 14'),
+    'ks.png': ('Switching gain Ks', '—'),
+    'tip_path.png': ('Bucket-tip path and tip error', '—'),
+}
+
+
+def all_figures(runs: Sequence[Run], out_dir: Path | str, settle: float = 1.0) -> list[Path]:
+    """Every figure of :data:`FIGURES` into ``out_dir``; returns the paths."""
+    out = Path(out_dir)
+    paths = [fig06_desired(runs, out / 'fig06_desired.png'),
+             fig09_tracking(runs, out / 'fig09_tracking.png'),
+             fig10_errors(runs, out / 'fig10_errors.png', settle),
+             fig11_torques(runs, out / 'fig11_torques.png')]
+    names = ['fig12_E_boom.png', 'fig13_E_stick.png', 'fig14_E_bucket.png']
+    for j in range(min(3, len(runs[0].joints))):
+        paths.append(fig_compensation(runs, j, out / names[j], 12 + j))
+    paths.append(fig_ks(runs, out / 'ks.png'))
+    paths.append(fig_tip(runs, out / 'tip_path.png'))
+    return paths

@@ -1,0 +1,492 @@
+"""Read a recorded run (offline or DDS bag) into arrays: :func:`load_run` -> :class:`Run`.
+
+Only ``rosbags`` (no rclpy). Alignment is by ``header.stamp``, never by log time:
+
+* the states are the stamps present on ``/joint_states`` *and* ``/controller/reference``
+  (and on ``/controller/sliding`` and ``/controller/gains`` when those were
+  recorded) — a state the controller did not answer, or a message lost,
+  drops that state from the analysis;
+* ``/effort_controller/commands`` has no header: the k-th command answers the
+  k-th reference (the controller publishes reference, sliding, gains and command
+  for each state, in that order); if the counts differ, each command is given
+  to the latest reference stamped at or before its log time
+  (:attr:`Run.tau_alignment` says which was used);
+* ``/plant/soil_force`` is matched by stamp (NaN where missing);
+* joints are matched by name to ``controller.joints`` of the recorded
+  configuration (``/run/config``), so a topic may list them in any order.
+
+Decoding: messages of a topic that all have the same layout (same byte length
+and the same joint names — always so for the loop's topics) are decoded at
+once with numpy from the raw CDR; anything else goes through ``rosbags``'
+deserializer one message at a time. Both give bit-identical values.
+"""
+from __future__ import annotations
+
+import re
+import struct
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import yaml
+
+from .. import interfaces as itf
+from ..params import ParameterError, RunConfig, overrides_from_ros_yaml
+
+REQUIRED = (itf.JOINT_STATES, itf.REFERENCE, itf.RUN_CONFIG)
+OPTIONAL = (itf.COMMANDS, itf.SLIDING, itf.GAINS, itf.SOIL, itf.TRAJECTORY)
+
+
+class BagError(ValueError):
+    """A bag cannot be analysed: missing topic or joint, unreadable file. Names which."""
+
+
+@dataclass
+class Trajectory:
+    """The planner's JointTrajectory: times [s] and per-joint positions/velocities."""
+
+    t: np.ndarray                  # (m,) absolute time of each point: stamp + time_from_start
+    positions: np.ndarray          # (m, 3)
+    velocities: np.ndarray | None  # (m, 3)
+
+
+@dataclass
+class Run:
+    """One run's arrays, one row per state (same names and meaning as ``offline.RunLog``).
+
+    ``tau``, ``s``, ``integral``, ``switching``, ``ks``, ``tau_m`` and ``soil`` are
+    ``None`` when their topic was not recorded; rows without a matching message are NaN.
+    """
+
+    path: Path
+    cfg: RunConfig
+    config_text: str
+    joints: tuple[str, ...]
+    t_ns: np.ndarray
+    q: np.ndarray
+    qd: np.ndarray
+    effort: np.ndarray | None
+    tau: np.ndarray | None
+    q_ref: np.ndarray
+    qd_ref: np.ndarray
+    qdd_ref: np.ndarray
+    s: np.ndarray | None
+    integral: np.ndarray | None
+    switching: np.ndarray | None
+    ks: np.ndarray | None
+    tau_m: np.ndarray | None
+    soil: np.ndarray | None
+    trajectory: Trajectory | None = None
+    tau_alignment: str = ''        # 'index', 'log_time' or '' (no commands)
+    label: str = ''
+    notes: list[str] = field(default_factory=list)
+    cache: dict[str, Any] = field(default_factory=dict, repr=False)
+
+    @property
+    def t(self) -> np.ndarray:
+        """State times in s (the same conversion as ``interfaces.stamp_seconds``)."""
+        return self.t_ns / itf.NS_PER_S
+
+    def __len__(self) -> int:
+        return len(self.t_ns)
+
+
+# -- raw CDR decoding -------------------------------------------------------------
+_U32 = struct.Struct('<I')
+
+
+def _align(o: int, n: int) -> int:
+    """Align absolute offset ``o`` to ``n`` relative to the CDR body (offset 4)."""
+    r = (o - 4) % n
+    return o if r == 0 else o + n - r
+
+
+@dataclass
+class _Topic:
+    """Raw messages of one topic, in log-time order."""
+
+    msgtype: str
+    raw: list[bytes]
+    log_ns: np.ndarray
+
+
+@dataclass
+class _JointStates:
+    names: list[str]
+    t_ns: np.ndarray
+    arrays: list[np.ndarray | None]     # position, velocity, effort: (n, len(names)) or None
+
+
+@dataclass
+class _JsLayout:
+    """Where the fields of one JointState CDR buffer are."""
+
+    names: list[str]
+    structure: np.ndarray                   # byte offsets of lengths and string contents
+    arrays: list[tuple[int, int]]           # (data offset, count) of position/velocity/effort
+    end: int                                # end of the message proper
+
+
+def _js_layout(buf: bytes) -> _JsLayout | None:
+    """Walk a little-endian JointState; padding bytes (arbitrary on the wire) are skipped."""
+    if len(buf) < 16 or buf[1] != 1:
+        return None
+    ranges: list[tuple[int, int]] = []
+    try:
+        o = 12
+        flen = _U32.unpack_from(buf, o)[0]
+        ranges.append((o, o + 4 + flen))
+        o += 4 + flen
+        o = _align(o, 4)
+        count = _U32.unpack_from(buf, o)[0]
+        ranges.append((o, o + 4))
+        o += 4
+        names = []
+        for _ in range(count):
+            o = _align(o, 4)
+            n = _U32.unpack_from(buf, o)[0]
+            if n == 0 or o + 4 + n > len(buf):
+                return None
+            names.append(buf[o + 4:o + 3 + n].decode())
+            ranges.append((o, o + 4 + n))
+            o += 4 + n
+        arrays = []
+        for _ in range(3):
+            o = _align(o, 4)
+            c = _U32.unpack_from(buf, o)[0]
+            ranges.append((o, o + 4))
+            o += 4
+            if c:
+                o = _align(o, 8)
+            arrays.append((o, c))
+            o += 8 * c
+    except (struct.error, UnicodeDecodeError):
+        return None
+    if o > len(buf):
+        return None
+    structure = np.concatenate([np.arange(a, b) for a, b in ranges])
+    return _JsLayout(names, structure, arrays, o)
+
+
+def _matrix(raw: list[bytes]) -> np.ndarray | None:
+    """(n, L) uint8 view of equally long messages, else None."""
+    n = len(raw)
+    length = len(raw[0])
+    if any(len(b) != length for b in raw):
+        return None
+    return np.frombuffer(b''.join(raw), dtype=np.uint8).reshape(n, length)
+
+
+def _same_columns(mat: np.ndarray, cols: np.ndarray | slice) -> bool:
+    block = mat[:, cols]
+    return bool(np.array_equal(block, np.broadcast_to(block[0], block.shape)))
+
+
+def _stamps(mat: np.ndarray) -> np.ndarray:
+    sec = mat[:, 4:8].copy().view('<i4')[:, 0].astype(np.int64)
+    nsec = mat[:, 8:12].copy().view('<u4')[:, 0].astype(np.int64)
+    return sec * itf.NS_PER_S + nsec
+
+
+def _doubles(mat: np.ndarray, offset: int, count: int) -> np.ndarray:
+    return mat[:, offset:offset + 8 * count].copy().view('<f8').reshape(len(mat), count)
+
+
+def _decode_js_fast(raw: list[bytes]) -> tuple[_JointStates, int] | None:
+    """All messages at once if they share one layout (lengths, names, array sizes)."""
+    layout = _js_layout(raw[0])
+    if layout is None:
+        return None
+    mat = _matrix(raw)
+    if mat is None or not _same_columns(mat, layout.structure):
+        return None
+    out: list[np.ndarray | None] = []
+    for do, c in layout.arrays:
+        out.append(_doubles(mat, do, c) if c == len(layout.names) and c else None)
+    return _JointStates(layout.names, _stamps(mat), out), layout.end
+
+
+def _decode_js_slow(raw: list[bytes], deser: Any, msgtype: str, topic: str,
+                    joints: Sequence[str]) -> _JointStates:
+    """Per-message deserialisation; columns reordered to ``joints`` message by message."""
+    n = len(raw)
+    t_ns = np.empty(n, dtype=np.int64)
+    arrs = [np.full((n, len(joints)), np.nan) for _ in range(3)]
+    present = [False, False, False]
+    for i, b in enumerate(raw):
+        m = deser(b, msgtype, topic)
+        t_ns[i] = m.header.stamp.sec * itf.NS_PER_S + m.header.stamp.nanosec
+        idx = _columns(list(m.name), joints, topic)
+        for k, v in enumerate((m.position, m.velocity, m.effort)):
+            if len(v) == len(m.name) and len(v):
+                arrs[k][i] = np.asarray(v, dtype=float)[idx]
+                present[k] = True
+    return _JointStates(list(joints), t_ns, [a if p else None for a, p in zip(arrs, present)])
+
+
+def _columns(names: list[str], joints: Sequence[str], topic: str) -> list[int]:
+    missing = [j for j in joints if j not in names]
+    if missing:
+        raise BagError(f'topic {topic}: joint(s) {missing} missing (the messages name '
+                       f'{names}; the run configuration expects {list(joints)})')
+    return [names.index(j) for j in joints]
+
+
+def _joint_states(topic: str, tp: _Topic, deser: Any, joints: Sequence[str]) -> _JointStates:
+    fast = _decode_js_fast(tp.raw)
+    if fast is not None:
+        js, end = fast
+        idx = _columns(js.names, joints, topic)
+        # guard the fast path: message 0 decoded by rosbags gives the same values
+        verify = deser(tp.raw[0][:end], tp.msgtype, topic)
+        same = list(verify.name) == js.names and all(
+            (a is None and len(v) != len(js.names)) or (a is not None and np.array_equal(
+                np.asarray(v, dtype=float), a[0]))
+            for a, v in zip(js.arrays, (verify.position, verify.velocity, verify.effort)))
+        if same:
+            return _JointStates(list(joints), js.t_ns,
+                                [None if a is None else a[:, idx] for a in js.arrays])
+    return _decode_js_slow(tp.raw, deser, tp.msgtype, topic, joints)
+
+
+def _float64_arrays(tp: _Topic, deser: Any, width: int) -> np.ndarray:
+    raw = tp.raw
+    b0 = raw[0]
+    mat = _matrix(raw)
+    if mat is not None and len(b0) >= 16 and b0[1] == 1 and _U32.unpack_from(b0, 4)[0] == 0:
+        c = _U32.unpack_from(b0, 12)[0]
+        do = _align(16, 8) if c else 16
+        # dims count (0), data_offset and data count equal in every message
+        if c == width and len(b0) >= do + 8 * c and _same_columns(mat, slice(4, 16)):
+            return _doubles(mat, do, c)
+    out = np.full((len(raw), width), np.nan)
+    for i, b in enumerate(raw):
+        d = np.asarray(deser(b, tp.msgtype, itf.COMMANDS).data, dtype=float)
+        if len(d) != width:
+            raise BagError(f'topic {itf.COMMANDS}: message {i} has {len(d)} values, '
+                           f'expected {width} (one per joint)')
+        out[i] = d
+    return out
+
+
+def _vector3_stamped(tp: _Topic, deser: Any) -> tuple[np.ndarray, np.ndarray]:
+    raw = tp.raw
+    b0 = raw[0]
+    mat = _matrix(raw)
+    if mat is not None and len(b0) >= 16 and b0[1] == 1:
+        flen = _U32.unpack_from(b0, 12)[0]
+        do = _align(16 + flen, 8)
+        if len(b0) >= do + 24 and _same_columns(mat, slice(12, 16 + flen)):
+            return _stamps(mat), _doubles(mat, do, 3)
+    t = np.empty(len(raw), dtype=np.int64)
+    v = np.empty((len(raw), 3))
+    for i, b in enumerate(raw):
+        m = deser(b, tp.msgtype, itf.SOIL)
+        t[i] = m.header.stamp.sec * itf.NS_PER_S + m.header.stamp.nanosec
+        v[i] = (m.vector.x, m.vector.y, m.vector.z)
+    return t, v
+
+
+def _tolerant_deserializer(typestore: Any) -> Any:
+    """``deser(raw, msgtype, topic)``: rosbags' CDR deserialiser, tolerant of trailing bytes.
+
+    rclpy/Fast-CDR buffers can end with stray bytes after the message (seen: 8 zero
+    bytes after a JointState with an empty sequence<double>); rosbags rejects more
+    than 3 ("CDR message size mismatch"). The message itself is decoded exactly.
+    """
+    def deser(raw: bytes, msgtype: str, topic: str = '') -> Any:
+        try:
+            return typestore.deserialize_cdr(raw, msgtype)
+        except Exception as exc:  # noqa: BLE001 - SerdeError and friends
+            cdr = len(raw) > 4 and raw[:2] in (b'\x00\x00', b'\x00\x01')
+            if 'size mismatch' in str(exc) and cdr:
+                try:
+                    md = typestore.get_msgdef(msgtype)
+                    func = md.deserialize_cdr_le if raw[1] else md.deserialize_cdr_be
+                    return func(raw[4:], 0, md.cls, typestore)[0]
+                except Exception:  # noqa: BLE001
+                    pass
+            raise BagError(f'topic {topic or "?"}: cannot decode a {msgtype} message: '
+                           f'{exc}') from exc
+    return deser
+
+
+# -- bag access --------------------------------------------------------------------------
+def resolve_bag(path: Path | str) -> Path:
+    """A bag directory, a storage file, or a run directory holding ``bag/``."""
+    p = Path(path)
+    if not p.exists():
+        raise FileNotFoundError(f'{p}: no such bag')
+    if (p.is_dir() and not (p / 'metadata.yaml').exists()
+            and (p / 'bag' / 'metadata.yaml').exists()):
+        return p / 'bag'
+    if p.is_dir() and not (p / 'metadata.yaml').exists():
+        raise BagError(f'{p}: not a rosbag2 bag (no metadata.yaml); if it is a killed '
+                       f'recording, run `excavator bag recover {p}` first')
+    return p
+
+
+def _read_topics(bag: Path, wanted: Sequence[str]) -> tuple[dict[str, _Topic], Any]:
+    from rosbags.highlevel import AnyReader
+    from .. import bagio
+    try:
+        reader = AnyReader([bag], default_typestore=bagio.TYPESTORE)
+        reader.open()
+    except Exception as exc:  # noqa: BLE001 - rosbags raises several unrelated types
+        raise BagError(f'{bag}: cannot open bag: {exc}') from exc
+    try:
+        conns = [c for c in reader.connections if c.topic in wanted]
+        topics: dict[str, _Topic] = {}
+        raw: dict[str, list[bytes]] = {}
+        logs: dict[str, list[int]] = {}
+        types: dict[str, str] = {}
+        for c in conns:
+            raw.setdefault(c.topic, [])
+            logs.setdefault(c.topic, [])
+            types[c.topic] = c.msgtype
+        for c, t, data in reader.messages(connections=conns):
+            raw[c.topic].append(bytes(data))
+            logs[c.topic].append(t)
+        for topic, items in raw.items():
+            if not items:
+                continue
+            log_ns = np.asarray(logs[topic], dtype=np.int64)
+            order = np.argsort(log_ns, kind='stable')
+            if np.any(order != np.arange(len(order))):
+                items = [items[i] for i in order]
+                log_ns = log_ns[order]
+            topics[topic] = _Topic(types[topic], items, log_ns)
+        typestore = reader.typestore
+    finally:
+        reader.close()
+    return topics, _tolerant_deserializer(typestore)
+
+
+def parse_config(text: str, where: str = '/run/config') -> RunConfig:
+    """The RunConfig of a recorded ``/run/config`` text (ROS 2 parameter YAML)."""
+    m = re.search(r'preset:\s*([^\s)]+)', text.splitlines()[0] if text else '')
+    preset = m.group(1) if m and m.group(1) != '-' else ''
+    try:
+        doc = yaml.safe_load(text) or {}
+        return RunConfig(preset=preset).with_overrides(overrides_from_ros_yaml(doc))
+    except (yaml.YAMLError, ParameterError) as exc:
+        raise BagError(f'{where}: invalid run configuration: {exc}') from exc
+
+
+def _unique(t_ns: np.ndarray) -> np.ndarray:
+    """Index of the first message of each distinct stamp, in stamp order."""
+    _, idx = np.unique(t_ns, return_index=True)
+    return idx
+
+
+def load_run(bag: Path | str, label: str = '') -> Run:
+    """Read a bag into a :class:`Run` (see the module docstring for the alignment)."""
+    path = resolve_bag(bag)
+    topics, deser = _read_topics(path, REQUIRED + OPTIONAL)
+    for topic in REQUIRED:
+        if topic not in topics:
+            hint = (' (record it: recorder run_config:=<run yaml>)' if topic == itf.RUN_CONFIG
+                    else '')
+            raise BagError(f'{path}: topic {topic} is missing or empty{hint}; the analysis '
+                           f'needs {list(REQUIRED)}; the bag has {sorted(topics)}')
+    text = str(deser(topics[itf.RUN_CONFIG].raw[0], topics[itf.RUN_CONFIG].msgtype,
+                     itf.RUN_CONFIG).data)
+    cfg = parse_config(text, f'{path}: /run/config')
+    joints = tuple(cfg.controller.joints)
+    notes: list[str] = []
+
+    def js(topic: str) -> _JointStates | None:
+        return _joint_states(topic, topics[topic], deser, joints) if topic in topics else None
+
+    state, ref, sl, gn = js(itf.JOINT_STATES), js(itf.REFERENCE), js(itf.SLIDING), js(itf.GAINS)
+    assert state is not None and ref is not None
+    for topic, src, k in ((itf.JOINT_STATES, state, 0), (itf.JOINT_STATES, state, 1),
+                          (itf.REFERENCE, ref, 0), (itf.REFERENCE, ref, 1),
+                          (itf.REFERENCE, ref, 2)):
+        if src.arrays[k] is None:
+            what = ('position', 'velocity', 'effort')[k]
+            raise BagError(f'{path}: topic {topic} carries no {what} per joint')
+    # states: stamps common to every stamped state topic
+    common = state.t_ns[_unique(state.t_ns)]
+    for other in (ref, sl, gn):
+        if other is not None:
+            common = np.intersect1d(common, other.t_ns, assume_unique=False)
+    if len(common) == 0:
+        raise BagError(f'{path}: no stamp is common to {itf.JOINT_STATES} and the controller '
+                       'topics; nothing to align')
+    dropped = len(np.unique(state.t_ns)) - len(common)
+    if dropped:
+        notes.append(f'{dropped} state(s) without a matching controller message were dropped')
+
+    def pick(src: _JointStates | None, k: int) -> np.ndarray | None:
+        if src is None or src.arrays[k] is None:
+            return None
+        u = _unique(src.t_ns)
+        pos = np.searchsorted(src.t_ns[u], common)
+        return src.arrays[k][u][pos]       # every common stamp is present by construction
+
+    tau = None
+    alignment = ''
+    if itf.COMMANDS in topics:
+        cmd = _float64_arrays(topics[itf.COMMANDS], deser, len(joints))
+        ref_sorted = np.sort(ref.t_ns, kind='stable')
+        if len(cmd) == len(ref.t_ns):
+            cmd_t = ref_sorted
+            alignment = 'index'
+        else:
+            log = topics[itf.COMMANDS].log_ns
+            k = np.searchsorted(ref_sorted, log, side='right') - 1
+            ok = k >= 0
+            cmd, cmd_t = cmd[ok], ref_sorted[k[ok]]
+            alignment = 'log_time'
+            notes.append(f'{len(topics[itf.COMMANDS].raw)} commands for {len(ref.t_ns)} '
+                         'references: commands aligned by log time')
+        u = _unique(cmd_t)
+        tau = np.full((len(common), len(joints)), np.nan)
+        pos = np.searchsorted(cmd_t[u], common)
+        pos_c = np.minimum(pos, len(u) - 1)
+        hit = cmd_t[u][pos_c] == common
+        tau[hit] = cmd[u][pos_c[hit]]
+        if not hit.all():
+            notes.append(f'{int((~hit).sum())} state(s) have no command (NaN)')
+    soil = None
+    if itf.SOIL in topics:
+        st, sv = _vector3_stamped(topics[itf.SOIL], deser)
+        u = _unique(st)
+        soil = np.full((len(common), 3), np.nan)
+        pos = np.minimum(np.searchsorted(st[u], common), len(u) - 1)
+        hit = st[u][pos] == common
+        soil[hit] = sv[u][pos[hit]]
+    traj = None
+    if itf.TRAJECTORY in topics:
+        tr = topics[itf.TRAJECTORY]
+        traj = _trajectory(deser(tr.raw[-1], tr.msgtype, itf.TRAJECTORY), joints)
+    return Run(path=path, cfg=cfg, config_text=text, joints=joints, t_ns=common,
+               q=pick(state, 0), qd=pick(state, 1), effort=pick(state, 2), tau=tau,
+               q_ref=pick(ref, 0), qd_ref=pick(ref, 1), qdd_ref=pick(ref, 2),
+               s=pick(sl, 0), integral=pick(sl, 1), switching=pick(sl, 2),
+               ks=pick(gn, 0), tau_m=pick(gn, 2), soil=soil, trajectory=traj,
+               tau_alignment=alignment, label=label or default_label(path, cfg), notes=notes)
+
+
+def _trajectory(msg: Any, joints: Sequence[str]) -> Trajectory | None:
+    names = list(msg.joint_names)
+    if any(j not in names for j in joints) or not len(msg.points):
+        return None
+    idx = [names.index(j) for j in joints]
+    t0 = msg.header.stamp.sec * itf.NS_PER_S + msg.header.stamp.nanosec
+    t = np.array([(t0 + p.time_from_start.sec * itf.NS_PER_S + p.time_from_start.nanosec)
+                  / itf.NS_PER_S for p in msg.points])
+    pos = np.array([np.asarray(p.positions, dtype=float)[idx] for p in msg.points])
+    vel = None
+    if all(len(p.velocities) == len(names) for p in msg.points):
+        vel = np.array([np.asarray(p.velocities, dtype=float)[idx] for p in msg.points])
+    return Trajectory(t, pos, vel)
+
+
+def default_label(path: Path, cfg: RunConfig) -> str:
+    """The preset name, else the bag's directory name."""
+    if cfg.preset:
+        return cfg.preset
+    return path.parent.name if path.name == 'bag' else path.name

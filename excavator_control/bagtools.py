@@ -1,0 +1,551 @@
+"""Crash-tolerant bag writing and ``excavator bag recover`` / ``excavator bag info``.
+
+No rclpy here: the recorder node feeds :class:`SplitBagWriter`, the tests drive it
+directly, and the CLI works on any machine that has ``rosbags``.
+
+Why splits
+----------
+``rosbags`` writes a bag as one storage file that is only valid once closed:
+its sqlite3 writer commits at close (a killed writer leaves a database with
+no messages) and its MCAP writer writes the summary and the footer magic at
+close (``rosbags`` refuses a file without them: "File end magic is invalid",
+although every chunk but the open one is on disk; MCAP chunks are flushed
+every 1 MiB, i.e. about every second for the loop's topics at 1 kHz).
+
+:class:`SplitBagWriter` therefore writes the bag as a sequence of *closed,
+complete* storage files ("splits", rosbag2 multi-file bags, the same layout
+as ``ros2 bag record --max-bag-duration``):
+
+1. a split is written with its own ``rosbags`` Writer (:class:`bagio.BagWriter`)
+   into the staging directory ``BAG/.recording/<name>_<i>/``;
+2. it is closed as soon as it spans ``split_duration`` seconds of log time, or
+   ``split_duration`` seconds of wall time have passed since it was opened
+   (whichever comes first; an idle split is closed by :meth:`SplitBagWriter.poll`);
+3. the complete file is moved (``os.replace``) to ``BAG/<name>_<i>.mcap``
+   (``.db3`` for sqlite3), then ``BAG/metadata.yaml`` is rewritten atomically
+   (temporary file + ``os.replace``) to list every closed split.
+
+At every moment the bag directory is therefore a valid rosbag2 bag (readable by
+``rosbags``, ``ros2 bag info``/``play`` and Foxglove) holding every message up
+to the last closed split. Closing a split takes 25-90 ms (mostly ``rosbags``
+writing its YAML metadata); meanwhile messages wait in the middleware queues
+(the recorder's subscriptions are 1000 deep per topic: 0.5 s at 2000 steps/s).
+
+What is lost when the recorder is killed (SIGKILL, OOM killer, a crash)
+------------------------------------------------------------------------
+* The open split: the messages logged since the last split was closed, i.e.
+  at most ``split_duration`` (default 1 s) of log time **and** at most
+  ``split_duration`` of wall time. ``excavator bag recover`` salvages from the
+  open split every MCAP chunk that was completely written (rosbags writes a
+  chunk per 1 MiB, so only a split larger than 1 MiB has one); sqlite3 splits
+  have nothing to salvage (``rosbags`` commits at close).
+* Messages the middleware had received but the recorder had not yet taken
+  from its queues: normally a few ms, up to the length of a split close
+  (< 0.1 s) if the kill comes during one.
+* Measured (test_recorder, 1 kHz, split_duration 1 s, kill at a random point):
+  the last 0.45-0.7 s before the kill are missing, nothing before.
+* Nothing else: closed splits are complete files, the metadata always lists
+  them (a split that was moved but not yet listed when the process died is
+  picked up by ``recover``), and message definitions are embedded in every split.
+
+Not covered: a kernel crash or power loss of the *machine* may also lose
+data the kernel had not yet written to disk (no ``fsync`` is done).
+
+SIGINT and SIGTERM are no kill: the recorder drains its queues and closes the
+open split, so the bag holds every message that reached it.
+
+``excavator bag recover BAG`` (:func:`recover`)
+----------------------------------------------
+* salvages each file in ``BAG/.recording/`` (a split that was open or closed but
+  not yet moved) into a complete split: a complete file is moved as is, a
+  truncated MCAP is scanned with ``rosbags``' own MCAP scanner and every
+  message of every completely written chunk is rewritten into a new file;
+* salvages likewise any storage file in ``BAG/`` that does not open (e.g. the
+  single ``bag.mcap`` of a killed non-split writer), replacing it;
+* rebuilds ``metadata.yaml`` from the storage files themselves (topics,
+  types, message counts, times), then removes ``BAG/.recording/``.
+It is idempotent: recovering a healthy bag rewrites an equivalent ``metadata.yaml``.
+It refuses to touch a bag whose unfinished split was written less than 5 s ago
+(a recorder is probably still running) unless ``--force``.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import shutil
+import sys
+import time
+from contextlib import suppress
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterator, Mapping
+
+import yaml
+from rosbags.rosbag2 import ReaderError
+from rosbags.rosbag2.metadata import dump_qos_v9
+from rosbags.rosbag2.storage_mcap import McapReader
+from rosbags.rosbag2.storage_sqlite3 import Sqlite3Reader
+
+from . import bagio
+from .interfaces import TOPIC_TYPES
+
+STAGING = '.recording'
+METADATA = 'metadata.yaml'
+SUFFIX = {'mcap': '.mcap', 'sqlite3': '.db3'}
+STORAGE_OF_SUFFIX = {v: k for k, v in SUFFIX.items()}
+_UNSET = 2**63 - 1
+
+
+class BagToolError(ValueError):
+    """A bag cannot be written, read or recovered; the message says which file and why."""
+
+
+# -- per-file summaries and metadata.yaml ---------------------------------------
+@dataclass
+class FileSummary:
+    """What metadata.yaml needs to know about one storage file."""
+
+    path: str                                   # file name, relative to the bag
+    start_ns: int                               # first log time (0 when empty)
+    end_ns: int                                 # last log time (0 when empty)
+    message_count: int
+    topics: list[dict[str, Any]] = field(default_factory=list)  # topics_with_message_count
+
+    def to_file_info(self) -> dict[str, Any]:
+        return {'path': self.path,
+                'starting_time': {'nanoseconds_since_epoch': self.start_ns},
+                'duration': {'nanoseconds': max(0, self.end_ns - self.start_ns)},
+                'message_count': self.message_count}
+
+
+def _topic_entry(name: str, msgtype: str, serialization: str, qos: list[Any], digest: str,
+                 count: int) -> dict[str, Any]:
+    if not digest and msgtype in bagio.TYPESTORE.fielddefs:
+        digest = bagio.TYPESTORE.hash_rihs01(msgtype)
+    return {'topic_metadata': {'name': name, 'type': msgtype,
+                               'serialization_format': serialization,
+                               'offered_qos_profiles': qos,
+                               'type_description_hash': digest},
+            'message_count': int(count)}
+
+
+def _open_storage(path: Path) -> Any:
+    cls = McapReader if path.suffix == '.mcap' else Sqlite3Reader
+    reader = cls(path)
+    reader.open()
+    return reader
+
+
+def summarize_file(path: Path) -> FileSummary:
+    """Summary of one complete storage file (raises ReaderError if it does not open)."""
+    reader = _open_storage(path)
+    try:
+        meta = reader.metadata
+        count = int(meta.message_count)
+        topics = [_topic_entry(c.topic, c.msgtype, c.ext.serialization_format,
+                               dump_qos_v9(list(c.ext.offered_qos_profiles)), c.digest,
+                               c.msgcount) for c in reader.connections]
+        start = int(meta.start_time) if count else 0
+        end = int(meta.end_time) - 1 if count else 0
+        return FileSummary(path.name, start, end, count, topics)
+    finally:
+        reader.close()
+
+
+def summary_from_split_metadata(meta_path: Path, file_name: str) -> FileSummary:
+    """Summary of a split from the metadata.yaml its own rosbags Writer wrote."""
+    doc = yaml.load(meta_path.read_text(), Loader=getattr(yaml, 'CSafeLoader', yaml.SafeLoader))
+    info = doc['rosbag2_bagfile_information']
+    count = int(info['message_count'])
+    start = int(info['starting_time']['nanoseconds_since_epoch']) if count else 0
+    end = start + int(info['duration']['nanoseconds']) if count else 0
+    return FileSummary(file_name, start, end, count, list(info['topics_with_message_count']))
+
+
+def build_metadata(files: list[FileSummary], storage: str) -> dict[str, Any]:
+    """The rosbag2 (version 9) metadata of a bag made of ``files``, in that order."""
+    topics: dict[tuple[str, str], dict[str, Any]] = {}
+    for f in files:
+        for entry in f.topics:
+            tm = entry['topic_metadata']
+            key = (tm['name'], tm['type'])
+            if key not in topics:
+                topics[key] = {'topic_metadata': dict(tm), 'message_count': 0}
+            topics[key]['message_count'] += int(entry['message_count'])
+    nonempty = [f for f in files if f.message_count]
+    start = min((f.start_ns for f in nonempty), default=0)
+    end = max((f.end_ns for f in nonempty), default=0)
+    return {'rosbag2_bagfile_information': {
+        'version': 9,
+        'storage_identifier': storage,
+        'relative_file_paths': [f.path for f in files],
+        'duration': {'nanoseconds': max(0, end - start)},
+        'starting_time': {'nanoseconds_since_epoch': start},
+        'message_count': sum(f.message_count for f in files),
+        'topics_with_message_count': list(topics.values()),
+        'compression_format': '',
+        'compression_mode': '',
+        'files': [f.to_file_info() for f in files],
+        'custom_data': None,
+        'ros_distro': 'rosbags',
+    }}
+
+
+def write_metadata(bag: Path, files: list[FileSummary], storage: str) -> None:
+    """Write ``bag/metadata.yaml`` atomically (temporary file, then ``os.replace``)."""
+    text = yaml.safe_dump(build_metadata(files, storage), sort_keys=False,
+                          default_flow_style=False)
+    tmp = bag / (METADATA + '.tmp')
+    tmp.write_text(text, 'utf8')
+    os.replace(tmp, bag / METADATA)
+
+
+# -- the split writer -------------------------------------------------------------
+class SplitBagWriter:
+    """A rosbag2 bag written as closed split files of ``split_duration`` seconds each.
+
+    ``write_raw(topic, t_ns, cdr)`` like :class:`bagio.BagWriter`; call :meth:`poll`
+    now and then (it closes a split whose wall-clock time is up even when no
+    message arrives) and :meth:`close` at the end. ``split_duration <= 0`` means
+    one file, closed at the end (then a kill loses everything but what
+    ``recover`` salvages from complete MCAP chunks). See the module docstring
+    for exactly what a kill loses.
+    """
+
+    def __init__(self, path: Path | str, storage: str = 'mcap',
+                 topics: Mapping[str, str] | None = None, split_duration: float = 1.0,
+                 wall_clock: Callable[[], float] = time.monotonic) -> None:
+        if storage not in SUFFIX:
+            raise BagToolError(f'storage must be one of {list(SUFFIX)}, got {storage!r}')
+        self.path = Path(path)
+        if self.path.exists() and (not self.path.is_dir() or any(self.path.iterdir())):
+            raise BagToolError(f'{self.path} exists and is not an empty directory; '
+                               'choose another output')
+        self.storage = storage
+        self.topics = dict(TOPIC_TYPES if topics is None else topics)
+        self.split_ns = int(round(split_duration * 1e9)) if split_duration > 0 else 0
+        self.split_s = float(split_duration)
+        self._clock = wall_clock
+        self.path.mkdir(parents=True, exist_ok=True)
+        self.staging = self.path / STAGING
+        self.files: list[FileSummary] = []
+        self.counts: dict[str, int] = {t: 0 for t in self.topics}
+        self._index = 0
+        self._writer: bagio.BagWriter | None = None
+        self._split_dir: Path | None = None
+        self._opened_at = 0.0
+        self._first_ns = 0
+        self._closed = False
+
+    # the split currently open
+    def _open_split(self) -> bagio.BagWriter:
+        name = f'{self.path.name}_{self._index}'
+        self._index += 1
+        self.staging.mkdir(exist_ok=True)
+        self._split_dir = self.staging / name
+        writer = bagio.BagWriter(self._split_dir, self.storage, self.topics)
+        writer.__enter__()
+        self._writer = writer
+        self._opened_at = self._clock()
+        self._first_ns = -1
+        return writer
+
+    def _close_split(self) -> None:
+        writer, split_dir = self._writer, self._split_dir
+        if writer is None or split_dir is None:
+            return
+        self._writer = self._split_dir = None
+        writer.close()
+        name = split_dir.name + SUFFIX[self.storage]
+        os.replace(split_dir / name, self.path / name)
+        self.files.append(summary_from_split_metadata(split_dir / METADATA, name))
+        write_metadata(self.path, self.files, self.storage)
+        shutil.rmtree(split_dir, ignore_errors=True)
+
+    def write_raw(self, topic: str, t_ns: int, data: bytes | memoryview) -> None:
+        """Write one CDR message with log time ``t_ns``."""
+        if self._closed:
+            raise BagToolError(f'{self.path}: bag already closed')
+        w = self._writer
+        if w is not None and self.split_ns and (
+                (self._first_ns >= 0 and t_ns - self._first_ns >= self.split_ns)
+                or self._clock() - self._opened_at >= self.split_s):
+            self._close_split()
+            w = None
+        if w is None:
+            w = self._open_split()
+        if self._first_ns < 0:
+            self._first_ns = t_ns
+        w.write_raw(topic, t_ns, data)
+        self.counts[topic] += 1
+
+    def poll(self) -> None:
+        """Close the open split if its wall-clock time is up."""
+        if (self._writer is not None and self.split_ns
+                and self._clock() - self._opened_at >= self.split_s):
+            self._close_split()
+
+    def close(self) -> None:
+        """Close the open split; a bag that got no message still gets one (empty) split."""
+        if self._closed:
+            return
+        if self._writer is None and not self.files:
+            self._open_split()
+        self._close_split()
+        with suppress(OSError):
+            self.staging.rmdir()
+        self._closed = True
+
+    def __enter__(self) -> 'SplitBagWriter':
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+# -- salvage and recover ------------------------------------------------------------
+class _SalvageMcapReader(McapReader):
+    """rosbags' McapReader without the footer: scans a truncated file as far as it is whole."""
+
+    def _open(self) -> None:
+        assert self.bio
+        if self.bio.read(8) != b'\x89MCAP0\r\n':
+            raise ReaderError('File magic is invalid.')
+        op_ = self.bio.read(1)
+        if op_ != b'\x01':
+            raise ReaderError('Unexpected record.')
+        size = int.from_bytes(self.bio.read(8), 'little')
+        self.bio.seek(size, 1)
+        self.data_start = self.bio.tell()
+        self.data_end = self.bio.seek(0, 2)
+        try:
+            self.meta_scan()       # schemas and channels as far as the file is whole
+        except Exception:          # noqa: BLE001 - truncated record of any kind: stop here
+            pass
+
+    def salvage(self) -> Iterator[tuple[Any, int, bytes]]:
+        """Messages of every completely written record, in file order."""
+        gen = self.messages_scan(list(self.connections))
+        while True:
+            try:
+                yield next(gen)
+            except StopIteration:
+                return
+            except Exception:      # noqa: BLE001 - the truncated tail
+                return
+
+
+@dataclass
+class Salvage:
+    """Outcome of salvaging one storage file."""
+
+    source: Path
+    status: str          # 'complete', 'salvaged', 'empty'
+    messages: int
+    output: Path | None
+
+
+def salvage_file(src: Path, dst: Path) -> Salvage:
+    """Make a complete storage file ``dst`` from ``src`` (complete, truncated or empty).
+
+    A complete file is moved. A truncated MCAP is scanned with rosbags' MCAP scanner
+    and every message of every completely written chunk is written to ``dst`` (topics
+    of types outside the ROS 2 Jazzy type store are dropped: their definitions cannot
+    be embedded). A sqlite3 file that does not open, or a file with no whole chunk,
+    gives nothing (``status='empty'``, ``dst`` not written).
+    """
+    try:
+        summarize_file(src)
+    except Exception:  # noqa: BLE001
+        pass
+    else:
+        os.replace(src, dst)
+        return Salvage(src, 'complete', -1, dst)
+    if src.suffix != '.mcap':
+        return Salvage(src, 'empty', 0, None)
+    reader = _SalvageMcapReader(src)
+    try:
+        reader.open()
+    except Exception:  # noqa: BLE001
+        return Salvage(src, 'empty', 0, None)
+    try:
+        msgs = list(reader.salvage())
+        if not msgs:
+            return Salvage(src, 'empty', 0, None)
+        topics = {c.topic: c.msgtype for c in reader.connections
+                  if c.msgtype in bagio.TYPESTORE.fielddefs}
+        tmp = dst.parent / f'.salvage-{dst.stem}'
+        shutil.rmtree(tmp, ignore_errors=True)
+        n = 0
+        with bagio.BagWriter(tmp, 'mcap', topics) as out:
+            for conn, t_ns, data in msgs:
+                if conn.topic in topics:
+                    out.write_raw(conn.topic, t_ns, data)
+                    n += 1
+        os.replace(tmp / f'{tmp.name}.mcap', dst)
+        shutil.rmtree(tmp, ignore_errors=True)
+        return Salvage(src, 'salvaged', n, dst)
+    finally:
+        reader.close()
+
+
+_SPLIT_RE = re.compile(r'_(\d+)$')
+
+
+def _order_key(s: FileSummary) -> tuple[int, int, str]:
+    m = _SPLIT_RE.search(Path(s.path).stem)
+    return (s.start_ns if s.message_count else _UNSET, int(m.group(1)) if m else -1, s.path)
+
+
+def storage_files(bag: Path) -> list[Path]:
+    return sorted(p for p in bag.iterdir() if p.is_file() and p.suffix in STORAGE_OF_SUFFIX)
+
+
+ACTIVE_S = 5.0
+
+
+def recover(bag: Path | str, log: Callable[[str], None] = print,
+            force: bool = False) -> dict[str, Any]:
+    """Salvage what a killed recording left and rebuild ``metadata.yaml`` (see module doc).
+
+    Refuses (BagToolError) if the unfinished split was written to in the last
+    ``ACTIVE_S`` seconds — a recorder is probably still running — unless ``force``.
+    """
+    bag = Path(bag)
+    if not bag.is_dir():
+        raise FileNotFoundError(f'{bag}: no such bag directory')
+    report: dict[str, Any] = {'salvaged': [], 'dropped': [], 'files': []}
+    staging = bag / STAGING
+    if staging.is_dir() and not force:
+        newest = max((p.stat().st_mtime for p in staging.rglob('*')), default=0.0)
+        if time.time() - newest < ACTIVE_S:
+            raise BagToolError(f'{bag}: {STAGING}/ was written {time.time() - newest:.1f} s '
+                               'ago; is the recorder still running? (--force to recover '
+                               'anyway)')
+    if staging.is_dir():
+        for split in sorted(p for p in staging.iterdir() if p.is_dir()):
+            for src in sorted(p for p in split.iterdir() if p.suffix in STORAGE_OF_SUFFIX):
+                res = salvage_file(src, bag / src.name)
+                _log_salvage(res, log)
+                report['salvaged' if res.output else 'dropped'].append(str(src))
+        shutil.rmtree(staging)
+    summaries: list[FileSummary] = []
+    for path in storage_files(bag):
+        try:
+            summaries.append(summarize_file(path))
+            continue
+        except Exception:  # noqa: BLE001 - unreadable: salvage in place
+            pass
+        tmp = path.with_name(path.name + '.salvage')
+        res = salvage_file(path, tmp)
+        _log_salvage(res, log)
+        if res.output is None:
+            path.unlink()
+            report['dropped'].append(str(path))
+            continue
+        os.replace(tmp, path)
+        report['salvaged'].append(str(path))
+        summaries.append(summarize_file(path))
+    if not summaries:
+        raise BagToolError(f'{bag}: no readable storage file; nothing to recover')
+    storages = {STORAGE_OF_SUFFIX[Path(s.path).suffix] for s in summaries}
+    if len(storages) > 1:
+        raise BagToolError(f'{bag}: mixed storage formats {sorted(storages)}')
+    summaries.sort(key=_order_key)
+    write_metadata(bag, summaries, storages.pop())
+    report['files'] = [s.path for s in summaries]
+    report['message_count'] = sum(s.message_count for s in summaries)
+    log(f'{bag}: metadata.yaml rebuilt: {len(summaries)} file(s), '
+        f'{report["message_count"]} messages')
+    return report
+
+
+def _log_salvage(res: Salvage, log: Callable[[str], None]) -> None:
+    if res.status == 'complete':
+        log(f'{res.source}: complete file, kept as {res.output.name if res.output else "-"}')
+    elif res.status == 'salvaged':
+        log(f'{res.source}: truncated; salvaged {res.messages} messages of its complete '
+            f'chunks into {res.output.name if res.output else "-"}')
+    else:
+        log(f'{res.source}: truncated with no complete chunk; nothing salvaged, dropped')
+
+
+# -- info ------------------------------------------------------------------------
+def info(bag: Path | str) -> str:
+    """A ``ros2 bag info``-like text, with any trace of an unfinished recording."""
+    from rosbags.rosbag2 import Reader
+    bag = Path(bag)
+    if not bag.exists():
+        raise FileNotFoundError(f'{bag}: no such bag')
+    lines: list[str] = []
+    problems: list[str] = []
+    if bag.is_dir() and (bag / STAGING).is_dir() and any((bag / STAGING).iterdir()):
+        problems.append(f'{STAGING}/ holds an unfinished split (recorder killed or running)')
+    try:
+        reader = Reader(bag)
+        reader.open()
+    except Exception as exc:  # noqa: BLE001
+        problems.append(f'not readable: {exc}')
+        reader = None
+    if reader is not None:
+        try:
+            files = [bag.name]
+            if bag.is_dir():
+                doc = yaml.safe_load((bag / METADATA).read_text())['rosbag2_bagfile_information']
+                files = [Path(p).name for p in doc['relative_file_paths']]
+                extra = [p.name for p in storage_files(bag) if p.name not in files]
+                if extra:
+                    problems.append(f'storage file(s) not in metadata.yaml: {extra}')
+            dur = reader.duration / 1e9 if reader.message_count else 0.0
+            start = reader.start_time / 1e9 if reader.message_count else 0.0
+            shown = files if len(files) <= 4 else files[:2] + ['...'] + files[-1:]
+            lines += [f'Files:             {len(files)} ({", ".join(shown)})',
+                      f'Storage:           {_storage_id(bag) if bag.is_dir() else bag.suffix}',
+                      f'Duration:          {dur:.9f} s',
+                      f'Start:             {start:.9f} s',
+                      f'Messages:          {reader.message_count}',
+                      'Topics:']
+            width = max((len(t) for t in reader.topics), default=0)
+            for topic, ti in sorted(reader.topics.items()):
+                lines.append(f'  {topic:<{width}}  {ti.msgtype}  count: {ti.msgcount}')
+        finally:
+            reader.close()
+    if problems:
+        lines.append('Problems (run `excavator bag recover BAG`):')
+        lines += [f'  - {p}' for p in problems]
+    return '\n'.join(lines)
+
+
+def _storage_id(bag: Path) -> str:
+    try:
+        doc = yaml.safe_load((bag / METADATA).read_text())
+        return str(doc['rosbag2_bagfile_information']['storage_identifier'])
+    except Exception:  # noqa: BLE001
+        return '?'
+
+
+# -- CLI ------------------------------------------------------------------------------
+def add_bag_arguments(p: argparse.ArgumentParser) -> None:
+    sub = p.add_subparsers(dest='bag_command', required=True, metavar='ACTION')
+    r = sub.add_parser('recover', help='salvage a killed recording and rebuild metadata.yaml',
+                       description='Salvage what a killed recording left (the unfinished '
+                       'split, truncated MCAP files: every complete chunk) and rebuild '
+                       'metadata.yaml from the storage files.')
+    r.add_argument('bag', type=Path, help='bag directory')
+    r.add_argument('--force', action='store_true',
+                   help='recover even if the recording looks active (written < 5 s ago)')
+    i = sub.add_parser('info', help='topics, counts, duration, and traces of a killed recording')
+    i.add_argument('bag', type=Path, help='bag directory (or a .mcap/.db3 file)')
+
+
+def run_bag(args: argparse.Namespace) -> int:
+    if args.bag_command == 'recover':
+        recover(args.bag, log=lambda s: print(s, file=sys.stderr), force=args.force)
+        print(info(args.bag))
+        return 0
+    if args.bag_command == 'info':
+        text = info(args.bag)
+        print(text)
+        return 1 if 'Problems' in text else 0
+    raise BagToolError(f'unknown bag action {args.bag_command!r}')  # pragma: no cover

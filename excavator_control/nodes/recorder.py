@@ -1,0 +1,245 @@
+"""``recorder``: records the loop's topics into a crash-tolerant rosbag2 bag.
+
+Parameters
+----------
+``output`` (string, required)
+    Bag directory to create (must not exist, or be empty).
+``storage`` (``'mcap'`` | ``'sqlite3'``, default ``'mcap'``)
+``topics`` (string array, default :data:`interfaces.RECORDED`)
+    Topic names of :data:`interfaces.TOPIC_TYPES` (or ``/clock``, ``/diagnostics``),
+    or ``name:pkg/msg/Type`` for any other topic.
+``run_config`` (string, default ``''``)
+    Path of the run's ROS YAML. Its text is written as the ``/run/config``
+    std_msgs/String message at the log time of the first recorded message
+    (at close if nothing arrived). ``/run/config`` is also subscribed; a
+    received text identical to this file is not written twice.
+``split_duration`` (double, seconds, default 1.0)
+    Length of each closed split file (see :mod:`excavator_control.bagtools`);
+    ``0`` writes one file, closed at the end.
+
+Subscriptions take raw CDR (``raw=True``), QoS as the publishers offer:
+``/planner/joint_trajectory`` and ``/run/config`` reliable + transient_local,
+depth 1 (latched); every other topic reliable, volatile, depth 1000 (1 s at
+1 kHz: nothing is dropped while the recorder closes a split).
+
+Log time: ``header.stamp`` of messages that have a header (read from the CDR:
+the int32 sec and uint32 nanosec right after the 4-byte encapsulation), else
+the receive time on the node's clock (``use_sim_time:=true`` in lockstep: the
+sim time of the last ``/clock``; a command is usually served after the plant
+already advanced /clock, so it is logged one period after the state it answers —
+the analysis pairs commands with states by count, not by log time).
+
+Executor: ``rclpy.experimental.EventsExecutor`` driven by ``spin_once(timeout_sec)``
+(its ``spin()`` never runs callbacks here). The SingleThreadedExecutor falls
+behind a lockstep run on two cores (≈ 2000 steps/s, 7 topics: 14 000 messages/s)
+and the publishers' 1000-deep history then overwrites what it has not taken;
+measured: 3 894 of 7 001 states recorded, against all 7 001 with the EventsExecutor.
+
+Ending: SIGINT and SIGTERM stop the loop, the recorder drains its queues
+(until 0.2 s pass with no message, 2 s at most) and closes the bag: every
+message that reached it is in the bag. A SIGKILL loses at most the open split
+(``split_duration`` of log time and of wall time); ``excavator bag recover BAG``
+tidies up what is left (details: :mod:`excavator_control.bagtools`).
+"""
+from __future__ import annotations
+
+import importlib
+import signal
+import struct
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import rclpy
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
+
+from .. import bagio
+from .. import interfaces as itf
+from ..bagtools import SplitBagWriter
+
+#: Types of recordable topics outside the loop's contract table.
+EXTRA_TYPES: dict[str, str] = {
+    itf.CLOCK: 'rosgraph_msgs/msg/Clock',
+    itf.DIAGNOSTICS: 'diagnostic_msgs/msg/DiagnosticArray',
+}
+#: Topics published latched (reliable + transient_local, depth 1).
+LATCHED = frozenset({itf.TRAJECTORY, itf.RUN_CONFIG})
+QUEUE_DEPTH = 1000
+DRAIN_IDLE_S = 0.2
+DRAIN_MAX_S = 2.0
+
+_LE = struct.Struct('<iI')
+_BE = struct.Struct('>iI')
+
+
+def parse_topics(items: list[str]) -> dict[str, str]:
+    """``['/joint_states', '/x:std_msgs/msg/String']`` -> ``{topic: type}`` (ValueError)."""
+    out: dict[str, str] = {}
+    for item in items:
+        name, sep, msgtype = item.partition(':')
+        name = name.strip()
+        if not sep:
+            msgtype = itf.TOPIC_TYPES.get(name) or EXTRA_TYPES.get(name, '')
+        if not name or not msgtype:
+            raise ValueError(f'topics: {item!r} is not a known topic; give it as '
+                             f'name:pkg/msg/Type (known: {sorted(itf.TOPIC_TYPES)})')
+        out[name] = msgtype.strip()
+    return out
+
+
+def message_class(msgtype: str) -> Any:
+    """The rclpy message class of ``pkg/msg/Type``."""
+    pkg, kind, name = msgtype.split('/')
+    return getattr(importlib.import_module(f'{pkg}.{kind}'), name)
+
+
+def has_header(cls: Any) -> bool:
+    """True if the message's first field is a std_msgs/Header."""
+    fields = cls.get_fields_and_field_types()
+    return bool(fields) and next(iter(fields.values())) == 'std_msgs/Header'
+
+
+def header_stamp_ns(data: bytes) -> int | None:
+    """``header.stamp`` in ns of a stamped message's CDR (None if too short)."""
+    if len(data) < 12:
+        return None
+    sec, nsec = (_LE if data[1] & 1 else _BE).unpack_from(data, 4)
+    return sec * itf.NS_PER_S + nsec
+
+
+def qos_for(topic: str) -> QoSProfile:
+    if topic in LATCHED:
+        return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                          reliability=ReliabilityPolicy.RELIABLE,
+                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=QUEUE_DEPTH,
+                      reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.VOLATILE)
+
+
+class Recorder(Node):
+    """Subscribes to the topics (raw CDR) and writes them to a :class:`SplitBagWriter`."""
+
+    def __init__(self) -> None:
+        super().__init__('recorder')
+        output = self.declare_parameter('output', '').value
+        storage = self.declare_parameter('storage', 'mcap').value
+        topics = self.declare_parameter('topics', list(itf.RECORDED)).value
+        run_config = self.declare_parameter('run_config', '').value
+        split = self.declare_parameter('split_duration', 1.0).value
+        if not output:
+            raise ValueError('parameter output (bag directory) is required, e.g. '
+                             '--ros-args -p output:=runs/x/bag')
+        if storage not in bagio.STORAGE:
+            raise ValueError(f'storage must be one of {list(bagio.STORAGE)}, got {storage!r}')
+        if split < 0:
+            raise ValueError(f'split_duration must be >= 0, got {split}')
+        self.topics = parse_topics(list(topics))
+        self.config_text: str | None = None
+        self._config_cdr = b''
+        if run_config:
+            self.config_text = Path(run_config).read_text()
+            self.topics.setdefault(itf.RUN_CONFIG, itf.TOPIC_TYPES[itf.RUN_CONFIG])
+            self._config_cdr = bytes(bagio.TYPESTORE.serialize_cdr(
+                bagio.string(self.config_text), itf.TOPIC_TYPES[itf.RUN_CONFIG]))
+        self.bag = SplitBagWriter(output, storage, self.topics, float(split))
+        self.received = 0
+        self._config_written = self.config_text is None
+        self._subs = []
+        for topic, msgtype in self.topics.items():
+            cls = message_class(msgtype)
+            cb = self._callback(topic, has_header(cls))
+            self._subs.append(self.create_subscription(cls, topic, cb, qos_for(topic), raw=True))
+        self.get_logger().info(
+            f'recording {len(self.topics)} topics to {output} ({storage}, splits of '
+            f'{split:g} s)')
+
+    def _callback(self, topic: str, stamped: bool) -> Callable[[bytes], None]:
+        clock = self.get_clock()
+
+        def on_message(data: bytes) -> None:
+            t_ns = header_stamp_ns(data) if stamped else None
+            if t_ns is None:
+                t_ns = clock.now().nanoseconds
+            self.received += 1
+            if not self._config_written:
+                self.bag.write_raw(itf.RUN_CONFIG, t_ns, self._config_cdr)
+                self._config_written = True
+            if topic == itf.RUN_CONFIG and self._same_config(data):
+                return
+            self.bag.write_raw(topic, t_ns, data)
+        return on_message
+
+    def _same_config(self, data: bytes) -> bool:
+        """True if a received /run/config carries the text of the run_config file."""
+        if self.config_text is None:
+            return False
+        try:
+            msg = bagio.TYPESTORE.deserialize_cdr(bytes(data), itf.TOPIC_TYPES[itf.RUN_CONFIG])
+        except Exception:  # noqa: BLE001 - not ours to judge: record it
+            return False
+        return msg.data == self.config_text
+
+    def close(self) -> None:
+        """Write the run config if nothing arrived, close the open split and the bag."""
+        if not self._config_written:
+            self.bag.write_raw(itf.RUN_CONFIG, self.get_clock().now().nanoseconds,
+                               self._config_cdr)
+            self._config_written = True
+        self.bag.close()
+        counts = ', '.join(f'{t} {n}' for t, n in self.bag.counts.items())
+        self.get_logger().info(f'bag closed: {self.bag.path} ({len(self.bag.files)} files; '
+                               f'{counts})')
+
+
+def main(args: list[str] | None = None) -> int:
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    stop: list[int] = []
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        stop.append(signum)
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    node: Recorder | None = None
+    code = 0
+    try:
+        node = Recorder()
+        from rclpy.experimental import EventsExecutor
+        executor = EventsExecutor()
+        executor.add_node(node)
+        while not stop and rclpy.ok():
+            executor.spin_once(timeout_sec=0.05)
+            node.bag.poll()
+        # drain what the middleware already holds
+        t_end = time.monotonic() + DRAIN_MAX_S
+        idle = time.monotonic()
+        while rclpy.ok() and time.monotonic() < t_end:
+            n = node.received
+            executor.spin_once(timeout_sec=0.02)
+            now = time.monotonic()
+            if node.received != n:
+                idle = now
+            elif now - idle > DRAIN_IDLE_S:
+                break
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except (ValueError, OSError) as exc:
+        print(f'recorder: error: {exc}', file=sys.stderr)
+        code = 2
+    finally:
+        if node is not None:
+            try:
+                node.close()
+            finally:
+                node.destroy_node()
+        rclpy.try_shutdown()
+    return code
+
+
+if __name__ == '__main__':
+    sys.exit(main())

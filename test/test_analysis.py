@@ -1,0 +1,392 @@
+"""Analysis: reading bags (alignment, joints by name), metrics against hand-computed values,
+E from the recorded config, figures/report and the ``excavator analyze`` command."""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from excavator_control import bagio
+from excavator_control import interfaces as itf
+from excavator_control.analysis import BagError, load_run, metrics, metrics_for_bag, report
+from excavator_control.analysis.metrics import (model_error, power_fraction_above,
+                                                total_variation_rate)
+from excavator_control.analysis.reader import _decode_js_fast
+from excavator_control.cli import main as cli_main
+from excavator_control.model import ExcavatorModel
+from excavator_control.offline import simulate, write_bag
+from excavator_control.params import JOINTS, RunConfig
+from excavator_control.soil import paper_torque
+
+DT = 0.001
+
+
+def synthetic_bag(path: Path, n: int = 1000, *, cfg: RunConfig | None = None,
+                  q: np.ndarray | None = None, e: np.ndarray | None = None,
+                  qd: np.ndarray | None = None, qd_ref: np.ndarray | None = None,
+                  qdd_ref: np.ndarray | None = None, tau: np.ndarray | None = None,
+                  switching: np.ndarray | None = None, ks: np.ndarray | None = None,
+                  omit: tuple[str, ...] = (), names: dict[str, list[str]] | None = None,
+                  drop_commands: int = 0) -> Path:
+    """A bag of n states every DT with the loop's topics; e = q_ref - q."""
+    cfg = cfg or RunConfig(preset='synthetic')
+    t_ns = np.arange(n, dtype=np.int64) * itf.seconds_ns(DT)
+    zeros = np.zeros((n, 3))
+    q = np.tile([0.1, -0.6, -1.2], (n, 1)) if q is None else q
+    e = zeros if e is None else e
+    q_ref = q + e
+    qd = zeros if qd is None else qd
+    qd_ref = zeros if qd_ref is None else qd_ref
+    qdd_ref = zeros if qdd_ref is None else qdd_ref
+    tau = zeros if tau is None else tau
+    switching = zeros if switching is None else switching
+    ks = np.ones((n, 3)) if ks is None else ks
+    names = names or {}
+
+    def js(topic: str, i: int, *cols: np.ndarray | None) -> Any:
+        order = names.get(topic, list(JOINTS))
+        idx = [list(JOINTS).index(x) for x in order if x in JOINTS]
+        vals = [None if c is None else c[i][idx] for c in cols]
+        return bagio.joint_state(int(t_ns[i]), order, *vals)
+
+    with bagio.BagWriter(path) as bag:
+        if itf.RUN_CONFIG not in omit:
+            bag.write(itf.RUN_CONFIG, 0, bagio.string(cfg.to_ros_yaml()))
+        for i in range(n):
+            t = int(t_ns[i])
+            if itf.JOINT_STATES not in omit:
+                bag.write(itf.JOINT_STATES, t, js(itf.JOINT_STATES, i, q, qd, zeros))
+            if itf.REFERENCE not in omit:
+                bag.write(itf.REFERENCE, t, js(itf.REFERENCE, i, q_ref, qd_ref, qdd_ref))
+            if itf.SLIDING not in omit:
+                bag.write(itf.SLIDING, t, js(itf.SLIDING, i, zeros, zeros, switching))
+            if itf.GAINS not in omit:
+                bag.write(itf.GAINS, t, js(itf.GAINS, i, ks, None, zeros))
+            if itf.COMMANDS not in omit and i >= drop_commands:
+                bag.write(itf.COMMANDS, t, bagio.float64_array(tau[i]))
+    return path
+
+
+def _joint(m: dict, key: str) -> list[float]:
+    return [m['per_joint'][j][key] for j in JOINTS]
+
+
+# -- tracking error ---------------------------------------------------------------------
+def test_constant_error_rms_and_max(tmp_path: Path) -> None:
+    c = np.array([0.01, -0.02, 0.005])
+    bag = synthetic_bag(tmp_path / 'b', 1500, e=np.tile(c, (1500, 1)))
+    m = metrics_for_bag(bag)
+    assert _joint(m, 'rms_error_rad') == pytest.approx(np.abs(c), rel=1e-12)
+    assert _joint(m, 'max_error_rad') == pytest.approx(np.abs(c), rel=1e-12)
+    assert _joint(m, 'rms_error_settled_rad') == pytest.approx(np.abs(c), rel=1e-12)
+    assert m['n_states'] == 1500
+    assert m['duration_s'] == pytest.approx(1.499)
+    # a run shorter than the settling time has no settled metrics
+    short = metrics_for_bag(synthetic_bag(tmp_path / 's', 100))
+    assert short['per_joint']['boom_joint']['rms_error_settled_rad'] is None
+    assert short['tip']['max_error_settled_cm'] is None
+
+
+def test_settling_time_splits_the_error(tmp_path: Path) -> None:
+    n = 2000                                     # t = 0 .. 1.999 s; 1000 states before 1 s
+    e = np.zeros((n, 3))
+    e[:1000] = [0.04, 0.0, -0.03]
+    e[1000:] = [0.001, 0.002, 0.0]
+    m = metrics(load_run(synthetic_bag(tmp_path / 'b', n, e=e)), settle=1.0)
+    assert _joint(m, 'rms_error_settled_rad') == pytest.approx([0.001, 0.002, 0.0], abs=1e-15)
+    assert _joint(m, 'max_error_settled_rad') == pytest.approx([0.001, 0.002, 0.0], abs=1e-15)
+    whole = np.sqrt((1000 * np.array([0.04, 0, 0.03]) ** 2
+                     + 1000 * np.array([0.001, 0.002, 0]) ** 2) / n)
+    assert _joint(m, 'rms_error_rad') == pytest.approx(whole, rel=1e-12)
+    assert _joint(m, 'max_error_rad') == pytest.approx([0.04, 0.002, 0.03], rel=1e-12)
+
+
+def test_tip_error_of_a_bucket_offset(tmp_path: Path) -> None:
+    # all joints at 0: the arm lies along x1, the tip at a1 + a2 + a3 + a4; a bucket
+    # error δ moves the tip on a circle of radius a4: chord 2 a4 sin(δ/2)
+    delta = 0.05
+    q = np.zeros((500, 3))
+    e = np.tile([0.0, 0.0, delta], (500, 1))
+    m = metrics_for_bag(synthetic_bag(tmp_path / 'b', 500, q=q, e=e))
+    a4 = RunConfig().machine.a4
+    assert m['tip']['max_error_cm'] == pytest.approx(100 * 2 * a4 * math.sin(delta / 2), rel=1e-9)
+    assert m['tip']['rms_error_cm'] == pytest.approx(m['tip']['max_error_cm'], rel=1e-9)
+
+
+# -- torque ---------------------------------------------------------------------------------
+def test_torque_sinusoid_50hz_is_all_high_frequency(tmp_path: Path) -> None:
+    n = 1000
+    t = np.arange(n) * DT
+    tau = np.stack([1000 + 500 * np.sin(2 * np.pi * 50 * t),
+                    -300 + 20 * np.sin(2 * np.pi * 2 * t),
+                    np.full(n, 7.0)], axis=1)
+    m = metrics_for_bag(synthetic_bag(tmp_path / 'b', n, tau=tau))
+    frac = _joint(m, 'torque_power_above_20hz')
+    assert frac[0] == pytest.approx(1.0, abs=1e-9)
+    assert frac[1] == pytest.approx(0.0, abs=1e-9)
+    assert frac[2] == 0.0                            # constant: no power at all
+    assert _joint(m, 'torque_peak_Nm') == pytest.approx([1500.0, 320.0, 7.0], rel=1e-6)
+
+
+def test_torque_ramp_total_variation_rate(tmp_path: Path) -> None:
+    n = 1001
+    t = np.arange(n) * DT
+    tau = np.stack([2500.0 * t, -40.0 * t, np.where(np.arange(n) % 2, 10.0, -10.0)], axis=1)
+    m = metrics_for_bag(synthetic_bag(tmp_path / 'b', n, tau=tau))
+    # ramp: Σ|Δτ| / T = slope; alternating ±10 each step: 20 per step / DT
+    assert _joint(m, 'torque_tv_rate_Nm_per_s') == pytest.approx([2500.0, 40.0, 20.0 / DT],
+                                                                 rel=1e-9)
+
+
+def test_power_fraction_mixture() -> None:
+    n, dt = 2000, 0.001
+    t = np.arange(n) * dt
+    x = 3.0 * np.sin(2 * np.pi * 5 * t) + 1.0 * np.sin(2 * np.pi * 100 * t)
+    # powers 9/2 and 1/2: fraction above 20 Hz = 1 / 10
+    assert power_fraction_above(x, dt) == pytest.approx(0.1, abs=1e-9)
+    assert total_variation_rate(np.array([[0.0], [1.0], [0.0]]), np.array([0, 1, 2.0])) == 1.0
+
+
+# -- model error E ----------------------------------------------------------------------------
+def _moving_q(n: int) -> np.ndarray:
+    t = np.arange(n) * DT
+    return np.stack([0.1 + 0.2 * t, -0.6 - 0.5 * t, -1.2 + 0.7 * t], axis=1)
+
+
+def test_model_error_is_gravity_mismatch(tmp_path: Path) -> None:
+    # D0 = D, C0 = C, B0 = B, G0 = 0.9 G, no soil: E = 0.1 G(θ)
+    cfg = RunConfig(preset='g').with_overrides({
+        'controller.nominal_d': 1.0, 'controller.nominal_c': 1.0, 'controller.nominal_b': 1.0,
+        'controller.nominal_g': 0.9, 'soil.form': 'none'})
+    n = 300
+    q = _moving_q(n)
+    model = ExcavatorModel(cfg.machine)
+    expected = 0.1 * np.array([model.gravity(row) for row in q])
+    bag = synthetic_bag(tmp_path / 'b', n, cfg=cfg, q=q, qd=np.full((n, 3), 0.3),
+                        qd_ref=np.full((n, 3), -0.2), qdd_ref=np.full((n, 3), 1.5),
+                        e=np.full((n, 3), 0.01), switching=expected)
+    run = load_run(bag)
+    np.testing.assert_allclose(model_error(run), expected, rtol=1e-12, atol=1e-9)
+    m = metrics(run)
+    assert _joint(m, 'switching_E_corr') == pytest.approx([1.0, 1.0, 1.0], abs=1e-12)
+    assert _joint(m, 'switching_E_rms_diff_Nm') == pytest.approx([0, 0, 0], abs=1e-8)
+    assert _joint(m, 'E_rms_Nm') == pytest.approx(np.sqrt(np.mean(expected ** 2, axis=0)))
+
+
+def test_model_error_is_soil_mismatch(tmp_path: Path) -> None:
+    # exact nominal model, τ_L0 = 0.95 τ_L, plant soil_scale 1.2: E = 0.25 τ_L(θ, t)
+    cfg = RunConfig(preset='soil').with_overrides({
+        'controller.nominal_d': 1.0, 'controller.nominal_c': 1.0, 'controller.nominal_b': 1.0,
+        'controller.nominal_g': 1.0, 'controller.nominal_soil': 0.95, 'plant.soil_scale': 1.2,
+        'soil.form': 'paper'})
+    n = 400
+    q = _moving_q(n)
+    t = np.arange(n) * DT
+    s, task = cfg.soil, cfg.planner
+    expected = []
+    for i in range(n):
+        tt = t[i]
+        f = 1000.0 * np.polyval(s.coeffs_kn, tt)
+        expected.append(paper_torque(cfg.machine, q[i], f * math.cos(s.delta),
+                                     f * math.sin(s.delta), task.theta_dg, task.theta_b))
+    expected = 0.25 * np.array(expected)
+    run = load_run(synthetic_bag(tmp_path / 'b', n, cfg=cfg, q=q))
+    np.testing.assert_allclose(model_error(run), expected, rtol=1e-9, atol=1e-6)
+
+
+def test_ks_final_and_max(tmp_path: Path) -> None:
+    n = 100
+    ks = np.stack([np.linspace(0, 5, n), np.full(n, 3.0), np.r_[np.zeros(50), np.full(50, 9.0)]],
+                  axis=1)
+    ks[-1, 2] = 4.0
+    m = metrics_for_bag(synthetic_bag(tmp_path / 'b', n, ks=ks))
+    assert _joint(m, 'ks_final_Nm') == pytest.approx([5.0, 3.0, 4.0])
+    assert _joint(m, 'ks_max_Nm') == pytest.approx([5.0, 3.0, 9.0])
+
+
+# -- reading: topics, joints, alignment ------------------------------------------------
+@pytest.mark.parametrize('topic', [itf.JOINT_STATES, itf.REFERENCE, itf.RUN_CONFIG])
+def test_missing_topic_is_named(tmp_path: Path, topic: str) -> None:
+    bag = synthetic_bag(tmp_path / 'b', 10, omit=(topic,))
+    with pytest.raises(BagError, match=f'topic {topic} is missing'):
+        load_run(bag)
+
+
+def test_optional_topics_give_none(tmp_path: Path) -> None:
+    bag = synthetic_bag(tmp_path / 'b', 50, omit=(itf.COMMANDS, itf.SLIDING, itf.GAINS))
+    m = metrics_for_bag(bag)
+    assert m['per_joint']['boom_joint']['torque_peak_Nm'] is None
+    assert m['per_joint']['boom_joint']['switching_E_corr'] is None
+    assert m['per_joint']['boom_joint']['ks_final_Nm'] is None
+
+
+def test_missing_joint_is_named(tmp_path: Path) -> None:
+    names = {itf.REFERENCE: ['boom_joint', 'stick_joint']}
+    bag = synthetic_bag(tmp_path / 'b', 10, names=names)
+    with pytest.raises(BagError, match=r"/controller/reference: joint\(s\) \['bucket_joint'\]"):
+        load_run(bag)
+
+
+def test_joints_matched_by_name(tmp_path: Path) -> None:
+    n = 200
+    q = _moving_q(n)
+    e = np.tile([0.01, 0.02, 0.03], (n, 1))
+    plain = load_run(synthetic_bag(tmp_path / 'a', n, q=q, e=e))
+    rev = list(reversed(JOINTS))
+    shuffled = load_run(synthetic_bag(tmp_path / 'b', n, q=q, e=e,
+                                      names={itf.JOINT_STATES: rev, itf.GAINS: rev}))
+    for f in ('q', 'qd', 'q_ref', 'ks'):
+        np.testing.assert_array_equal(getattr(shuffled, f), getattr(plain, f))
+
+
+def test_per_message_joint_order_slow_path(tmp_path: Path) -> None:
+    """Messages whose joint order changes from one to the next are decoded one by one."""
+    n = 20
+    q = _moving_q(n)
+    path = tmp_path / 'b'
+    synthetic_bag(path, n, q=q, omit=(itf.JOINT_STATES,))
+    # add joint states with alternating order to a second bag built the same way
+    cfg = RunConfig(preset='synthetic')
+    path2 = tmp_path / 'c'
+    with bagio.BagWriter(path2) as bag:
+        bag.write(itf.RUN_CONFIG, 0, bagio.string(cfg.to_ros_yaml()))
+        for i in range(n):
+            t = i * 1_000_000
+            order = list(JOINTS) if i % 2 else list(reversed(JOINTS))
+            idx = [list(JOINTS).index(x) for x in order]
+            bag.write(itf.JOINT_STATES, t, bagio.joint_state(t, order, q[i][idx], q[i][idx] * 2,
+                                                             q[i][idx] * 3))
+            bag.write(itf.REFERENCE, t, bagio.joint_state(t, JOINTS, q[i], q[i], q[i]))
+    run = load_run(path2)
+    np.testing.assert_array_equal(run.q, q)
+    np.testing.assert_array_equal(run.qd, 2 * q)
+
+
+def test_wire_quirks_padding_garbage_and_stray_bytes(tmp_path: Path) -> None:
+    """As recorded from rclpy: padding bytes are not zeroed, and a JointState with an empty
+    sequence may carry 8 stray bytes at the end (rosbags alone rejects those)."""
+    cfg = RunConfig(preset='synthetic')
+    n = 40
+    q = _moving_q(n)
+    path = tmp_path / 'b'
+    js_type = itf.TOPIC_TYPES[itf.JOINT_STATES]
+
+    def wire(msg: Any, i: int) -> bytes:
+        raw = bytearray(bagio.TYPESTORE.serialize_cdr(msg, js_type))
+        raw[2:4] = b'\x00\x00'
+        raw[17] = raw[39] = 0x72 if i % 2 else 0x31   # pad bytes after frame_id, 'boom_joint'
+        return bytes(raw) + b'\x00' * 8
+    with bagio.BagWriter(path) as bag:
+        bag.write(itf.RUN_CONFIG, 0, bagio.string(cfg.to_ros_yaml()))
+        for i in range(n):
+            t = i * 1_000_000
+            bag.write_raw(itf.JOINT_STATES, t, wire(bagio.joint_state(t, JOINTS, q[i], q[i]), i))
+            bag.write_raw(itf.REFERENCE, t, wire(bagio.joint_state(t, JOINTS, q[i], q[i], q[i]),
+                                                 i))
+            bag.write_raw(itf.GAINS, t, wire(bagio.joint_state(t, JOINTS, q[i], None, q[i]), i))
+    run = load_run(path)
+    # decoded in one go (the fast path ignores padding and trailing bytes)...
+    raws = [wire(bagio.joint_state(i, JOINTS, q[i], q[i]), i) for i in range(n)]
+    assert _decode_js_fast(raws) is not None
+    # ...with the same values as rosbags gives for the message proper
+    np.testing.assert_array_equal(run.q, q)
+    np.testing.assert_array_equal(run.ks, q)
+    np.testing.assert_array_equal(run.tau_m, q)
+    assert run.effort is None
+
+
+def test_states_aligned_by_stamp_not_order(tmp_path: Path) -> None:
+    """A reference missing for one state drops that state; others stay matched by stamp."""
+    cfg = RunConfig(preset='synthetic')
+    n = 30
+    q = _moving_q(n)
+    path = tmp_path / 'b'
+    with bagio.BagWriter(path) as bag:
+        bag.write(itf.RUN_CONFIG, 0, bagio.string(cfg.to_ros_yaml()))
+        for i in range(n):
+            t = i * 1_000_000
+            bag.write(itf.JOINT_STATES, t, bagio.joint_state(t, JOINTS, q[i], q[i], q[i]))
+            if i != 7:
+                # log time deliberately unrelated to the stamp
+                bag.write(itf.REFERENCE, 10**9 - t,
+                          bagio.joint_state(t, JOINTS, q[i] + 0.01, q[i], q[i]))
+    run = load_run(path)
+    assert len(run) == n - 1 and 7_000_000 not in run.t_ns
+    np.testing.assert_allclose(run.q_ref - run.q, 0.01, atol=1e-12)
+    assert any('dropped' in x for x in run.notes)
+
+
+def test_commands_aligned_by_log_time_when_counts_differ(tmp_path: Path) -> None:
+    n = 50
+    tau = np.arange(n * 3, dtype=float).reshape(n, 3)
+    run = load_run(synthetic_bag(tmp_path / 'b', n, tau=tau, drop_commands=2))
+    assert run.tau_alignment == 'log_time'
+    assert np.isnan(run.tau[:2]).all()
+    np.testing.assert_array_equal(run.tau[2:], tau[2:])
+
+
+# -- a real offline run ---------------------------------------------------------------------------
+@pytest.fixture(scope='module')
+def offline_bag(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Any, RunConfig]:
+    from excavator_control.params import load_preset
+    cfg = load_preset('paper_smc', {'loop.duration': 1.0})
+    log, plan = simulate(cfg)
+    bag = tmp_path_factory.mktemp('offline') / 'bag'
+    write_bag(bag, cfg, log, plan)
+    return bag, log, cfg
+
+
+def test_offline_bag_reads_back_exactly(offline_bag: tuple[Path, Any, RunConfig]) -> None:
+    bag, log, cfg = offline_bag
+    run = load_run(bag)
+    assert run.joints == log.joints
+    assert run.cfg == cfg
+    for f in ('t_ns', 'q', 'qd', 'effort', 'tau', 'q_ref', 'qd_ref', 'qdd_ref', 's', 'integral',
+              'switching', 'ks', 'tau_m', 'soil'):
+        np.testing.assert_array_equal(getattr(run, f), getattr(log, f), err_msg=f)
+    assert run.tau_alignment == 'index'
+    assert run.trajectory is not None and run.trajectory.positions.shape[1] == 3
+    m = metrics(run, settle=0.5)
+    e = log.q_ref - log.q
+    assert _joint(m, 'rms_error_rad') == pytest.approx(np.sqrt(np.mean(e ** 2, axis=0)))
+    assert _joint(m, 'ks_final_Nm') == pytest.approx(list(cfg.controller.ks))
+
+
+def test_run_directory_resolves_to_its_bag(offline_bag: tuple[Path, Any, RunConfig]) -> None:
+    bag, _, _ = offline_bag
+    assert load_run(bag.parent).path == bag
+
+
+def test_report_and_cli(offline_bag: tuple[Path, Any, RunConfig], tmp_path: Path,
+                        capsys: pytest.CaptureFixture[str]) -> None:
+    bag, _, _ = offline_bag
+    other = synthetic_bag(tmp_path / 'syn', 1001, q=_moving_q(1001),
+                          e=np.full((1001, 3), 0.001))
+    md = report([bag, other], tmp_path / 'rep', labels=['SMC', 'synthetic'])
+    text = md.read_text()
+    assert '| | SMC | synthetic |' in text
+    pngs = sorted(p.name for p in (tmp_path / 'rep').glob('*.png'))
+    assert pngs == sorted(['fig06_desired.png', 'fig09_tracking.png', 'fig10_errors.png',
+                           'fig11_torques.png', 'fig12_E_boom.png', 'fig13_E_stick.png',
+                           'fig14_E_bucket.png', 'ks.png', 'tip_path.png'])
+    for p in pngs:
+        assert f'({p})' in text and (tmp_path / 'rep' / p).stat().st_size > 10_000
+    # --json prints one object for one bag
+    assert cli_main(['analyze', str(bag), '--json', '--settle', '0.5']) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out['settle_s'] == 0.5 and out['law'] == 'smc'
+    # table output, and a label count mismatch is a clear error
+    assert cli_main(['analyze', str(bag), str(other)]) == 0
+    assert 'RMS error [mrad]' in capsys.readouterr().out
+    assert cli_main(['analyze', str(bag), '--labels', 'a,b']) == 2
+    assert 'expected 1 non-empty' in capsys.readouterr().err
+
+
+def test_cli_reports_a_missing_topic(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    bag = synthetic_bag(tmp_path / 'b', 10, omit=(itf.REFERENCE,))
+    assert cli_main(['analyze', str(bag)]) == 2
+    assert '/controller/reference is missing' in capsys.readouterr().err

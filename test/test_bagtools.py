@@ -1,0 +1,203 @@
+"""Split bag writing, what a kill leaves, ``excavator bag recover`` and ``bag info``."""
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from rosbags.rosbag2 import Reader
+from rosbags.rosbag2.storage_mcap import McapReader
+
+from excavator_control import bagio
+from excavator_control import interfaces as itf
+from excavator_control.bagtools import STAGING, BagToolError, SplitBagWriter, recover
+from excavator_control.cli import main as cli_main
+
+JOINTS = ['boom_joint', 'stick_joint', 'bucket_joint']
+TOPICS = {itf.JOINT_STATES: itf.TOPIC_TYPES[itf.JOINT_STATES],
+          itf.COMMANDS: itf.TOPIC_TYPES[itf.COMMANDS]}
+
+
+class FakeClock:
+    """Wall clock under the test's control."""
+
+    def __init__(self) -> None:
+        self.now = 0.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+def messages(n: int, period_ns: int = 10_000_000) -> list[tuple[str, int, bytes]]:
+    """n joint states (position[0] = k) and n commands, interleaved, every period."""
+    out = []
+    for k in range(n):
+        t = k * period_ns
+        js = bagio.joint_state(t, JOINTS, [float(k), 0.0, 0.0], [0.0] * 3, [0.0] * 3)
+        out.append((itf.JOINT_STATES, t,
+                    bytes(bagio.TYPESTORE.serialize_cdr(js, itf.TOPIC_TYPES[itf.JOINT_STATES]))))
+        cmd = bagio.float64_array([float(k), 1.0, 2.0])
+        out.append((itf.COMMANDS, t,
+                    bytes(bagio.TYPESTORE.serialize_cdr(cmd, itf.TOPIC_TYPES[itf.COMMANDS]))))
+    return out
+
+
+def read_all(bag: Path) -> list[tuple[str, int, bytes]]:
+    with Reader(bag) as r:
+        return [(c.topic, t, bytes(d)) for c, t, d in r.messages()]
+
+
+def test_splits_by_log_time_and_reads_back(tmp_path: Path) -> None:
+    msgs = messages(350)                       # 3.5 s at 100 Hz
+    clock = FakeClock()
+    with SplitBagWriter(tmp_path / 'bag', topics=TOPICS, split_duration=1.0,
+                        wall_clock=clock) as w:
+        for topic, t, data in msgs:
+            w.write_raw(topic, t, data)
+    files = sorted(p.name for p in (tmp_path / 'bag').glob('*.mcap'))
+    assert files == [f'bag_{i}.mcap' for i in range(4)]
+    assert not (tmp_path / 'bag' / STAGING).exists()
+    assert read_all(tmp_path / 'bag') == msgs
+    with Reader(tmp_path / 'bag') as r:
+        assert r.message_count == 700
+        assert r.topics[itf.JOINT_STATES].msgcount == 350
+        assert r.start_time == 0 and r.end_time == 349 * 10_000_000 + 1
+
+
+def test_splits_by_wall_time_and_poll(tmp_path: Path) -> None:
+    msgs = messages(10)
+    clock = FakeClock()
+    w = SplitBagWriter(tmp_path / 'bag', topics=TOPICS, split_duration=1.0, wall_clock=clock)
+    for topic, t, data in msgs[:4]:
+        w.write_raw(topic, t, data)
+    w.poll()
+    assert not w.files                          # less than 1 s of wall time: still open
+    clock.now = 1.5
+    w.poll()                                    # the idle split is closed...
+    assert len(w.files) == 1
+    assert read_all(tmp_path / 'bag') == msgs[:4]   # ...and readable while recording
+    for topic, t, data in msgs[4:]:
+        w.write_raw(topic, t, data)
+    w.close()
+    assert read_all(tmp_path / 'bag') == msgs
+
+
+def test_killed_writer_keeps_all_closed_splits(tmp_path: Path) -> None:
+    """A copy of the directory taken mid-recording is what a SIGKILL leaves on disk."""
+    msgs = messages(250)
+    clock = FakeClock()
+    w = SplitBagWriter(tmp_path / 'bag', topics=TOPICS, split_duration=1.0, wall_clock=clock)
+    for topic, t, data in msgs:
+        w.write_raw(topic, t, data)             # splits 0, 1 closed; split 2 open (2.0-2.49 s)
+    killed = tmp_path / 'killed'
+    shutil.copytree(tmp_path / 'bag', killed)
+    w.close()
+    closed = [m for m in msgs if m[1] < 2 * 10**9]
+    assert read_all(killed) == closed           # valid as it is, without recover
+    with pytest.raises(BagToolError, match='recorder still running'):
+        recover(killed, log=lambda s: None)    # the split was written just now
+    report = recover(killed, log=lambda s: None, force=True)
+    assert report['dropped'] and not (killed / STAGING).exists()
+    assert read_all(killed) == closed
+    assert read_all(tmp_path / 'bag') == msgs
+
+
+def test_recover_rebuilds_missing_metadata(tmp_path: Path) -> None:
+    msgs = messages(150)
+    with SplitBagWriter(tmp_path / 'bag', topics=TOPICS, wall_clock=FakeClock()) as w:
+        for topic, t, data in msgs:
+            w.write_raw(topic, t, data)
+    (tmp_path / 'bag' / 'metadata.yaml').unlink()   # e.g. killed between move and rewrite
+    recover(tmp_path / 'bag', log=lambda s: None)
+    assert read_all(tmp_path / 'bag') == msgs
+    recover(tmp_path / 'bag', log=lambda s: None)   # idempotent on a healthy bag
+    assert read_all(tmp_path / 'bag') == msgs
+
+
+def test_recover_salvages_a_truncated_mcap(tmp_path: Path) -> None:
+    """A killed single-file writer: every complete 1 MiB chunk is salvaged."""
+    msgs = messages(12000, period_ns=1_000_000)    # ≈ 2.6 MB: two complete chunks and a tail
+    bag = tmp_path / 'bag'
+    with bagio.BagWriter(bag, topics=TOPICS) as w:
+        for topic, t, data in msgs:
+            w.write_raw(topic, t, data)
+    mcap = bag / 'bag.mcap'
+    size = mcap.stat().st_size
+    cut = int(size * 0.9)                          # footer, summary and the last chunk cut off
+    reader = McapReader(mcap)
+    reader.open()
+    whole = sum(sum(c.channel_count.values()) for c in reader.chunks
+                if c.chunk_start_offset + c.chunk_length <= cut)
+    assert 0 < whole < len(msgs)
+    reader.close()
+    with mcap.open('r+b') as f:
+        f.truncate(cut)
+    (bag / 'metadata.yaml').unlink()
+    with pytest.raises(Exception):
+        Reader(bag).open()
+    report = recover(bag, log=lambda s: None)
+    assert report['salvaged'] == [str(mcap)]
+    got = read_all(bag)
+    assert len(got) == whole                       # every message of every complete chunk
+    assert got == msgs[:whole]                     # a prefix, nothing invented
+
+
+def test_sqlite3_splits(tmp_path: Path) -> None:
+    msgs = messages(220)
+    with SplitBagWriter(tmp_path / 'bag', 'sqlite3', TOPICS, wall_clock=FakeClock()) as w:
+        for topic, t, data in msgs:
+            w.write_raw(topic, t, data)
+    assert len(list((tmp_path / 'bag').glob('*.db3'))) == 3
+    assert read_all(tmp_path / 'bag') == msgs
+
+
+def test_empty_recording_is_a_valid_bag(tmp_path: Path) -> None:
+    SplitBagWriter(tmp_path / 'bag', topics=TOPICS).close()
+    with Reader(tmp_path / 'bag') as r:
+        assert r.message_count == 0 and set(r.topics) == set(TOPICS)
+
+
+def test_output_must_be_new(tmp_path: Path) -> None:
+    (tmp_path / 'bag').mkdir()
+    (tmp_path / 'bag' / 'x').write_text('')
+    with pytest.raises(BagToolError, match='not an empty directory'):
+        SplitBagWriter(tmp_path / 'bag')
+
+
+def test_bag_cli_info_and_recover(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    msgs = messages(150)
+    w = SplitBagWriter(tmp_path / 'bag', topics=TOPICS, wall_clock=FakeClock())
+    for topic, t, data in msgs:
+        w.write_raw(topic, t, data)
+    killed = tmp_path / 'killed'
+    shutil.copytree(tmp_path / 'bag', killed)
+    w.close()
+    assert cli_main(['bag', 'info', str(tmp_path / 'bag')]) == 0
+    out = capsys.readouterr().out
+    assert '/joint_states' in out and 'count: 150' in out
+    assert cli_main(['bag', 'info', str(killed)]) == 1
+    assert 'excavator bag recover' in capsys.readouterr().out
+    assert cli_main(['bag', 'recover', str(killed)]) == 2
+    assert 'still running' in capsys.readouterr().err
+    assert cli_main(['bag', 'recover', '--force', str(killed)]) == 0
+    assert 'count: 100' in capsys.readouterr().out
+    assert cli_main(['bag', 'info', str(killed)]) == 0
+    capsys.readouterr()
+    assert cli_main(['bag', 'recover', str(tmp_path / 'nope')]) == 2
+    assert 'no such bag' in capsys.readouterr().err
+
+
+def test_split_file_stats(tmp_path: Path) -> None:
+    """metadata.yaml per-file entries are consistent with the storage files."""
+    import yaml
+    msgs = messages(230)
+    with SplitBagWriter(tmp_path / 'bag', topics=TOPICS, wall_clock=FakeClock()) as w:
+        for topic, t, data in msgs:
+            w.write_raw(topic, t, data)
+    info = yaml.safe_load((tmp_path / 'bag' / 'metadata.yaml').read_text())
+    info = info['rosbag2_bagfile_information']
+    counts = [f['message_count'] for f in info['files']]
+    assert counts == [200, 200, 60] and info['message_count'] == 460
+    starts = np.array([f['starting_time']['nanoseconds_since_epoch'] for f in info['files']])
+    np.testing.assert_array_equal(starts, [0, 10**9, 2 * 10**9])

@@ -1,0 +1,261 @@
+"""The ``recorder`` node as a process: SIGINT/SIGTERM give a complete bag, SIGKILL loses at
+most the open split (≈ 1 s), and ``excavator bag recover`` tidies up.
+
+Every process started here runs with ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST and a
+ROS_DOMAIN_ID of this test run (pid % 45 + 50), in its own session; whatever is still
+running at the end of a test is killed by process group (the ROS wheels re-exec the
+interpreter at start-up, so the group, not just the pid, is signalled).
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Iterator
+
+import pytest
+from rosbags.rosbag2 import Reader
+
+from excavator_control import bagio
+from excavator_control import interfaces as itf
+from excavator_control.bagtools import STAGING, recover
+from excavator_control.params import RunConfig
+
+PUBLISHER = r'''
+import json, sys, time
+import rclpy
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray, String
+from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
+cfg = json.loads(sys.argv[1])
+rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
+node = rclpy.create_node('test_publisher')
+latched = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                     reliability=ReliabilityPolicy.RELIABLE,
+                     durability=DurabilityPolicy.TRANSIENT_LOCAL)
+stream = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
+                    reliability=ReliabilityPolicy.RELIABLE,
+                    durability=DurabilityPolicy.VOLATILE)
+names = ['boom_joint', 'stick_joint', 'bucket_joint']
+js = node.create_publisher(JointState, '/joint_states', stream)
+ref = node.create_publisher(JointState, '/controller/reference', stream)
+cmd = node.create_publisher(Float64MultiArray, '/effort_controller/commands', stream)
+traj = node.create_publisher(JointTrajectory, '/planner/joint_trajectory', latched)
+conf = node.create_publisher(String, '/run/config', latched)
+t0 = time.monotonic()
+while any(p.get_subscription_count() < 1 for p in (js, ref, cmd, traj, conf)):
+    rclpy.spin_once(node, timeout_sec=0.01)
+    if time.monotonic() - t0 > 60:
+        sys.exit('recorder never subscribed')
+m = JointTrajectory(joint_names=names, points=[JointTrajectoryPoint(positions=[0.0, 1.0, 2.0])])
+m.header.stamp.sec, m.header.stamp.nanosec = 0, 5
+traj.publish(m)
+conf.publish(String(data=cfg['config']))
+open(cfg['ready'], 'w').close()
+period = 1.0 / cfg['rate']
+nxt = time.monotonic()
+for k in range(cfg['n']):
+    stamp = time.time_ns() if cfg['wall_stamps'] else 10**9 + k * 10**6
+    for pub, off in ((js, 0.0), (ref, 0.5)):
+        s = JointState(name=names, position=[float(k), off, 2.0], velocity=[0.1, 0.2, 0.3],
+                       effort=[3.0, 4.0, 5.0])
+        s.header.stamp.sec, s.header.stamp.nanosec = divmod(stamp, 10**9)
+        pub.publish(s)
+    cmd.publish(Float64MultiArray(data=[float(k), 7.0, 8.0]))
+    nxt += period
+    d = nxt - time.monotonic()
+    if d > 0:
+        time.sleep(d)
+time.sleep(cfg['linger'])
+open(cfg['done'], 'w').close()
+node.destroy_node()
+rclpy.try_shutdown()
+'''
+
+
+@pytest.fixture
+def ros_env(monkeypatch: pytest.MonkeyPatch) -> dict[str, str]:
+    """Loopback-only discovery on a domain of this test run, for every process started."""
+    domain = str(os.getpid() % 45 + 50)
+    monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    monkeypatch.setenv('ROS_DOMAIN_ID', domain)
+    env = dict(os.environ)
+    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    env['ROS_DOMAIN_ID'] = domain
+    env.pop('ROS_LOCALHOST_ONLY', None)
+    return env
+
+
+class Processes:
+    """Processes of one test, each in its own session; killed by group at the end."""
+
+    def __init__(self, env: dict[str, str], logdir: Path) -> None:
+        self.env, self.logdir = env, logdir
+        self.procs: list[subprocess.Popen] = []
+
+    def start(self, name: str, args: list[str]) -> subprocess.Popen:
+        log = (self.logdir / f'{name}.log').open('w')
+        p = subprocess.Popen(args, env=self.env, stdout=log, stderr=subprocess.STDOUT,
+                             start_new_session=True, cwd=self.logdir)
+        self.procs.append(p)
+        return p
+
+    def signal(self, p: subprocess.Popen, sig: int) -> None:
+        if p.poll() is None:
+            os.killpg(p.pid, sig)
+
+    def log(self, name: str) -> str:
+        path = self.logdir / f'{name}.log'
+        return path.read_text() if path.exists() else ''
+
+    def stop_all(self) -> None:
+        for p in self.procs:
+            if p.poll() is None:
+                try:
+                    os.killpg(p.pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                pass
+
+
+@pytest.fixture
+def procs(ros_env: dict[str, str], tmp_path: Path) -> Iterator[Processes]:
+    ps = Processes(ros_env, tmp_path)
+    try:
+        yield ps
+    finally:
+        ps.stop_all()
+
+
+def _wait_file(path: Path, timeout: float, procs: Processes) -> None:
+    t_end = time.monotonic() + timeout
+    while not path.exists():
+        if time.monotonic() > t_end:
+            pytest.fail(f'{path.name} did not appear in {timeout} s\nrecorder:\n'
+                        f'{procs.log("recorder")}\npublisher:\n{procs.log("publisher")}')
+        time.sleep(0.02)
+
+
+def _start(procs: Processes, tmp_path: Path, *, n: int, storage: str = 'mcap',
+           split: float = 1.0, wall_stamps: bool = False) -> tuple[subprocess.Popen,
+                                                                   subprocess.Popen, Path, str]:
+    cfg_text = RunConfig(preset='recorder_test').to_ros_yaml()
+    cfg_path = tmp_path / 'run.yaml'
+    cfg_path.write_text(cfg_text)
+    bag = tmp_path / 'bag'
+    rec = procs.start('recorder', [
+        sys.executable, '-m', 'excavator_control.nodes.recorder', '--ros-args',
+        '-p', f'output:={bag}', '-p', f'storage:={storage}', '-p', f'run_config:={cfg_path}',
+        '-p', f'split_duration:={split}'])
+    script = tmp_path / 'publisher.py'
+    script.write_text(PUBLISHER)
+    args = {'n': n, 'rate': 1000.0, 'wall_stamps': wall_stamps, 'linger': 0.3,
+            'config': cfg_text, 'ready': str(tmp_path / 'ready'), 'done': str(tmp_path / 'done')}
+    pub = procs.start('publisher', [sys.executable, str(script), json.dumps(args)])
+    return rec, pub, bag, cfg_text
+
+
+def _read(bag: Path) -> dict[str, list[tuple[int, bytes]]]:
+    out: dict[str, list[tuple[int, bytes]]] = {}
+    with Reader(bag) as r:
+        for c, t, data in r.messages():
+            out.setdefault(c.topic, []).append((t, bytes(data)))
+    return out
+
+
+def _joint_states(items: list[tuple[int, bytes]]) -> list[tuple[int, int, int]]:
+    """(log time, header stamp, k) of recorded JointStates."""
+    res = []
+    for t, data in items:
+        m = bagio.TYPESTORE.deserialize_cdr(data, 'sensor_msgs/msg/JointState')
+        res.append((t, m.header.stamp.sec * 10**9 + m.header.stamp.nanosec, int(m.position[0])))
+    return res
+
+
+def _check_complete(bag: Path, n: int, cfg_text: str) -> None:
+    got = _read(bag)
+    assert {k: len(v) for k, v in got.items()} == {
+        itf.JOINT_STATES: n, itf.REFERENCE: n, itf.COMMANDS: n, itf.TRAJECTORY: 1,
+        itf.RUN_CONFIG: 1}
+    js = _joint_states(got[itf.JOINT_STATES])
+    assert [k for _, _, k in js] == list(range(n))
+    assert all(t == stamp == 10**9 + k * 10**6 for t, stamp, k in js)   # log time = stamp
+    (t_cfg, data), = got[itf.RUN_CONFIG]
+    assert bagio.TYPESTORE.deserialize_cdr(data, 'std_msgs/msg/String').data == cfg_text
+    # the config is written at the log time of the first message recorded: which one that
+    # is depends on the order the subscriptions are served (trajectory, state, command, or
+    # the publisher's identical /run/config, which is not written twice)
+    others = {t for topic, items in got.items() if topic != itf.RUN_CONFIG for t, _ in items}
+    received = [t for t, _ in got[itf.COMMANDS]]        # unstamped: receive times
+    assert t_cfg in others or abs(t_cfg - received[0]) < 30 * 10**9
+    (t_traj, _), = got[itf.TRAJECTORY]
+    assert t_traj == 5                          # header.stamp of the trajectory
+    cmds = [bagio.TYPESTORE.deserialize_cdr(d, 'std_msgs/msg/Float64MultiArray').data[0]
+            for _, d in got[itf.COMMANDS]]
+    assert cmds == [float(k) for k in range(n)]
+    assert not (bag / STAGING).exists()
+
+
+@pytest.mark.parametrize('sig,storage', [(signal.SIGINT, 'mcap'), (signal.SIGTERM, 'sqlite3')])
+def test_signal_closes_a_complete_bag(procs: Processes, tmp_path: Path, sig: int,
+                                      storage: str) -> None:
+    n = 1500
+    rec, pub, bag, cfg_text = _start(procs, tmp_path, n=n, storage=storage, split=0.5)
+    assert pub.wait(timeout=60) == 0, procs.log('publisher')
+    time.sleep(0.2)
+    procs.signal(rec, sig)
+    assert rec.wait(timeout=20) == 0, procs.log('recorder')
+    assert 'bag closed' in procs.log('recorder')
+    _check_complete(bag, n, cfg_text)
+    with Reader(bag) as r:
+        assert len(r.storage.storages) >= 2    # really written as several splits
+
+
+def test_sigkill_loses_at_most_the_open_split(procs: Processes, tmp_path: Path) -> None:
+    split = 1.0
+    rec, pub, bag, _ = _start(procs, tmp_path, n=4000, split=split, wall_stamps=True)
+    _wait_file(tmp_path / 'ready', 60, procs)
+    time.sleep(2.6)
+    t_kill = time.time_ns()
+    procs.signal(rec, signal.SIGKILL)
+    rec.wait(timeout=10)
+    procs.signal(pub, signal.SIGKILL)
+    pub.wait(timeout=10)
+    assert (bag / STAGING).is_dir()             # the open split was left behind
+    got = _read(bag)                            # readable as it is: every closed split
+    js = _joint_states(got[itf.JOINT_STATES])
+    ks = [k for _, _, k in js]
+    assert ks == list(range(len(ks)))           # nothing missing before the loss
+    last = max(stamp for _, stamp, _ in js)
+    lost_s = (t_kill - last) / 1e9
+    print(f'SIGKILL: {len(ks)} joint states kept, last {lost_s:.3f} s before the kill lost')
+    assert lost_s <= split + 0.5, procs.log('recorder')
+    assert len(got[itf.RUN_CONFIG]) == 1 and len(got[itf.TRAJECTORY]) == 1
+    recover(bag, log=lambda s: None, force=True)
+    assert not (bag / STAGING).exists()
+    after = _read(bag)
+    assert _joint_states(after[itf.JOINT_STATES])[:len(js)] == js
+
+
+def test_header_stamp_and_topics(ros_env: dict[str, str]) -> None:
+    """The recorder's stamp parser reads header.stamp from the CDR of stamped messages."""
+    from excavator_control.nodes.recorder import header_stamp_ns, parse_topics
+    data = bytes(bagio.TYPESTORE.serialize_cdr(
+        bagio.joint_state(12_345_678_901, ['a'], [1.0]), 'sensor_msgs/msg/JointState'))
+    assert header_stamp_ns(data) == 12_345_678_901
+    assert header_stamp_ns(b'\x00\x01') is None
+    assert parse_topics(['/joint_states', '/clock', '/x:std_msgs/msg/String']) == {
+        '/joint_states': 'sensor_msgs/msg/JointState', '/clock': 'rosgraph_msgs/msg/Clock',
+        '/x': 'std_msgs/msg/String'}
+    with pytest.raises(ValueError, match='not a known topic'):
+        parse_topics(['/unknown'])
