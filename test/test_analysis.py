@@ -126,8 +126,8 @@ def test_torque_sinusoid_50hz_is_all_high_frequency(tmp_path: Path) -> None:
                     np.full(n, 7.0)], axis=1)
     m = metrics_for_bag(synthetic_bag(tmp_path / 'b', n, tau=tau))
     frac = _joint(m, 'torque_power_above_20hz')
-    assert frac[0] == pytest.approx(1.0, abs=1e-9)
-    assert frac[1] == pytest.approx(0.0, abs=1e-9)
+    assert frac[0] == pytest.approx(1.0, abs=1e-4)      # Hann window: tiny leakage only
+    assert frac[1] == pytest.approx(0.0, abs=1e-6)
     assert frac[2] == 0.0                            # constant: no power at all
     assert _joint(m, 'torque_peak_Nm') == pytest.approx([1500.0, 320.0, 7.0], rel=1e-6)
 
@@ -146,9 +146,23 @@ def test_power_fraction_mixture() -> None:
     n, dt = 2000, 0.001
     t = np.arange(n) * dt
     x = 3.0 * np.sin(2 * np.pi * 5 * t) + 1.0 * np.sin(2 * np.pi * 100 * t)
-    # powers 9/2 and 1/2: fraction above 20 Hz = 1 / 10
-    assert power_fraction_above(x, dt) == pytest.approx(0.1, abs=1e-9)
+    # powers 9/2 and 1/2: fraction above 20 Hz = 1 / 10 (to the detrending of a whole-period
+    # sine, which takes a little of the 5 Hz power away: 0.1 within 2e-3)
+    assert power_fraction_above(x, dt) == pytest.approx(0.1, abs=2e-3)
     assert total_variation_rate(np.array([[0.0], [1.0], [0.0]]), np.array([0, 1, 2.0])) == 1.0
+
+
+def test_power_fraction_ignores_the_record_ends() -> None:
+    # a smooth torque that ends far from where it started (like a digging run) has no
+    # high-frequency content; an unwindowed periodogram of the mean-removed signal would
+    # count the end-to-start jump as broadband power
+    n, dt = 7001, 0.001
+    t = np.arange(n) * dt
+    x = 1.0e5 - 4.0e4 * np.sin(2 * np.pi * t / 14.0) + 5.0e3 * np.sin(2 * np.pi * 0.7 * t)
+    naive = np.abs(np.fft.rfft(x - x.mean())) ** 2
+    f = np.fft.rfftfreq(n, dt)
+    assert naive[f > 20].sum() / naive[1:].sum() > 1e-5
+    assert power_fraction_above(x, dt) < 1e-8
 
 
 # -- model error E ----------------------------------------------------------------------------

@@ -11,8 +11,8 @@ Per joint (columns in ``controller.joints`` order):
 ``torque_tv_rate_Nm_per_s``
     total variation rate Σ|τₖ₊₁ − τₖ| / (t_last − t_first): a chattering measure;
 ``torque_power_above_20hz``
-    fraction of the power of the mean-removed command above 20 Hz (one-sided
-    periodogram, no window; ≈ 1 for chattering, ≈ 0 for a smooth command);
+    fraction of the power of the command above 20 Hz (one-sided periodogram after
+    removing the linear trend, Hann window; ≈ 1 for chattering, ≈ 0 for a smooth command);
 ``E_rms_Nm``, ``switching_E_corr``, ``switching_E_rms_diff_Nm``
     RMS of the true model error E, Pearson correlation and RMS difference
     between the switching term (Ks·sign(s) or Ks·Φ(s)) and E (Figs. 12–14);
@@ -67,19 +67,26 @@ def total_variation_rate(x: np.ndarray, t: np.ndarray) -> np.ndarray:
 
 
 def power_fraction_above(x: np.ndarray, dt: float, f_cut: float = HF_CUTOFF_HZ) -> np.ndarray:
-    """Fraction of the power of mean-removed ``x`` (per column) at frequencies > ``f_cut``.
+    """Fraction of the power of ``x`` (per column) at frequencies > ``f_cut``.
 
-    One-sided periodogram of uniformly sampled data (period ``dt``): interior bins
-    count twice, DC and (for even lengths) Nyquist once. A signal with no power
-    (constant) gives 0.
+    One-sided periodogram of uniformly sampled data (period ``dt``) after removing the
+    linear trend and applying a Hann window: without them the jump between the end and the
+    start of the record (the FFT treats it as periodic) leaks as 1/f² into every bin and a
+    smooth torque that merely ends higher than it starts would count as "high-frequency".
+    Interior bins count twice, DC and (for even lengths) Nyquist once. A signal with no
+    power (constant or a pure ramp) gives 0.
     """
     x = np.asarray(x, dtype=float)
     if x.ndim == 1:
         return power_fraction_above(x[:, None], dt, f_cut)[0]
     n = len(x)
-    if n < 2:
+    if n < 3:
         return np.zeros(x.shape[1])
-    spec = np.fft.rfft(x - x.mean(axis=0), axis=0)
+    k = np.arange(n, dtype=float)
+    basis = np.stack([np.ones(n), k - k.mean()], axis=1)
+    coef, *_ = np.linalg.lstsq(basis, x, rcond=None)
+    y = (x - basis @ coef) * np.hanning(n)[:, None]
+    spec = np.fft.rfft(y, axis=0)
     p = np.abs(spec) ** 2
     w = np.full(len(p), 2.0)
     w[0] = 1.0
@@ -90,7 +97,8 @@ def power_fraction_above(x: np.ndarray, dt: float, f_cut: float = HF_CUTOFF_HZ) 
     total = p[1:].sum(axis=0)
     high = p[f > f_cut].sum(axis=0)
     with np.errstate(invalid='ignore', divide='ignore'):
-        return np.where(total > 0, high / np.where(total > 0, total, 1.0), 0.0)
+        tiny = total <= 1e-24 * max(1.0, float(np.max(np.abs(x))) ** 2 * n)
+        return np.where(tiny, 0.0, high / np.where(tiny, 1.0, total))
 
 
 def correlation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
