@@ -1,0 +1,283 @@
+"""Whole-command time of ``excavator offline`` vs a plain numpy-per-step implementation.
+
+    .venv/bin/python bench/bench_offline.py [--repeat 5] [--no-write]
+
+Both are timed the same way, as a subprocess from start-up to exit, median of
+``--repeat``:
+
+* ``excavator offline --preset paper_smc --out TMP`` — the paper scenario (6 s dig +
+  1 s hold, loop.duration 7 s) at 1 ms, planning, simulation *and* the MCAP bag;
+* ``python bench/bench_offline.py --numpy-run TMP`` — the same loop written the
+  straightforward numpy way: D, C, G as ``np.array`` 3×3 / 3 per call,
+  ``np.linalg.solve``, RK4 on arrays, the quintic Hermite reference and the SMC law
+  with arrays; it writes its arrays with ``np.savez`` (no bag).
+
+Prints the speed-up (target ≥ 8×) and writes the section ``bench_offline`` of
+docs/BENCHMARKS.md.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+MARK = 'bench_offline'
+
+
+# -- the plain numpy implementation ---------------------------------------------------------------
+def numpy_run(out: Path, preset: str = 'paper_smc') -> None:
+    """The offline loop of ``preset`` with numpy arrays at every step (paper soil form)."""
+    sys.path.insert(0, str(ROOT))
+    from excavator_control.loop import build_plan
+    from excavator_control.params import load_preset
+    cfg = load_preset(preset)
+    plan = build_plan(cfg)
+    m, c, soil, task, pp = cfg.machine, cfg.controller, cfg.soil, cfg.planner, cfg.plant
+    tr = plan.trajectory
+    t_pts = (np.array(tr.times_ns, dtype=np.int64) + tr.start_ns)
+    P, V, A = tr.positions, tr.velocities, tr.accelerations
+    mbo, mst, mbu = m.m_boom, m.m_stick, m.m_bucket
+    coeffs = np.array(soil.coeffs_kn) * 1000.0
+    cd, sd = np.cos(soil.delta), np.sin(soil.delta)
+
+    def inertia(q, p_m):
+        mbo_, mst_, mbu_, ibo, ist, ibu = p_m
+        _, q3, q4 = q
+        c3, c3a = np.cos(q3), np.cos(q3 + m.alpha3)
+        c4a, c34a = np.cos(q4 + m.alpha4), np.cos(q3 + q4 + m.alpha4)
+        d33 = ibu + mbu_ * m.r4 ** 2
+        d23 = d33 + mbu_ * m.a3 * m.r4 * c4a
+        d22 = d33 + ist + mst_ * m.r3 ** 2 + mbu_ * m.a3 ** 2 + 2 * mbu_ * m.a3 * m.r4 * c4a
+        d13 = d23 + mbu_ * m.a2 * m.r4 * c34a
+        d12 = (d13 + ist + mst_ * (m.r3 ** 2 + m.a2 * m.r3 * c3a)
+               + mbu_ * (m.a3 ** 2 + m.a2 * m.a3 * c3 + m.a3 * m.r4 * c4a))
+        d11 = (d22 + ibo + mbo_ * m.r2 ** 2 + (mst_ + mbu_) * m.a2 ** 2
+               + 2 * mst_ * m.a2 * m.r3 * c3a
+               + 2 * mbu_ * m.a2 * m.a3 * c3 + 2 * mbu_ * m.a2 * m.r4 * c34a)
+        return np.array([[d11, d12, d13], [d12, d22, d23], [d13, d23, d33]])
+
+    def coriolis(q, qd, p_m):
+        _, mst_, mbu_ = p_m[:3]
+        _, q3, q4 = q
+        v2, v3, v4 = qd
+        s3, s3a = np.sin(q3), np.sin(q3 + m.alpha3)
+        s4a, s34a = np.sin(q4 + m.alpha4), np.sin(q3 + q4 + m.alpha4)
+        h = mst_ * m.a2 * m.r3 * s3a + mbu_ * m.a2 * m.a3 * s3 + mbu_ * m.a2 * m.r4 * s34a
+        pq = mbu_ * m.a2 * m.r4 * s34a + mbu_ * m.a3 * m.r4 * s4a
+        q4c = mbu_ * m.a3 * m.r4 * s4a
+        return np.array([[-h * v3 - pq * v4, -h * (v2 + v3) - pq * v4, -pq * (v2 + v3 + v4)],
+                         [h * v2 - q4c * v4, -q4c * v4, -q4c * (v2 + v3 + v4)],
+                         [pq * v2 + q4c * v3, q4c * (v2 + v3), 0.0]])
+
+    def gravity(q, p_m):
+        mbo_, mst_, mbu_ = p_m[:3]
+        q2, q3, q4 = q
+        g4 = mbu_ * m.g * m.r4 * np.cos(q2 + q3 + q4 + m.alpha4)
+        g3 = mbu_ * m.g * m.a3 * np.cos(q2 + q3) + g4 + mst_ * m.g * m.r3 * np.cos(
+            q2 + q3 + m.alpha3)
+        g2 = ((mbu_ + mst_) * m.g * m.a2 * np.cos(q2) + g3
+              + mbo_ * m.g * m.r2 * np.cos(q2 + m.alpha2))
+        return np.array([g2, g3, g4])
+
+    def soil_torque(q, t, scale):
+        if soil.form == 'none' or t < soil.start_time or t > soil.start_time + soil.duration:
+            return np.zeros(3)
+        f = scale * np.polyval(coeffs, t - soil.start_time)
+        ft, fn = f * cd, f * sd
+        a, b = q[0] - task.theta_dg, q[0] + q[1] - task.theta_dg
+        return np.array([m.a2 * (ft * np.sin(a) + fn * np.cos(a)),
+                         m.a3 * (ft * np.sin(b) + fn * np.cos(b)),
+                         -m.a4 * (ft * np.sin(task.theta_b) + fn * np.cos(task.theta_b))])
+
+    true_m = (mbo, mst, mbu, m.i_boom, m.i_stick, m.i_bucket)
+    fric = np.array([m.b_boom, m.b_stick, m.b_bucket])
+
+    def f(t, x, tau):
+        q, qd = x[:3], x[3:]
+        rhs = (tau - pp.soil_scale * soil_torque(q, t, 1.0) - coriolis(q, qd, true_m) @ qd
+               - gravity(q, true_m) - fric * qd)
+        return np.concatenate([qd, np.linalg.solve(inertia(q, true_m), rhs)])
+
+    def reference(t_ns):
+        if t_ns <= t_pts[0]:
+            return (P[0], V[0], A[0]) if t_ns == t_pts[0] else (P[0], V[0] * 0, A[0] * 0)
+        if t_ns >= t_pts[-1]:
+            if t_ns == t_pts[-1]:
+                return P[-1], V[-1], A[-1]
+            return P[-1], V[-1] * 0, A[-1] * 0
+        i = int(np.searchsorted(t_pts, t_ns, side='right')) - 1
+        h = (t_pts[i + 1] - t_pts[i]) / 1e9
+        u = (t_ns - t_pts[i]) / (t_pts[i + 1] - t_pts[i])
+        p0, v0, a0, p1, v1, a1 = P[i], V[i], A[i], P[i + 1], V[i + 1], A[i + 1]
+        dp = p1 - p0
+        c0, c1, c2 = p0, v0 * h, 0.5 * a0 * h * h
+        c3 = 10 * dp - (6 * v0 + 4 * v1) * h - (1.5 * a0 - 0.5 * a1) * h * h
+        c4 = -15 * dp + (8 * v0 + 7 * v1) * h + (1.5 * a0 - a1) * h * h
+        c5 = 6 * dp - 3 * (v0 + v1) * h - 0.5 * (a0 - a1) * h * h
+        pos = c0 + u * (c1 + u * (c2 + u * (c3 + u * (c4 + u * c5))))
+        vel = (c1 + u * (2 * c2 + u * (3 * c3 + u * (4 * c4 + u * 5 * c5)))) / h
+        acc = (2 * c2 + u * (6 * c3 + u * (12 * c4 + u * 20 * c5))) / (h * h)
+        return pos, vel, acc
+
+    lam, kp, ki = np.array(c.lambda_), np.array(c.kp), np.array(c.ki)
+    nom_m = true_m
+    asmc = c.law == 'asmc'
+    ks = np.array(c.ks if not asmc else c.ks0, dtype=float)
+    gamma = np.array(c.gamma)
+    integral = np.zeros(3)
+    period_ns = int(round(cfg.loop.period * 1e9))
+    n = int(round(cfg.loop.duration / cfg.loop.period)) + 1
+    x = np.array(list(pp.initial_position) + list(pp.initial_velocity), dtype=float)
+    qs, taus = np.empty((n, 3)), np.empty((n, 3))
+    h = period_ns / 1e9
+    for k in range(n):
+        t_ns = k * period_ns
+        t = t_ns / 1e9
+        dt = 0.0 if k == 0 else h
+        q, qd = x[:3], x[3:]
+        qd_d_pos, qd_d, qdd_d = reference(t_ns)
+        e, ed = qd_d_pos - q, qd_d - qd
+        s = ed + lam * e
+        qd_r, qdd_r = qd_d + lam * e, qdd_d + lam * ed
+        tau_m = (c.nominal_d * inertia(q, nom_m) @ qdd_r
+                 + c.nominal_c * coriolis(q, qd, nom_m) @ qd_r + c.nominal_g * gravity(q, nom_m)
+                 + c.nominal_soil * soil_torque(q, t, 1.0))
+        phi = np.tanh(0.5 * c.sigmoid_slope * s) if asmc else np.sign(s)
+        integral = integral + s * dt
+        if asmc:
+            ks = ks + dt * gamma * s * phi
+        tau = tau_m + kp * s + ki * integral + ks * phi
+        qs[k], taus[k] = q, tau
+        if k < n - 1:
+            h2 = 0.5 * h
+            a = f(t, x, tau)
+            b = f(t + h2, x + h2 * a, tau)
+            cc = f(t + h2, x + h2 * b, tau)
+            d = f(t + h, x + h * cc, tau)
+            x = x + h / 6.0 * (a + 2.0 * (b + cc) + d)
+    out.mkdir(parents=True, exist_ok=True)
+    np.savez(out / 'numpy_run.npz', q=qs, tau=taus)
+
+
+# -- timing ---------------------------------------------------------------------------------------
+def _time(cmd: list[str], repeat: int, env: dict) -> tuple[float, list[float]]:
+    times = []
+    for _ in range(repeat):
+        with tempfile.TemporaryDirectory() as tmp:
+            full = [a.replace('TMP', str(Path(tmp) / 'out')) for a in cmd]
+            t0 = time.perf_counter()
+            subprocess.run(full, check=True, stdout=subprocess.DEVNULL, env=env, cwd=ROOT)
+            times.append(time.perf_counter() - t0)
+    return statistics.median(times), times
+
+
+def write_section(path: Path, body: str, mark: str = MARK) -> None:
+    start, end = f'<!-- {mark} -->', f'<!-- /{mark} -->'
+    text = path.read_text() if path.exists() else '# Benchmarks\n'
+    block = f'{start}\n{body.rstrip()}\n{end}'
+    if start in text and end in text:
+        a = text.index(start)
+        text = text[:a] + block + text[text.index(end) + len(end):]
+    else:
+        text = text.rstrip() + '\n\n' + block + '\n'
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(text)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument('--repeat', type=int, default=5)
+    ap.add_argument('--no-write', action='store_true')
+    ap.add_argument('--numpy-run', type=Path, default=None, help=argparse.SUPPRESS)
+    ap.add_argument('--out', type=Path, default=ROOT / 'docs' / 'BENCHMARKS.md')
+    a = ap.parse_args(argv)
+    if a.numpy_run is not None:
+        numpy_run(a.numpy_run)
+        return 0
+    bindir = Path(sys.executable).parent
+    exe = bindir / 'excavator'
+    env = dict(os.environ, MPLBACKEND='Agg')
+    pkg_cmd = [str(exe) if exe.exists() else 'excavator', 'offline', '--preset', 'paper_smc',
+               '--out', 'TMP']
+    np_cmd = [sys.executable, str(Path(__file__).resolve()), '--numpy-run', 'TMP']
+    try:
+        load = ', '.join(f'{x:.2f}' for x in os.getloadavg())
+    except OSError:
+        load = '?'
+    sys.path.insert(0, str(ROOT))
+    from excavator_control.sweep import _cpu_model
+    info = (f'{os.cpu_count()} CPUs ({_cpu_model()}), Python {platform.python_version()}, '
+            f'numpy {np.__version__}; load average at start {load}')
+    print(info)
+    t_pkg, all_pkg = _time(pkg_cmd, a.repeat, env)
+    print(f'excavator offline (whole command, with bag): median {t_pkg:.3f} s '
+          f'{[round(x, 3) for x in all_pkg]}')
+    t_np, all_np = _time(np_cmd, a.repeat, env)
+    print(f'plain numpy per step (whole command):       median {t_np:.3f} s '
+          f'{[round(x, 3) for x in all_np]}')
+    speedup = t_np / t_pkg
+    # the two implementations compute the same run
+    from excavator_control.offline import simulate
+    from excavator_control.params import load_preset
+    with tempfile.TemporaryDirectory() as tmp:
+        numpy_run(Path(tmp))
+        q_np = np.load(Path(tmp) / 'numpy_run.npz')['q']
+    log, _ = simulate(load_preset('paper_smc'))
+    agree = float(np.max(np.abs(q_np - log.q)))
+    print(f'max |q_numpy - q_package| = {agree:.3g} rad')
+    # where the time goes: start-up alone, the run without the bag, the loops in-process
+    t_imp, _ = _time([sys.executable, '-c', 'import excavator_control.offline, '
+                      'excavator_control.cli'], a.repeat, env)
+    t_nobag, _ = _time(pkg_cmd[:-2] + ['--no-bag'], a.repeat, env)
+    cfg = load_preset('paper_smc')
+    loop_pkg, loop_np = [], []
+    for _ in range(3):
+        t0 = time.perf_counter()
+        simulate(cfg)
+        loop_pkg.append(time.perf_counter() - t0)
+        with tempfile.TemporaryDirectory() as tmp:
+            t0 = time.perf_counter()
+            numpy_run(Path(tmp))
+            loop_np.append(time.perf_counter() - t0)
+    l_pkg, l_np = statistics.median(loop_pkg), statistics.median(loop_np)
+    print(f'start-up (imports) {t_imp:.3f} s; excavator offline --no-bag {t_nobag:.3f} s; '
+          f'in-process plan+simulate: package {l_pkg:.3f} s, numpy {l_np:.3f} s '
+          f'({l_np / l_pkg:.1f}x)')
+    print(f'speed-up {speedup:.1f}x (target >= 8x)')
+    cmd = 'python bench/bench_offline.py' + ''.join(
+        f' {x}' for x in (argv if argv is not None else sys.argv[1:]))
+    body = '\n'.join([
+        '## Offline run as a whole command (`bench/bench_offline.py`)', '',
+        f'`{cmd.strip()}` — paper_smc (6 s dig + 1 s hold, 7001 states at 1 ms), '
+        f'subprocess start to exit, median of {a.repeat}.', '',
+        '| command | median [s] | runs [s] |', '|---|---:|---|',
+        f'| `excavator offline --preset paper_smc --out TMP` (plan, simulate, MCAP bag) | '
+        f'{t_pkg:.3f} | {", ".join(f"{x:.3f}" for x in all_pkg)} |',
+        f'| plain numpy per step (`--numpy-run TMP`: np.array D/C/G, np.linalg.solve, RK4 on '
+        f'arrays; writes an .npz, no bag) | {t_np:.3f} | '
+        f'{", ".join(f"{x:.3f}" for x in all_np)} |',
+        f'| `python -c "import excavator_control.offline, excavator_control.cli"` (start-up '
+        f'alone) | {t_imp:.3f} | |',
+        f'| `excavator offline --preset paper_smc --no-bag` | {t_nobag:.3f} | |',
+        f'| in-process plan + simulate: package / plain numpy (median of 3) | {l_pkg:.3f} / '
+        f'{l_np:.3f} | {l_np / l_pkg:.1f}× |',
+        '', f'Both compute the same run: max |θ_numpy − θ_package| = {agree:.2g} rad.',
+        '', f'Speed-up **{speedup:.1f}×** (target ≥ 8×: {"met" if speedup >= 8 else "not met"}).',
+        '', info + f'; {time.strftime("%Y-%m-%d")}.'])
+    if not a.no_write:
+        write_section(a.out, body)
+        print(f'written to {a.out} (section {MARK})')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

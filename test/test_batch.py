@@ -1,0 +1,184 @@
+"""The vectorised batch path (excavator_control.batch) against the single-run path.
+
+The batch mirrors the scalar core operation for operation, so the agreement asked for
+(≤ 1e-9 rad) is in fact bit-identity, also for SMC, whose sign(s) would turn any
+last-bit difference into a visible one. It is checked two ways:
+
+* against ``offline.simulate`` of the RunConfig the scenario's ``--set`` overrides
+  give (the replay path of ``excavator sweep``), noise included (the log records the
+  measured state, so batch θ + noise is compared);
+* against a scalar loop written here from ``loop.build_controller`` / ``build_plant``
+  with the perturbed machine built independently, so the batch's own conversion of a
+  scenario is checked too.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from excavator_control import batch, loop
+from excavator_control.batch import Scenario, simulate_batch
+from excavator_control.offline import simulate
+from excavator_control.params import load_preset, parse_set
+
+PRESETS = ('paper_smc', 'paper_asmc', 'improved_asmc')
+DURATION = 2.5          # s: past the 2 s of the success metric; keeps the test short
+
+SCENARIOS = [
+    Scenario(),
+    Scenario(mass_scale=(1.2, 0.8, 1.25), inertia_scale=(0.75, 1.3, 0.9), soil_scale=1.7,
+             soil_form='jacobian'),
+    Scenario(mass_scale=(0.7, 1.1, 1.0), inertia_scale=(1.2, 0.8, 1.1), soil_scale=0.6,
+             soil_form='paper', initial_position=(0.12, -0.62, -1.17)),
+    Scenario(mass_scale=(1.05, 0.95, 0.8), soil_scale=1.3, soil_form='jacobian', noise_q=1e-4,
+             noise_qd=1e-3, noise_seed=7),
+    Scenario(soil_scale=2.0, soil_form='paper', noise_q=2e-4, noise_qd=0.0, noise_seed=11),
+    Scenario(soil_form='none', inertia_scale=(1.3, 1.3, 1.3), noise_qd=5e-4, noise_seed=3),
+]
+
+
+def _replay_cfg(preset: str, sc: Scenario):
+    sets = [a.split(' ', 1)[1] for a in sc.set_args()]
+    return load_preset(preset, dict(parse_set(sets), **{'loop.duration': DURATION}))
+
+
+@pytest.mark.parametrize('preset', PRESETS)
+def test_batch_equals_offline_simulate(preset: str) -> None:
+    base = load_preset(preset, {'loop.duration': DURATION})
+    res = simulate_batch(base, SCENARIOS, record=True)
+    assert not res.diverged.any()
+    for i, sc in enumerate(SCENARIOS):
+        cfg = _replay_cfg(preset, sc)
+        log, _ = simulate(cfg)
+        nz = loop.measurement_noise(cfg.plant, len(log.q))
+        q_meas = res.records['q'][i] + (nz[0] if nz is not None else 0.0)
+        assert res.records['q'].shape[1] == len(log.q)
+        dq = float(np.max(np.abs(q_meas - log.q)))
+        dtau = float(np.max(np.abs(res.records['tau'][i] - log.tau)))
+        assert dq <= 1e-9 and dtau <= 1e-6, (preset, i, dq, dtau)
+        # in fact bit-identical
+        assert np.array_equal(q_meas, log.q), (preset, i, dq)
+        assert np.array_equal(res.records['tau'][i], log.tau), (preset, i, dtau)
+        assert np.array_equal(res.records['s'][i], log.s)
+        assert np.array_equal(res.records['ks'][i], log.ks)
+
+
+def _scalar_loop(cfg, sc: Scenario, plan_):
+    """offline.simulate written out with an independently built perturbed plant."""
+    m = cfg.machine
+    ms, js = sc.mass_scale, sc.inertia_scale
+    true = m.replace(m_boom=m.m_boom * ms[0], m_stick=m.m_stick * ms[1],
+                     m_bucket=m.m_bucket * ms[2], i_boom=m.i_boom * js[0],
+                     i_stick=m.i_stick * js[1], i_bucket=m.i_bucket * js[2])
+    soil = cfg.soil.replace(form=sc.soil_form) if sc.soil_form else cfg.soil
+    pp = cfg.plant.replace(soil_scale=sc.soil_scale if sc.soil_scale is not None
+                           else cfg.plant.soil_scale,
+                           initial_position=sc.initial_position or cfg.plant.initial_position)
+    ctrl = loop.build_controller(m, soil, cfg.planner, cfg.controller)
+    ctrl.set_trajectory(plan_.trajectory)
+    plant = loop.build_plant(true, soil, cfg.planner, pp)
+    n = loop.n_steps(cfg) + 1
+    h_ns = loop.period_ns(cfg)
+    rng = np.random.default_rng(sc.noise_seed)
+    nq = rng.normal(size=(n, 3)) * sc.noise_q
+    nqd = rng.normal(size=(n, 3)) * sc.noise_qd
+    qs, taus = [], []
+    for k in range(n):
+        q, qd = plant.position, plant.velocity
+        a, b = nq[k].tolist(), nqd[k].tolist()
+        qm = tuple(q[j] + a[j] for j in range(3))
+        qdm = tuple(qd[j] + b[j] for j in range(3))
+        out, _ = ctrl.step(plant.t_ns, qm, qdm)
+        qs.append(q)
+        taus.append(out.tau)
+        if k < n - 1:
+            plant.step(out.tau, h_ns)
+    return np.array(qs), np.array(taus)
+
+
+@pytest.mark.parametrize('preset', PRESETS)
+def test_batch_equals_scalar_loop_with_noise(preset: str) -> None:
+    """True (noise-free) plant state and torques against a scalar loop; explicit noise hook."""
+    cfg = load_preset(preset, {'loop.duration': 1.5})
+    plan_ = loop.build_plan(cfg)
+    scs = [SCENARIOS[1], SCENARIOS[3], SCENARIOS[4]]
+    n = loop.n_steps(cfg) + 1
+    # the noise hook: explicit arrays give the same result as the scenario's seeds
+    noise = [batch.noise_arrays(n, s.noise_q, s.noise_qd, s.noise_seed) for s in scs]
+    res = simulate_batch(cfg, scs, plan_, record=True, noise=noise)
+    for i, sc in enumerate(scs):
+        q, tau = _scalar_loop(cfg, sc, plan_)
+        assert np.array_equal(res.records['q'][i], q), (preset, i,
+                                                        np.max(np.abs(res.records['q'][i] - q)))
+        assert np.array_equal(res.records['tau'][i], tau)
+
+
+def test_period_grouping_and_order() -> None:
+    """simulate per period; results come back per scenario whatever the form order."""
+    cfg = load_preset('improved_asmc', {'loop.duration': 0.6})
+    scs = [Scenario(soil_form='jacobian', period=0.002), Scenario(soil_form='paper', period=0.002),
+           Scenario(soil_form='jacobian', soil_scale=0.5, period=0.002)]
+    res = simulate_batch(cfg, scs, record=True)
+    assert res.period == 0.002 and res.n_states == 301
+    for i, sc in enumerate(scs):
+        log, _ = simulate(_replay_cfg('improved_asmc', sc).with_overrides(
+            {'loop.duration': 0.6}))
+        assert np.array_equal(res.records['q'][i], log.q)
+    groups = batch.group_by_period([Scenario(period=0.001), Scenario(period=0.002),
+                                    Scenario(period=0.001)], chunk=1)
+    assert groups == [[0], [2], [1]]
+    with pytest.raises(ValueError, match='one control period'):
+        simulate_batch(cfg, [Scenario(period=0.001), Scenario(period=0.002)])
+
+
+def test_metrics_match_offline_log() -> None:
+    cfg = load_preset('paper_asmc', {'loop.duration': 2.5})
+    sc = SCENARIOS[2]
+    res = simulate_batch(cfg, [sc])
+    log, _ = simulate(_replay_cfg('paper_asmc', sc))
+    from excavator_control.kinematics import tip
+    te = np.array([math.hypot(*np.subtract(tip(cfg.machine, a), tip(cfg.machine, b)))
+                   for a, b in zip(log.q, log.q_ref)]) * 100.0
+    t = log.t
+    assert res.tip_max_settled_cm[0] == pytest.approx(te[t >= 2.0].max(), rel=1e-9)
+    assert res.tip_rms_settled_cm[0] == pytest.approx(np.sqrt(np.mean(te[t >= 1.0] ** 2)),
+                                                      rel=1e-9)
+    tv = np.sum(np.abs(np.diff(log.tau, axis=0)), axis=0) / (t[-1] - t[0])
+    assert np.allclose(res.torque_tv_rate[0], tv, rtol=1e-9)
+    e = log.q_ref - log.q
+    assert np.allclose(res.joint_rms_settled[0], np.sqrt(np.mean(e[t >= 1.0] ** 2, axis=0)),
+                       rtol=1e-9)
+
+
+def test_divergence_is_flagged_like_the_plant() -> None:
+    """A tiny max_rate makes the plant stop: the batch flags the scenario at that state."""
+    from excavator_plant.plant import PlantDiverged
+    cfg = load_preset('paper_smc', {'loop.duration': 0.5, 'plant.max_rate': 0.05})
+    res = simulate_batch(cfg, [Scenario(), Scenario(soil_scale=0.0)])
+    with pytest.raises(PlantDiverged) as exc:
+        simulate(cfg)
+    import re
+    t_scalar = float(re.search(r't = (\d+\.\d+)', str(exc.value)).group(1))
+    assert res.diverged[0]
+    assert res.diverged_at[0] == pytest.approx(t_scalar, abs=1e-6)
+    assert math.isnan(res.tip_max_settled_cm[0])
+
+
+def test_replay_arguments_read_back_exactly() -> None:
+    sc = Scenario(mass_scale=(0.7123, 1.0, 1.3), soil_scale=1e-05, period=0.0005,
+                  initial_position=(0.1000001, -0.6, -1.2), noise_q=1e-4, noise_seed=2**32 - 1)
+    cfg = load_preset('paper_smc', parse_set([a.split(' ', 1)[1] for a in sc.set_args()]))
+    assert cfg.plant.mass_scale == sc.mass_scale
+    assert cfg.plant.soil_scale == 1e-05
+    assert cfg.loop.period == 0.0005
+    assert cfg.plant.initial_position == sc.initial_position
+    assert cfg.plant.noise_seed == 2**32 - 1
+    assert batch.plant_machine(cfg.machine, sc.mass_scale, sc.inertia_scale) == \
+        loop.plant_machine(cfg.machine, cfg.plant)
+
+
+def test_libm_checks() -> None:
+    """numpy's float64 sin/cos must be libm's for bit-identity (checked at import)."""
+    assert batch.LIBM_TRIG
