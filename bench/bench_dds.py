@@ -1,0 +1,289 @@
+"""DDS benchmarks of the closed loop: round trip, lockstep rate, whole run, realtime timing.
+
+    .venv/bin/python bench/bench_dds.py [--repeat 3] [--no-write]
+
+All in one run, on this machine, every process on loopback
+(``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` unless set) in a ROS_DOMAIN_ID of its own:
+
+1. bare DDS round trip of a JointState between two rclpy processes (EventsExecutor,
+   raw CDR echoed back): median and p99 over 5000 round trips;
+2. lockstep steps/s of planner + controller + plant (+ recorder if installed), paper_smc
+   7 s at 1 ms, from the plant's own count (start-up excluded); median of ``--repeat``;
+3. the whole ``excavator run --preset paper_smc --set loop.duration=6.0`` (the 6 s dig,
+   recorded; process start to exit, start-up and shutdown included) as a real-time factor
+   6 s / wall time; median of ``--repeat``;
+4. realtime mode: fraction of steps whose command arrived in time at 500 Hz and 1 kHz
+   (5 s each, recorded), and the same with ``--rt-priority 10`` (SCHED_FIFO) if allowed.
+
+Targets: >= 2000 steps/s lockstep; whole run >= 1.5x real time; realtime >= 99.5 % on time
+at 500 Hz and >= 98 % at 1 kHz. Prints every figure with the machine and the command and
+rewrites the section ``bench_dds`` of docs/BENCHMARKS.md.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+MARK = 'bench_dds'
+N_RT = 5000
+
+
+# -- 1. round trip -----------------------------------------------------------------------------
+def pingpong(role: str, n: int) -> int:
+    from excavator_control.nodes.common import setup_environment
+    setup_environment()
+    import rclpy
+    from rclpy.experimental import EventsExecutor
+    from sensor_msgs.msg import JointState
+    from excavator_control.nodes.common import STREAM_QOS, joint_state_encoder
+    rclpy.init()
+    node = rclpy.create_node(f'bench_{role}')
+    ex = EventsExecutor()
+    if role == 'echo':
+        pub = node.create_publisher(JointState, '/bench/pong', STREAM_QOS)
+        node.create_subscription(JointState, '/bench/ping', pub.publish, STREAM_QOS, raw=True)
+        ex.add_node(node)
+        try:
+            while rclpy.ok():
+                ex.spin_once(timeout_sec=0.1)
+        except Exception:  # noqa: BLE001 - SIGINT/SIGTERM end the echo
+            pass
+        return 0
+    enc = joint_state_encoder(('boom_joint', 'stick_joint', 'bucket_joint'), (3, 3, 3))
+    pub = node.create_publisher(JointState, '/bench/ping', STREAM_QOS)
+    rtt: list[float] = []
+    state = {'k': 0, 't0': 0.0}
+
+    def send() -> None:
+        k = state['k']
+        data = enc.encode(k * 1_000_000, (0.1, -0.6, -1.2), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+        state['t0'] = time.perf_counter()
+        pub.publish(data)
+
+    def on_pong(_data: bytes) -> None:
+        rtt.append(time.perf_counter() - state['t0'])
+        state['k'] += 1
+        if state['k'] < n + 200:
+            send()
+    node.create_subscription(JointState, '/bench/pong', on_pong, STREAM_QOS, raw=True)
+    ex.add_node(node)
+    t_end = time.monotonic() + 30
+    while not (pub.get_subscription_count() and node.count_publishers('/bench/pong')):
+        ex.spin_once(timeout_sec=0.05)
+        if time.monotonic() > t_end:
+            print(json.dumps({'error': 'echo not found'}))
+            return 1
+    time.sleep(0.5)
+    send()
+    t0 = time.perf_counter()
+    while state['k'] < n + 200 and time.monotonic() < t_end + 60:
+        ex.spin_once(timeout_sec=0.5)
+    wall = time.perf_counter() - t0
+    x = sorted(rtt[200:])                      # after 200 warm-up round trips
+    print(json.dumps({'n': len(x), 'median_us': 1e6 * x[len(x) // 2],
+                      'p99_us': 1e6 * x[int(0.99 * len(x))], 'max_us': 1e6 * x[-1],
+                      'rate': len(rtt) / wall}))
+    node.destroy_node()
+    rclpy.try_shutdown()
+    return 0
+
+
+def round_trip(env: dict[str, str]) -> dict:
+    me = [sys.executable, str(Path(__file__).resolve())]
+    echo = subprocess.Popen(me + ['--pingpong', 'echo', '0'], env=env, start_new_session=True,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        out = subprocess.run(me + ['--pingpong', 'ping', str(N_RT)], env=env, text=True,
+                             capture_output=True, timeout=120, start_new_session=True)
+        return json.loads(out.stdout.strip().splitlines()[-1])
+    finally:
+        import signal
+        for sig in (signal.SIGINT, signal.SIGKILL):
+            try:
+                os.killpg(echo.pid, sig)
+                echo.wait(3)
+            except (ProcessLookupError, subprocess.TimeoutExpired):
+                pass
+
+
+# -- 2.-4. loops ---------------------------------------------------------------------------------
+def loop_run(preset: str, overrides: dict, record: bool, rt_priority: int = 0) -> dict:
+    from excavator_control.launcher import run_loop
+    from excavator_control.params import load_preset
+    cfg = load_preset(preset, overrides)
+    with tempfile.TemporaryDirectory(prefix='bench_dds_') as tmp:
+        s = run_loop(cfg, Path(tmp) / 'run', record=record, progress=False,
+                     rt_priority=rt_priority, print_fn=lambda m: None)
+    if s['status'] != 'ok':
+        raise RuntimeError(f'{preset} {overrides}: {s.get("error")}')
+    return s
+
+
+def whole_run(env: dict[str, str]) -> float:
+    with tempfile.TemporaryDirectory(prefix='bench_dds_') as tmp:
+        t0 = time.perf_counter()
+        r = subprocess.run([sys.executable, '-m', 'excavator_control.cli', 'run', '--preset',
+                            'paper_smc', '--set', 'loop.duration=6.0', '--no-progress',
+                            '--out', str(Path(tmp) / 'run')], env=env, capture_output=True,
+                           text=True, timeout=300, start_new_session=True)
+        wall = time.perf_counter() - t0
+    if r.returncode:
+        raise RuntimeError(f'excavator run failed:\n{r.stdout}\n{r.stderr}')
+    return wall
+
+
+def calibration() -> float:
+    """Seconds for a plain Python loop of 3e6 additions (machine speed at the time)."""
+    t0 = time.perf_counter()
+    acc = 0
+    for i in range(3_000_000):
+        acc += i
+    return time.perf_counter() - t0
+
+
+def machine() -> str:
+    cpu = platform.processor() or ''
+    try:
+        for line in Path('/proc/cpuinfo').read_text().splitlines():
+            if line.startswith('model name'):
+                cpu = line.split(':', 1)[1].strip()
+                break
+    except OSError:
+        pass
+    load = ', '.join(f'{x:.2f}' for x in os.getloadavg())
+    return (f'{os.cpu_count()} CPUs ({cpu}), Python {platform.python_version()}, '
+            f'{platform.system()} {platform.release()}; load average at start {load}; '
+            f'Python loop of 3e6 additions {calibration():.2f} s')
+
+
+def write_section(text: str) -> Path:
+    path = ROOT / 'docs' / 'BENCHMARKS.md'
+    path.parent.mkdir(exist_ok=True)
+    old = path.read_text() if path.exists() else '# Benchmarks\n'
+    block = f'<!-- {MARK} -->\n{text.rstrip()}\n<!-- /{MARK} -->'
+    start, end = f'<!-- {MARK} -->', f'<!-- /{MARK} -->'
+    if start in old and end in old:
+        a, b = old.index(start), old.index(end) + len(end)
+        new = old[:a] + block + old[b:]
+    else:
+        new = old.rstrip() + '\n\n' + block + '\n'
+    path.write_text(new)
+    return path
+
+
+def main(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument('--repeat', type=int, default=3)
+    ap.add_argument('--no-write', action='store_true', help='do not touch docs/BENCHMARKS.md')
+    ap.add_argument('--pingpong', nargs=2, metavar=('ROLE', 'N'), help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.pingpong:
+        return pingpong(args.pingpong[0], int(args.pingpong[1]))
+    from excavator_control.launcher import recorder_available, ros_env
+    env = ros_env()                      # LOCALHOST, own ROS_DOMAIN_ID, discovery profile
+    os.environ.update({k: env[k] for k in ('ROS_AUTOMATIC_DISCOVERY_RANGE', 'ROS_DOMAIN_ID')})
+    if 'FASTRTPS_DEFAULT_PROFILES_FILE' in env:
+        os.environ['FASTRTPS_DEFAULT_PROFILES_FILE'] = env['FASTRTPS_DEFAULT_PROFILES_FILE']
+    rec = recorder_available()
+    info = machine()
+    cmd = f'{Path(sys.executable).name} bench/bench_dds.py --repeat {args.repeat}'
+    print(f'{info}\ncommand: {cmd}\nROS_DOMAIN_ID {env["ROS_DOMAIN_ID"]}, '
+          f'recorder {"on" if rec else "not installed"}', flush=True)
+
+    rt = round_trip(env)
+    print(f'1. JointState round trip: median {rt["median_us"]:.0f} us, p99 {rt["p99_us"]:.0f} us'
+          f' ({rt["n"]} round trips, {rt["rate"]:.0f}/s)', flush=True)
+
+    lock = []
+    for _ in range(args.repeat):
+        s = loop_run('paper_smc', {}, record=rec)
+        lock.append(s['timing']['steps_per_s'])
+        print(f'2. lockstep: {lock[-1]:.0f} steps/s', flush=True)
+    lock_nr = []
+    if rec:
+        for _ in range(args.repeat):
+            s = loop_run('paper_smc', {}, record=False)
+            lock_nr.append(s['timing']['steps_per_s'])
+            print(f'2. lockstep without recorder: {lock_nr[-1]:.0f} steps/s', flush=True)
+
+    walls = []
+    for _ in range(args.repeat):
+        walls.append(whole_run(env))
+        print(f'3. excavator run (6 s, recorded): {walls[-1]:.2f} s wall, real-time factor '
+              f'{6.0 / walls[-1]:.2f}', flush=True)
+
+    rt_rows = []
+    for prio in (0, 10):
+        for period in (0.002, 0.001):
+            s = loop_run('paper_smc', {'loop.mode': 'realtime', 'loop.period': period,
+                                       'loop.duration': 5.0}, record=rec, rt_priority=prio)
+            p = s['plant']
+            rt_rows.append((period, prio, p))
+            print(f'4. realtime {1 / period:.0f} Hz{" SCHED_FIFO" if prio else ""}: '
+                  f'{p["on_time"]:.2%} on time ({p["late"]} late, {p["missed"]} missed of '
+                  f'{p["steps"]}), tick lateness mean {p["tick_lateness_mean_ms"]:.3f} ms, '
+                  f'max {p["tick_lateness_max_ms"]:.2f} ms', flush=True)
+
+    med = statistics.median
+    lock_m, wall_m = med(lock), med(walls)
+    rtf = 6.0 / wall_m
+    on500 = next(p['on_time'] for per, pr, p in rt_rows if per == 0.002 and pr == 0)
+    on1k = next(p['on_time'] for per, pr, p in rt_rows if per == 0.001 and pr == 0)
+
+    def ok(flag: bool) -> str:
+        return 'met' if flag else '**not met**'
+    lines = [
+        '## DDS loop (`bench/bench_dds.py`)',
+        '',
+        f'`{cmd}` — planner, controller, plant as separate rclpy processes (EventsExecutor, '
+        'per-step messages as CDR bytes), recorder '
+        f'{"included" if rec else "not installed"}; loopback DDS (Fast DDS), '
+        f'median of {args.repeat} where repeated.',
+        '',
+        '| figure | measured | target |',
+        '|---|---:|---|',
+        f'| JointState round trip, 2 processes (median / p99) | {rt["median_us"]:.0f} / '
+        f'{rt["p99_us"]:.0f} us | |',
+        f'| lockstep, paper_smc 7 s at 1 ms{", with recorder" if rec else ""} | '
+        f'{lock_m:.0f} steps/s ({", ".join(f"{x:.0f}" for x in lock)}) | >= 2000: '
+        f'{ok(lock_m >= 2000)} |',
+    ]
+    if lock_nr:
+        lines.append(f'| lockstep, without recorder | {med(lock_nr):.0f} steps/s '
+                     f'({", ".join(f"{x:.0f}" for x in lock_nr)}) | |')
+    lines += [
+        f'| `excavator run --preset paper_smc --set loop.duration=6.0` (recorded, start-up '
+        f'incl.) | {wall_m:.2f} s wall = {rtf:.2f}x real time '
+        f'({", ".join(f"{w:.2f}" for w in walls)} s) | >= 1.5x: {ok(rtf >= 1.5)} |',
+    ]
+    for per, prio, p in rt_rows:
+        target = (0.995 if per == 0.002 else 0.98) if not prio else None
+        tgt = (f'>= {target:.1%}: {ok(p["on_time"] >= target)}' if target is not None
+               else '(`--rt-priority 10`)')
+        lines.append(f'| realtime {1 / per:.0f} Hz{", SCHED_FIFO 10" if prio else ""}, 5 s: '
+                     f'on time | {p["on_time"]:.2%} ({p["late"]} late, {p["missed"]} missed; '
+                     f'tick lateness max {p["tick_lateness_max_ms"]:.2f} ms) | {tgt} |')
+    lines += ['', f'{info}; {time.strftime("%Y-%m-%d")}.',
+              '"On time": the command answering state k arrived before the tick of state '
+              'k+1. The machine is shared: figures vary with its load (see the load average).']
+    text = '\n'.join(lines)
+    print('\n' + text)
+    if not args.no_write:
+        print(f'\nwritten to {write_section(text)}')
+    print(f'\nsummary: lockstep {lock_m:.0f} steps/s, whole run {rtf:.2f}x real time, '
+          f'realtime on time {on500:.2%} at 500 Hz, {on1k:.2%} at 1 kHz')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main(sys.argv[1:]))

@@ -1,0 +1,545 @@
+"""``excavator run`` and ``excavator demo``: the nodes as separate processes over DDS.
+
+``excavator run --preset NAME [--mode lockstep|realtime] [--set key=value ...] [--out DIR]
+[--no-record]``
+
+1. loads the preset and the overrides and writes ``DIR/config.yaml``
+   (:meth:`RunConfig.to_ros_yaml`, the run's single source of truth) and
+   ``DIR/nodes.yaml`` (what some nodes need from other sections: the task for the
+   controller and the plant, the start-up sync of the plant; derived from the same
+   configuration by :func:`excavator_control.ros_params.extra_params_yaml`);
+2. starts planner, controller, plant and (unless ``--no-record``) the recorder, each
+   ``[python, -m, module, --ros-args, --params-file DIR/config.yaml, --params-file
+   DIR/nodes.yaml, -r, __node:=NAME]`` in its own session (process group), with
+   ``use_sim_time:=true`` in lockstep (the plant publishes /clock); the recorder gets
+   ``-p output:=DIR/bag -p storage:=mcap -p run_config:=DIR/config.yaml``;
+3. shows a progress bar on the plant's simulated time (read from the plant's stdout),
+   waits for the plant to finish, holds briefly so the recorder gets the last messages,
+   stops every process (SIGINT, then SIGTERM, then SIGKILL, each after a timeout);
+4. writes ``DIR/summary.json`` (status, timing: wall time, real-time factor, steps/s,
+   late/missed steps; metrics of the recorded bag if the analysis package is there)
+   and prints a short summary. Node logs are in ``DIR/logs``.
+
+DDS stays on this host: ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` unless the caller
+set it, and a ``ROS_DOMAIN_ID`` of its own (101..200 from the process id) unless the
+caller set one; a Fast DDS profile with a short discovery announcement period
+(:data:`FASTDDS_PROFILE`) unless the caller set a profile.
+
+``excavator demo --out DIR``: paper_smc and paper_asmc in lockstep into ``DIR/paper_smc``
+and ``DIR/paper_asmc``, then the comparison report in ``DIR/report``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+from .params import ParameterError, RunConfig, load_preset, parse_set
+
+NODE_MODULES = {
+    'planner': 'excavator_control.nodes.planner',
+    'controller': 'excavator_control.nodes.controller',
+    'plant': 'excavator_plant.node',
+    'recorder': 'excavator_control.nodes.recorder',
+}
+HOLD_S = 0.2            # after the plant is done, before stopping (the recorder drains too)
+STOP_TIMEOUTS = (6.0, 3.0)   # SIGINT -> SIGTERM -> SIGKILL
+
+
+# -- environment -------------------------------------------------------------------------------
+_DOMAIN_LOCKS: list[Any] = []
+
+
+def reserve_domain_id(lo: int, hi: int, seed: int | None = None) -> int:
+    """A ROS_DOMAIN_ID in lo..hi not used by another of our runs on this machine.
+
+    Starts at ``lo + seed % n`` (seed: the process id) and takes the first id whose lock
+    file (``<tmp>/excavator-ros-domain-<id>.lock``) it can lock; the lock is held until
+    the process exits. Other ROS users do not take these locks: the range keeps us
+    away from the usual small ids.
+    """
+    import fcntl
+    import tempfile
+    n = hi - lo + 1
+    seed = os.getpid() if seed is None else seed
+    for i in range(n):
+        d = lo + (seed + i) % n
+        fh = open(Path(tempfile.gettempdir()) / f'excavator-ros-domain-{d}.lock', 'a')
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            fh.close()
+            continue
+        _DOMAIN_LOCKS.append(fh)
+        return d
+    return lo + seed % n
+
+
+#: Fast DDS participant profile: discovery timing only (transports, locators and the
+#: LOCALHOST discovery range are left to rmw_fastrtps). Measured here: a participant with the
+#: default 3 s announcement period often discovers participants that start *after* it only
+#: at its next announcement, i.e. up to 3.5 s late; with 0.25 s, start-up takes ~0.3 s.
+FASTDDS_PROFILE = """<?xml version="1.0" encoding="UTF-8" ?>
+<!-- excavator_control: faster discovery on this host (announcement period 0.25 s) -->
+<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
+  <participant profile_name="excavator_control_discovery" is_default_profile="true">
+    <rtps>
+      <builtin>
+        <discovery_config>
+          <leaseDuration><sec>10</sec></leaseDuration>
+          <leaseAnnouncement><sec>0</sec><nanosec>250000000</nanosec></leaseAnnouncement>
+          <initialAnnouncements>
+            <count>10</count>
+            <period><sec>0</sec><nanosec>50000000</nanosec></period>
+          </initialAnnouncements>
+        </discovery_config>
+      </builtin>
+    </rtps>
+  </participant>
+</profiles>
+"""
+
+
+def fastdds_profile() -> Path:
+    """:data:`FASTDDS_PROFILE` as a file in the temp directory (written once)."""
+    import hashlib
+    import tempfile
+    digest = hashlib.sha1(FASTDDS_PROFILE.encode()).hexdigest()[:10]
+    path = Path(tempfile.gettempdir()) / f'excavator_control-fastdds-{digest}.xml'
+    if not path.exists():
+        tmp = path.with_suffix(f'.{os.getpid()}.tmp')
+        tmp.write_text(FASTDDS_PROFILE)
+        os.replace(tmp, path)
+    return path
+
+
+def ensure_ros_env(env: Any) -> Any:
+    """In place: ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` unless set, and the discovery
+    profile (:data:`FASTDDS_PROFILE`) unless a Fast DDS profile is set or
+    ``EXCAVATOR_DDS_PROFILE=0``. Used for the launcher's children, by every node for
+    itself and by the test fixtures."""
+    env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    profile_set = env.get('FASTRTPS_DEFAULT_PROFILES_FILE') or \
+        env.get('FASTDDS_DEFAULT_PROFILES_FILE')
+    if not profile_set and env.get('EXCAVATOR_DDS_PROFILE', '1') != '0':
+        try:
+            env['FASTRTPS_DEFAULT_PROFILES_FILE'] = str(fastdds_profile())
+        except OSError:
+            pass
+    return env
+
+
+def ros_env(base: dict[str, str] | None = None, log_dir: Path | None = None) -> dict[str, str]:
+    """The environment of the node processes: loopback discovery and a domain of our own."""
+    env = ensure_ros_env(dict(os.environ if base is None else base))
+    if not env.get('ROS_DOMAIN_ID'):
+        env['ROS_DOMAIN_ID'] = str(reserve_domain_id(101, 200))
+    if log_dir is not None and not env.get('ROS_LOG_DIR'):
+        env['ROS_LOG_DIR'] = str(log_dir)
+    env['PYTHONUNBUFFERED'] = '1'
+    return env
+
+
+def recorder_available() -> bool:
+    import importlib.util
+    try:
+        return importlib.util.find_spec(NODE_MODULES['recorder']) is not None
+    except (ImportError, ValueError):
+        return False
+
+
+def node_command(name: str, cfg: RunConfig, config: Path, extra: Path, out: Path,
+                 python: str = sys.executable) -> list[str]:
+    """The command line of one node process."""
+    lockstep = cfg.loop.mode == 'lockstep'
+    cmd = [python, '-m', NODE_MODULES[name], '--ros-args']
+    if name == 'recorder':
+        cmd += ['-r', '__node:=recorder', '-p', f'output:={out / "bag"}', '-p', 'storage:=mcap',
+                '-p', f'run_config:={config}']
+        # the plant publishes /clock in both modes: the recorder stamps unstamped messages
+        # (the commands) with plant time
+        cmd += ['-p', 'use_sim_time:=true']
+        return cmd
+    cmd += ['--params-file', str(config), '--params-file', str(extra), '-r', f'__node:={name}']
+    if lockstep and name != 'plant':
+        cmd += ['-p', 'use_sim_time:=true']
+    return cmd
+
+
+# -- processes ---------------------------------------------------------------------------------
+@dataclass
+class Proc:
+    name: str
+    popen: subprocess.Popen
+    log: Path
+    lines: list[str] = field(default_factory=list)
+
+    @property
+    def pid(self) -> int:
+        return self.popen.pid
+
+    def signal_group(self, sig: int) -> None:
+        try:
+            os.killpg(self.popen.pid, sig)
+        except (ProcessLookupError, PermissionError):
+            pass
+
+
+def spawn(name: str, cmd: Sequence[str], env: dict[str, str], log: Path,
+          capture: bool = False) -> Proc:
+    """Start ``cmd`` in a new session; stdout+stderr to ``log`` (or a pipe if ``capture``)."""
+    log.parent.mkdir(parents=True, exist_ok=True)
+    if capture:
+        popen = subprocess.Popen(list(cmd), env=env, stdout=subprocess.PIPE,
+                                 stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                 start_new_session=True, text=True, bufsize=1)
+    else:
+        with open(log, 'w') as fh:
+            popen = subprocess.Popen(list(cmd), env=env, stdout=fh, stderr=subprocess.STDOUT,
+                                     stdin=subprocess.DEVNULL, start_new_session=True)
+    return Proc(name, popen, log)
+
+
+def stop(procs: Sequence[Proc], timeouts: tuple[float, float] = STOP_TIMEOUTS) -> dict[str, int]:
+    """SIGINT every process group, then SIGTERM, then SIGKILL; returns the exit codes."""
+    for sig, timeout in ((signal.SIGINT, timeouts[0]), (signal.SIGTERM, timeouts[1]),
+                         (signal.SIGKILL, 5.0)):
+        alive = [p for p in procs if p.popen.poll() is None]
+        if not alive:
+            break
+        for p in alive:
+            p.signal_group(sig)
+        t_end = time.monotonic() + timeout
+        for p in alive:
+            try:
+                p.popen.wait(max(0.0, t_end - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                pass
+    for p in procs:                       # reap stragglers of the group (re-exec'd children)
+        p.signal_group(signal.SIGKILL)
+    return {p.name: p.popen.returncode for p in procs}
+
+
+def tail(path: Path, n: int = 15) -> str:
+    try:
+        return '\n'.join(path.read_text(errors='replace').splitlines()[-n:])
+    except OSError:
+        return ''
+
+
+class PlantReader(threading.Thread):
+    """Reads the plant's stdout: progress lines, the final ``plant: done {json}``; tees a log."""
+
+    def __init__(self, proc: Proc, on_progress: Callable[[float], None]) -> None:
+        super().__init__(daemon=True)
+        self.proc = proc
+        self.on_progress = on_progress
+        self.done: dict[str, Any] | None = None
+
+    def run(self) -> None:
+        with open(self.proc.log, 'w') as fh:
+            for line in self.proc.popen.stdout:  # type: ignore[union-attr]
+                fh.write(line)
+                fh.flush()
+                if line.startswith('plant: progress '):
+                    try:
+                        self.on_progress(float(line.rsplit('t=', 1)[1]))
+                    except (IndexError, ValueError):
+                        pass
+                elif line.startswith('plant: done '):
+                    try:
+                        self.done = json.loads(line[len('plant: done '):])
+                    except json.JSONDecodeError:
+                        pass
+
+
+# -- one run -------------------------------------------------------------------------------------
+class RunFailed(RuntimeError):
+    pass
+
+
+def run_loop(cfg: RunConfig, out: Path, record: bool = True, progress: bool = True,
+             timeout: float | None = None, rt_priority: int = 0,
+             env: dict[str, str] | None = None, python: str = sys.executable,
+             print_fn: Callable[[str], None] = print) -> dict[str, Any]:
+    """Run ``cfg`` as four processes; returns the summary (also written to out/summary.json)."""
+    from .ros_params import extra_params_yaml
+    t0 = time.perf_counter()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    logs = out / 'logs'
+    logs.mkdir(exist_ok=True)
+    if record and not recorder_available():
+        print_fn('warning: the recorder (excavator_control.nodes.recorder) is not installed; '
+                 'running without recording')
+        record = False
+    if record and (out / 'bag').exists():
+        raise ParameterError(f'{out / "bag"} exists; choose another --out')
+    config = out / 'config.yaml'
+    config.write_text(cfg.to_ros_yaml())
+    extra = out / 'nodes.yaml'
+    extra.write_text(extra_params_yaml(cfg, recorders=('recorder',) if record else ()))
+    env = ros_env(env, logs / 'ros')
+    rt_env = dict(env)
+    if rt_priority:
+        if cfg.loop.mode == 'realtime':
+            rt_env['EXCAVATOR_RT_PRIORITY'] = str(rt_priority)
+        else:
+            print_fn('warning: --rt-priority applies to realtime runs only (in lockstep the '
+                     'loop never sleeps and would starve the recorder); ignored')
+    duration = cfg.loop.duration
+    if timeout is None:
+        timeout = 60.0 + 30.0 * duration
+    names = (['recorder'] if record else []) + ['planner', 'controller']
+    procs: list[Proc] = []
+    bar = None
+    summary: dict[str, Any] = {
+        'preset': cfg.preset, 'mode': cfg.loop.mode, 'period': cfg.loop.period,
+        'duration': duration, 'out': str(out), 'config': str(config),
+        'bag': str(out / 'bag') if record else None,
+        'ros_domain_id': env['ROS_DOMAIN_ID']}
+    status = 'error'
+    error = ''
+    try:
+        for name in names:
+            e = rt_env if name == 'controller' else env
+            procs.append(spawn(name, node_command(name, cfg, config, extra, out, python), e,
+                               logs / f'{name}.log'))
+        plant = spawn('plant', node_command('plant', cfg, config, extra, out, python), rt_env,
+                      logs / 'plant.log', capture=True)
+        procs.append(plant)
+        if progress:
+            try:
+                from tqdm import tqdm
+                bar = tqdm(total=round(duration, 6), unit='s sim', desc=f'{cfg.preset} '
+                           f'{cfg.loop.mode}', bar_format='{desc}: {percentage:3.0f}%|{bar}| '
+                           '{n:.2f}/{total:.2f} s sim [{elapsed}<{remaining}]', leave=True)
+            except ImportError:  # pragma: no cover
+                bar = None
+
+        def on_progress(t: float) -> None:
+            if bar is not None:
+                bar.n = min(t, bar.total)
+                bar.refresh()
+        reader = PlantReader(plant, on_progress)
+        reader.start()
+        t_end = time.monotonic() + timeout
+        while plant.popen.poll() is None:
+            dead = [p for p in procs if p is not plant and p.popen.poll() is not None]
+            if dead:
+                p = dead[0]
+                raise RunFailed(f'{p.name} exited with {p.popen.returncode} before the plant '
+                                f'finished; its log ({p.log}):\n{tail(p.log)}')
+            if time.monotonic() > t_end:
+                raise RunFailed(f'timeout: the plant did not finish within {timeout:.0f} s; '
+                                f'plant log:\n{tail(plant.log)}')
+            time.sleep(0.05)
+        t_plant = time.perf_counter()
+        reader.join(2.0)
+        if bar is not None and plant.popen.returncode == 0:
+            bar.n = bar.total
+            bar.refresh()
+        done = reader.done or {}
+        summary['plant'] = done
+        if plant.popen.returncode != 0:
+            raise RunFailed(f'plant exited with {plant.popen.returncode} '
+                            f'({done.get("status", "?")}); log ({plant.log}):\n'
+                            f'{tail(plant.log)}')
+        time.sleep(HOLD_S if record else 0.05)
+        status = 'ok'
+    except RunFailed as exc:
+        error = str(exc)
+        t_plant = time.perf_counter()
+    except KeyboardInterrupt:
+        error = 'interrupted'
+        t_plant = time.perf_counter()
+        status = 'interrupted'
+    finally:
+        if bar is not None:
+            bar.close()
+        try:                  # a second Ctrl-C must not interrupt the clean-up
+            old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+        except ValueError:    # not the main thread
+            old = None
+        try:
+            codes = stop(procs)
+        finally:
+            if old is not None:
+                signal.signal(signal.SIGINT, old)
+    t_all = time.perf_counter()
+    summary['status'] = status
+    if error:
+        summary['error'] = error
+    summary['exit_codes'] = codes
+    summary['controller'] = _controller_report(logs / 'controller.log')
+    plant_done = summary.get('plant') or {}
+    summary['timing'] = {
+        'wall_s': t_all - t0,
+        'wall_to_plant_done_s': t_plant - t0,
+        'startup_s': plant_done.get('wait_s'),
+        'loop_wall_s': plant_done.get('loop_wall_s'),
+        'steps': plant_done.get('steps'),
+        'steps_per_s': plant_done.get('steps_per_s'),
+        'rtf_loop': plant_done.get('rtf'),
+        'rtf_total': duration / (t_all - t0) if status == 'ok' else None,
+        'late_steps': plant_done.get('late'),
+        'missed_steps': plant_done.get('missed'),
+        'on_time': plant_done.get('on_time'),
+    }
+    if status == 'ok' and record:
+        m = summary['metrics'] = _metrics(out / 'bag', print_fn)
+        if m and 'n_states' in m:
+            published = plant_done.get('states')
+            summary['recording'] = {'states_in_bag': m['n_states'], 'states_published': published,
+                                    'complete': m['n_states'] == published}
+    (out / 'summary.json').write_text(json.dumps(summary, indent=2, default=str) + '\n')
+    return summary
+
+
+def _controller_report(log: Path) -> dict[str, Any] | None:
+    try:
+        for line in reversed(log.read_text(errors='replace').splitlines()):
+            if line.startswith('controller: done '):
+                return json.loads(line[len('controller: done '):])
+    except (OSError, json.JSONDecodeError):
+        pass
+    return None
+
+
+def _metrics(bag: Path, print_fn: Callable[[str], None]) -> dict[str, Any] | None:
+    try:
+        from . import analysis
+        fn = getattr(analysis, 'metrics_for_bag')
+    except (ImportError, AttributeError):
+        return None
+    try:
+        return fn(bag)
+    except Exception as exc:  # noqa: BLE001 - metrics are a bonus; the run itself is done
+        print_fn(f'warning: metrics of {bag} failed: {exc}')
+        return {'error': str(exc)}
+
+
+def format_summary(s: dict[str, Any]) -> str:
+    t = s.get('timing', {})
+    lines = [f'{s["preset"]} ({s["mode"]}, period {s["period"]:g} s, {s["duration"]:g} s): '
+             f'{s["status"]}']
+    if s.get('error'):
+        lines.append(s['error'])
+
+    def f(v: Any, spec: str) -> str:
+        return '-' if v is None else format(v, spec)
+    lines.append(f'  wall {f(t.get("wall_s"), ".2f")} s (start-up {f(t.get("startup_s"), ".2f")}'
+                 f' s, loop {f(t.get("loop_wall_s"), ".2f")} s), real-time factor '
+                 f'{f(t.get("rtf_total"), ".2f")} whole run / {f(t.get("rtf_loop"), ".2f")} loop,'
+                 f' {f(t.get("steps_per_s"), ".0f")} steps/s')
+    lines.append(f'  steps {t.get("steps")}, late {t.get("late_steps")}, missed '
+                 f'{t.get("missed_steps")}, on time {f(t.get("on_time"), ".2%")}')
+    c = s.get('controller') or {}
+    if c:
+        lines.append(f'  controller: {c.get("answered")} states answered, rejected '
+                     f'{c.get("rejected_total")} {c.get("rejected") or ""}')
+    m = s.get('metrics')
+    if m and 'per_joint' in m:
+        for j, v in m['per_joint'].items():
+            lines.append(f'  {j:<14} rms error {v.get("rms_error_rad", 0):.4g} rad, max '
+                         f'{v.get("max_error_rad", 0):.4g} rad')
+        tip = m.get('tip', {})
+        if tip.get('max_error_cm') is not None:
+            lines.append(f'  tip max error {tip["max_error_cm"]:.3g} cm')
+    rec = s.get('recording')
+    if rec and not rec.get('complete'):
+        lines.append(f'  WARNING: the bag holds {rec["states_in_bag"]} of the '
+                     f'{rec["states_published"]} published states (the recorder fell behind)')
+    if s.get('bag'):
+        lines.append(f'  bag: {s["bag"]}')
+    lines.append(f'  summary: {Path(s["out"]) / "summary.json"}')
+    return '\n'.join(lines)
+
+
+# -- CLI ------------------------------------------------------------------------------------------
+def _add_common(p: argparse.ArgumentParser) -> None:
+    p.add_argument('--timeout', type=float, default=None,
+                   help='wall-clock limit of one run in s (default 60 + 30 x loop.duration)')
+    p.add_argument('--no-progress', action='store_true', help='no progress bar')
+
+
+def add_run_arguments(p: argparse.ArgumentParser) -> None:
+    from .offline_cli import add_config_arguments
+    add_config_arguments(p)
+    p.add_argument('--mode', choices=('lockstep', 'realtime'), default=None,
+                   help="loop.mode: 'lockstep' (plant steps when the command arrives, sim "
+                   "time) or 'realtime' (steady wall-clock ticks); default: the preset's")
+    p.add_argument('--out', type=Path, default=None,
+                   help='output directory (default runs/<preset>-<mode>-<time>)')
+    p.add_argument('--no-record', action='store_true', help='do not start the recorder')
+    p.add_argument('--rt-priority', type=int, default=0, metavar='N',
+                   help='realtime mode: run plant and controller with SCHED_FIFO priority N '
+                   '(needs the privilege; default 0 = normal scheduling)')
+    _add_common(p)
+
+
+def run_run(args: argparse.Namespace) -> int:
+    overrides = parse_set(args.set)
+    if args.mode:
+        overrides['loop.mode'] = args.mode
+    cfg = load_preset(args.preset, overrides)
+    stamp = time.strftime('%Y%m%d-%H%M%S')
+    out = args.out or Path('runs') / f'{cfg.preset}-{cfg.loop.mode}-{stamp}'
+    s = run_loop(cfg, out, record=not args.no_record, progress=not args.no_progress,
+                 timeout=args.timeout, rt_priority=args.rt_priority)
+    print(format_summary(s))
+    return 0 if s['status'] == 'ok' else 1
+
+
+def add_demo_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument('--out', type=Path, default=Path('runs/demo'),
+                   help='output directory (default runs/demo)')
+    p.add_argument('--set', action='append', metavar='KEY=VALUE', default=[],
+                   help='override a parameter of both runs (repeatable)')
+    _add_common(p)
+
+
+DEMO_PRESETS = (('paper_smc', 'SMC'), ('paper_asmc', 'ASMC'))
+
+
+def run_demo(args: argparse.Namespace) -> int:
+    overrides = parse_set(args.set)
+    overrides['loop.mode'] = 'lockstep'
+    out = Path(args.out)
+    bags, labels, code = [], [], 0
+    for preset, label in DEMO_PRESETS:
+        cfg = load_preset(preset, overrides)
+        run_out = out / preset
+        if (run_out / 'bag').exists():
+            raise ParameterError(f'{run_out / "bag"} exists; choose another --out')
+        s = run_loop(cfg, run_out, record=True, progress=not args.no_progress,
+                     timeout=args.timeout)
+        print(format_summary(s))
+        if s['status'] != 'ok':
+            code = 1
+            continue
+        if s.get('bag'):
+            bags.append(s['bag'])
+            labels.append(label)
+    if len(bags) == len(DEMO_PRESETS):
+        try:
+            from . import analysis
+            report = getattr(analysis, 'report')
+        except (ImportError, AttributeError):
+            report = None
+        if report is None:
+            print('analysis.report is not available: no report written')
+        else:
+            path = report(bags, out / 'report', labels=labels)
+            print(f'report: {path}')
+    elif code == 0:
+        print('no bags recorded (recorder missing): no report')
+    return code

@@ -1,0 +1,399 @@
+"""Plant node: the simulated excavator (PlantCore) on /joint_states, /plant/soil_force, /clock.
+
+Parameters: ``machine.*``, ``soil.*``, ``loop.*``, the task as ``planner.*`` (the
+soil force acts along the task line) and
+:class:`~excavator_control.params.PlantParams` without prefix; plus ``sync.wait_for``
+(nodes that must be subscribed to /joint_states before state 0; default
+``[controller]``; the launcher adds ``recorder``), ``sync.settle`` and
+``sync.republish``.
+
+Published per state k (t_k = k·period, integer ns; stamp = plant time):
+
+* /clock  rosgraph_msgs/Clock t_k, published just before the state (lockstep: the
+  other nodes run on it with use_sim_time; realtime: plant time at wall rate, which
+  the recorder uses as log time of unstamped messages such as the commands);
+* /joint_states  JointState ``joints``: position θ, velocity θ̇, effort = the torque
+  held over the period that ended at t_k (zero at k = 0);
+* /plant/soil_force  Vector3Stamped x = F, y = Ft, z = Fn [N] at t_k.
+
+Start-up (both modes; start order does not matter). A reliable *volatile* reader only
+gets what a writer sends after the *reader* has matched that writer, so each side
+checks what it can see, and the slower side decides:
+
+* the controller subscribes to /joint_states only when it has a trajectory, knows our
+  /joint_states writer and our command reader, has matched every known command reader
+  (ours and the recorder's: its ``sync.wait_for``), so its new reader matches our
+  writer at once;
+* the plant publishes state 0 only when every node of ``sync.wait_for`` has subscribed
+  to /joint_states, a node of ``sync.wait_for`` publishes commands, our writer and our
+  command reader have matched every endpoint we know of, and all this has held for
+  ``sync.settle`` (0.2 s) — after that, reliable QoS loses nothing.
+
+``lockstep`` watchdog: a state left unanswered for ``sync.republish`` seconds (2 s)
+is published again. The controller answers each stamp at most once, so a repeated
+state is answered only if the controller never got it, and no stale command can be
+taken for the answer to a later state (a recorder would see the repeated state twice;
+with the start-up above this does not happen in normal runs).
+
+``lockstep``: the plant owns time. It publishes state k and waits. The first
+*valid* command (3 finite values, in the order of ``joints``) arriving while
+state k is outstanding answers it: the plant calls ``PlantCore.step(tau,
+period_ns)`` and publishes state k+1 from within that callback. Commands arriving
+while no state is outstanding (before state 0, after the end) are ignored and
+counted. States k = 0..N (N = loop.duration / loop.period) are published, the
+plant steps N times and exits 0 once state N is answered — the same core calls
+in the same order as :func:`excavator_control.offline.simulate`, so the states
+are bit-identical to the offline run.
+
+``realtime``: a steady wall-clock loop ticks every period; at each tick the plant
+applies the latest command (zero-order hold), steps and publishes the next
+state; a tick at which no new command had arrived since the last state counts
+as a late command, a tick processed a whole period or more behind its deadline
+as missed (it is still simulated, stamps stay k·period).
+
+The last line on stdout is ``plant: done {json}`` (status, steps, wall time,
+steps/s, late and missed steps, rejected commands); progress lines
+``plant: progress k/N t=...`` come every 1 % of the run.
+"""
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from types import SimpleNamespace
+
+from excavator_control import interfaces as itf
+from excavator_control.loop import build_plant, n_steps, period_ns
+from excavator_control.nodes.common import (CLOCK_QOS, INPUT_QOS, STREAM_QOS, CdrError, Counter,
+                                            Diagnostics, IntervalStats, LoopNode,
+                                            decode_float64_array, make_encoder, run_node)
+from excavator_control.params import ParameterError
+from excavator_control.ros_params import RosParams, declare_extra, warn_unknown_overrides
+
+from .plant import PlantDiverged
+
+NS = itf.NS_PER_S
+#: realtime: sleep until this long before a tick, then poll (sleep wake-ups are ~0.1 ms late)
+SPIN_AHEAD = 0.00015
+
+
+def _reduce_timer_slack() -> None:
+    """Linux: 1 us timer slack instead of 50 us for this process (sharper realtime ticks)."""
+    try:
+        import ctypes
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(29, 1000, 0, 0, 0)          # PR_SET_TIMERSLACK, ns
+    except Exception:  # noqa: BLE001 - best effort
+        pass
+
+
+class PlantNode(LoopNode):
+    def __init__(self, node_name: str = 'plant', **node_kwargs) -> None:
+        super().__init__(node_name, **node_kwargs)
+        from geometry_msgs.msg import Vector3Stamped
+        from rosgraph_msgs.msg import Clock
+        from sensor_msgs.msg import JointState
+        from std_msgs.msg import Float64MultiArray
+        self.t_created = time.perf_counter()
+        self.params = RosParams.for_node(self, 'plant')
+        v = self.params.declare()
+        self.wait_for = tuple(declare_extra(
+            self, 'sync.wait_for', ('controller',),
+            f'start-up: nodes that must be subscribed to {itf.JOINT_STATES} before state 0'))
+        self.settle = float(declare_extra(
+            self, 'sync.settle', 0.2, 'start-up: seconds the connections must hold before '
+            'state 0 [s]'))
+        self.republish = float(declare_extra(
+            self, 'sync.republish', 2.0, 'lockstep: publish an unanswered state again after '
+            'this many seconds (0 = never) [s]'))
+        if not all(isinstance(n, str) and n for n in self.wait_for):
+            raise ParameterError(f'sync.wait_for: expected node names, got {self.wait_for}')
+        loop = v['loop']
+        self.loop = loop
+        self.mode = loop.mode
+        self.lockstep = loop.mode == 'lockstep'
+        cfg = SimpleNamespace(loop=loop)
+        self.h_ns = period_ns(cfg)
+        self.n = n_steps(cfg)
+        self.period = self.h_ns / NS
+        self.core = build_plant(v['machine'], v['soil'], v['planner'], v['plant'])
+        self.joints = v['plant'].joints
+        if not self.lockstep:
+            _reduce_timer_slack()
+
+        self.js_pub = self.create_publisher(JointState, itf.JOINT_STATES, STREAM_QOS)
+        self.soil_pub = self.create_publisher(Vector3Stamped, itf.SOIL, STREAM_QOS)
+        self.clock_pub = self.create_publisher(Clock, itf.CLOCK, CLOCK_QOS)
+        self.cmd_sub = self.create_subscription(Float64MultiArray, itf.COMMANDS,
+                                                self._on_command, INPUT_QOS, raw=True)
+        # per-step messages as CDR bytes (see excavator_control.nodes.common)
+        log = self.get_logger()
+        self._js_enc = make_encoder('joint_state', self.joints, (3, 3, 3), log)
+        self._soil_enc = make_encoder('vector3_stamped', logger=log)
+        self._clock_enc = make_encoder('clock', logger=log)
+
+        self.k = 0                        # index of the last published state
+        self.outstanding: int | None = None
+        self.started = False
+        self.finished = False
+        self.status = 'waiting'
+        self.rejected = Counter()
+        self.ignored = 0
+        self.republished = 0
+        self.late = 0
+        self.missed = 0
+        self.received = 0
+        self.busy = 0.0
+        self.cpu = 0.0
+        self.latest = (0.0, 0.0, 0.0)
+        self.fresh = False
+        self.stats = IntervalStats()
+        self.lateness_sum = 0.0
+        self.lateness_max = 0.0
+        self.latency: list[float] = []
+        self._t_pub = 0.0
+        self._t_start = 0.0
+        self._t_end = 0.0
+        self._next_tick = 0.0
+        self._sync_since: float | None = None
+        self._sync_grace: float | None = None
+        self._waiting = 'starting'
+        self._next_check = 0.0
+        self._progress_every = max(1, self.n // 100)
+        self.diag = Diagnostics(self)
+        self.params.enable_updates(self._apply)
+        warn_unknown_overrides(self)
+        self.get_logger().info(
+            f'{self.mode}: {self.n} steps of {self.h_ns} ns; waiting for '
+            f'{list(self.wait_for)} on {itf.JOINT_STATES}')
+
+    # -- states -------------------------------------------------------------------------
+    def _publish_state(self) -> None:
+        core = self.core
+        t_ns = core.t_ns
+        self.clock_pub.publish(self._clock_enc.encode(t_ns))
+        x = core.x
+        data = self._js_enc.encode(t_ns, x[0:3], x[3:6], core.applied)
+        self._t_pub = time.perf_counter()
+        self.js_pub.publish(data)
+        soil = core.model.soil
+        f = soil.components(itf.ns_seconds(t_ns)) if soil is not None else (0.0, 0.0, 0.0)
+        self.soil_pub.publish(self._soil_enc.encode(t_ns, f))
+        k = self.k
+        if k % self._progress_every == 0 or k == self.n:
+            print(f'plant: progress {k}/{self.n} t={itf.ns_seconds(t_ns):.6f}', flush=True)
+
+    def _start(self, now: float) -> None:
+        self.started = True
+        self.status = 'running'
+        self._waiting = ''
+        self.wait_s = time.perf_counter() - self.t_created
+        self.get_logger().info(f'connected after {self.wait_s:.2f} s: publishing state 0')
+        self._t_start = time.perf_counter()
+        self.stats.tick(self._t_start)
+        self._publish_state()
+        if self.lockstep:
+            self.outstanding = 0
+        else:
+            self._next_tick = now + self.period
+
+    def _step(self, tau) -> bool:
+        try:
+            self.core.step(tau, self.h_ns)
+        except PlantDiverged as exc:
+            self.get_logger().error(f'plant diverged: {exc}')
+            self._finish('diverged', 3)
+            return False
+        self.k += 1
+        self.stats.tick(time.perf_counter())
+        self._publish_state()
+        return True
+
+    def _finish(self, status: str, code: int) -> None:
+        self.finished = True
+        self.outstanding = None
+        self.status = status
+        self._t_end = time.perf_counter()
+        print('plant: done ' + json.dumps(self.report()), flush=True)
+        self.exit_code = code
+
+    # -- commands ---------------------------------------------------------------------------
+    def _on_command(self, raw: bytes) -> None:
+        try:
+            data = decode_float64_array(raw)
+        except CdrError as exc:
+            self.rejected.reject(self.get_logger(), 'malformed', 'command', str(exc))
+            return
+        if len(data) != 3:
+            self.rejected.reject(self.get_logger(), 'lengths', 'command',
+                                 f'{len(data)} values, expected 3')
+            return
+        a, b, c = data
+        if not math.isfinite(a + b + c):
+            self.rejected.reject(self.get_logger(), 'non_finite', 'command', str(list(data)))
+            return
+        self.received += 1
+        if not self.lockstep:
+            self.latest = (a, b, c)
+            self.fresh = True
+            return
+        k = self.outstanding
+        if k is None:
+            self.ignored += 1
+            return
+        t_in = time.perf_counter()
+        c_in = time.thread_time()
+        self.latency.append(t_in - self._t_pub)
+        if k >= self.n:
+            self._finish('ok', 0)
+            return
+        self._step((a, b, c))
+        if not self.finished:
+            self.outstanding = self.k
+        self.busy += time.perf_counter() - t_in
+        self.cpu += time.thread_time() - c_in
+
+    # -- realtime ticks -------------------------------------------------------------------
+    def _tick(self, now: float) -> None:
+        lateness = now - self._next_tick
+        self.lateness_sum += lateness
+        if lateness > self.lateness_max:
+            self.lateness_max = lateness
+        if lateness >= self.period:
+            self.missed += 1
+        if not self.fresh:
+            self.late += 1
+        self.fresh = False
+        if self.k >= self.n:
+            self._finish('ok', 0)
+            return
+        self._next_tick += self.period
+        self._step(self.latest)
+
+    # -- parameters ---------------------------------------------------------------------
+    def _apply(self, new: dict) -> None:
+        vals = {**self.params.values, **new}
+        core = build_plant(vals['machine'], vals['soil'], vals['planner'], vals['plant'])
+        old = self.core
+        core.x, core.t_ns, core.applied = old.x, old.t_ns, old.applied
+        self.core = core
+
+    # -- start-up sync, watchdog, diagnostics -------------------------------------------------
+    def _check_sync(self, now: float) -> None:
+        """State 0 waits until both directions of the loop (and the recorder) are connected."""
+        subs = self.get_subscriptions_info_by_topic(itf.JOINT_STATES)
+        missing = [n for n in self.wait_for if n not in {i.node_name for i in subs}]
+        pubs = self.get_publishers_info_by_topic(itf.COMMANDS)
+        js_matched = self.js_pub.get_subscription_count()
+        cmd_matched = self.cmd_sub.get_publisher_count()
+        # a matched writer alone is not enough: a volatile reader skips what was sent before
+        # it matched the writer. So every endpoint we know of must be matched on our side,
+        # and the controller only subscribes once it knows our writer (see the controller).
+        if missing:
+            self._waiting = f'waiting for {missing} to subscribe to {itf.JOINT_STATES}'
+        elif not any(i.node_name in self.wait_for for i in pubs):
+            self._waiting = f'waiting for {list(self.wait_for)} to publish {itf.COMMANDS}'
+        elif (js_matched < len(subs) or cmd_matched < len(pubs)) and not (
+                self._sync_grace is not None and now - self._sync_grace > 2.0):
+            if self._sync_grace is None:     # after 2 s: an endpoint with incompatible QoS?
+                self._sync_grace = now
+            self._waiting = (f'waiting for endpoints to match ({itf.JOINT_STATES} '
+                             f'{js_matched}/{len(subs)}, {itf.COMMANDS} '
+                             f'{cmd_matched}/{len(pubs)})')
+        else:
+            if self._sync_since is None:
+                self._sync_since = now
+            if now - self._sync_since >= self.settle:
+                self._start(now)
+            return
+        self._sync_since = None
+
+    def report(self) -> dict:
+        end = self._t_end or time.perf_counter()
+        wall = end - self._t_start if self.started else 0.0
+        steps = self.k
+        out = {'status': self.status, 'mode': self.mode, 'period': self.period,
+               'steps': steps, 'n_steps': self.n, 'states': steps + 1 if self.started else 0,
+               'sim_time': itf.ns_seconds(self.core.t_ns),
+               'wait_s': getattr(self, 'wait_s', None), 'loop_wall_s': wall,
+               'steps_per_s': steps / wall if wall > 0 else 0.0,
+               'rtf': itf.ns_seconds(self.core.t_ns) / wall if wall > 0 else 0.0,
+               'commands': self.received, 'rejected': dict(self.rejected),
+               'rejected_total': self.rejected.total, 'ignored': self.ignored,
+               'republished': self.republished,
+               'late': self.late, 'missed': self.missed,
+               'callback_wall_us': 1e6 * self.busy / max(1, steps),
+               'callback_cpu_us': 1e6 * self.cpu / max(1, steps)}
+        if self.lockstep:
+            lat = sorted(self.latency)
+            if lat:
+                out['answer_latency_median_ms'] = 1e3 * lat[len(lat) // 2]
+                out['answer_latency_p99_ms'] = 1e3 * lat[min(len(lat) - 1, int(0.99 * len(lat)))]
+                out['answer_latency_max_ms'] = 1e3 * lat[-1]
+            out['on_time'] = 1.0
+        else:
+            ticks = steps + (1 if self.finished else 0)
+            out['on_time'] = 1.0 - self.late / ticks if ticks else 0.0
+            out['tick_lateness_mean_ms'] = 1e3 * self.lateness_sum / ticks if ticks else 0.0
+            out['tick_lateness_max_ms'] = 1e3 * self.lateness_max
+        return out
+
+    def poll(self, now: float) -> float:
+        if not self.started:
+            if now >= self._next_check:
+                self._next_check = now + 0.01
+                self._check_sync(now)
+            wake = self._next_check
+        elif not self.lockstep and not self.finished:
+            while now >= self._next_tick and not self.finished:
+                self._tick(now)
+                now = time.monotonic()
+            wake = self._next_tick
+            if wake - now < min(SPIN_AHEAD, 0.25 * self.period):   # the last stretch: poll
+                return 0.0
+        else:
+            wake = now + 0.5
+            if self.outstanding is not None and \
+                    time.perf_counter() - self._t_pub > self.republish > 0.0:
+                # lost state or command (should not happen with reliable QoS once connected):
+                # the controller answers each stamp at most once, so sending the same state
+                # again is answered only if it never got it; it cannot produce a stale answer
+                self.republished += 1
+                self.get_logger().warning(
+                    f'state {self.outstanding} unanswered for '
+                    f'{time.perf_counter() - self._t_pub:.1f} s: publishing it again')
+                self._publish_state()
+        if self.diag.due(now):
+            self._diagnostics(now)
+        return max(0.0, min(wake, self.diag.next) - now)
+
+    def _diagnostics(self, now: float) -> None:
+        w = self.stats.window(time.perf_counter())
+        values = {'state': self._waiting or self.status, 'mode': self.mode, 'step': self.k,
+                  'sim_time_s': itf.ns_seconds(self.core.t_ns), 'rate_hz': w['rate'],
+                  'period_mean_ms': w['mean_ms'], 'period_jitter_std_ms': w['std_ms'],
+                  'period_max_ms': w['max_ms'], 'late_commands': self.late,
+                  'missed_steps': self.missed, 'rejected_total': self.rejected.total,
+                  'rejected_lengths': self.rejected.get('lengths', 0),
+                  'rejected_non_finite': self.rejected.get('non_finite', 0),
+                  'ignored_commands': self.ignored}
+        level = 1 if (self.late or self.missed or self.rejected.total) else 0
+        self.diag.publish(now, self._waiting or f'{self.status}: step {self.k}/{self.n}',
+                          values, level)
+
+    def interrupted(self) -> int:
+        return 0 if self.finished else 130
+
+    def finish(self) -> None:
+        if not self.finished:
+            self.status = 'interrupted' if self.started else 'not started'
+            print('plant: done ' + json.dumps(self.report()), flush=True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_node(PlantNode, 'plant', argv)
+
+
+if __name__ == '__main__':
+    sys.exit(main())

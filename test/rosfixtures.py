@@ -1,0 +1,274 @@
+"""Helpers for tests that run real nodes over real DDS (no mocks).
+
+* Environment: importing this module sets ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``
+  (unless the caller set it), the fast-discovery Fast DDS profile of the launcher and a
+  ``ROS_DOMAIN_ID`` of this test run (1..100, from the pytest process id, skipping ids
+  another of our runs holds) in ``os.environ``, before rclpy is initialised anywhere in
+  the test process; every spawned node inherits it.
+* :class:`Processes` (fixture ``procs``): node processes started with
+  ``start_new_session=True``; the fixture's ``finally`` SIGINTs and then SIGKILLs every
+  process group, also when the test fails.
+* :class:`Collector` (fixture ``collector``): an rclpy node in the test process, named
+  ``collector``, that records raw CDR of chosen topics and can publish test input;
+  create its subscriptions and publishers, then :meth:`Collector.start` spins its
+  EventsExecutor with ``spin_once(timeout)`` in a thread.
+* :func:`write_params`: ``config.yaml`` and ``nodes.yaml`` of a run, as the launcher
+  writes them.
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any, Iterable, Sequence
+
+import pytest
+
+from excavator_control.launcher import ensure_ros_env, reserve_domain_id  # noqa: E402
+
+ensure_ros_env(os.environ)        # LOCALHOST unless set; the fast discovery profile
+if 'EXCAVATOR_TEST_DOMAIN_ID' not in os.environ:
+    os.environ['EXCAVATOR_TEST_DOMAIN_ID'] = str(reserve_domain_id(1, 100))
+os.environ['ROS_DOMAIN_ID'] = os.environ['EXCAVATOR_TEST_DOMAIN_ID']
+DOMAIN_ID = int(os.environ['ROS_DOMAIN_ID'])
+
+from excavator_control.launcher import NODE_MODULES, node_command  # noqa: E402
+from excavator_control.params import RunConfig  # noqa: E402
+from excavator_control.ros_params import extra_params_yaml  # noqa: E402
+
+PYTHON = sys.executable
+
+
+def node_env(tmp: Path | None = None) -> dict[str, str]:
+    env = dict(os.environ)
+    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE']
+    env['ROS_DOMAIN_ID'] = str(DOMAIN_ID)
+    env['PYTHONUNBUFFERED'] = '1'
+    if tmp is not None:
+        env['ROS_LOG_DIR'] = str(tmp / 'roslog')
+    return env
+
+
+def write_params(tmp: Path, cfg: RunConfig,
+                 recorders: Sequence[str] = ('collector',)) -> tuple[Path, Path]:
+    """config.yaml and nodes.yaml of ``cfg`` in ``tmp``; the loop starts once the
+    ``recorders`` (default: the test's collector) are subscribed."""
+    tmp.mkdir(parents=True, exist_ok=True)
+    config, extra = tmp / 'config.yaml', tmp / 'nodes.yaml'
+    config.write_text(cfg.to_ros_yaml())
+    extra.write_text(extra_params_yaml(cfg, recorders=tuple(recorders)))
+    return config, extra
+
+
+class Proc:
+    def __init__(self, name: str, popen: subprocess.Popen, log: Path) -> None:
+        self.name, self.popen, self.log = name, popen, log
+
+    @property
+    def returncode(self) -> int | None:
+        return self.popen.poll()
+
+    def wait(self, timeout: float) -> int:
+        try:
+            return self.popen.wait(timeout)
+        except subprocess.TimeoutExpired:
+            raise AssertionError(f'{self.name} did not finish within {timeout} s; log:\n'
+                                 f'{self.text()[-3000:]}') from None
+
+    def text(self) -> str:
+        try:
+            return self.log.read_text(errors='replace')
+        except OSError:
+            return ''
+
+    def json_line(self, prefix: str) -> dict[str, Any]:
+        """The JSON of the last line starting with ``prefix`` (e.g. 'plant: done ')."""
+        for line in reversed(self.text().splitlines()):
+            if line.startswith(prefix):
+                return json.loads(line[len(prefix):])
+        raise AssertionError(f'{self.name}: no line {prefix!r} in its log:\n'
+                             f'{self.text()[-3000:]}')
+
+    def signal_group(self, sig: int) -> None:
+        try:
+            os.killpg(self.popen.pid, sig)
+        except (ProcessLookupError, PermissionError):
+            pass
+
+
+class Processes:
+    """Node processes of one test; :meth:`stop_all` reaps them (also called by the fixture)."""
+
+    def __init__(self, tmp: Path) -> None:
+        self.tmp = tmp
+        self.procs: list[Proc] = []
+
+    def start(self, name: str, cmd: Sequence[str]) -> Proc:
+        log = self.tmp / f'{name}.log'
+        with open(log, 'w') as fh:
+            popen = subprocess.Popen(list(cmd), env=node_env(self.tmp), stdout=fh,
+                                     stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                     start_new_session=True)
+        p = Proc(name, popen, log)
+        self.procs.append(p)
+        return p
+
+    def node(self, name: str, cfg: RunConfig, config: Path, extra: Path,
+             args: Iterable[str] = ()) -> Proc:
+        """Start planner/controller/plant as the launcher does, plus extra ``--ros-args``."""
+        return self.start(name, node_command(name, cfg, config, extra, self.tmp) + list(args))
+
+    def loop(self, cfg: RunConfig, order: Sequence[str] = ('planner', 'controller', 'plant'),
+             delays: dict[str, float] | None = None,
+             recorders: Sequence[str] = ('collector',)) -> dict[str, Proc]:
+        config, extra = write_params(self.tmp, cfg, recorders)
+        out = {}
+        for name in order:
+            time.sleep((delays or {}).get(name, 0.0))
+            out[name] = self.node(name, cfg, config, extra)
+        return out
+
+    def stop(self, proc: Proc, timeout: float = 5.0) -> int | None:
+        if proc.popen.poll() is None:
+            proc.signal_group(signal.SIGINT)
+            try:
+                proc.popen.wait(timeout)
+            except subprocess.TimeoutExpired:
+                pass
+        proc.signal_group(signal.SIGKILL)
+        try:
+            proc.popen.wait(5.0)
+        except subprocess.TimeoutExpired:
+            pass
+        return proc.popen.returncode
+
+    def stop_all(self) -> None:
+        for p in self.procs:
+            if p.popen.poll() is None:
+                p.signal_group(signal.SIGINT)
+        t_end = time.monotonic() + 5.0
+        for p in self.procs:
+            try:
+                p.popen.wait(max(0.0, t_end - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                pass
+        for p in self.procs:
+            p.signal_group(signal.SIGKILL)
+            try:
+                p.popen.wait(5.0)
+            except subprocess.TimeoutExpired:
+                pass
+
+
+class Collector:
+    """An rclpy node (own context) that records raw CDR of topics and publishes test input."""
+
+    def __init__(self, name: str = 'collector') -> None:
+        import rclpy
+        from rclpy.experimental import EventsExecutor
+        from rclpy.signals import SignalHandlerOptions
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context, signal_handler_options=SignalHandlerOptions.NO)
+        self.node = rclpy.create_node(name, context=self.context)
+        self.executor = EventsExecutor(context=self.context)
+        self.data: dict[str, list[bytes]] = {}
+        self.typed: dict[str, list[Any]] = {}
+        self._stop = False
+        self._thread: threading.Thread | None = None
+
+    def start(self) -> 'Collector':
+        """Spin in a thread; create subscriptions and publishers before this."""
+        self.executor.add_node(self.node)
+        self._thread = threading.Thread(target=self._spin, daemon=True)
+        self._thread.start()
+        return self
+
+    def _spin(self) -> None:
+        while not self._stop:
+            try:
+                self.executor.spin_once(timeout_sec=0.05)
+            except Exception:  # noqa: BLE001 - shutdown races
+                if self._stop:
+                    return
+                raise
+
+    def record(self, topic: str, msg_type: Any, depth: int = 20000) -> list[bytes]:
+        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+        store = self.data.setdefault(topic, [])
+        qos = QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.VOLATILE)
+        self.node.create_subscription(msg_type, topic, store.append, qos, raw=True)
+        return store
+
+    def record_typed(self, topic: str, msg_type: Any, qos: Any = None) -> list[Any]:
+        from rclpy.qos import QoSProfile
+        store = self.typed.setdefault(topic, [])
+        self.node.create_subscription(msg_type, topic, store.append, qos or QoSProfile(depth=100))
+        return store
+
+    def publisher(self, msg_type: Any, topic: str):
+        from rclpy.qos import QoSProfile, ReliabilityPolicy
+        return self.node.create_publisher(msg_type, topic, QoSProfile(
+            depth=100, reliability=ReliabilityPolicy.RELIABLE))
+
+    def wait_until(self, cond, timeout: float, what: str) -> None:
+        t_end = time.monotonic() + timeout
+        while not cond():
+            if time.monotonic() > t_end:
+                raise AssertionError(f'timeout ({timeout} s) waiting for {what}')
+            time.sleep(0.01)
+
+    def close(self) -> None:
+        import rclpy
+        self._stop = True
+        if self._thread is not None:
+            self._thread.join(2.0)
+        try:
+            self.executor.shutdown()
+        except Exception:  # noqa: BLE001
+            pass
+        try:
+            self.node.destroy_node()
+        finally:
+            rclpy.try_shutdown(context=self.context)
+
+
+def joint_states(raw: list[bytes]) -> list[tuple[int, list[str], tuple, tuple, tuple]]:
+    """Decode recorded /joint_states: (t_ns, names, position, velocity, effort); malformed
+    messages (test input) are skipped."""
+    from excavator_control.nodes.common import CdrError, decode_joint_state
+    out = []
+    for data in raw:
+        try:
+            sec, nsec, names, p, v, e = decode_joint_state(data)
+        except CdrError:
+            continue
+        out.append((sec * 1_000_000_000 + nsec, names, p, v, e))
+    return out
+
+
+@pytest.fixture
+def procs(tmp_path: Path):
+    p = Processes(tmp_path)
+    try:
+        yield p
+    finally:
+        p.stop_all()
+
+
+@pytest.fixture
+def collector():
+    c = Collector()
+    try:
+        yield c
+    finally:
+        c.close()
+
+
+__all__ = ['Collector', 'DOMAIN_ID', 'NODE_MODULES', 'PYTHON', 'Proc', 'Processes',
+           'collector', 'joint_states', 'node_env', 'procs', 'write_params']

@@ -1,0 +1,193 @@
+"""``excavator run`` / ``excavator demo`` end to end: real processes over real DDS.
+
+The launcher runs in its own session; every test kills that process group at the end
+(the launcher itself stops its nodes, the test checks it did). DDS stays on loopback
+in this test run's ROS_DOMAIN_ID (see rosfixtures).
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import rosfixtures  # noqa: F401  (environment: LOCALHOST, the run's ROS_DOMAIN_ID)
+from rosfixtures import node_env
+
+from excavator_control.launcher import recorder_available
+from excavator_control.params import load_preset
+
+pytestmark = pytest.mark.timeout(150)
+EXCAVATOR = [sys.executable, '-m', 'excavator_control.cli']
+needs_recorder = pytest.mark.skipif(not recorder_available(),
+                                    reason='the recorder node is not installed')
+
+
+class Cli:
+    """One ``excavator`` process in its own session, reaped in :meth:`close`."""
+
+    def __init__(self, args: list[str], tmp: Path) -> None:
+        self.popen = subprocess.Popen(EXCAVATOR + args, env=node_env(tmp), text=True,
+                                      stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                      stdin=subprocess.DEVNULL, start_new_session=True)
+
+    def wait(self, timeout: float) -> tuple[int, str]:
+        try:
+            out, _ = self.popen.communicate(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            self.close()
+            out, _ = self.popen.communicate()
+            raise AssertionError(f'excavator did not finish within {timeout} s:\n{out}')
+        return self.popen.returncode, out
+
+    def close(self) -> None:
+        try:
+            os.killpg(self.popen.pid, signal.SIGKILL)
+        except (ProcessLookupError, PermissionError):
+            pass
+
+
+@pytest.fixture
+def cli(tmp_path):
+    started: list[Cli] = []
+
+    def start(*args: str) -> Cli:
+        c = Cli(list(args), tmp_path)
+        started.append(c)
+        return c
+    try:
+        yield start
+    finally:
+        for c in started:
+            c.close()
+            try:
+                c.popen.wait(5)
+            except subprocess.TimeoutExpired:
+                pass
+
+
+def _summary(out: Path) -> dict:
+    return json.loads((out / 'summary.json').read_text())
+
+
+def _all_stopped(s: dict) -> None:
+    codes = s['exit_codes']
+    assert codes and all(c is not None for c in codes.values()), codes
+
+
+def test_run_lockstep_no_record(cli, tmp_path):
+    out = tmp_path / 'run'
+    rc, text = cli('run', '--preset', 'paper_smc', '--no-record', '--no-progress', '--out',
+                   str(out), '--set', 'loop.duration=1.0').wait(90)
+    assert rc == 0, text
+    s = _summary(out)
+    assert s['status'] == 'ok' and s['mode'] == 'lockstep' and s['bag'] is None
+    t = s['timing']
+    assert t['steps'] == 1000 and t['late_steps'] == 0 and t['rtf_total'] > 0
+    assert s['controller']['answered'] == 1001 and s['controller']['rejected_total'] == 0
+    assert s['exit_codes'] == {'planner': 0, 'controller': 0, 'plant': 0}
+    cfg = load_preset('paper_smc', {'loop.duration': 1.0})
+    assert (out / 'config.yaml').read_text() == cfg.to_ros_yaml()
+    assert 'wait_for: [controller]' in (out / 'nodes.yaml').read_text()
+    assert 'real-time factor' in text and 'steps/s' in text
+    for name in ('planner', 'controller', 'plant'):
+        assert (out / 'logs' / f'{name}.log').exists()
+
+
+@needs_recorder
+def test_run_records_bag_equal_to_offline(cli, tmp_path):
+    from excavator_control.offline import simulate
+    out = tmp_path / 'run'
+    rc, text = cli('run', '--preset', 'paper_asmc', '--no-progress', '--out', str(out),
+                   '--set', 'loop.duration=1.5').wait(90)
+    assert rc == 0, text
+    s = _summary(out)
+    _all_stopped(s)
+    assert (out / 'bag').is_dir()
+    assert s['recording']['complete'], s['recording']
+    cfg = load_preset('paper_asmc', {'loop.duration': 1.5})
+    log, _ = simulate(cfg)
+    from excavator_control.analysis import load_run
+    run = load_run(out / 'bag')
+    np.testing.assert_array_equal(run.t_ns, log.t_ns)
+    np.testing.assert_array_equal(run.q, log.q)                  # bit-identical
+    np.testing.assert_array_equal(run.tau, log.tau)
+    np.testing.assert_array_equal(run.ks, log.ks)
+    assert run.tau_alignment == 'index'
+    assert s['metrics']['n_states'] == 1501
+
+
+def test_run_realtime_reports_late_steps(cli, tmp_path):
+    out = tmp_path / 'rt'
+    rc, text = cli('run', '--preset', 'paper_smc', '--mode', 'realtime', '--no-record',
+                   '--no-progress', '--out', str(out), '--set', 'loop.period=0.002',
+                   '--set', 'loop.duration=1.0').wait(60)
+    assert rc == 0, text
+    t = _summary(out)['timing']
+    assert t['steps'] == 500 and isinstance(t['late_steps'], int) and 0.0 <= t['on_time'] <= 1
+    assert t['loop_wall_s'] == pytest.approx(1.0, abs=0.1)
+    assert 'late' in text
+
+
+def test_run_bad_override_is_refused(cli, tmp_path):
+    t0 = time.monotonic()
+    rc, text = cli('run', '--preset', 'paper_smc', '--no-record', '--out',
+                   str(tmp_path / 'x'), '--set', 'controller.kp=[-1, 0, 0]').wait(30)
+    assert rc == 2 and 'controller.kp' in text and '>= 0' in text, text
+    assert time.monotonic() - t0 < 20
+    assert not (tmp_path / 'x').exists()
+
+
+def test_run_node_failure_stops_everything(cli, tmp_path):
+    out = tmp_path / 'fail'
+    rc, text = cli('run', '--preset', 'paper_smc', '--no-record', '--no-progress', '--out',
+                   str(out), '--set', 'planner.start_x=40.0', '--set', 'planner.end_x=37.0'
+                   ).wait(60)
+    assert rc == 1 and 'planner exited with 2' in text and 'out of reach' in text, text
+    s = _summary(out)
+    assert s['status'] == 'error'
+    _all_stopped(s)
+
+
+def test_run_sigint_stops_the_nodes(cli, tmp_path):
+    out = tmp_path / 'int'
+    c = cli('run', '--preset', 'paper_smc', '--mode', 'realtime', '--no-record',
+            '--no-progress', '--out', str(out), '--set', 'loop.duration=60.0')
+    plant_log = out / 'logs' / 'plant.log'
+    t_end = time.monotonic() + 30
+    while not (plant_log.exists() and 'plant: progress' in plant_log.read_text()):
+        assert time.monotonic() < t_end, 'the loop did not start'
+        assert c.popen.poll() is None
+        time.sleep(0.1)
+    os.kill(c.popen.pid, signal.SIGINT)         # the launcher only, as Ctrl-C would
+    rc, text = c.wait(30)
+    assert rc == 1, text
+    s = _summary(out)
+    assert s['status'] == 'interrupted'
+    _all_stopped(s)
+    assert s['exit_codes']['plant'] in (130, -2, 0)
+
+
+@needs_recorder
+def test_demo_writes_both_runs_and_the_report(cli, tmp_path):
+    out = tmp_path / 'demo'
+    rc, text = cli('demo', '--no-progress', '--out', str(out), '--set',
+                   'loop.duration=0.5').wait(140)
+    assert rc == 0, text
+    for preset in ('paper_smc', 'paper_asmc'):
+        s = _summary(out / preset)
+        assert s['status'] == 'ok' and s['mode'] == 'lockstep'
+        assert (out / preset / 'bag').is_dir()
+    try:
+        from excavator_control import analysis
+        has_report = hasattr(analysis, 'report')
+    except ImportError:
+        has_report = False
+    if has_report:
+        assert 'report: ' in text and (out / 'report').is_dir()

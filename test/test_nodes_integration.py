@@ -1,0 +1,465 @@
+"""Nodes over real DDS (separate processes, no mocks) and their ROS parameter interface.
+
+The lockstep runs must reproduce :func:`excavator_control.offline.simulate` exactly
+(the states on /joint_states and the commands, bit for bit; the contract asks for
+<= 1e-9 rad). Each test gets its own processes, reaped by the ``procs`` fixture even
+on failure; the test run has its own ROS_DOMAIN_ID on loopback (see rosfixtures).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import random
+import time
+
+import numpy as np
+import pytest
+
+from rosfixtures import Collector, collector, joint_states, procs  # noqa: F401
+
+from excavator_control import interfaces as itf
+from excavator_control.loop import n_steps
+from excavator_control.offline import simulate
+from excavator_control.params import (JOINTS, SECTIONS, ControllerParams, LoopParams,
+                                      load_preset)
+
+pytestmark = pytest.mark.timeout(150)
+
+
+# -- helpers -------------------------------------------------------------------------------------
+def _msg_types():
+    from diagnostic_msgs.msg import DiagnosticArray
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64MultiArray
+    return JointState, Float64MultiArray, DiagnosticArray
+
+
+def _commands(raw: list[bytes]) -> np.ndarray:
+    from excavator_control.nodes.common import decode_float64_array
+    return np.array([decode_float64_array(d) for d in raw], dtype=float)
+
+
+def _clean_states(raw: list[bytes]) -> list[tuple]:
+    """The plant's states: well-formed, joint names of the plant, first copy of each stamp."""
+    out, seen = [], set()
+    for t, names, p, v, e in joint_states(raw):
+        if list(names) != list(JOINTS) or len(p) != 3 or len(v) != 3 or \
+                not all(math.isfinite(x) for x in p + v) or t in seen:
+            continue
+        seen.add(t)
+        out.append((t, names, p, v, e))
+    return out
+
+
+def _assert_matches_offline(cfg, states: list[tuple], commands: np.ndarray) -> None:
+    log, _ = simulate(cfg)
+    n = n_steps(cfg) + 1
+    assert len(states) == n, f'{len(states)} states recorded, expected {n}'
+    t = np.array([s[0] for s in states], dtype=np.int64)
+    np.testing.assert_array_equal(t, log.t_ns)
+    q = np.array([s[2] for s in states])
+    qd = np.array([s[3] for s in states])
+    eff = np.array([s[4] for s in states])
+    assert np.max(np.abs(q - log.q)) <= 1e-9
+    assert np.max(np.abs(qd - log.qd)) <= 1e-9
+    # in fact bit-identical: the same core calls in the same order
+    np.testing.assert_array_equal(q, log.q)
+    np.testing.assert_array_equal(qd, log.qd)
+    np.testing.assert_array_equal(eff, log.effort)
+    assert commands.shape == log.tau.shape
+    np.testing.assert_array_equal(commands, log.tau)
+
+
+def _diag_names(diags: list) -> set[str]:
+    return {st.name for arr in diags for st in arr.status}
+
+
+def _run_lockstep(cfg, procs, collector, order=('planner', 'controller', 'plant'),  # noqa: F811
+                  delays=None, timeout=100.0):
+    JointState, Float64MultiArray, DiagnosticArray = _msg_types()
+    js = collector.record(itf.JOINT_STATES, JointState)
+    cmd = collector.record(itf.COMMANDS, Float64MultiArray)
+    diags = collector.record_typed(itf.DIAGNOSTICS, DiagnosticArray)
+    collector.start()
+    t0 = time.perf_counter()
+    nodes = procs.loop(cfg, order=order, delays=delays)
+    rc = nodes['plant'].wait(timeout)
+    wall = time.perf_counter() - t0
+    assert rc == 0, nodes['plant'].text()[-3000:]
+    done = nodes['plant'].json_line('plant: done ')
+    n = n_steps(cfg) + 1
+    collector.wait_until(lambda: len(js) >= n and len(cmd) >= n, 10.0, 'all states')
+    print(f'\n{cfg.preset} lockstep: {done["steps_per_s"]:.0f} steps/s, '
+          f'{wall:.2f} s wall incl. start-up')
+    return nodes, done, js, cmd, diags
+
+
+# -- fast: CDR fast path and parameter declarations (in process) ----------------------------
+def test_cdr_encoders_match_rclpy_and_rosbags():
+    from rclpy.serialization import deserialize_message
+    from excavator_control import bagio
+    from excavator_control.nodes import common as c
+    JointState, Float64MultiArray, _ = _msg_types()
+    for sizes in ((3, 3, 3), (3, 0, 3), (0, 0, 0), (2, 1, 0)):
+        enc = c.joint_state_encoder(JOINTS, sizes)
+        vals = [[random.uniform(-5, 5) for _ in range(n)] for n in sizes]
+        data = enc.encode(7_123_456_789, *[v for v in vals if v])
+        m = deserialize_message(data, JointState)
+        assert (m.header.stamp.sec, m.header.stamp.nanosec) == (7, 123_456_789)
+        assert [list(m.position), list(m.velocity), list(m.effort)] == vals
+        # byte-identical to what the offline bag writer serialises
+        ref = bagio.joint_state(7_123_456_789, JOINTS, *[v if v else None for v in vals])
+        assert data == bytes(bagio.TYPESTORE.serialize_cdr(ref, 'sensor_msgs/msg/JointState'))
+    data = c.float64_array_encoder(3).encode(None, (1.5, -2.0, 3e5))
+    assert data == bytes(bagio.TYPESTORE.serialize_cdr(bagio.float64_array([1.5, -2.0, 3e5]),
+                                                       'std_msgs/msg/Float64MultiArray'))
+    data = c.vector3_stamped_encoder().encode(1_000_000_001, (1.0, 2.0, 3.0))
+    assert data == bytes(bagio.TYPESTORE.serialize_cdr(
+        bagio.vector3_stamped(1_000_000_001, 1.0, 2.0, 3.0), 'geometry_msgs/msg/Vector3Stamped'))
+    from rosgraph_msgs.msg import Clock
+    m = deserialize_message(c.clock_encoder().encode(5_000_000_006), Clock)
+    assert (m.clock.sec, m.clock.nanosec) == (5, 6)
+
+
+def test_cdr_decoders_match_rclpy():
+    from rclpy.serialization import serialize_message
+    from std_msgs.msg import MultiArrayDimension
+    from excavator_control.nodes import common as c
+    JointState, Float64MultiArray, _ = _msg_types()
+    rnd = random.Random(3)
+    dec = c.JointStateDecoder()
+    for _ in range(500):
+        m = JointState()
+        m.header.stamp.sec = rnd.randint(-2**31, 2**31 - 1)
+        m.header.stamp.nanosec = rnd.randint(0, 999_999_999)
+        m.header.frame_id = ''.join(rnd.choice('ab\u00e9') for _ in range(rnd.randint(0, 3)))
+        m.name = [''.join(rnd.choice('xy_\u00fc') for _ in range(rnd.randint(0, 4)))
+                  for _ in range(rnd.randint(0, 4))]
+        m.position, m.velocity, m.effort = ([rnd.uniform(-1e3, 1e3) for _ in range(
+            rnd.randint(0, 4))] for _ in range(3))
+        data = serialize_message(m)
+        want = (m.header.stamp.sec, m.header.stamp.nanosec, list(m.name), tuple(m.position),
+                tuple(m.velocity), tuple(m.effort))
+        assert dec.decode(data) == want
+        assert dec.decode(data) == want          # the cached fast path
+        f = Float64MultiArray()
+        f.layout.dim = [MultiArrayDimension(label='d' * rnd.randint(0, 3), size=3, stride=3)
+                        for _ in range(rnd.randint(0, 2))]
+        f.data = [rnd.random() for _ in range(rnd.randint(0, 4))]
+        assert c.decode_float64_array(serialize_message(f)) == tuple(f.data)
+    with pytest.raises(c.CdrError):
+        dec.decode(b'\x00\x01\x00\x00garbage')
+    with pytest.raises(c.CdrError):
+        c.decode_float64_array(b'\x07\x07')
+
+
+@pytest.fixture
+def context():
+    import rclpy
+    from rclpy.signals import SignalHandlerOptions
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, signal_handler_options=SignalHandlerOptions.NO)
+    try:
+        yield ctx
+    finally:
+        rclpy.try_shutdown(context=ctx)
+
+
+def test_parameters_declared_from_dataclasses(context):
+    from rcl_interfaces.msg import ParameterType
+    from excavator_control.nodes.controller import ControllerNode
+    from excavator_control.ros_params import NODE_SECTIONS
+    node = ControllerNode('controller_decl', context=context)
+    try:
+        own = 'controller'
+        for key in NODE_SECTIONS['controller']:
+            prefix = '' if key == own else f'{key}.'
+            klass = SECTIONS[key]
+            defaults = klass()
+            for f in dataclasses.fields(klass):
+                name = prefix + f.name
+                d = node.describe_parameter(name)
+                v = node.get_parameter(name).value
+                want = getattr(defaults, f.name)
+                assert (tuple(v) if isinstance(want, tuple) else v) == want, name
+                assert d.read_only == bool(f.metadata['read_only']), name
+                assert f.metadata['doc'] in d.description, name
+                if f.metadata['unit']:
+                    assert f'[{f.metadata["unit"]}]' in d.description, name
+                if d.type == ParameterType.PARAMETER_DOUBLE and f.metadata['lo'] is not None:
+                    assert d.floating_point_range[0].from_value == f.metadata['lo'], name
+                if d.type == ParameterType.PARAMETER_INTEGER and f.metadata['hi'] is not None:
+                    assert d.integer_range[0].to_value == f.metadata['hi'], name
+        assert node.describe_parameter('loop.period').read_only
+        assert node.describe_parameter('joints').read_only
+        assert not node.describe_parameter('kp').read_only
+    finally:
+        node.destroy_node()
+
+
+def test_runtime_gain_change_keeps_state(context):
+    from rclpy.parameter import Parameter
+    from excavator_control.loop import build_plan
+    from excavator_control.nodes.controller import ControllerNode
+    cfg = load_preset('paper_asmc')
+    overrides = [Parameter(k, value=v) for k, v in cfg.controller.to_dict().items()]
+    node = ControllerNode('controller_gains', context=context, parameter_overrides=overrides)
+    try:
+        core = node.core
+        core.set_trajectory(build_plan(cfg).trajectory)
+        for k in range(50):
+            core.step(k * 1_000_000, (0.1, -0.6, -1.2), (0.0, 0.0, 0.0))
+        integral, ks = list(core.law.state.integral), list(core.law.state.ks)
+        assert any(ks)
+        res = node.set_parameters([Parameter('kp', value=[50, 60, 70])])[0]   # ints: converted
+        assert res.successful, res.reason
+        assert node.core is not core and node.core.law.params.kp == (50.0, 60.0, 70.0)
+        assert node.core.law.state.integral == integral and node.core.law.state.ks == ks
+        assert node.core.sampler is core.sampler and node.core.last_ns == 49_000_000
+        # all or none: one bad value refuses the whole request
+        res = node.set_parameters_atomically([Parameter('kp', value=[1.0, 1.0, 1.0]),
+                                              Parameter('ki', value=[-1.0, 0.0, 0.0])])
+        assert not res.successful and 'ki' in res.reason
+        assert node.core.law.params.kp == (50.0, 60.0, 70.0)
+        assert list(node.get_parameter('kp').value) == [50.0, 60.0, 70.0]
+        # SMC: Ks is the (new) constant gain
+        res = node.set_parameters_atomically([Parameter('law', value='smc'),
+                                              Parameter('ks', value=[1.0, 2.0, 3.0])])
+        assert res.successful, res.reason
+        assert node.core.law.state.ks == [1.0, 2.0, 3.0]
+        assert node.core.law.state.integral == integral
+    finally:
+        node.destroy_node()
+
+
+def test_controller_maps_joint_states_by_name(context):
+    """The same state with the joints in another order gives the same control step."""
+    from excavator_control.loop import build_plan
+    from excavator_control.nodes.common import joint_state_encoder
+    from excavator_control.nodes.controller import ControllerNode
+    cfg = load_preset('paper_smc')
+    traj = build_plan(cfg).trajectory
+    nodes = [ControllerNode(f'controller_map{i}', context=context) for i in range(2)]
+    try:
+        order = (2, 0, 1)
+        enc_a = joint_state_encoder(JOINTS, (3, 3, 3))
+        enc_b = joint_state_encoder(tuple(JOINTS[i] for i in order), (3, 3, 3))
+        for n in nodes:
+            n.core.set_trajectory(traj)
+        for k in range(5):
+            q = (0.1 + 0.01 * k, -0.6, -1.2 + 0.002 * k)
+            qd = (0.01, -0.02 * k, 0.03)
+            nodes[0]._on_state(enc_a.encode(k * 1_000_000, q, qd, (0.0,) * 3))
+            nodes[1]._on_state(enc_b.encode(k * 1_000_000, [q[i] for i in order],
+                                            [qd[i] for i in order], (0.0,) * 3))
+        assert nodes[0].answered == nodes[1].answered == 5
+        assert nodes[0].core.law.state == nodes[1].core.law.state
+        assert any(nodes[0].core.law.state.integral)
+    finally:
+        for n in nodes:
+            n.destroy_node()
+
+
+# -- real processes over DDS ------------------------------------------------------------------
+def test_lockstep_paper_smc_equals_offline(procs, collector):  # noqa: F811
+    """Full 7 s paper_smc run: states and commands bit-identical to the offline run."""
+    cfg = load_preset('paper_smc')
+    nodes, done, js, cmd, diags = _run_lockstep(cfg, procs, collector)
+    assert done['status'] == 'ok' and done['steps'] == n_steps(cfg)
+    assert done['rejected_total'] == 0 and done['ignored'] == 0
+    _assert_matches_offline(cfg, _clean_states(js), _commands(cmd))
+    collector.wait_until(lambda: {'planner: loop', 'controller: loop', 'plant: loop'}
+                         <= _diag_names(diags), 5.0, 'diagnostics of every node')
+
+
+def test_lockstep_paper_asmc_controller_started_last(procs, collector):  # noqa: F811
+    """Full 7 s paper_asmc run, controller started 1.5 s after plant and planner."""
+    cfg = load_preset('paper_asmc')
+    nodes, done, js, cmd, _ = _run_lockstep(cfg, procs, collector,
+                                            order=('plant', 'planner', 'controller'),
+                                            delays={'controller': 1.5})
+    assert done['wait_s'] > 1.0            # the plant did wait for the controller
+    _assert_matches_offline(cfg, _clean_states(js), _commands(cmd))
+
+
+def test_lockstep_planner_started_last(procs, collector):  # noqa: F811
+    """1 s run with the planner started 1 s after controller and plant."""
+    cfg = load_preset('paper_smc', {'loop.duration': 1.0})
+    _, done, js, cmd, _ = _run_lockstep(cfg, procs, collector,
+                                        order=('controller', 'plant', 'planner'),
+                                        delays={'planner': 1.0})
+    assert done['wait_s'] > 0.8
+    _assert_matches_offline(cfg, _clean_states(js), _commands(cmd))
+
+
+def test_realtime_500hz(procs, collector):  # noqa: F811
+    cfg = load_preset('paper_smc', {'loop.mode': 'realtime', 'loop.period': 0.002,
+                                    'loop.duration': 2.0})
+    JointState, Float64MultiArray, _ = _msg_types()
+    js = collector.record(itf.JOINT_STATES, JointState)
+    collector.record(itf.COMMANDS, Float64MultiArray)   # the controller waits for this
+    collector.start()
+    nodes = procs.loop(cfg)
+    t0 = time.monotonic()
+    assert nodes['plant'].wait(30) == 0, nodes['plant'].text()[-3000:]
+    done = nodes['plant'].json_line('plant: done ')
+    assert done['status'] == 'ok' and done['mode'] == 'realtime' and done['steps'] == 1000
+    for key in ('late', 'missed', 'on_time', 'tick_lateness_max_ms'):
+        assert key in done
+    assert done['loop_wall_s'] == pytest.approx(2.0, abs=0.1)
+    assert time.monotonic() - t0 < 20
+    collector.wait_until(lambda: len(js) >= 1001, 5.0, 'all states')
+    t = [s[0] for s in joint_states(js)]
+    assert t == [k * 2_000_000 for k in range(1001)]
+    print(f'\nrealtime 500 Hz: {done["on_time"]:.2%} on time, {done["late"]} late, '
+          f'{done["missed"]} missed, tick lateness max {done["tick_lateness_max_ms"]:.2f} ms')
+    assert done['on_time'] >= 0.8          # the 99.5 % target is measured by bench/bench_dds.py
+
+
+def test_bad_input_rejected_and_counted(procs, collector):  # noqa: F811
+    """Malformed states/commands are rejected and counted; the loop stays exact."""
+    cfg = load_preset('paper_smc')
+    JointState, Float64MultiArray, DiagnosticArray = _msg_types()
+    js = collector.record(itf.JOINT_STATES, JointState)
+    cmd = collector.record(itf.COMMANDS, Float64MultiArray)
+    diags = collector.record_typed(itf.DIAGNOSTICS, DiagnosticArray)
+    js_pub = collector.publisher(JointState, itf.JOINT_STATES)
+    cmd_pub = collector.publisher(Float64MultiArray, itf.COMMANDS)
+    collector.start()
+    nodes = procs.loop(cfg)
+    collector.wait_until(lambda: len(js) >= 300, 30.0, 'the loop to run')
+
+    def matched(pub, topic: str, node: str) -> bool:
+        # our graph knows the node's reader and every known reader matched our writer (a
+        # volatile reader that matches later skips what was sent before)
+        infos = collector.node.get_subscriptions_info_by_topic(topic)
+        return node in {i.node_name for i in infos} and pub.get_subscription_count() >= len(infos)
+    try:
+        collector.wait_until(lambda: matched(js_pub, itf.JOINT_STATES, 'controller')
+                             and matched(cmd_pub, itf.COMMANDS, 'plant'), 10.0,
+                             'test publishers to match')
+    except AssertionError as exc:
+        g = collector.node.get_subscriptions_info_by_topic
+        raise AssertionError(
+            f'{exc}: {itf.JOINT_STATES} {[i.node_name for i in g(itf.JOINT_STATES)]} '
+            f'matched {js_pub.get_subscription_count()}, {itf.COMMANDS} '
+            f'{[i.node_name for i in g(itf.COMMANDS)]} matched {cmd_pub.get_subscription_count()}'
+            ) from None
+    time.sleep(0.1)
+    assert nodes['plant'].returncode is None, 'the loop ended before the test input'
+
+    def state(names, pos, vel, t_ns):
+        m = JointState()
+        m.header.stamp.sec, m.header.stamp.nanosec = divmod(t_ns, 1_000_000_000)
+        m.name, m.position, m.velocity = list(names), list(pos), list(vel)
+        return m
+    future = 60_000_000_000
+    bad_states = [
+        ('non_finite', state(JOINTS, [math.nan, 0.0, 0.0], [0.0] * 3, future)),
+        ('names', state(['a', 'b', 'c'], [0.0] * 3, [0.0] * 3, future)),
+        ('names', state(JOINTS[:2], [0.0] * 2, [0.0] * 2, future)),
+        ('names', state(list(JOINTS) + ['swing_joint'], [0.0] * 4, [0.0] * 4, future)),
+        ('lengths', state(JOINTS, [0.0] * 2, [0.0] * 3, future)),
+        ('backwards', state(JOINTS, [0.1, -0.6, -1.2], [0.0] * 3, 0)),
+    ]
+    for _, m in bad_states:
+        js_pub.publish(m)
+    js_pub.publish(b'\x00\x01\x00\x00 not a JointState')             # malformed CDR
+    cmd_pub.publish(Float64MultiArray(data=[math.nan, 0.0, 0.0]))
+    cmd_pub.publish(Float64MultiArray(data=[1.0, 2.0]))
+    assert nodes['plant'].wait(60) == 0, nodes['plant'].text()[-3000:]
+    plant = nodes['plant'].json_line('plant: done ')
+    assert plant['status'] == 'ok' and plant['steps'] == n_steps(cfg)
+    assert plant['rejected'] == {'non_finite': 1, 'lengths': 1}
+    # the controller's counts: on /diagnostics and in its final report
+    want = {'names': 3, 'lengths': 1, 'non_finite': 1, 'backwards': 1, 'malformed': 1}
+
+    last: dict[str, str] = {}
+
+    def counted() -> bool:
+        for arr in list(diags):
+            for st in arr.status:
+                if st.name == 'controller: loop':
+                    last.update({kv.key: kv.value for kv in st.values})
+                    if all(last.get(f'rejected_{k}') == str(n) for k, n in want.items()):
+                        return True
+        return False
+    try:
+        collector.wait_until(counted, 8.0, 'controller diagnostics with the rejected counts')
+    except AssertionError as exc:
+        raise AssertionError(f'{exc}; last controller diagnostics: {last}') from None
+    assert procs.stop(nodes['controller']) == 0
+    report = nodes['controller'].json_line('controller: done ')
+    assert report['rejected'] == want
+    assert 'state rejected (names' in nodes['controller'].text()
+    n = n_steps(cfg) + 1
+    collector.wait_until(lambda: len(cmd) >= n + 2, 5.0, 'all commands')
+    states = _clean_states(js)
+    cmds = _commands([c for c in cmd if len(c) == 44])    # drop the 2-value one
+    cmds = cmds[np.all(np.isfinite(cmds), axis=1)]
+    _assert_matches_offline(cfg, states, cmds)
+
+
+def test_parameter_services_refuse_bad_values(procs, collector, tmp_path):  # noqa: F811
+    """Set parameters of a running controller through its services."""
+    from rclpy.parameter import Parameter
+    from rclpy.parameter_client import AsyncParameterClient
+    from rosfixtures import write_params
+    cfg = load_preset('paper_smc')
+    config, extra = write_params(tmp_path, cfg)
+    ctrl = procs.node('controller', cfg, config, extra)
+    client = AsyncParameterClient(collector.node, 'controller')
+    collector.start()
+    assert client.wait_for_services(timeout_sec=20.0), ctrl.text()
+
+    def result(fut, timeout=10.0):
+        collector.wait_until(fut.done, timeout, 'the parameter service')
+        return fut.result()
+
+    def set_one(name, value):
+        return result(client.set_parameters([Parameter(name, value=value)])).results[0]
+
+    r = set_one('kp', [-1.0, 100.0, 100.0])
+    assert not r.successful and 'controller.kp' in r.reason and '>= 0' in r.reason
+    r = set_one('kp', 'abc')
+    assert not r.successful and 'type' in r.reason.lower()
+    r = set_one('kp', [1.0, 2.0])
+    assert not r.successful and '3 values' in r.reason
+    r = set_one('law', 'pid')
+    assert not r.successful and 'smc' in r.reason
+    r = set_one('loop.period', 0.002)
+    assert not r.successful and 'read-only' in r.reason
+    r = set_one('lambda_', [0.0, 5.0, 5.0])
+    assert not r.successful and '> 0' in r.reason
+    r = result(client.set_parameters_atomically([Parameter('kp', value=[1.0, 1.0, 1.0]),
+                                                 Parameter('ks', value=[-5.0, 0.0, 0.0])]))
+    assert not r.result.successful and 'controller.ks' in r.result.reason
+    got = result(client.get_parameters(['kp'])).values[0].double_array_value
+    assert list(got) == [100.0, 100.0, 100.0]
+    r = set_one('kp', [50, 50, 50])                                   # integers: accepted
+    assert r.successful, r.reason
+    got = result(client.get_parameters(['kp'])).values[0].double_array_value
+    assert list(got) == [50.0, 50.0, 50.0]
+    assert ctrl.returncode is None
+    assert 'parameter change refused' in ctrl.text()
+
+
+@pytest.mark.parametrize('node, args, needle', [       # node-specific -p beats the file
+    ('controller', ['-p', 'controller:kp:=[-1.0, 1.0, 1.0]'], 'controller.kp'),
+    ('controller', ['-p', 'controller:law:=pid'], 'controller.law'),
+    ('plant', ['-p', 'plant:loop.period:=0.0'], 'loop.period'),
+    ('planner', ['-p', 'planner:start_x:=40.0', '-p', 'planner:end_x:=37.0'], 'out of reach'),
+])
+def test_bad_startup_parameters_exit_nonzero(procs, tmp_path, node, args, needle):  # noqa: F811
+    from rosfixtures import write_params
+    cfg = load_preset('paper_smc')
+    config, extra = write_params(tmp_path, cfg)
+    p = procs.node(node, cfg, config, extra, args)
+    assert p.wait(30) == 2, p.text()
+    assert 'parameter error' in p.text() and needle in p.text()
+
+
+def test_loop_params_are_read_only():
+    assert all(f.metadata['read_only'] for f in dataclasses.fields(LoopParams))
+    assert next(f for f in dataclasses.fields(ControllerParams)
+                if f.name == 'joints').metadata['read_only']
