@@ -61,8 +61,14 @@ def make_bag(preset: str, sets: dict[str, Any], out: Path, mode: str) -> Path:
             log, plan = simulate(cfg)
             write_bag(bag, cfg, log, plan)
         return bag
-    from .launcher import run_closed_loop
-    return run_closed_loop(preset, sets, out, mode=mode)
+    from .launcher import run_loop
+    bag = out / 'bag'
+    if not bag.exists():
+        summary = run_loop(load_preset(preset, {**sets, 'loop.mode': mode}), out,
+                           progress=False, print_fn=lambda *a: None)
+        if summary.get('status') != 'ok':
+            raise RuntimeError(f'{preset} {sets}: the DDS run failed: {summary.get("status")}')
+    return bag
 
 
 def evaluate(periods: tuple[float, ...], out: Path, mode: str,
