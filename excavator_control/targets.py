@@ -61,14 +61,24 @@ def make_bag(preset: str, sets: dict[str, Any], out: Path, mode: str) -> Path:
             log, plan = simulate(cfg)
             write_bag(bag, cfg, log, plan)
         return bag
+    import shutil
+
+    from .analysis import load_run
     from .launcher import run_loop
     bag = out / 'bag'
-    if not bag.exists():
-        summary = run_loop(load_preset(preset, {**sets, 'loop.mode': mode}), out,
-                           progress=False, print_fn=lambda *a: None)
-        if summary.get('status') != 'ok':
-            raise RuntimeError(f'{preset} {sets}: the DDS run failed: {summary.get("status")}')
-    return bag
+    for attempt in range(3):
+        if not bag.exists():
+            summary = run_loop(load_preset(preset, {**sets, 'loop.mode': mode}), out,
+                               progress=False, print_fn=lambda *a: None)
+            if summary.get('status') != 'ok':
+                raise RuntimeError(f'{preset} {sets}: the DDS run failed: {summary.get("status")}')
+        # a recorder starved of CPU can lose samples: only a complete recording is used
+        if load_run(bag).tau_alignment == 'index':
+            return bag
+        print(f'{preset} {sets}: incomplete recording (attempt {attempt + 1}), running again')
+        shutil.rmtree(out)
+        out.mkdir(parents=True)
+    raise RuntimeError(f'{preset} {sets}: three incomplete recordings; is the machine busy?')
 
 
 def evaluate(periods: tuple[float, ...], out: Path, mode: str,
