@@ -129,13 +129,15 @@ def loop_run(preset: str, overrides: dict, record: bool, rt_priority: int = 0) -
     return s
 
 
-def whole_run(env: dict[str, str]) -> float:
+def whole_run(env: dict[str, str], record: bool = True) -> float:
     with tempfile.TemporaryDirectory(prefix='bench_dds_') as tmp:
         t0 = time.perf_counter()
         r = subprocess.run([sys.executable, '-m', 'excavator_control.cli', 'run', '--preset',
                             'paper_smc', '--set', 'loop.duration=6.0', '--no-progress',
-                            '--out', str(Path(tmp) / 'run')], env=env, capture_output=True,
-                           text=True, timeout=300, start_new_session=True)
+                            '--out', str(Path(tmp) / 'run')] + ([] if record else
+                                                                ['--no-record']),
+                           env=env, capture_output=True, text=True, timeout=300,
+                           start_new_session=True)
         wall = time.perf_counter() - t0
     if r.returncode:
         raise RuntimeError(f'excavator run failed:\n{r.stdout}\n{r.stderr}')
@@ -166,12 +168,25 @@ def machine() -> str:
             f'Python loop of 3e6 additions {calibration():.2f} s')
 
 
-def write_section(text: str) -> Path:
+HISTORY = '- run '
+
+
+def write_section(text: str, summary: str) -> Path:
+    """Rewrite our section; keep the summary lines of the last runs (the machine is shared
+    and its speed varies, so one run alone says little)."""
     path = ROOT / 'docs' / 'BENCHMARKS.md'
     path.parent.mkdir(exist_ok=True)
     old = path.read_text() if path.exists() else '# Benchmarks\n'
-    block = f'<!-- {MARK} -->\n{text.rstrip()}\n<!-- /{MARK} -->'
     start, end = f'<!-- {MARK} -->', f'<!-- /{MARK} -->'
+    history = []
+    if start in old and end in old:
+        body = old[old.index(start):old.index(end)]
+        history = [ln for ln in body.splitlines() if ln.startswith(HISTORY)]
+    history = (history + [f'{HISTORY}{summary}'])[-6:]
+    text = (text.rstrip() + '\n\nLast runs (oldest first; each: lockstep with recorder, whole '
+            'run, realtime 500 Hz / 1 kHz, then the same with SCHED_FIFO):\n\n'
+            + '\n'.join(history))
+    block = f'{start}\n{text}\n{end}'
     if start in old and end in old:
         a, b = old.index(start), old.index(end) + len(end)
         new = old[:a] + block + old[b:]
@@ -218,9 +233,15 @@ def main(argv: list[str]) -> int:
 
     walls = []
     for _ in range(args.repeat):
-        walls.append(whole_run(env))
-        print(f'3. excavator run (6 s, recorded): {walls[-1]:.2f} s wall, real-time factor '
-              f'{6.0 / walls[-1]:.2f}', flush=True)
+        walls.append(whole_run(env, record=rec))
+        print(f'3. excavator run (6 s{", recorded" if rec else ""}): {walls[-1]:.2f} s wall, '
+              f'real-time factor {6.0 / walls[-1]:.2f}', flush=True)
+    walls_nr = []
+    if rec:
+        for _ in range(args.repeat):
+            walls_nr.append(whole_run(env, record=False))
+            print(f'3. excavator run (6 s, --no-record): {walls_nr[-1]:.2f} s wall, real-time '
+                  f'factor {6.0 / walls_nr[-1]:.2f}', flush=True)
 
     rt_rows = []
     for prio in (0, 10):
@@ -262,10 +283,14 @@ def main(argv: list[str]) -> int:
         lines.append(f'| lockstep, without recorder | {med(lock_nr):.0f} steps/s '
                      f'({", ".join(f"{x:.0f}" for x in lock_nr)}) | |')
     lines += [
-        f'| `excavator run --preset paper_smc --set loop.duration=6.0` (recorded, start-up '
-        f'incl.) | {wall_m:.2f} s wall = {rtf:.2f}x real time '
+        f'| `excavator run --preset paper_smc --set loop.duration=6.0` (process start to '
+        f'exit{", recorded" if rec else ""}) | {wall_m:.2f} s wall = {rtf:.2f}x real time '
         f'({", ".join(f"{w:.2f}" for w in walls)} s) | >= 1.5x: {ok(rtf >= 1.5)} |',
     ]
+    if walls_nr:
+        w = med(walls_nr)
+        lines.append(f'| the same with `--no-record` | {w:.2f} s wall = {6.0 / w:.2f}x real time '
+                     f'({", ".join(f"{x:.2f}" for x in walls_nr)} s) | |')
     for per, prio, p in rt_rows:
         target = (0.995 if per == 0.002 else 0.98) if not prio else None
         tgt = (f'>= {target:.1%}: {ok(p["on_time"] >= target)}' if target is not None
@@ -277,9 +302,13 @@ def main(argv: list[str]) -> int:
               '"On time": the command answering state k arrived before the tick of state '
               'k+1. The machine is shared: figures vary with its load (see the load average).']
     text = '\n'.join(lines)
+    fifo = [p['on_time'] for per, pr, p in rt_rows if pr]
+    short = (f'{time.strftime("%Y-%m-%d %H:%M")}: {lock_m:.0f} steps/s, {rtf:.2f}x, '
+             f'{on500:.2%} / {on1k:.2%}, FIFO {" / ".join(f"{x:.2%}" for x in fifo)} '
+             f'(load {os.getloadavg()[0]:.2f}, RTT median {rt["median_us"]:.0f} us)')
     print('\n' + text)
     if not args.no_write:
-        print(f'\nwritten to {write_section(text)}')
+        print(f'\nwritten to {write_section(text, short)}')
     print(f'\nsummary: lockstep {lock_m:.0f} steps/s, whole run {rtf:.2f}x real time, '
           f'realtime on time {on500:.2%} at 500 Hz, {on1k:.2%} at 1 kHz')
     return 0

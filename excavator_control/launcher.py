@@ -11,8 +11,9 @@
 2. starts planner, controller, plant and (unless ``--no-record``) the recorder, each
    ``[python, -m, module, --ros-args, --params-file DIR/config.yaml, --params-file
    DIR/nodes.yaml, -r, __node:=NAME]`` in its own session (process group), with
-   ``use_sim_time:=true`` in lockstep (the plant publishes /clock); the recorder gets
-   ``-p output:=DIR/bag -p storage:=mcap -p run_config:=DIR/config.yaml``;
+   ``use_sim_time:=true`` in lockstep for the controller (the plant publishes /clock; see
+   :data:`SIM_TIME_NODES` for why not the planner); the recorder gets ``-p output:=DIR/bag
+   -p storage:=mcap -p run_config:=DIR/config.yaml -p use_sim_time:=true``;
 3. shows a progress bar on the plant's simulated time (read from the plant's stdout),
    waits for the plant to finish, holds briefly so the recorder gets the last messages,
    stops every process (SIGINT, then SIGTERM, then SIGKILL, each after a timeout);
@@ -38,7 +39,7 @@ import subprocess
 import sys
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
@@ -51,6 +52,11 @@ NODE_MODULES = {
     'recorder': 'excavator_control.nodes.recorder',
 }
 HOLD_S = 0.2            # after the plant is done, before stopping (the recorder drains too)
+#: Nodes on the plant's /clock in lockstep (the recorder: in both modes). Not the planner:
+#: it has no time-dependent behaviour (the trajectory's stamp is planner.start_time), and
+#: on sim time it would wake up for every /clock message for nothing; measured on the
+#: 2-CPU test machine, that costs ~20 % of the lockstep rate (1600 -> 1950 steps/s).
+SIM_TIME_NODES = ('controller', 'recorder')
 STOP_TIMEOUTS = (6.0, 3.0)   # SIGINT -> SIGTERM -> SIGKILL
 
 
@@ -162,14 +168,12 @@ def node_command(name: str, cfg: RunConfig, config: Path, extra: Path, out: Path
     lockstep = cfg.loop.mode == 'lockstep'
     cmd = [python, '-m', NODE_MODULES[name], '--ros-args']
     if name == 'recorder':
-        cmd += ['-r', '__node:=recorder', '-p', f'output:={out / "bag"}', '-p', 'storage:=mcap',
-                '-p', f'run_config:={config}']
         # the plant publishes /clock in both modes: the recorder stamps unstamped messages
         # (the commands) with plant time
-        cmd += ['-p', 'use_sim_time:=true']
-        return cmd
+        return cmd + ['-r', '__node:=recorder', '-p', f'output:={out / "bag"}', '-p',
+                      'storage:=mcap', '-p', f'run_config:={config}', '-p', 'use_sim_time:=true']
     cmd += ['--params-file', str(config), '--params-file', str(extra), '-r', f'__node:={name}']
-    if lockstep and name != 'plant':
+    if lockstep and name in SIM_TIME_NODES:
         cmd += ['-p', 'use_sim_time:=true']
     return cmd
 
@@ -180,13 +184,16 @@ class Proc:
     name: str
     popen: subprocess.Popen
     log: Path
-    lines: list[str] = field(default_factory=list)
 
     @property
     def pid(self) -> int:
         return self.popen.pid
 
     def signal_group(self, sig: int) -> None:
+        """Signal the process group of a process we started (each runs in its own session),
+        never one whose leader was reaped: its id could belong to someone else by now."""
+        if self.popen.poll() is not None:
+            return
         try:
             os.killpg(self.popen.pid, sig)
         except (ProcessLookupError, PermissionError):
@@ -223,8 +230,11 @@ def stop(procs: Sequence[Proc], timeouts: tuple[float, float] = STOP_TIMEOUTS) -
                 p.popen.wait(max(0.0, t_end - time.monotonic()))
             except subprocess.TimeoutExpired:
                 pass
-    for p in procs:                       # reap stragglers of the group (re-exec'd children)
-        p.signal_group(signal.SIGKILL)
+    for p in procs:
+        try:
+            p.popen.wait(2.0)
+        except subprocess.TimeoutExpired:
+            pass
     return {p.name: p.popen.returncode for p in procs}
 
 
@@ -264,6 +274,16 @@ class PlantReader(threading.Thread):
 # -- one run -------------------------------------------------------------------------------------
 class RunFailed(RuntimeError):
     pass
+
+
+def _raise_on_sigterm() -> Any:
+    """SIGTERM ends a run like Ctrl-C (the nodes are stopped); returns the old handler."""
+    def handler(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt
+    try:
+        return signal.signal(signal.SIGTERM, handler)
+    except ValueError:        # not the main thread
+        return None
 
 
 def run_loop(cfg: RunConfig, out: Path, record: bool = True, progress: bool = True,
@@ -308,6 +328,8 @@ def run_loop(cfg: RunConfig, out: Path, record: bool = True, progress: bool = Tr
         'ros_domain_id': env['ROS_DOMAIN_ID']}
     status = 'error'
     error = ''
+    old_term = _raise_on_sigterm()
+    reader: PlantReader | None = None
     try:
         for name in names:
             e = rt_env if name == 'controller' else env
@@ -316,6 +338,8 @@ def run_loop(cfg: RunConfig, out: Path, record: bool = True, progress: bool = Tr
         plant = spawn('plant', node_command('plant', cfg, config, extra, out, python), rt_env,
                       logs / 'plant.log', capture=True)
         procs.append(plant)
+        # for whoever has to clean up after a launcher that was killed (the tests do)
+        (logs / 'pids.json').write_text(json.dumps({p.name: p.pid for p in procs}) + '\n')
         if progress:
             try:
                 from tqdm import tqdm
@@ -374,28 +398,35 @@ def run_loop(cfg: RunConfig, out: Path, record: bool = True, progress: bool = Tr
         finally:
             if old is not None:
                 signal.signal(signal.SIGINT, old)
-    t_all = time.perf_counter()
+            if old_term is not None:
+                signal.signal(signal.SIGTERM, old_term)
+    t_stopped = time.perf_counter()
     summary['status'] = status
     if error:
         summary['error'] = error
     summary['exit_codes'] = codes
     summary['controller'] = _controller_report(logs / 'controller.log')
+    if not summary.get('plant') and reader is not None:
+        reader.join(2.0)                  # an interrupted plant still reports on stdout
+        summary['plant'] = reader.done or {}
     plant_done = summary.get('plant') or {}
     summary['timing'] = {
-        'wall_s': t_all - t0,
+        'wall_s': t_stopped - t0,
         'wall_to_plant_done_s': t_plant - t0,
+        'stop_s': t_stopped - t_plant,
         'startup_s': plant_done.get('wait_s'),
         'loop_wall_s': plant_done.get('loop_wall_s'),
         'steps': plant_done.get('steps'),
         'steps_per_s': plant_done.get('steps_per_s'),
         'rtf_loop': plant_done.get('rtf'),
-        'rtf_total': duration / (t_all - t0) if status == 'ok' else None,
+        'rtf_total': duration / (t_stopped - t0) if status == 'ok' else None,
         'late_steps': plant_done.get('late'),
         'missed_steps': plant_done.get('missed'),
         'on_time': plant_done.get('on_time'),
     }
     if status == 'ok' and record:
         m = summary['metrics'] = _metrics(out / 'bag', print_fn)
+        summary['timing']['metrics_s'] = time.perf_counter() - t_stopped
         if m and 'n_states' in m:
             published = plant_done.get('states')
             summary['recording'] = {'states_in_bag': m['n_states'], 'states_published': published,
@@ -436,10 +467,11 @@ def format_summary(s: dict[str, Any]) -> str:
 
     def f(v: Any, spec: str) -> str:
         return '-' if v is None else format(v, spec)
-    lines.append(f'  wall {f(t.get("wall_s"), ".2f")} s (start-up {f(t.get("startup_s"), ".2f")}'
-                 f' s, loop {f(t.get("loop_wall_s"), ".2f")} s), real-time factor '
-                 f'{f(t.get("rtf_total"), ".2f")} whole run / {f(t.get("rtf_loop"), ".2f")} loop,'
-                 f' {f(t.get("steps_per_s"), ".0f")} steps/s')
+    lines.append(f'  wall {f(t.get("wall_s"), ".2f")} s (until connected '
+                 f'{f(t.get("startup_s"), ".2f")} s after the plant started, loop '
+                 f'{f(t.get("loop_wall_s"), ".2f")} s, stop {f(t.get("stop_s"), ".2f")} s), '
+                 f'real-time factor {f(t.get("rtf_total"), ".2f")} whole run / '
+                 f'{f(t.get("rtf_loop"), ".2f")} loop, {f(t.get("steps_per_s"), ".0f")} steps/s')
     lines.append(f'  steps {t.get("steps")}, late {t.get("late_steps")}, missed '
                  f'{t.get("missed_steps")}, on time {f(t.get("on_time"), ".2%")}')
     c = s.get('controller') or {}

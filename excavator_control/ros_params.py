@@ -292,7 +292,10 @@ def node_extra_parameters(cfg: RunConfig, recorders: tuple[str, ...] = (),
     return {
         'planner': {'joints': list(cfg.controller.joints)},
         'controller': {'planner': dict(task), 'sync': ctrl_sync},
-        'plant': {'planner': dict(task), 'sync': {'wait_for': [controller, *recorders]}},
+        # with a recorder, hold the connections 0.5 s instead of 0.2 s before state 0: only
+        # the recorder sees when its readers have matched the writers (reader side)
+        'plant': {'planner': dict(task), 'sync': {'wait_for': [controller, *recorders],
+                                                  'settle': 0.5 if recorders else 0.2}},
     }
 
 

@@ -8,7 +8,7 @@ For a full ROS 2 install (launch_ros)::
 The same nodes, parameters and environment as ``excavator run`` (which needs no
 launch_ros and adds progress, shutdown and a summary): ``out/config.yaml``
 (``RunConfig.to_ros_yaml()``) and ``out/nodes.yaml`` (task for controller and plant,
-start-up sync), ``use_sim_time`` in lockstep, DDS on loopback
+start-up sync), ``use_sim_time`` in lockstep for controller and recorder, DDS on loopback
 (``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` unless set). The run ends when the plant
 exits.
 """
@@ -40,7 +40,7 @@ def _nodes(context, *args, **kwargs):
     config, extra = out / 'config.yaml', out / 'nodes.yaml'
     config.write_text(cfg.to_ros_yaml())
     extra.write_text(extra_params_yaml(cfg, recorders=('recorder',) if record else ()))
-    sim = [{'use_sim_time': cfg.loop.mode == 'lockstep'}]
+    sim = [{'use_sim_time': cfg.loop.mode == 'lockstep'}]    # controller (see SIM_TIME_NODES)
     env = ensure_ros_env(dict(os.environ))
     actions = [SetEnvironmentVariable(k, env[k]) for k in
                ('ROS_AUTOMATIC_DISCOVERY_RANGE', 'FASTRTPS_DEFAULT_PROFILES_FILE') if k in env]
@@ -49,7 +49,7 @@ def _nodes(context, *args, **kwargs):
                  parameters=params, output='screen')
     actions += [
         Node(package='excavator_control', executable='planner', name='planner',
-             parameters=params + sim, output='screen'),
+             parameters=params, output='screen'),
         Node(package='excavator_control', executable='controller', name='controller',
              parameters=params + sim, output='screen'),
         plant,

@@ -95,6 +95,10 @@ class Proc:
                              f'{self.text()[-3000:]}')
 
     def signal_group(self, sig: int) -> None:
+        """Signal the process group of a process we started (each runs in its own session),
+        never one whose leader was reaped: its id could belong to someone else by now."""
+        if self.popen.poll() is not None:
+            return
         try:
             os.killpg(self.popen.pid, sig)
         except (ProcessLookupError, PermissionError):
@@ -165,8 +169,39 @@ class Processes:
                 pass
 
 
+def kill_pid_file(path: Path) -> None:
+    """SIGKILL the process groups listed in a launcher's ``<out>/logs/pids.json`` that are
+    still there (after a launcher that did not stop them itself, e.g. killed by a test
+    timeout) — only processes whose command line names that run's directory, so a process
+    id reused by someone else is never touched."""
+    out = str(path.parent.parent)
+    try:
+        pids = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return
+    for pid in pids.values():
+        try:
+            cmdline = Path(f'/proc/{int(pid)}/cmdline').read_bytes().replace(b'\0', b' ')
+        except (OSError, ValueError):
+            continue                                  # gone
+        if out.encode() not in cmdline:
+            continue
+        try:
+            os.killpg(int(pid), signal.SIGKILL)
+        except (ProcessLookupError, PermissionError):
+            pass
+
+
 class Collector:
-    """An rclpy node (own context) that records raw CDR of topics and publishes test input."""
+    """An rclpy node (own context) that records raw CDR of topics and publishes test input.
+
+    Start-up like a recorder must do it: a reliable *volatile* reader only gets what a
+    writer sends after the reader has matched it, and only the reader's process can see
+    that. So the /joint_states reader (which the plant waits for before state 0) is
+    created last, by the spin thread, once every other recorded topic has a matched
+    publisher on our side and our graph knows the /joint_states writer (so the new reader
+    matches it at once).
+    """
 
     def __init__(self, name: str = 'collector') -> None:
         import rclpy
@@ -180,6 +215,8 @@ class Collector:
         self.typed: dict[str, list[Any]] = {}
         self._stop = False
         self._thread: threading.Thread | None = None
+        self._subs: dict[str, Any] = {}
+        self._deferred: tuple | None = None
 
     def start(self) -> 'Collector':
         """Spin in a thread; create subscriptions and publishers before this."""
@@ -191,18 +228,43 @@ class Collector:
     def _spin(self) -> None:
         while not self._stop:
             try:
-                self.executor.spin_once(timeout_sec=0.05)
+                if self._deferred is not None:
+                    self._arm()
+                self.executor.spin_once(timeout_sec=0.01 if self._deferred else 0.05)
             except Exception:  # noqa: BLE001 - shutdown races
                 if self._stop:
                     return
                 raise
 
+    def _arm(self) -> None:
+        """Create the deferred /joint_states reader once everything else is connected."""
+        from excavator_control import interfaces as itf
+        me = self.node.get_name()
+
+        def others(topic: str) -> list:
+            return [i for i in self.node.get_publishers_info_by_topic(topic)
+                    if i.node_name != me]
+        for topic, sub in self._subs.items():
+            if not others(topic) or sub.get_publisher_count() < \
+                    len(self.node.get_publishers_info_by_topic(topic)):
+                return
+        if not others(itf.JOINT_STATES):
+            return
+        msg_type, cb, qos = self._deferred
+        self._deferred = None
+        self.node.create_subscription(msg_type, itf.JOINT_STATES, cb, qos, raw=True)
+
     def record(self, topic: str, msg_type: Any, depth: int = 20000) -> list[bytes]:
         from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+        from excavator_control import interfaces as itf
         store = self.data.setdefault(topic, [])
         qos = QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.VOLATILE)
-        self.node.create_subscription(msg_type, topic, store.append, qos, raw=True)
+        if topic == itf.JOINT_STATES:
+            self._deferred = (msg_type, store.append, qos)
+        else:
+            self._subs[topic] = self.node.create_subscription(
+                msg_type, topic, store.append, qos, raw=True)
         return store
 
     def record_typed(self, topic: str, msg_type: Any, qos: Any = None) -> list[Any]:
@@ -271,4 +333,4 @@ def collector():
 
 
 __all__ = ['Collector', 'DOMAIN_ID', 'NODE_MODULES', 'PYTHON', 'Proc', 'Processes',
-           'collector', 'joint_states', 'node_env', 'procs', 'write_params']
+           'collector', 'joint_states', 'kill_pid_file', 'node_env', 'procs', 'write_params']

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 import rosfixtures  # noqa: F401  (environment: LOCALHOST, the run's ROS_DOMAIN_ID)
-from rosfixtures import node_env
+from rosfixtures import kill_pid_file, node_env
 
 from excavator_control.launcher import recorder_available
 from excavator_control.params import load_preset
@@ -30,9 +30,11 @@ needs_recorder = pytest.mark.skipif(not recorder_available(),
 
 
 class Cli:
-    """One ``excavator`` process in its own session, reaped in :meth:`close`."""
+    """One ``excavator`` process in its own session, reaped in :meth:`close` (with the
+    nodes it started, from its ``logs/pids.json``, should it not have stopped them)."""
 
     def __init__(self, args: list[str], tmp: Path) -> None:
+        self.out = Path(args[args.index('--out') + 1]) if '--out' in args else None
         self.popen = subprocess.Popen(EXCAVATOR + args, env=node_env(tmp), text=True,
                                       stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                                       stdin=subprocess.DEVNULL, start_new_session=True)
@@ -47,10 +49,19 @@ class Cli:
         return self.popen.returncode, out
 
     def close(self) -> None:
-        try:
-            os.killpg(self.popen.pid, signal.SIGKILL)
-        except (ProcessLookupError, PermissionError):
-            pass
+        if self.popen.poll() is None:
+            try:
+                os.killpg(self.popen.pid, signal.SIGKILL)
+            except (ProcessLookupError, PermissionError):
+                pass
+            try:
+                self.popen.wait(5)
+            except subprocess.TimeoutExpired:
+                pass
+        if self.out is not None:
+            for pids in [self.out / 'logs' / 'pids.json',
+                         *self.out.glob('*/logs/pids.json')]:          # demo: two runs
+                kill_pid_file(pids)
 
 
 @pytest.fixture

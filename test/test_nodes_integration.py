@@ -35,8 +35,16 @@ def _msg_types():
 
 
 def _commands(raw: list[bytes]) -> np.ndarray:
+    """The commands answering states (the controller's HOLD output, which answers none and
+    the lockstep plant ignores, is left out)."""
     from excavator_control.nodes.common import decode_float64_array
-    return np.array([decode_float64_array(d) for d in raw], dtype=float)
+    try:
+        from excavator_control.nodes.controller import is_hold_output
+    except ImportError:
+        def is_hold_output(data: bytes) -> bool:
+            return False
+    return np.array([decode_float64_array(d) for d in raw if not is_hold_output(d)],
+                    dtype=float)
 
 
 def _clean_states(raw: list[bytes]) -> list[tuple]:

@@ -41,7 +41,8 @@ from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile,  # noqa: E40
 
 # -- QoS -------------------------------------------------------------------------------------
 #: Per-step streams (states, commands, controller outputs, soil force): reliable, volatile.
-#: The writer history is deep so that a slow reader (a recorder) gets every sample re-sent.
+#: The writer history is deep so that a sample a slow reader (a recorder) has not yet
+#: acknowledged can still be re-sent.
 STREAM_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
                         reliability=ReliabilityPolicy.RELIABLE,
                         durability=DurabilityPolicy.VOLATILE)
@@ -61,18 +62,11 @@ DIAG_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
                       reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.VOLATILE)
 
-#: Per-step topics a recorder is expected to subscribe to (the plant waits for them).
-STEP_TOPICS = (itf.JOINT_STATES, itf.COMMANDS, itf.REFERENCE, itf.SLIDING, itf.GAINS, itf.SOIL)
-
 
 # -- stamps and messages -----------------------------------------------------------------------
 def stamp_ns(stamp: Any) -> int:
     """builtin_interfaces/Time -> integer ns (sec*1e9 + nanosec, exact)."""
     return stamp.sec * NS + stamp.nanosec
-
-
-def set_stamp(stamp: Any, t_ns: int) -> None:
-    stamp.sec, stamp.nanosec = divmod(t_ns, NS)
 
 
 def time_msg(t_ns: int):
