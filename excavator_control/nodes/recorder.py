@@ -52,6 +52,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 import rclpy
+from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -121,6 +122,10 @@ def qos_for(topic: str) -> QoSProfile:
                       durability=DurabilityPolicy.VOLATILE)
 
 
+#: per-step topics whose publishers the recorder waits for before it subscribes to states
+GATE_TOPICS = (itf.COMMANDS, itf.REFERENCE, itf.SLIDING, itf.GAINS, itf.SOIL)
+
+
 class Recorder(Node):
     """Subscribes to the topics (raw CDR) and writes them to a :class:`SplitBagWriter`."""
 
@@ -150,13 +155,36 @@ class Recorder(Node):
         self.received = 0
         self._config_written = self.config_text is None
         self._subs = []
-        for topic, msgtype in self.topics.items():
-            cls = message_class(msgtype)
-            cb = self._callback(topic, has_header(cls))
-            self._subs.append(self.create_subscription(cls, topic, cb, qos_for(topic), raw=True))
+        for topic in self.topics:
+            if topic != itf.JOINT_STATES:
+                self._subscribe(topic)
+        # /joint_states last: the plant publishes state 0 once we are subscribed to it, so
+        # first let the other readers match their publishers (as far as we can see them)
+        self._gate = None
+        if itf.JOINT_STATES in self.topics:
+            self._gate_start = time.monotonic()
+            # a steady clock: in lockstep the ROS clock (sim time) stands until state 0
+            self._gate = self.create_timer(0.02, self._open_gate,
+                                           clock=Clock(clock_type=ClockType.STEADY_TIME))
         self.get_logger().info(
             f'recording {len(self.topics)} topics to {output} ({storage}, splits of '
             f'{split:g} s)')
+
+    def _subscribe(self, topic: str) -> None:
+        cls = message_class(self.topics[topic])
+        cb = self._callback(topic, has_header(cls))
+        self._subs.append(self.create_subscription(cls, topic, cb, qos_for(topic), raw=True))
+
+    def _open_gate(self) -> None:
+        """Subscribe to /joint_states once every per-step publisher we know of is matched
+        (or after 5 s, so a recorder of a partial system still records)."""
+        waiting = [t for t in self.topics if t in GATE_TOPICS and self.count_publishers(t) == 0]
+        matched = all(sub.get_publisher_count() >= self.count_publishers(sub.topic_name)
+                      for sub in self._subs if hasattr(sub, 'get_publisher_count'))
+        if (waiting or not matched) and time.monotonic() - self._gate_start < 5.0:
+            return
+        self._gate.cancel()
+        self._subscribe(itf.JOINT_STATES)
 
     def _callback(self, topic: str, stamped: bool) -> Callable[[bytes], None]:
         clock = self.get_clock()
