@@ -40,7 +40,10 @@ with the start-up above this does not happen in normal runs).
 state k is outstanding answers it: the plant calls ``PlantCore.step(tau,
 period_ns)`` and publishes state k+1 from within that callback. Commands arriving
 while no state is outstanding (before state 0, after the end) are ignored and
-counted. States k = 0..N (N = loop.duration / loop.period) are published, the
+counted. The controller's *HOLD output* (``layout.dim[0].label == 'hold'``, see
+:mod:`excavator_control.nodes.controller`) answers no state and is only counted
+(``hold_commands``); in realtime it is applied like any command. States k = 0..N
+(N = loop.duration / loop.period) are published, the
 plant steps N times and exits 0 once state N is answered — the same core calls
 in the same order as :func:`excavator_control.offline.simulate`, so the states
 are bit-identical to the offline run.
@@ -68,6 +71,7 @@ from excavator_control.loop import build_plant, n_steps, period_ns
 from excavator_control.nodes.common import (CLOCK_QOS, INPUT_QOS, STREAM_QOS, CdrError, Counter,
                                             Diagnostics, IntervalStats, LoopNode,
                                             decode_float64_array, make_encoder, run_node)
+from excavator_control.nodes.controller import is_hold_output
 from excavator_control.params import ParameterError
 from excavator_control.ros_params import RosParams, declare_extra, warn_unknown_overrides
 
@@ -140,6 +144,7 @@ class PlantNode(LoopNode):
         self.status = 'waiting'
         self.rejected = Counter()
         self.ignored = 0
+        self.hold_commands = 0            # HOLD output of the controller (see _on_command)
         self.republished = 0
         self.late = 0
         self.missed = 0
@@ -220,6 +225,12 @@ class PlantNode(LoopNode):
 
     # -- commands ---------------------------------------------------------------------------
     def _on_command(self, raw: bytes) -> None:
+        if len(raw) != 44 and is_hold_output(raw):
+            # the controller's HOLD output answers no state: in lockstep only an answer
+            # moves time; in realtime it is applied like any command (checked below)
+            self.hold_commands += 1
+            if self.lockstep:
+                return
         try:
             data = decode_float64_array(raw)
         except CdrError as exc:
@@ -321,6 +332,7 @@ class PlantNode(LoopNode):
                'rtf': itf.ns_seconds(self.core.t_ns) / wall if wall > 0 else 0.0,
                'commands': self.received, 'rejected': dict(self.rejected),
                'rejected_total': self.rejected.total, 'ignored': self.ignored,
+               'hold_commands': self.hold_commands,
                'republished': self.republished,
                'late': self.late, 'missed': self.missed,
                'callback_wall_us': 1e6 * self.busy / max(1, steps),
@@ -377,7 +389,7 @@ class PlantNode(LoopNode):
                   'missed_steps': self.missed, 'rejected_total': self.rejected.total,
                   'rejected_lengths': self.rejected.get('lengths', 0),
                   'rejected_non_finite': self.rejected.get('non_finite', 0),
-                  'ignored_commands': self.ignored}
+                  'ignored_commands': self.ignored, 'hold_commands': self.hold_commands}
         level = 1 if (self.late or self.missed or self.rejected.total) else 0
         self.diag.publish(now, self._waiting or f'{self.status}: step {self.k}/{self.n}',
                           values, level)

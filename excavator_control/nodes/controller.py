@@ -9,8 +9,9 @@ and ``sync.wait_for`` (recorders that must subscribe to the commands first).
 
 Per state on /joint_states (mapped by joint *name* to the order of ``joints``;
 missing/unknown/duplicate names, wrong array lengths, non-finite values,
-backwards or repeated stamps are rejected: counted, logged at most once a
-second, never used), the controller calls ``ControllerCore.step(t_ns, q, qd)``
+backwards or repeated stamps, malformed CDR are rejected: counted per reason (on
+/diagnostics and in the final ``controller: done {json}`` line), logged at most once a
+second per reason, never used), the controller calls ``ControllerCore.step(t_ns, q, qd)``
 with ``t_ns = stamp.sec * 1e9 + stamp.nanosec`` and publishes, stamped with the
 state's stamp:
 
@@ -32,24 +33,121 @@ directions are connected before it publishes state 0.
 
 Runtime parameter changes rebuild the law (and nominal model/soil load) from the
 new dataclasses and swap it in between two states, keeping the trajectory and the
-state ∫s dt and Ks (ASMC: the adapted Ks; SMC: Ks is the new constant gain).
+state ∫s dt, Ks (ASMC: the adapted Ks; SMC: Ks is the new constant gain) and Ê, and a
+resume blend in progress; ``stale_periods`` and the joint limits go to the supervisor.
+
+Safety (:class:`excavator_control.safety.Supervisor`; the node only maps, see
+docs/FAULTS.md). Every valid state goes to ``Supervisor.on_state``; the watchdog
+(``Supervisor.check``) runs in :meth:`ControllerNode.poll` on the steady clock
+(``time.monotonic``), woken exactly at the stale deadline: last valid state +
+``stale_periods`` · ``loop.period`` of wall time (in lockstep at least
+``watchdog.lockstep_min``, default 0.05 s: sim time only moves with our answers and
+the lockstep plant's wall-clock pace is not bounded; 0 = the plain deadline); ``/emergency_stop``
+(std_msgs/Bool, true = HOLD at once, false = released) goes to
+``Supervisor.set_estop``. In HOLD the law is not stepped (∫s, Ks, Ê frozen, no dt
+integrated) and the controller commands ``ControllerCore.hold_torque`` of the last
+measured pose (``hold_output``: 'gravity' 0.9·G(θ), 'zero', or 'silent' = nothing):
+
+* every state received in HOLD is answered with it (an ordinary command: in
+  lockstep the plant's time goes on under the hold torque);
+* when no state was answered for a period (and at once on entering HOLD from the
+  watchdog or the emergency stop) it is published as *HOLD output*: the same
+  Float64MultiArray with ``layout.dim[0].label == 'hold'`` (:data:`HOLD_LABEL`,
+  :func:`is_hold_output`). A realtime plant (or a machine's effort controller, which
+  ignores the layout) applies it like any command; the lockstep plant ignores it,
+  since there exactly one command answers each state.
+
+HOLD is entered and left by the supervisor's rules; /diagnostics reports it at once
+(level ERROR, the reason, the time from the last valid state to HOLD) and the log
+says it (at most once a second). Leaving HOLD (a fresh valid state inside the limits,
+emergency stop released) re-synchronises the reference (``ControllerCore.resync``:
+e = ė = s = 0 at the first step, dt restarts) — except in lockstep when no state was
+answered during the HOLD and the state is the direct successor of the last answered
+one: the plant's time did not move and the hold output did not act, so the law just
+continues (a stall of the plant in wall time leaves the run bit-identical). A stamp
+at or before the last answered one is rejected in RUN, but in HOLD (and in lockstep
+after the run's final state) it is a restarted plant: the stamp history is reset
+by the re-sync. In lockstep the watchdog is disarmed after the run's final state
+(t = loop.duration: the plant exits by protocol); in realtime it stays armed.
 """
 from __future__ import annotations
 
 import json
 import math
+import struct
 import sys
 import time
+from types import SimpleNamespace
 
 from .. import interfaces as itf
 from ..control import ControllerState
-from ..loop import build_controller
+from ..loop import build_controller, n_steps
 from ..ros_params import RosParams, declare_extra, warn_unknown_overrides
+from ..safety import Mode, Supervisor
+from ..trajectory import JointTrajectoryData
 from .common import (INPUT_QOS, LATCHED_QOS, STREAM_QOS, CdrError, Counter, Diagnostics,
-                     IntervalStats, JointStateDecoder, LoopNode, make_encoder, run_node,
-                     trajectory_from_msg)
+                     IntervalStats, JointStateDecoder, LoopNode, _Reader, make_encoder,
+                     run_node, trajectory_from_msg)
 
 NS = itf.NS_PER_S
+#: std_msgs/Bool: true = HOLD at once, false = released (HOLD is left on the next valid state)
+ESTOP = '/emergency_stop'
+#: label of ``layout.dim[0]`` of HOLD output (a command that answers no state)
+HOLD_LABEL = 'hold'
+_HOLD_BYTES = HOLD_LABEL.encode() + b'\x00'
+#: default of ``watchdog.lockstep_min`` [s]: in lockstep the plant's wall-clock intervals
+#: are not bounded (2 CPUs, 7 s paper_smc run: 22 gaps > 3 ms, up to 4.3 ms; see docs/FAULTS.md)
+LOCKSTEP_MIN_S = 0.05
+_U32 = {True: struct.Struct('<I'), False: struct.Struct('>I')}
+
+
+def is_hold_output(data: bytes) -> bool:
+    """True if a Float64MultiArray CDR is HOLD output (``layout.dim[0].label == 'hold'``)."""
+    if len(data) < 12 + len(_HOLD_BYTES) or data[0] != 0 or data[1] not in (0, 1):
+        return False
+    u32 = _U32[data[1] == 1]
+    return (u32.unpack_from(data, 4)[0] >= 1 and u32.unpack_from(data, 8)[0] == len(_HOLD_BYTES)
+            and bytes(data[12:12 + len(_HOLD_BYTES)]) == _HOLD_BYTES)
+
+
+def hold_encoder():
+    """``encode(tau)``: HOLD output of 3 values (CDR bytes patched into a template)."""
+    from rclpy.serialization import deserialize_message, serialize_message
+    from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+    msg = Float64MultiArray(data=[0.0, 0.0, 0.0])
+    msg.layout.dim = [MultiArrayDimension(label=HOLD_LABEL, size=3, stride=3)]
+    buf = bytearray(serialize_message(msg))
+    pack, at = struct.Struct('<3d').pack_into, len(buf) - 24
+
+    def encode(tau) -> bytes:
+        pack(buf, at, *tau)
+        return bytes(buf)
+    probe = encode((1.5, -2.5, 3.5))
+    if buf[1] == 1 and is_hold_output(probe) and \
+            list(deserialize_message(probe, Float64MultiArray).data) == [1.5, -2.5, 3.5]:
+        return encode
+
+    def typed(tau):
+        msg.data = list(tau)
+        return msg
+    return typed
+
+
+def trajectory_points(data: bytes) -> int:
+    """The number of points of a trajectory_msgs/JointTrajectory CDR, read without
+    deserialising it (an oversized trajectory is refused before it costs anything)."""
+    try:
+        r = _Reader(data)
+        r.o = 12                                     # after the stamp
+        r.string()                                   # frame_id
+        n = r.uint32()
+        if n > 1000:
+            raise CdrError('too many joint names')
+        for _ in range(n):
+            r.string()
+        return r.uint32()
+    except (struct.error, UnicodeDecodeError, IndexError) as exc:
+        raise CdrError(f'malformed JointTrajectory: {exc}') from None
 
 
 class ControllerNode(LoopNode):
@@ -61,15 +159,46 @@ class ControllerNode(LoopNode):
         self.params = RosParams.for_node(self, 'controller')
         v = self.params.declare()
         self.sync_plant = declare_extra(
-            self, 'sync.plant', 'plant', 'start-up: node whose subscription to '
-            f'{itf.COMMANDS} must be matched before subscribing to {itf.JOINT_STATES} '
-            "('' = any subscriber)")
+            self, 'sync.plant', 'plant', f'start-up: the plant node; its {itf.COMMANDS} '
+            f'reader (matched) and {itf.JOINT_STATES} writer must be known before subscribing '
+            f"to {itf.JOINT_STATES} ('' = any {itf.COMMANDS} subscriber)")
         self.wait_for = tuple(declare_extra(
             self, 'sync.wait_for', (), f'start-up: nodes (recorders) that must be subscribed to '
             f'{itf.COMMANDS} before subscribing to {itf.JOINT_STATES}'))
         self.joints = v['controller'].joints
         self.core = build_controller(v['machine'], v['soil'], v['planner'], v['controller'])
         self.mode = v['loop'].mode
+        self.lockstep = self.mode == 'lockstep'
+        self.period = v['loop'].period
+        self._h_ns = itf.seconds_ns(self.period)
+        self._end_ns = n_steps(SimpleNamespace(loop=v['loop'])) * self._h_ns   # final state
+        c = v['controller']
+        self.lockstep_min = float(declare_extra(
+            self, 'watchdog.lockstep_min', LOCKSTEP_MIN_S, 'lockstep: the wall-clock watchdog '
+            'holds after max(stale_periods * loop.period, this) without a valid state (the '
+            "lockstep plant's wall-clock pace is not bounded; 0 = stale_periods periods) [s]"))
+        self.sup = Supervisor(self.period, c.stale_periods, c.position_min, c.position_max)
+        self.sup.timeout = self._stale_timeout(c.stale_periods)
+        self._armed = False               # watchdog: from the first valid state ...
+        self._ended = False               # ... until the final state (lockstep)
+        self._q: tuple | None = None      # last measured pose (of a valid state)
+        self._holds_seen = 0
+        self._hold_since: float | None = None
+        self._hold_answers = 0            # states answered with the hold torque in this HOLD
+        self._hold_tau: tuple | None = None   # the last hold torque published
+        self._next_hold_pub = 0.0
+        self._next_log = 0.0
+        self._log_skipped = 0
+        self._next_event_diag = 0.0
+        self._event_pending = False
+        self.hold_events: list[dict] = []     # the first 100
+        self.hold_output_published = 0
+        self.hold_answered = 0
+        self.resumes = 0
+        self.restarts = 0
+        self.estops = 0
+        self.stale_latency_max = 0.0
+        self.last_jump: tuple | None = None
 
         self.cmd_pub = self.create_publisher(Float64MultiArray, itf.COMMANDS, STREAM_QOS)
         self.ref_pub = self.create_publisher(JointState, itf.REFERENCE, STREAM_QOS)
@@ -81,9 +210,17 @@ class ControllerNode(LoopNode):
         self._js_enc = make_encoder('joint_state', self.joints, (3, 3, 3), log)
         self._gn_enc = make_encoder('joint_state', self.joints, (3, 0, 3), log)
         self._decoder = JointStateDecoder()
+        self._hold_enc = hold_encoder()
 
+        # raw: the point count is checked before the message is deserialised
         self.create_subscription(JointTrajectory, itf.TRAJECTORY, self._on_trajectory,
-                                 LATCHED_QOS)
+                                 LATCHED_QOS, raw=True)
+        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+        from std_msgs.msg import Bool
+        # reliable + volatile: matches volatile and transient_local publishers alike
+        self.create_subscription(Bool, ESTOP, self._on_estop, QoSProfile(
+            depth=10, reliability=ReliabilityPolicy.RELIABLE,
+            durability=DurabilityPolicy.VOLATILE))
         self.js_sub = None
         self._names: list[str] | None = None
         self._idx = (0, 1, 2)
@@ -103,13 +240,25 @@ class ControllerNode(LoopNode):
         warn_unknown_overrides(self)
 
     # -- inputs -------------------------------------------------------------------------
-    def _on_trajectory(self, msg) -> None:
+    def _on_trajectory(self, data: bytes) -> None:
+        t0 = time.perf_counter()
         try:
+            n = trajectory_points(data)
+            if n > JointTrajectoryData.MAX_POINTS:
+                raise ValueError(f'trajectory has {n} points, more than the limit '
+                                 f'{JointTrajectoryData.MAX_POINTS}')
+            from rclpy.serialization import deserialize_message
+            from trajectory_msgs.msg import JointTrajectory
+            try:
+                msg = deserialize_message(data, JointTrajectory)
+            except Exception as exc:  # noqa: BLE001 - rclpy raises several types
+                raise CdrError(f'malformed JointTrajectory: {exc}') from None
             traj = trajectory_from_msg(msg)
             self.core.set_trajectory(traj)
         except ValueError as exc:
-            n = self.rejected.add('trajectory')
-            self.get_logger().error(f'trajectory rejected ({n}): {exc}')
+            self.rejected.reject(self.get_logger(), 'trajectory', 'trajectory',
+                                 f'{exc} ({len(data)} bytes, refused in '
+                                 f'{1e3 * (time.perf_counter() - t0):.3f} ms)')
             return
         self.trajectories += 1
         self.get_logger().info(
@@ -159,11 +308,33 @@ class ControllerNode(LoopNode):
             return
         core = self.core
         last = core.last_ns
+        restart = False
         if last is not None and t_ns <= last:
-            self._reject('backwards' if t_ns < last else 'duplicate',
-                         f'stamp {t_ns} ns after {last} ns')
+            if self.sup.mode != Mode.HOLD and not self._ended:
+                self._reject('backwards' if t_ns < last else 'duplicate',
+                             f'stamp {t_ns} ns after {last} ns')
+                return
+            restart = True          # a restarted plant: resync resets the stamp history
+        now = time.monotonic()
+        verdict = self.sup.on_state(now, q)
+        self._q = q
+        self._armed = True
+        try:
+            if verdict == 'run' and not restart:
+                out, ref = core.step(t_ns, q, qd)
+            else:
+                if self.sup.holds != self._holds_seen:
+                    self._on_hold(now, publish=False)
+                if verdict == 'hold':
+                    self._answer_hold(now)
+                    return
+                out, ref = self._resume(now, t_ns, q, qd, restart)
+        except (ValueError, ArithmeticError) as exc:     # e.g. a state far outside the model
+            self._reject('error', f'control step at {t_ns} ns failed: {exc}')
             return
-        out, ref = core.step(t_ns, q, qd)
+        self._ended = self.lockstep and t_ns >= self._end_ns
+        if self._ended:
+            self._armed = False     # the plant's last state: its exit is no fault
         self.cmd_pub.publish(self._cmd_enc.encode(None, out.tau))
         enc = self._js_enc.encode
         self.ref_pub.publish(enc(t_ns, *ref))
@@ -178,6 +349,142 @@ class ControllerNode(LoopNode):
             self._t_first = now
         self._t_last = now
 
+    # -- HOLD -----------------------------------------------------------------------------
+    def _stale_timeout(self, stale_periods: int) -> float:
+        t = stale_periods * self.period
+        return max(t, self.lockstep_min) if self.lockstep else t
+
+    def _on_estop(self, msg) -> None:
+        on = bool(msg.data)
+        now = time.monotonic()
+        if on == self.sup.estop:
+            return
+        self.sup.set_estop(on)
+        if on:
+            self.estops += 1
+            if self.sup.holds != self._holds_seen:
+                self._on_hold(now, publish=True)          # the hold output goes out now
+            else:                                         # already holding: say why now
+                self._log('error', now, 'HOLD: emergency stop', force=True)
+        else:
+            self._log('warning', now, 'emergency stop released: RUN again on '
+                      'the next valid state inside the limits', force=True)
+            self._event_diag(now)
+
+    def _on_hold(self, now: float, publish: bool) -> None:
+        """HOLD was entered (by the watchdog, the emergency stop or a state): report it."""
+        sup = self.sup
+        self._holds_seen = sup.holds
+        self._hold_since = now
+        self._hold_answers = 0
+        since = None if sup.last_state is None else now - sup.last_state
+        stale = sup.reason.startswith('no valid')
+        if stale and since is not None:
+            self.stale_latency_max = max(self.stale_latency_max, since)
+        if len(self.hold_events) < 100:
+            self.hold_events.append({
+                'n': sup.holds, 'reason': sup.reason, 'at': now, 'last_state': sup.last_state,
+                'since_state_ms': None if since is None else 1e3 * since,
+                'stamp_ns': self.core.last_ns, 'q': self._q})
+        if publish:
+            self._publish_hold(now)
+        else:
+            self._next_hold_pub = now + self.period
+        after = (f'; {1e3 * since:.3f} ms after the last valid state' if since is not None
+                 else '')
+        self._log('error', now,
+                  f'HOLD {sup.holds}: {sup.reason}{after}; output: {self._hold_text()}',
+                  force=sup.reason == 'emergency stop')
+        self._event_diag(now)
+
+    def _hold_text(self) -> str:
+        mode = self.core.law.params.hold_output
+        if mode == 'silent':
+            return 'none (silent)'
+        if self._q is None:
+            return f'{mode}: none yet (no state)'
+        tau = self.core.hold_torque(self._q)
+        return f'{mode} [{", ".join(f"{x:.6g}" for x in tau)}] N m'
+
+    def _publish_hold(self, now: float) -> None:
+        """HOLD output (labelled, see the module doc): the hold torque at the last pose."""
+        nxt = self._next_hold_pub + self.period
+        self._next_hold_pub = nxt if nxt > now else now + self.period
+        if self._q is None:
+            return
+        tau = self.core.hold_torque(self._q)
+        if tau is None:
+            return
+        self.cmd_pub.publish(self._hold_enc(tau))
+        self._hold_tau = tau
+        self.hold_output_published += 1
+
+    def _answer_hold(self, now: float) -> None:
+        """A state received in HOLD: answer it with the hold torque (law not stepped)."""
+        self._hold_answers += 1
+        self.hold_answered += 1
+        self._next_hold_pub = now + self.period
+        tau = self.core.hold_torque(self._q)
+        if tau is not None:
+            self.cmd_pub.publish(self._cmd_enc.encode(None, tau))
+            self._hold_tau = tau
+
+    def _resume(self, now: float, t_ns: int, q: tuple, qd: tuple, restart: bool):
+        """Leave HOLD (or a restarted plant after the run's end) on the valid state t_ns."""
+        core = self.core
+        # lockstep: if no state was answered in HOLD and this one follows the last answered
+        # one, the plant's time did not move and the (ignored) hold output did not act
+        go_on = (self.lockstep and not restart and self._hold_answers == 0
+                 and core.last_ns is not None and t_ns == core.last_ns + self._h_ns)
+        if not go_on:
+            core.resync(t_ns, q, qd)
+        out, ref = core.step(t_ns, q, qd)
+        held = 0.0 if self._hold_since is None else now - self._hold_since
+        prev = None if go_on else self._hold_tau   # go_on: the hold output did not act
+        self.last_jump = None if prev is None else tuple(a - b for a, b in zip(out.tau, prev))
+        self.resumes += 1
+        self.restarts += restart
+        why = 'restarted plant, ' if restart else ''
+        how = ('law continued: no state was missed and the lockstep plant does not apply '
+               'HOLD output' if go_on else 'reference re-synchronised')
+        jump = ('' if self.last_jump is None else ', torque jump from the last hold output ['
+                + ', '.join(f'{x:.6g}' for x in self.last_jump) + '] N m')
+        self._log('warning', now,
+                  f'RUN again at t = {itf.ns_seconds(t_ns):.6f} s after {held:.3f} s in HOLD '
+                  f'({why}{how}{jump})')
+        self._hold_since = None
+        self._hold_tau = None
+        self._event_diag(now)
+        return out, ref
+
+    def _event_diag(self, now: float) -> None:
+        """/diagnostics at once on a change of HOLD/RUN/estop, at most 10 a second (a change
+        within 0.1 s of the last report goes out 0.1 s after it); the 1 Hz schedule stays."""
+        if now < self._next_event_diag:
+            self._event_pending = True
+            return
+        self._next_event_diag = now + 0.1
+        self._event_pending = False
+        keep = self.diag.next
+        self._diagnostics(now)
+        self.diag.next = keep
+
+    def _log(self, fn: str, now: float, text: str, force: bool = False) -> None:
+        """HOLD/RUN messages ('error' or 'warning'): at most one a second (``force``: always),
+        skipped ones counted."""
+        if not force and now < self._next_log:
+            self._log_skipped += 1
+            return
+        self._next_log = now + 1.0
+        if self._log_skipped:
+            text += f' ({self._log_skipped} HOLD/RUN messages skipped before this one)'
+            self._log_skipped = 0
+        log = self.get_logger()
+        if fn == 'error':             # one call site per severity (rclpy insists)
+            log.error(text)
+        else:
+            log.warning(text)
+
     # -- parameters ---------------------------------------------------------------------
     def _apply(self, new: dict) -> None:
         vals = {**self.params.values, **new}
@@ -186,10 +493,14 @@ class ControllerNode(LoopNode):
         old = self.core
         core.sampler = old.sampler
         core.last_ns = old.last_ns
+        core._blend = old._blend                  # a resume blend in progress goes on
         st = old.law.state
         ks = list(st.ks) if p.law == 'asmc' else list(p.ks)
-        core.law.reset(ControllerState(list(st.integral), ks))
+        core.law.reset(ControllerState(list(st.integral), ks, list(st.estimate)))
         self.core = core
+        sup = self.sup                            # the supervisor keeps its mode
+        sup.timeout = self._stale_timeout(p.stale_periods)
+        sup.position_min, sup.position_max = tuple(p.position_min), tuple(p.position_max)
 
     # -- start-up and diagnostics -----------------------------------------------------------
     def _check_ready(self, now: float) -> None:
@@ -236,28 +547,83 @@ class ControllerNode(LoopNode):
                 'answer_rate': (self.answered - 1) / wall if wall > 0 else 0.0,
                 'callback_wall_us': 1e6 * self.busy / max(1, self.answered),
                 'callback_cpu_us': 1e6 * self.cpu / max(1, self.answered),
-                'last_stamp_ns': self.core.last_ns}
+                'last_stamp_ns': self.core.last_ns,
+                'supervisor': self.sup.mode.value, 'reason': self.sup.reason,
+                'holds': self.sup.holds, 'hold_events': self.hold_events,
+                'stale_limit_ms': 1e3 * self.sup.timeout,
+                'stale_latency_max_ms': 1e3 * self.stale_latency_max,
+                'hold_output_published': self.hold_output_published,
+                'hold_answered': self.hold_answered, 'resumes': self.resumes,
+                'restarts': self.restarts, 'estops': self.estops,
+                'last_resume_jump': self.last_jump}
 
     def poll(self, now: float) -> float:
         if self.js_sub is None and now >= self._next_check:
             self._next_check = now + 0.02
             self._check_ready(now)
+        sup = self.sup
+        if sup.mode == Mode.HOLD:
+            if now >= self._next_hold_pub:
+                self._publish_hold(now)
+        elif self._armed and now - sup.last_state > sup.timeout:     # the watchdog
+            sup.check(now)
+            if sup.holds != self._holds_seen:
+                self._on_hold(now, publish=True)
+        if self._event_pending and now >= self._next_event_diag:
+            self._event_diag(now)
         if self.diag.due(now):
-            w = self.stats.window(time.perf_counter())
-            values = {'state': self._waiting or 'running', 'mode': self.mode,
-                      'answered': self.answered, 'rate_hz': w['rate'],
-                      'interval_mean_ms': w['mean_ms'], 'interval_std_ms': w['std_ms'],
-                      'interval_max_ms': w['max_ms'], 'rejected_total': self.rejected.total}
-            for k in ('names', 'lengths', 'non_finite', 'backwards', 'duplicate', 'malformed',
-                      'trajectory'):
-                values[f'rejected_{k}'] = self.rejected.get(k, 0)
-            values['law'] = self.core.law.params.law
-            self.diag.publish(now, self._waiting or f'{self.answered} states answered',
-                              values, level=1 if self.rejected.total else 0)
+            self._diagnostics(now)
         nxt = self.diag.next
         if self.js_sub is None:
             nxt = min(nxt, self._next_check)
+        if self._event_pending:
+            nxt = min(nxt, self._next_event_diag)
+        if sup.mode == Mode.HOLD:
+            nxt = min(nxt, self._next_hold_pub)
+        elif self._armed:
+            nxt = min(nxt, sup.last_state + sup.timeout + 1e-6)     # wake at the deadline
         return max(0.0, nxt - now)
+
+    def _diagnostics(self, now: float) -> None:
+        w = self.stats.window(time.perf_counter())
+        sup = self.sup
+        hold = sup.mode == Mode.HOLD
+        values = {'state': self._waiting or ('hold' if hold else 'running'), 'mode': self.mode,
+                  'answered': self.answered, 'rate_hz': w['rate'],
+                  'interval_mean_ms': w['mean_ms'], 'interval_std_ms': w['std_ms'],
+                  'interval_max_ms': w['max_ms'], 'rejected_total': self.rejected.total}
+        for k in ('names', 'lengths', 'non_finite', 'backwards', 'duplicate', 'malformed',
+                  'error', 'trajectory'):
+            values[f'rejected_{k}'] = self.rejected.get(k, 0)
+        values['law'] = self.core.law.params.law
+        ev = self.hold_events[-1] if self.hold_events else {}
+        values.update({
+            'supervisor': sup.mode.value, 'reason': sup.reason, 'estop': sup.estop,
+            'holds': sup.holds, 'hold_output': self.core.law.params.hold_output,
+            'stale_limit_ms': 1e3 * sup.timeout,
+            'last_state_age_ms': (1e3 * (now - sup.last_state) if sup.last_state is not None
+                                  else math.nan),
+            'last_state_monotonic': sup.last_state if sup.last_state is not None else math.nan,
+            'hold_for_s': now - self._hold_since if self._hold_since is not None else 0.0,
+            'last_hold_reason': ev.get('reason', ''),
+            'last_hold_monotonic': ev.get('at', math.nan),
+            'last_hold_since_state_ms': (ev.get('since_state_ms') if ev.get('since_state_ms')
+                                         is not None else math.nan),
+            'stale_latency_max_ms': 1e3 * self.stale_latency_max,
+            'hold_output_published': self.hold_output_published,
+            'hold_answered': self.hold_answered, 'resumes': self.resumes,
+            'restarts': self.restarts, 'estops': self.estops,
+            'last_resume_jump': (json.dumps([round(x, 6) for x in self.last_jump])
+                                 if self.last_jump is not None else '')})
+        if hold:
+            # after the run's final state (realtime) the plant stopping is expected: WARN
+            done = sup.reason.startswith('no valid') and self.core.last_ns is not None and \
+                self.core.last_ns >= self._end_ns
+            msg, level = f'HOLD: {sup.reason}', 1 if done else 2
+        else:
+            msg = self._waiting or f'{self.answered} states answered'
+            level = 1 if self.rejected.total else 0
+        self.diag.publish(now, msg, values, level=level)
 
     def finish(self) -> None:
         print('controller: done ' + json.dumps(self.report()), flush=True)
