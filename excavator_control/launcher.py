@@ -271,6 +271,28 @@ class PlantReader(threading.Thread):
                         pass
 
 
+def wait_recorder(procs: Sequence[Proc], states: int, timeout: float = 15.0) -> int:
+    """Wait until the recorder says it has every published state (``recorder: states N``
+    on its log), so that stopping the publishers loses nothing still in flight."""
+    rec = next((p for p in procs if p.name == 'recorder'), None)
+    got = -1
+    if rec is None:
+        return got
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end and rec.popen.poll() is None:
+        try:
+            lines = [x for x in rec.log.read_text(errors='replace').splitlines()
+                     if x.startswith('recorder: states ')]
+        except OSError:
+            lines = []
+        if lines:
+            got = int(lines[-1].split()[-1])
+            if got >= states:
+                break
+        time.sleep(0.05)
+    return got
+
+
 # -- one run -------------------------------------------------------------------------------------
 class RunFailed(RuntimeError):
     pass
@@ -377,6 +399,8 @@ def run_loop(cfg: RunConfig, out: Path, record: bool = True, progress: bool = Tr
             raise RunFailed(f'plant exited with {plant.popen.returncode} '
                             f'({done.get("status", "?")}); log ({plant.log}):\n'
                             f'{tail(plant.log)}')
+        if record:
+            wait_recorder(procs, int(done.get('states', 0)))
         time.sleep(HOLD_S if record else 0.05)
         status = 'ok'
     except RunFailed as exc:

@@ -65,6 +65,7 @@ def make_bag(preset: str, sets: dict[str, Any], out: Path, mode: str) -> Path:
 
     from .analysis import load_run
     from .launcher import run_loop
+    from .loop import n_steps
     bag = out / 'bag'
     for attempt in range(3):
         if not bag.exists():
@@ -73,7 +74,8 @@ def make_bag(preset: str, sets: dict[str, Any], out: Path, mode: str) -> Path:
             if summary.get('status') != 'ok':
                 raise RuntimeError(f'{preset} {sets}: the DDS run failed: {summary.get("status")}')
         # a recorder starved of CPU can lose samples: only a complete recording is used
-        if load_run(bag).tau_alignment == 'index':
+        run = load_run(bag)
+        if run.tau_alignment == 'index' and len(run) == n_steps(run.cfg) + 1:
             return bag
         print(f'{preset} {sets}: incomplete recording (attempt {attempt + 1}), running again')
         shutil.rmtree(out)

@@ -166,9 +166,18 @@ class Recorder(Node):
             # a steady clock: in lockstep the ROS clock (sim time) stands until state 0
             self._gate = self.create_timer(0.02, self._open_gate,
                                            clock=Clock(clock_type=ClockType.STEADY_TIME))
+        # progress for the launcher, which waits until every published state is recorded
+        self.states = 0
+        self._reported = -1
+        self.create_timer(0.1, self._report, clock=Clock(clock_type=ClockType.STEADY_TIME))
         self.get_logger().info(
             f'recording {len(self.topics)} topics to {output} ({storage}, splits of '
             f'{split:g} s)')
+
+    def _report(self) -> None:
+        if self.states != self._reported:
+            self._reported = self.states
+            print(f'recorder: states {self.states}', flush=True)
 
     def _subscribe(self, topic: str) -> None:
         cls = message_class(self.topics[topic])
@@ -194,6 +203,8 @@ class Recorder(Node):
             if t_ns is None:
                 t_ns = clock.now().nanoseconds
             self.received += 1
+            if topic == itf.JOINT_STATES:
+                self.states += 1
             if not self._config_written:
                 self.bag.write_raw(itf.RUN_CONFIG, t_ns, self._config_cdr)
                 self._config_written = True
