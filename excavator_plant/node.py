@@ -30,10 +30,13 @@ checks what it can see, and the slower side decides:
   ``sync.settle`` (0.2 s) — after that, reliable QoS loses nothing.
 
 ``lockstep`` watchdog: a state left unanswered for ``sync.republish`` seconds (2 s)
-is published again. The controller answers each stamp at most once, so a repeated
-state is answered only if the controller never got it, and no stale command can be
+is published again. The controller answers each stamp at most once while it runs,
+so a repeated state is answered only if the controller never got it, or if it is in
+HOLD by then (no state for ``stale_periods``: it takes the repeat as a fresh state,
+which also re-sends an answer the middleware lost), and no stale command can be
 taken for the answer to a later state (a recorder would see the repeated state twice;
-with the start-up above this does not happen in normal runs).
+with the start-up above this does not happen in normal runs; it does after a restart,
+see docs/FAULTS.md).
 
 ``lockstep``: the plant owns time. It publishes state k and waits. The first
 *valid* command (3 finite values, in the order of ``joints``) arriving while
@@ -48,9 +51,12 @@ plant steps N times and exits 0 once state N is answered — the same core calls
 in the same order as :func:`excavator_control.offline.simulate`, so the states
 are bit-identical to the offline run.
 
-``realtime``: a steady wall-clock loop ticks every period; at each tick the plant
-applies the latest command (zero-order hold), steps and publishes the next
-state; a tick at which no new command had arrived since the last state counts
+``realtime``: a steady wall-clock loop ticks every period, from the first valid
+command after state 0 on (until then state 0 is published again every
+``sync.republish`` seconds: a restarted plant does not run open-loop while the
+middleware is not yet delivering the controller's commands, see docs/FAULTS.md); at
+each tick the plant applies the latest command (zero-order hold), steps and
+publishes the next state; a tick at which no new command had arrived since the last state counts
 as a late command, a tick processed a whole period or more behind its deadline
 as missed (it is still simulated, stamps stay k·period).
 
@@ -71,7 +77,7 @@ from excavator_control.loop import build_plant, n_steps, period_ns
 from excavator_control.nodes.common import (CLOCK_QOS, INPUT_QOS, STREAM_QOS, CdrError, Counter,
                                             Diagnostics, IntervalStats, LoopNode,
                                             decode_float64_array, make_encoder, run_node)
-from excavator_control.nodes.controller import is_hold_output
+from excavator_control.nodes.controller import SIGNAL_LATENCY_S, is_hold_output, stop_on_signals
 from excavator_control.params import ParameterError
 from excavator_control.ros_params import RosParams, declare_extra, warn_unknown_overrides
 
@@ -110,7 +116,7 @@ class PlantNode(LoopNode):
             'state 0 [s]'))
         self.republish = float(declare_extra(
             self, 'sync.republish', 2.0, 'lockstep: publish an unanswered state again after '
-            'this many seconds (0 = never) [s]'))
+            'this many seconds; realtime: state 0 while no command came (0 = never) [s]'))
         if not all(isinstance(n, str) and n for n in self.wait_for):
             raise ParameterError(f'sync.wait_for: expected node names, got {self.wait_for}')
         loop = v['loop']
@@ -201,7 +207,7 @@ class PlantNode(LoopNode):
         if self.lockstep:
             self.outstanding = 0
         else:
-            self._next_tick = now + self.period
+            self._next_tick = math.inf          # the clock starts with the first command
 
     def _step(self, tau) -> bool:
         try:
@@ -248,6 +254,11 @@ class PlantNode(LoopNode):
         if not self.lockstep:
             self.latest = (a, b, c)
             self.fresh = True
+            if self._next_tick == math.inf and self.started and not self.finished:
+                # first command after state 0: both directions carry data, start the clock
+                self._next_tick = time.monotonic() + self.period
+                self.first_command_s = time.perf_counter() - self._t_start
+                self._t_start = time.perf_counter()
             return
         k = self.outstanding
         if k is None:
@@ -334,6 +345,7 @@ class PlantNode(LoopNode):
                'rejected_total': self.rejected.total, 'ignored': self.ignored,
                'hold_commands': self.hold_commands,
                'republished': self.republished,
+               'first_command_s': getattr(self, 'first_command_s', None),
                'late': self.late, 'missed': self.missed,
                'callback_wall_us': 1e6 * self.busy / max(1, steps),
                'callback_cpu_us': 1e6 * self.cpu / max(1, steps)}
@@ -358,6 +370,13 @@ class PlantNode(LoopNode):
                 self._check_sync(now)
             wake = self._next_check
         elif not self.lockstep and not self.finished:
+            if self._next_tick == math.inf and \
+                    time.perf_counter() - self._t_pub > self.republish > 0.0:
+                self.republished += 1               # no command yet: state 0 again
+                self.get_logger().warning(
+                    f'no command {time.perf_counter() - self._t_pub:.1f} s after state 0: '
+                    'publishing it again')
+                self._publish_state()
             while now >= self._next_tick and not self.finished:
                 self._tick(now)
                 now = time.monotonic()
@@ -378,7 +397,7 @@ class PlantNode(LoopNode):
                 self._publish_state()
         if self.diag.due(now):
             self._diagnostics(now)
-        return max(0.0, min(wake, self.diag.next) - now)
+        return max(0.0, min(wake - now, self.diag.next - now, SIGNAL_LATENCY_S))
 
     def _diagnostics(self, now: float) -> None:
         w = self.stats.window(time.perf_counter())
@@ -404,7 +423,9 @@ class PlantNode(LoopNode):
 
 
 def main(argv: list[str] | None = None) -> int:
-    return run_node(PlantNode, 'plant', argv)
+    # SIGINT/SIGTERM between two callbacks only: a state goes out on /clock, /joint_states
+    # and /plant/soil_force or not at all
+    return run_node(lambda: stop_on_signals(PlantNode()), 'plant', argv)
 
 
 if __name__ == '__main__':

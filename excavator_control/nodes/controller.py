@@ -192,6 +192,7 @@ class ControllerNode(LoopNode):
         self._next_event_diag = 0.0
         self._event_pending = False
         self.hold_events: list[dict] = []     # the first 100
+        self.resume_events: list[dict] = []   # the first 100
         self.hold_output_published = 0
         self.hold_answered = 0
         self.resumes = 0
@@ -444,6 +445,10 @@ class ControllerNode(LoopNode):
         self.last_jump = None if prev is None else tuple(a - b for a, b in zip(out.tau, prev))
         self.resumes += 1
         self.restarts += restart
+        if len(self.resume_events) < 100:
+            self.resume_events.append({
+                'at': now, 'stamp_ns': t_ns, 'held_s': held, 'restart': restart,
+                'resynced': not go_on, 'jump': self.last_jump})
         why = 'restarted plant, ' if restart else ''
         how = ('law continued: no state was missed and the lockstep plant does not apply '
                'HOLD output' if go_on else 'reference re-synchronised')
@@ -472,10 +477,11 @@ class ControllerNode(LoopNode):
     def _log(self, fn: str, now: float, text: str, force: bool = False) -> None:
         """HOLD/RUN messages ('error' or 'warning'): at most one a second (``force``: always),
         skipped ones counted."""
-        if not force and now < self._next_log:
-            self._log_skipped += 1
-            return
-        self._next_log = now + 1.0
+        if not force:
+            if now < self._next_log:
+                self._log_skipped += 1
+                return
+            self._next_log = now + 1.0
         if self._log_skipped:
             text += f' ({self._log_skipped} HOLD/RUN messages skipped before this one)'
             self._log_skipped = 0
@@ -555,7 +561,7 @@ class ControllerNode(LoopNode):
                 'hold_output_published': self.hold_output_published,
                 'hold_answered': self.hold_answered, 'resumes': self.resumes,
                 'restarts': self.restarts, 'estops': self.estops,
-                'last_resume_jump': self.last_jump}
+                'last_resume_jump': self.last_jump, 'resume_events': self.resume_events}
 
     def poll(self, now: float) -> float:
         if self.js_sub is None and now >= self._next_check:
@@ -582,7 +588,7 @@ class ControllerNode(LoopNode):
             nxt = min(nxt, self._next_hold_pub)
         elif self._armed:
             nxt = min(nxt, sup.last_state + sup.timeout + 1e-6)     # wake at the deadline
-        return max(0.0, nxt - now)
+        return max(0.0, min(nxt - now, SIGNAL_LATENCY_S))
 
     def _diagnostics(self, now: float) -> None:
         w = self.stats.window(time.perf_counter())
@@ -629,8 +635,32 @@ class ControllerNode(LoopNode):
         print('controller: done ' + json.dumps(self.report()), flush=True)
 
 
+#: longest wait in one spin_once: a SIGINT/SIGTERM handled by :func:`stop_on_signals` ends
+#: the loop within this time
+SIGNAL_LATENCY_S = 0.1
+
+
+def stop_on_signals(node: LoopNode) -> LoopNode:
+    """SIGINT/SIGTERM end :func:`run_node`'s loop *between* two callbacks, with the node's
+    ``interrupted()`` status. rclpy's own handlers are replaced: on SIGINT they raise
+    KeyboardInterrupt wherever the main thread is (inside a callback: a state answered on
+    some topics only), and both shut the context down from another thread (a publish in a
+    running callback then fails). Here the handler only sets ``exit_code``; the callback
+    in progress completes, then the node reports and is destroyed (``finish``)."""
+    import signal
+    from rclpy.signals import uninstall_signal_handlers
+    uninstall_signal_handlers()
+
+    def on_signal(signum: int, _frame) -> None:
+        if node.exit_code is None:
+            node.exit_code = node.interrupted()
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    return node
+
+
 def main(argv: list[str] | None = None) -> int:
-    return run_node(ControllerNode, 'controller', argv)
+    return run_node(lambda: stop_on_signals(ControllerNode()), 'controller', argv)
 
 
 if __name__ == '__main__':

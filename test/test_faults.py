@@ -1,0 +1,835 @@
+"""Fault injection over real DDS: node processes, no mocks (issue 5, "Safe in the loop").
+
+Each case asserts the response *and* its deadline, and prints what it measured
+(``pytest test/test_faults.py -s``; the numbers are collected in docs/FAULTS.md):
+
+* the controller driven by the test as its "plant" (exact inputs, exact timing):
+  rejected inputs, joint limits, emergency stop, watchdog, restart acceptance;
+* the whole loop: plant killed (SIGKILL of its process group) and restarted, in
+  realtime and in lockstep; bad input into a running loop (states, commands, an
+  oversized trajectory); emergency stop and bad parameter sets mid-run; SIGINT and
+  SIGTERM of every node with the recorder running.
+
+Times are ``time.monotonic`` (CLOCK_MONOTONIC, one clock for every process on the
+machine), so the controller's own time stamps (its diagnostics and final report)
+compare directly with the test's. Processes are reaped by the ``procs`` fixture;
+the run has its own ROS_DOMAIN_ID on loopback (see rosfixtures).
+"""
+from __future__ import annotations
+
+import math
+import signal
+import struct
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from rosfixtures import Collector, collector, joint_states, procs, write_params  # noqa: F401
+
+from excavator_control import interfaces as itf
+from excavator_control.control import ControllerState
+from excavator_control.launcher import node_command
+from excavator_control.loop import build_controller, build_plan, n_steps
+from excavator_control.nodes.common import CdrError, decode_float64_array
+from excavator_control.nodes.controller import ESTOP, is_hold_output
+from excavator_control.offline import simulate
+from excavator_control.params import JOINTS, load_preset
+
+pytestmark = pytest.mark.timeout(120)
+NS = itf.NS_PER_S
+
+
+# -- helpers ---------------------------------------------------------------------------------
+def _types():
+    from diagnostic_msgs.msg import DiagnosticArray
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Bool, Float64MultiArray
+    return JointState, Float64MultiArray, DiagnosticArray, Bool
+
+
+class Timed(list):
+    """A list of raw messages that also keeps the receive time (monotonic) of each."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.t: list[float] = []
+
+    def append(self, data) -> None:           # the subscription callback
+        self.t.append(time.monotonic())
+        super().append(data)
+
+    def items(self) -> list[tuple[float, bytes]]:
+        n = min(len(self), len(self.t))
+        return list(zip(self.t[:n], self[:n]))
+
+
+def timed_record(col: Collector, topic: str, msg_type) -> Timed:
+    """Collector.record with receive times (the collector appends to our list)."""
+    store = Timed()
+    col.data[topic] = store
+    got = col.record(topic, msg_type)
+    assert got is store
+    return store
+
+
+def commands(store: Timed) -> list[tuple[float, bool, tuple]]:
+    """(receive time, is HOLD output, values) of recorded commands (malformed ones, the
+    test's own input, skipped)."""
+    out = []
+    for t, d in store.items():
+        try:
+            out.append((t, is_hold_output(d), decode_float64_array(d)))
+        except CdrError:
+            pass
+    return out
+
+
+def states(store: Timed) -> list[tuple[float, int, tuple, tuple, tuple]]:
+    """(receive time, stamp, position, velocity, effort) of recorded JointStates."""
+    out = []
+    for t, d in store.items():
+        for s in joint_states([d]):
+            out.append((t, s[0], s[2], s[3], s[4]))
+    return out
+
+
+def last_stamp(store: Timed) -> int:
+    """Stamp of the last recorded JointState (-1 if none)."""
+    for d in reversed(store[-5:]):
+        s = joint_states([d])
+        if s:
+            return s[0][0]
+    return -1
+
+
+def controller_status(diags: list) -> list[tuple[int, str, dict]]:
+    """(level, message, values) of every controller status received."""
+    out = []
+    for arr in list(diags):
+        for st in arr.status:
+            if st.name == 'controller: loop':
+                out.append((st.level[0] if isinstance(st.level, bytes) else int(st.level),
+                            st.message, {kv.key: kv.value for kv in st.values}))
+    return out
+
+
+def wait_status(col: Collector, diags: list, cond, timeout: float, what: str) -> tuple:
+    found: list = []
+
+    def check() -> bool:
+        for s in controller_status(diags):
+            if cond(*s):
+                found.append(s)
+                return True
+        return False
+    try:
+        col.wait_until(check, timeout, what)
+    except AssertionError as exc:
+        last = controller_status(diags)[-1:] or None
+        raise AssertionError(f'{exc}; last controller status: {last}') from None
+    return found[0]
+
+
+def core_of(cfg):
+    core = build_controller(cfg.machine, cfg.soil, cfg.planner, cfg.controller)
+    core.set_trajectory(build_plan(cfg).trajectory)
+    return core
+
+
+_HOLD_CORES: dict = {}
+
+
+def hold_of(cfg, q) -> tuple:
+    """The controller's hold torque at pose q (hold_torque does not change the core)."""
+    if cfg not in _HOLD_CORES:
+        _HOLD_CORES[cfg] = core_of(cfg)
+    return _HOLD_CORES[cfg].hold_torque(q)
+
+
+def resumed_torque(cfg, t_ns: int, q, qd, integral, ks) -> tuple:
+    """The controller's first output after HOLD, computed here: frozen ∫s and Ks, re-sync."""
+    core = core_of(cfg)
+    core.law.reset(ControllerState(list(integral), list(ks), [0.0, 0.0, 0.0]))
+    core.resync(t_ns, q, qd)
+    out, _ = core.step(t_ns, q, qd)
+    return out
+
+
+def matched(col: Collector, pub, topic: str, node: str) -> bool:
+    """``node`` reads ``topic`` and every reader we know of matched our writer."""
+    infos = col.node.get_subscriptions_info_by_topic(topic)
+    return node in {i.node_name for i in infos} and pub.get_subscription_count() >= len(infos)
+
+
+def js_msg(t_ns: int, q, qd, names=JOINTS, effort=()):
+    from sensor_msgs.msg import JointState
+    m = JointState()
+    m.header.stamp.sec, m.header.stamp.nanosec = divmod(t_ns, NS)
+    m.name, m.position, m.velocity, m.effort = list(names), list(q), list(qd), list(effort)
+    return m
+
+
+def trajectory_cdr(n_points: int) -> bytes:
+    """Little-endian CDR of a JointTrajectory with ``n_points`` equal points (3 positions,
+    velocities, accelerations, no effort): one point's bytes repeated (112 bytes, a multiple
+    of 8, so every copy has the same alignment)."""
+    buf = bytearray(b'\x00\x01\x00\x00')
+
+    def pad(n: int) -> None:
+        buf.extend(bytes((-(len(buf) - 4)) % n))
+
+    def u32(v: int) -> None:
+        pad(4)
+        buf.extend(struct.pack('<I', v))
+
+    def string(text: str) -> None:
+        raw = text.encode() + b'\x00'
+        u32(len(raw))
+        buf.extend(raw)
+
+    def doubles(vals) -> None:
+        u32(len(vals))
+        if vals:
+            pad(8)
+            buf.extend(struct.pack(f'<{len(vals)}d', *vals))
+    buf.extend(struct.pack('<iI', 0, 0))                   # header.stamp
+    string('')                                             # header.frame_id
+    u32(len(JOINTS))
+    for name in JOINTS:
+        string(name)
+    u32(n_points)
+    start = len(buf)
+
+    def point() -> None:
+        doubles((0.1, -0.6, -1.2))
+        doubles((0.0, 0.0, 0.0))
+        doubles((0.0, 0.0, 0.0))
+        doubles(())
+        pad(4)
+        buf.extend(struct.pack('<iI', 0, 0))               # time_from_start
+    point()
+    one = bytes(buf[start:])
+    point()
+    assert bytes(buf[start + len(one):]) == one, 'point bytes depend on their alignment'
+    return bytes(buf[:start]) + one * n_points
+
+
+def print_table(title: str, rows: list[tuple[str, str]]) -> None:
+    print(f'\n{title}')
+    for k, v in rows:
+        print(f'  {k:<58} {v}')
+
+
+# -- the controller alone, the test as its plant --------------------------------------------
+def test_controller_input_faults_limits_estop_watchdog(procs, collector, tmp_path):  # noqa: F811
+    """Exact inputs to a controller process: what is rejected, held, resumed, and when."""
+    from rclpy.parameter import Parameter
+    from rclpy.parameter_client import AsyncParameterClient
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from trajectory_msgs.msg import JointTrajectory
+    from excavator_control.nodes.common import trajectory_to_msg
+    JointState, Float64MultiArray, DiagnosticArray, Bool = _types()
+    period = 0.002
+    cfg = load_preset('paper_smc', {
+        'loop.mode': 'realtime', 'loop.period': period,
+        'controller.stale_periods': 100000,                    # watchdog off for now
+        'controller.position_max': [0.8, 2.0, 2.0]})
+    config, extra = write_params(tmp_path, cfg)
+    cmd = timed_record(collector, itf.COMMANDS, Float64MultiArray)
+    sliding = timed_record(collector, itf.SLIDING, JointState)
+    diags = collector.record_typed(itf.DIAGNOSTICS, DiagnosticArray)
+    js_pub = collector.publisher(JointState, itf.JOINT_STATES)
+    estop = collector.publisher(Bool, ESTOP)
+    traj_pub = collector.node.create_publisher(JointTrajectory, itf.TRAJECTORY, QoSProfile(
+        depth=1, reliability=ReliabilityPolicy.RELIABLE,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL))
+    traj_pub.publish(trajectory_to_msg(build_plan(cfg).trajectory))
+    client = AsyncParameterClient(collector.node, 'controller')
+    collector.start()
+    ctrl = procs.node('controller', cfg, config, extra, ['-p', 'controller:sync.plant:=collector'])
+    try:
+        collector.wait_until(lambda: matched(collector, js_pub, itf.JOINT_STATES, 'controller')
+                             and matched(collector, estop, ESTOP, 'controller'), 20.0,
+                             f'the controller to subscribe to {itf.JOINT_STATES}')
+    except AssertionError as exc:
+        raise AssertionError(f'{exc}: {controller_status(diags)[-1:]}\n{ctrl.text()}') from None
+    time.sleep(0.1)
+    core = core_of(cfg)
+    q0, qd0 = (0.1, -0.6, -1.2), (0.0, 0.0, 0.0)
+
+    def answers(n: int, what: str, timeout: float = 5.0) -> list:
+        collector.wait_until(lambda: len(cmd) >= n, timeout, what)
+        return commands(cmd)
+
+    def stamps() -> list[int]:
+        return [s[1] for s in states(sliding)]
+
+    # 1. a valid state is answered
+    js_pub.publish(js_msg(0, q0, qd0))
+    answers(1, 'the answer to state 0')
+    # 2. rejected: counted, never answered, never used
+    ms = 1_000_000
+    bad = [js_msg(ms, (math.nan, -0.6, -1.2), qd0), js_msg(ms, q0, (0.0, math.inf, 0.0)),
+           js_msg(ms, q0, qd0, names=('a', 'b', 'c')), js_msg(ms, q0[:2], qd0[:2], JOINTS[:2]),
+           js_msg(ms, q0 + (0.0,), qd0 + (0.0,), JOINTS + ('swing_joint',)),
+           js_msg(ms, q0, qd0, names=(JOINTS[0], JOINTS[0], JOINTS[2])),
+           js_msg(ms, q0[:2], qd0), js_msg(ms, q0, qd0, effort=(1.0,)),
+           js_msg(0, q0, qd0)]                                           # duplicate stamp
+    for m in bad:
+        js_pub.publish(m)
+    js_pub.publish(b'\x00\x01\x00\x00 not a JointState')
+    js_pub.publish(js_msg(2 * ms, q0, qd0))
+    js_pub.publish(js_msg(1 * ms, q0, qd0))                              # backwards
+    js_pub.publish(js_msg(3 * ms, q0, qd0))
+    answers(3, 'the answers to states 0, 2, 3 ms')
+    collector.wait_until(lambda: len(sliding) >= 3, 2.0, 'the sliding variables')
+    time.sleep(0.1)
+    assert stamps() == [0, 2 * ms, 3 * ms] and len(cmd) == 3
+    want = {'non_finite': 2, 'names': 4, 'lengths': 2, 'malformed': 1, 'duplicate': 1,
+            'backwards': 1}
+    wait_status(collector, diags, lambda lvl, msg, v: all(
+        v.get(f'rejected_{k}') == str(n) for k, n in want.items()), 3.0, 'rejection counts')
+    assert not any(c[1] for c in commands(cmd)), 'no HOLD output for rejected input'
+
+    # 3. joint limit: the very answer to the state outside the limits is the hold torque
+    q_out = (0.9, -0.6, -1.2)
+    t_pub = time.monotonic()
+    js_pub.publish(js_msg(4 * ms, q_out, qd0))
+    got = answers(4, 'the answer to the state outside the limits')
+    t_rx, tagged, tau = got[3]
+    assert not tagged and tau == pytest.approx(core.hold_torque(q_out), rel=1e-12)
+    lvl, msg, v = wait_status(collector, diags, lambda lvl, msg, v: v.get('supervisor') ==
+                              'hold', 2.0, 'HOLD on /diagnostics')
+    assert lvl == 2 and 'outside its limits' in msg and 'joint 0' in msg
+    # with no state, HOLD output every period
+    collector.wait_until(lambda: sum(c[1] for c in commands(cmd)) >= 10, 1.0, 'HOLD output')
+    hold_out = [c for c in commands(cmd) if c[1]]
+    assert all(c[2] == pytest.approx(core.hold_torque(q_out), rel=1e-12) for c in hold_out)
+    gaps = np.diff([c[0] for c in hold_out])
+    limit_rows = [('joint limit: state -> hold answer received', f'{1e3 * (t_rx - t_pub):.2f} ms'),
+                  ('HOLD output interval mean / max (period 2 ms)',
+                   f'{1e3 * gaps.mean():.2f} / {1e3 * gaps.max():.2f} ms')]
+    assert 1e3 * gaps.mean() == pytest.approx(1e3 * period, abs=0.5)
+    # 4. back inside the limits: RUN again, reference re-synchronised (s = 0, no Ks jump)
+    js_pub.publish(js_msg(5 * ms, q0, qd0))
+    collector.wait_until(lambda: len(sliding) >= 4, 2.0, 'the resumed step')
+    t5, stamp5, s5, integral5, sw5 = states(sliding)[3]
+    assert stamp5 == 5 * ms and s5 == (0.0, 0.0, 0.0) and sw5 == (0.0, 0.0, 0.0)
+
+    # 5. emergency stop: HOLD output at once, states answered with the hold torque
+    n0 = len(cmd)
+    t_on = time.monotonic()
+    estop.publish(Bool(data=True))
+    collector.wait_until(lambda: any(c[1] for c in commands(cmd)[n0:]), 1.0, 'estop HOLD')
+    t_hold = next(c[0] for c in commands(cmd)[n0:] if c[1])
+    js_pub.publish(js_msg(6 * ms, q0, qd0))
+    collector.wait_until(lambda: any(not c[1] for c in commands(cmd)[n0:]), 1.0,
+                         'the answer in HOLD')
+    ans = next(c for c in commands(cmd)[n0:] if not c[1])
+    assert ans[2] == pytest.approx(core.hold_torque(q0), rel=1e-12)
+    assert len(sliding) == 4                                     # the law was not stepped
+    estop.publish(Bool(data=False))
+    time.sleep(0.05)
+    assert len(sliding) == 4                                     # released: no state yet
+    t_rel = time.monotonic()
+    js_pub.publish(js_msg(7 * ms, q0, qd0))
+    collector.wait_until(lambda: len(sliding) >= 5, 1.0, 'RUN after the release')
+    t7, stamp7, s7, _, _ = states(sliding)[4]
+    assert stamp7 == 7 * ms and s7 == (0.0, 0.0, 0.0)
+    estop_rows = [('estop true -> first HOLD output received', f'{1e3 * (t_hold - t_on):.2f} ms'),
+                  ('estop released, state -> law step received', f'{1e3 * (t7 - t_rel):.2f} ms')]
+
+    # 6. watchdog: stale_periods 3 (a valid runtime change), then states stop
+    fut = client.set_parameters([Parameter('stale_periods', value=3)])
+    collector.wait_until(fut.done, 10.0, 'set stale_periods')
+    assert fut.result().results[0].successful, fut.result().results[0].reason
+    wait_status(collector, diags, lambda lvl, msg, v: v.get('stale_limit_ms') == '6', 3.0,
+                'stale limit 6 ms')
+    k = 8
+    next_t = time.monotonic()
+    while k < 108:                                  # 0.2 s of states every period
+        js_pub.publish(js_msg(k * 2 * ms, q0, qd0))
+        t_last = time.monotonic()
+        k += 1
+        next_t += period
+        time.sleep(max(0.0, next_t - time.monotonic()))
+    n_last = len(cmd)
+    collector.wait_until(lambda: any(c[1] and c[0] > t_last for c in commands(cmd)[n_last - 5:]),
+                         1.0, 'HOLD output after the states stopped')
+    t_first_hold = next(c[0] for c in commands(cmd)[n_last - 5:] if c[1] and c[0] > t_last)
+    lvl, msg, v = wait_status(
+        collector, diags, lambda lvl, msg, v: v.get('supervisor') == 'hold' and
+        'no valid' in msg and float(v['last_hold_monotonic']) > t_last - 0.05, 2.0,
+        'stale HOLD on /diagnostics')
+    since = float(v['last_hold_since_state_ms'])
+    assert lvl == 2
+    assert 6.0 < since <= 6.0 + 4.0, f'HOLD {since:.2f} ms after the last state (limit 6 ms)'
+    assert t_first_hold - t_last <= 0.2
+    # 7. a restarted plant: stamps from 0 again are accepted in HOLD (not rejected)
+    rejected = int(v['rejected_total'])
+    js_pub.publish(js_msg(0, q0, qd0))
+    js_pub.publish(js_msg(0, q0, qd0))              # in RUN again: a duplicate is rejected
+    collector.wait_until(lambda: stamps()[-1:] == [0], 1.0, 'the restart answered')
+    assert states(sliding)[-1][2] == (0.0, 0.0, 0.0)
+    wait_status(collector, diags, lambda lvl, msg, v: v.get('restarts') == '1' and
+                int(v['rejected_total']) == rejected + 1, 3.0,
+                'restart counted, duplicate rejected')
+    assert procs.stop(ctrl) == 0
+    report = ctrl.json_line('controller: done ')
+    assert report['restarts'] == 1 and report['estops'] == 1 and report['holds'] >= 3
+    print_table('controller alone (realtime, period 2 ms, test as plant):', limit_rows
+                + estop_rows + [
+                    ('stale: last valid state -> HOLD (controller, limit 6 ms)',
+                     f'{since:.2f} ms'),
+                    ('stale: last state sent -> first HOLD output received',
+                     f'{1e3 * (t_first_hold - t_last):.2f} ms')])
+
+
+# -- the whole loop: plant killed and restarted -------------------------------------------------
+#: allowance over the stale limit, controller side (wake-up and scheduling on 2 CPUs)
+SLACK_S = 0.005
+#: the controller's HOLD decision after the SIGKILL (includes states still queued for it)
+HOLD_AFTER_KILL_S = 0.2
+#: HOLD output seen by the test after the SIGKILL: usually within milliseconds, but Fast DDS
+#: 2.14 may hold back delivery to the *other* readers of a writer for about a second after one
+#: of its readers was SIGKILLed (eProsima/Fast-DDS#5469; measured once in 8 runs: 1.0 s, while
+#: the controller had published HOLD output from 2.8 ms on). See docs/FAULTS.md.
+OBSERVED_S = 3.0
+
+
+@pytest.mark.parametrize('mode', ['realtime', 'lockstep'])
+def test_plant_killed_and_restarted(procs, collector, tmp_path, mode):  # noqa: F811
+    """SIGKILL of the plant: HOLD within stale_periods periods (+ slack), gravity-compensation
+    output within 0.2 s; a fresh plant (t = 0, initial pose): RUN again from its first state,
+    with the first torque exactly the re-synchronised law's (s = 0: no Kp s, Ks sign(s) jump)."""
+    JointState, Float64MultiArray, DiagnosticArray, _ = _types()
+    if mode == 'realtime':
+        period = 0.004
+        cfg = load_preset('paper_asmc', {'loop.mode': 'realtime', 'loop.period': period,
+                                         'loop.duration': 2.0})
+        args: list[str] = []
+        kill_ns = 800_000_000
+    else:
+        period = 0.001
+        cfg = load_preset('paper_smc', {'loop.duration': 2.0})
+        # the plain deadline of 3 periods (not watchdog.lockstep_min): spurious HOLDs in wall
+        # time must leave the lockstep run exact
+        args = ['-p', 'controller:watchdog.lockstep_min:=0.0']
+        kill_ns = 1_000_000_000
+    limit = cfg.controller.stale_periods * period
+    n = n_steps(cfg)
+    config, extra = write_params(tmp_path, cfg)
+    cmd = timed_record(collector, itf.COMMANDS, Float64MultiArray)
+    sl = timed_record(collector, itf.SLIDING, JointState)
+    gn = timed_record(collector, itf.GAINS, JointState)
+    js = timed_record(collector, itf.JOINT_STATES, JointState)
+    diags = collector.record_typed(itf.DIAGNOSTICS, DiagnosticArray)
+    collector.start()
+    procs.node('planner', cfg, config, extra)
+    ctrl = procs.node('controller', cfg, config, extra, args)
+    plant = procs.node('plant', cfg, config, extra)
+    collector.wait_until(lambda: last_stamp(js) >= kill_ns, 30.0,
+                         f'the plant to reach t = {kill_ns / NS} s')
+    t_kill = time.monotonic()
+    plant.signal_group(signal.SIGKILL)
+    assert plant.wait(5.0) == -signal.SIGKILL
+    collector.wait_until(lambda: any(c[1] and c[0] > t_kill for c in commands(cmd)), 1.0,
+                         'HOLD output after the kill')
+    before = [s for s in states(js) if s[0] <= t_kill + 0.05]
+    t_obs, _, tau_hold = next(c for c in commands(cmd) if c[1] and c[0] > t_kill)
+    # the hold torque of the last pose the controller measured (the collector's last, or the
+    # one before if the kill cut the last one to one reader)
+    holds = [hold_of(cfg, s[2]) for s in before[-2:]]
+    assert any(tau_hold == pytest.approx(h, rel=1e-12) for h in holds), (tau_hold, holds)
+    assert t_obs - t_kill <= OBSERVED_S
+    lvl, msg, v = wait_status(collector, diags, lambda lvl, msg, v: v.get('supervisor') ==
+                              'hold' and 'no valid' in msg and
+                              float(v['last_state_monotonic']) > t_kill - 1.0, 3.0,
+                              'HOLD on /diagnostics')
+    assert lvl == 2
+    time.sleep(0.3)                                             # hold a while
+    out = [c[0] for c in commands(cmd) if c[1] and c[0] > t_kill]
+    hold_dt = np.diff(out)
+    # a fresh plant: t = 0 from the initial pose
+    t_restart = time.monotonic()
+    plant2 = procs.start('plant2', node_command('plant', cfg, config, extra, tmp_path))
+    assert plant2.wait(30.0) == 0, plant2.text()[-3000:]
+    done = plant2.json_line('plant: done ')
+    first_command = done['first_command_s']
+    assert done['status'] == 'ok' and done['steps'] == n          # tracked to the end
+    collector.wait_until(lambda: len([s for s in states(sl) if s[0] > t_restart]) >= n + 1,
+                         5.0, 'every state of the new plant answered by the law')
+    assert procs.stop(ctrl) == 0
+    report = ctrl.json_line('controller: done ')
+
+    # HOLD: when, controller side (the event that was on when the new plant started)
+    ev = [e for e in report['hold_events'] if e['at'] < t_restart][-1]
+    assert ev['reason'].startswith('no valid')
+    assert ev['since_state_ms'] <= 1e3 * (limit + SLACK_S), ev
+    assert ev['at'] - t_kill <= HOLD_AFTER_KILL_S, ev
+    last_rx = before[-1][0]
+    # RUN again: the first law output after the restart
+    new = [s for s in states(js) if s[0] > t_restart]
+    assert new[0][1] == 0 and new[0][2] == pytest.approx(cfg.plant.initial_position)
+    law = [c for c in commands(cmd) if c[0] > t_restart and not c[1]]
+    t_first, _, tau_first = law[0]
+    tau_last_hold = [c for c in commands(cmd) if c[1] and c[0] < t_first][-1][2]
+    old_sl = [s for s in states(sl) if s[0] < t_restart][-1]
+    old_gn = [s for s in states(gn) if s[0] < t_restart][-1]
+    first_sl = [s for s in states(sl) if s[0] > t_restart][0]
+    assert first_sl[1] == 0 and first_sl[2] == (0.0, 0.0, 0.0)        # s = 0 exactly
+    want = resumed_torque(cfg, 0, new[0][2], new[0][3], old_sl[3], old_gn[2])
+    assert tau_first == pytest.approx(want.tau, rel=1e-12, abs=1e-9)
+    jump = np.subtract(tau_first, tau_last_hold)
+    # Fast DDS may not deliver the controller's first answers to the new plant for ~2 s
+    # (docs/FAULTS.md): the plant then publishes state 0 again and the controller, in HOLD
+    # by then, takes it as a restart again; the first restart is the one measured here
+    resumed = [e for e in report['resume_events'] if e['restart']]
+    assert resumed[0]['resynced'] and resumed[0]['stamp_ns'] == 0
+    assert resumed[0]['jump'] == pytest.approx(list(jump), rel=1e-9)
+    assert report['restarts'] == 1 + done['republished']
+    # the jump is the nominal model's step from G0(θ_hold) to τm(θ, θ̇, θ̈d) plus the frozen
+    # Ki ∫s (and Ks Φ(0) = 0): the bound of docs/FAULTS.md, here with equality
+    bound = (np.abs(np.subtract(want.tau_m, tau_last_hold))
+             + np.abs(np.multiply(cfg.controller.ki, old_sl[3])))
+    assert np.all(np.abs(jump) <= bound + 1e-6), (jump, bound)
+    if mode == 'lockstep':
+        # exactly one answer per state also across HOLD and restart: state k+1 of the new
+        # plant holds the torque the controller answered to state k
+        # exactly one answer per state also across HOLD and restart: state k+1 of the new
+        # plant holds the torque the controller answered to state k; an answer lost by the
+        # middleware (then state k is published again) is the only law output skipped
+        seen_t: set[int] = set()
+        eff = [s[4] for s in new if s[1] > 0 and not (s[1] in seen_t or seen_t.add(s[1]))]
+        assert len(eff) == n
+        i = skipped = 0
+        for e in eff:
+            while law[i][2] != e:
+                i += 1
+                skipped += 1
+            i += 1
+        assert skipped == done['republished'] and done['ignored'] == 0
+        # spurious HOLDs in wall time before the kill left the run exact: the first
+        # plant's states are the offline run's
+        log, _ = simulate(cfg)
+        first = [s for s in states(js) if s[0] < t_kill]
+        seen: set[int] = set()
+        q1 = []
+        for s in first:
+            if s[1] not in seen:
+                seen.add(s[1])
+                q1.append(s[2])
+        np.testing.assert_array_equal(np.array(q1), log.q[:len(q1)])
+    spurious = [e for e in report['hold_events'] if e['at'] < t_kill - 0.001]
+    # tracking after the restart: |s| over the last quarter of the new run against a fresh
+    # run of the same configuration (offline, same arithmetic)
+    s_end = np.abs([s[2] for s in states(sl) if s[0] > t_restart][-n // 4:]).max(axis=0)
+    fresh, _ = simulate(cfg)
+    s_fresh = np.abs(fresh.s[-n // 4:]).max(axis=0)
+    assert np.all(s_end <= 2.0 * s_fresh + 0.01), (s_end, s_fresh)
+    print_table(f'plant killed and restarted ({mode}, period {1e3 * period:g} ms, '
+                f'{cfg.controller.law}, stale limit {1e3 * limit:g} ms):', [
+                    ('controller: last valid state -> HOLD',
+                     f'{ev["since_state_ms"]:.2f} ms'),
+                    ('SIGKILL -> HOLD (controller)', f'{1e3 * (ev["at"] - t_kill):.2f} ms'),
+                    ('SIGKILL -> first HOLD output received',
+                     f'{1e3 * (t_obs - t_kill):.2f} ms'),
+                    ('last state received -> first HOLD output received',
+                     f'{1e3 * (t_obs - last_rx):.2f} ms'),
+                    ('HOLD output interval mean / max',
+                     f'{1e3 * hold_dt.mean():.2f} / {1e3 * hold_dt.max():.2f} ms'),
+                    ('HOLDs before the kill (wall-clock gaps > limit)', f'{len(spurious)}'),
+                    ('restart: plant start -> first law output received',
+                     f'{t_first - t_restart:.2f} s'),
+                    ('restart: states 0 published again (lost answers)',
+                     f'{done["republished"]}'),
+                    ('restart: state 0 -> first command at the plant (realtime)',
+                     'lockstep: n/a' if first_command is None else f'{first_command:.3f} s'),
+                    ('torque jump last HOLD -> first law output [N m]',
+                     '[' + ', '.join(f'{x:.1f}' for x in jump) + ']'),
+                    ('  bound |tau_m - G0(q_hold)| + Ki |int s| [N m]',
+                     '[' + ', '.join(f'{x:.1f}' for x in bound) + ']'),
+                    ('max |s| over the last quarter of the new run [rad/s]',
+                     '[' + ', '.join(f'{x:.3g}' for x in s_end) + ']'),
+                    ('  the same for a fresh run (offline) [rad/s]',
+                     '[' + ', '.join(f'{x:.3g}' for x in s_fresh) + ']')])
+
+
+# -- the whole loop: bad input while it runs ----------------------------------------------------
+def _offline_match(cfg, js: Timed, cmd: Timed) -> None:
+    """The plant's states and the controller's answers are the offline run's, bit for bit."""
+    log, _ = simulate(cfg)
+    seen: set[int] = set()
+    q = []
+    for _, t, p, v, e in states(js):
+        if t in seen or len(p) != 3 or not all(math.isfinite(x) for x in p + v) or \
+                t > log.t_ns[-1]:
+            continue
+        seen.add(t)
+        q.append(p)
+    np.testing.assert_array_equal(np.array(q), log.q)
+    tau = [c[2] for c in commands(cmd) if not c[1] and len(c[2]) == 3
+           and all(math.isfinite(x) for x in c[2])]
+    np.testing.assert_array_equal(np.array(tau), log.tau)
+
+
+def test_bad_input_into_running_loop(procs, collector):  # noqa: F811
+    """States, commands and trajectories that must be refused, into a running lockstep loop:
+    all counted, none used, the loop not blocked (a 10^6-point trajectory, 104 MB, is
+    refused from its point count before being deserialised) and the run exact."""
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+    JointState, Float64MultiArray, DiagnosticArray, _ = _types()
+    cfg = load_preset('paper_smc')
+    js = timed_record(collector, itf.JOINT_STATES, JointState)
+    cmd = timed_record(collector, itf.COMMANDS, Float64MultiArray)
+    diags = collector.record_typed(itf.DIAGNOSTICS, DiagnosticArray)
+    js_pub = collector.publisher(JointState, itf.JOINT_STATES)
+    cmd_pub = collector.publisher(Float64MultiArray, itf.COMMANDS)
+    traj_pub = collector.node.create_publisher(JointTrajectory, itf.TRAJECTORY, QoSProfile(
+        depth=1, reliability=ReliabilityPolicy.RELIABLE,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL))
+    huge = trajectory_cdr(1_000_000)
+    collector.start()
+    nodes = procs.loop(cfg)
+    collector.wait_until(lambda: len(js) >= 300, 30.0, 'the loop to run')
+    collector.wait_until(lambda: matched(collector, js_pub, itf.JOINT_STATES, 'controller')
+                         and matched(collector, cmd_pub, itf.COMMANDS, 'plant')
+                         and matched(collector, traj_pub, itf.TRAJECTORY, 'controller'), 10.0,
+                         'test publishers to match')
+    assert nodes['plant'].returncode is None, 'the loop ended before the test input'
+    future = 60 * NS
+    for m in (js_msg(future, (math.nan, -0.6, -1.2), (0.0,) * 3),
+              js_msg(future, (0.1, -0.6, -1.2), (math.inf, 0.0, 0.0)),
+              js_msg(future, (0.0,) * 3, (0.0,) * 3, names=('a', 'b', 'c')),
+              js_msg(future, (0.0,) * 4, (0.0,) * 4, names=JOINTS + ('swing_joint',)),
+              js_msg(future, (0.0,) * 2, (0.0,) * 3),
+              js_msg(0, (0.1, -0.6, -1.2), (0.0,) * 3)):                  # backwards
+        js_pub.publish(m)
+    js_pub.publish(b'\x00\x01\x00\x00 not a JointState')
+    for data in ([math.nan, 0.0, 0.0], [0.0, math.inf, 0.0], [1.0, 2.0], [1.0, 2.0, 3.0, 4.0]):
+        cmd_pub.publish(Float64MultiArray(data=data))
+    cmd_pub.publish(b'\x00\x01\x00\x00\x07')                               # malformed
+    t_huge = time.monotonic()
+    traj_pub.publish(huge)
+    t_sent = time.monotonic()
+    lvl, msg, v = wait_status(collector, diags, lambda lvl, msg, v: v.get(
+        'rejected_trajectory') == '1', 10.0, 'the oversized trajectory refused')
+    bad = JointTrajectory(joint_names=list(JOINTS), points=[JointTrajectoryPoint(
+        positions=[math.nan, 0.0, 0.0], velocities=[0.0] * 3, accelerations=[0.0] * 3)])
+    traj_pub.publish(bad)
+    assert nodes['plant'].wait(60) == 0, nodes['plant'].text()[-3000:]
+    plant = nodes['plant'].json_line('plant: done ')
+    assert plant['status'] == 'ok' and plant['steps'] == n_steps(cfg)
+    assert plant['rejected'] == {'non_finite': 2, 'lengths': 2, 'malformed': 1}
+    want = {'non_finite': 2, 'names': 2, 'lengths': 1, 'backwards': 1, 'malformed': 1,
+            'trajectory': 2}
+    wait_status(collector, diags, lambda lvl, msg, v: all(
+        v.get(f'rejected_{k}') == str(n) for k, n in want.items()), 5.0, 'rejection counts')
+    assert procs.stop(nodes['controller']) == 0
+    text = nodes['controller'].text()
+    report = nodes['controller'].json_line('controller: done ')
+    assert report['rejected'] == want and report['trajectories'] == 1
+    assert 'more than the limit 100000' in text     # (the second: same key, log throttled)
+    refused_ms = float(text.split('more than the limit 100000 (')[1].split('refused in ')[1]
+                       .split(' ms')[0])
+    _offline_match(cfg, js, cmd)
+    stalls = [round(e['since_state_ms'], 1) for e in report['hold_events']]
+    print_table('bad input into a running lockstep loop (paper_smc):', [
+        ('10^6-point trajectory (104 MB): refused in (controller)', f'{refused_ms:.3f} ms'),
+        ('  publish call in the test process', f'{1e3 * (t_sent - t_huge):.1f} ms'),
+        ('  plant: longest wait for an answer in the run',
+         f'{plant["answer_latency_max_ms"]:.1f} ms'),
+        ('  controller HOLDs (lockstep_min 50 ms): ms after last state', f'{stalls}'),
+        ('rejected by the controller', str(report['rejected'])),
+        ('rejected by the plant', str(plant['rejected'])),
+        ('run', 'completed, states and commands bit-identical to offline')])
+
+
+# -- the whole loop: emergency stop and bad parameters mid-run -----------------------------------
+def test_estop_and_bad_parameters_mid_run(procs, collector):  # noqa: F811
+    """Realtime loop: /emergency_stop true -> HOLD output at once and every state answered
+    with the hold torque (law frozen); bad parameter sets refused with reasons meanwhile;
+    false -> RUN on the next state, re-synchronised (s = 0)."""
+    from rclpy.parameter import Parameter
+    from rclpy.parameter_client import AsyncParameterClient
+    JointState, Float64MultiArray, DiagnosticArray, Bool = _types()
+    period = 0.004
+    # no soil: the simulated soil force is a function of time along the planned line, so it
+    # keeps pushing a held arm (gravity HOLD does not resist it: measured offline, the bucket
+    # spins up to the plant's 50 rad/s limit 0.7 s into a HOLD at t = 0.6 s; docs/FAULTS.md)
+    cfg = load_preset('paper_smc', {'loop.mode': 'realtime', 'loop.period': period,
+                                    'loop.duration': 3.0, 'soil.form': 'none'})
+    js = timed_record(collector, itf.JOINT_STATES, JointState)
+    cmd = timed_record(collector, itf.COMMANDS, Float64MultiArray)
+    sl = timed_record(collector, itf.SLIDING, JointState)
+    gn = timed_record(collector, itf.GAINS, JointState)
+    diags = collector.record_typed(itf.DIAGNOSTICS, DiagnosticArray)
+    estop = collector.publisher(Bool, ESTOP)
+    client = AsyncParameterClient(collector.node, 'controller')
+    collector.start()
+    nodes = procs.loop(cfg)
+    collector.wait_until(lambda: last_stamp(js) >= 600_000_000, 30.0, 'the loop to run')
+    collector.wait_until(lambda: matched(collector, estop, ESTOP, 'controller'), 5.0, 'estop')
+    assert client.wait_for_services(timeout_sec=10.0)
+    t_on = time.monotonic()
+    estop.publish(Bool(data=True))
+    collector.wait_until(lambda: any(c[1] and c[0] > t_on for c in commands(cmd)), 1.0,
+                         'HOLD output after the emergency stop')
+    t_hold, _, tau_hold = next(c for c in commands(cmd) if c[1] and c[0] > t_on)
+    recent = [s for s in states(js) if s[0] <= t_hold][-3:]
+    assert any(tau_hold == pytest.approx(hold_of(cfg, s[2]), rel=1e-12) for s in recent)
+    lvl, msg, v = wait_status(collector, diags, lambda lvl, msg, v: v.get('estop') == 'True',
+                              2.0, 'estop on /diagnostics')
+    assert lvl == 2 and msg == 'HOLD: emergency stop' and v['supervisor'] == 'hold'
+
+    # meanwhile: bad parameter sets are refused, with the reason
+    def result(fut):
+        collector.wait_until(fut.done, 10.0, 'the parameter service')
+        return fut.result()
+
+    def set_one(name, value):
+        return result(client.set_parameters([Parameter(name, value=value)])).results[0]
+    refused = []
+    for name, value, needle in (
+            ('kp', [-1.0, 100.0, 100.0], 'controller.kp[0]: must be >= 0.0'),
+            ('ks', 'abc', 'type'),
+            ('lambda_', [1.0, 2.0], 'expected 3 values'),
+            ('stale_periods', 0, 'out of range. min: 1'),
+            ('hold_output', 'brake', "must be one of ['gravity', 'zero', 'silent']"),
+            ('loop.period', 0.002, 'read-only'),
+            ('kq', [1.0, 1.0, 1.0], 'undeclared parameter')):
+        r = set_one(name, value)
+        assert not r.successful and needle.lower() in r.reason.lower(), (name, r.reason)
+        refused.append((name, r.reason))
+    r = result(client.set_parameters_atomically([
+        Parameter('position_min', value=[1.0, 1.0, 1.0]),
+        Parameter('position_max', value=[0.5, 0.5, 0.5])])).result
+    assert not r.successful and 'position_min must be below position_max' in r.reason
+    r = result(client.set_parameters_atomically([Parameter('kp', value=[1.0, 1.0, 1.0]),
+                                                 Parameter('ki', value=[-1.0, 0.0, 0.0])]))
+    assert not r.result.successful and 'controller.ki' in r.result.reason
+    got = result(client.get_parameters(['kp'])).values[0].double_array_value
+    assert list(got) == list(cfg.controller.kp)                     # all or none
+    assert set_one('kp', [50, 50, 50]).successful                   # integers: converted
+    t_end = time.monotonic()
+    # in HOLD: every state answered with the hold torque of its pose, the law not stepped
+    during = [c for c in commands(cmd) if t_hold + 0.01 < c[0] < t_end and not c[1]]
+    poses = [hold_of(cfg, s[2]) for s in states(js) if t_on - 0.02 < s[0] < t_end]
+    assert len(during) > 0.5 * (t_end - t_hold) / period
+    for c in during:
+        assert any(c[2] == pytest.approx(h, rel=1e-12) for h in poses)
+    assert not [s for s in states(sl) if t_hold + 0.01 < s[0] < t_end]
+    t_off = time.monotonic()
+    estop.publish(Bool(data=False))
+    collector.wait_until(lambda: any(s[0] > t_off for s in states(sl)), 1.0, 'RUN again')
+    t_run, stamp, s_res, _, _ = next(s for s in states(sl) if s[0] > t_off)
+    assert s_res == (0.0, 0.0, 0.0)                                  # re-synchronised
+    assert t_run - t_off <= 0.05
+    assert nodes['plant'].wait(30) == 0, nodes['plant'].text()[-3000:]
+    done = nodes['plant'].json_line('plant: done ')
+    assert done['status'] == 'ok'
+    assert procs.stop(nodes['controller']) == 0
+    report = nodes['controller'].json_line('controller: done ')
+    # the first law output after the release, computed here from the frozen ∫s and Ks
+    cfg2 = cfg.with_overrides({'controller.kp': [50.0, 50.0, 50.0]})
+    q, qd = next((s[2], s[3]) for s in states(js) if s[1] == stamp)
+    old_sl = [s for s in states(sl) if s[0] < t_hold][-1]          # the last law step
+    old_gn = [s for s in states(gn) if s[0] < t_hold][-1]
+    want = resumed_torque(cfg2, stamp, q, qd, old_sl[3], old_gn[2])
+    after = [c for c in commands(cmd) if c[0] > t_off and not c[1]]
+    i = next(i for i, c in enumerate(after) if c[2] == pytest.approx(want.tau, rel=1e-12))
+    before = [c for c in commands(cmd) if c[0] <= after[i][0]][:-1]
+    jump = np.subtract(after[i][2], report_hold := before[-1][2])
+    assert report['last_resume_jump'] == pytest.approx(list(jump), rel=1e-9)
+    bound = (np.abs(np.subtract(want.tau_m, report_hold))
+             + np.abs(np.multiply(cfg.controller.ki, old_sl[3])))
+    assert np.all(np.abs(jump) <= bound + 1e-6)
+    title = f'emergency stop mid-run (realtime, period {1e3 * period:g} ms, paper_smc, no soil):'
+    print_table(title, [
+        ('estop true -> first HOLD output received', f'{1e3 * (t_hold - t_on):.2f} ms'),
+        ('states answered with the hold torque in HOLD', f'{len(during)}'),
+        ('estop false -> first law step received (s = 0)', f'{1e3 * (t_run - t_off):.2f} ms'),
+        ('torque jump last hold torque -> first law output [N m]',
+         '[' + ', '.join(f'{x:.1f}' for x in jump) + ']'),
+        ('  bound |tau_m - G0(q_hold)| + Ki |int s| [N m]',
+         '[' + ', '.join(f'{x:.1f}' for x in bound) + ']'),
+        ('parameter sets refused (reasons)', f'{len(refused) + 2}')]
+        + [(f'  {name}', reason[:70]) for name, reason in refused])
+
+
+# -- the whole loop: SIGINT / SIGTERM of each node, with the recorder ---------------------------
+#: exit status of each node when stopped by SIGINT/SIGTERM mid-run (plant: 130 = interrupted
+#: before its last state; 0 once the run is complete)
+STOP_CODES = {'planner': 0, 'controller': 0, 'plant': 130, 'recorder': 0}
+
+
+def _bag_counts(bag: Path) -> tuple[dict[str, int], int]:
+    """Messages per topic and the number of HOLD outputs among the commands."""
+    from rosbags.highlevel import AnyReader
+    from excavator_control import bagio
+    counts: dict[str, int] = {}
+    hold = 0
+    with AnyReader([bag], default_typestore=bagio.TYPESTORE) as reader:
+        for conn, _, data in reader.messages():
+            counts[conn.topic] = counts.get(conn.topic, 0) + 1
+            if conn.topic == itf.COMMANDS and is_hold_output(bytes(data)):
+                hold += 1
+    return counts, hold
+
+
+@pytest.mark.parametrize('sig, order, mode', [
+    (signal.SIGINT, ('controller', 'plant', 'planner', 'recorder'), 'lockstep'),
+    (signal.SIGTERM, ('plant', 'controller', 'planner', 'recorder'), 'realtime')],
+    ids=['SIGINT-lockstep', 'SIGTERM-realtime'])
+def test_signals_clean_exit_bag_readable(procs, tmp_path, sig, order, mode):  # noqa: F811
+    """Each node stopped mid-run by a signal exits with its documented code, printing its
+    report; the recorder closes a readable bag with everything published up to then, and
+    every answered state has all four controller messages (nothing half-published)."""
+    from excavator_control.analysis import load_run
+    over = {} if mode == 'lockstep' else {'loop.mode': 'realtime', 'loop.period': 0.004}
+    cfg = load_preset('paper_smc', over)
+    config, extra = write_params(tmp_path, cfg, recorders=('recorder',))
+    # the recorder first, as the launcher does (its readers must match before the loop starts)
+    nodes = {'recorder': procs.start('recorder', node_command('recorder', cfg, config, extra,
+                                                              tmp_path))}
+    for name in ('planner', 'controller', 'plant'):
+        nodes[name] = procs.node(name, cfg, config, extra)
+
+    def progress() -> int:
+        lines = [x for x in nodes['plant'].text().splitlines() if x.startswith('plant: progress')]
+        return int(lines[-1].split()[2].split('/')[0]) if lines else 0
+    t_end = time.monotonic() + 30.0
+    while progress() < n_steps(cfg) // 5:
+        assert time.monotonic() < t_end, nodes['plant'].text()[-2000:]
+        assert nodes['plant'].returncode is None, nodes['plant'].text()[-2000:]
+        time.sleep(0.02)
+    exits = []
+    for name in order:
+        t0 = time.monotonic()
+        nodes[name].signal_group(sig)
+        rc = nodes[name].wait(10.0)
+        exits.append((name, rc, time.monotonic() - t0))
+        assert rc == STOP_CODES[name], (name, rc, nodes[name].text()[-2000:])
+        time.sleep(0.3)
+    plant = nodes['plant'].json_line('plant: done ')
+    ctrl = nodes['controller'].json_line('controller: done ')
+    assert plant['status'] == 'interrupted'
+    assert 'Traceback' not in ''.join(p.text() for p in nodes.values())
+    counts, hold = _bag_counts(tmp_path / 'bag')
+    answered = ctrl['answered']
+    assert counts[itf.JOINT_STATES] == plant['states']            # everything up to the fault
+    assert counts[itf.SOIL] == plant['states']
+    for topic in (itf.REFERENCE, itf.SLIDING, itf.GAINS):          # nothing half-published
+        assert counts[topic] == answered, topic
+    assert counts[itf.COMMANDS] - hold == answered + ctrl['hold_answered']
+    assert hold == ctrl['hold_output_published']
+    run = load_run(tmp_path / 'bag')
+    assert len(run) == answered and np.all(np.isfinite(run.q))
+    print_table(f'{signal.Signals(sig).name} of each node ({mode}), in this order:',
+                [(f'{name}: exit {rc}', f'{1e3 * dt:.0f} ms') for name, rc, dt in exits] + [
+                    ('bag: states / answered / HOLD outputs',
+                     f'{counts[itf.JOINT_STATES]} / {answered} / {hold}'),
+                    ('load_run: rows', f'{len(run)}')])
