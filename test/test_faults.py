@@ -435,7 +435,7 @@ def test_plant_killed_and_restarted(procs, collector, tmp_path, mode):  # noqa: 
     t_kill = time.monotonic()
     plant.signal_group(signal.SIGKILL)
     assert plant.wait(5.0) == -signal.SIGKILL
-    collector.wait_until(lambda: any(c[1] and c[0] > t_kill for c in commands(cmd)), 1.0,
+    collector.wait_until(lambda: any(c[1] and c[0] > t_kill for c in commands(cmd)), OBSERVED_S,
                          'HOLD output after the kill')
     before = [s for s in states(js) if s[0] <= t_kill + 0.05]
     t_obs, _, tau_hold = next(c for c in commands(cmd) if c[1] and c[0] > t_kill)
