@@ -17,6 +17,8 @@ runs: the tracking error e = θd - θ (from /joint_states and
 """
 from __future__ import annotations
 
+import struct
+
 JOINT_STATES = '/joint_states'                 # plant -> all: sensor_msgs/JointState
 COMMANDS = '/effort_controller/commands'       # controller -> plant: std_msgs/Float64MultiArray
 # planner -> controller: trajectory_msgs/JointTrajectory (reliable, transient_local)
@@ -30,6 +32,11 @@ SOIL = '/plant/soil_force'                     # geometry_msgs/Vector3Stamped: x
 RUN_CONFIG = '/run/config'                     # std_msgs/String, latched: the run's full ROS YAML
 CLOCK = '/clock'                               # rosgraph_msgs/Clock (lockstep)
 DIAGNOSTICS = '/diagnostics'                   # diagnostic_msgs/DiagnosticArray
+#: std_msgs/Bool -> controller: true = HOLD at once, false = released (left on a valid state)
+ESTOP = '/emergency_stop'
+#: label of ``layout.dim[0]`` of the controller's HOLD output: a command that answers no
+#: state (a lockstep plant and the analysis skip it; a machine applies it like any command)
+HOLD_LABEL = 'hold'
 
 TOPIC_TYPES: dict[str, str] = {
     JOINT_STATES: 'sensor_msgs/msg/JointState',
@@ -66,3 +73,16 @@ def seconds_ns(t: float) -> int:
 def split_ns(ns: int) -> tuple[int, int]:
     """Integer nanoseconds to (sec, nanosec) of a builtin_interfaces/Time."""
     return divmod(ns, NS_PER_S)
+
+
+_HOLD_BYTES = HOLD_LABEL.encode() + b'\x00'
+_U32 = {True: struct.Struct('<I'), False: struct.Struct('>I')}
+
+
+def is_hold_output(data: bytes) -> bool:
+    """True if a Float64MultiArray CDR is HOLD output (``layout.dim[0].label == 'hold'``)."""
+    if len(data) < 12 + len(_HOLD_BYTES) or data[0] != 0 or data[1] not in (0, 1):
+        return False
+    u32 = _U32[data[1] == 1]
+    return (u32.unpack_from(data, 4)[0] >= 1 and u32.unpack_from(data, 8)[0] == len(_HOLD_BYTES)
+            and bytes(data[12:12 + len(_HOLD_BYTES)]) == _HOLD_BYTES)

@@ -404,3 +404,35 @@ def test_cli_reports_a_missing_topic(tmp_path: Path, capsys: pytest.CaptureFixtu
     bag = synthetic_bag(tmp_path / 'b', 10, omit=(itf.REFERENCE,))
     assert cli_main(['analyze', str(bag)]) == 2
     assert '/controller/reference is missing' in capsys.readouterr().err
+
+
+def test_hold_output_is_not_paired_with_states(tmp_path: Path) -> None:
+    from excavator_control.analysis.reader import load_run
+    from excavator_control.bagio import (BagWriter, MultiArrayDimension, MultiArrayLayout,
+                                         Float64MultiArray, TYPESTORE)
+    n = 200
+    tau = np.tile([1.0, 2.0, 3.0], (n, 1)) + np.arange(n)[:, None]
+    bag = synthetic_bag(tmp_path / 'b', n, tau=tau)
+    run = load_run(bag)
+    assert run.tau_alignment == 'index'
+    # append HOLD outputs (labelled commands that answer no state) to a copy of the bag
+    hold = Float64MultiArray(layout=MultiArrayLayout(
+        dim=[MultiArrayDimension(label=itf.HOLD_LABEL, size=3, stride=3)], data_offset=0),
+        data=np.array([9e9, 9e9, 9e9]))
+    data = bytes(TYPESTORE.serialize_cdr(hold, 'std_msgs/msg/Float64MultiArray'))
+    assert itf.is_hold_output(data)
+    assert not itf.is_hold_output(bytes(TYPESTORE.serialize_cdr(
+        Float64MultiArray(layout=MultiArrayLayout(dim=[], data_offset=0),
+                          data=np.array([1.0, 2.0, 3.0])), 'std_msgs/msg/Float64MultiArray')))
+    from rosbags.highlevel import AnyReader
+    out = tmp_path / 'with_hold'
+    with AnyReader([bag]) as reader, BagWriter(out) as w:
+        for conn, t, raw in reader.messages():
+            if conn.topic in w._conns:
+                w.write_raw(conn.topic, t, bytes(raw))
+            if conn.topic == itf.COMMANDS and t in (50_000_000, 150_000_000):
+                w.write_raw(itf.COMMANDS, t + 1, data)
+    held = load_run(out)
+    assert held.tau_alignment == 'index'
+    assert np.array_equal(held.tau, run.tau)
+    assert any('HOLD outputs' in x for x in held.notes)

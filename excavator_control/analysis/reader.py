@@ -429,18 +429,23 @@ def load_run(bag: Path | str, label: str = '') -> Run:
     tau = None
     alignment = ''
     if itf.COMMANDS in topics:
-        cmd = _float64_arrays(topics[itf.COMMANDS], deser, len(joints))
+        tp = topics[itf.COMMANDS]
+        keep = [i for i, b in enumerate(tp.raw) if not itf.is_hold_output(b)]
+        if len(keep) != len(tp.raw):      # HOLD output answers no state: not a command to pair
+            notes.append(f'{len(tp.raw) - len(keep)} HOLD outputs on {itf.COMMANDS} skipped')
+            tp = _Topic(tp.msgtype, [tp.raw[i] for i in keep], tp.log_ns[keep])
+        cmd = _float64_arrays(tp, deser, len(joints))
         ref_sorted = np.sort(ref.t_ns, kind='stable')
         if len(cmd) == len(ref.t_ns):
             cmd_t = ref_sorted
             alignment = 'index'
         else:
-            log = topics[itf.COMMANDS].log_ns
+            log = tp.log_ns
             k = np.searchsorted(ref_sorted, log, side='right') - 1
             ok = k >= 0
             cmd, cmd_t = cmd[ok], ref_sorted[k[ok]]
             alignment = 'log_time'
-            notes.append(f'{len(topics[itf.COMMANDS].raw)} commands for {len(ref.t_ns)} '
+            notes.append(f'{len(tp.raw)} commands for {len(ref.t_ns)} '
                          'references: commands aligned by log time')
         u = _unique(cmd_t)
         tau = np.full((len(common), len(joints)), np.nan)

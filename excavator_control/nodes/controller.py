@@ -90,24 +90,10 @@ from .common import (INPUT_QOS, LATCHED_QOS, STREAM_QOS, CdrError, Counter, Diag
                      run_node, trajectory_from_msg)
 
 NS = itf.NS_PER_S
-#: std_msgs/Bool: true = HOLD at once, false = released (HOLD is left on the next valid state)
-ESTOP = '/emergency_stop'
-#: label of ``layout.dim[0]`` of HOLD output (a command that answers no state)
-HOLD_LABEL = 'hold'
-_HOLD_BYTES = HOLD_LABEL.encode() + b'\x00'
+ESTOP, HOLD_LABEL, is_hold_output = itf.ESTOP, itf.HOLD_LABEL, itf.is_hold_output
 #: default of ``watchdog.lockstep_min`` [s]: in lockstep the plant's wall-clock intervals
 #: are not bounded (2 CPUs, 7 s paper_smc run: 22 gaps > 3 ms, up to 4.3 ms; see docs/FAULTS.md)
 LOCKSTEP_MIN_S = 0.05
-_U32 = {True: struct.Struct('<I'), False: struct.Struct('>I')}
-
-
-def is_hold_output(data: bytes) -> bool:
-    """True if a Float64MultiArray CDR is HOLD output (``layout.dim[0].label == 'hold'``)."""
-    if len(data) < 12 + len(_HOLD_BYTES) or data[0] != 0 or data[1] not in (0, 1):
-        return False
-    u32 = _U32[data[1] == 1]
-    return (u32.unpack_from(data, 4)[0] >= 1 and u32.unpack_from(data, 8)[0] == len(_HOLD_BYTES)
-            and bytes(data[12:12 + len(_HOLD_BYTES)]) == _HOLD_BYTES)
 
 
 def hold_encoder():
