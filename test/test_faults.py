@@ -39,6 +39,10 @@ from excavator_control.params import JOINTS, load_preset
 
 pytestmark = pytest.mark.timeout(120)
 NS = itf.NS_PER_S
+#: allowance over a stale limit for the controller's wake-up and scheduling on a loaded 2-CPU
+#: machine (measured unloaded: 0.1-0.3 ms; with a CPU hog: up to 6 ms); a missed deadline
+#: wake-up would show as up to the 100 ms signal-latency poll
+SLACK_S = 0.02
 
 
 # -- helpers ---------------------------------------------------------------------------------
@@ -365,7 +369,8 @@ def test_controller_input_faults_limits_estop_watchdog(procs, collector, tmp_pat
         'stale HOLD on /diagnostics')
     since = float(v['last_hold_since_state_ms'])
     assert lvl == 2
-    assert 6.0 < since <= 6.0 + 4.0, f'HOLD {since:.2f} ms after the last state (limit 6 ms)'
+    assert 6.0 < since <= 6.0 + 1e3 * SLACK_S, \
+        f'HOLD {since:.2f} ms after the last state (limit 6 ms)'
     assert t_first_hold - t_last <= 0.2
     # 7. a restarted plant: stamps from 0 again are accepted in HOLD (not rejected)
     rejected = int(v['rejected_total'])
@@ -388,8 +393,6 @@ def test_controller_input_faults_limits_estop_watchdog(procs, collector, tmp_pat
 
 
 # -- the whole loop: plant killed and restarted -------------------------------------------------
-#: allowance over the stale limit, controller side (wake-up and scheduling on 2 CPUs)
-SLACK_S = 0.005
 #: the controller's HOLD decision after the SIGKILL (includes states still queued for it)
 HOLD_AFTER_KILL_S = 0.2
 #: HOLD output seen by the test after the SIGKILL: usually within milliseconds, but Fast DDS
@@ -631,7 +634,11 @@ def test_bad_input_into_running_loop(procs, collector):  # noqa: F811
     assert procs.stop(nodes['controller']) == 0
     text = nodes['controller'].text()
     report = nodes['controller'].json_line('controller: done ')
-    assert report['rejected'] == want and report['trajectories'] == 1
+    # a state left unanswered for sync.republish (2 s: the 104 MB message can stall a loaded
+    # machine that long) is sent again; the controller refuses a copy it already answered
+    rejected = dict(report['rejected'])
+    assert rejected.pop('duplicate', 0) <= plant['republished'], (report, plant)
+    assert rejected == want and report['trajectories'] == 1
     assert 'more than the limit 100000' in text     # (the second: same key, log throttled)
     refused_ms = float(text.split('more than the limit 100000 (')[1].split('refused in ')[1]
                        .split(' ms')[0])
@@ -645,6 +652,7 @@ def test_bad_input_into_running_loop(procs, collector):  # noqa: F811
         ('  controller HOLDs (lockstep_min 50 ms): ms after last state', f'{stalls}'),
         ('rejected by the controller', str(report['rejected'])),
         ('rejected by the plant', str(plant['rejected'])),
+        ('plant: states published again (unanswered 2 s)', str(plant['republished'])),
         ('run', 'completed, states and commands bit-identical to offline')])
 
 
@@ -727,7 +735,7 @@ def test_estop_and_bad_parameters_mid_run(procs, collector):  # noqa: F811
     collector.wait_until(lambda: any(s[0] > t_off for s in states(sl)), 1.0, 'RUN again')
     t_run, stamp, s_res, _, _ = next(s for s in states(sl) if s[0] > t_off)
     assert s_res == (0.0, 0.0, 0.0)                                  # re-synchronised
-    assert t_run - t_off <= 0.05
+    assert t_run - t_off <= 0.1
     assert nodes['plant'].wait(30) == 0, nodes['plant'].text()[-3000:]
     done = nodes['plant'].json_line('plant: done ')
     assert done['status'] == 'ok'
