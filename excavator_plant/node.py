@@ -75,9 +75,10 @@ from types import SimpleNamespace
 from excavator_control import interfaces as itf
 from excavator_control.loop import build_plant, n_steps, period_ns
 from excavator_control.nodes.common import (CLOCK_QOS, INPUT_QOS, STREAM_QOS, CdrError, Counter,
-                                            Diagnostics, IntervalStats, LoopNode,
-                                            decode_float64_array, make_encoder, run_node)
-from excavator_control.nodes.controller import SIGNAL_LATENCY_S, is_hold_output, stop_on_signals
+                                            SIGNAL_LATENCY_S, Diagnostics, IntervalStats,
+                                            LoopNode, decode_float64_array, make_encoder,
+                                            run_node)
+from excavator_control.nodes.controller import is_hold_output
 from excavator_control.params import ParameterError
 from excavator_control.ros_params import RosParams, declare_extra, warn_unknown_overrides
 
@@ -425,7 +426,7 @@ class PlantNode(LoopNode):
 def main(argv: list[str] | None = None) -> int:
     # SIGINT/SIGTERM between two callbacks only: a state goes out on /clock, /joint_states
     # and /plant/soil_force or not at all
-    return run_node(lambda: stop_on_signals(PlantNode()), 'plant', argv)
+    return run_node(PlantNode, 'plant', argv)
 
 
 if __name__ == '__main__':

@@ -589,14 +589,55 @@ def _realtime_priority(name: str) -> None:
               file=sys.stderr, flush=True)
 
 
+#: longest wait in one spin_once: a SIGINT/SIGTERM ends :func:`run_node`'s loop within this
+#: time
+SIGNAL_LATENCY_S = 0.1
+#: at exit, longest wait for the subscribers to acknowledge what the node published last
+FLUSH_S = 1.0
+
+
+def _flush(node: Node, budget: float = FLUSH_S) -> bool:
+    """Wait (at most ``budget`` s in all) until every reliable publisher's data is
+    acknowledged: a node stopped right after a publish would otherwise take its last
+    messages with it (the writer's history dies with the process)."""
+    from rclpy.duration import Duration
+    t_end = time.monotonic() + budget
+    ok = True
+    for pub in list(node.publishers):
+        left = max(0.0, t_end - time.monotonic())
+        try:
+            ok = pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9))) and ok
+        except Exception:  # noqa: BLE001 - a publisher already gone
+            ok = False
+    return ok
+
+
 def run_node(factory: Callable[[], LoopNode], name: str,
              argv: Sequence[str] | None = None) -> int:
-    """Init rclpy, build the node (parameter errors: message, exit 2) and spin it."""
+    """Init rclpy, build the node (parameter errors: message, exit 2) and spin it.
+
+    SIGINT/SIGTERM end the loop *between* two callbacks, with the node's ``interrupted()``
+    status. rclpy's own handlers are not installed: on SIGINT they raise KeyboardInterrupt
+    wherever the main thread is (inside a callback: a state answered on some topics only),
+    and both shut the context down from another thread (a publish in a running callback then
+    fails). Here the handler only sets ``exit_code``; the callback in progress completes, the
+    node's last messages are flushed (:func:`_flush`), it reports (``finish``) and is
+    destroyed."""
+    import signal
+    from rclpy.signals import SignalHandlerOptions
     setup_environment()
     _realtime_priority(name)
     args = list(sys.argv if argv is None else argv)
-    rclpy.init(args=args)
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     node: LoopNode | None = None
+    signalled: list[int] = []
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        signalled.append(signum)
+        if node is not None and node.exit_code is None:
+            node.exit_code = node.interrupted()
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
     try:
         try:
             node = factory()
@@ -604,6 +645,8 @@ def run_node(factory: Callable[[], LoopNode], name: str,
             rclpy.logging.get_logger(name).fatal(f'parameter error: {exc}')
             print(f'{name}: parameter error: {exc}', file=sys.stderr, flush=True)
             return 2
+        if signalled and node.exit_code is None:      # a signal while it was being built
+            node.exit_code = node.interrupted()
         from rclpy.experimental import EventsExecutor
         executor = EventsExecutor()
         executor.add_node(node)
@@ -617,7 +660,7 @@ def run_node(factory: Callable[[], LoopNode], name: str,
             timeout = poll(monotonic())
             if node.exit_code is not None:
                 break
-            spin_once(timeout_sec=timeout if timeout > 0.0 else 0.0)
+            spin_once(timeout_sec=min(timeout, SIGNAL_LATENCY_S) if timeout > 0.0 else 0.0)
         return node.exit_code
     except (KeyboardInterrupt, ExternalShutdownException):
         return node.interrupted() if node is not None else 130
@@ -628,6 +671,12 @@ def run_node(factory: Callable[[], LoopNode], name: str,
         return 1
     finally:
         if node is not None:
+            try:
+                if not _flush(node):
+                    print(f'{name}: warning: not every subscriber acknowledged the last '
+                          f'messages within {FLUSH_S:g} s', file=sys.stderr, flush=True)
+            except Exception:  # noqa: BLE001
+                pass
             try:
                 node.finish()
             except Exception as exc:  # noqa: BLE001

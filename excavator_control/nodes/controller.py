@@ -85,9 +85,9 @@ from ..loop import build_controller, n_steps
 from ..ros_params import RosParams, declare_extra, warn_unknown_overrides
 from ..safety import Mode, Supervisor
 from ..trajectory import JointTrajectoryData
-from .common import (INPUT_QOS, LATCHED_QOS, STREAM_QOS, CdrError, Counter, Diagnostics,
-                     IntervalStats, JointStateDecoder, LoopNode, _Reader, make_encoder,
-                     run_node, trajectory_from_msg)
+from .common import (INPUT_QOS, LATCHED_QOS, SIGNAL_LATENCY_S, STREAM_QOS, CdrError, Counter,
+                     Diagnostics, IntervalStats, JointStateDecoder, LoopNode, _Reader,
+                     make_encoder, run_node, trajectory_from_msg)
 
 NS = itf.NS_PER_S
 ESTOP, HOLD_LABEL, is_hold_output = itf.ESTOP, itf.HOLD_LABEL, itf.is_hold_output
@@ -621,32 +621,8 @@ class ControllerNode(LoopNode):
         print('controller: done ' + json.dumps(self.report()), flush=True)
 
 
-#: longest wait in one spin_once: a SIGINT/SIGTERM handled by :func:`stop_on_signals` ends
-#: the loop within this time
-SIGNAL_LATENCY_S = 0.1
-
-
-def stop_on_signals(node: LoopNode) -> LoopNode:
-    """SIGINT/SIGTERM end :func:`run_node`'s loop *between* two callbacks, with the node's
-    ``interrupted()`` status. rclpy's own handlers are replaced: on SIGINT they raise
-    KeyboardInterrupt wherever the main thread is (inside a callback: a state answered on
-    some topics only), and both shut the context down from another thread (a publish in a
-    running callback then fails). Here the handler only sets ``exit_code``; the callback
-    in progress completes, then the node reports and is destroyed (``finish``)."""
-    import signal
-    from rclpy.signals import uninstall_signal_handlers
-    uninstall_signal_handlers()
-
-    def on_signal(signum: int, _frame) -> None:
-        if node.exit_code is None:
-            node.exit_code = node.interrupted()
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
-    return node
-
-
 def main(argv: list[str] | None = None) -> int:
-    return run_node(lambda: stop_on_signals(ControllerNode()), 'controller', argv)
+    return run_node(ControllerNode, 'controller', argv)
 
 
 if __name__ == '__main__':
