@@ -25,27 +25,12 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+from sections import write_section  # noqa: E402
 
 os.environ.setdefault('MPLBACKEND', 'Agg')
 
 BUDGET_S = 2.0
-BEGIN, END = '<!-- bench_analysis -->', '<!-- /bench_analysis -->'
-
-
-def update_benchmarks(text: str, path: Path = ROOT / 'docs' / 'BENCHMARKS.md') -> None:
-    """Replace (or append) the bench_analysis section of docs/BENCHMARKS.md."""
-    block = f'{BEGIN}\n{text.rstrip()}\n{END}'
-    old = path.read_text() if path.exists() else '# Benchmarks\n'
-    if BEGIN in old and END in old:
-        head, rest = old.split(BEGIN, 1)
-        _, tail = rest.split(END, 1)
-        new = head + block + tail
-    else:
-        new = old.rstrip('\n') + '\n\n' + block + '\n'
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix('.md.tmp')
-    tmp.write_text(new)
-    os.replace(tmp, path)
+MARK = 'bench_analysis'
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -96,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
         f'{os.cpu_count()} CPU(s); {time.strftime("%Y-%m-%d")}.\n')
     print(text)
     if not args.no_write:
-        update_benchmarks(text)
+        write_section(MARK, text)
         print(f'written to {ROOT / "docs" / "BENCHMARKS.md"}')
     return 0 if ok else 1
 

@@ -22,6 +22,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+from sections import write_section  # noqa: E402
 
 from excavator_control import batch, sweep  # noqa: E402
 from excavator_control.offline import simulate  # noqa: E402
@@ -72,20 +73,6 @@ def time_scalar(preset: str, duration: float, repeat: int = 3) -> dict:
         times.append(time.perf_counter() - t0)
     el = statistics.median(times)
     return dict(preset=preset, states=len(log.t_ns), elapsed=el, rate=len(log.t_ns) / el)
-
-
-def write_section(path: Path, body: str, mark: str = MARK) -> None:
-    start, end = f'<!-- {mark} -->', f'<!-- /{mark} -->'
-    text = path.read_text() if path.exists() else '# Benchmarks\n'
-    block = f'{start}\n{body.rstrip()}\n{end}'
-    if start in text and end in text:
-        a = text.index(start)
-        b = text.index(end) + len(end)
-        text = text[:a] + block + text[b:]
-    else:
-        text = text.rstrip() + '\n\n' + block + '\n'
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(text)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -145,7 +132,7 @@ def main(argv: list[str] | None = None) -> int:
     print()
     print(body)
     if not a.no_write:
-        write_section(a.out, body)
+        write_section(MARK, body, a.out)
         print(f'\nwritten to {a.out} (section {MARK})')
     return 0
 

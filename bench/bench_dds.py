@@ -34,6 +34,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+from sections import read_section, write_section  # noqa: E402
 MARK = 'bench_dds'
 N_RT = 5000
 
@@ -171,29 +172,14 @@ def machine() -> str:
 HISTORY = '- run '
 
 
-def write_section(text: str, summary: str) -> Path:
+def write_benchmarks(text: str, summary: str) -> Path:
     """Rewrite our section; keep the summary lines of the last runs (the machine is shared
     and its speed varies, so one run alone says little)."""
-    path = ROOT / 'docs' / 'BENCHMARKS.md'
-    path.parent.mkdir(exist_ok=True)
-    old = path.read_text() if path.exists() else '# Benchmarks\n'
-    start, end = f'<!-- {MARK} -->', f'<!-- /{MARK} -->'
-    history = []
-    if start in old and end in old:
-        body = old[old.index(start):old.index(end)]
-        history = [ln for ln in body.splitlines() if ln.startswith(HISTORY)]
+    history = [ln for ln in read_section(MARK).splitlines() if ln.startswith(HISTORY)]
     history = (history + [f'{HISTORY}{summary}'])[-6:]
-    text = (text.rstrip() + '\n\nLast runs (oldest first; each: lockstep with recorder, whole '
-            'run, realtime 500 Hz / 1 kHz, then the same with SCHED_FIFO):\n\n'
-            + '\n'.join(history))
-    block = f'{start}\n{text}\n{end}'
-    if start in old and end in old:
-        a, b = old.index(start), old.index(end) + len(end)
-        new = old[:a] + block + old[b:]
-    else:
-        new = old.rstrip() + '\n\n' + block + '\n'
-    path.write_text(new)
-    return path
+    return write_section(MARK, text.rstrip() + '\n\nLast runs (oldest first; each: lockstep '
+                         'with recorder, whole run, realtime 500 Hz / 1 kHz, then the same '
+                         'with SCHED_FIFO):\n\n' + '\n'.join(history))
 
 
 def main(argv: list[str]) -> int:
@@ -308,7 +294,7 @@ def main(argv: list[str]) -> int:
              f'(load {os.getloadavg()[0]:.2f}, RTT median {rt["median_us"]:.0f} us)')
     print('\n' + text)
     if not args.no_write:
-        print(f'\nwritten to {write_section(text, short)}')
+        print(f'\nwritten to {write_benchmarks(text, short)}')
     print(f'\nsummary: lockstep {lock_m:.0f} steps/s, whole run {rtf:.2f}x real time, '
           f'realtime on time {on500:.2%} at 500 Hz, {on1k:.2%} at 1 kHz')
     return 0

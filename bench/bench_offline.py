@@ -28,6 +28,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from sections import write_section
 
 ROOT = Path(__file__).resolve().parent.parent
 MARK = 'bench_offline'
@@ -180,19 +181,6 @@ def _time(cmd: list[str], repeat: int, env: dict) -> tuple[float, list[float]]:
     return statistics.median(times), times
 
 
-def write_section(path: Path, body: str, mark: str = MARK) -> None:
-    start, end = f'<!-- {mark} -->', f'<!-- /{mark} -->'
-    text = path.read_text() if path.exists() else '# Benchmarks\n'
-    block = f'{start}\n{body.rstrip()}\n{end}'
-    if start in text and end in text:
-        a = text.index(start)
-        text = text[:a] + block + text[text.index(end) + len(end):]
-    else:
-        text = text.rstrip() + '\n\n' + block + '\n'
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(text)
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--repeat', type=int, default=5)
@@ -274,7 +262,7 @@ def main(argv: list[str] | None = None) -> int:
         '', f'Speed-up **{speedup:.1f}×** (target ≥ 8×: {"met" if speedup >= 8 else "not met"}).',
         '', info + f'; {time.strftime("%Y-%m-%d")}.'])
     if not a.no_write:
-        write_section(a.out, body)
+        write_section(MARK, body, a.out)
         print(f'written to {a.out} (section {MARK})')
     return 0
 
