@@ -37,6 +37,7 @@ if 'EXCAVATOR_TEST_DOMAIN_ID' not in os.environ:
 os.environ['ROS_DOMAIN_ID'] = os.environ['EXCAVATOR_TEST_DOMAIN_ID']
 DOMAIN_ID = int(os.environ['ROS_DOMAIN_ID'])
 
+from excavator_control import launcher  # noqa: E402
 from excavator_control.launcher import NODE_MODULES, node_command  # noqa: E402
 from excavator_control.params import RunConfig  # noqa: E402
 from excavator_control.ros_params import extra_params_yaml  # noqa: E402
@@ -65,9 +66,9 @@ def write_params(tmp: Path, cfg: RunConfig,
     return config, extra
 
 
-class Proc:
-    def __init__(self, name: str, popen: subprocess.Popen, log: Path) -> None:
-        self.name, self.popen, self.log = name, popen, log
+class Proc(launcher.Proc):
+    """The launcher's process record (start in a new session, signal its group), plus
+    what the tests ask of it."""
 
     @property
     def returncode(self) -> int | None:
@@ -94,16 +95,6 @@ class Proc:
         raise AssertionError(f'{self.name}: no line {prefix!r} in its log:\n'
                              f'{self.text()[-3000:]}')
 
-    def signal_group(self, sig: int) -> None:
-        """Signal the process group of a process we started (each runs in its own session),
-        never one whose leader was reaped: its id could belong to someone else by now."""
-        if self.popen.poll() is not None:
-            return
-        try:
-            os.killpg(self.popen.pid, sig)
-        except (ProcessLookupError, PermissionError):
-            pass
-
 
 class Processes:
     """Node processes of one test; :meth:`stop_all` reaps them (also called by the fixture)."""
@@ -113,12 +104,8 @@ class Processes:
         self.procs: list[Proc] = []
 
     def start(self, name: str, cmd: Sequence[str]) -> Proc:
-        log = self.tmp / f'{name}.log'
-        with open(log, 'w') as fh:
-            popen = subprocess.Popen(list(cmd), env=node_env(self.tmp), stdout=fh,
-                                     stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                     start_new_session=True)
-        p = Proc(name, popen, log)
+        q = launcher.spawn(name, cmd, node_env(self.tmp), self.tmp / f'{name}.log')
+        p = Proc(q.name, q.popen, q.log)
         self.procs.append(p)
         return p
 
