@@ -52,21 +52,26 @@ class ControllerCore:
             return
         p, v, _ = self.sampler.sample(t_ns)
         self._blend = (t_ns, dur, tuple(a - b for a, b in zip(q, p)),
-                       tuple(a - b for a, b in zip(qd, v)))
+                       tuple(a - b for a, b in zip(qd, v)), tuple(q), tuple(qd))
 
     def _reference(self, t_ns: int) -> tuple:
         ref = self.sampler.sample(t_ns)  # type: ignore[union-attr]
         if self._blend is None:
             return ref
-        t0, dur, d0, dv0 = self._blend
+        t0, dur, d0, dv0, q0, qd0 = self._blend
         if t_ns >= t0 + dur:
             self._blend = None
             return ref
         zero = (0.0, 0.0, 0.0)
         u = max(0.0, (t_ns - t0) / dur)
         op, ov, oa = hermite5(d0, dv0, zero, zero, zero, zero, ns_seconds(dur), u)
+        acc = tuple(a + b for a, b in zip(ref[2], oa))
+        if t_ns == t0:
+            # the resumed state itself: θd = θ, θ̇d = θ̇ exactly (p + (θ − p) can differ
+            # from θ by an ulp, and SMC's sign(s) would turn that into a ±Ks jump)
+            return q0, qd0, acc
         return (tuple(a + b for a, b in zip(ref[0], op)), tuple(a + b for a, b in zip(ref[1], ov)),
-                tuple(a + b for a, b in zip(ref[2], oa)))
+                acc)
 
     def hold_torque(self, q: Sequence[float]) -> tuple[float, float, float] | None:
         """The safe output in HOLD at pose q (None: publish nothing)."""

@@ -65,20 +65,39 @@ def _controller(**sets: object):
     return core
 
 
-def test_resync_zeroes_the_error_and_blends_back_onto_the_plan() -> None:
-    core = _controller(resume_blend=0.5)
+@pytest.mark.parametrize('blend', [0.5, 0.3, 0.7, 0.123])
+def test_resync_zeroes_the_error_and_blends_back_onto_the_plan(blend: float) -> None:
+    core = _controller(resume_blend=blend)
     t0 = 2_000_000_000
     plan_p, plan_v, _ = core.sampler.sample(t0)
     q = tuple(p + 0.05 for p in plan_p)
     qd = tuple(v - 0.1 for v in plan_v)
     core.resync(t0, q, qd)
     out, ref = core.step(t0, q, qd)
-    assert max(map(abs, out.e)) < 1e-12 and max(map(abs, out.s)) < 1e-12
+    assert out.e == (0.0, 0.0, 0.0) and out.s == (0.0, 0.0, 0.0)
     # halfway the offset is still there, after the blend it is gone
-    _, ref_mid = core.step(t0 + 250_000_000, q, qd)
-    assert abs(ref_mid[0][0] - core.sampler.sample(t0 + 250_000_000)[0][0]) > 1e-3
-    _, ref_end = core.step(t0 + 500_000_000, q, qd)
-    assert ref_end[0] == core.sampler.sample(t0 + 500_000_000)[0]
+    half = int(blend * 5e8)
+    _, ref_mid = core.step(t0 + half, q, qd)
+    assert abs(ref_mid[0][0] - core.sampler.sample(t0 + half)[0][0]) > 1e-3
+    _, ref_end = core.step(t0 + int(blend * 1e9), q, qd)
+    assert ref_end[0] == core.sampler.sample(t0 + int(blend * 1e9))[0]
+
+
+@pytest.mark.parametrize('law, blend', [('smc', 0.3), ('smc', 0.7), ('asmc', 0.3)])
+def test_resync_is_exact_at_random_resumes(law: str, blend: float) -> None:
+    """s = 0 exactly at the resumed state for any blend duration, pose and time (formerly
+    |s| ~ 1e-16 in 15-20 % of resumes, and sign(s) then added +-Ks)."""
+    import random
+    rnd = random.Random(7)
+    core = _controller(resume_blend=blend, law=law)
+    for _ in range(500):
+        t0 = rnd.randrange(0, 7_000_000_000)
+        p, v, _ = core.sampler.sample(t0)
+        q = tuple(a + rnd.uniform(-0.2, 0.2) for a in p)
+        qd = tuple(a + rnd.uniform(-0.5, 0.5) for a in v)
+        core.resync(t0, q, qd)
+        out, _ = core.step(t0, q, qd)
+        assert out.s == (0.0, 0.0, 0.0), (t0, q, qd, out.s)
 
 
 @pytest.mark.parametrize('mode', ['gravity', 'zero', 'silent'])
