@@ -89,12 +89,20 @@ def reserve_domain_id(lo: int, hi: int, seed: int | None = None) -> int:
     return lo + seed % n
 
 
-#: Fast DDS participant profile: discovery timing only (transports, locators and the
-#: LOCALHOST discovery range are left to rmw_fastrtps). Measured here: a participant with the
-#: default 3 s announcement period often discovers participants that start *after* it only
-#: at its next announcement, i.e. up to 3.5 s late; with 0.25 s, start-up takes ~0.3 s.
+#: Fast DDS default profiles: timing only (transports, locators and the LOCALHOST discovery
+#: range are left to rmw_fastrtps).
+#:
+#: * participant: measured here, a participant with the default 3 s announcement period often
+#:   discovers participants that start *after* it only at its next announcement, i.e. up to
+#:   3.5 s late; with 0.25 s, start-up takes ~0.3 s.
+#: * data writers: heartbeat period 50 ms instead of 3 s. A reliable reader asks for a lost
+#:   sample (and acknowledges what it has) only when a heartbeat comes; with 3 s a sample lost
+#:   on the way to a lagging recorder was repaired seconds later, or never once the writer had
+#:   exited or its KEEP_LAST history (1 s) had moved on: measured, 2 of 13 recorded lockstep
+#:   runs lacked the last 98-405 messages of one node, and a node's exit-time
+#:   ``wait_for_all_acked`` always ran into its timeout.
 FASTDDS_PROFILE = """<?xml version="1.0" encoding="UTF-8" ?>
-<!-- excavator_control: faster discovery on this host (announcement period 0.25 s) -->
+<!-- excavator_control: faster discovery and reliable repair on this host -->
 <profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
   <participant profile_name="excavator_control_discovery" is_default_profile="true">
     <rtps>
@@ -110,6 +118,11 @@ FASTDDS_PROFILE = """<?xml version="1.0" encoding="UTF-8" ?>
       </builtin>
     </rtps>
   </participant>
+  <data_writer profile_name="excavator_control_writer" is_default_profile="true">
+    <times>
+      <heartbeatPeriod><sec>0</sec><nanosec>50000000</nanosec></heartbeatPeriod>
+    </times>
+  </data_writer>
 </profiles>
 """
 
@@ -216,20 +229,26 @@ def spawn(name: str, cmd: Sequence[str], env: dict[str, str], log: Path,
 
 
 def stop(procs: Sequence[Proc], timeouts: tuple[float, float] = STOP_TIMEOUTS) -> dict[str, int]:
-    """SIGINT every process group, then SIGTERM, then SIGKILL; returns the exit codes."""
-    for sig, timeout in ((signal.SIGINT, timeouts[0]), (signal.SIGTERM, timeouts[1]),
-                         (signal.SIGKILL, 5.0)):
-        alive = [p for p in procs if p.popen.poll() is None]
-        if not alive:
-            break
-        for p in alive:
-            p.signal_group(sig)
-        t_end = time.monotonic() + timeout
-        for p in alive:
-            try:
-                p.popen.wait(max(0.0, t_end - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                pass
+    """SIGINT every process group, then SIGTERM, then SIGKILL; returns the exit codes.
+
+    The recorder last: the other nodes flush what they published last (their subscribers'
+    acknowledgements, ``nodes.common.FLUSH_S``) before they exit, and the recorder must still
+    be there to take it."""
+    first = [p for p in procs if p.name != 'recorder']
+    for group in (first, [p for p in procs if p.name == 'recorder']):
+        for sig, timeout in ((signal.SIGINT, timeouts[0]), (signal.SIGTERM, timeouts[1]),
+                             (signal.SIGKILL, 5.0)):
+            alive = [p for p in group if p.popen.poll() is None]
+            if not alive:
+                break
+            for p in alive:
+                p.signal_group(sig)
+            t_end = time.monotonic() + timeout
+            for p in alive:
+                try:
+                    p.popen.wait(max(0.0, t_end - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    pass
     for p in procs:
         try:
             p.popen.wait(2.0)

@@ -40,10 +40,19 @@ from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile,  # noqa: E40
                        ReliabilityPolicy)
 
 # -- QoS -------------------------------------------------------------------------------------
+#: History depth of the per-step streams' writers. A reader's DDS layer acknowledges what it
+#: has received even while its Python thread is busy, so the writers need not hold more.
+STREAM_DEPTH = 1000
+#: Depth of the recorder's readers: 10 000 samples = 4 s of a lockstep run at 2500 steps/s.
+#: The recorder stalls while it closes a split (rosbags' metadata, ~0.12 s of CPU, more
+#: under load); with 1000 (0.4 s) a stall once cost a recorded lockstep run 167 consecutive
+#: states (1 of 20 runs; the reader's KEEP_LAST queue dropped its oldest). Measured: 10 000
+#: on the writers too slows the lockstep loop by ~10 %.
+RECORDER_DEPTH = 10_000
 #: Per-step streams (states, commands, controller outputs, soil force): reliable, volatile.
 #: The writer history is deep so that a sample a slow reader (a recorder) has not yet
 #: acknowledged can still be re-sent.
-STREAM_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
+STREAM_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=STREAM_DEPTH,
                         reliability=ReliabilityPolicy.RELIABLE,
                         durability=DurabilityPolicy.VOLATILE)
 #: What the controller and plant read: in lockstep one message is outstanding at a time.

@@ -19,8 +19,8 @@ Parameters
 
 Subscriptions take raw CDR (``raw=True``), QoS as the publishers offer:
 ``/planner/joint_trajectory`` and ``/run/config`` reliable + transient_local,
-depth 1 (latched); every other topic reliable, volatile, depth 1000 (1 s at
-1 kHz: nothing is dropped while the recorder closes a split).
+depth 1 (latched); every other topic reliable, volatile, depth ``RECORDER_DEPTH`` (10 000:
+nothing is dropped while the recorder closes a split).
 
 Log time: ``header.stamp`` of messages that have a header (read from the CDR:
 the int32 sec and uint32 nanosec right after the 4-byte encapsulation), else
@@ -32,8 +32,15 @@ the analysis pairs commands with states by count, not by log time).
 Executor: ``rclpy.experimental.EventsExecutor`` driven by ``spin_once(timeout_sec)``
 (its ``spin()`` never runs callbacks here). The SingleThreadedExecutor falls
 behind a lockstep run on two cores (≈ 2000 steps/s, 7 topics: 14 000 messages/s)
-and the publishers' 1000-deep history then overwrites what it has not taken;
+and the publishers' history (then 1000 deep) overwrites what it has not taken;
 measured: 3 894 of 7 001 states recorded, against all 7 001 with the EventsExecutor.
+
+Lost wake-ups: when a reader's queue overflows while the recorder lags, the EventsExecutor
+can be told of fewer messages than the queue holds; those stay queued, unseen, and the
+tail of the run never reached the bag (measured: 2 of 13 lockstep runs lacked the last
+~100-400 messages of one or two publishers although every one had been acknowledged).
+:meth:`Recorder.sweep` therefore takes whatever is queued on every subscription directly,
+every ``SWEEP_S`` and while draining: the executor's events only make it faster.
 
 Ending: SIGINT and SIGTERM stop the loop, the recorder drains its queues
 (until 0.2 s pass with no message, 2 s at most) and closes the bag: every
@@ -61,6 +68,8 @@ from rclpy.signals import SignalHandlerOptions
 from .. import bagio
 from .. import interfaces as itf
 from ..bagtools import SplitBagWriter
+# (importing .common also keeps discovery on loopback unless set: common.setup_environment)
+from .common import RECORDER_DEPTH
 
 #: Types of recordable topics outside the loop's contract table.
 EXTRA_TYPES: dict[str, str] = {
@@ -69,9 +78,10 @@ EXTRA_TYPES: dict[str, str] = {
 }
 #: Topics published latched (reliable + transient_local, depth 1).
 LATCHED = frozenset({itf.TRAJECTORY, itf.RUN_CONFIG})
-QUEUE_DEPTH = 1000
 DRAIN_IDLE_S = 0.2
 DRAIN_MAX_S = 2.0
+#: period of :meth:`Recorder.sweep` (taking what the executor was not told of)
+SWEEP_S = 0.05
 
 _LE = struct.Struct('<iI')
 _BE = struct.Struct('>iI')
@@ -117,7 +127,7 @@ def qos_for(topic: str) -> QoSProfile:
         return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                           reliability=ReliabilityPolicy.RELIABLE,
                           durability=DurabilityPolicy.TRANSIENT_LOCAL)
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=QUEUE_DEPTH,
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=RECORDER_DEPTH,
                       reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.VOLATILE)
 
@@ -155,6 +165,8 @@ class Recorder(Node):
         self.received = 0
         self._config_written = self.config_text is None
         self._subs = []
+        self._takers: list[tuple[Any, Callable[[bytes], None]]] = []
+        self.swept = 0
         for topic in self.topics:
             if topic != itf.JOINT_STATES:
                 self._subscribe(topic)
@@ -182,7 +194,25 @@ class Recorder(Node):
     def _subscribe(self, topic: str) -> None:
         cls = message_class(self.topics[topic])
         cb = self._callback(topic, has_header(cls))
-        self._subs.append(self.create_subscription(cls, topic, cb, qos_for(topic), raw=True))
+        sub = self.create_subscription(cls, topic, cb, qos_for(topic), raw=True)
+        self._subs.append(sub)
+        self._takers.append((sub, cb))
+
+    def sweep(self) -> int:
+        """Take every message still queued on any subscription (level-triggered, unlike the
+        executor's events); returns how many there were."""
+        n = 0
+        for sub, cb in self._takers:
+            handle = sub.handle
+            while True:
+                with handle:
+                    got = handle.take_message(sub.msg_type, True)
+                if got is None:
+                    break
+                cb(got[0])
+                n += 1
+        self.swept += n
+        return n
 
     def _open_gate(self) -> None:
         """Subscribe to /joint_states once every per-step publisher we know of is matched
@@ -232,7 +262,7 @@ class Recorder(Node):
         self.bag.close()
         counts = ', '.join(f'{t} {n}' for t, n in self.bag.counts.items())
         self.get_logger().info(f'bag closed: {self.bag.path} ({len(self.bag.files)} files; '
-                               f'{counts})')
+                               f'{counts}; {self.swept} taken by the sweep)')
 
 
 def main(args: list[str] | None = None) -> int:
@@ -251,15 +281,20 @@ def main(args: list[str] | None = None) -> int:
         from rclpy.experimental import EventsExecutor
         executor = EventsExecutor()
         executor.add_node(node)
+        next_sweep = time.monotonic() + SWEEP_S
         while not stop and rclpy.ok():
-            executor.spin_once(timeout_sec=0.05)
+            executor.spin_once(timeout_sec=SWEEP_S)
             node.bag.poll()
+            if time.monotonic() >= next_sweep:
+                node.sweep()
+                next_sweep = time.monotonic() + SWEEP_S
         # drain what the middleware already holds
         t_end = time.monotonic() + DRAIN_MAX_S
         idle = time.monotonic()
         while rclpy.ok() and time.monotonic() < t_end:
             n = node.received
             executor.spin_once(timeout_sec=0.02)
+            node.sweep()
             now = time.monotonic()
             if node.received != n:
                 idle = now
