@@ -262,7 +262,8 @@ class Recorder(Node):
         self.bag.close()
         counts = ', '.join(f'{t} {n}' for t, n in self.bag.counts.items())
         self.get_logger().info(f'bag closed: {self.bag.path} ({len(self.bag.files)} files; '
-                               f'{counts}; {self.swept} taken by the sweep)')
+                               f'{counts}; {self.swept} taken by the sweep; process CPU '
+                               f'{time.process_time():.2f} s)')
 
 
 def main(args: list[str] | None = None) -> int:
