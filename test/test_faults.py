@@ -392,6 +392,16 @@ def test_controller_input_faults_limits_estop_watchdog(procs, collector, tmp_pat
                      f'{1e3 * (t_first_hold - t_last):.2f} ms')])
 
 
+def test_event_log_keeps_first_and_last() -> None:
+    from excavator_control.nodes.common import EventLog
+    log = EventLog(head=3, tail=2)
+    assert log.items() == [] and log.last() == {} and log.omitted == 0
+    for i in range(10):
+        log.append({'n': i})
+    assert [e['n'] for e in log.items()] == [0, 1, 2, 8, 9]
+    assert log.last() == {'n': 9} and log.omitted == 5 and log.count == 10
+
+
 # -- the whole loop: plant killed and restarted -------------------------------------------------
 #: the controller's HOLD decision after the SIGKILL (includes states still queued for it)
 HOLD_AFTER_KILL_S = 0.2
@@ -467,8 +477,10 @@ def test_plant_killed_and_restarted(procs, collector, tmp_path, mode):  # noqa: 
     assert procs.stop(ctrl) == 0
     report = ctrl.json_line('controller: done ')
 
-    # HOLD: when, controller side (the event that was on when the new plant started)
-    ev = [e for e in report['hold_events'] if e['at'] < t_restart][-1]
+    # HOLD: when, controller side (the HOLD that was on after the kill, from /diagnostics: a
+    # slow machine's spurious HOLDs can push it out of the report's first/last 100 events)
+    ev = {'reason': v['last_hold_reason'], 'at': float(v['last_hold_monotonic']),
+          'since_state_ms': float(v['last_hold_since_state_ms'])}
     assert ev['reason'].startswith('no valid')
     assert ev['since_state_ms'] <= 1e3 * (limit + SLACK_S), ev
     assert ev['at'] - t_kill <= HOLD_AFTER_KILL_S, ev
@@ -489,7 +501,7 @@ def test_plant_killed_and_restarted(procs, collector, tmp_path, mode):  # noqa: 
     # Fast DDS may not deliver the controller's first answers to the new plant for ~2 s
     # (docs/FAULTS.md): the plant then publishes state 0 again and the controller, in HOLD
     # by then, takes it as a restart again; the first restart is the one measured here
-    resumed = [e for e in report['resume_events'] if e['restart']]
+    resumed = report['restart_events']
     assert resumed[0]['resynced'] and resumed[0]['stamp_ns'] == 0
     assert resumed[0]['jump'] == pytest.approx(list(jump), rel=1e-9)
     assert report['restarts'] == 1 + done['republished']
@@ -526,6 +538,8 @@ def test_plant_killed_and_restarted(procs, collector, tmp_path, mode):  # noqa: 
                 q1.append(s[2])
         np.testing.assert_array_equal(np.array(q1), log.q[:len(q1)])
     spurious = [e for e in report['hold_events'] if e['at'] < t_kill - 0.001]
+    n_spurious = f'{len(spurious)}' + (f' (+{report["hold_events_omitted"]} not listed)'
+                                       if report['hold_events_omitted'] else '')
     # tracking after the restart: |s| over the last quarter of the new run against a fresh
     # run of the same configuration (offline, same arithmetic)
     s_end = np.abs([s[2] for s in states(sl) if s[0] > t_restart][-n // 4:]).max(axis=0)
@@ -543,7 +557,7 @@ def test_plant_killed_and_restarted(procs, collector, tmp_path, mode):  # noqa: 
                      f'{1e3 * (t_obs - last_rx):.2f} ms'),
                     ('HOLD output interval mean / max',
                      f'{1e3 * hold_dt.mean():.2f} / {1e3 * hold_dt.max():.2f} ms'),
-                    ('HOLDs before the kill (wall-clock gaps > limit)', f'{len(spurious)}'),
+                    ('HOLDs before the kill (wall-clock gaps > limit)', n_spurious),
                     ('restart: plant start -> first law output received',
                      f'{t_first - t_restart:.2f} s'),
                     ('restart: states 0 published again (lost answers)',
@@ -751,7 +765,10 @@ def test_estop_and_bad_parameters_mid_run(procs, collector):  # noqa: F811
     i = next(i for i, c in enumerate(after) if c[2] == pytest.approx(want.tau, rel=1e-12))
     before = [c for c in commands(cmd) if c[0] <= after[i][0]][:-1]
     jump = np.subtract(after[i][2], report_hold := before[-1][2])
-    assert report['last_resume_jump'] == pytest.approx(list(jump), rel=1e-9)
+    # the release's resume (not necessarily the last: a slow machine may HOLD again later)
+    resume = next(e for e in report['resume_events'] if e['stamp_ns'] == stamp)
+    assert resume['resynced'] and not resume['restart']
+    assert resume['jump'] == pytest.approx(list(jump), rel=1e-9)
     bound = (np.abs(np.subtract(want.tau_m, report_hold))
              + np.abs(np.multiply(cfg.controller.ki, old_sl[3])))
     assert np.all(np.abs(jump) <= bound + 1e-6)

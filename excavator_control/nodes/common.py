@@ -566,6 +566,38 @@ class Counter(dict):
         return sum(self.values())
 
 
+# -- event records ------------------------------------------------------------------------------
+class EventLog:
+    """The first ``head`` and the last ``tail`` events of a run, and how many were left out
+    between them: a long run of (e.g. spurious) HOLDs must neither grow the report without
+    bound nor push out the events at the end, which are usually the ones asked about. Events
+    that matter on their own (restarts) are also kept apart by the node."""
+
+    def __init__(self, head: int = 100, tail: int = 100) -> None:
+        from collections import deque
+        self._head: list[dict] = []
+        self._tail: Any = deque(maxlen=tail)
+        self._head_max = head
+        self.count = 0
+
+    def append(self, event: dict) -> None:
+        self.count += 1
+        if len(self._head) < self._head_max:
+            self._head.append(event)
+        else:
+            self._tail.append(event)
+
+    def items(self) -> list[dict]:
+        return self._head + list(self._tail)
+
+    def last(self) -> dict:
+        return (self._tail[-1] if self._tail else self._head[-1]) if self.count else {}
+
+    @property
+    def omitted(self) -> int:
+        return self.count - len(self._head) - len(self._tail)
+
+
 # -- the spin loop ------------------------------------------------------------------------------
 class LoopNode(Node):
     """A node driven by :func:`run_node`: callbacks from DDS, :meth:`poll` for wall-clock work."""

@@ -86,7 +86,7 @@ from ..ros_params import RosParams, declare_extra, warn_unknown_overrides
 from ..safety import Mode, Supervisor
 from ..trajectory import JointTrajectoryData
 from .common import (INPUT_QOS, LATCHED_QOS, SIGNAL_LATENCY_S, STREAM_QOS, CdrError, Counter,
-                     Diagnostics, IntervalStats, JointStateDecoder, LoopNode, _Reader,
+                     Diagnostics, EventLog, IntervalStats, JointStateDecoder, LoopNode, _Reader,
                      make_encoder, run_node, trajectory_from_msg)
 
 NS = itf.NS_PER_S
@@ -177,8 +177,9 @@ class ControllerNode(LoopNode):
         self._log_skipped = 0
         self._next_event_diag = 0.0
         self._event_pending = False
-        self.hold_events: list[dict] = []     # the first 100
-        self.resume_events: list[dict] = []   # the first 100
+        self.hold_events = EventLog()         # the first and the last 100
+        self.resume_events = EventLog()
+        self.restart_events: list[dict] = []  # resumes with a restarted plant: the first 100
         self.hold_output_published = 0
         self.hold_answered = 0
         self.resumes = 0
@@ -368,11 +369,10 @@ class ControllerNode(LoopNode):
         stale = sup.reason.startswith('no valid')
         if stale and since is not None:
             self.stale_latency_max = max(self.stale_latency_max, since)
-        if len(self.hold_events) < 100:
-            self.hold_events.append({
-                'n': sup.holds, 'reason': sup.reason, 'at': now, 'last_state': sup.last_state,
-                'since_state_ms': None if since is None else 1e3 * since,
-                'stamp_ns': self.core.last_ns, 'q': self._q})
+        self.hold_events.append({
+            'n': sup.holds, 'reason': sup.reason, 'at': now, 'last_state': sup.last_state,
+            'since_state_ms': None if since is None else 1e3 * since,
+            'stamp_ns': self.core.last_ns, 'q': self._q})
         if publish:
             self._publish_hold(now)
         else:
@@ -431,10 +431,11 @@ class ControllerNode(LoopNode):
         self.last_jump = None if prev is None else tuple(a - b for a, b in zip(out.tau, prev))
         self.resumes += 1
         self.restarts += restart
-        if len(self.resume_events) < 100:
-            self.resume_events.append({
-                'at': now, 'stamp_ns': t_ns, 'held_s': held, 'restart': restart,
-                'resynced': not go_on, 'jump': self.last_jump})
+        event = {'at': now, 'stamp_ns': t_ns, 'held_s': held, 'restart': restart,
+                 'resynced': not go_on, 'jump': self.last_jump}
+        self.resume_events.append(event)
+        if restart and len(self.restart_events) < 100:
+            self.restart_events.append(event)
         why = 'restarted plant, ' if restart else ''
         how = ('law continued: no state was missed and the lockstep plant does not apply '
                'HOLD output' if go_on else 'reference re-synchronised')
@@ -541,13 +542,17 @@ class ControllerNode(LoopNode):
                 'callback_cpu_us': 1e6 * self.cpu / max(1, self.answered),
                 'last_stamp_ns': self.core.last_ns,
                 'supervisor': self.sup.mode.value, 'reason': self.sup.reason,
-                'holds': self.sup.holds, 'hold_events': self.hold_events,
+                'holds': self.sup.holds, 'hold_events': self.hold_events.items(),
+                'hold_events_omitted': self.hold_events.omitted,
                 'stale_limit_ms': 1e3 * self.sup.timeout,
                 'stale_latency_max_ms': 1e3 * self.stale_latency_max,
                 'hold_output_published': self.hold_output_published,
                 'hold_answered': self.hold_answered, 'resumes': self.resumes,
                 'restarts': self.restarts, 'estops': self.estops,
-                'last_resume_jump': self.last_jump, 'resume_events': self.resume_events}
+                'last_resume_jump': self.last_jump,
+                'resume_events': self.resume_events.items(),
+                'resume_events_omitted': self.resume_events.omitted,
+                'restart_events': self.restart_events}
 
     def poll(self, now: float) -> float:
         if self.js_sub is None and now >= self._next_check:
@@ -588,7 +593,7 @@ class ControllerNode(LoopNode):
                   'error', 'trajectory'):
             values[f'rejected_{k}'] = self.rejected.get(k, 0)
         values['law'] = self.core.law.params.law
-        ev = self.hold_events[-1] if self.hold_events else {}
+        ev = self.hold_events.last()
         values.update({
             'supervisor': sup.mode.value, 'reason': sup.reason, 'estop': sup.estop,
             'holds': sup.holds, 'hold_output': self.core.law.params.hold_output,
