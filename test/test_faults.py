@@ -14,6 +14,10 @@ Times are ``time.monotonic`` (CLOCK_MONOTONIC, one clock for every process on th
 machine), so the controller's own time stamps (its diagnostics and final report)
 compare directly with the test's. Processes are reaped by the ``procs`` fixture;
 the run has its own ROS_DOMAIN_ID on loopback (see rosfixtures).
+
+Deadlines are wall-clock properties of a machine that gives the nodes CPU: the suite passes
+with one CPU hog on the 2 cores (measured); with two, a starved controller can still answer
+a few ms late or see a stale state 0.1 s late (measured once each in a full run).
 """
 from __future__ import annotations
 
