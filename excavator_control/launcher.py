@@ -98,7 +98,7 @@ def reserve_domain_id(lo: int, hi: int, seed: int | None = None) -> int:
 #: * data writers: heartbeat period 50 ms instead of 3 s. A reliable reader asks for a lost
 #:   sample (and acknowledges what it has) only when a heartbeat comes; with 3 s a sample lost
 #:   on the way to a lagging recorder was repaired seconds later, or never once the writer had
-#:   exited or its KEEP_LAST history (1 s) had moved on: measured, 2 of 13 recorded lockstep
+#:   exited or its KEEP_LAST history (1 s) had moved on: measured, 3 of 15 recorded lockstep
 #:   runs lacked the last 98-405 messages of one node, and a node's exit-time
 #:   ``wait_for_all_acked`` always ran into its timeout.
 FASTDDS_PROFILE = """<?xml version="1.0" encoding="UTF-8" ?>

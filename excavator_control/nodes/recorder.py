@@ -37,8 +37,9 @@ measured: 3 894 of 7 001 states recorded, against all 7 001 with the EventsExecu
 
 Lost wake-ups: when a reader's queue overflows while the recorder lags, the EventsExecutor
 can be told of fewer messages than the queue holds; those stay queued, unseen, and the
-tail of the run never reached the bag (measured: 2 of 13 lockstep runs lacked the last
-~100-400 messages of one or two publishers although every one had been acknowledged).
+tail of the run never reached the bag (measured, with 50 ms heartbeats already: 1 of 15
+lockstep runs lacked the last ~290 messages of two publishers, every one acknowledged by the
+recorder's reader, its count standing still for the 15 s the launcher waited).
 :meth:`Recorder.sweep` therefore takes whatever is queued on every subscription directly,
 every ``SWEEP_S`` and while draining: the executor's events only make it faster.
 
