@@ -9,7 +9,7 @@ soil force acts along the task line) and
 
 Published per state k (t_k = k·period, integer ns; stamp = plant time):
 
-* /clock  rosgraph_msgs/Clock t_k, published just before the state (lockstep: the
+* /clock  rosgraph_msgs/Clock t_k, published just after the state (lockstep: the
   other nodes run on it with use_sim_time; realtime: plant time at wall rate, which
   the recorder uses as log time of unstamped messages such as the commands);
 * /joint_states  JointState ``joints``: position θ, velocity θ̇, effort = the torque
@@ -184,11 +184,14 @@ class PlantNode(LoopNode):
     def _publish_state(self) -> None:
         core = self.core
         t_ns = core.t_ns
-        self.clock_pub.publish(self._clock_enc.encode(t_ns))
         x = core.x
         data = self._js_enc.encode(t_ns, x[0:3], x[3:6], core.applied)
         self._t_pub = time.perf_counter()
         self.js_pub.publish(data)
+        # /clock after the state: the controller answers the state before it spends a callback
+        # on its clock (it controls on header stamps); measured, lockstep without recorder
+        # 2660 -> 3250 steps/s (3 interleaved pairs)
+        self.clock_pub.publish(self._clock_enc.encode(t_ns))
         soil = core.model.soil
         f = soil.components(itf.ns_seconds(t_ns)) if soil is not None else (0.0, 0.0, 0.0)
         self.soil_pub.publish(self._soil_enc.encode(t_ns, f))
@@ -424,7 +427,7 @@ class PlantNode(LoopNode):
 
 
 def main(argv: list[str] | None = None) -> int:
-    # SIGINT/SIGTERM between two callbacks only: a state goes out on /clock, /joint_states
+    # SIGINT/SIGTERM between two callbacks only: a state goes out on /joint_states, /clock
     # and /plant/soil_force or not at all
     return run_node(PlantNode, 'plant', argv)
 

@@ -25,9 +25,9 @@ nothing is dropped while the recorder closes a split).
 Log time: ``header.stamp`` of messages that have a header (read from the CDR:
 the int32 sec and uint32 nanosec right after the 4-byte encapsulation), else
 the receive time on the node's clock (``use_sim_time:=true`` in lockstep: the
-sim time of the last ``/clock``; a command is usually served after the plant
-already advanced /clock, so it is logged one period after the state it answers —
-the analysis pairs commands with states by count, not by log time).
+sim time of the last ``/clock``, which the plant publishes right after each state, so a
+command is logged at about the time of the state it answers, or a period later if the
+recorder lags — the analysis pairs commands with states by count, not by log time).
 
 Executor: ``rclpy.experimental.EventsExecutor`` driven by ``spin_once(timeout_sec)``
 (its ``spin()`` never runs callbacks here). The SingleThreadedExecutor falls
