@@ -242,11 +242,10 @@ class Collector:
         self.node.create_subscription(msg_type, itf.JOINT_STATES, cb, qos, raw=True)
 
     def record(self, topic: str, msg_type: Any, depth: int = 20000) -> list[bytes]:
-        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
         from excavator_control import interfaces as itf
+        from excavator_control.nodes.common import reliable_qos
         store = self.data.setdefault(topic, [])
-        qos = QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE,
-                         durability=DurabilityPolicy.VOLATILE)
+        qos = reliable_qos(depth)
         if topic == itf.JOINT_STATES:
             self._deferred = (msg_type, store.append, qos)
         else:
@@ -261,9 +260,8 @@ class Collector:
         return store
 
     def publisher(self, msg_type: Any, topic: str):
-        from rclpy.qos import QoSProfile, ReliabilityPolicy
-        return self.node.create_publisher(msg_type, topic, QoSProfile(
-            depth=100, reliability=ReliabilityPolicy.RELIABLE))
+        from excavator_control.nodes.common import reliable_qos
+        return self.node.create_publisher(msg_type, topic, reliable_qos(100))
 
     def wait_until(self, cond, timeout: float, what: str) -> None:
         t_end = time.monotonic() + timeout

@@ -235,7 +235,7 @@ def test_controller_input_faults_limits_estop_watchdog(procs, collector, tmp_pat
     """Exact inputs to a controller process: what is rejected, held, resumed, and when."""
     from rclpy.parameter import Parameter
     from rclpy.parameter_client import AsyncParameterClient
-    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from excavator_control.nodes.common import LATCHED_QOS
     from trajectory_msgs.msg import JointTrajectory
     from excavator_control.nodes.common import trajectory_to_msg
     JointState, Float64MultiArray, DiagnosticArray, Bool = _types()
@@ -250,9 +250,7 @@ def test_controller_input_faults_limits_estop_watchdog(procs, collector, tmp_pat
     diags = collector.record_typed(itf.DIAGNOSTICS, DiagnosticArray)
     js_pub = collector.publisher(JointState, itf.JOINT_STATES)
     estop = collector.publisher(Bool, ESTOP)
-    traj_pub = collector.node.create_publisher(JointTrajectory, itf.TRAJECTORY, QoSProfile(
-        depth=1, reliability=ReliabilityPolicy.RELIABLE,
-        durability=DurabilityPolicy.TRANSIENT_LOCAL))
+    traj_pub = collector.node.create_publisher(JointTrajectory, itf.TRAJECTORY, LATCHED_QOS)
     traj_pub.publish(trajectory_to_msg(build_plan(cfg).trajectory))
     client = AsyncParameterClient(collector.node, 'controller')
     collector.start()
@@ -607,7 +605,7 @@ def test_bad_input_into_running_loop(procs, collector):  # noqa: F811
     """States, commands and trajectories that must be refused, into a running lockstep loop:
     all counted, none used, the loop not blocked (a 10^6-point trajectory, 104 MB, is
     refused from its point count before being deserialised) and the run exact."""
-    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from excavator_control.nodes.common import LATCHED_QOS
     from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
     JointState, Float64MultiArray, DiagnosticArray, _ = _types()
     cfg = load_preset('paper_smc')
@@ -616,9 +614,7 @@ def test_bad_input_into_running_loop(procs, collector):  # noqa: F811
     diags = collector.record_typed(itf.DIAGNOSTICS, DiagnosticArray)
     js_pub = collector.publisher(JointState, itf.JOINT_STATES)
     cmd_pub = collector.publisher(Float64MultiArray, itf.COMMANDS)
-    traj_pub = collector.node.create_publisher(JointTrajectory, itf.TRAJECTORY, QoSProfile(
-        depth=1, reliability=ReliabilityPolicy.RELIABLE,
-        durability=DurabilityPolicy.TRANSIENT_LOCAL))
+    traj_pub = collector.node.create_publisher(JointTrajectory, itf.TRAJECTORY, LATCHED_QOS)
     huge = trajectory_cdr(1_000_000)
     collector.start()
     nodes = procs.loop(cfg)

@@ -28,7 +28,7 @@ from excavator_control.params import RunConfig
 PUBLISHER = r'''
 import json, sys, time
 import rclpy
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from excavator_control.nodes.common import LATCHED_QOS, STREAM_QOS
 from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, String
@@ -37,12 +37,7 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 cfg = json.loads(sys.argv[1])
 rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
 node = rclpy.create_node('test_publisher')
-latched = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
-                     reliability=ReliabilityPolicy.RELIABLE,
-                     durability=DurabilityPolicy.TRANSIENT_LOCAL)
-stream = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
-                    reliability=ReliabilityPolicy.RELIABLE,
-                    durability=DurabilityPolicy.VOLATILE)
+latched, stream = LATCHED_QOS, STREAM_QOS      # the profiles the nodes publish with
 names = ['boom_joint', 'stick_joint', 'bucket_joint']
 js = node.create_publisher(JointState, '/joint_states', stream)
 ref = node.create_publisher(JointState, '/controller/reference', stream)

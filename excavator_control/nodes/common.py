@@ -49,27 +49,30 @@ STREAM_DEPTH = 1000
 #: states (1 of 20 runs; the reader's KEEP_LAST queue dropped its oldest). Measured: 10 000
 #: on the writers too slows the lockstep loop by ~10 %.
 RECORDER_DEPTH = 10_000
+
+
+def reliable_qos(depth: int, latched: bool = False) -> QoSProfile:
+    """Every profile of the package: reliable, KEEP_LAST ``depth``; volatile, or
+    transient-local if ``latched`` (late joiners get the last ``depth`` samples)."""
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
+                      reliability=ReliabilityPolicy.RELIABLE,
+                      durability=(DurabilityPolicy.TRANSIENT_LOCAL if latched
+                                  else DurabilityPolicy.VOLATILE))
+
+
 #: Per-step streams (states, commands, controller outputs, soil force): reliable, volatile.
 #: The writer history is deep so that a sample a slow reader (a recorder) has not yet
 #: acknowledged can still be re-sent.
-STREAM_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=STREAM_DEPTH,
-                        reliability=ReliabilityPolicy.RELIABLE,
-                        durability=DurabilityPolicy.VOLATILE)
+STREAM_QOS = reliable_qos(STREAM_DEPTH)
+#: The recorder's readers of the per-step streams.
+RECORDER_QOS = reliable_qos(RECORDER_DEPTH)
 #: What the controller and plant read: in lockstep one message is outstanding at a time.
-INPUT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
-                       reliability=ReliabilityPolicy.RELIABLE,
-                       durability=DurabilityPolicy.VOLATILE)
-#: /planner/joint_trajectory: latched (late joiners get the last plan).
-LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
-                         reliability=ReliabilityPolicy.RELIABLE,
-                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+INPUT_QOS = reliable_qos(100)
+#: /planner/joint_trajectory and /run/config: latched (late joiners get the last one).
+LATCHED_QOS = reliable_qos(1, latched=True)
 #: /clock: reliable writer (matches reliable and best-effort readers), only the latest matters.
-CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
-                       reliability=ReliabilityPolicy.RELIABLE,
-                       durability=DurabilityPolicy.VOLATILE)
-DIAG_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
-                      reliability=ReliabilityPolicy.RELIABLE,
-                      durability=DurabilityPolicy.VOLATILE)
+CLOCK_QOS = reliable_qos(1)
+DIAG_QOS = reliable_qos(10)
 
 
 # -- stamps and messages -----------------------------------------------------------------------

@@ -87,7 +87,7 @@ from ..safety import Mode, Supervisor
 from ..trajectory import JointTrajectoryData
 from .common import (INPUT_QOS, LATCHED_QOS, SIGNAL_LATENCY_S, STREAM_QOS, CdrError, Counter,
                      Diagnostics, EventLog, IntervalStats, JointStateDecoder, LoopNode, _Reader,
-                     make_encoder, run_node, trajectory_from_msg)
+                     make_encoder, reliable_qos, run_node, trajectory_from_msg)
 
 NS = itf.NS_PER_S
 ESTOP, HOLD_LABEL, is_hold_output = itf.ESTOP, itf.HOLD_LABEL, itf.is_hold_output
@@ -203,12 +203,9 @@ class ControllerNode(LoopNode):
         # raw: the point count is checked before the message is deserialised
         self.create_subscription(JointTrajectory, itf.TRAJECTORY, self._on_trajectory,
                                  LATCHED_QOS, raw=True)
-        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
         from std_msgs.msg import Bool
         # reliable + volatile: matches volatile and transient_local publishers alike
-        self.create_subscription(Bool, ESTOP, self._on_estop, QoSProfile(
-            depth=10, reliability=ReliabilityPolicy.RELIABLE,
-            durability=DurabilityPolicy.VOLATILE))
+        self.create_subscription(Bool, ESTOP, self._on_estop, reliable_qos(10))
         self.js_sub = None
         self._names: list[str] | None = None
         self._idx = (0, 1, 2)

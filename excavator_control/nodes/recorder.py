@@ -63,14 +63,14 @@ import rclpy
 from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos import QoSProfile
 from rclpy.signals import SignalHandlerOptions
 
 from .. import bagio
 from .. import interfaces as itf
 from ..bagtools import SplitBagWriter
 # (importing .common also keeps discovery on loopback unless set: common.setup_environment)
-from .common import RECORDER_DEPTH
+from .common import LATCHED_QOS, RECORDER_QOS
 
 #: Types of recordable topics outside the loop's contract table.
 EXTRA_TYPES: dict[str, str] = {
@@ -124,13 +124,7 @@ def header_stamp_ns(data: bytes) -> int | None:
 
 
 def qos_for(topic: str) -> QoSProfile:
-    if topic in LATCHED:
-        return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
-                          reliability=ReliabilityPolicy.RELIABLE,
-                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=RECORDER_DEPTH,
-                      reliability=ReliabilityPolicy.RELIABLE,
-                      durability=DurabilityPolicy.VOLATILE)
+    return LATCHED_QOS if topic in LATCHED else RECORDER_QOS
 
 
 #: per-step topics whose publishers the recorder waits for before it subscribes to states
@@ -165,8 +159,7 @@ class Recorder(Node):
         self.bag = SplitBagWriter(output, storage, self.topics, float(split))
         self.received = 0
         self._config_written = self.config_text is None
-        self._subs = []
-        self._takers: list[tuple[Any, Callable[[bytes], None]]] = []
+        self._subs: list[Any] = []
         self.swept = 0
         for topic in self.topics:
             if topic != itf.JOINT_STATES:
@@ -195,16 +188,14 @@ class Recorder(Node):
     def _subscribe(self, topic: str) -> None:
         cls = message_class(self.topics[topic])
         cb = self._callback(topic, has_header(cls))
-        sub = self.create_subscription(cls, topic, cb, qos_for(topic), raw=True)
-        self._subs.append(sub)
-        self._takers.append((sub, cb))
+        self._subs.append(self.create_subscription(cls, topic, cb, qos_for(topic), raw=True))
 
     def sweep(self) -> int:
         """Take every message still queued on any subscription (level-triggered, unlike the
         executor's events); returns how many there were."""
         n = 0
-        for sub, cb in self._takers:
-            handle = sub.handle
+        for sub in self._subs:
+            handle, cb = sub.handle, sub.callback
             while True:
                 with handle:
                     got = handle.take_message(sub.msg_type, True)
