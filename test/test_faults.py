@@ -565,7 +565,10 @@ def test_plant_killed_and_restarted(procs, collector, tmp_path, mode):  # noqa: 
                     ('last state received -> first HOLD output received',
                      f'{1e3 * (t_obs - last_rx):.2f} ms'),
                     ('HOLD output interval mean / max',
-                     f'{1e3 * hold_dt.mean():.2f} / {1e3 * hold_dt.max():.2f} ms'),
+                     f'{1e3 * hold_dt.mean():.2f} / {1e3 * hold_dt.max():.2f} ms'
+                     if len(hold_dt) else
+                     # Fast DDS #5469: delivery held back after the SIGKILL (see OBSERVED_S)
+                     f'n/a ({len(out)} received in the 0.3 s held)'),
                     ('HOLDs before the kill (wall-clock gaps > limit)', n_spurious),
                     ('restart: plant start -> first law output received',
                      f'{t_first - t_restart:.2f} s'),
