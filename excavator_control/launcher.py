@@ -15,8 +15,9 @@
    :data:`SIM_TIME_NODES` for why not the planner); the recorder gets ``-p output:=DIR/bag
    -p storage:=mcap -p run_config:=DIR/config.yaml -p use_sim_time:=true``;
 3. shows a progress bar on the plant's simulated time (read from the plant's stdout),
-   waits for the plant to finish, holds briefly so the recorder gets the last messages,
-   stops every process (SIGINT, then SIGTERM, then SIGKILL, each after a timeout);
+   waits for the plant to finish and the recorder to have every state, stops every
+   process (SIGINT, then SIGTERM, then SIGKILL, each after a timeout; the recorder last,
+   see :func:`stop`);
 4. writes ``DIR/summary.json`` (status, timing: wall time, real-time factor, steps/s,
    late/missed steps; metrics of the recorded bag if the analysis package is there)
    and prints a short summary. Node logs are in ``DIR/logs``.
@@ -51,7 +52,6 @@ NODE_MODULES = {
     'plant': 'excavator_plant.node',
     'recorder': 'excavator_control.nodes.recorder',
 }
-HOLD_S = 0.2            # after the plant is done, before stopping (the recorder drains too)
 #: Nodes on the plant's /clock in lockstep (the recorder: in both modes). Not the planner:
 #: it has no time-dependent behaviour (the trajectory's stamp is planner.start_time), and
 #: on sim time it would wake up for every /clock message for nothing; measured on the
@@ -181,8 +181,8 @@ def node_command(name: str, cfg: RunConfig, config: Path, extra: Path, out: Path
     lockstep = cfg.loop.mode == 'lockstep'
     cmd = [python, '-m', NODE_MODULES[name], '--ros-args']
     if name == 'recorder':
-        # the plant publishes /clock in both modes: the recorder stamps unstamped messages
-        # (the commands) with plant time
+        # sim time in both modes: the recorder logs unstamped messages (the commands) at the
+        # latest header stamp it has taken, before any at its clock's time: plant time too
         return cmd + ['-r', '__node:=recorder', '-p', f'output:={out / "bag"}', '-p',
                       'storage:=mcap', '-p', f'run_config:={config}', '-p', 'use_sim_time:=true']
     cmd += ['--params-file', str(config), '--params-file', str(extra), '-r', f'__node:={name}']
@@ -408,6 +408,8 @@ def run_loop(cfg: RunConfig, out: Path, record: bool = True, progress: bool = Tr
                                 f'plant log:\n{tail(plant.log)}')
             time.sleep(0.05)
         t_plant = time.perf_counter()
+        if record:      # the metrics' imports (~0.2 s) while the nodes stop
+            threading.Thread(target=_import_analysis, daemon=True).start()
         reader.join(2.0)
         if bar is not None and plant.popen.returncode == 0:
             bar.n = bar.total
@@ -420,7 +422,6 @@ def run_loop(cfg: RunConfig, out: Path, record: bool = True, progress: bool = Tr
                             f'{tail(plant.log)}')
         if record:
             wait_recorder(procs, int(done.get('states', 0)))
-        time.sleep(HOLD_S if record else 0.05)
         status = 'ok'
     except RunFailed as exc:
         error = str(exc)
@@ -486,6 +487,13 @@ def _controller_report(log: Path) -> dict[str, Any] | None:
     except (OSError, json.JSONDecodeError):
         pass
     return None
+
+
+def _import_analysis() -> None:
+    try:
+        from . import analysis  # noqa: F401
+    except ImportError:
+        pass
 
 
 def _metrics(bag: Path, print_fn: Callable[[str], None]) -> dict[str, Any] | None:

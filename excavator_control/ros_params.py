@@ -292,10 +292,10 @@ def node_extra_parameters(cfg: RunConfig, recorders: tuple[str, ...] = (),
     return {
         'planner': {'joints': list(cfg.controller.joints)},
         'controller': {'planner': dict(task), 'sync': ctrl_sync},
-        # with a recorder, hold the connections 0.5 s instead of 0.2 s before state 0: only
-        # the recorder sees when its readers have matched the writers (reader side)
+        # each side checks its writers' matches (controller, plant) or its readers' (the
+        # recorder's gate), so a short debounce is enough (was 0.5 s with a recorder)
         'plant': {'planner': dict(task), 'sync': {'wait_for': [controller, *recorders],
-                                                  'settle': 0.5 if recorders else 0.2}},
+                                                  'settle': 0.1}},
     }
 
 

@@ -4,14 +4,15 @@ Parameters: ``machine.*``, ``soil.*``, ``loop.*``, the task as ``planner.*`` (th
 soil force acts along the task line) and
 :class:`~excavator_control.params.PlantParams` without prefix; plus ``sync.wait_for``
 (nodes that must be subscribed to /joint_states before state 0; default
-``[controller]``; the launcher adds ``recorder``), ``sync.settle`` and
-``sync.republish``.
+``[controller]``; the launcher adds ``recorder``), ``sync.settle``,
+``sync.republish`` and ``clock_period``.
 
 Published per state k (t_k = k·period, integer ns; stamp = plant time):
 
-* /clock  rosgraph_msgs/Clock t_k, published just after the state (lockstep: the
-  other nodes run on it with use_sim_time; realtime: plant time at wall rate, which
-  the recorder uses as log time of unstamped messages such as the commands);
+* /clock  rosgraph_msgs/Clock t_k, published just after the state, with state 0, the last
+  state and the first state at or after each multiple of ``clock_period`` (0.01 s; 0 = every
+  state). In lockstep the controller runs on it (use_sim_time); the loop itself runs on
+  header stamps;
 * /joint_states  JointState ``joints``: position θ, velocity θ̇, effort = the torque
   held over the period that ended at t_k (zero at k = 0);
 * /plant/soil_force  Vector3Stamped x = F, y = Ft, z = Fn [N] at t_k.
@@ -25,9 +26,11 @@ checks what it can see, and the slower side decides:
   (ours and the recorder's: its ``sync.wait_for``), so its new reader matches our
   writer at once;
 * the plant publishes state 0 only when every node of ``sync.wait_for`` has subscribed
-  to /joint_states, a node of ``sync.wait_for`` publishes commands, our writer and our
+  to /joint_states, a node of ``sync.wait_for`` publishes commands, our writers and our
   command reader have matched every endpoint we know of, and all this has held for
-  ``sync.settle`` (0.2 s) — after that, reliable QoS loses nothing.
+  ``sync.settle`` (0.2 s; the launcher uses 0.1 s). A recorder subscribes to /joint_states
+  after its other readers have matched their writers (reader side), so by then its other
+  readers are known here too and our writers' check covers them.
 
 ``lockstep`` watchdog: a state left unanswered for ``sync.republish`` seconds (2 s)
 is published again. The controller answers each stamp at most once while it runs,
@@ -85,6 +88,12 @@ from excavator_control.ros_params import RosParams, declare_extra, warn_unknown_
 from .plant import PlantDiverged
 
 NS = itf.NS_PER_S
+#: default ``clock_period``: /clock at 100 Hz of plant time (gazebo_ros publishes /clock at
+#: 10 Hz by default). Nothing in the loop needs it finer: the controller and the recorder
+#: work on header stamps; a node's sim-time timers tick at this resolution. Measured, recorded
+#: lockstep paper_smc runs (3 interleaved triples): every state ~1760 steps/s, every 10 ms
+#: (with the recorder off /clock) ~2080 steps/s.
+CLOCK_PERIOD_S = 0.01
 #: realtime: sleep until this long before a tick, then poll (sleep wake-ups are ~0.1 ms late)
 SPIN_AHEAD = 0.00015
 
@@ -118,6 +127,15 @@ class PlantNode(LoopNode):
         self.republish = float(declare_extra(
             self, 'sync.republish', 2.0, 'lockstep: publish an unanswered state again after '
             'this many seconds; realtime: state 0 while no command came (0 = never) [s]'))
+        self.clock_period = float(declare_extra(
+            self, 'clock_period', CLOCK_PERIOD_S, f'sim seconds between {itf.CLOCK} messages '
+            '(with the state at or after each multiple, and the first and last state; 0 = '
+            'with every state) [s]'))
+        if not (math.isfinite(self.clock_period) and self.clock_period >= 0.0):
+            raise ParameterError(f'clock_period must be a finite number >= 0 s, got '
+                                 f'{self.clock_period}')
+        self._clock_ns = int(round(self.clock_period * NS))
+        self._next_clock_ns = 0
         if not all(isinstance(n, str) and n for n in self.wait_for):
             raise ParameterError(f'sync.wait_for: expected node names, got {self.wait_for}')
         loop = v['loop']
@@ -191,7 +209,10 @@ class PlantNode(LoopNode):
         # /clock after the state: the controller answers the state before it spends a callback
         # on its clock (it controls on header stamps); measured, lockstep without recorder
         # 2660 -> 3250 steps/s (3 interleaved pairs)
-        self.clock_pub.publish(self._clock_enc.encode(t_ns))
+        if t_ns >= self._next_clock_ns or self.k >= self.n:
+            self.clock_pub.publish(self._clock_enc.encode(t_ns))
+            if self._clock_ns:
+                self._next_clock_ns = (t_ns // self._clock_ns + 1) * self._clock_ns
         soil = core.model.soil
         f = soil.components(itf.ns_seconds(t_ns)) if soil is not None else (0.0, 0.0, 0.0)
         self.soil_pub.publish(self._soil_enc.encode(t_ns, f))
@@ -320,13 +341,16 @@ class PlantNode(LoopNode):
             self._waiting = f'waiting for {missing} to subscribe to {itf.JOINT_STATES}'
         elif not any(i.node_name in self.wait_for for i in pubs):
             self._waiting = f'waiting for {list(self.wait_for)} to publish {itf.COMMANDS}'
-        elif (js_matched < len(subs) or cmd_matched < len(pubs)) and not (
+        elif (js_matched < len(subs) or cmd_matched < len(pubs)
+              or self.unmatched((self.soil_pub, self.clock_pub))) and not (
                 self._sync_grace is not None and now - self._sync_grace > 2.0):
             if self._sync_grace is None:     # after 2 s: an endpoint with incompatible QoS?
                 self._sync_grace = now
+            late = self.unmatched((self.soil_pub, self.clock_pub))
             self._waiting = (f'waiting for endpoints to match ({itf.JOINT_STATES} '
                              f'{js_matched}/{len(subs)}, {itf.COMMANDS} '
-                             f'{cmd_matched}/{len(pubs)})')
+                             f'{cmd_matched}/{len(pubs)}' + ''.join(f', {x}' for x in late)
+                             + ')')
         else:
             if self._sync_since is None:
                 self._sync_since = now

@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import random
+import struct
 import time
 
 import numpy as np
@@ -292,12 +293,25 @@ def test_lockstep_paper_asmc_controller_started_last(procs, collector):  # noqa:
 
 def test_lockstep_planner_started_last(procs, collector):  # noqa: F811
     """1 s run with the planner started 1 s after controller and plant."""
+    from rosgraph_msgs.msg import Clock
     cfg = load_preset('paper_smc', {'loop.duration': 1.0})
+    clock = collector.record(itf.CLOCK, Clock)
     _, done, js, cmd, _ = _run_lockstep(cfg, procs, collector,
                                         order=('controller', 'plant', 'planner'),
                                         delays={'planner': 1.0})
     assert done['wait_s'] > 0.8
     _assert_matches_offline(cfg, _clean_states(js), _commands(cmd))
+    # /clock every clock_period (10 ms) of plant time, not with each of the 1001 states; its
+    # writer keeps only the latest, so a lagging reader may miss some, never the last
+    collector.wait_until(lambda: clock and _clock_ns(clock[-1]) == 10**9, 5.0, 'the last /clock')
+    stamps = [_clock_ns(c) for c in clock]
+    assert all(t % 10_000_000 == 0 for t in stamps), stamps
+    assert stamps == sorted(set(stamps)) and len(stamps) <= 101
+
+
+def _clock_ns(data: bytes) -> int:
+    sec, nsec = struct.unpack_from('<iI', data, 4)
+    return sec * 10**9 + nsec
 
 
 def test_realtime_500hz(procs, collector):  # noqa: F811
@@ -456,6 +470,7 @@ def test_parameter_services_refuse_bad_values(procs, collector, tmp_path):  # no
     ('controller', ['-p', 'controller:kp:=[-1.0, 1.0, 1.0]'], 'controller.kp'),
     ('controller', ['-p', 'controller:law:=pid'], 'controller.law'),
     ('plant', ['-p', 'plant:loop.period:=0.0'], 'loop.period'),
+    ('plant', ['-p', 'plant:clock_period:=-0.01'], 'clock_period'),
     ('planner', ['-p', 'planner:start_x:=40.0', '-p', 'planner:end_x:=37.0'], 'out of reach'),
 ])
 def test_bad_startup_parameters_exit_nonzero(procs, tmp_path, node, args, needle):  # noqa: F811

@@ -191,8 +191,12 @@ def _check_complete(bag: Path, n: int, cfg_text: str) -> None:
     # is depends on the order the subscriptions are served (trajectory, state, command, or
     # the publisher's identical /run/config, which is not written twice)
     others = {t for topic, items in got.items() if topic != itf.RUN_CONFIG for t, _ in items}
-    received = [t for t, _ in got[itf.COMMANDS]]        # unstamped: receive times
+    received = [t for t, _ in got[itf.COMMANDS]]
     assert t_cfg in others or abs(t_cfg - received[0]) < 30 * 10**9
+    # unstamped (the commands): logged at the latest header stamp taken before them (the
+    # first one, at the node clock's time, if it came before any stamped message)
+    stamps = {stamp for _, stamp, _ in js} | {5}
+    assert sum(t not in stamps for t in received) <= 1, received[:5]
     (t_traj, _), = got[itf.TRAJECTORY]
     assert t_traj == 5                          # header.stamp of the trajectory
     cmds = [bagio.TYPESTORE.deserialize_cdr(d, 'std_msgs/msg/Float64MultiArray').data[0]

@@ -619,6 +619,19 @@ class LoopNode(Node):
     def finish(self) -> None:
         """Called once before the node is destroyed (final report)."""
 
+    def unmatched(self, publishers: Sequence[Any]) -> list[str]:
+        """``'topic matched/known'`` for each publisher whose writer has not yet matched
+        every subscriber this node knows of (a volatile reader gets only what a writer sends
+        after the *writer* has matched it: the writer's side is checked here, the reader's
+        side by the node that owns the reader)."""
+        out = []
+        for pub in publishers:
+            known = len(self.get_subscriptions_info_by_topic(pub.topic_name))
+            matched = pub.get_subscription_count()
+            if matched < known:
+                out.append(f'{pub.topic_name} {matched}/{known}')
+        return out
+
 
 def _realtime_priority(name: str) -> None:
     """``EXCAVATOR_RT_PRIORITY=N``: SCHED_FIFO priority N for this process (and the DDS

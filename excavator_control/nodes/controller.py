@@ -26,8 +26,11 @@ answered at most once, so a plant can match "the first command after state k" to
 state k.
 
 Start-up: the controller subscribes to /joint_states only once it has a trajectory,
-knows the plant's state writer and command reader and has matched every known
-command reader (the plant's, the recorders'); a plant waiting for the controller's
+knows the plant's state writer and command reader, the nodes of ``sync.wait_for`` have
+subscribed to the commands, and each of its four writers has matched every reader of its
+topic that it knows of (the plant's, the recorders': a recorder subscribes to the commands
+after its other topics, so by then their readers are known here); a plant waiting for the
+controller's
 /joint_states subscription (see :mod:`excavator_plant.node`) thus knows both
 directions are connected before it publishes state 0.
 
@@ -517,9 +520,11 @@ class ControllerNode(LoopNode):
                 return
             if self._plant_seen is None:
                 self._plant_seen = now
-            # every known subscriber matched (after 2 s: any, e.g. one with incompatible QoS)
-            if matched < len(subs) and not (matched >= 1 and now - self._plant_seen > 2.0):
-                self._waiting = f'waiting for {itf.COMMANDS} to match ({matched}/{len(subs)})'
+            # every known subscriber of every per-step topic matched by our writer (after 2 s:
+            # the commands by one at least; another reader may have incompatible QoS)
+            late = self.unmatched((self.cmd_pub, self.ref_pub, self.sl_pub, self.gn_pub))
+            if late and not (matched >= 1 and now - self._plant_seen > 2.0):
+                self._waiting = f'waiting for our writers to match ({", ".join(late)})'
                 return
         elif matched < 1:
             self._waiting = f'waiting for a subscriber of {itf.COMMANDS}'

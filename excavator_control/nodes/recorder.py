@@ -23,11 +23,13 @@ depth 1 (latched); every other topic reliable, volatile, depth ``RECORDER_DEPTH`
 nothing is dropped while the recorder closes a split).
 
 Log time: ``header.stamp`` of messages that have a header (read from the CDR:
-the int32 sec and uint32 nanosec right after the 4-byte encapsulation), else
-the receive time on the node's clock (``use_sim_time:=true`` in lockstep: the
-sim time of the last ``/clock``, which the plant publishes right after each state, so a
-command is logged at about the time of the state it answers, or a period later if the
-recorder lags — the analysis pairs commands with states by count, not by log time).
+the int32 sec and uint32 nanosec right after the 4-byte encapsulation). A message without
+one (the commands) is logged at the latest stamp the recorder has taken so far, i.e. in
+the loop the stamp of the state it answers (a later state's if the recorder lags: the
+analysis pairs commands with states by count, not by log time), or at the node clock's
+time before any stamped message (the launcher runs the recorder with ``use_sim_time:=true``:
+plant time too). The recorder used to log them at its clock's time, on the /clock the plant
+then published with every state.
 
 Executor: ``rclpy.experimental.EventsExecutor`` driven by ``spin_once(timeout_sec)``
 (its ``spin()`` never runs callbacks here). The SingleThreadedExecutor falls
@@ -44,8 +46,9 @@ recorder's reader, its count standing still for the 15 s the launcher waited).
 every ``SWEEP_S`` and while draining: the executor's events only make it faster.
 
 Ending: SIGINT and SIGTERM stop the loop, the recorder drains its queues
-(until 0.2 s pass with no message, 2 s at most) and closes the bag: every
-message that reached it is in the bag. A SIGKILL loses at most the open split
+(until they are empty and no other node publishes a recorded topic any more, or 0.2 s pass
+with no message; 2 s at most) and closes the bag: every message that reached it is in
+the bag. A SIGKILL loses at most the open split
 (``split_duration`` of log time and of wall time); ``excavator bag recover BAG``
 tidies up what is left (details: :mod:`excavator_control.bagtools`).
 """
@@ -158,10 +161,15 @@ class Recorder(Node):
                 bagio.string(self.config_text), itf.TOPIC_TYPES[itf.RUN_CONFIG]))
         self.bag = SplitBagWriter(output, storage, self.topics, float(split))
         self.received = 0
+        self.last_stamp_ns: int | None = None   # log time of unstamped messages
         self._config_written = self.config_text is None
         self._subs: list[Any] = []
         self.swept = 0
-        for topic in self.topics:
+        # /effort_controller/commands last but one: the controller waits for our command
+        # reader, then checks that its writers matched every reader it knows of, and our
+        # other readers are known to it by then (discovery data of one participant's readers
+        # arrive in the order they were created)
+        for topic in sorted(self.topics, key=lambda t: t == itf.COMMANDS):
             if topic != itf.JOINT_STATES:
                 self._subscribe(topic)
         # /joint_states last: the plant publishes state 0 once we are subscribed to it, so
@@ -206,6 +214,14 @@ class Recorder(Node):
         self.swept += n
         return n
 
+    def publishers_left(self) -> bool:
+        """True while a node other than us publishes a recorded per-step topic (at the end
+        of a run the launcher stops the others first: once they are gone and our queues are
+        empty, nothing more can come)."""
+        me = self.get_name()
+        return any(i.node_name != me for t in self.topics if t not in LATCHED
+                   for i in self.get_publishers_info_by_topic(t))
+
     def _open_gate(self) -> None:
         """Subscribe to /joint_states once every per-step publisher we know of is matched
         (or after 5 s, so a recorder of a partial system still records)."""
@@ -222,7 +238,12 @@ class Recorder(Node):
 
         def on_message(data: bytes) -> None:
             t_ns = header_stamp_ns(data) if stamped else None
-            if t_ns is None:
+            if t_ns is not None:
+                if self.last_stamp_ns is None or t_ns > self.last_stamp_ns:
+                    self.last_stamp_ns = t_ns
+            elif self.last_stamp_ns is not None:
+                t_ns = self.last_stamp_ns
+            else:
                 t_ns = clock.now().nanoseconds
             self.received += 1
             if topic == itf.JOINT_STATES:
@@ -291,7 +312,7 @@ def main(args: list[str] | None = None) -> int:
             now = time.monotonic()
             if node.received != n:
                 idle = now
-            elif now - idle > DRAIN_IDLE_S:
+            elif now - idle > DRAIN_IDLE_S or not node.publishers_left():
                 break
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
