@@ -91,8 +91,8 @@ NS = itf.NS_PER_S
 #: default ``clock_period``: /clock at 100 Hz of plant time (gazebo_ros publishes /clock at
 #: 10 Hz by default). Nothing in the loop needs it finer: the controller and the recorder
 #: work on header stamps; a node's sim-time timers tick at this resolution. Measured, recorded
-#: lockstep paper_smc runs (3 interleaved triples): every state ~1760 steps/s, every 10 ms
-#: (with the recorder off /clock) ~2080 steps/s.
+#: lockstep paper_smc runs of 6 s (5 interleaved pairs): /clock with every state 1806 steps/s
+#: median (1616-2072), every 10 ms 2070 (1736-2097).
 CLOCK_PERIOD_S = 0.01
 #: realtime: sleep until this long before a tick, then poll (sleep wake-ups are ~0.1 ms late)
 SPIN_AHEAD = 0.00015
