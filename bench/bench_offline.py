@@ -32,6 +32,9 @@ from sections import write_section
 
 ROOT = Path(__file__).resolve().parent.parent
 MARK = 'bench_offline'
+LIBS_IMPORT = ('import numpy; from rosbags.rosbag2 import Writer; '
+               'from rosbags.typesys import Stores, get_typestore; '
+               'get_typestore(Stores.ROS2_JAZZY)')
 
 
 # -- the plain numpy implementation ---------------------------------------------------------------
@@ -240,6 +243,23 @@ def main(argv: list[str] | None = None) -> int:
     print(f'start-up (imports) {t_imp:.3f} s; excavator offline --no-bag {t_nobag:.3f} s; '
           f'in-process plan+simulate: package {l_pkg:.3f} s, numpy {l_np:.3f} s '
           f'({l_np / l_pkg:.1f}x)')
+    # floors: the libraries a bag needs (numpy, rosbags' writer and the Jazzy type store),
+    # imported by a bare interpreter; and writing this run's bag in-process
+    t_libs, _ = _time([sys.executable, '-c', LIBS_IMPORT], a.repeat, env)
+    from excavator_control.offline import write_bag
+    from excavator_control.loop import build_plan
+    plan_ = build_plan(cfg)
+    log, _ = simulate(cfg, plan_)
+    bag_t = []
+    for _ in range(3):
+        with tempfile.TemporaryDirectory() as tmp:
+            t0 = time.perf_counter()
+            write_bag(Path(tmp) / 'bag', cfg, log, plan_)
+            bag_t.append(time.perf_counter() - t0)
+    t_bag = statistics.median(bag_t)
+    budget = t_np / 8.0
+    print(f'budget for 8x {budget:.3f} s; importing numpy + rosbags + type store alone '
+          f'{t_libs:.3f} s; writing the bag in-process {t_bag:.3f} s')
     print(f'speed-up {speedup:.1f}x (target >= 8x)')
     cmd = 'python bench/bench_offline.py' + ''.join(
         f' {x}' for x in (argv if argv is not None else sys.argv[1:]))
@@ -258,8 +278,15 @@ def main(argv: list[str] | None = None) -> int:
         f'| `excavator offline --preset paper_smc --no-bag` | {t_nobag:.3f} | |',
         f'| in-process plan + simulate: package / plain numpy (median of 3) | {l_pkg:.3f} / '
         f'{l_np:.3f} | {l_np / l_pkg:.1f}× |',
+        f'| floor: `python -c "{LIBS_IMPORT}"` (the libraries a bag needs, nothing of ours) | '
+        f'{t_libs:.3f} | |',
+        f'| floor: writing this run\'s bag in-process (`offline.write_bag`, median of 3) | '
+        f'{t_bag:.3f} | |',
         '', f'Both compute the same run: max |θ_numpy − θ_package| = {agree:.2g} rad.',
         '', f'Speed-up **{speedup:.1f}×** (target ≥ 8×: {"met" if speedup >= 8 else "not met"}).',
+        f'The 8× budget is {budget:.3f} s; a bare interpreter importing numpy, rosbags\' writer '
+        f'and the Jazzy type store takes {t_libs:.3f} s of it, writing the bag '
+        f'{t_bag:.3f} s, simulating {l_pkg:.3f} s.',
         '', info + f'; {time.strftime("%Y-%m-%d")}.'])
     if not a.no_write:
         write_section(MARK, body, a.out)
