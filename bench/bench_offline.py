@@ -284,9 +284,10 @@ def main(argv: list[str] | None = None) -> int:
         f'{t_bag:.3f} | |',
         '', f'Both compute the same run: max |θ_numpy − θ_package| = {agree:.2g} rad.',
         '', f'Speed-up **{speedup:.1f}×** (target ≥ 8×: {"met" if speedup >= 8 else "not met"}).',
-        f'The 8× budget is {budget:.3f} s; a bare interpreter importing numpy, rosbags\' writer '
-        f'and the Jazzy type store takes {t_libs:.3f} s of it, writing the bag '
-        f'{t_bag:.3f} s, simulating {l_pkg:.3f} s.',
+        f'The 8× budget is {budget:.3f} s. A bare interpreter importing numpy, rosbags\' writer '
+        f'and the Jazzy type store takes {t_libs:.3f} s '
+        f'({"more than" if t_libs > budget else "within"} the whole budget); writing the bag '
+        f'takes {t_bag:.3f} s and simulating {l_pkg:.3f} s on top.',
         '', info + f'; {time.strftime("%Y-%m-%d")}.'])
     if not a.no_write:
         write_section(MARK, body, a.out)
