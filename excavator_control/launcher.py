@@ -10,7 +10,11 @@
    configuration by :func:`excavator_control.ros_params.extra_params_yaml`);
 2. starts planner, controller, plant and (unless ``--no-record``) the recorder, each
    ``[python, -m, module, --ros-args, --params-file DIR/config.yaml, --params-file
-   DIR/nodes.yaml, -r, __node:=NAME]`` in its own session (process group), with
+   DIR/nodes.yaml, -r, __node:=NAME]`` in its own session (process group) — by default
+   as a fork of the launcher that has imported the node modules once and calls the
+   module's ``main`` with those arguments (:func:`fork_node`; ``EXCAVATOR_SPAWN=exec``, or
+   a launcher that has other threads or an initialised rclpy, runs the command line as
+   it is; ``summary.json`` says which: ``spawn``) — with
    ``use_sim_time:=true`` in lockstep for the controller (the plant publishes /clock; see
    :data:`SIM_TIME_NODES` for why not the planner); the recorder gets ``-p output:=DIR/bag
    -p storage:=mcap -p run_config:=DIR/config.yaml -p use_sim_time:=true``;
@@ -213,6 +217,118 @@ class Proc:
             pass
 
 
+class ForkedProcess:
+    """What the launcher uses of :class:`subprocess.Popen`, for a child made by ``os.fork``."""
+
+    def __init__(self, pid: int, stdout: Any = None) -> None:
+        self.pid = pid
+        self.stdout = stdout
+        self.returncode: int | None = None
+
+    def poll(self) -> int | None:
+        if self.returncode is None:
+            pid, status = os.waitpid(self.pid, os.WNOHANG)
+            if pid:
+                self.returncode = os.waitstatus_to_exitcode(status)
+        return self.returncode
+
+    def wait(self, timeout: float | None = None) -> int:
+        t_end = None if timeout is None else time.monotonic() + timeout
+        delay = 0.001
+        while self.poll() is None:
+            if t_end is not None and time.monotonic() >= t_end:
+                raise subprocess.TimeoutExpired(str(self.pid), timeout or 0.0)
+            time.sleep(delay)
+            delay = min(0.02, 2 * delay)
+        return self.returncode   # type: ignore[return-value]
+
+
+def fork_safe() -> bool:
+    """True if this process may fork nodes: no other Python thread, rclpy not initialised,
+    and ``EXCAVATOR_SPAWN`` is not ``exec``."""
+    if os.environ.get('EXCAVATOR_SPAWN', 'fork') == 'exec' or not hasattr(os, 'fork'):
+        return False
+    if threading.active_count() != 1:
+        return False
+    if 'rclpy' in sys.modules:
+        try:
+            from rclpy.utilities import get_default_context
+            if get_default_context().ok():
+                return False
+        except Exception:  # noqa: BLE001
+            return False
+    return True
+
+
+def fork_node(name: str, cmd: Sequence[str], env: dict[str, str], log: Path,
+              capture: bool = False) -> Proc:
+    """Start node ``name`` as a fork of this process that calls its module's ``main``
+    with ``cmd``'s ROS arguments, in a new session, with ``env`` as its whole environment,
+    stdout+stderr to ``log`` (or a pipe if ``capture``). The node modules are imported here
+    once (``prefork``), so the child starts at ``rclpy.init``: measured, four node processes
+    started like this connect ~1 s sooner than four ``python -m`` (each importing rclpy,
+    numpy and the package, ~0.45 s of CPU, on two cores). Only when :func:`fork_safe`."""
+    import importlib
+    mod = importlib.import_module(NODE_MODULES[name])
+    argv = [NODE_MODULES[name], *cmd[3:]]         # [python, -m, module, args...]
+    log.parent.mkdir(parents=True, exist_ok=True)
+    if capture:
+        r, w = os.pipe()
+    else:
+        w = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    pid = os.fork()
+    if pid == 0:                                   # the node
+        code = 1
+        try:
+            os.setsid()
+            if capture:
+                os.close(r)
+            os.dup2(w, 1)
+            os.dup2(w, 2)
+            os.close(w)
+            null = os.open(os.devnull, os.O_RDONLY)
+            os.dup2(null, 0)
+            os.close(null)
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                signal.signal(sig, signal.SIG_DFL)
+            os.environ.clear()
+            os.environ.update(env)
+            sys.stdout = open(1, 'w', buffering=1, closefd=False)
+            sys.stderr = open(2, 'w', buffering=1, closefd=False)
+            sys.argv = list(argv)
+            code = mod.main(list(argv))
+        except SystemExit as exc:
+            code = exc.code if isinstance(exc.code, int) else 1
+        except BaseException:  # noqa: BLE001 - report, never return into the launcher
+            import traceback
+            traceback.print_exc()
+        finally:
+            try:
+                sys.stdout.flush()
+                sys.stderr.flush()
+            finally:
+                os._exit(code if isinstance(code, int) and 0 <= code < 256 else 1)
+    os.close(w)
+    stdout = os.fdopen(r, 'r', buffering=1) if capture else None
+    return Proc(name, ForkedProcess(pid, stdout), log)   # type: ignore[arg-type]
+
+
+def prefork(names: Sequence[str]) -> bool:
+    """Import the node modules of ``names`` for :func:`fork_node`; False if that fails or
+    forking is not safe here (then the nodes are started with :func:`spawn`)."""
+    if not fork_safe():
+        return False
+    import importlib
+    try:
+        for name in names:
+            importlib.import_module(NODE_MODULES[name])
+    except Exception:  # noqa: BLE001 - e.g. no recorder installed: exec them instead
+        return False
+    return fork_safe()
+
+
 def spawn(name: str, cmd: Sequence[str], env: dict[str, str], log: Path,
           capture: bool = False) -> Proc:
     """Start ``cmd`` in a new session; stdout+stderr to ``log`` (or a pipe if ``capture``)."""
@@ -274,8 +390,8 @@ class PlantReader(threading.Thread):
         self.done: dict[str, Any] | None = None
 
     def run(self) -> None:
-        with open(self.proc.log, 'w') as fh:
-            for line in self.proc.popen.stdout:  # type: ignore[union-attr]
+        with open(self.proc.log, 'w') as fh, self.proc.popen.stdout as pipe:  # type: ignore
+            for line in pipe:
                 fh.write(line)
                 fh.flush()
                 if line.startswith('plant: progress '):
@@ -372,11 +488,14 @@ def run_loop(cfg: RunConfig, out: Path, record: bool = True, progress: bool = Tr
     old_term = _raise_on_sigterm()
     reader: PlantReader | None = None
     try:
+        forked = python == sys.executable and prefork([*names, 'plant'])
+        start = fork_node if forked else spawn
+        summary['spawn'] = 'fork' if forked else 'exec'
         for name in names:
             e = rt_env if name == 'controller' else env
-            procs.append(spawn(name, node_command(name, cfg, config, extra, out, python), e,
+            procs.append(start(name, node_command(name, cfg, config, extra, out, python), e,
                                logs / f'{name}.log'))
-        plant = spawn('plant', node_command('plant', cfg, config, extra, out, python), rt_env,
+        plant = start('plant', node_command('plant', cfg, config, extra, out, python), rt_env,
                       logs / 'plant.log', capture=True)
         procs.append(plant)
         # for whoever has to clean up after a launcher that was killed (the tests do)
@@ -384,6 +503,7 @@ def run_loop(cfg: RunConfig, out: Path, record: bool = True, progress: bool = Tr
         if progress:
             try:
                 from tqdm import tqdm
+                tqdm.monitor_interval = 0      # no monitor thread: the next run may fork
                 bar = tqdm(total=round(duration, 6), unit='s sim', desc=f'{cfg.preset} '
                            f'{cfg.loop.mode}', bar_format='{desc}: {percentage:3.0f}%|{bar}| '
                            '{n:.2f}/{total:.2f} s sim [{elapsed}<{remaining}]', leave=True)

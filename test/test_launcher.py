@@ -33,9 +33,10 @@ class Cli:
     """One ``excavator`` process in its own session, reaped in :meth:`close` (with the
     nodes it started, from its ``logs/pids.json``, should it not have stopped them)."""
 
-    def __init__(self, args: list[str], tmp: Path) -> None:
+    def __init__(self, args: list[str], tmp: Path, env: dict[str, str] | None = None) -> None:
         self.out = Path(args[args.index('--out') + 1]) if '--out' in args else None
-        self.popen = subprocess.Popen(EXCAVATOR + args, env=node_env(tmp), text=True,
+        self.popen = subprocess.Popen(EXCAVATOR + args, env={**node_env(tmp), **(env or {})},
+                                      text=True,
                                       stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                                       stdin=subprocess.DEVNULL, start_new_session=True)
 
@@ -68,8 +69,8 @@ class Cli:
 def cli(tmp_path):
     started: list[Cli] = []
 
-    def start(*args: str) -> Cli:
-        c = Cli(list(args), tmp_path)
+    def start(*args: str, env: dict[str, str] | None = None) -> Cli:
+        c = Cli(list(args), tmp_path, env)
         started.append(c)
         return c
     try:
@@ -92,12 +93,15 @@ def _all_stopped(s: dict) -> None:
     assert codes and all(c is not None for c in codes.values()), codes
 
 
-def test_run_lockstep_no_record(cli, tmp_path):
+@pytest.mark.parametrize('spawn', ['fork', 'exec'])
+def test_run_lockstep_no_record(cli, tmp_path, spawn):
     out = tmp_path / 'run'
     rc, text = cli('run', '--preset', 'paper_smc', '--no-record', '--no-progress', '--out',
-                   str(out), '--set', 'loop.duration=1.0').wait(90)
+                   str(out), '--set', 'loop.duration=1.0',
+                   env={'EXCAVATOR_SPAWN': spawn}).wait(90)
     assert rc == 0, text
     s = _summary(out)
+    assert s['spawn'] == spawn          # the nodes forked from the launcher, or python -m
     assert s['status'] == 'ok' and s['mode'] == 'lockstep' and s['bag'] is None
     t = s['timing']
     assert t['steps'] == 1000 and t['late_steps'] == 0 and t['rtf_total'] > 0
@@ -122,6 +126,7 @@ def test_run_records_bag_equal_to_offline(cli, tmp_path):
     _all_stopped(s)
     assert (out / 'bag').is_dir()
     assert s['recording']['complete'], s['recording']
+    assert s['spawn'] == 'fork'
     cfg = load_preset('paper_asmc', {'loop.duration': 1.5})
     log, _ = simulate(cfg)
     from excavator_control.analysis import load_run
@@ -194,6 +199,7 @@ def test_demo_writes_both_runs_and_the_report(cli, tmp_path):
     for preset in ('paper_smc', 'paper_asmc'):
         s = _summary(out / preset)
         assert s['status'] == 'ok' and s['mode'] == 'lockstep'
+        assert s['spawn'] == 'fork'          # the second run too (no thread left behind)
         assert (out / preset / 'bag').is_dir()
     try:
         from excavator_control import analysis
