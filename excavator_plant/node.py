@@ -332,25 +332,22 @@ class PlantNode(LoopNode):
         subs = self.get_subscriptions_info_by_topic(itf.JOINT_STATES)
         missing = [n for n in self.wait_for if n not in {i.node_name for i in subs}]
         pubs = self.get_publishers_info_by_topic(itf.COMMANDS)
-        js_matched = self.js_pub.get_subscription_count()
-        cmd_matched = self.cmd_sub.get_publisher_count()
         # a matched writer alone is not enough: a volatile reader skips what was sent before
-        # it matched the writer. So every endpoint we know of must be matched on our side,
-        # and the controller only subscribes once it knows our writer (see the controller).
+        # it matched the writer. So every endpoint we know of must be matched on our side
+        # (our writers, our command reader), and the controller only subscribes once it knows
+        # our writer (see the controller).
+        late = self.unmatched((self.js_pub, self.soil_pub, self.clock_pub))
+        cmd_matched = self.cmd_sub.get_publisher_count()
+        if cmd_matched < len(pubs):
+            late.append(f'{itf.COMMANDS} reader {cmd_matched}/{len(pubs)}')
         if missing:
             self._waiting = f'waiting for {missing} to subscribe to {itf.JOINT_STATES}'
         elif not any(i.node_name in self.wait_for for i in pubs):
             self._waiting = f'waiting for {list(self.wait_for)} to publish {itf.COMMANDS}'
-        elif (js_matched < len(subs) or cmd_matched < len(pubs)
-              or self.unmatched((self.soil_pub, self.clock_pub))) and not (
-                self._sync_grace is not None and now - self._sync_grace > 2.0):
+        elif late and not (self._sync_grace is not None and now - self._sync_grace > 2.0):
             if self._sync_grace is None:     # after 2 s: an endpoint with incompatible QoS?
                 self._sync_grace = now
-            late = self.unmatched((self.soil_pub, self.clock_pub))
-            self._waiting = (f'waiting for endpoints to match ({itf.JOINT_STATES} '
-                             f'{js_matched}/{len(subs)}, {itf.COMMANDS} '
-                             f'{cmd_matched}/{len(pubs)}' + ''.join(f', {x}' for x in late)
-                             + ')')
+            self._waiting = f'waiting for endpoints to match ({", ".join(late)})'
         else:
             if self._sync_since is None:
                 self._sync_since = now
