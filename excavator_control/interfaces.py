@@ -34,6 +34,10 @@ CLOCK = '/clock'                               # rosgraph_msgs/Clock (lockstep)
 DIAGNOSTICS = '/diagnostics'                   # diagnostic_msgs/DiagnosticArray
 #: std_msgs/Bool -> controller: true = HOLD at once, false = released (left on a valid state)
 ESTOP = '/emergency_stop'
+#: std_msgs/UInt64, latched, on ``/<recorder node>/progress``: how many states of every
+#: per-step topic (:data:`PER_STEP`) the recorder has written. A lockstep plant holds the
+#: loop while a recorder of its ``sync.wait_for`` lags more than ``sync.recorder_lag``.
+PROGRESS = 'progress'
 #: label of ``layout.dim[0]`` of the controller's HOLD output: a command that answers no
 #: state (a lockstep plant and the analysis skip it; a machine applies it like any command)
 HOLD_LABEL = 'hold'
@@ -51,6 +55,14 @@ TOPIC_TYPES: dict[str, str] = {
 
 #: Topics recorded by default (the recorder and the offline run write these).
 RECORDED = tuple(TOPIC_TYPES)
+#: Topics with one message per state in a lockstep run.
+PER_STEP = (JOINT_STATES, COMMANDS, REFERENCE, SLIDING, GAINS, SOIL)
+
+
+def progress_topic(node_name: str) -> str:
+    """The progress topic of the recorder named ``node_name`` (see :data:`PROGRESS`)."""
+    return f'/{node_name}/{PROGRESS}'
+
 
 NS_PER_S = 1_000_000_000
 

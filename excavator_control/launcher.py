@@ -327,7 +327,7 @@ def fork_node(name: str, cmd: Sequence[str], env: dict[str, str], log: Path,
 #: description service): ~100-150 modules per node, lark and empy among them (pulled in by
 #: rosidl_generator_py). :func:`prefork` loads them once; measured, building a node then
 #: takes 0.05-0.09 s instead of 0.15-0.2 s (per node, four at once on two cores).
-PRELOAD_TYPES = (*sorted(set(TOPIC_TYPES.values())), 'std_msgs/msg/Bool',
+PRELOAD_TYPES = (*sorted(set(TOPIC_TYPES.values())), 'std_msgs/msg/Bool', 'std_msgs/msg/UInt64',
                  'rosgraph_msgs/msg/Clock', 'diagnostic_msgs/msg/DiagnosticArray',
                  'rcl_interfaces/msg/ParameterEvent', 'rcl_interfaces/msg/Log',
                  *(f'rcl_interfaces/srv/{s}' for s in (

@@ -5,7 +5,7 @@ soil force acts along the task line) and
 :class:`~excavator_control.params.PlantParams` without prefix; plus ``sync.wait_for``
 (nodes that must be subscribed to /joint_states before state 0; default
 ``[controller]``; the launcher adds ``recorder``), ``sync.settle``,
-``sync.republish`` and ``clock_period``.
+``sync.republish``, ``sync.recorder_lag`` and ``clock_period``.
 
 Published per state k (t_k = k·period, integer ns; stamp = plant time):
 
@@ -54,6 +54,18 @@ plant steps N times and exits 0 once state N is answered — the same core calls
 in the same order as :func:`excavator_control.offline.simulate`, so the states
 are bit-identical to the offline run.
 
+``lockstep`` and recorders: a node of ``sync.wait_for`` that publishes its progress on
+``/<name>/progress`` (std_msgs/UInt64, latched: how many states of every per-step topic it
+has taken, see the recorder) may lag at most ``sync.recorder_lag`` states (500): the
+answer to state k is held, and state k+1 not published, while k+1 − progress exceeds it.
+So a recorder that falls behind (CPU starved, closing a split) slows the run instead of
+losing messages: the per-step writers keep 1000 samples for a reader that has not
+acknowledged them, and KEEP_LAST drops the oldest beyond that (measured before this: 1 of
+~25 recorded lockstep runs lost 76-317 messages of four topics while its recorder lagged
+~4000 states). Waits are counted (``recorder_waits``, ``recorder_wait_s``); a recorder
+whose progress writer disappears is no longer waited for. ``0`` never waits. Realtime
+runs cannot wait: a recorder lagging more than 1000 states loses messages there.
+
 ``realtime``: a steady wall-clock loop ticks every period, from the first valid
 command after state 0 on (until then state 0 is published again every
 ``sync.republish`` seconds: a restarted plant does not run open-loop while the
@@ -77,7 +89,8 @@ from types import SimpleNamespace
 
 from excavator_control import interfaces as itf
 from excavator_control.loop import build_plant, n_steps, period_ns
-from excavator_control.nodes.common import (CLOCK_QOS, INPUT_QOS, STREAM_QOS, CdrError, Counter,
+from excavator_control.nodes.common import (CLOCK_QOS, INPUT_QOS, PROGRESS_QOS,
+                                            RECORDER_LAG_MAX, STREAM_QOS, CdrError, Counter,
                                             SIGNAL_LATENCY_S, Diagnostics, IntervalStats,
                                             LoopNode, decode_float64_array, make_encoder,
                                             run_node)
@@ -127,6 +140,16 @@ class PlantNode(LoopNode):
         self.republish = float(declare_extra(
             self, 'sync.republish', 2.0, 'lockstep: publish an unanswered state again after '
             'this many seconds; realtime: state 0 while no command came (0 = never) [s]'))
+        self.recorder_lag = declare_extra(
+            self, 'sync.recorder_lag', 500, 'lockstep: states a recorder of sync.wait_for '
+            f'that reports on /<name>/{itf.PROGRESS} may lag before the plant waits for it '
+            f'(0 = never wait; at most {RECORDER_LAG_MAX})')
+        if not (isinstance(self.recorder_lag, int) and
+                0 <= self.recorder_lag <= RECORDER_LAG_MAX):
+            raise ParameterError(
+                f'sync.recorder_lag must be an integer in [0, {RECORDER_LAG_MAX}] (the '
+                f'per-step writers keep {STREAM_QOS.depth} samples for a lagging reader), got '
+                f'{self.recorder_lag!r}')
         self.clock_period = float(declare_extra(
             self, 'clock_period', CLOCK_PERIOD_S, f'sim seconds between {itf.CLOCK} messages '
             '(with the state at or after each multiple, and the first and last state; 0 = '
@@ -156,6 +179,20 @@ class PlantNode(LoopNode):
         self.clock_pub = self.create_publisher(Clock, itf.CLOCK, CLOCK_QOS)
         self.cmd_sub = self.create_subscription(Float64MultiArray, itf.COMMANDS,
                                                 self._on_command, INPUT_QOS, raw=True)
+        # lockstep: recorders that report their progress hold the loop when they lag
+        self._recorded: dict[str, int] = {}     # recorder -> states it has written
+        self._recorded_min = 0
+        self._progress_subs: dict[str, object] = {}
+        if self.lockstep and self.recorder_lag:
+            from std_msgs.msg import UInt64
+            for name in self.wait_for:
+                self._progress_subs[name] = self.create_subscription(
+                    UInt64, itf.progress_topic(name),
+                    lambda msg, name=name: self._on_progress(name, msg.data), PROGRESS_QOS)
+        self._held: tuple[float, float, float] | None = None   # answer waiting for them
+        self._held_since = 0.0
+        self.recorder_waits = 0
+        self.recorder_wait_s = 0.0
         # per-step messages as CDR bytes (see excavator_control.nodes.common)
         log = self.get_logger()
         self._js_enc = make_encoder('joint_state', self.joints, (3, 3, 3), log)
@@ -290,16 +327,51 @@ class PlantNode(LoopNode):
             self.ignored += 1
             return
         t_in = time.perf_counter()
-        c_in = time.thread_time()
         self.latency.append(t_in - self._t_pub)
         if k >= self.n:
             self._finish('ok', 0)
             return
-        self._step((a, b, c))
+        if self._recorded and k + 1 - self._recorded_min > self.recorder_lag:
+            self._held = (a, b, c)            # answered; state k+1 waits for the recorder
+            self._held_since = t_in
+            self.outstanding = None
+            self.recorder_waits += 1
+            return
+        self._answer((a, b, c), t_in)
+
+    def _answer(self, tau: tuple[float, float, float], t_in: float) -> None:
+        """lockstep: step with the answer to the outstanding state, publish the next."""
+        c_in = time.thread_time()
+        self._step(tau)
         if not self.finished:
             self.outstanding = self.k
         self.busy += time.perf_counter() - t_in
         self.cpu += time.thread_time() - c_in
+
+    def _on_progress(self, name: str, states: int) -> None:
+        self._recorded[name] = states
+        self._recorded_min = min(self._recorded.values())
+        self._release_held()
+
+    def _release_held(self) -> None:
+        if self._held is not None and not self.finished and (
+                not self._recorded or self.k + 1 - self._recorded_min <= self.recorder_lag):
+            tau, self._held = self._held, None
+            t_in = time.perf_counter()
+            self.recorder_wait_s += t_in - self._held_since
+            self._answer(tau, t_in)
+
+    def _check_recorders(self, now: float) -> None:
+        """While the loop waits for a recorder: forget one whose progress writer is gone
+        (a recorder that died must not stop the loop)."""
+        for name in list(self._recorded):
+            if self.count_publishers(itf.progress_topic(name)) == 0:
+                del self._recorded[name]
+                self.get_logger().warning(
+                    f'{name} no longer reports on {itf.progress_topic(name)}: not waiting '
+                    'for it any more')
+        self._recorded_min = min(self._recorded.values(), default=0)
+        self._release_held()
 
     # -- realtime ticks -------------------------------------------------------------------
     def _tick(self, now: float) -> None:
@@ -340,6 +412,10 @@ class PlantNode(LoopNode):
         cmd_matched = self.cmd_sub.get_publisher_count()
         if cmd_matched < len(pubs):
             late.append(f'{itf.COMMANDS} reader {cmd_matched}/{len(pubs)}')
+        for sub in self._progress_subs.values():    # a recorder's progress writer
+            known = self.count_publishers(sub.topic_name)
+            if sub.get_publisher_count() < known:
+                late.append(f'{sub.topic_name} reader {sub.get_publisher_count()}/{known}')
         if missing:
             self._waiting = f'waiting for {missing} to subscribe to {itf.JOINT_STATES}'
         elif not any(i.node_name in self.wait_for for i in pubs):
@@ -372,6 +448,7 @@ class PlantNode(LoopNode):
                'republished': self.republished,
                'first_command_s': getattr(self, 'first_command_s', None),
                'late': self.late, 'missed': self.missed,
+               'recorder_waits': self.recorder_waits, 'recorder_wait_s': self.recorder_wait_s,
                'callback_wall_us': 1e6 * self.busy / max(1, steps),
                'callback_cpu_us': 1e6 * self.cpu / max(1, steps)}
         if self.lockstep:
@@ -410,6 +487,8 @@ class PlantNode(LoopNode):
                 return 0.0
         else:
             wake = now + 0.5
+            if self._held is not None and time.perf_counter() - self._held_since > 1.0:
+                self._check_recorders(now)
             if self.outstanding is not None and \
                     time.perf_counter() - self._t_pub > self.republish > 0.0:
                 # lost state or command (should not happen with reliable QoS once connected):
@@ -433,7 +512,9 @@ class PlantNode(LoopNode):
                   'missed_steps': self.missed, 'rejected_total': self.rejected.total,
                   'rejected_lengths': self.rejected.get('lengths', 0),
                   'rejected_non_finite': self.rejected.get('non_finite', 0),
-                  'ignored_commands': self.ignored, 'hold_commands': self.hold_commands}
+                  'ignored_commands': self.ignored, 'hold_commands': self.hold_commands,
+                  'recorder_waits': self.recorder_waits,
+                  'waiting_for_recorder': self._held is not None}
         level = 1 if (self.late or self.missed or self.rejected.total) else 0
         self.diag.publish(now, self._waiting or f'{self.status}: step {self.k}/{self.n}',
                           values, level)

@@ -309,6 +309,42 @@ def test_lockstep_planner_started_last(procs, collector):  # noqa: F811
     assert stamps == sorted(set(stamps)) and len(stamps) <= 101
 
 
+def test_lockstep_waits_for_a_lagging_recorder(procs, collector):  # noqa: F811
+    """A recorder of sync.wait_for that reports progress P on /<name>/progress holds the
+    lockstep loop at state P + sync.recorder_lag; the loop goes on when P moves, and
+    without waiting once the progress writer is gone; the states stay exact."""
+    from std_msgs.msg import UInt64
+
+    from excavator_control.nodes.common import PROGRESS_QOS
+    from rosfixtures import write_params
+    cfg = load_preset('paper_smc', {'loop.duration': 1.0})
+    JointState, Float64MultiArray, _ = _msg_types()
+    js = collector.record(itf.JOINT_STATES, JointState)
+    cmd = collector.record(itf.COMMANDS, Float64MultiArray)
+    progress = collector.node.create_publisher(UInt64, itf.progress_topic('collector'),
+                                               PROGRESS_QOS)
+    progress.publish(UInt64(data=0))            # latched: the plant gets it when it matches
+    collector.start()
+    config, extra = write_params(procs.tmp, cfg)
+    nodes = {name: procs.node(name, cfg, config, extra,
+                              ['-p', 'plant:sync.recorder_lag:=50'] if name == 'plant' else [])
+             for name in ('planner', 'controller', 'plant')}
+    for progress_now, states in ((0, 51), (500, 551)):
+        if progress_now:
+            progress.publish(UInt64(data=progress_now))
+        collector.wait_until(lambda: len(js) >= states, 30.0, f'{states} states')
+        time.sleep(0.5)                         # the loop stands while the progress does
+        assert len(js) == states, nodes['plant'].text()[-2000:]
+    collector.node.destroy_publisher(progress)  # a recorder gone: not waited for any more
+    assert nodes['plant'].wait(30) == 0, nodes['plant'].text()[-3000:]
+    done = nodes['plant'].json_line('plant: done ')
+    assert done['status'] == 'ok' and done['recorder_waits'] == 2
+    assert done['recorder_wait_s'] > 1.0
+    assert 'no longer reports' in nodes['plant'].text()
+    collector.wait_until(lambda: len(js) >= n_steps(cfg) + 1, 10.0, 'all states')
+    _assert_matches_offline(cfg, _clean_states(js), _commands(cmd))
+
+
 def _clock_ns(data: bytes) -> int:
     sec, nsec = struct.unpack_from('<iI', data, 4)
     return sec * 10**9 + nsec
@@ -471,6 +507,7 @@ def test_parameter_services_refuse_bad_values(procs, collector, tmp_path):  # no
     ('controller', ['-p', 'controller:law:=pid'], 'controller.law'),
     ('plant', ['-p', 'plant:loop.period:=0.0'], 'loop.period'),
     ('plant', ['-p', 'plant:clock_period:=-0.01'], 'clock_period'),
+    ('plant', ['-p', 'plant:sync.recorder_lag:=5000'], 'sync.recorder_lag'),
     ('planner', ['-p', 'planner:start_x:=40.0', '-p', 'planner:end_x:=37.0'], 'out of reach'),
 ])
 def test_bad_startup_parameters_exit_nonzero(procs, tmp_path, node, args, needle):  # noqa: F811

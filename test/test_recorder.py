@@ -28,10 +28,10 @@ from excavator_control.params import RunConfig
 PUBLISHER = r'''
 import json, sys, time
 import rclpy
-from excavator_control.nodes.common import LATCHED_QOS, STREAM_QOS
+from excavator_control.nodes.common import LATCHED_QOS, PROGRESS_QOS, STREAM_QOS
 from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64MultiArray, String
+from std_msgs.msg import Float64MultiArray, String, UInt64
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 cfg = json.loads(sys.argv[1])
@@ -44,6 +44,9 @@ ref = node.create_publisher(JointState, '/controller/reference', stream)
 cmd = node.create_publisher(Float64MultiArray, '/effort_controller/commands', stream)
 traj = node.create_publisher(JointTrajectory, '/planner/joint_trajectory', latched)
 conf = node.create_publisher(String, '/run/config', latched)
+progress = []             # the recorder's ~/progress: states of every per-step topic taken
+node.create_subscription(UInt64, '/recorder/progress', lambda m: progress.append(m.data),
+                         PROGRESS_QOS)
 t0 = time.monotonic()
 while any(p.get_subscription_count() < 1 for p in (js, ref, cmd, traj, conf)):
     rclpy.spin_once(node, timeout_sec=0.01)
@@ -68,8 +71,12 @@ for k in range(cfg['n']):
     d = nxt - time.monotonic()
     if d > 0:
         time.sleep(d)
-time.sleep(cfg['linger'])
-open(cfg['done'], 'w').close()
+t_end = time.monotonic() + cfg['linger']
+while time.monotonic() < t_end or (not progress or progress[-1] < cfg['n']) and \
+        time.monotonic() < t_end + 10:
+    rclpy.spin_once(node, timeout_sec=0.01)
+with open(cfg['done'], 'w') as fh:
+    json.dump(progress, fh)
 node.destroy_node()
 rclpy.try_shutdown()
 '''
@@ -211,6 +218,8 @@ def test_signal_closes_a_complete_bag(procs: Processes, tmp_path: Path, sig: int
     n = 1500
     rec, pub, bag, cfg_text = _start(procs, tmp_path, n=n, storage=storage, split=0.5)
     assert pub.wait(timeout=60) == 0, procs.log('publisher')
+    progress = json.loads((tmp_path / 'done').read_text())
+    assert progress[-1] == n and progress == sorted(progress)   # ~/progress: all, in order
     time.sleep(0.2)
     procs.signal(rec, sig)
     assert rec.wait(timeout=20) == 0, procs.log('recorder')

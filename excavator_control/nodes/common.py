@@ -72,6 +72,11 @@ INPUT_QOS = reliable_qos(100)
 LATCHED_QOS = reliable_qos(1, latched=True)
 #: /clock: reliable writer (matches reliable and best-effort readers), only the latest matters.
 CLOCK_QOS = reliable_qos(1)
+#: A recorder's progress (``/<name>/progress``): latched, a plant that matches late gets it.
+PROGRESS_QOS = reliable_qos(1, latched=True)
+#: Largest ``sync.recorder_lag`` of the plant: the per-step writers keep ``STREAM_DEPTH``
+#: samples, so a recorder this far behind (plus what is in flight) loses nothing.
+RECORDER_LAG_MAX = STREAM_DEPTH - 200
 DIAG_QOS = reliable_qos(10)
 
 

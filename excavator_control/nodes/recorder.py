@@ -78,7 +78,7 @@ from rclpy.signals import SignalHandlerOptions
 
 from .. import interfaces as itf
 # (importing .common also keeps discovery on loopback unless set: common.setup_environment)
-from .common import LATCHED_QOS, RECORDER_QOS
+from .common import LATCHED_QOS, PROGRESS_QOS, RECORDER_QOS
 
 #: Types of recordable topics outside the loop's contract table.
 EXTRA_TYPES: dict[str, str] = {
@@ -93,6 +93,12 @@ DRAIN_IDLE_S = 0.2
 DRAIN_MAX_S = 2.0
 #: period of :meth:`Recorder.sweep` (taking what the executor was not told of)
 SWEEP_S = 0.05
+#: most messages one sweep takes from one subscription: a backlog is taken in turns, and
+#: the progress goes out in between (an unbounded sweep once took 1.7 s of a lagging
+#: recorder's time without a progress report while the loop ran on)
+SWEEP_BATCH = 200
+#: progress (stdout line for the launcher, ``~/progress``) at most this often
+PROGRESS_S = 0.02
 
 _LE = struct.Struct('<iI')
 _BE = struct.Struct('>iI')
@@ -178,6 +184,13 @@ class Recorder(Node):
         self._pending: list[tuple[str, int, bytes]] = []
         self.bag_error: Exception | None = None
         self.received = 0
+        # progress first: a lockstep plant that knows of our readers knows of this writer
+        from std_msgs.msg import UInt64
+        self._progress_msg = UInt64()
+        self.progress_pub = self.create_publisher(UInt64, f'~/{itf.PROGRESS}', PROGRESS_QOS)
+        self.progress_pub.publish(self._progress_msg)
+        self.counts = {t: 0 for t in self.topics}   # messages taken per topic
+        self._step_subs: list[Any] = []        # subscriptions of per-step topics
         self.last_stamp_ns: int | None = None   # log time of unstamped messages
         self._config_written = self.config_text is None
         self._subs: list[Any] = []
@@ -197,10 +210,12 @@ class Recorder(Node):
             # a steady clock: in lockstep the ROS clock (sim time) stands until state 0
             self._gate = self.create_timer(0.02, self._open_gate,
                                            clock=Clock(clock_type=ClockType.STEADY_TIME))
-        # progress for the launcher, which waits until every published state is recorded
+        # progress for the launcher, which waits until every published state is recorded,
+        # and for a lockstep plant (see report_progress)
         self.states = 0
-        self._reported = -1
-        self.create_timer(0.02, self._report, clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self.more = False                    # the last sweep left messages queued
+        self._reported = (-1, -1)
+        self._next_report = 0.0
         # last: while it runs, the import holds the GIL most of the time
         pool = ThreadPoolExecutor(1, thread_name_prefix='recorder-import')
         self._bag_import = pool.submit(_import_bag_modules)
@@ -237,29 +252,54 @@ class Recorder(Node):
         for topic, t_ns, data in pending:
             self._write(topic, t_ns, data)
 
-    def _report(self) -> None:
-        if self.states != self._reported:
-            self._reported = self.states
-            print(f'recorder: states {self.states}', flush=True)
+    def steps_written(self) -> int:
+        """States of which every per-step topic with a publisher is written: the fewest
+        messages taken on one of them (per-step topics nobody publishes do not count)."""
+        counts = self.counts
+        return min((counts[sub.topic_name] for sub in self._step_subs
+                    if sub.get_publisher_count() > 0), default=self.states)
+
+    def report_progress(self, now: float, force: bool = False) -> None:
+        """Every ``PROGRESS_S`` at most (or now if ``force``), if it changed: ``recorder:
+        states N`` on stdout (N states taken) and :meth:`steps_written` on ``~/progress``."""
+        if now < self._next_report and not force:
+            return
+        self._next_report = now + PROGRESS_S
+        if self.states == self._reported[0] and self.received == self._reported[1]:
+            return
+        self._reported = (self.states, self.received)
+        print(f'recorder: states {self.states}', flush=True)
+        self._progress_msg.data = self.steps_written()
+        self.progress_pub.publish(self._progress_msg)
 
     def _subscribe(self, topic: str) -> None:
         cls = message_class(self.topics[topic])
         cb = self._callback(topic, has_header(cls))
-        self._subs.append(self.create_subscription(cls, topic, cb, qos_for(topic), raw=True))
+        sub = self.create_subscription(cls, topic, cb, qos_for(topic), raw=True)
+        self._subs.append(sub)
+        if topic in itf.PER_STEP:
+            self._step_subs.append(sub)
 
-    def sweep(self) -> int:
-        """Take every message still queued on any subscription (level-triggered, unlike the
-        executor's events); returns how many there were."""
+    def sweep(self, limit: int | None = None) -> int:
+        """Take the messages still queued on each subscription (level-triggered, unlike the
+        executor's events), at most ``limit`` from each (then :attr:`more` is True);
+        returns how many there were."""
         n = 0
+        more = False
         for sub in self._subs:
             handle, cb = sub.handle, sub.callback
-            while True:
+            left = -1 if limit is None else limit
+            while left:
                 with handle:
                     got = handle.take_message(sub.msg_type, True)
                 if got is None:
                     break
                 cb(got[0])
                 n += 1
+                left -= 1
+            else:
+                more = True
+        self.more = more
         self.swept += n
         return n
 
@@ -284,6 +324,7 @@ class Recorder(Node):
 
     def _callback(self, topic: str, stamped: bool) -> Callable[[bytes], None]:
         clock = self.get_clock()
+        counts = self.counts
 
         def on_message(data: bytes) -> None:
             t_ns = header_stamp_ns(data) if stamped else None
@@ -295,6 +336,7 @@ class Recorder(Node):
             else:
                 t_ns = clock.now().nanoseconds
             self.received += 1
+            counts[topic] += 1
             if topic == itf.JOINT_STATES:
                 self.states += 1
             if self.bag is None:
@@ -358,12 +400,16 @@ def main(args: list[str] | None = None) -> int:
         executor.add_node(node)
         next_sweep = time.monotonic() + SWEEP_S
         while not stop and rclpy.ok():
-            executor.spin_once(timeout_sec=SWEEP_S if node.bag is not None else 0.01)
+            executor.spin_once(timeout_sec=0.0 if node.more else
+                               PROGRESS_S if node.bag is not None else 0.01)
             if node.poll_bag():
                 node.bag.poll()
-            if time.monotonic() >= next_sweep:
-                node.sweep()
-                next_sweep = time.monotonic() + SWEEP_S
+            now = time.monotonic()
+            if node.more or now >= next_sweep:
+                node.sweep(SWEEP_BATCH)
+                now = time.monotonic()
+                next_sweep = now + SWEEP_S
+            node.report_progress(now)
         # drain what the middleware already holds
         t_end = time.monotonic() + DRAIN_MAX_S
         idle = time.monotonic()
@@ -372,10 +418,12 @@ def main(args: list[str] | None = None) -> int:
             executor.spin_once(timeout_sec=0.02)
             node.sweep()
             now = time.monotonic()
+            node.report_progress(now)
             if node.received != n:
                 idle = now
             elif now - idle > DRAIN_IDLE_S or not node.publishers_left():
                 break
+        node.report_progress(time.monotonic(), force=True)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except (ValueError, OSError) as exc:
