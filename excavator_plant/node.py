@@ -516,8 +516,13 @@ class PlantNode(LoopNode):
                   'recorder_waits': self.recorder_waits,
                   'waiting_for_recorder': self._held is not None}
         level = 1 if (self.late or self.missed or self.rejected.total) else 0
-        self.diag.publish(now, self._waiting or f'{self.status}: step {self.k}/{self.n}',
-                          values, level)
+        message = self._waiting or f'{self.status}: step {self.k}/{self.n}'
+        if self._held is not None:        # a slow recorder: not an error, but say so
+            behind = sorted(n for n, v in self._recorded.items()
+                            if self.k + 1 - v > self.recorder_lag)
+            message += (f'; waiting for {behind} to record (more than '
+                        f'{self.recorder_lag} states behind)')
+        self.diag.publish(now, message, values, level)
 
     def interrupted(self) -> int:
         return 0 if self.finished else 130

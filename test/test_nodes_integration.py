@@ -318,9 +318,10 @@ def test_lockstep_waits_for_a_lagging_recorder(procs, collector):  # noqa: F811
     from excavator_control.nodes.common import PROGRESS_QOS
     from rosfixtures import write_params
     cfg = load_preset('paper_smc', {'loop.duration': 1.0})
-    JointState, Float64MultiArray, _ = _msg_types()
+    JointState, Float64MultiArray, DiagnosticArray = _msg_types()
     js = collector.record(itf.JOINT_STATES, JointState)
     cmd = collector.record(itf.COMMANDS, Float64MultiArray)
+    diags = collector.record_typed(itf.DIAGNOSTICS, DiagnosticArray)
     progress = collector.node.create_publisher(UInt64, itf.progress_topic('collector'),
                                                PROGRESS_QOS)
     progress.publish(UInt64(data=0))            # latched: the plant gets it when it matches
@@ -341,6 +342,9 @@ def test_lockstep_waits_for_a_lagging_recorder(procs, collector):  # noqa: F811
     assert done['status'] == 'ok' and done['recorder_waits'] == 2
     assert done['recorder_wait_s'] > 1.0
     assert 'no longer reports' in nodes['plant'].text()
+    # the second wait lasts >= 1.5 s, the plant's diagnostics come every second
+    assert any("waiting for ['collector'] to record" in st.message
+               for arr in diags for st in arr.status if st.name == 'plant: loop')
     collector.wait_until(lambda: len(js) >= n_steps(cfg) + 1, 10.0, 'all states')
     _assert_matches_offline(cfg, _clean_states(js), _commands(cmd))
 
