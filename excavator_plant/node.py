@@ -60,11 +60,12 @@ has taken, see the recorder) may lag at most ``sync.recorder_lag`` states (500):
 answer to state k is held, and state k+1 not published, while k+1 − progress exceeds it.
 So a recorder that falls behind (CPU starved, closing a split) slows the run instead of
 losing messages: the per-step writers keep 1000 samples for a reader that has not
-acknowledged them, and KEEP_LAST drops the oldest beyond that (measured before this: 1 of
-~25 recorded lockstep runs lost 76-317 messages of four topics while its recorder lagged
-~4000 states). Waits are counted (``recorder_waits``, ``recorder_wait_s``); a recorder
-whose progress writer disappears is no longer waited for. ``0`` never waits. Realtime
-runs cannot wait: a recorder lagging more than 1000 states loses messages there.
+acknowledged them, and KEEP_LAST drops the oldest beyond that (measured before this: 2 of
+~70 recorded lockstep runs lost messages, one of them 76-317 of four topics while its
+recorder lagged ~4000 states). Waits are counted (``recorder_waits``,
+``recorder_wait_s``); a recorder whose progress writer disappears is no longer waited for.
+``0`` never waits. Realtime runs cannot wait: a recorder lagging more than 1000 states
+loses messages there.
 
 ``realtime``: a steady wall-clock loop ticks every period, from the first valid
 command after state 0 on (until then state 0 is published again every
@@ -361,7 +362,7 @@ class PlantNode(LoopNode):
             self.recorder_wait_s += t_in - self._held_since
             self._answer(tau, t_in)
 
-    def _check_recorders(self, now: float) -> None:
+    def _check_recorders(self) -> None:
         """While the loop waits for a recorder: forget one whose progress writer is gone
         (a recorder that died must not stop the loop)."""
         for name in list(self._recorded):
@@ -488,7 +489,7 @@ class PlantNode(LoopNode):
         else:
             wake = now + 0.5
             if self._held is not None and time.perf_counter() - self._held_since > 1.0:
-                self._check_recorders(now)
+                self._check_recorders()
             if self.outstanding is not None and \
                     time.perf_counter() - self._t_pub > self.republish > 0.0:
                 # lost state or command (should not happen with reliable QoS once connected):
