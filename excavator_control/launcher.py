@@ -658,6 +658,8 @@ def run_loop(cfg: RunConfig, out: Path, record: bool = True, progress: bool = Tr
         'late_steps': plant_done.get('late'),
         'missed_steps': plant_done.get('missed'),
         'on_time': plant_done.get('on_time'),
+        'recorder_waits': plant_done.get('recorder_waits'),
+        'recorder_wait_s': plant_done.get('recorder_wait_s'),
     }
     if status == 'ok' and record:
         m = summary['metrics'] = _metrics(out / 'bag', print_fn, scan)
@@ -770,6 +772,11 @@ def format_summary(s: dict[str, Any]) -> str:
                  f'{f(t.get("rtf_loop"), ".2f")} loop, {f(t.get("steps_per_s"), ".0f")} steps/s')
     lines.append(f'  steps {t.get("steps")}, late {t.get("late_steps")}, missed '
                  f'{t.get("missed_steps")}, on time {f(t.get("on_time"), ".2%")}')
+    if t.get('recorder_waits'):
+        n = t['recorder_waits']
+        lines.append(f'  the loop waited for the recorder {n} time{"s" if n != 1 else ""} '
+                     f'({f(t.get("recorder_wait_s"), ".3f")} s in all; plant '
+                     'sync.recorder_lag)')
     c = s.get('controller') or {}
     if c:
         lines.append(f'  controller: {c.get("answered")} states answered, rejected '

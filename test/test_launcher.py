@@ -142,6 +142,19 @@ def test_run_records_bag_equal_to_offline(cli, tmp_path, preset):
     from excavator_control.analysis import metrics
     assert s['recording']['metrics_read'] == 'scan'
     assert s['metrics'] == json.loads(json.dumps(metrics(run), default=str))
+    # how often the lockstep loop waited for the recorder (plant sync.recorder_lag)
+    assert isinstance(s['timing']['recorder_waits'], int)
+    assert s['timing']['recorder_waits'] == s['plant']['recorder_waits']
+
+
+def test_summary_says_when_the_loop_waited_for_the_recorder():
+    from excavator_control.launcher import format_summary
+    s = {'preset': 'paper_smc', 'mode': 'lockstep', 'period': 0.001, 'duration': 6.0,
+         'status': 'ok', 'out': 'runs/x',
+         'timing': {'recorder_waits': 2, 'recorder_wait_s': 0.031}}
+    assert 'the loop waited for the recorder 2 times (0.031 s in all' in format_summary(s)
+    s['timing']['recorder_waits'] = 0
+    assert 'waited' not in format_summary(s)
 
 
 def test_run_realtime_reports_late_steps(cli, tmp_path):
