@@ -336,15 +336,18 @@ def test_lockstep_waits_for_a_lagging_recorder(procs, collector):  # noqa: F811
         collector.wait_until(lambda: len(js) >= states, 30.0, f'{states} states')
         time.sleep(0.5)                         # the loop stands while the progress does
         assert len(js) == states, nodes['plant'].text()[-2000:]
+    # while it waits, the plant says so on /diagnostics (every second)
+    collector.wait_until(lambda: any(
+        "waiting for ['collector'] to record" in st.message
+        for arr in list(diags) for st in arr.status if st.name == 'plant: loop'), 3.0,
+        'the diagnostics of the wait')
+    assert len(js) == 551
     collector.node.destroy_publisher(progress)  # a recorder gone: not waited for any more
     assert nodes['plant'].wait(30) == 0, nodes['plant'].text()[-3000:]
     done = nodes['plant'].json_line('plant: done ')
     assert done['status'] == 'ok' and done['recorder_waits'] == 2
     assert done['recorder_wait_s'] > 1.0
     assert 'no longer reports' in nodes['plant'].text()
-    # the second wait lasts >= 1.5 s, the plant's diagnostics come every second
-    assert any("waiting for ['collector'] to record" in st.message
-               for arr in diags for st in arr.status if st.name == 'plant: loop')
     collector.wait_until(lambda: len(js) >= n_steps(cfg) + 1, 10.0, 'all states')
     _assert_matches_offline(cfg, _clean_states(js), _commands(cmd))
 
