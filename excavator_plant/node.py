@@ -183,13 +183,13 @@ class PlantNode(LoopNode):
         # lockstep: recorders that report their progress hold the loop when they lag
         self._recorded: dict[str, int] = {}     # recorder -> states it has written
         self._recorded_min = 0
-        self._progress_subs: dict[str, object] = {}
+        self._progress_subs: list = []
         if self.lockstep and self.recorder_lag:
             from std_msgs.msg import UInt64
-            for name in self.wait_for:
-                self._progress_subs[name] = self.create_subscription(
-                    UInt64, itf.progress_topic(name),
-                    lambda msg, name=name: self._on_progress(name, msg.data), PROGRESS_QOS)
+            self._progress_subs = [self.create_subscription(
+                UInt64, itf.progress_topic(name),
+                lambda msg, name=name: self._on_progress(name, msg.data), PROGRESS_QOS)
+                for name in self.wait_for]
         self._held: tuple[float, float, float] | None = None   # answer waiting for them
         self._held_since = 0.0
         self.recorder_waits = 0
@@ -413,7 +413,7 @@ class PlantNode(LoopNode):
         cmd_matched = self.cmd_sub.get_publisher_count()
         if cmd_matched < len(pubs):
             late.append(f'{itf.COMMANDS} reader {cmd_matched}/{len(pubs)}')
-        for sub in self._progress_subs.values():    # a recorder's progress writer
+        for sub in self._progress_subs:             # a recorder's progress writer
             known = self.count_publishers(sub.topic_name)
             if sub.get_publisher_count() < known:
                 late.append(f'{sub.topic_name} reader {sub.get_publisher_count()}/{known}')

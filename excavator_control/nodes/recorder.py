@@ -17,6 +17,12 @@ Parameters
     Length of each closed split file (see :mod:`excavator_control.bagtools`);
     ``0`` writes one file, closed at the end.
 
+Publishes ``~/progress`` (std_msgs/UInt64, reliable + transient_local, every 20 ms at most
+while it changes): how many states of every per-step topic (:data:`interfaces.PER_STEP`)
+it has taken, the fewest over those that have a publisher. A lockstep plant that has this
+recorder in its ``sync.wait_for`` waits while it lags (the plant's ``sync.recorder_lag``).
+The launcher reads the same progress from the line ``recorder: states N`` on stdout.
+
 Subscriptions take raw CDR (``raw=True``), QoS as the publishers offer:
 ``/planner/joint_trajectory`` and ``/run/config`` reliable + transient_local,
 depth 1 (latched); every other topic reliable, volatile, depth ``RECORDER_DEPTH`` (10 000:
@@ -212,9 +218,8 @@ class Recorder(Node):
                                            clock=Clock(clock_type=ClockType.STEADY_TIME))
         # progress for the launcher, which waits until every published state is recorded,
         # and for a lockstep plant (see report_progress)
-        self.states = 0
         self.more = False                    # the last sweep left messages queued
-        self._reported = (-1, -1)
+        self._reported = -1                  # messages taken at the last report
         self._next_report = 0.0
         # last: while it runs, the import holds the GIL most of the time
         pool = ThreadPoolExecutor(1, thread_name_prefix='recorder-import')
@@ -252,6 +257,11 @@ class Recorder(Node):
         for topic, t_ns, data in pending:
             self._write(topic, t_ns, data)
 
+    @property
+    def states(self) -> int:
+        """States (/joint_states messages) taken."""
+        return self.counts.get(itf.JOINT_STATES, 0)
+
     def steps_written(self) -> int:
         """States of which every per-step topic with a publisher is written: the fewest
         messages taken on one of them (per-step topics nobody publishes do not count)."""
@@ -265,9 +275,9 @@ class Recorder(Node):
         if now < self._next_report and not force:
             return
         self._next_report = now + PROGRESS_S
-        if self.states == self._reported[0] and self.received == self._reported[1]:
+        if self.received == self._reported:
             return
-        self._reported = (self.states, self.received)
+        self._reported = self.received
         print(f'recorder: states {self.states}', flush=True)
         self._progress_msg.data = self.steps_written()
         self.progress_pub.publish(self._progress_msg)
@@ -337,8 +347,6 @@ class Recorder(Node):
                 t_ns = clock.now().nanoseconds
             self.received += 1
             counts[topic] += 1
-            if topic == itf.JOINT_STATES:
-                self.states += 1
             if self.bag is None:
                 self._pending.append((topic, t_ns, data))
             else:
