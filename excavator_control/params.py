@@ -324,12 +324,30 @@ class ControllerParams(_Params):
                                          lo=0.0, lo_open=True, allow_inf=True, unit='N m')
     stale_periods: int = _f(3, 'HOLD when no valid /joint_states for this many periods '
                             '(wall clock)', lo=1, hi=100000)
-    hold_output: str = _f('gravity', "torque in HOLD: 'gravity' (nominal G0 at the last "
-                          "measured pose), 'zero', or 'silent' (stop publishing; the machine's "
-                          "own watchdog acts)", choices=('gravity', 'zero', 'silent'))
+    hold_output: str = _f('pose', "torque in HOLD: 'pose' (hold the pose where HOLD began: "
+                          "nominal gravity and soil compensation plus the PD hold_kp/hold_kd "
+                          "on that pose, within torque_limit), 'gravity' (nominal G0 at the "
+                          "last measured pose), 'zero', or 'silent' (stop publishing; the "
+                          "machine's own watchdog acts)",
+                          choices=('pose', 'gravity', 'zero', 'silent'))
+    hold_kp: tuple[float, ...] = _f((2.0e6, 1.0e6, 2.0e5), "hold_output 'pose': stiffness of "
+                                    'the PD on the pose where HOLD began', lo=0.0, hi=1e8,
+                                    unit='N m/rad')
+    hold_kd: tuple[float, ...] = _f((4.0e5, 1.0e5, 2.0e4), "hold_output 'pose': damping of "
+                                    'the PD on the pose where HOLD began', lo=0.0, hi=1e7,
+                                    unit='N m s/rad')
     resume_blend: float = _f(0.5, 'on leaving HOLD, blend the reference from the measured '
                              'state back onto the plan over this time', lo=0.0, hi=10.0,
                              unit='s')
+    start_blend: float = _f(0.5, 'realtime: at activation and at a late start the reference '
+                            'begins at the measured pose and blends into the plan over this '
+                            'time', lo=0.0, hi=10.0, unit='s')
+    velocity_max: tuple[float, ...] = _f((1.0, 1.0, 2.0), 'a trajectory with a point velocity '
+                                         'beyond this is refused', lo=0.0, lo_open=True,
+                                         hi=10.0, unit='rad/s')
+    acceleration_max: tuple[float, ...] = _f((5.0, 5.0, 10.0), 'a trajectory with a point '
+                                             'acceleration beyond this is refused', lo=0.0,
+                                             lo_open=True, hi=100.0, unit='rad/s^2')
     position_min: tuple[float, ...] = _f((-2 * math.pi,) * 3, 'joint-angle lower limits: HOLD '
                                          'beyond them', lo=-2 * math.pi, hi=2 * math.pi,
                                          unit='rad')
