@@ -2,7 +2,10 @@
 
 Without ``--out``: a metrics table on stdout. With ``--out DIR``: the figures,
 ``metrics.json`` and ``report.md`` in DIR. ``--json``: the metrics as JSON on
-stdout instead of the table (an object for one bag, a list for several).
+stdout instead of the table (an object for one bag, a list for several). Both say how
+many of the run's expected states were analysed, where states are missing (start, gaps,
+end: ``states`` in the JSON) and whether E is from the recorded soil force or a model-based
+estimate (``E_source``).
 """
 from __future__ import annotations
 
@@ -20,7 +23,8 @@ def add_analyze_arguments(p: argparse.ArgumentParser) -> None:
                    help='write figures, metrics.json and report.md into this directory')
     p.add_argument('--json', action='store_true', help='print the metrics as JSON on stdout')
     p.add_argument('--settle', type=float, default=1.0,
-                   help='settling time [s]: "settled" metrics use t - t0 >= settle (default 1)')
+                   help='settling time [s]: "settled" metrics use t - t0 >= settle, t0 = the '
+                        "plan's start (default 1)")
     p.add_argument('--labels', default=None,
                    help='comma-separated labels, one per bag (default: preset names)')
 
@@ -35,7 +39,8 @@ def _labels(text: str | None, n: int) -> list[str] | None:
 
 
 def table(results: list[dict]) -> str:
-    from .report import PER_JOINT_ROWS, TIP_ROWS, _fmt
+    from .coverage import coverage_lines
+    from .report import PER_JOINT_ROWS, TIP_ROWS, _fmt, e_cell
     labels = [m['label'] for m in results]
     w0 = max(len(t) for _, t, _, _ in PER_JOINT_ROWS) + 2
     w = max(12, *(len(x) + 2 for x in labels))
@@ -49,6 +54,9 @@ def table(results: list[dict]) -> str:
             out.append(f'  {title:<{w0 - 2}}' + ''.join(
                 f'{_fmt(m["per_joint"][joint][key], scale, spec):>{w}}' for m in results))
     for m in results:
+        for line in coverage_lines(m['states']):
+            out.append(f'states ({m["label"]}): {line}')
+        out.append(f'E ({m["label"]}): {e_cell(m)}')
         for note in m['notes']:
             out.append(f'note ({m["label"]}): {note}')
     return '\n'.join(out)

@@ -2,9 +2,12 @@
 
 Analogues of Xu, Lv, Lu (2020): Fig. 6 (desired joint trajectories), Fig. 9
 (tracking θ vs θd), Fig. 10 (tracking errors), Fig. 11 (control torques, with
-a 0.1 s zoom that shows the chattering), Figs. 12–14 (true model error E vs
-the switching term, per joint), plus the switching gain Ks over time and the
-bucket-tip path in the x–z plane.
+a 0.1 s zoom that shows the chattering), Figs. 12–14 (model error E vs
+the switching term, per joint; E of a bag without plant truth is labelled a
+model-based estimate, :func:`.metrics.e_label`), plus the switching gain Ks over
+time and the bucket-tip path in the x–z plane. Times are the states' stamps; the
+settling line and the torque zoom are placed from the plan's start
+(:func:`.coverage.time_base`).
 
 Uses matplotlib's object API with the Agg canvas (no pyplot, no global state,
 no display needed).
@@ -19,7 +22,9 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from .. import interfaces as itf
-from .metrics import model_error, tip_error, tip_positions, tracking_error
+from .coverage import time_base
+from .metrics import (E_RECORDED, ESTIMATE_LABEL, e_label, e_source, model_error, tip_error,
+                      tip_positions, tracking_error)
 from .reader import Run
 
 DPI = 130
@@ -82,7 +87,7 @@ def zoom_window(runs: Sequence[Run], width: float = ZOOM_WIDTH_S) -> tuple[float
     """A ``width`` s window in the middle of the first run's dig."""
     t = runs[0].t
     task = runs[0].cfg.planner
-    mid = task.start_time + 0.5 * task.duration
+    mid = time_base(runs[0]).plan_start + 0.5 * task.duration
     if not (t[0] <= mid <= t[-1] - width):
         mid = 0.5 * (t[0] + t[-1])
     return mid, mid + width
@@ -157,7 +162,7 @@ def fig10_errors(runs: Sequence[Run], path: Path, settle: float = 1.0) -> Path:
             ax_log.plot(run.t, np.where(mag > 0, mag, np.nan), color=_color(i), lw=1.0,
                         label=run_name(run))
         ax_log.set_yscale('log')
-        t0 = runs[0].t[0]
+        t0 = time_base(runs[0]).plan_start
         for ax in (ax_all, ax_log):
             ax.axvline(t0 + settle, color='0.4', lw=0.8, ls=':')
             ax.grid(True, alpha=0.3)
@@ -165,7 +170,7 @@ def fig10_errors(runs: Sequence[Run], path: Path, settle: float = 1.0) -> Path:
         ax_all.set_ylabel(f'{_short(name)} e [mrad]')
         ax_log.set_ylabel(f'{_short(name)} |e| [mrad]')
         ax_all.legend(loc='best', fontsize=8)
-    axes[0][0].set_title(f'e = θd − θ (dotted: settling time {settle:g} s)')
+    axes[0][0].set_title(f'e = θd − θ (dotted: {settle:g} s after the plan\'s start)')
     axes[0][1].set_title('|e| on a log scale')
     axes[-1][0].set_xlabel('time t [s]')
     axes[-1][1].set_xlabel('time t [s]')
@@ -223,7 +228,10 @@ AVERAGE_S = 0.05
 
 
 def fig_compensation(runs: Sequence[Run], joint: int, path: Path, paper_fig: int) -> Path:
-    """True model error E vs the switching term that compensates it, one panel per run.
+    """Model error E vs the switching term that compensates it, one panel per run.
+
+    E is labelled with what it is computed from (:func:`.metrics.e_label`): a model-based
+    estimate wherever the bag holds no plant truth (legend, panel title and figure title).
 
     A chattering switching term (SMC) is drawn light, with its 50 ms (Hann) average
     (the 'equivalent control' it effectively applies) on top.
@@ -242,14 +250,18 @@ def fig_compensation(runs: Sequence[Run], joint: int, path: Path, paper_fig: int
                 n = max(1, int(round(AVERAGE_S / float(np.median(np.diff(run.t))))))
                 ax.plot(run.t, smooth(sw, n), color=_color(i), lw=1.4,
                         label=f'{_law(run)} averaged over {AVERAGE_S * 1e3:g} ms (Hann)')
-        ax.plot(run.t, E, color='k', lw=1.4, label='true model error E')
+        ax.plot(run.t, E, color='k', lw=1.4, label=e_label(run))
         ax.set_ylabel(f'{_short(name)} [kN·m]')
-        ax.set_title(run_name(run), fontsize=10, loc='left')
+        estimate = '' if e_source(run) == E_RECORDED else f' — E: {ESTIMATE_LABEL}'
+        ax.set_title(run_name(run) + estimate, fontsize=10, loc='left')
         ax.grid(True, alpha=0.3)
         ax.legend(loc='upper right', fontsize=8, framealpha=0.9)
     axes[-1].set_xlabel('time t [s]')
-    fig.suptitle(f'Compensation of the actual error E in the {_short(name)} '
-                 f'(cf. paper Fig. {paper_fig})')
+    recorded = [e_source(r) == E_RECORDED for r in runs]
+    what = ('the actual error E' if all(recorded) else
+            f'the model error E, a {ESTIMATE_LABEL}' if not any(recorded) else
+            f'the model error E ({ESTIMATE_LABEL} where marked)')
+    fig.suptitle(f'Compensation of {what} in the {_short(name)} (cf. paper Fig. {paper_fig})')
     return _save(fig, path)
 
 

@@ -5,7 +5,9 @@ Per joint (columns in ``controller.joints`` order):
 ``rms_error_rad``, ``max_error_rad``
     RMS and max |e| of the tracking error e = θd − θ over the whole run;
 ``rms_error_settled_rad``, ``max_error_settled_rad``
-    the same for t − t₀ ≥ ``settle`` (t₀ = first state);
+    the same for t − t₀ ≥ ``settle``, t₀ = the plan's start (the recorded
+    ``/planner/joint_trajectory``'s stamp + first point time, else ``planner.start_time``;
+    :func:`.coverage.time_base`), not the first recorded state;
 ``torque_peak_Nm``
     max |τ| of the command answering each state;
 ``torque_tv_rate_Nm_per_s``
@@ -14,21 +16,36 @@ Per joint (columns in ``controller.joints`` order):
     fraction of the power of the command above 20 Hz (one-sided periodogram after
     removing the linear trend, Hann window; ≈ 1 for chattering, ≈ 0 for a smooth command);
 ``E_rms_Nm``, ``switching_E_corr``, ``switching_E_rms_diff_Nm``
-    RMS of the true model error E, Pearson correlation and RMS difference
-    between the switching term (Ks·sign(s) or Ks·Φ(s)) and E (Figs. 12–14);
+    RMS of the model error E, Pearson correlation and RMS difference
+    between the switching term (Ks·sign(s) or Ks·Φ(s)) and E (Figs. 12–14), over the
+    states where both are known;
 ``ks_final_Nm``, ``ks_max_Nm``
     last and largest switching gain.
 
 Tip: ``max_error_cm``, ``max_error_settled_cm``, ``rms_error_cm`` of the bucket tip
 K (:func:`kinematics.tip` of θ vs θd).
 
+Run level: ``n_states`` (states analysed), ``duration_s`` (the span of the analysed
+states, last − first stamp), ``run_length_s`` (the run's length: ``loop.duration``),
+``states`` (which of the run's expected states were analysed, gaps, a missing start or
+end: :func:`.coverage.coverage`), ``E_source`` and ``E_note`` (below).
+
 E is not published; :func:`model_error` computes it from the recording and the
-recorded configuration exactly as the paper's E (after Eq. 4), with
-``model.model_error``::
+recorded configuration as the paper's E (after Eq. 4), with ``model.model_error``::
 
     E = (D − D0) θ̈r + (C − C0) θ̇r + (G − G0) + (B − B0) + (τ_L − τ_L0)
     θ̇r = θ̇d + Λ e,  θ̈r = θ̈d + Λ ė,  ė = θ̇d − θ̇
-    τ_L = plant.soil_scale · τ_L(θ, t),  τ_L0 = controller.nominal_soil · τ_L(θ, t)
+    D, C, G, B of the plant's machine (machine × plant.mass_scale, inertia_scale)
+    τ_L0 = controller.nominal_soil · τ_L(θ, t)   (the soil schedule, as the controller uses it)
+
+The true soil torque τ_L depends on what the bag holds (:func:`e_source`):
+
+* ``/plant/soil_force`` recorded (only our simulated plant publishes it): τ_L of the
+  recorded F, Ft, Fn at each state (``E_source: 'recorded soil force'``); states without
+  a soil message have E = NaN and are left out of the E metrics;
+* not recorded (a bridge or a real machine): τ_L = plant.soil_scale · τ_L(θ, t) of the
+  configured soil schedule, and E is only a model-based estimate: the bag holds no plant
+  truth (``E_source: 'model estimate'``).
 
 Values that cannot be computed (topic not recorded) are ``None``.
 """
@@ -39,12 +56,20 @@ from typing import Any
 
 import numpy as np
 
+from .. import interfaces as itf
 from ..kinematics import tip
-from ..loop import soil_load
+from ..loop import plant_machine, soil_load
 from ..model import ExcavatorModel, NominalModel, model_error as _model_error
+from ..soil import SoilLoad, jacobian_torque, paper_torque
+from .coverage import coverage, time_base
 from .reader import Run
 
 HF_CUTOFF_HZ = 20.0
+#: ``E_source`` values
+E_RECORDED = 'recorded soil force'
+E_ESTIMATE = 'model estimate'
+#: how a model-based E is labelled wherever it is shown
+ESTIMATE_LABEL = 'model-based estimate (no plant truth in the bag)'
 
 
 # -- elementary metrics (pure functions of arrays) ---------------------------------------
@@ -119,16 +144,53 @@ def tracking_error(run: Run) -> np.ndarray:
     return run.q_ref - run.q
 
 
+def e_source(run: Run) -> str:
+    """:data:`E_RECORDED` if the bag holds the plant's soil force (a run of our simulated
+    plant), else :data:`E_ESTIMATE` (no plant truth in the bag)."""
+    return E_RECORDED if run.soil is not None else E_ESTIMATE
+
+
+def e_label(run: Run) -> str:
+    """How E of ``run`` is named in the report and the figures."""
+    if e_source(run) == E_RECORDED:
+        return f'true model error E (recorded soil force, {itf.SOIL})'
+    return f'model error E: {ESTIMATE_LABEL}'
+
+
+def e_note(run: Run) -> str:
+    """One sentence on what E of ``run`` is computed from."""
+    if e_source(run) == E_RECORDED:
+        return (f'E from the recorded configuration (plant section) and the soil force '
+                f'recorded on {itf.SOIL} (a run of the simulated plant)')
+    return (f'E is a {ESTIMATE_LABEL}: {itf.SOIL} is not recorded (a bridge or a real '
+            'machine), so E is computed from the configured plant model and soil schedule')
+
+
+def soil_torques_of_force(load: SoilLoad, q: np.ndarray, ft: np.ndarray,
+                          fn: np.ndarray) -> np.ndarray:
+    """τ_L (3, n) of the soil force components ``ft``, ``fn`` (n,) [N] at the states ``q``
+    (3, n), in ``load``'s form and geometry: what ``SoilLoad.torques`` does with F(t) of
+    the schedule, done with a recorded force instead."""
+    if load.form == 'paper':
+        tl = paper_torque(load.machine, q, ft, fn, load._dg, load._tb, xp=np)
+    else:
+        tl = jacobian_torque(load.machine, q, ft * load._fx_t + fn * load._fx_n,
+                             ft * load._fz_t + fn * load._fz_n, xp=np)
+    return np.broadcast_to(np.array(tl), (3, len(ft))).copy()
+
+
 def model_error(run: Run) -> np.ndarray:
-    """The true model error E of the paper (after Eq. 4) at each state, (n, 3) N·m (cached).
+    """The model error E of the paper (after Eq. 4) at each state, (n, 3) N·m (cached).
 
     The model's own expressions (``model.model_error``) evaluated on every state at once
-    (``xp=numpy``), with the soil torque of every state (``SoilLoad.torques``)."""
+    (``xp=numpy``); the true soil torque from the recorded soil force where the bag has it,
+    else from the schedule (``SoilLoad.torques``): see the module docstring."""
     if 'E' in run.cache:
         return run.cache['E']
     cfg = run.cfg
     c = cfg.controller
-    true = ExcavatorModel(cfg.machine)
+    true_machine = plant_machine(cfg.machine, cfg.plant)
+    true = ExcavatorModel(true_machine)
     nominal = NominalModel(ExcavatorModel(cfg.machine), c.nominal_d, c.nominal_c, c.nominal_g,
                            c.nominal_b)
     lam = np.asarray(c.lambda_, dtype=float)
@@ -136,10 +198,19 @@ def model_error(run: Run) -> np.ndarray:
     ed = run.qd_ref - run.qd
     qd_r = (run.qd_ref + lam * e).T
     qdd_r = (run.qdd_ref + lam * ed).T
-    soil = soil_load(cfg.machine, cfg.soil, cfg.planner)
-    tl = soil.torques(run.q.T, run.t) if soil is not None else np.zeros((3, len(run.q)))
-    k_true, k_nom = cfg.plant.soil_scale, c.nominal_soil
-    E = _model_error(true, nominal, run.q.T, run.qd.T, qd_r, qdd_r, k_true * tl, k_nom * tl,
+    n = len(run.q)
+    schedule = soil_load(cfg.machine, cfg.soil, cfg.planner)
+    tl = schedule.torques(run.q.T, run.t) if schedule is not None else np.zeros((3, n))
+    tl_nominal = c.nominal_soil * tl
+    if run.soil is None:
+        tl_true = cfg.plant.soil_scale * tl
+    else:
+        plant_soil = soil_load(true_machine, cfg.soil, cfg.planner, cfg.plant.soil_scale)
+        if plant_soil is None:          # no soil in the plant: τ_L = 0 whatever was recorded
+            tl_true = np.where(np.isfinite(run.soil[:, 1]), 0.0, np.nan) * np.ones((3, 1))
+        else:
+            tl_true = soil_torques_of_force(plant_soil, run.q.T, run.soil[:, 1], run.soil[:, 2])
+    E = _model_error(true, nominal, run.q.T, run.qd.T, qd_r, qdd_r, tl_true, tl_nominal,
                      xp=np)
     out = np.stack(E, axis=1)
     run.cache['E'] = out
@@ -163,8 +234,9 @@ def tip_error(run: Run) -> np.ndarray:
 
 
 def settled_mask(run: Run, settle: float) -> np.ndarray:
-    t = run.t
-    return (t - t[0]) >= settle
+    """States at ``settle`` s or more after the plan's start (:func:`.coverage.time_base`)."""
+    t0 = time_base(run).plan_start_ns
+    return (run.t_ns - t0) >= itf.seconds_ns(settle)
 
 
 def sample_period(t: np.ndarray) -> float:
@@ -208,10 +280,14 @@ def metrics(run: Run, settle: float = 1.0) -> dict[str, Any]:
         for k in ('torque_peak_Nm', 'torque_tv_rate_Nm_per_s', 'torque_power_above_20hz'):
             put(k, None)
     E = model_error(run)
-    put('E_rms_Nm', rms(E))
+    known = np.all(np.isfinite(E), axis=1)
+    put('E_rms_Nm', rms(E[known]) if known.any() else None)
     if run.switching is not None:
-        put('switching_E_corr', correlation(run.switching, E))
-        put('switching_E_rms_diff_Nm', rms(run.switching - E))
+        both = known & np.all(np.isfinite(run.switching), axis=1)
+        put('switching_E_corr', correlation(run.switching[both], E[both]) if both.any()
+            else None)
+        put('switching_E_rms_diff_Nm', rms(run.switching[both] - E[both]) if both.any()
+            else None)
     else:
         put('switching_E_corr', None)
         put('switching_E_rms_diff_Nm', None)
@@ -222,6 +298,11 @@ def metrics(run: Run, settle: float = 1.0) -> dict[str, Any]:
         put('ks_final_Nm', None)
         put('ks_max_Nm', None)
     te = tip_error(run) * 100.0
+    cov = coverage(run)
+    notes = list(run.notes)
+    if not known.all():
+        notes.append(f'E unknown at {int((~known).sum())} state(s) (no {itf.SOIL} message): '
+                     'left out of the E metrics')
     return {
         'bag': str(run.path),
         'label': run.label,
@@ -230,11 +311,16 @@ def metrics(run: Run, settle: float = 1.0) -> dict[str, Any]:
         'joints': list(run.joints),
         'n_states': int(len(run)),
         'duration_s': _clean(t[-1] - t[0]),
+        'run_length_s': float(run.cfg.loop.duration),
         'settle_s': float(settle),
+        'settle_from_s': cov['plan_start_s'],
+        'states': cov,
+        'E_source': e_source(run),
+        'E_note': e_note(run),
         'torque_alignment': run.tau_alignment or None,
         'per_joint': per,
         'tip': {'max_error_cm': _clean(np.max(te)),
                 'max_error_settled_cm': _clean(np.max(te[late])) if late.any() else None,
                 'rms_error_cm': _clean(np.sqrt(np.mean(te ** 2)))},
-        'notes': list(run.notes),
+        'notes': notes,
     }

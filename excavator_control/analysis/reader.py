@@ -11,7 +11,13 @@ Only ``rosbags`` (no rclpy). Alignment is by ``header.stamp``, never by log time
   for each state, in that order); if the counts differ, each command is given
   to the latest reference stamped at or before its log time
   (:attr:`Run.tau_alignment` says which was used);
-* ``/plant/soil_force`` is matched by stamp (NaN where missing);
+* ``/plant/soil_force`` is matched by stamp (NaN where missing); it is published by our
+  simulated plant only, so its presence is what tells a simulated run (plant truth in the
+  bag) from a machine's (:func:`.metrics.model_error`);
+* the stamps of every recorded state and of every reference are kept
+  (:attr:`Run.recorded_t_ns`, :attr:`Run.answered_t_ns`) and the plan's start is read from
+  ``/planner/joint_trajectory``, so that :mod:`.coverage` can say which of the run's states
+  are missing and where;
 * joints are matched by name to ``controller.joints`` of the recorded
   configuration (``/run/config``), so a topic may list them in any order.
 
@@ -49,6 +55,7 @@ class Trajectory:
     t: np.ndarray                  # (m,) absolute time of each point: stamp + time_from_start
     positions: np.ndarray          # (m, 3)
     velocities: np.ndarray | None  # (m, 3)
+    start_ns: int                  # the plan's start: header.stamp + the first point's time
 
 
 @dataclass
@@ -57,6 +64,9 @@ class Run:
 
     ``tau``, ``s``, ``integral``, ``switching``, ``ks``, ``tau_m`` and ``soil`` are
     ``None`` when their topic was not recorded; rows without a matching message are NaN.
+    ``recorded_t_ns`` and ``answered_t_ns`` are the distinct stamps of ``/joint_states`` and
+    of ``/controller/reference`` (sorted), ``hold_outputs`` the number of HOLD outputs on
+    the command topic and ``trajectories`` the number of trajectory messages.
     """
 
     path: Path
@@ -79,6 +89,10 @@ class Run:
     soil: np.ndarray | None
     trajectory: Trajectory | None = None
     tau_alignment: str = ''        # 'index', 'log_time' or '' (no commands)
+    recorded_t_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    answered_t_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    hold_outputs: int = 0
+    trajectories: int = 0
     label: str = ''
     notes: list[str] = field(default_factory=list)
     cache: dict[str, Any] = field(default_factory=dict, repr=False)
@@ -516,11 +530,13 @@ def _run_from_topics(path: Path, topics: dict[str, _Topic], deser: Any, label: s
 
     tau = None
     alignment = ''
+    holds = 0
     if itf.COMMANDS in topics:
         tp = topics[itf.COMMANDS]
         keep = [i for i, b in enumerate(tp.raw) if not itf.is_hold_output(b)]
-        if len(keep) != len(tp.raw):      # HOLD output answers no state: not a command to pair
-            notes.append(f'{len(tp.raw) - len(keep)} HOLD outputs on {itf.COMMANDS} skipped')
+        holds = len(tp.raw) - len(keep)
+        if holds:                         # HOLD output answers no state: not a command to pair
+            notes.append(f'{holds} HOLD outputs on {itf.COMMANDS} skipped')
             tp = _Topic(tp.msgtype, [tp.raw[i] for i in keep], tp.log_ns[keep])
         cmd = _float64_arrays(tp, deser, len(joints))
         ref_sorted = np.sort(ref.t_ns, kind='stable')
@@ -551,31 +567,55 @@ def _run_from_topics(path: Path, topics: dict[str, _Topic], deser: Any, label: s
         pos = np.minimum(np.searchsorted(st[u], common), len(u) - 1)
         hit = st[u][pos] == common
         soil[hit] = sv[u][pos[hit]]
+        if not hit.all():
+            notes.append(f'{int((~hit).sum())} state(s) have no {itf.SOIL} message (NaN)')
     traj = None
+    n_traj = 0
     if itf.TRAJECTORY in topics:
         tr = topics[itf.TRAJECTORY]
+        n_traj = len(tr.raw)
         traj = _trajectory(deser(tr.raw[-1], tr.msgtype, itf.TRAJECTORY), joints)
+        if traj is None:
+            notes.append(f'{itf.TRAJECTORY}: the last message is not usable (joints '
+                         f'{list(joints)} missing, no points, a non-finite value or an invalid '
+                         'stamp); the plan is taken from the configuration')
+        elif n_traj > 1:
+            notes.append(f'{n_traj} messages on {itf.TRAJECTORY}: the last one is the plan')
     return Run(path=path, cfg=cfg, config_text=text, joints=joints, t_ns=common,
                q=pick(state, 0), qd=pick(state, 1), effort=pick(state, 2), tau=tau,
                q_ref=pick(ref, 0), qd_ref=pick(ref, 1), qdd_ref=pick(ref, 2),
                s=pick(sl, 0), integral=pick(sl, 1), switching=pick(sl, 2),
                ks=pick(gn, 0), tau_m=pick(gn, 2), soil=soil, trajectory=traj,
-               tau_alignment=alignment, label=label or default_label(path, cfg), notes=notes)
+               tau_alignment=alignment, recorded_t_ns=np.unique(state.t_ns),
+               answered_t_ns=np.unique(ref.t_ns), hold_outputs=holds, trajectories=n_traj,
+               label=label or default_label(path, cfg), notes=notes)
 
 
 def _trajectory(msg: Any, joints: Sequence[str]) -> Trajectory | None:
+    """The plan of a JointTrajectory, or None if it cannot be used (checked before use):
+    our joints missing, no points, positions of the wrong length or non-finite, an
+    invalid stamp (nanosec outside [0, 1e9)) or point times that go backwards."""
     names = list(msg.joint_names)
     if any(j not in names for j in joints) or not len(msg.points):
         return None
+    stamps = [msg.header.stamp] + [p.time_from_start for p in msg.points]
+    if any(not 0 <= s.nanosec < itf.NS_PER_S for s in stamps):
+        return None
+    if any(len(p.positions) != len(names) for p in msg.points):
+        return None
     idx = [names.index(j) for j in joints]
     t0 = msg.header.stamp.sec * itf.NS_PER_S + msg.header.stamp.nanosec
-    t = np.array([(t0 + p.time_from_start.sec * itf.NS_PER_S + p.time_from_start.nanosec)
-                  / itf.NS_PER_S for p in msg.points])
+    t_ns = np.array([t0 + p.time_from_start.sec * itf.NS_PER_S + p.time_from_start.nanosec
+                     for p in msg.points], dtype=np.int64)
+    if np.any(np.diff(t_ns) < 0):
+        return None
     pos = np.array([np.asarray(p.positions, dtype=float)[idx] for p in msg.points])
     vel = None
     if all(len(p.velocities) == len(names) for p in msg.points):
         vel = np.array([np.asarray(p.velocities, dtype=float)[idx] for p in msg.points])
-    return Trajectory(t, pos, vel)
+    if not np.all(np.isfinite(pos)) or (vel is not None and not np.all(np.isfinite(vel))):
+        return None
+    return Trajectory(t_ns / itf.NS_PER_S, pos, vel, int(t_ns[0]))
 
 
 def default_label(path: Path, cfg: RunConfig) -> str:

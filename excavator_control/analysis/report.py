@@ -5,8 +5,9 @@ import json
 from pathlib import Path
 from typing import Any, Sequence
 
+from .coverage import coverage_lines
 from .figures import FIGURES, all_figures
-from .metrics import metrics
+from .metrics import E_RECORDED, ESTIMATE_LABEL, metrics
 from .reader import BagError, Run, load_run
 
 #: (key, header, unit scale, format) of the per-joint rows of the table.
@@ -72,24 +73,43 @@ def load_runs(bags: Sequence[Path | str], labels: Sequence[str] | None = None) -
     return runs
 
 
+def e_cell(m: dict[str, Any]) -> str:
+    """What E of a run is, for a table cell."""
+    return 'from the recorded soil force' if m['E_source'] == E_RECORDED else ESTIMATE_LABEL
+
+
 def markdown(results: Sequence[dict[str, Any]], figures: Sequence[Path]) -> str:
     labels = [m['label'] for m in results]
     head = '| | ' + ' | '.join(_md(x) for x in labels) + ' |'
     sep = '|---|' + '---:|' * len(labels)
+    estimates = [m['label'] for m in results if m['E_source'] != E_RECORDED]
+    e_text = ('E = the true model error of the paper (after Eq. 4) computed from the recorded '
+              'states, the recorded configuration and the recorded soil force')
+    if estimates:
+        e_text = ('E = the model error of the paper (after Eq. 4) computed from the recorded '
+                  'states and configuration, with the recorded soil force where the bag has '
+                  f'it; for {", ".join(_md(x) for x in estimates)} E is a {ESTIMATE_LABEL}: '
+                  'computed from the configured model and soil schedule')
     lines = ['# Run comparison', '',
              'Metrics of each bag side by side (definitions: `excavator_control/analysis/'
-             'metrics.py`); e = θd − θ, E = the true model error of the paper (after Eq. 4) '
-             'computed from the recorded states and the recorded configuration.', '',
-             '## Runs', '', '| label | bag | preset | law | states | duration [s] | '
-             'torque alignment |', '|---|---|---|---|---:|---:|---|']
+             f'metrics.py`); e = θd − θ, {e_text}.', '',
+             '## Runs', '', '| label | bag | preset | law | states analysed / expected | '
+             'run length [s] | analysed span [s] | torque alignment | E |',
+             '|---|---|---|---|---:|---:|---:|---|---|']
     for m in results:
+        st = m['states']
         lines.append(f"| {_md(m['label'])} | `{m['bag']}` | {m['preset'] or '—'} | "
-                     f"{m['law'].upper()} | {m['n_states']} | {_fmt(m['duration_s'], 1, '.3f')} |"
-                     f" {m['torque_alignment'] or '—'} |")
+                     f"{m['law'].upper()} | {st['analysed_in_run']} / {st['expected']} | "
+                     f"{_fmt(m['run_length_s'], 1, '.3f')} | {_fmt(m['duration_s'], 1, '.3f')} |"
+                     f" {m['torque_alignment'] or '—'} | {e_cell(m)} |")
+    lines += ['', '## Recorded states', '']
+    for m in results:
+        lines += [f"- {_md(m['label'])}: {_md(x)}" for x in coverage_lines(m['states'])]
     notes = [(m['label'], n) for m in results for n in m['notes']]
     if notes:
-        lines += [''] + [f'- {lab}: {n}' for lab, n in notes]
-    lines += ['', f"## Metrics (settling time {results[0]['settle_s']:g} s)", '', head, sep]
+        lines += [''] + [f'- {_md(lab)}: {_md(n)}' for lab, n in notes]
+    lines += ['', f"## Metrics (settling time {results[0]['settle_s']:g} s after the plan's "
+              'start)', '', head, sep]
     for key, title in TIP_ROWS:
         cells = [_fmt(m['tip'][key], 1, '.2f') for m in results]
         lines.append(f'| {_md(title)} | ' + ' | '.join(cells) + ' |')
@@ -98,6 +118,8 @@ def markdown(results: Sequence[dict[str, Any]], figures: Sequence[Path]) -> str:
         for key, title, scale, spec in PER_JOINT_ROWS:
             lines.append(f'| {_md(title)} | ' + ' | '.join(
                 _fmt(m['per_joint'][joint][key], scale, spec) for m in results) + ' |')
+    if estimates:
+        lines += ['', f'E of {", ".join(_md(x) for x in estimates)}: {ESTIMATE_LABEL}.']
     lines += ['', '## Figures', '']
     for p in figures:
         title, paper = FIGURES.get(p.name, (p.stem, '—'))

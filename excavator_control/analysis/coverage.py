@@ -1,0 +1,223 @@
+"""Which of a run's states the analysis has: the time base, a missing start, gaps, a missing end.
+
+The run's states, by its recorded configuration, are k = 0 .. N (N = round(loop.duration /
+loop.period), as the loop runs them), expected at ``origin + k · loop.period``:
+
+* the plan's start is ``header.stamp`` + the first point's ``time_from_start`` of the last
+  message on ``/planner/joint_trajectory`` (in the clock of the states, the machine's in a
+  realtime run), or ``planner.start_time`` when no usable trajectory was recorded;
+* ``origin`` = the plan's start − ``planner.start_time`` (the run's t = 0: 0 in a simulated
+  run, the plan's start with the default ``planner.start_time`` 0), the run ends at
+  ``origin + loop.duration``;
+* if that window does not overlap the analysed states at all (a plan stamped in another
+  clock than the states), the run is taken to start at the first analysed state, and a note
+  says so.
+
+Against that window the analysed states (those with a state *and* the controller's messages,
+:mod:`.reader`) give, all in :func:`coverage`'s dict (JSON-ready, ``metrics()['states']``):
+
+``expected``, ``recorded``, ``answered``, ``analysed``, ``analysed_in_run``
+    N + 1; the distinct stamps on ``/joint_states``; on ``/controller/reference``; the states
+    analysed; those of them inside the run's window (``before_run``, ``after_run``: outside);
+``missing_at_start``, ``missing_at_end``
+    the states expected before the first (after the last) analysed state of the window, when
+    that is more than half a period: ``missing`` (count), ``first_s``, ``last_s`` (the
+    stamps those states would have had), ``recorded`` / ``answered`` (how many of them are
+    on ``/joint_states`` / ``/controller/reference`` nonetheless); else ``None``;
+``gaps``
+    steps between consecutive analysed states of more than :data:`GAP_PERIODS` periods:
+    ``count``, ``missing`` (states missing in all), ``ranges`` (every gap, in the same
+    form as ``missing_at_start``);
+``missing``, ``fraction_analysed``
+    expected − analysed_in_run, and analysed_in_run / expected;
+``hold_outputs``
+    HOLD outputs on the command topic (they answer no state).
+
+Stamps are in seconds of the states' clock (``header.stamp``). States are counted with
+``loop.period``: the count of a span is round(span / period).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from .. import interfaces as itf
+from .reader import Run
+
+#: a step between consecutive analysed states longer than this many periods is a gap
+GAP_PERIODS = 1.5
+#: a median step this far (relative) from loop.period is noted
+PERIOD_TOLERANCE = 0.1
+
+
+@dataclass(frozen=True)
+class TimeBase:
+    """The run's window in the states' clock (integer ns) and where its start came from."""
+
+    origin_ns: int          # the run's first state (t = 0 of the run)
+    end_ns: int             # the run's last state: origin + loop.duration
+    plan_start_ns: int      # "after settling" counts from here
+    period_ns: int
+    expected: int           # states k = 0 .. N
+    source: str             # 'trajectory', 'config' or 'first state'
+    note: str = ''
+
+    @property
+    def plan_start(self) -> float:
+        return self.plan_start_ns / itf.NS_PER_S
+
+
+def time_base(run: Run) -> TimeBase:
+    """The run's window (see the module docstring); cached in ``run.cache``."""
+    if 'time_base' in run.cache:
+        return run.cache['time_base']
+    cfg = run.cfg
+    h = itf.seconds_ns(cfg.loop.period)
+    n = int(round(cfg.loop.duration / cfg.loop.period))
+    offset = itf.seconds_ns(cfg.planner.start_time)
+    if run.trajectory is not None:
+        plan_ns, source = run.trajectory.start_ns, 'trajectory'
+    else:
+        plan_ns, source = offset, 'config'
+    origin = plan_ns - offset
+    end = origin + n * h
+    first, last = int(run.t_ns[0]), int(run.t_ns[-1])
+    note = ''
+    if last < origin or first > end:
+        where = (f'{itf.TRAJECTORY} stamp' if source == 'trajectory'
+                 else 'planner.start_time, no trajectory recorded')
+        note = (f'the plan\'s start {plan_ns / itf.NS_PER_S:.6g} s ({where}) puts the run at '
+                f'{origin / itf.NS_PER_S:.6g}–{end / itf.NS_PER_S:.6g} s, outside the analysed '
+                f'states ({first / itf.NS_PER_S:.6g}–{last / itf.NS_PER_S:.6g} s): the run is '
+                'taken to start at the first analysed state')
+        origin, source = first, 'first state'
+        end = origin + n * h
+        plan_ns = origin + offset
+    tb = TimeBase(origin, end, plan_ns, h, n + 1, source, note)
+    run.cache['time_base'] = tb
+    return tb
+
+
+def _count(span_ns: int, period_ns: int) -> int:
+    return int(round(span_ns / period_ns))
+
+
+def _inside(stamps: np.ndarray, lo: int, hi: int) -> int:
+    """How many of the sorted ``stamps`` lie in [lo, hi]."""
+    return int(np.searchsorted(stamps, hi, side='right') - np.searchsorted(stamps, lo))
+
+
+def _range(run: Run, first_ns: int, last_ns: int, missing: int) -> dict[str, Any]:
+    return {'missing': missing, 'first_s': first_ns / itf.NS_PER_S,
+            'last_s': last_ns / itf.NS_PER_S,
+            'recorded': _inside(run.recorded_t_ns, first_ns, last_ns),
+            'answered': _inside(run.answered_t_ns, first_ns, last_ns)}
+
+
+def coverage(run: Run) -> dict[str, Any]:
+    """The coverage of the run's expected states (module docstring); cached in ``run.cache``."""
+    if 'coverage' in run.cache:
+        return run.cache['coverage']
+    tb = time_base(run)
+    h = tb.period_ns
+    t = run.t_ns
+    inside = t[(t >= tb.origin_ns) & (t <= tb.end_ns)]
+    before = int(np.count_nonzero(t < tb.origin_ns))
+    after = int(np.count_nonzero(t > tb.end_ns))
+    start = end = None
+    ranges: list[dict[str, Any]] = []
+    if len(inside) == 0:
+        start = _range(run, tb.origin_ns, tb.end_ns, tb.expected)
+    else:
+        lead = int(inside[0]) - tb.origin_ns
+        if lead > h / 2:
+            start = _range(run, tb.origin_ns, int(inside[0]) - h, max(1, _count(lead, h)))
+        tail = tb.end_ns - int(inside[-1])
+        if tail > h / 2:
+            end = _range(run, int(inside[-1]) + h, tb.end_ns, max(1, _count(tail, h)))
+        steps = np.diff(inside)
+        for k in np.flatnonzero(steps > GAP_PERIODS * h):
+            a, b = int(inside[k]), int(inside[k + 1])
+            ranges.append(_range(run, a + h, b - h, max(1, _count(b - a, h) - 1)))
+    d = np.diff(t)
+    median = float(np.median(d)) / itf.NS_PER_S if len(d) else math.nan
+    out = {
+        'period_s': h / itf.NS_PER_S,
+        'origin_s': tb.origin_ns / itf.NS_PER_S,
+        'end_s': tb.end_ns / itf.NS_PER_S,
+        'plan_start_s': tb.plan_start,
+        'plan_start_source': tb.source,
+        'expected': tb.expected,
+        'recorded': int(len(run.recorded_t_ns)),
+        'answered': int(len(run.answered_t_ns)),
+        'analysed': int(len(t)),
+        'analysed_in_run': int(len(inside)),
+        'before_run': before,
+        'after_run': after,
+        'missing': tb.expected - int(len(inside)),
+        'fraction_analysed': len(inside) / tb.expected,
+        'missing_at_start': start,
+        'gaps': {'count': len(ranges), 'missing': sum(r['missing'] for r in ranges),
+                 'ranges': ranges},
+        'missing_at_end': end,
+        'hold_outputs': int(run.hold_outputs),
+        'median_step_s': median if math.isfinite(median) else None,
+        'notes': [tb.note] if tb.note else [],
+    }
+    period = out['period_s']
+    if math.isfinite(median) and abs(median - period) > PERIOD_TOLERANCE * period:
+        out['notes'].append(f'the analysed states are {median * 1e3:.4g} ms apart (median), '
+                            f'loop.period is {period * 1e3:.4g} ms: states are counted '
+                            'with loop.period')
+    run.cache['coverage'] = out
+    return out
+
+
+def _span(r: dict[str, Any]) -> str:
+    return f'{r["missing"]} (t = {r["first_s"]:.3f}–{r["last_s"]:.3f} s)'
+
+
+def _why(r: dict[str, Any]) -> str:
+    """What the bag has of the missing states (recorded but not answered, or vice versa)."""
+    parts = []
+    if r['recorded']:
+        parts.append(f'{r["recorded"]} on {itf.JOINT_STATES}')
+    if r['answered']:
+        parts.append(f'{r["answered"]} on {itf.REFERENCE}')
+    return f' [{", ".join(parts)}]' if parts else ''
+
+
+def coverage_lines(cov: dict[str, Any], max_ranges: int = 10) -> list[str]:
+    """The coverage as sentences (for the text table and report.md); every count is given,
+    and gap ranges beyond ``max_ranges`` are counted (the JSON lists them all)."""
+    pct = 100.0 * cov['fraction_analysed']
+    where = {'trajectory': f'the {itf.TRAJECTORY} stamp', 'config': 'planner.start_time',
+             'first state': 'the first analysed state'}[cov['plan_start_source']]
+    lines = [f'analysed {cov["analysed_in_run"]} of the {cov["expected"]} expected states '
+             f'({pct:.1f} %; run t = {cov["origin_s"]:.3f}–{cov["end_s"]:.3f} s, every '
+             f'{cov["period_s"] * 1e3:g} ms; plan start {cov["plan_start_s"]:.3f} s from '
+             f'{where}); in the bag: {cov["recorded"]} states on {itf.JOINT_STATES}, '
+             f'{cov["answered"]} answered on {itf.REFERENCE}, {cov["hold_outputs"]} HOLD '
+             'outputs']
+    if cov['missing_at_start']:
+        r = cov['missing_at_start']
+        lines.append(f'missing at the start: {_span(r)}{_why(r)}')
+    g = cov['gaps']
+    if g['count']:
+        shown = ', '.join(_span(r) + _why(r) for r in g['ranges'][:max_ranges])
+        more = g['count'] - min(g['count'], max_ranges)
+        rest = f', and {more} more (all in the JSON)' if more else ''
+        lines.append(f'{g["count"]} gap(s) inside the run, {g["missing"]} states in all: '
+                     f'{shown}{rest}')
+    if cov['missing_at_end']:
+        r = cov['missing_at_end']
+        lines.append(f'missing at the end (the recording covers less than the run): '
+                     f'{_span(r)}{_why(r)}')
+    if cov['before_run'] or cov['after_run']:
+        lines.append(f'also analysed: {cov["before_run"]} state(s) before the run\'s start and '
+                     f'{cov["after_run"]} after its end')
+    lines += cov['notes']
+    return lines
