@@ -175,8 +175,19 @@ def encode_vector3_stamped(t_ns: np.ndarray, xyz: np.ndarray) -> list[bytes]:
     return tpl.encode(t_ns, np.asarray(xyz, dtype=float))
 
 
-def encode_float64_arrays(values: np.ndarray) -> list[bytes]:
+def encode_answers(t_ns: np.ndarray, values: np.ndarray) -> list[bytes]:
+    """CDR of the controller's answers: Float64MultiArray of each row of ``values`` with
+    ``layout.dim[0].label = interfaces.answer_label(t)`` (size = stride = 3)."""
+    from . import interfaces as itf
     values = np.asarray(values, dtype=float)
-    tpl = _Template('std_msgs/msg/Float64MultiArray', lambda t, v: float64_array(v),
-                    values.shape[1], False)
-    return tpl.encode(None, values)
+
+    def build(_t: int | None, v: list[float]) -> Any:
+        n = len(v)
+        dim = _T['std_msgs/msg/MultiArrayDimension'](label=itf.answer_label(0), size=n, stride=n)
+        return _T['std_msgs/msg/Float64MultiArray'](
+            layout=_T['std_msgs/msg/MultiArrayLayout'](dim=[dim], data_offset=0),
+            data=np.asarray(v, dtype=np.float64))
+    tpl = _Template('std_msgs/msg/Float64MultiArray', build, values.shape[1], False)
+    rows = tpl.encode(None, values)
+    at = bytes(tpl.template).find(itf.answer_label(0).encode()) + len(itf.ANSWER_PREFIX)
+    return [row[:at] + b'%019d' % t + row[at + 19:] for row, t in zip(rows, t_ns.tolist())]

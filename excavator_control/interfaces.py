@@ -41,6 +41,11 @@ PROGRESS = 'progress'
 #: label of ``layout.dim[0]`` of the controller's HOLD output: a command that answers no
 #: state (a lockstep plant and the analysis skip it; a machine applies it like any command)
 HOLD_LABEL = 'hold'
+#: ``layout.dim[0].label`` of a command that answers a state: ``'answer '`` and the answered
+#: state's stamp in ns, 19 digits (:func:`answer_label`). A lockstep plant applies only the
+#: answer to the state it waits for, so a foreign or stale command cannot move its time; a
+#: machine's effort controller ignores the layout. Size and stride are 3 (a 1-D array).
+ANSWER_PREFIX = 'answer '
 
 TOPIC_TYPES: dict[str, str] = {
     JOINT_STATES: 'sensor_msgs/msg/JointState',
@@ -89,6 +94,27 @@ def split_ns(ns: int) -> tuple[int, int]:
 
 _HOLD_BYTES = HOLD_LABEL.encode() + b'\x00'
 _U32 = {True: struct.Struct('<I'), False: struct.Struct('>I')}
+_ANSWER_BYTES = ANSWER_PREFIX.encode()
+_ANSWER_LEN = len(_ANSWER_BYTES) + 19 + 1          # with the terminating NUL
+
+
+def answer_label(t_ns: int) -> str:
+    """The label of the answer to the state stamped ``t_ns`` (0 <= t_ns < 1e19)."""
+    return f'{ANSWER_PREFIX}{t_ns:019d}'
+
+
+def answer_stamp(data: bytes) -> int | None:
+    """The stamp a Float64MultiArray CDR answers (see :data:`ANSWER_PREFIX`), or None."""
+    if len(data) < 12 + _ANSWER_LEN or data[0] != 0 or data[1] not in (0, 1):
+        return None
+    u32 = _U32[data[1] == 1]
+    if u32.unpack_from(data, 4)[0] < 1 or u32.unpack_from(data, 8)[0] != _ANSWER_LEN:
+        return None
+    label = bytes(data[12:12 + _ANSWER_LEN])
+    digits = label[len(_ANSWER_BYTES):-1]
+    if not label.startswith(_ANSWER_BYTES) or label[-1] != 0 or not digits.isdigit():
+        return None
+    return int(digits)
 
 
 def is_hold_output(data: bytes) -> bool:

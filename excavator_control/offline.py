@@ -95,7 +95,7 @@ def write_bag(path: Path | str, cfg: RunConfig, log: RunLog, plan_: Plan,
             (itf.SLIDING,
              bagio.encode_joint_states(t, names, log.s, log.integral, log.switching)),
             (itf.GAINS, bagio.encode_joint_states(t, names, log.ks, None, log.tau_m)),
-            (itf.COMMANDS, bagio.encode_float64_arrays(log.tau)),
+            (itf.COMMANDS, bagio.encode_answers(t, log.tau)),
         ]
         # per state, in the order the nodes publish: state and soil, then the controller's
         for i, ti in enumerate(t.tolist()):

@@ -18,6 +18,31 @@ from enum import Enum
 from typing import Sequence
 
 
+NS_PER_S = 1_000_000_000
+#: largest stamp of a builtin_interfaces/Time (int32 sec, nanosec < 1e9)
+MAX_STAMP_NS = (2**31 - 1) * NS_PER_S + NS_PER_S - 1
+
+
+def stamp_problem(sec: int, nanosec: int) -> str | None:
+    """Why (sec, nanosec) is not a valid ROS time (None if it is): a negative sec, or a
+    nanosec of a second or more, is no point in time any clock of the loop can have."""
+    if sec < 0:
+        return f'negative stamp (sec = {sec})'
+    if nanosec >= NS_PER_S:
+        return f'nanosec = {nanosec} is not below 1e9'
+    return None
+
+
+def step_problem(t_ns: int, last_ns: int | None, max_step_ns: int) -> str | None:
+    """Why a state stamped ``t_ns`` is too far ahead of the last accepted one (None if it is
+    not): the controller integrates its law over the step, so a step beyond the watchdog's
+    limit is a stamp error (a valid state that late would have met a HOLD first)."""
+    if last_ns is not None and t_ns - last_ns > max_step_ns:
+        return (f'stamp {t_ns} ns is {(t_ns - last_ns) / NS_PER_S:.6g} s after the last '
+                f'accepted state (at most {max_step_ns / NS_PER_S:.6g} s)')
+    return None
+
+
 class Mode(str, Enum):
     WAITING = 'waiting'     # no state yet (or no trajectory): nothing is commanded
     RUN = 'run'
@@ -71,9 +96,10 @@ class Supervisor:
         self.mode, self.reason = Mode.RUN, 'tracking'
         return 'run'
 
-    def check(self, now: float) -> Mode:
-        """Watchdog: HOLD if the state is stale; returns the mode."""
+    def check(self, now: float, why: str = '') -> Mode:
+        """Watchdog: HOLD if the state is stale; returns the mode. ``why``: what the node
+        knows of the states it could not use (e.g. the last rejection), added to the reason."""
         if self.last_state is not None and now - self.last_state > self.timeout:
             self._hold(f'no valid /joint_states for {now - self.last_state:.3f} s '
-                       f'(limit {self.timeout:.3f} s)')
+                       f'(limit {self.timeout:.3f} s)' + (f'; {why}' if why else ''))
         return self.mode

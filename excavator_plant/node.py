@@ -42,8 +42,11 @@ with the start-up above this does not happen in normal runs; it does after a res
 see docs/FAULTS.md).
 
 ``lockstep``: the plant owns time. It publishes state k and waits. The first
-*valid* command (3 finite values, in the order of ``joints``) arriving while
-state k is outstanding answers it: the plant calls ``PlantCore.step(tau,
+*valid* command (3 finite values, in the order of ``joints``) that is the controller's
+answer to state k (``layout.dim[0].label`` = :func:`excavator_control.interfaces.answer_label`
+of t_k) arriving while state k is outstanding answers it; any other command is rejected
+and counted (``foreign``: no answer label, e.g. another program's; ``stale``: the answer to
+another state), so a command from elsewhere on the graph cannot move the plant's time: the plant calls ``PlantCore.step(tau,
 period_ns)`` and publishes state k+1 from within that callback. Commands arriving
 while no state is outstanding (before state 0, after the end) are ignored and
 counted. The controller's *HOLD output* (``layout.dim[0].label == 'hold'``, see
@@ -93,7 +96,7 @@ from excavator_control.loop import build_plant, n_steps, period_ns
 from excavator_control.nodes.common import (CLOCK_QOS, INPUT_QOS, PROGRESS_QOS,
                                             RECORDER_LAG_MAX, STREAM_QOS, CdrError, Counter,
                                             SIGNAL_LATENCY_S, Diagnostics, IntervalStats,
-                                            LoopNode, decode_float64_array, make_encoder,
+                                            LoopNode, decode_answer, make_encoder,
                                             run_node)
 from excavator_control.nodes.controller import is_hold_output
 from excavator_control.params import ParameterError
@@ -294,14 +297,14 @@ class PlantNode(LoopNode):
 
     # -- commands ---------------------------------------------------------------------------
     def _on_command(self, raw: bytes) -> None:
-        if len(raw) != 44 and is_hold_output(raw):
+        if len(raw) != 84 and is_hold_output(raw):
             # the controller's HOLD output answers no state: in lockstep only an answer
             # moves time; in realtime it is applied like any command (checked below)
             self.hold_commands += 1
             if self.lockstep:
                 return
         try:
-            data = decode_float64_array(raw)
+            stamp, data = decode_answer(raw)
         except CdrError as exc:
             self.rejected.reject(self.get_logger(), 'malformed', 'command', str(exc))
             return
@@ -312,6 +315,17 @@ class PlantNode(LoopNode):
         a, b, c = data
         if not math.isfinite(a + b + c):
             self.rejected.reject(self.get_logger(), 'non_finite', 'command', str(list(data)))
+            return
+        if self.lockstep and self.outstanding is not None and stamp != self.core.t_ns:
+            # only the answer to the state we wait for moves time (interfaces.ANSWER_PREFIX)
+            if stamp is None:
+                self.rejected.reject(self.get_logger(), 'foreign', 'command',
+                                     f'{list(data)} answers no state (not the controller\'s '
+                                     f'answer to state {self.outstanding})')
+            else:
+                self.rejected.reject(self.get_logger(), 'stale', 'command',
+                                     f'answers the state stamped {stamp} ns, waiting for '
+                                     f'{self.core.t_ns} ns')
             return
         self.received += 1
         if not self.lockstep:
@@ -513,6 +527,10 @@ class PlantNode(LoopNode):
                   'missed_steps': self.missed, 'rejected_total': self.rejected.total,
                   'rejected_lengths': self.rejected.get('lengths', 0),
                   'rejected_non_finite': self.rejected.get('non_finite', 0),
+                  'rejected_malformed': self.rejected.get('malformed', 0),
+                  'rejected_foreign': self.rejected.get('foreign', 0),
+                  'rejected_stale': self.rejected.get('stale', 0),
+                  'command_publishers': self.count_publishers(itf.COMMANDS),
                   'ignored_commands': self.ignored, 'hold_commands': self.hold_commands,
                   'recorder_waits': self.recorder_waits,
                   'waiting_for_recorder': self._held is not None}

@@ -423,21 +423,33 @@ def test_bad_input_rejected_and_counted(procs, collector):  # noqa: F811
         ('non_finite', state(JOINTS, [math.nan, 0.0, 0.0], [0.0] * 3, future)),
         ('names', state(['a', 'b', 'c'], [0.0] * 3, [0.0] * 3, future)),
         ('names', state(JOINTS[:2], [0.0] * 2, [0.0] * 2, future)),
-        ('names', state(list(JOINTS) + ['swing_joint'], [0.0] * 4, [0.0] * 4, future)),
+        # a fourth joint is ignored (the ros2_control way): this state is refused for its
+        # stamp, 60 s after the last one (never integrated)
+        ('stamp_jump', state(list(JOINTS) + ['swing_joint'], [0.0] * 4, [0.0] * 4, future)),
         ('lengths', state(JOINTS, [0.0] * 2, [0.0] * 3, future)),
         ('backwards', state(JOINTS, [0.1, -0.6, -1.2], [0.0] * 3, 0)),
+        ('stamp', state(JOINTS, [0.1, -0.6, -1.2], [0.0] * 3, -1_000_000_000)),
     ]
+    nan_effort = state(JOINTS, [0.1, -0.6, -1.2], [0.0] * 3, future)
+    nan_effort.effort = [0.0, math.nan, 0.0]
+    bad_states.append(('non_finite', nan_effort))
+    bad_nsec = state(JOINTS, [0.1, -0.6, -1.2], [0.0] * 3, future)
+    bad_nsec.header.stamp.nanosec = 4294967295
+    bad_states.append(('stamp', bad_nsec))
     for _, m in bad_states:
         js_pub.publish(m)
     js_pub.publish(b'\x00\x01\x00\x00 not a JointState')             # malformed CDR
     cmd_pub.publish(Float64MultiArray(data=[math.nan, 0.0, 0.0]))
     cmd_pub.publish(Float64MultiArray(data=[1.0, 2.0]))
+    cmd_pub.publish(Float64MultiArray(data=[0.0, 0.0, 0.0]))      # valid, but not an answer
     assert nodes['plant'].wait(60) == 0, nodes['plant'].text()[-3000:]
     plant = nodes['plant'].json_line('plant: done ')
     assert plant['status'] == 'ok' and plant['steps'] == n_steps(cfg)
-    assert plant['rejected'] == {'non_finite': 1, 'lengths': 1}
+    assert plant['rejected'] == {'non_finite': 1, 'lengths': 1, 'foreign': 1}
     # the controller's counts: on /diagnostics and in its final report
-    want = {'names': 3, 'lengths': 1, 'non_finite': 1, 'backwards': 1, 'malformed': 1}
+    want: dict[str, int] = {'malformed': 1}
+    for reason, _ in bad_states:
+        want[reason] = want.get(reason, 0) + 1
 
     last: dict[str, str] = {}
 
@@ -459,9 +471,9 @@ def test_bad_input_rejected_and_counted(procs, collector):  # noqa: F811
     assert 'state rejected (names' in nodes['controller'].text()
     n = n_steps(cfg) + 1
     collector.wait_until(lambda: len(cmd) >= n + 2, 5.0, 'all commands')
-    states = _clean_states(js)
-    cmds = _commands([c for c in cmd if len(c) == 44])    # drop the 2-value one
-    cmds = cmds[np.all(np.isfinite(cmds), axis=1)]
+    end_ns = n_steps(cfg) * itf.seconds_ns(cfg.loop.period)
+    states = [st for st in _clean_states(js) if 0 <= st[0] <= end_ns]     # the plant's
+    cmds = _commands([c for c in cmd if itf.answer_stamp(c) is not None])   # the answers
     _assert_matches_offline(cfg, states, cmds)
 
 

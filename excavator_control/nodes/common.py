@@ -60,6 +60,14 @@ def reliable_qos(depth: int, latched: bool = False) -> QoSProfile:
                                   else DurabilityPolicy.VOLATILE))
 
 
+def best_effort_qos(depth: int) -> QoSProfile:
+    """Best effort, volatile, KEEP_LAST ``depth``: a reader that matches reliable and
+    best-effort writers alike (what rclpy's sensor-data profile is, deeper)."""
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
+                      reliability=ReliabilityPolicy.BEST_EFFORT,
+                      durability=DurabilityPolicy.VOLATILE)
+
+
 #: Per-step streams (states, commands, controller outputs, soil force): reliable, volatile.
 #: The writer history is deep so that a sample a slow reader (a recorder) has not yet
 #: acknowledged can still be re-sent.
@@ -68,6 +76,9 @@ STREAM_QOS = reliable_qos(STREAM_DEPTH)
 RECORDER_QOS = reliable_qos(RECORDER_DEPTH)
 #: What the controller and plant read: in lockstep one message is outstanding at a time.
 INPUT_QOS = reliable_qos(100)
+#: The realtime controller's /joint_states reader: best effort, so a machine's best-effort
+#: publisher connects too (a reliable writer serves it as well); only the newest state counts.
+SENSOR_QOS = best_effort_qos(10)
 #: /planner/joint_trajectory and /run/config: latched (late joiners get the last one).
 LATCHED_QOS = reliable_qos(1, latched=True)
 #: /clock: reliable writer (matches reliable and best-effort readers), only the latest matters.
@@ -294,6 +305,12 @@ class TypedEncoder:
         if self.kind == 'float64_array':
             from std_msgs.msg import Float64MultiArray
             return Float64MultiArray(data=list(values[0]))
+        if self.kind == 'answer':
+            from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+            msg = Float64MultiArray(data=list(values[0]))
+            msg.layout.dim = [MultiArrayDimension(label=itf.answer_label(t_ns), size=3,
+                                                  stride=3)]
+            return msg
         if self.kind == 'vector3_stamped':
             from geometry_msgs.msg import Vector3Stamped
             m = Vector3Stamped()
@@ -306,13 +323,15 @@ class TypedEncoder:
 
 def make_encoder(kind: str, names: Sequence[str] = (), sizes: tuple[int, ...] = (3, 3, 3),
                  logger: Any = None):
-    """The CDR encoder of ``kind`` (joint_state, float64_array, vector3_stamped, clock), or
-    a :class:`TypedEncoder` if the CDR one fails its self-check."""
+    """The CDR encoder of ``kind`` (joint_state, float64_array, answer, vector3_stamped,
+    clock), or a :class:`TypedEncoder` if the CDR one fails its self-check."""
     try:
         if kind == 'joint_state':
             return joint_state_encoder(names, sizes)  # type: ignore[arg-type]
         if kind == 'float64_array':
             return float64_array_encoder(sizes[0])
+        if kind == 'answer':
+            return answer_encoder()
         if kind == 'vector3_stamped':
             return vector3_stamped_encoder()
         return clock_encoder()
@@ -341,6 +360,20 @@ def decode_float64_array(data: bytes) -> tuple[float, ...]:
         return r.doubles()
     except (_struct.error, UnicodeDecodeError, IndexError) as exc:
         raise CdrError(f'malformed Float64MultiArray: {exc}') from None
+
+
+_ANSWER_HEAD = b'\x01\x00\x00\x00\x1b\x00\x00\x00' + itf.ANSWER_PREFIX.encode()
+_ANSWER_3 = _struct.Struct('<19sB13xI4x3d')
+
+
+def decode_answer(data: bytes) -> tuple[int | None, tuple[float, ...]]:
+    """Float64MultiArray CDR -> (the stamp it answers or None, data); raises CdrError.
+    Fast path for the controller's answers (3 values, 84 bytes little endian)."""
+    if len(data) == 84 and data[1] == 1 and data[4:19] == _ANSWER_HEAD:
+        digits, nul, n, a, b, c = _ANSWER_3.unpack_from(data, 19)
+        if nul == 0 and n == 3 and digits.isdigit():
+            return int(digits), (a, b, c)
+    return itf.answer_stamp(data), decode_float64_array(data)
 
 
 class _Writer:
@@ -440,6 +473,46 @@ def float64_array_encoder(n: int) -> _Encoder:
         if list(got.data) != vals or list(got.layout.dim) or got.layout.data_offset:
             raise CdrError('Float64MultiArray encoder does not round-trip')
     return _Encoder(w, None, arrays, check)
+
+
+class _AnswerEncoder(_Encoder):
+    """:meth:`encode` ``(t_ns, tau)`` also writes the answered stamp into the label."""
+
+    def __init__(self, w: _Writer, digits_at: int, arrays: list[tuple[int, int]],
+                 check: Callable[['_Encoder'], None]) -> None:
+        self.digits_at = digits_at
+        super().__init__(w, None, arrays, check)
+
+    def encode(self, t_ns: int | None, *values: Sequence[float]) -> bytes:
+        at = self.digits_at
+        self.buf[at:at + 19] = b'%019d' % t_ns
+        return super().encode(None, *values)
+
+
+def answer_encoder() -> _Encoder:
+    """Encoder of the controller's answer to a state: Float64MultiArray of 3 values with
+    ``layout.dim[0].label`` = :func:`excavator_control.interfaces.answer_label` (stamp)."""
+    from rclpy.serialization import deserialize_message
+    from std_msgs.msg import Float64MultiArray
+    w = _Writer()
+    w.uint32(1)                                     # layout.dim: one dimension
+    w.string(itf.answer_label(0))
+    digits_at = len(w.buf) - 20
+    w.uint32(3)                                     # size
+    w.uint32(3)                                     # stride
+    w.uint32(0)                                     # layout.data_offset
+    arrays = [w.doubles(3)]
+
+    def check(enc: _Encoder) -> None:
+        data = enc.encode(1_234_567_890_123, (1.5, -2.5, 3.5))
+        got = deserialize_message(data, Float64MultiArray)
+        dim = list(got.layout.dim)
+        if list(got.data) != [1.5, -2.5, 3.5] or len(dim) != 1 or \
+                dim[0].label != itf.answer_label(1_234_567_890_123) or \
+                (dim[0].size, dim[0].stride) != (3, 3) or \
+                itf.answer_stamp(data) != 1_234_567_890_123:
+            raise CdrError('answer encoder does not round-trip')
+    return _AnswerEncoder(w, digits_at, arrays, check)
 
 
 def vector3_stamped_encoder() -> _Encoder:

@@ -7,16 +7,23 @@ nominal soil torque acts along the task line) and the law
 known before the controller subscribes to /joint_states; '' = any command subscriber)
 and ``sync.wait_for`` (recorders that must subscribe to the commands first).
 
-Per state on /joint_states (mapped by joint *name* to the order of ``joints``;
-missing/unknown/duplicate names, wrong array lengths, non-finite values,
-backwards or repeated stamps, malformed CDR are rejected: counted per reason (on
-/diagnostics and in the final ``controller: done {json}`` line), logged at most once a
-second per reason, never used), the controller calls ``ControllerCore.step(t_ns, q, qd)``
-with ``t_ns = stamp.sec * 1e9 + stamp.nanosec`` and publishes, stamped with the
-state's stamp:
+Per state on /joint_states (mapped by joint *name* to the order of ``joints``; other
+joints of the machine are ignored, as joint_trajectory_controller does). Rejected, in this
+order, counted per reason (on /diagnostics and in the final ``controller: done {json}``
+line), logged at most once a second per reason, never used: malformed CDR
+(``malformed``); a stamp that is no valid Time, sec < 0 or nanosec >= 1e9 (``stamp``);
+one of our joints missing or given twice (``names``); array lengths other than the names'
+(``lengths``; effort may be empty); a non-finite position, velocity or effort of our joints
+(``non_finite``); a stamp at or before the last answered one in RUN (``backwards``,
+``duplicate``); a stamp more than ``stale_periods`` periods after the last accepted state
+(in realtime: plus the wall time since it) (``stamp_jump``: never integrated). The
+controller calls ``ControllerCore.step(t_ns, q, qd)`` with ``t_ns = stamp.sec * 1e9 +
+stamp.nanosec`` and publishes, stamped with the state's stamp:
 
-* /effort_controller/commands  Float64MultiArray, τ in the order of ``joints``
-  (published first: it is the loop's critical path);
+* /effort_controller/commands  Float64MultiArray, τ in the order of ``joints``, with
+  ``layout.dim[0].label`` = ``'answer <stamp, 19 digits>'`` (:func:`interfaces.answer_label`;
+  published first: it is the loop's critical path). A lockstep plant applies only the
+  answer to the state it waits for; a machine's effort controller ignores the layout;
 * /controller/reference  JointState θd, θ̇d, θ̈d (position, velocity, effort);
 * /controller/sliding    JointState s, ∫s dt, switching term;
 * /controller/gains      JointState Ks (position), τm (effort), no velocity;
@@ -42,7 +49,9 @@ resume blend in progress; ``stale_periods`` and the joint limits go to the super
 Safety (:class:`excavator_control.safety.Supervisor`; the node only maps, see
 docs/FAULTS.md). Every valid state goes to ``Supervisor.on_state``; the watchdog
 (``Supervisor.check``) runs in :meth:`ControllerNode.poll` on the steady clock
-(``time.monotonic``), woken exactly at the stale deadline: last valid state +
+(``time.monotonic``), woken exactly at the stale deadline, on the newest state available
+(states already queued on /joint_states are taken first; a HOLD reason names the last
+rejection when states arrived but could not be used): last valid state +
 ``stale_periods`` · ``loop.period`` of wall time (in lockstep at least
 ``watchdog.lockstep_min``, default 0.05 s: sim time only moves with our answers and
 the lockstep plant's wall-clock pace is not bounded; 0 = the plain deadline); ``/emergency_stop``
@@ -86,11 +95,11 @@ from .. import interfaces as itf
 from ..control import ControllerState
 from ..loop import build_controller, n_steps
 from ..ros_params import RosParams, declare_extra, warn_unknown_overrides
-from ..safety import Mode, Supervisor
+from ..safety import Mode, Supervisor, stamp_problem, step_problem
 from ..trajectory import JointTrajectoryData
-from .common import (INPUT_QOS, LATCHED_QOS, SIGNAL_LATENCY_S, STREAM_QOS, CdrError, Counter,
-                     Diagnostics, EventLog, IntervalStats, JointStateDecoder, LoopNode, _Reader,
-                     make_encoder, reliable_qos, run_node, trajectory_from_msg)
+from .common import (INPUT_QOS, LATCHED_QOS, SENSOR_QOS, SIGNAL_LATENCY_S, STREAM_QOS,
+                     CdrError, Counter, Diagnostics, EventLog, IntervalStats, JointStateDecoder,
+                     LoopNode, _Reader, make_encoder, reliable_qos, run_node, trajectory_from_msg)
 
 NS = itf.NS_PER_S
 ESTOP, HOLD_LABEL, is_hold_output = itf.ESTOP, itf.HOLD_LABEL, itf.is_hold_output
@@ -197,7 +206,7 @@ class ControllerNode(LoopNode):
         self.gn_pub = self.create_publisher(JointState, itf.GAINS, STREAM_QOS)
         # per-step messages as CDR bytes (see common: "CDR fast path")
         log = self.get_logger()
-        self._cmd_enc = make_encoder('float64_array', sizes=(3,), logger=log)
+        self._cmd_enc = make_encoder('answer', logger=log)      # labelled with the stamp
         self._js_enc = make_encoder('joint_state', self.joints, (3, 3, 3), log)
         self._gn_enc = make_encoder('joint_state', self.joints, (3, 0, 3), log)
         self._decoder = JointStateDecoder()
@@ -213,6 +222,11 @@ class ControllerNode(LoopNode):
         self._names: list[str] | None = None
         self._idx = (0, 1, 2)
         self.rejected = Counter()
+        self._unusable = 0                 # states rejected since the last valid one
+        self._last_reject = ''
+        self._accepted_ns: int | None = None   # stamp and steady time of the last valid state
+        self._accepted_at: float | None = None
+        self._stale_periods = c.stale_periods
         self.trajectories = 0
         self.answered = 0
         self.busy = 0.0
@@ -256,21 +270,29 @@ class ControllerNode(LoopNode):
 
     def _reject(self, reason: str, detail: str) -> None:
         self.rejected.reject(self.get_logger(), reason, 'state', detail)
+        self._unusable += 1
+        self._last_reject = f'{reason}: {detail}'
 
     def _map_names(self, names) -> bool:
-        joints = self.joints
-        if len(names) != len(set(names)):
-            self._reject('names', f'duplicate joint names {list(names)}')
-            return False
-        missing = [j for j in joints if j not in names]
-        unknown = [n for n in names if n not in joints]
-        if missing or unknown:
+        """Map our joints to their index in ``names`` (the ros2_control way: other joints of
+        the machine are ignored; one of ours missing or given twice is an error)."""
+        missing = [j for j in self.joints if j not in names]
+        twice = [j for j in self.joints if names.count(j) > 1]
+        if missing or twice:
             self._reject('names', f'joint names {list(names)}: missing {missing}, '
-                         f'unknown {unknown}')
+                         f'given twice {twice}')
             return False
-        self._idx = tuple(names.index(j) for j in joints)
+        self._idx = tuple(names.index(j) for j in self.joints)
         self._names = list(names)
         return True
+
+    def _max_step_ns(self, now: float) -> int:
+        """Longest accepted stamp step after the last accepted state: ``stale_periods``
+        periods; in realtime plus the wall time since that state (a machine that paused)."""
+        base = self._stale_periods * self._h_ns
+        if self.lockstep or self._accepted_at is None:
+            return base
+        return base + int((now - self._accepted_at) * NS)
 
     def _on_state(self, data: bytes) -> None:
         t_in = time.perf_counter()
@@ -279,6 +301,10 @@ class ControllerNode(LoopNode):
             sec, nsec, names, pos, vel, eff = self._decoder.decode(data)
         except CdrError as exc:
             self._reject('malformed', str(exc))
+            return
+        bad = stamp_problem(sec, nsec)
+        if bad:
+            self._reject('stamp', bad)
             return
         t_ns = sec * NS + nsec
         if names != self._names and not self._map_names(names):
@@ -291,8 +317,10 @@ class ControllerNode(LoopNode):
         i0, i1, i2 = self._idx
         q = (pos[i0], pos[i1], pos[i2])
         qd = (vel[i0], vel[i1], vel[i2])
-        if not math.isfinite(q[0] + q[1] + q[2] + qd[0] + qd[1] + qd[2]):
-            self._reject('non_finite', f'position {list(q)}, velocity {list(qd)}')
+        e = (eff[i0] + eff[i1] + eff[i2]) if eff else 0.0
+        if not math.isfinite(q[0] + q[1] + q[2] + qd[0] + qd[1] + qd[2] + e):
+            self._reject('non_finite', f'position {list(q)}, velocity {list(qd)}' +
+                         (f', effort {[eff[i0], eff[i1], eff[i2]]}' if eff else ''))
             return
         core = self.core
         last = core.last_ns
@@ -304,6 +332,13 @@ class ControllerNode(LoopNode):
                 return
             restart = True          # a restarted plant: resync resets the stamp history
         now = time.monotonic()
+        if not restart:
+            bad = step_problem(t_ns, self._accepted_ns, self._max_step_ns(now))
+            if bad:
+                self._reject('stamp_jump', bad)
+                return
+        self._accepted_ns, self._accepted_at = t_ns, now
+        self._unusable = 0
         verdict = self.sup.on_state(now, q)
         self._q = q
         self._armed = True
@@ -314,7 +349,7 @@ class ControllerNode(LoopNode):
                 if self.sup.holds != self._holds_seen:
                     self._on_hold(now, publish=False)
                 if verdict == 'hold':
-                    self._answer_hold(now)
+                    self._answer_hold(now, t_ns)
                     return
                 out, ref = self._resume(now, t_ns, q, qd, restart)
         except (ValueError, ArithmeticError) as exc:     # e.g. a state far outside the model
@@ -323,7 +358,7 @@ class ControllerNode(LoopNode):
         self._ended = self.lockstep and t_ns >= self._end_ns
         if self._ended:
             self._armed = False     # the plant's last state: its exit is no fault
-        self.cmd_pub.publish(self._cmd_enc.encode(None, out.tau))
+        self.cmd_pub.publish(self._cmd_enc.encode(t_ns, out.tau))
         enc = self._js_enc.encode
         self.ref_pub.publish(enc(t_ns, *ref))
         self.sl_pub.publish(enc(t_ns, out.s, out.integral, out.switching))
@@ -406,14 +441,14 @@ class ControllerNode(LoopNode):
         self._hold_tau = tau
         self.hold_output_published += 1
 
-    def _answer_hold(self, now: float) -> None:
+    def _answer_hold(self, now: float, t_ns: int) -> None:
         """A state received in HOLD: answer it with the hold torque (law not stepped)."""
         self._hold_answers += 1
         self.hold_answered += 1
         self._next_hold_pub = now + self.period
         tau = self.core.hold_torque(self._q)
         if tau is not None:
-            self.cmd_pub.publish(self._cmd_enc.encode(None, tau))
+            self.cmd_pub.publish(self._cmd_enc.encode(t_ns, tau))
             self._hold_tau = tau
 
     def _resume(self, now: float, t_ns: int, q: tuple, qd: tuple, restart: bool):
@@ -493,6 +528,7 @@ class ControllerNode(LoopNode):
         self.core = core
         sup = self.sup                            # the supervisor keeps its mode
         sup.timeout = self._stale_timeout(p.stale_periods)
+        self._stale_periods = p.stale_periods
         sup.position_min, sup.position_max = tuple(p.position_min), tuple(p.position_max)
 
     # -- start-up and diagnostics -----------------------------------------------------------
@@ -530,8 +566,12 @@ class ControllerNode(LoopNode):
             self._waiting = f'waiting for a subscriber of {itf.COMMANDS}'
             return
         from sensor_msgs.msg import JointState
+        # lockstep: reliable (one state outstanding, none may be lost); realtime: best effort
+        # (matches reliable and best-effort publishers: a machine's joint_state_broadcaster
+        # or a sensor-data bridge; only the newest state matters)
         self.js_sub = self.create_subscription(JointState, itf.JOINT_STATES, self._on_state,
-                                               INPUT_QOS, raw=True)
+                                               INPUT_QOS if self.lockstep else SENSOR_QOS,
+                                               raw=True)
         self._waiting = ''
         self.get_logger().info(f'ready: subscribed to {itf.JOINT_STATES} ({self.mode})')
 
@@ -565,7 +605,13 @@ class ControllerNode(LoopNode):
             if now >= self._next_hold_pub:
                 self._publish_hold(now)
         elif self._armed and now - sup.last_state > sup.timeout:     # the watchdog
-            sup.check(now)
+            # judged on the newest state available: take what is queued first (a controller
+            # that was not scheduled for a while must not hold while fresh states wait)
+            if self._take_queued():
+                now = time.monotonic()
+            why = (f'{self._unusable} state(s) received but not usable, the last: '
+                   f'{self._last_reject}' if self._unusable else '')
+            sup.check(now, why)
             if sup.holds != self._holds_seen:
                 self._on_hold(now, publish=True)
         if self._event_pending and now >= self._next_event_diag:
@@ -583,6 +629,20 @@ class ControllerNode(LoopNode):
             nxt = min(nxt, sup.last_state + sup.timeout + 1e-6)     # wake at the deadline
         return max(0.0, min(nxt - now, SIGNAL_LATENCY_S))
 
+    def _take_queued(self, limit: int = 1000) -> int:
+        """Run :meth:`_on_state` on the states queued on /joint_states now (the executor
+        would run them next); returns how many there were."""
+        sub = self.js_sub
+        n = 0
+        while sub is not None and n < limit and sub.handle is not None:
+            with sub.handle:
+                got = sub.handle.take_message(sub.msg_type, True)
+            if got is None:
+                break
+            self._on_state(got[0])
+            n += 1
+        return n
+
     def _diagnostics(self, now: float) -> None:
         w = self.stats.window(time.perf_counter())
         sup = self.sup
@@ -591,8 +651,8 @@ class ControllerNode(LoopNode):
                   'answered': self.answered, 'rate_hz': w['rate'],
                   'interval_mean_ms': w['mean_ms'], 'interval_std_ms': w['std_ms'],
                   'interval_max_ms': w['max_ms'], 'rejected_total': self.rejected.total}
-        for k in ('names', 'lengths', 'non_finite', 'backwards', 'duplicate', 'malformed',
-                  'error', 'trajectory'):
+        for k in ('names', 'lengths', 'non_finite', 'stamp', 'stamp_jump', 'backwards',
+                  'duplicate', 'malformed', 'error', 'trajectory'):
             values[f'rejected_{k}'] = self.rejected.get(k, 0)
         values['law'] = self.core.law.params.law
         ev = self.hold_events.last()
