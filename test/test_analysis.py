@@ -1,5 +1,6 @@
 """Analysis: reading bags (alignment, joints by name), metrics against hand-computed values,
-E from the recorded config, figures/report and the ``excavator analyze`` command."""
+E from the recorded config (and the recorded soil force, or labelled an estimate), the run's
+expected states (missing start, gaps, end), figures/report and ``excavator analyze``."""
 from __future__ import annotations
 
 import json
@@ -22,6 +23,7 @@ from excavator_control.model import ExcavatorModel
 from excavator_control.offline import simulate, write_bag
 from excavator_control.params import JOINTS, RunConfig
 from excavator_control.soil import paper_torque
+from excavator_control.trajectory import JointTrajectoryData
 
 DT = 0.001
 
@@ -32,10 +34,16 @@ def synthetic_bag(path: Path, n: int = 1000, *, cfg: RunConfig | None = None,
                   qdd_ref: np.ndarray | None = None, tau: np.ndarray | None = None,
                   switching: np.ndarray | None = None, ks: np.ndarray | None = None,
                   omit: tuple[str, ...] = (), names: dict[str, list[str]] | None = None,
-                  drop_commands: int = 0) -> Path:
-    """A bag of n states every DT with the loop's topics; e = q_ref - q."""
+                  drop_commands: int = 0, t_ns: np.ndarray | None = None,
+                  soil: np.ndarray | None = None, plan_start_ns: int | None = None,
+                  unanswered: tuple[int, ...] = ()) -> Path:
+    """A bag of n states every DT (or stamped ``t_ns``) with the loop's topics; e = q_ref - q.
+
+    ``soil`` (n, 3): /plant/soil_force F, Ft, Fn per state (NaN rows: no message);
+    ``plan_start_ns``: a /planner/joint_trajectory stamped there; ``unanswered``: states
+    recorded on /joint_states only (no controller message)."""
     cfg = cfg or RunConfig(preset='synthetic')
-    t_ns = np.arange(n, dtype=np.int64) * itf.seconds_ns(DT)
+    t_ns = np.arange(n, dtype=np.int64) * itf.seconds_ns(DT) if t_ns is None else t_ns
     zeros = np.zeros((n, 3))
     q = np.tile([0.1, -0.6, -1.2], (n, 1)) if q is None else q
     e = zeros if e is None else e
@@ -57,10 +65,18 @@ def synthetic_bag(path: Path, n: int = 1000, *, cfg: RunConfig | None = None,
     with bagio.BagWriter(path) as bag:
         if itf.RUN_CONFIG not in omit:
             bag.write(itf.RUN_CONFIG, 0, bagio.string(cfg.to_ros_yaml()))
+        if plan_start_ns is not None:
+            bag.write(itf.TRAJECTORY, 0, bagio.joint_trajectory(JointTrajectoryData(
+                JOINTS, plan_start_ns, (0, 10**9), np.tile(q[0], (2, 1)), np.zeros((2, 3)),
+                np.zeros((2, 3)))))
         for i in range(n):
             t = int(t_ns[i])
             if itf.JOINT_STATES not in omit:
                 bag.write(itf.JOINT_STATES, t, js(itf.JOINT_STATES, i, q, qd, zeros))
+            if soil is not None and np.all(np.isfinite(soil[i])):
+                bag.write(itf.SOIL, t, bagio.vector3_stamped(t, *soil[i]))
+            if i in unanswered:
+                continue
             if itf.REFERENCE not in omit:
                 bag.write(itf.REFERENCE, t, js(itf.REFERENCE, i, q_ref, qd_ref, qdd_ref))
             if itf.SLIDING not in omit:
@@ -474,3 +490,227 @@ def test_hold_output_is_not_paired_with_states(tmp_path: Path) -> None:
     assert held.tau_alignment == 'index'
     assert np.array_equal(held.tau, run.tau)
     assert any('HOLD outputs' in x for x in held.notes)
+
+
+# -- machine runs: missing start, gaps, the plan's start, E with and without plant truth ----
+T0_NS = 1_734_000_000 * itf.NS_PER_S + 123_456_000      # a machine's clock
+H_NS = 2_000_000                                         # loop.period 2 ms
+
+
+def _machine_cfg(**sets: Any) -> RunConfig:
+    return RunConfig(preset='machine').with_overrides({'loop.period': 0.002,
+                                                       'loop.duration': 2.0, **sets})
+
+
+def _machine_states() -> np.ndarray:
+    """States k of a 2 s run at 2 ms (k = 0..1000): 0-199, 500-549 and 901-1000 not
+    analysed; 150-199 are recorded but not answered."""
+    k = np.arange(1001)
+    return k[(k >= 150) & ~((k >= 500) & (k < 550)) & (k <= 900)]
+
+
+def _machine_bag(path: Path, **kw: Any) -> tuple[Path, np.ndarray]:
+    k = _machine_states()
+    e = np.zeros((len(k), 3))
+    e[k < 550] = [0.05, -0.05, 0.05]
+    e[(k >= 550) & (k < 700)] = [0.02, -0.02, 0.02]
+    e[k >= 700] = [0.001, -0.001, 0.001]
+    unanswered = tuple(int(i) for i in np.flatnonzero(k < 200))
+    bag = synthetic_bag(path, len(k), cfg=kw.pop('cfg', _machine_cfg()), e=e,
+                        t_ns=T0_NS + k * H_NS, plan_start_ns=T0_NS, unanswered=unanswered,
+                        **kw)
+    return bag, k
+
+
+def test_missing_start_and_gap_counted_with_ranges(tmp_path: Path,
+                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    bag, _ = _machine_bag(tmp_path / 'b')
+    assert cli_main(['analyze', str(bag), '--json']) == 0
+    m = json.loads(capsys.readouterr().out)
+    st = m['states']
+    t0 = T0_NS / itf.NS_PER_S
+    assert st['plan_start_source'] == 'trajectory'
+    assert st['plan_start_s'] == pytest.approx(t0, abs=1e-6)
+    assert st['expected'] == 1001 and st['period_s'] == 0.002
+    assert (st['recorded'], st['answered'], st['analysed'], st['analysed_in_run']) == (
+        701, 651, 651, 651)
+    assert st['missing'] == 350 and st['fraction_analysed'] == pytest.approx(651 / 1001)
+    start = st['missing_at_start']
+    assert start['missing'] == 200 and (start['recorded'], start['answered']) == (50, 0)
+    assert (start['first_s'], start['last_s']) == pytest.approx((t0, t0 + 0.398), abs=1e-6)
+    gaps = st['gaps']
+    assert (gaps['count'], gaps['missing']) == (1, 50)
+    (g,) = gaps['ranges']
+    assert g['missing'] == 50 and (g['recorded'], g['answered']) == (0, 0)
+    assert (g['first_s'], g['last_s']) == pytest.approx((t0 + 1.0, t0 + 1.098), abs=1e-6)
+    end = st['missing_at_end']
+    assert end['missing'] == 100
+    assert (end['first_s'], end['last_s']) == pytest.approx((t0 + 1.802, t0 + 2.0), abs=1e-6)
+    assert (st['before_run'], st['after_run'], st['hold_outputs']) == (0, 0, 0)
+    assert m['run_length_s'] == 2.0 and m['n_states'] == 651
+    assert m['duration_s'] == pytest.approx(1.4)                  # states 200 .. 900
+    # "after settling" (1 s) counts from the plan's start: states 550..900, of which
+    # 550..699 have e = 0.02 (from the first recorded state it would be 700.. only: 0.001)
+    assert m['settle_from_s'] == pytest.approx(t0, abs=1e-6)
+    rms = math.sqrt((150 * 0.02 ** 2 + 201 * 0.001 ** 2) / 351)
+    assert _joint(m, 'rms_error_settled_rad') == pytest.approx([rms] * 3, rel=1e-9)
+    assert _joint(m, 'max_error_settled_rad') == pytest.approx([0.02] * 3, rel=1e-9)
+    # the text table says it too, every count and range
+    assert cli_main(['analyze', str(bag)]) == 0
+    text = capsys.readouterr().out
+    assert 'analysed 651 of the 1001 expected states (65.0 %' in text
+    assert f'missing at the start: 200 (t = {t0:.3f}–{t0 + 0.398:.3f} s) [50 on ' in text
+    assert (f'1 gap(s) inside the run, 50 states in all: 50 (t = {t0 + 1.0:.3f}–'
+            f'{t0 + 1.098:.3f} s)') in text
+    assert 'missing at the end (the recording covers less than the run): 100' in text
+
+
+def test_report_lists_every_gap(tmp_path: Path) -> None:
+    from excavator_control.analysis.coverage import coverage_lines
+    from excavator_control.analysis.report import markdown
+    k = np.arange(1001)
+    keep = k[k % 40 != 20]                     # 25 gaps of one state each
+    bag = synthetic_bag(tmp_path / 'b', len(keep), cfg=_machine_cfg(),
+                        t_ns=T0_NS + keep * H_NS, plan_start_ns=T0_NS)
+    m = metrics_for_bag(bag)
+    assert (m['states']['gaps']['count'], m['states']['gaps']['missing']) == (25, 25)
+    assert len(m['states']['gaps']['ranges']) == 25
+    assert m['states']['missing_at_start'] is None and m['states']['missing_at_end'] is None
+    lines = coverage_lines(m['states'], max_ranges=10)
+    assert any('25 gap(s) inside the run, 25 states in all' in x
+               and x.endswith('and 15 more (all in the JSON)') for x in lines)
+    md = markdown([m], [])
+    assert '| 976 / 1001 |' in md and '25 gap(s) inside the run' in md
+
+
+def test_plan_stamped_outside_the_states_falls_back_to_the_first_state(tmp_path: Path) -> None:
+    # a plan stamped 0 (planner.start_time) while the states carry the machine's clock
+    k = np.arange(300, 1001)
+    bag = synthetic_bag(tmp_path / 'b', len(k), cfg=_machine_cfg(), t_ns=T0_NS + k * H_NS,
+                        plan_start_ns=0)
+    st = metrics_for_bag(bag)['states']
+    assert st['plan_start_source'] == 'first state'
+    assert st['origin_s'] == pytest.approx((T0_NS + 300 * H_NS) / itf.NS_PER_S, abs=1e-6)
+    assert st['missing_at_start'] is None and st['missing_at_end']['missing'] == 300
+    assert any('outside the analysed states' in x for x in st['notes'])
+
+
+def test_period_mismatch_is_noted(tmp_path: Path) -> None:
+    # states every 2 ms, loop.period 1 ms: every step is a gap, and the note says why
+    k = np.arange(0, 2001, 2)
+    cfg = _machine_cfg(**{'loop.period': 0.001})
+    st = metrics_for_bag(synthetic_bag(tmp_path / 'b', len(k), cfg=cfg,
+                                       t_ns=T0_NS + k * 1_000_000, plan_start_ns=T0_NS))['states']
+    assert st['expected'] == 2001 and st['gaps']['count'] == 1000
+    assert any('2 ms apart (median), loop.period is 1 ms' in x for x in st['notes'])
+
+
+def _soil_cfg(form: str = 'paper') -> RunConfig:
+    return RunConfig(preset='soil').with_overrides({
+        'controller.nominal_d': 1.0, 'controller.nominal_c': 1.0, 'controller.nominal_b': 1.0,
+        'controller.nominal_g': 1.0, 'controller.nominal_soil': 0.95, 'plant.soil_scale': 1.2,
+        'soil.form': form, 'loop.duration': 2.0})
+
+
+def _schedule(cfg: RunConfig, t: np.ndarray) -> np.ndarray:
+    """(F, Ft, Fn) [N] of the soil schedule, from the printed polynomial (independent)."""
+    s = cfg.soil
+    tau = t - s.start_time
+    f = np.where((tau >= 0) & (tau <= s.duration), 1000.0 * np.polyval(s.coeffs_kn, tau), 0.0)
+    return np.stack([f, f * math.cos(s.delta), f * math.sin(s.delta)], axis=1)
+
+
+def test_bag_without_soil_force_labels_E_an_estimate(tmp_path: Path) -> None:
+    from excavator_control.analysis.figures import fig_compensation
+    from excavator_control.analysis.report import markdown
+    cfg = _soil_cfg()
+    bag, k = _machine_bag(tmp_path / 'b', cfg=cfg, q=_moving_q(len(_machine_states())))
+    run = load_run(bag)
+    assert run.soil is None
+    m = metrics(run)
+    assert m['E_source'] == 'model estimate'
+    assert 'model-based estimate (no plant truth in the bag)' in m['E_note']
+    # the estimate: the configured soil schedule at the states' times of the run
+    t = run.t
+    sched = 0.25 * np.array([paper_torque(cfg.machine, q, f[1], f[2], cfg.planner.theta_dg,
+                                          cfg.planner.theta_b)
+                             for q, f in zip(run.q, _schedule(cfg, t))])
+    np.testing.assert_allclose(model_error(run), sched, rtol=1e-9, atol=1e-6)
+    md = markdown([m], [])
+    assert 'E is a model-based estimate (no plant truth in the bag)' in md
+    assert '| model-based estimate (no plant truth in the bag) |' in md
+    svg = fig_compensation([run], 0, tmp_path / 'e.svg', 12).read_text()
+    assert 'model error E: model-based estimate (no plant truth in the bag)' in svg
+    assert 'true model error' not in svg
+
+
+def test_recorded_soil_force_is_used_for_E(tmp_path: Path) -> None:
+    """The plant's soil force started 0.47 s after the schedule: E's soil part is the recorded
+    force's torque minus the controller's nominal (scheduled) one, not the schedule's."""
+    from excavator_control.analysis.figures import fig_compensation
+    cfg = _soil_cfg()
+    n = 1001
+    q = _moving_q(n)
+    t = np.arange(n) * 0.002
+    soil = 1.2 * _schedule(cfg, t - 0.47)
+    soil[[10, 600]] = np.nan                             # two states without a soil message
+    bag = synthetic_bag(tmp_path / 'b', n, cfg=cfg, q=q, t_ns=np.arange(n) * H_NS, soil=soil)
+    run = load_run(bag)
+    m = metrics(run)
+    assert m['E_source'] == 'recorded soil force'
+    dg, tb = cfg.planner.theta_dg, cfg.planner.theta_b
+    nominal = _schedule(cfg, t)
+    expected = np.array([np.subtract(paper_torque(cfg.machine, q[i], soil[i, 1], soil[i, 2],
+                                                  dg, tb),
+                                     0.95 * np.array(paper_torque(cfg.machine, q[i],
+                                                                  nominal[i, 1], nominal[i, 2],
+                                                                  dg, tb)))
+                         for i in range(n)])
+    E = model_error(run)
+    assert np.isnan(E[[10, 600]]).all()
+    ok = np.isfinite(soil[:, 0])
+    np.testing.assert_allclose(E[ok], expected[ok], rtol=1e-9, atol=1e-6)
+    # the schedule would be far off (the test can fail)
+    estimate = 0.25 * np.array([paper_torque(cfg.machine, q[i], nominal[i, 1], nominal[i, 2],
+                                             dg, tb) for i in range(n)])
+    assert np.sqrt(np.mean((estimate[ok] - expected[ok]) ** 2)) > 1000.0
+    assert _joint(m, 'E_rms_Nm') == pytest.approx(np.sqrt(np.mean(expected[ok] ** 2, axis=0)),
+                                                  rel=1e-9)
+    assert any('E unknown at 2 state(s)' in x for x in m['notes'])
+    svg = fig_compensation([run], 0, tmp_path / 'e.svg', 12).read_text()
+    assert 'true model error E (recorded soil force' in svg and 'estimate' not in svg
+
+
+def test_recorded_soil_force_jacobian_form_equals_the_plants_arithmetic(tmp_path: Path) -> None:
+    # the recorded force is the schedule (x soil_scale): E equals the schedule's E
+    from excavator_control.loop import soil_load
+    cfg = _soil_cfg('jacobian')
+    n = 500
+    q = _moving_q(n)
+    t = np.arange(n) * 0.002
+    plant = soil_load(cfg.machine, cfg.soil, cfg.planner, cfg.plant.soil_scale)
+    soil = np.array([plant.components(x) for x in t])
+    with_soil = load_run(synthetic_bag(tmp_path / 'a', n, cfg=cfg, q=q, soil=soil,
+                                       t_ns=np.arange(n) * H_NS))
+    without = load_run(synthetic_bag(tmp_path / 'b', n, cfg=cfg, q=q, t_ns=np.arange(n) * H_NS))
+    tl = plant.torques(q.T, t).T
+    assert np.abs(tl).max() > 1e3
+    np.testing.assert_allclose(model_error(with_soil), model_error(without), rtol=1e-9,
+                               atol=1e-6)
+    np.testing.assert_allclose(model_error(with_soil), tl - 0.95 / 1.2 * tl, rtol=1e-9,
+                               atol=1e-6)
+
+
+def test_model_error_uses_the_plants_masses(tmp_path: Path) -> None:
+    # exact nominal model of `machine`, plant boom 10 % heavier, no soil: E = G_true − G
+    cfg = RunConfig(preset='m').with_overrides({
+        'controller.nominal_d': 1.0, 'controller.nominal_c': 1.0, 'controller.nominal_b': 1.0,
+        'controller.nominal_g': 1.0, 'soil.form': 'none', 'plant.mass_scale': [1.1, 1.0, 1.0]})
+    n = 50
+    q = _moving_q(n)
+    heavy = ExcavatorModel(cfg.machine.replace(m_boom=1.1 * cfg.machine.m_boom))
+    model = ExcavatorModel(cfg.machine)
+    expected = np.array([np.subtract(heavy.gravity(x), model.gravity(x)) for x in q])
+    assert np.abs(expected).max() > 100.0
+    run = load_run(synthetic_bag(tmp_path / 'b', n, cfg=cfg, q=q))
+    np.testing.assert_allclose(model_error(run), expected, rtol=1e-9, atol=1e-6)
