@@ -20,6 +20,15 @@ section        node         dataclass
 
 Shared sections are written under ``/**`` in the YAML files, so every node
 reads the same values; inside a node they are declared as ``machine.a2`` etc.
+A node also declares the sections of :data:`NODE_DECLARES` that are neither shared
+nor its own (the controller and the plant need the digging task: ``planner.start_x``
+...); :meth:`RunConfig.to_ros_yaml` writes them under that node too, so one file
+configures every node, and :func:`overrides_from_ros_yaml` refuses a file in which
+two copies of a value differ.
+
+Bounds: every parameter that reaches the machine's torque has an upper bound with
+its reason in its ``doc`` (see :data:`TAU_HI`, :data:`RATE_HI`, :data:`TORQUE_LIMIT`).
+
 This module imports no rclpy: the nodes and the offline tools use it alike.
 """
 from __future__ import annotations
@@ -177,32 +186,44 @@ class MachineParams(_Params):
     """Geometry and inertia of boom, stick and bucket (paper Section 5, from its Refs. 26-27)."""
 
     SECTION = 'machine'
-    a1: float = _f(0.05, 'offset O1->O2 (boom pivot) along x1', lo=0.0, unit='m')
-    a2: float = _f(5.16, 'boom length O2O3', lo=0.0, lo_open=True, unit='m')
-    a3: float = _f(2.59, 'stick length O3O4', lo=0.0, lo_open=True, unit='m')
-    a4: float = _f(1.33, 'bucket length O4K (tip K)', lo=0.0, lo_open=True, unit='m')
-    r2: float = _f(2.71, 'O2G2, boom centre of gravity distance', lo=0.0, unit='m')
-    r3: float = _f(0.64, 'O3G3, stick centre of gravity distance', lo=0.0, unit='m')
-    r4: float = _f(0.65, 'O4G4, bucket centre of gravity distance', lo=0.0, unit='m')
+    a1: float = _f(0.05, 'offset O1->O2 (boom pivot) along x1 (<= 30 m: beyond any excavator; '
+                   'the nominal model of the controller is built from these values too)',
+                   lo=0.0, hi=30.0, unit='m')
+    a2: float = _f(5.16, 'boom length O2O3 (<= 30 m)', lo=0.0, lo_open=True, hi=30.0, unit='m')
+    a3: float = _f(2.59, 'stick length O3O4 (<= 30 m)', lo=0.0, lo_open=True, hi=30.0,
+                   unit='m')
+    a4: float = _f(1.33, 'bucket length O4K (tip K) (<= 30 m)', lo=0.0, lo_open=True, hi=30.0,
+                   unit='m')
+    r2: float = _f(2.71, 'O2G2, boom centre of gravity distance (<= 30 m)', lo=0.0, hi=30.0,
+                   unit='m')
+    r3: float = _f(0.64, 'O3G3, stick centre of gravity distance (<= 30 m)', lo=0.0, hi=30.0,
+                   unit='m')
+    r4: float = _f(0.65, 'O4G4, bucket centre of gravity distance (<= 30 m)', lo=0.0, hi=30.0,
+                   unit='m')
     alpha2: float = _f(0.2566, 'angle G2 O2 O3', lo=-math.pi, hi=math.pi, unit='rad')
     alpha3: float = _f(0.3316, 'angle G3 O3 O4', lo=-math.pi, hi=math.pi, unit='rad')
     alpha4: float = _f(0.3944, 'angle G4 O4 K', lo=-math.pi, hi=math.pi, unit='rad')
-    m_boom: float = _f(1566.0, 'boom mass', lo=0.0, lo_open=True, unit='kg')
-    m_stick: float = _f(735.0, 'stick mass', lo=0.0, lo_open=True, unit='kg')
-    m_bucket: float = _f(432.0, 'bucket mass', lo=0.0, lo_open=True, unit='kg')
-    i_boom: float = _f(14250.6, 'boom moment of inertia about G2', lo=0.0, lo_open=True,
-                       unit='kg m^2')
-    i_stick: float = _f(727.7, 'stick moment of inertia about G3', lo=0.0, lo_open=True,
-                        unit='kg m^2')
-    i_bucket: float = _f(224.6, 'bucket moment of inertia about G4', lo=0.0, lo_open=True,
-                         unit='kg m^2')
-    b_boom: float = _f(0.0, 'viscous friction of the boom joint (paper gives no value: 0)',
-                       lo=0.0, unit='N m s/rad')
-    b_stick: float = _f(0.0, 'viscous friction of the stick joint (paper gives no value: 0)',
-                        lo=0.0, unit='N m s/rad')
-    b_bucket: float = _f(0.0, 'viscous friction of the bucket joint (paper gives no value: 0)',
-                         lo=0.0, unit='N m s/rad')
-    g: float = _f(9.8, 'gravity; z axis points up', lo=0.0, unit='m/s^2')
+    m_boom: float = _f(1566.0, 'boom mass (<= 1e5 kg: beyond the attachment of the largest '
+                       'mining shovels)', lo=0.0, lo_open=True, hi=1e5, unit='kg')
+    m_stick: float = _f(735.0, 'stick mass (<= 1e5 kg)', lo=0.0, lo_open=True, hi=1e5,
+                        unit='kg')
+    m_bucket: float = _f(432.0, 'bucket mass (<= 1e5 kg)', lo=0.0, lo_open=True, hi=1e5,
+                         unit='kg')
+    i_boom: float = _f(14250.6, 'boom moment of inertia about G2 (<= 1e7 kg m^2: 1e5 kg at '
+                       '10 m)', lo=0.0, lo_open=True, hi=1e7, unit='kg m^2')
+    i_stick: float = _f(727.7, 'stick moment of inertia about G3 (<= 1e7 kg m^2)', lo=0.0,
+                        lo_open=True, hi=1e7, unit='kg m^2')
+    i_bucket: float = _f(224.6, 'bucket moment of inertia about G4 (<= 1e7 kg m^2)', lo=0.0,
+                         lo_open=True, hi=1e7, unit='kg m^2')
+    b_boom: float = _f(0.0, 'viscous friction of the boom joint (paper gives no value: 0; '
+                       '<= 1e7: 1e6 N m, the bound of any joint, at 0.1 rad/s)', lo=0.0,
+                       hi=1e7, unit='N m s/rad')
+    b_stick: float = _f(0.0, 'viscous friction of the stick joint (paper gives no value: 0; '
+                        '<= 1e7)', lo=0.0, hi=1e7, unit='N m s/rad')
+    b_bucket: float = _f(0.0, 'viscous friction of the bucket joint (paper gives no value: 0; '
+                         '<= 1e7)', lo=0.0, hi=1e7, unit='N m s/rad')
+    g: float = _f(9.8, 'gravity; z axis points up (<= 20: no site has twice Earth\'s)', lo=0.0,
+                  hi=20.0, unit='m/s^2')
 
 
 @dataclass(frozen=True)
@@ -214,7 +235,9 @@ class SoilParams(_Params):
                    choices=('paper', 'jacobian', 'none'))
     coeffs_kn: tuple[float, ...] = _f(
         (1.2752e-2, -6.2159e-1, 7.0881, -30.5077, 46.3161, -1.8052),
-        'F(t) polynomial coefficients in kN, highest power first (paper Section 5)')
+        'F(t) polynomial coefficients in kN, highest power first (paper Section 5; each '
+        '|c| <= 1e4: the controller compensates 0.95 F, and the paper\'s largest is 46)',
+        lo=-1e4, hi=1e4)
     delta: float = _f(0.1, 'angle of F to the task surface: Ft = F cos(delta), Fn = F sin(delta)',
                       lo=-math.pi, hi=math.pi, unit='rad')
     duration: float = _f(6.0, 'F(t) acts for 0 <= t - start_time <= duration, zero outside',
@@ -241,10 +264,11 @@ class TaskParams(_Params):
     """Straight-line digging task of the bucket tip K (paper Section 3 and 5)."""
 
     SECTION = 'planner'
-    start_x: float = _f(7.3, 'tip start x1', unit='m')
-    start_z: float = _f(-1.74, 'tip start z1 (z up)', unit='m')
-    end_x: float = _f(4.3, 'tip end x1', unit='m')
-    end_z: float = _f(-1.74, 'tip end z1 (z up)', unit='m')
+    start_x: float = _f(7.3, 'tip start x1 (within +-50 m: beyond any reach)', lo=-50.0,
+                        hi=50.0, unit='m')
+    start_z: float = _f(-1.74, 'tip start z1 (z up; within +-50 m)', lo=-50.0, hi=50.0, unit='m')
+    end_x: float = _f(4.3, 'tip end x1 (within +-50 m)', lo=-50.0, hi=50.0, unit='m')
+    end_z: float = _f(-1.74, 'tip end z1 (z up; within +-50 m)', lo=-50.0, hi=50.0, unit='m')
     slope: float = _f(0.0, 'slope k of the task surface; the line must lie on it', lo=-10.0,
                       hi=10.0)
     theta_dg: float = _f(math.pi / 6, 'digging angle (bucket bottom to surface)', unit='rad')
@@ -284,46 +308,89 @@ class TaskParams(_Params):
                 f'but slope k = {self.slope}')
 
 
+#: Bounds of the controller's parameters (the reasons are in each field's ``doc``).
+#: TAU_HI: no joint of a 20 t excavator exerts more than 1e6 N m (twice the boom's
+#: capability, see ``torque_limit``): a gain whose product with a unit error (1 rad,
+#: 1 rad/s, 1 rad s) is beyond it is no longer a control gain but a switch.
+TAU_HI = 1e6
+#: RATE_HI: the fastest rate of a discrete update at the 1 ms control period: a time
+#: constant below one period is not resolved (Euler steps of dx/dt = -r x diverge for
+#: r dt > 2)
+RATE_HI = 1000.0
+#: TORQUE_LIMIT: per joint |tau| a 20 t excavator can exert: the cylinder force at the
+#: 35 MPa relief pressure times its moment arm about the joint (boom: two 140 mm bores at
+#: ~0.5 m; stick: 150 mm at ~0.4 m; bucket: 130 mm at ~0.32 m, via the linkage)
+TORQUE_LIMIT = (500e3, 250e3, 150e3)
+
+
 @dataclass(frozen=True)
 class ControllerParams(_Params):
-    """SMC / ASMC of paper Section 4 with the Section 5 gains, plus named options."""
+    """SMC / ASMC of paper Section 4 with the Section 5 gains, plus named options.
+
+    Every value that reaches the commanded torque is bounded (``lo``/``hi``), with the
+    reason in its ``doc``; the output itself is bounded by the finite ``torque_limit``.
+    """
 
     SECTION = 'controller'
     law: str = _f('smc', "'smc': Ks sign(s) with constant Ks; 'asmc': Ks Phi(s), "
                   "dKs/dt = Gamma s Phi(s)", choices=('smc', 'asmc'))
     joints: tuple[str, ...] = _f(JOINTS, 'order of the effort command values',
                                  read_only=True)
-    lambda_: tuple[float, ...] = _f((5.0, 5.0, 5.0), 'Lambda, sliding surface s = de + Lambda e',
-                                    lo=0.0, lo_open=True, unit='1/s')
-    kp: tuple[float, ...] = _f((100.0, 100.0, 100.0), 'Kp', lo=0.0, unit='N m s/rad')
-    ki: tuple[float, ...] = _f((100.0, 100.0, 100.0), 'Ki', lo=0.0, unit='N m/rad')
-    ks: tuple[float, ...] = _f((20000.0, 1500.0, 1200.0), 'SMC switching gain Ks', lo=0.0,
-                               unit='N m')
-    gamma: tuple[float, ...] = _f((1.5e6, 1e5, 1e5), 'ASMC adaptation rate Gamma', lo=0.0)
+    lambda_: tuple[float, ...] = _f((5.0, 5.0, 5.0), 'Lambda, sliding surface s = de + Lambda e '
+                                    '(<= 1000: the surface time constant 1/Lambda must not be '
+                                    'shorter than the 1 ms period)', lo=0.0, lo_open=True,
+                                    hi=RATE_HI, unit='1/s')
+    kp: tuple[float, ...] = _f((100.0, 100.0, 100.0), 'Kp (<= 1e6: at 1 rad/s of s it commands '
+                               'the 1e6 N m bound of any joint; dt Kp / D > 2 is unstable at '
+                               '1 ms for the bucket, D ~ 400 kg m^2)', lo=0.0, hi=TAU_HI,
+                               unit='N m s/rad')
+    ki: tuple[float, ...] = _f((100.0, 100.0, 100.0), 'Ki (<= 1e6: at 1 rad s of int s it '
+                               'commands the 1e6 N m bound of any joint)', lo=0.0, hi=TAU_HI,
+                               unit='N m/rad')
+    ks: tuple[float, ...] = _f((20000.0, 1500.0, 1200.0), 'SMC switching gain Ks (<= 1e6 N m: '
+                               'a torque, beyond what any joint of the machine exerts)',
+                               lo=0.0, hi=TAU_HI, unit='N m')
+    gamma: tuple[float, ...] = _f((1.5e6, 1e5, 1e5), 'ASMC adaptation rate Gamma (<= 1e9, '
+                                  '~700x the paper: beyond, at |s| = 0.1 rad/s and a saturated '
+                                  'Phi, Ks grows by more than 1e5 N m per 1 ms period)', lo=0.0,
+                                  hi=1e9)
     estimate_gain: tuple[float, ...] = _f(
         (0.0, 0.0, 0.0), 'conditional integrator: a signed estimate Ê of E with dÊ/dt = '
-        'estimate_gain * Ks Phi(s), added to the torque (paper: 0, off)', lo=0.0, unit='1/s')
+        'estimate_gain * Ks Phi(s), added to the torque (paper: 0, off; <= 1000: a time '
+        'constant not shorter than the 1 ms period)', lo=0.0, hi=RATE_HI, unit='1/s')
     estimate_window: float = _f(4.0, 'Ê integrates only while slope*|s|/2 < estimate_window '
                                 '(within a few boundary-layer widths)', lo=0.0, lo_open=True)
-    ks0: tuple[float, ...] = _f((0.0, 0.0, 0.0), 'ASMC initial Ks (paper: 0)', lo=0.0,
-                                unit='N m')
-    sigmoid_slope: float = _f(1.0, 'Phi(s) = 2/(1+exp(-slope*s)) - 1 (paper: 1)', lo=0.0,
-                              lo_open=True)
+    ks0: tuple[float, ...] = _f((0.0, 0.0, 0.0), 'ASMC initial Ks (paper: 0; <= 1e6 N m and '
+                                '<= ks_max: a torque, see ks)', lo=0.0, hi=TAU_HI, unit='N m')
+    sigmoid_slope: float = _f(1.0, 'Phi(s) = 2/(1+exp(-slope*s)) - 1 (paper: 1; <= 1e6: a '
+                              'boundary layer 2/slope below 2e-6 rad/s is sign(s), use law smc)',
+                              lo=0.0, lo_open=True, hi=1e6)
     slope_margin: float = _f(0.0, 'if > 0, limit the sigmoid slope per step so the discrete '
                              'loop gain dt*Ks*slope/(2*D_eff) <= 1/slope_margin (paper: 0, off)',
                              lo=0.0)
-    leakage: float = _f(0.0, 'sigma-modification: dKs/dt -= leakage*(Ks - ks0) (paper: 0)',
-                        lo=0.0, unit='1/s')
+    leakage: float = _f(0.0, 'sigma-modification: dKs/dt -= leakage*(Ks - ks0) (paper: 0; '
+                        '<= 1000: leakage * dt > 2 makes the discrete Ks update diverge)',
+                        lo=0.0, hi=RATE_HI, unit='1/s')
     dead_zone: tuple[float, ...] = _f((0.0, 0.0, 0.0), 'no adaptation of Ks while |s| <= '
                                       'dead_zone (paper: 0)', lo=0.0, unit='rad/s')
-    ks_max: tuple[float, ...] = _f((math.inf,) * 3, 'upper bound of adaptive Ks (paper: none)',
-                                   lo=0.0, allow_inf=True, unit='N m')
-    integral_limit: tuple[float, ...] = _f((math.inf,) * 3, 'bound of |int s dt| (paper: none)',
-                                           lo=0.0, lo_open=True, allow_inf=True, unit='rad')
-    torque_limit: tuple[float, ...] = _f((math.inf,) * 3, 'per-joint |tau| limit (paper: none)',
-                                         lo=0.0, lo_open=True, allow_inf=True, unit='N m')
+    ks_max: tuple[float, ...] = _f((math.inf,) * 3, 'upper bound of adaptive Ks (paper: none; '
+                                   '.inf allowed: Ks is the law\'s memory, what it commands is '
+                                   'bounded by the finite torque_limit)', lo=0.0,
+                                   allow_inf=True, unit='N m')
+    integral_limit: tuple[float, ...] = _f((math.inf,) * 3, 'bound of |int s dt| (paper: none; '
+                                           '.inf allowed: the integral is the law\'s memory, '
+                                           'what it commands is bounded by the finite '
+                                           'torque_limit)', lo=0.0, lo_open=True,
+                                           allow_inf=True, unit='rad')
+    torque_limit: tuple[float, ...] = _f(
+        TORQUE_LIMIT, 'per-joint |tau| limit of every output (law and HOLD): a 20 t '
+        "excavator's capability, cylinder force at the 35 MPa relief pressure times the "
+        'moment arm (boom, stick, bucket: 500, 250, 150 kN m; the paper runs peak at 137, 38, '
+        '23 kN m); finite, <= 1e6 N m', lo=0.0, lo_open=True, hi=TAU_HI, unit='N m')
     stale_periods: int = _f(3, 'HOLD when no valid /joint_states for this many periods '
-                            '(wall clock)', lo=1, hi=100000)
+                            '(wall clock; <= 10000, 10 s at 1 ms: longer is a watchdog switched '
+                            'off while the machine acts on its last command unobserved)', lo=1,
+                            hi=10000)
     hold_output: str = _f('pose', "torque in HOLD: 'pose' (hold the pose where HOLD began: "
                           "nominal gravity and soil compensation plus the PD hold_kp/hold_kd "
                           "on that pose, within torque_limit), 'gravity' (nominal G0 at the "
@@ -331,34 +398,46 @@ class ControllerParams(_Params):
                           "machine's own watchdog acts)",
                           choices=('pose', 'gravity', 'zero', 'silent'))
     hold_kp: tuple[float, ...] = _f((2.0e6, 1.0e6, 2.0e5), "hold_output 'pose': stiffness of "
-                                    'the PD on the pose where HOLD began', lo=0.0, hi=1e8,
-                                    unit='N m/rad')
+                                    'the PD on the pose where HOLD began (<= 1e8: its torque '
+                                    'is bounded by torque_limit; 1e8 reaches 1e6 N m at 10 '
+                                    'mrad)', lo=0.0, hi=1e8, unit='N m/rad')
     hold_kd: tuple[float, ...] = _f((4.0e5, 1.0e5, 2.0e4), "hold_output 'pose': damping of "
-                                    'the PD on the pose where HOLD began', lo=0.0, hi=1e7,
+                                    'the PD on the pose where HOLD began (<= 1e7: 1e7 reaches '
+                                    '1e6 N m at 0.1 rad/s)', lo=0.0, hi=1e7,
                                     unit='N m s/rad')
     resume_blend: float = _f(0.5, 'on leaving HOLD, blend the reference from the measured '
-                             'state back onto the plan over this time', lo=0.0, hi=10.0,
+                             'state back onto the plan over this time (0: back onto the plan '
+                             'at once; <= 10 s, longer than the dig)', lo=0.0, hi=10.0,
                              unit='s')
     start_blend: float = _f(0.5, 'realtime: at activation and at a late start the reference '
                             'begins at the measured pose and blends into the plan over this '
-                            'time', lo=0.0, hi=10.0, unit='s')
+                            'time (<= 10 s, longer than the dig)', lo=0.0, hi=10.0, unit='s')
     velocity_max: tuple[float, ...] = _f((1.0, 1.0, 2.0), 'a trajectory with a point velocity '
-                                         'beyond this is refused', lo=0.0, lo_open=True,
-                                         hi=10.0, unit='rad/s')
+                                         'beyond this is refused (<= 10 rad/s, beyond any '
+                                         'excavator joint; the paper plan peaks at 0.10, 0.37, '
+                                         '0.27 rad/s)', lo=0.0, lo_open=True, hi=10.0,
+                                         unit='rad/s')
     acceleration_max: tuple[float, ...] = _f((5.0, 5.0, 10.0), 'a trajectory with a point '
-                                             'acceleration beyond this is refused', lo=0.0,
-                                             lo_open=True, hi=100.0, unit='rad/s^2')
+                                             'acceleration beyond this is refused (<= 100 '
+                                             'rad/s^2; the paper plan peaks at 0.13, 0.61, '
+                                             '0.50 rad/s^2)', lo=0.0, lo_open=True, hi=100.0,
+                                             unit='rad/s^2')
     position_min: tuple[float, ...] = _f((-2 * math.pi,) * 3, 'joint-angle lower limits: HOLD '
-                                         'beyond them', lo=-2 * math.pi, hi=2 * math.pi,
-                                         unit='rad')
+                                         'beyond them (within [-2 pi, 2 pi]: one turn either '
+                                         'way, the model is not periodic)', lo=-2 * math.pi,
+                                         hi=2 * math.pi, unit='rad')
     position_max: tuple[float, ...] = _f((2 * math.pi,) * 3, 'joint-angle upper limits: HOLD '
-                                         'beyond them', lo=-2 * math.pi, hi=2 * math.pi,
+                                         'beyond them (within [-2 pi, 2 pi], above '
+                                         'position_min)', lo=-2 * math.pi, hi=2 * math.pi,
                                          unit='rad')
-    nominal_d: float = _f(0.9, 'D0 = nominal_d * D (paper: 0.9)', lo=0.0)
-    nominal_c: float = _f(0.9, 'C0 = nominal_c * C (paper: 0.9)', lo=0.0)
-    nominal_g: float = _f(0.9, 'G0 = nominal_g * G (paper: 0.9)', lo=0.0)
-    nominal_b: float = _f(0.0, 'B0 = nominal_b * B (paper: friction neglected, 0)', lo=0.0)
-    nominal_soil: float = _f(0.95, 'tau_L0 = nominal_soil * tau_L (paper: 0.95)', lo=0.0)
+    nominal_d: float = _f(0.9, 'D0 = nominal_d * D (paper: 0.9; <= 2: a nominal model, not '
+                          'another machine)', lo=0.0, hi=2.0)
+    nominal_c: float = _f(0.9, 'C0 = nominal_c * C (paper: 0.9; <= 2)', lo=0.0, hi=2.0)
+    nominal_g: float = _f(0.9, 'G0 = nominal_g * G (paper: 0.9; <= 2)', lo=0.0, hi=2.0)
+    nominal_b: float = _f(0.0, 'B0 = nominal_b * B (paper: friction neglected, 0; <= 2)',
+                          lo=0.0, hi=2.0)
+    nominal_soil: float = _f(0.95, 'tau_L0 = nominal_soil * tau_L (paper: 0.95; <= 2)', lo=0.0,
+                             hi=2.0)
 
     def _check(self) -> None:
         bad = [j for j in range(3) if self.position_min[j] >= self.position_max[j]]
@@ -368,6 +447,10 @@ class ControllerParams(_Params):
         if len(set(self.joints)) != len(self.joints):
             raise ParameterError(f'controller.joints: names must be unique, got '
                                  f'{list(self.joints)}')
+        bad = [j for j in range(3) if self.ks0[j] > self.ks_max[j]]
+        if bad:
+            raise ParameterError(f'controller: ks0 must not exceed ks_max for joints '
+                                 f'{[self.joints[j] for j in bad]}')
 
 
 @dataclass(frozen=True)
@@ -382,21 +465,27 @@ class PlantParams(_Params):
                                              read_only=True)
     initial_velocity: tuple[float, ...] = _f((0.0, 0.0, 0.0), 'initial joint rates (at rest)',
                                              lo=-10.0, hi=10.0, unit='rad/s', read_only=True)
-    substeps: int = _f(1, 'RK4 steps per control period', lo=1, hi=1000)
-    soil_scale: float = _f(1.0, 'true soil force = soil_scale * F(t)', lo=0.0)
+    substeps: int = _f(1, 'RK4 steps per control period (<= 1000: the cost of a step grows '
+                       'with it, 1000 RK4 steps per period cannot keep a 1 ms realtime loop)',
+                       lo=1, hi=1000)
+    soil_scale: float = _f(1.0, 'true soil force = soil_scale * F(t) (<= 10)', lo=0.0,
+                           hi=10.0)
     mass_scale: tuple[float, ...] = _f((1.0, 1.0, 1.0), 'true masses of boom, stick, bucket = '
-                                       'mass_scale * machine masses (robustness studies)',
-                                       lo=0.0, lo_open=True)
+                                       'mass_scale * machine masses (robustness studies; <= 10)',
+                                       lo=0.0, lo_open=True, hi=10.0)
     inertia_scale: tuple[float, ...] = _f((1.0, 1.0, 1.0), 'true inertias = inertia_scale * '
-                                          'machine inertias (robustness studies)', lo=0.0,
-                                          lo_open=True)
-    noise_q: float = _f(0.0, 'std of Gaussian noise on the measured joint angles', lo=0.0,
-                        unit='rad')
-    noise_qd: float = _f(0.0, 'std of Gaussian noise on the measured joint rates', lo=0.0,
+                                          'machine inertias (robustness studies; <= 10)', lo=0.0,
+                                          lo_open=True, hi=10.0)
+    noise_q: float = _f(0.0, 'std of Gaussian noise on the measured joint angles (<= 0.1 rad: '
+                        'beyond, a broken encoder, not noise)', lo=0.0, hi=0.1, unit='rad')
+    noise_qd: float = _f(0.0, 'std of Gaussian noise on the measured joint rates (<= 1 rad/s: '
+                         'the arm\'s own rates are below 1 rad/s)', lo=0.0, hi=1.0,
                          unit='rad/s')
     noise_seed: int = _f(0, 'seed of the measurement noise', lo=0)
-    max_rate: float = _f(50.0, 'a joint rate above this means divergence: the plant stops',
-                         lo=0.0, lo_open=True, unit='rad/s')
+    max_rate: float = _f(50.0, 'a joint rate above this means divergence: the plant stops '
+                         '(<= 100 rad/s: an excavator joint moves below ~1.5 rad/s; at 100 '
+                         'rad/s a 1 ms step turns a joint 0.1 rad)', lo=0.0, lo_open=True,
+                         hi=100.0, unit='rad/s')
 
 
 SECTIONS: dict[str, type[_Params]] = {
@@ -404,7 +493,21 @@ SECTIONS: dict[str, type[_Params]] = {
     'planner': TaskParams, 'controller': ControllerParams, 'plant': PlantParams,
 }
 SHARED = ('machine', 'soil', 'loop')
+#: each node's own section (YAML ``<node>: ros__parameters:``, declared without prefix)
 NODE_SECTIONS = {'planner': 'planner', 'controller': 'controller', 'plant': 'plant'}
+#: every section each node declares: the shared ones, the others' with their section
+#: name as prefix (``planner.theta_dg`` in the controller), its own without prefix
+NODE_DECLARES: dict[str, tuple[str, ...]] = {
+    'planner': (*SHARED, 'planner'),
+    # the soil load acts along the task line, at the task's angles
+    'controller': (*SHARED, 'planner', 'controller'),
+    'plant': (*SHARED, 'planner', 'plant'),
+}
+
+
+def node_borrowed(node: str) -> tuple[str, ...]:
+    """The sections ``node`` declares that are neither shared nor its own (``planner``)."""
+    return tuple(k for k in NODE_DECLARES[node] if k not in SHARED and k != NODE_SECTIONS[node])
 
 
 @dataclass(frozen=True)
@@ -423,12 +526,25 @@ class RunConfig:
         return {name: getattr(self, name).to_dict() for name in SECTIONS}
 
     def to_ros_yaml(self) -> str:
-        """The whole configuration as a ROS 2 parameter file (``/**`` for shared sections)."""
+        """The whole configuration as one ROS 2 parameter file for every node.
+
+        Shared sections under ``/**``; each node's own section under its name, followed by
+        a copy of every other section it declares (:func:`node_borrowed`: the task under
+        ``controller: planner:`` and ``plant: planner:``).
+        """
         shared = {name: getattr(self, name).to_dict() for name in SHARED}
         doc: dict[str, Any] = {'/**': {'ros__parameters': shared}}
         for node, section in NODE_SECTIONS.items():
-            doc[node] = {'ros__parameters': getattr(self, section).to_dict()}
-        head = f'# excavator_control run configuration (preset: {self.preset or "-"})\n'
+            body = getattr(self, section).to_dict()
+            for other in node_borrowed(node):
+                body[other] = getattr(self, other).to_dict()
+            doc[node] = {'ros__parameters': body}
+        head = (f'# excavator_control run configuration (preset: {self.preset or "-"}); '
+                f'one file for every node\n')
+        for other in dict.fromkeys(o for n in NODE_SECTIONS for o in node_borrowed(n)):
+            nodes = [n for n in NODE_SECTIONS if other in node_borrowed(n)]
+            head += (f'# {other}: also under {" and ".join(nodes)} (declared there as '
+                     f'{other}.*): change every copy, or use excavator params --set\n')
         return head + yaml.safe_dump(doc, sort_keys=False, default_flow_style=None)
 
     def with_overrides(self, overrides: Mapping[str, Any]) -> 'RunConfig':
@@ -456,10 +572,26 @@ def _flatten(d: Mapping[str, Any], prefix: str = '') -> dict[str, Any]:
 
 
 def overrides_from_ros_yaml(doc: Mapping[str, Any]) -> dict[str, Any]:
-    """Turn a ROS 2 parameter file into ``{'section.name': value}``."""
+    """Turn a ROS 2 parameter file into ``{'section.name': value}``.
+
+    A value may appear in several places (``planner: theta_dg`` and the copies under
+    ``controller: planner:`` and ``plant: planner:``; a shared one under ``/**`` and a
+    node): the copies must agree, since each node reads its own; differing copies are
+    refused, naming both places.
+    """
     out: dict[str, Any] = {}
+    where: dict[str, str] = {}
     if not isinstance(doc, Mapping):
         raise ParameterError('parameter file: expected a mapping of node names')
+
+    def put(key: str, value: Any, place: str) -> None:
+        if key in out and not _same(out[key], value):
+            raise ParameterError(
+                f'parameter file: {key} is {out[key]!r} under {where[key]} but {value!r} '
+                f'under {place}; every node must read the same value')
+        out.setdefault(key, value)
+        where.setdefault(key, place)
+
     for node, body in doc.items():
         if not isinstance(body, Mapping) or 'ros__parameters' not in body:
             raise ParameterError(f'parameter file: {node!r} has no ros__parameters')
@@ -470,17 +602,27 @@ def overrides_from_ros_yaml(doc: Mapping[str, Any]) -> dict[str, Any]:
                 if k.partition('.')[0] not in SHARED:
                     raise ParameterError(
                         f'parameter file: /** may only hold {list(SHARED)}, got {k!r}')
-                out[k] = v
+                put(k, v, '/**')
         elif node_name in NODE_SECTIONS:
+            prefixed = (*SHARED, *node_borrowed(node_name))
             for k, v in params.items():
-                if k.partition('.')[0] in SHARED:
-                    out[k] = v
+                if k.partition('.')[0] in prefixed:
+                    put(k, v, node_name)
                 else:
-                    out[f'{NODE_SECTIONS[node_name]}.{k}'] = v
+                    put(f'{NODE_SECTIONS[node_name]}.{k}', v, node_name)
         else:
             raise ParameterError(
                 f'parameter file: unknown node {node!r}; expected /** or {list(NODE_SECTIONS)}')
     return out
+
+
+def _same(a: Any, b: Any) -> bool:
+    """Two YAML values equal as parameters (lists and tuples alike, 1 == 1.0, nan == nan)."""
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
+    if isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b):
+        return True
+    return bool(a == b)
 
 
 def preset_path(name: str) -> Path:

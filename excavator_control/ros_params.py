@@ -15,10 +15,24 @@ nothing is repeated here:
 
 Values are read into the dataclass, so validation is the dataclass's own
 (:class:`~excavator_control.params.ParameterError` names the parameter and the
-reason). At run time :class:`RosParams` registers an ``on_set_parameters``
-callback that builds *new* dataclasses with all the changes of one request
-applied at once and hands them to the node, which swaps its core objects; any
-error refuses the whole request with the reason in ``SetParametersResult``.
+bound or reason). Arrays have no ROS range (ROS ranges apply to scalars only): their
+bounds are the dataclass's, checked in the callback, and stated in
+``additional_constraints``.
+
+At run time :class:`RosParams` registers an ``on_set_parameters`` callback that
+builds *new* dataclasses with all the parameters rclpy hands it applied at once
+(cross-field checks included) and hands them to the node, which swaps its core
+objects; any error refuses what it was handed, with the reason in
+``SetParametersResult``. What rclpy hands it (rclpy 7.1.5, ``parameter_service.py``):
+
+* ``SetParametersAtomically``: the whole request in one call: all or nothing;
+* ``SetParameters``: one call per parameter, in the order of the request, each
+  validated against the values in force (including the ones applied before it in the
+  same request) and applied or refused on its own: a request may be applied in part,
+  and ``results[i]`` says which. ``ros2 param set`` and ``ros2 param load`` use it.
+  Changes that must hold together (``position_min`` with ``position_max``, a sloped
+  line's ``end_z`` with ``slope``) go through ``SetParametersAtomically``
+  (``rclpy.parameter_client.AsyncParameterClient.set_parameters_atomically``).
 
 Integers where a double is expected (``kp: [100, 100, 100]`` in a hand-written
 file, ``ros2 param set /controller kp "[50, 50, 50]"``) are converted, as the
@@ -35,22 +49,19 @@ import dataclasses
 import math
 from typing import Any, Callable, Mapping
 
-from .params import ControllerParams, ParameterError, RunConfig, _Params
+from .params import NODE_DECLARES, ControllerParams, ParameterError, RunConfig, _Params
 
 INT64_MIN = -(2 ** 63)
 INT64_MAX = 2 ** 63 - 1
 
-#: Which dataclass sections each node declares: {key: (parameter prefix, dataclass)}.
-#: The shared sections come from ``/**`` of the run's parameter file, the node's own
+#: Which dataclass sections each node declares (:data:`params.NODE_DECLARES`). The
+#: shared sections come from ``/**`` of the run's parameter file, the node's own
 #: section from ``<node>: ros__parameters:``. The controller and the plant also need
 #: the digging task (the soil load acts along the task line, at the task's angles):
-#: they declare it as ``planner.*``; the launcher passes it (see
+#: they declare it as ``planner.*``, read from ``controller: ros__parameters: planner:``
+#: (:meth:`RunConfig.to_ros_yaml` writes it there; the launcher passes it again, see
 #: :func:`node_extra_parameters`).
-NODE_SECTIONS: dict[str, tuple[str, ...]] = {
-    'planner': ('machine', 'soil', 'loop', 'planner'),
-    'controller': ('machine', 'soil', 'loop', 'planner', 'controller'),
-    'plant': ('machine', 'soil', 'loop', 'planner', 'plant'),
-}
+NODE_SECTIONS: dict[str, tuple[str, ...]] = NODE_DECLARES
 
 
 def _ros_types():
@@ -156,8 +167,8 @@ class RosParams:
     @classmethod
     def for_node(cls, node, role: str) -> 'RosParams':
         """The sections of ``role`` (planner, controller, plant), see :data:`NODE_SECTIONS`."""
-        from .params import SECTIONS
-        own = {'planner': 'planner', 'controller': 'controller', 'plant': 'plant'}[role]
+        from .params import NODE_SECTIONS as OWN, SECTIONS
+        own = OWN[role]
         sections = {}
         for key in NODE_SECTIONS[role]:
             prefix = '' if key == own else f'{key}.'

@@ -4,13 +4,16 @@ from __future__ import annotations
 import dataclasses
 import math
 import re
+import time
 from pathlib import Path
 from typing import Any, Callable
 
 import pytest
 import yaml
+from rosfixtures import collector, procs  # noqa: F401 - fixtures of the node tests
 
-from excavator_control.params import (JOINTS, SECTIONS, ControllerParams, LoopParams,
+from excavator_control.params import (JOINTS, NODE_DECLARES, NODE_SECTIONS, SECTIONS,
+                                      TORQUE_LIMIT, ControllerParams, LoopParams,
                                       MachineParams, ParameterError, PlantParams, RunConfig,
                                       SoilParams, TaskParams, load_preset,
                                       overrides_from_ros_yaml, parse_set)
@@ -38,7 +41,7 @@ def test_paper_presets(name: str, law: str) -> None:
     assert (c.nominal_d, c.nominal_c, c.nominal_g, c.nominal_soil) == (0.9, 0.9, 0.9, 0.95)
     assert c.nominal_b == 0.0
     assert c.ks_max == (math.inf,) * 3 and c.integral_limit == (math.inf,) * 3
-    assert c.torque_limit == (math.inf,) * 3
+    assert c.torque_limit == TORQUE_LIMIT == (500e3, 250e3, 150e3)
     assert cfg.plant.initial_position == (0.1, -0.6, -1.2)
     assert cfg.plant.initial_velocity == (0.0, 0.0, 0.0)
     assert cfg.plant.soil_scale == 1.0
@@ -206,6 +209,10 @@ def test_ros_yaml_round_trip() -> None:
     assert set(doc) == {'/**', 'planner', 'controller', 'plant'}
     assert set(doc['/**']['ros__parameters']) == {'machine', 'soil', 'loop'}
     assert doc['controller']['ros__parameters']['kp'] == [1.5, 2.5, 3.5]
+    # the task is written under every node that declares it (planner.* in controller, plant)
+    for node in ('controller', 'plant'):
+        assert doc[node]['ros__parameters']['planner'] == cfg.planner.to_dict()
+    assert doc['planner']['ros__parameters']['theta_dg'] == 0.6
     back = RunConfig(preset=cfg.preset).with_overrides(overrides_from_ros_yaml(doc))
     assert back == cfg
     assert back != load_preset('paper_asmc')          # the overrides really survived
@@ -227,6 +234,24 @@ def test_overrides_from_ros_yaml_node_sections() -> None:
     assert overrides_from_ros_yaml(doc) == {'machine.a2': 5.0, 'loop.period': 0.01,
                                             'controller.kp': [1, 2, 3], 'soil.delta': 0.2,
                                             'plant.substeps': 2}
+
+
+def test_overrides_from_ros_yaml_copies_must_agree() -> None:
+    """Each node reads its own copy: a file whose copies differ is refused, naming both."""
+    doc = yaml.safe_load(RunConfig().with_overrides({'planner.theta_dg': 0.6}).to_ros_yaml())
+    assert overrides_from_ros_yaml(doc)['planner.theta_dg'] == 0.6
+    doc['plant']['ros__parameters']['planner']['theta_dg'] = 0.5
+    with pytest.raises(ParameterError, match=r'^parameter file: planner\.theta_dg is 0\.6 under '
+                       r'planner but 0\.5 under plant; every node must read the same value$'):
+        overrides_from_ros_yaml(doc)
+    doc = {'/**': {'ros__parameters': {'soil': {'delta': 0.1}}},
+           'controller': {'ros__parameters': {'soil': {'delta': 0.2}}}}
+    with pytest.raises(ParameterError, match=r'soil\.delta is 0\.1 under /\*\* but 0\.2 under '
+                       r'controller'):
+        overrides_from_ros_yaml(doc)
+    same = {'/**': {'ros__parameters': {'soil': {'coeffs_kn': [1, 2.0]}}},
+            'plant': {'ros__parameters': {'soil': {'coeffs_kn': [1.0, 2]}}}}
+    assert overrides_from_ros_yaml(same) == {'soil.coeffs_kn': [1, 2.0]}
 
 
 @pytest.mark.parametrize('doc, pattern', [
@@ -274,3 +299,268 @@ def test_parse_set_reads_yaml11_exponents_as_numbers() -> None:
 def test_parse_set_rejects(item: str) -> None:
     with pytest.raises(ParameterError, match=re.escape(f'--set {item!r}: expected key=value')):
         parse_set([item])
+
+
+# -- bounds: every parameter that can hurt the machine ------------------------------------
+#: field -> its upper bound (every value reaching the torque or the machine's motion)
+BOUNDED = {
+    'controller': {'lambda_': 1000.0, 'kp': 1e6, 'ki': 1e6, 'ks': 1e6, 'gamma': 1e9,
+                   'estimate_gain': 1000.0, 'ks0': 1e6, 'sigmoid_slope': 1e6, 'leakage': 1000.0,
+                   'torque_limit': 1e6, 'stale_periods': 10000, 'hold_kp': 1e8, 'hold_kd': 1e7,
+                   'resume_blend': 10.0, 'start_blend': 10.0, 'velocity_max': 10.0,
+                   'acceleration_max': 100.0, 'position_min': 2 * math.pi,
+                   'position_max': 2 * math.pi, 'nominal_d': 2.0, 'nominal_c': 2.0,
+                   'nominal_g': 2.0, 'nominal_b': 2.0, 'nominal_soil': 2.0},
+    'plant': {'max_rate': 100.0, 'substeps': 1000, 'noise_q': 0.1, 'noise_qd': 1.0,
+              'soil_scale': 10.0, 'mass_scale': 10.0, 'inertia_scale': 10.0},
+    'machine': {'a2': 30.0, 'm_boom': 1e5, 'i_boom': 1e7, 'b_boom': 1e7, 'g': 20.0},
+    'soil': {'coeffs_kn': 1e4},
+}
+
+
+def _field(section: str, name: str) -> dataclasses.Field:
+    return next(f for f in dataclasses.fields(SECTIONS[section]) if f.name == name)
+
+
+@pytest.mark.parametrize('section, name', [(s, n) for s, d in BOUNDED.items() for n in d])
+def test_bound_refuses_above_it_with_its_reason(section: str, name: str) -> None:
+    f = _field(section, name)
+    hi = BOUNDED[section][name]
+    assert f.metadata['hi'] == hi and not f.metadata['allow_inf']
+    assert '<=' in f.metadata['doc'] or 'within' in f.metadata['doc'], 'the reason of the bound'
+    cls = SECTIONS[section]
+    big = hi * 2 if isinstance(hi, float) else hi + 1
+    value = [big] * len(f.default) if isinstance(f.default, tuple) else big
+    where = f'{section}.{name}' + ('[0]' if isinstance(f.default, tuple) else '')
+    with pytest.raises(ParameterError, match=re.escape(f'{where}: must be <= {hi}, got')):
+        cls(**{name: value})
+    at = [hi] * len(f.default) if isinstance(f.default, tuple) else hi
+    if name not in ('position_min', 'position_max', 'torque_limit', 'ks0'):   # cross-checked
+        assert getattr(cls(**{name: at}), name) == (tuple(at) if isinstance(at, list) else at)
+
+
+def test_ks_1e300_is_refused_naming_the_bound() -> None:
+    with pytest.raises(ParameterError,
+                       match=r'^controller\.ks\[0\]: must be <= 1000000\.0, got 1e\+300$'):
+        load_preset('paper_smc', {'controller.ks': [1e300] * 3})
+
+
+def test_torque_limit_is_finite_and_from_the_machine() -> None:
+    with pytest.raises(ParameterError, match=r'^controller\.torque_limit\[2\]: must be finite'):
+        ControllerParams(torque_limit=[1e5, 1e5, math.inf])
+    doc = _field('controller', 'torque_limit').metadata['doc']
+    assert '35 MPa' in doc and 'moment arm' in doc and '500, 250, 150 kN m' in doc
+    # .inf stays allowed where the output is bounded by torque_limit anyway
+    for name in ('ks_max', 'integral_limit'):
+        f = _field('controller', name)
+        assert f.metadata['allow_inf'] and 'torque_limit' in f.metadata['doc']
+
+
+@pytest.mark.parametrize('kw, pattern', [
+    (dict(position_min=[1.0, -1.0, -1.0], position_max=[1.0, 1.0, 1.0]),
+     r"^controller: position_min must be below position_max for joints \['boom_joint'\]$"),
+    (dict(law='asmc', ks0=[10.0, 5.0, 0.0], ks_max=[10.0, 4.0, 1.0]),
+     r"^controller: ks0 must not exceed ks_max for joints \['stick_joint'\]$"),
+])
+def test_controller_cross_field_checks(kw: dict, pattern: str) -> None:
+    with pytest.raises(ParameterError, match=pattern):
+        ControllerParams(**kw)
+
+
+def test_new_controller_fields() -> None:
+    c = ControllerParams()
+    assert c.hold_output == 'pose' and c.hold_kp == (2.0e6, 1.0e6, 2.0e5)
+    assert c.hold_kd == (4.0e5, 1.0e5, 2.0e4) and c.start_blend == 0.5
+    assert c.velocity_max == (1.0, 1.0, 2.0) and c.acceleration_max == (5.0, 5.0, 10.0)
+    for mode in ('pose', 'gravity', 'zero', 'silent'):
+        assert ControllerParams(hold_output=mode).hold_output == mode
+    with pytest.raises(ParameterError, match=r'^controller\.velocity_max\[1\]: must be > 0\.0'):
+        ControllerParams(velocity_max=[1.0, 0.0, 1.0])
+    with pytest.raises(ParameterError, match=r'^controller\.hold_kd\[0\]: must be >= 0\.0'):
+        ControllerParams(hold_kd=[-1.0, 0.0, 0.0])
+
+
+def test_paper_plans_are_within_the_trajectory_limits() -> None:
+    import numpy as np
+    from excavator_control.loop import build_plan
+    for name in ('paper_smc', 'paper_asmc', 'improved_asmc'):
+        cfg = load_preset(name)
+        tr = build_plan(cfg).trajectory
+        assert np.all(np.abs(tr.velocities).max(axis=0) < cfg.controller.velocity_max), name
+        assert np.all(np.abs(tr.accelerations).max(axis=0) < cfg.controller.acceleration_max)
+        q = np.asarray(tr.positions)
+        assert np.all(q > cfg.controller.position_min) and np.all(q < cfg.controller.position_max)
+
+
+@pytest.mark.parametrize('name', ['paper_smc', 'paper_asmc', 'improved_asmc'])
+def test_torque_limit_leaves_the_presets_results_unchanged(name: str) -> None:
+    """The finite default never binds in the presets: the run is bit-identical to one with
+    the limit at its bound, and every torque is below the limit."""
+    import numpy as np
+    from excavator_control.offline import simulate
+    cfg = load_preset(name)
+    log, _ = simulate(cfg)
+    wide, _ = simulate(cfg.with_overrides({'controller.torque_limit': [1e6] * 3}))
+    for col in ('tau', 'q', 'qd', 's', 'ks'):
+        assert np.array_equal(getattr(log, col), getattr(wide, col)), col
+    peak = np.abs(log.tau).max(axis=0)
+    assert np.all(peak < 0.3 * np.array(TORQUE_LIMIT)), peak
+    if name == 'paper_smc':
+        assert np.round(peak / 1e3, 1).tolist() == [136.9, 38.2, 23.3]
+
+
+def test_ros_descriptors_carry_the_bounds() -> None:
+    """Scalars: the ROS range is the dataclass's [lo, hi]; arrays (no ROS range): the bounds
+    in additional_constraints. The dataclass enforces both either way."""
+    from rcl_interfaces.msg import ParameterType
+    from excavator_control.ros_params import descriptor
+    for section, cls in SECTIONS.items():
+        for name, default, meta in cls.describe():
+            d = descriptor(name, default, meta)
+            lo, hi = meta['lo'], meta['hi']
+            if d.type == ParameterType.PARAMETER_DOUBLE and (lo, hi) != (None, None):
+                r = d.floating_point_range[0]
+                assert (r.from_value, r.to_value) == (-math.inf if lo is None else lo,
+                                                      math.inf if hi is None else hi), name
+            elif d.type == ParameterType.PARAMETER_INTEGER and (lo, hi) != (None, None):
+                r = d.integer_range[0]
+                if lo is not None:
+                    assert r.from_value == lo, name
+                if hi is not None:
+                    assert r.to_value == hi, name
+            elif hi is not None:
+                assert f'<= {hi:g}' in d.additional_constraints, (section, name)
+            if hi is not None:
+                assert f'{hi:g}' in d.additional_constraints, (section, name)
+
+
+# -- over a real node's parameter services ------------------------------------------------
+#: one changed value per section
+ONE_PER_SECTION = {'machine.m_boom': 1700.5, 'soil.delta': 0.2, 'loop.duration': 9.0,
+                   'planner.theta_dg': 0.6, 'controller.kp': [50.0, 60.0, 70.0],
+                   'plant.substeps': 3}
+
+
+def _start(processes, name: str, params_file: Path, *args: str):
+    from rosfixtures import NODE_MODULES, PYTHON
+    return processes.start(name, [PYTHON, '-m', NODE_MODULES[name], '--ros-args',
+                                  '--params-file', str(params_file), '-r', f'__node:={name}',
+                                  *args])
+
+
+def _client(col, name: str, proc):
+    from rclpy.parameter_client import AsyncParameterClient
+    client = AsyncParameterClient(col.node, name)
+    t_end = time.monotonic() + 30.0
+    while not client.services_are_ready():
+        assert proc.returncode is None, f'{name} exited: {proc.text()[-3000:]}'
+        assert time.monotonic() < t_end, f'no parameter services of {name}: {proc.text()}'
+        time.sleep(0.05)
+    return client
+
+
+def _result(col, fut):
+    col.wait_until(fut.done, 10.0, 'the parameter service')
+    return fut.result()
+
+
+def _get(col, client, names: list[str]) -> dict[str, Any]:
+    from rclpy.parameter import parameter_value_to_python
+    values = _result(col, client.get_parameters(names)).values
+    assert len(values) == len(names)
+    out = {}
+    for n, v in zip(names, values):
+        v = parameter_value_to_python(v)
+        out[n] = list(v) if not isinstance(v, (str, bytes, int, float, bool)) else v
+    return out
+
+
+def _declared(node: str, cfg: RunConfig) -> dict[str, Any]:
+    """Every ROS parameter the node declares from the dataclasses, with its value in cfg."""
+    out = {}
+    for key in NODE_DECLARES[node]:
+        prefix = '' if key == NODE_SECTIONS[node] else f'{key}.'
+        out.update({prefix + k: v for k, v in getattr(cfg, key).to_dict().items()})
+    return out
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize('node', ['planner', 'controller', 'plant'])
+def test_one_parameter_file_configures_every_node(procs, collector,  # noqa: F811
+                                                  tmp_path: Path, node: str) -> None:
+    """`excavator params --set ... > f.yaml`; `<node> --ros-args --params-file f.yaml`:
+    every parameter of every section the node declares reads back the file's value."""
+    cfg = load_preset('paper_smc', ONE_PER_SECTION)
+    path = tmp_path / 'f.yaml'
+    path.write_text(cfg.to_ros_yaml())
+    proc = _start(procs, node, path)
+    collector.start()
+    client = _client(collector, node, proc)
+    want = _declared(node, cfg)
+    got = _get(collector, client, sorted(want))
+    assert got == want
+    default = _declared(node, RunConfig())
+    changed = sorted(k for k in want if want[k] != default[k])
+    own = NODE_SECTIONS[node]
+    expect = sorted(k if k.partition('.')[0] in NODE_DECLARES[node] and
+                    k.partition('.')[0] != own else k.partition('.')[2]
+                    for k in ONE_PER_SECTION if k.partition('.')[0] in NODE_DECLARES[node])
+    assert changed == expect                  # one value per section the node declares
+    assert 'ignoring unknown parameter' not in proc.text()
+
+
+@pytest.mark.timeout(120)
+def test_set_parameters_semantics_over_the_services(procs, collector,  # noqa: F811
+                                                    tmp_path: Path) -> None:
+    """SetParameters applies each parameter on its own, in order, each validated against the
+    values in force; SetParametersAtomically is all or nothing (as README says)."""
+    from rclpy.parameter import Parameter
+    cfg = load_preset('paper_smc')
+    path = tmp_path / 'run.yaml'
+    path.write_text(cfg.to_ros_yaml())
+    proc = _start(procs, 'controller', path)
+    collector.start()
+    client = _client(collector, 'controller', proc)
+
+    def get(*names: str) -> list:
+        return [_get(collector, client, list(names))[n] for n in names]
+
+    # 1. a value above its bound is refused with a message naming the bound
+    r = _result(collector, client.set_parameters([Parameter('ks', value=[1e300] * 3)])).results
+    assert not r[0].successful
+    assert 'controller.ks[0]: must be <= 1000000.0, got 1e+300' in r[0].reason
+    assert get('ks') == [[20000.0, 1500.0, 1200.0]]
+    r = _result(collector, client.set_parameters([Parameter('torque_limit',
+                                                            value=[1e5, 1e5, math.inf])]))
+    assert 'controller.torque_limit[2]: must be finite' in r.results[0].reason
+    # a scalar's ROS range refuses it before the dataclass does
+    r = _result(collector, client.set_parameters([Parameter('stale_periods', value=20000)]))
+    assert not r.results[0].successful and 'out of range' in r.results[0].reason.lower()
+
+    # 2. SetParameters: per parameter, in order, against the values in force
+    r = _result(collector, client.set_parameters([
+        Parameter('position_min', value=[1.0, 1.0, 1.0]),
+        Parameter('position_max', value=[0.5, 0.5, 0.5])])).results
+    assert r[0].successful, r[0].reason                    # valid against position_max = 2 pi
+    assert not r[1].successful and 'position_min must be below position_max' in r[1].reason
+    assert get('position_min', 'position_max') == [[1.0] * 3, [2 * math.pi] * 3]  # in part
+    # the same pair in the other order: each is valid against the one before it
+    r = _result(collector, client.set_parameters([
+        Parameter('position_max', value=[3.0, 3.0, 3.0]),
+        Parameter('position_min', value=[-3.0, -3.0, -3.0])])).results
+    assert all(x.successful for x in r), r
+    assert get('position_min', 'position_max') == [[-3.0] * 3, [3.0] * 3]
+
+    # 3. SetParametersAtomically: validated as a whole, all or nothing
+    r = _result(collector, client.set_parameters_atomically([
+        Parameter('kp', value=[1.0, 1.0, 1.0]),
+        Parameter('position_min', value=[1.0, 1.0, 1.0]),
+        Parameter('position_max', value=[0.5, 0.5, 0.5])])).result
+    assert not r.successful and 'position_min must be below position_max' in r.reason
+    assert get('kp', 'position_min') == [[100.0] * 3, [-3.0] * 3]           # nothing applied
+    r = _result(collector, client.set_parameters_atomically([
+        Parameter('position_min', value=[1.0, 1.0, 1.0]),
+        Parameter('position_max', value=[1.5, 1.5, 1.5])])).result
+    assert r.successful, r.reason           # together valid, though position_min alone is not
+    assert get('position_min', 'position_max') == [[1.0] * 3, [1.5] * 3]
+    assert proc.returncode is None and 'parameter change refused' in proc.text()
