@@ -385,8 +385,8 @@ class ControllerParams(_Params):
     torque_limit: tuple[float, ...] = _f(
         TORQUE_LIMIT, 'per-joint |tau| limit of every output (law and HOLD): a 20 t '
         "excavator's capability, cylinder force at the 35 MPa relief pressure times the "
-        'moment arm (boom, stick, bucket: 500, 250, 150 kN m; the paper runs peak at 137, 38, '
-        '23 kN m); finite, <= 1e6 N m', lo=0.0, lo_open=True, hi=TAU_HI, unit='N m')
+        'moment arm (boom, stick, bucket: 500, 250, 150 kN m; the paper_smc run peaks at 137, '
+        '38, 23 kN m); finite, <= 1e6 N m', lo=0.0, lo_open=True, hi=TAU_HI, unit='N m')
     stale_periods: int = _f(3, 'HOLD when no valid /joint_states for this many periods '
                             '(wall clock; <= 10000, 10 s at 1 ms: longer is a watchdog switched '
                             'off while the machine acts on its last command unobserved)', lo=1,

@@ -29,7 +29,7 @@ objects; any error refuses what it was handed, with the reason in
 * ``SetParameters``: one call per parameter, in the order of the request, each
   validated against the values in force (including the ones applied before it in the
   same request) and applied or refused on its own: a request may be applied in part,
-  and ``results[i]`` says which. ``ros2 param set`` and ``ros2 param load`` use it.
+  and ``results[i]`` says which (``AsyncParameterClient.set_parameters`` calls it).
   Changes that must hold together (``position_min`` with ``position_max``, a sloped
   line's ``end_z`` with ``slope``) go through ``SetParametersAtomically``
   (``rclpy.parameter_client.AsyncParameterClient.set_parameters_atomically``).
