@@ -5,6 +5,7 @@ for each state, so their arithmetic is the same, in the same order.
 """
 from __future__ import annotations
 
+import math
 from typing import Sequence
 
 from excavator_plant.plant import PlantCore, PlantModel
@@ -18,41 +19,120 @@ from .trajectory import JointTrajectoryData, Plan, TrajectorySampler, hermite5, 
 
 
 class ControllerCore:
-    """Reference sampling + control law for states stamped in integer nanoseconds."""
+    """Reference sampling + control law for states stamped in integer nanoseconds.
+
+    Time base: a trajectory stamped 0 starts "now" (the convention of
+    joint_trajectory_controller): at :meth:`start` (the first state after activation) or,
+    when one arrives while running, at the last state's stamp. A non-zero stamp is absolute.
+    ``epoch_ns`` is the shift given to a trajectory stamped 0; the nominal soil schedule
+    (``soil.start_time``) is counted from it, so a plan and its dig move together.
+    """
 
     def __init__(self, law: SlidingModeController) -> None:
         self.law = law
         self.sampler: TrajectorySampler | None = None
+        self.pending: TrajectorySampler | None = None    # replaces sampler from its start
+        self._pending_zero = False                         # pending was stamped 0 ("now")
+        self._zero_stamped = False                         # sampler stamped 0, not yet placed
+        self.epoch_ns = 0
         self.last_ns: int | None = None
-        self._blend: tuple[int, int, tuple, tuple] | None = None
+        self.hold_pose: tuple | None = None
+        self._blend: tuple | None = None
 
-    def set_trajectory(self, traj: JointTrajectoryData) -> None:
-        """Replace the trajectory (columns mapped by name to the controller's joints)."""
-        self.sampler = TrajectorySampler(traj.reorder(self.law.params.joints))
+    def check_trajectory(self, traj: JointTrajectoryData) -> JointTrajectoryData:
+        """``traj`` in the order of our joints, or ValueError: a point outside the joint
+        limits (``position_min``/``position_max``), faster than ``velocity_max`` or
+        ``acceleration_max`` (each point; the quintic between two points is not checked)."""
+        p = self.law.params
+        tr = traj.reorder(p.joints)
+        for name, arr, lo, hi, unit in (
+                ('position', tr.positions, p.position_min, p.position_max, 'rad'),
+                ('velocity', tr.velocities, tuple(-v for v in p.velocity_max), p.velocity_max,
+                 'rad/s'),
+                ('acceleration', tr.accelerations, tuple(-a for a in p.acceleration_max),
+                 p.acceleration_max, 'rad/s^2')):
+            for j, joint in enumerate(p.joints):
+                col = arr[:, j]
+                bad = (col < lo[j]) | (col > hi[j])
+                if bad.any():
+                    i = int(bad.argmax())
+                    raise ValueError(
+                        f'trajectory point {i}: {joint} {name} {float(col[i]):.6g} {unit} '
+                        f'outside [{lo[j]:.6g}, {hi[j]:.6g}]')
+        return tr
+
+    def set_trajectory(self, traj: JointTrajectoryData, now_ns: int | None = None) -> None:
+        """Take a checked trajectory (:meth:`check_trajectory`). Before the first state it
+        becomes the plan at once; later (``now_ns``: the last state's stamp) it replaces the
+        plan from its start (stamp 0: from ``now_ns``), with the reference blended from the
+        old one; a start before ``now_ns`` is refused (ValueError)."""
+        tr = self.check_trajectory(traj)
+        if now_ns is None or self.sampler is None:
+            self.sampler = TrajectorySampler(tr)
+            self._zero_stamped = tr.start_ns == 0
+            self.pending = None
+            return
+        if tr.start_ns == 0:
+            tr = tr.shifted(now_ns)
+        elif tr.start_ns < now_ns:
+            raise ValueError(f'trajectory starts at {ns_seconds(tr.start_ns):.9g} s, before '
+                             f'the last state ({ns_seconds(now_ns):.9g} s)')
+        self.pending = TrajectorySampler(tr)
+
+    def start(self, t_ns: int, q: Sequence[float], qd: Sequence[float], blend: float) -> None:
+        """Activation on the state ``t_ns`` (realtime): a trajectory stamped 0 starts here,
+        and the reference starts at the measured state, blended into the plan over
+        ``blend`` s (see :meth:`resync`)."""
+        if self.sampler is None:
+            raise RuntimeError('no trajectory yet')
+        if self._zero_stamped:
+            self.sampler = TrajectorySampler(self.sampler.traj.shifted(t_ns))
+            self.epoch_ns = t_ns
+            self._zero_stamped = False
+        self.resync(t_ns, q, qd, blend)
 
     def reset(self) -> None:
         self.law.reset()
         self.last_ns = None
         self._blend = None
+        self.hold_pose = None
 
-    def resync(self, t_ns: int, q: Sequence[float], qd: Sequence[float]) -> None:
+    def resync(self, t_ns: int, q: Sequence[float], qd: Sequence[float],
+               blend: float | None = None) -> None:
         """Re-synchronise the reference to the measured state (used when leaving HOLD).
 
         The reference becomes plan + offset, the offset a quintic from
-        (θ − θd, θ̇ − θ̇d, 0) at ``t_ns`` to zero over ``resume_blend``: e = ė = 0 at
-        the first step, so s = 0 and the torque has no jump from the tracking terms.
-        The time since the last answered state is not integrated (∫s, Ks, Ê were frozen).
+        (θ − θd, θ̇ − θ̇d, 0) at ``t_ns`` to zero over ``blend`` (default
+        ``resume_blend``): e = ė = 0 at the first step, so s = 0 and the torque has no jump
+        from the tracking terms. The time since the last answered state is not integrated
+        (∫s, Ks, Ê were frozen).
         """
         if self.sampler is None:
             raise RuntimeError('no trajectory yet')
         self.last_ns = None
-        dur = seconds_ns(self.law.params.resume_blend)
+        self.hold_pose = None
+        dur = seconds_ns(self.law.params.resume_blend if blend is None else blend)
         if dur <= 0:
             self._blend = None
             return
+        self._switch(t_ns)
         p, v, _ = self.sampler.sample(t_ns)
         self._blend = (t_ns, dur, tuple(a - b for a, b in zip(q, p)),
                        tuple(a - b for a, b in zip(qd, v)), tuple(q), tuple(qd))
+
+    def _switch(self, t_ns: int) -> None:
+        """A pending trajectory whose start has come replaces the plan; the reference goes
+        on from where it was (position and velocity), blended over ``resume_blend``."""
+        new = self.pending
+        if new is None or t_ns < new.traj.start_ns:
+            return
+        p0, v0, _ = self._reference(t_ns)
+        self.sampler, self.pending = new, None
+        dur = seconds_ns(self.law.params.resume_blend)
+        p, v, _ = new.sample(t_ns)
+        self._blend = (t_ns, dur, tuple(a - b for a, b in zip(p0, p)),
+                       tuple(a - b for a, b in zip(v0, v)), tuple(p0), tuple(v0)) \
+            if dur > 0 else None
 
     def _reference(self, t_ns: int) -> tuple:
         ref = self.sampler.sample(t_ns)  # type: ignore[union-attr]
@@ -73,16 +153,37 @@ class ControllerCore:
         return (tuple(a + b for a, b in zip(ref[0], op)), tuple(a + b for a, b in zip(ref[1], ov)),
                 acc)
 
-    def hold_torque(self, q: Sequence[float]) -> tuple[float, float, float] | None:
-        """The safe output in HOLD at pose q (None: publish nothing)."""
-        mode = self.law.params.hold_output
+    def hold_torque(self, q: Sequence[float], qd: Sequence[float] = (0.0, 0.0, 0.0),
+                    t_ns: int | None = None) -> tuple[float, float, float] | None:
+        """The safe output in HOLD at the measured state (None: publish nothing).
+
+        'pose': nominal gravity G0(θ) and soil torque τ_L0(θ, t) plus the PD
+        ``hold_kp (θh − θ) − hold_kd θ̇`` on the pose θh where HOLD began
+        (:attr:`hold_pose`, set on the first call), within ``torque_limit``;
+        'gravity': G0(θ); 'zero'; 'silent'."""
+        p = self.law.params
+        mode = p.hold_output
         if mode == 'silent':
             return None
         if mode == 'zero':
             return 0.0, 0.0, 0.0
         g = self.law.nominal.model.gravity(q)
         k = self.law.nominal.kg
-        return k * g[0], k * g[1], k * g[2]
+        tau = [k * g[0], k * g[1], k * g[2]]
+        if mode == 'gravity':
+            return tau[0], tau[1], tau[2]
+        if self.hold_pose is None:
+            self.hold_pose = tuple(q)
+        soil = self.law.soil
+        if soil is not None and p.nominal_soil != 0.0 and t_ns is not None:
+            tl = soil.torque(q, ns_seconds(t_ns - self.epoch_ns))
+            tau = [tau[j] + p.nominal_soil * tl[j] for j in range(3)]
+        out = []
+        for j in range(3):
+            tj = tau[j] + p.hold_kp[j] * (self.hold_pose[j] - q[j]) - p.hold_kd[j] * qd[j]
+            lim = p.torque_limit[j]
+            out.append(tj if -lim <= tj <= lim else math.copysign(lim, tj))
+        return out[0], out[1], out[2]
 
     def step(self, t_ns: int, q: Sequence[float], qd: Sequence[float],
              adapt: bool = True) -> tuple[StepOutput, tuple]:
@@ -92,8 +193,11 @@ class ControllerCore:
         if self.last_ns is not None and t_ns < self.last_ns:
             raise ValueError(f'state stamp went backwards: {t_ns} ns after {self.last_ns} ns')
         dt = 0.0 if self.last_ns is None else ns_seconds(t_ns - self.last_ns)
+        if self.pending is not None:
+            self._switch(t_ns)
         ref = self._reference(t_ns)
-        out = self.law.update(ns_seconds(t_ns), dt, q, qd, ref[0], ref[1], ref[2], adapt=adapt)
+        out = self.law.update(ns_seconds(t_ns - self.epoch_ns), dt, q, qd, ref[0], ref[1],
+                              ref[2], adapt=adapt)
         self.last_ns = t_ns
         return out, ref
 

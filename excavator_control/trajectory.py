@@ -19,6 +19,7 @@ holds the first point before the start and the last pose, at rest, after the end
 from __future__ import annotations
 
 import bisect
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -119,6 +120,10 @@ class JointTrajectoryData:
             raise ValueError('trajectory point times are not strictly increasing')
         if self.times_ns[0] < 0:
             raise ValueError('trajectory point times must not be negative')
+
+    def shifted(self, start_ns: int) -> 'JointTrajectoryData':
+        """The same trajectory starting at ``start_ns``."""
+        return dataclasses.replace(self, start_ns=start_ns)
 
     def reorder(self, joints: tuple[str, ...]) -> 'JointTrajectoryData':
         """The same trajectory with columns in the order of ``joints`` (mapped by name)."""

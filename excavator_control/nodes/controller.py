@@ -180,6 +180,8 @@ class ControllerNode(LoopNode):
         self._armed = False               # watchdog: from the first valid state ...
         self._ended = False               # ... until the final state (lockstep)
         self._q: tuple | None = None      # last measured pose (of a valid state)
+        self._qd: tuple = (0.0, 0.0, 0.0)
+        self._started = False             # realtime: the first state after activation came
         self._holds_seen = 0
         self._hold_since: float | None = None
         self._hold_answers = 0            # states answered with the hold torque in this HOLD
@@ -234,6 +236,7 @@ class ControllerNode(LoopNode):
         self.stats = IntervalStats()
         self.diag = Diagnostics(self)
         self._next_check = 0.0
+        self._next_wait_log = time.monotonic() + 2.0
         self._plant_seen: float | None = None
         self._waiting = 'waiting for a trajectory'
         self._t_first: float | None = None
@@ -256,7 +259,7 @@ class ControllerNode(LoopNode):
             except Exception as exc:  # noqa: BLE001 - rclpy raises several types
                 raise CdrError(f'malformed JointTrajectory: {exc}') from None
             traj = trajectory_from_msg(msg)
-            self.core.set_trajectory(traj)
+            self.core.set_trajectory(traj, now_ns=self._accepted_ns)
         except ValueError as exc:
             self.rejected.reject(self.get_logger(), 'trajectory', 'trajectory',
                                  f'{exc} ({len(data)} bytes, refused in '
@@ -340,9 +343,17 @@ class ControllerNode(LoopNode):
         self._accepted_ns, self._accepted_at = t_ns, now
         self._unusable = 0
         verdict = self.sup.on_state(now, q)
-        self._q = q
+        self._q, self._qd = q, qd
         self._armed = True
         try:
+            if not self._started and verdict == 'run':
+                self._started = True
+                if not self.lockstep:     # the plan starts here, from the measured state
+                    core.start(t_ns, q, qd, core.law.params.start_blend)
+                    self.get_logger().info(
+                        f'started at t = {itf.ns_seconds(t_ns):.6f} s (machine clock): plan '
+                        f'from {itf.ns_seconds(core.sampler.traj.start_ns):.6f} s, reference '
+                        f'blended from the measured pose over {core.law.params.start_blend:g} s')
             if verdict == 'run' and not restart:
                 out, ref = core.step(t_ns, q, qd)
             else:
@@ -399,6 +410,7 @@ class ControllerNode(LoopNode):
         sup = self.sup
         self._holds_seen = sup.holds
         self._hold_since = now
+        self.core.hold_pose = self._q          # 'pose' holds the arm where HOLD began
         self._hold_answers = 0
         since = None if sup.last_state is None else now - sup.last_state
         stale = sup.reason.startswith('no valid')
@@ -425,7 +437,7 @@ class ControllerNode(LoopNode):
             return 'none (silent)'
         if self._q is None:
             return f'{mode}: none yet (no state)'
-        tau = self.core.hold_torque(self._q)
+        tau = self.core.hold_torque(self._q, self._qd, self._accepted_ns)
         return f'{mode} [{", ".join(f"{x:.6g}" for x in tau)}] N m'
 
     def _publish_hold(self, now: float) -> None:
@@ -434,7 +446,7 @@ class ControllerNode(LoopNode):
         self._next_hold_pub = nxt if nxt > now else now + self.period
         if self._q is None:
             return
-        tau = self.core.hold_torque(self._q)
+        tau = self.core.hold_torque(self._q, self._qd, self._accepted_ns)
         if tau is None:
             return
         self.cmd_pub.publish(self._hold_enc(tau))
@@ -446,7 +458,7 @@ class ControllerNode(LoopNode):
         self._hold_answers += 1
         self.hold_answered += 1
         self._next_hold_pub = now + self.period
-        tau = self.core.hold_torque(self._q)
+        tau = self.core.hold_torque(self._q, self._qd, self._accepted_ns)
         if tau is not None:
             self.cmd_pub.publish(self._cmd_enc.encode(t_ns, tau))
             self._hold_tau = tau
@@ -519,8 +531,9 @@ class ControllerNode(LoopNode):
         p = vals['controller']
         core = build_controller(vals['machine'], vals['soil'], vals['planner'], p)
         old = self.core
-        core.sampler = old.sampler
-        core.last_ns = old.last_ns
+        core.sampler, core.pending = old.sampler, old.pending
+        core._zero_stamped, core.epoch_ns = old._zero_stamped, old.epoch_ns
+        core.last_ns, core.hold_pose = old.last_ns, old.hold_pose
         core._blend = old._blend                  # a resume blend in progress goes on
         st = old.law.state
         ks = list(st.ks) if p.law == 'asmc' else list(p.ks)
@@ -544,7 +557,7 @@ class ControllerNode(LoopNode):
             # a recorder must know us before the loop starts, or it misses the first states
             self._waiting = f'waiting for {missing} to subscribe to {itf.COMMANDS}'
             return
-        if self.sync_plant:
+        if self.sync_plant and self.lockstep:
             # the plant's command reader and its state writer must be known here, so the
             # /joint_states reader created below matches the plant's writer at once
             pubs = self.get_publishers_info_by_topic(itf.JOINT_STATES)
@@ -600,6 +613,9 @@ class ControllerNode(LoopNode):
         if self.js_sub is None and now >= self._next_check:
             self._next_check = now + 0.02
             self._check_ready(now)
+            if self.js_sub is None and now >= self._next_wait_log:   # say why, every 5 s
+                self._next_wait_log = now + 5.0
+                self.get_logger().info(f'not started: {self._waiting}')
         sup = self.sup
         if sup.mode == Mode.HOLD:
             if now >= self._next_hold_pub:
