@@ -48,8 +48,8 @@ of t_k) arriving while state k is outstanding answers it; any other command is r
 and counted (``foreign``: no answer label, e.g. another program's; ``stale``: the answer to
 another state), so a command from elsewhere on the graph cannot move the plant's time.
 The plant calls ``PlantCore.step(tau, period_ns)`` and publishes state k+1 from within
-that callback. Commands arriving while no state is outstanding (before state 0, after the end) are ignored and
-counted. The controller's *HOLD output* (``layout.dim[0].label == 'hold'``, see
+that callback. Commands arriving while no state is outstanding (before state 0, after the
+end) are ignored and counted. The controller's *HOLD output* (``layout.dim[0].label == 'hold'``, see
 :mod:`excavator_control.nodes.controller`) answers no state and is only counted
 (``hold_commands``); in realtime it is applied like any command. States k = 0..N
 (N = loop.duration / loop.period) are published, the
