@@ -49,8 +49,8 @@ and counted (``foreign``: no answer label, e.g. another program's; ``stale``: th
 another state), so a command from elsewhere on the graph cannot move the plant's time.
 The plant calls ``PlantCore.step(tau, period_ns)`` and publishes state k+1 from within
 that callback. Commands arriving while no state is outstanding (before state 0, after the
-end) are ignored and counted. The controller's *HOLD output* (``layout.dim[0].label == 'hold'``, see
-:mod:`excavator_control.nodes.controller`) answers no state and is only counted
+end) are ignored and counted. The controller's *HOLD output* (``layout.dim[0].label ==
+'hold'``, see :mod:`excavator_control.nodes.controller`) answers no state and is only counted
 (``hold_commands``); in realtime it is applied like any command. States k = 0..N
 (N = loop.duration / loop.period) are published, the
 plant steps N times and exits 0 once state N is answered — the same core calls
