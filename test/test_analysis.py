@@ -558,11 +558,18 @@ def test_missing_start_and_gap_counted_with_ranges(tmp_path: Path,
     # the text table says it too, every count and range
     assert cli_main(['analyze', str(bag)]) == 0
     text = capsys.readouterr().out
-    assert 'analysed 651 of the 1001 expected states (65.0 %' in text
-    assert f'missing at the start: 200 (t = {t0:.3f}–{t0 + 0.398:.3f} s) [50 on ' in text
-    assert (f'1 gap(s) inside the run, 50 states in all: 50 (t = {t0 + 1.0:.3f}–'
-            f'{t0 + 1.098:.3f} s)') in text
+    assert 'analysed 651 of the 1001 expected states (65.0 %; run t = 0–2.000 s' in text
+    assert 'missing at the start: 200 (t = 0.000–0.398 s) [50 on /joint_states]' in text
+    assert '1 gap(s) inside the run, 50 states in all: 50 (t = 1.000–1.098 s)' in text
     assert 'missing at the end (the recording covers less than the run): 100' in text
+    # figures: the run's time (from its start), lines broken at the gap
+    from excavator_control.analysis.coverage import run_time
+    from excavator_control.analysis.figures import _gapped
+    run = load_run(bag)
+    assert run_time(run)[0] == pytest.approx(0.4) and run_time(run)[-1] == pytest.approx(1.8)
+    tg, yg = _gapped(run, run.q[:, 0])
+    assert len(tg) == len(run) + 1 and np.isnan(yg[300]) and tg[299:302:2] == pytest.approx(
+        [0.998, 1.1])
 
 
 def test_report_lists_every_gap(tmp_path: Path) -> None:
@@ -609,7 +616,7 @@ def _soil_cfg(form: str = 'paper') -> RunConfig:
     return RunConfig(preset='soil').with_overrides({
         'controller.nominal_d': 1.0, 'controller.nominal_c': 1.0, 'controller.nominal_b': 1.0,
         'controller.nominal_g': 1.0, 'controller.nominal_soil': 0.95, 'plant.soil_scale': 1.2,
-        'soil.form': form, 'loop.duration': 2.0})
+        'soil.form': form, 'loop.period': 0.002, 'loop.duration': 2.0})
 
 
 def _schedule(cfg: RunConfig, t: np.ndarray) -> np.ndarray:
@@ -630,11 +637,12 @@ def test_bag_without_soil_force_labels_E_an_estimate(tmp_path: Path) -> None:
     m = metrics(run)
     assert m['E_source'] == 'model estimate'
     assert 'model-based estimate (no plant truth in the bag)' in m['E_note']
-    # the estimate: the configured soil schedule at the states' times of the run
-    t = run.t
+    # the estimate: the configured soil schedule in the run's time (from the plan's start)
+    t = (run.t_ns - T0_NS) / itf.NS_PER_S
     sched = 0.25 * np.array([paper_torque(cfg.machine, q, f[1], f[2], cfg.planner.theta_dg,
                                           cfg.planner.theta_b)
                              for q, f in zip(run.q, _schedule(cfg, t))])
+    assert np.abs(sched).max() > 1e3
     np.testing.assert_allclose(model_error(run), sched, rtol=1e-9, atol=1e-6)
     md = markdown([m], [])
     assert 'E is a model-based estimate (no plant truth in the bag)' in md

@@ -101,6 +101,14 @@ def time_base(run: Run) -> TimeBase:
     return tb
 
 
+def run_time(run: Run) -> np.ndarray:
+    """The states' times in the run's time, stamp − origin [s] (cached; the stamps in a
+    simulated run, whose origin is 0)."""
+    if 'run_time' not in run.cache:
+        run.cache['run_time'] = (run.t_ns - time_base(run).origin_ns) / itf.NS_PER_S
+    return run.cache['run_time']
+
+
 def _count(span_ns: int, period_ns: int) -> int:
     return int(round(span_ns / period_ns))
 
@@ -176,8 +184,8 @@ def coverage(run: Run) -> dict[str, Any]:
     return out
 
 
-def _span(r: dict[str, Any]) -> str:
-    return f'{r["missing"]} (t = {r["first_s"]:.3f}–{r["last_s"]:.3f} s)'
+def _span(r: dict[str, Any], origin: float) -> str:
+    return f'{r["missing"]} (t = {r["first_s"] - origin:.3f}–{r["last_s"] - origin:.3f} s)'
 
 
 def _why(r: dict[str, Any]) -> str:
@@ -192,22 +200,24 @@ def _why(r: dict[str, Any]) -> str:
 
 def coverage_lines(cov: dict[str, Any], max_ranges: int = 10) -> list[str]:
     """The coverage as sentences (for the text table and report.md); every count is given,
-    and gap ranges beyond ``max_ranges`` are counted (the JSON lists them all)."""
+    and gap ranges beyond ``max_ranges`` are counted (the JSON lists them all). Times are
+    the run's, t = stamp − ``origin_s`` (the JSON has the stamps)."""
     pct = 100.0 * cov['fraction_analysed']
+    t0 = cov['origin_s']
     where = {'trajectory': f'the {itf.TRAJECTORY} stamp', 'config': 'planner.start_time',
              'first state': 'the first analysed state'}[cov['plan_start_source']]
     lines = [f'analysed {cov["analysed_in_run"]} of the {cov["expected"]} expected states '
-             f'({pct:.1f} %; run t = {cov["origin_s"]:.3f}–{cov["end_s"]:.3f} s, every '
-             f'{cov["period_s"] * 1e3:g} ms; plan start {cov["plan_start_s"]:.3f} s from '
-             f'{where}); in the bag: {cov["recorded"]} states on {itf.JOINT_STATES}, '
+             f'({pct:.1f} %; run t = 0–{cov["end_s"] - t0:.3f} s from stamp {t0:.3f} s, every '
+             f'{cov["period_s"] * 1e3:g} ms; plan start t = {cov["plan_start_s"] - t0:.3f} s '
+             f'from {where}); in the bag: {cov["recorded"]} states on {itf.JOINT_STATES}, '
              f'{cov["answered"]} answered on {itf.REFERENCE}, {cov["hold_outputs"]} HOLD '
              'outputs']
     if cov['missing_at_start']:
         r = cov['missing_at_start']
-        lines.append(f'missing at the start: {_span(r)}{_why(r)}')
+        lines.append(f'missing at the start: {_span(r, t0)}{_why(r)}')
     g = cov['gaps']
     if g['count']:
-        shown = ', '.join(_span(r) + _why(r) for r in g['ranges'][:max_ranges])
+        shown = ', '.join(_span(r, t0) + _why(r) for r in g['ranges'][:max_ranges])
         more = g['count'] - min(g['count'], max_ranges)
         rest = f', and {more} more (all in the JSON)' if more else ''
         lines.append(f'{g["count"]} gap(s) inside the run, {g["missing"]} states in all: '
@@ -215,7 +225,7 @@ def coverage_lines(cov: dict[str, Any], max_ranges: int = 10) -> list[str]:
     if cov['missing_at_end']:
         r = cov['missing_at_end']
         lines.append(f'missing at the end (the recording covers less than the run): '
-                     f'{_span(r)}{_why(r)}')
+                     f'{_span(r, t0)}{_why(r)}')
     if cov['before_run'] or cov['after_run']:
         lines.append(f'also analysed: {cov["before_run"]} state(s) before the run\'s start and '
                      f'{cov["after_run"]} after its end')

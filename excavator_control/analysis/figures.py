@@ -5,9 +5,10 @@ Analogues of Xu, Lv, Lu (2020): Fig. 6 (desired joint trajectories), Fig. 9
 a 0.1 s zoom that shows the chattering), Figs. 12–14 (model error E vs
 the switching term, per joint; E of a bag without plant truth is labelled a
 model-based estimate, :func:`.metrics.e_label`), plus the switching gain Ks over
-time and the bucket-tip path in the x–z plane. Times are the states' stamps; the
-settling line and the torque zoom are placed from the plan's start
-(:func:`.coverage.time_base`).
+time and the bucket-tip path in the x–z plane. Times are the run's, stamp − the run's
+origin (:func:`.coverage.run_time`: the stamps of a simulated run; from the run's start in a
+machine's clock); the settling line and the torque zoom are placed from the plan's start
+(:func:`.coverage.time_base`); lines are broken where states are missing.
 
 Uses matplotlib's object API with the Agg canvas (no pyplot, no global state,
 no display needed).
@@ -22,12 +23,13 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from .. import interfaces as itf
-from .coverage import time_base
+from .coverage import GAP_PERIODS, run_time, time_base
 from .metrics import (E_RECORDED, ESTIMATE_LABEL, e_label, e_source, model_error, tip_error,
                       tip_positions, tracking_error)
 from .reader import Run
 
 DPI = 130
+TIME_LABEL = "time t [s] from the run's start"
 ZOOM_WIDTH_S = 0.1
 _JOINT_LABEL = {'boom_joint': 'boom θ₂', 'stick_joint': 'stick θ₃', 'bucket_joint': 'bucket θ₄'}
 _JOINT_SHORT = {'boom_joint': 'boom', 'stick_joint': 'stick', 'bucket_joint': 'bucket'}
@@ -73,6 +75,16 @@ def _same_reference(runs: Sequence[Run]) -> bool:
                and np.allclose(r.q_ref, r0.q_ref, rtol=0, atol=1e-12) for r in runs[1:])
 
 
+def _gapped(run: Run, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(t, y) of a run's series with a NaN after each gap (:mod:`.coverage`), so that a
+    line is broken where states are missing instead of bridging them."""
+    t = run_time(run)
+    gap = np.flatnonzero(np.diff(run.t_ns) > GAP_PERIODS * time_base(run).period_ns) + 1
+    if not len(gap):
+        return t, y
+    return np.insert(t, gap, np.nan), np.insert(np.asarray(y, dtype=float), gap, np.nan, axis=0)
+
+
 def run_name(run: Run) -> str:
     """The run's label, with its control law unless the label already says it."""
     law = run.cfg.controller.law.upper()
@@ -85,9 +97,10 @@ def _law(run: Run) -> str:
 
 def zoom_window(runs: Sequence[Run], width: float = ZOOM_WIDTH_S) -> tuple[float, float]:
     """A ``width`` s window in the middle of the first run's dig."""
-    t = runs[0].t
+    t = run_time(runs[0])
     task = runs[0].cfg.planner
-    mid = time_base(runs[0]).plan_start + 0.5 * task.duration
+    tb = time_base(runs[0])
+    mid = (tb.plan_start_ns - tb.origin_ns) / itf.NS_PER_S + 0.5 * task.duration
     if not (t[0] <= mid <= t[-1] - width):
         mid = 0.5 * (t[0] + t[-1])
     return mid, mid + width
@@ -102,9 +115,10 @@ def fig06_desired(runs: Sequence[Run], path: Path) -> Path:
     for i, run in enumerate(runs):
         tr = run.trajectory
         if tr is not None:
-            t, q, v = tr.t, tr.positions, tr.velocities
+            t = tr.t - time_base(run).origin_ns / itf.NS_PER_S
+            q, v = tr.positions, tr.velocities
         else:
-            t, q, v = run.t, run.q_ref, run.qd_ref
+            t, q, v = run_time(run), run.q_ref, run.qd_ref
         if any(len(q) == len(q0) and np.allclose(q, q0, atol=1e-12) for _, q0 in shown):
             continue
         shown.append((t, q))
@@ -116,7 +130,7 @@ def fig06_desired(runs: Sequence[Run], path: Path) -> Path:
                 ax_v.plot(t, v[:, j], style, color=_color(j), label=joint_label(name) + suffix)
     ax_q.set_ylabel('desired angle θd [rad]')
     ax_v.set_ylabel('desired rate θ̇d [rad/s]')
-    ax_v.set_xlabel('time t [s]')
+    ax_v.set_xlabel(TIME_LABEL)
     for ax in (ax_q, ax_v):
         ax.grid(True, alpha=0.3)
         ax.legend(loc='best', fontsize=8)
@@ -136,14 +150,15 @@ def fig09_tracking(runs: Sequence[Run], path: Path) -> Path:
     for j, (ax, name) in enumerate(zip(axes, joints)):
         for i, run in enumerate(runs):
             if i == 0 or not same:
-                ax.plot(run.t, run.q_ref[:, j], '--', color='k', lw=1.1, zorder=3,
+                ax.plot(*_gapped(run, run.q_ref[:, j]), '--', color='k', lw=1.1, zorder=3,
                         label='desired θd' + ('' if same else f' ({run.label})'))
         for i, run in enumerate(runs):
-            ax.plot(run.t, run.q[:, j], color=_color(i), lw=1.5, label=f'θ {run_name(run)}')
+            ax.plot(*_gapped(run, run.q[:, j]), color=_color(i), lw=1.5,
+                    label=f'θ {run_name(run)}')
         ax.set_ylabel(f'{joint_label(name)} [rad]')
         ax.grid(True, alpha=0.3)
         ax.legend(loc='best', fontsize=8)
-    axes[-1].set_xlabel('time t [s]')
+    axes[-1].set_xlabel(TIME_LABEL)
     fig.suptitle('Joint angle tracking: actual θ vs desired θd (cf. paper Fig. 9)')
     return _save(fig, path)
 
@@ -157,12 +172,13 @@ def fig10_errors(runs: Sequence[Run], path: Path, settle: float = 1.0) -> Path:
         ax_all, ax_log = axes[j]
         for i, run in enumerate(runs):
             e = tracking_error(run)[:, j] * 1e3
-            ax_all.plot(run.t, e, color=_color(i), lw=1.1, label=run_name(run))
+            ax_all.plot(*_gapped(run, e), color=_color(i), lw=1.1, label=run_name(run))
             mag = np.abs(e)
-            ax_log.plot(run.t, np.where(mag > 0, mag, np.nan), color=_color(i), lw=1.0,
+            ax_log.plot(*_gapped(run, np.where(mag > 0, mag, np.nan)), color=_color(i), lw=1.0,
                         label=run_name(run))
         ax_log.set_yscale('log')
-        t0 = time_base(runs[0]).plan_start
+        tb = time_base(runs[0])
+        t0 = (tb.plan_start_ns - tb.origin_ns) / itf.NS_PER_S
         for ax in (ax_all, ax_log):
             ax.axvline(t0 + settle, color='0.4', lw=0.8, ls=':')
             ax.grid(True, alpha=0.3)
@@ -172,8 +188,8 @@ def fig10_errors(runs: Sequence[Run], path: Path, settle: float = 1.0) -> Path:
         ax_all.legend(loc='best', fontsize=8)
     axes[0][0].set_title(f'e = θd − θ (dotted: {settle:g} s after the plan\'s start)')
     axes[0][1].set_title('|e| on a log scale')
-    axes[-1][0].set_xlabel('time t [s]')
-    axes[-1][1].set_xlabel('time t [s]')
+    axes[-1][0].set_xlabel(TIME_LABEL)
+    axes[-1][1].set_xlabel(TIME_LABEL)
     fig.suptitle('Joint angle tracking errors (cf. paper Fig. 10)')
     return _save(fig, path)
 
@@ -192,14 +208,17 @@ def fig11_torques(runs: Sequence[Run], path: Path,
             if run.tau is None:
                 continue
             tau = run.tau[:, j] / 1e3
-            ax_all.plot(run.t, tau, color=_color(i), lw=0.8, alpha=0.85, label=run_name(run))
-            zm = (run.t >= w0) & (run.t <= w1)
-            ax_zoom.plot(run.t[zm], tau[zm], color=_color(i), lw=1.0, drawstyle='steps-post',
+            t = run_time(run)
+            ax_all.plot(*_gapped(run, tau), color=_color(i), lw=0.8, alpha=0.85,
+                        label=run_name(run))
+            zm = (t >= w0) & (t <= w1)
+            ax_zoom.plot(t[zm], tau[zm], color=_color(i), lw=1.0, drawstyle='steps-post',
                          marker='.', ms=2.5, label=run_name(run))
         if any(r.tau is not None for r in runs):
             ax_all.axvspan(w0, w1, color='0.5', alpha=0.25, lw=0)
         else:
-            ax_all.set_xlim(min(r.t[0] for r in runs), max(r.t[-1] for r in runs))
+            ax_all.set_xlim(min(run_time(r)[0] for r in runs),
+                            max(run_time(r)[-1] for r in runs))
             ax_zoom.set_xlim(w0, w1)
         ax_all.set_ylabel(f'{_short(name)} τ [kN·m]')
         for ax in (ax_all, ax_zoom):
@@ -207,8 +226,8 @@ def fig11_torques(runs: Sequence[Run], path: Path,
         _legend(ax_all, itf.COMMANDS, loc='best', fontsize=8)
     axes[0][0].set_title('whole run (grey band: zoom window)')
     axes[0][1].set_title(f'zoom {w0:.2f}–{w1:.2f} s (torque held over each period)')
-    axes[-1][0].set_xlabel('time t [s]')
-    axes[-1][1].set_xlabel('time t [s]')
+    axes[-1][0].set_xlabel(TIME_LABEL)
+    axes[-1][1].set_xlabel(TIME_LABEL)
     fig.suptitle('Control input torque (cf. paper Fig. 11)')
     return _save(fig, path)
 
@@ -244,24 +263,26 @@ def fig_compensation(runs: Sequence[Run], joint: int, path: Path, paper_fig: int
         if run.switching is not None:
             sw = run.switching[:, joint] / 1e3
             chatter = run.cfg.controller.law == 'smc'
-            ax.plot(run.t, sw, color=_color(i), lw=0.6, alpha=0.35 if chatter else 0.9,
+            ax.plot(*_gapped(run, sw), color=_color(i), lw=0.6, alpha=0.35 if chatter else 0.9,
                     label=f'switching term {_law(run)}')
             if chatter and len(run) > 2:
-                n = max(1, int(round(AVERAGE_S / float(np.median(np.diff(run.t))))))
-                ax.plot(run.t, smooth(sw, n), color=_color(i), lw=1.4,
+                n = max(1, int(round(AVERAGE_S / float(np.median(np.diff(run_time(run)))))))
+                ax.plot(*_gapped(run, smooth(sw, n)), color=_color(i), lw=1.4,
                         label=f'{_law(run)} averaged over {AVERAGE_S * 1e3:g} ms (Hann)')
-        ax.plot(run.t, E, color='k', lw=1.4, label=e_label(run))
+        ax.plot(*_gapped(run, E), color='k', lw=1.4, label=e_label(run))
         ax.set_ylabel(f'{_short(name)} [kN·m]')
         estimate = '' if e_source(run) == E_RECORDED else f' — E: {ESTIMATE_LABEL}'
         ax.set_title(run_name(run) + estimate, fontsize=10, loc='left')
         ax.grid(True, alpha=0.3)
         ax.legend(loc='upper right', fontsize=8, framealpha=0.9)
-    axes[-1].set_xlabel('time t [s]')
+    axes[-1].set_xlabel(TIME_LABEL)
     recorded = [e_source(r) == E_RECORDED for r in runs]
-    what = ('the actual error E' if all(recorded) else
-            f'the model error E, a {ESTIMATE_LABEL}' if not any(recorded) else
-            f'the model error E ({ESTIMATE_LABEL} where marked)')
-    fig.suptitle(f'Compensation of {what} in the {_short(name)} (cf. paper Fig. {paper_fig})')
+    title = f'in the {_short(name)} (cf. paper Fig. {paper_fig})'
+    if all(recorded):
+        fig.suptitle(f'Compensation of the actual error E {title}')
+    else:
+        where = '' if not any(recorded) else ' where marked'
+        fig.suptitle(f'Compensation of the model error E {title}\nE: {ESTIMATE_LABEL}{where}')
     return _save(fig, path)
 
 
@@ -274,13 +295,13 @@ def fig_ks(runs: Sequence[Run], path: Path) -> Path:
     for j, (ax, name) in enumerate(zip(axes, joints)):
         for i, run in enumerate(runs):
             if run.ks is not None:
-                ax.plot(run.t, run.ks[:, j] / 1e3, color=_color(i), lw=1.3,
+                ax.plot(*_gapped(run, run.ks[:, j] / 1e3), color=_color(i), lw=1.3,
                         label=run_name(run))
         ax.set_ylabel(f'{_short(name)} Ks [kN·m]')
         ax.grid(True, alpha=0.3)
         _legend(ax, itf.GAINS, loc='best', fontsize=8)
         ax.set_ylim(bottom=0)
-    axes[-1].set_xlabel('time t [s]')
+    axes[-1].set_xlabel(TIME_LABEL)
     fig.suptitle('Switching gain Ks (ASMC: dKs/dt = Γ s Φ(s))')
     return _save(fig, path)
 
@@ -297,7 +318,8 @@ def fig_tip(runs: Sequence[Run], path: Path) -> Path:
                       label='desired (θd)' + ('' if same else f' {run.label}'))
         ax_p.plot(actual[:, 0], actual[:, 1], color=_color(i), lw=1.3, label=run_name(run))
         ax_p.plot(actual[0, 0], actual[0, 1], 'o', mfc='none', mec=_color(i), ms=6 + 3 * i)
-        ax_e.plot(run.t, tip_error(run) * 100.0, color=_color(i), lw=1.2, label=run_name(run))
+        ax_e.plot(*_gapped(run, tip_error(run) * 100.0), color=_color(i), lw=1.2,
+                  label=run_name(run))
     task = runs[0].cfg.planner
     ax_p.plot([task.start_x, task.end_x], [task.start_z, task.end_z], color='0.6', lw=4,
               alpha=0.4, solid_capstyle='round', label='task line')
@@ -306,7 +328,7 @@ def fig_tip(runs: Sequence[Run], path: Path) -> Path:
     ax_p.set_title('tip path (circle: start; axes not to scale)')
     ax_p.grid(True, alpha=0.3)
     ax_p.legend(loc='best', fontsize=8)
-    ax_e.set_xlabel('time t [s]')
+    ax_e.set_xlabel(TIME_LABEL)
     ax_e.set_ylabel('tip error |K(θ) − K(θd)| [cm]')
     ax_e.set_title('tip position error')
     ax_e.grid(True, alpha=0.3)

@@ -38,6 +38,10 @@ recorded configuration as the paper's E (after Eq. 4), with ``model.model_error`
     D, C, G, B of the plant's machine (machine × plant.mass_scale, inertia_scale)
     τ_L0 = controller.nominal_soil · τ_L(θ, t)   (the soil schedule, as the controller uses it)
 
+with t the run's time: the stamp − the run's origin (:func:`.coverage.time_base`; 0 in a
+simulated run), so ``soil.start_time`` counts from the run's start as ``planner.start_time``
+does.
+
 The true soil torque τ_L depends on what the bag holds (:func:`e_source`):
 
 * ``/plant/soil_force`` recorded (only our simulated plant publishes it): τ_L of the
@@ -200,7 +204,8 @@ def model_error(run: Run) -> np.ndarray:
     qdd_r = (run.qdd_ref + lam * ed).T
     n = len(run.q)
     schedule = soil_load(cfg.machine, cfg.soil, cfg.planner)
-    tl = schedule.torques(run.q.T, run.t) if schedule is not None else np.zeros((3, n))
+    t_run = (run.t_ns - time_base(run).origin_ns) / itf.NS_PER_S
+    tl = schedule.torques(run.q.T, t_run) if schedule is not None else np.zeros((3, n))
     tl_nominal = c.nominal_soil * tl
     if run.soil is None:
         tl_true = cfg.plant.soil_scale * tl
