@@ -189,39 +189,40 @@ class MachineParams(_Params):
     a1: float = _f(0.05, 'offset O1->O2 (boom pivot) along x1 (<= 30 m: beyond any excavator; '
                    'the nominal model of the controller is built from these values too)',
                    lo=0.0, hi=30.0, unit='m')
-    a2: float = _f(5.16, 'boom length O2O3 (<= 30 m)', lo=0.0, lo_open=True, hi=30.0, unit='m')
-    a3: float = _f(2.59, 'stick length O3O4 (<= 30 m)', lo=0.0, lo_open=True, hi=30.0,
-                   unit='m')
-    a4: float = _f(1.33, 'bucket length O4K (tip K) (<= 30 m)', lo=0.0, lo_open=True, hi=30.0,
-                   unit='m')
-    r2: float = _f(2.71, 'O2G2, boom centre of gravity distance (<= 30 m)', lo=0.0, hi=30.0,
-                   unit='m')
-    r3: float = _f(0.64, 'O3G3, stick centre of gravity distance (<= 30 m)', lo=0.0, hi=30.0,
-                   unit='m')
-    r4: float = _f(0.65, 'O4G4, bucket centre of gravity distance (<= 30 m)', lo=0.0, hi=30.0,
-                   unit='m')
+    a2: float = _f(5.16, 'boom length O2O3 (<= 30 m: beyond any excavator)', lo=0.0,
+                   lo_open=True, hi=30.0, unit='m')
+    a3: float = _f(2.59, 'stick length O3O4 (<= 30 m: beyond any excavator)', lo=0.0,
+                   lo_open=True, hi=30.0, unit='m')
+    a4: float = _f(1.33, 'bucket length O4K (tip K) (<= 30 m: beyond any excavator)', lo=0.0,
+                   lo_open=True, hi=30.0, unit='m')
+    r2: float = _f(2.71, 'O2G2, boom centre of gravity distance (<= 30 m: beyond any boom)',
+                   lo=0.0, hi=30.0, unit='m')
+    r3: float = _f(0.64, 'O3G3, stick centre of gravity distance (<= 30 m: beyond any stick)',
+                   lo=0.0, hi=30.0, unit='m')
+    r4: float = _f(0.65, 'O4G4, bucket centre of gravity distance (<= 30 m: beyond any '
+                   'bucket)', lo=0.0, hi=30.0, unit='m')
     alpha2: float = _f(0.2566, 'angle G2 O2 O3', lo=-math.pi, hi=math.pi, unit='rad')
     alpha3: float = _f(0.3316, 'angle G3 O3 O4', lo=-math.pi, hi=math.pi, unit='rad')
     alpha4: float = _f(0.3944, 'angle G4 O4 K', lo=-math.pi, hi=math.pi, unit='rad')
     m_boom: float = _f(1566.0, 'boom mass (<= 1e5 kg: beyond the attachment of the largest '
                        'mining shovels)', lo=0.0, lo_open=True, hi=1e5, unit='kg')
-    m_stick: float = _f(735.0, 'stick mass (<= 1e5 kg)', lo=0.0, lo_open=True, hi=1e5,
-                        unit='kg')
-    m_bucket: float = _f(432.0, 'bucket mass (<= 1e5 kg)', lo=0.0, lo_open=True, hi=1e5,
-                         unit='kg')
+    m_stick: float = _f(735.0, 'stick mass (<= 1e5 kg: beyond any excavator)', lo=0.0,
+                        lo_open=True, hi=1e5, unit='kg')
+    m_bucket: float = _f(432.0, 'bucket mass (<= 1e5 kg: beyond any excavator)', lo=0.0,
+                         lo_open=True, hi=1e5, unit='kg')
     i_boom: float = _f(14250.6, 'boom moment of inertia about G2 (<= 1e7 kg m^2: 1e5 kg at '
                        '10 m)', lo=0.0, lo_open=True, hi=1e7, unit='kg m^2')
-    i_stick: float = _f(727.7, 'stick moment of inertia about G3 (<= 1e7 kg m^2)', lo=0.0,
-                        lo_open=True, hi=1e7, unit='kg m^2')
-    i_bucket: float = _f(224.6, 'bucket moment of inertia about G4 (<= 1e7 kg m^2)', lo=0.0,
-                         lo_open=True, hi=1e7, unit='kg m^2')
+    i_stick: float = _f(727.7, 'stick moment of inertia about G3 (<= 1e7 kg m^2: 1e5 kg at '
+                        '10 m)', lo=0.0, lo_open=True, hi=1e7, unit='kg m^2')
+    i_bucket: float = _f(224.6, 'bucket moment of inertia about G4 (<= 1e7 kg m^2: 1e5 kg at '
+                         '10 m)', lo=0.0, lo_open=True, hi=1e7, unit='kg m^2')
     b_boom: float = _f(0.0, 'viscous friction of the boom joint (paper gives no value: 0; '
                        '<= 1e7: 1e6 N m, the bound of any joint, at 0.1 rad/s)', lo=0.0,
                        hi=1e7, unit='N m s/rad')
     b_stick: float = _f(0.0, 'viscous friction of the stick joint (paper gives no value: 0; '
-                        '<= 1e7)', lo=0.0, hi=1e7, unit='N m s/rad')
+                        '<= 1e7: 1e6 N m at 0.1 rad/s)', lo=0.0, hi=1e7, unit='N m s/rad')
     b_bucket: float = _f(0.0, 'viscous friction of the bucket joint (paper gives no value: 0; '
-                         '<= 1e7)', lo=0.0, hi=1e7, unit='N m s/rad')
+                         '<= 1e7: 1e6 N m at 0.1 rad/s)', lo=0.0, hi=1e7, unit='N m s/rad')
     g: float = _f(9.8, 'gravity; z axis points up (<= 20: no site has twice Earth\'s)', lo=0.0,
                   hi=20.0, unit='m/s^2')
 
@@ -432,11 +433,14 @@ class ControllerParams(_Params):
                                          unit='rad')
     nominal_d: float = _f(0.9, 'D0 = nominal_d * D (paper: 0.9; <= 2: a nominal model, not '
                           'another machine)', lo=0.0, hi=2.0)
-    nominal_c: float = _f(0.9, 'C0 = nominal_c * C (paper: 0.9; <= 2)', lo=0.0, hi=2.0)
-    nominal_g: float = _f(0.9, 'G0 = nominal_g * G (paper: 0.9; <= 2)', lo=0.0, hi=2.0)
-    nominal_b: float = _f(0.0, 'B0 = nominal_b * B (paper: friction neglected, 0; <= 2)',
-                          lo=0.0, hi=2.0)
-    nominal_soil: float = _f(0.95, 'tau_L0 = nominal_soil * tau_L (paper: 0.95; <= 2)', lo=0.0,
+    nominal_c: float = _f(0.9, 'C0 = nominal_c * C (paper: 0.9; <= 2: a nominal model, not '
+                          'another machine)', lo=0.0, hi=2.0)
+    nominal_g: float = _f(0.9, 'G0 = nominal_g * G (paper: 0.9; <= 2: a nominal model, not '
+                          'another machine)', lo=0.0, hi=2.0)
+    nominal_b: float = _f(0.0, 'B0 = nominal_b * B (paper: friction neglected, 0; <= 2: a '
+                          'nominal model, not another machine)', lo=0.0, hi=2.0)
+    nominal_soil: float = _f(0.95, 'tau_L0 = nominal_soil * tau_L (paper: 0.95; <= 2: a nominal '
+                             'model, not another soil)', lo=0.0,
                              hi=2.0)
 
     def _check(self) -> None:
@@ -465,17 +469,18 @@ class PlantParams(_Params):
                                              read_only=True)
     initial_velocity: tuple[float, ...] = _f((0.0, 0.0, 0.0), 'initial joint rates (at rest)',
                                              lo=-10.0, hi=10.0, unit='rad/s', read_only=True)
-    substeps: int = _f(1, 'RK4 steps per control period (<= 1000: the cost of a step grows '
-                       'with it, 1000 RK4 steps per period cannot keep a 1 ms realtime loop)',
-                       lo=1, hi=1000)
-    soil_scale: float = _f(1.0, 'true soil force = soil_scale * F(t) (<= 10)', lo=0.0,
+    substeps: int = _f(1, 'RK4 steps per control period (<= 1000: the plant\'s cost per '
+                       'period grows with it; 1 us steps at 1 ms)', lo=1, hi=1000)
+    soil_scale: float = _f(1.0, 'true soil force = soil_scale * F(t) (<= 10: ten times the '
+                           'paper\'s soil force, a robustness study, not a soil)', lo=0.0,
                            hi=10.0)
     mass_scale: tuple[float, ...] = _f((1.0, 1.0, 1.0), 'true masses of boom, stick, bucket = '
-                                       'mass_scale * machine masses (robustness studies; <= 10)',
+                                       'mass_scale * machine masses (robustness studies; <= 10: '
+                                       'another machine, not a robustness margin)',
                                        lo=0.0, lo_open=True, hi=10.0)
     inertia_scale: tuple[float, ...] = _f((1.0, 1.0, 1.0), 'true inertias = inertia_scale * '
-                                          'machine inertias (robustness studies; <= 10)', lo=0.0,
-                                          lo_open=True, hi=10.0)
+                                          'machine inertias (robustness studies; <= 10: another '
+                                          'machine)', lo=0.0, lo_open=True, hi=10.0)
     noise_q: float = _f(0.0, 'std of Gaussian noise on the measured joint angles (<= 0.1 rad: '
                         'beyond, a broken encoder, not noise)', lo=0.0, hi=0.1, unit='rad')
     noise_qd: float = _f(0.0, 'std of Gaussian noise on the measured joint rates (<= 1 rad/s: '
