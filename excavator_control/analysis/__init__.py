@@ -6,22 +6,26 @@ Python API::
     run = analysis.load_run('runs/offline-paper_smc/bag')      # arrays, aligned by stamp
     m = analysis.metrics(run, settle=1.0)                       # JSON-ready dict
     m = analysis.metrics_for_bag('runs/offline-paper_smc/bag')
+    m['states']                                                 # expected/missing states, gaps
+    m['E_source']                                               # 'recorded soil force' or
+                                                                # 'model estimate'
     md = analysis.report(['runs/smc/bag', 'runs/asmc/bag'], 'runs/report',
                          labels=['SMC', 'ASMC'])               # PNGs + report.md
 
-See :mod:`.reader` (alignment), :mod:`.metrics` (definitions), :mod:`.figures`
-and :mod:`.report`.
+See :mod:`.reader` (alignment), :mod:`.coverage` (the run's expected states and time
+base), :mod:`.metrics` (definitions), :mod:`.figures` and :mod:`.report`; docs/ANALYSIS.md.
 """
 from __future__ import annotations
 
 from pathlib import Path
 from typing import Any, Sequence
 
+from .coverage import coverage, time_base
 from .metrics import metrics, model_error, tip_error, tracking_error
 from .reader import BagError, BagScan, Run, load_run
 
-__all__ = ['BagError', 'BagScan', 'Run', 'load_run', 'metrics', 'metrics_for_bag', 'model_error',
-           'report', 'tip_error', 'tracking_error']
+__all__ = ['BagError', 'BagScan', 'Run', 'coverage', 'load_run', 'metrics', 'metrics_for_bag',
+           'model_error', 'report', 'time_base', 'tip_error', 'tracking_error']
 
 
 def metrics_for_bag(bag: Path | str, settle: float = 1.0) -> dict[str, Any]:
