@@ -21,16 +21,22 @@ a few ms late or see a stale state 0.1 s late (measured once each in a full run)
 """
 from __future__ import annotations
 
+import json
 import math
+import os
 import signal
 import struct
+import subprocess
+import sys
 import time
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 import pytest
 
-from rosfixtures import Collector, collector, joint_states, procs, write_params  # noqa: F401
+from rosfixtures import (Collector, collector, joint_states, kill_pid_file, node_env,  # noqa: F401
+                         procs, write_params)
 
 from excavator_control import interfaces as itf
 from excavator_control.control import ControllerState
@@ -868,3 +874,453 @@ def test_signals_clean_exit_bag_readable(procs, tmp_path, sig, order, mode):  # 
                     ('bag: states / answered / HOLD outputs',
                      f'{counts[itf.JOINT_STATES]} / {answered} / {hold}'),
                     ('load_run: rows', f'{len(run)}')])
+
+
+# -- issue 13: one hostile message into a running `excavator run` ------------------------------
+#: the runs of this section: paper_smc, lockstep unless said otherwise, 3 s of plant time
+#: (``loop.duration``), injected at t ≈ 2 s of plant time (read from /clock)
+DURATION = 3.0
+EXCAVATOR = [sys.executable, '-m', 'excavator_control.cli']
+
+
+class ExcavatorRun:
+    """One ``excavator run`` in its own session (stdout in ``<tmp>/excavator.out``); closed by
+    the ``excavator`` fixture: its process group and the nodes in its ``logs/pids.json``."""
+
+    def __init__(self, tmp: Path, args: list[str], name: str = 'run') -> None:
+        self.out = tmp / name
+        self.stdout = tmp / f'{name}.out'
+        with open(self.stdout, 'w') as fh:
+            self.popen = subprocess.Popen(
+                EXCAVATOR + ['run', *args, '--no-progress', '--out', str(self.out)],
+                env=node_env(tmp), stdout=fh, stderr=subprocess.STDOUT,
+                stdin=subprocess.DEVNULL, start_new_session=True)
+
+    def text(self) -> str:
+        try:
+            return self.stdout.read_text(errors='replace')
+        except OSError:
+            return ''
+
+    def wait(self, timeout: float) -> int:
+        try:
+            return self.popen.wait(timeout)
+        except subprocess.TimeoutExpired:
+            raise AssertionError(f'excavator run did not finish within {timeout} s:\n'
+                                 f'{self.text()[-3000:]}') from None
+
+    def alive(self) -> None:
+        assert self.popen.poll() is None, f'excavator run ended early:\n{self.text()[-3000:]}'
+
+    def summary(self) -> dict:
+        return json.loads((self.out / 'summary.json').read_text())
+
+    def logs(self) -> dict[str, str]:
+        return {p.stem: p.read_text(errors='replace')
+                for p in sorted((self.out / 'logs').glob('*.log'))}
+
+    def pids(self) -> dict[str, int]:
+        return json.loads((self.out / 'logs' / 'pids.json').read_text())
+
+    def close(self) -> None:
+        if self.popen.poll() is None:
+            try:
+                os.killpg(self.popen.pid, signal.SIGKILL)
+            except (ProcessLookupError, PermissionError):
+                pass
+            try:
+                self.popen.wait(5)
+            except subprocess.TimeoutExpired:
+                pass
+        kill_pid_file(self.out / 'logs' / 'pids.json')
+
+
+@pytest.fixture
+def excavator(tmp_path):
+    started: list[ExcavatorRun] = []
+
+    def start(*args: str, name: str = 'run') -> ExcavatorRun:
+        r = ExcavatorRun(tmp_path, list(args), name)
+        started.append(r)
+        return r
+    try:
+        yield start
+    finally:
+        for r in started:
+            r.close()
+
+
+def run_args(mode: str = 'lockstep', duration: float = DURATION, *sets: str) -> list[str]:
+    out = ['--preset', 'paper_smc', '--mode', mode, '--set', f'loop.duration={duration}']
+    for s in sets:
+        out += ['--set', s]
+    return out
+
+
+class SimClock:
+    """The plant's time as the test's collector receives it on /clock."""
+
+    def __init__(self, col: Collector) -> None:
+        from rosgraph_msgs.msg import Clock
+        self.col = col
+        self.msgs = col.record_typed(itf.CLOCK, Clock)
+
+    def now_ns(self) -> int:
+        if not self.msgs:
+            return -1
+        c = self.msgs[-1].clock
+        return c.sec * NS + c.nanosec
+
+    def wait(self, t_s: float, run: ExcavatorRun, timeout: float = 60.0) -> int:
+        """Wait until the plant's time is >= t_s; returns it (ns)."""
+        t_end = time.monotonic() + timeout
+        while self.now_ns() < t_s * NS:
+            run.alive()
+            assert time.monotonic() < t_end, f'plant time {self.now_ns()} ns after {timeout} s'
+            time.sleep(0.002)
+        return self.now_ns()
+
+
+def wait_matched(col: Collector, pub, topic: str, nodes: Sequence[str], run: ExcavatorRun,
+                 timeout: float = 30.0) -> None:
+    t_end = time.monotonic() + timeout
+    while not all(matched(col, pub, topic, n) for n in nodes):
+        run.alive()
+        assert time.monotonic() < t_end, f'{nodes} did not subscribe to {topic}'
+        time.sleep(0.01)
+
+
+def cdr(msg) -> bytes:
+    """CDR of a message. rclpy's serialize_message leaves padding (and the 4-12 bytes it adds at
+    the end) uninitialised: two calls may differ, so an injected message is serialised once
+    and those bytes are published and looked for."""
+    from rclpy.serialization import serialize_message
+    return bytes(serialize_message(msg))
+
+
+def joint_state_cdr(sec: int, nanosec: int, q=(0.1, -0.6, -1.2), qd=(0.0, 0.0, 0.0),
+                    names=JOINTS, effort=()) -> bytes:
+    """A JointState as CDR with any (sec, nanosec), also outside builtin_interfaces/Time's
+    range (rclpy refuses to build one with sec < 0: the bytes are patched)."""
+    from sensor_msgs.msg import JointState
+    m = JointState(name=list(names), position=list(q), velocity=list(qd), effort=list(effort))
+    data = bytearray(cdr(m))
+    struct.pack_into('<iI', data, 4, sec, nanosec)
+    return bytes(data)
+
+
+def vector3_stamped_cdr(sec: int, nanosec: int) -> bytes:
+    from geometry_msgs.msg import Vector3Stamped
+    data = bytearray(cdr(Vector3Stamped()))
+    struct.pack_into('<iI', data, 4, sec, nanosec)
+    return bytes(data)
+
+
+def header_ns(data: bytes) -> int:
+    sec, nsec = struct.unpack_from('<iI', data, 4)
+    return sec * NS + nsec
+
+
+def bag_messages(bag: Path) -> dict[str, list[tuple[int, bytes]]]:
+    """Every message of a bag: topic -> [(log time, CDR)] in the reader's order."""
+    from rosbags.highlevel import AnyReader
+    from excavator_control import bagio
+    out: dict[str, list[tuple[int, bytes]]] = {}
+    with AnyReader([bag], default_typestore=bagio.TYPESTORE) as reader:
+        for conn, t, data in reader.messages():
+            out.setdefault(conn.topic, []).append((t, bytes(data)))
+    return out
+
+
+def _order_key(topic: str):
+    if topic == itf.COMMANDS:
+        return lambda d: itf.answer_stamp(d)
+    if topic in (itf.JOINT_STATES, itf.REFERENCE, itf.SLIDING, itf.GAINS, itf.SOIL):
+        return header_ns
+    return None
+
+
+def offline_bag(tmp: Path, cfg_sets: Sequence[str]) -> Path:
+    """``excavator offline`` of the same preset and overrides; its bag."""
+    from excavator_control.cli import main
+    args = ['offline', '--preset', 'paper_smc', '--out', str(tmp / 'offline')]
+    for s in cfg_sets:
+        args += ['--set', s]
+    assert main(args) == 0
+    return tmp / 'offline' / 'bag'
+
+
+def assert_bag_is_offline(bag: Path, offline: Path, injected: dict[str, list[bytes]],
+                          until_ns: int | None = None) -> dict[str, int]:
+    """The recorded bag holds, per topic, exactly the CDR of the offline run's bag, once the
+    test's injected messages are taken out (each one, if the recorder wrote it) — and, for
+    commands, the controller's HOLD output (counted, returned). ``until_ns``: compare the
+    per-step topics only up to this stamp (exclusive)."""
+    got, want = bag_messages(bag), bag_messages(offline)
+    assert set(got) == set(want), (sorted(got), sorted(want))
+    extra = {'hold_output': 0, 'injected_in_bag': 0}
+    for topic, rows in want.items():
+        g = [d for _, d in got[topic]]
+        for data in injected.get(topic, ()):
+            if data in g:
+                g.remove(data)
+                extra['injected_in_bag'] += 1
+        if topic == itf.COMMANDS:
+            extra['hold_output'] += sum(is_hold_output(d) for d in g)
+            g = [d for d in g if not is_hold_output(d)]
+        w = [d for _, d in rows]
+        key = _order_key(topic)
+        if key is not None:
+            g.sort(key=key)
+            w.sort(key=key)
+            if until_ns is not None:
+                g = [d for d in g if key(d) < until_ns]
+                w = [d for d in w if key(d) < until_ns]
+        assert len(g) == len(w), (topic, len(g), len(w))
+        bad = [i for i, (a, b) in enumerate(zip(g, w)) if a != b]
+        assert not bad, f'{topic}: {len(bad)} of {len(w)} messages differ, first at {bad[0]}'
+    return extra
+
+
+def assert_no_traceback(run: ExcavatorRun) -> None:
+    for name, text in run.logs().items():
+        assert 'Traceback' not in text, f'{name}.log:\n{text[-3000:]}'
+    assert 'Traceback' not in run.text(), run.text()[-3000:]
+
+
+def assert_run_ok(run: ExcavatorRun, timeout: float = 120.0) -> dict:
+    """The run completed: exit 0, status ok, every node exited 0, the plant ran every step
+    (not diverged), no traceback in any log. Returns the summary."""
+    rc = run.wait(timeout)
+    s = run.summary()
+    assert rc == 0 and s['status'] == 'ok', (rc, s.get('error'), run.text()[-3000:])
+    assert all(c == 0 for c in s['exit_codes'].values()), s['exit_codes']
+    plant = s['plant']
+    assert plant['status'] == 'ok' and plant['steps'] == round(s['duration'] / s['period']), \
+        plant
+    assert_no_traceback(run)
+    return s
+
+
+def log_times_monotonic(bag: Path) -> dict[str, tuple[int, int]]:
+    """Per stamped per-step topic: the log times in the order of the plant's stamps are
+    non-decreasing (the recorder logs at receive time); returns (first, last) log time."""
+    span = {}
+    for topic, rows in bag_messages(bag).items():
+        key = _order_key(topic)
+        if key is None:
+            continue
+        ordered = sorted((key(d), t) for t, d in rows if (key(d) or -1) >= 0)
+        times = [t for _, t in ordered]
+        assert all(b >= a for a, b in zip(times, times[1:])), topic
+        span[topic] = (times[0], times[-1])
+    return span
+
+
+def test_issue13_future_stamps_lockstep(collector, excavator, tmp_path):  # noqa: F811
+    """Case 2 (lockstep): valid JointStates stamped 1 s, 100 s and 68 years ahead are rejected
+    as 'stamp_jump' (never integrated), nanosec = 2^32 - 1 as 'stamp'; the run is the offline
+    run, bit for bit."""
+    from sensor_msgs.msg import JointState
+    clock = SimClock(collector)
+    js_pub = collector.publisher(JointState, itf.JOINT_STATES)
+    collector.start()
+    run = excavator(*run_args())
+    wait_matched(collector, js_pub, itf.JOINT_STATES, ('controller', 'recorder'), run)
+    at = clock.wait(2.0, run)
+    sec = at // NS
+    injected = [joint_state_cdr(sec + 1, 0), joint_state_cdr(sec + 100, 0),
+                joint_state_cdr(2 ** 31 - 1, 999_999_999), joint_state_cdr(sec, 2 ** 32 - 1)]
+    for data in injected:
+        js_pub.publish(data)
+    s = assert_run_ok(run)
+    ctrl = s['controller']
+    assert ctrl['rejected'] == {'stamp_jump': 3, 'stamp': 1}, ctrl['rejected']
+    assert s['recording']['complete'], s['recording']
+    extra = assert_bag_is_offline(run.out / 'bag',
+                                  offline_bag(tmp_path, [f'loop.duration={DURATION}']),
+                                  {itf.JOINT_STATES: injected})
+    print_table('issue 13 case 2: far-future stamps at t = 2 s (lockstep, paper_smc 3 s):', [
+        ('injected at plant time', f'{at / NS:.3f} s'),
+        ('controller rejected', str(ctrl['rejected'])),
+        ('injected messages written to the bag', f'{extra["injected_in_bag"]} of 4'),
+        ('run', 'ok, bag = offline bag (bit for bit)')])
+
+
+def _max_abs_command(bag: Path) -> np.ndarray:
+    from excavator_control.nodes.common import decode_float64_array
+    tau = [decode_float64_array(d) for _, d in bag_messages(bag)[itf.COMMANDS]]
+    return np.abs(np.array(tau)).max(axis=0)
+
+
+def test_issue13_future_stamps_realtime(collector, excavator):  # noqa: F811
+    """Case 2 (realtime, 4 ms): a valid JointState stamped 1 s and 100 s ahead of the plant is
+    rejected as 'stamp_jump' (beyond the wall time since the last state + stale_periods
+    periods), nanosec = 2^32 - 1 as 'stamp'; the plant does not diverge and no command of the
+    run exceeds torque_limit."""
+    from sensor_msgs.msg import JointState
+    clock = SimClock(collector)
+    js_pub = collector.publisher(JointState, itf.JOINT_STATES)
+    collector.start()
+    run = excavator(*run_args('realtime', DURATION, 'loop.period=0.004'))
+    wait_matched(collector, js_pub, itf.JOINT_STATES, ('controller',), run)
+    at = clock.wait(1.5, run)
+    sec = at // NS
+    injected = [joint_state_cdr(sec + 1, 0), joint_state_cdr(sec + 100, 0),
+                joint_state_cdr(sec, 2 ** 32 - 1)]
+    for data in injected:
+        js_pub.publish(data)
+    s = assert_run_ok(run)
+    rej = s['controller']['rejected']
+    assert rej.get('stamp_jump') == 2 and rej.get('stamp') == 1, rej
+    limit = np.array(load_preset('paper_smc').controller.torque_limit)
+    tau_max = _max_abs_command(run.out / 'bag')
+    assert np.all(tau_max <= limit), (tau_max, limit)
+    print_table('issue 13 case 2: far-future stamps (realtime 4 ms, paper_smc 3 s):', [
+        ('injected at plant time', f'{at / NS:.3f} s'),
+        ('controller rejected', str(rej)),
+        ('max |tau| of the run [N m]', '[' + ', '.join(f'{x:.0f}' for x in tau_max) + ']'),
+        ('plant', f'{s["plant"]["status"]}, {s["plant"]["steps"]} steps')])
+
+
+def test_issue13_trajectories_refused_and_replaced_from_their_stamp(
+        collector, excavator, tmp_path):  # noqa: F811
+    """Case 3: at t ≈ 1 s a 2-point plan to 100 rad, a plan too fast for velocity_max and a
+    plan stamped in the past are refused ('trajectory'); a valid plan stamped 2.0 s (sent at
+    ≈ 1 s) takes effect from its stamp: until 2.0 s the run is the offline run bit for bit,
+    from 2.0 s on the reference is the new plan's."""
+    from builtin_interfaces.msg import Duration
+    from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+    from excavator_control.nodes.common import (LATCHED_QOS, decode_joint_state,
+                                                trajectory_from_msg)
+    from excavator_control.trajectory import TrajectorySampler
+    cfg = load_preset('paper_smc', {'loop.duration': DURATION})
+    old = TrajectorySampler(build_plan(cfg).trajectory)
+    t_new = 2 * NS
+
+    def plan(stamp_ns: int, points) -> JointTrajectory:
+        m = JointTrajectory(joint_names=list(JOINTS))
+        m.header.stamp.sec, m.header.stamp.nanosec = divmod(stamp_ns, NS)
+        for t, p, v, a in points:
+            m.points.append(JointTrajectoryPoint(
+                positions=list(p), velocities=list(v), accelerations=list(a),
+                time_from_start=Duration(sec=t // NS, nanosec=t % NS)))
+        return m
+    p0, v0, a0 = old.sample(t_new)
+    zero = (0.0, 0.0, 0.0)
+    target = tuple(x + 0.05 for x in p0)
+    new = plan(t_new, [(0, p0, v0, a0), (NS, target, zero, zero)])
+    refused = [plan(t_new, [(0, p0, zero, zero), (NS, (100.0,) * 3, zero, zero)]),   # limits
+               plan(t_new, [(0, p0, zero, zero), (NS // 2, p0, (5.0,) * 3, zero)]),  # speed
+               plan(NS // 2, [(0, p0, zero, zero), (NS, target, zero, zero)])]      # past
+    clock = SimClock(collector)
+    traj_pub = collector.node.create_publisher(JointTrajectory, itf.TRAJECTORY, LATCHED_QOS)
+    collector.start()
+    run = excavator(*run_args())
+    wait_matched(collector, traj_pub, itf.TRAJECTORY, ('controller', 'recorder'), run)
+    at = clock.wait(1.0, run)
+    # serialised once: rclpy's serialize_message leaves padding bytes uninitialised
+    sent = [cdr(m) for m in refused + [new]]
+    for data in sent:
+        traj_pub.publish(data)
+        time.sleep(0.02)              # depth 1: each one delivered before the next
+    t_sent = clock.now_ns()
+    assert t_sent < t_new, f'the valid plan was sent at {t_sent / NS} s'
+    s = assert_run_ok(run)
+    ctrl = s['controller']
+    assert ctrl['rejected'] == {'trajectory': 3}, ctrl['rejected']
+    assert ctrl['trajectories'] == 2, ctrl
+    offline = offline_bag(tmp_path, [f'loop.duration={DURATION}'])
+    assert_bag_is_offline(run.out / 'bag', offline,
+                          {itf.TRAJECTORY: sent}, until_ns=t_new)
+    sampler = TrajectorySampler(trajectory_from_msg(new))
+    rows = sorted((header_ns(d), d) for _, d in bag_messages(run.out / 'bag')[itf.REFERENCE])
+    after = [(t, decode_joint_state(d)) for t, d in rows if t >= t_new]
+    assert len(after) == round((DURATION - 2.0) / cfg.loop.period) + 1
+    for t, (_, _, _, p, v, a) in after:
+        want = sampler.sample(t)
+        assert p == pytest.approx(want[0], abs=1e-12) and v == pytest.approx(want[1], abs=1e-12)
+    base = [decode_joint_state(d)[3] for t, d in rows if t == t_new + NS // 2]
+    print_table('issue 13 case 3: plans at t = 1 s (lockstep, paper_smc 3 s):', [
+        ('sent at plant time', f'{at / NS:.3f} s (valid plan: {t_sent / NS:.3f} s)'),
+        ('controller rejected', str(ctrl['rejected'])),
+        ('trajectories accepted', str(ctrl['trajectories'])),
+        ('run until 2.0 s', 'bit-identical to offline'),
+        ('reference at 2.5 s (new plan)', str([round(x, 4) for x in base[0]]) if base else '-'),
+        ('reference from 2.0 s', 'the new plan, to 1e-12')])
+
+
+def test_issue13_foreign_command_counted_run_exact(collector, excavator, tmp_path):  # noqa: F811
+    """Case 5: one valid Float64MultiArray [0, 0, 0] from another process on the commands at
+    t ≈ 2 s: the lockstep plant applies only the controller's answers, counts it ('foreign');
+    the bag is the offline run's, bit for bit."""
+    from std_msgs.msg import Float64MultiArray
+    clock = SimClock(collector)
+    cmd_pub = collector.publisher(Float64MultiArray, itf.COMMANDS)
+    collector.start()
+    run = excavator(*run_args())
+    wait_matched(collector, cmd_pub, itf.COMMANDS, ('plant', 'recorder'), run)
+    at = clock.wait(2.0, run)
+    foreign = cdr(Float64MultiArray(data=[0.0, 0.0, 0.0]))
+    cmd_pub.publish(foreign)
+    s = assert_run_ok(run)
+    plant = s['plant']
+    assert plant['rejected'] == {'foreign': 1}, plant['rejected']
+    assert s['controller']['rejected_total'] == 0, s['controller']['rejected']
+    assert s['recording']['complete'], s['recording']
+    extra = assert_bag_is_offline(run.out / 'bag',
+                                  offline_bag(tmp_path, [f'loop.duration={DURATION}']),
+                                  {itf.COMMANDS: [foreign]})
+    assert extra['injected_in_bag'] == 1          # recorded as it came
+    print_table('issue 13 case 5: one foreign command at t = 2 s (lockstep, paper_smc 3 s):', [
+        ('injected at plant time', f'{at / NS:.3f} s'),
+        ('plant rejected', str(plant['rejected'])),
+        ('HOLD outputs in the bag', str(extra['hold_output'])),
+        ('run', 'ok, bag = offline bag (bit for bit) + the foreign command')])
+
+
+def test_issue13_unbounded_parameters_refused(collector, excavator):  # noqa: F811
+    """Case 7: over SetParameters, ks = [1e300]*3 (and kp, gamma, torque_limit beyond their
+    bounds) are refused with the bound as the reason; torque_limit is finite by default; a
+    non-atomic SetParameters applies in part as the README says; the run completes (lockstep,
+    the preset's 7 s: long enough for the parameter calls)."""
+    from rclpy.parameter import Parameter
+    from rclpy.parameter_client import AsyncParameterClient
+    clock = SimClock(collector)
+    client = AsyncParameterClient(collector.node, 'controller')
+    collector.start()
+    run = excavator(*run_args('lockstep', 7.0), '--no-record')
+    assert client.wait_for_services(timeout_sec=20.0)
+    clock.wait(0.3, run)
+
+    def result(fut):
+        collector.wait_until(fut.done, 10.0, 'the parameter service')
+        return fut.result()
+    reasons = {}
+    for name, value in (('ks', [1e300] * 3), ('kp', [1e300] * 3), ('gamma', [1e300] * 3),
+                        ('torque_limit', [math.inf] * 3), ('torque_limit', [1e300] * 3)):
+        r = result(client.set_parameters([Parameter(name, value=value)])).results[0]
+        assert not r.successful and ('must be <=' in r.reason or 'must be finite' in r.reason), \
+            (name, r.reason)
+        reasons[f'{name} = {value[0]:g}'] = r.reason
+    got = result(client.get_parameters(['ks', 'torque_limit'])).values
+    cfg = load_preset('paper_smc')
+    assert list(got[0].double_array_value) == list(cfg.controller.ks)
+    limit = list(got[1].double_array_value)
+    assert all(math.isfinite(x) for x in limit) and limit == list(cfg.controller.torque_limit)
+    # SetParameters is not atomic (README, "Parameters and presets"): each parameter is
+    # validated against the values in force, those before it in the request included
+    rs = result(client.set_parameters([Parameter('position_min', value=[-1.5, -2.0, -2.5]),
+                                       Parameter('position_max', value=[-2.0, -2.0, -2.0])]))
+    assert [r.successful for r in rs.results] == [True, False], rs.results
+    assert 'position_min must be below position_max' in rs.results[1].reason
+    got = result(client.get_parameters(['position_min', 'position_max'])).values
+    assert list(got[0].double_array_value) == [-1.5, -2.0, -2.5]
+    assert list(got[1].double_array_value) == list(cfg.controller.position_max)
+    s = assert_run_ok(run)
+    print_table('issue 13 case 7: unbounded parameters over SetParameters (lockstep 7 s):',
+                [(k, v[:70]) for k, v in reasons.items()] +
+                [('torque_limit (default)', str(limit)),
+                 ('SetParameters [position_min, position_max (invalid)]',
+                  'position_min applied, position_max refused'),
+                 ('run', f'ok, {s["plant"]["steps"]} steps')])
