@@ -157,8 +157,10 @@ class ControllerCore:
                     t_ns: int | None = None) -> tuple[float, float, float] | None:
         """The safe output in HOLD at the measured state (None: publish nothing).
 
-        'pose': nominal gravity G0(θ) and soil torque τ_L0(θ, t) plus the PD
-        ``hold_kp (θh − θ) − hold_kd θ̇`` on the pose θh where HOLD began
+        'pose': nominal gravity G0(θ) and soil torque τ_L0(θ, t), the law's learned
+        terms frozen in HOLD (Ki ∫s dt + Ê: what it had found missing in the model, so the
+        torque steps less at release), plus the PD ``hold_kp (θh − θ) − hold_kd θ̇`` on
+        the pose θh where HOLD began
         (:attr:`hold_pose`, set on the first call), within ``torque_limit``;
         'gravity': G0(θ); 'zero'; 'silent'."""
         p = self.law.params
@@ -178,9 +180,11 @@ class ControllerCore:
         if soil is not None and p.nominal_soil != 0.0 and t_ns is not None:
             tl = soil.torque(q, ns_seconds(t_ns - self.epoch_ns))
             tau = [tau[j] + p.nominal_soil * tl[j] for j in range(3)]
+        st = self.law.state        # the law's learned terms, frozen in HOLD: Ki ∫s dt + Ê
         out = []
         for j in range(3):
-            tj = tau[j] + p.hold_kp[j] * (self.hold_pose[j] - q[j]) - p.hold_kd[j] * qd[j]
+            tj = (tau[j] + p.ki[j] * st.integral[j] + st.estimate[j]
+                  + p.hold_kp[j] * (self.hold_pose[j] - q[j]) - p.hold_kd[j] * qd[j])
             lim = p.torque_limit[j]
             out.append(tj if -lim <= tj <= lim else math.copysign(lim, tj))
         return out[0], out[1], out[2]

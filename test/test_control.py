@@ -200,7 +200,7 @@ def test_integral_limit_clips() -> None:
 
 
 def test_torque_limit_clips() -> None:
-    law = _law(law='smc', torque_limit=(1000.0, 50.0, math.inf))
+    law = _law(law='smc', torque_limit=(1000.0, 50.0, 1e6))
     out = law.update(T, 0.0, Q, QD, Q_D, QD_D, QDD_D)
     free = _law(law='smc').update(T, 0.0, Q, QD, Q_D, QD_D, QDD_D).tau
     assert abs(free[0]) > 1000.0 and abs(free[1]) > 50.0

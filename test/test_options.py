@@ -27,7 +27,7 @@ def test_paper_presets_leave_every_option_off() -> None:
         c = load_preset(name).controller
         assert c.sigmoid_slope == 1.0 and c.slope_margin == 0.0 and c.leakage == 0.0
         assert c.estimate_gain == (0.0,) * 3 and c.dead_zone == (0.0,) * 3
-        assert c.ks_max == (math.inf,) * 3 and c.torque_limit == (math.inf,) * 3
+        assert c.ks_max == (math.inf,) * 3 and c.torque_limit == (500e3, 250e3, 150e3)
         assert load_preset(name).planner.end_blend == 0.0
         p = load_preset(name).plant
         assert p.mass_scale == (1.0,) * 3 and p.noise_q == 0.0 and p.noise_qd == 0.0

@@ -192,7 +192,7 @@ def test_step_rejects_non_finite_torque(bad: float) -> None:
 
 
 def test_diverged_on_non_finite_state() -> None:
-    plant = _free_plant((0.3, -1.0, -0.8), max_rate=1e300)
+    plant = _free_plant((0.3, -1.0, -0.8), max_rate=100.0)
     with pytest.raises(PlantDiverged, match=r'state became non-finite at t = 0\.000000 s'):
         plant.step((1e100, -1e100, 1e100), PERIOD_NS)
     assert plant.t_ns == 0 and plant.x == (0.3, -1.0, -0.8, 0.0, 0.0, 0.0)
@@ -203,7 +203,7 @@ def test_diverged_on_non_finite_state() -> None:
 
 
 def test_diverged_on_overflow_to_infinite_angle() -> None:
-    plant = _free_plant((0.3, -1.0, -0.8), max_rate=1e300)
+    plant = _free_plant((0.3, -1.0, -0.8), max_rate=100.0)
     with pytest.raises(PlantDiverged, match='non-finite|integration failed'):
         plant.step((1e308, -1e308, 1e308), PERIOD_NS)      # finite torque, passes the check
     assert plant.x == (0.3, -1.0, -0.8, 0.0, 0.0, 0.0)     # the bad state was not kept
