@@ -73,7 +73,7 @@ def synthetic_bag(path: Path, n: int = 1000, *, cfg: RunConfig | None = None,
             t = int(t_ns[i])
             if itf.JOINT_STATES not in omit:
                 bag.write(itf.JOINT_STATES, t, js(itf.JOINT_STATES, i, q, qd, zeros))
-            if soil is not None and np.all(np.isfinite(soil[i])):
+            if soil is not None and not np.isnan(soil[i]).all():
                 bag.write(itf.SOIL, t, bagio.vector3_stamped(t, *soil[i]))
             if i in unanswered:
                 continue
@@ -662,10 +662,16 @@ def test_recorded_soil_force_is_used_for_E(tmp_path: Path) -> None:
     t = np.arange(n) * 0.002
     soil = 1.2 * _schedule(cfg, t - 0.47)
     soil[[10, 600]] = np.nan                             # two states without a soil message
-    bag = synthetic_bag(tmp_path / 'b', n, cfg=cfg, q=q, t_ns=np.arange(n) * H_NS, soil=soil)
+    recorded = soil.copy()
+    recorded[700] = [np.inf, 1.0, 2.0]                   # and one that is not a force
+    soil[700] = np.nan
+    bag = synthetic_bag(tmp_path / 'b', n, cfg=cfg, q=q, t_ns=np.arange(n) * H_NS,
+                        soil=recorded)
     run = load_run(bag)
     m = metrics(run)
     assert m['E_source'] == 'recorded soil force'
+    assert any('1 /plant/soil_force message(s) with non-finite values not used' in x
+               for x in m['notes'])
     dg, tb = cfg.planner.theta_dg, cfg.planner.theta_b
     nominal = _schedule(cfg, t)
     expected = np.array([np.subtract(paper_torque(cfg.machine, q[i], soil[i, 1], soil[i, 2],
@@ -675,7 +681,7 @@ def test_recorded_soil_force_is_used_for_E(tmp_path: Path) -> None:
                                                                   dg, tb)))
                          for i in range(n)])
     E = model_error(run)
-    assert np.isnan(E[[10, 600]]).all()
+    assert np.isnan(E[[10, 600, 700]]).all()
     ok = np.isfinite(soil[:, 0])
     np.testing.assert_allclose(E[ok], expected[ok], rtol=1e-9, atol=1e-6)
     # the schedule would be far off (the test can fail)
@@ -684,7 +690,7 @@ def test_recorded_soil_force_is_used_for_E(tmp_path: Path) -> None:
     assert np.sqrt(np.mean((estimate[ok] - expected[ok]) ** 2)) > 1000.0
     assert _joint(m, 'E_rms_Nm') == pytest.approx(np.sqrt(np.mean(expected[ok] ** 2, axis=0)),
                                                   rel=1e-9)
-    assert any('E unknown at 2 state(s)' in x for x in m['notes'])
+    assert any('E unknown at 3 state(s)' in x for x in m['notes'])
     svg = fig_compensation([run], 0, tmp_path / 'e.svg', 12).read_text()
     assert 'true model error E (recorded soil force' in svg and 'estimate' not in svg
 

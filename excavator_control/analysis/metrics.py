@@ -306,8 +306,8 @@ def metrics(run: Run, settle: float = 1.0) -> dict[str, Any]:
     cov = coverage(run)
     notes = list(run.notes)
     if not known.all():
-        notes.append(f'E unknown at {int((~known).sum())} state(s) (no {itf.SOIL} message): '
-                     'left out of the E metrics')
+        notes.append(f'E unknown at {int((~known).sum())} state(s) (no usable {itf.SOIL} '
+                     'message): left out of the E metrics')
     return {
         'bag': str(run.path),
         'label': run.label,

@@ -567,6 +567,11 @@ def _run_from_topics(path: Path, topics: dict[str, _Topic], deser: Any, label: s
         pos = np.minimum(np.searchsorted(st[u], common), len(u) - 1)
         hit = st[u][pos] == common
         soil[hit] = sv[u][pos[hit]]
+        bad = hit & ~np.all(np.isfinite(soil), axis=1)
+        if bad.any():                     # validated before use: a non-finite force is unknown
+            soil[bad] = np.nan
+            notes.append(f'{int(bad.sum())} {itf.SOIL} message(s) with non-finite values not '
+                         'used (NaN)')
         if not hit.all():
             notes.append(f'{int((~hit).sum())} state(s) have no {itf.SOIL} message (NaN)')
     traj = None
