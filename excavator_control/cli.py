@@ -27,6 +27,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     'sweep': ('excavator_control.sweep', 'Monte Carlo robustness sweep of the controllers'),
     'targets': ('excavator_control.targets', 'improved_asmc vs paper_smc targets at several '
                 'control periods, as one table'),
+    'bridge': ('excavator_control.bridge_check', "a machine's bridge: check it against the "
+               'contract (docs/BRIDGE.md), arm or disarm the controller'),
 }
 
 
