@@ -23,8 +23,17 @@
    process (SIGINT to all, then SIGTERM, then SIGKILL, each after a timeout; the recorder
    drains until the others are gone and is escalated last, see :func:`stop`);
 4. writes ``DIR/summary.json`` (status, timing: wall time, real-time factor, steps/s,
-   late/missed steps; metrics of the recorded bag if the analysis package is there)
-   and prints a short summary. Node logs are in ``DIR/logs``.
+   late/missed steps; metrics of the recorded bag if the analysis package is there;
+   ``recording``: states published and in the bag, the recorder's exit and the bad content
+   it counted) and prints a short summary. Node logs are in ``DIR/logs``.
+
+The loop never depends on the recorder: a recorder that exits once the loop runs (killed,
+crashed) is reported at once (a warning line), in the summary (``recording.recorder_died``:
+its exit code, the states it had taken) and in the exit status (:data:`RUN_EXIT_STATUS`: 3),
+and the run goes on to the end without it (a lockstep plant stops waiting for a recorder
+whose progress writer is gone). The bag keeps every closed split; ``excavator bag recover``
+salvages the rest. A recorder that exits before the loop started ends the run (the plant
+waits for it).
 
 DDS stays on this host: ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` unless the caller
 set it, and a ``ROS_DOMAIN_ID`` of its own (101..200 from the process id) unless the
@@ -330,6 +339,10 @@ def fork_node(name: str, cmd: Sequence[str], env: dict[str, str], log: Path,
 PRELOAD_TYPES = (*sorted(set(TOPIC_TYPES.values())), 'std_msgs/msg/Bool', 'std_msgs/msg/UInt64',
                  'rosgraph_msgs/msg/Clock', 'diagnostic_msgs/msg/DiagnosticArray',
                  'rcl_interfaces/msg/ParameterEvent', 'rcl_interfaces/msg/Log',
+                 'lifecycle_msgs/msg/TransitionEvent',
+                 *(f'lifecycle_msgs/srv/{s}' for s in (
+                     'ChangeState', 'GetState', 'GetAvailableStates',
+                     'GetAvailableTransitions')),
                  *(f'rcl_interfaces/srv/{s}' for s in (
                      'DescribeParameters', 'GetParameters', 'GetParameterTypes',
                      'ListParameters', 'SetParameters', 'SetParametersAtomically')),
@@ -546,6 +559,7 @@ def run_loop(cfg: RunConfig, out: Path, record: bool = True, progress: bool = Tr
     error = ''
     old_term = _raise_on_sigterm()
     reader: PlantReader | None = None
+    recorder_died: dict[str, Any] | None = None     # the recorder exited while the loop ran
     # lockstep only: a realtime run lasts its duration anyway, and reading splits during it
     # took ~1 % of the steps' deadlines at 1 kHz (96.3 % on time instead of 97.4 %, 3 pairs)
     scan = RecordingScan(out / 'bag') if record and cfg.loop.mode == 'lockstep' else None
@@ -582,9 +596,19 @@ def run_loop(cfg: RunConfig, out: Path, record: bool = True, progress: bool = Tr
         while plant.popen.poll() is None:
             if scan is not None and reader.running:
                 scan.poll(time.monotonic())
-            dead = [p for p in procs if p is not plant and p.popen.poll() is not None]
+            dead = [p for p in procs if p is not plant and p.popen.poll() is not None
+                    and not (p.name == 'recorder' and recorder_died is not None)]
             if dead:
                 p = dead[0]
+                if p.name == 'recorder' and reader.running:
+                    # the loop never depends on its recorder: it goes on without one
+                    recorder_died = {'exit_code': p.popen.returncode,
+                                     'states_taken': recorder_states(p.log),
+                                     'wall_s': time.perf_counter() - t0}
+                    print_fn(f'warning: the recorder exited with {p.popen.returncode} during '
+                             f'the run, after {recorder_died["states_taken"]} states; the loop '
+                             f'goes on without it (log {p.log})')
+                    continue
                 raise RunFailed(f'{p.name} exited with {p.popen.returncode} before the plant '
                                 f'finished; its log ({p.log}):\n{tail(p.log)}')
             if time.monotonic() > t_end:
@@ -609,7 +633,7 @@ def run_loop(cfg: RunConfig, out: Path, record: bool = True, progress: bool = Tr
             raise RunFailed(f'plant exited with {plant.popen.returncode} '
                             f'({done.get("status", "?")}); log ({plant.log}):\n'
                             f'{tail(plant.log)}')
-        if record:
+        if record and recorder_died is None:
             wait_recorder(procs, int(done.get('states', 0)))
         status = 'ok'
     except RunFailed as exc:
@@ -664,15 +688,67 @@ def run_loop(cfg: RunConfig, out: Path, record: bool = True, progress: bool = Tr
     if status == 'ok' and record:
         m = summary['metrics'] = _metrics(out / 'bag', print_fn, scan)
         summary['timing']['metrics_s'] = time.perf_counter() - t_stopped
-        if m and 'n_states' in m:
-            published = plant_done.get('states')
-            summary['recording'] = {'states_in_bag': m['n_states'], 'states_published': published,
-                                    'complete': m['n_states'] == published,
-                                    'metrics_read': 'scan' if scan is not None and scan.used
-                                    else 'bag', 'messages_read_during_run':
-                                    scan.at_plant_end if scan is not None else 0}
+        rec = next((p for p in procs if p.name == 'recorder'), None)
+        summary['recording'] = recording_summary(
+            out / 'bag', rec, codes.get('recorder'), plant_done.get('states'), recorder_died,
+            m, scan)
     (out / 'summary.json').write_text(json.dumps(summary, indent=2, default=str) + '\n')
     return summary
+
+
+def recorder_states(log: Path) -> int | None:
+    """The last ``recorder: states N`` of a recorder's log (None if there is none)."""
+    try:
+        lines = log.read_text(errors='replace').splitlines()
+    except OSError:
+        return None
+    for line in reversed(lines):
+        if line.startswith('recorder: states '):
+            try:
+                return int(line.split()[-1])
+            except ValueError:
+                return None
+    return None
+
+
+def bag_states(bag: Path) -> int | None:
+    """/joint_states messages in the bag's closed splits (its metadata.yaml; None if none)."""
+    from .params import yaml_load
+    try:
+        info = yaml_load((bag / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
+        return sum(int(t['message_count']) for t in info['topics_with_message_count']
+                   if t['topic_metadata']['name'] == '/joint_states')
+    except (OSError, KeyError, TypeError, ValueError):
+        return None
+
+
+def recording_summary(bag: Path, rec: Proc | None, exit_code: int | None,
+                      published: int | None, died: dict[str, Any] | None,
+                      m: dict[str, Any] | None, scan: 'RecordingScan | None') -> dict[str, Any]:
+    """``summary.json``'s ``recording``: how much the bag holds, whether the recorder
+    lived to the end, and the bad content it counted (its ``recorder: done`` line)."""
+    done: dict[str, Any] = {}
+    if rec is not None:
+        try:
+            for line in reversed(rec.log.read_text(errors='replace').splitlines()):
+                if line.startswith('recorder: done '):
+                    done = json.loads(line[len('recorder: done '):])
+                    break
+        except (OSError, json.JSONDecodeError):
+            pass
+    in_bag = bag_states(bag)
+    out: dict[str, Any] = {
+        'states_published': published, 'states_in_bag': in_bag,
+        'states_analysed': m.get('n_states') if m else None,
+        'complete': (died is None and exit_code == 0 and in_bag is not None
+                     and published is not None and in_bag >= published),
+        'recorder_exit_code': exit_code, 'recorder_died': died,
+        'bad_content': done.get('issues_total'), 'bad_content_by_topic': done.get('issues'),
+        'metrics_read': 'scan' if scan is not None and scan.used else 'bag',
+        'messages_read_during_run': scan.at_plant_end if scan is not None else 0}
+    if died is not None:
+        out['recover'] = f'excavator bag recover {bag}'
+    return out
 
 
 def _controller_report(log: Path) -> dict[str, Any] | None:
@@ -790,9 +866,19 @@ def format_summary(s: dict[str, Any]) -> str:
         if tip.get('max_error_cm') is not None:
             lines.append(f'  tip max error {tip["max_error_cm"]:.3g} cm')
     rec = s.get('recording')
-    if rec and not rec.get('complete'):
-        lines.append(f'  WARNING: the bag holds {rec["states_in_bag"]} of the '
-                     f'{rec["states_published"]} published states (the recorder fell behind)')
+    if rec and rec.get('recorder_died'):
+        d = rec['recorder_died']
+        lines.append(f'  WARNING: the recorder exited with {d.get("exit_code")} during the run '
+                     f'(after {d.get("states_taken")} states); the loop went on; the bag holds '
+                     f'{rec.get("states_in_bag")} of the {rec.get("states_published")} published '
+                     f'states (its closed splits); `{rec.get("recover")}` salvages the rest')
+    elif rec and not rec.get('complete'):
+        lines.append(f'  WARNING: the bag holds {rec.get("states_in_bag")} of the '
+                     f'{rec.get("states_published")} published states (the recorder fell '
+                     f'behind or exited with {rec.get("recorder_exit_code")})')
+    if rec and rec.get('bad_content'):
+        lines.append(f'  recorder: {rec["bad_content"]} message(s) with bad content, by topic '
+                     f'and reason: {rec.get("bad_content_by_topic")}')
     if s.get('bag'):
         lines.append(f'  bag: {s["bag"]}')
     lines.append(f'  summary: {Path(s["out"]) / "summary.json"}')
@@ -819,6 +905,8 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
                    help='realtime mode: run plant and controller with SCHED_FIFO priority N '
                    '(needs the privilege; default 0 = normal scheduling)')
     _add_common(p)
+    p.epilog = RUN_EXIT_STATUS
+    p.formatter_class = argparse.RawDescriptionHelpFormatter
 
 
 def run_run(args: argparse.Namespace) -> int:
@@ -831,7 +919,25 @@ def run_run(args: argparse.Namespace) -> int:
     s = run_loop(cfg, out, record=not args.no_record, progress=not args.no_progress,
                  timeout=args.timeout, rt_priority=args.rt_priority)
     print(format_summary(s))
-    return 0 if s['status'] == 'ok' else 1
+    return exit_status(s)
+
+
+#: ``excavator run``'s exit status (also in its ``--help``)
+RUN_EXIT_STATUS = '''exit status:
+  0  the loop ran to the end (and, recorded, the bag holds every published state)
+  1  the run failed (a node exited, the plant diverged, timeout) or was interrupted
+  2  bad arguments or parameters (nothing was started)
+  3  the loop ran to the end but the recording is incomplete: the recorder exited during
+     the run (the loop goes on without it) or missed states; summary.json "recording"
+     says how many states the bag holds (`excavator bag recover DIR/bag` after a kill)'''
+
+
+def exit_status(s: dict[str, Any]) -> int:
+    """:data:`RUN_EXIT_STATUS` of a run's summary."""
+    if s['status'] != 'ok':
+        return 1
+    rec = s.get('recording')
+    return 3 if rec is not None and not rec.get('complete') else 0
 
 
 def add_demo_arguments(p: argparse.ArgumentParser) -> None:

@@ -91,6 +91,8 @@ import sys
 import time
 from types import SimpleNamespace
 
+from rclpy.lifecycle import LifecycleNodeMixin, TransitionCallbackReturn
+
 from .. import interfaces as itf
 from ..control import ControllerState
 from ..loop import build_controller, n_steps
@@ -148,9 +150,19 @@ def trajectory_points(data: bytes) -> int:
         raise CdrError(f'malformed JointTrajectory: {exc}') from None
 
 
-class ControllerNode(LoopNode):
+class ControllerNode(LifecycleNodeMixin, LoopNode):
+    """The controller as a managed node (``rclpy.lifecycle``, as ros2_control's controllers):
+    unconfigured → configure → inactive → activate → active. Only an active controller
+    commands; states received while inactive are counted (``inactive_states``) and dropped.
+    Activation arms it: the next valid state starts it (realtime: the plan stamped 0 starts
+    there, the reference is blended from the measured state). Deactivation stops the
+    commands (and the watchdog); cleanup resets the law's state. ``autostart`` (default
+    true) configures and activates it when it is built, as ``excavator run`` and the
+    lockstep handshake need; with ``autostart:=false`` it waits for ChangeState
+    (``ros2 lifecycle set /controller configure``, then ``activate``)."""
+
     def __init__(self, node_name: str = 'controller', **node_kwargs) -> None:
-        super().__init__(node_name, **node_kwargs)
+        LoopNode.__init__(self, node_name, **node_kwargs)
         from sensor_msgs.msg import JointState
         from std_msgs.msg import Float64MultiArray
         from trajectory_msgs.msg import JointTrajectory
@@ -241,8 +253,47 @@ class ControllerNode(LoopNode):
         self._waiting = 'waiting for a trajectory'
         self._t_first: float | None = None
         self._t_last: float | None = None
+        self.autostart = bool(declare_extra(
+            self, 'autostart', True, 'configure and activate at start (false: wait for the '
+            'lifecycle ChangeState service)'))
+        self._active = False
+        self.inactive_states = 0
+        self.activations = 0
         self.params.enable_updates(self._apply)
         warn_unknown_overrides(self)
+        LifecycleNodeMixin.__init__(self)           # ~/change_state, ~/get_state, ...
+        if self.autostart:
+            self.trigger_configure()
+            self.trigger_activate()
+
+    # -- lifecycle ------------------------------------------------------------------------
+    def on_configure(self, state) -> TransitionCallbackReturn:
+        self.get_logger().info('configured (inactive: no commands until activated)')
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_activate(self, state) -> TransitionCallbackReturn:
+        self._active = True
+        self._started = False                 # the next valid state starts the controller
+        self.activations += 1
+        self.get_logger().info('activated: commanding from the next valid state')
+        return super().on_activate(state)
+
+    def on_deactivate(self, state) -> TransitionCallbackReturn:
+        self._active = False
+        self._armed = False                   # no commands, so no watchdog either
+        self.get_logger().warning('deactivated: no commands are published')
+        return super().on_deactivate(state)
+
+    def on_cleanup(self, state) -> TransitionCallbackReturn:
+        self.core.reset()
+        self._started = False
+        self.get_logger().info('cleaned up: the law\'s state is reset')
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state) -> TransitionCallbackReturn:
+        self._active = False
+        self.exit_code = 0
+        return TransitionCallbackReturn.SUCCESS
 
     # -- inputs -------------------------------------------------------------------------
     def _on_trajectory(self, data: bytes) -> None:
@@ -298,6 +349,9 @@ class ControllerNode(LoopNode):
         return base + int((now - self._accepted_at) * NS)
 
     def _on_state(self, data: bytes) -> None:
+        if not self._active:
+            self.inactive_states += 1
+            return
         t_in = time.perf_counter()
         c_in = time.thread_time()
         try:
@@ -444,7 +498,7 @@ class ControllerNode(LoopNode):
         """HOLD output (labelled, see the module doc): the hold torque at the last pose."""
         nxt = self._next_hold_pub + self.period
         self._next_hold_pub = nxt if nxt > now else now + self.period
-        if self._q is None:
+        if self._q is None or not self._active:
             return
         tau = self.core.hold_torque(self._q, self._qd, self._accepted_ns)
         if tau is None:
@@ -591,6 +645,8 @@ class ControllerNode(LoopNode):
     def report(self) -> dict:
         wall = (self._t_last - self._t_first) if self._t_first is not None else 0.0
         return {'answered': self.answered, 'rejected': dict(self.rejected),
+                'lifecycle': 'active' if self._active else 'inactive',
+                'activations': self.activations, 'inactive_states': self.inactive_states,
                 'rejected_total': self.rejected.total, 'trajectories': self.trajectories,
                 'answer_rate': (self.answered - 1) / wall if wall > 0 else 0.0,
                 'callback_wall_us': 1e6 * self.busy / max(1, self.answered),
@@ -663,7 +719,10 @@ class ControllerNode(LoopNode):
         w = self.stats.window(time.perf_counter())
         sup = self.sup
         hold = sup.mode == Mode.HOLD
-        values = {'state': self._waiting or ('hold' if hold else 'running'), 'mode': self.mode,
+        values = {'state': self._waiting or ('inactive' if not self._active else
+                                             'hold' if hold else 'running'), 'mode': self.mode,
+                  'lifecycle': 'active' if self._active else 'inactive',
+                  'inactive_states': self.inactive_states,
                   'answered': self.answered, 'rate_hz': w['rate'],
                   'interval_mean_ms': w['mean_ms'], 'interval_std_ms': w['std_ms'],
                   'interval_max_ms': w['max_ms'], 'rejected_total': self.rejected.total}
