@@ -1,7 +1,10 @@
 """rosbag2 writing with the ``rosbags`` library (no rclpy): messages of the loop's contract.
 
 Bags are MCAP by default (what ``ros2 bag`` uses in Jazzy), sqlite3 optionally,
-with message definitions embedded from the ROS 2 Jazzy type store.
+with message definitions embedded from the ROS 2 Jazzy type store, each topic's
+``offered_qos_profiles`` (:func:`offered_qos`: what the loop's publishers offer, so that a
+replay with the recorded QoS keeps the plan latched) and ``ros_distro: jazzy`` in
+``metadata.yaml`` (rosbag2 version 9, the form ``ros2 bag`` of Jazzy writes and reads).
 """
 from __future__ import annotations
 
@@ -10,9 +13,11 @@ from typing import Any, Sequence
 
 import numpy as np
 from rosbags.rosbag2 import StoragePlugin, Writer
+from rosbags.rosbag2.metadata import (Qos, QosDurability, QosHistory, QosLiveliness,
+                                      QosReliability, QosTime)
 from rosbags.typesys import Stores, get_typestore
 
-from .interfaces import TOPIC_TYPES, split_ns
+from .interfaces import CLOCK, DIAGNOSTICS, RUN_CONFIG, TOPIC_TYPES, TRAJECTORY, split_ns
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 _T = TYPESTORE.types
@@ -31,6 +36,31 @@ String = _T['std_msgs/msg/String']
 
 STORAGE = {'mcap': StoragePlugin.MCAP, 'sqlite3': StoragePlugin.SQLITE3}
 _EMPTY = np.zeros(0)
+#: ``ros_distro`` of the bags written here
+ROS_DISTRO = 'jazzy'
+
+# -- offered QoS --------------------------------------------------------------------------
+#: topics published latched: reliable + transient_local, depth 1 (nodes.common.LATCHED_QOS)
+LATCHED_TOPICS = (TRAJECTORY, RUN_CONFIG)
+#: history depth of the other publishers: the per-step streams (nodes.common.STREAM_DEPTH),
+#: /clock (CLOCK_QOS) and /diagnostics (DIAG_QOS); test_bagtools checks them against the nodes
+STREAM_DEPTH = 1000
+OTHER_DEPTHS = {CLOCK: 1, DIAGNOSTICS: 10}
+#: deadline, lifespan and liveliness lease of a default profile as Jazzy writes them
+#: (RMW_DURATION_INFINITE)
+INFINITE = QosTime(sec=9223372036, nsec=854775807)
+
+
+def offered_qos(topic: str) -> list[Qos]:
+    """The ``offered_qos_profiles`` of ``topic`` in a bag: the loop's publisher of it (one
+    profile; reliable, transient_local depth 1 for :data:`LATCHED_TOPICS`, else volatile)."""
+    latched = topic in LATCHED_TOPICS
+    return [Qos(history=QosHistory.KEEP_LAST,
+                depth=1 if latched else OTHER_DEPTHS.get(topic, STREAM_DEPTH),
+                reliability=QosReliability.RELIABLE,
+                durability=QosDurability.TRANSIENT_LOCAL if latched else QosDurability.VOLATILE,
+                deadline=INFINITE, lifespan=INFINITE, liveliness=QosLiveliness.AUTOMATIC,
+                liveliness_lease_duration=INFINITE, avoid_ros_namespace_conventions=False)]
 
 
 def header(t_ns: int, frame_id: str = '') -> Any:
@@ -74,21 +104,30 @@ def joint_trajectory(traj: Any) -> Any:
 
 
 class BagWriter:
-    """A rosbag2 bag of the loop's topics; ``write`` serialises, ``write_raw`` takes CDR."""
+    """A rosbag2 bag of the loop's topics; ``write`` serialises, ``write_raw`` takes CDR.
+
+    Each topic gets :func:`offered_qos` unless ``qos`` gives its profiles. ``metadata.yaml``
+    says ``ros_distro: jazzy`` (rosbags writes its own name there; rewritten at close unless
+    ``distro=False``: the split writer writes the bag's metadata itself)."""
 
     def __init__(self, path: Path | str, storage: str = 'mcap',
-                 topics: dict[str, str] | None = None) -> None:
+                 topics: dict[str, str] | None = None,
+                 qos: dict[str, list[Qos]] | None = None, distro: bool = True) -> None:
         if storage not in STORAGE:
             raise ValueError(f'storage must be one of {list(STORAGE)}, got {storage!r}')
         self.path = Path(path)
         self._writer = Writer(self.path, version=9, storage_plugin=STORAGE[storage])
         self._topics = dict(TOPIC_TYPES if topics is None else topics)
+        self._qos = dict(qos or {})
+        self._distro = distro
         self._conns: dict[str, Any] = {}
 
     def __enter__(self) -> 'BagWriter':
         self._writer.open()
         for topic, msgtype in self._topics.items():
-            self._conns[topic] = self._writer.add_connection(topic, msgtype, typestore=TYPESTORE)
+            self._conns[topic] = self._writer.add_connection(
+                topic, msgtype, typestore=TYPESTORE,
+                offered_qos_profiles=self._qos.get(topic) or offered_qos(topic))
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -96,6 +135,8 @@ class BagWriter:
 
     def close(self) -> None:
         self._writer.close()
+        if self._distro:
+            set_ros_distro(self.path / 'metadata.yaml')
 
     def write(self, topic: str, t_ns: int, msg: Any) -> None:
         data = TYPESTORE.serialize_cdr(msg, self._topics[topic])
@@ -103,6 +144,17 @@ class BagWriter:
 
     def write_raw(self, topic: str, t_ns: int, data: bytes) -> None:
         self._writer.write(self._conns[topic], t_ns, data)
+
+
+def set_ros_distro(metadata: Path) -> None:
+    """``ros_distro: rosbags`` -> :data:`ROS_DISTRO` in a metadata.yaml rosbags wrote."""
+    try:
+        text = metadata.read_text()
+    except FileNotFoundError:
+        return
+    new = text.replace('ros_distro: rosbags', f'ros_distro: {ROS_DISTRO}', 1)
+    if new != text:
+        metadata.write_text(new)
 
 
 # -- bulk encoding of fixed-layout messages ----------------------------------------------

@@ -63,7 +63,9 @@ open split, so the bag holds every message that reached it.
 * salvages likewise any storage file in ``BAG/`` that does not open (e.g. the
   single ``bag.mcap`` of a killed non-split writer), replacing it;
 * rebuilds ``metadata.yaml`` from the storage files themselves (topics,
-  types, message counts, times), then removes ``BAG/.recording/``.
+  types, offered QoS, message counts, times), the files in the order they were recorded
+  (their split index ``<name>_<i>``: ``bag_9`` before ``bag_10``), then removes
+  ``BAG/.recording/``.
 It is idempotent: recovering a healthy bag rewrites an equivalent ``metadata.yaml``.
 It refuses to touch a bag whose unfinished split was written less than 5 s ago
 (a recorder is probably still running) unless ``--force``.
@@ -192,7 +194,7 @@ def build_metadata(files: list[FileSummary], storage: str) -> dict[str, Any]:
         'compression_mode': '',
         'files': [f.to_file_info() for f in files],
         'custom_data': None,
-        'ros_distro': 'rosbags',
+        'ros_distro': bagio.ROS_DISTRO,
     }}
 
 
@@ -248,7 +250,7 @@ class SplitBagWriter:
         self._index += 1
         self.staging.mkdir(exist_ok=True)
         self._split_dir = self.staging / name
-        writer = bagio.BagWriter(self._split_dir, self.storage, self.topics)
+        writer = bagio.BagWriter(self._split_dir, self.storage, self.topics, distro=False)
         writer.__enter__()
         self._writer = writer
         self._opened_at = self._clock()
@@ -379,10 +381,12 @@ def salvage_file(src: Path, dst: Path) -> Salvage:
             return Salvage(src, 'empty', 0, None)
         topics = {c.topic: c.msgtype for c in reader.connections
                   if c.msgtype in bagio.TYPESTORE.fielddefs}
+        qos = {c.topic: list(c.ext.offered_qos_profiles) for c in reader.connections
+               if c.topic in topics and getattr(c.ext, 'offered_qos_profiles', None)}
         tmp = dst.parent / f'.salvage-{dst.stem}'
         shutil.rmtree(tmp, ignore_errors=True)
         n = 0
-        with bagio.BagWriter(tmp, 'mcap', topics) as out:
+        with bagio.BagWriter(tmp, 'mcap', topics, qos=qos, distro=False) as out:
             for conn, t_ns, data in msgs:
                 if conn.topic in topics:
                     out.write_raw(conn.topic, t_ns, data)
@@ -397,9 +401,20 @@ def salvage_file(src: Path, dst: Path) -> Salvage:
 _SPLIT_RE = re.compile(r'_(\d+)$')
 
 
-def _order_key(s: FileSummary) -> tuple[int, int, str]:
-    m = _SPLIT_RE.search(Path(s.path).stem)
-    return (s.start_ns if s.message_count else _UNSET, int(m.group(1)) if m else -1, s.path)
+def split_index(name: str) -> int | None:
+    """The position of a storage file in the recording: ``<bag>_<i>.mcap`` -> i."""
+    m = _SPLIT_RE.search(Path(name).stem)
+    return int(m.group(1)) if m else None
+
+
+def _order_key(s: FileSummary) -> tuple[int, int, int, str]:
+    """Files in the order they were recorded: by split index (never by name or by first
+    log time: ``bag_10`` follows ``bag_9``, and a split's first log time says little when
+    log times came from bad stamps); files without one after them, by first log time."""
+    i = split_index(s.path)
+    if i is not None:
+        return (0, i, 0, s.path)
+    return (1, 0, s.start_ns if s.message_count else _UNSET, s.path)
 
 
 def storage_files(bag: Path) -> list[Path]:

@@ -31,7 +31,8 @@ import rclpy
 from excavator_control.nodes.common import LATCHED_QOS, PROGRESS_QOS, STREAM_QOS
 from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64MultiArray, String, UInt64
+from excavator_control.interfaces import answer_label
+from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String, UInt64
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 cfg = json.loads(sys.argv[1])
@@ -44,7 +45,7 @@ ref = node.create_publisher(JointState, '/controller/reference', stream)
 cmd = node.create_publisher(Float64MultiArray, '/effort_controller/commands', stream)
 traj = node.create_publisher(JointTrajectory, '/planner/joint_trajectory', latched)
 conf = node.create_publisher(String, '/run/config', latched)
-progress = []             # the recorder's ~/progress: states of every per-step topic taken
+progress = []             # the recorder's ~/progress: states taken (states and answers)
 node.create_subscription(UInt64, '/recorder/progress', lambda m: progress.append(m.data),
                          PROGRESS_QOS)
 t0 = time.monotonic()
@@ -53,20 +54,23 @@ while any(p.get_subscription_count() < 1 for p in (js, ref, cmd, traj, conf)):
     if time.monotonic() - t0 > 60:
         sys.exit('recorder never subscribed')
 m = JointTrajectory(joint_names=names, points=[JointTrajectoryPoint(positions=[0.0, 1.0, 2.0])])
-m.header.stamp.sec, m.header.stamp.nanosec = 0, 5
+m.header.stamp.sec, m.header.stamp.nanosec = divmod(time.time_ns(), 10**9)
 traj.publish(m)
 conf.publish(String(data=cfg['config']))
 open(cfg['ready'], 'w').close()
 period = 1.0 / cfg['rate']
 nxt = time.monotonic()
+base = time.time_ns()     # stamps in the recorder's clock (wall time), 1 ms apart
 for k in range(cfg['n']):
-    stamp = time.time_ns() if cfg['wall_stamps'] else 10**9 + k * 10**6
+    stamp = time.time_ns() if cfg['wall_stamps'] else base + k * 10**6
     for pub, off in ((js, 0.0), (ref, 0.5)):
         s = JointState(name=names, position=[float(k), off, 2.0], velocity=[0.1, 0.2, 0.3],
                        effort=[3.0, 4.0, 5.0])
         s.header.stamp.sec, s.header.stamp.nanosec = divmod(stamp, 10**9)
         pub.publish(s)
-    cmd.publish(Float64MultiArray(data=[float(k), 7.0, 8.0]))
+    answer = Float64MultiArray(data=[float(k), 7.0, 8.0])   # as the controller answers
+    answer.layout.dim = [MultiArrayDimension(label=answer_label(stamp), size=3, stride=3)]
+    cmd.publish(answer)
     nxt += period
     d = nxt - time.monotonic()
     if d > 0:
@@ -191,7 +195,9 @@ def _check_complete(bag: Path, n: int, cfg_text: str) -> None:
         itf.RUN_CONFIG: 1}
     js = _joint_states(got[itf.JOINT_STATES])
     assert [k for _, _, k in js] == list(range(n))
-    assert all(t == stamp == 10**9 + k * 10**6 for t, stamp, k in js)   # log time = stamp
+    base = js[0][1]
+    # valid stamps in the recorder's clock: log time = stamp
+    assert all(t == stamp == base + k * 10**6 for t, stamp, k in js)
     (t_cfg, data), = got[itf.RUN_CONFIG]
     assert bagio.TYPESTORE.deserialize_cdr(data, 'std_msgs/msg/String').data == cfg_text
     # the config is written at the log time of the first message recorded: which one that
@@ -200,12 +206,15 @@ def _check_complete(bag: Path, n: int, cfg_text: str) -> None:
     others = {t for topic, items in got.items() if topic != itf.RUN_CONFIG for t, _ in items}
     received = [t for t, _ in got[itf.COMMANDS]]
     assert t_cfg in others or abs(t_cfg - received[0]) < 30 * 10**9
-    # unstamped (the commands): logged at the latest header stamp taken before them (the
-    # first one, at the node clock's time, if it came before any stamped message)
-    stamps = {stamp for _, stamp, _ in js} | {5}
+    # unstamped (the commands): logged at the latest header stamp of a per-step topic taken
+    # before them (the first one, at the node clock's time, if it came before any)
+    stamps = {stamp for _, stamp, _ in js} | {stamp for _, stamp, _ in
+                                             _joint_states(got[itf.REFERENCE])}
     assert sum(t not in stamps for t in received) <= 1, received[:5]
-    (t_traj, _), = got[itf.TRAJECTORY]
-    assert t_traj == 5                          # header.stamp of the trajectory
+    assert received == sorted(received)
+    (t_traj, data), = got[itf.TRAJECTORY]
+    traj = bagio.TYPESTORE.deserialize_cdr(data, 'trajectory_msgs/msg/JointTrajectory')
+    assert t_traj == traj.header.stamp.sec * 10**9 + traj.header.stamp.nanosec
     cmds = [bagio.TYPESTORE.deserialize_cdr(d, 'std_msgs/msg/Float64MultiArray').data[0]
             for _, d in got[itf.COMMANDS]]
     assert cmds == [float(k) for k in range(n)]
@@ -225,6 +234,8 @@ def test_signal_closes_a_complete_bag(procs: Processes, tmp_path: Path, sig: int
     assert rec.wait(timeout=20) == 0, procs.log('recorder')
     assert 'bag closed' in procs.log('recorder')
     _check_complete(bag, n, cfg_text)
+    done = _done(procs.log('recorder'))
+    assert done['issues'] == {} and done['states'] == n and done['progress'] == n
     with Reader(bag) as r:
         assert len(r.storage.storages) >= 2    # really written as several splits
 
@@ -255,14 +266,24 @@ def test_sigkill_loses_at_most_the_open_split(procs: Processes, tmp_path: Path) 
     assert _joint_states(after[itf.JOINT_STATES])[:len(js)] == js
 
 
+def _done(log: str) -> dict:
+    """The recorder's final ``recorder: done {json}`` line."""
+    lines = [x for x in log.splitlines() if x.startswith('recorder: done ')]
+    assert lines, log[-3000:]
+    return json.loads(lines[-1][len('recorder: done '):])
+
+
 def test_header_stamp_and_topics(ros_env: dict[str, str]) -> None:
     """The recorder's stamp parser reads header.stamp from the CDR of stamped messages."""
-    from excavator_control.nodes.recorder import STORAGES, header_stamp_ns, parse_topics
+    from excavator_control.nodes.recorder import STORAGES, header_stamp, parse_topics
     assert set(STORAGES) == set(bagio.STORAGE)       # checked before rosbags is imported
     data = bytes(bagio.TYPESTORE.serialize_cdr(
         bagio.joint_state(12_345_678_901, ['a'], [1.0]), 'sensor_msgs/msg/JointState'))
-    assert header_stamp_ns(data) == 12_345_678_901
-    assert header_stamp_ns(b'\x00\x01') is None
+    assert header_stamp(data) == (12, 345_678_901)
+    assert header_stamp(b'\x00\x01') is None
+    data = bytearray(data)
+    data[4:12] = b'\xff\xff\xff\xff\xff\xff\xff\xff'      # sec -1, nanosec 2**32 - 1
+    assert header_stamp(bytes(data)) == (-1, 2**32 - 1)
     assert parse_topics(['/joint_states', '/clock', '/x:std_msgs/msg/String']) == {
         '/joint_states': 'sensor_msgs/msg/JointState', '/clock': 'rosgraph_msgs/msg/Clock',
         '/x': 'std_msgs/msg/String'}
@@ -291,7 +312,9 @@ def test_messages_before_the_bag_opens_are_written_in_order(
     cfg = tmp_path / 'run.yaml'
     cfg.write_text(RunConfig(preset='pending').to_ros_yaml())
     bag = tmp_path / 'bag'
-    rclpy.init(args=['--ros-args', '-p', f'output:={bag}', '-p', f'run_config:={cfg}'],
+    # sim time and no /clock: the recorder's clock stands at 0, the stamps are plant time
+    rclpy.init(args=['--ros-args', '-p', f'output:={bag}', '-p', f'run_config:={cfg}',
+                     '-p', 'use_sim_time:=true'],
                signal_handler_options=SignalHandlerOptions.NO)
     try:
         node = R.Recorder()
@@ -300,7 +323,7 @@ def test_messages_before_the_bag_opens_are_written_in_order(
 
             def feed(k: int) -> None:
                 cb[itf.REFERENCE](bytes(bagio.TYPESTORE.serialize_cdr(
-                    bagio.joint_state(10**9 + k * 10**6, ['a'], [float(k)]),
+                    bagio.joint_state(k * 10**6, ['a'], [float(k)]),
                     'sensor_msgs/msg/JointState')))
                 cb[itf.COMMANDS](bytes(bagio.TYPESTORE.serialize_cdr(
                     bagio.float64_array([float(k)]), 'std_msgs/msg/Float64MultiArray')))
@@ -318,7 +341,7 @@ def test_messages_before_the_bag_opens_are_written_in_order(
     finally:
         rclpy.try_shutdown()
     got = _read(bag)
-    stamps = [10**9 + k * 10**6 for k in range(8)]
+    stamps = [k * 10**6 for k in range(8)]
     assert [t for t, _ in got[itf.REFERENCE]] == stamps
     assert [t for t, _ in got[itf.COMMANDS]] == stamps          # at the latest stamp taken
     assert [bagio.TYPESTORE.deserialize_cdr(d, 'std_msgs/msg/Float64MultiArray').data[0]

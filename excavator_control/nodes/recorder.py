@@ -18,24 +18,58 @@ Parameters
     ``0`` writes one file, closed at the end.
 
 Publishes ``~/progress`` (std_msgs/UInt64, reliable + transient_local, every 20 ms at most
-while it changes): how many states of every per-step topic (:data:`interfaces.PER_STEP`)
-it has taken, the fewest over those that have a publisher. A lockstep plant that has this
-recorder in its ``sync.wait_for`` waits while it lags (the plant's ``sync.recorder_lag``).
-The launcher reads the same progress from the line ``recorder: states N`` on stdout.
+while it changes): how many states the recorder has taken, whatever the controller's mode —
+the fewest messages taken on one of :data:`PROGRESS_TOPICS` that has a publisher:
+``/joint_states``, ``/plant/soil_force`` (one per state) and the controller's *answers* on
+``/effort_controller/commands`` (commands with an answer label, one per state it answers,
+in RUN and in HOLD; the HOLD output and foreign commands answer no state and do not count).
+The controller's other outputs (reference, sliding, gains) do not count: in HOLD it publishes
+none. A lockstep plant that has this recorder in its ``sync.wait_for`` waits while it lags
+(the plant's ``sync.recorder_lag``). The launcher reads ``recorder: states N`` on stdout (N
+``/joint_states`` messages taken) and, at the end, ``recorder: done {json}`` (per topic:
+taken, written; the counts of bad content, see *Content* below; the files).
 
 Subscriptions take raw CDR (``raw=True``), QoS as the publishers offer:
 ``/planner/joint_trajectory`` and ``/run/config`` reliable + transient_local,
 depth 1 (latched); every other topic reliable, volatile, depth ``RECORDER_DEPTH`` (10 000:
-nothing is dropped while the recorder closes a split).
+nothing is dropped while the recorder closes a split). Every topic is subscribed at once,
+when the node is built, and takes whatever publisher appears later; a topic nobody publishes
+(``/plant/soil_force`` with a machine) delays nothing.
 
-Log time: ``header.stamp`` of messages that have a header (read from the CDR:
-the int32 sec and uint32 nanosec right after the 4-byte encapsulation). A message without
-one (the commands) is logged at the latest stamp the recorder has taken so far, i.e. in
-the loop the stamp of the state it answers (a later state's if the recorder lags: the
-analysis pairs commands with states by count, not by log time), or at the node clock's
-time before any stamped message (the launcher runs the recorder with ``use_sim_time:=true``:
-plant time too). The recorder used to log them at its clock's time, on the /clock the plant
-then published with every state.
+Lockstep start-up (no state lost): the subscriptions are created in this order: every
+topic but the two below, then ``/effort_controller/commands``, then ``/joint_states``. The
+controller subscribes to states only once it knows our command reader, the plant publishes
+state 0 only once it knows our ``/joint_states`` reader, and each then waits until its
+writers have matched every reader it knows of. DDS announces one participant's readers in
+the order they were created, so by then both know all our earlier readers too. A reliable,
+volatile writer sends a reader every sample written after the *writer* matched it (Fast DDS
+decides relevance on the writer's side: a reader that matches the writer later asks for
+them at the writer's next heartbeat and gets them from its history, 1000 deep), so every
+state and every answer from state 0 on reaches the bag, whichever of the nodes starts first
+(test_recorder: the recorder started first and last).
+
+Content (the recorder never dies of what it receives): each message is checked against
+its type before anything else (:class:`~excavator_control.nodes.cdrcheck.CdrChecker`: CDR
+structure, string and sequence bounds, length); a message that does not parse is not
+written (``malformed``). Log time of each written message, in the node clock (the launcher
+runs the recorder with ``use_sim_time:=true``: plant time, which moves with ``/clock``):
+
+* a message with a header: its ``header.stamp`` when that is a valid Time (sec >= 0,
+  nanosec < 1e9) no later than the clock + :data:`STAMP_AHEAD_S` (1 s) and no earlier than the
+  clock at the recorder's start - :data:`STAMP_BEFORE_START_S` (60 s); otherwise the clock
+  (``invalid_stamp``, ``stamp_ahead``, ``stamp_before_start``). In a run, the stamp of a state
+  is its plant time, so log times equal the stamps (as ``excavator offline`` writes them);
+* a message without one (the commands, ``/run/config``): the latest accepted stamp of a
+  per-step topic (in the loop: the stamp of the state it answers, a later state's if the
+  recorder lags), the clock before any;
+* then per topic never before the last log time of that topic (``backwards``: the message
+  gets that log time instead). Per topic the log times are monotonic, and one bad stamp
+  cannot move the bag's time axis by more than :data:`STAMP_AHEAD_S`.
+
+Each of these is counted per topic and reason, logged at most once a second (with the last
+case's detail) and reported in ``recorder: done``. A recorder on sim time without a /clock
+publisher has the clock at 0: then every stamped message is ``stamp_ahead`` and logged at
+0, so run it on sim time only where /clock is published.
 
 Start-up: rosbags and its type store (0.15-0.35 s to import) load in a thread started
 when the node is built, while it subscribes and the middleware discovers the other nodes;
@@ -54,7 +88,9 @@ tail of the run never reached the bag (measured, with 50 ms heartbeats already: 
 lockstep runs lacked the last ~290 messages of two publishers, every one acknowledged by the
 recorder's reader, its count standing still for the 15 s the launcher waited).
 :meth:`Recorder.sweep` therefore takes whatever is queued on every subscription directly,
-every ``SWEEP_S`` and while draining: the executor's events only make it faster.
+every ``SWEEP_S`` and while draining: the executor's events only make it faster. It takes
+the node clock's own ``/clock`` subscription (sim time) first, so the clock the log times
+are judged by is as new as the messages taken after it.
 
 Ending: SIGINT and SIGTERM stop the loop, the recorder drains its queues
 (until they are empty and no other node publishes a recorded topic any more, or 0.2 s pass
@@ -66,6 +102,7 @@ tidies up what is left (details: :mod:`excavator_control.bagtools`).
 from __future__ import annotations
 
 import importlib
+import json
 import signal
 import struct
 import sys
@@ -76,13 +113,13 @@ from pathlib import Path
 from typing import Any, Callable
 
 import rclpy
-from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import QoSProfile
 from rclpy.signals import SignalHandlerOptions
 
 from .. import interfaces as itf
+from .cdrcheck import CdrChecker, CdrError
 # (importing .common also keeps discovery on loopback unless set: common.setup_environment)
 from .common import LATCHED_QOS, PROGRESS_QOS, RECORDER_QOS
 
@@ -95,6 +132,9 @@ EXTRA_TYPES: dict[str, str] = {
 STORAGES = ('mcap', 'sqlite3')
 #: Topics published latched (reliable + transient_local, depth 1).
 LATCHED = frozenset({itf.TRAJECTORY, itf.RUN_CONFIG})
+#: Topics with one message per state whatever the controller's mode (the commands: its
+#: answers): the progress is the fewest taken on one of them that has a publisher.
+PROGRESS_TOPICS = (itf.JOINT_STATES, itf.SOIL, itf.COMMANDS)
 DRAIN_IDLE_S = 0.2
 DRAIN_MAX_S = 2.0
 #: period of :meth:`Recorder.sweep` (taking what the executor was not told of)
@@ -105,9 +145,22 @@ SWEEP_S = 0.05
 SWEEP_BATCH = 200
 #: progress (stdout line for the launcher, ``~/progress``) at most this often
 PROGRESS_S = 0.02
+#: a header stamp later than the clock by more than this is not used as log time [s]
+STAMP_AHEAD_S = 1.0
+#: a header stamp earlier than the clock at the recorder's start by more than this is not
+#: used as log time [s] (earlier ones only could move the bag's start; later ones are
+#: held to the topic's last log time anyway)
+STAMP_BEFORE_START_S = 60.0
+#: the node clock is read at most this often (steady time) for the log times: one
+#: ``Clock.now()`` costs ~9 us, 14 000 messages/s in a lockstep run [s]
+CLOCK_READ_S = 0.001
+#: a line about bad content in the log at most this often [s]
+ISSUE_LOG_S = 1.0
+#: reasons a message is not written as it came (see the module docstring)
+SKIPPED = ('malformed', 'write_error')
 
-_LE = struct.Struct('<iI')
-_BE = struct.Struct('>iI')
+NS = itf.NS_PER_S
+_STAMP = (struct.Struct('>iI'), struct.Struct('<iI'))
 
 
 def _import_bag_modules() -> tuple[Any, Any]:
@@ -133,9 +186,12 @@ def parse_topics(items: list[str]) -> dict[str, str]:
 
 
 def message_class(msgtype: str) -> Any:
-    """The rclpy message class of ``pkg/msg/Type``."""
-    pkg, kind, name = msgtype.split('/')
-    return getattr(importlib.import_module(f'{pkg}.{kind}'), name)
+    """The rclpy message class of ``pkg/msg/Type`` (ValueError if there is none)."""
+    try:
+        pkg, kind, name = msgtype.split('/')
+        return getattr(importlib.import_module(f'{pkg}.{kind}'), name)
+    except (ValueError, ImportError, AttributeError) as exc:
+        raise ValueError(f'topics: no message type {msgtype!r} ({exc})') from None
 
 
 def has_header(cls: Any) -> bool:
@@ -144,20 +200,56 @@ def has_header(cls: Any) -> bool:
     return bool(fields) and next(iter(fields.values())) == 'std_msgs/Header'
 
 
-def header_stamp_ns(data: bytes) -> int | None:
-    """``header.stamp`` in ns of a stamped message's CDR (None if too short)."""
-    if len(data) < 12:
+def header_stamp(data: bytes) -> tuple[int, int] | None:
+    """``(sec, nanosec)`` of a stamped message's CDR as written (None if too short); sec is
+    int32, nanosec uint32: neither is checked here."""
+    if len(data) < 12 or data[1] not in (0, 1):
         return None
-    sec, nsec = (_LE if data[1] & 1 else _BE).unpack_from(data, 4)
-    return sec * itf.NS_PER_S + nsec
+    return _STAMP[data[1]].unpack_from(data, 4)
 
 
 def qos_for(topic: str) -> QoSProfile:
     return LATCHED_QOS if topic in LATCHED else RECORDER_QOS
 
 
-#: per-step topics whose publishers the recorder waits for before it subscribes to states
-GATE_TOPICS = (itf.COMMANDS, itf.REFERENCE, itf.SLIDING, itf.GAINS, itf.SOIL)
+class LogTimes:
+    """The log time of each message (the rule of the module docstring), per topic monotonic.
+
+    ``assign(topic, stamp, clock_ns)`` with ``stamp`` = ``(sec, nanosec)`` of a message with
+    a header or None, and ``clock_ns`` the node clock's time; returns ``(t_ns, reason)``,
+    reason None when the message's own time was used as it is. No clock is read here.
+    """
+
+    def __init__(self, start_ns: int, ahead_ns: int = int(STAMP_AHEAD_S * NS),
+                 before_start_ns: int = int(STAMP_BEFORE_START_S * NS)) -> None:
+        self.earliest = start_ns - before_start_ns
+        self.ahead = ahead_ns
+        self.latest: int | None = None          # latest accepted stamp of a per-step topic
+        self.last: dict[str, int] = {}          # last log time per topic
+
+    def assign(self, topic: str, stamp: tuple[int, int] | None, clock_ns: int
+               ) -> tuple[int, str | None]:
+        clock_ns = max(0, clock_ns)
+        reason = None
+        if stamp is None:
+            t = self.latest if self.latest is not None else clock_ns
+        else:
+            sec, nsec = stamp
+            t = sec * NS + nsec
+            if sec < 0 or nsec >= NS:
+                t, reason = clock_ns, 'invalid_stamp'
+            elif t > clock_ns + self.ahead:
+                t, reason = clock_ns, 'stamp_ahead'
+            elif t < self.earliest:
+                t, reason = clock_ns, 'stamp_before_start'
+            elif topic not in LATCHED and (self.latest is None or t > self.latest):
+                self.latest = t
+        last = self.last.get(topic)
+        if last is not None and t < last:
+            t = last
+            reason = reason or 'backwards'
+        self.last[topic] = t
+        return t, reason
 
 
 class Recorder(Node):
@@ -183,6 +275,8 @@ class Recorder(Node):
         if run_config:
             self.config_text = Path(run_config).read_text()
             self.topics.setdefault(itf.RUN_CONFIG, itf.TOPIC_TYPES[itf.RUN_CONFIG])
+        classes = {t: message_class(m) for t, m in self.topics.items()}
+        checkers = {t: CdrChecker(m) for t, m in self.topics.items()}
         # the bag: rosbags is imported in a thread while discovery runs; what arrives
         # before the bag is open waits in _pending (see open_bag)
         self.bag: Any = None
@@ -196,26 +290,30 @@ class Recorder(Node):
         self.progress_pub = self.create_publisher(UInt64, f'~/{itf.PROGRESS}', PROGRESS_QOS)
         self.progress_pub.publish(self._progress_msg)
         self.counts = {t: 0 for t in self.topics}   # messages taken per topic
-        self._step_subs: list[Any] = []        # subscriptions of per-step topics
-        self.last_stamp_ns: int | None = None   # log time of unstamped messages
+        self.answers = 0                             # the controller's answers taken
+        self.issues: dict[str, dict[str, int]] = {}  # topic -> reason -> messages
+        self._issue_last: dict[tuple[str, str], str] = {}
+        self._issues_total = 0
+        self._issues_logged = 0
+        self._next_issue_log = 0.0
+        clock = self.get_clock()
+        self._clock = clock
+        self._clock_ns = clock.now().nanoseconds
+        self._clock_next = 0.0
+        self.log_times = LogTimes(self._clock_ns)
         self._config_written = self.config_text is None
         self._subs: list[Any] = []
+        self._progress_subs: list[Any] = []
         self.swept = 0
-        # /effort_controller/commands last but one: the controller waits for our command
-        # reader, then checks that its writers matched every reader it knows of, and our
-        # other readers are known to it by then (discovery data of one participant's readers
-        # arrive in the order they were created)
-        for topic in sorted(self.topics, key=lambda t: t == itf.COMMANDS):
-            if topic != itf.JOINT_STATES:
-                self._subscribe(topic)
-        # /joint_states last: the plant publishes state 0 once we are subscribed to it, so
-        # first let the other readers match their publishers (as far as we can see them)
-        self._gate = None
-        if itf.JOINT_STATES in self.topics:
-            self._gate_start = time.monotonic()
-            # a steady clock: in lockstep the ROS clock (sim time) stands until state 0
-            self._gate = self.create_timer(0.02, self._open_gate,
-                                           clock=Clock(clock_type=ClockType.STEADY_TIME))
+        # every topic at once; /effort_controller/commands last but one and /joint_states
+        # last (the controller waits for our command reader, the plant for our state
+        # reader; both know our other readers by then: see the module docstring)
+        order = sorted(self.topics, key=lambda t: (t == itf.JOINT_STATES, t == itf.COMMANDS))
+        for topic in order:
+            self._subscribe(topic, classes[topic], checkers[topic])
+        # the node clock's /clock (use_sim_time): taken first by the sweep
+        self._clock_subs = [sub for sub in self.subscriptions
+                            if sub.topic_name == itf.CLOCK and sub not in self._subs]
         # progress for the launcher, which waits until every published state is recorded,
         # and for a lockstep plant (see report_progress)
         self.more = False                    # the last sweep left messages queued
@@ -263,18 +361,22 @@ class Recorder(Node):
         return self.counts.get(itf.JOINT_STATES, 0)
 
     def steps_written(self) -> int:
-        """States of which every per-step topic with a publisher is written: the fewest
-        messages taken on one of them (per-step topics nobody publishes do not count)."""
+        """States taken whatever the controller's mode: the fewest messages taken on one of
+        :data:`PROGRESS_TOPICS` that has a publisher (on the commands: the answers)."""
         counts = self.counts
-        return min((counts[sub.topic_name] for sub in self._step_subs
-                    if sub.get_publisher_count() > 0), default=self.states)
+        return min((self.answers if sub.topic_name == itf.COMMANDS else counts[sub.topic_name]
+                    for sub in self._progress_subs if sub.get_publisher_count() > 0),
+                   default=self.states)
 
     def report_progress(self, now: float, force: bool = False) -> None:
         """Every ``PROGRESS_S`` at most (or now if ``force``), if it changed: ``recorder:
-        states N`` on stdout (N states taken) and :meth:`steps_written` on ``~/progress``."""
+        states N`` on stdout (N states taken) and :meth:`steps_written` on ``~/progress``;
+        and the bad content since the last such line, every ``ISSUE_LOG_S`` at most."""
         if now < self._next_report and not force:
             return
         self._next_report = now + PROGRESS_S
+        if self._issues_total != self._issues_logged and (force or now >= self._next_issue_log):
+            self._log_issues(now)
         if self.received == self._reported:
             return
         self._reported = self.received
@@ -282,18 +384,52 @@ class Recorder(Node):
         self._progress_msg.data = self.steps_written()
         self.progress_pub.publish(self._progress_msg)
 
-    def _subscribe(self, topic: str) -> None:
-        cls = message_class(self.topics[topic])
-        cb = self._callback(topic, has_header(cls))
+    # -- bad content ----------------------------------------------------------------------
+    def _issue(self, topic: str, reason: str, detail: str) -> None:
+        per = self.issues.setdefault(topic, {})
+        per[reason] = per.get(reason, 0) + 1
+        self._issue_last[(topic, reason)] = detail
+        self._issues_total += 1
+
+    def _log_issues(self, now: float) -> None:
+        new = self._issues_total - self._issues_logged
+        self._issues_logged = self._issues_total
+        self._next_issue_log = now + ISSUE_LOG_S
+        parts = [f'{t} {r} {n} (last: {self._issue_last[(t, r)]})'
+                 for t, per in self.issues.items() for r, n in per.items()]
+        self.get_logger().warning(
+            f'{new} message(s) with bad content since the last report; so far: '
+            + '; '.join(parts) + ' (malformed: not written; the others: written with the '
+            'log time of the clock or of the topic\'s last message)')
+
+    def _now_ns(self) -> int:
+        """The node clock, read at most every ``CLOCK_READ_S`` of steady time."""
+        now = time.monotonic()
+        if now >= self._clock_next:
+            self._clock_ns = self._clock.now().nanoseconds
+            self._clock_next = now + CLOCK_READ_S
+        return self._clock_ns
+
+    # -- subscriptions --------------------------------------------------------------------
+    def _subscribe(self, topic: str, cls: Any, checker: CdrChecker) -> None:
+        cb = self._callback(topic, has_header(cls), checker)
         sub = self.create_subscription(cls, topic, cb, qos_for(topic), raw=True)
         self._subs.append(sub)
-        if topic in itf.PER_STEP:
-            self._step_subs.append(sub)
+        if topic in PROGRESS_TOPICS:
+            self._progress_subs.append(sub)
 
     def sweep(self, limit: int | None = None) -> int:
         """Take the messages still queued on each subscription (level-triggered, unlike the
         executor's events), at most ``limit`` from each (then :attr:`more` is True);
-        returns how many there were."""
+        returns how many there were. The node clock's /clock first."""
+        for sub in self._clock_subs:
+            with sub.handle:
+                got = sub.handle.take_message(sub.msg_type, sub.raw)
+            while got is not None:
+                sub.callback(got[0])
+                with sub.handle:
+                    got = sub.handle.take_message(sub.msg_type, sub.raw)
+            self._clock_next = 0.0
         n = 0
         more = False
         for sub in self._subs:
@@ -321,32 +457,32 @@ class Recorder(Node):
         return any(i.node_name != me for t in self.topics if t not in LATCHED
                    for i in self.get_publishers_info_by_topic(t))
 
-    def _open_gate(self) -> None:
-        """Subscribe to /joint_states once every per-step publisher we know of is matched
-        (or after 5 s, so a recorder of a partial system still records)."""
-        waiting = [t for t in self.topics if t in GATE_TOPICS and self.count_publishers(t) == 0]
-        matched = all(sub.get_publisher_count() >= self.count_publishers(sub.topic_name)
-                      for sub in self._subs if hasattr(sub, 'get_publisher_count'))
-        if (waiting or not matched) and time.monotonic() - self._gate_start < 5.0:
-            return
-        self._gate.cancel()
-        self._subscribe(itf.JOINT_STATES)
-
-    def _callback(self, topic: str, stamped: bool) -> Callable[[bytes], None]:
-        clock = self.get_clock()
+    def _callback(self, topic: str, stamped: bool, checker: CdrChecker
+                  ) -> Callable[[bytes], None]:
         counts = self.counts
+        check = checker.check
+        assign = self.log_times.assign
+        is_commands = topic == itf.COMMANDS
+        answer_stamp = itf.answer_stamp
 
         def on_message(data: bytes) -> None:
-            t_ns = header_stamp_ns(data) if stamped else None
-            if t_ns is not None:
-                if self.last_stamp_ns is None or t_ns > self.last_stamp_ns:
-                    self.last_stamp_ns = t_ns
-            elif self.last_stamp_ns is not None:
-                t_ns = self.last_stamp_ns
-            else:
-                t_ns = clock.now().nanoseconds
             self.received += 1
             counts[topic] += 1
+            try:
+                check(data)
+            except CdrError as exc:
+                self._issue(topic, 'malformed', str(exc))
+                return
+            except Exception as exc:  # noqa: BLE001 - never die of content
+                self._issue(topic, 'malformed', f'{type(exc).__name__}: {exc}')
+                return
+            if is_commands and answer_stamp(data) is not None:
+                self.answers += 1
+            stamp = header_stamp(data) if stamped else None
+            t_ns, reason = assign(topic, stamp, self._now_ns())
+            if reason is not None:
+                self._issue(topic, reason, 'no header stamp' if stamp is None else
+                            f'stamp sec {stamp[0]} nanosec {stamp[1]}, logged at {t_ns} ns')
             if self.bag is None:
                 self._pending.append((topic, t_ns, data))
             else:
@@ -354,12 +490,15 @@ class Recorder(Node):
         return on_message
 
     def _write(self, topic: str, t_ns: int, data: bytes) -> None:
-        if not self._config_written:
-            self.bag.write_raw(itf.RUN_CONFIG, t_ns, self._config_cdr)
-            self._config_written = True
-        if topic == itf.RUN_CONFIG and self._same_config(data):
-            return
-        self.bag.write_raw(topic, t_ns, data)
+        try:
+            if not self._config_written:
+                self.bag.write_raw(itf.RUN_CONFIG, t_ns, self._config_cdr)
+                self._config_written = True
+            if topic == itf.RUN_CONFIG and self._same_config(data):
+                return
+            self.bag.write_raw(topic, t_ns, data)
+        except (ValueError, TypeError, OverflowError, KeyError) as exc:
+            self._issue(topic, 'write_error', f'{type(exc).__name__}: {exc}')
 
     def _same_config(self, data: bytes) -> bool:
         """True if a received /run/config carries the text of the run_config file."""
@@ -372,6 +511,16 @@ class Recorder(Node):
             return False
         return msg.data == self.config_text
 
+    def report(self) -> dict[str, Any]:
+        """What ``recorder: done`` says: per topic taken and written, the bad content."""
+        written = dict(self.bag.counts) if self.bag is not None else {}
+        return {'bag': str(self.bag.path) if self.bag is not None else self._bag_args[0],
+                'states': self.states, 'progress': self.steps_written(),
+                'answers': self.answers, 'taken': dict(self.counts), 'written': written,
+                'files': len(self.bag.files) if self.bag is not None else 0,
+                'issues': self.issues, 'issues_total': self._issues_total,
+                'swept': self.swept}
+
     def close(self) -> None:
         """Write the run config if nothing arrived, close the open split and the bag."""
         if self.bag_error is not None:        # reported where it happened; nothing written
@@ -380,14 +529,17 @@ class Recorder(Node):
             raise RuntimeError('recorder: rosbags could not be imported in 30 s; '
                                f'{len(self._pending)} messages not written')
         if not self._config_written:
-            self.bag.write_raw(itf.RUN_CONFIG, self.get_clock().now().nanoseconds,
+            self.bag.write_raw(itf.RUN_CONFIG, max(0, self.get_clock().now().nanoseconds),
                                self._config_cdr)
             self._config_written = True
         self.bag.close()
         counts = ', '.join(f'{t} {n}' for t, n in self.bag.counts.items())
+        bad = (f'; bad content: {self._issues_total} ({self.issues})' if self._issues_total
+               else '')
         self.get_logger().info(f'bag closed: {self.bag.path} ({len(self.bag.files)} files; '
-                               f'{counts}; {self.swept} taken by the sweep; process CPU '
+                               f'{counts}; {self.swept} taken by the sweep{bad}; process CPU '
                                f'{time.process_time():.2f} s)')
+        print('recorder: done ' + json.dumps(self.report()), flush=True)
 
 
 def main(args: list[str] | None = None) -> int:
