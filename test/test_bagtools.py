@@ -201,3 +201,116 @@ def test_split_file_stats(tmp_path: Path) -> None:
     assert counts == [200, 200, 60] and info['message_count'] == 460
     starts = np.array([f['starting_time']['nanoseconds_since_epoch'] for f in info['files']])
     np.testing.assert_array_equal(starts, [0, 10**9, 2 * 10**9])
+
+
+# -- offered QoS, ros_distro, file order ------------------------------------------------------
+def _metadata(bag: Path) -> dict:
+    import yaml
+    return yaml.safe_load((bag / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
+
+
+def _check_qos_and_distro(bag: Path, topics: dict[str, str]) -> None:
+    """metadata.yaml as ``ros2 bag`` of Jazzy writes it (version 9): per topic a sequence
+    of profiles with the policies by name; the latched topics transient_local depth 1."""
+    info = _metadata(bag)
+    assert info['version'] == 9 and info['ros_distro'] == 'jazzy'
+    seen = {}
+    for entry in info['topics_with_message_count']:
+        tm = entry['topic_metadata']
+        seen[tm['name']] = tm['offered_qos_profiles']
+    assert set(seen) == set(topics)
+    infinite = {'sec': 9223372036, 'nsec': 854775807}
+    for topic, profiles in seen.items():
+        latched = topic in (itf.TRAJECTORY, itf.RUN_CONFIG)
+        assert profiles == [{
+            'history': 'keep_last', 'depth': 1 if latched else 1000, 'reliability': 'reliable',
+            'durability': 'transient_local' if latched else 'volatile', 'deadline': infinite,
+            'lifespan': infinite, 'liveliness': 'automatic',
+            'liveliness_lease_duration': infinite, 'avoid_ros_namespace_conventions': False}], \
+            topic
+    with Reader(bag) as r:                     # and rosbags reads them back
+        for c in r.connections:
+            (qos,), = [c.ext.offered_qos_profiles]
+            assert qos.durability.name == ('TRANSIENT_LOCAL' if c.topic in (
+                itf.TRAJECTORY, itf.RUN_CONFIG) else 'VOLATILE')
+            assert qos.reliability.name == 'RELIABLE'
+
+
+def test_bags_offer_the_loops_qos_and_say_jazzy(tmp_path: Path) -> None:
+    # the recorder's split writer, a killed copy of it after recover, and a single-file bag
+    # (the offline run's writer)
+    w = SplitBagWriter(tmp_path / 'bag', topics=dict(itf.TOPIC_TYPES), wall_clock=FakeClock())
+    for topic, t, data in messages(150):
+        w.write_raw(topic, t, data)
+    killed = tmp_path / 'killed'
+    shutil.copytree(tmp_path / 'bag', killed)
+    w.close()
+    _check_qos_and_distro(tmp_path / 'bag', itf.TOPIC_TYPES)
+    recover(killed, log=lambda s: None, force=True)
+    _check_qos_and_distro(killed, itf.TOPIC_TYPES)
+    with bagio.BagWriter(tmp_path / 'single') as b:
+        b.write(itf.RUN_CONFIG, 0, bagio.string('config'))
+    _check_qos_and_distro(tmp_path / 'single', itf.TOPIC_TYPES)
+    # a truncated single file: its salvaged copy keeps the profiles
+    msgs = messages(12000, period_ns=1_000_000)
+    bag = tmp_path / 'cut'
+    with bagio.BagWriter(bag, topics=TOPICS) as b:
+        for topic, t, data in msgs:
+            b.write_raw(topic, t, data)
+    mcap = bag / 'cut.mcap'
+    with mcap.open('r+b') as f:
+        f.truncate(int(mcap.stat().st_size * 0.9))
+    (bag / 'metadata.yaml').unlink()
+    assert recover(bag, log=lambda s: None)['salvaged'] == [str(mcap)]
+    _check_qos_and_distro(bag, TOPICS)
+
+
+def test_qos_in_bags_is_what_the_nodes_offer() -> None:
+    """bagio's table of offered QoS (no rclpy there) agrees with the nodes' profiles."""
+    from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
+
+    from excavator_control.nodes import common
+    from excavator_control.nodes.recorder import LATCHED
+    assert set(bagio.LATCHED_TOPICS) == LATCHED
+    for topic, profile in ((itf.TRAJECTORY, common.LATCHED_QOS),
+                           (itf.RUN_CONFIG, common.LATCHED_QOS),
+                           (itf.JOINT_STATES, common.STREAM_QOS),
+                           (itf.COMMANDS, common.STREAM_QOS),
+                           (itf.CLOCK, common.CLOCK_QOS), (itf.DIAGNOSTICS, common.DIAG_QOS)):
+        (qos,) = bagio.offered_qos(topic)
+        assert qos.depth == profile.depth, topic
+        assert (qos.durability.name == 'TRANSIENT_LOCAL') == \
+            (profile.durability == DurabilityPolicy.TRANSIENT_LOCAL), topic
+        assert profile.reliability == ReliabilityPolicy.RELIABLE
+
+
+def test_recover_orders_files_by_their_split_index(tmp_path: Path) -> None:
+    """13 splits whose first log times run backwards (a bag of bad stamps): recover lists
+    them in the order they were recorded, not by name (bag_10 after bag_1) or by time."""
+    clock = FakeClock()
+    w = SplitBagWriter(tmp_path / 'bag', topics=TOPICS, split_duration=1.0, wall_clock=clock)
+    msgs = messages(13)
+    order = []
+    for i in range(13):
+        topic, _, data = msgs[2 * i]
+        t = (13 - i) * 10**9                   # each split earlier in log time than the last
+        w.write_raw(topic, t, data)
+        order.append(t)
+        clock.now += 1.5                       # the next message opens a new split
+    w.close()
+    names = [f'bag_{i}.mcap' for i in range(13)]
+    assert _metadata(tmp_path / 'bag')['relative_file_paths'] == names
+    for meta_lost in (False, True):
+        if meta_lost:
+            (tmp_path / 'bag' / 'metadata.yaml').unlink()
+        report = recover(tmp_path / 'bag', log=lambda s: None)
+        assert report['files'] == names
+        assert _metadata(tmp_path / 'bag')['relative_file_paths'] == names
+    from excavator_control.bagtools import open_storage, split_index
+    got = []                                   # the files in the listed order: as recorded
+    for name in names:
+        reader = open_storage(tmp_path / 'bag' / name)
+        got += [t for _, t, _ in reader.messages(list(reader.connections))]
+        reader.close()
+    assert got == order
+    assert [split_index(n) for n in ('bag_0.mcap', 'x_12.db3', 'bag.mcap')] == [0, 12, None]

@@ -208,8 +208,8 @@ def _check_complete(bag: Path, n: int, cfg_text: str) -> None:
     assert t_cfg in others or abs(t_cfg - received[0]) < 30 * 10**9
     # unstamped (the commands): logged at the latest header stamp of a per-step topic taken
     # before them (the first one, at the node clock's time, if it came before any)
-    stamps = {stamp for _, stamp, _ in js} | {stamp for _, stamp, _ in
-                                             _joint_states(got[itf.REFERENCE])}
+    ref = _joint_states(got[itf.REFERENCE])
+    stamps = {stamp for _, stamp, _ in js} | {stamp for _, stamp, _ in ref}
     assert sum(t not in stamps for t in received) <= 1, received[:5]
     assert received == sorted(received)
     (t_traj, data), = got[itf.TRAJECTORY]
