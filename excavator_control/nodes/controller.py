@@ -400,10 +400,14 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
         self._q, self._qd = q, qd
         self._armed = True
         try:
-            if not self._started and verdict == 'run':
+            if not self._started and verdict != 'hold':
                 self._started = True
                 if not self.lockstep:     # the plan starts here, from the measured state
                     core.start(t_ns, q, qd, core.law.params.start_blend)
+                    restart = False
+                    if verdict == 'resume':          # (HOLD before the first state: e-stop)
+                        verdict = 'run'
+                        self._hold_since = self._hold_tau = None
                     self.get_logger().info(
                         f'started at t = {itf.ns_seconds(t_ns):.6f} s (machine clock): plan '
                         f'from {itf.ns_seconds(core.sampler.traj.start_ns):.6f} s, reference '

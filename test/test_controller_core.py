@@ -1,0 +1,109 @@
+"""ControllerCore (pure, synthetic time): plans checked and replaced from their stamp, the
+realtime time base (a plan stamped 0 starts at activation, the soil schedule with it)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from excavator_control.loop import build_controller, build_plan
+from excavator_control.params import load_preset
+from excavator_control.trajectory import JointTrajectoryData
+
+MS = 1_000_000
+
+
+def _core(preset: str = 'paper_smc'):
+    cfg = load_preset(preset)
+    core = build_controller(cfg.machine, cfg.soil, cfg.planner, cfg.controller)
+    return cfg, core, build_plan(cfg).trajectory
+
+
+def _two_points(q0, q1, start_ns=0, dt_s=2.0, v=(0.0, 0.0, 0.0), a=(0.0, 0.0, 0.0)):
+    joints = ('boom_joint', 'stick_joint', 'bucket_joint')
+    return JointTrajectoryData(joints, start_ns, (0, int(dt_s * 1e9)), np.array([q0, q1]),
+                               np.array([v, v]), np.array([a, a]))
+
+
+@pytest.mark.parametrize('field,value,match', [
+    ('positions', 100.0, 'boom_joint position 100 rad outside'),
+    ('velocities', 3.0, 'boom_joint velocity 3 rad/s outside'),
+    ('accelerations', -50.0, 'boom_joint acceleration -50 rad/s\\^2 outside'),
+])
+def test_a_plan_beyond_the_limits_is_refused(field, value, match):
+    _, core, traj = _core()
+    arr = getattr(traj, field).copy()
+    arr[5, 0] = value
+    bad = JointTrajectoryData(traj.joint_names, traj.start_ns, traj.times_ns,
+                              *(arr if f == field else getattr(traj, f)
+                                for f in ('positions', 'velocities', 'accelerations')))
+    with pytest.raises(ValueError, match=f'trajectory point 5: {match}'):
+        core.set_trajectory(bad)
+    assert core.sampler is None
+
+
+def test_a_plan_replaces_the_old_one_from_its_stamp_with_a_continuous_reference():
+    _, core, traj = _core()
+    core.set_trajectory(traj)
+    q, qd = (0.14, -0.6, -1.23), (0.0, 0.0, 0.0)
+    for k in range(101):
+        core.step(k * 10 * MS, q, qd)                       # up to t = 1 s
+    new = _two_points((0.2, -1.0, -1.0), (0.25, -1.1, -0.9), start_ns=3000 * MS)
+    core.set_trajectory(new, now_ns=1000 * MS)
+    assert core.pending is not None
+    old = core.sampler
+    for k in range(101, 600):
+        t = k * 10 * MS
+        _, ref = core.step(t, q, qd)
+        if t < 3000 * MS:                                    # the old plan until its start
+            assert core.pending is not None and ref == old.sample(t)
+        if t == 3000 * MS:                                   # the switch: no jump
+            assert core.pending is None and core.sampler.traj.start_ns == 3000 * MS
+            p, v, _ = old.sample(t)
+            assert ref[0] == p and ref[1] == v
+    np.testing.assert_allclose(ref[0], new.positions[1], atol=1e-12)   # the new plan's end
+
+
+def test_a_plan_stamped_zero_while_running_starts_now_and_one_in_the_past_is_refused():
+    _, core, traj = _core()
+    core.set_trajectory(traj)
+    core.step(0, (0.1, -0.6, -1.2), (0.0, 0.0, 0.0))
+    core.set_trajectory(_two_points((0.2, -1.0, -1.0), (0.2, -1.0, -1.0)), now_ns=500 * MS)
+    assert core.pending.traj.start_ns == 500 * MS
+    with pytest.raises(ValueError, match='starts at 0.1 s, before the last state'):
+        core.set_trajectory(_two_points((0.2, -1.0, -1.0), (0.2, -1.0, -1.0),
+                                        start_ns=100 * MS), now_ns=500 * MS)
+
+
+@pytest.mark.parametrize('preset', ['paper_smc', 'paper_asmc', 'improved_asmc'])
+def test_the_plan_and_the_soil_schedule_start_at_activation(preset):
+    """Two controllers see the same states, one in a clock that reads 1234.5 s more: started
+    on their first state, they command the same torques (a plan stamped 0 and the nominal
+    soil torque both count from the start)."""
+    _, a, traj = _core(preset)
+    _, b, _ = _core(preset)
+    a.set_trajectory(traj)
+    b.set_trajectory(traj)
+    off = 1_234_500 * MS
+    rng = np.random.default_rng(3)
+    q, qd = np.array([0.1, -0.6, -1.2]), np.zeros(3)
+    a.start(0, q, qd, 0.5)
+    b.start(off, q, qd, 0.5)
+    assert b.epoch_ns == off and b.sampler.traj.start_ns == off
+    for k in range(0, 6000, 7):
+        q = q + rng.normal(scale=1e-3, size=3)
+        qd = rng.normal(scale=1e-2, size=3)
+        out_a, ref_a = a.step(k * MS, tuple(q), tuple(qd))
+        out_b, ref_b = b.step(off + k * MS, tuple(q), tuple(qd))
+        np.testing.assert_allclose(out_b.tau, out_a.tau, rtol=1e-9, atol=1e-6)
+        np.testing.assert_allclose(ref_b[0], ref_a[0], rtol=0, atol=1e-12)
+
+
+def test_start_begins_at_the_measured_state_and_blends_into_the_plan():
+    _, core, traj = _core()
+    core.set_trajectory(traj)
+    q, qd = (0.3, -0.9, -0.8), (0.05, 0.0, -0.1)            # far from the plan's start
+    core.start(7 * 10**9, q, qd, 0.5)
+    out, ref = core.step(7 * 10**9, q, qd)
+    assert ref[0] == q and ref[1] == qd and out.s == (0.0, 0.0, 0.0)
+    _, ref = core.step(7 * 10**9 + 600 * MS, q, qd)          # after the blend: the plan
+    np.testing.assert_array_equal(ref[0], core.sampler.sample(7 * 10**9 + 600 * MS)[0])
