@@ -39,8 +39,9 @@ The judging (:func:`judge`) is a pure function of the recorded samples and the c
 sent, with every time an argument; the node (:class:`_Probe`) only records.
 
 ``excavator bridge arm|disarm [--node /controller]``: the lifecycle transitions of the
-controller (configure + activate, deactivate), as ``ros2 lifecycle set`` does them, for a
-virtual environment without the ros2 command line.
+controller (configure + activate, deactivate), as ``ros2 lifecycle set`` does them;
+``excavator bridge estop [--release]``: ``true`` (``false``) on /emergency_stop, as ``ros2
+topic pub --once`` would; for a virtual environment without the ros2 command line.
 """
 from __future__ import annotations
 
@@ -487,6 +488,9 @@ def _qos_text(qos: Any) -> dict[str, str]:
 def command_reader_problem(reader: Any, writer: Any) -> str:
     """Why a reader's QoS cannot match ``writer`` (the controller's command writer), or ''."""
     from rclpy.qos import DurabilityPolicy, LivelinessPolicy, ReliabilityPolicy
+
+    def ns(d: Any) -> float:                # 0 (the default) and 2^63 - 1: infinite
+        return math.inf if d.nanoseconds in (0, 2 ** 63 - 1) else d.nanoseconds
     out = []
     if reader.reliability == ReliabilityPolicy.RELIABLE and \
             writer.reliability != ReliabilityPolicy.RELIABLE:
@@ -494,13 +498,12 @@ def command_reader_problem(reader: Any, writer: Any) -> str:
     if reader.durability == DurabilityPolicy.TRANSIENT_LOCAL and \
             writer.durability != DurabilityPolicy.TRANSIENT_LOCAL:
         out.append('requests transient_local durability')
-    if reader.deadline.nanoseconds < writer.deadline.nanoseconds:
+    if ns(reader.deadline) < ns(writer.deadline):
         out.append(f'requests a deadline of {reader.deadline.nanoseconds / 1e9:g} s')
     if reader.liveliness == LivelinessPolicy.MANUAL_BY_TOPIC and \
             writer.liveliness != LivelinessPolicy.MANUAL_BY_TOPIC:
         out.append('requests manual_by_topic liveliness')
-    if reader.liveliness_lease_duration.nanoseconds < \
-            writer.liveliness_lease_duration.nanoseconds:
+    if ns(reader.liveliness_lease_duration) < ns(writer.liveliness_lease_duration):
         out.append('requests a liveliness lease')
     return ', '.join(out)
 
@@ -705,6 +708,39 @@ def lifecycle(node_name: str, goal: str, timeout: float) -> tuple[bool, str]:
         rclpy.try_shutdown(context=ctx)
 
 
+def emergency_stop(on: bool, timeout: float) -> tuple[bool, str]:
+    """Publish ``on`` on /emergency_stop (std_msgs/Bool, reliable, volatile) once a subscriber
+    has matched, and wait until every subscriber has acknowledged it."""
+    import rclpy
+    from rclpy.duration import Duration
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.signals import SignalHandlerOptions
+    from std_msgs.msg import Bool
+    from .nodes.common import reliable_qos
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, signal_handler_options=SignalHandlerOptions.NO)
+    node = rclpy.create_node('bridge_estop', context=ctx)
+    executor = SingleThreadedExecutor(context=ctx)
+    executor.add_node(node)
+    try:
+        pub = node.create_publisher(Bool, itf.ESTOP, reliable_qos(10))
+        t_end = time.monotonic() + timeout
+        while pub.get_subscription_count() == 0 and time.monotonic() < t_end:
+            executor.spin_once(timeout_sec=0.02)
+        n = pub.get_subscription_count()
+        if not n:
+            return False, f'{itf.ESTOP}: no subscriber within {timeout:g} s'
+        pub.publish(Bool(data=on))
+        acked = pub.wait_for_all_acked(Duration(seconds=max(0.1, t_end - time.monotonic())))
+        what = 'true (HOLD)' if on else 'false (released: RUN on the next valid state)'
+        return acked, (f'{itf.ESTOP}: {what} to {n} subscriber(s)'
+                       + ('' if acked else ', not acknowledged by all'))
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+
+
 # -- command line ----------------------------------------------------------------------------
 def add_arguments(p: argparse.ArgumentParser) -> None:
     sub = p.add_subparsers(dest='action', required=True, metavar='ACTION')
@@ -729,6 +765,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         a = sub.add_parser(action, help=f'{goal} the controller (lifecycle)')
         a.add_argument('--node', default='/controller', help='the lifecycle node')
         a.add_argument('--timeout', type=float, default=10.0)
+    e = sub.add_parser('estop', help=f'{itf.ESTOP} true: the controller HOLDs (--release: '
+                       'false)')
+    e.add_argument('--release', action='store_true', help='publish false (release)')
+    e.add_argument('--timeout', type=float, default=10.0)
 
 
 def _config(args: argparse.Namespace) -> RunConfig:
@@ -744,6 +784,10 @@ def run(args: argparse.Namespace) -> int:
     if args.action in ('arm', 'disarm'):
         ok, text = lifecycle(args.node, 'active' if args.action == 'arm' else 'inactive',
                              args.timeout)
+        print(text, file=sys.stdout if ok else sys.stderr)
+        return 0 if ok else 1
+    if args.action == 'estop':
+        ok, text = emergency_stop(not args.release, args.timeout)
         print(text, file=sys.stdout if ok else sys.stderr)
         return 0 if ok else 1
     cfg = _config(args)

@@ -28,7 +28,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     'targets': ('excavator_control.targets', 'improved_asmc vs paper_smc targets at several '
                 'control periods, as one table'),
     'bridge': ('excavator_control.bridge_check', "a machine's bridge: check it against the "
-               'contract (docs/BRIDGE.md), arm or disarm the controller'),
+               'contract (docs/BRIDGE.md); arm, disarm, emergency stop'),
 }
 
 

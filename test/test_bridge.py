@@ -1,0 +1,277 @@
+"""A machine's bridge in the loop (issue 12): ``excavator bridge check`` and the example bridge.
+
+* The judging of ``excavator bridge check`` (a pure function of what it recorded) on
+  synthetic recordings: every row passes on a conforming machine and each fault fails its
+  row with the reason.
+* ``examples/minimal_bridge.py`` simulates the paper's arm: its dynamics equal
+  :meth:`ExcavatorModel.forward`, its machine is the configured one.
+* Real nodes over DDS (processes, no mocks; see rosfixtures): the example bridge with the
+  planner and the realtime controller started in every order and late, with extra joints,
+  reordered names and a best-effort publisher; ``excavator bridge check`` against our plant
+  in realtime and against bridges that break the contract; docs/BRIDGE.md followed literally.
+"""
+from __future__ import annotations
+
+import ast
+import importlib.util
+import math
+import random
+from pathlib import Path
+
+import pytest
+
+from excavator_control import bridge_check as bc
+from excavator_control.params import JOINTS, MachineParams
+
+ROOT = Path(__file__).resolve().parent.parent
+H = 0.002
+NS = 1_000_000_000
+
+
+def _load_example():
+    spec = importlib.util.spec_from_file_location('minimal_bridge',
+                                                  ROOT / 'examples' / 'minimal_bridge.py')
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+# -- synthetic recordings ------------------------------------------------------------------------
+def _recording(names=JOINTS, offset=-1.5e9, stamp_rate=1.0, period=H, gaps=(), echo=True,
+               effort=True, response=1.0, hold_drift=0.0, stop_drift=0.0, stop_states=True,
+               readers=None, publishers=None, backwards_at=None, watchdog_at=None,
+               waits_for_command=False):
+    """What the probe records from a machine at ``period`` (arrivals on a steady clock from
+    100 s, wall clock = steady + 1.7e9 s, stamps = wall + ``offset``): 2 s listening, 1 s
+    hold, 1.5 s step, 1 s stop; commands answered at once, applied by the next state."""
+    rec = bc.Recording(tuple(JOINTS), H, 3, 0.005)
+    rec.publishers = publishers if publishers is not None else [
+        {'node': 'my_machine', 'reliability': 'RELIABLE', 'durability': 'VOLATILE',
+         'liveliness': 'AUTOMATIC'}]
+    rec.command_readers = readers if readers is not None else [
+        {'node': 'my_machine', 'reliability': 'RELIABLE', 'durability': 'VOLATILE',
+         'liveliness': 'AUTOMATIC', 'problem': ''}]
+    rec.matched_readers = 1
+    rec.waits_for_command = waits_for_command
+    t0 = 100.0
+    rec.phases = {'listen': (t0, t0 + 2.0), 'hold': (t0 + 2.0, t0 + 3.0),
+                  'step': (t0 + 3.0, t0 + 4.5), 'stop': (t0 + 4.5, t0 + 5.5)}
+    q0 = (0.1, -0.6, -1.2)
+    rec.hold_pose = q0
+    rng = random.Random(1)
+    applied = None
+    t, k = t0, 0
+    while t < t0 + 5.5:
+        phase = next(p for p, (a, b) in rec.phases.items() if a <= t < b)
+        if phase == 'stop' and not stop_states:
+            break
+        stamp = int(round((t + 1.7e9 + offset) * NS * stamp_rate)) if stamp_rate != 1.0 \
+            else int(round((t + 1.7e9 + offset) * NS))
+        if backwards_at is not None and k == backwards_at:
+            stamp -= 10 * int(period * NS)
+        if phase == 'step':
+            x = 1.0 - math.exp(-(t - t0 - 3.0) / 0.1)
+            q = tuple(a + response * 0.005 * x for a in q0)
+        elif phase == 'hold':
+            q = tuple(a + hold_drift * (t - t0 - 2.0) for a in q0)
+        elif phase == 'stop':
+            q = tuple(a + response * 0.005 + stop_drift * (t - t0 - 4.5) for a in q0)
+        else:
+            q = q0
+        q = tuple(a + rng.gauss(0.0, 1e-6) for a in q)
+        eff = None
+        if effort:
+            eff = applied if applied is not None else (0.0, 0.0, 0.0)
+            if watchdog_at is not None and phase == 'stop' and t > t0 + 4.5 + watchdog_at:
+                eff = (0.0, 0.0, 0.0)
+            if not echo and applied is not None:     # a measured torque: never the command
+                eff = tuple(x * 1.01 + 3.0 for x in applied)
+        rec.samples.append(bc.Sample(t + rng.uniform(0.0, 1e-4), t + 1.7e9, stamp,
+                                     tuple(names), q if names == JOINTS else None,
+                                     (0.0, 0.0, 0.0) if names == JOINTS else None, eff,
+                                     '' if names == JOINTS else 'missing boom_joint',
+                                     phase))
+        if phase in ('hold', 'step'):
+            target = q0 if phase == 'hold' else tuple(a + 0.005 for a in q0)
+            tau = tuple(1e5 * (b - a) + 1e4 * j for j, (a, b) in enumerate(zip(q, target)))
+            rec.sent.append(bc.Sent(t + 2e-4, stamp, tau, phase))
+            applied = tau
+        t += period + (gaps[k] if k < len(gaps) else 0.0)
+        k += 1
+    return rec
+
+
+def _rows(rec):
+    return {r.check: r for r in bc.judge(rec)}
+
+
+def test_conforming_machine_passes_every_row():
+    rows = _rows(_recording())
+    assert [r.check for r in bc.judge(_recording())] == [
+        'publisher', 'qos /joint_states', 'qos commands', 'joint names', 'rate', 'jitter',
+        'stamps', 'hold', 'latency', 'response', 'commands stop']
+    failed = {k: r.reason for k, r in rows.items() if r.ok is not True}
+    assert not failed
+    assert 'a clock of its own' in rows['stamps'].measured
+    assert '1.00 periods' in rows['latency'].measured
+    assert 'kept applying the last command' in rows['commands stop'].measured
+    text = bc.format_table(list(rows.values()))
+    assert text.splitlines()[-1] == 'result: pass'
+
+
+def test_wrong_names_fail_and_nothing_is_commanded():
+    rec = _recording(names=('joint_1', 'joint_2', 'joint_3'))
+    rec.commanded = 'not commanded: the states cannot be used (see joint names)'
+    rec.sent.clear()
+    rows = _rows(rec)
+    assert rows['joint names'].ok is False
+    assert 'missing boom_joint' in rows['joint names'].reason
+    assert rows['hold'].ok is False and 'not commanded' in rows['hold'].reason
+    assert 'joint names:' in bc.format_table(list(rows.values()))
+
+
+def test_names_by_name_extra_and_reordered_joints_are_fine():
+    q, qd, eff, problem = bc.our_values(
+        ['swing_joint', 'bucket_joint', 'boom_joint', 'stick_joint'], [9.0, 3.0, 1.0, 2.0],
+        [0.0, 0.3, 0.1, 0.2], [], JOINTS)
+    assert (q, qd, eff, problem) == ((1.0, 2.0, 3.0), (0.1, 0.2, 0.3), None, '')
+    assert bc.our_values(['boom_joint', 'boom_joint', 'stick_joint', 'bucket_joint'],
+                         [0.0] * 4, [0.0] * 4, [], JOINTS)[3] == 'duplicate names'
+    assert bc.our_values(['boom_joint', 'stick_joint'], [0.0] * 2, [0.0] * 2, [],
+                         JOINTS)[3] == 'missing bucket_joint'
+    assert 'non-finite' in bc.our_values(JOINTS, [0.0, math.nan, 0.0], [0.0] * 3, [],
+                                         JOINTS)[3]
+    assert '2 velocities' in bc.our_values(JOINTS, [0.0] * 3, [0.0] * 2, [], JOINTS)[3]
+
+
+def test_stamps_in_the_past_future_backwards_and_slow_fail():
+    rows = _rows(_recording(offset=-0.5))
+    assert rows['stamps'].ok is False
+    assert 'stamps in the past' in rows['stamps'].reason and '500.' in rows['stamps'].reason
+    rows = _rows(_recording(offset=0.1))
+    assert rows['stamps'].ok is False and 'in the future' in rows['stamps'].reason
+    ok = _rows(_recording(offset=-0.0003))['stamps']
+    assert ok.ok is True and "this host's wall clock" in ok.measured
+    rows = _rows(_recording(backwards_at=500))
+    assert rows['stamps'].ok is False and 'at or before the previous one' in rows['stamps'].reason
+    rows = _rows(_recording(stamp_rate=0.9))
+    assert rows['stamps'].ok is False and 'advance 0.9' in rows['stamps'].reason
+
+
+def test_rate_and_jitter_are_judged_against_the_controller_period():
+    rows = _rows(_recording(period=0.0025))
+    assert rows['rate'].ok is False and '400.0 Hz' in rows['rate'].reason
+    gaps = [0.0] * 3000
+    for k in range(100, 3000, 300):
+        gaps[k] = 0.008                              # 10 gaps of 10 ms > 3 x 2 ms
+    rows = _rows(_recording(gaps=gaps))
+    assert rows['jitter'].ok is False and 'each is a HOLD' in rows['jitter'].reason
+    one = [0.0] * 3000
+    one[1500] = 0.008                                # one gap in ~2700 intervals: allowed
+    assert _rows(_recording(gaps=one))['jitter'].ok is True
+
+
+def test_a_machine_that_waits_for_a_first_command_is_timed_while_commanded():
+    rec = _recording(waits_for_command=True)
+    rec.samples = [s for s in rec.samples if s.phase != 'listen'][:-1] + rec.samples[-1:]
+    rows = _rows(rec)
+    assert rows['rate'].ok is True and rows['stamps'].ok is True
+
+
+def test_qos_and_publisher_faults_name_the_reason():
+    bad = [{'node': 'my_machine', 'reliability': 'RELIABLE', 'durability': 'TRANSIENT_LOCAL',
+            'liveliness': 'AUTOMATIC', 'problem': 'requests transient_local durability'}]
+    rows = _rows(_recording(readers=bad))
+    assert rows['qos commands'].ok is False
+    assert 'requests transient_local durability' in rows['qos commands'].reason
+    rows = _rows(_recording(readers=[]))
+    assert rows['qos commands'].ok is False and 'nobody subscribes' in rows['qos commands'].reason
+    two = [{'node': n, 'reliability': 'BEST_EFFORT', 'durability': 'VOLATILE',
+            'liveliness': 'AUTOMATIC'} for n in ('my_machine', 'joint_state_publisher')]
+    rows = _rows(_recording(publishers=two))
+    assert rows['publisher'].ok is False and 'joint_state_publisher' in rows['publisher'].reason
+    assert 'realtime only' in rows['qos /joint_states'].measured
+
+
+def test_command_reader_qos_compatibility_with_the_controller_writer():
+    from rclpy.duration import Duration
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from excavator_control.nodes.common import STREAM_QOS
+    assert bc.command_reader_problem(QoSProfile(depth=1), STREAM_QOS) == ''
+    assert bc.command_reader_problem(
+        QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT), STREAM_QOS) == ''
+    assert bc.command_reader_problem(
+        QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL),
+        STREAM_QOS) == 'requests transient_local durability'
+    assert 'deadline' in bc.command_reader_problem(
+        QoSProfile(depth=1, deadline=Duration(seconds=0.01)), STREAM_QOS)
+    # what the graph reports for "no deadline": 2^63 - 1 ns
+    endless = Duration(nanoseconds=2 ** 63 - 1)
+    assert bc.command_reader_problem(QoSProfile(depth=1, deadline=endless,
+                                                liveliness_lease_duration=endless),
+                                     STREAM_QOS) == ''
+
+
+def test_hold_response_latency_and_stop_faults():
+    rows = _rows(_recording(hold_drift=0.05))               # 50 mrad in the 1 s hold
+    assert rows['hold'].ok is False and 'left the held pose' in rows['hold'].reason
+    rec = _recording()
+    rec.aborted = 'stopped commanding: a joint 50.2 mrad from the held pose'
+    rows = _rows(rec)
+    assert rows['hold'].ok is False and rows['hold'].reason.startswith('stopped commanding')
+    assert rows['response'].ok is False
+    rows = _rows(_recording(response=-1.0))                 # moves the other way
+    assert rows['response'].ok is False and '-1.00' in rows['response'].reason
+    rows = _rows(_recording(effort=False))
+    assert rows['latency'].ok is False and 'carry no effort' in rows['latency'].reason
+    rows = _rows(_recording(echo=False))                    # measured torque: the step edge
+    assert rows['latency'].ok is True and 'half the step' in rows['latency'].measured
+    rows = _rows(_recording(stop_drift=0.2))
+    assert rows['commands stop'].ok is False
+    assert 'must hold it' in rows['commands stop'].reason
+    rows = _rows(_recording(stop_states=False))
+    assert rows['commands stop'].ok is False and 'must go on' in rows['commands stop'].reason
+    rows = _rows(_recording(watchdog_at=0.05))
+    assert rows['commands stop'].ok is True
+    assert 'torque changed 5' in rows['commands stop'].measured
+
+
+def test_no_command_skips_the_command_rows_and_passes():
+    rec = _recording()
+    rec.sent.clear()
+    rec.commanded = '--no-command: not commanded'
+    rows = bc.judge(rec)
+    assert [r.result for r in rows][-4:] == ['skip'] * 4
+    assert bc.format_table(rows).splitlines()[-1] == 'result: pass'
+    assert bc.report_json(rows, rec)['result'] == 'pass'
+
+
+# -- the example bridge ----------------------------------------------------------------------
+def test_example_bridge_simulates_the_configured_machine():
+    """The example imports nothing of the package; its arm is the paper's (MachineParams)
+    and its dynamics are the model's Eq. (1) (to rounding)."""
+    tree = ast.parse((ROOT / 'examples' / 'minimal_bridge.py').read_text())
+    imported = {a.name.split('.')[0] for n in ast.walk(tree) if isinstance(n, ast.Import)
+                for a in n.names}
+    imported |= {n.module.split('.')[0] for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)}
+    assert imported == {'math', 'sys', 'time', 'rclpy', 'sensor_msgs', 'std_msgs'}
+    mb = _load_example()
+    p = MachineParams()
+    (mbo, ibo, boom), (mst, ist, stick), (mbu, ibu, bucket) = mb.BODIES
+    assert (mbo, mst, mbu, ibo, ist, ibu) == (p.m_boom, p.m_stick, p.m_bucket, p.i_boom,
+                                              p.i_stick, p.i_bucket)
+    assert boom == ((p.r2, p.alpha2, 1),)
+    assert stick == ((p.a2, 0.0, 1), (p.r3, p.alpha3, 2))
+    assert bucket == ((p.a2, 0.0, 1), (p.a3, 0.0, 2), (p.r4, p.alpha4, 3))
+    assert mb.GRAVITY == p.g and (p.b_boom, p.b_stick, p.b_bucket) == (0.0, 0.0, 0.0)
+    from excavator_control.model import ExcavatorModel
+    model = ExcavatorModel(p)
+    rng = random.Random(7)
+    worst = 0.0
+    for _ in range(300):
+        q = [rng.uniform(-3, 3) for _ in range(3)]
+        qd = [rng.uniform(-3, 3) for _ in range(3)]
+        tau = [rng.uniform(-2e5, 2e5) for _ in range(3)]
+        a, b = model.forward(q, qd, tau, (0.0, 0.0, 0.0)), mb.acceleration(q, qd, tau)
+        worst = max(worst, max(abs(x - y) / (1.0 + abs(x)) for x, y in zip(a, b)))
+    assert worst < 1e-9
