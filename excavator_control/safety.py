@@ -96,6 +96,15 @@ class Supervisor:
         self.mode, self.reason = Mode.RUN, 'tracking'
         return 'run'
 
+    def check_unusable(self, now: float, since: float, why: str) -> Mode:
+        """States arrive but none could be used since ``since`` (steady s) and none was valid
+        before: HOLD (nothing is commanded without a pose) with ``why`` as the reason, so the
+        node says so instead of waiting silently; returns the mode."""
+        if now - since > self.timeout:
+            self._hold(f'no usable /joint_states for {now - since:.3f} s (limit '
+                       f'{self.timeout:.3f} s): {why}')
+        return self.mode
+
     def check(self, now: float, why: str = '') -> Mode:
         """Watchdog: HOLD if the state is stale; returns the mode. ``why``: what the node
         knows of the states it could not use (e.g. the last rejection), added to the reason."""

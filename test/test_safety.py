@@ -100,12 +100,21 @@ def test_resync_is_exact_at_random_resumes(law: str, blend: float) -> None:
         assert out.s == (0.0, 0.0, 0.0), (t0, q, qd, out.s)
 
 
-@pytest.mark.parametrize('mode', ['gravity', 'zero', 'silent'])
+@pytest.mark.parametrize('mode', ['pose', 'gravity', 'zero', 'silent'])
 def test_hold_output(mode: str) -> None:
     core = _controller(hold_output=mode)
     q = (0.2, -0.7, -1.1)
     out = core.hold_torque(q)
-    if mode == 'silent':
+    if mode == 'pose':
+        # nominal gravity (+ soil: none at t=None) + the PD on the pose of the first call
+        g = core.law.nominal.model.gravity(q)
+        assert out == pytest.approx(tuple(0.9 * x for x in g), rel=1e-15)
+        p = core.law.params
+        moved = core.hold_torque((0.21, -0.7, -1.1), (0.1, 0.0, 0.0))
+        g2 = core.law.nominal.model.gravity((0.21, -0.7, -1.1))
+        assert moved[0] == pytest.approx(0.9 * g2[0] - 0.01 * p.hold_kp[0] - 0.1 * p.hold_kd[0],
+                                         rel=1e-12)
+    elif mode == 'silent':
         assert out is None
     elif mode == 'zero':
         assert out == (0.0, 0.0, 0.0)
@@ -113,3 +122,37 @@ def test_hold_output(mode: str) -> None:
         g = core.law.nominal.model.gravity(q)
         assert out == pytest.approx(tuple(0.9 * x for x in g), rel=1e-15)
         assert all(math.isfinite(x) for x in out)
+
+
+def test_states_that_are_never_usable_hold_with_the_reason() -> None:
+    sup = make(stale=3)
+    assert sup.check_unusable(0.0025, 0.0, 'names: missing [boom_joint]') == Mode.WAITING
+    assert sup.check_unusable(0.0031, 0.0, 'names: missing [boom_joint]') == Mode.HOLD
+    assert sup.reason.startswith('no usable /joint_states for 0.003 s') and \
+        sup.reason.endswith('names: missing [boom_joint]')
+    assert sup.on_state(0.01, (0.1, -0.6, -1.2)) == 'resume'
+
+
+def test_the_watchdog_reason_names_the_last_rejection() -> None:
+    sup = make(stale=3)
+    sup.on_state(0.0, (0.1, -0.6, -1.2))
+    sup.check(0.004, '5 state(s) received but not usable, the last: stamp_jump: ...')
+    assert sup.mode == Mode.HOLD and sup.reason.endswith('the last: stamp_jump: ...')
+
+
+@pytest.mark.parametrize('sec,nanosec,problem', [
+    (0, 0, None), (1, 999_999_999, None), (-1, 0, 'negative stamp'),
+    (5, 1_000_000_000, 'nanosec = 1000000000 is not below 1e9'),
+    (5, 4294967295, 'nanosec = 4294967295')])
+def test_stamp_problem(sec: int, nanosec: int, problem: str | None) -> None:
+    from excavator_control.safety import stamp_problem
+    got = stamp_problem(sec, nanosec)
+    assert got is None if problem is None else problem in got
+
+
+def test_step_problem() -> None:
+    from excavator_control.safety import step_problem
+    assert step_problem(3_000_000, None, 3_000_000) is None
+    assert step_problem(3_000_000, 0, 3_000_000) is None
+    why = step_problem(3_000_001, 0, 3_000_000)
+    assert 'after the last accepted state (at most 0.003 s)' in why

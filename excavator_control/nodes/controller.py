@@ -237,6 +237,7 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
         self._idx = (0, 1, 2)
         self.rejected = Counter()
         self._unusable = 0                 # states rejected since the last valid one
+        self._unusable_since = 0.0
         self._last_reject = ''
         self._accepted_ns: int | None = None   # stamp and steady time of the last valid state
         self._accepted_at: float | None = None
@@ -325,6 +326,8 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
     def _reject(self, reason: str, detail: str) -> None:
         self.rejected.reject(self.get_logger(), reason, 'state', detail)
         self._unusable += 1
+        if self._unusable == 1:
+            self._unusable_since = time.monotonic()
         self._last_reject = f'{reason}: {detail}'
 
     def _map_names(self, names) -> bool:
@@ -690,6 +693,13 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
             sup.check(now, why)
             if sup.holds != self._holds_seen:
                 self._on_hold(now, publish=True)
+        elif self._unusable and self._active and not self._armed and \
+                now - self._unusable_since > sup.timeout:
+            # states arrive, none usable yet (wrong names, stamps, ...): say so, as an ERROR
+            sup.check_unusable(now, self._unusable_since,
+                               f'{self._unusable} state(s), the last: {self._last_reject}')
+            if sup.holds != self._holds_seen:
+                self._on_hold(now, publish=True)
         if self._event_pending and now >= self._next_event_diag:
             self._event_diag(now)
         if self.diag.due(now):
@@ -703,6 +713,8 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
             nxt = min(nxt, self._next_hold_pub)
         elif self._armed:
             nxt = min(nxt, sup.last_state + sup.timeout + 1e-6)     # wake at the deadline
+        elif self._unusable:
+            nxt = min(nxt, self._unusable_since + sup.timeout + 1e-6)
         return max(0.0, min(nxt - now, SIGNAL_LATENCY_S))
 
     def _take_queued(self, limit: int = 1000) -> int:
