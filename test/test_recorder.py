@@ -364,3 +364,235 @@ def test_output_not_empty_is_a_clear_error(ros_env: dict[str, str], tmp_path: Pa
     assert 'exists and is not an empty directory' in r.stderr
     assert 'Traceback' not in r.stderr + r.stdout
     assert sorted(p.name for p in bag.iterdir()) == ['other.txt']
+
+
+# -- content: log times and the CDR check (synthetic time, no DDS) ------------------------------
+def test_log_times_from_valid_stamps_near_the_clock_monotonic_per_topic() -> None:
+    from excavator_control.nodes.recorder import LogTimes
+    S = 10**9
+    lt = LogTimes(start_ns=100 * S)            # the clock read 100 s when the recorder started
+    js, cmd = itf.JOINT_STATES, itf.COMMANDS
+    assert lt.assign(cmd, None, 100 * S) == (100 * S, None)     # no stamp yet: the clock
+    assert lt.assign(js, (100, 5), 100 * S) == (100 * S + 5, None)
+    assert lt.assign(cmd, None, 100 * S) == (100 * S + 5, None)  # the state it answers
+    # a stamp that cannot be used: logged as a message without one
+    assert lt.assign(js, (-1, 0), 101 * S) == (100 * S + 5, 'invalid_stamp')
+    assert lt.assign(js, (101, 4294967295), 101 * S) == (100 * S + 5, 'invalid_stamp')
+    assert lt.assign(js, (2**31 - 1, 0), 101 * S) == (100 * S + 5, 'stamp_ahead')
+    assert lt.assign(js, (102, 0), 101 * S) == (102 * S, None)  # within 1 s ahead: its stamp
+    assert lt.assign(js, (101, 0), 102 * S) == (102 * S, 'backwards')   # never before the last
+    assert lt.assign(js, (0, 7), 102 * S) == (102 * S, 'stamp_before_start')
+    assert lt.assign(itf.SOIL, (40, 0), 102 * S) == (40 * S, None)   # 60 s before the start
+    assert lt.assign(itf.SOIL, (39, 999_999_999), 102 * S) == (102 * S, 'stamp_before_start')
+    fresh = LogTimes(start_ns=100 * S)                   # no stamp accepted yet: the clock
+    assert fresh.assign(js, (-1, 0), 100 * S + 3) == (100 * S + 3, 'invalid_stamp')
+    # the trajectory's stamp is the plan's start: its log time, not the unstamped messages'
+    assert lt.assign(itf.TRAJECTORY, (102, 500), 102 * S) == (102 * S + 500, None)
+    assert lt.assign(cmd, None, 102 * S) == (102 * S, None)
+    assert lt.latest == 102 * S
+    # sim time before the first /clock: the clock stands at 0, plant time starts at 0
+    sim = LogTimes(start_ns=0)
+    assert sim.assign(js, (0, 0), 0) == (0, None)
+    assert sim.assign(js, (0, 999_000_000), 0) == (999_000_000, None)
+    assert sim.assign(js, (1, 1), 0) == (999_000_000, 'stamp_ahead')
+    assert sim.assign(js, (0, 5), 0) == (999_000_000, 'backwards')
+
+
+def test_cdr_check_accepts_the_loops_messages_and_nothing_else() -> None:
+    import random
+
+    import numpy as np
+
+    from excavator_control.nodes.cdrcheck import CdrChecker, CdrError
+    from excavator_control.nodes.controller import hold_encoder
+    names = ['boom_joint', 'stick_joint', 'bucket_joint']
+    rows = np.arange(15.0).reshape(5, 3)
+    t = np.arange(5) * 10**6
+    good = {
+        itf.JOINT_STATES: bagio.encode_joint_states(t, names, rows, rows, rows),
+        itf.SOIL: bagio.encode_vector3_stamped(t, rows),
+        itf.COMMANDS: bagio.encode_answers(t, rows) + [hold_encoder()((1.0, 2.0, 3.0))],
+        itf.GAINS: bagio.encode_joint_states(t, names, rows, None, rows),
+        itf.RUN_CONFIG: [bytes(bagio.TYPESTORE.serialize_cdr(bagio.string('a: 1 ü'),
+                                                             'std_msgs/msg/String'))],
+    }
+    rnd = random.Random(13)
+    for topic, msgs in good.items():
+        check = CdrChecker(itf.TOPIC_TYPES[topic])
+        for data in msgs:
+            check.check(data)
+        assert check.slow <= 2, topic                 # one layout (and the HOLD output)
+        for data in msgs[:1]:
+            for cut in range(len(data) - 12):          # any truncation
+                with pytest.raises(CdrError):
+                    check.check(data[:cut])
+        for _ in range(300):                           # random bytes after a CDR header
+            junk = b'\x00\x01\x00\x00' + bytes(rnd.getrandbits(8)
+                                               for _ in range(rnd.randrange(0, 200)))
+            with pytest.raises(CdrError):
+                check.check(junk)
+    check = CdrChecker('sensor_msgs/msg/JointState')
+    with pytest.raises(CdrError, match='encapsulation'):
+        check.check(b'\x07\x07\x00\x00' + good[itf.JOINT_STATES][0][4:])
+    bad = bytearray(good[itf.JOINT_STATES][0])
+    bad[bad.index(b'stick')] = 0xff                   # a joint name that is not UTF-8
+    with pytest.raises(CdrError, match='UTF-8'):
+        check.check(bytes(bad))
+    label = bytearray(good[itf.COMMANDS][0])
+    label[label.index(b'answer') + len(itf.answer_label(0))] = 0x41   # its NUL overwritten
+    with pytest.raises(CdrError, match='NUL'):
+        CdrChecker(itf.TOPIC_TYPES[itf.COMMANDS]).check(bytes(label))
+
+
+HOSTILE = r'''
+import json, random, sys, time
+import rclpy
+from rclpy.serialization import serialize_message
+from rclpy.signals import SignalHandlerOptions
+from builtin_interfaces.msg import Time
+from geometry_msgs.msg import Vector3Stamped
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
+from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+from excavator_control.interfaces import TOPIC_TYPES, answer_label
+from excavator_control.nodes.cdrcheck import CdrChecker, CdrError
+from excavator_control.nodes.common import reliable_qos
+from excavator_control.nodes.recorder import LATCHED, has_header, message_class
+
+cfg = json.loads(sys.argv[1])
+rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
+node = rclpy.create_node('hostile')
+names = ['boom_joint', 'stick_joint', 'bucket_joint']
+topics = sorted(TOPIC_TYPES)
+pubs = {t: node.create_publisher(message_class(TOPIC_TYPES[t]), t,
+                                 reliable_qos(100, latched=t in LATCHED)) for t in topics}
+t0 = time.monotonic()
+while any(p.get_subscription_count() < 1 for p in pubs.values()):
+    rclpy.spin_once(node, timeout_sec=0.01)
+    if time.monotonic() - t0 > 60:
+        sys.exit('recorder never subscribed')
+rnd = random.Random(7)
+
+
+def message(topic, k, stamp=None):
+    """The k-th message of a topic (k in a value), stamped now unless ``stamp``."""
+    sec, nsec = divmod(time.time_ns(), 10**9) if stamp is None else stamp
+    kind = TOPIC_TYPES[topic]
+    if kind == 'sensor_msgs/msg/JointState':
+        m = JointState(name=names, position=[float(k), 0.0, 0.0], velocity=[0.0] * 3,
+                       effort=[0.0] * 3)
+    elif kind == 'geometry_msgs/msg/Vector3Stamped':
+        m = Vector3Stamped()
+        m.vector.x = float(k)
+    elif kind == 'trajectory_msgs/msg/JointTrajectory':
+        m = JointTrajectory(joint_names=names,
+                            points=[JointTrajectoryPoint(positions=[float(k), 0.0, 0.0])])
+    elif kind == 'std_msgs/msg/Float64MultiArray':
+        m = Float64MultiArray(data=[float(k), 0.0, 0.0])
+        m.layout.dim = [MultiArrayDimension(label=answer_label(time.time_ns()), size=3,
+                                            stride=3)]
+    else:
+        m = String(data=f'config {k}')
+    data = serialize_message(m)
+    if has_header(type(m)):                    # the stamp as raw bytes: any int32/uint32
+        data = data[:4] + sec.to_bytes(4, 'little', signed=True) + \
+            nsec.to_bytes(4, 'little') + data[12:]
+    return data
+
+
+expected = {}
+k = 0
+for topic in topics:
+    check = CdrChecker(TOPIC_TYPES[topic])
+    good = message(topic, 0)
+    junk = [good[:len(good) // 2], b'\x00\x01\x00\x00']
+    while len(junk) < 3:
+        b = b'\x00\x01\x00\x00' + bytes(rnd.getrandbits(8) for _ in range(rnd.randrange(8, 80)))
+        try:
+            check.check(b)
+        except CdrError:
+            junk.append(b)
+    bad_stamps = {'invalid_stamp': [(-1, 0), (int(time.time()), 4294967295)],
+                  'stamp_ahead': [(2**31 - 1, 0)], 'stamp_before_start': [(5, 0)]}
+    counts = {'malformed': len(junk)}
+    seq = []
+    if has_header(message_class(TOPIC_TYPES[topic])):
+        for reason, stamps in bad_stamps.items():
+            counts[reason] = len(stamps)
+            seq += [('stamp', s) for s in stamps]
+    seq += [('junk', j) for j in junk]
+    pubs[topic].publish(message(topic, k))
+    k += 1
+    for what, x in seq:
+        time.sleep(0.05)
+        pubs[topic].publish(message(topic, k, x) if what == 'stamp' else x)
+        k += what == 'stamp'
+        time.sleep(0.05)
+        pubs[topic].publish(message(topic, k))      # a good one after each bad one
+        k += 1
+    expected[topic] = counts
+time.sleep(0.5)
+with open(cfg['done'], 'w') as fh:
+    json.dump(expected, fh)
+node.destroy_node()
+rclpy.try_shutdown()
+'''
+
+
+def _index(topic: str, data: bytes) -> int:
+    """The k a HOSTILE message carries (rclpy's deserialiser: Fast CDR's trailing padding
+    after an empty sequence is more than rosbags accepts)."""
+    from rclpy.serialization import deserialize_message
+
+    from excavator_control.nodes.recorder import message_class
+    m = deserialize_message(data, message_class(itf.TOPIC_TYPES[topic]))
+    if hasattr(m, 'position'):
+        return int(m.position[0])
+    if hasattr(m, 'vector'):
+        return int(m.vector.x)
+    if hasattr(m, 'points'):
+        return int(m.points[0].positions[0])
+    if hasattr(m, 'layout'):
+        return int(m.data[0])
+    return int(m.data.split()[-1])
+
+
+def test_recorder_survives_hostile_content(procs: Processes, tmp_path: Path) -> None:
+    """Negative, invalid, far-future and 1970 stamps, truncated CDR and random bytes on every
+    recorded topic: the recorder records on, counts each per topic and reason, writes no
+    malformed message, and the bag's log times stay in its clock and monotonic per topic."""
+    bag = tmp_path / 'bag'
+    t_start = time.time_ns()
+    rec = procs.start('recorder', [sys.executable, '-m', 'excavator_control.nodes.recorder',
+                                   '--ros-args', '-p', f'output:={bag}'])
+    script = tmp_path / 'hostile.py'
+    script.write_text(HOSTILE)
+    pub = procs.start('hostile', [sys.executable, str(script),
+                                  json.dumps({'done': str(tmp_path / 'done')})])
+    assert pub.wait(timeout=90) == 0, procs.log('hostile')
+    t_end = time.time_ns()
+    assert rec.poll() is None, procs.log('recorder')          # still running
+    time.sleep(0.3)
+    procs.signal(rec, signal.SIGINT)
+    assert rec.wait(timeout=20) == 0, procs.log('recorder')
+    log = procs.log('recorder')
+    assert 'Traceback' not in log and 'Error' not in log, log[-3000:]
+    expected = json.loads((tmp_path / 'done').read_text())
+    done = _done(log)
+    for topic, counts in expected.items():
+        got = dict(done['issues'].get(topic, {}))
+        got.pop('backwards', None)      # a good message right after a clamped one may be
+        assert got == counts, (topic, done['issues'])
+        # every message taken; all but the malformed ones written
+        assert done['written'][topic] == done['taken'][topic] - counts['malformed'], topic
+    warnings = [x for x in log.splitlines() if 'message(s) with bad content' in x]
+    assert 1 <= len(warnings) <= (t_end - t_start) / 1e9 + 2   # at most one line a second
+    got = _read(bag)
+    for topic, items in got.items():
+        times = [t for t, _ in items]
+        assert all(t_start - 10**9 <= t <= t_end + 10**9 for t in times), topic
+        ks = [_index(topic, d) for _, d in sorted(items, key=lambda x: x[0])]
+        assert ks == sorted(ks), topic          # log time order = the order they came in
+        assert len(items) == done['written'][topic]
+    with Reader(bag) as r:
+        assert r.duration < 60 * 10**9          # no 68-year bag

@@ -56,12 +56,14 @@ runs the recorder with ``use_sim_time:=true``: plant time, which moves with ``/c
 
 * a message with a header: its ``header.stamp`` when that is a valid Time (sec >= 0,
   nanosec < 1e9) no later than the clock + :data:`STAMP_AHEAD_S` (1 s) and no earlier than the
-  clock at the recorder's start - :data:`STAMP_BEFORE_START_S` (60 s); otherwise the clock
-  (``invalid_stamp``, ``stamp_ahead``, ``stamp_before_start``). In a run, the stamp of a state
-  is its plant time, so log times equal the stamps (as ``excavator offline`` writes them);
+  clock at the recorder's start - :data:`STAMP_BEFORE_START_S` (60 s). In a run the stamp of
+  a state is its plant time, so log times equal the stamps (as ``excavator offline`` writes
+  them). Any other stamp (``invalid_stamp``, ``stamp_ahead``, ``stamp_before_start``): as a
+  message without a header;
 * a message without one (the commands, ``/run/config``): the latest accepted stamp of a
   per-step topic (in the loop: the stamp of the state it answers, a later state's if the
-  recorder lags), the clock before any;
+  recorder lags; the node clock in sim time only moves every 10 ms of plant time, with
+  /clock), the clock before any;
 * then per topic never before the last log time of that topic (``backwards``: the message
   gets that log time instead). Per topic the log times are monotonic, and one bad stamp
   cannot move the bag's time axis by more than :data:`STAMP_AHEAD_S`.
@@ -231,19 +233,19 @@ class LogTimes:
                ) -> tuple[int, str | None]:
         clock_ns = max(0, clock_ns)
         reason = None
-        if stamp is None:
-            t = self.latest if self.latest is not None else clock_ns
-        else:
+        if stamp is not None:
             sec, nsec = stamp
             t = sec * NS + nsec
             if sec < 0 or nsec >= NS:
-                t, reason = clock_ns, 'invalid_stamp'
+                reason = 'invalid_stamp'
             elif t > clock_ns + self.ahead:
-                t, reason = clock_ns, 'stamp_ahead'
+                reason = 'stamp_ahead'
             elif t < self.earliest:
-                t, reason = clock_ns, 'stamp_before_start'
+                reason = 'stamp_before_start'
             elif topic not in LATCHED and (self.latest is None or t > self.latest):
                 self.latest = t
+        if stamp is None or reason is not None:     # as a message without a header
+            t = self.latest if self.latest is not None else clock_ns
         last = self.last.get(topic)
         if last is not None and t < last:
             t = last
@@ -295,6 +297,7 @@ class Recorder(Node):
         self._issue_last: dict[tuple[str, str], str] = {}
         self._issues_total = 0
         self._issues_logged = 0
+        self._issues_at_log: dict[tuple[str, str], int] = {}
         self._next_issue_log = 0.0
         clock = self.get_clock()
         self._clock = clock
@@ -395,11 +398,16 @@ class Recorder(Node):
         new = self._issues_total - self._issues_logged
         self._issues_logged = self._issues_total
         self._next_issue_log = now + ISSUE_LOG_S
-        parts = [f'{t} {r} {n} (last: {self._issue_last[(t, r)]})'
-                 for t, per in self.issues.items() for r, n in per.items()]
+        parts = []
+        for t, per in self.issues.items():
+            for r, n in per.items():
+                d = n - self._issues_at_log.get((t, r), 0)
+                if d:
+                    parts.append(f'{t} {r} {d} (last: {self._issue_last[(t, r)]})')
+                self._issues_at_log[(t, r)] = n
         self.get_logger().warning(
-            f'{new} message(s) with bad content since the last report; so far: '
-            + '; '.join(parts) + ' (malformed: not written; the others: written with the '
+            f'{new} message(s) with bad content ({self._issues_total} in all): '
+            + '; '.join(parts) + ' (malformed: not written; the others: written at the '
             'log time of the clock or of the topic\'s last message)')
 
     def _now_ns(self) -> int:
