@@ -43,6 +43,59 @@ def step_problem(t_ns: int, last_ns: int | None, max_step_ns: int) -> str | None
     return None
 
 
+class StampGate:
+    """Which stamps may be integrated: a state too far ahead is refused, never integrated.
+
+    Lockstep: at most ``max_step_ns`` after the last accepted state (the plant's states
+    follow each other period by period). Realtime: at most ``max_step_ns`` ahead of the
+    machine's clock as its states tell it — the largest ``stamp - arrival`` (steady
+    clock, ns) of the accepted states — so states lost on the way (a gap in the stamps that
+    the wall clock also saw) do not lock the controller out, while a stamp from the future
+    is refused however many states came before it. Two refused states in a row that agree
+    with each other (within ``max_step_ns``) while the controller holds are the machine's
+    clock having stepped: the second is accepted and the clock re-anchored.
+    """
+
+    def __init__(self, max_step_ns: int, realtime: bool) -> None:
+        self.max_step_ns = max_step_ns
+        self.realtime = realtime
+        self.last_ns: int | None = None       # stamp of the last accepted state
+        self.offset_ns: int | None = None     # realtime: max(stamp - arrival) of accepted
+        self._refused: int | None = None      # offset of the last state refused as ahead
+        self._reanchor = False
+
+    def check(self, t_ns: int, now_ns: int, holding: bool) -> str | None:
+        """Why the state stamped ``t_ns``, arrived at ``now_ns``, must not be used (None:
+        it may)."""
+        if self.last_ns is None:
+            return None
+        if not self.realtime:
+            return step_problem(t_ns, self.last_ns, self.max_step_ns)
+        off = t_ns - now_ns
+        ahead = off - self.offset_ns
+        if ahead <= self.max_step_ns:
+            self._refused = None
+            return None
+        prev, self._refused = self._refused, off
+        if holding and prev is not None and abs(off - prev) <= self.max_step_ns:
+            self._reanchor = True                  # the machine's clock stepped
+            return None
+        return (f'stamp {t_ns} ns is {ahead / NS_PER_S:.6g} s ahead of the machine\'s clock '
+                f'as its states tell (at most {self.max_step_ns / NS_PER_S:.6g} s)')
+
+    def accept(self, t_ns: int, now_ns: int, restart: bool = False) -> None:
+        """The state was used (``restart``: a restarted machine, its clock anew)."""
+        self.last_ns = t_ns
+        if self.realtime:
+            off = t_ns - now_ns
+            if self.offset_ns is None or restart or self._reanchor:
+                self.offset_ns = off
+            elif off > self.offset_ns:
+                self.offset_ns = off
+            self._reanchor = False
+            self._refused = None
+
+
 class Mode(str, Enum):
     WAITING = 'waiting'     # no state yet (or no trajectory): nothing is commanded
     RUN = 'run'

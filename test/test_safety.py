@@ -156,3 +156,48 @@ def test_step_problem() -> None:
     assert step_problem(3_000_000, 0, 3_000_000) is None
     why = step_problem(3_000_001, 0, 3_000_000)
     assert 'after the last accepted state (at most 0.003 s)' in why
+
+
+MS_NS = 1_000_000
+
+
+def test_stamp_gate_lockstep_bounds_the_step_after_the_last_accepted_state() -> None:
+    from excavator_control.safety import StampGate
+    gate = StampGate(3 * MS_NS, realtime=False)
+    gate.accept(0, 123)
+    assert gate.check(3 * MS_NS, 0, False) is None
+    assert 'at most 0.003 s' in gate.check(60_000 * MS_NS, 0, False)
+    assert gate.check(1 * MS_NS, 10**12, False) is None        # wall time does not matter
+
+
+def test_stamp_gate_realtime_lost_states_pass_future_stamps_never() -> None:
+    """States every 2 ms in the machine's clock (offset 5000 s from ours), delivered with
+    0-4 ms of latency; 20 states lost on the way; then one from 60 s ahead, repeatedly."""
+    from excavator_control.safety import StampGate
+    gate = StampGate(6 * MS_NS, realtime=True)
+    off = 5_000_000 * MS_NS
+    for k in range(100):
+        if 40 <= k < 60:
+            continue                                         # lost: a 42 ms gap in stamps
+        t = off + 2 * k * MS_NS
+        arrival = 2 * k * MS_NS + (k * 7 % 5) * MS_NS
+        assert gate.check(t, arrival, False) is None, k
+        gate.accept(t, arrival)
+    for i in range(50):                                      # never, however often
+        why = gate.check(off + 60_000 * MS_NS, 200 * MS_NS + i, False)
+        assert why and 'ahead of the machine' in why
+        assert gate.check(off + 200 * MS_NS + 2 * i * MS_NS, 200 * MS_NS + 2 * i * MS_NS,
+                          False) is None
+
+
+def test_stamp_gate_realtime_reanchors_a_stepped_clock_while_holding() -> None:
+    from excavator_control.safety import StampGate
+    gate = StampGate(6 * MS_NS, realtime=True)
+    gate.accept(0, 0)
+    step = 3_600_000 * MS_NS                                 # the machine's clock: +1 h
+    assert gate.check(step + 2 * MS_NS, 2 * MS_NS, True)     # one alone is refused
+    assert gate.check(step + 4 * MS_NS, 4 * MS_NS, False)    # not while running
+    assert gate.check(step + 6 * MS_NS, 6 * MS_NS, True) is None   # consistent, holding
+    gate.accept(step + 6 * MS_NS, 6 * MS_NS)
+    assert gate.check(step + 8 * MS_NS, 8 * MS_NS, False) is None
+    assert gate.check(step + 8 * MS_NS + 60_000 * MS_NS, 10 * MS_NS, False)

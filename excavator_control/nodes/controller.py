@@ -15,8 +15,10 @@ line), logged at most once a second per reason, never used: malformed CDR
 one of our joints missing or given twice (``names``); array lengths other than the names'
 (``lengths``; effort may be empty); a non-finite position, velocity or effort of our joints
 (``non_finite``); a stamp at or before the last answered one in RUN (``backwards``,
-``duplicate``); a stamp more than ``stale_periods`` periods after the last accepted state
-(in realtime: plus the wall time since it) (``stamp_jump``: never integrated). The
+``duplicate``); a stamp more than ``stale_periods`` periods ahead (``stamp_jump``: never
+integrated; lockstep: of the last accepted state; realtime: of the machine's clock as its
+states tell it, see :class:`excavator_control.safety.StampGate`, so lost states do not
+lock it out and a clock that stepped is re-anchored while holding). The
 controller calls ``ControllerCore.step(t_ns, q, qd)`` with ``t_ns = stamp.sec * 1e9 +
 stamp.nanosec`` and publishes, stamped with the state's stamp:
 
@@ -97,7 +99,7 @@ from .. import interfaces as itf
 from ..control import ControllerState
 from ..loop import build_controller, n_steps
 from ..ros_params import RosParams, declare_extra, warn_unknown_overrides
-from ..safety import Mode, Supervisor, stamp_problem, step_problem
+from ..safety import Mode, StampGate, Supervisor, stamp_problem
 from ..trajectory import JointTrajectoryData
 from .common import (INPUT_QOS, LATCHED_QOS, SENSOR_QOS, SIGNAL_LATENCY_S, STREAM_QOS,
                      CdrError, Counter, Diagnostics, EventLog, IntervalStats, JointStateDecoder,
@@ -239,9 +241,8 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
         self._unusable = 0                 # states rejected since the last valid one
         self._unusable_since = 0.0
         self._last_reject = ''
-        self._accepted_ns: int | None = None   # stamp and steady time of the last valid state
-        self._accepted_at: float | None = None
-        self._stale_periods = c.stale_periods
+        self._accepted_ns: int | None = None   # stamp of the last valid state
+        self.gate = StampGate(c.stale_periods * self._h_ns, realtime=not self.lockstep)
         self.trajectories = 0
         self.answered = 0
         self.busy = 0.0
@@ -343,14 +344,6 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
         self._names = list(names)
         return True
 
-    def _max_step_ns(self, now: float) -> int:
-        """Longest accepted stamp step after the last accepted state: ``stale_periods``
-        periods; in realtime plus the wall time since that state (a machine that paused)."""
-        base = self._stale_periods * self._h_ns
-        if self.lockstep or self._accepted_at is None:
-            return base
-        return base + int((now - self._accepted_at) * NS)
-
     def _on_state(self, data: bytes) -> None:
         if not self._active:
             self.inactive_states += 1
@@ -391,13 +384,16 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
                              f'stamp {t_ns} ns after {last} ns')
                 return
             restart = True          # a restarted plant: resync resets the stamp history
-        now = time.monotonic()
+        now_ns = time.monotonic_ns()
+        now = now_ns / NS
+        gate = self.gate
         if not restart:
-            bad = step_problem(t_ns, self._accepted_ns, self._max_step_ns(now))
+            bad = gate.check(t_ns, now_ns, self.sup.mode == Mode.HOLD)
             if bad:
                 self._reject('stamp_jump', bad)
                 return
-        self._accepted_ns, self._accepted_at = t_ns, now
+        gate.accept(t_ns, now_ns, restart)
+        self._accepted_ns = t_ns
         self._unusable = 0
         verdict = self.sup.on_state(now, q)
         self._q, self._qd = q, qd
@@ -602,7 +598,7 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
         self.core = core
         sup = self.sup                            # the supervisor keeps its mode
         sup.timeout = self._stale_timeout(p.stale_periods)
-        self._stale_periods = p.stale_periods
+        self.gate.max_step_ns = p.stale_periods * self._h_ns
         sup.position_min, sup.position_max = tuple(p.position_min), tuple(p.position_max)
 
     # -- start-up and diagnostics -----------------------------------------------------------
