@@ -1,10 +1,11 @@
 """The ``recorder`` node as a process: SIGINT/SIGTERM give a complete bag, SIGKILL loses at
 most the open split (≈ 1 s), and ``excavator bag recover`` tidies up.
 
-Every process started here runs with ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST and a
-ROS_DOMAIN_ID of this test run (pid % 45 + 50), in its own session; whatever is still
-running at the end of a test is killed by process group (the ROS wheels re-exec the
-interpreter at start-up, so the group, not just the pid, is signalled).
+Every process started here runs with ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST and the
+ROS_DOMAIN_ID of this test run (rosfixtures: reserved with a lock, so concurrent test runs
+do not share it), in its own session; whatever is still running at the end of a test is
+killed by process group (the ROS wheels re-exec the interpreter at start-up, so the group,
+not just the pid, is signalled).
 """
 from __future__ import annotations
 
@@ -17,8 +18,12 @@ import time
 from pathlib import Path
 from typing import Iterator
 
+import numpy as np
 import pytest
 from rosbags.rosbag2 import Reader
+
+import rosfixtures
+from rosfixtures import node_env
 
 from excavator_control import bagio
 from excavator_control import interfaces as itf
@@ -87,14 +92,10 @@ rclpy.try_shutdown()
 
 
 @pytest.fixture
-def ros_env(monkeypatch: pytest.MonkeyPatch) -> dict[str, str]:
-    """Loopback-only discovery on a domain of this test run, for every process started."""
-    domain = str(os.getpid() % 45 + 50)
-    monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
-    monkeypatch.setenv('ROS_DOMAIN_ID', domain)
-    env = dict(os.environ)
-    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
-    env['ROS_DOMAIN_ID'] = domain
+def ros_env(tmp_path: Path) -> dict[str, str]:
+    """Loopback-only discovery on the domain of this test run, for every process started
+    (rosfixtures set it in this process's environment too)."""
+    env = node_env(tmp_path)
     env.pop('ROS_LOCALHOST_ONLY', None)
     return env
 
@@ -207,10 +208,14 @@ def _check_complete(bag: Path, n: int, cfg_text: str) -> None:
     received = [t for t, _ in got[itf.COMMANDS]]
     assert t_cfg in others or abs(t_cfg - received[0]) < 30 * 10**9
     # unstamped (the commands): logged at the latest header stamp of a per-step topic taken
-    # before them (the first one, at the node clock's time, if it came before any)
+    # before them; those taken before any stamped message at the node clock's time (at the
+    # start the first tens of ms of a stream can come after the others' by a heartbeat: its
+    # reader matched the writer later and asked for them again)
     ref = _joint_states(got[itf.REFERENCE])
     stamps = {stamp for _, stamp, _ in js} | {stamp for _, stamp, _ in ref}
-    assert sum(t not in stamps for t in received) <= 1, received[:5]
+    early = [t for t in received if t not in stamps]
+    assert received[:len(early)] == early, received[:5]
+    assert all(base - 10**9 <= t <= base + 10**9 for t in early), early[:5]
     assert received == sorted(received)
     (t_traj, data), = got[itf.TRAJECTORY]
     traj = bagio.TYPESTORE.deserialize_cdr(data, 'trajectory_msgs/msg/JointTrajectory')
@@ -596,3 +601,67 @@ def test_recorder_survives_hostile_content(procs: Processes, tmp_path: Path) -> 
         assert len(items) == done['written'][topic]
     with Reader(bag) as r:
         assert r.duration < 60 * 10**9          # no 68-year bag
+
+
+# -- the recorder in a lockstep loop: no state lost, whoever starts first ----------------------
+@pytest.fixture
+def loop_procs(tmp_path: Path) -> Iterator[rosfixtures.Processes]:
+    ps = rosfixtures.Processes(tmp_path)
+    try:
+        yield ps
+    finally:
+        ps.stop_all()
+
+
+def _wait_log(proc: rosfixtures.Proc, needle: str, timeout: float) -> str:
+    t_end = time.monotonic() + timeout
+    while needle not in proc.text():
+        assert proc.returncode is None, proc.text()[-3000:]
+        assert time.monotonic() < t_end, f'{proc.name}: no {needle!r}:\n{proc.text()[-3000:]}'
+        time.sleep(0.05)
+    return proc.text()
+
+
+@pytest.mark.timeout(150)
+@pytest.mark.parametrize('recorder', ['first', 'last'])
+def test_lockstep_bag_equals_offline_whoever_starts_first(loop_procs: rosfixtures.Processes,
+                                                          tmp_path: Path, recorder: str) -> None:
+    """The recorder subscribes to every topic at once; started before the other nodes (as
+    the launcher does) or after them (the plant then waits for it), the bag holds every state
+    and answer from state 0 on, bit-identical to the offline run."""
+    from excavator_control.analysis import load_run
+    from excavator_control.offline import simulate
+    from excavator_control.params import load_preset
+    cfg = load_preset('paper_smc', {'loop.duration': 1.0})
+    config, extra = rosfixtures.write_params(tmp_path, cfg, recorders=('recorder',))
+    rec = None
+    if recorder == 'first':
+        rec = loop_procs.node('recorder', cfg, config, extra)
+        _wait_log(rec, 'recording 8 topics', 30)
+    nodes = {n: loop_procs.node(n, cfg, config, extra) for n in ('planner', 'controller', 'plant')}
+    if rec is None:
+        time.sleep(3.0)                               # the loop is up and waits for us
+        assert 'connected after' not in nodes['plant'].text()
+        rec = loop_procs.node('recorder', cfg, config, extra)
+    assert nodes['plant'].wait(90) == 0, nodes['plant'].text()[-3000:]
+    n = round(cfg.loop.duration / cfg.loop.period) + 1
+    t_end = time.monotonic() + 20
+    while (_states_taken(rec) or 0) < n:
+        assert time.monotonic() < t_end, rec.text()[-3000:]
+        time.sleep(0.05)
+    assert loop_procs.stop(rec) == 0, rec.text()[-3000:]
+    done = _done(rec.text())
+    assert done['issues'] == {} and done['progress'] == n
+    run = load_run(tmp_path / 'bag')
+    log, _ = simulate(cfg)
+    np.testing.assert_array_equal(run.t_ns, log.t_ns)           # state 0 on, none missing
+    np.testing.assert_array_equal(run.q, log.q)
+    np.testing.assert_array_equal(run.tau, log.tau)
+    assert run.tau_alignment == 'index'
+    assert done['taken'][itf.SOIL] == n and done['answers'] == n
+
+
+def _states_taken(proc: rosfixtures.Proc) -> int | None:
+    """The last `recorder: states N` of its log."""
+    from excavator_control.launcher import recorder_states
+    return recorder_states(proc.log)
