@@ -226,3 +226,126 @@ def test_demo_writes_both_runs_and_the_report(cli, tmp_path):
         has_report = False
     if has_report:
         assert 'report: ' in text and (out / 'report').is_dir()
+
+
+# -- the loop never depends on the recorder -------------------------------------------------------
+def _wait_recorded(out: Path, states: int, c, timeout: float = 60.0) -> None:
+    from excavator_control.launcher import recorder_states
+    log = out / 'logs' / 'recorder.log'
+    t_end = time.monotonic() + timeout
+    while (recorder_states(log) or 0) < states:
+        assert c.popen.poll() is None, c.popen.stdout.read() if c.popen.stdout else ''
+        assert time.monotonic() < t_end, f'the recorder did not take {states} states'
+        time.sleep(0.01)
+
+
+@needs_recorder
+def test_run_completes_when_the_recorder_is_killed(cli, tmp_path):
+    """SIGKILL of the recorder mid-run: the loop goes on to the end, the summary and the
+    exit status (3) say so and how much the bag holds; after `excavator bag recover` the
+    bag opens and holds every state up to the lost split, bit-identical to offline."""
+    from excavator_control.analysis import load_run
+    from excavator_control.offline import simulate
+    out = tmp_path / 'kill'
+    c = cli('run', '--preset', 'paper_smc', '--no-progress', '--out', str(out),
+            '--set', 'loop.duration=4.0')
+    _wait_recorded(out, 1500, c)
+    pid = json.loads((out / 'logs' / 'pids.json').read_text())['recorder']
+    os.killpg(pid, signal.SIGKILL)
+    t_kill = time.monotonic()
+    rc, text = c.wait(120)
+    print(f'\nkilled: the run ended {time.monotonic() - t_kill:.1f} s after the kill')
+    assert rc == 3, text
+    s = _summary(out)
+    assert s['status'] == 'ok' and s['plant']['status'] == 'ok', s
+    assert s['plant']['states'] == 4001
+    rec = s['recording']
+    assert rec['recorder_died']['exit_code'] == -signal.SIGKILL
+    assert rec['recorder_died']['states_taken'] >= 1500 and not rec['complete']
+    assert 0 < rec['states_in_bag'] < 4001 and rec['states_published'] == 4001
+    assert 'WARNING: the recorder exited with -9 during the run' in text
+    assert f'excavator bag recover {out / "bag"}' in text
+    print(f'recorder killed after {rec["recorder_died"]["states_taken"]} states; closed '
+          f'splits: {rec["states_in_bag"]} states; the plant waited '
+          f'{s["timing"]["recorder_wait_s"]:.2f} s for it ({s["timing"]["recorder_waits"]})')
+    r = subprocess.run(EXCAVATOR + ['bag', 'recover', '--force', str(out / 'bag')],
+                       env=node_env(tmp_path), capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stdout + r.stderr
+    run = load_run(out / 'bag')
+    log, _ = simulate(load_preset('paper_smc', {'loop.duration': 4.0}))
+    k = len(run.t_ns)
+    assert rec['states_in_bag'] - 2 <= k < 4001          # closed splits (+ salvaged chunks)
+    np.testing.assert_array_equal(run.t_ns, log.t_ns[:k])   # from state 0, none missing
+    np.testing.assert_array_equal(run.q, log.q[:k])
+    have = ~np.isnan(run.tau).any(axis=1)       # the last answers may be in the lost split
+    assert have[:k - 200].all() and have.sum() >= k - 200
+    np.testing.assert_array_equal(run.tau[have], log.tau[:k][have])
+
+
+ESTOP = r'''
+import json, sys, time
+import rclpy
+from rclpy.signals import SignalHandlerOptions
+from rosgraph_msgs.msg import Clock
+from std_msgs.msg import Bool
+from excavator_control.nodes.common import reliable_qos
+
+cfg = json.loads(sys.argv[1])
+rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
+node = rclpy.create_node('estop_test')
+pub = node.create_publisher(Bool, '/emergency_stop', reliable_qos(10))
+clock = []
+node.create_subscription(Clock, '/clock', lambda m: clock.append(
+    m.clock.sec + m.clock.nanosec * 1e-9), reliable_qos(100))
+t_end = time.monotonic() + 120
+while pub.get_subscription_count() < 1 and time.monotonic() < t_end:
+    rclpy.spin_once(node, timeout_sec=0.01)
+out = {}
+while 'off' not in out and time.monotonic() < t_end:
+    rclpy.spin_once(node, timeout_sec=0.005)
+    now = clock[-1] if clock else 0.0
+    if 'on' not in out and now >= cfg['on']:
+        pub.publish(Bool(data=True))
+        out['on'] = now
+    elif 'on' in out and now >= cfg['off']:
+        pub.publish(Bool(data=False))
+        out['off'] = now
+pub.wait_for_all_acked(rclpy.duration.Duration(seconds=2))
+with open(cfg['done'], 'w') as fh:
+    json.dump(out, fh)
+'''
+
+
+@needs_recorder
+def test_recorded_lockstep_run_with_a_long_estop_hold_ends(cli, tmp_path):
+    """/emergency_stop for ~800 states (more than sync.recorder_lag = 500) in a recorded
+    lockstep run: the controller answers the states in HOLD with commands only, the
+    recorder's progress counts those answers, the plant never waits on it, the run ends."""
+    script = tmp_path / 'estop.py'
+    script.write_text(ESTOP)
+    done = tmp_path / 'estop.json'
+    inject = subprocess.Popen([sys.executable, str(script),
+                               json.dumps({'on': 0.6, 'off': 1.4, 'done': str(done)})],
+                              env=node_env(tmp_path), start_new_session=True)
+    try:
+        out = tmp_path / 'hold'
+        rc, text = cli('run', '--preset', 'paper_smc', '--no-progress', '--out', str(out),
+                       '--set', 'loop.duration=2.5').wait(120)
+        assert inject.wait(30) == 0
+    finally:
+        if inject.poll() is None:
+            os.killpg(inject.pid, signal.SIGKILL)
+            inject.wait(5)
+    t = json.loads(done.read_text())
+    assert t['off'] - t['on'] >= 0.75            # the HOLD spans > 500 states of 1 ms
+    assert rc == 0, text
+    s = _summary(out)
+    assert s['status'] == 'ok' and s['plant']['states'] == 2501
+    ctl = s['controller']
+    assert ctl['estops'] >= 1 and ctl['hold_answered'] > 600, ctl
+    rec = s['recording']
+    assert rec['complete'] and rec['states_in_bag'] == 2501, rec
+    assert rec['states_analysed'] < 2501         # the HOLD answers have no reference
+    print(f'\nHOLD: {ctl["hold_answered"]} states answered in HOLD; the plant waited '
+          f'{s["timing"]["recorder_waits"]} times ({s["timing"]["recorder_wait_s"]:.3f} s) '
+          f'for the recorder; wall {s["timing"]["wall_s"]:.2f} s')
