@@ -230,7 +230,8 @@ def judge_names(rec: Recording) -> Row:
             problems[s.problem] = problems.get(s.problem, 0) + 1
     extras = sorted({n for s in rec.samples for n in s.names} - set(rec.joints))
     published = ', '.join(rec.samples[-1].names) or '(none)'
-    measured = f'[{published}]' + (f'; extra, ignored: {", ".join(extras)}' if extras else '')
+    measured = f'[{published}]' + (f'; extra, ignored: {", ".join(extras)}'
+                                   if extras and not problems else '')
     if problems:
         n = sum(problems.values())
         return Row('joint names', False, measured, lim,

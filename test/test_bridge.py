@@ -20,6 +20,8 @@ from pathlib import Path
 
 import pytest
 
+from rosfixtures import collector, procs  # noqa: F401
+
 from excavator_control import bridge_check as bc
 from excavator_control.params import JOINTS, MachineParams
 
@@ -275,3 +277,290 @@ def test_example_bridge_simulates_the_configured_machine():
         a, b = model.forward(q, qd, tau, (0.0, 0.0, 0.0)), mb.acceleration(q, qd, tau)
         worst = max(worst, max(abs(x - y) / (1.0 + abs(x)) for x, y in zip(a, b)))
     assert worst < 1e-9
+
+
+# -- over DDS: the example bridge in the loop ------------------------------------------------
+def _cfg(**over):
+    """paper_smc in realtime at the bridge's 2 ms, no soil (the example arm digs nothing)."""
+    from excavator_control.params import load_preset
+    return load_preset('paper_smc', {'loop.mode': 'realtime', 'loop.period': H,
+                                     'soil.form': 'none', 'loop.duration': 30.0, **over})
+
+
+def _bridge(procs, *params: str):  # noqa: F811
+    from rosfixtures import PYTHON
+    args = [a for p in params for a in ('-p', p)]
+    return procs.start('bridge', [PYTHON, str(ROOT / 'examples' / 'minimal_bridge.py'),
+                                  '--ros-args', *args])
+
+
+def _record(collector):  # noqa: F811
+    from sensor_msgs.msg import JointState
+    from excavator_control import interfaces as itf
+    from excavator_control.nodes.common import best_effort_qos, reliable_qos
+    js = collector.record_typed(itf.JOINT_STATES, JointState, best_effort_qos(50000))
+    ref = collector.record_typed(itf.REFERENCE, JointState, reliable_qos(50000))
+    collector.start()
+    return js, ref
+
+
+def _by_stamp(msgs) -> dict:
+    """stamp [ns] -> (q, q̇) of our joints, mapped by name (the first message of a stamp)."""
+    out = {}
+    for m in list(msgs):
+        t = m.header.stamp.sec * NS + m.header.stamp.nanosec
+        names = list(m.name)
+        if t in out or any(j not in names for j in JOINTS):
+            continue
+        idx = [names.index(j) for j in JOINTS]
+        out[t] = (tuple(m.position[i] for i in idx), tuple(m.velocity[i] for i in idx))
+    return out
+
+
+def _rms(errors) -> list[float]:
+    return [math.sqrt(sum(e[j] ** 2 for e in errors) / len(errors)) for j in range(3)]
+
+
+def _lockstep_rms(cfg, t0: float, t1: float) -> list[float]:
+    """RMS of plan - θ over plan times [t0, t1] of the lockstep run (= offline, bit for bit)
+    of ``cfg`` at the same period, from plan time 0."""
+    import dataclasses
+    from excavator_control.loop import build_plan
+    from excavator_control.offline import simulate
+    from excavator_control.trajectory import TrajectorySampler
+    ls = cfg.with_overrides({'loop.mode': 'lockstep', 'loop.duration': math.ceil(t1 + 0.5),
+                             'planner.start_time': 0.0})
+    ls = dataclasses.replace(ls, preset=cfg.preset)
+    log, pl = simulate(ls, build_plan(ls))
+    sampler = TrajectorySampler(pl.trajectory)
+    errs = [tuple(a - b for a, b in zip(sampler.sample(int(t))[0], q))
+            for t, q in zip(log.t_ns, log.q) if t0 * NS <= t <= t1 * NS]
+    return _rms(errs)
+
+
+def _closed_loop(cfg, js, ref, collector, after: float = 6.5, timeout: float = 60.0):  # noqa: F811
+    """Wait until the states reach ``after`` s past activation (the first answered state);
+    returns (activation stamp, plan start stamp, states, answered stamps, sampler)."""
+    from excavator_control.loop import build_plan
+    from excavator_control.trajectory import TrajectorySampler
+    collector.wait_until(lambda: len(ref) > 0, timeout, 'the controller to answer a state')
+    t_a = min(_by_stamp(ref[:1]))
+
+    def last() -> int:
+        stamp = js[-1].header.stamp if js else None
+        return stamp.sec * NS + stamp.nanosec if stamp else 0
+    collector.wait_until(lambda: last() >= t_a + after * NS, timeout,
+                         f'{after} s of states after activation')
+    traj = build_plan(cfg).trajectory
+    start = t_a if traj.start_ns == 0 else traj.start_ns   # stamp 0: the plan starts there
+    return t_a, start, _by_stamp(js), set(_by_stamp(ref)), TrajectorySampler(traj)
+
+
+def _assert_tracks(cfg, t_a, start, states, answered, sampler, label: str,
+                   window=(1.0, 6.0), compare: bool = True) -> dict:
+    """The loop closed: states after activation answered, no joint rate beyond the plan's
+    by more than 1 rad/s, and (``compare``) the RMS of plan - θ over ``window`` s after
+    activation within 1.5x of the lockstep run's over the same plan times."""
+    import numpy as np
+    shift = start - sampler.traj.start_ns
+    vmax = np.max(np.abs(sampler.traj.velocities), axis=0)
+    after = sorted(t for t in states if t >= t_a)
+    share = len([t for t in after if t in answered]) / len(after)
+    worst = max(abs(states[t][1][j]) - vmax[j] for t in after for j in range(3))
+    errs = [tuple(a - b for a, b in zip(sampler.sample(t - shift)[0], states[t][0]))
+            for t in after if t_a + window[0] * NS <= t <= t_a + window[1] * NS]
+    rms = _rms(errs)
+    p0 = (t_a - start) / NS                                # plan time at activation
+    out = {'answered_share': share, 'rate_excess_max': worst, 'rms_mrad':
+           [1e3 * x for x in rms], 'plan_time_at_activation_s': p0}
+    if compare:
+        ref = _lockstep_rms(cfg, p0 + window[0], p0 + window[1])
+        out['lockstep_rms_mrad'] = [1e3 * x for x in ref]
+    print(f'\n{label}: {out}')
+    assert share > 0.9, f'{label}: only {share:.1%} of the states after activation answered'
+    assert worst <= 1.0, f'{label}: a joint rate {worst:.3f} rad/s beyond the plan\'s max'
+    if compare:
+        assert all(r <= 1.5 * x for r, x in zip(rms, ref)), \
+            f'{label}: RMS {out["rms_mrad"]} mrad vs lockstep {out["lockstep_rms_mrad"]}'
+    return out
+
+
+@pytest.mark.timeout(150)
+@pytest.mark.parametrize('order', ['bridge_first', 'controller_first', 'late_start'])
+def test_example_bridge_closes_the_loop(order, procs, collector, tmp_path):  # noqa: F811
+    """Must-show 1 of issue 12: the example bridge (its own node name, wall-clock stamps, its
+    own dynamics, no plant node) before the controller, after it, and with a plan whose
+    start (absolute, machine clock) has passed when the controller starts."""
+    import time
+    from rosfixtures import write_params
+    over = {}
+    if order == 'late_start':
+        over['planner.start_time'] = round(time.time() - 1.0, 3)   # wall clock = the machine's
+    cfg = _cfg(**over)
+    config, extra = write_params(tmp_path, cfg, recorders=())
+    js, ref = _record(collector)
+    if order != 'controller_first':
+        _bridge(procs)
+        time.sleep(1.0)
+    procs.node('planner', cfg, config, extra)
+    procs.node('controller', cfg, config, extra)
+    if order == 'controller_first':
+        time.sleep(2.0)
+        _bridge(procs)
+    t_a, start, states, answered, sampler = _closed_loop(cfg, js, ref, collector)
+    out = _assert_tracks(cfg, t_a, start, states, answered, sampler, order)
+    if order == 'late_start':
+        assert out['plan_time_at_activation_s'] > 1.0       # it joined a running plan
+    else:
+        assert t_a == start
+
+
+@pytest.mark.timeout(120)
+def test_extra_joint_reordered_names_best_effort_close_the_loop(
+        procs, collector, tmp_path):  # noqa: F811
+    """Must-show 2 of issue 12: a fourth joint, the names in another order and a best-effort
+    publisher (ros2_control's joint_state_broadcaster with sensor-data QoS)."""
+    from rosfixtures import write_params
+    cfg = _cfg()
+    config, extra = write_params(tmp_path, cfg, recorders=())
+    js, ref = _record(collector)
+    _bridge(procs, 'extra_joints:=[swing_joint]',
+            'names:=[swing_joint,bucket_joint,boom_joint,stick_joint]',
+            'reliability:=best_effort')
+    procs.node('planner', cfg, config, extra)
+    procs.node('controller', cfg, config, extra)
+    t_a, start, states, answered, sampler = _closed_loop(cfg, js, ref, collector, after=3.5)
+    assert list(js[-1].name) == ['swing_joint', 'bucket_joint', 'boom_joint', 'stick_joint']
+    _assert_tracks(cfg, t_a, start, states, answered, sampler, 'extra/reordered/best effort',
+                   window=(1.0, 3.0))
+
+
+# -- over DDS: excavator bridge check ------------------------------------------------------------
+TIMING_ROWS = {'rate', 'jitter'}
+
+
+def _check(tmp_path, params_file, *args: str, timeout: float = 60.0) -> tuple[int, dict]:
+    import json
+    import subprocess
+    from rosfixtures import PYTHON, node_env
+    cmd = [PYTHON, '-m', 'excavator_control.cli', 'bridge', 'check', '--params',
+           str(params_file), '--json', '--duration', '1.5', *args]
+    res = subprocess.run(cmd, env=node_env(tmp_path), capture_output=True, text=True,
+                         timeout=timeout)
+    assert res.returncode in (0, 1), res.stderr[-3000:]
+    out = json.loads(res.stdout)
+    print('\n' + '\n'.join(f'{r["check"]:<18} {r["result"]:<5} {r["measured"][:140]}'
+                           + (f'\n{"":<24}{r["reason"]}' if r['reason'] else '')
+                           for r in out['rows']))
+    return res.returncode, out
+
+
+def _failed(out) -> dict:
+    return {r['check']: r['reason'] for r in out['rows'] if r['result'] == 'FAIL'}
+
+
+@pytest.mark.timeout(150)
+def test_bridge_check_passes_on_our_plant_in_realtime(procs, tmp_path):  # noqa: F811
+    """Must-show 5 of issue 12 (pass): our plant in realtime at 2 ms, with the soil off (the
+    check holds the arm without soil compensation), waiting for the check's commands. A
+    check whose only failures are rate/jitter (another process took the CPU) is run again,
+    at most 3 times in all."""
+    from rosfixtures import PYTHON
+    cfg = _cfg(**{'loop.duration': 120.0, 'soil.form': 'paper', 'plant.soil_scale': 0.0})
+    params = tmp_path / 'check.yaml'
+    params.write_text(cfg.to_ros_yaml())
+    procs.start('plant', [PYTHON, '-m', 'excavator_plant.node', '--ros-args', '--params-file',
+                          str(params), '-p', 'sync.wait_for:=[bridge_check]'])
+    for attempt in range(3):
+        rc, out = _check(tmp_path, params)
+        failed = _failed(out)
+        if rc == 0 or set(failed) - TIMING_ROWS:
+            break
+    assert rc == 0 and out['result'] == 'pass', failed
+    rows = {r['check']: r for r in out['rows']}
+    assert rows['publisher']['measured'] == 'plant'
+    assert 'a clock of its own' in rows['stamps']['measured']
+    assert 'kept applying the last command' in rows['commands stop']['measured']
+
+
+@pytest.mark.timeout(150)
+@pytest.mark.parametrize('fault, params, row, reason', [
+    ('wrong names', ['joints:=[joint_1,joint_2,joint_3]'], 'joint names',
+     'missing boom_joint, stick_joint, bucket_joint'),
+    ('wrong QoS', ['durability:=transient_local'], 'qos commands',
+     'my_machine: requests transient_local durability'),
+    ('stamps in the past', ['clock_offset:=-0.5'], 'stamps', 'stamps in the past'),
+])
+def test_bridge_check_fails_naming_the_reason(
+        fault, params, row, reason, procs, tmp_path):  # noqa: F811
+    """Must-show 5 of issue 12 (fail): the example bridge with wrong names, a command
+    subscription no controller can match, stamps 0.5 s behind this host's wall clock."""
+    cfg = _cfg()
+    params_file = tmp_path / 'run.yaml'
+    params_file.write_text(cfg.to_ros_yaml())
+    _bridge(procs, *params)
+    rc, out = _check(tmp_path, params_file)
+    failed = _failed(out)
+    assert rc == 1 and out['result'] == 'fail'
+    assert row in failed and reason in failed[row], failed
+    if fault != 'stamps in the past':         # nothing is commanded without usable states
+        assert out['commands_sent'] == 0 and 'not commanded' in failed['hold']
+    # every other row that failed did so for timing or as a consequence
+    assert set(failed) - {row} <= TIMING_ROWS | {'stamps', 'hold', 'latency', 'response',
+                                                 'commands stop'}
+
+
+# -- docs/BRIDGE.md, literally -----------------------------------------------------------------
+def _doc_steps() -> tuple[str, list[str]]:
+    """The export line and the command lines of docs/BRIDGE.md's tested steps."""
+    text = (ROOT / 'docs' / 'BRIDGE.md').read_text()
+    export = next(line for line in text.splitlines() if line.startswith('export ROS_'))
+    block = text.split('<!-- bridge-steps -->')[1].split('<!-- /bridge-steps -->')[0]
+    code = block.split('```bash')[1].split('```')[0]
+    return export, [line for line in code.splitlines() if line.strip() and
+                    not line.lstrip().startswith('#')]
+
+
+def _timing_only(table: str) -> bool:
+    """A failed check table whose failures are all rate/jitter (the host's CPU)."""
+    lines = table.splitlines()
+    failures = [line.strip().split(':')[0] for line in
+                lines[next(i for i, s in enumerate(lines) if s.startswith('result:')) + 1:]]
+    return bool(failures) and set(failures) <= TIMING_ROWS
+
+
+@pytest.mark.timeout(180)
+def test_docs_steps_close_the_loop(procs, collector, tmp_path):  # noqa: F811
+    """Must-show 6 of issue 12: docs/BRIDGE.md's steps run as written (each long-running
+    line in its own process, the others to completion), in a fresh directory holding the
+    checkout's .venv and examples, with this test's domain id for the docs' 42."""
+    import subprocess
+    from rosfixtures import DOMAIN_ID, node_env
+    from excavator_control.params import load_preset
+    export, steps = _doc_steps()
+    assert export == 'export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST ROS_DOMAIN_ID=42'
+    work = tmp_path / 'work'
+    work.mkdir()
+    for name in ('.venv', 'examples'):
+        (work / name).symlink_to(ROOT / name)
+    env = node_env(tmp_path)
+    env.update(dict(kv.split('=') for kv in export.split()[1:]))
+    env['ROS_DOMAIN_ID'] = str(DOMAIN_ID)
+    js, ref = _record(collector)
+    done = {}
+    for k, line in enumerate(steps):
+        if line.startswith('.venv/bin/excavator '):
+            res = subprocess.run(['bash', '-c', line], cwd=work, env=env, capture_output=True,
+                                 text=True, timeout=60)
+            print(f'\n$ {line}\n{res.stdout[-4000:]}{res.stderr[-2000:]}')
+            done[line.split()[1] + ' ' + (line.split() + [''])[2]] = res
+            ok = res.returncode == 0 or (' bridge check ' in f' {line} ' and res.returncode == 1
+                                         and _timing_only(res.stdout))
+            assert ok, f'{line}: exit {res.returncode}\n{res.stdout[-3000:]}{res.stderr}'
+        else:                                   # a terminal of its own
+            procs.start(f'step{k}', ['bash', '-c', f'cd {work} && exec {line}'])
+    cfg = load_preset(str(work / 'run.yaml'))
+    assert 'active' in done['bridge arm'].stdout
+    t_a, start, states, answered, sampler = _closed_loop(cfg, js, ref, collector)
+    assert t_a == start                              # the plan started at the arming
+    _assert_tracks(cfg, t_a, start, states, answered, sampler, 'docs steps', compare=False)
