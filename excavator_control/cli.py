@@ -23,6 +23,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     'demo': ('excavator_control.launcher', 'the main job: paper_smc and paper_asmc over DDS, '
              'recorded, and the comparison report'),
     'analyze': ('excavator_control.analysis.cli', 'metrics, figures and a report from bags'),
+    'animate': ('excavator_control.analysis.animate', 'an animation of the arm at work from '
+                'bags, side by side (GIF, MP4)'),
     'bag': ('excavator_control.bagtools', 'bag utilities (recover a killed recording)'),
     'sweep': ('excavator_control.sweep', 'Monte Carlo robustness sweep of the controllers'),
     'targets': ('excavator_control.targets', 'improved_asmc vs paper_smc targets at several '
