@@ -604,6 +604,7 @@ class _Probe:
         self.spin_for(timeout, until=lambda: bool(rec.samples))
         if not rec.samples:
             self._graph()
+            rec.commanded = f'not commanded: no state within --timeout {timeout:g} s'
             self._set_phase('')
             return rec
 
