@@ -26,6 +26,9 @@ Two forms of τ_L (``soil.form``):
 
 ``none``
     τ_L = 0.
+
+The expressions are in :mod:`excavator_control.kernel` (one source for every path);
+:class:`SoilLoad` holds the packed constants of one soil description and task.
 """
 from __future__ import annotations
 
@@ -34,100 +37,75 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from .kinematics import tip_jacobian
+from . import kernel as K
 from .params import MachineParams, SoilParams, TaskParams
 
 
 class SoilLoad:
     """F(t) and τ_L(θ, t) for a soil description and a digging task."""
 
-    __slots__ = ('machine', 'params', 'scale', '_coeffs', '_t0', '_t1', '_cd', '_sd',
-                 '_fx_t', '_fz_t', '_fx_n', '_fz_n', '_dg', '_tb', 'form')
+    __slots__ = ('machine', 'params', 'scale', 'form', 's')
 
     def __init__(self, machine: MachineParams, soil: SoilParams, task: TaskParams,
                  scale: float = 1.0) -> None:
         self.machine, self.params, self.scale = machine, soil, scale
         self.form = soil.form
-        self._coeffs = tuple(1000.0 * c for c in soil.coeffs_kn)   # kN -> N
-        self._t0 = soil.start_time
-        self._t1 = soil.start_time + soil.duration
-        self._cd, self._sd = math.cos(soil.delta), math.sin(soil.delta)
-        dx, dz = task.end_x - task.start_x, task.end_z - task.start_z
-        n = math.hypot(dx, dz)
-        ux, uz = dx / n, dz / n                    # direction of the tip motion
-        self._fx_t, self._fz_t = -ux, -uz          # tangential force opposes the motion
-        psi = math.atan(task.slope)
-        self._fx_n, self._fz_n = -math.sin(psi), math.cos(psi)   # normal, out of the soil
-        self._dg, self._tb = task.theta_dg, task.theta_b
+        self.s = K.soil_pack(machine, soil, task, scale)
 
     def force(self, t: float) -> float:
         """F(t) in N (times ``scale``); zero outside the dig."""
-        if t < self._t0 or t > self._t1:
-            return 0.0
-        tau = t - self._t0
-        acc = 0.0
-        for c in self._coeffs:
-            acc = acc * tau + c
-        return self.scale * acc
+        return K.soil_force(self.s, t)
 
     def components(self, t: float) -> tuple[float, float, float]:
         """(F, Ft, Fn) in N."""
-        f = self.force(t)
-        return f, f * self._cd, f * self._sd
+        f = K.soil_force(self.s, t)
+        return f, f * self.s[K.S_CD], f * self.s[K.S_SD]
 
     def tip_force(self, t: float) -> tuple[float, float]:
         """Soil force on the bucket tip in (x1, z1), N."""
         _, ft, fn = self.components(t)
-        return ft * self._fx_t + fn * self._fx_n, ft * self._fz_t + fn * self._fz_n
+        return K.tip_force(self.s, ft, fn)
+
+    def torque(self, q: Sequence[float], t: float) -> tuple[float, float, float]:
+        """τ_L(θ, t) in the selected form."""
+        return K.soil_torque(self.s, q[0], q[1], q[2], t)
+
+    def torques_of_force(self, q: np.ndarray, ft: np.ndarray, fn: np.ndarray) -> np.ndarray:
+        """τ_L (3, n) of n states ``q`` (3, n) under force components ``ft``, ``fn`` (n,)
+        (e.g. a recorded soil force), in this load's form and geometry."""
+        n = np.shape(ft)[0]
+        if self.form == 'none':
+            return np.zeros((3, n))
+        q = np.asarray(q, dtype=float)
+        tl = K.vectorised().soil_torque_of_force(self.s, q[0], q[1], q[2],
+                                                 np.asarray(ft, dtype=float),
+                                                 np.asarray(fn, dtype=float))
+        return np.array([np.broadcast_to(x, (n,)) for x in tl], dtype=float)
 
     def torques(self, q: np.ndarray, t: np.ndarray) -> np.ndarray:
         """:meth:`torque` of n states at once: ``q`` (3, n), ``t`` (n,) -> (3, n), the same
         expressions elementwise (the analysis's E of a whole recording)."""
         t = np.asarray(t, dtype=float)
         out = np.zeros((3, len(t)))
-        on = (t >= self._t0) & (t <= self._t1)
+        on = (t >= self.s[K.S_T0]) & (t <= self.s[K.S_T1])
         if self.form == 'none' or not on.any():
             return out
-        tau = t[on] - self._t0
-        acc = np.zeros(len(tau))
-        for c in self._coeffs:
-            acc = acc * tau + c
-        f = self.scale * acc
-        ft, fn = f * self._cd, f * self._sd
+        f = self.s[K.S_SCALE] * K.vectorised().soil_polynomial(self.s, t[on] - self.s[K.S_T0])
         qo = np.asarray(q, dtype=float)[:, on]
-        if self.form == 'paper':
-            tl = paper_torque(self.machine, qo, ft, fn, self._dg, self._tb, xp=np)
-        else:
-            tl = jacobian_torque(self.machine, qo, ft * self._fx_t + fn * self._fx_n,
-                                 ft * self._fz_t + fn * self._fz_n, xp=np)
-        out[:, on] = np.array(tl)
+        out[:, on] = self.torques_of_force(qo, f * self.s[K.S_CD], f * self.s[K.S_SD])
         return out
-
-    def torque(self, q: Sequence[float], t: float) -> tuple[float, float, float]:
-        """τ_L(θ, t) in the selected form."""
-        if self.form == 'none' or t < self._t0 or t > self._t1:
-            return 0.0, 0.0, 0.0
-        f = self.force(t)
-        ft, fn = f * self._cd, f * self._sd
-        if self.form == 'paper':
-            return paper_torque(self.machine, q, ft, fn, self._dg, self._tb)
-        return jacobian_torque(self.machine, q, ft * self._fx_t + fn * self._fx_n,
-                               ft * self._fz_t + fn * self._fz_n)
 
 
 def paper_torque(p: MachineParams, q: Sequence[float], ft: float, fn: float, theta_dg: float,
                  theta_b: float, xp: Any = math) -> tuple[float, float, float]:
     """τ_L of Eq. (1) as printed (``xp=numpy``: of arrays of states at once)."""
-    q2, q3, _ = q
-    a = q2 - theta_dg
-    b = q2 + q3 - theta_dg
-    return (p.a2 * (ft * xp.sin(a) + fn * xp.cos(a)),
-            p.a3 * (ft * xp.sin(b) + fn * xp.cos(b)),
-            -p.a4 * (ft * math.sin(theta_b) + fn * math.cos(theta_b)))
+    k = K if xp is math else K.vectorised()
+    return k.paper_soil(p.a2, p.a3, p.a4, theta_dg, math.sin(theta_b), math.cos(theta_b),
+                        q[0], q[1], ft, fn)
 
 
 def jacobian_torque(p: MachineParams, q: Sequence[float], fx: float,
                     fz: float, xp: Any = math) -> tuple[float, float, float]:
     """τ_L = -Jᵀ f for a force f = (fx, fz) on the tip."""
-    (jx2, jx3, jx4), (jz2, jz3, jz4) = tip_jacobian(p, q, xp)
-    return -(jx2 * fx + jz2 * fz), -(jx3 * fx + jz3 * fz), -(jx4 * fx + jz4 * fz)
+    k = K if xp is math else K.vectorised()
+    return k.jacobian_soil(p.a2, p.a3, p.a4, q[0], q[1], q[2], fx, fz)

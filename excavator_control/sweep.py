@@ -1,8 +1,10 @@
-"""``excavator sweep``: Monte Carlo robustness sweep of the controllers (vectorised batch path).
+"""``excavator sweep``: Monte Carlo robustness sweep of the controllers (compiled batch path).
 
 For N scenarios (the same N for every controller, so the comparison is paired), each
 drawn from its own seed, the closed loop of every controller preset is run with
-:mod:`excavator_control.batch` (bit-identical to ``excavator offline``), and the report
+:mod:`excavator_control.batch` (the kernel compiled, bit-identical to ``excavator
+offline``), locally or on a Dask cluster (``--scheduler``, docs/sweep/CLUSTER.md), and the
+report
 gives per controller the success rate with a 95 % Wilson interval, the distributions
 of the tip errors and of the chattering, and the worst cases with the command that
 replays each as a single run.
@@ -89,14 +91,62 @@ def add_sweep_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument('--set', action='append', metavar='KEY=VALUE', default=[],
                    help='override a parameter of every preset (repeatable)')
     p.add_argument('--workers', type=int, default=None,
-                   help='processes (default: number of CPUs, at most 8)')
-    p.add_argument('--chunk', type=int, default=500, help='scenarios per batch (default 500)')
-    p.add_argument('--tanh', choices=('libm', 'numpy'), default='libm',
-                   help="ASMC's tanh: 'libm' = math.tanh, bit-identical to the single run "
-                   "(default); 'numpy' = np.tanh, faster, may differ by 2 ulp")
+                   help='local run: threads of the compiled kernel (default: number of CPUs)')
+    p.add_argument('--scheduler', default=None, metavar='ADDRESS',
+                   help='run the chunks on a Dask cluster (dask.distributed), e.g. '
+                   'tcp://10.0.0.5:8786 (default: locally, on the threads of this process)')
+    p.add_argument('--chunk', type=int, default=500,
+                   help='scenarios per task (default 500; on a cluster a lost worker costs '
+                   'its unfinished tasks)')
     p.add_argument('--worst', type=int, default=5, help='worst cases listed per controller')
     p.add_argument('--no-plots', action='store_true', help='write no PNGs')
-    p.add_argument('--quiet', action='store_true', help='no progress bar')
+    p.add_argument('--quiet', action='store_true', help='no progress output')
+
+
+# -- progress -------------------------------------------------------------------------------------
+class Progress:
+    """Scenario-steps done: a tqdm bar when stdout is a terminal, else a line every
+    ``every`` seconds (and one at the end); nothing with ``quiet``."""
+
+    def __init__(self, total: int, desc: str, quiet: bool = False, every: float = 5.0,
+                 stream: Any = None) -> None:
+        import sys
+        self.total, self.desc, self.every = total, desc, every
+        self.stream = stream if stream is not None else sys.stdout
+        self.done = 0
+        self.quiet = quiet
+        self.bar = None
+        self.t0 = self.last = time.perf_counter()
+        if not quiet and getattr(self.stream, 'isatty', lambda: False)():
+            from tqdm import tqdm
+            self.bar = tqdm(total=total, unit='sc-step', unit_scale=True, desc=desc,
+                            smoothing=0.05, file=self.stream)
+
+    def update(self, k: int) -> None:
+        self.done += k
+        if self.bar is not None:
+            self.bar.update(k)
+            return
+        now = time.perf_counter()
+        if not self.quiet and now - self.last >= self.every:
+            self.last = now
+            self._line(now)
+
+    def _line(self, now: float) -> None:
+        el = now - self.t0
+        rate = self.done / el if el > 0 else 0.0
+        print(f'{self.desc}: {self.done:.4g}/{self.total:.4g} scenario-steps '
+              f'({100 * self.done / max(1, self.total):.0f} %) in {el:.0f} s, {rate:.3g}/s',
+              file=self.stream, flush=True)
+
+    def __enter__(self) -> 'Progress':
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        if self.bar is not None:
+            self.bar.close()
+        elif not self.quiet and exc[0] is None:
+            self._line(time.perf_counter())
 
 
 # -- scenarios ------------------------------------------------------------------------------------
@@ -191,12 +241,15 @@ def run_sweep(args: argparse.Namespace) -> int:
             where.append((c, idx))
     workers = args.workers or batch.default_workers()
     total = sum(len(scs) * batch._n_states(cfg, scs) for cfg, scs, _ in jobs)
-    from tqdm import tqdm
+    where_run = f'Dask scheduler {args.scheduler}' if args.scheduler else f'{workers} threads'
     t0 = time.perf_counter()
-    with tqdm(total=total, unit='sc-step', unit_scale=True, disable=args.quiet,
-              desc=f'sweep {len(controllers)}x{args.n}', smoothing=0.05) as bar:
-        results = batch.run_jobs(jobs, workers=workers, progress=bar.update, tanh=args.tanh,
-                                 settle_rms=args.settle_rms, settle_max=args.settle_max)
+    with Progress(total, f'sweep {len(controllers)}x{args.n}', quiet=args.quiet) as bar:
+        if args.scheduler:
+            results = batch.run_jobs(jobs, scheduler=args.scheduler, progress=bar.update,
+                                     settle_rms=args.settle_rms, settle_max=args.settle_max)
+        else:
+            results = batch.run_jobs(jobs, workers=workers, progress=bar.update,
+                                     settle_rms=args.settle_rms, settle_max=args.settle_max)
     elapsed = time.perf_counter() - t0
 
     # per controller, per scenario (input order)
@@ -272,8 +325,9 @@ def run_sweep(args: argparse.Namespace) -> int:
         settle_rms_s=args.settle_rms, settle_max_s=args.settle_max,
         periods=periods, forms=forms, mass_range=args.mass_range, soil_range=soil_range,
         pose_offset_rad=args.pose_offset, noise_q=args.noise_q, noise_qd=args.noise_qd,
-        duration_s=first.loop.duration, base_sets=base_sets, tanh=args.tanh,
-        workers=workers, elapsed_s=elapsed, scenario_steps=sc_steps,
+        duration_s=first.loop.duration, base_sets=base_sets,
+        workers=None if args.scheduler else workers, scheduler=args.scheduler,
+        ran_on=where_run, elapsed_s=elapsed, scenario_steps=sc_steps,
         scenario_steps_per_s=sc_steps / elapsed if elapsed > 0 else None,
         machine=dict(nproc=os.cpu_count(), cpu=_cpu_model(), python=platform.python_version(),
                      numpy=np.__version__))
@@ -284,7 +338,7 @@ def run_sweep(args: argparse.Namespace) -> int:
     pngs = [] if args.no_plots else _plots(out, controllers, per, scenarios, periods, thr, args)
     (out / 'sweep.md').write_text(_markdown(meta, summary, controllers, pngs, args))
     print(f'sweep: {len(controllers)} controllers x {args.n} scenarios, {sc_steps:.3g} '
-          f'scenario-steps in {elapsed:.1f} s ({sc_steps / elapsed:.3g}/s, {workers} workers)')
+          f'scenario-steps in {elapsed:.1f} s ({sc_steps / elapsed:.3g}/s, {where_run})')
     for c in controllers:
         s = summary[c]
         print(f'  {c:<16} success {s["success"]:>5}/{s["n"]} = {100 * s["rate"]:5.1f} % '
@@ -333,7 +387,7 @@ def _argv(args: argparse.Namespace) -> list[str]:
     for name, default in (('mass_range', 0.3), ('soil_range', '0.5,2.0'),
                           ('forms', 'paper,jacobian'), ('pose_offset', 0.01),
                           ('duration', None), ('settle_rms', 1.0), ('settle_max', 2.0),
-                          ('tanh', 'libm')):
+                          ('scheduler', None)):
         v = getattr(args, name)
         if v != default:
             out.append(f'--{name.replace("_", "-")}={v}')
@@ -427,8 +481,8 @@ def _markdown(meta: dict, summary: dict, controllers: list[str], pngs: list[str]
     m = meta['machine']
     L += ['## Run', '',
           f'{meta["scenario_steps"]:.4g} scenario-steps in {meta["elapsed_s"]:.1f} s '
-          f'({meta["scenario_steps_per_s"]:.3g}/s) with {meta["workers"]} worker(s), tanh '
-          f'{meta["tanh"]}; {m["nproc"]} CPUs ({m["cpu"]}), Python {m["python"]}, numpy '
+          f'({meta["scenario_steps_per_s"]:.3g}/s) on {meta["ran_on"]} (compiled kernel); '
+          f'{m["nproc"]} CPUs ({m["cpu"]}), Python {m["python"]}, numpy '
           f'{m["numpy"]}.', '']
     return '\n'.join(L)
 

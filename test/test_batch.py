@@ -1,12 +1,13 @@
-"""The vectorised batch path (excavator_control.batch) against the single-run path.
+"""The compiled batch path (excavator_control.batch) against the single-run path.
 
-The batch mirrors the scalar core operation for operation, so the agreement asked for
-(≤ 1e-9 rad) is in fact bit-identity, also for SMC, whose sign(s) would turn any
-last-bit difference into a visible one. It is checked two ways:
+The batch runs the kernel's functions (excavator_control.kernel) compiled by numba; the
+single run runs the same functions interpreted. The agreement is bit-identity, also for
+SMC, whose sign(s) would turn any last-bit difference (an FMA contraction, another sin)
+into a visible one. It is checked three ways:
 
 * against ``offline.simulate`` of the RunConfig the scenario's ``--set`` overrides
-  give (the replay path of ``excavator sweep``), noise included (the log records the
-  measured state, so batch θ + noise is compared);
+  give (the replay path of ``excavator sweep``), noise included, every logged term;
+* against the same batch run interpreted (``compiled=False``);
 * against a scalar loop written here from ``loop.build_controller`` / ``build_plant``
   with the perturbed machine built independently, so the batch's own conversion of a
   scenario is checked too.
@@ -44,25 +45,24 @@ def _replay_cfg(preset: str, sc: Scenario):
     return load_preset(preset, dict(parse_set(sets), **{'loop.duration': DURATION}))
 
 
+LOGGED = ('q', 'qd', 'tau', 's', 'ks', 'integral', 'switching', 'tau_m', 'effort')
+
+
 @pytest.mark.parametrize('preset', PRESETS)
 def test_batch_equals_offline_simulate(preset: str) -> None:
+    """Compiled batch = interpreted batch = excavator offline, every logged term, bit for bit."""
     base = load_preset(preset, {'loop.duration': DURATION})
     res = simulate_batch(base, SCENARIOS, record=True)
+    interp = simulate_batch(base, SCENARIOS, record=True, compiled=False)
     assert not res.diverged.any()
     for i, sc in enumerate(SCENARIOS):
         cfg = _replay_cfg(preset, sc)
         log, _ = simulate(cfg)
-        nz = loop.measurement_noise(cfg.plant, len(log.q))
-        q_meas = res.records['q'][i] + (nz[0] if nz is not None else 0.0)
         assert res.records['q'].shape[1] == len(log.q)
-        dq = float(np.max(np.abs(q_meas - log.q)))
-        dtau = float(np.max(np.abs(res.records['tau'][i] - log.tau)))
-        assert dq <= 1e-9 and dtau <= 1e-6, (preset, i, dq, dtau)
-        # in fact bit-identical
-        assert np.array_equal(q_meas, log.q), (preset, i, dq)
-        assert np.array_equal(res.records['tau'][i], log.tau), (preset, i, dtau)
-        assert np.array_equal(res.records['s'][i], log.s)
-        assert np.array_equal(res.records['ks'][i], log.ks)
+        for name in LOGGED:
+            got, want = res.records[name][i], getattr(log, name)
+            assert np.array_equal(got, want), (preset, i, name, float(np.max(np.abs(got - want))))
+            assert np.array_equal(interp.records[name][i], got), (preset, i, name)
 
 
 def _scalar_loop(cfg, sc: Scenario, plan_):
@@ -91,7 +91,7 @@ def _scalar_loop(cfg, sc: Scenario, plan_):
         qm = tuple(q[j] + a[j] for j in range(3))
         qdm = tuple(qd[j] + b[j] for j in range(3))
         out, _ = ctrl.step(plant.t_ns, qm, qdm)
-        qs.append(q)
+        qs.append(qm)
         taus.append(out.tau)
         if k < n - 1:
             plant.step(out.tau, h_ns)
@@ -100,7 +100,7 @@ def _scalar_loop(cfg, sc: Scenario, plan_):
 
 @pytest.mark.parametrize('preset', PRESETS)
 def test_batch_equals_scalar_loop_with_noise(preset: str) -> None:
-    """True (noise-free) plant state and torques against a scalar loop; explicit noise hook."""
+    """Measured state and torques against a scalar loop; explicit noise hook."""
     cfg = load_preset(preset, {'loop.duration': 1.5})
     plan_ = loop.build_plan(cfg)
     scs = [SCENARIOS[1], SCENARIOS[3], SCENARIOS[4]]
@@ -134,20 +134,35 @@ def test_period_grouping_and_order() -> None:
 
 
 def test_metrics_match_offline_log() -> None:
+    """The kernel's metrics = the same sums over the single run's log, in the same order."""
+    from excavator_control import kernel as K
     cfg = load_preset('paper_asmc', {'loop.duration': 2.5})
-    sc = SCENARIOS[2]
+    sc = SCENARIOS[2]                      # no noise: the log's state is the true state
     res = simulate_batch(cfg, [sc])
     log, _ = simulate(_replay_cfg('paper_asmc', sc))
-    from excavator_control.kinematics import tip
-    te = np.array([math.hypot(*np.subtract(tip(cfg.machine, a), tip(cfg.machine, b)))
-                   for a, b in zip(log.q, log.q_ref)]) * 100.0
+    g = cfg.machine
+    te = []
+    for a, b in zip(log.q.tolist(), log.q_ref.tolist()):
+        kx, kz = K.tip(g.a1, g.a2, g.a3, g.a4, *a)
+        rx, rz = K.tip(g.a1, g.a2, g.a3, g.a4, *b)
+        te.append(math.sqrt((kx - rx) * (kx - rx) + (kz - rz) * (kz - rz)))
+    te = np.array(te)
     t = log.t
-    assert res.tip_max_settled_cm[0] == pytest.approx(te[t >= 2.0].max(), rel=1e-9)
-    assert res.tip_rms_settled_cm[0] == pytest.approx(np.sqrt(np.mean(te[t >= 1.0] ** 2)),
-                                                      rel=1e-9)
+    sq = 0.0
+    for v in te[t >= 1.0]:
+        sq += v * v
+    assert res.tip_max_settled_cm[0] == 100.0 * te[t >= 2.0].max()
+    assert res.tip_rms_settled_cm[0] == 100.0 * math.sqrt(sq / int(np.sum(t >= 1.0)))
+    assert res.tip_max_cm[0] == 100.0 * te.max()
+    # against independent numpy sums (other summation order)
+    assert res.tip_rms_settled_cm[0] == pytest.approx(
+        100.0 * np.sqrt(np.mean(te[t >= 1.0] ** 2)), rel=1e-12)
     tv = np.sum(np.abs(np.diff(log.tau, axis=0)), axis=0) / (t[-1] - t[0])
     assert np.allclose(res.torque_tv_rate[0], tv, rtol=1e-9)
+    assert np.array_equal(res.torque_peak[0], np.abs(log.tau).max(axis=0))
+    assert np.array_equal(res.ks_final[0], log.ks[-1])
     e = log.q_ref - log.q
+    assert np.array_equal(res.joint_max[0], np.abs(e).max(axis=0))
     assert np.allclose(res.joint_rms_settled[0], np.sqrt(np.mean(e[t >= 1.0] ** 2, axis=0)),
                        rtol=1e-9)
 
@@ -179,6 +194,49 @@ def test_replay_arguments_read_back_exactly() -> None:
         loop.plant_machine(cfg.machine, cfg.plant)
 
 
-def test_libm_checks() -> None:
-    """numpy's float64 sin/cos must be libm's for bit-identity (checked at import)."""
-    assert batch.LIBM_TRIG
+def test_compiled_functions_equal_interpreted() -> None:
+    """Each compiled kernel function = the interpreted one on random arguments (no FMA
+    contraction, no reassociation, libm trigonometry), for every soil form and law option."""
+    from excavator_control import compiled as C
+    from excavator_control import kernel as K
+    from excavator_control.params import MachineParams, SoilParams, TaskParams
+    rng = np.random.default_rng(5)
+    m = K.machine_pack(MachineParams().replace(b_boom=400.0, b_stick=150.0, b_bucket=60.0))
+    for form in ('paper', 'jacobian', 'none'):
+        sp = K.soil_pack(MachineParams(), SoilParams(form=form), TaskParams(), 1.3)
+        for _ in range(200):
+            q = tuple(rng.uniform(-2.0, 2.0, 3).tolist())
+            qd = tuple(rng.uniform(-1.0, 1.0, 3).tolist())
+            u = tuple(rng.uniform(-1e5, 1e5, 3).tolist())
+            t = float(rng.uniform(-0.5, 6.5))
+            x = q + qd
+            assert C.K.soil_torque(sp, *q, t) == K.soil_torque(sp, *q, t)
+            assert C.K.dynamics(t, x, u, (m, sp)) == K.dynamics(t, x, u, (m, sp))
+            assert C.K.plant_period((m, sp), t, 0.002, 2, x, u) == \
+                K.plant_period((m, sp), t, 0.002, 2, x, u)
+    for preset in PRESETS:
+        c = load_preset(preset).controller
+        for opts in ({}, {'leakage': 3.0, 'integral_limit': (0.01,) * 3,
+                          'torque_limit': (5e3,) * 3, 'ks0': (10.0,) * 3}):
+            p = K.law_pack(c.replace(**opts))
+            for _ in range(200):
+                args = [tuple(rng.uniform(-1.0, 1.0, 3).tolist()) for _ in range(5)]
+                state = [tuple(rng.uniform(0.0, 1e3, 3).tolist()) for _ in range(3)]
+                dt = float(rng.choice([0.0, 0.001, 0.005]))
+                for adapt in (True, False):
+                    want = K.law_step(p, m, sp, 2.0, dt, *args, *state, adapt)
+                    assert C.K.law_step(p, m, sp, 2.0, dt, *args, *state, adapt) == want
+
+
+def test_interpreted_paths_do_not_load_numba() -> None:
+    """The nodes and the single run evaluate the kernel interpreted: importing them (and
+    running an offline simulation) loads no numba."""
+    import subprocess
+    import sys
+    code = ('import sys; import excavator_control.nodes.controller, excavator_plant.node, '
+            'excavator_control.offline as o; from excavator_control.params import load_preset; '
+            "o.simulate(load_preset('paper_smc', {'loop.duration': 0.01})); "
+            "print(sorted(m for m in sys.modules if m.split('.')[0] in ('numba', 'llvmlite')))")
+    out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
+                         check=True, timeout=120).stdout
+    assert out.strip() == '[]', out

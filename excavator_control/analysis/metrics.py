@@ -64,7 +64,7 @@ from .. import interfaces as itf
 from ..kinematics import tip
 from ..loop import plant_machine, soil_load
 from ..model import ExcavatorModel, NominalModel, model_error as _model_error
-from ..soil import SoilLoad, jacobian_torque, paper_torque
+from ..soil import SoilLoad
 from .coverage import coverage, time_base
 from .reader import Run
 
@@ -175,12 +175,7 @@ def soil_torques_of_force(load: SoilLoad, q: np.ndarray, ft: np.ndarray,
     """τ_L (3, n) of the soil force components ``ft``, ``fn`` (n,) [N] at the states ``q``
     (3, n), in ``load``'s form and geometry: what ``SoilLoad.torques`` does with F(t) of
     the schedule, done with a recorded force instead."""
-    if load.form == 'paper':
-        tl = paper_torque(load.machine, q, ft, fn, load._dg, load._tb, xp=np)
-    else:
-        tl = jacobian_torque(load.machine, q, ft * load._fx_t + fn * load._fx_n,
-                             ft * load._fz_t + fn * load._fz_n, xp=np)
-    return np.broadcast_to(np.array(tl), (3, len(ft))).copy()
+    return load.torques_of_force(q, ft, fn)
 
 
 def model_error(run: Run) -> np.ndarray:

@@ -1,0 +1,111 @@
+"""The kernel compiled by numba: :mod:`excavator_control.kernel`'s functions, unchanged, as
+``@njit`` machine code, and the batch of scenarios over them (``prange``).
+
+Imported only by the batch (``excavator sweep``, ``bench/bench_batch.py``): the nodes and
+single runs evaluate the same functions interpreted, without loading numba.
+
+Compilation: no ``fastmath`` (IEEE semantics: no reassociation, no FMA contraction),
+``error_model='numpy'`` (a division by zero gives inf/nan like the interpreted plant's
+non-finite state, not an exception); ``sin``/``cos``/``tanh`` call the C library's libm,
+as :mod:`math` does. The machine code is cached on disk (:func:`cache_dir`): the first
+use on a machine compiles (tens of seconds), later processes load it (about a second).
+:func:`warm` does either ahead of the first timed use.
+"""
+from __future__ import annotations
+
+import os
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numba
+
+from . import kernel
+
+
+def cache_dir() -> Path:
+    """Where the machine code is cached: ``$NUMBA_CACHE_DIR`` if set, else
+    ``$EXCAVATOR_CACHE_DIR/numba``, else ``$XDG_CACHE_HOME`` (or ``~/.cache``)
+    ``/excavator_control/numba``; the first of these that can be written, else a directory
+    in the system's temporary directory. Independent of where the package is installed (a
+    venv, a colcon install tree, a CI checkout)."""
+    env = os.environ.get('NUMBA_CACHE_DIR')
+    cands = [Path(env)] if env else []
+    if os.environ.get('EXCAVATOR_CACHE_DIR'):
+        cands.append(Path(os.environ['EXCAVATOR_CACHE_DIR']) / 'numba')
+    xdg = os.environ.get('XDG_CACHE_HOME') or str(Path.home() / '.cache')
+    cands.append(Path(xdg) / 'excavator_control' / 'numba')
+    cands.append(Path(tempfile.gettempdir()) / f'excavator_control-numba-{os.getuid()}')
+    for c in cands:
+        try:
+            c.mkdir(parents=True, exist_ok=True)
+            if os.access(c, os.W_OK):
+                return c
+        except OSError:
+            continue
+    return cands[-1]
+
+
+CACHE_DIR = cache_dir()
+numba.config.CACHE_DIR = str(CACHE_DIR)
+
+_jit = numba.njit(cache=True, error_model='numpy')
+#: the kernel's functions compiled (same code objects, each calling the others compiled)
+K = kernel.rebind(kernel.COMPILED, {}, wrap=_jit)
+_run_closed_loop = K.run_closed_loop
+
+
+@numba.njit(cache=True, parallel=True, error_model='numpy')
+def run_batch(p, mn, sn, mp, sp, x0, ref, noise, noisy, h_ns, substeps, max_rate, a1, a2, a3,
+              a4, k_rms, k_max, out, rec, states):
+    """:func:`kernel.run_closed_loop` of every scenario i (rows ``sn[i]``, ``mp[i]``,
+    ``sp[i]``, ``x0[i]``, ``noise[i]``, ``noisy[i]``, ``out[i]``, ``rec[i]``) in parallel;
+    ``states[i]``: the states it answered."""
+    for i in numba.prange(x0.shape[0]):
+        states[i] = _run_closed_loop(p, mn, sn[i], mp[i], sp[i], x0[i], ref, noise[i],
+                                     noisy[i] != 0, h_ns, substeps, max_rate, a1, a2, a3, a4,
+                                     k_rms, k_max, out[i], rec[i])
+
+
+_WARM: dict[bool, float] = {}
+_LOCK = threading.Lock()
+
+
+def warm(parallel: bool = True) -> float:
+    """Compile (or load from the cache) :func:`run_batch_serial` and, with ``parallel``,
+    :func:`run_batch`, for the arrays the batch passes; returns the seconds it took in this
+    process (0 once done)."""
+    with _LOCK:
+        todo = [p for p in ((False, True) if parallel else (False,)) if p not in _WARM]
+        if not todo:
+            return 0.0
+        t0 = time.perf_counter()
+        from .batch import Scenario, simulate_batch
+        from .params import RunConfig
+        cfg = RunConfig().with_overrides({'loop.duration': 0.002})
+        for par in todo:
+            t1 = time.perf_counter()
+            for record in (True, False):
+                simulate_batch(cfg, [Scenario(noise_q=1e-6, noise_seed=1)], record=record,
+                               parallel=par, warm=False)
+            _WARM[par] = time.perf_counter() - t1
+        return time.perf_counter() - t0
+
+
+def set_threads(n: int | None) -> int:
+    """Use ``n`` threads (None: all) for :func:`run_batch`; returns the number in use."""
+    numba.set_num_threads(numba.config.NUMBA_NUM_THREADS if n is None else
+                          max(1, min(int(n), numba.config.NUMBA_NUM_THREADS)))
+    return numba.get_num_threads()
+
+
+@numba.njit(cache=True, nogil=True, error_model='numpy')
+def run_batch_serial(p, mn, sn, mp, sp, x0, ref, noise, noisy, h_ns, substeps, max_rate, a1,
+                     a2, a3, a4, k_rms, k_max, out, rec, states):
+    """:func:`run_batch` on the calling thread, without the GIL (for a Dask worker's threads:
+    numba's parallel pool must not be entered from several threads at once)."""
+    for i in range(x0.shape[0]):
+        states[i] = _run_closed_loop(p, mn, sn[i], mp[i], sp[i], x0[i], ref, noise[i],
+                                     noisy[i] != 0, h_ns, substeps, max_rate, a1, a2, a3, a4,
+                                     k_rms, k_max, out[i], rec[i])

@@ -1,0 +1,564 @@
+"""The closed-loop step, written once: model, soil load, laws, RK4 plant and a whole run.
+
+Every equation of the simulation and of the control law lives here, as plain functions
+over floats, tuples and 1-D arrays that three evaluators run unchanged:
+
+* CPython (the nodes, ``excavator offline``, ``excavator targets``): the functions as
+  they are; their trigonometry is :mod:`math`'s, i.e. the C library's (libm);
+* numpy (the analysis of a whole recording, :func:`vectorised`): the same code objects
+  with ``cos``/``sin``/... bound to numpy's ufuncs, for arrays of states at once
+  (only the branch-free functions: :data:`VECTORISED`);
+* numba (the batch of ``excavator sweep``, :mod:`excavator_control.compiled`): the same
+  code objects compiled with ``@njit`` (no fastmath, so no reassociation and no FMA
+  contraction; ``sin``/``cos``/``tanh`` call libm), bit-identical to CPython — the tests
+  run whole closed loops both ways and compare every bit.
+
+Parameters travel as flat packs (tuples of floats in CPython, rows of float64 arrays in
+numba), built once per configuration by :func:`machine_pack`, :func:`soil_pack` and
+:func:`law_pack`; the ``M_*``, ``S_*``, ``P_*`` constants name their slots. No rclpy,
+no clock: time is an argument.
+
+Notation (paper Eq. 1, Section 4): θ = (θ2, θ3, θ4) relative joint angles, z up;
+``D(θ) θ̈ + C(θ, θ̇) θ̇ + G(θ) + B(θ̇) = τ − τ_L``.
+"""
+from __future__ import annotations
+
+import math
+import types
+from math import copysign, cos, sin, sqrt, tanh
+
+# -- machine pack -------------------------------------------------------------------------------
+M_D33, M_D22C, M_D11C, M_D12C_D33 = 0, 1, 2, 3
+M_A34, M_A24, M_A23, M_A2R3 = 4, 5, 6, 7            # mbu a3 r4, mbu a2 r4, mbu a2 a3, mst a2 r3
+M_GBU_A2, M_GST_A2, M_GBU_A3, M_GBU_R4, M_GST_R3, M_GBO_R2 = 8, 9, 10, 11, 12, 13
+M_AL2, M_AL3, M_AL4 = 14, 15, 16
+M_B2, M_B3, M_B4 = 17, 18, 19
+M_A1, M_A2, M_A3, M_A4, M_R2, M_R3, M_R4 = 20, 21, 22, 23, 24, 25, 26
+M_G, M_MBO, M_MST, M_MBU = 27, 28, 29, 30
+M_LEN = 31
+
+
+def machine_pack(p) -> tuple:
+    """The constants of D, C, G, B for machine parameters ``p`` (any object with the fields
+    of :class:`~excavator_control.params.MachineParams`)."""
+    mbo, mst, mbu = p.m_boom, p.m_stick, p.m_bucket
+    a2, a3, r2, r3, r4 = p.a2, p.a3, p.r2, p.r3, p.r4
+    d33 = p.i_bucket + mbu * r4 * r4
+    d22c = d33 + p.i_stick + mst * r3 * r3 + mbu * a3 * a3
+    d11c = d22c + p.i_boom + mbo * r2 * r2 + mst * a2 * a2 + mbu * a2 * a2
+    d12c = d33 + p.i_stick + mst * r3 * r3 + mbu * a3 * a3
+    g_bu, g_st, g_bo = mbu * p.g, mst * p.g, mbo * p.g
+    return (float(d33), float(d22c), float(d11c), float(d12c - d33),
+            float(mbu * a3 * r4), float(mbu * a2 * r4), float(mbu * a2 * a3),
+            float(mst * a2 * r3),
+            float(g_bu * a2), float(g_st * a2), float(g_bu * a3), float(g_bu * r4),
+            float(g_st * r3), float(g_bo * r2),
+            float(p.alpha2), float(p.alpha3), float(p.alpha4),
+            float(p.b_boom), float(p.b_stick), float(p.b_bucket),
+            float(p.a1), float(a2), float(a3), float(p.a4), float(r2), float(r3), float(r4),
+            float(p.g), float(mbo), float(mst), float(mbu))
+
+
+# -- model: D, C, G, B and the 3x3 solve ----------------------------------------------------------
+def terms(m, q2, q3, q4):
+    """D(θ) entries, the Coriolis coefficients and G(θ):
+    ``(d11, d12, d13, d22, d23, d33, h, pp, q4c, g2, g3, g4)``; each sine and cosine once."""
+    x3a = q3 + m[M_AL3]
+    x4a = q4 + m[M_AL4]
+    x34a = q3 + x4a
+    c3 = cos(q3)
+    s3 = sin(q3)
+    c3a = cos(x3a)
+    s3a = sin(x3a)
+    c4a = cos(x4a)
+    s4a = sin(x4a)
+    c34a = cos(x34a)
+    s34a = sin(x34a)
+    a34 = m[M_A34]
+    a24 = m[M_A24]
+    a23 = m[M_A23]
+    a2r3 = m[M_A2R3]
+    d33 = m[M_D33]
+    d22 = m[M_D22C] + 2.0 * a34 * c4a
+    d11 = (m[M_D11C] + 2.0 * a34 * c4a + 2.0 * a2r3 * c3a + 2.0 * a23 * c3
+           + 2.0 * a24 * c34a)
+    d23 = d33 + a34 * c4a
+    d13 = d23 + a24 * c34a
+    # D12 = D13 + Ist + Mst(r3² + a2 r3 c3a) + Mbu(a3² + a2 a3 c3 + a3 r4 c4a)
+    d12 = d13 + m[M_D12C_D33] + a2r3 * c3a + a23 * c3 + a34 * c4a
+    h = a2r3 * s3a + a23 * s3 + a24 * s34a
+    pp = a24 * s34a + a34 * s4a
+    q4c = a34 * s4a
+    q23 = q2 + q3
+    c2 = cos(q2)
+    c23 = cos(q23)
+    g4 = m[M_GBU_R4] * cos(q23 + x4a)
+    g3 = m[M_GBU_A3] * c23 + g4 + m[M_GST_R3] * cos(q2 + x3a)
+    g2 = m[M_GBU_A2] * c2 + m[M_GST_A2] * c2 + g3 + m[M_GBO_R2] * cos(q2 + m[M_AL2])
+    return d11, d12, d13, d22, d23, d33, h, pp, q4c, g2, g3, g4
+
+
+def coriolis_matrix(h, pp, q4c, v2, v3, v4):
+    """C(θ, θ̇) as printed (Christoffel form: Ḋ − 2C is skew-symmetric), row by row."""
+    v23 = v2 + v3
+    v234 = v23 + v4
+    return (-h * v3 - pp * v4, -h * v23 - pp * v4, -pp * v234,
+            h * v2 - q4c * v4, -q4c * v4, -q4c * v234,
+            pp * v2 + q4c * v3, q4c * v23, 0.0)
+
+
+def coriolis_times(h, pp, q4c, v2, v3, v4, w2, w3, w4):
+    """C(θ, v) w (the zero entry C33 is left out of the sum)."""
+    c11, c12, c13, c21, c22, c23, c31, c32, _ = coriolis_matrix(h, pp, q4c, v2, v3, v4)
+    return (c11 * w2 + c12 * w3 + c13 * w4,
+            c21 * w2 + c22 * w3 + c23 * w4,
+            c31 * w2 + c32 * w3)
+
+
+def solve_sym3(d11, d12, d13, d22, d23, d33, r1, r2, r3):
+    """Solve the symmetric 3×3 system D x = r by cofactors (D positive definite)."""
+    c11 = d22 * d33 - d23 * d23
+    c12 = d13 * d23 - d12 * d33
+    c13 = d12 * d23 - d13 * d22
+    c22 = d11 * d33 - d13 * d13
+    c23 = d12 * d13 - d11 * d23
+    c33 = d11 * d22 - d12 * d12
+    det = d11 * c11 + d12 * c12 + d13 * c13
+    inv = 1.0 / det
+    return ((c11 * r1 + c12 * r2 + c13 * r3) * inv,
+            (c12 * r1 + c22 * r2 + c23 * r3) * inv,
+            (c13 * r1 + c23 * r2 + c33 * r3) * inv)
+
+
+def effective_inertia(d11, d12, d13, d22, d23, d33):
+    """1 / (D⁻¹)_jj: the inertia joint j sees with the other joints free."""
+    c11 = d22 * d33 - d23 * d23
+    c22 = d11 * d33 - d13 * d13
+    c33 = d11 * d22 - d12 * d12
+    det = d11 * c11 + d12 * (d13 * d23 - d12 * d33) + d13 * (d12 * d23 - d13 * d22)
+    return det / c11, det / c22, det / c33
+
+
+def inverse_of(m, tt, kd, kc, kg, kb, v2, v3, v4, w2, w3, w4, a2, a3, a4):
+    """kd·D a + kc·C(θ, v) w + kg·G + kb·B(v) from the :func:`terms` ``tt`` of θ
+    (kd = kc = kg = kb = 1: the model's own inverse dynamics, τ_L not included)."""
+    d11, d12, d13, d22, d23, d33, h, pp, q4c, g2, g3, g4 = tt
+    cw2, cw3, cw4 = coriolis_times(h, pp, q4c, v2, v3, v4, w2, w3, w4)
+    return (kd * (d11 * a2 + d12 * a3 + d13 * a4) + kc * cw2 + kg * g2 + kb * (m[M_B2] * v2),
+            kd * (d12 * a2 + d22 * a3 + d23 * a4) + kc * cw3 + kg * g3 + kb * (m[M_B3] * v3),
+            kd * (d13 * a2 + d23 * a3 + d33 * a4) + kc * cw4 + kg * g4 + kb * (m[M_B4] * v4))
+
+
+def forward(m, q2, q3, q4, v2, v3, v4, u2, u3, u4, l2, l3, l4):
+    """θ̈ = D⁻¹ (τ − τ_L − C θ̇ − G − B) for torque u and load torque l."""
+    d11, d12, d13, d22, d23, d33, h, pp, q4c, g2, g3, g4 = terms(m, q2, q3, q4)
+    cv2, cv3, cv4 = coriolis_times(h, pp, q4c, v2, v3, v4, v2, v3, v4)
+    r2 = u2 - l2 - cv2 - g2 - m[M_B2] * v2
+    r3 = u3 - l3 - cv3 - g3 - m[M_B3] * v3
+    r4 = u4 - l4 - cv4 - g4 - m[M_B4] * v4
+    return solve_sym3(d11, d12, d13, d22, d23, d33, r2, r3, r4)
+
+
+def energy(m, q2, q3, q4, v2, v3, v4):
+    """(kinetic, potential) energy; potential is zero at the boom pivot height."""
+    d11, d12, d13, d22, d23, d33 = terms(m, q2, q3, q4)[:6]
+    kin = 0.5 * (d11 * v2 * v2 + d22 * v3 * v3 + d33 * v4 * v4
+                 + 2.0 * (d12 * v2 * v3 + d13 * v2 * v4 + d23 * v3 * v4))
+    z_bo = m[M_R2] * sin(q2 + m[M_AL2])
+    z_st = m[M_A2] * sin(q2) + m[M_R3] * sin(q2 + q3 + m[M_AL3])
+    z_bu = m[M_A2] * sin(q2) + m[M_A3] * sin(q2 + q3) + m[M_R4] * sin(q2 + q3 + q4 + m[M_AL4])
+    pot = m[M_G] * (m[M_MBO] * z_bo + m[M_MST] * z_st + m[M_MBU] * z_bu)
+    return kin, pot
+
+
+# -- kinematics of the tip ------------------------------------------------------------------------
+def tip(a1, a2, a3, a4, q2, q3, q4):
+    """Bucket tip K = (x1, z1): O2 = (a1, 0), then the boom, stick and bucket."""
+    q23 = q2 + q3
+    phi = q23 + q4
+    return (a1 + a2 * cos(q2) + a3 * cos(q23) + a4 * cos(phi),
+            a2 * sin(q2) + a3 * sin(q23) + a4 * sin(phi))
+
+
+def tip_jacobian(a2, a3, a4, q2, q3, q4):
+    """∂(x1, z1)/∂(θ2, θ3, θ4) of the tip: ``(jx2, jx3, jx4, jz2, jz3, jz4)``."""
+    q23 = q2 + q3
+    q234 = q23 + q4
+    j4x, j4z = -a4 * sin(q234), a4 * cos(q234)
+    j3x, j3z = j4x - a3 * sin(q23), j4z + a3 * cos(q23)
+    j2x, j2z = j3x - a2 * sin(q2), j3z + a2 * cos(q2)
+    return j2x, j3x, j4x, j2z, j3z, j4z
+
+
+# -- soil load ------------------------------------------------------------------------------------
+SOIL_NONE, SOIL_PAPER, SOIL_JACOBIAN = 0.0, 1.0, 2.0
+SOIL_FORMS = {'none': SOIL_NONE, 'paper': SOIL_PAPER, 'jacobian': SOIL_JACOBIAN}
+S_FORM, S_SCALE, S_T0, S_T1, S_CD, S_SD = 0, 1, 2, 3, 4, 5
+S_FXT, S_FZT, S_FXN, S_FZN, S_DG, S_STB, S_CTB = 6, 7, 8, 9, 10, 11, 12
+S_A2, S_A3, S_A4, S_NC, S_C0 = 13, 14, 15, 16, 17
+
+
+def soil_pack(machine, soil, task, scale: float = 1.0, form: str | None = None) -> tuple:
+    """F(t) and the geometry of τ_L for a soil description (``form`` overrides its form):
+    Ft = F cos δ against the tip motion along the task line, Fn = F sin δ along the
+    surface normal, out of the soil; F in N (the coefficients are in kN) times ``scale``."""
+    dx, dz = task.end_x - task.start_x, task.end_z - task.start_z
+    n = math.hypot(dx, dz)
+    psi = math.atan(task.slope)
+    coeffs = tuple(1000.0 * c for c in soil.coeffs_kn)
+    return (SOIL_FORMS[soil.form if form is None else form], float(scale),
+            float(soil.start_time), float(soil.start_time + soil.duration),
+            math.cos(soil.delta), math.sin(soil.delta),
+            -(dx / n), -(dz / n), -math.sin(psi), math.cos(psi),
+            float(task.theta_dg), math.sin(task.theta_b), math.cos(task.theta_b),
+            float(machine.a2), float(machine.a3), float(machine.a4),
+            float(len(coeffs))) + coeffs
+
+
+#: a soil pack of the form 'none' (no soil load)
+NO_SOIL = (SOIL_NONE,) + (0.0,) * (S_C0 - 1)
+
+
+def soil_polynomial(sp, tau):
+    """The polynomial of F at ``tau`` = t − start (N, without the scale)."""
+    acc = 0.0
+    for i in range(int(sp[S_NC])):
+        acc = acc * tau + sp[S_C0 + i]
+    return acc
+
+
+def soil_force(sp, t):
+    """F(t) in N (times the pack's scale); zero outside the dig."""
+    if t < sp[S_T0] or t > sp[S_T1]:
+        return 0.0
+    return sp[S_SCALE] * soil_polynomial(sp, t - sp[S_T0])
+
+
+def tip_force(sp, ft, fn):
+    """The soil force on the bucket tip in (x1, z1) from its components Ft, Fn."""
+    return ft * sp[S_FXT] + fn * sp[S_FXN], ft * sp[S_FZT] + fn * sp[S_FZN]
+
+
+def paper_soil(a2, a3, a4, dg, stb, ctb, q2, q3, ft, fn):
+    """τ_L of Eq. (1) as printed: each joint sees the force with its own link's lever arm,
+    at angles θ2 − θdg, θ23 − θdg and θb (sin θb, cos θb given)."""
+    a = q2 - dg
+    b = q2 + q3 - dg
+    return (a2 * (ft * sin(a) + fn * cos(a)),
+            a3 * (ft * sin(b) + fn * cos(b)),
+            -a4 * (ft * stb + fn * ctb))
+
+
+def jacobian_soil(a2, a3, a4, q2, q3, q4, fx, fz):
+    """τ_L = −Jᵀ f for a force f = (fx, fz) on the tip."""
+    jx2, jx3, jx4, jz2, jz3, jz4 = tip_jacobian(a2, a3, a4, q2, q3, q4)
+    return -(jx2 * fx + jz2 * fz), -(jx3 * fx + jz3 * fz), -(jx4 * fx + jz4 * fz)
+
+
+def soil_torque_of_force(sp, q2, q3, q4, ft, fn):
+    """τ_L of force components Ft, Fn in the pack's form (paper or jacobian)."""
+    if sp[S_FORM] == SOIL_PAPER:
+        return paper_soil(sp[S_A2], sp[S_A3], sp[S_A4], sp[S_DG], sp[S_STB], sp[S_CTB],
+                          q2, q3, ft, fn)
+    fx, fz = tip_force(sp, ft, fn)
+    return jacobian_soil(sp[S_A2], sp[S_A3], sp[S_A4], q2, q3, q4, fx, fz)
+
+
+def soil_torque(sp, q2, q3, q4, t):
+    """τ_L(θ, t) in the pack's form; zero for 'none' and outside the dig."""
+    if sp[S_FORM] == SOIL_NONE or t < sp[S_T0] or t > sp[S_T1]:
+        return 0.0, 0.0, 0.0
+    f = soil_force(sp, t)
+    return soil_torque_of_force(sp, q2, q3, q4, f * sp[S_CD], f * sp[S_SD])
+
+
+# -- the laws: SMC, ASMC and its options ----------------------------------------------------------
+P_ASMC, P_LAM, P_KP, P_KI, P_GAMMA, P_EGAIN, P_EWIN = 0, 1, 4, 7, 10, 13, 16
+P_KS0, P_HALF, P_MARGIN, P_LEAK, P_DEAD, P_KSMAX, P_ILIM, P_TLIM = 17, 20, 21, 22, 23, 26, 29, 32
+P_KD, P_KC, P_KG, P_KB, P_KSOIL, P_KSI = 35, 36, 37, 38, 39, 40
+P_LEN = 43
+
+
+def law_pack(c) -> tuple:
+    """The law's constants from :class:`~excavator_control.params.ControllerParams` ``c``
+    (nominal scales included; ``P_KSI``: Ks at reset, SMC's Ks or ASMC's Ks0)."""
+    ksi = c.ks if c.law == 'smc' else c.ks0
+    return tuple(float(x) for x in (
+        1.0 if c.law == 'asmc' else 0.0, *c.lambda_, *c.kp, *c.ki, *c.gamma, *c.estimate_gain,
+        c.estimate_window, *c.ks0, 0.5 * c.sigmoid_slope, c.slope_margin, c.leakage,
+        *c.dead_zone, *c.ks_max, *c.integral_limit, *c.torque_limit, c.nominal_d, c.nominal_c,
+        c.nominal_g, c.nominal_b, c.nominal_soil, *ksi))
+
+
+def sign(x):
+    return 1.0 if x > 0.0 else (-1.0 if x < 0.0 else 0.0)
+
+
+def _joint(p, j, half, sj, tmj, ij, kj, ej, dt, adapt):
+    """One joint of the law: (τ_j, switching term, ∫s_j, Ks_j, Ê_j) after the update."""
+    asmc = p[P_ASMC] != 0.0
+    phi = tanh(half * sj) if asmc else sign(sj)
+    if adapt:
+        lim = p[P_ILIM + j]
+        ij = ij + sj * dt
+        if not (-lim <= ij <= lim):
+            ij = copysign(lim, ij)
+        if asmc:
+            kdot = p[P_GAMMA + j] * sj * phi if abs(sj) > p[P_DEAD + j] else 0.0
+            if p[P_LEAK] != 0.0:
+                kdot -= p[P_LEAK] * (kj - p[P_KS0 + j])
+            kj = kj + dt * kdot
+            if 0.0 > kj:
+                kj = 0.0
+            if p[P_KSMAX + j] < kj:
+                kj = p[P_KSMAX + j]
+            g = p[P_EGAIN + j]
+            if g != 0.0 and half * abs(sj) < p[P_EWIN]:
+                # conditional integration: only near the layer (no wind-up in transients)
+                ej = ej + dt * g * kj * phi
+    sw = kj * phi + ej
+    tj = tmj + p[P_KP + j] * sj + p[P_KI + j] * ij + sw
+    lim = p[P_TLIM + j]
+    if not (-lim <= tj <= lim):
+        tj = copysign(lim, tj)
+    return tj, sw, ij, kj, ej
+
+
+def _layer(half, d_eff, margin, dt, kj):
+    """Φ's half slope limited to the discrete boundary layer dt·Ks·slope / (2 D_eff) <=
+    1 / margin (``slope_margin``), where Ks > 0."""
+    if kj > 0.0:
+        cand = d_eff / (margin * dt * kj)
+        if cand < half:
+            return cand
+    return half
+
+
+def law_step(p, m, sp, t, dt, q, qd, q_d, qd_d, qdd_d, integral, ks, est, adapt):
+    """One step of SMC / ASMC at time ``t`` after a period ``dt`` (paper Section 4)::
+
+        e = θd − θ,  s = ė + Λ e,  θ̇r = θ̇d + Λ e,  θ̈r = θ̈d + Λ ė
+        τm = D0 θ̈r + C0(θ, θ̇) θ̇r + G0 + B0(θ̇) + τ_L0
+        SMC:  τ = τm + Kp s + Ki ∫s dt + Ks sign(s)
+        ASMC: τ = τm + Kp s + Ki ∫s dt + Ks Φ(s) (+ Ê),  K̇s = Γ s Φ(s),  Φ = tanh(slope s / 2)
+
+    ``p`` law pack, ``m`` the nominal model's machine pack, ``sp`` its soil pack; the state
+    (∫s, Ks, Ê) comes in and goes out (``adapt=False`` freezes it). Returns
+    ``(tau, e, s, integral, switching, ks, tau_m, estimate)``, each a 3-tuple.
+    """
+    e2, e3, e4 = q_d[0] - q[0], q_d[1] - q[1], q_d[2] - q[2]
+    ed2, ed3, ed4 = qd_d[0] - qd[0], qd_d[1] - qd[1], qd_d[2] - qd[2]
+    l2, l3, l4 = p[P_LAM], p[P_LAM + 1], p[P_LAM + 2]
+    s2, s3, s4 = ed2 + l2 * e2, ed3 + l3 * e3, ed4 + l4 * e4
+    tt = terms(m, q[0], q[1], q[2])
+    tm2, tm3, tm4 = inverse_of(m, tt, p[P_KD], p[P_KC], p[P_KG], p[P_KB], qd[0], qd[1], qd[2],
+                               qd_d[0] + l2 * e2, qd_d[1] + l3 * e3, qd_d[2] + l4 * e4,
+                               qdd_d[0] + l2 * ed2, qdd_d[1] + l3 * ed3, qdd_d[2] + l4 * ed4)
+    k = p[P_KSOIL]
+    if sp[S_FORM] != SOIL_NONE and k != 0.0:
+        tl2, tl3, tl4 = soil_torque(sp, q[0], q[1], q[2], t)
+        tm2, tm3, tm4 = tm2 + k * tl2, tm3 + k * tl3, tm4 + k * tl4
+    h2 = h3 = h4 = p[P_HALF]
+    if p[P_ASMC] != 0.0 and p[P_MARGIN] > 0.0 and dt > 0.0:
+        kd, mg = p[P_KD], p[P_MARGIN]
+        de2, de3, de4 = effective_inertia(kd * tt[0], kd * tt[1], kd * tt[2], kd * tt[3],
+                                          kd * tt[4], kd * tt[5])
+        h2 = _layer(h2, de2, mg, dt, ks[0])
+        h3 = _layer(h3, de3, mg, dt, ks[1])
+        h4 = _layer(h4, de4, mg, dt, ks[2])
+    t2, w2, i2, k2, x2 = _joint(p, 0, h2, s2, tm2, integral[0], ks[0], est[0], dt, adapt)
+    t3, w3, i3, k3, x3 = _joint(p, 1, h3, s3, tm3, integral[1], ks[1], est[1], dt, adapt)
+    t4, w4, i4, k4, x4 = _joint(p, 2, h4, s4, tm4, integral[2], ks[2], est[2], dt, adapt)
+    return ((t2, t3, t4), (e2, e3, e4), (s2, s3, s4), (i2, i3, i4), (w2, w3, w4),
+            (k2, k3, k4), (tm2, tm3, tm4), (x2, x3, x4))
+
+
+# -- the plant: dynamics and RK4 ------------------------------------------------------------------
+def dynamics(t, x, u, params):
+    """ẋ = f(t, x, u) with x = (θ, θ̇), params = (machine pack, soil pack): the true model
+    with the soil torque at time t."""
+    m, sp = params
+    l2, l3, l4 = soil_torque(sp, x[0], x[1], x[2], t)
+    a2, a3, a4 = forward(m, x[0], x[1], x[2], x[3], x[4], x[5], u[0], u[1], u[2], l2, l3, l4)
+    return x[3], x[4], x[5], a2, a3, a4
+
+
+def rk4_step(t, x, u, h, params):
+    """One classic Runge-Kutta step of ẋ = dynamics(t, x, u, params), size h, u held
+    (unrolled; another ẋ = f: :func:`rebind` with ``{'dynamics': f}``)."""
+    x0, x1, x2, x3, x4, x5 = x
+    h2 = 0.5 * h
+    a0, a1, a2, a3, a4, a5 = dynamics(t, x, u, params)
+    b0, b1, b2, b3, b4, b5 = dynamics(t + h2, (x0 + h2 * a0, x1 + h2 * a1, x2 + h2 * a2,
+                                               x3 + h2 * a3, x4 + h2 * a4, x5 + h2 * a5),
+                                      u, params)
+    c0, c1, c2, c3, c4, c5 = dynamics(t + h2, (x0 + h2 * b0, x1 + h2 * b1, x2 + h2 * b2,
+                                               x3 + h2 * b3, x4 + h2 * b4, x5 + h2 * b5),
+                                      u, params)
+    d0, d1, d2, d3, d4, d5 = dynamics(t + h, (x0 + h * c0, x1 + h * c1, x2 + h * c2,
+                                              x3 + h * c3, x4 + h * c4, x5 + h * c5),
+                                      u, params)
+    h6 = h / 6.0
+    return (x0 + h6 * (a0 + 2.0 * (b0 + c0) + d0), x1 + h6 * (a1 + 2.0 * (b1 + c1) + d1),
+            x2 + h6 * (a2 + 2.0 * (b2 + c2) + d2), x3 + h6 * (a3 + 2.0 * (b3 + c3) + d3),
+            x4 + h6 * (a4 + 2.0 * (b4 + c4) + d4), x5 + h6 * (a5 + 2.0 * (b5 + c5) + d5))
+
+
+def plant_period(params, t, period, substeps, x, u):
+    """The plant over one control period from time ``t`` under the torque u held (ZOH):
+    ``substeps`` RK4 steps of period / substeps."""
+    h = period / substeps
+    for i in range(substeps):
+        x = rk4_step(t + i * h, x, u, h, params)
+    return x
+
+
+def finite6(x):
+    """All six values finite."""
+    return (math.isfinite(x[0]) and math.isfinite(x[1]) and math.isfinite(x[2])
+            and math.isfinite(x[3]) and math.isfinite(x[4]) and math.isfinite(x[5]))
+
+
+# -- a whole run (the batch's scenario; the same order as excavator offline) --------------------
+NS_PER_S = 1_000_000_000
+#: slots of a run's metrics (:func:`run_closed_loop`'s ``out``)
+R_DIVERGED, R_DIV_AT, R_TIP_MAX, R_TIP_MAX_LATE, R_TIP_SQ_LATE = 0, 1, 2, 3, 4
+R_E_SQ, R_E_MAX, R_TV, R_PEAK, R_KS = 5, 8, 11, 14, 17
+R_LEN = 20
+#: slots of a recorded state (:func:`run_closed_loop`'s ``rec``, one row per state)
+H_Q, H_QD, H_TAU, H_S, H_KS, H_INT, H_SW, H_TM, H_EFF = 0, 3, 6, 9, 12, 15, 18, 21, 24
+H_LEN = 27
+
+
+def run_closed_loop(p, mn, sn, mp, spp, x0, ref, noise, noisy, h_ns, substeps, max_rate, a1, a2,
+                    a3, a4, k_rms, k_max, out, rec):
+    """One closed-loop run, state k = 0 .. n−1 answered (n = len(ref)) and the plant stepped
+    n − 1 times, in the order of ``excavator offline``.
+
+    ``p`` law pack, ``mn``/``sn`` the controller's machine and soil packs, ``mp``/``spp`` the
+    plant's, ``x0`` the initial (θ, θ̇), ``ref`` (n, 11) per state θd, θ̇d, θ̈d and the
+    reference tip (x, z), ``noise`` (n, 6) added to the measured θ, θ̇ where ``noisy``
+    (else unused, e.g. an empty (0, 6) array). Metrics of the true state into ``out``
+    (:data:`R_LEN`): the accumulators
+    of the tip error |K(θ) − K(θd)| (max; max for k >= ``k_max``; Σ² for k >= ``k_rms``),
+    of the joint errors (Σ² for k >= ``k_rms``, max), Σ|Δτ|, max |τ|, the final Ks;
+    ``R_DIVERGED`` = 1 where the plant stopped (non-finite torque or state, a joint rate
+    above ``max_rate``) after the state at ``R_DIV_AT`` s. ``rec`` (n, :data:`H_LEN`) or
+    an empty array: every state, measured θ and θ̇, τ, s, Ks, ∫s, switching, τm, effort.
+    Returns the number of states answered. Sequences and arrays alike (``len``, ``[k]``):
+    the interpreted run may pass lists of floats.
+    """
+    n = len(ref)
+    has_noise = noisy and len(noise) >= n
+    do_rec = len(rec) > 0
+    period = h_ns / NS_PER_S
+    x = (x0[0], x0[1], x0[2], x0[3], x0[4], x0[5])
+    params = (mp, spp)
+    integral = (0.0, 0.0, 0.0)
+    ks = (p[P_KSI], p[P_KSI + 1], p[P_KSI + 2])
+    est = (0.0, 0.0, 0.0)
+    prev = (0.0, 0.0, 0.0)
+    for i in range(R_LEN):
+        out[i] = 0.0
+    for k in range(n):
+        t = (k * h_ns) / NS_PER_S
+        dt = 0.0 if k == 0 else period
+        q = (x[0], x[1], x[2])
+        qd = (x[3], x[4], x[5])
+        if has_noise:
+            nk = noise[k]
+            q = (x[0] + nk[0], x[1] + nk[1], x[2] + nk[2])
+            qd = (x[3] + nk[3], x[4] + nk[4], x[5] + nk[5])
+        r = ref[k]
+        tau, e, s, integral, sw, ks, tau_m, est = law_step(
+            p, mn, sn, t, dt, q, qd, (r[0], r[1], r[2]), (r[3], r[4], r[5]),
+            (r[6], r[7], r[8]), integral, ks, est, True)
+        # metrics of the true state
+        kx, kz = tip(a1, a2, a3, a4, x[0], x[1], x[2])
+        dx = kx - r[9]
+        dz = kz - r[10]
+        te = sqrt(dx * dx + dz * dz)
+        if te > out[R_TIP_MAX]:
+            out[R_TIP_MAX] = te
+        if k >= k_max and te > out[R_TIP_MAX_LATE]:
+            out[R_TIP_MAX_LATE] = te
+        if k >= k_rms:
+            out[R_TIP_SQ_LATE] += te * te
+        for j in range(3):
+            ej = r[j] - x[j]
+            if abs(ej) > out[R_E_MAX + j]:
+                out[R_E_MAX + j] = abs(ej)
+            if k >= k_rms:
+                out[R_E_SQ + j] += ej * ej
+            if k > 0:
+                out[R_TV + j] += abs(tau[j] - prev[j])
+            if abs(tau[j]) > out[R_PEAK + j]:
+                out[R_PEAK + j] = abs(tau[j])
+            out[R_KS + j] = ks[j]
+        if do_rec:
+            for j in range(3):
+                rec[k, H_Q + j] = q[j]
+                rec[k, H_QD + j] = qd[j]
+                rec[k, H_TAU + j] = tau[j]
+                rec[k, H_S + j] = s[j]
+                rec[k, H_KS + j] = ks[j]
+                rec[k, H_INT + j] = integral[j]
+                rec[k, H_SW + j] = sw[j]
+                rec[k, H_TM + j] = tau_m[j]
+                rec[k, H_EFF + j] = prev[j]
+        prev = tau
+        if k == n - 1:
+            return n
+        ok = math.isfinite(tau[0]) and math.isfinite(tau[1]) and math.isfinite(tau[2])
+        if ok:
+            x = plant_period(params, t, period, substeps, x, tau)
+            ok = finite6(x) and max(abs(x[3]), abs(x[4]), abs(x[5])) <= max_rate
+        if not ok:
+            out[R_DIVERGED] = 1.0
+            out[R_DIV_AT] = t
+            return k + 1
+    return n
+
+
+# -- other evaluators -----------------------------------------------------------------------------
+#: the functions :func:`numba_kernel` compiles (callees before callers)
+COMPILED = ('terms', 'coriolis_matrix', 'coriolis_times', 'solve_sym3', 'effective_inertia',
+            'inverse_of', 'forward', 'tip', 'tip_jacobian', 'soil_polynomial', 'soil_force',
+            'tip_force', 'paper_soil', 'jacobian_soil', 'soil_torque_of_force', 'soil_torque',
+            'sign', '_joint', '_layer', 'law_step', 'dynamics', 'rk4_step', 'plant_period',
+            'finite6', 'run_closed_loop')
+#: the branch-free functions :func:`vectorised` evaluates on arrays
+VECTORISED = ('terms', 'coriolis_matrix', 'coriolis_times', 'inverse_of', 'tip',
+              'tip_jacobian', 'soil_polynomial', 'tip_force', 'paper_soil', 'jacobian_soil',
+              'soil_torque_of_force', 'energy')
+
+
+def rebind(names, bindings: dict, wrap=None) -> types.SimpleNamespace:
+    """The functions ``names`` of this module as new function objects of the *same code*,
+    their globals this module's with ``bindings`` on top; ``wrap`` (e.g. ``numba.njit``)
+    is applied to each, and each sees the others' wrapped versions."""
+    g = dict(globals())
+    g.update(bindings)
+    ns = types.SimpleNamespace()
+    for name in names:
+        f = globals()[name]
+        clone = types.FunctionType(f.__code__, g, name, f.__defaults__, f.__closure__)
+        clone.__qualname__ = f.__qualname__
+        clone.__doc__ = f.__doc__
+        clone.__module__ = f.__module__
+        g[name] = wrap(clone) if wrap is not None else clone
+        setattr(ns, name, g[name])
+    return ns
+
+
+_VECTORISED: types.SimpleNamespace | None = None
+
+
+def vectorised() -> types.SimpleNamespace:
+    """:data:`VECTORISED` with numpy's ``cos``/``sin``: the same expressions elementwise on
+    arrays (every state of a recording at once)."""
+    global _VECTORISED
+    if _VECTORISED is None:
+        import numpy as np
+        _VECTORISED = rebind(VECTORISED, dict(cos=np.cos, sin=np.sin, sqrt=np.sqrt))
+    return _VECTORISED
