@@ -171,3 +171,19 @@ def test_mp4_where_ffmpeg_exists(bags, tmp_path: Path, capsys: pytest.CaptureFix
         assert 'ffmpeg is not installed' in capsys.readouterr().err
         with pytest.raises(ValueError, match='MP4 needs ffmpeg'):
             anim.animate([run], tmp_path / 'd.mp4')
+
+
+def test_zoom_strip_says_when_the_tip_is_outside(bags) -> None:
+    run = load_run(bags['a'])
+    panels = [anim._panel(run)]
+    xlim, zlim = anim._limits(panels)
+    fig, axes, zooms = anim._figure(1, xlim, zlim)
+    art = anim._Artists(axes[0], zooms[0], panels[0], xlim, zlim, 1e-4)
+    fig.canvas.draw()
+    art.set_zoom_aspect()
+    art.update(0.3)                # the paper's initial pose: the tip 30 cm below the line
+    assert art.z_note.get_text() == 'tip outside the strip (30 cm away)'
+    assert panels[0].tip_err_mm[300] == pytest.approx(300, abs=5)
+    panels[0].points[:, 4] = panels[0].desired + [0.4, 0.1]     # inside: 1 m x 0.3 m
+    art.update(0.3)
+    assert art.z_note.get_text() == ''

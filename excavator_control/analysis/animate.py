@@ -182,6 +182,8 @@ class _Artists:
                                 label='desired K(θd) (zoom)')
         zoom.text(0.01, 0.95, f'zoom at the tip, {2 * ZOOM_HALF_M:g} m wide',
                   transform=zoom.transAxes, va='top', ha='left', fontsize=6.5, color='0.3')
+        self.z_note = zoom.text(0.99, 0.95, '', transform=zoom.transAxes, va='top', ha='right',
+                                fontsize=6.5, color=_TRACE)
         ax.legend(handles=[*ax.get_lines()[:2], self.z_tip, self.z_ref], loc='lower left',
                   fontsize=6, frameon=False, ncol=2, handlelength=1.5, columnspacing=1.0)
         self.zoom = zoom
@@ -214,6 +216,10 @@ class _Artists:
         self.z_ref.set_data([centre[0]], [centre[1]])
         self.zoom.set_xlim(centre[0] - ZOOM_HALF_M, centre[0] + ZOOM_HALF_M)
         self.zoom.set_ylim(centre[1] - self.z_half, centre[1] + self.z_half)
+        off = (abs(pts[4, 0] - centre[0]) > ZOOM_HALF_M
+               or abs(pts[4, 1] - centre[1]) > self.z_half)
+        self.z_note.set_text(f'tip outside the strip ({p.tip_err_mm[k] / 10:.0f} cm away)'
+                             if off else '')
         lines = [f't = {t_run:4.1f} s', f'tip error {p.tip_err_mm[k]:5.1f} mm']
         if self.arrow is not None:
             f = p.force[k]
