@@ -35,8 +35,8 @@ from typing import Sequence
 import numpy as np
 import pytest
 
-from rosfixtures import (Collector, collector, joint_states, kill_pid_file, node_env,  # noqa: F401
-                         procs, write_params)
+from rosfixtures import (PYTHON, Collector, collector, joint_states, kill_pid_file,  # noqa: F401
+                         node_env, procs, write_params)
 
 from excavator_control import interfaces as itf
 from excavator_control.control import ControllerState
@@ -155,11 +155,16 @@ def core_of(cfg):
 _HOLD_CORES: dict = {}
 
 
-def hold_of(cfg, q) -> tuple:
-    """The controller's hold torque at pose q (hold_torque does not change the core)."""
+def hold_at(cfg, q_hold, q, qd, t_ns: int, integral=(0.0, 0.0, 0.0)) -> tuple:
+    """The controller's hold torque (``hold_output`` of ``cfg``; 'pose': held at ``q_hold``,
+    the pose where HOLD began, with the law's ∫s dt frozen at ``integral``; Ê = 0) at the
+    measured state q, qd stamped t_ns."""
     if cfg not in _HOLD_CORES:
         _HOLD_CORES[cfg] = core_of(cfg)
-    return _HOLD_CORES[cfg].hold_torque(q)
+    core = _HOLD_CORES[cfg]
+    core.law.reset(ControllerState(list(integral), list(cfg.controller.ks), [0.0, 0.0, 0.0]))
+    core.hold_pose = tuple(q_hold)
+    return core.hold_torque(q, qd, t_ns)
 
 
 def resumed_torque(cfg, t_ns: int, q, qd, integral, ks) -> tuple:
@@ -248,7 +253,7 @@ def test_controller_input_faults_limits_estop_watchdog(procs, collector, tmp_pat
     period = 0.002
     cfg = load_preset('paper_smc', {
         'loop.mode': 'realtime', 'loop.period': period,
-        'controller.stale_periods': 100000,                    # watchdog off for now
+        'controller.stale_periods': 10000,                     # watchdog off for now
         'controller.position_max': [0.8, 2.0, 2.0]})
     config, extra = write_params(tmp_path, cfg)
     cmd = timed_record(collector, itf.COMMANDS, Float64MultiArray)
@@ -268,7 +273,6 @@ def test_controller_input_faults_limits_estop_watchdog(procs, collector, tmp_pat
     except AssertionError as exc:
         raise AssertionError(f'{exc}: {controller_status(diags)[-1:]}\n{ctrl.text()}') from None
     time.sleep(0.1)
-    core = core_of(cfg)
     q0, qd0 = (0.1, -0.6, -1.2), (0.0, 0.0, 0.0)
 
     def answers(n: int, what: str, timeout: float = 5.0) -> list:
@@ -284,23 +288,27 @@ def test_controller_input_faults_limits_estop_watchdog(procs, collector, tmp_pat
     # 2. rejected: counted, never answered, never used
     ms = 1_000_000
     bad = [js_msg(ms, (math.nan, -0.6, -1.2), qd0), js_msg(ms, q0, (0.0, math.inf, 0.0)),
+           js_msg(ms, q0, qd0, effort=(0.0, math.nan, 0.0)),              # NaN effort
            js_msg(ms, q0, qd0, names=('a', 'b', 'c')), js_msg(ms, q0[:2], qd0[:2], JOINTS[:2]),
-           js_msg(ms, q0 + (0.0,), qd0 + (0.0,), JOINTS + ('swing_joint',)),
            js_msg(ms, q0, qd0, names=(JOINTS[0], JOINTS[0], JOINTS[2])),
            js_msg(ms, q0[:2], qd0), js_msg(ms, q0, qd0, effort=(1.0,)),
+           joint_state_cdr(-1, 0, q0), joint_state_cdr(0, 2 ** 32 - 1, q0),  # no valid Time
+           js_msg(1000 * NS, q0, qd0),                                    # 1000 s ahead
            js_msg(0, q0, qd0)]                                           # duplicate stamp
-    for m in bad:
+    # realtime: the reader keeps the newest 10 states (a late state is worth nothing), so the
+    # test's states are spaced to reach the controller one by one
+    for m in bad + [js_msg(ms, q0 + (0.0,), qd0 + (0.0,), JOINTS + ('swing_joint',)),
+                    b'\x00\x01\x00\x00 not a JointState', js_msg(2 * ms, q0, qd0),
+                    js_msg(1 * ms, q0, qd0), js_msg(3 * ms, q0, qd0)]:   # 1 ms: backwards
         js_pub.publish(m)
-    js_pub.publish(b'\x00\x01\x00\x00 not a JointState')
-    js_pub.publish(js_msg(2 * ms, q0, qd0))
-    js_pub.publish(js_msg(1 * ms, q0, qd0))                              # backwards
-    js_pub.publish(js_msg(3 * ms, q0, qd0))
-    answers(3, 'the answers to states 0, 2, 3 ms')
-    collector.wait_until(lambda: len(sliding) >= 3, 2.0, 'the sliding variables')
+        time.sleep(0.005)
+    # an extra joint of the machine is ignored (ros2_control's way), not a rejection
+    answers(4, 'the answers to states 0, 1, 2, 3 ms')
+    collector.wait_until(lambda: len(sliding) >= 4, 2.0, 'the sliding variables')
     time.sleep(0.1)
-    assert stamps() == [0, 2 * ms, 3 * ms] and len(cmd) == 3
-    want = {'non_finite': 2, 'names': 4, 'lengths': 2, 'malformed': 1, 'duplicate': 1,
-            'backwards': 1}
+    assert stamps() == [0, ms, 2 * ms, 3 * ms] and len(cmd) == 4
+    want = {'non_finite': 3, 'names': 3, 'lengths': 2, 'stamp': 2, 'stamp_jump': 1,
+            'malformed': 1, 'duplicate': 1, 'backwards': 1}
     wait_status(collector, diags, lambda lvl, msg, v: all(
         v.get(f'rejected_{k}') == str(n) for k, n in want.items()), 3.0, 'rejection counts')
     assert not any(c[1] for c in commands(cmd)), 'no HOLD output for rejected input'
@@ -309,16 +317,18 @@ def test_controller_input_faults_limits_estop_watchdog(procs, collector, tmp_pat
     q_out = (0.9, -0.6, -1.2)
     t_pub = time.monotonic()
     js_pub.publish(js_msg(4 * ms, q_out, qd0))
-    got = answers(4, 'the answer to the state outside the limits')
-    t_rx, tagged, tau = got[3]
-    assert not tagged and tau == pytest.approx(core.hold_torque(q_out), rel=1e-12)
+    got = answers(5, 'the answer to the state outside the limits')
+    t_rx, tagged, tau = got[4]
+    # hold_output 'pose': held where HOLD began, this very state
+    tau_out = hold_at(cfg, q_out, q_out, qd0, 4 * ms, states(sliding)[3][3])
+    assert not tagged and tau == pytest.approx(tau_out, rel=1e-12)
     lvl, msg, v = wait_status(collector, diags, lambda lvl, msg, v: v.get('supervisor') ==
                               'hold', 2.0, 'HOLD on /diagnostics')
     assert lvl == 2 and 'outside its limits' in msg and 'joint 0' in msg
     # with no state, HOLD output every period
     collector.wait_until(lambda: sum(c[1] for c in commands(cmd)) >= 50, 2.0, 'HOLD output')
     hold_out = [c for c in commands(cmd) if c[1]]
-    assert all(c[2] == pytest.approx(core.hold_torque(q_out), rel=1e-12) for c in hold_out)
+    assert all(c[2] == pytest.approx(tau_out, rel=1e-12) for c in hold_out)
     gaps = np.diff([c[0] for c in hold_out])
     limit_rows = [('joint limit: state -> hold answer received', f'{1e3 * (t_rx - t_pub):.2f} ms'),
                   ('HOLD output interval mean / max (period 2 ms)',
@@ -327,8 +337,8 @@ def test_controller_input_faults_limits_estop_watchdog(procs, collector, tmp_pat
     assert 1e3 * gaps.mean() == pytest.approx(1e3 * period, rel=0.5)
     # 4. back inside the limits: RUN again, reference re-synchronised (s = 0, no Ks jump)
     js_pub.publish(js_msg(5 * ms, q0, qd0))
-    collector.wait_until(lambda: len(sliding) >= 4, 2.0, 'the resumed step')
-    t5, stamp5, s5, integral5, sw5 = states(sliding)[3]
+    collector.wait_until(lambda: len(sliding) >= 5, 2.0, 'the resumed step')
+    t5, stamp5, s5, integral5, sw5 = states(sliding)[4]
     assert stamp5 == 5 * ms and s5 == (0.0, 0.0, 0.0) and sw5 == (0.0, 0.0, 0.0)
 
     # 5. emergency stop: HOLD output at once, states answered with the hold torque
@@ -341,15 +351,16 @@ def test_controller_input_faults_limits_estop_watchdog(procs, collector, tmp_pat
     collector.wait_until(lambda: any(not c[1] for c in commands(cmd)[n0:]), 1.0,
                          'the answer in HOLD')
     ans = next(c for c in commands(cmd)[n0:] if not c[1])
-    assert ans[2] == pytest.approx(core.hold_torque(q0), rel=1e-12)
-    assert len(sliding) == 4                                     # the law was not stepped
+    assert ans[2] == pytest.approx(hold_at(cfg, q0, q0, qd0, 6 * ms, states(sliding)[4][3]),
+                                   rel=1e-12)
+    assert len(sliding) == 5                                     # the law was not stepped
     estop.publish(Bool(data=False))
     time.sleep(0.05)
-    assert len(sliding) == 4                                     # released: no state yet
+    assert len(sliding) == 5                                     # released: no state yet
     t_rel = time.monotonic()
     js_pub.publish(js_msg(7 * ms, q0, qd0))
-    collector.wait_until(lambda: len(sliding) >= 5, 1.0, 'RUN after the release')
-    t7, stamp7, s7, _, _ = states(sliding)[4]
+    collector.wait_until(lambda: len(sliding) >= 6, 1.0, 'RUN after the release')
+    t7, stamp7, s7, _, _ = states(sliding)[5]
     assert stamp7 == 7 * ms and s7 == (0.0, 0.0, 0.0)
     estop_rows = [('estop true -> first HOLD output received', f'{1e3 * (t_hold - t_on):.2f} ms'),
                   ('estop released, state -> law step received', f'{1e3 * (t7 - t_rel):.2f} ms')]
@@ -459,12 +470,7 @@ def test_plant_killed_and_restarted(procs, collector, tmp_path, mode):  # noqa: 
     assert plant.wait(5.0) == -signal.SIGKILL
     collector.wait_until(lambda: any(c[1] and c[0] > t_kill for c in commands(cmd)), OBSERVED_S,
                          'HOLD output after the kill')
-    before = [s for s in states(js) if s[0] <= t_kill + 0.05]
     t_obs, _, tau_hold = next(c for c in commands(cmd) if c[1] and c[0] > t_kill)
-    # the hold torque of the last pose the controller measured (the collector's last, or the
-    # one before if the kill cut the last one to one reader)
-    holds = [hold_of(cfg, s[2]) for s in before[-2:]]
-    assert any(tau_hold == pytest.approx(h, rel=1e-12) for h in holds), (tau_hold, holds)
     assert t_obs - t_kill <= OBSERVED_S
     lvl, msg, v = wait_status(collector, diags, lambda lvl, msg, v: v.get('supervisor') ==
                               'hold' and 'no valid' in msg and
@@ -472,6 +478,13 @@ def test_plant_killed_and_restarted(procs, collector, tmp_path, mode):  # noqa: 
                               'HOLD on /diagnostics')
     assert lvl == 2
     time.sleep(0.3)                                             # hold a while
+    # the hold torque of the last state the controller measured ('pose': held there); the
+    # states the killed plant had sent, as the collector got them by now (a reader of a
+    # killed writer may get its last samples late: Fast DDS, docs/FAULTS.md)
+    before = states(js)
+    integral = [s for s in states(sl) if s[0] < t_kill + 0.05][-1][3]
+    holds = [hold_at(cfg, s[2], s[2], s[3], s[1], integral) for s in before[-2:]]
+    assert any(tau_hold == pytest.approx(h, rel=1e-12) for h in holds), (tau_hold, holds)
     out = [c[0] for c in commands(cmd) if c[1] and c[0] > t_kill]
     hold_dt = np.diff(out)
     # a fresh plant: t = 0 from the initial pose
@@ -481,8 +494,18 @@ def test_plant_killed_and_restarted(procs, collector, tmp_path, mode):  # noqa: 
     done = plant2.json_line('plant: done ')
     first_command = done['first_command_s']
     assert done['status'] == 'ok' and done['steps'] == n          # tracked to the end
-    collector.wait_until(lambda: len([s for s in states(sl) if s[0] > t_restart]) >= n + 1,
-                         5.0, 'every state of the new plant answered by the law')
+
+    def law_steps() -> int:
+        return len([s for s in states(sl) if s[0] > t_restart])
+    try:
+        collector.wait_until(lambda: law_steps() >= n + 1, 5.0,
+                             'every state of the new plant answered by the law')
+    except AssertionError as exc:
+        if mode == 'realtime' and done['on_time'] < 0.95:
+            # a starved machine: the plant's ticks late, the controller's watchdog HOLDs
+            pytest.skip(f"realtime loop after the restart only {100 * done['on_time']:.1f} % "
+                        f'on time: {law_steps()} of {n + 1} states answered by the law')
+        raise AssertionError(f'{exc}: {law_steps()} of {n + 1}, plant {done}') from None
     assert procs.stop(ctrl) == 0
     report = ctrl.json_line('controller: done ')
 
@@ -657,8 +680,9 @@ def test_bad_input_into_running_loop(procs, collector):  # noqa: F811
     plant = nodes['plant'].json_line('plant: done ')
     assert plant['status'] == 'ok' and plant['steps'] == n_steps(cfg)
     assert plant['rejected'] == {'non_finite': 2, 'lengths': 2, 'malformed': 1}
-    want = {'non_finite': 2, 'names': 2, 'lengths': 1, 'backwards': 1, 'malformed': 1,
-            'trajectory': 2}
+    # the 4-joint state (an extra joint is ignored) 60 s ahead: a stamp jump
+    want = {'non_finite': 2, 'names': 1, 'stamp_jump': 1, 'lengths': 1, 'backwards': 1,
+            'malformed': 1, 'trajectory': 2}
     wait_status(collector, diags, lambda lvl, msg, v: all(
         v.get(f'rejected_{k}') == str(n) for k, n in want.items()), 5.0, 'rejection counts')
     assert procs.stop(nodes['controller']) == 0
@@ -718,7 +742,11 @@ def test_estop_and_bad_parameters_mid_run(procs, collector):  # noqa: F811
                          'HOLD output after the emergency stop')
     t_hold, _, tau_hold = next(c for c in commands(cmd) if c[1] and c[0] > t_on)
     recent = [s for s in states(js) if s[0] <= t_hold][-3:]
-    assert any(tau_hold == pytest.approx(hold_of(cfg, s[2]), rel=1e-12) for s in recent)
+    # hold_output 'pose': held at the pose of the last state before the stop, ∫s frozen
+    integral = [s for s in states(sl) if s[0] < t_hold][-1][3]
+    q_hold = [s[2] for s in recent if tau_hold == pytest.approx(
+        hold_at(cfg, s[2], s[2], s[3], s[1], integral), rel=1e-12)]
+    assert q_hold, (tau_hold, recent)
     lvl, msg, v = wait_status(collector, diags, lambda lvl, msg, v: v.get('estop') == 'True',
                               2.0, 'estop on /diagnostics')
     assert lvl == 2 and msg == 'HOLD: emergency stop' and v['supervisor'] == 'hold'
@@ -736,7 +764,7 @@ def test_estop_and_bad_parameters_mid_run(procs, collector):  # noqa: F811
             ('ks', 'abc', 'type'),
             ('lambda_', [1.0, 2.0], 'expected 3 values'),
             ('stale_periods', 0, 'out of range. min: 1'),
-            ('hold_output', 'brake', "must be one of ['gravity', 'zero', 'silent']"),
+            ('hold_output', 'brake', "must be one of ['pose', 'gravity', 'zero', 'silent']"),
             ('loop.period', 0.002, 'read-only'),
             ('kq', [1.0, 1.0, 1.0], 'undeclared parameter')):
         r = set_one(name, value)
@@ -755,7 +783,8 @@ def test_estop_and_bad_parameters_mid_run(procs, collector):  # noqa: F811
     t_end = time.monotonic()
     # in HOLD: every state answered with the hold torque of its pose, the law not stepped
     during = [c for c in commands(cmd) if t_hold + 0.01 < c[0] < t_end and not c[1]]
-    poses = [hold_of(cfg, s[2]) for s in states(js) if t_on - 0.02 < s[0] < t_end]
+    poses = [hold_at(cfg, q_hold[-1], s[2], s[3], s[1], integral) for s in states(js)
+             if t_on - 0.02 < s[0] < t_end]
     assert len(during) > 0.5 * (t_end - t_hold) / period
     for c in during:
         assert any(c[2] == pytest.approx(h, rel=1e-12) for h in poses)
@@ -881,6 +910,7 @@ def test_signals_clean_exit_bag_readable(procs, tmp_path, sig, order, mode):  # 
 #: (``loop.duration``), injected at t ≈ 2 s of plant time (read from /clock)
 DURATION = 3.0
 EXCAVATOR = [sys.executable, '-m', 'excavator_control.cli']
+REPLAY = Path(__file__).parent / 'clients' / 'replay.py'
 
 
 class ExcavatorRun:
@@ -1117,6 +1147,53 @@ def log_times_monotonic(bag: Path) -> dict[str, tuple[int, int]]:
     return span
 
 
+def test_issue13_negative_stamps_recorder_and_controller(collector, excavator,  # noqa: F811
+                                                         tmp_path):
+    """Case 1: a JointState with stamp.sec = -1 on /joint_states, and sec = -1 on the other
+    stamped topics the recorder records (soil force, reference): the controller rejects the
+    state ('stamp'), the recorder records on, the run completes with the bag of the offline
+    run (bit for bit, the injected messages aside), log times monotonic per topic."""
+    from geometry_msgs.msg import Vector3Stamped
+    from sensor_msgs.msg import JointState
+    clock = SimClock(collector)
+    js_pub = collector.publisher(JointState, itf.JOINT_STATES)
+    soil_pub = collector.publisher(Vector3Stamped, itf.SOIL)
+    ref_pub = collector.publisher(JointState, itf.REFERENCE)
+    collector.start()
+    run = excavator(*run_args())
+    wait_matched(collector, js_pub, itf.JOINT_STATES, ('controller', 'recorder'), run)
+    wait_matched(collector, soil_pub, itf.SOIL, ('recorder',), run)
+    wait_matched(collector, ref_pub, itf.REFERENCE, ('recorder',), run)
+    at = clock.wait(2.0, run)
+    bad_js = joint_state_cdr(-1, 0)
+    bad_soil = vector3_stamped_cdr(-1, 5)
+    bad_ref = joint_state_cdr(-2 ** 31, 999_999_999)
+    js_pub.publish(bad_js)
+    soil_pub.publish(bad_soil)
+    ref_pub.publish(bad_ref)
+    s = assert_run_ok(run)
+    ctrl = s['controller']
+    assert ctrl['rejected'] == {'stamp': 1}, ctrl['rejected']
+    assert s['recording']['complete'], s['recording']
+    extra = assert_bag_is_offline(
+        run.out / 'bag', offline_bag(tmp_path, [f'loop.duration={DURATION}']),
+        {itf.JOINT_STATES: [bad_js], itf.SOIL: [bad_soil], itf.REFERENCE: [bad_ref]})
+    span = log_times_monotonic(run.out / 'bag')
+    first = min(a for a, _ in span.values())
+    last = max(b for _, b in span.values())
+    # the bag's time axis is the run's, not a stamp's: 3 s of plant time (sim time in
+    # lockstep) or the run's wall time
+    assert 0 <= last - first <= (s['timing']['wall_s'] + 1.0) * NS, (first, last)
+    print_table('issue 13 case 1: negative stamps at t = 2 s (lockstep, paper_smc 3 s):', [
+        ('injected at plant time', f'{at / NS:.3f} s'),
+        ('controller rejected', str(ctrl['rejected'])),
+        ('injected messages written to the bag', f'{extra["injected_in_bag"]} of 3'),
+        ('HOLD outputs in the bag', str(extra['hold_output'])),
+        ('bag time axis (first..last log time of the per-step topics)',
+         f'{(last - first) / NS:.3f} s'),
+        ('run', 'ok, bag = offline bag (bit for bit)')])
+
+
 def test_issue13_future_stamps_lockstep(collector, excavator, tmp_path):  # noqa: F811
     """Case 2 (lockstep): valid JointStates stamped 1 s, 100 s and 68 years ahead are rejected
     as 'stamp_jump' (never integrated), nanosec = 2^32 - 1 as 'stamp'; the run is the offline
@@ -1250,6 +1327,36 @@ def test_issue13_trajectories_refused_and_replaced_from_their_stamp(
         ('reference from 2.0 s', 'the new plan, to 1e-12')])
 
 
+def test_issue13_long_hold_in_a_recorded_lockstep_run(collector, excavator):  # noqa: F811
+    """Case 4: /emergency_stop true at t ≈ 0.6 s, false at t ≈ 1.6 s (about 1000 states in
+    HOLD, more than the plant's sync.recorder_lag of 500): the recorded lockstep run ends as
+    an unrecorded one does, status ok, every state recorded."""
+    from std_msgs.msg import Bool
+    clock = SimClock(collector)
+    estop = collector.publisher(Bool, ESTOP)
+    collector.start()
+    run = excavator(*run_args())
+    wait_matched(collector, estop, ESTOP, ('controller',), run)
+    t_on = clock.wait(0.6, run)
+    estop.publish(Bool(data=True))
+    t_off = clock.wait(t_on / NS + 1.0, run)
+    estop.publish(Bool(data=False))
+    t0 = time.monotonic()
+    s = assert_run_ok(run, timeout=60.0)
+    ctrl = s['controller']
+    assert ctrl['estops'] == 1 and ctrl['holds'] >= 1, ctrl
+    assert ctrl['hold_answered'] >= 500, ctrl['hold_answered']
+    assert ctrl['rejected_total'] == 0, ctrl['rejected']
+    assert s['recording']['complete'], s['recording']
+    print_table('issue 13 case 4: HOLD of 1 s in a recorded lockstep run (paper_smc 3 s):', [
+        ('estop true / false at plant time', f'{t_on / NS:.3f} / {t_off / NS:.3f} s'),
+        ('states answered in HOLD', str(ctrl['hold_answered'])),
+        ('plant: waits for the recorder', f'{s["plant"].get("recorder_waits")}'),
+        ('release -> run finished (wall)', f'{time.monotonic() - t0:.2f} s'),
+        ('recording', f'{s["recording"]["states_in_bag"]} of '
+                      f'{s["recording"]["states_published"]} states')])
+
+
 def test_issue13_foreign_command_counted_run_exact(collector, excavator, tmp_path):  # noqa: F811
     """Case 5: one valid Float64MultiArray [0, 0, 0] from another process on the commands at
     t ≈ 2 s: the lockstep plant applies only the controller's answers, counts it ('foreign');
@@ -1277,6 +1384,56 @@ def test_issue13_foreign_command_counted_run_exact(collector, excavator, tmp_pat
         ('plant rejected', str(plant['rejected'])),
         ('HOLD outputs in the bag', str(extra['hold_output'])),
         ('run', 'ok, bag = offline bag (bit for bit) + the foreign command')])
+
+
+def test_issue13_recorder_sigkill_run_completes(collector, excavator, tmp_path):  # noqa: F811
+    """Case 6: the recorder SIGKILLed at t ≈ 1.5 s: the run completes (the loop does not
+    depend on its recorder), the summary says how much was recorded; after ``excavator bag
+    recover`` the bag opens and holds every state up to the lost split, bit for bit."""
+    from excavator_control.cli import main
+    from excavator_control.nodes.common import decode_joint_state
+    clock = SimClock(collector)
+    collector.start()
+    run = excavator(*run_args())
+    at = clock.wait(1.5, run)
+    os.killpg(run.pids()['recorder'], signal.SIGKILL)
+    t_kill = time.monotonic()
+    rc = run.wait(120)
+    s = run.summary()
+    plant = s['plant']
+    assert plant['status'] == 'ok' and plant['steps'] == n_steps(load_preset(
+        'paper_smc', {'loop.duration': DURATION})), (rc, s.get('error'), plant)
+    assert s['exit_codes']['recorder'] == -signal.SIGKILL, s['exit_codes']
+    assert all(c == 0 for n, c in s['exit_codes'].items() if n != 'recorder'), s['exit_codes']
+    # exit 3: the loop ran to the end, the recording is incomplete (RUN_EXIT_STATUS)
+    assert rc == 3 and s['status'] == 'ok', (rc, s['status'], s.get('error'))
+    rec = s['recording']
+    assert not rec['complete'] and rec['recorder_died']['exit_code'] == -signal.SIGKILL, rec
+    assert rec['states_published'] == plant['states'], rec
+    assert_no_traceback(run)
+    assert main(['bag', 'recover', str(run.out / 'bag')]) == 0
+    states = sorted(header_ns(d) for _, d in bag_messages(run.out / 'bag')[itf.JOINT_STATES])
+    period = round(load_preset('paper_smc').loop.period * NS)
+    assert states == [k * period for k in range(len(states))], 'not every state up to the split'
+    # the splits closed before the kill (split_duration 1 s of log time = plant time)
+    assert len(states) >= (at / NS - 1.0) * NS / period, (len(states), at)
+    assert rec['states_in_bag'] <= len(states) <= rec['recorder_died']['states_taken'], rec
+    log, _ = simulate(load_preset('paper_smc', {'loop.duration': DURATION}))
+    got = bag_messages(run.out / 'bag')
+    q = [p for _, _, _, p, _, _ in sorted((decode_joint_state(d) for _, d in
+                                           got[itf.JOINT_STATES]), key=lambda r: r[:2])]
+    np.testing.assert_array_equal(np.array(q), log.q[:len(q)])
+    print_table('issue 13 case 6: recorder SIGKILLed at t = 1.5 s (lockstep, paper_smc 3 s):', [
+        ('killed at plant time', f'{at / NS:.3f} s'),
+        ('excavator run', f'exit {rc}, status {s["status"]}, plant {plant["status"]} '
+                          f'{plant["steps"]} steps'),
+        ('kill -> run finished (wall)', f'{time.monotonic() - t_kill:.2f} s'),
+        ('  of which the plant waited for the dead recorder',
+         f'{plant.get("recorder_wait_s", 0):.2f} s ({plant.get("recorder_waits")} waits)'),
+        ('summary: recording', f"{rec['states_in_bag']} of {rec['states_published']} states "
+                               f"in the bag, recorder took {rec['recorder_died']['states_taken']}"
+                               f", exit {rec['recorder_died']['exit_code']}"),
+        ('recovered bag: states (contiguous from 0, = offline)', str(len(states)))])
 
 
 def test_issue13_unbounded_parameters_refused(collector, excavator):  # noqa: F811
@@ -1324,3 +1481,108 @@ def test_issue13_unbounded_parameters_refused(collector, excavator):  # noqa: F8
                  ('SetParameters [position_min, position_max (invalid)]',
                   'position_min applied, position_max refused'),
                  ('run', f'ok, {s["plant"]["steps"]} steps')])
+
+
+def test_issue13_realtime_stamp_gap_does_not_lock_the_controller_out(
+        procs, collector, tmp_path):  # noqa: F811
+    """A realtime controller (4 ms, stale limit 3 periods) that gets a state 5 periods after the
+    last one it accepted — states lost on the way (best-effort reader) or skipped while the
+    controller was starved — rejects it ('stamp_jump'), but the states that follow at the
+    plant's pace are answered again: at the latest once the watchdog's HOLD and a re-sync
+    have passed (the loop must not be locked out for good)."""
+    from trajectory_msgs.msg import JointTrajectory
+    from excavator_control.nodes.common import LATCHED_QOS, trajectory_to_msg
+    JointState, Float64MultiArray, DiagnosticArray, _ = _types()
+    period = 0.004
+    h = round(period * NS)
+    cfg = load_preset('paper_smc', {'loop.mode': 'realtime', 'loop.period': period})
+    config, extra = write_params(tmp_path, cfg)
+    cmd = timed_record(collector, itf.COMMANDS, Float64MultiArray)
+    js_pub = collector.publisher(JointState, itf.JOINT_STATES)
+    traj_pub = collector.node.create_publisher(JointTrajectory, itf.TRAJECTORY, LATCHED_QOS)
+    traj_pub.publish(trajectory_to_msg(build_plan(cfg).trajectory))
+    collector.start()
+    ctrl = procs.node('controller', cfg, config, extra, ['-p', 'controller:sync.plant:=collector'])
+    collector.wait_until(lambda: matched(collector, js_pub, itf.JOINT_STATES, 'controller'),
+                         20.0, 'the controller to subscribe')
+    time.sleep(0.1)
+    q0, qd0 = cfg.plant.initial_position, (0.0, 0.0, 0.0)
+
+    def pace(ks) -> None:
+        t_next = time.monotonic()
+        for k in ks:
+            js_pub.publish(js_msg(k * h, q0, qd0))
+            t_next += period
+            time.sleep(max(0.0, t_next - time.monotonic()))
+    pace(range(0, 50))
+    t_gap = time.monotonic()
+    pace(range(54, 300))                                   # states 50..53 lost: a 5-period step
+    time.sleep(0.1)
+    answered = sorted({itf.answer_stamp(d) for t, d in cmd.items() if t > t_gap} - {None})
+    assert procs.stop(ctrl) == 0
+    report = ctrl.json_line('controller: done ')
+    later = [t for t in answered if t >= 100 * h]
+    assert later, f'no state after the gap answered; rejected {report["rejected"]}'
+    assert len(later) >= 190, (len(later), report['rejected'])
+    print_table('realtime (4 ms): a 5-period stamp step, then states at the plant pace:', [
+        ('rejected', str(report['rejected'])),
+        ('answered after the step (of 246)', str(len(answered))),
+        ('first answered stamp after the step', f'{answered[0] / NS:.3f} s' if answered
+         else '-')])
+
+
+def test_issue13_replayed_bag_delivers_the_plan_to_a_late_controller(procs, excavator,  # noqa
+                                                                     tmp_path):
+    """A recorded run replayed by a standalone rosbags reader (test/clients/replay.py) with the
+    QoS recorded in metadata.yaml (``offered_qos_profiles``): a controller started after the
+    replayer published everything still gets the plan (reliable + transient_local)."""
+    from rosbags.rosbag2 import Reader
+    run = excavator(*run_args('lockstep', 1.0))
+    s = assert_run_ok(run)
+    bag = run.out / 'bag'
+    with Reader(bag) as reader:
+        distro = reader.ros_distro
+        assert distro == 'jazzy', distro
+        qos = {c.topic: c.ext.offered_qos_profiles for c in reader.connections}
+        plans = [d for c, _, d in reader.messages() if c.topic == itf.TRAJECTORY]
+    assert all(qos.values()), {t: q for t, q in qos.items() if not q}
+    assert qos[itf.TRAJECTORY][0].durability.name == 'TRANSIENT_LOCAL', qos[itf.TRAJECTORY]
+    assert qos[itf.TRAJECTORY][0].reliability.name == 'RELIABLE', qos[itf.TRAJECTORY]
+    assert len(plans) == 1
+    replay = procs.start('replay', [PYTHON, str(REPLAY), str(bag)])
+    t_end = time.monotonic() + 30.0
+    while 'replay: published ' not in replay.text():
+        assert replay.returncode is None, replay.text()[-3000:]
+        assert time.monotonic() < t_end, replay.text()[-3000:]
+        time.sleep(0.05)
+    report = replay.json_line('replay: published ')
+    assert report['default_qos'] == [], report
+    assert report['topics'][itf.TRAJECTORY]['qos']['durability'] == 'transient_local'
+    cfg = load_preset('paper_smc', {'loop.duration': 1.0})
+    config, extra = write_params(tmp_path / 'late', cfg, recorders=())
+    t0 = time.monotonic()
+    ctrl = procs.node('controller', cfg, config, extra)
+    n_points = len(trajectory_from_cdr(bytes(plans[0])).times_ns)
+    want = f'trajectory 1: {n_points} points'
+    t_end = time.monotonic() + 20.0
+    while want not in ctrl.text():
+        assert ctrl.returncode is None, ctrl.text()[-3000:]
+        assert time.monotonic() < t_end, f'the late controller got no plan:\n{ctrl.text()}'
+        time.sleep(0.05)
+    t_plan = time.monotonic() - t0
+    assert procs.stop(ctrl) == 0
+    assert procs.stop(replay) == 0, replay.text()[-3000:]
+    assert 'replay: done' in replay.text()
+    print_table('issue 13: a recorded bag replayed into a late controller:', [
+        ('metadata', f'ros_distro {distro}, QoS for {len(qos)} topics'),
+        ('replayed', ', '.join(f"{t} {r['messages']}" for t, r in report['topics'].items())),
+        ('plan QoS', str(report['topics'][itf.TRAJECTORY]['qos'])),
+        ('controller start -> plan received', f'{t_plan:.2f} s ({n_points} points)'),
+        ('run recorded', f"{s['recording']['states_in_bag']} states")])
+
+
+def trajectory_from_cdr(data: bytes):
+    from rclpy.serialization import deserialize_message
+    from trajectory_msgs.msg import JointTrajectory
+    from excavator_control.nodes.common import trajectory_from_msg
+    return trajectory_from_msg(deserialize_message(data, JointTrajectory))
