@@ -273,8 +273,19 @@ def test_run_completes_when_the_recorder_is_killed(cli, tmp_path):
     assert r.returncode == 0, r.stdout + r.stderr
     run = load_run(out / 'bag')
     log, _ = simulate(load_preset('paper_smc', {'loop.duration': 4.0}))
-    k = len(run.t_ns)
-    assert rec['states_in_bag'] - 2 <= k < 4001          # closed splits (+ salvaged chunks)
+    from excavator_control.launcher import bag_states
+    n = bag_states(out / 'bag')
+    assert rec['states_in_bag'] <= n < 4001              # closed splits (+ salvaged chunks)
+    from rosbags.highlevel import AnyReader
+    with AnyReader([out / 'bag']) as reader:             # every state up to the lost split
+        conns = [c for c in reader.connections if c.topic == '/joint_states']
+        stamps = sorted(reader.deserialize(d, c.msgtype).header.stamp.nanosec +
+                        10**9 * reader.deserialize(d, c.msgtype).header.stamp.sec
+                        for c, _, d in reader.messages(connections=conns))
+    np.testing.assert_array_equal(stamps, log.t_ns[:n])
+    k = len(run.t_ns)       # analysed: also answered and in the bag (the streams' ends differ)
+    print(f'after `excavator bag recover`: states 0..{n - 1}, {k} analysed')
+    assert n - 250 <= k <= n
     np.testing.assert_array_equal(run.t_ns, log.t_ns[:k])   # from state 0, none missing
     np.testing.assert_array_equal(run.q, log.q[:k])
     have = ~np.isnan(run.tau).any(axis=1)       # the last answers may be in the lost split

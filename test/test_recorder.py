@@ -207,16 +207,10 @@ def _check_complete(bag: Path, n: int, cfg_text: str) -> None:
     others = {t for topic, items in got.items() if topic != itf.RUN_CONFIG for t, _ in items}
     received = [t for t, _ in got[itf.COMMANDS]]
     assert t_cfg in others or abs(t_cfg - received[0]) < 30 * 10**9
-    # unstamped (the commands): logged at the latest header stamp of a per-step topic taken
-    # before them; those taken before any stamped message at the node clock's time (at the
-    # start the first tens of ms of a stream can come after the others' by a heartbeat: its
-    # reader matched the writer later and asked for them again)
-    ref = _joint_states(got[itf.REFERENCE])
-    stamps = {stamp for _, stamp, _ in js} | {stamp for _, stamp, _ in ref}
-    early = [t for t in received if t not in stamps]
-    assert received[:len(early)] == early, received[:5]
-    assert all(base - 10**9 <= t <= base + 10**9 for t in early), early[:5]
-    assert received == sorted(received)
+    # the answers: logged at the stamp of the state each answers (its answer label), also
+    # when a stream's first messages come after the others' (at the start a reader that
+    # matched its writer later gets the first tens of ms at the next heartbeat)
+    assert received == [stamp for _, stamp, _ in js]
     (t_traj, data), = got[itf.TRAJECTORY]
     traj = bagio.TYPESTORE.deserialize_cdr(data, 'trajectory_msgs/msg/JointTrajectory')
     assert t_traj == traj.header.stamp.sec * 10**9 + traj.header.stamp.nanosec
@@ -601,6 +595,8 @@ def test_recorder_survives_hostile_content(procs: Processes, tmp_path: Path) -> 
         assert len(items) == done['written'][topic]
     with Reader(bag) as r:
         assert r.duration < 60 * 10**9          # no 68-year bag
+        print(f'\nhostile content: {done["issues_total"]} counted, bag {r.duration / 1e9:.2f} s '
+              f'long, {len(warnings)} log lines in {(t_end - t_start) / 1e9:.1f} s')
 
 
 # -- the recorder in a lockstep loop: no state lost, whoever starts first ----------------------

@@ -30,9 +30,10 @@ none. A lockstep plant that has this recorder in its ``sync.wait_for`` waits whi
 taken, written; the counts of bad content, see *Content* below; the files).
 
 Subscriptions take raw CDR (``raw=True``), QoS as the publishers offer:
-``/planner/joint_trajectory`` and ``/run/config`` reliable + transient_local,
-depth 1 (latched); every other topic reliable, volatile, depth ``RECORDER_DEPTH`` (10 000:
-nothing is dropped while the recorder closes a split). Every topic is subscribed at once,
+``/planner/joint_trajectory`` and ``/run/config`` reliable + transient_local (latched; depth
+100 on our side, so that quick successive plans are not overwritten in our queue); every
+other topic reliable, volatile, depth ``RECORDER_DEPTH`` (10 000: nothing is dropped while the
+recorder closes a split). Every topic is subscribed at once,
 when the node is built, and takes whatever publisher appears later; a topic nobody publishes
 (``/plant/soil_force`` with a machine) delays nothing.
 
@@ -60,10 +61,11 @@ runs the recorder with ``use_sim_time:=true``: plant time, which moves with ``/c
   a state is its plant time, so log times equal the stamps (as ``excavator offline`` writes
   them). Any other stamp (``invalid_stamp``, ``stamp_ahead``, ``stamp_before_start``): as a
   message without a header;
-* a message without one (the commands, ``/run/config``): the latest accepted stamp of a
-  per-step topic (in the loop: the stamp of the state it answers, a later state's if the
-  recorder lags; the node clock in sim time only moves every 10 ms of plant time, with
-  /clock), the clock before any;
+* the controller's answers on ``/effort_controller/commands``: the stamp of the state each
+  answers (its answer label, :func:`interfaces.answer_stamp`), judged like a header stamp;
+* a message without a stamp (the HOLD output, foreign commands, ``/run/config``): the latest
+  accepted stamp of a per-step topic (the node clock in sim time only moves every 10 ms of
+  plant time, with /clock), the clock before any;
 * then per topic never before the last log time of that topic (``backwards``: the message
   gets that log time instead). Per topic the log times are monotonic, and one bad stamp
   cannot move the bag's time axis by more than :data:`STAMP_AHEAD_S`.
@@ -123,7 +125,7 @@ from rclpy.signals import SignalHandlerOptions
 from .. import interfaces as itf
 from .cdrcheck import CdrChecker, CdrError
 # (importing .common also keeps discovery on loopback unless set: common.setup_environment)
-from .common import LATCHED_QOS, PROGRESS_QOS, RECORDER_QOS
+from .common import PROGRESS_QOS, RECORDER_QOS, reliable_qos
 
 #: Types of recordable topics outside the loop's contract table.
 EXTRA_TYPES: dict[str, str] = {
@@ -210,15 +212,22 @@ def header_stamp(data: bytes) -> tuple[int, int] | None:
     return _STAMP[data[1]].unpack_from(data, 4)
 
 
+#: the readers of the latched topics: transient_local (the last plan and config from before
+#: we subscribed), 100 deep so that plans that come quickly one after the other are not
+#: overwritten in our queue before we take them (the writers keep 1)
+LATCHED_READER_QOS = reliable_qos(100, latched=True)
+
+
 def qos_for(topic: str) -> QoSProfile:
-    return LATCHED_QOS if topic in LATCHED else RECORDER_QOS
+    return LATCHED_READER_QOS if topic in LATCHED else RECORDER_QOS
 
 
 class LogTimes:
     """The log time of each message (the rule of the module docstring), per topic monotonic.
 
     ``assign(topic, stamp, clock_ns)`` with ``stamp`` = ``(sec, nanosec)`` of a message with
-    a header or None, and ``clock_ns`` the node clock's time; returns ``(t_ns, reason)``,
+    a header (or of the state an answer answers) or None, and ``clock_ns`` the node clock's
+    time; returns ``(t_ns, reason)``,
     reason None when the message's own time was used as it is. No clock is read here.
     """
 
@@ -484,12 +493,16 @@ class Recorder(Node):
             except Exception as exc:  # noqa: BLE001 - never die of content
                 self._issue(topic, 'malformed', f'{type(exc).__name__}: {exc}')
                 return
-            if is_commands and answer_stamp(data) is not None:
-                self.answers += 1
-            stamp = header_stamp(data) if stamped else None
+            if stamped:
+                stamp = header_stamp(data)
+            elif is_commands and (answered := answer_stamp(data)) is not None:
+                self.answers += 1               # an answer: the stamp of the state it answers
+                stamp = divmod(answered, NS)
+            else:
+                stamp = None
             t_ns, reason = assign(topic, stamp, self._now_ns())
             if reason is not None:
-                self._issue(topic, reason, 'no header stamp' if stamp is None else
+                self._issue(topic, reason, 'no stamp' if stamp is None else
                             f'stamp sec {stamp[0]} nanosec {stamp[1]}, logged at {t_ns} ns')
             if self.bag is None:
                 self._pending.append((topic, t_ns, data))
