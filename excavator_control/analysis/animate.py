@@ -317,8 +317,9 @@ def animate(runs: Sequence[Run], out: Path | str, *, fps: float = FPS,
                     raise ValueError(f'{out}: MP4 needs ffmpeg, which is not installed')
                 print(f'animate: ffmpeg is not installed: no {path.name}', file=sys.stderr)
                 continue
-            writer = animation.FFMpegWriter(fps=fps, codec='libx264',
-                                            extra_args=['-pix_fmt', 'yuv420p'])
+            # H.264 in yuv420p (what browsers play) needs even width and height: pad
+            writer = animation.FFMpegWriter(fps=fps, codec='libx264', extra_args=[
+                '-vf', 'pad=ceil(iw/2)*2:ceil(ih/2)*2', '-pix_fmt', 'yuv420p'])
         else:
             writer = _GifWriter(fps, palette)
         path.parent.mkdir(parents=True, exist_ok=True)
