@@ -53,7 +53,7 @@ PALETTE_COLOURS = 64
 PANEL_WIDTH = 4.2               # inches per panel (336 px at DPI); the height follows the arm
 #: longest soil force arrow [m], drawn for the largest |F| of all runs
 ARROW_M = 2.0
-#: the zoom inset: half its width [m] around the desired tip K(θd)
+#: the zoom strip: half its width [m] around the desired tip K(θd)
 ZOOM_HALF_M = 0.5
 #: height of the zoom strip / the panel's width
 ZOOM_STRIP = 0.3
