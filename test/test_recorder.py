@@ -382,9 +382,15 @@ def test_log_times_from_valid_stamps_near_the_clock_monotonic_per_topic() -> Non
     assert lt.assign(js, (101, 0), 102 * S) == (102 * S, 'backwards')   # never before the last
     assert lt.assign(js, (0, 7), 102 * S) == (102 * S, 'stamp_before_start')
     assert lt.assign(itf.SOIL, (40, 0), 102 * S) == (40 * S, None)   # 60 s before the start
-    assert lt.assign(itf.SOIL, (39, 999_999_999), 102 * S) == (102 * S, 'stamp_before_start')
+    assert lt.assign(itf.SOIL, (39, 999_999_999), 102 * S) == (40 * S, 'stamp_before_start')
     fresh = LogTimes(start_ns=100 * S)                   # no stamp accepted yet: the clock
     assert fresh.assign(js, (-1, 0), 100 * S + 3) == (100 * S + 3, 'invalid_stamp')
+    # answers (stamped) with a HOLD output (unstamped) between them on one topic: the HOLD
+    # output gets the last answer's time, so the next answer is not held back
+    assert fresh.assign(js, (100, 2_000_000), 100 * S) == (100 * S + 2_000_000, None)
+    assert fresh.assign(cmd, (100, 1_000_000), 100 * S) == (100 * S + 1_000_000, None)
+    assert fresh.assign(cmd, None, 100 * S) == (100 * S + 1_000_000, None)
+    assert fresh.assign(cmd, (100, 2_000_000), 100 * S) == (100 * S + 2_000_000, None)
     # the trajectory's stamp is the plan's start: its log time, not the unstamped messages'
     assert lt.assign(itf.TRAJECTORY, (102, 500), 102 * S) == (102 * S + 500, None)
     assert lt.assign(cmd, None, 102 * S) == (102 * S, None)

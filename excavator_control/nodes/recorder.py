@@ -60,12 +60,13 @@ runs the recorder with ``use_sim_time:=true``: plant time, which moves with ``/c
   clock at the recorder's start - :data:`STAMP_BEFORE_START_S` (60 s). In a run the stamp of
   a state is its plant time, so log times equal the stamps (as ``excavator offline`` writes
   them). Any other stamp (``invalid_stamp``, ``stamp_ahead``, ``stamp_before_start``): as a
-  message without a header;
+  message without a stamp;
 * the controller's answers on ``/effort_controller/commands``: the stamp of the state each
   answers (its answer label, :func:`interfaces.answer_stamp`), judged like a header stamp;
-* a message without a stamp (the HOLD output, foreign commands, ``/run/config``): the latest
-  accepted stamp of a per-step topic (the node clock in sim time only moves every 10 ms of
-  plant time, with /clock), the clock before any;
+* a message without a stamp: on a topic that has had an accepted stamp (the HOLD output and
+  foreign commands among the answers), the topic's last log time; else (``/run/config``) the
+  latest accepted stamp of a per-step topic (the node clock in sim time only moves every
+  10 ms of plant time, with /clock), the clock before any;
 * then per topic never before the last log time of that topic (``backwards``: the message
   gets that log time instead). Per topic the log times are monotonic, and one bad stamp
   cannot move the bag's time axis by more than :data:`STAMP_AHEAD_S`.
@@ -237,6 +238,7 @@ class LogTimes:
         self.ahead = ahead_ns
         self.latest: int | None = None          # latest accepted stamp of a per-step topic
         self.last: dict[str, int] = {}          # last log time per topic
+        self.stamped: set[str] = set()          # topics with an accepted stamp
 
     def assign(self, topic: str, stamp: tuple[int, int] | None, clock_ns: int
                ) -> tuple[int, str | None]:
@@ -251,10 +253,15 @@ class LogTimes:
                 reason = 'stamp_ahead'
             elif t < self.earliest:
                 reason = 'stamp_before_start'
-            elif topic not in LATCHED and (self.latest is None or t > self.latest):
-                self.latest = t
-        if stamp is None or reason is not None:     # as a message without a header
-            t = self.latest if self.latest is not None else clock_ns
+            else:
+                self.stamped.add(topic)
+                if topic not in LATCHED and (self.latest is None or t > self.latest):
+                    self.latest = t
+        if stamp is None or reason is not None:     # as a message without a stamp
+            if topic in self.stamped:
+                t = self.last[topic]
+            else:
+                t = self.latest if self.latest is not None else clock_ns
         last = self.last.get(topic)
         if last is not None and t < last:
             t = last
