@@ -29,7 +29,7 @@ At every moment the bag directory is therefore a valid rosbag2 bag (readable by
 ``rosbags``, ``ros2 bag info``/``play`` and Foxglove) holding every message up
 to the last closed split. Closing a split takes 25-90 ms (mostly ``rosbags``
 writing its YAML metadata); meanwhile messages wait in the middleware queues
-(the recorder's subscriptions are 1000 deep per topic: 0.5 s at 2000 steps/s).
+(the recorder's subscriptions are 10 000 deep per topic: 4 s at 2500 steps/s).
 
 What is lost when the recorder is killed (SIGKILL, OOM killer, a crash)
 ------------------------------------------------------------------------
