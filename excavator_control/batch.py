@@ -313,7 +313,9 @@ def simulate_batch(cfg: RunConfig, scenarios: Sequence[Scenario], plan_: Plan | 
     out = np.zeros((S, K.R_LEN))
     rec_all = np.full((S, n, K.H_LEN), np.nan) if record else None
     states = np.zeros(S, dtype=np.int64)
-    for b0 in range(0, S, block):
+
+    def inputs(b0: int) -> tuple:
+        """The packs, initial states and noise of the block from scenario b0."""
         scs = scenarios[b0:b0 + block]
         B = len(scs)
         mp = np.empty((B, K.M_LEN))
@@ -341,16 +343,27 @@ def simulate_batch(cfg: RunConfig, scenarios: Sequence[Scenario], plan_: Plan | 
             if nz is not None:
                 nzs[i, :, 0:3] = nz[0][:n]
                 nzs[i, :, 3:6] = nz[1][:n]
-        rec = rec_all[b0:b0 + B] if record else np.zeros((B, 0, K.H_LEN))
-        o = out[b0:b0 + B]
-        args = (p, mn, sn, mp, sp, x0, ref, nzs, noisy, h_ns, pp.substeps, pp.max_rate,
-                geo.a1, geo.a2, geo.a3, geo.a4, k_rms, k_max)
-        if run is not None:
-            run(*args, o, rec, states[b0:b0 + B])
-        else:
-            _run_interpreted(args, o, rec, states[b0:b0 + B])
-        if progress is not None:
-            progress(B * n)
+        return B, mp, sp, sn, x0, noisy, nzs
+
+    # the next block's inputs (numpy's normal draws release the GIL) are made while the
+    # kernel runs this one (the compiled kernel releases the GIL too)
+    from concurrent.futures import ThreadPoolExecutor
+    with ThreadPoolExecutor(1) as pool:
+        nxt = pool.submit(inputs, 0)
+        for b0 in range(0, S, block):
+            B, mp, sp, sn, x0, noisy, nzs = nxt.result()
+            if b0 + block < S:
+                nxt = pool.submit(inputs, b0 + block)
+            rec = rec_all[b0:b0 + B] if record else np.zeros((B, 0, K.H_LEN))
+            o = out[b0:b0 + B]
+            args = (p, mn, sn, mp, sp, x0, ref, nzs, noisy, h_ns, pp.substeps, pp.max_rate,
+                    geo.a1, geo.a2, geo.a3, geo.a4, k_rms, k_max)
+            if run is not None:
+                run(*args, o, rec, states[b0:b0 + B])
+            else:
+                _run_interpreted(args, o, rec, states[b0:b0 + B])
+            if progress is not None:
+                progress(B * n)
     m = finish_metrics(out, n, period, k_rms, k_max)
     res = BatchResult(scenarios=scenarios, period=period, n_states=n, settle_rms=settle_rms,
                       settle_max=settle_max, elapsed=time.perf_counter() - t_start, **m)

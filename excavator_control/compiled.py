@@ -56,7 +56,7 @@ K = kernel.rebind(kernel.COMPILED, {}, wrap=_jit)
 _run_closed_loop = K.run_closed_loop
 
 
-@numba.njit(cache=True, parallel=True, error_model='numpy')
+@numba.njit(cache=True, parallel=True, nogil=True, error_model='numpy')
 def run_batch(p, mn, sn, mp, sp, x0, ref, noise, noisy, h_ns, substeps, max_rate, a1, a2, a3,
               a4, k_rms, k_max, out, rec, states):
     """:func:`kernel.run_closed_loop` of every scenario i (rows ``sn[i]``, ``mp[i]``,
