@@ -296,26 +296,38 @@ def _bridge(procs, *params: str):  # noqa: F811
 
 
 def _record(collector):  # noqa: F811
+    """Raw CDR of /joint_states (best effort: takes either kind of publisher) and
+    /controller/reference, as they arrive (raw: the test process takes little CPU)."""
     from sensor_msgs.msg import JointState
     from excavator_control import interfaces as itf
     from excavator_control.nodes.common import best_effort_qos, reliable_qos
-    js = collector.record_typed(itf.JOINT_STATES, JointState, best_effort_qos(50000))
-    ref = collector.record_typed(itf.REFERENCE, JointState, reliable_qos(50000))
+    js: list[bytes] = []
+    ref: list[bytes] = []
+    collector.node.create_subscription(JointState, itf.JOINT_STATES, js.append,
+                                       best_effort_qos(50000), raw=True)
+    collector.node.create_subscription(JointState, itf.REFERENCE, ref.append,
+                                       reliable_qos(50000), raw=True)
     collector.start()
     return js, ref
 
 
-def _by_stamp(msgs) -> dict:
+def _by_stamp(raw) -> dict:
     """stamp [ns] -> (q, q̇) of our joints, mapped by name (the first message of a stamp)."""
+    from excavator_control.nodes.common import decode_joint_state
     out = {}
-    for m in list(msgs):
-        t = m.header.stamp.sec * NS + m.header.stamp.nanosec
-        names = list(m.name)
+    for data in list(raw):
+        sec, nsec, names, p, v, _ = decode_joint_state(data)
+        t = sec * NS + nsec
         if t in out or any(j not in names for j in JOINTS):
             continue
         idx = [names.index(j) for j in JOINTS]
-        out[t] = (tuple(m.position[i] for i in idx), tuple(m.velocity[i] for i in idx))
+        out[t] = (tuple(p[i] for i in idx), tuple(v[i] for i in idx))
     return out
+
+
+def _names(raw) -> list[str]:
+    from excavator_control.nodes.common import decode_joint_state
+    return decode_joint_state(raw[-1])[2]
 
 
 def _rms(errors) -> list[float]:
@@ -348,8 +360,7 @@ def _closed_loop(cfg, js, ref, collector, after: float = 6.5, timeout: float = 6
     t_a = min(_by_stamp(ref[:1]))
 
     def last() -> int:
-        stamp = js[-1].header.stamp if js else None
-        return stamp.sec * NS + stamp.nanosec if stamp else 0
+        return max(_by_stamp(js[-1:]) or [0])
     collector.wait_until(lambda: last() >= t_a + after * NS, timeout,
                          f'{after} s of states after activation')
     traj = build_plan(cfg).trajectory
@@ -441,7 +452,7 @@ def test_extra_joint_reordered_names_best_effort_close_the_loop(
     procs.node('planner', cfg, config, extra)
     ctrl = procs.node('controller', cfg, config, extra)
     t_a, start, states, answered, sampler = _closed_loop(cfg, js, ref, collector, after=3.5)
-    assert list(js[-1].name) == ['swing_joint', 'bucket_joint', 'boom_joint', 'stick_joint']
+    assert _names(js) == ['swing_joint', 'bucket_joint', 'boom_joint', 'stick_joint']
     _assert_tracks(cfg, t_a, start, states, answered, sampler, 'extra/reordered/best effort',
                    window=(1.0, 3.0), controller=ctrl)
 
