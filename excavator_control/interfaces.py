@@ -34,8 +34,9 @@ CLOCK = '/clock'                               # rosgraph_msgs/Clock (lockstep)
 DIAGNOSTICS = '/diagnostics'                   # diagnostic_msgs/DiagnosticArray
 #: std_msgs/Bool -> controller: true = HOLD at once, false = released (left on a valid state)
 ESTOP = '/emergency_stop'
-#: std_msgs/UInt64, latched, on ``/<recorder node>/progress``: how many states of every
-#: per-step topic (:data:`PER_STEP`) the recorder has taken. A lockstep plant holds the
+#: std_msgs/UInt64, latched, on ``/<recorder node>/progress``: how many states the recorder
+#: has taken: the fewest of /joint_states, /plant/soil_force and the controller's answers
+#: (HOLD answers too; ``recorder.PROGRESS_TOPICS``). A lockstep plant holds the
 #: loop while a recorder of its ``sync.wait_for`` lags more than ``sync.recorder_lag``.
 PROGRESS = 'progress'
 #: label of ``layout.dim[0]`` of the controller's HOLD output: a command that answers no

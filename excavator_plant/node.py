@@ -28,9 +28,9 @@ checks what it can see, and the slower side decides:
 * the plant publishes state 0 only when every node of ``sync.wait_for`` has subscribed
   to /joint_states, a node of ``sync.wait_for`` publishes commands, our writers and our
   command reader have matched every endpoint we know of, and all this has held for
-  ``sync.settle`` (0.2 s; the launcher uses 0.1 s). A recorder subscribes to /joint_states
-  after its other readers have matched their writers (reader side), so by then its other
-  readers are known here too and our writers' check covers them.
+  ``sync.settle`` (0.2 s; the launcher uses 0.1 s). A recorder creates its /joint_states
+  reader last (its command reader last but one), so by then its other readers are known
+  here too and our writers' check covers them.
 
 ``lockstep`` watchdog: a state left unanswered for ``sync.republish`` seconds (2 s)
 is published again. The controller answers each stamp at most once while it runs,
@@ -66,7 +66,8 @@ losing messages: the per-step writers keep 1000 samples for a reader that has no
 acknowledged them, and KEEP_LAST drops the oldest beyond that (measured before this: 2 of
 ~70 recorded lockstep runs lost messages, one of them 76-317 of four topics while its
 recorder lagged ~4000 states). Waits are counted (``recorder_waits``,
-``recorder_wait_s``); a recorder whose progress writer disappears is no longer waited for.
+``recorder_wait_s``); a recorder whose progress writer disappears, or whose progress stands
+still for ``RECORDER_STALL_S`` (2 s) while the loop waits, is no longer waited for.
 ``0`` never waits. Realtime runs cannot wait: a recorder lagging more than 1000 states
 loses messages there.
 
@@ -111,6 +112,9 @@ NS = itf.NS_PER_S
 #: lockstep paper_smc runs of 6 s (5 interleaved pairs): /clock with every state 1806 steps/s
 #: median (1616-2072), every 10 ms 2070 (1736-2097).
 CLOCK_PERIOD_S = 0.01
+#: lockstep: a recorder whose progress has not moved for this long while the loop waits
+#: for it is no longer waited for (its progress writer may stay known for the DDS lease)
+RECORDER_STALL_S = 2.0
 #: realtime: sleep until this long before a tick, then poll (sleep wake-ups are ~0.1 ms late)
 SPIN_AHEAD = 0.00015
 
@@ -185,6 +189,8 @@ class PlantNode(LoopNode):
                                                 self._on_command, INPUT_QOS, raw=True)
         # lockstep: recorders that report their progress hold the loop when they lag
         self._recorded: dict[str, int] = {}     # recorder -> states it has written
+        self._progress_at: dict[str, float] = {}   # when each one's progress last moved
+        self._dropped: list[str] = []           # recorders no longer waited for
         self._recorded_min = 0
         self._progress_subs: list = []
         if self.lockstep and self.recorder_lag:
@@ -364,6 +370,10 @@ class PlantNode(LoopNode):
         self.cpu += time.thread_time() - c_in
 
     def _on_progress(self, name: str, states: int) -> None:
+        if name in self._dropped:
+            return
+        if states != self._recorded.get(name):
+            self._progress_at[name] = time.perf_counter()
         self._recorded[name] = states
         self._recorded_min = min(self._recorded.values())
         self._release_held()
@@ -377,14 +387,22 @@ class PlantNode(LoopNode):
             self._answer(tau, t_in)
 
     def _check_recorders(self) -> None:
-        """While the loop waits for a recorder: forget one whose progress writer is gone
-        (a recorder that died must not stop the loop)."""
+        """While the loop waits for a recorder: forget one whose progress writer is gone, or
+        whose progress has not moved for ``RECORDER_STALL_S`` (a killed recorder's writer
+        stays known until its DDS lease ends, 10 s): the loop never depends on its
+        recorder. Said in the log and on /diagnostics (``recorders_dropped``)."""
+        now = time.perf_counter()
         for name in list(self._recorded):
-            if self.count_publishers(itf.progress_topic(name)) == 0:
+            gone = self.count_publishers(itf.progress_topic(name)) == 0
+            stalled = now - self._progress_at.get(name, now) > RECORDER_STALL_S
+            if gone or stalled:
                 del self._recorded[name]
+                self._dropped.append(name)
+                why = ('no longer reports on' if gone else
+                       f'has not moved for {RECORDER_STALL_S:g} s on')
                 self.get_logger().warning(
-                    f'{name} no longer reports on {itf.progress_topic(name)}: not waiting '
-                    'for it any more')
+                    f'{name} {why} {itf.progress_topic(name)}: not waiting for it any more '
+                    '(the loop goes on without it)')
         self._recorded_min = min(self._recorded.values(), default=0)
         self._release_held()
 
@@ -533,6 +551,7 @@ class PlantNode(LoopNode):
                   'command_publishers': self.count_publishers(itf.COMMANDS),
                   'ignored_commands': self.ignored, 'hold_commands': self.hold_commands,
                   'recorder_waits': self.recorder_waits,
+                  'recorders_dropped': ' '.join(self._dropped),
                   'waiting_for_recorder': self._held is not None}
         level = 1 if (self.late or self.missed or self.rejected.total) else 0
         message = self._waiting or f'{self.status}: step {self.k}/{self.n}'
