@@ -17,7 +17,8 @@
    it is; ``summary.json`` says which: ``spawn``) — with
    ``use_sim_time:=true`` in lockstep for the controller (the plant publishes /clock; see
    :data:`SIM_TIME_NODES` for why not the planner); the recorder gets ``-p output:=DIR/bag
-   -p storage:=mcap -p run_config:=DIR/config.yaml -p use_sim_time:=true``;
+   -p storage:=mcap (``--storage sqlite3``: sqlite3) -p run_config:=DIR/config.yaml
+   -p use_sim_time:=true``;
 3. shows a progress bar on the plant's simulated time (read from the plant's stdout),
    waits for the plant to finish and the recorder to have every state, stops every
    process (SIGINT to all, then SIGTERM, then SIGKILL, each after a timeout; the recorder
@@ -191,7 +192,7 @@ def recorder_available() -> bool:
 
 
 def node_command(name: str, cfg: RunConfig, config: Path, extra: Path, out: Path,
-                 python: str = sys.executable) -> list[str]:
+                 python: str = sys.executable, storage: str = 'mcap') -> list[str]:
     """The command line of one node process."""
     lockstep = cfg.loop.mode == 'lockstep'
     cmd = [python, '-m', NODE_MODULES[name], '--ros-args']
@@ -199,7 +200,8 @@ def node_command(name: str, cfg: RunConfig, config: Path, extra: Path, out: Path
         # sim time in both modes: the recorder logs unstamped messages (the commands) at the
         # latest header stamp it has taken, before any at its clock's time: plant time too
         return cmd + ['-r', '__node:=recorder', '-p', f'output:={out / "bag"}', '-p',
-                      'storage:=mcap', '-p', f'run_config:={config}', '-p', 'use_sim_time:=true']
+                      f'storage:={storage}', '-p', f'run_config:={config}', '-p',
+                      'use_sim_time:=true']
     cmd += ['--params-file', str(config), '--params-file', str(extra), '-r', f'__node:={name}']
     if lockstep and name in SIM_TIME_NODES:
         cmd += ['-p', 'use_sim_time:=true']
@@ -515,10 +517,51 @@ def _raise_on_sigterm() -> Any:
         return None
 
 
+class Progress:
+    """The run's progress in sim seconds: a tqdm bar on a terminal (stderr), otherwise (logs,
+    CI, a pipe) a plain line at most every ``every`` s of wall time and at the end."""
+
+    def __init__(self, total: float, desc: str, print_fn: Callable[[str], None] = print,
+                 every: float = 5.0, tty: bool | None = None) -> None:
+        self.total, self.desc, self.print_fn, self.every = round(total, 6), desc, print_fn, every
+        self.bar: Any = None
+        self.t0 = time.monotonic()
+        self._next = self.t0 + every
+        self._last = -1.0
+        if sys.stderr.isatty() if tty is None else tty:
+            try:
+                from tqdm import tqdm
+                tqdm.monitor_interval = 0      # no monitor thread: the next run may fork
+                self.bar = tqdm(total=self.total, unit='s sim', desc=desc,
+                                bar_format='{desc}: {percentage:3.0f}%|{bar}| {n:.2f}/'
+                                '{total:.2f} s sim [{elapsed}<{remaining}]', leave=True)
+            except ImportError:  # pragma: no cover
+                self.bar = None
+
+    def update(self, t: float) -> None:
+        t = min(t, self.total)
+        if self.bar is not None:
+            self.bar.n = t
+            self.bar.refresh()
+            return
+        now = time.monotonic()
+        if (now >= self._next or t >= self.total) and t != self._last:
+            self._next = now + self.every
+            self._last = t
+            pct = 100.0 * t / self.total if self.total else 100.0
+            self.print_fn(f'{self.desc}: {t:.2f}/{self.total:.2f} s sim ({pct:.0f} %), '
+                          f'{now - self.t0:.1f} s')
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
 def run_loop(cfg: RunConfig, out: Path, record: bool = True, progress: bool = True,
              timeout: float | None = None, rt_priority: int = 0,
              env: dict[str, str] | None = None, python: str = sys.executable,
-             print_fn: Callable[[str], None] = print) -> dict[str, Any]:
+             print_fn: Callable[[str], None] = print, storage: str = 'mcap'
+             ) -> dict[str, Any]:
     """Run ``cfg`` as four processes; returns the summary (also written to out/summary.json)."""
     from .ros_params import extra_params_yaml
     t0 = time.perf_counter()
@@ -569,7 +612,8 @@ def run_loop(cfg: RunConfig, out: Path, record: bool = True, progress: bool = Tr
         summary['spawn'] = 'fork' if forked else 'exec'
         for name in names:
             e = rt_env if name == 'controller' else env
-            procs.append(start(name, node_command(name, cfg, config, extra, out, python), e,
+            procs.append(start(name, node_command(name, cfg, config, extra, out, python,
+                                                  storage), e,
                                logs / f'{name}.log'))
         plant = start('plant', node_command('plant', cfg, config, extra, out, python), rt_env,
                       logs / 'plant.log', capture=True)
@@ -577,19 +621,11 @@ def run_loop(cfg: RunConfig, out: Path, record: bool = True, progress: bool = Tr
         # for whoever has to clean up after a launcher that was killed (the tests do)
         (logs / 'pids.json').write_text(json.dumps({p.name: p.pid for p in procs}) + '\n')
         if progress:
-            try:
-                from tqdm import tqdm
-                tqdm.monitor_interval = 0      # no monitor thread: the next run may fork
-                bar = tqdm(total=round(duration, 6), unit='s sim', desc=f'{cfg.preset} '
-                           f'{cfg.loop.mode}', bar_format='{desc}: {percentage:3.0f}%|{bar}| '
-                           '{n:.2f}/{total:.2f} s sim [{elapsed}<{remaining}]', leave=True)
-            except ImportError:  # pragma: no cover
-                bar = None
+            bar = Progress(duration, f'{cfg.preset} {cfg.loop.mode}', print_fn)
 
         def on_progress(t: float) -> None:
             if bar is not None:
-                bar.n = min(t, bar.total)
-                bar.refresh()
+                bar.update(t)
         reader = PlantReader(plant, on_progress)
         reader.start()
         t_end = time.monotonic() + timeout
@@ -625,8 +661,7 @@ def run_loop(cfg: RunConfig, out: Path, record: bool = True, progress: bool = Tr
             threading.Thread(target=_import_analysis, daemon=True).start()
         reader.join(2.0)
         if bar is not None and plant.popen.returncode == 0:
-            bar.n = bar.total
-            bar.refresh()
+            bar.update(duration)
         done = reader.done or {}
         summary['plant'] = done
         if plant.popen.returncode != 0:
@@ -889,7 +924,8 @@ def format_summary(s: dict[str, Any]) -> str:
 def _add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument('--timeout', type=float, default=None,
                    help='wall-clock limit of one run in s (default 60 + 30 x loop.duration)')
-    p.add_argument('--no-progress', action='store_true', help='no progress bar')
+    p.add_argument('--no-progress', action='store_true',
+                   help='no progress (a bar on a terminal, else a line every 5 s)')
 
 
 def add_run_arguments(p: argparse.ArgumentParser) -> None:
@@ -901,6 +937,8 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument('--out', type=Path, default=None,
                    help='output directory (default runs/<preset>-<mode>-<time>)')
     p.add_argument('--no-record', action='store_true', help='do not start the recorder')
+    p.add_argument('--storage', choices=('mcap', 'sqlite3'), default='mcap',
+                   help="the bag's storage plugin (default mcap)")
     p.add_argument('--rt-priority', type=int, default=0, metavar='N',
                    help='realtime mode: run plant and controller with SCHED_FIFO priority N '
                    '(needs the privilege; default 0 = normal scheduling)')
@@ -917,7 +955,7 @@ def run_run(args: argparse.Namespace) -> int:
     stamp = time.strftime('%Y%m%d-%H%M%S')
     out = args.out or Path('runs') / f'{cfg.preset}-{cfg.loop.mode}-{stamp}'
     s = run_loop(cfg, out, record=not args.no_record, progress=not args.no_progress,
-                 timeout=args.timeout, rt_priority=args.rt_priority)
+                 timeout=args.timeout, rt_priority=args.rt_priority, storage=args.storage)
     print(format_summary(s))
     return exit_status(s)
 
@@ -948,7 +986,7 @@ def add_demo_arguments(p: argparse.ArgumentParser) -> None:
     _add_common(p)
 
 
-DEMO_PRESETS = (('paper_smc', 'SMC'), ('paper_asmc', 'ASMC'))
+DEMO_PRESETS = (('paper_smc', 'SMC'), ('paper_asmc', 'ASMC'), ('improved_asmc', 'improved ASMC'))
 
 
 def run_demo(args: argparse.Namespace) -> int:
