@@ -24,11 +24,12 @@ setup: $(STAMP)
 pyc: $(STAMP)
 	$(BIN)/python -m compileall -q excavator_control excavator_plant
 
-# the demo's runs, report and animation (paper_smc vs paper_asmc side by side) in DEMO_OUT
+# the demo's runs (paper_smc, paper_asmc, improved_asmc), report and animation (paper_smc vs
+# improved_asmc side by side: docs/figures/dig.gif is this file) in DEMO_OUT
 DEMO_OUT ?= runs/demo
 demo: pyc
 	$(BIN)/excavator demo --out $(DEMO_OUT)
-	$(BIN)/excavator animate $(DEMO_OUT)/paper_smc/bag $(DEMO_OUT)/paper_asmc/bag \
+	$(BIN)/excavator animate $(DEMO_OUT)/paper_smc/bag $(DEMO_OUT)/improved_asmc/bag \
 		--out $(DEMO_OUT)/dig.gif
 
 test: pyc
