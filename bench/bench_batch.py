@@ -1,12 +1,15 @@
-"""Speed of the vectorised batch path (excavator_control.batch) beside the single run.
+"""Speed of the compiled batch (excavator_control.batch) beside the interpreted single run.
 
     .venv/bin/python bench/bench_batch.py [--n 1000] [--duration 6] [--quick] [--no-write]
 
 Scenarios are drawn like ``excavator sweep`` (masses/inertias ±30 %, soil ×0.5–2,
-paper/jacobian, pose offset, sensor noise) at one control period (1 ms), so one batch
-per worker. Reports scenario-steps per second (states answered × scenarios) for
-1 and 2 worker processes, and the scalar ``offline.simulate`` steps per second, and
-writes the section ``bench_batch`` of docs/BENCHMARKS.md.
+paper/jacobian, pose offset, sensor noise) at one control period (1 ms). Reports, in one
+run: the compile time of the kernel (a fresh process with an empty cache) and its load
+time from the cache (a fresh process), the interpreted single run (``offline.simulate``,
+steps/s), the batch on 1 and 2 numba threads (scenario-steps/s: states answered ×
+scenarios; the kernel compiled and loaded before the timing), and a small sweep on the
+threads against a ``LocalCluster`` of 2 worker processes. Writes the section
+``bench_batch`` of docs/BENCHMARKS.md.
 """
 from __future__ import annotations
 
@@ -14,7 +17,9 @@ import argparse
 import os
 import platform
 import statistics
+import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -29,6 +34,10 @@ from excavator_control.offline import simulate  # noqa: E402
 from excavator_control.params import load_preset  # noqa: E402
 
 MARK = 'bench_batch'
+TARGET = 1.5e6
+WARM = ('import time; t0 = time.perf_counter(); from excavator_control import compiled; '
+        't1 = time.perf_counter(); compiled.warm(); '
+        'print(t1 - t0, time.perf_counter() - t1)')
 
 
 def machine_info() -> str:
@@ -36,10 +45,10 @@ def machine_info() -> str:
         load = ', '.join(f'{x:.2f}' for x in os.getloadavg())
     except OSError:
         load = '?'
+    import numba
     return (f'{os.cpu_count()} CPUs ({sweep._cpu_model()}), Python '
-            f'{platform.python_version()}, numpy {np.__version__}; load average at start '
-            f'{load}; numpy sin/cos = libm: {batch.LIBM_TRIG}, numpy tanh = libm: '
-            f'{batch.LIBM_TANH}')
+            f'{platform.python_version()}, numpy {np.__version__}, numba {numba.__version__}; '
+            f'load average at start {load}')
 
 
 def scenarios(n: int, seed: int = 0) -> list:
@@ -49,18 +58,29 @@ def scenarios(n: int, seed: int = 0) -> list:
     return [sweep.draw_scenario(sweep.scenario_seed(seed, i), opts) for i in range(n)]
 
 
-def time_batch(preset: str, scs: list, duration: float, workers: int, tanh: str) -> dict:
+def compile_times() -> dict:
+    """(import, compile) in a process with an empty cache, then (import, load) from it."""
+    with tempfile.TemporaryDirectory() as tmp:
+        env = dict(os.environ, NUMBA_CACHE_DIR=tmp)
+        out = []
+        for _ in range(2):
+            r = subprocess.run([sys.executable, '-c', WARM], env=env, capture_output=True,
+                               text=True, check=True, cwd=ROOT)
+            out.append([float(x) for x in r.stdout.split()])
+    return dict(import_s=out[0][0], compile_s=out[0][1], load_s=out[1][1])
+
+
+def time_batch(preset: str, scs: list, duration: float, threads: int) -> dict:
+    from excavator_control import compiled
     cfg = load_preset(preset, {'loop.duration': duration})
-    plan_ = batch.build_plan(cfg)
-    parts = [scs[i::workers] for i in range(workers)]
+    compiled.set_threads(threads)
+    compiled.warm()
+    batch.simulate_batch(cfg, scs[:2])          # plan and reference table cached
     t0 = time.perf_counter()
-    res = batch.run_jobs([(cfg, p, plan_) for p in parts], workers=workers, tanh=tanh)
+    res = batch.simulate_batch(cfg, scs)
     el = time.perf_counter() - t0
-    n_states = res[0].n_states
-    sc_steps = len(scs) * n_states
-    return dict(preset=preset, workers=workers, tanh=tanh, n=len(scs), states=n_states,
-                elapsed=el, rate=sc_steps / el,
-                diverged=int(sum(r.diverged.sum() for r in res)))
+    return dict(preset=preset, threads=threads, n=len(scs), states=res.n_states, elapsed=el,
+                rate=len(scs) * res.n_states / el, diverged=int(res.diverged.sum()))
 
 
 def time_scalar(preset: str, duration: float, repeat: int = 3) -> dict:
@@ -75,59 +95,94 @@ def time_scalar(preset: str, duration: float, repeat: int = 3) -> dict:
     return dict(preset=preset, states=len(log.t_ns), elapsed=el, rate=len(log.t_ns) / el)
 
 
+def time_cluster(n: int) -> dict:
+    """A sweep of n scenarios × 3 presets on the threads, then on a LocalCluster."""
+    base = [str(Path(sys.executable).parent / 'excavator'), 'sweep', '--n', str(n), '--quiet',
+            '--no-plots', '--seed', '3']
+    from distributed import LocalCluster
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        subprocess.run(base + ['--out', f'{tmp}/threads'], check=True, stdout=subprocess.DEVNULL)
+        t_threads = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        with LocalCluster(n_workers=2, processes=True, threads_per_worker=1, host='127.0.0.1',
+                          dashboard_address=None) as c:
+            t_up = time.perf_counter() - t0
+            subprocess.run(base + ['--out', f'{tmp}/dask', '--scheduler', c.scheduler_address],
+                           check=True, stdout=subprocess.DEVNULL)
+        t_dask = time.perf_counter() - t0
+        same = (Path(f'{tmp}/threads/sweep.json').read_text().split('"scenarios"')[1]
+                == Path(f'{tmp}/dask/sweep.json').read_text().split('"scenarios"')[1])
+    return dict(n=n, threads=t_threads, cluster=t_dask, startup=t_up, same=same)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--n', type=int, default=1000)
     ap.add_argument('--duration', type=float, default=6.0)
-    ap.add_argument('--quick', action='store_true', help='n=200, duration 1 s, fewer cases')
+    ap.add_argument('--cluster-n', type=int, default=150,
+                    help='scenarios of the threads-vs-LocalCluster sweep (0: skip it)')
+    ap.add_argument('--quick', action='store_true', help='n=200, duration 1 s, no cluster')
     ap.add_argument('--no-write', action='store_true', help='do not touch docs/BENCHMARKS.md')
     ap.add_argument('--out', type=Path, default=ROOT / 'docs' / 'BENCHMARKS.md')
     a = ap.parse_args(argv)
     if a.quick:
-        a.n, a.duration = 200, 1.0
+        a.n, a.duration, a.cluster_n = 200, 1.0, 0
     cmd = 'python bench/bench_batch.py' + ''.join(
         f' {x}' for x in (argv if argv is not None else sys.argv[1:]))
     info = machine_info()
     print(info)
+    ct = compile_times()
+    print(f'compile (empty cache, fresh process) {ct["compile_s"]:.1f} s; load from the cache '
+          f'{ct["load_s"]:.2f} s; import compiled {ct["import_s"]:.2f} s')
     scs = scenarios(a.n)
-    rows = []
-    scalar = [time_scalar(p, a.duration) for p in ('paper_smc', 'paper_asmc', 'improved_asmc')]
+    scalar = [time_scalar(p, a.duration) for p in ('paper_smc', 'improved_asmc')]
     for s in scalar:
-        print(f'scalar offline.simulate {s["preset"]}: {s["states"]} steps in '
+        print(f'interpreted offline.simulate {s["preset"]}: {s["states"]} steps in '
               f'{s["elapsed"]:.3f} s = {s["rate"]:.3g} steps/s')
-    cases = [('paper_smc', 1, 'libm'), ('paper_smc', 2, 'libm'), ('paper_asmc', 2, 'libm'),
-             ('paper_asmc', 2, 'numpy'), ('improved_asmc', 2, 'libm'),
-             ('improved_asmc', 2, 'numpy')]
-    if a.quick:
-        cases = [('paper_smc', 1, 'libm'), ('paper_smc', 2, 'libm'), ('improved_asmc', 2, 'libm')]
-    for preset, w, tanh in cases:
-        r = time_batch(preset, scs, a.duration, w, tanh)
-        rows.append(r)
-        sc = next(s for s in scalar if s['preset'] == preset)
-        print(f'batch {preset:<14} workers {w} tanh {tanh:<5}: {r["n"]} x {r["states"]} '
-              f'states in {r["elapsed"]:.2f} s = {r["rate"]:.3g} scenario-steps/s '
-              f'({r["rate"] / sc["rate"]:.0f}x the single run)')
+    rows = []
+    for preset in ('paper_smc', 'improved_asmc'):
+        for th in (1, 2):
+            r = time_batch(preset, scs, a.duration, th)
+            rows.append(r)
+            sc = next(s for s in scalar if s['preset'] == preset)
+            print(f'batch {preset:<14} threads {th}: {r["n"]} x {r["states"]} states in '
+                  f'{r["elapsed"]:.2f} s = {r["rate"]:.3g} scenario-steps/s '
+                  f'({r["rate"] / sc["rate"]:.0f}x the interpreted single run)')
+    cl = time_cluster(a.cluster_n) if a.cluster_n else None
+    if cl:
+        print(f'sweep of {cl["n"]} x 3 presets: threads {cl["threads"]:.1f} s, LocalCluster '
+              f'(2 processes) {cl["cluster"]:.1f} s incl. start-up {cl["startup"]:.1f} s; '
+              f'same results {cl["same"]}')
+    after = ', '.join(f'{x:.2f}' for x in os.getloadavg())
     lines = ['## Batch path (`bench/bench_batch.py`)', '',
              f'`{cmd.strip()}` — {a.n} scenarios × {a.duration:g} s at 1 ms '
              f'({a.n * (int(round(a.duration / 0.001)) + 1):.3g} scenario-steps per case), '
              'drawn like `excavator sweep` (masses/inertias ±30 %, soil ×0.5–2, paper/jacobian '
-             'mixed, pose offset, sensor noise). Target ≥ 1e6 scenario-steps/s '
-             f'({a.n} × {a.duration:g} s in ≤ {a.n * a.duration / 1000:g} s).', '',
-             '| path | preset | workers | tanh | time [s] | scenario-steps/s | vs single run |',
-             '|---|---|---:|---|---:|---:|---:|']
+             'mixed, pose offset, sensor noise); the compiled kernel '
+             '(`excavator_control/compiled.py`), loaded before the timing. Target ≥ '
+             f'{TARGET:.2g} scenario-steps/s.', '',
+             '| path | preset | threads | time [s] | steps/s | vs interpreted single run |',
+             '|---|---|---:|---:|---:|---:|']
     for s in scalar:
-        lines.append(f'| scalar `offline.simulate` | {s["preset"]} | 1 | libm | '
+        lines.append(f'| interpreted `offline.simulate` (single run) | {s["preset"]} | 1 | '
                      f'{s["elapsed"]:.3f} | {s["rate"]:.3g} | 1× |')
     for r in rows:
         sc = next(s for s in scalar if s['preset'] == r['preset'])
-        lines.append(f'| batch | {r["preset"]} | {r["workers"]} | {r["tanh"]} | '
-                     f'{r["elapsed"]:.2f} | {r["rate"]:.3g} | {r["rate"] / sc["rate"]:.0f}× |')
-    best = max(r['rate'] for r in rows)
-    lines += ['', f'Best: {best:.3g} scenario-steps/s; target 1e6: '
-              f'{"met" if best >= 1e6 else "not met"}. tanh `libm` is bit-identical to the '
-              'single run (default); `numpy` uses np.tanh (SVML on AVX-512, ≤ 2 ulp off), '
-              'only ASMC uses tanh. The machine is shared: other jobs running at the same '
-              'time slow the 2-worker figures.', '', info + f'; {time.strftime("%Y-%m-%d")}.']
+        ok = '' if r['threads'] < 2 else (' (met)' if r['rate'] >= TARGET else ' (not met)')
+        lines.append(f'| compiled batch | {r["preset"]} | {r["threads"]} | {r["elapsed"]:.2f} | '
+                     f'{r["rate"]:.3g}{ok} | {r["rate"] / sc["rate"]:.0f}× |')
+    lines += ['', f'Compilation, in a fresh process with an empty cache: {ct["compile_s"]:.1f} s; '
+              f'loading the compiled kernel from the cache in a fresh process: '
+              f'{ct["load_s"]:.2f} s (importing numba and the module: {ct["import_s"]:.2f} s).']
+    if cl:
+        lines += ['', f'Local sweep of {cl["n"]} scenarios × 3 presets (`excavator sweep --n '
+                  f'{cl["n"]} --seed 3`): on the threads of the process {cl["threads"]:.1f} s, '
+                  f'on a LocalCluster of 2 worker processes {cl["cluster"]:.1f} s (start-up '
+                  f'{cl["startup"]:.1f} s included); identical results: {cl["same"]}.']
+    lines += ['', info + f', at the end {after}; {time.strftime("%Y-%m-%d %H:%M")}. The machine '
+              'is shared: other jobs running at the same time lower every figure (see the load '
+              'averages).']
     body = '\n'.join(lines)
     print()
     print(body)

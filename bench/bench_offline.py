@@ -2,6 +2,9 @@
 
     .venv/bin/python bench/bench_offline.py [--repeat 5] [--no-write]
 
+``excavator offline`` runs the kernel interpreted (no numba at start-up); the same run on
+the compiled kernel (``batch.simulate_log``, bit-identical) is timed in-process beside it.
+
 Both are timed the same way, as a subprocess from start-up to exit, median of
 ``--repeat``:
 
@@ -243,6 +246,18 @@ def main(argv: list[str] | None = None) -> int:
     print(f'start-up (imports) {t_imp:.3f} s; excavator offline --no-bag {t_nobag:.3f} s; '
           f'in-process plan+simulate: package {l_pkg:.3f} s, numpy {l_np:.3f} s '
           f'({l_np / l_pkg:.1f}x)')
+    # the same run on the compiled kernel (batch.simulate_log, bit-identical; loaded first)
+    from excavator_control import batch, compiled
+    compiled.warm()
+    loop_c = []
+    for _ in range(3):
+        t0 = time.perf_counter()
+        log_c, _ = batch.simulate_log(cfg)
+        loop_c.append(time.perf_counter() - t0)
+    l_c = statistics.median(loop_c)
+    same_c = bool(np.array_equal(log_c.q, simulate(cfg)[0].q))
+    print(f'in-process plan+simulate on the compiled kernel {l_c:.3f} s ({l_np / l_c:.0f}x the '
+          f'numpy loop; bit-identical: {same_c})')
     # floors: the libraries a bag needs (numpy, rosbags' writer and the Jazzy type store),
     # imported by a bare interpreter; and writing this run's bag in-process
     t_libs, _ = _time([sys.executable, '-c', LIBS_IMPORT], a.repeat, env)
@@ -278,6 +293,9 @@ def main(argv: list[str] | None = None) -> int:
         f'| `excavator offline --preset paper_smc --no-bag` | {t_nobag:.3f} | |',
         f'| in-process plan + simulate: package / plain numpy (median of 3) | {l_pkg:.3f} / '
         f'{l_np:.3f} | {l_np / l_pkg:.1f}× |',
+        f'| in-process plan + simulate on the compiled kernel (`batch.simulate_log`, the same '
+        f'run bit for bit: {same_c}; median of 3) / plain numpy | {l_c:.3f} / {l_np:.3f} | '
+        f'{l_np / l_c:.0f}× |',
         f'| floor: `python -c "{LIBS_IMPORT}"` (the libraries a bag needs, nothing of ours) | '
         f'{t_libs:.3f} | |',
         f'| floor: writing this run\'s bag in-process (`offline.write_bag`, median of 3) | '

@@ -462,3 +462,38 @@ def run_jobs_dask(jobs: Sequence[tuple[RunConfig, Sequence[Scenario], Plan | Non
     finally:
         if own:
             client.close()
+
+
+# -- a single run on the compiled kernel ----------------------------------------------------------
+def plant_scenario(cfg: RunConfig) -> Scenario:
+    """The Scenario of ``cfg``'s own plant section (masses, inertias, noise)."""
+    pp = cfg.plant
+    return Scenario(mass_scale=pp.mass_scale, inertia_scale=pp.inertia_scale,
+                    noise_q=pp.noise_q, noise_qd=pp.noise_qd, noise_seed=pp.noise_seed)
+
+
+def simulate_log(cfg: RunConfig, plan_: Plan | None = None):
+    """``offline.simulate(cfg)`` on the compiled kernel: the same (RunLog, Plan), bit for bit
+    (tests); raises PlantDiverged where the plant would stop."""
+    from excavator_plant.plant import PlantDiverged
+
+    from .loop import plant_machine, soil_load
+    from .offline import RunLog
+    pl = plan_ if plan_ is not None else build_plan(cfg)
+    res = simulate_batch(cfg, [plant_scenario(cfg)], pl, record=True, parallel=False)
+    n = res.n_states
+    if res.diverged[0]:
+        raise PlantDiverged(f'the plant stopped after the state at t = '
+                            f'{res.diverged_at[0]:.6f} s')
+    ref = _prepared(cfg, pl)[2]
+    h_ns = seconds_ns(cfg.loop.period)
+    t_ns = np.arange(n, dtype=np.int64) * h_ns
+    soil = soil_load(plant_machine(cfg.machine, cfg.plant), cfg.soil, cfg.planner,
+                     cfg.plant.soil_scale)
+    f = (np.array([soil.components(t) for t in (t_ns / 1e9).tolist()]) if soil is not None
+         else np.zeros((n, 3)))
+    r = {k: np.ascontiguousarray(v[0]) for k, v in res.records.items()}
+    log = RunLog(cfg.controller.joints, t_ns, r['q'], r['qd'], r['effort'], r['tau'],
+                 ref[:, 0:3].copy(), ref[:, 3:6].copy(), ref[:, 6:9].copy(), r['s'],
+                 r['integral'], r['switching'], r['ks'], r['tau_m'], f)
+    return log, pl

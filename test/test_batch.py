@@ -240,3 +240,38 @@ def test_interpreted_paths_do_not_load_numba() -> None:
     out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
                          check=True, timeout=120).stdout
     assert out.strip() == '[]', out
+
+
+@pytest.mark.parametrize('preset', PRESETS)
+def test_single_run_on_the_compiled_kernel_is_excavator_offline(preset: str) -> None:
+    """batch.simulate_log (one run, compiled) = offline.simulate (interpreted), every column."""
+    cfg = _replay_cfg(preset, SCENARIOS[3])
+    a, _ = simulate(cfg)
+    b, _ = batch.simulate_log(cfg)
+    for name in ('t_ns', 'q', 'qd', 'effort', 'tau', 'q_ref', 'qd_ref', 'qdd_ref', 's',
+                 'integral', 'switching', 'ks', 'tau_m', 'soil'):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+
+
+@pytest.mark.parametrize('preset', PRESETS)
+def test_compiled_interpreted_lockstep_and_offline_agree(preset: str, tmp_path) -> None:
+    """One run four ways, bit for bit: the planner, controller and plant nodes in lockstep over
+    DDS (recorded bag), excavator offline, the kernel's run interpreted and compiled."""
+    from excavator_control.analysis import load_run
+    from excavator_control.targets import make_bag
+    # (no sensor noise: the plant node does not add plant.noise_*, offline and the batch do)
+    sets = {'loop.duration': 1.0, 'plant.mass_scale': [1.1, 0.9, 1.2], 'soil.form': 'jacobian',
+            'plant.soil_scale': 1.4}
+    cfg = load_preset(preset, sets)
+    run = load_run(make_bag(preset, sets, tmp_path / 'dds', 'lockstep'))
+    log, _ = simulate(cfg)
+    comp, _ = batch.simulate_log(cfg)
+    interp = simulate_batch(cfg, [batch.plant_scenario(cfg)], record=True, compiled=False)
+    assert len(run.q) == len(log.q) == interp.n_states
+    for name in ('q', 'qd', 'effort', 'tau', 'q_ref', 'qd_ref', 'qdd_ref', 's', 'integral',
+                 'switching', 'ks', 'tau_m', 'soil'):
+        want = getattr(log, name)
+        assert np.array_equal(getattr(run, name), want), ('lockstep', name)
+        assert np.array_equal(getattr(comp, name), want), ('compiled', name)
+        if name in batch.RECORDS:
+            assert np.array_equal(interp.records[name][0], want), ('interpreted', name)
