@@ -214,6 +214,7 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
         self.restarts = 0
         self.estops = 0
         self.stale_latency_max = 0.0
+        self.state_gap_max = 0.0          # steady s between two valid states (while armed)
         self.last_jump: tuple | None = None
 
         self.cmd_pub = self.create_publisher(Float64MultiArray, itf.COMMANDS, STREAM_QOS)
@@ -395,6 +396,9 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
         gate.accept(t_ns, now_ns, restart)
         self._accepted_ns = t_ns
         self._unusable = 0
+        prev = self.sup.last_state
+        if prev is not None and now - prev > self.state_gap_max and self._armed:
+            self.state_gap_max = now - prev     # the longest wait between two valid states
         verdict = self.sup.on_state(now, q)
         self._q, self._qd = q, qd
         self._armed = True
@@ -660,6 +664,7 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
                 'hold_events_omitted': self.hold_events.omitted,
                 'stale_limit_ms': 1e3 * self.sup.timeout,
                 'stale_latency_max_ms': 1e3 * self.stale_latency_max,
+                'state_gap_max_ms': 1e3 * self.state_gap_max,
                 'hold_output_published': self.hold_output_published,
                 'hold_answered': self.hold_answered, 'resumes': self.resumes,
                 'restarts': self.restarts, 'estops': self.estops,
