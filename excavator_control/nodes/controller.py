@@ -215,6 +215,9 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
         self.estops = 0
         self.stale_latency_max = 0.0
         self.state_gap_max = 0.0          # steady s between two valid states (while armed)
+        #: realtime: how late a valid state arrived at most, against the machine's clock as
+        #: its earliest-arriving states tell it (StampGate.offset_ns)
+        self.state_late_max_ns = 0
         self.last_jump: tuple | None = None
 
         self.cmd_pub = self.create_publisher(Float64MultiArray, itf.COMMANDS, STREAM_QOS)
@@ -394,6 +397,10 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
                 self._reject('stamp_jump', bad)
                 return
         gate.accept(t_ns, now_ns, restart)
+        if gate.offset_ns is not None and self._armed:
+            late = gate.offset_ns - (t_ns - now_ns)     # after the earliest arrival seen
+            if late > self.state_late_max_ns:
+                self.state_late_max_ns = late
         self._accepted_ns = t_ns
         self._unusable = 0
         prev = self.sup.last_state
@@ -665,6 +672,7 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
                 'stale_limit_ms': 1e3 * self.sup.timeout,
                 'stale_latency_max_ms': 1e3 * self.stale_latency_max,
                 'state_gap_max_ms': 1e3 * self.state_gap_max,
+                'state_late_max_ms': self.state_late_max_ns / 1e6,
                 'hold_output_published': self.hold_output_published,
                 'hold_answered': self.hold_answered, 'resumes': self.resumes,
                 'restarts': self.restarts, 'estops': self.estops,
