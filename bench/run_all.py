@@ -12,7 +12,7 @@ import sys
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-ORDER = ('offline', 'batch', 'analysis', 'dds', 'recording')
+ORDER = ('offline', 'batch', 'analysis', 'dds', 'recording', 'watchdog')
 
 
 def main(argv: list[str]) -> int:
