@@ -446,7 +446,9 @@ def test_plant_killed_and_restarted(procs, collector, tmp_path, mode):  # noqa: 
         kill_ns = 800_000_000
     else:
         period = 0.001
-        cfg = load_preset('paper_smc', {'loop.duration': 2.0})
+        # 3 s: the plant must still run when the test has seen t = 1 s (the collector may get
+        # the states late on a loaded machine; lockstep runs at ~2 s of plant time a second)
+        cfg = load_preset('paper_smc', {'loop.duration': 3.0})
         # the plain deadline of 3 periods (not watchdog.lockstep_min): spurious HOLDs in wall
         # time must leave the lockstep run exact
         args = ['-p', 'controller:watchdog.lockstep_min:=0.0']
@@ -472,19 +474,14 @@ def test_plant_killed_and_restarted(procs, collector, tmp_path, mode):  # noqa: 
                          'HOLD output after the kill')
     t_obs, _, tau_hold = next(c for c in commands(cmd) if c[1] and c[0] > t_kill)
     assert t_obs - t_kill <= OBSERVED_S
+    # the HOLD the kill caused: decided at the earliest a stale limit before the kill (an
+    # earlier, spurious one that ended before the kill does not count)
     lvl, msg, v = wait_status(collector, diags, lambda lvl, msg, v: v.get('supervisor') ==
                               'hold' and 'no valid' in msg and
-                              float(v['last_state_monotonic']) > t_kill - 1.0, 3.0,
-                              'HOLD on /diagnostics')
+                              float(v['last_hold_monotonic']) >= t_kill - limit - SLACK_S,
+                              3.0, 'HOLD on /diagnostics')
     assert lvl == 2
     time.sleep(0.3)                                             # hold a while
-    # the hold torque of the last state the controller measured ('pose': held there); the
-    # states the killed plant had sent, as the collector got them by now (a reader of a
-    # killed writer may get its last samples late: Fast DDS, docs/FAULTS.md)
-    before = states(js)
-    integral = [s for s in states(sl) if s[0] < t_kill + 0.05][-1][3]
-    holds = [hold_at(cfg, s[2], s[2], s[3], s[1], integral) for s in before[-2:]]
-    assert any(tau_hold == pytest.approx(h, rel=1e-12) for h in holds), (tau_hold, holds)
     out = [c[0] for c in commands(cmd) if c[1] and c[0] > t_kill]
     hold_dt = np.diff(out)
     # a fresh plant: t = 0 from the initial pose
@@ -508,6 +505,22 @@ def test_plant_killed_and_restarted(procs, collector, tmp_path, mode):  # noqa: 
         raise AssertionError(f'{exc}: {law_steps()} of {n + 1}, plant {done}') from None
     assert procs.stop(ctrl) == 0
     report = ctrl.json_line('controller: done ')
+    # the HOLD output is the hold torque of the last state the controller measured ('pose':
+    # held there, ∫s of the law step on it frozen): that state from the controller's report,
+    # its velocity as the collector got it (by now: a reader of a killed writer may get its
+    # last samples late, Fast DDS, docs/FAULTS.md)
+    # (/diagnostics gives the time to 6 significant digits)
+    at = float(v['last_hold_monotonic'])
+    hold_ev = min((e for e in report['hold_events'] if abs(e['at'] - at) < 0.01),
+                  key=lambda e: abs(e['at'] - at), default=None)
+    assert hold_ev is not None, ('the kill\'s HOLD is not among the reported events',
+                                 v['last_hold_monotonic'],
+                                 [e['at'] for e in report['hold_events']])
+    last = next(s for s in states(js) if s[1] == hold_ev['stamp_ns'] and s[0] < t_restart)
+    law_before = [s for s in states(sl) if s[1] <= hold_ev['stamp_ns'] and s[0] < t_restart]
+    tau_want = hold_at(cfg, last[2], last[2], last[3], last[1], law_before[-1][3])
+    assert tuple(hold_ev['q']) == last[2]
+    assert tau_hold == pytest.approx(tau_want, rel=1e-12), (tau_hold, tau_want, hold_ev)
 
     # HOLD: when, controller side (the HOLD that was on after the kill, from /diagnostics: a
     # slow machine's spurious HOLDs can push it out of the report's first/last 100 events)
@@ -516,7 +529,7 @@ def test_plant_killed_and_restarted(procs, collector, tmp_path, mode):  # noqa: 
     assert ev['reason'].startswith('no valid')
     assert ev['since_state_ms'] <= 1e3 * (limit + SLACK_S), ev
     assert ev['at'] - t_kill <= HOLD_AFTER_KILL_S, ev
-    last_rx = before[-1][0]
+    last_rx = [s for s in states(js) if s[0] <= t_kill][-1][0]
     # RUN again: the first law output after the restart
     new = [s for s in states(js) if s[0] > t_restart]
     assert new[0][1] == 0 and new[0][2] == pytest.approx(cfg.plant.initial_position)
