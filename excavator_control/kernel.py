@@ -98,21 +98,22 @@ def terms(m, q2, q3, q4):
     return d11, d12, d13, d22, d23, d33, h, pp, q4c, g2, g3, g4
 
 
-def coriolis_matrix(h, pp, q4c, v2, v3, v4):
-    """C(θ, θ̇) as printed (Christoffel form: Ḋ − 2C is skew-symmetric), row by row."""
+def coriolis_times(h, pp, q4c, v2, v3, v4, w2, w3, w4):
+    """C(θ, v) w, C as printed (Christoffel form: Ḋ − 2C is skew-symmetric) from the
+    :func:`terms` coefficients h, pp, q4c (its zero entry C33 is left out of the sum)."""
     v23 = v2 + v3
     v234 = v23 + v4
-    return (-h * v3 - pp * v4, -h * v23 - pp * v4, -pp * v234,
-            h * v2 - q4c * v4, -q4c * v4, -q4c * v234,
-            pp * v2 + q4c * v3, q4c * v23, 0.0)
+    return ((-h * v3 - pp * v4) * w2 + (-h * v23 - pp * v4) * w3 + (-pp * v234) * w4,
+            (h * v2 - q4c * v4) * w2 + (-q4c * v4) * w3 + (-q4c * v234) * w4,
+            (pp * v2 + q4c * v3) * w2 + (q4c * v23) * w3)
 
 
-def coriolis_times(h, pp, q4c, v2, v3, v4, w2, w3, w4):
-    """C(θ, v) w (the zero entry C33 is left out of the sum)."""
-    c11, c12, c13, c21, c22, c23, c31, c32, _ = coriolis_matrix(h, pp, q4c, v2, v3, v4)
-    return (c11 * w2 + c12 * w3 + c13 * w4,
-            c21 * w2 + c22 * w3 + c23 * w4,
-            c31 * w2 + c32 * w3)
+def coriolis_matrix(h, pp, q4c, v2, v3, v4):
+    """C(θ, v) row by row: :func:`coriolis_times` of the unit vectors (its columns)."""
+    c11, c21, c31 = coriolis_times(h, pp, q4c, v2, v3, v4, 1.0, 0.0, 0.0)
+    c12, c22, c32 = coriolis_times(h, pp, q4c, v2, v3, v4, 0.0, 1.0, 0.0)
+    c13, c23, _ = coriolis_times(h, pp, q4c, v2, v3, v4, 0.0, 0.0, 1.0)
+    return c11, c12, c13, c21, c22, c23, c31, c32, 0.0
 
 
 def solve_sym3(d11, d12, d13, d22, d23, d33, r1, r2, r3):
@@ -268,7 +269,7 @@ def soil_torque(sp, q2, q3, q4, t):
     """τ_L(θ, t) in the pack's form; zero for 'none' and outside the dig."""
     if sp[S_FORM] == SOIL_NONE or t < sp[S_T0] or t > sp[S_T1]:
         return 0.0, 0.0, 0.0
-    f = soil_force(sp, t)
+    f = sp[S_SCALE] * soil_polynomial(sp, t - sp[S_T0])
     return soil_torque_of_force(sp, q2, q3, q4, f * sp[S_CD], f * sp[S_SD])
 
 
@@ -522,13 +523,13 @@ def run_closed_loop(p, mn, sn, mp, spp, x0, ref, noise, noisy, h_ns, substeps, m
 
 # -- other evaluators -----------------------------------------------------------------------------
 #: the functions :func:`numba_kernel` compiles (callees before callers)
-COMPILED = ('terms', 'coriolis_matrix', 'coriolis_times', 'solve_sym3', 'effective_inertia',
+COMPILED = ('terms', 'coriolis_times', 'coriolis_matrix', 'solve_sym3', 'effective_inertia',
             'inverse_of', 'forward', 'tip', 'tip_jacobian', 'soil_polynomial', 'soil_force',
             'tip_force', 'paper_soil', 'jacobian_soil', 'soil_torque_of_force', 'soil_torque',
             'sign', '_joint', '_layer', 'law_step', 'dynamics', 'rk4_step', 'plant_period',
             'finite6', 'run_closed_loop')
 #: the branch-free functions :func:`vectorised` evaluates on arrays
-VECTORISED = ('terms', 'coriolis_matrix', 'coriolis_times', 'inverse_of', 'tip',
+VECTORISED = ('terms', 'coriolis_times', 'coriolis_matrix', 'inverse_of', 'tip',
               'tip_jacobian', 'soil_polynomial', 'tip_force', 'paper_soil', 'jacobian_soil',
               'soil_torque_of_force', 'energy')
 
