@@ -275,3 +275,21 @@ def test_compiled_interpreted_lockstep_and_offline_agree(preset: str, tmp_path) 
         assert np.array_equal(getattr(comp, name), want), ('compiled', name)
         if name in batch.RECORDS:
             assert np.array_equal(interp.records[name][0], want), ('interpreted', name)
+
+
+def test_cache_dir_is_writable_wherever_the_package_is(tmp_path, monkeypatch) -> None:
+    """The compiled kernel's cache: $NUMBA_CACHE_DIR, else $EXCAVATOR_CACHE_DIR/numba, else the
+    user's cache directory; one that cannot be made falls through to the next."""
+    from excavator_control import compiled as C
+    monkeypatch.setenv('NUMBA_CACHE_DIR', str(tmp_path / 'nb'))
+    assert C.cache_dir() == tmp_path / 'nb'
+    blocker = tmp_path / 'a-file'
+    blocker.write_text('')
+    monkeypatch.setenv('NUMBA_CACHE_DIR', str(blocker / 'sub'))     # cannot be made
+    monkeypatch.setenv('EXCAVATOR_CACHE_DIR', str(tmp_path / 'ex'))
+    assert C.cache_dir() == tmp_path / 'ex' / 'numba'
+    assert (tmp_path / 'ex' / 'numba').is_dir()
+    monkeypatch.delenv('NUMBA_CACHE_DIR')
+    monkeypatch.delenv('EXCAVATOR_CACHE_DIR')
+    monkeypatch.setenv('XDG_CACHE_HOME', str(tmp_path / 'xdg'))
+    assert C.cache_dir() == tmp_path / 'xdg' / 'excavator_control' / 'numba'
