@@ -12,7 +12,7 @@ from excavator_plant.plant import PlantCore, PlantModel
 
 from .control import SlidingModeController, StepOutput
 from .interfaces import ns_seconds, seconds_ns
-from .model import ExcavatorModel, NominalModel
+from .model import ExcavatorModel, NominalModel, solve_sym3
 from .params import ControllerParams, MachineParams, PlantParams, RunConfig, SoilParams, TaskParams
 from .soil import SoilLoad
 from .trajectory import JointTrajectoryData, Plan, TrajectorySampler, hermite5, plan
@@ -37,6 +37,7 @@ class ControllerCore:
         self.epoch_ns = 0
         self.last_ns: int | None = None
         self.hold_pose: tuple | None = None
+        self._hold_x: tuple | None = None     # the last hold: (θ, θ̇, τ, t_ns)
         self._blend: tuple | None = None
 
     def check_trajectory(self, traj: JointTrajectoryData) -> JointTrajectoryData:
@@ -111,6 +112,7 @@ class ControllerCore:
             raise RuntimeError('no trajectory yet')
         self.last_ns = None
         self.hold_pose = None
+        self._hold_x = None
         dur = seconds_ns(self.law.params.resume_blend if blend is None else blend)
         if dur <= 0:
             self._blend = None
@@ -153,6 +155,46 @@ class ControllerCore:
         return (tuple(a + b for a, b in zip(ref[0], op)), tuple(a + b for a, b in zip(ref[1], ov)),
                 acc)
 
+    def hold_begin(self, q: Sequence[float], qd: Sequence[float],
+                   tau: Sequence[float] | None, t_ns: int | None) -> None:
+        """HOLD begins after the last state ``q, qd`` (stamped ``t_ns``, answered with
+        ``tau``): :meth:`hold_coast` predicts from there, and the pose held is the predicted
+        one at its first call (where the arm is when HOLD begins); without a stamp, ``q``."""
+        self.hold_pose = tuple(q)
+        self._hold_x = None
+        if t_ns is not None:
+            self._hold_x = (tuple(q), tuple(qd), None if tau is None else tuple(tau), t_ns)
+            self.hold_pose = None          # the predicted pose at the first hold_coast
+
+    def hold_coast(self, t_ns: int) -> tuple[float, float, float] | None:
+        """The safe output in HOLD when no state came since the last call: 'pose' acts on
+        the state the nominal model predicts from the last one under the torque held since
+        (semi-implicit Euler over the time between the two calls), so the arm is braked and
+        held without measurements and without pushing on a stale velocity; the other outputs
+        do not depend on the velocity (last pose)."""
+        mode = self.law.params.hold_output
+        if mode in ('zero', 'silent'):
+            return self.hold_torque((0.0, 0.0, 0.0))
+        x = self._hold_x
+        if x is None:
+            return None
+        q, qd, tau, t0 = x
+        if mode == 'gravity' or tau is None:
+            return self.hold_torque(q, (0.0, 0.0, 0.0), t_ns)
+        dt = ns_seconds(max(0, t_ns - t0))
+        nom = self.law.nominal
+        b = nom.inverse(q, qd, qd, (0.0, 0.0, 0.0))          # C0 θ̇ + G0 + B0
+        rhs = [tau[j] - b[j] for j in range(3)]
+        p = self.law.params
+        if self.law.soil is not None and p.nominal_soil != 0.0:
+            tl = self.law.soil.torque(q, ns_seconds(t0 - self.epoch_ns))
+            rhs = [rhs[j] - p.nominal_soil * tl[j] for j in range(3)]
+        (d11, d12, d13), (_, d22, d23), (_, _, d33) = nom.inertia(q)
+        qdd = solve_sym3(d11, d12, d13, d22, d23, d33, *rhs)
+        qd = tuple(qd[j] + dt * qdd[j] for j in range(3))
+        q = tuple(q[j] + dt * qd[j] for j in range(3))
+        return self.hold_torque(q, qd, t_ns)     # (the first call sets the hold pose)
+
     def hold_torque(self, q: Sequence[float], qd: Sequence[float] = (0.0, 0.0, 0.0),
                     t_ns: int | None = None) -> tuple[float, float, float] | None:
         """The safe output in HOLD at the measured state (None: publish nothing).
@@ -173,6 +215,8 @@ class ControllerCore:
         k = self.law.nominal.kg
         tau = [k * g[0], k * g[1], k * g[2]]
         if mode == 'gravity':
+            if t_ns is not None:
+                self._hold_x = (tuple(q), tuple(qd), None, t_ns)
             return tau[0], tau[1], tau[2]
         if self.hold_pose is None:
             self.hold_pose = tuple(q)
@@ -187,7 +231,10 @@ class ControllerCore:
                   + p.hold_kp[j] * (self.hold_pose[j] - q[j]) - p.hold_kd[j] * qd[j])
             lim = p.torque_limit[j]
             out.append(tj if -lim <= tj <= lim else math.copysign(lim, tj))
-        return out[0], out[1], out[2]
+        tau_out = (out[0], out[1], out[2])
+        if t_ns is not None:
+            self._hold_x = (tuple(q), tuple(qd), tau_out, t_ns)
+        return tau_out
 
     def step(self, t_ns: int, q: Sequence[float], qd: Sequence[float],
              adapt: bool = True) -> tuple[StepOutput, tuple]:

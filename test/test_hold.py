@@ -63,3 +63,71 @@ def test_the_other_hold_outputs_let_a_digging_arm_drift(hold_output):
     """The check above can fail: gravity compensation alone (or nothing) does not hold."""
     dev, _ = run_hold('paper_smc', 0.001, 3.0, 0.1, hold_output)
     assert dev > HOLD_DEVIATION_MAX
+
+
+def run_silence(preset: str, period: float, t_silence: float, silence_s: float,
+                stale_periods: int = 3) -> tuple[float, list[float]]:
+    """The machine goes silent at ``t_silence`` for ``silence_s``: the plant keeps the last
+    command for ``stale_periods`` periods (until the watchdog holds), then the controller
+    commands :meth:`ControllerCore.hold_coast` every period (no state comes); then the
+    states return and the controller resumes (re-synchronised). Returns (largest deviation
+    from the pose where HOLD began, torque step at the resume)."""
+    cfg = load_preset(preset, {'loop.period': period})
+    ctrl = build_controller(cfg.machine, cfg.soil, cfg.planner, cfg.controller)
+    plant = build_plant(cfg.machine, cfg.soil, cfg.planner, cfg.plant)
+    ctrl.set_trajectory(build_plan(cfg).trajectory)
+    h = period_ns(cfg)
+    start, end = round(t_silence * 1e9), round((t_silence + silence_s) * 1e9)
+    last = None                      # (q, qd, tau, t) of the last state answered
+    dev, held, q_hold = 0.0, None, None
+    while True:
+        t, q, qd = plant.t_ns, plant.position, plant.velocity
+        if t < start:
+            tau = ctrl.step(t, q, qd)[0].tau
+            last = (q, qd, tau, t)
+        elif t < end:
+            if t >= last[3] + stale_periods * h:
+                if held is None:                             # the watchdog holds
+                    ctrl.hold_begin(*last)
+                    q_hold = q
+                tau = held = ctrl.hold_coast(t)
+                dev = max(dev, max(abs(a - b) for a, b in zip(q, q_hold)))
+            else:
+                tau = last[2]                                # the machine's ZOH
+        else:
+            ctrl.resync(t, q, qd)
+            out, _ = ctrl.step(t, q, qd)
+            return dev, [a - b for a, b in zip(out.tau, held)]
+        plant.step(tau, h)
+
+
+#: without states the arm is held open-loop on the nominal model: a light bucket drifts with
+#: the model's error (docs/FAULTS.md); over 0.5 s of silence at most this far [rad]
+LONG_SILENCE_DRIFT_MAX = 0.1
+
+
+@pytest.mark.parametrize('preset', ['paper_smc', 'paper_asmc', 'improved_asmc'])
+@pytest.mark.parametrize('period', [0.001, 0.002, 0.005])
+@pytest.mark.parametrize('t_silence,silence_s', [(2.0, 0.1), (3.0, 0.1), (4.5, 0.1),
+                                                 (4.5, 0.5)])
+def test_a_silent_machine_is_braked_and_held_on_the_prediction(preset, period, t_silence,
+                                                               silence_s):
+    dev, step = run_silence(preset, period, t_silence, silence_s)
+    bound = HOLD_DEVIATION_MAX if silence_s <= 0.1 else LONG_SILENCE_DRIFT_MAX
+    assert dev <= bound, f'{1e3 * dev:.2f} mrad from the pose where HOLD began'
+    assert all(abs(d) <= b for d, b in zip(step, RELEASE_STEP_MAX)), step
+
+
+def test_the_prediction_brakes_what_a_stale_velocity_would_not(monkeypatch):
+    """The check above can fail: without the prediction (the PD on the last measured
+    state, stale velocity and all, as every period's output) a 100 ms silence while the
+    arm moves fast leaves it further off, or steps the torque more at the resume."""
+    from excavator_control.loop import ControllerCore
+
+    def stale(self, t_ns):
+        q, qd, _, _ = self._hold_x
+        self.hold_pose = self.hold_pose or q
+        return self.hold_torque(q, qd, None)
+    monkeypatch.setattr(ControllerCore, 'hold_coast', stale)
+    dev, step = run_silence('paper_smc', 0.002, 2.0, 0.1)
+    assert dev > HOLD_DEVIATION_MAX or any(abs(d) > b for d, b in zip(step, RELEASE_STEP_MAX))

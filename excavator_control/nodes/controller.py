@@ -1,13 +1,16 @@
-"""Controller node: /joint_states -> ControllerCore.step -> /effort_controller/commands.
+"""Controller node: joint_states -> ControllerCore.step -> effort_controller/commands.
+
+Topic names are relative (:mod:`excavator_control.interfaces`): in a namespace
+(``--ros-args -r __ns:=/excavator1``) every topic below moves with it.
 
 Parameters: ``machine.*``, ``soil.*``, ``loop.*``, the task as ``planner.*`` (the
 nominal soil torque acts along the task line) and the law
 (:class:`~excavator_control.params.ControllerParams`) without prefix; plus
 ``sync.plant`` (the plant's node name: its command reader and state writer must be
-known before the controller subscribes to /joint_states; '' = any command subscriber)
+known before the controller subscribes to joint_states; '' = any command subscriber)
 and ``sync.wait_for`` (recorders that must subscribe to the commands first).
 
-Per state on /joint_states (mapped by joint *name* to the order of ``joints``; other
+Per state on joint_states (mapped by joint *name* to the order of ``joints``; other
 joints of the machine are ignored, as joint_trajectory_controller does). Rejected, in this
 order, counted per reason (on /diagnostics and in the final ``controller: done {json}``
 line), logged at most once a second per reason, never used: malformed CDR
@@ -22,25 +25,37 @@ lock it out and a clock that stepped is re-anchored while holding). The
 controller calls ``ControllerCore.step(t_ns, q, qd)`` with ``t_ns = stamp.sec * 1e9 +
 stamp.nanosec`` and publishes, stamped with the state's stamp:
 
-* /effort_controller/commands  Float64MultiArray, τ in the order of ``joints``, with
+* effort_controller/commands  Float64MultiArray, τ in the order of ``joints``, with
   ``layout.dim[0].label`` = ``'answer <stamp, 19 digits>'`` (:func:`interfaces.answer_label`;
   published first: it is the loop's critical path). A lockstep plant applies only the
   answer to the state it waits for; a machine's effort controller ignores the layout;
-* /controller/reference  JointState θd, θ̇d, θ̈d (position, velocity, effort);
-* /controller/sliding    JointState s, ∫s dt, switching term;
-* /controller/gains      JointState Ks (position), τm (effort), no velocity;
+* controller/reference  JointState θd, θ̇d, θ̈d (position, velocity, effort);
+* controller/sliding    JointState s, ∫s dt, switching term;
+* controller/gains      JointState Ks (position), τm (effort), no velocity;
 
 exactly as :func:`excavator_control.offline.write_bag` writes them. Each stamp is
 answered at most once, so a plant can match "the first command after state k" to
 state k.
 
-Start-up: the controller subscribes to /joint_states only once it has a trajectory,
+Latched (reliable + transient_local, depth 1), so that ``ros2 bag record`` and our recorder
+both take them whenever they start:
+
+* controller/config  std_msgs/String: the controller's parameters as a parameter file
+  (:func:`excavator_control.config_topics.controller_yaml`: machine, soil, loop, planner,
+  controller, in the form of ``RunConfig.to_ros_yaml``), from its declared parameters, at
+  start and again after every accepted parameter change;
+* controller/joint_trajectory  JointTrajectory: the plan it tracks, as placed in the states'
+  clock: in lockstep the planner's plan when it arrives; in realtime a plan stamped 0 once
+  activation has placed it (``ControllerCore.start``), an absolute one when it arrives; again
+  whenever a replacement takes over (``ControllerCore._switch``).
+
+Start-up: the controller subscribes to joint_states only once it has a trajectory,
 knows the plant's state writer and command reader, the nodes of ``sync.wait_for`` have
 subscribed to the commands, and each of its four writers has matched every reader of its
 topic that it knows of (the plant's, the recorders': a recorder subscribes to the commands
 after its other topics, so by then their readers are known here); a plant waiting for the
 controller's
-/joint_states subscription (see :mod:`excavator_plant.node`) thus knows both
+joint_states subscription (see :mod:`excavator_plant.node`) thus knows both
 directions are connected before it publishes state 0.
 
 Runtime parameter changes rebuild the law (and nominal model/soil load) from the
@@ -52,11 +67,11 @@ Safety (:class:`excavator_control.safety.Supervisor`; the node only maps, see
 docs/FAULTS.md). Every valid state goes to ``Supervisor.on_state``; the watchdog
 (``Supervisor.check``) runs in :meth:`ControllerNode.poll` on the steady clock
 (``time.monotonic``), woken exactly at the stale deadline, on the newest state available
-(states already queued on /joint_states are taken first; a HOLD reason names the last
+(states already queued on joint_states are taken first; a HOLD reason names the last
 rejection when states arrived but could not be used): last valid state +
 ``stale_periods`` · ``loop.period`` of wall time (in lockstep at least
 ``watchdog.lockstep_min``, default 0.05 s: sim time only moves with our answers and
-the lockstep plant's wall-clock pace is not bounded; 0 = the plain deadline); ``/emergency_stop``
+the lockstep plant's wall-clock pace is not bounded; 0 = the plain deadline); ``emergency_stop``
 (std_msgs/Bool, true = HOLD at once, false = released) goes to
 ``Supervisor.set_estop``. In HOLD the law is not stepped (∫s, Ks, Ê frozen, no dt
 integrated) and the controller commands ``ControllerCore.hold_torque`` of the last
@@ -103,7 +118,8 @@ from ..safety import Mode, StampGate, Supervisor, stamp_problem
 from ..trajectory import JointTrajectoryData
 from .common import (INPUT_QOS, LATCHED_QOS, SENSOR_QOS, SIGNAL_LATENCY_S, STREAM_QOS,
                      CdrError, Counter, Diagnostics, EventLog, IntervalStats, JointStateDecoder,
-                     LoopNode, _Reader, make_encoder, reliable_qos, run_node, trajectory_from_msg)
+                     LoopNode, _Reader, make_encoder, reliable_qos, run_node, trajectory_from_msg,
+                     trajectory_to_msg)
 
 NS = itf.NS_PER_S
 ESTOP, HOLD_LABEL, is_hold_output = itf.ESTOP, itf.HOLD_LABEL, itf.is_hold_output
@@ -195,6 +211,7 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
         self._ended = False               # ... until the final state (lockstep)
         self._q: tuple | None = None      # last measured pose (of a valid state)
         self._qd: tuple = (0.0, 0.0, 0.0)
+        self._last_tau: tuple | None = None   # the last torque commanded (answer or hold)
         self._started = False             # realtime: the first state after activation came
         self._holds_seen = 0
         self._hold_since: float | None = None
@@ -224,6 +241,14 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
         self.ref_pub = self.create_publisher(JointState, itf.REFERENCE, STREAM_QOS)
         self.sl_pub = self.create_publisher(JointState, itf.SLIDING, STREAM_QOS)
         self.gn_pub = self.create_publisher(JointState, itf.GAINS, STREAM_QOS)
+        # latched: the configuration and the plan in effect travel with the loop
+        from std_msgs.msg import String
+        self.config_pub = self.create_publisher(String, itf.CONTROLLER_CONFIG, LATCHED_QOS)
+        self.plan_pub = self.create_publisher(JointTrajectory, itf.CONTROLLER_TRAJECTORY,
+                                              LATCHED_QOS)
+        self._plan_sent = None            # the TrajectorySampler last published
+        self.plans_published = 0
+        self.configs_published = 0
         # per-step messages as CDR bytes (see common: "CDR fast path")
         log = self.get_logger()
         self._cmd_enc = make_encoder('answer', logger=log)      # labelled with the stamp
@@ -267,6 +292,7 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
         self.activations = 0
         self.params.enable_updates(self._apply)
         warn_unknown_overrides(self)
+        self._publish_config(self.params.values)
         LifecycleNodeMixin.__init__(self)           # ~/change_state, ~/get_state, ...
         if self.autostart:
             self.trigger_configure()
@@ -323,6 +349,7 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
                                  f'{1e3 * (time.perf_counter() - t0):.3f} ms)')
             return
         self.trajectories += 1
+        self._publish_plan()
         self.get_logger().info(
             f'trajectory {self.trajectories}: {len(traj.times_ns)} points, '
             f'{itf.ns_seconds(traj.times_ns[-1]):g} s from t = '
@@ -438,11 +465,14 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
         if self._ended:
             self._armed = False     # the plant's last state: its exit is no fault
         self.cmd_pub.publish(self._cmd_enc.encode(t_ns, out.tau))
+        self._last_tau = out.tau
         enc = self._js_enc.encode
         self.ref_pub.publish(enc(t_ns, *ref))
         self.sl_pub.publish(enc(t_ns, out.s, out.integral, out.switching))
         self.gn_pub.publish(self._gn_enc.encode(t_ns, out.ks, out.tau_m))
         self.answered += 1
+        if core.sampler is not self._plan_sent:
+            self._publish_plan()                  # placed at activation, or a replacement
         now = time.perf_counter()
         self.busy += now - t_in
         self.cpu += time.thread_time() - c_in
@@ -478,7 +508,10 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
         sup = self.sup
         self._holds_seen = sup.holds
         self._hold_since = now
-        self.core.hold_pose = self._q          # 'pose' holds the arm where HOLD began
+        # 'pose' holds the arm where HOLD began, braked from the last state on the nominal
+        # model's prediction while no state comes (ControllerCore.hold_coast)
+        if self._q is not None:
+            self.core.hold_begin(self._q, self._qd, self._last_tau, self._accepted_ns)
         self._hold_answers = 0
         since = None if sup.last_state is None else now - sup.last_state
         stale = sup.reason.startswith('no valid')
@@ -505,20 +538,22 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
             return 'none (silent)'
         if self._q is None:
             return f'{mode}: none yet (no state)'
-        tau = self.core.hold_torque(self._q, self._qd, self._accepted_ns)
+        tau = self.core.hold_torque(self._q, self._qd)
         return f'{mode} [{", ".join(f"{x:.6g}" for x in tau)}] N m'
 
     def _publish_hold(self, now: float) -> None:
         """HOLD output (labelled, see the module doc): the hold torque at the last pose."""
         nxt = self._next_hold_pub + self.period
         self._next_hold_pub = nxt if nxt > now else now + self.period
-        if self._q is None or not self._active:
+        if self._q is None or not self._active or self._accepted_ns is None:
             return
-        tau = self.core.hold_torque(self._q, self._qd, self._accepted_ns)
+        # no state since the last output: the machine's time now, as its clock tells
+        t_est = self._accepted_ns + max(0, int((now - self.sup.last_state) * NS))
+        tau = self.core.hold_coast(t_est)
         if tau is None:
             return
         self.cmd_pub.publish(self._hold_enc(tau))
-        self._hold_tau = tau
+        self._hold_tau = self._last_tau = tau
         self.hold_output_published += 1
 
     def _answer_hold(self, now: float, t_ns: int) -> None:
@@ -526,10 +561,10 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
         self._hold_answers += 1
         self.hold_answered += 1
         self._next_hold_pub = now + self.period
-        tau = self.core.hold_torque(self._q, self._qd, self._accepted_ns)
+        tau = self.core.hold_torque(self._q, self._qd, t_ns)
         if tau is not None:
             self.cmd_pub.publish(self._cmd_enc.encode(t_ns, tau))
-            self._hold_tau = tau
+            self._hold_tau = self._last_tau = tau
 
     def _resume(self, now: float, t_ns: int, q: tuple, qd: tuple, restart: bool):
         """Leave HOLD (or a restarted plant after the run's end) on the valid state t_ns."""
@@ -593,6 +628,26 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
         else:
             log.warning(text)
 
+    # -- what travels with the loop -------------------------------------------------------
+    def _publish_config(self, values: dict) -> None:
+        """controller/config: the parameter file of ``values`` (the declared sections)."""
+        from std_msgs.msg import String
+        from ..config_topics import controller_yaml
+        self.config_pub.publish(String(data=controller_yaml(values)))
+        self.configs_published += 1
+
+    def _publish_plan(self) -> None:
+        """controller/joint_trajectory: the plan the core tracks, once it is placed in the
+        states' clock (realtime: a plan stamped 0 is placed at activation)."""
+        sampler = self.core.sampler
+        if sampler is None or sampler is self._plan_sent:
+            return
+        if not self.lockstep and self.core._zero_stamped:
+            return                                # placed by ControllerCore.start
+        self._plan_sent = sampler
+        self.plan_pub.publish(trajectory_to_msg(sampler.traj))
+        self.plans_published += 1
+
     # -- parameters ---------------------------------------------------------------------
     def _apply(self, new: dict) -> None:
         vals = {**self.params.values, **new}
@@ -611,10 +666,11 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
         sup.timeout = self._stale_timeout(p.stale_periods)
         self.gate.max_step_ns = p.stale_periods * self._h_ns
         sup.position_min, sup.position_max = tuple(p.position_min), tuple(p.position_max)
+        self._publish_config(vals)                # what is in force now
 
     # -- start-up and diagnostics -----------------------------------------------------------
     def _check_ready(self, now: float) -> None:
-        """Subscribe to /joint_states once a trajectory is there and the plant is connected."""
+        """Subscribe to joint_states once a trajectory is there and the plant is connected."""
         if self.core.sampler is None:
             self._waiting = f'waiting for a trajectory on {itf.TRAJECTORY}'
             return
@@ -627,7 +683,7 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
             return
         if self.sync_plant and self.lockstep:
             # the plant's command reader and its state writer must be known here, so the
-            # /joint_states reader created below matches the plant's writer at once
+            # joint_states reader created below matches the plant's writer at once
             pubs = self.get_publishers_info_by_topic(itf.JOINT_STATES)
             if not any(i.node_name == self.sync_plant for i in subs) or \
                     not any(i.node_name == self.sync_plant for i in pubs):
@@ -659,6 +715,8 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
     def report(self) -> dict:
         wall = (self._t_last - self._t_first) if self._t_first is not None else 0.0
         return {'answered': self.answered, 'rejected': dict(self.rejected),
+                'plans_published': self.plans_published,
+                'configs_published': self.configs_published,
                 'lifecycle': 'active' if self._active else 'inactive',
                 'activations': self.activations, 'inactive_states': self.inactive_states,
                 'rejected_total': self.rejected.total, 'trajectories': self.trajectories,
@@ -727,7 +785,7 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
         return max(0.0, min(nxt - now, SIGNAL_LATENCY_S))
 
     def _take_queued(self, limit: int = 1000) -> int:
-        """Run :meth:`_on_state` on the states queued on /joint_states now (the executor
+        """Run :meth:`_on_state` on the states queued on joint_states now (the executor
         would run them next); returns how many there were."""
         sub = self.js_sub
         n = 0
