@@ -122,6 +122,12 @@ class ControllerCore:
         self._blend = (t_ns, dur, tuple(a - b for a, b in zip(q, p)),
                        tuple(a - b for a, b in zip(qd, v)), tuple(q), tuple(qd))
 
+    def resume_blend(self, held_s: float, period: float) -> float:
+        """The blend after a HOLD of ``held_s``: ``resume_blend`` at most, 5 times the
+        HOLD, at least 20 periods (after a short HOLD the arm is barely off the plan; a long
+        blend would track the blend instead of the plan)."""
+        return min(self.law.params.resume_blend, max(20.0 * period, 5.0 * held_s))
+
     def _switch(self, t_ns: int) -> None:
         """A pending trajectory whose start has come replaces the plan; the reference goes
         on from where it was (position and velocity), blended over ``resume_blend``."""

@@ -407,9 +407,10 @@ class ControllerParams(_Params):
                                     '1e6 N m at 0.1 rad/s)', lo=0.0, hi=1e7,
                                     unit='N m s/rad')
     resume_blend: float = _f(0.5, 'on leaving HOLD, blend the reference from the measured '
-                             'state back onto the plan over this time (0: back onto the plan '
-                             'at once; <= 10 s, longer than the dig)', lo=0.0, hi=10.0,
-                             unit='s')
+                             'state back onto the plan over this time at most: over 5 times '
+                             'the HOLD, at least 20 periods (a short HOLD barely moved the '
+                             'arm off the plan) (0: back onto the plan at once; <= 10 s, '
+                             'longer than the dig)', lo=0.0, hi=10.0, unit='s')
     start_blend: float = _f(0.5, 'realtime: at activation and at a late start the reference '
                             'begins at the measured pose and blends into the plan over this '
                             'time (<= 10 s, longer than the dig)', lo=0.0, hi=10.0, unit='s')

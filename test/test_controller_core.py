@@ -107,3 +107,11 @@ def test_start_begins_at_the_measured_state_and_blends_into_the_plan():
     assert ref[0] == q and ref[1] == qd and out.s == (0.0, 0.0, 0.0)
     _, ref = core.step(7 * 10**9 + 600 * MS, q, qd)          # after the blend: the plan
     np.testing.assert_array_equal(ref[0], core.sampler.sample(7 * 10**9 + 600 * MS)[0])
+
+
+@pytest.mark.parametrize('held,period,want', [(0.006, 0.002, 0.04), (0.05, 0.002, 0.25),
+                                              (0.1, 0.001, 0.5), (3.0, 0.01, 0.5),
+                                              (0.0, 0.01, 0.2)])
+def test_the_resume_blend_grows_with_the_hold(held, period, want):
+    _, core, _ = _core()
+    assert core.resume_blend(held, period) == pytest.approx(want)

@@ -69,9 +69,10 @@ docs/FAULTS.md). Every valid state goes to ``Supervisor.on_state``; the watchdog
 (``time.monotonic``), woken exactly at the stale deadline, on the newest state available
 (states already queued on joint_states are taken first; a HOLD reason names the last
 rejection when states arrived but could not be used): last valid state +
-``stale_periods`` · ``loop.period`` of wall time (in lockstep at least
-``watchdog.lockstep_min``, default 0.05 s: sim time only moves with our answers and
-the lockstep plant's wall-clock pace is not bounded; 0 = the plain deadline); ``emergency_stop``
+``stale_periods`` · ``loop.period`` of wall time, at least ``watchdog.lockstep_min``
+(default 0.05 s: sim time only moves with our answers and the lockstep plant's wall-clock
+pace is not bounded) or ``watchdog.realtime_min`` (default 0.02 s: a non-realtime host's
+delays; 0 = the plain deadline); ``emergency_stop``
 (std_msgs/Bool, true = HOLD at once, false = released) goes to
 ``Supervisor.set_estop``. In HOLD the law is not stepped (∫s, Ks, Ê frozen, no dt
 integrated) and the controller commands ``ControllerCore.hold_torque`` of the last
@@ -113,6 +114,7 @@ from rclpy.lifecycle import LifecycleNodeMixin, TransitionCallbackReturn
 from .. import interfaces as itf
 from ..control import ControllerState
 from ..loop import build_controller, n_steps
+from ..params import ParameterError
 from ..ros_params import RosParams, declare_extra, warn_unknown_overrides
 from ..safety import Mode, StampGate, Supervisor, stamp_problem
 from ..trajectory import JointTrajectoryData
@@ -126,6 +128,12 @@ ESTOP, HOLD_LABEL, is_hold_output = itf.ESTOP, itf.HOLD_LABEL, itf.is_hold_outpu
 #: default of ``watchdog.lockstep_min`` [s]: in lockstep the plant's wall-clock intervals
 #: are not bounded (2 CPUs, 7 s paper_smc run: 22 gaps > 3 ms, up to 4.3 ms; see docs/FAULTS.md)
 LOCKSTEP_MIN_S = 0.05
+#: default of ``watchdog.realtime_min`` [s]: on a host without realtime scheduling, states
+#: arrive up to ~10 ms late under load (measured: the longest wait between two states of a
+#: 500 Hz bridge 7.6-8.7 ms with the machine's 2 cores busy, docs/FAULTS.md); a HOLD on
+#: each such delay would brake the arm for nothing. At the plan's top joint speed
+#: (0.37 rad/s) the arm moves 7 mrad in 20 ms on the last command.
+REALTIME_MIN_S = 0.02
 
 
 def hold_encoder():
@@ -205,6 +213,14 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
             self, 'watchdog.lockstep_min', LOCKSTEP_MIN_S, 'lockstep: the wall-clock watchdog '
             'holds after max(stale_periods * loop.period, this) without a valid state (the '
             "lockstep plant's wall-clock pace is not bounded; 0 = stale_periods periods) [s]"))
+        self.realtime_min = float(declare_extra(
+            self, 'watchdog.realtime_min', REALTIME_MIN_S, 'realtime: the watchdog holds after '
+            'max(stale_periods * loop.period, this) without a valid state (a non-realtime '
+            'host delays states by up to ~10 ms under load; 0 = stale_periods periods) [s]'))
+        for name, value in (('watchdog.lockstep_min', self.lockstep_min),
+                            ('watchdog.realtime_min', self.realtime_min)):
+            if not (math.isfinite(value) and 0.0 <= value <= 1.0):
+                raise ParameterError(f'{name} must be within [0, 1] s, got {value}')
         self.sup = Supervisor(self.period, c.stale_periods, c.position_min, c.position_max)
         self.sup.timeout = self._stale_timeout(c.stale_periods)
         self._armed = False               # watchdog: from the first valid state ...
@@ -484,7 +500,7 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
     # -- HOLD -----------------------------------------------------------------------------
     def _stale_timeout(self, stale_periods: int) -> float:
         t = stale_periods * self.period
-        return max(t, self.lockstep_min) if self.lockstep else t
+        return max(t, self.lockstep_min if self.lockstep else self.realtime_min)
 
     def _on_estop(self, msg) -> None:
         on = bool(msg.data)
@@ -573,10 +589,10 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
         # one, the plant's time did not move and the (ignored) hold output did not act
         go_on = (self.lockstep and not restart and self._hold_answers == 0
                  and core.last_ns is not None and t_ns == core.last_ns + self._h_ns)
-        if not go_on:
-            core.resync(t_ns, q, qd)
-        out, ref = core.step(t_ns, q, qd)
         held = 0.0 if self._hold_since is None else now - self._hold_since
+        if not go_on:
+            core.resync(t_ns, q, qd, core.resume_blend(held, self.period))
+        out, ref = core.step(t_ns, q, qd)
         prev = None if go_on else self._hold_tau   # go_on: the hold output did not act
         self.last_jump = None if prev is None else tuple(a - b for a, b in zip(out.tau, prev))
         self.resumes += 1
