@@ -167,6 +167,27 @@ def hold_at(cfg, q_hold, q, qd, t_ns: int, integral=(0.0, 0.0, 0.0)) -> tuple:
     return core.hold_torque(q, qd, t_ns)
 
 
+def hold_start(cfg, ev: dict, q, qd, tau_last, integral, coast: bool = True):
+    """The controller's HOLD as its report's event ``ev`` (stamp_ns, at, last_state) began it,
+    after the last state q, qd answered with ``tau_last`` and the law's ∫s dt ``integral``:
+    returns (a core in that state, the first HOLD output). ``coast``: the HOLD output went out
+    at once (watchdog, emergency stop: ``ControllerCore.hold_coast`` at the machine time the
+    controller estimated then); else (a state began the HOLD) None."""
+    core = core_of(cfg)
+    core.law.reset(ControllerState(list(integral), list(cfg.controller.ks), [0.0, 0.0, 0.0]))
+    core.hold_begin(q, qd, tau_last, ev['stamp_ns'])
+    first = None
+    if coast:
+        first = core.hold_coast(ev['stamp_ns'] + max(0, int((ev['at'] - ev['last_state']) * NS)))
+    return core, first
+
+
+def answer_to(store: 'Timed', stamp: int) -> tuple:
+    """The controller's answer (not HOLD output) to the state stamped ``stamp``."""
+    return next(decode_float64_array(d) for _, d in store.items()
+                if itf.answer_stamp(d) == stamp)
+
+
 def resumed_torque(cfg, t_ns: int, q, qd, integral, ks) -> tuple:
     """The controller's first output after HOLD, computed here: frozen ∫s and Ks, re-sync."""
     core = core_of(cfg)
@@ -265,7 +286,10 @@ def test_controller_input_faults_limits_estop_watchdog(procs, collector, tmp_pat
     traj_pub.publish(trajectory_to_msg(build_plan(cfg).trajectory))
     client = AsyncParameterClient(collector.node, 'controller')
     collector.start()
-    ctrl = procs.node('controller', cfg, config, extra, ['-p', 'controller:sync.plant:=collector'])
+    # the plain deadline of stale_periods periods (watchdog.realtime_min 0): measured here
+    ctrl = procs.node('controller', cfg, config, extra,
+                      ['-p', 'controller:sync.plant:=collector',
+                       '-p', 'controller:watchdog.realtime_min:=0.0'])
     try:
         collector.wait_until(lambda: matched(collector, js_pub, itf.JOINT_STATES, 'controller')
                              and matched(collector, estop, ESTOP, 'controller'), 20.0,
@@ -328,7 +352,13 @@ def test_controller_input_faults_limits_estop_watchdog(procs, collector, tmp_pat
     # with no state, HOLD output every period
     collector.wait_until(lambda: sum(c[1] for c in commands(cmd)) >= 50, 2.0, 'HOLD output')
     hold_out = [c for c in commands(cmd) if c[1]]
-    assert all(c[2] == pytest.approx(tau_out, rel=1e-12) for c in hold_out)
+    # no state since: the hold acts on the nominal model's prediction from that state at the
+    # machine time the controller estimates (ControllerCore.hold_coast; the nominal soil
+    # torque goes on with time): within torque_limit, and smooth (per output < 1 % of it)
+    lim = np.array(cfg.controller.torque_limit)
+    taus = np.array([tau_out] + [c[2] for c in hold_out])
+    assert np.all(np.abs(taus) <= lim) and np.all(np.abs(np.diff(taus, axis=0)) < 0.01 * lim), \
+        (tau_out, hold_out[:3])
     gaps = np.diff([c[0] for c in hold_out])
     limit_rows = [('joint limit: state -> hold answer received', f'{1e3 * (t_rx - t_pub):.2f} ms'),
                   ('HOLD output interval mean / max (period 2 ms)',
@@ -351,8 +381,7 @@ def test_controller_input_faults_limits_estop_watchdog(procs, collector, tmp_pat
     collector.wait_until(lambda: any(not c[1] for c in commands(cmd)[n0:]), 1.0,
                          'the answer in HOLD')
     ans = next(c for c in commands(cmd)[n0:] if not c[1])
-    assert ans[2] == pytest.approx(hold_at(cfg, q0, q0, qd0, 6 * ms, states(sliding)[4][3]),
-                                   rel=1e-12)
+    tau_estop = next(c for c in commands(cmd)[n0:] if c[1])[2]
     assert len(sliding) == 5                                     # the law was not stepped
     estop.publish(Bool(data=False))
     time.sleep(0.05)
@@ -404,6 +433,13 @@ def test_controller_input_faults_limits_estop_watchdog(procs, collector, tmp_pat
     assert procs.stop(ctrl) == 0
     report = ctrl.json_line('controller: done ')
     assert report['restarts'] == 1 and report['estops'] == 1 and report['holds'] >= 3
+    # the emergency stop's HOLD output and the answer in HOLD, from the HOLD as the report
+    # says it began (after the 5 ms state, answered by the law)
+    ev = next(e for e in report['hold_events'] if e['reason'] == 'emergency stop')
+    assert ev['stamp_ns'] == 5 * ms
+    hold, first = hold_start(cfg, ev, q0, qd0, answer_to(cmd, 5 * ms), integral5)
+    assert tau_estop == pytest.approx(first, rel=1e-12), (tau_estop, first)
+    assert ans[2] == pytest.approx(hold.hold_torque(q0, qd0, 6 * ms), rel=1e-12)
     print_table('controller alone (realtime, period 2 ms, test as plant):', limit_rows
                 + estop_rows + [
                     ('stale: last valid state -> HOLD (controller, limit 6 ms)',
@@ -442,8 +478,9 @@ def test_plant_killed_and_restarted(procs, collector, tmp_path, mode):  # noqa: 
         period = 0.004
         cfg = load_preset('paper_asmc', {'loop.mode': 'realtime', 'loop.period': period,
                                          'loop.duration': 2.0})
-        args: list[str] = []
         kill_ns = 800_000_000
+        # the plain deadline of stale_periods periods (not watchdog.realtime_min)
+        args = ['-p', 'controller:watchdog.realtime_min:=0.0']
     else:
         period = 0.001
         # 3 s: the plant must still run when the test has seen t = 1 s (the collector may get
@@ -518,8 +555,10 @@ def test_plant_killed_and_restarted(procs, collector, tmp_path, mode):  # noqa: 
                                  [e['at'] for e in report['hold_events']])
     last = next(s for s in states(js) if s[1] == hold_ev['stamp_ns'] and s[0] < t_restart)
     law_before = [s for s in states(sl) if s[1] <= hold_ev['stamp_ns'] and s[0] < t_restart]
-    tau_want = hold_at(cfg, last[2], last[2], last[3], last[1], law_before[-1][3])
     assert tuple(hold_ev['q']) == last[2]
+    # no state after it: the nominal model's prediction from it (ControllerCore.hold_coast)
+    _, tau_want = hold_start(cfg, hold_ev, last[2], last[3], answer_to(cmd, last[1]),
+                             law_before[-1][3])
     assert tau_hold == pytest.approx(tau_want, rel=1e-12), (tau_hold, tau_want, hold_ev)
 
     # HOLD: when, controller side (the HOLD that was on after the kill, from /diagnostics: a
@@ -754,12 +793,6 @@ def test_estop_and_bad_parameters_mid_run(procs, collector):  # noqa: F811
     collector.wait_until(lambda: any(c[1] and c[0] > t_on for c in commands(cmd)), 1.0,
                          'HOLD output after the emergency stop')
     t_hold, _, tau_hold = next(c for c in commands(cmd) if c[1] and c[0] > t_on)
-    recent = [s for s in states(js) if s[0] <= t_hold][-3:]
-    # hold_output 'pose': held at the pose of the last state before the stop, ∫s frozen
-    integral = [s for s in states(sl) if s[0] < t_hold][-1][3]
-    q_hold = [s[2] for s in recent if tau_hold == pytest.approx(
-        hold_at(cfg, s[2], s[2], s[3], s[1], integral), rel=1e-12)]
-    assert q_hold, (tau_hold, recent)
     lvl, msg, v = wait_status(collector, diags, lambda lvl, msg, v: v.get('estop') == 'True',
                               2.0, 'estop on /diagnostics')
     assert lvl == 2 and msg == 'HOLD: emergency stop' and v['supervisor'] == 'hold'
@@ -796,11 +829,8 @@ def test_estop_and_bad_parameters_mid_run(procs, collector):  # noqa: F811
     t_end = time.monotonic()
     # in HOLD: every state answered with the hold torque of its pose, the law not stepped
     during = [c for c in commands(cmd) if t_hold + 0.01 < c[0] < t_end and not c[1]]
-    poses = [hold_at(cfg, q_hold[-1], s[2], s[3], s[1], integral) for s in states(js)
-             if t_on - 0.02 < s[0] < t_end]
+    in_hold = [s for s in states(js) if t_on - 0.02 < s[0] < t_end]
     assert len(during) > 0.5 * (t_end - t_hold) / period
-    for c in during:
-        assert any(c[2] == pytest.approx(h, rel=1e-12) for h in poses)
     assert not [s for s in states(sl) if t_hold + 0.01 < s[0] < t_end]
     t_off = time.monotonic()
     estop.publish(Bool(data=False))
@@ -813,6 +843,17 @@ def test_estop_and_bad_parameters_mid_run(procs, collector):  # noqa: F811
     assert done['status'] == 'ok'
     assert procs.stop(nodes['controller']) == 0
     report = nodes['controller'].json_line('controller: done ')
+    # the HOLD output at the stop: the nominal model's prediction from the last state (as the
+    # report names it) under its answer, held there ('pose', ∫s frozen); every state in HOLD
+    # answered with the hold torque at that state
+    ev = next(e for e in report['hold_events'] if e['reason'] == 'emergency stop')
+    last = next(s for s in states(js) if s[1] == ev['stamp_ns'])
+    integral = [s for s in states(sl) if s[1] <= ev['stamp_ns']][-1][3]
+    hold, first = hold_start(cfg, ev, last[2], last[3], answer_to(cmd, last[1]), integral)
+    assert tau_hold == pytest.approx(first, rel=1e-12), (tau_hold, first, ev)
+    poses = [hold.hold_torque(s[2], s[3], s[1]) for s in in_hold]
+    for c in during:
+        assert any(c[2] == pytest.approx(h, rel=1e-12) for h in poses), c
     # the first law output after the release, computed here from the frozen ∫s and Ks
     cfg2 = cfg.with_overrides({'controller.kp': [50.0, 50.0, 50.0]})
     q, qd = next((s[2], s[3]) for s in states(js) if s[1] == stamp)
