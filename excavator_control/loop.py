@@ -113,14 +113,30 @@ class ControllerCore:
         self.last_ns = None
         self.hold_pose = None
         self._hold_x = None
-        dur = seconds_ns(self.law.params.resume_blend if blend is None else blend)
-        if dur <= 0:
+        dur_s = self.law.params.resume_blend if blend is None else blend
+        if dur_s <= 0:
             self._blend = None
             return
         self._switch(t_ns)
         p, v, _ = self.sampler.sample(t_ns)
-        self._blend = (t_ns, dur, tuple(a - b for a, b in zip(q, p)),
-                       tuple(a - b for a, b in zip(qd, v)), tuple(q), tuple(qd))
+        d0 = tuple(a - b for a, b in zip(q, p))
+        dv0 = tuple(a - b for a, b in zip(qd, v))
+        dur = seconds_ns(max(dur_s, self.blend_time(d0)))
+        self._blend = (t_ns, dur, d0, dv0, tuple(q), tuple(qd))
+
+    #: the blend's own share of ``velocity_max`` / ``acceleration_max``: the plan and the
+    #: tracking error come on top of it
+    BLEND_SHARE = 0.5
+
+    def blend_time(self, d0: Sequence[float]) -> float:
+        """The shortest blend [s] that moves the reference by ``d0`` with the quintic's
+        peak speed (1.875 |d0| / T) and acceleration (5.774 |d0| / T²) within
+        :attr:`BLEND_SHARE` of ``velocity_max`` and ``acceleration_max``: a controller that
+        starts far from the plan (a late start) brings the arm to it at a bounded speed."""
+        p = self.law.params
+        k = self.BLEND_SHARE
+        return max(max(1.875 * abs(d) / (k * v), math.sqrt(5.774 * abs(d) / (k * a)))
+                   for d, v, a in zip(d0, p.velocity_max, p.acceleration_max))
 
     def resume_blend(self, held_s: float, period: float) -> float:
         """The blend after a HOLD of ``held_s``: ``resume_blend`` at most, 5 times the

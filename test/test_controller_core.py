@@ -105,8 +105,12 @@ def test_start_begins_at_the_measured_state_and_blends_into_the_plan():
     core.start(7 * 10**9, q, qd, 0.5)
     out, ref = core.step(7 * 10**9, q, qd)
     assert ref[0] == q and ref[1] == qd and out.s == (0.0, 0.0, 0.0)
-    _, ref = core.step(7 * 10**9 + 600 * MS, q, qd)          # after the blend: the plan
-    np.testing.assert_array_equal(ref[0], core.sampler.sample(7 * 10**9 + 600 * MS)[0])
+    p0 = core.sampler.sample(7 * 10**9)[0]
+    dur = max(0.5, core.blend_time([a - b for a, b in zip(q, p0)]))
+    assert dur > 0.5                                         # this far: longer than 0.5 s
+    t_end = 7 * 10**9 + int(dur * 1e9) + 1
+    _, ref = core.step(t_end, q, qd)                         # after the blend: the plan
+    np.testing.assert_array_equal(ref[0], core.sampler.sample(t_end)[0])
 
 
 @pytest.mark.parametrize('held,period,want', [(0.006, 0.002, 0.04), (0.05, 0.002, 0.25),
@@ -115,3 +119,19 @@ def test_start_begins_at_the_measured_state_and_blends_into_the_plan():
 def test_the_resume_blend_grows_with_the_hold(held, period, want):
     _, core, _ = _core()
     assert core.resume_blend(held, period) == pytest.approx(want)
+
+
+def test_a_late_start_far_from_the_plan_blends_within_the_speed_limits():
+    """The controller starts 2.7 s into the plan with the arm still at the initial pose:
+    the reference reaches the plan at no more than half of velocity_max / acceleration_max
+    above the plan's own rates (checked on the sampled reference)."""
+    cfg, core, traj = _core()
+    core.set_trajectory(traj)
+    q0, t0 = (0.1, -0.6, -1.2), 2_700 * MS
+    core.start(t0, q0, (0.0, 0.0, 0.0), cfg.controller.start_blend)
+    vmax = np.array(cfg.controller.velocity_max)
+    plan_v = np.abs(traj.velocities).max(axis=0)
+    refs = [core.step(t0 + k * MS, q0, (0.0, 0.0, 0.0))[1] for k in range(0, 6000, 2)]
+    v = np.abs(np.array([r[1] for r in refs])).max(axis=0)
+    assert np.all(v <= plan_v + 0.5 * vmax + 1e-9), (v, plan_v)
+    assert core._blend is None                          # on the plan by the end

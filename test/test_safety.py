@@ -75,12 +75,15 @@ def test_resync_zeroes_the_error_and_blends_back_onto_the_plan(blend: float) -> 
     core.resync(t0, q, qd)
     out, ref = core.step(t0, q, qd)
     assert out.e == (0.0, 0.0, 0.0) and out.s == (0.0, 0.0, 0.0)
-    # halfway the offset is still there, after the blend it is gone
-    half = int(blend * 5e8)
+    # halfway the offset is still there, after the blend it is gone; the blend lasts
+    # resume_blend, or longer where 0.05 rad in that time would be too fast
+    dur = max(blend, core.blend_time((0.05, 0.05, 0.05)))
+    assert dur == blend or blend < 0.34
+    half = int(dur * 5e8)
     _, ref_mid = core.step(t0 + half, q, qd)
     assert abs(ref_mid[0][0] - core.sampler.sample(t0 + half)[0][0]) > 1e-3
-    _, ref_end = core.step(t0 + int(blend * 1e9), q, qd)
-    assert ref_end[0] == core.sampler.sample(t0 + int(blend * 1e9))[0]
+    _, ref_end = core.step(t0 + int(dur * 1e9) + 1, q, qd)
+    assert ref_end[0] == core.sampler.sample(t0 + int(dur * 1e9) + 1)[0]
 
 
 @pytest.mark.parametrize('law, blend', [('smc', 0.3), ('smc', 0.7), ('asmc', 0.3)])
