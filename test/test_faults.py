@@ -898,8 +898,8 @@ def _bag_counts(bag: Path) -> tuple[dict[str, int], int]:
     hold = 0
     with AnyReader([bag], default_typestore=bagio.TYPESTORE) as reader:
         for conn, _, data in reader.messages():
-            counts[conn.topic] = counts.get(conn.topic, 0) + 1
-            if conn.topic == itf.COMMANDS and is_hold_output(bytes(data)):
+            counts[topic_key(conn.topic)] = counts.get(topic_key(conn.topic), 0) + 1
+            if topic_key(conn.topic) == topic_key(itf.COMMANDS) and is_hold_output(bytes(data)):
                 hold += 1
     return counts, hold
 
@@ -944,18 +944,18 @@ def test_signals_clean_exit_bag_readable(procs, tmp_path, sig, order, mode):  # 
     assert 'Traceback' not in ''.join(p.text() for p in nodes.values())
     counts, hold = _bag_counts(tmp_path / 'bag')
     answered = ctrl['answered']
-    assert counts[itf.JOINT_STATES] == plant['states']            # everything up to the fault
-    assert counts[itf.SOIL] == plant['states']
+    assert counts[topic_key(itf.JOINT_STATES)] == plant['states']    # everything up to the fault
+    assert counts[topic_key(itf.SOIL)] == plant['states']
     for topic in (itf.REFERENCE, itf.SLIDING, itf.GAINS):          # nothing half-published
         assert counts[topic] == answered, topic
-    assert counts[itf.COMMANDS] - hold == answered + ctrl['hold_answered']
+    assert counts[topic_key(itf.COMMANDS)] - hold == answered + ctrl['hold_answered']
     assert hold == ctrl['hold_output_published']
     run = load_run(tmp_path / 'bag')
     assert len(run) == answered and np.all(np.isfinite(run.q))
     print_table(f'{signal.Signals(sig).name} of each node ({mode}), in this order:',
                 [(f'{name}: exit {rc}', f'{1e3 * dt:.0f} ms') for name, rc, dt in exits] + [
                     ('bag: states / answered / HOLD outputs',
-                     f'{counts[itf.JOINT_STATES]} / {answered} / {hold}'),
+                     f'{counts[topic_key(itf.JOINT_STATES)]} / {answered} / {hold}'),
                     ('load_run: rows', f'{len(run)}')])
 
 
@@ -1105,21 +1105,29 @@ def header_ns(data: bytes) -> int:
     return sec * NS + nsec
 
 
+def topic_key(topic: str) -> str:
+    """A topic name without its leading '/' (the bag holds the resolved names, the interface
+    table may hold relative ones)."""
+    return topic.lstrip('/')
+
+
 def bag_messages(bag: Path) -> dict[str, list[tuple[int, bytes]]]:
-    """Every message of a bag: topic -> [(log time, CDR)] in the reader's order."""
+    """Every message of a bag: topic (:func:`topic_key`) -> [(log time, CDR)] in the
+    reader's order."""
     from rosbags.highlevel import AnyReader
     from excavator_control import bagio
     out: dict[str, list[tuple[int, bytes]]] = {}
     with AnyReader([bag], default_typestore=bagio.TYPESTORE) as reader:
         for conn, t, data in reader.messages():
-            out.setdefault(conn.topic, []).append((t, bytes(data)))
+            out.setdefault(topic_key(conn.topic), []).append((t, bytes(data)))
     return out
 
 
 def _order_key(topic: str):
-    if topic == itf.COMMANDS:
+    if topic == topic_key(itf.COMMANDS):
         return lambda d: itf.answer_stamp(d)
-    if topic in (itf.JOINT_STATES, itf.REFERENCE, itf.SLIDING, itf.GAINS, itf.SOIL):
+    stamped = (itf.JOINT_STATES, itf.REFERENCE, itf.SLIDING, itf.GAINS, itf.SOIL)
+    if topic in {topic_key(t) for t in stamped}:
         return header_ns
     return None
 
@@ -1142,6 +1150,7 @@ def assert_bag_is_offline(bag: Path, offline: Path, injected: dict[str, list[byt
     per-step topics only up to this stamp (exclusive)."""
     got, want = bag_messages(bag), bag_messages(offline)
     assert set(got) == set(want), (sorted(got), sorted(want))
+    injected = {topic_key(t): v for t, v in injected.items()}
     extra = {'hold_output': 0, 'injected_in_bag': 0}
     for topic, rows in want.items():
         g = [d for _, d in got[topic]]
@@ -1149,7 +1158,7 @@ def assert_bag_is_offline(bag: Path, offline: Path, injected: dict[str, list[byt
             if data in g:
                 g.remove(data)
                 extra['injected_in_bag'] += 1
-        if topic == itf.COMMANDS:
+        if topic == topic_key(itf.COMMANDS):
             extra['hold_output'] += sum(is_hold_output(d) for d in g)
             g = [d for d in g if not is_hold_output(d)]
         w = [d for _, d in rows]
@@ -1280,7 +1289,7 @@ def test_issue13_future_stamps_lockstep(collector, excavator, tmp_path):  # noqa
 
 def _max_abs_command(bag: Path) -> np.ndarray:
     from excavator_control.nodes.common import decode_float64_array
-    tau = [decode_float64_array(d) for _, d in bag_messages(bag)[itf.COMMANDS]]
+    tau = [decode_float64_array(d) for _, d in bag_messages(bag)[topic_key(itf.COMMANDS)]]
     return np.abs(np.array(tau)).max(axis=0)
 
 
@@ -1365,7 +1374,8 @@ def test_issue13_trajectories_refused_and_replaced_from_their_stamp(
     assert_bag_is_offline(run.out / 'bag', offline,
                           {itf.TRAJECTORY: sent}, until_ns=t_new)
     sampler = TrajectorySampler(trajectory_from_msg(new))
-    rows = sorted((header_ns(d), d) for _, d in bag_messages(run.out / 'bag')[itf.REFERENCE])
+    rows = sorted((header_ns(d), d)
+                  for _, d in bag_messages(run.out / 'bag')[topic_key(itf.REFERENCE)])
     after = [(t, decode_joint_state(d)) for t, d in rows if t >= t_new]
     assert len(after) == round((DURATION - 2.0) / cfg.loop.period) + 1
     for t, (_, _, _, p, v, a) in after:
@@ -1466,7 +1476,8 @@ def test_issue13_recorder_sigkill_run_completes(collector, excavator, tmp_path):
     assert rec['states_published'] == plant['states'], rec
     assert_no_traceback(run)
     assert main(['bag', 'recover', str(run.out / 'bag')]) == 0
-    states = sorted(header_ns(d) for _, d in bag_messages(run.out / 'bag')[itf.JOINT_STATES])
+    states = sorted(header_ns(d)
+                    for _, d in bag_messages(run.out / 'bag')[topic_key(itf.JOINT_STATES)])
     period = round(load_preset('paper_smc').loop.period * NS)
     assert states == [k * period for k in range(len(states))], 'not every state up to the split'
     # the splits closed before the kill (split_duration 1 s of log time = plant time)
@@ -1475,7 +1486,7 @@ def test_issue13_recorder_sigkill_run_completes(collector, excavator, tmp_path):
     log, _ = simulate(load_preset('paper_smc', {'loop.duration': DURATION}))
     got = bag_messages(run.out / 'bag')
     q = [p for _, _, _, p, _, _ in sorted((decode_joint_state(d) for _, d in
-                                           got[itf.JOINT_STATES]), key=lambda r: r[:2])]
+                                           got[topic_key(itf.JOINT_STATES)]), key=lambda r: r[:2])]
     np.testing.assert_array_equal(np.array(q), log.q[:len(q)])
     print_table('issue 13 case 6: recorder SIGKILLed at t = 1.5 s (lockstep, paper_smc 3 s):', [
         ('killed at plant time', f'{at / NS:.3f} s'),
@@ -1591,17 +1602,18 @@ def test_issue13_replayed_bag_delivers_the_plan_to_a_late_controller(procs, exca
     QoS recorded in metadata.yaml (``offered_qos_profiles``): a controller started after the
     replayer published everything still gets the plan (reliable + transient_local)."""
     from rosbags.rosbag2 import Reader
+    plan_topic = topic_key(itf.TRAJECTORY)
     run = excavator(*run_args('lockstep', 1.0))
     s = assert_run_ok(run)
     bag = run.out / 'bag'
     with Reader(bag) as reader:
         distro = reader.ros_distro
         assert distro == 'jazzy', distro
-        qos = {c.topic: c.ext.offered_qos_profiles for c in reader.connections}
-        plans = [d for c, _, d in reader.messages() if c.topic == itf.TRAJECTORY]
+        qos = {topic_key(c.topic): c.ext.offered_qos_profiles for c in reader.connections}
+        plans = [d for c, _, d in reader.messages() if topic_key(c.topic) == plan_topic]
     assert all(qos.values()), {t: q for t, q in qos.items() if not q}
-    assert qos[itf.TRAJECTORY][0].durability.name == 'TRANSIENT_LOCAL', qos[itf.TRAJECTORY]
-    assert qos[itf.TRAJECTORY][0].reliability.name == 'RELIABLE', qos[itf.TRAJECTORY]
+    assert qos[plan_topic][0].durability.name == 'TRANSIENT_LOCAL', qos[plan_topic]
+    assert qos[plan_topic][0].reliability.name == 'RELIABLE', qos[plan_topic]
     assert len(plans) == 1
     replay = procs.start('replay', [PYTHON, str(REPLAY), str(bag)])
     t_end = time.monotonic() + 30.0
@@ -1611,7 +1623,8 @@ def test_issue13_replayed_bag_delivers_the_plan_to_a_late_controller(procs, exca
         time.sleep(0.05)
     report = replay.json_line('replay: published ')
     assert report['default_qos'] == [], report
-    assert report['topics'][itf.TRAJECTORY]['qos']['durability'] == 'transient_local'
+    replayed = {topic_key(t): r for t, r in report['topics'].items()}
+    assert replayed[plan_topic]['qos']['durability'] == 'transient_local'
     cfg = load_preset('paper_smc', {'loop.duration': 1.0})
     config, extra = write_params(tmp_path / 'late', cfg, recorders=())
     t0 = time.monotonic()
@@ -1630,7 +1643,7 @@ def test_issue13_replayed_bag_delivers_the_plan_to_a_late_controller(procs, exca
     print_table('issue 13: a recorded bag replayed into a late controller:', [
         ('metadata', f'ros_distro {distro}, QoS for {len(qos)} topics'),
         ('replayed', ', '.join(f"{t} {r['messages']}" for t, r in report['topics'].items())),
-        ('plan QoS', str(report['topics'][itf.TRAJECTORY]['qos'])),
+        ('plan QoS', str(replayed[plan_topic]['qos'])),
         ('controller start -> plan received', f'{t_plan:.2f} s ({n_points} points)'),
         ('run recorded', f"{s['recording']['states_in_bag']} states")])
 

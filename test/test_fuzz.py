@@ -36,15 +36,22 @@ from excavator_control.params import load_preset
 pytestmark = pytest.mark.timeout(180)
 NS = itf.NS_PER_S
 FUZZER = Path(__file__).parent / 'clients' / 'fuzzer.py'
+
+
+def absolute(topic: str) -> str:
+    """The resolved name of a topic of the loop (the nodes run in the root namespace here)."""
+    return '/' + topic.lstrip('/')
+
+
 #: the topics the controller reads
-CONTROLLER_TOPICS = (itf.JOINT_STATES, itf.TRAJECTORY, itf.ESTOP)
+CONTROLLER_TOPICS = tuple(map(absolute, (itf.JOINT_STATES, itf.TRAJECTORY, itf.ESTOP)))
 #: the controller's reasons for rejecting a state (not a plan, not an emergency stop)
 JS_REASONS = ('malformed', 'stamp', 'names', 'lengths', 'non_finite', 'backwards', 'duplicate',
               'stamp_jump', 'error')
 #: what the fuzzer sends by default (every topic a node subscribes to, but /clock and the
 #: recorder's progress: see test_fuzz_progress_and_clock)
-TOPICS = (itf.JOINT_STATES, itf.COMMANDS, itf.TRAJECTORY, itf.ESTOP, itf.REFERENCE,
-          itf.SLIDING, itf.GAINS, itf.SOIL, itf.RUN_CONFIG)
+TOPICS = tuple(map(absolute, (itf.JOINT_STATES, itf.COMMANDS, itf.TRAJECTORY, itf.ESTOP,
+                              itf.REFERENCE, itf.SLIDING, itf.GAINS, itf.SOIL, itf.RUN_CONFIG)))
 
 
 def _progress(plant) -> float:
@@ -62,7 +69,7 @@ def _states_in_bag(bag: Path, names: tuple[str, ...]) -> set[int]:
     from excavator_control.nodes.common import CdrError, decode_joint_state
     out = set()
     with AnyReader([bag], default_typestore=bagio.TYPESTORE) as reader:
-        conns = [c for c in reader.connections if c.topic == itf.JOINT_STATES]
+        conns = [c for c in reader.connections if c.topic == absolute(itf.JOINT_STATES)]
         for _, _, data in reader.messages(connections=conns):
             try:
                 sec, nsec, got, *_ = decode_joint_state(bytes(data))
@@ -83,7 +90,7 @@ def test_fuzz_every_subscribed_topic(procs, tmp_path, mode):  # noqa: F811
         # a realtime plant applies every valid command on its topic (a machine's effort
         # controller does: only lockstep tells the controller's answers from others), so
         # the commands are not fuzzed in realtime
-        topics = tuple(t for t in TOPICS if t != itf.COMMANDS)
+        topics = tuple(t for t in TOPICS if t != absolute(itf.COMMANDS))
         cfg = load_preset('paper_smc', {'loop.mode': 'realtime', 'loop.period': 0.004,
                                         'loop.duration': 8.0})
     config, extra = write_params(tmp_path, cfg, recorders=('recorder',))
@@ -119,10 +126,12 @@ def test_fuzz_every_subscribed_topic(procs, tmp_path, mode):  # noqa: F811
     # in realtime the controller reads /joint_states best effort, newest first (a late state
     # is worth nothing): a state overwritten in its reader's queue never reaches it, so there
     # only the reliable topics are counted against what was sent
-    counted_topics = CONTROLLER_TOPICS if mode == 'lockstep' else (itf.TRAJECTORY, itf.ESTOP)
+    counted_topics = CONTROLLER_TOPICS if mode == 'lockstep' else tuple(
+        map(absolute, (itf.TRAJECTORY, itf.ESTOP)))
     to_controller = sum(invalid[t] for t in counted_topics)
-    assert ctrl['rejected'].get('trajectory', 0) >= invalid[itf.TRAJECTORY], \
-        (ctrl['rejected'], invalid[itf.TRAJECTORY])
+    plan_topic = absolute(itf.TRAJECTORY)
+    assert ctrl['rejected'].get('trajectory', 0) >= invalid[plan_topic], \
+        (ctrl['rejected'], invalid[plan_topic])
     if mode == 'realtime':
         ctrl['rejected_total'] -= sum(n for k, n in ctrl['rejected'].items() if k in JS_REASONS)
     assert ctrl['rejected_total'] >= to_controller, \
@@ -135,9 +144,9 @@ def test_fuzz_every_subscribed_topic(procs, tmp_path, mode):  # noqa: F811
     share = 1.0 if mode == 'lockstep' else 0.9
     assert answered >= share * (plant['states'] - plant['republished']), (ctrl, plant)
     if mode == 'lockstep':
-        sent = stats[itf.COMMANDS]['sent']
+        sent = stats[absolute(itf.COMMANDS)]['sent']
         counted = plant['rejected_total'] + plant['hold_commands'] + plant['ignored']
-        assert counted - ctrl['hold_output_published'] >= sent, (plant, stats[itf.COMMANDS])
+        assert counted - ctrl['hold_output_published'] >= sent, plant
     # the bag opens and holds every state of the plant
     h = round(cfg.loop.period * NS)
     got = _states_in_bag(tmp_path / 'bag', tuple(cfg.controller.joints))
