@@ -23,9 +23,11 @@ class ControllerCore:
 
     Time base: a trajectory stamped 0 starts "now" (the convention of
     joint_trajectory_controller): at :meth:`start` (the first state after activation) or,
-    when one arrives while running, at the last state's stamp. A non-zero stamp is absolute.
-    ``epoch_ns`` is the shift given to a trajectory stamped 0; the nominal soil schedule
-    (``soil.start_time``) is counted from it, so a plan and its dig move together.
+    when one arrives while running, at the last state's stamp. A non-zero stamp is absolute;
+    one that has passed at the first :meth:`start` is moved there too (a late start begins
+    the dig, it does not jump into its middle). ``epoch_ns`` is the shift given to the plan;
+    the nominal soil schedule (``soil.start_time``) is counted from it, so a plan and its dig
+    move together.
     """
 
     def __init__(self, law: SlidingModeController) -> None:
@@ -34,6 +36,7 @@ class ControllerCore:
         self.pending: TrajectorySampler | None = None    # replaces sampler from its start
         self._pending_zero = False                         # pending was stamped 0 ("now")
         self._zero_stamped = False                         # sampler stamped 0, not yet placed
+        self._placed = False                               # start() placed the plan once
         self.epoch_ns = 0
         self.last_ns: int | None = None
         self.hold_pose: tuple | None = None
@@ -80,17 +83,25 @@ class ControllerCore:
                              f'the last state ({ns_seconds(now_ns):.9g} s)')
         self.pending = TrajectorySampler(tr)
 
-    def start(self, t_ns: int, q: Sequence[float], qd: Sequence[float], blend: float) -> None:
-        """Activation on the state ``t_ns`` (realtime): a trajectory stamped 0 starts here,
-        and the reference starts at the measured state, blended into the plan over
-        ``blend`` s (see :meth:`resync`)."""
+    def start(self, t_ns: int, q: Sequence[float], qd: Sequence[float], blend: float) -> int:
+        """Activation on the state ``t_ns`` (realtime): the plan starts here if it was
+        stamped 0 or its start has passed (the first time: a controller that starts late
+        does not jump into the middle of the dig; later activations go on in the plan's
+        time), and the reference starts at the measured state, blended into the plan over
+        ``blend`` s at least (see :meth:`resync`). Returns the shift given to the plan
+        [ns] (0: it keeps its stamp)."""
         if self.sampler is None:
             raise RuntimeError('no trajectory yet')
-        if self._zero_stamped:
+        shift = 0
+        start_ns = self.sampler.traj.start_ns
+        if self._zero_stamped or (not self._placed and start_ns < t_ns):
+            shift = t_ns - start_ns
             self.sampler = TrajectorySampler(self.sampler.traj.shifted(t_ns))
-            self.epoch_ns = t_ns
+            self.epoch_ns += shift
             self._zero_stamped = False
+        self._placed = True
         self.resync(t_ns, q, qd, blend)
+        return shift
 
     def reset(self) -> None:
         self.law.reset()

@@ -135,3 +135,16 @@ def test_a_late_start_far_from_the_plan_blends_within_the_speed_limits():
     v = np.abs(np.array([r[1] for r in refs])).max(axis=0)
     assert np.all(v <= plan_v + 0.5 * vmax + 1e-9), (v, plan_v)
     assert core._blend is None                          # on the plan by the end
+
+
+def test_a_plan_whose_start_has_passed_starts_at_the_first_activation_only():
+    _, core, traj = _core()
+    core.set_trajectory(traj.shifted(1_000 * MS))          # an absolute start at 1 s
+    q = tuple(traj.positions[0])
+    assert core.start(2_700 * MS, q, (0.0, 0.0, 0.0), 0.5) == 1_700 * MS
+    assert core.sampler.traj.start_ns == 2_700 * MS and core.epoch_ns == 1_700 * MS
+    assert core.start(9_000 * MS, q, (0.0, 0.0, 0.0), 0.5) == 0   # re-activation: go on
+    _, later, _ = _core()
+    later.set_trajectory(traj.shifted(5_000 * MS))         # an operator start ahead
+    assert later.start(2_700 * MS, q, (0.0, 0.0, 0.0), 0.5) == 0
+    assert later.sampler.traj.start_ns == 5_000 * MS

@@ -456,15 +456,17 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
             if not self._started and verdict != 'hold':
                 self._started = True
                 if not self.lockstep:     # the plan starts here, from the measured state
-                    core.start(t_ns, q, qd, core.law.params.start_blend)
+                    shift = core.start(t_ns, q, qd, core.law.params.start_blend)
                     restart = False
                     if verdict == 'resume':          # (HOLD before the first state: e-stop)
                         verdict = 'run'
                         self._hold_since = self._hold_tau = None
+                    moved = (f' (moved by {itf.ns_seconds(shift):.6f} s: its start had '
+                             'passed or it was stamped 0)' if shift else '')
                     self.get_logger().info(
                         f'started at t = {itf.ns_seconds(t_ns):.6f} s (machine clock): plan '
-                        f'from {itf.ns_seconds(core.sampler.traj.start_ns):.6f} s, reference '
-                        f'blended from the measured pose over {core.law.params.start_blend:g} s')
+                        f'from {itf.ns_seconds(core.sampler.traj.start_ns):.6f} s{moved}, '
+                        'reference blended from the measured pose')
             if verdict == 'run' and not restart:
                 out, ref = core.step(t_ns, q, qd)
             else:
@@ -672,6 +674,7 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
         old = self.core
         core.sampler, core.pending = old.sampler, old.pending
         core._zero_stamped, core.epoch_ns = old._zero_stamped, old.epoch_ns
+        core._placed = old._placed
         core.last_ns, core.hold_pose = old.last_ns, old.hold_pose
         core._blend = old._blend                  # a resume blend in progress goes on
         st = old.law.state
