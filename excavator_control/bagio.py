@@ -5,6 +5,10 @@ with message definitions embedded from the ROS 2 Jazzy type store, each topic's
 ``offered_qos_profiles`` (:func:`offered_qos`: what the loop's publishers offer, so that a
 replay with the recorded QoS keeps the plan latched) and ``ros_distro: jazzy`` in
 ``metadata.yaml`` (rosbag2 version 9, the form ``ros2 bag`` of Jazzy writes and reads).
+
+Topic names: the bag holds resolved names (``/joint_states``, ``/excavator1/joint_states``);
+:class:`BagWriter` takes the contract's relative names and resolves them in its
+``namespace`` (default ``/``), as a node there would.
 """
 from __future__ import annotations
 
@@ -17,7 +21,8 @@ from rosbags.rosbag2.metadata import (Qos, QosDurability, QosHistory, QosLivelin
                                       QosReliability, QosTime)
 from rosbags.typesys import Stores, get_typestore
 
-from .interfaces import CLOCK, DIAGNOSTICS, RUN_CONFIG, TOPIC_TYPES, TRAJECTORY, split_ns
+from .interfaces import (CLOCK, DIAGNOSTICS, LATCHED, LEGACY_TYPES, TOPIC_TYPES, resolve,
+                         split_namespace, split_ns)
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 _T = TYPESTORE.types
@@ -41,7 +46,7 @@ ROS_DISTRO = 'jazzy'
 
 # -- offered QoS --------------------------------------------------------------------------
 #: topics published latched: reliable + transient_local, depth 1 (nodes.common.LATCHED_QOS)
-LATCHED_TOPICS = (TRAJECTORY, RUN_CONFIG)
+LATCHED_TOPICS = LATCHED
 #: history depth of the other publishers: the per-step streams (nodes.common.STREAM_DEPTH),
 #: /clock (CLOCK_QOS) and /diagnostics (DIAG_QOS); test_bagtools checks them against the nodes
 STREAM_DEPTH = 1000
@@ -51,12 +56,22 @@ OTHER_DEPTHS = {CLOCK: 1, DIAGNOSTICS: 10}
 INFINITE = QosTime(sec=9223372036, nsec=854775807)
 
 
+def relative(topic: str) -> str:
+    """The contract's relative name of a topic resolved in any namespace, else the name."""
+    if topic in OTHER_DEPTHS or not topic.startswith('/'):
+        return topic
+    hit = split_namespace(topic, (*TOPIC_TYPES, *LEGACY_TYPES, CLOCK))
+    return hit[1] if hit is not None else topic
+
+
 def offered_qos(topic: str) -> list[Qos]:
-    """The ``offered_qos_profiles`` of ``topic`` in a bag: the loop's publisher of it (one
-    profile; reliable, transient_local depth 1 for :data:`LATCHED_TOPICS`, else volatile)."""
-    latched = topic in LATCHED_TOPICS
+    """The ``offered_qos_profiles`` of ``topic`` (relative or resolved) in a bag: the loop's
+    publisher of it (one profile; reliable, transient_local depth 1 for
+    :data:`LATCHED_TOPICS`, else volatile)."""
+    rel = relative(topic)
+    latched = rel in LATCHED_TOPICS
     return [Qos(history=QosHistory.KEEP_LAST,
-                depth=1 if latched else OTHER_DEPTHS.get(topic, STREAM_DEPTH),
+                depth=1 if latched else OTHER_DEPTHS.get(rel, STREAM_DEPTH),
                 reliability=QosReliability.RELIABLE,
                 durability=QosDurability.TRANSIENT_LOCAL if latched else QosDurability.VOLATILE,
                 deadline=INFINITE, lifespan=INFINITE, liveliness=QosLiveliness.AUTOMATIC,
@@ -106,19 +121,26 @@ def joint_trajectory(traj: Any) -> Any:
 class BagWriter:
     """A rosbag2 bag of the loop's topics; ``write`` serialises, ``write_raw`` takes CDR.
 
-    Each topic gets :func:`offered_qos` unless ``qos`` gives its profiles. ``metadata.yaml``
-    says ``ros_distro: jazzy`` (rosbags writes its own name there; rewritten at close unless
+    ``topics`` (default: :data:`interfaces.TOPIC_TYPES`) may be relative (resolved in
+    ``namespace``) or absolute; ``write``/``write_raw`` take the same names. Each topic gets
+    :func:`offered_qos` unless ``qos`` gives its profiles. ``metadata.yaml`` says
+    ``ros_distro: jazzy`` (rosbags writes its own name there; rewritten at close unless
     ``distro=False``: the split writer writes the bag's metadata itself)."""
 
     def __init__(self, path: Path | str, storage: str = 'mcap',
                  topics: dict[str, str] | None = None,
-                 qos: dict[str, list[Qos]] | None = None, distro: bool = True) -> None:
+                 qos: dict[str, list[Qos]] | None = None, distro: bool = True,
+                 namespace: str = '/') -> None:
         if storage not in STORAGE:
             raise ValueError(f'storage must be one of {list(STORAGE)}, got {storage!r}')
         self.path = Path(path)
         self._writer = Writer(self.path, version=9, storage_plugin=STORAGE[storage])
-        self._topics = dict(TOPIC_TYPES if topics is None else topics)
-        self._qos = dict(qos or {})
+        self.namespace = namespace
+        given = dict(TOPIC_TYPES if topics is None else topics)
+        #: the name given -> the name in the bag
+        self.names = {t: resolve(t, namespace) for t in given}
+        self._topics = {self.names[t]: m for t, m in given.items()}
+        self._qos = {resolve(t, namespace): v for t, v in (qos or {}).items()}
         self._distro = distro
         self._conns: dict[str, Any] = {}
 
@@ -139,11 +161,12 @@ class BagWriter:
             set_ros_distro(self.path / 'metadata.yaml')
 
     def write(self, topic: str, t_ns: int, msg: Any) -> None:
-        data = TYPESTORE.serialize_cdr(msg, self._topics[topic])
-        self._writer.write(self._conns[topic], t_ns, data)
+        name = self.names.get(topic, topic)
+        data = TYPESTORE.serialize_cdr(msg, self._topics[name])
+        self._writer.write(self._conns[name], t_ns, data)
 
     def write_raw(self, topic: str, t_ns: int, data: bytes) -> None:
-        self._writer.write(self._conns[topic], t_ns, data)
+        self._writer.write(self._conns[self.names.get(topic, topic)], t_ns, data)
 
 
 def set_ros_distro(metadata: Path) -> None:

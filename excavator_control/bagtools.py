@@ -90,7 +90,7 @@ from rosbags.rosbag2.storage_mcap import McapReader
 from rosbags.rosbag2.storage_sqlite3 import Sqlite3Reader
 
 from . import bagio
-from .interfaces import TOPIC_TYPES
+from .interfaces import TOPIC_TYPES, resolve
 from .params import yaml_load
 
 STAGING = '.recording'
@@ -211,7 +211,8 @@ def write_metadata(bag: Path, files: list[FileSummary], storage: str) -> None:
 class SplitBagWriter:
     """A rosbag2 bag written as closed split files of ``split_duration`` seconds each.
 
-    ``write_raw(topic, t_ns, cdr)`` like :class:`bagio.BagWriter`; call :meth:`poll`
+    ``write_raw(topic, t_ns, cdr)`` like :class:`bagio.BagWriter` (relative names resolved in
+    ``namespace``, the bag and :attr:`counts` hold the resolved ones); call :meth:`poll`
     now and then (it closes a split whose wall-clock time is up even when no
     message arrives) and :meth:`close` at the end. ``split_duration <= 0`` means
     one file, closed at the end (then a kill loses everything but what
@@ -221,7 +222,7 @@ class SplitBagWriter:
 
     def __init__(self, path: Path | str, storage: str = 'mcap',
                  topics: Mapping[str, str] | None = None, split_duration: float = 1.0,
-                 wall_clock: Callable[[], float] = time.monotonic) -> None:
+                 wall_clock: Callable[[], float] = time.monotonic, namespace: str = '/') -> None:
         if storage not in SUFFIX:
             raise BagToolError(f'storage must be one of {list(SUFFIX)}, got {storage!r}')
         self.path = Path(path)
@@ -229,7 +230,9 @@ class SplitBagWriter:
             raise BagToolError(f'{self.path} exists and is not an empty directory; '
                                'choose another output')
         self.storage = storage
-        self.topics = dict(TOPIC_TYPES if topics is None else topics)
+        given = dict(TOPIC_TYPES if topics is None else topics)
+        self._names = {t: resolve(t, namespace) for t in given}
+        self.topics = {self._names[t]: m for t, m in given.items()}
         self.split_ns = int(round(split_duration * 1e9)) if split_duration > 0 else 0
         self.split_s = float(split_duration)
         self._clock = wall_clock
@@ -283,8 +286,9 @@ class SplitBagWriter:
             w = self._open_split()
         if self._first_ns < 0:
             self._first_ns = t_ns
-        w.write_raw(topic, t_ns, data)
-        self.counts[topic] += 1
+        name = self._names.get(topic, topic)
+        w.write_raw(name, t_ns, data)
+        self.counts[name] += 1
 
     def poll(self) -> None:
         """Close the open split if its wall-clock time is up."""

@@ -1,7 +1,7 @@
 """``excavator run`` and ``excavator demo``: the nodes as separate processes over DDS.
 
 ``excavator run --preset NAME [--mode lockstep|realtime] [--set key=value ...] [--out DIR]
-[--no-record]``
+[--no-record] [--storage mcap|sqlite3] [--namespace NS]``
 
 1. loads the preset and the overrides and writes ``DIR/config.yaml``
    (:meth:`RunConfig.to_ros_yaml`, the run's single source of truth) and
@@ -15,10 +15,16 @@
    module's ``main`` with those arguments (:func:`fork_node`; ``EXCAVATOR_SPAWN=exec``, or
    a launcher that has other threads or an initialised rclpy, runs the command line as
    it is; ``summary.json`` says which: ``spawn``) — with
-   ``use_sim_time:=true`` in lockstep for the controller (the plant publishes /clock; see
+   ``use_sim_time:=true`` in lockstep for the controller (the plant publishes ``clock``; see
    :data:`SIM_TIME_NODES` for why not the planner); the recorder gets ``-p output:=DIR/bag
-   -p storage:=mcap (``--storage sqlite3``: sqlite3) -p run_config:=DIR/config.yaml
-   -p use_sim_time:=true``;
+   -p storage:=mcap (``--storage sqlite3``: sqlite3) -p use_sim_time:=true`` (the
+   configuration reaches the bag on the controller's and the plant's latched
+   ``controller/config`` and ``plant/config``);
+   ``--namespace NS`` starts every node with ``-r __ns:=/NS -r /clock:=clock`` (the whole loop
+   under ``/NS``, rclpy's sim-time clock on the loop's own ``/NS/clock``), and the nodes read
+   ``DIR/node_config.yaml`` (``config.yaml`` with its node sections under ``/NS/planner``,
+   ... :func:`namespaced_params`) and a namespaced ``nodes.yaml``: a parameter file's node
+   names must be the nodes' full names;
 3. shows a progress bar on the plant's simulated time (read from the plant's stdout),
    waits for the plant to finish and the recorder to have every state, stops every
    process (SIGINT to all, then SIGTERM, then SIGKILL, each after a timeout; the recorder
@@ -38,7 +44,8 @@ waits for it).
 
 DDS stays on this host: ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` unless the caller
 set it, and a ``ROS_DOMAIN_ID`` of its own (101..200 from the process id) unless the
-caller set one; a Fast DDS profile with a short discovery announcement period
+caller set one (two runs with ``--namespace`` and the same ``ROS_DOMAIN_ID`` share one
+domain: two loops side by side); a Fast DDS profile with a short discovery announcement period
 (:data:`FASTDDS_PROFILE`) unless the caller set a profile.
 
 ``excavator demo --out DIR``: paper_smc and paper_asmc in lockstep into ``DIR/paper_smc``
@@ -59,8 +66,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-from .interfaces import TOPIC_TYPES
-from .params import ParameterError, RunConfig, load_preset, parse_set
+from .interfaces import JOINT_STATES, TOPIC_TYPES, normalize_namespace, resolve
+from .params import ParameterError, RunConfig, load_preset, parse_set, yaml_load
 
 NODE_MODULES = {
     'planner': 'excavator_control.nodes.planner',
@@ -191,18 +198,44 @@ def recorder_available() -> bool:
         return False
 
 
+def namespace_args(namespace: str = '') -> list[str]:
+    """``--ros-args`` that move a node into ``namespace`` ('' or '/': none): ``-r __ns:=/NS``
+    and ``-r /clock:=clock``, so that rclpy's sim-time clock follows the loop's own
+    ``/NS/clock`` (the plant publishes ``clock``, relative)."""
+    ns = normalize_namespace(namespace)
+    return [] if ns == '/' else ['-r', f'__ns:={ns}', '-r', '/clock:=clock']
+
+
+def namespaced_params(text: str, namespace: str) -> str:
+    """A ROS 2 parameter file with its node sections renamed to the nodes' full names in
+    ``namespace`` (``controller:`` -> ``/NS/controller:``; ``/**`` stays): rclpy applies a
+    section only to the node of that full name."""
+    import yaml
+    ns = normalize_namespace(namespace)
+    if ns == '/':
+        return text
+    doc = yaml_load(text) or {}
+    out = {(k if k == '/**' else f'{ns}/{str(k).lstrip("/")}'): v for k, v in doc.items()}
+    return (f'# excavator_control: the run\'s parameters for the nodes in {ns} (config.yaml '
+            'with the node sections under their full names)\n'
+            + yaml.safe_dump(out, sort_keys=False, default_flow_style=None))
+
+
 def node_command(name: str, cfg: RunConfig, config: Path, extra: Path, out: Path,
-                 python: str = sys.executable, storage: str = 'mcap') -> list[str]:
-    """The command line of one node process."""
+                 python: str = sys.executable, storage: str = 'mcap',
+                 namespace: str = '') -> list[str]:
+    """The command line of one node process (``config``, ``extra``: the parameter files the
+    node reads, namespaced when ``namespace`` is given: :func:`namespaced_params`)."""
     lockstep = cfg.loop.mode == 'lockstep'
     cmd = [python, '-m', NODE_MODULES[name], '--ros-args']
+    ns = namespace_args(namespace)
     if name == 'recorder':
         # sim time in both modes: the recorder logs unstamped messages (the commands) at the
         # latest header stamp it has taken, before any at its clock's time: plant time too
-        return cmd + ['-r', '__node:=recorder', '-p', f'output:={out / "bag"}', '-p',
-                      f'storage:={storage}', '-p', f'run_config:={config}', '-p',
-                      'use_sim_time:=true']
-    cmd += ['--params-file', str(config), '--params-file', str(extra), '-r', f'__node:={name}']
+        return cmd + ['-r', '__node:=recorder', *ns, '-p', f'output:={out / "bag"}', '-p',
+                      f'storage:={storage}', '-p', 'use_sim_time:=true']
+    cmd += ['--params-file', str(config), '--params-file', str(extra), '-r', f'__node:={name}',
+            *ns]
     if lockstep and name in SIM_TIME_NODES:
         cmd += ['-p', 'use_sim_time:=true']
     return cmd
@@ -560,10 +593,12 @@ class Progress:
 def run_loop(cfg: RunConfig, out: Path, record: bool = True, progress: bool = True,
              timeout: float | None = None, rt_priority: int = 0,
              env: dict[str, str] | None = None, python: str = sys.executable,
-             print_fn: Callable[[str], None] = print, storage: str = 'mcap'
-             ) -> dict[str, Any]:
-    """Run ``cfg`` as four processes; returns the summary (also written to out/summary.json)."""
+             print_fn: Callable[[str], None] = print, storage: str = 'mcap',
+             namespace: str = '') -> dict[str, Any]:
+    """Run ``cfg`` as four processes (in ``namespace``, '' = none); returns the summary
+    (also written to out/summary.json)."""
     from .ros_params import extra_params_yaml
+    ns = normalize_namespace(namespace)
     t0 = time.perf_counter()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -578,7 +613,12 @@ def run_loop(cfg: RunConfig, out: Path, record: bool = True, progress: bool = Tr
     config = out / 'config.yaml'
     config.write_text(cfg.to_ros_yaml())
     extra = out / 'nodes.yaml'
-    extra.write_text(extra_params_yaml(cfg, recorders=('recorder',) if record else ()))
+    extra.write_text(namespaced_params(
+        extra_params_yaml(cfg, recorders=('recorder',) if record else ()), ns))
+    node_config = config
+    if ns != '/':                     # what the nodes read: their sections by full name
+        node_config = out / 'node_config.yaml'
+        node_config.write_text(namespaced_params(config.read_text(), ns))
     env = ros_env(env, logs / 'ros')
     rt_env = dict(env)
     if rt_priority:
@@ -596,7 +636,7 @@ def run_loop(cfg: RunConfig, out: Path, record: bool = True, progress: bool = Tr
     summary: dict[str, Any] = {
         'preset': cfg.preset, 'mode': cfg.loop.mode, 'period': cfg.loop.period,
         'duration': duration, 'out': str(out), 'config': str(config),
-        'bag': str(out / 'bag') if record else None,
+        'bag': str(out / 'bag') if record else None, 'namespace': ns,
         'ros_domain_id': env['ROS_DOMAIN_ID']}
     status = 'error'
     error = ''
@@ -605,17 +645,19 @@ def run_loop(cfg: RunConfig, out: Path, record: bool = True, progress: bool = Tr
     recorder_died: dict[str, Any] | None = None     # the recorder exited while the loop ran
     # lockstep only: a realtime run lasts its duration anyway, and reading splits during it
     # took ~1 % of the steps' deadlines at 1 kHz (96.3 % on time instead of 97.4 %, 3 pairs)
-    scan = RecordingScan(out / 'bag') if record and cfg.loop.mode == 'lockstep' else None
+    scan = (RecordingScan(out / 'bag', ns) if record and cfg.loop.mode == 'lockstep'
+            else None)
     try:
         forked = python == sys.executable and prefork()
         start = fork_node if forked else spawn
         summary['spawn'] = 'fork' if forked else 'exec'
         for name in names:
             e = rt_env if name == 'controller' else env
-            procs.append(start(name, node_command(name, cfg, config, extra, out, python,
-                                                  storage), e,
+            procs.append(start(name, node_command(name, cfg, node_config, extra, out, python,
+                                                  storage, ns), e,
                                logs / f'{name}.log'))
-        plant = start('plant', node_command('plant', cfg, config, extra, out, python), rt_env,
+        plant = start('plant', node_command('plant', cfg, node_config, extra, out, python,
+                                            namespace=ns), rt_env,
                       logs / 'plant.log', capture=True)
         procs.append(plant)
         # for whoever has to clean up after a launcher that was killed (the tests do)
@@ -721,12 +763,12 @@ def run_loop(cfg: RunConfig, out: Path, record: bool = True, progress: bool = Tr
         'recorder_wait_s': plant_done.get('recorder_wait_s'),
     }
     if status == 'ok' and record:
-        m = summary['metrics'] = _metrics(out / 'bag', print_fn, scan)
+        m = summary['metrics'] = _metrics(out / 'bag', print_fn, scan, ns)
         summary['timing']['metrics_s'] = time.perf_counter() - t_stopped
         rec = next((p for p in procs if p.name == 'recorder'), None)
         summary['recording'] = recording_summary(
             out / 'bag', rec, codes.get('recorder'), plant_done.get('states'), recorder_died,
-            m, scan)
+            m, scan, ns)
     (out / 'summary.json').write_text(json.dumps(summary, indent=2, default=str) + '\n')
     return summary
 
@@ -746,20 +788,22 @@ def recorder_states(log: Path) -> int | None:
     return None
 
 
-def bag_states(bag: Path) -> int | None:
-    """/joint_states messages in the bag's closed splits (its metadata.yaml; None if none)."""
-    from .params import yaml_load
+def bag_states(bag: Path, namespace: str = '') -> int | None:
+    """joint_states messages (of the loop in ``namespace``) in the bag's closed splits (its
+    metadata.yaml; None if none)."""
+    topic = resolve(JOINT_STATES, namespace or '/')
     try:
         info = yaml_load((bag / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
         return sum(int(t['message_count']) for t in info['topics_with_message_count']
-                   if t['topic_metadata']['name'] == '/joint_states')
+                   if t['topic_metadata']['name'] == topic)
     except (OSError, KeyError, TypeError, ValueError):
         return None
 
 
 def recording_summary(bag: Path, rec: Proc | None, exit_code: int | None,
                       published: int | None, died: dict[str, Any] | None,
-                      m: dict[str, Any] | None, scan: 'RecordingScan | None') -> dict[str, Any]:
+                      m: dict[str, Any] | None, scan: 'RecordingScan | None',
+                      namespace: str = '') -> dict[str, Any]:
     """``summary.json``'s ``recording``: how much the bag holds, whether the recorder
     lived to the end, and the bad content it counted (its ``recorder: done`` line)."""
     done: dict[str, Any] = {}
@@ -771,7 +815,7 @@ def recording_summary(bag: Path, rec: Proc | None, exit_code: int | None,
                     break
         except (OSError, json.JSONDecodeError):
             pass
-    in_bag = bag_states(bag)
+    in_bag = bag_states(bag, namespace)
     out: dict[str, Any] = {
         'states_published': published, 'states_in_bag': in_bag,
         'states_analysed': m.get('n_states') if m else None,
@@ -810,8 +854,9 @@ class RecordingScan:
     (median of 4 interleaved pairs; before E was computed on all states at once). Any error:
     given up, and the metrics read the whole bag as ``excavator analyze`` does."""
 
-    def __init__(self, bag: Path, every: float = 0.2) -> None:
+    def __init__(self, bag: Path, namespace: str = '', every: float = 0.2) -> None:
         self.bag = bag
+        self.namespace = namespace
         self.every = every
         self.scan: Any = None
         self.failed = False
@@ -831,7 +876,7 @@ class RecordingScan:
         try:
             if self.scan is None:
                 from .analysis import BagScan
-                self.scan = BagScan(self.bag)
+                self.scan = BagScan(self.bag, namespace=self.namespace or None)
             self.scan.poll()
         except Exception:  # noqa: BLE001 - the metrics fall back to reading the bag
             self.failed = True
@@ -851,7 +896,7 @@ class RecordingScan:
 
 
 def _metrics(bag: Path, print_fn: Callable[[str], None],
-             scan: RecordingScan | None = None) -> dict[str, Any] | None:
+             scan: RecordingScan | None = None, namespace: str = '') -> dict[str, Any] | None:
     try:
         from . import analysis
         fn = getattr(analysis, 'metrics_for_bag')
@@ -861,7 +906,7 @@ def _metrics(bag: Path, print_fn: Callable[[str], None],
         run = scan.load() if scan is not None else None
         if run is not None:
             return analysis.metrics(run)
-        return fn(bag)
+        return fn(bag, namespace=namespace or None)
     except Exception as exc:  # noqa: BLE001 - metrics are a bonus; the run itself is done
         print_fn(f'warning: metrics of {bag} failed: {exc}')
         return {'error': str(exc)}
@@ -869,8 +914,9 @@ def _metrics(bag: Path, print_fn: Callable[[str], None],
 
 def format_summary(s: dict[str, Any]) -> str:
     t = s.get('timing', {})
-    lines = [f'{s["preset"]} ({s["mode"]}, period {s["period"]:g} s, {s["duration"]:g} s): '
-             f'{s["status"]}']
+    where = f' in {s["namespace"]}' if s.get('namespace', '/') != '/' else ''
+    lines = [f'{s["preset"]} ({s["mode"]}, period {s["period"]:g} s, {s["duration"]:g} s)'
+             f'{where}: {s["status"]}']
     if s.get('error'):
         lines.append(s['error'])
 
@@ -939,6 +985,9 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument('--no-record', action='store_true', help='do not start the recorder')
     p.add_argument('--storage', choices=('mcap', 'sqlite3'), default='mcap',
                    help="the bag's storage plugin (default mcap)")
+    p.add_argument('--namespace', default='', metavar='NS',
+                   help='run the whole loop in the ROS namespace NS (topics /NS/joint_states, '
+                   '..., its own /NS/clock): several loops on one ROS_DOMAIN_ID side by side')
     p.add_argument('--rt-priority', type=int, default=0, metavar='N',
                    help='realtime mode: run plant and controller with SCHED_FIFO priority N '
                    '(needs the privilege; default 0 = normal scheduling)')
@@ -952,10 +1001,13 @@ def run_run(args: argparse.Namespace) -> int:
     if args.mode:
         overrides['loop.mode'] = args.mode
     cfg = load_preset(args.preset, overrides)
+    ns = normalize_namespace(args.namespace)
     stamp = time.strftime('%Y%m%d-%H%M%S')
-    out = args.out or Path('runs') / f'{cfg.preset}-{cfg.loop.mode}-{stamp}'
+    tag = '' if ns == '/' else '-' + ns.strip('/').replace('/', '-')
+    out = args.out or Path('runs') / f'{cfg.preset}-{cfg.loop.mode}{tag}-{stamp}'
     s = run_loop(cfg, out, record=not args.no_record, progress=not args.no_progress,
-                 timeout=args.timeout, rt_priority=args.rt_priority, storage=args.storage)
+                 timeout=args.timeout, rt_priority=args.rt_priority, storage=args.storage,
+                 namespace=ns)
     print(format_summary(s))
     return exit_status(s)
 

@@ -5,9 +5,15 @@ state k at t_k = k·period is published (and recorded), the controller answers
 it, the plant integrates the command over one period. States k = 0 .. N are
 answered, N = loop.duration / loop.period; the plant steps N times.
 
-``/joint_states`` effort is the torque held over the period that *ended* at the
+``joint_states`` effort is the torque held over the period that *ended* at the
 stamp (zero at the first state): the torque being applied when that state was
 measured.
+
+The bag holds what the nodes publish, with the same names (resolved in ``namespace``, default
+``/``): the per-step topics, the planner's plan and the plan in effect
+(``controller/joint_trajectory``, the same plan: a lockstep controller tracks the plan as it
+comes), and the configuration as the controller and the plant publish it
+(``controller/config``, ``plant/config``; :mod:`excavator_control.config_topics`).
 """
 from __future__ import annotations
 
@@ -18,6 +24,7 @@ import numpy as np
 
 from . import bagio
 from . import interfaces as itf
+from .config_topics import controller_yaml, plant_yaml
 from .loop import (build_controller, build_plan, build_plant, measurement_noise, n_steps,
                    period_ns)
 from .params import RunConfig
@@ -49,8 +56,14 @@ class RunLog:
         return self.t_ns / itf.NS_PER_S
 
 
-def simulate(cfg: RunConfig, plan_: Plan | None = None) -> tuple[RunLog, Plan]:
-    """Run the closed loop of ``cfg``; returns the log and the plan."""
+def simulate(cfg: RunConfig, plan_: Plan | None = None,
+             activate: bool = False) -> tuple[RunLog, Plan]:
+    """Run the closed loop of ``cfg``; returns the log and the plan.
+
+    ``activate``: start the controller on the first state as a realtime controller starts
+    on its first state after activation (``ControllerCore.start``: the reference begins at
+    the measured state and blends into the plan over ``start_blend``); a lockstep controller
+    (the default) tracks the plan from its first point."""
     pl = plan_ if plan_ is not None else build_plan(cfg)
     ctrl = build_controller(cfg.machine, cfg.soil, cfg.planner, cfg.controller)
     ctrl.set_trajectory(pl.trajectory)
@@ -68,6 +81,8 @@ def simulate(cfg: RunConfig, plan_: Plan | None = None) -> tuple[RunLog, Plan]:
             q = (q[0] + float(nq[0]), q[1] + float(nq[1]), q[2] + float(nq[2]))
             qd = (qd[0] + float(nqd[0]), qd[1] + float(nqd[1]), qd[2] + float(nqd[2]))
         applied = plant.applied
+        if activate and k == 0:
+            ctrl.start(t_ns, q, qd, cfg.controller.start_blend)
         out, ref = ctrl.step(t_ns, q, qd)
         f = soil.components(itf.ns_seconds(t_ns)) if soil is not None else (0.0, 0.0, 0.0)
         rows.append((q, qd, applied, out.tau, ref[0], ref[1], ref[2], out.s, out.integral,
@@ -80,12 +95,15 @@ def simulate(cfg: RunConfig, plan_: Plan | None = None) -> tuple[RunLog, Plan]:
 
 
 def write_bag(path: Path | str, cfg: RunConfig, log: RunLog, plan_: Plan,
-              storage: str = 'mcap') -> Path:
-    """Write the run with the topics and types the nodes publish."""
+              storage: str = 'mcap', namespace: str = '/') -> Path:
+    """Write the run with the topics and types the nodes publish (see the module doc)."""
     names = list(log.joints)
-    with bagio.BagWriter(path, storage) as bag:
-        bag.write(itf.RUN_CONFIG, 0, bagio.string(cfg.to_ros_yaml()))
-        bag.write(itf.TRAJECTORY, 0, bagio.joint_trajectory(plan_.trajectory))
+    with bagio.BagWriter(path, storage, namespace=namespace) as bag:
+        bag.write(itf.CONTROLLER_CONFIG, 0, bagio.string(controller_yaml(cfg)))
+        bag.write(itf.PLANT_CONFIG, 0, bagio.string(plant_yaml(cfg.plant)))
+        traj = bagio.joint_trajectory(plan_.trajectory)
+        bag.write(itf.TRAJECTORY, 0, traj)
+        bag.write(itf.CONTROLLER_TRAJECTORY, 0, traj)
         t = log.t_ns
         streams = [
             (itf.JOINT_STATES, bagio.encode_joint_states(t, names, log.q, log.qd, log.effort)),

@@ -1,34 +1,44 @@
-"""Plant node: the simulated excavator (PlantCore) on /joint_states, /plant/soil_force, /clock.
+"""Plant node: the simulated excavator (PlantCore) on joint_states, plant/soil_force, clock.
+
+Topic names are relative (:mod:`excavator_control.interfaces`): in a namespace
+(``--ros-args -r __ns:=/excavator1``) the loop moves with it, ``clock`` too, so two
+lockstep loops on one domain do not share a clock. A node on sim time in that namespace
+remaps rclpy's own ``/clock`` subscription onto it (``-r /clock:=clock``; the launcher
+does).
 
 Parameters: ``machine.*``, ``soil.*``, ``loop.*``, the task as ``planner.*`` (the
 soil force acts along the task line) and
 :class:`~excavator_control.params.PlantParams` without prefix; plus ``sync.wait_for``
-(nodes that must be subscribed to /joint_states before state 0; default
+(nodes that must be subscribed to joint_states before state 0; default
 ``[controller]``; the launcher adds ``recorder``), ``sync.settle``,
 ``sync.republish``, ``sync.recorder_lag`` and ``clock_period``.
 
 Published per state k (t_k = k·period, integer ns; stamp = plant time):
 
-* /clock  rosgraph_msgs/Clock t_k, published just after the state, with state 0, the last
+* clock  rosgraph_msgs/Clock t_k, published just after the state, with state 0, the last
   state and the first state at or after each multiple of ``clock_period`` (0.01 s; 0 = every
   state). In lockstep the controller runs on it (use_sim_time); the loop itself runs on
   header stamps;
-* /joint_states  JointState ``joints``: position θ, velocity θ̇, effort = the torque
+* joint_states  JointState ``joints``: position θ, velocity θ̇, effort = the torque
   held over the period that ended at t_k (zero at k = 0);
-* /plant/soil_force  Vector3Stamped x = F, y = Ft, z = Fn [N] at t_k.
+* plant/soil_force  Vector3Stamped x = F, y = Ft, z = Fn [N] at t_k.
+
+Latched (reliable + transient_local, depth 1): ``plant/config`` std_msgs/String, the plant
+section as a parameter file (:func:`excavator_control.config_topics.plant_yaml`: the plant
+truth the analysis needs for E), at start and after every accepted parameter change.
 
 Start-up (both modes; start order does not matter). A reliable *volatile* reader only
 gets what a writer sends after the *reader* has matched that writer, so each side
 checks what it can see, and the slower side decides:
 
-* the controller subscribes to /joint_states only when it has a trajectory, knows our
-  /joint_states writer and our command reader, has matched every known command reader
+* the controller subscribes to joint_states only when it has a trajectory, knows our
+  joint_states writer and our command reader, has matched every known command reader
   (ours and the recorder's: its ``sync.wait_for``), so its new reader matches our
   writer at once;
 * the plant publishes state 0 only when every node of ``sync.wait_for`` has subscribed
-  to /joint_states, a node of ``sync.wait_for`` publishes commands, our writers and our
+  to joint_states, a node of ``sync.wait_for`` publishes commands, our writers and our
   command reader have matched every endpoint we know of, and all this has held for
-  ``sync.settle`` (0.2 s; the launcher uses 0.1 s). A recorder creates its /joint_states
+  ``sync.settle`` (0.2 s; the launcher uses 0.1 s). A recorder creates its joint_states
   reader last (its command reader last but one), so by then its other readers are known
   here too and our writers' check covers them.
 
@@ -58,7 +68,7 @@ in the same order as :func:`excavator_control.offline.simulate`, so the states
 are bit-identical to the offline run.
 
 ``lockstep`` and recorders: a node of ``sync.wait_for`` that publishes its progress on
-``/<name>/progress`` (std_msgs/UInt64, latched: how many states of every per-step topic it
+``<name>/progress`` (std_msgs/UInt64, latched: how many states of every per-step topic it
 has taken, see the recorder) may lag at most ``sync.recorder_lag`` states (500): the
 answer to state k is held, and state k+1 not published, while k+1 − progress exceeds it.
 So a recorder that falls behind (CPU starved, closing a split) slows the run instead of
@@ -94,7 +104,7 @@ from types import SimpleNamespace
 
 from excavator_control import interfaces as itf
 from excavator_control.loop import build_plant, n_steps, period_ns
-from excavator_control.nodes.common import (CLOCK_QOS, INPUT_QOS, PROGRESS_QOS,
+from excavator_control.nodes.common import (CLOCK_QOS, INPUT_QOS, LATCHED_QOS, PROGRESS_QOS,
                                             RECORDER_LAG_MAX, STREAM_QOS, CdrError, Counter,
                                             SIGNAL_LATENCY_S, Diagnostics, IntervalStats,
                                             LoopNode, decode_answer, make_encoder,
@@ -150,7 +160,7 @@ class PlantNode(LoopNode):
             'this many seconds; realtime: state 0 while no command came (0 = never) [s]'))
         self.recorder_lag = declare_extra(
             self, 'sync.recorder_lag', 500, 'lockstep: states a recorder of sync.wait_for '
-            f'that reports on /<name>/{itf.PROGRESS} may lag before the plant waits for it '
+            f'that reports on <name>/{itf.PROGRESS} may lag before the plant waits for it '
             f'(0 = never wait; at most {RECORDER_LAG_MAX})')
         if not (isinstance(self.recorder_lag, int) and
                 0 <= self.recorder_lag <= RECORDER_LAG_MAX):
@@ -185,6 +195,8 @@ class PlantNode(LoopNode):
         self.js_pub = self.create_publisher(JointState, itf.JOINT_STATES, STREAM_QOS)
         self.soil_pub = self.create_publisher(Vector3Stamped, itf.SOIL, STREAM_QOS)
         self.clock_pub = self.create_publisher(Clock, itf.CLOCK, CLOCK_QOS)
+        from std_msgs.msg import String
+        self.config_pub = self.create_publisher(String, itf.PLANT_CONFIG, LATCHED_QOS)
         self.cmd_sub = self.create_subscription(Float64MultiArray, itf.COMMANDS,
                                                 self._on_command, INPUT_QOS, raw=True)
         # lockstep: recorders that report their progress hold the loop when they lag
@@ -241,6 +253,7 @@ class PlantNode(LoopNode):
         self.diag = Diagnostics(self)
         self.params.enable_updates(self._apply)
         warn_unknown_overrides(self)
+        self._publish_config(v['plant'])
         self.get_logger().info(
             f'{self.mode}: {self.n} steps of {self.h_ns} ns; waiting for '
             f'{list(self.wait_for)} on {itf.JOINT_STATES}')
@@ -253,7 +266,7 @@ class PlantNode(LoopNode):
         data = self._js_enc.encode(t_ns, x[0:3], x[3:6], core.applied)
         self._t_pub = time.perf_counter()
         self.js_pub.publish(data)
-        # /clock after the state: the controller answers the state before it spends a callback
+        # clock after the state: the controller answers the state before it spends a callback
         # on its clock (it controls on header stamps); measured, lockstep without recorder
         # 2660 -> 3250 steps/s (3 interleaved pairs)
         if t_ns >= self._next_clock_ns or self.k >= self.n:
@@ -430,6 +443,14 @@ class PlantNode(LoopNode):
         old = self.core
         core.x, core.t_ns, core.applied = old.x, old.t_ns, old.applied
         self.core = core
+        if 'plant' in new:
+            self._publish_config(vals['plant'])
+
+    def _publish_config(self, plant) -> None:
+        """plant/config: the plant section as a parameter file."""
+        from std_msgs.msg import String
+        from excavator_control.config_topics import plant_yaml
+        self.config_pub.publish(String(data=plant_yaml(plant)))
 
     # -- start-up sync, watchdog, diagnostics -------------------------------------------------
     def _check_sync(self, now: float) -> None:
@@ -572,8 +593,8 @@ class PlantNode(LoopNode):
 
 
 def main(argv: list[str] | None = None) -> int:
-    # SIGINT/SIGTERM between two callbacks only: a state goes out on /joint_states, /clock
-    # and /plant/soil_force or not at all
+    # SIGINT/SIGTERM between two callbacks only: a state goes out on joint_states, clock
+    # and plant/soil_force or not at all
     return run_node(PlantNode, 'plant', argv)
 
 

@@ -1,8 +1,12 @@
 """Analysis: reading bags (alignment, joints by name), metrics against hand-computed values,
 E from the recorded config (and the recorded soil force, or labelled an estimate), the run's
-expected states (missing start, gaps, end), figures/report and ``excavator analyze``."""
+expected states (missing start, gaps, end), figures/report and ``excavator analyze``; the
+configuration as it travels with the loop (controller/config, plant/config), given
+(--config) or absent (what needs the model skipped and named), a run against its
+simulation."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -13,6 +17,7 @@ import pytest
 
 from excavator_control import bagio
 from excavator_control import interfaces as itf
+from excavator_control.config_topics import controller_yaml, plant_yaml
 from excavator_control.analysis import (BagError, BagScan, load_run, metrics, metrics_for_bag,
                                         report)
 from excavator_control.analysis.metrics import (model_error, power_fraction_above,
@@ -28,6 +33,18 @@ from excavator_control.trajectory import JointTrajectoryData
 DT = 0.001
 
 
+def write_config(bag: Any, cfg: RunConfig, form: str = 'topics') -> None:
+    """The configuration as the loop publishes it: controller/config and plant/config
+    ('topics'), the controller's only ('controller'), an older recorder's run/config
+    ('legacy'; the writer needs that topic) or none ('none')."""
+    if form in ('topics', 'controller'):
+        bag.write(itf.CONTROLLER_CONFIG, 0, bagio.string(controller_yaml(cfg)))
+    if form == 'topics':
+        bag.write(itf.PLANT_CONFIG, 0, bagio.string(plant_yaml(cfg.plant)))
+    if form == 'legacy':
+        bag.write(itf.RUN_CONFIG, 0, bagio.string(cfg.to_ros_yaml()))
+
+
 def synthetic_bag(path: Path, n: int = 1000, *, cfg: RunConfig | None = None,
                   q: np.ndarray | None = None, e: np.ndarray | None = None,
                   qd: np.ndarray | None = None, qd_ref: np.ndarray | None = None,
@@ -36,12 +53,13 @@ def synthetic_bag(path: Path, n: int = 1000, *, cfg: RunConfig | None = None,
                   omit: tuple[str, ...] = (), names: dict[str, list[str]] | None = None,
                   drop_commands: int = 0, t_ns: np.ndarray | None = None,
                   soil: np.ndarray | None = None, plan_start_ns: int | None = None,
-                  unanswered: tuple[int, ...] = ()) -> Path:
+                  unanswered: tuple[int, ...] = (), config: str = 'topics') -> Path:
     """A bag of n states every DT (or stamped ``t_ns``) with the loop's topics; e = q_ref - q.
 
     ``soil`` (n, 3): /plant/soil_force F, Ft, Fn per state (NaN rows: no message);
     ``plan_start_ns``: a /planner/joint_trajectory stamped there; ``unanswered``: states
-    recorded on /joint_states only (no controller message)."""
+    recorded on /joint_states only (no controller message); ``config``: how the
+    configuration is recorded (:func:`write_config`)."""
     cfg = cfg or RunConfig(preset='synthetic')
     t_ns = np.arange(n, dtype=np.int64) * itf.seconds_ns(DT) if t_ns is None else t_ns
     zeros = np.zeros((n, 3))
@@ -62,9 +80,8 @@ def synthetic_bag(path: Path, n: int = 1000, *, cfg: RunConfig | None = None,
         vals = [None if c is None else c[i][idx] for c in cols]
         return bagio.joint_state(int(t_ns[i]), order, *vals)
 
-    with bagio.BagWriter(path) as bag:
-        if itf.RUN_CONFIG not in omit:
-            bag.write(itf.RUN_CONFIG, 0, bagio.string(cfg.to_ros_yaml()))
+    with bagio.BagWriter(path, topics={**itf.TOPIC_TYPES, **itf.LEGACY_TYPES}) as bag:
+        write_config(bag, cfg, config)
         if plan_start_ns is not None:
             bag.write(itf.TRAJECTORY, 0, bagio.joint_trajectory(JointTrajectoryData(
                 JOINTS, plan_start_ns, (0, 10**9), np.tile(q[0], (2, 1)), np.zeros((2, 3)),
@@ -240,10 +257,10 @@ def test_ks_final_and_max(tmp_path: Path) -> None:
 
 
 # -- reading: topics, joints, alignment ------------------------------------------------
-@pytest.mark.parametrize('topic', [itf.JOINT_STATES, itf.REFERENCE, itf.RUN_CONFIG])
+@pytest.mark.parametrize('topic', [itf.JOINT_STATES, itf.REFERENCE])
 def test_missing_topic_is_named(tmp_path: Path, topic: str) -> None:
     bag = synthetic_bag(tmp_path / 'b', 10, omit=(topic,))
-    with pytest.raises(BagError, match=f'topic {topic} is missing'):
+    with pytest.raises(BagError, match=f'topic /{topic} is missing'):
         load_run(bag)
 
 
@@ -284,7 +301,7 @@ def test_per_message_joint_order_slow_path(tmp_path: Path) -> None:
     cfg = RunConfig(preset='synthetic')
     path2 = tmp_path / 'c'
     with bagio.BagWriter(path2) as bag:
-        bag.write(itf.RUN_CONFIG, 0, bagio.string(cfg.to_ros_yaml()))
+        write_config(bag, cfg)
         for i in range(n):
             t = i * 1_000_000
             order = list(JOINTS) if i % 2 else list(reversed(JOINTS))
@@ -312,7 +329,7 @@ def test_wire_quirks_padding_garbage_and_stray_bytes(tmp_path: Path) -> None:
         raw[17] = raw[39] = 0x72 if i % 2 else 0x31   # pad bytes after frame_id, 'boom_joint'
         return bytes(raw) + b'\x00' * 8
     with bagio.BagWriter(path) as bag:
-        bag.write(itf.RUN_CONFIG, 0, bagio.string(cfg.to_ros_yaml()))
+        write_config(bag, cfg)
         for i in range(n):
             t = i * 1_000_000
             bag.write_raw(itf.JOINT_STATES, t, wire(bagio.joint_state(t, JOINTS, q[i], q[i]), i))
@@ -337,7 +354,7 @@ def test_states_aligned_by_stamp_not_order(tmp_path: Path) -> None:
     q = _moving_q(n)
     path = tmp_path / 'b'
     with bagio.BagWriter(path) as bag:
-        bag.write(itf.RUN_CONFIG, 0, bagio.string(cfg.to_ros_yaml()))
+        write_config(bag, cfg)
         for i in range(n):
             t = i * 1_000_000
             bag.write(itf.JOINT_STATES, t, bagio.joint_state(t, JOINTS, q[i], q[i], q[i]))
@@ -375,11 +392,13 @@ def test_offline_bag_reads_back_exactly(offline_bag: tuple[Path, Any, RunConfig]
     bag, log, cfg = offline_bag
     run = load_run(bag)
     assert run.joints == log.joints
-    assert run.cfg == cfg
+    assert dataclasses.replace(run.cfg, preset=cfg.preset) == cfg   # the topics name no preset
+    assert run.config_source == '/controller/config' and run.plant_source == '/plant/config'
+    assert run.trajectory_topic == '/controller/joint_trajectory' and run.namespace == '/'
     for f in ('t_ns', 'q', 'qd', 'effort', 'tau', 'q_ref', 'qd_ref', 'qdd_ref', 's', 'integral',
               'switching', 'ks', 'tau_m', 'soil'):
         np.testing.assert_array_equal(getattr(run, f), getattr(log, f), err_msg=f)
-    assert run.tau_alignment == 'index'
+    assert run.tau_alignment == 'answer'              # each answer names its state
     assert run.trajectory is not None and run.trajectory.positions.shape[1] == 3
     m = metrics(run, settle=0.5)
     e = log.q_ref - log.q
@@ -484,7 +503,7 @@ def test_hold_output_is_not_paired_with_states(tmp_path: Path) -> None:
         for conn, t, raw in reader.messages():
             if conn.topic in w._conns:
                 w.write_raw(conn.topic, t, bytes(raw))
-            if conn.topic == itf.COMMANDS and t in (50_000_000, 150_000_000):
+            if conn.topic == itf.resolve(itf.COMMANDS) and t in (50_000_000, 150_000_000):
                 w.write_raw(itf.COMMANDS, t + 1, data)
     held = load_run(out)
     assert held.tau_alignment == 'index'

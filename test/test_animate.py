@@ -15,6 +15,7 @@ from excavator_control import bagio
 from excavator_control import interfaces as itf
 from excavator_control.analysis import load_run
 from excavator_control.analysis import animate as anim
+from excavator_control.config_topics import controller_yaml, plant_yaml
 from excavator_control.cli import main as cli_main
 from excavator_control.offline import simulate
 from excavator_control.params import RunConfig
@@ -38,7 +39,8 @@ def _bag(path: Path, duration: float, *, soil: bool = True, preset: str = 'paper
     if soil:
         streams.insert(1, (itf.SOIL, bagio.encode_vector3_stamped(t, log.soil)))
     with bagio.BagWriter(path) as bag:
-        bag.write(itf.RUN_CONFIG, 0, bagio.string(cfg.to_ros_yaml()))
+        bag.write(itf.CONTROLLER_CONFIG, 0, bagio.string(controller_yaml(cfg)))
+        bag.write(itf.PLANT_CONFIG, 0, bagio.string(plant_yaml(cfg.plant)))
         bag.write(itf.TRAJECTORY, 0, bagio.joint_trajectory(plan.trajectory))
         for i, ti in enumerate(t.tolist()):
             for topic, msgs in streams:
@@ -92,6 +94,7 @@ def test_frame_times() -> None:
             self.cfg = RunConfig()
             self.trajectory = None
             self.cache: dict = {}
+            self.has_config = True
     np.testing.assert_allclose(anim.frame_times([R(7.0)], 0.1), np.arange(71) * 0.1)
     assert len(anim.frame_times([R(0.3), R(0.5)], 0.1)) == 6      # the longest run
     for bad in (0.0, -0.1, math.nan, math.inf):

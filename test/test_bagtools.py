@@ -15,8 +15,9 @@ from excavator_control.bagtools import STAGING, BagToolError, SplitBagWriter, re
 from excavator_control.cli import main as cli_main
 
 JOINTS = ['boom_joint', 'stick_joint', 'bucket_joint']
-TOPICS = {itf.JOINT_STATES: itf.TOPIC_TYPES[itf.JOINT_STATES],
-          itf.COMMANDS: itf.TOPIC_TYPES[itf.COMMANDS]}
+#: the names the bag holds (resolved: the loop in the root namespace)
+JS, CMD = itf.resolve(itf.JOINT_STATES), itf.resolve(itf.COMMANDS)
+TOPICS = {JS: itf.TOPIC_TYPES[itf.JOINT_STATES], CMD: itf.TOPIC_TYPES[itf.COMMANDS]}
 
 
 class FakeClock:
@@ -35,10 +36,10 @@ def messages(n: int, period_ns: int = 10_000_000) -> list[tuple[str, int, bytes]
     for k in range(n):
         t = k * period_ns
         js = bagio.joint_state(t, JOINTS, [float(k), 0.0, 0.0], [0.0] * 3, [0.0] * 3)
-        out.append((itf.JOINT_STATES, t,
+        out.append((JS, t,
                     bytes(bagio.TYPESTORE.serialize_cdr(js, itf.TOPIC_TYPES[itf.JOINT_STATES]))))
         cmd = bagio.float64_array([float(k), 1.0, 2.0])
-        out.append((itf.COMMANDS, t,
+        out.append((CMD, t,
                     bytes(bagio.TYPESTORE.serialize_cdr(cmd, itf.TOPIC_TYPES[itf.COMMANDS]))))
     return out
 
@@ -61,7 +62,7 @@ def test_splits_by_log_time_and_reads_back(tmp_path: Path) -> None:
     assert read_all(tmp_path / 'bag') == msgs
     with Reader(tmp_path / 'bag') as r:
         assert r.message_count == 700
-        assert r.topics[itf.JOINT_STATES].msgcount == 350
+        assert r.topics[JS].msgcount == 350
         assert r.start_time == 0 and r.end_time == 349 * 10_000_000 + 1
 
 
@@ -221,7 +222,7 @@ def _check_qos_and_distro(bag: Path, topics: dict[str, str]) -> None:
     assert set(seen) == set(topics)
     infinite = {'sec': 9223372036, 'nsec': 854775807}
     for topic, profiles in seen.items():
-        latched = topic in (itf.TRAJECTORY, itf.RUN_CONFIG)
+        latched = itf.split_namespace(topic, itf.LATCHED) is not None
         assert profiles == [{
             'history': 'keep_last', 'depth': 1 if latched else 1000, 'reliability': 'reliable',
             'durability': 'transient_local' if latched else 'volatile', 'deadline': infinite,
@@ -231,8 +232,8 @@ def _check_qos_and_distro(bag: Path, topics: dict[str, str]) -> None:
     with Reader(bag) as r:                     # and rosbags reads them back
         for c in r.connections:
             (qos,), = [c.ext.offered_qos_profiles]
-            assert qos.durability.name == ('TRANSIENT_LOCAL' if c.topic in (
-                itf.TRAJECTORY, itf.RUN_CONFIG) else 'VOLATILE')
+            assert qos.durability.name == ('TRANSIENT_LOCAL' if itf.split_namespace(
+                c.topic, itf.LATCHED) is not None else 'VOLATILE')
             assert qos.reliability.name == 'RELIABLE'
 
 
@@ -245,12 +246,18 @@ def test_bags_offer_the_loops_qos_and_say_jazzy(tmp_path: Path) -> None:
     killed = tmp_path / 'killed'
     shutil.copytree(tmp_path / 'bag', killed)
     w.close()
-    _check_qos_and_distro(tmp_path / 'bag', itf.TOPIC_TYPES)
+    resolved = {itf.resolve(t): m for t, m in itf.TOPIC_TYPES.items()}
+    _check_qos_and_distro(tmp_path / 'bag', resolved)
     recover(killed, log=lambda s: None, force=True)
-    _check_qos_and_distro(killed, itf.TOPIC_TYPES)
+    _check_qos_and_distro(killed, resolved)
     with bagio.BagWriter(tmp_path / 'single') as b:
-        b.write(itf.RUN_CONFIG, 0, bagio.string('config'))
-    _check_qos_and_distro(tmp_path / 'single', itf.TOPIC_TYPES)
+        b.write(itf.CONTROLLER_CONFIG, 0, bagio.string('config'))
+    _check_qos_and_distro(tmp_path / 'single', resolved)
+    # in a namespace: the names under it, the same profiles
+    with bagio.BagWriter(tmp_path / 'ns', namespace='excavator1') as b:
+        b.write(itf.PLANT_CONFIG, 0, bagio.string('config'))
+    _check_qos_and_distro(tmp_path / 'ns', {itf.resolve(t, '/excavator1'): m
+                                            for t, m in itf.TOPIC_TYPES.items()})
     # a truncated single file: its salvaged copy keeps the profiles
     msgs = messages(12000, period_ns=1_000_000)
     bag = tmp_path / 'cut'
@@ -273,7 +280,12 @@ def test_qos_in_bags_is_what_the_nodes_offer() -> None:
     from excavator_control.nodes.recorder import LATCHED
     assert set(bagio.LATCHED_TOPICS) == LATCHED
     for topic, profile in ((itf.TRAJECTORY, common.LATCHED_QOS),
-                           (itf.RUN_CONFIG, common.LATCHED_QOS),
+                           (itf.CONTROLLER_TRAJECTORY, common.LATCHED_QOS),
+                           (itf.CONTROLLER_CONFIG, common.LATCHED_QOS),
+                           (itf.PLANT_CONFIG, common.LATCHED_QOS),
+                           ('/excavator1/' + itf.PLANT_CONFIG, common.LATCHED_QOS),
+                           ('/excavator1/' + itf.JOINT_STATES, common.STREAM_QOS),
+                           ('/excavator1/' + itf.CLOCK, common.CLOCK_QOS),
                            (itf.JOINT_STATES, common.STREAM_QOS),
                            (itf.COMMANDS, common.STREAM_QOS),
                            (itf.CLOCK, common.CLOCK_QOS), (itf.DIAGNOSTICS, common.DIAG_QOS)):

@@ -51,7 +51,9 @@ JS_REASONS = ('malformed', 'stamp', 'names', 'lengths', 'non_finite', 'backwards
 #: what the fuzzer sends by default (every topic a node subscribes to, but /clock and the
 #: recorder's progress: see test_fuzz_progress_and_clock)
 TOPICS = tuple(map(absolute, (itf.JOINT_STATES, itf.COMMANDS, itf.TRAJECTORY, itf.ESTOP,
-                              itf.REFERENCE, itf.SLIDING, itf.GAINS, itf.SOIL, itf.RUN_CONFIG)))
+                              itf.REFERENCE, itf.SLIDING, itf.GAINS, itf.SOIL,
+                              itf.CONTROLLER_CONFIG, itf.PLANT_CONFIG,
+                              itf.CONTROLLER_TRAJECTORY)))
 
 
 def _progress(plant) -> float:

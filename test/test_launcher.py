@@ -6,6 +6,7 @@ in this test run's ROS_DOMAIN_ID (see rosfixtures).
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -136,7 +137,11 @@ def test_run_records_bag_equal_to_offline(cli, tmp_path, preset):
     np.testing.assert_array_equal(run.q, log.q)                  # bit-identical
     np.testing.assert_array_equal(run.tau, log.tau)
     np.testing.assert_array_equal(run.ks, log.ks)
-    assert run.tau_alignment == 'index'
+    assert run.tau_alignment == 'answer'
+    # the configuration travelled with the loop: the controller's and the plant's topics
+    assert run.config_source == '/controller/config' and run.plant_source == '/plant/config'
+    assert dataclasses.replace(run.cfg, preset=cfg.preset) == cfg
+    assert run.trajectory_topic == '/controller/joint_trajectory'
     assert s['metrics']['n_states'] == 1501
     # the summary's metrics, read split by split while recording, are excavator analyze's
     from excavator_control.analysis import metrics
@@ -145,6 +150,54 @@ def test_run_records_bag_equal_to_offline(cli, tmp_path, preset):
     # how often the lockstep loop waited for the recorder (plant sync.recorder_lag)
     assert isinstance(s['timing']['recorder_waits'], int)
     assert s['timing']['recorder_waits'] == s['plant']['recorder_waits']
+
+
+@needs_recorder
+def test_run_storage_sqlite3_records_a_bag_that_analyses(cli, tmp_path):
+    """``excavator run --storage sqlite3``: a bag of .db3 splits, every state, analysed by
+    ``excavator analyze`` as the mcap bag would be (the same states, the configuration
+    recorded)."""
+    from excavator_control.analysis import metrics_for_bag
+    out = tmp_path / 'sq'
+    rc, text = cli('run', '--preset', 'paper_smc', '--no-progress', '--out', str(out),
+                   '--storage', 'sqlite3', '--set', 'loop.duration=1.0').wait(90)
+    assert rc == 0, text
+    s = _summary(out)
+    assert s['recording']['complete'], s['recording']
+    files = sorted(p.suffix for p in (out / 'bag').iterdir() if p.name != 'metadata.yaml')
+    assert files and set(files) == {'.db3'}, files
+    m = metrics_for_bag(out / 'bag')
+    assert m['n_states'] == 1001 and m['states']['missing'] == 0
+    assert m['config_source'] == '/controller/config' and m['E_source'] == 'recorded soil force'
+    assert m['tip']['max_error_cm'] is not None and not m['skipped']
+    r = subprocess.run(EXCAVATOR + ['analyze', str(out / 'bag'), '--json'], capture_output=True,
+                       text=True, timeout=60, env=node_env(tmp_path))
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)['per_joint'] == m['per_joint']
+
+
+def test_namespaced_commands_and_parameter_files():
+    """--namespace: every node gets -r __ns:=/NS -r /clock:=clock, the recorder too, and the
+    parameter files' node sections are renamed to the nodes' full names (rclpy applies a
+    section to the node of that name only)."""
+    import yaml
+
+    from excavator_control.launcher import namespaced_params, node_command
+    cfg = load_preset('paper_smc')
+    for name in ('planner', 'controller', 'plant', 'recorder'):
+        cmd = node_command(name, cfg, Path('c.yaml'), Path('n.yaml'), Path('out'),
+                           namespace='excavator1')
+        i = cmd.index('__ns:=/excavator1')
+        assert cmd[i - 1] == '-r' and cmd[i + 1:i + 3] == ['-r', '/clock:=clock'], cmd
+        assert '__ns:=/excavator1' not in node_command(name, cfg, Path('c.yaml'),
+                                                       Path('n.yaml'), Path('out'))
+    doc = yaml.safe_load(namespaced_params(cfg.to_ros_yaml(), '/excavator1/'))
+    assert list(doc) == ['/**', '/excavator1/planner', '/excavator1/controller',
+                         '/excavator1/plant']
+    assert doc['/excavator1/controller'] == yaml.safe_load(cfg.to_ros_yaml())['controller']
+    assert namespaced_params('x: 1\n', '') == 'x: 1\n'
+    with pytest.raises(ValueError, match='namespace .*letters, digits'):
+        namespaced_params(cfg.to_ros_yaml(), '1bad')
 
 
 def test_summary_says_when_the_loop_waited_for_the_recorder():

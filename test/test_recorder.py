@@ -28,6 +28,7 @@ from rosfixtures import node_env
 from excavator_control import bagio
 from excavator_control import interfaces as itf
 from excavator_control.bagtools import STAGING, recover
+from excavator_control.config_topics import controller_yaml
 from excavator_control.params import RunConfig
 
 PUBLISHER = r'''
@@ -45,13 +46,13 @@ rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
 node = rclpy.create_node('test_publisher')
 latched, stream = LATCHED_QOS, STREAM_QOS      # the profiles the nodes publish with
 names = ['boom_joint', 'stick_joint', 'bucket_joint']
-js = node.create_publisher(JointState, '/joint_states', stream)
-ref = node.create_publisher(JointState, '/controller/reference', stream)
-cmd = node.create_publisher(Float64MultiArray, '/effort_controller/commands', stream)
-traj = node.create_publisher(JointTrajectory, '/planner/joint_trajectory', latched)
-conf = node.create_publisher(String, '/run/config', latched)
+js = node.create_publisher(JointState, 'joint_states', stream)
+ref = node.create_publisher(JointState, 'controller/reference', stream)
+cmd = node.create_publisher(Float64MultiArray, 'effort_controller/commands', stream)
+traj = node.create_publisher(JointTrajectory, 'planner/joint_trajectory', latched)
+conf = node.create_publisher(String, 'controller/config', latched)   # as the controller
 progress = []             # the recorder's ~/progress: states taken (states and answers)
-node.create_subscription(UInt64, '/recorder/progress', lambda m: progress.append(m.data),
+node.create_subscription(UInt64, 'recorder/progress', lambda m: progress.append(m.data),
                          PROGRESS_QOS)
 t0 = time.monotonic()
 while any(p.get_subscription_count() < 1 for p in (js, ref, cmd, traj, conf)):
@@ -156,14 +157,11 @@ def _wait_file(path: Path, timeout: float, procs: Processes) -> None:
 def _start(procs: Processes, tmp_path: Path, *, n: int, storage: str = 'mcap',
            split: float = 1.0, wall_stamps: bool = False) -> tuple[subprocess.Popen,
                                                                    subprocess.Popen, Path, str]:
-    cfg_text = RunConfig(preset='recorder_test').to_ros_yaml()
-    cfg_path = tmp_path / 'run.yaml'
-    cfg_path.write_text(cfg_text)
+    cfg_text = controller_yaml(RunConfig(preset='recorder_test'))
     bag = tmp_path / 'bag'
     rec = procs.start('recorder', [
         sys.executable, '-m', 'excavator_control.nodes.recorder', '--ros-args',
-        '-p', f'output:={bag}', '-p', f'storage:={storage}', '-p', f'run_config:={cfg_path}',
-        '-p', f'split_duration:={split}'])
+        '-p', f'output:={bag}', '-p', f'storage:={storage}', '-p', f'split_duration:={split}'])
     script = tmp_path / 'publisher.py'
     script.write_text(PUBLISHER)
     args = {'n': n, 'rate': 1000.0, 'wall_stamps': wall_stamps, 'linger': 0.3,
@@ -189,33 +187,34 @@ def _joint_states(items: list[tuple[int, bytes]]) -> list[tuple[int, int, int]]:
     return res
 
 
+R = itf.resolve           # the names in the bag: the recorder in the root namespace
+
+
 def _check_complete(bag: Path, n: int, cfg_text: str) -> None:
     got = _read(bag)
     assert {k: len(v) for k, v in got.items()} == {
-        itf.JOINT_STATES: n, itf.REFERENCE: n, itf.COMMANDS: n, itf.TRAJECTORY: 1,
-        itf.RUN_CONFIG: 1}
-    js = _joint_states(got[itf.JOINT_STATES])
+        R(itf.JOINT_STATES): n, R(itf.REFERENCE): n, R(itf.COMMANDS): n, R(itf.TRAJECTORY): 1,
+        R(itf.CONTROLLER_CONFIG): 1}
+    js = _joint_states(got[R(itf.JOINT_STATES)])
     assert [k for _, _, k in js] == list(range(n))
     base = js[0][1]
     # valid stamps in the recorder's clock: log time = stamp
     assert all(t == stamp == base + k * 10**6 for t, stamp, k in js)
-    (t_cfg, data), = got[itf.RUN_CONFIG]
+    # the configuration as the controller publishes it (latched), recorded like any topic:
+    # an unstamped message, logged at the latest stamp taken (the clock before any)
+    (t_cfg, data), = got[R(itf.CONTROLLER_CONFIG)]
     assert bagio.TYPESTORE.deserialize_cdr(data, 'std_msgs/msg/String').data == cfg_text
-    # the config is written at the log time of the first message recorded: which one that
-    # is depends on the order the subscriptions are served (trajectory, state, command, or
-    # the publisher's identical /run/config, which is not written twice)
-    others = {t for topic, items in got.items() if topic != itf.RUN_CONFIG for t, _ in items}
-    received = [t for t, _ in got[itf.COMMANDS]]
-    assert t_cfg in others or abs(t_cfg - received[0]) < 30 * 10**9
+    received = [t for t, _ in got[R(itf.COMMANDS)]]
+    assert t_cfg <= received[-1] and abs(t_cfg - received[0]) < 30 * 10**9
     # the answers: logged at the stamp of the state each answers (its answer label), also
     # when a stream's first messages come after the others' (at the start a reader that
     # matched its writer later gets the first tens of ms at the next heartbeat)
     assert received == [stamp for _, stamp, _ in js]
-    (t_traj, data), = got[itf.TRAJECTORY]
+    (t_traj, data), = got[R(itf.TRAJECTORY)]
     traj = bagio.TYPESTORE.deserialize_cdr(data, 'trajectory_msgs/msg/JointTrajectory')
     assert t_traj == traj.header.stamp.sec * 10**9 + traj.header.stamp.nanosec
     cmds = [bagio.TYPESTORE.deserialize_cdr(d, 'std_msgs/msg/Float64MultiArray').data[0]
-            for _, d in got[itf.COMMANDS]]
+            for _, d in got[R(itf.COMMANDS)]]
     assert cmds == [float(k) for k in range(n)]
     assert not (bag / STAGING).exists()
 
@@ -251,18 +250,18 @@ def test_sigkill_loses_at_most_the_open_split(procs: Processes, tmp_path: Path) 
     pub.wait(timeout=10)
     assert (bag / STAGING).is_dir()             # the open split was left behind
     got = _read(bag)                            # readable as it is: every closed split
-    js = _joint_states(got[itf.JOINT_STATES])
+    js = _joint_states(got[R(itf.JOINT_STATES)])
     ks = [k for _, _, k in js]
     assert ks == list(range(len(ks)))           # nothing missing before the loss
     last = max(stamp for _, stamp, _ in js)
     lost_s = (t_kill - last) / 1e9
     print(f'SIGKILL: {len(ks)} joint states kept, last {lost_s:.3f} s before the kill lost')
     assert lost_s <= split + 0.5, procs.log('recorder')
-    assert len(got[itf.RUN_CONFIG]) == 1 and len(got[itf.TRAJECTORY]) == 1
+    assert len(got[R(itf.CONTROLLER_CONFIG)]) == 1 and len(got[R(itf.TRAJECTORY)]) == 1
     recover(bag, log=lambda s: None, force=True)
     assert not (bag / STAGING).exists()
     after = _read(bag)
-    assert _joint_states(after[itf.JOINT_STATES])[:len(js)] == js
+    assert _joint_states(after[R(itf.JOINT_STATES)])[:len(js)] == js
 
 
 def _done(log: str) -> dict:
@@ -283,9 +282,10 @@ def test_header_stamp_and_topics(ros_env: dict[str, str]) -> None:
     data = bytearray(data)
     data[4:12] = b'\xff\xff\xff\xff\xff\xff\xff\xff'      # sec -1, nanosec 2**32 - 1
     assert header_stamp(bytes(data)) == (-1, 2**32 - 1)
-    assert parse_topics(['/joint_states', '/clock', '/x:std_msgs/msg/String']) == {
-        '/joint_states': 'sensor_msgs/msg/JointState', '/clock': 'rosgraph_msgs/msg/Clock',
-        '/x': 'std_msgs/msg/String'}
+    assert parse_topics(['joint_states', '/clock', '/ex1/controller/config',
+                         '/x:std_msgs/msg/String']) == {
+        'joint_states': 'sensor_msgs/msg/JointState', '/clock': 'rosgraph_msgs/msg/Clock',
+        '/ex1/controller/config': 'std_msgs/msg/String', '/x': 'std_msgs/msg/String'}
     with pytest.raises(ValueError, match='not a known topic'):
         parse_topics(['/unknown'])
 
@@ -299,36 +299,36 @@ def test_messages_before_the_bag_opens_are_written_in_order(
     import rclpy
     from rclpy.signals import SignalHandlerOptions
 
-    from excavator_control.nodes import recorder as R
+    from excavator_control.nodes import recorder as Rec
     release = threading.Event()
-    real_import = R._import_bag_modules
+    real_import = Rec._import_bag_modules
 
     def slow_import() -> tuple:
         release.wait(30)
         return real_import()
 
-    monkeypatch.setattr(R, '_import_bag_modules', slow_import)
-    cfg = tmp_path / 'run.yaml'
-    cfg.write_text(RunConfig(preset='pending').to_ros_yaml())
+    monkeypatch.setattr(Rec, '_import_bag_modules', slow_import)
+    text = controller_yaml(RunConfig(preset='pending'))
     bag = tmp_path / 'bag'
     # sim time and no /clock: the recorder's clock stands at 0, the stamps are plant time
-    rclpy.init(args=['--ros-args', '-p', f'output:={bag}', '-p', f'run_config:={cfg}',
-                     '-p', 'use_sim_time:=true'],
+    rclpy.init(args=['--ros-args', '-p', f'output:={bag}', '-p', 'use_sim_time:=true'],
                signal_handler_options=SignalHandlerOptions.NO)
     try:
-        node = R.Recorder()
+        node = Rec.Recorder()
         try:
             cb = {s.topic_name: s.callback for s in node._subs}
 
             def feed(k: int) -> None:
-                cb[itf.REFERENCE](bytes(bagio.TYPESTORE.serialize_cdr(
+                cb[R(itf.REFERENCE)](bytes(bagio.TYPESTORE.serialize_cdr(
                     bagio.joint_state(k * 10**6, ['a'], [float(k)]),
                     'sensor_msgs/msg/JointState')))
-                cb[itf.COMMANDS](bytes(bagio.TYPESTORE.serialize_cdr(
+                cb[R(itf.COMMANDS)](bytes(bagio.TYPESTORE.serialize_cdr(
                     bagio.float64_array([float(k)]), 'std_msgs/msg/Float64MultiArray')))
+            cb[R(itf.CONTROLLER_CONFIG)](bytes(bagio.TYPESTORE.serialize_cdr(
+                bagio.string(text), 'std_msgs/msg/String')))
             for k in range(5):
                 feed(k)
-            assert node.bag is None and len(node._pending) == 10
+            assert node.bag is None and len(node._pending) == 11
             assert not node.poll_bag()
             release.set()
             assert node.poll_bag(wait=30) and not node._pending
@@ -341,13 +341,14 @@ def test_messages_before_the_bag_opens_are_written_in_order(
         rclpy.try_shutdown()
     got = _read(bag)
     stamps = [k * 10**6 for k in range(8)]
-    assert [t for t, _ in got[itf.REFERENCE]] == stamps
-    assert [t for t, _ in got[itf.COMMANDS]] == stamps          # at the latest stamp taken
+    assert [t for t, _ in got[R(itf.REFERENCE)]] == stamps
+    assert [t for t, _ in got[R(itf.COMMANDS)]] == stamps          # at the latest stamp taken
     assert [bagio.TYPESTORE.deserialize_cdr(d, 'std_msgs/msg/Float64MultiArray').data[0]
-            for _, d in got[itf.COMMANDS]] == list(range(8))
-    (t_cfg, data), = got[itf.RUN_CONFIG]
-    assert t_cfg == stamps[0]
-    assert bagio.TYPESTORE.deserialize_cdr(data, 'std_msgs/msg/String').data == cfg.read_text()
+            for _, d in got[R(itf.COMMANDS)]] == list(range(8))
+    # unstamped, taken before any stamp: the clock (sim time without /clock: 0)
+    (t_cfg, data), = got[R(itf.CONTROLLER_CONFIG)]
+    assert t_cfg == 0
+    assert bagio.TYPESTORE.deserialize_cdr(data, 'std_msgs/msg/String').data == text
 
 
 def test_output_not_empty_is_a_clear_error(ros_env: dict[str, str], tmp_path: Path) -> None:
@@ -418,8 +419,8 @@ def test_cdr_check_accepts_the_loops_messages_and_nothing_else() -> None:
         itf.SOIL: bagio.encode_vector3_stamped(t, rows),
         itf.COMMANDS: bagio.encode_answers(t, rows) + [hold_encoder()((1.0, 2.0, 3.0))],
         itf.GAINS: bagio.encode_joint_states(t, names, rows, None, rows),
-        itf.RUN_CONFIG: [bytes(bagio.TYPESTORE.serialize_cdr(bagio.string('a: 1 ü'),
-                                                             'std_msgs/msg/String'))],
+        itf.CONTROLLER_CONFIG: [bytes(bagio.TYPESTORE.serialize_cdr(bagio.string('a: 1 ü'),
+                                                                    'std_msgs/msg/String'))],
     }
     rnd = random.Random(13)
     for topic, msgs in good.items():
@@ -585,18 +586,19 @@ def test_recorder_survives_hostile_content(procs: Processes, tmp_path: Path) -> 
     expected = json.loads((tmp_path / 'done').read_text())
     done = _done(log)
     for topic, counts in expected.items():
-        got = dict(done['issues'].get(topic, {}))
+        name = R(topic)                 # the recorder reports the names it records
+        got = dict(done['issues'].get(name, {}))
         got.pop('backwards', None)      # a good message right after a clamped one may be
         assert got == counts, (topic, done['issues'])
         # every message taken; all but the malformed ones written
-        assert done['written'][topic] == done['taken'][topic] - counts['malformed'], topic
+        assert done['written'][name] == done['taken'][name] - counts['malformed'], topic
     warnings = [x for x in log.splitlines() if 'message(s) with bad content' in x]
     assert 1 <= len(warnings) <= (t_end - t_start) / 1e9 + 2   # at most one line a second
     got = _read(bag)
     for topic, items in got.items():
         times = [t for t, _ in items]
         assert all(t_start - 10**9 <= t <= t_end + 10**9 for t in times), topic
-        ks = [_index(topic, d) for _, d in sorted(items, key=lambda x: x[0])]
+        ks = [_index(topic.lstrip('/'), d) for _, d in sorted(items, key=lambda x: x[0])]
         assert ks == sorted(ks), topic          # log time order = the order they came in
         assert len(items) == done['written'][topic]
     with Reader(bag) as r:
@@ -639,7 +641,7 @@ def test_lockstep_bag_equals_offline_whoever_starts_first(loop_procs: rosfixture
     rec = None
     if recorder == 'first':
         rec = loop_procs.node('recorder', cfg, config, extra)
-        _wait_log(rec, 'recording 8 topics', 30)
+        _wait_log(rec, f'recording {len(itf.RECORDED)} topics', 30)
     nodes = {n: loop_procs.node(n, cfg, config, extra) for n in ('planner', 'controller', 'plant')}
     if rec is None:
         time.sleep(3.0)                               # the loop is up and waits for us
@@ -659,8 +661,8 @@ def test_lockstep_bag_equals_offline_whoever_starts_first(loop_procs: rosfixture
     np.testing.assert_array_equal(run.t_ns, log.t_ns)           # state 0 on, none missing
     np.testing.assert_array_equal(run.q, log.q)
     np.testing.assert_array_equal(run.tau, log.tau)
-    assert run.tau_alignment == 'index'
-    assert done['taken'][itf.SOIL] == n and done['answers'] == n
+    assert run.tau_alignment == 'answer'
+    assert done['taken'][R(itf.SOIL)] == n and done['answers'] == n
 
 
 def _states_taken(proc: rosfixtures.Proc) -> int | None:

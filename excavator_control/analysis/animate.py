@@ -43,7 +43,7 @@ from ..soil import SoilLoad
 from .coverage import run_time
 from .figures import run_name
 from .metrics import tip_error, tip_positions
-from .reader import Run
+from .reader import BagError, Run
 
 FPS = 10.0
 HOLD_S = 1.0
@@ -79,6 +79,10 @@ class _Panel:
 
 
 def _panel(run: Run) -> _Panel:
+    if not run.has_config:
+        raise BagError(f'{run.path}: the animation needs the machine\'s geometry: no '
+                       'configuration recorded (controller/config, run/config); give it with '
+                       '--config FILE')
     m = run.cfg.machine
     q = np.asarray(run.q, dtype=float)
     ok = np.all(np.isfinite(q), axis=1)
@@ -393,13 +397,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help='also write the .mp4 beside the .gif (needs ffmpeg)')
     p.add_argument('--labels', default=None,
                    help='comma-separated labels, one per bag (default: preset names)')
+    p.add_argument('--config', type=Path, default=None, metavar='FILE',
+                   help="the runs' parameter file, for bags without a recorded configuration")
+    p.add_argument('--namespace', default=None, metavar='NS',
+                   help='the loop under /NS (default: the one loop of each bag)')
 
 
 def run(args: argparse.Namespace) -> int:
     from .cli import _labels
     from .report import load_runs
     t0 = time.perf_counter()
-    runs = load_runs(args.bags, _labels(args.labels, len(args.bags)))
+    runs = load_runs(args.bags, _labels(args.labels, len(args.bags)), args.config,
+                     args.namespace)
     paths = animate(runs, args.out, fps=args.fps, step=args.step, hold=args.hold,
                     dpi=args.dpi, mp4=args.mp4)
     for path in paths:

@@ -1,11 +1,20 @@
-"""``excavator analyze BAG… [--out DIR] [--json] [--settle 1.0] [--labels a,b]``.
+"""``excavator analyze BAG… [--out DIR] [--json] [--settle 1.0] [--labels a,b] [--config FILE]
+[--namespace NS] [--against-sim]``.
 
 Without ``--out``: a metrics table on stdout. With ``--out DIR``: the figures,
 ``metrics.json`` and ``report.md`` in DIR. ``--json``: the metrics as JSON on
 stdout instead of the table (an object for one bag, a list for several). Both say how
 many of the run's expected states were analysed, where states are missing (start, gaps,
-end: ``states`` in the JSON) and whether E is from the recorded soil force or a model-based
-estimate (``E_source``).
+end: ``states`` in the JSON), whether E is from the recorded soil force or a model-based
+estimate (``E_source``), where the configuration came from and what was skipped without one
+(``config_source``, ``skipped``) and which loop of the bag was analysed (``namespace``).
+
+``--config FILE``: the run's parameter file (its ``config.yaml``, ``excavator params``
+output) for every bag, in place of the recorded configuration (for a bag that has none, as
+``ros2 bag record`` of a run on a machine without our controller's topics). ``--namespace
+NS``: the loop under ``/NS`` of a bag holding several. ``--against-sim``: each run against
+its simulation (:mod:`.against_sim`): ``against_sim`` in the JSON, its lines in the table,
+the overlay figures and a section in the report.
 """
 from __future__ import annotations
 
@@ -27,6 +36,14 @@ def add_analyze_arguments(p: argparse.ArgumentParser) -> None:
                         "plan's start (default 1)")
     p.add_argument('--labels', default=None,
                    help='comma-separated labels, one per bag (default: preset names)')
+    p.add_argument('--config', type=Path, default=None, metavar='FILE',
+                   help="the runs' parameter file (e.g. the run's config.yaml) in place of the "
+                   'recorded configuration; without either, what needs the model is skipped')
+    p.add_argument('--namespace', default=None, metavar='NS',
+                   help='analyse the loop under /NS (default: the one loop of the bag)')
+    p.add_argument('--against-sim', action='store_true',
+                   help='compare each run with excavator offline of its configuration from '
+                   'its first recorded state (differences as metrics, overlay figures)')
 
 
 def _labels(text: str | None, n: int) -> list[str] | None:
@@ -40,7 +57,7 @@ def _labels(text: str | None, n: int) -> list[str] | None:
 
 def table(results: list[dict]) -> str:
     from .coverage import coverage_lines
-    from .report import PER_JOINT_ROWS, TIP_ROWS, _fmt, e_cell
+    from .report import PER_JOINT_ROWS, TIP_ROWS, _fmt, against_sim_lines, e_cell, skipped_lines
     labels = [m['label'] for m in results]
     w0 = max(len(t) for _, t, _, _ in PER_JOINT_ROWS) + 2
     w = max(12, *(len(x) + 2 for x in labels))
@@ -54,9 +71,16 @@ def table(results: list[dict]) -> str:
             out.append(f'  {title:<{w0 - 2}}' + ''.join(
                 f'{_fmt(m["per_joint"][joint][key], scale, spec):>{w}}' for m in results))
     for m in results:
+        out.append(f'loop ({m["label"]}): namespace {m["namespace"]}, configuration from '
+                   f'{m["config_source"] or "nowhere (none recorded, none given)"}, plant '
+                   f'section from {m["plant_source"] or "nowhere (the configured machine)"}')
         for line in coverage_lines(m['states']):
             out.append(f'states ({m["label"]}): {line}')
         out.append(f'E ({m["label"]}): {e_cell(m)}')
+        for line in skipped_lines(m):
+            out.append(f'skipped ({m["label"]}): {line[len("skipped "):]}')
+        for line in against_sim_lines(m):
+            out.append(f'simulation ({m["label"]}): {line}')
         for note in m['notes']:
             out.append(f'note ({m["label"]}): {note}')
     return '\n'.join(out)
@@ -64,16 +88,22 @@ def table(results: list[dict]) -> str:
 
 def run_analyze(args: argparse.Namespace) -> int:
     from .metrics import metrics
-    from .report import load_runs, write_report
+    from .report import load_runs, with_simulation, write_report
     labels = _labels(args.labels, len(args.bags))
+    if args.config is not None and not args.config.is_file():
+        raise FileNotFoundError(f'--config {args.config}: no such file')
     t0 = time.perf_counter()
     if args.out is not None:
-        path = write_report(args.bags, args.out, labels=labels, settle=args.settle)
+        path = write_report(args.bags, args.out, labels=labels, settle=args.settle,
+                            config=args.config, namespace=args.namespace,
+                            against_sim=args.against_sim)
         results = json.loads((args.out / 'metrics.json').read_text())
         print(f'report written to {path} in {time.perf_counter() - t0:.2f} s', file=sys.stderr)
     else:
-        runs = load_runs(args.bags, labels)
+        runs = load_runs(args.bags, labels, args.config, args.namespace)
         results = [metrics(r, args.settle) for r in runs]
+        if args.against_sim:
+            with_simulation(runs, results)
     if args.json:
         print(json.dumps(results[0] if len(results) == 1 else results, indent=2))
     else:

@@ -3,15 +3,21 @@
 The run's states, by its recorded configuration, are k = 0 .. N (N = round(loop.duration /
 loop.period), as the loop runs them), expected at ``origin + k · loop.period``:
 
-* the plan's start is ``header.stamp`` + the first point's ``time_from_start`` of the last
-  message on ``/planner/joint_trajectory`` (in the clock of the states, the machine's in a
-  realtime run), or ``planner.start_time`` when no usable trajectory was recorded;
+* the plan's start is ``header.stamp`` + the first point's ``time_from_start`` of the plan
+  in effect (the first usable message on ``controller/joint_trajectory``: the plan as the
+  controller placed it, at activation in a realtime run), else of the last message on
+  ``planner/joint_trajectory`` (in the clock of the states, the machine's in a realtime
+  run), or ``planner.start_time`` when no usable trajectory was recorded;
 * ``origin`` = the plan's start − ``planner.start_time`` (the run's t = 0: 0 in a simulated
   run, the plan's start with the default ``planner.start_time`` 0), the run ends at
   ``origin + loop.duration``;
 * if that window does not overlap the analysed states at all (a plan stamped in another
   clock than the states), the run is taken to start at the first analysed state, and a note
-  says so.
+  says so;
+* without a configuration (:attr:`.reader.Run.has_config`) ``loop.period`` is the median step
+  of the states, ``planner.start_time`` is unknown (the run starts at the plan's start if a
+  recorded plan overlaps the states, else at the first analysed state) and the run ends at
+  the last analysed state.
 
 Against that window the analysed states (those with a state *and* the controller's messages,
 :mod:`.reader`) give, all in :func:`coverage`'s dict (JSON-ready, ``metrics()['states']``):
@@ -76,6 +82,10 @@ def time_base(run: Run) -> TimeBase:
         return run.cache['time_base']
     cfg = run.cfg
     h = itf.seconds_ns(cfg.loop.period)
+    if not run.has_config:
+        tb = _time_base_unconfigured(run, h)
+        run.cache['time_base'] = tb
+        return tb
     n = int(round(cfg.loop.duration / cfg.loop.period))
     offset = itf.seconds_ns(cfg.planner.start_time)
     if run.trajectory is not None:
@@ -87,7 +97,7 @@ def time_base(run: Run) -> TimeBase:
     first, last = int(run.t_ns[0]), int(run.t_ns[-1])
     note = ''
     if last < origin or first > end:
-        where = (f'{itf.TRAJECTORY} stamp' if source == 'trajectory'
+        where = (f'{run.trajectory_topic} stamp' if source == 'trajectory'
                  else 'planner.start_time, no trajectory recorded')
         note = (f'the plan\'s start {plan_ns / itf.NS_PER_S:.6g} s ({where}) puts the run at '
                 f'{origin / itf.NS_PER_S:.6g}–{end / itf.NS_PER_S:.6g} s, outside the analysed '
@@ -99,6 +109,20 @@ def time_base(run: Run) -> TimeBase:
     tb = TimeBase(origin, end, plan_ns, h, n + 1, source, note)
     run.cache['time_base'] = tb
     return tb
+
+
+def _time_base_unconfigured(run: Run, h: int) -> TimeBase:
+    """The window of a run without configuration: from the recorded plan's start (when it is
+    among the states) or the first analysed state to the last analysed state."""
+    first, last = int(run.t_ns[0]), int(run.t_ns[-1])
+    note = (f'no configuration: loop.period taken as the median step of the states '
+            f'({h / 1e6:.6g} ms); the run is taken to end at the last analysed state')
+    if run.trajectory is not None and first - h <= run.trajectory.start_ns <= last:
+        origin, source = run.trajectory.start_ns, 'trajectory'
+    else:
+        origin, source = first, 'first state'
+    n = max(0, int(round((last - origin) / h)))
+    return TimeBase(origin, origin + n * h, origin, h, n + 1, source, note)
 
 
 def run_time(run: Run) -> np.ndarray:
@@ -158,6 +182,8 @@ def coverage(run: Run) -> dict[str, Any]:
         'end_s': tb.end_ns / itf.NS_PER_S,
         'plan_start_s': tb.plan_start,
         'plan_start_source': tb.source,
+        'plan_topic': run.trajectory_topic or None,
+        'namespace': run.namespace,
         'expected': tb.expected,
         'recorded': int(len(run.recorded_t_ns)),
         'answered': int(len(run.answered_t_ns)),
@@ -188,13 +214,13 @@ def _span(r: dict[str, Any], origin: float) -> str:
     return f'{r["missing"]} (t = {r["first_s"] - origin:.3f}–{r["last_s"] - origin:.3f} s)'
 
 
-def _why(r: dict[str, Any]) -> str:
+def _why(r: dict[str, Any], ns: str = '/') -> str:
     """What the bag has of the missing states (recorded but not answered, or vice versa)."""
     parts = []
     if r['recorded']:
-        parts.append(f'{r["recorded"]} on {itf.JOINT_STATES}')
+        parts.append(f'{r["recorded"]} on {itf.resolve(itf.JOINT_STATES, ns)}')
     if r['answered']:
-        parts.append(f'{r["answered"]} on {itf.REFERENCE}')
+        parts.append(f'{r["answered"]} on {itf.resolve(itf.REFERENCE, ns)}')
     return f' [{", ".join(parts)}]' if parts else ''
 
 
@@ -204,20 +230,22 @@ def coverage_lines(cov: dict[str, Any], max_ranges: int = 10) -> list[str]:
     the run's, t = stamp − ``origin_s`` (the JSON has the stamps)."""
     pct = 100.0 * cov['fraction_analysed']
     t0 = cov['origin_s']
-    where = {'trajectory': f'the {itf.TRAJECTORY} stamp', 'config': 'planner.start_time',
+    ns = cov.get('namespace', '/')
+    where = {'trajectory': f'the {cov.get("plan_topic") or itf.TRAJECTORY} stamp',
+             'config': 'planner.start_time',
              'first state': 'the first analysed state'}[cov['plan_start_source']]
     lines = [f'analysed {cov["analysed_in_run"]} of the {cov["expected"]} expected states '
              f'({pct:.1f} %; run t = 0–{cov["end_s"] - t0:.3f} s from stamp {t0:.3f} s, every '
              f'{cov["period_s"] * 1e3:g} ms; plan start t = {cov["plan_start_s"] - t0:.3f} s '
-             f'from {where}); in the bag: {cov["recorded"]} states on {itf.JOINT_STATES}, '
-             f'{cov["answered"]} answered on {itf.REFERENCE}, {cov["hold_outputs"]} HOLD '
-             'outputs']
+             f'from {where}); in the bag: {cov["recorded"]} states on '
+             f'{itf.resolve(itf.JOINT_STATES, ns)}, {cov["answered"]} answered on '
+             f'{itf.resolve(itf.REFERENCE, ns)}, {cov["hold_outputs"]} HOLD outputs']
     if cov['missing_at_start']:
         r = cov['missing_at_start']
-        lines.append(f'missing at the start: {_span(r, t0)}{_why(r)}')
+        lines.append(f'missing at the start: {_span(r, t0)}{_why(r, ns)}')
     g = cov['gaps']
     if g['count']:
-        shown = ', '.join(_span(r, t0) + _why(r) for r in g['ranges'][:max_ranges])
+        shown = ', '.join(_span(r, t0) + _why(r, ns) for r in g['ranges'][:max_ranges])
         more = g['count'] - min(g['count'], max_ranges)
         rest = f', and {more} more (all in the JSON)' if more else ''
         lines.append(f'{g["count"]} gap(s) inside the run, {g["missing"]} states in all: '
@@ -225,7 +253,7 @@ def coverage_lines(cov: dict[str, Any], max_ranges: int = 10) -> list[str]:
     if cov['missing_at_end']:
         r = cov['missing_at_end']
         lines.append(f'missing at the end (the recording covers less than the run): '
-                     f'{_span(r, t0)}{_why(r)}')
+                     f'{_span(r, t0)}{_why(r, ns)}')
     if cov['before_run'] or cov['after_run']:
         lines.append(f'also analysed: {cov["before_run"]} state(s) before the run\'s start and '
                      f'{cov["after_run"]} after its end')

@@ -12,6 +12,9 @@ machine's clock); the settling line and the torque zoom are placed from the plan
 
 Uses matplotlib's object API with the Agg canvas (no pyplot, no global state,
 no display needed).
+
+A run without configuration (:attr:`.reader.Run.has_config`) has no E and no tip: its
+panels say so instead of drawing them.
 """
 from __future__ import annotations
 
@@ -86,7 +89,10 @@ def _gapped(run: Run, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def run_name(run: Run) -> str:
-    """The run's label, with its control law unless the label already says it."""
+    """The run's label, with its control law unless the label already says it (or is
+    unknown: no configuration)."""
+    if not run.has_config:
+        return run.label
     law = run.cfg.controller.law.upper()
     return run.label if law in run.label.upper() else f'{run.label} ({law})'
 
@@ -100,7 +106,8 @@ def zoom_window(runs: Sequence[Run], width: float = ZOOM_WIDTH_S) -> tuple[float
     t = run_time(runs[0])
     task = runs[0].cfg.planner
     tb = time_base(runs[0])
-    mid = (tb.plan_start_ns - tb.origin_ns) / itf.NS_PER_S + 0.5 * task.duration
+    dig = task.duration if runs[0].has_config else t[-1] - t[0]
+    mid = (tb.plan_start_ns - tb.origin_ns) / itf.NS_PER_S + 0.5 * dig
     if not (t[0] <= mid <= t[-1] - width):
         mid = 0.5 * (t[0] + t[-1])
     return mid, mid + width
@@ -135,8 +142,8 @@ def fig06_desired(runs: Sequence[Run], path: Path) -> Path:
         ax.grid(True, alpha=0.3)
         ax.legend(loc='best', fontsize=8)
     task = runs[0].cfg.planner
-    fig.suptitle('Desired joint trajectories of the straight-line dig '
-                 f'(slope k = {task.slope:g}; cf. paper Fig. 6)')
+    slope = f'slope k = {task.slope:g}; ' if runs[0].has_config else ''
+    fig.suptitle(f'Desired joint trajectories of the straight-line dig ({slope}cf. paper Fig. 6)')
     return _save(fig, path)
 
 
@@ -259,6 +266,11 @@ def fig_compensation(runs: Sequence[Run], joint: int, path: Path, paper_fig: int
     fig = _figure(9.0, 2.0 + 2.6 * len(runs))
     axes = fig.subplots(len(runs), 1, sharex=True, squeeze=False)[:, 0]
     for i, (ax, run) in enumerate(zip(axes, runs)):
+        if not run.has_config:
+            ax.text(0.5, 0.5, 'E skipped: no configuration (none recorded, none given)',
+                    transform=ax.transAxes, ha='center', va='center', color='0.4')
+            ax.set_title(run_name(run), fontsize=10, loc='left')
+            continue
         E = model_error(run)[:, joint] / 1e3
         if run.switching is not None:
             sw = run.switching[:, joint] / 1e3
@@ -276,9 +288,9 @@ def fig_compensation(runs: Sequence[Run], joint: int, path: Path, paper_fig: int
         ax.grid(True, alpha=0.3)
         ax.legend(loc='upper right', fontsize=8, framealpha=0.9)
     axes[-1].set_xlabel(TIME_LABEL)
-    recorded = [e_source(r) == E_RECORDED for r in runs]
+    recorded = [e_source(r) == E_RECORDED for r in runs if r.has_config]
     title = f'in the {_short(name)} (cf. paper Fig. {paper_fig})'
-    if all(recorded):
+    if recorded and all(recorded):
         fig.suptitle(f'Compensation of the actual error E {title}')
     else:
         where = '' if not any(recorded) else ' where marked'
@@ -312,6 +324,10 @@ def fig_tip(runs: Sequence[Run], path: Path) -> Path:
     ax_p, ax_e = fig.subplots(1, 2, width_ratios=[1.5, 1.0])
     same = _same_reference(runs)
     for i, run in enumerate(runs):
+        if not run.has_config:               # the tip needs the machine's geometry
+            ax_e.plot([], [], color=_color(i), label=f'{run_name(run)}: tip skipped (no '
+                      'configuration)')
+            continue
         actual, desired = tip_positions(run)
         if i == 0 or not same:
             ax_p.plot(desired[:, 0], desired[:, 1], '--', color='k', lw=1.2,
@@ -321,13 +337,15 @@ def fig_tip(runs: Sequence[Run], path: Path) -> Path:
         ax_e.plot(*_gapped(run, tip_error(run) * 100.0), color=_color(i), lw=1.2,
                   label=run_name(run))
     task = runs[0].cfg.planner
-    ax_p.plot([task.start_x, task.end_x], [task.start_z, task.end_z], color='0.6', lw=4,
-              alpha=0.4, solid_capstyle='round', label='task line')
+    if any(r.has_config for r in runs):
+        ax_p.plot([task.start_x, task.end_x], [task.start_z, task.end_z], color='0.6', lw=4,
+                  alpha=0.4, solid_capstyle='round', label='task line')
     ax_p.set_xlabel('x₁ [m]')
     ax_p.set_ylabel('z₁ [m] (up)')
     ax_p.set_title('tip path (circle: start; axes not to scale)')
     ax_p.grid(True, alpha=0.3)
-    ax_p.legend(loc='best', fontsize=8)
+    if ax_p.get_legend_handles_labels()[0]:
+        ax_p.legend(loc='best', fontsize=8)
     ax_e.set_xlabel(TIME_LABEL)
     ax_e.set_ylabel('tip error |K(θ) − K(θd)| [cm]')
     ax_e.set_title('tip position error')

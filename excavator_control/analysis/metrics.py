@@ -52,6 +52,15 @@ The true soil torque τ_L depends on what the bag holds (:func:`e_source`):
   truth (``E_source: 'model estimate'``).
 
 Values that cannot be computed (topic not recorded) are ``None``.
+
+Without a configuration (none recorded, none given: :attr:`.reader.Run.has_config`) the
+metrics that need the model are skipped — E and what compares with it (the machine's
+dynamics), the tip (the machine's geometry) — and ``skipped`` lists each with the reason
+(``[{'metrics': [...], 'reason': ...}]``, also in the report and the text table); what needs
+no model is reported as always: tracking errors, torques, chattering, Ks, the timing and the
+states (counted with the median step as the period, the run ending at the last state).
+``config_source`` and ``plant_source`` say where the configuration and its plant section
+came from, ``namespace`` which loop of the bag was analysed.
 """
 from __future__ import annotations
 
@@ -163,11 +172,14 @@ def e_label(run: Run) -> str:
 
 def e_note(run: Run) -> str:
     """One sentence on what E of ``run`` is computed from."""
+    plant = (f'the plant section of {run.plant_source}' if run.plant_source else
+             'no plant section (the plant taken to be the configured machine)')
     if e_source(run) == E_RECORDED:
-        return (f'E from the recorded configuration (plant section) and the soil force '
-                f'recorded on {itf.SOIL} (a run of the simulated plant)')
-    return (f'E is a {ESTIMATE_LABEL}: {itf.SOIL} is not recorded (a bridge or a real '
-            'machine), so E is computed from the configured plant model and soil schedule')
+        return (f'E from the configuration ({run.config_source}; {plant}) and the soil force '
+                f'recorded on {run.topic(itf.SOIL)} (a run of the simulated plant)')
+    return (f'E is a {ESTIMATE_LABEL}: {run.topic(itf.SOIL)} is not recorded (a bridge or a '
+            f'real machine), so E is computed from the configured plant model ({plant}) and '
+            'soil schedule')
 
 
 def soil_torques_of_force(load: SoilLoad, q: np.ndarray, ft: np.ndarray,
@@ -254,12 +266,35 @@ def _clean(v: Any) -> Any:
     return v
 
 
+#: what is skipped without a configuration, and why
+E_KEYS = ('E_rms_Nm', 'switching_E_corr', 'switching_E_rms_diff_Nm')
+TIP_KEYS = ('max_error_cm', 'max_error_settled_cm', 'rms_error_cm')
+NO_MODEL = ('no configuration (none recorded: no controller/config or run/config in the bag; '
+            'none given: excavator analyze --config FILE)')
+
+
+def skipped(run: Run) -> list[dict[str, Any]]:
+    """The metrics that cannot be computed for ``run`` and why (empty with a configuration)."""
+    if run.has_config:
+        return []
+    return [
+        {'metrics': list(E_KEYS), 'reason': f'{NO_MODEL}: E needs the machine\'s and the '
+         'nominal model\'s dynamics, the soil schedule and the gains (lambda)'},
+        {'metrics': [f'tip.{k}' for k in TIP_KEYS], 'reason': f'{NO_MODEL}: the tip needs the '
+         'machine\'s geometry (machine section)'},
+        {'metrics': ['states.expected', 'states.missing_at_end'], 'reason': f'{NO_MODEL}: '
+         'loop.period and loop.duration unknown: the states are counted with their median '
+         'step, and the run is taken to end at its last analysed state'},
+    ]
+
+
 def metrics(run: Run, settle: float = 1.0) -> dict[str, Any]:
     """All metrics of one run as a JSON-ready dict (see the module docstring)."""
     t = run.t
     e = tracking_error(run)
     late = settled_mask(run, settle)
     per: dict[str, dict[str, Any]] = {j: {} for j in run.joints}
+    model = run.has_config
 
     def put(key: str, values: np.ndarray | None) -> None:
         for i, j in enumerate(run.joints):
@@ -279,10 +314,10 @@ def metrics(run: Run, settle: float = 1.0) -> dict[str, Any]:
     else:
         for k in ('torque_peak_Nm', 'torque_tv_rate_Nm_per_s', 'torque_power_above_20hz'):
             put(k, None)
-    E = model_error(run)
+    E = model_error(run) if model else np.full((len(run), len(run.joints)), np.nan)
     known = np.all(np.isfinite(E), axis=1)
     put('E_rms_Nm', rms(E[known]) if known.any() else None)
-    if run.switching is not None:
+    if run.switching is not None and model:
         both = known & np.all(np.isfinite(run.switching), axis=1)
         put('switching_E_corr', correlation(run.switching[both], E[both]) if both.any()
             else None)
@@ -297,17 +332,26 @@ def metrics(run: Run, settle: float = 1.0) -> dict[str, Any]:
     else:
         put('ks_final_Nm', None)
         put('ks_max_Nm', None)
-    te = tip_error(run) * 100.0
     cov = coverage(run)
     notes = list(run.notes)
-    if not known.all():
-        notes.append(f'E unknown at {int((~known).sum())} state(s) (no usable {itf.SOIL} '
-                     'message): left out of the E metrics')
+    if model and not known.all():
+        notes.append(f'E unknown at {int((~known).sum())} state(s) (no usable '
+                     f'{run.topic(itf.SOIL)} message): left out of the E metrics')
+    if model:
+        te = tip_error(run) * 100.0
+        tip_m = {'max_error_cm': _clean(np.max(te)),
+                 'max_error_settled_cm': _clean(np.max(te[late])) if late.any() else None,
+                 'rms_error_cm': _clean(np.sqrt(np.mean(te ** 2)))}
+    else:
+        tip_m = {k: None for k in TIP_KEYS}
     return {
         'bag': str(run.path),
         'label': run.label,
+        'namespace': run.namespace,
+        'config_source': run.config_source or None,
+        'plant_source': run.plant_source or None,
         'preset': run.cfg.preset,
-        'law': run.cfg.controller.law,
+        'law': run.cfg.controller.law if model else None,
         'joints': list(run.joints),
         'n_states': int(len(run)),
         'duration_s': _clean(t[-1] - t[0]),
@@ -315,12 +359,11 @@ def metrics(run: Run, settle: float = 1.0) -> dict[str, Any]:
         'settle_s': float(settle),
         'settle_from_s': cov['plan_start_s'],
         'states': cov,
-        'E_source': e_source(run),
-        'E_note': e_note(run),
+        'E_source': e_source(run) if model else None,
+        'E_note': e_note(run) if model else 'E skipped: ' + NO_MODEL,
         'torque_alignment': run.tau_alignment or None,
         'per_joint': per,
-        'tip': {'max_error_cm': _clean(np.max(te)),
-                'max_error_settled_cm': _clean(np.max(te[late])) if late.any() else None,
-                'rms_error_cm': _clean(np.sqrt(np.mean(te ** 2)))},
+        'tip': tip_m,
+        'skipped': skipped(run),
         'notes': notes,
     }

@@ -1,25 +1,46 @@
 """Read a recorded run (offline or DDS bag) into arrays: :func:`load_run` -> :class:`Run`.
 
-Only ``rosbags`` (no rclpy). Alignment is by ``header.stamp``, never by log time:
+Only ``rosbags`` (no rclpy). Any recording of the loop: our recorder's, ``ros2 bag record``'s
+(log times = reception times, other topics too, any split into storage files), an offline
+run's.
 
-* the states are the stamps present on ``/joint_states`` *and* ``/controller/reference``
-  (and on ``/controller/sliding`` and ``/controller/gains`` when those were
+Topics are found by their relative names (:mod:`excavator_control.interfaces`) under one
+namespace: the bag holds resolved names (``/joint_states``, ``/excavator1/joint_states``);
+the loop is the namespace with ``joint_states`` and ``controller/reference`` (``namespace``
+chooses when the bag holds several loops; :attr:`Run.namespace` says which).
+
+The configuration (:attr:`Run.config_source`), in this order: the file given as ``config``
+(``excavator analyze --config FILE``); the controller's latched ``controller/config`` with
+the simulated plant's ``plant/config`` (:mod:`excavator_control.config_topics`; the first
+message of each); ``run/config`` of bags from older recorders; else none: then the joints are
+the names on ``controller/reference``, ``loop.period`` the median step of the states, and
+everything that needs the model is skipped (:func:`.metrics.metrics` says what and why).
+Without a plant section (a machine's bag has no ``plant/config``) the plant is taken to be the
+configured machine (:attr:`Run.plant_source`).
+
+Alignment is by ``header.stamp``, never by log time:
+
+* the states are the stamps present on ``joint_states`` *and* ``controller/reference``
+  (and on ``controller/sliding`` and ``controller/gains`` when those were
   recorded) — a state the controller did not answer, or a message lost,
   drops that state from the analysis;
-* ``/effort_controller/commands`` has no header: the k-th command answers the
-  k-th reference (the controller publishes reference, sliding, gains and command
-  for each state, in that order); if the counts differ, each command is given
-  to the latest reference stamped at or before its log time
-  (:attr:`Run.tau_alignment` says which was used);
-* ``/plant/soil_force`` is matched by stamp (NaN where missing); it is published by our
+* ``effort_controller/commands`` has no header: each answer is paired with the state its
+  answer label names (:func:`interfaces.answer_stamp`; ``tau_alignment`` 'answer'); commands
+  without a label (another controller's) are paired by count: the k-th command answers the
+  k-th reference (the controller publishes reference, sliding, gains and command for each
+  state, in that order; 'index'), or if the counts differ, each command is given to the
+  latest reference stamped at or before its log time ('log_time');
+* ``plant/soil_force`` is matched by stamp (NaN where missing); it is published by our
   simulated plant only, so its presence is what tells a simulated run (plant truth in the
   bag) from a machine's (:func:`.metrics.model_error`);
 * the stamps of every recorded state and of every reference are kept
   (:attr:`Run.recorded_t_ns`, :attr:`Run.answered_t_ns`) and the plan's start is read from
-  ``/planner/joint_trajectory``, so that :mod:`.coverage` can say which of the run's states
+  the plan in effect (the first usable message of ``controller/joint_trajectory``: the plan as
+  the controller placed it, at activation in realtime), else the last of
+  ``planner/joint_trajectory``, so that :mod:`.coverage` can say which of the run's states
   are missing and where;
-* joints are matched by name to ``controller.joints`` of the recorded
-  configuration (``/run/config``), so a topic may list them in any order.
+* joints are matched by name to ``controller.joints`` of the configuration, so a topic may
+  list them in any order.
 
 Decoding: messages of a topic that all have the same layout (same byte length
 and the same joint names — always so for the loop's topics) are decoded at
@@ -40,8 +61,13 @@ import yaml
 from .. import interfaces as itf
 from ..params import ParameterError, RunConfig, overrides_from_ros_yaml, yaml_load
 
-REQUIRED = (itf.JOINT_STATES, itf.REFERENCE, itf.RUN_CONFIG)
-OPTIONAL = (itf.COMMANDS, itf.SLIDING, itf.GAINS, itf.SOIL, itf.TRAJECTORY)
+REQUIRED = (itf.JOINT_STATES, itf.REFERENCE)
+OPTIONAL = (itf.COMMANDS, itf.SLIDING, itf.GAINS, itf.SOIL, itf.TRAJECTORY,
+            itf.CONTROLLER_TRAJECTORY, itf.CONTROLLER_CONFIG, itf.PLANT_CONFIG, itf.RUN_CONFIG)
+#: every topic the analysis reads (relative names)
+WANTED = REQUIRED + OPTIONAL
+#: :attr:`Run.config_source` when the bag holds no configuration and none was given
+NO_CONFIG = ''
 
 
 class BagError(ValueError):
@@ -64,9 +90,13 @@ class Run:
 
     ``tau``, ``s``, ``integral``, ``switching``, ``ks``, ``tau_m`` and ``soil`` are
     ``None`` when their topic was not recorded; rows without a matching message are NaN.
-    ``recorded_t_ns`` and ``answered_t_ns`` are the distinct stamps of ``/joint_states`` and
-    of ``/controller/reference`` (sorted), ``hold_outputs`` the number of HOLD outputs on
-    the command topic and ``trajectories`` the number of trajectory messages.
+    ``recorded_t_ns`` and ``answered_t_ns`` are the distinct stamps of ``joint_states`` and
+    of ``controller/reference`` (sorted), ``hold_outputs`` the number of HOLD outputs on
+    the command topic and ``trajectories`` the number of trajectory messages (of
+    ``trajectory_topic``, where the plan came from). ``config_source`` says where ``cfg``
+    came from (:data:`NO_CONFIG`: nowhere; then ``cfg`` holds only the joints and the
+    period seen in the bag, see :attr:`has_config`), ``plant_source`` where its plant
+    section came from ('' = the dataclass default); ``namespace`` is the loop's.
     """
 
     path: Path
@@ -96,6 +126,20 @@ class Run:
     label: str = ''
     notes: list[str] = field(default_factory=list)
     cache: dict[str, Any] = field(default_factory=dict, repr=False)
+    config_source: str = NO_CONFIG
+    plant_source: str = ''
+    namespace: str = '/'
+    trajectory_topic: str = ''
+    configs: int = 0               # messages on the configuration topic used
+
+    @property
+    def has_config(self) -> bool:
+        """True if the run's configuration is known (recorded or given)."""
+        return self.config_source != NO_CONFIG
+
+    def topic(self, name: str) -> str:
+        """The resolved name of relative ``name`` in the run's namespace."""
+        return itf.resolve(name, self.namespace)
 
     @property
     def t(self) -> np.ndarray:
@@ -284,6 +328,62 @@ def _float64_arrays(tp: _Topic, deser: Any, width: int) -> np.ndarray:
     return out
 
 
+def _answer_layout(b0: bytes, width: int) -> tuple[int, int] | None:
+    """(digits offset, data offset) of a little-endian answer (one dimension, its label an
+    answer label, ``width`` values), else None."""
+    if len(b0) < 16 or b0[1] != 1 or itf.answer_stamp(b0) is None:
+        return None
+    if _U32.unpack_from(b0, 4)[0] != 1:
+        return None
+    n = _U32.unpack_from(b0, 8)[0]                       # label length with its NUL
+    digits = 12 + len(itf.ANSWER_PREFIX)
+    o = _align(12 + n, 4) + 12                           # size, stride, data_offset
+    if o + 4 > len(b0) or _U32.unpack_from(b0, o)[0] != width:
+        return None
+    do = _align(o + 4, 8)
+    return (digits, do) if len(b0) >= do + 8 * width else None
+
+
+def _answers(tp: _Topic, deser: Any, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """Values (n, width) and answered stamps (n,; -1: no answer label) of commands; at once
+    when every message has the layout of the first answer (only the digits and values
+    differ), else one by one."""
+    raw = tp.raw
+    mat = _matrix(raw)
+    lay = _answer_layout(raw[0], width)
+    b0 = raw[0]
+    if lay is None and mat is not None and len(b0) >= 16 and b0[1] == 1 and \
+            _U32.unpack_from(b0, 4)[0] == 0 and _same_columns(mat, slice(4, 8)):
+        # no message has a layout dimension, so none has an answer label
+        return _float64_arrays(tp, deser, width), np.full(len(raw), -1, dtype=np.int64)
+    if mat is not None and lay is not None:
+        digits, do = lay
+        fixed = np.ones(mat.shape[1], dtype=bool)
+        fixed[digits:digits + 19] = False
+        fixed[do:do + 8 * width] = False
+        cols = mat[:, digits:digits + 19]
+        if _same_columns(mat, np.flatnonzero(fixed)) and bool(np.all((cols >= 48) & (cols <= 57))):
+            stamps = np.zeros(len(raw), dtype=np.uint64)
+            for c in range(19):
+                stamps = stamps * np.uint64(10) + (cols[:, c] - 48).astype(np.uint64)
+            vals = _doubles(mat, do, width)
+            m0 = deser(raw[0], tp.msgtype, itf.COMMANDS)
+            if np.array_equal(np.asarray(m0.data, dtype=float), vals[0]) and \
+                    int(stamps[0]) == itf.answer_stamp(raw[0]):
+                return vals, stamps.astype(np.int64)
+    out = np.full((len(raw), width), np.nan)
+    st = np.full(len(raw), -1, dtype=np.int64)
+    for i, b in enumerate(raw):
+        d = np.asarray(deser(b, tp.msgtype, itf.COMMANDS).data, dtype=float)
+        if len(d) != width:
+            raise BagError(f'topic {itf.COMMANDS}: message {i} has {len(d)} values, '
+                           f'expected {width} (one per joint)')
+        out[i] = d
+        a = itf.answer_stamp(b)
+        st[i] = -1 if a is None else a
+    return out, st
+
+
 def _vector3_stamped(tp: _Topic, deser: Any) -> tuple[np.ndarray, np.ndarray]:
     raw = tp.raw
     b0 = raw[0]
@@ -357,7 +457,13 @@ def _sorted_topics(raw: dict[str, list[bytes]], logs: dict[str, list[int]],
     return topics
 
 
-def _read_topics(bag: Path, wanted: Sequence[str]) -> tuple[dict[str, _Topic], Any]:
+def _wanted(topic: str) -> bool:
+    """A topic the analysis reads: one of :data:`WANTED` in any namespace."""
+    return itf.split_namespace(topic, WANTED) is not None
+
+
+def _read_topics(bag: Path) -> tuple[dict[str, _Topic], Any, list[str]]:
+    """The wanted topics (by resolved name), the deserialiser and every topic of the bag."""
     from rosbags.highlevel import AnyReader
     from .. import bagio
     try:
@@ -366,7 +472,8 @@ def _read_topics(bag: Path, wanted: Sequence[str]) -> tuple[dict[str, _Topic], A
     except Exception as exc:  # noqa: BLE001 - rosbags raises several unrelated types
         raise BagError(f'{bag}: cannot open bag: {exc}') from exc
     try:
-        conns = [c for c in reader.connections if c.topic in wanted]
+        every = sorted({c.topic for c in reader.connections})
+        conns = [c for c in reader.connections if _wanted(c.topic)]
         raw: dict[str, list[bytes]] = {}
         logs: dict[str, list[int]] = {}
         types: dict[str, str] = {}
@@ -381,7 +488,42 @@ def _read_topics(bag: Path, wanted: Sequence[str]) -> tuple[dict[str, _Topic], A
         typestore = reader.typestore
     finally:
         reader.close()
-    return topics, _tolerant_deserializer(typestore)
+    return topics, _tolerant_deserializer(typestore), every
+
+
+def select_namespace(path: Path, topics: dict[str, _Topic], namespace: str | None = None,
+                     every: Sequence[str] = ()) -> tuple[str, dict[str, _Topic]]:
+    """The loop's namespace and its topics by relative name (see the module docstring);
+    ``namespace`` None: the one namespace that holds a loop. BagError naming what is there
+    when there is none, or several."""
+    per: dict[str, dict[str, _Topic]] = {}
+    for name, tp in topics.items():
+        hit = itf.split_namespace(name, WANTED)
+        if hit is not None:
+            per.setdefault(hit[0], {})[hit[1]] = tp
+    loops = sorted(ns for ns, t in per.items() if all(r in t for r in REQUIRED))
+    has = sorted(every or topics)
+    if namespace is not None:
+        ns = itf.normalize_namespace(namespace)
+    elif len(loops) == 1:
+        ns = loops[0]
+    elif loops:
+        raise BagError(f'{path}: the bag holds {len(loops)} loops, in {loops}; choose one '
+                       '(--namespace NS)')
+    else:       # name what is missing where the most of a loop is
+        ns = max(per, key=lambda n: (sum(r in per[n] for r in REQUIRED), n == '/'),
+                 default='/')
+    chosen = dict(per.get(ns, {}))
+    for topic in REQUIRED:
+        if topic not in chosen:
+            where = f' (loops in the bag: {loops})' if loops else ''
+            raise BagError(f'{path}: topic {itf.resolve(topic, ns)} is missing or empty; the '
+                           f'analysis needs {[itf.resolve(t, ns) for t in REQUIRED]}{where}; '
+                           f'the bag has {has}')
+    legacy = per.get('/', {}).get(itf.RUN_CONFIG)
+    if itf.RUN_CONFIG not in chosen and legacy is not None:
+        chosen[itf.RUN_CONFIG] = legacy           # older recorders wrote /run/config
+    return ns, chosen
 
 
 class BagScan:
@@ -397,9 +539,12 @@ class BagScan:
     Uncompressed bags only (what the recorder writes); for any other bag use :func:`load_run`.
     """
 
-    def __init__(self, bag: Path | str, label: str = '') -> None:
+    def __init__(self, bag: Path | str, label: str = '', namespace: str | None = None,
+                 config: Any = None) -> None:
         self.path = Path(bag)
         self.label = label
+        self.namespace = namespace
+        self.config = config
         self.messages = 0
         self._done: set[str] = set()
         self._raw: dict[str, list[bytes]] = {}
@@ -432,14 +577,13 @@ class BagScan:
 
     def _read_file(self, path: Path) -> int:
         from ..bagtools import open_storage
-        wanted = REQUIRED + OPTIONAL
         try:
             reader = open_storage(path)
         except Exception as exc:  # noqa: BLE001 - rosbags raises several unrelated types
             raise BagError(f'{path}: cannot open storage file: {exc}') from exc
         n = 0
         try:
-            conns = [c for c in reader.connections if c.topic in wanted]
+            conns = [c for c in reader.connections if _wanted(c.topic)]
             for c in conns:
                 self._types.setdefault(c.topic, c.msgtype)
             if conns:
@@ -457,19 +601,76 @@ class BagScan:
         from .. import bagio
         self.poll()
         topics = _sorted_topics(self._raw, self._logs, self._types)
-        return _run_from_topics(self.path, topics, _tolerant_deserializer(bagio.TYPESTORE),
-                                self.label)
+        ns, chosen = select_namespace(self.path, topics, self.namespace)
+        return _run_from_topics(self.path, chosen, _tolerant_deserializer(bagio.TYPESTORE),
+                                self.label, ns, self.config)
 
 
-def parse_config(text: str, where: str = '/run/config') -> RunConfig:
-    """The RunConfig of a recorded ``/run/config`` text (ROS 2 parameter YAML)."""
+def _preset(text: str) -> str:
+    """The preset named in the first line of a run file (``RunConfig.to_ros_yaml``)."""
     m = re.search(r'preset:\s*([^\s)]+)', text.splitlines()[0] if text else '')
-    preset = m.group(1) if m and m.group(1) != '-' else ''
+    return m.group(1) if m and m.group(1) != '-' else ''
+
+
+def parse_config(text: str, where: str = 'run/config') -> RunConfig:
+    """The RunConfig of one parameter file text (a run file, ``controller/config``)."""
     try:
         doc = yaml_load(text) or {}
-        return RunConfig(preset=preset).with_overrides(overrides_from_ros_yaml(doc))
+        return RunConfig(preset=_preset(text)).with_overrides(overrides_from_ros_yaml(doc))
     except (yaml.YAMLError, ParameterError) as exc:
         raise BagError(f'{where}: invalid run configuration: {exc}') from exc
+
+
+def _text(topics: dict[str, _Topic], deser: Any, topic: str, k: int = 0) -> str:
+    tp = topics[topic]
+    return str(deser(tp.raw[k], tp.msgtype, topic).data)
+
+
+def run_config(path: Path, topics: dict[str, _Topic], deser: Any, ns: str,
+               config: Any = None) -> tuple[RunConfig | None, str, str, str, int, list[str]]:
+    """``(cfg, config_source, plant_source, text, messages, notes)`` of a run (see the module
+    docstring for the order); cfg None when there is no configuration. ``config``: a
+    :class:`RunConfig` or the path of a parameter file (a run's ``config.yaml``, the text of
+    ``controller/config`` ...)."""
+    from ..config_topics import config_from_texts
+    notes: list[str] = []
+    recorded = [t for t in (itf.CONTROLLER_CONFIG, itf.RUN_CONFIG) if t in topics]
+    if config is not None:
+        if isinstance(config, RunConfig):
+            cfg, src, text, given = config, 'given', config.to_ros_yaml(), ('plant',)
+        else:
+            src = f'file {config}'
+            text = Path(config).read_text()
+            try:
+                cfg, given = config_from_texts({src: text}, preset=_preset(text))
+            except ParameterError as exc:
+                raise BagError(str(exc)) from exc
+        if recorded:
+            notes.append(f'configuration from {src}: the recorded '
+                         f'{itf.resolve(recorded[0], ns)} is not used')
+        return cfg, src, src if 'plant' in given else '', text, 1, notes
+    if itf.CONTROLLER_CONFIG in topics:
+        texts = {itf.resolve(itf.CONTROLLER_CONFIG, ns):
+                 _text(topics, deser, itf.CONTROLLER_CONFIG)}
+        if itf.PLANT_CONFIG in topics:
+            texts[itf.resolve(itf.PLANT_CONFIG, ns)] = _text(topics, deser, itf.PLANT_CONFIG)
+        try:
+            cfg, given = config_from_texts(texts)
+        except ParameterError as exc:
+            raise BagError(f'{path}: {exc}') from exc
+        n = len(topics[itf.CONTROLLER_CONFIG].raw)
+        if n > 1:
+            notes.append(f'{n} messages on {itf.resolve(itf.CONTROLLER_CONFIG, ns)} (parameters '
+                         'changed during the run): the first is used')
+        plant = itf.resolve(itf.PLANT_CONFIG, ns) if 'plant' in given else ''
+        return cfg, itf.resolve(itf.CONTROLLER_CONFIG, ns), plant, '\n'.join(texts.values()), \
+            n, notes
+    if itf.RUN_CONFIG in topics:
+        text = _text(topics, deser, itf.RUN_CONFIG)
+        name = f'{itf.RUN_CONFIG} (an older recorder\'s)'
+        cfg = parse_config(text, f'{path}: {itf.RUN_CONFIG}')
+        return cfg, name, name, text, len(topics[itf.RUN_CONFIG].raw), notes
+    return None, NO_CONFIG, '', '', 0, notes
 
 
 def _unique(t_ns: np.ndarray) -> np.ndarray:
@@ -478,28 +679,65 @@ def _unique(t_ns: np.ndarray) -> np.ndarray:
     return idx
 
 
-def load_run(bag: Path | str, label: str = '') -> Run:
-    """Read a bag into a :class:`Run` (see the module docstring for the alignment)."""
+def load_run(bag: Path | str, label: str = '', config: Any = None,
+             namespace: str | None = None) -> Run:
+    """Read a bag into a :class:`Run` (see the module docstring): the loop in ``namespace``
+    (None: the one loop of the bag), with the configuration ``config`` (a RunConfig or a
+    parameter file's path; None: the recorded one, if any)."""
     path = resolve_bag(bag)
-    topics, deser = _read_topics(path, REQUIRED + OPTIONAL)
-    return _run_from_topics(path, topics, deser, label)
+    topics, deser, every = _read_topics(path)
+    ns, chosen = select_namespace(path, topics, namespace, every)
+    return _run_from_topics(path, chosen, deser, label, ns, config)
 
 
-def _run_from_topics(path: Path, topics: dict[str, _Topic], deser: Any, label: str) -> Run:
-    for topic in REQUIRED:
-        if topic not in topics:
-            hint = (' (record it: recorder run_config:=<run yaml>)' if topic == itf.RUN_CONFIG
-                    else '')
-            raise BagError(f'{path}: topic {topic} is missing or empty{hint}; the analysis '
-                           f'needs {list(REQUIRED)}; the bag has {sorted(topics)}')
-    text = str(deser(topics[itf.RUN_CONFIG].raw[0], topics[itf.RUN_CONFIG].msgtype,
-                     itf.RUN_CONFIG).data)
-    cfg = parse_config(text, f'{path}: /run/config')
-    joints = tuple(cfg.controller.joints)
-    notes: list[str] = []
+def _reference_names(topics: dict[str, _Topic], deser: Any) -> tuple[str, ...]:
+    """The joints of a bag without configuration: the names on controller/reference."""
+    tp = topics[itf.REFERENCE]
+    names = tuple(deser(tp.raw[0], tp.msgtype, itf.REFERENCE).name)
+    if not names or len(set(names)) != len(names):
+        raise BagError(f'topic {itf.REFERENCE}: joint names {list(names)} cannot name the '
+                       'joints (no configuration recorded or given)')
+    return names
+
+
+def _inferred_config(state_t_ns: np.ndarray, joints: tuple[str, ...]) -> RunConfig:
+    """What a bag without configuration tells of one: the joints, ``loop.period`` (the
+    median step of the states) and ``loop.duration`` (their span); the rest is unknown."""
+    from ..params import ControllerParams, LoopParams
+    t = np.unique(state_t_ns)
+    step = float(np.median(np.diff(t))) / itf.NS_PER_S if len(t) > 1 else 0.001
+    step = min(max(step, 1e-5), 1.0)
+    span = max(float(t[-1] - t[0]) / itf.NS_PER_S, step) if len(t) else step
+    lim = ControllerParams()
+    n = len(joints)
+    if n == 3:
+        ctrl = lim.replace(joints=joints)
+    else:
+        raise BagError(f'topic {itf.REFERENCE}: {n} joints {list(joints)}; the analysis needs '
+                       'three (boom, stick, bucket)')
+    return RunConfig(loop=LoopParams(period=step, duration=span), controller=ctrl)
+
+
+def _run_from_topics(path: Path, topics: dict[str, _Topic], deser: Any, label: str,
+                     ns: str = '/', config: Any = None) -> Run:
+    cfg, source, plant_source, text, n_cfg, notes = run_config(path, topics, deser, ns, config)
+    if cfg is None:
+        joints = _reference_names(topics, deser)
+        notes.append('no configuration in the bag (no controller/config, no run/config) and '
+                     'none given (--config FILE): the metrics that need the model are skipped')
+    else:
+        joints = tuple(cfg.controller.joints)
+        if not plant_source:
+            notes.append(f'no plant section ({itf.resolve(itf.PLANT_CONFIG, ns)} not recorded: a '
+                         'machine\'s bridge publishes none): the plant is taken to be the '
+                         'configured machine (plant defaults)')
+
+    def R(topic: str) -> str:
+        return itf.resolve(topic, ns)
 
     def js(topic: str) -> _JointStates | None:
-        return _joint_states(topic, topics[topic], deser, joints) if topic in topics else None
+        return _joint_states(R(topic), topics[topic], deser, joints) if topic in topics \
+            else None
 
     state, ref, sl, gn = js(itf.JOINT_STATES), js(itf.REFERENCE), js(itf.SLIDING), js(itf.GAINS)
     assert state is not None and ref is not None
@@ -508,15 +746,15 @@ def _run_from_topics(path: Path, topics: dict[str, _Topic], deser: Any, label: s
                           (itf.REFERENCE, ref, 2)):
         if src.arrays[k] is None:
             what = ('position', 'velocity', 'effort')[k]
-            raise BagError(f'{path}: topic {topic} carries no {what} per joint')
+            raise BagError(f'{path}: topic {R(topic)} carries no {what} per joint')
     # states: stamps common to every stamped state topic
     common = state.t_ns[_unique(state.t_ns)]
     for other in (ref, sl, gn):
         if other is not None:
             common = np.intersect1d(common, other.t_ns, assume_unique=False)
     if len(common) == 0:
-        raise BagError(f'{path}: no stamp is common to {itf.JOINT_STATES} and the controller '
-                       'topics; nothing to align')
+        raise BagError(f'{path}: no stamp is common to {R(itf.JOINT_STATES)} and the '
+                       'controller topics; nothing to align')
     dropped = len(np.unique(state.t_ns)) - len(common)
     if dropped:
         notes.append(f'{dropped} state(s) without a matching controller message were dropped')
@@ -528,6 +766,8 @@ def _run_from_topics(path: Path, topics: dict[str, _Topic], deser: Any, label: s
         pos = np.searchsorted(src.t_ns[u], common)
         return src.arrays[k][u][pos]       # every common stamp is present by construction
 
+    if cfg is None:
+        cfg = _inferred_config(common, joints)
     tau = None
     alignment = ''
     holds = 0
@@ -536,11 +776,19 @@ def _run_from_topics(path: Path, topics: dict[str, _Topic], deser: Any, label: s
         keep = [i for i, b in enumerate(tp.raw) if not itf.is_hold_output(b)]
         holds = len(tp.raw) - len(keep)
         if holds:                         # HOLD output answers no state: not a command to pair
-            notes.append(f'{holds} HOLD outputs on {itf.COMMANDS} skipped')
+            notes.append(f'{holds} HOLD outputs on {R(itf.COMMANDS)} skipped')
             tp = _Topic(tp.msgtype, [tp.raw[i] for i in keep], tp.log_ns[keep])
-        cmd = _float64_arrays(tp, deser, len(joints))
         ref_sorted = np.sort(ref.t_ns, kind='stable')
-        if len(cmd) == len(ref.t_ns):
+        cmd, answered = (_answers(tp, deser, len(joints)) if tp.raw
+                         else (np.zeros((0, len(joints))), np.zeros(0, dtype=np.int64)))
+        labelled = answered >= 0
+        if labelled.any():                # answers: each names the state it answers
+            if not labelled.all():
+                notes.append(f'{int((~labelled).sum())} command(s) on {R(itf.COMMANDS)} '
+                             'without an answer label (not the controller\'s answers) skipped')
+            cmd, cmd_t = cmd[labelled], answered[labelled]
+            alignment = 'answer'
+        elif len(cmd) == len(ref.t_ns):
             cmd_t = ref_sorted
             alignment = 'index'
         else:
@@ -551,6 +799,9 @@ def _run_from_topics(path: Path, topics: dict[str, _Topic], deser: Any, label: s
             alignment = 'log_time'
             notes.append(f'{len(tp.raw)} commands for {len(ref.t_ns)} '
                          'references: commands aligned by log time')
+        if not len(cmd_t):
+            cmd_t = np.zeros(1, dtype=np.int64) - 1      # nothing pairs (stamps are >= 0)
+            cmd = np.full((1, len(joints)), np.nan)
         u = _unique(cmd_t)
         tau = np.full((len(common), len(joints)), np.nan)
         pos = np.searchsorted(cmd_t[u], common)
@@ -559,6 +810,9 @@ def _run_from_topics(path: Path, topics: dict[str, _Topic], deser: Any, label: s
         tau[hit] = cmd[u][pos_c[hit]]
         if not hit.all():
             notes.append(f'{int((~hit).sum())} state(s) have no command (NaN)')
+        if alignment == 'answer' and len(u) < int(labelled.sum()):
+            notes.append(f'{int(labelled.sum()) - len(u)} answer(s) to a state answered before '
+                         '(a restarted plant): the first is used')
     soil = None
     if itf.SOIL in topics:
         st, sv = _vector3_stamped(topics[itf.SOIL], deser)
@@ -570,22 +824,11 @@ def _run_from_topics(path: Path, topics: dict[str, _Topic], deser: Any, label: s
         bad = hit & ~np.all(np.isfinite(soil), axis=1)
         if bad.any():                     # validated before use: a non-finite force is unknown
             soil[bad] = np.nan
-            notes.append(f'{int(bad.sum())} {itf.SOIL} message(s) with non-finite values not '
-                         'used (NaN)')
+            notes.append(f'{int(bad.sum())} {R(itf.SOIL)} message(s) with non-finite values '
+                         'not used (NaN)')
         if not hit.all():
-            notes.append(f'{int((~hit).sum())} state(s) have no {itf.SOIL} message (NaN)')
-    traj = None
-    n_traj = 0
-    if itf.TRAJECTORY in topics:
-        tr = topics[itf.TRAJECTORY]
-        n_traj = len(tr.raw)
-        traj = _trajectory(deser(tr.raw[-1], tr.msgtype, itf.TRAJECTORY), joints)
-        if traj is None:
-            notes.append(f'{itf.TRAJECTORY}: the last message is not usable (joints '
-                         f'{list(joints)} missing, no points, a non-finite value or an invalid '
-                         'stamp); the plan is taken from the configuration')
-        elif n_traj > 1:
-            notes.append(f'{n_traj} messages on {itf.TRAJECTORY}: the last one is the plan')
+            notes.append(f'{int((~hit).sum())} state(s) have no {R(itf.SOIL)} message (NaN)')
+    traj, n_traj, traj_topic = _plan(topics, deser, joints, R, notes)
     return Run(path=path, cfg=cfg, config_text=text, joints=joints, t_ns=common,
                q=pick(state, 0), qd=pick(state, 1), effort=pick(state, 2), tau=tau,
                q_ref=pick(ref, 0), qd_ref=pick(ref, 1), qdd_ref=pick(ref, 2),
@@ -593,7 +836,45 @@ def _run_from_topics(path: Path, topics: dict[str, _Topic], deser: Any, label: s
                ks=pick(gn, 0), tau_m=pick(gn, 2), soil=soil, trajectory=traj,
                tau_alignment=alignment, recorded_t_ns=np.unique(state.t_ns),
                answered_t_ns=np.unique(ref.t_ns), hold_outputs=holds, trajectories=n_traj,
-               label=label or default_label(path, cfg), notes=notes)
+               label=label or default_label(path, cfg), notes=notes, config_source=source,
+               plant_source=plant_source, namespace=ns,
+               trajectory_topic=R(traj_topic) if traj_topic else '', configs=n_cfg)
+
+
+def _plan(topics: dict[str, _Topic], deser: Any, joints: Sequence[str], R: Any,
+          notes: list[str]) -> tuple[Trajectory | None, int, str]:
+    """The plan of the time base: the first usable message of the plan in effect
+    (controller/joint_trajectory: the plan as the controller placed it), else the last of
+    planner/joint_trajectory; ``(plan, messages on its topic, topic)``."""
+    if itf.CONTROLLER_TRAJECTORY in topics:
+        tr = topics[itf.CONTROLLER_TRAJECTORY]
+        for k, raw in enumerate(tr.raw):
+            traj = _trajectory(deser(raw, tr.msgtype, itf.CONTROLLER_TRAJECTORY), joints)
+            if traj is not None:
+                if k:
+                    notes.append(f'{R(itf.CONTROLLER_TRAJECTORY)}: the first {k} message(s) '
+                                 'not usable; the plan is the next one')
+                if len(tr.raw) > 1:
+                    notes.append(f'{len(tr.raw)} plans in effect on '
+                                 f'{R(itf.CONTROLLER_TRAJECTORY)} (replacements): the run\'s '
+                                 'time base is the first')
+                return traj, len(tr.raw), itf.CONTROLLER_TRAJECTORY
+        notes.append(f'{R(itf.CONTROLLER_TRAJECTORY)}: no usable message (joints '
+                     f'{list(joints)} missing, no points, a non-finite value or an invalid '
+                     f'stamp); the plan is taken from {R(itf.TRAJECTORY)}')
+    if itf.TRAJECTORY in topics:
+        tr = topics[itf.TRAJECTORY]
+        traj = _trajectory(deser(tr.raw[-1], tr.msgtype, itf.TRAJECTORY), joints)
+        if traj is None:
+            notes.append(f'{R(itf.TRAJECTORY)}: the last message is not usable (joints '
+                         f'{list(joints)} missing, no points, a non-finite value or an invalid '
+                         'stamp); the plan is taken from the configuration')
+            return None, len(tr.raw), ''
+        if len(tr.raw) > 1:
+            notes.append(f'{len(tr.raw)} messages on {R(itf.TRAJECTORY)}: the last one is the '
+                         'plan')
+        return traj, len(tr.raw), itf.TRAJECTORY
+    return None, 0, ''
 
 
 def _trajectory(msg: Any, joints: Sequence[str]) -> Trajectory | None:

@@ -59,10 +59,14 @@ def unique_labels(runs: Sequence[Run]) -> None:
             r.label = f'{r.label} #{counts[r.label]}'
 
 
-def load_runs(bags: Sequence[Path | str], labels: Sequence[str] | None = None) -> list[Run]:
+def load_runs(bags: Sequence[Path | str], labels: Sequence[str] | None = None,
+              config: Any = None, namespace: str | None = None) -> list[Run]:
+    """The runs of ``bags`` (``config``, ``namespace``: for every bag, see
+    :func:`.reader.load_run`)."""
     if labels is not None and len(labels) != len(bags):
         raise BagError(f'{len(labels)} label(s) {list(labels)} for {len(bags)} bag(s)')
-    runs = [load_run(b, label=labels[i] if labels else '') for i, b in enumerate(bags)]
+    runs = [load_run(b, label=labels[i] if labels else '', config=config, namespace=namespace)
+            for i, b in enumerate(bags)]
     if labels is None:
         unique_labels(runs)
     joints = runs[0].joints
@@ -75,7 +79,48 @@ def load_runs(bags: Sequence[Path | str], labels: Sequence[str] | None = None) -
 
 def e_cell(m: dict[str, Any]) -> str:
     """What E of a run is, for a table cell."""
+    if m['E_source'] is None:
+        return 'skipped (no configuration)'
     return 'from the recorded soil force' if m['E_source'] == E_RECORDED else ESTIMATE_LABEL
+
+
+def skipped_lines(m: dict[str, Any]) -> list[str]:
+    """What was skipped for a run and why, as sentences."""
+    return [f'skipped {", ".join(x["metrics"])}: {x["reason"]}' for x in m.get('skipped', [])]
+
+
+#: (key, title, unit scale, format) of the rows of the against-simulation table
+SIM_ROWS: list[tuple[str, str, float, str]] = [
+    ('position_max_diff_rad', 'max |Δθ| [mrad]', 1e3, '.4g'),
+    ('position_rms_diff_rad', 'RMS Δθ [mrad]', 1e3, '.4g'),
+    ('error_max_diff_rad', 'max |Δe| [mrad]', 1e3, '.4g'),
+    ('error_rms_diff_rad', 'RMS Δe [mrad]', 1e3, '.4g'),
+    ('torque_max_diff_Nm', 'max |Δτ| [kN·m]', 1e-3, '.4g'),
+    ('torque_rms_diff_Nm', 'RMS Δτ [kN·m]', 1e-3, '.4g'),
+    ('E_max_diff_Nm', 'max |ΔE| [kN·m]', 1e-3, '.4g'),
+    ('E_rms_diff_Nm', 'RMS ΔE [kN·m]', 1e-3, '.4g'),
+    ('E_rms_Nm', 'RMS of E, run [kN·m]', 1e-3, '.4g'),
+    ('E_rms_Nm_sim', 'RMS of E, simulation [kN·m]', 1e-3, '.4g'),
+]
+
+
+def against_sim_lines(m: dict[str, Any]) -> list[str]:
+    """The comparison with the simulation in sentences (text table)."""
+    a = m.get('against_sim')
+    if not a:
+        return []
+    sim = a['simulation']
+    same = 'identical (every difference 0)' if a['identical'] else 'differs'
+    how = 'started as a realtime controller' if sim['activate'] else 'lockstep'
+    lines = [f'against the simulation: {a["states_compared"]} states compared '
+             f'({a["states_interpolated"]} interpolated, {a["states_outside_simulation"]} '
+             f'outside it); {same}; simulated {sim["states"]} states ({how}) from θ0 = '
+             f'{[round(x, 6) for x in sim["initial_position"]]}',
+             f'tip: max distance {_fmt(a["tip"]["max_diff_cm"], 1, ".4g")} cm, RMS '
+             f'{_fmt(a["tip"]["rms_diff_cm"], 1, ".4g")} cm']
+    for j, v in a['per_joint'].items():
+        lines.append(f'{j}: ' + ', '.join(f'{t} {_fmt(v[k], sc, f)}' for k, t, sc, f in SIM_ROWS))
+    return lines + list(a['notes'])
 
 
 def markdown(results: Sequence[dict[str, Any]], figures: Sequence[Path]) -> str:
@@ -98,10 +143,18 @@ def markdown(results: Sequence[dict[str, Any]], figures: Sequence[Path]) -> str:
              '|---|---|---|---|---:|---:|---:|---|---|']
     for m in results:
         st = m['states']
+        law = m['law'].upper() if m['law'] else '—'
         lines.append(f"| {_md(m['label'])} | `{m['bag']}` | {m['preset'] or '—'} | "
-                     f"{m['law'].upper()} | {st['analysed_in_run']} / {st['expected']} | "
+                     f"{law} | {st['analysed_in_run']} / {st['expected']} | "
                      f"{_fmt(m['run_length_s'], 1, '.3f')} | {_fmt(m['duration_s'], 1, '.3f')} |"
                      f" {m['torque_alignment'] or '—'} | {e_cell(m)} |")
+    lines += ['', '## Configuration', '']
+    for m in results:
+        plant = m['plant_source'] or 'none: the plant taken to be the configured machine'
+        lines.append(f"- {_md(m['label'])}: loop in namespace `{m['namespace']}`; configuration "
+                     f"from {_md(m['config_source'] or 'nowhere (none recorded, none given)')}; "
+                     f'plant section from {_md(plant)}')
+        lines += [f"- {_md(m['label'])}: {_md(x)}" for x in skipped_lines(m)]
     lines += ['', '## Recorded states', '']
     for m in results:
         lines += [f"- {_md(m['label'])}: {_md(x)}" for x in coverage_lines(m['states'])]
@@ -120,6 +173,23 @@ def markdown(results: Sequence[dict[str, Any]], figures: Sequence[Path]) -> str:
                 _fmt(m['per_joint'][joint][key], scale, spec) for m in results) + ' |')
     if estimates:
         lines += ['', f'E of {", ".join(_md(x) for x in estimates)}: {ESTIMATE_LABEL}.']
+    sims = [m for m in results if m.get('against_sim')]
+    if sims:
+        lines += ['', '## Against the simulation', '',
+                  'Each run against `excavator offline` with its configuration and its first '
+                  'analysed state as the initial state (`excavator_control/analysis/'
+                  'against_sim.py`); differences run − simulation at the same times.', '']
+        for m in sims:
+            a = m['against_sim']
+            head = against_sim_lines(m)[:2]
+            lines += [f"### {_md(m['label'])}", ''] + [f'- {_md(x)}' for x in head]
+            lines += [f'- {_md(x)}' for x in a['notes']]
+            lines += ['', '| | ' + ' | '.join(a['per_joint']) + ' |',
+                      '|---|' + '---:|' * len(a['per_joint'])]
+            for key, title, scale, spec in SIM_ROWS:
+                lines.append(f'| {_md(title)} | ' + ' | '.join(
+                    _fmt(v[key], scale, spec) for v in a['per_joint'].values()) + ' |')
+            lines.append('')
     lines += ['', '## Figures', '']
     for p in figures:
         title, paper = FIGURES.get(p.name, (p.stem, '—'))
@@ -128,16 +198,38 @@ def markdown(results: Sequence[dict[str, Any]], figures: Sequence[Path]) -> str:
     return '\n'.join(lines)
 
 
+def with_simulation(runs: Sequence[Run], results: list[dict[str, Any]],
+                    out: Path | None = None) -> list[Path]:
+    """``results[i]['against_sim']`` for each run (:mod:`.against_sim`); with ``out``, the
+    overlay figures too (their paths)."""
+    from .against_sim import against_sim, figure, figure_tip
+    paths: list[Path] = []
+    for i, (run, m) in enumerate(zip(runs, results)):
+        sim, cmp = against_sim(run)
+        m['against_sim'] = cmp
+        if out is not None:
+            suffix = '' if len(runs) == 1 else f'_{i + 1}'
+            info = {'shift_ns': cmp['simulation']['shift_ns']}
+            paths.append(figure(run, sim, info, out / f'against_sim{suffix}.png'))
+            paths.append(figure_tip(run, sim, out / f'against_sim_tip{suffix}.png'))
+    return paths
+
+
 def write_report(bags: Sequence[Path | str], out_dir: Path | str,
-                 labels: Sequence[str] | None = None, settle: float = 1.0) -> Path:
-    """Figures, ``metrics.json`` and ``report.md`` for ``bags``; returns report.md's path."""
+                 labels: Sequence[str] | None = None, settle: float = 1.0,
+                 config: Any = None, namespace: str | None = None,
+                 against_sim: bool = False) -> Path:
+    """Figures, ``metrics.json`` and ``report.md`` for ``bags`` (``against_sim``: each
+    against its simulation too); returns report.md's path."""
     if not bags:
         raise BagError('no bag given')
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    runs = load_runs(bags, labels)
+    runs = load_runs(bags, labels, config, namespace)
     results = [metrics(r, settle) for r in runs]
     figures = all_figures(runs, out, settle)
+    if against_sim:
+        figures += with_simulation(runs, results, out)
     (out / 'metrics.json').write_text(json.dumps(results, indent=2) + '\n')
     path = out / 'report.md'
     path.write_text(markdown(results, figures) + '\n')

@@ -45,9 +45,10 @@ both take them whenever they start:
   controller, in the form of ``RunConfig.to_ros_yaml``), from its declared parameters, at
   start and again after every accepted parameter change;
 * controller/joint_trajectory  JointTrajectory: the plan it tracks, as placed in the states'
-  clock: in lockstep the planner's plan when it arrives; in realtime a plan stamped 0 once
-  activation has placed it (``ControllerCore.start``), an absolute one when it arrives; again
-  whenever a replacement takes over (``ControllerCore._switch``).
+  clock: in lockstep the planner's plan when it arrives; in realtime once the first
+  activation has placed it (``ControllerCore.start``: a plan stamped 0, or one whose start
+  has passed, moved to the first state); again whenever a replacement takes over
+  (``ControllerCore._switch``).
 
 Start-up: the controller subscribes to joint_states only once it has a trajectory,
 knows the plant's state writer and command reader, the nodes of ``sync.wait_for`` have
@@ -656,11 +657,11 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
 
     def _publish_plan(self) -> None:
         """controller/joint_trajectory: the plan the core tracks, once it is placed in the
-        states' clock (realtime: a plan stamped 0 is placed at activation)."""
+        states' clock (realtime: by the first activation)."""
         sampler = self.core.sampler
         if sampler is None or sampler is self._plan_sent:
             return
-        if not self.lockstep and self.core._zero_stamped:
+        if not self.lockstep and not self.core._placed:
             return                                # placed by ControllerCore.start
         self._plan_sent = sampler
         self.plan_pub.publish(trajectory_to_msg(sampler.traj))

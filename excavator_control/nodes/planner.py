@@ -1,4 +1,7 @@
-"""Planner node: the straight-line digging task -> /planner/joint_trajectory (latched).
+"""Planner node: the straight-line digging task -> planner/joint_trajectory (latched).
+
+The topic name is relative (:mod:`excavator_control.interfaces`): in a namespace
+(``--ros-args -r __ns:=/excavator1``) it moves with the loop.
 
 Parameters: ``machine.*``, ``soil.*``, ``loop.*`` (shared) and the task
 (:class:`~excavator_control.params.TaskParams`) without prefix, plus ``joints``

@@ -6,13 +6,13 @@ Parameters
     Bag directory to create (must not exist, or be empty).
 ``storage`` (``'mcap'`` | ``'sqlite3'``, default ``'mcap'``)
 ``topics`` (string array, default :data:`interfaces.RECORDED`)
-    Topic names of :data:`interfaces.TOPIC_TYPES` (or ``/clock``, ``/diagnostics``),
-    or ``name:pkg/msg/Type`` for any other topic.
-``run_config`` (string, default ``''``)
-    Path of the run's ROS YAML. Its text is written as the ``/run/config``
-    std_msgs/String message at the log time of the first recorded message
-    (at close if nothing arrived). ``/run/config`` is also subscribed; a
-    received text identical to this file is not written twice.
+    Topic names of :data:`interfaces.TOPIC_TYPES` (or ``clock``, ``/diagnostics``),
+    or ``name:pkg/msg/Type`` for any other topic. Relative names are resolved in the
+    recorder's namespace (``-r __ns:=/excavator1``: ``/excavator1/joint_states``); the bag
+    holds the resolved names. The default records the loop's configuration too
+    (``controller/config``, ``plant/config``: latched, published by the controller and the
+    simulated plant, as ``ros2 bag record`` takes them) and the plan in effect
+    (``controller/joint_trajectory``).
 ``split_duration`` (double, seconds, default 1.0)
     Length of each closed split file (see :mod:`excavator_control.bagtools`);
     ``0`` writes one file, closed at the end.
@@ -20,27 +20,30 @@ Parameters
 Publishes ``~/progress`` (std_msgs/UInt64, reliable + transient_local, every 20 ms at most
 while it changes): how many states the recorder has taken, whatever the controller's mode —
 the fewest messages taken on one of :data:`PROGRESS_TOPICS` that has a publisher:
-``/joint_states``, ``/plant/soil_force`` (one per state) and the controller's *answers* on
-``/effort_controller/commands`` (commands with an answer label, one per state it answers,
+``joint_states``, ``plant/soil_force`` (one per state) and the controller's *answers* on
+``effort_controller/commands`` (commands with an answer label, one per state it answers,
 in RUN and in HOLD; the HOLD output and foreign commands answer no state and do not count).
 The controller's other outputs (reference, sliding, gains) do not count: in HOLD it publishes
 none. A lockstep plant that has this recorder in its ``sync.wait_for`` waits while it lags
 (the plant's ``sync.recorder_lag``). The launcher reads ``recorder: states N`` on stdout (N
-``/joint_states`` messages taken) and, at the end, ``recorder: done {json}`` (per topic:
+``joint_states`` messages taken) and, at the end, ``recorder: done {json}`` (per topic:
 taken, written; the counts of bad content, see *Content* below; the files).
 
 Subscriptions take raw CDR (``raw=True``), QoS as the publishers offer:
-``/planner/joint_trajectory`` and ``/run/config`` reliable + transient_local (latched; depth
-100 on our side, so that quick successive plans are not overwritten in our queue); every
+the latched topics (:data:`LATCHED`: ``planner/joint_trajectory``,
+``controller/joint_trajectory``, ``controller/config``, ``plant/config``) reliable +
+transient_local (depth 100 on our side, so that quick successive plans are not overwritten
+in our queue); every
 other topic reliable, volatile, depth ``RECORDER_DEPTH`` (10 000: nothing is dropped while the
 recorder closes a split). Every topic is subscribed at once,
 when the node is built, and takes whatever publisher appears later; a topic nobody publishes
-(``/plant/soil_force`` with a machine) delays nothing.
+(``plant/soil_force`` with a machine) delays nothing. (Names here are relative: the
+recorder's namespace is put before them.)
 
 Lockstep start-up (no state lost): the subscriptions are created in this order: every
-topic but the two below, then ``/effort_controller/commands``, then ``/joint_states``. The
+topic but the two below, then ``effort_controller/commands``, then ``joint_states``. The
 controller subscribes to states only once it knows our command reader, the plant publishes
-state 0 only once it knows our ``/joint_states`` reader, and each then waits until its
+state 0 only once it knows our ``joint_states`` reader, and each then waits until its
 writers have matched every reader it knows of. DDS announces one participant's readers in
 the order they were created, so by then both know all our earlier readers too. A reliable,
 volatile writer sends a reader every sample written after the *writer* matched it (Fast DDS
@@ -53,7 +56,8 @@ Content (the recorder never dies of what it receives): each message is checked a
 its type before anything else (:class:`~excavator_control.nodes.cdrcheck.CdrChecker`: CDR
 structure, string and sequence bounds, length); a message that does not parse is not
 written (``malformed``). Log time of each written message, in the node clock (the launcher
-runs the recorder with ``use_sim_time:=true``: plant time, which moves with ``/clock``):
+runs the recorder with ``use_sim_time:=true``: plant time, which moves with the plant's
+``clock``):
 
 * a message with a header: its ``header.stamp`` when that is a valid Time (sec >= 0,
   nanosec < 1e9) no later than the clock + :data:`STAMP_AHEAD_S` (1 s) and no earlier than the
@@ -61,20 +65,21 @@ runs the recorder with ``use_sim_time:=true``: plant time, which moves with ``/c
   a state is its plant time, so log times equal the stamps (as ``excavator offline`` writes
   them). Any other stamp (``invalid_stamp``, ``stamp_ahead``, ``stamp_before_start``): as a
   message without a stamp;
-* the controller's answers on ``/effort_controller/commands``: the stamp of the state each
+* the controller's answers on ``effort_controller/commands``: the stamp of the state each
   answers (its answer label, :func:`interfaces.answer_stamp`), judged like a header stamp;
 * a message without a stamp: on a topic that has had an accepted stamp (the HOLD output and
-  foreign commands among the answers), the topic's last log time; else (``/run/config``) the
-  latest accepted stamp of a per-step topic (the node clock in sim time only moves every
-  10 ms of plant time, with /clock), the clock before any;
+  foreign commands among the answers), the topic's last log time; else (the configuration
+  topics) the latest accepted stamp of a per-step topic (the node clock in sim time only
+  moves every 10 ms of plant time, with the clock), the clock before any;
 * then per topic never before the last log time of that topic (``backwards``: the message
   gets that log time instead). Per topic the log times are monotonic, and one bad stamp
   cannot move the bag's time axis by more than :data:`STAMP_AHEAD_S`.
 
 Each of these is counted per topic and reason, logged at most once a second (with the last
-case's detail) and reported in ``recorder: done``. A recorder on sim time without a /clock
+case's detail) and reported in ``recorder: done``. A recorder on sim time without a clock
 publisher has the clock at 0: then every stamped message is ``stamp_ahead`` and logged at
-0, so run it on sim time only where /clock is published.
+0, so run it on sim time only where the plant publishes ``clock`` (in a namespace: remapped
+with ``-r /clock:=clock``, as the launcher does).
 
 Start-up: rosbags and its type store (0.15-0.35 s to import) load in a thread started
 when the node is built, while it subscribes and the middleware discovers the other nodes;
@@ -94,7 +99,7 @@ lockstep runs lacked the last ~290 messages of two publishers, every one acknowl
 recorder's reader, its count standing still for the 15 s the launcher waited).
 :meth:`Recorder.sweep` therefore takes whatever is queued on every subscription directly,
 every ``SWEEP_S`` and while draining: the executor's events only make it faster. It takes
-the node clock's own ``/clock`` subscription (sim time) first, so the clock the log times
+the node clock's own clock subscription (sim time) first, so the clock the log times
 are judged by is as new as the messages taken after it.
 
 Ending: SIGINT and SIGTERM stop the loop, the recorder drains its queues
@@ -114,7 +119,6 @@ import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
 from concurrent.futures import wait as futures_wait
-from pathlib import Path
 from typing import Any, Callable
 
 import rclpy
@@ -135,11 +139,21 @@ EXTRA_TYPES: dict[str, str] = {
 }
 #: Storage plugins (bagio.STORAGE, not imported before the subscriptions exist).
 STORAGES = ('mcap', 'sqlite3')
-#: Topics published latched (reliable + transient_local, depth 1).
-LATCHED = frozenset({itf.TRAJECTORY, itf.RUN_CONFIG})
+#: Topics published latched (reliable + transient_local, depth 1), relative.
+LATCHED = frozenset(itf.LATCHED)
 #: Topics with one message per state whatever the controller's mode (the commands: its
 #: answers): the progress is the fewest taken on one of them that has a publisher.
 PROGRESS_TOPICS = (itf.JOINT_STATES, itf.SOIL, itf.COMMANDS)
+
+
+def is_latched(topic: str) -> bool:
+    """True for a latched topic of :data:`LATCHED`, relative or resolved in any namespace."""
+    if topic in LATCHED:
+        return True
+    hit = itf.split_namespace(topic, tuple(LATCHED))
+    return hit is not None
+
+
 DRAIN_IDLE_S = 0.2
 DRAIN_MAX_S = 2.0
 #: period of :meth:`Recorder.sweep` (taking what the executor was not told of)
@@ -175,14 +189,24 @@ def _import_bag_modules() -> tuple[Any, Any]:
     return bagio, SplitBagWriter
 
 
+def known_type(name: str) -> str:
+    """The type of a topic of the contract given relative or resolved in any namespace
+    (``joint_states``, ``/joint_states``, ``/excavator1/joint_states``), else ''."""
+    known = {**itf.TOPIC_TYPES, **itf.LEGACY_TYPES, **EXTRA_TYPES}
+    if name in known:
+        return known[name]
+    hit = itf.split_namespace(name, tuple(t for t in known if not t.startswith('/')))
+    return known[hit[1]] if hit is not None else ''
+
+
 def parse_topics(items: list[str]) -> dict[str, str]:
-    """``['/joint_states', '/x:std_msgs/msg/String']`` -> ``{topic: type}`` (ValueError)."""
+    """``['joint_states', '/x:std_msgs/msg/String']`` -> ``{topic: type}`` (ValueError)."""
     out: dict[str, str] = {}
     for item in items:
         name, sep, msgtype = item.partition(':')
         name = name.strip()
         if not sep:
-            msgtype = itf.TOPIC_TYPES.get(name) or EXTRA_TYPES.get(name, '')
+            msgtype = known_type(name)
         if not name or not msgtype:
             raise ValueError(f'topics: {item!r} is not a known topic; give it as '
                              f'name:pkg/msg/Type (known: {sorted(itf.TOPIC_TYPES)})')
@@ -220,7 +244,7 @@ LATCHED_READER_QOS = reliable_qos(100, latched=True)
 
 
 def qos_for(topic: str) -> QoSProfile:
-    return LATCHED_READER_QOS if topic in LATCHED else RECORDER_QOS
+    return LATCHED_READER_QOS if is_latched(topic) else RECORDER_QOS
 
 
 class LogTimes:
@@ -239,6 +263,7 @@ class LogTimes:
         self.latest: int | None = None          # latest accepted stamp of a per-step topic
         self.last: dict[str, int] = {}          # last log time per topic
         self.stamped: set[str] = set()          # topics with an accepted stamp
+        self._latched: dict[str, bool] = {}     # is_latched, per topic
 
     def assign(self, topic: str, stamp: tuple[int, int] | None, clock_ns: int
                ) -> tuple[int, str | None]:
@@ -255,7 +280,10 @@ class LogTimes:
                 reason = 'stamp_before_start'
             else:
                 self.stamped.add(topic)
-                if topic not in LATCHED and (self.latest is None or t > self.latest):
+                latched = self._latched.get(topic)
+                if latched is None:
+                    latched = self._latched[topic] = is_latched(topic)
+                if not latched and (self.latest is None or t > self.latest):
                     self.latest = t
         if stamp is None or reason is not None:     # as a message without a stamp
             if topic in self.stamped:
@@ -278,8 +306,9 @@ class Recorder(Node):
         output = self.declare_parameter('output', '').value
         storage = self.declare_parameter('storage', 'mcap').value
         topics = self.declare_parameter('topics', list(itf.RECORDED)).value
-        run_config = self.declare_parameter('run_config', '').value
         split = self.declare_parameter('split_duration', 1.0).value
+        from ..ros_params import warn_unknown_overrides
+        warn_unknown_overrides(self)
         if not output:
             raise ValueError('parameter output (bag directory) is required, e.g. '
                              '--ros-args -p output:=runs/x/bag')
@@ -287,12 +316,13 @@ class Recorder(Node):
             raise ValueError(f'storage must be one of {list(STORAGES)}, got {storage!r}')
         if split < 0:
             raise ValueError(f'split_duration must be >= 0, got {split}')
-        self.topics = parse_topics(list(topics))
-        self.config_text: str | None = None
-        self._config_cdr = b''
-        if run_config:
-            self.config_text = Path(run_config).read_text()
-            self.topics.setdefault(itf.RUN_CONFIG, itf.TOPIC_TYPES[itf.RUN_CONFIG])
+        # resolved in our namespace: the bag holds the names the nodes publish on
+        self.topics = {self.resolve_topic_name(t): m for t, m in
+                       parse_topics(list(topics)).items()}
+        self.js_topic = self.resolve_topic_name(itf.JOINT_STATES)
+        self.cmd_topic = self.resolve_topic_name(itf.COMMANDS)
+        self.clock_topic = self.resolve_topic_name(itf.CLOCK)
+        self.progress_topics = {self.resolve_topic_name(t) for t in PROGRESS_TOPICS}
         classes = {t: message_class(m) for t, m in self.topics.items()}
         checkers = {t: CdrChecker(m) for t, m in self.topics.items()}
         # the bag: rosbags is imported in a thread while discovery runs; what arrives
@@ -320,19 +350,18 @@ class Recorder(Node):
         self._clock_ns = clock.now().nanoseconds
         self._clock_next = 0.0
         self.log_times = LogTimes(self._clock_ns)
-        self._config_written = self.config_text is None
         self._subs: list[Any] = []
         self._progress_subs: list[Any] = []
         self.swept = 0
-        # every topic at once; /effort_controller/commands last but one and /joint_states
+        # every topic at once; effort_controller/commands last but one and joint_states
         # last (the controller waits for our command reader, the plant for our state
         # reader; both know our other readers by then: see the module docstring)
-        order = sorted(self.topics, key=lambda t: (t == itf.JOINT_STATES, t == itf.COMMANDS))
+        order = sorted(self.topics, key=lambda t: (t == self.js_topic, t == self.cmd_topic))
         for topic in order:
             self._subscribe(topic, classes[topic], checkers[topic])
-        # the node clock's /clock (use_sim_time): taken first by the sweep
+        # the node clock's clock subscription (use_sim_time): taken first by the sweep
         self._clock_subs = [sub for sub in self.subscriptions
-                            if sub.topic_name == itf.CLOCK and sub not in self._subs]
+                            if sub.topic_name == self.clock_topic and sub not in self._subs]
         # progress for the launcher, which waits until every published state is recorded,
         # and for a lockstep plant (see report_progress)
         self.more = False                    # the last sweep left messages queued
@@ -363,9 +392,6 @@ class Recorder(Node):
         while the middleware discovers the other nodes and the plant waits for them."""
         bagio, split_writer = self._bag_import.result()
         output, storage, split = self._bag_args
-        if self.config_text is not None:
-            self._config_cdr = bytes(bagio.TYPESTORE.serialize_cdr(
-                bagio.string(self.config_text), itf.TOPIC_TYPES[itf.RUN_CONFIG]))
         self.bag = split_writer(output, storage, self.topics, split)
         self.get_logger().info(
             f'recording {len(self.topics)} topics to {output} ({storage}, splits of '
@@ -376,14 +402,14 @@ class Recorder(Node):
 
     @property
     def states(self) -> int:
-        """States (/joint_states messages) taken."""
-        return self.counts.get(itf.JOINT_STATES, 0)
+        """States (joint_states messages) taken."""
+        return self.counts.get(self.js_topic, 0)
 
     def steps_written(self) -> int:
         """States taken whatever the controller's mode: the fewest messages taken on one of
         :data:`PROGRESS_TOPICS` that has a publisher (on the commands: the answers)."""
         counts = self.counts
-        return min((self.answers if sub.topic_name == itf.COMMANDS else counts[sub.topic_name]
+        return min((self.answers if sub.topic_name == self.cmd_topic else counts[sub.topic_name]
                     for sub in self._progress_subs if sub.get_publisher_count() > 0),
                    default=self.states)
 
@@ -439,13 +465,13 @@ class Recorder(Node):
         cb = self._callback(topic, has_header(cls), checker)
         sub = self.create_subscription(cls, topic, cb, qos_for(topic), raw=True)
         self._subs.append(sub)
-        if topic in PROGRESS_TOPICS:
+        if topic in self.progress_topics:
             self._progress_subs.append(sub)
 
     def sweep(self, limit: int | None = None) -> int:
         """Take the messages still queued on each subscription (level-triggered, unlike the
         executor's events), at most ``limit`` from each (then :attr:`more` is True);
-        returns how many there were. The node clock's /clock first."""
+        returns how many there were. The node clock's clock subscription first."""
         for sub in self._clock_subs:
             with sub.handle:
                 got = sub.handle.take_message(sub.msg_type, sub.raw)
@@ -478,7 +504,7 @@ class Recorder(Node):
         of a run the launcher interrupts every node: once the others are gone and our queues
         are empty, nothing more can come)."""
         me = self.get_name()
-        return any(i.node_name != me for t in self.topics if t not in LATCHED
+        return any(i.node_name != me for t in self.topics if not is_latched(t)
                    for i in self.get_publishers_info_by_topic(t))
 
     def _callback(self, topic: str, stamped: bool, checker: CdrChecker
@@ -486,7 +512,7 @@ class Recorder(Node):
         counts = self.counts
         check = checker.check
         assign = self.log_times.assign
-        is_commands = topic == itf.COMMANDS
+        is_commands = topic == self.cmd_topic
         answer_stamp = itf.answer_stamp
 
         def on_message(data: bytes) -> None:
@@ -519,25 +545,9 @@ class Recorder(Node):
 
     def _write(self, topic: str, t_ns: int, data: bytes) -> None:
         try:
-            if not self._config_written:
-                self.bag.write_raw(itf.RUN_CONFIG, t_ns, self._config_cdr)
-                self._config_written = True
-            if topic == itf.RUN_CONFIG and self._same_config(data):
-                return
             self.bag.write_raw(topic, t_ns, data)
         except (ValueError, TypeError, OverflowError, KeyError) as exc:
             self._issue(topic, 'write_error', f'{type(exc).__name__}: {exc}')
-
-    def _same_config(self, data: bytes) -> bool:
-        """True if a received /run/config carries the text of the run_config file."""
-        if self.config_text is None:
-            return False
-        from .. import bagio
-        try:
-            msg = bagio.TYPESTORE.deserialize_cdr(bytes(data), itf.TOPIC_TYPES[itf.RUN_CONFIG])
-        except Exception:  # noqa: BLE001 - not ours to judge: record it
-            return False
-        return msg.data == self.config_text
 
     def report(self) -> dict[str, Any]:
         """What ``recorder: done`` says: per topic taken and written, the bad content."""
@@ -550,16 +560,12 @@ class Recorder(Node):
                 'swept': self.swept}
 
     def close(self) -> None:
-        """Write the run config if nothing arrived, close the open split and the bag."""
+        """Close the open split and the bag."""
         if self.bag_error is not None:        # reported where it happened; nothing written
             return
         if not self.poll_bag(wait=30.0):
             raise RuntimeError('recorder: rosbags could not be imported in 30 s; '
                                f'{len(self._pending)} messages not written')
-        if not self._config_written:
-            self.bag.write_raw(itf.RUN_CONFIG, max(0, self.get_clock().now().nanoseconds),
-                               self._config_cdr)
-            self._config_written = True
         self.bag.close()
         counts = ', '.join(f'{t} {n}' for t, n in self.bag.counts.items())
         bad = (f'; bad content: {self._issues_total} ({self.issues})' if self._issues_total

@@ -33,7 +33,8 @@ range are counted as maybe valid although most of them are far from the loop's t
 ``/emergency_stop`` gets a Bool ``false`` last (counted), so the run is not left stopped.
 
 On the latched topics (transient-local, depth 1: ``/planner/joint_trajectory``,
-``/run/config``, ``/recorder/progress``) two messages are at least ``--latched-gap`` ·
+``/controller/config``, ``/plant/config``, ``/controller/joint_trajectory``,
+``/recorder/progress``) two messages are at least ``--latched-gap`` ·
 ``--rate`` messages and ``--latched-gap`` seconds apart: a sample that replaces the previous
 one before a reader took it never reaches that reader.
 Publishing raw bytes longer than a bounded type's largest CDR (Bool, UInt64, Clock) fails in
@@ -77,7 +78,9 @@ TOPICS = {
     '/controller/sliding': ('sensor_msgs/msg/JointState', False),
     '/controller/gains': ('sensor_msgs/msg/JointState', False),
     '/plant/soil_force': ('geometry_msgs/msg/Vector3Stamped', False),
-    '/run/config': ('std_msgs/msg/String', True),
+    '/controller/config': ('std_msgs/msg/String', True),
+    '/plant/config': ('std_msgs/msg/String', True),
+    '/controller/joint_trajectory': ('trajectory_msgs/msg/JointTrajectory', True),
 }
 #: also subscribed by nodes, fuzzed on request (``--topics``)
 OPTIONAL = {
