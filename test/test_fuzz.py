@@ -110,6 +110,12 @@ def test_fuzz_every_subscribed_topic(procs, tmp_path, mode):  # noqa: F811
                                     '--wait', '20', '--topics', *topics])
     assert fuzzer.wait(60) == 0, fuzzer.text()[-3000:]
     report = fuzzer.json_line('fuzzer: done ')
+    # every topic a node subscribes to is fuzzed (but /clock and the progress topics:
+    # test_fuzz_progress_and_clock; realtime: the commands)
+    left_out = {t for t in set(report['graph']) - set(topics) - {absolute(itf.CLOCK),
+                                                                 absolute(itf.COMMANDS)}
+                if not t.endswith('/progress')}
+    assert not left_out, f'subscribed but not fuzzed: {sorted(left_out)}'
     t_fuzzed = _progress(nodes['plant'])
     assert report['acked'], report
     for name, p in nodes.items():
@@ -146,9 +152,12 @@ def test_fuzz_every_subscribed_topic(procs, tmp_path, mode):  # noqa: F811
     share = 1.0 if mode == 'lockstep' else 0.9
     assert answered >= share * (plant['states'] - plant['republished']), (ctrl, plant)
     if mode == 'lockstep':
-        sent = stats[absolute(itf.COMMANDS)]['sent']
-        counted = plant['rejected_total'] + plant['hold_commands'] + plant['ignored']
-        assert counted - ctrl['hold_output_published'] >= sent, plant
+        # every command the fuzzer sent is rejected or ignored by the plant, but those labelled
+        # as HOLD output: the plant counts them with the controller's own (hold_commands)
+        st = stats[absolute(itf.COMMANDS)]
+        assert plant['rejected_total'] + plant['ignored'] >= st['sent'] - st['hold_like'], \
+            (plant, st)
+        assert plant['hold_commands'] >= st['hold_like'], (plant, st)
     # the bag opens and holds every state of the plant
     h = round(cfg.loop.period * NS)
     got = _states_in_bag(tmp_path / 'bag', tuple(cfg.controller.joints))
@@ -170,12 +179,12 @@ def test_fuzz_every_subscribed_topic(procs, tmp_path, mode):  # noqa: F811
     print(f'  {rec[:600]}')
 
 
-@pytest.mark.parametrize('topic', ['/recorder/progress'])
+@pytest.mark.parametrize('topic', ['/progress'])
 def test_fuzz_progress_and_clock(procs, tmp_path, topic):  # noqa: F811
-    """The two topics left out above, one at a time: the recorder's ``/recorder/progress``
-    (the lockstep plant reads it) and ``/clock`` (controller and recorder run on sim time in
-    lockstep): random values and bytes there must not kill a node either, and the run
-    completes."""
+    """The topics left out above: every ``*/progress`` topic a node reads (found in the ROS
+    graph; the lockstep plant reads the recorder's), and ``/clock`` (controller and recorder
+    run on sim time in lockstep): random values and bytes there must not kill a node either,
+    and the run completes."""
     cfg = load_preset('paper_smc', {'loop.duration': 10.0})
     config, extra = write_params(tmp_path, cfg, recorders=('recorder',))
     nodes = {'recorder': procs.start('recorder', node_command('recorder', cfg, config, extra,
@@ -187,11 +196,14 @@ def test_fuzz_progress_and_clock(procs, tmp_path, topic):  # noqa: F811
         assert time.monotonic() < t_end, nodes['plant'].text()[-2000:]
         assert nodes['plant'].returncode is None, nodes['plant'].text()[-2000:]
         time.sleep(0.02)
+    # '/progress': every progress topic a node reads (the recorder's, the plant reads it)
+    which = ['--discover', '--suffix', topic] if topic == '/progress' else ['--topics', topic]
     fuzzer = procs.start('fuzzer', [PYTHON, str(FUZZER), '--seed', '7', '--count', '300',
                                     '--duration', '2', '--rate', '150', '--latched-gap', '0',
-                                    '--topics', topic])
+                                    *which])
     assert fuzzer.wait(60) == 0, fuzzer.text()[-3000:]
     report = fuzzer.json_line('fuzzer: done ')
+    assert report['topics'] and all(st['sent'] for st in report['topics'].values()), report
     for name, p in nodes.items():
         assert p.returncode is None, f'{name} died while fuzzed:\n{p.text()[-3000:]}'
     assert nodes['plant'].wait(90) == 0, nodes['plant'].text()[-3000:]
@@ -201,6 +213,6 @@ def test_fuzz_progress_and_clock(procs, tmp_path, topic):  # noqa: F811
         assert procs.stop(nodes[name], timeout=10.0) == 0, (name, nodes[name].text()[-3000:])
     for name, p in nodes.items():
         assert 'Traceback' not in p.text(), f'{name}:\n{p.text()[-3000:]}'
-    print(f'\nfuzz {topic} (lockstep): {report["topics"][topic]}; plant: '
+    print(f'\nfuzz {topic} (lockstep): {report["topics"]}; plant: '
           f'{plant["status"]}, {plant["steps"]} steps, waits for the recorder '
           f'{plant["recorder_waits"]}')

@@ -40,12 +40,18 @@ one before a reader took it never reaches that reader.
 Publishing raw bytes longer than a bounded type's largest CDR (Bool, UInt64, Clock) fails in
 the publisher (``failed``, not sent).
 
+With ``--discover`` the topics are taken from the ROS graph instead: every topic another node
+subscribes to whose type the script can build (all but ``--exclude``), latched if one of its
+subscribers is transient-local.
+
 Before publishing, the script waits (``--wait``) until every topic has a subscriber of
 another node; at the end it waits until every subscriber has acknowledged everything.
 
 Output: the last line on stdout is ``fuzzer: done {json}`` with, per topic, ``sent``,
-``raw``, ``maybe_valid``, ``answer_like`` (commands), ``failed`` (publish raised), and
-``subscribers`` (seen at the start). Exit 0, or 3 if a topic had no subscriber within
+``raw``, ``maybe_valid``, ``answer_like`` and ``hold_like`` (commands: labelled like an answer,
+or ``layout.dim[0].label == 'hold'`` in the bytes), ``failed`` (publish raised), and
+``subscribers`` (seen at the start); ``graph``: every topic another node subscribed to at the
+start, fuzzed or not. Exit 0, or 3 if a topic had no subscriber within
 ``--wait``.
 
 Environment: ``ROS_AUTOMATIC_DISCOVERY_RANGE`` defaults to LOCALHOST and ``ROS_DOMAIN_ID`` to
@@ -345,6 +351,16 @@ def maybe_valid(msgtype: str, msg, joints: tuple[str, ...]) -> bool:
     return True
 
 
+def hold_like(data: bytes) -> bool:
+    """The CDR says ``layout.dim[0].label == 'hold'`` (the controller's HOLD output label),
+    whatever follows."""
+    if len(data) < 17 or data[0] != 0 or data[1] not in (0, 1):
+        return False
+    fmt = '<I' if data[1] == 1 else '>I'
+    return (struct.unpack_from(fmt, data, 4)[0] >= 1 and struct.unpack_from(fmt, data, 8)[0] == 5
+            and data[12:17] == b'hold\x00')
+
+
 def answer_like(msg) -> bool:
     dims = list(msg.layout.dim)
     if not dims:
@@ -374,6 +390,16 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument('--topics', nargs='+', default=list(DEFAULT_TOPICS),
                    help=f'topics (default: {" ".join(DEFAULT_TOPICS)}; also: '
                    f'{" ".join(OPTIONAL)})')
+    p.add_argument('--discover', action='store_true',
+                   help='fuzz every topic some other node subscribes to (from the ROS graph) '
+                   'whose type this script can build, instead of --topics; latched if a '
+                   'subscriber is transient-local')
+    p.add_argument('--exclude', nargs='*', default=['/clock', '/parameter_events', '/rosout'],
+                   help='with --discover: topics left out (default /clock /parameter_events '
+                   '/rosout)')
+    p.add_argument('--suffix', default='',
+                   help="with --discover: only topics whose name ends with this (e.g. "
+                   "'/progress')")
     p.add_argument('--joints', nargs='+', default=list(JOINTS))
     p.add_argument('--wait', type=float, default=20.0,
                    help='wait this long for a subscriber on every topic (default 20 s)')
@@ -384,9 +410,32 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument('--node-name', default='fuzzer')
     args = p.parse_args(argv)
     unknown = [t for t in args.topics if t not in TOPICS and t not in OPTIONAL]
-    if unknown:
+    if unknown and not args.discover:
         p.error(f'unknown topics {unknown}')
     return args
+
+
+def discover(node, exclude: list[str], settle: float, suffix: str = '') -> tuple[dict, list[str]]:
+    """Topics other nodes subscribe to with a type in :data:`BUILDERS`: (table, names). The
+    graph is read until it has not changed for 1 s (at most ``settle`` s)."""
+    from rclpy.qos import DurabilityPolicy
+    me = node.get_name()
+    found: dict = {}
+    t_end = time.monotonic() + settle
+    t_same = time.monotonic()
+    while time.monotonic() < t_end and time.monotonic() - t_same < 1.0:
+        now = {}
+        for name, types in node.get_topic_names_and_types():
+            if name in exclude or types[0] not in BUILDERS or not name.endswith(suffix):
+                continue
+            subs = [i for i in node.get_subscriptions_info_by_topic(name) if i.node_name != me]
+            if subs:
+                now[name] = (types[0], any(i.qos_profile.durability ==
+                                           DurabilityPolicy.TRANSIENT_LOCAL for i in subs))
+        if now != found:
+            found, t_same = now, time.monotonic()
+        time.sleep(0.1)
+    return found, sorted(found)
 
 
 def qos(latched: bool):
@@ -409,6 +458,8 @@ def main(argv: list[str] | None = None) -> int:
     rclpy.init()
     node = rclpy.create_node(args.node_name)
     me = node.get_name()
+    if args.discover:
+        table, args.topics = discover(node, args.exclude, args.wait, args.suffix)
     pubs, classes = {}, {}
     for topic in args.topics:
         msgtype, latched = table[topic]
@@ -419,6 +470,7 @@ def main(argv: list[str] | None = None) -> int:
     for t in args.topics:
         if table[t][0] == 'std_msgs/msg/Float64MultiArray':
             stats[t]['answer_like'] = 0
+            stats[t]['hold_like'] = 0
 
     def others(topic: str) -> int:
         return sum(i.node_name != me for i in node.get_subscriptions_info_by_topic(topic))
@@ -436,6 +488,8 @@ def main(argv: list[str] | None = None) -> int:
         time.sleep(0.05)
     for t in args.topics:
         stats[t]['subscribers'] = others(t)
+    # what the other nodes subscribe to (any type), for the caller to compare with --topics
+    graph = sorted(name for name, _ in node.get_topic_names_and_types() if others(name))
     topics = list(args.topics)
     t0 = time.monotonic()
     t_stop = t0 + args.duration
@@ -455,6 +509,8 @@ def main(argv: list[str] | None = None) -> int:
             return
         st['sent'] += 1
         st['raw'] += raw
+        if 'hold_like' in st and hold_like(data):
+            st['hold_like'] += 1
         try:
             msg = deserialize_message(data, classes[topic])
         except Exception:  # noqa: BLE001 - not a message of this type: invalid
@@ -499,6 +555,7 @@ def main(argv: list[str] | None = None) -> int:
         left = max(0.0, t_ack - time.monotonic())
         acked = pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9))) and acked
     out = {'seed': args.seed, 'sent': sum(s['sent'] for s in stats.values()),
+           'latched': sorted(t for t in args.topics if table[t][1]), 'graph': graph,
            'publish_s': round(time.monotonic() - t0, 3), 'acked': acked, 'topics': stats}
     print('fuzzer: done ' + json.dumps(out), flush=True)
     node.destroy_node()
