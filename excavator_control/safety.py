@@ -52,8 +52,13 @@ class StampGate:
     clock, ns) of the accepted states — so states lost on the way (a gap in the stamps that
     the wall clock also saw) do not lock the controller out, while a stamp from the future
     is refused however many states came before it. Two refused states in a row that agree
-    with each other (within ``max_step_ns``) while the controller holds are the machine's
-    clock having stepped: the second is accepted and the clock re-anchored.
+    with each other (within ``max_step_ns``; lockstep: their stamps, realtime: their
+    ``stamp - arrival``) while the controller holds are accepted and the gate re-anchored
+    there: the machine's clock stepped, or one stray state (an old stamp taken for a
+    restarted machine) had moved the gate off the machine's time; the machine's own states
+    agree with each other, so the loop goes on after two of them. The price: two agreeing
+    states from elsewhere can move it too, while it holds (the blends then bound how fast
+    the reference moves, and the machine's next state takes it back the same way).
     """
 
     def __init__(self, max_step_ns: int, realtime: bool) -> None:
@@ -70,18 +75,22 @@ class StampGate:
         if self.last_ns is None:
             return None
         if not self.realtime:
-            return step_problem(t_ns, self.last_ns, self.max_step_ns)
-        off = t_ns - now_ns
-        ahead = off - self.offset_ns
-        if ahead <= self.max_step_ns:
+            why = step_problem(t_ns, self.last_ns, self.max_step_ns)
+            key = t_ns
+        else:
+            key = t_ns - now_ns
+            ahead = key - self.offset_ns
+            why = None if ahead <= self.max_step_ns else (
+                f'stamp {t_ns} ns is {ahead / NS_PER_S:.6g} s ahead of the machine\'s clock '
+                f'as its states tell (at most {self.max_step_ns / NS_PER_S:.6g} s)')
+        if why is None:
             self._refused = None
             return None
-        prev, self._refused = self._refused, off
-        if holding and prev is not None and abs(off - prev) <= self.max_step_ns:
-            self._reanchor = True                  # the machine's clock stepped
-            return None
-        return (f'stamp {t_ns} ns is {ahead / NS_PER_S:.6g} s ahead of the machine\'s clock '
-                f'as its states tell (at most {self.max_step_ns / NS_PER_S:.6g} s)')
+        prev, self._refused = self._refused, key
+        if holding and prev is not None and abs(key - prev) <= self.max_step_ns:
+            self._reanchor = True                  # the clock stepped, or a stray state
+            return None                            # set it back: re-anchored
+        return why
 
     def accept(self, t_ns: int, now_ns: int, restart: bool = False) -> None:
         """The state was used (``restart``: a restarted machine, its clock anew)."""
@@ -92,8 +101,8 @@ class StampGate:
                 self.offset_ns = off
             elif off > self.offset_ns:
                 self.offset_ns = off
-            self._reanchor = False
-            self._refused = None
+        self._reanchor = False
+        self._refused = None
 
 
 class Mode(str, Enum):

@@ -1596,6 +1596,31 @@ def test_issue13_realtime_stamp_gap_does_not_lock_the_controller_out(
          else '-')])
 
 
+def test_issue13_malformed_emergency_stop_counted(procs, collector, tmp_path):  # noqa: F811
+    """Bytes on /emergency_stop that are no std_msgs/Bool (too short, a wrong encapsulation)
+    are rejected and counted like any bad input (the node does not die and does not drop them
+    silently); a valid Bool after them still stops."""
+    from std_msgs.msg import Bool
+    cfg = load_preset('paper_smc', {'loop.mode': 'realtime', 'loop.period': 0.004})
+    config, extra = write_params(tmp_path, cfg)
+    estop = collector.publisher(Bool, ESTOP)
+    collector.start()
+    ctrl = procs.node('controller', cfg, config, extra, ['-p', 'controller:sync.plant:=collector'])
+    collector.wait_until(lambda: matched(collector, estop, ESTOP, 'controller'), 20.0,
+                         'the controller to subscribe to the emergency stop')
+    for data in (b'\x00\x01\x00\x00', b'\x07\x07\x00\x00\x01'):
+        estop.publish(data)
+    estop.publish(cdr(Bool(data=True)))
+    time.sleep(0.5)
+    assert procs.stop(ctrl) == 0
+    report = ctrl.json_line('controller: done ')
+    assert 'Traceback' not in ctrl.text()
+    assert report['estops'] == 1, report
+    assert report['rejected_total'] == 2, report['rejected']
+    print_table('malformed /emergency_stop (controller alone):', [
+        ('rejected', str(report['rejected'])), ('estops', str(report['estops']))])
+
+
 def test_issue13_replayed_bag_delivers_the_plan_to_a_late_controller(procs, excavator,  # noqa
                                                                      tmp_path):
     """A recorded run replayed by a standalone rosbags reader (test/clients/replay.py) with the
@@ -1653,3 +1678,104 @@ def trajectory_from_cdr(data: bytes):
     from trajectory_msgs.msg import JointTrajectory
     from excavator_control.nodes.common import trajectory_from_msg
     return trajectory_from_msg(deserialize_message(data, JointTrajectory))
+
+
+def test_hold_output_goes_on_after_a_parameter_change(procs, collector, tmp_path):  # noqa: F811
+    """HOLD with no states (the machine silent): the HOLD output goes out every period, also
+    after a valid runtime parameter change (the law is rebuilt between two outputs)."""
+    from rclpy.parameter import Parameter
+    from rclpy.parameter_client import AsyncParameterClient
+    from trajectory_msgs.msg import JointTrajectory
+    from excavator_control.nodes.common import LATCHED_QOS, trajectory_to_msg
+    JointState, Float64MultiArray, _, _ = _types()
+    period = 0.004
+    h = round(period * NS)
+    cfg = load_preset('paper_smc', {'loop.mode': 'realtime', 'loop.period': period})
+    config, extra = write_params(tmp_path, cfg)
+    cmd = timed_record(collector, itf.COMMANDS, Float64MultiArray)
+    js_pub = collector.publisher(JointState, itf.JOINT_STATES)
+    traj_pub = collector.node.create_publisher(JointTrajectory, itf.TRAJECTORY, LATCHED_QOS)
+    traj_pub.publish(trajectory_to_msg(build_plan(cfg).trajectory))
+    client = AsyncParameterClient(collector.node, 'controller')
+    collector.start()
+    ctrl = procs.node('controller', cfg, config, extra, ['-p', 'controller:sync.plant:=collector'])
+    collector.wait_until(lambda: matched(collector, js_pub, itf.JOINT_STATES, 'controller'),
+                         20.0, 'the controller to subscribe')
+    assert client.wait_for_services(timeout_sec=10.0)
+    q0, qd0 = cfg.plant.initial_position, (0.0, 0.0, 0.0)
+    t_next = time.monotonic()
+    for k in range(50):
+        js_pub.publish(js_msg(k * h, q0, qd0))
+        t_next += period
+        time.sleep(max(0.0, t_next - time.monotonic()))
+    time.sleep(0.3)                                            # HOLD: no state any more
+
+    def outputs(t0: float, t1: float) -> int:
+        return sum(1 for t, d in cmd.items() if t0 < t < t1 and is_hold_output(d))
+    t_set = time.monotonic()
+    fut = client.set_parameters([Parameter('kp', value=[50.0, 50.0, 50.0])])
+    collector.wait_until(fut.done, 10.0, 'the parameter service')
+    assert fut.result().results[0].successful
+    time.sleep(0.4)
+    t_end = time.monotonic()
+    before, after = outputs(t_set - 0.2, t_set), outputs(t_set + 0.05, t_end)
+    assert procs.stop(ctrl) == 0
+    assert before >= 0.5 * 0.2 / period, before
+    assert after >= 0.5 * (t_end - t_set - 0.05) / period, (before, after)
+    print_table('HOLD output around a parameter change (realtime 4 ms, no states):', [
+        ('HOLD outputs in the 0.2 s before the change', str(before)),
+        ('HOLD outputs from 50 ms after it on', f'{after} in {t_end - t_set - 0.05:.2f} s')])
+
+
+def test_issue13_old_state_in_hold_does_not_lock_the_lockstep_loop(
+        procs, collector, tmp_path):  # noqa: F811
+    """Lockstep, the test as the plant: states 0..99 answered; emergency stop; one valid state
+    with an older stamp (another publisher's: in HOLD an older stamp is taken for a restarted
+    plant); release; the plant's next states 100, 101, ... must be answered again — the
+    loop must not stand for good on one message."""
+    from std_msgs.msg import Bool
+    from trajectory_msgs.msg import JointTrajectory
+    from excavator_control.nodes.common import LATCHED_QOS, trajectory_to_msg
+    JointState, Float64MultiArray, _, _ = _types()
+    cfg = load_preset('paper_smc')
+    h = round(cfg.loop.period * NS)
+    config, extra = write_params(tmp_path, cfg)
+    cmd = timed_record(collector, itf.COMMANDS, Float64MultiArray)
+    js_pub = collector.publisher(JointState, itf.JOINT_STATES)
+    estop = collector.publisher(Bool, ESTOP)
+    traj_pub = collector.node.create_publisher(JointTrajectory, itf.TRAJECTORY, LATCHED_QOS)
+    traj_pub.publish(trajectory_to_msg(build_plan(cfg).trajectory))
+    collector.start()
+    ctrl = procs.node('controller', cfg, config, extra, ['-p', 'controller:sync.plant:=collector'])
+    collector.wait_until(lambda: matched(collector, js_pub, itf.JOINT_STATES, 'controller')
+                         and matched(collector, estop, ESTOP, 'controller'), 20.0,
+                         'the controller to subscribe')
+    q0, qd0 = cfg.plant.initial_position, (0.0, 0.0, 0.0)
+
+    def answered() -> set:
+        return {itf.answer_stamp(d) for _, d in cmd.items()} - {None}
+
+    def state(k: int, wait: bool = True) -> None:
+        js_pub.publish(js_msg(k * h, q0, qd0))
+        if wait:
+            collector.wait_until(lambda: k * h in answered(), 5.0, f'the answer to state {k}')
+    for k in range(100):
+        state(k)
+    estop.publish(Bool(data=True))
+    time.sleep(0.1)
+    js_pub.publish(js_msg(50 * h + 123, q0, qd0))      # an older, valid stamp (not the plant's)
+    time.sleep(0.1)
+    estop.publish(Bool(data=False))
+    time.sleep(0.1)
+    for k in range(100, 110):
+        state(k, wait=False)
+        time.sleep(0.01)
+    time.sleep(0.5)
+    got = sorted(t // h for t in answered() if t >= 100 * h and t % h == 0)
+    assert procs.stop(ctrl) == 0
+    report = ctrl.json_line('controller: done ')
+    assert got, f'none of the states 100..109 answered; rejected {report["rejected"]}'
+    assert got[-1] == 109, (got, report['rejected'])
+    print_table('lockstep: an older valid state during an emergency stop:', [
+        ('answered of states 100..109', str(got)), ('rejected', str(report['rejected'])),
+        ('restarts', str(report['restarts']))])

@@ -82,7 +82,7 @@ def _states_in_bag(bag: Path, names: tuple[str, ...]) -> set[int]:
     return out
 
 
-@pytest.mark.parametrize('mode', ['lockstep'])
+@pytest.mark.parametrize('mode', ['lockstep', 'realtime'])
 def test_fuzz_every_subscribed_topic(procs, tmp_path, mode):  # noqa: F811
     seed, count, fuzz_s = 13, 1500, 3.0
     topics = TOPICS
@@ -179,7 +179,7 @@ def test_fuzz_every_subscribed_topic(procs, tmp_path, mode):  # noqa: F811
     print(f'  {rec[:600]}')
 
 
-@pytest.mark.parametrize('topic', ['/progress'])
+@pytest.mark.parametrize('topic', ['/progress', absolute(itf.CLOCK)])
 def test_fuzz_progress_and_clock(procs, tmp_path, topic):  # noqa: F811
     """The topics left out above: every ``*/progress`` topic a node reads (found in the ROS
     graph; the lockstep plant reads the recorder's), and ``/clock`` (controller and recorder

@@ -204,3 +204,17 @@ def test_stamp_gate_realtime_reanchors_a_stepped_clock_while_holding() -> None:
     gate.accept(step + 6 * MS_NS, 6 * MS_NS)
     assert gate.check(step + 8 * MS_NS, 8 * MS_NS, False) is None
     assert gate.check(step + 8 * MS_NS + 60_000 * MS_NS, 10 * MS_NS, False)
+
+
+def test_stamp_gate_lockstep_reanchors_after_a_stray_old_state_while_holding() -> None:
+    """One old valid state in HOLD is taken for a restarted plant; the plant's next states
+    (the same state published again, then its successors) re-anchor the gate."""
+    from excavator_control.safety import StampGate
+    gate = StampGate(3 * MS_NS, realtime=False)
+    gate.accept(4_420 * MS_NS, 0)
+    gate.accept(100 * MS_NS, 0, restart=True)               # the stray old state
+    assert gate.check(4_421 * MS_NS, 0, True)               # the plant's: refused once
+    assert gate.check(4_421 * MS_NS, 0, False)              # running: never re-anchored
+    assert gate.check(4_421 * MS_NS, 0, True) is None       # again, agreeing, holding
+    gate.accept(4_421 * MS_NS, 0)
+    assert gate.check(4_422 * MS_NS, 0, False) is None

@@ -724,6 +724,37 @@ def _realtime_priority(name: str) -> None:
               file=sys.stderr, flush=True)
 
 
+def bad_clock(exc: BaseException) -> bool:
+    """True if ``exc`` came out of rclpy's own /clock subscription (its ``TimeSource``, with
+    ``use_sim_time``) on a Clock message it cannot convert, e.g. a negative time: content
+    from the graph, not a fault of the node (rclpy raises it out of ``spin_once``)."""
+    where = os.path.join('rclpy', 'time_source.py')
+    tb = exc.__traceback__
+    while tb is not None:
+        if tb.tb_frame.f_code.co_filename.endswith(where):
+            return True
+        tb = tb.tb_next
+    return False
+
+
+class SpinGuard:
+    """``executor.spin_once`` that survives a /clock message rclpy cannot convert (see
+    :func:`bad_clock`): the message is dropped (the clock keeps its last time), counted and
+    reported via ``on_reject(detail)``; any other exception propagates."""
+
+    def __init__(self, spin_once: Callable[..., Any], on_reject: Callable[[str], None]):
+        self.spin_once, self.on_reject, self.count = spin_once, on_reject, 0
+
+    def __call__(self, timeout_sec: float) -> None:
+        try:
+            self.spin_once(timeout_sec=timeout_sec)
+        except Exception as exc:  # noqa: BLE001 - filtered below
+            if not bad_clock(exc):
+                raise
+            self.count += 1
+            self.on_reject(f'{type(exc).__name__}: {exc}')
+
+
 #: longest wait in one spin_once: a SIGINT/SIGTERM ends :func:`run_node`'s loop within this
 #: time
 SIGNAL_LATENCY_S = 0.1
@@ -789,7 +820,15 @@ def run_node(factory: Callable[[], LoopNode], name: str,
         gc.collect()
         gc.freeze()          # start-up objects out of the collector's way (shorter pauses)
         monotonic = time.monotonic
-        spin_once = executor.spin_once
+        counter = getattr(node, 'rejected', None)
+        logger = node.get_logger()
+
+        def clock_rejected(detail: str) -> None:
+            if isinstance(counter, Counter):
+                counter.reject(logger, 'clock', 'clock', detail)
+            else:
+                logger.warning(f'clock rejected: {detail}')
+        spin_once = SpinGuard(executor.spin_once, clock_rejected)
         poll = node.poll
         while node.exit_code is None:
             timeout = poll(monotonic())

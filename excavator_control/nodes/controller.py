@@ -279,7 +279,8 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
                                  LATCHED_QOS, raw=True)
         from std_msgs.msg import Bool
         # reliable + volatile: matches volatile and transient_local publishers alike
-        self.create_subscription(Bool, ESTOP, self._on_estop, reliable_qos(10))
+        # raw: a malformed message is counted here, not dropped by rclpy unseen
+        self.create_subscription(Bool, ESTOP, self._on_estop, reliable_qos(10), raw=True)
         self.js_sub = None
         self._names: list[str] | None = None
         self._idx = (0, 1, 2)
@@ -505,8 +506,13 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
         t = stale_periods * self.period
         return max(t, self.lockstep_min if self.lockstep else self.realtime_min)
 
-    def _on_estop(self, msg) -> None:
-        on = bool(msg.data)
+    def _on_estop(self, data: bytes) -> None:
+        # std_msgs/Bool CDR: the 4-byte encapsulation, then one byte 0 or 1
+        if len(data) < 5 or data[0] != 0 or data[1] not in (0, 1) or data[4] > 1:
+            self.rejected.reject(self.get_logger(), 'estop', 'emergency stop',
+                                 f'malformed std_msgs/Bool ({len(data)} bytes)')
+            return
+        on = data[4] == 1
         now = time.monotonic()
         if on == self.sup.estop:
             return
@@ -675,7 +681,7 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
         old = self.core
         core.sampler, core.pending = old.sampler, old.pending
         core._zero_stamped, core.epoch_ns = old._zero_stamped, old.epoch_ns
-        core._placed = old._placed
+        core._placed, core._hold_x = old._placed, old._hold_x
         core.last_ns, core.hold_pose = old.last_ns, old.hold_pose
         core._blend = old._blend                  # a resume blend in progress goes on
         st = old.law.state
@@ -830,7 +836,7 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
                   'interval_mean_ms': w['mean_ms'], 'interval_std_ms': w['std_ms'],
                   'interval_max_ms': w['max_ms'], 'rejected_total': self.rejected.total}
         for k in ('names', 'lengths', 'non_finite', 'stamp', 'stamp_jump', 'backwards',
-                  'duplicate', 'malformed', 'error', 'trajectory'):
+                  'duplicate', 'malformed', 'error', 'trajectory', 'estop', 'clock'):
             values[f'rejected_{k}'] = self.rejected.get(k, 0)
         values['law'] = self.core.law.params.law
         ev = self.hold_events.last()

@@ -130,7 +130,7 @@ from rclpy.signals import SignalHandlerOptions
 from .. import interfaces as itf
 from .cdrcheck import CdrChecker, CdrError
 # (importing .common also keeps discovery on loopback unless set: common.setup_environment)
-from .common import PROGRESS_QOS, RECORDER_QOS, reliable_qos
+from .common import PROGRESS_QOS, RECORDER_QOS, Counter, SpinGuard, reliable_qos
 
 #: Types of recordable topics outside the loop's contract table.
 EXTRA_TYPES: dict[str, str] = {
@@ -328,6 +328,7 @@ class Recorder(Node):
         # the bag: rosbags is imported in a thread while discovery runs; what arrives
         # before the bag is open waits in _pending (see open_bag)
         self.bag: Any = None
+        self.spin_guard: Any = None            # main(): the /clock messages rclpy refused
         self._bag_args = (output, storage, float(split))
         self._pending: list[tuple[str, int, bytes]] = []
         self.bag_error: Exception | None = None
@@ -557,6 +558,7 @@ class Recorder(Node):
                 'answers': self.answers, 'taken': dict(self.counts), 'written': written,
                 'files': len(self.bag.files) if self.bag is not None else 0,
                 'issues': self.issues, 'issues_total': self._issues_total,
+                'clock_rejected': self.spin_guard.count if self.spin_guard else 0,
                 'swept': self.swept}
 
     def close(self) -> None:
@@ -592,10 +594,14 @@ def main(args: list[str] | None = None) -> int:
         from rclpy.experimental import EventsExecutor
         executor = EventsExecutor()
         executor.add_node(node)
+        bad_clocks = Counter()
+        spin_once = node.spin_guard = SpinGuard(
+            executor.spin_once, lambda detail: bad_clocks.reject(
+                node.get_logger(), 'clock', '/clock message', detail))
         next_sweep = time.monotonic() + SWEEP_S
         while not stop and rclpy.ok():
-            executor.spin_once(timeout_sec=0.0 if node.more else
-                               PROGRESS_S if node.bag is not None else 0.01)
+            spin_once(timeout_sec=0.0 if node.more else
+                      PROGRESS_S if node.bag is not None else 0.01)
             if node.poll_bag():
                 node.bag.poll()
             now = time.monotonic()
@@ -609,7 +615,7 @@ def main(args: list[str] | None = None) -> int:
         idle = time.monotonic()
         while rclpy.ok() and time.monotonic() < t_end:
             n = node.received
-            executor.spin_once(timeout_sec=0.02)
+            spin_once(timeout_sec=0.02)
             node.sweep()
             now = time.monotonic()
             node.report_progress(now)
