@@ -534,9 +534,10 @@ class RunConfig:
     def to_ros_yaml(self) -> str:
         """The whole configuration as one ROS 2 parameter file for every node.
 
-        Shared sections under ``/**``; each node's own section under its name, followed by
-        a copy of every other section it declares (:func:`node_borrowed`: the task under
-        ``controller: planner:`` and ``plant: planner:``).
+        Shared sections under ``/**``; each node's own section under ``/**/<node>`` (the node
+        of that name in any namespace, so ``-r __ns:=/excavator1`` keeps the file working),
+        followed by a copy of every other section it declares (:func:`node_borrowed`: the
+        task under ``controller: planner:`` and ``plant: planner:``).
         """
         shared = {name: getattr(self, name).to_dict() for name in SHARED}
         doc: dict[str, Any] = {'/**': {'ros__parameters': shared}}
@@ -544,9 +545,9 @@ class RunConfig:
             body = getattr(self, section).to_dict()
             for other in node_borrowed(node):
                 body[other] = getattr(self, other).to_dict()
-            doc[node] = {'ros__parameters': body}
+            doc[f'/**/{node}'] = {'ros__parameters': body}
         head = (f'# excavator_control run configuration (preset: {self.preset or "-"}); '
-                f'one file for every node\n')
+                f'one file for every node (in any namespace: /**/<node>)\n')
         for other in dict.fromkeys(o for n in NODE_SECTIONS for o in node_borrowed(n)):
             nodes = [n for n in NODE_SECTIONS if other in node_borrowed(n)]
             head += (f'# {other}: also under {" and ".join(nodes)} (declared there as '
@@ -603,6 +604,8 @@ def overrides_from_ros_yaml(doc: Mapping[str, Any]) -> dict[str, Any]:
             raise ParameterError(f'parameter file: {node!r} has no ros__parameters')
         params = _flatten(body['ros__parameters'] or {})
         node_name = str(node).lstrip('/')
+        if node_name != '**' and '/' in node_name:      # /**/controller, /ns/controller
+            node_name = node_name.rsplit('/', 1)[1]
         if node_name == '**':
             for k, v in params.items():
                 if k.partition('.')[0] not in SHARED:

@@ -206,13 +206,13 @@ def test_ros_yaml_round_trip() -> None:
     text = cfg.to_ros_yaml()
     assert text.startswith('# excavator_control run configuration (preset: paper_asmc)')
     doc = yaml.safe_load(text)
-    assert set(doc) == {'/**', 'planner', 'controller', 'plant'}
+    assert set(doc) == {'/**', '/**/planner', '/**/controller', '/**/plant'}
     assert set(doc['/**']['ros__parameters']) == {'machine', 'soil', 'loop'}
-    assert doc['controller']['ros__parameters']['kp'] == [1.5, 2.5, 3.5]
+    assert doc['/**/controller']['ros__parameters']['kp'] == [1.5, 2.5, 3.5]
     # the task is written under every node that declares it (planner.* in controller, plant)
     for node in ('controller', 'plant'):
-        assert doc[node]['ros__parameters']['planner'] == cfg.planner.to_dict()
-    assert doc['planner']['ros__parameters']['theta_dg'] == 0.6
+        assert doc[f'/**/{node}']['ros__parameters']['planner'] == cfg.planner.to_dict()
+    assert doc['/**/planner']['ros__parameters']['theta_dg'] == 0.6
     back = RunConfig(preset=cfg.preset).with_overrides(overrides_from_ros_yaml(doc))
     assert back == cfg
     assert back != load_preset('paper_asmc')          # the overrides really survived
@@ -240,7 +240,7 @@ def test_overrides_from_ros_yaml_copies_must_agree() -> None:
     """Each node reads its own copy: a file whose copies differ is refused, naming both."""
     doc = yaml.safe_load(RunConfig().with_overrides({'planner.theta_dg': 0.6}).to_ros_yaml())
     assert overrides_from_ros_yaml(doc)['planner.theta_dg'] == 0.6
-    doc['plant']['ros__parameters']['planner']['theta_dg'] = 0.5
+    doc['/**/plant']['ros__parameters']['planner']['theta_dg'] = 0.5
     with pytest.raises(ParameterError, match=r'^parameter file: planner\.theta_dg is 0\.6 under '
                        r'planner but 0\.5 under plant; every node must read the same value$'):
         overrides_from_ros_yaml(doc)
@@ -485,17 +485,19 @@ def _declared(node: str, cfg: RunConfig) -> dict[str, Any]:
 
 
 @pytest.mark.timeout(120)
+@pytest.mark.parametrize('ns', ['', '/excavator1'])
 @pytest.mark.parametrize('node', ['planner', 'controller', 'plant'])
 def test_one_parameter_file_configures_every_node(procs, collector,  # noqa: F811
-                                                  tmp_path: Path, node: str) -> None:
-    """`excavator params --set ... > f.yaml`; `<node> --ros-args --params-file f.yaml`:
-    every parameter of every section the node declares reads back the file's value."""
+                                                  tmp_path: Path, node: str, ns: str) -> None:
+    """`excavator params --set ... > f.yaml`; `<node> --ros-args --params-file f.yaml`
+    (and ``-r __ns:=/excavator1``): every parameter of every section the node declares reads
+    back the file's value."""
     cfg = load_preset('paper_smc', ONE_PER_SECTION)
     path = tmp_path / 'f.yaml'
     path.write_text(cfg.to_ros_yaml())
-    proc = _start(procs, node, path)
+    proc = _start(procs, node, path, *(['-r', f'__ns:={ns}'] if ns else []))
     collector.start()
-    client = _client(collector, node, proc)
+    client = _client(collector, f'{ns}/{node}' if ns else node, proc)
     want = _declared(node, cfg)
     got = _get(collector, client, sorted(want))
     assert got == want

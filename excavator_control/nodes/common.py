@@ -79,7 +79,8 @@ INPUT_QOS = reliable_qos(100)
 #: The realtime controller's /joint_states reader: best effort, so a machine's best-effort
 #: publisher connects too (a reliable writer serves it as well); only the newest state counts.
 SENSOR_QOS = best_effort_qos(10)
-#: /planner/joint_trajectory and /run/config: latched (late joiners get the last one).
+#: planner/joint_trajectory, controller/config, plant/config, controller/joint_trajectory:
+#: latched (late joiners get the last one).
 LATCHED_QOS = reliable_qos(1, latched=True)
 #: /clock: reliable writer (matches reliable and best-effort readers), only the latest matters.
 CLOCK_QOS = reliable_qos(1)
@@ -608,7 +609,9 @@ class Diagnostics:
                 level: int = 0) -> None:
         from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
         self.next = max(self.next + self.period, now + 0.5 * self.period)
-        st = DiagnosticStatus(level=bytes([level]), name=f'{self.node.get_name()}: loop',
+        # the node's name with its namespace: two loops on one domain say which is which
+        fqn = self.node.get_fully_qualified_name().lstrip('/')
+        st = DiagnosticStatus(level=bytes([level]), name=f'{fqn}: loop',
                               message=message, hardware_id=self.hardware_id)
         st.values = [KeyValue(key=k, value=_fmt(v)) for k, v in values.items()]
         arr = DiagnosticArray()
