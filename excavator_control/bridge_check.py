@@ -513,7 +513,7 @@ class _Probe:
     """The node that listens, commands and records (see the module docstring)."""
 
     def __init__(self, cfg: RunConfig, joints: tuple[str, ...], step: float,
-                 command: bool) -> None:
+                 command: bool, namespace: str = '') -> None:
         import rclpy
         from rclpy.qos import QoSProfile, ReliabilityPolicy
         from rclpy.signals import SignalHandlerOptions
@@ -532,7 +532,7 @@ class _Probe:
         self.writer_qos = STREAM_QOS
         self.context = rclpy.Context()
         rclpy.init(context=self.context, signal_handler_options=SignalHandlerOptions.NO)
-        self.node = rclpy.create_node(NODE_NAME, context=self.context)
+        self.node = rclpy.create_node(NODE_NAME, namespace=namespace, context=self.context)
         # best effort: takes reliable and best-effort publishers alike
         self.node.create_subscription(
             JointState, itf.JOINT_STATES, self._on_state,
@@ -710,7 +710,7 @@ def lifecycle(node_name: str, goal: str, timeout: float) -> tuple[bool, str]:
         rclpy.try_shutdown(context=ctx)
 
 
-def emergency_stop(on: bool, timeout: float) -> tuple[bool, str]:
+def emergency_stop(on: bool, timeout: float, namespace: str = '') -> tuple[bool, str]:
     """Publish ``on`` on /emergency_stop (std_msgs/Bool, reliable, volatile) once a subscriber
     has matched, and wait until every subscriber has acknowledged it."""
     import rclpy
@@ -721,7 +721,7 @@ def emergency_stop(on: bool, timeout: float) -> tuple[bool, str]:
     from .nodes.common import reliable_qos
     ctx = rclpy.Context()
     rclpy.init(context=ctx, signal_handler_options=SignalHandlerOptions.NO)
-    node = rclpy.create_node('bridge_estop', context=ctx)
+    node = rclpy.create_node('bridge_estop', namespace=namespace, context=ctx)
     executor = SingleThreadedExecutor(context=ctx)
     executor.add_node(node)
     try:
@@ -771,6 +771,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                        'false)')
     e.add_argument('--release', action='store_true', help='publish false (release)')
     e.add_argument('--timeout', type=float, default=10.0)
+    for q in (c, e):
+        q.add_argument('--namespace', default='', metavar='NS',
+                       help="the loop's namespace (excavator run --namespace; default: none)")
 
 
 def _config(args: argparse.Namespace) -> RunConfig:
@@ -789,7 +792,7 @@ def run(args: argparse.Namespace) -> int:
         print(text, file=sys.stdout if ok else sys.stderr)
         return 0 if ok else 1
     if args.action == 'estop':
-        ok, text = emergency_stop(not args.release, args.timeout)
+        ok, text = emergency_stop(not args.release, args.timeout, args.namespace)
         print(text, file=sys.stdout if ok else sys.stderr)
         return 0 if ok else 1
     cfg = _config(args)
@@ -801,7 +804,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f'--step must be in (0, 0.02] rad, got {args.step}')
     if not (args.duration > 0 and args.timeout > 0):
         raise ValueError('--duration and --timeout must be > 0')
-    probe = _Probe(cfg, joints, args.step, not args.no_command)
+    probe = _Probe(cfg, joints, args.step, not args.no_command, namespace=args.namespace)
     try:
         rec = probe.run(args.duration, args.timeout)
     except KeyboardInterrupt:
