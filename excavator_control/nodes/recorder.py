@@ -29,6 +29,11 @@ none. A lockstep plant that has this recorder in its ``sync.wait_for`` waits whi
 ``joint_states`` messages taken) and, at the end, ``recorder: done {json}`` (per topic:
 taken, written; the counts of bad content, see *Content* below; the files).
 
+QoS per topic can be changed the ROS 2 way, with ``qos_overrides`` parameters (history,
+depth, reliability, durability of each subscription), e.g. for a machine whose
+joint_state_broadcaster publishes best effort: ``-p
+qos_overrides./joint_states.subscription.reliability:=best_effort``.
+
 Subscriptions take raw CDR (``raw=True``), QoS as the publishers offer:
 the latched topics (:data:`LATCHED`: ``planner/joint_trajectory``,
 ``controller/joint_trajectory``, ``controller/config``, ``plant/config``) reliable +
@@ -464,7 +469,12 @@ class Recorder(Node):
     # -- subscriptions --------------------------------------------------------------------
     def _subscribe(self, topic: str, cls: Any, checker: CdrChecker) -> None:
         cb = self._callback(topic, has_header(cls), checker)
-        sub = self.create_subscription(cls, topic, cb, qos_for(topic), raw=True)
+        # the ROS way to change a reader's QoS per topic: e.g. a machine's best-effort
+        # joint_states, -p qos_overrides./joint_states.subscription.reliability:=best_effort
+        from rclpy.qos_overriding_options import QoSOverridingOptions
+        sub = self.create_subscription(
+            cls, topic, cb, qos_for(topic), raw=True,
+            qos_overriding_options=QoSOverridingOptions.with_default_policies())
         self._subs.append(sub)
         if topic in self.progress_topics:
             self._progress_subs.append(sub)
