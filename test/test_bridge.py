@@ -301,12 +301,17 @@ def _record(collector):  # noqa: F811
     from sensor_msgs.msg import JointState
     from excavator_control import interfaces as itf
     from excavator_control.nodes.common import best_effort_qos, reliable_qos
+    from trajectory_msgs.msg import JointTrajectory
     js: list[bytes] = []
     ref: list[bytes] = []
     collector.node.create_subscription(JointState, itf.JOINT_STATES, js.append,
                                        best_effort_qos(50000), raw=True)
     collector.node.create_subscription(JointState, itf.REFERENCE, ref.append,
                                        reliable_qos(50000), raw=True)
+    # the plan in effect, as the controller publishes it (latched)
+    collector.plans = []
+    collector.node.create_subscription(JointTrajectory, itf.CONTROLLER_TRAJECTORY,
+                                       collector.plans.append, reliable_qos(10, latched=True))
     collector.start()
     return js, ref
 
@@ -364,7 +369,11 @@ def _closed_loop(cfg, js, ref, collector, after: float = 6.5, timeout: float = 6
     collector.wait_until(lambda: last() >= t_a + after * NS, timeout,
                          f'{after} s of states after activation')
     traj = build_plan(cfg).trajectory
-    start = t_a if traj.start_ns == 0 else traj.start_ns   # stamp 0: the plan starts there
+    # where the controller placed the plan (a plan stamped 0, or one whose start had passed,
+    # starts at activation): from its controller/joint_trajectory, not from our assumption
+    collector.wait_until(lambda: len(collector.plans) > 0, 5.0, 'the plan in effect')
+    stamp = collector.plans[-1].header.stamp
+    start = stamp.sec * NS + stamp.nanosec
     return t_a, start, _by_stamp(js), set(_by_stamp(ref)), TrajectorySampler(traj)
 
 
@@ -430,11 +439,9 @@ def test_example_bridge_closes_the_loop(order, procs, collector, tmp_path):  # n
         time.sleep(2.0)
         _bridge(procs)
     t_a, start, states, answered, sampler = _closed_loop(cfg, js, ref, collector)
-    out = _assert_tracks(cfg, t_a, start, states, answered, sampler, order, controller=ctrl)
-    if order == 'late_start':
-        assert out['plan_time_at_activation_s'] > 0.2       # it joined a running plan
-    else:
-        assert t_a == start
+    _assert_tracks(cfg, t_a, start, states, answered, sampler, order, controller=ctrl)
+    # every start, a late one too, begins the dig at activation (docs/BRIDGE.md, time base)
+    assert t_a == start, (t_a, start)
 
 
 @pytest.mark.timeout(120)

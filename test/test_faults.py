@@ -1779,3 +1779,51 @@ def test_issue13_old_state_in_hold_does_not_lock_the_lockstep_loop(
     print_table('lockstep: an older valid state during an emergency stop:', [
         ('answered of states 100..109', str(got)), ('rejected', str(report['rejected'])),
         ('restarts', str(report['restarts']))])
+
+
+@pytest.mark.parametrize('mode,period', [('lockstep', 0.001), ('realtime', 0.002)])
+def test_estop_while_digging_holds_the_pose(collector, excavator, mode, period):  # noqa: F811
+    """Issue 12, must-show 3 (the emergency stop): paper_smc digging with the soil load on;
+    /emergency_stop true at plant time 3.0 s for 0.5 s, then false. While held, the arm
+    (the plant's states in the bag) stays within 10 mrad of the pose where HOLD began; at the
+    release the torque steps by no more than the bound of docs/FAULTS.md. (The 100 ms
+    silence of a machine, which no node of ours can make our plant do, is test_hold.py's
+    run_silence on the same core.)"""
+    from std_msgs.msg import Bool
+    from test_hold import HOLD_DEVIATION_MAX, RELEASE_STEP_MAX
+    clock = SimClock(collector)
+    estop = collector.publisher(Bool, ESTOP)
+    collector.start()
+    run = excavator(*run_args(mode, 4.5, f'loop.period={period}'))
+    wait_matched(collector, estop, ESTOP, ('controller',), run)
+    clock.wait(3.0, run)
+    estop.publish(Bool(data=True))
+    if mode == 'lockstep':
+        clock.wait(3.5, run)
+    else:
+        time.sleep(0.5)                  # realtime: the plant's time runs with the wall clock
+    estop.publish(Bool(data=False))
+    s = assert_run_ok(run)
+    ctrl = s['controller']
+    assert ctrl['estops'] == 1, ctrl
+    ev = [e for e in ctrl['hold_events'] if e['reason'] == 'emergency stop']
+    assert len(ev) == 1, ctrl['hold_events']
+    t_hold = ev[0]['stamp_ns']                     # the last state answered before HOLD
+    resumes = [r for r in ctrl['resume_events'] if r['stamp_ns'] > t_hold]
+    assert resumes, ctrl['resume_events']
+    t_release = resumes[0]['stamp_ns']
+    from excavator_control.nodes.common import decode_joint_state
+    states = sorted((sec * NS + nsec, pos) for sec, nsec, _, pos, _, _ in
+                    (decode_joint_state(d) for _, d in
+                     bag_messages(run.out / 'bag')[topic_key(itf.JOINT_STATES)]))
+    q_hold = next(q for t, q in states if t >= t_hold)
+    held = [q for t, q in states if t_hold <= t < t_release]
+    dev = max(max(abs(a - b) for a, b in zip(q, q_hold)) for q in held)
+    jump = resumes[0]['jump']
+    print_table(f'issue 12 must-show 3: estop while digging ({mode}, {period * 1e3:g} ms):', [
+        ('HOLD from / released at plant time', f'{t_hold / NS:.3f} / {t_release / NS:.3f} s'),
+        ('largest deviation in HOLD', f'{1e3 * dev:.2f} mrad'),
+        ('torque step at release [N m]', str([round(x) for x in jump]))])
+    assert t_release - t_hold >= 0.3 * NS
+    assert dev <= HOLD_DEVIATION_MAX, f'{1e3 * dev:.2f} mrad from the pose where HOLD began'
+    assert all(abs(d) <= b for d, b in zip(jump, RELEASE_STEP_MAX)), jump
