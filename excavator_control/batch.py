@@ -258,7 +258,8 @@ def _prepared(cfg: RunConfig, plan_: Plan | None) -> tuple:
     pl = plan_ if plan_ is not None else build_plan(cfg)
     h_ns = seconds_ns(cfg.loop.period)
     n = int(round(cfg.loop.duration / cfg.loop.period)) + 1
-    val = (np.array(K.law_pack(cfg.controller)), np.array(K.machine_pack(cfg.machine)),
+    val = (np.array(K.law_pack(cfg.controller, cfg.loop.period)),
+           np.array(K.machine_pack(cfg.machine)),
            reference_table(pl, cfg.controller.joints, h_ns, n, cfg.machine), pl)
     if len(_PREPARED) > 64:
         _PREPARED.clear()

@@ -12,7 +12,9 @@ the same function without overflow for large |s|.
 
 Options beyond the paper (all off in the paper presets): ``sigmoid_slope``,
 ``ks0``, ``leakage`` (K̇s -= σ (Ks - Ks0)), ``ks_max``, ``integral_limit``,
-``torque_limit``.
+``torque_limit``, ``slope_margin``, ``estimate_gain``/``estimate_window`` (Ê),
+``estimator`` (a Kalman filter the law is evaluated at), ``noise_budget``,
+``estimate_damping``, ``estimate_at_bound`` (docs/IMPROVED_ASMC.md).
 
 The law itself is :func:`excavator_control.kernel.law_step` (one source for the nodes,
 the offline run and the compiled batch); :class:`SlidingModeController` holds its packed
@@ -56,7 +58,9 @@ sign = K.sign
 
 
 class SlidingModeController:
-    """The SMC / ASMC law with the nominal model of Section 5."""
+    """The SMC / ASMC law with the nominal model of Section 5 (and, with ``estimator:
+    kalman``, the filter the law is evaluated at: its design is made per period, once,
+    :meth:`prepare`; its state is :attr:`xk`)."""
 
     def __init__(self, params: ControllerParams, nominal: NominalModel,
                  soil: SoilLoad | None) -> None:
@@ -67,20 +71,51 @@ class SlidingModeController:
         pk = list(K.law_pack(params))
         pk[K.P_KD:K.P_KB + 1] = (float(nominal.kd), float(nominal.kc), float(nominal.kg),
                                  float(nominal.kb))
-        self.pack = tuple(pk)
+        self.pack = self._base = tuple(pk)
+        self._packs: dict[float, tuple] = {}
+        self._kalman = params.estimator == 'kalman'
         self._m = nominal.model.m
         self._s = soil.s if soil is not None else K.NO_SOIL
         self.state = ControllerState()
+        self.xk = K.estimator_init(self.pack)
         self.reset()
 
+    def prepare(self, period: float) -> None:
+        """Design the estimator for control steps of ``period`` now (else at the first step
+        of a new design period, :func:`kernel.design_period`; a few ms of numpy)."""
+        if self._kalman:
+            self._pack_for(period)
+
+    def _pack_for(self, dt: float) -> tuple:
+        h = K.design_period(dt)
+        pk = self._packs.get(h)
+        if pk is None:
+            pk = self._base[:K.P_KF] + K.estimator_pack(self.params, dt)
+            self._packs[h] = pk
+        return pk
+
     def reset(self, state: ControllerState | None = None) -> None:
-        """Reset ∫s to 0 and Ks to its initial value (SMC: Ks; ASMC: Ks0), or to ``state``."""
+        """Reset ∫s to 0 and Ks to its initial value (SMC: Ks; ASMC: Ks0) and the estimator,
+        or set ∫s, Ks, Ê to ``state`` (the estimator goes on)."""
         if state is not None:
             self.state = ControllerState(list(state.integral), list(state.ks),
                                          list(state.estimate))
             return
         ks = self.pack[K.P_KSI:K.P_KSI + 3]
         self.state = ControllerState([0.0, 0.0, 0.0], list(ks), [0.0, 0.0, 0.0])
+        self.xk = K.estimator_init(self.pack)
+
+    def reset_estimator(self) -> None:
+        """Restart the estimator at the next measurement (θ̂ = θm, θ̂̇ = θ̇m; d̂ and the noise
+        estimate kept): on leaving HOLD, where the torque applied was not the law's and
+        the law was not stepped."""
+        self.xk = K.estimator_restart(self.xk)
+
+    @property
+    def estimate_state(self) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]:
+        """The estimator's (θ̂, θ̂̇, d̂) (the measured state before the first step)."""
+        x = self.xk
+        return x[K.E_TH:K.E_TH + 3], x[K.E_V:K.E_V + 3], x[K.E_D:K.E_D + 3]
 
     def update(self, t: float, dt: float, q: Sequence[float], qd: Sequence[float],
                q_d: Sequence[float], qd_d: Sequence[float], qdd_d: Sequence[float],
@@ -89,10 +124,12 @@ class SlidingModeController:
 
         ``adapt=False`` freezes ∫s and Ks (used in HOLD).
         """
+        if self._kalman and dt > 0.0:
+            self.pack = self._pack_for(dt)
         st = self.state
-        tau, e, s, integral, sw, ks, tau_m, est = K.law_step(
+        tau, e, s, integral, sw, ks, tau_m, est, self.xk = K.law_step(
             self.pack, self._m, self._s, t, dt, q, qd, q_d, qd_d, qdd_d, st.integral, st.ks,
-            st.estimate, adapt)
+            st.estimate, self.xk, adapt)
         st.integral = list(integral)
         st.ks = list(ks)
         st.estimate = list(est)

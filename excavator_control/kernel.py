@@ -277,26 +277,178 @@ def soil_torque(sp, q2, q3, q4, t):
 P_ASMC, P_LAM, P_KP, P_KI, P_GAMMA, P_EGAIN, P_EWIN = 0, 1, 4, 7, 10, 13, 16
 P_KS0, P_HALF, P_MARGIN, P_LEAK, P_DEAD, P_KSMAX, P_ILIM, P_TLIM = 17, 20, 21, 22, 23, 26, 29, 32
 P_KD, P_KC, P_KG, P_KB, P_KSOIL, P_KSI = 35, 36, 37, 38, 39, 40
-P_LEN = 43
+P_EST, P_BUDGET, P_CW, P_ATB, P_NTIME, P_VQ0, P_VV0 = 43, 44, 47, 48, 49, 50, 51
+#: the estimator's design for one period (:func:`kalman_design`): per joint j the gain
+#: K (3×2, row-major) at ``P_KF + 6 j`` and the noise transfer (a, b) at ``P_NA + j``,
+#: ``P_NB + j``; ``P_KFDT``: the period it was designed for (0: none)
+P_KF, P_NA, P_NB, P_KFDT = 52, 70, 73, 76
+P_LEN = 77
 
 
-def law_pack(c) -> tuple:
+def law_pack(c, period: float | None = None) -> tuple:
     """The law's constants from :class:`~excavator_control.params.ControllerParams` ``c``
-    (nominal scales included; ``P_KSI``: Ks at reset, SMC's Ks or ASMC's Ks0)."""
+    (nominal scales included; ``P_KSI``: Ks at reset, SMC's Ks or ASMC's Ks0); with
+    ``estimator: kalman`` and a ``period``, the filter designed for that period
+    (:func:`design_period` of it), else zeros there."""
     ksi = c.ks if c.law == 'smc' else c.ks0
-    return tuple(float(x) for x in (
+    head = tuple(float(x) for x in (
         1.0 if c.law == 'asmc' else 0.0, *c.lambda_, *c.kp, *c.ki, *c.gamma, *c.estimate_gain,
         c.estimate_window, *c.ks0, 0.5 * c.sigmoid_slope, c.slope_margin, c.leakage,
         *c.dead_zone, *c.ks_max, *c.integral_limit, *c.torque_limit, c.nominal_d, c.nominal_c,
-        c.nominal_g, c.nominal_b, c.nominal_soil, *ksi))
+        c.nominal_g, c.nominal_b, c.nominal_soil, *ksi,
+        1.0 if c.estimator == 'kalman' else 0.0, *c.noise_budget, c.estimate_damping,
+        1.0 if c.estimate_at_bound else 0.0, c.noise_time, c.sensor_noise_q ** 2,
+        c.sensor_noise_qd ** 2))
+    if c.estimator != 'kalman' or not period:
+        return head + (0.0,) * (P_LEN - P_KF)
+    return head + estimator_pack(c, period)
+
+
+_DESIGNS: dict = {}
+
+
+def design_period(dt: float) -> float:
+    """The period a filter is designed for when the law sees a step of ``dt``: ``dt`` to
+    two significant digits (a realtime loop's jitter reuses one design; the lockstep,
+    offline and batch periods are the period itself, e.g. 0.001, 0.0025)."""
+    return float(f'{dt:.2g}')
+
+
+def estimator_pack(c, dt: float) -> tuple:
+    """The ``P_KF`` .. ``P_KFDT`` slots for a step of ``dt`` (cached per design period)."""
+    h = design_period(dt)
+    key = (h, tuple(c.kf_q), c.sensor_noise_q, c.sensor_noise_qd, tuple(c.lambda_))
+    hit = _DESIGNS.get(key)
+    if hit is None:
+        gains, na, nb = [], [], []
+        for j in range(3):
+            k, a, b = kalman_design(h, c.kf_q[j], c.sensor_noise_q, c.sensor_noise_qd,
+                                    c.lambda_[j])
+            gains += k
+            na.append(a)
+            nb.append(b)
+        hit = tuple(float(x) for x in (*gains, *na, *nb, h))
+        if len(_DESIGNS) > 256:
+            _DESIGNS.clear()
+        _DESIGNS[key] = hit
+    return hit
+
+
+def kalman_design(dt: float, q: float, sq: float, sv: float, lam: float) -> tuple:
+    """Steady-state Kalman filter of one joint for period ``dt`` (design, not per step).
+
+    State x = (θ, v, d), d a random walk of spectral density ``q``: F = [[1, dt, dt²/2],
+    [0, 1, dt], [0, 0, 1]], Q = q [[dt⁵/20, dt⁴/8, dt³/6], [dt⁴/8, dt³/3, dt²/2],
+    [dt³/6, dt²/2, dt]]; measurements θ and θ̇, H = [I₂ 0], R = diag(sq², sv²). The a
+    priori covariance P solves the filter's discrete Riccati equation (structure-preserving
+    doubling), K = P Hᵀ (H P Hᵀ + R)⁻¹. Noise transfer: with A = (I − K H) F and
+    c = (Λ, 1, 0), the variance of the noise of ŝ = v̂ + Λ θ̂ is a σθ² + b σθ̇², a = cᵀ Pθ c,
+    b = cᵀ Pθ̇ c, Pθ, Pθ̇ the solutions of P = A P Aᵀ + K diag(1, 0) Kᵀ and
+    P = A P Aᵀ + K diag(0, 1) Kᵀ (doubling). Returns (K row-major as 6 floats, a, b)."""
+    import numpy as np
+    F = np.array([[1.0, dt, 0.5 * dt * dt], [0.0, 1.0, dt], [0.0, 0.0, 1.0]])
+    Q = q * np.array([[dt ** 5 / 20, dt ** 4 / 8, dt ** 3 / 6],
+                      [dt ** 4 / 8, dt ** 3 / 3, dt ** 2 / 2],
+                      [dt ** 3 / 6, dt ** 2 / 2, dt]])
+    H = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    R = np.diag([sq * sq, sv * sv])
+    eye = np.eye(3)
+    # SDA for X = F X Fᵀ − F X Hᵀ (R + H X Hᵀ)⁻¹ H X Fᵀ + Q (the control DARE of (Fᵀ, Hᵀ))
+    Ak, Gk, Xk = F.T.copy(), H.T @ np.linalg.solve(R, H), Q.copy()
+    for _ in range(200):
+        W = eye + Gk @ Xk
+        WA = np.linalg.solve(W, Ak)
+        Xn = Xk + Ak.T @ Xk @ WA
+        Gk = Gk + Ak @ np.linalg.solve(W, Gk) @ Ak.T
+        Ak = Ak @ WA
+        Xn = 0.5 * (Xn + Xn.T)
+        done = np.allclose(Xn, Xk, rtol=1e-14, atol=0.0)
+        Xk = Xn
+        if done:
+            break
+    P = Xk
+    K = P @ H.T @ np.linalg.inv(H @ P @ H.T + R)
+    A = (eye - K @ H) @ F
+    c = np.array([lam, 1.0, 0.0])
+    out = []
+    for r in (np.diag([1.0, 0.0]), np.diag([0.0, 1.0])):
+        S = K @ r @ K.T
+        Ap = A.copy()
+        for _ in range(200):          # S = Σ Aᵏ M Aᵏᵀ by doubling
+            Sn = S + Ap @ S @ Ap.T
+            Ap = Ap @ Ap
+            done = np.allclose(Sn, S, rtol=1e-15, atol=0.0)
+            S = Sn
+            if done:
+                break
+        out.append(float(c @ S @ c))
+    return tuple(float(x) for x in K.ravel()), out[0], out[1]
+
+
+# -- the estimator: state and one step ------------------------------------------------------------
+#: slots of the estimator's state (:func:`estimator_init`): θ̂, v̂, d̂, the nominal
+#: acceleration a0 of the last torque, θm of the last 3 steps, θ̇m of the last 2, the
+#: sensor-noise variance estimates V̂θ, V̂θ̇ and the samples seen since (re)start (≤ 3)
+E_TH, E_V, E_D, E_A0, E_HQ1, E_HQ2, E_HQ3, E_HV1, E_HV2, E_VQ, E_VV, E_CNT = (
+    0, 3, 6, 9, 12, 15, 18, 21, 24, 27, 30, 33)
+E_LEN = 34
+
+
+def estimator_init(p):
+    """The estimator's state at reset: all zero, V̂ the design variances, no samples."""
+    vq, vv = p[P_VQ0], p[P_VV0]
+    z = 0.0
+    # (two displays of at most 30 items: CPython builds longer ones through a list, which
+    # numba does not compile)
+    return ((z, z, z, z, z, z, z, z, z, z, z, z, z, z, z, z, z)
+            + (z, z, z, z, z, z, z, z, z, z, vq, vq, vq, vv, vv, vv, z))
+
+
+def estimator_restart(x):
+    """The state after a restart (resync, HOLD): d̂ and V̂ kept, the next measurement
+    becomes θ̂, θ̂̇ (no sample history)."""
+    z = 0.0
+    return ((x[0], x[1], x[2], x[3], x[4], x[5], x[6], x[7], x[8], z, z, z, z, z, z, z, z)
+            + (z, z, z, z, z, z, z, z, z, z, x[27], x[28], x[29], x[30], x[31], x[32], z))
+
+
+def _kf_joint(p, j, x, dt, al, qj, qdj):
+    """One joint of the estimator at one step: (θ̂, v̂, d̂, V̂θ, V̂θ̇)::
+
+        V̂θ += α (Δ³θm² / 20 − V̂θ),  V̂θ̇ += α (Δ²θ̇m² / 6 − V̂θ̇)   (α = min(1, dt / T_σ))
+        predict  a = a0 + d̂,  θ̂ += dt v̂ + dt² a / 2,  v̂ += dt a
+        correct  (θ̂, v̂, d̂) += K (θm − θ̂, θ̇m − v̂)
+
+    (white noise: E(Δ³n)² = 20σ², E(Δ²n)² = 6σ²; at the first sample θ̂ = θm, v̂ = θ̇m)."""
+    cnt = x[E_CNT]
+    vq = x[E_VQ + j]
+    vv = x[E_VV + j]
+    if al > 0.0 and cnt >= 3.0:
+        d3 = qj - 3.0 * x[E_HQ1 + j] + 3.0 * x[E_HQ2 + j] - x[E_HQ3 + j]
+        vq = vq + al * (d3 * d3 / 20.0 - vq)
+    if al > 0.0 and cnt >= 2.0:
+        d2 = qdj - 2.0 * x[E_HV1 + j] + x[E_HV2 + j]
+        vv = vv + al * (d2 * d2 / 6.0 - vv)
+    d = x[E_D + j]
+    if cnt == 0.0:
+        return qj, qdj, d, vq, vv
+    acc = x[E_A0 + j] + d
+    th = x[E_TH + j] + dt * x[E_V + j] + 0.5 * dt * dt * acc
+    v = x[E_V + j] + dt * acc
+    r0 = qj - th
+    r1 = qdj - v
+    g = P_KF + 6 * j
+    return (th + p[g] * r0 + p[g + 1] * r1, v + p[g + 2] * r0 + p[g + 3] * r1,
+            d + p[g + 4] * r0 + p[g + 5] * r1, vq, vv)
 
 
 def sign(x):
     return 1.0 if x > 0.0 else (-1.0 if x < 0.0 else 0.0)
 
 
-def _joint(p, j, half, sj, tmj, ij, kj, ej, dt, adapt):
-    """One joint of the law: (τ_j, switching term, ∫s_j, Ks_j, Ê_j) after the update."""
+def _joint(p, j, half, sj, tmj, ij, kj, ej, dt, adapt, dej):
+    """One joint of the law: (τ_j, switching term, ∫s_j, Ks_j, Ê_j) after the update
+    (``dej``: D_eff of the joint, used by ``estimate_damping``)."""
     asmc = p[P_ASMC] != 0.0
     phi = tanh(half * sj) if asmc else sign(sj)
     if adapt:
@@ -314,8 +466,15 @@ def _joint(p, j, half, sj, tmj, ij, kj, ej, dt, adapt):
             if p[P_KSMAX + j] < kj:
                 kj = p[P_KSMAX + j]
             g = p[P_EGAIN + j]
-            if g != 0.0 and half * abs(sj) < p[P_EWIN]:
-                # conditional integration: only near the layer (no wind-up in transients)
+            # conditional integration: only near the layer (no wind-up in transients), or
+            # (estimate_at_bound) while Ks is at its bound
+            if g != 0.0 and (half * abs(sj) < p[P_EWIN]
+                             or (p[P_ATB] != 0.0 and kj >= p[P_KSMAX + j])):
+                cw = p[P_CW]
+                if cw > 0.0:
+                    w = kj * half / (cw * dej)
+                    if w < g:
+                        g = w
                 ej = ej + dt * g * kj * phi
     sw = kj * phi + ej
     tj = tmj + p[P_KP + j] * sj + p[P_KI + j] * ij + sw
@@ -325,17 +484,28 @@ def _joint(p, j, half, sj, tmj, ij, kj, ej, dt, adapt):
     return tj, sw, ij, kj, ej
 
 
-def _layer(half, d_eff, margin, dt, kj):
+def _layer(half, d_eff, margin, dt, kj, beta, sig):
     """Φ's half slope limited to the discrete boundary layer dt·Ks·slope / (2 D_eff) <=
-    1 / margin (``slope_margin``), where Ks > 0."""
+    1 / margin (``slope_margin``, if > 0) and to the noise budget Ks·slope/2 <= β / σ_s
+    (``noise_budget``, where σ_s > 0), where Ks > 0."""
     if kj > 0.0:
-        cand = d_eff / (margin * dt * kj)
-        if cand < half:
-            return cand
+        if margin > 0.0:
+            cand = d_eff / (margin * dt * kj)
+            if cand < half:
+                half = cand
+        if sig > 0.0:
+            cand = beta / (kj * sig)
+            if cand < half:
+                half = cand
     return half
 
 
-def law_step(p, m, sp, t, dt, q, qd, q_d, qd_d, qdd_d, integral, ks, est, adapt):
+def _noise_of_s(p, x, j):
+    """σ_s of joint j: sqrt(a V̂θ + b V̂θ̇) (0 without an estimator design)."""
+    return sqrt(p[P_NA + j] * x[E_VQ + j] + p[P_NB + j] * x[E_VV + j])
+
+
+def law_step(p, m, sp, t, dt, q, qd, q_d, qd_d, qdd_d, integral, ks, est, xk, adapt):
     """One step of SMC / ASMC at time ``t`` after a period ``dt`` (paper Section 4)::
 
         e = θd − θ,  s = ė + Λ e,  θ̇r = θ̇d + Λ e,  θ̈r = θ̈d + Λ ė
@@ -343,10 +513,33 @@ def law_step(p, m, sp, t, dt, q, qd, q_d, qd_d, qdd_d, integral, ks, est, adapt)
         SMC:  τ = τm + Kp s + Ki ∫s dt + Ks sign(s)
         ASMC: τ = τm + Kp s + Ki ∫s dt + Ks Φ(s) (+ Ê),  K̇s = Γ s Φ(s),  Φ = tanh(slope s / 2)
 
-    ``p`` law pack, ``m`` the nominal model's machine pack, ``sp`` its soil pack; the state
-    (∫s, Ks, Ê) comes in and goes out (``adapt=False`` freezes it). Returns
-    ``(tau, e, s, integral, switching, ks, tau_m, estimate)``, each a 3-tuple.
+    With ``estimator: kalman`` (θ, θ̇) are first replaced by the filter's estimate
+    (:func:`_kf_joint`), the layer's slope is also limited by the noise budget, and after
+    the torque the nominal acceleration D0(θ̂)⁻¹ (τ − C0 θ̂̇ − G0 − B0 − τ_L0) is kept for
+    the next prediction. ``p`` law pack, ``m`` the nominal model's machine pack, ``sp`` its
+    soil pack; the state (∫s, Ks, Ê) and the estimator's ``xk`` (:data:`E_LEN`) come in and
+    go out (``adapt=False`` freezes ∫s, Ks, Ê; the estimator runs on). Returns
+    ``(tau, e, s, integral, switching, ks, tau_m, estimate, xk)``, 3-tuples but ``xk``.
     """
+    kalman = p[P_EST] != 0.0
+    if kalman:
+        al = 0.0
+        if dt > 0.0:
+            al = dt / p[P_NTIME]
+            if al > 1.0:
+                al = 1.0
+        th2, v2, dd2, vq2, vv2 = _kf_joint(p, 0, xk, dt, al, q[0], qd[0])
+        th3, v3, dd3, vq3, vv3 = _kf_joint(p, 1, xk, dt, al, q[1], qd[1])
+        th4, v4, dd4, vq4, vv4 = _kf_joint(p, 2, xk, dt, al, q[2], qd[2])
+        cnt = xk[E_CNT] + 1.0
+        if cnt > 3.0:
+            cnt = 3.0
+        xk = ((th2, th3, th4, v2, v3, v4, dd2, dd3, dd4, xk[E_A0], xk[E_A0 + 1], xk[E_A0 + 2],
+               q[0], q[1], q[2], xk[E_HQ1], xk[E_HQ1 + 1])
+              + (xk[E_HQ1 + 2], xk[E_HQ2], xk[E_HQ2 + 1], xk[E_HQ2 + 2], qd[0], qd[1], qd[2],
+                 xk[E_HV1], xk[E_HV1 + 1], xk[E_HV1 + 2], vq2, vq3, vq4, vv2, vv3, vv4, cnt))
+        q = (th2, th3, th4)
+        qd = (v2, v3, v4)
     e2, e3, e4 = q_d[0] - q[0], q_d[1] - q[1], q_d[2] - q[2]
     ed2, ed3, ed4 = qd_d[0] - qd[0], qd_d[1] - qd[1], qd_d[2] - qd[2]
     l2, l3, l4 = p[P_LAM], p[P_LAM + 1], p[P_LAM + 2]
@@ -356,22 +549,39 @@ def law_step(p, m, sp, t, dt, q, qd, q_d, qd_d, qdd_d, integral, ks, est, adapt)
                                qd_d[0] + l2 * e2, qd_d[1] + l3 * e3, qd_d[2] + l4 * e4,
                                qdd_d[0] + l2 * ed2, qdd_d[1] + l3 * ed3, qdd_d[2] + l4 * ed4)
     k = p[P_KSOIL]
+    tl2 = tl3 = tl4 = 0.0
     if sp[S_FORM] != SOIL_NONE and k != 0.0:
         tl2, tl3, tl4 = soil_torque(sp, q[0], q[1], q[2], t)
         tm2, tm3, tm4 = tm2 + k * tl2, tm3 + k * tl3, tm4 + k * tl4
     h2 = h3 = h4 = p[P_HALF]
-    if p[P_ASMC] != 0.0 and p[P_MARGIN] > 0.0 and dt > 0.0:
-        kd, mg = p[P_KD], p[P_MARGIN]
+    de2 = de3 = de4 = 1.0
+    mg = p[P_MARGIN]
+    if p[P_ASMC] != 0.0 and dt > 0.0 and (mg > 0.0 or kalman or p[P_CW] > 0.0):
+        kd = p[P_KD]
         de2, de3, de4 = effective_inertia(kd * tt[0], kd * tt[1], kd * tt[2], kd * tt[3],
                                           kd * tt[4], kd * tt[5])
-        h2 = _layer(h2, de2, mg, dt, ks[0])
-        h3 = _layer(h3, de3, mg, dt, ks[1])
-        h4 = _layer(h4, de4, mg, dt, ks[2])
-    t2, w2, i2, k2, x2 = _joint(p, 0, h2, s2, tm2, integral[0], ks[0], est[0], dt, adapt)
-    t3, w3, i3, k3, x3 = _joint(p, 1, h3, s3, tm3, integral[1], ks[1], est[1], dt, adapt)
-    t4, w4, i4, k4, x4 = _joint(p, 2, h4, s4, tm4, integral[2], ks[2], est[2], dt, adapt)
+        g2 = g3 = g4 = 0.0
+        if kalman:
+            g2, g3, g4 = _noise_of_s(p, xk, 0), _noise_of_s(p, xk, 1), _noise_of_s(p, xk, 2)
+        h2 = _layer(h2, de2, mg, dt, ks[0], p[P_BUDGET], g2)
+        h3 = _layer(h3, de3, mg, dt, ks[1], p[P_BUDGET + 1], g3)
+        h4 = _layer(h4, de4, mg, dt, ks[2], p[P_BUDGET + 2], g4)
+    t2, w2, i2, k2, x2 = _joint(p, 0, h2, s2, tm2, integral[0], ks[0], est[0], dt, adapt, de2)
+    t3, w3, i3, k3, x3 = _joint(p, 1, h3, s3, tm3, integral[1], ks[1], est[1], dt, adapt, de3)
+    t4, w4, i4, k4, x4 = _joint(p, 2, h4, s4, tm4, integral[2], ks[2], est[2], dt, adapt, de4)
+    if kalman:
+        # the nominal acceleration under this torque, for the next prediction
+        c2, c3, c4 = inverse_of(m, tt, 0.0, p[P_KC], p[P_KG], p[P_KB], qd[0], qd[1], qd[2],
+                                qd[0], qd[1], qd[2], 0.0, 0.0, 0.0)
+        kd = p[P_KD]
+        a2, a3, a4 = solve_sym3(tt[0], tt[1], tt[2], tt[3], tt[4], tt[5],
+                                t2 - c2 - k * tl2, t3 - c3 - k * tl3, t4 - c4 - k * tl4)
+        xk = ((xk[0], xk[1], xk[2], xk[3], xk[4], xk[5], xk[6], xk[7], xk[8],
+               a2 / kd, a3 / kd, a4 / kd, xk[12], xk[13], xk[14], xk[15], xk[16])
+              + (xk[17], xk[18], xk[19], xk[20], xk[21], xk[22], xk[23], xk[24], xk[25],
+                 xk[26], xk[27], xk[28], xk[29], xk[30], xk[31], xk[32], xk[33]))
     return ((t2, t3, t4), (e2, e3, e4), (s2, s3, s4), (i2, i3, i4), (w2, w3, w4),
-            (k2, k3, k4), (tm2, tm3, tm4), (x2, x3, x4))
+            (k2, k3, k4), (tm2, tm3, tm4), (x2, x3, x4), xk)
 
 
 # -- the plant: dynamics and RK4 ------------------------------------------------------------------
@@ -458,6 +668,7 @@ def run_closed_loop(p, mn, sn, mp, spp, x0, ref, noise, noisy, h_ns, substeps, m
     integral = (0.0, 0.0, 0.0)
     ks = (p[P_KSI], p[P_KSI + 1], p[P_KSI + 2])
     est = (0.0, 0.0, 0.0)
+    xk = estimator_init(p)
     prev = (0.0, 0.0, 0.0)
     for i in range(R_LEN):
         out[i] = 0.0
@@ -471,9 +682,9 @@ def run_closed_loop(p, mn, sn, mp, spp, x0, ref, noise, noisy, h_ns, substeps, m
             q = (x[0] + nk[0], x[1] + nk[1], x[2] + nk[2])
             qd = (x[3] + nk[3], x[4] + nk[4], x[5] + nk[5])
         r = ref[k]
-        tau, e, s, integral, sw, ks, tau_m, est = law_step(
+        tau, e, s, integral, sw, ks, tau_m, est, xk = law_step(
             p, mn, sn, t, dt, q, qd, (r[0], r[1], r[2]), (r[3], r[4], r[5]),
-            (r[6], r[7], r[8]), integral, ks, est, True)
+            (r[6], r[7], r[8]), integral, ks, est, xk, True)
         # metrics of the true state
         kx, kz = tip(a1, a2, a3, a4, x[0], x[1], x[2])
         dx = kx - r[9]
@@ -526,7 +737,8 @@ def run_closed_loop(p, mn, sn, mp, spp, x0, ref, noise, noisy, h_ns, substeps, m
 COMPILED = ('terms', 'coriolis_times', 'coriolis_matrix', 'solve_sym3', 'effective_inertia',
             'inverse_of', 'forward', 'tip', 'tip_jacobian', 'soil_polynomial', 'soil_force',
             'tip_force', 'paper_soil', 'jacobian_soil', 'soil_torque_of_force', 'soil_torque',
-            'sign', '_joint', '_layer', 'law_step', 'dynamics', 'rk4_step', 'plant_period',
+            'sign', 'estimator_init', 'estimator_restart', '_kf_joint', '_joint', '_layer',
+            '_noise_of_s', 'law_step', 'dynamics', 'rk4_step', 'plant_period',
             'finite6', 'run_closed_loop')
 #: the branch-free functions :func:`vectorised` evaluates on arrays
 VECTORISED = ('terms', 'coriolis_times', 'coriolis_matrix', 'inverse_of', 'tip',

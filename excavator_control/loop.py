@@ -124,6 +124,7 @@ class ControllerCore:
         self.last_ns = None
         self.hold_pose = None
         self._hold_x = None
+        self.law.reset_estimator()      # the law was not stepped: its filter restarts here
         dur_s = self.law.params.resume_blend if blend is None else blend
         if dur_s <= 0:
             self._blend = None

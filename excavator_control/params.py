@@ -372,6 +372,47 @@ class ControllerParams(_Params):
     leakage: float = _f(0.0, 'sigma-modification: dKs/dt -= leakage*(Ks - ks0) (paper: 0; '
                         '<= 1000: leakage * dt > 2 makes the discrete Ks update diverge)',
                         lo=0.0, hi=RATE_HI, unit='1/s')
+    estimator: str = _f('none', "state the law is evaluated at: 'none' (the measured θ, θ̇, "
+                        "as the paper) or 'kalman' (per joint a steady-state Kalman filter on "
+                        'the nominal model, state (θ, θ̇, d) with d the acceleration the model '
+                        'does not explain, predicted with the commanded torque, corrected with '
+                        'the measured θ and θ̇; its estimate feeds s and τm)',
+                        choices=('none', 'kalman'))
+    kf_q: tuple[float, ...] = _f((1.0, 1.0, 1.0), "estimator 'kalman': spectral density of d "
+                                 '(a random walk) per joint, the filter\'s bias against noise '
+                                 '(> 0: q = 0 makes d a constant the filter stops learning; '
+                                 '<= 1e6: beyond, the filter corrects nearly the whole '
+                                 'measurement every period at 1 ms and no longer filters)',
+                                 lo=0.0, lo_open=True, hi=1e6, unit='rad^2/s^5')
+    sensor_noise_q: float = _f(5e-4, "estimator 'kalman': design standard deviation of the "
+                               'θ noise (the filter\'s R, and the initial online noise '
+                               'estimate) (> 0: R must be positive definite; <= 0.1 rad: a '
+                               'worse encoder is no measurement of the pose)', lo=0.0,
+                               lo_open=True, hi=0.1, unit='rad')
+    sensor_noise_qd: float = _f(5e-3, "estimator 'kalman': design standard deviation of the "
+                                'θ̇ noise (as sensor_noise_q) (> 0: R positive definite; <= 1 '
+                                'rad/s: ten times the paper plan\'s fastest joint)', lo=0.0,
+                                lo_open=True, hi=1.0, unit='rad/s')
+    noise_time: float = _f(0.5, "estimator 'kalman': time constant of the online estimate of "
+                           'the sensor noise (third differences of θ, second differences of '
+                           'θ̇) (> 0; <= 100 s: longer than any run, the estimate would never '
+                           'move from its design value)', lo=0.0, lo_open=True, hi=100.0,
+                           unit='s')
+    noise_budget: tuple[float, ...] = _f(
+        (math.inf,) * 3, "estimator 'kalman': torque-noise budget β per joint: the layer's "
+        'linear gain Ks·slope/2 is kept <= β / σ_s, σ_s the noise of the estimated s from the '
+        "online noise estimate through the filter's noise transfer (.inf: off; > 0: a zero "
+        'budget is a layer of zero gain, use law smc with Ks 0 instead; finite values need '
+        "estimator 'kalman')", lo=0.0, lo_open=True, allow_inf=True, unit='N m')
+    estimate_damping: float = _f(0.0, 'if > 0 (c_ω), the rate of Ê is limited to Ks·slope / '
+                                 '(2 c_ω D_eff) so the PI on s, D λ² + L λ + ω L, keeps a '
+                                 'damping >= sqrt(2)/2 for c_ω = 2 whatever the layer gain L '
+                                 '(0: off, the fixed estimate_gain; <= 100: beyond, Ê is '
+                                 'slower than the layer by two decades and barely integrates)',
+                                 lo=0.0, hi=100.0)
+    estimate_at_bound: bool = _f(False, 'Ê also integrates while Ks sits at ks_max (the '
+                                 'bounded switching term can give no more; without it Ê '
+                                 'freezes exactly then)')
     dead_zone: tuple[float, ...] = _f((0.0, 0.0, 0.0), 'no adaptation of Ks while |s| <= '
                                       'dead_zone (paper: 0)', lo=0.0, unit='rad/s')
     ks_max: tuple[float, ...] = _f((math.inf,) * 3, 'upper bound of adaptive Ks (paper: none; '
@@ -452,6 +493,9 @@ class ControllerParams(_Params):
         if len(set(self.joints)) != len(self.joints):
             raise ParameterError(f'controller.joints: names must be unique, got '
                                  f'{list(self.joints)}')
+        if self.estimator == 'none' and any(math.isfinite(b) for b in self.noise_budget):
+            raise ParameterError("controller.noise_budget: a finite budget needs estimator "
+                                 "'kalman' (σ_s is the noise of the filter's s)")
         bad = [j for j in range(3) if self.ks0[j] > self.ks_max[j]]
         if bad:
             raise ParameterError(f'controller: ks0 must not exceed ks_max for joints '

@@ -24,7 +24,7 @@ from excavator_control.batch import Scenario, simulate_batch
 from excavator_control.offline import simulate
 from excavator_control.params import load_preset, parse_set
 
-PRESETS = ('paper_smc', 'paper_asmc', 'improved_asmc')
+PRESETS = ('paper_smc', 'paper_asmc', 'improved_asmc', 'improved_asmc_v1')
 DURATION = 2.5          # s: past the 2 s of the success metric; keeps the test short
 
 SCENARIOS = [
@@ -218,14 +218,19 @@ def test_compiled_functions_equal_interpreted() -> None:
         c = load_preset(preset).controller
         for opts in ({}, {'leakage': 3.0, 'integral_limit': (0.01,) * 3,
                           'torque_limit': (5e3,) * 3, 'ks0': (10.0,) * 3}):
-            p = K.law_pack(c.replace(**opts))
+            p = K.law_pack(c.replace(**opts), 0.001)
             for _ in range(200):
                 args = [tuple(rng.uniform(-1.0, 1.0, 3).tolist()) for _ in range(5)]
                 state = [tuple(rng.uniform(0.0, 1e3, 3).tolist()) for _ in range(3)]
                 dt = float(rng.choice([0.0, 0.001, 0.005]))
-                for adapt in (True, False):
-                    want = K.law_step(p, m, sp, 2.0, dt, *args, *state, adapt)
-                    assert C.K.law_step(p, m, sp, 2.0, dt, *args, *state, adapt) == want
+                # an estimator state with history (every branch of the filter and the noise
+                # estimate), or the fresh one
+                xk = tuple(rng.uniform(-1e-2, 1e-2, K.E_LEN).tolist())
+                xk = xk[:K.E_VQ] + (1e-7,) * 6 + (float(rng.choice([0.0, 2.0, 3.0])),)
+                for x in (xk, K.estimator_init(p)):
+                    for adapt in (True, False):
+                        want = K.law_step(p, m, sp, 2.0, dt, *args, *state, x, adapt)
+                        assert C.K.law_step(p, m, sp, 2.0, dt, *args, *state, x, adapt) == want
 
 
 def test_interpreted_paths_do_not_load_numba() -> None:

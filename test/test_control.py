@@ -6,12 +6,13 @@ import math
 import numpy as np
 import pytest
 
+from excavator_control import kernel as K
 from excavator_control import loop
 from excavator_control import soil as S
 from excavator_control.control import ControllerState, SlidingModeController
 from excavator_control.model import ExcavatorModel
 from excavator_control.params import (JOINTS, ControllerParams, MachineParams, SoilParams,
-                                      TaskParams)
+                                      TaskParams, load_preset)
 from excavator_control.trajectory import JointTrajectoryData, plan
 
 MACHINE = MachineParams().replace(b_boom=400.0, b_stick=150.0, b_bucket=60.0)
@@ -309,3 +310,166 @@ def test_core_reset(trajectory: JointTrajectoryData) -> None:
     assert core.last_ns is None and core.law.state.integral == [0.0, 0.0, 0.0]
     out, _ = core.step(0, Q, QD)                            # earlier stamp fine after reset
     assert out.integral == (0.0, 0.0, 0.0)
+
+
+# -- improved_asmc: the law at the Kalman estimate (docs/IMPROVED_ASMC.md) ----------------------
+class _SpecLaw:
+    """The improved law's discrete update written from its specification, independently of
+    the kernel: numpy matrices of the model, the filter gain by the plain Riccati recursion
+    (test_estimator._riccati_gain), the noise transfer by iterating the Lyapunov sums."""
+
+    def __init__(self, c: ControllerParams, dt: float) -> None:
+        from test_estimator import _riccati_gain
+        self.c, self.m = c, ExcavatorModel(MACHINE)
+        self.K, self.ab = [], []
+        F = np.array([[1.0, dt, 0.5 * dt * dt], [0.0, 1.0, dt], [0.0, 0.0, 1.0]])
+        for j in range(3):
+            Kg = _riccati_gain(dt, c.kf_q[j], c.sensor_noise_q, c.sensor_noise_qd)
+            A = (np.eye(3) - Kg @ np.eye(3)[:2]) @ F
+            cc = np.array([c.lambda_[j], 1.0, 0.0])
+            ab = []
+            for r in (np.diag([1.0, 0.0]), np.diag([0.0, 1.0])):
+                P = np.zeros((3, 3))
+                for _ in range(200000):
+                    Pn = A @ P @ A.T + Kg @ r @ Kg.T
+                    if np.allclose(Pn, P, rtol=1e-14, atol=0.0):
+                        break
+                    P = Pn
+                ab.append(cc @ P @ cc)
+            self.K.append(Kg)
+            self.ab.append(ab)
+        self.x = None
+        self.a0 = np.zeros(3)
+        self.vq = np.full(3, c.sensor_noise_q ** 2)
+        self.vv = np.full(3, c.sensor_noise_qd ** 2)
+        self.hq: list = []
+        self.hv: list = []
+        self.integral, self.ks, self.est = np.zeros(3), np.array(c.ks0, float), np.zeros(3)
+
+    def soil(self, q, t):
+        f = _F(t) if 0.0 <= t <= SOIL.duration else 0.0
+        return np.array(S.paper_torque(MACHINE, q, f * math.cos(0.1), f * math.sin(0.1),
+                                       math.pi / 6, 0.925))
+
+    def step(self, t, dt, q, qd, q_d, qd_d, qdd_d):
+        c, m = self.c, self.m
+        self.hq = [np.array(q)] + self.hq[:3]
+        self.hv = [np.array(qd)] + self.hv[:2]
+        al = min(1.0, dt / c.noise_time) if dt > 0 else 0.0
+        if al > 0 and len(self.hq) == 4:
+            d3 = self.hq[0] - 3 * self.hq[1] + 3 * self.hq[2] - self.hq[3]
+            self.vq += al * (d3 * d3 / 20 - self.vq)
+        if al > 0 and len(self.hv) == 3:
+            d2 = self.hv[0] - 2 * self.hv[1] + self.hv[2]
+            self.vv += al * (d2 * d2 / 6 - self.vv)
+        if self.x is None:
+            self.x = np.array([q, qd, np.zeros(3)], float).T          # rows: joints
+        else:
+            for j in range(3):
+                th, v, d = self.x[j]
+                acc = self.a0[j] + d
+                pred = np.array([th + dt * v + 0.5 * dt * dt * acc, v + dt * acc, d])
+                self.x[j] = pred + self.K[j] @ (np.array([q[j], qd[j]]) - pred[:2])
+        qh, vh = self.x[:, 0].copy(), self.x[:, 1].copy()
+        lam = np.array(c.lambda_)
+        e, ed = np.asarray(q_d) - qh, np.asarray(qd_d) - vh
+        s = ed + lam * e
+        D = np.array(m.inertia(qh))
+        Cm = np.array(m.coriolis(qh, vh))
+        G = np.array(m.gravity(qh))
+        tl = self.soil(qh, t)
+        tau_m = (c.nominal_d * D @ (np.asarray(qdd_d) + lam * ed)
+                 + c.nominal_c * Cm @ (np.asarray(qd_d) + lam * e) + c.nominal_g * G
+                 + c.nominal_soil * tl)
+        d_eff = 1.0 / np.diag(np.linalg.inv(c.nominal_d * D))
+        tau = np.zeros(3)
+        for j in range(3):
+            sig = math.sqrt(self.ab[j][0] * self.vq[j] + self.ab[j][1] * self.vv[j])
+            half, ks = 0.5 * c.sigmoid_slope, self.ks[j]
+            if dt > 0 and ks > 0:
+                half = min(half, d_eff[j] / (c.slope_margin * dt * ks),
+                           c.noise_budget[j] / (ks * sig))
+            phi = math.tanh(half * s[j])
+            self.integral[j] += s[j] * dt
+            kdot = c.gamma[j] * s[j] * phi if abs(s[j]) > c.dead_zone[j] else 0.0
+            ks = min(max(ks + dt * kdot, 0.0), c.ks_max[j])
+            self.ks[j] = ks
+            w = min(c.estimate_gain[j], ks * half / (c.estimate_damping * d_eff[j]))
+            if half * abs(s[j]) < c.estimate_window or ks >= c.ks_max[j]:
+                self.est[j] += dt * w * ks * phi
+            tj = tau_m[j] + c.kp[j] * s[j] + c.ki[j] * self.integral[j] + ks * phi + self.est[j]
+            tau[j] = min(max(tj, -c.torque_limit[j]), c.torque_limit[j])
+        rhs = tau - c.nominal_c * Cm @ vh - c.nominal_g * G - c.nominal_soil * tl
+        self.a0 = np.linalg.solve(c.nominal_d * D, rhs)
+        return tau, s
+
+
+@pytest.mark.parametrize('dt', [0.001, 0.01])
+def test_improved_law_update_equals_its_specification(dt: float) -> None:
+    """improved_asmc's discrete update (filter, noise estimate, budget, damped Ê, Ê at the
+    Ks bound, nominal acceleration for the next prediction) = the specification computed
+    independently, over 400 steps of noisy measurements with the soil acting."""
+    c = load_preset('improved_asmc').controller.replace(
+        lambda_=(5.0, 4.0, 3.0), ks_max=(5e4, 3e3, 2e3), gamma=(1.5e6, 1e6, 2e6))
+    assert c.estimator == 'kalman' and c.estimate_at_bound and c.estimate_damping == 2.0
+    law = loop.build_controller(MACHINE, SOIL.replace(start_time=0.0), TASK, c).law
+    spec = _SpecLaw(c, dt)
+    rng = np.random.default_rng(2)
+    at_bound = 0
+    for k in range(400):
+        t = k * dt
+        ref = (Q_D + 0.05 * math.sin(3 * t), QD_D + 0.15 * math.cos(3 * t), QDD_D)
+        q = Q + 0.04 * math.sin(2 * t) + 5e-4 * rng.normal(size=3)
+        qd = QD + 0.08 * math.cos(2 * t) + 5e-3 * rng.normal(size=3)
+        out = law.update(t, dt if k else 0.0, tuple(q), tuple(qd), *map(tuple, ref))
+        tau, s = spec.step(t, dt if k else 0.0, q, qd, *ref)
+        _close(out.s, s, 1e-8)
+        _close(out.tau, tau, 1e-8)
+        _close(out.ks, spec.ks, 1e-8)
+        at_bound += int(np.any(np.asarray(out.ks) >= np.asarray(c.ks_max)))
+    assert at_bound > 0          # the Ê-at-the-bound branch was exercised
+
+
+def test_noise_budget_sets_the_layer_when_it_binds() -> None:
+    """With a tiny budget the layer's half slope is β / (Ks σ_s): the switching term is
+    Ks tanh(β s / (Ks σ_s)) + Ê, σ_s from the design noise before any noise estimate."""
+    c = load_preset('improved_asmc').controller.replace(
+        noise_budget=(1.0, 2.0, 3.0), ks0=(1e4, 1e3, 1e3), gamma=(0.0, 0.0, 0.0))
+    law = loop.build_controller(MACHINE, SOIL, TASK, c).law
+    law.update(T, 0.0, tuple(Q), tuple(QD), tuple(Q_D), tuple(QD_D), tuple(QDD_D))
+    out = law.update(T + 0.001, 0.001, tuple(Q), tuple(QD), tuple(Q_D), tuple(QD_D),
+                     tuple(QDD_D))
+    p = law.pack
+    for j in range(3):
+        sig = math.sqrt(p[K.P_NA + j] * c.sensor_noise_q ** 2
+                        + p[K.P_NB + j] * c.sensor_noise_qd ** 2)
+        want = c.ks0[j] * math.tanh(c.noise_budget[j] / (c.ks0[j] * sig) * out.s[j])
+        assert out.switching[j] == pytest.approx(want + law.state.estimate[j], rel=1e-12)
+
+
+def test_estimate_at_bound_opens_the_integrator_only_at_ks_max() -> None:
+    """Far outside the window (|s| large), Ê integrates iff Ks = ks_max and the option is on."""
+    base = load_preset('improved_asmc_v1').controller.replace(ks0=(3e4, 3e3, 3e3),
+                                                              ks_max=(3e4, 3e3, 1e5))
+    far = tuple(Q_D + 0.3)            # e = 0.3 rad: s far outside the window
+    for on in (False, True):
+        law = loop.build_controller(MACHINE, SOIL, TASK, base.replace(
+            estimate_at_bound=on)).law
+        law.update(T, 0.001, tuple(Q), tuple(QD), far, tuple(QD_D), tuple(QDD_D))
+        moved = [x != 0.0 for x in law.state.estimate]
+        assert moved == [on, on, False]
+
+
+def test_resync_restarts_the_estimator() -> None:
+    """ControllerCore.resync (leaving HOLD) restarts the filter: the next state's estimate
+    is the measurement itself."""
+    c = load_preset('improved_asmc').controller
+    core = loop.build_controller(MACHINE, SOIL, TASK, c)
+    core.set_trajectory(plan(MACHINE, TASK, JOINTS).trajectory)
+    core.step(0, tuple(Q), tuple(QD))
+    core.step(1_000_000, tuple(Q + 1e-3), tuple(QD))
+    assert core.law.estimate_state[0] != tuple(Q + 1e-3)
+    q2 = tuple(Q + 0.02)
+    core.resync(5_000_000, q2, tuple(QD))
+    core.step(5_000_000, q2, tuple(QD))
+    assert core.law.estimate_state[0] == q2
