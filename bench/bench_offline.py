@@ -302,6 +302,10 @@ def main(argv: list[str] | None = None) -> int:
         f'{t_bag:.3f} | |',
         '', f'Both compute the same run: max |θ_numpy − θ_package| = {agree:.2g} rad.',
         '', f'Speed-up **{speedup:.1f}×** (target ≥ 8×: {"met" if speedup >= 8 else "not met"}).',
+        f'Simulation against the plain numpy loop (target ≥ 20×): the compiled kernel '
+        f'**{l_np / l_c:.0f}×** ({"met" if l_np / l_c >= 20 else "not met"}); the interpreted '
+        f'kernel that `excavator offline` runs (no numba at its start-up) {l_np / l_pkg:.1f}× '
+        f'({"met" if l_np / l_pkg >= 20 else "not met"}).',
         f'The 8× budget is {budget:.3f} s. A bare interpreter importing numpy, rosbags\' writer '
         f'and the Jazzy type store takes {t_libs:.3f} s '
         f'({"more than" if t_libs > budget else "within"} the whole budget); writing the bag '
