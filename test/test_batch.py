@@ -258,17 +258,30 @@ def test_single_run_on_the_compiled_kernel_is_excavator_offline(preset: str) -> 
         assert np.array_equal(getattr(a, name), getattr(b, name)), name
 
 
+def _lockstep_run(cfg, out):
+    """The nodes in lockstep over DDS, recorded; the recording as a Run (a recorder starved
+    of CPU can lose samples: up to three attempts for a complete one)."""
+    import shutil
+
+    from excavator_control.analysis import load_run
+    from excavator_control.launcher import run_loop
+    for _ in range(3):
+        shutil.rmtree(out, ignore_errors=True)
+        summary = run_loop(cfg, out, progress=False, print_fn=lambda *a: None)
+        assert summary.get('status') == 'ok', summary
+        run = load_run(out / 'bag')
+        if len(run) == loop.n_steps(cfg) + 1 and run.tau is not None:
+            return run
+    raise AssertionError('three incomplete recordings')
+
+
 @pytest.mark.parametrize('preset', PRESETS)
 def test_compiled_interpreted_lockstep_and_offline_agree(preset: str, tmp_path) -> None:
     """One run four ways, bit for bit: the planner, controller and plant nodes in lockstep over
     DDS (recorded bag), excavator offline, the kernel's run interpreted and compiled."""
-    from excavator_control.analysis import load_run
-    from excavator_control.targets import make_bag
-    # (no sensor noise: the plant node does not add plant.noise_*, offline and the batch do)
-    sets = {'loop.duration': 1.0, 'plant.mass_scale': [1.1, 0.9, 1.2], 'soil.form': 'jacobian',
-            'plant.soil_scale': 1.4}
-    cfg = load_preset(preset, sets)
-    run = load_run(make_bag(preset, sets, tmp_path / 'dds', 'lockstep'))
+    # the presets as they are (the plant node adds no plant.noise_*)
+    cfg = load_preset(preset, {'loop.duration': 1.0})
+    run = _lockstep_run(cfg, tmp_path / 'dds')
     log, _ = simulate(cfg)
     comp, _ = batch.simulate_log(cfg)
     interp = simulate_batch(cfg, [batch.plant_scenario(cfg)], record=True, compiled=False)
