@@ -1,11 +1,13 @@
 """``excavator targets``: the improved_asmc targets of the paper scenario, as one table.
 
-For each control period, runs ``paper_smc`` and ``improved_asmc`` (lockstep over DDS by
-default, or offline — bit-identical, see the tests), analyses both bags with the same
-analysis as ``excavator analyze`` and checks, per joint:
+For each control period and sensor-noise level, runs ``paper_smc`` and ``improved_asmc``
+(lockstep over DDS by default, or offline — bit-identical, see the tests; with sensor noise
+offline, where ``plant.noise_*`` is added to the measured state), analyses both bags with
+the same analysis as ``excavator analyze`` and checks, per joint:
 
-* RMS error after 1 s of improved_asmc ≤ that of paper_smc;
-* torque total-variation rate ≤ 1 % of paper_smc's;
+* RMS error after 1 s of improved_asmc ≤ that of paper_smc (with the same noise);
+* torque total-variation rate ≤ 1 % of paper_smc's with perfect measurements, ≤ 10 % with
+  sensor noise (:data:`TV_FRACTION`);
 * torque power above 20 Hz ≤ 1 %;
 * Ks bounded (its maximum stays below ``controller.ks_max`` and it stops growing: the
   growth over the last second is reported).
@@ -26,6 +28,8 @@ import numpy as np
 from .params import RunConfig, load_preset, parse_set
 
 DEFAULT_PERIODS = (0.0005, 0.001, 0.002, 0.005, 0.01)
+#: the TV target as a fraction of paper_smc's: without noise, with sensor noise (issue 16)
+TV_FRACTION = {False: 0.01, True: 0.10}
 JOINT_SHORT = ('boom', 'stick', 'bucket')
 
 
@@ -84,74 +88,134 @@ def make_bag(preset: str, sets: dict[str, Any], out: Path, mode: str) -> Path:
 
 
 def evaluate(periods: tuple[float, ...], out: Path, mode: str,
-             extra: dict[str, Any] | None = None, show=print) -> list[dict[str, Any]]:
+             extra: dict[str, Any] | None = None, show=print,
+             noise: tuple[tuple[float, float], ...] = ((0.0, 0.0),)) -> list[dict[str, Any]]:
+    """The rows of the table: per noise level (σθ, σθ̇), per period, per joint."""
+    rows = []
+    for nq, nqd in noise:
+        for period in periods:
+            rows += _evaluate_one(period, nq, nqd, out, mode, extra, show)
+    return rows
+
+
+def _evaluate_one(period: float, nq: float, nqd: float, out: Path, mode: str,
+                  extra: dict[str, Any] | None, show) -> list[dict[str, Any]]:
     from .analysis import metrics_for_bag
     rows = []
-    for period in periods:
-        sets = {'loop.period': period, **(extra or {})}
-        tag = f'{period * 1000:g}ms'
-        m_smc = metrics_for_bag(make_bag('paper_smc', sets, out / f'paper_smc-{tag}', mode))
-        m_imp = metrics_for_bag(make_bag('improved_asmc', sets, out / f'improved_asmc-{tag}',
-                                         mode))
-        cfg = load_preset('improved_asmc', sets)
-        lower = ideal_torque_tv(cfg)
-        for j, name in enumerate(m_imp['joints']):
-            s, i = m_smc['per_joint'][name], m_imp['per_joint'][name]
-            ks_max = cfg.controller.ks_max[j]
-            row = {
-                'period_ms': period * 1000, 'joint': name,
-                'rms_smc': s['rms_error_settled_rad'], 'rms_imp': i['rms_error_settled_rad'],
-                'tv_smc': s['torque_tv_rate_Nm_per_s'], 'tv_imp': i['torque_tv_rate_Nm_per_s'],
-                'tv_ideal': float(lower[j]),
-                'hf_imp': i['torque_power_above_20hz'], 'hf_smc': s['torque_power_above_20hz'],
-                'ks_max': i['ks_max_Nm'], 'ks_bound': ks_max,
-            }
-            row['ok_rms'] = row['rms_imp'] <= row['rms_smc']
-            row['ok_tv'] = row['tv_imp'] <= 0.01 * row['tv_smc']
-            row['tv_feasible'] = row['tv_ideal'] <= 0.01 * row['tv_smc']
-            row['ok_hf'] = row['hf_imp'] <= 0.01
-            row['ok_ks'] = row['ks_max'] < ks_max
-            rows.append(row)
-            show(f'{tag:>7} {JOINT_SHORT[j]:<6} rms {row["rms_imp"]:.3g} vs {row["rms_smc"]:.3g}'
-                 f'  tv {100 * row["tv_imp"] / row["tv_smc"]:.3g} % (ideal '
-                 f'{100 * row["tv_ideal"] / row["tv_smc"]:.3g} %)  hf {100 * row["hf_imp"]:.3g} %')
+    noisy = bool(nq or nqd)
+    sets = {'loop.period': period, **(extra or {})}
+    tag = f'{period * 1000:g}ms'
+    if noisy:
+        sets.update({'plant.noise_q': nq, 'plant.noise_qd': nqd})
+        tag += f'-noise{nq:g},{nqd:g}'
+    frac = TV_FRACTION[noisy]
+    m_smc = metrics_for_bag(make_bag('paper_smc', sets, out / f'paper_smc-{tag}', mode))
+    m_imp = metrics_for_bag(make_bag('improved_asmc', sets, out / f'improved_asmc-{tag}',
+                                     mode))
+    cfg = load_preset('improved_asmc', sets)
+    lower = ideal_torque_tv(cfg)
+    for j, name in enumerate(m_imp['joints']):
+        s, i = m_smc['per_joint'][name], m_imp['per_joint'][name]
+        ks_max = cfg.controller.ks_max[j]
+        row = {
+            'period_ms': period * 1000, 'joint': name, 'noise_q': nq, 'noise_qd': nqd,
+            'tv_fraction': frac,
+            'rms_smc': s['rms_error_settled_rad'], 'rms_imp': i['rms_error_settled_rad'],
+            'tv_smc': s['torque_tv_rate_Nm_per_s'], 'tv_imp': i['torque_tv_rate_Nm_per_s'],
+            'tv_ideal': float(lower[j]),
+            'hf_imp': i['torque_power_above_20hz'], 'hf_smc': s['torque_power_above_20hz'],
+            'ks_max': i['ks_max_Nm'], 'ks_bound': ks_max,
+        }
+        row['ok_rms'] = row['rms_imp'] <= row['rms_smc']
+        row['ok_tv'] = row['tv_imp'] <= frac * row['tv_smc']
+        row['tv_feasible'] = row['tv_ideal'] <= frac * row['tv_smc']
+        row['ok_hf'] = row['hf_imp'] <= 0.01
+        row['ok_ks'] = row['ks_max'] < ks_max
+        rows.append(row)
+        show(f'{tag:>7} {JOINT_SHORT[j]:<6} rms {row["rms_imp"]:.3g} vs {row["rms_smc"]:.3g}'
+             f'  tv {100 * row["tv_imp"] / row["tv_smc"]:.3g} % (ideal '
+             f'{100 * row["tv_ideal"] / row["tv_smc"]:.3g} %)  hf {100 * row["hf_imp"]:.3g} %')
     return rows
 
 
 def table(rows: list[dict[str, Any]]) -> str:
     def yes(b: bool) -> str:
         return 'yes' if b else '**no**'
-    head = ('| period | joint | RMS err >1 s, paper_smc [mrad] | RMS err >1 s, improved [mrad] '
-            '| ≤ SMC | TV improved / SMC | ≤ 1 % | ideal-torque TV / SMC (lower bound) '
-            '| power > 20 Hz, improved | ≤ 1 % | Ks max / bound [kN·m] |\n'
-            '|---|---|---|---|---|---|---|---|---|---|---|\n')
+    head = ('| period | noise σθ, σθ̇ | joint | RMS err >1 s, paper_smc [mrad] | RMS err >1 s, '
+            'improved [mrad] | ≤ SMC | TV improved / SMC | ≤ target | ideal-torque TV / SMC '
+            '(lower bound) | power > 20 Hz, improved | ≤ 1 % | Ks max / bound [kN·m] |\n'
+            '|---|---|---|---|---|---|---|---|---|---|---|---|\n')
     lines = []
     for r in rows:
+        nz = (f'{r.get("noise_q", 0.0):g} rad, {r.get("noise_qd", 0.0):g} rad/s'
+              if r.get('noise_q') or r.get('noise_qd') else 'none')
         lines.append(
-            f'| {r["period_ms"]:g} ms | {r["joint"]} | {1000 * r["rms_smc"]:.3f} | '
+            f'| {r["period_ms"]:g} ms | {nz} | {r["joint"]} | {1000 * r["rms_smc"]:.3f} | '
             f'{1000 * r["rms_imp"]:.3f} | {yes(r["ok_rms"])} | '
-            f'{100 * r["tv_imp"] / r["tv_smc"]:.2f} % | {yes(r["ok_tv"])} | '
+            f'{100 * r["tv_imp"] / r["tv_smc"]:.2f} % | '
+            f'{yes(r["ok_tv"])} (≤ {100 * r.get("tv_fraction", 0.01):g} %) | '
             f'{100 * r["tv_ideal"] / r["tv_smc"]:.2f} % | {100 * r["hf_imp"]:.3f} % | '
             f'{yes(r["ok_hf"])} | {r["ks_max"] / 1000:.1f} / {r["ks_bound"] / 1000:.0f} |')
-    return head + '\n'.join(lines) + '\n'
+    n_ok = sum(r['ok_rms'] + r['ok_tv'] + r['ok_hf'] + r['ok_ks'] for r in rows)
+    return (head + '\n'.join(lines) + f'\n\n{n_ok} of {4 * len(rows)} checks met (RMS, TV, '
+            'power > 20 Hz, Ks bounded; per period, noise level and joint).\n')
+
+
+def _floats(text: str) -> tuple[float, ...]:
+    return tuple(float(x) for x in text.split(',') if x.strip())
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument('--mode', choices=('lockstep', 'offline'), default='lockstep',
-                   help='lockstep: real nodes over DDS (default); offline: one process')
+    p.add_argument('--mode', choices=('lockstep', 'offline'), default=None,
+                   help='lockstep: real nodes over DDS (default without noise); offline: one '
+                        'process (default, and the only mode, with sensor noise: the plant '
+                        'node publishes the true state)')
     p.add_argument('--periods', default=','.join(f'{x:g}' for x in DEFAULT_PERIODS),
                    help='control periods in s, comma separated')
+    p.add_argument('--noise-q', default='0',
+                   help='sensor-noise levels: std of the angle noise [rad], comma separated, '
+                        'paired with --noise-qd (default 0: perfect measurements; the TV '
+                        'target is 1 %% of paper_smc\'s without noise, 10 %% with)')
+    p.add_argument('--noise-qd', default='0',
+                   help='std of the rate noise [rad/s] per level, as many as --noise-q')
     p.add_argument('--out', type=Path, default=Path('runs/targets'))
     p.add_argument('--set', action='append', default=[], metavar='KEY=VALUE',
-                   help='extra overrides for both presets')
+                   help='extra overrides for both presets (e.g. plant.noise_seed=3)')
+
+
+def noise_levels(noise_q: str, noise_qd: str) -> tuple[tuple[float, float], ...]:
+    """The (σθ, σθ̇) levels of ``--noise-q``/``--noise-qd`` (ValueError: unpaired,
+    negative or not finite)."""
+    a, b = _floats(noise_q), _floats(noise_qd)
+    if len(a) != len(b):
+        raise ValueError(f'--noise-q has {len(a)} levels but --noise-qd {len(b)}: give one '
+                         'rate noise per angle noise')
+    for x in a + b:
+        if not (x >= 0.0 and np.isfinite(x)):
+            raise ValueError(f'noise levels must be finite and >= 0, got {x}')
+    return tuple(zip(a, b))
 
 
 def run(args: argparse.Namespace) -> int:
     periods = tuple(float(x) for x in args.periods.split(','))
-    rows = evaluate(periods, args.out, args.mode, parse_set(args.set))
+    try:
+        noise = noise_levels(args.noise_q, args.noise_qd)
+    except ValueError as exc:
+        print(f'excavator targets: {exc}')
+        return 2
+    noisy = any(q or qd for q, qd in noise)
+    mode = args.mode or ('offline' if noisy else 'lockstep')
+    if noisy and mode == 'lockstep':
+        print('excavator targets: sensor noise needs --mode offline (the plant node publishes '
+              'the true state; plant.noise_* is added by the offline run)')
+        return 2
+    rows = evaluate(periods, args.out, mode, parse_set(args.set), noise=noise)
     md = table(rows)
     args.out.mkdir(parents=True, exist_ok=True)
-    cmd = f'excavator targets --mode {args.mode} --periods {args.periods}'
+    cmd = f'excavator targets --mode {mode} --periods {args.periods}'
+    if noisy:
+        cmd += f' --noise-q {args.noise_q} --noise-qd {args.noise_qd}'
+    cmd += ''.join(f' --set {x}' for x in args.set)
     (args.out / 'targets.md').write_text(f'Produced by `{cmd}`.\n\n{md}')
     (args.out / 'targets.json').write_text(json.dumps(rows, indent=1))
     print(md)
