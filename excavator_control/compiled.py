@@ -47,7 +47,20 @@ def cache_dir() -> Path:
     return cands[-1]
 
 
-CACHE_DIR = cache_dir()
+def _source_key() -> str:
+    """A hash of the kernel's and this module's source: numba keys a cached function on its
+    own file only, so machine code of an older kernel.py would load silently otherwise."""
+    import hashlib
+    h = hashlib.sha256()
+    for mod in (kernel.__file__, __file__):
+        h.update(Path(mod).read_bytes())
+    h.update(numba.__version__.encode())
+    return h.hexdigest()[:16]
+
+
+#: the cache of this very kernel (one subdirectory per source version)
+CACHE_DIR = cache_dir() / f'kernel-{_source_key()}'
+CACHE_DIR.mkdir(parents=True, exist_ok=True)
 numba.config.CACHE_DIR = str(CACHE_DIR)
 
 _jit = numba.njit(cache=True, error_model='numpy')

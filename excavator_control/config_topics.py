@@ -37,7 +37,8 @@ def controller_yaml(values: RunConfig | Mapping[str, Any]) -> str:
     dataclasses a controller declared (``{'machine': MachineParams, ...}``)."""
     cfg = RunConfig(**{k: _values(values, k) for k in CONTROLLER_SECTIONS})
     doc = yaml_load(cfg.to_ros_yaml())
-    doc.pop('plant', None)
+    for key in [k for k in doc if str(k).rsplit('/', 1)[-1] == 'plant']:
+        doc.pop(key)                       # /**/plant: the plant's, not the controller's
     head = ('# excavator_control: the controller\'s parameters (machine, soil, loop, planner, '
             'controller; no plant section)\n'
             '# planner: also under controller (declared there as planner.*)\n')

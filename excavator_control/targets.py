@@ -79,7 +79,7 @@ def make_bag(preset: str, sets: dict[str, Any], out: Path, mode: str) -> Path:
                 raise RuntimeError(f'{preset} {sets}: the DDS run failed: {summary.get("status")}')
         # a recorder starved of CPU can lose samples: only a complete recording is used
         run = load_run(bag)
-        if run.tau_alignment == 'index' and len(run) == n_steps(run.cfg) + 1:
+        if run.tau_alignment in ('answer', 'index') and len(run) == n_steps(run.cfg) + 1:
             return bag
         print(f'{preset} {sets}: incomplete recording (attempt {attempt + 1}), running again')
         shutil.rmtree(out)

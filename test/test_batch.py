@@ -311,3 +311,14 @@ def test_cache_dir_is_writable_wherever_the_package_is(tmp_path, monkeypatch) ->
     monkeypatch.delenv('EXCAVATOR_CACHE_DIR')
     monkeypatch.setenv('XDG_CACHE_HOME', str(tmp_path / 'xdg'))
     assert C.cache_dir() == tmp_path / 'xdg' / 'excavator_control' / 'numba'
+
+
+def test_the_compiled_cache_is_keyed_on_the_kernel_source():
+    """numba keys a cached function on its own module's file: machine code compiled from an
+    older kernel.py must not load, so the cache directory carries the source's hash."""
+    import hashlib
+    from pathlib import Path
+    from excavator_control import compiled as C, kernel
+    h = hashlib.sha256(Path(kernel.__file__).read_bytes() + Path(C.__file__).read_bytes()
+                       + C.numba.__version__.encode()).hexdigest()[:16]
+    assert C.CACHE_DIR.name == f'kernel-{h}' and C.CACHE_DIR.parent == C.cache_dir()

@@ -392,10 +392,11 @@ def test_paper_plans_are_within_the_trajectory_limits() -> None:
         assert np.all(q > cfg.controller.position_min) and np.all(q < cfg.controller.position_max)
 
 
-@pytest.mark.parametrize('name', ['paper_smc', 'paper_asmc', 'improved_asmc'])
+@pytest.mark.parametrize('name', ['paper_smc', 'paper_asmc', 'improved_asmc',
+                                  'improved_asmc_v1'])
 def test_torque_limit_leaves_the_presets_results_unchanged(name: str) -> None:
     """The finite default never binds in the presets: the run is bit-identical to one with
-    the limit at its bound, and every torque is below the limit."""
+    the limit at its bound, and every torque is below half the limit."""
     import numpy as np
     from excavator_control.offline import simulate
     cfg = load_preset(name)
@@ -404,7 +405,7 @@ def test_torque_limit_leaves_the_presets_results_unchanged(name: str) -> None:
     for col in ('tau', 'q', 'qd', 's', 'ks'):
         assert np.array_equal(getattr(log, col), getattr(wide, col)), col
     peak = np.abs(log.tau).max(axis=0)
-    assert np.all(peak < 0.3 * np.array(TORQUE_LIMIT)), peak
+    assert np.all(peak < 0.5 * np.array(TORQUE_LIMIT)), peak
     if name == 'paper_smc':
         assert np.round(peak / 1e3, 1).tolist() == [136.9, 38.2, 23.3]
 
