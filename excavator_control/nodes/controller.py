@@ -204,6 +204,7 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
             f'{itf.COMMANDS} before subscribing to {itf.JOINT_STATES}'))
         self.joints = v['controller'].joints
         self.core = build_controller(v['machine'], v['soil'], v['planner'], v['controller'])
+        self.core.law.prepare(v['loop'].period)   # the estimator's design, not at a step
         self.mode = v['loop'].mode
         self.lockstep = self.mode == 'lockstep'
         self.period = v['loop'].period
@@ -687,6 +688,9 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
         st = old.law.state
         ks = list(st.ks) if p.law == 'asmc' else list(p.ks)
         core.law.reset(ControllerState(list(st.integral), ks, list(st.estimate)))
+        core.law.prepare(self.period)             # the estimator designed before it is used
+        if old.law.params.estimator == p.estimator == 'kalman':
+            core.law.xk = old.law.xk              # the state estimate goes on
         self.core = core
         sup = self.sup                            # the supervisor keeps its mode
         sup.timeout = self._stale_timeout(p.stale_periods)
