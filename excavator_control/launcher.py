@@ -208,14 +208,17 @@ def namespace_args(namespace: str = '') -> list[str]:
 
 def namespaced_params(text: str, namespace: str) -> str:
     """A ROS 2 parameter file with its node sections renamed to the nodes' full names in
-    ``namespace`` (``controller:`` -> ``/NS/controller:``; ``/**`` stays): rclpy applies a
-    section only to the node of that full name."""
+    ``namespace`` (``controller:`` -> ``/NS/controller:``; ``/**`` and ``/**/controller``
+    stay, they match in any namespace): rclpy applies a section only to a node its name
+    matches."""
     import yaml
     ns = normalize_namespace(namespace)
     if ns == '/':
         return text
     doc = yaml_load(text) or {}
-    out = {(k if k == '/**' else f'{ns}/{str(k).lstrip("/")}'): v for k, v in doc.items()}
+    # '/**' and '/**/<node>' (what excavator params writes) match in every namespace already
+    out = {(k if str(k) == '/**' or str(k).startswith('/**/') else
+            f'{ns}/{str(k).lstrip("/")}'): v for k, v in doc.items()}
     return (f'# excavator_control: the run\'s parameters for the nodes in {ns} (config.yaml '
             'with the node sections under their full names)\n'
             + yaml.safe_dump(out, sort_keys=False, default_flow_style=None))

@@ -192,9 +192,10 @@ def test_namespaced_commands_and_parameter_files():
         assert '__ns:=/excavator1' not in node_command(name, cfg, Path('c.yaml'),
                                                        Path('n.yaml'), Path('out'))
     doc = yaml.safe_load(namespaced_params(cfg.to_ros_yaml(), '/excavator1/'))
-    assert list(doc) == ['/**', '/excavator1/planner', '/excavator1/controller',
-                         '/excavator1/plant']
-    assert doc['/excavator1/controller'] == yaml.safe_load(cfg.to_ros_yaml())['controller']
+    assert list(doc) == ['/**', '/**/planner', '/**/controller', '/**/plant']   # any ns
+    extra = yaml.safe_load(namespaced_params('controller:\n  ros__parameters: {a: 1}\n',
+                                             'excavator1'))
+    assert extra == {'/excavator1/controller': {'ros__parameters': {'a': 1}}}
     assert namespaced_params('x: 1\n', '') == 'x: 1\n'
     with pytest.raises(ValueError, match='namespace .*letters, digits'):
         namespaced_params(cfg.to_ros_yaml(), '1bad')
