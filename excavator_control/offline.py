@@ -128,13 +128,15 @@ def summary(log: RunLog, cfg: RunConfig, settle: float = 1.0) -> str:
     e = log.q_ref - log.q
     late = log.t >= settle
     rms = np.sqrt(np.mean(e**2, axis=0))
-    rms_late = np.sqrt(np.mean(e[late] ** 2, axis=0))
+    rms_late = (np.sqrt(np.mean(e[late] ** 2, axis=0)) if late.any()
+                else np.full(e.shape[1], np.nan))          # a run shorter than ``settle``
     mx = np.max(np.abs(e), axis=0)
     tip_e = [np.hypot(*np.subtract(tip(cfg.machine, a), tip(cfg.machine, b)))
              for a, b in zip(log.q, log.q_ref)]
     lines = [f'{"joint":<14}{"rms":>10}{"max":>10}{"rms>" + str(settle) + "s":>10}  [rad]']
     for j, name in enumerate(log.joints):
         lines.append(f'{name:<14}{rms[j]:>10.4g}{mx[j]:>10.4g}{rms_late[j]:>10.4g}')
-    lines.append(f'max tip error {100 * max(tip_e):.3g} cm '
-                 f'(after {settle} s: {100 * max(np.array(tip_e)[late]):.3g} cm)')
+    after = (f'{100 * max(np.array(tip_e)[late]):.3g} cm' if late.any() else
+             'none: the run is shorter')
+    lines.append(f'max tip error {100 * max(tip_e):.3g} cm (after {settle} s: {after})')
     return '\n'.join(lines)
