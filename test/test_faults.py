@@ -1142,8 +1142,13 @@ def offline_bag(tmp: Path, cfg_sets: Sequence[str]) -> Path:
     return tmp / 'offline' / 'bag'
 
 
+def _string_text(data: bytes) -> str:
+    n = struct.unpack_from('<I', data, 4)[0]
+    return bytes(data[8:8 + n - 1]).decode()
+
+
 def assert_bag_is_offline(bag: Path, offline: Path, injected: dict[str, list[bytes]],
-                          until_ns: int | None = None) -> dict[str, int]:
+                          until_ns: int | None = None, extra_plans: int = 0) -> dict[str, int]:
     """The recorded bag holds, per topic, exactly the CDR of the offline run's bag, once the
     test's injected messages are taken out (each one, if the recorder wrote it) — and, for
     commands, the controller's HOLD output (counted, returned). ``until_ns``: compare the
@@ -1162,6 +1167,13 @@ def assert_bag_is_offline(bag: Path, offline: Path, injected: dict[str, list[byt
             extra['hold_output'] += sum(is_hold_output(d) for d in g)
             g = [d for d in g if not is_hold_output(d)]
         w = [d for _, d in rows]
+        if topic == topic_key(itf.CONTROLLER_TRAJECTORY) and extra_plans:
+            assert len(g) == len(w) + extra_plans, (topic, len(g), len(w))
+            g = g[:len(w)]                    # the plans in effect before the injected ones
+        if topic in (topic_key(itf.CONTROLLER_CONFIG), topic_key(itf.PLANT_CONFIG)):
+            # a std_msgs/String: rclpy's serialiser leaves the bytes after the text as they
+            # happen to be, rosbags' writes zeros; the text must be the same
+            g, w = [_string_text(d) for d in g], [_string_text(d) for d in w]
         key = _order_key(topic)
         if key is not None:
             g.sort(key=key)
@@ -1372,7 +1384,14 @@ def test_issue13_trajectories_refused_and_replaced_from_their_stamp(
     assert ctrl['trajectories'] == 2, ctrl
     offline = offline_bag(tmp_path, [f'loop.duration={DURATION}'])
     assert_bag_is_offline(run.out / 'bag', offline,
-                          {itf.TRAJECTORY: sent}, until_ns=t_new)
+                          {itf.TRAJECTORY: sent}, until_ns=t_new, extra_plans=1)
+    # the plan in effect, as the controller says: the new one, from its stamp
+    from rclpy.serialization import deserialize_message
+    in_effect = [deserialize_message(d, JointTrajectory) for _, d in
+                 bag_messages(run.out / 'bag')[topic_key(itf.CONTROLLER_TRAJECTORY)]]
+    last = in_effect[-1]
+    assert (last.header.stamp.sec * NS + last.header.stamp.nanosec, len(last.points)) == \
+        (t_new, 2) and list(last.points[1].positions) == pytest.approx(target, abs=1e-15)
     sampler = TrajectorySampler(trajectory_from_msg(new))
     rows = sorted((header_ns(d), d)
                   for _, d in bag_messages(run.out / 'bag')[topic_key(itf.REFERENCE)])

@@ -135,7 +135,7 @@ from rclpy.signals import SignalHandlerOptions
 from .. import interfaces as itf
 from .cdrcheck import CdrChecker, CdrError
 # (importing .common also keeps discovery on loopback unless set: common.setup_environment)
-from .common import PROGRESS_QOS, RECORDER_QOS, Counter, SpinGuard, reliable_qos
+from .common import PROGRESS_QOS, RECORDER_QOS, Counter, SpinGuard, bad_clock, reliable_qos
 
 #: Types of recordable topics outside the loop's contract table.
 EXTRA_TYPES: dict[str, str] = {
@@ -487,7 +487,13 @@ class Recorder(Node):
             with sub.handle:
                 got = sub.handle.take_message(sub.msg_type, sub.raw)
             while got is not None:
-                sub.callback(got[0])
+                try:
+                    sub.callback(got[0])
+                except Exception as exc:  # noqa: BLE001 - filtered: a clock rclpy refuses
+                    if not bad_clock(exc) or self.spin_guard is None:
+                        raise
+                    self.spin_guard.count += 1
+                    self.spin_guard.on_reject(f'{type(exc).__name__}: {exc}')
                 with sub.handle:
                     got = sub.handle.take_message(sub.msg_type, sub.raw)
             self._clock_next = 0.0
