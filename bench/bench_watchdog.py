@@ -55,7 +55,7 @@ def one_run(preset: str, period: float, duration: float, out: Path) -> dict:
     return {'holds': len(stale), 'limit_ms': limit, 'late_max_ms': late,
             'gap_max_ms': c['state_gap_max_ms'], 'answered': c['answered'],
             'plant_late': p['late'], 'plant_missed': p['missed'], 'status': p['status'],
-            'false_alarm': bool(stale) and late <= limit}
+            'false_alarm': bool(stale) and late <= limit and p['status'] == 'ok'}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -72,8 +72,9 @@ def main(argv: list[str] | None = None) -> int:
             r = one_run(args.preset, args.period, args.duration, Path(tmp) / str(i))
             rows.append(r)
             print(f'run {i + 1}: {r}', flush=True)
-    false = sum(r['false_alarm'] for r in rows)
-    quiet = [r for r in rows if r['late_max_ms'] <= r['limit_ms']]
+    done = [r for r in rows if r['status'] == 'ok']
+    false = sum(r['false_alarm'] for r in done)
+    quiet = [r for r in done if r['late_max_ms'] <= r['limit_ms']]
     lines = [
         f'`python bench/bench_watchdog.py --n {args.n} --period {args.period} --duration '
         f'{args.duration}` ({args.preset}, realtime, no recorder), '
@@ -85,13 +86,13 @@ def main(argv: list[str] | None = None) -> int:
         lines.append(f'| {i + 1} | {r["holds"]} | {r["limit_ms"]:.1f} | {r["late_max_ms"]:.2f} | '
                      f'{r["gap_max_ms"]:.2f} | {r["plant_late"]} / {r["plant_missed"]} | '
                      f'{r["status"]} |')
-    lines += ['', f'{len(quiet)} of {len(rows)} runs had no state later than the limit; '
-              f'HOLDs in those runs (false alarms): {false}.']
+    lines += ['', f'{len(done)} of {len(rows)} runs completed; {len(quiet)} of them had no '
+              f'state later than the limit; HOLDs in those runs (false alarms): {false}.']
     text = '\n'.join(lines)
     print(text)
     if not args.no_write:
         write_section(MARK, text)
-    return 1 if false else 0
+    return 1 if false or len(done) < len(rows) else 0
 
 
 if __name__ == '__main__':
