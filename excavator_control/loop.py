@@ -34,7 +34,6 @@ class ControllerCore:
         self.law = law
         self.sampler: TrajectorySampler | None = None
         self.pending: TrajectorySampler | None = None    # replaces sampler from its start
-        self._pending_zero = False                         # pending was stamped 0 ("now")
         self._zero_stamped = False                         # sampler stamped 0, not yet placed
         self._placed = False                               # start() placed the plan once
         self.epoch_ns = 0
@@ -103,6 +102,20 @@ class ControllerCore:
         self.resync(t_ns, q, qd, blend)
         return shift
 
+    def adopt(self, old: 'ControllerCore') -> None:
+        """Take over ``old``'s plan, time base, HOLD and blend (a rebuilt controller after a
+        parameter change goes on where the old one was; the law's state is the caller's)."""
+        self.sampler, self.pending = old.sampler, old.pending
+        self._zero_stamped, self._placed, self.epoch_ns = (old._zero_stamped, old._placed,
+                                                           old.epoch_ns)
+        self.last_ns, self.hold_pose, self._hold_x = old.last_ns, old.hold_pose, old._hold_x
+        self._blend = old._blend                  # a blend in progress goes on
+
+    @property
+    def placed(self) -> bool:
+        """True once :meth:`start` has placed the plan in the machine's time."""
+        return self._placed
+
     def reset(self) -> None:
         self.law.reset()
         self.last_ns = None
@@ -131,10 +144,16 @@ class ControllerCore:
             return
         self._switch(t_ns)
         p, v, _ = self.sampler.sample(t_ns)
-        d0 = tuple(a - b for a, b in zip(q, p))
-        dv0 = tuple(a - b for a, b in zip(qd, v))
+        self._blend_from(t_ns, q, qd, p, v, dur_s)
+
+    def _blend_from(self, t_ns: int, q0: Sequence[float], qd0: Sequence[float],
+                    p: Sequence[float], v: Sequence[float], dur_s: float) -> None:
+        """The reference is (q0, qd0) at ``t_ns`` and blends into the plan's (p, v) over
+        ``dur_s`` at least (longer where :meth:`blend_time` asks for it)."""
+        d0 = tuple(a - b for a, b in zip(q0, p))
+        dv0 = tuple(a - b for a, b in zip(qd0, v))
         dur = seconds_ns(max(dur_s, self.blend_time(d0)))
-        self._blend = (t_ns, dur, d0, dv0, tuple(q), tuple(qd))
+        self._blend = (t_ns, dur, d0, dv0, tuple(q0), tuple(qd0))
 
     #: the blend's own share of ``velocity_max`` / ``acceleration_max``: the plan and the
     #: tracking error come on top of it
@@ -164,11 +183,11 @@ class ControllerCore:
             return
         p0, v0, _ = self._reference(t_ns)
         self.sampler, self.pending = new, None
-        dur = seconds_ns(self.law.params.resume_blend)
         p, v, _ = new.sample(t_ns)
-        self._blend = (t_ns, dur, tuple(a - b for a, b in zip(p0, p)),
-                       tuple(a - b for a, b in zip(v0, v)), tuple(p0), tuple(v0)) \
-            if dur > 0 else None
+        if self.law.params.resume_blend > 0:
+            self._blend_from(t_ns, p0, v0, p, v, self.law.params.resume_blend)
+        else:
+            self._blend = None
 
     def _reference(self, t_ns: int) -> tuple:
         ref = self.sampler.sample(t_ns)  # type: ignore[union-attr]

@@ -668,7 +668,7 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
         sampler = self.core.sampler
         if sampler is None or sampler is self._plan_sent:
             return
-        if not self.lockstep and not self.core._placed:
+        if not self.lockstep and not self.core.placed:
             return                                # placed by ControllerCore.start
         self._plan_sent = sampler
         self.plan_pub.publish(trajectory_to_msg(sampler.traj))
@@ -680,11 +680,7 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
         p = vals['controller']
         core = build_controller(vals['machine'], vals['soil'], vals['planner'], p)
         old = self.core
-        core.sampler, core.pending = old.sampler, old.pending
-        core._zero_stamped, core.epoch_ns = old._zero_stamped, old.epoch_ns
-        core._placed, core._hold_x = old._placed, old._hold_x
-        core.last_ns, core.hold_pose = old.last_ns, old.hold_pose
-        core._blend = old._blend                  # a resume blend in progress goes on
+        core.adopt(old)
         st = old.law.state
         ks = list(st.ks) if p.law == 'asmc' else list(p.ks)
         core.law.reset(ControllerState(list(st.integral), ks, list(st.estimate)))
