@@ -78,6 +78,8 @@ acknowledged them, and KEEP_LAST drops the oldest beyond that (measured before t
 recorder lagged ~4000 states). Waits are counted (``recorder_waits``,
 ``recorder_wait_s``); a recorder whose progress writer disappears, or whose progress stands
 still for ``RECORDER_STALL_S`` (2 s) while the loop waits, is no longer waited for.
+After the last answer the plant exits only once every recorder still waited for has taken
+every state (or is dropped so): the states in flight are not lost with its writers.
 ``0`` never waits. Realtime runs cannot wait: a recorder lagging more than 1000 states
 loses messages there.
 
@@ -213,6 +215,7 @@ class PlantNode(LoopNode):
                 for name in self.wait_for]
         self._held: tuple[float, float, float] | None = None   # answer waiting for them
         self._held_since = 0.0
+        self._drain_code: int | None = None     # finished, waiting for the recorders
         self.recorder_waits = 0
         self.recorder_wait_s = 0.0
         # per-step messages as CDR bytes (see excavator_control.nodes.common)
@@ -312,6 +315,13 @@ class PlantNode(LoopNode):
         self.status = status
         self._t_end = time.perf_counter()
         print('plant: done ' + json.dumps(self.report()), flush=True)
+        if status == 'ok' and self._recorded and self._recorded_min < self.k + 1:
+            # lockstep: exit once every recorder waited for has taken every state (the
+            # writers' histories die with this process), or is dropped (_check_recorders)
+            self._drain_code = code
+            now = time.perf_counter()       # a recorder may stall RECORDER_STALL_S from now
+            self._progress_at.update({name: now for name in self._recorded})
+            return
         self.exit_code = code
 
     # -- commands ---------------------------------------------------------------------------
@@ -390,6 +400,12 @@ class PlantNode(LoopNode):
         self._recorded[name] = states
         self._recorded_min = min(self._recorded.values())
         self._release_held()
+        self._end_drain()
+
+    def _end_drain(self) -> None:
+        if self._drain_code is not None and (not self._recorded
+                                             or self._recorded_min >= self.k + 1):
+            self.exit_code = self._drain_code
 
     def _release_held(self) -> None:
         if self._held is not None and not self.finished and (
@@ -418,6 +434,7 @@ class PlantNode(LoopNode):
                     '(the loop goes on without it)')
         self._recorded_min = min(self._recorded.values(), default=0)
         self._release_held()
+        self._end_drain()
 
     # -- realtime ticks -------------------------------------------------------------------
     def _tick(self, now: float) -> None:
@@ -541,7 +558,8 @@ class PlantNode(LoopNode):
                 return 0.0
         else:
             wake = now + 0.5
-            if self._held is not None and time.perf_counter() - self._held_since > 1.0:
+            if (self._held is not None and time.perf_counter() - self._held_since > 1.0
+                    or self._drain_code is not None):
                 self._check_recorders()
             if self.outstanding is not None and \
                     time.perf_counter() - self._t_pub > self.republish > 0.0:

@@ -546,7 +546,7 @@ def test_plant_killed_and_restarted(procs, collector, tmp_path, mode):  # noqa: 
     # held there, ∫s of the law step on it frozen): that state from the controller's report,
     # its velocity as the collector got it (by now: a reader of a killed writer may get its
     # last samples late, Fast DDS, docs/FAULTS.md)
-    # (/diagnostics gives the time to 6 significant digits)
+    # (/diagnostics gives floats to 12 significant digits)
     at = float(v['last_hold_monotonic'])
     hold_ev = min((e for e in report['hold_events'] if abs(e['at'] - at) < 0.01),
                   key=lambda e: abs(e['at'] - at), default=None)

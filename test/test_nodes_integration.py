@@ -352,6 +352,41 @@ def test_lockstep_waits_for_a_lagging_recorder(procs, collector):  # noqa: F811
     _assert_matches_offline(cfg, _clean_states(js), _commands(cmd))
 
 
+def test_lockstep_plant_exits_once_the_recorder_has_every_state(procs, collector):  # noqa: F811
+    """After the last answer the plant stays until a recorder it waits for has taken every
+    state (a writer's history dies with its process), and exits 0 when it has."""
+    from std_msgs.msg import UInt64
+
+    from excavator_control.nodes.common import PROGRESS_QOS
+    from rosfixtures import write_params
+    cfg = load_preset('paper_smc', {'loop.duration': 0.3})
+    n = n_steps(cfg)
+    JointState, Float64MultiArray, _ = _msg_types()
+    js = collector.record(itf.JOINT_STATES, JointState)
+    collector.record(itf.COMMANDS, Float64MultiArray)   # the loop waits for its recorders
+    progress = collector.node.create_publisher(UInt64, itf.progress_topic('collector'),
+                                               PROGRESS_QOS)
+    progress.publish(UInt64(data=0))       # within sync.recorder_lag (500) all run long
+    collector.start()
+    config, extra = write_params(procs.tmp, cfg)
+    nodes = {name: procs.node(name, cfg, config, extra) for name in
+             ('planner', 'controller', 'plant')}
+    plant = nodes['plant']
+    collector.wait_until(lambda: 'plant: done ' in plant.text(), 30.0, 'the last answer')
+    progress.publish(UInt64(data=1))
+    time.sleep(0.5)
+    assert plant.popen.poll() is None, plant.text()[-2000:]    # waits for the recorder
+    progress.publish(UInt64(data=n))        # one state short
+    time.sleep(0.5)
+    assert plant.popen.poll() is None, plant.text()[-2000:]
+    progress.publish(UInt64(data=n + 1))
+    assert plant.wait(5.0) == 0, plant.text()[-3000:]
+    done = plant.json_line('plant: done ')
+    assert done['status'] == 'ok' and done['states'] == n + 1
+    assert 'not waiting for it any more' not in plant.text()
+    collector.wait_until(lambda: len(js) >= n + 1, 5.0, 'all states')
+
+
 def _clock_ns(data: bytes) -> int:
     sec, nsec = struct.unpack_from('<iI', data, 4)
     return sec * 10**9 + nsec

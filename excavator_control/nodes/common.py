@@ -622,7 +622,7 @@ class Diagnostics:
 
 def _fmt(v: Any) -> str:
     if isinstance(v, float):
-        return f'{v:.6g}'
+        return f'{v:.12g}'
     return str(v)
 
 
