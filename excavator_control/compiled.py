@@ -13,53 +13,17 @@ use on a machine compiles (tens of seconds), later processes load it (about a se
 """
 from __future__ import annotations
 
-import os
-import tempfile
 import threading
 import time
-from pathlib import Path
 
 import numba
 
 from . import kernel
-
-
-def cache_dir() -> Path:
-    """Where the machine code is cached: ``$NUMBA_CACHE_DIR`` if set, else
-    ``$EXCAVATOR_CACHE_DIR/numba``, else ``$XDG_CACHE_HOME`` (or ``~/.cache``)
-    ``/excavator_control/numba``; the first of these that can be written, else a directory
-    in the system's temporary directory. Independent of where the package is installed (a
-    venv, a colcon install tree, a CI checkout)."""
-    env = os.environ.get('NUMBA_CACHE_DIR')
-    cands = [Path(env)] if env else []
-    if os.environ.get('EXCAVATOR_CACHE_DIR'):
-        cands.append(Path(os.environ['EXCAVATOR_CACHE_DIR']) / 'numba')
-    xdg = os.environ.get('XDG_CACHE_HOME') or str(Path.home() / '.cache')
-    cands.append(Path(xdg) / 'excavator_control' / 'numba')
-    cands.append(Path(tempfile.gettempdir()) / f'excavator_control-numba-{os.getuid()}')
-    for c in cands:
-        try:
-            c.mkdir(parents=True, exist_ok=True)
-            if os.access(c, os.W_OK):
-                return c
-        except OSError:
-            continue
-    return cands[-1]
-
-
-def _source_key() -> str:
-    """A hash of the kernel's and this module's source: numba keys a cached function on its
-    own file only, so machine code of an older kernel.py would load silently otherwise."""
-    import hashlib
-    h = hashlib.sha256()
-    for mod in (kernel.__file__, __file__):
-        h.update(Path(mod).read_bytes())
-    h.update(numba.__version__.encode())
-    return h.hexdigest()[:16]
+from .kernel_cache import cache_dir, kernel_cache_dir  # noqa: F401 - cache_dir: re-exported
 
 
 #: the cache of this very kernel (one subdirectory per source version)
-CACHE_DIR = cache_dir() / f'kernel-{_source_key()}'
+CACHE_DIR = kernel_cache_dir()
 CACHE_DIR.mkdir(parents=True, exist_ok=True)
 numba.config.CACHE_DIR = str(CACHE_DIR)
 
