@@ -444,7 +444,8 @@ def spawn(name: str, cmd: Sequence[str], env: dict[str, str], log: Path,
 
 
 def stop(procs: Sequence[Proc], timeouts: tuple[float, float] = STOP_TIMEOUTS,
-         while_stopping: Callable[[], None] | None = None) -> dict[str, int]:
+         while_stopping: Callable[[], None] | None = None,
+         escalated: dict[str, str] | None = None) -> dict[str, int]:
     """SIGINT every process group, then SIGTERM, then SIGKILL; returns the exit codes.
 
     SIGINT goes to all at once: the other nodes flush what they published last (their
@@ -452,7 +453,8 @@ def stop(procs: Sequence[Proc], timeouts: tuple[float, float] = STOP_TIMEOUTS,
     recorder, interrupted, keeps draining until no other node publishes what it records (or
     nothing has come for ``DRAIN_IDLE_S``), so it is still there to take it. The escalation
     to SIGTERM and SIGKILL, if needed, takes the recorder last. ``while_stopping`` is called
-    once the SIGINTs are sent."""
+    once the SIGINTs are sent; ``escalated`` gets the last signal each process that outlived
+    its SIGINT was sent."""
     for p in procs:
         if p.popen.poll() is None:
             p.signal_group(signal.SIGINT)
@@ -467,6 +469,8 @@ def stop(procs: Sequence[Proc], timeouts: tuple[float, float] = STOP_TIMEOUTS,
                 break
             for p in alive if sig is not None else ():
                 p.signal_group(sig)
+                if escalated is not None:
+                    escalated[p.name] = signal.Signals(sig).name
             t_end = time.monotonic() + timeout
             for p in alive:
                 try:
@@ -646,6 +650,7 @@ def run_loop(cfg: RunConfig, out: Path, record: bool = True, progress: bool = Tr
     old_term = _raise_on_sigterm()
     reader: PlantReader | None = None
     recorder_died: dict[str, Any] | None = None     # the recorder exited while the loop ran
+    escalated: dict[str, str] = {}        # processes that outlived SIGINT: the last signal
     # lockstep only: a realtime run lasts its duration anyway, and reading splits during it
     # took ~1 % of the steps' deadlines at 1 kHz (96.3 % on time instead of 97.4 %, 3 pairs)
     scan = (RecordingScan(out / 'bag', ns) if record and cfg.loop.mode == 'lockstep'
@@ -733,7 +738,7 @@ def run_loop(cfg: RunConfig, out: Path, record: bool = True, progress: bool = Tr
         try:
             # while the nodes exit: read the splits the recorder has closed since the last poll
             codes = stop(procs, while_stopping=None if scan is None or status != 'ok'
-                         else scan.poll)
+                         else scan.poll, escalated=escalated)
         finally:
             if old is not None:
                 signal.signal(signal.SIGINT, old)
@@ -744,6 +749,7 @@ def run_loop(cfg: RunConfig, out: Path, record: bool = True, progress: bool = Tr
     if error:
         summary['error'] = error
     summary['exit_codes'] = codes
+    summary['stop_escalated'] = escalated
     summary['controller'] = _controller_report(logs / 'controller.log')
     if not summary.get('plant') and reader is not None:
         reader.join(2.0)                  # an interrupted plant still reports on stdout
@@ -949,6 +955,10 @@ def format_summary(s: dict[str, Any]) -> str:
         tip = m.get('tip', {})
         if tip.get('max_error_cm') is not None:
             lines.append(f'  tip max error {tip["max_error_cm"]:.3g} cm')
+    for name, sig in (s.get('stop_escalated') or {}).items():
+        lines.append(f'  WARNING: {name} did not exit within {STOP_TIMEOUTS[0]:g} s of SIGINT: '
+                     f'{sig} sent (exit code {(s.get("exit_codes") or {}).get(name)}; its log: '
+                     f'{Path(s["out"]) / "logs" / (name + ".log")})')
     rec = s.get('recording')
     if rec and rec.get('recorder_died'):
         d = rec['recorder_died']

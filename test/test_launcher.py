@@ -211,6 +211,40 @@ def test_summary_says_when_the_loop_waited_for_the_recorder():
     assert 'waited' not in format_summary(s)
 
 
+def test_stop_escalates_and_the_summary_names_who_needed_it(tmp_path):
+    """A process that ignores SIGINT gets SIGTERM after the first timeout; stop() says so,
+    and the run's summary names it with its exit code and log."""
+    from excavator_control.launcher import format_summary, spawn, stop
+    stubborn = spawn('planner', [sys.executable, '-c', 'import signal, time; '
+                                 'signal.signal(signal.SIGINT, signal.SIG_IGN); print("up", '
+                                 'flush=True); time.sleep(60)'], dict(os.environ),
+                     tmp_path / 'planner.log')
+    polite = spawn('controller', [sys.executable, '-c', 'import time; print("up", flush=True);'
+                                  ' time.sleep(60)'], dict(os.environ), tmp_path / 'ctrl.log')
+    try:
+        t_end = time.monotonic() + 20
+        while not all('up' in (tmp_path / f).read_text() for f in ('planner.log', 'ctrl.log')):
+            assert time.monotonic() < t_end
+            time.sleep(0.05)
+        escalated: dict[str, str] = {}
+        t0 = time.monotonic()
+        codes = stop([stubborn, polite], timeouts=(0.5, 5.0), escalated=escalated)
+        assert time.monotonic() - t0 < 5.0
+    finally:
+        for p in (stubborn, polite):
+            if p.popen.poll() is None:
+                p.popen.kill()
+                p.popen.wait()
+    assert escalated == {'planner': 'SIGTERM'}
+    assert codes == {'planner': -signal.SIGTERM, 'controller': -signal.SIGINT}
+    s = {'preset': 'paper_smc', 'mode': 'lockstep', 'period': 0.001, 'duration': 6.0,
+         'status': 'ok', 'out': 'runs/x', 'exit_codes': codes, 'stop_escalated': escalated}
+    text = format_summary(s)
+    assert 'WARNING: planner did not exit within 6 s of SIGINT: SIGTERM sent (exit code -15' \
+        in text and 'runs/x/logs/planner.log' in text
+    assert 'controller did not' not in text
+
+
 def test_run_realtime_reports_late_steps(cli, tmp_path):
     out = tmp_path / 'rt'
     rc, text = cli('run', '--preset', 'paper_smc', '--mode', 'realtime', '--no-record',
