@@ -17,8 +17,10 @@ import importlib.util
 import math
 import random
 import signal
+import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from rosfixtures import collector, procs  # noqa: F401
@@ -381,12 +383,18 @@ def _closed_loop(cfg, js, ref, collector, after: float = 6.5, timeout: float = 6
     return t_a, start, _by_stamp(js), set(_by_stamp(ref)), TrajectorySampler(traj)
 
 
+def _stop_controller(ctrl) -> dict:
+    """SIGINT the controller; its ``controller: done`` report."""
+    ctrl.signal_group(signal.SIGINT)
+    ctrl.wait(10.0)
+    return ctrl.json_line('controller: done ')
+
+
 def _assert_tracks(cfg, t_a, start, states, answered, sampler, label: str,
                    window=(1.0, 6.0), compare: bool = True, controller=None) -> dict:
     """The loop closed: states after activation answered, no joint rate beyond the plan's
     by more than 1 rad/s, and (``compare``) the RMS of plan - θ over ``window`` s after
     activation within 1.5x of the lockstep run's over the same plan times."""
-    import numpy as np
     shift = start - sampler.traj.start_ns
     vmax = np.max(np.abs(sampler.traj.velocities), axis=0)
     after = sorted(t for t in states if t >= t_a)
@@ -407,10 +415,7 @@ def _assert_tracks(cfg, t_a, start, states, answered, sampler, label: str,
         ref = _lockstep_rms(cfg, p0 + window[0], p0 + window[1])
         out['lockstep_rms_mrad'] = [1e3 * x for x in ref]
     if controller is not None:                  # its report: how often it held
-        controller.signal_group(signal.SIGINT)
-        controller.wait(10.0)
-        rep = controller.json_line('controller: done ')
-        out['controller_holds'] = rep['holds']
+        out['controller_holds'] = _stop_controller(controller)['holds']
     print(f'\n{label}: {out}')
     assert share > 0.9, f'{label}: only {share:.1%} of the states after activation answered'
     if out['state_gap_max_ms'] > STARVED_GAP_MS:
@@ -432,7 +437,6 @@ def test_example_bridge_closes_the_loop(order, procs, collector, tmp_path):  # n
     """Must-show 1 of issue 12: the example bridge (its own node name, wall-clock stamps, its
     own dynamics, no plant node) before the controller, after it, and with a plan whose
     start (absolute, machine clock) has passed when the controller starts."""
-    import time
     from rosfixtures import write_params
     over = {}
     if order == 'late_start':        # the plan starts 1 s from now, the controller later
@@ -455,6 +459,89 @@ def test_example_bridge_closes_the_loop(order, procs, collector, tmp_path):  # n
     # late start left in place would start ~1.5 s before it)
     assert start <= t_a <= start + NS // 2, (t_a, start)
     _assert_tracks(cfg, t_a, start, states, answered, sampler, order, controller=ctrl)
+
+
+def _gap_and_recovery(cfg, t_a, start, states, sampler) -> tuple[dict, np.ndarray]:
+    """The longest gap in the states after activation: its length, the largest other gap,
+    how far the arm moved across it, the largest joint rate beyond the plan's and the largest
+    error 1–3 s after the states came back."""
+    shift = start - sampler.traj.start_ns
+    after = sorted(t for t in states if t >= t_a)
+    gaps = np.diff(after) / 1e6
+    i = int(np.argmax(gaps))
+    t0, t1 = after[i], after[i + 1]                         # the last state before, first after
+    others = np.delete(gaps, i)
+    vmax = np.max(np.abs(sampler.traj.velocities), axis=0)
+
+    def err(t):
+        return max(abs(a - b) for a, b in zip(sampler.sample(t - shift)[0], states[t][0]))
+    return {'gap_ms': float(gaps[i]), 'other_gap_max_ms': float(others.max()),
+            'moved_mrad': 1e3 * max(abs(a - b) for a, b in zip(states[t0][0], states[t1][0])),
+            'rate_excess_max': float(max(abs(states[t][1][j]) - vmax[j]
+                                         for t in after for j in range(3))),
+            'error_1_3_s_after_mrad': 1e3 * max(err(t) for t in after
+                                                if t1 + NS <= t <= t1 + 3 * NS)}, others
+
+
+@pytest.mark.timeout(150)
+@pytest.mark.parametrize('pause', [0.1, 0.5])
+def test_example_bridge_pause_holds_and_resumes(pause, procs, collector, tmp_path):  # noqa: F811
+    """A machine that pauses: the example bridge stops publishing states for ``pause`` s
+    2 s into the dig (it goes on applying commands). The controller holds (HOLD 'pose' on the
+    nominal model's prediction), the arm stays near where it was, no joint rate beyond the
+    plan's by more than 1 rad/s, and 1–3 s after the states come back it tracks the plan
+    again."""
+    from rosfixtures import write_params
+    cfg = _cfg()
+    config, extra = write_params(tmp_path, cfg, recorders=())
+    js, ref = _record(collector)
+    _bridge(procs, 'pause_at:=2.0', f'pause_for:={pause}')
+    time.sleep(1.0)
+    procs.node('planner', cfg, config, extra)
+    ctrl = procs.node('controller', cfg, config, extra)
+    t_a, start, states, _, sampler = _closed_loop(cfg, js, ref, collector)
+    out, others = _gap_and_recovery(cfg, t_a, start, states, sampler)
+    out['holds'] = _stop_controller(ctrl)['holds']
+    print(f'\npause {pause} s: {out}')
+    assert out['gap_ms'] == pytest.approx(1e3 * pause, abs=STARVED_GAP_MS), out
+    assert out['holds'] >= 1, out
+    if out['other_gap_max_ms'] > STARVED_GAP_MS:
+        pytest.skip(f'the host starved the example bridge besides its pause: {out}')
+    assert out['rate_excess_max'] <= 1.0, out
+    assert out['moved_mrad'] < 100, out    # held: the plan moves up to 0.3 rad/s meanwhile
+    assert out['error_1_3_s_after_mrad'] < 20, out
+
+
+@pytest.mark.timeout(150)
+@pytest.mark.parametrize('stall', [0.05, 0.2])
+def test_a_stopped_bridge_runs_blind_and_the_loop_recovers(
+        stall, procs, collector, tmp_path):  # noqa: F811
+    """The host stops the example bridge itself (SIGSTOP) for ``stall`` s, 2 s into the dig:
+    its arm runs that long on the last torque, unseen (docs/FAULTS.md, a starved host). The
+    controller holds meanwhile, and 1–3 s after the states come back the loop tracks again.
+    The rate excess the blind run caused is printed (a figure of the bridge, not asserted)."""
+    from rosfixtures import write_params
+    cfg = _cfg()
+    config, extra = write_params(tmp_path, cfg, recorders=())
+    js, ref = _record(collector)
+    bridge = _bridge(procs)
+    time.sleep(1.0)
+    procs.node('planner', cfg, config, extra)
+    ctrl = procs.node('controller', cfg, config, extra)
+    collector.wait_until(lambda: len(ref) > 0, 60.0, 'the controller to answer a state')
+    time.sleep(2.0)
+    bridge.signal_group(signal.SIGSTOP)
+    time.sleep(stall)
+    bridge.signal_group(signal.SIGCONT)
+    t_a, start, states, _, sampler = _closed_loop(cfg, js, ref, collector)
+    out, others = _gap_and_recovery(cfg, t_a, start, states, sampler)
+    out['holds'] = _stop_controller(ctrl)['holds']
+    print(f'\nbridge stopped {stall} s: {out}')
+    assert out['gap_ms'] >= 1e3 * stall, out
+    assert out['holds'] >= 1, out
+    if out['other_gap_max_ms'] > STARVED_GAP_MS:
+        pytest.skip(f'the host starved the example bridge besides the stop: {out}')
+    assert out['error_1_3_s_after_mrad'] < 20, out
 
 
 @pytest.mark.timeout(120)
