@@ -350,6 +350,17 @@ def measurement_noise(params: PlantParams, n: int):
     return nq, nqd
 
 
+def measured(q: Sequence[float], qd: Sequence[float], noise, k: int
+             ) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    """State k's measured (q, q̇): the true ones plus row k of :func:`measurement_noise`
+    (``noise`` None: the true ones)."""
+    if noise is None:
+        return (q[0], q[1], q[2]), (qd[0], qd[1], qd[2])
+    nq, nqd = noise[0][k], noise[1][k]
+    return ((q[0] + float(nq[0]), q[1] + float(nq[1]), q[2] + float(nq[2])),
+            (qd[0] + float(nqd[0]), qd[1] + float(nqd[1]), qd[2] + float(nqd[2])))
+
+
 def build_plan(cfg: RunConfig) -> Plan:
     return plan(cfg.machine, cfg.planner, cfg.controller.joints)
 

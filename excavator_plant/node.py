@@ -105,7 +105,8 @@ import time
 from types import SimpleNamespace
 
 from excavator_control import interfaces as itf
-from excavator_control.loop import build_plant, n_steps, period_ns
+from excavator_control.loop import (build_plant, measured, measurement_noise, n_steps,
+                                    period_ns)
 from excavator_control.nodes.common import (CLOCK_QOS, INPUT_QOS, LATCHED_QOS, PROGRESS_QOS,
                                             RECORDER_LAG_MAX, STREAM_QOS, CdrError, Counter,
                                             SIGNAL_LATENCY_S, Diagnostics, IntervalStats,
@@ -190,6 +191,8 @@ class PlantNode(LoopNode):
         self.n = n_steps(cfg)
         self.period = self.h_ns / NS
         self.core = build_plant(v['machine'], v['soil'], v['planner'], v['plant'])
+        # plant.noise_*: what states 0..N measure, as excavator_control.offline adds it
+        self._noise = measurement_noise(v['plant'], self.n + 1)
         self.joints = v['plant'].joints
         if not self.lockstep:
             _reduce_timer_slack()
@@ -266,7 +269,9 @@ class PlantNode(LoopNode):
         core = self.core
         t_ns = core.t_ns
         x = core.x
-        data = self._js_enc.encode(t_ns, x[0:3], x[3:6], core.applied)
+        q, qd = (x[0:3], x[3:6]) if self._noise is None else \
+            measured(x[0:3], x[3:6], self._noise, min(self.k, self.n))
+        data = self._js_enc.encode(t_ns, q, qd, core.applied)
         self._t_pub = time.perf_counter()
         self.js_pub.publish(data)
         # clock after the state: the controller answers the state before it spends a callback
@@ -461,6 +466,7 @@ class PlantNode(LoopNode):
         core.x, core.t_ns, core.applied = old.x, old.t_ns, old.applied
         self.core = core
         if 'plant' in new:
+            self._noise = measurement_noise(vals['plant'], self.n + 1)
             self._publish_config(vals['plant'])
 
     def _publish_config(self, plant) -> None:

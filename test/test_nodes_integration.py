@@ -281,6 +281,21 @@ def test_lockstep_paper_smc_equals_offline(procs, collector):  # noqa: F811
                          <= _diag_names(diags), 5.0, 'diagnostics of every node')
 
 
+@pytest.mark.parametrize('preset', ['paper_smc', 'improved_asmc'])
+def test_lockstep_with_measurement_noise_equals_offline(preset, procs, collector):  # noqa: F811
+    """plant.noise_*: the plant node publishes the noisy measurement offline adds, state for
+    state (the true state integrated); states and commands bit-identical to the offline run."""
+    cfg = load_preset(preset, {'loop.duration': 1.0, 'plant.noise_q': 5e-4,
+                               'plant.noise_qd': 5e-3, 'plant.noise_seed': 3})
+    nodes, done, js, cmd, _ = _run_lockstep(cfg, procs, collector)
+    assert done['status'] == 'ok' and done['steps'] == n_steps(cfg)
+    states = _clean_states(js)
+    _assert_matches_offline(cfg, states, _commands(cmd))
+    clean, _ = simulate(cfg.with_overrides({'plant.noise_q': 0.0, 'plant.noise_qd': 0.0}))
+    q = np.array([st[2] for st in states])
+    assert 2e-4 < np.std(q[:50] - clean.q[:50]) < 1e-3      # the noise is in the states
+
+
 def test_lockstep_paper_asmc_controller_started_last(procs, collector):  # noqa: F811
     """Full 7 s paper_asmc run, controller started 1.5 s after plant and planner."""
     cfg = load_preset('paper_asmc')
