@@ -168,8 +168,7 @@ def _floats(text: str) -> tuple[float, ...]:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument('--mode', choices=('lockstep', 'offline'), default=None,
                    help='lockstep: real nodes over DDS (default without noise); offline: one '
-                        'process (default, and the only mode, with sensor noise: the plant '
-                        'node publishes the true state)')
+                        'process (default with sensor noise; the same runs bit for bit)')
     p.add_argument('--periods', default=','.join(f'{x:g}' for x in DEFAULT_PERIODS),
                    help='control periods in s, comma separated')
     p.add_argument('--noise-q', default='0',
@@ -205,10 +204,6 @@ def run(args: argparse.Namespace) -> int:
         return 2
     noisy = any(q or qd for q, qd in noise)
     mode = args.mode or ('offline' if noisy else 'lockstep')
-    if noisy and mode == 'lockstep':
-        print('excavator targets: sensor noise needs --mode offline (the plant node publishes '
-              'the true state; plant.noise_* is added by the offline run)')
-        return 2
     rows = evaluate(periods, args.out, mode, parse_set(args.set), noise=noise)
     md = table(rows)
     args.out.mkdir(parents=True, exist_ok=True)
