@@ -8,6 +8,7 @@ from __future__ import annotations
 import math
 from typing import Any, Sequence
 
+from . import kernel as K
 from .params import MachineParams
 
 
@@ -15,36 +16,34 @@ class UnreachableError(ValueError):
     """A tip point cannot be reached; the message names the point and the reachable range."""
 
 
+def _k(xp: Any) -> Any:
+    """The kernel's functions for floats (``xp=math``) or elementwise on arrays (numpy)."""
+    return K if xp is math else K.vectorised()
+
+
 def joint_positions(p: MachineParams, q: Sequence[float], xp: Any = math
                     ) -> list[tuple[float, float]]:
-    """Positions of O2, O3, O4 and the tip K (``xp=numpy``: of arrays of angles at once)."""
+    """Positions of O2, O3, O4 and the tip K (``xp=numpy``: of arrays of angles at once;
+    K is :func:`kernel.tip`'s)."""
     q2, q3, q4 = q
     o2 = (p.a1, 0.0)
     o3 = (o2[0] + p.a2 * xp.cos(q2), p.a2 * xp.sin(q2))
     o4 = (o3[0] + p.a3 * xp.cos(q2 + q3), o3[1] + p.a3 * xp.sin(q2 + q3))
-    phi = q2 + q3 + q4
-    k = (o4[0] + p.a4 * xp.cos(phi), o4[1] + p.a4 * xp.sin(phi))
-    return [o2, o3, o4, k]
+    return [o2, o3, o4, tip(p, q, xp)]
 
 
 def tip(p: MachineParams, q: Sequence[float], xp: Any = math) -> tuple[float, float]:
-    """Bucket tip K = (x1, z1)."""
-    return joint_positions(p, q, xp)[3]
+    """Bucket tip K = (x1, z1) (:func:`kernel.tip`)."""
+    return _k(xp).tip(p.a1, p.a2, p.a3, p.a4, q[0], q[1], q[2])
 
 
 Row3 = tuple[float, float, float]
 
 
 def tip_jacobian(p: MachineParams, q: Sequence[float], xp: Any = math) -> tuple[Row3, Row3]:
-    """∂(x1, z1)/∂(θ2, θ3, θ4) of the tip K (rows x, z)."""
-    q2, q3, q4 = q
-    s2, c2 = xp.sin(q2), xp.cos(q2)
-    s23, c23 = xp.sin(q2 + q3), xp.cos(q2 + q3)
-    s234, c234 = xp.sin(q2 + q3 + q4), xp.cos(q2 + q3 + q4)
-    j4x, j4z = -p.a4 * s234, p.a4 * c234
-    j3x, j3z = j4x - p.a3 * s23, j4z + p.a3 * c23
-    j2x, j2z = j3x - p.a2 * s2, j3z + p.a2 * c2
-    return (j2x, j3x, j4x), (j2z, j3z, j4z)
+    """∂(x1, z1)/∂(θ2, θ3, θ4) of the tip K (rows x, z; :func:`kernel.tip_jacobian`)."""
+    j = _k(xp).tip_jacobian(p.a2, p.a3, p.a4, q[0], q[1], q[2])
+    return (j[0], j[1], j[2]), (j[3], j[4], j[5])
 
 
 def attitude(slope: float, theta_b: float, theta_dg: float) -> float:
