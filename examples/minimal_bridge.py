@@ -23,8 +23,11 @@ Parameters (``-p name:=value``):
 * ``pause_at`` [s after the first command, < 0: never] and ``pause_for`` [s]: no states
   for that long (the arm goes on moving), to try the controller's watchdog.
 * ``initial_position`` [rad] ([0.1, -0.6, -1.2]): the pose at start, at rest.
+* ``noise_q`` [rad], ``noise_qd`` [rad/s] (0.0): standard deviations of Gaussian noise on the
+  published positions and velocities (a machine's sensors); ``noise_seed`` (0) seeds it.
 """
 import math
+import random
 import sys
 import time
 
@@ -118,6 +121,8 @@ class Bridge(Node):
         self.watchdog = param('watchdog', 0.0)
         self.pause_at, self.pause_for = param('pause_at', -1.0), param('pause_for', 0.1)
         self.q = list(param('initial_position', [0.1, -0.6, -1.2]))
+        self.noise = (param('noise_q', 0.0), param('noise_qd', 0.0))
+        self.rng = random.Random(param('noise_seed', 0))
         self.qd = [0.0] * 3
         self.tau = None                 # None: braked
         self.t = time.monotonic()       # time the state is integrated to
@@ -164,7 +169,10 @@ class Bridge(Node):
         if self.pause_at >= 0.0 and self.t_first is not None and \
                 0.0 <= now - self.t_first - self.pause_at < self.pause_for:
             return
-        value = dict(zip(self.joints, zip(self.q, self.qd, self.tau or [0.0] * 3)))
+        sq, sqd = self.noise
+        q = [x + self.rng.gauss(0.0, sq) if sq > 0.0 else x for x in self.q]
+        qd = [x + self.rng.gauss(0.0, sqd) if sqd > 0.0 else x for x in self.qd]
+        value = dict(zip(self.joints, zip(q, qd, self.tau or [0.0] * 3)))
         msg = JointState(name=self.names)
         ns = int(round((self.clock() + self.offset) * 1e9))
         msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(ns, 1_000_000_000)
