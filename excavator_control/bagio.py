@@ -12,6 +12,10 @@ Topic names: the bag holds resolved names (``/joint_states``, ``/excavator1/join
 """
 from __future__ import annotations
 
+import struct
+import types
+from collections import defaultdict
+from io import BytesIO
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -146,6 +150,7 @@ class BagWriter:
 
     def __enter__(self) -> 'BagWriter':
         self._writer.open()
+        _fast_chunk_index(self._writer)
         for topic, msgtype in self._topics.items():
             self._conns[topic] = self._writer.add_connection(
                 topic, msgtype, typestore=TYPESTORE,
@@ -167,6 +172,142 @@ class BagWriter:
 
     def write_raw(self, topic: str, t_ns: int, data: bytes) -> None:
         self._writer.write(self._conns[self.names.get(topic, topic)], t_ns, data)
+
+    def write_interleaved(self, t_ns: Sequence[int],
+                          streams: Sequence[tuple[str, Sequence[bytes]]]) -> None:
+        """For each i, message i of every stream ``(topic, CDR messages)`` in the order given,
+        stamped ``t_ns[i]``: the bag :meth:`write_raw` would write message by message, byte
+        for byte (a test compares them). An MCAP bag gets its records, chunks and indexes
+        built here in one pass (:func:`_mcap_bulk_write`) instead of a call of rosbags'
+        writer per message."""
+        conns = [self._conns[self.names.get(topic, topic)] for topic, _ in streams]
+        datas = [msgs for _, msgs in streams]
+        n = len(t_ns)
+        if any(len(d) != n for d in datas):
+            raise ValueError(f'every stream needs {n} messages, got {[len(d) for d in datas]}')
+        if not _mcap_bulk_write(self._writer, t_ns, conns, datas):
+            for i, t in enumerate(t_ns):
+                for conn, msgs in zip(conns, datas):
+                    self._writer.write(conn, t, msgs[i])
+
+
+#: an MCAP message record's header: opcode 0x05, record length, channel id, sequence, log
+#: time, publish time (what rosbags' McapWriter.write writes before the data)
+_MCAP_MESSAGE = struct.Struct('<BQHIQQ')
+#: an MCAP message index record's header: opcode 0x07, record length, channel id, length of
+#: the (log time, offset) pairs that follow
+_MCAP_INDEX = struct.Struct('<BQHI')
+#: rosbags' McapWriter closes a chunk once it holds more than this many bytes
+_MCAP_CHUNK = 2 ** 20
+
+
+def _fast_chunk_index(writer: Writer) -> None:
+    """Give rosbags' McapWriter (0.11) of ``writer`` :func:`_mcap_close_chunk` as its
+    ``close_chunk``: the same bytes, the per-message index packed by numpy."""
+    from rosbags.rosbag2.storage_mcap import McapWriter
+    st = writer.storage
+    if type(st) is McapWriter and callable(getattr(st, 'close_chunk', None)):
+        st.close_chunk = types.MethodType(_mcap_close_chunk, st)
+
+
+def _mcap_close_chunk(st: Any) -> None:
+    """``McapWriter.close_chunk`` of rosbags 0.11: the chunk record, one message index
+    record per channel, the chunk index entry kept for the summary; a test compares the
+    bags byte for byte."""
+    from rosbags.rosbag2.storage_mcap import (PendingChunk, write_record, write_string,
+                                              write_uint16, write_uint32, write_uint64)
+    chunk = st.chunk
+    rec = BytesIO()
+    write_uint64(rec, chunk.message_start_time)
+    write_uint64(rec, chunk.message_end_time)
+    write_uint64(rec, chunk.bio.tell())
+    write_uint32(rec, 0)
+    compressed = st.compressor(chunk.bio.getvalue())
+    write_string(rec, st.compression)
+    write_uint64(rec, len(compressed))
+    rec.write(compressed)
+    chunk_start = st.bio.tell()
+    write_record(st.bio, 0x06, rec)
+    chunk_end = st.bio.tell()
+    offsets: list[tuple[int, int]] = []
+    for cid, msgs in chunk.msgs.items():
+        offsets.append((cid, st.bio.tell()))
+        pairs = np.array(msgs, dtype='<u8').tobytes() if msgs else b''
+        st.bio.write(_MCAP_INDEX.pack(0x07, 6 + len(pairs), cid, len(msgs) * 16) + pairs)
+    rec = BytesIO()
+    write_uint64(rec, chunk.message_start_time)
+    write_uint64(rec, chunk.message_end_time)
+    write_uint64(rec, chunk_start)
+    write_uint64(rec, chunk_end - chunk_start)
+    write_uint32(rec, len(offsets) * 10)
+    for cid, offset in offsets:
+        write_uint16(rec, cid)
+        write_uint64(rec, offset)
+    write_uint64(rec, st.bio.tell() - chunk_end)
+    write_string(rec, st.compression)
+    write_uint64(rec, len(compressed))
+    write_uint64(rec, chunk.bio.tell())
+    st.chunks.append(rec)
+    st.chunk = PendingChunk(2**63 - 1, 0, BytesIO(), defaultdict(list))
+
+
+def _mcap_bulk_write(writer: Writer, t_ns: Sequence[int], conns: Sequence[Any],
+                     datas: Sequence[Sequence[bytes]]) -> bool:
+    """The messages of :meth:`BagWriter.write_interleaved` into rosbags' MCAP storage, with
+    the bookkeeping ``Writer.write`` and ``McapWriter.write`` do per message (chunk index,
+    time ranges, counts; a chunk closed by rosbags' own ``close_chunk`` where it would
+    close it). False (nothing written) if the storage is not the McapWriter this was written
+    against (rosbags 0.11) or a message is to be compressed: the caller writes them one by
+    one then."""
+    from rosbags.rosbag2.enums import CompressionMode
+    from rosbags.rosbag2.storage_mcap import McapWriter
+    st = writer.storage
+    if (type(st) is not McapWriter or writer.compression_mode != CompressionMode.NONE
+            or not all(hasattr(st, a) for a in ('chunk', 'channel_stats', 'close_chunk',
+                                                'message_start_time', 'message_end_time'))
+            or not all(c in writer.connections for c in conns)):
+        return False
+    if not len(t_ns):
+        return True
+    pack = _MCAP_MESSAGE.pack
+    cids = [c.id for c in conns]
+    chunk = st.chunk
+    bio, index = chunk.bio, chunk.msgs
+    pos = bio.tell()
+    parts: list[bytes] = []
+    lo, hi = chunk.message_start_time, chunk.message_end_time
+    opened = False          # a chunk was closed: the next message opens the next one
+    for i, t in enumerate(t_ns):
+        t = int(t)
+        lo, hi = min(t, lo), max(t, hi)
+        for cid, msgs in zip(cids, datas):
+            if opened:
+                lo, hi, opened = min(t, lo), max(t, hi), False
+            d = msgs[i]
+            index[cid].append((t, pos))
+            parts.append(pack(5, 22 + len(d), cid, 0, t, t))
+            parts.append(d)
+            pos += 31 + len(d)
+            if pos > _MCAP_CHUNK:
+                bio.write(b''.join(parts))
+                parts.clear()
+                chunk.message_start_time, chunk.message_end_time = lo, hi
+                st.close_chunk()
+                chunk = st.chunk
+                bio, index = chunk.bio, chunk.msgs
+                pos = bio.tell()
+                lo, hi, opened = chunk.message_start_time, chunk.message_end_time, True
+    bio.write(b''.join(parts))
+    chunk.message_start_time, chunk.message_end_time = lo, hi
+    t_lo, t_hi = int(min(t_ns)), int(max(t_ns))
+    st.message_start_time = min(t_lo, st.message_start_time)
+    st.message_end_time = max(t_hi, st.message_end_time)
+    writer.min_timestamp = min(t_lo, writer.min_timestamp)
+    writer.max_timestamp = max(t_hi, writer.max_timestamp)
+    for cid in cids:
+        st.channel_stats[cid] += len(t_ns)
+        writer.counts[cid] += len(t_ns)
+    return True
 
 
 def set_ros_distro(metadata: Path) -> None:

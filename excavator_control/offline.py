@@ -14,21 +14,35 @@ The bag holds what the nodes publish, with the same names (resolved in ``namespa
 (``controller/joint_trajectory``, the same plan: a lockstep controller tracks the plan as it
 comes), and the configuration as the controller and the plant publish it
 (``controller/config``, ``plant/config``; :mod:`excavator_control.config_topics`).
+
+Two kernels run the loop, bit for bit the same run (tests): :func:`simulate` evaluates the
+kernel's functions interpreted (no numba imported), ``batch.simulate_log`` runs them
+compiled. :func:`resolve_kernel` chooses (``auto``: compiled only when its machine code is
+already in the cache, :func:`compiled_kernel_cached`, so that a single run never compiles);
+:func:`run` runs the chosen one.
 """
 from __future__ import annotations
 
+import hashlib
+import os
+import pickle
+import sys
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from . import bagio
 from . import interfaces as itf
-from .config_topics import controller_yaml, plant_yaml
 from .loop import (build_controller, build_plan, build_plant, measurement_noise, n_steps,
                    period_ns)
 from .params import RunConfig
 from .trajectory import Plan
+
+#: ``--kernel`` choices of ``excavator offline``
+KERNELS = ('auto', 'compiled', 'interpreted')
+#: the compiled function a single run calls (``batch.simulate_log``, parallel=False)
+SINGLE_RUN_FUNCTION = 'run_batch_serial'
 
 
 @dataclass
@@ -94,9 +108,117 @@ def simulate(cfg: RunConfig, plan_: Plan | None = None,
     return RunLog(cfg.controller.joints, t_ns, *cols), pl
 
 
+# -- the compiled kernel for a single run ---------------------------------------------------------
+class _NoGlobals(pickle.Unpickler):
+    """Reads the plain values at the head of a numba index; refuses any class or function."""
+
+    def find_class(self, module: str, name: str) -> Any:
+        raise pickle.UnpicklingError(f'{module}.{name}')
+
+
+def compiled_kernel_cached(cache: Path | None = None) -> bool:
+    """True if the machine code of the compiled single run (``compiled.run_batch_serial``)
+    is in the cache of this very kernel (``kernel_cache.kernel_cache_dir()`` or ``cache``),
+    so that loading it compiles nothing. Decided without importing numba, from numba's
+    index file ``compiled.run_batch_serial-<line>.py<XY>.nbi`` in the subdirectory numba
+    names after this package's directory: the index must be of the installed numba, record
+    the hash of the current ``compiled.py`` (numba's freshness stamp) and have a data file
+    (``.nbc``). Not checked: the CPU the code was compiled for (a cache copied from
+    another CPU model loads nothing, and numba compiles)."""
+    from importlib import metadata
+
+    from .kernel_cache import kernel_cache_dir
+    pkg = os.path.dirname(os.path.abspath(__file__))      # what numba hashes (abspath)
+    src = os.path.join(pkg, 'compiled.py')
+    sub = f'{os.path.basename(pkg)}_{hashlib.sha1(pkg.encode()).hexdigest()}'
+    where = (kernel_cache_dir() if cache is None else Path(cache)) / sub
+    tag = f'py{sys.version_info[0]}{sys.version_info[1]}{getattr(sys, "abiflags", "")}'
+    try:
+        stamp = hashlib.sha256(Path(src).read_bytes()).digest()
+        numba_version = metadata.version('numba')
+        indexes = sorted(where.glob(f'compiled.{SINGLE_RUN_FUNCTION}-*.{tag}.nbi'))
+    except (OSError, metadata.PackageNotFoundError):
+        return False
+    for nbi in indexes:
+        try:
+            with open(nbi, 'rb') as f:
+                version = _NoGlobals(f).load()
+                rest = f.read()
+        except (OSError, pickle.UnpicklingError, EOFError, ValueError):
+            continue
+        base = nbi.name[:-len('.nbi')]
+        if (version == numba_version and stamp in rest
+                and any(where.glob(f'{base}.*.nbc'))):
+            return True
+    return False
+
+
+def resolve_kernel(kernel: str = 'auto') -> str:
+    """``compiled`` or ``interpreted``: ``kernel`` itself, or for ``auto`` the compiled
+    kernel if :func:`compiled_kernel_cached`, else the interpreted one."""
+    if kernel not in KERNELS:
+        raise ValueError(f'kernel must be one of {list(KERNELS)}, got {kernel!r}')
+    if kernel == 'auto':
+        return 'compiled' if compiled_kernel_cached() else 'interpreted'
+    return kernel
+
+
+def _preload_blas() -> None:
+    """numba checks for a BLAS when its CPU target first loads (``import
+    scipy.linalg.cython_blas``), which runs all of ``scipy.linalg``'s ``__init__`` (0.35 s
+    here, measured) for one extension module the kernel never calls. Load that module from
+    its file under its own name, so the check finds it without the package's ``__init__``;
+    without scipy, nothing to do (numba's check fails fast)."""
+    name = 'scipy.linalg.cython_blas'
+    if name in sys.modules or 'scipy.linalg' in sys.modules:
+        return
+    import importlib.util
+    try:
+        spec = importlib.util.find_spec('scipy')
+    except (ImportError, ValueError):
+        return
+    if spec is None or not spec.submodule_search_locations:
+        return
+    linalg = Path(next(iter(spec.submodule_search_locations))) / 'linalg'
+    from importlib.machinery import EXTENSION_SUFFIXES
+    for suffix in EXTENSION_SUFFIXES:
+        f = linalg / f'cython_blas{suffix}'
+        if f.is_file():
+            break
+    else:
+        return
+    try:
+        mspec = importlib.util.spec_from_file_location(name, f)
+        mod = importlib.util.module_from_spec(mspec)
+        sys.modules[name] = mod
+        mspec.loader.exec_module(mod)
+    except Exception:  # noqa: BLE001 - numba then imports it the usual way
+        sys.modules.pop(name, None)
+
+
+def load_compiled() -> None:
+    """Import the compiled kernel and load (or compile) the single run's machine code."""
+    if 'excavator_control.compiled' not in sys.modules:
+        _preload_blas()
+    from . import compiled
+    compiled.warm(parallel=False)
+
+
+def run(cfg: RunConfig, plan_: Plan | None = None,
+        kernel: str = 'interpreted') -> tuple[RunLog, Plan]:
+    """The run of ``cfg`` on ``kernel`` (``compiled``/``interpreted``, or ``auto``:
+    :func:`resolve_kernel`): :func:`simulate` or ``batch.simulate_log``, the same run."""
+    if resolve_kernel(kernel) == 'compiled':
+        from .batch import simulate_log
+        return simulate_log(cfg, plan_)
+    return simulate(cfg, plan_)
+
+
 def write_bag(path: Path | str, cfg: RunConfig, log: RunLog, plan_: Plan,
               storage: str = 'mcap', namespace: str = '/') -> Path:
     """Write the run with the topics and types the nodes publish (see the module doc)."""
+    from . import bagio
+    from .config_topics import controller_yaml, plant_yaml
     names = list(log.joints)
     with bagio.BagWriter(path, storage, namespace=namespace) as bag:
         bag.write(itf.CONTROLLER_CONFIG, 0, bagio.string(controller_yaml(cfg)))
@@ -116,9 +238,7 @@ def write_bag(path: Path | str, cfg: RunConfig, log: RunLog, plan_: Plan,
             (itf.COMMANDS, bagio.encode_answers(t, log.tau)),
         ]
         # per state, in the order the nodes publish: state and soil, then the controller's
-        for i, ti in enumerate(t.tolist()):
-            for topic, msgs in streams:
-                bag.write_raw(topic, ti, msgs[i])
+        bag.write_interleaved(t.tolist(), streams)
     return Path(path)
 
 
@@ -131,12 +251,13 @@ def summary(log: RunLog, cfg: RunConfig, settle: float = 1.0) -> str:
     rms_late = (np.sqrt(np.mean(e[late] ** 2, axis=0)) if late.any()
                 else np.full(e.shape[1], np.nan))          # a run shorter than ``settle``
     mx = np.max(np.abs(e), axis=0)
-    tip_e = [np.hypot(*np.subtract(tip(cfg.machine, a), tip(cfg.machine, b)))
-             for a, b in zip(log.q, log.q_ref)]
+    xa, za = tip(cfg.machine, tuple(log.q.T), np)          # every state at once
+    xr, zr = tip(cfg.machine, tuple(log.q_ref.T), np)
+    tip_e = np.hypot(xa - xr, za - zr)
     lines = [f'{"joint":<14}{"rms":>10}{"max":>10}{"rms>" + str(settle) + "s":>10}  [rad]']
     for j, name in enumerate(log.joints):
         lines.append(f'{name:<14}{rms[j]:>10.4g}{mx[j]:>10.4g}{rms_late[j]:>10.4g}')
-    after = (f'{100 * max(np.array(tip_e)[late]):.3g} cm' if late.any() else
+    after = (f'{100 * np.max(tip_e[late]):.3g} cm' if late.any() else
              'none: the run is shorter')
-    lines.append(f'max tip error {100 * max(tip_e):.3g} cm (after {settle} s: {after})')
+    lines.append(f'max tip error {100 * np.max(tip_e):.3g} cm (after {settle} s: {after})')
     return '\n'.join(lines)

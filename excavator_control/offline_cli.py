@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -18,34 +19,104 @@ def add_config_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def add_offline_arguments(p: argparse.ArgumentParser) -> None:
+    from .offline import KERNELS
     add_config_arguments(p)
     p.add_argument('--out', type=Path, default=None,
                    help='output directory (default runs/offline-<preset>); the bag is <out>/bag')
     p.add_argument('--storage', choices=('mcap', 'sqlite3'), default='mcap')
     p.add_argument('--no-bag', action='store_true', help='simulate only, write no bag')
+    p.add_argument('--kernel', choices=KERNELS, default='auto',
+                   help='the loop on the compiled kernel (numba) or interpreted, the same run '
+                   'bit for bit; auto (default): compiled if its machine code is in the cache '
+                   '(a single run never compiles), else interpreted')
+    p.add_argument('--warm', action='store_true',
+                   help='only compile (or load) the compiled kernel into its cache, so that '
+                   'later runs with --kernel auto use it; no run')
 
 
 def run_offline(args: argparse.Namespace) -> int:
-    from .offline import simulate, summary, write_bag
+    from . import offline
+    if args.warm:
+        return warm()
     cfg = load_preset(args.preset, parse_set(args.set))
-    t0 = time.perf_counter()
-    log, plan = simulate(cfg)
-    t1 = time.perf_counter()
-    err = ', '.join(f'{j} {e:.4g}' for j, e in zip(cfg.controller.joints, plan.fit_error))
-    print(f'preset {cfg.preset}: fifth-order fit max approximation error [rad]: {err}')
-    print(summary(log, cfg))
-    print(f'simulated {len(log.t_ns)} steps in {t1 - t0:.3f} s')
+    kernel = offline.resolve_kernel(args.kernel)
+    out = bag = None
     if not args.no_bag:
         out = args.out or Path('runs') / f'offline-{cfg.preset}'
-        out.mkdir(parents=True, exist_ok=True)
         bag = out / 'bag'
         if bag.exists():
             print(f'excavator offline: error: {bag} exists; choose another --out', file=sys.stderr)
             return 2
+    # the compiled kernel loads on a thread while the plan is made and the bag's libraries load
+    loader = KernelLoader() if kernel == 'compiled' else None
+    t0 = time.perf_counter()
+    plan = offline.build_plan(cfg)
+    t_plan = time.perf_counter() - t0
+    if bag is not None:
+        from . import bagio  # noqa: F401 - rosbags and the type store, alongside the loader
+    load = loader.wait() if loader is not None else 0.0
+    t1 = time.perf_counter()
+    log, plan = offline.run(cfg, plan, kernel)
+    t2 = time.perf_counter()
+    err = ', '.join(f'{j} {e:.4g}' for j, e in zip(cfg.controller.joints, plan.fit_error))
+    print(f'preset {cfg.preset}: fifth-order fit max approximation error [rad]: {err}')
+    print(offline.summary(log, cfg))
+    how = (f'the compiled kernel (machine code loaded in {load:.3f} s, beside the start-up)'
+           if kernel == 'compiled' else 'the interpreted kernel')
+    print(f'simulated {len(log.t_ns)} steps in {t2 - t1:.3f} s on {how}; '
+          f'plan {t_plan:.3f} s')
+    if bag is not None:
+        t3 = time.perf_counter()
+        out.mkdir(parents=True, exist_ok=True)
         (out / 'config.yaml').write_text(cfg.to_ros_yaml())
-        write_bag(bag, cfg, log, plan, args.storage)
-        print(f'bag written to {bag} in {time.perf_counter() - t1:.3f} s')
+        offline.write_bag(bag, cfg, log, plan, args.storage)
+        print(f'bag written to {bag} in {time.perf_counter() - t3:.3f} s')
     return 0
+
+
+def load_compiled() -> float:
+    """:func:`offline.load_compiled`; returns the seconds it took."""
+    from . import offline
+    t0 = time.perf_counter()
+    offline.load_compiled()
+    return time.perf_counter() - t0
+
+
+class KernelLoader:
+    """:func:`load_compiled` on a thread, started at once, so that it overlaps the run's
+    other start-up (the plan, the bag writer's imports); :meth:`wait` returns its seconds
+    or raises what it raised."""
+
+    def __init__(self) -> None:
+        self.seconds = float('nan')
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._load, name='kernel-loader', daemon=True)
+        self._thread.start()
+
+    def _load(self) -> None:
+        try:
+            self.seconds = load_compiled()
+        except BaseException as exc:  # noqa: BLE001 - re-raised by wait()
+            self._error = exc
+
+    def wait(self) -> float:
+        self._thread.join()
+        if self._error is not None:
+            raise self._error
+        return self.seconds
+
+
+def warm() -> int:
+    """``excavator offline --warm``: the compiled single run's machine code into the cache."""
+    from . import offline
+    from .kernel_cache import kernel_cache_dir
+    before = offline.compiled_kernel_cached()
+    seconds = load_compiled()
+    ok = offline.compiled_kernel_cached()
+    state = 'loaded from' if before else ('compiled into' if ok else 'compiled, not saved in')
+    print(f'compiled kernel {state} {kernel_cache_dir()} in {seconds:.3f} s; '
+          f'excavator offline --kernel auto uses it: {ok}')
+    return 0 if ok else 1
 
 
 def add_params_arguments(p: argparse.ArgumentParser) -> None:

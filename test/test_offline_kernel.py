@@ -1,0 +1,255 @@
+"""``excavator offline --kernel``: which kernel runs, that both give the same run and the same
+bag, and the bag writer's bulk path against rosbags' own message-by-message writing.
+
+The cache tests run in subprocesses with ``NUMBA_CACHE_DIR`` in ``tmp_path`` (this process
+may hold the compiled kernel bound to the user's cache already).
+"""
+from __future__ import annotations
+
+import os
+import pickle
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from excavator_control import bagio, offline
+from excavator_control.cli import main
+from excavator_control.params import load_preset
+
+ROOT = Path(__file__).resolve().parent.parent
+EXE = Path(sys.executable).parent / 'excavator'
+
+
+def _env(cache: Path) -> dict[str, str]:
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(cache), MPLBACKEND='Agg')
+    env.pop('EXCAVATOR_CACHE_DIR', None)
+    return env
+
+
+def _excavator(args: list[str], env: dict[str, str], cwd: Path) -> subprocess.CompletedProcess:
+    cmd = [str(EXE)] if EXE.exists() else [sys.executable, '-m', 'excavator_control.cli']
+    return subprocess.run(cmd + args, env=env, cwd=cwd, capture_output=True, text=True,
+                          timeout=900)
+
+
+@pytest.fixture(scope='module')
+def warm_cache(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A ``NUMBA_CACHE_DIR`` holding the compiled single run: a copy of the user's cache of
+    this kernel if that holds it, else compiled there by ``excavator offline --warm``."""
+    from excavator_control.kernel_cache import cache_dir, kernel_cache_dir
+    root = tmp_path_factory.mktemp('numba-warm')
+    src = kernel_cache_dir()
+    dst = root / src.relative_to(cache_dir())
+    if offline.compiled_kernel_cached(src):
+        shutil.copytree(src, dst)
+    else:
+        run = _excavator(['offline', '--warm'], _env(root), root)
+        assert run.returncode == 0, run.stdout + run.stderr
+    assert offline.compiled_kernel_cached(dst)
+    return root
+
+
+def _kernel_dir(root: Path) -> Path:
+    """The cache directory of this kernel under the cache root ``root``."""
+    from excavator_control.kernel_cache import source_key
+    return root / f'kernel-{source_key()}'
+
+
+# -- which kernel -------------------------------------------------------------------------
+def test_bad_kernel_names_are_refused(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(ValueError, match=r"kernel must be one of \['auto', 'compiled', "
+                       r"'interpreted'\], got 'fast'"):
+        offline.resolve_kernel('fast')
+    with pytest.raises(SystemExit, match='2'):
+        main(['offline', '--kernel', 'fast', '--no-bag'])
+    assert "invalid choice: 'fast'" in capsys.readouterr().err
+
+
+def test_auto_on_a_cold_cache_runs_interpreted_without_numba(tmp_path: Path) -> None:
+    """An empty cache: auto runs the interpreted kernel and says so; neither auto nor
+    --kernel interpreted imports numba."""
+    cold = tmp_path / 'cold'
+    code = ('import sys\n'
+            'from excavator_control.cli import main\n'
+            'from excavator_control import offline\n'
+            'print("cached", offline.compiled_kernel_cached())\n'
+            'rc = main(["offline", "--kernel", sys.argv[1], "--no-bag",\n'
+            '           "--set", "loop.duration=0.5"])\n'
+            'print("numba imported", "numba" in sys.modules, "rc", rc)\n')
+    for kernel in ('auto', 'interpreted'):
+        run = subprocess.run([sys.executable, '-c', code, kernel], env=_env(cold), cwd=tmp_path,
+                             capture_output=True, text=True, timeout=300)
+        assert run.returncode == 0, run.stdout + run.stderr
+        assert 'cached False' in run.stdout
+        assert 'on the interpreted kernel' in run.stdout
+        assert 'numba imported False rc 0' in run.stdout
+
+
+def test_auto_on_a_warm_cache_loads_the_compiled_kernel_and_compiles_nothing(
+        warm_cache: Path, tmp_path: Path) -> None:
+    env = dict(_env(warm_cache), NUMBA_DEBUG_CACHE='1')
+    code = ('import sys\n'
+            'from excavator_control.cli import main\n'
+            'rc = main(["offline", "--no-bag", "--set", "loop.duration=0.5"])\n'
+            'import numba.np.arraymath as am\n'
+            'print("blas", am._HAVE_BLAS, "scipy.linalg" in sys.modules, "rc", rc)\n')
+    run = subprocess.run([sys.executable, '-c', code], env=env, cwd=tmp_path,
+                         capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stdout + run.stderr
+    assert 'on the compiled kernel (machine code loaded in' in run.stdout
+    assert '[cache] data loaded from' in run.stdout
+    assert '[cache] data saved' not in run.stdout, 'the single run compiled'
+    try:
+        import scipy.linalg.cython_blas  # noqa: F401
+        has_blas = True
+    except ImportError:
+        has_blas = False
+    # numba's BLAS check passed without running scipy.linalg's __init__
+    assert f'blas {has_blas} False rc 0' in run.stdout
+
+
+def test_warm_fills_the_cache_auto_looks_for(warm_cache: Path, tmp_path: Path) -> None:
+    """``--warm`` on a warm cache loads it, says auto will use it, exits 0."""
+    run = _excavator(['offline', '--warm'], _env(warm_cache), tmp_path)
+    assert run.returncode == 0, run.stdout + run.stderr
+    assert 'compiled kernel loaded from' in run.stdout
+    assert 'excavator offline --kernel auto uses it: True' in run.stdout
+
+
+def test_a_stale_or_foreign_index_is_not_taken_for_a_warm_cache(warm_cache: Path,
+                                                                tmp_path: Path) -> None:
+    """The index must record the current compiled.py and the installed numba, and have its
+    data file."""
+    src = _kernel_dir(warm_cache)
+    assert offline.compiled_kernel_cached(src)
+    sub = next(p for p in src.iterdir() if p.is_dir())
+    nbi = next(sub.glob(f'compiled.{offline.SINGLE_RUN_FUNCTION}-*.nbi'))
+
+    def variant(name: str, edit) -> Path:
+        d = tmp_path / name
+        shutil.copytree(src, d)
+        edit(d / sub.name / nbi.name)
+        return d
+
+    def other_source(p: Path) -> None:          # compiled from another compiled.py
+        import hashlib
+        stamp = hashlib.sha256((Path(offline.__file__).parent / 'compiled.py')
+                               .read_bytes()).digest()
+        data = p.read_bytes()
+        assert stamp in data
+        p.write_bytes(data.replace(stamp, bytes(32)))
+
+    def other_numba(p: Path) -> None:
+        with open(p, 'rb') as f:
+            pickle.load(f)
+            rest = f.read()
+        p.write_bytes(pickle.dumps('0.0.1', protocol=-1) + rest)
+
+    def no_data(p: Path) -> None:
+        for f in p.parent.glob(p.name[:-len('.nbi')] + '.*.nbc'):
+            f.unlink()
+
+    def garbage(p: Path) -> None:
+        p.write_bytes(b'\x80\x04cos\nsystem\n.')       # a global: refused, not called
+
+    for name, edit in (('source', other_source), ('numba', other_numba), ('data', no_data),
+                       ('garbage', garbage)):
+        assert not offline.compiled_kernel_cached(variant(name, edit)), name
+    assert not offline.compiled_kernel_cached(tmp_path / 'nowhere')
+
+
+# -- the same run, the same bag -----------------------------------------------------------
+def test_both_kernels_write_the_same_bag_byte_for_byte(tmp_path: Path) -> None:
+    """--kernel compiled and --kernel interpreted: the same states, the same bag (compiling
+    into the user's cache if it is cold)."""
+    for kernel in ('compiled', 'interpreted'):
+        assert main(['offline', '--kernel', kernel, '--out', str(tmp_path / kernel)]) == 0
+    a, b = (tmp_path / k / 'bag' for k in ('compiled', 'interpreted'))
+    assert (a / 'bag.mcap').read_bytes() == (b / 'bag.mcap').read_bytes()
+    assert (a / 'metadata.yaml').read_text() == (b / 'metadata.yaml').read_text()
+    cfg = load_preset('paper_smc')
+    log_c, _ = offline.run(cfg, kernel='compiled')
+    log_i, _ = offline.run(cfg, kernel='interpreted')
+    for f in ('t_ns', 'q', 'qd', 'effort', 'tau', 'q_ref', 'qd_ref', 'qdd_ref', 's',
+              'integral', 'switching', 'ks', 'tau_m', 'soil'):
+        assert np.array_equal(getattr(log_c, f), getattr(log_i, f)), f
+
+
+def _rosbags_only(monkeypatch: pytest.MonkeyPatch) -> None:
+    """BagWriter as rosbags alone writes: message by message, rosbags' close_chunk."""
+    monkeypatch.setattr(bagio, '_mcap_bulk_write', lambda *a: False)
+    monkeypatch.setattr(bagio, '_fast_chunk_index', lambda w: None)
+
+
+@pytest.fixture(scope='module')
+def paper_run():
+    cfg = load_preset('paper_smc')
+    log, plan = offline.simulate(cfg)
+    return cfg, log, plan
+
+
+@pytest.mark.parametrize('namespace', ['/', '/excavator1'])
+def test_offline_bag_is_what_rosbags_writes_message_by_message(
+        paper_run, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, namespace: str) -> None:
+    """The whole paper_smc run (7.6 MB: several chunks): the same .mcap and metadata.yaml."""
+    cfg, log, plan = paper_run
+    offline.write_bag(tmp_path / 'fast' / 'bag', cfg, log, plan, namespace=namespace)
+    with monkeypatch.context() as m:
+        _rosbags_only(m)
+        offline.write_bag(tmp_path / 'ref' / 'bag', cfg, log, plan, namespace=namespace)
+    fast, ref = tmp_path / 'fast' / 'bag', tmp_path / 'ref' / 'bag'
+    data = (fast / 'bag.mcap').read_bytes()
+    assert data.count(b'\x89MCAP0\r\n') == 2 and len(data) > 5 * 2 ** 20
+    assert data == (ref / 'bag.mcap').read_bytes()
+    assert (fast / 'metadata.yaml').read_text() == (ref / 'metadata.yaml').read_text()
+
+
+@pytest.mark.parametrize('seed', [5, 6, 7])
+def test_bulk_write_closes_chunks_where_rosbags_does(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, seed: int) -> None:
+    """Messages of random sizes (chunks close after any stream's message, in the middle of a
+    state or at its end), messages written before and after, stamps out of order."""
+    rng = np.random.default_rng(seed)
+    topics = {'a': 'std_msgs/msg/String', 'b': 'std_msgs/msg/String',
+              'c': 'std_msgs/msg/String'}
+    n = 1500
+    t = (np.arange(n, dtype=np.int64) * 1_000_000 + 5).tolist()
+    t[7], t[8] = t[8], t[7]
+    streams = [(k, [rng.bytes(int(s)) for s in rng.integers(0, 2500, n)]) for k in topics]
+
+    def write(path: Path) -> None:
+        with bagio.BagWriter(path, topics=topics) as bag:
+            bag.write('a', 3, bagio.string('before'))
+            bag.write_interleaved(t, streams)
+            bag.write_interleaved([], [(k, []) for k in topics])
+            bag.write('c', 2, bagio.string('after'))
+
+    fast, ref = tmp_path / 'fast' / 'bag', tmp_path / 'ref' / 'bag'
+    write(fast)
+    with monkeypatch.context() as m:
+        _rosbags_only(m)
+        write(ref)
+    data = (fast / 'bag.mcap').read_bytes()
+    assert len(data) > 3 * 2 ** 20
+    assert data == (ref / 'bag.mcap').read_bytes()
+    assert (fast / 'metadata.yaml').read_text() == (ref / 'metadata.yaml').read_text()
+
+
+def test_bulk_write_refuses_streams_of_other_lengths(tmp_path: Path) -> None:
+    with bagio.BagWriter(tmp_path / 'bag', topics={'a': 'std_msgs/msg/String'}) as bag:
+        with pytest.raises(ValueError, match=r'every stream needs 2 messages, got \[1\]'):
+            bag.write_interleaved([0, 1], [('a', [b''])])
+
+
+def test_sqlite3_bags_take_the_message_by_message_path(tmp_path: Path) -> None:
+    from excavator_control.analysis.reader import load_run
+    cfg = load_preset('paper_smc', {'loop.duration': 0.2})
+    log, plan = offline.simulate(cfg)
+    bag = offline.write_bag(tmp_path / 'bag', cfg, log, plan, storage='sqlite3')
+    run = load_run(bag)
+    for f in ('t_ns', 'q', 'qd', 'effort', 'tau', 's', 'soil'):
+        np.testing.assert_array_equal(getattr(run, f), getattr(log, f), err_msg=f)
