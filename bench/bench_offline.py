@@ -2,27 +2,32 @@
 
     .venv/bin/python bench/bench_offline.py [--repeat 5] [--no-write]
 
-``excavator offline`` runs the kernel interpreted (no numba at start-up); the same run on
-the compiled kernel (``batch.simulate_log``, bit-identical) is timed in-process beside it.
-
-Both are timed the same way, as a subprocess from start-up to exit, median of
-``--repeat``:
+First the package is byte-compiled (``make pyc``) and the compiled kernel's cache warmed
+(``excavator offline --warm``), then these are timed as subprocesses from start-up to exit,
+interleaved round by round, median of ``--repeat``:
 
 * ``excavator offline --preset paper_smc --out TMP`` — the paper scenario (6 s dig +
-  1 s hold, loop.duration 7 s) at 1 ms, planning, simulation *and* the MCAP bag;
+  1 s hold, loop.duration 7 s) at 1 ms, planning, simulation *and* the MCAP bag, with the
+  default ``--kernel auto`` on the warm cache (the compiled kernel; the command says which
+  kernel ran and how long its simulation took, which is read from its output);
+* the same with ``--kernel interpreted`` (no numba imported);
 * ``python bench/bench_offline.py --numpy-run TMP`` — the same loop written the
   straightforward numpy way: D, C, G as ``np.array`` 3×3 / 3 per call,
   ``np.linalg.solve``, RK4 on arrays, the quintic Hermite reference and the SMC law
   with arrays; it writes its arrays with ``np.savez`` (no bag).
 
-Prints the speed-up (target ≥ 8×) and writes the section ``bench_offline`` of
-docs/BENCHMARKS.md.
+The plain numpy loop is also timed in-process (plan + loop, median of 3), and the
+simulation inside the whole ``auto`` command (plan + simulate, as it prints it) is compared
+with it. Targets (issue 15, must-show 3): the whole ``auto`` command no slower than
+1.1–1.3 s (median ≤ 1.3 s) and its simulation ≥ 20× faster than the plain numpy loop.
+Writes the section ``bench_offline`` of docs/BENCHMARKS.md.
 """
 from __future__ import annotations
 
 import argparse
 import os
 import platform
+import re
 import statistics
 import subprocess
 import sys
@@ -38,6 +43,13 @@ MARK = 'bench_offline'
 LIBS_IMPORT = ('import numpy; from rosbags.rosbag2 import Writer; '
                'from rosbags.typesys import Stores, get_typestore; '
                'get_typestore(Stores.ROS2_JAZZY)')
+#: what ``excavator offline`` imports of ours before it runs (with the bag writer)
+STARTUP = ('import excavator_control.cli, excavator_control.offline_cli, '
+           'excavator_control.offline, excavator_control.bagio')
+#: issue 15, must-show 3: the whole command no slower than 1.1-1.3 s, its simulation >= 20x
+#: faster than the plain numpy loop
+WHOLE_TARGET = 1.3
+SIM_TARGET = 20.0
 
 
 # -- the plain numpy implementation ---------------------------------------------------------------
@@ -176,15 +188,57 @@ def numpy_run(out: Path, preset: str = 'paper_smc') -> None:
 
 
 # -- timing ---------------------------------------------------------------------------------------
+SIMULATED = re.compile(r'simulated (\d+) steps in ([0-9.]+) s \(plan ([0-9.]+) s included\) on '
+                       r'the (compiled|interpreted) kernel(?: \(its machine code loaded '
+                       r'before, in ([0-9.]+) s\))?')
+
+
+def _run(cmd: list[str], env: dict) -> tuple[float, str]:
+    """One subprocess, start to exit: (seconds, its stdout); TMP is a fresh directory."""
+    with tempfile.TemporaryDirectory() as tmp:
+        full = [a.replace('TMP', str(Path(tmp) / 'out')) for a in cmd]
+        t0 = time.perf_counter()
+        run = subprocess.run(full, check=True, stdout=subprocess.PIPE, text=True, env=env,
+                             cwd=ROOT)
+        return time.perf_counter() - t0, run.stdout
+
+
 def _time(cmd: list[str], repeat: int, env: dict) -> tuple[float, list[float]]:
-    times = []
-    for _ in range(repeat):
-        with tempfile.TemporaryDirectory() as tmp:
-            full = [a.replace('TMP', str(Path(tmp) / 'out')) for a in cmd]
-            t0 = time.perf_counter()
-            subprocess.run(full, check=True, stdout=subprocess.DEVNULL, env=env, cwd=ROOT)
-            times.append(time.perf_counter() - t0)
+    times = [_run(cmd, env)[0] for _ in range(repeat)]
     return statistics.median(times), times
+
+
+def _time_rounds(cmds: dict[str, list[str]], repeat: int, env: dict
+                 ) -> dict[str, tuple[list[float], list[str]]]:
+    """Each command once per round, ``repeat`` rounds (a load that changes during the bench
+    falls on all of them alike): name -> (seconds of each run, stdout of each run)."""
+    out: dict[str, tuple[list[float], list[str]]] = {k: ([], []) for k in cmds}
+    for _ in range(repeat):
+        for name, cmd in cmds.items():
+            t, text = _run(cmd, env)
+            out[name][0].append(t)
+            out[name][1].append(text)
+    return out
+
+
+def _simulated(texts: list[str]) -> tuple[str, list[float], list[float]]:
+    """From ``excavator offline``'s output: the kernel it ran, the seconds of its
+    simulation (plan included) and of loading the compiled kernel, per run."""
+    kernels, sims, loads = set(), [], []
+    for text in texts:
+        m = SIMULATED.search(text)
+        if m is None:
+            raise RuntimeError(f'no "simulated ..." line in:\n{text}')
+        kernels.add(m.group(4))
+        sims.append(float(m.group(2)))
+        loads.append(float(m.group(5) or 0.0))
+    if len(kernels) != 1:
+        raise RuntimeError(f'the runs used different kernels: {sorted(kernels)}')
+    return kernels.pop(), sims, loads
+
+
+def _fmt(xs: list[float]) -> str:
+    return ', '.join(f'{x:.3f}' for x in xs)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -200,8 +254,8 @@ def main(argv: list[str] | None = None) -> int:
     bindir = Path(sys.executable).parent
     exe = bindir / 'excavator'
     env = dict(os.environ, MPLBACKEND='Agg')
-    pkg_cmd = [str(exe) if exe.exists() else 'excavator', 'offline', '--preset', 'paper_smc',
-               '--out', 'TMP']
+    excavator = str(exe) if exe.exists() else 'excavator'
+    pkg_cmd = [excavator, 'offline', '--preset', 'paper_smc', '--out', 'TMP']
     np_cmd = [sys.executable, str(Path(__file__).resolve()), '--numpy-run', 'TMP']
     try:
         load = ', '.join(f'{x:.2f}' for x in os.getloadavg())
@@ -212,104 +266,120 @@ def main(argv: list[str] | None = None) -> int:
     info = (f'{os.cpu_count()} CPUs ({_cpu_model()}), Python {platform.python_version()}, '
             f'numpy {np.__version__}; load average at start {load}')
     print(info)
-    t_pkg, all_pkg = _time(pkg_cmd, a.repeat, env)
-    print(f'excavator offline (whole command, with bag): median {t_pkg:.3f} s '
-          f'{[round(x, 3) for x in all_pkg]}')
-    t_np, all_np = _time(np_cmd, a.repeat, env)
-    print(f'plain numpy per step (whole command):       median {t_np:.3f} s '
-          f'{[round(x, 3) for x in all_np]}')
-    speedup = t_np / t_pkg
+    # what `make pyc` and `excavator offline --warm` do before: no process compiles a module
+    # or the kernel while it is timed
+    subprocess.run([sys.executable, '-m', 'compileall', '-q', 'excavator_control',
+                    'excavator_plant'], check=True, cwd=ROOT, env=env)
+    t_warm, warm_out = _run([excavator, 'offline', '--warm'], env)
+    print(warm_out.strip(), f'({t_warm:.1f} s whole)')
+    runs = _time_rounds({'auto': pkg_cmd, 'interpreted': pkg_cmd + ['--kernel', 'interpreted'],
+                         'numpy': np_cmd}, a.repeat, env)
+    (all_auto, out_auto), (all_int, out_int), (all_np, _) = (
+        runs['auto'], runs['interpreted'], runs['numpy'])
+    t_auto, t_int, t_np = (statistics.median(x) for x in (all_auto, all_int, all_np))
+    k_auto, sim_auto, load_auto = _simulated(out_auto)
+    k_int, sim_int, _ = _simulated(out_int)
+    s_auto, s_int, ld_auto = (statistics.median(x) for x in (sim_auto, sim_int, load_auto))
+    print(f'excavator offline, kernel auto ({k_auto}): median {t_auto:.3f} s '
+          f'[{_fmt(all_auto)}]; simulation inside {s_auto:.3f} s, kernel load {ld_auto:.3f} s')
+    print(f'excavator offline, kernel interpreted: median {t_int:.3f} s [{_fmt(all_int)}]; '
+          f'simulation inside {s_int:.3f} s')
+    print(f'plain numpy per step (whole command): median {t_np:.3f} s [{_fmt(all_np)}]')
     # the two implementations compute the same run
-    from excavator_control.offline import simulate
+    from excavator_control import offline
     from excavator_control.params import load_preset
     with tempfile.TemporaryDirectory() as tmp:
         numpy_run(Path(tmp))
         q_np = np.load(Path(tmp) / 'numpy_run.npz')['q']
-    log, _ = simulate(load_preset('paper_smc'))
+    cfg = load_preset('paper_smc')
+    log, _ = offline.simulate(cfg)
     agree = float(np.max(np.abs(q_np - log.q)))
     print(f'max |q_numpy - q_package| = {agree:.3g} rad')
     # where the time goes: start-up alone, the run without the bag, the loops in-process
-    t_imp, _ = _time([sys.executable, '-c', 'import excavator_control.offline, '
-                      'excavator_control.cli'], a.repeat, env)
+    t_imp, _ = _time([sys.executable, '-c', STARTUP], a.repeat, env)
     t_nobag, _ = _time(pkg_cmd[:-2] + ['--no-bag'], a.repeat, env)
-    cfg = load_preset('paper_smc')
-    loop_pkg, loop_np = [], []
+    offline.load_compiled()
+    from excavator_control.batch import simulate_log
+    loop_int, loop_c, loop_np = [], [], []
     for _ in range(3):
         t0 = time.perf_counter()
-        simulate(cfg)
-        loop_pkg.append(time.perf_counter() - t0)
+        offline.simulate(cfg)
+        loop_int.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        log_c, _ = simulate_log(cfg)
+        loop_c.append(time.perf_counter() - t0)
         with tempfile.TemporaryDirectory() as tmp:
             t0 = time.perf_counter()
             numpy_run(Path(tmp))
             loop_np.append(time.perf_counter() - t0)
-    l_pkg, l_np = statistics.median(loop_pkg), statistics.median(loop_np)
+    l_int, l_c, l_np = (statistics.median(x) for x in (loop_int, loop_c, loop_np))
+    same_c = bool(np.array_equal(log_c.q, log.q))
     print(f'start-up (imports) {t_imp:.3f} s; excavator offline --no-bag {t_nobag:.3f} s; '
-          f'in-process plan+simulate: package {l_pkg:.3f} s, numpy {l_np:.3f} s '
-          f'({l_np / l_pkg:.1f}x)')
-    # the same run on the compiled kernel (batch.simulate_log, bit-identical; loaded first)
-    from excavator_control import batch, compiled
-    compiled.warm()
-    loop_c = []
-    for _ in range(3):
-        t0 = time.perf_counter()
-        log_c, _ = batch.simulate_log(cfg)
-        loop_c.append(time.perf_counter() - t0)
-    l_c = statistics.median(loop_c)
-    same_c = bool(np.array_equal(log_c.q, simulate(cfg)[0].q))
-    print(f'in-process plan+simulate on the compiled kernel {l_c:.3f} s ({l_np / l_c:.0f}x the '
-          f'numpy loop; bit-identical: {same_c})')
+          f'in-process plan+simulate: interpreted {l_int:.3f} s, compiled {l_c:.3f} s '
+          f'(bit-identical: {same_c}), numpy {l_np:.3f} s')
     # floors: the libraries a bag needs (numpy, rosbags' writer and the Jazzy type store),
     # imported by a bare interpreter; and writing this run's bag in-process
     t_libs, _ = _time([sys.executable, '-c', LIBS_IMPORT], a.repeat, env)
-    from excavator_control.offline import write_bag
-    from excavator_control.loop import build_plan
-    plan_ = build_plan(cfg)
-    log, _ = simulate(cfg, plan_)
+    plan_ = offline.build_plan(cfg)
+    log, _ = offline.simulate(cfg, plan_)
     bag_t = []
     for _ in range(3):
         with tempfile.TemporaryDirectory() as tmp:
             t0 = time.perf_counter()
-            write_bag(Path(tmp) / 'bag', cfg, log, plan_)
+            offline.write_bag(Path(tmp) / 'bag', cfg, log, plan_)
             bag_t.append(time.perf_counter() - t0)
     t_bag = statistics.median(bag_t)
-    budget = t_np / 8.0
-    print(f'budget for 8x {budget:.3f} s; importing numpy + rosbags + type store alone '
-          f'{t_libs:.3f} s; writing the bag in-process {t_bag:.3f} s')
-    print(f'speed-up {speedup:.1f}x (target >= 8x)')
+    ratio_auto, ratio_int = l_np / s_auto, l_np / s_int
+    whole_ok, sim_ok = t_auto <= WHOLE_TARGET, ratio_auto >= SIM_TARGET
+    speedup = t_np / t_auto
+
+    def met(ok: bool) -> str:
+        return 'met' if ok else 'not met'
+    print(f'whole command, kernel auto: {t_auto:.3f} s (target <= {WHOLE_TARGET} s: '
+          f'{met(whole_ok)}); its simulation {ratio_auto:.0f}x the plain numpy loop (target '
+          f'>= {SIM_TARGET:.0f}x: {met(sim_ok)}); interpreted: {t_int:.3f} s, {ratio_int:.1f}x')
     cmd = 'python bench/bench_offline.py' + ''.join(
         f' {x}' for x in (argv if argv is not None else sys.argv[1:]))
     body = '\n'.join([
         '## Offline run as a whole command (`bench/bench_offline.py`)', '',
         f'`{cmd.strip()}` — paper_smc (6 s dig + 1 s hold, 7001 states at 1 ms), '
-        f'subprocess start to exit, median of {a.repeat}.', '',
+        f'subprocess start to exit, the three commands interleaved round by round, median of '
+        f'{a.repeat}; before them the package byte-compiled and the compiled kernel\'s cache '
+        f'warmed (`excavator offline --warm`: "{warm_out.strip()}").', '',
         '| command | median [s] | runs [s] |', '|---|---:|---|',
-        f'| `excavator offline --preset paper_smc --out TMP` (plan, simulate, MCAP bag) | '
-        f'{t_pkg:.3f} | {", ".join(f"{x:.3f}" for x in all_pkg)} |',
+        f'| `excavator offline --preset paper_smc --out TMP` (plan, simulate, MCAP bag; '
+        f'`--kernel auto` on the warm cache: the {k_auto} kernel) | **{t_auto:.3f}** | '
+        f'{_fmt(all_auto)} |',
+        f'| the same with `--kernel interpreted` (no numba imported) | {t_int:.3f} | '
+        f'{_fmt(all_int)} |',
         f'| plain numpy per step (`--numpy-run TMP`: np.array D/C/G, np.linalg.solve, RK4 on '
-        f'arrays; writes an .npz, no bag) | {t_np:.3f} | '
-        f'{", ".join(f"{x:.3f}" for x in all_np)} |',
-        f'| `python -c "import excavator_control.offline, excavator_control.cli"` (start-up '
-        f'alone) | {t_imp:.3f} | |',
-        f'| `excavator offline --preset paper_smc --no-bag` | {t_nobag:.3f} | |',
-        f'| in-process plan + simulate: package / plain numpy (median of 3) | {l_pkg:.3f} / '
-        f'{l_np:.3f} | {l_np / l_pkg:.1f}× |',
-        f'| in-process plan + simulate on the compiled kernel (`batch.simulate_log`, the same '
-        f'run bit for bit: {same_c}; median of 3) / plain numpy | {l_c:.3f} / {l_np:.3f} | '
-        f'{l_np / l_c:.0f}× |',
+        f'arrays; writes an .npz, no bag) | {t_np:.3f} | {_fmt(all_np)} |',
+        f'| inside `excavator offline` (auto, {k_auto}): plan + simulate, as it prints it | '
+        f'{s_auto:.3f} | {_fmt(sim_auto)} |',
+        f'| inside `excavator offline` (auto, {k_auto}): importing numba and loading the '
+        f'kernel\'s machine code from the cache | {ld_auto:.3f} | {_fmt(load_auto)} |',
+        f'| inside `excavator offline --kernel interpreted`: plan + simulate | {s_int:.3f} | '
+        f'{_fmt(sim_int)} |',
+        f'| `python -c "{STARTUP}"` (start-up alone) | {t_imp:.3f} | |',
+        f'| `excavator offline --preset paper_smc --no-bag` (auto) | {t_nobag:.3f} | |',
+        f'| in-process plan + simulate, median of 3: interpreted / compiled (`batch.simulate_log`'
+        f', the same run bit for bit: {same_c}) / plain numpy | {l_int:.3f} / {l_c:.3f} / '
+        f'{l_np:.3f} | |',
         f'| floor: `python -c "{LIBS_IMPORT}"` (the libraries a bag needs, nothing of ours) | '
         f'{t_libs:.3f} | |',
         f'| floor: writing this run\'s bag in-process (`offline.write_bag`, median of 3) | '
         f'{t_bag:.3f} | |',
-        '', f'Both compute the same run: max |θ_numpy − θ_package| = {agree:.2g} rad.',
-        '', f'Speed-up **{speedup:.1f}×** (target ≥ 8×: {"met" if speedup >= 8 else "not met"}).',
-        f'Simulation against the plain numpy loop (target ≥ 20×): the compiled kernel '
-        f'**{l_np / l_c:.0f}×** ({"met" if l_np / l_c >= 20 else "not met"}); the interpreted '
-        f'kernel that `excavator offline` runs (no numba at its start-up) {l_np / l_pkg:.1f}× '
-        f'({"met" if l_np / l_pkg >= 20 else "not met"}).',
-        f'The 8× budget is {budget:.3f} s. A bare interpreter importing numpy, rosbags\' writer '
-        f'and the Jazzy type store takes {t_libs:.3f} s '
-        f'({"more than" if t_libs > budget else "within"} the whole budget); writing the bag '
-        f'takes {t_bag:.3f} s and simulating {l_pkg:.3f} s on top.',
+        '', f'Both compute the same run: max |θ_numpy − θ_package| = {agree:.2g} rad.', '',
+        f'Must-show 3 of issue 15: the whole command with `--kernel auto` on a warm cache '
+        f'**{t_auto:.3f} s** (target: no slower than 1.1–1.3 s, median ≤ {WHOLE_TARGET} s: '
+        f'{met(whole_ok)}); the simulation inside it against the plain numpy loop timed in '
+        f'this run (in-process, {l_np:.3f} s): **{ratio_auto:.0f}×** (target ≥ '
+        f'{SIM_TARGET:.0f}×: {met(sim_ok)}). Both: {met(whole_ok and sim_ok)}. With '
+        f'`--kernel interpreted`: {t_int:.3f} s whole, {ratio_int:.1f}× '
+        f'({met(t_int <= WHOLE_TARGET)} / {met(ratio_int >= SIM_TARGET)}).',
+        f'Whole command against the whole numpy command: {speedup:.1f}× (target ≥ 8×: '
+        f'{met(speedup >= 8)}); a bare interpreter importing numpy, rosbags\' writer and the '
+        f'Jazzy type store takes {t_libs:.3f} s of the {t_auto:.3f} s.',
         '', info + f'; {time.strftime("%Y-%m-%d")}.'])
     if not a.no_write:
         write_section(MARK, body, a.out)

@@ -24,6 +24,7 @@ already in the cache, :func:`compiled_kernel_cached`, so that a single run never
 from __future__ import annotations
 
 import hashlib
+import importlib
 import os
 import pickle
 import sys
@@ -197,11 +198,23 @@ def _preload_blas() -> None:
 
 
 def load_compiled() -> None:
-    """Import the compiled kernel and load (or compile) the single run's machine code."""
+    """Import the compiled kernel and load (or compile) the single run's machine code.
+
+    Two imports numba makes for features the kernel does not use are cut short: scipy's
+    (:func:`_preload_blas`) and ``coverage`` (numba imports it, if installed, to report the
+    lines it compiles to a coverage measurement running in the process; with ``coverage``
+    not imported yet none is running, so numba is imported with it hidden: 0.035 s here)."""
     if 'excavator_control.compiled' not in sys.modules:
         _preload_blas()
-    from . import compiled
-    compiled.warm(parallel=False)
+        hide = 'coverage' not in sys.modules
+        if hide:
+            sys.modules['coverage'] = None  # type: ignore[assignment]
+        try:
+            importlib.import_module('excavator_control.compiled')
+        finally:
+            if hide and sys.modules.get('coverage', 0) is None:
+                del sys.modules['coverage']
+    sys.modules['excavator_control.compiled'].warm(parallel=False)
 
 
 def run(cfg: RunConfig, plan_: Plan | None = None,

@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -47,24 +46,21 @@ def run_offline(args: argparse.Namespace) -> int:
         if bag.exists():
             print(f'excavator offline: error: {bag} exists; choose another --out', file=sys.stderr)
             return 2
-    # the compiled kernel loads on a thread while the plan is made and the bag's libraries load
-    loader = KernelLoader() if kernel == 'compiled' else None
-    t0 = time.perf_counter()
-    plan = offline.build_plan(cfg)
-    t_plan = time.perf_counter() - t0
-    if bag is not None:
-        from . import bagio  # noqa: F401 - rosbags and the type store, alongside the loader
-    load = loader.wait() if loader is not None else 0.0
+    # (loading the compiled kernel on a thread beside the plan and the bag's imports made the
+    # whole command slower here, measured: the imports on both sides hold the GIL)
+    load = load_compiled() if kernel == 'compiled' else 0.0
     t1 = time.perf_counter()
+    plan = offline.build_plan(cfg)
+    t_plan = time.perf_counter() - t1
     log, plan = offline.run(cfg, plan, kernel)
     t2 = time.perf_counter()
     err = ', '.join(f'{j} {e:.4g}' for j, e in zip(cfg.controller.joints, plan.fit_error))
     print(f'preset {cfg.preset}: fifth-order fit max approximation error [rad]: {err}')
     print(offline.summary(log, cfg))
-    how = (f'the compiled kernel (machine code loaded in {load:.3f} s, beside the start-up)'
+    how = (f'the compiled kernel (its machine code loaded before, in {load:.3f} s)'
            if kernel == 'compiled' else 'the interpreted kernel')
-    print(f'simulated {len(log.t_ns)} steps in {t2 - t1:.3f} s on {how}; '
-          f'plan {t_plan:.3f} s')
+    print(f'simulated {len(log.t_ns)} steps in {t2 - t1:.3f} s (plan {t_plan:.3f} s '
+          f'included) on {how}')
     if bag is not None:
         t3 = time.perf_counter()
         out.mkdir(parents=True, exist_ok=True)
@@ -80,30 +76,6 @@ def load_compiled() -> float:
     t0 = time.perf_counter()
     offline.load_compiled()
     return time.perf_counter() - t0
-
-
-class KernelLoader:
-    """:func:`load_compiled` on a thread, started at once, so that it overlaps the run's
-    other start-up (the plan, the bag writer's imports); :meth:`wait` returns its seconds
-    or raises what it raised."""
-
-    def __init__(self) -> None:
-        self.seconds = float('nan')
-        self._error: BaseException | None = None
-        self._thread = threading.Thread(target=self._load, name='kernel-loader', daemon=True)
-        self._thread.start()
-
-    def _load(self) -> None:
-        try:
-            self.seconds = load_compiled()
-        except BaseException as exc:  # noqa: BLE001 - re-raised by wait()
-            self._error = exc
-
-    def wait(self) -> float:
-        self._thread.join()
-        if self._error is not None:
-            raise self._error
-        return self.seconds
 
 
 def warm() -> int:

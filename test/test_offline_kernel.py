@@ -100,7 +100,7 @@ def test_auto_on_a_warm_cache_loads_the_compiled_kernel_and_compiles_nothing(
     run = subprocess.run([sys.executable, '-c', code], env=env, cwd=tmp_path,
                          capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stdout + run.stderr
-    assert 'on the compiled kernel (machine code loaded in' in run.stdout
+    assert 'on the compiled kernel (its machine code loaded before, in' in run.stdout
     assert '[cache] data loaded from' in run.stdout
     assert '[cache] data saved' not in run.stdout, 'the single run compiled'
     try:
