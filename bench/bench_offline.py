@@ -189,8 +189,8 @@ def numpy_run(out: Path, preset: str = 'paper_smc') -> None:
 
 # -- timing ---------------------------------------------------------------------------------------
 SIMULATED = re.compile(r'simulated (\d+) steps in ([0-9.]+) s \(plan ([0-9.]+) s included\) on '
-                       r'the (compiled|interpreted) kernel(?: \(its machine code loaded '
-                       r'before, in ([0-9.]+) s\))?')
+                       r'the (compiled|interpreted) kernel(?: \(its machine code '
+                       r'(?:loaded|compiled) before, in ([0-9.]+) s\))?')
 
 
 def _run(cmd: list[str], env: dict) -> tuple[float, str]:

@@ -48,6 +48,7 @@ def run_offline(args: argparse.Namespace) -> int:
             return 2
     # (loading the compiled kernel on a thread beside the plan and the bag's imports made the
     # whole command slower here, measured: the imports on both sides hold the GIL)
+    cached = kernel == 'compiled' and (args.kernel == 'auto' or offline.compiled_kernel_cached())
     load = load_compiled() if kernel == 'compiled' else 0.0
     t1 = time.perf_counter()
     plan = offline.build_plan(cfg)
@@ -57,8 +58,9 @@ def run_offline(args: argparse.Namespace) -> int:
     err = ', '.join(f'{j} {e:.4g}' for j, e in zip(cfg.controller.joints, plan.fit_error))
     print(f'preset {cfg.preset}: fifth-order fit max approximation error [rad]: {err}')
     print(offline.summary(log, cfg))
-    how = (f'the compiled kernel (its machine code loaded before, in {load:.3f} s)'
-           if kernel == 'compiled' else 'the interpreted kernel')
+    how = ('the interpreted kernel' if kernel == 'interpreted' else
+           f'the compiled kernel (its machine code {"loaded" if cached else "compiled"} '
+           f'before, in {load:.3f} s)')
     print(f'simulated {len(log.t_ns)} steps in {t2 - t1:.3f} s (plan {t_plan:.3f} s '
           f'included) on {how}')
     if bag is not None:
