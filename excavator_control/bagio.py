@@ -12,6 +12,7 @@ Topic names: the bag holds resolved names (``/joint_states``, ``/excavator1/join
 """
 from __future__ import annotations
 
+import re
 import struct
 import types
 from collections import defaultdict
@@ -138,7 +139,7 @@ class BagWriter:
         if storage not in STORAGE:
             raise ValueError(f'storage must be one of {list(STORAGE)}, got {storage!r}')
         self.path = Path(path)
-        self._writer = Writer(self.path, version=9, storage_plugin=STORAGE[storage])
+        self._writer = _Writer(self.path, version=9, storage_plugin=STORAGE[storage])
         self.namespace = namespace
         given = dict(TOPIC_TYPES if topics is None else topics)
         #: the name given -> the name in the bag
@@ -308,6 +309,128 @@ def _mcap_bulk_write(writer: Writer, t_ns: Sequence[int], conns: Sequence[Any],
         st.channel_stats[cid] += len(t_ns)
         writer.counts[cid] += len(t_ns)
     return True
+
+
+# -- metadata YAML ------------------------------------------------------------------------
+#: strings ruamel's safe dumper writes plain, as they are (no quotes, no other type)
+_PLAIN = re.compile(r'[A-Za-z_/][A-Za-z0-9_./-]*\Z')
+_WORDS = frozenset(('y', 'yes', 'n', 'no', 'on', 'off', 'true', 'false', 'null'))
+#: ruamel's line width: a plain mapping value that would end beyond it goes on a line of its own
+_WIDTH = 80
+
+
+class _NotPlain(Exception):
+    """Data :func:`block_yaml` leaves to ruamel."""
+
+
+def _scalar(v: Any) -> str:
+    if v is None:
+        return 'null'
+    if v is True or v is False:
+        return 'true' if v else 'false'
+    if type(v) is int:
+        return str(v)
+    if type(v) is str:
+        if v == '':
+            return "''"
+        if _PLAIN.match(v) and v.lower() not in _WORDS:
+            return v
+    raise _NotPlain
+
+
+def _block_mapping(d: dict, ind: int, lead: str, out: list[str]) -> None:
+    """``d`` at indent ``ind``; ``lead`` goes before the first key (a sequence's dash)."""
+    for i, k in enumerate(sorted(d)):
+        if type(k) is not str or not _PLAIN.match(k) or k.lower() in _WORDS:
+            raise _NotPlain
+        v = d[k]
+        prefix = (lead if i == 0 else ' ' * ind) + k + ':'
+        if isinstance(v, dict) and v:
+            out.append(prefix)
+            _block_mapping(v, ind + 2, ' ' * (ind + 2), out)
+        elif isinstance(v, list) and v:
+            out.append(prefix)
+            _block_sequence(v, ind, out)
+        elif isinstance(v, (dict, list)):
+            out.append(prefix + (' {}' if isinstance(v, dict) else ' []'))
+        else:
+            text = _scalar(v)
+            if len(prefix) + 1 + len(text) > _WIDTH:
+                out += [prefix + ' ', ' ' * (ind + 2) + text]
+            else:
+                out.append(f'{prefix} {text}')
+
+
+def _block_sequence(seq: list, ind: int, out: list[str]) -> None:
+    for v in seq:
+        if isinstance(v, dict) and v:
+            _block_mapping(v, ind + 2, ' ' * ind + '- ', out)
+        elif isinstance(v, (dict, list)):
+            raise _NotPlain
+        else:
+            line = ' ' * ind + '- ' + _scalar(v)
+            if len(line) > _WIDTH:
+                raise _NotPlain
+            out.append(line)
+
+
+def block_yaml(data: Any) -> str | None:
+    """What ruamel's ``YAML(typ='safe')`` with ``default_flow_style = False`` dumps for
+    ``data``, for the data of a bag's metadata (mappings with sorted plain keys, lists, ints,
+    booleans, None, plain strings); None for anything else. A test compares it with ruamel
+    on bags and on generated data."""
+    if not isinstance(data, (dict, list)) or not data:
+        return None
+    out: list[str] = []
+    try:
+        if isinstance(data, dict):
+            _block_mapping(data, 0, '', out)
+        else:
+            _block_sequence(data, 0, out)
+    except _NotPlain:
+        return None
+    return '\n'.join(out) + '\n'
+
+
+class _FastYAML:
+    """What rosbags' writer uses of ruamel's ``YAML``: ``YAML(typ='safe')``,
+    ``default_flow_style = False``, ``dump(data, stream)``. Writes :func:`block_yaml` of the
+    data (ruamel's pure-Python emitter took 0.04 s per metadata dump here, measured), and
+    leaves to ruamel whatever that does not cover."""
+
+    def __init__(self, typ: str = 'safe', **kw: Any) -> None:
+        self._typ, self._kw = typ, kw
+        self.default_flow_style: Any = None
+
+    def dump(self, data: Any, stream: Any) -> None:
+        text = (block_yaml(data) if self._typ == 'safe' and not self._kw
+                and self.default_flow_style is False else None)
+        if text is not None:
+            stream.write(text)
+            return
+        from ruamel.yaml import YAML
+        yaml = YAML(typ=self._typ, **self._kw)
+        yaml.default_flow_style = self.default_flow_style
+        yaml.dump(data, stream)
+
+
+def _with_fast_yaml(func: Any) -> Any:
+    """rosbags' own ``func``, its ``YAML`` being :class:`_FastYAML` (the same code, the same
+    output; rosbags' module is left as it is)."""
+    if 'YAML' not in func.__globals__:
+        return func
+    f = types.FunctionType(func.__code__, dict(func.__globals__, YAML=_FastYAML),
+                           func.__name__, func.__defaults__, func.__closure__)
+    f.__kwdefaults__ = func.__kwdefaults__
+    f.__qualname__, f.__doc__ = func.__qualname__, func.__doc__
+    return f
+
+
+class _Writer(Writer):
+    """rosbags' Writer, its metadata dumped by :class:`_FastYAML`."""
+
+    add_connection = _with_fast_yaml(Writer.add_connection)
+    close = _with_fast_yaml(Writer.close)
 
 
 def set_ros_distro(metadata: Path) -> None:

@@ -183,6 +183,7 @@ def _rosbags_only(monkeypatch: pytest.MonkeyPatch) -> None:
     """BagWriter as rosbags alone writes: message by message, rosbags' close_chunk."""
     monkeypatch.setattr(bagio, '_mcap_bulk_write', lambda *a: False)
     monkeypatch.setattr(bagio, '_fast_chunk_index', lambda w: None)
+    monkeypatch.setattr(bagio, '_Writer', bagio.Writer)
 
 
 @pytest.fixture(scope='module')
@@ -253,3 +254,37 @@ def test_sqlite3_bags_take_the_message_by_message_path(tmp_path: Path) -> None:
     run = load_run(bag)
     for f in ('t_ns', 'q', 'qd', 'effort', 'tau', 's', 'soil'):
         np.testing.assert_array_equal(getattr(run, f), getattr(log, f), err_msg=f)
+
+
+def test_metadata_yaml_is_what_ruamel_writes() -> None:
+    """block_yaml against ruamel's safe dumper on generated data like a bag's metadata (and
+    odd strings, long values at every depth): the same text, or None (ruamel writes it)."""
+    from io import StringIO
+
+    from ruamel.yaml import YAML
+    rng = np.random.default_rng(3)
+    words = ['/joint_states', 'sensor_msgs/msg/JointState', 'keep_last', 'bag.mcap', '',
+             'yes', 'No', 'null', '12', '1.5', 'a b', 'x: y', '~', '-x', 'é',
+             'RIHS01_' + 'ab' * 32, 'R' * 60, 'R' * 75, 'R' * 79]
+
+    def value(depth: int):
+        r = rng.random()
+        if depth < 4 and r < 0.3:
+            return {rng.choice(['a', 'bb', 'type_description_hash', 'name', 'yes', 'x y'])
+                    + str(rng.integers(3)): value(depth + 1) for _ in range(rng.integers(0, 4))}
+        if depth < 4 and r < 0.45:
+            return [value(depth + 1) for _ in range(rng.integers(0, 3))]
+        return [None, True, False, int(rng.integers(-5, 10 ** 12)), 0.5,
+                *words][rng.integers(len(words) + 5)]
+
+    emulated = 0
+    for _ in range(400):
+        data = {f'k{i}': value(1) for i in range(rng.integers(1, 4))}
+        yaml = YAML(typ='safe')
+        yaml.default_flow_style = False
+        s = StringIO()
+        yaml.dump(data, s)
+        text = bagio.block_yaml(data)
+        assert text is None or text == s.getvalue(), data
+        emulated += text is not None
+    assert emulated > 50                    # most of the rest holds an odd string
