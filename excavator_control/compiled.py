@@ -17,6 +17,7 @@ import threading
 import time
 
 import numba
+from numba.extending import intrinsic
 
 from . import kernel
 from .kernel_cache import cache_dir, kernel_cache_dir  # noqa: F401 - cache_dir: re-exported
@@ -28,9 +29,42 @@ CACHE_DIR.mkdir(parents=True, exist_ok=True)
 numba.config.CACHE_DIR = str(CACHE_DIR)
 
 _jit = numba.njit(cache=True, error_model='numpy')
+#: the kernel's functions but the whole run are inlined into their callers (numba IR): the
+#: run is one machine-code function, without calls that pass arrays and tuples through memory
+#: (the same operations in the same order: the same bits, tests)
+_jit_inline = numba.njit(cache=True, error_model='numpy', inline='always')
 #: the kernel's functions compiled (same code objects, each calling the others compiled)
-K = kernel.rebind(kernel.COMPILED, {}, wrap=_jit)
+K = kernel.rebind(kernel.COMPILED, {}, wrap=lambda f: (
+    _jit if f.__name__ == 'run_closed_loop' else _jit_inline)(f))
 _run_closed_loop = K.run_closed_loop
+
+
+@intrinsic
+def _borrow(typingctx, arr):
+    """A view of ``arr`` without its reference count (a null meminfo): views and calls of
+    it count no references, so the threads of the batch, all reading the same parameter and
+    reference arrays, do not contend for the cache line of a shared atomic counter at every
+    call of the kernel's functions. Valid while the caller holds ``arr``."""
+    def codegen(context, builder, sig, args):
+        src = context.make_array(sig.args[0])(context, builder, value=args[0])
+        dst = context.make_array(sig.return_type)(context, builder)
+        context.populate_array(dst, data=src.data, shape=src.shape, strides=src.strides,
+                               itemsize=src.itemsize, meminfo=None)
+        return dst._getvalue()
+    return arr(arr), codegen
+
+
+@numba.njit(cache=True, nogil=True, error_model='numpy')
+def _run_range(i0, i1, p, mn, sn, mp, sp, x0, ref, noise, noisy, h_ns, substeps, max_rate,
+               a1, a2, a3, a4, k_rms, k_max, out, rec, states):
+    """Scenarios i0 .. i1 − 1, one after the other, on borrowed views of the arrays."""
+    p, mn, sn, mp, sp = _borrow(p), _borrow(mn), _borrow(sn), _borrow(mp), _borrow(sp)
+    x0, ref, noise, out, rec = _borrow(x0), _borrow(ref), _borrow(noise), _borrow(out), \
+        _borrow(rec)
+    for i in range(i0, i1):
+        states[i] = _run_closed_loop(p, mn, sn[i], mp[i], sp[i], x0[i], ref, noise[i],
+                                     noisy[i] != 0, h_ns, substeps, max_rate, a1, a2, a3, a4,
+                                     k_rms, k_max, out[i], rec[i])
 
 
 @numba.njit(cache=True, parallel=True, nogil=True, error_model='numpy')
@@ -40,9 +74,8 @@ def run_batch(p, mn, sn, mp, sp, x0, ref, noise, noisy, h_ns, substeps, max_rate
     ``sp[i]``, ``x0[i]``, ``noise[i]``, ``noisy[i]``, ``out[i]``, ``rec[i]``) in parallel;
     ``states[i]``: the states it answered."""
     for i in numba.prange(x0.shape[0]):
-        states[i] = _run_closed_loop(p, mn, sn[i], mp[i], sp[i], x0[i], ref, noise[i],
-                                     noisy[i] != 0, h_ns, substeps, max_rate, a1, a2, a3, a4,
-                                     k_rms, k_max, out[i], rec[i])
+        _run_range(i, i + 1, p, mn, sn, mp, sp, x0, ref, noise, noisy, h_ns, substeps,
+                   max_rate, a1, a2, a3, a4, k_rms, k_max, out, rec, states)
 
 
 _WARM: dict[bool, float] = {}
@@ -82,7 +115,5 @@ def run_batch_serial(p, mn, sn, mp, sp, x0, ref, noise, noisy, h_ns, substeps, m
                      a2, a3, a4, k_rms, k_max, out, rec, states):
     """:func:`run_batch` on the calling thread, without the GIL (for a Dask worker's threads:
     numba's parallel pool must not be entered from several threads at once)."""
-    for i in range(x0.shape[0]):
-        states[i] = _run_closed_loop(p, mn, sn[i], mp[i], sp[i], x0[i], ref, noise[i],
-                                     noisy[i] != 0, h_ns, substeps, max_rate, a1, a2, a3, a4,
-                                     k_rms, k_max, out[i], rec[i])
+    _run_range(0, x0.shape[0], p, mn, sn, mp, sp, x0, ref, noise, noisy, h_ns, substeps,
+               max_rate, a1, a2, a3, a4, k_rms, k_max, out, rec, states)
