@@ -270,8 +270,14 @@ def main(argv: list[str] | None = None) -> int:
     # or the kernel while it is timed
     subprocess.run([sys.executable, '-m', 'compileall', '-q', 'excavator_control',
                     'excavator_plant'], check=True, cwd=ROOT, env=env)
-    t_warm, warm_out = _run([excavator, 'offline', '--warm'], env)
-    print(warm_out.strip(), f'({t_warm:.1f} s whole)')
+    for _ in range(3):      # again if the kernel's source changed while it compiled
+        warm = subprocess.run([excavator, 'offline', '--warm'], stdout=subprocess.PIPE,
+                              text=True, env=env, cwd=ROOT)
+        if warm.returncode == 0:
+            break
+    warm.check_returncode()
+    warm_out = warm.stdout
+    print(warm_out.strip())
     runs = _time_rounds({'auto': pkg_cmd, 'interpreted': pkg_cmd + ['--kernel', 'interpreted'],
                          'numpy': np_cmd}, a.repeat, env)
     (all_auto, out_auto), (all_int, out_int), (all_np, _) = (

@@ -87,10 +87,15 @@ def warm() -> int:
     before = offline.compiled_kernel_cached()
     seconds = load_compiled()
     ok = offline.compiled_kernel_cached()
-    state = 'loaded from' if before else ('compiled into' if ok else 'compiled, not saved in')
-    print(f'compiled kernel {state} {kernel_cache_dir()} in {seconds:.3f} s; '
-          f'excavator offline --kernel auto uses it: {ok}')
-    return 0 if ok else 1
+    where = kernel_cache_dir()
+    if ok:
+        print(f'compiled kernel {"loaded from" if before else "compiled into"} {where} in '
+              f'{seconds:.3f} s; excavator offline --kernel auto uses it: True')
+        return 0
+    print(f'compiled kernel compiled in {seconds:.3f} s, but not found in {where}, the cache '
+          'of the current source (did kernel.py or compiled.py change meanwhile? can the '
+          'cache be written?); excavator offline --kernel auto uses it: False', file=sys.stderr)
+    return 1
 
 
 def add_params_arguments(p: argparse.ArgumentParser) -> None:
