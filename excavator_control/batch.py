@@ -173,6 +173,23 @@ def noise_arrays(n: int, std_q: float, std_qd: float,
                                              noise_seed=seed), n)
 
 
+def draw_noise_into(out: np.ndarray, std_q: float, std_qd: float, seed: int,
+                    buf: np.ndarray | None = None) -> None:
+    """:func:`noise_arrays` written into ``out`` (n, 6): θ's noise in columns 0..2, θ̇'s in
+    3..5, bit for bit (tests). The same draws in the same order from the same generator:
+    ``normal(size)`` is ``0.0 + 1.0 · z`` of the standard normal z, i.e. ``z + 0.0``
+    (``1.0 · z`` is z; the sum is the same either way round), then times the standard
+    deviation; without the temporary arrays (``buf``: (n, 3) scratch)."""
+    n = len(out)
+    if buf is None:
+        buf = np.empty((n, 3))
+    rng = np.random.default_rng(seed)
+    for std, cols in ((std_q, slice(0, 3)), (std_qd, slice(3, 6))):
+        rng.standard_normal(out=buf)
+        np.add(buf, 0.0, out=buf)
+        np.multiply(buf, std, out=out[:, cols])
+
+
 # -- result ---------------------------------------------------------------------------------------
 @dataclass
 class BatchResult:
@@ -335,15 +352,21 @@ def simulate_batch(cfg: RunConfig, scenarios: Sequence[Scenario], plan_: Plan | 
                 else sc.initial_position
             x0[i, 3:6] = pp.initial_velocity if sc.initial_velocity is None \
                 else sc.initial_velocity
-            nz = noise_arrays(n, sc.noise_q, sc.noise_qd, sc.noise_seed) if noise is None \
-                else noise[b0 + i]
-            draws.append(nz)
-            noisy[i] = nz is not None
+            if noise is None:
+                noisy[i] = sc.noise_q != 0.0 or sc.noise_qd != 0.0
+                draws.append(None)
+            else:
+                draws.append(noise[b0 + i])
+                noisy[i] = draws[-1] is not None
         nzs = np.zeros((B, n if noisy.any() else 0, 6))
+        buf = np.empty((n, 3))
         for i, nz in enumerate(draws):
             if nz is not None:
                 nzs[i, :, 0:3] = nz[0][:n]
                 nzs[i, :, 3:6] = nz[1][:n]
+            elif noisy[i]:
+                sc = scs[i]
+                draw_noise_into(nzs[i], sc.noise_q, sc.noise_qd, sc.noise_seed, buf)
         return B, mp, sp, sn, x0, noisy, nzs
 
     # the next block's inputs (numpy's normal draws release the GIL) are made while the

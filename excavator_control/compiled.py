@@ -68,14 +68,26 @@ def _run_range(i0, i1, p, mn, sn, mp, sp, x0, ref, noise, noisy, h_ns, substeps,
 
 
 @numba.njit(cache=True, parallel=True, nogil=True, error_model='numpy')
+def _run_batch(p, mn, sn, mp, sp, x0, ref, noise, noisy, h_ns, substeps, max_rate, a1, a2, a3,
+               a4, k_rms, k_max, out, rec, states):
+    for i in numba.prange(x0.shape[0]):
+        _run_range(i, i + 1, p, mn, sn, mp, sp, x0, ref, noise, noisy, h_ns, substeps,
+                   max_rate, a1, a2, a3, a4, k_rms, k_max, out, rec, states)
+
+
 def run_batch(p, mn, sn, mp, sp, x0, ref, noise, noisy, h_ns, substeps, max_rate, a1, a2, a3,
               a4, k_rms, k_max, out, rec, states):
     """:func:`kernel.run_closed_loop` of every scenario i (rows ``sn[i]``, ``mp[i]``,
     ``sp[i]``, ``x0[i]``, ``noise[i]``, ``noisy[i]``, ``out[i]``, ``rec[i]``) in parallel;
-    ``states[i]``: the states it answered."""
-    for i in numba.prange(x0.shape[0]):
-        _run_range(i, i + 1, p, mn, sn, mp, sp, x0, ref, noise, noisy, h_ns, substeps,
-                   max_rate, a1, a2, a3, a4, k_rms, k_max, out, rec, states)
+    ``states[i]``: the states it answered. The scenarios are handed to the threads one at a
+    time as each becomes free (chunks of 1: a thread that the machine's other work slows, or
+    that gets the longer runs, does not hold the others up at the end)."""
+    prev = numba.set_parallel_chunksize(1)
+    try:
+        _run_batch(p, mn, sn, mp, sp, x0, ref, noise, noisy, h_ns, substeps, max_rate, a1, a2,
+                   a3, a4, k_rms, k_max, out, rec, states)
+    finally:
+        numba.set_parallel_chunksize(prev)
 
 
 _WARM: dict[bool, float] = {}

@@ -115,6 +115,20 @@ def test_batch_equals_scalar_loop_with_noise(preset: str) -> None:
         assert np.array_equal(res.records['tau'][i], tau)
 
 
+def test_noise_drawn_into_the_block_is_the_offline_loops() -> None:
+    """The batch's noise, drawn straight into its (n, 6) block, = loop.measurement_noise bit
+    for bit (the same draws in the same order), for standard deviations with and without a
+    zero, over many seeds."""
+    n = 257
+    out = np.full((n, 6), np.nan)
+    for seed in range(60):
+        for std_q, std_qd in ((1e-4, 1e-3), (2e-4, 0.0), (0.0, 5e-4), (3.7, 1e-300)):
+            nq, nqd = batch.noise_arrays(n, std_q, std_qd, seed)
+            batch.draw_noise_into(out, std_q, std_qd, seed)
+            assert np.array_equal(out[:, 0:3].view(np.int64), nq.view(np.int64)), seed
+            assert np.array_equal(out[:, 3:6].view(np.int64), nqd.view(np.int64)), seed
+
+
 def test_period_grouping_and_order() -> None:
     """simulate per period; results come back per scenario whatever the form order."""
     cfg = load_preset('improved_asmc', {'loop.duration': 0.6})
