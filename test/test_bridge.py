@@ -35,6 +35,14 @@ NS = 1_000_000_000
 #: realtime watchdog floor, nodes.controller.REALTIME_MIN_S) means the host starved the
 #: test's simulated machine
 STARVED_GAP_MS = 40.0
+#: answers later than this many periods after their state (90th percentile, at the test) mean
+#: the host starved the loop
+LATE_PERIODS = 2
+#: on top of 1.5x the lockstep RMS [rad]: a realtime loop on a shared host answers with a
+#: jitter the lockstep run has not (paper_smc's switching bucket: up to 3 mrad measured with
+#: the states late by more than the stale limit 77 times in 3 s); a wrong joint order, time
+#: base or plan is off by tens to hundreds of mrad
+RMS_SLACK = 0.003
 
 
 def _load_example():
@@ -308,10 +316,20 @@ def _record(collector):  # noqa: F811
     from excavator_control import interfaces as itf
     from excavator_control.nodes.common import best_effort_qos, reliable_qos
     from trajectory_msgs.msg import JointTrajectory
+    from std_msgs.msg import Float64MultiArray
     js: list[bytes] = []
     ref: list[bytes] = []
-    collector.node.create_subscription(JointState, itf.JOINT_STATES, js.append,
+    # when each state and each answer reached the test: the loop's delay as seen from outside
+    collector.state_at, collector.answer_at = {}, []
+
+    def on_state(raw: bytes) -> None:
+        js.append(raw)
+        collector.state_at.setdefault(bytes(raw[4:12]), time.monotonic())
+    collector.node.create_subscription(JointState, itf.JOINT_STATES, on_state,
                                        best_effort_qos(50000), raw=True)
+    collector.node.create_subscription(
+        Float64MultiArray, itf.COMMANDS,
+        lambda raw: collector.answer_at.append((time.monotonic(), raw)), 50000, raw=True)
     collector.node.create_subscription(JointState, itf.REFERENCE, ref.append,
                                        reliable_qos(50000), raw=True)
     # the plan in effect, as the controller publishes it (latched)
@@ -320,6 +338,21 @@ def _record(collector):  # noqa: F811
                                        collector.plans.append, reliable_qos(10, latched=True))
     collector.start()
     return js, ref
+
+
+def _answer_delay_ms(collector) -> float:  # noqa: F811
+    """The 90th percentile of (the answer's arrival − its state's arrival) at the test [ms]:
+    how late the loop answered, host scheduling included."""
+    import struct
+    from excavator_control.nodes.common import decode_answer
+    delays = []
+    for t, raw in list(collector.answer_at):
+        stamp = decode_answer(bytes(raw))[0]
+        at = None if stamp is None else collector.state_at.get(
+            struct.pack('<iI', *divmod(stamp, NS)))
+        if at is not None:
+            delays.append(t - at)
+    return 1e3 * float(np.percentile(delays, 90)) if delays else math.nan
 
 
 def _by_stamp(raw) -> dict:
@@ -391,10 +424,12 @@ def _stop_controller(ctrl) -> dict:
 
 
 def _assert_tracks(cfg, t_a, start, states, answered, sampler, label: str,
-                   window=(1.0, 6.0), compare: bool = True, controller=None) -> dict:
+                   window=(1.0, 6.0), compare: bool = True, controller=None,
+                   collector=None) -> dict:  # noqa: F811
     """The loop closed: states after activation answered, no joint rate beyond the plan's
     by more than 1 rad/s, and (``compare``) the RMS of plan - θ over ``window`` s after
-    activation within 1.5x of the lockstep run's over the same plan times."""
+    activation within 1.5x of the lockstep run's over the same plan times plus
+    :data:`RMS_SLACK`."""
     shift = start - sampler.traj.start_ns
     vmax = np.max(np.abs(sampler.traj.velocities), axis=0)
     after = sorted(t for t in states if t >= t_a)
@@ -411,6 +446,8 @@ def _assert_tracks(cfg, t_a, start, states, answered, sampler, label: str,
            # the bridge's own timing: stamp intervals beyond the controller's stale limit
            'state_gaps_beyond_stale': sum(1 for g in gaps if g > stale),
            'state_gap_max_ms': max(gaps) / 1e6}
+    if collector is not None:
+        out['answer_delay_p90_ms'] = _answer_delay_ms(collector)
     if compare:
         ref = _lockstep_rms(cfg, p0 + window[0], p0 + window[1])
         out['lockstep_rms_mrad'] = [1e3 * x for x in ref]
@@ -424,9 +461,14 @@ def _assert_tracks(cfg, t_a, start, states, answered, sampler, label: str,
         pytest.skip(f'{label}: the example bridge published no state for '
                     f'{out["state_gap_max_ms"]:.1f} ms (> {STARVED_GAP_MS:g} ms: the host '
                     f'starved it); tracking not compared: {out}')
+    if out.get('answer_delay_p90_ms', 0.0) > LATE_PERIODS * 1e3 * cfg.loop.period:
+        # answers that late make another loop (a delay of several periods): not ours to judge
+        pytest.skip(f'{label}: 10 % of the answers reached the test more than '
+                    f'{out["answer_delay_p90_ms"]:.1f} ms after their state (> {LATE_PERIODS} '
+                    f'periods: the host starved the loop); tracking not compared: {out}')
     assert worst <= 1.0, f'{label}: a joint rate {worst:.3f} rad/s beyond the plan\'s max'
     if compare:
-        assert all(r <= 1.5 * x for r, x in zip(rms, ref)), \
+        assert all(r <= 1.5 * x + RMS_SLACK for r, x in zip(rms, ref)), \
             f'{label}: RMS {out["rms_mrad"]} mrad vs lockstep {out["lockstep_rms_mrad"]}'
     return out
 
@@ -458,7 +500,8 @@ def test_example_bridge_closes_the_loop(order, procs, collector, tmp_path):  # n
     # saw, which may come a few states later while its reader matches the controller's; a
     # late start left in place would start ~1.5 s before it)
     assert start <= t_a <= start + NS // 2, (t_a, start)
-    _assert_tracks(cfg, t_a, start, states, answered, sampler, order, controller=ctrl)
+    _assert_tracks(cfg, t_a, start, states, answered, sampler, order, controller=ctrl,
+                   collector=collector)
 
 
 def _gap_and_recovery(cfg, t_a, start, states, sampler) -> tuple[dict, np.ndarray]:
@@ -505,8 +548,10 @@ def test_example_bridge_pause_holds_and_resumes(pause, procs, collector, tmp_pat
     print(f'\npause {pause} s: {out}')
     assert out['gap_ms'] == pytest.approx(1e3 * pause, abs=STARVED_GAP_MS), out
     assert out['holds'] >= 1, out
-    if out['other_gap_max_ms'] > STARVED_GAP_MS:
-        pytest.skip(f'the host starved the example bridge besides its pause: {out}')
+    out['answer_delay_p90_ms'] = _answer_delay_ms(collector)
+    if out['other_gap_max_ms'] > STARVED_GAP_MS or \
+            out['answer_delay_p90_ms'] > LATE_PERIODS * 1e3 * cfg.loop.period:
+        pytest.skip(f'the host starved the example bridge or the loop besides its pause: {out}')
     assert out['rate_excess_max'] <= 1.0, out
     assert out['moved_mrad'] < 100, out    # held: the plan moves up to 0.3 rad/s meanwhile
     assert out['error_1_3_s_after_mrad'] < 20, out
@@ -539,8 +584,10 @@ def test_a_stopped_bridge_runs_blind_and_the_loop_recovers(
     print(f'\nbridge stopped {stall} s: {out}')
     assert out['gap_ms'] >= 1e3 * stall, out
     assert out['holds'] >= 1, out
-    if out['other_gap_max_ms'] > STARVED_GAP_MS:
-        pytest.skip(f'the host starved the example bridge besides the stop: {out}')
+    out['answer_delay_p90_ms'] = _answer_delay_ms(collector)
+    if out['other_gap_max_ms'] > STARVED_GAP_MS or \
+            out['answer_delay_p90_ms'] > LATE_PERIODS * 1e3 * cfg.loop.period:
+        pytest.skip(f'the host starved the example bridge or the loop besides the stop: {out}')
     assert out['error_1_3_s_after_mrad'] < 20, out
 
 
@@ -561,7 +608,7 @@ def test_extra_joint_reordered_names_best_effort_close_the_loop(
     t_a, start, states, answered, sampler = _closed_loop(cfg, js, ref, collector, after=3.5)
     assert _names(js) == ['swing_joint', 'bucket_joint', 'boom_joint', 'stick_joint']
     _assert_tracks(cfg, t_a, start, states, answered, sampler, 'extra/reordered/best effort',
-                   window=(1.0, 3.0), controller=ctrl)
+                   window=(1.0, 3.0), controller=ctrl, collector=collector)
 
 
 # -- over DDS: excavator bridge check ------------------------------------------------------------
@@ -701,4 +748,5 @@ def test_docs_steps_close_the_loop(procs, collector, tmp_path):  # noqa: F811
     assert 'active' in done['bridge arm'].stdout
     t_a, start, states, answered, sampler = _closed_loop(cfg, js, ref, collector)
     assert t_a == start                              # the plan started at the arming
-    _assert_tracks(cfg, t_a, start, states, answered, sampler, 'docs steps', compare=False)
+    _assert_tracks(cfg, t_a, start, states, answered, sampler, 'docs steps', compare=False,
+                   collector=collector)
