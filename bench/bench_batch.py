@@ -1,13 +1,16 @@
 """Speed of the compiled batch (excavator_control.batch) beside the interpreted single run.
 
-    .venv/bin/python bench/bench_batch.py [--n 1000] [--duration 6] [--quick] [--no-write]
+    .venv/bin/python bench/bench_batch.py [--n 1000] [--duration 6] [--repeat 3] [--quick]
+                                          [--no-write]
 
 Scenarios are drawn like ``excavator sweep`` (masses/inertias ±30 %, soil ×0.5–2,
 paper/jacobian, pose offset, sensor noise) at one control period (1 ms). Reports, in one
 run: the compile time of the kernel (a fresh process with an empty cache) and its load
 time from the cache (a fresh process), the interpreted single run (``offline.simulate``,
 steps/s), the batch on 1 and 2 numba threads (scenario-steps/s: states answered ×
-scenarios; the kernel compiled and loaded before the timing), and a small sweep on the
+scenarios; the kernel compiled and loaded before the timing; the fastest of
+``--repeat`` runs, each run's rate, CPU time per scenario-step and load average beside
+it), and a small sweep on the
 threads against a ``LocalCluster`` of 2 worker processes. Writes the section
 ``bench_batch`` of docs/BENCHMARKS.md.
 """
@@ -70,17 +73,27 @@ def compile_times() -> dict:
     return dict(import_s=out[0][0], compile_s=out[0][1], load_s=out[1][1])
 
 
-def time_batch(preset: str, scs: list, duration: float, threads: int) -> dict:
+def time_batch(preset: str, scs: list, duration: float, threads: int, repeat: int = 1) -> dict:
+    """The batch ``repeat`` times: the fastest run's time and rate, every rate, and the CPU
+    time of the process per scenario-step (all threads; of the fastest run)."""
     from excavator_control import compiled
     cfg = load_preset(preset, {'loop.duration': duration})
     compiled.set_threads(threads)
     compiled.warm()
     batch.simulate_batch(cfg, scs[:2])          # plan and reference table cached
-    t0 = time.perf_counter()
-    res = batch.simulate_batch(cfg, scs)
-    el = time.perf_counter() - t0
+    runs = []
+    for _ in range(repeat):
+        load = os.getloadavg()[0]
+        c0 = time.process_time()
+        t0 = time.perf_counter()
+        res = batch.simulate_batch(cfg, scs)
+        el = time.perf_counter() - t0
+        runs.append((el, time.process_time() - c0, load))
+    steps = len(scs) * res.n_states
+    el, cpu, load = min(runs)
     return dict(preset=preset, threads=threads, n=len(scs), states=res.n_states, elapsed=el,
-                rate=len(scs) * res.n_states / el, diverged=int(res.diverged.sum()))
+                rate=steps / el, rates=[steps / r[0] for r in runs], cpu_us=cpu / steps * 1e6,
+                load=load, diverged=int(res.diverged.sum()))
 
 
 def time_scalar(preset: str, duration: float, repeat: int = 3) -> dict:
@@ -122,6 +135,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--duration', type=float, default=6.0)
     ap.add_argument('--cluster-n', type=int, default=150,
                     help='scenarios of the threads-vs-LocalCluster sweep (0: skip it)')
+    ap.add_argument('--repeat', type=int, default=3,
+                    help='timed batches per case (the fastest is reported, with all of them)')
     ap.add_argument('--quick', action='store_true', help='n=200, duration 1 s, no cluster')
     ap.add_argument('--no-write', action='store_true', help='do not touch docs/BENCHMARKS.md')
     ap.add_argument('--out', type=Path, default=ROOT / 'docs' / 'BENCHMARKS.md')
@@ -143,12 +158,14 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for preset in ('paper_smc', 'improved_asmc'):
         for th in (1, 2):
-            r = time_batch(preset, scs, a.duration, th)
+            r = time_batch(preset, scs, a.duration, th, a.repeat)
             rows.append(r)
             sc = next(s for s in scalar if s['preset'] == preset)
             print(f'batch {preset:<14} threads {th}: {r["n"]} x {r["states"]} states in '
                   f'{r["elapsed"]:.2f} s = {r["rate"]:.3g} scenario-steps/s '
-                  f'({r["rate"] / sc["rate"]:.0f}x the interpreted single run)')
+                  f'({r["rate"] / sc["rate"]:.0f}x the interpreted single run; all runs '
+                  f'{", ".join(f"{x:.3g}" for x in r["rates"])}; CPU {r["cpu_us"]:.2f} us per '
+                  f'scenario-step; load {r["load"]:.2f})')
     cl = time_cluster(a.cluster_n) if a.cluster_n else None
     if cl:
         print(f'sweep of {cl["n"]} x 3 presets: threads {cl["threads"]:.1f} s, LocalCluster '
@@ -161,17 +178,23 @@ def main(argv: list[str] | None = None) -> int:
              'drawn like `excavator sweep` (masses/inertias ±30 %, soil ×0.5–2, paper/jacobian '
              'mixed, pose offset, sensor noise); the compiled kernel '
              '(`excavator_control/compiled.py`), loaded before the timing. Target ≥ '
-             f'{TARGET:.2g} scenario-steps/s.', '',
-             '| path | preset | threads | time [s] | steps/s | vs interpreted single run |',
-             '|---|---|---:|---:|---:|---:|']
+             f'{TARGET:.2g} scenario-steps/s. Batch rows: the fastest of {a.repeat} runs (all '
+             'of them in the last column); CPU: the process\'s CPU time per scenario-step, all '
+             'threads, the sensor-noise draws included (2 free cores give at most 2 / CPU); '
+             'load: the 1-minute load average before that run.', '',
+             '| path | preset | threads | time [s] | steps/s | vs interpreted single run | '
+             'CPU [us/step] | load | all runs [steps/s] |',
+             '|---|---|---:|---:|---:|---:|---:|---:|---|']
     for s in scalar:
         lines.append(f'| interpreted `offline.simulate` (single run) | {s["preset"]} | 1 | '
-                     f'{s["elapsed"]:.3f} | {s["rate"]:.3g} | 1× |')
+                     f'{s["elapsed"]:.3f} | {s["rate"]:.3g} | 1× | | | |')
     for r in rows:
         sc = next(s for s in scalar if s['preset'] == r['preset'])
         ok = '' if r['threads'] < 2 else (' (met)' if r['rate'] >= TARGET else ' (not met)')
         lines.append(f'| compiled batch | {r["preset"]} | {r["threads"]} | {r["elapsed"]:.2f} | '
-                     f'{r["rate"]:.3g}{ok} | {r["rate"] / sc["rate"]:.0f}× |')
+                     f'{r["rate"]:.3g}{ok} | {r["rate"] / sc["rate"]:.0f}× | '
+                     f'{r["cpu_us"]:.2f} | {r["load"]:.2f} | '
+                     f'{", ".join(f"{x:.3g}" for x in r["rates"])} |')
     lines += ['', f'Compilation, in a fresh process with an empty cache: {ct["compile_s"]:.1f} s; '
               f'loading the compiled kernel from the cache in a fresh process: '
               f'{ct["load_s"]:.2f} s (importing numba and the module: {ct["import_s"]:.2f} s).']
