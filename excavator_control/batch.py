@@ -296,7 +296,8 @@ def simulate_batch(cfg: RunConfig, scenarios: Sequence[Scenario], plan_: Plan | 
     loop, :func:`noise_arrays`). ``record=True`` keeps every state's history
     (:data:`RECORDS`). ``compiled=False`` runs the kernel interpreted (the same functions;
     slow: tests), ``parallel=False`` compiled on this thread only. Scenarios go to the
-    kernel ``block`` at a time (the noise of a block is drawn just before it);
+    kernel ``block`` at a time (the first block a quarter of that; the noise of a block is
+    drawn while the kernel runs the one before);
     ``progress(k)`` is called after each block with its scenario-steps (scenarios × states).
     """
     t_start = time.perf_counter()
@@ -332,9 +333,9 @@ def simulate_batch(cfg: RunConfig, scenarios: Sequence[Scenario], plan_: Plan | 
     rec_all = np.full((S, n, K.H_LEN), np.nan) if record else None
     states = np.zeros(S, dtype=np.int64)
 
-    def inputs(b0: int) -> tuple:
-        """The packs, initial states and noise of the block from scenario b0."""
-        scs = scenarios[b0:b0 + block]
+    def inputs(b0: int, b1: int) -> tuple:
+        """The packs, initial states and noise of the block of scenarios b0 .. b1 − 1."""
+        scs = scenarios[b0:b1]
         B = len(scs)
         mp = np.empty((B, K.M_LEN))
         sp = np.empty((B, K.S_C0 + len(cfg.soil.coeffs_kn)))
@@ -358,7 +359,8 @@ def simulate_batch(cfg: RunConfig, scenarios: Sequence[Scenario], plan_: Plan | 
             else:
                 draws.append(noise[b0 + i])
                 noisy[i] = draws[-1] is not None
-        nzs = np.zeros((B, n if noisy.any() else 0, 6))
+        # (the rows of scenarios without noise are not read)
+        nzs = np.empty((B, n if noisy.any() else 0, 6))
         buf = np.empty((n, 3))
         for i, nz in enumerate(draws):
             if nz is not None:
@@ -370,14 +372,17 @@ def simulate_batch(cfg: RunConfig, scenarios: Sequence[Scenario], plan_: Plan | 
         return B, mp, sp, sn, x0, noisy, nzs
 
     # the next block's inputs (numpy's normal draws release the GIL) are made while the
-    # kernel runs this one (the compiled kernel releases the GIL too)
+    # kernel runs this one (the compiled kernel releases the GIL too); the first block is a
+    # quarter of the others, so that the kernel starts sooner
     from concurrent.futures import ThreadPoolExecutor
+    first = max(1, block // 4) if S > block else S
+    bounds = [0] + list(range(first, S, block)) + [S]
     with ThreadPoolExecutor(1) as pool:
-        nxt = pool.submit(inputs, 0)
-        for b0 in range(0, S, block):
+        nxt = pool.submit(inputs, 0, bounds[1])
+        for bi, b0 in enumerate(bounds[:-1]):
             B, mp, sp, sn, x0, noisy, nzs = nxt.result()
-            if b0 + block < S:
-                nxt = pool.submit(inputs, b0 + block)
+            if bounds[bi + 1] < S:
+                nxt = pool.submit(inputs, bounds[bi + 1], bounds[bi + 2])
             rec = rec_all[b0:b0 + B] if record else np.zeros((B, 0, K.H_LEN))
             o = out[b0:b0 + B]
             args = (p, mn, sn, mp, sp, x0, ref, nzs, noisy, h_ns, pp.substeps, pp.max_rate,
