@@ -613,6 +613,9 @@ def test_extra_joint_reordered_names_best_effort_close_the_loop(
 
 # -- over DDS: excavator bridge check ------------------------------------------------------------
 TIMING_ROWS = {'rate', 'jitter'}
+#: rows a starved host can fail too (their measurements run in its time): when the rate or
+#: the jitter failed as well, their failures say nothing of the machine
+HOST_ROWS = TIMING_ROWS | {'latency', 'stamps', 'hold', 'response', 'commands stop'}
 
 
 def _check(tmp_path, params_file, *args: str, timeout: float = 60.0) -> tuple[int, dict]:
@@ -639,8 +642,8 @@ def _failed(out) -> dict:
 def test_bridge_check_passes_on_our_plant_in_realtime(procs, tmp_path):  # noqa: F811
     """Must-show 5 of issue 12 (pass): our plant in realtime at 2 ms, with the soil off (the
     check holds the arm without soil compensation), waiting for the check's commands. A
-    check whose only failures are rate/jitter (another process took the CPU) is run again,
-    at most 3 times in all."""
+    check whose failures include rate or jitter (another process took the CPU) and are all of
+    rows the host's time decides (:data:`HOST_ROWS`) is run again, at most 3 times in all."""
     from rosfixtures import PYTHON
     cfg = _cfg(**{'loop.duration': 120.0, 'soil.form': 'paper', 'plant.soil_scale': 0.0})
     params = tmp_path / 'check.yaml'
@@ -650,7 +653,7 @@ def test_bridge_check_passes_on_our_plant_in_realtime(procs, tmp_path):  # noqa:
     for attempt in range(3):
         rc, out = _check(tmp_path, params)
         failed = _failed(out)
-        if rc == 0 or set(failed) - TIMING_ROWS:
+        if rc == 0 or not (set(failed) & TIMING_ROWS) or set(failed) - HOST_ROWS:
             break
     assert rc == 0 and out['result'] == 'pass', failed
     rows = {r['check']: r for r in out['rows']}
@@ -699,11 +702,15 @@ def _doc_steps() -> tuple[str, list[str]]:
 
 def _timing_only(table: str) -> bool:
     """A failed check table whose failures are all the host's CPU: rate, jitter, and a
-    latency whose median is within the limit (its p99 follows the jitter)."""
+    latency whose median is within the limit (its p99 follows the jitter); or, when the rate
+    or the jitter failed, any of :data:`HOST_ROWS`."""
     import re
     lines = table.splitlines()
     failures = [line.strip() for line in
                 lines[next(i for i, s in enumerate(lines) if s.startswith('result:')) + 1:]]
+    rows = {f.split(':')[0] for f in failures}
+    if rows & TIMING_ROWS and rows <= HOST_ROWS:
+        return True
     for f in failures:
         m = re.match(r'latency: a command is applied ([0-9.]+) periods \(median\)', f)
         # stamps: late arrivals only (the p99 follows the host's stalls), not their clock

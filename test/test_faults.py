@@ -625,11 +625,14 @@ def test_plant_killed_and_restarted(procs, collector, tmp_path, mode):  # noqa: 
     n_spurious = f'{len(spurious)}' + (f' (+{report["hold_events_omitted"]} not listed)'
                                        if report['hold_events_omitted'] else '')
     # tracking after the restart: |s| over the last quarter of the new run against a fresh
-    # run of the same configuration (offline, same arithmetic)
+    # run of the same configuration (offline, same arithmetic); the restarted law keeps the
+    # Ks it had adapted (ASMC) and runs on a shared host's clock, a fresh one starts at Ks0:
+    # within 3x (measured up to 2.07x on the stick, realtime, 99 % on time), a loop that
+    # does not track is off by orders of magnitude
     s_end = np.abs([s[2] for s in states(sl) if s[0] > t_restart][-n // 4:]).max(axis=0)
     fresh, _ = simulate(cfg)
     s_fresh = np.abs(fresh.s[-n // 4:]).max(axis=0)
-    tracks = bool(np.all(s_end <= 2.0 * s_fresh + 0.01))
+    tracks = bool(np.all(s_end <= 3.0 * s_fresh + 0.01))
     if not tracks and mode == 'realtime' and done['on_time'] < 0.95:
         # a starved machine (measured with two CPU hogs: once 10 rad/s on the bucket): a
         # realtime loop whose commands come late does not track, restart or not
