@@ -28,6 +28,7 @@ import argparse
 import os
 import platform
 import re
+import resource
 import statistics
 import subprocess
 import sys
@@ -193,14 +194,28 @@ SIMULATED = re.compile(r'simulated (\d+) steps in ([0-9.]+) s \(plan ([0-9.]+) s
                        r'(?:loaded|compiled) before, in ([0-9.]+) s\))?')
 
 
+#: CPU seconds (user + system) of each command run by :func:`_run`, in order
+CPU: list[float] = []
+
+
+def _cpu_children() -> float:
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
 def _run(cmd: list[str], env: dict) -> tuple[float, str]:
-    """One subprocess, start to exit: (seconds, its stdout); TMP is a fresh directory."""
+    """One subprocess, start to exit: (seconds, its stdout); TMP is a fresh directory. Its
+    CPU seconds go to :data:`CPU` (on a shared machine the wall time also holds the waits
+    for a core)."""
     with tempfile.TemporaryDirectory() as tmp:
         full = [a.replace('TMP', str(Path(tmp) / 'out')) for a in cmd]
+        c0 = _cpu_children()
         t0 = time.perf_counter()
         run = subprocess.run(full, check=True, stdout=subprocess.PIPE, text=True, env=env,
                              cwd=ROOT)
-        return time.perf_counter() - t0, run.stdout
+        t = time.perf_counter() - t0
+        CPU.append(_cpu_children() - c0)
+        return t, run.stdout
 
 
 def _time(cmd: list[str], repeat: int, env: dict) -> tuple[float, list[float]]:
@@ -218,7 +233,12 @@ def _time_rounds(cmds: dict[str, list[str]], repeat: int, env: dict
             t, text = _run(cmd, env)
             out[name][0].append(t)
             out[name][1].append(text)
+            CPU_OF.setdefault(name, []).append(CPU[-1])
     return out
+
+
+#: CPU seconds of each run of :func:`_time_rounds`, per command name
+CPU_OF: dict[str, list[float]] = {}
 
 
 def _simulated(texts: list[str]) -> tuple[str, list[float], list[float]]:
@@ -283,6 +303,7 @@ def main(argv: list[str] | None = None) -> int:
     (all_auto, out_auto), (all_int, out_int), (all_np, _) = (
         runs['auto'], runs['interpreted'], runs['numpy'])
     t_auto, t_int, t_np = (statistics.median(x) for x in (all_auto, all_int, all_np))
+    cpu = {k: statistics.median(v) for k, v in CPU_OF.items()}
     k_auto, sim_auto, load_auto = _simulated(out_auto)
     k_int, sim_int, _ = _simulated(out_int)
     s_auto, s_int, ld_auto = (statistics.median(x) for x in (sim_auto, sim_int, load_auto))
@@ -291,6 +312,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f'excavator offline, kernel interpreted: median {t_int:.3f} s [{_fmt(all_int)}]; '
           f'simulation inside {s_int:.3f} s')
     print(f'plain numpy per step (whole command): median {t_np:.3f} s [{_fmt(all_np)}]')
+    print('CPU seconds, median: ' + ', '.join(f'{k} {v:.3f}' for k, v in cpu.items()))
     # the two implementations compute the same run
     from excavator_control import offline
     from excavator_control.params import load_preset
@@ -352,35 +374,38 @@ def main(argv: list[str] | None = None) -> int:
         f'subprocess start to exit, the three commands interleaved round by round, median of '
         f'{a.repeat}; before them the package byte-compiled and the compiled kernel\'s cache '
         f'warmed (`excavator offline --warm`: "{warm_out.strip()}").', '',
-        '| command | median [s] | runs [s] |', '|---|---:|---|',
+        '| command | median [s] | runs [s] | CPU, median [s] |', '|---|---:|---|---:|',
         f'| `excavator offline --preset paper_smc --out TMP` (plan, simulate, MCAP bag; '
         f'`--kernel auto` on the warm cache: the {k_auto} kernel) | **{t_auto:.3f}** | '
-        f'{_fmt(all_auto)} |',
+        f'{_fmt(all_auto)} | {cpu["auto"]:.3f} |',
         f'| the same with `--kernel interpreted` (no numba imported) | {t_int:.3f} | '
-        f'{_fmt(all_int)} |',
+        f'{_fmt(all_int)} | {cpu["interpreted"]:.3f} |',
         f'| plain numpy per step (`--numpy-run TMP`: np.array D/C/G, np.linalg.solve, RK4 on '
-        f'arrays; writes an .npz, no bag) | {t_np:.3f} | {_fmt(all_np)} |',
+        f'arrays; writes an .npz, no bag) | {t_np:.3f} | {_fmt(all_np)} | '
+        f'{cpu["numpy"]:.3f} |',
         f'| inside `excavator offline` (auto, {k_auto}): plan + simulate, as it prints it | '
-        f'{s_auto:.3f} | {_fmt(sim_auto)} |',
+        f'{s_auto:.3f} | {_fmt(sim_auto)} | |',
         f'| inside `excavator offline` (auto, {k_auto}): importing numba and loading the '
-        f'kernel\'s machine code from the cache | {ld_auto:.3f} | {_fmt(load_auto)} |',
+        f'kernel\'s machine code from the cache | {ld_auto:.3f} | {_fmt(load_auto)} | |',
         f'| inside `excavator offline --kernel interpreted`: plan + simulate | {s_int:.3f} | '
-        f'{_fmt(sim_int)} |',
-        f'| `python -c "{STARTUP}"` (start-up alone) | {t_imp:.3f} | |',
-        f'| `excavator offline --preset paper_smc --no-bag` (auto) | {t_nobag:.3f} | |',
+        f'{_fmt(sim_int)} | |',
+        f'| `python -c "{STARTUP}"` (start-up alone) | {t_imp:.3f} | | |',
+        f'| `excavator offline --preset paper_smc --no-bag` (auto) | {t_nobag:.3f} | | |',
         f'| in-process plan + simulate, median of 3: interpreted / compiled (`batch.simulate_log`'
         f', the same run bit for bit: {same_c}) / plain numpy | {l_int:.3f} / {l_c:.3f} / '
-        f'{l_np:.3f} | |',
+        f'{l_np:.3f} | | |',
         f'| floor: `python -c "{LIBS_IMPORT}"` (the libraries a bag needs, nothing of ours) | '
-        f'{t_libs:.3f} | |',
+        f'{t_libs:.3f} | | |',
         f'| floor: writing this run\'s bag in-process (`offline.write_bag`, median of 3) | '
-        f'{t_bag:.3f} | |',
+        f'{t_bag:.3f} | | |',
         '', f'Both compute the same run: max |θ_numpy − θ_package| = {agree:.2g} rad.', '',
         f'Must-show 3 of issue 15: the whole command with `--kernel auto` on a warm cache '
         f'**{t_auto:.3f} s** (target: no slower than 1.1–1.3 s, median ≤ {WHOLE_TARGET} s: '
         f'{met(whole_ok)}); the simulation inside it against the plain numpy loop timed in '
         f'this run (in-process, {l_np:.3f} s): **{ratio_auto:.0f}×** (target ≥ '
-        f'{SIM_TARGET:.0f}×: {met(sim_ok)}). Both: {met(whole_ok and sim_ok)}. With '
+        f'{SIM_TARGET:.0f}×: {met(sim_ok)}). Both: {met(whole_ok and sim_ok)}. Its CPU time '
+        f'(user + system, median) {cpu["auto"]:.3f} s: the rest of the wall time it waited '
+        f'for a core of this shared machine. With '
         f'`--kernel interpreted`: {t_int:.3f} s whole, {ratio_int:.1f}× '
         f'({met(t_int <= WHOLE_TARGET)} / {met(ratio_int >= SIM_TARGET)}).',
         f'Whole command against the whole numpy command: {speedup:.1f}× (target ≥ 8×: '
