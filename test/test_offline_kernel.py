@@ -184,6 +184,7 @@ def _rosbags_only(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(bagio, '_mcap_bulk_write', lambda *a: False)
     monkeypatch.setattr(bagio, '_fast_chunk_index', lambda w: None)
     monkeypatch.setattr(bagio, '_Writer', bagio.Writer)
+    monkeypatch.setattr(bagio, '_store', lambda msgtype: bagio.TYPESTORE)
 
 
 @pytest.fixture(scope='module')
@@ -288,3 +289,34 @@ def test_metadata_yaml_is_what_ruamel_writes() -> None:
         assert text is None or text == s.getvalue(), data
         emulated += text is not None
     assert emulated > 50                    # most of the rest holds an odd string
+
+
+def test_the_bag_types_are_rosbags_jazzy_store() -> None:
+    """excavator_control/bag_types.py is rosbags' code for the bag's types, current; the store
+    made of it gives the message definitions and hashes of the whole Jazzy store."""
+    path = Path(bagio.bag_types.__file__)
+    assert path.read_text() == bagio.bag_types_source(), (
+        f'regenerate {path.name}: python -c "from excavator_control import bagio; '
+        f'open({str(path)!r}, \'w\').write(bagio.bag_types_source())"')
+    full = bagio.TYPESTORE
+    for t in bagio.WRITE_TYPES:
+        assert bagio._store(t) is bagio.WRITE_STORE
+        assert bagio.WRITE_STORE.generate_msgdef(t, ros_version=2) == full.generate_msgdef(
+            t, ros_version=2), t
+        assert bagio.WRITE_STORE.hash_rihs01(t) == full.hash_rihs01(t), t
+    assert bagio._store('geometry_msgs/msg/Pose') is full
+
+
+def test_writing_a_bag_imports_no_whole_type_store(tmp_path: Path) -> None:
+    code = ('import sys\n'
+            'from excavator_control.cli import main\n'
+            'rc = main(["offline", "--kernel", "interpreted", "--out", sys.argv[1],\n'
+            '           "--set", "loop.duration=0.2"])\n'
+            'stores = [m for m in sys.modules if m.startswith("rosbags.typesys.stores.")]\n'
+            'print("rc", rc, stores)\n')
+    run = subprocess.run([sys.executable, '-c', code, str(tmp_path / 'run')], cwd=tmp_path,
+                         capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stdout + run.stderr
+    assert 'rc 0 []' in run.stdout
+    from excavator_control.analysis.reader import load_run
+    assert len(load_run(tmp_path / 'run' / 'bag')) == 201
