@@ -166,10 +166,10 @@ def resolve_kernel(kernel: str = 'auto') -> str:
 
 def _preload_blas() -> None:
     """numba checks for a BLAS when its CPU target first loads (``import
-    scipy.linalg.cython_blas``), which runs all of ``scipy.linalg``'s ``__init__`` (0.35 s
-    here, measured) for one extension module the kernel never calls. Load that module from
-    its file under its own name, so the check finds it without the package's ``__init__``;
-    without scipy, nothing to do (numba's check fails fast)."""
+    scipy.linalg.cython_blas``), which runs all of ``scipy.linalg``'s ``__init__`` (0.2–0.5 s
+    of the load here, measured) for one extension module the kernel never calls. Load that
+    module from its file under its own name, so the check finds it without the package's
+    ``__init__``; without scipy, nothing to do (numba's check fails fast)."""
     name = 'scipy.linalg.cython_blas'
     if name in sys.modules or 'scipy.linalg' in sys.modules:
         return
@@ -203,7 +203,8 @@ def load_compiled() -> None:
     Two imports numba makes for features the kernel does not use are cut short: scipy's
     (:func:`_preload_blas`) and ``coverage`` (numba imports it, if installed, to report the
     lines it compiles to a coverage measurement running in the process; with ``coverage``
-    not imported yet none is running, so numba is imported with it hidden: 0.035 s here)."""
+    not imported yet none is running, so numba is imported with it hidden: 0.04–0.07 s here,
+    ``python -X importtime``)."""
     if 'excavator_control.compiled' not in sys.modules:
         _preload_blas()
         hide = 'coverage' not in sys.modules
