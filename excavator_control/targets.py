@@ -76,7 +76,8 @@ def make_bag(preset: str, sets: dict[str, Any], out: Path, mode: str) -> Path:
             summary = run_loop(load_preset(preset, {**sets, 'loop.mode': mode}), out,
                                progress=False, print_fn=lambda *a: None)
             if summary.get('status') != 'ok':
-                raise RuntimeError(f'{preset} {sets}: the DDS run failed: {summary.get("status")}')
+                raise RuntimeError(f'{preset} {sets}: the DDS run failed: {summary.get("status")}'
+                                   f' {summary.get("error", "")} (logs: {out / "logs"})')
         # a recorder starved of CPU can lose samples: only a complete recording is used
         run = load_run(bag)
         if run.tau_alignment in ('answer', 'index') and len(run) == n_steps(run.cfg) + 1:

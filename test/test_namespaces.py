@@ -599,7 +599,7 @@ def test_against_sim_on_a_realtime_bridge_bag_overlays_the_two(
     assert m['states']['plan_start_source'] == 'trajectory'
     assert m['states']['plan_topic'] == '/controller/joint_trajectory'
     assert a['simulation']['activate'] and not a['identical']
-    assert a['states_compared'] >= 0.9 * m['n_states'] and m['n_states'] >= 1500
+    assert a['states_compared'] >= 0.9 * m['n_states']
     for j, v in a['per_joint'].items():
         assert all(x is not None and math.isfinite(x) for x in v.values()), (j, v)
     md = (rep / 'report.md').read_text()
@@ -612,6 +612,8 @@ def test_against_sim_on_a_realtime_bridge_bag_overlays_the_two(
                   for r in m['states']['gaps']['ranges']), default=0.0)
     if gap_ms > 40.0:
         pytest.skip(f'the example bridge published no state for {gap_ms:.0f} ms (the host '
-                    f'starved it): positions not compared with the simulation')
+                    f'starved it; {m["n_states"]} states analysed): positions not compared '
+                    'with the simulation')
+    assert m['n_states'] >= 1500
     for j, v in a['per_joint'].items():
         assert v['position_max_diff_rad'] < 0.2, (j, v)      # the same arm, the same plan
