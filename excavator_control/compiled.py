@@ -17,6 +17,7 @@ import threading
 import time
 
 import numba
+import numpy as np
 from numba.extending import intrinsic
 
 from . import kernel
@@ -37,6 +38,7 @@ _jit_inline = numba.njit(cache=True, error_model='numpy', inline='always')
 K = kernel.rebind(kernel.COMPILED, {}, wrap=lambda f: (
     _jit if f.__name__ == 'run_closed_loop' else _jit_inline)(f))
 _run_closed_loop = K.run_closed_loop
+_R_LEN = kernel.R_LEN
 
 
 @intrinsic
@@ -57,14 +59,19 @@ def _borrow(typingctx, arr):
 @numba.njit(cache=True, nogil=True, error_model='numpy')
 def _run_range(i0, i1, p, mn, sn, mp, sp, x0, ref, noise, noisy, h_ns, substeps, max_rate,
                a1, a2, a3, a4, k_rms, k_max, out, rec, states):
-    """Scenarios i0 .. i1 − 1, one after the other, on borrowed views of the arrays."""
+    """Scenarios i0 .. i1 − 1, one after the other, on borrowed views of the arrays. The
+    metrics accumulate in an array of this call's own and are copied to ``out[i]`` at the
+    end of the run: the rows of ``out`` of scenarios that run at the same time on other
+    threads share cache lines with it (false sharing at every step otherwise)."""
     p, mn, sn, mp, sp = _borrow(p), _borrow(mn), _borrow(sn), _borrow(mp), _borrow(sp)
-    x0, ref, noise, out, rec = _borrow(x0), _borrow(ref), _borrow(noise), _borrow(out), \
-        _borrow(rec)
+    x0, ref, noise, rec = _borrow(x0), _borrow(ref), _borrow(noise), _borrow(rec)
+    acc = np.zeros(_R_LEN)
     for i in range(i0, i1):
         states[i] = _run_closed_loop(p, mn, sn[i], mp[i], sp[i], x0[i], ref, noise[i],
                                      noisy[i] != 0, h_ns, substeps, max_rate, a1, a2, a3, a4,
-                                     k_rms, k_max, out[i], rec[i])
+                                     k_rms, k_max, acc, rec[i])
+        for j in range(_R_LEN):
+            out[i, j] = acc[j]
 
 
 @numba.njit(cache=True, parallel=True, nogil=True, error_model='numpy')
