@@ -41,9 +41,10 @@ from sections import write_section
 
 ROOT = Path(__file__).resolve().parent.parent
 MARK = 'bench_offline'
+#: the libraries a bag needs (numpy, rosbags' writer and its type store; bagio builds its
+#: store of the loop's types on that, without rosbags' whole Jazzy store)
 LIBS_IMPORT = ('import numpy; from rosbags.rosbag2 import Writer; '
-               'from rosbags.typesys import Stores, get_typestore; '
-               'get_typestore(Stores.ROS2_JAZZY)')
+               'from rosbags.typesys.store import Typestore')
 #: what ``excavator offline`` imports of ours before it runs (with the bag writer)
 STARTUP = ('import excavator_control.cli, excavator_control.offline_cli, '
            'excavator_control.offline, excavator_control.bagio')
@@ -296,8 +297,9 @@ def main(argv: list[str] | None = None) -> int:
         if warm.returncode == 0:
             break
     warm.check_returncode()
-    warm_out = warm.stdout
-    print(warm_out.strip())
+    print(warm.stdout.strip())
+    warm_out = ('compiled' if 'compiled into' in warm.stdout else 'loaded from the cache') + \
+        re.sub(r'^.* in ([0-9.]+ s);.*$', r' in \1', warm.stdout.strip())
     runs = _time_rounds({'auto': pkg_cmd, 'interpreted': pkg_cmd + ['--kernel', 'interpreted'],
                          'numpy': np_cmd}, a.repeat, env)
     (all_auto, out_auto), (all_int, out_int), (all_np, _) = (
@@ -373,7 +375,7 @@ def main(argv: list[str] | None = None) -> int:
         f'`{cmd.strip()}` — paper_smc (6 s dig + 1 s hold, 7001 states at 1 ms), '
         f'subprocess start to exit, the three commands interleaved round by round, median of '
         f'{a.repeat}; before them the package byte-compiled and the compiled kernel\'s cache '
-        f'warmed (`excavator offline --warm`: "{warm_out.strip()}").', '',
+        f'warmed (`excavator offline --warm`: {warm_out}).', '',
         '| command | median [s] | runs [s] | CPU, median [s] |', '|---|---:|---|---:|',
         f'| `excavator offline --preset paper_smc --out TMP` (plan, simulate, MCAP bag; '
         f'`--kernel auto` on the warm cache: the {k_auto} kernel) | **{t_auto:.3f}** | '
@@ -409,8 +411,8 @@ def main(argv: list[str] | None = None) -> int:
         f'`--kernel interpreted`: {t_int:.3f} s whole, {ratio_int:.1f}× '
         f'({met(t_int <= WHOLE_TARGET)} / {met(ratio_int >= SIM_TARGET)}).',
         f'Whole command against the whole numpy command: {speedup:.1f}× (target ≥ 8×: '
-        f'{met(speedup >= 8)}); a bare interpreter importing numpy, rosbags\' writer and the '
-        f'Jazzy type store takes {t_libs:.3f} s of the {t_auto:.3f} s.',
+        f'{met(speedup >= 8)}); a bare interpreter importing numpy, rosbags\' writer and its '
+        f'type store takes {t_libs:.3f} s of the {t_auto:.3f} s.',
         '', info + f'; {time.strftime("%Y-%m-%d")}.'])
     if not a.no_write:
         write_section(MARK, body, a.out)
