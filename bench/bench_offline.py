@@ -268,6 +268,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--no-write', action='store_true')
     ap.add_argument('--numpy-run', type=Path, default=None, help=argparse.SUPPRESS)
     ap.add_argument('--out', type=Path, default=ROOT / 'docs' / 'BENCHMARKS.md')
+    ap.add_argument('--baseline', type=Path, default=None, metavar='DIR',
+                    help='also time `excavator offline` of another version of the package in '
+                    'the same rounds: DIR holds its excavator_control/, excavator_plant/ and '
+                    'config/ (e.g. `git archive COMMIT excavator_control excavator_plant '
+                    'config | tar -x -C DIR`)')
+    ap.add_argument('--baseline-label', default='', help='what --baseline is (a commit)')
     a = ap.parse_args(argv)
     if a.numpy_run is not None:
         numpy_run(a.numpy_run)
@@ -300,8 +306,15 @@ def main(argv: list[str] | None = None) -> int:
     print(warm.stdout.strip())
     warm_out = ('compiled' if 'compiled into' in warm.stdout else 'loaded from the cache') + \
         re.sub(r'^.* in ([0-9.]+ s);.*$', r' in \1', warm.stdout.strip())
-    runs = _time_rounds({'auto': pkg_cmd, 'interpreted': pkg_cmd + ['--kernel', 'interpreted'],
-                         'numpy': np_cmd}, a.repeat, env)
+    cmds = {'auto': pkg_cmd, 'interpreted': pkg_cmd + ['--kernel', 'interpreted'],
+            'numpy': np_cmd}
+    if a.baseline is not None:
+        base = a.baseline.resolve()
+        subprocess.run([sys.executable, '-m', 'compileall', '-q', str(base)], check=True)
+        cmds['baseline'] = ['env', f'PYTHONPATH={base}', sys.executable, '-c',
+                            'from excavator_control.cli import console; console()',
+                            *pkg_cmd[1:]]
+    runs = _time_rounds(cmds, a.repeat, env)
     (all_auto, out_auto), (all_int, out_int), (all_np, _) = (
         runs['auto'], runs['interpreted'], runs['numpy'])
     t_auto, t_int, t_np = (statistics.median(x) for x in (all_auto, all_int, all_np))
@@ -385,6 +398,10 @@ def main(argv: list[str] | None = None) -> int:
         f'| plain numpy per step (`--numpy-run TMP`: np.array D/C/G, np.linalg.solve, RK4 on '
         f'arrays; writes an .npz, no bag) | {t_np:.3f} | {_fmt(all_np)} | '
         f'{cpu["numpy"]:.3f} |',
+        *([f'| the same command of the package at {a.baseline_label or a.baseline} (baseline, '
+           f'same rounds) | {statistics.median(runs["baseline"][0]):.3f} | '
+           f'{_fmt(runs["baseline"][0])} | {cpu["baseline"]:.3f} |']
+          if a.baseline is not None else []),
         f'| inside `excavator offline` (auto, {k_auto}): plan + simulate, as it prints it | '
         f'{s_auto:.3f} | {_fmt(sim_auto)} | |',
         f'| inside `excavator offline` (auto, {k_auto}): importing numba and loading the '
@@ -406,10 +423,13 @@ def main(argv: list[str] | None = None) -> int:
         f'{met(whole_ok)}); the simulation inside it against the plain numpy loop timed in '
         f'this run (in-process, {l_np:.3f} s): **{ratio_auto:.0f}×** (target ≥ '
         f'{SIM_TARGET:.0f}×: {met(sim_ok)}). Both: {met(whole_ok and sim_ok)}. Its CPU time '
-        f'(user + system, median) {cpu["auto"]:.3f} s: the rest of the wall time it waited '
-        f'for a core of this shared machine. With '
+        f'(user + system, median) {cpu["auto"]:.3f} s. With '
         f'`--kernel interpreted`: {t_int:.3f} s whole, {ratio_int:.1f}× '
         f'({met(t_int <= WHOLE_TARGET)} / {met(ratio_int >= SIM_TARGET)}).',
+        *([f'Against the baseline in the same rounds: kernel auto {t_auto:.3f} s vs '
+           f'{statistics.median(runs["baseline"][0]):.3f} s '
+           f'({"no slower" if t_auto <= statistics.median(runs["baseline"][0]) else "slower"}),'
+           f' interpreted {t_int:.3f} s.'] if a.baseline is not None else []),
         f'Whole command against the whole numpy command: {speedup:.1f}× (target ≥ 8×: '
         f'{met(speedup >= 8)}); a bare interpreter importing numpy, rosbags\' writer and its '
         f'type store takes {t_libs:.3f} s of the {t_auto:.3f} s.',
