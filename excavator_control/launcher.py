@@ -292,13 +292,22 @@ class ForkedProcess:
         return self.returncode   # type: ignore[return-value]
 
 
+def numba_threads_started() -> bool:
+    """True once numba's parallel workers run in this process (they register no fork
+    handler: a child forked then hung before its first line, seen in the test process after
+    a compiled batch)."""
+    par = sys.modules.get('numba.np.ufunc.parallel')
+    return bool(getattr(par, '_is_initialized', False))
+
+
 def fork_safe() -> bool:
-    """True if this process may fork nodes: no other Python thread, rclpy not initialised,
-    and ``EXCAVATOR_SPAWN`` is not ``exec``."""
+    """True if this process may fork nodes: no other Python thread, numba's workers not
+    started, rclpy not initialised, and ``EXCAVATOR_SPAWN`` is not ``exec``."""
     if os.environ.get('EXCAVATOR_SPAWN', 'fork') == 'exec' or not hasattr(os, 'fork'):
         return False
     from .cli import rclpy_initialised
-    return threading.active_count() == 1 and not rclpy_initialised()
+    return (threading.active_count() == 1 and not numba_threads_started()
+            and not rclpy_initialised())
 
 
 def fork_node(name: str, cmd: Sequence[str], env: dict[str, str], log: Path,

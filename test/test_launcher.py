@@ -245,6 +245,27 @@ def test_stop_escalates_and_the_summary_names_who_needed_it(tmp_path):
     assert 'controller did not' not in text
 
 
+def test_no_fork_once_numbas_workers_run(tmp_path):
+    """numba's parallel workers hold locks a forked node would inherit (a forked node hung
+    before its first line after a compiled batch in the same process): the launcher then
+    execs its nodes."""
+    code = ('import numba, numpy as np\n'
+            'from excavator_control import launcher\n'
+            'before = launcher.fork_safe()\n'
+            '@numba.njit(parallel=True, cache=False)\n'
+            'def f(a):\n'
+            '    for i in numba.prange(a.shape[0]):\n'
+            '        a[i] += 1.0\n'
+            'f(np.zeros(100))\n'
+            'print(before, launcher.fork_safe())\n')
+    env = {**os.environ, 'NUMBA_CACHE_DIR': str(tmp_path)}
+    env.pop('EXCAVATOR_SPAWN', None)
+    res = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
+                         timeout=120, env=env)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert res.stdout.split() == ['True', 'False']
+
+
 def test_run_realtime_reports_late_steps(cli, tmp_path):
     out = tmp_path / 'rt'
     rc, text = cli('run', '--preset', 'paper_smc', '--mode', 'realtime', '--no-record',
