@@ -8,7 +8,7 @@ STAMP := $(VENV)/.installed
 export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
 export MPLBACKEND ?= Agg
 
-.PHONY: setup pyc demo test bench clean
+.PHONY: setup pyc warm demo test bench clean
 
 $(STAMP): requirements.txt requirements-test.txt setup.py
 	$(PYTHON) -m venv $(VENV)
@@ -35,7 +35,11 @@ demo: pyc
 test: pyc
 	$(BIN)/python -m pytest -q test
 
-bench: pyc
+# compile the kernel into its disk cache (excavator offline, sweep and targets then load it)
+warm: pyc
+	$(BIN)/excavator offline --warm
+
+bench: warm
 	$(BIN)/python bench/run_all.py
 
 clean:

@@ -35,8 +35,8 @@ from typing import Any
 import numpy as np
 
 from . import interfaces as itf
-from .loop import (build_controller, build_plan, build_plant, measurement_noise, n_steps,
-                   period_ns)
+from .loop import (build_controller, build_plan, build_plant, measured, measurement_noise,
+                   n_steps, period_ns)
 from .params import RunConfig
 from .trajectory import Plan
 
@@ -90,11 +90,8 @@ def simulate(cfg: RunConfig, plan_: Plan | None = None,
     rows: list[tuple] = []
     for k in range(n):
         t_ns = plant.t_ns
-        q, qd = plant.position, plant.velocity
-        if noise is not None:   # the controller (and the recording) see the measured state
-            nq, nqd = noise[0][k], noise[1][k]
-            q = (q[0] + float(nq[0]), q[1] + float(nq[1]), q[2] + float(nq[2]))
-            qd = (qd[0] + float(nqd[0]), qd[1] + float(nqd[1]), qd[2] + float(nqd[2]))
+        # the controller (and the recording) see the measured state
+        q, qd = measured(plant.position, plant.velocity, noise, k)
         applied = plant.applied
         if activate and k == 0:
             ctrl.start(t_ns, q, qd, cfg.controller.start_blend)
