@@ -591,6 +591,54 @@ def test_a_stopped_bridge_runs_blind_and_the_loop_recovers(
     assert out['error_1_3_s_after_mrad'] < 20, out
 
 
+@pytest.mark.timeout(200)
+def test_noisy_bridge_improved_asmc_is_smooth_where_paper_smc_chatters(
+        procs, collector, tmp_path):  # noqa: F811
+    """The example bridge with noisy sensors (5e-4 rad, 5e-3 rad/s: the upper level of the
+    targets), realtime at 2 ms: paper_smc and improved_asmc, one after the other on the same
+    machine. 1–6 s after activation improved_asmc's torque varies at most 10 % as much as
+    paper_smc's on every joint (the noisy TV target) and tracks at least as well."""
+    from excavator_control import interfaces as itf
+    from excavator_control.nodes.common import decode_answer
+    from excavator_control.params import load_preset
+    from rosfixtures import write_params
+    js, ref = _record(collector)
+    commands = collector.answer_at
+    res = {}
+    for preset in ('paper_smc', 'improved_asmc'):
+        cfg = load_preset(preset, {'loop.mode': 'realtime', 'loop.period': H,
+                                   'soil.form': 'none', 'loop.duration': 30.0})
+        config, extra = write_params(tmp_path / preset, cfg, recorders=())
+        for buf in (js, ref, commands, collector.plans, collector.state_at):
+            buf.clear()
+        bridge = _bridge(procs, 'noise_q:=0.0005', 'noise_qd:=0.005', 'noise_seed:=7')
+        time.sleep(1.0)
+        planner = procs.node('planner', cfg, config, extra)
+        ctrl = procs.node('controller', cfg, config, extra)
+        t_a, start, states, _, sampler = _closed_loop(cfg, js, ref, collector)
+        procs.stop(ctrl)
+        procs.stop(planner)
+        procs.stop(bridge)
+        t_first = next(t for t, raw in commands if not itf.is_hold_output(raw))
+        taus = np.array([decode_answer(raw)[1] for t, raw in commands
+                         if t_first + 1.0 <= t <= t_first + 6.0 and not itf.is_hold_output(raw)])
+        shift = start - sampler.traj.start_ns
+        err = np.array([np.subtract(sampler.sample(t - shift)[0], states[t][0])
+                        for t in sorted(states) if t_a + NS <= t <= t_a + 6 * NS])
+        gaps = np.diff(sorted(t for t in states if t >= t_a)) / 1e6
+        res[preset] = {'tv_kNm_s': np.sum(np.abs(np.diff(taus, axis=0)), axis=0) / 5e3,
+                       'rms_mrad': 1e3 * np.sqrt(np.mean(err ** 2, axis=0)),
+                       'commands': len(taus), 'gap_max_ms': float(gaps.max()),
+                       'answer_delay_p90_ms': _answer_delay_ms(collector)}
+    print(f'\nnoisy bridge: {res}')
+    if any(r['gap_max_ms'] > STARVED_GAP_MS or r['answer_delay_p90_ms'] > LATE_PERIODS * 1e3 * H
+           for r in res.values()):
+        pytest.skip(f'the host starved the example bridge or the loop: {res}')
+    smc, imp = res['paper_smc'], res['improved_asmc']
+    assert np.all(imp['tv_kNm_s'] <= 0.1 * smc['tv_kNm_s']), res
+    assert np.all(imp['rms_mrad'] <= smc['rms_mrad'] * 1.1), res
+
+
 @pytest.mark.timeout(120)
 def test_extra_joint_reordered_names_best_effort_close_the_loop(
         procs, collector, tmp_path):  # noqa: F811

@@ -153,3 +153,27 @@ def test_the_design_follows_the_period_to_two_digits() -> None:
     assert K.estimator_pack(c, 0.00104) == K.estimator_pack(c, 0.001)
     assert K.estimator_pack(c, 0.002) != K.estimator_pack(c, 0.001)
     assert K.law_pack(c)[K.P_KF:] == (0.0,) * (K.P_LEN - K.P_KF)   # no period, no design
+
+
+@pytest.mark.parametrize('realtime', [False, True])
+def test_a_realtime_law_never_designs_at_a_step(realtime: bool) -> None:
+    """prepare(realtime=True) designs the grid of step lengths around the period; a step of
+    another length then uses the nearest design (no ~18 ms design inside a control step);
+    without it (lockstep, offline) every new design period is designed exactly."""
+    from excavator_control.control import DESIGN_GRID
+    from excavator_control.loop import build_controller
+    cfg = load_preset('improved_asmc')
+    law = build_controller(cfg.machine, cfg.soil, cfg.planner, cfg.controller).law
+    law.prepare(0.002, realtime=realtime)
+    designed = {K.design_period(0.002 * f) for f in (DESIGN_GRID if realtime else (1.0,))}
+    assert set(law._packs) == designed
+    q, qd = cfg.plant.initial_position, (0.0, 0.0, 0.0)
+    law.update(0.0, 0.0, q, qd, q, qd, qd)
+    law.update(0.00237, 0.00237, q, qd, q, qd, qd)          # design period 0.0024
+    if realtime:
+        assert set(law._packs) == designed and law.pack == law._packs[0.0025]
+        law.update(0.1, 0.09763, q, qd, q, qd, qd)           # beyond the grid: its end
+        assert law.pack == law._packs[0.016]
+    else:
+        assert set(law._packs) == designed | {0.0024}
+        assert law.pack == law._base[:K.P_KF] + K.estimator_pack(cfg.controller, 0.0024)

@@ -204,9 +204,11 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
             f'{itf.COMMANDS} before subscribing to {itf.JOINT_STATES}'))
         self.joints = v['controller'].joints
         self.core = build_controller(v['machine'], v['soil'], v['planner'], v['controller'])
-        self.core.law.prepare(v['loop'].period)   # the estimator's design, not at a step
         self.mode = v['loop'].mode
         self.lockstep = self.mode == 'lockstep'
+        # the estimator's design, not at a step (realtime: a grid of step lengths around the
+        # period, never one at a step, SlidingModeController.prepare)
+        self.core.law.prepare(v['loop'].period, realtime=not self.lockstep)
         self.period = v['loop'].period
         self._h_ns = itf.seconds_ns(self.period)
         self._end_ns = n_steps(SimpleNamespace(loop=v['loop'])) * self._h_ns   # final state
@@ -684,7 +686,9 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
         st = old.law.state
         ks = list(st.ks) if p.law == 'asmc' else list(p.ks)
         core.law.reset(ControllerState(list(st.integral), ks, list(st.estimate)))
-        core.law.prepare(self.period)             # the estimator designed before it is used
+        # the estimator designed before it is used (realtime: the grid; designs whose inputs
+        # did not change come from the cache of kernel.estimator_pack)
+        core.law.prepare(self.period, realtime=not self.lockstep)
         if old.law.params.estimator == p.estimator == 'kalman':
             core.law.xk = old.law.xk              # the state estimate goes on
         self.core = core
