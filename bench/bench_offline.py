@@ -7,18 +7,19 @@ First the package is byte-compiled (``make pyc``) and the compiled kernel's cach
 interleaved round by round, median of ``--repeat``:
 
 * ``excavator offline --preset paper_smc --out TMP`` — the paper scenario (6 s dig +
-  1 s hold, loop.duration 7 s) at 1 ms, planning, simulation *and* the MCAP bag, with the
-  default ``--kernel auto`` on the warm cache (the compiled kernel; the command says which
-  kernel ran and how long its simulation took, which is read from its output);
-* the same with ``--kernel interpreted`` (no numba imported);
+  1 s hold, loop.duration 7 s) at 1 ms, planning, simulation *and* the MCAP bag, with
+  ``--kernel compiled`` on the warm cache (the command says which kernel ran and how long
+  its simulation took, which is read from its output);
+* the same with ``--kernel interpreted`` (no numba imported), which the default ``auto``
+  runs for a run this short (``kernel_cache.AUTO_MIN_STATES``);
 * ``python bench/bench_offline.py --numpy-run TMP`` — the same loop written the
   straightforward numpy way: D, C, G as ``np.array`` 3×3 / 3 per call,
   ``np.linalg.solve``, RK4 on arrays, the quintic Hermite reference and the SMC law
   with arrays; it writes its arrays with ``np.savez`` (no bag).
 
 The plain numpy loop is also timed in-process (plan + loop, median of 3), and the
-simulation inside the whole ``auto`` command (plan + simulate, as it prints it) is compared
-with it. Targets (issue 15, must-show 3): the whole ``auto`` command no slower than
+simulation inside the whole compiled command (plan + simulate, as it prints it) is compared
+with it. Targets (issue 15, must-show 3): the whole compiled command no slower than
 1.1–1.3 s (median ≤ 1.3 s) and its simulation ≥ 20× faster than the plain numpy loop.
 Writes the section ``bench_offline`` of docs/BENCHMARKS.md.
 """
@@ -306,7 +307,8 @@ def main(argv: list[str] | None = None) -> int:
     print(warm.stdout.strip())
     warm_out = ('compiled' if 'compiled into' in warm.stdout else 'loaded from the cache') + \
         re.sub(r'^.* in ([0-9.]+ s);.*$', r' in \1', warm.stdout.strip())
-    cmds = {'auto': pkg_cmd, 'interpreted': pkg_cmd + ['--kernel', 'interpreted'],
+    cmds = {'auto': pkg_cmd + ['--kernel', 'compiled'],
+            'interpreted': pkg_cmd + ['--kernel', 'interpreted'],
             'numpy': np_cmd}
     if a.baseline is not None:
         base = a.baseline.resolve()
@@ -322,7 +324,7 @@ def main(argv: list[str] | None = None) -> int:
     k_auto, sim_auto, load_auto = _simulated(out_auto)
     k_int, sim_int, _ = _simulated(out_int)
     s_auto, s_int, ld_auto = (statistics.median(x) for x in (sim_auto, sim_int, load_auto))
-    print(f'excavator offline, kernel auto ({k_auto}): median {t_auto:.3f} s '
+    print(f'excavator offline, --kernel compiled ({k_auto}): median {t_auto:.3f} s '
           f'[{_fmt(all_auto)}]; simulation inside {s_auto:.3f} s, kernel load {ld_auto:.3f} s')
     print(f'excavator offline, kernel interpreted: median {t_int:.3f} s [{_fmt(all_int)}]; '
           f'simulation inside {s_int:.3f} s')
@@ -378,7 +380,7 @@ def main(argv: list[str] | None = None) -> int:
 
     def met(ok: bool) -> str:
         return 'met' if ok else 'not met'
-    print(f'whole command, kernel auto: {t_auto:.3f} s (target <= {WHOLE_TARGET} s: '
+    print(f'whole command, --kernel compiled: {t_auto:.3f} s (target <= {WHOLE_TARGET} s: '
           f'{met(whole_ok)}); its simulation {ratio_auto:.0f}x the plain numpy loop (target '
           f'>= {SIM_TARGET:.0f}x: {met(sim_ok)}); interpreted: {t_int:.3f} s, {ratio_int:.1f}x')
     cmd = 'python bench/bench_offline.py' + ''.join(
@@ -391,7 +393,7 @@ def main(argv: list[str] | None = None) -> int:
         f'warmed (`excavator offline --warm`: {warm_out}).', '',
         '| command | median [s] | runs [s] | CPU, median [s] |', '|---|---:|---|---:|',
         f'| `excavator offline --preset paper_smc --out TMP` (plan, simulate, MCAP bag; '
-        f'`--kernel auto` on the warm cache: the {k_auto} kernel) | **{t_auto:.3f}** | '
+        f'`--kernel compiled` on the warm cache: the {k_auto} kernel) | **{t_auto:.3f}** | '
         f'{_fmt(all_auto)} | {cpu["auto"]:.3f} |',
         f'| the same with `--kernel interpreted` (no numba imported) | {t_int:.3f} | '
         f'{_fmt(all_int)} | {cpu["interpreted"]:.3f} |',
@@ -402,9 +404,9 @@ def main(argv: list[str] | None = None) -> int:
            f'same rounds) | {statistics.median(runs["baseline"][0]):.3f} | '
            f'{_fmt(runs["baseline"][0])} | {cpu["baseline"]:.3f} |']
           if a.baseline is not None else []),
-        f'| inside `excavator offline` (auto, {k_auto}): plan + simulate, as it prints it | '
+        f'| inside `excavator offline` ({k_auto}): plan + simulate, as it prints it | '
         f'{s_auto:.3f} | {_fmt(sim_auto)} | |',
-        f'| inside `excavator offline` (auto, {k_auto}): importing numba and loading the '
+        f'| inside `excavator offline` ({k_auto}): importing numba and loading the '
         f'kernel\'s machine code from the cache | {ld_auto:.3f} | {_fmt(load_auto)} | |',
         f'| inside `excavator offline --kernel interpreted`: plan + simulate | {s_int:.3f} | '
         f'{_fmt(sim_int)} | |',
@@ -418,15 +420,16 @@ def main(argv: list[str] | None = None) -> int:
         f'| floor: writing this run\'s bag in-process (`offline.write_bag`, median of 3) | '
         f'{t_bag:.3f} | | |',
         '', f'Both compute the same run: max |θ_numpy − θ_package| = {agree:.2g} rad.', '',
-        f'Must-show 3 of issue 15: the whole command with `--kernel auto` on a warm cache '
+        f'Must-show 3 of issue 15: the whole command with `--kernel compiled` on a warm cache '
         f'**{t_auto:.3f} s** (target: no slower than 1.1–1.3 s, median ≤ {WHOLE_TARGET} s: '
         f'{met(whole_ok)}); the simulation inside it against the plain numpy loop timed in '
         f'this run (in-process, {l_np:.3f} s): **{ratio_auto:.0f}×** (target ≥ '
         f'{SIM_TARGET:.0f}×: {met(sim_ok)}). Both: {met(whole_ok and sim_ok)}. Its CPU time '
         f'(user + system, median) {cpu["auto"]:.3f} s. With '
-        f'`--kernel interpreted`: {t_int:.3f} s whole, {ratio_int:.1f}× '
+        f'`--kernel interpreted` (what `auto` runs for these 7001 states): {t_int:.3f} s '
+        f'whole, {ratio_int:.1f}× '
         f'({met(t_int <= WHOLE_TARGET)} / {met(ratio_int >= SIM_TARGET)}).',
-        *([f'Against the baseline in the same rounds: kernel auto {t_auto:.3f} s vs '
+        *([f'Against the baseline in the same rounds: compiled {t_auto:.3f} s vs '
            f'{statistics.median(runs["baseline"][0]):.3f} s '
            f'({"no slower" if t_auto <= statistics.median(runs["baseline"][0]) else "slower"}),'
            f' interpreted {t_int:.3f} s.'] if a.baseline is not None else []),

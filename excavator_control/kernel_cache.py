@@ -10,6 +10,12 @@ from importlib import metadata
 from pathlib import Path
 
 _HERE = Path(__file__).resolve().parent
+#: ``auto`` runs the compiled kernel from this many states on: importing numba and loading the
+#: machine code costs a fresh process 0.66–0.94 s, the interpreted loop ~0.1 ms a state more
+#: than the compiled one (bench/bench_offline.py, 2026-12-17: the 7001-state paper run whole
+#: 1.84 s compiled, 1.50 s interpreted); a margin above that break-even of ~9000
+AUTO_MIN_STATES = 20_000
+
 #: the sources the machine code is compiled from
 SOURCES = (_HERE / 'kernel.py', _HERE / 'compiled.py')
 

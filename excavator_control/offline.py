@@ -18,7 +18,8 @@ comes), and the configuration as the controller and the plant publish it
 Two kernels run the loop, bit for bit the same run (tests): :func:`simulate` evaluates the
 kernel's functions interpreted (no numba imported), ``batch.simulate_log`` runs them
 compiled. :func:`resolve_kernel` chooses (``auto``: compiled only when its machine code is
-already in the cache, :func:`compiled_kernel_cached`, so that a single run never compiles);
+already in the cache, :func:`compiled_kernel_cached`, so that a single run never compiles,
+and the run is long enough to repay loading it, :data:`AUTO_MIN_STATES`);
 :func:`run` runs the chosen one.
 """
 from __future__ import annotations
@@ -35,6 +36,7 @@ from typing import Any
 import numpy as np
 
 from . import interfaces as itf
+from .kernel_cache import AUTO_MIN_STATES
 from .loop import (build_controller, build_plan, build_plant, measured, measurement_noise,
                    n_steps, period_ns)
 from .params import RunConfig
@@ -151,13 +153,15 @@ def compiled_kernel_cached(cache: Path | None = None) -> bool:
     return False
 
 
-def resolve_kernel(kernel: str = 'auto') -> str:
+def resolve_kernel(kernel: str = 'auto', states: int | None = None) -> str:
     """``compiled`` or ``interpreted``: ``kernel`` itself, or for ``auto`` the compiled
-    kernel if :func:`compiled_kernel_cached`, else the interpreted one."""
+    kernel if :func:`compiled_kernel_cached` and the run has at least
+    :data:`AUTO_MIN_STATES` ``states`` (None: any length), else the interpreted one."""
     if kernel not in KERNELS:
         raise ValueError(f'kernel must be one of {list(KERNELS)}, got {kernel!r}')
     if kernel == 'auto':
-        return 'compiled' if compiled_kernel_cached() else 'interpreted'
+        long = states is None or states >= AUTO_MIN_STATES
+        return 'compiled' if long and compiled_kernel_cached() else 'interpreted'
     return kernel
 
 
@@ -219,7 +223,7 @@ def run(cfg: RunConfig, plan_: Plan | None = None,
         kernel: str = 'interpreted') -> tuple[RunLog, Plan]:
     """The run of ``cfg`` on ``kernel`` (``compiled``/``interpreted``, or ``auto``:
     :func:`resolve_kernel`): :func:`simulate` or ``batch.simulate_log``, the same run."""
-    if resolve_kernel(kernel) == 'compiled':
+    if resolve_kernel(kernel, n_steps(cfg) + 1) == 'compiled':
         from .batch import simulate_log
         return simulate_log(cfg, plan_)
     return simulate(cfg, plan_)

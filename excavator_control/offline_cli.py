@@ -6,6 +6,7 @@ import sys
 import time
 from pathlib import Path
 
+from .kernel_cache import AUTO_MIN_STATES
 from .params import load_preset, parse_set
 
 
@@ -27,7 +28,8 @@ def add_offline_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument('--kernel', choices=KERNELS, default='auto',
                    help='the loop on the compiled kernel (numba) or interpreted, the same run '
                    'bit for bit; auto (default): compiled if its machine code is in the cache '
-                   '(a single run never compiles), else interpreted')
+                   f'(a single run never compiles) and the run has at least {AUTO_MIN_STATES} '
+                   'states (it then repays loading numba), else interpreted')
     p.add_argument('--warm', action='store_true',
                    help='only compile (or load) the compiled kernel into its cache, so that '
                    'later runs with --kernel auto use it; no run')
@@ -38,7 +40,7 @@ def run_offline(args: argparse.Namespace) -> int:
     if args.warm:
         return warm()
     cfg = load_preset(args.preset, parse_set(args.set))
-    kernel = offline.resolve_kernel(args.kernel)
+    kernel = offline.resolve_kernel(args.kernel, offline.n_steps(cfg) + 1)
     out = bag = None
     if not args.no_bag:
         out = args.out or Path('runs') / f'offline-{cfg.preset}'

@@ -94,7 +94,8 @@ def test_auto_on_a_warm_cache_loads_the_compiled_kernel_and_compiles_nothing(
     env = dict(_env(warm_cache), NUMBA_DEBUG_CACHE='1')
     code = ('import sys\n'
             'from excavator_control.cli import main\n'
-            'rc = main(["offline", "--no-bag", "--set", "loop.duration=0.5"])\n'
+            'rc = main(["offline", "--no-bag", "--set", "loop.duration=0.5", "--set",\n'
+            '           "loop.period=0.00002"])\n'                # 25 001 states: long enough
             'import numba.np.arraymath as am\n'
             'print("blas", am._HAVE_BLAS, "scipy.linalg" in sys.modules, "rc", rc)\n')
     run = subprocess.run([sys.executable, '-c', code], env=env, cwd=tmp_path,
