@@ -271,7 +271,7 @@ def test_example_bridge_simulates_the_configured_machine():
     imported = {a.name.split('.')[0] for n in ast.walk(tree) if isinstance(n, ast.Import)
                 for a in n.names}
     imported |= {n.module.split('.')[0] for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)}
-    assert imported == {'math', 'sys', 'time', 'rclpy', 'sensor_msgs', 'std_msgs'}
+    assert imported == {'math', 'random', 'sys', 'time', 'rclpy', 'sensor_msgs', 'std_msgs'}
     mb = _load_example()
     p = MachineParams()
     (mbo, ibo, boom), (mst, ist, stick), (mbu, ibu, bucket) = mb.BODIES
