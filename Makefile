@@ -35,9 +35,11 @@ demo: pyc
 test: pyc
 	$(BIN)/python -m pytest -q test
 
-# compile the kernel into its disk cache (excavator offline, sweep and targets then load it)
+# compile the kernel into its disk cache: the single run (excavator offline --warm) and the
+# parallel batch (excavator sweep) then load it instead of compiling
 warm: pyc
 	$(BIN)/excavator offline --warm
+	$(BIN)/python -c "from excavator_control import compiled; compiled.warm()"
 
 bench: warm
 	$(BIN)/python bench/run_all.py
