@@ -116,6 +116,16 @@ class _NoGlobals(pickle.Unpickler):
         raise pickle.UnpicklingError(f'{module}.{name}')
 
 
+def compiled_cache_subdir(cache: Path | None = None) -> Path:
+    """The directory numba caches this package's compiled functions in, under
+    ``kernel_cache.kernel_cache_dir()`` (or ``cache``): named after the package's directory
+    and the hash of its absolute path (one cache may serve several checkouts)."""
+    from .kernel_cache import kernel_cache_dir
+    pkg = os.path.dirname(os.path.abspath(__file__))      # what numba hashes (abspath)
+    sub = f'{os.path.basename(pkg)}_{hashlib.sha1(pkg.encode()).hexdigest()}'
+    return (kernel_cache_dir() if cache is None else Path(cache)) / sub
+
+
 def compiled_kernel_cached(cache: Path | None = None) -> bool:
     """True if the machine code of the compiled single run (``compiled.run_batch_serial``)
     is in the cache of this very kernel (``kernel_cache.kernel_cache_dir()`` or ``cache``),
@@ -127,11 +137,8 @@ def compiled_kernel_cached(cache: Path | None = None) -> bool:
     another CPU model loads nothing, and numba compiles)."""
     from importlib import metadata
 
-    from .kernel_cache import kernel_cache_dir
-    pkg = os.path.dirname(os.path.abspath(__file__))      # what numba hashes (abspath)
-    src = os.path.join(pkg, 'compiled.py')
-    sub = f'{os.path.basename(pkg)}_{hashlib.sha1(pkg.encode()).hexdigest()}'
-    where = (kernel_cache_dir() if cache is None else Path(cache)) / sub
+    where = compiled_cache_subdir(cache)
+    src = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'compiled.py')
     tag = f'py{sys.version_info[0]}{sys.version_info[1]}{getattr(sys, "abiflags", "")}'
     try:
         stamp = hashlib.sha256(Path(src).read_bytes()).digest()

@@ -127,7 +127,7 @@ def test_a_stale_or_foreign_index_is_not_taken_for_a_warm_cache(warm_cache: Path
     data file."""
     src = _kernel_dir(warm_cache)
     assert offline.compiled_kernel_cached(src)
-    sub = next(p for p in src.iterdir() if p.is_dir())
+    sub = offline.compiled_cache_subdir(src)    # (a cache shared by checkouts has several)
     nbi = next(sub.glob(f'compiled.{offline.SINGLE_RUN_FUNCTION}-*.nbi'))
 
     def variant(name: str, edit) -> Path:
