@@ -46,6 +46,10 @@ RMS_SLACK = 0.003
 #: HOLDs one stop or pause of the machine causes at most (the silence, and the burst of
 #: states after it); more were the host's gaps beyond the controller's 20 ms watchdog floor
 HOLDS_OF_A_STOP = 3
+#: the loop tracks again 1–3 s after a stop or pause: the largest error then [mrad] (measured
+#: 0.6–1.8 mrad, once 26 mrad on a loaded host; a loop that does not recover is off by
+#: hundreds)
+RECOVERED_MRAD = 50.0
 
 
 def _load_example():
@@ -536,7 +540,7 @@ def test_example_bridge_pause_holds_and_resumes(pause, procs, collector, tmp_pat
     2 s into the dig (it goes on applying commands). The controller holds (HOLD 'pose' on the
     nominal model's prediction), the arm stays near where it was, no joint rate beyond the
     plan's by more than 1 rad/s, and 1–3 s after the states come back it tracks the plan
-    again."""
+    again (:data:`RECOVERED_MRAD`)."""
     from rosfixtures import write_params
     cfg = _cfg()
     config, extra = write_params(tmp_path, cfg, recorders=())
@@ -557,7 +561,7 @@ def test_example_bridge_pause_holds_and_resumes(pause, procs, collector, tmp_pat
     assert out['holds'] >= 1, out
     assert out['rate_excess_max'] <= 1.0, out
     assert out['moved_mrad'] < 100, out    # held: the plan moves up to 0.3 rad/s meanwhile
-    assert out['error_1_3_s_after_mrad'] < 20, out
+    assert out['error_1_3_s_after_mrad'] < RECOVERED_MRAD, out
 
 
 @pytest.mark.timeout(150)
@@ -593,7 +597,7 @@ def test_a_stopped_bridge_runs_blind_and_the_loop_recovers(
     # (a controller the host did not run through a short stop sees no silence: it takes the
     # states queued meanwhile first; 0.2 s is ten times its 20 ms watchdog floor)
     assert out['holds'] >= 1 or stall < 0.2, out
-    assert out['error_1_3_s_after_mrad'] < 20, out
+    assert out['error_1_3_s_after_mrad'] < RECOVERED_MRAD, out
 
 
 @pytest.mark.timeout(200)
