@@ -79,6 +79,7 @@ class SlidingModeController:
         self.pack = self._base = tuple(pk)
         self._packs: dict[float, tuple] = {}
         self._fixed = False                     # prepare(realtime=True): no design at a step
+        self._near: dict[float, tuple] = {}     # realtime: a design period -> nearest design
         self._kalman = params.estimator == 'kalman'
         self._m = nominal.model.m
         self._s = soil.s if soil is not None else K.NO_SOIL
@@ -97,13 +98,18 @@ class SlidingModeController:
             for f in DESIGN_GRID if realtime else (1.0,):
                 self._pack_for(period * f)
         self._fixed = realtime
+        self._near.clear()
 
     def _pack_for(self, dt: float) -> tuple:
         h = K.design_period(dt)
         pk = self._packs.get(h)
         if pk is None:
             if self._fixed and self._packs:
-                return self._packs[min(self._packs, key=lambda x: abs(math.log(x / h)))]
+                pk = self._near.get(h)
+                if pk is None:      # looked up once per design period, then a dict hit
+                    pk = self._near[h] = self._packs[
+                        min(self._packs, key=lambda x: abs(math.log(x / h)))]
+                return pk
             pk = self._base[:K.P_KF] + K.estimator_pack(self.params, dt)
             self._packs[h] = pk
         return pk
