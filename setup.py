@@ -7,8 +7,9 @@ package_name = 'excavator_control'
 setup(
     name=package_name,
     version='0.1.0',
-    packages=['excavator_control', 'excavator_control.analysis', 'excavator_control.nodes',
-              'excavator_plant'],
+    packages=['excavator_control', 'excavator_control.core', 'excavator_control.messages',
+              'excavator_control.sim', 'excavator_control.analysis', 'excavator_control.nodes',
+              'excavator_control.tools', 'excavator_plant'],
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),
@@ -26,7 +27,7 @@ setup(
     tests_require=['pytest'],
     entry_points={
         'console_scripts': [
-            'excavator = excavator_control.cli:console',
+            'excavator = excavator_control.tools.cli:console',
             'planner = excavator_control.nodes.planner:main',
             'controller = excavator_control.nodes.controller:main',
             'plant = excavator_plant.node:main',

@@ -41,8 +41,8 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
 
     from excavator_control.analysis import load_run, metrics, report
-    from excavator_control.offline import simulate, write_bag
-    from excavator_control.params import load_preset
+    from excavator_control.sim.offline import simulate, write_bag
+    from excavator_control.core.params import load_preset
 
     cfg = load_preset('paper_smc', {'loop.duration': args.duration})
     with tempfile.TemporaryDirectory() as tmp:

@@ -1,4 +1,4 @@
-"""Speed of the compiled batch (excavator_control.batch) beside the interpreted single run.
+"""Speed of the compiled batch (excavator_control.sim.batch) beside the interpreted single run.
 
     .venv/bin/python bench/bench_batch.py [--n 1000] [--duration 6] [--repeat 3] [--quick]
                                           [--no-write]
@@ -32,14 +32,15 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 from sections import write_section  # noqa: E402
 
-from excavator_control import batch, sweep  # noqa: E402
-from excavator_control.offline import simulate  # noqa: E402
-from excavator_control.params import load_preset  # noqa: E402
+from excavator_control.sim import batch  # noqa: E402
+from excavator_control.tools import sweep  # noqa: E402
+from excavator_control.sim.offline import simulate  # noqa: E402
+from excavator_control.core.params import load_preset  # noqa: E402
 
 MARK = 'bench_batch'
 TARGET = 1.5e6
-WARM = ('import time; t0 = time.perf_counter(); from excavator_control import compiled; '
-        't1 = time.perf_counter(); compiled.warm(); '
+WARM = ("import time; t0 = time.perf_counter(); from excavator_control.sim import batch; "
+        't1 = time.perf_counter(); batch.warm(); '
         'print(t1 - t0, time.perf_counter() - t1)')
 
 
@@ -76,10 +77,10 @@ def compile_times() -> dict:
 def time_batch(preset: str, scs: list, duration: float, threads: int, repeat: int = 1) -> dict:
     """The batch ``repeat`` times: the fastest run's time and rate, every rate, and the CPU
     time of the process per scenario-step (all threads; of the fastest run)."""
-    from excavator_control import compiled
+    from excavator_control.sim import compiled
     cfg = load_preset(preset, {'loop.duration': duration})
     compiled.set_threads(threads)
-    compiled.warm()
+    batch.warm()
     batch.simulate_batch(cfg, scs[:2])          # plan and reference table cached
     runs = []
     for _ in range(repeat):

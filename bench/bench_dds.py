@@ -119,8 +119,8 @@ def round_trip(env: dict[str, str]) -> dict:
 
 # -- 2.-4. loops ---------------------------------------------------------------------------------
 def loop_run(preset: str, overrides: dict, record: bool, rt_priority: int = 0) -> dict:
-    from excavator_control.launcher import run_loop
-    from excavator_control.params import load_preset
+    from excavator_control.tools.launcher import run_loop
+    from excavator_control.core.params import load_preset
     cfg = load_preset(preset, overrides)
     with tempfile.TemporaryDirectory(prefix='bench_dds_') as tmp:
         s = run_loop(cfg, Path(tmp) / 'run', record=record, progress=False,
@@ -136,7 +136,7 @@ def whole_run(env: dict[str, str], record: bool = True) -> tuple[float, dict[str
     imports, forks, building the nodes, exit)."""
     with tempfile.TemporaryDirectory(prefix='bench_dds_') as tmp:
         t0 = time.perf_counter()
-        r = subprocess.run([sys.executable, '-m', 'excavator_control.cli', 'run', '--preset',
+        r = subprocess.run([sys.executable, '-m', 'excavator_control.tools.cli', 'run', '--preset',
                             'paper_smc', '--set', 'loop.duration=6.0', '--no-progress',
                             '--out', str(Path(tmp) / 'run')] + ([] if record else
                                                                 ['--no-record']),
@@ -202,7 +202,8 @@ def main(argv: list[str]) -> int:
     args = ap.parse_args(argv)
     if args.pingpong:
         return pingpong(args.pingpong[0], int(args.pingpong[1]))
-    from excavator_control.launcher import recorder_available, ros_env
+    from excavator_control.nodes.rosenv import ros_env
+    from excavator_control.tools.launcher import recorder_available
     env = ros_env()                      # LOCALHOST, own ROS_DOMAIN_ID, discovery profile
     os.environ.update({k: env[k] for k in ('ROS_AUTOMATIC_DISCOVERY_RANGE', 'ROS_DOMAIN_ID')})
     if 'FASTRTPS_DEFAULT_PROFILES_FILE' in env:

@@ -47,8 +47,8 @@ MARK = 'bench_offline'
 LIBS_IMPORT = ('import numpy; from rosbags.rosbag2 import Writer; '
                'from rosbags.typesys.store import Typestore')
 #: what ``excavator offline`` imports of ours before it runs (with the bag writer)
-STARTUP = ('import excavator_control.cli, excavator_control.offline_cli, '
-           'excavator_control.offline, excavator_control.bagio')
+STARTUP = ('import excavator_control.tools.cli, excavator_control.tools.offline_cli, '
+           'excavator_control.sim.offline, excavator_control.messages.bagio')
 #: issue 15, must-show 3: the whole command no slower than 1.1-1.3 s, its simulation >= 20x
 #: faster than the plain numpy loop
 WHOLE_TARGET = 1.3
@@ -59,8 +59,8 @@ SIM_TARGET = 20.0
 def numpy_run(out: Path, preset: str = 'paper_smc') -> None:
     """The offline loop of ``preset`` with numpy arrays at every step (paper soil form)."""
     sys.path.insert(0, str(ROOT))
-    from excavator_control.loop import build_plan
-    from excavator_control.params import load_preset
+    from excavator_control.core.controller import build_plan
+    from excavator_control.core.params import load_preset
     cfg = load_preset(preset)
     plan = build_plan(cfg)
     m, c, soil, task, pp = cfg.machine, cfg.controller, cfg.soil, cfg.planner, cfg.plant
@@ -290,7 +290,7 @@ def main(argv: list[str] | None = None) -> int:
     except OSError:
         load = '?'
     sys.path.insert(0, str(ROOT))
-    from excavator_control.sweep import _cpu_model
+    from excavator_control.tools.sweep import _cpu_model
     info = (f'{os.cpu_count()} CPUs ({_cpu_model()}), Python {platform.python_version()}, '
             f'numpy {np.__version__}; load average at start {load}')
     print(info)
@@ -314,7 +314,7 @@ def main(argv: list[str] | None = None) -> int:
         base = a.baseline.resolve()
         subprocess.run([sys.executable, '-m', 'compileall', '-q', str(base)], check=True)
         cmds['baseline'] = ['env', f'PYTHONPATH={base}', sys.executable, '-c',
-                            'from excavator_control.cli import console; console()',
+                            'from excavator_control.tools.cli import console; console()',
                             *pkg_cmd[1:]]
     runs = _time_rounds(cmds, a.repeat, env)
     (all_auto, out_auto), (all_int, out_int), (all_np, _) = (
@@ -331,8 +331,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f'plain numpy per step (whole command): median {t_np:.3f} s [{_fmt(all_np)}]')
     print('CPU seconds, median: ' + ', '.join(f'{k} {v:.3f}' for k, v in cpu.items()))
     # the two implementations compute the same run
-    from excavator_control import offline
-    from excavator_control.params import load_preset
+    from excavator_control.sim import offline
+    from excavator_control.core.params import load_preset
     with tempfile.TemporaryDirectory() as tmp:
         numpy_run(Path(tmp))
         q_np = np.load(Path(tmp) / 'numpy_run.npz')['q']
@@ -344,7 +344,7 @@ def main(argv: list[str] | None = None) -> int:
     t_imp, _ = _time([sys.executable, '-c', STARTUP], a.repeat, env)
     t_nobag, _ = _time(pkg_cmd[:-2] + ['--no-bag'], a.repeat, env)
     offline.load_compiled()
-    from excavator_control.batch import simulate_log
+    from excavator_control.sim.offline import simulate_log
     loop_int, loop_c, loop_np = [], [], []
     for _ in range(3):
         t0 = time.perf_counter()
@@ -412,7 +412,8 @@ def main(argv: list[str] | None = None) -> int:
         f'{_fmt(sim_int)} | |',
         f'| `python -c "{STARTUP}"` (start-up alone) | {t_imp:.3f} | | |',
         f'| `excavator offline --preset paper_smc --no-bag` (auto) | {t_nobag:.3f} | | |',
-        f'| in-process plan + simulate, median of 3: interpreted / compiled (`batch.simulate_log`'
+        f'| in-process plan + simulate, median of 3: interpreted / compiled '
+        f'(`offline.simulate_log`'
         f', the same run bit for bit: {same_c}) / plain numpy | {l_int:.3f} / {l_c:.3f} / '
         f'{l_np:.3f} | | |',
         f'| floor: `python -c "{LIBS_IMPORT}"` (the libraries a bag needs, nothing of ours) | '

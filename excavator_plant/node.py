@@ -1,6 +1,6 @@
 """Plant node: the simulated excavator (PlantCore) on joint_states, plant/soil_force, clock.
 
-Topic names are relative (:mod:`excavator_control.interfaces`): in a namespace
+Topic names are relative (:mod:`excavator_control.core.interfaces`): in a namespace
 (``--ros-args -r __ns:=/excavator1``) the loop moves with it, ``clock`` too, so two
 lockstep loops on one domain do not share a clock. A node on sim time in that namespace
 remaps rclpy's own ``/clock`` subscription onto it (``-r /clock:=clock``; the launcher
@@ -8,7 +8,7 @@ does).
 
 Parameters: ``machine.*``, ``soil.*``, ``loop.*``, the task as ``planner.*`` (the
 soil force acts along the task line) and
-:class:`~excavator_control.params.PlantParams` without prefix; plus ``sync.wait_for``
+:class:`~excavator_control.core.params.PlantParams` without prefix; plus ``sync.wait_for``
 (nodes that must be subscribed to joint_states before state 0; default
 ``[controller]``; the launcher adds ``recorder``), ``sync.settle``,
 ``sync.republish``, ``sync.recorder_lag`` and ``clock_period``.
@@ -24,7 +24,7 @@ Published per state k (t_k = k·period, integer ns; stamp = plant time):
 * plant/soil_force  Vector3Stamped x = F, y = Ft, z = Fn [N] at t_k.
 
 Latched (reliable + transient_local, depth 1): ``plant/config`` std_msgs/String, the plant
-section as a parameter file (:func:`excavator_control.config_topics.plant_yaml`: the plant
+section as a parameter file (:func:`excavator_control.messages.config_topics.plant_yaml`: the plant
 truth the analysis needs for E), at start and after every accepted parameter change.
 
 Start-up (both modes; start order does not matter). A reliable *volatile* reader only
@@ -53,7 +53,7 @@ see docs/FAULTS.md).
 
 ``lockstep``: the plant owns time. It publishes state k and waits. The first
 *valid* command (3 finite values, in the order of ``joints``) that is the controller's
-answer to state k (``layout.dim[0].label`` = :func:`excavator_control.interfaces.answer_label`
+answer to state k (``layout.dim[0].label`` = :func:`excavator_control.core.interfaces.answer_label`
 of t_k) arriving while state k is outstanding answers it; any other command is rejected
 and counted (``foreign``: no answer label, e.g. another program's; ``stale``: the answer to
 another state), so a command from elsewhere on the graph cannot move the plant's time.
@@ -64,7 +64,7 @@ end) are ignored and counted. The controller's *HOLD output* (``layout.dim[0].la
 (``hold_commands``); in realtime it is applied like any command. States k = 0..N
 (N = loop.duration / loop.period) are published, the
 plant steps N times and exits 0 once state N is answered — the same core calls
-in the same order as :func:`excavator_control.offline.simulate`, so the states
+in the same order as :func:`excavator_control.sim.offline.simulate`, so the states
 are bit-identical to the offline run.
 
 ``lockstep`` and recorders: a node of ``sync.wait_for`` that publishes its progress on
@@ -104,19 +104,18 @@ import sys
 import time
 from types import SimpleNamespace
 
-from excavator_control import interfaces as itf
-from excavator_control.loop import (build_plant, measured, measurement_noise, n_steps,
-                                    period_ns)
+from excavator_control.core import interfaces as itf
+from excavator_control.core.controller import n_steps, period_ns
 from excavator_control.nodes.common import (CLOCK_QOS, INPUT_QOS, LATCHED_QOS, PROGRESS_QOS,
                                             RECORDER_LAG_MAX, STREAM_QOS, CdrError, Counter,
                                             SIGNAL_LATENCY_S, Diagnostics, IntervalStats,
                                             LoopNode, decode_answer, make_encoder,
                                             run_node)
-from excavator_control.nodes.controller import is_hold_output
-from excavator_control.params import ParameterError
-from excavator_control.ros_params import RosParams, declare_extra, warn_unknown_overrides
+from excavator_control.core.interfaces import is_hold_output
+from excavator_control.core.params import ParameterError
+from excavator_control.nodes.ros_params import RosParams, declare_extra, warn_unknown_overrides
 
-from .plant import PlantDiverged
+from excavator_plant.plant import PlantDiverged, build_plant, measured, measurement_noise
 
 NS = itf.NS_PER_S
 #: default ``clock_period``: /clock at 100 Hz of plant time (gazebo_ros publishes /clock at
@@ -191,7 +190,7 @@ class PlantNode(LoopNode):
         self.n = n_steps(cfg)
         self.period = self.h_ns / NS
         self.core = build_plant(v['machine'], v['soil'], v['planner'], v['plant'])
-        # plant.noise_*: what states 0..N measure, as excavator_control.offline adds it
+        # plant.noise_*: what states 0..N measure, as excavator_control.sim.offline adds it
         self._noise = measurement_noise(v['plant'], self.n + 1)
         self.joints = v['plant'].joints
         if not self.lockstep:
@@ -472,7 +471,7 @@ class PlantNode(LoopNode):
     def _publish_config(self, plant) -> None:
         """plant/config: the plant section as a parameter file."""
         from std_msgs.msg import String
-        from excavator_control.config_topics import plant_yaml
+        from excavator_control.messages.config_topics import plant_yaml
         self.config_pub.publish(String(data=plant_yaml(plant)))
 
     # -- start-up sync, watchdog, diagnostics -------------------------------------------------

@@ -4,7 +4,7 @@ The dynamics are a plain function ``f(t, x, u, params)`` (python-control style)
 with x = (θ2, θ3, θ4, θ̇2, θ̇3, θ̇4) and u = τ; :class:`PlantCore` holds the
 state and integrates over one control period with the torque held constant
 (zero-order hold) in ``substeps`` classic RK4 steps. The soil force is
-evaluated at each RK4 stage time. The expressions are in :mod:`excavator_control.kernel`
+evaluated at each RK4 stage time. The expressions are in :mod:`excavator_control.core.kernel`
 (one source with the controller and the compiled batch). No rclpy, no clock: time is the
 state's.
 """
@@ -14,10 +14,12 @@ import math
 from dataclasses import dataclass, field
 from typing import Sequence
 
-from excavator_control import kernel as K
-from excavator_control.interfaces import ns_seconds
-from excavator_control.model import ExcavatorModel
-from excavator_control.soil import SoilLoad
+from excavator_control.core import kernel as K
+from excavator_control.core.controller import soil_load
+from excavator_control.core.interfaces import ns_seconds
+from excavator_control.core.model import ExcavatorModel
+from excavator_control.core.params import MachineParams, PlantParams, SoilParams, TaskParams
+from excavator_control.core.soil import SoilLoad
 
 
 class PlantDiverged(RuntimeError):
@@ -49,7 +51,7 @@ _RK4: dict = {}
 def rk4_step(f, t: float, x: Sequence[float], u: Sequence[float], h: float,
              params) -> tuple[float, ...]:
     """One classic Runge-Kutta step of ẋ = f(t, x, u, params), size h, u held: the kernel's
-    step (:func:`excavator_control.kernel.rk4_step`) with ``f`` for its dynamics."""
+    step (:func:`excavator_control.core.kernel.rk4_step`) with ``f`` for its dynamics."""
     step = _RK4.get(f)
     if step is None:
         step = _RK4[f] = K.rebind(('rk4_step',), {'dynamics': f}).rk4_step
@@ -103,3 +105,44 @@ class PlantCore:
         self.x = x
         self.t_ns += period_ns
         self.applied = u
+
+
+def build_plant(machine: MachineParams, soil: SoilParams, task: TaskParams,
+                params: PlantParams) -> PlantCore:
+    """The simulated excavator of a run (the true machine: machine × plant scales)."""
+    true = plant_machine(machine, params)
+    pm = PlantModel(ExcavatorModel(true), soil_load(true, soil, task, params.soil_scale))
+    return PlantCore(pm, params.initial_position, params.initial_velocity, params.substeps,
+                     params.max_rate)
+
+
+def plant_machine(machine: MachineParams, params: PlantParams) -> MachineParams:
+    """The true machine of the plant: masses and inertias scaled by the plant's factors."""
+    ms, js = params.mass_scale, params.inertia_scale
+    if ms == (1.0, 1.0, 1.0) and js == (1.0, 1.0, 1.0):
+        return machine
+    return machine.replace(m_boom=machine.m_boom * ms[0], m_stick=machine.m_stick * ms[1],
+                           m_bucket=machine.m_bucket * ms[2], i_boom=machine.i_boom * js[0],
+                           i_stick=machine.i_stick * js[1], i_bucket=machine.i_bucket * js[2])
+
+
+def measurement_noise(params: PlantParams, n: int):
+    """Noise added to the measured (q, q̇) of states 0..n-1, or None: (n, 3) arrays."""
+    if params.noise_q == 0.0 and params.noise_qd == 0.0:
+        return None
+    import numpy as np
+    rng = np.random.default_rng(params.noise_seed)
+    nq = rng.normal(size=(n, 3)) * params.noise_q
+    nqd = rng.normal(size=(n, 3)) * params.noise_qd
+    return nq, nqd
+
+
+def measured(q: Sequence[float], qd: Sequence[float], noise, k: int
+             ) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    """State k's measured (q, q̇): the true ones plus row k of :func:`measurement_noise`
+    (``noise`` None: the true ones)."""
+    if noise is None:
+        return (q[0], q[1], q[2]), (qd[0], qd[1], qd[2])
+    nq, nqd = noise[0][k], noise[1][k]
+    return ((q[0] + float(nq[0]), q[1] + float(nq[1]), q[2] + float(nq[2])),
+            (qd[0] + float(nqd[0]), qd[1] + float(nqd[1]), qd[2] + float(nqd[2])))

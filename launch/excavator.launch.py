@@ -26,10 +26,11 @@ from launch.events import Shutdown
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 
-from excavator_control.interfaces import normalize_namespace
-from excavator_control.launcher import ensure_ros_env, namespaced_params
-from excavator_control.params import load_preset
-from excavator_control.ros_params import extra_params_yaml
+from excavator_control.core.interfaces import normalize_namespace
+from excavator_control.nodes.rosenv import ensure_ros_env
+from excavator_control.tools.launcher import namespaced_params
+from excavator_control.core.params import load_preset
+from excavator_control.nodes.ros_params import extra_params_yaml
 
 
 def _nodes(context, *args, **kwargs):

@@ -29,7 +29,7 @@ from typing import Any, Iterable, Sequence
 
 import pytest
 
-from excavator_control.launcher import ensure_ros_env, reserve_domain_id  # noqa: E402
+from excavator_control.nodes.rosenv import ensure_ros_env, reserve_domain_id  # noqa: E402
 
 ensure_ros_env(os.environ)        # LOCALHOST unless set; the fast discovery profile
 if 'EXCAVATOR_TEST_DOMAIN_ID' not in os.environ:
@@ -37,10 +37,10 @@ if 'EXCAVATOR_TEST_DOMAIN_ID' not in os.environ:
 os.environ['ROS_DOMAIN_ID'] = os.environ['EXCAVATOR_TEST_DOMAIN_ID']
 DOMAIN_ID = int(os.environ['ROS_DOMAIN_ID'])
 
-from excavator_control import launcher  # noqa: E402
-from excavator_control.launcher import NODE_MODULES, node_command  # noqa: E402
-from excavator_control.params import RunConfig  # noqa: E402
-from excavator_control.ros_params import extra_params_yaml  # noqa: E402
+from excavator_control.tools import launcher  # noqa: E402
+from excavator_control.tools.launcher import NODE_MODULES, node_command  # noqa: E402
+from excavator_control.core.params import RunConfig  # noqa: E402
+from excavator_control.nodes.ros_params import extra_params_yaml  # noqa: E402
 
 PYTHON = sys.executable
 
@@ -225,7 +225,7 @@ class Collector:
 
     def _arm(self) -> None:
         """Create the deferred /joint_states reader once everything else is connected."""
-        from excavator_control import interfaces as itf
+        from excavator_control.core import interfaces as itf
         me = self.node.get_name()
 
         def others(topic: str) -> list:
@@ -242,7 +242,7 @@ class Collector:
         self.node.create_subscription(msg_type, itf.JOINT_STATES, cb, qos, raw=True)
 
     def record(self, topic: str, msg_type: Any, depth: int = 20000) -> list[bytes]:
-        from excavator_control import interfaces as itf
+        from excavator_control.core import interfaces as itf
         from excavator_control.nodes.common import reliable_qos
         store = self.data.setdefault(topic, [])
         qos = reliable_qos(depth)

@@ -15,20 +15,20 @@ from typing import Any
 import numpy as np
 import pytest
 
-from excavator_control import bagio
-from excavator_control import interfaces as itf
-from excavator_control.config_topics import controller_yaml, plant_yaml
+from excavator_control.messages import bagio
+from excavator_control.core import interfaces as itf
+from excavator_control.messages.config_topics import controller_yaml, plant_yaml
 from excavator_control.analysis import (BagError, BagScan, load_run, metrics, metrics_for_bag,
                                         report)
 from excavator_control.analysis.metrics import (model_error, power_fraction_above,
                                                 total_variation_rate)
 from excavator_control.analysis.reader import _decode_js_fast
-from excavator_control.cli import main as cli_main
-from excavator_control.model import ExcavatorModel
-from excavator_control.offline import simulate, write_bag
-from excavator_control.params import JOINTS, RunConfig
-from excavator_control.soil import paper_torque
-from excavator_control.trajectory import JointTrajectoryData
+from excavator_control.tools.cli import main as cli_main
+from excavator_control.core.model import ExcavatorModel
+from excavator_control.sim.offline import simulate, write_bag
+from excavator_control.core.params import JOINTS, RunConfig
+from excavator_control.core.soil import paper_torque
+from excavator_control.core.trajectory import JointTrajectoryData
 
 DT = 0.001
 
@@ -380,7 +380,7 @@ def test_commands_aligned_by_log_time_when_counts_differ(tmp_path: Path) -> None
 # -- a real offline run ---------------------------------------------------------------------------
 @pytest.fixture(scope='module')
 def offline_bag(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Any, RunConfig]:
-    from excavator_control.params import load_preset
+    from excavator_control.core.params import load_preset
     cfg = load_preset('paper_smc', {'loop.duration': 1.0})
     log, plan = simulate(cfg)
     bag = tmp_path_factory.mktemp('offline') / 'bag'
@@ -411,7 +411,7 @@ def test_bag_scan_of_a_growing_recording_equals_load_run(
     """BagScan reads each closed split once, never the open one, and ends with load_run's Run."""
     from rosbags.highlevel import AnyReader
 
-    from excavator_control.bagtools import SplitBagWriter
+    from excavator_control.messages.bagtools import SplitBagWriter
     src, _, _ = offline_bag
     with AnyReader([src], default_typestore=bagio.TYPESTORE) as reader:
         msgs = [(c.topic, t, bytes(d)) for c, t, d in reader.messages()]
@@ -481,8 +481,8 @@ def test_cli_reports_a_missing_topic(tmp_path: Path, capsys: pytest.CaptureFixtu
 
 def test_hold_output_is_not_paired_with_states(tmp_path: Path) -> None:
     from excavator_control.analysis.reader import load_run
-    from excavator_control.bagio import (BagWriter, MultiArrayDimension, MultiArrayLayout,
-                                         Float64MultiArray, TYPESTORE)
+    from excavator_control.messages.bagio import (BagWriter, MultiArrayDimension, MultiArrayLayout,
+                                                  Float64MultiArray, TYPESTORE)
     n = 200
     tau = np.tile([1.0, 2.0, 3.0], (n, 1)) + np.arange(n)[:, None]
     bag = synthetic_bag(tmp_path / 'b', n, tau=tau)
@@ -716,7 +716,7 @@ def test_recorded_soil_force_is_used_for_E(tmp_path: Path) -> None:
 
 def test_recorded_soil_force_jacobian_form_equals_the_plants_arithmetic(tmp_path: Path) -> None:
     # the recorded force is the schedule (x soil_scale): E equals the schedule's E
-    from excavator_control.loop import soil_load
+    from excavator_control.core.controller import soil_load
     cfg = _soil_cfg('jacobian')
     n = 500
     q = _moving_q(n)

@@ -11,15 +11,15 @@ import pytest
 from matplotlib import animation
 from PIL import Image
 
-from excavator_control import bagio
-from excavator_control import interfaces as itf
+from excavator_control.messages import bagio
+from excavator_control.core import interfaces as itf
 from excavator_control.analysis import load_run
 from excavator_control.analysis import animate as anim
-from excavator_control.config_topics import controller_yaml, plant_yaml
-from excavator_control.cli import main as cli_main
-from excavator_control.offline import simulate
-from excavator_control.params import RunConfig
-from excavator_control.soil import SoilLoad
+from excavator_control.messages.config_topics import controller_yaml, plant_yaml
+from excavator_control.tools.cli import main as cli_main
+from excavator_control.sim.offline import simulate
+from excavator_control.core.params import RunConfig
+from excavator_control.core.soil import SoilLoad
 
 FORCE_RGB = (0xc0, 0x26, 0x2d)          # animate._FORCE
 DPI = 40                                # small frames: quick tests

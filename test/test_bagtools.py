@@ -9,10 +9,10 @@ import pytest
 from rosbags.rosbag2 import Reader
 from rosbags.rosbag2.storage_mcap import McapReader
 
-from excavator_control import bagio
-from excavator_control import interfaces as itf
-from excavator_control.bagtools import STAGING, BagToolError, SplitBagWriter, recover
-from excavator_control.cli import main as cli_main
+from excavator_control.messages import bagio
+from excavator_control.core import interfaces as itf
+from excavator_control.messages.bagtools import STAGING, BagToolError, SplitBagWriter, recover
+from excavator_control.tools.cli import main as cli_main
 
 JOINTS = ['boom_joint', 'stick_joint', 'bucket_joint']
 #: the names the bag holds (resolved: the loop in the root namespace)
@@ -318,7 +318,7 @@ def test_recover_orders_files_by_their_split_index(tmp_path: Path) -> None:
         report = recover(tmp_path / 'bag', log=lambda s: None)
         assert report['files'] == names
         assert _metadata(tmp_path / 'bag')['relative_file_paths'] == names
-    from excavator_control.bagtools import open_storage, split_index
+    from excavator_control.messages.bagtools import open_storage, split_index
     got = []                                   # the files in the listed order: as recorded
     for name in names:
         reader = open_storage(tmp_path / 'bag' / name)

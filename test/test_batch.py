@@ -1,6 +1,6 @@
-"""The compiled batch path (excavator_control.batch) against the single-run path.
+"""The compiled batch path (excavator_control.sim.batch) against the single-run path.
 
-The batch runs the kernel's functions (excavator_control.kernel) compiled by numba; the
+The batch runs the kernel's functions (excavator_control.core.kernel) compiled by numba; the
 single run runs the same functions interpreted. The agreement is bit-identity, also for
 SMC, whose sign(s) would turn any last-bit difference (an FMA contraction, another sin)
 into a visible one. It is checked three ways:
@@ -19,10 +19,13 @@ import math
 import numpy as np
 import pytest
 
-from excavator_control import batch, loop
-from excavator_control.batch import Scenario, simulate_batch
-from excavator_control.offline import simulate
-from excavator_control.params import load_preset, parse_set
+from excavator_control.core import controller as loop
+import excavator_plant.plant as plant_mod
+from excavator_control.sim import batch
+from excavator_control.sim.batch import Scenario, simulate_batch
+from excavator_control.sim import offline
+from excavator_control.sim.offline import simulate
+from excavator_control.core.params import load_preset, parse_set
 
 PRESETS = ('paper_smc', 'paper_asmc', 'improved_asmc', 'improved_asmc_v1')
 DURATION = 2.5          # s: past the 2 s of the success metric; keeps the test short
@@ -78,7 +81,7 @@ def _scalar_loop(cfg, sc: Scenario, plan_):
                            initial_position=sc.initial_position or cfg.plant.initial_position)
     ctrl = loop.build_controller(m, soil, cfg.planner, cfg.controller)
     ctrl.set_trajectory(plan_.trajectory)
-    plant = loop.build_plant(true, soil, cfg.planner, pp)
+    plant = plant_mod.build_plant(true, soil, cfg.planner, pp)
     n = loop.n_steps(cfg) + 1
     h_ns = loop.period_ns(cfg)
     rng = np.random.default_rng(sc.noise_seed)
@@ -149,7 +152,7 @@ def test_period_grouping_and_order() -> None:
 
 def test_metrics_match_offline_log() -> None:
     """The kernel's metrics = the same sums over the single run's log, in the same order."""
-    from excavator_control import kernel as K
+    from excavator_control.core import kernel as K
     cfg = load_preset('paper_asmc', {'loop.duration': 2.5})
     sc = SCENARIOS[2]                      # no noise: the log's state is the true state
     res = simulate_batch(cfg, [sc])
@@ -205,15 +208,15 @@ def test_replay_arguments_read_back_exactly() -> None:
     assert cfg.plant.initial_position == sc.initial_position
     assert cfg.plant.noise_seed == 2**32 - 1
     assert batch.plant_machine(cfg.machine, sc.mass_scale, sc.inertia_scale) == \
-        loop.plant_machine(cfg.machine, cfg.plant)
+        plant_mod.plant_machine(cfg.machine, cfg.plant)
 
 
 def test_compiled_functions_equal_interpreted() -> None:
     """Each compiled kernel function = the interpreted one on random arguments (no FMA
     contraction, no reassociation, libm trigonometry), for every soil form and law option."""
-    from excavator_control import compiled as C
-    from excavator_control import kernel as K
-    from excavator_control.params import MachineParams, SoilParams, TaskParams
+    from excavator_control.sim import compiled as C
+    from excavator_control.core import kernel as K
+    from excavator_control.core.params import MachineParams, SoilParams, TaskParams
     rng = np.random.default_rng(5)
     m = K.machine_pack(MachineParams().replace(b_boom=400.0, b_stick=150.0, b_bucket=60.0))
     for form in ('paper', 'jacobian', 'none'):
@@ -253,7 +256,8 @@ def test_interpreted_paths_do_not_load_numba() -> None:
     import subprocess
     import sys
     code = ('import sys; import excavator_control.nodes.controller, excavator_plant.node, '
-            'excavator_control.offline as o; from excavator_control.params import load_preset; '
+            'excavator_control.sim.offline as o; '
+            'from excavator_control.core.params import load_preset; '
             "o.simulate(load_preset('paper_smc', {'loop.duration': 0.01})); "
             "print(sorted(m for m in sys.modules if m.split('.')[0] in ('numba', 'llvmlite')))")
     out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
@@ -263,10 +267,10 @@ def test_interpreted_paths_do_not_load_numba() -> None:
 
 @pytest.mark.parametrize('preset', PRESETS)
 def test_single_run_on_the_compiled_kernel_is_excavator_offline(preset: str) -> None:
-    """batch.simulate_log (one run, compiled) = offline.simulate (interpreted), every column."""
+    """offline.simulate_log (one run, compiled) = offline.simulate (interpreted), every column."""
     cfg = _replay_cfg(preset, SCENARIOS[3])
     a, _ = simulate(cfg)
-    b, _ = batch.simulate_log(cfg)
+    b, _ = offline.simulate_log(cfg)
     for name in ('t_ns', 'q', 'qd', 'effort', 'tau', 'q_ref', 'qd_ref', 'qdd_ref', 's',
                  'integral', 'switching', 'ks', 'tau_m', 'soil'):
         assert np.array_equal(getattr(a, name), getattr(b, name)), name
@@ -278,7 +282,7 @@ def _lockstep_run(cfg, out):
     import shutil
 
     from excavator_control.analysis import load_run
-    from excavator_control.launcher import run_loop
+    from excavator_control.tools.launcher import run_loop
     for _ in range(3):
         shutil.rmtree(out, ignore_errors=True)
         summary = run_loop(cfg, out, progress=False, print_fn=lambda *a: None)
@@ -297,7 +301,7 @@ def test_compiled_interpreted_lockstep_and_offline_agree(preset: str, tmp_path) 
     cfg = load_preset(preset, {'loop.duration': 1.0})
     run = _lockstep_run(cfg, tmp_path / 'dds')
     log, _ = simulate(cfg)
-    comp, _ = batch.simulate_log(cfg)
+    comp, _ = offline.simulate_log(cfg)
     interp = simulate_batch(cfg, [batch.plant_scenario(cfg)], record=True, compiled=False)
     assert len(run.q) == len(log.q) == interp.n_states
     for name in ('q', 'qd', 'effort', 'tau', 'q_ref', 'qd_ref', 'qdd_ref', 's', 'integral',
@@ -312,7 +316,7 @@ def test_compiled_interpreted_lockstep_and_offline_agree(preset: str, tmp_path) 
 def test_cache_dir_is_writable_wherever_the_package_is(tmp_path, monkeypatch) -> None:
     """The compiled kernel's cache: $NUMBA_CACHE_DIR, else $EXCAVATOR_CACHE_DIR/numba, else the
     user's cache directory; one that cannot be made falls through to the next."""
-    from excavator_control import compiled as C
+    from excavator_control.sim import compiled as C
     monkeypatch.setenv('NUMBA_CACHE_DIR', str(tmp_path / 'nb'))
     assert C.cache_dir() == tmp_path / 'nb'
     blocker = tmp_path / 'a-file'
@@ -332,7 +336,8 @@ def test_the_compiled_cache_is_keyed_on_the_kernel_source():
     older kernel.py must not load, so the cache directory carries the source's hash."""
     import hashlib
     from pathlib import Path
-    from excavator_control import compiled as C, kernel
+    from excavator_control.core import kernel
+    from excavator_control.sim import compiled as C
     h = hashlib.sha256(Path(kernel.__file__).read_bytes() + Path(C.__file__).read_bytes()
                        + C.numba.__version__.encode()).hexdigest()[:16]
     assert C.CACHE_DIR.name == f'kernel-{h}' and C.CACHE_DIR.parent == C.cache_dir()

@@ -25,8 +25,8 @@ import pytest
 
 from rosfixtures import collector, procs  # noqa: F401
 
-from excavator_control import bridge_check as bc
-from excavator_control.params import JOINTS, MachineParams
+from excavator_control.tools import bridge_check as bc
+from excavator_control.core.params import JOINTS, MachineParams
 
 ROOT = Path(__file__).resolve().parent.parent
 H = 0.002
@@ -288,7 +288,7 @@ def test_example_bridge_simulates_the_configured_machine():
     assert stick == ((p.a2, 0.0, 1), (p.r3, p.alpha3, 2))
     assert bucket == ((p.a2, 0.0, 1), (p.a3, 0.0, 2), (p.r4, p.alpha4, 3))
     assert mb.GRAVITY == p.g and (p.b_boom, p.b_stick, p.b_bucket) == (0.0, 0.0, 0.0)
-    from excavator_control.model import ExcavatorModel
+    from excavator_control.core.model import ExcavatorModel
     model = ExcavatorModel(p)
     rng = random.Random(7)
     worst = 0.0
@@ -304,7 +304,7 @@ def test_example_bridge_simulates_the_configured_machine():
 # -- over DDS: the example bridge in the loop ------------------------------------------------
 def _cfg(**over):
     """paper_smc in realtime at the bridge's 2 ms, no soil (the example arm digs nothing)."""
-    from excavator_control.params import load_preset
+    from excavator_control.core.params import load_preset
     return load_preset('paper_smc', {'loop.mode': 'realtime', 'loop.period': H,
                                      'soil.form': 'none', 'loop.duration': 30.0, **over})
 
@@ -320,7 +320,7 @@ def _record(collector):  # noqa: F811
     """Raw CDR of /joint_states (best effort: takes either kind of publisher) and
     /controller/reference, as they arrive (raw: the test process takes little CPU)."""
     from sensor_msgs.msg import JointState
-    from excavator_control import interfaces as itf
+    from excavator_control.core import interfaces as itf
     from excavator_control.nodes.common import best_effort_qos, reliable_qos
     from trajectory_msgs.msg import JointTrajectory
     from std_msgs.msg import Float64MultiArray
@@ -389,9 +389,9 @@ def _lockstep_rms(cfg, t0: float, t1: float) -> list[float]:
     """RMS of plan - θ over plan times [t0, t1] of the lockstep run (= offline, bit for bit)
     of ``cfg`` at the same period, from plan time 0."""
     import dataclasses
-    from excavator_control.loop import build_plan
-    from excavator_control.offline import simulate
-    from excavator_control.trajectory import TrajectorySampler
+    from excavator_control.core.controller import build_plan
+    from excavator_control.sim.offline import simulate
+    from excavator_control.core.trajectory import TrajectorySampler
     ls = cfg.with_overrides({'loop.mode': 'lockstep', 'loop.duration': math.ceil(t1 + 0.5),
                              'planner.start_time': 0.0})
     ls = dataclasses.replace(ls, preset=cfg.preset)
@@ -405,8 +405,8 @@ def _lockstep_rms(cfg, t0: float, t1: float) -> list[float]:
 def _closed_loop(cfg, js, ref, collector, after: float = 6.5, timeout: float = 60.0):  # noqa: F811
     """Wait until the states reach ``after`` s past activation (the first answered state);
     returns (activation stamp, plan start stamp, states, answered stamps, sampler)."""
-    from excavator_control.loop import build_plan
-    from excavator_control.trajectory import TrajectorySampler
+    from excavator_control.core.controller import build_plan
+    from excavator_control.core.trajectory import TrajectorySampler
     collector.wait_until(lambda: len(ref) > 0, timeout, 'the controller to answer a state')
     t_a = min(_by_stamp(ref[:1]))
 
@@ -607,9 +607,9 @@ def test_noisy_bridge_improved_asmc_is_smooth_where_paper_smc_chatters(
     targets), realtime at 2 ms: paper_smc and improved_asmc, one after the other on the same
     machine. 1–6 s after activation improved_asmc's torque varies at most 10 % as much as
     paper_smc's on every joint (the noisy TV target) and tracks at least as well."""
-    from excavator_control import interfaces as itf
+    from excavator_control.core import interfaces as itf
     from excavator_control.nodes.common import decode_answer
-    from excavator_control.params import load_preset
+    from excavator_control.core.params import load_preset
     from rosfixtures import write_params
     js, ref = _record(collector)
     commands = collector.answer_at
@@ -680,7 +680,7 @@ def _check(tmp_path, params_file, *args: str, timeout: float = 60.0) -> tuple[in
     import json
     import subprocess
     from rosfixtures import PYTHON, node_env
-    cmd = [PYTHON, '-m', 'excavator_control.cli', 'bridge', 'check', '--params',
+    cmd = [PYTHON, '-m', 'excavator_control.tools.cli', 'bridge', 'check', '--params',
            str(params_file), '--json', '--duration', '1.5', *args]
     res = subprocess.run(cmd, env=node_env(tmp_path), capture_output=True, text=True,
                          timeout=timeout)
@@ -788,7 +788,7 @@ def test_docs_steps_close_the_loop(procs, collector, tmp_path):  # noqa: F811
     checkout's .venv and examples, with this test's domain id for the docs' 42."""
     import subprocess
     from rosfixtures import DOMAIN_ID, node_env
-    from excavator_control.params import load_preset
+    from excavator_control.core.params import load_preset
     export, steps = _doc_steps()
     assert export == 'export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST ROS_DOMAIN_ID=42'
     work = tmp_path / 'work'

@@ -6,14 +6,14 @@ import math
 import numpy as np
 import pytest
 
-from excavator_control import kernel as K
-from excavator_control import loop
-from excavator_control import soil as S
-from excavator_control.control import ControllerState, SlidingModeController
-from excavator_control.model import ExcavatorModel
-from excavator_control.params import (JOINTS, ControllerParams, MachineParams, SoilParams,
-                                      TaskParams, load_preset)
-from excavator_control.trajectory import JointTrajectoryData, plan
+from excavator_control.core import kernel as K
+from excavator_control.core import controller as loop
+from excavator_control.core import soil as S
+from excavator_control.core.laws import ControllerState, SlidingModeController
+from excavator_control.core.model import ExcavatorModel
+from excavator_control.core.params import (JOINTS, ControllerParams, MachineParams, SoilParams,
+                                           TaskParams, load_preset)
+from excavator_control.core.trajectory import JointTrajectoryData, plan
 
 MACHINE = MachineParams().replace(b_boom=400.0, b_stick=150.0, b_bucket=60.0)
 TASK = TaskParams()

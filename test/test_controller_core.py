@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from excavator_control.loop import build_controller, build_plan
-from excavator_control.params import load_preset
-from excavator_control.trajectory import JointTrajectoryData
+from excavator_control.core.controller import build_controller, build_plan
+from excavator_control.core.params import load_preset
+from excavator_control.core.trajectory import JointTrajectoryData
 
 MS = 1_000_000
 

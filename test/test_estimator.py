@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from excavator_control import kernel as K
-from excavator_control.params import ControllerParams, load_preset
+from excavator_control.core import kernel as K
+from excavator_control.core.params import ControllerParams, load_preset
 
 
 def _riccati_gain(dt: float, q: float, sq: float, sv: float) -> np.ndarray:
@@ -160,8 +160,8 @@ def test_a_realtime_law_never_designs_at_a_step(realtime: bool) -> None:
     """prepare(realtime=True) designs the grid of step lengths around the period; a step of
     another length then uses the nearest design (no ~18 ms design inside a control step);
     without it (lockstep, offline) every new design period is designed exactly."""
-    from excavator_control.control import DESIGN_GRID
-    from excavator_control.loop import build_controller
+    from excavator_control.core.laws import DESIGN_GRID
+    from excavator_control.core.controller import build_controller
     cfg = load_preset('improved_asmc')
     law = build_controller(cfg.machine, cfg.soil, cfg.planner, cfg.controller).law
     law.prepare(0.002, realtime=realtime)

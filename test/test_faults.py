@@ -38,14 +38,14 @@ import pytest
 from rosfixtures import (PYTHON, Collector, collector, joint_states, kill_pid_file,  # noqa: F401
                          node_env, procs, write_params)
 
-from excavator_control import interfaces as itf
-from excavator_control.control import ControllerState
-from excavator_control.launcher import node_command
-from excavator_control.loop import build_controller, build_plan, n_steps
+from excavator_control.core import interfaces as itf
+from excavator_control.core.laws import ControllerState
+from excavator_control.tools.launcher import node_command
+from excavator_control.core.controller import build_controller, build_plan, n_steps
 from excavator_control.nodes.common import CdrError, decode_float64_array
 from excavator_control.nodes.controller import ESTOP, is_hold_output
-from excavator_control.offline import simulate
-from excavator_control.params import JOINTS, load_preset
+from excavator_control.sim.offline import simulate
+from excavator_control.core.params import JOINTS, load_preset
 
 pytestmark = pytest.mark.timeout(120)
 NS = itf.NS_PER_S
@@ -903,7 +903,7 @@ STOP_CODES = {'planner': 0, 'controller': 0, 'plant': 130, 'recorder': 0}
 def _bag_counts(bag: Path) -> tuple[dict[str, int], int]:
     """Messages per topic and the number of HOLD outputs among the commands."""
     from rosbags.highlevel import AnyReader
-    from excavator_control import bagio
+    from excavator_control.messages import bagio
     counts: dict[str, int] = {}
     hold = 0
     with AnyReader([bag], default_typestore=bagio.TYPESTORE) as reader:
@@ -973,7 +973,7 @@ def test_signals_clean_exit_bag_readable(procs, tmp_path, sig, order, mode):  # 
 #: the runs of this section: paper_smc, lockstep unless said otherwise, 3 s of plant time
 #: (``loop.duration``), injected at t ≈ 2 s of plant time (read from /clock)
 DURATION = 3.0
-EXCAVATOR = [sys.executable, '-m', 'excavator_control.cli']
+EXCAVATOR = [sys.executable, '-m', 'excavator_control.tools.cli']
 REPLAY = Path(__file__).parent / 'clients' / 'replay.py'
 
 
@@ -1125,7 +1125,7 @@ def bag_messages(bag: Path) -> dict[str, list[tuple[int, bytes]]]:
     """Every message of a bag: topic (:func:`topic_key`) -> [(log time, CDR)] in the
     reader's order."""
     from rosbags.highlevel import AnyReader
-    from excavator_control import bagio
+    from excavator_control.messages import bagio
     out: dict[str, list[tuple[int, bytes]]] = {}
     with AnyReader([bag], default_typestore=bagio.TYPESTORE) as reader:
         for conn, t, data in reader.messages():
@@ -1144,7 +1144,7 @@ def _order_key(topic: str):
 
 def offline_bag(tmp: Path, cfg_sets: Sequence[str]) -> Path:
     """``excavator offline`` of the same preset and overrides; its bag."""
-    from excavator_control.cli import main
+    from excavator_control.tools.cli import main
     args = ['offline', '--preset', 'paper_smc', '--out', str(tmp / 'offline')]
     for s in cfg_sets:
         args += ['--set', s]
@@ -1355,7 +1355,7 @@ def test_issue13_trajectories_refused_and_replaced_from_their_stamp(
     from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
     from excavator_control.nodes.common import (LATCHED_QOS, decode_joint_state,
                                                 trajectory_from_msg)
-    from excavator_control.trajectory import TrajectorySampler
+    from excavator_control.core.trajectory import TrajectorySampler
     cfg = load_preset('paper_smc', {'loop.duration': DURATION})
     old = TrajectorySampler(build_plan(cfg).trajectory)
     t_new = 2 * NS
@@ -1483,7 +1483,7 @@ def test_issue13_recorder_sigkill_run_completes(collector, excavator, tmp_path):
     """Case 6: the recorder SIGKILLed at t ≈ 1.5 s: the run completes (the loop does not
     depend on its recorder), the summary says how much was recorded; after ``excavator bag
     recover`` the bag opens and holds every state up to the lost split, bit for bit."""
-    from excavator_control.cli import main
+    from excavator_control.tools.cli import main
     from excavator_control.nodes.common import decode_joint_state
     clock = SimClock(collector)
     collector.start()

@@ -28,10 +28,10 @@ import pytest
 
 from rosfixtures import PYTHON, procs, write_params  # noqa: F401
 
-from excavator_control import interfaces as itf
-from excavator_control.launcher import node_command
-from excavator_control.loop import n_steps
-from excavator_control.params import load_preset
+from excavator_control.core import interfaces as itf
+from excavator_control.tools.launcher import node_command
+from excavator_control.core.controller import n_steps
+from excavator_control.core.params import load_preset
 
 pytestmark = pytest.mark.timeout(180)
 NS = itf.NS_PER_S
@@ -67,7 +67,7 @@ def _progress(plant) -> float:
 def _states_in_bag(bag: Path, names: tuple[str, ...]) -> set[int]:
     """Stamps of the /joint_states in the bag that name exactly the plant's joints."""
     from rosbags.highlevel import AnyReader
-    from excavator_control import bagio
+    from excavator_control.messages import bagio
     from excavator_control.nodes.common import CdrError, decode_joint_state
     out = set()
     with AnyReader([bag], default_typestore=bagio.TYPESTORE) as reader:

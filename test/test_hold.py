@@ -10,8 +10,9 @@ from __future__ import annotations
 
 import pytest
 
-from excavator_control.loop import build_controller, build_plan, build_plant, period_ns
-from excavator_control.params import load_preset
+from excavator_plant.plant import build_plant
+from excavator_control.core.controller import build_controller, build_plan, period_ns
+from excavator_control.core.params import load_preset
 
 #: bound of the torque step at release documented in docs/FAULTS.md [N m]
 RELEASE_STEP_MAX = (25e3, 10e3, 5e3)
@@ -122,7 +123,7 @@ def test_the_prediction_brakes_what_a_stale_velocity_would_not(monkeypatch):
     """The check above can fail: without the prediction (the PD on the last measured
     state, stale velocity and all, as every period's output) a 100 ms silence while the
     arm moves fast leaves it further off, or steps the torque more at the resume."""
-    from excavator_control.loop import ControllerCore
+    from excavator_control.core.controller import ControllerCore
 
     def stale(self, t_ns):
         q, qd, _, _ = self._hold_x

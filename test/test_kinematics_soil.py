@@ -8,9 +8,9 @@ from typing import Callable, Sequence
 import numpy as np
 import pytest
 
-from excavator_control import kinematics as K
-from excavator_control import soil as S
-from excavator_control.params import MachineParams, SoilParams, TaskParams
+from excavator_control.core import kinematics as K
+from excavator_control.core import soil as S
+from excavator_control.core.params import MachineParams, SoilParams, TaskParams
 
 P = MachineParams()
 TASK = TaskParams()

@@ -21,11 +21,11 @@ import pytest
 import rosfixtures  # noqa: F401  (environment: LOCALHOST, the run's ROS_DOMAIN_ID)
 from rosfixtures import kill_pid_file, node_env
 
-from excavator_control.launcher import recorder_available
-from excavator_control.params import load_preset
+from excavator_control.tools.launcher import recorder_available
+from excavator_control.core.params import load_preset
 
 pytestmark = pytest.mark.timeout(150)
-EXCAVATOR = [sys.executable, '-m', 'excavator_control.cli']
+EXCAVATOR = [sys.executable, '-m', 'excavator_control.tools.cli']
 needs_recorder = pytest.mark.skipif(not recorder_available(),
                                     reason='the recorder node is not installed')
 
@@ -119,7 +119,7 @@ def test_run_lockstep_no_record(cli, tmp_path, spawn):
 @needs_recorder
 @pytest.mark.parametrize('preset', ['paper_smc', 'paper_asmc'])
 def test_run_records_bag_equal_to_offline(cli, tmp_path, preset):
-    from excavator_control.offline import simulate
+    from excavator_control.sim.offline import simulate
     out = tmp_path / 'run'
     rc, text = cli('run', '--preset', preset, '--no-progress', '--out', str(out),
                    '--set', 'loop.duration=1.5').wait(90)
@@ -182,7 +182,7 @@ def test_namespaced_commands_and_parameter_files():
     section to the node of that name only)."""
     import yaml
 
-    from excavator_control.launcher import namespaced_params, node_command
+    from excavator_control.tools.launcher import namespaced_params, node_command
     cfg = load_preset('paper_smc')
     for name in ('planner', 'controller', 'plant', 'recorder'):
         cmd = node_command(name, cfg, Path('c.yaml'), Path('n.yaml'), Path('out'),
@@ -202,7 +202,7 @@ def test_namespaced_commands_and_parameter_files():
 
 
 def test_summary_says_when_the_loop_waited_for_the_recorder():
-    from excavator_control.launcher import format_summary
+    from excavator_control.tools.launcher import format_summary
     s = {'preset': 'paper_smc', 'mode': 'lockstep', 'period': 0.001, 'duration': 6.0,
          'status': 'ok', 'out': 'runs/x',
          'timing': {'recorder_waits': 2, 'recorder_wait_s': 0.031}}
@@ -214,7 +214,7 @@ def test_summary_says_when_the_loop_waited_for_the_recorder():
 def test_stop_escalates_and_the_summary_names_who_needed_it(tmp_path):
     """A process that ignores SIGINT gets SIGTERM after the first timeout; stop() says so,
     and the run's summary names it with its exit code and log."""
-    from excavator_control.launcher import format_summary, spawn, stop
+    from excavator_control.tools.launcher import format_summary, spawn, stop
     stubborn = spawn('planner', [sys.executable, '-c', 'import signal, time; '
                                  'signal.signal(signal.SIGINT, signal.SIG_IGN); print("up", '
                                  'flush=True); time.sleep(60)'], dict(os.environ),
@@ -250,7 +250,7 @@ def test_no_fork_once_numbas_workers_run(tmp_path):
     before its first line after a compiled batch in the same process): the launcher then
     execs its nodes."""
     code = ('import numba, numpy as np\n'
-            'from excavator_control import launcher\n'
+            'from excavator_control.tools import launcher\n'
             'before = launcher.fork_safe()\n'
             '@numba.njit(parallel=True, cache=False)\n'
             'def f(a):\n'
@@ -339,7 +339,7 @@ def test_demo_writes_both_runs_and_the_report(cli, tmp_path):
 
 # -- the loop never depends on the recorder -------------------------------------------------------
 def _wait_recorded(out: Path, states: int, c, timeout: float = 60.0) -> None:
-    from excavator_control.launcher import recorder_states
+    from excavator_control.tools.launcher import recorder_states
     log = out / 'logs' / 'recorder.log'
     t_end = time.monotonic() + timeout
     while (recorder_states(log) or 0) < states:
@@ -354,7 +354,7 @@ def test_run_completes_when_the_recorder_is_killed(cli, tmp_path):
     exit status (3) say so and how much the bag holds; after `excavator bag recover` the
     bag opens and holds every state up to the lost split, bit-identical to offline."""
     from excavator_control.analysis import load_run
-    from excavator_control.offline import simulate
+    from excavator_control.sim.offline import simulate
     out = tmp_path / 'kill'
     c = cli('run', '--preset', 'paper_smc', '--no-progress', '--out', str(out),
             '--set', 'loop.duration=4.0')
@@ -382,7 +382,7 @@ def test_run_completes_when_the_recorder_is_killed(cli, tmp_path):
     assert r.returncode == 0, r.stdout + r.stderr
     run = load_run(out / 'bag')
     log, _ = simulate(load_preset('paper_smc', {'loop.duration': 4.0}))
-    from excavator_control.launcher import bag_states
+    from excavator_control.tools.launcher import bag_states
     n = bag_states(out / 'bag')
     assert rec['states_in_bag'] <= n < 4001              # closed splits (+ salvaged chunks)
     from rosbags.highlevel import AnyReader

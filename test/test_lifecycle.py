@@ -10,8 +10,8 @@ import time
 
 from rosfixtures import collector, procs, write_params  # noqa: F401
 
-from excavator_control import interfaces as itf
-from excavator_control.params import load_preset
+from excavator_control.core import interfaces as itf
+from excavator_control.core.params import load_preset
 
 
 def _call(node, srv_type, name: str, request, timeout: float = 10.0):

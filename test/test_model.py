@@ -19,8 +19,8 @@ import numpy as np
 import pytest
 import sympy as sp
 
-from excavator_control.model import ExcavatorModel, NominalModel, model_error, solve_sym3
-from excavator_control.params import MachineParams
+from excavator_control.core.model import ExcavatorModel, NominalModel, model_error, solve_sym3
+from excavator_control.core.params import MachineParams
 
 N_STATES = 120
 REL = 1e-9

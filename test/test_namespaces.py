@@ -36,16 +36,16 @@ import yaml
 import rosfixtures
 from rosfixtures import collector, node_env, procs  # noqa: F401
 
-from excavator_control import bagio
-from excavator_control import interfaces as itf
+from excavator_control.messages import bagio
+from excavator_control.core import interfaces as itf
 from excavator_control.analysis import BagError, load_run, metrics, metrics_for_bag
-from excavator_control.cli import main as cli_main
-from excavator_control.config_topics import controller_yaml, plant_yaml
-from excavator_control.offline import simulate, write_bag
-from excavator_control.params import load_preset
+from excavator_control.tools.cli import main as cli_main
+from excavator_control.messages.config_topics import controller_yaml, plant_yaml
+from excavator_control.sim.offline import simulate, write_bag
+from excavator_control.core.params import load_preset
 
 ROOT = Path(__file__).resolve().parent.parent
-EXCAVATOR = [sys.executable, '-m', 'excavator_control.cli']
+EXCAVATOR = [sys.executable, '-m', 'excavator_control.tools.cli']
 NS = itf.NS_PER_S
 SUFFIX = {'mcap': '.mcap', 'sqlite3': '.db3'}
 
@@ -359,8 +359,8 @@ def test_controller_config_and_plan_in_effect_travel_with_the_loop(context) -> N
     from std_msgs.msg import String
     from trajectory_msgs.msg import JointTrajectory
 
-    from excavator_control.config_topics import config_from_texts
-    from excavator_control.loop import build_plan
+    from excavator_control.messages.config_topics import config_from_texts
+    from excavator_control.core.controller import build_plan
     from excavator_control.nodes.common import joint_state_encoder, trajectory_to_msg
     from excavator_control.nodes.controller import ControllerNode
     cfg = load_preset('improved_asmc', {'loop.mode': 'realtime', 'loop.period': 0.002})
@@ -406,7 +406,7 @@ def test_plant_publishes_its_plant_section(context) -> None:
     from rclpy.parameter import Parameter
     from std_msgs.msg import String
 
-    from excavator_control.config_topics import config_from_texts
+    from excavator_control.messages.config_topics import config_from_texts
     from excavator_plant.node import PlantNode
     node = PlantNode('plant', namespace='/ex9', context=context,
                      parameter_overrides=[Parameter('soil_scale', value=0.5)])
@@ -501,7 +501,7 @@ def test_two_namespaced_lockstep_loops_on_one_domain_each_equal_offline(
     `excavator offline`'s written in that namespace, the log times the recorder gives (per
     step: the stamps; the unstamped configuration: the clock or the latest stamp taken): the
     two loops never crossed (no foreign command, no clock of the other loop)."""
-    from excavator_control.launcher import bag_states
+    from excavator_control.tools.launcher import bag_states
     for ns, (out, cfg) in two_loops.items():
         s = json.loads((out / 'summary.json').read_text())
         assert s['namespace'] == ns and s['ros_domain_id'] == str(rosfixtures.DOMAIN_ID)
@@ -572,7 +572,7 @@ def test_against_sim_on_a_realtime_bridge_bag_overlays_the_two(
     recorded state, as a realtime controller starts (the plan stamped 0 placed at
     activation, the recorded plan in effect), and the report overlays the two."""
     from rosfixtures import PYTHON, write_params
-    from excavator_control.launcher import recorder_states
+    from excavator_control.tools.launcher import recorder_states
     cfg = load_preset('improved_asmc', {'loop.mode': 'realtime', 'loop.period': 0.002,
                                         'soil.form': 'none', 'loop.duration': 30.0})
     config, extra = write_params(tmp_path, cfg, recorders=('recorder',))

@@ -10,7 +10,7 @@ import sys
 
 import pytest
 
-from excavator_control.launcher import NODE_MODULES
+from excavator_control.tools.launcher import NODE_MODULES
 
 PROBE = ('import importlib, json, os, sys; importlib.import_module(sys.argv[1]); '
          'print(json.dumps({k: os.environ.get(k) for k in '

@@ -1,6 +1,6 @@
 """Nodes over real DDS (separate processes, no mocks) and their ROS parameter interface.
 
-The lockstep runs must reproduce :func:`excavator_control.offline.simulate` exactly
+The lockstep runs must reproduce :func:`excavator_control.sim.offline.simulate` exactly
 (the states on /joint_states and the commands, bit for bit; the contract asks for
 <= 1e-9 rad). Each test gets its own processes, reaped by the ``procs`` fixture even
 on failure; the test run has its own ROS_DOMAIN_ID on loopback (see rosfixtures).
@@ -19,11 +19,11 @@ import pytest
 
 from rosfixtures import Collector, collector, joint_states, procs  # noqa: F401
 
-from excavator_control import interfaces as itf
-from excavator_control.loop import n_steps
-from excavator_control.offline import simulate
-from excavator_control.params import (JOINTS, SECTIONS, ControllerParams, LoopParams,
-                                      load_preset)
+from excavator_control.core import interfaces as itf
+from excavator_control.core.controller import n_steps
+from excavator_control.sim.offline import simulate
+from excavator_control.core.params import (JOINTS, SECTIONS, ControllerParams, LoopParams,
+                                           load_preset)
 
 pytestmark = pytest.mark.timeout(150)
 
@@ -107,7 +107,7 @@ def _run_lockstep(cfg, procs, collector, order=('planner', 'controller', 'plant'
 # -- fast: CDR fast path and parameter declarations (in process) ----------------------------
 def test_cdr_encoders_match_rclpy_and_rosbags():
     from rclpy.serialization import deserialize_message
-    from excavator_control import bagio
+    from excavator_control.messages import bagio
     from excavator_control.nodes import common as c
     JointState, Float64MultiArray, _ = _msg_types()
     for sizes in ((3, 3, 3), (3, 0, 3), (0, 0, 0), (2, 1, 0)):
@@ -178,7 +178,7 @@ def context():
 def test_parameters_declared_from_dataclasses(context):
     from rcl_interfaces.msg import ParameterType
     from excavator_control.nodes.controller import ControllerNode
-    from excavator_control.ros_params import NODE_SECTIONS
+    from excavator_control.nodes.ros_params import NODE_SECTIONS
     node = ControllerNode('controller_decl', context=context)
     try:
         own = 'controller'
@@ -209,7 +209,7 @@ def test_parameters_declared_from_dataclasses(context):
 
 def test_runtime_gain_change_keeps_state(context):
     from rclpy.parameter import Parameter
-    from excavator_control.loop import build_plan
+    from excavator_control.core.controller import build_plan
     from excavator_control.nodes.controller import ControllerNode
     cfg = load_preset('paper_asmc')
     overrides = [Parameter(k, value=v) for k, v in cfg.controller.to_dict().items()]
@@ -244,7 +244,7 @@ def test_runtime_gain_change_keeps_state(context):
 
 def test_controller_maps_joint_states_by_name(context):
     """The same state with the joints in another order gives the same control step."""
-    from excavator_control.loop import build_plan
+    from excavator_control.core.controller import build_plan
     from excavator_control.nodes.common import joint_state_encoder
     from excavator_control.nodes.controller import ControllerNode
     cfg = load_preset('paper_smc')

@@ -16,9 +16,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from excavator_control import bagio, offline
-from excavator_control.cli import main
-from excavator_control.params import load_preset
+from excavator_control.messages import bagio
+from excavator_control.sim import offline
+from excavator_control.tools.cli import main
+from excavator_control.core.params import load_preset
 
 ROOT = Path(__file__).resolve().parent.parent
 EXE = Path(sys.executable).parent / 'excavator'
@@ -31,7 +32,7 @@ def _env(cache: Path) -> dict[str, str]:
 
 
 def _excavator(args: list[str], env: dict[str, str], cwd: Path) -> subprocess.CompletedProcess:
-    cmd = [str(EXE)] if EXE.exists() else [sys.executable, '-m', 'excavator_control.cli']
+    cmd = [str(EXE)] if EXE.exists() else [sys.executable, '-m', 'excavator_control.tools.cli']
     return subprocess.run(cmd + args, env=env, cwd=cwd, capture_output=True, text=True,
                           timeout=900)
 
@@ -40,7 +41,7 @@ def _excavator(args: list[str], env: dict[str, str], cwd: Path) -> subprocess.Co
 def warm_cache(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A ``NUMBA_CACHE_DIR`` holding the compiled single run: a copy of the user's cache of
     this kernel if that holds it, else compiled there by ``excavator offline --warm``."""
-    from excavator_control.kernel_cache import cache_dir, kernel_cache_dir
+    from excavator_control.sim.kernel_cache import cache_dir, kernel_cache_dir
     root = tmp_path_factory.mktemp('numba-warm')
     src = kernel_cache_dir()
     dst = root / src.relative_to(cache_dir())
@@ -55,7 +56,7 @@ def warm_cache(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def _kernel_dir(root: Path) -> Path:
     """The cache directory of this kernel under the cache root ``root``."""
-    from excavator_control.kernel_cache import source_key
+    from excavator_control.sim.kernel_cache import source_key
     return root / f'kernel-{source_key()}'
 
 
@@ -74,8 +75,8 @@ def test_auto_on_a_cold_cache_runs_interpreted_without_numba(tmp_path: Path) -> 
     --kernel interpreted imports numba."""
     cold = tmp_path / 'cold'
     code = ('import sys\n'
-            'from excavator_control.cli import main\n'
-            'from excavator_control import offline\n'
+            'from excavator_control.tools.cli import main\n'
+            'from excavator_control.sim import offline\n'
             'print("cached", offline.compiled_kernel_cached())\n'
             'rc = main(["offline", "--kernel", sys.argv[1], "--no-bag",\n'
             '           "--set", "loop.duration=0.5"])\n'
@@ -93,7 +94,7 @@ def test_auto_on_a_warm_cache_loads_the_compiled_kernel_and_compiles_nothing(
         warm_cache: Path, tmp_path: Path) -> None:
     env = dict(_env(warm_cache), NUMBA_DEBUG_CACHE='1')
     code = ('import sys\n'
-            'from excavator_control.cli import main\n'
+            'from excavator_control.tools.cli import main\n'
             'rc = main(["offline", "--no-bag", "--set", "loop.duration=0.5", "--set",\n'
             '           "loop.period=0.00002"])\n'                # 25 001 states: long enough
             'import numba.np.arraymath as am\n'
@@ -297,7 +298,7 @@ def test_the_bag_types_are_rosbags_jazzy_store() -> None:
     made of it gives the message definitions and hashes of the whole Jazzy store."""
     path = Path(bagio.bag_types.__file__)
     assert path.read_text() == bagio.bag_types_source(), (
-        f'regenerate {path.name}: python -c "from excavator_control import bagio; '
+        f'regenerate {path.name}: python -c "from excavator_control.messages import bagio; '
         f'open({str(path)!r}, \'w\').write(bagio.bag_types_source())"')
     full = bagio.TYPESTORE
     for t in bagio.WRITE_TYPES:
@@ -310,7 +311,7 @@ def test_the_bag_types_are_rosbags_jazzy_store() -> None:
 
 def test_writing_a_bag_imports_no_whole_type_store(tmp_path: Path) -> None:
     code = ('import sys\n'
-            'from excavator_control.cli import main\n'
+            'from excavator_control.tools.cli import main\n'
             'rc = main(["offline", "--kernel", "interpreted", "--out", sys.argv[1],\n'
             '           "--set", "loop.duration=0.2"])\n'
             'stores = [m for m in sys.modules if m.startswith("rosbags.typesys.stores.")]\n'

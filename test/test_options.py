@@ -6,12 +6,12 @@ import math
 import numpy as np
 import pytest
 
-from excavator_control.interfaces import ns_seconds
-from excavator_control.loop import (build_controller, build_plan, build_plant,
-                                    measurement_noise, plant_machine)
-from excavator_control.model import ExcavatorModel
-from excavator_control.offline import simulate
-from excavator_control.params import ControllerParams, MachineParams, PlantParams, load_preset
+from excavator_control.core.interfaces import ns_seconds
+from excavator_control.core.controller import build_controller, build_plan
+from excavator_plant.plant import build_plant, measurement_noise, plant_machine
+from excavator_control.core.model import ExcavatorModel
+from excavator_control.sim.offline import simulate
+from excavator_control.core.params import ControllerParams, MachineParams, PlantParams, load_preset
 
 Q = (0.15, -0.62, -1.22)
 QD = (0.01, -0.02, 0.03)

@@ -12,11 +12,11 @@ import pytest
 import yaml
 from rosfixtures import collector, procs  # noqa: F401 - fixtures of the node tests
 
-from excavator_control.params import (JOINTS, NODE_DECLARES, NODE_SECTIONS, SECTIONS,
-                                      TORQUE_LIMIT, ControllerParams, LoopParams,
-                                      MachineParams, ParameterError, PlantParams, RunConfig,
-                                      SoilParams, TaskParams, load_preset,
-                                      overrides_from_ros_yaml, parse_set)
+from excavator_control.core.params import (JOINTS, NODE_DECLARES, NODE_SECTIONS, SECTIONS,
+                                           TORQUE_LIMIT, ControllerParams, LoopParams,
+                                           MachineParams, ParameterError, PlantParams, RunConfig,
+                                           SoilParams, TaskParams, load_preset,
+                                           overrides_from_ros_yaml, parse_set)
 
 PAPER_MACHINE = dict(a1=0.05, a2=5.16, a3=2.59, a4=1.33, r2=2.71, r3=0.64, r4=0.65,
                      alpha2=0.2566, alpha3=0.3316, alpha4=0.3944, m_boom=1566.0,
@@ -382,7 +382,7 @@ def test_new_controller_fields() -> None:
 
 def test_paper_plans_are_within_the_trajectory_limits() -> None:
     import numpy as np
-    from excavator_control.loop import build_plan
+    from excavator_control.core.controller import build_plan
     for name in ('paper_smc', 'paper_asmc', 'improved_asmc'):
         cfg = load_preset(name)
         tr = build_plan(cfg).trajectory
@@ -398,7 +398,7 @@ def test_torque_limit_leaves_the_presets_results_unchanged(name: str) -> None:
     """The finite default never binds in the presets: the run is bit-identical to one with
     the limit at its bound, and every torque is below half the limit."""
     import numpy as np
-    from excavator_control.offline import simulate
+    from excavator_control.sim.offline import simulate
     cfg = load_preset(name)
     log, _ = simulate(cfg)
     wide, _ = simulate(cfg.with_overrides({'controller.torque_limit': [1e6] * 3}))
@@ -414,7 +414,7 @@ def test_ros_descriptors_carry_the_bounds() -> None:
     """Scalars: the ROS range is the dataclass's [lo, hi]; arrays (no ROS range): the bounds
     in additional_constraints. The dataclass enforces both either way."""
     from rcl_interfaces.msg import ParameterType
-    from excavator_control.ros_params import descriptor
+    from excavator_control.nodes.ros_params import descriptor
     for section, cls in SECTIONS.items():
         for name, default, meta in cls.describe():
             d = descriptor(name, default, meta)

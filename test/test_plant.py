@@ -7,12 +7,13 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from excavator_control import loop
-from excavator_control.interfaces import ns_seconds
-from excavator_control.model import ExcavatorModel
-from excavator_control.soil import SoilLoad
-from excavator_control.params import (LoopParams, MachineParams, PlantParams, RunConfig,
-                                      SoilParams, TaskParams, load_preset)
+from excavator_control.core import controller as loop
+import excavator_plant.plant as plant_mod
+from excavator_control.core.interfaces import ns_seconds
+from excavator_control.core.model import ExcavatorModel
+from excavator_control.core.soil import SoilLoad
+from excavator_control.core.params import (LoopParams, MachineParams, PlantParams, RunConfig,
+                                           SoilParams, TaskParams, load_preset)
 from excavator_plant.plant import PlantCore, PlantDiverged, PlantModel, dynamics, rk4_step
 
 PERIOD_NS = 1_000_000       # LoopParams().period = 1 ms
@@ -20,8 +21,8 @@ PERIOD_NS = 1_000_000       # LoopParams().period = 1 ms
 
 def _free_plant(pose: tuple[float, float, float], machine: MachineParams | None = None,
                 **plant_kw) -> PlantCore:
-    return loop.build_plant(machine or MachineParams(), SoilParams(form='none'), TaskParams(),
-                            PlantParams(initial_position=pose, **plant_kw))
+    return plant_mod.build_plant(machine or MachineParams(), SoilParams(form='none'),
+                                 TaskParams(), PlantParams(initial_position=pose, **plant_kw))
 
 
 # -- energy ------------------------------------------------------------------------------------
@@ -63,7 +64,7 @@ def _closed_loop(cfg: RunConfig, seconds: float) -> tuple[PlantCore, list, list]
     pl = loop.build_plan(cfg)
     ctrl = loop.build_controller(cfg.machine, cfg.soil, cfg.planner, cfg.controller)
     ctrl.set_trajectory(pl.trajectory)
-    plant = loop.build_plant(cfg.machine, cfg.soil, cfg.planner, cfg.plant)
+    plant = plant_mod.build_plant(cfg.machine, cfg.soil, cfg.planner, cfg.plant)
     h_ns = loop.period_ns(cfg)
     xs, taus = [plant.x], []
     for _ in range(int(round(seconds * 1e9 / h_ns))):
@@ -120,7 +121,7 @@ def test_rk4_error_falls_with_substeps(asmc_cfg: RunConfig) -> None:
     cfg = asmc_cfg.with_overrides({'plant.substeps': 1})
     plant, xs, taus = _closed_loop(cfg, 0.2)
     ref = _scipy_replay(plant, xs[0], taus, PERIOD_NS)
-    fine = loop.build_plant(cfg.machine, cfg.soil, cfg.planner, cfg.plant.replace(substeps=4))
+    fine = plant_mod.build_plant(cfg.machine, cfg.soil, cfg.planner, cfg.plant.replace(substeps=4))
     fx = [fine.x]
     for u in taus:
         fine.step(u, PERIOD_NS)

@@ -1,11 +1,11 @@
 """The launcher's progress: a bar only on a terminal, a plain line every few seconds in logs."""
 from __future__ import annotations
 
-from excavator_control.launcher import Progress
+from excavator_control.tools.launcher import Progress
 
 
 def test_progress_in_a_log_is_a_line_every_few_seconds(monkeypatch):
-    import excavator_control.launcher as launcher
+    import excavator_control.tools.launcher as launcher
     clock = [100.0]
     monkeypatch.setattr(launcher.time, 'monotonic', lambda: clock[0])
     lines: list[str] = []

@@ -56,7 +56,7 @@ def test_the_readme_names_the_commands():
 
 @pytest.mark.parametrize('line', EXCAVATOR)
 def test_every_excavator_command_parses(line):
-    from excavator_control.cli import build_parser
+    from excavator_control.tools.cli import build_parser
     argv = shlex.split(line)[1:]
     for cut in ('>', '|'):
         argv = argv[:argv.index(cut)] if cut in argv else argv

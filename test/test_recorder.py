@@ -25,11 +25,11 @@ from rosbags.rosbag2 import Reader
 import rosfixtures
 from rosfixtures import node_env
 
-from excavator_control import bagio
-from excavator_control import interfaces as itf
-from excavator_control.bagtools import STAGING, recover
-from excavator_control.config_topics import controller_yaml
-from excavator_control.params import RunConfig
+from excavator_control.messages import bagio
+from excavator_control.core import interfaces as itf
+from excavator_control.messages.bagtools import STAGING, recover
+from excavator_control.messages.config_topics import controller_yaml
+from excavator_control.core.params import RunConfig
 
 PUBLISHER = r'''
 import json, sys, time
@@ -37,7 +37,7 @@ import rclpy
 from excavator_control.nodes.common import LATCHED_QOS, PROGRESS_QOS, STREAM_QOS
 from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import JointState
-from excavator_control.interfaces import answer_label
+from excavator_control.core.interfaces import answer_label
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String, UInt64
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
@@ -460,7 +460,7 @@ from geometry_msgs.msg import Vector3Stamped
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
-from excavator_control.interfaces import TOPIC_TYPES, answer_label
+from excavator_control.core.interfaces import TOPIC_TYPES, answer_label
 from excavator_control.nodes.cdrcheck import CdrChecker, CdrError
 from excavator_control.nodes.common import reliable_qos
 from excavator_control.nodes.recorder import LATCHED, has_header, message_class
@@ -634,8 +634,8 @@ def test_lockstep_bag_equals_offline_whoever_starts_first(loop_procs: rosfixture
     the launcher does) or after them (the plant then waits for it), the bag holds every state
     and answer from state 0 on, bit-identical to the offline run."""
     from excavator_control.analysis import load_run
-    from excavator_control.offline import simulate
-    from excavator_control.params import load_preset
+    from excavator_control.sim.offline import simulate
+    from excavator_control.core.params import load_preset
     cfg = load_preset('paper_smc', {'loop.duration': 1.0})
     config, extra = rosfixtures.write_params(tmp_path, cfg, recorders=('recorder',))
     rec = None
@@ -667,5 +667,5 @@ def test_lockstep_bag_equals_offline_whoever_starts_first(loop_procs: rosfixture
 
 def _states_taken(proc: rosfixtures.Proc) -> int | None:
     """The last `recorder: states N` of its log."""
-    from excavator_control.launcher import recorder_states
+    from excavator_control.tools.launcher import recorder_states
     return recorder_states(proc.log)

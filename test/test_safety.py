@@ -5,9 +5,9 @@ import math
 
 import pytest
 
-from excavator_control.loop import build_controller, build_plan
-from excavator_control.params import ParameterError, load_preset
-from excavator_control.safety import Mode, Supervisor
+from excavator_control.core.controller import build_controller, build_plan
+from excavator_control.core.params import ParameterError, load_preset
+from excavator_control.core.supervisor import Mode, Supervisor
 
 LIMITS = ((-1.0, -3.0, -3.0), (1.0, 0.0, 0.0))
 
@@ -148,13 +148,13 @@ def test_the_watchdog_reason_names_the_last_rejection() -> None:
     (5, 1_000_000_000, 'nanosec = 1000000000 is not below 1e9'),
     (5, 4294967295, 'nanosec = 4294967295')])
 def test_stamp_problem(sec: int, nanosec: int, problem: str | None) -> None:
-    from excavator_control.safety import stamp_problem
+    from excavator_control.core.supervisor import stamp_problem
     got = stamp_problem(sec, nanosec)
     assert got is None if problem is None else problem in got
 
 
 def test_step_problem() -> None:
-    from excavator_control.safety import step_problem
+    from excavator_control.core.supervisor import step_problem
     assert step_problem(3_000_000, None, 3_000_000) is None
     assert step_problem(3_000_000, 0, 3_000_000) is None
     why = step_problem(3_000_001, 0, 3_000_000)
@@ -165,7 +165,7 @@ MS_NS = 1_000_000
 
 
 def test_stamp_gate_lockstep_bounds_the_step_after_the_last_accepted_state() -> None:
-    from excavator_control.safety import StampGate
+    from excavator_control.core.supervisor import StampGate
     gate = StampGate(3 * MS_NS, realtime=False)
     gate.accept(0, 123)
     assert gate.check(3 * MS_NS, 0, False) is None
@@ -176,7 +176,7 @@ def test_stamp_gate_lockstep_bounds_the_step_after_the_last_accepted_state() -> 
 def test_stamp_gate_realtime_lost_states_pass_future_stamps_never() -> None:
     """States every 2 ms in the machine's clock (offset 5000 s from ours), delivered with
     0-4 ms of latency; 20 states lost on the way; then one from 60 s ahead, repeatedly."""
-    from excavator_control.safety import StampGate
+    from excavator_control.core.supervisor import StampGate
     gate = StampGate(6 * MS_NS, realtime=True)
     off = 5_000_000 * MS_NS
     for k in range(100):
@@ -194,7 +194,7 @@ def test_stamp_gate_realtime_lost_states_pass_future_stamps_never() -> None:
 
 
 def test_stamp_gate_realtime_reanchors_a_stepped_clock_while_holding() -> None:
-    from excavator_control.safety import StampGate
+    from excavator_control.core.supervisor import StampGate
     gate = StampGate(6 * MS_NS, realtime=True)
     gate.accept(0, 0)
     step = 3_600_000 * MS_NS                                 # the machine's clock: +1 h
@@ -209,7 +209,7 @@ def test_stamp_gate_realtime_reanchors_a_stepped_clock_while_holding() -> None:
 def test_stamp_gate_lockstep_reanchors_after_a_stray_old_state_while_holding() -> None:
     """One old valid state in HOLD is taken for a restarted plant; the plant's next states
     (the same state published again, then its successors) re-anchor the gate."""
-    from excavator_control.safety import StampGate
+    from excavator_control.core.supervisor import StampGate
     gate = StampGate(3 * MS_NS, realtime=False)
     gate.accept(4_420 * MS_NS, 0)
     gate.accept(100 * MS_NS, 0, restart=True)               # the stray old state

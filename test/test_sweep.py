@@ -8,10 +8,10 @@ import shlex
 import numpy as np
 import pytest
 
-from excavator_control import cli, sweep
-from excavator_control.kinematics import tip
-from excavator_control.offline import simulate
-from excavator_control.params import load_preset, parse_set
+from excavator_control.tools import cli, sweep
+from excavator_control.core.kinematics import tip
+from excavator_control.sim.offline import simulate
+from excavator_control.core.params import load_preset, parse_set
 
 
 def test_wilson_matches_scipy() -> None:
@@ -65,8 +65,8 @@ def test_sweep_cli_small(tmp_path, capsys) -> None:
     # every worst case replays as a single run, bit for bit: the command's configuration run
     # by excavator offline = the batch's run of that scenario, every logged term, and the
     # sweep's metrics are those of that run
-    from excavator_control import batch
-    from excavator_control.loop import measurement_noise
+    from excavator_control.sim import batch
+    from excavator_plant.plant import measurement_noise
     for c in ('paper_smc', 'improved_asmc'):
         for w in doc['summary'][c]['worst']:
             argv = shlex.split(w['command'])
@@ -136,7 +136,7 @@ def test_a_worker_lost_mid_sweep_costs_only_its_chunks() -> None:
     import os
     import signal
 
-    from excavator_control import batch
+    from excavator_control.sim import batch
     cfg = load_preset('paper_asmc', {'loop.duration': 1.0})
     opts = dict(mass_range=0.3, soil_range=[0.5, 2.0], forms=['paper', 'jacobian'],
                 periods=[0.002], pose_offset=0.01, base_pose=(0.1, -0.6, -1.2),

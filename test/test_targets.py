@@ -5,7 +5,7 @@ import pytest
 
 import rosfixtures  # noqa: F401  (environment: LOCALHOST, the run's ROS_DOMAIN_ID)
 
-from excavator_control.targets import evaluate, noise_levels
+from excavator_control.tools.targets import evaluate, noise_levels
 
 
 @pytest.mark.timeout(240)

@@ -7,9 +7,9 @@ import re
 import numpy as np
 import pytest
 
-from excavator_control import kinematics as K
-from excavator_control import trajectory as TR
-from excavator_control.params import JOINTS, MachineParams, ParameterError, TaskParams
+from excavator_control.core import kinematics as K
+from excavator_control.core import trajectory as TR
+from excavator_control.core.params import JOINTS, MachineParams, ParameterError, TaskParams
 
 P = MachineParams()
 TASK = TaskParams()

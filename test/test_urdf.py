@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 import setuptools
 
-from excavator_control.kinematics import joint_positions, tip
-from excavator_control.model import ExcavatorModel
-from excavator_control.params import (JOINTS, CONFIG_DIR, ControllerParams, MachineParams,
-                                      load_preset)
+from excavator_control.core.kinematics import joint_positions, tip
+from excavator_control.core.model import ExcavatorModel
+from excavator_control.core.params import (JOINTS, CONFIG_DIR, ControllerParams, MachineParams,
+                                           load_preset)
 
 ROOT = Path(__file__).resolve().parent.parent
 URDF = ROOT / 'urdf' / 'excavator_arm.urdf'

@@ -2,7 +2,7 @@
 
 Python API::
 
-    from excavator_control import analysis
+    from .. import analysis
     run = analysis.load_run('runs/offline-paper_smc/bag')      # arrays, aligned by stamp
     m = analysis.metrics(run, settle=1.0)                       # JSON-ready dict
     m = analysis.metrics_for_bag('runs/offline-paper_smc/bag')

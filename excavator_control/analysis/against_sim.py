@@ -1,6 +1,6 @@
 """A recorded run against its simulation: ``excavator analyze BAG --against-sim``.
 
-:func:`simulate_run` runs :func:`excavator_control.offline.simulate` with the run's
+:func:`simulate_run` runs :func:`excavator_control.sim.offline.simulate` with the run's
 configuration (:attr:`.reader.Run.cfg`: recorded or given) and, where recorded, the same
 initial state: the first analysed state's position and velocity become
 ``plant.initial_position`` / ``initial_velocity`` (kept as configured when the plant adds
@@ -35,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from .. import interfaces as itf
+from ..core import interfaces as itf
 from .coverage import time_base
 from .metrics import _clean, e_source, model_error, rms, tip_positions, tracking_error
 from .reader import BagError, Run, Trajectory
@@ -86,8 +86,8 @@ def sim_config(run: Run) -> tuple[Any, int, bool, list[str]]:
 def simulate_run(run: Run) -> tuple[Run, dict[str, Any]]:
     """The simulation of ``run`` as a :class:`Run` in the simulation's own time (t = 0 at
     the run's first analysed state) and what it was run with."""
-    from ..loop import build_plan
-    from ..offline import simulate
+    from ..core.controller import build_plan
+    from ..sim.offline import simulate
     cfg, shift, activate, notes = sim_config(run)
     plan = build_plan(cfg)
     log, plan = simulate(cfg, plan, activate=activate)

@@ -37,9 +37,9 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from PIL import Image
 
-from ..kinematics import joint_positions
-from ..params import MachineParams, SoilParams, TaskParams
-from ..soil import SoilLoad
+from ..core.kinematics import joint_positions
+from ..core.params import MachineParams, SoilParams, TaskParams
+from ..core.soil import SoilLoad
 from .coverage import run_time
 from .figures import run_name
 from .metrics import tip_error, tip_positions

@@ -50,7 +50,7 @@ from typing import Any
 
 import numpy as np
 
-from .. import interfaces as itf
+from ..core import interfaces as itf
 from .reader import Run
 
 #: a step between consecutive analysed states longer than this many periods is a gap

@@ -25,7 +25,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from .. import interfaces as itf
+from ..core import interfaces as itf
 from .coverage import GAP_PERIODS, run_time, time_base
 from .metrics import (E_RECORDED, ESTIMATE_LABEL, e_label, e_source, model_error, tip_error,
                       tip_positions, tracking_error)

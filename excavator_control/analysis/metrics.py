@@ -69,11 +69,12 @@ from typing import Any
 
 import numpy as np
 
-from .. import interfaces as itf
-from ..kinematics import tip
-from ..loop import plant_machine, soil_load
-from ..model import ExcavatorModel, NominalModel, model_error as _model_error
-from ..soil import SoilLoad
+from ..core import interfaces as itf
+from ..core.kinematics import tip
+from excavator_plant.plant import plant_machine
+from ..core.controller import soil_load
+from ..core.model import ExcavatorModel, NominalModel, model_error as _model_error
+from ..core.soil import SoilLoad
 from .coverage import coverage, time_base
 from .reader import Run
 

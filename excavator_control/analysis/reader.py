@@ -4,14 +4,14 @@ Only ``rosbags`` (no rclpy). Any recording of the loop: our recorder's, ``ros2 b
 (log times = reception times, other topics too, any split into storage files), an offline
 run's.
 
-Topics are found by their relative names (:mod:`excavator_control.interfaces`) under one
+Topics are found by their relative names (:mod:`excavator_control.core.interfaces`) under one
 namespace: the bag holds resolved names (``/joint_states``, ``/excavator1/joint_states``);
 the loop is the namespace with ``joint_states`` and ``controller/reference`` (``namespace``
 chooses when the bag holds several loops; :attr:`Run.namespace` says which).
 
 The configuration (:attr:`Run.config_source`), in this order: the file given as ``config``
 (``excavator analyze --config FILE``); the controller's latched ``controller/config`` with
-the simulated plant's ``plant/config`` (:mod:`excavator_control.config_topics`; the first
+the simulated plant's ``plant/config`` (:mod:`excavator_control.messages.config_topics`; the first
 message of each); ``run/config`` of bags from older recorders; else none: then the joints are
 the names on ``controller/reference``, ``loop.period`` the median step of the states, and
 everything that needs the model is skipped (:func:`.metrics.metrics` says what and why).
@@ -58,8 +58,8 @@ from typing import Any, Sequence
 import numpy as np
 import yaml
 
-from .. import interfaces as itf
-from ..params import ParameterError, RunConfig, overrides_from_ros_yaml, yaml_load
+from ..core import interfaces as itf
+from ..core.params import ParameterError, RunConfig, overrides_from_ros_yaml, yaml_load
 
 REQUIRED = (itf.JOINT_STATES, itf.REFERENCE)
 OPTIONAL = (itf.COMMANDS, itf.SLIDING, itf.GAINS, itf.SOIL, itf.TRAJECTORY,
@@ -465,7 +465,7 @@ def _wanted(topic: str) -> bool:
 def _read_topics(bag: Path) -> tuple[dict[str, _Topic], Any, list[str]]:
     """The wanted topics (by resolved name), the deserialiser and every topic of the bag."""
     from rosbags.highlevel import AnyReader
-    from .. import bagio
+    from ..messages import bagio
     try:
         reader = AnyReader([bag], default_typestore=bagio.TYPESTORE)
         reader.open()
@@ -531,7 +531,7 @@ class BagScan:
 
     :meth:`poll` reads every storage file that ``metadata.yaml`` lists and that was not read
     yet: the recorder lists a split only once it is closed and complete
-    (:mod:`excavator_control.bagtools`), so polling while it records reads each split once,
+    (:mod:`..messages.bagtools`), so polling while it records reads each split once,
     and :meth:`load` after it has closed the bag reads the rest and gives the same
     :class:`Run` as :func:`load_run` (messages decoded with the Jazzy type store, as
     :func:`load_run` does for the loop's types). ``excavator run`` polls the bag it records
@@ -576,7 +576,7 @@ class BagScan:
         return n
 
     def _read_file(self, path: Path) -> int:
-        from ..bagtools import open_storage
+        from ..messages.bagtools import open_storage
         try:
             reader = open_storage(path)
         except Exception as exc:  # noqa: BLE001 - rosbags raises several unrelated types
@@ -598,7 +598,7 @@ class BagScan:
 
     def load(self) -> Run:
         """Read what is left and align it into a :class:`Run` (like :func:`load_run`)."""
-        from .. import bagio
+        from ..messages import bagio
         self.poll()
         topics = _sorted_topics(self._raw, self._logs, self._types)
         ns, chosen = select_namespace(self.path, topics, self.namespace)
@@ -632,7 +632,7 @@ def run_config(path: Path, topics: dict[str, _Topic], deser: Any, ns: str,
     docstring for the order); cfg None when there is no configuration. ``config``: a
     :class:`RunConfig` or the path of a parameter file (a run's ``config.yaml``, the text of
     ``controller/config`` ...)."""
-    from ..config_topics import config_from_texts
+    from ..messages.config_topics import config_from_texts
     notes: list[str] = []
     recorded = [t for t in (itf.CONTROLLER_CONFIG, itf.RUN_CONFIG) if t in topics]
     if config is not None:
@@ -703,7 +703,7 @@ def _reference_names(topics: dict[str, _Topic], deser: Any) -> tuple[str, ...]:
 def _inferred_config(state_t_ns: np.ndarray, joints: tuple[str, ...]) -> RunConfig:
     """What a bag without configuration tells of one: the joints, ``loop.period`` (the
     median step of the states) and ``loop.duration`` (their span); the rest is unknown."""
-    from ..params import ControllerParams, LoopParams
+    from ..core.params import ControllerParams, LoopParams
     t = np.unique(state_t_ns)
     step = float(np.median(np.diff(t))) / itf.NS_PER_S if len(t) > 1 else 0.001
     step = min(max(step, 1e-5), 1.0)

@@ -18,16 +18,16 @@ import sys
 import time
 from typing import Any, Callable, Sequence
 
-from .. import interfaces as itf
-from ..params import ParameterError
+from ..core import interfaces as itf
+from ..core.params import ParameterError
+from .rosenv import ensure_ros_env
 
 NS = itf.NS_PER_S
 
 
 def setup_environment() -> None:
     """Keep DDS discovery on this host unless the caller chose otherwise, with the short
-    discovery announcement period of :data:`excavator_control.launcher.FASTDDS_PROFILE`."""
-    from ..launcher import ensure_ros_env
+    discovery announcement period of :data:`excavator_control.nodes.rosenv.FASTDDS_PROFILE`."""
     ensure_ros_env(os.environ)
 
 
@@ -125,7 +125,7 @@ def trajectory_to_msg(traj) -> Any:
 def trajectory_from_msg(msg: Any):
     """trajectory_msgs/JointTrajectory -> JointTrajectoryData (integer ns); raises ValueError."""
     import numpy as np
-    from ..trajectory import JointTrajectoryData
+    from ..core.trajectory import JointTrajectoryData
     names = tuple(msg.joint_names)
     n = len(names)
     pts = msg.points
@@ -492,7 +492,7 @@ class _AnswerEncoder(_Encoder):
 
 def answer_encoder() -> _Encoder:
     """Encoder of the controller's answer to a state: Float64MultiArray of 3 values with
-    ``layout.dim[0].label`` = :func:`excavator_control.interfaces.answer_label` (stamp)."""
+    ``layout.dim[0].label`` = :func:`excavator_control.core.interfaces.answer_label` (stamp)."""
     from rclpy.serialization import deserialize_message
     from std_msgs.msg import Float64MultiArray
     w = _Writer()

@@ -1,11 +1,11 @@
 """Controller node: joint_states -> ControllerCore.step -> effort_controller/commands.
 
-Topic names are relative (:mod:`excavator_control.interfaces`): in a namespace
+Topic names are relative (:mod:`excavator_control.core.interfaces`): in a namespace
 (``--ros-args -r __ns:=/excavator1``) every topic below moves with it.
 
 Parameters: ``machine.*``, ``soil.*``, ``loop.*``, the task as ``planner.*`` (the
 nominal soil torque acts along the task line) and the law
-(:class:`~excavator_control.params.ControllerParams`) without prefix; plus
+(:class:`~excavator_control.core.params.ControllerParams`) without prefix; plus
 ``sync.plant`` (the plant's node name: its command reader and state writer must be
 known before the controller subscribes to joint_states; '' = any command subscriber)
 and ``sync.wait_for`` (recorders that must subscribe to the commands first).
@@ -20,7 +20,7 @@ one of our joints missing or given twice (``names``); array lengths other than t
 (``non_finite``); a stamp at or before the last answered one in RUN (``backwards``,
 ``duplicate``); a stamp more than ``stale_periods`` periods ahead (``stamp_jump``: never
 integrated; lockstep: of the last accepted state; realtime: of the machine's clock as its
-states tell it, see :class:`excavator_control.safety.StampGate`, so lost states do not
+states tell it, see :class:`excavator_control.core.supervisor.StampGate`, so lost states do not
 lock it out and a clock that stepped is re-anchored while holding). The
 controller calls ``ControllerCore.step(t_ns, q, qd)`` with ``t_ns = stamp.sec * 1e9 +
 stamp.nanosec`` and publishes, stamped with the state's stamp:
@@ -33,7 +33,7 @@ stamp.nanosec`` and publishes, stamped with the state's stamp:
 * controller/sliding    JointState s, ∫s dt, switching term;
 * controller/gains      JointState Ks (position), τm (effort), no velocity;
 
-exactly as :func:`excavator_control.offline.write_bag` writes them. Each stamp is
+exactly as :func:`excavator_control.sim.offline.write_bag` writes them. Each stamp is
 answered at most once, so a plant can match "the first command after state k" to
 state k.
 
@@ -41,7 +41,7 @@ Latched (reliable + transient_local, depth 1), so that ``ros2 bag record`` and o
 both take them whenever they start:
 
 * controller/config  std_msgs/String: the controller's parameters as a parameter file
-  (:func:`excavator_control.config_topics.controller_yaml`: machine, soil, loop, planner,
+  (:func:`excavator_control.messages.config_topics.controller_yaml`: machine, soil, loop, planner,
   controller, in the form of ``RunConfig.to_ros_yaml``), from its declared parameters, at
   start and again after every accepted parameter change;
 * controller/joint_trajectory  JointTrajectory: the plan it tracks, as placed in the states'
@@ -64,7 +64,7 @@ new dataclasses and swap it in between two states, keeping the trajectory and th
 state ∫s dt, Ks (ASMC: the adapted Ks; SMC: Ks is the new constant gain) and Ê, and a
 resume blend in progress; ``stale_periods`` and the joint limits go to the supervisor.
 
-Safety (:class:`excavator_control.safety.Supervisor`; the node only maps, see
+Safety (:class:`excavator_control.core.supervisor.Supervisor`; the node only maps, see
 docs/FAULTS.md). Every valid state goes to ``Supervisor.on_state``; the watchdog
 (``Supervisor.check``) runs in :meth:`ControllerNode.poll` on the steady clock
 (``time.monotonic``), woken exactly at the stale deadline, on the newest state available
@@ -112,13 +112,13 @@ from types import SimpleNamespace
 
 from rclpy.lifecycle import LifecycleNodeMixin, TransitionCallbackReturn
 
-from .. import interfaces as itf
-from ..control import ControllerState
-from ..loop import build_controller, n_steps
-from ..params import ParameterError
-from ..ros_params import RosParams, declare_extra, warn_unknown_overrides
-from ..safety import Mode, StampGate, Supervisor, stamp_problem
-from ..trajectory import JointTrajectoryData
+from ..core import interfaces as itf
+from ..core.laws import ControllerState
+from ..core.controller import build_controller, n_steps
+from ..core.params import ParameterError
+from .ros_params import RosParams, declare_extra, warn_unknown_overrides
+from ..core.supervisor import Mode, StampGate, Supervisor, stamp_problem
+from ..core.trajectory import JointTrajectoryData
 from .common import (INPUT_QOS, LATCHED_QOS, SENSOR_QOS, SIGNAL_LATENCY_S, STREAM_QOS,
                      CdrError, Counter, Diagnostics, EventLog, IntervalStats, JointStateDecoder,
                      LoopNode, _Reader, make_encoder, reliable_qos, run_node, trajectory_from_msg,
@@ -660,7 +660,7 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
     def _publish_config(self, values: dict) -> None:
         """controller/config: the parameter file of ``values`` (the declared sections)."""
         from std_msgs.msg import String
-        from ..config_topics import controller_yaml
+        from ..messages.config_topics import controller_yaml
         self.config_pub.publish(String(data=controller_yaml(values)))
         self.configs_published += 1
 

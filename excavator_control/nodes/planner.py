@@ -1,10 +1,10 @@
 """Planner node: the straight-line digging task -> planner/joint_trajectory (latched).
 
-The topic name is relative (:mod:`excavator_control.interfaces`): in a namespace
+The topic name is relative (:mod:`excavator_control.core.interfaces`): in a namespace
 (``--ros-args -r __ns:=/excavator1``) it moves with the loop.
 
 Parameters: ``machine.*``, ``soil.*``, ``loop.*`` (shared) and the task
-(:class:`~excavator_control.params.TaskParams`) without prefix, plus ``joints``
+(:class:`~excavator_control.core.params.TaskParams`) without prefix, plus ``joints``
 (the names of the trajectory's columns, boom/stick/bucket; the controller's
 ``joints``). The plan is made once at start-up (an unreachable task is a
 parameter error: the node exits 2 with the reason) and again whenever a task or
@@ -18,10 +18,10 @@ from __future__ import annotations
 import sys
 import time
 
-from .. import interfaces as itf
-from ..params import ParameterError
-from ..ros_params import DEFAULT_JOINTS, RosParams, declare_extra, warn_unknown_overrides
-from ..trajectory import plan
+from ..core import interfaces as itf
+from ..core.params import ParameterError
+from .ros_params import DEFAULT_JOINTS, RosParams, declare_extra, warn_unknown_overrides
+from ..core.trajectory import plan
 from .common import LATCHED_QOS, Diagnostics, LoopNode, run_node, trajectory_to_msg
 
 

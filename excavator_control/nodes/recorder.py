@@ -14,7 +14,7 @@ Parameters
     simulated plant, as ``ros2 bag record`` takes them) and the plan in effect
     (``controller/joint_trajectory``).
 ``split_duration`` (double, seconds, default 1.0)
-    Length of each closed split file (see :mod:`excavator_control.bagtools`);
+    Length of each closed split file (see :mod:`excavator_control.messages.bagtools`);
     ``0`` writes one file, closed at the end.
 
 Publishes ``~/progress`` (std_msgs/UInt64, reliable + transient_local, every 20 ms at most
@@ -112,7 +112,7 @@ Ending: SIGINT and SIGTERM stop the loop, the recorder drains its queues
 with no message; 2 s at most) and closes the bag: every message that reached it is in
 the bag. A SIGKILL loses at most the open split
 (``split_duration`` of log time and of wall time); ``excavator bag recover BAG``
-tidies up what is left (details: :mod:`excavator_control.bagtools`).
+tidies up what is left (details: :mod:`excavator_control.messages.bagtools`).
 """
 from __future__ import annotations
 
@@ -132,7 +132,7 @@ from rclpy.node import Node
 from rclpy.qos import QoSProfile
 from rclpy.signals import SignalHandlerOptions
 
-from .. import interfaces as itf
+from ..core import interfaces as itf
 from .cdrcheck import CdrChecker, CdrError
 # (importing .common also keeps discovery on loopback unless set: common.setup_environment)
 from .common import PROGRESS_QOS, RECORDER_QOS, Counter, SpinGuard, bad_clock, reliable_qos
@@ -189,8 +189,8 @@ _STAMP = (struct.Struct('>iI'), struct.Struct('<iI'))
 
 def _import_bag_modules() -> tuple[Any, Any]:
     """``bagio`` and ``SplitBagWriter``: rosbags and its type store (see ``open_bag``)."""
-    from .. import bagio
-    from ..bagtools import SplitBagWriter
+    from ..messages import bagio
+    from ..messages.bagtools import SplitBagWriter
     return bagio, SplitBagWriter
 
 
@@ -312,7 +312,7 @@ class Recorder(Node):
         storage = self.declare_parameter('storage', 'mcap').value
         topics = self.declare_parameter('topics', list(itf.RECORDED)).value
         split = self.declare_parameter('split_duration', 1.0).value
-        from ..ros_params import warn_unknown_overrides
+        from .ros_params import warn_unknown_overrides
         warn_unknown_overrides(self)
         if not output:
             raise ValueError('parameter output (bag directory) is required, e.g. '

@@ -1,10 +1,10 @@
 """Many closed-loop runs at once: the kernel's whole run, compiled, in parallel over scenarios.
 
 :func:`simulate_batch` runs S scenarios that share one controller configuration, one task
-and one control period. Each scenario is :func:`excavator_control.kernel.run_closed_loop`
+and one control period. Each scenario is :func:`excavator_control.core.kernel.run_closed_loop`
 — the functions ``excavator offline`` and the nodes run, in the same order (states
 k = 0..N answered with dt₀ = 0, the plant stepped N times) — compiled by numba
-(:mod:`excavator_control.compiled`, ``prange`` over the scenarios) or, with
+(:mod:`excavator_control.sim.compiled`, ``prange`` over the scenarios) or, with
 ``compiled=False``, interpreted. The results are bit-identical to the single run of the
 scenario's configuration (tests).
 
@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import math
 import os
+import threading
 import time
 from dataclasses import dataclass, field
 from types import SimpleNamespace
@@ -43,11 +44,12 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from . import kernel as K
-from .interfaces import seconds_ns
-from .loop import build_plan, measurement_noise
-from .params import MachineParams, ParameterError, RunConfig
-from .trajectory import Plan, TrajectorySampler
+from ..core import kernel as K
+from ..core.interfaces import seconds_ns
+from excavator_plant.plant import measurement_noise
+from ..core.controller import build_plan
+from ..core.params import MachineParams, ParameterError, RunConfig
+from ..core.trajectory import Plan, TrajectorySampler
 
 FORMS = ('paper', 'jacobian', 'none')
 #: recorded histories (``record=True``): name -> first slot in a kernel history row
@@ -327,7 +329,7 @@ def simulate_batch(cfg: RunConfig, scenarios: Sequence[Scenario], plan_: Plan | 
     if compiled:
         from . import compiled as C
         if warm:
-            C.warm(parallel)
+            warm(parallel)
         run = C.run_batch if parallel else C.run_batch_serial
     out = np.zeros((S, K.R_LEN))
     rec_all = np.full((S, n, K.H_LEN), np.nan) if record else None
@@ -449,7 +451,7 @@ def run_jobs(jobs: Sequence[tuple[RunConfig, Sequence[Scenario], Plan | None]], 
         return run_jobs_dask(jobs, scheduler, progress=progress, **kw)
     from . import compiled as C
     C.set_threads(workers)
-    C.warm()
+    warm()
     return [simulate_batch(cfg, scs, plan_, progress=progress, **kw)
             for cfg, scs, plan_ in jobs]
 
@@ -501,28 +503,24 @@ def plant_scenario(cfg: RunConfig) -> Scenario:
                     noise_q=pp.noise_q, noise_qd=pp.noise_qd, noise_seed=pp.noise_seed)
 
 
-def simulate_log(cfg: RunConfig, plan_: Plan | None = None):
-    """``offline.simulate(cfg)`` on the compiled kernel: the same (RunLog, Plan), bit for bit
-    (tests); raises PlantDiverged where the plant would stop."""
-    from excavator_plant.plant import PlantDiverged
+_WARM: dict[bool, float] = {}
+_LOCK = threading.Lock()
 
-    from .loop import plant_machine, soil_load
-    from .offline import RunLog
-    pl = plan_ if plan_ is not None else build_plan(cfg)
-    res = simulate_batch(cfg, [plant_scenario(cfg)], pl, record=True, parallel=False)
-    n = res.n_states
-    if res.diverged[0]:
-        raise PlantDiverged(f'the plant stopped after the state at t = '
-                            f'{res.diverged_at[0]:.6f} s')
-    ref = _prepared(cfg, pl)[2]
-    h_ns = seconds_ns(cfg.loop.period)
-    t_ns = np.arange(n, dtype=np.int64) * h_ns
-    soil = soil_load(plant_machine(cfg.machine, cfg.plant), cfg.soil, cfg.planner,
-                     cfg.plant.soil_scale)
-    f = (np.array([soil.components(t) for t in (t_ns / 1e9).tolist()]) if soil is not None
-         else np.zeros((n, 3)))
-    r = {k: np.ascontiguousarray(v[0]) for k, v in res.records.items()}
-    log = RunLog(cfg.controller.joints, t_ns, r['q'], r['qd'], r['effort'], r['tau'],
-                 ref[:, 0:3].copy(), ref[:, 3:6].copy(), ref[:, 6:9].copy(), r['s'],
-                 r['integral'], r['switching'], r['ks'], r['tau_m'], f)
-    return log, pl
+
+def warm(parallel: bool = True) -> float:
+    """Compile (or load from the cache) :func:`run_batch_serial` and, with ``parallel``,
+    :func:`run_batch`, for the arrays the batch passes; returns the seconds it took in this
+    process (0 once done)."""
+    with _LOCK:
+        todo = [p for p in ((False, True) if parallel else (False,)) if p not in _WARM]
+        if not todo:
+            return 0.0
+        t0 = time.perf_counter()
+        cfg = RunConfig().with_overrides({'loop.duration': 0.002})
+        for par in todo:
+            t1 = time.perf_counter()
+            for record in (True, False):
+                simulate_batch(cfg, [Scenario(noise_q=1e-6, noise_seed=1)], record=record,
+                               parallel=par, warm=False)
+            _WARM[par] = time.perf_counter() - t1
+        return time.perf_counter() - t0

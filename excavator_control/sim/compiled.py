@@ -1,4 +1,4 @@
-"""The kernel compiled by numba: :mod:`excavator_control.kernel`'s functions, unchanged, as
+"""The kernel compiled by numba: :mod:`excavator_control.core.kernel`'s functions, unchanged, as
 ``@njit`` machine code, and the batch of scenarios over them (``prange``).
 
 Imported only by the batch (``excavator sweep``, ``bench/bench_batch.py``): the nodes and
@@ -13,14 +13,12 @@ use on a machine compiles (tens of seconds), later processes load it (about a se
 """
 from __future__ import annotations
 
-import threading
-import time
 
 import numba
 import numpy as np
 from numba.extending import intrinsic
 
-from . import kernel
+from ..core import kernel
 from .kernel_cache import cache_dir, kernel_cache_dir  # noqa: F401 - cache_dir: re-exported
 
 
@@ -95,31 +93,6 @@ def run_batch(p, mn, sn, mp, sp, x0, ref, noise, noisy, h_ns, substeps, max_rate
                    a3, a4, k_rms, k_max, out, rec, states)
     finally:
         numba.set_parallel_chunksize(prev)
-
-
-_WARM: dict[bool, float] = {}
-_LOCK = threading.Lock()
-
-
-def warm(parallel: bool = True) -> float:
-    """Compile (or load from the cache) :func:`run_batch_serial` and, with ``parallel``,
-    :func:`run_batch`, for the arrays the batch passes; returns the seconds it took in this
-    process (0 once done)."""
-    with _LOCK:
-        todo = [p for p in ((False, True) if parallel else (False,)) if p not in _WARM]
-        if not todo:
-            return 0.0
-        t0 = time.perf_counter()
-        from .batch import Scenario, simulate_batch
-        from .params import RunConfig
-        cfg = RunConfig().with_overrides({'loop.duration': 0.002})
-        for par in todo:
-            t1 = time.perf_counter()
-            for record in (True, False):
-                simulate_batch(cfg, [Scenario(noise_q=1e-6, noise_seed=1)], record=record,
-                               parallel=par, warm=False)
-            _WARM[par] = time.perf_counter() - t1
-        return time.perf_counter() - t0
 
 
 def set_threads(n: int | None) -> int:

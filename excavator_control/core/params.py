@@ -60,10 +60,10 @@ def _config_dir() -> Path:
     env = os.environ.get('EXCAVATOR_CONFIG_DIR')
     if env:
         return Path(env)
-    src = Path(__file__).resolve().parent.parent / 'config'
+    src = Path(__file__).resolve().parents[2] / 'config'
     if src.is_dir():
         return src
-    for base in (Path(__file__).resolve().parents[4], Path(sys.prefix)):
+    for base in (Path(__file__).resolve().parents[5], Path(sys.prefix)):
         cand = base / 'share' / 'excavator_control' / 'config'
         if cand.is_dir():
             return cand

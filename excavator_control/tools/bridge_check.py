@@ -15,7 +15,7 @@ What it does, in this order:
    publishes only once and waits for a first command (our plant in realtime) is listened to
    for 0.5 s, and its timing is judged while it is commanded.
 2. **hold** (1 s): the check answers every state with the controller's HOLD output
-   'pose' (:meth:`excavator_control.loop.ControllerCore.hold_torque`) on the pose θ0 where
+   'pose' (``ControllerCore.hold_torque``) on the pose θ0 where
    the check began: nominal gravity G0(θ) (``controller.nominal_g`` · G of ``machine``)
    plus the PD ``hold_kp`` (θ0 − θ) − ``hold_kd`` θ̇, within ``controller.torque_limit``;
    no soil compensation (the bucket must be out of the soil) and no learned terms. The arm
@@ -55,8 +55,8 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, Sequence
 
-from . import interfaces as itf
-from .params import RunConfig, load_preset, parse_set
+from ..core import interfaces as itf
+from ..core.params import RunConfig, load_preset, parse_set
 
 NODE_NAME = 'bridge_check'
 #: phase lengths [s]
@@ -519,9 +519,9 @@ class _Probe:
         from rclpy.signals import SignalHandlerOptions
         from sensor_msgs.msg import JointState
         from std_msgs.msg import Float64MultiArray
-        from .loop import build_controller
-        from .nodes.common import STREAM_QOS
-        from .params import SoilParams
+        from ..core.controller import build_controller
+        from ..nodes.common import STREAM_QOS
+        from ..core.params import SoilParams
         c = cfg.controller.replace(hold_output='pose')
         self.rec = Recording(joints, cfg.loop.period, c.stale_periods, step)
         # the controller's HOLD output 'pose', without soil and with no learned terms
@@ -718,7 +718,7 @@ def emergency_stop(on: bool, timeout: float, namespace: str = '') -> tuple[bool,
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.signals import SignalHandlerOptions
     from std_msgs.msg import Bool
-    from .nodes.common import reliable_qos
+    from ..nodes.common import reliable_qos
     ctx = rclpy.Context()
     rclpy.init(context=ctx, signal_handler_options=SignalHandlerOptions.NO)
     node = rclpy.create_node('bridge_estop', namespace=namespace, context=ctx)
@@ -784,7 +784,7 @@ def _config(args: argparse.Namespace) -> RunConfig:
 
 
 def run(args: argparse.Namespace) -> int:
-    from .launcher import ensure_ros_env
+    from ..nodes.rosenv import ensure_ros_env
     ensure_ros_env(os.environ)
     if args.action in ('arm', 'disarm'):
         ok, text = lifecycle(args.node, 'active' if args.action == 'arm' else 'inactive',

@@ -10,7 +10,7 @@ when no valid state came for ``stale_periods`` control periods. In HOLD the
 controller commands the safe output (``ControllerParams.hold_output``) and
 freezes ∫s, Ks and Ê. HOLD is left only on a fresh valid state inside the
 limits with the emergency stop released; the controller then re-synchronises
-the reference (see :meth:`excavator_control.loop.ControllerCore.resync`).
+the reference (see :meth:`excavator_control.core.controller.ControllerCore.resync`).
 """
 from __future__ import annotations
 

@@ -11,25 +11,27 @@ import os
 import sys
 import threading
 
-from .params import ParameterError
+from ..core.params import ParameterError
+from ..nodes.rosenv import rclpy_initialised
 
 #: sub-command -> (module, help). Each module has ``add_arguments(parser)`` and ``run(args)``.
 COMMANDS: dict[str, tuple[str, str]] = {
-    'offline': ('excavator_control.offline_cli', 'run planner+controller+plant in one process '
-                'and record the run as a bag'),
-    'params': ('excavator_control.offline_cli', 'print the full configuration of a preset'),
-    'run': ('excavator_control.launcher', 'run planner, controller, plant and recorder as '
+    'offline': ('excavator_control.tools.offline_cli',
+                'run planner+controller+plant in one process and record the run as a bag'),
+    'params': ('excavator_control.tools.offline_cli', 'print the full configuration of a preset'),
+    'run': ('excavator_control.tools.launcher', 'run planner, controller, plant and recorder as '
             'separate processes over DDS'),
-    'demo': ('excavator_control.launcher', 'the main job: paper_smc and paper_asmc over DDS, '
+    'demo': ('excavator_control.tools.launcher',
+             'the main job: paper_smc and paper_asmc over DDS, '
              'recorded, and the comparison report'),
     'analyze': ('excavator_control.analysis.cli', 'metrics, figures and a report from bags'),
     'animate': ('excavator_control.analysis.animate', 'an animation of the arm at work from '
                 'bags, side by side (GIF, MP4)'),
-    'bag': ('excavator_control.bagtools', 'bag utilities (recover a killed recording)'),
-    'sweep': ('excavator_control.sweep', 'Monte Carlo robustness sweep of the controllers'),
-    'targets': ('excavator_control.targets', 'improved_asmc vs paper_smc targets at several '
+    'bag': ('excavator_control.messages.bagtools', 'bag utilities (recover a killed recording)'),
+    'sweep': ('excavator_control.tools.sweep', 'Monte Carlo robustness sweep of the controllers'),
+    'targets': ('excavator_control.tools.targets', 'improved_asmc vs paper_smc targets at several '
                 'control periods, as one table'),
-    'bridge': ('excavator_control.bridge_check', "a machine's bridge: check it against the "
+    'bridge': ('excavator_control.tools.bridge_check', "a machine's bridge: check it against the "
                'contract (docs/BRIDGE.md); arm, disarm, emergency stop'),
 }
 
@@ -68,18 +70,6 @@ def console() -> None:
     if _fast_exit_safe():
         os._exit(code)
     sys.exit(code)
-
-
-def rclpy_initialised() -> bool:
-    """True if this process has an initialised rclpy context (or rclpy cannot tell); rclpy
-    is not imported to find out."""
-    if 'rclpy' not in sys.modules:
-        return False
-    try:
-        from rclpy.utilities import get_default_context
-        return bool(get_default_context().ok())
-    except Exception:  # noqa: BLE001
-        return True
 
 
 def _fast_exit_safe() -> bool:

@@ -8,12 +8,10 @@ from __future__ import annotations
 import math
 from typing import Sequence
 
-from excavator_plant.plant import PlantCore, PlantModel
-
-from .control import SlidingModeController, StepOutput
+from .laws import SlidingModeController, StepOutput
 from .interfaces import ns_seconds, seconds_ns
 from .model import ExcavatorModel, NominalModel, solve_sym3
-from .params import ControllerParams, MachineParams, PlantParams, RunConfig, SoilParams, TaskParams
+from .params import ControllerParams, MachineParams, RunConfig, SoilParams, TaskParams
 from .soil import SoilLoad
 from .trajectory import JointTrajectoryData, Plan, TrajectorySampler, hermite5, plan
 
@@ -318,47 +316,6 @@ def build_controller(machine: MachineParams, soil: SoilParams, task: TaskParams,
                            params.nominal_g, params.nominal_b)
     law = SlidingModeController(params, nominal, soil_load(machine, soil, task))
     return ControllerCore(law)
-
-
-def build_plant(machine: MachineParams, soil: SoilParams, task: TaskParams,
-                params: PlantParams) -> PlantCore:
-    """The simulated excavator of a run (the true machine: machine × plant scales)."""
-    true = plant_machine(machine, params)
-    pm = PlantModel(ExcavatorModel(true), soil_load(true, soil, task, params.soil_scale))
-    return PlantCore(pm, params.initial_position, params.initial_velocity, params.substeps,
-                     params.max_rate)
-
-
-def plant_machine(machine: MachineParams, params: PlantParams) -> MachineParams:
-    """The true machine of the plant: masses and inertias scaled by the plant's factors."""
-    ms, js = params.mass_scale, params.inertia_scale
-    if ms == (1.0, 1.0, 1.0) and js == (1.0, 1.0, 1.0):
-        return machine
-    return machine.replace(m_boom=machine.m_boom * ms[0], m_stick=machine.m_stick * ms[1],
-                           m_bucket=machine.m_bucket * ms[2], i_boom=machine.i_boom * js[0],
-                           i_stick=machine.i_stick * js[1], i_bucket=machine.i_bucket * js[2])
-
-
-def measurement_noise(params: PlantParams, n: int):
-    """Noise added to the measured (q, q̇) of states 0..n-1, or None: (n, 3) arrays."""
-    if params.noise_q == 0.0 and params.noise_qd == 0.0:
-        return None
-    import numpy as np
-    rng = np.random.default_rng(params.noise_seed)
-    nq = rng.normal(size=(n, 3)) * params.noise_q
-    nqd = rng.normal(size=(n, 3)) * params.noise_qd
-    return nq, nqd
-
-
-def measured(q: Sequence[float], qd: Sequence[float], noise, k: int
-             ) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
-    """State k's measured (q, q̇): the true ones plus row k of :func:`measurement_noise`
-    (``noise`` None: the true ones)."""
-    if noise is None:
-        return (q[0], q[1], q[2]), (qd[0], qd[1], qd[2])
-    nq, nqd = noise[0][k], noise[1][k]
-    return ((q[0] + float(nq[0]), q[1] + float(nq[1]), q[2] + float(nq[2])),
-            (qd[0] + float(nqd[0]), qd[1] + float(nqd[1]), qd[2] + float(nqd[2])))
 
 
 def build_plan(cfg: RunConfig) -> Plan:

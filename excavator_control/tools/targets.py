@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from .params import RunConfig, load_preset, parse_set
+from ..core.params import RunConfig, load_preset, parse_set
 
 DEFAULT_PERIODS = (0.0005, 0.001, 0.002, 0.005, 0.01)
 #: the TV target as a fraction of paper_smc's: without noise, with sensor noise (issue 16)
@@ -35,9 +35,10 @@ JOINT_SHORT = ('boom', 'stick', 'bucket')
 
 def ideal_torque_tv(cfg: RunConfig) -> np.ndarray:
     """TV rate (N·m/s per joint) of the true inverse-dynamics torque along the reference."""
-    from .interfaces import ns_seconds
-    from .loop import build_plan, build_plant, n_steps, period_ns
-    from .trajectory import TrajectorySampler
+    from ..core.interfaces import ns_seconds
+    from excavator_plant.plant import build_plant
+    from ..core.controller import build_plan, n_steps, period_ns
+    from ..core.trajectory import TrajectorySampler
     plan = build_plan(cfg)
     sampler = TrajectorySampler(plan.trajectory)
     plant = build_plant(cfg.machine, cfg.soil, cfg.planner, cfg.plant)
@@ -58,7 +59,7 @@ def make_bag(preset: str, sets: dict[str, Any], out: Path, mode: str) -> Path:
     """Run ``preset`` with ``sets`` and return its bag."""
     out.mkdir(parents=True, exist_ok=True)
     if mode == 'offline':
-        from .offline import simulate, write_bag
+        from ..sim.offline import simulate, write_bag
         cfg = load_preset(preset, sets)
         bag = out / 'bag'
         if not bag.exists():
@@ -67,9 +68,9 @@ def make_bag(preset: str, sets: dict[str, Any], out: Path, mode: str) -> Path:
         return bag
     import shutil
 
-    from .analysis import load_run
+    from ..analysis import load_run
     from .launcher import run_loop
-    from .loop import n_steps
+    from ..core.controller import n_steps
     bag = out / 'bag'
     for attempt in range(3):
         if not bag.exists():
@@ -101,7 +102,7 @@ def evaluate(periods: tuple[float, ...], out: Path, mode: str,
 
 def _evaluate_one(period: float, nq: float, nqd: float, out: Path, mode: str,
                   extra: dict[str, Any] | None, show) -> list[dict[str, Any]]:
-    from .analysis import metrics_for_bag
+    from ..analysis import metrics_for_bag
     rows = []
     noisy = bool(nq or nqd)
     sets = {'loop.period': period, **(extra or {})}

@@ -1,5 +1,5 @@
 """The configuration as it travels with the loop: the texts of ``controller/config`` and
-``plant/config`` (std_msgs/String, latched; :mod:`excavator_control.interfaces`), and the
+``plant/config`` (std_msgs/String, latched; :mod:`excavator_control.core.interfaces`), and the
 :class:`RunConfig` read back from them.
 
 * ``controller/config``: the controller's sections (machine, soil, loop, planner, controller)
@@ -20,7 +20,8 @@ from typing import Any, Mapping
 
 import yaml
 
-from .params import SECTIONS, ParameterError, RunConfig, _same, overrides_from_ros_yaml, yaml_load
+from ..core.params import (SECTIONS, ParameterError, RunConfig, _same, overrides_from_ros_yaml,
+                           yaml_load)
 
 #: the sections ``controller/config`` carries
 CONTROLLER_SECTIONS = ('machine', 'soil', 'loop', 'planner', 'controller')

@@ -8,7 +8,7 @@ over floats, tuples and 1-D arrays that three evaluators run unchanged:
 * numpy (the analysis of a whole recording, :func:`vectorised`): the same code objects
   with ``cos``/``sin``/... bound to numpy's ufuncs, for arrays of states at once
   (only the branch-free functions: :data:`VECTORISED`);
-* numba (the batch of ``excavator sweep``, :mod:`excavator_control.compiled`): the same
+* numba (the batch of ``excavator sweep``, :mod:`excavator_control.sim.compiled`): the same
   code objects compiled with ``@njit`` (no fastmath, so no reassociation and no FMA
   contraction; ``sin``/``cos``/``tanh`` call libm), bit-identical to CPython — the tests
   run whole closed loops both ways and compare every bit.
@@ -40,7 +40,7 @@ M_LEN = 31
 
 def machine_pack(p) -> tuple:
     """The constants of D, C, G, B for machine parameters ``p`` (any object with the fields
-    of :class:`~excavator_control.params.MachineParams`)."""
+    of :class:`~excavator_control.core.params.MachineParams`)."""
     mbo, mst, mbu = p.m_boom, p.m_stick, p.m_bucket
     a2, a3, r2, r3, r4 = p.a2, p.a3, p.r2, p.r3, p.r4
     d33 = p.i_bucket + mbu * r4 * r4
@@ -286,7 +286,7 @@ P_LEN = 77
 
 
 def law_pack(c, period: float | None = None) -> tuple:
-    """The law's constants from :class:`~excavator_control.params.ControllerParams` ``c``
+    """The law's constants from :class:`~excavator_control.core.params.ControllerParams` ``c``
     (nominal scales included; ``P_KSI``: Ks at reset, SMC's Ks or ASMC's Ks0); with
     ``estimator: kalman`` and a ``period``, the filter designed for that period
     (:func:`design_period` of it), else zeros there."""

@@ -90,8 +90,8 @@ from rosbags.rosbag2.storage_mcap import McapReader
 from rosbags.rosbag2.storage_sqlite3 import Sqlite3Reader
 
 from . import bagio
-from .interfaces import TOPIC_TYPES, resolve
-from .params import yaml_load
+from ..core.interfaces import TOPIC_TYPES, resolve
+from ..core.params import yaml_load
 
 STAGING = '.recording'
 METADATA = 'metadata.yaml'

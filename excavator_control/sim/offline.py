@@ -13,10 +13,10 @@ The bag holds what the nodes publish, with the same names (resolved in ``namespa
 ``/``): the per-step topics, the planner's plan and the plan in effect
 (``controller/joint_trajectory``, the same plan: a lockstep controller tracks the plan as it
 comes), and the configuration as the controller and the plant publish it
-(``controller/config``, ``plant/config``; :mod:`excavator_control.config_topics`).
+(``controller/config``, ``plant/config``; :mod:`excavator_control.messages.config_topics`).
 
 Two kernels run the loop, bit for bit the same run (tests): :func:`simulate` evaluates the
-kernel's functions interpreted (no numba imported), ``batch.simulate_log`` runs them
+kernel's functions interpreted (no numba imported), ``offline.simulate_log`` runs them
 compiled. :func:`resolve_kernel` chooses (``auto``: compiled only when its machine code is
 already in the cache, :func:`compiled_kernel_cached`, so that a single run never compiles,
 and the run is long enough to repay loading it, :data:`AUTO_MIN_STATES`);
@@ -35,16 +35,17 @@ from typing import Any
 
 import numpy as np
 
-from . import interfaces as itf
+from ..core import interfaces as itf
 from .kernel_cache import AUTO_MIN_STATES
-from .loop import (build_controller, build_plan, build_plant, measured, measurement_noise,
-                   n_steps, period_ns)
-from .params import RunConfig
-from .trajectory import Plan
+from excavator_plant.plant import build_plant, measured, measurement_noise
+
+from ..core.controller import build_controller, build_plan, n_steps, period_ns
+from ..core.params import RunConfig
+from ..core.trajectory import Plan
 
 #: ``--kernel`` choices of ``excavator offline``
 KERNELS = ('auto', 'compiled', 'interpreted')
-#: the compiled function a single run calls (``batch.simulate_log``, parallel=False)
+#: the compiled function a single run calls (``offline.simulate_log``, parallel=False)
 SINGLE_RUN_FUNCTION = 'run_batch_serial'
 
 
@@ -213,25 +214,24 @@ def load_compiled() -> None:
     lines it compiles to a coverage measurement running in the process; with ``coverage``
     not imported yet none is running, so numba is imported with it hidden: 0.04–0.07 s here,
     ``python -X importtime``)."""
-    if 'excavator_control.compiled' not in sys.modules:
+    if 'excavator_control.sim.compiled' not in sys.modules:
         _preload_blas()
         hide = 'coverage' not in sys.modules
         if hide:
             sys.modules['coverage'] = None  # type: ignore[assignment]
         try:
-            importlib.import_module('excavator_control.compiled')
+            importlib.import_module('excavator_control.sim.compiled')
         finally:
             if hide and sys.modules.get('coverage', 0) is None:
                 del sys.modules['coverage']
-    sys.modules['excavator_control.compiled'].warm(parallel=False)
+    sys.modules['excavator_control.sim.compiled'].warm(parallel=False)
 
 
 def run(cfg: RunConfig, plan_: Plan | None = None,
         kernel: str = 'interpreted') -> tuple[RunLog, Plan]:
     """The run of ``cfg`` on ``kernel`` (``compiled``/``interpreted``, or ``auto``:
-    :func:`resolve_kernel`): :func:`simulate` or ``batch.simulate_log``, the same run."""
+    :func:`resolve_kernel`): :func:`simulate` or ``offline.simulate_log``, the same run."""
     if resolve_kernel(kernel, n_steps(cfg) + 1) == 'compiled':
-        from .batch import simulate_log
         return simulate_log(cfg, plan_)
     return simulate(cfg, plan_)
 
@@ -239,8 +239,8 @@ def run(cfg: RunConfig, plan_: Plan | None = None,
 def write_bag(path: Path | str, cfg: RunConfig, log: RunLog, plan_: Plan,
               storage: str = 'mcap', namespace: str = '/') -> Path:
     """Write the run with the topics and types the nodes publish (see the module doc)."""
-    from . import bagio
-    from .config_topics import controller_yaml, plant_yaml
+    from ..messages import bagio
+    from ..messages.config_topics import controller_yaml, plant_yaml
     names = list(log.joints)
     with bagio.BagWriter(path, storage, namespace=namespace) as bag:
         bag.write(itf.CONTROLLER_CONFIG, 0, bagio.string(controller_yaml(cfg)))
@@ -266,7 +266,7 @@ def write_bag(path: Path | str, cfg: RunConfig, log: RunLog, plan_: Plan,
 
 def summary(log: RunLog, cfg: RunConfig, settle: float = 1.0) -> str:
     """Short text summary of tracking errors (rad) and tip error (cm)."""
-    from .kinematics import tip
+    from ..core.kinematics import tip
     e = log.q_ref - log.q
     late = log.t >= settle
     rms = np.sqrt(np.mean(e**2, axis=0))
@@ -283,3 +283,30 @@ def summary(log: RunLog, cfg: RunConfig, settle: float = 1.0) -> str:
              'none: the run is shorter')
     lines.append(f'max tip error {100 * np.max(tip_e):.3g} cm (after {settle} s: {after})')
     return '\n'.join(lines)
+
+
+def simulate_log(cfg: RunConfig, plan_: Plan | None = None):
+    """``offline.simulate(cfg)`` on the compiled kernel: the same (RunLog, Plan), bit for bit
+    (tests); raises PlantDiverged where the plant would stop."""
+    from excavator_plant.plant import PlantDiverged, plant_machine
+
+    from ..core.controller import soil_load
+    from .batch import _prepared, plant_scenario, simulate_batch
+    pl = plan_ if plan_ is not None else build_plan(cfg)
+    res = simulate_batch(cfg, [plant_scenario(cfg)], pl, record=True, parallel=False)
+    n = res.n_states
+    if res.diverged[0]:
+        raise PlantDiverged(f'the plant stopped after the state at t = '
+                            f'{res.diverged_at[0]:.6f} s')
+    ref = _prepared(cfg, pl)[2]
+    h_ns = itf.seconds_ns(cfg.loop.period)
+    t_ns = np.arange(n, dtype=np.int64) * h_ns
+    soil = soil_load(plant_machine(cfg.machine, cfg.plant), cfg.soil, cfg.planner,
+                     cfg.plant.soil_scale)
+    f = (np.array([soil.components(t) for t in (t_ns / 1e9).tolist()]) if soil is not None
+         else np.zeros((n, 3)))
+    r = {k: np.ascontiguousarray(v[0]) for k, v in res.records.items()}
+    log = RunLog(cfg.controller.joints, t_ns, r['q'], r['qd'], r['effort'], r['tau'],
+                 ref[:, 0:3].copy(), ref[:, 3:6].copy(), ref[:, 6:9].copy(), r['s'],
+                 r['integral'], r['switching'], r['ks'], r['tau_m'], f)
+    return log, pl

@@ -6,8 +6,8 @@ import sys
 import time
 from pathlib import Path
 
-from .kernel_cache import AUTO_MIN_STATES
-from .params import load_preset, parse_set
+from ..sim.kernel_cache import AUTO_MIN_STATES
+from ..core.params import load_preset, parse_set
 
 
 def add_config_arguments(p: argparse.ArgumentParser) -> None:
@@ -19,7 +19,7 @@ def add_config_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def add_offline_arguments(p: argparse.ArgumentParser) -> None:
-    from .offline import KERNELS
+    from ..sim.offline import KERNELS
     add_config_arguments(p)
     p.add_argument('--out', type=Path, default=None,
                    help='output directory (default runs/offline-<preset>); the bag is <out>/bag')
@@ -36,7 +36,7 @@ def add_offline_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run_offline(args: argparse.Namespace) -> int:
-    from . import offline
+    from ..sim import offline
     if args.warm:
         return warm()
     cfg = load_preset(args.preset, parse_set(args.set))
@@ -76,7 +76,7 @@ def run_offline(args: argparse.Namespace) -> int:
 
 def load_compiled() -> float:
     """:func:`offline.load_compiled`; returns the seconds it took."""
-    from . import offline
+    from ..sim import offline
     t0 = time.perf_counter()
     offline.load_compiled()
     return time.perf_counter() - t0
@@ -84,8 +84,8 @@ def load_compiled() -> float:
 
 def warm() -> int:
     """``excavator offline --warm``: the compiled single run's machine code into the cache."""
-    from . import offline
-    from .kernel_cache import kernel_cache_dir
+    from ..sim import offline
+    from ..sim.kernel_cache import kernel_cache_dir
     before = offline.compiled_kernel_cached()
     seconds = load_compiled()
     ok = offline.compiled_kernel_cached()

@@ -27,7 +27,7 @@ Two forms of τ_L (``soil.form``):
 ``none``
     τ_L = 0.
 
-The expressions are in :mod:`excavator_control.kernel` (one source for every path);
+The expressions are in :mod:`excavator_control.core.kernel` (one source for every path);
 :class:`SoilLoad` holds the packed constants of one soil description and task.
 """
 from __future__ import annotations

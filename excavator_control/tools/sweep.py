@@ -2,7 +2,7 @@
 
 For N scenarios (the same N for every controller, so the comparison is paired), each
 drawn from its own seed, the closed loop of every controller preset is run with
-:mod:`excavator_control.batch` (the kernel compiled, bit-identical to ``excavator
+:mod:`excavator_control.sim.batch` (the kernel compiled, bit-identical to ``excavator
 offline``), locally or on a Dask cluster (``--scheduler``, docs/sweep/CLUSTER.md), and the
 report
 gives per controller the success rate with a 95 % Wilson interval, the distributions
@@ -51,7 +51,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from .params import load_preset, parse_set
+from ..core.params import load_preset, parse_set
 
 DEFAULT_CONTROLLERS = 'paper_smc,paper_asmc,improved_asmc'
 DEFAULT_PERIODS = '0.0005,0.001,0.002,0.005,0.01'
@@ -156,7 +156,7 @@ def scenario_seed(seed: int, i: int) -> int:
 
 def draw_scenario(seed_i: int, opts: dict[str, Any]):
     """The scenario of seed ``seed_i`` (see the module docstring for the draws and order)."""
-    from .batch import Scenario
+    from ..sim.batch import Scenario
     rng = np.random.default_rng(seed_i)
     r = opts['mass_range']
     ms = tuple(round(float(x), 4) for x in rng.uniform(1.0 - r, 1.0 + r, 3))
@@ -189,7 +189,7 @@ def replay_command(preset: str, sc, base_sets: Sequence[str], duration: float | 
     for s in base_sets:
         parts += ['--set', s]
     if duration is not None:
-        from .batch import yaml_float
+        from ..sim.batch import yaml_float
         parts += ['--set', f'loop.duration={yaml_float(duration)}']
     for a in sc.set_args():
         parts += ['--set', a.split(' ', 1)[1]]
@@ -203,7 +203,7 @@ def _parse_list(text: str, kind=float) -> list:
 
 
 def run_sweep(args: argparse.Namespace) -> int:
-    from . import batch
+    from ..sim import batch
     if args.n < 1:
         raise ValueError('--n must be at least 1')
     controllers = [c.strip() for c in args.controllers.split(',') if c.strip()]

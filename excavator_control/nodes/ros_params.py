@@ -14,7 +14,7 @@ nothing is repeated here:
 * ``read_only`` from the metadata (e.g. ``loop.*``, ``controller.joints``).
 
 Values are read into the dataclass, so validation is the dataclass's own
-(:class:`~excavator_control.params.ParameterError` names the parameter and the
+(:class:`~excavator_control.core.params.ParameterError` names the parameter and the
 bound or reason). Arrays have no ROS range (ROS ranges apply to scalars only): their
 bounds are the dataclass's, checked in the callback, and stated in
 ``additional_constraints``.
@@ -49,7 +49,7 @@ import dataclasses
 import math
 from typing import Any, Callable, Mapping
 
-from .params import NODE_DECLARES, ControllerParams, ParameterError, RunConfig, _Params
+from ..core.params import NODE_DECLARES, ControllerParams, ParameterError, RunConfig, _Params
 
 INT64_MIN = -(2 ** 63)
 INT64_MAX = 2 ** 63 - 1
@@ -167,7 +167,7 @@ class RosParams:
     @classmethod
     def for_node(cls, node, role: str) -> 'RosParams':
         """The sections of ``role`` (planner, controller, plant), see :data:`NODE_SECTIONS`."""
-        from .params import NODE_SECTIONS as OWN, SECTIONS
+        from ..core.params import NODE_SECTIONS as OWN, SECTIONS
         own = OWN[role]
         sections = {}
         for key in NODE_SECTIONS[role]:

@@ -7,7 +7,7 @@ is the bucket attitude φ), the z axis points up, x1 points away from the machin
 D, C and G are exactly the printed expressions; the tests check them against an
 independent sympy Lagrangian derivation.
 
-The expressions themselves are in :mod:`excavator_control.kernel` (one source for the
+The expressions themselves are in :mod:`excavator_control.core.kernel` (one source for the
 nodes, the offline run and the compiled batch); these classes hold a machine's packed
 constants and give the model as 3-tuples and 3×3 tuples. No rclpy, no clock.
 """

@@ -7,7 +7,7 @@
    (:meth:`RunConfig.to_ros_yaml`, the run's single source of truth) and
    ``DIR/nodes.yaml`` (what some nodes need from other sections: the task for the
    controller and the plant, the start-up sync of the plant; derived from the same
-   configuration by :func:`excavator_control.ros_params.extra_params_yaml`);
+   configuration by :func:`excavator_control.nodes.ros_params.extra_params_yaml`);
 2. starts planner, controller, plant and (unless ``--no-record``) the recorder, each
    ``[python, -m, module, --ros-args, --params-file DIR/config.yaml, --params-file
    DIR/nodes.yaml, -r, __node:=NAME]`` in its own session (process group) — by default
@@ -66,8 +66,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-from .interfaces import JOINT_STATES, TOPIC_TYPES, normalize_namespace, resolve
-from .params import ParameterError, RunConfig, load_preset, parse_set, yaml_load
+from ..core.interfaces import JOINT_STATES, TOPIC_TYPES, normalize_namespace, resolve
+from ..core.params import ParameterError, RunConfig, load_preset, parse_set, yaml_load
+from ..nodes.rosenv import ensure_ros_env, rclpy_initialised, ros_env  # noqa: F401
 
 NODE_MODULES = {
     'planner': 'excavator_control.nodes.planner',
@@ -81,113 +82,6 @@ NODE_MODULES = {
 #: 2-CPU test machine, that costs ~20 % of the lockstep rate (1600 -> 1950 steps/s).
 SIM_TIME_NODES = ('controller', 'recorder')
 STOP_TIMEOUTS = (6.0, 3.0)   # SIGINT -> SIGTERM -> SIGKILL
-
-
-# -- environment -------------------------------------------------------------------------------
-_DOMAIN_LOCKS: list[Any] = []
-
-
-def reserve_domain_id(lo: int, hi: int, seed: int | None = None) -> int:
-    """A ROS_DOMAIN_ID in lo..hi not used by another of our runs on this machine.
-
-    Starts at ``lo + seed % n`` (seed: the process id) and takes the first id whose lock
-    file (``<tmp>/excavator-ros-domain-<id>.lock``) it can lock; the lock is held until
-    the process exits. Other ROS users do not take these locks: the range keeps us
-    away from the usual small ids.
-    """
-    import fcntl
-    import tempfile
-    n = hi - lo + 1
-    seed = os.getpid() if seed is None else seed
-    for i in range(n):
-        d = lo + (seed + i) % n
-        fh = open(Path(tempfile.gettempdir()) / f'excavator-ros-domain-{d}.lock', 'a')
-        try:
-            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            fh.close()
-            continue
-        _DOMAIN_LOCKS.append(fh)
-        return d
-    return lo + seed % n
-
-
-#: Fast DDS default profiles: timing only (transports, locators and the LOCALHOST discovery
-#: range are left to rmw_fastrtps).
-#:
-#: * participant: measured here, a participant with the default 3 s announcement period often
-#:   discovers participants that start *after* it only at its next announcement, i.e. up to
-#:   3.5 s late; with 0.25 s, start-up takes ~0.3 s.
-#: * data writers: heartbeat period 50 ms instead of 3 s. A reliable reader asks for a lost
-#:   sample (and acknowledges what it has) only when a heartbeat comes; with 3 s a sample lost
-#:   on the way to a lagging recorder was repaired seconds later, or never once the writer had
-#:   exited or its KEEP_LAST history (1 s) had moved on: measured, 3 of 15 recorded lockstep
-#:   runs lacked the last 98-405 messages of one node, and a node's exit-time
-#:   ``wait_for_all_acked`` always ran into its timeout.
-FASTDDS_PROFILE = """<?xml version="1.0" encoding="UTF-8" ?>
-<!-- excavator_control: faster discovery and reliable repair on this host -->
-<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
-  <participant profile_name="excavator_control_discovery" is_default_profile="true">
-    <rtps>
-      <builtin>
-        <discovery_config>
-          <leaseDuration><sec>10</sec></leaseDuration>
-          <leaseAnnouncement><sec>0</sec><nanosec>250000000</nanosec></leaseAnnouncement>
-          <initialAnnouncements>
-            <count>10</count>
-            <period><sec>0</sec><nanosec>50000000</nanosec></period>
-          </initialAnnouncements>
-        </discovery_config>
-      </builtin>
-    </rtps>
-  </participant>
-  <data_writer profile_name="excavator_control_writer" is_default_profile="true">
-    <times>
-      <heartbeatPeriod><sec>0</sec><nanosec>50000000</nanosec></heartbeatPeriod>
-    </times>
-  </data_writer>
-</profiles>
-"""
-
-
-def fastdds_profile() -> Path:
-    """:data:`FASTDDS_PROFILE` as a file in the temp directory (written once)."""
-    import hashlib
-    import tempfile
-    digest = hashlib.sha1(FASTDDS_PROFILE.encode()).hexdigest()[:10]
-    path = Path(tempfile.gettempdir()) / f'excavator_control-fastdds-{digest}.xml'
-    if not path.exists():
-        tmp = path.with_suffix(f'.{os.getpid()}.tmp')
-        tmp.write_text(FASTDDS_PROFILE)
-        os.replace(tmp, path)
-    return path
-
-
-def ensure_ros_env(env: Any) -> Any:
-    """In place: ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` unless set, and the discovery
-    profile (:data:`FASTDDS_PROFILE`) unless a Fast DDS profile is set or
-    ``EXCAVATOR_DDS_PROFILE=0``. Used for the launcher's children, by every node for
-    itself and by the test fixtures."""
-    env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
-    profile_set = env.get('FASTRTPS_DEFAULT_PROFILES_FILE') or \
-        env.get('FASTDDS_DEFAULT_PROFILES_FILE')
-    if not profile_set and env.get('EXCAVATOR_DDS_PROFILE', '1') != '0':
-        try:
-            env['FASTRTPS_DEFAULT_PROFILES_FILE'] = str(fastdds_profile())
-        except OSError:
-            pass
-    return env
-
-
-def ros_env(base: dict[str, str] | None = None, log_dir: Path | None = None) -> dict[str, str]:
-    """The environment of the node processes: loopback discovery and a domain of our own."""
-    env = ensure_ros_env(dict(os.environ if base is None else base))
-    if not env.get('ROS_DOMAIN_ID'):
-        env['ROS_DOMAIN_ID'] = str(reserve_domain_id(101, 200))
-    if log_dir is not None and not env.get('ROS_LOG_DIR'):
-        env['ROS_LOG_DIR'] = str(log_dir)
-    env['PYTHONUNBUFFERED'] = '1'
-    return env
 
 
 def recorder_available() -> bool:
@@ -305,7 +199,6 @@ def fork_safe() -> bool:
     started, rclpy not initialised, and ``EXCAVATOR_SPAWN`` is not ``exec``."""
     if os.environ.get('EXCAVATOR_SPAWN', 'fork') == 'exec' or not hasattr(os, 'fork'):
         return False
-    from .cli import rclpy_initialised
     return (threading.active_count() == 1 and not numba_threads_started()
             and not rclpy_initialised())
 
@@ -613,7 +506,7 @@ def run_loop(cfg: RunConfig, out: Path, record: bool = True, progress: bool = Tr
              namespace: str = '') -> dict[str, Any]:
     """Run ``cfg`` as four processes (in ``namespace``, '' = none); returns the summary
     (also written to out/summary.json)."""
-    from .ros_params import extra_params_yaml
+    from ..nodes.ros_params import extra_params_yaml
     ns = normalize_namespace(namespace)
     t0 = time.perf_counter()
     out = Path(out)
@@ -860,7 +753,7 @@ def _controller_report(log: Path) -> dict[str, Any] | None:
 
 def _import_analysis() -> None:
     try:
-        from . import analysis  # noqa: F401
+        from .. import analysis  # noqa: F401
     except ImportError:
         pass
 
@@ -893,7 +786,7 @@ class RecordingScan:
         self._next = (time.monotonic() if now is None else now) + self.every
         try:
             if self.scan is None:
-                from .analysis import BagScan
+                from ..analysis import BagScan
                 self.scan = BagScan(self.bag, namespace=self.namespace or None)
             self.scan.poll()
         except Exception:  # noqa: BLE001 - the metrics fall back to reading the bag
@@ -916,7 +809,7 @@ class RecordingScan:
 def _metrics(bag: Path, print_fn: Callable[[str], None],
              scan: RecordingScan | None = None, namespace: str = '') -> dict[str, Any] | None:
     try:
-        from . import analysis
+        from .. import analysis
         fn = getattr(analysis, 'metrics_for_bag')
     except (ImportError, AttributeError):
         return None
@@ -1084,7 +977,7 @@ def run_demo(args: argparse.Namespace) -> int:
             labels.append(label)
     if len(bags) == len(DEMO_PRESETS):
         try:
-            from . import analysis
+            from .. import analysis
             report = getattr(analysis, 'report')
         except (ImportError, AttributeError):
             report = None

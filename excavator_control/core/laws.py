@@ -16,7 +16,7 @@ Options beyond the paper (all off in the paper presets): ``sigmoid_slope``,
 ``estimator`` (a Kalman filter the law is evaluated at), ``noise_budget``,
 ``estimate_damping``, ``estimate_at_bound`` (docs/IMPROVED_ASMC.md).
 
-The law itself is :func:`excavator_control.kernel.law_step` (one source for the nodes,
+The law itself is :func:`excavator_control.core.kernel.law_step` (one source for the nodes,
 the offline run and the compiled batch); :class:`SlidingModeController` holds its packed
 parameters and its state. Like control_toolbox's ``Pid``: this class knows nothing of
 ROS; the node maps messages to arrays and calls :meth:`SlidingModeController.update`.

@@ -28,14 +28,14 @@ from rosbags.typesys import Stores, get_typestore
 from rosbags.typesys.store import Typestore
 
 from . import bag_types
-from .interfaces import (CLOCK, DIAGNOSTICS, LATCHED, LEGACY_TYPES, TOPIC_TYPES, resolve,
-                         split_namespace, split_ns)
+from ..core.interfaces import (CLOCK, DIAGNOSTICS, LATCHED, LEGACY_TYPES, TOPIC_TYPES, resolve,
+                               split_namespace, split_ns)
 
 #: the types the loop's bags hold (the recorder adds /clock and /diagnostics)
 WRITE_TYPES = tuple(sorted({*TOPIC_TYPES.values(), *LEGACY_TYPES.values(),
                             'rosgraph_msgs/msg/Clock', 'diagnostic_msgs/msg/DiagnosticArray'}))
 #: the store bags are written with: :data:`WRITE_TYPES` and the types of their fields as
-#: rosbags' ROS 2 Jazzy store defines them (:mod:`excavator_control.bag_types`, that store's
+#: rosbags' ROS 2 Jazzy store defines them (:mod:`.bag_types`, that store's
 #: code for them; a test keeps it so), without importing the whole store (0.1 s here)
 WRITE_STORE = Typestore(bag_types)
 _T = WRITE_STORE.types
@@ -73,7 +73,7 @@ def _store(msgtype: str) -> Typestore:
 
 
 def bag_types_source() -> str:
-    """The source of :mod:`excavator_control.bag_types`: rosbags' code generator (the code of
+    """The source of :mod:`.bag_types`: rosbags' code generator (the code of
     its own stores) on its ROS 2 Jazzy store, for :data:`WRITE_TYPES` and the types of
     their fields."""
     from rosbags.interfaces import Nodetype
@@ -169,7 +169,7 @@ def string(text: str) -> Any:
 
 
 def joint_trajectory(traj: Any) -> Any:
-    """A :class:`~excavator_control.trajectory.JointTrajectoryData` as a message."""
+    """A :class:`~excavator_control.core.trajectory.JointTrajectoryData` as a message."""
     points = []
     for i, t in enumerate(traj.times_ns):
         sec, nsec = split_ns(t)
@@ -575,7 +575,7 @@ def encode_vector3_stamped(t_ns: np.ndarray, xyz: np.ndarray) -> list[bytes]:
 def encode_answers(t_ns: np.ndarray, values: np.ndarray) -> list[bytes]:
     """CDR of the controller's answers: Float64MultiArray of each row of ``values`` with
     ``layout.dim[0].label = interfaces.answer_label(t)`` (size = stride = 3)."""
-    from . import interfaces as itf
+    from ..core import interfaces as itf
     values = np.asarray(values, dtype=float)
 
     def build(_t: int | None, v: list[float]) -> Any:
