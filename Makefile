@@ -39,7 +39,7 @@ test: pyc
 # parallel batch (excavator sweep) then load it instead of compiling
 warm: pyc
 	$(BIN)/excavator offline --warm
-	$(BIN)/python -c "from excavator_control.sim import batch; batch.warm()"
+	$(BIN)/python -c "from excavator_control.sim import batch; batch.warm_kernel()"
 
 bench: warm
 	$(BIN)/python bench/run_all.py

@@ -40,7 +40,7 @@ from excavator_control.core.params import load_preset  # noqa: E402
 MARK = 'bench_batch'
 TARGET = 1.5e6
 WARM = ("import time; t0 = time.perf_counter(); from excavator_control.sim import batch; "
-        't1 = time.perf_counter(); batch.warm(); '
+        't1 = time.perf_counter(); batch.warm_kernel(); '
         'print(t1 - t0, time.perf_counter() - t1)')
 
 
@@ -80,7 +80,7 @@ def time_batch(preset: str, scs: list, duration: float, threads: int, repeat: in
     from excavator_control.sim import compiled
     cfg = load_preset(preset, {'loop.duration': duration})
     compiled.set_threads(threads)
-    batch.warm()
+    batch.warm_kernel()
     batch.simulate_batch(cfg, scs[:2])          # plan and reference table cached
     runs = []
     for _ in range(repeat):

@@ -329,7 +329,7 @@ def simulate_batch(cfg: RunConfig, scenarios: Sequence[Scenario], plan_: Plan | 
     if compiled:
         from . import compiled as C
         if warm:
-            warm(parallel)
+            warm_kernel(parallel)
         run = C.run_batch if parallel else C.run_batch_serial
     out = np.zeros((S, K.R_LEN))
     rec_all = np.full((S, n, K.H_LEN), np.nan) if record else None
@@ -451,7 +451,7 @@ def run_jobs(jobs: Sequence[tuple[RunConfig, Sequence[Scenario], Plan | None]], 
         return run_jobs_dask(jobs, scheduler, progress=progress, **kw)
     from . import compiled as C
     C.set_threads(workers)
-    warm()
+    warm_kernel()
     return [simulate_batch(cfg, scs, plan_, progress=progress, **kw)
             for cfg, scs, plan_ in jobs]
 
@@ -507,7 +507,7 @@ _WARM: dict[bool, float] = {}
 _LOCK = threading.Lock()
 
 
-def warm(parallel: bool = True) -> float:
+def warm_kernel(parallel: bool = True) -> float:
     """Compile (or load from the cache) :func:`run_batch_serial` and, with ``parallel``,
     :func:`run_batch`, for the arrays the batch passes; returns the seconds it took in this
     process (0 once done)."""
