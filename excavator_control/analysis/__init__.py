@@ -1,21 +1,8 @@
-"""Analysis of recorded runs: metrics, the paper's figures and a report (rosbags only, no rclpy).
+"""Analysis of recorded runs: metrics, the paper's figures and a report (rosbags, no rclpy).
 
-Python API::
-
-    from .. import analysis
-    run = analysis.load_run('runs/offline-paper_smc/bag')      # arrays, aligned by stamp
-    m = analysis.metrics(run, settle=1.0)                       # JSON-ready dict
-    m = analysis.metrics_for_bag('runs/offline-paper_smc/bag')
-    m['states']                                                 # expected/missing states, gaps
-    m['E_source']                                               # 'recorded soil force' or
-                                                                # 'model estimate'
-    run = analysis.load_run(bag, config='run.yaml')             # a bag without its config
-    sim, cmp = analysis.against_sim(run)                        # against its simulation
-    md = analysis.report(['runs/smc/bag', 'runs/asmc/bag'], 'runs/report',
-                         labels=['SMC', 'ASMC'])               # PNGs + report.md
-
-See :mod:`.reader` (alignment), :mod:`.coverage` (the run's expected states and time
-base), :mod:`.metrics` (definitions), :mod:`.figures` and :mod:`.report`; docs/ANALYSIS.md.
+``load_run(bag)`` gives a run's arrays aligned by stamp, ``metrics(run)`` a JSON-ready dict,
+``against_sim(run)`` the run against its simulation, ``report(bags, out_dir)`` the PNGs and
+report.md; docs/ANALYSIS.md says what each holds.
 """
 from __future__ import annotations
 

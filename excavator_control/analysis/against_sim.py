@@ -1,31 +1,6 @@
-"""A recorded run against its simulation: ``excavator analyze BAG --against-sim``.
-
-:func:`simulate_run` runs :func:`excavator_control.sim.offline.simulate` with the run's
-configuration (:attr:`.reader.Run.cfg`: recorded or given) and, where recorded, the same
-initial state: the first analysed state's position and velocity become
-``plant.initial_position`` / ``initial_velocity`` (kept as configured when the plant adds
-measurement noise: the recorded state is not the plant's). Its time axis is the bag's:
-
-* the simulation's t = 0 is the first analysed state (``shift_ns``, in the states' clock);
-  ``planner.start_time`` is the plan's start (:func:`.coverage.time_base`) after that state,
-  so the plan starts as it did in the run (a realtime plan stamped 0 starts at activation,
-  which is the first state: 0);
-* a realtime run (``loop.mode: realtime``) is simulated as the realtime controller starts:
-  on its first state, the reference blended from the measured state
-  (``simulate(activate=True)``); a lockstep run from the plan's first point, as the lockstep
-  controller does;
-* the simulation lasts until the last analysed state (at most ``loop.duration``).
-
-A lockstep run of the simulated plant is the offline run bit for bit, so every difference is
-0. :func:`compare` pairs each analysed state with the simulation's state at the same time
-(exactly when the stamps fall on the simulation's period, else linearly interpolated
-between the two around it) and gives the differences run − simulation as metrics
-(:func:`compare`'s dict, ``metrics()['against_sim']``): per joint the largest and the RMS
-difference of the angle θ, the tracking error e, the torque τ and the model error E (the
-run's E as :func:`.metrics.model_error` computes it, a model-based estimate on a machine's
-bag; the simulation's the true one), the RMS of E of both; the tip: the largest and RMS
-distance between the two tip positions [cm]. ``identical`` is True when every state fell
-on a simulated one and every difference is exactly 0.
+"""A recorded run against its simulation (``excavator analyze BAG --against-sim``): the run's
+configuration simulated from its first analysed state, in the bag's time, and the differences
+run − simulation as metrics (docs/ANALYSIS.md, "A run against its simulation").
 """
 from __future__ import annotations
 
@@ -46,7 +21,9 @@ SIGNALS = (('position', 'θ [rad]'), ('error', 'e = θd − θ [rad]'), ('torque
 
 
 def sim_config(run: Run) -> tuple[Any, int, bool, list[str]]:
-    """``(cfg, shift_ns, activate, notes)`` of the simulation of ``run`` (module docstring)."""
+    """``(cfg, shift_ns, activate, notes)`` of the simulation of ``run``: t = 0 at its first
+    analysed state (``shift_ns``), the plan starting where it started in the run, from the
+    recorded state unless the plant adds noise; ``activate`` for a realtime run."""
     if not run.has_config:
         raise BagError(f'{run.path}: --against-sim needs the run\'s configuration: none is '
                        'recorded (controller/config, run/config); give it with --config FILE')
@@ -130,7 +107,7 @@ def sample(sim: Run, rel_ns: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.
 
 
 def compare(run: Run, sim: Run, info: dict[str, Any]) -> dict[str, Any]:
-    """The differences run − simulation as metrics (module docstring); JSON-ready."""
+    """The differences run − simulation at the run's states, as JSON-ready metrics."""
     rel = run.t_ns - info['shift_ns']
     pairs: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     exact = np.zeros(len(rel), dtype=bool)
@@ -199,7 +176,7 @@ def against_sim(run: Run) -> tuple[Run, dict[str, Any]]:
 # -- the overlay ----------------------------------------------------------------------------
 def figure(run: Run, sim: Run, info: dict[str, Any], path: Any) -> Any:
     """θ, e, τ and E of the run and its simulation, one row per joint (the run's time)."""
-    from .figures import TIME_LABEL, _figure, _gapped, _save, _short, run_name
+    from .figures import _figure, _gapped, _save, _short, run_name
     rel0 = (info['shift_ns'] - time_base(run).origin_ns) / itf.NS_PER_S
     t_sim = sim.t_ns / itf.NS_PER_S + rel0
     series = [('position', 'θ [rad]', run.q, sim.q, 1.0),
@@ -225,15 +202,13 @@ def figure(run: Run, sim: Run, info: dict[str, Any], path: Any) -> Any:
                 ax.set_title(title[key], fontsize=9)
             if j == 0 and c == 0:
                 ax.legend(loc='best', fontsize=7)
-    for ax in axes[-1]:
-        ax.set_xlabel(TIME_LABEL)
-    fig.suptitle(f'{run.label} against its simulation (same configuration and initial state)')
-    return _save(fig, path)
+    return _save(fig, path, f'{run.label} against its simulation (same configuration and '
+                 'initial state)', axes[-1])
 
 
 def figure_tip(run: Run, sim: Run, path: Any) -> Any:
     """The tip path of the run and of its simulation in the x–z plane."""
-    from .figures import _figure, _save, run_name
+    from .figures import _figure, _save, run_name, tip_axes
     fig = _figure(8.0, 5.0)
     ax = fig.subplots(1, 1)
     actual, desired = tip_positions(run)
@@ -241,9 +216,5 @@ def figure_tip(run: Run, sim: Run, path: Any) -> Any:
     ax.plot(desired[:, 0], desired[:, 1], ':', color='k', lw=1.0, label='desired (θd)')
     ax.plot(actual[:, 0], actual[:, 1], color='C0', lw=1.3, label=run_name(run))
     ax.plot(simulated[:, 0], simulated[:, 1], '--', color='C3', lw=1.1, label='simulation')
-    ax.set_xlabel('x₁ [m]')
-    ax.set_ylabel('z₁ [m] (up)')
-    ax.grid(True, alpha=0.3)
-    ax.legend(loc='best', fontsize=8)
-    fig.suptitle(f'Bucket tip: {run.label} against its simulation')
-    return _save(fig, path)
+    tip_axes(ax, 8)
+    return _save(fig, path, f'Bucket tip: {run.label} against its simulation')

@@ -1,46 +1,7 @@
-"""Which of a run's states the analysis has: the time base, a missing start, gaps, a missing end.
-
-The run's states, by its recorded configuration, are k = 0 .. N (N = round(loop.duration /
-loop.period), as the loop runs them), expected at ``origin + k · loop.period``:
-
-* the plan's start is ``header.stamp`` + the first point's ``time_from_start`` of the plan
-  in effect (the first usable message on ``controller/joint_trajectory``: the plan as the
-  controller placed it, at activation in a realtime run), else of the last message on
-  ``planner/joint_trajectory`` (in the clock of the states, the machine's in a realtime
-  run), or ``planner.start_time`` when no usable trajectory was recorded;
-* ``origin`` = the plan's start − ``planner.start_time`` (the run's t = 0: 0 in a simulated
-  run, the plan's start with the default ``planner.start_time`` 0), the run ends at
-  ``origin + loop.duration``;
-* if that window does not overlap the analysed states at all (a plan stamped in another
-  clock than the states), the run is taken to start at the first analysed state, and a note
-  says so;
-* without a configuration (:attr:`.reader.Run.has_config`) ``loop.period`` is the median step
-  of the states, ``planner.start_time`` is unknown (the run starts at the plan's start if a
-  recorded plan overlaps the states, else at the first analysed state) and the run ends at
-  the last analysed state.
-
-Against that window the analysed states (those with a state *and* the controller's messages,
-:mod:`.reader`) give, all in :func:`coverage`'s dict (JSON-ready, ``metrics()['states']``):
-
-``expected``, ``recorded``, ``answered``, ``analysed``, ``analysed_in_run``
-    N + 1; the distinct stamps on ``/joint_states``; on ``/controller/reference``; the states
-    analysed; those of them inside the run's window (``before_run``, ``after_run``: outside);
-``missing_at_start``, ``missing_at_end``
-    the states expected before the first (after the last) analysed state of the window, when
-    that is more than half a period: ``missing`` (count), ``first_s``, ``last_s`` (the
-    stamps those states would have had), ``recorded`` / ``answered`` (how many of them are
-    on ``/joint_states`` / ``/controller/reference`` nonetheless); else ``None``;
-``gaps``
-    steps between consecutive analysed states of more than :data:`GAP_PERIODS` periods:
-    ``count``, ``missing`` (states missing in all), ``ranges`` (every gap, in the same
-    form as ``missing_at_start``);
-``missing``, ``fraction_analysed``
-    expected − analysed_in_run, and analysed_in_run / expected;
-``hold_outputs``
-    HOLD outputs on the command topic (they answer no state).
-
-Stamps are in seconds of the states' clock (``header.stamp``). States are counted with
-``loop.period``: the count of a span is round(span / period).
+"""Which of a run's expected states the analysis has: the run's time base (its window in the
+states' clock, from the plan's start and the configuration), a missing start, gaps, a missing
+end, as :func:`coverage`'s JSON-ready dict (``metrics()['states']``; docs/ANALYSIS.md).
+Stamps are in seconds of the states' clock; a span holds round(span / period) states.
 """
 from __future__ import annotations
 
@@ -77,7 +38,7 @@ class TimeBase:
 
 
 def time_base(run: Run) -> TimeBase:
-    """The run's window (see the module docstring); cached in ``run.cache``."""
+    """The run's window (docs/ANALYSIS.md, "the run's states"); cached in ``run.cache``."""
     if 'time_base' in run.cache:
         return run.cache['time_base']
     cfg = run.cfg
@@ -150,7 +111,7 @@ def _range(run: Run, first_ns: int, last_ns: int, missing: int) -> dict[str, Any
 
 
 def coverage(run: Run) -> dict[str, Any]:
-    """The coverage of the run's expected states (module docstring); cached in ``run.cache``."""
+    """The coverage of the run's expected states; cached in ``run.cache``."""
     if 'coverage' in run.cache:
         return run.cache['coverage']
     tb = time_base(run)

@@ -1,20 +1,6 @@
-"""The paper's figures from recorded runs (one run or several overlaid), as PNG files.
-
-Analogues of Xu, Lv, Lu (2020): Fig. 6 (desired joint trajectories), Fig. 9
-(tracking θ vs θd), Fig. 10 (tracking errors), Fig. 11 (control torques, with
-a 0.1 s zoom that shows the chattering), Figs. 12–14 (model error E vs
-the switching term, per joint; E of a bag without plant truth is labelled a
-model-based estimate, :func:`.metrics.e_label`), plus the switching gain Ks over
-time and the bucket-tip path in the x–z plane. Times are the run's, stamp − the run's
-origin (:func:`.coverage.run_time`: the stamps of a simulated run; from the run's start in a
-machine's clock); the settling line and the torque zoom are placed from the plan's start
-(:func:`.coverage.time_base`); lines are broken where states are missing.
-
-Uses matplotlib's object API with the Agg canvas (no pyplot, no global state,
-no display needed).
-
-A run without configuration (:attr:`.reader.Run.has_config`) has no E and no tip: its
-panels say so instead of drawing them.
+"""The paper's figures (Figs. 6, 9-14, Ks, the tip path) from recorded runs, one run or several
+overlaid, as PNG files; in the run's time (:func:`.coverage.run_time`), lines broken where
+states are missing. matplotlib's object API on the Agg canvas: no pyplot, no display.
 """
 from __future__ import annotations
 
@@ -53,7 +39,12 @@ def _figure(width: float, height: float) -> Figure:
     return fig
 
 
-def _save(fig: Figure, path: Path) -> Path:
+def _save(fig: Figure, path: Path, title: str = '', time_axes: Sequence[Any] = ()) -> Path:
+    """Label the time axes ``time_axes``, title the figure and write it to ``path``."""
+    for ax in time_axes:
+        ax.set_xlabel(TIME_LABEL)
+    if title:
+        fig.suptitle(title)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=DPI)
     return path
@@ -137,14 +128,12 @@ def fig06_desired(runs: Sequence[Run], path: Path) -> Path:
                 ax_v.plot(t, v[:, j], style, color=_color(j), label=joint_label(name) + suffix)
     ax_q.set_ylabel('desired angle θd [rad]')
     ax_v.set_ylabel('desired rate θ̇d [rad/s]')
-    ax_v.set_xlabel(TIME_LABEL)
     for ax in (ax_q, ax_v):
         ax.grid(True, alpha=0.3)
         ax.legend(loc='best', fontsize=8)
-    task = runs[0].cfg.planner
-    slope = f'slope k = {task.slope:g}; ' if runs[0].has_config else ''
-    fig.suptitle(f'Desired joint trajectories of the straight-line dig ({slope}cf. paper Fig. 6)')
-    return _save(fig, path)
+    slope = f'slope k = {runs[0].cfg.planner.slope:g}; ' if runs[0].has_config else ''
+    return _save(fig, path, 'Desired joint trajectories of the straight-line dig '
+                 f'({slope}cf. paper Fig. 6)', [ax_v])
 
 
 # -- Fig. 9 / 10 ---------------------------------------------------------------------------
@@ -165,17 +154,20 @@ def fig09_tracking(runs: Sequence[Run], path: Path) -> Path:
         ax.set_ylabel(f'{joint_label(name)} [rad]')
         ax.grid(True, alpha=0.3)
         ax.legend(loc='best', fontsize=8)
-    axes[-1].set_xlabel(TIME_LABEL)
-    fig.suptitle('Joint angle tracking: actual θ vs desired θd (cf. paper Fig. 9)')
-    return _save(fig, path)
+    return _save(fig, path, 'Joint angle tracking: actual θ vs desired θd (cf. paper Fig. 9)',
+                 axes[-1:])
+
+
+def _two_columns(runs: Sequence[Run]) -> tuple[Figure, Any]:
+    """A figure of two columns of panels, one row per joint."""
+    fig = _figure(11.0, 7.5)
+    return fig, fig.subplots(len(runs[0].joints), 2, sharex='col')
 
 
 def fig10_errors(runs: Sequence[Run], path: Path, settle: float = 1.0) -> Path:
     """e = θd − θ (left) and |e| on a log scale (right), which separates small errors."""
-    joints = runs[0].joints
-    fig = _figure(11.0, 7.5)
-    axes = fig.subplots(len(joints), 2, sharex='col')
-    for j, name in enumerate(joints):
+    fig, axes = _two_columns(runs)
+    for j, name in enumerate(runs[0].joints):
         ax_all, ax_log = axes[j]
         for i, run in enumerate(runs):
             e = tracking_error(run)[:, j] * 1e3
@@ -195,21 +187,16 @@ def fig10_errors(runs: Sequence[Run], path: Path, settle: float = 1.0) -> Path:
         ax_all.legend(loc='best', fontsize=8)
     axes[0][0].set_title(f'e = θd − θ (dotted: {settle:g} s after the plan\'s start)')
     axes[0][1].set_title('|e| on a log scale')
-    axes[-1][0].set_xlabel(TIME_LABEL)
-    axes[-1][1].set_xlabel(TIME_LABEL)
-    fig.suptitle('Joint angle tracking errors (cf. paper Fig. 10)')
-    return _save(fig, path)
+    return _save(fig, path, 'Joint angle tracking errors (cf. paper Fig. 10)', axes[-1])
 
 
 # -- Fig. 11 ----------------------------------------------------------------------------------
 def fig11_torques(runs: Sequence[Run], path: Path,
                   window: tuple[float, float] | None = None) -> Path:
     """Control torque τ: whole run (left) and a 0.1 s zoom showing chattering (right)."""
-    joints = runs[0].joints
     w0, w1 = window or zoom_window(runs)
-    fig = _figure(11.0, 7.5)
-    axes = fig.subplots(len(joints), 2, sharex='col')
-    for j, name in enumerate(joints):
+    fig, axes = _two_columns(runs)
+    for j, name in enumerate(runs[0].joints):
         ax_all, ax_zoom = axes[j]
         for i, run in enumerate(runs):
             if run.tau is None:
@@ -233,10 +220,7 @@ def fig11_torques(runs: Sequence[Run], path: Path,
         _legend(ax_all, itf.COMMANDS, loc='best', fontsize=8)
     axes[0][0].set_title('whole run (grey band: zoom window)')
     axes[0][1].set_title(f'zoom {w0:.2f}–{w1:.2f} s (torque held over each period)')
-    axes[-1][0].set_xlabel(TIME_LABEL)
-    axes[-1][1].set_xlabel(TIME_LABEL)
-    fig.suptitle('Control input torque (cf. paper Fig. 11)')
-    return _save(fig, path)
+    return _save(fig, path, 'Control input torque (cf. paper Fig. 11)', axes[-1])
 
 
 # -- Figs. 12-14 ----------------------------------------------------------------------------------
@@ -254,14 +238,9 @@ AVERAGE_S = 0.05
 
 
 def fig_compensation(runs: Sequence[Run], joint: int, path: Path, paper_fig: int) -> Path:
-    """Model error E vs the switching term that compensates it, one panel per run.
-
-    E is labelled with what it is computed from (:func:`.metrics.e_label`): a model-based
-    estimate wherever the bag holds no plant truth (legend, panel title and figure title).
-
-    A chattering switching term (SMC) is drawn light, with its 50 ms (Hann) average
-    (the 'equivalent control' it effectively applies) on top.
-    """
+    """Model error E vs the switching term that compensates it, one panel per run; E named
+    for what it is computed from (:func:`.metrics.e_label`); a chattering (SMC) term drawn
+    light under its 50 ms Hann average, the equivalent control it applies."""
     name = runs[0].joints[joint]
     fig = _figure(9.0, 2.0 + 2.6 * len(runs))
     axes = fig.subplots(len(runs), 1, sharex=True, squeeze=False)[:, 0]
@@ -287,15 +266,14 @@ def fig_compensation(runs: Sequence[Run], joint: int, path: Path, paper_fig: int
         ax.set_title(run_name(run) + estimate, fontsize=10, loc='left')
         ax.grid(True, alpha=0.3)
         ax.legend(loc='upper right', fontsize=8, framealpha=0.9)
-    axes[-1].set_xlabel(TIME_LABEL)
     recorded = [e_source(r) == E_RECORDED for r in runs if r.has_config]
     title = f'in the {_short(name)} (cf. paper Fig. {paper_fig})'
     if recorded and all(recorded):
-        fig.suptitle(f'Compensation of the actual error E {title}')
+        title = f'Compensation of the actual error E {title}'
     else:
         where = '' if not any(recorded) else ' where marked'
-        fig.suptitle(f'Compensation of the model error E {title}\nE: {ESTIMATE_LABEL}{where}')
-    return _save(fig, path)
+        title = f'Compensation of the model error E {title}\nE: {ESTIMATE_LABEL}{where}'
+    return _save(fig, path, title, axes[-1:])
 
 
 # -- Ks, tip ------------------------------------------------------------------------------------
@@ -313,9 +291,7 @@ def fig_ks(runs: Sequence[Run], path: Path) -> Path:
         ax.grid(True, alpha=0.3)
         _legend(ax, itf.GAINS, loc='best', fontsize=8)
         ax.set_ylim(bottom=0)
-    axes[-1].set_xlabel(TIME_LABEL)
-    fig.suptitle('Switching gain Ks (ASMC: dKs/dt = Γ s Φ(s))')
-    return _save(fig, path)
+    return _save(fig, path, 'Switching gain Ks (ASMC: dKs/dt = Γ s Φ(s))', axes[-1:])
 
 
 def fig_tip(runs: Sequence[Run], path: Path) -> Path:
@@ -340,19 +316,22 @@ def fig_tip(runs: Sequence[Run], path: Path) -> Path:
     if any(r.has_config for r in runs):
         ax_p.plot([task.start_x, task.end_x], [task.start_z, task.end_z], color='0.6', lw=4,
                   alpha=0.4, solid_capstyle='round', label='task line')
-    ax_p.set_xlabel('x₁ [m]')
-    ax_p.set_ylabel('z₁ [m] (up)')
     ax_p.set_title('tip path (circle: start; axes not to scale)')
-    ax_p.grid(True, alpha=0.3)
-    if ax_p.get_legend_handles_labels()[0]:
-        ax_p.legend(loc='best', fontsize=8)
-    ax_e.set_xlabel(TIME_LABEL)
+    tip_axes(ax_p, 8)
     ax_e.set_ylabel('tip error |K(θ) − K(θd)| [cm]')
     ax_e.set_title('tip position error')
     ax_e.grid(True, alpha=0.3)
     ax_e.legend(loc='best', fontsize=8)
-    fig.suptitle('Bucket tip K in the x₁–z₁ plane')
-    return _save(fig, path)
+    return _save(fig, path, 'Bucket tip K in the x₁–z₁ plane', [ax_e])
+
+
+def tip_axes(ax: Any, fontsize: float) -> None:
+    """Labels, grid and (where anything is drawn) the legend of a tip path panel (x–z)."""
+    ax.set_xlabel('x₁ [m]')
+    ax.set_ylabel('z₁ [m] (up)')
+    ax.grid(True, alpha=0.3)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(loc='best', fontsize=fontsize)
 
 
 #: file name -> (title for the report, paper figure)

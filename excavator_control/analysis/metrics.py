@@ -1,66 +1,8 @@
-"""Metrics of a :class:`~excavator_control.analysis.reader.Run` (paper Section 5 comparisons).
+"""Metrics of a recorded run (the paper's Section 5 comparisons) as a JSON-ready dict.
 
-Per joint (columns in ``controller.joints`` order):
-
-``rms_error_rad``, ``max_error_rad``
-    RMS and max |e| of the tracking error e = θd − θ over the whole run;
-``rms_error_settled_rad``, ``max_error_settled_rad``
-    the same for t − t₀ ≥ ``settle``, t₀ = the plan's start (the recorded
-    ``/planner/joint_trajectory``'s stamp + first point time, else ``planner.start_time``;
-    :func:`.coverage.time_base`), not the first recorded state;
-``torque_peak_Nm``
-    max |τ| of the command answering each state;
-``torque_tv_rate_Nm_per_s``
-    total variation rate Σ|τₖ₊₁ − τₖ| / (t_last − t_first): a chattering measure;
-``torque_power_above_20hz``
-    fraction of the power of the command above 20 Hz (one-sided periodogram after
-    removing the linear trend, Hann window; ≈ 1 for chattering, ≈ 0 for a smooth command);
-``E_rms_Nm``, ``switching_E_corr``, ``switching_E_rms_diff_Nm``
-    RMS of the model error E, Pearson correlation and RMS difference
-    between the switching term (Ks·sign(s) or Ks·Φ(s)) and E (Figs. 12–14), over the
-    states where both are known;
-``ks_final_Nm``, ``ks_max_Nm``
-    last and largest switching gain.
-
-Tip: ``max_error_cm``, ``max_error_settled_cm``, ``rms_error_cm`` of the bucket tip
-K (:func:`kinematics.tip` of θ vs θd).
-
-Run level: ``n_states`` (states analysed), ``duration_s`` (the span of the analysed
-states, last − first stamp), ``run_length_s`` (the run's length: ``loop.duration``),
-``states`` (which of the run's expected states were analysed, gaps, a missing start or
-end: :func:`.coverage.coverage`), ``E_source`` and ``E_note`` (below).
-
-E is not published; :func:`model_error` computes it from the recording and the
-recorded configuration as the paper's E (after Eq. 4), with ``model.model_error``::
-
-    E = (D − D0) θ̈r + (C − C0) θ̇r + (G − G0) + (B − B0) + (τ_L − τ_L0)
-    θ̇r = θ̇d + Λ e,  θ̈r = θ̈d + Λ ė,  ė = θ̇d − θ̇
-    D, C, G, B of the plant's machine (machine × plant.mass_scale, inertia_scale)
-    τ_L0 = controller.nominal_soil · τ_L(θ, t)   (the soil schedule, as the controller uses it)
-
-with t the run's time: the stamp − the run's origin (:func:`.coverage.time_base`; 0 in a
-simulated run), so ``soil.start_time`` counts from the run's start as ``planner.start_time``
-does.
-
-The true soil torque τ_L depends on what the bag holds (:func:`e_source`):
-
-* ``/plant/soil_force`` recorded (only our simulated plant publishes it): τ_L of the
-  recorded F, Ft, Fn at each state (``E_source: 'recorded soil force'``); states without
-  a soil message have E = NaN and are left out of the E metrics;
-* not recorded (a bridge or a real machine): τ_L = plant.soil_scale · τ_L(θ, t) of the
-  configured soil schedule, and E is only a model-based estimate: the bag holds no plant
-  truth (``E_source: 'model estimate'``).
-
-Values that cannot be computed (topic not recorded) are ``None``.
-
-Without a configuration (none recorded, none given: :attr:`.reader.Run.has_config`) the
-metrics that need the model are skipped — E and what compares with it (the machine's
-dynamics), the tip (the machine's geometry) — and ``skipped`` lists each with the reason
-(``[{'metrics': [...], 'reason': ...}]``, also in the report and the text table); what needs
-no model is reported as always: tracking errors, torques, chattering, Ks, the timing and the
-states (counted with the median step as the period, the run ending at the last state).
-``config_source`` and ``plant_source`` say where the configuration and its plant section
-came from, ``namespace`` which loop of the bag was analysed.
+The definitions, and how E (paper, after Eq. 4) is computed from the recording and its
+configuration, are in docs/ANALYSIS.md; without a configuration what needs the model is
+skipped (``skipped`` says what and why).
 """
 from __future__ import annotations
 
@@ -74,8 +16,7 @@ from ..core.kinematics import tip
 from excavator_plant.plant import plant_machine
 from ..core.controller import soil_load
 from ..core.model import ExcavatorModel, NominalModel, model_error as _model_error
-from ..core.soil import SoilLoad
-from .coverage import coverage, time_base
+from .coverage import coverage, run_time, time_base
 from .reader import Run
 
 HF_CUTOFF_HZ = 20.0
@@ -106,15 +47,8 @@ def total_variation_rate(x: np.ndarray, t: np.ndarray) -> np.ndarray:
 
 
 def power_fraction_above(x: np.ndarray, dt: float, f_cut: float = HF_CUTOFF_HZ) -> np.ndarray:
-    """Fraction of the power of ``x`` (per column) at frequencies > ``f_cut``.
-
-    One-sided periodogram of uniformly sampled data (period ``dt``) after removing the
-    linear trend and applying a Hann window: without them the jump between the end and the
-    start of the record (the FFT treats it as periodic) leaks as 1/f² into every bin and a
-    smooth torque that merely ends higher than it starts would count as "high-frequency".
-    Interior bins count twice, DC and (for even lengths) Nyquist once. A signal with no
-    power (constant or a pure ramp) gives 0.
-    """
+    """Fraction of the power of ``x`` (per column, period ``dt``) above ``f_cut``: one-sided
+    periodogram, linear trend removed, Hann window (docs/ANALYSIS.md); 0 without power."""
     x = np.asarray(x, dtype=float)
     if x.ndim == 1:
         return power_fraction_above(x[:, None], dt, f_cut)[0]
@@ -183,20 +117,9 @@ def e_note(run: Run) -> str:
             'soil schedule')
 
 
-def soil_torques_of_force(load: SoilLoad, q: np.ndarray, ft: np.ndarray,
-                          fn: np.ndarray) -> np.ndarray:
-    """τ_L (3, n) of the soil force components ``ft``, ``fn`` (n,) [N] at the states ``q``
-    (3, n), in ``load``'s form and geometry: what ``SoilLoad.torques`` does with F(t) of
-    the schedule, done with a recorded force instead."""
-    return load.torques_of_force(q, ft, fn)
-
-
 def model_error(run: Run) -> np.ndarray:
-    """The model error E of the paper (after Eq. 4) at each state, (n, 3) N·m (cached).
-
-    The model's own expressions (``model.model_error``) evaluated on every state at once
-    (``xp=numpy``); the true soil torque from the recorded soil force where the bag has it,
-    else from the schedule (``SoilLoad.torques``): see the module docstring."""
+    """The model error E (paper, after Eq. 4) at each state, (n, 3) N·m (cached); the true
+    soil torque from the recorded soil force where the bag has it, else from the schedule."""
     if 'E' in run.cache:
         return run.cache['E']
     cfg = run.cfg
@@ -212,8 +135,7 @@ def model_error(run: Run) -> np.ndarray:
     qdd_r = (run.qdd_ref + lam * ed).T
     n = len(run.q)
     schedule = soil_load(cfg.machine, cfg.soil, cfg.planner)
-    t_run = (run.t_ns - time_base(run).origin_ns) / itf.NS_PER_S
-    tl = schedule.torques(run.q.T, t_run) if schedule is not None else np.zeros((3, n))
+    tl = schedule.torques(run.q.T, run_time(run)) if schedule is not None else np.zeros((3, n))
     tl_nominal = c.nominal_soil * tl
     if run.soil is None:
         tl_true = cfg.plant.soil_scale * tl
@@ -222,7 +144,7 @@ def model_error(run: Run) -> np.ndarray:
         if plant_soil is None:          # no soil in the plant: τ_L = 0 whatever was recorded
             tl_true = np.where(np.isfinite(run.soil[:, 1]), 0.0, np.nan) * np.ones((3, 1))
         else:
-            tl_true = soil_torques_of_force(plant_soil, run.q.T, run.soil[:, 1], run.soil[:, 2])
+            tl_true = plant_soil.torques_of_force(run.q.T, run.soil[:, 1], run.soil[:, 2])
     E = _model_error(true, nominal, run.q.T, run.qd.T, qd_r, qdd_r, tl_true, tl_nominal,
                      xp=np)
     out = np.stack(E, axis=1)
@@ -290,7 +212,7 @@ def skipped(run: Run) -> list[dict[str, Any]]:
 
 
 def metrics(run: Run, settle: float = 1.0) -> dict[str, Any]:
-    """All metrics of one run as a JSON-ready dict (see the module docstring)."""
+    """All metrics of one run as a JSON-ready dict (docs/ANALYSIS.md)."""
     t = run.t
     e = tracking_error(run)
     late = settled_mask(run, settle)
@@ -318,21 +240,12 @@ def metrics(run: Run, settle: float = 1.0) -> dict[str, Any]:
     E = model_error(run) if model else np.full((len(run), len(run.joints)), np.nan)
     known = np.all(np.isfinite(E), axis=1)
     put('E_rms_Nm', rms(E[known]) if known.any() else None)
-    if run.switching is not None and model:
-        both = known & np.all(np.isfinite(run.switching), axis=1)
-        put('switching_E_corr', correlation(run.switching[both], E[both]) if both.any()
-            else None)
-        put('switching_E_rms_diff_Nm', rms(run.switching[both] - E[both]) if both.any()
-            else None)
-    else:
-        put('switching_E_corr', None)
-        put('switching_E_rms_diff_Nm', None)
-    if run.ks is not None:
-        put('ks_final_Nm', run.ks[-1])
-        put('ks_max_Nm', np.nanmax(run.ks, axis=0))
-    else:
-        put('ks_final_Nm', None)
-        put('ks_max_Nm', None)
+    sw = run.switching
+    both = known & np.all(np.isfinite(sw), axis=1) if sw is not None and model else known & False
+    put('switching_E_corr', correlation(sw[both], E[both]) if both.any() else None)
+    put('switching_E_rms_diff_Nm', rms(sw[both] - E[both]) if both.any() else None)
+    put('ks_final_Nm', None if run.ks is None else run.ks[-1])
+    put('ks_max_Nm', None if run.ks is None else np.nanmax(run.ks, axis=0))
     cov = coverage(run)
     notes = list(run.notes)
     if model and not known.all():
