@@ -1,24 +1,6 @@
-"""``excavator animate BAG… [--out dig.gif] [--fps 10] [--step S] [--mp4]``: the arm at work.
-
-One panel per bag, side by side (rows of three): boom, stick and bucket as links (from the
-recorded ``/joint_states`` through :func:`..kinematics.joint_positions`), the task line of
-the recorded configuration, the trace of the bucket tip K, the soil force on the tip as an
-arrow (from ``/plant/soil_force`` when it was recorded: its components Ft, Fn along the
-directions :class:`..soil.SoilLoad` applies them in; no arrow otherwise; the longest arrow is
-the largest force of all runs), and in the corner the run's time, the tip's tracking error
-|K(θ) − K(θd)| (:func:`.metrics.tip_error`) and F. Under each panel a strip zoomed on the
-tip: 1 m wide around the desired tip K(θd), to scale, where an error of a few centimetres
-shows. Everything comes from the bags (:func:`.reader.load_run`).
-
-Frames are taken every ``step`` seconds of run time (:func:`.coverage.run_time`; default
-``1/fps``: real time) from 0 to the end of the longest run; a run that ended earlier shows its
-last state. The last frame is held for ``hold`` seconds. A state with a non-finite joint
-angle is not drawn (the last finite one stays), a non-finite soil force draws no arrow.
-
-GIF through Pillow like matplotlib's ``PillowWriter``, with one palette for every frame
-(:class:`_GifWriter`): the 7 s runs of two bags at 10 fps take ~260 kB. MP4 through
-matplotlib's ``FFMpegWriter`` where ffmpeg is installed (``--mp4``: beside the GIF; or an
-``--out`` ending in ``.mp4``).
+"""``excavator animate BAG…``: the arm at work, one panel per bag, from the recorded states,
+configuration and soil force, as a GIF (one palette for every frame) or an MP4 (ffmpeg);
+docs/ANALYSIS.md, "The animation".
 """
 from __future__ import annotations
 
@@ -35,6 +17,7 @@ import numpy as np
 from matplotlib import animation
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
+from matplotlib.patches import Rectangle
 from PIL import Image
 
 from ..core.kinematics import joint_positions
@@ -165,7 +148,7 @@ class _Artists:
             a.fill_between(gx, gz, gz - 100.0, color=_SOIL, lw=0)
         ax.plot(*line, '--', color='k', lw=1.0, label='task line')
         zoom.plot(*line, color='k', lw=0.8)
-        ax.add_patch(_body())
+        ax.add_patch(Rectangle((-2.0, -0.9), 2.1, 1.1, color='0.35', lw=0, zorder=1))  # body
         self.trace, = ax.plot([], [], color=_TRACE, lw=1.5, label='tip trace')
         self.arm, = ax.plot([], [], color=_ARM, lw=4, solid_capstyle='round')
         self.bucket, = ax.plot([], [], color=_BUCKET, lw=3.5, solid_capstyle='round')
@@ -240,11 +223,6 @@ class _Artists:
         if t_run > p.t[-1] + 1e-9:
             lines.append(f'(run ended at {p.t[-1]:.2f} s)')
         self.text.set_text('\n'.join(lines))
-
-
-def _body():
-    from matplotlib.patches import Rectangle
-    return Rectangle((-2.0, -0.9), 2.1, 1.1, color='0.35', lw=0, zorder=1)
 
 
 def _figure(n: int, xlim, zlim) -> tuple[Figure, list, list]:

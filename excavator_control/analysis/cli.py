@@ -1,20 +1,6 @@
-"""``excavator analyze BAG… [--out DIR] [--json] [--settle 1.0] [--labels a,b] [--config FILE]
-[--namespace NS] [--against-sim]``.
-
-Without ``--out``: a metrics table on stdout. With ``--out DIR``: the figures,
-``metrics.json`` and ``report.md`` in DIR. ``--json``: the metrics as JSON on
-stdout instead of the table (an object for one bag, a list for several). Both say how
-many of the run's expected states were analysed, where states are missing (start, gaps,
-end: ``states`` in the JSON), whether E is from the recorded soil force or a model-based
-estimate (``E_source``), where the configuration came from and what was skipped without one
-(``config_source``, ``skipped``) and which loop of the bag was analysed (``namespace``).
-
-``--config FILE``: the run's parameter file (its ``config.yaml``, ``excavator params``
-output) for every bag, in place of the recorded configuration (for a bag that has none, as
-``ros2 bag record`` of a run on a machine without our controller's topics). ``--namespace
-NS``: the loop under ``/NS`` of a bag holding several. ``--against-sim``: each run against
-its simulation (:mod:`.against_sim`): ``against_sim`` in the JSON, its lines in the table,
-the overlay figures and a section in the report.
+"""``excavator analyze BAG…``: a metrics table on stdout, ``--json`` the metrics as JSON (an
+object for one bag, a list for several), ``--out DIR`` the figures, metrics.json and report.md
+(docs/ANALYSIS.md).
 """
 from __future__ import annotations
 

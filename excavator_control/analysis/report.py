@@ -89,19 +89,17 @@ def skipped_lines(m: dict[str, Any]) -> list[str]:
     return [f'skipped {", ".join(x["metrics"])}: {x["reason"]}' for x in m.get('skipped', [])]
 
 
-#: (key, title, unit scale, format) of the rows of the against-simulation table
+#: (key, title, unit scale, format) of the rows of the against-simulation table: the max and
+#: RMS difference of θ, e [mrad], τ, E [kN·m], then the RMS of E of both
 SIM_ROWS: list[tuple[str, str, float, str]] = [
-    ('position_max_diff_rad', 'max |Δθ| [mrad]', 1e3, '.4g'),
-    ('position_rms_diff_rad', 'RMS Δθ [mrad]', 1e3, '.4g'),
-    ('error_max_diff_rad', 'max |Δe| [mrad]', 1e3, '.4g'),
-    ('error_rms_diff_rad', 'RMS Δe [mrad]', 1e3, '.4g'),
-    ('torque_max_diff_Nm', 'max |Δτ| [kN·m]', 1e-3, '.4g'),
-    ('torque_rms_diff_Nm', 'RMS Δτ [kN·m]', 1e-3, '.4g'),
-    ('E_max_diff_Nm', 'max |ΔE| [kN·m]', 1e-3, '.4g'),
-    ('E_rms_diff_Nm', 'RMS ΔE [kN·m]', 1e-3, '.4g'),
-    ('E_rms_Nm', 'RMS of E, run [kN·m]', 1e-3, '.4g'),
-    ('E_rms_Nm_sim', 'RMS of E, simulation [kN·m]', 1e-3, '.4g'),
-]
+    (f'{key}_{stat}_diff_{unit}', title.format(sym) + f' [{shown}]', scale, '.4g')
+    for key, sym, unit, shown, scale in (('position', 'θ', 'rad', 'mrad', 1e3),
+                                         ('error', 'e', 'rad', 'mrad', 1e3),
+                                         ('torque', 'τ', 'Nm', 'kN·m', 1e-3),
+                                         ('E', 'E', 'Nm', 'kN·m', 1e-3))
+    for stat, title in (('max', 'max |Δ{}|'), ('rms', 'RMS Δ{}'))
+] + [('E_rms_Nm', 'RMS of E, run [kN·m]', 1e-3, '.4g'),
+     ('E_rms_Nm_sim', 'RMS of E, simulation [kN·m]', 1e-3, '.4g')]
 
 
 def against_sim_lines(m: dict[str, Any]) -> list[str]:

@@ -1,33 +1,11 @@
-"""The topic contract of the loop: names, ROS message types, and what each field carries.
-
-This is the contract a real machine's bridge implements (see README, "Interfaces", and
-docs/BRIDGE.md). It names types as strings only, so offline tools (bag writer, analysis) and
-the nodes share it without importing rclpy.
-
-Names are *relative* (``joint_states``, ``controller/reference``, as ros2_control's
-``joint_states`` and ``~/commands``): a node resolves them in its namespace, so
-``--ros-args -r __ns:=/excavator1`` (``excavator run --namespace excavator1``) moves a whole
-loop to ``/excavator1/joint_states`` ...; without a namespace they are ``/joint_states``
-.... :func:`resolve` is that resolution (a bag holds the resolved names), and
-:func:`split_namespace` finds the relative name and namespace of a resolved one. Only
-``/diagnostics`` is absolute: one diagnostics aggregator reads every node of every loop on
-the host (diagnostic_updater's convention), and each status names its node.
-
-Time: every stamp is the plant's time (simulated, or the machine's clock), as
-integer nanoseconds in ``header.stamp``; :func:`stamp_seconds` is the one
-conversion to float seconds used everywhere, so the DDS loop and the offline
-run do the same arithmetic bit for bit.
-
-Derived signals are not published but computed by the analysis from the
-recording and the recorded configuration, the same way for offline and DDS
-runs: the tracking error e = θd - θ (from joint_states and controller/reference)
-and the model error E (Eq. 4) from the recorded state, reference and the run's
-parameters (the configuration travels with the loop: :data:`CONTROLLER_CONFIG`,
-:data:`PLANT_CONFIG`).
+"""The topic contract of the loop (docs/BRIDGE.md): relative topic names and their ROS message
+types as strings (no rclpy), the labels of the commands, and the one conversion of stamps
+(integer ns) to seconds, so the DDS loop and the offline run do the same arithmetic bit for bit.
 """
 from __future__ import annotations
 
 import struct
+from typing import Mapping
 
 JOINT_STATES = 'joint_states'                  # plant -> all: sensor_msgs/JointState
 COMMANDS = 'effort_controller/commands'        # controller -> plant: std_msgs/Float64MultiArray
@@ -88,8 +66,6 @@ LEGACY_TYPES: dict[str, str] = {RUN_CONFIG: 'std_msgs/msg/String'}
 
 #: Topics recorded by default (the recorder and the offline run write these).
 RECORDED = tuple(TOPIC_TYPES)
-#: Topics with one message per state in a lockstep run.
-PER_STEP = (JOINT_STATES, COMMANDS, REFERENCE, SLIDING, GAINS, SOIL)
 #: Topics published latched (reliable + transient_local, depth 1).
 LATCHED = (TRAJECTORY, CONTROLLER_TRAJECTORY, CONTROLLER_CONFIG, PLANT_CONFIG, RUN_CONFIG)
 
@@ -121,6 +97,15 @@ def resolve(name: str, namespace: str | None = '/') -> str:
         return name
     ns = normalize_namespace(namespace)
     return f'{ns}/{name}' if ns != '/' else f'/{name}'
+
+
+def resolved_topics(topics: Mapping[str, str] | None, namespace: str | None = '/'
+                    ) -> tuple[dict[str, str], dict[str, str]]:
+    """``(names, types)`` of ``topics`` (``{name: type}``, default :data:`TOPIC_TYPES`) in
+    ``namespace``: each given name -> its resolved name, each resolved name -> its type."""
+    given = dict(TOPIC_TYPES if topics is None else topics)
+    names = {t: resolve(t, namespace) for t in given}
+    return names, {names[t]: m for t, m in given.items()}
 
 
 def split_namespace(topic: str, names: tuple[str, ...] | list[str] = RECORDED

@@ -16,7 +16,7 @@ class UnreachableError(ValueError):
     """A tip point cannot be reached; the message names the point and the reachable range."""
 
 
-def _k(xp: Any) -> Any:
+def kernel_for(xp: Any) -> Any:
     """The kernel's functions for floats (``xp=math``) or elementwise on arrays (numpy)."""
     return K if xp is math else K.vectorised()
 
@@ -34,7 +34,7 @@ def joint_positions(p: MachineParams, q: Sequence[float], xp: Any = math
 
 def tip(p: MachineParams, q: Sequence[float], xp: Any = math) -> tuple[float, float]:
     """Bucket tip K = (x1, z1) (:func:`kernel.tip`)."""
-    return _k(xp).tip(p.a1, p.a2, p.a3, p.a4, q[0], q[1], q[2])
+    return kernel_for(xp).tip(p.a1, p.a2, p.a3, p.a4, q[0], q[1], q[2])
 
 
 Row3 = tuple[float, float, float]
@@ -42,7 +42,7 @@ Row3 = tuple[float, float, float]
 
 def tip_jacobian(p: MachineParams, q: Sequence[float], xp: Any = math) -> tuple[Row3, Row3]:
     """∂(x1, z1)/∂(θ2, θ3, θ4) of the tip K (rows x, z; :func:`kernel.tip_jacobian`)."""
-    j = _k(xp).tip_jacobian(p.a2, p.a3, p.a4, q[0], q[1], q[2])
+    j = kernel_for(xp).tip_jacobian(p.a2, p.a3, p.a4, q[0], q[1], q[2])
     return (j[0], j[1], j[2]), (j[3], j[4], j[5])
 
 

@@ -1,15 +1,7 @@
-"""Dynamic model of boom, stick and bucket: paper Eq. (1), Section 2.
-
-    D(θ) θ̈ + C(θ, θ̇) θ̇ + G(θ) + B(θ̇) = τ - τ_L
-
-θ = (θ2, θ3, θ4) are *relative* joint angles (θ23 = θ2 + θ3, θ234 = θ2 + θ3 + θ4
-is the bucket attitude φ), the z axis points up, x1 points away from the machine.
-D, C and G are exactly the printed expressions; the tests check them against an
-independent sympy Lagrangian derivation.
-
-The expressions themselves are in :mod:`excavator_control.core.kernel` (one source for the
-nodes, the offline run and the compiled batch); these classes hold a machine's packed
-constants and give the model as 3-tuples and 3×3 tuples. No rclpy, no clock.
+"""Dynamic model of boom, stick and bucket, paper Eq. (1): D(θ) θ̈ + C(θ, θ̇) θ̇ + G(θ) + B(θ̇) =
+τ − τ_L, θ the relative joint angles θ2, θ3, θ4, z up. The expressions are in :mod:`.kernel`
+(one source for every path); these classes hold a machine's packed constants and give the
+model as 3-tuples and 3×3 tuples.
 """
 from __future__ import annotations
 
@@ -17,15 +9,11 @@ import math
 from typing import Any, Sequence
 
 from . import kernel as K
+from .kinematics import kernel_for as _k
 from .params import MachineParams
 
 Vec3 = tuple[float, float, float]
 Mat3 = tuple[Vec3, Vec3, Vec3]
-
-
-def _k(xp: Any) -> Any:
-    """The kernel's functions for floats (``xp=math``) or elementwise on arrays (numpy)."""
-    return K if xp is math else K.vectorised()
 
 
 class ExcavatorModel:
@@ -102,12 +90,6 @@ class NominalModel:
         k, m = _k(xp), self.model.m
         return k.inverse_of(m, k.terms(m, q[0], q[1], q[2]), self.kd, self.kc, self.kg, self.kb,
                             qd[0], qd[1], qd[2], w[0], w[1], w[2], a[0], a[1], a[2])
-
-
-def effective_inertia(d: Mat3) -> Vec3:
-    """1 / (D⁻¹)_jj: the inertia joint j sees with the other joints free."""
-    (d11, d12, d13), (_, d22, d23), (_, _, d33) = d
-    return K.effective_inertia(d11, d12, d13, d22, d23, d33)
 
 
 def model_error(true: ExcavatorModel, nominal: NominalModel, q: Sequence[float],

@@ -1,34 +1,8 @@
-"""Soil load of Section 5: force F(t) and the load torque τ_L of Eq. (1).
-
-F(t) is the printed fifth-order polynomial in kN for 0 <= t - start <= duration
-(zero outside; note F(0) = -1.8052 kN as printed). Ft = F cos δ acts along the
-task surface against the motion, Fn = F sin δ along the surface normal, out of
-the soil.
-
-Two forms of τ_L (``soil.form``):
-
-``paper``
-    Eq. (1) exactly as printed::
-
-        τ_L = [a2 (Ft sin(θ2 - θdg) + Fn cos(θ2 - θdg)),
-               a3 (Ft sin(θ23 - θdg) + Fn cos(θ23 - θdg)),
-               -a4 (Ft sin θb + Fn cos θb)]
-
-    Each joint sees the force with the lever arm of its *own* link only and
-    with angles that do not depend on where the tip is, so it is not the torque
-    the tip force exerts on the relative joints θ2, θ3, θ4 of the rest of the
-    model (the tests show the difference).
-
-``jacobian``
-    τ_L = -J(θ)ᵀ f, with J the tip Jacobian of :mod:`kinematics` and f the
-    soil force on the bucket tip in x1, z1: the torque the actuators have to
-    overcome. This is the physically consistent form for the same model.
-
-``none``
-    τ_L = 0.
-
-The expressions are in :mod:`excavator_control.core.kernel` (one source for every path);
-:class:`SoilLoad` holds the packed constants of one soil description and task.
+"""Soil load of Section 5: the force F(t), the printed polynomial [kN] on the dig (zero outside;
+Ft = F cos δ along the surface against the motion, Fn = F sin δ along its normal out of the
+soil), and the load torque τ_L of Eq. (1) in the form ``soil.form``: ``paper`` as printed,
+``jacobian`` −J(θ)ᵀ f of the force on the tip, ``none`` 0 (docs/PAPER.md, finding 2). The
+expressions are in :mod:`.kernel`; :class:`SoilLoad` holds the packed constants.
 """
 from __future__ import annotations
 
@@ -38,6 +12,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from . import kernel as K
+from .kinematics import kernel_for
 from .params import MachineParams, SoilParams, TaskParams
 
 
@@ -99,13 +74,11 @@ class SoilLoad:
 def paper_torque(p: MachineParams, q: Sequence[float], ft: float, fn: float, theta_dg: float,
                  theta_b: float, xp: Any = math) -> tuple[float, float, float]:
     """τ_L of Eq. (1) as printed (``xp=numpy``: of arrays of states at once)."""
-    k = K if xp is math else K.vectorised()
-    return k.paper_soil(p.a2, p.a3, p.a4, theta_dg, math.sin(theta_b), math.cos(theta_b),
-                        q[0], q[1], ft, fn)
+    return kernel_for(xp).paper_soil(p.a2, p.a3, p.a4, theta_dg, math.sin(theta_b),
+                                     math.cos(theta_b), q[0], q[1], ft, fn)
 
 
 def jacobian_torque(p: MachineParams, q: Sequence[float], fx: float,
                     fz: float, xp: Any = math) -> tuple[float, float, float]:
     """τ_L = -Jᵀ f for a force f = (fx, fz) on the tip."""
-    k = K if xp is math else K.vectorised()
-    return k.jacobian_soil(p.a2, p.a3, p.a4, q[0], q[1], q[2], fx, fz)
+    return kernel_for(xp).jacobian_soil(p.a2, p.a3, p.a4, q[0], q[1], q[2], fx, fz)

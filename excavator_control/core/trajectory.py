@@ -1,20 +1,8 @@
-"""Straight-line task → joint trajectory (paper Section 3, Eq. 2-3), and its sampling.
+"""The straight-line task as a joint trajectory (paper Section 3, Eq. 2-3) and its sampling.
 
-Planner side (:func:`plan`): the tip moves along the line from start to end with
-a tangential speed profile (a trapezoid with 1 s acceleration and deceleration
-by default — our reading of Fig. 4, which the paper does not give numerically —
-or a smooth quintic), the IK of Eq. (3) at constant attitude φ (Eq. 2) gives
-the joint path, and a fifth-order polynomial per joint is fitted to it as in
-the paper. The controller tracks the fit (``reference: fit``) or the exact IK
-path (``reference: ik``).
-
-What goes over the wire is a :class:`JointTrajectoryData`: points every
-``point_period`` with positions, velocities and accelerations, and integer
-nanosecond times (exactly what trajectory_msgs/JointTrajectory holds). The
-controller side (:class:`TrajectorySampler`) interpolates between points with
-the quintic Hermite polynomial matching position, velocity and acceleration at
-both ends — exact (to rounding) for the fitted fifth-order polynomials — and
-holds the first point before the start and the last pose, at rest, after the end.
+:func:`plan`: the tip's tangential profile along the line, the IK at constant attitude, a
+fifth-order fit per joint, and the :class:`JointTrajectoryData` sent (points every
+``point_period``, integer-ns times). :class:`TrajectorySampler`: the controller's side.
 """
 from __future__ import annotations
 
@@ -211,7 +199,9 @@ def _blend_to_rest(pos: np.ndarray, vel: np.ndarray, acc: np.ndarray, times_ns: 
 
 # -- the controller's side -------------------------------------------------------------
 class TrajectorySampler:
-    """θd, θ̇d, θ̈d at any time from a :class:`JointTrajectoryData` (quintic Hermite)."""
+    """θd, θ̇d, θ̈d at any time from a :class:`JointTrajectoryData`: the quintic Hermite
+    between points (exact for the fitted polynomials), the first point before the start, the
+    last pose at rest after the end."""
 
     __slots__ = ('traj', '_t', '_p', '_v', '_a', '_n', '_start', '_end', '_last')
 

@@ -1,74 +1,6 @@
-"""Crash-tolerant bag writing and ``excavator bag recover`` / ``excavator bag info``.
-
-No rclpy here: the recorder node feeds :class:`SplitBagWriter`, the tests drive it
-directly, and the CLI works on any machine that has ``rosbags``.
-
-Why splits
-----------
-``rosbags`` writes a bag as one storage file that is only valid once closed:
-its sqlite3 writer commits at close (a killed writer leaves a database with
-no messages) and its MCAP writer writes the summary and the footer magic at
-close (``rosbags`` refuses a file without them: "File end magic is invalid",
-although every chunk but the open one is on disk; MCAP chunks are flushed
-every 1 MiB, i.e. about every second for the loop's topics at 1 kHz).
-
-:class:`SplitBagWriter` therefore writes the bag as a sequence of *closed,
-complete* storage files ("splits", rosbag2 multi-file bags, the same layout
-as ``ros2 bag record --max-bag-duration``):
-
-1. a split is written with its own ``rosbags`` Writer (:class:`bagio.BagWriter`)
-   into the staging directory ``BAG/.recording/<name>_<i>/``;
-2. it is closed as soon as it spans ``split_duration`` seconds of log time, or
-   ``split_duration`` seconds of wall time have passed since it was opened
-   (whichever comes first; an idle split is closed by :meth:`SplitBagWriter.poll`);
-3. the complete file is moved (``os.replace``) to ``BAG/<name>_<i>.mcap``
-   (``.db3`` for sqlite3), then ``BAG/metadata.yaml`` is rewritten atomically
-   (temporary file + ``os.replace``) to list every closed split.
-
-At every moment the bag directory is therefore a valid rosbag2 bag (readable by
-``rosbags``, ``ros2 bag info``/``play`` and Foxglove) holding every message up
-to the last closed split. Closing a split takes 25-90 ms (mostly ``rosbags``
-writing its YAML metadata); meanwhile messages wait in the middleware queues
-(the recorder's subscriptions are 10 000 deep per topic: 4 s at 2500 steps/s).
-
-What is lost when the recorder is killed (SIGKILL, OOM killer, a crash)
-------------------------------------------------------------------------
-* The open split: the messages logged since the last split was closed, i.e.
-  at most ``split_duration`` (default 1 s) of log time **and** at most
-  ``split_duration`` of wall time. ``excavator bag recover`` salvages from the
-  open split every MCAP chunk that was completely written (rosbags writes a
-  chunk per 1 MiB, so only a split larger than 1 MiB has one); sqlite3 splits
-  have nothing to salvage (``rosbags`` commits at close).
-* Messages the middleware had received but the recorder had not yet taken
-  from its queues: normally a few ms, up to the length of a split close
-  (< 0.1 s) if the kill comes during one.
-* Measured (test_recorder, 1 kHz, split_duration 1 s, kill at a random point):
-  the last 0.45-0.7 s before the kill are missing, nothing before.
-* Nothing else: closed splits are complete files, the metadata always lists
-  them (a split that was moved but not yet listed when the process died is
-  picked up by ``recover``), and message definitions are embedded in every split.
-
-Not covered: a kernel crash or power loss of the *machine* may also lose
-data the kernel had not yet written to disk (no ``fsync`` is done).
-
-SIGINT and SIGTERM are no kill: the recorder drains its queues and closes the
-open split, so the bag holds every message that reached it.
-
-``excavator bag recover BAG`` (:func:`recover`)
-----------------------------------------------
-* salvages each file in ``BAG/.recording/`` (a split that was open or closed but
-  not yet moved) into a complete split: a complete file is moved as is, a
-  truncated MCAP is scanned with ``rosbags``' own MCAP scanner and every
-  message of every completely written chunk is rewritten into a new file;
-* salvages likewise any storage file in ``BAG/`` that does not open (e.g. the
-  single ``bag.mcap`` of a killed non-split writer), replacing it;
-* rebuilds ``metadata.yaml`` from the storage files themselves (topics,
-  types, offered QoS, message counts, times), the files in the order they were recorded
-  (their split index ``<name>_<i>``: ``bag_9`` before ``bag_10``), then removes
-  ``BAG/.recording/``.
-It is idempotent: recovering a healthy bag rewrites an equivalent ``metadata.yaml``.
-It refuses to touch a bag whose unfinished split was written less than 5 s ago
-(a recorder is probably still running) unless ``--force``.
+"""Crash-tolerant bag writing (:class:`SplitBagWriter`: the bag as closed split files, valid
+at every moment) and ``excavator bag recover`` / ``excavator bag info``; no rclpy. What a
+killed recorder loses and what ``recover`` salvages: docs/ANALYSIS.md, "The bag on disk".
 """
 from __future__ import annotations
 
@@ -90,7 +22,7 @@ from rosbags.rosbag2.storage_mcap import McapReader
 from rosbags.rosbag2.storage_sqlite3 import Sqlite3Reader
 
 from . import bagio
-from ..core.interfaces import TOPIC_TYPES, resolve
+from ..core.interfaces import resolved_topics
 from ..core.params import yaml_load
 
 STAGING = '.recording'
@@ -215,9 +147,7 @@ class SplitBagWriter:
     ``namespace``, the bag and :attr:`counts` hold the resolved ones); call :meth:`poll`
     now and then (it closes a split whose wall-clock time is up even when no
     message arrives) and :meth:`close` at the end. ``split_duration <= 0`` means
-    one file, closed at the end (then a kill loses everything but what
-    ``recover`` salvages from complete MCAP chunks). See the module docstring
-    for exactly what a kill loses.
+    one file, closed at the end (a kill then loses all but the complete MCAP chunks).
     """
 
     def __init__(self, path: Path | str, storage: str = 'mcap',
@@ -230,9 +160,7 @@ class SplitBagWriter:
             raise BagToolError(f'{self.path} exists and is not an empty directory; '
                                'choose another output')
         self.storage = storage
-        given = dict(TOPIC_TYPES if topics is None else topics)
-        self._names = {t: resolve(t, namespace) for t in given}
-        self.topics = {self._names[t]: m for t, m in given.items()}
+        self._names, self.topics = resolved_topics(topics, namespace)
         self.split_ns = int(round(split_duration * 1e9)) if split_duration > 0 else 0
         self.split_s = float(split_duration)
         self._clock = wall_clock
@@ -336,14 +264,10 @@ class _SalvageMcapReader(McapReader):
 
     def salvage(self) -> Iterator[tuple[Any, int, bytes]]:
         """Messages of every completely written record, in file order."""
-        gen = self.messages_scan(list(self.connections))
-        while True:
-            try:
-                yield next(gen)
-            except StopIteration:
-                return
-            except Exception:      # noqa: BLE001 - the truncated tail
-                return
+        try:
+            yield from self.messages_scan(list(self.connections))
+        except Exception:          # noqa: BLE001 - the truncated tail
+            return
 
 
 @dataclass
@@ -357,14 +281,10 @@ class Salvage:
 
 
 def salvage_file(src: Path, dst: Path) -> Salvage:
-    """Make a complete storage file ``dst`` from ``src`` (complete, truncated or empty).
-
-    A complete file is moved. A truncated MCAP is scanned with rosbags' MCAP scanner
-    and every message of every completely written chunk is written to ``dst`` (topics
-    of types outside the ROS 2 Jazzy type store are dropped: their definitions cannot
-    be embedded). A sqlite3 file that does not open, or a file with no whole chunk,
-    gives nothing (``status='empty'``, ``dst`` not written).
-    """
+    """Make a complete storage file ``dst`` from ``src``: a complete file is moved; of a
+    truncated MCAP every message of every whole chunk is written (topics of types outside
+    the Jazzy type store dropped); a sqlite3 file that does not open, or a file with no whole
+    chunk, gives nothing (``status='empty'``, ``dst`` not written)."""
     try:
         summarize_file(src)
     except Exception:  # noqa: BLE001
@@ -430,11 +350,9 @@ ACTIVE_S = 5.0
 
 def recover(bag: Path | str, log: Callable[[str], None] = print,
             force: bool = False) -> dict[str, Any]:
-    """Salvage what a killed recording left and rebuild ``metadata.yaml`` (see module doc).
-
-    Refuses (BagToolError) if the unfinished split was written to in the last
-    ``ACTIVE_S`` seconds — a recorder is probably still running — unless ``force``.
-    """
+    """Salvage what a killed recording left and rebuild ``metadata.yaml``; BagToolError if
+    the unfinished split was written in the last ``ACTIVE_S`` s (a recorder probably still
+    running) unless ``force``."""
     bag = Path(bag)
     if not bag.is_dir():
         raise FileNotFoundError(f'{bag}: no such bag directory')

@@ -1,18 +1,7 @@
-"""The configuration as it travels with the loop: the texts of ``controller/config`` and
-``plant/config`` (std_msgs/String, latched; :mod:`excavator_control.core.interfaces`), and the
-:class:`RunConfig` read back from them.
-
-* ``controller/config``: the controller's sections (machine, soil, loop, planner, controller)
-  as a ROS 2 parameter file in the form of :meth:`RunConfig.to_ros_yaml` (``/**`` for the
-  shared sections, ``planner:``, ``controller:`` with its copy of the task), without the plant
-  node: a controller knows nothing of the plant;
-* ``plant/config``: the simulated plant's ``plant:`` section (the plant truth: mass and
-  inertia scales, soil scale, noise, the initial state).
-
-Read back with :func:`config_from_texts` (any of them, or a whole run file): together they
-are the run's :class:`RunConfig`; without the plant's text the plant section is the
-dataclass default and :func:`config_from_texts` says so. No rclpy here: the nodes, the
-offline run and the analysis use it alike.
+"""The configuration as it travels with the loop: the texts of the latched ``controller/config``
+(the controller's sections as a ROS 2 parameter file, no plant section) and ``plant/config``
+(the simulated plant's ``plant:`` section), and the :class:`RunConfig` read back from them.
+No rclpy: the nodes, the offline run and the analysis use it alike.
 """
 from __future__ import annotations
 

@@ -1,17 +1,7 @@
-"""Planner node: the straight-line digging task -> planner/joint_trajectory (latched).
-
-The topic name is relative (:mod:`excavator_control.core.interfaces`): in a namespace
-(``--ros-args -r __ns:=/excavator1``) it moves with the loop.
-
-Parameters: ``machine.*``, ``soil.*``, ``loop.*`` (shared) and the task
-(:class:`~excavator_control.core.params.TaskParams`) without prefix, plus ``joints``
-(the names of the trajectory's columns, boom/stick/bucket; the controller's
-``joints``). The plan is made once at start-up (an unreachable task is a
-parameter error: the node exits 2 with the reason) and again whenever a task or
-machine parameter is changed at run time; each plan is published as a
-trajectory_msgs/JointTrajectory (positions, velocities, accelerations,
-time_from_start from the integer-ns point times, header.stamp = start) with QoS
-reliable + transient_local, depth 1, so a controller started later still gets it.
+"""Planner node: the straight-line digging task as ``planner/joint_trajectory`` (latched, so a
+controller started later still gets it), planned at start-up (an unreachable task is a
+parameter error: exit 2 with the reason) and again on every change of a task or machine
+parameter. Parameters: the shared sections, the task without prefix, ``joints``.
 """
 from __future__ import annotations
 

@@ -1,46 +1,8 @@
-"""ROS 2 parameters of the nodes, declared from the parameter dataclasses of :mod:`params`.
-
-Every field of a dataclass becomes one ROS parameter: ``machine.a2``, ``soil.delta``,
-``loop.period`` (shared sections, prefixed) and the node's own section without
-prefix (``kp``, ``start_x``, ``substeps``...). Defaults, documentation, units,
-bounds and read-only flags all come from the dataclass field and its metadata;
-nothing is repeated here:
-
-* ``description`` = the field's doc and unit, ``additional_constraints`` = the
-  bounds/choices in words (also for arrays, where ROS ranges do not apply);
-* ``floating_point_range`` / ``integer_range`` from ``lo``/``hi`` for scalars
-  (ROS ranges are closed; an open bound such as ``> 0`` is enforced by the
-  dataclass);
-* ``read_only`` from the metadata (e.g. ``loop.*``, ``controller.joints``).
-
-Values are read into the dataclass, so validation is the dataclass's own
-(:class:`~excavator_control.core.params.ParameterError` names the parameter and the
-bound or reason). Arrays have no ROS range (ROS ranges apply to scalars only): their
-bounds are the dataclass's, checked in the callback, and stated in
-``additional_constraints``.
-
-At run time :class:`RosParams` registers an ``on_set_parameters`` callback that
-builds *new* dataclasses with all the parameters rclpy hands it applied at once
-(cross-field checks included) and hands them to the node, which swaps its core
-objects; any error refuses what it was handed, with the reason in
-``SetParametersResult``. What rclpy hands it (rclpy 7.1.5, ``parameter_service.py``):
-
-* ``SetParametersAtomically``: the whole request in one call: all or nothing;
-* ``SetParameters``: one call per parameter, in the order of the request, each
-  validated against the values in force (including the ones applied before it in the
-  same request) and applied or refused on its own: a request may be applied in part,
-  and ``results[i]`` says which (``AsyncParameterClient.set_parameters`` calls it).
-  Changes that must hold together (``position_min`` with ``position_max``, a sloped
-  line's ``end_z`` with ``slope``) go through ``SetParametersAtomically``
-  (``rclpy.parameter_client.AsyncParameterClient.set_parameters_atomically``).
-
-Integers where a double is expected (``kp: [100, 100, 100]`` in a hand-written
-file, ``ros2 param set /controller kp "[50, 50, 50]"``) are converted, as the
-dataclass would do, instead of failing with a type error.
-
-This module imports rclpy and is used by the nodes only; :func:`node_extra_parameters`
-(the cross-section values some nodes need) is used by the launcher and the launch
-file too.
+"""The nodes' ROS 2 parameters, declared from the parameter dataclasses of :mod:`..core.params`:
+one parameter per field (shared sections prefixed, ``machine.a2``; the node's own without,
+``kp``), its descriptor (doc, unit, range, bounds in words, read-only) from the field's
+metadata, values validated by the dataclass, and runtime changes applied through it or refused
+with the reason (docs/PARAMETERS.md). Integers given for doubles are converted.
 """
 from __future__ import annotations
 
@@ -54,13 +16,8 @@ from ..core.params import NODE_DECLARES, ControllerParams, ParameterError, RunCo
 INT64_MIN = -(2 ** 63)
 INT64_MAX = 2 ** 63 - 1
 
-#: Which dataclass sections each node declares (:data:`params.NODE_DECLARES`). The
-#: shared sections come from ``/**`` of the run's parameter file, the node's own
-#: section from ``<node>: ros__parameters:``. The controller and the plant also need
-#: the digging task (the soil load acts along the task line, at the task's angles):
-#: they declare it as ``planner.*``, read from ``controller: ros__parameters: planner:``
-#: (:meth:`RunConfig.to_ros_yaml` writes it there; the launcher passes it again, see
-#: :func:`node_extra_parameters`).
+#: Which dataclass sections each node declares (the controller and the plant: also the task,
+#: as ``planner.*``).
 NODE_SECTIONS: dict[str, tuple[str, ...]] = NODE_DECLARES
 
 
@@ -73,17 +30,11 @@ def field_type(default: Any) -> int:
     """The ROS parameter type of a dataclass field, from its default."""
     PT = _ros_types()
     if isinstance(default, tuple):
-        if default and isinstance(default[0], str):
-            return PT.PARAMETER_STRING_ARRAY
-        return PT.PARAMETER_DOUBLE_ARRAY
-    if isinstance(default, bool):
-        return PT.PARAMETER_BOOL
-    if isinstance(default, int):
-        return PT.PARAMETER_INTEGER
-    if isinstance(default, float):
-        return PT.PARAMETER_DOUBLE
-    if isinstance(default, str):
-        return PT.PARAMETER_STRING
+        strings = default and isinstance(default[0], str)
+        return PT.PARAMETER_STRING_ARRAY if strings else PT.PARAMETER_DOUBLE_ARRAY
+    for cls, name in ((bool, 'BOOL'), (int, 'INTEGER'), (float, 'DOUBLE'), (str, 'STRING')):
+        if isinstance(default, cls):            # bool before int: a bool is an int
+            return getattr(PT, f'PARAMETER_{name}')
     raise TypeError(f'unsupported default {default!r}')  # pragma: no cover
 
 
@@ -168,12 +119,8 @@ class RosParams:
     def for_node(cls, node, role: str) -> 'RosParams':
         """The sections of ``role`` (planner, controller, plant), see :data:`NODE_SECTIONS`."""
         from ..core.params import NODE_SECTIONS as OWN, SECTIONS
-        own = OWN[role]
-        sections = {}
-        for key in NODE_SECTIONS[role]:
-            prefix = '' if key == own else f'{key}.'
-            sections[key] = (prefix, SECTIONS[key])
-        return cls(node, sections)
+        return cls(node, {key: ('' if key == OWN[role] else f'{key}.', SECTIONS[key])
+                          for key in NODE_SECTIONS[role]})
 
     def declare(self) -> dict[str, _Params]:
         """Declare every field, read the values and validate them; raises ParameterError."""
@@ -304,7 +251,7 @@ def node_extra_parameters(cfg: RunConfig, recorders: tuple[str, ...] = (),
         'planner': {'joints': list(cfg.controller.joints)},
         'controller': {'planner': dict(task), 'sync': ctrl_sync},
         # each side checks its writers' matches (controller, plant) or its readers' (the
-        # recorder's gate), so a short debounce is enough (was 0.5 s with a recorder)
+        # recorder's gate), so a short debounce is enough
         'plant': {'planner': dict(task), 'sync': {'wait_for': [controller, *recorders],
                                                   'settle': 0.1}},
     }

@@ -1,6 +1,6 @@
 """The ROS environment of every process we start: loopback discovery, a domain of our own,
-the Fast DDS timing profile. No rclpy import (the launcher and the tools use it before any
-node exists); docs/BRIDGE.md explains the choices."""
+the Fast DDS timing profile (docs/BRIDGE.md, "The ROS environment"). No rclpy import: the
+launcher and the tools use it before any node exists."""
 from __future__ import annotations
 
 import os
@@ -36,18 +36,8 @@ def reserve_domain_id(lo: int, hi: int, seed: int | None = None) -> int:
     return lo + seed % n
 
 
-#: Fast DDS default profiles: timing only (transports, locators and the LOCALHOST discovery
-#: range are left to rmw_fastrtps).
-#:
-#: * participant: measured here, a participant with the default 3 s announcement period often
-#:   discovers participants that start *after* it only at its next announcement, i.e. up to
-#:   3.5 s late; with 0.25 s, start-up takes ~0.3 s.
-#: * data writers: heartbeat period 50 ms instead of 3 s. A reliable reader asks for a lost
-#:   sample (and acknowledges what it has) only when a heartbeat comes; with 3 s a sample lost
-#:   on the way to a lagging recorder was repaired seconds later, or never once the writer had
-#:   exited or its KEEP_LAST history (1 s) had moved on: measured, 3 of 15 recorded lockstep
-#:   runs lacked the last 98-405 messages of one node, and a node's exit-time
-#:   ``wait_for_all_acked`` always ran into its timeout.
+#: Fast DDS default profiles, timing only: participants announced every 0.25 s, writers'
+#: heartbeats every 50 ms (docs/BRIDGE.md, "The ROS environment").
 FASTDDS_PROFILE = """<?xml version="1.0" encoding="UTF-8" ?>
 <!-- excavator_control: faster discovery and reliable repair on this host -->
 <profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
