@@ -21,7 +21,6 @@ from matplotlib.patches import Rectangle
 from PIL import Image
 
 from ..core.kinematics import joint_positions
-from ..core.params import MachineParams, SoilParams, TaskParams
 from ..core.soil import SoilLoad
 from .coverage import run_time
 from .figures import run_name
@@ -80,26 +79,11 @@ def _panel(run: Run) -> _Panel:
     if run.soil is not None:
         s = np.asarray(run.soil, dtype=float)
         good = np.all(np.isfinite(s), axis=1)
-        fx, fz = tip_force(m, run.cfg.soil, run.cfg.planner, s[:, 1], s[:, 2])
+        fx, fz = SoilLoad(m, run.cfg.soil, run.cfg.planner).tip_force_of(s[:, 1], s[:, 2])
         force = np.where(good[:, None], np.stack([fx, fz], axis=1), np.nan)
         force_kn = np.where(good, s[:, 0] / 1000.0, np.nan)
     desired = np.asarray(tip_positions(run)[1], dtype=float)
     return _Panel(run, run_time(run), points, desired, ok, err, force, force_kn)
-
-
-def tip_force(machine: MachineParams, soil: SoilParams, task: TaskParams, ft: np.ndarray,
-              fn: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The soil force on the tip in (x1, z1) [N] of recorded components ``ft``, ``fn`` [N]:
-    ft along the tangential and fn along the normal direction of :class:`..soil.SoilLoad`
-    (each read from its ``tip_force`` under a unit force with δ = 0 and δ = π/2)."""
-    dirs = []
-    for delta in (0.0, 0.5 * math.pi):
-        unit = soil.replace(form='paper', coeffs_kn=(0.0,) * 5 + (1.0,), delta=delta,
-                            start_time=0.0, duration=1.0)
-        fx, fz = SoilLoad(machine, unit, task).tip_force(0.0)
-        dirs.append((fx / 1000.0, fz / 1000.0))
-    (tx, tz), (nx, nz) = dirs
-    return ft * tx + fn * nx, ft * tz + fn * nz
 
 
 def frame_times(runs: Sequence[Run], step: float) -> np.ndarray:

@@ -42,11 +42,9 @@ PROGRESS = 'progress'
 #: label of ``layout.dim[0]`` of the controller's HOLD output: a command that answers no
 #: state (a lockstep plant and the analysis skip it; a machine applies it like any command)
 HOLD_LABEL = 'hold'
-#: ``layout.dim[0].label`` of a command that answers a state: ``'answer '`` and the answered
-#: state's stamp in ns, 19 digits (:func:`answer_label`). A lockstep plant applies only the
-#: answer to the state it waits for, so a foreign or stale command cannot move its time; a
-#: machine's effort controller ignores the layout; the analysis pairs each answer with the
-#: state it answers. Size and stride are 3 (a 1-D array).
+#: ``layout.dim[0].label`` of a command that answers a state: ``'answer '`` + its stamp in ns,
+#: 19 digits (:func:`answer_label`); a lockstep plant applies only the answer to the state it
+#: waits for, the analysis pairs answers with states, a machine ignores it. Size, stride 3.
 ANSWER_PREFIX = 'answer '
 
 TOPIC_TYPES: dict[str, str] = {

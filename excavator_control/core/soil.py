@@ -39,6 +39,11 @@ class SoilLoad:
     def tip_force(self, t: float) -> tuple[float, float]:
         """Soil force on the bucket tip in (x1, z1), N."""
         _, ft, fn = self.components(t)
+        return self.tip_force_of(ft, fn)
+
+    def tip_force_of(self, ft: Any, fn: Any) -> tuple[Any, Any]:
+        """The force on the tip in (x1, z1) of components ``ft``, ``fn`` [N] (floats, or
+        arrays: e.g. a recorded soil force), along this load's directions."""
         return K.tip_force(self.s, ft, fn)
 
     def torque(self, q: Sequence[float], t: float) -> tuple[float, float, float]:

@@ -144,11 +144,8 @@ class Plan:
         """The fitted polynomials (or a derivative) at times t (s from the start), (n, 3)."""
         T = self.task.duration
         u = np.asarray(t, dtype=float) / T
-        out = []
-        for c in self.coeffs:
-            pc = np.polyder(c, derivative) if derivative else c
-            out.append(np.polyval(pc, u) / T**derivative)
-        return np.stack(out, axis=-1)
+        return np.stack([np.polyval(np.polyder(c, derivative) if derivative else c, u)
+                         / T**derivative for c in self.coeffs], axis=-1)
 
 
 def plan(machine: MachineParams, task: TaskParams,
@@ -203,18 +200,17 @@ class TrajectorySampler:
     between points (exact for the fitted polynomials), the first point before the start, the
     last pose at rest after the end."""
 
-    __slots__ = ('traj', '_t', '_p', '_v', '_a', '_n', '_start', '_end', '_last')
+    __slots__ = ('traj', '_t', '_p', '_v', '_a', '_end', '_last', '_zero')
 
     def __init__(self, traj: JointTrajectoryData) -> None:
         self.traj = traj
-        self._start = traj.start_ns
         self._t = [traj.start_ns + x for x in traj.times_ns]
         self._p = [tuple(map(float, r)) for r in traj.positions]
         self._v = [tuple(map(float, r)) for r in traj.velocities]
         self._a = [tuple(map(float, r)) for r in traj.accelerations]
-        self._n = len(self._t)
         self._end = self._t[-1]
         self._last = 0
+        self._zero = (0.0,) * len(traj.joint_names)
 
     @property
     def end_ns(self) -> int:
@@ -223,16 +219,11 @@ class TrajectorySampler:
     def sample(self, t_ns: int) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]:
         """Reference at absolute time ``t_ns`` (ns)."""
         ts = self._t
-        if t_ns <= ts[0]:
-            if t_ns == ts[0]:
-                return self._p[0], self._v[0], self._a[0]
-            zero = (0.0,) * len(self._p[0])
-            return self._p[0], zero, zero
-        if t_ns >= self._end:
-            zero = (0.0,) * len(self._p[-1])
-            if t_ns == self._end:
-                return self._p[-1], self._v[-1], self._a[-1]
-            return self._p[-1], zero, zero
+        if t_ns <= ts[0] or t_ns >= self._end:          # at or outside the ends: a point
+            k = 0 if t_ns <= ts[0] else -1
+            if t_ns == ts[k]:
+                return self._p[k], self._v[k], self._a[k]
+            return self._p[k], self._zero, self._zero       # held, at rest
         i = self._last
         if not (ts[i] <= t_ns < ts[i + 1]):
             i = bisect.bisect_right(ts, t_ns) - 1

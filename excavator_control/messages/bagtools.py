@@ -431,10 +431,11 @@ def info(bag: Path | str) -> str:
         reader = None
     if reader is not None:
         try:
-            files = [bag.name]
+            files, storage = [bag.name], bag.suffix
             if bag.is_dir():
                 doc = yaml_load((bag / METADATA).read_text())['rosbag2_bagfile_information']
                 files = [Path(p).name for p in doc['relative_file_paths']]
+                storage = str(doc.get('storage_identifier', '?'))
                 extra = [p.name for p in storage_files(bag) if p.name not in files]
                 if extra:
                     problems.append(f'storage file(s) not in metadata.yaml: {extra}')
@@ -442,7 +443,7 @@ def info(bag: Path | str) -> str:
             start = reader.start_time / 1e9 if reader.message_count else 0.0
             shown = files if len(files) <= 4 else files[:2] + ['...'] + files[-1:]
             lines += [f'Files:             {len(files)} ({", ".join(shown)})',
-                      f'Storage:           {_storage_id(bag) if bag.is_dir() else bag.suffix}',
+                      f'Storage:           {storage}',
                       f'Duration:          {dur:.9f} s',
                       f'Start:             {start:.9f} s',
                       f'Messages:          {reader.message_count}',
@@ -456,14 +457,6 @@ def info(bag: Path | str) -> str:
         lines.append('Problems (run `excavator bag recover BAG`):')
         lines += [f'  - {p}' for p in problems]
     return '\n'.join(lines)
-
-
-def _storage_id(bag: Path) -> str:
-    try:
-        doc = yaml_load((bag / METADATA).read_text())
-        return str(doc['rosbag2_bagfile_information']['storage_identifier'])
-    except Exception:  # noqa: BLE001
-        return '?'
 
 
 # -- CLI ------------------------------------------------------------------------------
