@@ -224,7 +224,8 @@ def load_compiled() -> None:
         finally:
             if hide and sys.modules.get('coverage', 0) is None:
                 del sys.modules['coverage']
-    sys.modules['excavator_control.sim.compiled'].warm(parallel=False)
+    from .batch import warm_kernel
+    warm_kernel(parallel=False)
 
 
 def run(cfg: RunConfig, plan_: Plan | None = None,
