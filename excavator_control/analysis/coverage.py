@@ -5,9 +5,10 @@ Stamps are in seconds of the states' clock; a span holds round(span / period) st
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Callable, TypeVar
 
 import numpy as np
 
@@ -18,6 +19,17 @@ from .reader import Run
 GAP_PERIODS = 1.5
 #: a median step this far (relative) from loop.period is noted
 PERIOD_TOLERANCE = 0.1
+T = TypeVar('T')
+
+
+def cached(fn: Callable[[Run], T]) -> Callable[[Run], T]:
+    """``fn(run)`` computed once per run: kept in ``run.cache`` under ``fn``'s name."""
+    @functools.wraps(fn)
+    def once(run: Run) -> T:
+        if fn.__name__ not in run.cache:
+            run.cache[fn.__name__] = fn(run)
+        return run.cache[fn.__name__]
+    return once
 
 
 @dataclass(frozen=True)
@@ -37,16 +49,13 @@ class TimeBase:
         return self.plan_start_ns / itf.NS_PER_S
 
 
+@cached
 def time_base(run: Run) -> TimeBase:
-    """The run's window (docs/ANALYSIS.md, "the run's states"); cached in ``run.cache``."""
-    if 'time_base' in run.cache:
-        return run.cache['time_base']
+    """The run's window (docs/ANALYSIS.md, "the run's states")."""
     cfg = run.cfg
     h = itf.seconds_ns(cfg.loop.period)
     if not run.has_config:
-        tb = _time_base_unconfigured(run, h)
-        run.cache['time_base'] = tb
-        return tb
+        return _time_base_unconfigured(run, h)
     n = int(round(cfg.loop.duration / cfg.loop.period))
     offset = itf.seconds_ns(cfg.planner.start_time)
     if run.trajectory is not None:
@@ -67,9 +76,7 @@ def time_base(run: Run) -> TimeBase:
         origin, source = first, 'first state'
         end = origin + n * h
         plan_ns = origin + offset
-    tb = TimeBase(origin, end, plan_ns, h, n + 1, source, note)
-    run.cache['time_base'] = tb
-    return tb
+    return TimeBase(origin, end, plan_ns, h, n + 1, source, note)
 
 
 def _time_base_unconfigured(run: Run, h: int) -> TimeBase:
@@ -86,12 +93,11 @@ def _time_base_unconfigured(run: Run, h: int) -> TimeBase:
     return TimeBase(origin, origin + n * h, origin, h, n + 1, source, note)
 
 
+@cached
 def run_time(run: Run) -> np.ndarray:
-    """The states' times in the run's time, stamp − origin [s] (cached; the stamps in a
-    simulated run, whose origin is 0)."""
-    if 'run_time' not in run.cache:
-        run.cache['run_time'] = (run.t_ns - time_base(run).origin_ns) / itf.NS_PER_S
-    return run.cache['run_time']
+    """The states' times in the run's time, stamp − origin [s] (the stamps in a simulated
+    run, whose origin is 0)."""
+    return (run.t_ns - time_base(run).origin_ns) / itf.NS_PER_S
 
 
 def _count(span_ns: int, period_ns: int) -> int:
@@ -110,10 +116,9 @@ def _range(run: Run, first_ns: int, last_ns: int, missing: int) -> dict[str, Any
             'answered': _inside(run.answered_t_ns, first_ns, last_ns)}
 
 
+@cached
 def coverage(run: Run) -> dict[str, Any]:
-    """The coverage of the run's expected states; cached in ``run.cache``."""
-    if 'coverage' in run.cache:
-        return run.cache['coverage']
+    """The coverage of the run's expected states."""
     tb = time_base(run)
     h = tb.period_ns
     t = run.t_ns
@@ -167,7 +172,6 @@ def coverage(run: Run) -> dict[str, Any]:
         out['notes'].append(f'the analysed states are {median * 1e3:.4g} ms apart (median), '
                             f'loop.period is {period * 1e3:.4g} ms: states are counted '
                             'with loop.period')
-    run.cache['coverage'] = out
     return out
 
 

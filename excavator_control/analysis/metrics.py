@@ -16,7 +16,7 @@ from ..core.kinematics import tip
 from excavator_plant.plant import plant_machine
 from ..core.controller import soil_load
 from ..core.model import ExcavatorModel, NominalModel, model_error as _model_error
-from .coverage import coverage, run_time, time_base
+from .coverage import cached, coverage, run_time, time_base
 from .reader import Run
 
 HF_CUTOFF_HZ = 20.0
@@ -117,11 +117,10 @@ def e_note(run: Run) -> str:
             'soil schedule')
 
 
+@cached
 def model_error(run: Run) -> np.ndarray:
-    """The model error E (paper, after Eq. 4) at each state, (n, 3) N·m (cached); the true
-    soil torque from the recorded soil force where the bag has it, else from the schedule."""
-    if 'E' in run.cache:
-        return run.cache['E']
+    """The model error E (paper, after Eq. 4) at each state, (n, 3) N·m; the true soil torque
+    from the recorded soil force where the bag has it, else from the schedule."""
     cfg = run.cfg
     c = cfg.controller
     true_machine = plant_machine(cfg.machine, cfg.plant)
@@ -147,19 +146,15 @@ def model_error(run: Run) -> np.ndarray:
             tl_true = plant_soil.torques_of_force(run.q.T, run.soil[:, 1], run.soil[:, 2])
     E = _model_error(true, nominal, run.q.T, run.qd.T, qd_r, qdd_r, tl_true, tl_nominal,
                      xp=np)
-    out = np.stack(E, axis=1)
-    run.cache['E'] = out
-    return out
+    return np.stack(E, axis=1)
 
 
+@cached
 def tip_positions(run: Run) -> tuple[np.ndarray, np.ndarray]:
-    """Bucket tip (x, z) of θ and of θd, each (n, 2) m (cached)."""
-    if 'tip' not in run.cache:
-        m = run.cfg.machine
-        actual = np.stack(tip(m, run.q.T, xp=np), axis=1)
-        desired = np.stack(tip(m, run.q_ref.T, xp=np), axis=1)
-        run.cache['tip'] = (actual, desired)
-    return run.cache['tip']
+    """Bucket tip (x, z) of θ and of θd, each (n, 2) m."""
+    m = run.cfg.machine
+    return (np.stack(tip(m, run.q.T, xp=np), axis=1),
+            np.stack(tip(m, run.q_ref.T, xp=np), axis=1))
 
 
 def tip_error(run: Run) -> np.ndarray:
