@@ -15,9 +15,8 @@ from .coverage import time_base
 from .metrics import _clean, e_source, model_error, rms, tip_positions, tracking_error
 from .reader import BagError, Run, Trajectory
 
-#: the metric keys of each joint in :func:`compare` and what they compare
-SIGNALS = (('position', 'θ [rad]'), ('error', 'e = θd − θ [rad]'), ('torque', 'τ [N·m]'),
-           ('E', 'E [N·m]'))
+#: what :func:`compare` compares per joint (θ, e = θd − θ, τ, E) and the unit of its keys
+SIGNALS = (('position', 'rad'), ('error', 'rad'), ('torque', 'Nm'), ('E', 'Nm'))
 
 
 def sim_config(run: Run) -> tuple[Any, int, bool, list[str]]:
@@ -109,40 +108,24 @@ def sample(sim: Run, rel_ns: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.
 def compare(run: Run, sim: Run, info: dict[str, Any]) -> dict[str, Any]:
     """The differences run − simulation at the run's states, as JSON-ready metrics."""
     rel = run.t_ns - info['shift_ns']
-    pairs: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-    exact = np.zeros(len(rel), dtype=bool)
-
-    def put(key: str, a: np.ndarray | None, b: np.ndarray | None) -> None:
-        nonlocal exact
-        if a is None or b is None:
-            return
-        s, ex = sample(sim, rel, b)
-        exact = ex
-        pairs[key] = (a, s)
-    put('position', run.q, sim.q)
-    put('error', tracking_error(run), tracking_error(sim))
-    put('torque', run.tau, sim.tau)
-    put('E', model_error(run), model_error(sim))
-    ta, _ = tip_positions(run)
-    tb, _ = tip_positions(sim)
-    put('tip', ta, tb)
+    series = {'position': (run.q, sim.q), 'error': (tracking_error(run), tracking_error(sim)),
+              'torque': (run.tau, sim.tau), 'E': (model_error(run), model_error(sim)),
+              'tip': (tip_positions(run)[0], tip_positions(sim)[0])}
+    pairs = {k: (a, sample(sim, rel, b)[0]) for k, (a, b) in series.items()
+             if a is not None and b is not None}
+    exact = sample(sim, rel, sim.q)[1]
     inside = np.all(np.isfinite(pairs['position'][1]), axis=1)
     per: dict[str, dict[str, Any]] = {j: {} for j in run.joints}
     identical = bool(exact.all())
-    for key, _ in SIGNALS:
-        unit = 'rad' if key in ('position', 'error') else 'Nm'
-        if key not in pairs:
-            for j in run.joints:
-                per[j][f'{key}_max_diff_{unit}'] = per[j][f'{key}_rms_diff_{unit}'] = None
-            continue
-        a, s = pairs[key]
-        d = a - s
-        ok = np.all(np.isfinite(d), axis=1) & inside
-        identical = identical and bool(np.all(d[ok] == 0.0)) and bool(ok[inside].all())
+    for key, unit in SIGNALS:
+        d = np.subtract(*pairs[key]) if key in pairs else None
+        ok = inside & False if d is None else np.all(np.isfinite(d), axis=1) & inside
+        if d is not None:
+            identical = identical and bool(np.all(d[ok] == 0.0)) and bool(ok[inside].all())
         for i, j in enumerate(run.joints):
-            per[j][f'{key}_max_diff_{unit}'] = _clean(np.max(np.abs(d[ok, i]))) if ok.any() \
-                else None
-            per[j][f'{key}_rms_diff_{unit}'] = _clean(rms(d[ok, i])) if ok.any() else None
+            x = d[ok, i] if ok.any() else None
+            per[j][f'{key}_max_diff_{unit}'] = None if x is None else _clean(np.max(np.abs(x)))
+            per[j][f'{key}_rms_diff_{unit}'] = None if x is None else _clean(rms(x))
     if 'E' in pairs:
         a, s = pairs['E']
         for i, j in enumerate(run.joints):

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+from collections import Counter
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -45,9 +46,7 @@ def _md(text: str) -> str:
 
 def unique_labels(runs: Sequence[Run]) -> None:
     """Make labels unique by appending the bag's run directory when they clash."""
-    seen: dict[str, int] = {}
-    for r in runs:
-        seen[r.label] = seen.get(r.label, 0) + 1
+    seen = Counter(r.label for r in runs)
     for r in runs:
         if seen[r.label] > 1:
             parent = r.path.parent.name if r.path.name == 'bag' else r.path.name

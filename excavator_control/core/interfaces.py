@@ -155,24 +155,26 @@ def answer_label(t_ns: int) -> str:
     return f'{ANSWER_PREFIX}{t_ns:019d}'
 
 
-def answer_stamp(data: bytes) -> int | None:
-    """The stamp a Float64MultiArray CDR answers (see :data:`ANSWER_PREFIX`), or None."""
-    if len(data) < 12 + _ANSWER_LEN or data[0] != 0 or data[1] not in (0, 1):
+def _first_label(data: bytes, size: int) -> bytes | None:
+    """The first ``layout.dim`` label of a Float64MultiArray CDR with its NUL, if it is
+    ``size`` bytes long; else None."""
+    if len(data) < 12 + size or data[0] != 0 or data[1] not in (0, 1):
         return None
     u32 = _U32[data[1] == 1]
-    if u32.unpack_from(data, 4)[0] < 1 or u32.unpack_from(data, 8)[0] != _ANSWER_LEN:
+    if u32.unpack_from(data, 4)[0] < 1 or u32.unpack_from(data, 8)[0] != size:
         return None
-    label = bytes(data[12:12 + _ANSWER_LEN])
+    return bytes(data[12:12 + size])
+
+
+def answer_stamp(data: bytes) -> int | None:
+    """The stamp a Float64MultiArray CDR answers (see :data:`ANSWER_PREFIX`), or None."""
+    label = _first_label(data, _ANSWER_LEN)
+    if label is None or not label.startswith(_ANSWER_BYTES) or label[-1] != 0:
+        return None
     digits = label[len(_ANSWER_BYTES):-1]
-    if not label.startswith(_ANSWER_BYTES) or label[-1] != 0 or not digits.isdigit():
-        return None
-    return int(digits)
+    return int(digits) if digits.isdigit() else None
 
 
 def is_hold_output(data: bytes) -> bool:
     """True if a Float64MultiArray CDR is HOLD output (``layout.dim[0].label == 'hold'``)."""
-    if len(data) < 12 + len(_HOLD_BYTES) or data[0] != 0 or data[1] not in (0, 1):
-        return False
-    u32 = _U32[data[1] == 1]
-    return (u32.unpack_from(data, 4)[0] >= 1 and u32.unpack_from(data, 8)[0] == len(_HOLD_BYTES)
-            and bytes(data[12:12 + len(_HOLD_BYTES)]) == _HOLD_BYTES)
+    return _first_label(data, len(_HOLD_BYTES)) == _HOLD_BYTES
