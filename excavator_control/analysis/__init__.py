@@ -7,12 +7,13 @@ report.md; docs/ANALYSIS.md says what each holds.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 from .against_sim import against_sim
 from .coverage import coverage, time_base
 from .metrics import metrics, model_error, tip_error, tracking_error
 from .reader import BagError, BagScan, Run, load_run
+from .report import write_report
 
 __all__ = ['BagError', 'BagScan', 'Run', 'against_sim', 'coverage', 'load_run', 'metrics',
            'metrics_for_bag', 'model_error', 'report', 'time_base', 'tip_error', 'tracking_error']
@@ -24,11 +25,8 @@ def metrics_for_bag(bag: Path | str, settle: float = 1.0, namespace: str | None 
     return metrics(load_run(bag, config=config, namespace=namespace), settle)
 
 
-def report(bags: Sequence[Path | str], out_dir: Path | str,
-           labels: Sequence[str] | None = None, settle: float = 1.0, config: Any = None,
-           namespace: str | None = None, against_sim: bool = False) -> Path:
-    """Figures (PNG) and ``report.md`` comparing ``bags`` side by side (``against_sim``:
-    each against its simulation too); returns report.md."""
-    from .report import write_report
-    return write_report(bags, out_dir, labels=labels, settle=settle, config=config,
-                        namespace=namespace, against_sim=against_sim)
+#: ``report(bags, out_dir, labels=None, settle=1.0, config=None, namespace=None,
+#: against_sim=False)``: the figures, metrics.json and report.md comparing ``bags`` side by
+#: side; returns report.md's path. Bound after the submodule's import, which binds the module
+#: under this name (the submodule imports matplotlib only when it draws).
+report = write_report

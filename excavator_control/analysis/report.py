@@ -7,7 +7,6 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from .coverage import coverage_lines
-from .figures import FIGURES, all_figures
 from .metrics import E_RECORDED, ESTIMATE_LABEL, metrics
 from .reader import BagError, Run, load_run
 
@@ -121,6 +120,7 @@ def against_sim_lines(m: dict[str, Any]) -> list[str]:
 
 
 def markdown(results: Sequence[dict[str, Any]], figures: Sequence[Path]) -> str:
+    from .figures import FIGURES          # matplotlib only where a figure is drawn
     labels = [m['label'] for m in results]
     head = '| | ' + ' | '.join(_md(x) for x in labels) + ' |'
     sep = '|---|' + '---:|' * len(labels)
@@ -218,6 +218,7 @@ def write_report(bags: Sequence[Path | str], out_dir: Path | str,
                  against_sim: bool = False) -> Path:
     """Figures, ``metrics.json`` and ``report.md`` for ``bags`` (``against_sim``: each
     against its simulation too); returns report.md's path."""
+    from .figures import all_figures
     if not bags:
         raise BagError('no bag given')
     out = Path(out_dir)
