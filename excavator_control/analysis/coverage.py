@@ -100,6 +100,12 @@ def run_time(run: Run) -> np.ndarray:
     return (run.t_ns - time_base(run).origin_ns) / itf.NS_PER_S
 
 
+def sample_period(t: np.ndarray) -> float:
+    """The median step of the times ``t`` (NaN for fewer than two)."""
+    d = np.diff(t)
+    return float(np.median(d)) if len(d) else math.nan
+
+
 def _count(span_ns: int, period_ns: int) -> int:
     return int(round(span_ns / period_ns))
 
@@ -140,8 +146,7 @@ def coverage(run: Run) -> dict[str, Any]:
         for k in np.flatnonzero(steps > GAP_PERIODS * h):
             a, b = int(inside[k]), int(inside[k + 1])
             ranges.append(_range(run, a + h, b - h, max(1, _count(b - a, h) - 1)))
-    d = np.diff(t)
-    median = float(np.median(d)) / itf.NS_PER_S if len(d) else math.nan
+    median = sample_period(t) / itf.NS_PER_S
     out = {
         'period_s': h / itf.NS_PER_S,
         'origin_s': tb.origin_ns / itf.NS_PER_S,

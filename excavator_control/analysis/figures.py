@@ -12,7 +12,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from ..core import interfaces as itf
-from .coverage import GAP_PERIODS, run_time, time_base
+from .coverage import GAP_PERIODS, run_time, sample_period, time_base
 from .metrics import (E_RECORDED, ESTIMATE_LABEL, e_label, e_source, model_error, tip_error,
                       tip_positions, tracking_error)
 from .reader import Run
@@ -257,7 +257,7 @@ def fig_compensation(runs: Sequence[Run], joint: int, path: Path, paper_fig: int
             ax.plot(*_gapped(run, sw), color=_color(i), lw=0.6, alpha=0.35 if chatter else 0.9,
                     label=f'switching term {_law(run)}')
             if chatter and len(run) > 2:
-                n = max(1, int(round(AVERAGE_S / float(np.median(np.diff(run_time(run)))))))
+                n = max(1, int(round(AVERAGE_S / sample_period(run_time(run)))))
                 ax.plot(*_gapped(run, smooth(sw, n)), color=_color(i), lw=1.4,
                         label=f'{_law(run)} averaged over {AVERAGE_S * 1e3:g} ms (Hann)')
         ax.plot(*_gapped(run, E), color='k', lw=1.4, label=e_label(run))

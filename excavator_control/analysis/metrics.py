@@ -16,7 +16,7 @@ from ..core.kinematics import tip
 from excavator_plant.plant import plant_machine
 from ..core.controller import soil_load
 from ..core.model import ExcavatorModel, NominalModel, model_error as _model_error
-from .coverage import cached, coverage, run_time, time_base
+from .coverage import cached, coverage, run_time, sample_period, time_base
 from .reader import Run
 
 HF_CUTOFF_HZ = 20.0
@@ -167,11 +167,6 @@ def settled_mask(run: Run, settle: float) -> np.ndarray:
     """States at ``settle`` s or more after the plan's start (:func:`.coverage.time_base`)."""
     t0 = time_base(run).plan_start_ns
     return (run.t_ns - t0) >= itf.seconds_ns(settle)
-
-
-def sample_period(t: np.ndarray) -> float:
-    d = np.diff(t)
-    return float(np.median(d)) if len(d) else math.nan
 
 
 # -- the metrics dict ----------------------------------------------------------------------------
