@@ -245,18 +245,13 @@ def test_stop_escalates_and_the_summary_names_who_needed_it(tmp_path):
     assert 'controller did not' not in text
 
 
-def test_no_fork_once_numbas_workers_run(tmp_path):
+def test_no_fork_once_numba_is_imported(tmp_path):
     """numba's parallel workers hold locks a forked node would inherit (a forked node hung
-    before its first line after a compiled batch in the same process): the launcher then
-    execs its nodes."""
-    code = ('import numba, numpy as np\n'
-            'from excavator_control.tools import launcher\n'
+    before its first line after a compiled batch in the same process): a launcher that has
+    imported numba execs its nodes."""
+    code = ('from excavator_control.tools import launcher\n'
             'before = launcher.fork_safe()\n'
-            '@numba.njit(parallel=True, cache=False)\n'
-            'def f(a):\n'
-            '    for i in numba.prange(a.shape[0]):\n'
-            '        a[i] += 1.0\n'
-            'f(np.zeros(100))\n'
+            'import numba  # noqa: F401\n'
             'print(before, launcher.fork_safe())\n')
     env = {**os.environ, 'NUMBA_CACHE_DIR': str(tmp_path)}
     env.pop('EXCAVATOR_SPAWN', None)

@@ -1,87 +1,36 @@
 """``excavator run`` and ``excavator demo``: the nodes as separate processes over DDS.
 
-``excavator run --preset NAME [--mode lockstep|realtime] [--set key=value ...] [--out DIR]
-[--no-record] [--storage mcap|sqlite3] [--namespace NS]``
-
-1. loads the preset and the overrides and writes ``DIR/config.yaml``
-   (:meth:`RunConfig.to_ros_yaml`, the run's single source of truth) and
-   ``DIR/nodes.yaml`` (what some nodes need from other sections: the task for the
-   controller and the plant, the start-up sync of the plant; derived from the same
-   configuration by :func:`excavator_control.nodes.ros_params.extra_params_yaml`);
-2. starts planner, controller, plant and (unless ``--no-record``) the recorder, each
-   ``[python, -m, module, --ros-args, --params-file DIR/config.yaml, --params-file
-   DIR/nodes.yaml, -r, __node:=NAME]`` in its own session (process group) — by default
-   as a fork of the launcher that has imported the node modules once and calls the
-   module's ``main`` with those arguments (:func:`fork_node`; ``EXCAVATOR_SPAWN=exec``, or
-   a launcher that has other threads or an initialised rclpy, runs the command line as
-   it is; ``summary.json`` says which: ``spawn``) — with
-   ``use_sim_time:=true`` in lockstep for the controller (the plant publishes ``clock``; see
-   :data:`SIM_TIME_NODES` for why not the planner); the recorder gets ``-p output:=DIR/bag
-   -p storage:=mcap (``--storage sqlite3``: sqlite3) -p use_sim_time:=true`` (the
-   configuration reaches the bag on the controller's and the plant's latched
-   ``controller/config`` and ``plant/config``);
-   ``--namespace NS`` starts every node with ``-r __ns:=/NS -r /clock:=clock`` (the whole loop
-   under ``/NS``, rclpy's sim-time clock on the loop's own ``/NS/clock``), and the nodes read
-   ``DIR/node_config.yaml`` (``config.yaml`` with its node sections under ``/NS/planner``,
-   ... :func:`namespaced_params`) and a namespaced ``nodes.yaml``: a parameter file's node
-   names must be the nodes' full names;
-3. shows a progress bar on the plant's simulated time (read from the plant's stdout),
-   waits for the plant to finish and the recorder to have every state, stops every
-   process (SIGINT to all, then SIGTERM, then SIGKILL, each after a timeout; the recorder
-   drains until the others are gone and is escalated last, see :func:`stop`);
-4. writes ``DIR/summary.json`` (status, timing: wall time, real-time factor, steps/s,
-   late/missed steps; metrics of the recorded bag if the analysis package is there;
-   ``recording``: states published and in the bag, the recorder's exit and the bad content
-   it counted) and prints a short summary. Node logs are in ``DIR/logs``.
-
-The loop never depends on the recorder: a recorder that exits once the loop runs (killed,
-crashed) is reported at once (a warning line), in the summary (``recording.recorder_died``:
-its exit code, the states it had taken) and in the exit status (:data:`RUN_EXIT_STATUS`: 3),
-and the run goes on to the end without it (a lockstep plant stops waiting for a recorder
-whose progress writer is gone). The bag keeps every closed split; ``excavator bag recover``
-salvages the rest. A recorder that exits before the loop started ends the run (the plant
-waits for it).
-
-DDS stays on this host: ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` unless the caller
-set it, and a ``ROS_DOMAIN_ID`` of its own (101..200 from the process id) unless the
-caller set one (two runs with ``--namespace`` and the same ``ROS_DOMAIN_ID`` share one
-domain: two loops side by side); a Fast DDS profile with a short discovery announcement period
-(:data:`FASTDDS_PROFILE`) unless the caller set a profile.
-
-``excavator demo --out DIR``: paper_smc and paper_asmc in lockstep into ``DIR/paper_smc``
-and ``DIR/paper_asmc``, then the comparison report in ``DIR/report``.
+A run writes the parameter files the nodes read (``config.yaml``, ``nodes.yaml``), starts
+planner, controller, plant and recorder (:mod:`.processes`), follows the plant until it has
+finished and the recorder has every state, stops the nodes, and writes ``summary.json``
+(:mod:`.run_report`). Usage: ``excavator run --help``, README.md.
 """
 from __future__ import annotations
 
 import argparse
-import gc
 import json
-import os
 import signal
-import subprocess
 import sys
 import threading
 import time
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Callable
 
-from ..core.interfaces import JOINT_STATES, TOPIC_TYPES, normalize_namespace, resolve
+from ..core.interfaces import normalize_namespace
 from ..core.params import ParameterError, RunConfig, load_preset, parse_set, yaml_load
-from ..nodes.rosenv import ensure_ros_env, rclpy_initialised, ros_env  # noqa: F401
+from ..nodes.rosenv import ros_env
+# fork_safe, bag_states: for the tests, with the rest of what a run is made of
+from .processes import (NODE_MODULES, PlantReader, Proc, fork_node, fork_safe,  # noqa: F401
+                        prefork, spawn, stop, tail, wait_recorder)
+from .run_report import (RUN_EXIT_STATUS, Progress, RecordingScan, bag_states,  # noqa: F401
+                         controller_report, exit_status, format_summary, import_analysis,
+                         recorder_states, recording_summary, run_metrics)
 
-NODE_MODULES = {
-    'planner': 'excavator_control.nodes.planner',
-    'controller': 'excavator_control.nodes.controller',
-    'plant': 'excavator_plant.node',
-    'recorder': 'excavator_control.nodes.recorder',
-}
 #: Nodes on the plant's /clock in lockstep (the recorder: in both modes). Not the planner:
 #: it has no time-dependent behaviour (the trajectory's stamp is planner.start_time), and
 #: on sim time it would wake up for every /clock message for nothing; measured on the
 #: 2-CPU test machine, that costs ~20 % of the lockstep rate (1600 -> 1950 steps/s).
 SIM_TIME_NODES = ('controller', 'recorder')
-STOP_TIMEOUTS = (6.0, 3.0)   # SIGINT -> SIGTERM -> SIGKILL
 
 
 def recorder_available() -> bool:
@@ -138,312 +87,6 @@ def node_command(name: str, cfg: RunConfig, config: Path, extra: Path, out: Path
     return cmd
 
 
-# -- processes ---------------------------------------------------------------------------------
-@dataclass
-class Proc:
-    name: str
-    popen: subprocess.Popen
-    log: Path
-
-    @property
-    def pid(self) -> int:
-        return self.popen.pid
-
-    def signal_group(self, sig: int) -> None:
-        """Signal the process group of a process we started (each runs in its own session),
-        never one whose leader was reaped: its id could belong to someone else by now."""
-        if self.popen.poll() is not None:
-            return
-        try:
-            os.killpg(self.popen.pid, sig)
-        except (ProcessLookupError, PermissionError):
-            pass
-
-
-class ForkedProcess:
-    """What the launcher uses of :class:`subprocess.Popen`, for a child made by ``os.fork``."""
-
-    def __init__(self, pid: int, stdout: Any = None) -> None:
-        self.pid = pid
-        self.stdout = stdout
-        self.returncode: int | None = None
-
-    def poll(self) -> int | None:
-        if self.returncode is None:
-            pid, status = os.waitpid(self.pid, os.WNOHANG)
-            if pid:
-                self.returncode = os.waitstatus_to_exitcode(status)
-        return self.returncode
-
-    def wait(self, timeout: float | None = None) -> int:
-        t_end = None if timeout is None else time.monotonic() + timeout
-        delay = 0.001
-        while self.poll() is None:
-            if t_end is not None and time.monotonic() >= t_end:
-                raise subprocess.TimeoutExpired(str(self.pid), timeout or 0.0)
-            time.sleep(delay)
-            delay = min(0.02, 2 * delay)
-        return self.returncode   # type: ignore[return-value]
-
-
-def numba_threads_started() -> bool:
-    """True once numba's parallel workers run in this process (they register no fork
-    handler: a child forked then hung before its first line, seen in the test process after
-    a compiled batch)."""
-    par = sys.modules.get('numba.np.ufunc.parallel')
-    return bool(getattr(par, '_is_initialized', False))
-
-
-def fork_safe() -> bool:
-    """True if this process may fork nodes: no other Python thread, numba's workers not
-    started, rclpy not initialised, and ``EXCAVATOR_SPAWN`` is not ``exec``."""
-    if os.environ.get('EXCAVATOR_SPAWN', 'fork') == 'exec' or not hasattr(os, 'fork'):
-        return False
-    return (threading.active_count() == 1 and not numba_threads_started()
-            and not rclpy_initialised())
-
-
-def fork_node(name: str, cmd: Sequence[str], env: dict[str, str], log: Path,
-              capture: bool = False) -> Proc:
-    """Start node ``name`` as a fork of this process that calls its module's ``main``
-    with ``cmd``'s ROS arguments, in a new session, with ``env`` as its whole environment,
-    stdout+stderr to ``log`` (or a pipe if ``capture``). What every node imports was
-    imported here once (:func:`prefork`), and the node's module is imported here before the
-    fork, except the recorder's (:data:`IMPORT_IN_CHILD`), so the child starts at
-    ``rclpy.init``: measured, four node processes started like this connect ~1 s sooner than
-    four ``python -m`` (each importing rclpy, numpy and the package, ~0.45 s of CPU, on two
-    cores). Only when :func:`fork_safe`."""
-    import importlib
-    module = NODE_MODULES[name]
-    if name not in IMPORT_IN_CHILD:
-        importlib.import_module(module)
-    argv = [module, *cmd[3:]]                      # [python, -m, module, args...]
-    log.parent.mkdir(parents=True, exist_ok=True)
-    if capture:
-        r, w = os.pipe()
-    else:
-        w = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
-    sys.stdout.flush()
-    sys.stderr.flush()
-    # the launcher's objects out of the child's collections (Python's advice for fork without
-    # exec): its start-up gc.collect() then skips them instead of writing to every page of the
-    # inherited heap (copy-on-write); measured, 65-85 ms less per node before it spins
-    gc.freeze()
-    try:
-        pid = os.fork()
-    except OSError:
-        gc.unfreeze()
-        raise
-    if pid == 0:                                   # the node
-        code = 1
-        try:
-            os.setsid()
-            if capture:
-                os.close(r)
-            os.dup2(w, 1)
-            os.dup2(w, 2)
-            os.close(w)
-            null = os.open(os.devnull, os.O_RDONLY)
-            os.dup2(null, 0)
-            os.close(null)
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                signal.signal(sig, signal.SIG_DFL)
-            os.environ.clear()
-            os.environ.update(env)
-            sys.stdout = open(1, 'w', buffering=1, closefd=False)
-            sys.stderr = open(2, 'w', buffering=1, closefd=False)
-            sys.argv = list(argv)
-            code = importlib.import_module(module).main(list(argv))
-        except SystemExit as exc:
-            code = exc.code if isinstance(exc.code, int) else 1
-        except BaseException:  # noqa: BLE001 - report, never return into the launcher
-            import traceback
-            traceback.print_exc()
-        finally:
-            try:
-                sys.stdout.flush()
-                sys.stderr.flush()
-            finally:
-                os._exit(code if isinstance(code, int) and 0 <= code < 256 else 1)
-    gc.unfreeze()
-    os.close(w)
-    stdout = os.fdopen(r, 'r', buffering=1) if capture else None
-    return Proc(name, ForkedProcess(pid, stdout), log)   # type: ignore[arg-type]
-
-
-#: Message and service types whose Python modules and C type support rclpy loads while a
-#: node is built (its topics, parameter services, /rosout, /parameter_events, the type
-#: description service): ~100-150 modules per node, lark and empy among them (pulled in by
-#: rosidl_generator_py). :func:`prefork` loads them once; measured, building a node then
-#: takes 0.05-0.09 s instead of 0.15-0.2 s (per node, four at once on two cores).
-PRELOAD_TYPES = (*sorted(set(TOPIC_TYPES.values())), 'std_msgs/msg/Bool', 'std_msgs/msg/UInt64',
-                 'rosgraph_msgs/msg/Clock', 'diagnostic_msgs/msg/DiagnosticArray',
-                 'rcl_interfaces/msg/ParameterEvent', 'rcl_interfaces/msg/Log',
-                 'lifecycle_msgs/msg/TransitionEvent',
-                 *(f'lifecycle_msgs/srv/{s}' for s in (
-                     'ChangeState', 'GetState', 'GetAvailableStates',
-                     'GetAvailableTransitions')),
-                 *(f'rcl_interfaces/srv/{s}' for s in (
-                     'DescribeParameters', 'GetParameters', 'GetParameterTypes',
-                     'ListParameters', 'SetParameters', 'SetParametersAtomically')),
-                 'type_description_interfaces/srv/GetTypeDescription')
-
-
-def preload_types(types: Sequence[str] = PRELOAD_TYPES) -> int:
-    """Import ``pkg/msg|srv/Name`` types and their type support; returns how many loaded
-    (one that does not load is skipped: it only costs the node the time to load it)."""
-    import importlib
-    from rclpy.type_support import check_for_type_support
-    n = 0
-    for t in types:
-        pkg, kind, name = t.split('/')
-        try:
-            check_for_type_support(getattr(importlib.import_module(f'{pkg}.{kind}'), name))
-        except Exception:  # noqa: BLE001
-            continue
-        n += 1
-    return n
-
-
-#: What every node imports: imported once by :func:`prefork`.
-FORK_COMMON = ('numpy', 'rclpy', 'rclpy.experimental', 'rclpy.serialization',
-               'excavator_control.nodes.common')
-#: Nodes whose module the child imports itself: the recorder, forked first, then loads
-#: rosbags and its type store (0.15-0.35 s) in a thread while it subscribes, while the
-#: launcher imports and forks the other nodes and while discovery runs (``Recorder.open_bag``).
-IMPORT_IN_CHILD = frozenset({'recorder'})
-
-
-def prefork() -> bool:
-    """Import :data:`FORK_COMMON` and the types the nodes use (:data:`PRELOAD_TYPES`) for
-    :func:`fork_node`; False if that fails or forking is not safe here (then the nodes are
-    started with :func:`spawn`)."""
-    if not fork_safe():
-        return False
-    import importlib
-    try:
-        for module in FORK_COMMON:
-            importlib.import_module(module)
-    except Exception:  # noqa: BLE001 - exec them instead
-        return False
-    preload_types()
-    return fork_safe()
-
-
-def spawn(name: str, cmd: Sequence[str], env: dict[str, str], log: Path,
-          capture: bool = False) -> Proc:
-    """Start ``cmd`` in a new session; stdout+stderr to ``log`` (or a pipe if ``capture``)."""
-    log.parent.mkdir(parents=True, exist_ok=True)
-    if capture:
-        popen = subprocess.Popen(list(cmd), env=env, stdout=subprocess.PIPE,
-                                 stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                 start_new_session=True, text=True, bufsize=1)
-    else:
-        with open(log, 'w') as fh:
-            popen = subprocess.Popen(list(cmd), env=env, stdout=fh, stderr=subprocess.STDOUT,
-                                     stdin=subprocess.DEVNULL, start_new_session=True)
-    return Proc(name, popen, log)
-
-
-def stop(procs: Sequence[Proc], timeouts: tuple[float, float] = STOP_TIMEOUTS,
-         while_stopping: Callable[[], None] | None = None,
-         escalated: dict[str, str] | None = None) -> dict[str, int]:
-    """SIGINT every process group, then SIGTERM, then SIGKILL; returns the exit codes.
-
-    SIGINT goes to all at once: the other nodes flush what they published last (their
-    subscribers' acknowledgements, ``nodes.common.FLUSH_S``) before they exit, and the
-    recorder, interrupted, keeps draining until no other node publishes what it records (or
-    nothing has come for ``DRAIN_IDLE_S``), so it is still there to take it. The escalation
-    to SIGTERM and SIGKILL, if needed, takes the recorder last. ``while_stopping`` is called
-    once the SIGINTs are sent; ``escalated`` gets the last signal each process that outlived
-    its SIGINT was sent."""
-    for p in procs:
-        if p.popen.poll() is None:
-            p.signal_group(signal.SIGINT)
-    if while_stopping is not None:
-        while_stopping()
-    first = [p for p in procs if p.name != 'recorder']
-    for group in (first, [p for p in procs if p.name == 'recorder']):
-        for sig, timeout in ((None, timeouts[0]), (signal.SIGTERM, timeouts[1]),
-                             (signal.SIGKILL, 5.0)):
-            alive = [p for p in group if p.popen.poll() is None]
-            if not alive:
-                break
-            for p in alive if sig is not None else ():
-                p.signal_group(sig)
-                if escalated is not None:
-                    escalated[p.name] = signal.Signals(sig).name
-            t_end = time.monotonic() + timeout
-            for p in alive:
-                try:
-                    p.popen.wait(max(0.0, t_end - time.monotonic()))
-                except subprocess.TimeoutExpired:
-                    pass
-    for p in procs:
-        try:
-            p.popen.wait(2.0)
-        except subprocess.TimeoutExpired:
-            pass
-    return {p.name: p.popen.returncode for p in procs}
-
-
-def tail(path: Path, n: int = 15) -> str:
-    try:
-        return '\n'.join(path.read_text(errors='replace').splitlines()[-n:])
-    except OSError:
-        return ''
-
-
-class PlantReader(threading.Thread):
-    """Reads the plant's stdout: progress lines, the final ``plant: done {json}``; tees a log."""
-
-    def __init__(self, proc: Proc, on_progress: Callable[[float], None]) -> None:
-        super().__init__(daemon=True)
-        self.proc = proc
-        self.on_progress = on_progress
-        self.done: dict[str, Any] | None = None
-        self.running = False           # the plant has reported progress: the loop runs
-
-    def run(self) -> None:
-        with open(self.proc.log, 'w') as fh, self.proc.popen.stdout as pipe:  # type: ignore
-            for line in pipe:
-                fh.write(line)
-                fh.flush()
-                if line.startswith('plant: progress '):
-                    self.running = True
-                    try:
-                        self.on_progress(float(line.rsplit('t=', 1)[1]))
-                    except (IndexError, ValueError):
-                        pass
-                elif line.startswith('plant: done '):
-                    try:
-                        self.done = json.loads(line[len('plant: done '):])
-                    except json.JSONDecodeError:
-                        pass
-
-
-def wait_recorder(procs: Sequence[Proc], states: int, timeout: float = 15.0) -> int:
-    """Wait until the recorder says it has every published state (``recorder: states N``
-    on its log), so that stopping the publishers loses nothing still in flight."""
-    rec = next((p for p in procs if p.name == 'recorder'), None)
-    got = -1
-    if rec is None:
-        return got
-    t_end = time.monotonic() + timeout
-    while time.monotonic() < t_end and rec.popen.poll() is None:
-        try:
-            lines = [x for x in rec.log.read_text(errors='replace').splitlines()
-                     if x.startswith('recorder: states ')]
-        except OSError:
-            lines = []
-        if lines:
-            got = int(lines[-1].split()[-1])
-            if got >= states:
-                break
-        time.sleep(0.01)
-    return got
-
-
 # -- one run -------------------------------------------------------------------------------------
 class RunFailed(RuntimeError):
     pass
@@ -457,46 +100,6 @@ def _raise_on_sigterm() -> Any:
         return signal.signal(signal.SIGTERM, handler)
     except ValueError:        # not the main thread
         return None
-
-
-class Progress:
-    """The run's progress in sim seconds: a tqdm bar on a terminal (stderr), otherwise (logs,
-    CI, a pipe) a plain line at most every ``every`` s of wall time and at the end."""
-
-    def __init__(self, total: float, desc: str, print_fn: Callable[[str], None] = print,
-                 every: float = 5.0, tty: bool | None = None) -> None:
-        self.total, self.desc, self.print_fn, self.every = round(total, 6), desc, print_fn, every
-        self.bar: Any = None
-        self.t0 = time.monotonic()
-        self._next = self.t0 + every
-        self._last = -1.0
-        if sys.stderr.isatty() if tty is None else tty:
-            try:
-                from tqdm import tqdm
-                tqdm.monitor_interval = 0      # no monitor thread: the next run may fork
-                self.bar = tqdm(total=self.total, unit='s sim', desc=desc,
-                                bar_format='{desc}: {percentage:3.0f}%|{bar}| {n:.2f}/'
-                                '{total:.2f} s sim [{elapsed}<{remaining}]', leave=True)
-            except ImportError:  # pragma: no cover
-                self.bar = None
-
-    def update(self, t: float) -> None:
-        t = min(t, self.total)
-        if self.bar is not None:
-            self.bar.n = t
-            self.bar.refresh()
-            return
-        now = time.monotonic()
-        if (now >= self._next or t >= self.total) and t != self._last:
-            self._next = now + self.every
-            self._last = t
-            pct = 100.0 * t / self.total if self.total else 100.0
-            self.print_fn(f'{self.desc}: {t:.2f}/{self.total:.2f} s sim ({pct:.0f} %), '
-                          f'{now - self.t0:.1f} s')
-
-    def close(self) -> None:
-        if self.bar is not None:
-            self.bar.close()
 
 
 def run_loop(cfg: RunConfig, out: Path, record: bool = True, progress: bool = True,
@@ -610,7 +213,7 @@ def run_loop(cfg: RunConfig, out: Path, record: bool = True, progress: bool = Tr
         if scan is not None:
             scan.at_plant_end = scan.messages
         if record:      # the metrics' imports (~0.2 s) while the nodes stop
-            threading.Thread(target=_import_analysis, daemon=True).start()
+            threading.Thread(target=import_analysis, daemon=True).start()
         reader.join(2.0)
         if bar is not None and plant.popen.returncode == 0:
             bar.update(duration)
@@ -652,7 +255,7 @@ def run_loop(cfg: RunConfig, out: Path, record: bool = True, progress: bool = Tr
         summary['error'] = error
     summary['exit_codes'] = codes
     summary['stop_escalated'] = escalated
-    summary['controller'] = _controller_report(logs / 'controller.log')
+    summary['controller'] = controller_report(logs / 'controller.log')
     if not summary.get('plant') and reader is not None:
         reader.join(2.0)                  # an interrupted plant still reports on stdout
         summary['plant'] = reader.done or {}
@@ -674,7 +277,7 @@ def run_loop(cfg: RunConfig, out: Path, record: bool = True, progress: bool = Tr
         'recorder_wait_s': plant_done.get('recorder_wait_s'),
     }
     if status == 'ok' and record:
-        m = summary['metrics'] = _metrics(out / 'bag', print_fn, scan, ns)
+        m = summary['metrics'] = run_metrics(out / 'bag', print_fn, scan, ns)
         summary['timing']['metrics_s'] = time.perf_counter() - t_stopped
         rec = next((p for p in procs if p.name == 'recorder'), None)
         summary['recording'] = recording_summary(
@@ -682,203 +285,6 @@ def run_loop(cfg: RunConfig, out: Path, record: bool = True, progress: bool = Tr
             m, scan, ns)
     (out / 'summary.json').write_text(json.dumps(summary, indent=2, default=str) + '\n')
     return summary
-
-
-def recorder_states(log: Path) -> int | None:
-    """The last ``recorder: states N`` of a recorder's log (None if there is none)."""
-    try:
-        lines = log.read_text(errors='replace').splitlines()
-    except OSError:
-        return None
-    for line in reversed(lines):
-        if line.startswith('recorder: states '):
-            try:
-                return int(line.split()[-1])
-            except ValueError:
-                return None
-    return None
-
-
-def bag_states(bag: Path, namespace: str = '') -> int | None:
-    """joint_states messages (of the loop in ``namespace``) in the bag's closed splits (its
-    metadata.yaml; None if none)."""
-    topic = resolve(JOINT_STATES, namespace or '/')
-    try:
-        info = yaml_load((bag / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
-        return sum(int(t['message_count']) for t in info['topics_with_message_count']
-                   if t['topic_metadata']['name'] == topic)
-    except (OSError, KeyError, TypeError, ValueError):
-        return None
-
-
-def recording_summary(bag: Path, rec: Proc | None, exit_code: int | None,
-                      published: int | None, died: dict[str, Any] | None,
-                      m: dict[str, Any] | None, scan: 'RecordingScan | None',
-                      namespace: str = '') -> dict[str, Any]:
-    """``summary.json``'s ``recording``: how much the bag holds, whether the recorder
-    lived to the end, and the bad content it counted (its ``recorder: done`` line)."""
-    done: dict[str, Any] = {}
-    if rec is not None:
-        try:
-            for line in reversed(rec.log.read_text(errors='replace').splitlines()):
-                if line.startswith('recorder: done '):
-                    done = json.loads(line[len('recorder: done '):])
-                    break
-        except (OSError, json.JSONDecodeError):
-            pass
-    in_bag = bag_states(bag, namespace)
-    out: dict[str, Any] = {
-        'states_published': published, 'states_in_bag': in_bag,
-        'states_analysed': m.get('n_states') if m else None,
-        'complete': (died is None and exit_code == 0 and in_bag is not None
-                     and published is not None and in_bag >= published),
-        'recorder_exit_code': exit_code, 'recorder_died': died,
-        'bad_content': done.get('issues_total'), 'bad_content_by_topic': done.get('issues'),
-        'metrics_read': 'scan' if scan is not None and scan.used else 'bag',
-        'messages_read_during_run': scan.at_plant_end if scan is not None else 0}
-    if died is not None:
-        out['recover'] = f'excavator bag recover {bag}'
-    return out
-
-
-def _controller_report(log: Path) -> dict[str, Any] | None:
-    try:
-        for line in reversed(log.read_text(errors='replace').splitlines()):
-            if line.startswith('controller: done '):
-                return json.loads(line[len('controller: done '):])
-    except (OSError, json.JSONDecodeError):
-        pass
-    return None
-
-
-def _import_analysis() -> None:
-    try:
-        from .. import analysis  # noqa: F401
-    except ImportError:
-        pass
-
-
-class RecordingScan:
-    """Reads the bag's closed splits while a lockstep loop runs (:class:`analysis.BagScan`,
-    at most every 0.2 s) and while the nodes stop, so that the metrics at the end only read
-    what is left: measured on a 6 s run, the summary's metrics took 0.26 s instead of 0.38 s
-    (median of 4 interleaved pairs; before E was computed on all states at once). Any error:
-    given up, and the metrics read the whole bag as ``excavator analyze`` does."""
-
-    def __init__(self, bag: Path, namespace: str = '', every: float = 0.2) -> None:
-        self.bag = bag
-        self.namespace = namespace
-        self.every = every
-        self.scan: Any = None
-        self.failed = False
-        self.used = False              # load() gave the Run
-        self.at_plant_end = 0          # messages read by the time the plant finished
-        self._next = 0.0
-
-    @property
-    def messages(self) -> int:
-        return self.scan.messages if self.scan is not None else 0
-
-    def poll(self, now: float | None = None) -> None:
-        """Read the newly closed splits; with ``now``, at most every ``every`` seconds."""
-        if self.failed or (now is not None and now < self._next):
-            return
-        self._next = (time.monotonic() if now is None else now) + self.every
-        try:
-            if self.scan is None:
-                from ..analysis import BagScan
-                self.scan = BagScan(self.bag, namespace=self.namespace or None)
-            self.scan.poll()
-        except Exception:  # noqa: BLE001 - the metrics fall back to reading the bag
-            self.failed = True
-            self.scan = None
-
-    def load(self) -> Any:
-        """The Run of the finished bag, or None if scanning failed (read it whole then)."""
-        if self.failed or self.scan is None:
-            return None
-        try:
-            run = self.scan.load()
-        except Exception:  # noqa: BLE001
-            self.failed = True
-            return None
-        self.used = True
-        return run
-
-
-def _metrics(bag: Path, print_fn: Callable[[str], None],
-             scan: RecordingScan | None = None, namespace: str = '') -> dict[str, Any] | None:
-    try:
-        from .. import analysis
-        fn = getattr(analysis, 'metrics_for_bag')
-    except (ImportError, AttributeError):
-        return None
-    try:
-        run = scan.load() if scan is not None else None
-        if run is not None:
-            return analysis.metrics(run)
-        return fn(bag, namespace=namespace or None)
-    except Exception as exc:  # noqa: BLE001 - metrics are a bonus; the run itself is done
-        print_fn(f'warning: metrics of {bag} failed: {exc}')
-        return {'error': str(exc)}
-
-
-def format_summary(s: dict[str, Any]) -> str:
-    t = s.get('timing', {})
-    where = f' in {s["namespace"]}' if s.get('namespace', '/') != '/' else ''
-    lines = [f'{s["preset"]} ({s["mode"]}, period {s["period"]:g} s, {s["duration"]:g} s)'
-             f'{where}: {s["status"]}']
-    if s.get('error'):
-        lines.append(s['error'])
-
-    def f(v: Any, spec: str) -> str:
-        return '-' if v is None else format(v, spec)
-    lines.append(f'  wall {f(t.get("wall_s"), ".2f")} s (until connected '
-                 f'{f(t.get("startup_s"), ".2f")} s after the plant started, loop '
-                 f'{f(t.get("loop_wall_s"), ".2f")} s, stop {f(t.get("stop_s"), ".2f")} s), '
-                 f'real-time factor {f(t.get("rtf_total"), ".2f")} whole run / '
-                 f'{f(t.get("rtf_loop"), ".2f")} loop, {f(t.get("steps_per_s"), ".0f")} steps/s')
-    lines.append(f'  steps {t.get("steps")}, late {t.get("late_steps")}, missed '
-                 f'{t.get("missed_steps")}, on time {f(t.get("on_time"), ".2%")}')
-    if t.get('recorder_waits'):
-        n = t['recorder_waits']
-        lines.append(f'  the loop waited for the recorder {n} time{"s" if n != 1 else ""} '
-                     f'({f(t.get("recorder_wait_s"), ".3f")} s in all; plant '
-                     'sync.recorder_lag)')
-    c = s.get('controller') or {}
-    if c:
-        lines.append(f'  controller: {c.get("answered")} states answered, rejected '
-                     f'{c.get("rejected_total")} {c.get("rejected") or ""}')
-    m = s.get('metrics')
-    if m and 'per_joint' in m:
-        for j, v in m['per_joint'].items():
-            lines.append(f'  {j:<14} rms error {v.get("rms_error_rad", 0):.4g} rad, max '
-                         f'{v.get("max_error_rad", 0):.4g} rad')
-        tip = m.get('tip', {})
-        if tip.get('max_error_cm') is not None:
-            lines.append(f'  tip max error {tip["max_error_cm"]:.3g} cm')
-    for name, sig in (s.get('stop_escalated') or {}).items():
-        lines.append(f'  WARNING: {name} did not exit within {STOP_TIMEOUTS[0]:g} s of SIGINT: '
-                     f'{sig} sent (exit code {(s.get("exit_codes") or {}).get(name)}; its log: '
-                     f'{Path(s["out"]) / "logs" / (name + ".log")})')
-    rec = s.get('recording')
-    if rec and rec.get('recorder_died'):
-        d = rec['recorder_died']
-        lines.append(f'  WARNING: the recorder exited with {d.get("exit_code")} during the run '
-                     f'(after {d.get("states_taken")} states); the loop went on; the bag holds '
-                     f'{rec.get("states_in_bag")} of the {rec.get("states_published")} published '
-                     f'states (its closed splits); `{rec.get("recover")}` salvages the rest')
-    elif rec and not rec.get('complete'):
-        lines.append(f'  WARNING: the bag holds {rec.get("states_in_bag")} of the '
-                     f'{rec.get("states_published")} published states (the recorder fell '
-                     f'behind or exited with {rec.get("recorder_exit_code")})')
-    if rec and rec.get('bad_content'):
-        lines.append(f'  recorder: {rec["bad_content"]} message(s) with bad content, by topic '
-                     f'and reason: {rec.get("bad_content_by_topic")}')
-    if s.get('bag'):
-        lines.append(f'  bag: {s["bag"]}')
-    lines.append(f'  summary: {Path(s["out"]) / "summary.json"}')
-    return '\n'.join(lines)
 
 
 # -- CLI ------------------------------------------------------------------------------------------
@@ -925,24 +331,6 @@ def run_run(args: argparse.Namespace) -> int:
                  namespace=ns)
     print(format_summary(s))
     return exit_status(s)
-
-
-#: ``excavator run``'s exit status (also in its ``--help``)
-RUN_EXIT_STATUS = '''exit status:
-  0  the loop ran to the end (and, recorded, the bag holds every published state)
-  1  the run failed (a node exited, the plant diverged, timeout) or was interrupted
-  2  bad arguments or parameters (nothing was started)
-  3  the loop ran to the end but the recording is incomplete: the recorder exited during
-     the run (the loop goes on without it) or missed states; summary.json "recording"
-     says how many states the bag holds (`excavator bag recover DIR/bag` after a kill)'''
-
-
-def exit_status(s: dict[str, Any]) -> int:
-    """:data:`RUN_EXIT_STATUS` of a run's summary."""
-    if s['status'] != 'ok':
-        return 1
-    rec = s.get('recording')
-    return 3 if rec is not None and not rec.get('complete') else 0
 
 
 def add_demo_arguments(p: argparse.ArgumentParser) -> None:
