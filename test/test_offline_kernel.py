@@ -7,7 +7,6 @@ may hold the compiled kernel bound to the user's cache already).
 from __future__ import annotations
 
 import os
-import pickle
 import shutil
 import subprocess
 import sys
@@ -17,7 +16,7 @@ import numpy as np
 import pytest
 
 from excavator_control.messages import bagio
-from excavator_control.sim import offline
+from excavator_control.sim import kernel_cache, offline
 from excavator_control.tools.cli import main
 from excavator_control.core.params import load_preset
 
@@ -40,24 +39,17 @@ def _excavator(args: list[str], env: dict[str, str], cwd: Path) -> subprocess.Co
 @pytest.fixture(scope='module')
 def warm_cache(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A ``NUMBA_CACHE_DIR`` holding the compiled single run: a copy of the user's cache of
-    this kernel if that holds it, else compiled there by ``excavator offline --warm``."""
-    from excavator_control.sim.kernel_cache import cache_dir, kernel_cache_dir
+    this kernel if a warm-up filled it, else compiled there by ``excavator offline --warm``."""
     root = tmp_path_factory.mktemp('numba-warm')
-    src = kernel_cache_dir()
-    dst = root / src.relative_to(cache_dir())
-    if offline.compiled_kernel_cached(src):
+    src = kernel_cache.kernel_cache_dir()
+    dst = root / src.relative_to(kernel_cache.cache_dir())
+    if kernel_cache.is_warm(src):
         shutil.copytree(src, dst)
     else:
         run = _excavator(['offline', '--warm'], _env(root), root)
         assert run.returncode == 0, run.stdout + run.stderr
-    assert offline.compiled_kernel_cached(dst)
+    assert kernel_cache.is_warm(dst)
     return root
-
-
-def _kernel_dir(root: Path) -> Path:
-    """The cache directory of this kernel under the cache root ``root``."""
-    from excavator_control.sim.kernel_cache import source_key
-    return root / f'kernel-{source_key()}'
 
 
 # -- which kernel -------------------------------------------------------------------------
@@ -77,7 +69,8 @@ def test_auto_on_a_cold_cache_runs_interpreted_without_numba(tmp_path: Path) -> 
     code = ('import sys\n'
             'from excavator_control.tools.cli import main\n'
             'from excavator_control.sim import offline\n'
-            'print("cached", offline.compiled_kernel_cached())\n'
+            'from excavator_control.sim import kernel_cache\n'
+            'print("cached", kernel_cache.is_warm())\n'
             'rc = main(["offline", "--kernel", sys.argv[1], "--no-bag",\n'
             '           "--set", "loop.duration=0.5"])\n'
             'print("numba imported", "numba" in sys.modules, "rc", rc)\n')
@@ -114,6 +107,20 @@ def test_auto_on_a_warm_cache_loads_the_compiled_kernel_and_compiles_nothing(
     assert f'blas {has_blas} False rc 0' in run.stdout
 
 
+def test_a_long_run_on_a_cold_cache_runs_interpreted(tmp_path: Path) -> None:
+    """auto takes the compiled kernel only once a warm-up marked its cache: a long run on an
+    empty cache would compile for tens of seconds."""
+    env = _env(tmp_path / 'cold')
+    code = ('import sys\n'
+            'from excavator_control.sim import offline\n'
+            'print(offline.resolve_kernel("auto", 10 ** 6), offline.resolve_kernel("auto"),\n'
+            '      "numba" in sys.modules)\n')
+    run = subprocess.run([sys.executable, '-c', code], env=env, cwd=tmp_path,
+                         capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stdout + run.stderr
+    assert run.stdout.split() == ['interpreted', 'interpreted', 'False']
+
+
 def test_warm_fills_the_cache_auto_looks_for(warm_cache: Path, tmp_path: Path) -> None:
     """``--warm`` on a warm cache loads it, says auto will use it, exits 0."""
     run = _excavator(['offline', '--warm'], _env(warm_cache), tmp_path)
@@ -122,46 +129,31 @@ def test_warm_fills_the_cache_auto_looks_for(warm_cache: Path, tmp_path: Path) -
     assert 'excavator offline --kernel auto uses it: True' in run.stdout
 
 
-def test_a_stale_or_foreign_index_is_not_taken_for_a_warm_cache(warm_cache: Path,
-                                                                tmp_path: Path) -> None:
-    """The index must record the current compiled.py and the installed numba, and have its
-    data file."""
-    src = _kernel_dir(warm_cache)
-    assert offline.compiled_kernel_cached(src)
-    sub = offline.compiled_cache_subdir(src)    # (a cache shared by checkouts has several)
-    nbi = next(sub.glob(f'compiled.{offline.SINGLE_RUN_FUNCTION}-*.nbi'))
+def test_the_warm_marker_is_of_this_source_copy_and_python(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A cache is warm for the kernel source, the copy of the package and the Python that
+    warmed it: another source is another directory, another copy or Python another marker."""
+    monkeypatch.setenv('NUMBA_CACHE_DIR', str(tmp_path))
+    assert not kernel_cache.is_warm()
+    assert kernel_cache.mark_warm()
+    assert kernel_cache.is_warm() and kernel_cache.use_compiled(kernel_cache.AUTO_MIN_STATES)
+    assert not kernel_cache.use_compiled(kernel_cache.AUTO_MIN_STATES - 1)
+    assert kernel_cache.warm_marker().parent == tmp_path / f'kernel-{kernel_cache.source_key()}'
+    monkeypatch.setattr(kernel_cache, 'source_key', lambda: '0' * 16)
+    assert not kernel_cache.is_warm()
+    monkeypatch.undo()
+    monkeypatch.setenv('NUMBA_CACHE_DIR', str(tmp_path))
+    monkeypatch.setattr(kernel_cache, '_HERE', tmp_path / 'another' / 'copy')
+    assert not kernel_cache.is_warm()
+    monkeypatch.setattr(kernel_cache.sys, 'abiflags', 'x', raising=False)
+    assert not kernel_cache.is_warm()
 
-    def variant(name: str, edit) -> Path:
-        d = tmp_path / name
-        shutil.copytree(src, d)
-        edit(d / sub.name / nbi.name)
-        return d
 
-    def other_source(p: Path) -> None:          # compiled from another compiled.py
-        import hashlib
-        stamp = hashlib.sha256((Path(offline.__file__).parent / 'compiled.py')
-                               .read_bytes()).digest()
-        data = p.read_bytes()
-        assert stamp in data
-        p.write_bytes(data.replace(stamp, bytes(32)))
-
-    def other_numba(p: Path) -> None:
-        with open(p, 'rb') as f:
-            pickle.load(f)
-            rest = f.read()
-        p.write_bytes(pickle.dumps('0.0.1', protocol=-1) + rest)
-
-    def no_data(p: Path) -> None:
-        for f in p.parent.glob(p.name[:-len('.nbi')] + '.*.nbc'):
-            f.unlink()
-
-    def garbage(p: Path) -> None:
-        p.write_bytes(b'\x80\x04cos\nsystem\n.')       # a global: refused, not called
-
-    for name, edit in (('source', other_source), ('numba', other_numba), ('data', no_data),
-                       ('garbage', garbage)):
-        assert not offline.compiled_kernel_cached(variant(name, edit)), name
-    assert not offline.compiled_kernel_cached(tmp_path / 'nowhere')
+def test_a_cache_that_cannot_be_written_is_never_marked_warm(tmp_path: Path) -> None:
+    blocker = tmp_path / 'file'
+    blocker.write_text('')
+    assert not kernel_cache.mark_warm(blocker / 'sub')
+    assert not kernel_cache.is_warm(blocker / 'sub')
 
 
 # -- the same run, the same bag -----------------------------------------------------------

@@ -7,25 +7,22 @@ single runs evaluate the same functions interpreted, without loading numba.
 Compilation: no ``fastmath`` (IEEE semantics: no reassociation, no FMA contraction),
 ``error_model='numpy'`` (a division by zero gives inf/nan like the interpreted plant's
 non-finite state, not an exception); ``sin``/``cos``/``tanh`` call the C library's libm,
-as :mod:`math` does. The machine code is cached on disk (:func:`cache_dir`): the first
-use on a machine compiles (tens of seconds), later processes load it (about a second).
-:func:`warm` does either ahead of the first timed use.
+as :mod:`math` does. The machine code is cached on disk (:mod:`.kernel_cache`): the first
+use on a machine compiles (tens of seconds), later processes load it (about a second);
+``batch.warm_kernel`` does either ahead of the first timed use.
 """
 from __future__ import annotations
 
 
 import numba
 import numpy as np
-from numba.extending import intrinsic
 
 from ..core import kernel
-from .kernel_cache import cache_dir, kernel_cache_dir  # noqa: F401 - cache_dir: re-exported
+from .kernel_cache import cache_dir, configure_numba  # noqa: F401 - cache_dir: re-exported
 
 
-#: the cache of this very kernel (one subdirectory per source version)
-CACHE_DIR = kernel_cache_dir()
-CACHE_DIR.mkdir(parents=True, exist_ok=True)
-numba.config.CACHE_DIR = str(CACHE_DIR)
+#: the cache of this very kernel (one subdirectory per source version), numba's from here on
+CACHE_DIR = configure_numba()
 
 _jit = numba.njit(cache=True, error_model='numpy')
 #: the kernel's functions but the whole run are inlined into their callers (numba IR): the
@@ -39,30 +36,13 @@ _run_closed_loop = K.run_closed_loop
 _R_LEN = kernel.R_LEN
 
 
-@intrinsic
-def _borrow(typingctx, arr):
-    """A view of ``arr`` without its reference count (a null meminfo): views and calls of
-    it count no references, so the threads of the batch, all reading the same parameter and
-    reference arrays, do not contend for the cache line of a shared atomic counter at every
-    call of the kernel's functions. Valid while the caller holds ``arr``."""
-    def codegen(context, builder, sig, args):
-        src = context.make_array(sig.args[0])(context, builder, value=args[0])
-        dst = context.make_array(sig.return_type)(context, builder)
-        context.populate_array(dst, data=src.data, shape=src.shape, strides=src.strides,
-                               itemsize=src.itemsize, meminfo=None)
-        return dst._getvalue()
-    return arr(arr), codegen
-
-
 @numba.njit(cache=True, nogil=True, error_model='numpy')
 def _run_range(i0, i1, p, mn, sn, mp, sp, x0, ref, noise, noisy, h_ns, substeps, max_rate,
                a1, a2, a3, a4, k_rms, k_max, out, rec, states):
-    """Scenarios i0 .. i1 − 1, one after the other, on borrowed views of the arrays. The
-    metrics accumulate in an array of this call's own and are copied to ``out[i]`` at the
-    end of the run: the rows of ``out`` of scenarios that run at the same time on other
-    threads share cache lines with it (false sharing at every step otherwise)."""
-    p, mn, sn, mp, sp = _borrow(p), _borrow(mn), _borrow(sn), _borrow(mp), _borrow(sp)
-    x0, ref, noise, rec = _borrow(x0), _borrow(ref), _borrow(noise), _borrow(rec)
+    """Scenarios i0 .. i1 − 1, one after the other. The metrics accumulate in an array of
+    this call's own and are copied to ``out[i]`` at the end of the run: the rows of ``out``
+    of scenarios that run at the same time on other threads share cache lines with it (false
+    sharing at every step otherwise)."""
     acc = np.zeros(_R_LEN)
     for i in range(i0, i1):
         states[i] = _run_closed_loop(p, mn, sn[i], mp[i], sp[i], x0[i], ref, noise[i],

@@ -1,10 +1,12 @@
-"""Where the compiled kernel's machine code is cached, and whether it is there, without
-importing numba (a single run may then choose the compiled path only when loading it costs
-no compilation)."""
+"""The compiled kernel's cache, in one place: where numba keeps its machine code, the key of
+the kernel's source, and whether a warm-up has filled it (a marker this package writes), all
+without importing numba, so that a single run chooses the compiled kernel only when loading
+it compiles nothing."""
 from __future__ import annotations
 
 import hashlib
 import os
+import sys
 import tempfile
 from importlib import metadata
 from pathlib import Path
@@ -57,3 +59,52 @@ def source_key() -> str:
 def kernel_cache_dir() -> Path:
     """The cache of this very kernel (one subdirectory per source version)."""
     return cache_dir() / f'kernel-{source_key()}'
+
+
+def configure_numba() -> Path:
+    """Point numba's cache (``numba.config.CACHE_DIR``) at :func:`kernel_cache_dir`, before
+    the compiled module defines its functions; returns that directory."""
+    import numba
+    where = kernel_cache_dir()
+    where.mkdir(parents=True, exist_ok=True)
+    numba.config.CACHE_DIR = str(where)
+    return where
+
+
+def warm_marker(cache: Path | None = None) -> Path:
+    """The file :func:`mark_warm` writes in the cache of this kernel (``cache``, default
+    :func:`kernel_cache_dir`): one per installed copy of the package (numba keeps one cache
+    per source file's path) and per Python version (and one per kernel source and numba
+    version, by the directory)."""
+    where = kernel_cache_dir() if cache is None else Path(cache)
+    pkg = hashlib.sha1(str(_HERE).encode()).hexdigest()[:16]
+    tag = f'py{sys.version_info[0]}{sys.version_info[1]}{getattr(sys, "abiflags", "")}'
+    return where / f'warm-{pkg}-{tag}'
+
+
+def is_warm(cache: Path | None = None) -> bool:
+    """True once a warm-up of this kernel has run to the end in this cache
+    (:func:`mark_warm`): loading the single run's machine code then compiles nothing. Not
+    checked: the CPU (a cache copied from another CPU model loads nothing, and numba
+    compiles)."""
+    return warm_marker(cache).is_file()
+
+
+def mark_warm(cache: Path | None = None) -> bool:
+    """Record that the warm-up has compiled (or loaded) the single run's machine code into
+    the cache; False if the marker cannot be written (then the cache could not be either)."""
+    marker = warm_marker(cache)
+    tmp = marker.with_name(f'{marker.name}.{os.getpid()}.tmp')
+    try:
+        marker.parent.mkdir(parents=True, exist_ok=True)
+        tmp.write_text(f'{source_key()}\n')
+        os.replace(tmp, marker)
+    except OSError:
+        return False
+    return True
+
+
+def use_compiled(states: int | None = None) -> bool:
+    """``--kernel auto``'s choice: the compiled kernel if :func:`is_warm` and the run has at
+    least :data:`AUTO_MIN_STATES` ``states`` (None: any length)."""
+    return (states is None or states >= AUTO_MIN_STATES) and is_warm()

@@ -17,26 +17,20 @@ comes), and the configuration as the controller and the plant publish it
 
 Two kernels run the loop, bit for bit the same run (tests): :func:`simulate` evaluates the
 kernel's functions interpreted (no numba imported), ``offline.simulate_log`` runs them
-compiled. :func:`resolve_kernel` chooses (``auto``: compiled only when its machine code is
-already in the cache, :func:`compiled_kernel_cached`, so that a single run never compiles,
-and the run is long enough to repay loading it, :data:`AUTO_MIN_STATES`);
-:func:`run` runs the chosen one.
+compiled. :func:`resolve_kernel` chooses (``auto``: compiled only when a warm-up has filled
+its cache, so that a single run never compiles, and the run is long enough to repay loading
+it: :mod:`.kernel_cache`); :func:`run` runs the chosen one.
 """
 from __future__ import annotations
 
-import hashlib
-import importlib
-import os
-import pickle
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
 from ..core import interfaces as itf
-from .kernel_cache import AUTO_MIN_STATES
+from . import kernel_cache
 from excavator_plant.plant import build_plant, measured, measurement_noise
 
 from ..core.controller import build_controller, build_plan, n_steps, period_ns
@@ -45,8 +39,6 @@ from ..core.trajectory import Plan
 
 #: ``--kernel`` choices of ``excavator offline``
 KERNELS = ('auto', 'compiled', 'interpreted')
-#: the compiled function a single run calls (``offline.simulate_log``, parallel=False)
-SINGLE_RUN_FUNCTION = 'run_batch_serial'
 
 
 @dataclass
@@ -110,75 +102,30 @@ def simulate(cfg: RunConfig, plan_: Plan | None = None,
 
 
 # -- the compiled kernel for a single run ---------------------------------------------------------
-class _NoGlobals(pickle.Unpickler):
-    """Reads the plain values at the head of a numba index; refuses any class or function."""
-
-    def find_class(self, module: str, name: str) -> Any:
-        raise pickle.UnpicklingError(f'{module}.{name}')
-
-
-def compiled_cache_subdir(cache: Path | None = None) -> Path:
-    """The directory numba caches this package's compiled functions in, under
-    ``kernel_cache.kernel_cache_dir()`` (or ``cache``): named after the package's directory
-    and the hash of its absolute path (one cache may serve several checkouts)."""
-    from .kernel_cache import kernel_cache_dir
-    pkg = os.path.dirname(os.path.abspath(__file__))      # what numba hashes (abspath)
-    sub = f'{os.path.basename(pkg)}_{hashlib.sha1(pkg.encode()).hexdigest()}'
-    return (kernel_cache_dir() if cache is None else Path(cache)) / sub
-
-
-def compiled_kernel_cached(cache: Path | None = None) -> bool:
-    """True if the machine code of the compiled single run (``compiled.run_batch_serial``)
-    is in the cache of this very kernel (``kernel_cache.kernel_cache_dir()`` or ``cache``),
-    so that loading it compiles nothing. Decided without importing numba, from numba's
-    index file ``compiled.run_batch_serial-<line>.py<XY>.nbi`` in the subdirectory numba
-    names after this package's directory: the index must be of the installed numba, record
-    the hash of the current ``compiled.py`` (numba's freshness stamp) and have a data file
-    (``.nbc``). Not checked: the CPU the code was compiled for (a cache copied from
-    another CPU model loads nothing, and numba compiles)."""
-    from importlib import metadata
-
-    where = compiled_cache_subdir(cache)
-    src = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'compiled.py')
-    tag = f'py{sys.version_info[0]}{sys.version_info[1]}{getattr(sys, "abiflags", "")}'
-    try:
-        stamp = hashlib.sha256(Path(src).read_bytes()).digest()
-        numba_version = metadata.version('numba')
-        indexes = sorted(where.glob(f'compiled.{SINGLE_RUN_FUNCTION}-*.{tag}.nbi'))
-    except (OSError, metadata.PackageNotFoundError):
-        return False
-    for nbi in indexes:
-        try:
-            with open(nbi, 'rb') as f:
-                version = _NoGlobals(f).load()
-                rest = f.read()
-        except (OSError, pickle.UnpicklingError, EOFError, ValueError):
-            continue
-        base = nbi.name[:-len('.nbi')]
-        if (version == numba_version and stamp in rest
-                and any(where.glob(f'{base}.*.nbc'))):
-            return True
-    return False
-
-
 def resolve_kernel(kernel: str = 'auto', states: int | None = None) -> str:
     """``compiled`` or ``interpreted``: ``kernel`` itself, or for ``auto`` the compiled
-    kernel if :func:`compiled_kernel_cached` and the run has at least
-    :data:`AUTO_MIN_STATES` ``states`` (None: any length), else the interpreted one."""
+    kernel if its cache is warm and the run has at least ``states``
+    (:func:`kernel_cache.use_compiled`), else the interpreted one."""
     if kernel not in KERNELS:
         raise ValueError(f'kernel must be one of {list(KERNELS)}, got {kernel!r}')
     if kernel == 'auto':
-        long = states is None or states >= AUTO_MIN_STATES
-        return 'compiled' if long and compiled_kernel_cached() else 'interpreted'
+        return 'compiled' if kernel_cache.use_compiled(states) else 'interpreted'
     return kernel
 
 
 def _preload_blas() -> None:
     """numba checks for a BLAS when its CPU target first loads (``import
-    scipy.linalg.cython_blas``), which runs all of ``scipy.linalg``'s ``__init__`` (0.2–0.5 s
-    of the load here, measured) for one extension module the kernel never calls. Load that
-    module from its file under its own name, so the check finds it without the package's
-    ``__init__``; without scipy, nothing to do (numba's check fails fast)."""
+    scipy.linalg.cython_blas``), which runs all of ``scipy.linalg``'s ``__init__`` for one
+    extension module the kernel never calls. Load that module from its file under its own
+    name, so the check finds it without the package's ``__init__``; without scipy, nothing
+    to do (numba's check fails fast).
+
+    Bound to numba's check and scipy's layout, kept for the time it saves: ``excavator
+    offline --preset paper_smc --kernel compiled`` whole command 1.03 s CPU with it, 1.20 s
+    without (-14 %; medians of 12 interleaved rounds, 2026-12-22; the wall times of the
+    same rounds 7.1 s / 8.8 s on a machine loaded ~11), and ``python -c "import numpy;
+    import scipy.linalg"`` takes 0.23 s CPU more than numpy alone (bench/bench_offline.py's
+    row "what offline._preload_blas saves")."""
     name = 'scipy.linalg.cython_blas'
     if name in sys.modules or 'scipy.linalg' in sys.modules:
         return
@@ -207,24 +154,13 @@ def _preload_blas() -> None:
 
 
 def load_compiled() -> None:
-    """Import the compiled kernel and load (or compile) the single run's machine code.
-
-    Two imports numba makes for features the kernel does not use are cut short: scipy's
-    (:func:`_preload_blas`) and ``coverage`` (numba imports it, if installed, to report the
-    lines it compiles to a coverage measurement running in the process; with ``coverage``
-    not imported yet none is running, so numba is imported with it hidden: 0.04–0.07 s here,
-    ``python -X importtime``)."""
+    """Import the compiled kernel and load (or compile) the single run's machine code
+    (``batch.warm_kernel``), then mark its cache warm (:func:`kernel_cache.mark_warm`)."""
     if 'excavator_control.sim.compiled' not in sys.modules:
         _preload_blas()
-        hide = 'coverage' not in sys.modules
-        if hide:
-            sys.modules['coverage'] = None  # type: ignore[assignment]
-        try:
-            importlib.import_module('excavator_control.sim.compiled')
-        finally:
-            if hide and sys.modules.get('coverage', 0) is None:
-                del sys.modules['coverage']
-    sys.modules['excavator_control.sim.compiled'].warm(parallel=False)
+    from .batch import warm_kernel
+    warm_kernel(parallel=False)
+    kernel_cache.mark_warm()
 
 
 def run(cfg: RunConfig, plan_: Plan | None = None,

@@ -6,7 +6,7 @@ import sys
 import time
 from pathlib import Path
 
-from ..sim.kernel_cache import AUTO_MIN_STATES
+from ..sim import kernel_cache
 from ..core.params import load_preset, parse_set
 
 
@@ -27,9 +27,10 @@ def add_offline_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument('--no-bag', action='store_true', help='simulate only, write no bag')
     p.add_argument('--kernel', choices=KERNELS, default='auto',
                    help='the loop on the compiled kernel (numba) or interpreted, the same run '
-                   'bit for bit; auto (default): compiled if its machine code is in the cache '
-                   f'(a single run never compiles) and the run has at least {AUTO_MIN_STATES} '
-                   'states (it then repays loading numba), else interpreted')
+                   'bit for bit; auto (default): compiled if --warm has filled its cache '
+                   '(a single run never compiles) and the run has at least '
+                   f'{kernel_cache.AUTO_MIN_STATES} states (it then repays loading numba), else '
+                   'interpreted')
     p.add_argument('--warm', action='store_true',
                    help='only compile (or load) the compiled kernel into its cache, so that '
                    'later runs with --kernel auto use it; no run')
@@ -50,7 +51,7 @@ def run_offline(args: argparse.Namespace) -> int:
             return 2
     # (loading the compiled kernel on a thread beside the plan and the bag's imports made the
     # whole command slower here, measured: the imports on both sides hold the GIL)
-    cached = kernel == 'compiled' and (args.kernel == 'auto' or offline.compiled_kernel_cached())
+    cached = kernel == 'compiled' and kernel_cache.is_warm()
     load = load_compiled() if kernel == 'compiled' else 0.0
     t1 = time.perf_counter()
     plan = offline.build_plan(cfg)
@@ -84,19 +85,16 @@ def load_compiled() -> float:
 
 def warm() -> int:
     """``excavator offline --warm``: the compiled single run's machine code into the cache."""
-    from ..sim import offline
-    from ..sim.kernel_cache import kernel_cache_dir
-    before = offline.compiled_kernel_cached()
+    before = kernel_cache.is_warm()
     seconds = load_compiled()
-    ok = offline.compiled_kernel_cached()
-    where = kernel_cache_dir()
-    if ok:
+    where = kernel_cache.kernel_cache_dir()
+    if kernel_cache.is_warm():
         print(f'compiled kernel {"loaded from" if before else "compiled into"} {where} in '
               f'{seconds:.3f} s; excavator offline --kernel auto uses it: True')
         return 0
-    print(f'compiled kernel compiled in {seconds:.3f} s, but not found in {where}, the cache '
-          'of the current source (did kernel.py or compiled.py change meanwhile? can the '
-          'cache be written?); excavator offline --kernel auto uses it: False', file=sys.stderr)
+    print(f'compiled kernel compiled in {seconds:.3f} s, but its cache {where} could not be '
+          'marked warm (can it be written?); excavator offline --kernel auto uses it: False',
+          file=sys.stderr)
     return 1
 
 
