@@ -7,12 +7,9 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import os
 import sys
-import threading
 
 from ..core.params import ParameterError
-from ..nodes.rosenv import rclpy_initialised
 
 #: sub-command -> (module, help). Each module has ``add_arguments(parser)`` and ``run(args)``.
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -60,22 +57,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def console() -> None:
-    """The ``excavator`` console script: :func:`main`, then ``os._exit``. Every file is
-    closed by then; what is skipped is the interpreter's teardown of numpy, rclpy and rosbags,
-    which took 0.14 s here (measured), as long as the metrics of a run. A normal exit when
-    rclpy is initialised here (its participant must say goodbye) or a non-daemon thread runs."""
-    code = main()
-    sys.stdout.flush()
-    sys.stderr.flush()
-    if _fast_exit_safe():
-        os._exit(code)
-    sys.exit(code)
-
-
-def _fast_exit_safe() -> bool:
-    if any(t is not threading.main_thread() and not t.daemon for t in threading.enumerate()):
-        return False
-    return not rclpy_initialised()
+    """The ``excavator`` console script."""
+    sys.exit(main())
 
 
 if __name__ == '__main__':
