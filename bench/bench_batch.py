@@ -178,7 +178,7 @@ def main(argv: list[str] | None = None) -> int:
              f'({a.n * (int(round(a.duration / 0.001)) + 1):.3g} scenario-steps per case), '
              'drawn like `excavator sweep` (masses/inertias ±30 %, soil ×0.5–2, paper/jacobian '
              'mixed, pose offset, sensor noise); the compiled kernel '
-             '(`excavator_control/compiled.py`), loaded before the timing. Target ≥ '
+             '(`excavator_control/sim/compiled.py`), loaded before the timing. Target ≥ '
              f'{TARGET:.2g} scenario-steps/s. Batch rows: the fastest of {a.repeat} runs (all '
              'of them in the last column); CPU: the process\'s CPU time per scenario-step, all '
              'threads, the sensor-noise draws included (2 free cores give at most 2 / CPU); '

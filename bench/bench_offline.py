@@ -46,6 +46,8 @@ MARK = 'bench_offline'
 #: store of the loop's types on that, without rosbags' whole Jazzy store)
 LIBS_IMPORT = ('import numpy; from rosbags.rosbag2 import Writer; '
                'from rosbags.typesys.store import Typestore')
+#: what numba's BLAS check would import, without ``offline._preload_blas``, against numpy alone
+BLAS_IMPORT = ('import numpy; import scipy.linalg', 'import numpy')
 #: what ``excavator offline`` imports of ours before it runs (with the bag writer)
 STARTUP = ('import excavator_control.tools.cli, excavator_control.tools.offline_cli, '
            'excavator_control.sim.offline, excavator_control.messages.bagio')
@@ -365,6 +367,9 @@ def main(argv: list[str] | None = None) -> int:
     # floors: the libraries a bag needs (numpy, rosbags' writer and the Jazzy type store),
     # imported by a bare interpreter; and writing this run's bag in-process
     t_libs, _ = _time([sys.executable, '-c', LIBS_IMPORT], a.repeat, env)
+    t_blas = (_time([sys.executable, '-c', BLAS_IMPORT[0]], a.repeat, env)[0]
+              - _time([sys.executable, '-c', BLAS_IMPORT[1]], a.repeat, env)[0])
+    print(f'scipy.linalg import (what the BLAS preload avoids) {t_blas:.3f} s')
     plan_ = offline.build_plan(cfg)
     log, _ = offline.simulate(cfg, plan_)
     bag_t = []
@@ -418,6 +423,8 @@ def main(argv: list[str] | None = None) -> int:
         f'{l_np:.3f} | | |',
         f'| floor: `python -c "{LIBS_IMPORT}"` (the libraries a bag needs, nothing of ours) | '
         f'{t_libs:.3f} | | |',
+        f'| what `offline._preload_blas` saves the compiled command: `python -c '
+        f'"{BLAS_IMPORT[0]}"` minus `python -c "{BLAS_IMPORT[1]}"` | {t_blas:.3f} | | |',
         f'| floor: writing this run\'s bag in-process (`offline.write_bag`, median of 3) | '
         f'{t_bag:.3f} | | |',
         '', f'Both compute the same run: max |θ_numpy − θ_package| = {agree:.2g} rad.', '',
