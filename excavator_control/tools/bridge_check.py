@@ -53,7 +53,7 @@ def command_reader_problem(reader: Any, writer: Any) -> str:
 
 
 class _Probe:
-    """The node that listens, commands and records (see the module docstring)."""
+    """The node that listens, commands and records (the phases: docs/BRIDGE.md)."""
 
     def __init__(self, cfg: RunConfig, joints: tuple[str, ...], step: float,
                  command: bool, namespace: str = '') -> None:
