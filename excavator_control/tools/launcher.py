@@ -161,6 +161,11 @@ def run_loop(cfg: RunConfig, out: Path, record: bool = True, progress: bool = Tr
     scan = (RecordingScan(out / 'bag', ns) if record and cfg.loop.mode == 'lockstep'
             else None)
     try:
+        # The fork path (processes.fork_node: os.fork without exec, gc.freeze, types preloaded)
+        # is kept for the time it saves: `excavator run --preset paper_smc --no-record` whole
+        # command, median of interleaved rounds, forked vs EXCAVATOR_SPAWN=exec: 5.05 s vs
+        # 7.17 s wall (7 rounds, load 3-5), 4.32 s vs 5.26 s CPU (9 rounds, load 12-16; wall
+        # 16.6 s vs 17.3 s there); 2026-12-22
         forked = python == sys.executable and prefork()
         start = fork_node if forked else spawn
         summary['spawn'] = 'fork' if forked else 'exec'
