@@ -315,9 +315,12 @@ def main(argv: list[str] | None = None) -> int:
     if a.baseline is not None:
         base = a.baseline.resolve()
         subprocess.run([sys.executable, '-m', 'compileall', '-q', str(base)], check=True)
-        cmds['baseline'] = ['env', f'PYTHONPATH={base}', sys.executable, '-c',
-                            'from excavator_control.tools.cli import console; console()',
-                            *pkg_cmd[1:]]
+        base_cli = ['env', f'PYTHONPATH={base}', sys.executable, '-c',
+                    'from excavator_control.tools.cli import console; console()']
+        # the same command as the first row, its kernel's cache warmed like ours
+        subprocess.run(base_cli + ['offline', '--warm'], check=True, env=env, cwd=ROOT,
+                       stdout=subprocess.DEVNULL)
+        cmds['baseline'] = base_cli + cmds['auto'][1:]
     runs = _time_rounds(cmds, a.repeat, env)
     (all_auto, out_auto), (all_int, out_int), (all_np, _) = (
         runs['auto'], runs['interpreted'], runs['numpy'])
