@@ -334,6 +334,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f'excavator offline, kernel interpreted: median {t_int:.3f} s [{_fmt(all_int)}]; '
           f'simulation inside {s_int:.3f} s')
     print(f'plain numpy per step (whole command): median {t_np:.3f} s [{_fmt(all_np)}]')
+    if a.baseline is not None:
+        print(f'baseline ({a.baseline_label or a.baseline}), the same command: median '
+              f'{statistics.median(runs["baseline"][0]):.3f} s [{_fmt(runs["baseline"][0])}]')
     print('CPU seconds, median: ' + ', '.join(f'{k} {v:.3f}' for k, v in cpu.items()))
     # the two implementations compute the same run
     from excavator_control.sim import offline
