@@ -326,3 +326,64 @@ def test_recover_orders_files_by_their_split_index(tmp_path: Path) -> None:
         reader.close()
     assert got == order
     assert [split_index(n) for n in ('bag_0.mcap', 'x_12.db3', 'bag.mcap')] == [0, 12, None]
+
+
+def test_salvage_of_a_file_cut_anywhere_is_the_prefix_of_its_whole_chunks(
+        tmp_path: Path) -> None:
+    """Cut inside the magic, the header, the channel records, a chunk, right after a chunk,
+    inside the summary: the salvaged file holds exactly the messages of the chunks that end
+    before the cut, in order; a cut before the first whole chunk gives nothing."""
+    from excavator_control.messages.bagtools import open_storage, salvage_file
+    msgs = messages(12000, period_ns=1_000_000)
+    bag = tmp_path / 'bag'
+    with bagio.BagWriter(bag, topics=TOPICS) as w:
+        for topic, t, data in msgs:
+            w.write_raw(topic, t, data)
+    full = (bag / 'bag.mcap').read_bytes()
+    reader = McapReader(bag / 'bag.mcap')
+    reader.open()
+    ends = [(c.chunk_start_offset + c.chunk_length, sum(c.channel_count.values()))
+            for c in reader.chunks]
+    reader.close()
+    assert len(ends) >= 3
+    first = ends[0][0]
+    cuts = [3, 12, 40, first - 1, first, first + 1, ends[1][0] + 7, ends[-1][0] - 1,
+            ends[-1][0], len(full) - 1]
+    for cut in cuts:
+        src, dst = tmp_path / f'cut{cut}.mcap', tmp_path / f'out{cut}.mcap'
+        src.write_bytes(full[:cut])
+        whole = sum(n for end, n in ends if end <= cut)
+        res = salvage_file(src, dst)
+        if not whole:
+            assert (res.status, res.output, dst.exists()) == ('empty', None, False), cut
+            continue
+        assert (res.status, res.messages) == ('salvaged', whole), cut
+        out = open_storage(dst)
+        got = [(c.topic, t, bytes(d)) for c, t, d in out.messages(list(out.connections))]
+        out.close()
+        assert got == msgs[:whole], cut
+
+
+def test_salvage_reads_zstd_chunks(tmp_path: Path) -> None:
+    """A truncated MCAP of zstd-compressed chunks (``ros2 bag record --compression-mode
+    storage``, here rosbags' writer): the messages of its whole chunks are salvaged."""
+    from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
+    from excavator_control.messages.bagtools import salvage_file
+    msgs = messages(12000, period_ns=1_000_000)
+    w = Writer(tmp_path / 'z', version=9, storage_plugin=StoragePlugin.MCAP)
+    w.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
+    with w:
+        conns = {t: w.add_connection(t, m, typestore=bagio.TYPESTORE) for t, m in TOPICS.items()}
+        for topic, t, data in msgs:
+            w.write(conns[topic], t, data)
+    src = tmp_path / 'z' / 'z.mcap'
+    reader = McapReader(src)
+    reader.open()
+    assert {c.compression for c in reader.chunks} == {'zstd'}
+    cut = reader.chunks[-1].chunk_start_offset + 10
+    whole = sum(sum(c.channel_count.values()) for c in reader.chunks[:-1])
+    reader.close()
+    with src.open('r+b') as f:
+        f.truncate(cut)
+    res = salvage_file(src, tmp_path / 'out.mcap')
+    assert (res.status, res.messages) == ('salvaged', whole) and whole > 0

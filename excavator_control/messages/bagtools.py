@@ -5,6 +5,7 @@ killed recorder loses and what ``recover`` salvages: docs/ANALYSIS.md, "The bag 
 from __future__ import annotations
 
 import argparse
+import binascii
 import os
 import re
 import shutil
@@ -16,8 +17,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterator, Mapping
 
 import yaml
-from rosbags.rosbag2 import ReaderError
-from rosbags.rosbag2.metadata import dump_qos_v9
+from rosbags.rosbag2.metadata import dump_qos_v9, parse_qos
 from rosbags.rosbag2.storage_mcap import McapReader
 from rosbags.rosbag2.storage_sqlite3 import Sqlite3Reader
 
@@ -243,31 +243,133 @@ class SplitBagWriter:
 
 
 # -- salvage and recover ------------------------------------------------------------
-class _SalvageMcapReader(McapReader):
-    """rosbags' McapReader without the footer: scans a truncated file as far as it is whole."""
+_MCAP_MAGIC = b'\x89MCAP0\r\n'
+_OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 0x02, 0x03, 0x04, 0x05, 0x06
 
-    def _open(self) -> None:
-        assert self.bio
-        if self.bio.read(8) != b'\x89MCAP0\r\n':
-            raise ReaderError('File magic is invalid.')
-        op_ = self.bio.read(1)
-        if op_ != b'\x01':
-            raise ReaderError('Unexpected record.')
-        size = int.from_bytes(self.bio.read(8), 'little')
-        self.bio.seek(size, 1)
-        self.data_start = self.bio.tell()
-        self.data_end = self.bio.seek(0, 2)
-        try:
-            self.meta_scan()       # schemas and channels as far as the file is whole
-        except Exception:          # noqa: BLE001 - truncated record of any kind: stop here
-            pass
 
-    def salvage(self) -> Iterator[tuple[Any, int, bytes]]:
-        """Messages of every completely written record, in file order."""
+@dataclass(frozen=True)
+class _Channel:
+    """One MCAP channel: its topic, its schema's name (the message type), its metadata."""
+
+    topic: str
+    msgtype: str
+    metadata: dict[str, str]
+
+
+class _Cut(Exception):
+    """The record at hand is not whole (the file ends inside it) or not readable."""
+
+
+def _take(buf: memoryview, pos: int, n: int) -> tuple[memoryview, int]:
+    if n < 0 or pos + n > len(buf):
+        raise _Cut
+    return buf[pos:pos + n], pos + n
+
+
+def _u(buf: memoryview, pos: int, n: int) -> tuple[int, int]:
+    raw, pos = _take(buf, pos, n)
+    return int.from_bytes(raw, 'little'), pos
+
+
+def _text(buf: memoryview, pos: int) -> tuple[str, int]:
+    n, pos = _u(buf, pos, 4)
+    raw, pos = _take(buf, pos, n)
+    return bytes(raw).decode(), pos
+
+
+def _decompress(data: memoryview, compression: str) -> bytes:
+    if compression == '':
+        return bytes(data)
+    if compression == 'lz4':
+        from lz4.frame import decompress
+        return decompress(bytes(data))
+    if compression == 'zstd':
         try:
-            yield from self.messages_scan(list(self.connections))
-        except Exception:          # noqa: BLE001 - the truncated tail
-            return
+            from compression import zstd               # type: ignore[import-not-found]
+        except ImportError:
+            from backports import zstd                 # type: ignore[import-not-found,no-redef]
+        return zstd.decompress(bytes(data))
+    raise _Cut
+
+
+class _McapScan:
+    """The whole records of an MCAP file read in order, after the MCAP specification
+    (mcap.dev/spec): the file's header, then records of ``opcode u8, length u64, content``,
+    chunks holding further records. Stops quietly at the first record the file ends inside
+    (or a chunk whose size or CRC does not match): a killed writer's file reads as far as it
+    is whole."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.schemas: dict[int, str] = {}
+        self.channels: dict[int, _Channel] = {}
+
+    def messages(self) -> Iterator[tuple[_Channel, int, bytes]]:
+        """``(channel, log_time, data)`` of every message of every whole record."""
+        with self.path.open('rb') as f:
+            if f.read(8) != _MCAP_MAGIC:
+                return
+            while True:
+                head = f.read(9)
+                if len(head) < 9:
+                    return
+                op, size = head[0], int.from_bytes(head[1:], 'little')
+                content = f.read(size)
+                if len(content) < size:
+                    return
+                try:
+                    if op == _OP_FOOTER:
+                        return
+                    if op == _OP_CHUNK:
+                        records = self._chunk(memoryview(content))
+                        yield from self._records(records)
+                    else:
+                        yield from self._record(op, memoryview(content))
+                except _Cut:
+                    return
+
+    def _chunk(self, buf: memoryview) -> memoryview:
+        _, pos = _take(buf, 0, 16)                       # message start and end time
+        size, pos = _u(buf, pos, 8)
+        crc, pos = _u(buf, pos, 4)
+        compression, pos = _text(buf, pos)
+        n, pos = _u(buf, pos, 8)
+        data, _ = _take(buf, pos, n)
+        raw = _decompress(data, compression)
+        if len(raw) != size or (crc and binascii.crc32(raw) != crc):
+            raise _Cut
+        return memoryview(raw)
+
+    def _records(self, buf: memoryview) -> Iterator[tuple[_Channel, int, bytes]]:
+        pos = 0
+        while pos < len(buf):
+            op, pos = _u(buf, pos, 1)
+            size, pos = _u(buf, pos, 8)
+            content, pos = _take(buf, pos, size)
+            yield from self._record(op, content)
+
+    def _record(self, op: int, buf: memoryview) -> Iterator[tuple[_Channel, int, bytes]]:
+        if op == _OP_MESSAGE:
+            channel, pos = _u(buf, 0, 2)
+            _, pos = _take(buf, pos, 4)                  # sequence
+            log_time, pos = _u(buf, pos, 8)
+            _, pos = _take(buf, pos, 8)                  # publish time
+            if channel in self.channels:
+                yield self.channels[channel], log_time, bytes(buf[pos:])
+        elif op == _OP_SCHEMA:
+            key, pos = _u(buf, 0, 2)
+            self.schemas[key], _ = _text(buf, pos)
+        elif op == _OP_CHANNEL:
+            key, pos = _u(buf, 0, 2)
+            schema, pos = _u(buf, pos, 2)
+            topic, pos = _text(buf, pos)
+            _, pos = _text(buf, pos)                     # message encoding
+            n, pos = _u(buf, pos, 4)
+            end, meta = pos + n, {}
+            while pos < end:
+                k, pos = _text(buf, pos)
+                meta[k], pos = _text(buf, pos)
+            self.channels[key] = _Channel(topic, self.schemas.get(schema, ''), meta)
 
 
 @dataclass
@@ -294,32 +396,28 @@ def salvage_file(src: Path, dst: Path) -> Salvage:
         return Salvage(src, 'complete', -1, dst)
     if src.suffix != '.mcap':
         return Salvage(src, 'empty', 0, None)
-    reader = _SalvageMcapReader(src)
+    scan = _McapScan(src)
     try:
-        reader.open()
-    except Exception:  # noqa: BLE001
+        msgs = list(scan.messages())
+    except OSError:
         return Salvage(src, 'empty', 0, None)
-    try:
-        msgs = list(reader.salvage())
-        if not msgs:
-            return Salvage(src, 'empty', 0, None)
-        topics = {c.topic: c.msgtype for c in reader.connections
-                  if c.msgtype in bagio.TYPESTORE.fielddefs}
-        qos = {c.topic: list(c.ext.offered_qos_profiles) for c in reader.connections
-               if c.topic in topics and getattr(c.ext, 'offered_qos_profiles', None)}
-        tmp = dst.parent / f'.salvage-{dst.stem}'
-        shutil.rmtree(tmp, ignore_errors=True)
-        n = 0
-        with bagio.BagWriter(tmp, 'mcap', topics, qos=qos, distro=False) as out:
-            for conn, t_ns, data in msgs:
-                if conn.topic in topics:
-                    out.write_raw(conn.topic, t_ns, data)
-                    n += 1
-        os.replace(tmp / f'{tmp.name}.mcap', dst)
-        shutil.rmtree(tmp, ignore_errors=True)
-        return Salvage(src, 'salvaged', n, dst)
-    finally:
-        reader.close()
+    if not msgs:
+        return Salvage(src, 'empty', 0, None)
+    channels = list(scan.channels.values())
+    topics = {c.topic: c.msgtype for c in channels if c.msgtype in bagio.TYPESTORE.fielddefs}
+    qos = {c.topic: parse_qos(c.metadata['offered_qos_profiles']) for c in channels
+           if c.topic in topics and c.metadata.get('offered_qos_profiles')}
+    tmp = dst.parent / f'.salvage-{dst.stem}'
+    shutil.rmtree(tmp, ignore_errors=True)
+    n = 0
+    with bagio.BagWriter(tmp, 'mcap', topics, qos=qos, distro=False) as out:
+        for channel, t_ns, data in msgs:
+            if channel.topic in topics:
+                out.write_raw(channel.topic, t_ns, data)
+                n += 1
+    os.replace(tmp / f'{tmp.name}.mcap', dst)
+    shutil.rmtree(tmp, ignore_errors=True)
+    return Salvage(src, 'salvaged', n, dst)
 
 
 _SPLIT_RE = re.compile(r'_(\d+)$')
