@@ -567,3 +567,114 @@ def test_set_parameters_semantics_over_the_services(procs, collector,  # noqa: F
     assert r.successful, r.reason           # together valid, though position_min alone is not
     assert get('position_min', 'position_max') == [[1.0] * 3, [1.5] * 3]
     assert proc.returncode is None and 'parameter change refused' in proc.text()
+
+
+# -- overrides of the command line: which ones the node is given, which it does not know --
+_FILE = {'/**': {'ros__parameters': {'wild': 1, 'qos_overrides': {'/x': {'depth': 1}}}},
+         'controller': {'ros__parameters': {'bare': 1, 'nested': {'x': 1, 'y': {'z': 2}}}},
+         '/controller': {'ros__parameters': {'slash': 1}},
+         '/*/controller': {'ros__parameters': {'star': 1}},
+         '/**/controller': {'ros__parameters': {'dstar': 1}},
+         'excavator1': {'controller': {'ros__parameters': {'nsnest': 1}}},
+         '/excavator1/controller': {'ros__parameters': {'nsfull': 1}},
+         'plant': {'ros__parameters': {'other': 1}}}
+
+
+def _cli(path: Path, *extra: str) -> list[str]:
+    return ['prog', 'positional', '--ros-args', '--params-file', str(path), '-p', 'pp:=1',
+            '-p', 'controller:pn:=[1, 2]', '-p', 'plant:po:=1', '--log-level', 'warn',
+            '-e', '/enc', *extra, '--', '-p', 'not_ros:=1', '--ros-args', '-p', 'late:=a:=b']
+
+
+@pytest.mark.parametrize('remap', [[], ['-r', '__ns:=/excavator1'], ['-r', '__node:=plant'],
+                                   ['-r', '__ns:=/a/b']])
+def test_override_names_are_the_ones_rcl_gives_the_node(tmp_path: Path, remap: list) -> None:
+    """The names read from the command line are the overrides rclpy itself gives the node
+    (declared from them, ``automatically_declare_parameters_from_overrides``)."""
+    import rclpy
+    from rclpy.node import Node
+    from rclpy.signals import SignalHandlerOptions
+    from excavator_control.nodes.ros_params import _SYSTEM_PARAMS, override_names
+    path = tmp_path / 'p.yaml'
+    path.write_text(yaml.safe_dump(_FILE))
+    argv = _cli(path, *remap)
+    ctx = rclpy.Context()
+    rclpy.init(args=argv, context=ctx, signal_handler_options=SignalHandlerOptions.NO)
+    try:
+        node = Node('controller', context=ctx, start_parameter_services=False,
+                    enable_rosout=False, automatically_declare_parameters_from_overrides=True)
+        truth = set(node.list_parameters([], 0).names) - set(_SYSTEM_PARAMS)
+        got = override_names(node.get_fully_qualified_name(), argv)
+        node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=ctx)
+    assert got == truth and 'pp' in got and 'late' in got and 'not_ros' not in got
+
+
+def test_unknown_overrides_are_named_and_integers_taken_for_doubles(tmp_path: Path) -> None:
+    """A misspelt name in the node's section of a file or in a ``-p`` is warned about (not
+    the names of other nodes, nor rclpy's own); an integer list for a double array is
+    taken as doubles and the parameter stays typed double."""
+    import rclpy
+    from rclpy.parameter import Parameter
+    from rclpy.signals import SignalHandlerOptions
+    from excavator_control.nodes.controller import ControllerNode
+    from excavator_control.nodes.ros_params import warn_unknown_overrides
+    path = tmp_path / 'p.yaml'
+    path.write_text(yaml.safe_dump({
+        'controller': {'ros__parameters': {'kp': [100, 90, 80], 'kpp': [1.0, 1.0, 1.0],
+                                           'machine': {'a2': 5.0, 'a22': 1.0}}},
+        'plant': {'ros__parameters': {'kpp': 1}}}))
+    argv = ['prog', '--ros-args', '--params-file', str(path), '-p', 'use_sim_time:=false',
+            '-p', 'controller:lambdaa:=[1.0, 1.0, 1.0]', '-p', 'plant:zz:=1']
+    ctx = rclpy.Context()
+    rclpy.init(args=argv, context=ctx, signal_handler_options=SignalHandlerOptions.NO)
+    try:
+        node = ControllerNode('controller', context=ctx)
+        try:
+            assert warn_unknown_overrides(node, argv) == ['kpp', 'lambdaa', 'machine.a22']
+            assert warn_unknown_overrides(node, ['prog', '--ros-args', '-p', 'kp:=1']) == []
+            kp = node.get_parameter('kp')
+            assert kp.type_ == Parameter.Type.DOUBLE_ARRAY and list(kp.value) == [100, 90, 80]
+            assert node.describe_parameter('kp').dynamic_typing is False
+            assert node.get_parameter('machine.a2').value == 5.0
+            res = node.set_parameters([Parameter('kp', value='high')])[0]
+            assert not res.successful                       # still typed: a string refused
+        finally:
+            node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=ctx)
+
+
+@pytest.mark.parametrize('override, needle', [
+    ('kp:=[a, b, c]', 'kp'), ('loop.period:=-1', 'loop.period'), ('loop.period:=0', 'loop'),
+])
+def test_overrides_of_a_wrong_type_or_range_are_parameter_errors(override: str,
+                                                                 needle: str) -> None:
+    """A double parameter given a string list, an integer taken as double and range checked
+    (``loop.period`` is a double > 0, read-only): ParameterError naming the parameter."""
+    import rclpy
+    from rclpy.signals import SignalHandlerOptions
+    from excavator_control.nodes.controller import ControllerNode
+    ctx = rclpy.Context()
+    rclpy.init(args=['prog', '--ros-args', '-p', override], context=ctx,
+               signal_handler_options=SignalHandlerOptions.NO)
+    try:
+        with pytest.raises(ParameterError, match=needle):
+            ControllerNode('controller', context=ctx).destroy_node()
+    finally:
+        rclpy.try_shutdown(context=ctx)
+
+
+@pytest.mark.timeout(120)
+def test_a_node_process_warns_of_a_misspelt_override(procs, tmp_path: Path) -> None:  # noqa: F811
+    """``planner --ros-args --params-file f.yaml -p planner:start_xx:=1.0``: the planner
+    names the parameter it does not know and runs on."""
+    path = tmp_path / 'f.yaml'
+    path.write_text(RunConfig().to_ros_yaml())
+    proc = _start(procs, 'planner', path, '-p', 'planner:start_xx:=1.0', '-p', 'kpp:=1')
+    t_end = time.monotonic() + 60.0
+    while "ignoring unknown parameter(s) ['kpp', 'start_xx']" not in proc.text():
+        assert proc.returncode is None, proc.text()
+        assert time.monotonic() < t_end, proc.text()
+        time.sleep(0.05)

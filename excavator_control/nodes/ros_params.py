@@ -9,7 +9,8 @@ from __future__ import annotations
 import array
 import dataclasses
 import math
-from typing import Any, Callable, Mapping
+import re
+from typing import Any, Callable, Mapping, Sequence
 
 from ..core.params import NODE_DECLARES, ControllerParams, ParameterError, RunConfig, _Params
 
@@ -123,9 +124,14 @@ class RosParams:
                           for key in NODE_SECTIONS[role]})
 
     def declare(self) -> dict[str, _Params]:
-        """Declare every field, read the values and validate them; raises ParameterError."""
+        """Declare every field, read the values and validate them; raises ParameterError.
+
+        A double field is declared dynamically typed first, so that an integer override
+        (``kp: [100, 100, 100]`` in a file, ``-p kp:=[100,100,100]``) is taken; its typed
+        descriptor is then set with the value converted to double (``Node.set_descriptor``:
+        an override of any other type, or out of range, is refused there)."""
         PT = _ros_types()
-        decls = []
+        decls, typed = [], {}
         for key, (prefix, klass) in self.sections.items():
             defaults = klass().to_dict()           # the dataclass defaults, validated
             for f in dataclasses.fields(klass):
@@ -134,10 +140,15 @@ class RosParams:
                 desc = descriptor(name, f.default, f.metadata)
                 if desc.type in (PT.PARAMETER_DOUBLE, PT.PARAMETER_DOUBLE_ARRAY):
                     self._double.add(name)
+                    typed[name] = desc
+                    desc = descriptor(name, f.default, f.metadata)
+                    desc.dynamic_typing, desc.read_only = True, False
                 decls.append((name, defaults[f.name], desc))
-        self._convert_overrides()
         try:
             self.node.declare_parameters('', decls)
+            for name, desc in typed.items():
+                value = _as_double(self.node.get_parameter(name)).get_parameter_value()
+                self.node.set_descriptor(name, desc, alternative_value=value)
         except Exception as exc:   # InvalidParameterTypeException, InvalidParameterValueException
             raise ParameterError(f'{self.node.get_name()}: {exc}') from None
         values = {}
@@ -147,15 +158,6 @@ class RosParams:
             values[key] = klass.from_dict(d)
         self.values = values
         return values
-
-    def _convert_overrides(self) -> None:
-        """Integer overrides of double parameters (``kp: [100, 100, 100]``) -> doubles."""
-        overrides = getattr(self.node, '_parameter_overrides', None)
-        if not isinstance(overrides, dict):
-            return
-        for name in self._double:
-            if name in overrides:
-                overrides[name] = _as_double(overrides[name])
 
     def enable_updates(self, apply: Callable[[dict[str, _Params]], None]) -> None:
         """Accept runtime changes: ``apply(new_sections)`` swaps the node's core objects.
@@ -197,15 +199,87 @@ class RosParams:
 
 #: Parameters rclpy or the launch tools may pass to any node.
 _SYSTEM_PARAMS = ('use_sim_time', 'start_type_description_service', 'start_parameter_services')
+#: ROS arguments (``--ros-args``) followed by one value, besides ``-p`` and ``--params-file``.
+_ONE_VALUE = ('-r', '--remap', '-e', '--enclave', '--log-level', '--log-config-file',
+              '--log-file-name')
 
 
-def warn_unknown_overrides(node) -> list[str]:
-    """Log (and return) overrides from the command line / parameter files that the node did
-    not declare: a misspelt name would otherwise be ignored silently. Call after declaring."""
-    overrides = getattr(node, '_parameter_overrides', None)
-    if not isinstance(overrides, dict):
+def _node_matches(key: str, fqn: str) -> bool:
+    """Whether a node name of a parameter file or a ``-p node:`` rule (``controller``,
+    ``/excavator1/controller``, ``/**``, ``/*/controller``) names the node ``fqn``."""
+    parts = []
+    for token in re.sub('/+', '/', '/' + key).strip('/').split('/'):
+        parts.append('(?:/[^/]+)*' if token == '**'
+                     else '/' + '[^/]*'.join(re.escape(t) for t in token.split('*')))
+    return re.fullmatch(''.join(parts), fqn) is not None
+
+
+def _file_names(path: str, fqn: str) -> set[str]:
+    """The parameter names a ROS 2 parameter file gives the node ``fqn`` (node names nested
+    under namespaces too: ``excavator1: {controller: {ros__parameters: ...}}``)."""
+    import yaml
+    with open(path) as f:
+        doc = yaml.safe_load(f)
+    names: set[str] = set()
+
+    def flat(d: Mapping[Any, Any], prefix: str) -> None:
+        for k, v in d.items():
+            if isinstance(v, dict):
+                flat(v, f'{prefix}{k}.')
+            else:
+                names.add(f'{prefix}{k}')
+
+    def walk(d: Mapping[Any, Any], node: str) -> None:
+        for k, v in d.items():
+            if not isinstance(v, dict):
+                continue
+            if k == 'ros__parameters':
+                if _node_matches(node, fqn):
+                    flat(v, '')
+            else:
+                walk(v, f'{node}/{k}')
+    if isinstance(doc, dict):
+        walk(doc, '')
+    return names
+
+
+def override_names(fqn: str, argv: Sequence[str]) -> set[str]:
+    """The names of the parameters the ROS arguments in ``argv`` (``--ros-args ... [--]``:
+    ``--params-file``, ``-p [node:]name:=value``) give the node ``fqn``, as rcl matches
+    node names (the node's own, ``/**``, ``*`` wildcards)."""
+    names: set[str] = set()
+    inside, it = False, iter(list(argv)[1:])
+    for arg in it:
+        if arg == '--ros-args':
+            inside = True
+        elif not inside:
+            continue
+        elif arg == '--':
+            inside = False
+        elif arg in ('-p', '--param'):
+            rule = next(it, '').partition(':=')[0]
+            node, _, name = rule.rpartition(':')
+            if not node or _node_matches(node, fqn):
+                names.add(name)
+        elif arg == '--params-file':
+            names |= _file_names(next(it, ''), fqn)
+        elif arg in _ONE_VALUE:
+            next(it, None)
+    return names
+
+
+def warn_unknown_overrides(node, argv: Sequence[str] | None = None) -> list[str]:
+    """Log (and return) the overrides the process's command line (``argv``, default
+    ``sys.argv``: parameter files and ``-p``) gives the node but the node did not declare: a
+    misspelt name would otherwise be ignored silently. Call after declaring."""
+    import sys
+    try:
+        given = override_names(node.get_fully_qualified_name(),
+                               sys.argv if argv is None else argv)
+    except Exception as exc:  # noqa: BLE001 - rcl has read the same files: not expected
+        node.get_logger().warning(f'unknown parameters not checked: {exc}')
         return []
-    unknown = sorted(n for n in overrides if not node.has_parameter(n)
+    unknown = sorted(n for n in given if not node.has_parameter(n)
                      and n not in _SYSTEM_PARAMS and not n.startswith('qos_overrides.'))
     if unknown:
         node.get_logger().warning(f'ignoring unknown parameter(s) {unknown}')
