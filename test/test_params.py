@@ -614,7 +614,7 @@ def test_override_names_are_the_ones_rcl_gives_the_node(tmp_path: Path, remap: l
 def test_unknown_overrides_are_named_and_integers_taken_for_doubles(tmp_path: Path) -> None:
     """A misspelt name in the node's section of a file or in a ``-p`` is warned about (not
     the names of other nodes, nor rclpy's own); an integer list for a double array is
-    taken as doubles and the parameter stays typed double."""
+    taken as doubles (a read-only one too) and the parameter stays typed double."""
     import rclpy
     from rclpy.parameter import Parameter
     from rclpy.signals import SignalHandlerOptions
@@ -623,7 +623,8 @@ def test_unknown_overrides_are_named_and_integers_taken_for_doubles(tmp_path: Pa
     path = tmp_path / 'p.yaml'
     path.write_text(yaml.safe_dump({
         'controller': {'ros__parameters': {'kp': [100, 90, 80], 'kpp': [1.0, 1.0, 1.0],
-                                           'machine': {'a2': 5.0, 'a22': 1.0}}},
+                                           'machine': {'a2': 5.0, 'a22': 1.0},
+                                           'loop': {'period': 1}}},
         'plant': {'ros__parameters': {'kpp': 1}}}))
     argv = ['prog', '--ros-args', '--params-file', str(path), '-p', 'use_sim_time:=false',
             '-p', 'controller:lambdaa:=[1.0, 1.0, 1.0]', '-p', 'plant:zz:=1']
@@ -637,6 +638,9 @@ def test_unknown_overrides_are_named_and_integers_taken_for_doubles(tmp_path: Pa
             kp = node.get_parameter('kp')
             assert kp.type_ == Parameter.Type.DOUBLE_ARRAY and list(kp.value) == [100, 90, 80]
             assert node.describe_parameter('kp').dynamic_typing is False
+            period = node.get_parameter('loop.period')
+            assert period.type_ == Parameter.Type.DOUBLE and period.value == 1.0
+            assert node.describe_parameter('loop.period').read_only
             assert node.get_parameter('machine.a2').value == 5.0
             res = node.set_parameters([Parameter('kp', value='high')])[0]
             assert not res.successful                       # still typed: a string refused

@@ -124,14 +124,9 @@ class RosParams:
                           for key in NODE_SECTIONS[role]})
 
     def declare(self) -> dict[str, _Params]:
-        """Declare every field, read the values and validate them; raises ParameterError.
-
-        A double field is declared dynamically typed first, so that an integer override
-        (``kp: [100, 100, 100]`` in a file, ``-p kp:=[100,100,100]``) is taken; its typed
-        descriptor is then set with the value converted to double (``Node.set_descriptor``:
-        an override of any other type, or out of range, is refused there)."""
+        """Declare every field, read the values and validate them; raises ParameterError."""
         PT = _ros_types()
-        decls, typed = [], {}
+        decls = []
         for key, (prefix, klass) in self.sections.items():
             defaults = klass().to_dict()           # the dataclass defaults, validated
             for f in dataclasses.fields(klass):
@@ -140,15 +135,9 @@ class RosParams:
                 desc = descriptor(name, f.default, f.metadata)
                 if desc.type in (PT.PARAMETER_DOUBLE, PT.PARAMETER_DOUBLE_ARRAY):
                     self._double.add(name)
-                    typed[name] = desc
-                    desc = descriptor(name, f.default, f.metadata)
-                    desc.dynamic_typing, desc.read_only = True, False
                 decls.append((name, defaults[f.name], desc))
         try:
-            self.node.declare_parameters('', decls)
-            for name, desc in typed.items():
-                value = _as_double(self.node.get_parameter(name)).get_parameter_value()
-                self.node.set_descriptor(name, desc, alternative_value=value)
+            self._declare_all(decls)
         except Exception as exc:   # InvalidParameterTypeException, InvalidParameterValueException
             raise ParameterError(f'{self.node.get_name()}: {exc}') from None
         values = {}
@@ -158,6 +147,30 @@ class RosParams:
             values[key] = klass.from_dict(d)
         self.values = values
         return values
+
+    def _declare_all(self, decls: list) -> None:
+        """``declare_parameters`` in order; a double parameter whose override has another
+        type (an integer one, ``kp: [100, 100, 100]``) stops it there (rclpy keeps the ones
+        declared before): that one is declared dynamically typed, its typed descriptor set
+        with the value converted to double (``Node.set_descriptor``; any other type, or out
+        of range, is refused there), and the rest declared on."""
+        from rcl_interfaces.msg import ParameterDescriptor
+        from rclpy.exceptions import InvalidParameterTypeException
+        node = self.node
+        while decls:
+            try:
+                node.declare_parameters('', decls)
+                return
+            except InvalidParameterTypeException:
+                name, default, desc = next(d for d in decls if not node.has_parameter(d[0]))
+                if name not in self._double:
+                    raise
+            dynamic = ParameterDescriptor(name=name, description=desc.description,
+                                          dynamic_typing=True)
+            node.declare_parameter(name, default, dynamic)
+            value = _as_double(node.get_parameter(name)).get_parameter_value()
+            node.set_descriptor(name, desc, alternative_value=value)
+            decls = [d for d in decls if not node.has_parameter(d[0])]
 
     def enable_updates(self, apply: Callable[[dict[str, _Params]], None]) -> None:
         """Accept runtime changes: ``apply(new_sections)`` swaps the node's core objects.
