@@ -17,7 +17,7 @@ _HERE = Path(__file__).resolve().parent
 AUTO_MIN_STATES = 20_000
 
 #: the sources the machine code is compiled from
-SOURCES = (_HERE.parent / 'core' / 'kernel.py', _HERE / 'compiled.py')
+SOURCES = (*sorted((_HERE.parent / 'core').glob('kernel*.py')), _HERE / 'compiled.py')
 
 
 def cache_dir() -> Path:
