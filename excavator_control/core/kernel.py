@@ -14,9 +14,11 @@ over floats, tuples and 1-D arrays that three evaluators run unchanged:
   run whole closed loops both ways and compare every bit.
 
 Parameters travel as flat packs (tuples of floats in CPython, rows of float64 arrays in
-numba), built once per configuration by :func:`machine_pack`, :func:`soil_pack` and
-:func:`law_pack`; the ``M_*``, ``S_*``, ``P_*`` constants name their slots. No rclpy,
-no clock: time is an argument.
+numba), built once per configuration by :func:`machine_pack`, :func:`soil_pack`,
+:func:`law_pack` and :func:`actuator_pack`; :mod:`kernel_slots` names their slots. The tip
+kinematics and soil (:mod:`kernel_soil`), the estimator (:mod:`kernel_estimator`) and the
+actuator (:mod:`kernel_actuator`) are sibling modules re-exported here: one namespace, which
+:func:`rebind` clones. No rclpy, no clock: time is an argument.
 
 Notation (paper Eq. 1, Section 4): θ = (θ2, θ3, θ4) relative joint angles, z up;
 ``D(θ) θ̈ + C(θ, θ̇) θ̇ + G(θ) + B(θ̇) = τ − τ_L``.
@@ -27,17 +29,29 @@ import math
 import types
 from math import copysign, cos, sin, sqrt, tanh
 
+from .kernel_slots import (  # noqa: F401 - re-exported: one namespace, kernel.X
+    A_DEAD, A_DTAU, A_LAG, A_LEN, A_ND, A_ON, A_TLIM, E_A0, E_CNT, E_D, E_HQ1, E_HQ2, E_HQ3,
+    E_HV1, E_HV2, E_LEN, E_TH, E_V, E_VQ, E_VV, H_EFF, H_INT, H_KS, H_LEN, H_Q, H_QD, H_S,
+    H_SW, H_TAU, H_TM, M_A1, M_A2, M_A23, M_A24, M_A2R3, M_A3, M_A34, M_A4, M_AL2, M_AL3,
+    M_AL4, M_B2, M_B3, M_B4, M_D11C, M_D12C_D33, M_D22C, M_D33, M_G, M_GBO_R2, M_GBU_A2,
+    M_GBU_A3, M_GBU_R4, M_GST_A2, M_GST_R3, M_LEN, M_MBO, M_MBU, M_MST, M_R2, M_R3, M_R4,
+    NS_PER_S, P_ASMC, P_ATB, P_BUDGET, P_CW, P_DEAD, P_EGAIN, P_EST, P_EWIN, P_GAMMA, P_HALF,
+    P_ILIM, P_KB, P_KC, P_KD, P_KF, P_KFDT, P_KG, P_KI, P_KP, P_KS0, P_KSI, P_KSMAX, P_KSOIL,
+    P_LAM, P_LEAK, P_LEN, P_MARGIN, P_NA, P_NB, P_NTIME, P_TLIM, P_VQ0, P_VV0, R_DIVERGED,
+    R_DIV_AT, R_E_MAX, R_E_SQ, R_KS, R_LEN, R_PEAK, R_TIP_MAX, R_TIP_MAX_LATE, R_TIP_SQ_LATE,
+    R_TV, SOIL_FORMS, SOIL_JACOBIAN, SOIL_NONE, SOIL_PAPER, S_A2, S_A3, S_A4, S_C0, S_CD,
+    S_CTB, S_DG, S_FORM, S_FXN, S_FXT, S_FZN, S_FZT, S_NC, S_SCALE, S_SD, S_STB, S_T0, S_T1)
+from .kernel_soil import (  # noqa: F401 - re-exported: one namespace, kernel.X
+    NO_SOIL, jacobian_soil, paper_soil, soil_force, soil_pack, soil_polynomial, soil_torque,
+    soil_torque_of_force, tip, tip_force, tip_jacobian)
+from .kernel_estimator import (  # noqa: F401 - re-exported: one namespace, kernel.X
+    _DESIGNS, _kf_joint, design_period, estimator_init, estimator_pack, estimator_restart,
+    kalman_design)
+from .kernel_actuator import (  # noqa: F401 - re-exported: one namespace, kernel.X
+    IDEAL, actuator_fill, actuator_joint, actuator_pack, actuator_step)
+
+
 # -- machine pack -------------------------------------------------------------------------------
-M_D33, M_D22C, M_D11C, M_D12C_D33 = 0, 1, 2, 3
-M_A34, M_A24, M_A23, M_A2R3 = 4, 5, 6, 7            # mbu a3 r4, mbu a2 r4, mbu a2 a3, mst a2 r3
-M_GBU_A2, M_GST_A2, M_GBU_A3, M_GBU_R4, M_GST_R3, M_GBO_R2 = 8, 9, 10, 11, 12, 13
-M_AL2, M_AL3, M_AL4 = 14, 15, 16
-M_B2, M_B3, M_B4 = 17, 18, 19
-M_A1, M_A2, M_A3, M_A4, M_R2, M_R3, M_R4 = 20, 21, 22, 23, 24, 25, 26
-M_G, M_MBO, M_MST, M_MBU = 27, 28, 29, 30
-M_LEN = 31
-
-
 def machine_pack(p) -> tuple:
     """The constants of D, C, G, B for machine parameters ``p`` (any object with the fields
     of :class:`~excavator_control.core.params.MachineParams`)."""
@@ -172,117 +186,7 @@ def energy(m, q2, q3, q4, v2, v3, v4):
     return kin, pot
 
 
-# -- kinematics of the tip ------------------------------------------------------------------------
-def tip(a1, a2, a3, a4, q2, q3, q4):
-    """Bucket tip K = (x1, z1): O2 = (a1, 0), then the boom, stick and bucket."""
-    q23 = q2 + q3
-    phi = q23 + q4
-    return (a1 + a2 * cos(q2) + a3 * cos(q23) + a4 * cos(phi),
-            a2 * sin(q2) + a3 * sin(q23) + a4 * sin(phi))
-
-
-def tip_jacobian(a2, a3, a4, q2, q3, q4):
-    """∂(x1, z1)/∂(θ2, θ3, θ4) of the tip: ``(jx2, jx3, jx4, jz2, jz3, jz4)``."""
-    q23 = q2 + q3
-    q234 = q23 + q4
-    j4x, j4z = -a4 * sin(q234), a4 * cos(q234)
-    j3x, j3z = j4x - a3 * sin(q23), j4z + a3 * cos(q23)
-    j2x, j2z = j3x - a2 * sin(q2), j3z + a2 * cos(q2)
-    return j2x, j3x, j4x, j2z, j3z, j4z
-
-
-# -- soil load ------------------------------------------------------------------------------------
-SOIL_NONE, SOIL_PAPER, SOIL_JACOBIAN = 0.0, 1.0, 2.0
-SOIL_FORMS = {'none': SOIL_NONE, 'paper': SOIL_PAPER, 'jacobian': SOIL_JACOBIAN}
-S_FORM, S_SCALE, S_T0, S_T1, S_CD, S_SD = 0, 1, 2, 3, 4, 5
-S_FXT, S_FZT, S_FXN, S_FZN, S_DG, S_STB, S_CTB = 6, 7, 8, 9, 10, 11, 12
-S_A2, S_A3, S_A4, S_NC, S_C0 = 13, 14, 15, 16, 17
-
-
-def soil_pack(machine, soil, task, scale: float = 1.0, form: str | None = None) -> tuple:
-    """F(t) and the geometry of τ_L for a soil description (``form`` overrides its form):
-    Ft = F cos δ against the tip motion along the task line, Fn = F sin δ along the
-    surface normal, out of the soil; F in N (the coefficients are in kN) times ``scale``."""
-    dx, dz = task.end_x - task.start_x, task.end_z - task.start_z
-    n = math.hypot(dx, dz)
-    psi = math.atan(task.slope)
-    coeffs = tuple(1000.0 * c for c in soil.coeffs_kn)
-    return (SOIL_FORMS[soil.form if form is None else form], float(scale),
-            float(soil.start_time), float(soil.start_time + soil.duration),
-            math.cos(soil.delta), math.sin(soil.delta),
-            -(dx / n), -(dz / n), -math.sin(psi), math.cos(psi),
-            float(task.theta_dg), math.sin(task.theta_b), math.cos(task.theta_b),
-            float(machine.a2), float(machine.a3), float(machine.a4),
-            float(len(coeffs))) + coeffs
-
-
-#: a soil pack of the form 'none' (no soil load)
-NO_SOIL = (SOIL_NONE,) + (0.0,) * (S_C0 - 1)
-
-
-def soil_polynomial(sp, tau):
-    """The polynomial of F at ``tau`` = t − start (N, without the scale)."""
-    acc = 0.0
-    for i in range(int(sp[S_NC])):
-        acc = acc * tau + sp[S_C0 + i]
-    return acc
-
-
-def soil_force(sp, t):
-    """F(t) in N (times the pack's scale); zero outside the dig."""
-    if t < sp[S_T0] or t > sp[S_T1]:
-        return 0.0
-    return sp[S_SCALE] * soil_polynomial(sp, t - sp[S_T0])
-
-
-def tip_force(sp, ft, fn):
-    """The soil force on the bucket tip in (x1, z1) from its components Ft, Fn."""
-    return ft * sp[S_FXT] + fn * sp[S_FXN], ft * sp[S_FZT] + fn * sp[S_FZN]
-
-
-def paper_soil(a2, a3, a4, dg, stb, ctb, q2, q3, ft, fn):
-    """τ_L of Eq. (1) as printed: each joint sees the force with its own link's lever arm,
-    at angles θ2 − θdg, θ23 − θdg and θb (sin θb, cos θb given)."""
-    a = q2 - dg
-    b = q2 + q3 - dg
-    return (a2 * (ft * sin(a) + fn * cos(a)),
-            a3 * (ft * sin(b) + fn * cos(b)),
-            -a4 * (ft * stb + fn * ctb))
-
-
-def jacobian_soil(a2, a3, a4, q2, q3, q4, fx, fz):
-    """τ_L = −Jᵀ f for a force f = (fx, fz) on the tip."""
-    jx2, jx3, jx4, jz2, jz3, jz4 = tip_jacobian(a2, a3, a4, q2, q3, q4)
-    return -(jx2 * fx + jz2 * fz), -(jx3 * fx + jz3 * fz), -(jx4 * fx + jz4 * fz)
-
-
-def soil_torque_of_force(sp, q2, q3, q4, ft, fn):
-    """τ_L of force components Ft, Fn in the pack's form (paper or jacobian)."""
-    if sp[S_FORM] == SOIL_PAPER:
-        return paper_soil(sp[S_A2], sp[S_A3], sp[S_A4], sp[S_DG], sp[S_STB], sp[S_CTB],
-                          q2, q3, ft, fn)
-    fx, fz = tip_force(sp, ft, fn)
-    return jacobian_soil(sp[S_A2], sp[S_A3], sp[S_A4], q2, q3, q4, fx, fz)
-
-
-def soil_torque(sp, q2, q3, q4, t):
-    """τ_L(θ, t) in the pack's form; zero for 'none' and outside the dig."""
-    if sp[S_FORM] == SOIL_NONE or t < sp[S_T0] or t > sp[S_T1]:
-        return 0.0, 0.0, 0.0
-    f = sp[S_SCALE] * soil_polynomial(sp, t - sp[S_T0])
-    return soil_torque_of_force(sp, q2, q3, q4, f * sp[S_CD], f * sp[S_SD])
-
-
 # -- the laws: SMC, ASMC and its options ----------------------------------------------------------
-P_ASMC, P_LAM, P_KP, P_KI, P_GAMMA, P_EGAIN, P_EWIN = 0, 1, 4, 7, 10, 13, 16
-P_KS0, P_HALF, P_MARGIN, P_LEAK, P_DEAD, P_KSMAX, P_ILIM, P_TLIM = 17, 20, 21, 22, 23, 26, 29, 32
-P_KD, P_KC, P_KG, P_KB, P_KSOIL, P_KSI = 35, 36, 37, 38, 39, 40
-P_EST, P_BUDGET, P_CW, P_ATB, P_NTIME, P_VQ0, P_VV0 = 43, 44, 47, 48, 49, 50, 51
-#: the estimator's design for one period (:func:`kalman_design`): per joint j the gain
-#: K (3×2, row-major) at ``P_KF + 6 j`` and the noise transfer (a, b) at ``P_NA + j``,
-#: ``P_NB + j``; ``P_KFDT``: the period it was designed for (0: none)
-P_KF, P_NA, P_NB, P_KFDT = 52, 70, 73, 76
-P_LEN = 77
 
 
 def law_pack(c, period: float | None = None) -> tuple:
@@ -302,144 +206,6 @@ def law_pack(c, period: float | None = None) -> tuple:
     if c.estimator != 'kalman' or not period:
         return head + (0.0,) * (P_LEN - P_KF)
     return head + estimator_pack(c, period)
-
-
-_DESIGNS: dict = {}
-
-
-def design_period(dt: float) -> float:
-    """The period a filter is designed for when the law sees a step of ``dt``: ``dt`` to
-    two significant digits (a realtime loop's jitter reuses one design; the lockstep,
-    offline and batch periods are the period itself, e.g. 0.001, 0.0025)."""
-    return float(f'{dt:.2g}')
-
-
-def estimator_pack(c, dt: float) -> tuple:
-    """The ``P_KF`` .. ``P_KFDT`` slots for a step of ``dt`` (cached per design period)."""
-    h = design_period(dt)
-    key = (h, tuple(c.kf_q), c.sensor_noise_q, c.sensor_noise_qd, tuple(c.lambda_))
-    hit = _DESIGNS.get(key)
-    if hit is None:
-        gains, na, nb = [], [], []
-        for j in range(3):
-            k, a, b = kalman_design(h, c.kf_q[j], c.sensor_noise_q, c.sensor_noise_qd,
-                                    c.lambda_[j])
-            gains += k
-            na.append(a)
-            nb.append(b)
-        hit = tuple(float(x) for x in (*gains, *na, *nb, h))
-        if len(_DESIGNS) > 256:
-            _DESIGNS.clear()
-        _DESIGNS[key] = hit
-    return hit
-
-
-def kalman_design(dt: float, q: float, sq: float, sv: float, lam: float) -> tuple:
-    """Steady-state Kalman filter of one joint for period ``dt`` (design, not per step).
-
-    State x = (θ, v, d), d a random walk of spectral density ``q``: F = [[1, dt, dt²/2],
-    [0, 1, dt], [0, 0, 1]], Q = q [[dt⁵/20, dt⁴/8, dt³/6], [dt⁴/8, dt³/3, dt²/2],
-    [dt³/6, dt²/2, dt]]; measurements θ and θ̇, H = [I₂ 0], R = diag(sq², sv²). The a
-    priori covariance P solves the filter's discrete Riccati equation (structure-preserving
-    doubling), K = P Hᵀ (H P Hᵀ + R)⁻¹. Noise transfer: with A = (I − K H) F and
-    c = (Λ, 1, 0), the variance of the noise of ŝ = v̂ + Λ θ̂ is a σθ² + b σθ̇², a = cᵀ Pθ c,
-    b = cᵀ Pθ̇ c, Pθ, Pθ̇ the solutions of P = A P Aᵀ + K diag(1, 0) Kᵀ and
-    P = A P Aᵀ + K diag(0, 1) Kᵀ (doubling). Returns (K row-major as 6 floats, a, b)."""
-    import numpy as np
-    F = np.array([[1.0, dt, 0.5 * dt * dt], [0.0, 1.0, dt], [0.0, 0.0, 1.0]])
-    Q = q * np.array([[dt ** 5 / 20, dt ** 4 / 8, dt ** 3 / 6],
-                      [dt ** 4 / 8, dt ** 3 / 3, dt ** 2 / 2],
-                      [dt ** 3 / 6, dt ** 2 / 2, dt]])
-    H = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
-    R = np.diag([sq * sq, sv * sv])
-    eye = np.eye(3)
-    # SDA for X = F X Fᵀ − F X Hᵀ (R + H X Hᵀ)⁻¹ H X Fᵀ + Q (the control DARE of (Fᵀ, Hᵀ))
-    Ak, Gk, Xk = F.T.copy(), H.T @ np.linalg.solve(R, H), Q.copy()
-    for _ in range(200):
-        W = eye + Gk @ Xk
-        WA = np.linalg.solve(W, Ak)
-        Xn = Xk + Ak.T @ Xk @ WA
-        Gk = Gk + Ak @ np.linalg.solve(W, Gk) @ Ak.T
-        Ak = Ak @ WA
-        Xn = 0.5 * (Xn + Xn.T)
-        done = np.allclose(Xn, Xk, rtol=1e-14, atol=0.0)
-        Xk = Xn
-        if done:
-            break
-    P = Xk
-    K = P @ H.T @ np.linalg.inv(H @ P @ H.T + R)
-    A = (eye - K @ H) @ F
-    c = np.array([lam, 1.0, 0.0])
-    out = []
-    for r in (np.diag([1.0, 0.0]), np.diag([0.0, 1.0])):
-        S = K @ r @ K.T
-        Ap = A.copy()
-        for _ in range(200):          # S = Σ Aᵏ M Aᵏᵀ by doubling
-            Sn = S + Ap @ S @ Ap.T
-            Ap = Ap @ Ap
-            done = np.allclose(Sn, S, rtol=1e-15, atol=0.0)
-            S = Sn
-            if done:
-                break
-        out.append(float(c @ S @ c))
-    return tuple(float(x) for x in K.ravel()), out[0], out[1]
-
-
-# -- the estimator: state and one step ------------------------------------------------------------
-#: slots of the estimator's state (:func:`estimator_init`): θ̂, v̂, d̂, the nominal
-#: acceleration a0 of the last torque, θm of the last 3 steps, θ̇m of the last 2, the
-#: sensor-noise variance estimates V̂θ, V̂θ̇ and the samples seen since (re)start (≤ 3)
-E_TH, E_V, E_D, E_A0, E_HQ1, E_HQ2, E_HQ3, E_HV1, E_HV2, E_VQ, E_VV, E_CNT = (
-    0, 3, 6, 9, 12, 15, 18, 21, 24, 27, 30, 33)
-E_LEN = 34
-
-
-def estimator_init(p):
-    """The estimator's state at reset: all zero, V̂ the design variances, no samples."""
-    vq, vv = p[P_VQ0], p[P_VV0]
-    z = 0.0
-    # (two displays of at most 30 items: CPython builds longer ones through a list, which
-    # numba does not compile)
-    return ((z, z, z, z, z, z, z, z, z, z, z, z, z, z, z, z, z)
-            + (z, z, z, z, z, z, z, z, z, z, vq, vq, vq, vv, vv, vv, z))
-
-
-def estimator_restart(x):
-    """The state after a restart (resync, HOLD): d̂ and V̂ kept, the next measurement
-    becomes θ̂, θ̂̇ (no sample history)."""
-    z = 0.0
-    return ((x[0], x[1], x[2], x[3], x[4], x[5], x[6], x[7], x[8], z, z, z, z, z, z, z, z)
-            + (z, z, z, z, z, z, z, z, z, z, x[27], x[28], x[29], x[30], x[31], x[32], z))
-
-
-def _kf_joint(p, j, x, dt, al, qj, qdj):
-    """One joint of the estimator at one step: (θ̂, v̂, d̂, V̂θ, V̂θ̇)::
-
-        V̂θ += α (Δ³θm² / 20 − V̂θ),  V̂θ̇ += α (Δ²θ̇m² / 6 − V̂θ̇)   (α = min(1, dt / T_σ))
-        predict  a = a0 + d̂,  θ̂ += dt v̂ + dt² a / 2,  v̂ += dt a
-        correct  (θ̂, v̂, d̂) += K (θm − θ̂, θ̇m − v̂)
-
-    (white noise: E(Δ³n)² = 20σ², E(Δ²n)² = 6σ²; at the first sample θ̂ = θm, v̂ = θ̇m)."""
-    cnt = x[E_CNT]
-    vq = x[E_VQ + j]
-    vv = x[E_VV + j]
-    if al > 0.0 and cnt >= 3.0:
-        d3 = qj - 3.0 * x[E_HQ1 + j] + 3.0 * x[E_HQ2 + j] - x[E_HQ3 + j]
-        vq = vq + al * (d3 * d3 / 20.0 - vq)
-    if al > 0.0 and cnt >= 2.0:
-        d2 = qdj - 2.0 * x[E_HV1 + j] + x[E_HV2 + j]
-        vv = vv + al * (d2 * d2 / 6.0 - vv)
-    d = x[E_D + j]
-    if cnt == 0.0:
-        return qj, qdj, d, vq, vv
-    acc = x[E_A0 + j] + d
-    th = x[E_TH + j] + dt * x[E_V + j] + 0.5 * dt * dt * acc
-    v = x[E_V + j] + dt * acc
-    r0 = qj - th
-    r1 = qdj - v
-    g = P_KF + 6 * j
-    return (th + p[g] * r0 + p[g + 1] * r1, v + p[g + 2] * r0 + p[g + 3] * r1,
-            d + p[g + 4] * r0 + p[g + 5] * r1, vq, vv)
 
 
 def sign(x):
@@ -624,6 +390,16 @@ def plant_period(params, t, period, substeps, x, u):
     return x
 
 
+def actuator_hold(m, sp, x, t, lim2, lim3, lim4):
+    """The torque that holds the arm at rest at pose x and time t, G + τ_L of the model
+    (within the limits): what acts before the first command has crossed the actuator's
+    delay (a hydraulic machine's valves hold the pose until commanded)."""
+    g = terms(m, x[0], x[1], x[2])
+    l2, l3, l4 = soil_torque(sp, x[0], x[1], x[2], t)
+    return (min(lim2, max(-lim2, g[9] + l2)), min(lim3, max(-lim3, g[10] + l3)),
+            min(lim4, max(-lim4, g[11] + l4)))
+
+
 def finite6(x):
     """All six values finite."""
     return (math.isfinite(x[0]) and math.isfinite(x[1]) and math.isfinite(x[2])
@@ -631,23 +407,16 @@ def finite6(x):
 
 
 # -- a whole run (the batch's scenario; the same order as excavator offline) --------------------
-NS_PER_S = 1_000_000_000
-#: slots of a run's metrics (:func:`run_closed_loop`'s ``out``)
-R_DIVERGED, R_DIV_AT, R_TIP_MAX, R_TIP_MAX_LATE, R_TIP_SQ_LATE = 0, 1, 2, 3, 4
-R_E_SQ, R_E_MAX, R_TV, R_PEAK, R_KS = 5, 8, 11, 14, 17
-R_LEN = 20
-#: slots of a recorded state (:func:`run_closed_loop`'s ``rec``, one row per state)
-H_Q, H_QD, H_TAU, H_S, H_KS, H_INT, H_SW, H_TM, H_EFF = 0, 3, 6, 9, 12, 15, 18, 21, 24
-H_LEN = 27
 
 
-def run_closed_loop(p, mn, sn, mp, spp, x0, ref, noise, noisy, h_ns, substeps, max_rate, a1, a2,
-                    a3, a4, k_rms, k_max, out, rec):
+def run_closed_loop(p, mn, sn, mp, spp, ap, x0, ref, noise, noisy, h_ns, substeps, max_rate,
+                    a1, a2, a3, a4, k_rms, k_max, abuf, out, rec):
     """One closed-loop run, state k = 0 .. n−1 answered (n = len(ref)) and the plant stepped
     n − 1 times, in the order of ``excavator offline``.
 
     ``p`` law pack, ``mn``/``sn`` the controller's machine and soil packs, ``mp``/``spp`` the
-    plant's, ``x0`` the initial (θ, θ̇), ``ref`` (n, 11) per state θd, θ̇d, θ̈d and the
+    plant's, ``ap`` its actuator's (:func:`actuator_pack`; ``abuf`` its queue, >= 3 nd
+    floats), ``x0`` the initial (θ, θ̇), ``ref`` (n, 11) per state θd, θ̇d, θ̈d and the
     reference tip (x, z), ``noise`` (n, 6) added to the measured θ, θ̇ where ``noisy``
     (else unused, e.g. an empty (0, 6) array). Metrics of the true state into ``out``
     (:data:`R_LEN`): the accumulators
@@ -655,7 +424,8 @@ def run_closed_loop(p, mn, sn, mp, spp, x0, ref, noise, noisy, h_ns, substeps, m
     of the joint errors (Σ² for k >= ``k_rms``, max), Σ|Δτ|, max |τ|, the final Ks;
     ``R_DIVERGED`` = 1 where the plant stopped (non-finite torque or state, a joint rate
     above ``max_rate``) after the state at ``R_DIV_AT`` s. ``rec`` (n, :data:`H_LEN`) or
-    an empty array: every state, measured θ and θ̇, τ, s, Ks, ∫s, switching, τm, effort.
+    an empty array: every state, measured θ and θ̇, τ, s, Ks, ∫s, switching, τm, effort (the
+    torque acting over the period that ended).
     Returns the number of states answered. Sequences and arrays alike (``len``, ``[k]``):
     the interpreted run may pass lists of floats.
     """
@@ -670,6 +440,10 @@ def run_closed_loop(p, mn, sn, mp, spp, x0, ref, noise, noisy, h_ns, substeps, m
     est = (0.0, 0.0, 0.0)
     xk = estimator_init(p)
     prev = (0.0, 0.0, 0.0)
+    eff = prev
+    if ap[A_ON] != 0.0:
+        eff = actuator_hold(mp, spp, x, 0.0, ap[A_TLIM], ap[A_TLIM + 1], ap[A_TLIM + 2])
+        actuator_fill(ap, abuf, eff[0], eff[1], eff[2])
     for i in range(R_LEN):
         out[i] = 0.0
     for k in range(n):
@@ -717,13 +491,14 @@ def run_closed_loop(p, mn, sn, mp, spp, x0, ref, noise, noisy, h_ns, substeps, m
                 rec[k, H_INT + j] = integral[j]
                 rec[k, H_SW + j] = sw[j]
                 rec[k, H_TM + j] = tau_m[j]
-                rec[k, H_EFF + j] = prev[j]
+                rec[k, H_EFF + j] = eff[j]
         prev = tau
         if k == n - 1:
             return n
         ok = math.isfinite(tau[0]) and math.isfinite(tau[1]) and math.isfinite(tau[2])
         if ok:
-            x = plant_period(params, t, period, substeps, x, tau)
+            eff = actuator_step(ap, abuf, k, tau, eff)
+            x = plant_period(params, t, period, substeps, x, eff)
             ok = finite6(x) and max(abs(x[3]), abs(x[4]), abs(x[5])) <= max_rate
         if not ok:
             out[R_DIVERGED] = 1.0
@@ -739,7 +514,8 @@ COMPILED = ('terms', 'coriolis_times', 'coriolis_matrix', 'solve_sym3', 'effecti
             'tip_force', 'paper_soil', 'jacobian_soil', 'soil_torque_of_force', 'soil_torque',
             'sign', 'estimator_init', 'estimator_restart', '_kf_joint', '_joint', '_layer',
             '_noise_of_s', 'law_step', 'dynamics', 'rk4_step', 'plant_period',
-            'finite6', 'run_closed_loop')
+            'actuator_fill', 'actuator_joint', 'actuator_step', 'actuator_hold', 'finite6',
+            'run_closed_loop')
 #: the branch-free functions :func:`vectorised` evaluates on arrays
 VECTORISED = ('terms', 'coriolis_times', 'coriolis_matrix', 'inverse_of', 'tip',
               'tip_jacobian', 'soil_polynomial', 'tip_force', 'paper_soil', 'jacobian_soil',
