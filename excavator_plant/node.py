@@ -462,7 +462,7 @@ class PlantNode(LoopNode):
         vals = {**self.params.values, **new}
         core = build_plant(vals['machine'], vals['soil'], vals['planner'], vals['plant'])
         old = self.core
-        core.x, core.t_ns, core.applied = old.x, old.t_ns, old.applied
+        core.resume(old)
         self.core = core
         if 'plant' in new:
             self._noise = measurement_noise(vals['plant'], self.n + 1)

@@ -59,14 +59,21 @@ def rk4_step(f, t: float, x: Sequence[float], u: Sequence[float], h: float,
 
 
 class PlantCore:
-    """State and ZOH integration of the simulated excavator."""
+    """State and ZOH integration of the simulated excavator behind its actuator.
+
+    ``actuator``: (delay, lag, rate limits, torque limits, dead bands) of
+    :func:`excavator_control.core.kernel.actuator_pack` (None: the ideal torque source);
+    ``applied`` is the torque acting (over the step that ended; at reset the torque that holds
+    the arm, :func:`kernel.actuator_hold`, or zero for the ideal source)."""
 
     def __init__(self, model: PlantModel, initial_position: Sequence[float],
                  initial_velocity: Sequence[float], substeps: int = 1,
-                 max_rate: float = math.inf, t0_ns: int = 0) -> None:
+                 max_rate: float = math.inf, t0_ns: int = 0, actuator: tuple | None = None
+                 ) -> None:
         self.model = model
         self.substeps = substeps
         self.max_rate = max_rate
+        self.actuator = actuator
         self._x0 = tuple(initial_position) + tuple(initial_velocity)
         self._t0 = t0_ns
         self.reset()
@@ -75,6 +82,31 @@ class PlantCore:
         self.x: tuple[float, ...] = self._x0
         self.t_ns: int = self._t0
         self.applied: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        self._ap, self._ap_ns, self._queue, self._k = K.IDEAL, None, [], 0
+        act = self.actuator
+        if act is not None and (act[0] != 0.0 or act[1] != 0.0):
+            m, sp = self.model.packs
+            self.applied = K.actuator_hold(m, sp, self.x, ns_seconds(self.t_ns), *act[3])
+
+    def resume(self, old: 'PlantCore') -> None:
+        """Go on from ``old``'s state: its time, pose, acting torque and, if the actuator is
+        the same, the commands in its queue (else a new queue full of the acting torque)."""
+        self.x, self.t_ns, self.applied = old.x, old.t_ns, old.applied
+        if self.actuator == old.actuator:
+            self._ap, self._ap_ns, self._queue, self._k = (old._ap, old._ap_ns, old._queue,
+                                                           old._k)
+
+    def _actuator(self, period_ns: int) -> tuple:
+        """The actuator's pack for steps of ``period_ns``; a new one (its queue full of the
+        acting torque) when the step changes."""
+        if period_ns != self._ap_ns:
+            self._ap_ns = period_ns
+            self._ap = K.IDEAL if self.actuator is None else K.actuator_pack(
+                *self.actuator, period_ns / K.NS_PER_S)
+            self._queue = [0.0] * (3 * int(self._ap[K.A_ND]))
+            K.actuator_fill(self._ap, self._queue, *self.applied)
+            self._k = 0
+        return self._ap
 
     @property
     def position(self) -> tuple[float, float, float]:
@@ -89,6 +121,7 @@ class PlantCore:
         if len(tau) != 3 or not all(math.isfinite(v) for v in tau):
             raise ValueError(f'torque must be 3 finite values, got {list(tau)}')
         u = (float(tau[0]), float(tau[1]), float(tau[2]))
+        u = K.actuator_step(self._actuator(period_ns), self._queue, self._k, u, self.applied)
         try:
             x = K.plant_period(self.model.packs, ns_seconds(self.t_ns), ns_seconds(period_ns),
                                self.substeps, self.x, u)
@@ -105,6 +138,7 @@ class PlantCore:
         self.x = x
         self.t_ns += period_ns
         self.applied = u
+        self._k += 1
 
 
 def build_plant(machine: MachineParams, soil: SoilParams, task: TaskParams,
@@ -113,7 +147,18 @@ def build_plant(machine: MachineParams, soil: SoilParams, task: TaskParams,
     true = plant_machine(machine, params)
     pm = PlantModel(ExcavatorModel(true), soil_load(true, soil, task, params.soil_scale))
     return PlantCore(pm, params.initial_position, params.initial_velocity, params.substeps,
-                     params.max_rate)
+                     params.max_rate, actuator=plant_actuator(params))
+
+
+def plant_actuator(params: PlantParams) -> tuple:
+    """The actuator of ``params``: (delay, lag, rate limits, torque limits, dead bands)."""
+    return (params.actuator_delay, params.actuator_lag, params.actuator_rate_limit,
+            params.actuator_torque_limit, params.actuator_dead_band)
+
+
+def actuator_pack(params: PlantParams, period_ns: int) -> tuple:
+    """The kernel's actuator pack of ``params`` for plant steps of ``period_ns``."""
+    return K.actuator_pack(*plant_actuator(params), period_ns / K.NS_PER_S)
 
 
 def plant_machine(machine: MachineParams, params: PlantParams) -> MachineParams:

@@ -333,11 +333,15 @@ def test_cache_dir_is_writable_wherever_the_package_is(tmp_path, monkeypatch) ->
 
 def test_the_compiled_cache_is_keyed_on_the_kernel_source():
     """numba keys a cached function on its own module's file: machine code compiled from an
-    older kernel.py must not load, so the cache directory carries the source's hash."""
+    older kernel (kernel.py and its sibling modules kernel_*.py) must not load, so the cache
+    directory carries the sources' hash."""
     import hashlib
     from pathlib import Path
     from excavator_control.core import kernel
     from excavator_control.sim import compiled as C
-    h = hashlib.sha256(Path(kernel.__file__).read_bytes() + Path(C.__file__).read_bytes()
+    sources = sorted(Path(kernel.__file__).parent.glob('kernel*.py'))
+    assert [p.name for p in sources] == ['kernel.py', 'kernel_actuator.py', 'kernel_estimator.py',
+                                         'kernel_slots.py', 'kernel_soil.py']
+    h = hashlib.sha256(b''.join(p.read_bytes() for p in sources) + Path(C.__file__).read_bytes()
                        + C.numba.__version__.encode()).hexdigest()[:16]
     assert C.CACHE_DIR.name == f'kernel-{h}' and C.CACHE_DIR.parent == C.cache_dir()

@@ -46,7 +46,7 @@ import numpy as np
 
 from ..core import kernel as K
 from ..core.interfaces import seconds_ns
-from excavator_plant.plant import measurement_noise
+from excavator_plant.plant import actuator_pack, measurement_noise
 from ..core.controller import build_plan
 from ..core.params import MachineParams, ParameterError, RunConfig
 from ..core.trajectory import Plan, TrajectorySampler
@@ -325,6 +325,7 @@ def simulate_batch(cfg: RunConfig, scenarios: Sequence[Scenario], plan_: Plan | 
     k_max = int(math.ceil(settle_max / period - 1e-9))
     geo = cfg.machine
     pp = cfg.plant
+    ap = np.array(actuator_pack(pp, h_ns))
     run = None
     if compiled:
         from . import compiled as C
@@ -387,7 +388,7 @@ def simulate_batch(cfg: RunConfig, scenarios: Sequence[Scenario], plan_: Plan | 
                 nxt = pool.submit(inputs, bounds[bi + 1], bounds[bi + 2])
             rec = rec_all[b0:b0 + B] if record else np.zeros((B, 0, K.H_LEN))
             o = out[b0:b0 + B]
-            args = (p, mn, sn, mp, sp, x0, ref, nzs, noisy, h_ns, pp.substeps, pp.max_rate,
+            args = (p, mn, sn, mp, sp, ap, x0, ref, nzs, noisy, h_ns, pp.substeps, pp.max_rate,
                     geo.a1, geo.a2, geo.a3, geo.a4, k_rms, k_max)
             if run is not None:
                 run(*args, o, rec, states[b0:b0 + B])
@@ -406,13 +407,14 @@ def simulate_batch(cfg: RunConfig, scenarios: Sequence[Scenario], plan_: Plan | 
 
 def _run_interpreted(args: tuple, out: np.ndarray, rec: np.ndarray, states: np.ndarray) -> None:
     """compiled.run_batch_serial, interpreted: the kernel's functions over floats."""
-    p, mn, sn, mp, sp, x0, ref, nzs, noisy = args[:9]
+    p, mn, sn, mp, sp, ap, x0, ref, nzs, noisy = args[:10]
     tup = lambda a: tuple(a.tolist())     # noqa: E731
     ref_l = ref.tolist()
     for i in range(len(x0)):
+        abuf = [0.0] * (3 * int(ap[K.A_ND]))
         states[i] = K.run_closed_loop(tup(p), tup(mn), tup(sn[i]), tup(mp[i]), tup(sp[i]),
-                                      tup(x0[i]), ref_l, nzs[i].tolist(), bool(noisy[i]),
-                                      *args[9:], out[i], rec[i])
+                                      tup(ap), tup(x0[i]), ref_l, nzs[i].tolist(),
+                                      bool(noisy[i]), *args[10:], abuf, out[i], rec[i])
 
 
 # -- where the batches run ----------------------------------------------------------------------

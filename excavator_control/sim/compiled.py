@@ -55,7 +55,7 @@ def _borrow(typingctx, arr):
 
 
 @numba.njit(cache=True, nogil=True, error_model='numpy')
-def _run_range(i0, i1, p, mn, sn, mp, sp, x0, ref, noise, noisy, h_ns, substeps, max_rate,
+def _run_range(i0, i1, p, mn, sn, mp, sp, ap, x0, ref, noise, noisy, h_ns, substeps, max_rate,
                a1, a2, a3, a4, k_rms, k_max, out, rec, states):
     """Scenarios i0 .. i1 − 1, one after the other, on borrowed views of the arrays. The
     metrics accumulate in an array of this call's own and are copied to ``out[i]`` at the
@@ -64,24 +64,25 @@ def _run_range(i0, i1, p, mn, sn, mp, sp, x0, ref, noise, noisy, h_ns, substeps,
     p, mn, sn, mp, sp = _borrow(p), _borrow(mn), _borrow(sn), _borrow(mp), _borrow(sp)
     x0, ref, noise, rec = _borrow(x0), _borrow(ref), _borrow(noise), _borrow(rec)
     acc = np.zeros(_R_LEN)
+    abuf = np.zeros(3 * int(ap[kernel.A_ND]))       # the actuator's delay queue
     for i in range(i0, i1):
-        states[i] = _run_closed_loop(p, mn, sn[i], mp[i], sp[i], x0[i], ref, noise[i],
+        states[i] = _run_closed_loop(p, mn, sn[i], mp[i], sp[i], ap, x0[i], ref, noise[i],
                                      noisy[i] != 0, h_ns, substeps, max_rate, a1, a2, a3, a4,
-                                     k_rms, k_max, acc, rec[i])
+                                     k_rms, k_max, abuf, acc, rec[i])
         for j in range(_R_LEN):
             out[i, j] = acc[j]
 
 
 @numba.njit(cache=True, parallel=True, nogil=True, error_model='numpy')
-def _run_batch(p, mn, sn, mp, sp, x0, ref, noise, noisy, h_ns, substeps, max_rate, a1, a2, a3,
-               a4, k_rms, k_max, out, rec, states):
+def _run_batch(p, mn, sn, mp, sp, ap, x0, ref, noise, noisy, h_ns, substeps, max_rate, a1, a2,
+               a3, a4, k_rms, k_max, out, rec, states):
     for i in numba.prange(x0.shape[0]):
-        _run_range(i, i + 1, p, mn, sn, mp, sp, x0, ref, noise, noisy, h_ns, substeps,
+        _run_range(i, i + 1, p, mn, sn, mp, sp, ap, x0, ref, noise, noisy, h_ns, substeps,
                    max_rate, a1, a2, a3, a4, k_rms, k_max, out, rec, states)
 
 
-def run_batch(p, mn, sn, mp, sp, x0, ref, noise, noisy, h_ns, substeps, max_rate, a1, a2, a3,
-              a4, k_rms, k_max, out, rec, states):
+def run_batch(p, mn, sn, mp, sp, ap, x0, ref, noise, noisy, h_ns, substeps, max_rate, a1, a2,
+              a3, a4, k_rms, k_max, out, rec, states):
     """:func:`kernel.run_closed_loop` of every scenario i (rows ``sn[i]``, ``mp[i]``,
     ``sp[i]``, ``x0[i]``, ``noise[i]``, ``noisy[i]``, ``out[i]``, ``rec[i]``) in parallel;
     ``states[i]``: the states it answered. The scenarios are handed to the threads one at a
@@ -89,8 +90,8 @@ def run_batch(p, mn, sn, mp, sp, x0, ref, noise, noisy, h_ns, substeps, max_rate
     that gets the longer runs, does not hold the others up at the end)."""
     prev = numba.set_parallel_chunksize(1)
     try:
-        _run_batch(p, mn, sn, mp, sp, x0, ref, noise, noisy, h_ns, substeps, max_rate, a1, a2,
-                   a3, a4, k_rms, k_max, out, rec, states)
+        _run_batch(p, mn, sn, mp, sp, ap, x0, ref, noise, noisy, h_ns, substeps, max_rate, a1,
+                   a2, a3, a4, k_rms, k_max, out, rec, states)
     finally:
         numba.set_parallel_chunksize(prev)
 
@@ -103,9 +104,9 @@ def set_threads(n: int | None) -> int:
 
 
 @numba.njit(cache=True, nogil=True, error_model='numpy')
-def run_batch_serial(p, mn, sn, mp, sp, x0, ref, noise, noisy, h_ns, substeps, max_rate, a1,
-                     a2, a3, a4, k_rms, k_max, out, rec, states):
+def run_batch_serial(p, mn, sn, mp, sp, ap, x0, ref, noise, noisy, h_ns, substeps, max_rate,
+                     a1, a2, a3, a4, k_rms, k_max, out, rec, states):
     """:func:`run_batch` on the calling thread, without the GIL (for a Dask worker's threads:
     numba's parallel pool must not be entered from several threads at once)."""
-    _run_range(0, x0.shape[0], p, mn, sn, mp, sp, x0, ref, noise, noisy, h_ns, substeps,
+    _run_range(0, x0.shape[0], p, mn, sn, mp, sp, ap, x0, ref, noise, noisy, h_ns, substeps,
                max_rate, a1, a2, a3, a4, k_rms, k_max, out, rec, states)

@@ -1,0 +1,152 @@
+"""The machine's actuator (kernel_actuator): delay, lag, rate and torque limits, dead band;
+the plant behind it, and ``excavator offline`` = the compiled batch = a lockstep DDS run with
+one, bit for bit."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from rosfixtures import collector, procs  # noqa: F401
+
+from excavator_control.core import kernel as K
+from excavator_control.core.params import ParameterError, PlantParams, load_preset
+from excavator_control.sim import batch
+from excavator_control.sim.offline import simulate, simulate_log
+from excavator_plant.plant import actuator_pack, build_plant
+
+H = 0.002
+H_NS = 2_000_000
+BIG = (1e9, 1e9, 1e9)
+INF = (math.inf,) * 3
+ZERO = (0.0, 0.0, 0.0)
+
+
+def _run(ap, commands, y0=ZERO):
+    """The torques acting over the steps of ``commands`` (n, 3) from a queue full of y0."""
+    buf = [0.0] * (3 * int(ap[K.A_ND]))
+    K.actuator_fill(ap, buf, *y0)
+    y, out = tuple(y0), []
+    for k, u in enumerate(commands):
+        y = K.actuator_step(ap, buf, k, tuple(float(v) for v in u), y)
+        out.append(y)
+    return np.array(out)
+
+
+def test_lag_step_response_is_the_exact_exponential():
+    lag = 0.05
+    ap = K.actuator_pack(0.0, lag, INF, BIG, ZERO, H)
+    u = np.array([1e4, -2e3, 500.0])
+    y = _run(ap, np.tile(u, (200, 1)))
+    t = H * np.arange(1, 201)[:, None]
+    np.testing.assert_allclose(y, u * (1.0 - np.exp(-t / lag)), rtol=1e-12, atol=1e-9)
+
+
+@pytest.mark.parametrize('delay, steps', [(0.01, 5), (0.0099, 5), (0.009, 5), (0.0089, 4),
+                                          (0.04, 20)])
+def test_delay_shifts_the_commands_by_the_nearest_whole_number_of_steps(delay, steps):
+    """A delay that is no multiple of the step acts as the nearest whole number of steps (a
+    half step rounded up); before the first command leaves the queue, the torque the queue
+    started with acts."""
+    ap = K.actuator_pack(delay, 0.0, INF, BIG, ZERO, H)
+    assert ap[K.A_ND] == steps
+    rng = np.random.default_rng(1)
+    u = rng.uniform(-1e5, 1e5, (100, 3))
+    y0 = (1.0, 2.0, 3.0)
+    y = _run(ap, u, y0)
+    np.testing.assert_array_equal(y[:steps], np.tile(y0, (steps, 1)))
+    np.testing.assert_array_equal(y[steps:], u[:-steps])
+
+
+def test_rate_and_torque_limits():
+    rate, lim = (1e6, 1e7, 1e7), (3e3, 1e3, 4e2)
+    ap = K.actuator_pack(0.0, 1e-6, rate, lim, ZERO, H)
+    y = _run(ap, np.tile([1e5, -1e5, 1e5], (20, 1)))
+    dy = np.diff(np.vstack([np.zeros(3), y]), axis=0)
+    assert np.all(np.abs(dy) <= np.array(rate) * H * (1 + 1e-12))
+    np.testing.assert_allclose(dy[0], [2e3, -1e3, 4e2])    # boom: rate; the others: limits
+    np.testing.assert_allclose(y[-1], [3e3, -1e3, 4e2], rtol=1e-9)  # then at the limits
+    assert np.all(np.abs(y) <= np.array(lim))
+
+
+def test_dead_band_zero_inside_and_shifted_outside():
+    ap = K.actuator_pack(0.0, 1e-9, INF, BIG, (100.0, 100.0, 100.0), H)
+    y = _run(ap, [(50.0, -100.0, 250.0), (-300.0, 99.0, -100.5)])
+    np.testing.assert_allclose(y, [(0.0, 0.0, 150.0), (-200.0, 0.0, -0.5)], atol=1e-9)
+
+
+def test_ideal_actuator_passes_the_command_itself():
+    ap = K.actuator_pack(0.0, 0.0, (1.0,) * 3, (1.0,) * 3, (1e3,) * 3, H)
+    assert ap == K.IDEAL
+    u = (1e5, -2e5, 3.5)
+    assert K.actuator_step(ap, [], 0, u, ZERO) is u
+
+
+def test_plant_holds_the_arm_until_the_first_command_arrives_and_publishes_what_acts():
+    cfg = load_preset('paper_smc', {'soil.form': 'none', 'plant.actuator_delay': 0.02,
+                                    'plant.actuator_lag': 0.03})
+    plant = build_plant(cfg.machine, cfg.soil, cfg.planner, cfg.plant)
+    held = plant.applied
+    assert held != ZERO            # G at the initial pose holds the arm
+    for _ in range(10):            # commands 0 still in flight: the hold torque acts
+        plant.step(ZERO, H_NS)
+        assert plant.applied == held
+    assert max(abs(v) for v in plant.velocity) < 1e-9
+    ap = actuator_pack(cfg.plant, H_NS)
+    plant.step(ZERO, H_NS)         # the first zero command leaves the queue: the lag decays
+    np.testing.assert_allclose(plant.applied, np.array(held) * ap[K.A_LAG], rtol=1e-12)
+    plant.reset()
+    assert plant.applied == held and plant.t_ns == 0
+
+
+def test_plant_without_actuator_applies_the_command():
+    cfg = load_preset('paper_smc')
+    plant = build_plant(cfg.machine, cfg.soil, cfg.planner, cfg.plant)
+    assert plant.applied == ZERO
+    plant.step((1.0, 2.0, 3.0), H_NS)
+    assert plant.applied == (1.0, 2.0, 3.0)
+
+
+@pytest.mark.parametrize('name, value', [('actuator_delay', -0.01), ('actuator_delay', 1.5),
+                                         ('actuator_lag', math.inf), ('actuator_lag', -1.0),
+                                         ('actuator_rate_limit', (0.0, 1.0, 1.0)),
+                                         ('actuator_torque_limit', (2e6, 1.0, 1.0)),
+                                         ('actuator_dead_band', (-1.0, 0.0, 0.0))])
+def test_actuator_parameters_are_bounded(name, value):
+    with pytest.raises(ParameterError, match=name):
+        PlantParams().replace(**{name: value})
+
+
+ACTUATED = {'loop.duration': 1.2, 'loop.period': H, 'plant.actuator_delay': 0.01,
+            'plant.actuator_lag': 0.03, 'plant.actuator_rate_limit': [2e6, 1e6, 5e5],
+            'plant.actuator_dead_band': [50.0, 20.0, 10.0]}
+LOGGED = ('q', 'qd', 'tau', 's', 'ks', 'integral', 'switching', 'tau_m', 'effort')
+
+
+@pytest.mark.parametrize('preset, extra', [
+    ('paper_smc', {}),
+    ('paper_asmc', {'plant.noise_q': 1e-4, 'plant.noise_qd': 1e-3, 'plant.noise_seed': 4}),
+    ('improved_asmc', {'plant.actuator_delay': 0.0, 'plant.actuator_lag': 0.02}),
+])
+def test_offline_equals_compiled_batch_with_an_actuator(preset, extra):
+    cfg = load_preset(preset, {**ACTUATED, **extra})
+    log, plan = simulate(cfg)
+    clog, _ = simulate_log(cfg, plan)
+    interp = batch.simulate_batch(cfg, [batch.plant_scenario(cfg)], plan, record=True,
+                                  compiled=False)
+    assert not np.array_equal(log.effort[1:], log.tau[:-1])    # the actuator acts
+    for name in LOGGED:
+        np.testing.assert_array_equal(getattr(clog, name), getattr(log, name), err_msg=name)
+        np.testing.assert_array_equal(interp.records[name][0], getattr(log, name), name)
+
+
+@pytest.mark.timeout(150)
+def test_lockstep_with_an_actuator_equals_offline(procs, collector):  # noqa: F811
+    """Over DDS (real node processes): states, efforts and commands bit-identical."""
+    from test_nodes_integration import (_assert_matches_offline, _clean_states, _commands,
+                                        _run_lockstep)
+    cfg = load_preset('paper_smc', {**ACTUATED, 'loop.duration': 0.5})
+    _, done, js, cmd, _ = _run_lockstep(cfg, procs, collector)
+    assert done['status'] == 'ok'
+    _assert_matches_offline(cfg, _clean_states(js), _commands(cmd))
