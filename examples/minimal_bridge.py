@@ -4,9 +4,12 @@
 It stands for the machine: it simulates boom, stick and bucket in wall-clock time, publishes
 ``/joint_states`` (sensor_msgs/JointState) at ``rate`` Hz stamped with its own clock, and
 applies each ``/effort_controller/commands`` (std_msgs/Float64MultiArray: boom, stick and
-bucket torque [N m], in the order of ``joints``) the moment it arrives; the torque is held
-until the next one (zero-order hold). Before the first command the arm is braked (it stays
-where it is and the effort is 0), as a machine whose valves are closed. See docs/BRIDGE.md.
+bucket torque [N m], in the order of ``joints``) ``delay`` s after it arrives through a
+first-order lag of ``lag`` s (both 0: the moment it arrives); the command is held until the
+next one (zero-order hold). Before the first command acts the arm is braked (it stays where
+it is and the effort is 0), as a machine whose valves are closed; released, its torque starts
+from the one that holds the arm. No command for ``watchdog`` s brakes it again (a command
+timeout, as ros2_control users expect of a machine). See docs/BRIDGE.md.
 
     python3 examples/minimal_bridge.py --ros-args -p rate:=500.0
 
@@ -19,7 +22,11 @@ Parameters (``-p name:=value``):
 * ``reliability`` (reliable | best_effort) and ``durability`` (volatile | transient_local):
   the QoS of the state publisher and of the command subscription.
 * ``clock`` (wall: system time | steady: time since boot) and ``clock_offset`` [s]: stamps.
-* ``watchdog`` [s] (0 = none): no command for this long brakes the arm until the next one.
+* ``watchdog`` [s] (0.5; 0 = none, the last torque acts for ever): no command for this long
+  brakes the arm until the next one.
+* ``delay`` [s] (0.0) and ``lag`` [s] (0.0): the machine's actuator, a transport delay of
+  each command and a first-order lag of the torque behind it (a hydraulic machine: tens of
+  ms each). The published effort is the torque that acts.
 * ``pause_at`` [s after the first command, < 0: never] and ``pause_for`` [s]: no states
   for that long (the arm goes on moving), to try the controller's watchdog.
 * ``initial_position`` [rad] ([0.1, -0.6, -1.2]): the pose at start, at rest.
@@ -52,8 +59,19 @@ GRAVITY = 9.8
 MAX_STEP = 0.002            # integration step [s]
 
 
+def holding(q):
+    """The torque that holds the arm at rest at q: g(q)."""
+    return [-x for x in _bias(q, [0.0] * 3, [0.0] * 3)[1]]
+
+
 def acceleration(q, qd, tau):
     """q̈ from D(q) q̈ + c(q, q̇) + g(q) = τ (Lagrange, summed body by body)."""
+    d, rhs = _bias(q, qd, tau)
+    return solve(d, rhs)
+
+
+def _bias(q, qd, tau):
+    """D(q) and τ − c(q, q̇) − g(q)."""
     d = [[0.0] * 3 for _ in range(3)]
     rhs = list(tau)
     for mass, inertia, segments in BODIES:
@@ -73,7 +91,7 @@ def acceleration(q, qd, tau):
             for k in range(3):
                 d[i][k] += mass * (jx[i] * jx[k] + jz[i] * jz[k]) + \
                     inertia * (i < turns and k < turns)
-    return solve(d, rhs)
+    return d, rhs
 
 
 def solve(a, b):
@@ -118,13 +136,17 @@ class Bridge(Node):
         durability = param('durability', 'volatile')
         self.clock = {'wall': time.time, 'steady': time.monotonic}[param('clock', 'wall')]
         self.offset = param('clock_offset', 0.0)
-        self.watchdog = param('watchdog', 0.0)
+        self.watchdog = param('watchdog', 0.5)
+        self.delay, self.lag = param('delay', 0.0), param('lag', 0.0)
+        if not (self.delay >= 0.0 and self.lag >= 0.0 and self.watchdog >= 0.0):
+            raise ValueError('delay, lag and watchdog must be >= 0 s')
         self.pause_at, self.pause_for = param('pause_at', -1.0), param('pause_for', 0.1)
         self.q = list(param('initial_position', [0.1, -0.6, -1.2]))
         self.noise = (param('noise_q', 0.0), param('noise_qd', 0.0))
         self.rng = random.Random(param('noise_seed', 0))
         self.qd = [0.0] * 3
-        self.tau = None                 # None: braked
+        self.tau = None                 # the torque acting (None: braked)
+        self.queue = []                 # (arrival time, command) not yet acting
         self.t = time.monotonic()       # time the state is integrated to
         self.t_first = self.t_last = None   # first and latest command
         self.published = self.applied = self.ignored = 0
@@ -138,13 +160,29 @@ class Bridge(Node):
                                f'{durability}; braked until the first command')
 
     def advance(self, now):
-        """Integrate up to ``now`` with the torque held (nothing moves while braked)."""
-        dt, self.t = now - self.t, now
-        if self.tau is None or dt <= 0.0:
+        """Integrate up to ``now``: each step under the latest command that has crossed the
+        delay, through the lag (exact for the step; nothing moves while braked)."""
+        dt, t = now - self.t, self.t
+        self.t = now
+        if dt <= 0.0:
             return
         n = math.ceil(dt / MAX_STEP)
+        h = dt / n
+        a = math.exp(-h / self.lag) if self.lag > 0.0 else 0.0
         for _ in range(n):
-            self.q, self.qd = rk4(self.q, self.qd, self.tau, dt / n)
+            t += h
+            u = None
+            while self.queue and self.queue[0][0] + self.delay <= t:
+                u = self.queue.pop(0)[1]
+            if u is not None:
+                if self.tau is None:
+                    self.get_logger().info('command: the arm is released')
+                    self.tau = holding(self.q)
+                self.u = u
+            if self.tau is None:
+                continue
+            self.tau = [c + a * (y - c) for c, y in zip(self.u, self.tau)]
+            self.q, self.qd = rk4(self.q, self.qd, self.tau, h)
 
     def on_command(self, msg):
         now = time.monotonic()
@@ -152,9 +190,7 @@ class Bridge(Node):
             self.ignored += 1
             return
         self.advance(now)
-        if self.tau is None:
-            self.get_logger().info('command: the arm is released')
-        self.tau = list(msg.data)
+        self.queue.append((now, list(msg.data)))
         self.t_last = now
         if self.t_first is None:
             self.t_first = now
@@ -164,7 +200,7 @@ class Bridge(Node):
         now = time.monotonic()
         self.advance(now)
         if self.watchdog > 0.0 and self.tau is not None and now - self.t_last > self.watchdog:
-            self.tau, self.qd = None, [0.0] * 3
+            self.tau, self.qd, self.queue = None, [0.0] * 3, []
             self.get_logger().warning(f'no command for {self.watchdog:g} s: braked')
         if self.pause_at >= 0.0 and self.t_first is not None and \
                 0.0 <= now - self.t_first - self.pause_at < self.pause_for:
