@@ -14,7 +14,7 @@ from excavator_control.core import kernel as K
 from excavator_control.core.params import ParameterError, PlantParams, load_preset
 from excavator_control.sim import batch
 from excavator_control.sim.offline import simulate, simulate_log
-from excavator_plant.plant import actuator_pack, build_plant
+from excavator_plant.plant import PlantDiverged, actuator_pack, build_plant
 
 H = 0.002
 H_NS = 2_000_000
@@ -128,6 +128,8 @@ LOGGED = ('q', 'qd', 'tau', 's', 'ks', 'integral', 'switching', 'tau_m', 'effort
     ('paper_smc', {}),
     ('paper_asmc', {'plant.noise_q': 1e-4, 'plant.noise_qd': 1e-3, 'plant.noise_seed': 4}),
     ('improved_asmc', {'plant.actuator_delay': 0.0, 'plant.actuator_lag': 0.02}),
+    ('improved_asmc', {'controller.actuator_delay': 0.01, 'controller.actuator_lag': 0.03,
+                       'plant.noise_q': 1e-4, 'plant.noise_qd': 1e-3}),
 ])
 def test_offline_equals_compiled_batch_with_an_actuator(preset, extra):
     cfg = load_preset(preset, {**ACTUATED, **extra})
@@ -139,6 +141,25 @@ def test_offline_equals_compiled_batch_with_an_actuator(preset, extra):
     for name in LOGGED:
         np.testing.assert_array_equal(getattr(clog, name), getattr(log, name), err_msg=name)
         np.testing.assert_array_equal(interp.records[name][0], getattr(log, name), name)
+
+
+@pytest.mark.parametrize('preset', ['paper_smc', 'paper_asmc'])
+def test_the_paper_laws_ignore_the_actuator_they_are_told(preset):
+    c = load_preset(preset).controller
+    told = c.replace(actuator_delay=0.04, actuator_lag=0.05)
+    assert K.law_pack(told, H) == K.law_pack(c, H)
+
+
+def test_told_of_its_actuator_improved_asmc_stays_bounded_on_a_delayed_machine():
+    """50 ms lag + 40 ms delay: told, every joint below 1 rad/s; not told, the law diverges
+    (the machine of docs/IMPROVED_ASMC.md, at 10 ms; the law's figures are there)."""
+    sets = {'loop.period': 0.01, 'loop.duration': 3.0, 'plant.actuator_lag': 0.05,
+            'plant.actuator_delay': 0.04}
+    told = {'controller.actuator_lag': 0.05, 'controller.actuator_delay': 0.04}
+    log, _ = simulate(load_preset('improved_asmc', {**sets, **told}))
+    assert np.max(np.abs(log.qd)) < 1.0
+    with pytest.raises(PlantDiverged):
+        simulate(load_preset('improved_asmc', sets))
 
 
 @pytest.mark.timeout(150)

@@ -234,7 +234,8 @@ def test_compiled_functions_equal_interpreted() -> None:
     for preset in PRESETS:
         c = load_preset(preset).controller
         for opts in ({}, {'leakage': 3.0, 'integral_limit': (0.01,) * 3,
-                          'torque_limit': (5e3,) * 3, 'ks0': (10.0,) * 3}):
+                          'torque_limit': (5e3,) * 3, 'ks0': (10.0,) * 3},
+                     {'actuator_delay': 0.01, 'actuator_lag': 0.02}):
             p = K.law_pack(c.replace(**opts), 0.001)
             for _ in range(200):
                 args = [tuple(rng.uniform(-1.0, 1.0, 3).tolist()) for _ in range(5)]
@@ -243,7 +244,8 @@ def test_compiled_functions_equal_interpreted() -> None:
                 # an estimator state with history (every branch of the filter and the noise
                 # estimate), or the fresh one
                 xk = tuple(rng.uniform(-1e-2, 1e-2, K.E_LEN).tolist())
-                xk = xk[:K.E_VQ] + (1e-7,) * 6 + (float(rng.choice([0.0, 2.0, 3.0])),)
+                xk = (xk[:K.E_VQ] + (1e-7,) * 6 + (float(rng.choice([0.0, 2.0, 3.0])),)
+                      + xk[K.E_Y:])
                 for x in (xk, K.estimator_init(p)):
                     for adapt in (True, False):
                         want = K.law_step(p, m, sp, 2.0, dt, *args, *state, x, adapt)

@@ -53,6 +53,15 @@ class ControllerParams(_Params):
     slope_margin: float = _f(0.0, 'if > 0, limit the sigmoid slope per step so the discrete '
                              'loop gain dt*Ks*slope/(2*D_eff) <= 1/slope_margin (paper: 0, off)',
                              lo=0.0)
+    actuator_delay: float = _f(0.0, "the machine's transport delay from a command to its "
+                               'torque, as the law is told it (plant.actuator_delay of the '
+                               'simulated machine; excavator bridge check measures it); used '
+                               'by a law with a discrete layer (slope_margin > 0), ignored by '
+                               "the paper's (0: an ideal torque source; <= 1 s)", lo=0.0,
+                               hi=1.0, unit='s')
+    actuator_lag: float = _f(0.0, "the time constant of the machine's torque lag behind its "
+                             'delayed command, as the law is told it (as actuator_delay)',
+                             lo=0.0, hi=1.0, unit='s')
     leakage: float = _f(0.0, 'sigma-modification: dKs/dt -= leakage*(Ks - ks0) (paper: 0; '
                         '<= 1000: leakage * dt > 2 makes the discrete Ks update diverge)',
                         lo=0.0, hi=RATE_HI, unit='1/s')

@@ -27,20 +27,20 @@ from __future__ import annotations
 
 import math
 import types
-from math import copysign, cos, sin, sqrt, tanh
+from math import copysign, cos, exp, sin, sqrt, tanh
 
 from .kernel_slots import (  # noqa: F401 - re-exported: one namespace, kernel.X
     A_DEAD, A_DTAU, A_LAG, A_LEN, A_ND, A_ON, A_TLIM, E_A0, E_CNT, E_D, E_HQ1, E_HQ2, E_HQ3,
-    E_HV1, E_HV2, E_LEN, E_TH, E_V, E_VQ, E_VV, H_EFF, H_INT, H_KS, H_LEN, H_Q, H_QD, H_S,
-    H_SW, H_TAU, H_TM, M_A1, M_A2, M_A23, M_A24, M_A2R3, M_A3, M_A34, M_A4, M_AL2, M_AL3,
-    M_AL4, M_B2, M_B3, M_B4, M_D11C, M_D12C_D33, M_D22C, M_D33, M_G, M_GBO_R2, M_GBU_A2,
-    M_GBU_A3, M_GBU_R4, M_GST_A2, M_GST_R3, M_LEN, M_MBO, M_MBU, M_MST, M_R2, M_R3, M_R4,
-    NS_PER_S, P_ASMC, P_ATB, P_BUDGET, P_CW, P_DEAD, P_EGAIN, P_EST, P_EWIN, P_GAMMA, P_HALF,
+    E_HV1, E_HV2, E_LEN, E_TH, E_U, E_V, E_VQ, E_VV, E_Y, H_EFF, H_INT, H_KS, H_LEN, H_Q, H_QD,
+    H_S, H_SW, H_TAU, H_TM, M_A1, M_A2, M_A23, M_A24, M_A2R3, M_A3, M_A34, M_A4, M_AL2, M_AL3,
+    M_AL4, M_B2, M_B3, M_B4, M_D11C, M_D12C_D33, M_D22C, M_D33, M_G, M_GBO_R2, M_GBU_A2, M_GBU_A3,
+    M_GBU_R4, M_GST_A2, M_GST_R3, M_LEN, M_MBO, M_MBU, M_MST, M_R2, M_R3, M_R4, NS_PER_S, P_ADEL,
+    P_ALAG, P_ASMC, P_ATB, P_BUDGET, P_CW, P_DEAD, P_EGAIN, P_EST, P_EWIN, P_GAMMA, P_HALF,
     P_ILIM, P_KB, P_KC, P_KD, P_KF, P_KFDT, P_KG, P_KI, P_KP, P_KS0, P_KSI, P_KSMAX, P_KSOIL,
     P_LAM, P_LEAK, P_LEN, P_MARGIN, P_NA, P_NB, P_NTIME, P_TLIM, P_VQ0, P_VV0, R_DIVERGED,
     R_DIV_AT, R_E_MAX, R_E_SQ, R_KS, R_LEN, R_PEAK, R_TIP_MAX, R_TIP_MAX_LATE, R_TIP_SQ_LATE,
-    R_TV, SOIL_FORMS, SOIL_JACOBIAN, SOIL_NONE, SOIL_PAPER, S_A2, S_A3, S_A4, S_C0, S_CD,
-    S_CTB, S_DG, S_FORM, S_FXN, S_FXT, S_FZN, S_FZT, S_NC, S_SCALE, S_SD, S_STB, S_T0, S_T1)
+    R_TV, SOIL_FORMS, SOIL_JACOBIAN, SOIL_NONE, SOIL_PAPER, S_A2, S_A3, S_A4, S_C0, S_CD, S_CTB,
+    S_DG, S_FORM, S_FXN, S_FXT, S_FZN, S_FZT, S_NC, S_SCALE, S_SD, S_STB, S_T0, S_T1)
 from .kernel_soil import (  # noqa: F401 - re-exported: one namespace, kernel.X
     NO_SOIL, jacobian_soil, paper_soil, soil_force, soil_pack, soil_polynomial, soil_torque,
     soil_torque_of_force, tip, tip_force, tip_jacobian)
@@ -48,7 +48,8 @@ from .kernel_estimator import (  # noqa: F401 - re-exported: one namespace, kern
     _DESIGNS, _kf_joint, design_period, estimator_init, estimator_pack, estimator_restart,
     kalman_design)
 from .kernel_actuator import (  # noqa: F401 - re-exported: one namespace, kernel.X
-    IDEAL, actuator_fill, actuator_joint, actuator_pack, actuator_step)
+    E1, IDEAL, actuator_fill, actuator_joint, actuator_pack, actuator_step, ahead,
+    told_actuator)
 
 
 # -- machine pack -------------------------------------------------------------------------------
@@ -202,7 +203,7 @@ def law_pack(c, period: float | None = None) -> tuple:
         c.nominal_g, c.nominal_b, c.nominal_soil, *ksi,
         1.0 if c.estimator == 'kalman' else 0.0, *c.noise_budget, c.estimate_damping,
         1.0 if c.estimate_at_bound else 0.0, c.noise_time, c.sensor_noise_q ** 2,
-        c.sensor_noise_qd ** 2))
+        c.sensor_noise_qd ** 2, *(told_actuator(c))))
     if c.estimator != 'kalman' or not period:
         return head + (0.0,) * (P_LEN - P_KF)
     return head + estimator_pack(c, period)
@@ -282,7 +283,12 @@ def law_step(p, m, sp, t, dt, q, qd, q_d, qd_d, qdd_d, integral, ks, est, xk, ad
     With ``estimator: kalman`` (θ, θ̇) are first replaced by the filter's estimate
     (:func:`_kf_joint`), the layer's slope is also limited by the noise budget, and after
     the torque the nominal acceleration D0(θ̂)⁻¹ (τ − C0 θ̂̇ − G0 − B0 − τ_L0) is kept for
-    the next prediction. ``p`` law pack, ``m`` the nominal model's machine pack, ``sp`` its
+    the next prediction. With an actuator told (``actuator_delay`` + ``actuator_lag`` = c > 0,
+    a law with a discrete layer, :func:`told_actuator`) the filter predicts with ŷ, the
+    command through a first-order lag of c (the torque estimated to act), the law is
+    evaluated at the state c ahead (:func:`ahead`, a Smith predictor on the nominal model)
+    against the plan c ahead (θd + c θ̇d + c² θ̈d / 2, θ̇d + c θ̈d), and the layer is sized for a
+    loop delay dt + c. ``p`` law pack, ``m`` the nominal model's machine pack, ``sp`` its
     soil pack; the state (∫s, Ks, Ê) and the estimator's ``xk`` (:data:`E_LEN`) come in and
     go out (``adapt=False`` freezes ∫s, Ks, Ê; the estimator runs on). Returns
     ``(tau, e, s, integral, switching, ks, tau_m, estimate, xk)``, 3-tuples but ``xk``.
@@ -303,9 +309,28 @@ def law_step(p, m, sp, t, dt, q, qd, q_d, qd_d, qdd_d, integral, ks, est, xk, ad
         xk = ((th2, th3, th4, v2, v3, v4, dd2, dd3, dd4, xk[E_A0], xk[E_A0 + 1], xk[E_A0 + 2],
                q[0], q[1], q[2], xk[E_HQ1], xk[E_HQ1 + 1])
               + (xk[E_HQ1 + 2], xk[E_HQ2], xk[E_HQ2 + 1], xk[E_HQ2 + 2], qd[0], qd[1], qd[2],
-                 xk[E_HV1], xk[E_HV1 + 1], xk[E_HV1 + 2], vq2, vq3, vq4, vv2, vv3, vv4, cnt))
+                 xk[E_HV1], xk[E_HV1 + 1], xk[E_HV1 + 2], vq2, vq3, vq4, vv2, vv3, vv4, cnt)
+              + (xk[E_Y], xk[E_Y + 1], xk[E_Y + 2], xk[E_U], xk[E_U + 1], xk[E_U + 2]))
         q = (th2, th3, th4)
         qd = (v2, v3, v4)
+    qe, qde, st = q, qd, t
+    hz = p[P_ADEL] + p[P_ALAG]
+    if kalman and hz > 0.0:
+        # a Smith predictor: the state and the plan hz ahead, where this command acts
+        kd = p[P_KD]
+        tt = terms(m, q[0], q[1], q[2])
+        de2, de3, de4 = effective_inertia(kd * tt[0], kd * tt[1], kd * tt[2], kd * tt[3],
+                                          kd * tt[4], kd * tt[5])
+        q2, v2 = ahead(hz, q[0], qd[0], xk[E_A0] + xk[E_D], (xk[E_U] - xk[E_Y]) / de2)
+        q3, v3 = ahead(hz, q[1], qd[1], xk[E_A0 + 1] + xk[E_D + 1],
+                       (xk[E_U + 1] - xk[E_Y + 1]) / de3)
+        q4, v4 = ahead(hz, q[2], qd[2], xk[E_A0 + 2] + xk[E_D + 2],
+                       (xk[E_U + 2] - xk[E_Y + 2]) / de4)
+        q, qd, st = (q2, q3, q4), (v2, v3, v4), t + hz
+        h2 = 0.5 * hz * hz
+        q_d = (q_d[0] + hz * qd_d[0] + h2 * qdd_d[0], q_d[1] + hz * qd_d[1] + h2 * qdd_d[1],
+               q_d[2] + hz * qd_d[2] + h2 * qdd_d[2])
+        qd_d = (qd_d[0] + hz * qdd_d[0], qd_d[1] + hz * qdd_d[1], qd_d[2] + hz * qdd_d[2])
     e2, e3, e4 = q_d[0] - q[0], q_d[1] - q[1], q_d[2] - q[2]
     ed2, ed3, ed4 = qd_d[0] - qd[0], qd_d[1] - qd[1], qd_d[2] - qd[2]
     l2, l3, l4 = p[P_LAM], p[P_LAM + 1], p[P_LAM + 2]
@@ -317,7 +342,7 @@ def law_step(p, m, sp, t, dt, q, qd, q_d, qd_d, qdd_d, integral, ks, est, xk, ad
     k = p[P_KSOIL]
     tl2 = tl3 = tl4 = 0.0
     if sp[S_FORM] != SOIL_NONE and k != 0.0:
-        tl2, tl3, tl4 = soil_torque(sp, q[0], q[1], q[2], t)
+        tl2, tl3, tl4 = soil_torque(sp, q[0], q[1], q[2], st)
         tm2, tm3, tm4 = tm2 + k * tl2, tm3 + k * tl3, tm4 + k * tl4
     h2 = h3 = h4 = p[P_HALF]
     de2 = de3 = de4 = 1.0
@@ -329,23 +354,38 @@ def law_step(p, m, sp, t, dt, q, qd, q_d, qd_d, qdd_d, integral, ks, est, xk, ad
         g2 = g3 = g4 = 0.0
         if kalman:
             g2, g3, g4 = _noise_of_s(p, xk, 0), _noise_of_s(p, xk, 1), _noise_of_s(p, xk, 2)
-        h2 = _layer(h2, de2, mg, dt, ks[0], p[P_BUDGET], g2)
-        h3 = _layer(h3, de3, mg, dt, ks[1], p[P_BUDGET + 1], g3)
-        h4 = _layer(h4, de4, mg, dt, ks[2], p[P_BUDGET + 2], g4)
+        # the loop's delay: the step, and the actuator's delay and lag as told
+        dl = dt + p[P_ADEL] + p[P_ALAG]
+        h2 = _layer(h2, de2, mg, dl, ks[0], p[P_BUDGET], g2)
+        h3 = _layer(h3, de3, mg, dl, ks[1], p[P_BUDGET + 1], g3)
+        h4 = _layer(h4, de4, mg, dl, ks[2], p[P_BUDGET + 2], g4)
     t2, w2, i2, k2, x2 = _joint(p, 0, h2, s2, tm2, integral[0], ks[0], est[0], dt, adapt, de2)
     t3, w3, i3, k3, x3 = _joint(p, 1, h3, s3, tm3, integral[1], ks[1], est[1], dt, adapt, de3)
     t4, w4, i4, k4, x4 = _joint(p, 2, h4, s4, tm4, integral[2], ks[2], est[2], dt, adapt, de4)
     if kalman:
-        # the nominal acceleration under this torque, for the next prediction
-        c2, c3, c4 = inverse_of(m, tt, 0.0, p[P_KC], p[P_KG], p[P_KB], qd[0], qd[1], qd[2],
-                                qd[0], qd[1], qd[2], 0.0, 0.0, 0.0)
+        # the nominal acceleration under the torque that acts over the next step (this one;
+        # with an actuator told, ŷ: this command through a lag of delay + lag), for the next
+        # prediction
+        y2, y3, y4 = t2, t3, t4
+        if hz > 0.0:
+            tt = terms(m, qe[0], qe[1], qe[2])
+            tl2 = tl3 = tl4 = 0.0
+            if sp[S_FORM] != SOIL_NONE and k != 0.0:
+                tl2, tl3, tl4 = soil_torque(sp, qe[0], qe[1], qe[2], t)
+            if xk[E_CNT] > 1.0:
+                r = exp(-dt / hz)
+                y2, y3, y4 = (t2 + r * (xk[E_Y] - t2), t3 + r * (xk[E_Y + 1] - t3),
+                              t4 + r * (xk[E_Y + 2] - t4))
+        c2, c3, c4 = inverse_of(m, tt, 0.0, p[P_KC], p[P_KG], p[P_KB], qde[0], qde[1], qde[2],
+                                qde[0], qde[1], qde[2], 0.0, 0.0, 0.0)
         kd = p[P_KD]
         a2, a3, a4 = solve_sym3(tt[0], tt[1], tt[2], tt[3], tt[4], tt[5],
-                                t2 - c2 - k * tl2, t3 - c3 - k * tl3, t4 - c4 - k * tl4)
+                                y2 - c2 - k * tl2, y3 - c3 - k * tl3, y4 - c4 - k * tl4)
         xk = ((xk[0], xk[1], xk[2], xk[3], xk[4], xk[5], xk[6], xk[7], xk[8],
                a2 / kd, a3 / kd, a4 / kd, xk[12], xk[13], xk[14], xk[15], xk[16])
               + (xk[17], xk[18], xk[19], xk[20], xk[21], xk[22], xk[23], xk[24], xk[25],
-                 xk[26], xk[27], xk[28], xk[29], xk[30], xk[31], xk[32], xk[33]))
+                 xk[26], xk[27], xk[28], xk[29], xk[30], xk[31], xk[32], xk[33])
+              + (y2, y3, y4, t2, t3, t4))
     return ((t2, t3, t4), (e2, e3, e4), (s2, s3, s4), (i2, i3, i4), (w2, w3, w4),
             (k2, k3, k4), (tm2, tm3, tm4), (x2, x3, x4), xk)
 
@@ -514,8 +554,8 @@ COMPILED = ('terms', 'coriolis_times', 'coriolis_matrix', 'solve_sym3', 'effecti
             'tip_force', 'paper_soil', 'jacobian_soil', 'soil_torque_of_force', 'soil_torque',
             'sign', 'estimator_init', 'estimator_restart', '_kf_joint', '_joint', '_layer',
             '_noise_of_s', 'law_step', 'dynamics', 'rk4_step', 'plant_period',
-            'actuator_fill', 'actuator_joint', 'actuator_step', 'actuator_hold', 'finite6',
-            'run_closed_loop')
+            'actuator_fill', 'actuator_joint', 'actuator_step', 'actuator_hold', 'ahead',
+            'finite6', 'run_closed_loop')
 #: the branch-free functions :func:`vectorised` evaluates on arrays
 VECTORISED = ('terms', 'coriolis_times', 'coriolis_matrix', 'inverse_of', 'tip',
               'tip_jacobian', 'soil_polynomial', 'tip_force', 'paper_soil', 'jacobian_soil',

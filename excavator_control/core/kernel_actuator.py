@@ -75,3 +75,24 @@ def actuator_step(ap, buf, k, u, y):
         buf[i + 2] = u[2]
     return (actuator_joint(ap, 0, d0, y[0]), actuator_joint(ap, 1, d1, y[1]),
             actuator_joint(ap, 2, d2, y[2]))
+
+
+# -- the actuator as the law is told it --------------------------------------------------------
+def told_actuator(c) -> tuple:
+    """(delay, lag) of the machine's actuator as the law uses them: a law with a discrete
+    layer (ASMC, ``slope_margin`` > 0) uses what it is told; the others (the paper's) ignore
+    it."""
+    if c.law == 'asmc' and c.slope_margin > 0.0:
+        return c.actuator_delay, c.actuator_lag
+    return 0.0, 0.0
+
+
+#: e⁻¹: the share of a first-order lag's step still to come one time constant after it
+E1 = exp(-1.0)
+
+
+def ahead(c, qj, vj, aj, gj):
+    """θ, θ̇ of a joint c s ahead: accelerating at aj now, the torque still to arrive gj / D_eff
+    (the command less the torque acting) coming through a first-order lag of time constant c."""
+    return (qj + c * vj + 0.5 * c * c * aj + gj * (c * c * (0.5 - E1)),
+            vj + c * aj + gj * (c * E1))

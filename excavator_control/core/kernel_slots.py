@@ -23,19 +23,23 @@ P_ASMC, P_LAM, P_KP, P_KI, P_GAMMA, P_EGAIN, P_EWIN = 0, 1, 4, 7, 10, 13, 16
 P_KS0, P_HALF, P_MARGIN, P_LEAK, P_DEAD, P_KSMAX, P_ILIM, P_TLIM = 17, 20, 21, 22, 23, 26, 29, 32
 P_KD, P_KC, P_KG, P_KB, P_KSOIL, P_KSI = 35, 36, 37, 38, 39, 40
 P_EST, P_BUDGET, P_CW, P_ATB, P_NTIME, P_VQ0, P_VV0 = 43, 44, 47, 48, 49, 50, 51
+#: the machine's actuator as the law is told it (zeros for a law without a discrete layer)
+P_ADEL, P_ALAG = 52, 53
 #: the estimator's design for one period (:func:`kalman_design`): per joint j the gain
 #: K (3×2, row-major) at ``P_KF + 6 j`` and the noise transfer (a, b) at ``P_NA + j``,
 #: ``P_NB + j``; ``P_KFDT``: the period it was designed for (0: none)
-P_KF, P_NA, P_NB, P_KFDT = 52, 70, 73, 76
-P_LEN = 77
+P_KF, P_NA, P_NB, P_KFDT = 54, 72, 75, 78
+P_LEN = 79
 
 # -- the estimator's state (:func:`kernel_estimator.estimator_init`) -----------------------------
 #: slots of the estimator's state (:func:`estimator_init`): θ̂, v̂, d̂, the nominal
 #: acceleration a0 of the last torque, θm of the last 3 steps, θ̇m of the last 2, the
-#: sensor-noise variance estimates V̂θ, V̂θ̇ and the samples seen since (re)start (≤ 3)
+#: sensor-noise variance estimates V̂θ, V̂θ̇, the samples seen since (re)start (≤ 3); with an
+#: actuator told, the torque ŷ estimated to act over the next step and the last command
 E_TH, E_V, E_D, E_A0, E_HQ1, E_HQ2, E_HQ3, E_HV1, E_HV2, E_VQ, E_VV, E_CNT = (
     0, 3, 6, 9, 12, 15, 18, 21, 24, 27, 30, 33)
-E_LEN = 34
+E_Y, E_U = 34, 37
+E_LEN = 40
 
 # -- actuator pack (:func:`kernel_actuator.actuator_pack`) ---------------------------------------
 #: ``A_ON`` 0: the ideal torque source (the command acts as it is); the delay in plant steps,
