@@ -55,6 +55,51 @@ def ideal_torque_tv(cfg: RunConfig) -> np.ndarray:
     return np.abs(np.diff(arr, axis=0)).sum(axis=0) / cfg.loop.duration
 
 
+def actuator_metrics(preset: str, period: float, noisy: bool, plant: tuple[float, float],
+                     told: tuple[float, float] | None = None) -> dict[str, Any]:
+    """``preset`` offline on a machine whose actuator has ``plant`` = (lag, delay) [s], the
+    controller told ``told`` (lag, delay) or nothing, with the sweep's sensor noise if
+    ``noisy``: RMS joint error 1–6 s [mrad] and the command's total-variation rate [N m/s]
+    per joint, the fastest joint [rad/s] (measured state), or where the plant stopped."""
+    from ..sim.offline import simulate
+    from excavator_plant.plant import PlantDiverged
+    sets: dict[str, Any] = {'loop.period': period, 'plant.actuator_lag': plant[0],
+                            'plant.actuator_delay': plant[1]}
+    if noisy:
+        sets.update({'plant.noise_q': 1e-4, 'plant.noise_qd': 1e-3})
+    if told is not None:
+        sets.update({'controller.actuator_lag': told[0], 'controller.actuator_delay': told[1]})
+    try:
+        log, _ = simulate(load_preset(preset, sets))
+    except PlantDiverged as exc:
+        return {'diverged': str(exc)}
+    w = (log.t >= 1.0) & (log.t <= 6.0)
+    e = log.q_ref[w] - log.q[w]
+    return {'rms_mrad': (1e3 * np.sqrt(np.mean(e ** 2, axis=0))).tolist(),
+            'rate_max': float(np.max(np.abs(log.qd))),
+            'tv_rate': (np.abs(np.diff(log.tau, axis=0)).sum(axis=0) / log.t[-1]).tolist()}
+
+
+def actuator_table(plant: tuple[float, float], told: tuple[float, float] | None,
+                   presets: tuple[str, ...] = ('paper_smc', 'improved_asmc'),
+                   periods: tuple[float, ...] = (0.002, 0.01), show=print) -> list[dict]:
+    """:func:`actuator_metrics` of each preset, period and noise (off, on), shown as lines."""
+    rows = []
+    for preset in presets:
+        for period in periods:
+            for noisy in (False, True):
+                m = actuator_metrics(preset, period, noisy, plant, told)
+                rows.append({'preset': preset, 'period': period, 'noisy': noisy, **m})
+                if 'diverged' in m:
+                    show(f'{preset} {1e3 * period:g} ms noise {noisy}: {m["diverged"]}')
+                    continue
+                rms = ', '.join(f'{x:.2f}' for x in m['rms_mrad'])
+                tv = ', '.join(f'{x / 1e3:.1f}' for x in m['tv_rate'])
+                show(f'{preset} {1e3 * period:g} ms noise {noisy}: RMS 1-6 s {rms} mrad, '
+                     f'max rate {m["rate_max"]:.3f} rad/s, TV {tv} kN m/s')
+    return rows
+
+
 def make_bag(preset: str, sets: dict[str, Any], out: Path, mode: str) -> Path:
     """Run ``preset`` with ``sets`` and return its bag."""
     out.mkdir(parents=True, exist_ok=True)
