@@ -31,9 +31,9 @@ from math import copysign, cos, exp, sin, sqrt, tanh
 
 from .kernel_slots import (  # noqa: F401 - re-exported: one namespace, kernel.X
     A_DEAD, A_DTAU, A_LAG, A_LEN, A_ND, A_ON, A_TLIM, E_A0, E_CNT, E_D, E_HQ1, E_HQ2, E_HQ3,
-    E_HV1, E_HV2, E_LEN, E_TH, E_U, E_V, E_VQ, E_VV, E_Y, H_EFF, H_INT, H_KS, H_LEN, H_Q, H_QD,
-    H_S, H_SW, H_TAU, H_TM, M_A1, M_A2, M_A23, M_A24, M_A2R3, M_A3, M_A34, M_A4, M_AL2, M_AL3,
-    M_AL4, M_B2, M_B3, M_B4, M_D11C, M_D12C_D33, M_D22C, M_D33, M_G, M_GBO_R2, M_GBU_A2, M_GBU_A3,
+    E_HV1, E_HV2, E_LEN, E_TH, E_V, E_VQ, E_VV, E_Y, H_EFF, H_INT, H_KS, H_LEN, H_Q, H_QD, H_S,
+    H_SW, H_TAU, H_TM, M_A1, M_A2, M_A23, M_A24, M_A2R3, M_A3, M_A34, M_A4, M_AL2, M_AL3, M_AL4,
+    M_B2, M_B3, M_B4, M_D11C, M_D12C_D33, M_D22C, M_D33, M_G, M_GBO_R2, M_GBU_A2, M_GBU_A3,
     M_GBU_R4, M_GST_A2, M_GST_R3, M_LEN, M_MBO, M_MBU, M_MST, M_R2, M_R3, M_R4, NS_PER_S, P_ADEL,
     P_ALAG, P_ASMC, P_ATB, P_BUDGET, P_CW, P_DEAD, P_EGAIN, P_EST, P_EWIN, P_GAMMA, P_HALF,
     P_ILIM, P_KB, P_KC, P_KD, P_KF, P_KFDT, P_KG, P_KI, P_KP, P_KS0, P_KSI, P_KSMAX, P_KSOIL,
@@ -48,7 +48,7 @@ from .kernel_estimator import (  # noqa: F401 - re-exported: one namespace, kern
     _DESIGNS, _kf_joint, design_period, estimator_init, estimator_pack, estimator_restart,
     kalman_design)
 from .kernel_actuator import (  # noqa: F401 - re-exported: one namespace, kernel.X
-    E1, IDEAL, actuator_fill, actuator_joint, actuator_pack, actuator_step, ahead,
+    IDEAL, actuator_fill, actuator_joint, actuator_pack, actuator_step, ahead,
     told_actuator)
 
 
@@ -286,11 +286,12 @@ def law_step(p, m, sp, t, dt, q, qd, q_d, qd_d, qdd_d, integral, ks, est, xk, ad
     the next prediction. With an actuator told (``actuator_delay`` + ``actuator_lag`` = c > 0,
     a law with a discrete layer, :func:`told_actuator`) the filter predicts with ŷ, the
     command through a first-order lag of c (the torque estimated to act), the law is
-    evaluated at the state c ahead (:func:`ahead`, a Smith predictor on the nominal model)
-    against the plan c ahead (θd + c θ̇d + c² θ̈d / 2, θ̇d + c θ̈d), and the layer is sized for a
-    loop delay dt + c. ``p`` law pack, ``m`` the nominal model's machine pack, ``sp`` its
-    soil pack; the state (∫s, Ks, Ê) and the estimator's ``xk`` (:data:`E_LEN`) come in and
-    go out (``adapt=False`` freezes ∫s, Ks, Ê; the estimator runs on). Returns
+    evaluated at the state c ahead (:func:`ahead`: θ̂ + c θ̂̇ + c² (a0 + d̂) / 2, a0 the nominal
+    acceleration under ŷ) against the plan c ahead (θd + c θ̇d + c² θ̈d / 2, θ̇d + c θ̈d), and
+    the layer is sized for a loop delay dt + c. ``p`` law pack, ``m`` the nominal model's
+    machine pack, ``sp`` its soil pack; the state (∫s, Ks, Ê) and the estimator's ``xk``
+    (:data:`E_LEN`) come in and go out (``adapt=False`` freezes ∫s, Ks, Ê; the estimator
+    runs on). Returns
     ``(tau, e, s, integral, switching, ks, tau_m, estimate, xk)``, 3-tuples but ``xk``.
     """
     kalman = p[P_EST] != 0.0
@@ -310,22 +311,16 @@ def law_step(p, m, sp, t, dt, q, qd, q_d, qd_d, qdd_d, integral, ks, est, xk, ad
                q[0], q[1], q[2], xk[E_HQ1], xk[E_HQ1 + 1])
               + (xk[E_HQ1 + 2], xk[E_HQ2], xk[E_HQ2 + 1], xk[E_HQ2 + 2], qd[0], qd[1], qd[2],
                  xk[E_HV1], xk[E_HV1 + 1], xk[E_HV1 + 2], vq2, vq3, vq4, vv2, vv3, vv4, cnt)
-              + (xk[E_Y], xk[E_Y + 1], xk[E_Y + 2], xk[E_U], xk[E_U + 1], xk[E_U + 2]))
+              + (xk[E_Y], xk[E_Y + 1], xk[E_Y + 2]))
         q = (th2, th3, th4)
         qd = (v2, v3, v4)
     qe, qde, st = q, qd, t
     hz = p[P_ADEL] + p[P_ALAG]
     if kalman and hz > 0.0:
-        # a Smith predictor: the state and the plan hz ahead, where this command acts
-        kd = p[P_KD]
-        tt = terms(m, q[0], q[1], q[2])
-        de2, de3, de4 = effective_inertia(kd * tt[0], kd * tt[1], kd * tt[2], kd * tt[3],
-                                          kd * tt[4], kd * tt[5])
-        q2, v2 = ahead(hz, q[0], qd[0], xk[E_A0] + xk[E_D], (xk[E_U] - xk[E_Y]) / de2)
-        q3, v3 = ahead(hz, q[1], qd[1], xk[E_A0 + 1] + xk[E_D + 1],
-                       (xk[E_U + 1] - xk[E_Y + 1]) / de3)
-        q4, v4 = ahead(hz, q[2], qd[2], xk[E_A0 + 2] + xk[E_D + 2],
-                       (xk[E_U + 2] - xk[E_Y + 2]) / de4)
+        # a predictor: the state and the plan hz ahead, where this command acts
+        q2, v2 = ahead(hz, q[0], qd[0], xk[E_A0] + xk[E_D])
+        q3, v3 = ahead(hz, q[1], qd[1], xk[E_A0 + 1] + xk[E_D + 1])
+        q4, v4 = ahead(hz, q[2], qd[2], xk[E_A0 + 2] + xk[E_D + 2])
         q, qd, st = (q2, q3, q4), (v2, v3, v4), t + hz
         h2 = 0.5 * hz * hz
         q_d = (q_d[0] + hz * qd_d[0] + h2 * qdd_d[0], q_d[1] + hz * qd_d[1] + h2 * qdd_d[1],
@@ -385,7 +380,7 @@ def law_step(p, m, sp, t, dt, q, qd, q_d, qd_d, qdd_d, integral, ks, est, xk, ad
                a2 / kd, a3 / kd, a4 / kd, xk[12], xk[13], xk[14], xk[15], xk[16])
               + (xk[17], xk[18], xk[19], xk[20], xk[21], xk[22], xk[23], xk[24], xk[25],
                  xk[26], xk[27], xk[28], xk[29], xk[30], xk[31], xk[32], xk[33])
-              + (y2, y3, y4, t2, t3, t4))
+              + (y2, y3, y4))
     return ((t2, t3, t4), (e2, e3, e4), (s2, s3, s4), (i2, i3, i4), (w2, w3, w4),
             (k2, k3, k4), (tm2, tm3, tm4), (x2, x3, x4), xk)
 

@@ -87,12 +87,7 @@ def told_actuator(c) -> tuple:
     return 0.0, 0.0
 
 
-#: e⁻¹: the share of a first-order lag's step still to come one time constant after it
-E1 = exp(-1.0)
-
-
-def ahead(c, qj, vj, aj, gj):
-    """θ, θ̇ of a joint c s ahead: accelerating at aj now, the torque still to arrive gj / D_eff
-    (the command less the torque acting) coming through a first-order lag of time constant c."""
-    return (qj + c * vj + 0.5 * c * c * aj + gj * (c * c * (0.5 - E1)),
-            vj + c * aj + gj * (c * E1))
+def ahead(c, qj, vj, aj):
+    """θ, θ̇ of a joint c s ahead at its acceleration aj now (the commands in flight enter
+    through aj, the acceleration under the torque estimated to act)."""
+    return qj + c * vj + 0.5 * c * c * aj, vj + c * aj

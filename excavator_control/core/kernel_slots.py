@@ -35,11 +35,11 @@ P_LEN = 79
 #: slots of the estimator's state (:func:`estimator_init`): θ̂, v̂, d̂, the nominal
 #: acceleration a0 of the last torque, θm of the last 3 steps, θ̇m of the last 2, the
 #: sensor-noise variance estimates V̂θ, V̂θ̇, the samples seen since (re)start (≤ 3); with an
-#: actuator told, the torque ŷ estimated to act over the next step and the last command
+#: actuator told, the torque ŷ estimated to act over the next step
 E_TH, E_V, E_D, E_A0, E_HQ1, E_HQ2, E_HQ3, E_HV1, E_HV2, E_VQ, E_VV, E_CNT = (
     0, 3, 6, 9, 12, 15, 18, 21, 24, 27, 30, 33)
-E_Y, E_U = 34, 37
-E_LEN = 40
+E_Y = 34
+E_LEN = 37
 
 # -- actuator pack (:func:`kernel_actuator.actuator_pack`) ---------------------------------------
 #: ``A_ON`` 0: the ideal torque source (the command acts as it is); the delay in plant steps,
