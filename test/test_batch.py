@@ -234,7 +234,8 @@ def test_compiled_functions_equal_interpreted() -> None:
     for preset in PRESETS:
         c = load_preset(preset).controller
         for opts in ({}, {'leakage': 3.0, 'integral_limit': (0.01,) * 3,
-                          'torque_limit': (5e3,) * 3, 'ks0': (10.0,) * 3}):
+                          'torque_limit': (5e3,) * 3, 'ks0': (10.0,) * 3},
+                     {'actuator_delay': 0.01, 'actuator_lag': 0.02}):
             p = K.law_pack(c.replace(**opts), 0.001)
             for _ in range(200):
                 args = [tuple(rng.uniform(-1.0, 1.0, 3).tolist()) for _ in range(5)]
@@ -243,7 +244,8 @@ def test_compiled_functions_equal_interpreted() -> None:
                 # an estimator state with history (every branch of the filter and the noise
                 # estimate), or the fresh one
                 xk = tuple(rng.uniform(-1e-2, 1e-2, K.E_LEN).tolist())
-                xk = xk[:K.E_VQ] + (1e-7,) * 6 + (float(rng.choice([0.0, 2.0, 3.0])),)
+                xk = (xk[:K.E_VQ] + (1e-7,) * 6 + (float(rng.choice([0.0, 2.0, 3.0])),)
+                      + xk[K.E_Y:])
                 for x in (xk, K.estimator_init(p)):
                     for adapt in (True, False):
                         want = K.law_step(p, m, sp, 2.0, dt, *args, *state, x, adapt)
@@ -333,11 +335,15 @@ def test_cache_dir_is_writable_wherever_the_package_is(tmp_path, monkeypatch) ->
 
 def test_the_compiled_cache_is_keyed_on_the_kernel_source():
     """numba keys a cached function on its own module's file: machine code compiled from an
-    older kernel.py must not load, so the cache directory carries the source's hash."""
+    older kernel (kernel.py and its sibling modules kernel_*.py) must not load, so the cache
+    directory carries the sources' hash."""
     import hashlib
     from pathlib import Path
     from excavator_control.core import kernel
     from excavator_control.sim import compiled as C
-    h = hashlib.sha256(Path(kernel.__file__).read_bytes() + Path(C.__file__).read_bytes()
+    sources = sorted(Path(kernel.__file__).parent.glob('kernel*.py'))
+    assert [p.name for p in sources] == ['kernel.py', 'kernel_actuator.py', 'kernel_estimator.py',
+                                         'kernel_slots.py', 'kernel_soil.py']
+    h = hashlib.sha256(b''.join(p.read_bytes() for p in sources) + Path(C.__file__).read_bytes()
                        + C.numba.__version__.encode()).hexdigest()[:16]
     assert C.CACHE_DIR.name == f'kernel-{h}' and C.CACHE_DIR.parent == C.cache_dir()
