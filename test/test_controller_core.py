@@ -1,12 +1,15 @@
 """ControllerCore (pure, synthetic time): plans checked and replaced from their stamp, the
-realtime time base (a plan stamped 0 starts at activation, the soil schedule with it)."""
+realtime time base (a plan stamped 0 starts at activation, the soil schedule with it), the
+re-synchronisation on leaving HOLD and the hold outputs."""
 from __future__ import annotations
+
+import math
 
 import numpy as np
 import pytest
 
 from excavator_control.core.controller import build_controller, build_plan
-from excavator_control.core.params import load_preset
+from excavator_control.core.params import ParameterError, load_preset
 from excavator_control.core.trajectory import JointTrajectoryData
 
 MS = 1_000_000
@@ -148,3 +151,78 @@ def test_a_plan_whose_start_has_passed_starts_at_the_first_activation_only():
     later.set_trajectory(traj.shifted(5_000 * MS))         # an operator start ahead
     assert later.start(2_700 * MS, q, (0.0, 0.0, 0.0), 0.5) == 0
     assert later.sampler.traj.start_ns == 5_000 * MS
+
+
+def test_joint_limits_must_be_ordered() -> None:
+    with pytest.raises(ParameterError, match='position_min must be below position_max'):
+        load_preset('paper_smc', {'controller.position_min': [1.0, 0.0, 0.0],
+                                  'controller.position_max': [0.0, 1.0, 1.0]})
+
+
+def _asmc(**sets: object):
+    cfg = load_preset('paper_asmc', {f'controller.{k}': v for k, v in sets.items()})
+    core = build_controller(cfg.machine, cfg.soil, cfg.planner, cfg.controller)
+    core.set_trajectory(build_plan(cfg).trajectory)
+    return core
+
+
+@pytest.mark.parametrize('blend', [0.5, 0.3, 0.7, 0.123])
+def test_resync_zeroes_the_error_and_blends_back_onto_the_plan(blend: float) -> None:
+    core = _asmc(resume_blend=blend)
+    t0 = 2_000_000_000
+    plan_p, plan_v, _ = core.sampler.sample(t0)
+    q = tuple(p + 0.05 for p in plan_p)
+    qd = tuple(v - 0.1 for v in plan_v)
+    core.resync(t0, q, qd)
+    out, ref = core.step(t0, q, qd)
+    assert out.e == (0.0, 0.0, 0.0) and out.s == (0.0, 0.0, 0.0)
+    # halfway the offset is still there, after the blend it is gone; the blend lasts
+    # resume_blend, or longer where 0.05 rad in that time would be too fast
+    dur = max(blend, core.blend_time((0.05, 0.05, 0.05)))
+    assert dur == blend or blend < 0.34
+    half = int(dur * 5e8)
+    _, ref_mid = core.step(t0 + half, q, qd)
+    assert abs(ref_mid[0][0] - core.sampler.sample(t0 + half)[0][0]) > 1e-3
+    _, ref_end = core.step(t0 + int(dur * 1e9) + 1, q, qd)
+    assert ref_end[0] == core.sampler.sample(t0 + int(dur * 1e9) + 1)[0]
+
+
+@pytest.mark.parametrize('law, blend', [('smc', 0.3), ('smc', 0.7), ('asmc', 0.3)])
+def test_resync_is_exact_at_random_resumes(law: str, blend: float) -> None:
+    """s = 0 exactly at the resumed state for any blend duration, pose and time (formerly
+    |s| ~ 1e-16 in 15-20 % of resumes, and sign(s) then added +-Ks)."""
+    import random
+    rnd = random.Random(7)
+    core = _asmc(resume_blend=blend, law=law)
+    for _ in range(500):
+        t0 = rnd.randrange(0, 7_000_000_000)
+        p, v, _ = core.sampler.sample(t0)
+        q = tuple(a + rnd.uniform(-0.2, 0.2) for a in p)
+        qd = tuple(a + rnd.uniform(-0.5, 0.5) for a in v)
+        core.resync(t0, q, qd)
+        out, _ = core.step(t0, q, qd)
+        assert out.s == (0.0, 0.0, 0.0), (t0, q, qd, out.s)
+
+
+@pytest.mark.parametrize('mode', ['pose', 'gravity', 'zero', 'silent'])
+def test_each_hold_output_mode_commands_its_torque(mode: str) -> None:
+    core = _asmc(hold_output=mode)
+    q = (0.2, -0.7, -1.1)
+    out = core.hold_torque(q)
+    if mode == 'pose':
+        # nominal gravity (+ soil: none at t=None) + the PD on the pose of the first call
+        g = core.law.nominal.model.gravity(q)
+        assert out == pytest.approx(tuple(0.9 * x for x in g), rel=1e-15)
+        p = core.law.params
+        moved = core.hold_torque((0.21, -0.7, -1.1), (0.1, 0.0, 0.0))
+        g2 = core.law.nominal.model.gravity((0.21, -0.7, -1.1))
+        assert moved[0] == pytest.approx(0.9 * g2[0] - 0.01 * p.hold_kp[0] - 0.1 * p.hold_kd[0],
+                                         rel=1e-12)
+    elif mode == 'silent':
+        assert out is None
+    elif mode == 'zero':
+        assert out == (0.0, 0.0, 0.0)
+    else:
+        g = core.law.nominal.model.gravity(q)
+        assert out == pytest.approx(tuple(0.9 * x for x in g), rel=1e-15)
+        assert all(math.isfinite(x) for x in out)

@@ -8,7 +8,7 @@ from __future__ import annotations
 import math
 from typing import Sequence
 
-from .laws import SlidingModeController, StepOutput
+from .laws import ControllerState, SlidingModeController, StepOutput
 from .interfaces import ns_seconds, seconds_ns
 from .model import ExcavatorModel, NominalModel, solve_sym3
 from .params import ControllerParams, MachineParams, RunConfig, SoilParams, TaskParams
@@ -101,13 +101,20 @@ class ControllerCore:
         return shift
 
     def adopt(self, old: 'ControllerCore') -> None:
-        """Take over ``old``'s plan, time base, HOLD and blend (a rebuilt controller after a
-        parameter change goes on where the old one was; the law's state is the caller's)."""
+        """Take over ``old``'s plan, time base, HOLD and blend, and the law's ∫s dt, Ks
+        (ASMC: the adapted Ks; SMC: Ks is this law's constant gain) and Ê, and the Kalman
+        state estimate when both laws have one: a controller rebuilt after a parameter change
+        goes on where the old one was."""
         self.sampler, self.pending = old.sampler, old.pending
         self._zero_stamped, self._placed, self.epoch_ns = (old._zero_stamped, old._placed,
                                                            old.epoch_ns)
         self.last_ns, self.hold_pose, self._hold_x = old.last_ns, old.hold_pose, old._hold_x
         self._blend = old._blend                  # a blend in progress goes on
+        p, st = self.law.params, old.law.state
+        ks = list(st.ks) if p.law == 'asmc' else list(p.ks)
+        self.law.reset(ControllerState(list(st.integral), ks, list(st.estimate)))
+        if old.law.params.estimator == p.estimator == 'kalman':
+            self.law.xk = old.law.xk              # the state estimate goes on
 
     @property
     def placed(self) -> bool:

@@ -1,26 +1,30 @@
-"""The controller's supervisor: RUN / HOLD decisions, pure and clock-free.
+"""The controller's supervisor: RUN / HOLD, watchdog and stamp decisions, pure and clock-free.
 
-The node calls :meth:`Supervisor.on_state` for every *valid* state (after the
-message checks), :meth:`Supervisor.check` from its wall-clock watchdog timer, and
-:meth:`Supervisor.set_estop` from ``/emergency_stop``. ``now`` is always an
-argument (seconds of a steady clock), so tests step synthetic time.
-
-HOLD is entered at once on an emergency stop or a joint outside its limits, and
-when no valid state came for ``stale_periods`` control periods. In HOLD the
-controller commands the safe output (``ControllerParams.hold_output``) and
-freezes ∫s, Ks and Ê. HOLD is left only on a fresh valid state inside the
-limits with the emergency stop released; the controller then re-synchronises
-the reference (see :meth:`excavator_control.core.controller.ControllerCore.resync`).
+:class:`Supervisor` is updated with time as an argument (``t_ns``: a state's stamp,
+``now_ns``: a steady clock) and answers each event with a :class:`Decision`: step the law,
+answer with the hold torque, publish HOLD output, resync, restart, or reject, with the
+reason. Its state is explicit and resettable; the rules are in docs/FAULTS.md.
 """
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass
 from enum import Enum
 from typing import Sequence
+
+from .params import ParameterError
 
 
 NS_PER_S = 1_000_000_000
 #: largest stamp of a builtin_interfaces/Time (int32 sec, nanosec < 1e9)
 MAX_STAMP_NS = (2**31 - 1) * NS_PER_S + NS_PER_S - 1
+#: default floor of the lockstep watchdog [s]: the lockstep plant's wall-clock pace is not
+#: bounded (2 CPUs, 7 s paper_smc run: 22 gaps > 3 ms, up to 4.3 ms; docs/FAULTS.md)
+LOCKSTEP_MIN_S = 0.05
+#: default floor of the realtime watchdog [s]: a host without realtime scheduling delays
+#: states by up to ~10 ms under load (docs/FAULTS.md); at the plan's top joint speed
+#: (0.37 rad/s) the arm moves 7 mrad in 20 ms on the last command
+REALTIME_MIN_S = 0.02
 
 
 def stamp_problem(sec: int, nanosec: int) -> str | None:
@@ -46,27 +50,23 @@ def step_problem(t_ns: int, last_ns: int | None, max_step_ns: int) -> str | None
 class StampGate:
     """Which stamps may be integrated: a state too far ahead is refused, never integrated.
 
-    Lockstep: at most ``max_step_ns`` after the last accepted state (the plant's states
-    follow each other period by period). Realtime: at most ``max_step_ns`` ahead of the
-    machine's clock as its states tell it — the largest ``stamp - arrival`` (steady
-    clock, ns) of the accepted states — so states lost on the way (a gap in the stamps that
-    the wall clock also saw) do not lock the controller out, while a stamp from the future
-    is refused however many states came before it. Two refused states in a row that agree
-    with each other (within ``max_step_ns``; lockstep: their stamps, realtime: their
-    ``stamp - arrival``) while the controller holds are accepted and the gate re-anchored
-    there: the machine's clock stepped, or one stray state (an old stamp taken for a
-    restarted machine) had moved the gate off the machine's time; the machine's own states
-    agree with each other, so the loop goes on after two of them. The price: two agreeing
-    states from elsewhere can move it too, while it holds (the blends then bound how fast
-    the reference moves, and the machine's next state takes it back the same way).
+    Lockstep: at most ``max_step_ns`` after the last accepted state. Realtime: at most
+    ``max_step_ns`` ahead of the machine's clock as its states tell it (the largest
+    ``stamp - arrival`` of the accepted states), so lost states do not lock the controller
+    out while a stamp from the future is refused. Two refused states in a row that agree
+    with each other (within ``max_step_ns``) while the controller holds re-anchor the gate
+    there (a stepped clock, or a stray state that had moved it; docs/FAULTS.md).
     """
 
     def __init__(self, max_step_ns: int, realtime: bool) -> None:
         self.max_step_ns = max_step_ns
         self.realtime = realtime
+        self.reset()
+
+    def reset(self) -> None:
         self.last_ns: int | None = None       # stamp of the last accepted state
         self.offset_ns: int | None = None     # realtime: max(stamp - arrival) of accepted
-        self._refused: int | None = None      # offset of the last state refused as ahead
+        self._refused: int | None = None      # key of the last state refused as ahead
         self._reanchor = False
 
     def check(self, t_ns: int, now_ns: int, holding: bool) -> str | None:
@@ -111,25 +111,128 @@ class Mode(str, Enum):
     HOLD = 'hold'
 
 
-class Supervisor:
-    """Decides RUN or HOLD from state arrivals, limits and the emergency stop."""
+class Action(str, Enum):
+    NONE = 'none'                  # nothing to publish
+    REJECT = 'reject'              # the state is not used: count ``reason``, log ``detail``
+    STEP = 'step'                  # step the law (after start / resync when asked)
+    HOLD = 'hold'                  # answer the state with the hold torque, law not stepped
+    HOLD_OUTPUT = 'hold_output'    # publish HOLD output (no state to answer) at ``t_ns``
 
-    def __init__(self, period: float, stale_periods: int, position_min: Sequence[float],
-                 position_max: Sequence[float]) -> None:
-        self.timeout = period * stale_periods
+
+@dataclass(frozen=True)
+class Decision:
+    """What to do now. ``entered``: this event entered HOLD (report ``event``, begin the
+    hold at the last pose); STEP with ``start``: realtime activation (``ControllerCore.start``
+    first); with ``resync``: re-synchronise the reference first (blend after ``held_ns`` of
+    HOLD); ``resumed``: HOLD (or a finished lockstep run) was left, ``event`` says how."""
+
+    action: Action
+    reason: str = ''
+    detail: str = ''
+    entered: bool = False
+    start: bool = False
+    resync: bool = False
+    resumed: bool = False
+    restart: bool = False
+    held_ns: int = 0
+    t_ns: int | None = None
+    event: dict | None = None
+
+
+NOTHING = Decision(Action.NONE)
+
+
+def watchdog_timeout_ns(period_ns: int, stale_periods: int, floor_s: float) -> int:
+    """The watchdog's deadline after the last valid state: ``stale_periods`` periods, at
+    least ``floor_s`` (``watchdog.lockstep_min`` / ``watchdog.realtime_min``; 0: none)."""
+    return max(stale_periods * period_ns, int(round(floor_s * NS_PER_S)))
+
+
+class Supervisor:
+    """RUN / HOLD of one controller, from the states, the steady clock and the emergency stop.
+
+    ``period_ns``: the control period; ``lockstep``: the plant waits for each answer (stamps
+    follow period by period; the watchdog is disarmed after the final state ``end_ns``);
+    ``lockstep_min`` / ``realtime_min``: the watchdog's floor in each mode [s, within
+    [0, 1]]. The node calls :meth:`on_state` for every state that passed the message checks
+    (:meth:`reject` for those that did not), :meth:`check` at :meth:`wake_ns`,
+    :meth:`set_estop`, and the lifecycle methods."""
+
+    def __init__(self, period_ns: int, stale_periods: int, position_min: Sequence[float],
+                 position_max: Sequence[float], lockstep: bool, end_ns: int | None = None,
+                 lockstep_min: float = LOCKSTEP_MIN_S,
+                 realtime_min: float = REALTIME_MIN_S) -> None:
+        for name, value in (('watchdog.lockstep_min', lockstep_min),
+                            ('watchdog.realtime_min', realtime_min)):
+            if not (isinstance(value, (int, float)) and math.isfinite(value)
+                    and 0.0 <= value <= 1.0):
+                raise ParameterError(f'{name} must be within [0, 1] s, got {value}')
+        self.period_ns = period_ns
+        self.lockstep = lockstep
+        self.end_ns = end_ns
+        self.floor_s = float(lockstep_min if lockstep else realtime_min)
+        self.gate = StampGate(stale_periods * period_ns, realtime=not lockstep)
+        self.configure(stale_periods, position_min, position_max)
+        self.reset()
+
+    def configure(self, stale_periods: int, position_min: Sequence[float],
+                  position_max: Sequence[float]) -> None:
+        """The parameters that may change at run time (the mode is kept)."""
+        self.timeout_ns = watchdog_timeout_ns(self.period_ns, stale_periods, self.floor_s)
+        self.gate.max_step_ns = stale_periods * self.period_ns
         self.position_min = tuple(position_min)
         self.position_max = tuple(position_max)
+
+    def reset(self) -> None:
+        """Back to the state of a new supervisor (counters included)."""
+        self.gate.reset()
         self.mode = Mode.WAITING
         self.reason = 'no state yet'
         self.estop = False
-        self.last_state: float | None = None
-        self.holds = 0
+        self.active = False                 # lifecycle: commands only once activated
+        self.armed = False                  # watchdog: from the first valid state ...
+        self.ended = False                  # ... until the final state (lockstep)
+        self.started = False                # the first state after activation came
+        self.last_state_ns: int | None = None   # steady time of the last valid state
+        self.accepted_ns: int | None = None     # stamp of the last valid state
+        self.last_ns: int | None = None         # stamp of the last state the law answered
+        self.q: tuple | None = None             # pose of the last valid state
+        self.qd: tuple = (0.0, 0.0, 0.0)
+        self.unusable = 0                   # states rejected since the last valid one
+        self.unusable_since_ns = 0
+        self.last_reject = ''
+        self.hold_since_ns: int | None = None
+        self.hold_answers = 0               # states answered with the hold torque, this HOLD
+        self.next_hold_ns = 0               # when HOLD output is next due
+        self.holds = self.hold_answered = self.resumes = self.restarts = self.estops = 0
+        self.stale_latency_max_ns = 0       # last valid state -> watchdog HOLD, at most
+        self.state_gap_max_ns = 0           # steady time between two valid states, at most
+        self.state_late_max_ns = 0          # realtime: a valid state late against the gate
 
-    def _hold(self, reason: str) -> None:
-        if self.mode != Mode.HOLD:
-            self.holds += 1
-        self.mode = Mode.HOLD
-        self.reason = reason
+    # -- lifecycle ----------------------------------------------------------------------
+    def activate(self) -> None:
+        """The next valid state starts the controller (realtime: the plan there)."""
+        self.active = True
+        self.started = False
+
+    def deactivate(self) -> None:
+        """No commands, so no watchdog either."""
+        self.active = False
+        self.armed = False
+
+    def cleanup(self) -> None:
+        """The law's state was reset: no stamp history, started anew."""
+        self.last_ns = None
+        self.started = False
+
+    # -- events ---------------------------------------------------------------------------
+    def reject(self, now_ns: int, reason: str, detail: str) -> Decision:
+        """A state that cannot be used (``reason``: the counter's key)."""
+        self.unusable += 1
+        if self.unusable == 1:
+            self.unusable_since_ns = now_ns
+        self.last_reject = f'{reason}: {detail}'
+        return Decision(Action.REJECT, reason, detail)
 
     def limit_violation(self, q: Sequence[float]) -> str | None:
         for j, (lo, x, hi) in enumerate(zip(self.position_min, q, self.position_max)):
@@ -137,40 +240,158 @@ class Supervisor:
                 return f'joint {j} at {x:.4g} rad outside its limits [{lo:.4g}, {hi:.4g}]'
         return None
 
-    def set_estop(self, on: bool) -> None:
-        self.estop = on
-        if on:
-            self._hold('emergency stop')
-
-    def on_state(self, now: float, q: Sequence[float]) -> str:
-        """A valid state arrived: 'run', 'resume' (leaving HOLD: re-sync first) or 'hold'."""
-        self.last_state = now
-        if self.estop:
-            self._hold('emergency stop')
-            return 'hold'
-        bad = self.limit_violation(q)
+    def on_state(self, t_ns: int, now_ns: int, q: Sequence[float],
+                 qd: Sequence[float]) -> Decision:
+        """A state stamped ``t_ns`` arrived at ``now_ns`` (steady) and passed the message
+        checks: reject it (stamps), answer it with the hold torque, or step the law."""
+        holding = self.mode == Mode.HOLD
+        last = self.last_ns
+        restart = False
+        if last is not None and t_ns <= last:
+            if not holding and not self.ended:
+                return self.reject(now_ns, 'backwards' if t_ns < last else 'duplicate',
+                                   f'stamp {t_ns} ns after {last} ns')
+            restart = True          # a restarted plant: the resync resets the stamp history
+        if not restart:
+            why = self.gate.check(t_ns, now_ns, holding)
+            if why:
+                return self.reject(now_ns, 'stamp_jump', why)
+        gate = self.gate
+        gate.accept(t_ns, now_ns, restart)
+        if self.armed:
+            if gate.offset_ns is not None:
+                self.state_late_max_ns = max(self.state_late_max_ns,
+                                             gate.offset_ns - (t_ns - now_ns))
+            if self.last_state_ns is not None:
+                self.state_gap_max_ns = max(self.state_gap_max_ns, now_ns - self.last_state_ns)
+        self.accepted_ns = t_ns
+        self.unusable = 0
+        self.last_state_ns = now_ns
+        self.q, self.qd = tuple(q), tuple(qd)
+        self.armed = True
+        bad = 'emergency stop' if self.estop else self.limit_violation(q)
         if bad:
-            self._hold(bad)
-            return 'hold'
+            entered = self._hold(bad, now_ns)
+            self.hold_answers += 1
+            self.hold_answered += 1
+            self.next_hold_ns = now_ns + self.period_ns
+            return Decision(Action.HOLD, bad, entered=entered,
+                            event=self._hold_event(now_ns) if entered else None)
+        self.mode, self.reason = Mode.RUN, 'resumed' if holding else 'tracking'
+        if not self.started:
+            self.started = True
+            if not self.lockstep:       # the plan starts here, from the measured state
+                self.hold_since_ns = None
+                return self._step(t_ns, Decision(Action.STEP, start=True))
+        if not (holding or restart):
+            return self._step(t_ns, Decision(Action.STEP))
+        # lockstep: no state answered in HOLD and this one follows the last answered one:
+        # the plant's time did not move and the (ignored) HOLD output did not act
+        go_on = (self.lockstep and not restart and self.hold_answers == 0
+                 and last is not None and t_ns == last + self.period_ns)
+        held = 0 if self.hold_since_ns is None else now_ns - self.hold_since_ns
+        self.hold_since_ns = None
+        self.resumes += 1
+        self.restarts += restart
+        event = {'at': now_ns / NS_PER_S, 'stamp_ns': t_ns, 'held_s': held / NS_PER_S,
+                 'restart': restart, 'resynced': not go_on}
+        return self._step(t_ns, Decision(Action.STEP, 'resumed', resync=not go_on,
+                                         resumed=True, restart=restart, held_ns=held,
+                                         event=event))
+
+    def _step(self, t_ns: int, d: Decision) -> Decision:
+        self.last_ns = t_ns
+        if self.lockstep and self.end_ns is not None and t_ns >= self.end_ns:
+            self.ended = True
+            self.armed = False      # the plant's last state: its exit is no fault
+        else:
+            self.ended = False
+        return d
+
+    def stale(self, now_ns: int) -> bool:
+        """The watchdog's deadline has passed (the node takes queued states, then
+        :meth:`check`s)."""
+        return (self.mode != Mode.HOLD and self.armed
+                and now_ns - self.last_state_ns > self.timeout_ns)
+
+    def wake_ns(self) -> int | None:
+        """When :meth:`check` must run next (None: no deadline)."""
         if self.mode == Mode.HOLD:
-            self.mode, self.reason = Mode.RUN, 'resumed'
-            return 'resume'
-        self.mode, self.reason = Mode.RUN, 'tracking'
-        return 'run'
+            return self.next_hold_ns
+        if self.armed:
+            return self.last_state_ns + self.timeout_ns + 1000
+        if self.unusable and self.active:
+            return self.unusable_since_ns + self.timeout_ns + 1000
+        return None
 
-    def check_unusable(self, now: float, since: float, why: str) -> Mode:
-        """States arrive but none could be used since ``since`` (steady s) and none was valid
-        before: HOLD (nothing is commanded without a pose) with ``why`` as the reason, so the
-        node says so instead of waiting silently; returns the mode."""
-        if now - since > self.timeout:
-            self._hold(f'no usable /joint_states for {now - since:.3f} s (limit '
-                       f'{self.timeout:.3f} s): {why}')
-        return self.mode
+    def check(self, now_ns: int) -> Decision:
+        """The watchdog and the HOLD output's cadence at ``now_ns``: HOLD when no valid state
+        came for the deadline (or states come and none was ever usable: nothing is commanded
+        without a pose, the reason says why); in HOLD, HOLD output when no state was answered
+        for a period."""
+        if self.mode == Mode.HOLD:
+            return self._hold_output(now_ns) if now_ns >= self.next_hold_ns else NOTHING
+        why = (f'{self.unusable} state(s) received but not usable, the last: '
+               f'{self.last_reject}' if self.unusable else '')
+        if self.stale(now_ns):
+            since = now_ns - self.last_state_ns
+            self.stale_latency_max_ns = max(self.stale_latency_max_ns, since)
+            self._hold(f'no valid /joint_states for {since / NS_PER_S:.3f} s (limit '
+                       f'{self.timeout_ns / NS_PER_S:.3f} s)' + (f'; {why}' if why else ''),
+                       now_ns)
+            return self._hold_output(now_ns, entered=True)
+        if self.unusable and self.active and not self.armed and \
+                now_ns - self.unusable_since_ns > self.timeout_ns:
+            self._hold(f'no usable /joint_states for '
+                       f'{(now_ns - self.unusable_since_ns) / NS_PER_S:.3f} s (limit '
+                       f'{self.timeout_ns / NS_PER_S:.3f} s): {self.unusable} state(s), the '
+                       f'last: {self.last_reject}', now_ns)
+            return self._hold_output(now_ns, entered=True)
+        return NOTHING
 
-    def check(self, now: float, why: str = '') -> Mode:
-        """Watchdog: HOLD if the state is stale; returns the mode. ``why``: what the node
-        knows of the states it could not use (e.g. the last rejection), added to the reason."""
-        if self.last_state is not None and now - self.last_state > self.timeout:
-            self._hold(f'no valid /joint_states for {now - self.last_state:.3f} s '
-                       f'(limit {self.timeout:.3f} s)' + (f'; {why}' if why else ''))
-        return self.mode
+    def set_estop(self, on: bool, now_ns: int) -> Decision:
+        """``/emergency_stop``: true holds at once (HOLD output now); false releases (RUN
+        again on the next valid state). ``reason`` is empty when nothing changed."""
+        if on == self.estop:
+            return NOTHING
+        self.estop = on
+        if not on:
+            return Decision(Action.NONE, 'emergency stop released')
+        self.estops += 1
+        if self._hold('emergency stop', now_ns):
+            return self._hold_output(now_ns, entered=True)
+        return Decision(Action.NONE, 'emergency stop')        # already holding
+
+    # -- HOLD -------------------------------------------------------------------------------
+    def _hold(self, reason: str, now_ns: int) -> bool:
+        """Enter (or stay in) HOLD; True if it was entered now."""
+        self.reason = reason
+        if self.mode == Mode.HOLD:
+            return False
+        self.mode = Mode.HOLD
+        self.holds += 1
+        self.hold_since_ns = now_ns
+        self.hold_answers = 0
+        self.next_hold_ns = now_ns + self.period_ns
+        return True
+
+    def _hold_event(self, now_ns: int) -> dict:
+        since = None if self.last_state_ns is None else now_ns - self.last_state_ns
+        return {'n': self.holds, 'reason': self.reason, 'at': now_ns / NS_PER_S,
+                'last_state': (None if self.last_state_ns is None
+                               else self.last_state_ns / NS_PER_S),
+                'since_state_ms': None if since is None else since / 1e6,
+                'stamp_ns': self.last_ns, 'q': self.q}
+
+    def _hold_output(self, now_ns: int, entered: bool = False) -> Decision:
+        """HOLD output is due (or HOLD was just entered): at the machine time estimated from
+        the last valid state; nothing to publish without a pose or while inactive."""
+        if not entered:
+            nxt = self.next_hold_ns + self.period_ns
+            self.next_hold_ns = nxt if nxt > now_ns else now_ns + self.period_ns
+        event = self._hold_event(now_ns) if entered else None
+        if self.q is None or not self.active or self.accepted_ns is None:
+            return Decision(Action.NONE, self.reason, entered=entered, event=event)
+        t_est = self.accepted_ns + max(0, now_ns - self.last_state_ns)
+        return Decision(Action.HOLD_OUTPUT, self.reason, entered=entered, t_ns=t_est,
+                        event=event)

@@ -1,0 +1,459 @@
+"""The supervisor's decisions (docs/FAULTS.md, "How the controller reacts") on synthetic time:
+no clock, no ROS, one test per reaction."""
+from __future__ import annotations
+
+import pytest
+
+from excavator_control.core.params import ParameterError
+from excavator_control.core.supervisor import (LOCKSTEP_MIN_S, REALTIME_MIN_S, Action, Mode,
+                                               StampGate, Supervisor, stamp_problem,
+                                               step_problem)
+
+MS = 1_000_000
+LIMITS = ((-1.0, -3.0, -3.0), (1.0, 0.0, 0.0))
+Q, QD = (0.1, -0.6, -1.2), (0.0, 0.0, 0.0)
+OUTSIDE = (1.5, -0.6, -1.2)
+T0 = 1_000 * MS                      # steady clock at the first state
+
+
+def make(lockstep: bool = True, stale: int = 3, end_ns: int | None = None,
+         floor: float = 0.0) -> Supervisor:
+    sup = Supervisor(MS, stale, *LIMITS, lockstep=lockstep, end_ns=end_ns,
+                     lockstep_min=floor, realtime_min=floor)
+    sup.activate()
+    return sup
+
+
+def run(sup: Supervisor, k0: int, k1: int, lag: int = 0) -> None:
+    """States k0 .. k1-1, stamped k ms, arriving at T0 + k ms + lag: each one steps the law."""
+    for k in range(k0, k1):
+        d = sup.on_state(k * MS, T0 + k * MS + lag, Q, QD)
+        assert d.action == Action.STEP, (k, d)
+
+
+def stale_hold(sup: Supervisor, at: int):
+    """The watchdog at steady ``at``: HOLD entered, HOLD output."""
+    assert sup.stale(at)
+    d = sup.check(at)
+    assert d.entered and d.action == Action.HOLD_OUTPUT and sup.mode == Mode.HOLD, d
+    return d
+
+
+# -- start ------------------------------------------------------------------------------
+def test_nothing_is_commanded_before_the_first_state():
+    sup = make()
+    assert sup.mode == Mode.WAITING and sup.wake_ns() is None
+    assert sup.check(T0 + 10**12).action == Action.NONE and not sup.stale(T0 + 10**12)
+
+
+def test_the_first_valid_state_steps_the_law_and_arms_the_watchdog():
+    sup = make()
+    d = sup.on_state(0, T0, Q, QD)
+    assert d.action == Action.STEP and not (d.start or d.resync or d.resumed)
+    assert sup.mode == Mode.RUN and sup.armed and sup.wake_ns() == T0 + 3 * MS + 1000
+
+
+def test_realtime_the_first_state_after_activation_starts_the_plan():
+    sup = make(lockstep=False)
+    assert sup.on_state(5 * MS, T0, Q, QD).start
+    assert not sup.on_state(6 * MS, T0 + MS, Q, QD).start
+    sup.deactivate()
+    sup.activate()                                       # a later activation starts again
+    assert sup.on_state(7 * MS, T0 + 2 * MS, Q, QD).start
+
+
+def test_realtime_start_after_an_emergency_stop_before_the_first_state_is_no_resume():
+    sup = make(lockstep=False)
+    sup.set_estop(True, T0)
+    assert sup.on_state(0, T0, Q, QD).action == Action.HOLD
+    sup.set_estop(False, T0 + MS)
+    d = sup.on_state(MS, T0 + MS, Q, QD)
+    assert d.action == Action.STEP and d.start and not d.resumed and sup.resumes == 0
+
+
+# -- watchdog ----------------------------------------------------------------------------
+@pytest.mark.parametrize('stale', [1, 3, 10])
+def test_the_watchdog_holds_after_stale_periods_without_a_valid_state(stale):
+    sup = make(stale=stale)
+    run(sup, 0, 5)
+    last = T0 + 4 * MS
+    assert not sup.stale(last + stale * MS)
+    assert sup.check(last + stale * MS).action == Action.NONE
+    d = stale_hold(sup, last + stale * MS + 1)
+    assert d.reason.startswith(f'no valid /joint_states for {stale / 1000:.3f} s')
+    assert d.t_ns == 4 * MS + stale * MS + 1       # the machine's time, estimated from ours
+    assert d.event['since_state_ms'] == pytest.approx(stale + 1e-6)
+    assert sup.stale_latency_max_ns == stale * MS + 1
+
+
+def test_the_lockstep_watchdog_deadline_is_at_least_lockstep_min():
+    sup = Supervisor(MS, 3, *LIMITS, lockstep=True)          # default floor 0.05 s
+    assert sup.timeout_ns == int(LOCKSTEP_MIN_S * 1e9)
+    sup.activate()
+    run(sup, 0, 1)
+    assert not sup.stale(T0 + 50 * MS)
+    stale_hold(sup, T0 + 50 * MS + 1)
+
+
+def test_the_realtime_watchdog_deadline_is_at_least_realtime_min():
+    sup = Supervisor(MS, 3, *LIMITS, lockstep=False)         # default floor 0.02 s
+    assert sup.timeout_ns == int(REALTIME_MIN_S * 1e9)
+    assert Supervisor(MS, 30, *LIMITS, lockstep=False).timeout_ns == 30 * MS  # above it
+    assert Supervisor(MS, 3, *LIMITS, lockstep=False, realtime_min=0.0).timeout_ns == 3 * MS
+
+
+@pytest.mark.parametrize('name', ['lockstep_min', 'realtime_min'])
+@pytest.mark.parametrize('value', [-0.001, 1.5, float('nan'), float('inf')])
+def test_a_watchdog_floor_outside_0_to_1_s_is_refused(name, value):
+    with pytest.raises(ParameterError, match=f'watchdog.{name} must be within'):
+        Supervisor(MS, 3, *LIMITS, lockstep=True, **{name: value})
+
+
+def test_the_watchdog_reason_names_the_last_rejection():
+    sup = make()
+    run(sup, 0, 1)
+    assert sup.on_state(60_000 * MS, T0 + MS, Q, QD).action == Action.REJECT
+    d = stale_hold(sup, T0 + 4 * MS)
+    assert d.reason.endswith('; 1 state(s) received but not usable, the last: stamp_jump: '
+                             'stamp 60000000000 ns is 60 s after the last accepted state '
+                             '(at most 0.003 s)')
+
+
+def test_states_that_are_never_usable_hold_with_the_reason():
+    sup = make()
+    sup.reject(T0, 'names', 'missing [boom_joint]')
+    assert sup.wake_ns() == T0 + 3 * MS + 1000
+    assert sup.check(T0 + 3 * MS).action == Action.NONE
+    d = sup.check(T0 + 3 * MS + 1)
+    assert d.entered and sup.mode == Mode.HOLD
+    assert d.action == Action.NONE                           # no pose: nothing to publish
+    assert d.reason.startswith('no usable /joint_states for 0.003 s') and \
+        d.reason.endswith('1 state(s), the last: names: missing [boom_joint]')
+    assert sup.on_state(0, T0 + 5 * MS, Q, QD).resumed
+
+
+def test_deactivation_disarms_the_watchdog():
+    sup = make()
+    run(sup, 0, 1)
+    sup.deactivate()
+    assert not sup.stale(T0 + 10**9) and sup.check(T0 + 10**9).action == Action.NONE
+
+
+def test_lockstep_the_watchdog_is_disarmed_after_the_final_state():
+    sup = make(end_ns=10 * MS)
+    run(sup, 0, 11)
+    assert not sup.armed and sup.wake_ns() is None
+    assert sup.check(T0 + 10**10).action == Action.NONE and sup.mode == Mode.RUN
+
+
+def test_realtime_the_watchdog_stays_armed_after_the_final_state():
+    sup = make(lockstep=False, end_ns=10 * MS)
+    run(sup, 0, 11)
+    stale_hold(sup, T0 + 14 * MS)
+
+
+def test_lockstep_a_restarted_plant_after_the_final_state_is_accepted():
+    sup = make(end_ns=10 * MS)
+    run(sup, 0, 11)
+    d = sup.on_state(0, T0 + 2000 * MS, Q, QD)
+    assert d.action == Action.STEP and d.restart and d.resync and sup.restarts == 1
+    assert sup.armed                                          # a new run: armed again
+
+
+# -- HOLD output ---------------------------------------------------------------------------
+def test_hold_output_every_period_when_no_state_is_answered():
+    sup = make()
+    run(sup, 0, 1)
+    at = T0 + 3 * MS + 1
+    stale_hold(sup, at)
+    assert sup.wake_ns() == at + MS
+    assert sup.check(at + MS - 1).action == Action.NONE
+    outs = [sup.check(at + k * MS) for k in range(1, 5)]
+    assert [d.action for d in outs] == [Action.HOLD_OUTPUT] * 4
+    assert not any(d.entered for d in outs)
+    assert [d.t_ns for d in outs] == [k * MS + 3 * MS + 1 for k in range(1, 5)]
+
+
+def test_a_late_hold_output_is_not_followed_by_a_burst():
+    sup = make()
+    run(sup, 0, 1)
+    at = T0 + 3 * MS + 1
+    stale_hold(sup, at)
+    assert sup.check(at + 10 * MS).action == Action.HOLD_OUTPUT     # 9 periods late
+    assert sup.wake_ns() == at + 11 * MS
+    assert sup.check(at + 10 * MS + 1).action == Action.NONE
+
+
+def test_a_state_answered_in_hold_postpones_the_hold_output_by_a_period():
+    sup = make()
+    run(sup, 0, 1)
+    sup.set_estop(True, T0 + MS // 2)
+    assert sup.on_state(MS, T0 + 2 * MS, Q, QD).action == Action.HOLD
+    assert sup.wake_ns() == T0 + 3 * MS
+    assert sup.check(T0 + 3 * MS - 1).action == Action.NONE
+    assert sup.check(T0 + 3 * MS).action == Action.HOLD_OUTPUT
+
+
+def test_no_hold_output_while_inactive():
+    sup = make()
+    run(sup, 0, 1)
+    sup.set_estop(True, T0 + MS)
+    sup.deactivate()
+    d = sup.check(T0 + 10 * MS)
+    assert d.action == Action.NONE and sup.mode == Mode.HOLD
+
+
+# -- emergency stop ----------------------------------------------------------------------
+def test_an_emergency_stop_holds_at_once_with_hold_output():
+    sup = make()
+    run(sup, 0, 3)
+    d = sup.set_estop(True, T0 + 2 * MS + 300)
+    assert d.entered and d.action == Action.HOLD_OUTPUT and d.reason == 'emergency stop'
+    assert d.t_ns == 2 * MS + 300 and sup.estops == 1 and sup.holds == 1
+
+
+def test_states_during_an_emergency_stop_are_answered_with_the_hold_torque():
+    sup = make()
+    run(sup, 0, 1)
+    sup.set_estop(True, T0)
+    for k in range(1, 4):
+        d = sup.on_state(k * MS, T0 + k * MS, Q, QD)
+        assert d.action == Action.HOLD and d.reason == 'emergency stop' and not d.entered
+    assert sup.hold_answered == 3 and sup.holds == 1
+
+
+def test_a_released_emergency_stop_runs_again_on_the_next_valid_state_resynced():
+    sup = make()
+    run(sup, 0, 1)
+    sup.set_estop(True, T0 + MS // 2)
+    sup.on_state(MS, T0 + MS, Q, QD)
+    d = sup.set_estop(False, T0 + 5 * MS)
+    assert d.action == Action.NONE and d.reason == 'emergency stop released'
+    assert sup.mode == Mode.HOLD                             # until a state comes
+    d = sup.on_state(2 * MS, T0 + 6 * MS, Q, QD)
+    assert d.action == Action.STEP and d.resumed and d.resync and sup.mode == Mode.RUN
+    assert d.held_ns == 6 * MS - MS // 2 and sup.resumes == 1
+
+
+def test_an_emergency_stop_while_holding_changes_the_reason_only():
+    sup = make()
+    run(sup, 0, 1)
+    stale_hold(sup, T0 + 4 * MS)
+    d = sup.set_estop(True, T0 + 5 * MS)
+    assert not d.entered and d.reason == 'emergency stop' and sup.holds == 1
+    assert sup.reason == 'emergency stop' and sup.estops == 1
+    assert sup.set_estop(True, T0 + 6 * MS).reason == ''     # no change: nothing to say
+
+
+# -- joint limits ------------------------------------------------------------------------
+def test_a_joint_outside_its_limits_is_answered_with_the_hold_torque():
+    sup = make()
+    run(sup, 0, 2)
+    d = sup.on_state(2 * MS, T0 + 2 * MS, OUTSIDE, QD)
+    assert d.action == Action.HOLD and d.entered and sup.mode == Mode.HOLD
+    assert d.reason == 'joint 0 at 1.5 rad outside its limits [-1, 1]'
+    assert d.event['q'] == OUTSIDE and d.event['stamp_ns'] == MS
+
+
+def test_back_inside_the_limits_the_law_resumes_resynced():
+    sup = make()
+    run(sup, 0, 1)
+    sup.on_state(MS, T0 + MS, OUTSIDE, QD)
+    d = sup.on_state(2 * MS, T0 + 2 * MS, Q, QD)
+    assert d.action == Action.STEP and d.resumed and d.resync
+
+
+# -- stamps ----------------------------------------------------------------------------------
+@pytest.mark.parametrize('stamp,reason', [(4 * MS, 'duplicate'), (2 * MS, 'backwards')])
+def test_a_stamp_at_or_before_the_last_answered_one_is_rejected_in_run(stamp, reason):
+    sup = make()
+    run(sup, 0, 5)
+    d = sup.on_state(stamp, T0 + 5 * MS, Q, QD)
+    assert d.action == Action.REJECT and d.reason == reason
+    assert d.detail == f'stamp {stamp} ns after {4 * MS} ns'
+    assert sup.unusable == 1 and sup.last_state_ns == T0 + 4 * MS    # not a valid state
+
+
+def test_lockstep_a_stamp_jump_is_rejected_and_never_integrated():
+    sup = make()
+    run(sup, 0, 1)
+    d = sup.on_state(4 * MS, T0 + MS, Q, QD)
+    assert d.action == Action.REJECT and d.reason == 'stamp_jump'
+    assert sup.on_state(3 * MS, T0 + MS, Q, QD).action == Action.STEP    # 3 periods: fine
+
+
+def test_realtime_a_stamp_jump_is_rejected_against_the_machines_clock():
+    sup = make(lockstep=False)
+    run(sup, 0, 10, lag=7 * MS)
+    d = sup.on_state(60_000 * MS, T0 + 10 * MS, Q, QD)
+    assert d.action == Action.REJECT and d.reason == 'stamp_jump'
+    assert 'ahead of the machine' in d.detail
+
+
+def test_realtime_lost_states_do_not_lock_the_controller_out():
+    sup = make(lockstep=False)
+    run(sup, 0, 10)
+    run(sup, 50, 60)                           # 40 states lost: the wall clock saw the gap
+    assert sup.mode == Mode.RUN
+
+
+def test_realtime_a_stepped_machine_clock_is_reanchored_while_holding():
+    sup = make(lockstep=False)
+    run(sup, 0, 10)
+    stale_hold(sup, T0 + 14 * MS)
+    step = 3_600_000 * MS                      # the machine's clock: +1 h
+    assert sup.on_state(step + 15 * MS, T0 + 15 * MS, Q, QD).reason == 'stamp_jump'
+    d = sup.on_state(step + 16 * MS, T0 + 16 * MS, Q, QD)    # two agreeing, holding
+    assert d.action == Action.STEP and d.resumed and d.resync
+    assert sup.on_state(step + 17 * MS, T0 + 17 * MS, Q, QD).action == Action.STEP
+
+
+def test_realtime_a_stepped_machine_clock_is_not_reanchored_while_running():
+    sup = make(lockstep=False, stale=100)
+    run(sup, 0, 10)
+    step = 3_600_000 * MS
+    for k in range(10, 20):
+        assert sup.on_state(step + k * MS, T0 + k * MS, Q, QD).reason == 'stamp_jump'
+
+
+# -- leaving HOLD ------------------------------------------------------------------------
+def test_leaving_hold_resyncs_with_the_time_held():
+    sup = make(lockstep=False)
+    run(sup, 0, 1)
+    stale_hold(sup, T0 + 25 * MS)
+    d = sup.on_state(30 * MS, T0 + 30 * MS, Q, QD)
+    assert d.action == Action.STEP and d.resumed and d.resync and not d.restart
+    assert d.held_ns == 5 * MS and d.event['held_s'] == 0.005 and d.event['resynced']
+
+
+def test_lockstep_the_direct_successor_after_an_unanswered_hold_continues_without_resync():
+    sup = make()
+    run(sup, 0, 5)
+    stale_hold(sup, T0 + 60 * MS)              # the plant stalled in wall time
+    sup.check(T0 + 61 * MS)                    # HOLD output: the lockstep plant ignores it
+    d = sup.on_state(5 * MS, T0 + 62 * MS, Q, QD)
+    assert d.action == Action.STEP and d.resumed and not d.resync
+    assert not d.event['resynced'] and sup.resumes == 1
+
+
+def test_lockstep_a_hold_with_answered_states_resyncs():
+    sup = make()
+    run(sup, 0, 5)
+    sup.set_estop(True, T0 + 5 * MS)
+    sup.on_state(5 * MS, T0 + 5 * MS, Q, QD)          # answered with the hold torque
+    sup.set_estop(False, T0 + 6 * MS)
+    assert sup.on_state(6 * MS, T0 + 6 * MS, Q, QD).resync
+
+
+def test_lockstep_a_state_that_is_no_direct_successor_resyncs():
+    sup = make()
+    run(sup, 0, 5)
+    stale_hold(sup, T0 + 60 * MS)
+    assert sup.on_state(7 * MS, T0 + 62 * MS, Q, QD).resync
+
+
+def test_a_restarted_plant_is_accepted_in_hold_and_resynced():
+    sup = make()
+    run(sup, 0, 50)
+    stale_hold(sup, T0 + 100 * MS)
+    d = sup.on_state(0, T0 + 2000 * MS, Q, QD)        # a new plant: its stamps from 0
+    assert d.action == Action.STEP and d.restart and d.resync and d.resumed
+    assert sup.restarts == 1 and d.event['restart']
+    run(sup, 1, 5, lag=2000 * MS - 0)                  # its successors: the law steps
+    assert sup.on_state(2 * MS, T0 + 2006 * MS, Q, QD).reason == 'backwards'
+
+
+# -- parameters and state ------------------------------------------------------------------
+def test_configure_changes_the_deadline_and_the_limits_keeping_the_mode():
+    sup = make()
+    run(sup, 0, 1)
+    sup.set_estop(True, T0)
+    sup.configure(10, (-2.0, -3.0, -3.0), (2.0, 0.0, 0.0))
+    assert sup.mode == Mode.HOLD and sup.timeout_ns == 10 * MS
+    assert sup.gate.max_step_ns == 10 * MS and sup.limit_violation(OUTSIDE) is None
+
+
+def test_reset_gives_a_new_supervisor():
+    sup = make()
+    run(sup, 0, 3)
+    sup.set_estop(True, T0 + 3 * MS)
+    sup.reset()
+    fresh = Supervisor(MS, 3, *LIMITS, lockstep=True, lockstep_min=0.0, realtime_min=0.0)
+    assert {k: v for k, v in vars(sup).items() if k != 'gate'} == \
+        {k: v for k, v in vars(fresh).items() if k != 'gate'}
+    assert vars(sup.gate) == vars(fresh.gate)
+
+
+def test_the_longest_wait_between_two_valid_states_is_recorded():
+    sup = make(stale=100)
+    run(sup, 0, 3)
+    sup.on_state(3 * MS, T0 + 9 * MS, Q, QD)
+    assert sup.state_gap_max_ns == 7 * MS
+
+
+# -- stamps: the pure checks and the gate ------------------------------------------------
+@pytest.mark.parametrize('sec,nanosec,problem', [
+    (0, 0, None), (1, 999_999_999, None), (-1, 0, 'negative stamp'),
+    (5, 1_000_000_000, 'nanosec = 1000000000 is not below 1e9'),
+    (5, 4294967295, 'nanosec = 4294967295')])
+def test_a_stamp_that_is_no_ros_time_has_a_problem(sec, nanosec, problem):
+    got = stamp_problem(sec, nanosec)
+    assert got is None if problem is None else problem in got
+
+
+def test_a_step_beyond_the_limit_has_a_problem():
+    assert step_problem(3 * MS, None, 3 * MS) is None
+    assert step_problem(3 * MS, 0, 3 * MS) is None
+    assert 'after the last accepted state (at most 0.003 s)' in step_problem(3 * MS + 1, 0,
+                                                                             3 * MS)
+
+
+def test_stamp_gate_lockstep_bounds_the_step_after_the_last_accepted_state():
+    gate = StampGate(3 * MS, realtime=False)
+    gate.accept(0, 123)
+    assert gate.check(3 * MS, 0, False) is None
+    assert 'at most 0.003 s' in gate.check(60_000 * MS, 0, False)
+    assert gate.check(1 * MS, 10**12, False) is None        # wall time does not matter
+
+
+def test_stamp_gate_realtime_lost_states_pass_future_stamps_never():
+    """States every 2 ms in the machine's clock (offset 5000 s from ours), delivered with
+    0-4 ms of latency; 20 states lost on the way; then one from 60 s ahead, repeatedly."""
+    gate = StampGate(6 * MS, realtime=True)
+    off = 5_000_000 * MS
+    for k in range(100):
+        if 40 <= k < 60:
+            continue                                         # lost: a 42 ms gap in stamps
+        t = off + 2 * k * MS
+        arrival = 2 * k * MS + (k * 7 % 5) * MS
+        assert gate.check(t, arrival, False) is None, k
+        gate.accept(t, arrival)
+    for i in range(50):                                      # never, however often
+        why = gate.check(off + 60_000 * MS, 200 * MS + i, False)
+        assert why and 'ahead of the machine' in why
+        assert gate.check(off + 200 * MS + 2 * i * MS, 200 * MS + 2 * i * MS, False) is None
+
+
+def test_stamp_gate_realtime_reanchors_a_stepped_clock_while_holding():
+    gate = StampGate(6 * MS, realtime=True)
+    gate.accept(0, 0)
+    step = 3_600_000 * MS                                    # the machine's clock: +1 h
+    assert gate.check(step + 2 * MS, 2 * MS, True)           # one alone is refused
+    assert gate.check(step + 4 * MS, 4 * MS, False)          # not while running
+    assert gate.check(step + 6 * MS, 6 * MS, True) is None   # consistent, holding
+    gate.accept(step + 6 * MS, 6 * MS)
+    assert gate.check(step + 8 * MS, 8 * MS, False) is None
+    assert gate.check(step + 8 * MS + 60_000 * MS, 10 * MS, False)
+
+
+def test_stamp_gate_lockstep_reanchors_after_a_stray_old_state_while_holding():
+    """One old valid state in HOLD is taken for a restarted plant; the plant's next states
+    (the same state published again, then its successors) re-anchor the gate."""
+    gate = StampGate(3 * MS, realtime=False)
+    gate.accept(4_420 * MS, 0)
+    gate.accept(100 * MS, 0, restart=True)                  # the stray old state
+    assert gate.check(4_421 * MS, 0, True)                  # the plant's: refused once
+    assert gate.check(4_421 * MS, 0, False)                 # running: never re-anchored
+    assert gate.check(4_421 * MS, 0, True) is None          # again, agreeing, holding
+    gate.accept(4_421 * MS, 0)
+    assert gate.check(4_422 * MS, 0, False) is None
