@@ -168,7 +168,7 @@ def hold_at(cfg, q_hold, q, qd, t_ns: int, integral=(0.0, 0.0, 0.0)) -> tuple:
 
 
 def hold_start(cfg, ev: dict, q, qd, tau_last, integral, coast: bool = True):
-    """The controller's HOLD as its report's event ``ev`` (stamp_ns, at, last_state) began it,
+    """The controller's HOLD as its report's event ``ev`` (stamp_ns, machine_ns) began it,
     after the last state q, qd answered with ``tau_last`` and the law's ∫s dt ``integral``:
     returns (a core in that state, the first HOLD output). ``coast``: the HOLD output went out
     at once (watchdog, emergency stop: ``ControllerCore.hold_coast`` at the machine time the
@@ -178,7 +178,7 @@ def hold_start(cfg, ev: dict, q, qd, tau_last, integral, coast: bool = True):
     core.hold_begin(q, qd, tau_last, ev['stamp_ns'])
     first = None
     if coast:
-        first = core.hold_coast(ev['stamp_ns'] + max(0, int((ev['at'] - ev['last_state']) * NS)))
+        first = core.hold_coast(ev['machine_ns'])
     return core, first
 
 

@@ -82,6 +82,7 @@ def test_the_watchdog_holds_after_stale_periods_without_a_valid_state(stale):
     d = stale_hold(sup, last + stale * MS + 1)
     assert d.reason.startswith(f'no valid /joint_states for {stale / 1000:.3f} s')
     assert d.t_ns == 4 * MS + stale * MS + 1       # the machine's time, estimated from ours
+    assert d.event['machine_ns'] == d.t_ns and d.event['stamp_ns'] == 4 * MS
     assert d.event['since_state_ms'] == pytest.approx(stale + 1e-6)
     assert sup.stale_latency_max_ns == stale * MS + 1
 

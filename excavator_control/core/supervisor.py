@@ -375,13 +375,21 @@ class Supervisor:
         self.next_hold_ns = now_ns + self.period_ns
         return True
 
+    def _machine_ns(self, now_ns: int) -> int | None:
+        """The machine's time at ``now_ns`` as the controller estimates it: the last valid
+        state's stamp plus the steady time since it arrived."""
+        if self.accepted_ns is None:
+            return None
+        return self.accepted_ns + max(0, now_ns - self.last_state_ns)
+
     def _hold_event(self, now_ns: int) -> dict:
+        """The report of a HOLD entered at ``now_ns`` (steady s, like ``last_state``)."""
         since = None if self.last_state_ns is None else now_ns - self.last_state_ns
         return {'n': self.holds, 'reason': self.reason, 'at': now_ns / NS_PER_S,
                 'last_state': (None if self.last_state_ns is None
                                else self.last_state_ns / NS_PER_S),
                 'since_state_ms': None if since is None else since / 1e6,
-                'stamp_ns': self.last_ns, 'q': self.q}
+                'stamp_ns': self.last_ns, 'machine_ns': self._machine_ns(now_ns), 'q': self.q}
 
     def _hold_output(self, now_ns: int, entered: bool = False) -> Decision:
         """HOLD output is due (or HOLD was just entered): at the machine time estimated from
@@ -392,6 +400,5 @@ class Supervisor:
         event = self._hold_event(now_ns) if entered else None
         if self.q is None or not self.active or self.accepted_ns is None:
             return Decision(Action.NONE, self.reason, entered=entered, event=event)
-        t_est = self.accepted_ns + max(0, now_ns - self.last_state_ns)
-        return Decision(Action.HOLD_OUTPUT, self.reason, entered=entered, t_ns=t_est,
-                        event=event)
+        return Decision(Action.HOLD_OUTPUT, self.reason, entered=entered,
+                        t_ns=self._machine_ns(now_ns), event=event)
