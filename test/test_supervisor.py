@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from excavator_control.core.params import ParameterError
+from excavator_control.core.params import GuardParams, ParameterError, load_preset
 from excavator_control.core.supervisor import (LOCKSTEP_MIN_S, REALTIME_MIN_S, Action, Mode,
                                                StampGate, Supervisor, stamp_problem,
                                                step_problem)
@@ -458,3 +458,111 @@ def test_stamp_gate_lockstep_reanchors_after_a_stray_old_state_while_holding():
     assert gate.check(4_421 * MS, 0, True) is None          # again, agreeing, holding
     gate.accept(4_421 * MS, 0)
     assert gate.check(4_422 * MS, 0, False) is None
+
+
+# -- the tracking guard --------------------------------------------------------------------
+GUARD = GuardParams(error_max=(0.1, 0.1, 0.1), velocity_factor=2.0, periods=5, hold_s=0.01)
+VMAX = (1.0, 1.0, 2.0)
+FAR = (0.2, 0.0, 0.0)                           # a tracking error beyond error_max
+
+
+def guarded(lockstep: bool = True) -> Supervisor:
+    sup = Supervisor(MS, 3, *LIMITS, lockstep=lockstep, lockstep_min=0.0, realtime_min=0.0,
+                     guard=GUARD, velocity_max=VMAX)
+    sup.activate()
+    return sup
+
+
+def step(sup: Supervisor, k: int, e=(0.0, 0.0, 0.0), qd=QD):
+    """State k (stamped k ms, arriving at T0 + k ms): the decision, then the guard's."""
+    d = sup.on_state(k * MS, T0 + k * MS, Q, qd)
+    return d, (sup.track(k * MS, T0 + k * MS, e, qd) if d.action == Action.STEP else None)
+
+
+def test_the_guard_holds_after_periods_beyond_error_max():
+    sup = guarded()
+    for k in range(4):
+        assert step(sup, k, FAR)[1].action == Action.NONE
+    _, g = step(sup, 4, (0.2, -0.2, 0.0))         # joint 1: its own count, 1 period
+    assert g.action == Action.HOLD and g.entered and sup.mode == Mode.HOLD
+    assert g.reason == ('tracking guard: joint 0 tracking error 0.2 rad beyond 0.1 rad for 5 '
+                        'periods') and sup.guard_holds == 1 and g.event['stamp_ns'] == 4 * MS
+
+
+def test_the_guard_counts_consecutive_periods_only():
+    sup = guarded()
+    for k in range(20):
+        assert step(sup, k, FAR if k % 5 else (0.0, 0.0, 0.0))[1].action == Action.NONE
+
+
+def test_the_guard_holds_when_a_joint_runs_beyond_velocity_factor_times_velocity_max():
+    sup = guarded()
+    fast = (0.0, 0.0, 4.01)                        # bucket: 2 x 2 rad/s
+    for k in range(4):
+        assert step(sup, k, qd=fast)[1].action == Action.NONE
+    assert step(sup, 4, qd=(0.0, 0.0, 4.0))[1].action == Action.NONE     # at the bound: in
+    for k in range(5, 9):
+        assert step(sup, k, qd=fast)[1].action == Action.NONE
+    _, g = step(sup, 9, qd=fast)
+    assert g.entered and g.reason == ('tracking guard: joint 2 at 4.01 rad/s, beyond 2 x '
+                                      'velocity_max = 4 rad/s for 5 periods')
+
+
+def test_a_guard_hold_lasts_hold_s_of_the_machines_time_then_resumes_resynced():
+    sup = guarded()
+    for k in range(5):
+        step(sup, k, FAR)                          # tripped at state 4 (stamp 4 ms)
+    assert sup.mode == Mode.HOLD
+    for k in range(5, 14):                         # until 4 ms + hold_s = 14 ms
+        d, _ = step(sup, k)
+        assert d.action == Action.HOLD and d.reason.startswith('tracking guard') and \
+            not d.entered
+    d, g = step(sup, 14)
+    assert d.action == Action.STEP and d.resumed and d.resync and g.action == Action.NONE
+
+
+def test_a_restarted_plant_ends_the_guards_hold():
+    sup = guarded()
+    for k in range(50, 55):
+        step(sup, k, FAR)
+    d, _ = step(sup, 0)
+    assert d.action == Action.STEP and d.restart and d.resync
+
+
+def test_a_disabled_guard_never_holds():
+    sup = Supervisor(MS, 3, *LIMITS, lockstep=True, lockstep_min=0.0,
+                     guard=GuardParams(enabled=False), velocity_max=VMAX)
+    sup.activate()
+    for k in range(50):
+        assert step(sup, k, (1.9, 1.9, 1.9), (9.0, 9.0, 9.0))[1].action == Action.NONE
+
+
+@pytest.mark.parametrize('key,value,match', [
+    ('error_max', [0.0, 0.1, 0.1], 'guard.error_max\\[0\\]: must be > 0.0'),
+    ('error_max', [0.1, 0.1, 3.0], 'guard.error_max\\[2\\]: must be <= 2.0'),
+    ('velocity_factor', 0.5, 'guard.velocity_factor: must be >= 1.0'),
+    ('periods', 0, 'guard.periods: must be >= 1'),
+    ('hold_s', 11.0, 'guard.hold_s: must be <= 10.0')])
+def test_the_guards_parameters_are_bounded(key, value, match):
+    with pytest.raises(ParameterError, match=match):
+        load_preset('paper_smc', {f'guard.{key}': value})
+
+
+@pytest.mark.parametrize('preset', ['paper_smc', 'paper_asmc', 'improved_asmc'])
+@pytest.mark.parametrize('noise', [False, True])
+def test_the_default_guard_never_trips_on_the_paper_runs(preset, noise):
+    """The offline run's states and tracking errors, through a lockstep supervisor with the
+    default guard: every state is answered by the law."""
+    from excavator_control.sim.offline import run as offline_run
+    over = {'plant.noise_q': 5e-4, 'plant.noise_qd': 5e-3, 'plant.noise_seed': 3} if noise \
+        else {}
+    cfg = load_preset(preset, over)
+    log, _ = offline_run(cfg, kernel='auto')
+    sup = Supervisor(MS, 3, cfg.controller.position_min, cfg.controller.position_max,
+                     lockstep=True, guard=cfg.guard, velocity_max=cfg.controller.velocity_max)
+    sup.activate()
+    e = log.q - log.q_ref
+    for k, t in enumerate(log.t_ns.tolist()):
+        now = T0 + k * MS
+        assert sup.on_state(t, now, tuple(log.q[k]), tuple(log.qd[k])).action == Action.STEP
+        assert sup.track(t, now, tuple(e[k]), tuple(log.qd[k])).action == Action.NONE, k

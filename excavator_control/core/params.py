@@ -538,9 +538,34 @@ class PlantParams(_Params):
                          hi=100.0, unit='rad/s')
 
 
+@dataclass(frozen=True)
+class GuardParams(_Params):
+    """The controller's tracking guard: HOLD when the law loses the arm (a delayed machine, a
+    law that diverges), before the arm is lost. Measured on the paper runs (offline, noise
+    5e-4 rad / 5e-3 rad/s included): |θ − θd| at most 0.083 rad (paper_asmc, bucket), |θ̇| at
+    most 0.57 times velocity_max (improved_asmc, stick)."""
+
+    SECTION = 'guard'
+    enabled: bool = _f(True, 'HOLD when a joint breaks error_max or velocity_factor for '
+                       '`periods` consecutive periods (false: no tracking guard)')
+    error_max: tuple[float, ...] = _f((0.3, 0.3, 0.3), 'a joint\'s tracking error |θ − θd| '
+                                      'beyond this is counted (<= 2 rad; the paper runs peak '
+                                      'at 0.083 rad)', lo=0.0, lo_open=True, hi=2.0,
+                                      unit='rad')
+    velocity_factor: float = _f(2.0, 'a joint\'s measured |θ̇| beyond velocity_factor times '
+                                'controller.velocity_max is counted (within [1, 10]; the '
+                                'paper runs peak at 0.57)', lo=1.0, hi=10.0)
+    periods: int = _f(10, 'consecutive periods beyond a bound that HOLD (within [1, 1000])',
+                      lo=1, hi=1000)
+    hold_s: float = _f(0.5, 'the guard\'s HOLD lasts at least this long in the machine\'s '
+                       'time (its stamps): the hold output brakes the arm before the law '
+                       'resumes (<= 10 s)', lo=0.0, hi=10.0, unit='s')
+
+
 SECTIONS: dict[str, type[_Params]] = {
     'machine': MachineParams, 'soil': SoilParams, 'loop': LoopParams,
     'planner': TaskParams, 'controller': ControllerParams, 'plant': PlantParams,
+    'guard': GuardParams,
 }
 SHARED = ('machine', 'soil', 'loop')
 #: each node's own section (YAML ``<node>: ros__parameters:``, declared without prefix)
@@ -550,7 +575,7 @@ NODE_SECTIONS = {'planner': 'planner', 'controller': 'controller', 'plant': 'pla
 NODE_DECLARES: dict[str, tuple[str, ...]] = {
     'planner': (*SHARED, 'planner'),
     # the soil load acts along the task line, at the task's angles
-    'controller': (*SHARED, 'planner', 'controller'),
+    'controller': (*SHARED, 'planner', 'controller', 'guard'),
     'plant': (*SHARED, 'planner', 'plant'),
 }
 
@@ -570,6 +595,7 @@ class RunConfig:
     planner: TaskParams = field(default_factory=TaskParams)
     controller: ControllerParams = field(default_factory=ControllerParams)
     plant: PlantParams = field(default_factory=PlantParams)
+    guard: GuardParams = field(default_factory=GuardParams)
     preset: str = ''
 
     def to_dict(self) -> dict[str, dict[str, Any]]:
@@ -592,7 +618,8 @@ class RunConfig:
             doc[f'/**/{node}'] = {'ros__parameters': body}
         head = (f'# excavator_control run configuration (preset: {self.preset or "-"}); '
                 f'one file for every node (in any namespace: /**/<node>)\n')
-        for other in dict.fromkeys(o for n in NODE_SECTIONS for o in node_borrowed(n)):
+        for other in dict.fromkeys(o for n in NODE_SECTIONS for o in node_borrowed(n)
+                                   if o in NODE_SECTIONS.values()):    # copies of a node's
             nodes = [n for n in NODE_SECTIONS if other in node_borrowed(n)]
             head += (f'# {other}: also under {" and ".join(nodes)} (declared there as '
                      f'{other}.*): change every copy, or use excavator params --set\n')

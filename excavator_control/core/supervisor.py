@@ -3,7 +3,8 @@
 :class:`Supervisor` is updated with time as an argument (``t_ns``: a state's stamp,
 ``now_ns``: a steady clock) and answers each event with a :class:`Decision`: step the law,
 answer with the hold torque, publish HOLD output, resync, restart, or reject, with the
-reason. Its state is explicit and resettable; the rules are in docs/FAULTS.md.
+reason; its tracking guard holds when the law loses the arm. Its state is explicit and
+resettable; the rules are in docs/FAULTS.md.
 """
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ from dataclasses import dataclass
 from enum import Enum
 from typing import Sequence
 
-from .params import ParameterError
+from .params import GuardParams, ParameterError
 
 
 NS_PER_S = 1_000_000_000
@@ -156,12 +157,14 @@ class Supervisor:
     ``lockstep_min`` / ``realtime_min``: the watchdog's floor in each mode [s, within
     [0, 1]]. The node calls :meth:`on_state` for every state that passed the message checks
     (:meth:`reject` for those that did not), :meth:`check` at :meth:`wake_ns`,
-    :meth:`set_estop`, and the lifecycle methods."""
+    :meth:`set_estop`, and the lifecycle methods; after each law step :meth:`track` with its
+    tracking error (the tracking guard: ``guard`` with ``velocity_max``, the plan's limits)."""
 
     def __init__(self, period_ns: int, stale_periods: int, position_min: Sequence[float],
                  position_max: Sequence[float], lockstep: bool, end_ns: int | None = None,
-                 lockstep_min: float = LOCKSTEP_MIN_S,
-                 realtime_min: float = REALTIME_MIN_S) -> None:
+                 lockstep_min: float = LOCKSTEP_MIN_S, realtime_min: float = REALTIME_MIN_S,
+                 guard: GuardParams | None = None,
+                 velocity_max: Sequence[float] = (1.0, 1.0, 2.0)) -> None:
         for name, value in (('watchdog.lockstep_min', lockstep_min),
                             ('watchdog.realtime_min', realtime_min)):
             if not (isinstance(value, (int, float)) and math.isfinite(value)
@@ -172,16 +175,21 @@ class Supervisor:
         self.end_ns = end_ns
         self.floor_s = float(lockstep_min if lockstep else realtime_min)
         self.gate = StampGate(stale_periods * period_ns, realtime=not lockstep)
-        self.configure(stale_periods, position_min, position_max)
+        self.configure(stale_periods, position_min, position_max, guard, velocity_max)
         self.reset()
 
     def configure(self, stale_periods: int, position_min: Sequence[float],
-                  position_max: Sequence[float]) -> None:
-        """The parameters that may change at run time (the mode is kept)."""
+                  position_max: Sequence[float], guard: GuardParams | None = None,
+                  velocity_max: Sequence[float] = (1.0, 1.0, 2.0)) -> None:
+        """The parameters that may change at run time (the mode is kept; ``guard`` None or
+        not enabled: no tracking guard)."""
         self.timeout_ns = watchdog_timeout_ns(self.period_ns, stale_periods, self.floor_s)
         self.gate.max_step_ns = stale_periods * self.period_ns
         self.position_min = tuple(position_min)
         self.position_max = tuple(position_max)
+        self.guard = guard if guard is not None and guard.enabled else None
+        self.rate_max = tuple((guard.velocity_factor if guard else 1.0) * v
+                              for v in velocity_max)
 
     def reset(self) -> None:
         """Back to the state of a new supervisor (counters included)."""
@@ -208,6 +216,11 @@ class Supervisor:
         self.stale_latency_max_ns = 0       # last valid state -> watchdog HOLD, at most
         self.state_gap_max_ns = 0           # steady time between two valid states, at most
         self.state_late_max_ns = 0          # realtime: a valid state late against the gate
+        self.error_over = [0, 0, 0]         # guard: consecutive law steps beyond error_max
+        self.rate_over = [0, 0, 0]          # ... and beyond velocity_factor * velocity_max
+        self.guard_until_ns: int | None = None   # the guard's HOLD lasts until this stamp
+        self.guard_reason = ''
+        self.guard_holds = 0
 
     # -- lifecycle ----------------------------------------------------------------------
     def activate(self) -> None:
@@ -269,7 +282,14 @@ class Supervisor:
         self.last_state_ns = now_ns
         self.q, self.qd = tuple(q), tuple(qd)
         self.armed = True
+        if restart:
+            self.guard_until_ns = None      # a new machine: the guard's HOLD is over
         bad = 'emergency stop' if self.estop else self.limit_violation(q)
+        if not bad and self.guard_until_ns is not None:
+            if holding and t_ns < self.guard_until_ns:
+                bad = self.guard_reason     # the guard's HOLD goes on: braking the arm
+            else:
+                self.guard_until_ns = None
         if bad:
             entered = self._hold(bad, now_ns)
             self.hold_answers += 1
@@ -298,6 +318,36 @@ class Supervisor:
         return self._step(t_ns, Decision(Action.STEP, 'resumed', resync=not go_on,
                                          resumed=True, restart=restart, held_ns=held,
                                          event=event))
+
+    def track(self, t_ns: int, now_ns: int, e: Sequence[float],
+              qd: Sequence[float]) -> Decision:
+        """The tracking guard after a law step on the state ``t_ns`` (tracking error ``e``,
+        measured rate ``qd``): HOLD (the state answered with the hold torque instead) when a
+        joint was beyond ``error_max`` or ``velocity_factor * velocity_max`` for ``periods``
+        consecutive steps; the HOLD lasts ``hold_s`` of the machine's time at least."""
+        g = self.guard
+        if g is None or self.mode != Mode.RUN:
+            return NOTHING
+        why = None
+        for j in range(3):
+            self.error_over[j] = self.error_over[j] + 1 if abs(e[j]) > g.error_max[j] else 0
+            self.rate_over[j] = self.rate_over[j] + 1 if abs(qd[j]) > self.rate_max[j] else 0
+            if why is None and self.error_over[j] >= g.periods:
+                why = (f'tracking guard: joint {j} tracking error {e[j]:.4g} rad beyond '
+                       f'{g.error_max[j]:.4g} rad for {g.periods} periods')
+            elif why is None and self.rate_over[j] >= g.periods:
+                why = (f'tracking guard: joint {j} at {qd[j]:.4g} rad/s, beyond '
+                       f'{g.velocity_factor:g} x velocity_max = {self.rate_max[j]:.4g} rad/s '
+                       f'for {g.periods} periods')
+        if why is None:
+            return NOTHING
+        self._hold(why, now_ns)
+        self.guard_holds += 1
+        self.guard_until_ns = t_ns + int(round(g.hold_s * NS_PER_S))
+        self.guard_reason = why
+        self.hold_answers += 1
+        self.hold_answered += 1
+        return Decision(Action.HOLD, why, entered=True, event=self._hold_event(now_ns))
 
     def _step(self, t_ns: int, d: Decision) -> Decision:
         self.last_ns = t_ns
@@ -373,6 +423,7 @@ class Supervisor:
         self.hold_since_ns = now_ns
         self.hold_answers = 0
         self.next_hold_ns = now_ns + self.period_ns
+        self.error_over, self.rate_over = [0, 0, 0], [0, 0, 0]
         return True
 
     def _machine_ns(self, now_ns: int) -> int | None:

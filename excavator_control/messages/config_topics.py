@@ -24,7 +24,7 @@ from ..core.params import (SECTIONS, ParameterError, RunConfig, _same, overrides
                            yaml_load)
 
 #: the sections ``controller/config`` carries
-CONTROLLER_SECTIONS = ('machine', 'soil', 'loop', 'planner', 'controller')
+CONTROLLER_SECTIONS = ('machine', 'soil', 'loop', 'planner', 'controller', 'guard')
 
 
 def _values(cfg_or_values: RunConfig | Mapping[str, Any], key: str) -> Any:
@@ -41,7 +41,7 @@ def controller_yaml(values: RunConfig | Mapping[str, Any]) -> str:
     for key in [k for k in doc if str(k).rsplit('/', 1)[-1] == 'plant']:
         doc.pop(key)                       # /**/plant: the plant's, not the controller's
     head = ('# excavator_control: the controller\'s parameters (machine, soil, loop, planner, '
-            'controller; no plant section)\n'
+            'controller, guard; no plant section)\n'
             '# planner: also under controller (declared there as planner.*)\n')
     return head + yaml.safe_dump(doc, sort_keys=False, default_flow_style=None)
 

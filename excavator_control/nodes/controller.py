@@ -47,17 +47,15 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
         x = declare_extras(self)
         self.sync_plant, self.wait_for = x['sync.plant'], tuple(x['sync.wait_for'])
         self.autostart = bool(x['autostart'])
-        c = v['controller']
-        self.joints = c.joints
-        self.mode = v['loop'].mode
-        self.lockstep = self.mode == 'lockstep'
-        self.period = v['loop'].period
+        c, self.mode, self.period = v['controller'], v['loop'].mode, v['loop'].period
+        self.joints, self.lockstep = c.joints, self.mode == 'lockstep'
         self.core = self._build(v)
         h_ns = itf.seconds_ns(self.period)
         self.sup = Supervisor(
             h_ns, c.stale_periods, c.position_min, c.position_max, self.lockstep,
             end_ns=n_steps(SimpleNamespace(loop=v['loop'])) * h_ns,   # the final state
-            lockstep_min=x['watchdog.lockstep_min'], realtime_min=x['watchdog.realtime_min'])
+            lockstep_min=x['watchdog.lockstep_min'], realtime_min=x['watchdog.realtime_min'],
+            guard=v['guard'], velocity_max=c.velocity_max)
         self._last_tau: tuple | None = None   # the last torque commanded (answer or hold)
         self._hold_tau: tuple | None = None   # the last hold torque published, this HOLD
         self.holds = HoldRecord()
@@ -110,9 +108,7 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
         core.law.prepare(self.period, realtime=not self.lockstep)
         return core
 
-    @property
-    def answered(self) -> int:
-        return self.stats.answered
+    answered = property(lambda self: self.stats.answered)
 
     # -- lifecycle ------------------------------------------------------------------------
     def on_configure(self, state) -> TransitionCallbackReturn:
@@ -183,21 +179,21 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
             if d.entered:
                 self._on_hold(d)
             if d.action == Action.HOLD:       # answered with the hold torque, law frozen
-                tau = core.hold_torque(q, qd, t_ns)
-                if tau is not None:
-                    self.cmd_pub.publish(self._cmd_enc.encode(t_ns, tau))
-                    self._hold_tau = self._last_tau = tau
-                return
+                return self._answer_hold(t_ns, q, qd)
             if d.start:                       # realtime: the plan starts here
                 self._start(t_ns, q, qd)
             if d.resync:
                 core.resync(t_ns, q, qd, core.resume_blend(d.held_ns / NS, self.period))
             out, ref = core.step(t_ns, q, qd)
+            if d.resumed:
+                self._on_resume(d, out.tau)
+            g = self.sup.track(t_ns, now_ns, out.e, qd)    # the tracking guard
+            if g.entered:                     # this state too: answered with the hold torque
+                self._on_hold(g)
+                return self._answer_hold(t_ns, q, qd)
         except (ValueError, ArithmeticError) as exc:     # e.g. a state far outside the model
             self._reject('error', f'control step at {t_ns} ns failed: {exc}')
             return
-        if d.resumed:
-            self._on_resume(d, out.tau)
         self.cmd_pub.publish(self._cmd_enc.encode(t_ns, out.tau))
         self._last_tau = out.tau
         enc = self._js_enc.encode
@@ -207,6 +203,12 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
         if core.sampler is not self._plan_sent:
             self._publish_plan()                  # placed at activation, or a replacement
         self.stats.answered_one(t_in, c_in)
+
+    def _answer_hold(self, t_ns: int, q: tuple, qd: tuple) -> None:
+        tau = self.core.hold_torque(q, qd, t_ns)
+        if tau is not None:
+            self.cmd_pub.publish(self._cmd_enc.encode(t_ns, tau))
+            self._hold_tau = self._last_tau = tau
 
     def _start(self, t_ns: int, q: tuple, qd: tuple) -> None:
         core, self._hold_tau = self.core, None
@@ -259,14 +261,13 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
             self.holds.hold_output_published += 1
 
     def _on_resume(self, d: Decision, tau: tuple) -> None:
-        """HOLD (or a finished lockstep run, by a restarted plant) was left: report it."""
+        """HOLD (or a finished lockstep run) was left: report it."""
         self._log('warning', d.event['at'], self.holds.resume_text(d, tau, self._hold_tau))
         self._hold_tau = None
         self._event_diag(d.event['at'])
 
     def _event_diag(self, now: float) -> None:
-        """/diagnostics at once on a change of HOLD/RUN/estop, at most 10 a second (a change
-        within 0.1 s of the last report goes out 0.1 s after it); the 1 Hz schedule stays."""
+        """/diagnostics at once on a change of HOLD/RUN/estop, at most 10 a second."""
         if now < self._next_event_diag:
             self._event_pending = True
             return
@@ -285,8 +286,7 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
         self.configs_published += 1
 
     def _publish_plan(self) -> None:
-        """controller/joint_trajectory: the plan the core tracks, once it is placed in the
-        states' clock (realtime: by the first activation)."""
+        """controller/joint_trajectory: the plan tracked, once placed in the states' clock."""
         sampler = self.core.sampler
         if sampler is None or sampler is self._plan_sent:
             return
@@ -298,14 +298,13 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
 
     # -- parameters ---------------------------------------------------------------------
     def _apply(self, new: dict) -> None:
-        """A parameter change: the law rebuilt, swapped in between two states with its state
-        and the plan, time base, HOLD and blend of the old one (docs/PARAMETERS.md)."""
+        """A parameter change: the law rebuilt and swapped in between two states."""
         vals = {**self.params.values, **new}
-        p = vals['controller']
-        core = self._build(vals)
+        p, core = vals['controller'], self._build(vals)
         core.adopt(self.core)
         self.core = core
-        self.sup.configure(p.stale_periods, p.position_min, p.position_max)
+        self.sup.configure(p.stale_periods, p.position_min, p.position_max, vals['guard'],
+                           p.velocity_max)
         self._publish_config(vals)                # what is in force now
 
     # -- start-up and diagnostics -----------------------------------------------------------
@@ -317,8 +316,7 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
             return
         from sensor_msgs.msg import JointState
         # lockstep: reliable (one state outstanding, none may be lost); realtime: best effort
-        # (matches reliable and best-effort publishers: a machine's joint_state_broadcaster
-        # or a sensor-data bridge; only the newest state matters)
+        # (matches reliable and best-effort publishers; only the newest state matters)
         self.js_sub = self.create_subscription(JointState, itf.JOINT_STATES, self._on_state,
                                                INPUT_QOS if self.lockstep else SENSOR_QOS,
                                                raw=True)

@@ -270,7 +270,7 @@ class HoldRecord:
                 'stale_latency_max_ms': sup.stale_latency_max_ns / 1e6,
                 'hold_output_published': self.hold_output_published,
                 'hold_answered': sup.hold_answered, 'resumes': sup.resumes,
-                'restarts': sup.restarts, 'estops': sup.estops}
+                'restarts': sup.restarts, 'estops': sup.estops, 'guard_holds': sup.guard_holds}
 
     def report(self, sup: Any) -> dict:
         return {'supervisor': sup.mode.value, 'reason': sup.reason,
