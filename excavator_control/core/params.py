@@ -543,7 +543,8 @@ class GuardParams(_Params):
     """The controller's tracking guard: HOLD when the law loses the arm (a delayed machine, a
     law that diverges), before the arm is lost. Measured on the paper runs (offline, noise
     5e-4 rad / 5e-3 rad/s included): |θ − θd| at most 0.083 rad (paper_asmc, bucket), |θ̇| at
-    most 0.57 times velocity_max (improved_asmc, stick)."""
+    most 0.57 times velocity_max (improved_asmc, stick); the example bridge stopped for 0.2 s
+    (test_bridge) ran a joint at up to 2.6 times velocity_max after it."""
 
     SECTION = 'guard'
     enabled: bool = _f(True, 'HOLD when a joint breaks error_max or velocity_factor for '
@@ -552,9 +553,10 @@ class GuardParams(_Params):
                                       'beyond this is counted (<= 2 rad; the paper runs peak '
                                       'at 0.083 rad)', lo=0.0, lo_open=True, hi=2.0,
                                       unit='rad')
-    velocity_factor: float = _f(2.0, 'a joint\'s measured |θ̇| beyond velocity_factor times '
+    velocity_factor: float = _f(4.0, 'a joint\'s measured |θ̇| beyond velocity_factor times '
                                 'controller.velocity_max is counted (within [1, 10]; the '
-                                'paper runs peak at 0.57)', lo=1.0, hi=10.0)
+                                'paper runs peak at 0.57, an arm that ran blind for 0.2 s '
+                                'at 2.6)', lo=1.0, hi=10.0)
     periods: int = _f(10, 'consecutive periods beyond a bound that HOLD (within [1, 1000])',
                       lo=1, hi=1000)
     hold_s: float = _f(0.5, 'the guard\'s HOLD lasts at least this long in the machine\'s '
