@@ -3,7 +3,8 @@
 A plant (the simulated excavator, true model and soil) is run by the law of a preset until
 ``t_hold``, then held for ``hold_s`` with :meth:`ControllerCore.hold_torque` of the measured
 state (what the controller commands in HOLD, at every period), then released with a
-re-synchronised reference (what the controller does when it leaves HOLD). Synthetic time:
+re-synchronised reference (what the controller does when it leaves HOLD). The tracking
+guard on the same loop with the commands applied late (an actuator's lag). Synthetic time:
 each period is one call, no clock is read.
 """
 from __future__ import annotations
@@ -132,3 +133,57 @@ def test_the_prediction_brakes_what_a_stale_velocity_would_not(monkeypatch):
     monkeypatch.setattr(ControllerCore, 'hold_coast', stale)
     dev, step = run_silence('paper_smc', 0.002, 2.0, 0.1)
     assert dev > HOLD_DEVIATION_MAX or any(abs(d) > b for d, b in zip(step, RELEASE_STEP_MAX))
+
+
+def run_delayed(preset: str, delay_periods: int, guard: bool) -> tuple[float | None, float, str]:
+    """The preset's law on a machine that applies each command ``delay_periods`` periods late
+    (an actuator's lag), supervised (lockstep, synthetic time; ``guard``: the default tracking
+    guard): (stamp [s] of the guard's HOLD or None, the largest tracking error until then
+    [rad], the HOLD reason)."""
+    import collections
+    from excavator_control.core.supervisor import Action, Supervisor
+    cfg = load_preset(preset)
+    c = cfg.controller
+    ctrl = build_controller(cfg.machine, cfg.soil, cfg.planner, c)
+    plant = build_plant(cfg.machine, cfg.soil, cfg.planner, cfg.plant)
+    ctrl.set_trajectory(build_plan(cfg).trajectory)
+    h = period_ns(cfg)
+    sup = Supervisor(h, c.stale_periods, c.position_min, c.position_max, lockstep=True,
+                     guard=cfg.guard if guard else None, velocity_max=c.velocity_max)
+    sup.activate()
+    lag = collections.deque([(0.0, 0.0, 0.0)] * delay_periods)
+    err = 0.0
+    for _ in range(round(cfg.loop.duration / cfg.loop.period)):
+        t, q, qd = plant.t_ns, plant.position, plant.velocity
+        assert sup.on_state(t, t, q, qd).action == Action.STEP
+        out, _ = ctrl.step(t, q, qd)
+        err = max(err, max(abs(x) for x in out.e))
+        g = sup.track(t, t, out.e, qd)
+        if g.entered:
+            return t / 1e9, err, g.reason
+        lag.append(out.tau)
+        plant.step(lag.popleft(), h)
+    return None, err, ''
+
+
+def test_the_tracking_guard_holds_a_law_that_loses_the_arm_on_a_delayed_machine():
+    """improved_asmc with its commands applied 40 ms late loses the arm (3.4 rad off its
+    reference within the run); the default guard holds half a second in, while the error is
+    below 0.4 rad (0.36 measured)."""
+    t_hold, err, reason = run_delayed('improved_asmc', 40, guard=True)
+    assert t_hold is not None and t_hold < 1.0 and err < 0.4, (t_hold, err)
+    assert reason.startswith('tracking guard: joint ')
+
+
+def test_without_the_guard_the_delayed_machine_loses_the_arm():
+    """The check above can fail: unguarded, the same run ends more than 1 rad off."""
+    t_hold, err, _ = run_delayed('improved_asmc', 40, guard=False)
+    assert t_hold is None and err > 1.0, err
+
+
+@pytest.mark.parametrize('preset', ['paper_smc', 'paper_asmc', 'improved_asmc'])
+def test_a_machine_20_ms_late_does_not_trip_the_guard(preset):
+    """20 ms of actuator lag (20 periods at 1 ms): the laws still track, the guard holds
+    nothing."""
+    t_hold, err, _ = run_delayed(preset, 20, guard=True)
+    assert t_hold is None, (t_hold, err)
