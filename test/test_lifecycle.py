@@ -2,7 +2,8 @@
 
 Planner, controller (``autostart:=false``) and our plant in realtime; the test's collector
 calls the controller's lifecycle services (lifecycle_msgs/ChangeState, GetState) as
-``ros2 lifecycle set`` does, and watches /effort_controller/commands.
+``ros2 lifecycle set`` does, and watches /effort_controller/commands. And the node's side of
+the tracking guard, in process.
 """
 from __future__ import annotations
 
@@ -70,3 +71,35 @@ def test_controller_commands_only_while_active(procs, collector):  # noqa: F811
     report = nodes['controller'].json_line('controller: done ')
     assert report['lifecycle'] == 'inactive' and report['activations'] == 1
     assert report['inactive_states'] > 0 and report['answered'] > 200
+
+
+def test_the_tracking_guard_of_a_node_holds_with_the_reason():
+    """In process (no DDS delivery): guard.error_max 0.01 rad, 3 periods; states at the
+    plant's initial pose, 0.04 rad off the plan's first point: the third is answered with the
+    hold torque and the HOLD names the joint."""
+    import rclpy
+    from rclpy.parameter import Parameter
+    from rclpy.signals import SignalHandlerOptions
+    from excavator_control.core.controller import build_plan
+    from excavator_control.nodes.common import joint_state_encoder
+    from excavator_control.nodes.controller import ControllerNode
+    cfg = load_preset('paper_smc')
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, signal_handler_options=SignalHandlerOptions.NO)
+    node = ControllerNode('controller_guard', context=ctx, parameter_overrides=[
+        Parameter('guard.error_max', value=[0.01, 0.01, 0.01]),
+        Parameter('guard.periods', value=3)])
+    try:
+        node.core.set_trajectory(build_plan(cfg).trajectory)
+        enc = joint_state_encoder(tuple(cfg.controller.joints), (3, 3, 3))
+        for k in range(5):
+            node._on_state(enc.encode(k * 1_000_000, cfg.plant.initial_position, (0.0,) * 3,
+                                      (0.0,) * 3))
+        report = node.report()
+        assert report['answered'] == 2 and report['hold_answered'] == 3, report
+        assert report['guard_holds'] == 1 and report['supervisor'] == 'hold'
+        assert report['reason'].startswith('tracking guard: joint 0 tracking error')
+        assert report['hold_events'][-1]['stamp_ns'] == 2_000_000
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown(context=ctx)
