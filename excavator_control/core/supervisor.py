@@ -116,7 +116,7 @@ class Action(str, Enum):
     NONE = 'none'                  # nothing to publish
     REJECT = 'reject'              # the state is not used: count ``reason``, log ``detail``
     STEP = 'step'                  # step the law (after start / resync when asked)
-    HOLD = 'hold'                  # answer the state with the hold torque, law not stepped
+    HOLD = 'hold'                  # answer the state with the hold torque (law frozen)
     HOLD_OUTPUT = 'hold_output'    # publish HOLD output (no state to answer) at ``t_ns``
 
 
@@ -164,7 +164,7 @@ class Supervisor:
                  position_max: Sequence[float], lockstep: bool, end_ns: int | None = None,
                  lockstep_min: float = LOCKSTEP_MIN_S, realtime_min: float = REALTIME_MIN_S,
                  guard: GuardParams | None = None,
-                 velocity_max: Sequence[float] = (1.0, 1.0, 2.0)) -> None:
+                 velocity_max: Sequence[float] | None = None) -> None:
         for name, value in (('watchdog.lockstep_min', lockstep_min),
                             ('watchdog.realtime_min', realtime_min)):
             if not (isinstance(value, (int, float)) and math.isfinite(value)
@@ -180,16 +180,18 @@ class Supervisor:
 
     def configure(self, stale_periods: int, position_min: Sequence[float],
                   position_max: Sequence[float], guard: GuardParams | None = None,
-                  velocity_max: Sequence[float] = (1.0, 1.0, 2.0)) -> None:
+                  velocity_max: Sequence[float] | None = None) -> None:
         """The parameters that may change at run time (the mode is kept; ``guard`` None or
-        not enabled: no tracking guard)."""
+        not enabled: no tracking guard; else ``velocity_max``, the plan's, is needed)."""
         self.timeout_ns = watchdog_timeout_ns(self.period_ns, stale_periods, self.floor_s)
         self.gate.max_step_ns = stale_periods * self.period_ns
         self.position_min = tuple(position_min)
         self.position_max = tuple(position_max)
         self.guard = guard if guard is not None and guard.enabled else None
-        self.rate_max = tuple((guard.velocity_factor if guard else 1.0) * v
-                              for v in velocity_max)
+        if self.guard is not None and velocity_max is None:
+            raise ValueError('the tracking guard needs the plan\'s velocity_max')
+        self.rate_max = (tuple(self.guard.velocity_factor * v for v in velocity_max)
+                         if self.guard is not None else ())
 
     def reset(self) -> None:
         """Back to the state of a new supervisor (counters included)."""
