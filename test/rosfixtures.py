@@ -1,14 +1,11 @@
 """Helpers for tests that run real nodes over real DDS (no mocks).
 
-* Environment: importing this module sets ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``
-  (unless the caller set it), the fast-discovery Fast DDS profile of the launcher and a
-  ``ROS_DOMAIN_ID`` of this test run (1..100, from the pytest process id, skipping ids
-  another of our runs holds) in ``os.environ``, before rclpy is initialised anywhere in
-  the test process; every spawned node inherits it.
-* :class:`Processes` (fixture ``procs``): node processes started with
+* Environment: test/conftest.py sets it (loopback discovery, the Fast DDS profile, this
+  run's ``ROS_DOMAIN_ID``) before this module is imported; :data:`DOMAIN_ID` is that id.
+* :class:`Processes` (fixture ``procs``, in conftest): node processes started with
   ``start_new_session=True``; the fixture's ``finally`` SIGINTs and then SIGKILLs every
   process group, also when the test fails.
-* :class:`Collector` (fixture ``collector``): an rclpy node in the test process, named
+* :class:`Collector` (fixture ``collector``, in conftest): an rclpy node in the test process, named
   ``collector``, that records raw CDR of chosen topics and can publish test input;
   create its subscriptions and publishers, then :meth:`Collector.start` spins its
   EventsExecutor with ``spin_once(timeout)`` in a thread.
@@ -25,16 +22,10 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any, Callable, Iterable, Sequence
 
-import pytest
-
-from excavator_control.nodes.rosenv import ensure_ros_env, reserve_domain_id  # noqa: E402
-
-ensure_ros_env(os.environ)        # LOCALHOST unless set; the fast discovery profile
 if 'EXCAVATOR_TEST_DOMAIN_ID' not in os.environ:
-    os.environ['EXCAVATOR_TEST_DOMAIN_ID'] = str(reserve_domain_id(1, 100))
-os.environ['ROS_DOMAIN_ID'] = os.environ['EXCAVATOR_TEST_DOMAIN_ID']
+    raise ImportError('rosfixtures: the environment is set by test/conftest.py (run pytest)')
 DOMAIN_ID = int(os.environ['ROS_DOMAIN_ID'])
 
 from excavator_control.tools import launcher  # noqa: E402
@@ -264,11 +255,7 @@ class Collector:
         return self.node.create_publisher(msg_type, topic, reliable_qos(100))
 
     def wait_until(self, cond, timeout: float, what: str) -> None:
-        t_end = time.monotonic() + timeout
-        while not cond():
-            if time.monotonic() > t_end:
-                raise AssertionError(f'timeout ({timeout} s) waiting for {what}')
-            time.sleep(0.01)
+        wait_for(cond, timeout, what)
 
     def close(self) -> None:
         import rclpy
@@ -285,6 +272,20 @@ class Collector:
             rclpy.try_shutdown(context=self.context)
 
 
+def wait_for(cond: Callable[[], Any], timeout: float, what: str, poll: float = 0.01) -> Any:
+    """Poll ``cond`` until it returns something true (returned) or ``timeout`` seconds have
+    passed (AssertionError naming ``what``): an event wait with a deadline, instead of a
+    fixed sleep that is too long on a fast host and too short on a loaded one."""
+    t_end = time.monotonic() + timeout
+    while True:
+        got = cond()
+        if got:
+            return got
+        if time.monotonic() > t_end:
+            raise AssertionError(f'timeout ({timeout} s) waiting for {what}')
+        time.sleep(poll)
+
+
 def joint_states(raw: list[bytes]) -> list[tuple[int, list[str], tuple, tuple, tuple]]:
     """Decode recorded /joint_states: (t_ns, names, position, velocity, effort); malformed
     messages (test input) are skipped."""
@@ -299,23 +300,5 @@ def joint_states(raw: list[bytes]) -> list[tuple[int, list[str], tuple, tuple, t
     return out
 
 
-@pytest.fixture
-def procs(tmp_path: Path):
-    p = Processes(tmp_path)
-    try:
-        yield p
-    finally:
-        p.stop_all()
-
-
-@pytest.fixture
-def collector():
-    c = Collector()
-    try:
-        yield c
-    finally:
-        c.close()
-
-
 __all__ = ['Collector', 'DOMAIN_ID', 'NODE_MODULES', 'PYTHON', 'Proc', 'Processes',
-           'collector', 'joint_states', 'kill_pid_file', 'node_env', 'procs', 'write_params']
+           'joint_states', 'kill_pid_file', 'node_env', 'wait_for', 'write_params']

@@ -293,6 +293,7 @@ def _lockstep_run(cfg, out):
     raise AssertionError('three incomplete recordings')
 
 
+@pytest.mark.dds
 @pytest.mark.parametrize('preset', PRESETS)
 def test_compiled_interpreted_lockstep_and_offline_agree(preset: str, tmp_path) -> None:
     """One run four ways, bit for bit: the planner, controller and plant nodes in lockstep over

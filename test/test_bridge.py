@@ -1,4 +1,4 @@
-"""A machine's bridge in the loop (issue 12): ``excavator bridge check`` and the example bridge.
+"""A machine's bridge in the loop: ``excavator bridge check`` and the example bridge.
 
 * The judging of ``excavator bridge check`` (a pure function of what it recorded) on
   synthetic recordings: every row passes on a conforming machine and each fault fails its
@@ -23,7 +23,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rosfixtures import collector, procs  # noqa: F401
 
 from excavator_control.tools import bridge_check as bc
 from excavator_control.core.params import JOINTS, MachineParams
@@ -309,14 +308,14 @@ def _cfg(**over):
                                      'soil.form': 'none', 'loop.duration': 30.0, **over})
 
 
-def _bridge(procs, *params: str):  # noqa: F811
+def _bridge(procs, *params: str):
     from rosfixtures import PYTHON
     args = [a for p in params for a in ('-p', p)]
     return procs.start('bridge', [PYTHON, str(ROOT / 'examples' / 'minimal_bridge.py'),
                                   '--ros-args', *args])
 
 
-def _record(collector):  # noqa: F811
+def _record(collector):
     """Raw CDR of /joint_states (best effort: takes either kind of publisher) and
     /controller/reference, as they arrive (raw: the test process takes little CPU)."""
     from sensor_msgs.msg import JointState
@@ -347,7 +346,7 @@ def _record(collector):  # noqa: F811
     return js, ref
 
 
-def _answer_delay_ms(collector) -> float:  # noqa: F811
+def _answer_delay_ms(collector) -> float:
     """The 90th percentile of (the answer's arrival − its state's arrival) at the test [ms]:
     how late the loop answered, host scheduling included."""
     import struct
@@ -402,7 +401,7 @@ def _lockstep_rms(cfg, t0: float, t1: float) -> list[float]:
     return _rms(errs)
 
 
-def _closed_loop(cfg, js, ref, collector, after: float = 6.5, timeout: float = 60.0):  # noqa: F811
+def _closed_loop(cfg, js, ref, collector, after: float = 6.5, timeout: float = 60.0):
     """Wait until the states reach ``after`` s past activation (the first answered state);
     returns (activation stamp, plan start stamp, states, answered stamps, sampler)."""
     from excavator_control.core.controller import build_plan
@@ -432,7 +431,7 @@ def _stop_controller(ctrl) -> dict:
 
 def _assert_tracks(cfg, t_a, start, states, answered, sampler, label: str,
                    window=(1.0, 6.0), compare: bool = True, controller=None,
-                   collector=None) -> dict:  # noqa: F811
+                   collector=None) -> dict:
     """The loop closed: states after activation answered, no joint rate beyond the plan's
     by more than 1 rad/s, and (``compare``) the RMS of plan - θ over ``window`` s after
     activation within 1.5x of the lockstep run's over the same plan times plus
@@ -462,28 +461,25 @@ def _assert_tracks(cfg, t_a, start, states, answered, sampler, label: str,
         out['controller_holds'] = _stop_controller(controller)['holds']
     print(f'\n{label}: {out}')
     assert share > 0.9, f'{label}: only {share:.1%} of the states after activation answered'
-    if out['state_gap_max_ms'] > STARVED_GAP_MS:
-        # the host stopped the test's machine itself: it ran that long on the torque it held,
-        # unseen (no controller can act on it); the tracking figures say nothing of ours
-        pytest.skip(f'{label}: the example bridge published no state for '
-                    f'{out["state_gap_max_ms"]:.1f} ms (> {STARVED_GAP_MS:g} ms: the host '
-                    f'starved it); tracking not compared: {out}')
-    if out.get('answer_delay_p90_ms', 0.0) > LATE_PERIODS * 1e3 * cfg.loop.period:
-        # answers that late make another loop (a delay of several periods): not ours to judge
-        pytest.skip(f'{label}: 10 % of the answers reached the test more than '
-                    f'{out["answer_delay_p90_ms"]:.1f} ms after their state (> {LATE_PERIODS} '
-                    f'periods: the host starved the loop); tracking not compared: {out}')
+    # a host that stopped the test's machine itself (it ran that long on the torque it held,
+    # unseen) or answered several periods late (another loop, with a delay) is judged with
+    # the loaded host's recovery margin on top: a wrong joint order, time base or plan is
+    # still off by more
+    starved = (out['state_gap_max_ms'] > STARVED_GAP_MS or
+               out.get('answer_delay_p90_ms', 0.0) > LATE_PERIODS * 1e3 * cfg.loop.period)
+    slack = RMS_SLACK + (1e-3 * RECOVERED_MRAD if starved else 0.0)
     assert worst <= 1.0, f'{label}: a joint rate {worst:.3f} rad/s beyond the plan\'s max'
     if compare:
-        assert all(r <= 1.5 * x + RMS_SLACK for r, x in zip(rms, ref)), \
+        assert all(r <= 1.5 * x + slack for r, x in zip(rms, ref)), \
             f'{label}: RMS {out["rms_mrad"]} mrad vs lockstep {out["lockstep_rms_mrad"]}'
     return out
 
 
+@pytest.mark.dds
 @pytest.mark.timeout(150)
 @pytest.mark.parametrize('order', ['bridge_first', 'controller_first', 'late_start'])
-def test_example_bridge_closes_the_loop(order, procs, collector, tmp_path):  # noqa: F811
-    """Must-show 1 of issue 12: the example bridge (its own node name, wall-clock stamps, its
+def test_example_bridge_closes_the_loop(order, procs, collector, tmp_path):
+    """The example bridge (its own node name, wall-clock stamps, its
     own dynamics, no plant node) before the controller, after it, and with a plan whose
     start (absolute, machine clock) has passed when the controller starts."""
     from rosfixtures import write_params
@@ -533,9 +529,10 @@ def _gap_and_recovery(cfg, t_a, start, states, sampler) -> tuple[dict, np.ndarra
                                                 if t1 + NS <= t <= t1 + 3 * NS)}, others
 
 
+@pytest.mark.dds
 @pytest.mark.timeout(150)
 @pytest.mark.parametrize('pause', [0.1, 0.5])
-def test_example_bridge_pause_holds_and_resumes(pause, procs, collector, tmp_path):  # noqa: F811
+def test_example_bridge_pause_holds_and_resumes(pause, procs, collector, tmp_path):
     """A machine that pauses: the example bridge stops publishing states for ``pause`` s
     2 s into the dig (it goes on applying commands). The controller holds (HOLD 'pose' on the
     nominal model's prediction), the arm stays near where it was, no joint rate beyond the
@@ -554,20 +551,24 @@ def test_example_bridge_pause_holds_and_resumes(pause, procs, collector, tmp_pat
     out['holds'] = _stop_controller(ctrl)['holds']
     out['answer_delay_p90_ms'] = _answer_delay_ms(collector)
     print(f'\npause {pause} s: {out}')
-    if out['other_gap_max_ms'] > STARVED_GAP_MS or out['holds'] > HOLDS_OF_A_STOP or \
-            out['answer_delay_p90_ms'] > LATE_PERIODS * 1e3 * cfg.loop.period:
-        pytest.skip(f'the host starved the example bridge or the loop besides its pause: {out}')
-    assert out['gap_ms'] == pytest.approx(1e3 * pause, abs=STARVED_GAP_MS), out
+    # a host that starved the bridge besides its pause can lengthen the gap, never shorten it
+    starved = out['other_gap_max_ms'] > STARVED_GAP_MS or out['holds'] > HOLDS_OF_A_STOP or \
+        out['answer_delay_p90_ms'] > LATE_PERIODS * 1e3 * cfg.loop.period
+    if starved:
+        assert out['gap_ms'] >= 1e3 * pause - STARVED_GAP_MS, out
+    else:
+        assert out['gap_ms'] == pytest.approx(1e3 * pause, abs=STARVED_GAP_MS), out
     assert out['holds'] >= 1, out
     assert out['rate_excess_max'] <= 1.0, out
     assert out['moved_mrad'] < 100, out    # held: the plan moves up to 0.3 rad/s meanwhile
     assert out['error_1_3_s_after_mrad'] < RECOVERED_MRAD, out
 
 
+@pytest.mark.dds
 @pytest.mark.timeout(150)
 @pytest.mark.parametrize('stall', [0.05, 0.2])
 def test_a_stopped_bridge_runs_blind_and_the_loop_recovers(
-        stall, procs, collector, tmp_path):  # noqa: F811
+        stall, procs, collector, tmp_path):
     """The host stops the example bridge itself (SIGSTOP) for ``stall`` s, 2 s into the dig:
     its arm runs that long on the last torque, unseen (docs/FAULTS.md, a starved host). The
     controller holds meanwhile, and 1–3 s after the states come back the loop tracks again.
@@ -591,18 +592,17 @@ def test_a_stopped_bridge_runs_blind_and_the_loop_recovers(
     out['answer_delay_p90_ms'] = _answer_delay_ms(collector)
     print(f'\nbridge stopped {stall} s: {out}')
     assert out['gap_ms'] >= 1e3 * stall, out
-    if out['other_gap_max_ms'] > STARVED_GAP_MS or out['holds'] > HOLDS_OF_A_STOP or \
-            out['answer_delay_p90_ms'] > LATE_PERIODS * 1e3 * cfg.loop.period:
-        pytest.skip(f'the host starved the example bridge or the loop besides the stop: {out}')
-    # (a controller the host did not run through a short stop sees no silence: it takes the
-    # states queued meanwhile first; 0.2 s is ten times its 20 ms watchdog floor)
+    # (a host that starved the loop besides the stop only adds HOLDs; a controller the host
+    # did not run through a short stop sees no silence: it takes the states queued meanwhile
+    # first; 0.2 s is ten times its 20 ms watchdog floor)
     assert out['holds'] >= 1 or stall < 0.2, out
     assert out['error_1_3_s_after_mrad'] < RECOVERED_MRAD, out
 
 
+@pytest.mark.dds
 @pytest.mark.timeout(200)
 def test_noisy_bridge_improved_asmc_is_smooth_where_paper_smc_chatters(
-        procs, collector, tmp_path):  # noqa: F811
+        procs, collector, tmp_path):
     """The example bridge with noisy sensors (5e-4 rad, 5e-3 rad/s: the upper level of the
     targets), realtime at 2 ms: paper_smc and improved_asmc, one after the other on the same
     machine. 1–6 s after activation improved_asmc's torque varies at most 10 % as much as
@@ -641,18 +641,20 @@ def test_noisy_bridge_improved_asmc_is_smooth_where_paper_smc_chatters(
                        'answer_delay_p90_ms': _answer_delay_ms(collector), 'holds': holds}
     print(f'\nnoisy bridge: {res}')
     # (nothing here stops the machine: a HOLD is a gap the host made beyond the watchdog)
-    if any(r['gap_max_ms'] > STARVED_GAP_MS or r['holds'] or
-           r['answer_delay_p90_ms'] > LATE_PERIODS * 1e3 * H for r in res.values()):
-        pytest.skip(f'the host starved the example bridge or the loop: {res}')
+    # a host that starved the bridge or the loop (a HOLD is a gap beyond the watchdog: its
+    # jumps in and out add to the torque variation) is judged with twice the TV margin
+    starved = any(r['gap_max_ms'] > STARVED_GAP_MS or r['holds'] or
+                  r['answer_delay_p90_ms'] > LATE_PERIODS * 1e3 * H for r in res.values())
     smc, imp = res['paper_smc'], res['improved_asmc']
-    assert np.all(imp['tv_kNm_s'] <= 0.1 * smc['tv_kNm_s']), res
+    assert np.all(imp['tv_kNm_s'] <= (0.2 if starved else 0.1) * smc['tv_kNm_s']), res
     assert np.all(imp['rms_mrad'] <= smc['rms_mrad'] * 1.1), res
 
 
+@pytest.mark.dds
 @pytest.mark.timeout(120)
 def test_extra_joint_reordered_names_best_effort_close_the_loop(
-        procs, collector, tmp_path):  # noqa: F811
-    """Must-show 2 of issue 12: a fourth joint, the names in another order and a best-effort
+        procs, collector, tmp_path):
+    """A fourth joint, the names in another order and a best-effort
     publisher (ros2_control's joint_state_broadcaster with sensor-data QoS)."""
     from rosfixtures import write_params
     cfg = _cfg()
@@ -696,9 +698,10 @@ def _failed(out) -> dict:
     return {r['check']: r['reason'] for r in out['rows'] if r['result'] == 'FAIL'}
 
 
+@pytest.mark.dds
 @pytest.mark.timeout(150)
-def test_bridge_check_passes_on_our_plant_in_realtime(procs, tmp_path):  # noqa: F811
-    """Must-show 5 of issue 12 (pass): our plant in realtime at 2 ms, with the soil off (the
+def test_bridge_check_passes_on_our_plant_in_realtime(procs, tmp_path):
+    """The check passes on our plant in realtime at 2 ms, with the soil off (the
     check holds the arm without soil compensation), waiting for the check's commands. A
     check whose failures include rate or jitter (another process took the CPU) and are all of
     rows the host's time decides (:data:`HOST_ROWS`) is run again, at most 3 times in all."""
@@ -713,8 +716,6 @@ def test_bridge_check_passes_on_our_plant_in_realtime(procs, tmp_path):  # noqa:
         failed = _failed(out)
         if rc == 0 or not (set(failed) & TIMING_ROWS) or set(failed) - HOST_ROWS:
             break
-    else:
-        pytest.skip(f'the host failed the timing of all 3 checks: {failed}')
     assert rc == 0 and out['result'] == 'pass', failed
     rows = {r['check']: r for r in out['rows']}
     assert rows['publisher']['measured'] == 'plant'
@@ -722,6 +723,7 @@ def test_bridge_check_passes_on_our_plant_in_realtime(procs, tmp_path):  # noqa:
     assert 'kept applying the last command' in rows['commands stop']['measured']
 
 
+@pytest.mark.dds
 @pytest.mark.timeout(150)
 @pytest.mark.parametrize('fault, params, row, reason', [
     ('wrong names', ['joints:=[joint_1,joint_2,joint_3]'], 'joint names',
@@ -731,8 +733,8 @@ def test_bridge_check_passes_on_our_plant_in_realtime(procs, tmp_path):  # noqa:
     ('stamps in the past', ['clock_offset:=-0.5'], 'stamps', 'stamps in the past'),
 ])
 def test_bridge_check_fails_naming_the_reason(
-        fault, params, row, reason, procs, tmp_path):  # noqa: F811
-    """Must-show 5 of issue 12 (fail): the example bridge with wrong names, a command
+        fault, params, row, reason, procs, tmp_path):
+    """The check fails on the example bridge with wrong names, a command
     subscription no controller can match, stamps 0.5 s behind this host's wall clock."""
     cfg = _cfg()
     params_file = tmp_path / 'run.yaml'
@@ -781,9 +783,10 @@ def _timing_only(table: str) -> bool:
     return bool(failures)
 
 
+@pytest.mark.dds
 @pytest.mark.timeout(180)
-def test_docs_steps_close_the_loop(procs, collector, tmp_path):  # noqa: F811
-    """Must-show 6 of issue 12: docs/BRIDGE.md's steps run as written (each long-running
+def test_docs_steps_close_the_loop(procs, collector, tmp_path):
+    """docs/BRIDGE.md's steps run as written (each long-running
     line in its own process, the others to completion), in a fresh directory holding the
     checkout's .venv and examples, with this test's domain id for the docs' 42."""
     import subprocess
@@ -802,18 +805,16 @@ def test_docs_steps_close_the_loop(procs, collector, tmp_path):  # noqa: F811
     done = {}
     for k, line in enumerate(steps):
         if line.startswith('.venv/bin/excavator '):
-            res = subprocess.run(['bash', '-c', line], cwd=work, env=env, capture_output=True,
-                                 text=True, timeout=60)
-            print(f'\n$ {line}\n{res.stdout[-4000:]}{res.stderr[-2000:]}')
+            # a check whose failures are all the host's timing is run again, 3 times in all
+            for attempt in range(3 if ' bridge check ' in f' {line} ' else 1):
+                res = subprocess.run(['bash', '-c', line], cwd=work, env=env,
+                                     capture_output=True, text=True, timeout=60)
+                print(f'\n$ {line}\n{res.stdout[-4000:]}{res.stderr[-2000:]}')
+                if not (res.returncode == 1 and _timing_only(res.stdout)):
+                    break
             done[line.split()[1] + ' ' + (line.split() + [''])[2]] = res
-            host = (' bridge check ' in f' {line} ' and res.returncode == 1
-                    and _timing_only(res.stdout))
-            assert res.returncode == 0 or host, \
+            assert res.returncode == 0, \
                 f'{line}: exit {res.returncode}\n{res.stdout[-3000:]}{res.stderr}'
-            if host:
-                # the check's own phases ran on a starved host (its stop phase may leave the
-                # example arm running on the last command): the steps after it say nothing
-                pytest.skip(f'{line}: the host failed the timing rows:\n{res.stdout[-1500:]}')
         else:                                   # a terminal of its own
             procs.start(f'step{k}', ['bash', '-c', f'cd {work} && exec {line}'])
     cfg = load_preset(str(work / 'run.yaml'))

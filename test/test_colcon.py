@@ -10,10 +10,14 @@ import subprocess
 import sys
 from pathlib import Path
 
-from rosfixtures import node_env, procs  # noqa: F401
+import pytest
+
+from rosfixtures import node_env
 
 ROOT = Path(__file__).resolve().parent.parent
 BIN = Path(sys.executable).parent
+
+pytestmark = [pytest.mark.dds, pytest.mark.slow]
 
 
 def _sourced(ws: Path, command: str) -> list[str]:
@@ -21,7 +25,7 @@ def _sourced(ws: Path, command: str) -> list[str]:
             f'{command}']
 
 
-def test_colcon_build_then_the_nodes_of_the_install_tree_close_the_loop(procs, tmp_path):  # noqa: F811,E501
+def test_colcon_build_then_the_nodes_of_the_install_tree_close_the_loop(procs, tmp_path):  # noqa: E501
     colcon = shutil.which('colcon', path=str(BIN))
     assert colcon, f'colcon is not installed in {BIN} (requirements-test.txt)'
     ws = tmp_path / 'ws'

@@ -1,4 +1,4 @@
-"""Fuzzing the running loop from outside (issue 13, must-show 3): real nodes over DDS.
+"""Fuzzing the running loop from outside: real nodes over DDS.
 
 Planner, controller, plant and recorder run as processes (the recorder first, as the
 launcher starts them); once the loop runs, ``test/clients/fuzzer.py`` — a standalone rclpy
@@ -26,14 +26,14 @@ from pathlib import Path
 
 import pytest
 
-from rosfixtures import PYTHON, procs, write_params  # noqa: F401
+from rosfixtures import PYTHON, write_params
 
 from excavator_control.core import interfaces as itf
 from excavator_control.tools.launcher import node_command
 from excavator_control.core.controller import n_steps
 from excavator_control.core.params import load_preset
 
-pytestmark = pytest.mark.timeout(180)
+pytestmark = [pytest.mark.dds, pytest.mark.timeout(180)]
 NS = itf.NS_PER_S
 FUZZER = Path(__file__).parent / 'clients' / 'fuzzer.py'
 
@@ -83,7 +83,7 @@ def _states_in_bag(bag: Path, names: tuple[str, ...]) -> set[int]:
 
 
 @pytest.mark.parametrize('mode', ['lockstep', 'realtime'])
-def test_fuzz_every_subscribed_topic(procs, tmp_path, mode):  # noqa: F811
+def test_fuzz_every_subscribed_topic(procs, tmp_path, mode):
     seed, count, fuzz_s = 13, 1500, 3.0
     topics = TOPICS
     if mode == 'lockstep':
@@ -180,7 +180,7 @@ def test_fuzz_every_subscribed_topic(procs, tmp_path, mode):  # noqa: F811
 
 
 @pytest.mark.parametrize('topic', ['/progress', absolute(itf.CLOCK)])
-def test_fuzz_progress_and_clock(procs, tmp_path, topic):  # noqa: F811
+def test_fuzz_progress_and_clock(procs, tmp_path, topic):
     """The topics left out above: every ``*/progress`` topic a node reads (found in the ROS
     graph; the lockstep plant reads the recorder's), and ``/clock`` (controller and recorder
     run on sim time in lockstep): random values and bytes there must not kill a node either,

@@ -16,7 +16,7 @@ from excavator_control.core.params import load_preset
 
 #: bound of the torque step at release documented in docs/FAULTS.md [N m]
 RELEASE_STEP_MAX = (25e3, 10e3, 5e3)
-#: the arm stays this close to the pose where HOLD began [rad] (issue: 10 mrad)
+#: the arm stays this close to the pose where HOLD began [rad] (the requirement: 10 mrad)
 HOLD_DEVIATION_MAX = 0.010
 
 

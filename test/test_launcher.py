@@ -94,6 +94,7 @@ def _all_stopped(s: dict) -> None:
     assert codes and all(c is not None for c in codes.values()), codes
 
 
+@pytest.mark.dds
 @pytest.mark.parametrize('spawn', ['fork', 'exec'])
 def test_run_lockstep_no_record(cli, tmp_path, spawn):
     out = tmp_path / 'run'
@@ -116,6 +117,7 @@ def test_run_lockstep_no_record(cli, tmp_path, spawn):
         assert (out / 'logs' / f'{name}.log').exists()
 
 
+@pytest.mark.dds
 @needs_recorder
 @pytest.mark.parametrize('preset', ['paper_smc', 'paper_asmc'])
 def test_run_records_bag_equal_to_offline(cli, tmp_path, preset):
@@ -152,6 +154,7 @@ def test_run_records_bag_equal_to_offline(cli, tmp_path, preset):
     assert s['timing']['recorder_waits'] == s['plant']['recorder_waits']
 
 
+@pytest.mark.dds
 @needs_recorder
 def test_run_storage_sqlite3_records_a_bag_that_analyses(cli, tmp_path):
     """``excavator run --storage sqlite3``: a bag of .db3 splits, every state, analysed by
@@ -266,6 +269,7 @@ def test_no_fork_once_numbas_workers_run(tmp_path):
     assert res.stdout.split() == ['True', 'False']
 
 
+@pytest.mark.dds
 def test_run_realtime_reports_late_steps(cli, tmp_path):
     out = tmp_path / 'rt'
     rc, text = cli('run', '--preset', 'paper_smc', '--mode', 'realtime', '--no-record',
@@ -278,6 +282,7 @@ def test_run_realtime_reports_late_steps(cli, tmp_path):
     assert 'late' in text
 
 
+@pytest.mark.dds
 def test_run_bad_override_is_refused(cli, tmp_path):
     t0 = time.monotonic()
     rc, text = cli('run', '--preset', 'paper_smc', '--no-record', '--out',
@@ -287,6 +292,7 @@ def test_run_bad_override_is_refused(cli, tmp_path):
     assert not (tmp_path / 'x').exists()
 
 
+@pytest.mark.dds
 def test_run_node_failure_stops_everything(cli, tmp_path):
     out = tmp_path / 'fail'
     rc, text = cli('run', '--preset', 'paper_smc', '--no-record', '--no-progress', '--out',
@@ -298,6 +304,7 @@ def test_run_node_failure_stops_everything(cli, tmp_path):
     _all_stopped(s)
 
 
+@pytest.mark.dds
 def test_run_sigint_stops_the_nodes(cli, tmp_path):
     out = tmp_path / 'int'
     c = cli('run', '--preset', 'paper_smc', '--mode', 'realtime', '--no-record',
@@ -317,6 +324,7 @@ def test_run_sigint_stops_the_nodes(cli, tmp_path):
     assert s['exit_codes']['plant'] in (130, -2, 0)
 
 
+@pytest.mark.dds
 @needs_recorder
 def test_demo_writes_both_runs_and_the_report(cli, tmp_path):
     out = tmp_path / 'demo'
@@ -348,6 +356,7 @@ def _wait_recorded(out: Path, states: int, c, timeout: float = 60.0) -> None:
         time.sleep(0.01)
 
 
+@pytest.mark.dds
 @needs_recorder
 def test_run_completes_when_the_recorder_is_killed(cli, tmp_path):
     """SIGKILL of the recorder mid-run: the loop goes on to the end, the summary and the
@@ -436,6 +445,7 @@ with open(cfg['done'], 'w') as fh:
 '''
 
 
+@pytest.mark.dds
 @needs_recorder
 def test_recorded_lockstep_run_with_a_long_estop_hold_ends(cli, tmp_path):
     """/emergency_stop for ~800 states (more than sync.recorder_lag = 500) in a recorded

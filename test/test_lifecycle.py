@@ -8,10 +8,14 @@ from __future__ import annotations
 
 import time
 
-from rosfixtures import collector, procs, write_params  # noqa: F401
+import pytest
+
+from rosfixtures import write_params
 
 from excavator_control.core import interfaces as itf
 from excavator_control.core.params import load_preset
+
+pytestmark = pytest.mark.dds
 
 
 def _call(node, srv_type, name: str, request, timeout: float = 10.0):
@@ -37,7 +41,7 @@ def _state(node) -> str:
     return _call(node, GetState, '/controller/get_state', GetState.Request()).current_state.label
 
 
-def test_controller_commands_only_while_active(procs, collector):  # noqa: F811
+def test_controller_commands_only_while_active(procs, collector):
     from lifecycle_msgs.msg import Transition
     from std_msgs.msg import Float64MultiArray
     cfg = load_preset('paper_smc', {'loop.mode': 'realtime', 'loop.period': 0.002,

@@ -1,4 +1,4 @@
-"""Any recording, any namespace (issue 17).
+"""Any recording, any namespace.
 
 * A bag as ``ros2 bag record -a`` writes it, built with rosbags: reception times as log times
   (commands after their states, streams interleaved), ``/rosout``, ``/parameter_events`` and
@@ -34,7 +34,7 @@ import pytest
 import yaml
 
 import rosfixtures
-from rosfixtures import collector, node_env, procs  # noqa: F401
+from rosfixtures import node_env
 
 from excavator_control.messages import bagio
 from excavator_control.core import interfaces as itf
@@ -349,6 +349,7 @@ class Listener:
             self.ex.spin_once(timeout_sec=0.02)
 
 
+@pytest.mark.dds
 def test_controller_config_and_plan_in_effect_travel_with_the_loop(context) -> None:
     """A controller in a namespace publishes its parameters on <ns>/controller/config (again,
     with the new value, after a change), and, in realtime, the plan on
@@ -402,6 +403,7 @@ def test_controller_config_and_plan_in_effect_travel_with_the_loop(context) -> N
         node.destroy_node()
 
 
+@pytest.mark.dds
 def test_plant_publishes_its_plant_section(context) -> None:
     from rclpy.parameter import Parameter
     from std_msgs.msg import String
@@ -494,6 +496,7 @@ def two_loops(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[Path,
     return {ns: (out, cfgs[ns]) for ns, (_, out) in runs.items()}
 
 
+@pytest.mark.dds
 @pytest.mark.timeout(300)
 def test_two_namespaced_lockstep_loops_on_one_domain_each_equal_offline(
         two_loops, tmp_path: Path) -> None:
@@ -543,6 +546,7 @@ def test_two_namespaced_lockstep_loops_on_one_domain_each_equal_offline(
               f'{s["timing"]["steps_per_s"]:.0f} steps/s')
 
 
+@pytest.mark.dds
 @pytest.mark.timeout(300)
 def test_against_sim_on_a_lockstep_bag_is_identical(
         two_loops, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -564,9 +568,10 @@ def test_against_sim_on_a_lockstep_bag_is_identical(
 
 
 # -- over DDS: a realtime run on the example bridge against its simulation ---------------------
+@pytest.mark.dds
 @pytest.mark.timeout(240)
 def test_against_sim_on_a_realtime_bridge_bag_overlays_the_two(
-        procs, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:  # noqa: F811
+        procs, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """The example bridge (wall clock, its own dynamics, no plant node) in realtime at 2 ms,
     recorded by our recorder on the wall clock: --against-sim simulates from the first
     recorded state, as a realtime controller starts (the plan stamped 0 placed at
@@ -606,14 +611,13 @@ def test_against_sim_on_a_realtime_bridge_bag_overlays_the_two(
     assert '## Against the simulation' in md and 'started as a realtime controller' in md
     for name in ('against_sim.png', 'against_sim_tip.png'):
         assert f'({name})' in md and (rep / name).stat().st_size > 10_000
-    # the longest stretch without a recorded state: the host stopping the example bridge
-    # itself that long runs its arm blind on the torque it held (no controller can act)
+    # the longest stretch without a recorded state: a host that stops the example bridge
+    # itself runs its arm blind on the torque it held (no controller can act); the arm held
+    # against gravity drifts by far less than the margin in the fraction of a second a loaded
+    # host takes, a wrong plan, time base or arm by more
     gap_ms = max(((r['missing'] + 1) * cfg.loop.period * 1e3
                   for r in m['states']['gaps']['ranges']), default=0.0)
-    if gap_ms > 40.0:
-        pytest.skip(f'the example bridge published no state for {gap_ms:.0f} ms (the host '
-                    f'starved it; {m["n_states"]} states analysed): positions not compared '
-                    'with the simulation')
+    print(f'longest stretch without a recorded state: {gap_ms:.0f} ms')
     assert m['n_states'] >= 1500
     for j, v in a['per_joint'].items():
-        assert v['position_max_diff_rad'] < 0.2, (j, v)      # the same arm, the same plan
+        assert v['position_max_diff_rad'] < 0.2, (j, v, gap_ms)   # the same arm and plan

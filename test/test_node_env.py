@@ -12,6 +12,9 @@ import pytest
 
 from excavator_control.tools.launcher import NODE_MODULES
 
+#: each case imports a node module (and rclpy) in a fresh interpreter
+pytestmark = pytest.mark.dds
+
 PROBE = ('import importlib, json, os, sys; importlib.import_module(sys.argv[1]); '
          'print(json.dumps({k: os.environ.get(k) for k in '
          '("ROS_AUTOMATIC_DISCOVERY_RANGE", "FASTRTPS_DEFAULT_PROFILES_FILE")}))')

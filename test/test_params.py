@@ -10,7 +10,6 @@ from typing import Any, Callable
 
 import pytest
 import yaml
-from rosfixtures import collector, procs  # noqa: F401 - fixtures of the node tests
 
 from excavator_control.core.params import (JOINTS, NODE_DECLARES, NODE_SECTIONS, SECTIONS,
                                            TORQUE_LIMIT, ControllerParams, LoopParams,
@@ -485,10 +484,11 @@ def _declared(node: str, cfg: RunConfig) -> dict[str, Any]:
     return out
 
 
+@pytest.mark.dds
 @pytest.mark.timeout(120)
 @pytest.mark.parametrize('ns', ['', '/excavator1'])
 @pytest.mark.parametrize('node', ['planner', 'controller', 'plant'])
-def test_one_parameter_file_configures_every_node(procs, collector,  # noqa: F811
+def test_one_parameter_file_configures_every_node(procs, collector,
                                                   tmp_path: Path, node: str, ns: str) -> None:
     """`excavator params --set ... > f.yaml`; `<node> --ros-args --params-file f.yaml`
     (and ``-r __ns:=/excavator1``): every parameter of every section the node declares reads
@@ -512,8 +512,9 @@ def test_one_parameter_file_configures_every_node(procs, collector,  # noqa: F81
     assert 'ignoring unknown parameter' not in proc.text()
 
 
+@pytest.mark.dds
 @pytest.mark.timeout(120)
-def test_set_parameters_semantics_over_the_services(procs, collector,  # noqa: F811
+def test_set_parameters_semantics_over_the_services(procs, collector,
                                                     tmp_path: Path) -> None:
     """SetParameters applies each parameter on its own, in order, each validated against the
     values in force; SetParametersAtomically is all or nothing (as README says)."""

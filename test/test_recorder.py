@@ -219,6 +219,7 @@ def _check_complete(bag: Path, n: int, cfg_text: str) -> None:
     assert not (bag / STAGING).exists()
 
 
+@pytest.mark.dds
 @pytest.mark.parametrize('sig,storage', [(signal.SIGINT, 'mcap'), (signal.SIGTERM, 'sqlite3')])
 def test_signal_closes_a_complete_bag(procs: Processes, tmp_path: Path, sig: int,
                                       storage: str) -> None:
@@ -238,6 +239,7 @@ def test_signal_closes_a_complete_bag(procs: Processes, tmp_path: Path, sig: int
         assert len(r.storage.storages) >= 2    # really written as several splits
 
 
+@pytest.mark.dds
 def test_sigkill_loses_at_most_the_open_split(procs: Processes, tmp_path: Path) -> None:
     split = 1.0
     rec, pub, bag, _ = _start(procs, tmp_path, n=4000, split=split, wall_stamps=True)
@@ -271,6 +273,7 @@ def _done(log: str) -> dict:
     return json.loads(lines[-1][len('recorder: done '):])
 
 
+@pytest.mark.dds
 def test_header_stamp_and_topics(ros_env: dict[str, str]) -> None:
     """The recorder's stamp parser reads header.stamp from the CDR of stamped messages."""
     from excavator_control.nodes.recorder import STORAGES, header_stamp, parse_topics
@@ -290,6 +293,7 @@ def test_header_stamp_and_topics(ros_env: dict[str, str]) -> None:
         parse_topics(['/unknown'])
 
 
+@pytest.mark.dds
 def test_messages_before_the_bag_opens_are_written_in_order(
         ros_env: dict[str, str], tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """The recorder imports rosbags in a thread while discovery runs: what it takes before
@@ -351,6 +355,7 @@ def test_messages_before_the_bag_opens_are_written_in_order(
     assert bagio.TYPESTORE.deserialize_cdr(data, 'std_msgs/msg/String').data == text
 
 
+@pytest.mark.dds
 def test_output_not_empty_is_a_clear_error(ros_env: dict[str, str], tmp_path: Path) -> None:
     """The bag opens after the subscriptions (rosbags loads in a thread): a bad ``output``
     still ends the recorder with exit code 2 and the reason, no traceback, nothing written."""
@@ -563,6 +568,7 @@ def _index(topic: str, data: bytes) -> int:
     return int(m.data.split()[-1])
 
 
+@pytest.mark.dds
 def test_recorder_survives_hostile_content(procs: Processes, tmp_path: Path) -> None:
     """Negative, invalid, far-future and 1970 stamps, truncated CDR and random bytes on every
     recorded topic: the recorder records on, counts each per topic and reason, writes no
@@ -626,6 +632,7 @@ def _wait_log(proc: rosfixtures.Proc, needle: str, timeout: float) -> str:
     return proc.text()
 
 
+@pytest.mark.dds
 @pytest.mark.timeout(150)
 @pytest.mark.parametrize('recorder', ['first', 'last'])
 def test_lockstep_bag_equals_offline_whoever_starts_first(loop_procs: rosfixtures.Processes,

@@ -1,0 +1,62 @@
+"""The test run's environment, fixtures and markers (pytest loads this before any test module).
+
+* Environment, set before anything imports rclpy: DDS discovery on loopback
+  (``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` unless the caller set it), the launcher's
+  fast-discovery Fast DDS profile, and a ``ROS_DOMAIN_ID`` of this run (1..100, from the
+  pytest process id, skipping ids another of our runs holds by its lock file); every node
+  a test spawns inherits it.
+* Fixtures ``procs`` (node processes, reaped also when the test fails) and ``collector``
+  (an rclpy node of the test); their classes and the other helpers are in rosfixtures.
+* Markers (registered in setup.cfg): ``dds`` (starts nodes, uses DDS, spawns rclpy
+  processes) and ``slow`` (more than ~5 s). ``make test-fast`` runs neither; a test that
+  uses a DDS fixture without the ``dds`` marker is a collection error.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+from excavator_control.nodes.rosenv import ensure_ros_env, reserve_domain_id
+
+ensure_ros_env(os.environ)        # LOCALHOST unless set; the fast discovery profile
+if 'EXCAVATOR_TEST_DOMAIN_ID' not in os.environ:
+    os.environ['EXCAVATOR_TEST_DOMAIN_ID'] = str(reserve_domain_id(1, 100))
+os.environ['ROS_DOMAIN_ID'] = os.environ['EXCAVATOR_TEST_DOMAIN_ID']
+
+import rosfixtures  # noqa: E402  (reads the environment set above)
+
+#: fixtures that start nodes or an rclpy context: a test using one must be marked ``dds``
+DDS_FIXTURES = frozenset({'procs', 'collector', 'context', 'ros_env', 'loop_procs',
+                          'excavator', 'two_loops'})
+
+
+@pytest.fixture
+def procs(tmp_path: Path):
+    """Node processes of one test (:class:`rosfixtures.Processes`): SIGINT, then SIGKILL of
+    every process group at the end, also when the test fails."""
+    p = rosfixtures.Processes(tmp_path)
+    try:
+        yield p
+    finally:
+        p.stop_all()
+
+
+@pytest.fixture
+def collector():
+    """An rclpy node of the test (:class:`rosfixtures.Collector`), closed at the end."""
+    c = rosfixtures.Collector()
+    try:
+        yield c
+    finally:
+        c.close()
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    unmarked = [item.nodeid for item in items
+                if DDS_FIXTURES.intersection(getattr(item, 'fixturenames', ()))
+                and item.get_closest_marker('dds') is None]
+    if unmarked:
+        raise pytest.UsageError('tests that use a DDS fixture but are not marked dds:\n  '
+                                + '\n  '.join(unmarked))
