@@ -8,7 +8,7 @@ STAMP := $(VENV)/.installed
 export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
 export MPLBACKEND ?= Agg
 
-.PHONY: setup pyc warm demo test bench clean
+.PHONY: setup pyc warm demo test test-fast bench clean
 
 $(STAMP): requirements.txt requirements-test.txt setup.py
 	$(PYTHON) -m venv $(VENV)
@@ -34,6 +34,10 @@ demo: pyc
 
 test: pyc
 	$(BIN)/python -m pytest -q test
+
+# the tests that start no nodes and take under ~5 s each (markers dds and slow, setup.cfg)
+test-fast: pyc
+	$(BIN)/python -m pytest -q -m "not dds and not slow" test
 
 # compile the kernel into its disk cache: the single run (excavator offline --warm) and the
 # parallel batch (excavator sweep) then load it instead of compiling

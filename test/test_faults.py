@@ -35,7 +35,7 @@ from typing import Sequence
 import numpy as np
 import pytest
 
-from rosfixtures import (PYTHON, Collector, joint_states, kill_pid_file, node_env,
+from rosfixtures import (PYTHON, Collector, joint_states, kill_pid_file, node_env, wait_for,
                          write_params)
 
 from excavator_control.core import interfaces as itf
@@ -1658,11 +1658,11 @@ def test_replayed_bag_delivers_the_plan_to_a_late_controller(procs, excavator, t
     assert qos[plan_topic][0].reliability.name == 'RELIABLE', qos[plan_topic]
     assert len(plans) == 1
     replay = procs.start('replay', [PYTHON, str(REPLAY), str(bag)])
-    t_end = time.monotonic() + 30.0
-    while 'replay: published ' not in replay.text():
+
+    def published() -> bool:
         assert replay.returncode is None, replay.text()[-3000:]
-        assert time.monotonic() < t_end, replay.text()[-3000:]
-        time.sleep(0.05)
+        return 'replay: published ' in replay.text()
+    wait_for(published, 30.0, 'the replayer to publish the bag', poll=0.05)
     report = replay.json_line('replay: published ')
     assert report['default_qos'] == [], report
     replayed = {topic_key(t): r for t, r in report['topics'].items()}
@@ -1673,11 +1673,11 @@ def test_replayed_bag_delivers_the_plan_to_a_late_controller(procs, excavator, t
     ctrl = procs.node('controller', cfg, config, extra)
     n_points = len(trajectory_from_cdr(bytes(plans[0])).times_ns)
     want = f'trajectory 1: {n_points} points'
-    t_end = time.monotonic() + 20.0
-    while want not in ctrl.text():
+
+    def got_plan() -> bool:
         assert ctrl.returncode is None, ctrl.text()[-3000:]
-        assert time.monotonic() < t_end, f'the late controller got no plan:\n{ctrl.text()}'
-        time.sleep(0.05)
+        return want in ctrl.text()
+    wait_for(got_plan, 20.0, 'the late controller to get the plan', poll=0.05)
     t_plan = time.monotonic() - t0
     assert procs.stop(ctrl) == 0
     assert procs.stop(replay) == 0, replay.text()[-3000:]
@@ -1787,7 +1787,10 @@ def test_old_state_in_hold_does_not_lock_the_lockstep_loop(
     for k in range(100, 110):
         state(k, wait=False)
         time.sleep(0.01)
-    time.sleep(0.5)
+    try:
+        collector.wait_until(lambda: 109 * h in answered(), 5.0, 'the answer to state 109')
+    except AssertionError:
+        pass                                # judged below, with the controller's report
     got = sorted(t // h for t in answered() if t >= 100 * h and t % h == 0)
     assert procs.stop(ctrl) == 0
     report = ctrl.json_line('controller: done ')

@@ -34,7 +34,7 @@ import pytest
 import yaml
 
 import rosfixtures
-from rosfixtures import node_env
+from rosfixtures import node_env, wait_for
 
 from excavator_control.messages import bagio
 from excavator_control.core import interfaces as itf
@@ -216,10 +216,13 @@ def test_ros2_bag_record_without_configuration_reports_what_needs_no_model(
     assert 'skipped (rec): E_rms_Nm, switching_E_corr, switching_E_rms_diff_Nm: no ' \
         'configuration' in text
     assert 'namespace /excavator1, configuration from nowhere' in text
-    assert cli_main(['analyze', str(bag), '--out', str(tmp_path / 'rep')]) == 0
-    md = (tmp_path / 'rep' / 'report.md').read_text()
-    assert 'skipped tip.max_error_cm' in md and 'E skipped' not in md.split('## Figures')[0]
-    assert (tmp_path / 'rep' / 'fig12_E_boom.png').exists()
+    if storage == 'mcap':
+        # the report (its figures take most of this test's time) is made of the Run, which
+        # is the same for both storages (asserted above): written once
+        assert cli_main(['analyze', str(bag), '--out', str(tmp_path / 'rep')]) == 0
+        md = (tmp_path / 'rep' / 'report.md').read_text()
+        assert 'skipped tip.max_error_cm' in md and 'E skipped' not in md.split('## Figures')[0]
+        assert (tmp_path / 'rep' / 'fig12_E_boom.png').exists()
     # --against-sim needs a configuration: a clear error
     assert cli_main(['analyze', str(bag), '--against-sim']) == 2
     assert '--against-sim needs the run\'s configuration' in capsys.readouterr().err
@@ -586,12 +589,12 @@ def test_against_sim_on_a_realtime_bridge_bag_overlays_the_two(
                                    '--ros-args', '-p', f'output:={tmp_path / "bag"}'])
     procs.node('planner', cfg, config, extra)
     ctrl = procs.node('controller', cfg, config, extra)
-    t_end = time.monotonic() + 90
-    while (recorder_states(rec.log) or 0) < 2000:           # 4 s of states
-        assert time.monotonic() < t_end, rec.text()[-3000:]
+
+    def recorded() -> bool:
         for p in (bridge, rec, ctrl):
             assert p.returncode is None, p.text()[-3000:]
-        time.sleep(0.1)
+        return (recorder_states(rec.log) or 0) >= 2000          # 4 s of states
+    wait_for(recorded, 90.0, 'the recorder to take 2000 states', poll=0.1)
     assert procs.stop(ctrl) == 0, ctrl.text()[-3000:]
     assert procs.stop(rec, timeout=20.0) == 0, rec.text()[-3000:]
     rep = tmp_path / 'rep'

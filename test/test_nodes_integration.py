@@ -459,16 +459,31 @@ def test_realtime_500hz(procs, collector):
 @pytest.mark.dds
 def test_bad_input_rejected_and_counted(procs, collector):
     """Malformed states/commands are rejected and counted; the loop stays exact."""
-    cfg = load_preset('paper_smc')
+    from std_msgs.msg import UInt64
+
+    from excavator_control.nodes.common import PROGRESS_QOS
+    from rosfixtures import write_params
+    cfg = load_preset('paper_smc', {'loop.duration': 3.0})
     JointState, Float64MultiArray, DiagnosticArray = _msg_types()
     js = collector.record(itf.JOINT_STATES, JointState)
     cmd = collector.record(itf.COMMANDS, Float64MultiArray)
     diags = collector.record_typed(itf.DIAGNOSTICS, DiagnosticArray)
     js_pub = collector.publisher(JointState, itf.JOINT_STATES)
     cmd_pub = collector.publisher(Float64MultiArray, itf.COMMANDS)
+    # the collector's progress holds the loop at state 300 until the test's publishers have
+    # matched (however long the host takes), then lets it run to the end: the input reaches
+    # a running loop without a run long enough for the slowest host (sent 100 states after
+    # the release: the wait's wall-clock HOLD is over by then, and in HOLD an older stamp
+    # would be taken for a restarted plant)
+    progress = collector.node.create_publisher(UInt64, itf.progress_topic('collector'),
+                                               PROGRESS_QOS)
+    progress.publish(UInt64(data=0))
     collector.start()
-    nodes = procs.loop(cfg)
-    collector.wait_until(lambda: len(js) >= 300, 30.0, 'the loop to run')
+    config, extra = write_params(procs.tmp, cfg)
+    nodes = {name: procs.node(name, cfg, config, extra,
+                              ['-p', 'plant:sync.recorder_lag:=300'] if name == 'plant' else [])
+             for name in ('planner', 'controller', 'plant')}
+    collector.wait_until(lambda: len(js) >= 301, 30.0, 'the loop to run')
 
     def matched(pub, topic: str, node: str) -> bool:
         # our graph knows the node's reader and every known reader matched our writer (a
@@ -486,7 +501,8 @@ def test_bad_input_rejected_and_counted(procs, collector):
             f'matched {js_pub.get_subscription_count()}, {itf.COMMANDS} '
             f'{[i.node_name for i in g(itf.COMMANDS)]} matched {cmd_pub.get_subscription_count()}'
             ) from None
-    time.sleep(0.1)
+    progress.publish(UInt64(data=n_steps(cfg) + 1))           # run on, to the end
+    collector.wait_until(lambda: len(js) >= 401, 30.0, 'the loop to run on')
     assert nodes['plant'].returncode is None, 'the loop ended before the test input'
 
     def state(names, pos, vel, t_ns):

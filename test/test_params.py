@@ -4,7 +4,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import re
-import time
 from pathlib import Path
 from typing import Any, Callable
 
@@ -451,11 +450,12 @@ def _start(processes, name: str, params_file: Path, *args: str):
 def _client(col, name: str, proc):
     from rclpy.parameter_client import AsyncParameterClient
     client = AsyncParameterClient(col.node, name)
-    t_end = time.monotonic() + 30.0
-    while not client.services_are_ready():
+    from rosfixtures import wait_for
+
+    def ready() -> bool:
         assert proc.returncode is None, f'{name} exited: {proc.text()[-3000:]}'
-        assert time.monotonic() < t_end, f'no parameter services of {name}: {proc.text()}'
-        time.sleep(0.05)
+        return client.services_are_ready()
+    wait_for(ready, 30.0, f'the parameter services of {name}', poll=0.05)
     return client
 
 
