@@ -406,6 +406,7 @@ def test_offline_bag_reads_back_exactly(offline_bag: tuple[Path, Any, RunConfig]
     assert _joint(m, 'ks_final_Nm') == pytest.approx(list(cfg.controller.ks))
 
 
+@pytest.mark.slow
 def test_bag_scan_of_a_growing_recording_equals_load_run(
         offline_bag: tuple[Path, Any, RunConfig], tmp_path: Path) -> None:
     """BagScan reads each closed split once, never the open one, and ends with load_run's Run."""
@@ -448,6 +449,7 @@ def test_run_directory_resolves_to_its_bag(offline_bag: tuple[Path, Any, RunConf
     assert load_run(bag.parent).path == bag
 
 
+@pytest.mark.slow
 def test_report_and_cli(offline_bag: tuple[Path, Any, RunConfig], tmp_path: Path,
                         capsys: pytest.CaptureFixture[str]) -> None:
     bag, _, _ = offline_bag

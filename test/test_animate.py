@@ -102,6 +102,7 @@ def test_frame_times() -> None:
             anim.frame_times([R(1.0)], bad)
 
 
+@pytest.mark.slow
 def test_side_by_side_and_missing_soil_topic(bags, tmp_path: Path) -> None:
     a, b, nosoil = (load_run(bags[k]) for k in ('a', 'b', 'nosoil'))
     assert a.soil is not None and nosoil.soil is None
@@ -145,6 +146,7 @@ def test_non_finite_states_are_not_drawn(bags, tmp_path: Path) -> None:
     assert len(frames) == 6
 
 
+@pytest.mark.slow
 def test_cli(bags, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     out = tmp_path / 'cli' / 'dig.gif'
     assert cli_main(['animate', str(bags['a']), str(bags['b']), '--out', str(out),

@@ -51,6 +51,7 @@ def _replay_cfg(preset: str, sc: Scenario):
 LOGGED = ('q', 'qd', 'tau', 's', 'ks', 'integral', 'switching', 'tau_m', 'effort')
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('preset', PRESETS)
 def test_batch_equals_offline_simulate(preset: str) -> None:
     """Compiled batch = interpreted batch = excavator offline, every logged term, bit for bit."""
@@ -211,6 +212,7 @@ def test_replay_arguments_read_back_exactly() -> None:
         plant_mod.plant_machine(cfg.machine, cfg.plant)
 
 
+@pytest.mark.slow
 def test_compiled_functions_equal_interpreted() -> None:
     """Each compiled kernel function = the interpreted one on random arguments (no FMA
     contraction, no reassociation, libm trigonometry), for every soil form and law option."""

@@ -475,6 +475,7 @@ def _assert_tracks(cfg, t_a, start, states, answered, sampler, label: str,
     return out
 
 
+@pytest.mark.slow
 @pytest.mark.dds
 @pytest.mark.timeout(150)
 @pytest.mark.parametrize('order', ['bridge_first', 'controller_first', 'late_start'])
@@ -529,6 +530,7 @@ def _gap_and_recovery(cfg, t_a, start, states, sampler) -> tuple[dict, np.ndarra
                                                 if t1 + NS <= t <= t1 + 3 * NS)}, others
 
 
+@pytest.mark.slow
 @pytest.mark.dds
 @pytest.mark.timeout(150)
 @pytest.mark.parametrize('pause', [0.1, 0.5])
@@ -564,6 +566,7 @@ def test_example_bridge_pause_holds_and_resumes(pause, procs, collector, tmp_pat
     assert out['error_1_3_s_after_mrad'] < RECOVERED_MRAD, out
 
 
+@pytest.mark.slow
 @pytest.mark.dds
 @pytest.mark.timeout(150)
 @pytest.mark.parametrize('stall', [0.05, 0.2])
@@ -599,6 +602,7 @@ def test_a_stopped_bridge_runs_blind_and_the_loop_recovers(
     assert out['error_1_3_s_after_mrad'] < RECOVERED_MRAD, out
 
 
+@pytest.mark.slow
 @pytest.mark.dds
 @pytest.mark.timeout(200)
 def test_noisy_bridge_improved_asmc_is_smooth_where_paper_smc_chatters(
@@ -650,6 +654,7 @@ def test_noisy_bridge_improved_asmc_is_smooth_where_paper_smc_chatters(
     assert np.all(imp['rms_mrad'] <= smc['rms_mrad'] * 1.1), res
 
 
+@pytest.mark.slow
 @pytest.mark.dds
 @pytest.mark.timeout(120)
 def test_extra_joint_reordered_names_best_effort_close_the_loop(
@@ -698,6 +703,7 @@ def _failed(out) -> dict:
     return {r['check']: r['reason'] for r in out['rows'] if r['result'] == 'FAIL'}
 
 
+@pytest.mark.slow
 @pytest.mark.dds
 @pytest.mark.timeout(150)
 def test_bridge_check_passes_on_our_plant_in_realtime(procs, tmp_path):
@@ -723,6 +729,7 @@ def test_bridge_check_passes_on_our_plant_in_realtime(procs, tmp_path):
     assert 'kept applying the last command' in rows['commands stop']['measured']
 
 
+@pytest.mark.slow
 @pytest.mark.dds
 @pytest.mark.timeout(150)
 @pytest.mark.parametrize('fault, params, row, reason', [
@@ -783,6 +790,7 @@ def _timing_only(table: str) -> bool:
     return bool(failures)
 
 
+@pytest.mark.slow
 @pytest.mark.dds
 @pytest.mark.timeout(180)
 def test_docs_steps_close_the_loop(procs, collector, tmp_path):

@@ -458,6 +458,7 @@ HOLD_AFTER_KILL_S = 0.2
 OBSERVED_S = 3.0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('mode', ['realtime', 'lockstep'])
 def test_plant_killed_and_restarted(procs, collector, tmp_path, mode):
     """SIGKILL of the plant: HOLD within stale_periods periods (+ slack), gravity-compensation
@@ -684,14 +685,16 @@ def _offline_match(cfg, js: Timed, cmd: Timed) -> None:
     np.testing.assert_array_equal(np.array(tau), log.tau)
 
 
+@pytest.mark.slow
 def test_bad_input_into_running_loop(procs, collector):
     """States, commands and trajectories that must be refused, into a running lockstep loop:
     all counted, none used, the loop not blocked (a 10^6-point trajectory, 104 MB, is
     refused from its point count before being deserialised) and the run exact."""
-    from excavator_control.nodes.common import LATCHED_QOS
+    from excavator_control.nodes.common import LATCHED_QOS, PROGRESS_QOS
+    from std_msgs.msg import UInt64
     from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
     JointState, Float64MultiArray, DiagnosticArray, _ = _types()
-    cfg = load_preset('paper_smc')
+    cfg = load_preset('paper_smc', {'loop.duration': 3.0})
     js = timed_record(collector, itf.JOINT_STATES, JointState)
     cmd = timed_record(collector, itf.COMMANDS, Float64MultiArray)
     diags = collector.record_typed(itf.DIAGNOSTICS, DiagnosticArray)
@@ -699,13 +702,24 @@ def test_bad_input_into_running_loop(procs, collector):
     cmd_pub = collector.publisher(Float64MultiArray, itf.COMMANDS)
     traj_pub = collector.node.create_publisher(JointTrajectory, itf.TRAJECTORY, LATCHED_QOS)
     huge = trajectory_cdr(1_000_000)
+    # the collector's progress holds the loop at state 300 until the test's publishers have
+    # matched, then lets it run to the end (a 3 s run, not one long enough for the slowest
+    # host); the input goes 100 states after the release (the wait's wall-clock HOLD over)
+    progress = collector.node.create_publisher(UInt64, itf.progress_topic('collector'),
+                                               PROGRESS_QOS)
+    progress.publish(UInt64(data=0))
     collector.start()
-    nodes = procs.loop(cfg)
-    collector.wait_until(lambda: len(js) >= 300, 30.0, 'the loop to run')
+    config, extra = write_params(procs.tmp, cfg)
+    nodes = {name: procs.node(name, cfg, config, extra,
+                              ['-p', 'plant:sync.recorder_lag:=300'] if name == 'plant' else [])
+             for name in ('planner', 'controller', 'plant')}
+    collector.wait_until(lambda: len(js) >= 301, 30.0, 'the loop to run')
     collector.wait_until(lambda: matched(collector, js_pub, itf.JOINT_STATES, 'controller')
                          and matched(collector, cmd_pub, itf.COMMANDS, 'plant')
                          and matched(collector, traj_pub, itf.TRAJECTORY, 'controller'), 10.0,
                          'test publishers to match')
+    progress.publish(UInt64(data=n_steps(cfg) + 1))           # run on, to the end
+    collector.wait_until(lambda: len(js) >= 401, 30.0, 'the loop to run on')
     assert nodes['plant'].returncode is None, 'the loop ended before the test input'
     future = 60 * NS
     for m in (js_msg(future, (math.nan, -0.6, -1.2), (0.0,) * 3),
@@ -903,6 +917,7 @@ def _bag_counts(bag: Path) -> tuple[dict[str, int], int]:
     return counts, hold
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('sig, order, mode', [
     (signal.SIGINT, ('controller', 'plant', 'planner', 'recorder'), 'lockstep'),
     (signal.SIGTERM, ('plant', 'controller', 'planner', 'recorder'), 'realtime')],
@@ -1221,6 +1236,7 @@ def log_times_monotonic(bag: Path) -> dict[str, tuple[int, int]]:
     return span
 
 
+@pytest.mark.slow
 def test_negative_stamps_rejected_by_the_controller_recorded_by_the_recorder(
         collector, excavator, tmp_path):
     """a JointState with stamp.sec = -1 on /joint_states, and sec = -1 on the other
@@ -1334,6 +1350,7 @@ def test_future_stamps_rejected_realtime_torque_bounded(collector, excavator):
         ('plant', f'{s["plant"]["status"]}, {s["plant"]["steps"]} steps')])
 
 
+@pytest.mark.slow
 def test_bad_trajectories_refused_a_valid_one_takes_effect_from_its_stamp(
         collector, excavator, tmp_path):
     """at t ≈ 1 s a 2-point plan to 100 rad, a plan too fast for velocity_max and a
@@ -1439,6 +1456,7 @@ def test_long_hold_in_a_recorded_lockstep_run_ends_ok(collector, excavator):
                       f'{s["recording"]["states_published"]} states')])
 
 
+@pytest.mark.slow
 def test_foreign_command_counted_run_exact(collector, excavator, tmp_path):
     """one valid Float64MultiArray [0, 0, 0] from another process on the commands at
     t ≈ 2 s: the lockstep plant applies only the controller's answers, counts it ('foreign');
@@ -1468,6 +1486,7 @@ def test_foreign_command_counted_run_exact(collector, excavator, tmp_path):
         ('run', 'ok, bag = offline bag (bit for bit) + the foreign command')])
 
 
+@pytest.mark.slow
 def test_recorder_sigkill_run_completes_bag_recovers(collector, excavator, tmp_path):
     """the recorder SIGKILLed at t ≈ 1.5 s: the run completes (the loop does not
     depend on its recorder), the summary says how much was recorded; after ``excavator bag
@@ -1801,6 +1820,7 @@ def test_old_state_in_hold_does_not_lock_the_lockstep_loop(
         ('restarts', str(report['restarts']))])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('mode,period', [('lockstep', 0.001), ('realtime', 0.002)])
 def test_estop_while_digging_holds_the_pose(collector, excavator, mode, period):
     """The emergency stop: paper_smc digging with the soil load on;

@@ -33,7 +33,7 @@ from excavator_control.tools.launcher import node_command
 from excavator_control.core.controller import n_steps
 from excavator_control.core.params import load_preset
 
-pytestmark = [pytest.mark.dds, pytest.mark.timeout(180)]
+pytestmark = [pytest.mark.dds, pytest.mark.slow, pytest.mark.timeout(180)]
 NS = itf.NS_PER_S
 FUZZER = Path(__file__).parent / 'clients' / 'fuzzer.py'
 

@@ -117,6 +117,7 @@ def test_run_lockstep_no_record(cli, tmp_path, spawn):
         assert (out / 'logs' / f'{name}.log').exists()
 
 
+@pytest.mark.slow
 @pytest.mark.dds
 @needs_recorder
 @pytest.mark.parametrize('preset', ['paper_smc', 'paper_asmc'])
@@ -154,6 +155,7 @@ def test_run_records_bag_equal_to_offline(cli, tmp_path, preset):
     assert s['timing']['recorder_waits'] == s['plant']['recorder_waits']
 
 
+@pytest.mark.slow
 @pytest.mark.dds
 @needs_recorder
 def test_run_storage_sqlite3_records_a_bag_that_analyses(cli, tmp_path):
@@ -248,6 +250,7 @@ def test_stop_escalates_and_the_summary_names_who_needed_it(tmp_path):
     assert 'controller did not' not in text
 
 
+@pytest.mark.slow
 def test_no_fork_once_numbas_workers_run(tmp_path):
     """numba's parallel workers hold locks a forked node would inherit (a forked node hung
     before its first line after a compiled batch in the same process): the launcher then
@@ -324,6 +327,7 @@ def test_run_sigint_stops_the_nodes(cli, tmp_path):
     assert s['exit_codes']['plant'] in (130, -2, 0)
 
 
+@pytest.mark.slow
 @pytest.mark.dds
 @needs_recorder
 def test_demo_writes_both_runs_and_the_report(cli, tmp_path):
@@ -356,6 +360,7 @@ def _wait_recorded(out: Path, states: int, c, timeout: float = 60.0) -> None:
         time.sleep(0.01)
 
 
+@pytest.mark.slow
 @pytest.mark.dds
 @needs_recorder
 def test_run_completes_when_the_recorder_is_killed(cli, tmp_path):
@@ -445,6 +450,7 @@ with open(cfg['done'], 'w') as fh:
 '''
 
 
+@pytest.mark.slow
 @pytest.mark.dds
 @needs_recorder
 def test_recorded_lockstep_run_with_a_long_estop_hold_ends(cli, tmp_path):

@@ -15,7 +15,7 @@ from rosfixtures import write_params
 from excavator_control.core import interfaces as itf
 from excavator_control.core.params import load_preset
 
-pytestmark = pytest.mark.dds
+pytestmark = [pytest.mark.dds, pytest.mark.slow]
 
 
 def _call(node, srv_type, name: str, request, timeout: float = 10.0):

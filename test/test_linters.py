@@ -5,9 +5,12 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parent.parent
 
 
+@pytest.mark.slow
 def test_flake8() -> None:
     targets = [p for p in ('excavator_control', 'excavator_plant', 'test', 'bench', 'launch',
                            'setup.py') if (ROOT / p).exists()]

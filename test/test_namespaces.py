@@ -179,6 +179,7 @@ def offline_run():
 MODEL_KEYS = ('E_rms_Nm', 'switching_E_corr', 'switching_E_rms_diff_Nm')
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('storage', ['mcap', 'sqlite3'])
 def test_ros2_bag_record_without_configuration_reports_what_needs_no_model(
         offline_run, tmp_path: Path, storage: str, capsys: pytest.CaptureFixture[str]) -> None:
@@ -228,6 +229,7 @@ def test_ros2_bag_record_without_configuration_reports_what_needs_no_model(
     assert '--against-sim needs the run\'s configuration' in capsys.readouterr().err
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('storage', ['mcap', 'sqlite3'])
 def test_ros2_bag_record_with_config_file_or_topic_gives_the_full_report(
         offline_run, tmp_path: Path, storage: str, capsys: pytest.CaptureFixture[str]) -> None:
@@ -266,6 +268,7 @@ def test_ros2_bag_record_with_config_file_or_topic_gives_the_full_report(
     assert 'no such file' in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_a_bag_of_two_loops_needs_a_namespace(offline_run, tmp_path: Path,
                                               capsys: pytest.CaptureFixture[str]) -> None:
     """Two loops in one bag (two namespaces): the analysis names both and takes the one
@@ -499,6 +502,7 @@ def two_loops(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[Path,
     return {ns: (out, cfgs[ns]) for ns, (_, out) in runs.items()}
 
 
+@pytest.mark.slow
 @pytest.mark.dds
 @pytest.mark.timeout(300)
 def test_two_namespaced_lockstep_loops_on_one_domain_each_equal_offline(
@@ -549,6 +553,7 @@ def test_two_namespaced_lockstep_loops_on_one_domain_each_equal_offline(
               f'{s["timing"]["steps_per_s"]:.0f} steps/s')
 
 
+@pytest.mark.slow
 @pytest.mark.dds
 @pytest.mark.timeout(300)
 def test_against_sim_on_a_lockstep_bag_is_identical(
@@ -571,6 +576,7 @@ def test_against_sim_on_a_lockstep_bag_is_identical(
 
 
 # -- over DDS: a realtime run on the example bridge against its simulation ---------------------
+@pytest.mark.slow
 @pytest.mark.dds
 @pytest.mark.timeout(240)
 def test_against_sim_on_a_realtime_bridge_bag_overlays_the_two(

@@ -283,6 +283,7 @@ def test_controller_maps_joint_states_by_name(context):
 
 
 # -- real processes over DDS ------------------------------------------------------------------
+@pytest.mark.slow
 @pytest.mark.dds
 def test_lockstep_paper_smc_equals_offline(procs, collector):
     """Full 7 s paper_smc run: states and commands bit-identical to the offline run."""
@@ -295,6 +296,7 @@ def test_lockstep_paper_smc_equals_offline(procs, collector):
                          <= _diag_names(diags), 5.0, 'diagnostics of every node')
 
 
+@pytest.mark.slow
 @pytest.mark.dds
 @pytest.mark.parametrize('preset', ['paper_smc', 'improved_asmc'])
 def test_lockstep_with_measurement_noise_equals_offline(preset, procs, collector):
@@ -311,6 +313,7 @@ def test_lockstep_with_measurement_noise_equals_offline(preset, procs, collector
     assert 2e-4 < np.std(q[:50] - clean.q[:50]) < 1e-3      # the noise is in the states
 
 
+@pytest.mark.slow
 @pytest.mark.dds
 def test_lockstep_paper_asmc_controller_started_last(procs, collector):
     """Full 7 s paper_asmc run, controller started 1.5 s after plant and planner."""
@@ -322,6 +325,7 @@ def test_lockstep_paper_asmc_controller_started_last(procs, collector):
     _assert_matches_offline(cfg, _clean_states(js), _commands(cmd))
 
 
+@pytest.mark.slow
 @pytest.mark.dds
 def test_lockstep_planner_started_last(procs, collector):
     """1 s run with the planner started 1 s after controller and plant."""
@@ -341,6 +345,7 @@ def test_lockstep_planner_started_last(procs, collector):
     assert stamps == sorted(set(stamps)) and len(stamps) <= 101
 
 
+@pytest.mark.slow
 @pytest.mark.dds
 def test_lockstep_waits_for_a_lagging_recorder(procs, collector):
     """A recorder of sync.wait_for that reports progress P on /<name>/progress holds the
@@ -426,6 +431,7 @@ def _clock_ns(data: bytes) -> int:
     return sec * 10**9 + nsec
 
 
+@pytest.mark.slow
 @pytest.mark.dds
 def test_realtime_500hz(procs, collector):
     cfg = load_preset('paper_smc', {'loop.mode': 'realtime', 'loop.period': 0.002,
@@ -456,6 +462,7 @@ def test_realtime_500hz(procs, collector):
     assert 0 < done['commands'] and done['late'] < ticks, done
 
 
+@pytest.mark.slow
 @pytest.mark.dds
 def test_bad_input_rejected_and_counted(procs, collector):
     """Malformed states/commands are rejected and counted; the loop stays exact."""

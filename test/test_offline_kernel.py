@@ -90,6 +90,7 @@ def test_auto_on_a_cold_cache_runs_interpreted_without_numba(tmp_path: Path) -> 
         assert 'numba imported False rc 0' in run.stdout
 
 
+@pytest.mark.slow
 def test_auto_on_a_warm_cache_loads_the_compiled_kernel_and_compiles_nothing(
         warm_cache: Path, tmp_path: Path) -> None:
     env = dict(_env(warm_cache), NUMBA_DEBUG_CACHE='1')
@@ -114,6 +115,7 @@ def test_auto_on_a_warm_cache_loads_the_compiled_kernel_and_compiles_nothing(
     assert f'blas {has_blas} False rc 0' in run.stdout
 
 
+@pytest.mark.slow
 def test_warm_fills_the_cache_auto_looks_for(warm_cache: Path, tmp_path: Path) -> None:
     """``--warm`` on a warm cache loads it, says auto will use it, exits 0."""
     run = _excavator(['offline', '--warm'], _env(warm_cache), tmp_path)
@@ -122,6 +124,7 @@ def test_warm_fills_the_cache_auto_looks_for(warm_cache: Path, tmp_path: Path) -
     assert 'excavator offline --kernel auto uses it: True' in run.stdout
 
 
+@pytest.mark.slow
 def test_a_stale_or_foreign_index_is_not_taken_for_a_warm_cache(warm_cache: Path,
                                                                 tmp_path: Path) -> None:
     """The index must record the current compiled.py and the installed numba, and have its
@@ -165,6 +168,7 @@ def test_a_stale_or_foreign_index_is_not_taken_for_a_warm_cache(warm_cache: Path
 
 
 # -- the same run, the same bag -----------------------------------------------------------
+@pytest.mark.slow
 def test_both_kernels_write_the_same_bag_byte_for_byte(tmp_path: Path) -> None:
     """--kernel compiled and --kernel interpreted: the same states, the same bag (compiling
     into the user's cache if it is cold)."""

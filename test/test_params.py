@@ -390,6 +390,7 @@ def test_paper_plans_are_within_the_trajectory_limits() -> None:
         assert np.all(q > cfg.controller.position_min) and np.all(q < cfg.controller.position_max)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('name', ['paper_smc', 'paper_asmc', 'improved_asmc',
                                   'improved_asmc_v1'])
 def test_torque_limit_leaves_the_presets_results_unchanged(name: str) -> None:

@@ -568,6 +568,7 @@ def _index(topic: str, data: bytes) -> int:
     return int(m.data.split()[-1])
 
 
+@pytest.mark.slow
 @pytest.mark.dds
 def test_recorder_survives_hostile_content(procs: Processes, tmp_path: Path) -> None:
     """Negative, invalid, far-future and 1970 stamps, truncated CDR and random bytes on every
@@ -632,6 +633,7 @@ def _wait_log(proc: rosfixtures.Proc, needle: str, timeout: float) -> str:
     return proc.text()
 
 
+@pytest.mark.slow
 @pytest.mark.dds
 @pytest.mark.timeout(150)
 @pytest.mark.parametrize('recorder', ['first', 'last'])

@@ -38,6 +38,7 @@ def test_scenarios_are_seeded_and_replayable() -> None:
     assert {sc.soil_form for sc in a} == {'paper', 'jacobian'}
 
 
+@pytest.mark.slow
 def test_sweep_cli_small(tmp_path, capsys) -> None:
     out = tmp_path / 'sw'
     rc = cli.main(['sweep', '--n', '6', '--seed', '3', '--out', str(out), '--duration', '2.5',
@@ -116,6 +117,7 @@ def _results(out) -> list:
     return [sc['results'] for sc in doc['scenarios']], doc['summary']
 
 
+@pytest.mark.slow
 def test_sweep_on_a_local_cluster_equals_the_local_sweep(tmp_path, capsys) -> None:
     """The same sweep locally and on 2 Dask worker processes (loopback): the same result,
     scenario by scenario, and the same summary (worst cases and their commands included)."""
@@ -130,6 +132,7 @@ def test_sweep_on_a_local_cluster_equals_the_local_sweep(tmp_path, capsys) -> No
     assert s_local == s_dask
 
 
+@pytest.mark.slow
 def test_a_worker_lost_mid_sweep_costs_only_its_chunks() -> None:
     """One of two workers is killed (SIGKILL) after the first chunk came back: the sweep
     completes on the other (and on the one its nanny restarts) with the same result."""

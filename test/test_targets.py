@@ -8,6 +8,7 @@ import rosfixtures  # noqa: F401  (environment: LOCALHOST, the run's ROS_DOMAIN_
 from excavator_control.tools.targets import evaluate, noise_levels
 
 
+@pytest.mark.slow
 @pytest.mark.dds
 @pytest.mark.timeout(240)
 def test_noisy_targets_over_dds_equal_the_offline_ones(tmp_path) -> None:
