@@ -316,8 +316,10 @@ def test_lockstep_with_measurement_noise_equals_offline(preset, procs, collector
 @pytest.mark.slow
 @pytest.mark.dds
 def test_lockstep_paper_asmc_controller_started_last(procs, collector):
-    """Full 7 s paper_asmc run, controller started 1.5 s after plant and planner."""
-    cfg = load_preset('paper_asmc')
+    """A 3 s paper_asmc run (its adaptive Ks at work; the whole 7 s dig is
+    test_lockstep_paper_smc_equals_offline's), controller started 1.5 s after plant and
+    planner."""
+    cfg = load_preset('paper_asmc', {'loop.duration': 3.0})
     nodes, done, js, cmd, _ = _run_lockstep(cfg, procs, collector,
                                             order=('plant', 'planner', 'controller'),
                                             delays={'controller': 1.5})
