@@ -939,11 +939,11 @@ def test_signals_clean_exit_bag_readable(procs, tmp_path, sig, order, mode):
     def progress() -> int:
         lines = [x for x in nodes['plant'].text().splitlines() if x.startswith('plant: progress')]
         return int(lines[-1].split()[2].split('/')[0]) if lines else 0
-    t_end = time.monotonic() + 30.0
-    while progress() < n_steps(cfg) // 5:
-        assert time.monotonic() < t_end, nodes['plant'].text()[-2000:]
+
+    def mid_run() -> bool:
         assert nodes['plant'].returncode is None, nodes['plant'].text()[-2000:]
-        time.sleep(0.02)
+        return progress() >= n_steps(cfg) // 5
+    wait_for(mid_run, 30.0, 'the plant a fifth into the run', poll=0.02)
     exits = []
     for name in order:
         t0 = time.monotonic()
@@ -1071,21 +1071,19 @@ class SimClock:
 
     def wait(self, t_s: float, run: ExcavatorRun, timeout: float = 60.0) -> int:
         """Wait until the plant's time is >= t_s; returns it (ns)."""
-        t_end = time.monotonic() + timeout
-        while self.now_ns() < t_s * NS:
+        def reached() -> bool:
             run.alive()
-            assert time.monotonic() < t_end, f'plant time {self.now_ns()} ns after {timeout} s'
-            time.sleep(0.002)
+            return self.now_ns() >= t_s * NS
+        wait_for(reached, timeout, f'plant time {t_s} s', poll=0.002)
         return self.now_ns()
 
 
 def wait_matched(col: Collector, pub, topic: str, nodes: Sequence[str], run: ExcavatorRun,
                  timeout: float = 30.0) -> None:
-    t_end = time.monotonic() + timeout
-    while not all(matched(col, pub, topic, n) for n in nodes):
+    def subscribed() -> bool:
         run.alive()
-        assert time.monotonic() < t_end, f'{nodes} did not subscribe to {topic}'
-        time.sleep(0.01)
+        return all(matched(col, pub, topic, n) for n in nodes)
+    wait_for(subscribed, timeout, f'{nodes} to subscribe to {topic}')
 
 
 def cdr(msg) -> bytes:
