@@ -9,12 +9,15 @@
   (an rclpy node of the test); their classes and the other helpers are in rosfixtures.
 * Markers (registered in setup.cfg): ``dds`` (starts nodes, uses DDS, spawns rclpy
   processes) and ``slow`` (more than ~5 s). ``make test-fast`` runs neither; a test that
-  uses a DDS fixture without the ``dds`` marker is a collection error.
+  uses a DDS fixture without the ``dds`` marker is a collection error, and the summary
+  names tests that took over twice that without ``slow`` (a note, as a loaded host slows
+  everything).
 """
 from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -51,6 +54,24 @@ def collector():
         yield c
     finally:
         c.close()
+
+
+#: a test that took longer than this [s] without the ``slow`` marker is named in the summary
+UNMARKED_SLOW_S = 10.0
+_unmarked_slow: list[tuple[float, str]] = []
+
+
+def pytest_runtest_logreport(report: pytest.TestReport) -> None:
+    if report.when == 'call' and report.duration > UNMARKED_SLOW_S and \
+            'slow' not in report.keywords:
+        _unmarked_slow.append((report.duration, report.nodeid))
+
+
+def pytest_terminal_summary(terminalreporter: Any) -> None:
+    if _unmarked_slow:
+        terminalreporter.section(f'over {UNMARKED_SLOW_S:g} s without the slow marker')
+        for d, nodeid in sorted(_unmarked_slow, reverse=True):
+            terminalreporter.write_line(f'{d:7.2f}s {nodeid}')
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
