@@ -541,9 +541,21 @@ def test_plant_killed_and_restarted(procs, collector, tmp_path, mode):
     at = float(v['last_hold_monotonic'])
     hold_ev = min((e for e in report['hold_events'] if abs(e['at'] - at) < 0.01),
                   key=lambda e: abs(e['at'] - at), default=None)
-    assert hold_ev is not None, ('the kill\'s HOLD is not among the reported events',
-                                 v['last_hold_monotonic'],
-                                 [e['at'] for e in report['hold_events']])
+    # the report keeps the first and last 100 HOLD events: wall-clock HOLDs of the new plant
+    # (lockstep's plain 3-period deadline on a loaded host) can push the kill's out
+    assert hold_ev is not None or report['hold_events_omitted'], (
+        'the kill\'s HOLD is not among the reported events', v['last_hold_monotonic'],
+        [e['at'] for e in report['hold_events']])
+    rel = 1e-12
+    if hold_ev is None:
+        # then from /diagnostics (12 significant digits: the coasting time to ~10 ns) and the
+        # last law step before the kill (the last state the controller measured)
+        since = float(v['last_hold_since_state_ms']) / 1e3
+        stamp = [s for s in states(sl) if s[0] < t_kill + HOLD_AFTER_KILL_S][-1][1]
+        hold_ev = {'stamp_ns': stamp, 'at': at, 'last_state': at - since, 'q': None}
+        rel = 1e-6
+        print(f"\nthe kill's HOLD is among the {report['hold_events_omitted']} events the "
+              'report left out: recomputed from /diagnostics')
     last = next((s for s in states(js) if s[1] == hold_ev['stamp_ns'] and s[0] < t_restart),
                 None)
     if last is None:
@@ -553,11 +565,16 @@ def test_plant_killed_and_restarted(procs, collector, tmp_path, mode):
               'test: the HOLD torque is not recomputed')
     else:
         law_before = [s for s in states(sl) if s[1] <= hold_ev['stamp_ns'] and s[0] < t_restart]
-        assert tuple(hold_ev['q']) == last[2]
+        assert hold_ev['q'] is None or tuple(hold_ev['q']) == last[2]
         # no state after it: the nominal model's prediction from it (ControllerCore.hold_coast)
         _, tau_want = hold_start(cfg, hold_ev, last[2], last[3], answer_to(cmd, last[1]),
                                  law_before[-1][3])
-        assert tau_hold == pytest.approx(tau_want, rel=1e-12), (tau_hold, tau_want, hold_ev)
+        # the HOLD's first output: the first HOLD output received after the kill, unless the
+        # output of a HOLD a wall-clock gap began just before the kill came first (a loaded
+        # host, lockstep's plain 3-period deadline): then one of those that follow
+        outs = [c[2] for c in commands(cmd) if c[1] and t_kill < c[0] < t_restart]
+        assert any(o == pytest.approx(tau_want, rel=rel) for o in outs), \
+            (tau_hold, tau_want, hold_ev, len(outs))
 
     # HOLD: when, controller side (the HOLD that was on after the kill, from /diagnostics: a
     # slow machine's spurious HOLDs can push it out of the report's first/last 100 events)
@@ -664,7 +681,10 @@ def test_plant_killed_and_restarted(procs, collector, tmp_path, mode):
                     ('max |s| over the last quarter of the new run [rad/s]',
                      '[' + ', '.join(f'{x:.3g}' for x in s_end) + ']'),
                     ('  the same for a fresh run (offline) [rad/s]',
-                     '[' + ', '.join(f'{x:.3g}' for x in s_fresh) + ']')])
+                     '[' + ', '.join(f'{x:.3g}' for x in s_fresh) + ']'),
+                    ('  within 3x of it (asserted in lockstep)', str(tracks)),
+                    ('restart: states of the new plant answered by the law',
+                     f'{law_steps()} of {n + 1} ({100 * done["on_time"]:.1f} % on time)')])
 
 
 # -- the whole loop: bad input while it runs ----------------------------------------------------
