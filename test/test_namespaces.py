@@ -1,4 +1,4 @@
-"""Any recording, any namespace (issue 17).
+"""Any recording, any namespace.
 
 * A bag as ``ros2 bag record -a`` writes it, built with rosbags: reception times as log times
   (commands after their states, streams interleaved), ``/rosout``, ``/parameter_events`` and
@@ -34,7 +34,7 @@ import pytest
 import yaml
 
 import rosfixtures
-from rosfixtures import collector, node_env, procs  # noqa: F401
+from rosfixtures import node_env, wait_for
 
 from excavator_control.messages import bagio
 from excavator_control.core import interfaces as itf
@@ -179,6 +179,7 @@ def offline_run():
 MODEL_KEYS = ('E_rms_Nm', 'switching_E_corr', 'switching_E_rms_diff_Nm')
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('storage', ['mcap', 'sqlite3'])
 def test_ros2_bag_record_without_configuration_reports_what_needs_no_model(
         offline_run, tmp_path: Path, storage: str, capsys: pytest.CaptureFixture[str]) -> None:
@@ -216,15 +217,19 @@ def test_ros2_bag_record_without_configuration_reports_what_needs_no_model(
     assert 'skipped (rec): E_rms_Nm, switching_E_corr, switching_E_rms_diff_Nm: no ' \
         'configuration' in text
     assert 'namespace /excavator1, configuration from nowhere' in text
-    assert cli_main(['analyze', str(bag), '--out', str(tmp_path / 'rep')]) == 0
-    md = (tmp_path / 'rep' / 'report.md').read_text()
-    assert 'skipped tip.max_error_cm' in md and 'E skipped' not in md.split('## Figures')[0]
-    assert (tmp_path / 'rep' / 'fig12_E_boom.png').exists()
+    if storage == 'mcap':
+        # the report (its figures take most of this test's time) is made of the Run, which
+        # is the same for both storages (asserted above): written once
+        assert cli_main(['analyze', str(bag), '--out', str(tmp_path / 'rep')]) == 0
+        md = (tmp_path / 'rep' / 'report.md').read_text()
+        assert 'skipped tip.max_error_cm' in md and 'E skipped' not in md.split('## Figures')[0]
+        assert (tmp_path / 'rep' / 'fig12_E_boom.png').exists()
     # --against-sim needs a configuration: a clear error
     assert cli_main(['analyze', str(bag), '--against-sim']) == 2
     assert '--against-sim needs the run\'s configuration' in capsys.readouterr().err
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('storage', ['mcap', 'sqlite3'])
 def test_ros2_bag_record_with_config_file_or_topic_gives_the_full_report(
         offline_run, tmp_path: Path, storage: str, capsys: pytest.CaptureFixture[str]) -> None:
@@ -263,6 +268,7 @@ def test_ros2_bag_record_with_config_file_or_topic_gives_the_full_report(
     assert 'no such file' in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_a_bag_of_two_loops_needs_a_namespace(offline_run, tmp_path: Path,
                                               capsys: pytest.CaptureFixture[str]) -> None:
     """Two loops in one bag (two namespaces): the analysis names both and takes the one
@@ -349,6 +355,7 @@ class Listener:
             self.ex.spin_once(timeout_sec=0.02)
 
 
+@pytest.mark.dds
 def test_controller_config_and_plan_in_effect_travel_with_the_loop(context) -> None:
     """A controller in a namespace publishes its parameters on <ns>/controller/config (again,
     with the new value, after a change), and, in realtime, the plan on
@@ -402,6 +409,7 @@ def test_controller_config_and_plan_in_effect_travel_with_the_loop(context) -> N
         node.destroy_node()
 
 
+@pytest.mark.dds
 def test_plant_publishes_its_plant_section(context) -> None:
     from rclpy.parameter import Parameter
     from std_msgs.msg import String
@@ -494,6 +502,8 @@ def two_loops(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[Path,
     return {ns: (out, cfgs[ns]) for ns, (_, out) in runs.items()}
 
 
+@pytest.mark.slow
+@pytest.mark.dds
 @pytest.mark.timeout(300)
 def test_two_namespaced_lockstep_loops_on_one_domain_each_equal_offline(
         two_loops, tmp_path: Path) -> None:
@@ -543,6 +553,8 @@ def test_two_namespaced_lockstep_loops_on_one_domain_each_equal_offline(
               f'{s["timing"]["steps_per_s"]:.0f} steps/s')
 
 
+@pytest.mark.slow
+@pytest.mark.dds
 @pytest.mark.timeout(300)
 def test_against_sim_on_a_lockstep_bag_is_identical(
         two_loops, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -564,9 +576,11 @@ def test_against_sim_on_a_lockstep_bag_is_identical(
 
 
 # -- over DDS: a realtime run on the example bridge against its simulation ---------------------
+@pytest.mark.slow
+@pytest.mark.dds
 @pytest.mark.timeout(240)
 def test_against_sim_on_a_realtime_bridge_bag_overlays_the_two(
-        procs, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:  # noqa: F811
+        procs, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """The example bridge (wall clock, its own dynamics, no plant node) in realtime at 2 ms,
     recorded by our recorder on the wall clock: --against-sim simulates from the first
     recorded state, as a realtime controller starts (the plan stamped 0 placed at
@@ -581,12 +595,12 @@ def test_against_sim_on_a_realtime_bridge_bag_overlays_the_two(
                                    '--ros-args', '-p', f'output:={tmp_path / "bag"}'])
     procs.node('planner', cfg, config, extra)
     ctrl = procs.node('controller', cfg, config, extra)
-    t_end = time.monotonic() + 90
-    while (recorder_states(rec.log) or 0) < 2000:           # 4 s of states
-        assert time.monotonic() < t_end, rec.text()[-3000:]
+
+    def recorded() -> bool:
         for p in (bridge, rec, ctrl):
             assert p.returncode is None, p.text()[-3000:]
-        time.sleep(0.1)
+        return (recorder_states(rec.log) or 0) >= 2000          # 4 s of states
+    wait_for(recorded, 90.0, 'the recorder to take 2000 states', poll=0.1)
     assert procs.stop(ctrl) == 0, ctrl.text()[-3000:]
     assert procs.stop(rec, timeout=20.0) == 0, rec.text()[-3000:]
     rep = tmp_path / 'rep'
@@ -606,14 +620,13 @@ def test_against_sim_on_a_realtime_bridge_bag_overlays_the_two(
     assert '## Against the simulation' in md and 'started as a realtime controller' in md
     for name in ('against_sim.png', 'against_sim_tip.png'):
         assert f'({name})' in md and (rep / name).stat().st_size > 10_000
-    # the longest stretch without a recorded state: the host stopping the example bridge
-    # itself that long runs its arm blind on the torque it held (no controller can act)
+    # the longest stretch without a recorded state: a host that stops the example bridge
+    # itself runs its arm blind on the torque it held (no controller can act); the arm held
+    # against gravity drifts by far less than the margin in the fraction of a second a loaded
+    # host takes, a wrong plan, time base or arm by more
     gap_ms = max(((r['missing'] + 1) * cfg.loop.period * 1e3
                   for r in m['states']['gaps']['ranges']), default=0.0)
-    if gap_ms > 40.0:
-        pytest.skip(f'the example bridge published no state for {gap_ms:.0f} ms (the host '
-                    f'starved it; {m["n_states"]} states analysed): positions not compared '
-                    'with the simulation')
+    print(f'longest stretch without a recorded state: {gap_ms:.0f} ms')
     assert m['n_states'] >= 1500
     for j, v in a['per_joint'].items():
-        assert v['position_max_diff_rad'] < 0.2, (j, v)      # the same arm, the same plan
+        assert v['position_max_diff_rad'] < 0.2, (j, v, gap_ms)   # the same arm and plan

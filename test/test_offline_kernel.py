@@ -83,6 +83,7 @@ def test_auto_on_a_cold_cache_runs_interpreted_without_numba(tmp_path: Path) -> 
         assert 'numba imported False rc 0' in run.stdout
 
 
+@pytest.mark.slow
 def test_auto_on_a_warm_cache_loads_the_compiled_kernel_and_compiles_nothing(
         warm_cache: Path, tmp_path: Path) -> None:
     env = dict(_env(warm_cache), NUMBA_DEBUG_CACHE='1')
@@ -157,6 +158,7 @@ def test_a_cache_that_cannot_be_written_is_never_marked_warm(tmp_path: Path) -> 
 
 
 # -- the same run, the same bag -----------------------------------------------------------
+@pytest.mark.slow
 def test_both_kernels_write_the_same_bag_byte_for_byte(tmp_path: Path) -> None:
     """--kernel compiled and --kernel interpreted: the same states, the same bag (compiling
     into the user's cache if it is cold)."""

@@ -4,13 +4,11 @@ from __future__ import annotations
 import dataclasses
 import math
 import re
-import time
 from pathlib import Path
 from typing import Any, Callable
 
 import pytest
 import yaml
-from rosfixtures import collector, procs  # noqa: F401 - fixtures of the node tests
 
 from excavator_control.core.params import (JOINTS, NODE_DECLARES, NODE_SECTIONS, SECTIONS,
                                            TORQUE_LIMIT, ControllerParams, LoopParams,
@@ -392,6 +390,7 @@ def test_paper_plans_are_within_the_trajectory_limits() -> None:
         assert np.all(q > cfg.controller.position_min) and np.all(q < cfg.controller.position_max)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('name', ['paper_smc', 'paper_asmc', 'improved_asmc',
                                   'improved_asmc_v1'])
 def test_torque_limit_leaves_the_presets_results_unchanged(name: str) -> None:
@@ -452,11 +451,12 @@ def _start(processes, name: str, params_file: Path, *args: str):
 def _client(col, name: str, proc):
     from rclpy.parameter_client import AsyncParameterClient
     client = AsyncParameterClient(col.node, name)
-    t_end = time.monotonic() + 30.0
-    while not client.services_are_ready():
+    from rosfixtures import wait_for
+
+    def ready() -> bool:
         assert proc.returncode is None, f'{name} exited: {proc.text()[-3000:]}'
-        assert time.monotonic() < t_end, f'no parameter services of {name}: {proc.text()}'
-        time.sleep(0.05)
+        return client.services_are_ready()
+    wait_for(ready, 30.0, f'the parameter services of {name}', poll=0.05)
     return client
 
 
@@ -485,10 +485,11 @@ def _declared(node: str, cfg: RunConfig) -> dict[str, Any]:
     return out
 
 
+@pytest.mark.dds
 @pytest.mark.timeout(120)
 @pytest.mark.parametrize('ns', ['', '/excavator1'])
 @pytest.mark.parametrize('node', ['planner', 'controller', 'plant'])
-def test_one_parameter_file_configures_every_node(procs, collector,  # noqa: F811
+def test_one_parameter_file_configures_every_node(procs, collector,
                                                   tmp_path: Path, node: str, ns: str) -> None:
     """`excavator params --set ... > f.yaml`; `<node> --ros-args --params-file f.yaml`
     (and ``-r __ns:=/excavator1``): every parameter of every section the node declares reads
@@ -512,8 +513,9 @@ def test_one_parameter_file_configures_every_node(procs, collector,  # noqa: F81
     assert 'ignoring unknown parameter' not in proc.text()
 
 
+@pytest.mark.dds
 @pytest.mark.timeout(120)
-def test_set_parameters_semantics_over_the_services(procs, collector,  # noqa: F811
+def test_set_parameters_semantics_over_the_services(procs, collector,
                                                     tmp_path: Path) -> None:
     """SetParameters applies each parameter on its own, in order, each validated against the
     values in force; SetParametersAtomically is all or nothing (as README says)."""
