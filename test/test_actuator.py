@@ -8,7 +8,6 @@ import math
 import numpy as np
 import pytest
 
-from rosfixtures import collector, procs  # noqa: F401
 
 from excavator_control.core import kernel as K
 from excavator_control.core.params import ParameterError, PlantParams, load_preset
@@ -162,8 +161,9 @@ def test_told_of_its_actuator_improved_asmc_stays_bounded_on_a_delayed_machine()
         simulate(load_preset('improved_asmc', sets))
 
 
+@pytest.mark.dds
 @pytest.mark.timeout(150)
-def test_lockstep_with_an_actuator_equals_offline(procs, collector):  # noqa: F811
+def test_lockstep_with_an_actuator_equals_offline(procs, collector):
     """Over DDS (real node processes): states, efforts and commands bit-identical."""
     from test_nodes_integration import (_assert_matches_offline, _clean_states, _commands,
                                         _run_lockstep)

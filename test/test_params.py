@@ -4,6 +4,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import re
+import time
 from pathlib import Path
 from typing import Any, Callable
 
@@ -672,8 +673,9 @@ def test_overrides_of_a_wrong_type_or_range_are_parameter_errors(override: str,
         rclpy.try_shutdown(context=ctx)
 
 
+@pytest.mark.dds
 @pytest.mark.timeout(120)
-def test_a_node_process_warns_of_a_misspelt_override(procs, tmp_path: Path) -> None:  # noqa: F811
+def test_a_node_process_warns_of_a_misspelt_override(procs, tmp_path: Path) -> None:
     """``planner --ros-args --params-file f.yaml -p planner:start_xx:=1.0``: the planner
     names the parameter it does not know and runs on."""
     path = tmp_path / 'f.yaml'
