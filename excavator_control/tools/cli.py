@@ -31,6 +31,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     'sweep': ('excavator_control.tools.sweep', 'Monte Carlo robustness sweep of the controllers'),
     'targets': ('excavator_control.tools.targets', 'improved_asmc vs paper_smc targets at several '
                 'control periods, as one table'),
+    'live': ('excavator_control.nodes.live', 'watch a running loop (or a bag) live in Foxglove '
+             'and in a browser (servers on 127.0.0.1 by default)'),
     'bridge': ('excavator_control.tools.bridge_check', "a machine's bridge: check it against the "
                'contract (docs/BRIDGE.md); arm, disarm, emergency stop'),
 }

@@ -75,6 +75,7 @@ NODE_MODULES = {
     'controller': 'excavator_control.nodes.controller',
     'plant': 'excavator_plant.node',
     'recorder': 'excavator_control.nodes.recorder',
+    'live': 'excavator_control.nodes.live',
 }
 #: Nodes on the plant's /clock in lockstep (the recorder: in both modes). Not the planner:
 #: it has no time-dependent behaviour (the trajectory's stamp is planner.start_time), and
@@ -503,7 +504,7 @@ def run_loop(cfg: RunConfig, out: Path, record: bool = True, progress: bool = Tr
              timeout: float | None = None, rt_priority: int = 0,
              env: dict[str, str] | None = None, python: str = sys.executable,
              print_fn: Callable[[str], None] = print, storage: str = 'mcap',
-             namespace: str = '') -> dict[str, Any]:
+             namespace: str = '', live: int | None = None) -> dict[str, Any]:
     """Run ``cfg`` as four processes (in ``namespace``, '' = none); returns the summary
     (also written to out/summary.json)."""
     from ..nodes.ros_params import extra_params_yaml
@@ -566,6 +567,11 @@ def run_loop(cfg: RunConfig, out: Path, record: bool = True, progress: bool = Tr
             procs.append(start(name, node_command(name, cfg, node_config, extra, out, python,
                                                   storage, ns), e,
                                logs / f'{name}.log'))
+        if live is not None:     # the live view (nodes/live.py) on 127.0.0.1:live and live+1
+            procs.append(start('live', [python, '-m', NODE_MODULES['live'], '--port', str(live),
+                                        '--ros-args', *namespace_args(ns)], env,
+                               logs / 'live.log'))
+            print_fn(f'live: Foxglove ws://127.0.0.1:{live}  page http://127.0.0.1:{live + 1}/')
         plant = start('plant', node_command('plant', cfg, node_config, extra, out, python,
                                             namespace=ns), rt_env,
                       logs / 'plant.log', capture=True)
@@ -906,6 +912,9 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument('--rt-priority', type=int, default=0, metavar='N',
                    help='realtime mode: run plant and controller with SCHED_FIFO priority N '
                    '(needs the privilege; default 0 = normal scheduling)')
+    p.add_argument('--live', type=int, nargs='?', const=8765, default=None, metavar='PORT',
+                   help='watch the run live: a Foxglove WebSocket server on 127.0.0.1:PORT '
+                   '(default 8765) and a page on http://127.0.0.1:PORT+1/ (excavator live)')
     _add_common(p)
     p.epilog = RUN_EXIT_STATUS
     p.formatter_class = argparse.RawDescriptionHelpFormatter
@@ -922,7 +931,7 @@ def run_run(args: argparse.Namespace) -> int:
     out = args.out or Path('runs') / f'{cfg.preset}-{cfg.loop.mode}{tag}-{stamp}'
     s = run_loop(cfg, out, record=not args.no_record, progress=not args.no_progress,
                  timeout=args.timeout, rt_priority=args.rt_priority, storage=args.storage,
-                 namespace=ns)
+                 namespace=ns, live=args.live)
     print(format_summary(s))
     return exit_status(s)
 

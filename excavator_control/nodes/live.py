@@ -1,0 +1,340 @@
+"""``excavator live``: watch a running loop (or a bag) in Foxglove and in a browser.
+
+``excavator live [--port 8765] [--host 127.0.0.1] [--namespace NS] [--rate-hz 50]`` joins
+the loop in ``NS`` on this ROS domain as one more subscriber (best effort, never waited
+for) and serves what it sees on a Foxglove WebSocket server (``ws://HOST:PORT``) and a page
+for any browser (``http://HOST:PORT+1/``); ``--bag DIR [--rate R]`` plays a recording
+through the same servers. ``excavator run --live [PORT]`` starts it beside the loop.
+
+The node takes what its readers hold ``--rate-hz`` times a second (their DDS caches keep
+the last few samples; nothing runs per message), pairs state, reference and command by
+stamp and hands one frame to :class:`live_feed.Feed`. Channels and page: docs/LIVE.md.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from collections import OrderedDict
+from pathlib import Path
+from typing import Any, Sequence
+
+from ..core import interfaces as itf
+
+DEFAULT_PORT = 8765
+DEFAULT_HOST = '127.0.0.1'
+#: how many of the newest samples each best-effort reader keeps between two takes
+READER_DEPTH = 8
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument('--port', type=int, default=DEFAULT_PORT,
+                   help=f'Foxglove WebSocket port (default {DEFAULT_PORT}); the browser page '
+                   'is served on PORT+1')
+    p.add_argument('--host', default=DEFAULT_HOST,
+                   help=f'address to bind both servers to (default {DEFAULT_HOST}: this host '
+                   'only; 0.0.0.0 serves every network the host is on)')
+    p.add_argument('--namespace', default='', metavar='NS',
+                   help="the loop's ROS namespace (default: none)")
+    p.add_argument('--rate-hz', type=float, default=50.0,
+                   help='frames per second sent to the viewers (default 50)')
+    p.add_argument('--bag', type=Path, default=None, metavar='DIR',
+                   help='play this bag (ours, or one of `ros2 bag record`; mcap or sqlite3) '
+                   'instead of joining a loop')
+    p.add_argument('--rate', type=float, default=1.0,
+                   help='--bag: playback speed, 1 = real time (default), 2 = twice as fast')
+    p.add_argument('--exit-at-end', action='store_true',
+                   help='--bag: exit when the bag has been played (default: keep serving '
+                   'the last frame until Ctrl-C)')
+
+
+def _check(args: argparse.Namespace) -> None:
+    if not 0 <= args.port <= 65534:
+        raise ValueError(f'--port {args.port}: must be 0..65534 (the page uses PORT+1)')
+    if not (math.isfinite(args.rate_hz) and 0.5 <= args.rate_hz <= 500.0):
+        raise ValueError(f'--rate-hz {args.rate_hz}: must be 0.5..500')
+    if not (math.isfinite(args.rate) and 0.01 <= args.rate <= 1000.0):
+        raise ValueError(f'--rate {args.rate}: must be 0.01..1000')
+    itf.normalize_namespace(args.namespace)
+
+
+def start_outputs(host: str, port: int, print_fn: Any = print) -> tuple[Any, Any]:
+    """The Foxglove server on ``port`` and the page on ``port + 1``; prints both addresses."""
+    from .live_out import FoxgloveOut
+    from .live_page import PageOut
+    fox = FoxgloveOut(host, port)
+    try:
+        page = PageOut(host, fox.port + 1)
+    except OSError:
+        fox.close()
+        raise
+    print_fn(f'live: Foxglove WebSocket ws://{host}:{fox.port}  page http://{host}:'
+             f'{page.port}/', flush=True)
+    return fox, page
+
+
+# -- joining a loop ----------------------------------------------------------------------------
+def _diag_json(msg: Any) -> dict[str, Any]:
+    from .live_out import ros_time
+    return {'header': {'stamp': ros_time(msg.header.stamp.sec * itf.NS_PER_S
+                                         + msg.header.stamp.nanosec), 'frame_id': ''},
+            'status': [{'level': int.from_bytes(bytes(s.level), 'little') if isinstance(
+                s.level, (bytes, bytearray)) else int(s.level), 'name': s.name,
+                'message': s.message, 'hardware_id': s.hardware_id,
+                'values': [{'key': kv.key, 'value': kv.value} for kv in s.values]}
+                for s in msg.status]}
+
+
+def make_node(args: argparse.Namespace, fox: Any, page: Any) -> Any:
+    """The live node (rclpy initialised by :func:`common.run_node`)."""
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from geometry_msgs.msg import Vector3Stamped
+    from lifecycle_msgs.msg import TransitionEvent
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64MultiArray, String
+    from trajectory_msgs.msg import JointTrajectory
+
+    from .common import LATCHED_QOS, Counter, LoopNode, best_effort_qos, reliable_qos, \
+        stamp_ns, trajectory_from_msg
+    from .live_feed import Feed
+
+    class LiveNode(LoopNode):
+        def __init__(self) -> None:
+            super().__init__('live')
+            ns = self.get_namespace()
+            # the readers live on a node no executor spins: DDS fills their caches, and only
+            # the take in poll() (rate_hz times a second) costs this process anything
+            self.tap = rclpy.create_node('live_tap', namespace=ns)
+            be = best_effort_qos(READER_DEPTH)
+            topics = {
+                'js': (JointState, itf.JOINT_STATES, be), 'ref': (JointState, itf.REFERENCE, be),
+                'cmd': (Float64MultiArray, itf.COMMANDS, be),
+                'soil': (Vector3Stamped, itf.SOIL, be),
+                'plan': (JointTrajectory, itf.CONTROLLER_TRAJECTORY, LATCHED_QOS),
+                'config': (String, itf.CONTROLLER_CONFIG, LATCHED_QOS),
+                'diag': (DiagnosticArray, itf.DIAGNOSTICS, best_effort_qos(50)),
+                'life': (TransitionEvent, 'controller/transition_event', reliable_qos(10))}
+            self.subs = {k: self.tap.create_subscription(t, name, lambda m: None, qos)
+                         for k, (t, name, qos) in topics.items()}
+            fqn = f'{ns.rstrip("/")}/controller'.lstrip('/')
+            self.diag_name = f'{fqn}: loop'
+            self.feed = Feed(fox, page)
+            self.rejected = Counter()
+            self.period = 1.0 / args.rate_hz
+            self.next = 0.0
+            self.states: OrderedDict[int, tuple] = OrderedDict()
+            self.refs: OrderedDict[int, tuple] = OrderedDict()
+            self.cmds: OrderedDict[int, tuple] = OrderedDict()
+            self.soil: OrderedDict[int, tuple] = OrderedDict()
+            self.shown_ns = -1
+            self.mode, self.reason, self.lifecycle = 'WAITING', '', ''
+
+        def take(self, key: str) -> list[Any]:
+            sub, out = self.subs[key], []
+            while len(out) < 10_000:
+                with sub.handle:
+                    got = sub.handle.take_message(sub.msg_type, False)
+                if got is None:
+                    break
+                out.append(got[0])
+            return out
+
+        def poll(self, now: float) -> float:
+            if now < self.next:
+                return self.next - now
+            self.next = max(self.next + self.period, now)
+            for key, handler in (('config', self.on_config), ('plan', self.on_plan),
+                                 ('diag', self.on_diag), ('life', self.on_life),
+                                 ('js', self.on_state), ('ref', self.on_ref),
+                                 ('cmd', self.on_cmd), ('soil', self.on_soil)):
+                for msg in self.take(key):
+                    try:
+                        handler(msg)
+                    except Exception as exc:  # noqa: BLE001 - counted, never used
+                        self.rejected.reject(self.get_logger(), key, key, str(exc))
+            self.show(now)
+            return max(0.0, self.next - time.monotonic())
+
+        @staticmethod
+        def keep(d: OrderedDict, t_ns: int, value: tuple, n: int = 64) -> None:
+            d[t_ns] = value
+            while len(d) > n:
+                d.popitem(last=False)
+
+        def on_config(self, msg: Any) -> None:
+            from ..analysis.reader import parse_config
+            self.feed.set_machine(parse_config(msg.data, itf.CONTROLLER_CONFIG).machine)
+
+        def on_plan(self, msg: Any) -> None:
+            traj = trajectory_from_msg(msg)
+            self.feed.set_plan(traj.positions, traj.start_ns)
+
+        def on_diag(self, msg: Any) -> None:
+            st = next((s for s in msg.status if s.name == self.diag_name), None)
+            if st is None:
+                return
+            values = {kv.key: kv.value for kv in st.values}
+            sup = values.get('supervisor', '').upper()
+            if sup:
+                self.mode = sup
+                self.reason = values.get('reason', '') if sup == 'HOLD' else ''
+            self.lifecycle = values.get('lifecycle', self.lifecycle)
+            self.feed.diagnostics(_diag_json(msg), stamp_ns(msg.header.stamp))
+
+        def on_life(self, msg: Any) -> None:
+            self.lifecycle = msg.goal_state.label
+
+        def on_state(self, msg: Any) -> None:
+            self.keep(self.states, stamp_ns(msg.header.stamp), (
+                list(msg.name), tuple(msg.position), tuple(msg.velocity)))
+
+        def on_ref(self, msg: Any) -> None:
+            self.keep(self.refs, stamp_ns(msg.header.stamp),
+                      (tuple(msg.position), tuple(msg.velocity)))
+
+        def on_cmd(self, msg: Any) -> None:
+            label = msg.layout.dim[0].label if msg.layout.dim else ''
+            if label == itf.HOLD_LABEL:
+                self.mode = 'HOLD'
+            elif label.startswith(itf.ANSWER_PREFIX):
+                self.keep(self.cmds, int(label[len(itf.ANSWER_PREFIX):]), tuple(msg.data))
+                if self.mode == 'WAITING':
+                    self.mode = 'RUN'
+
+        def on_soil(self, msg: Any) -> None:
+            v = msg.vector
+            self.keep(self.soil, stamp_ns(msg.header.stamp), (v.x, v.y, v.z))
+
+        def show(self, now: float) -> None:
+            """The newest state that has its reference (else the newest state), once."""
+            if not self.states:
+                return
+            paired = [t for t in self.refs if t in self.states]
+            t_ns = max(paired) if paired else next(reversed(self.states))
+            self.feed.status(t_ns, self.mode, self.reason, self.lifecycle)
+            if t_ns == self.shown_ns:
+                return
+            self.shown_ns = t_ns
+            names, q, qd = self.states[t_ns]
+            ref = self.refs.get(t_ns)
+            self.feed.frame(now, t_ns, names, q, qd, ref[0] if ref else None,
+                            ref[1] if ref else None, self.cmds.get(t_ns),
+                            self.soil.get(t_ns))
+
+        def finish(self) -> None:
+            print(f'live: done, {self.feed.frames} frames shown, rejected '
+                  f'{self.rejected.total} {dict(self.rejected)}', flush=True)
+            self.tap.destroy_node()
+
+    return LiveNode()
+
+
+# -- playing a bag -----------------------------------------------------------------------------
+def play_bag(args: argparse.Namespace, fox: Any, page: Any, clock: Any = time.monotonic,
+             sleep: Any = time.sleep, out: Any = sys.stderr) -> int:
+    """Play ``args.bag`` at ``args.rate`` through ``fox`` and ``page``; a progress line."""
+    import numpy as np
+
+    from ..analysis.reader import load_run
+    from .live_feed import Feed
+    run = load_run(args.bag, namespace=args.namespace or None)
+    if not len(run):
+        raise ValueError(f'{args.bag}: no joint states of the loop')
+    feed = Feed(fox, page, run.cfg.machine)
+    if run.trajectory is not None:
+        feed.set_plan(run.trajectory.positions)
+    else:
+        feed.set_plan(run.q_ref[np.all(np.isfinite(run.q_ref), axis=1)])
+    answered = set(run.answered_t_ns.tolist())
+    t_ns = run.t_ns
+    t0_bag, dur = int(t_ns[0]), (int(t_ns[-1]) - int(t_ns[0])) / itf.NS_PER_S
+    tty = hasattr(out, 'isatty') and out.isatty()
+    t0, period, last, next_line = clock(), 1.0 / args.rate_hz, -1, 0.0
+    while True:
+        now = clock()
+        k = int(np.searchsorted(t_ns, t0_bag + (now - t0) * args.rate * itf.NS_PER_S,
+                                side='right')) - 1
+        k = min(max(k, 0), len(t_ns) - 1)
+        if k != last:
+            last = k
+            t = int(t_ns[k])
+            hold = bool(answered) and t not in answered
+            feed.status(t, 'HOLD' if hold else 'RUN',
+                        'the bag holds no answer to this state' if hold else '', '')
+
+            def row(a: Any) -> Any:
+                return None if a is None or not np.all(np.isfinite(a[k])) else a[k].tolist()
+            feed.frame(now, t, run.joints, run.q[k].tolist(), run.qd[k].tolist(), row(run.q_ref),
+                       row(run.qd_ref), row(run.tau), row(run.soil))
+        done = k == len(t_ns) - 1
+        if done or now >= next_line:
+            next_line = now + (0.2 if tty else 2.0)
+            pos = (int(t_ns[k]) - t0_bag) / itf.NS_PER_S
+            line = (f'live --bag: {pos:.2f}/{dur:.2f} s ({100 * pos / dur if dur else 100:.0f}'
+                    f' %) at {args.rate:g}x')
+            print(('\r' + line) if tty else line, end='' if tty and not done else '\n',
+                  file=out, flush=True)
+        if done:
+            break
+        sleep(period)
+    if args.exit_at_end:
+        return 0
+    print('live --bag: the end of the bag; serving its last frame, Ctrl-C to stop', file=out,
+          flush=True)
+    try:
+        while True:
+            sleep(1.0)
+            fox.resend_latched(force=False)
+    except KeyboardInterrupt:
+        return 0
+
+
+# -- entry points ------------------------------------------------------------------------------
+def run(args: argparse.Namespace) -> int:
+    """``excavator live``."""
+    _check(args)
+    ros_args = ['--ros-args', '-r', '__node:=live']
+    ns = itf.normalize_namespace(args.namespace)
+    if ns != '/' and args.bag is None:
+        ros_args += ['-r', f'__ns:={ns}']
+    return serve(args, ros_args)
+
+
+def serve(args: argparse.Namespace, ros_args: Sequence[str]) -> int:
+    if args.bag is not None:
+        fox, page = start_outputs(args.host, args.port)
+        try:
+            return play_bag(args, fox, page)
+        except KeyboardInterrupt:
+            return 0
+        finally:
+            page.close()
+            fox.close()
+    from .common import run_node
+    fox, page = start_outputs(args.host, args.port)
+    try:
+        return run_node(lambda: make_node(args, fox, page), 'live', ['live', *ros_args])
+    finally:
+        page.close()
+        fox.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    """The process ``excavator run --live`` starts: ``[--port P ...] --ros-args ...``."""
+    argv = list(sys.argv if argv is None else argv)[1:]
+    cut = argv.index('--ros-args') if '--ros-args' in argv else len(argv)
+    p = argparse.ArgumentParser(prog='live', description=__doc__.splitlines()[0])
+    add_arguments(p)
+    args = p.parse_args(argv[:cut])
+    try:
+        _check(args)
+        return serve(args, argv[cut:])
+    except (OSError, ValueError) as exc:
+        print(f'live: error: {exc}', file=sys.stderr, flush=True)
+        return 2
+
+
+if __name__ == '__main__':
+    sys.exit(main())
