@@ -155,6 +155,8 @@ def make_node(args: argparse.Namespace, fox: Any, page: Any) -> Any:
                     except Exception as exc:  # noqa: BLE001 - counted, never used
                         self.rejected.reject(self.get_logger(), key, key, str(exc))
             self.show(now)
+            if fox is not None:
+                fox.resend_latched()      # to a client that subscribed since, frames or not
             return max(0.0, self.next - time.monotonic())
 
         @staticmethod

@@ -1,0 +1,146 @@
+"""The live view's cost to the loop: lockstep steps/s without and with a watched live view.
+
+    .venv/bin/python bench/bench_live.py [--pairs 3] [--duration 4] [--no-write]
+
+In one bench run, ``--pairs`` interleaved pairs of ``excavator run --preset paper_smc
+--set loop.duration=D`` (lockstep, recorded): one without the view, one with ``--live
+PORT`` watched by a Foxglove client subscribed to every channel
+(test/clients/foxglove_client.py) and a browser page's event stream read as it comes;
+steps/s from each run's summary.json (the plant's count, start-up excluded). Prints the
+medians and their ratio (target: within 5 %) and rewrites the section ``bench_live`` of
+docs/BENCHMARKS.md.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import urllib.request
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / 'test' / 'clients'))
+from sections import write_section  # noqa: E402
+MARK = 'bench_live'
+
+
+def free_port() -> int:
+    while True:
+        with socket.socket() as s:
+            s.bind(('127.0.0.1', 0))
+            port = s.getsockname()[1]
+        with socket.socket() as s2:
+            try:
+                s2.bind(('127.0.0.1', port + 1))
+                return port
+            except OSError:
+                continue
+
+
+def viewers(port: int, popen: subprocess.Popen, got: dict) -> list[threading.Thread]:
+    """A Foxglove client on every channel and a page's event stream, until ``popen`` ends."""
+    from foxglove_client import FoxgloveClient
+
+    def fox() -> None:
+        try:
+            c = FoxgloveClient(f'ws://127.0.0.1:{port}', timeout=60)
+            c.wait_advertised(['/joint_states', '/arm'])
+            c.subscribe(sorted(c.topics()))
+            while popen.poll() is None and not c.closed:
+                c.pump(0.2)
+            got['foxglove_messages'] = sum(len(v) for v in c.messages.values())
+            c.close()
+        except Exception as exc:  # noqa: BLE001 - reported in the figures
+            got['foxglove_error'] = repr(exc)
+
+    def page() -> None:
+        n = 0
+        t_end = time.monotonic() + 60
+        while popen.poll() is None and time.monotonic() < t_end:
+            try:
+                with urllib.request.urlopen(f'http://127.0.0.1:{port + 1}/events',
+                                            timeout=10) as r:
+                    for line in r:
+                        n += line.startswith(b'event: frame')
+                        if popen.poll() is not None:
+                            break
+            except OSError:
+                time.sleep(0.1)
+        got['page_frames'] = n
+    threads = [threading.Thread(target=fox, daemon=True), threading.Thread(target=page,
+                                                                          daemon=True)]
+    for t in threads:
+        t.start()
+    return threads
+
+
+def one_run(live: bool, duration: float, tmp: Path, k: int) -> dict:
+    out = tmp / f'{"live" if live else "plain"}{k}'
+    cmd = [sys.executable, '-m', 'excavator_control.tools.cli', 'run', '--preset', 'paper_smc',
+           '--no-progress', '--out', str(out), '--set', f'loop.duration={duration}']
+    port = free_port()
+    if live:
+        cmd += ['--live', str(port)]
+    env = dict(os.environ)
+    env['PYTHONPATH'] = str(ROOT) + os.pathsep + env.get('PYTHONPATH', '')
+    env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    popen = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                             text=True)
+    got: dict = {}
+    threads = viewers(port, popen, got) if live else []
+    text, _ = popen.communicate(timeout=300)
+    for t in threads:
+        t.join(10)
+    if popen.returncode != 0:
+        raise RuntimeError(f'{" ".join(cmd)} failed:\n{text}')
+    s = json.loads((out / 'summary.json').read_text())
+    return {'steps_per_s': s['timing']['steps_per_s'], **got}
+
+
+def main(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument('--pairs', type=int, default=3)
+    ap.add_argument('--duration', type=float, default=4.0)
+    ap.add_argument('--no-write', action='store_true', help='do not touch docs/BENCHMARKS.md')
+    args = ap.parse_args(argv)
+    plain, live, seen = [], [], []
+    with tempfile.TemporaryDirectory() as tmp:
+        for k in range(args.pairs):
+            for with_view in ((False, True) if k % 2 == 0 else (True, False)):
+                r = one_run(with_view, args.duration, Path(tmp), k)
+                (live if with_view else plain).append(r['steps_per_s'])
+                if with_view:
+                    seen.append(r)
+                print(f'pair {k + 1}: {"with" if with_view else "without"} the view '
+                      f'{r["steps_per_s"]:.0f} steps/s {r if with_view else ""}', flush=True)
+    m0, m1 = statistics.median(plain), statistics.median(live)
+    ratio = m1 / m0
+    load = os.getloadavg()[0]
+    text = (f'`.venv/bin/python bench/bench_live.py --pairs {args.pairs} --duration '
+            f'{args.duration:g}` on {platform.machine()}, {os.cpu_count()} CPUs, load average '
+            f'{load:.1f} at the end, {time.strftime("%Y-%m-%d")}:\n\n'
+            f'| lockstep paper_smc {args.duration:g} s, recorded | steps/s (median of '
+            f'{args.pairs}) | runs |\n|---|---|---|\n'
+            f'| without the view | {m0:.0f} | {", ".join(f"{x:.0f}" for x in plain)} |\n'
+            f'| `--live`, a Foxglove client on every channel and a page | {m1:.0f} | '
+            f'{", ".join(f"{x:.0f}" for x in live)} |\n\n'
+            f'With the view: {100 * (ratio - 1):+.1f} % (target: within 5 %); the viewers got '
+            f'{", ".join(str(r.get("foxglove_messages")) for r in seen)} Foxglove messages and '
+            f'{", ".join(str(r.get("page_frames")) for r in seen)} page frames.')
+    print(text)
+    if not args.no_write:
+        print(f'wrote {write_section(MARK, text)}')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main(sys.argv[1:]))
