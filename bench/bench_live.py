@@ -76,8 +76,7 @@ def viewers(port: int, popen: subprocess.Popen, got: dict) -> list[threading.Thr
             except OSError:
                 time.sleep(0.1)
         got['page_frames'] = n
-    threads = [threading.Thread(target=fox, daemon=True), threading.Thread(target=page,
-                                                                          daemon=True)]
+    threads = [threading.Thread(target=f, daemon=True) for f in (fox, page)]
     for t in threads:
         t.start()
     return threads

@@ -154,7 +154,10 @@ def make_node(args: argparse.Namespace, fox: Any, page: Any) -> Any:
                         handler(msg)
                     except Exception as exc:  # noqa: BLE001 - counted, never used
                         self.rejected.reject(self.get_logger(), key, key, str(exc))
-            self.show(now)
+            try:
+                self.show(now)
+            except Exception as exc:  # noqa: BLE001 - counted; the next frame is tried
+                self.rejected.reject(self.get_logger(), 'frame', 'frame', str(exc))
             if fox is not None:
                 fox.resend_latched()      # to a client that subscribed since, frames or not
             return max(0.0, self.next - time.monotonic())
@@ -189,8 +192,11 @@ def make_node(args: argparse.Namespace, fox: Any, page: Any) -> Any:
             self.lifecycle = msg.goal_state.label
 
         def on_state(self, msg: Any) -> None:
-            self.keep(self.states, stamp_ns(msg.header.stamp), (
-                list(msg.name), tuple(msg.position), tuple(msg.velocity)))
+            q, qd = tuple(msg.position), tuple(msg.velocity)
+            if len(q) != 3 or len(msg.name) != 3 or not all(map(math.isfinite, q)):
+                raise ValueError(f'a state of {len(msg.name)} names and positions {q}: '
+                                 'three finite positions of named joints expected')
+            self.keep(self.states, stamp_ns(msg.header.stamp), (list(msg.name), q, qd))
 
         def on_ref(self, msg: Any) -> None:
             self.keep(self.refs, stamp_ns(msg.header.stamp),
@@ -259,7 +265,7 @@ def play_bag(args: argparse.Namespace, fox: Any, page: Any, clock: Any = time.mo
         k = int(np.searchsorted(t_ns, t0_bag + (now - t0) * args.rate * itf.NS_PER_S,
                                 side='right')) - 1
         k = min(max(k, 0), len(t_ns) - 1)
-        if k != last:
+        if k != last and np.all(np.isfinite(run.q[k])):
             last = k
             t = int(t_ns[k])
             hold = bool(answered) and t not in answered
