@@ -349,3 +349,50 @@ def test_page_in_headless_chromium_shows_the_runs_joint_angle_and_hold_run(tmp_p
     dest = os.environ.get('EXCAVATOR_LIVE_SCREENSHOT')      # docs/figures/live.png
     if dest:
         Path(dest).write_bytes(shot)
+
+
+def test_live_node_counts_a_malformed_state_never_shows_it_and_shows_the_next_good_one():
+    import argparse
+
+    import rclpy
+    from sensor_msgs.msg import JointState
+
+    from excavator_control.nodes.common import STREAM_QOS
+    from excavator_control.nodes.live import make_node
+    own = not rclpy.ok()
+    if own:
+        rclpy.init()
+    node = make_node(argparse.Namespace(rate_hz=50.0), None, None)
+    src = rclpy.create_node('bad_source')
+    try:
+        pub = src.create_publisher(JointState, '/joint_states', STREAM_QOS)
+        t_end = time.monotonic() + 30
+        while pub.get_subscription_count() < 1 and time.monotonic() < t_end:
+            time.sleep(0.05)
+        names = ['boom_joint', 'stick_joint', 'bucket_joint']
+
+        def until(cond) -> None:
+            t_end = time.monotonic() + 20
+            while not cond() and time.monotonic() < t_end:
+                time.sleep(0.03)
+                node.poll(time.monotonic())
+            assert cond()
+        bad = JointState(name=names[:2], position=[0.1, 0.2])
+        bad.header.stamp.sec = 1
+        pub.publish(bad)
+        until(lambda: node.rejected.get('js', 0) >= 1)
+        assert node.feed.frames == 0
+        nan = JointState(name=names, position=[0.1, float('nan'), 0.3])
+        pub.publish(nan)
+        until(lambda: node.rejected.get('js', 0) >= 2)
+        good = JointState(name=names, position=[0.3, -1.0, -0.8], velocity=[0.0] * 3)
+        good.header.stamp.sec = 2
+        pub.publish(good)
+        until(lambda: node.feed.frames == 1)
+        assert node.feed.trace.points[-1] == kinematics.tip(node.feed.machine, (0.3, -1.0, -0.8))
+    finally:
+        src.destroy_node()
+        node.tap.destroy_node()
+        node.destroy_node()
+        if own:
+            rclpy.shutdown()
