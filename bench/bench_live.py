@@ -6,8 +6,9 @@ In one bench run, ``--pairs`` interleaved pairs of ``excavator run --preset pape
 --set loop.duration=D`` (lockstep, recorded): one without the view, one with ``--live
 PORT`` watched by a Foxglove client subscribed to every channel
 (test/clients/foxglove_client.py) and a browser page's event stream read as it comes;
-steps/s from each run's summary.json (the plant's count, start-up excluded). Prints the
-medians and their ratio (target: within 5 %) and rewrites the section ``bench_live`` of
+steps/s from each run's summary.json (the plant's count, start-up excluded), and the view
+process's CPU time (its last log line). Prints the medians and their ratio (target: within
+5 %) and rewrites the section ``bench_live`` of
 docs/BENCHMARKS.md.
 """
 from __future__ import annotations
@@ -102,6 +103,11 @@ def one_run(live: bool, duration: float, tmp: Path, k: int) -> dict:
     if popen.returncode != 0:
         raise RuntimeError(f'{" ".join(cmd)} failed:\n{text}')
     s = json.loads((out / 'summary.json').read_text())
+    if live:       # the view's own CPU time, from its last line (live: done ..., cpu X s)
+        done = [x for x in (out / 'logs' / 'live.log').read_text().splitlines()
+                if x.startswith('live: done')]
+        got['live_cpu_s'] = float(done[-1].split('cpu ')[-1].split()[0]) if done else None
+        got['wall_s'] = s['timing']['wall_s']
     return {'steps_per_s': s['timing']['steps_per_s'], **got}
 
 
@@ -124,6 +130,8 @@ def main(argv: list[str]) -> int:
     m0, m1 = statistics.median(plain), statistics.median(live)
     ratio = m1 / m0
     load = os.getloadavg()[0]
+    cpu = ', '.join(str(r.get('live_cpu_s')) for r in seen)
+    walls = ', '.join(f"{r['wall_s']:.1f}" for r in seen)
     text = (f'`.venv/bin/python bench/bench_live.py --pairs {args.pairs} --duration '
             f'{args.duration:g}` on {platform.machine()}, {os.cpu_count()} CPUs, load average '
             f'{load:.1f} at the end, {time.strftime("%Y-%m-%d")}:\n\n'
@@ -134,7 +142,8 @@ def main(argv: list[str]) -> int:
             f'{", ".join(f"{x:.0f}" for x in live)} |\n\n'
             f'With the view: {100 * (ratio - 1):+.1f} % (target: within 5 %); the viewers got '
             f'{", ".join(str(r.get("foxglove_messages")) for r in seen)} Foxglove messages and '
-            f'{", ".join(str(r.get("page_frames")) for r in seen)} page frames.')
+            f'{", ".join(str(r.get("page_frames")) for r in seen)} page frames; the view\'s '
+            f'process used {cpu} s of CPU in runs of {walls} s.')
     print(text)
     if not args.no_write:
         print(f'wrote {write_section(MARK, text)}')

@@ -164,6 +164,7 @@ def make_node(args: argparse.Namespace, fox: Any, page: Any) -> Any:
 
         @staticmethod
         def keep(d: OrderedDict, t_ns: int, value: tuple, n: int = 64) -> None:
+            d.pop(t_ns, None)                 # a stamp seen again goes to the end: newest
             d[t_ns] = value
             while len(d) > n:
                 d.popitem(last=False)
@@ -219,8 +220,9 @@ def make_node(args: argparse.Namespace, fox: Any, page: Any) -> Any:
             """The newest state that has its reference (else the newest state), once."""
             if not self.states:
                 return
-            paired = [t for t in self.refs if t in self.states]
-            t_ns = max(paired) if paired else next(reversed(self.states))
+            # the newest taken (not the largest stamp: a restarted loop starts again at 0)
+            t_ns = next((t for t in reversed(self.refs) if t in self.states),
+                        next(reversed(self.states)))
             self.feed.status(t_ns, self.mode, self.reason, self.lifecycle)
             if t_ns == self.shown_ns:
                 return
@@ -233,7 +235,8 @@ def make_node(args: argparse.Namespace, fox: Any, page: Any) -> Any:
 
         def finish(self) -> None:
             print(f'live: done, {self.feed.frames} frames shown, rejected '
-                  f'{self.rejected.total} {dict(self.rejected)}', flush=True)
+                  f'{self.rejected.total} {dict(self.rejected)}, cpu '
+                  f'{time.process_time():.2f} s', flush=True)
             self.tap.destroy_node()
 
     return LiveNode()
