@@ -116,12 +116,24 @@ def live_run(tmp_path_factory):
     out, port = tmp / 'run', free_port()
     p = Proc(['run', '--preset', 'paper_smc', '--no-progress', '--out', str(out), '--live',
               str(port), '--set', f'loop.duration={DURATION}'], tmp)
+    stalled = None
     try:
+        # a viewer that subscribes to everything and then reads nothing (websockets stops
+        # reading the socket after max_queue frames) and a page that reads nothing: the loop
+        # must not notice them
+        stalled = FoxgloveClient(f'ws://127.0.0.1:{port}', timeout=60.0)
+        stalled.wait_advertised(CHANNELS)
+        stalled.subscribe(CHANNELS)
+        page = socket.create_connection(('127.0.0.1', port + 1), timeout=10)
+        page.sendall(b'GET /events HTTP/1.1\r\nHost: x\r\n\r\n')
         client = watch(f'ws://127.0.0.1:{port}', [p])
         rc, text = p.wait(60)
         client.close()
+        page.close()
     finally:
         p.close()
+        if stalled is not None:
+            stalled.ws.close_socket()     # no closing handshake: it never read
     assert rc == 0, text
     from excavator_control.analysis import load_run
     return {'out': out, 'text': text, 'client': client, 'run': load_run(out / 'bag'),
@@ -201,12 +213,15 @@ def test_lockstep_with_the_view_attached_records_the_offline_run_bit_for_bit(liv
     assert s['recording']['complete'] and s['exit_codes']['live'] == 0, s
 
 
-def test_live_joins_a_loop_in_a_namespace(tmp_path):
-    out, port = tmp_path / 'ns', free_port()
-    viewer = Proc(['live', '--namespace', 'digger7', '--port', str(port)], tmp_path)
+@pytest.fixture(scope='module')
+def ns_run(tmp_path_factory):
+    """``excavator live --namespace digger7`` started first, then a loop there (sqlite3)."""
+    tmp = tmp_path_factory.mktemp('ns_run')
+    out, port = tmp / 'ns', free_port()
+    viewer = Proc(['live', '--namespace', 'digger7', '--port', str(port)], tmp)
     loop = Proc(['run', '--preset', 'paper_smc', '--no-progress', '--out', str(out),
                  '--namespace', 'digger7', '--storage', 'sqlite3',
-                 '--set', f'loop.duration={DURATION}'], tmp_path)
+                 '--set', f'loop.duration={DURATION}'], tmp)
     try:
         client = watch(f'ws://127.0.0.1:{port}', [loop, viewer])
         rc, text = loop.wait(60)
@@ -216,17 +231,26 @@ def test_live_joins_a_loop_in_a_namespace(tmp_path):
     finally:
         loop.close()
         viewer.close()
-    assert code == 0, vtext
-    assert f'ws://127.0.0.1:{port}' in vtext and 'live: done' in vtext
     from excavator_control.analysis import load_run
-    check_against_bag(client, load_run(out / 'bag'))
+    return {'out': out, 'client': client, 'code': code, 'text': vtext, 'port': port,
+            'run': load_run(out / 'bag')}
 
 
-@pytest.mark.parametrize('rate', ['4'])
-def test_live_plays_a_bag_with_a_progress_line(live_run, tmp_path, rate):
+def test_live_joins_a_loop_in_a_namespace(ns_run):
+    assert ns_run['code'] == 0, ns_run['text']
+    assert f'ws://127.0.0.1:{ns_run["port"]}' in ns_run['text']
+    assert 'live: done' in ns_run['text'] and 'rejected 0 {}' in ns_run['text']
+    assert ns_run['run'].namespace == '/digger7'
+    check_against_bag(ns_run['client'], ns_run['run'])
+
+
+@pytest.mark.parametrize('which', ['mcap', 'sqlite3 in a namespace'])
+def test_live_plays_a_bag_with_a_progress_line(live_run, ns_run, tmp_path, which):
+    rec = live_run if which == 'mcap' else ns_run
     port = free_port()
-    p = Proc(['live', '--bag', str(live_run['out'] / 'bag'), '--rate', rate, '--exit-at-end',
-              '--port', str(port)], tmp_path)
+    p = Proc(['live', '--bag', str(rec['out'] / 'bag'), '--rate', '4', '--exit-at-end',
+              '--port', str(port)] + (['--namespace', 'digger7'] if rec is ns_run else []),
+             tmp_path)
     try:
         client = watch(f'ws://127.0.0.1:{port}', [p])
         rc, text = p.wait(30)
@@ -234,7 +258,7 @@ def test_live_plays_a_bag_with_a_progress_line(live_run, tmp_path, rate):
     finally:
         p.close()
     assert rc == 0, text
-    check_against_bag(client, live_run['run'])
+    check_against_bag(client, rec['run'])
     lines = [x for x in text.splitlines() if x.startswith('live --bag: ')]
     assert lines and lines[-1] == f'live --bag: {DURATION:.2f}/{DURATION:.2f} s (100 %) at 4x'
     sup = client.messages['/controller/supervisor'][-1][1]
