@@ -29,6 +29,9 @@ READER_DEPTH = 8
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.description = ('Watch a running loop (or a bag) live: a Foxglove WebSocket server on '
+                     'HOST:PORT and a page for any browser on http://HOST:PORT+1/, both on '
+                     f'{DEFAULT_HOST} (this host only) unless --host says otherwise.')
     p.add_argument('--port', type=int, default=DEFAULT_PORT,
                    help=f'Foxglove WebSocket port (default {DEFAULT_PORT}); the browser page '
                    'is served on PORT+1')
