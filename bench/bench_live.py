@@ -1,15 +1,17 @@
 """The live view's cost to the loop: lockstep steps/s without and with a watched live view.
 
-    .venv/bin/python bench/bench_live.py [--pairs 3] [--duration 4] [--no-write]
+    .venv/bin/python bench/bench_live.py [--pairs 3] [--duration 4] [--in-run 30] [--window 4]
+        [--no-write]
 
 In one bench run, ``--pairs`` interleaved pairs of ``excavator run --preset paper_smc
 --set loop.duration=D`` (lockstep, recorded): one without the view, one with ``--live
 PORT`` watched by a Foxglove client subscribed to every channel
 (test/clients/foxglove_client.py) and a browser page's event stream read as it comes;
-steps/s from each run's summary.json (the plant's count, start-up excluded), and the view
+then one run of ``--in-run`` s with ``--live`` whose viewer connects and disconnects every
+``--window`` s (steps/s of each window from the plant's progress lines). Steps/s of the
+pairs from each run's summary.json (the plant's count, start-up excluded), and the view
 process's CPU time (its last log line). Prints the medians and their ratio (target: within
-5 %) and rewrites the section ``bench_live`` of
-docs/BENCHMARKS.md.
+5 %) and rewrites the section ``bench_live`` of docs/BENCHMARKS.md.
 """
 from __future__ import annotations
 
@@ -26,6 +28,7 @@ import threading
 import time
 import urllib.request
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
@@ -47,16 +50,21 @@ def free_port() -> int:
                 continue
 
 
-def viewers(port: int, popen: subprocess.Popen, got: dict) -> list[threading.Thread]:
-    """A Foxglove client on every channel and a page's event stream, until ``popen`` ends."""
+def viewers(port: int, popen: subprocess.Popen, got: dict,
+            stop: Any = None) -> list[threading.Thread]:
+    """A Foxglove client on every channel and a page's event stream, until ``popen`` ends
+    (or ``stop()`` is true)."""
     from foxglove_client import FoxgloveClient
+
+    def ended() -> bool:
+        return popen.poll() is not None or (stop is not None and stop())
 
     def fox() -> None:
         try:
             c = FoxgloveClient(f'ws://127.0.0.1:{port}', timeout=60)
             c.wait_advertised(['/joint_states', '/arm'])
             c.subscribe(sorted(c.topics()))
-            while popen.poll() is None and not c.closed:
+            while not ended() and not c.closed:
                 c.pump(0.2)
             got['foxglove_messages'] = sum(len(v) for v in c.messages.values())
             c.close()
@@ -66,13 +74,13 @@ def viewers(port: int, popen: subprocess.Popen, got: dict) -> list[threading.Thr
     def page() -> None:
         n = 0
         t_end = time.monotonic() + 60
-        while popen.poll() is None and time.monotonic() < t_end:
+        while not ended() and time.monotonic() < t_end:
             try:
                 with urllib.request.urlopen(f'http://127.0.0.1:{port + 1}/events',
                                             timeout=10) as r:
                     for line in r:
                         n += line.startswith(b'event: frame')
-                        if popen.poll() is not None:
+                        if ended():
                             break
             except OSError:
                 time.sleep(0.1)
@@ -111,10 +119,72 @@ def one_run(live: bool, duration: float, tmp: Path, k: int) -> dict:
     return {'steps_per_s': s['timing']['steps_per_s'], **got}
 
 
+def in_run(duration: float, window: float, tmp: Path) -> dict:
+    """One ``excavator run --live`` of ``duration`` s: a viewer connected and disconnected
+    every ``window`` s of wall time; steps/s of each window from the plant's progress lines
+    (``plant: progress k/N``, every 1 % of the run, timestamped as they appear in its log),
+    the first 0.5 s of each window left out."""
+    out, port = tmp / 'in_run', free_port()
+    cmd = [sys.executable, '-m', 'excavator_control.tools.cli', 'run', '--preset', 'paper_smc',
+           '--no-progress', '--out', str(out), '--set', f'loop.duration={duration}',
+           '--live', str(port)]
+    env = dict(os.environ)
+    env['PYTHONPATH'] = str(ROOT) + os.pathsep + env.get('PYTHONPATH', '')
+    env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    popen = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL,
+                             stderr=subprocess.DEVNULL)
+    samples: list[tuple[float, int]] = []
+
+    def tail() -> None:
+        pos, buf, log = 0, '', out / 'logs' / 'plant.log'
+        while popen.poll() is None:
+            try:
+                with open(log) as fh:
+                    fh.seek(pos)
+                    buf += fh.read()
+                    pos = fh.tell()
+            except OSError:
+                pass
+            now = time.monotonic()
+            *lines, buf = buf.split('\n')
+            samples.extend((now, int(x.split()[2].split('/')[0])) for x in lines
+                           if x.startswith('plant: progress '))
+            time.sleep(0.02)
+    reader = threading.Thread(target=tail, daemon=True)
+    reader.start()
+    phases: list[tuple[float, float, bool]] = []
+    connected, got = False, {}
+    while popen.poll() is None:
+        if not samples:
+            time.sleep(0.05)
+            continue
+        t0, flag = time.monotonic(), {'stop': False}
+        threads = viewers(port, popen, got, lambda: flag['stop']) if connected else []
+        while popen.poll() is None and time.monotonic() < t0 + window:
+            time.sleep(0.05)
+        flag['stop'] = True
+        for t in threads:
+            t.join(10)
+        phases.append((t0, time.monotonic(), connected))
+        connected = not connected
+    popen.wait(60)
+    reader.join(5)
+    rates: dict[bool, list[float]] = {True: [], False: []}
+    for t0, t1, conn in phases[:-1]:          # the last one ends with the run
+        inside = [(t, k) for t, k in samples if t0 + 0.5 <= t <= t1]
+        if len(inside) >= 2 and inside[-1][0] > inside[0][0]:
+            rates[conn].append((inside[-1][1] - inside[0][1]) / (inside[-1][0] - inside[0][0]))
+    return {'connected': rates[True], 'disconnected': rates[False],
+            'code': popen.returncode}
+
+
 def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--pairs', type=int, default=3)
     ap.add_argument('--duration', type=float, default=4.0)
+    ap.add_argument('--in-run', type=float, default=30.0, metavar='D',
+                    help='the run with the viewer connected and disconnected: D s sim')
+    ap.add_argument('--window', type=float, default=4.0)
     ap.add_argument('--no-write', action='store_true', help='do not touch docs/BENCHMARKS.md')
     args = ap.parse_args(argv)
     plain, live, seen = [], [], []
@@ -127,6 +197,8 @@ def main(argv: list[str]) -> int:
                     seen.append(r)
                 print(f'pair {k + 1}: {"with" if with_view else "without"} the view '
                       f'{r["steps_per_s"]:.0f} steps/s {r if with_view else ""}', flush=True)
+        r = in_run(args.in_run, args.window, Path(tmp))
+    print(f'in one run: {r}', flush=True)
     m0, m1 = statistics.median(plain), statistics.median(live)
     ratio = m1 / m0
     load = os.getloadavg()[0]
@@ -144,6 +216,13 @@ def main(argv: list[str]) -> int:
             f'{", ".join(str(r.get("foxglove_messages")) for r in seen)} Foxglove messages and '
             f'{", ".join(str(r.get("page_frames")) for r in seen)} page frames; the view\'s '
             f'process used {cpu} s of CPU in runs of {walls} s.')
+    if r['connected'] and r['disconnected']:
+        c0, c1 = statistics.median(r['disconnected']), statistics.median(r['connected'])
+        text += (f'\n\nIn one `excavator run --live` of {args.in_run:g} s, a viewer (the same '
+                 f'two) connected and disconnected every {args.window:g} s: '
+                 f'{c1:.0f} steps/s connected ({", ".join(f"{x:.0f}" for x in r["connected"])})'
+                 f', {c0:.0f} disconnected ({", ".join(f"{x:.0f}" for x in r["disconnected"])})'
+                 f': {100 * (c1 / c0 - 1):+.1f} %.')
     print(text)
     if not args.no_write:
         print(f'wrote {write_section(MARK, text)}')
