@@ -26,6 +26,8 @@ DEFAULT_PORT = 8765
 DEFAULT_HOST = '127.0.0.1'
 #: how many of the newest samples each best-effort reader keeps between two takes
 READER_DEPTH = 8
+#: readers taken as CDR bytes (the package's decoders: no Python message per sample)
+RAW = frozenset({'js', 'ref', 'cmd', 'soil'})
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -99,8 +101,10 @@ def make_node(args: argparse.Namespace, fox: Any, page: Any) -> Any:
     from std_msgs.msg import Float64MultiArray, String
     from trajectory_msgs.msg import JointTrajectory
 
-    from .common import LATCHED_QOS, Counter, LoopNode, best_effort_qos, reliable_qos, \
-        stamp_ns, trajectory_from_msg
+    from rclpy.serialization import deserialize_message
+
+    from .common import LATCHED_QOS, Counter, JointStateDecoder, LoopNode, best_effort_qos, \
+        decode_answer, reliable_qos, stamp_ns, trajectory_from_msg
     from .live_feed import Feed
 
     class LiveNode(LoopNode):
@@ -133,12 +137,14 @@ def make_node(args: argparse.Namespace, fox: Any, page: Any) -> Any:
             self.soil: OrderedDict[int, tuple] = OrderedDict()
             self.shown_ns = -1
             self.mode, self.reason, self.lifecycle = 'WAITING', '', ''
+            self.js_dec, self.ref_dec = JointStateDecoder(), JointStateDecoder()
 
         def take(self, key: str) -> list[Any]:
             sub, out = self.subs[key], []
+            raw = key in RAW
             while len(out) < 10_000:
                 with sub.handle:
-                    got = sub.handle.take_message(sub.msg_type, False)
+                    got = sub.handle.take_message(sub.msg_type, raw)
                 if got is None:
                     break
                 out.append(got[0])
@@ -195,27 +201,29 @@ def make_node(args: argparse.Namespace, fox: Any, page: Any) -> Any:
         def on_life(self, msg: Any) -> None:
             self.lifecycle = msg.goal_state.label
 
-        def on_state(self, msg: Any) -> None:
-            q, qd = tuple(msg.position), tuple(msg.velocity)
-            if len(q) != 3 or len(msg.name) != 3 or not all(map(math.isfinite, q)):
-                raise ValueError(f'a state of {len(msg.name)} names and positions {q}: '
+        def on_state(self, data: bytes) -> None:
+            sec, nsec, names, q, qd, _ = self.js_dec.decode(data)
+            if len(q) != 3 or len(names) != 3 or not all(map(math.isfinite, q)):
+                raise ValueError(f'a state of {len(names)} names and positions {q}: '
                                  'three finite positions of named joints expected')
-            self.keep(self.states, stamp_ns(msg.header.stamp), (list(msg.name), q, qd))
+            self.keep(self.states, sec * itf.NS_PER_S + nsec, (list(names), q, qd))
 
-        def on_ref(self, msg: Any) -> None:
-            self.keep(self.refs, stamp_ns(msg.header.stamp),
-                      (tuple(msg.position), tuple(msg.velocity)))
+        def on_ref(self, data: bytes) -> None:
+            sec, nsec, _, pos, vel, _ = self.ref_dec.decode(data)
+            self.keep(self.refs, sec * itf.NS_PER_S + nsec, (pos, vel))
 
-        def on_cmd(self, msg: Any) -> None:
-            label = msg.layout.dim[0].label if msg.layout.dim else ''
-            if label == itf.HOLD_LABEL:
+        def on_cmd(self, data: bytes) -> None:
+            if itf.is_hold_output(data):
                 self.mode = 'HOLD'
-            elif label.startswith(itf.ANSWER_PREFIX):
-                self.keep(self.cmds, int(label[len(itf.ANSWER_PREFIX):]), tuple(msg.data))
+                return
+            answers, values = decode_answer(data)
+            if answers is not None:
+                self.keep(self.cmds, answers, values)
                 if self.mode == 'WAITING':
                     self.mode = 'RUN'
 
-        def on_soil(self, msg: Any) -> None:
+        def on_soil(self, data: bytes) -> None:
+            msg = deserialize_message(data, Vector3Stamped)
             v = msg.vector
             self.keep(self.soil, stamp_ns(msg.header.stamp), (v.x, v.y, v.z))
 

@@ -24,6 +24,9 @@ class Feed:
         self.trace = liveview.Trace()
         self.plan: list[tuple[float, float]] = []
         self.scene_rate = liveview.Decimator(1.0 / lo.SCENE_HZ)
+        # the server's time: 10 a second (broadcast_time blocked 7 ms a call, measured: profile
+        # of a watched run, load 12)
+        self.time_rate = liveview.Decimator(0.1)
         self.status_msg: dict[str, Any] = {'mode': 'WAITING', 'reason': '', 'lifecycle': ''}
         self.frames = 0
         if fox is not None:
@@ -77,7 +80,8 @@ class Feed:
         err = ([float(a) - b for a, b in zip(ref, q)] if ref is not None else None)
         fox = self.fox
         if fox is not None:
-            fox.time(t_ns)
+            if self.time_rate.due(now):
+                fox.time(t_ns)
             fox.log('/joint_states', lo.joint_state(t_ns, names, q, qd), t_ns)
             fox.log('/tf', lo.frame_transforms(t_ns, liveview.frame_transforms(
                 self.machine, q)), t_ns)
