@@ -6,7 +6,8 @@
 In one bench run, ``--pairs`` interleaved pairs of ``excavator run --preset paper_smc
 --set loop.duration=D`` (lockstep, recorded): one without the view, one with ``--live
 PORT`` watched by a Foxglove client subscribed to every channel
-(test/clients/foxglove_client.py) and a browser page's event stream read as it comes;
+(test/clients/foxglove_client.py, receiving without decoding: the loop's cost, not a
+Python client's) and a browser page's event stream read as it comes;
 then one run of ``--in-run`` s with ``--live`` whose viewer connects and disconnects every
 ``--window`` s (steps/s of each window from the plant's progress lines). Steps/s of the
 pairs from each run's summary.json (the plant's count, start-up excluded), and the view
@@ -61,7 +62,7 @@ def viewers(port: int, popen: subprocess.Popen, got: dict,
 
     def fox() -> None:
         try:
-            c = FoxgloveClient(f'ws://127.0.0.1:{port}', timeout=60)
+            c = FoxgloveClient(f'ws://127.0.0.1:{port}', timeout=60, decode=False)
             c.wait_advertised(['/joint_states', '/arm'])
             c.subscribe(sorted(c.topics()))
             while not ended() and not c.closed:

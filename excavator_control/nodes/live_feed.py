@@ -82,18 +82,22 @@ class Feed:
         if fox is not None:
             if self.time_rate.due(now):
                 fox.time(t_ns)
-            fox.log('/joint_states', lo.joint_state(t_ns, names, q, qd), t_ns)
-            fox.log('/tf', lo.frame_transforms(t_ns, liveview.frame_transforms(
-                self.machine, q)), t_ns)
-            if ref is not None:
+            want = fox.wanted               # a message nobody subscribed to is not built
+            if want('/joint_states'):
+                fox.log('/joint_states', lo.joint_state(t_ns, names, q, qd), t_ns)
+            if want('/tf'):
+                fox.log('/tf', lo.frame_transforms(t_ns, liveview.frame_transforms(
+                    self.machine, q)), t_ns)
+            if ref is not None and want('/controller/reference'):
                 fox.log('/controller/reference',
                         lo.joint_state(t_ns, names, ref, () if qd_ref is None else qd_ref), t_ns)
+            if ref is not None and want('/tracking_error'):
                 derr = ([float(a) - b for a, b in zip(qd_ref, qd)] if qd_ref is not None
                         else ())
                 fox.log('/tracking_error', lo.joint_state(t_ns, names, err or (), derr), t_ns)
-            if tau is not None:
+            if tau is not None and want('/torque'):
                 fox.log('/torque', lo.joint_state(t_ns, names, effort=tau), t_ns)
-            if soil is not None:
+            if soil is not None and want('/plant/soil_force'):
                 fox.log('/plant/soil_force', {
                     'header': {'stamp': lo.ros_time(t_ns), 'frame_id': liveview.FIXED_FRAME},
                     'vector': dict(zip('xyz', (lo._num(v) for v in soil)))}, t_ns)

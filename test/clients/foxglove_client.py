@@ -23,7 +23,8 @@ OP_TIME = 0x02
 class FoxgloveClient:
     """Connects to ``url``; :meth:`collect` subscribes to topics and gathers their messages."""
 
-    def __init__(self, url: str, timeout: float = 20.0) -> None:
+    def __init__(self, url: str, timeout: float = 20.0, decode: bool = True) -> None:
+        self.decode = decode            # False: keep the payloads as bytes (count, not read)
         t_end = time.monotonic() + timeout
         while True:
             try:
@@ -63,7 +64,7 @@ class FoxgloveClient:
             topic = self.subs.get(sub_id)
             if topic is not None:
                 payload = bytes(frame[13:])
-                enc = self.topics()[topic]['encoding']
+                enc = self.topics()[topic]['encoding'] if self.decode else ''
                 data = json.loads(payload) if enc == 'json' else payload
                 self.messages.setdefault(topic, []).append((log_time, data))
         elif frame[0] == OP_TIME:
