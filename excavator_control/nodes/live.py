@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 import time
 from collections import OrderedDict
@@ -28,6 +29,8 @@ DEFAULT_HOST = '127.0.0.1'
 READER_DEPTH = 8
 #: readers taken as CDR bytes (the package's decoders: no Python message per sample)
 RAW = frozenset({'js', 'ref', 'cmd', 'soil'})
+#: the view's niceness beside a loop (its DDS and server threads too)
+NICE = 10
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -335,6 +338,10 @@ def serve(args: argparse.Namespace, ros_args: Sequence[str]) -> int:
             page.close()
             fox.close()
     from .common import run_node
+    try:
+        os.nice(NICE)         # the loop first: on a busy CPU the view waits, not the loop
+    except OSError:
+        pass
     fox, page = start_outputs(args.host, args.port)
     try:
         return run_node(lambda: make_node(args, fox, page), 'live', ['live', *ros_args])
