@@ -22,6 +22,9 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from ..core import interfaces as itf
+from .rosenv import ensure_ros_env
+
+ensure_ros_env(os.environ)     # as every node: DDS on this host unless the caller chose
 
 DEFAULT_PORT = 8765
 DEFAULT_HOST = '127.0.0.1'
