@@ -22,6 +22,7 @@ NODE_MODULES = {
     'controller': 'excavator_control.nodes.controller',
     'plant': 'excavator_plant.node',
     'recorder': 'excavator_control.nodes.recorder',
+    'live': 'excavator_control.nodes.live',
 }
 STOP_TIMEOUTS = (6.0, 3.0)   # SIGINT -> SIGTERM -> SIGKILL
 
