@@ -5,7 +5,6 @@ killed recorder loses and what ``recover`` salvages: docs/ANALYSIS.md, "The bag 
 from __future__ import annotations
 
 import argparse
-import binascii
 import os
 import re
 import shutil
@@ -14,9 +13,11 @@ import time
 from contextlib import suppress
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator, Mapping
+from typing import Any, BinaryIO, Callable, Mapping
 
 import yaml
+from mcap.records import Channel, Message, Schema
+from mcap.stream_reader import StreamReader
 from rosbags.rosbag2.metadata import dump_qos_v9, parse_qos
 from rosbags.rosbag2.storage_mcap import McapReader
 from rosbags.rosbag2.storage_sqlite3 import Sqlite3Reader
@@ -243,133 +244,30 @@ class SplitBagWriter:
 
 
 # -- salvage and recover ------------------------------------------------------------
-_MCAP_MAGIC = b'\x89MCAP0\r\n'
-_OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 0x02, 0x03, 0x04, 0x05, 0x06
+class _WholeReads:
+    """The file for mcap's StreamReader, giving every read whole or not at all: the reader
+    ends at a read that gives nothing but keeps one cut short, so without this a record the
+    file ends inside (a chunk of uncompressed data, whose CRC rosbags leaves 0) would come
+    out cut short instead of ending the salvage."""
+
+    def __init__(self, f: BinaryIO) -> None:
+        self._f, self._left = f, os.fstat(f.fileno()).st_size
+
+    def read(self, n: int) -> bytes:
+        if n > self._left:
+            return b''
+        self._left -= n
+        return self._f.read(n)
 
 
-@dataclass(frozen=True)
-class _Channel:
-    """One MCAP channel: its topic, its schema's name (the message type), its metadata."""
-
-    topic: str
-    msgtype: str
-    metadata: dict[str, str]
-
-
-class _Cut(Exception):
-    """The record at hand is not whole (the file ends inside it) or not readable."""
-
-
-def _take(buf: memoryview, pos: int, n: int) -> tuple[memoryview, int]:
-    if n < 0 or pos + n > len(buf):
-        raise _Cut
-    return buf[pos:pos + n], pos + n
-
-
-def _u(buf: memoryview, pos: int, n: int) -> tuple[int, int]:
-    raw, pos = _take(buf, pos, n)
-    return int.from_bytes(raw, 'little'), pos
-
-
-def _text(buf: memoryview, pos: int) -> tuple[str, int]:
-    n, pos = _u(buf, pos, 4)
-    raw, pos = _take(buf, pos, n)
-    return bytes(raw).decode(), pos
-
-
-def _decompress(data: memoryview, compression: str) -> bytes:
-    if compression == '':
-        return bytes(data)
-    if compression == 'lz4':
-        from lz4.frame import decompress
-        return decompress(bytes(data))
-    if compression == 'zstd':
-        try:
-            from compression import zstd               # type: ignore[import-not-found]
-        except ImportError:
-            from backports import zstd                 # type: ignore[import-not-found,no-redef]
-        return zstd.decompress(bytes(data))
-    raise _Cut
-
-
-class _McapScan:
-    """The whole records of an MCAP file read in order, after the MCAP specification
-    (mcap.dev/spec): the file's header, then records of ``opcode u8, length u64, content``,
-    chunks holding further records. Stops quietly at the first record the file ends inside
-    (or a chunk whose size or CRC does not match): a killed writer's file reads as far as it
-    is whole."""
-
-    def __init__(self, path: Path) -> None:
-        self.path = path
-        self.schemas: dict[int, str] = {}
-        self.channels: dict[int, _Channel] = {}
-
-    def messages(self) -> Iterator[tuple[_Channel, int, bytes]]:
-        """``(channel, log_time, data)`` of every message of every whole record."""
-        with self.path.open('rb') as f:
-            if f.read(8) != _MCAP_MAGIC:
-                return
-            while True:
-                head = f.read(9)
-                if len(head) < 9:
-                    return
-                op, size = head[0], int.from_bytes(head[1:], 'little')
-                content = f.read(size)
-                if len(content) < size:
-                    return
-                try:
-                    if op == _OP_FOOTER:
-                        return
-                    if op == _OP_CHUNK:
-                        records = self._chunk(memoryview(content))
-                        yield from self._records(records)
-                    else:
-                        yield from self._record(op, memoryview(content))
-                except _Cut:
-                    return
-
-    def _chunk(self, buf: memoryview) -> memoryview:
-        _, pos = _take(buf, 0, 16)                       # message start and end time
-        size, pos = _u(buf, pos, 8)
-        crc, pos = _u(buf, pos, 4)
-        compression, pos = _text(buf, pos)
-        n, pos = _u(buf, pos, 8)
-        data, _ = _take(buf, pos, n)
-        raw = _decompress(data, compression)
-        if len(raw) != size or (crc and binascii.crc32(raw) != crc):
-            raise _Cut
-        return memoryview(raw)
-
-    def _records(self, buf: memoryview) -> Iterator[tuple[_Channel, int, bytes]]:
-        pos = 0
-        while pos < len(buf):
-            op, pos = _u(buf, pos, 1)
-            size, pos = _u(buf, pos, 8)
-            content, pos = _take(buf, pos, size)
-            yield from self._record(op, content)
-
-    def _record(self, op: int, buf: memoryview) -> Iterator[tuple[_Channel, int, bytes]]:
-        if op == _OP_MESSAGE:
-            channel, pos = _u(buf, 0, 2)
-            _, pos = _take(buf, pos, 4)                  # sequence
-            log_time, pos = _u(buf, pos, 8)
-            _, pos = _take(buf, pos, 8)                  # publish time
-            if channel in self.channels:
-                yield self.channels[channel], log_time, bytes(buf[pos:])
-        elif op == _OP_SCHEMA:
-            key, pos = _u(buf, 0, 2)
-            self.schemas[key], _ = _text(buf, pos)
-        elif op == _OP_CHANNEL:
-            key, pos = _u(buf, 0, 2)
-            schema, pos = _u(buf, pos, 2)
-            topic, pos = _text(buf, pos)
-            _, pos = _text(buf, pos)                     # message encoding
-            n, pos = _u(buf, pos, 4)
-            end, meta = pos + n, {}
-            while pos < end:
-                k, pos = _text(buf, pos)
-                meta[k], pos = _text(buf, pos)
-            self.channels[key] = _Channel(topic, self.schemas.get(schema, ''), meta)
+def _mcap_records(path: Path) -> list[Any]:
+    """The records of an MCAP file up to the first one the file ends inside or that does not
+    decode (chunk CRCs checked when set): the whole chunks of a killed writer's file."""
+    records: list[Any] = []
+    with path.open('rb') as f:
+        with suppress(Exception):    # noqa: BLE001 - the file is damaged from there on
+            records.extend(StreamReader(_WholeReads(f), validate_crcs=True).records)
+    return records
 
 
 @dataclass
@@ -396,24 +294,27 @@ def salvage_file(src: Path, dst: Path) -> Salvage:
         return Salvage(src, 'complete', -1, dst)
     if src.suffix != '.mcap':
         return Salvage(src, 'empty', 0, None)
-    scan = _McapScan(src)
     try:
-        msgs = list(scan.messages())
+        records = _mcap_records(src)
     except OSError:
         return Salvage(src, 'empty', 0, None)
+    schemas = {r.id: r.name for r in records if isinstance(r, Schema)}
+    channels = {r.id: r for r in records if isinstance(r, Channel)}
+    msgs = [r for r in records if isinstance(r, Message) and r.channel_id in channels]
     if not msgs:
         return Salvage(src, 'empty', 0, None)
-    channels = list(scan.channels.values())
-    topics = {c.topic: c.msgtype for c in channels if c.msgtype in bagio.TYPESTORE.fielddefs}
-    qos = {c.topic: parse_qos(c.metadata['offered_qos_profiles']) for c in channels
+    topics = {c.topic: schemas.get(c.schema_id, '') for c in channels.values()}
+    topics = {t: m for t, m in topics.items() if m in bagio.TYPESTORE.fielddefs}
+    qos = {c.topic: parse_qos(c.metadata['offered_qos_profiles']) for c in channels.values()
            if c.topic in topics and c.metadata.get('offered_qos_profiles')}
     tmp = dst.parent / f'.salvage-{dst.stem}'
     shutil.rmtree(tmp, ignore_errors=True)
     n = 0
     with bagio.BagWriter(tmp, 'mcap', topics, qos=qos, distro=False) as out:
-        for channel, t_ns, data in msgs:
-            if channel.topic in topics:
-                out.write_raw(channel.topic, t_ns, data)
+        for m in msgs:
+            topic = channels[m.channel_id].topic
+            if topic in topics:
+                out.write_raw(topic, m.log_time, m.data)
                 n += 1
     os.replace(tmp / f'{tmp.name}.mcap', dst)
     shutil.rmtree(tmp, ignore_errors=True)
