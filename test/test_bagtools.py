@@ -387,3 +387,34 @@ def test_salvage_reads_zstd_chunks(tmp_path: Path) -> None:
         f.truncate(cut)
     res = salvage_file(src, tmp_path / 'out.mcap')
     assert (res.status, res.messages) == ('salvaged', whole) and whole > 0
+
+
+def test_salvage_ends_at_a_chunk_whose_crc_does_not_match(tmp_path: Path) -> None:
+    """An MCAP with chunk CRCs (mcap's writer, as ``ros2 bag record``) cut after its third
+    chunk, a byte of its second chunk flipped: only the first chunk's messages are salvaged."""
+    from mcap.reader import make_reader
+    from mcap.writer import CompressionType, Writer
+    from excavator_control.messages.bagtools import open_storage, salvage_file
+    msgs = [(topic, i, data) for i, (topic, _, data) in enumerate(messages(600))]
+    src = tmp_path / 'crc.mcap'
+    with src.open('wb') as f:
+        w = Writer(f, chunk_size=8192, compression=CompressionType.NONE)
+        w.start('ros2', 'test')
+        ids = {t: w.register_channel(t, 'cdr', w.register_schema(m, 'ros2msg', b''))
+               for t, m in TOPICS.items()}
+        for topic, t, data in msgs:
+            w.add_message(ids[topic], t, data, t)
+        w.finish()
+    with src.open('rb') as f:
+        chunks = make_reader(f).get_summary().chunk_indexes
+    assert len(chunks) >= 4 and all(c.compression == '' for c in chunks)
+    raw = bytearray(src.read_bytes()[:chunks[2].chunk_start_offset + chunks[2].chunk_length])
+    raw[chunks[1].chunk_start_offset + chunks[1].chunk_length - 3] ^= 0xFF
+    src.write_bytes(bytes(raw))
+    res = salvage_file(src, tmp_path / 'out.mcap')
+    whole = sum(1 for _, t, _ in msgs if t <= chunks[0].message_end_time)
+    assert (res.status, res.messages) == ('salvaged', whole) and 0 < whole < len(msgs)
+    out = open_storage(tmp_path / 'out.mcap')
+    got = [(c.topic, t, bytes(d)) for c, t, d in out.messages(list(out.connections))]
+    out.close()
+    assert got == msgs[:whole]

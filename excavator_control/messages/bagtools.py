@@ -13,7 +13,7 @@ import time
 from contextlib import suppress
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, BinaryIO, Callable, Mapping
+from typing import Any, Callable, Mapping
 
 import yaml
 from mcap.records import Channel, Message, Schema
@@ -244,29 +244,14 @@ class SplitBagWriter:
 
 
 # -- salvage and recover ------------------------------------------------------------
-class _WholeReads:
-    """The file for mcap's StreamReader, giving every read whole or not at all: the reader
-    ends at a read that gives nothing but keeps one cut short, so without this a record the
-    file ends inside (a chunk of uncompressed data, whose CRC rosbags leaves 0) would come
-    out cut short instead of ending the salvage."""
-
-    def __init__(self, f: BinaryIO) -> None:
-        self._f, self._left = f, os.fstat(f.fileno()).st_size
-
-    def read(self, n: int) -> bytes:
-        if n > self._left:
-            return b''
-        self._left -= n
-        return self._f.read(n)
-
-
 def _mcap_records(path: Path) -> list[Any]:
-    """The records of an MCAP file up to the first one the file ends inside or that does not
-    decode (chunk CRCs checked when set): the whole chunks of a killed writer's file."""
+    """The records of an MCAP file, in order, up to the first one the file ends inside (mcap
+    raises EndOfFile) or that does not decode (a chunk's CRC, when set, checked): the whole
+    records, and the records of every whole chunk, of a killed writer's file."""
     records: list[Any] = []
-    with path.open('rb') as f:
-        with suppress(Exception):    # noqa: BLE001 - the file is damaged from there on
-            records.extend(StreamReader(_WholeReads(f), validate_crcs=True).records)
+    with path.open('rb') as f, suppress(Exception):   # the file is damaged from there on
+        for record in StreamReader(f, validate_crcs=True).records:
+            records.append(record)
     return records
 
 
