@@ -108,10 +108,9 @@ def build_metadata(files: list[FileSummary], storage: str) -> dict[str, Any]:
     for f in files:
         for entry in f.topics:
             tm = entry['topic_metadata']
-            key = (tm['name'], tm['type'])
-            if key not in topics:
-                topics[key] = {'topic_metadata': dict(tm), 'message_count': 0}
-            topics[key]['message_count'] += int(entry['message_count'])
+            topic = topics.setdefault((tm['name'], tm['type']),
+                                      {'topic_metadata': dict(tm), 'message_count': 0})
+            topic['message_count'] += int(entry['message_count'])
     nonempty = [f for f in files if f.message_count]
     start = min((f.start_ns for f in nonempty), default=0)
     end = max((f.end_ns for f in nonempty), default=0)
@@ -247,9 +246,10 @@ class SplitBagWriter:
 def _mcap_records(path: Path) -> list[Any]:
     """The records of an MCAP file, in order, up to the first one the file ends inside (mcap
     raises EndOfFile) or that does not decode (a chunk's CRC, when set, checked): the whole
-    records, and the records of every whole chunk, of a killed writer's file."""
+    records, and the records of every whole chunk, of a killed writer's file; none if the
+    file does not open."""
     records: list[Any] = []
-    with path.open('rb') as f, suppress(Exception):   # the file is damaged from there on
+    with suppress(Exception), path.open('rb') as f:   # the file is damaged from there on
         for record in StreamReader(f, validate_crcs=True).records:
             records.append(record)
     return records
@@ -279,31 +279,26 @@ def salvage_file(src: Path, dst: Path) -> Salvage:
         return Salvage(src, 'complete', -1, dst)
     if src.suffix != '.mcap':
         return Salvage(src, 'empty', 0, None)
-    try:
-        records = _mcap_records(src)
-    except OSError:
-        return Salvage(src, 'empty', 0, None)
+    records = _mcap_records(src)
     schemas = {r.id: r.name for r in records if isinstance(r, Schema)}
     channels = {r.id: r for r in records if isinstance(r, Channel)}
-    msgs = [r for r in records if isinstance(r, Message) and r.channel_id in channels]
+    msgs = [(channels[r.channel_id].topic, r) for r in records
+            if isinstance(r, Message) and r.channel_id in channels]
     if not msgs:
         return Salvage(src, 'empty', 0, None)
-    topics = {c.topic: schemas.get(c.schema_id, '') for c in channels.values()}
-    topics = {t: m for t, m in topics.items() if m in bagio.TYPESTORE.fielddefs}
+    topics = {c.topic: schemas[c.schema_id] for c in channels.values()
+              if schemas.get(c.schema_id) in bagio.TYPESTORE.fielddefs}
     qos = {c.topic: parse_qos(c.metadata['offered_qos_profiles']) for c in channels.values()
            if c.topic in topics and c.metadata.get('offered_qos_profiles')}
     tmp = dst.parent / f'.salvage-{dst.stem}'
     shutil.rmtree(tmp, ignore_errors=True)
-    n = 0
+    kept = [(topic, m) for topic, m in msgs if topic in topics]
     with bagio.BagWriter(tmp, 'mcap', topics, qos=qos, distro=False) as out:
-        for m in msgs:
-            topic = channels[m.channel_id].topic
-            if topic in topics:
-                out.write_raw(topic, m.log_time, m.data)
-                n += 1
+        for topic, m in kept:
+            out.write_raw(topic, m.log_time, m.data)
     os.replace(tmp / f'{tmp.name}.mcap', dst)
     shutil.rmtree(tmp, ignore_errors=True)
-    return Salvage(src, 'salvaged', n, dst)
+    return Salvage(src, 'salvaged', len(kept), dst)
 
 
 _SPLIT_RE = re.compile(r'_(\d+)$')
