@@ -243,16 +243,25 @@ class SplitBagWriter:
 
 
 # -- salvage and recover ------------------------------------------------------------
-def _mcap_records(path: Path) -> list[Any]:
-    """The records of an MCAP file, in order, up to the first one the file ends inside (mcap
-    raises EndOfFile) or that does not decode (a chunk's CRC, when set, checked): the whole
-    records, and the records of every whole chunk, of a killed writer's file; none if the
-    file does not open."""
-    records: list[Any] = []
+def _mcap_contents(path: Path) -> tuple[dict[int, str], dict[int, Channel],
+                                        list[tuple[str, int, bytes]]]:
+    """Schema names, channels and ``(topic, log_time, data)`` messages of an MCAP file, in
+    order, up to the first record the file ends inside (mcap raises EndOfFile) or that does
+    not decode (a chunk's CRC, when set, checked): the whole records, and those of every
+    whole chunk, of a killed writer's file; nothing if the file does not open."""
+    schemas: dict[int, str] = {}
+    channels: dict[int, Channel] = {}
+    msgs: list[tuple[str, int, bytes]] = []
     with suppress(Exception), path.open('rb') as f:   # the file is damaged from there on
-        for record in StreamReader(f, validate_crcs=True).records:
-            records.append(record)
-    return records
+        for r in StreamReader(f, validate_crcs=True).records:
+            if isinstance(r, Message):
+                if r.channel_id in channels:
+                    msgs.append((channels[r.channel_id].topic, r.log_time, r.data))
+            elif isinstance(r, Channel):
+                channels[r.id] = r
+            elif isinstance(r, Schema):
+                schemas[r.id] = r.name
+    return schemas, channels, msgs
 
 
 @dataclass
@@ -279,11 +288,7 @@ def salvage_file(src: Path, dst: Path) -> Salvage:
         return Salvage(src, 'complete', -1, dst)
     if src.suffix != '.mcap':
         return Salvage(src, 'empty', 0, None)
-    records = _mcap_records(src)
-    schemas = {r.id: r.name for r in records if isinstance(r, Schema)}
-    channels = {r.id: r for r in records if isinstance(r, Channel)}
-    msgs = [(channels[r.channel_id].topic, r) for r in records
-            if isinstance(r, Message) and r.channel_id in channels]
+    schemas, channels, msgs = _mcap_contents(src)
     if not msgs:
         return Salvage(src, 'empty', 0, None)
     topics = {c.topic: schemas[c.schema_id] for c in channels.values()
@@ -292,10 +297,10 @@ def salvage_file(src: Path, dst: Path) -> Salvage:
            if c.topic in topics and c.metadata.get('offered_qos_profiles')}
     tmp = dst.parent / f'.salvage-{dst.stem}'
     shutil.rmtree(tmp, ignore_errors=True)
-    kept = [(topic, m) for topic, m in msgs if topic in topics]
+    kept = [m for m in msgs if m[0] in topics]
     with bagio.BagWriter(tmp, 'mcap', topics, qos=qos, distro=False) as out:
-        for topic, m in kept:
-            out.write_raw(topic, m.log_time, m.data)
+        for topic, t_ns, data in kept:
+            out.write_raw(topic, t_ns, data)
     os.replace(tmp / f'{tmp.name}.mcap', dst)
     shutil.rmtree(tmp, ignore_errors=True)
     return Salvage(src, 'salvaged', len(kept), dst)
