@@ -5,7 +5,6 @@ killed recorder loses and what ``recover`` salvages: docs/ANALYSIS.md, "The bag 
 from __future__ import annotations
 
 import argparse
-import binascii
 import os
 import re
 import shutil
@@ -14,9 +13,11 @@ import time
 from contextlib import suppress
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator, Mapping
+from typing import Any, Callable, Mapping
 
 import yaml
+from mcap.records import Channel, Message, Schema
+from mcap.stream_reader import StreamReader
 from rosbags.rosbag2.metadata import dump_qos_v9, parse_qos
 from rosbags.rosbag2.storage_mcap import McapReader
 from rosbags.rosbag2.storage_sqlite3 import Sqlite3Reader
@@ -107,10 +108,9 @@ def build_metadata(files: list[FileSummary], storage: str) -> dict[str, Any]:
     for f in files:
         for entry in f.topics:
             tm = entry['topic_metadata']
-            key = (tm['name'], tm['type'])
-            if key not in topics:
-                topics[key] = {'topic_metadata': dict(tm), 'message_count': 0}
-            topics[key]['message_count'] += int(entry['message_count'])
+            topic = topics.setdefault((tm['name'], tm['type']),
+                                      {'topic_metadata': dict(tm), 'message_count': 0})
+            topic['message_count'] += int(entry['message_count'])
     nonempty = [f for f in files if f.message_count]
     start = min((f.start_ns for f in nonempty), default=0)
     end = max((f.end_ns for f in nonempty), default=0)
@@ -243,133 +243,25 @@ class SplitBagWriter:
 
 
 # -- salvage and recover ------------------------------------------------------------
-_MCAP_MAGIC = b'\x89MCAP0\r\n'
-_OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 0x02, 0x03, 0x04, 0x05, 0x06
-
-
-@dataclass(frozen=True)
-class _Channel:
-    """One MCAP channel: its topic, its schema's name (the message type), its metadata."""
-
-    topic: str
-    msgtype: str
-    metadata: dict[str, str]
-
-
-class _Cut(Exception):
-    """The record at hand is not whole (the file ends inside it) or not readable."""
-
-
-def _take(buf: memoryview, pos: int, n: int) -> tuple[memoryview, int]:
-    if n < 0 or pos + n > len(buf):
-        raise _Cut
-    return buf[pos:pos + n], pos + n
-
-
-def _u(buf: memoryview, pos: int, n: int) -> tuple[int, int]:
-    raw, pos = _take(buf, pos, n)
-    return int.from_bytes(raw, 'little'), pos
-
-
-def _text(buf: memoryview, pos: int) -> tuple[str, int]:
-    n, pos = _u(buf, pos, 4)
-    raw, pos = _take(buf, pos, n)
-    return bytes(raw).decode(), pos
-
-
-def _decompress(data: memoryview, compression: str) -> bytes:
-    if compression == '':
-        return bytes(data)
-    if compression == 'lz4':
-        from lz4.frame import decompress
-        return decompress(bytes(data))
-    if compression == 'zstd':
-        try:
-            from compression import zstd               # type: ignore[import-not-found]
-        except ImportError:
-            from backports import zstd                 # type: ignore[import-not-found,no-redef]
-        return zstd.decompress(bytes(data))
-    raise _Cut
-
-
-class _McapScan:
-    """The whole records of an MCAP file read in order, after the MCAP specification
-    (mcap.dev/spec): the file's header, then records of ``opcode u8, length u64, content``,
-    chunks holding further records. Stops quietly at the first record the file ends inside
-    (or a chunk whose size or CRC does not match): a killed writer's file reads as far as it
-    is whole."""
-
-    def __init__(self, path: Path) -> None:
-        self.path = path
-        self.schemas: dict[int, str] = {}
-        self.channels: dict[int, _Channel] = {}
-
-    def messages(self) -> Iterator[tuple[_Channel, int, bytes]]:
-        """``(channel, log_time, data)`` of every message of every whole record."""
-        with self.path.open('rb') as f:
-            if f.read(8) != _MCAP_MAGIC:
-                return
-            while True:
-                head = f.read(9)
-                if len(head) < 9:
-                    return
-                op, size = head[0], int.from_bytes(head[1:], 'little')
-                content = f.read(size)
-                if len(content) < size:
-                    return
-                try:
-                    if op == _OP_FOOTER:
-                        return
-                    if op == _OP_CHUNK:
-                        records = self._chunk(memoryview(content))
-                        yield from self._records(records)
-                    else:
-                        yield from self._record(op, memoryview(content))
-                except _Cut:
-                    return
-
-    def _chunk(self, buf: memoryview) -> memoryview:
-        _, pos = _take(buf, 0, 16)                       # message start and end time
-        size, pos = _u(buf, pos, 8)
-        crc, pos = _u(buf, pos, 4)
-        compression, pos = _text(buf, pos)
-        n, pos = _u(buf, pos, 8)
-        data, _ = _take(buf, pos, n)
-        raw = _decompress(data, compression)
-        if len(raw) != size or (crc and binascii.crc32(raw) != crc):
-            raise _Cut
-        return memoryview(raw)
-
-    def _records(self, buf: memoryview) -> Iterator[tuple[_Channel, int, bytes]]:
-        pos = 0
-        while pos < len(buf):
-            op, pos = _u(buf, pos, 1)
-            size, pos = _u(buf, pos, 8)
-            content, pos = _take(buf, pos, size)
-            yield from self._record(op, content)
-
-    def _record(self, op: int, buf: memoryview) -> Iterator[tuple[_Channel, int, bytes]]:
-        if op == _OP_MESSAGE:
-            channel, pos = _u(buf, 0, 2)
-            _, pos = _take(buf, pos, 4)                  # sequence
-            log_time, pos = _u(buf, pos, 8)
-            _, pos = _take(buf, pos, 8)                  # publish time
-            if channel in self.channels:
-                yield self.channels[channel], log_time, bytes(buf[pos:])
-        elif op == _OP_SCHEMA:
-            key, pos = _u(buf, 0, 2)
-            self.schemas[key], _ = _text(buf, pos)
-        elif op == _OP_CHANNEL:
-            key, pos = _u(buf, 0, 2)
-            schema, pos = _u(buf, pos, 2)
-            topic, pos = _text(buf, pos)
-            _, pos = _text(buf, pos)                     # message encoding
-            n, pos = _u(buf, pos, 4)
-            end, meta = pos + n, {}
-            while pos < end:
-                k, pos = _text(buf, pos)
-                meta[k], pos = _text(buf, pos)
-            self.channels[key] = _Channel(topic, self.schemas.get(schema, ''), meta)
+def _mcap_contents(path: Path) -> tuple[dict[int, str], dict[int, Channel],
+                                        list[tuple[str, int, bytes]]]:
+    """Schema names, channels and ``(topic, log_time, data)`` messages of an MCAP file, in
+    order, up to the first record the file ends inside (mcap raises EndOfFile) or that does
+    not decode (a chunk's CRC, when set, checked): the whole records, and those of every
+    whole chunk, of a killed writer's file; nothing if the file does not open."""
+    schemas: dict[int, str] = {}
+    channels: dict[int, Channel] = {}
+    msgs: list[tuple[str, int, bytes]] = []
+    with suppress(Exception), path.open('rb') as f:   # the file is damaged from there on
+        for r in StreamReader(f, validate_crcs=True).records:
+            if isinstance(r, Message):
+                if r.channel_id in channels:
+                    msgs.append((channels[r.channel_id].topic, r.log_time, r.data))
+            elif isinstance(r, Channel):
+                channels[r.id] = r
+            elif isinstance(r, Schema):
+                schemas[r.id] = r.name
+    return schemas, channels, msgs
 
 
 @dataclass
@@ -396,28 +288,22 @@ def salvage_file(src: Path, dst: Path) -> Salvage:
         return Salvage(src, 'complete', -1, dst)
     if src.suffix != '.mcap':
         return Salvage(src, 'empty', 0, None)
-    scan = _McapScan(src)
-    try:
-        msgs = list(scan.messages())
-    except OSError:
-        return Salvage(src, 'empty', 0, None)
+    schemas, channels, msgs = _mcap_contents(src)
     if not msgs:
         return Salvage(src, 'empty', 0, None)
-    channels = list(scan.channels.values())
-    topics = {c.topic: c.msgtype for c in channels if c.msgtype in bagio.TYPESTORE.fielddefs}
-    qos = {c.topic: parse_qos(c.metadata['offered_qos_profiles']) for c in channels
+    topics = {c.topic: schemas[c.schema_id] for c in channels.values()
+              if schemas.get(c.schema_id) in bagio.TYPESTORE.fielddefs}
+    qos = {c.topic: parse_qos(c.metadata['offered_qos_profiles']) for c in channels.values()
            if c.topic in topics and c.metadata.get('offered_qos_profiles')}
     tmp = dst.parent / f'.salvage-{dst.stem}'
     shutil.rmtree(tmp, ignore_errors=True)
-    n = 0
+    kept = [m for m in msgs if m[0] in topics]
     with bagio.BagWriter(tmp, 'mcap', topics, qos=qos, distro=False) as out:
-        for channel, t_ns, data in msgs:
-            if channel.topic in topics:
-                out.write_raw(channel.topic, t_ns, data)
-                n += 1
+        for topic, t_ns, data in kept:
+            out.write_raw(topic, t_ns, data)
     os.replace(tmp / f'{tmp.name}.mcap', dst)
     shutil.rmtree(tmp, ignore_errors=True)
-    return Salvage(src, 'salvaged', n, dst)
+    return Salvage(src, 'salvaged', len(kept), dst)
 
 
 _SPLIT_RE = re.compile(r'_(\d+)$')
