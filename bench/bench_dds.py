@@ -46,7 +46,8 @@ def pingpong(role: str, n: int) -> int:
     import rclpy
     from rclpy.experimental import EventsExecutor
     from sensor_msgs.msg import JointState
-    from excavator_control.nodes.common import STREAM_QOS, joint_state_encoder
+    from excavator_control.messages.codec import encoder
+    from excavator_control.nodes.common import STREAM_QOS
     rclpy.init()
     node = rclpy.create_node(f'bench_{role}')
     ex = EventsExecutor()
@@ -60,7 +61,7 @@ def pingpong(role: str, n: int) -> int:
         except Exception:  # noqa: BLE001 - SIGINT/SIGTERM end the echo
             pass
         return 0
-    enc = joint_state_encoder(('boom_joint', 'stick_joint', 'bucket_joint'), (3, 3, 3))
+    enc = encoder('joint_state', ('boom_joint', 'stick_joint', 'bucket_joint'), (3, 3, 3))
     pub = node.create_publisher(JointState, '/bench/ping', STREAM_QOS)
     rtt: list[float] = []
     state = {'k': 0, 't0': 0.0}

@@ -106,18 +106,17 @@ from types import SimpleNamespace
 
 from excavator_control.core import interfaces as itf
 from excavator_control.core.controller import n_steps, period_ns
+from excavator_control.messages.codec import CdrError, decode_answer, encoder, is_hold_output
 from excavator_control.nodes.common import (CLOCK_QOS, INPUT_QOS, LATCHED_QOS, PROGRESS_QOS,
-                                            RECORDER_LAG_MAX, STREAM_QOS, CdrError, Counter,
+                                            RECORDER_LAG_MAX, STREAM_QOS, Counter,
                                             SIGNAL_LATENCY_S, Diagnostics, IntervalStats,
-                                            LoopNode, decode_answer, make_encoder,
-                                            run_node)
-from excavator_control.core.interfaces import is_hold_output
+                                            LoopNode, run_node)
+from excavator_control.core.interfaces import NS_PER_S as NS
 from excavator_control.core.params import ParameterError
 from excavator_control.nodes.ros_params import RosParams, declare_extra, warn_unknown_overrides
 
 from excavator_plant.plant import PlantDiverged, build_plant, measured, measurement_noise
 
-NS = itf.NS_PER_S
 #: default ``clock_period``: /clock at 100 Hz of plant time (gazebo_ros publishes /clock at
 #: 10 Hz by default). Nothing in the loop needs it finer: the controller and the recorder
 #: work on header stamps; a node's sim-time timers tick at this resolution. Measured, recorded
@@ -220,11 +219,10 @@ class PlantNode(LoopNode):
         self._drain_code: int | None = None     # finished, waiting for the recorders
         self.recorder_waits = 0
         self.recorder_wait_s = 0.0
-        # per-step messages as CDR bytes (see excavator_control.nodes.common)
-        log = self.get_logger()
-        self._js_enc = make_encoder('joint_state', self.joints, (3, 3, 3), log)
-        self._soil_enc = make_encoder('vector3_stamped', logger=log)
-        self._clock_enc = make_encoder('clock', logger=log)
+        # per-step messages as CDR bytes (excavator_control.messages.codec)
+        self._js_enc = encoder('joint_state', self.joints, (3, 3, 3))
+        self._soil_enc = encoder('vector3_stamped')
+        self._clock_enc = encoder('clock')
 
         self.k = 0                        # index of the last published state
         self.outstanding: int | None = None

@@ -11,6 +11,7 @@ import pytest
 from matplotlib import animation
 from PIL import Image
 
+from excavator_control.messages import codec
 from excavator_control.messages import bagio
 from excavator_control.core import interfaces as itf
 from excavator_control.analysis import load_run
@@ -33,15 +34,15 @@ def _bag(path: Path, duration: float, *, soil: bool = True, preset: str = 'paper
     names = list(log.joints)
     t = log.t_ns
     streams = [
-        (itf.JOINT_STATES, bagio.encode_joint_states(t, names, log.q, log.qd, log.effort)),
-        (itf.REFERENCE, bagio.encode_joint_states(t, names, log.q_ref, log.qd_ref, log.qdd_ref)),
-        (itf.COMMANDS, bagio.encode_answers(t, log.tau))]
+        (itf.JOINT_STATES, codec.encode_joint_states(t, names, log.q, log.qd, log.effort)),
+        (itf.REFERENCE, codec.encode_joint_states(t, names, log.q_ref, log.qd_ref, log.qdd_ref)),
+        (itf.COMMANDS, codec.encode_answers(t, log.tau))]
     if soil:
-        streams.insert(1, (itf.SOIL, bagio.encode_vector3_stamped(t, log.soil)))
+        streams.insert(1, (itf.SOIL, codec.encode_vector3_stamped(t, log.soil)))
     with bagio.BagWriter(path) as bag:
-        bag.write(itf.CONTROLLER_CONFIG, 0, bagio.string(controller_yaml(cfg)))
-        bag.write(itf.PLANT_CONFIG, 0, bagio.string(plant_yaml(cfg.plant)))
-        bag.write(itf.TRAJECTORY, 0, bagio.joint_trajectory(plan.trajectory))
+        bag.write(itf.CONTROLLER_CONFIG, 0, codec.string(controller_yaml(cfg)))
+        bag.write(itf.PLANT_CONFIG, 0, codec.string(plant_yaml(cfg.plant)))
+        bag.write(itf.TRAJECTORY, 0, codec.joint_trajectory(plan.trajectory))
         for i, ti in enumerate(t.tolist()):
             for topic, msgs in streams:
                 bag.write_raw(topic, ti, msgs[i])

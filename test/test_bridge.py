@@ -25,6 +25,7 @@ import pytest
 
 from rosfixtures import collector, procs  # noqa: F401
 
+from excavator_control.messages import codec
 from excavator_control.tools import bridge_check as bc
 from excavator_control.core.params import JOINTS, MachineParams
 
@@ -351,7 +352,7 @@ def _answer_delay_ms(collector) -> float:  # noqa: F811
     """The 90th percentile of (the answer's arrival − its state's arrival) at the test [ms]:
     how late the loop answered, host scheduling included."""
     import struct
-    from excavator_control.nodes.common import decode_answer
+    from excavator_control.messages.codec import decode_answer
     delays = []
     for t, raw in list(collector.answer_at):
         stamp = decode_answer(bytes(raw))[0]
@@ -364,7 +365,7 @@ def _answer_delay_ms(collector) -> float:  # noqa: F811
 
 def _by_stamp(raw) -> dict:
     """stamp [ns] -> (q, q̇) of our joints, mapped by name (the first message of a stamp)."""
-    from excavator_control.nodes.common import decode_joint_state
+    from excavator_control.messages.codec import decode_joint_state
     out = {}
     for data in list(raw):
         sec, nsec, names, p, v, _ = decode_joint_state(data)
@@ -377,7 +378,7 @@ def _by_stamp(raw) -> dict:
 
 
 def _names(raw) -> list[str]:
-    from excavator_control.nodes.common import decode_joint_state
+    from excavator_control.messages.codec import decode_joint_state
     return decode_joint_state(raw[-1])[2]
 
 
@@ -607,8 +608,7 @@ def test_noisy_bridge_improved_asmc_is_smooth_where_paper_smc_chatters(
     targets), realtime at 2 ms: paper_smc and improved_asmc, one after the other on the same
     machine. 1–6 s after activation improved_asmc's torque varies at most 10 % as much as
     paper_smc's on every joint (the noisy TV target) and tracks at least as well."""
-    from excavator_control.core import interfaces as itf
-    from excavator_control.nodes.common import decode_answer
+    from excavator_control.messages.codec import decode_answer
     from excavator_control.core.params import load_preset
     from rosfixtures import write_params
     js, ref = _record(collector)
@@ -628,9 +628,9 @@ def test_noisy_bridge_improved_asmc_is_smooth_where_paper_smc_chatters(
         holds = _stop_controller(ctrl)['holds']
         procs.stop(planner)
         procs.stop(bridge)
-        t_first = next(t for t, raw in commands if not itf.is_hold_output(raw))
+        t_first = next(t for t, raw in commands if not codec.is_hold_output(raw))
         taus = np.array([decode_answer(raw)[1] for t, raw in commands
-                         if t_first + 1.0 <= t <= t_first + 6.0 and not itf.is_hold_output(raw)])
+                         if t_first + 1.0 <= t <= t_first + 6.0 and not codec.is_hold_output(raw)])
         shift = start - sampler.traj.start_ns
         err = np.array([np.subtract(sampler.sample(t - shift)[0], states[t][0])
                         for t in sorted(states) if t_a + NS <= t <= t_a + 6 * NS])

@@ -38,12 +38,13 @@ import pytest
 from rosfixtures import (PYTHON, Collector, collector, joint_states, kill_pid_file,  # noqa: F401
                          node_env, procs, write_params)
 
+from excavator_control.messages import codec
 from excavator_control.core import interfaces as itf
 from excavator_control.core.laws import ControllerState
 from excavator_control.tools.launcher import node_command
 from excavator_control.core.controller import build_controller, build_plan, n_steps
-from excavator_control.nodes.common import CdrError, decode_float64_array
-from excavator_control.nodes.controller import ESTOP, is_hold_output
+from excavator_control.messages.codec import CdrError, decode_float64_array, is_hold_output
+from excavator_control.nodes.controller import ESTOP
 from excavator_control.sim.offline import simulate
 from excavator_control.core.params import JOINTS, load_preset
 
@@ -185,7 +186,7 @@ def hold_start(cfg, ev: dict, q, qd, tau_last, integral, coast: bool = True):
 def answer_to(store: 'Timed', stamp: int) -> tuple:
     """The controller's answer (not HOLD output) to the state stamped ``stamp``."""
     return next(decode_float64_array(d) for _, d in store.items()
-                if itf.answer_stamp(d) == stamp)
+                if codec.answer_stamp(d) == stamp)
 
 
 def resumed_torque(cfg, t_ns: int, q, qd, integral, ks) -> tuple:
@@ -269,7 +270,7 @@ def test_controller_input_faults_limits_estop_watchdog(procs, collector, tmp_pat
     from rclpy.parameter_client import AsyncParameterClient
     from excavator_control.nodes.common import LATCHED_QOS
     from trajectory_msgs.msg import JointTrajectory
-    from excavator_control.nodes.common import trajectory_to_msg
+    from excavator_control.messages.codec import encode_trajectory
     JointState, Float64MultiArray, DiagnosticArray, Bool = _types()
     period = 0.002
     cfg = load_preset('paper_smc', {
@@ -283,7 +284,7 @@ def test_controller_input_faults_limits_estop_watchdog(procs, collector, tmp_pat
     js_pub = collector.publisher(JointState, itf.JOINT_STATES)
     estop = collector.publisher(Bool, ESTOP)
     traj_pub = collector.node.create_publisher(JointTrajectory, itf.TRAJECTORY, LATCHED_QOS)
-    traj_pub.publish(trajectory_to_msg(build_plan(cfg).trajectory))
+    traj_pub.publish(encode_trajectory(build_plan(cfg).trajectory))
     client = AsyncParameterClient(collector.node, 'controller')
     collector.start()
     # the plain deadline of stale_periods periods (watchdog.realtime_min 0): measured here
@@ -1135,7 +1136,7 @@ def bag_messages(bag: Path) -> dict[str, list[tuple[int, bytes]]]:
 
 def _order_key(topic: str):
     if topic == topic_key(itf.COMMANDS):
-        return lambda d: itf.answer_stamp(d)
+        return lambda d: codec.answer_stamp(d)
     stamped = (itf.JOINT_STATES, itf.REFERENCE, itf.SLIDING, itf.GAINS, itf.SOIL)
     if topic in {topic_key(t) for t in stamped}:
         return header_ns
@@ -1310,7 +1311,7 @@ def test_issue13_future_stamps_lockstep(collector, excavator, tmp_path):  # noqa
 
 
 def _max_abs_command(bag: Path) -> np.ndarray:
-    from excavator_control.nodes.common import decode_float64_array
+    from excavator_control.messages.codec import decode_float64_array
     tau = [decode_float64_array(d) for _, d in bag_messages(bag)[topic_key(itf.COMMANDS)]]
     return np.abs(np.array(tau)).max(axis=0)
 
@@ -1353,8 +1354,8 @@ def test_issue13_trajectories_refused_and_replaced_from_their_stamp(
     from 2.0 s on the reference is the new plan's."""
     from builtin_interfaces.msg import Duration
     from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
-    from excavator_control.nodes.common import (LATCHED_QOS, decode_joint_state,
-                                                trajectory_from_msg)
+    from excavator_control.messages.codec import decode_joint_state, decode_trajectory
+    from excavator_control.nodes.common import LATCHED_QOS
     from excavator_control.core.trajectory import TrajectorySampler
     cfg = load_preset('paper_smc', {'loop.duration': DURATION})
     old = TrajectorySampler(build_plan(cfg).trajectory)
@@ -1402,7 +1403,7 @@ def test_issue13_trajectories_refused_and_replaced_from_their_stamp(
     last = in_effect[-1]
     assert (last.header.stamp.sec * NS + last.header.stamp.nanosec, len(last.points)) == \
         (t_new, 2) and list(last.points[1].positions) == pytest.approx(target, abs=1e-15)
-    sampler = TrajectorySampler(trajectory_from_msg(new))
+    sampler = TrajectorySampler(decode_trajectory(cdr(new)))
     rows = sorted((header_ns(d), d)
                   for _, d in bag_messages(run.out / 'bag')[topic_key(itf.REFERENCE)])
     after = [(t, decode_joint_state(d)) for t, d in rows if t >= t_new]
@@ -1484,7 +1485,7 @@ def test_issue13_recorder_sigkill_run_completes(collector, excavator, tmp_path):
     depend on its recorder), the summary says how much was recorded; after ``excavator bag
     recover`` the bag opens and holds every state up to the lost split, bit for bit."""
     from excavator_control.tools.cli import main
-    from excavator_control.nodes.common import decode_joint_state
+    from excavator_control.messages.codec import decode_joint_state
     clock = SimClock(collector)
     collector.start()
     run = excavator(*run_args())
@@ -1585,7 +1586,8 @@ def test_issue13_realtime_stamp_gap_does_not_lock_the_controller_out(
     plant's pace are answered again: at the latest once the watchdog's HOLD and a re-sync
     have passed (the loop must not be locked out for good)."""
     from trajectory_msgs.msg import JointTrajectory
-    from excavator_control.nodes.common import LATCHED_QOS, trajectory_to_msg
+    from excavator_control.messages.codec import encode_trajectory
+    from excavator_control.nodes.common import LATCHED_QOS
     JointState, Float64MultiArray, DiagnosticArray, _ = _types()
     period = 0.004
     h = round(period * NS)
@@ -1594,7 +1596,7 @@ def test_issue13_realtime_stamp_gap_does_not_lock_the_controller_out(
     cmd = timed_record(collector, itf.COMMANDS, Float64MultiArray)
     js_pub = collector.publisher(JointState, itf.JOINT_STATES)
     traj_pub = collector.node.create_publisher(JointTrajectory, itf.TRAJECTORY, LATCHED_QOS)
-    traj_pub.publish(trajectory_to_msg(build_plan(cfg).trajectory))
+    traj_pub.publish(encode_trajectory(build_plan(cfg).trajectory))
     collector.start()
     ctrl = procs.node('controller', cfg, config, extra, ['-p', 'controller:sync.plant:=collector'])
     collector.wait_until(lambda: matched(collector, js_pub, itf.JOINT_STATES, 'controller'),
@@ -1612,7 +1614,7 @@ def test_issue13_realtime_stamp_gap_does_not_lock_the_controller_out(
     t_gap = time.monotonic()
     pace(range(54, 300))                                   # states 50..53 lost: a 5-period step
     time.sleep(0.1)
-    answered = sorted({itf.answer_stamp(d) for t, d in cmd.items() if t > t_gap} - {None})
+    answered = sorted({codec.answer_stamp(d) for t, d in cmd.items() if t > t_gap} - {None})
     assert procs.stop(ctrl) == 0
     report = ctrl.json_line('controller: done ')
     later = [t for t in answered if t >= 100 * h]
@@ -1703,10 +1705,8 @@ def test_issue13_replayed_bag_delivers_the_plan_to_a_late_controller(procs, exca
 
 
 def trajectory_from_cdr(data: bytes):
-    from rclpy.serialization import deserialize_message
-    from trajectory_msgs.msg import JointTrajectory
-    from excavator_control.nodes.common import trajectory_from_msg
-    return trajectory_from_msg(deserialize_message(data, JointTrajectory))
+    from excavator_control.messages.codec import decode_trajectory
+    return decode_trajectory(data)
 
 
 def test_hold_output_goes_on_after_a_parameter_change(procs, collector, tmp_path):  # noqa: F811
@@ -1715,7 +1715,8 @@ def test_hold_output_goes_on_after_a_parameter_change(procs, collector, tmp_path
     from rclpy.parameter import Parameter
     from rclpy.parameter_client import AsyncParameterClient
     from trajectory_msgs.msg import JointTrajectory
-    from excavator_control.nodes.common import LATCHED_QOS, trajectory_to_msg
+    from excavator_control.messages.codec import encode_trajectory
+    from excavator_control.nodes.common import LATCHED_QOS
     JointState, Float64MultiArray, _, _ = _types()
     period = 0.004
     h = round(period * NS)
@@ -1724,7 +1725,7 @@ def test_hold_output_goes_on_after_a_parameter_change(procs, collector, tmp_path
     cmd = timed_record(collector, itf.COMMANDS, Float64MultiArray)
     js_pub = collector.publisher(JointState, itf.JOINT_STATES)
     traj_pub = collector.node.create_publisher(JointTrajectory, itf.TRAJECTORY, LATCHED_QOS)
-    traj_pub.publish(trajectory_to_msg(build_plan(cfg).trajectory))
+    traj_pub.publish(encode_trajectory(build_plan(cfg).trajectory))
     client = AsyncParameterClient(collector.node, 'controller')
     collector.start()
     ctrl = procs.node('controller', cfg, config, extra, ['-p', 'controller:sync.plant:=collector'])
@@ -1764,7 +1765,8 @@ def test_issue13_old_state_in_hold_does_not_lock_the_lockstep_loop(
     loop must not stand for good on one message."""
     from std_msgs.msg import Bool
     from trajectory_msgs.msg import JointTrajectory
-    from excavator_control.nodes.common import LATCHED_QOS, trajectory_to_msg
+    from excavator_control.messages.codec import encode_trajectory
+    from excavator_control.nodes.common import LATCHED_QOS
     JointState, Float64MultiArray, _, _ = _types()
     cfg = load_preset('paper_smc')
     h = round(cfg.loop.period * NS)
@@ -1773,7 +1775,7 @@ def test_issue13_old_state_in_hold_does_not_lock_the_lockstep_loop(
     js_pub = collector.publisher(JointState, itf.JOINT_STATES)
     estop = collector.publisher(Bool, ESTOP)
     traj_pub = collector.node.create_publisher(JointTrajectory, itf.TRAJECTORY, LATCHED_QOS)
-    traj_pub.publish(trajectory_to_msg(build_plan(cfg).trajectory))
+    traj_pub.publish(encode_trajectory(build_plan(cfg).trajectory))
     collector.start()
     ctrl = procs.node('controller', cfg, config, extra, ['-p', 'controller:sync.plant:=collector'])
     collector.wait_until(lambda: matched(collector, js_pub, itf.JOINT_STATES, 'controller')
@@ -1782,7 +1784,7 @@ def test_issue13_old_state_in_hold_does_not_lock_the_lockstep_loop(
     q0, qd0 = cfg.plant.initial_position, (0.0, 0.0, 0.0)
 
     def answered() -> set:
-        return {itf.answer_stamp(d) for _, d in cmd.items()} - {None}
+        return {codec.answer_stamp(d) for _, d in cmd.items()} - {None}
 
     def state(k: int, wait: bool = True) -> None:
         js_pub.publish(js_msg(k * h, q0, qd0))
@@ -1841,7 +1843,7 @@ def test_estop_while_digging_holds_the_pose(collector, excavator, mode, period):
     resumes = [r for r in ctrl['resume_events'] if r['stamp_ns'] > t_hold]
     assert resumes, ctrl['resume_events']
     t_release = resumes[0]['stamp_ns']
-    from excavator_control.nodes.common import decode_joint_state
+    from excavator_control.messages.codec import decode_joint_state
     states = sorted((sec * NS + nsec, pos) for sec, nsec, _, pos, _, _ in
                     (decode_joint_state(d) for _, d in
                      bag_messages(run.out / 'bag')[topic_key(itf.JOINT_STATES)]))

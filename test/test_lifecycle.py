@@ -10,6 +10,7 @@ import time
 
 from rosfixtures import collector, procs, write_params  # noqa: F401
 
+from excavator_control.messages import codec
 from excavator_control.core import interfaces as itf
 from excavator_control.core.params import load_preset
 
@@ -59,7 +60,7 @@ def test_controller_commands_only_while_active(procs, collector):  # noqa: F811
     assert _transition(collector, Transition.TRANSITION_ACTIVATE)
     assert _state(collector) == 'active'
     collector.wait_until(lambda: len(cmds) > 200, 10.0, 'commands of the active controller')
-    assert all(itf.answer_stamp(c) is not None or itf.is_hold_output(c) for c in cmds)
+    assert all(codec.answer_stamp(c) is not None or codec.is_hold_output(c) for c in cmds)
     assert _transition(collector, Transition.TRANSITION_DEACTIVATE)
     assert _state(collector) == 'inactive'
     time.sleep(0.2)                    # what was in flight

@@ -36,6 +36,7 @@ import yaml
 import rosfixtures
 from rosfixtures import collector, node_env, procs  # noqa: F401
 
+from excavator_control.messages import codec
 from excavator_control.messages import bagio
 from excavator_control.core import interfaces as itf
 from excavator_control.analysis import BagError, load_run, metrics, metrics_for_bag
@@ -57,14 +58,14 @@ def _streams(cfg, log, plan) -> list[tuple[str, int, bytes]]:
     names = list(log.joints)
     t = log.t_ns
     per_step = [
-        (itf.JOINT_STATES, bagio.encode_joint_states(t, names, log.q, log.qd, log.effort)),
-        (itf.SOIL, bagio.encode_vector3_stamped(t, log.soil)),
-        (itf.COMMANDS, bagio.encode_answers(t, log.tau)),
-        (itf.REFERENCE, bagio.encode_joint_states(t, names, log.q_ref, log.qd_ref, log.qdd_ref)),
-        (itf.SLIDING, bagio.encode_joint_states(t, names, log.s, log.integral, log.switching)),
-        (itf.GAINS, bagio.encode_joint_states(t, names, log.ks, None, log.tau_m)),
+        (itf.JOINT_STATES, codec.encode_joint_states(t, names, log.q, log.qd, log.effort)),
+        (itf.SOIL, codec.encode_vector3_stamped(t, log.soil)),
+        (itf.COMMANDS, codec.encode_answers(t, log.tau)),
+        (itf.REFERENCE, codec.encode_joint_states(t, names, log.q_ref, log.qd_ref, log.qdd_ref)),
+        (itf.SLIDING, codec.encode_joint_states(t, names, log.s, log.integral, log.switching)),
+        (itf.GAINS, codec.encode_joint_states(t, names, log.ks, None, log.tau_m)),
     ]
-    traj = bytes(bagio.TYPESTORE.serialize_cdr(bagio.joint_trajectory(plan.trajectory),
+    traj = bytes(bagio.TYPESTORE.serialize_cdr(codec.joint_trajectory(plan.trajectory),
                                                itf.TOPIC_TYPES[itf.TRAJECTORY]))
     out = [(itf.TRAJECTORY, 0, traj), (itf.CONTROLLER_TRAJECTORY, 0, traj)]
     for i, ti in enumerate(t.tolist()):
@@ -96,10 +97,10 @@ def ros2_bag_record(path: Path, cfg, log, plan, *, storage: str = 'mcap',
     latched = [(t, d) for t, s, d in _streams(cfg, log, plan) if s == 0 and t in itf.LATCHED]
     if config in ('controller', 'both'):
         latched.append((itf.CONTROLLER_CONFIG, bytes(bagio.TYPESTORE.serialize_cdr(
-            bagio.string(controller_yaml(cfg)), 'std_msgs/msg/String'))))
+            codec.string(controller_yaml(cfg)), 'std_msgs/msg/String'))))
     if config == 'both':
         latched.append((itf.PLANT_CONFIG, bytes(bagio.TYPESTORE.serialize_cdr(
-            bagio.string(plant_yaml(cfg.plant)), 'std_msgs/msg/String'))))
+            codec.string(plant_yaml(cfg.plant)), 'std_msgs/msg/String'))))
     for k, (topic, data) in enumerate(latched):     # latched: taken as the recording starts
         msgs.append((itf.resolve(topic, namespace), t0 + 1000 * k, data))
     controller = {itf.COMMANDS, itf.REFERENCE, itf.SLIDING, itf.GAINS}
@@ -117,7 +118,7 @@ def ros2_bag_record(path: Path, cfg, log, plan, *, storage: str = 'mcap',
         msgs.append(('/rosout', at, bytes(bagio.TYPESTORE.serialize_cdr(
             line, 'rcl_interfaces/msg/Log'))))
         msgs.append(('/diagnostics', at + 7, bytes(bagio.TYPESTORE.serialize_cdr(
-            T['diagnostic_msgs/msg/DiagnosticArray'](header=bagio.header(at), status=[]),
+            T['diagnostic_msgs/msg/DiagnosticArray'](header=codec.header(at), status=[]),
             'diagnostic_msgs/msg/DiagnosticArray'))))
     msgs.append(('/parameter_events', t0 + 3, bytes(bagio.TYPESTORE.serialize_cdr(
         T['rcl_interfaces/msg/ParameterEvent'](
@@ -304,7 +305,7 @@ def test_older_bags_with_run_config_still_analyse(offline_run, tmp_path: Path) -
     from rosbags.highlevel import AnyReader
     with AnyReader([new]) as r, bagio.BagWriter(
             old, topics={**itf.TOPIC_TYPES, **itf.LEGACY_TYPES}) as w:
-        w.write(itf.RUN_CONFIG, 0, bagio.string(cfg.to_ros_yaml()))
+        w.write(itf.RUN_CONFIG, 0, codec.string(cfg.to_ros_yaml()))
         for conn, t, data in r.messages():
             if conn.topic not in ('/controller/config', '/plant/config'):
                 w.write_raw(conn.topic, t, bytes(data))
@@ -355,13 +356,12 @@ def test_controller_config_and_plan_in_effect_travel_with_the_loop(context) -> N
     <ns>/controller/joint_trajectory only once activation placed it: a plan stamped 0 starts
     at the first state."""
     from rclpy.parameter import Parameter
-    from rclpy.serialization import serialize_message
     from std_msgs.msg import String
     from trajectory_msgs.msg import JointTrajectory
 
     from excavator_control.messages.config_topics import config_from_texts
     from excavator_control.core.controller import build_plan
-    from excavator_control.nodes.common import joint_state_encoder, trajectory_to_msg
+    from excavator_control.messages.codec import encode_trajectory, encoder
     from excavator_control.nodes.controller import ControllerNode
     cfg = load_preset('improved_asmc', {'loop.mode': 'realtime', 'loop.period': 0.002})
     over = [Parameter(f'loop.{k}', value=v) for k, v in cfg.loop.to_dict().items()]
@@ -378,12 +378,12 @@ def test_controller_config_and_plan_in_effect_travel_with_the_loop(context) -> N
         assert 'plant' not in given
         assert (got.loop, got.controller, got.machine) == (cfg.loop, cfg.controller, cfg.machine)
         plan = build_plan(cfg).trajectory                     # stamped 0
-        node._on_trajectory(serialize_message(trajectory_to_msg(plan)))
+        node._on_trajectory(encode_trajectory(plan))
         for _ in range(20):
             lis.ex.spin_once(timeout_sec=0.01)
         assert plans == [] and node.plans_published == 0      # not placed before activation
         t_a = 1_797_000_000 * NS
-        enc = joint_state_encoder(tuple(cfg.controller.joints), (3, 3, 3))
+        enc = encoder('joint_state', tuple(cfg.controller.joints), (3, 3, 3))
         for k in range(3):
             node._on_state(enc.encode(t_a + k * 2_000_000, (0.1, -0.6, -1.2), (0.0,) * 3,
                                       (0.0,) * 3))
@@ -427,9 +427,8 @@ def test_plant_publishes_its_plant_section(context) -> None:
 # -- over DDS: two loops in two namespaces on one domain ----------------------------------------
 def _decoded(topic: str, data: bytes) -> Any:
     """A message as plain values (rosbags; rclpy's stray trailing bytes tolerated)."""
-    from excavator_control.analysis.reader import _tolerant_deserializer
     rel = itf.split_namespace(topic, itf.RECORDED)[1]
-    msg = _tolerant_deserializer(bagio.TYPESTORE)(data, itf.TOPIC_TYPES[rel], topic)
+    msg = codec.deserialize(data, itf.TOPIC_TYPES[rel])
 
     def plain(x: Any) -> Any:
         if dataclasses.is_dataclass(x):
@@ -520,9 +519,9 @@ def test_two_namespaced_lockstep_loops_on_one_domain_each_equal_offline(
             if topic == itf.resolve(itf.COMMANDS, ns):
                 # HOLD output answers no state: a lockstep controller publishes it when the
                 # plant stalls (it waits for a recorder on a loaded host); it moves nothing
-                holds = sum(itf.is_hold_output(d) for _, d in have)
+                holds = sum(codec.is_hold_output(d) for _, d in have)
                 assert holds == s['controller']['hold_output_published'], s['controller']
-                have = [(t, d) for t, d in have if not itf.is_hold_output(d)]
+                have = [(t, d) for t, d in have if not codec.is_hold_output(d)]
             assert len(have) == len(want), (topic, len(have), len(want))
             assert [_decoded(topic, d) for _, d in have] == \
                 [_decoded(topic, d) for _, d in want], topic

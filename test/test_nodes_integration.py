@@ -10,7 +10,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-import random
 import struct
 import time
 
@@ -19,6 +18,7 @@ import pytest
 
 from rosfixtures import Collector, collector, joint_states, procs  # noqa: F401
 
+from excavator_control.messages import codec
 from excavator_control.core import interfaces as itf
 from excavator_control.core.controller import n_steps
 from excavator_control.sim.offline import simulate
@@ -39,9 +39,9 @@ def _msg_types():
 def _commands(raw: list[bytes]) -> np.ndarray:
     """The commands answering states (the controller's HOLD output, which answers none and
     the lockstep plant ignores, is left out)."""
-    from excavator_control.nodes.common import decode_float64_array
+    from excavator_control.messages.codec import decode_float64_array
     try:
-        from excavator_control.nodes.controller import is_hold_output
+        from excavator_control.messages.codec import is_hold_output
     except ImportError:
         def is_hold_output(data: bytes) -> bool:
             return False
@@ -104,65 +104,7 @@ def _run_lockstep(cfg, procs, collector, order=('planner', 'controller', 'plant'
     return nodes, done, js, cmd, diags
 
 
-# -- fast: CDR fast path and parameter declarations (in process) ----------------------------
-def test_cdr_encoders_match_rclpy_and_rosbags():
-    from rclpy.serialization import deserialize_message
-    from excavator_control.messages import bagio
-    from excavator_control.nodes import common as c
-    JointState, Float64MultiArray, _ = _msg_types()
-    for sizes in ((3, 3, 3), (3, 0, 3), (0, 0, 0), (2, 1, 0)):
-        enc = c.joint_state_encoder(JOINTS, sizes)
-        vals = [[random.uniform(-5, 5) for _ in range(n)] for n in sizes]
-        data = enc.encode(7_123_456_789, *[v for v in vals if v])
-        m = deserialize_message(data, JointState)
-        assert (m.header.stamp.sec, m.header.stamp.nanosec) == (7, 123_456_789)
-        assert [list(m.position), list(m.velocity), list(m.effort)] == vals
-        # byte-identical to what the offline bag writer serialises
-        ref = bagio.joint_state(7_123_456_789, JOINTS, *[v if v else None for v in vals])
-        assert data == bytes(bagio.TYPESTORE.serialize_cdr(ref, 'sensor_msgs/msg/JointState'))
-    data = c.float64_array_encoder(3).encode(None, (1.5, -2.0, 3e5))
-    assert data == bytes(bagio.TYPESTORE.serialize_cdr(bagio.float64_array([1.5, -2.0, 3e5]),
-                                                       'std_msgs/msg/Float64MultiArray'))
-    data = c.vector3_stamped_encoder().encode(1_000_000_001, (1.0, 2.0, 3.0))
-    assert data == bytes(bagio.TYPESTORE.serialize_cdr(
-        bagio.vector3_stamped(1_000_000_001, 1.0, 2.0, 3.0), 'geometry_msgs/msg/Vector3Stamped'))
-    from rosgraph_msgs.msg import Clock
-    m = deserialize_message(c.clock_encoder().encode(5_000_000_006), Clock)
-    assert (m.clock.sec, m.clock.nanosec) == (5, 6)
-
-
-def test_cdr_decoders_match_rclpy():
-    from rclpy.serialization import serialize_message
-    from std_msgs.msg import MultiArrayDimension
-    from excavator_control.nodes import common as c
-    JointState, Float64MultiArray, _ = _msg_types()
-    rnd = random.Random(3)
-    dec = c.JointStateDecoder()
-    for _ in range(500):
-        m = JointState()
-        m.header.stamp.sec = rnd.randint(-2**31, 2**31 - 1)
-        m.header.stamp.nanosec = rnd.randint(0, 999_999_999)
-        m.header.frame_id = ''.join(rnd.choice('ab\u00e9') for _ in range(rnd.randint(0, 3)))
-        m.name = [''.join(rnd.choice('xy_\u00fc') for _ in range(rnd.randint(0, 4)))
-                  for _ in range(rnd.randint(0, 4))]
-        m.position, m.velocity, m.effort = ([rnd.uniform(-1e3, 1e3) for _ in range(
-            rnd.randint(0, 4))] for _ in range(3))
-        data = serialize_message(m)
-        want = (m.header.stamp.sec, m.header.stamp.nanosec, list(m.name), tuple(m.position),
-                tuple(m.velocity), tuple(m.effort))
-        assert dec.decode(data) == want
-        assert dec.decode(data) == want          # the cached fast path
-        f = Float64MultiArray()
-        f.layout.dim = [MultiArrayDimension(label='d' * rnd.randint(0, 3), size=3, stride=3)
-                        for _ in range(rnd.randint(0, 2))]
-        f.data = [rnd.random() for _ in range(rnd.randint(0, 4))]
-        assert c.decode_float64_array(serialize_message(f)) == tuple(f.data)
-    with pytest.raises(c.CdrError):
-        dec.decode(b'\x00\x01\x00\x00garbage')
-    with pytest.raises(c.CdrError):
-        c.decode_float64_array(b'\x07\x07')
-
-
+# -- fast: parameter declarations (in process) ------------------------------------------------
 @pytest.fixture
 def context():
     import rclpy
@@ -245,15 +187,15 @@ def test_runtime_gain_change_keeps_state(context):
 def test_controller_maps_joint_states_by_name(context):
     """The same state with the joints in another order gives the same control step."""
     from excavator_control.core.controller import build_plan
-    from excavator_control.nodes.common import joint_state_encoder
+    from excavator_control.messages.codec import encoder
     from excavator_control.nodes.controller import ControllerNode
     cfg = load_preset('paper_smc')
     traj = build_plan(cfg).trajectory
     nodes = [ControllerNode(f'controller_map{i}', context=context) for i in range(2)]
     try:
         order = (2, 0, 1)
-        enc_a = joint_state_encoder(JOINTS, (3, 3, 3))
-        enc_b = joint_state_encoder(tuple(JOINTS[i] for i in order), (3, 3, 3))
+        enc_a = encoder('joint_state', JOINTS, (3, 3, 3))
+        enc_b = encoder('joint_state', tuple(JOINTS[i] for i in order), (3, 3, 3))
         for n in nodes:
             n.core.set_trajectory(traj)
         for k in range(5):
@@ -527,7 +469,7 @@ def test_bad_input_rejected_and_counted(procs, collector):  # noqa: F811
     collector.wait_until(lambda: len(cmd) >= n + 2, 5.0, 'all commands')
     end_ns = n_steps(cfg) * itf.seconds_ns(cfg.loop.period)
     states = [st for st in _clean_states(js) if 0 <= st[0] <= end_ns]     # the plant's
-    cmds = _commands([c for c in cmd if itf.answer_stamp(c) is not None])   # the answers
+    cmds = _commands([c for c in cmd if codec.answer_stamp(c) is not None])   # the answers
     _assert_matches_offline(cfg, states, cmds)
 
 

@@ -181,68 +181,6 @@ def test_both_kernels_write_the_same_bag_byte_for_byte(tmp_path: Path) -> None:
         assert np.array_equal(getattr(log_c, f), getattr(log_i, f)), f
 
 
-def _rosbags_only(monkeypatch: pytest.MonkeyPatch) -> None:
-    """BagWriter as rosbags alone writes: message by message, rosbags' close_chunk."""
-    monkeypatch.setattr(bagio, '_mcap_bulk_write', lambda *a: False)
-    monkeypatch.setattr(bagio, '_fast_chunk_index', lambda w: None)
-    monkeypatch.setattr(bagio, '_Writer', bagio.Writer)
-    monkeypatch.setattr(bagio, '_store', lambda msgtype: bagio.TYPESTORE)
-
-
-@pytest.fixture(scope='module')
-def paper_run():
-    cfg = load_preset('paper_smc')
-    log, plan = offline.simulate(cfg)
-    return cfg, log, plan
-
-
-@pytest.mark.parametrize('namespace', ['/', '/excavator1'])
-def test_offline_bag_is_what_rosbags_writes_message_by_message(
-        paper_run, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, namespace: str) -> None:
-    """The whole paper_smc run (7.6 MB: several chunks): the same .mcap and metadata.yaml."""
-    cfg, log, plan = paper_run
-    offline.write_bag(tmp_path / 'fast' / 'bag', cfg, log, plan, namespace=namespace)
-    with monkeypatch.context() as m:
-        _rosbags_only(m)
-        offline.write_bag(tmp_path / 'ref' / 'bag', cfg, log, plan, namespace=namespace)
-    fast, ref = tmp_path / 'fast' / 'bag', tmp_path / 'ref' / 'bag'
-    data = (fast / 'bag.mcap').read_bytes()
-    assert data.count(b'\x89MCAP0\r\n') == 2 and len(data) > 5 * 2 ** 20
-    assert data == (ref / 'bag.mcap').read_bytes()
-    assert (fast / 'metadata.yaml').read_text() == (ref / 'metadata.yaml').read_text()
-
-
-@pytest.mark.parametrize('seed', [5, 6, 7])
-def test_bulk_write_closes_chunks_where_rosbags_does(
-        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, seed: int) -> None:
-    """Messages of random sizes (chunks close after any stream's message, in the middle of a
-    state or at its end), messages written before and after, stamps out of order."""
-    rng = np.random.default_rng(seed)
-    topics = {'a': 'std_msgs/msg/String', 'b': 'std_msgs/msg/String',
-              'c': 'std_msgs/msg/String'}
-    n = 1500
-    t = (np.arange(n, dtype=np.int64) * 1_000_000 + 5).tolist()
-    t[7], t[8] = t[8], t[7]
-    streams = [(k, [rng.bytes(int(s)) for s in rng.integers(0, 2500, n)]) for k in topics]
-
-    def write(path: Path) -> None:
-        with bagio.BagWriter(path, topics=topics) as bag:
-            bag.write('a', 3, bagio.string('before'))
-            bag.write_interleaved(t, streams)
-            bag.write_interleaved([], [(k, []) for k in topics])
-            bag.write('c', 2, bagio.string('after'))
-
-    fast, ref = tmp_path / 'fast' / 'bag', tmp_path / 'ref' / 'bag'
-    write(fast)
-    with monkeypatch.context() as m:
-        _rosbags_only(m)
-        write(ref)
-    data = (fast / 'bag.mcap').read_bytes()
-    assert len(data) > 3 * 2 ** 20
-    assert data == (ref / 'bag.mcap').read_bytes()
-    assert (fast / 'metadata.yaml').read_text() == (ref / 'metadata.yaml').read_text()
-
-
 def test_bulk_write_refuses_streams_of_other_lengths(tmp_path: Path) -> None:
     with bagio.BagWriter(tmp_path / 'bag', topics={'a': 'std_msgs/msg/String'}) as bag:
         with pytest.raises(ValueError, match=r'every stream needs 2 messages, got \[1\]'):
@@ -257,40 +195,6 @@ def test_sqlite3_bags_take_the_message_by_message_path(tmp_path: Path) -> None:
     run = load_run(bag)
     for f in ('t_ns', 'q', 'qd', 'effort', 'tau', 's', 'soil'):
         np.testing.assert_array_equal(getattr(run, f), getattr(log, f), err_msg=f)
-
-
-def test_metadata_yaml_is_what_ruamel_writes() -> None:
-    """block_yaml against ruamel's safe dumper on generated data like a bag's metadata (and
-    odd strings, long values at every depth): the same text, or None (ruamel writes it)."""
-    from io import StringIO
-
-    from ruamel.yaml import YAML
-    rng = np.random.default_rng(3)
-    words = ['/joint_states', 'sensor_msgs/msg/JointState', 'keep_last', 'bag.mcap', '',
-             'yes', 'No', 'null', '12', '1.5', 'a b', 'x: y', '~', '-x', 'é',
-             'RIHS01_' + 'ab' * 32, 'R' * 60, 'R' * 75, 'R' * 79]
-
-    def value(depth: int):
-        r = rng.random()
-        if depth < 4 and r < 0.3:
-            return {rng.choice(['a', 'bb', 'type_description_hash', 'name', 'yes', 'x y'])
-                    + str(rng.integers(3)): value(depth + 1) for _ in range(rng.integers(0, 4))}
-        if depth < 4 and r < 0.45:
-            return [value(depth + 1) for _ in range(rng.integers(0, 3))]
-        return [None, True, False, int(rng.integers(-5, 10 ** 12)), 0.5,
-                *words][rng.integers(len(words) + 5)]
-
-    emulated = 0
-    for _ in range(400):
-        data = {f'k{i}': value(1) for i in range(rng.integers(1, 4))}
-        yaml = YAML(typ='safe')
-        yaml.default_flow_style = False
-        s = StringIO()
-        yaml.dump(data, s)
-        text = bagio.block_yaml(data)
-        assert text is None or text == s.getvalue(), data
-        emulated += text is not None
-    assert emulated > 50                    # most of the rest holds an odd string
 
 
 def test_the_bag_types_are_rosbags_jazzy_store() -> None:

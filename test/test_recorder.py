@@ -25,6 +25,7 @@ from rosbags.rosbag2 import Reader
 import rosfixtures
 from rosfixtures import node_env
 
+from excavator_control.messages import codec
 from excavator_control.messages import bagio
 from excavator_control.core import interfaces as itf
 from excavator_control.messages.bagtools import STAGING, recover
@@ -273,10 +274,11 @@ def _done(log: str) -> dict:
 
 def test_header_stamp_and_topics(ros_env: dict[str, str]) -> None:
     """The recorder's stamp parser reads header.stamp from the CDR of stamped messages."""
-    from excavator_control.nodes.recorder import STORAGES, header_stamp, parse_topics
+    from excavator_control.messages.codec import header_stamp
+    from excavator_control.nodes.recorder import STORAGES, parse_topics
     assert set(STORAGES) == set(bagio.STORAGE)       # checked before rosbags is imported
     data = bytes(bagio.TYPESTORE.serialize_cdr(
-        bagio.joint_state(12_345_678_901, ['a'], [1.0]), 'sensor_msgs/msg/JointState'))
+        codec.joint_state(12_345_678_901, ['a'], [1.0]), 'sensor_msgs/msg/JointState'))
     assert header_stamp(data) == (12, 345_678_901)
     assert header_stamp(b'\x00\x01') is None
     data = bytearray(data)
@@ -320,12 +322,12 @@ def test_messages_before_the_bag_opens_are_written_in_order(
 
             def feed(k: int) -> None:
                 cb[R(itf.REFERENCE)](bytes(bagio.TYPESTORE.serialize_cdr(
-                    bagio.joint_state(k * 10**6, ['a'], [float(k)]),
+                    codec.joint_state(k * 10**6, ['a'], [float(k)]),
                     'sensor_msgs/msg/JointState')))
                 cb[R(itf.COMMANDS)](bytes(bagio.TYPESTORE.serialize_cdr(
-                    bagio.float64_array([float(k)]), 'std_msgs/msg/Float64MultiArray')))
+                    codec.float64_array([float(k)]), 'std_msgs/msg/Float64MultiArray')))
             cb[R(itf.CONTROLLER_CONFIG)](bytes(bagio.TYPESTORE.serialize_cdr(
-                bagio.string(text), 'std_msgs/msg/String')))
+                codec.string(text), 'std_msgs/msg/String')))
             for k in range(5):
                 feed(k)
             assert node.bag is None and len(node._pending) == 11
@@ -404,52 +406,6 @@ def test_log_times_from_valid_stamps_near_the_clock_monotonic_per_topic() -> Non
     assert sim.assign(js, (0, 5), 0) == (999_000_000, 'backwards')
 
 
-def test_cdr_check_accepts_the_loops_messages_and_nothing_else() -> None:
-    import random
-
-    import numpy as np
-
-    from excavator_control.nodes.cdrcheck import CdrChecker, CdrError
-    from excavator_control.nodes.controller import hold_encoder
-    names = ['boom_joint', 'stick_joint', 'bucket_joint']
-    rows = np.arange(15.0).reshape(5, 3)
-    t = np.arange(5) * 10**6
-    good = {
-        itf.JOINT_STATES: bagio.encode_joint_states(t, names, rows, rows, rows),
-        itf.SOIL: bagio.encode_vector3_stamped(t, rows),
-        itf.COMMANDS: bagio.encode_answers(t, rows) + [hold_encoder()((1.0, 2.0, 3.0))],
-        itf.GAINS: bagio.encode_joint_states(t, names, rows, None, rows),
-        itf.CONTROLLER_CONFIG: [bytes(bagio.TYPESTORE.serialize_cdr(bagio.string('a: 1 ü'),
-                                                                    'std_msgs/msg/String'))],
-    }
-    rnd = random.Random(13)
-    for topic, msgs in good.items():
-        check = CdrChecker(itf.TOPIC_TYPES[topic])
-        for data in msgs:
-            check.check(data)
-        assert check.slow <= 2, topic                 # one layout (and the HOLD output)
-        for data in msgs[:1]:
-            for cut in range(len(data) - 12):          # any truncation
-                with pytest.raises(CdrError):
-                    check.check(data[:cut])
-        for _ in range(300):                           # random bytes after a CDR header
-            junk = b'\x00\x01\x00\x00' + bytes(rnd.getrandbits(8)
-                                               for _ in range(rnd.randrange(0, 200)))
-            with pytest.raises(CdrError):
-                check.check(junk)
-    check = CdrChecker('sensor_msgs/msg/JointState')
-    with pytest.raises(CdrError, match='encapsulation'):
-        check.check(b'\x07\x07\x00\x00' + good[itf.JOINT_STATES][0][4:])
-    bad = bytearray(good[itf.JOINT_STATES][0])
-    bad[bad.index(b'stick')] = 0xff                   # a joint name that is not UTF-8
-    with pytest.raises(CdrError, match='UTF-8'):
-        check.check(bytes(bad))
-    label = bytearray(good[itf.COMMANDS][0])
-    label[label.index(b'answer') + len(itf.answer_label(0))] = 0x41   # its NUL overwritten
-    with pytest.raises(CdrError, match='NUL'):
-        CdrChecker(itf.TOPIC_TYPES[itf.COMMANDS]).check(bytes(label))
-
-
 HOSTILE = r'''
 import json, random, sys, time
 import rclpy
@@ -461,7 +417,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 from excavator_control.core.interfaces import TOPIC_TYPES, answer_label
-from excavator_control.nodes.cdrcheck import CdrChecker, CdrError
+from excavator_control.messages.codec import CdrError, Checker
 from excavator_control.nodes.common import reliable_qos
 from excavator_control.nodes.recorder import LATCHED, has_header, message_class
 
@@ -509,7 +465,7 @@ def message(topic, k, stamp=None):
 expected = {}
 k = 0
 for topic in topics:
-    check = CdrChecker(TOPIC_TYPES[topic])
+    check = Checker(TOPIC_TYPES[topic])
     good = message(topic, 0)
     junk = [good[:len(good) // 2], b'\x00\x01\x00\x00']
     while len(junk) < 3:

@@ -50,7 +50,6 @@ deserializer one message at a time. Both give bit-identical values.
 from __future__ import annotations
 
 import re
-import struct
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
@@ -60,6 +59,7 @@ import yaml
 
 from ..core import interfaces as itf
 from ..core.params import ParameterError, RunConfig, overrides_from_ros_yaml, yaml_load
+from ..messages import codec
 
 REQUIRED = (itf.JOINT_STATES, itf.REFERENCE)
 OPTIONAL = (itf.COMMANDS, itf.SLIDING, itf.GAINS, itf.SOIL, itf.TRAJECTORY,
@@ -150,16 +150,7 @@ class Run:
         return len(self.t_ns)
 
 
-# -- raw CDR decoding -------------------------------------------------------------
-_U32 = struct.Struct('<I')
-
-
-def _align(o: int, n: int) -> int:
-    """Align absolute offset ``o`` to ``n`` relative to the CDR body (offset 4)."""
-    r = (o - 4) % n
-    return o if r == 0 else o + n - r
-
-
+# -- decoding (messages.codec) --------------------------------------------------------------
 @dataclass
 class _Topic:
     """Raw messages of one topic, in log-time order."""
@@ -176,111 +167,11 @@ class _JointStates:
     arrays: list[np.ndarray | None]     # position, velocity, effort: (n, len(names)) or None
 
 
-@dataclass
-class _JsLayout:
-    """Where the fields of one JointState CDR buffer are."""
-
-    names: list[str]
-    structure: np.ndarray                   # byte offsets of lengths and string contents
-    arrays: list[tuple[int, int]]           # (data offset, count) of position/velocity/effort
-    end: int                                # end of the message proper
-
-
-def _js_layout(buf: bytes) -> _JsLayout | None:
-    """Walk a little-endian JointState; padding bytes (arbitrary on the wire) are skipped."""
-    if len(buf) < 16 or buf[1] != 1:
-        return None
-    ranges: list[tuple[int, int]] = []
+def _deser(raw: bytes, msgtype: str, topic: str) -> Any:
     try:
-        o = 12
-        flen = _U32.unpack_from(buf, o)[0]
-        ranges.append((o, o + 4 + flen))
-        o += 4 + flen
-        o = _align(o, 4)
-        count = _U32.unpack_from(buf, o)[0]
-        ranges.append((o, o + 4))
-        o += 4
-        names = []
-        for _ in range(count):
-            o = _align(o, 4)
-            n = _U32.unpack_from(buf, o)[0]
-            if n == 0 or o + 4 + n > len(buf):
-                return None
-            names.append(buf[o + 4:o + 3 + n].decode())
-            ranges.append((o, o + 4 + n))
-            o += 4 + n
-        arrays = []
-        for _ in range(3):
-            o = _align(o, 4)
-            c = _U32.unpack_from(buf, o)[0]
-            ranges.append((o, o + 4))
-            o += 4
-            if c:
-                o = _align(o, 8)
-            arrays.append((o, c))
-            o += 8 * c
-    except (struct.error, UnicodeDecodeError):
-        return None
-    if o > len(buf):
-        return None
-    structure = np.concatenate([np.arange(a, b) for a, b in ranges])
-    return _JsLayout(names, structure, arrays, o)
-
-
-def _matrix(raw: list[bytes]) -> np.ndarray | None:
-    """(n, L) uint8 view of equally long messages, else None."""
-    n = len(raw)
-    length = len(raw[0])
-    if any(len(b) != length for b in raw):
-        return None
-    return np.frombuffer(b''.join(raw), dtype=np.uint8).reshape(n, length)
-
-
-def _same_columns(mat: np.ndarray, cols: np.ndarray | slice) -> bool:
-    block = mat[:, cols]
-    return bool(np.array_equal(block, np.broadcast_to(block[0], block.shape)))
-
-
-def _stamps(mat: np.ndarray) -> np.ndarray:
-    sec = mat[:, 4:8].copy().view('<i4')[:, 0].astype(np.int64)
-    nsec = mat[:, 8:12].copy().view('<u4')[:, 0].astype(np.int64)
-    return sec * itf.NS_PER_S + nsec
-
-
-def _doubles(mat: np.ndarray, offset: int, count: int) -> np.ndarray:
-    return mat[:, offset:offset + 8 * count].copy().view('<f8').reshape(len(mat), count)
-
-
-def _decode_js_fast(raw: list[bytes]) -> tuple[_JointStates, int] | None:
-    """All messages at once if they share one layout (lengths, names, array sizes)."""
-    layout = _js_layout(raw[0])
-    if layout is None:
-        return None
-    mat = _matrix(raw)
-    if mat is None or not _same_columns(mat, layout.structure):
-        return None
-    out: list[np.ndarray | None] = []
-    for do, c in layout.arrays:
-        out.append(_doubles(mat, do, c) if c == len(layout.names) and c else None)
-    return _JointStates(layout.names, _stamps(mat), out), layout.end
-
-
-def _decode_js_slow(raw: list[bytes], deser: Any, msgtype: str, topic: str,
-                    joints: Sequence[str]) -> _JointStates:
-    """Per-message deserialisation; columns reordered to ``joints`` message by message."""
-    n = len(raw)
-    t_ns = np.empty(n, dtype=np.int64)
-    arrs = [np.full((n, len(joints)), np.nan) for _ in range(3)]
-    present = [False, False, False]
-    for i, b in enumerate(raw):
-        m = deser(b, msgtype, topic)
-        t_ns[i] = m.header.stamp.sec * itf.NS_PER_S + m.header.stamp.nanosec
-        idx = _columns(list(m.name), joints, topic)
-        for k, v in enumerate((m.position, m.velocity, m.effort)):
-            if len(v) == len(m.name) and len(v):
-                arrs[k][i] = np.asarray(v, dtype=float)[idx]
-                present[k] = True
-    return _JointStates(list(joints), t_ns, [a if p else None for a, p in zip(arrs, present)])
+        return codec.deserialize(raw, msgtype)
+    except codec.CdrError as exc:
+        raise BagError(f'topic {topic}: {exc}') from None
 
 
 def _columns(names: list[str], joints: Sequence[str], topic: str) -> list[int]:
@@ -291,139 +182,31 @@ def _columns(names: list[str], joints: Sequence[str], topic: str) -> list[int]:
     return [names.index(j) for j in joints]
 
 
-def _joint_states(topic: str, tp: _Topic, deser: Any, joints: Sequence[str]) -> _JointStates:
-    fast = _decode_js_fast(tp.raw)
-    if fast is not None:
-        js, end = fast
-        idx = _columns(js.names, joints, topic)
-        # guard the fast path: message 0 decoded by rosbags gives the same values
-        verify = deser(tp.raw[0][:end], tp.msgtype, topic)
-        same = list(verify.name) == js.names and all(
-            (a is None and len(v) != len(js.names)) or (a is not None and np.array_equal(
-                np.asarray(v, dtype=float), a[0]))
-            for a, v in zip(js.arrays, (verify.position, verify.velocity, verify.effort)))
-        if same:
-            return _JointStates(list(joints), js.t_ns,
-                                [None if a is None else a[:, idx] for a in js.arrays])
-    return _decode_js_slow(tp.raw, deser, tp.msgtype, topic, joints)
-
-
-def _float64_arrays(tp: _Topic, deser: Any, width: int) -> np.ndarray:
-    raw = tp.raw
-    b0 = raw[0]
-    mat = _matrix(raw)
-    if mat is not None and len(b0) >= 16 and b0[1] == 1 and _U32.unpack_from(b0, 4)[0] == 0:
-        c = _U32.unpack_from(b0, 12)[0]
-        do = _align(16, 8) if c else 16
-        # dims count (0), data_offset and data count equal in every message
-        if c == width and len(b0) >= do + 8 * c and _same_columns(mat, slice(4, 16)):
-            return _doubles(mat, do, c)
-    out = np.full((len(raw), width), np.nan)
-    for i, b in enumerate(raw):
-        d = np.asarray(deser(b, tp.msgtype, itf.COMMANDS).data, dtype=float)
-        if len(d) != width:
-            raise BagError(f'topic {itf.COMMANDS}: message {i} has {len(d)} values, '
-                           f'expected {width} (one per joint)')
-        out[i] = d
-    return out
-
-
-def _answer_layout(b0: bytes, width: int) -> tuple[int, int] | None:
-    """(digits offset, data offset) of a little-endian answer (one dimension, its label an
-    answer label, ``width`` values), else None."""
-    if len(b0) < 16 or b0[1] != 1 or itf.answer_stamp(b0) is None:
-        return None
-    if _U32.unpack_from(b0, 4)[0] != 1:
-        return None
-    n = _U32.unpack_from(b0, 8)[0]                       # label length with its NUL
-    digits = 12 + len(itf.ANSWER_PREFIX)
-    o = _align(12 + n, 4) + 12                           # size, stride, data_offset
-    if o + 4 > len(b0) or _U32.unpack_from(b0, o)[0] != width:
-        return None
-    do = _align(o + 4, 8)
-    return (digits, do) if len(b0) >= do + 8 * width else None
-
-
-def _answers(tp: _Topic, deser: Any, width: int) -> tuple[np.ndarray, np.ndarray]:
-    """Values (n, width) and answered stamps (n,; -1: no answer label) of commands; at once
-    when every message has the layout of the first answer (only the digits and values
-    differ), else one by one."""
-    raw = tp.raw
-    mat = _matrix(raw)
-    lay = _answer_layout(raw[0], width)
-    b0 = raw[0]
-    if lay is None and mat is not None and len(b0) >= 16 and b0[1] == 1 and \
-            _U32.unpack_from(b0, 4)[0] == 0 and _same_columns(mat, slice(4, 8)):
-        # no message has a layout dimension, so none has an answer label
-        return _float64_arrays(tp, deser, width), np.full(len(raw), -1, dtype=np.int64)
-    if mat is not None and lay is not None:
-        digits, do = lay
-        fixed = np.ones(mat.shape[1], dtype=bool)
-        fixed[digits:digits + 19] = False
-        fixed[do:do + 8 * width] = False
-        cols = mat[:, digits:digits + 19]
-        if _same_columns(mat, np.flatnonzero(fixed)) and bool(np.all((cols >= 48) & (cols <= 57))):
-            stamps = np.zeros(len(raw), dtype=np.uint64)
-            for c in range(19):
-                stamps = stamps * np.uint64(10) + (cols[:, c] - 48).astype(np.uint64)
-            vals = _doubles(mat, do, width)
-            m0 = deser(raw[0], tp.msgtype, itf.COMMANDS)
-            if np.array_equal(np.asarray(m0.data, dtype=float), vals[0]) and \
-                    int(stamps[0]) == itf.answer_stamp(raw[0]):
-                return vals, stamps.astype(np.int64)
-    out = np.full((len(raw), width), np.nan)
-    st = np.full(len(raw), -1, dtype=np.int64)
-    for i, b in enumerate(raw):
-        d = np.asarray(deser(b, tp.msgtype, itf.COMMANDS).data, dtype=float)
-        if len(d) != width:
-            raise BagError(f'topic {itf.COMMANDS}: message {i} has {len(d)} values, '
-                           f'expected {width} (one per joint)')
-        out[i] = d
-        a = itf.answer_stamp(b)
-        st[i] = -1 if a is None else a
-    return out, st
-
-
-def _vector3_stamped(tp: _Topic, deser: Any) -> tuple[np.ndarray, np.ndarray]:
-    raw = tp.raw
-    b0 = raw[0]
-    mat = _matrix(raw)
-    if mat is not None and len(b0) >= 16 and b0[1] == 1:
-        flen = _U32.unpack_from(b0, 12)[0]
-        do = _align(16 + flen, 8)
-        if len(b0) >= do + 24 and _same_columns(mat, slice(12, 16 + flen)):
-            return _stamps(mat), _doubles(mat, do, 3)
-    t = np.empty(len(raw), dtype=np.int64)
-    v = np.empty((len(raw), 3))
-    for i, b in enumerate(raw):
-        m = deser(b, tp.msgtype, itf.SOIL)
-        t[i] = m.header.stamp.sec * itf.NS_PER_S + m.header.stamp.nanosec
-        v[i] = (m.vector.x, m.vector.y, m.vector.z)
-    return t, v
-
-
-def _tolerant_deserializer(typestore: Any) -> Any:
-    """``deser(raw, msgtype, topic)``: rosbags' CDR deserialiser, tolerant of trailing bytes.
-
-    rclpy/Fast-CDR buffers can end with stray bytes after the message (seen: 8 zero
-    bytes after a JointState with an empty sequence<double>); rosbags rejects more
-    than 3 ("CDR message size mismatch"). The message itself is decoded exactly.
-    """
-    def deser(raw: bytes, msgtype: str, topic: str = '') -> Any:
-        try:
-            return typestore.deserialize_cdr(raw, msgtype)
-        except Exception as exc:  # noqa: BLE001 - SerdeError and friends
-            cdr = len(raw) > 4 and raw[:2] in (b'\x00\x00', b'\x00\x01')
-            if 'size mismatch' in str(exc) and cdr:
-                try:
-                    md = typestore.get_msgdef(msgtype)
-                    func = md.deserialize_cdr_le if raw[1] else md.deserialize_cdr_be
-                    return func(raw[4:], 0, md.cls, typestore)[0]
-                except Exception:  # noqa: BLE001
-                    pass
-            raise BagError(f'topic {topic or "?"}: cannot decode a {msgtype} message: '
-                           f'{exc}') from exc
-    return deser
+def _joint_states(topic: str, tp: _Topic, joints: Sequence[str]) -> _JointStates:
+    """The messages at once if they share one layout, else one by one (columns reordered
+    to ``joints`` message by message)."""
+    try:
+        fast = codec.decode_joint_states(tp.raw)
+        if fast is not None:
+            names, t_ns, arrays = fast
+            idx = _columns(names, joints, topic)
+            return _JointStates(list(joints), t_ns, [
+                a[:, idx] if a.shape[1] == len(names) and len(names) else None for a in arrays])
+        n = len(tp.raw)
+        t_ns = np.empty(n, dtype=np.int64)
+        arrs = [np.full((n, len(joints)), np.nan) for _ in range(3)]
+        present = [False, False, False]
+        for i, b in enumerate(tp.raw):
+            sec, nsec, names, *values = codec.decode_joint_state(b)
+            t_ns[i] = sec * itf.NS_PER_S + nsec
+            idx = _columns(names, joints, topic)
+            for k, v in enumerate(values):
+                if len(v) == len(names) and len(v):
+                    arrs[k][i] = np.asarray(v, dtype=float)[idx]
+                    present[k] = True
+    except codec.CdrError as exc:
+        raise BagError(f'topic {topic}: {exc}') from None
+    return _JointStates(list(joints), t_ns, [a if p else None for a, p in zip(arrs, present)])
 
 
 # -- bag access --------------------------------------------------------------------------
@@ -462,8 +245,8 @@ def _wanted(topic: str) -> bool:
     return itf.split_namespace(topic, WANTED) is not None
 
 
-def _read_topics(bag: Path) -> tuple[dict[str, _Topic], Any, list[str]]:
-    """The wanted topics (by resolved name), the deserialiser and every topic of the bag."""
+def _read_topics(bag: Path) -> tuple[dict[str, _Topic], list[str]]:
+    """The wanted topics (by resolved name) and every topic of the bag."""
     from rosbags.highlevel import AnyReader
     from ..messages import bagio
     try:
@@ -485,10 +268,9 @@ def _read_topics(bag: Path) -> tuple[dict[str, _Topic], Any, list[str]]:
             raw[c.topic].append(bytes(data))
             logs[c.topic].append(t)
         topics = _sorted_topics(raw, logs, types)
-        typestore = reader.typestore
     finally:
         reader.close()
-    return topics, _tolerant_deserializer(typestore), every
+    return topics, every
 
 
 def select_namespace(path: Path, topics: dict[str, _Topic], namespace: str | None = None,
@@ -598,12 +380,10 @@ class BagScan:
 
     def load(self) -> Run:
         """Read what is left and align it into a :class:`Run` (like :func:`load_run`)."""
-        from ..messages import bagio
         self.poll()
         topics = _sorted_topics(self._raw, self._logs, self._types)
         ns, chosen = select_namespace(self.path, topics, self.namespace)
-        return _run_from_topics(self.path, chosen, _tolerant_deserializer(bagio.TYPESTORE),
-                                self.label, ns, self.config)
+        return _run_from_topics(self.path, chosen, self.label, ns, self.config)
 
 
 def _preset(text: str) -> str:
@@ -621,12 +401,12 @@ def parse_config(text: str, where: str = 'run/config') -> RunConfig:
         raise BagError(f'{where}: invalid run configuration: {exc}') from exc
 
 
-def _text(topics: dict[str, _Topic], deser: Any, topic: str, k: int = 0) -> str:
+def _text(topics: dict[str, _Topic], topic: str, k: int = 0) -> str:
     tp = topics[topic]
-    return str(deser(tp.raw[k], tp.msgtype, topic).data)
+    return str(_deser(tp.raw[k], tp.msgtype, topic).data)
 
 
-def run_config(path: Path, topics: dict[str, _Topic], deser: Any, ns: str,
+def run_config(path: Path, topics: dict[str, _Topic], ns: str,
                config: Any = None) -> tuple[RunConfig | None, str, str, str, int, list[str]]:
     """``(cfg, config_source, plant_source, text, messages, notes)`` of a run (see the module
     docstring for the order); cfg None when there is no configuration. ``config``: a
@@ -651,9 +431,9 @@ def run_config(path: Path, topics: dict[str, _Topic], deser: Any, ns: str,
         return cfg, src, src if 'plant' in given else '', text, 1, notes
     if itf.CONTROLLER_CONFIG in topics:
         texts = {itf.resolve(itf.CONTROLLER_CONFIG, ns):
-                 _text(topics, deser, itf.CONTROLLER_CONFIG)}
+                 _text(topics, itf.CONTROLLER_CONFIG)}
         if itf.PLANT_CONFIG in topics:
-            texts[itf.resolve(itf.PLANT_CONFIG, ns)] = _text(topics, deser, itf.PLANT_CONFIG)
+            texts[itf.resolve(itf.PLANT_CONFIG, ns)] = _text(topics, itf.PLANT_CONFIG)
         try:
             cfg, given = config_from_texts(texts)
         except ParameterError as exc:
@@ -666,7 +446,7 @@ def run_config(path: Path, topics: dict[str, _Topic], deser: Any, ns: str,
         return cfg, itf.resolve(itf.CONTROLLER_CONFIG, ns), plant, '\n'.join(texts.values()), \
             n, notes
     if itf.RUN_CONFIG in topics:
-        text = _text(topics, deser, itf.RUN_CONFIG)
+        text = _text(topics, itf.RUN_CONFIG)
         name = f'{itf.RUN_CONFIG} (an older recorder\'s)'
         cfg = parse_config(text, f'{path}: {itf.RUN_CONFIG}')
         return cfg, name, name, text, len(topics[itf.RUN_CONFIG].raw), notes
@@ -685,15 +465,17 @@ def load_run(bag: Path | str, label: str = '', config: Any = None,
     (None: the one loop of the bag), with the configuration ``config`` (a RunConfig or a
     parameter file's path; None: the recorded one, if any)."""
     path = resolve_bag(bag)
-    topics, deser, every = _read_topics(path)
+    topics, every = _read_topics(path)
     ns, chosen = select_namespace(path, topics, namespace, every)
-    return _run_from_topics(path, chosen, deser, label, ns, config)
+    return _run_from_topics(path, chosen, label, ns, config)
 
 
-def _reference_names(topics: dict[str, _Topic], deser: Any) -> tuple[str, ...]:
+def _reference_names(topics: dict[str, _Topic]) -> tuple[str, ...]:
     """The joints of a bag without configuration: the names on controller/reference."""
-    tp = topics[itf.REFERENCE]
-    names = tuple(deser(tp.raw[0], tp.msgtype, itf.REFERENCE).name)
+    try:
+        names = tuple(codec.decode_joint_state(topics[itf.REFERENCE].raw[0])[2])
+    except codec.CdrError as exc:
+        raise BagError(f'topic {itf.REFERENCE}: {exc}') from None
     if not names or len(set(names)) != len(names):
         raise BagError(f'topic {itf.REFERENCE}: joint names {list(names)} cannot name the '
                        'joints (no configuration recorded or given)')
@@ -718,11 +500,11 @@ def _inferred_config(state_t_ns: np.ndarray, joints: tuple[str, ...]) -> RunConf
     return RunConfig(loop=LoopParams(period=step, duration=span), controller=ctrl)
 
 
-def _run_from_topics(path: Path, topics: dict[str, _Topic], deser: Any, label: str,
+def _run_from_topics(path: Path, topics: dict[str, _Topic], label: str,
                      ns: str = '/', config: Any = None) -> Run:
-    cfg, source, plant_source, text, n_cfg, notes = run_config(path, topics, deser, ns, config)
+    cfg, source, plant_source, text, n_cfg, notes = run_config(path, topics, ns, config)
     if cfg is None:
-        joints = _reference_names(topics, deser)
+        joints = _reference_names(topics)
         notes.append('no configuration in the bag (no controller/config, no run/config) and '
                      'none given (--config FILE): the metrics that need the model are skipped')
     else:
@@ -736,8 +518,7 @@ def _run_from_topics(path: Path, topics: dict[str, _Topic], deser: Any, label: s
         return itf.resolve(topic, ns)
 
     def js(topic: str) -> _JointStates | None:
-        return _joint_states(R(topic), topics[topic], deser, joints) if topic in topics \
-            else None
+        return _joint_states(R(topic), topics[topic], joints) if topic in topics else None
 
     state, ref, sl, gn = js(itf.JOINT_STATES), js(itf.REFERENCE), js(itf.SLIDING), js(itf.GAINS)
     assert state is not None and ref is not None
@@ -773,14 +554,17 @@ def _run_from_topics(path: Path, topics: dict[str, _Topic], deser: Any, label: s
     holds = 0
     if itf.COMMANDS in topics:
         tp = topics[itf.COMMANDS]
-        keep = [i for i, b in enumerate(tp.raw) if not itf.is_hold_output(b)]
+        keep = [i for i, b in enumerate(tp.raw) if not codec.is_hold_output(b)]
         holds = len(tp.raw) - len(keep)
         if holds:                         # HOLD output answers no state: not a command to pair
             notes.append(f'{holds} HOLD outputs on {R(itf.COMMANDS)} skipped')
             tp = _Topic(tp.msgtype, [tp.raw[i] for i in keep], tp.log_ns[keep])
         ref_sorted = np.sort(ref.t_ns, kind='stable')
-        cmd, answered = (_answers(tp, deser, len(joints)) if tp.raw
-                         else (np.zeros((0, len(joints))), np.zeros(0, dtype=np.int64)))
+        try:
+            cmd, answered = (codec.decode_answers(tp.raw, len(joints)) if tp.raw
+                             else (np.zeros((0, len(joints))), np.zeros(0, dtype=np.int64)))
+        except codec.CdrError as exc:
+            raise BagError(f'topic {R(itf.COMMANDS)}: {exc}') from None
         labelled = answered >= 0
         if labelled.any():                # answers: each names the state it answers
             if not labelled.all():
@@ -815,7 +599,10 @@ def _run_from_topics(path: Path, topics: dict[str, _Topic], deser: Any, label: s
                          '(a restarted plant): the first is used')
     soil = None
     if itf.SOIL in topics:
-        st, sv = _vector3_stamped(topics[itf.SOIL], deser)
+        try:
+            st, sv = codec.decode_vector3_stampeds(topics[itf.SOIL].raw)
+        except codec.CdrError as exc:
+            raise BagError(f'topic {R(itf.SOIL)}: {exc}') from None
         u = _unique(st)
         soil = np.full((len(common), 3), np.nan)
         pos = np.minimum(np.searchsorted(st[u], common), len(u) - 1)
@@ -828,7 +615,7 @@ def _run_from_topics(path: Path, topics: dict[str, _Topic], deser: Any, label: s
                          'not used (NaN)')
         if not hit.all():
             notes.append(f'{int((~hit).sum())} state(s) have no {R(itf.SOIL)} message (NaN)')
-    traj, n_traj, traj_topic = _plan(topics, deser, joints, R, notes)
+    traj, n_traj, traj_topic = _plan(topics, joints, R, notes)
     return Run(path=path, cfg=cfg, config_text=text, joints=joints, t_ns=common,
                q=pick(state, 0), qd=pick(state, 1), effort=pick(state, 2), tau=tau,
                q_ref=pick(ref, 0), qd_ref=pick(ref, 1), qdd_ref=pick(ref, 2),
@@ -841,7 +628,7 @@ def _run_from_topics(path: Path, topics: dict[str, _Topic], deser: Any, label: s
                trajectory_topic=R(traj_topic) if traj_topic else '', configs=n_cfg)
 
 
-def _plan(topics: dict[str, _Topic], deser: Any, joints: Sequence[str], R: Any,
+def _plan(topics: dict[str, _Topic], joints: Sequence[str], R: Any,
           notes: list[str]) -> tuple[Trajectory | None, int, str]:
     """The plan of the time base: the first usable message of the plan in effect
     (controller/joint_trajectory: the plan as the controller placed it), else the last of
@@ -849,7 +636,7 @@ def _plan(topics: dict[str, _Topic], deser: Any, joints: Sequence[str], R: Any,
     if itf.CONTROLLER_TRAJECTORY in topics:
         tr = topics[itf.CONTROLLER_TRAJECTORY]
         for k, raw in enumerate(tr.raw):
-            traj = _trajectory(deser(raw, tr.msgtype, itf.CONTROLLER_TRAJECTORY), joints)
+            traj = _trajectory(_deser(raw, tr.msgtype, R(itf.CONTROLLER_TRAJECTORY)), joints)
             if traj is not None:
                 if k:
                     notes.append(f'{R(itf.CONTROLLER_TRAJECTORY)}: the first {k} message(s) '
@@ -864,7 +651,7 @@ def _plan(topics: dict[str, _Topic], deser: Any, joints: Sequence[str], R: Any,
                      f'stamp); the plan is taken from {R(itf.TRAJECTORY)}')
     if itf.TRAJECTORY in topics:
         tr = topics[itf.TRAJECTORY]
-        traj = _trajectory(deser(tr.raw[-1], tr.msgtype, itf.TRAJECTORY), joints)
+        traj = _trajectory(_deser(tr.raw[-1], tr.msgtype, R(itf.TRAJECTORY)), joints)
         if traj is None:
             notes.append(f'{R(itf.TRAJECTORY)}: the last message is not usable (joints '
                          f'{list(joints)} missing, no points, a non-finite value or an invalid '

@@ -27,7 +27,6 @@ parameters (the configuration travels with the loop: :data:`CONTROLLER_CONFIG`,
 """
 from __future__ import annotations
 
-import struct
 
 JOINT_STATES = 'joint_states'                  # plant -> all: sensor_msgs/JointState
 COMMANDS = 'effort_controller/commands'        # controller -> plant: std_msgs/Float64MultiArray
@@ -92,6 +91,10 @@ RECORDED = tuple(TOPIC_TYPES)
 PER_STEP = (JOINT_STATES, COMMANDS, REFERENCE, SLIDING, GAINS, SOIL)
 #: Topics published latched (reliable + transient_local, depth 1).
 LATCHED = (TRAJECTORY, CONTROLLER_TRAJECTORY, CONTROLLER_CONFIG, PLANT_CONFIG, RUN_CONFIG)
+#: History depth of the per-step streams' writers (reliable, volatile). A reader's DDS layer
+#: acknowledges what it has received even while its Python thread is busy, so the writers
+#: need not hold more.
+STREAM_DEPTH = 1000
 
 
 def progress_topic(node_name: str) -> str:
@@ -161,35 +164,6 @@ def split_ns(ns: int) -> tuple[int, int]:
     return divmod(ns, NS_PER_S)
 
 
-_HOLD_BYTES = HOLD_LABEL.encode() + b'\x00'
-_U32 = {True: struct.Struct('<I'), False: struct.Struct('>I')}
-_ANSWER_BYTES = ANSWER_PREFIX.encode()
-_ANSWER_LEN = len(_ANSWER_BYTES) + 19 + 1          # with the terminating NUL
-
-
 def answer_label(t_ns: int) -> str:
     """The label of the answer to the state stamped ``t_ns`` (0 <= t_ns < 1e19)."""
     return f'{ANSWER_PREFIX}{t_ns:019d}'
-
-
-def answer_stamp(data: bytes) -> int | None:
-    """The stamp a Float64MultiArray CDR answers (see :data:`ANSWER_PREFIX`), or None."""
-    if len(data) < 12 + _ANSWER_LEN or data[0] != 0 or data[1] not in (0, 1):
-        return None
-    u32 = _U32[data[1] == 1]
-    if u32.unpack_from(data, 4)[0] < 1 or u32.unpack_from(data, 8)[0] != _ANSWER_LEN:
-        return None
-    label = bytes(data[12:12 + _ANSWER_LEN])
-    digits = label[len(_ANSWER_BYTES):-1]
-    if not label.startswith(_ANSWER_BYTES) or label[-1] != 0 or not digits.isdigit():
-        return None
-    return int(digits)
-
-
-def is_hold_output(data: bytes) -> bool:
-    """True if a Float64MultiArray CDR is HOLD output (``layout.dim[0].label == 'hold'``)."""
-    if len(data) < 12 + len(_HOLD_BYTES) or data[0] != 0 or data[1] not in (0, 1):
-        return False
-    u32 = _U32[data[1] == 1]
-    return (u32.unpack_from(data, 4)[0] >= 1 and u32.unpack_from(data, 8)[0] == len(_HOLD_BYTES)
-            and bytes(data[12:12 + len(_HOLD_BYTES)]) == _HOLD_BYTES)

@@ -105,7 +105,6 @@ from __future__ import annotations
 
 import json
 import math
-import struct
 import sys
 import time
 from types import SimpleNamespace
@@ -119,13 +118,14 @@ from ..core.params import ParameterError
 from .ros_params import RosParams, declare_extra, warn_unknown_overrides
 from ..core.supervisor import Mode, StampGate, Supervisor, stamp_problem
 from ..core.trajectory import JointTrajectoryData
+from ..core.interfaces import NS_PER_S as NS
+from ..messages.codec import (CdrError, JointStateDecoder, decode_trajectory, encode_trajectory,
+                              encoder, trajectory_points)
 from .common import (INPUT_QOS, LATCHED_QOS, SENSOR_QOS, SIGNAL_LATENCY_S, STREAM_QOS,
-                     CdrError, Counter, Diagnostics, EventLog, IntervalStats, JointStateDecoder,
-                     LoopNode, _Reader, make_encoder, reliable_qos, run_node, trajectory_from_msg,
-                     trajectory_to_msg)
+                     Counter, Diagnostics, EventLog, IntervalStats, LoopNode, reliable_qos,
+                     run_node)
 
-NS = itf.NS_PER_S
-ESTOP, HOLD_LABEL, is_hold_output = itf.ESTOP, itf.HOLD_LABEL, itf.is_hold_output
+ESTOP, HOLD_LABEL = itf.ESTOP, itf.HOLD_LABEL
 #: default of ``watchdog.lockstep_min`` [s]: in lockstep the plant's wall-clock intervals
 #: are not bounded (2 CPUs, 7 s paper_smc run: 22 gaps > 3 ms, up to 4.3 ms; see docs/FAULTS.md)
 LOCKSTEP_MIN_S = 0.05
@@ -135,46 +135,6 @@ LOCKSTEP_MIN_S = 0.05
 #: each such delay would brake the arm for nothing. At the plan's top joint speed
 #: (0.37 rad/s) the arm moves 7 mrad in 20 ms on the last command.
 REALTIME_MIN_S = 0.02
-
-
-def hold_encoder():
-    """``encode(tau)``: HOLD output of 3 values (CDR bytes patched into a template)."""
-    from rclpy.serialization import deserialize_message, serialize_message
-    from std_msgs.msg import Float64MultiArray, MultiArrayDimension
-    msg = Float64MultiArray(data=[0.0, 0.0, 0.0])
-    msg.layout.dim = [MultiArrayDimension(label=HOLD_LABEL, size=3, stride=3)]
-    buf = bytearray(serialize_message(msg))
-    pack, at = struct.Struct('<3d').pack_into, len(buf) - 24
-
-    def encode(tau) -> bytes:
-        pack(buf, at, *tau)
-        return bytes(buf)
-    probe = encode((1.5, -2.5, 3.5))
-    if buf[1] == 1 and is_hold_output(probe) and \
-            list(deserialize_message(probe, Float64MultiArray).data) == [1.5, -2.5, 3.5]:
-        return encode
-
-    def typed(tau):
-        msg.data = list(tau)
-        return msg
-    return typed
-
-
-def trajectory_points(data: bytes) -> int:
-    """The number of points of a trajectory_msgs/JointTrajectory CDR, read without
-    deserialising it (an oversized trajectory is refused before it costs anything)."""
-    try:
-        r = _Reader(data)
-        r.o = 12                                     # after the stamp
-        r.string()                                   # frame_id
-        n = r.uint32()
-        if n > 1000:
-            raise CdrError('too many joint names')
-        for _ in range(n):
-            r.string()
-        return r.uint32()
-    except (struct.error, UnicodeDecodeError, IndexError) as exc:
-        raise CdrError(f'malformed JointTrajectory: {exc}') from None
 
 
 class ControllerNode(LifecycleNodeMixin, LoopNode):
@@ -269,13 +229,12 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
         self._plan_sent = None            # the TrajectorySampler last published
         self.plans_published = 0
         self.configs_published = 0
-        # per-step messages as CDR bytes (see common: "CDR fast path")
-        log = self.get_logger()
-        self._cmd_enc = make_encoder('answer', logger=log)      # labelled with the stamp
-        self._js_enc = make_encoder('joint_state', self.joints, (3, 3, 3), log)
-        self._gn_enc = make_encoder('joint_state', self.joints, (3, 0, 3), log)
+        # per-step messages as CDR bytes (messages.codec)
+        self._cmd_enc = encoder('answer')      # labelled with the stamp
+        self._js_enc = encoder('joint_state', self.joints, (3, 3, 3))
+        self._gn_enc = encoder('joint_state', self.joints, (3, 0, 3))
         self._decoder = JointStateDecoder()
-        self._hold_enc = hold_encoder()
+        self._hold_enc = encoder('hold')
 
         # raw: the point count is checked before the message is deserialised
         self.create_subscription(JointTrajectory, itf.TRAJECTORY, self._on_trajectory,
@@ -356,13 +315,7 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
             if n > JointTrajectoryData.MAX_POINTS:
                 raise ValueError(f'trajectory has {n} points, more than the limit '
                                  f'{JointTrajectoryData.MAX_POINTS}')
-            from rclpy.serialization import deserialize_message
-            from trajectory_msgs.msg import JointTrajectory
-            try:
-                msg = deserialize_message(data, JointTrajectory)
-            except Exception as exc:  # noqa: BLE001 - rclpy raises several types
-                raise CdrError(f'malformed JointTrajectory: {exc}') from None
-            traj = trajectory_from_msg(msg)
+            traj = decode_trajectory(data)
             self.core.set_trajectory(traj, now_ns=self._accepted_ns)
         except ValueError as exc:
             self.rejected.reject(self.get_logger(), 'trajectory', 'trajectory',
@@ -580,7 +533,7 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
         tau = self.core.hold_coast(t_est)
         if tau is None:
             return
-        self.cmd_pub.publish(self._hold_enc(tau))
+        self.cmd_pub.publish(self._hold_enc.encode(None, tau))
         self._hold_tau = self._last_tau = tau
         self.hold_output_published += 1
 
@@ -673,7 +626,7 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
         if not self.lockstep and not self.core.placed:
             return                                # placed by ControllerCore.start
         self._plan_sent = sampler
-        self.plan_pub.publish(trajectory_to_msg(sampler.traj))
+        self.plan_pub.publish(encode_trajectory(sampler.traj))
         self.plans_published += 1
 
     # -- parameters ---------------------------------------------------------------------

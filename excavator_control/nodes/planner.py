@@ -22,7 +22,8 @@ from ..core import interfaces as itf
 from ..core.params import ParameterError
 from .ros_params import DEFAULT_JOINTS, RosParams, declare_extra, warn_unknown_overrides
 from ..core.trajectory import plan
-from .common import LATCHED_QOS, Diagnostics, LoopNode, run_node, trajectory_to_msg
+from ..messages.codec import encode_trajectory
+from .common import LATCHED_QOS, Diagnostics, LoopNode, run_node
 
 
 class PlannerNode(LoopNode):
@@ -53,7 +54,7 @@ class PlannerNode(LoopNode):
 
     def _publish(self) -> None:
         t0 = time.perf_counter()
-        self.pub.publish(trajectory_to_msg(self.plan.trajectory))
+        self.pub.publish(encode_trajectory(self.plan.trajectory))
         self.published += 1
         traj = self.plan.trajectory
         err = ', '.join(f'{j} {e:.3g}' for j, e in zip(self.joints, self.plan.fit_error))

@@ -58,7 +58,7 @@ state and every answer from state 0 on reaches the bag, whichever of the nodes s
 (test_recorder: the recorder started first and last).
 
 Content (the recorder never dies of what it receives): each message is checked against
-its type before anything else (:class:`~excavator_control.nodes.cdrcheck.CdrChecker`: CDR
+its type before anything else (:class:`~excavator_control.messages.codec.Checker`: CDR
 structure, string and sequence bounds, length); a message that does not parse is not
 written (``malformed``). Log time of each written message, in the node clock (the launcher
 runs the recorder with ``use_sim_time:=true``: plant time, which moves with the plant's
@@ -71,7 +71,8 @@ runs the recorder with ``use_sim_time:=true``: plant time, which moves with the 
   them). Any other stamp (``invalid_stamp``, ``stamp_ahead``, ``stamp_before_start``): as a
   message without a stamp;
 * the controller's answers on ``effort_controller/commands``: the stamp of the state each
-  answers (its answer label, :func:`interfaces.answer_stamp`), judged like a header stamp;
+  answers (its answer label, :func:`~excavator_control.messages.codec.answer_stamp`), judged
+  like a header stamp;
 * a message without a stamp: on a topic that has had an accepted stamp (the HOLD output and
   foreign commands among the answers), the topic's last log time; else (the configuration
   topics) the latest accepted stamp of a per-step topic (the node clock in sim time only
@@ -119,7 +120,6 @@ from __future__ import annotations
 import importlib
 import json
 import signal
-import struct
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -133,7 +133,8 @@ from rclpy.qos import QoSProfile
 from rclpy.signals import SignalHandlerOptions
 
 from ..core import interfaces as itf
-from .cdrcheck import CdrChecker, CdrError
+from ..core.interfaces import NS_PER_S as NS
+from ..messages.codec import CdrError, Checker, answer_stamp, header_stamp
 # (importing .common also keeps discovery on loopback unless set: common.setup_environment)
 from .common import PROGRESS_QOS, RECORDER_QOS, Counter, SpinGuard, bad_clock, reliable_qos
 
@@ -183,9 +184,6 @@ ISSUE_LOG_S = 1.0
 #: reasons a message is not written as it came (see the module docstring)
 SKIPPED = ('malformed', 'write_error')
 
-NS = itf.NS_PER_S
-_STAMP = (struct.Struct('>iI'), struct.Struct('<iI'))
-
 
 def _import_bag_modules() -> tuple[Any, Any]:
     """``bagio`` and ``SplitBagWriter``: rosbags and its type store (see ``open_bag``)."""
@@ -232,14 +230,6 @@ def has_header(cls: Any) -> bool:
     """True if the message's first field is a std_msgs/Header."""
     fields = cls.get_fields_and_field_types()
     return bool(fields) and next(iter(fields.values())) == 'std_msgs/Header'
-
-
-def header_stamp(data: bytes) -> tuple[int, int] | None:
-    """``(sec, nanosec)`` of a stamped message's CDR as written (None if too short); sec is
-    int32, nanosec uint32: neither is checked here."""
-    if len(data) < 12 or data[1] not in (0, 1):
-        return None
-    return _STAMP[data[1]].unpack_from(data, 4)
 
 
 #: the readers of the latched topics: transient_local (the last plan and config from before
@@ -329,7 +319,7 @@ class Recorder(Node):
         self.clock_topic = self.resolve_topic_name(itf.CLOCK)
         self.progress_topics = {self.resolve_topic_name(t) for t in PROGRESS_TOPICS}
         classes = {t: message_class(m) for t, m in self.topics.items()}
-        checkers = {t: CdrChecker(m) for t, m in self.topics.items()}
+        checkers = {t: Checker(m) for t, m in self.topics.items()}
         # the bag: rosbags is imported in a thread while discovery runs; what arrives
         # before the bag is open waits in _pending (see open_bag)
         self.bag: Any = None
@@ -467,7 +457,7 @@ class Recorder(Node):
         return self._clock_ns
 
     # -- subscriptions --------------------------------------------------------------------
-    def _subscribe(self, topic: str, cls: Any, checker: CdrChecker) -> None:
+    def _subscribe(self, topic: str, cls: Any, checker: Checker) -> None:
         cb = self._callback(topic, has_header(cls), checker)
         # the ROS way to change a reader's QoS per topic: e.g. a machine's best-effort
         # joint_states, -p qos_overrides./joint_states.subscription.reliability:=best_effort
@@ -524,13 +514,12 @@ class Recorder(Node):
         return any(i.node_name != me for t in self.topics if not is_latched(t)
                    for i in self.get_publishers_info_by_topic(t))
 
-    def _callback(self, topic: str, stamped: bool, checker: CdrChecker
+    def _callback(self, topic: str, stamped: bool, checker: Checker
                   ) -> Callable[[bytes], None]:
         counts = self.counts
         check = checker.check
         assign = self.log_times.assign
         is_commands = topic == self.cmd_topic
-        answer_stamp = itf.answer_stamp
 
         def on_message(data: bytes) -> None:
             self.received += 1

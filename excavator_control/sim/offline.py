@@ -239,25 +239,25 @@ def run(cfg: RunConfig, plan_: Plan | None = None,
 def write_bag(path: Path | str, cfg: RunConfig, log: RunLog, plan_: Plan,
               storage: str = 'mcap', namespace: str = '/') -> Path:
     """Write the run with the topics and types the nodes publish (see the module doc)."""
-    from ..messages import bagio
+    from ..messages import bagio, codec
     from ..messages.config_topics import controller_yaml, plant_yaml
     names = list(log.joints)
     with bagio.BagWriter(path, storage, namespace=namespace) as bag:
-        bag.write(itf.CONTROLLER_CONFIG, 0, bagio.string(controller_yaml(cfg)))
-        bag.write(itf.PLANT_CONFIG, 0, bagio.string(plant_yaml(cfg.plant)))
-        traj = bagio.joint_trajectory(plan_.trajectory)
+        bag.write(itf.CONTROLLER_CONFIG, 0, codec.string(controller_yaml(cfg)))
+        bag.write(itf.PLANT_CONFIG, 0, codec.string(plant_yaml(cfg.plant)))
+        traj = codec.joint_trajectory(plan_.trajectory)
         bag.write(itf.TRAJECTORY, 0, traj)
         bag.write(itf.CONTROLLER_TRAJECTORY, 0, traj)
         t = log.t_ns
         streams = [
-            (itf.JOINT_STATES, bagio.encode_joint_states(t, names, log.q, log.qd, log.effort)),
-            (itf.SOIL, bagio.encode_vector3_stamped(t, log.soil)),
+            (itf.JOINT_STATES, codec.encode_joint_states(t, names, log.q, log.qd, log.effort)),
+            (itf.SOIL, codec.encode_vector3_stamped(t, log.soil)),
             (itf.REFERENCE,
-             bagio.encode_joint_states(t, names, log.q_ref, log.qd_ref, log.qdd_ref)),
+             codec.encode_joint_states(t, names, log.q_ref, log.qd_ref, log.qdd_ref)),
             (itf.SLIDING,
-             bagio.encode_joint_states(t, names, log.s, log.integral, log.switching)),
-            (itf.GAINS, bagio.encode_joint_states(t, names, log.ks, None, log.tau_m)),
-            (itf.COMMANDS, bagio.encode_answers(t, log.tau)),
+             codec.encode_joint_states(t, names, log.s, log.integral, log.switching)),
+            (itf.GAINS, codec.encode_joint_states(t, names, log.ks, None, log.tau_m)),
+            (itf.COMMANDS, codec.encode_answers(t, log.tau)),
         ]
         # per state, in the order the nodes publish: state and soil, then the controller's
         bag.write_interleaved(t.tolist(), streams)
