@@ -337,9 +337,11 @@ def test_wire_quirks_padding_garbage_and_stray_bytes(tmp_path: Path) -> None:
                                                  i))
             bag.write_raw(itf.GAINS, t, wire(codec.joint_state(t, JOINTS, q[i], None, q[i]), i))
     run = load_run(path)
-    # decoded in one go (the fast path ignores padding and trailing bytes)...
+    # decoded in one go, not message by message (padding and trailing bytes are not read)...
     raws = [wire(codec.joint_state(i, JOINTS, q[i], q[i]), i) for i in range(n)]
-    assert codec.decode_joint_states(raws) is not None
+    with pytest.MonkeyPatch.context() as m:
+        m.setattr(codec, 'decode_joint_state', lambda b: pytest.fail('decoded one by one'))
+        assert np.array_equal(codec.decode_joint_states(raws, JOINTS)[1][0], q)
     # ...with the same values as rosbags gives for the message proper
     np.testing.assert_array_equal(run.q, q)
     np.testing.assert_array_equal(run.ks, q)

@@ -135,12 +135,18 @@ def test_batch_decoders_give_what_one_by_one_gives() -> None:
     t = np.arange(30, dtype=np.int64) * 1_000_000 + 7
     q, qd = rng.normal(size=(30, 3)), rng.normal(size=(30, 3))
     raw = codec.encode_joint_states(t, JOINTS, q, qd, None)
-    names, t_ns, arrays = codec.decode_joint_states(raw)
-    assert names == list(JOINTS) and np.array_equal(t_ns, t)
+    t_ns, arrays = codec.decode_joint_states(raw, JOINTS)
+    assert np.array_equal(t_ns, t) and arrays[2] is None
     assert np.array_equal(arrays[0], q) and np.array_equal(arrays[1], qd)
-    assert arrays[2].shape == (30, 0)
-    other = codec.encode_joint_states(t[:1], ('a', 'b', 'c'), q[:1], qd[:1], None)
-    assert codec.decode_joint_states(raw + other) is None      # not one layout
+    # another order of the joints, an extra one: one by one, by name
+    order = (JOINTS[2], 'extra', JOINTS[0], JOINTS[1])
+    other = codec.encode_joint_states(t[:1] + 1, order, q[:1, [2, 0, 0, 1]], None, None)
+    t_ns, arrays = codec.decode_joint_states(raw + other, JOINTS)
+    assert t_ns[-1] == t[0] + 1 and np.array_equal(arrays[0], np.vstack([q, q[:1]]))
+    assert np.isnan(arrays[1][-1]).all() and np.array_equal(arrays[1][:-1], qd)
+    with pytest.raises(ValueError, match=r"joint\(s\) \['stick_joint'\] missing"):
+        codec.decode_joint_states(raw + codec.encode_joint_states(
+            t[:1], (JOINTS[0], JOINTS[2], 'x'), q[:1], None, None), JOINTS)
     answers = codec.encode_answers(t, q)
     for cmds in (answers, answers[:5] + [codec.encoder('float64_array').encode(None, q[5])]):
         vals, stamps = codec.decode_answers(cmds, 3)

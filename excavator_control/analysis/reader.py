@@ -1,51 +1,7 @@
-"""Read a recorded run (offline or DDS bag) into arrays: :func:`load_run` -> :class:`Run`.
-
-Only ``rosbags`` (no rclpy). Any recording of the loop: our recorder's, ``ros2 bag record``'s
-(log times = reception times, other topics too, any split into storage files), an offline
-run's.
-
-Topics are found by their relative names (:mod:`excavator_control.core.interfaces`) under one
-namespace: the bag holds resolved names (``/joint_states``, ``/excavator1/joint_states``);
-the loop is the namespace with ``joint_states`` and ``controller/reference`` (``namespace``
-chooses when the bag holds several loops; :attr:`Run.namespace` says which).
-
-The configuration (:attr:`Run.config_source`), in this order: the file given as ``config``
-(``excavator analyze --config FILE``); the controller's latched ``controller/config`` with
-the simulated plant's ``plant/config`` (:mod:`excavator_control.messages.config_topics`; the first
-message of each); ``run/config`` of bags from older recorders; else none: then the joints are
-the names on ``controller/reference``, ``loop.period`` the median step of the states, and
-everything that needs the model is skipped (:func:`.metrics.metrics` says what and why).
-Without a plant section (a machine's bag has no ``plant/config``) the plant is taken to be the
-configured machine (:attr:`Run.plant_source`).
-
-Alignment is by ``header.stamp``, never by log time:
-
-* the states are the stamps present on ``joint_states`` *and* ``controller/reference``
-  (and on ``controller/sliding`` and ``controller/gains`` when those were
-  recorded) — a state the controller did not answer, or a message lost,
-  drops that state from the analysis;
-* ``effort_controller/commands`` has no header: each answer is paired with the state its
-  answer label names (:func:`interfaces.answer_stamp`; ``tau_alignment`` 'answer'); commands
-  without a label (another controller's) are paired by count: the k-th command answers the
-  k-th reference (the controller publishes reference, sliding, gains and command for each
-  state, in that order; 'index'), or if the counts differ, each command is given to the
-  latest reference stamped at or before its log time ('log_time');
-* ``plant/soil_force`` is matched by stamp (NaN where missing); it is published by our
-  simulated plant only, so its presence is what tells a simulated run (plant truth in the
-  bag) from a machine's (:func:`.metrics.model_error`);
-* the stamps of every recorded state and of every reference are kept
-  (:attr:`Run.recorded_t_ns`, :attr:`Run.answered_t_ns`) and the plan's start is read from
-  the plan in effect (the first usable message of ``controller/joint_trajectory``: the plan as
-  the controller placed it, at activation in realtime), else the last of
-  ``planner/joint_trajectory``, so that :mod:`.coverage` can say which of the run's states
-  are missing and where;
-* joints are matched by name to ``controller.joints`` of the configuration, so a topic may
-  list them in any order.
-
-Decoding: messages of a topic that all have the same layout (same byte length
-and the same joint names — always so for the loop's topics) are decoded at
-once with numpy from the raw CDR; anything else goes through ``rosbags``'
-deserializer one message at a time. Both give bit-identical values.
+"""Read a recorded run (offline or DDS bag, any recorder) into arrays: :func:`load_run` ->
+:class:`Run`, aligned by ``header.stamp`` (and each answer's label), never by log time; the
+configuration from the bag or given. Which loop, configuration, pairing and time base:
+docs/ANALYSIS.md. Decoding: :mod:`excavator_control.messages.codec`.
 """
 from __future__ import annotations
 
@@ -162,51 +118,16 @@ class _Topic:
 
 @dataclass
 class _JointStates:
-    names: list[str]
     t_ns: np.ndarray
-    arrays: list[np.ndarray | None]     # position, velocity, effort: (n, len(names)) or None
+    arrays: list[np.ndarray | None]     # position, velocity, effort: (n, joints) or None
 
 
-def _deser(raw: bytes, msgtype: str, topic: str) -> Any:
+def _decode(topic: str, func: Any, *args: Any) -> Any:
+    """``func(*args)`` of :mod:`.codec`, its error (CdrError, ValueError) a BagError."""
     try:
-        return codec.deserialize(raw, msgtype)
-    except codec.CdrError as exc:
+        return func(*args)
+    except ValueError as exc:
         raise BagError(f'topic {topic}: {exc}') from None
-
-
-def _columns(names: list[str], joints: Sequence[str], topic: str) -> list[int]:
-    missing = [j for j in joints if j not in names]
-    if missing:
-        raise BagError(f'topic {topic}: joint(s) {missing} missing (the messages name '
-                       f'{names}; the run configuration expects {list(joints)})')
-    return [names.index(j) for j in joints]
-
-
-def _joint_states(topic: str, tp: _Topic, joints: Sequence[str]) -> _JointStates:
-    """The messages at once if they share one layout, else one by one (columns reordered
-    to ``joints`` message by message)."""
-    try:
-        fast = codec.decode_joint_states(tp.raw)
-        if fast is not None:
-            names, t_ns, arrays = fast
-            idx = _columns(names, joints, topic)
-            return _JointStates(list(joints), t_ns, [
-                a[:, idx] if a.shape[1] == len(names) and len(names) else None for a in arrays])
-        n = len(tp.raw)
-        t_ns = np.empty(n, dtype=np.int64)
-        arrs = [np.full((n, len(joints)), np.nan) for _ in range(3)]
-        present = [False, False, False]
-        for i, b in enumerate(tp.raw):
-            sec, nsec, names, *values = codec.decode_joint_state(b)
-            t_ns[i] = sec * itf.NS_PER_S + nsec
-            idx = _columns(names, joints, topic)
-            for k, v in enumerate(values):
-                if len(v) == len(names) and len(v):
-                    arrs[k][i] = np.asarray(v, dtype=float)[idx]
-                    present[k] = True
-    except codec.CdrError as exc:
-        raise BagError(f'topic {topic}: {exc}') from None
-    return _JointStates(list(joints), t_ns, [a if p else None for a, p in zip(arrs, present)])
 
 
 # -- bag access --------------------------------------------------------------------------
@@ -256,21 +177,27 @@ def _read_topics(bag: Path) -> tuple[dict[str, _Topic], list[str]]:
         raise BagError(f'{bag}: cannot open bag: {exc}') from exc
     try:
         every = sorted({c.topic for c in reader.connections})
-        conns = [c for c in reader.connections if _wanted(c.topic)]
         raw: dict[str, list[bytes]] = {}
         logs: dict[str, list[int]] = {}
         types: dict[str, str] = {}
-        for c in conns:
-            raw.setdefault(c.topic, [])
-            logs.setdefault(c.topic, [])
-            types[c.topic] = c.msgtype
-        for c, t, data in reader.messages(connections=conns):
-            raw[c.topic].append(bytes(data))
-            logs[c.topic].append(t)
-        topics = _sorted_topics(raw, logs, types)
+        _take(reader, raw, logs, types)
     finally:
         reader.close()
-    return topics, every
+    return _sorted_topics(raw, logs, types), every
+
+
+def _take(reader: Any, raw: dict[str, list[bytes]], logs: dict[str, list[int]],
+          types: dict[str, str]) -> int:
+    """Add the wanted topics' messages of an open rosbags reader; returns how many."""
+    conns = [c for c in reader.connections if _wanted(c.topic)]
+    n = 0
+    for c in conns:
+        types.setdefault(c.topic, c.msgtype)
+    for c, t, data in reader.messages(connections=conns) if conns else ():
+        raw.setdefault(c.topic, []).append(bytes(data))
+        logs.setdefault(c.topic, []).append(t)
+        n += 1
+    return n
 
 
 def select_namespace(path: Path, topics: dict[str, _Topic], namespace: str | None = None,
@@ -309,17 +236,10 @@ def select_namespace(path: Path, topics: dict[str, _Topic], namespace: str | Non
 
 
 class BagScan:
-    """A bag read storage file by storage file, so that a recording can be read as it grows.
-
-    :meth:`poll` reads every storage file that ``metadata.yaml`` lists and that was not read
-    yet: the recorder lists a split only once it is closed and complete
-    (:mod:`..messages.bagtools`), so polling while it records reads each split once,
-    and :meth:`load` after it has closed the bag reads the rest and gives the same
-    :class:`Run` as :func:`load_run` (messages decoded with the Jazzy type store, as
-    :func:`load_run` does for the loop's types). ``excavator run`` polls the bag it records
-    while the loop runs, so only the last split is left to read when the run ends.
-    Uncompressed bags only (what the recorder writes); for any other bag use :func:`load_run`.
-    """
+    """A bag read storage file by storage file as a recording grows: :meth:`poll` reads the
+    splits ``metadata.yaml`` lists (the recorder lists a split once it is closed,
+    :mod:`..messages.bagtools`) not read yet, :meth:`load` the rest, giving what
+    :func:`load_run` gives. Uncompressed bags only (what the recorder writes)."""
 
     def __init__(self, bag: Path | str, label: str = '', namespace: str | None = None,
                  config: Any = None) -> None:
@@ -363,20 +283,10 @@ class BagScan:
             reader = open_storage(path)
         except Exception as exc:  # noqa: BLE001 - rosbags raises several unrelated types
             raise BagError(f'{path}: cannot open storage file: {exc}') from exc
-        n = 0
         try:
-            conns = [c for c in reader.connections if _wanted(c.topic)]
-            for c in conns:
-                self._types.setdefault(c.topic, c.msgtype)
-            if conns:
-                raw, logs = self._raw, self._logs
-                for c, t, data in reader.messages(connections=conns):
-                    raw.setdefault(c.topic, []).append(bytes(data))
-                    logs.setdefault(c.topic, []).append(t)
-                    n += 1
+            return _take(reader, self._raw, self._logs, self._types)
         finally:
             reader.close()
-        return n
 
     def load(self) -> Run:
         """Read what is left and align it into a :class:`Run` (like :func:`load_run`)."""
@@ -403,15 +313,14 @@ def parse_config(text: str, where: str = 'run/config') -> RunConfig:
 
 def _text(topics: dict[str, _Topic], topic: str, k: int = 0) -> str:
     tp = topics[topic]
-    return str(_deser(tp.raw[k], tp.msgtype, topic).data)
+    return str(_decode(topic, codec.deserialize, tp.raw[k], tp.msgtype).data)
 
 
 def run_config(path: Path, topics: dict[str, _Topic], ns: str,
                config: Any = None) -> tuple[RunConfig | None, str, str, str, int, list[str]]:
-    """``(cfg, config_source, plant_source, text, messages, notes)`` of a run (see the module
-    docstring for the order); cfg None when there is no configuration. ``config``: a
-    :class:`RunConfig` or the path of a parameter file (a run's ``config.yaml``, the text of
-    ``controller/config`` ...)."""
+    """``(cfg, config_source, plant_source, text, messages, notes)`` of a run (the order:
+    docs/ANALYSIS.md); cfg None when there is none. ``config``: a :class:`RunConfig` or the
+    path of a parameter file."""
     from ..messages.config_topics import config_from_texts
     notes: list[str] = []
     recorded = [t for t in (itf.CONTROLLER_CONFIG, itf.RUN_CONFIG) if t in topics]
@@ -472,10 +381,8 @@ def load_run(bag: Path | str, label: str = '', config: Any = None,
 
 def _reference_names(topics: dict[str, _Topic]) -> tuple[str, ...]:
     """The joints of a bag without configuration: the names on controller/reference."""
-    try:
-        names = tuple(codec.decode_joint_state(topics[itf.REFERENCE].raw[0])[2])
-    except codec.CdrError as exc:
-        raise BagError(f'topic {itf.REFERENCE}: {exc}') from None
+    names = tuple(_decode(itf.REFERENCE, codec.decode_joint_state,
+                          topics[itf.REFERENCE].raw[0])[2])
     if not names or len(set(names)) != len(names):
         raise BagError(f'topic {itf.REFERENCE}: joint names {list(names)} cannot name the '
                        'joints (no configuration recorded or given)')
@@ -490,14 +397,11 @@ def _inferred_config(state_t_ns: np.ndarray, joints: tuple[str, ...]) -> RunConf
     step = float(np.median(np.diff(t))) / itf.NS_PER_S if len(t) > 1 else 0.001
     step = min(max(step, 1e-5), 1.0)
     span = max(float(t[-1] - t[0]) / itf.NS_PER_S, step) if len(t) else step
-    lim = ControllerParams()
-    n = len(joints)
-    if n == 3:
-        ctrl = lim.replace(joints=joints)
-    else:
-        raise BagError(f'topic {itf.REFERENCE}: {n} joints {list(joints)}; the analysis needs '
-                       'three (boom, stick, bucket)')
-    return RunConfig(loop=LoopParams(period=step, duration=span), controller=ctrl)
+    if len(joints) != 3:
+        raise BagError(f'topic {itf.REFERENCE}: {len(joints)} joints {list(joints)}; the '
+                       'analysis needs three (boom, stick, bucket)')
+    return RunConfig(loop=LoopParams(period=step, duration=span),
+                     controller=ControllerParams().replace(joints=joints))
 
 
 def _run_from_topics(path: Path, topics: dict[str, _Topic], label: str,
@@ -518,7 +422,8 @@ def _run_from_topics(path: Path, topics: dict[str, _Topic], label: str,
         return itf.resolve(topic, ns)
 
     def js(topic: str) -> _JointStates | None:
-        return _joint_states(R(topic), topics[topic], joints) if topic in topics else None
+        return _JointStates(*_decode(R(topic), codec.decode_joint_states, topics[topic].raw,
+                                     joints)) if topic in topics else None
 
     state, ref, sl, gn = js(itf.JOINT_STATES), js(itf.REFERENCE), js(itf.SLIDING), js(itf.GAINS)
     assert state is not None and ref is not None
@@ -560,11 +465,8 @@ def _run_from_topics(path: Path, topics: dict[str, _Topic], label: str,
             notes.append(f'{holds} HOLD outputs on {R(itf.COMMANDS)} skipped')
             tp = _Topic(tp.msgtype, [tp.raw[i] for i in keep], tp.log_ns[keep])
         ref_sorted = np.sort(ref.t_ns, kind='stable')
-        try:
-            cmd, answered = (codec.decode_answers(tp.raw, len(joints)) if tp.raw
-                             else (np.zeros((0, len(joints))), np.zeros(0, dtype=np.int64)))
-        except codec.CdrError as exc:
-            raise BagError(f'topic {R(itf.COMMANDS)}: {exc}') from None
+        cmd, answered = (_decode(R(itf.COMMANDS), codec.decode_answers, tp.raw, len(joints))
+                         if tp.raw else (np.zeros((0, len(joints))), np.zeros(0, dtype=np.int64)))
         labelled = answered >= 0
         if labelled.any():                # answers: each names the state it answers
             if not labelled.all():
@@ -599,10 +501,7 @@ def _run_from_topics(path: Path, topics: dict[str, _Topic], label: str,
                          '(a restarted plant): the first is used')
     soil = None
     if itf.SOIL in topics:
-        try:
-            st, sv = codec.decode_vector3_stampeds(topics[itf.SOIL].raw)
-        except codec.CdrError as exc:
-            raise BagError(f'topic {R(itf.SOIL)}: {exc}') from None
+        st, sv = _decode(R(itf.SOIL), codec.decode_vector3_stampeds, topics[itf.SOIL].raw)
         u = _unique(st)
         soil = np.full((len(common), 3), np.nan)
         pos = np.minimum(np.searchsorted(st[u], common), len(u) - 1)
@@ -636,7 +535,8 @@ def _plan(topics: dict[str, _Topic], joints: Sequence[str], R: Any,
     if itf.CONTROLLER_TRAJECTORY in topics:
         tr = topics[itf.CONTROLLER_TRAJECTORY]
         for k, raw in enumerate(tr.raw):
-            traj = _trajectory(_deser(raw, tr.msgtype, R(itf.CONTROLLER_TRAJECTORY)), joints)
+            traj = _trajectory(_decode(R(itf.CONTROLLER_TRAJECTORY), codec.deserialize, raw,
+                                       tr.msgtype), joints)
             if traj is not None:
                 if k:
                     notes.append(f'{R(itf.CONTROLLER_TRAJECTORY)}: the first {k} message(s) '
@@ -651,7 +551,8 @@ def _plan(topics: dict[str, _Topic], joints: Sequence[str], R: Any,
                      f'stamp); the plan is taken from {R(itf.TRAJECTORY)}')
     if itf.TRAJECTORY in topics:
         tr = topics[itf.TRAJECTORY]
-        traj = _trajectory(_deser(tr.raw[-1], tr.msgtype, R(itf.TRAJECTORY)), joints)
+        traj = _trajectory(_decode(R(itf.TRAJECTORY), codec.deserialize, tr.raw[-1], tr.msgtype),
+                           joints)
         if traj is None:
             notes.append(f'{R(itf.TRAJECTORY)}: the last message is not usable (joints '
                          f'{list(joints)} missing, no points, a non-finite value or an invalid '

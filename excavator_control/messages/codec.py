@@ -255,16 +255,38 @@ class JointStateDecoder(_Cached):
         super().__init__(_walk_joint_state, _js_fast)
 
 
-def decode_joint_states(raw: Sequence[bytes]) -> tuple[list[str], np.ndarray, list] | None:
-    """Many JointState CDR of one layout at once (numpy): ``(names, t_ns (n,), [position,
-    velocity, effort] each (n, count))``; None if they do not all share the first's."""
+def decode_joint_states(raw: Sequence[bytes], joints: Sequence[str]
+                        ) -> tuple[np.ndarray, list[np.ndarray | None]]:
+    """Many JointState CDR: ``t_ns (n,)`` and position, velocity, effort as (n, len(joints))
+    in the order of ``joints`` (found by name in each message; None for a field no message
+    fills), at once (numpy) if all share the first's layout; CdrError, ValueError for a
+    joint missing."""
+    def index(names: list[str]) -> list[int]:
+        missing = [j for j in joints if j not in names]
+        if missing:
+            raise ValueError(f'joint(s) {missing} missing (the messages name {names}; the run '
+                             f'configuration expects {list(joints)})')
+        return [names.index(j) for j in joints]
     r = _Reader(raw[0])
     names = _walk_joint_state(r)[2]
     lay = _Layout(r)
     mat = lay.batch(raw)
-    if mat is None:
-        return None
-    return names, lay.stamps(mat), [lay.column(mat, o, 'f8', n) for o, n in lay.runs]
+    if mat is not None:
+        idx = index(names)
+        return lay.stamps(mat), [lay.column(mat, o, 'f8', n)[:, idx] if n == len(names) and n
+                                 else None for o, n in lay.runs]
+    t_ns = np.empty(len(raw), dtype=np.int64)
+    arrs = [np.full((len(raw), len(joints)), np.nan) for _ in range(3)]
+    present = [False, False, False]
+    for i, b in enumerate(raw):
+        sec, nsec, names, *values = decode_joint_state(b)
+        t_ns[i] = sec * NS + nsec
+        idx = index(names)
+        for k, v in enumerate(values):
+            if len(v) == len(names) and len(v):
+                arrs[k][i] = np.asarray(v, dtype=float)[idx]
+                present[k] = True
+    return t_ns, [a if p else None for a, p in zip(arrs, present)]
 
 
 # -- std_msgs/Float64MultiArray: the commands, answers and HOLD output ---------------------
