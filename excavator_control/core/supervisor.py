@@ -17,8 +17,8 @@ from __future__ import annotations
 from enum import Enum
 from typing import Sequence
 
+from .interfaces import NS_PER_S
 
-NS_PER_S = 1_000_000_000
 #: largest stamp of a builtin_interfaces/Time (int32 sec, nanosec < 1e9)
 MAX_STAMP_NS = (2**31 - 1) * NS_PER_S + NS_PER_S - 1
 

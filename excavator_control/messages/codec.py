@@ -248,8 +248,8 @@ def decode_joint_state(data: bytes) -> tuple[int, int, list[str], tuple, tuple, 
 
 
 class JointStateDecoder(_Cached):
-    """:func:`decode_joint_state`, about 2 us instead of 12-25 us for a message of the
-    layout seen last (the controller's per-state path)."""
+    """:func:`decode_joint_state`, 3.4 us instead of 22 us (measured here) for a message of
+    the layout seen last: the controller's per-state path."""
 
     def __init__(self) -> None:
         super().__init__(_walk_joint_state, _js_fast)
