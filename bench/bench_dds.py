@@ -1,6 +1,6 @@
 """DDS benchmarks of the closed loop: round trip, lockstep rate, whole run, realtime timing.
 
-    .venv/bin/python bench/bench_dds.py [--repeat 3] [--no-write]
+    .venv/bin/python bench/bench_dds.py [--repeat 3] [--no-write] [--lockstep] [--codec]
 
 All in one run, on this machine, every process on loopback
 (``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` unless set) in a ROS_DOMAIN_ID of its own:
@@ -15,6 +15,10 @@ All in one run, on this machine, every process on loopback
 4. realtime mode: fraction of steps whose command arrived in time at 500 Hz and 1 kHz
    (5 s each, recorded), and the same with ``--rt-priority 10`` (SCHED_FIFO) if allowed.
 
+``--lockstep`` runs only 2.; ``--codec`` only times the controller's per-step codec work (decode a
+state, encode reference, sliding, gains and the answer) with ``messages.codec`` and with
+rosbags' serialize_cdr/deserialize_cdr alone, in process (CPU time, best of 5).
+
 Targets: >= 2000 steps/s lockstep; whole run >= 1.5x real time; realtime >= 99.5 % on time
 at 500 Hz and >= 98 % at 1 kHz. Prints every figure with the machine and the command and
 rewrites the section ``bench_dds`` of docs/BENCHMARKS.md.
@@ -23,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import platform
 import statistics
@@ -118,6 +123,36 @@ def round_trip(env: dict[str, str]) -> dict:
                 pass
 
 
+def codec_step(n: int = 20000) -> None:
+    """The controller's codec work per lockstep step: the codec's, and rosbags' alone."""
+    from excavator_control.core.interfaces import answer_label
+    from excavator_control.messages import codec as c
+    j, v = ('boom_joint', 'stick_joint', 'bucket_joint'), (0.1, -0.6, -1.2)
+    js, gn, ans = (c.encoder('joint_state', j), c.encoder('joint_state', j, (3, 0, 3)),
+                   c.encoder('answer'))
+    dec, state = c.JointStateDecoder(), js.encode(5_000_000, v, v, v)
+    types = ('sensor_msgs/msg/JointState', 'std_msgs/msg/Float64MultiArray')
+
+    def with_codec(k: int) -> None:
+        dec.decode(state)
+        js.encode(k, v, v, v), js.encode(k, v, v, v), gn.encode(k, v, v), ans.encode(k, v)
+
+    def with_rosbags(k: int) -> None:
+        c.STORE.deserialize_cdr(state, types[0])
+        for msg, t in ((c.joint_state(k, j, v, v, v), 0), (c.joint_state(k, j, v, v, v), 0),
+                       (c.joint_state(k, j, v, None, v), 0),
+                       (c.float64_array(v, answer_label(k)), 1)):
+            c.STORE.serialize_cdr(msg, types[t])
+    for name, f in (('messages.codec', with_codec), ('rosbags alone', with_rosbags)):
+        best = math.inf
+        for _ in range(5):
+            t0 = time.process_time()
+            for k in range(n):
+                f(k)
+            best = min(best, time.process_time() - t0)
+        print(f'controller codec per step, {name}: {1e6 * best / n:.1f} us CPU', flush=True)
+
+
 # -- 2.-4. loops ---------------------------------------------------------------------------------
 def loop_run(preset: str, overrides: dict, record: bool, rt_priority: int = 0) -> dict:
     from excavator_control.tools.launcher import run_loop
@@ -200,6 +235,9 @@ def main(argv: list[str]) -> int:
     ap.add_argument('--repeat', type=int, default=3)
     ap.add_argument('--no-write', action='store_true', help='do not touch docs/BENCHMARKS.md')
     ap.add_argument('--pingpong', nargs=2, metavar=('ROLE', 'N'), help=argparse.SUPPRESS)
+    ap.add_argument('--codec', action='store_true', help='only the codec per step, in process')
+    ap.add_argument('--lockstep', action='store_true',
+                    help='quick: only 2. (lockstep steps/s), printed; docs untouched')
     args = ap.parse_args(argv)
     if args.pingpong:
         return pingpong(args.pingpong[0], int(args.pingpong[1]))
@@ -215,6 +253,17 @@ def main(argv: list[str]) -> int:
     print(f'{info}\ncommand: {cmd}\nROS_DOMAIN_ID {env["ROS_DOMAIN_ID"]}, '
           f'recorder {"on" if rec else "not installed"}', flush=True)
 
+    if args.codec:
+        codec_step()
+        return 0
+    if args.lockstep:
+        for record in ([True, False] if rec else [False]):
+            rates = [loop_run('paper_smc', {}, record=record)['timing']['steps_per_s']
+                     for _ in range(args.repeat)]
+            each = ', '.join(f'{r:.0f}' for r in rates)
+            print(f'2. lockstep{"" if record else " without recorder"}: median '
+                  f'{statistics.median(rates):.0f} steps/s ({each})', flush=True)
+        return 0
     rt = round_trip(env)
     print(f'1. JointState round trip: median {rt["median_us"]:.0f} us, p99 {rt["p99_us"]:.0f} us'
           f' ({rt["n"]} round trips, {rt["rate"]:.0f}/s)', flush=True)
