@@ -8,7 +8,10 @@ Prints the result and writes it into docs/BENCHMARKS.md between the markers
 ``<!-- bench_analysis -->`` and ``<!-- /bench_analysis -->`` (the rest of the file
 is left as it is; the file is created if needed).
 
-    python bench/bench_analysis.py [--duration 7.0] [--repeat 5] [--no-write]
+    python bench/bench_analysis.py [--duration 7.0] [--repeat 5] [--no-write] [--one-by-one]
+
+``--one-by-one`` decodes every message on its own (the codec's numpy path for messages of one
+layout off), to show what that path saves.
 
 Exit status 1 if the best analysis time exceeds the 2 s budget.
 """
@@ -38,7 +41,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--duration', type=float, default=7.0, help='loop.duration [s] (default 7)')
     ap.add_argument('--repeat', type=int, default=5)
     ap.add_argument('--no-write', action='store_true', help='do not update docs/BENCHMARKS.md')
+    ap.add_argument('--one-by-one', action='store_true',
+                    help='no batch decoding (compare; implies --no-write)')
     args = ap.parse_args(argv)
+    if args.one_by_one:
+        from excavator_control.messages import codec
+        codec._Layout.batch = lambda self, raw: None
+        args.no_write = True
 
     from excavator_control.analysis import load_run, metrics, report
     from excavator_control.sim.offline import simulate, write_bag

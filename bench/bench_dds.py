@@ -17,7 +17,8 @@ All in one run, on this machine, every process on loopback
 
 ``--lockstep`` runs only 2.; ``--codec`` only times the controller's per-step codec work (decode a
 state, encode reference, sliding, gains and the answer) with ``messages.codec`` and with
-rosbags' serialize_cdr/deserialize_cdr alone, in process (CPU time, best of 5).
+rosbags' serialize_cdr/deserialize_cdr alone, and the recorder's check of a message, in
+process (CPU time).
 
 Targets: >= 2000 steps/s lockstep; whole run >= 1.5x real time; realtime >= 99.5 % on time
 at 500 Hz and >= 98 % at 1 kHz. Prints every figure with the machine and the command and
@@ -151,6 +152,13 @@ def codec_step(n: int = 20000) -> None:
                 f(k)
             best = min(best, time.process_time() - t0)
         print(f'controller codec per step, {name}: {1e6 * best / n:.1f} us CPU', flush=True)
+    check = c.Checker(types[0])                 # the recorder's check of each message
+    for name, f in (('layout seen', check.check), ('walked', check._walk)):
+        t0 = time.process_time()
+        for _ in range(n):
+            f(state)
+        print(f'recorder check of a JointState, {name}: '
+              f'{1e6 * (time.process_time() - t0) / n:.1f} us CPU', flush=True)
 
 
 # -- 2.-4. loops ---------------------------------------------------------------------------------

@@ -190,7 +190,8 @@ class _Layout:
         return True
 
     def batch(self, raw: Sequence[bytes]) -> np.ndarray | None:
-        """(n, length) uint8 of messages that all have this layout, else None."""
+        """(n, length) uint8 of messages that all have this layout, else None. (The analysis
+        of the paper_smc bag, load_run + metrics: 0.25 s CPU with it, 0.86 s one by one.)"""
         if any(len(b) != self.n for b in raw):
             return None
         mat = np.frombuffer(b''.join(raw), dtype=np.uint8).reshape(len(raw), self.n)
@@ -740,7 +741,9 @@ class Checker:
     (encapsulation, every string: length, NUL, UTF-8, bound; every sequence count: bound,
     within the message; at most :data:`TRAILING_MAX` bytes after it). Numbers and padding
     are not judged. A message of a length seen before whose structure is the same is only
-    checked where its strings differ (1-2 us instead of 20-40 us for a JointState)."""
+    checked where its strings differ: ``bench/bench_dds.py --codec`` measured 1.4 us instead
+    of 17 us for a JointState, at 14 000 messages/s of a recorded lockstep run 0.02 instead of
+    0.24 s of the recorder's CPU per second."""
 
     def __init__(self, msgtype: str) -> None:
         self.msgtype = msgtype
