@@ -12,7 +12,7 @@ from rosbags.rosbag2.metadata import (Qos, QosDurability, QosHistory, QosLivelin
                                       QosReliability, QosTime)
 
 from . import bag_types  # noqa: F401 - the generated module bag_types_source() writes
-from .codec import STORE, full_store, store_for
+from .codec import STORE, full_store, serialize, store_for
 from ..core.interfaces import (CLOCK, DIAGNOSTICS, LATCHED, LEGACY_TYPES, STREAM_DEPTH,
                                TOPIC_TYPES, resolve, split_namespace)
 
@@ -145,7 +145,7 @@ class BagWriter:
 
     def write(self, topic: str, t_ns: int, msg: Any) -> None:
         name = self.names.get(topic, topic)
-        data = store_for(self._topics[name]).serialize_cdr(msg, self._topics[name])
+        data = serialize(msg, self._topics[name])
         self._writer.write(self._conns[name], t_ns, data)
 
     def write_raw(self, topic: str, t_ns: int, data: bytes) -> None:
