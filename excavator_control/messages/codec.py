@@ -44,9 +44,9 @@ class CdrError(ValueError):
 # -- walking one message ----------------------------------------------------------------
 # The per-step fast path (templates, :class:`_Cached`): ``bench/bench_dds.py --codec``
 # measured the controller's codec work per lockstep step at 7.4 us CPU, against 61.5 us with
-# rosbags' serialize_cdr/deserialize_cdr alone; the controller's whole callback takes
-# 170-190 us CPU per step (summary.json ``callback_cpu_us``, paper_smc lockstep): rosbags
-# alone would cost the lockstep loop some 25 % of its steps/s.
+# rosbags' serialize_cdr/deserialize_cdr alone: 54 us more on a controller callback that
+# takes 170-190 us CPU per step in all (summary.json ``callback_cpu_us``, paper_smc lockstep,
+# recorded), which bounds the lockstep rate.
 _U32 = (struct.Struct('>I'), struct.Struct('<I'))
 _STAMP = (struct.Struct('>iI'), struct.Struct('<iI'))
 
