@@ -772,7 +772,7 @@ class Checker:
                         if data[b - 1] != 0:
                             raise CdrError(f'string at byte {a}: no NUL terminator')
                         try:
-                            bytes(data[a:b - 1]).decode('utf-8')
+                            data[a:b - 1].decode('utf-8')
                         except UnicodeDecodeError as exc:
                             raise CdrError(f'string at byte {a}: not UTF-8 '
                                            f'({exc.reason})') from None
