@@ -46,6 +46,8 @@ MARK = 'bench_offline'
 #: store of the loop's types on that, without rosbags' whole Jazzy store)
 LIBS_IMPORT = ('import numpy; from rosbags.rosbag2 import Writer; '
                'from rosbags.typesys.store import Typestore')
+#: what numba's BLAS check would import, without ``offline._preload_blas``, against numpy alone
+BLAS_IMPORT = ('import numpy; import scipy.linalg', 'import numpy')
 #: what ``excavator offline`` imports of ours before it runs (with the bag writer)
 STARTUP = ('import excavator_control.tools.cli, excavator_control.tools.offline_cli, '
            'excavator_control.sim.offline, excavator_control.messages.bagio')
@@ -313,9 +315,12 @@ def main(argv: list[str] | None = None) -> int:
     if a.baseline is not None:
         base = a.baseline.resolve()
         subprocess.run([sys.executable, '-m', 'compileall', '-q', str(base)], check=True)
-        cmds['baseline'] = ['env', f'PYTHONPATH={base}', sys.executable, '-c',
-                            'from excavator_control.tools.cli import console; console()',
-                            *pkg_cmd[1:]]
+        base_cli = ['env', f'PYTHONPATH={base}', sys.executable, '-c',
+                    'from excavator_control.tools.cli import console; console()']
+        # the same command as the first row, its kernel's cache warmed like ours
+        subprocess.run(base_cli + ['offline', '--warm'], check=True, env=env, cwd=ROOT,
+                       stdout=subprocess.DEVNULL)
+        cmds['baseline'] = base_cli + cmds['auto'][1:]
     runs = _time_rounds(cmds, a.repeat, env)
     (all_auto, out_auto), (all_int, out_int), (all_np, _) = (
         runs['auto'], runs['interpreted'], runs['numpy'])
@@ -329,6 +334,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f'excavator offline, kernel interpreted: median {t_int:.3f} s [{_fmt(all_int)}]; '
           f'simulation inside {s_int:.3f} s')
     print(f'plain numpy per step (whole command): median {t_np:.3f} s [{_fmt(all_np)}]')
+    if a.baseline is not None:
+        print(f'baseline ({a.baseline_label or a.baseline}), the same command: median '
+              f'{statistics.median(runs["baseline"][0]):.3f} s [{_fmt(runs["baseline"][0])}]')
     print('CPU seconds, median: ' + ', '.join(f'{k} {v:.3f}' for k, v in cpu.items()))
     # the two implementations compute the same run
     from excavator_control.sim import offline
@@ -365,6 +373,9 @@ def main(argv: list[str] | None = None) -> int:
     # floors: the libraries a bag needs (numpy, rosbags' writer and the Jazzy type store),
     # imported by a bare interpreter; and writing this run's bag in-process
     t_libs, _ = _time([sys.executable, '-c', LIBS_IMPORT], a.repeat, env)
+    t_blas = (_time([sys.executable, '-c', BLAS_IMPORT[0]], a.repeat, env)[0]
+              - _time([sys.executable, '-c', BLAS_IMPORT[1]], a.repeat, env)[0])
+    print(f'scipy.linalg import (what the BLAS preload avoids) {t_blas:.3f} s')
     plan_ = offline.build_plan(cfg)
     log, _ = offline.simulate(cfg, plan_)
     bag_t = []
@@ -418,6 +429,8 @@ def main(argv: list[str] | None = None) -> int:
         f'{l_np:.3f} | | |',
         f'| floor: `python -c "{LIBS_IMPORT}"` (the libraries a bag needs, nothing of ours) | '
         f'{t_libs:.3f} | | |',
+        f'| what `offline._preload_blas` saves the compiled command: `python -c '
+        f'"{BLAS_IMPORT[0]}"` minus `python -c "{BLAS_IMPORT[1]}"` | {t_blas:.3f} | | |',
         f'| floor: writing this run\'s bag in-process (`offline.write_bag`, median of 3) | '
         f'{t_bag:.3f} | | |',
         '', f'Both compute the same run: max |θ_numpy − θ_package| = {agree:.2g} rad.', '',

@@ -1,24 +1,6 @@
-"""``excavator animate BAG… [--out dig.gif] [--fps 10] [--step S] [--mp4]``: the arm at work.
-
-One panel per bag, side by side (rows of three): boom, stick and bucket as links (from the
-recorded ``/joint_states`` through :func:`..kinematics.joint_positions`), the task line of
-the recorded configuration, the trace of the bucket tip K, the soil force on the tip as an
-arrow (from ``/plant/soil_force`` when it was recorded: its components Ft, Fn along the
-directions :class:`..soil.SoilLoad` applies them in; no arrow otherwise; the longest arrow is
-the largest force of all runs), and in the corner the run's time, the tip's tracking error
-|K(θ) − K(θd)| (:func:`.metrics.tip_error`) and F. Under each panel a strip zoomed on the
-tip: 1 m wide around the desired tip K(θd), to scale, where an error of a few centimetres
-shows. Everything comes from the bags (:func:`.reader.load_run`).
-
-Frames are taken every ``step`` seconds of run time (:func:`.coverage.run_time`; default
-``1/fps``: real time) from 0 to the end of the longest run; a run that ended earlier shows its
-last state. The last frame is held for ``hold`` seconds. A state with a non-finite joint
-angle is not drawn (the last finite one stays), a non-finite soil force draws no arrow.
-
-GIF through Pillow like matplotlib's ``PillowWriter``, with one palette for every frame
-(:class:`_GifWriter`): the 7 s runs of two bags at 10 fps take ~260 kB. MP4 through
-matplotlib's ``FFMpegWriter`` where ffmpeg is installed (``--mp4``: beside the GIF; or an
-``--out`` ending in ``.mp4``).
+"""``excavator animate BAG…``: the arm at work, one panel per bag, from the recorded states,
+configuration and soil force, as a GIF (one palette for every frame) or an MP4 (ffmpeg);
+docs/ANALYSIS.md, "The animation".
 """
 from __future__ import annotations
 
@@ -35,10 +17,10 @@ import numpy as np
 from matplotlib import animation
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
+from matplotlib.patches import Rectangle
 from PIL import Image
 
 from ..core.kinematics import joint_positions
-from ..core.params import MachineParams, SoilParams, TaskParams
 from ..core.soil import SoilLoad
 from .coverage import run_time
 from .figures import run_name
@@ -97,26 +79,11 @@ def _panel(run: Run) -> _Panel:
     if run.soil is not None:
         s = np.asarray(run.soil, dtype=float)
         good = np.all(np.isfinite(s), axis=1)
-        fx, fz = tip_force(m, run.cfg.soil, run.cfg.planner, s[:, 1], s[:, 2])
+        fx, fz = SoilLoad(m, run.cfg.soil, run.cfg.planner).tip_force_of(s[:, 1], s[:, 2])
         force = np.where(good[:, None], np.stack([fx, fz], axis=1), np.nan)
         force_kn = np.where(good, s[:, 0] / 1000.0, np.nan)
     desired = np.asarray(tip_positions(run)[1], dtype=float)
     return _Panel(run, run_time(run), points, desired, ok, err, force, force_kn)
-
-
-def tip_force(machine: MachineParams, soil: SoilParams, task: TaskParams, ft: np.ndarray,
-              fn: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The soil force on the tip in (x1, z1) [N] of recorded components ``ft``, ``fn`` [N]:
-    ft along the tangential and fn along the normal direction of :class:`..soil.SoilLoad`
-    (each read from its ``tip_force`` under a unit force with δ = 0 and δ = π/2)."""
-    dirs = []
-    for delta in (0.0, 0.5 * math.pi):
-        unit = soil.replace(form='paper', coeffs_kn=(0.0,) * 5 + (1.0,), delta=delta,
-                            start_time=0.0, duration=1.0)
-        fx, fz = SoilLoad(machine, unit, task).tip_force(0.0)
-        dirs.append((fx / 1000.0, fz / 1000.0))
-    (tx, tz), (nx, nz) = dirs
-    return ft * tx + fn * nx, ft * tz + fn * nz
 
 
 def frame_times(runs: Sequence[Run], step: float) -> np.ndarray:
@@ -165,7 +132,7 @@ class _Artists:
             a.fill_between(gx, gz, gz - 100.0, color=_SOIL, lw=0)
         ax.plot(*line, '--', color='k', lw=1.0, label='task line')
         zoom.plot(*line, color='k', lw=0.8)
-        ax.add_patch(_body())
+        ax.add_patch(Rectangle((-2.0, -0.9), 2.1, 1.1, color='0.35', lw=0, zorder=1))  # body
         self.trace, = ax.plot([], [], color=_TRACE, lw=1.5, label='tip trace')
         self.arm, = ax.plot([], [], color=_ARM, lw=4, solid_capstyle='round')
         self.bucket, = ax.plot([], [], color=_BUCKET, lw=3.5, solid_capstyle='round')
@@ -240,11 +207,6 @@ class _Artists:
         if t_run > p.t[-1] + 1e-9:
             lines.append(f'(run ended at {p.t[-1]:.2f} s)')
         self.text.set_text('\n'.join(lines))
-
-
-def _body():
-    from matplotlib.patches import Rectangle
-    return Rectangle((-2.0, -0.9), 2.1, 1.1, color='0.35', lw=0, zorder=1)
 
 
 def _figure(n: int, xlim, zlim) -> tuple[Figure, list, list]:

@@ -1,52 +1,14 @@
-"""Which of a run's states the analysis has: the time base, a missing start, gaps, a missing end.
-
-The run's states, by its recorded configuration, are k = 0 .. N (N = round(loop.duration /
-loop.period), as the loop runs them), expected at ``origin + k · loop.period``:
-
-* the plan's start is ``header.stamp`` + the first point's ``time_from_start`` of the plan
-  in effect (the first usable message on ``controller/joint_trajectory``: the plan as the
-  controller placed it, at activation in a realtime run), else of the last message on
-  ``planner/joint_trajectory`` (in the clock of the states, the machine's in a realtime
-  run), or ``planner.start_time`` when no usable trajectory was recorded;
-* ``origin`` = the plan's start − ``planner.start_time`` (the run's t = 0: 0 in a simulated
-  run, the plan's start with the default ``planner.start_time`` 0), the run ends at
-  ``origin + loop.duration``;
-* if that window does not overlap the analysed states at all (a plan stamped in another
-  clock than the states), the run is taken to start at the first analysed state, and a note
-  says so;
-* without a configuration (:attr:`.reader.Run.has_config`) ``loop.period`` is the median step
-  of the states, ``planner.start_time`` is unknown (the run starts at the plan's start if a
-  recorded plan overlaps the states, else at the first analysed state) and the run ends at
-  the last analysed state.
-
-Against that window the analysed states (those with a state *and* the controller's messages,
-:mod:`.reader`) give, all in :func:`coverage`'s dict (JSON-ready, ``metrics()['states']``):
-
-``expected``, ``recorded``, ``answered``, ``analysed``, ``analysed_in_run``
-    N + 1; the distinct stamps on ``/joint_states``; on ``/controller/reference``; the states
-    analysed; those of them inside the run's window (``before_run``, ``after_run``: outside);
-``missing_at_start``, ``missing_at_end``
-    the states expected before the first (after the last) analysed state of the window, when
-    that is more than half a period: ``missing`` (count), ``first_s``, ``last_s`` (the
-    stamps those states would have had), ``recorded`` / ``answered`` (how many of them are
-    on ``/joint_states`` / ``/controller/reference`` nonetheless); else ``None``;
-``gaps``
-    steps between consecutive analysed states of more than :data:`GAP_PERIODS` periods:
-    ``count``, ``missing`` (states missing in all), ``ranges`` (every gap, in the same
-    form as ``missing_at_start``);
-``missing``, ``fraction_analysed``
-    expected − analysed_in_run, and analysed_in_run / expected;
-``hold_outputs``
-    HOLD outputs on the command topic (they answer no state).
-
-Stamps are in seconds of the states' clock (``header.stamp``). States are counted with
-``loop.period``: the count of a span is round(span / period).
+"""Which of a run's expected states the analysis has: the run's time base (its window in the
+states' clock, from the plan's start and the configuration), a missing start, gaps, a missing
+end, as :func:`coverage`'s JSON-ready dict (``metrics()['states']``; docs/ANALYSIS.md).
+Stamps are in seconds of the states' clock; a span holds round(span / period) states.
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Callable, TypeVar
 
 import numpy as np
 
@@ -57,6 +19,17 @@ from .reader import Run
 GAP_PERIODS = 1.5
 #: a median step this far (relative) from loop.period is noted
 PERIOD_TOLERANCE = 0.1
+T = TypeVar('T')
+
+
+def cached(fn: Callable[[Run], T]) -> Callable[[Run], T]:
+    """``fn(run)`` computed once per run: kept in ``run.cache`` under ``fn``'s name."""
+    @functools.wraps(fn)
+    def once(run: Run) -> T:
+        if fn.__name__ not in run.cache:
+            run.cache[fn.__name__] = fn(run)
+        return run.cache[fn.__name__]
+    return once
 
 
 @dataclass(frozen=True)
@@ -76,16 +49,13 @@ class TimeBase:
         return self.plan_start_ns / itf.NS_PER_S
 
 
+@cached
 def time_base(run: Run) -> TimeBase:
-    """The run's window (see the module docstring); cached in ``run.cache``."""
-    if 'time_base' in run.cache:
-        return run.cache['time_base']
+    """The run's window (docs/ANALYSIS.md, "the run's states")."""
     cfg = run.cfg
     h = itf.seconds_ns(cfg.loop.period)
     if not run.has_config:
-        tb = _time_base_unconfigured(run, h)
-        run.cache['time_base'] = tb
-        return tb
+        return _time_base_unconfigured(run, h)
     n = int(round(cfg.loop.duration / cfg.loop.period))
     offset = itf.seconds_ns(cfg.planner.start_time)
     if run.trajectory is not None:
@@ -106,9 +76,7 @@ def time_base(run: Run) -> TimeBase:
         origin, source = first, 'first state'
         end = origin + n * h
         plan_ns = origin + offset
-    tb = TimeBase(origin, end, plan_ns, h, n + 1, source, note)
-    run.cache['time_base'] = tb
-    return tb
+    return TimeBase(origin, end, plan_ns, h, n + 1, source, note)
 
 
 def _time_base_unconfigured(run: Run, h: int) -> TimeBase:
@@ -125,12 +93,17 @@ def _time_base_unconfigured(run: Run, h: int) -> TimeBase:
     return TimeBase(origin, origin + n * h, origin, h, n + 1, source, note)
 
 
+@cached
 def run_time(run: Run) -> np.ndarray:
-    """The states' times in the run's time, stamp − origin [s] (cached; the stamps in a
-    simulated run, whose origin is 0)."""
-    if 'run_time' not in run.cache:
-        run.cache['run_time'] = (run.t_ns - time_base(run).origin_ns) / itf.NS_PER_S
-    return run.cache['run_time']
+    """The states' times in the run's time, stamp − origin [s] (the stamps in a simulated
+    run, whose origin is 0)."""
+    return (run.t_ns - time_base(run).origin_ns) / itf.NS_PER_S
+
+
+def sample_period(t: np.ndarray) -> float:
+    """The median step of the times ``t`` (NaN for fewer than two)."""
+    d = np.diff(t)
+    return float(np.median(d)) if len(d) else math.nan
 
 
 def _count(span_ns: int, period_ns: int) -> int:
@@ -149,10 +122,9 @@ def _range(run: Run, first_ns: int, last_ns: int, missing: int) -> dict[str, Any
             'answered': _inside(run.answered_t_ns, first_ns, last_ns)}
 
 
+@cached
 def coverage(run: Run) -> dict[str, Any]:
-    """The coverage of the run's expected states (module docstring); cached in ``run.cache``."""
-    if 'coverage' in run.cache:
-        return run.cache['coverage']
+    """The coverage of the run's expected states."""
     tb = time_base(run)
     h = tb.period_ns
     t = run.t_ns
@@ -174,8 +146,7 @@ def coverage(run: Run) -> dict[str, Any]:
         for k in np.flatnonzero(steps > GAP_PERIODS * h):
             a, b = int(inside[k]), int(inside[k + 1])
             ranges.append(_range(run, a + h, b - h, max(1, _count(b - a, h) - 1)))
-    d = np.diff(t)
-    median = float(np.median(d)) / itf.NS_PER_S if len(d) else math.nan
+    median = sample_period(t) / itf.NS_PER_S
     out = {
         'period_s': h / itf.NS_PER_S,
         'origin_s': tb.origin_ns / itf.NS_PER_S,
@@ -206,7 +177,6 @@ def coverage(run: Run) -> dict[str, Any]:
         out['notes'].append(f'the analysed states are {median * 1e3:.4g} ms apart (median), '
                             f'loop.period is {period * 1e3:.4g} ms: states are counted '
                             'with loop.period')
-    run.cache['coverage'] = out
     return out
 
 

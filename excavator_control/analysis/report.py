@@ -2,11 +2,11 @@
 from __future__ import annotations
 
 import json
+from collections import Counter
 from pathlib import Path
 from typing import Any, Sequence
 
 from .coverage import coverage_lines
-from .figures import FIGURES, all_figures
 from .metrics import E_RECORDED, ESTIMATE_LABEL, metrics
 from .reader import BagError, Run, load_run
 
@@ -45,9 +45,7 @@ def _md(text: str) -> str:
 
 def unique_labels(runs: Sequence[Run]) -> None:
     """Make labels unique by appending the bag's run directory when they clash."""
-    seen: dict[str, int] = {}
-    for r in runs:
-        seen[r.label] = seen.get(r.label, 0) + 1
+    seen = Counter(r.label for r in runs)
     for r in runs:
         if seen[r.label] > 1:
             parent = r.path.parent.name if r.path.name == 'bag' else r.path.name
@@ -89,19 +87,17 @@ def skipped_lines(m: dict[str, Any]) -> list[str]:
     return [f'skipped {", ".join(x["metrics"])}: {x["reason"]}' for x in m.get('skipped', [])]
 
 
-#: (key, title, unit scale, format) of the rows of the against-simulation table
+#: (key, title, unit scale, format) of the rows of the against-simulation table: the max and
+#: RMS difference of θ, e [mrad], τ, E [kN·m], then the RMS of E of both
 SIM_ROWS: list[tuple[str, str, float, str]] = [
-    ('position_max_diff_rad', 'max |Δθ| [mrad]', 1e3, '.4g'),
-    ('position_rms_diff_rad', 'RMS Δθ [mrad]', 1e3, '.4g'),
-    ('error_max_diff_rad', 'max |Δe| [mrad]', 1e3, '.4g'),
-    ('error_rms_diff_rad', 'RMS Δe [mrad]', 1e3, '.4g'),
-    ('torque_max_diff_Nm', 'max |Δτ| [kN·m]', 1e-3, '.4g'),
-    ('torque_rms_diff_Nm', 'RMS Δτ [kN·m]', 1e-3, '.4g'),
-    ('E_max_diff_Nm', 'max |ΔE| [kN·m]', 1e-3, '.4g'),
-    ('E_rms_diff_Nm', 'RMS ΔE [kN·m]', 1e-3, '.4g'),
-    ('E_rms_Nm', 'RMS of E, run [kN·m]', 1e-3, '.4g'),
-    ('E_rms_Nm_sim', 'RMS of E, simulation [kN·m]', 1e-3, '.4g'),
-]
+    (f'{key}_{stat}_diff_{unit}', title.format(sym) + f' [{shown}]', scale, '.4g')
+    for key, sym, unit, shown, scale in (('position', 'θ', 'rad', 'mrad', 1e3),
+                                         ('error', 'e', 'rad', 'mrad', 1e3),
+                                         ('torque', 'τ', 'Nm', 'kN·m', 1e-3),
+                                         ('E', 'E', 'Nm', 'kN·m', 1e-3))
+    for stat, title in (('max', 'max |Δ{}|'), ('rms', 'RMS Δ{}'))
+] + [('E_rms_Nm', 'RMS of E, run [kN·m]', 1e-3, '.4g'),
+     ('E_rms_Nm_sim', 'RMS of E, simulation [kN·m]', 1e-3, '.4g')]
 
 
 def against_sim_lines(m: dict[str, Any]) -> list[str]:
@@ -124,6 +120,7 @@ def against_sim_lines(m: dict[str, Any]) -> list[str]:
 
 
 def markdown(results: Sequence[dict[str, Any]], figures: Sequence[Path]) -> str:
+    from .figures import FIGURES          # matplotlib only where a figure is drawn
     labels = [m['label'] for m in results]
     head = '| | ' + ' | '.join(_md(x) for x in labels) + ' |'
     sep = '|---|' + '---:|' * len(labels)
@@ -221,6 +218,7 @@ def write_report(bags: Sequence[Path | str], out_dir: Path | str,
                  against_sim: bool = False) -> Path:
     """Figures, ``metrics.json`` and ``report.md`` for ``bags`` (``against_sim``: each
     against its simulation too); returns report.md's path."""
+    from .figures import all_figures
     if not bags:
         raise BagError('no bag given')
     out = Path(out_dir)

@@ -1,32 +1,10 @@
-"""The topic contract of the loop: names, ROS message types, and what each field carries.
-
-This is the contract a real machine's bridge implements (see README, "Interfaces", and
-docs/BRIDGE.md). It names types as strings only, so offline tools (bag writer, analysis) and
-the nodes share it without importing rclpy.
-
-Names are *relative* (``joint_states``, ``controller/reference``, as ros2_control's
-``joint_states`` and ``~/commands``): a node resolves them in its namespace, so
-``--ros-args -r __ns:=/excavator1`` (``excavator run --namespace excavator1``) moves a whole
-loop to ``/excavator1/joint_states`` ...; without a namespace they are ``/joint_states``
-.... :func:`resolve` is that resolution (a bag holds the resolved names), and
-:func:`split_namespace` finds the relative name and namespace of a resolved one. Only
-``/diagnostics`` is absolute: one diagnostics aggregator reads every node of every loop on
-the host (diagnostic_updater's convention), and each status names its node.
-
-Time: every stamp is the plant's time (simulated, or the machine's clock), as
-integer nanoseconds in ``header.stamp``; :func:`stamp_seconds` is the one
-conversion to float seconds used everywhere, so the DDS loop and the offline
-run do the same arithmetic bit for bit.
-
-Derived signals are not published but computed by the analysis from the
-recording and the recorded configuration, the same way for offline and DDS
-runs: the tracking error e = θd - θ (from joint_states and controller/reference)
-and the model error E (Eq. 4) from the recorded state, reference and the run's
-parameters (the configuration travels with the loop: :data:`CONTROLLER_CONFIG`,
-:data:`PLANT_CONFIG`).
+"""The topic contract of the loop (docs/BRIDGE.md): relative topic names and their ROS message
+types as strings (no rclpy), the labels of the commands, and the one conversion of stamps
+(integer ns) to seconds, so the DDS loop and the offline run do the same arithmetic bit for bit.
 """
 from __future__ import annotations
 
+from typing import Mapping
 
 JOINT_STATES = 'joint_states'                  # plant -> all: sensor_msgs/JointState
 COMMANDS = 'effort_controller/commands'        # controller -> plant: std_msgs/Float64MultiArray
@@ -63,11 +41,9 @@ PROGRESS = 'progress'
 #: label of ``layout.dim[0]`` of the controller's HOLD output: a command that answers no
 #: state (a lockstep plant and the analysis skip it; a machine applies it like any command)
 HOLD_LABEL = 'hold'
-#: ``layout.dim[0].label`` of a command that answers a state: ``'answer '`` and the answered
-#: state's stamp in ns, 19 digits (:func:`answer_label`). A lockstep plant applies only the
-#: answer to the state it waits for, so a foreign or stale command cannot move its time; a
-#: machine's effort controller ignores the layout; the analysis pairs each answer with the
-#: state it answers. Size and stride are 3 (a 1-D array).
+#: ``layout.dim[0].label`` of a command that answers a state: ``'answer '`` + its stamp in ns,
+#: 19 digits (:func:`answer_label`); a lockstep plant applies only the answer to the state it
+#: waits for, the analysis pairs answers with states, a machine ignores it. Size, stride 3.
 ANSWER_PREFIX = 'answer '
 
 TOPIC_TYPES: dict[str, str] = {
@@ -87,8 +63,6 @@ LEGACY_TYPES: dict[str, str] = {RUN_CONFIG: 'std_msgs/msg/String'}
 
 #: Topics recorded by default (the recorder and the offline run write these).
 RECORDED = tuple(TOPIC_TYPES)
-#: Topics with one message per state in a lockstep run.
-PER_STEP = (JOINT_STATES, COMMANDS, REFERENCE, SLIDING, GAINS, SOIL)
 #: Topics published latched (reliable + transient_local, depth 1).
 LATCHED = (TRAJECTORY, CONTROLLER_TRAJECTORY, CONTROLLER_CONFIG, PLANT_CONFIG, RUN_CONFIG)
 #: History depth of the per-step streams' writers (reliable, volatile). A reader's DDS layer
@@ -124,6 +98,15 @@ def resolve(name: str, namespace: str | None = '/') -> str:
         return name
     ns = normalize_namespace(namespace)
     return f'{ns}/{name}' if ns != '/' else f'/{name}'
+
+
+def resolved_topics(topics: Mapping[str, str] | None, namespace: str | None = '/'
+                    ) -> tuple[dict[str, str], dict[str, str]]:
+    """``(names, types)`` of ``topics`` (``{name: type}``, default :data:`TOPIC_TYPES`) in
+    ``namespace``: each given name -> its resolved name, each resolved name -> its type."""
+    given = dict(TOPIC_TYPES if topics is None else topics)
+    names = {t: resolve(t, namespace) for t in given}
+    return names, {names[t]: m for t, m in given.items()}
 
 
 def split_namespace(topic: str, names: tuple[str, ...] | list[str] = RECORDED

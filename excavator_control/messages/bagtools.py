@@ -1,78 +1,11 @@
-"""Crash-tolerant bag writing and ``excavator bag recover`` / ``excavator bag info``.
-
-No rclpy here: the recorder node feeds :class:`SplitBagWriter`, the tests drive it
-directly, and the CLI works on any machine that has ``rosbags``.
-
-Why splits
-----------
-``rosbags`` writes a bag as one storage file that is only valid once closed:
-its sqlite3 writer commits at close (a killed writer leaves a database with
-no messages) and its MCAP writer writes the summary and the footer magic at
-close (``rosbags`` refuses a file without them: "File end magic is invalid",
-although every chunk but the open one is on disk; MCAP chunks are flushed
-every 1 MiB, i.e. about every second for the loop's topics at 1 kHz).
-
-:class:`SplitBagWriter` therefore writes the bag as a sequence of *closed,
-complete* storage files ("splits", rosbag2 multi-file bags, the same layout
-as ``ros2 bag record --max-bag-duration``):
-
-1. a split is written with its own ``rosbags`` Writer (:class:`bagio.BagWriter`)
-   into the staging directory ``BAG/.recording/<name>_<i>/``;
-2. it is closed as soon as it spans ``split_duration`` seconds of log time, or
-   ``split_duration`` seconds of wall time have passed since it was opened
-   (whichever comes first; an idle split is closed by :meth:`SplitBagWriter.poll`);
-3. the complete file is moved (``os.replace``) to ``BAG/<name>_<i>.mcap``
-   (``.db3`` for sqlite3), then ``BAG/metadata.yaml`` is rewritten atomically
-   (temporary file + ``os.replace``) to list every closed split.
-
-At every moment the bag directory is therefore a valid rosbag2 bag (readable by
-``rosbags``, ``ros2 bag info``/``play`` and Foxglove) holding every message up
-to the last closed split. Closing a split takes 25-90 ms (mostly ``rosbags``
-writing its YAML metadata); meanwhile messages wait in the middleware queues
-(the recorder's subscriptions are 10 000 deep per topic: 4 s at 2500 steps/s).
-
-What is lost when the recorder is killed (SIGKILL, OOM killer, a crash)
-------------------------------------------------------------------------
-* The open split: the messages logged since the last split was closed, i.e.
-  at most ``split_duration`` (default 1 s) of log time **and** at most
-  ``split_duration`` of wall time. ``excavator bag recover`` salvages from the
-  open split every MCAP chunk that was completely written (rosbags writes a
-  chunk per 1 MiB, so only a split larger than 1 MiB has one); sqlite3 splits
-  have nothing to salvage (``rosbags`` commits at close).
-* Messages the middleware had received but the recorder had not yet taken
-  from its queues: normally a few ms, up to the length of a split close
-  (< 0.1 s) if the kill comes during one.
-* Measured (test_recorder, 1 kHz, split_duration 1 s, kill at a random point):
-  the last 0.45-0.7 s before the kill are missing, nothing before.
-* Nothing else: closed splits are complete files, the metadata always lists
-  them (a split that was moved but not yet listed when the process died is
-  picked up by ``recover``), and message definitions are embedded in every split.
-
-Not covered: a kernel crash or power loss of the *machine* may also lose
-data the kernel had not yet written to disk (no ``fsync`` is done).
-
-SIGINT and SIGTERM are no kill: the recorder drains its queues and closes the
-open split, so the bag holds every message that reached it.
-
-``excavator bag recover BAG`` (:func:`recover`)
-----------------------------------------------
-* salvages each file in ``BAG/.recording/`` (a split that was open or closed but
-  not yet moved) into a complete split: a complete file is moved as is, a
-  truncated MCAP is scanned with ``rosbags``' own MCAP scanner and every
-  message of every completely written chunk is rewritten into a new file;
-* salvages likewise any storage file in ``BAG/`` that does not open (e.g. the
-  single ``bag.mcap`` of a killed non-split writer), replacing it;
-* rebuilds ``metadata.yaml`` from the storage files themselves (topics,
-  types, offered QoS, message counts, times), the files in the order they were recorded
-  (their split index ``<name>_<i>``: ``bag_9`` before ``bag_10``), then removes
-  ``BAG/.recording/``.
-It is idempotent: recovering a healthy bag rewrites an equivalent ``metadata.yaml``.
-It refuses to touch a bag whose unfinished split was written less than 5 s ago
-(a recorder is probably still running) unless ``--force``.
+"""Crash-tolerant bag writing (:class:`SplitBagWriter`: the bag as closed split files, valid
+at every moment) and ``excavator bag recover`` / ``excavator bag info``; no rclpy. What a
+killed recorder loses and what ``recover`` salvages: docs/ANALYSIS.md, "The bag on disk".
 """
 from __future__ import annotations
 
 import argparse
+import binascii
 import os
 import re
 import shutil
@@ -84,13 +17,12 @@ from pathlib import Path
 from typing import Any, Callable, Iterator, Mapping
 
 import yaml
-from rosbags.rosbag2 import ReaderError
-from rosbags.rosbag2.metadata import dump_qos_v9
+from rosbags.rosbag2.metadata import dump_qos_v9, parse_qos
 from rosbags.rosbag2.storage_mcap import McapReader
 from rosbags.rosbag2.storage_sqlite3 import Sqlite3Reader
 
 from . import bagio
-from ..core.interfaces import TOPIC_TYPES, resolve
+from ..core.interfaces import resolved_topics
 from ..core.params import yaml_load
 
 STAGING = '.recording'
@@ -215,9 +147,7 @@ class SplitBagWriter:
     ``namespace``, the bag and :attr:`counts` hold the resolved ones); call :meth:`poll`
     now and then (it closes a split whose wall-clock time is up even when no
     message arrives) and :meth:`close` at the end. ``split_duration <= 0`` means
-    one file, closed at the end (then a kill loses everything but what
-    ``recover`` salvages from complete MCAP chunks). See the module docstring
-    for exactly what a kill loses.
+    one file, closed at the end (a kill then loses all but the complete MCAP chunks).
     """
 
     def __init__(self, path: Path | str, storage: str = 'mcap',
@@ -230,9 +160,7 @@ class SplitBagWriter:
             raise BagToolError(f'{self.path} exists and is not an empty directory; '
                                'choose another output')
         self.storage = storage
-        given = dict(TOPIC_TYPES if topics is None else topics)
-        self._names = {t: resolve(t, namespace) for t in given}
-        self.topics = {self._names[t]: m for t, m in given.items()}
+        self._names, self.topics = resolved_topics(topics, namespace)
         self.split_ns = int(round(split_duration * 1e9)) if split_duration > 0 else 0
         self.split_s = float(split_duration)
         self._clock = wall_clock
@@ -315,35 +243,133 @@ class SplitBagWriter:
 
 
 # -- salvage and recover ------------------------------------------------------------
-class _SalvageMcapReader(McapReader):
-    """rosbags' McapReader without the footer: scans a truncated file as far as it is whole."""
+_MCAP_MAGIC = b'\x89MCAP0\r\n'
+_OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 0x02, 0x03, 0x04, 0x05, 0x06
 
-    def _open(self) -> None:
-        assert self.bio
-        if self.bio.read(8) != b'\x89MCAP0\r\n':
-            raise ReaderError('File magic is invalid.')
-        op_ = self.bio.read(1)
-        if op_ != b'\x01':
-            raise ReaderError('Unexpected record.')
-        size = int.from_bytes(self.bio.read(8), 'little')
-        self.bio.seek(size, 1)
-        self.data_start = self.bio.tell()
-        self.data_end = self.bio.seek(0, 2)
+
+@dataclass(frozen=True)
+class _Channel:
+    """One MCAP channel: its topic, its schema's name (the message type), its metadata."""
+
+    topic: str
+    msgtype: str
+    metadata: dict[str, str]
+
+
+class _Cut(Exception):
+    """The record at hand is not whole (the file ends inside it) or not readable."""
+
+
+def _take(buf: memoryview, pos: int, n: int) -> tuple[memoryview, int]:
+    if n < 0 or pos + n > len(buf):
+        raise _Cut
+    return buf[pos:pos + n], pos + n
+
+
+def _u(buf: memoryview, pos: int, n: int) -> tuple[int, int]:
+    raw, pos = _take(buf, pos, n)
+    return int.from_bytes(raw, 'little'), pos
+
+
+def _text(buf: memoryview, pos: int) -> tuple[str, int]:
+    n, pos = _u(buf, pos, 4)
+    raw, pos = _take(buf, pos, n)
+    return bytes(raw).decode(), pos
+
+
+def _decompress(data: memoryview, compression: str) -> bytes:
+    if compression == '':
+        return bytes(data)
+    if compression == 'lz4':
+        from lz4.frame import decompress
+        return decompress(bytes(data))
+    if compression == 'zstd':
         try:
-            self.meta_scan()       # schemas and channels as far as the file is whole
-        except Exception:          # noqa: BLE001 - truncated record of any kind: stop here
-            pass
+            from compression import zstd               # type: ignore[import-not-found]
+        except ImportError:
+            from backports import zstd                 # type: ignore[import-not-found,no-redef]
+        return zstd.decompress(bytes(data))
+    raise _Cut
 
-    def salvage(self) -> Iterator[tuple[Any, int, bytes]]:
-        """Messages of every completely written record, in file order."""
-        gen = self.messages_scan(list(self.connections))
-        while True:
-            try:
-                yield next(gen)
-            except StopIteration:
+
+class _McapScan:
+    """The whole records of an MCAP file read in order, after the MCAP specification
+    (mcap.dev/spec): the file's header, then records of ``opcode u8, length u64, content``,
+    chunks holding further records. Stops quietly at the first record the file ends inside
+    (or a chunk whose size or CRC does not match): a killed writer's file reads as far as it
+    is whole."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.schemas: dict[int, str] = {}
+        self.channels: dict[int, _Channel] = {}
+
+    def messages(self) -> Iterator[tuple[_Channel, int, bytes]]:
+        """``(channel, log_time, data)`` of every message of every whole record."""
+        with self.path.open('rb') as f:
+            if f.read(8) != _MCAP_MAGIC:
                 return
-            except Exception:      # noqa: BLE001 - the truncated tail
-                return
+            while True:
+                head = f.read(9)
+                if len(head) < 9:
+                    return
+                op, size = head[0], int.from_bytes(head[1:], 'little')
+                content = f.read(size)
+                if len(content) < size:
+                    return
+                try:
+                    if op == _OP_FOOTER:
+                        return
+                    if op == _OP_CHUNK:
+                        records = self._chunk(memoryview(content))
+                        yield from self._records(records)
+                    else:
+                        yield from self._record(op, memoryview(content))
+                except _Cut:
+                    return
+
+    def _chunk(self, buf: memoryview) -> memoryview:
+        _, pos = _take(buf, 0, 16)                       # message start and end time
+        size, pos = _u(buf, pos, 8)
+        crc, pos = _u(buf, pos, 4)
+        compression, pos = _text(buf, pos)
+        n, pos = _u(buf, pos, 8)
+        data, _ = _take(buf, pos, n)
+        raw = _decompress(data, compression)
+        if len(raw) != size or (crc and binascii.crc32(raw) != crc):
+            raise _Cut
+        return memoryview(raw)
+
+    def _records(self, buf: memoryview) -> Iterator[tuple[_Channel, int, bytes]]:
+        pos = 0
+        while pos < len(buf):
+            op, pos = _u(buf, pos, 1)
+            size, pos = _u(buf, pos, 8)
+            content, pos = _take(buf, pos, size)
+            yield from self._record(op, content)
+
+    def _record(self, op: int, buf: memoryview) -> Iterator[tuple[_Channel, int, bytes]]:
+        if op == _OP_MESSAGE:
+            channel, pos = _u(buf, 0, 2)
+            _, pos = _take(buf, pos, 4)                  # sequence
+            log_time, pos = _u(buf, pos, 8)
+            _, pos = _take(buf, pos, 8)                  # publish time
+            if channel in self.channels:
+                yield self.channels[channel], log_time, bytes(buf[pos:])
+        elif op == _OP_SCHEMA:
+            key, pos = _u(buf, 0, 2)
+            self.schemas[key], _ = _text(buf, pos)
+        elif op == _OP_CHANNEL:
+            key, pos = _u(buf, 0, 2)
+            schema, pos = _u(buf, pos, 2)
+            topic, pos = _text(buf, pos)
+            _, pos = _text(buf, pos)                     # message encoding
+            n, pos = _u(buf, pos, 4)
+            end, meta = pos + n, {}
+            while pos < end:
+                k, pos = _text(buf, pos)
+                meta[k], pos = _text(buf, pos)
+            self.channels[key] = _Channel(topic, self.schemas.get(schema, ''), meta)
 
 
 @dataclass
@@ -357,14 +383,10 @@ class Salvage:
 
 
 def salvage_file(src: Path, dst: Path) -> Salvage:
-    """Make a complete storage file ``dst`` from ``src`` (complete, truncated or empty).
-
-    A complete file is moved. A truncated MCAP is scanned with rosbags' MCAP scanner
-    and every message of every completely written chunk is written to ``dst`` (topics
-    of types outside the ROS 2 Jazzy type store are dropped: their definitions cannot
-    be embedded). A sqlite3 file that does not open, or a file with no whole chunk,
-    gives nothing (``status='empty'``, ``dst`` not written).
-    """
+    """Make a complete storage file ``dst`` from ``src``: a complete file is moved; of a
+    truncated MCAP every message of every whole chunk is written (topics of types outside
+    the Jazzy type store dropped); a sqlite3 file that does not open, or a file with no whole
+    chunk, gives nothing (``status='empty'``, ``dst`` not written)."""
     try:
         summarize_file(src)
     except Exception:  # noqa: BLE001
@@ -374,32 +396,28 @@ def salvage_file(src: Path, dst: Path) -> Salvage:
         return Salvage(src, 'complete', -1, dst)
     if src.suffix != '.mcap':
         return Salvage(src, 'empty', 0, None)
-    reader = _SalvageMcapReader(src)
+    scan = _McapScan(src)
     try:
-        reader.open()
-    except Exception:  # noqa: BLE001
+        msgs = list(scan.messages())
+    except OSError:
         return Salvage(src, 'empty', 0, None)
-    try:
-        msgs = list(reader.salvage())
-        if not msgs:
-            return Salvage(src, 'empty', 0, None)
-        topics = {c.topic: c.msgtype for c in reader.connections
-                  if c.msgtype in bagio.TYPESTORE.fielddefs}
-        qos = {c.topic: list(c.ext.offered_qos_profiles) for c in reader.connections
-               if c.topic in topics and getattr(c.ext, 'offered_qos_profiles', None)}
-        tmp = dst.parent / f'.salvage-{dst.stem}'
-        shutil.rmtree(tmp, ignore_errors=True)
-        n = 0
-        with bagio.BagWriter(tmp, 'mcap', topics, qos=qos, distro=False) as out:
-            for conn, t_ns, data in msgs:
-                if conn.topic in topics:
-                    out.write_raw(conn.topic, t_ns, data)
-                    n += 1
-        os.replace(tmp / f'{tmp.name}.mcap', dst)
-        shutil.rmtree(tmp, ignore_errors=True)
-        return Salvage(src, 'salvaged', n, dst)
-    finally:
-        reader.close()
+    if not msgs:
+        return Salvage(src, 'empty', 0, None)
+    channels = list(scan.channels.values())
+    topics = {c.topic: c.msgtype for c in channels if c.msgtype in bagio.TYPESTORE.fielddefs}
+    qos = {c.topic: parse_qos(c.metadata['offered_qos_profiles']) for c in channels
+           if c.topic in topics and c.metadata.get('offered_qos_profiles')}
+    tmp = dst.parent / f'.salvage-{dst.stem}'
+    shutil.rmtree(tmp, ignore_errors=True)
+    n = 0
+    with bagio.BagWriter(tmp, 'mcap', topics, qos=qos, distro=False) as out:
+        for channel, t_ns, data in msgs:
+            if channel.topic in topics:
+                out.write_raw(channel.topic, t_ns, data)
+                n += 1
+    os.replace(tmp / f'{tmp.name}.mcap', dst)
+    shutil.rmtree(tmp, ignore_errors=True)
+    return Salvage(src, 'salvaged', n, dst)
 
 
 _SPLIT_RE = re.compile(r'_(\d+)$')
@@ -430,11 +448,9 @@ ACTIVE_S = 5.0
 
 def recover(bag: Path | str, log: Callable[[str], None] = print,
             force: bool = False) -> dict[str, Any]:
-    """Salvage what a killed recording left and rebuild ``metadata.yaml`` (see module doc).
-
-    Refuses (BagToolError) if the unfinished split was written to in the last
-    ``ACTIVE_S`` seconds — a recorder is probably still running — unless ``force``.
-    """
+    """Salvage what a killed recording left and rebuild ``metadata.yaml``; BagToolError if
+    the unfinished split was written in the last ``ACTIVE_S`` s (a recorder probably still
+    running) unless ``force``."""
     bag = Path(bag)
     if not bag.is_dir():
         raise FileNotFoundError(f'{bag}: no such bag directory')
@@ -513,10 +529,11 @@ def info(bag: Path | str) -> str:
         reader = None
     if reader is not None:
         try:
-            files = [bag.name]
+            files, storage = [bag.name], bag.suffix
             if bag.is_dir():
                 doc = yaml_load((bag / METADATA).read_text())['rosbag2_bagfile_information']
                 files = [Path(p).name for p in doc['relative_file_paths']]
+                storage = str(doc.get('storage_identifier', '?'))
                 extra = [p.name for p in storage_files(bag) if p.name not in files]
                 if extra:
                     problems.append(f'storage file(s) not in metadata.yaml: {extra}')
@@ -524,7 +541,7 @@ def info(bag: Path | str) -> str:
             start = reader.start_time / 1e9 if reader.message_count else 0.0
             shown = files if len(files) <= 4 else files[:2] + ['...'] + files[-1:]
             lines += [f'Files:             {len(files)} ({", ".join(shown)})',
-                      f'Storage:           {_storage_id(bag) if bag.is_dir() else bag.suffix}',
+                      f'Storage:           {storage}',
                       f'Duration:          {dur:.9f} s',
                       f'Start:             {start:.9f} s',
                       f'Messages:          {reader.message_count}',
@@ -538,14 +555,6 @@ def info(bag: Path | str) -> str:
         lines.append('Problems (run `excavator bag recover BAG`):')
         lines += [f'  - {p}' for p in problems]
     return '\n'.join(lines)
-
-
-def _storage_id(bag: Path) -> str:
-    try:
-        doc = yaml_load((bag / METADATA).read_text())
-        return str(doc['rosbag2_bagfile_information']['storage_identifier'])
-    except Exception:  # noqa: BLE001
-        return '?'
 
 
 # -- CLI ------------------------------------------------------------------------------

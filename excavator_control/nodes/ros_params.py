@@ -1,66 +1,24 @@
-"""ROS 2 parameters of the nodes, declared from the parameter dataclasses of :mod:`params`.
-
-Every field of a dataclass becomes one ROS parameter: ``machine.a2``, ``soil.delta``,
-``loop.period`` (shared sections, prefixed) and the node's own section without
-prefix (``kp``, ``start_x``, ``substeps``...). Defaults, documentation, units,
-bounds and read-only flags all come from the dataclass field and its metadata;
-nothing is repeated here:
-
-* ``description`` = the field's doc and unit, ``additional_constraints`` = the
-  bounds/choices in words (also for arrays, where ROS ranges do not apply);
-* ``floating_point_range`` / ``integer_range`` from ``lo``/``hi`` for scalars
-  (ROS ranges are closed; an open bound such as ``> 0`` is enforced by the
-  dataclass);
-* ``read_only`` from the metadata (e.g. ``loop.*``, ``controller.joints``).
-
-Values are read into the dataclass, so validation is the dataclass's own
-(:class:`~excavator_control.core.params.ParameterError` names the parameter and the
-bound or reason). Arrays have no ROS range (ROS ranges apply to scalars only): their
-bounds are the dataclass's, checked in the callback, and stated in
-``additional_constraints``.
-
-At run time :class:`RosParams` registers an ``on_set_parameters`` callback that
-builds *new* dataclasses with all the parameters rclpy hands it applied at once
-(cross-field checks included) and hands them to the node, which swaps its core
-objects; any error refuses what it was handed, with the reason in
-``SetParametersResult``. What rclpy hands it (rclpy 7.1.5, ``parameter_service.py``):
-
-* ``SetParametersAtomically``: the whole request in one call: all or nothing;
-* ``SetParameters``: one call per parameter, in the order of the request, each
-  validated against the values in force (including the ones applied before it in the
-  same request) and applied or refused on its own: a request may be applied in part,
-  and ``results[i]`` says which (``AsyncParameterClient.set_parameters`` calls it).
-  Changes that must hold together (``position_min`` with ``position_max``, a sloped
-  line's ``end_z`` with ``slope``) go through ``SetParametersAtomically``
-  (``rclpy.parameter_client.AsyncParameterClient.set_parameters_atomically``).
-
-Integers where a double is expected (``kp: [100, 100, 100]`` in a hand-written
-file, ``ros2 param set /controller kp "[50, 50, 50]"``) are converted, as the
-dataclass would do, instead of failing with a type error.
-
-This module imports rclpy and is used by the nodes only; :func:`node_extra_parameters`
-(the cross-section values some nodes need) is used by the launcher and the launch
-file too.
+"""The nodes' ROS 2 parameters, declared from the parameter dataclasses of :mod:`..core.params`:
+one parameter per field (shared sections prefixed, ``machine.a2``; the node's own without,
+``kp``), its descriptor (doc, unit, range, bounds in words, read-only) from the field's
+metadata, values validated by the dataclass, and runtime changes applied through it or refused
+with the reason (docs/PARAMETERS.md). Integers given for doubles are converted.
 """
 from __future__ import annotations
 
 import array
 import dataclasses
 import math
-from typing import Any, Callable, Mapping
+import re
+from typing import Any, Callable, Mapping, Sequence
 
 from ..core.params import NODE_DECLARES, ControllerParams, ParameterError, RunConfig, _Params
 
 INT64_MIN = -(2 ** 63)
 INT64_MAX = 2 ** 63 - 1
 
-#: Which dataclass sections each node declares (:data:`params.NODE_DECLARES`). The
-#: shared sections come from ``/**`` of the run's parameter file, the node's own
-#: section from ``<node>: ros__parameters:``. The controller and the plant also need
-#: the digging task (the soil load acts along the task line, at the task's angles):
-#: they declare it as ``planner.*``, read from ``controller: ros__parameters: planner:``
-#: (:meth:`RunConfig.to_ros_yaml` writes it there; the launcher passes it again, see
-#: :func:`node_extra_parameters`).
+#: Which dataclass sections each node declares (the controller and the plant: also the task,
+#: as ``planner.*``).
 NODE_SECTIONS: dict[str, tuple[str, ...]] = NODE_DECLARES
 
 
@@ -73,17 +31,11 @@ def field_type(default: Any) -> int:
     """The ROS parameter type of a dataclass field, from its default."""
     PT = _ros_types()
     if isinstance(default, tuple):
-        if default and isinstance(default[0], str):
-            return PT.PARAMETER_STRING_ARRAY
-        return PT.PARAMETER_DOUBLE_ARRAY
-    if isinstance(default, bool):
-        return PT.PARAMETER_BOOL
-    if isinstance(default, int):
-        return PT.PARAMETER_INTEGER
-    if isinstance(default, float):
-        return PT.PARAMETER_DOUBLE
-    if isinstance(default, str):
-        return PT.PARAMETER_STRING
+        strings = default and isinstance(default[0], str)
+        return PT.PARAMETER_STRING_ARRAY if strings else PT.PARAMETER_DOUBLE_ARRAY
+    for cls, name in ((bool, 'BOOL'), (int, 'INTEGER'), (float, 'DOUBLE'), (str, 'STRING')):
+        if isinstance(default, cls):            # bool before int: a bool is an int
+            return getattr(PT, f'PARAMETER_{name}')
     raise TypeError(f'unsupported default {default!r}')  # pragma: no cover
 
 
@@ -168,12 +120,8 @@ class RosParams:
     def for_node(cls, node, role: str) -> 'RosParams':
         """The sections of ``role`` (planner, controller, plant), see :data:`NODE_SECTIONS`."""
         from ..core.params import NODE_SECTIONS as OWN, SECTIONS
-        own = OWN[role]
-        sections = {}
-        for key in NODE_SECTIONS[role]:
-            prefix = '' if key == own else f'{key}.'
-            sections[key] = (prefix, SECTIONS[key])
-        return cls(node, sections)
+        return cls(node, {key: ('' if key == OWN[role] else f'{key}.', SECTIONS[key])
+                          for key in NODE_SECTIONS[role]})
 
     def declare(self) -> dict[str, _Params]:
         """Declare every field, read the values and validate them; raises ParameterError."""
@@ -188,9 +136,8 @@ class RosParams:
                 if desc.type in (PT.PARAMETER_DOUBLE, PT.PARAMETER_DOUBLE_ARRAY):
                     self._double.add(name)
                 decls.append((name, defaults[f.name], desc))
-        self._convert_overrides()
         try:
-            self.node.declare_parameters('', decls)
+            self._declare_all(decls)
         except Exception as exc:   # InvalidParameterTypeException, InvalidParameterValueException
             raise ParameterError(f'{self.node.get_name()}: {exc}') from None
         values = {}
@@ -201,14 +148,29 @@ class RosParams:
         self.values = values
         return values
 
-    def _convert_overrides(self) -> None:
-        """Integer overrides of double parameters (``kp: [100, 100, 100]``) -> doubles."""
-        overrides = getattr(self.node, '_parameter_overrides', None)
-        if not isinstance(overrides, dict):
-            return
-        for name in self._double:
-            if name in overrides:
-                overrides[name] = _as_double(overrides[name])
+    def _declare_all(self, decls: list) -> None:
+        """``declare_parameters`` in order; a double parameter whose override has another
+        type (an integer one, ``kp: [100, 100, 100]``) stops it there (rclpy keeps the ones
+        declared before): that one is declared dynamically typed, its typed descriptor set
+        with the value converted to double (``Node.set_descriptor``; any other type, or out
+        of range, is refused there), and the rest declared on."""
+        from rcl_interfaces.msg import ParameterDescriptor
+        from rclpy.exceptions import InvalidParameterTypeException
+        node = self.node
+        while decls:
+            try:
+                node.declare_parameters('', decls)
+                return
+            except InvalidParameterTypeException:
+                name, default, desc = next(d for d in decls if not node.has_parameter(d[0]))
+                if name not in self._double:
+                    raise
+            dynamic = ParameterDescriptor(name=name, description=desc.description,
+                                          dynamic_typing=True)
+            node.declare_parameter(name, default, dynamic)
+            value = _as_double(node.get_parameter(name)).get_parameter_value()
+            node.set_descriptor(name, desc, alternative_value=value)
+            decls = [d for d in decls if not node.has_parameter(d[0])]
 
     def enable_updates(self, apply: Callable[[dict[str, _Params]], None]) -> None:
         """Accept runtime changes: ``apply(new_sections)`` swaps the node's core objects.
@@ -250,15 +212,87 @@ class RosParams:
 
 #: Parameters rclpy or the launch tools may pass to any node.
 _SYSTEM_PARAMS = ('use_sim_time', 'start_type_description_service', 'start_parameter_services')
+#: ROS arguments (``--ros-args``) followed by one value, besides ``-p`` and ``--params-file``.
+_ONE_VALUE = ('-r', '--remap', '-e', '--enclave', '--log-level', '--log-config-file',
+              '--log-file-name')
 
 
-def warn_unknown_overrides(node) -> list[str]:
-    """Log (and return) overrides from the command line / parameter files that the node did
-    not declare: a misspelt name would otherwise be ignored silently. Call after declaring."""
-    overrides = getattr(node, '_parameter_overrides', None)
-    if not isinstance(overrides, dict):
+def _node_matches(key: str, fqn: str) -> bool:
+    """Whether a node name of a parameter file or a ``-p node:`` rule (``controller``,
+    ``/excavator1/controller``, ``/**``, ``/*/controller``) names the node ``fqn``."""
+    parts = []
+    for token in re.sub('/+', '/', '/' + key).strip('/').split('/'):
+        parts.append('(?:/[^/]+)*' if token == '**'
+                     else '/' + '[^/]*'.join(re.escape(t) for t in token.split('*')))
+    return re.fullmatch(''.join(parts), fqn) is not None
+
+
+def _file_names(path: str, fqn: str) -> set[str]:
+    """The parameter names a ROS 2 parameter file gives the node ``fqn`` (node names nested
+    under namespaces too: ``excavator1: {controller: {ros__parameters: ...}}``)."""
+    import yaml
+    with open(path) as f:
+        doc = yaml.safe_load(f)
+    names: set[str] = set()
+
+    def flat(d: Mapping[Any, Any], prefix: str) -> None:
+        for k, v in d.items():
+            if isinstance(v, dict):
+                flat(v, f'{prefix}{k}.')
+            else:
+                names.add(f'{prefix}{k}')
+
+    def walk(d: Mapping[Any, Any], node: str) -> None:
+        for k, v in d.items():
+            if not isinstance(v, dict):
+                continue
+            if k == 'ros__parameters':
+                if _node_matches(node, fqn):
+                    flat(v, '')
+            else:
+                walk(v, f'{node}/{k}')
+    if isinstance(doc, dict):
+        walk(doc, '')
+    return names
+
+
+def override_names(fqn: str, argv: Sequence[str]) -> set[str]:
+    """The names of the parameters the ROS arguments in ``argv`` (``--ros-args ... [--]``:
+    ``--params-file``, ``-p [node:]name:=value``) give the node ``fqn``, as rcl matches
+    node names (the node's own, ``/**``, ``*`` wildcards)."""
+    names: set[str] = set()
+    inside, it = False, iter(list(argv)[1:])
+    for arg in it:
+        if arg == '--ros-args':
+            inside = True
+        elif not inside:
+            continue
+        elif arg == '--':
+            inside = False
+        elif arg in ('-p', '--param'):
+            rule = next(it, '').partition(':=')[0]
+            node, _, name = rule.rpartition(':')
+            if not node or _node_matches(node, fqn):
+                names.add(name)
+        elif arg == '--params-file':
+            names |= _file_names(next(it, ''), fqn)
+        elif arg in _ONE_VALUE:
+            next(it, None)
+    return names
+
+
+def warn_unknown_overrides(node, argv: Sequence[str] | None = None) -> list[str]:
+    """Log (and return) the overrides the process's command line (``argv``, default
+    ``sys.argv``: parameter files and ``-p``) gives the node but the node did not declare: a
+    misspelt name would otherwise be ignored silently. Call after declaring."""
+    import sys
+    try:
+        given = override_names(node.get_fully_qualified_name(),
+                               sys.argv if argv is None else argv)
+    except Exception as exc:  # noqa: BLE001 - rcl has read the same files: not expected
+        node.get_logger().warning(f'unknown parameters not checked: {exc}')
         return []
-    unknown = sorted(n for n in overrides if not node.has_parameter(n)
+    unknown = sorted(n for n in given if not node.has_parameter(n)
                      and n not in _SYSTEM_PARAMS and not n.startswith('qos_overrides.'))
     if unknown:
         node.get_logger().warning(f'ignoring unknown parameter(s) {unknown}')
@@ -304,7 +338,7 @@ def node_extra_parameters(cfg: RunConfig, recorders: tuple[str, ...] = (),
         'planner': {'joints': list(cfg.controller.joints)},
         'controller': {'planner': dict(task), 'sync': ctrl_sync},
         # each side checks its writers' matches (controller, plant) or its readers' (the
-        # recorder's gate), so a short debounce is enough (was 0.5 s with a recorder)
+        # recorder's gate), so a short debounce is enough
         'plant': {'planner': dict(task), 'sync': {'wait_for': [controller, *recorders],
                                                   'settle': 0.1}},
     }
