@@ -13,6 +13,7 @@ import pytest
 
 from rosfixtures import write_params
 
+from excavator_control.messages import codec
 from excavator_control.core import interfaces as itf
 from excavator_control.core.params import load_preset
 
@@ -64,7 +65,7 @@ def test_controller_commands_only_while_active(procs, collector):
     assert _transition(collector, Transition.TRANSITION_ACTIVATE)
     assert _state(collector) == 'active'
     collector.wait_until(lambda: len(cmds) > 200, 10.0, 'commands of the active controller')
-    assert all(itf.answer_stamp(c) is not None or itf.is_hold_output(c) for c in cmds)
+    assert all(codec.answer_stamp(c) is not None or codec.is_hold_output(c) for c in cmds)
     assert _transition(collector, Transition.TRANSITION_DEACTIVATE)
     assert _state(collector) == 'inactive'
     time.sleep(0.2)                    # what was in flight
@@ -85,7 +86,7 @@ def test_the_tracking_guard_of_a_node_holds_with_the_reason():
     from rclpy.parameter import Parameter
     from rclpy.signals import SignalHandlerOptions
     from excavator_control.core.controller import build_plan
-    from excavator_control.nodes.common import joint_state_encoder
+    from excavator_control.messages.codec import encoder
     from excavator_control.nodes.controller import ControllerNode
     cfg = load_preset('paper_smc')
     ctx = rclpy.Context()
@@ -95,7 +96,7 @@ def test_the_tracking_guard_of_a_node_holds_with_the_reason():
         Parameter('guard.periods', value=3)])
     try:
         node.core.set_trajectory(build_plan(cfg).trajectory)
-        enc = joint_state_encoder(tuple(cfg.controller.joints), (3, 3, 3))
+        enc = encoder('joint_state', tuple(cfg.controller.joints), (3, 3, 3))
         for k in range(5):
             node._on_state(enc.encode(k * 1_000_000, cfg.plant.initial_position, (0.0,) * 3,
                                       (0.0,) * 3))

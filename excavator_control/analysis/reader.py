@@ -1,56 +1,11 @@
-"""Read a recorded run (offline or DDS bag) into arrays: :func:`load_run` -> :class:`Run`.
-
-Only ``rosbags`` (no rclpy). Any recording of the loop: our recorder's, ``ros2 bag record``'s
-(log times = reception times, other topics too, any split into storage files), an offline
-run's.
-
-Topics are found by their relative names (:mod:`excavator_control.core.interfaces`) under one
-namespace: the bag holds resolved names (``/joint_states``, ``/excavator1/joint_states``);
-the loop is the namespace with ``joint_states`` and ``controller/reference`` (``namespace``
-chooses when the bag holds several loops; :attr:`Run.namespace` says which).
-
-The configuration (:attr:`Run.config_source`), in this order: the file given as ``config``
-(``excavator analyze --config FILE``); the controller's latched ``controller/config`` with
-the simulated plant's ``plant/config`` (:mod:`excavator_control.messages.config_topics`; the first
-message of each); ``run/config`` of bags from older recorders; else none: then the joints are
-the names on ``controller/reference``, ``loop.period`` the median step of the states, and
-everything that needs the model is skipped (:func:`.metrics.metrics` says what and why).
-Without a plant section (a machine's bag has no ``plant/config``) the plant is taken to be the
-configured machine (:attr:`Run.plant_source`).
-
-Alignment is by ``header.stamp``, never by log time:
-
-* the states are the stamps present on ``joint_states`` *and* ``controller/reference``
-  (and on ``controller/sliding`` and ``controller/gains`` when those were
-  recorded) — a state the controller did not answer, or a message lost,
-  drops that state from the analysis;
-* ``effort_controller/commands`` has no header: each answer is paired with the state its
-  answer label names (:func:`interfaces.answer_stamp`; ``tau_alignment`` 'answer'); commands
-  without a label (another controller's) are paired by count: the k-th command answers the
-  k-th reference (the controller publishes reference, sliding, gains and command for each
-  state, in that order; 'index'), or if the counts differ, each command is given to the
-  latest reference stamped at or before its log time ('log_time');
-* ``plant/soil_force`` is matched by stamp (NaN where missing); it is published by our
-  simulated plant only, so its presence is what tells a simulated run (plant truth in the
-  bag) from a machine's (:func:`.metrics.model_error`);
-* the stamps of every recorded state and of every reference are kept
-  (:attr:`Run.recorded_t_ns`, :attr:`Run.answered_t_ns`) and the plan's start is read from
-  the plan in effect (the first usable message of ``controller/joint_trajectory``: the plan as
-  the controller placed it, at activation in realtime), else the last of
-  ``planner/joint_trajectory``, so that :mod:`.coverage` can say which of the run's states
-  are missing and where;
-* joints are matched by name to ``controller.joints`` of the configuration, so a topic may
-  list them in any order.
-
-Decoding: messages of a topic that all have the same layout (same byte length
-and the same joint names — always so for the loop's topics) are decoded at
-once with numpy from the raw CDR; anything else goes through ``rosbags``'
-deserializer one message at a time. Both give bit-identical values.
+"""Read a recorded run (offline or DDS bag, any recorder) into arrays: :func:`load_run` ->
+:class:`Run`, aligned by ``header.stamp`` (and each answer's label), never by log time; the
+configuration from the bag or given. Which loop, configuration, pairing and time base:
+docs/ANALYSIS.md. Decoding: :mod:`excavator_control.messages.codec`.
 """
 from __future__ import annotations
 
 import re
-import struct
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
@@ -60,6 +15,7 @@ import yaml
 
 from ..core import interfaces as itf
 from ..core.params import ParameterError, RunConfig, overrides_from_ros_yaml, yaml_load
+from ..messages import codec
 
 REQUIRED = (itf.JOINT_STATES, itf.REFERENCE)
 OPTIONAL = (itf.COMMANDS, itf.SLIDING, itf.GAINS, itf.SOIL, itf.TRAJECTORY,
@@ -150,16 +106,7 @@ class Run:
         return len(self.t_ns)
 
 
-# -- raw CDR decoding -------------------------------------------------------------
-_U32 = struct.Struct('<I')
-
-
-def _align(o: int, n: int) -> int:
-    """Align absolute offset ``o`` to ``n`` relative to the CDR body (offset 4)."""
-    r = (o - 4) % n
-    return o if r == 0 else o + n - r
-
-
+# -- decoding (messages.codec) --------------------------------------------------------------
 @dataclass
 class _Topic:
     """Raw messages of one topic, in log-time order."""
@@ -171,259 +118,16 @@ class _Topic:
 
 @dataclass
 class _JointStates:
-    names: list[str]
     t_ns: np.ndarray
-    arrays: list[np.ndarray | None]     # position, velocity, effort: (n, len(names)) or None
+    arrays: list[np.ndarray | None]     # position, velocity, effort: (n, joints) or None
 
 
-@dataclass
-class _JsLayout:
-    """Where the fields of one JointState CDR buffer are."""
-
-    names: list[str]
-    structure: np.ndarray                   # byte offsets of lengths and string contents
-    arrays: list[tuple[int, int]]           # (data offset, count) of position/velocity/effort
-    end: int                                # end of the message proper
-
-
-def _js_layout(buf: bytes) -> _JsLayout | None:
-    """Walk a little-endian JointState; padding bytes (arbitrary on the wire) are skipped."""
-    if len(buf) < 16 or buf[1] != 1:
-        return None
-    ranges: list[tuple[int, int]] = []
+def _decode(topic: str, func: Any, *args: Any) -> Any:
+    """``func(*args)`` of :mod:`.codec`, its error (CdrError, ValueError) a BagError."""
     try:
-        o = 12
-        flen = _U32.unpack_from(buf, o)[0]
-        ranges.append((o, o + 4 + flen))
-        o += 4 + flen
-        o = _align(o, 4)
-        count = _U32.unpack_from(buf, o)[0]
-        ranges.append((o, o + 4))
-        o += 4
-        names = []
-        for _ in range(count):
-            o = _align(o, 4)
-            n = _U32.unpack_from(buf, o)[0]
-            if n == 0 or o + 4 + n > len(buf):
-                return None
-            names.append(buf[o + 4:o + 3 + n].decode())
-            ranges.append((o, o + 4 + n))
-            o += 4 + n
-        arrays = []
-        for _ in range(3):
-            o = _align(o, 4)
-            c = _U32.unpack_from(buf, o)[0]
-            ranges.append((o, o + 4))
-            o += 4
-            if c:
-                o = _align(o, 8)
-            arrays.append((o, c))
-            o += 8 * c
-    except (struct.error, UnicodeDecodeError):
-        return None
-    if o > len(buf):
-        return None
-    structure = np.concatenate([np.arange(a, b) for a, b in ranges])
-    return _JsLayout(names, structure, arrays, o)
-
-
-def _matrix(raw: list[bytes]) -> np.ndarray | None:
-    """(n, L) uint8 view of equally long messages, else None."""
-    n = len(raw)
-    length = len(raw[0])
-    if any(len(b) != length for b in raw):
-        return None
-    return np.frombuffer(b''.join(raw), dtype=np.uint8).reshape(n, length)
-
-
-def _same_columns(mat: np.ndarray, cols: np.ndarray | slice) -> bool:
-    block = mat[:, cols]
-    return bool(np.array_equal(block, np.broadcast_to(block[0], block.shape)))
-
-
-def _stamps(mat: np.ndarray) -> np.ndarray:
-    sec = mat[:, 4:8].copy().view('<i4')[:, 0].astype(np.int64)
-    nsec = mat[:, 8:12].copy().view('<u4')[:, 0].astype(np.int64)
-    return sec * itf.NS_PER_S + nsec
-
-
-def _doubles(mat: np.ndarray, offset: int, count: int) -> np.ndarray:
-    return mat[:, offset:offset + 8 * count].copy().view('<f8').reshape(len(mat), count)
-
-
-def _decode_js_fast(raw: list[bytes]) -> tuple[_JointStates, int] | None:
-    """All messages at once if they share one layout (lengths, names, array sizes)."""
-    layout = _js_layout(raw[0])
-    if layout is None:
-        return None
-    mat = _matrix(raw)
-    if mat is None or not _same_columns(mat, layout.structure):
-        return None
-    out: list[np.ndarray | None] = []
-    for do, c in layout.arrays:
-        out.append(_doubles(mat, do, c) if c == len(layout.names) and c else None)
-    return _JointStates(layout.names, _stamps(mat), out), layout.end
-
-
-def _decode_js_slow(raw: list[bytes], deser: Any, msgtype: str, topic: str,
-                    joints: Sequence[str]) -> _JointStates:
-    """Per-message deserialisation; columns reordered to ``joints`` message by message."""
-    n = len(raw)
-    t_ns = np.empty(n, dtype=np.int64)
-    arrs = [np.full((n, len(joints)), np.nan) for _ in range(3)]
-    present = [False, False, False]
-    for i, b in enumerate(raw):
-        m = deser(b, msgtype, topic)
-        t_ns[i] = m.header.stamp.sec * itf.NS_PER_S + m.header.stamp.nanosec
-        idx = _columns(list(m.name), joints, topic)
-        for k, v in enumerate((m.position, m.velocity, m.effort)):
-            if len(v) == len(m.name) and len(v):
-                arrs[k][i] = np.asarray(v, dtype=float)[idx]
-                present[k] = True
-    return _JointStates(list(joints), t_ns, [a if p else None for a, p in zip(arrs, present)])
-
-
-def _columns(names: list[str], joints: Sequence[str], topic: str) -> list[int]:
-    missing = [j for j in joints if j not in names]
-    if missing:
-        raise BagError(f'topic {topic}: joint(s) {missing} missing (the messages name '
-                       f'{names}; the run configuration expects {list(joints)})')
-    return [names.index(j) for j in joints]
-
-
-def _joint_states(topic: str, tp: _Topic, deser: Any, joints: Sequence[str]) -> _JointStates:
-    fast = _decode_js_fast(tp.raw)
-    if fast is not None:
-        js, end = fast
-        idx = _columns(js.names, joints, topic)
-        # guard the fast path: message 0 decoded by rosbags gives the same values
-        verify = deser(tp.raw[0][:end], tp.msgtype, topic)
-        same = list(verify.name) == js.names and all(
-            (a is None and len(v) != len(js.names)) or (a is not None and np.array_equal(
-                np.asarray(v, dtype=float), a[0]))
-            for a, v in zip(js.arrays, (verify.position, verify.velocity, verify.effort)))
-        if same:
-            return _JointStates(list(joints), js.t_ns,
-                                [None if a is None else a[:, idx] for a in js.arrays])
-    return _decode_js_slow(tp.raw, deser, tp.msgtype, topic, joints)
-
-
-def _float64_arrays(tp: _Topic, deser: Any, width: int) -> np.ndarray:
-    raw = tp.raw
-    b0 = raw[0]
-    mat = _matrix(raw)
-    if mat is not None and len(b0) >= 16 and b0[1] == 1 and _U32.unpack_from(b0, 4)[0] == 0:
-        c = _U32.unpack_from(b0, 12)[0]
-        do = _align(16, 8) if c else 16
-        # dims count (0), data_offset and data count equal in every message
-        if c == width and len(b0) >= do + 8 * c and _same_columns(mat, slice(4, 16)):
-            return _doubles(mat, do, c)
-    out = np.full((len(raw), width), np.nan)
-    for i, b in enumerate(raw):
-        d = np.asarray(deser(b, tp.msgtype, itf.COMMANDS).data, dtype=float)
-        if len(d) != width:
-            raise BagError(f'topic {itf.COMMANDS}: message {i} has {len(d)} values, '
-                           f'expected {width} (one per joint)')
-        out[i] = d
-    return out
-
-
-def _answer_layout(b0: bytes, width: int) -> tuple[int, int] | None:
-    """(digits offset, data offset) of a little-endian answer (one dimension, its label an
-    answer label, ``width`` values), else None."""
-    if len(b0) < 16 or b0[1] != 1 or itf.answer_stamp(b0) is None:
-        return None
-    if _U32.unpack_from(b0, 4)[0] != 1:
-        return None
-    n = _U32.unpack_from(b0, 8)[0]                       # label length with its NUL
-    digits = 12 + len(itf.ANSWER_PREFIX)
-    o = _align(12 + n, 4) + 12                           # size, stride, data_offset
-    if o + 4 > len(b0) or _U32.unpack_from(b0, o)[0] != width:
-        return None
-    do = _align(o + 4, 8)
-    return (digits, do) if len(b0) >= do + 8 * width else None
-
-
-def _answers(tp: _Topic, deser: Any, width: int) -> tuple[np.ndarray, np.ndarray]:
-    """Values (n, width) and answered stamps (n,; -1: no answer label) of commands; at once
-    when every message has the layout of the first answer (only the digits and values
-    differ), else one by one."""
-    raw = tp.raw
-    mat = _matrix(raw)
-    lay = _answer_layout(raw[0], width)
-    b0 = raw[0]
-    if lay is None and mat is not None and len(b0) >= 16 and b0[1] == 1 and \
-            _U32.unpack_from(b0, 4)[0] == 0 and _same_columns(mat, slice(4, 8)):
-        # no message has a layout dimension, so none has an answer label
-        return _float64_arrays(tp, deser, width), np.full(len(raw), -1, dtype=np.int64)
-    if mat is not None and lay is not None:
-        digits, do = lay
-        fixed = np.ones(mat.shape[1], dtype=bool)
-        fixed[digits:digits + 19] = False
-        fixed[do:do + 8 * width] = False
-        cols = mat[:, digits:digits + 19]
-        if _same_columns(mat, np.flatnonzero(fixed)) and bool(np.all((cols >= 48) & (cols <= 57))):
-            stamps = np.zeros(len(raw), dtype=np.uint64)
-            for c in range(19):
-                stamps = stamps * np.uint64(10) + (cols[:, c] - 48).astype(np.uint64)
-            vals = _doubles(mat, do, width)
-            m0 = deser(raw[0], tp.msgtype, itf.COMMANDS)
-            if np.array_equal(np.asarray(m0.data, dtype=float), vals[0]) and \
-                    int(stamps[0]) == itf.answer_stamp(raw[0]):
-                return vals, stamps.astype(np.int64)
-    out = np.full((len(raw), width), np.nan)
-    st = np.full(len(raw), -1, dtype=np.int64)
-    for i, b in enumerate(raw):
-        d = np.asarray(deser(b, tp.msgtype, itf.COMMANDS).data, dtype=float)
-        if len(d) != width:
-            raise BagError(f'topic {itf.COMMANDS}: message {i} has {len(d)} values, '
-                           f'expected {width} (one per joint)')
-        out[i] = d
-        a = itf.answer_stamp(b)
-        st[i] = -1 if a is None else a
-    return out, st
-
-
-def _vector3_stamped(tp: _Topic, deser: Any) -> tuple[np.ndarray, np.ndarray]:
-    raw = tp.raw
-    b0 = raw[0]
-    mat = _matrix(raw)
-    if mat is not None and len(b0) >= 16 and b0[1] == 1:
-        flen = _U32.unpack_from(b0, 12)[0]
-        do = _align(16 + flen, 8)
-        if len(b0) >= do + 24 and _same_columns(mat, slice(12, 16 + flen)):
-            return _stamps(mat), _doubles(mat, do, 3)
-    t = np.empty(len(raw), dtype=np.int64)
-    v = np.empty((len(raw), 3))
-    for i, b in enumerate(raw):
-        m = deser(b, tp.msgtype, itf.SOIL)
-        t[i] = m.header.stamp.sec * itf.NS_PER_S + m.header.stamp.nanosec
-        v[i] = (m.vector.x, m.vector.y, m.vector.z)
-    return t, v
-
-
-def _tolerant_deserializer(typestore: Any) -> Any:
-    """``deser(raw, msgtype, topic)``: rosbags' CDR deserialiser, tolerant of trailing bytes.
-
-    rclpy/Fast-CDR buffers can end with stray bytes after the message (seen: 8 zero
-    bytes after a JointState with an empty sequence<double>); rosbags rejects more
-    than 3 ("CDR message size mismatch"). The message itself is decoded exactly.
-    """
-    def deser(raw: bytes, msgtype: str, topic: str = '') -> Any:
-        try:
-            return typestore.deserialize_cdr(raw, msgtype)
-        except Exception as exc:  # noqa: BLE001 - SerdeError and friends
-            cdr = len(raw) > 4 and raw[:2] in (b'\x00\x00', b'\x00\x01')
-            if 'size mismatch' in str(exc) and cdr:
-                try:
-                    md = typestore.get_msgdef(msgtype)
-                    func = md.deserialize_cdr_le if raw[1] else md.deserialize_cdr_be
-                    return func(raw[4:], 0, md.cls, typestore)[0]
-                except Exception:  # noqa: BLE001
-                    pass
-            raise BagError(f'topic {topic or "?"}: cannot decode a {msgtype} message: '
-                           f'{exc}') from exc
-    return deser
+        return func(*args)
+    except ValueError as exc:
+        raise BagError(f'topic {topic}: {exc}') from None
 
 
 # -- bag access --------------------------------------------------------------------------
@@ -462,8 +166,8 @@ def _wanted(topic: str) -> bool:
     return itf.split_namespace(topic, WANTED) is not None
 
 
-def _read_topics(bag: Path) -> tuple[dict[str, _Topic], Any, list[str]]:
-    """The wanted topics (by resolved name), the deserialiser and every topic of the bag."""
+def _read_topics(bag: Path) -> tuple[dict[str, _Topic], list[str]]:
+    """The wanted topics (by resolved name) and every topic of the bag."""
     from rosbags.highlevel import AnyReader
     from ..messages import bagio
     try:
@@ -473,22 +177,27 @@ def _read_topics(bag: Path) -> tuple[dict[str, _Topic], Any, list[str]]:
         raise BagError(f'{bag}: cannot open bag: {exc}') from exc
     try:
         every = sorted({c.topic for c in reader.connections})
-        conns = [c for c in reader.connections if _wanted(c.topic)]
         raw: dict[str, list[bytes]] = {}
         logs: dict[str, list[int]] = {}
         types: dict[str, str] = {}
-        for c in conns:
-            raw.setdefault(c.topic, [])
-            logs.setdefault(c.topic, [])
-            types[c.topic] = c.msgtype
-        for c, t, data in reader.messages(connections=conns):
-            raw[c.topic].append(bytes(data))
-            logs[c.topic].append(t)
-        topics = _sorted_topics(raw, logs, types)
-        typestore = reader.typestore
+        _take(reader, raw, logs, types)
     finally:
         reader.close()
-    return topics, _tolerant_deserializer(typestore), every
+    return _sorted_topics(raw, logs, types), every
+
+
+def _take(reader: Any, raw: dict[str, list[bytes]], logs: dict[str, list[int]],
+          types: dict[str, str]) -> int:
+    """Add the wanted topics' messages of an open rosbags reader; returns how many."""
+    conns = [c for c in reader.connections if _wanted(c.topic)]
+    n = 0
+    for c in conns:
+        types.setdefault(c.topic, c.msgtype)
+    for c, t, data in reader.messages(connections=conns) if conns else ():
+        raw.setdefault(c.topic, []).append(bytes(data))
+        logs.setdefault(c.topic, []).append(t)
+        n += 1
+    return n
 
 
 def select_namespace(path: Path, topics: dict[str, _Topic], namespace: str | None = None,
@@ -527,17 +236,10 @@ def select_namespace(path: Path, topics: dict[str, _Topic], namespace: str | Non
 
 
 class BagScan:
-    """A bag read storage file by storage file, so that a recording can be read as it grows.
-
-    :meth:`poll` reads every storage file that ``metadata.yaml`` lists and that was not read
-    yet: the recorder lists a split only once it is closed and complete
-    (:mod:`..messages.bagtools`), so polling while it records reads each split once,
-    and :meth:`load` after it has closed the bag reads the rest and gives the same
-    :class:`Run` as :func:`load_run` (messages decoded with the Jazzy type store, as
-    :func:`load_run` does for the loop's types). ``excavator run`` polls the bag it records
-    while the loop runs, so only the last split is left to read when the run ends.
-    Uncompressed bags only (what the recorder writes); for any other bag use :func:`load_run`.
-    """
+    """A bag read storage file by storage file as a recording grows: :meth:`poll` reads the
+    splits ``metadata.yaml`` lists (the recorder lists a split once it is closed,
+    :mod:`..messages.bagtools`) not read yet, :meth:`load` the rest, giving what
+    :func:`load_run` gives. Uncompressed bags only (what the recorder writes)."""
 
     def __init__(self, bag: Path | str, label: str = '', namespace: str | None = None,
                  config: Any = None) -> None:
@@ -581,29 +283,17 @@ class BagScan:
             reader = open_storage(path)
         except Exception as exc:  # noqa: BLE001 - rosbags raises several unrelated types
             raise BagError(f'{path}: cannot open storage file: {exc}') from exc
-        n = 0
         try:
-            conns = [c for c in reader.connections if _wanted(c.topic)]
-            for c in conns:
-                self._types.setdefault(c.topic, c.msgtype)
-            if conns:
-                raw, logs = self._raw, self._logs
-                for c, t, data in reader.messages(connections=conns):
-                    raw.setdefault(c.topic, []).append(bytes(data))
-                    logs.setdefault(c.topic, []).append(t)
-                    n += 1
+            return _take(reader, self._raw, self._logs, self._types)
         finally:
             reader.close()
-        return n
 
     def load(self) -> Run:
         """Read what is left and align it into a :class:`Run` (like :func:`load_run`)."""
-        from ..messages import bagio
         self.poll()
         topics = _sorted_topics(self._raw, self._logs, self._types)
         ns, chosen = select_namespace(self.path, topics, self.namespace)
-        return _run_from_topics(self.path, chosen, _tolerant_deserializer(bagio.TYPESTORE),
-                                self.label, ns, self.config)
+        return _run_from_topics(self.path, chosen, self.label, ns, self.config)
 
 
 def _preset(text: str) -> str:
@@ -621,17 +311,16 @@ def parse_config(text: str, where: str = 'run/config') -> RunConfig:
         raise BagError(f'{where}: invalid run configuration: {exc}') from exc
 
 
-def _text(topics: dict[str, _Topic], deser: Any, topic: str, k: int = 0) -> str:
+def _text(topics: dict[str, _Topic], topic: str, k: int = 0) -> str:
     tp = topics[topic]
-    return str(deser(tp.raw[k], tp.msgtype, topic).data)
+    return str(_decode(topic, codec.deserialize, tp.raw[k], tp.msgtype).data)
 
 
-def run_config(path: Path, topics: dict[str, _Topic], deser: Any, ns: str,
+def run_config(path: Path, topics: dict[str, _Topic], ns: str,
                config: Any = None) -> tuple[RunConfig | None, str, str, str, int, list[str]]:
-    """``(cfg, config_source, plant_source, text, messages, notes)`` of a run (see the module
-    docstring for the order); cfg None when there is no configuration. ``config``: a
-    :class:`RunConfig` or the path of a parameter file (a run's ``config.yaml``, the text of
-    ``controller/config`` ...)."""
+    """``(cfg, config_source, plant_source, text, messages, notes)`` of a run (the order:
+    docs/ANALYSIS.md); cfg None when there is none. ``config``: a :class:`RunConfig` or the
+    path of a parameter file."""
     from ..messages.config_topics import config_from_texts
     notes: list[str] = []
     recorded = [t for t in (itf.CONTROLLER_CONFIG, itf.RUN_CONFIG) if t in topics]
@@ -651,9 +340,9 @@ def run_config(path: Path, topics: dict[str, _Topic], deser: Any, ns: str,
         return cfg, src, src if 'plant' in given else '', text, 1, notes
     if itf.CONTROLLER_CONFIG in topics:
         texts = {itf.resolve(itf.CONTROLLER_CONFIG, ns):
-                 _text(topics, deser, itf.CONTROLLER_CONFIG)}
+                 _text(topics, itf.CONTROLLER_CONFIG)}
         if itf.PLANT_CONFIG in topics:
-            texts[itf.resolve(itf.PLANT_CONFIG, ns)] = _text(topics, deser, itf.PLANT_CONFIG)
+            texts[itf.resolve(itf.PLANT_CONFIG, ns)] = _text(topics, itf.PLANT_CONFIG)
         try:
             cfg, given = config_from_texts(texts)
         except ParameterError as exc:
@@ -666,7 +355,7 @@ def run_config(path: Path, topics: dict[str, _Topic], deser: Any, ns: str,
         return cfg, itf.resolve(itf.CONTROLLER_CONFIG, ns), plant, '\n'.join(texts.values()), \
             n, notes
     if itf.RUN_CONFIG in topics:
-        text = _text(topics, deser, itf.RUN_CONFIG)
+        text = _text(topics, itf.RUN_CONFIG)
         name = f'{itf.RUN_CONFIG} (an older recorder\'s)'
         cfg = parse_config(text, f'{path}: {itf.RUN_CONFIG}')
         return cfg, name, name, text, len(topics[itf.RUN_CONFIG].raw), notes
@@ -685,15 +374,15 @@ def load_run(bag: Path | str, label: str = '', config: Any = None,
     (None: the one loop of the bag), with the configuration ``config`` (a RunConfig or a
     parameter file's path; None: the recorded one, if any)."""
     path = resolve_bag(bag)
-    topics, deser, every = _read_topics(path)
+    topics, every = _read_topics(path)
     ns, chosen = select_namespace(path, topics, namespace, every)
-    return _run_from_topics(path, chosen, deser, label, ns, config)
+    return _run_from_topics(path, chosen, label, ns, config)
 
 
-def _reference_names(topics: dict[str, _Topic], deser: Any) -> tuple[str, ...]:
+def _reference_names(topics: dict[str, _Topic]) -> tuple[str, ...]:
     """The joints of a bag without configuration: the names on controller/reference."""
-    tp = topics[itf.REFERENCE]
-    names = tuple(deser(tp.raw[0], tp.msgtype, itf.REFERENCE).name)
+    names = tuple(_decode(itf.REFERENCE, codec.decode_joint_state,
+                          topics[itf.REFERENCE].raw[0])[2])
     if not names or len(set(names)) != len(names):
         raise BagError(f'topic {itf.REFERENCE}: joint names {list(names)} cannot name the '
                        'joints (no configuration recorded or given)')
@@ -708,21 +397,18 @@ def _inferred_config(state_t_ns: np.ndarray, joints: tuple[str, ...]) -> RunConf
     step = float(np.median(np.diff(t))) / itf.NS_PER_S if len(t) > 1 else 0.001
     step = min(max(step, 1e-5), 1.0)
     span = max(float(t[-1] - t[0]) / itf.NS_PER_S, step) if len(t) else step
-    lim = ControllerParams()
-    n = len(joints)
-    if n == 3:
-        ctrl = lim.replace(joints=joints)
-    else:
-        raise BagError(f'topic {itf.REFERENCE}: {n} joints {list(joints)}; the analysis needs '
-                       'three (boom, stick, bucket)')
-    return RunConfig(loop=LoopParams(period=step, duration=span), controller=ctrl)
+    if len(joints) != 3:
+        raise BagError(f'topic {itf.REFERENCE}: {len(joints)} joints {list(joints)}; the '
+                       'analysis needs three (boom, stick, bucket)')
+    return RunConfig(loop=LoopParams(period=step, duration=span),
+                     controller=ControllerParams().replace(joints=joints))
 
 
-def _run_from_topics(path: Path, topics: dict[str, _Topic], deser: Any, label: str,
+def _run_from_topics(path: Path, topics: dict[str, _Topic], label: str,
                      ns: str = '/', config: Any = None) -> Run:
-    cfg, source, plant_source, text, n_cfg, notes = run_config(path, topics, deser, ns, config)
+    cfg, source, plant_source, text, n_cfg, notes = run_config(path, topics, ns, config)
     if cfg is None:
-        joints = _reference_names(topics, deser)
+        joints = _reference_names(topics)
         notes.append('no configuration in the bag (no controller/config, no run/config) and '
                      'none given (--config FILE): the metrics that need the model are skipped')
     else:
@@ -736,8 +422,8 @@ def _run_from_topics(path: Path, topics: dict[str, _Topic], deser: Any, label: s
         return itf.resolve(topic, ns)
 
     def js(topic: str) -> _JointStates | None:
-        return _joint_states(R(topic), topics[topic], deser, joints) if topic in topics \
-            else None
+        return _JointStates(*_decode(R(topic), codec.decode_joint_states, topics[topic].raw,
+                                     joints)) if topic in topics else None
 
     state, ref, sl, gn = js(itf.JOINT_STATES), js(itf.REFERENCE), js(itf.SLIDING), js(itf.GAINS)
     assert state is not None and ref is not None
@@ -773,14 +459,14 @@ def _run_from_topics(path: Path, topics: dict[str, _Topic], deser: Any, label: s
     holds = 0
     if itf.COMMANDS in topics:
         tp = topics[itf.COMMANDS]
-        keep = [i for i, b in enumerate(tp.raw) if not itf.is_hold_output(b)]
+        keep = [i for i, b in enumerate(tp.raw) if not codec.is_hold_output(b)]
         holds = len(tp.raw) - len(keep)
         if holds:                         # HOLD output answers no state: not a command to pair
             notes.append(f'{holds} HOLD outputs on {R(itf.COMMANDS)} skipped')
             tp = _Topic(tp.msgtype, [tp.raw[i] for i in keep], tp.log_ns[keep])
         ref_sorted = np.sort(ref.t_ns, kind='stable')
-        cmd, answered = (_answers(tp, deser, len(joints)) if tp.raw
-                         else (np.zeros((0, len(joints))), np.zeros(0, dtype=np.int64)))
+        cmd, answered = (_decode(R(itf.COMMANDS), codec.decode_answers, tp.raw, len(joints))
+                         if tp.raw else (np.zeros((0, len(joints))), np.zeros(0, dtype=np.int64)))
         labelled = answered >= 0
         if labelled.any():                # answers: each names the state it answers
             if not labelled.all():
@@ -815,7 +501,7 @@ def _run_from_topics(path: Path, topics: dict[str, _Topic], deser: Any, label: s
                          '(a restarted plant): the first is used')
     soil = None
     if itf.SOIL in topics:
-        st, sv = _vector3_stamped(topics[itf.SOIL], deser)
+        st, sv = _decode(R(itf.SOIL), codec.decode_vector3_stampeds, topics[itf.SOIL].raw)
         u = _unique(st)
         soil = np.full((len(common), 3), np.nan)
         pos = np.minimum(np.searchsorted(st[u], common), len(u) - 1)
@@ -828,7 +514,7 @@ def _run_from_topics(path: Path, topics: dict[str, _Topic], deser: Any, label: s
                          'not used (NaN)')
         if not hit.all():
             notes.append(f'{int((~hit).sum())} state(s) have no {R(itf.SOIL)} message (NaN)')
-    traj, n_traj, traj_topic = _plan(topics, deser, joints, R, notes)
+    traj, n_traj, traj_topic = _plan(topics, joints, R, notes)
     return Run(path=path, cfg=cfg, config_text=text, joints=joints, t_ns=common,
                q=pick(state, 0), qd=pick(state, 1), effort=pick(state, 2), tau=tau,
                q_ref=pick(ref, 0), qd_ref=pick(ref, 1), qdd_ref=pick(ref, 2),
@@ -841,7 +527,7 @@ def _run_from_topics(path: Path, topics: dict[str, _Topic], deser: Any, label: s
                trajectory_topic=R(traj_topic) if traj_topic else '', configs=n_cfg)
 
 
-def _plan(topics: dict[str, _Topic], deser: Any, joints: Sequence[str], R: Any,
+def _plan(topics: dict[str, _Topic], joints: Sequence[str], R: Any,
           notes: list[str]) -> tuple[Trajectory | None, int, str]:
     """The plan of the time base: the first usable message of the plan in effect
     (controller/joint_trajectory: the plan as the controller placed it), else the last of
@@ -849,7 +535,8 @@ def _plan(topics: dict[str, _Topic], deser: Any, joints: Sequence[str], R: Any,
     if itf.CONTROLLER_TRAJECTORY in topics:
         tr = topics[itf.CONTROLLER_TRAJECTORY]
         for k, raw in enumerate(tr.raw):
-            traj = _trajectory(deser(raw, tr.msgtype, itf.CONTROLLER_TRAJECTORY), joints)
+            traj = _trajectory(_decode(R(itf.CONTROLLER_TRAJECTORY), codec.deserialize, raw,
+                                       tr.msgtype), joints)
             if traj is not None:
                 if k:
                     notes.append(f'{R(itf.CONTROLLER_TRAJECTORY)}: the first {k} message(s) '
@@ -864,7 +551,8 @@ def _plan(topics: dict[str, _Topic], deser: Any, joints: Sequence[str], R: Any,
                      f'stamp); the plan is taken from {R(itf.TRAJECTORY)}')
     if itf.TRAJECTORY in topics:
         tr = topics[itf.TRAJECTORY]
-        traj = _trajectory(deser(tr.raw[-1], tr.msgtype, itf.TRAJECTORY), joints)
+        traj = _trajectory(_decode(R(itf.TRAJECTORY), codec.deserialize, tr.raw[-1], tr.msgtype),
+                           joints)
         if traj is None:
             notes.append(f'{R(itf.TRAJECTORY)}: the last message is not usable (joints '
                          f'{list(joints)} missing, no points, a non-finite value or an invalid '

@@ -4,7 +4,6 @@ types as strings (no rclpy), the labels of the commands, and the one conversion 
 """
 from __future__ import annotations
 
-import struct
 from typing import Mapping
 
 JOINT_STATES = 'joint_states'                  # plant -> all: sensor_msgs/JointState
@@ -66,6 +65,10 @@ LEGACY_TYPES: dict[str, str] = {RUN_CONFIG: 'std_msgs/msg/String'}
 RECORDED = tuple(TOPIC_TYPES)
 #: Topics published latched (reliable + transient_local, depth 1).
 LATCHED = (TRAJECTORY, CONTROLLER_TRAJECTORY, CONTROLLER_CONFIG, PLANT_CONFIG, RUN_CONFIG)
+#: History depth of the per-step streams' writers (reliable, volatile). A reader's DDS layer
+#: acknowledges what it has received even while its Python thread is busy, so the writers
+#: need not hold more.
+STREAM_DEPTH = 1000
 
 
 def progress_topic(node_name: str) -> str:
@@ -144,37 +147,6 @@ def split_ns(ns: int) -> tuple[int, int]:
     return divmod(ns, NS_PER_S)
 
 
-_HOLD_BYTES = HOLD_LABEL.encode() + b'\x00'
-_U32 = {True: struct.Struct('<I'), False: struct.Struct('>I')}
-_ANSWER_BYTES = ANSWER_PREFIX.encode()
-_ANSWER_LEN = len(_ANSWER_BYTES) + 19 + 1          # with the terminating NUL
-
-
 def answer_label(t_ns: int) -> str:
     """The label of the answer to the state stamped ``t_ns`` (0 <= t_ns < 1e19)."""
     return f'{ANSWER_PREFIX}{t_ns:019d}'
-
-
-def _first_label(data: bytes, size: int) -> bytes | None:
-    """The first ``layout.dim`` label of a Float64MultiArray CDR with its NUL, if it is
-    ``size`` bytes long; else None."""
-    if len(data) < 12 + size or data[0] != 0 or data[1] not in (0, 1):
-        return None
-    u32 = _U32[data[1] == 1]
-    if u32.unpack_from(data, 4)[0] < 1 or u32.unpack_from(data, 8)[0] != size:
-        return None
-    return bytes(data[12:12 + size])
-
-
-def answer_stamp(data: bytes) -> int | None:
-    """The stamp a Float64MultiArray CDR answers (see :data:`ANSWER_PREFIX`), or None."""
-    label = _first_label(data, _ANSWER_LEN)
-    if label is None or not label.startswith(_ANSWER_BYTES) or label[-1] != 0:
-        return None
-    digits = label[len(_ANSWER_BYTES):-1]
-    return int(digits) if digits.isdigit() else None
-
-
-def is_hold_output(data: bytes) -> bool:
-    """True if a Float64MultiArray CDR is HOLD output (``layout.dim[0].label == 'hold'``)."""
-    return _first_label(data, len(_HOLD_BYTES)) == _HOLD_BYTES

@@ -18,16 +18,15 @@ from ..core import interfaces as itf
 from ..core.controller import build_controller, n_steps
 from ..core.supervisor import Action, Decision, Mode, Supervisor
 from ..core.trajectory import JointTrajectoryData
+from ..messages.codec import encode_trajectory, encoder
 from .common import (INPUT_QOS, LATCHED_QOS, SENSOR_QOS, SIGNAL_LATENCY_S, STREAM_QOS,
-                     Counter, Diagnostics, LoopNode, make_encoder, reliable_qos,
-                     run_node, trajectory_to_msg)
+                     Counter, Diagnostics, LoopNode, reliable_qos, run_node)
 from .controller_io import (AnswerStats, HoldRecord, Rejected, StateReader, ThrottledLog,
-                            declare_extras, hold_encoder, read_trajectory, start_up_wait,
-                            take_queued)
+                            declare_extras, read_trajectory, start_up_wait, take_queued)
 from .ros_params import RosParams, warn_unknown_overrides
 
 NS = itf.NS_PER_S
-ESTOP, HOLD_LABEL, is_hold_output = itf.ESTOP, itf.HOLD_LABEL, itf.is_hold_output
+ESTOP, HOLD_LABEL = itf.ESTOP, itf.HOLD_LABEL
 DIAG_REJECTS = ('names', 'lengths', 'non_finite', 'stamp', 'stamp_jump', 'backwards',
                 'duplicate', 'malformed', 'error', 'trajectory', 'estop', 'clock')
 
@@ -73,12 +72,11 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
         self._plan_sent = None            # the TrajectorySampler last published
         self.plans_published = self.configs_published = 0
         # per-step messages as CDR bytes (see common: "CDR fast path")
-        log = self.get_logger()
-        self._cmd_enc = make_encoder('answer', logger=log)      # labelled with the stamp
-        self._js_enc = make_encoder('joint_state', self.joints, (3, 3, 3), log)
-        self._gn_enc = make_encoder('joint_state', self.joints, (3, 0, 3), log)
+        self._cmd_enc = encoder('answer')      # labelled with the stamp
+        self._js_enc = encoder('joint_state', self.joints, (3, 3, 3))
+        self._gn_enc = encoder('joint_state', self.joints, (3, 0, 3))
         self._reader = StateReader(self.joints)
-        self._hold_enc = hold_encoder()
+        self._hold_enc = encoder('hold')
         # raw: the point count is checked before the message is deserialised
         self.create_subscription(JointTrajectory, itf.TRAJECTORY, self._on_trajectory,
                                  LATCHED_QOS, raw=True)
@@ -256,7 +254,7 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
             return
         tau = self.core.hold_coast(d.t_ns)
         if tau is not None:
-            self.cmd_pub.publish(self._hold_enc(tau))
+            self.cmd_pub.publish(self._hold_enc.encode(None, tau))
             self._hold_tau = self._last_tau = tau
             self.holds.hold_output_published += 1
 
@@ -293,7 +291,7 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
         if not self.lockstep and not self.core.placed:
             return                                # placed by ControllerCore.start
         self._plan_sent = sampler
-        self.plan_pub.publish(trajectory_to_msg(sampler.traj))
+        self.plan_pub.publish(encode_trajectory(sampler.traj))
         self.plans_published += 1
 
     # -- parameters ---------------------------------------------------------------------

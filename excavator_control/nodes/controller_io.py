@@ -6,14 +6,13 @@ from __future__ import annotations
 
 import json
 import math
-import struct
 import time
 from typing import Any, Callable, Sequence
 
 from ..core import interfaces as itf
 from ..core.supervisor import LOCKSTEP_MIN_S, REALTIME_MIN_S, stamp_problem
-from .common import (CdrError, EventLog, IntervalStats, JointStateDecoder, _Reader,
-                     trajectory_from_msg)
+from ..messages.codec import CdrError, JointStateDecoder, decode_trajectory, trajectory_points
+from .common import EventLog, IntervalStats
 from .ros_params import declare_extra
 
 #: the controller node's parameters beyond its dataclasses: name, default, description
@@ -92,46 +91,6 @@ class StateReader:
         return sec * itf.NS_PER_S + nsec, q, qd
 
 
-def hold_encoder():
-    """``encode(tau)``: HOLD output of 3 values (CDR bytes patched into a template)."""
-    from rclpy.serialization import deserialize_message, serialize_message
-    from std_msgs.msg import Float64MultiArray, MultiArrayDimension
-    msg = Float64MultiArray(data=[0.0, 0.0, 0.0])
-    msg.layout.dim = [MultiArrayDimension(label=itf.HOLD_LABEL, size=3, stride=3)]
-    buf = bytearray(serialize_message(msg))
-    pack, at = struct.Struct('<3d').pack_into, len(buf) - 24
-
-    def encode(tau) -> bytes:
-        pack(buf, at, *tau)
-        return bytes(buf)
-    probe = encode((1.5, -2.5, 3.5))
-    if buf[1] == 1 and itf.is_hold_output(probe) and \
-            list(deserialize_message(probe, Float64MultiArray).data) == [1.5, -2.5, 3.5]:
-        return encode
-
-    def typed(tau):
-        msg.data = list(tau)
-        return msg
-    return typed
-
-
-def trajectory_points(data: bytes) -> int:
-    """The number of points of a trajectory_msgs/JointTrajectory CDR, read without
-    deserialising it (an oversized trajectory is refused before it costs anything)."""
-    try:
-        r = _Reader(data)
-        r.o = 12                                     # after the stamp
-        r.string()                                   # frame_id
-        n = r.uint32()
-        if n > 1000:
-            raise CdrError('too many joint names')
-        for _ in range(n):
-            r.string()
-        return r.uint32()
-    except (struct.error, UnicodeDecodeError, IndexError) as exc:
-        raise CdrError(f'malformed JointTrajectory: {exc}') from None
-
-
 class ThrottledLog:
     """HOLD/RUN messages ('error' or 'warning'): at most one a second (``force``: always),
     the skipped ones counted and said with the next."""
@@ -158,17 +117,11 @@ class ThrottledLog:
 
 def read_trajectory(data: bytes, max_points: int):
     """A JointTrajectory's CDR -> JointTrajectoryData, or ValueError (more than
-    ``max_points`` points: refused from the count, before it is deserialised)."""
+    ``max_points`` points: refused from the count, before it is decoded)."""
     n = trajectory_points(data)
     if n > max_points:
         raise ValueError(f'trajectory has {n} points, more than the limit {max_points}')
-    from rclpy.serialization import deserialize_message
-    from trajectory_msgs.msg import JointTrajectory
-    try:
-        msg = deserialize_message(data, JointTrajectory)
-    except Exception as exc:  # noqa: BLE001 - rclpy raises several types
-        raise CdrError(f'malformed JointTrajectory: {exc}') from None
-    return trajectory_from_msg(msg)
+    return decode_trajectory(data)
 
 
 def take_queued(sub: Any, callback: Callable[[bytes], None], limit: int = 1000) -> int:

@@ -31,7 +31,7 @@ DEFAULT_HOST = '127.0.0.1'
 #: how many of the newest samples each best-effort reader keeps between two takes
 READER_DEPTH = 8
 #: readers taken as CDR bytes (the package's decoders: no Python message per sample)
-RAW = frozenset({'js', 'ref', 'cmd', 'soil'})
+RAW = frozenset({'js', 'ref', 'cmd', 'soil', 'plan'})
 #: the view's niceness beside a loop (its DDS and server threads too)
 NICE = 10
 
@@ -107,10 +107,9 @@ def make_node(args: argparse.Namespace, fox: Any, page: Any) -> Any:
     from std_msgs.msg import Float64MultiArray, String
     from trajectory_msgs.msg import JointTrajectory
 
-    from rclpy.serialization import deserialize_message
-
-    from .common import LATCHED_QOS, Counter, JointStateDecoder, LoopNode, best_effort_qos, \
-        decode_answer, reliable_qos, stamp_ns, trajectory_from_msg
+    from ..messages.codec import (JointStateDecoder, answer_stamp, decode_float64_array,
+                                  decode_trajectory, decode_vector3_stamped, is_hold_output)
+    from .common import LATCHED_QOS, Counter, LoopNode, best_effort_qos, reliable_qos
     from .live_feed import Feed
 
     class LiveNode(LoopNode):
@@ -189,7 +188,7 @@ def make_node(args: argparse.Namespace, fox: Any, page: Any) -> Any:
             self.feed.set_machine(parse_config(msg.data, itf.CONTROLLER_CONFIG).machine)
 
         def on_plan(self, msg: Any) -> None:
-            traj = trajectory_from_msg(msg)
+            traj = decode_trajectory(msg)
             self.feed.set_plan(traj.positions, traj.start_ns)
 
         def on_diag(self, msg: Any) -> None:
@@ -202,7 +201,8 @@ def make_node(args: argparse.Namespace, fox: Any, page: Any) -> Any:
                 self.mode = sup
                 self.reason = values.get('reason', '') if sup == 'HOLD' else ''
             self.lifecycle = values.get('lifecycle', self.lifecycle)
-            self.feed.diagnostics(_diag_json(msg), stamp_ns(msg.header.stamp))
+            self.feed.diagnostics(_diag_json(msg), msg.header.stamp.sec * itf.NS_PER_S
+                                  + msg.header.stamp.nanosec)
 
         def on_life(self, msg: Any) -> None:
             self.lifecycle = msg.goal_state.label
@@ -219,19 +219,18 @@ def make_node(args: argparse.Namespace, fox: Any, page: Any) -> Any:
             self.keep(self.refs, sec * itf.NS_PER_S + nsec, (pos, vel))
 
         def on_cmd(self, data: bytes) -> None:
-            if itf.is_hold_output(data):
+            if is_hold_output(data):
                 self.mode = 'HOLD'
                 return
-            answers, values = decode_answer(data)
+            answers, values = answer_stamp(data), decode_float64_array(data)
             if answers is not None:
                 self.keep(self.cmds, answers, values)
                 if self.mode == 'WAITING':
                     self.mode = 'RUN'
 
         def on_soil(self, data: bytes) -> None:
-            msg = deserialize_message(data, Vector3Stamped)
-            v = msg.vector
-            self.keep(self.soil, stamp_ns(msg.header.stamp), (v.x, v.y, v.z))
+            sec, nsec, xyz = decode_vector3_stamped(data)
+            self.keep(self.soil, sec * itf.NS_PER_S + nsec, tuple(xyz))
 
         def show(self, now: float) -> None:
             """The newest state that has its reference (else the newest state), once."""

@@ -1,125 +1,13 @@
-"""``recorder``: records the loop's topics into a crash-tolerant rosbag2 bag.
-
-Parameters
-----------
-``output`` (string, required)
-    Bag directory to create (must not exist, or be empty).
-``storage`` (``'mcap'`` | ``'sqlite3'``, default ``'mcap'``)
-``topics`` (string array, default :data:`interfaces.RECORDED`)
-    Topic names of :data:`interfaces.TOPIC_TYPES` (or ``clock``, ``/diagnostics``),
-    or ``name:pkg/msg/Type`` for any other topic. Relative names are resolved in the
-    recorder's namespace (``-r __ns:=/excavator1``: ``/excavator1/joint_states``); the bag
-    holds the resolved names. The default records the loop's configuration too
-    (``controller/config``, ``plant/config``: latched, published by the controller and the
-    simulated plant, as ``ros2 bag record`` takes them) and the plan in effect
-    (``controller/joint_trajectory``).
-``split_duration`` (double, seconds, default 1.0)
-    Length of each closed split file (see :mod:`excavator_control.messages.bagtools`);
-    ``0`` writes one file, closed at the end.
-
-Publishes ``~/progress`` (std_msgs/UInt64, reliable + transient_local, every 20 ms at most
-while it changes): how many states the recorder has taken, whatever the controller's mode —
-the fewest messages taken on one of :data:`PROGRESS_TOPICS` that has a publisher:
-``joint_states``, ``plant/soil_force`` (one per state) and the controller's *answers* on
-``effort_controller/commands`` (commands with an answer label, one per state it answers,
-in RUN and in HOLD; the HOLD output and foreign commands answer no state and do not count).
-The controller's other outputs (reference, sliding, gains) do not count: in HOLD it publishes
-none. A lockstep plant that has this recorder in its ``sync.wait_for`` waits while it lags
-(the plant's ``sync.recorder_lag``). The launcher reads ``recorder: states N`` on stdout (N
-``joint_states`` messages taken) and, at the end, ``recorder: done {json}`` (per topic:
-taken, written; the counts of bad content, see *Content* below; the files).
-
-QoS per topic can be changed the ROS 2 way, with ``qos_overrides`` parameters (history,
-depth, reliability, durability of each subscription), e.g. for a machine whose
-joint_state_broadcaster publishes best effort: ``-p
-qos_overrides./joint_states.subscription.reliability:=best_effort``.
-
-Subscriptions take raw CDR (``raw=True``), QoS as the publishers offer:
-the latched topics (:data:`LATCHED`: ``planner/joint_trajectory``,
-``controller/joint_trajectory``, ``controller/config``, ``plant/config``) reliable +
-transient_local (depth 100 on our side, so that quick successive plans are not overwritten
-in our queue); every
-other topic reliable, volatile, depth ``RECORDER_DEPTH`` (10 000: nothing is dropped while the
-recorder closes a split). Every topic is subscribed at once,
-when the node is built, and takes whatever publisher appears later; a topic nobody publishes
-(``plant/soil_force`` with a machine) delays nothing. (Names here are relative: the
-recorder's namespace is put before them.)
-
-Lockstep start-up (no state lost): the subscriptions are created in this order: every
-topic but the two below, then ``effort_controller/commands``, then ``joint_states``. The
-controller subscribes to states only once it knows our command reader, the plant publishes
-state 0 only once it knows our ``joint_states`` reader, and each then waits until its
-writers have matched every reader it knows of. DDS announces one participant's readers in
-the order they were created, so by then both know all our earlier readers too. A reliable,
-volatile writer sends a reader every sample written after the *writer* matched it (Fast DDS
-decides relevance on the writer's side: a reader that matches the writer later asks for
-them at the writer's next heartbeat and gets them from its history, 1000 deep), so every
-state and every answer from state 0 on reaches the bag, whichever of the nodes starts first
-(test_recorder: the recorder started first and last).
-
-Content (the recorder never dies of what it receives): each message is checked against
-its type before anything else (:class:`~excavator_control.nodes.cdrcheck.CdrChecker`: CDR
-structure, string and sequence bounds, length); a message that does not parse is not
-written (``malformed``). Log time of each written message, in the node clock (the launcher
-runs the recorder with ``use_sim_time:=true``: plant time, which moves with the plant's
-``clock``):
-
-* a message with a header: its ``header.stamp`` when that is a valid Time (sec >= 0,
-  nanosec < 1e9) no later than the clock + :data:`STAMP_AHEAD_S` (1 s) and no earlier than the
-  clock at the recorder's start - :data:`STAMP_BEFORE_START_S` (60 s). In a run the stamp of
-  a state is its plant time, so log times equal the stamps (as ``excavator offline`` writes
-  them). Any other stamp (``invalid_stamp``, ``stamp_ahead``, ``stamp_before_start``): as a
-  message without a stamp;
-* the controller's answers on ``effort_controller/commands``: the stamp of the state each
-  answers (its answer label, :func:`interfaces.answer_stamp`), judged like a header stamp;
-* a message without a stamp: on a topic that has had an accepted stamp (the HOLD output and
-  foreign commands among the answers), the topic's last log time; else (the configuration
-  topics) the latest accepted stamp of a per-step topic (the node clock in sim time only
-  moves every 10 ms of plant time, with the clock), the clock before any;
-* then per topic never before the last log time of that topic (``backwards``: the message
-  gets that log time instead). Per topic the log times are monotonic, and one bad stamp
-  cannot move the bag's time axis by more than :data:`STAMP_AHEAD_S`.
-
-Each of these is counted per topic and reason, logged at most once a second (with the last
-case's detail) and reported in ``recorder: done``. A recorder on sim time without a clock
-publisher has the clock at 0: then every stamped message is ``stamp_ahead`` and logged at
-0, so run it on sim time only where the plant publishes ``clock`` (in a namespace: remapped
-with ``-r /clock:=clock``, as the launcher does).
-
-Start-up: rosbags and its type store (0.15-0.35 s to import) load in a thread started
-when the node is built, while it subscribes and the middleware discovers the other nodes;
-messages taken before the bag is open wait in memory and are written first, in order, at
-the log times they got then (:meth:`Recorder.open_bag`).
-
-Executor: ``rclpy.experimental.EventsExecutor`` driven by ``spin_once(timeout_sec)``
-(its ``spin()`` never runs callbacks here). The SingleThreadedExecutor falls
-behind a lockstep run on two cores (≈ 2000 steps/s, 7 topics: 14 000 messages/s)
-and the publishers' history (then 1000 deep) overwrites what it has not taken;
-measured: 3 894 of 7 001 states recorded, against all 7 001 with the EventsExecutor.
-
-Lost wake-ups: when a reader's queue overflows while the recorder lags, the EventsExecutor
-can be told of fewer messages than the queue holds; those stay queued, unseen, and the
-tail of the run never reached the bag (measured, with 50 ms heartbeats already: 1 of 15
-lockstep runs lacked the last ~290 messages of two publishers, every one acknowledged by the
-recorder's reader, its count standing still for the 15 s the launcher waited).
-:meth:`Recorder.sweep` therefore takes whatever is queued on every subscription directly,
-every ``SWEEP_S`` and while draining: the executor's events only make it faster. It takes
-the node clock's own clock subscription (sim time) first, so the clock the log times
-are judged by is as new as the messages taken after it.
-
-Ending: SIGINT and SIGTERM stop the loop, the recorder drains its queues
-(until they are empty and no other node publishes a recorded topic any more, or 0.2 s pass
-with no message; 2 s at most) and closes the bag: every message that reached it is in
-the bag. A SIGKILL loses at most the open split
-(``split_duration`` of log time and of wall time); ``excavator bag recover BAG``
-tidies up what is left (details: :mod:`excavator_control.messages.bagtools`).
+"""``recorder``: records the loop's topics into a crash-tolerant rosbag2 bag: every message
+checked against its type first (:class:`~excavator_control.messages.codec.Checker`), logged at
+its own stamp where that is sound (:class:`LogTimes`), the progress on ``~/progress``.
+Parameters, QoS, start-up, the log-time rule and the ending: docs/RECORDER.md.
 """
 from __future__ import annotations
 
 import importlib
 import json
 import signal
-import struct
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -133,7 +21,8 @@ from rclpy.qos import QoSProfile
 from rclpy.signals import SignalHandlerOptions
 
 from ..core import interfaces as itf
-from .cdrcheck import CdrChecker, CdrError
+from ..core.interfaces import NS_PER_S as NS
+from ..messages.codec import CdrError, Checker, answer_stamp, header_stamp
 # (importing .common also keeps discovery on loopback unless set: common.setup_environment)
 from .common import PROGRESS_QOS, RECORDER_QOS, Counter, SpinGuard, bad_clock, reliable_qos
 
@@ -183,9 +72,6 @@ ISSUE_LOG_S = 1.0
 #: reasons a message is not written as it came (see the module docstring)
 SKIPPED = ('malformed', 'write_error')
 
-NS = itf.NS_PER_S
-_STAMP = (struct.Struct('>iI'), struct.Struct('<iI'))
-
 
 def _import_bag_modules() -> tuple[Any, Any]:
     """``bagio`` and ``SplitBagWriter``: rosbags and its type store (see ``open_bag``)."""
@@ -232,14 +118,6 @@ def has_header(cls: Any) -> bool:
     """True if the message's first field is a std_msgs/Header."""
     fields = cls.get_fields_and_field_types()
     return bool(fields) and next(iter(fields.values())) == 'std_msgs/Header'
-
-
-def header_stamp(data: bytes) -> tuple[int, int] | None:
-    """``(sec, nanosec)`` of a stamped message's CDR as written (None if too short); sec is
-    int32, nanosec uint32: neither is checked here."""
-    if len(data) < 12 or data[1] not in (0, 1):
-        return None
-    return _STAMP[data[1]].unpack_from(data, 4)
 
 
 #: the readers of the latched topics: transient_local (the last plan and config from before
@@ -329,7 +207,7 @@ class Recorder(Node):
         self.clock_topic = self.resolve_topic_name(itf.CLOCK)
         self.progress_topics = {self.resolve_topic_name(t) for t in PROGRESS_TOPICS}
         classes = {t: message_class(m) for t, m in self.topics.items()}
-        checkers = {t: CdrChecker(m) for t, m in self.topics.items()}
+        checkers = {t: Checker(m) for t, m in self.topics.items()}
         # the bag: rosbags is imported in a thread while discovery runs; what arrives
         # before the bag is open waits in _pending (see open_bag)
         self.bag: Any = None
@@ -467,7 +345,7 @@ class Recorder(Node):
         return self._clock_ns
 
     # -- subscriptions --------------------------------------------------------------------
-    def _subscribe(self, topic: str, cls: Any, checker: CdrChecker) -> None:
+    def _subscribe(self, topic: str, cls: Any, checker: Checker) -> None:
         cb = self._callback(topic, has_header(cls), checker)
         # the ROS way to change a reader's QoS per topic: e.g. a machine's best-effort
         # joint_states, -p qos_overrides./joint_states.subscription.reliability:=best_effort
@@ -524,13 +402,12 @@ class Recorder(Node):
         return any(i.node_name != me for t in self.topics if not is_latched(t)
                    for i in self.get_publishers_info_by_topic(t))
 
-    def _callback(self, topic: str, stamped: bool, checker: CdrChecker
+    def _callback(self, topic: str, stamped: bool, checker: Checker
                   ) -> Callable[[bytes], None]:
         counts = self.counts
         check = checker.check
         assign = self.log_times.assign
         is_commands = topic == self.cmd_topic
-        answer_stamp = itf.answer_stamp
 
         def on_message(data: bytes) -> None:
             self.received += 1
