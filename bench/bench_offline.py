@@ -19,7 +19,7 @@ interleaved round by round, median of ``--repeat``:
 
 The plain numpy loop is also timed in-process (plan + loop, median of 3), and the
 simulation inside the whole compiled command (plan + simulate, as it prints it) is compared
-with it. Targets (issue 15, must-show 3): the whole compiled command no slower than
+with it. Targets: the whole compiled command no slower than
 1.1–1.3 s (median ≤ 1.3 s) and its simulation ≥ 20× faster than the plain numpy loop.
 Writes the section ``bench_offline`` of docs/BENCHMARKS.md.
 """
@@ -51,7 +51,7 @@ BLAS_IMPORT = ('import numpy; import scipy.linalg', 'import numpy')
 #: what ``excavator offline`` imports of ours before it runs (with the bag writer)
 STARTUP = ('import excavator_control.tools.cli, excavator_control.tools.offline_cli, '
            'excavator_control.sim.offline, excavator_control.messages.bagio')
-#: issue 15, must-show 3: the whole command no slower than 1.1-1.3 s, its simulation >= 20x
+#: targets: the whole command no slower than 1.1-1.3 s, its simulation >= 20x
 #: faster than the plain numpy loop
 WHOLE_TARGET = 1.3
 SIM_TARGET = 20.0
@@ -434,7 +434,7 @@ def main(argv: list[str] | None = None) -> int:
         f'| floor: writing this run\'s bag in-process (`offline.write_bag`, median of 3) | '
         f'{t_bag:.3f} | | |',
         '', f'Both compute the same run: max |θ_numpy − θ_package| = {agree:.2g} rad.', '',
-        f'Must-show 3 of issue 15: the whole command with `--kernel compiled` on a warm cache '
+        f'Targets: the whole command with `--kernel compiled` on a warm cache '
         f'**{t_auto:.3f} s** (target: no slower than 1.1–1.3 s, median ≤ {WHOLE_TARGET} s: '
         f'{met(whole_ok)}); the simulation inside it against the plain numpy loop timed in '
         f'this run (in-process, {l_np:.3f} s): **{ratio_auto:.0f}×** (target ≥ '

@@ -28,7 +28,7 @@ import numpy as np
 from ..core.params import RunConfig, load_preset, parse_set
 
 DEFAULT_PERIODS = (0.0005, 0.001, 0.002, 0.005, 0.01)
-#: the TV target as a fraction of paper_smc's: without noise, with sensor noise (issue 16)
+#: the TV target as a fraction of paper_smc's: without noise, with sensor noise
 TV_FRACTION = {False: 0.01, True: 0.10}
 JOINT_SHORT = ('boom', 'stick', 'bucket')
 
