@@ -30,3 +30,14 @@ def test_noisy_targets_over_dds_equal_the_offline_ones(tmp_path) -> None:
 def test_noise_levels_are_checked(q: str, qd: str, match: str) -> None:
     with pytest.raises(ValueError, match=match):
         noise_levels(q, qd)
+
+
+def test_delay_margin_is_the_last_bounded_delay_before_the_first_unbounded_one() -> None:
+    """paper_smc at 10 ms on a 50 ms lag: 0 and 10 ms of delay keep every joint below
+    1 rad/s, 20 ms does not; the scan stops there and reports 10 ms with its metrics."""
+    from excavator_control.tools.targets import bounded_at, delay_margin
+    r = delay_margin('paper_smc', 0.01, 0.05)
+    assert (r['delay'], r['first_unbounded'], r['runs']) == (0.01, 0.02, 3)
+    assert r['metrics']['bounded'] and r['metrics']['rate_max'] <= 1.0
+    assert not bounded_at('paper_smc', 0.01, 0.05, 0.02)['bounded']
+    assert r['metrics'] == bounded_at('paper_smc', 0.01, 0.05, 0.01)

@@ -100,6 +100,79 @@ def actuator_table(plant: tuple[float, float], told: tuple[float, float] | None,
     return rows
 
 
+#: the presets of the delay-margin table; improved_asmc is told the machine's actuator
+MARGIN_PRESETS = ('paper_smc', 'paper_asmc', 'improved_asmc')
+
+
+def bounded_at(preset: str, period: float, lag: float, delay: float,
+               bound: float = 1.0) -> dict[str, Any]:
+    """:func:`actuator_metrics` of ``preset`` on a machine with ``lag``, ``delay`` [s] (no
+    sensor noise; improved_asmc told them, the paper presets ignore what they are told)
+    and ``bounded``: it ran to the end with every joint at most ``bound`` rad/s."""
+    told = (lag, delay) if preset == 'improved_asmc' else None
+    m = actuator_metrics(preset, period, False, (lag, delay), told)
+    m['bounded'] = 'diverged' not in m and m['rate_max'] <= bound
+    return m
+
+
+def delay_margin(preset: str, period: float, lag: float, top: float = 0.3,
+                 bound: float = 1.0) -> dict[str, Any]:
+    """The delay margin of ``preset`` at ``lag`` [s] and control ``period``: the delays
+    0, 1, 2 ... periods (the plant's queue holds whole periods, so these are all the delays
+    the machine can have) up to ``top`` [s], until the first one that is not bounded
+    (:func:`bounded_at`). Returns ``delay`` the last bounded one before it (None: unbounded
+    already at 0), its metrics, ``first_unbounded`` (None: bounded up to ``top``) and the
+    number of runs."""
+    last, last_m, bad = None, None, None
+    k = 0
+    while k * period <= top + 1e-12:
+        d = round(k * period, 9)
+        m = bounded_at(preset, period, lag, d, bound)
+        k += 1
+        if not m['bounded']:
+            bad = d
+            break
+        last, last_m = d, m
+    return {'preset': preset, 'period': period, 'lag': lag, 'delay': last, 'metrics': last_m,
+            'first_unbounded': bad, 'runs': k}
+
+
+def margin_command(preset: str, period: float, lag: float) -> str:
+    """The command that measures one row of :func:`delay_margin_table`."""
+    return (f'.venv/bin/python -c "from excavator_control.tools.targets import delay_margin; '
+            f"print(delay_margin('{preset}', {period:g}, {lag:g}))\"")
+
+
+def delay_margin_table(presets: tuple[str, ...] = MARGIN_PRESETS,
+                       periods: tuple[float, ...] = (0.002, 0.01),
+                       lags: tuple[float, ...] = (0.0, 0.05), show=print) -> str:
+    """:func:`delay_margin` per preset, lag and period, as a markdown table (one row each,
+    with the command that measures it and the first delay that is not bounded)."""
+    head = ('| preset | period | lag | largest bounded delay | RMS 1–6 s there [mrad] | '
+            'fastest joint there [rad/s] | first unbounded | command |\n'
+            '|---|---|---|---|---|---|---|---|\n')
+    lines = []
+    for preset in presets:
+        for lag in lags:
+            for period in periods:
+                r = delay_margin(preset, period, lag)
+                m = r['metrics']
+                if r['delay'] is None:
+                    dl, rms, rate = 'none (unbounded at 0)', '–', '–'
+                else:
+                    dl = f'{1e3 * r["delay"]:g} ms'
+                    rms = ', '.join(f'{x:.2f}' for x in m['rms_mrad'])
+                    rate = f'{m["rate_max"]:.3f}'
+                fu = r['first_unbounded']
+                fu = f'{1e3 * fu:g} ms' if fu is not None else 'none up to 300 ms'
+                name = f'{preset}, told' if preset == 'improved_asmc' else preset
+                line = (f'| {name} | {1e3 * period:g} ms | {1e3 * lag:g} ms | {dl} | {rms} | '
+                        f'{rate} | {fu} | `{margin_command(preset, period, lag)}` |')
+                show(line)
+                lines.append(line)
+    return head + '\n'.join(lines) + '\n'
+
+
 def make_bag(preset: str, sets: dict[str, Any], out: Path, mode: str) -> Path:
     """Run ``preset`` with ``sets`` and return its bag."""
     out.mkdir(parents=True, exist_ok=True)
@@ -227,6 +300,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument('--out', type=Path, default=Path('runs/targets'))
     p.add_argument('--set', action='append', default=[], metavar='KEY=VALUE',
                    help='extra overrides for both presets (e.g. plant.noise_seed=3)')
+    p.add_argument('--delay-margin', action='store_true',
+                   help='instead: the delay-margin table (per preset, lag 0 and 50 ms, the '
+                        '--periods given: the largest actuator delay with every joint '
+                        'below 1 rad/s, offline, improved_asmc told the actuator)')
 
 
 def noise_levels(noise_q: str, noise_qd: str) -> tuple[tuple[float, float], ...]:
@@ -244,6 +321,12 @@ def noise_levels(noise_q: str, noise_qd: str) -> tuple[tuple[float, float], ...]
 
 def run(args: argparse.Namespace) -> int:
     periods = tuple(float(x) for x in args.periods.split(','))
+    if args.delay_margin:
+        md = delay_margin_table(periods=periods)
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / 'delay_margin.md').write_text(md)
+        print(f'written {args.out / "delay_margin.md"}')
+        return 0
     try:
         noise = noise_levels(args.noise_q, args.noise_qd)
     except ValueError as exc:
