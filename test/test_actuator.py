@@ -161,6 +161,29 @@ def test_told_of_its_actuator_improved_asmc_stays_bounded_on_a_delayed_machine()
         simulate(load_preset('improved_asmc', sets))
 
 
+@pytest.mark.parametrize('told, holds', [((0.04, 0.05), True), ((0.0, 0.0), False)])
+def test_told_law_estimates_the_hold_torque_acting_before_its_commands_arrive(told, holds):
+    """Told of an actuator, the law's estimate of the acting torque starts at the nominal
+    G + τL0 of the measured pose (what the machine's valves hold while the first commands
+    are in flight), not at its own first command (it then follows the commands through
+    the lag); untold, the estimator has no actuator
+    state (ŷ is the command itself)."""
+    cfg = load_preset('improved_asmc')
+    c = cfg.controller.replace(actuator_delay=told[0], actuator_lag=told[1])
+    p = K.law_pack(c, H)
+    m = K.machine_pack(cfg.machine)
+    sp = K.NO_SOIL
+    q, qd = (0.3, -1.2, -0.8), (0.0, 0.0, 0.0)
+    ref = ((0.31, -1.21, -0.82), ZERO, ZERO)
+    xk, st = K.estimator_init(p), (ZERO, (0.0,) * 3, ZERO)
+    tau, *_, xk = K.law_step(p, m, sp, 0.0, 0.0, q, qd, *ref, *st, xk, True)
+    g = K.terms(m, *xk[K.E_TH:K.E_TH + 3])[9:12]
+    hold = tuple(p[K.P_KG] * a for a in g)
+    y = xk[K.E_Y:K.E_Y + 3]
+    assert y == (hold if holds else tau)
+    assert hold != tau
+
+
 @pytest.mark.dds
 @pytest.mark.timeout(150)
 def test_lockstep_with_an_actuator_equals_offline(procs, collector):

@@ -285,13 +285,14 @@ def law_step(p, m, sp, t, dt, q, qd, q_d, qd_d, qdd_d, integral, ks, est, xk, ad
     the torque the nominal acceleration D0(θ̂)⁻¹ (τ − C0 θ̂̇ − G0 − B0 − τ_L0) is kept for
     the next prediction. With an actuator told (``actuator_delay`` + ``actuator_lag`` = c > 0,
     a law with a discrete layer, :func:`told_actuator`) the filter predicts with ŷ, the
-    command through a first-order lag of c (the torque estimated to act), the law is
-    evaluated at the state c ahead (:func:`ahead`: θ̂ + c θ̂̇ + c² (a0 + d̂) / 2, a0 the nominal
-    acceleration under ŷ) against the plan c ahead (θd + c θ̇d + c² θ̈d / 2, θ̇d + c θ̈d), and
-    the layer is sized for a loop delay dt + c. ``p`` law pack, ``m`` the nominal model's
-    machine pack, ``sp`` its soil pack; the state (∫s, Ks, Ê) and the estimator's ``xk``
-    (:data:`E_LEN`) come in and go out (``adapt=False`` freezes ∫s, Ks, Ê; the estimator
-    runs on). Returns
+    command through a first-order lag of c (the torque estimated to act; at the (re)start
+    the nominal hold torque G + τL0, what acts while the first commands are in flight), the
+    law is evaluated at the state c ahead (:func:`ahead`: θ̂ + c θ̂̇ + c² (a0 + d̂) / 2, a0 the
+    nominal acceleration under ŷ) against the plan c ahead (θd + c θ̇d + c² θ̈d / 2,
+    θ̇d + c θ̈d), and the layer is sized for a loop delay dt + c. ``p`` law pack, ``m`` the
+    nominal model's machine pack, ``sp`` its soil pack; the state (∫s, Ks, Ê) and the
+    estimator's ``xk`` (:data:`E_LEN`) come in and go out (``adapt=False`` freezes ∫s, Ks,
+    Ê; the estimator runs on). Returns
     ``(tau, e, s, integral, switching, ks, tau_m, estimate, xk)``, 3-tuples but ``xk``.
     """
     kalman = p[P_EST] != 0.0
@@ -359,8 +360,8 @@ def law_step(p, m, sp, t, dt, q, qd, q_d, qd_d, qdd_d, integral, ks, est, xk, ad
     t4, w4, i4, k4, x4 = _joint(p, 2, h4, s4, tm4, integral[2], ks[2], est[2], dt, adapt, de4)
     if kalman:
         # the nominal acceleration under the torque that acts over the next step (this one;
-        # with an actuator told, ŷ: this command through a lag of delay + lag), for the next
-        # prediction
+        # with an actuator told, ŷ: the commands through a lag of delay + lag, from the
+        # nominal hold torque G + τL0 at the (re)start), for the next prediction
         y2, y3, y4 = t2, t3, t4
         if hz > 0.0:
             tt = terms(m, qe[0], qe[1], qe[2])
@@ -371,6 +372,9 @@ def law_step(p, m, sp, t, dt, q, qd, q_d, qd_d, qdd_d, integral, ks, est, xk, ad
                 r = exp(-dt / hz)
                 y2, y3, y4 = (t2 + r * (xk[E_Y] - t2), t3 + r * (xk[E_Y + 1] - t3),
                               t4 + r * (xk[E_Y + 2] - t4))
+            else:
+                y2, y3, y4 = (p[P_KG] * tt[9] + k * tl2, p[P_KG] * tt[10] + k * tl3,
+                              p[P_KG] * tt[11] + k * tl4)
         c2, c3, c4 = inverse_of(m, tt, 0.0, p[P_KC], p[P_KG], p[P_KB], qde[0], qde[1], qde[2],
                                 qde[0], qde[1], qde[2], 0.0, 0.0, 0.0)
         kd = p[P_KD]
