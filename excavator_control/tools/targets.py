@@ -15,6 +15,10 @@ the same analysis as ``excavator analyze`` and checks, per joint:
 It also gives a lower bound no tracking controller can beat on the total variation: the
 TV rate of the *ideal* torque, the true inverse dynamics (true model, true soil) along the
 reference, sampled at the control period.
+
+On machines with an actuator: :func:`actuator_table` (each preset on one machine's delay and
+lag) and, with ``--delay-margin``, :func:`delay_margin_table` (per preset the largest delay it
+stays bounded at, lag 0 and 50 ms).
 """
 from __future__ import annotations
 
