@@ -16,6 +16,7 @@ import ast
 import importlib.util
 import math
 import random
+import re
 import signal
 import time
 from pathlib import Path
@@ -765,6 +766,56 @@ def test_bridge_check_fails_naming_the_reason(
     # every other row that failed did so for timing or as a consequence
     assert set(failed) - {row} <= TIMING_ROWS | {'stamps', 'hold', 'latency', 'response',
                                                  'commands stop'}
+
+
+#: the check's identification of the example bridge's actuator: the dead time within this
+#: [s] and the lag within this share of the bridge's (issue: ±10 ms, ±30 %)
+DELAY_TOL, LAG_TOL = 0.010, 0.30
+
+
+@pytest.mark.slow
+@pytest.mark.dds
+@pytest.mark.timeout(240)
+@pytest.mark.parametrize('delay, lag', [(0.04, 0.05), (0.02, 0.1)])
+def test_bridge_check_identifies_the_actuator_and_holds_the_delayed_arm(
+        delay, lag, procs, tmp_path):
+    """On the example bridge behind a dead time and a lag (the controller told of none), the
+    check finds both from its step phase, prints them for the parameter file, and passes:
+    its hold, step and return hold the arm. A check whose failures include rate or jitter
+    and are all rows the host's time decides is run again, at most 3 times in all; the
+    actuator, hold and response rows must pass in any case."""
+    import subprocess
+    from rosfixtures import PYTHON, node_env
+    params_file = tmp_path / 'run.yaml'
+    params_file.write_text(_cfg().to_ros_yaml())
+    _bridge(procs, f'delay:={delay}', f'lag:={lag}')
+    for attempt in range(3):
+        rc, out = _check(tmp_path, params_file)
+        failed = _failed(out)
+        if rc == 0 or not (set(failed) & TIMING_ROWS) or set(failed) - HOST_ROWS:
+            break
+    act = out['actuator']
+    assert act is not None, failed
+    rows = {r['check']: r for r in out['rows']}
+    # a starved bridge takes its commands late: when the host's time failed the jitter row,
+    # the bridge's lateness (its state intervals' p99 deviation from the period) is added
+    late = 0.0
+    if 'jitter' in failed:
+        late = 1e-3 * float(re.search(r'p99 \|dev\| ([0-9.]+) ms',
+                                      rows['jitter']['measured']).group(1))
+    assert abs(act['delay'] - delay) <= DELAY_TOL + late, (act, late)
+    assert abs(act['lag'] / lag - 1) <= LAG_TOL, act
+    assert out['assumed_actuator'] == {'delay': 0.05, 'lag': 0.1}
+    assert not set(failed) & {'hold', 'response', 'actuator', 'latency', 'commands stop'}, \
+        failed
+    assert set(failed) <= TIMING_ROWS | {'stamps'}, failed     # the host's time, if any
+    # the table's form prints the lines for the parameter file
+    res = subprocess.run([PYTHON, '-m', 'excavator_control.tools.cli', 'bridge', 'check',
+                          '--params', str(params_file), '--duration', '1.0'],
+                         env=node_env(tmp_path), capture_output=True, text=True, timeout=60)
+    assert 'actuator_delay: 0.0' in res.stdout and 'actuator_lag: 0.' in res.stdout, \
+        res.stdout[-2000:]
+    assert '--set controller.actuator_delay=' in res.stdout
 
 
 # -- docs/BRIDGE.md, literally -----------------------------------------------------------------

@@ -15,6 +15,36 @@ from .params import ControllerParams, MachineParams, RunConfig, SoilParams, Task
 from .soil import SoilLoad
 from .trajectory import JointTrajectoryData, Plan, TrajectorySampler, hermite5, plan
 
+#: the HOLD PID on a machine with an actuator (controller.actuator_delay/_lag > 0): the phase
+#: margin it keeps at its crossover ωc [rad], and its zeros: ωc / HOLD_ZERO, ωc / HOLD_INTEGRAL
+HOLD_MARGIN = math.radians(45.0)
+HOLD_ZERO = 3.0
+HOLD_INTEGRAL = 8.0
+#: the longest time between two HOLD outputs the integral takes [s] (a gap is not integrated)
+HOLD_INTEGRAL_DT = 0.1
+
+
+def hold_gains(delay: float, lag: float, w_max: float) -> tuple[float, float, float]:
+    """(kp, kd, ki) [1/s^2, 1/s, 1/s^3] of the HOLD PID in acceleration, ``kd (s + ωc /
+    HOLD_ZERO) (s + ωc / HOLD_INTEGRAL) / s``, behind a dead time ``delay`` and a first-order
+    lag ``lag`` [s]: the loop ``C(s) e^(-delay s) / ((1 + lag s) s^2)`` crosses over at the
+    ωc (at most ``w_max``) that keeps the phase margin HOLD_MARGIN (the delay takes ωc delay
+    of phase, the lag atan(ωc lag))."""
+    lead = math.atan(HOLD_ZERO) + math.atan(HOLD_INTEGRAL) - 0.5 * math.pi - HOLD_MARGIN
+    lo, hi = 0.0, w_max
+    if delay * w_max + math.atan(lag * w_max) > lead:
+        for _ in range(60):             # the phase taken is increasing in ω: bisect
+            w = 0.5 * (lo + hi)
+            if w * delay + math.atan(w * lag) > lead:
+                hi = w
+            else:
+                lo = w
+    else:
+        lo = w_max
+    wz, wi = lo / HOLD_ZERO, lo / HOLD_INTEGRAL
+    kd = lo ** 3 * math.sqrt(1.0 + (lo * lag) ** 2) / (math.hypot(wz, lo) * math.hypot(wi, lo))
+    return kd * (wz + wi), kd, kd * wz * wi
+
 
 class ControllerCore:
     """Reference sampling + control law for states stamped in integer nanoseconds.
@@ -38,6 +68,8 @@ class ControllerCore:
         self.last_ns: int | None = None
         self.hold_pose: tuple | None = None
         self._hold_x: tuple | None = None     # the last hold: (θ, θ̇, τ, t_ns)
+        self._hold_pd: tuple | None = None    # the HOLD PID at a pose (:meth:`hold_pd`)
+        self._hold_i: tuple | None = None     # (t_ns, ∫(θh − θ) dt): the HOLD integral
         self._blend: tuple | None = None
 
     def check_trajectory(self, traj: JointTrajectoryData) -> JointTrajectoryData:
@@ -109,6 +141,7 @@ class ControllerCore:
         self._zero_stamped, self._placed, self.epoch_ns = (old._zero_stamped, old._placed,
                                                            old.epoch_ns)
         self.last_ns, self.hold_pose, self._hold_x = old.last_ns, old.hold_pose, old._hold_x
+        self._hold_i = old._hold_i
         self._blend = old._blend                  # a blend in progress goes on
         p, st = self.law.params, old.law.state
         ks = list(st.ks) if p.law == 'asmc' else list(p.ks)
@@ -126,6 +159,7 @@ class ControllerCore:
         self.last_ns = None
         self._blend = None
         self.hold_pose = None
+        self._hold_i = None
 
     def resync(self, t_ns: int, q: Sequence[float], qd: Sequence[float],
                blend: float | None = None) -> None:
@@ -142,6 +176,7 @@ class ControllerCore:
         self.last_ns = None
         self.hold_pose = None
         self._hold_x = None
+        self._hold_i = None
         self.law.reset_estimator()      # the law was not stepped: its filter restarts here
         dur_s = self.law.params.resume_blend if blend is None else blend
         if dur_s <= 0:
@@ -220,6 +255,7 @@ class ControllerCore:
         one at its first call (where the arm is when HOLD begins); without a stamp, ``q``."""
         self.hold_pose = tuple(q)
         self._hold_x = None
+        self._hold_i = None
         if t_ns is not None:
             self._hold_x = (tuple(q), tuple(qd), None if tau is None else tuple(tau), t_ns)
             self.hold_pose = None          # the predicted pose at the first hold_coast
@@ -260,8 +296,9 @@ class ControllerCore:
         'pose': nominal gravity G0(θ) and soil torque τ_L0(θ, t), the law's learned
         terms frozen in HOLD (Ki ∫s dt + Ê: what it had found missing in the model, so the
         torque steps less at release), plus the PD ``hold_kp (θh − θ) − hold_kd θ̇`` on
-        the pose θh where HOLD began
-        (:attr:`hold_pose`, set on the first call), within ``torque_limit``;
+        the pose θh where HOLD began (:attr:`hold_pose`, set on the first call) — on a
+        machine with an actuator (``actuator_delay``/``_lag``) D0(θh) times the PID of
+        :meth:`hold_pd` (its integral over the stamps ``t_ns``) — within ``torque_limit``;
         'gravity': G0(θ); 'zero'; 'silent'."""
         p = self.law.params
         mode = p.hold_output
@@ -283,16 +320,70 @@ class ControllerCore:
             tl = soil.torque(q, ns_seconds(t_ns - self.epoch_ns))
             tau = [tau[j] + p.nominal_soil * tl[j] for j in range(3)]
         st = self.law.state        # the law's learned terms, frozen in HOLD: Ki ∫s dt + Ê
+        pid = self.hold_pd()
+        if pid is None:
+            pd = [p.hold_kp[j] * (self.hold_pose[j] - q[j]) - p.hold_kd[j] * qd[j]
+                  for j in range(3)]
+        else:                      # the PID in acceleration, through D0 at the pose
+            d, (kp, kd, ki) = pid[1], pid[3]
+            acc = self._hold_integral(q, t_ns, ki)
+            a = [kp * (self.hold_pose[j] - q[j]) - kd * qd[j] + ki * acc[j] for j in range(3)]
+            pd = [d[j][0] * a[0] + d[j][1] * a[1] + d[j][2] * a[2] for j in range(3)]
         out = []
         for j in range(3):
-            tj = (tau[j] + p.ki[j] * st.integral[j] + st.estimate[j]
-                  + p.hold_kp[j] * (self.hold_pose[j] - q[j]) - p.hold_kd[j] * qd[j])
+            tj = tau[j] + p.ki[j] * st.integral[j] + st.estimate[j] + pd[j]
             lim = p.torque_limit[j]
             out.append(tj if -lim <= tj <= lim else math.copysign(lim, tj))
         tau_out = (out[0], out[1], out[2])
         if t_ns is not None:
             self._hold_x = (tuple(q), tuple(qd), tau_out, t_ns)
         return tau_out
+
+    def _hold_integral(self, q: Sequence[float], t_ns: int | None, ki: float) -> tuple:
+        """∫(θh − θ) dt of the HOLD PID, stepped to ``t_ns`` (each step at most
+        HOLD_INTEGRAL_DT; each joint's ki ∫ within its torque_limit / D0_jj)."""
+        t_last, acc = self._hold_i if self._hold_i is not None else (t_ns, (0.0, 0.0, 0.0))
+        dt = 0.0 if t_ns is None or t_last is None else \
+            min(HOLD_INTEGRAL_DT, ns_seconds(max(0, t_ns - t_last)))
+        cap = self._hold_pd[2]
+        acc = tuple(min(cap[j], max(-cap[j], acc[j] + dt * (self.hold_pose[j] - q[j])))
+                    for j in range(3))
+        self._hold_i = (t_ns if t_ns is not None else t_last, acc)
+        return acc
+
+    def hold_preload(self, q: Sequence[float], tau: Sequence[float]) -> None:
+        """Start the HOLD integral where the HOLD at rest at ``q`` outputs ``tau`` (the torque
+        acting, e.g. the effort the machine reports): the torque the nominal model misses is
+        held from the first output, not found by the integral while the arm sags. No effect
+        without an actuator told (no integral)."""
+        if self.hold_pose is None:
+            self.hold_pose = tuple(q)
+        if self.hold_pd() is None:
+            return
+        self._hold_i = None
+        base = self.hold_torque(q, (0.0, 0.0, 0.0))
+        (d11, d12, d13), (_, d22, d23), (_, _, d33) = self._hold_pd[1]
+        ki = self._hold_pd[3][2]
+        acc = solve_sym3(d11, d12, d13, d22, d23, d33, *((tau[j] - base[j]) / ki
+                                                         for j in range(3)))
+        self._hold_i = (None, tuple(acc))
+
+    def hold_pd(self) -> tuple | None:
+        """The HOLD PID on a machine with the actuator the controller is told of
+        (``actuator_delay``/``_lag`` > 0): (pose, D0 at the pose, integral caps, (kp, kd,
+        ki) of :func:`hold_gains`, its crossover at most min_j hold_kd_j / D0_jj, the
+        configured PD's); None without one (the configured PD ``hold_kp``/``hold_kd``)."""
+        p = self.law.params
+        if p.actuator_delay <= 0.0 and p.actuator_lag <= 0.0:
+            return None
+        pose = self.hold_pose
+        if self._hold_pd is None or self._hold_pd[0] != pose:
+            d = self.law.nominal.inertia(pose)
+            w_max = min(p.hold_kd[j] / d[j][j] for j in range(3))
+            gains = hold_gains(p.actuator_delay, p.actuator_lag, w_max)
+            caps = tuple(p.torque_limit[j] / (d[j][j] * gains[2]) for j in range(3))
+            self._hold_pd = (pose, d, caps, gains)
+        return self._hold_pd
 
     def step(self, t_ns: int, q: Sequence[float], qd: Sequence[float],
              adapt: bool = True) -> tuple[StepOutput, tuple]:

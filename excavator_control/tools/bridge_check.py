@@ -16,9 +16,9 @@ from typing import Any
 
 from ..core import interfaces as itf
 from ..core.params import RunConfig, load_preset, parse_set
-from .bridge_judge import (HOLD_S, MAX_MOVE, MAX_RATE, NO_FLOW_S, NODE_NAME, STEP_S,
-                           STOP_S, Recording, Sample, Sent, format_table, judge, ms_text,
-                           our_values, report_json)
+from .bridge_judge import (ASSUMED_ACTUATOR, BACK_S, HOLD_S, MAX_MOVE, MAX_RATE, NO_FLOW_S,
+                           NODE_NAME, STEP_S, STOP_S, Recording, Sample, Sent, actuator_lines,
+                           format_table, identify, judge, ms_text, our_values, report_json)
 
 
 # -- the probe (rclpy) -------------------------------------------------------------------------
@@ -62,13 +62,12 @@ class _Probe:
         from rclpy.signals import SignalHandlerOptions
         from sensor_msgs.msg import JointState
         from std_msgs.msg import Float64MultiArray
-        from ..core.controller import build_controller
         from ..nodes.common import STREAM_QOS
-        from ..core.params import SoilParams
-        c = cfg.controller.replace(hold_output='pose')
-        self.rec = Recording(joints, cfg.loop.period, c.stale_periods, step)
-        # the controller's HOLD output 'pose', without soil and with no learned terms
-        self.core = build_controller(cfg.machine, SoilParams(form='none'), cfg.planner, c)
+        told = (cfg.controller.actuator_delay, cfg.controller.actuator_lag)
+        self.cfg = cfg
+        self.rec = Recording(joints, cfg.loop.period, cfg.controller.stale_periods, step)
+        self.rec.assumed = told if any(told) else ASSUMED_ACTUATOR
+        self.core = self._hold_core(*self.rec.assumed)
         self.command = command
         self.phase = ''
         self.target: tuple | None = None
@@ -85,6 +84,17 @@ class _Probe:
         from rclpy.experimental import EventsExecutor
         self.executor = EventsExecutor(context=self.context)
         self.executor.add_node(self.node)
+
+    def _hold_core(self, delay: float, lag: float) -> Any:
+        """The controller's HOLD output 'pose' for a machine behind an actuator of ``delay``
+        and ``lag``, without soil and with no learned terms, on the machine's model as
+        configured (nominal factors 1: the check holds with the best model it is given)."""
+        from ..core.controller import build_controller
+        from ..core.params import SoilParams
+        c = self.cfg.controller.replace(hold_output='pose', nominal_d=1.0, nominal_c=1.0,
+                                        nominal_g=1.0, actuator_delay=delay,
+                                        actuator_lag=lag)
+        return build_controller(self.cfg.machine, SoilParams(form='none'), self.cfg.planner, c)
 
     # -- callbacks ---------------------------------------------------------------------------
     def _on_state(self, msg: Any) -> None:
@@ -108,7 +118,7 @@ class _Probe:
             self.target = None
             return
         self.core.hold_pose = self.target
-        tau = self.core.hold_torque(s.q, s.qd)
+        tau = self.core.hold_torque(s.q, s.qd, s.stamp_ns)
         self.pub.publish(self._msg(data=list(tau)))
         self.rec.sent.append(Sent(time.monotonic(), s.stamp_ns, tau, self.phase))
 
@@ -184,11 +194,35 @@ class _Probe:
             self._set_phase('step')
             self.target = tuple(x + rec.step for x in rec.hold_pose)
             self.spin_for(STEP_S, until=lambda: self.target is None)
+        if self.target is not None:
+            self._set_phase('identify')         # held at the step while the fit runs
+            self._identify()
+        if self.target is not None and rec.actuator is not None:
+            self._set_phase('back')             # to the held pose, for the actuator found
+            last = rec.samples[-1]
+            core = self._hold_core(rec.actuator.delay, rec.actuator.lag)
+            core.hold_pose = self.target = rec.hold_pose
+            core.hold_preload(last.q, rec.sent[-1].tau)     # no torque step at the change
+            self.core = core
+            self.spin_for(BACK_S, until=lambda: self.target is None)
         self.target = None
         self._set_phase('stop')
         self.spin_for(STOP_S)
         self._set_phase('')
         return rec
+
+    def _identify(self) -> None:
+        """:func:`.bridge_judge.identify` in a thread while the arm is held at the step."""
+        import threading
+        nominal = self.core.law.nominal
+        rec = self.rec
+
+        def inverse(q, qd, qdd):
+            return nominal.inverse(q, qd, qd, qdd)
+        th = threading.Thread(target=identify, args=(rec, inverse), daemon=True)
+        th.start()
+        self.spin_for(30.0, until=lambda: not th.is_alive() or self.target is None)
+        th.join()
 
     def close(self) -> None:
         import rclpy
@@ -361,4 +395,9 @@ def run(args: argparse.Namespace) -> int:
     else:
         print(format_table(rows, f'excavator bridge check: {itf.JOINT_STATES} at loop.period '
                            f'{ms_text(rec.period)}, joints {", ".join(joints)}'))
+        if rec.actuator is not None:
+            a = rec.actuator
+            print(f'actuator (identified from the {rec.actuator_from} of the step phase): '
+                  f'dead time {ms_text(a.delay)}, lag {ms_text(a.lag)}; '
+                  + actuator_lines(a))
     return 1 if any(r.ok is False for r in rows) else 0

@@ -9,10 +9,20 @@ from dataclasses import dataclass, field
 from typing import Any, Sequence
 
 from ..core import interfaces as itf
+from ..core.identify import DELAYS, ActuatorFit, fit_actuator
 
 NODE_NAME = 'bridge_check'
-#: phase lengths [s]
-HOLD_S, STEP_S, STOP_S = 1.0, 1.5, 1.0
+#: phase lengths [s]: hold, step, back (to the held pose, with the identified actuator), stop
+HOLD_S, STEP_S, BACK_S, STOP_S = 1.0, 1.5, 1.5, 1.0
+#: the actuator the hold and step phases are designed for when the controller is told of none
+#: (controller.actuator_delay/_lag 0): a hydraulic machine's, up to 50 ms dead time and
+#: 100 ms lag (the HOLD keeps its phase margin on any machine at or below both)
+ASSUMED_ACTUATOR = (0.05, 0.1)
+#: the identification is taken when the model explains the torque to this share of its RMS
+#: variation (the effort; the motion's torque is noisier)
+FIT_RESIDUAL = {'effort': 0.2, 'motion': 0.5}
+#: the identification's window starts this long before the step [s]
+FIT_BEFORE_S = 0.2
 #: a machine whose stamps do not advance in this time is taken to wait for a first command
 NO_FLOW_S = 0.5
 #: the check stops commanding when a joint leaves the pose where it began by more than this
@@ -31,6 +41,7 @@ SAME_CLOCK_S = 3600.0
 MAX_AGE = 0.05           # same clock: a state may be this old on arrival [s] ...
 MAX_AHEAD = 0.02         # ... and stamped this far ahead of arrival [s]
 DEAD_PERIODS = 2.0       # median state -> command applied, in periods
+COMMANDED = ('hold', 'step', 'identify', 'back')    # the phases the check commands
 
 
 # -- records ---------------------------------------------------------------------------------
@@ -91,6 +102,10 @@ class Recording:
     commanded: str = ''           # '' = commanded; else why not
     aborted: str = ''             # why the check stopped commanding early
     hold_pose: tuple[float, ...] | None = None
+    assumed: tuple[float, float] = (0.0, 0.0)   # (delay, lag) the HOLD was designed for
+    actuator: ActuatorFit | None = None         # identified from the step phase
+    actuator_from: str = ''                     # 'effort' or 'motion'
+    actuator_problem: str = ''                  # why it was not identified
 
 
 def our_values(names: Sequence[str], position: Sequence[float], velocity: Sequence[float],
@@ -114,6 +129,86 @@ def our_values(names: Sequence[str], position: Sequence[float], velocity: Sequen
     if not all(math.isfinite(x) for x in q + qd + (eff or ())):
         return None, None, None, 'non-finite values'
     return q, qd, eff, ''
+
+
+# -- the actuator (pure) ---------------------------------------------------------------------
+def motion_torque(samples: Sequence[Sample], inverse: Any) -> tuple[list, list]:
+    """(arrival times, torque) the motion shows: ``inverse(θ, θ̇, θ̈)`` (the nominal model's
+    D0 θ̈ + C0 θ̇ + G0 + B0) with θ̈ the rate's slope over the stamps, averaged over 5
+    states (centred: no delay)."""
+    import numpy as np
+    s = [x for x in samples if x.q is not None]
+    t = np.array([x.stamp_ns for x in s], dtype=float) / itf.NS_PER_S
+    qd = np.array([x.qd for x in s])
+    if len(s) < 10 or np.any(np.diff(t) <= 0.0):
+        return [], []
+    qdd = np.gradient(qd, t, axis=0)
+    k = np.ones(5) / 5.0
+    qdd = np.stack([np.convolve(qdd[:, j], k, mode='same') for j in range(3)], axis=1)
+    return ([x.mono for x in s[2:-2]],
+            [inverse(x.q, x.qd, tuple(a)) for x, a in zip(s[2:-2], qdd[2:-2])])
+
+
+def identify(rec: Recording, inverse: Any = None) -> None:
+    """Fit the actuator (:func:`..core.identify.fit_actuator`) to the commands and the
+    torque of the step phase, from the effort the states report, else (``inverse`` given)
+    from the motion; sets ``rec.actuator`` or ``rec.actuator_problem``."""
+    t_step = rec.phases.get('step')
+    if t_step is None or not rec.sent or rec.aborted:
+        rec.actuator_problem = rec.aborted or 'no step phase'
+        return
+    t0, t1 = t_step[0] - FIT_BEFORE_S, min(t_step[1], rec.sent[-1].mono)
+    if rec.sent[0].mono > t0 - DELAYS[-1]:
+        rec.actuator_problem = 'the commands before the step were too short to fit'
+        return
+    states = [s for s in rec.samples if s.q is not None and t0 - 0.05 <= s.mono <= t1]
+    if states and all(s.effort is not None for s in states):
+        # when each torque was seen: its stamp on this host's steady clock (the earliest
+        # arrival's offset), not its arrival, which the state's own transport delays
+        off = min(s.mono - s.stamp_ns / itf.NS_PER_S for s in states)
+        how, t_y, y = ('effort', [s.stamp_ns / itf.NS_PER_S + off for s in states],
+                       [s.effort for s in states])
+    elif inverse is not None:
+        how, (t_y, y) = 'motion', motion_torque(states, inverse)
+    else:
+        rec.actuator_problem = 'no effort in the states'
+        return
+    try:
+        fit = fit_actuator([c.mono for c in rec.sent], [c.tau for c in rec.sent], t_y, y,
+                           t0, t1, free_gain=how == 'motion')
+    except ValueError as exc:
+        rec.actuator_problem = f'from the {how}: {exc}'
+        return
+    if fit.residual > FIT_RESIDUAL[how]:
+        rec.actuator_problem = (f'from the {how}: the best delay {ms_text(fit.delay)} and lag '
+                                f'{ms_text(fit.lag)} leave {100 * fit.residual:.0f} % of the '
+                                'torque unexplained')
+        return
+    rec.actuator, rec.actuator_from = fit, how
+
+
+def actuator_lines(fit: ActuatorFit) -> str:
+    """What to put in the parameter file (and the --set form) for the identified actuator."""
+    d, lag = f'{fit.delay:.3f}', f'{fit.lag:.3f}'
+    return ('tell the controller, in the parameter file:\n'
+            f'/**/controller:\n  ros__parameters:\n    actuator_delay: {d}\n'
+            f'    actuator_lag: {lag}\n'
+            f'or: --set controller.actuator_delay={d} --set controller.actuator_lag={lag}')
+
+
+def judge_actuator(rec: Recording) -> Row:
+    lim = f'fit residual <= {100 * FIT_RESIDUAL["effort"]:g} % (effort), ' \
+        f'{100 * FIT_RESIDUAL["motion"]:g} % (motion)'
+    if rec.commanded:
+        ok = None if rec.commanded.startswith('--no-command') else False
+        return Row('actuator', ok, 'not run', lim, rec.commanded)
+    a = rec.actuator
+    if a is None:
+        return Row('actuator', False, 'not identified', lim,
+                   f'the step phase did not identify the actuator: {rec.actuator_problem}')
+    return Row('actuator', True, f'delay {ms_text(a.delay)}, lag {ms_text(a.lag)} (from the '
+               f'{rec.actuator_from}, residual {100 * a.residual:.1f} %); hold and step for '
+               f'{ms_text(rec.assumed[0])} + {ms_text(rec.assumed[1])}', lim)
 
 
 # -- judging (pure) --------------------------------------------------------------------------
@@ -276,8 +371,8 @@ def judge_commands(rec: Recording) -> list[Row]:
         return [Row(n, ok, 'not run', '', rec.commanded) for n in names]
     rows = []
     q0 = rec.hold_pose
-    # hold
-    held = [s for s in rec.samples if s.phase == 'hold' and s.q is not None]
+    # hold: every phase the check commanded (the step's and the way back are within the step)
+    held = [s for s in rec.samples if s.phase in COMMANDED and s.q is not None]
     if not held or q0 is None:
         rows.append(Row('hold', False, 'no state while held', f'<= {1e3 * HOLD_TOL:g} mrad',
                         'no state arrived while the check held the arm'))
@@ -332,6 +427,13 @@ def _judge_latency(rec: Recording) -> Row:
         dead = [(seen[i].stamp_ns - rec.sent[i].answers_ns) / itf.NS_PER_S for i in seen]
         trip = [seen[i].mono - rec.sent[i].mono for i in seen]
         how = f'effort echoes {len(seen)} of {len(first)} commands'
+    elif rec.actuator is not None and rec.actuator_from == 'effort':
+        # an actuator between the command and the torque (the machine's, the controller is
+        # told of it): its dead time is the latency, found by the fit
+        a = rec.actuator
+        return Row('latency', True, f'the effort follows the commands through an actuator: '
+                   f'dead time {ms_text(a.delay)} ({a.delay / h:.1f} periods), lag '
+                   f'{ms_text(a.lag)} (see actuator: tell the controller)', lim)
     else:                                  # measured torque: the step's edges
         dead, trip = [], []
         t_step = rec.phases.get('step')
@@ -402,7 +504,7 @@ def _judge_stop(rec: Recording) -> Row:
 def judge(rec: Recording) -> list[Row]:
     """Every row of the table, in order."""
     return (judge_publishers(rec) + [judge_names(rec)] + judge_timing(rec)
-            + [judge_stamps(rec)] + judge_commands(rec))
+            + [judge_stamps(rec)] + judge_commands(rec) + [judge_actuator(rec)])
 
 
 def format_table(rows: Sequence[Row], head: str = '') -> str:
@@ -426,5 +528,9 @@ def report_json(rows: Sequence[Row], rec: Recording) -> dict[str, Any]:
             'publishers': rec.publishers, 'command_readers': rec.command_readers,
             'waits_for_command': rec.waits_for_command, 'states': len(rec.samples),
             'commands_sent': len(rec.sent),
+            'actuator': None if rec.actuator is None else {
+                'delay': rec.actuator.delay, 'lag': rec.actuator.lag,
+                'from': rec.actuator_from, 'residual': rec.actuator.residual},
+            'assumed_actuator': {'delay': rec.assumed[0], 'lag': rec.assumed[1]},
             'rows': [{'check': r.check, 'result': r.result, 'measured': r.measured,
                       'limit': r.limit, 'reason': r.reason} for r in rows]}
