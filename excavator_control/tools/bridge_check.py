@@ -87,13 +87,14 @@ class _Probe:
 
     def _hold_core(self, delay: float, lag: float) -> Any:
         """The controller's HOLD output 'pose' for a machine behind an actuator of ``delay``
-        and ``lag``, without soil and with no learned terms, on the machine's model as
-        configured (nominal factors 1: the check holds with the best model it is given)."""
+        and ``lag`` and the loop's period (an answer acts a period after its state), without
+        soil and with no learned terms, on the machine's model as configured (nominal
+        factors 1: the check holds with the best model it is given)."""
         from ..core.controller import build_controller
         from ..core.params import SoilParams
         c = self.cfg.controller.replace(hold_output='pose', nominal_d=1.0, nominal_c=1.0,
-                                        nominal_g=1.0, actuator_delay=delay,
-                                        actuator_lag=lag)
+                                        nominal_g=1.0, actuator_lag=lag,
+                                        actuator_delay=min(1.0, delay + self.rec.period))
         return build_controller(self.cfg.machine, SoilParams(form='none'), self.cfg.planner, c)
 
     # -- callbacks ---------------------------------------------------------------------------

@@ -13,7 +13,7 @@ from ..core.identify import DELAYS, ActuatorFit, fit_actuator
 
 NODE_NAME = 'bridge_check'
 #: phase lengths [s]: hold, step, back (to the held pose, with the identified actuator), stop
-HOLD_S, STEP_S, BACK_S, STOP_S = 1.0, 1.5, 1.5, 1.0
+HOLD_S, STEP_S, BACK_S, STOP_S = 1.0, 2.5, 1.5, 1.0
 #: the actuator the hold and step phases are designed for when the controller is told of none
 #: (controller.actuator_delay/_lag 0): a hydraulic machine's, up to 50 ms dead time and
 #: 100 ms lag (the HOLD keeps its phase margin on any machine at or below both)
