@@ -114,6 +114,22 @@ def test_without_effort_the_check_needs_the_motion():
     assert bj.report_json([row], rec)['actuator'] is None
 
 
+def test_without_effort_the_check_fits_the_motion():
+    """States without effort whose motion is the torque's (θ̈ = τ / 1000 per joint, minus an
+    offset): the torque the nominal model needs for the motion is fitted."""
+    rec = _recording(effort=False)
+    t = np.array([s.mono for s in rec.samples])
+    tau = np.array(_response(0.04, 0.05)[3])
+    qdd = (tau - tau[0]) / 1000.0
+    steps = 0.5 * (qdd[1:] + qdd[:-1]) * np.diff(t)[:, None]
+    qd = np.concatenate(([np.zeros(3)], np.cumsum(steps, axis=0)))
+    for s, v in zip(rec.samples, qd):
+        s.qd = tuple(v)
+    bj.identify(rec, lambda q, qd, a: tuple(1000.0 * x + 5.0 for x in a))
+    assert rec.actuator_from == 'motion', rec.actuator_problem
+    assert abs(rec.actuator.delay - 0.04) <= 0.005 and abs(rec.actuator.lag / 0.05 - 1) < 0.2
+
+
 # -- the HOLD behind an actuator -------------------------------------------------------------
 @pytest.mark.parametrize('delay, lag', [(0.04, 0.05), (0.02, 0.1), (0.1, 0.1), (0.0, 0.05),
                                         (0.05, 0.0)])

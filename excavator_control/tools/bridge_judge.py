@@ -21,8 +21,8 @@ ASSUMED_ACTUATOR = (0.05, 0.1)
 #: the identification is taken when the model explains the torque to this share of its RMS
 #: variation (the effort; the motion's torque is noisier)
 FIT_RESIDUAL = {'effort': 0.2, 'motion': 0.5}
-#: the identification's window starts this long before the step [s]
-FIT_BEFORE_S = 0.2
+#: the identification's window: from this long before the step to this long after it [s]
+FIT_BEFORE_S, FIT_AFTER_S = 0.2, 1.5
 #: a machine whose stamps do not advance in this time is taken to wait for a first command
 NO_FLOW_S = 0.5
 #: the check stops commanding when a joint leaves the pose where it began by more than this
@@ -157,7 +157,8 @@ def identify(rec: Recording, inverse: Any = None) -> None:
     if t_step is None or not rec.sent or rec.aborted:
         rec.actuator_problem = rec.aborted or 'no step phase'
         return
-    t0, t1 = t_step[0] - FIT_BEFORE_S, min(t_step[1], rec.sent[-1].mono)
+    t0 = t_step[0] - FIT_BEFORE_S
+    t1 = min(t_step[1], t_step[0] + FIT_AFTER_S, rec.sent[-1].mono)
     if rec.sent[0].mono > t0 - DELAYS[-1]:
         rec.actuator_problem = 'the commands before the step were too short to fit'
         return
