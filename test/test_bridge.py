@@ -838,9 +838,12 @@ def _timing_only(table: str) -> bool:
     latency whose median is within the limit (its p99 follows the jitter); or, when the rate
     or the jitter failed, any of :data:`HOST_ROWS`."""
     import re
+    import itertools
     lines = table.splitlines()
-    failures = [line.strip() for line in
-                lines[next(i for i, s in enumerate(lines) if s.startswith('result:')) + 1:]]
+    after = lines[next(i for i, s in enumerate(lines) if s.startswith('result:')) + 1:]
+    # the failures: the indented lines under 'result:' (the actuator's lines follow them)
+    failures = [line.strip() for line in itertools.takewhile(
+        lambda x: x.startswith('  '), after)]
     rows = {f.split(':')[0] for f in failures}
     if rows & TIMING_ROWS and rows <= HOST_ROWS:
         return True
