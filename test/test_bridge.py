@@ -122,6 +122,7 @@ def _recording(names=JOINTS, offset=-1.5e9, stamp_rate=1.0, period=H, gaps=(), e
             applied = tau
         t += period + (gaps[k] if k < len(gaps) else 0.0)
         k += 1
+    bc.identify(rec)                  # what the probe does after the step
     return rec
 
 
@@ -133,7 +134,7 @@ def test_conforming_machine_passes_every_row():
     rows = _rows(_recording())
     assert [r.check for r in bc.judge(_recording())] == [
         'publisher', 'qos /joint_states', 'qos commands', 'joint names', 'rate', 'jitter',
-        'stamps', 'hold', 'latency', 'response', 'commands stop']
+        'stamps', 'hold', 'latency', 'response', 'commands stop', 'actuator']
     failed = {k: r.reason for k, r in rows.items() if r.ok is not True}
     assert not failed
     assert 'a clock of its own' in rows['stamps'].measured

@@ -53,7 +53,7 @@ def test_fit_finds_the_delay_and_lag_of_a_step_response(delay, lag):
     fit = fit_actuator(t_cmd, u, t_y, y, 0.8, 2.5)
     assert abs(fit.delay - delay) <= 0.002, fit
     assert abs(fit.lag - lag) <= max(0.1 * lag, 0.002), fit
-    assert fit.residual < 0.05
+    assert fit.residual < 0.1          # (a torque switching every 2 ms, on a 1 ms grid)
 
 
 def test_fit_from_a_torque_known_up_to_gain_and_offset():

@@ -13,7 +13,7 @@ import numpy as np
 DELAYS = np.arange(0.0, 0.3005, 0.001)
 LAGS = np.concatenate(([0.0], np.geomspace(0.001, 1.0, 91)))
 #: the simulation step of the fit [s]
-FIT_STEP = 0.0005
+FIT_STEP = 0.001
 
 
 @dataclass(frozen=True)
@@ -70,8 +70,8 @@ def fit_actuator(t_cmd, u, t_y, y, t0: float, t1: float,
 
     ``t_cmd`` (n,), increasing: when each command ``u`` (n, joints) was sent (it holds until
     the next); ``t_y``, ``y`` (m,), (m, joints): when the torque was seen and its value.
-    Commands must cover [t0 - max(DELAYS), t1). A coarse grid search, then a finer one
-    around its best. ValueError when there is nothing to fit."""
+    Commands must cover [t0 - max(DELAYS), t1). A coarse grid search (10 ms, 16 %), then
+    the full grid around its best. ValueError when there is nothing to fit."""
     t_cmd, u = np.asarray(t_cmd, float), np.asarray(u, float)
     t_y, y = np.asarray(t_y, float), np.asarray(y, float)
     order = np.argsort(t_y, kind='stable')
@@ -84,11 +84,11 @@ def fit_actuator(t_cmd, u, t_y, y, t0: float, t1: float,
         raise ValueError('too few commands or torques to fit an actuator')
     if np.ptp(y[(t_y >= t0) & (t_y < t1)], axis=0).max(initial=0.0) <= 0.0:
         raise ValueError('the torque did not change: nothing to fit')
-    coarse_d = DELAYS[::5]
+    coarse_d = DELAYS[::10]
     cost, n = _cost(t_cmd, u, t_y, y, t0, t1, coarse_d, LAGS[::2], free_gain)
     i, k = np.unravel_index(np.argmin(cost.mean(axis=2)), cost.shape[:2])
     d0, l0 = coarse_d[i], LAGS[::2][k]
-    delays = DELAYS[(DELAYS >= d0 - 0.006) & (DELAYS <= d0 + 0.006)]
+    delays = DELAYS[(DELAYS >= d0 - 0.011) & (DELAYS <= d0 + 0.011)]
     lags = LAGS[(LAGS >= l0 / 1.2) & (LAGS <= l0 * 1.2)]
     if l0 == 0.0:
         lags = LAGS[:4]
