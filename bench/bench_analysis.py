@@ -45,8 +45,8 @@ def main(argv: list[str] | None = None) -> int:
                     help='no batch decoding (compare; implies --no-write)')
     args = ap.parse_args(argv)
     if args.one_by_one:
-        from excavator_control.messages import codec
-        codec._Layout.batch = lambda self, raw: None
+        from excavator_control.messages import cdr
+        cdr.Layout.batch = lambda self, raw: None
         args.no_write = True
 
     from excavator_control.analysis import load_run, metrics, report

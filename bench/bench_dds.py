@@ -127,6 +127,7 @@ def round_trip(env: dict[str, str]) -> dict:
 def codec_step(n: int = 20000) -> None:
     """The controller's codec work per lockstep step: the codec's, and rosbags' alone."""
     from excavator_control.core.interfaces import answer_label
+    from excavator_control.messages import checker, rosmsg
     from excavator_control.messages import codec as c
     j, v = ('boom_joint', 'stick_joint', 'bucket_joint'), (0.1, -0.6, -1.2)
     js, gn, ans = (c.encoder('joint_state', j), c.encoder('joint_state', j, (3, 0, 3)),
@@ -139,11 +140,12 @@ def codec_step(n: int = 20000) -> None:
         js.encode(k, v, v, v), js.encode(k, v, v, v), gn.encode(k, v, v), ans.encode(k, v)
 
     def with_rosbags(k: int) -> None:
-        c.STORE.deserialize_cdr(state, types[0])
-        for msg, t in ((c.joint_state(k, j, v, v, v), 0), (c.joint_state(k, j, v, v, v), 0),
-                       (c.joint_state(k, j, v, None, v), 0),
-                       (c.float64_array(v, answer_label(k)), 1)):
-            c.STORE.serialize_cdr(msg, types[t])
+        rosmsg.STORE.deserialize_cdr(state, types[0])
+        for msg, t in ((rosmsg.joint_state(k, j, v, v, v), 0),
+                       (rosmsg.joint_state(k, j, v, v, v), 0),
+                       (rosmsg.joint_state(k, j, v, None, v), 0),
+                       (rosmsg.float64_array(v, answer_label(k)), 1)):
+            rosmsg.STORE.serialize_cdr(msg, types[t])
     for name, f in (('messages.codec', with_codec), ('rosbags alone', with_rosbags)):
         best = math.inf
         for _ in range(5):
@@ -152,7 +154,7 @@ def codec_step(n: int = 20000) -> None:
                 f(k)
             best = min(best, time.process_time() - t0)
         print(f'controller codec per step, {name}: {1e6 * best / n:.1f} us CPU', flush=True)
-    check = c.Checker(types[0])                 # the recorder's check of each message
+    check = checker.Checker(types[0])                 # the recorder's check of each message
     for name, f in (('layout seen', check.check), ('walked', check._walk)):
         t0 = time.process_time()
         for _ in range(n):

@@ -289,7 +289,8 @@ def wait_for(cond: Callable[[], Any], timeout: float, what: str, poll: float = 0
 def joint_states(raw: list[bytes]) -> list[tuple[int, list[str], tuple, tuple, tuple]]:
     """Decode recorded /joint_states: (t_ns, names, position, velocity, effort); malformed
     messages (test input) are skipped."""
-    from excavator_control.messages.codec import CdrError, decode_joint_state
+    from excavator_control.messages.cdr import CdrError
+    from excavator_control.messages.codec import decode_joint_state
     out = []
     for data in raw:
         try:

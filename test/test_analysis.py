@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from excavator_control.messages import codec
+from excavator_control.messages import codec, rosmsg
 from excavator_control.messages import bagio
 from excavator_control.core import interfaces as itf
 from excavator_control.messages.config_topics import controller_yaml, plant_yaml
@@ -38,11 +38,11 @@ def write_config(bag: Any, cfg: RunConfig, form: str = 'topics') -> None:
     ('topics'), the controller's only ('controller'), an older recorder's run/config
     ('legacy'; the writer needs that topic) or none ('none')."""
     if form in ('topics', 'controller'):
-        bag.write(itf.CONTROLLER_CONFIG, 0, codec.string(controller_yaml(cfg)))
+        bag.write(itf.CONTROLLER_CONFIG, 0, rosmsg.string(controller_yaml(cfg)))
     if form == 'topics':
-        bag.write(itf.PLANT_CONFIG, 0, codec.string(plant_yaml(cfg.plant)))
+        bag.write(itf.PLANT_CONFIG, 0, rosmsg.string(plant_yaml(cfg.plant)))
     if form == 'legacy':
-        bag.write(itf.RUN_CONFIG, 0, codec.string(cfg.to_ros_yaml()))
+        bag.write(itf.RUN_CONFIG, 0, rosmsg.string(cfg.to_ros_yaml()))
 
 
 def synthetic_bag(path: Path, n: int = 1000, *, cfg: RunConfig | None = None,
@@ -78,12 +78,12 @@ def synthetic_bag(path: Path, n: int = 1000, *, cfg: RunConfig | None = None,
         order = names.get(topic, list(JOINTS))
         idx = [list(JOINTS).index(x) for x in order if x in JOINTS]
         vals = [None if c is None else c[i][idx] for c in cols]
-        return codec.joint_state(int(t_ns[i]), order, *vals)
+        return rosmsg.joint_state(int(t_ns[i]), order, *vals)
 
     with bagio.BagWriter(path, topics={**itf.TOPIC_TYPES, **itf.LEGACY_TYPES}) as bag:
         write_config(bag, cfg, config)
         if plan_start_ns is not None:
-            bag.write(itf.TRAJECTORY, 0, codec.joint_trajectory(JointTrajectoryData(
+            bag.write(itf.TRAJECTORY, 0, rosmsg.joint_trajectory(JointTrajectoryData(
                 JOINTS, plan_start_ns, (0, 10**9), np.tile(q[0], (2, 1)), np.zeros((2, 3)),
                 np.zeros((2, 3)))))
         for i in range(n):
@@ -91,7 +91,7 @@ def synthetic_bag(path: Path, n: int = 1000, *, cfg: RunConfig | None = None,
             if itf.JOINT_STATES not in omit:
                 bag.write(itf.JOINT_STATES, t, js(itf.JOINT_STATES, i, q, qd, zeros))
             if soil is not None and not np.isnan(soil[i]).all():
-                bag.write(itf.SOIL, t, codec.vector3_stamped(t, *soil[i]))
+                bag.write(itf.SOIL, t, rosmsg.vector3_stamped(t, *soil[i]))
             if i in unanswered:
                 continue
             if itf.REFERENCE not in omit:
@@ -101,7 +101,7 @@ def synthetic_bag(path: Path, n: int = 1000, *, cfg: RunConfig | None = None,
             if itf.GAINS not in omit:
                 bag.write(itf.GAINS, t, js(itf.GAINS, i, ks, None, zeros))
             if itf.COMMANDS not in omit and i >= drop_commands:
-                bag.write(itf.COMMANDS, t, codec.float64_array(tau[i]))
+                bag.write(itf.COMMANDS, t, rosmsg.float64_array(tau[i]))
     return path
 
 
@@ -306,9 +306,9 @@ def test_per_message_joint_order_slow_path(tmp_path: Path) -> None:
             t = i * 1_000_000
             order = list(JOINTS) if i % 2 else list(reversed(JOINTS))
             idx = [list(JOINTS).index(x) for x in order]
-            bag.write(itf.JOINT_STATES, t, codec.joint_state(t, order, q[i][idx], q[i][idx] * 2,
-                                                             q[i][idx] * 3))
-            bag.write(itf.REFERENCE, t, codec.joint_state(t, JOINTS, q[i], q[i], q[i]))
+            bag.write(itf.JOINT_STATES, t, rosmsg.joint_state(t, order, q[i][idx], q[i][idx] * 2,
+                                                              q[i][idx] * 3))
+            bag.write(itf.REFERENCE, t, rosmsg.joint_state(t, JOINTS, q[i], q[i], q[i]))
     run = load_run(path2)
     np.testing.assert_array_equal(run.q, q)
     np.testing.assert_array_equal(run.qd, 2 * q)
@@ -332,13 +332,13 @@ def test_wire_quirks_padding_garbage_and_stray_bytes(tmp_path: Path) -> None:
         write_config(bag, cfg)
         for i in range(n):
             t = i * 1_000_000
-            bag.write_raw(itf.JOINT_STATES, t, wire(codec.joint_state(t, JOINTS, q[i], q[i]), i))
-            bag.write_raw(itf.REFERENCE, t, wire(codec.joint_state(t, JOINTS, q[i], q[i], q[i]),
+            bag.write_raw(itf.JOINT_STATES, t, wire(rosmsg.joint_state(t, JOINTS, q[i], q[i]), i))
+            bag.write_raw(itf.REFERENCE, t, wire(rosmsg.joint_state(t, JOINTS, q[i], q[i], q[i]),
                                                  i))
-            bag.write_raw(itf.GAINS, t, wire(codec.joint_state(t, JOINTS, q[i], None, q[i]), i))
+            bag.write_raw(itf.GAINS, t, wire(rosmsg.joint_state(t, JOINTS, q[i], None, q[i]), i))
     run = load_run(path)
     # decoded in one go, not message by message (padding and trailing bytes are not read)...
-    raws = [wire(codec.joint_state(i, JOINTS, q[i], q[i]), i) for i in range(n)]
+    raws = [wire(rosmsg.joint_state(i, JOINTS, q[i], q[i]), i) for i in range(n)]
     with pytest.MonkeyPatch.context() as m:
         m.setattr(codec, 'decode_joint_state', lambda b: pytest.fail('decoded one by one'))
         assert np.array_equal(codec.decode_joint_states(raws, JOINTS)[1][0], q)
@@ -359,11 +359,11 @@ def test_states_aligned_by_stamp_not_order(tmp_path: Path) -> None:
         write_config(bag, cfg)
         for i in range(n):
             t = i * 1_000_000
-            bag.write(itf.JOINT_STATES, t, codec.joint_state(t, JOINTS, q[i], q[i], q[i]))
+            bag.write(itf.JOINT_STATES, t, rosmsg.joint_state(t, JOINTS, q[i], q[i], q[i]))
             if i != 7:
                 # log time deliberately unrelated to the stamp
                 bag.write(itf.REFERENCE, 10**9 - t,
-                          codec.joint_state(t, JOINTS, q[i] + 0.01, q[i], q[i]))
+                          rosmsg.joint_state(t, JOINTS, q[i] + 0.01, q[i], q[i]))
     run = load_run(path)
     assert len(run) == n - 1 and 7_000_000 not in run.t_ns
     np.testing.assert_allclose(run.q_ref - run.q, 0.01, atol=1e-12)
@@ -493,9 +493,9 @@ def test_hold_output_is_not_paired_with_states(tmp_path: Path) -> None:
     assert run.tau_alignment == 'index'
     # append HOLD outputs (labelled commands that answer no state) to a copy of the bag
     f64 = 'std_msgs/msg/Float64MultiArray'
-    data = codec.serialize(codec.float64_array([9e9, 9e9, 9e9], itf.HOLD_LABEL), f64)
+    data = rosmsg.serialize(rosmsg.float64_array([9e9, 9e9, 9e9], itf.HOLD_LABEL), f64)
     assert codec.is_hold_output(data)
-    assert not codec.is_hold_output(codec.serialize(codec.float64_array([1.0, 2.0, 3.0]), f64))
+    assert not codec.is_hold_output(rosmsg.serialize(rosmsg.float64_array([1.0, 2.0, 3.0]), f64))
     from rosbags.highlevel import AnyReader
     out = tmp_path / 'with_hold'
     with AnyReader([bag]) as reader, BagWriter(out) as w:

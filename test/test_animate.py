@@ -11,7 +11,7 @@ import pytest
 from matplotlib import animation
 from PIL import Image
 
-from excavator_control.messages import codec
+from excavator_control.messages import codec, rosmsg
 from excavator_control.messages import bagio
 from excavator_control.core import interfaces as itf
 from excavator_control.analysis import load_run
@@ -40,9 +40,9 @@ def _bag(path: Path, duration: float, *, soil: bool = True, preset: str = 'paper
     if soil:
         streams.insert(1, (itf.SOIL, codec.encode_vector3_stamped(t, log.soil)))
     with bagio.BagWriter(path) as bag:
-        bag.write(itf.CONTROLLER_CONFIG, 0, codec.string(controller_yaml(cfg)))
-        bag.write(itf.PLANT_CONFIG, 0, codec.string(plant_yaml(cfg.plant)))
-        bag.write(itf.TRAJECTORY, 0, codec.joint_trajectory(plan.trajectory))
+        bag.write(itf.CONTROLLER_CONFIG, 0, rosmsg.string(controller_yaml(cfg)))
+        bag.write(itf.PLANT_CONFIG, 0, rosmsg.string(plant_yaml(cfg.plant)))
+        bag.write(itf.TRAJECTORY, 0, rosmsg.joint_trajectory(plan.trajectory))
         for i, ti in enumerate(t.tolist()):
             for topic, msgs in streams:
                 bag.write_raw(topic, ti, msgs[i])

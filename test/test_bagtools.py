@@ -9,7 +9,7 @@ import pytest
 from rosbags.rosbag2 import Reader
 from rosbags.rosbag2.storage_mcap import McapReader
 
-from excavator_control.messages import codec
+from excavator_control.messages import rosmsg
 from excavator_control.messages import bagio
 from excavator_control.core import interfaces as itf
 from excavator_control.messages.bagtools import STAGING, BagToolError, SplitBagWriter, recover
@@ -36,10 +36,10 @@ def messages(n: int, period_ns: int = 10_000_000) -> list[tuple[str, int, bytes]
     out = []
     for k in range(n):
         t = k * period_ns
-        js = codec.joint_state(t, JOINTS, [float(k), 0.0, 0.0], [0.0] * 3, [0.0] * 3)
+        js = rosmsg.joint_state(t, JOINTS, [float(k), 0.0, 0.0], [0.0] * 3, [0.0] * 3)
         out.append((JS, t,
                     bytes(bagio.TYPESTORE.serialize_cdr(js, itf.TOPIC_TYPES[itf.JOINT_STATES]))))
-        cmd = codec.float64_array([float(k), 1.0, 2.0])
+        cmd = rosmsg.float64_array([float(k), 1.0, 2.0])
         out.append((CMD, t,
                     bytes(bagio.TYPESTORE.serialize_cdr(cmd, itf.TOPIC_TYPES[itf.COMMANDS]))))
     return out
@@ -252,11 +252,11 @@ def test_bags_offer_the_loops_qos_and_say_jazzy(tmp_path: Path) -> None:
     recover(killed, log=lambda s: None, force=True)
     _check_qos_and_distro(killed, resolved)
     with bagio.BagWriter(tmp_path / 'single') as b:
-        b.write(itf.CONTROLLER_CONFIG, 0, codec.string('config'))
+        b.write(itf.CONTROLLER_CONFIG, 0, rosmsg.string('config'))
     _check_qos_and_distro(tmp_path / 'single', resolved)
     # in a namespace: the names under it, the same profiles
     with bagio.BagWriter(tmp_path / 'ns', namespace='excavator1') as b:
-        b.write(itf.PLANT_CONFIG, 0, codec.string('config'))
+        b.write(itf.PLANT_CONFIG, 0, rosmsg.string('config'))
     _check_qos_and_distro(tmp_path / 'ns', {itf.resolve(t, '/excavator1'): m
                                             for t, m in itf.TOPIC_TYPES.items()})
     # a truncated single file: its salvaged copy keeps the profiles

@@ -10,7 +10,7 @@ import pytest
 
 from excavator_control.core import interfaces as itf
 from excavator_control.core.params import JOINTS, load_preset
-from excavator_control.messages import codec
+from excavator_control.messages import cdr, checker, codec, rosmsg
 
 JS, F64, V3S = ('sensor_msgs/msg/JointState', 'std_msgs/msg/Float64MultiArray',
                 'geometry_msgs/msg/Vector3Stamped')
@@ -34,25 +34,25 @@ def test_joint_state_encoder_is_rosbags_serialisation_and_rclpy_reads_it(sizes) 
         vals = [[rnd.uniform(-5, 5) for _ in range(n)] for n in sizes]
         t = 7_123_456_789 + k * 999_999_937
         data = enc.encode(t, *[v for v in vals if v])
-        assert data == codec.serialize(codec.joint_state(t, JOINTS, *[v or None for v in vals]),
-                                       JS)
+        assert data == rosmsg.serialize(rosmsg.joint_state(t, JOINTS, *[v or None for v in vals]),
+                                        JS)
         m = deserialize_message(data, JointState)
         assert m.header.stamp.sec * itf.NS_PER_S + m.header.stamp.nanosec == t
         assert list(m.name) == list(JOINTS)
         assert [list(m.position), list(m.velocity), list(m.effort)] == vals
-        assert codec.deserialize(data, JS).header.stamp.nanosec == t % itf.NS_PER_S
+        assert rosmsg.deserialize(data, JS).header.stamp.nanosec == t % itf.NS_PER_S
 
 
 def test_other_encoders_are_rosbags_serialisation_and_rclpy_reads_them() -> None:
     from rclpy.serialization import deserialize_message
     _, Float64MultiArray, Vector3Stamped, Clock = rclpy_types()
     data = codec.encoder('float64_array').encode(None, (1.5, -2.0, 3e5))
-    assert data == codec.serialize(codec.float64_array([1.5, -2.0, 3e5]), F64)
+    assert data == rosmsg.serialize(rosmsg.float64_array([1.5, -2.0, 3e5]), F64)
     assert list(deserialize_message(data, Float64MultiArray).data) == [1.5, -2.0, 3e5]
     t = 1_234_567_890_123_456_789
     data = codec.encoder('answer').encode(t, (1.5, -2.5, 3.5))
-    assert data == codec.serialize(codec.float64_array([1.5, -2.5, 3.5], itf.answer_label(t)),
-                                   F64)
+    assert data == rosmsg.serialize(rosmsg.float64_array([1.5, -2.5, 3.5], itf.answer_label(t)),
+                                    F64)
     dim = deserialize_message(data, Float64MultiArray).layout.dim[0]
     assert (dim.label, dim.size, dim.stride) == (itf.answer_label(t), 3, 3)
     assert codec.answer_stamp(data) == t and not codec.is_hold_output(data)
@@ -60,7 +60,7 @@ def test_other_encoders_are_rosbags_serialisation_and_rclpy_reads_them() -> None
     assert deserialize_message(data, Float64MultiArray).layout.dim[0].label == itf.HOLD_LABEL
     assert codec.is_hold_output(data) and codec.answer_stamp(data) is None
     data = codec.encoder('vector3_stamped').encode(1_000_000_001, (1.0, 2.0, 3.0))
-    assert data == codec.serialize(codec.vector3_stamped(1_000_000_001, 1.0, 2.0, 3.0), V3S)
+    assert data == rosmsg.serialize(rosmsg.vector3_stamped(1_000_000_001, 1.0, 2.0, 3.0), V3S)
     m = deserialize_message(data, Vector3Stamped)
     assert (m.header.stamp.sec, m.header.stamp.nanosec, m.vector.z) == (1, 1, 3.0)
     m = deserialize_message(codec.encoder('clock').encode(5_000_000_006), Clock)
@@ -110,8 +110,8 @@ def test_decoders_read_what_rclpy_and_rosbags_write() -> None:
         assert codec.decode_float64_array(serialize_message(f)) == tuple(f.data)
         assert codec.decode_answer(serialize_message(f)) == (None, tuple(f.data))
     # big endian (rosbags writes it; rmw_fastrtps does not)
-    msg = codec.joint_state(3_000_000_004, JOINTS, [1.0, 2.0, 3.0], [4.0, 5.0, 6.0])
-    data = bytes(codec.STORE.serialize_cdr(msg, JS, little_endian=False))
+    msg = rosmsg.joint_state(3_000_000_004, JOINTS, [1.0, 2.0, 3.0], [4.0, 5.0, 6.0])
+    data = bytes(rosmsg.STORE.serialize_cdr(msg, JS, little_endian=False))
     assert data[1] == 0
     assert codec.decode_joint_state(data) == (3, 4, list(JOINTS), (1.0, 2.0, 3.0),
                                               (4.0, 5.0, 6.0), ())
@@ -152,7 +152,7 @@ def test_batch_decoders_give_what_one_by_one_gives() -> None:
         vals, stamps = codec.decode_answers(cmds, 3)
         assert np.array_equal(vals, q[:len(cmds)])
         assert stamps.tolist() == [codec.answer_stamp(d) or -1 for d in cmds]
-    with pytest.raises(codec.CdrError, match=r'message 1 has 2 values, expected 3'):
+    with pytest.raises(cdr.CdrError, match=r'message 1 has 2 values, expected 3'):
         codec.decode_answers([answers[0], codec.encoder('float64_array', sizes=(2,)).encode(
             None, (1.0, 2.0))], 3)
     st, xyz = codec.decode_vector3_stampeds(codec.encode_vector3_stamped(t, q))
@@ -175,37 +175,37 @@ def test_trajectory_round_trips_through_rclpy_and_rosbags() -> None:
     m.points[1].velocities = [0.0]
     with pytest.raises(ValueError, match='trajectory point 1: 1 velocities for 3 joints'):
         codec.decode_trajectory(serialize_message(m))
-    with pytest.raises(codec.CdrError, match='cannot decode'):
+    with pytest.raises(cdr.CdrError, match='cannot decode'):
         codec.decode_trajectory(data[:40])
 
 
 def test_malformed_bytes_are_refused_with_the_reason() -> None:
     good = codec.encoder('joint_state', JOINTS).encode(1, (1.0,) * 3, (2.0,) * 3, (3.0,) * 3)
     dec = codec.JointStateDecoder()
-    with pytest.raises(codec.CdrError, match='encapsulation'):
+    with pytest.raises(cdr.CdrError, match='encapsulation'):
         dec.decode(b'\x07\x07' + good[2:])
-    with pytest.raises(codec.CdrError, match='encapsulation'):
+    with pytest.raises(cdr.CdrError, match='encapsulation'):
         codec.decode_float64_array(b'\x07\x07')
-    with pytest.raises(codec.CdrError, match='3 x 8 bytes at byte 84: message ends at byte 90'):
+    with pytest.raises(cdr.CdrError, match='3 x 8 bytes at byte 84: message ends at byte 90'):
         codec.decode_joint_state(good[:90])
-    with pytest.raises(codec.CdrError, match='string at byte 28: length 11 of 2 left'):
+    with pytest.raises(cdr.CdrError, match='string at byte 28: length 11 of 2 left'):
         codec.decode_joint_state(good[:30])
     bad = bytearray(good)
     bad[bad.index(b'stick')] = 0xff
-    with pytest.raises(codec.CdrError, match='not UTF-8'):
+    with pytest.raises(cdr.CdrError, match='not UTF-8'):
         dec.decode(bytes(bad))
     bad = bytearray(good)
     bad[bad.index(b'boom_joint') + 10] = 0x41
-    with pytest.raises(codec.CdrError, match='no NUL terminator'):
+    with pytest.raises(cdr.CdrError, match='no NUL terminator'):
         codec.decode_joint_state(bytes(bad))
     bad = bytearray(good)
     bad[20:24] = (10**6).to_bytes(4, 'little')                 # the names count
-    with pytest.raises(codec.CdrError, match=r'name at byte 24: 1000000 elements'):
+    with pytest.raises(cdr.CdrError, match=r'name at byte 24: 1000000 elements'):
         codec.decode_joint_state(bytes(bad))
-    with pytest.raises(codec.CdrError, match='message ends'):
+    with pytest.raises(cdr.CdrError, match='message ends'):
         codec.decode_vector3_stamped(codec.encoder('vector3_stamped').encode(1, (1, 2, 3))[:40])
-    with pytest.raises(codec.CdrError, match='cannot decode a std_msgs/msg/String'):
-        codec.deserialize(b'\x00\x01\x00\x00\xff\xff\xff\x00', 'std_msgs/msg/String')
+    with pytest.raises(cdr.CdrError, match='cannot decode a std_msgs/msg/String'):
+        rosmsg.deserialize(b'\x00\x01\x00\x00\xff\xff\xff\x00', 'std_msgs/msg/String')
     assert codec.answer_stamp(b'\x00\x01') is None and not codec.is_hold_output(b'')
     assert codec.header_stamp(good) == (0, 1) and codec.header_stamp(b'\x00\x01') is None
 
@@ -220,39 +220,39 @@ def test_checker_accepts_the_loops_messages_and_nothing_else() -> None:
         itf.COMMANDS: codec.encode_answers(t, rows) + [codec.encoder('hold').encode(
             None, (1.0, 2.0, 3.0))],
         itf.GAINS: codec.encode_joint_states(t, names, rows, None, rows),
-        itf.CONTROLLER_CONFIG: [codec.serialize(codec.string('a: 1 ü'), 'std_msgs/msg/String')],
+        itf.CONTROLLER_CONFIG: [rosmsg.serialize(rosmsg.string('a: 1 ü'), 'std_msgs/msg/String')],
         itf.TRAJECTORY: [codec.encode_trajectory(__import__(
             'excavator_control.core.controller', fromlist=['build_plan']).build_plan(
                 load_preset('paper_smc')).trajectory)],
     }
     rnd = random.Random(13)
     for topic, msgs in good.items():
-        check = codec.Checker(itf.TOPIC_TYPES[topic])
+        check = checker.Checker(itf.TOPIC_TYPES[topic])
         for data in msgs:
             check.check(data)
             check.check(data + bytes(8))              # Fast CDR's trailing bytes
         assert check.slow <= 4, topic                 # one layout (and the HOLD output)
         for data in msgs[:1]:
             for cut in range(0, len(data) - 12, max(1, len(data) // 300)):   # truncations
-                with pytest.raises(codec.CdrError):
+                with pytest.raises(cdr.CdrError):
                     check.check(data[:cut])
         for _ in range(300):                           # random bytes after a CDR header
             junk = b'\x00\x01\x00\x00' + bytes(rnd.getrandbits(8)
                                                for _ in range(rnd.randrange(0, 200)))
-            with pytest.raises(codec.CdrError):
+            with pytest.raises(cdr.CdrError):
                 check.check(junk)
-    check = codec.Checker(JS)
-    with pytest.raises(codec.CdrError, match='encapsulation'):
+    check = checker.Checker(JS)
+    with pytest.raises(cdr.CdrError, match='encapsulation'):
         check.check(b'\x07\x07\x00\x00' + good[itf.JOINT_STATES][0][4:])
-    with pytest.raises(codec.CdrError, match='20 bytes after the message'):
+    with pytest.raises(cdr.CdrError, match='20 bytes after the message'):
         check.check(good[itf.JOINT_STATES][0] + bytes(20))
     bad = bytearray(good[itf.JOINT_STATES][0])
     bad[bad.index(b'stick')] = 0xff                   # a joint name that is not UTF-8
-    with pytest.raises(codec.CdrError, match='UTF-8'):
+    with pytest.raises(cdr.CdrError, match='UTF-8'):
         check.check(bytes(bad))
     label = bytearray(good[itf.COMMANDS][0])
     label[label.index(b'answer') + len(itf.answer_label(0))] = 0x41   # its NUL overwritten
-    with pytest.raises(codec.CdrError, match='NUL'):
-        codec.Checker(F64).check(bytes(label))
+    with pytest.raises(cdr.CdrError, match='NUL'):
+        checker.Checker(F64).check(bytes(label))
     with pytest.raises(ValueError, match="no message type 'x_msgs/msg/Nothing'"):
-        codec.Checker('x_msgs/msg/Nothing')
+        checker.Checker('x_msgs/msg/Nothing')

@@ -43,7 +43,8 @@ from excavator_control.core import interfaces as itf
 from excavator_control.core.laws import ControllerState
 from excavator_control.tools.launcher import node_command
 from excavator_control.core.controller import build_controller, build_plan, n_steps
-from excavator_control.messages.codec import CdrError, decode_float64_array, is_hold_output
+from excavator_control.messages.cdr import CdrError
+from excavator_control.messages.codec import decode_float64_array, is_hold_output
 from excavator_control.nodes.controller import ESTOP
 from excavator_control.sim.offline import simulate
 from excavator_control.core.params import JOINTS, load_preset

@@ -68,7 +68,8 @@ def _states_in_bag(bag: Path, names: tuple[str, ...]) -> set[int]:
     """Stamps of the /joint_states in the bag that name exactly the plant's joints."""
     from rosbags.highlevel import AnyReader
     from excavator_control.messages import bagio
-    from excavator_control.messages.codec import CdrError, decode_joint_state
+    from excavator_control.messages.cdr import CdrError
+    from excavator_control.messages.codec import decode_joint_state
     out = set()
     with AnyReader([bag], default_typestore=bagio.TYPESTORE) as reader:
         conns = [c for c in reader.connections if c.topic == absolute(itf.JOINT_STATES)]

@@ -36,7 +36,7 @@ import yaml
 import rosfixtures
 from rosfixtures import node_env, wait_for
 
-from excavator_control.messages import codec
+from excavator_control.messages import codec, rosmsg
 from excavator_control.messages import bagio
 from excavator_control.core import interfaces as itf
 from excavator_control.analysis import BagError, load_run, metrics, metrics_for_bag
@@ -65,7 +65,7 @@ def _streams(cfg, log, plan) -> list[tuple[str, int, bytes]]:
         (itf.SLIDING, codec.encode_joint_states(t, names, log.s, log.integral, log.switching)),
         (itf.GAINS, codec.encode_joint_states(t, names, log.ks, None, log.tau_m)),
     ]
-    traj = bytes(bagio.TYPESTORE.serialize_cdr(codec.joint_trajectory(plan.trajectory),
+    traj = bytes(bagio.TYPESTORE.serialize_cdr(rosmsg.joint_trajectory(plan.trajectory),
                                                itf.TOPIC_TYPES[itf.TRAJECTORY]))
     out = [(itf.TRAJECTORY, 0, traj), (itf.CONTROLLER_TRAJECTORY, 0, traj)]
     for i, ti in enumerate(t.tolist()):
@@ -97,10 +97,10 @@ def ros2_bag_record(path: Path, cfg, log, plan, *, storage: str = 'mcap',
     latched = [(t, d) for t, s, d in _streams(cfg, log, plan) if s == 0 and t in itf.LATCHED]
     if config in ('controller', 'both'):
         latched.append((itf.CONTROLLER_CONFIG, bytes(bagio.TYPESTORE.serialize_cdr(
-            codec.string(controller_yaml(cfg)), 'std_msgs/msg/String'))))
+            rosmsg.string(controller_yaml(cfg)), 'std_msgs/msg/String'))))
     if config == 'both':
         latched.append((itf.PLANT_CONFIG, bytes(bagio.TYPESTORE.serialize_cdr(
-            codec.string(plant_yaml(cfg.plant)), 'std_msgs/msg/String'))))
+            rosmsg.string(plant_yaml(cfg.plant)), 'std_msgs/msg/String'))))
     for k, (topic, data) in enumerate(latched):     # latched: taken as the recording starts
         msgs.append((itf.resolve(topic, namespace), t0 + 1000 * k, data))
     controller = {itf.COMMANDS, itf.REFERENCE, itf.SLIDING, itf.GAINS}
@@ -118,7 +118,7 @@ def ros2_bag_record(path: Path, cfg, log, plan, *, storage: str = 'mcap',
         msgs.append(('/rosout', at, bytes(bagio.TYPESTORE.serialize_cdr(
             line, 'rcl_interfaces/msg/Log'))))
         msgs.append(('/diagnostics', at + 7, bytes(bagio.TYPESTORE.serialize_cdr(
-            T['diagnostic_msgs/msg/DiagnosticArray'](header=codec.header(at), status=[]),
+            T['diagnostic_msgs/msg/DiagnosticArray'](header=rosmsg.header(at), status=[]),
             'diagnostic_msgs/msg/DiagnosticArray'))))
     msgs.append(('/parameter_events', t0 + 3, bytes(bagio.TYPESTORE.serialize_cdr(
         T['rcl_interfaces/msg/ParameterEvent'](
@@ -311,7 +311,7 @@ def test_older_bags_with_run_config_still_analyse(offline_run, tmp_path: Path) -
     from rosbags.highlevel import AnyReader
     with AnyReader([new]) as r, bagio.BagWriter(
             old, topics={**itf.TOPIC_TYPES, **itf.LEGACY_TYPES}) as w:
-        w.write(itf.RUN_CONFIG, 0, codec.string(cfg.to_ros_yaml()))
+        w.write(itf.RUN_CONFIG, 0, rosmsg.string(cfg.to_ros_yaml()))
         for conn, t, data in r.messages():
             if conn.topic not in ('/controller/config', '/plant/config'):
                 w.write_raw(conn.topic, t, bytes(data))
@@ -436,7 +436,7 @@ def test_plant_publishes_its_plant_section(context) -> None:
 def _decoded(topic: str, data: bytes) -> Any:
     """A message as plain values (rosbags; rclpy's stray trailing bytes tolerated)."""
     rel = itf.split_namespace(topic, itf.RECORDED)[1]
-    msg = codec.deserialize(data, itf.TOPIC_TYPES[rel])
+    msg = rosmsg.deserialize(data, itf.TOPIC_TYPES[rel])
 
     def plain(x: Any) -> Any:
         if dataclasses.is_dataclass(x):

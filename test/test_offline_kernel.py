@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from excavator_control.messages import bagio, codec
+from excavator_control.messages import bagio, rosmsg
 from excavator_control.sim import kernel_cache, offline
 from excavator_control.tools.cli import main
 from excavator_control.core.params import load_preset
@@ -200,11 +200,11 @@ def test_the_bag_types_are_rosbags_jazzy_store() -> None:
         f'open({str(path)!r}, \'w\').write(bagio.bag_types_source())"')
     full = bagio.TYPESTORE
     for t in bagio.WRITE_TYPES:
-        assert codec.store_for(t) is bagio.WRITE_STORE
+        assert rosmsg.store_for(t) is bagio.WRITE_STORE
         assert bagio.WRITE_STORE.generate_msgdef(t, ros_version=2) == full.generate_msgdef(
             t, ros_version=2), t
         assert bagio.WRITE_STORE.hash_rihs01(t) == full.hash_rihs01(t), t
-    assert codec.store_for('geometry_msgs/msg/Pose') is full
+    assert rosmsg.store_for('geometry_msgs/msg/Pose') is full
 
 
 def test_writing_a_bag_imports_no_whole_type_store(tmp_path: Path) -> None:

@@ -25,7 +25,7 @@ from rosbags.rosbag2 import Reader
 import rosfixtures
 from rosfixtures import node_env
 
-from excavator_control.messages import codec
+from excavator_control.messages import rosmsg
 from excavator_control.messages import bagio
 from excavator_control.core import interfaces as itf
 from excavator_control.messages.bagtools import STAGING, recover
@@ -281,7 +281,7 @@ def test_header_stamp_and_topics(ros_env: dict[str, str]) -> None:
     from excavator_control.nodes.recorder import STORAGES, parse_topics
     assert set(STORAGES) == set(bagio.STORAGE)       # checked before rosbags is imported
     data = bytes(bagio.TYPESTORE.serialize_cdr(
-        codec.joint_state(12_345_678_901, ['a'], [1.0]), 'sensor_msgs/msg/JointState'))
+        rosmsg.joint_state(12_345_678_901, ['a'], [1.0]), 'sensor_msgs/msg/JointState'))
     assert header_stamp(data) == (12, 345_678_901)
     assert header_stamp(b'\x00\x01') is None
     data = bytearray(data)
@@ -326,12 +326,12 @@ def test_messages_before_the_bag_opens_are_written_in_order(
 
             def feed(k: int) -> None:
                 cb[R(itf.REFERENCE)](bytes(bagio.TYPESTORE.serialize_cdr(
-                    codec.joint_state(k * 10**6, ['a'], [float(k)]),
+                    rosmsg.joint_state(k * 10**6, ['a'], [float(k)]),
                     'sensor_msgs/msg/JointState')))
                 cb[R(itf.COMMANDS)](bytes(bagio.TYPESTORE.serialize_cdr(
-                    codec.float64_array([float(k)]), 'std_msgs/msg/Float64MultiArray')))
+                    rosmsg.float64_array([float(k)]), 'std_msgs/msg/Float64MultiArray')))
             cb[R(itf.CONTROLLER_CONFIG)](bytes(bagio.TYPESTORE.serialize_cdr(
-                codec.string(text), 'std_msgs/msg/String')))
+                rosmsg.string(text), 'std_msgs/msg/String')))
             for k in range(5):
                 feed(k)
             assert node.bag is None and len(node._pending) == 11
@@ -422,7 +422,8 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 from excavator_control.core.interfaces import TOPIC_TYPES, answer_label
-from excavator_control.messages.codec import CdrError, Checker
+from excavator_control.messages.cdr import CdrError
+from excavator_control.messages.checker import Checker
 from excavator_control.nodes.common import reliable_qos
 from excavator_control.nodes.recorder import LATCHED, has_header, message_class
 

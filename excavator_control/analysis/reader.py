@@ -15,7 +15,7 @@ import yaml
 
 from ..core import interfaces as itf
 from ..core.params import ParameterError, RunConfig, overrides_from_ros_yaml, yaml_load
-from ..messages import codec
+from ..messages import codec, rosmsg
 
 REQUIRED = (itf.JOINT_STATES, itf.REFERENCE)
 OPTIONAL = (itf.COMMANDS, itf.SLIDING, itf.GAINS, itf.SOIL, itf.TRAJECTORY,
@@ -123,7 +123,8 @@ class _JointStates:
 
 
 def _decode(topic: str, func: Any, *args: Any) -> Any:
-    """``func(*args)`` of :mod:`.codec`, its error (CdrError, ValueError) a BagError."""
+    """``func(*args)`` of :mod:`.codec` or :mod:`.rosmsg`, its error (CdrError, ValueError)
+    a BagError."""
     try:
         return func(*args)
     except ValueError as exc:
@@ -313,7 +314,7 @@ def parse_config(text: str, where: str = 'run/config') -> RunConfig:
 
 def _text(topics: dict[str, _Topic], topic: str, k: int = 0) -> str:
     tp = topics[topic]
-    return str(_decode(topic, codec.deserialize, tp.raw[k], tp.msgtype).data)
+    return str(_decode(topic, rosmsg.deserialize, tp.raw[k], tp.msgtype).data)
 
 
 def run_config(path: Path, topics: dict[str, _Topic], ns: str,
@@ -535,7 +536,7 @@ def _plan(topics: dict[str, _Topic], joints: Sequence[str], R: Any,
     if itf.CONTROLLER_TRAJECTORY in topics:
         tr = topics[itf.CONTROLLER_TRAJECTORY]
         for k, raw in enumerate(tr.raw):
-            traj = _trajectory(_decode(R(itf.CONTROLLER_TRAJECTORY), codec.deserialize, raw,
+            traj = _trajectory(_decode(R(itf.CONTROLLER_TRAJECTORY), rosmsg.deserialize, raw,
                                        tr.msgtype), joints)
             if traj is not None:
                 if k:
@@ -551,7 +552,7 @@ def _plan(topics: dict[str, _Topic], joints: Sequence[str], R: Any,
                      f'stamp); the plan is taken from {R(itf.TRAJECTORY)}')
     if itf.TRAJECTORY in topics:
         tr = topics[itf.TRAJECTORY]
-        traj = _trajectory(_decode(R(itf.TRAJECTORY), codec.deserialize, tr.raw[-1], tr.msgtype),
+        traj = _trajectory(_decode(R(itf.TRAJECTORY), rosmsg.deserialize, tr.raw[-1], tr.msgtype),
                            joints)
         if traj is None:
             notes.append(f'{R(itf.TRAJECTORY)}: the last message is not usable (joints '

@@ -1,6 +1,6 @@
 """rosbag2 writing with the ``rosbags`` library (no rclpy): the loop's topics, each with the
 QoS its publisher offers, ``ros_distro: jazzy``; MCAP by default, sqlite3 optionally. The
-messages' CDR comes from :mod:`.codec`.
+messages' CDR comes from :mod:`.rosmsg`.
 """
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from rosbags.rosbag2.metadata import (Qos, QosDurability, QosHistory, QosLivelin
                                       QosReliability, QosTime)
 
 from . import bag_types  # noqa: F401 - the generated module bag_types_source() writes
-from .codec import STORE, full_store, serialize, store_for
+from .rosmsg import STORE, full_store, serialize, store_for
 from ..core.interfaces import (CLOCK, DIAGNOSTICS, LATCHED, LEGACY_TYPES, STREAM_DEPTH,
                                TOPIC_TYPES, resolve, split_namespace)
 

@@ -1,5 +1,5 @@
 """``recorder``: records the loop's topics into a crash-tolerant rosbag2 bag: every message
-checked against its type first (:class:`~excavator_control.messages.codec.Checker`), logged at
+checked against its type first (:class:`~excavator_control.messages.checker.Checker`), logged at
 its own stamp where that is sound (:class:`LogTimes`), the progress on ``~/progress``.
 Parameters, QoS, start-up, the log-time rule and the ending: docs/RECORDER.md.
 """
@@ -22,7 +22,9 @@ from rclpy.signals import SignalHandlerOptions
 
 from ..core import interfaces as itf
 from ..core.interfaces import NS_PER_S as NS
-from ..messages.codec import CdrError, Checker, answer_stamp, header_stamp
+from ..messages.cdr import CdrError
+from ..messages.checker import Checker
+from ..messages.codec import answer_stamp, header_stamp
 # (importing .common also keeps discovery on loopback unless set: common.setup_environment)
 from .common import PROGRESS_QOS, RECORDER_QOS, Counter, SpinGuard, bad_clock, reliable_qos
 

@@ -175,13 +175,13 @@ def run(cfg: RunConfig, plan_: Plan | None = None,
 def write_bag(path: Path | str, cfg: RunConfig, log: RunLog, plan_: Plan,
               storage: str = 'mcap', namespace: str = '/') -> Path:
     """Write the run with the topics and types the nodes publish (see the module doc)."""
-    from ..messages import bagio, codec
+    from ..messages import bagio, codec, rosmsg
     from ..messages.config_topics import controller_yaml, plant_yaml
     names = list(log.joints)
     with bagio.BagWriter(path, storage, namespace=namespace) as bag:
-        bag.write(itf.CONTROLLER_CONFIG, 0, codec.string(controller_yaml(cfg)))
-        bag.write(itf.PLANT_CONFIG, 0, codec.string(plant_yaml(cfg.plant)))
-        traj = codec.joint_trajectory(plan_.trajectory)
+        bag.write(itf.CONTROLLER_CONFIG, 0, rosmsg.string(controller_yaml(cfg)))
+        bag.write(itf.PLANT_CONFIG, 0, rosmsg.string(plant_yaml(cfg.plant)))
+        traj = rosmsg.joint_trajectory(plan_.trajectory)
         bag.write(itf.TRAJECTORY, 0, traj)
         bag.write(itf.CONTROLLER_TRAJECTORY, 0, traj)
         t = log.t_ns
