@@ -554,7 +554,8 @@ def test_plant_killed_and_restarted(procs, collector, tmp_path, mode):
         # last law step before the kill (the last state the controller measured)
         since = float(v['last_hold_since_state_ms']) / 1e3
         stamp = [s for s in states(sl) if s[0] < t_kill + HOLD_AFTER_KILL_S][-1][1]
-        hold_ev = {'stamp_ns': stamp, 'at': at, 'last_state': at - since, 'q': None}
+        hold_ev = {'stamp_ns': stamp, 'at': at, 'last_state': at - since, 'q': None,
+                   'machine_ns': stamp + round(since * 1e9)}
         rel = 1e-6
         print(f"\nthe kill's HOLD is among the {report['hold_events_omitted']} events the "
               'report left out: recomputed from /diagnostics')
