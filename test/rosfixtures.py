@@ -303,3 +303,48 @@ def joint_states(raw: list[bytes]) -> list[tuple[int, list[str], tuple, tuple, t
 
 __all__ = ['Collector', 'DOMAIN_ID', 'NODE_MODULES', 'PYTHON', 'Proc', 'Processes',
            'joint_states', 'kill_pid_file', 'node_env', 'wait_for', 'write_params']
+
+
+#: the ``excavator`` command as a test runs it (this interpreter, this tree)
+EXCAVATOR = [PYTHON, '-m', 'excavator_control.tools.cli']
+
+
+class ExcavatorCli:
+    """One ``excavator`` process in its own session, reaped in :meth:`close` (with the
+    nodes it started, from its ``logs/pids.json``, should it not have stopped them)."""
+
+    def __init__(self, args: list[str], tmp: Path, env: dict[str, str] | None = None) -> None:
+        self.out = Path(args[args.index('--out') + 1]) if '--out' in args else None
+        self.popen = subprocess.Popen(EXCAVATOR + args, env={**node_env(tmp), **(env or {})},
+                                      text=True, stdout=subprocess.PIPE,
+                                      stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                      start_new_session=True)
+
+    def wait(self, timeout: float) -> tuple[int, str]:
+        try:
+            out, _ = self.popen.communicate(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            self.close()
+            out, _ = self.popen.communicate()
+            raise AssertionError(f'excavator did not finish within {timeout} s:\n{out}')
+        return self.popen.returncode, out
+
+    def interrupt(self, timeout: float = 20.0) -> tuple[int, str]:
+        if self.popen.poll() is None:
+            os.killpg(self.popen.pid, signal.SIGINT)
+        return self.wait(timeout)
+
+    def close(self) -> None:
+        if self.popen.poll() is None:
+            try:
+                os.killpg(self.popen.pid, signal.SIGKILL)
+            except (ProcessLookupError, PermissionError):
+                pass
+            try:
+                self.popen.wait(5)
+            except subprocess.TimeoutExpired:
+                pass
+        if self.out is not None:
+            for pids in [self.out / 'logs' / 'pids.json',
+                         *self.out.glob('*/logs/pids.json')]:          # demo: two runs
+                kill_pid_file(pids)

@@ -905,6 +905,9 @@ def test_docs_steps_close_the_loop(procs, collector, tmp_path):
     cfg = load_preset(str(work / 'run.yaml'))
     assert 'active' in done['bridge arm'].stdout
     t_a, start, states, answered, sampler = _closed_loop(cfg, js, ref, collector)
-    assert t_a == start                              # the plan started at the arming
+    # the plan started at the arming: its start is a state of the machine, and the first
+    # answer the test saw follows it at once (a controller that activates as it starts
+    # may answer before the test's reader has matched its new writer: up to ~0.3 s)
+    assert start in states and start <= t_a <= start + NS // 2, (t_a, start)
     _assert_tracks(cfg, t_a, start, states, answered, sampler, 'docs steps', compare=False,
                    collector=collector)

@@ -19,51 +19,15 @@ import numpy as np
 import pytest
 
 import rosfixtures  # noqa: F401  (environment: LOCALHOST, the run's ROS_DOMAIN_ID)
-from rosfixtures import kill_pid_file, node_env
+from rosfixtures import EXCAVATOR, node_env
+from rosfixtures import ExcavatorCli as Cli
 
 from excavator_control.tools.launcher import recorder_available
 from excavator_control.core.params import load_preset
 
 pytestmark = pytest.mark.timeout(150)
-EXCAVATOR = [sys.executable, '-m', 'excavator_control.tools.cli']
 needs_recorder = pytest.mark.skipif(not recorder_available(),
                                     reason='the recorder node is not installed')
-
-
-class Cli:
-    """One ``excavator`` process in its own session, reaped in :meth:`close` (with the
-    nodes it started, from its ``logs/pids.json``, should it not have stopped them)."""
-
-    def __init__(self, args: list[str], tmp: Path, env: dict[str, str] | None = None) -> None:
-        self.out = Path(args[args.index('--out') + 1]) if '--out' in args else None
-        self.popen = subprocess.Popen(EXCAVATOR + args, env={**node_env(tmp), **(env or {})},
-                                      text=True,
-                                      stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                      stdin=subprocess.DEVNULL, start_new_session=True)
-
-    def wait(self, timeout: float) -> tuple[int, str]:
-        try:
-            out, _ = self.popen.communicate(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            self.close()
-            out, _ = self.popen.communicate()
-            raise AssertionError(f'excavator did not finish within {timeout} s:\n{out}')
-        return self.popen.returncode, out
-
-    def close(self) -> None:
-        if self.popen.poll() is None:
-            try:
-                os.killpg(self.popen.pid, signal.SIGKILL)
-            except (ProcessLookupError, PermissionError):
-                pass
-            try:
-                self.popen.wait(5)
-            except subprocess.TimeoutExpired:
-                pass
-        if self.out is not None:
-            for pids in [self.out / 'logs' / 'pids.json',
-                         *self.out.glob('*/logs/pids.json')]:          # demo: two runs
-                kill_pid_file(pids)
 
 
 @pytest.fixture

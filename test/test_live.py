@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 
 import rosfixtures  # noqa: F401  (environment: LOCALHOST, the run's ROS_DOMAIN_ID)
-from rosfixtures import kill_pid_file, node_env
+from rosfixtures import ExcavatorCli as Proc
 
 sys.path.insert(0, str(Path(__file__).resolve().parent / 'clients'))
 from foxglove_client import SUBPROTOCOLS, FoxgloveClient  # noqa: E402
@@ -32,7 +32,6 @@ from excavator_control.core import kinematics  # noqa: E402
 from excavator_control.core.params import load_preset  # noqa: E402
 
 pytestmark = [pytest.mark.dds, pytest.mark.timeout(240)]
-EXCAVATOR = [sys.executable, '-m', 'excavator_control.tools.cli']
 CHANNELS = ['/joint_states', '/controller/reference', '/tracking_error', '/torque',
             '/plant/soil_force', '/diagnostics', '/controller/supervisor',
             '/controller/lifecycle_state', '/robot_description', '/tf', '/arm']
@@ -56,43 +55,6 @@ def free_port() -> int:
                 continue
         return port
     raise RuntimeError('no free pair of ports')
-
-
-class Proc:
-    """An ``excavator`` process in its own session, killed with its nodes in :meth:`close`."""
-
-    def __init__(self, args: list[str], tmp: Path) -> None:
-        self.out = Path(args[args.index('--out') + 1]) if '--out' in args else None
-        self.popen = subprocess.Popen(EXCAVATOR + args, env=node_env(tmp), text=True,
-                                      stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                      stdin=subprocess.DEVNULL, start_new_session=True)
-
-    def wait(self, timeout: float) -> tuple[int, str]:
-        try:
-            out, _ = self.popen.communicate(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            self.close()
-            out, _ = self.popen.communicate()
-            raise AssertionError(f'excavator did not finish within {timeout} s:\n{out}')
-        return self.popen.returncode, out
-
-    def interrupt(self, timeout: float = 20.0) -> tuple[int, str]:
-        if self.popen.poll() is None:
-            os.killpg(self.popen.pid, signal.SIGINT)
-        return self.wait(timeout)
-
-    def close(self) -> None:
-        if self.popen.poll() is None:
-            try:
-                os.killpg(self.popen.pid, signal.SIGKILL)
-            except (ProcessLookupError, PermissionError):
-                pass
-            try:
-                self.popen.wait(5)
-            except subprocess.TimeoutExpired:
-                pass
-        if self.out is not None:
-            kill_pid_file(self.out / 'logs' / 'pids.json')
 
 
 def watch(url: str, procs: list[Proc], topics: list[str] = WATCH) -> FoxgloveClient:
