@@ -37,7 +37,7 @@ test: pyc
 
 # the tests that start no nodes and take under ~5 s each (markers dds and slow, setup.cfg)
 test-fast: pyc
-	$(BIN)/python -m pytest -q -m "not dds and not slow" test
+	$(BIN)/python -m pytest -q -n 2 -m "not dds and not slow" test
 
 # compile the kernel into its disk cache: the single run (excavator offline --warm) and the
 # parallel batch (excavator sweep) then load it instead of compiling
