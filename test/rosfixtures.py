@@ -335,16 +335,21 @@ class ExcavatorCli:
         return self.wait(timeout)
 
     def close(self) -> None:
-        if self.popen.poll() is None:
-            try:
-                os.killpg(self.popen.pid, signal.SIGKILL)
-            except (ProcessLookupError, PermissionError):
-                pass
-            try:
-                self.popen.wait(5)
-            except subprocess.TimeoutExpired:
-                pass
-        if self.out is not None:
-            for pids in [self.out / 'logs' / 'pids.json',
-                         *self.out.glob('*/logs/pids.json')]:          # demo: two runs
-                kill_pid_file(pids)
+        reap_excavator(self.popen, self.out)
+
+
+def reap_excavator(popen: subprocess.Popen, out: Path | None) -> None:
+    """Kill an ``excavator`` process's session if it still runs, then the nodes its
+    ``out/logs/pids.json`` names (and its runs', for ``demo``), should they outlive it."""
+    if popen.poll() is None:
+        try:
+            os.killpg(popen.pid, signal.SIGKILL)
+        except (ProcessLookupError, PermissionError):
+            pass
+        try:
+            popen.wait(5)
+        except subprocess.TimeoutExpired:
+            pass
+    if out is not None:
+        for pids in [out / 'logs' / 'pids.json', *out.glob('*/logs/pids.json')]:
+            kill_pid_file(pids)

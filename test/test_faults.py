@@ -27,7 +27,6 @@ import os
 import signal
 import struct
 import subprocess
-import sys
 import time
 from pathlib import Path
 from typing import Sequence
@@ -35,8 +34,8 @@ from typing import Sequence
 import numpy as np
 import pytest
 
-from rosfixtures import (PYTHON, Collector, joint_states, kill_pid_file, node_env, wait_for,
-                         write_params)
+from rosfixtures import (EXCAVATOR, PYTHON, Collector, joint_states, node_env,
+                         reap_excavator, wait_for, write_params)
 
 from excavator_control.messages import codec
 from excavator_control.core import interfaces as itf
@@ -1000,7 +999,6 @@ def test_signals_clean_exit_bag_readable(procs, tmp_path, sig, order, mode):
 #: the runs of this section: paper_smc, lockstep unless said otherwise, 3 s of plant time
 #: (``loop.duration``), injected at t ≈ 2 s of plant time (read from /clock)
 DURATION = 3.0
-EXCAVATOR = [sys.executable, '-m', 'excavator_control.tools.cli']
 REPLAY = Path(__file__).parent / 'clients' / 'replay.py'
 
 
@@ -1044,16 +1042,7 @@ class ExcavatorRun:
         return json.loads((self.out / 'logs' / 'pids.json').read_text())
 
     def close(self) -> None:
-        if self.popen.poll() is None:
-            try:
-                os.killpg(self.popen.pid, signal.SIGKILL)
-            except (ProcessLookupError, PermissionError):
-                pass
-            try:
-                self.popen.wait(5)
-            except subprocess.TimeoutExpired:
-                pass
-        kill_pid_file(self.out / 'logs' / 'pids.json')
+        reap_excavator(self.popen, self.out)
 
 
 @pytest.fixture
