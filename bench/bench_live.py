@@ -201,7 +201,8 @@ def main(argv: list[str]) -> int:
         r = in_run(args.in_run, args.window, Path(tmp))
     print(f'in one run: {r}', flush=True)
     m0, m1 = statistics.median(plain), statistics.median(live)
-    ratio = m1 / m0
+    # the headline: the median of each pair's ratio (the host's speed drifts between pairs)
+    ratio = statistics.median(b / a for a, b in zip(plain, live))
     load = os.getloadavg()[0]
     cpu = ', '.join(str(r.get('live_cpu_s')) for r in seen)
     walls = ', '.join(f"{r['wall_s']:.1f}" for r in seen)
@@ -213,7 +214,9 @@ def main(argv: list[str]) -> int:
             f'| without the view | {m0:.0f} | {", ".join(f"{x:.0f}" for x in plain)} |\n'
             f'| `--live`, a Foxglove client on every channel and a page | {m1:.0f} | '
             f'{", ".join(f"{x:.0f}" for x in live)} |\n\n'
-            f'With the view: {100 * (ratio - 1):+.1f} % (target: within 5 %); the viewers got '
+            f'With the view: {100 * (ratio - 1):+.1f} % (the median of the pairs\' ratios; '
+            f'pair by pair {", ".join(f"{100 * (b / a - 1):+.0f}" for a, b in zip(plain, live))}'
+            f' %; target: within 5 %); the viewers got '
             f'{", ".join(str(r.get("foxglove_messages")) for r in seen)} Foxglove messages and '
             f'{", ".join(str(r.get("page_frames")) for r in seen)} page frames; the view\'s '
             f'process used {cpu} s of CPU in runs of {walls} s.')

@@ -30,13 +30,14 @@ from foxglove_client import SUBPROTOCOLS, FoxgloveClient  # noqa: E402
 
 from excavator_control.core import kinematics  # noqa: E402
 from excavator_control.core.params import load_preset  # noqa: E402
+from excavator_control.core.trajectory import TrajectorySampler  # noqa: E402
 
 pytestmark = [pytest.mark.dds, pytest.mark.timeout(240)]
 CHANNELS = ['/joint_states', '/controller/reference', '/tracking_error', '/torque',
             '/plant/soil_force', '/diagnostics', '/controller/supervisor',
             '/controller/lifecycle_state', '/robot_description', '/tf', '/arm']
 WATCH = ['/joint_states', '/arm', '/tracking_error', '/torque', '/tf', '/robot_description',
-         '/controller/supervisor']
+         '/controller/supervisor', '/plant/soil_force']
 DURATION = 1.5
 
 
@@ -115,12 +116,24 @@ def check_against_bag(client: FoxgloveClient, run, min_states: int = 5) -> None:
         assert m['name'] == list(run.joints)
         assert m['position'] == run.q[k].tolist()           # exactly the bag's values
         assert m['velocity'] == run.qd[k].tolist()
-    for _, m in client.messages.get('/tracking_error', []):
-        k = index[m['header']['stamp']['sec'] * 1_000_000_000 + m['header']['stamp']['nanosec']]
-        assert m['position'] == (run.q_ref[k] - run.q[k]).tolist()
-    for _, m in client.messages.get('/torque', []):
-        k = index[m['header']['stamp']['sec'] * 1_000_000_000 + m['header']['stamp']['nanosec']]
-        assert m['effort'] == run.tau[k].tolist()
+    plan = TrajectorySampler(run.trajectory.plan)
+
+    def at(m):
+        t = m['header']['stamp']['sec'] * 1_000_000_000 + m['header']['stamp']['nanosec']
+        return t, index[t]
+    errors = client.messages.get('/tracking_error', [])
+    assert len(errors) >= min_states
+    for _, m in errors:            # the error from the plan the controller published
+        t, k = at(m)
+        assert m['position'] == [a - b for a, b in zip(plan.sample(t)[0], run.q[k].tolist())]
+    torques = client.messages.get('/torque', [])
+    assert len(torques) >= min_states
+    for _, m in torques:           # the torque the state reports
+        assert m['effort'] == run.effort[at(m)[1]].tolist()
+    soil = client.messages.get('/plant/soil_force', [])
+    assert len(soil) >= min_states
+    for _, m in soil:              # the simulated plant's model gives the force it applied
+        assert [m['vector'][c] for c in 'xyz'] == run.soil[at(m)[1]].tolist()
     scenes = client.messages.get('/arm', [])
     assert scenes, 'no scene update'
     for _, m in scenes:

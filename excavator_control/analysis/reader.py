@@ -1,8 +1,6 @@
 """Read a recorded run (offline or DDS bag, any recorder) into arrays: :func:`load_run` ->
-:class:`Run`, aligned by ``header.stamp`` (and each answer's label), never by log time; the
-configuration from the bag or given. Which loop, configuration, pairing and time base:
-docs/ANALYSIS.md. Decoding: :mod:`excavator_control.messages.codec`.
-"""
+:class:`Run`, aligned by ``header.stamp`` (and each answer's label), never by log time.
+Which loop, configuration, pairing and time base: docs/ANALYSIS.md."""
 from __future__ import annotations
 
 import re
@@ -27,7 +25,7 @@ NO_CONFIG = ''
 
 
 class BagError(ValueError):
-    """A bag cannot be analysed: missing topic or joint, unreadable file. Names which."""
+    """A bag cannot be analysed (missing topic or joint, unreadable file); names which."""
 
 
 @dataclass
@@ -38,6 +36,7 @@ class Trajectory:
     positions: np.ndarray          # (m, 3)
     velocities: np.ndarray | None  # (m, 3)
     start_ns: int                  # the plan's start: header.stamp + the first point's time
+    plan: Any = None               # core.trajectory.JointTrajectoryData: the controller's plan
 
 
 @dataclass
@@ -52,8 +51,7 @@ class Run:
     ``trajectory_topic``, where the plan came from). ``config_source`` says where ``cfg``
     came from (:data:`NO_CONFIG`: nowhere; then ``cfg`` holds only the joints and the
     period seen in the bag, see :attr:`has_config`), ``plant_source`` where its plant
-    section came from ('' = the dataclass default); ``namespace`` is the loop's.
-    """
+    section came from ('' = the dataclass default); ``namespace`` is the loop's."""
 
     path: Path
     cfg: RunConfig
@@ -539,6 +537,10 @@ def _plan(topics: dict[str, _Topic], joints: Sequence[str], R: Any,
             traj = _trajectory(_decode(R(itf.CONTROLLER_TRAJECTORY), rosmsg.deserialize, raw,
                                        tr.msgtype), joints)
             if traj is not None:
+                try:                           # what its sampler reads (core.trajectory)
+                    traj.plan = codec.decode_trajectory(raw)
+                except ValueError:             # (a plan without accelerations: not ours)
+                    pass
                 if k:
                     notes.append(f'{R(itf.CONTROLLER_TRAJECTORY)}: the first {k} message(s) '
                                  'not usable; the plan is the next one')
@@ -571,12 +573,10 @@ def _trajectory(msg: Any, joints: Sequence[str]) -> Trajectory | None:
     our joints missing, no points, positions of the wrong length or non-finite, an
     invalid stamp (nanosec outside [0, 1e9)) or point times that go backwards."""
     names = list(msg.joint_names)
-    if any(j not in names for j in joints) or not len(msg.points):
-        return None
     stamps = [msg.header.stamp] + [p.time_from_start for p in msg.points]
-    if any(not 0 <= s.nanosec < itf.NS_PER_S for s in stamps):
-        return None
-    if any(len(p.positions) != len(names) for p in msg.points):
+    if (any(j not in names for j in joints) or not len(msg.points)
+            or any(not 0 <= s.nanosec < itf.NS_PER_S for s in stamps)
+            or any(len(p.positions) != len(names) for p in msg.points)):
         return None
     idx = [names.index(j) for j in joints]
     t0 = msg.header.stamp.sec * itf.NS_PER_S + msg.header.stamp.nanosec

@@ -29,6 +29,8 @@ PLANT_CONFIG = 'plant/config'
 #: std_msgs/String of bags recorded before the configuration travelled with the loop (the
 #: whole run's YAML, written by the recorder): read by the analysis, published by no node
 RUN_CONFIG = 'run/config'
+#: the line ``excavator live`` prints once its servers and readers exist
+LIVE_READY = 'live: ready'
 CLOCK = 'clock'                                # rosgraph_msgs/Clock (lockstep; the plant)
 DIAGNOSTICS = '/diagnostics'                   # diagnostic_msgs/DiagnosticArray (absolute)
 #: std_msgs/Bool -> controller: true = HOLD at once, false = released (left on a valid state)

@@ -6,9 +6,10 @@ for) and serves what it sees on a Foxglove WebSocket server (``ws://HOST:PORT``)
 for any browser (``http://HOST:PORT+1/``); ``--bag DIR [--rate R]`` plays a recording
 through the same servers. ``excavator run --live [PORT]`` starts it beside the loop.
 
-The node takes what its readers hold ``--rate-hz`` times a second (their DDS caches keep
-the last few samples; nothing runs per message), pairs state, reference and command by
-stamp and hands one frame to :class:`live_feed.Feed`. Channels and page: docs/LIVE.md.
+The node takes the newest state ``--rate-hz`` times a second (its reader's DDS cache keeps
+it; nothing runs per message) and hands one frame to :class:`live_feed.Feed`, with the
+reference of the latched plan and the soil force of the simulated plant's model at the
+state's stamp. What it reads and why: docs/LIVE.md.
 """
 from __future__ import annotations
 
@@ -17,7 +18,6 @@ import math
 import os
 import sys
 import time
-from collections import OrderedDict
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -28,10 +28,10 @@ ensure_ros_env(os.environ)     # as every node: DDS on this host unless the call
 
 DEFAULT_PORT = 8765
 DEFAULT_HOST = '127.0.0.1'
-#: how many of the newest samples each best-effort reader keeps between two takes
-READER_DEPTH = 8
+#: the states' reader keeps the newest state only (the one a frame shows)
+READER_DEPTH = 1
 #: readers taken as CDR bytes (the package's decoders: no Python message per sample)
-RAW = frozenset({'js', 'ref', 'cmd', 'soil', 'plan'})
+RAW = frozenset({'js', 'plan'})
 #: the view's niceness beside a loop (its DDS and server threads too)
 NICE = 10
 
@@ -101,14 +101,17 @@ def make_node(args: argparse.Namespace, fox: Any, page: Any) -> Any:
     """The live node (rclpy initialised by :func:`common.run_node`)."""
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
-    from geometry_msgs.msg import Vector3Stamped
     from lifecycle_msgs.msg import TransitionEvent
     from sensor_msgs.msg import JointState
-    from std_msgs.msg import Float64MultiArray, String
+    from std_msgs.msg import String
     from trajectory_msgs.msg import JointTrajectory
 
-    from ..messages.codec import (JointStateDecoder, answer_stamp, decode_float64_array,
-                                  decode_trajectory, decode_vector3_stamped, is_hold_output)
+    from excavator_plant.plant import plant_machine
+
+    from ..core.controller import soil_load
+    from ..core.trajectory import TrajectorySampler
+    from ..messages.codec import JointStateDecoder, decode_trajectory
+    from ..messages.config_topics import config_from_texts
     from .common import LATCHED_QOS, Counter, LoopNode, best_effort_qos, reliable_qos
     from .live_feed import Feed
 
@@ -117,15 +120,14 @@ def make_node(args: argparse.Namespace, fox: Any, page: Any) -> Any:
             super().__init__('live')
             ns = self.get_namespace()
             # the readers live on a node no executor spins: DDS fills their caches, and only
-            # the take in poll() (rate_hz times a second) costs this process anything
+            # the take in poll() (rate_hz times a second) costs this process anything. One
+            # reader at the loop's rate (each one costs the loop: docs/LIVE.md)
             self.tap = rclpy.create_node('live_tap', namespace=ns)
-            be = best_effort_qos(READER_DEPTH)
             topics = {
-                'js': (JointState, itf.JOINT_STATES, be), 'ref': (JointState, itf.REFERENCE, be),
-                'cmd': (Float64MultiArray, itf.COMMANDS, be),
-                'soil': (Vector3Stamped, itf.SOIL, be),
+                'js': (JointState, itf.JOINT_STATES, best_effort_qos(READER_DEPTH)),
                 'plan': (JointTrajectory, itf.CONTROLLER_TRAJECTORY, LATCHED_QOS),
                 'config': (String, itf.CONTROLLER_CONFIG, LATCHED_QOS),
+                'plant_config': (String, itf.PLANT_CONFIG, LATCHED_QOS),
                 'diag': (DiagnosticArray, itf.DIAGNOSTICS, best_effort_qos(50)),
                 'life': (TransitionEvent, 'controller/transition_event', reliable_qos(10))}
             self.subs = {k: self.tap.create_subscription(t, name, lambda m: None, qos)
@@ -136,13 +138,14 @@ def make_node(args: argparse.Namespace, fox: Any, page: Any) -> Any:
             self.rejected = Counter()
             self.period = 1.0 / args.rate_hz
             self.next = 0.0
-            self.states: OrderedDict[int, tuple] = OrderedDict()
-            self.refs: OrderedDict[int, tuple] = OrderedDict()
-            self.cmds: OrderedDict[int, tuple] = OrderedDict()
-            self.soil: OrderedDict[int, tuple] = OrderedDict()
+            self.state: tuple | None = None          # (t_ns, names, q, qd, effort)
+            self.sampler: TrajectorySampler | None = None
+            self.texts: dict[str, str] = {}            # the latched configurations
+            self.soil_model: Any = None
             self.shown_ns = -1
             self.mode, self.reason, self.lifecycle = 'WAITING', '', ''
-            self.js_dec, self.ref_dec = JointStateDecoder(), JointStateDecoder()
+            self.js_dec = JointStateDecoder()
+            print(itf.LIVE_READY, flush=True)
 
         def take(self, key: str) -> list[Any]:
             sub, out = self.subs[key], []
@@ -159,10 +162,10 @@ def make_node(args: argparse.Namespace, fox: Any, page: Any) -> Any:
             if now < self.next:
                 return self.next - now
             self.next = max(self.next + self.period, now)
-            for key, handler in (('config', self.on_config), ('plan', self.on_plan),
-                                 ('diag', self.on_diag), ('life', self.on_life),
-                                 ('js', self.on_state), ('ref', self.on_ref),
-                                 ('cmd', self.on_cmd), ('soil', self.on_soil)):
+            for key, handler in (('config', self.on_config),
+                                 ('plant_config', self.on_plant_config),
+                                 ('plan', self.on_plan), ('diag', self.on_diag),
+                                 ('life', self.on_life), ('js', self.on_state)):
                 for msg in self.take(key):
                     try:
                         handler(msg)
@@ -176,19 +179,29 @@ def make_node(args: argparse.Namespace, fox: Any, page: Any) -> Any:
                 fox.resend_latched()      # to a client that subscribed since, frames or not
             return max(0.0, self.next - time.monotonic())
 
-        @staticmethod
-        def keep(d: OrderedDict, t_ns: int, value: tuple, n: int = 64) -> None:
-            d.pop(t_ns, None)                 # a stamp seen again goes to the end: newest
-            d[t_ns] = value
-            while len(d) > n:
-                d.popitem(last=False)
-
         def on_config(self, msg: Any) -> None:
-            from ..analysis.reader import parse_config
-            self.feed.set_machine(parse_config(msg.data, itf.CONTROLLER_CONFIG).machine)
+            self.texts[itf.CONTROLLER_CONFIG] = msg.data
+            self.configure()
+
+        def on_plant_config(self, msg: Any) -> None:
+            self.texts[itf.PLANT_CONFIG] = msg.data
+            self.configure()
+
+        def configure(self) -> None:
+            """The machine (controller/config) and, with the simulated plant's section
+            (plant/config), its soil model: the force the plant applies at a stamp."""
+            if itf.CONTROLLER_CONFIG not in self.texts:
+                return
+            self.soil_model = None
+            cfg, given = config_from_texts(self.texts)
+            self.feed.set_machine(cfg.machine)
+            if 'plant' in given:
+                self.soil_model = soil_load(plant_machine(cfg.machine, cfg.plant), cfg.soil,
+                                            cfg.planner, cfg.plant.soil_scale)
 
         def on_plan(self, msg: Any) -> None:
             traj = decode_trajectory(msg)
+            self.sampler = TrajectorySampler(traj)
             self.feed.set_plan(traj.positions, traj.start_ns)
 
         def on_diag(self, msg: Any) -> None:
@@ -208,46 +221,28 @@ def make_node(args: argparse.Namespace, fox: Any, page: Any) -> Any:
             self.lifecycle = msg.goal_state.label
 
         def on_state(self, data: bytes) -> None:
-            sec, nsec, names, q, qd, _ = self.js_dec.decode(data)
+            sec, nsec, names, q, qd, effort = self.js_dec.decode(data)
             if len(q) != 3 or len(names) != 3 or not all(map(math.isfinite, q)):
                 raise ValueError(f'a state of {len(names)} names and positions {q}: '
                                  'three finite positions of named joints expected')
-            self.keep(self.states, sec * itf.NS_PER_S + nsec, (list(names), q, qd))
-
-        def on_ref(self, data: bytes) -> None:
-            sec, nsec, _, pos, vel, _ = self.ref_dec.decode(data)
-            self.keep(self.refs, sec * itf.NS_PER_S + nsec, (pos, vel))
-
-        def on_cmd(self, data: bytes) -> None:
-            if is_hold_output(data):
-                self.mode = 'HOLD'
-                return
-            answers, values = answer_stamp(data), decode_float64_array(data)
-            if answers is not None:
-                self.keep(self.cmds, answers, values)
-                if self.mode == 'WAITING':
-                    self.mode = 'RUN'
-
-        def on_soil(self, data: bytes) -> None:
-            sec, nsec, xyz = decode_vector3_stamped(data)
-            self.keep(self.soil, sec * itf.NS_PER_S + nsec, tuple(xyz))
+            self.state = (sec * itf.NS_PER_S + nsec, list(names), q, qd, effort)
 
         def show(self, now: float) -> None:
-            """The newest state that has its reference (else the newest state), once."""
-            if not self.states:
+            """The newest state, once, with the plan's reference and the soil force at its
+            stamp and the torque it reports (its effort)."""
+            if self.state is None:
                 return
-            # the newest taken (not the largest stamp: a restarted loop starts again at 0)
-            t_ns = next((t for t in reversed(self.refs) if t in self.states),
-                        next(reversed(self.states)))
+            t_ns, names, q, qd, effort = self.state
             self.feed.status(t_ns, self.mode, self.reason, self.lifecycle)
             if t_ns == self.shown_ns:
                 return
             self.shown_ns = t_ns
-            names, q, qd = self.states[t_ns]
-            ref = self.refs.get(t_ns)
+            ref = self.sampler.sample(t_ns) if self.sampler is not None else None
+            soil = (self.soil_model.components(itf.ns_seconds(t_ns))
+                    if self.soil_model is not None else None)
             self.feed.frame(now, t_ns, names, q, qd, ref[0] if ref else None,
-                            ref[1] if ref else None, self.cmds.get(t_ns),
-                            self.soil.get(t_ns))
+                            ref[1] if ref else None,
+                            effort if len(effort) == len(q) else None, soil)
 
         def finish(self) -> None:
             print(f'live: done, {self.feed.frames} frames shown, rejected '
@@ -269,7 +264,10 @@ def play_bag(args: argparse.Namespace, fox: Any, page: Any, clock: Any = time.mo
     run = load_run(args.bag, namespace=args.namespace or None)
     if not len(run):
         raise ValueError(f'{args.bag}: no joint states of the loop')
+    from ..core.trajectory import TrajectorySampler
     feed = Feed(fox, page, run.cfg.machine)
+    plan = run.trajectory.plan if run.trajectory is not None else None
+    sampler = TrajectorySampler(plan) if plan is not None else None
     if run.trajectory is not None:
         feed.set_plan(run.trajectory.positions)
     else:
@@ -293,8 +291,11 @@ def play_bag(args: argparse.Namespace, fox: Any, page: Any, clock: Any = time.mo
 
             def row(a: Any) -> Any:
                 return None if a is None or not np.all(np.isfinite(a[k])) else a[k].tolist()
-            feed.frame(now, t, run.joints, run.q[k].tolist(), run.qd[k].tolist(), row(run.q_ref),
-                       row(run.qd_ref), row(run.tau), row(run.soil))
+            # as the live node shows a loop: the plan's reference, the torque the state reports
+            ref = (sampler.sample(t)[:2] if sampler is not None
+                   else (row(run.q_ref), row(run.qd_ref)))
+            feed.frame(now, t, run.joints, run.q[k].tolist(), run.qd[k].tolist(), *ref,
+                       row(run.effort), row(run.soil))
         done = k == len(t_ns) - 1
         if done or now >= next_line:
             next_line = now + (0.2 if tty else 2.0)

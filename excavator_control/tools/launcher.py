@@ -16,12 +16,12 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
-from ..core.interfaces import normalize_namespace
+from ..core.interfaces import LIVE_READY, normalize_namespace
 from ..core.params import ParameterError, RunConfig, load_preset, parse_set, yaml_load
 from ..nodes.rosenv import ros_env
 # fork_safe, bag_states: for the tests, with the rest of what a run is made of
 from .processes import (NODE_MODULES, PlantReader, Proc, fork_node, fork_safe,  # noqa: F401
-                        prefork, spawn, stop, tail, wait_recorder)
+                        prefork, spawn, stop, tail, wait_ready, wait_recorder)
 from .run_report import (RUN_EXIT_STATUS, Progress, RecordingScan, bag_states,  # noqa: F401
                          controller_report, exit_status, format_summary, import_analysis,
                          recorder_states, recording_summary, run_metrics)
@@ -31,6 +31,8 @@ from .run_report import (RUN_EXIT_STATUS, Progress, RecordingScan, bag_states,  
 #: on sim time it would wake up for every /clock message for nothing; measured on the
 #: 2-CPU test machine, that costs ~20 % of the lockstep rate (1600 -> 1950 steps/s).
 SIM_TIME_NODES = ('controller', 'recorder')
+#: the live view's start (its imports, servers and readers) before the loop's: not in its time
+LIVE_START_S = 30.0
 
 
 def recorder_available() -> bool:
@@ -179,6 +181,7 @@ def run_loop(cfg: RunConfig, out: Path, record: bool = True, progress: bool = Tr
                                         '--ros-args', *namespace_args(ns)], env,
                                logs / 'live.log'))
             print_fn(f'live: Foxglove ws://127.0.0.1:{live}  page http://127.0.0.1:{live + 1}/')
+            wait_ready(procs[-1], LIVE_READY, LIVE_START_S, print_fn)
         plant = start('plant', node_command('plant', cfg, node_config, extra, out, python,
                                             namespace=ns), rt_env,
                       logs / 'plant.log', capture=True)

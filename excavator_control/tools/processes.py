@@ -269,6 +269,23 @@ def stop(procs: Sequence[Proc], timeouts: tuple[float, float] = STOP_TIMEOUTS,
     return {p.name: p.popen.returncode for p in procs}
 
 
+def wait_ready(proc: Proc, line: str, timeout: float,
+               print_fn: Callable[[str], None] = print) -> bool:
+    """Wait until ``proc``'s log holds ``line`` (True), it exits or ``timeout`` s pass (a
+    warning; False)."""
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end and proc.popen.poll() is None:
+        try:
+            if line in proc.log.read_text(errors='replace'):
+                return True
+        except OSError:
+            pass
+        time.sleep(0.05)
+    print_fn(f'warning: {proc.name} not ready ({proc.popen.returncode=}) after '
+             f'{timeout:.0f} s; going on (log {proc.log})')
+    return False
+
+
 def tail(path: Path, n: int = 15) -> str:
     try:
         return '\n'.join(path.read_text(errors='replace').splitlines()[-n:])
