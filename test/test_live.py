@@ -340,10 +340,14 @@ def test_page_in_headless_chromium_shows_the_runs_joint_angle_and_hold_run(tmp_p
     run = load_run(out / 'bag')
     index = {int(t): k for k, t in enumerate(run.t_ns)}
     answered = set(run.answered_t_ns.tolist())
+    known = [dom['mode'] != 'WAITING' for dom in seen]
+    # WAITING (the controller's status not yet known) only before the first RUN / HOLD
+    assert sum(known) >= 0.8 * len(seen) and all(known[known.index(True):]), seen
     for dom in seen:
         k = index[int(dom['t'])]
         assert [float(v) for v in dom['q']] == run.q[k].tolist()
-        assert dom['mode'] == ('RUN' if int(dom['t']) in answered else 'HOLD')
+        if dom['mode'] != 'WAITING':
+            assert dom['mode'] == ('RUN' if int(dom['t']) in answered else 'HOLD')
     assert shot is not None and shot[:8] == b'\x89PNG\r\n\x1a\n'
     dest = os.environ.get('EXCAVATOR_LIVE_SCREENSHOT')      # docs/figures/live.png
     if dest:

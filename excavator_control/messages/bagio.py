@@ -90,13 +90,14 @@ def relative(topic: str) -> str:
 def offered_qos(topic: str) -> list[Qos]:
     """The ``offered_qos_profiles`` of ``topic`` (relative or resolved) in a bag: the loop's
     publisher of it (one profile; reliable, transient_local depth 1 for
-    :data:`LATCHED_TOPICS`, else volatile)."""
+    :data:`LATCHED_TOPICS`, transient_local for /diagnostics, else volatile)."""
     rel = relative(topic)
     latched = rel in LATCHED_TOPICS
+    durable = latched or rel == DIAGNOSTICS        # DIAG_QOS keeps the last ones as well
     return [Qos(history=QosHistory.KEEP_LAST,
                 depth=1 if latched else OTHER_DEPTHS.get(rel, STREAM_DEPTH),
                 reliability=QosReliability.RELIABLE,
-                durability=QosDurability.TRANSIENT_LOCAL if latched else QosDurability.VOLATILE,
+                durability=QosDurability.TRANSIENT_LOCAL if durable else QosDurability.VOLATILE,
                 deadline=INFINITE, lifespan=INFINITE, liveliness=QosLiveliness.AUTOMATIC,
                 liveliness_lease_duration=INFINITE, avoid_ros_namespace_conventions=False)]
 

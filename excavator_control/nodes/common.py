@@ -85,7 +85,9 @@ PROGRESS_QOS = reliable_qos(1, latched=True)
 #: Largest ``sync.recorder_lag`` of the plant: the per-step writers keep ``STREAM_DEPTH``
 #: samples, so a recorder this far behind (plus what is in flight) loses nothing.
 RECORDER_LAG_MAX = STREAM_DEPTH - 200
-DIAG_QOS = reliable_qos(10)
+#: /diagnostics: reliable and latched (the last 10 of each writer): a viewer that joins gets
+#: each node's current status at once; volatile readers match it as well
+DIAG_QOS = reliable_qos(10, latched=True)
 
 
 # -- loop statistics and diagnostics ---------------------------------------------------------

@@ -112,7 +112,8 @@ def make_node(args: argparse.Namespace, fox: Any, page: Any) -> Any:
     from ..core.trajectory import TrajectorySampler
     from ..messages.codec import JointStateDecoder, decode_trajectory
     from ..messages.config_topics import config_from_texts
-    from .common import LATCHED_QOS, Counter, LoopNode, best_effort_qos, reliable_qos
+    from .common import (DIAG_QOS, LATCHED_QOS, Counter, LoopNode, best_effort_qos,
+                         reliable_qos)
     from .live_feed import Feed
 
     class LiveNode(LoopNode):
@@ -128,7 +129,7 @@ def make_node(args: argparse.Namespace, fox: Any, page: Any) -> Any:
                 'plan': (JointTrajectory, itf.CONTROLLER_TRAJECTORY, LATCHED_QOS),
                 'config': (String, itf.CONTROLLER_CONFIG, LATCHED_QOS),
                 'plant_config': (String, itf.PLANT_CONFIG, LATCHED_QOS),
-                'diag': (DiagnosticArray, itf.DIAGNOSTICS, best_effort_qos(50)),
+                'diag': (DiagnosticArray, itf.DIAGNOSTICS, DIAG_QOS),    # the last ones too
                 'life': (TransitionEvent, 'controller/transition_event', reliable_qos(10))}
             self.subs = {k: self.tap.create_subscription(t, name, lambda m: None, qos)
                          for k, (t, name, qos) in topics.items()}

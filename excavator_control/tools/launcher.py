@@ -171,17 +171,19 @@ def run_loop(cfg: RunConfig, out: Path, record: bool = True, progress: bool = Tr
         forked = python == sys.executable and prefork()
         start = fork_node if forked else spawn
         summary['spawn'] = 'fork' if forked else 'exec'
+        if live is not None:     # the live view (nodes/live.py) on 127.0.0.1:live and live+1,
+            # first: it sees the controller's activation, and its start is not in the loop's
+            procs.append(start('live', [python, '-m', NODE_MODULES['live'], '--port', str(live),
+                                        '--ros-args', *namespace_args(ns)], env,
+                               logs / 'live.log'))
+            print_fn(f'live: Foxglove ws://127.0.0.1:{live}  page http://127.0.0.1:{live + 1}/')
+            (logs / 'pids.json').write_text(json.dumps({'live': procs[-1].pid}) + '\n')
+            wait_ready(procs[-1], LIVE_READY, LIVE_START_S, print_fn)
         for name in names:
             e = rt_env if name == 'controller' else env
             procs.append(start(name, node_command(name, cfg, node_config, extra, out, python,
                                                   storage, ns), e,
                                logs / f'{name}.log'))
-        if live is not None:     # the live view (nodes/live.py) on 127.0.0.1:live and live+1
-            procs.append(start('live', [python, '-m', NODE_MODULES['live'], '--port', str(live),
-                                        '--ros-args', *namespace_args(ns)], env,
-                               logs / 'live.log'))
-            print_fn(f'live: Foxglove ws://127.0.0.1:{live}  page http://127.0.0.1:{live + 1}/')
-            wait_ready(procs[-1], LIVE_READY, LIVE_START_S, print_fn)
         plant = start('plant', node_command('plant', cfg, node_config, extra, out, python,
                                             namespace=ns), rt_env,
                       logs / 'plant.log', capture=True)
