@@ -69,6 +69,27 @@ LATCHED = (TRAJECTORY, CONTROLLER_TRAJECTORY, CONTROLLER_CONFIG, PLANT_CONFIG, R
 #: acknowledges what it has received even while its Python thread is busy, so the writers
 #: need not hold more.
 STREAM_DEPTH = 1000
+#: Chunk compression of a recorded MCAP bag: the format's own (each chunk compressed, as
+#: rosbag2's MCAP storage presets ``zstd_fast``/``zstd_small`` write it; metadata.yaml's
+#: ``compression_mode`` stays ''), which rosbags, ``ros2 bag`` and Foxglove read.
+COMPRESSIONS = ('none', 'zstd', 'lz4')
+#: The recorder's: ~4x smaller bags for ~3 ms CPU per MB (docs/RECORDER.md, "Compression").
+DEFAULT_COMPRESSION = 'zstd'
+
+
+def bag_compression(storage: str, compression: str | None = None) -> str:
+    """The chunk compression of a bag in ``storage`` (ValueError if it has none such):
+    ``compression``, or None: :data:`DEFAULT_COMPRESSION` for mcap, 'none' for sqlite3 (no
+    chunks)."""
+    if compression is None:
+        return DEFAULT_COMPRESSION if storage == 'mcap' else 'none'
+    if compression not in COMPRESSIONS:
+        raise ValueError(f'compression must be one of {list(COMPRESSIONS)}, got '
+                         f'{compression!r}')
+    if compression != 'none' and storage != 'mcap':
+        raise ValueError(f'compression {compression!r} compresses MCAP chunks; storage '
+                         f'{storage!r} has none (use compression none)')
+    return compression
 
 
 def progress_topic(node_name: str) -> str:

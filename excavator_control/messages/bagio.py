@@ -1,20 +1,24 @@
 """rosbag2 writing with the ``rosbags`` library (no rclpy): the loop's topics, each with the
-QoS its publisher offers, ``ros_distro: jazzy``; MCAP by default, sqlite3 optionally. The
+QoS its publisher offers, ``ros_distro: jazzy``; MCAP by default (its chunks uncompressed,
+zstd- or lz4-compressed: :func:`~..core.interfaces.bag_compression`), sqlite3 optionally. The
 messages' CDR comes from :mod:`.rosmsg`.
 """
 from __future__ import annotations
 
+import os
+from importlib.metadata import version
 from pathlib import Path
 from typing import Any, Sequence
 
-from rosbags.rosbag2 import StoragePlugin, Writer
+import yaml
+from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
 from rosbags.rosbag2.metadata import (Qos, QosDurability, QosHistory, QosLiveliness,
-                                      QosReliability, QosTime)
+                                      QosReliability, QosTime, dump_qos_v9)
 
 from . import bag_types  # noqa: F401 - the generated module bag_types_source() writes
 from .rosmsg import STORE, full_store, serialize, store_for
 from ..core.interfaces import (CLOCK, DIAGNOSTICS, LATCHED, LEGACY_TYPES, STREAM_DEPTH,
-                               TOPIC_TYPES, resolve, split_namespace)
+                               TOPIC_TYPES, bag_compression, resolve, split_namespace)
 
 #: the types the loop's bags hold (the recorder adds /clock and /diagnostics)
 WRITE_TYPES = tuple(sorted({*TOPIC_TYPES.values(), *LEGACY_TYPES.values(),
@@ -101,6 +105,119 @@ def offered_qos(topic: str) -> list[Qos]:
                 liveliness_lease_duration=INFINITE, avoid_ros_namespace_conventions=False)]
 
 
+def topic_entry(name: str, msgtype: str, qos: list[Any], digest: str, count: int,
+                serialization: str = 'cdr') -> dict[str, Any]:
+    """One ``topics_with_message_count`` entry of metadata.yaml (``qos``: dumped, v9)."""
+    return {'topic_metadata': {'name': name, 'type': msgtype,
+                               'serialization_format': serialization,
+                               'offered_qos_profiles': qos,
+                               'type_description_hash': digest},
+            'message_count': int(count)}
+
+
+def rosbag2_metadata(storage: str, files: Sequence[tuple[str, int, int, int]],
+                     topics: list[dict[str, Any]]) -> dict[str, Any]:
+    """The metadata.yaml (version 9, as rosbag2 writes it) of a bag of ``files``: ``(name,
+    first log time, last log time, messages)`` in that order (times 0 when empty), holding
+    ``topics`` (:func:`topic_entry`). Chunk compression is no rosbag2 compression mode."""
+    nonempty = [f for f in files if f[3]]
+    start = min((f[1] for f in nonempty), default=0)
+    end = max((f[2] for f in nonempty), default=0)
+    return {'rosbag2_bagfile_information': {
+        'version': 9,
+        'storage_identifier': storage,
+        'relative_file_paths': [f[0] for f in files],
+        'duration': {'nanoseconds': max(0, end - start)},
+        'starting_time': {'nanoseconds_since_epoch': start},
+        'message_count': sum(f[3] for f in files),
+        'topics_with_message_count': topics,
+        'compression_format': '',
+        'compression_mode': '',
+        'files': [{'path': name, 'starting_time': {'nanoseconds_since_epoch': t0},
+                   'duration': {'nanoseconds': max(0, t1 - t0)}, 'message_count': n}
+                  for name, t0, t1, n in files],
+        'custom_data': None,
+        'ros_distro': ROS_DISTRO,
+    }}
+
+
+#: libyaml's emitter when PyYAML has it: the recorder rewrites metadata.yaml after every split
+_YAML_DUMPER = getattr(yaml, 'CSafeDumper', yaml.SafeDumper)
+
+
+def write_metadata_doc(path: Path, doc: dict[str, Any]) -> None:
+    """Write ``doc`` to ``path`` (a metadata.yaml) atomically: a temporary file, then
+    ``os.replace``."""
+    text = yaml.dump(doc, Dumper=_YAML_DUMPER, sort_keys=False, default_flow_style=False)
+    tmp = path.with_name(path.name + '.tmp')
+    tmp.write_text(text, 'utf8')
+    os.replace(tmp, path)
+
+
+class McapChunkWriter:
+    """One MCAP bag written with the ``mcap`` library's writer, for the chunk compression
+    rosbags' Writer does not write (lz4): the methods of rosbags' Writer that
+    :class:`BagWriter` calls, and the same bag: profile ``ros2``, a ``ros2msg`` schema per
+    type, channels with their ``offered_qos_profiles``, the ``rosbag2`` metadata record,
+    chunks of 1 MiB and ``metadata.yaml``."""
+
+    def __init__(self, path: Path, compression: str) -> None:
+        from mcap.writer import CompressionType
+        self.path = path
+        self._type = {'none': CompressionType.NONE, 'zstd': CompressionType.ZSTD,
+                      'lz4': CompressionType.LZ4}[compression]
+        self._file: Any = None
+        self._mcap: Any = None
+        self._schemas: dict[str, int] = {}
+        self._topics: dict[int, tuple[str, str, list[Any], str]] = {}
+        self._counts: dict[int, int] = {}
+        self._start, self._end = 2**63 - 1, 0
+
+    @property
+    def file_name(self) -> str:
+        return f'{self.path.name}.mcap'
+
+    def open(self) -> None:
+        from mcap.writer import Writer as McapWriter
+        self.path.mkdir(mode=0o755, parents=True)     # FileExistsError if it exists
+        self._file = (self.path / self.file_name).open('xb')
+        self._mcap = McapWriter(self._file, compression=self._type)
+        self._mcap.start(profile='ros2', library=f'excavator_control, mcap {version("mcap")}')
+
+    def add_connection(self, topic: str, msgtype: str, *, typestore: Any,
+                       offered_qos_profiles: Sequence[Qos] = ()) -> int:
+        schema = self._schemas.get(msgtype)
+        if schema is None:
+            msgdef, _ = typestore.generate_msgdef(msgtype, ros_version=2)
+            schema = self._schemas[msgtype] = self._mcap.register_schema(
+                msgtype, 'ros2msg', msgdef.encode())
+        qos = dump_qos_v9(list(offered_qos_profiles))
+        cid = self._mcap.register_channel(topic, 'cdr', schema, {
+            'offered_qos_profiles': yaml.safe_dump(qos, default_flow_style=False).strip()})
+        self._topics[cid] = (topic, msgtype, qos, typestore.hash_rihs01(msgtype))
+        self._counts[cid] = 0
+        return cid
+
+    def write(self, connection: int, timestamp: int, data: bytes | memoryview) -> None:
+        self._mcap.add_message(connection, timestamp, bytes(data), timestamp)
+        self._counts[connection] += 1
+        self._start = min(self._start, timestamp)
+        self._end = max(self._end, timestamp)
+
+    def close(self) -> None:
+        n = sum(self._counts.values())
+        doc = rosbag2_metadata('mcap', [(self.file_name, self._start if n else 0,
+                                         self._end if n else 0, n)],
+                               [topic_entry(t, m, q, d, self._counts[c])
+                                for c, (t, m, q, d) in self._topics.items()])
+        info = doc['rosbag2_bagfile_information']
+        self._mcap.add_metadata('rosbag2', {'serialized_metadata': yaml.dump(
+            info, Dumper=_YAML_DUMPER, sort_keys=False, default_flow_style=False).strip()})
+        self._mcap.finish()
+        self._file.close()
+        write_metadata_doc(self.path / 'metadata.yaml', doc)
+
+
 class BagWriter:
     """A rosbag2 bag of the loop's topics; ``write`` serialises, ``write_raw`` takes CDR.
 
@@ -108,16 +225,27 @@ class BagWriter:
     ``namespace``) or absolute; ``write``/``write_raw`` take the same names. Each topic gets
     :func:`offered_qos` unless ``qos`` gives its profiles. ``metadata.yaml`` says
     ``ros_distro: jazzy`` (rosbags writes its own name there; rewritten at close unless
-    ``distro=False``: the split writer writes the bag's metadata itself)."""
+    ``distro=False``: the split writer writes the bag's metadata itself). ``compression``
+    of the MCAP chunks (:func:`~..core.interfaces.bag_compression`; None: the default for
+    ``storage``): none and zstd with rosbags' Writer, lz4 with :class:`McapChunkWriter`."""
 
     def __init__(self, path: Path | str, storage: str = 'mcap',
                  topics: dict[str, str] | None = None,
                  qos: dict[str, list[Qos]] | None = None, distro: bool = True,
-                 namespace: str = '/') -> None:
+                 namespace: str = '/', compression: str | None = 'none') -> None:
         if storage not in STORAGE:
             raise ValueError(f'storage must be one of {list(STORAGE)}, got {storage!r}')
         self.path = Path(path)
-        self._writer = Writer(self.path, version=9, storage_plugin=STORAGE[storage])
+        self.compression = bag_compression(storage, compression)
+        self._writer: Any
+        if self.compression == 'lz4':
+            if self.path.exists():
+                raise ValueError(f'{self.path} exists already, not overwriting.')
+            self._writer = McapChunkWriter(self.path, self.compression)
+        else:
+            self._writer = Writer(self.path, version=9, storage_plugin=STORAGE[storage])
+            if self.compression == 'zstd':     # the chunks (rosbag2's storage compression)
+                self._writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
         self.namespace = namespace
         given = dict(TOPIC_TYPES if topics is None else topics)
         #: the name given -> the name in the bag

@@ -15,7 +15,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
-import yaml
 from mcap.records import Channel, Message, Schema
 from mcap.stream_reader import StreamReader
 from rosbags.rosbag2.metadata import dump_qos_v9, parse_qos
@@ -23,7 +22,8 @@ from rosbags.rosbag2.storage_mcap import McapReader
 from rosbags.rosbag2.storage_sqlite3 import Sqlite3Reader
 
 from . import bagio
-from ..core.interfaces import resolved_topics
+from ..core.interfaces import (COMPRESSIONS, DEFAULT_COMPRESSION, bag_compression,
+                               resolved_topics)
 from ..core.params import yaml_load
 
 STAGING = '.recording'
@@ -31,8 +31,6 @@ METADATA = 'metadata.yaml'
 SUFFIX = {'mcap': '.mcap', 'sqlite3': '.db3'}
 STORAGE_OF_SUFFIX = {v: k for k, v in SUFFIX.items()}
 _UNSET = 2**63 - 1
-#: libyaml's emitter when PyYAML has it: the recorder rewrites metadata.yaml after every split
-_YAML_DUMPER = getattr(yaml, 'CSafeDumper', yaml.SafeDumper)
 
 
 class BagToolError(ValueError):
@@ -50,22 +48,12 @@ class FileSummary:
     message_count: int
     topics: list[dict[str, Any]] = field(default_factory=list)  # topics_with_message_count
 
-    def to_file_info(self) -> dict[str, Any]:
-        return {'path': self.path,
-                'starting_time': {'nanoseconds_since_epoch': self.start_ns},
-                'duration': {'nanoseconds': max(0, self.end_ns - self.start_ns)},
-                'message_count': self.message_count}
-
 
 def _topic_entry(name: str, msgtype: str, serialization: str, qos: list[Any], digest: str,
                  count: int) -> dict[str, Any]:
     if not digest and msgtype in bagio.TYPESTORE.fielddefs:
         digest = bagio.TYPESTORE.hash_rihs01(msgtype)
-    return {'topic_metadata': {'name': name, 'type': msgtype,
-                               'serialization_format': serialization,
-                               'offered_qos_profiles': qos,
-                               'type_description_hash': digest},
-            'message_count': int(count)}
+    return bagio.topic_entry(name, msgtype, qos, digest, count, serialization)
 
 
 def open_storage(path: Path) -> Any:
@@ -111,32 +99,14 @@ def build_metadata(files: list[FileSummary], storage: str) -> dict[str, Any]:
             topic = topics.setdefault((tm['name'], tm['type']),
                                       {'topic_metadata': dict(tm), 'message_count': 0})
             topic['message_count'] += int(entry['message_count'])
-    nonempty = [f for f in files if f.message_count]
-    start = min((f.start_ns for f in nonempty), default=0)
-    end = max((f.end_ns for f in nonempty), default=0)
-    return {'rosbag2_bagfile_information': {
-        'version': 9,
-        'storage_identifier': storage,
-        'relative_file_paths': [f.path for f in files],
-        'duration': {'nanoseconds': max(0, end - start)},
-        'starting_time': {'nanoseconds_since_epoch': start},
-        'message_count': sum(f.message_count for f in files),
-        'topics_with_message_count': list(topics.values()),
-        'compression_format': '',
-        'compression_mode': '',
-        'files': [f.to_file_info() for f in files],
-        'custom_data': None,
-        'ros_distro': bagio.ROS_DISTRO,
-    }}
+    return bagio.rosbag2_metadata(
+        storage, [(f.path, f.start_ns, f.end_ns, f.message_count) for f in files],
+        list(topics.values()))
 
 
 def write_metadata(bag: Path, files: list[FileSummary], storage: str) -> None:
     """Write ``bag/metadata.yaml`` atomically (temporary file, then ``os.replace``)."""
-    text = yaml.dump(build_metadata(files, storage), Dumper=_YAML_DUMPER, sort_keys=False,
-                     default_flow_style=False)
-    tmp = bag / (METADATA + '.tmp')
-    tmp.write_text(text, 'utf8')
-    os.replace(tmp, bag / METADATA)
+    bagio.write_metadata_doc(bag / METADATA, build_metadata(files, storage))
 
 
 # -- the split writer -------------------------------------------------------------
@@ -148,13 +118,19 @@ class SplitBagWriter:
     now and then (it closes a split whose wall-clock time is up even when no
     message arrives) and :meth:`close` at the end. ``split_duration <= 0`` means
     one file, closed at the end (a kill then loses all but the complete MCAP chunks).
+    ``compression``: of each split's MCAP chunks (:class:`bagio.BagWriter`).
     """
 
     def __init__(self, path: Path | str, storage: str = 'mcap',
                  topics: Mapping[str, str] | None = None, split_duration: float = 1.0,
-                 wall_clock: Callable[[], float] = time.monotonic, namespace: str = '/') -> None:
+                 wall_clock: Callable[[], float] = time.monotonic, namespace: str = '/',
+                 compression: str | None = 'none') -> None:
         if storage not in SUFFIX:
             raise BagToolError(f'storage must be one of {list(SUFFIX)}, got {storage!r}')
+        try:
+            self.compression = bag_compression(storage, compression)
+        except ValueError as exc:
+            raise BagToolError(str(exc)) from None
         self.path = Path(path)
         if self.path.exists() and (not self.path.is_dir() or any(self.path.iterdir())):
             raise BagToolError(f'{self.path} exists and is not an empty directory; '
@@ -181,7 +157,8 @@ class SplitBagWriter:
         self._index += 1
         self.staging.mkdir(exist_ok=True)
         self._split_dir = self.staging / name
-        writer = bagio.BagWriter(self._split_dir, self.storage, self.topics, distro=False)
+        writer = bagio.BagWriter(self._split_dir, self.storage, self.topics, distro=False,
+                                 compression=self.compression)
         writer.__enter__()
         self._writer = writer
         self._opened_at = self._clock()
@@ -274,11 +251,12 @@ class Salvage:
     output: Path | None
 
 
-def salvage_file(src: Path, dst: Path) -> Salvage:
+def salvage_file(src: Path, dst: Path, compression: str = DEFAULT_COMPRESSION) -> Salvage:
     """Make a complete storage file ``dst`` from ``src``: a complete file is moved; of a
-    truncated MCAP every message of every whole chunk is written (topics of types outside
-    the Jazzy type store dropped); a sqlite3 file that does not open, or a file with no whole
-    chunk, gives nothing (``status='empty'``, ``dst`` not written)."""
+    truncated MCAP every message of every whole chunk is written, in chunks of
+    ``compression`` (topics of types outside the Jazzy type store dropped); a sqlite3 file
+    that does not open, or a file with no whole chunk, gives nothing (``status='empty'``,
+    ``dst`` not written)."""
     try:
         summarize_file(src)
     except Exception:  # noqa: BLE001
@@ -298,7 +276,8 @@ def salvage_file(src: Path, dst: Path) -> Salvage:
     tmp = dst.parent / f'.salvage-{dst.stem}'
     shutil.rmtree(tmp, ignore_errors=True)
     kept = [m for m in msgs if m[0] in topics]
-    with bagio.BagWriter(tmp, 'mcap', topics, qos=qos, distro=False) as out:
+    with bagio.BagWriter(tmp, 'mcap', topics, qos=qos, distro=False,
+                         compression=compression) as out:
         for topic, t_ns, data in kept:
             out.write_raw(topic, t_ns, data)
     os.replace(tmp / f'{tmp.name}.mcap', dst)
@@ -333,10 +312,10 @@ ACTIVE_S = 5.0
 
 
 def recover(bag: Path | str, log: Callable[[str], None] = print,
-            force: bool = False) -> dict[str, Any]:
-    """Salvage what a killed recording left and rebuild ``metadata.yaml``; BagToolError if
-    the unfinished split was written in the last ``ACTIVE_S`` s (a recorder probably still
-    running) unless ``force``."""
+            force: bool = False, compression: str = DEFAULT_COMPRESSION) -> dict[str, Any]:
+    """Salvage what a killed recording left (into MCAP chunks of ``compression``) and
+    rebuild ``metadata.yaml``; BagToolError if the unfinished split was written in the last
+    ``ACTIVE_S`` s (a recorder probably still running) unless ``force``."""
     bag = Path(bag)
     if not bag.is_dir():
         raise FileNotFoundError(f'{bag}: no such bag directory')
@@ -351,7 +330,7 @@ def recover(bag: Path | str, log: Callable[[str], None] = print,
     if staging.is_dir():
         for split in sorted(p for p in staging.iterdir() if p.is_dir()):
             for src in sorted(p for p in split.iterdir() if p.suffix in STORAGE_OF_SUFFIX):
-                res = salvage_file(src, bag / src.name)
+                res = salvage_file(src, bag / src.name, compression)
                 _log_salvage(res, log)
                 report['salvaged' if res.output else 'dropped'].append(str(src))
         shutil.rmtree(staging)
@@ -363,7 +342,7 @@ def recover(bag: Path | str, log: Callable[[str], None] = print,
         except Exception:  # noqa: BLE001 - unreadable: salvage in place
             pass
         tmp = path.with_name(path.name + '.salvage')
-        res = salvage_file(path, tmp)
+        res = salvage_file(path, tmp, compression)
         _log_salvage(res, log)
         if res.output is None:
             path.unlink()
@@ -397,6 +376,25 @@ def _log_salvage(res: Salvage, log: Callable[[str], None]) -> None:
 
 
 # -- info ------------------------------------------------------------------------
+def chunks_line(paths: list[Path]) -> str:
+    """``Chunks: zstd (N chunks, X MB of Y MB)`` of MCAP files (their summaries), '' if
+    there is none."""
+    from mcap.reader import make_reader
+    kinds: set[str] = set()
+    n = packed = size = 0
+    for path in paths:
+        if path.suffix != '.mcap':
+            continue
+        with suppress(Exception), path.open('rb') as f:
+            for c in make_reader(f).get_summary().chunk_indexes:
+                kinds.add(c.compression or 'none')
+                n, packed, size = n + 1, packed + c.compressed_size, size + c.uncompressed_size
+    if not n:
+        return ''
+    return (f'Chunks:            {", ".join(sorted(kinds))} ({n} chunks, {packed / 1e6:.2f} MB '
+            f'of {size / 1e6:.2f} MB)')
+
+
 def info(bag: Path | str) -> str:
     """A ``ros2 bag info``-like text, with any trace of an unfinished recording."""
     from rosbags.rosbag2 import Reader
@@ -426,8 +424,9 @@ def info(bag: Path | str) -> str:
             dur = reader.duration / 1e9 if reader.message_count else 0.0
             start = reader.start_time / 1e9 if reader.message_count else 0.0
             shown = files if len(files) <= 4 else files[:2] + ['...'] + files[-1:]
+            chunks = chunks_line([bag / f for f in files] if bag.is_dir() else [bag])
             lines += [f'Files:             {len(files)} ({", ".join(shown)})',
-                      f'Storage:           {storage}',
+                      f'Storage:           {storage}', *([chunks] if chunks else []),
                       f'Duration:          {dur:.9f} s',
                       f'Start:             {start:.9f} s',
                       f'Messages:          {reader.message_count}',
@@ -453,13 +452,17 @@ def add_bag_arguments(p: argparse.ArgumentParser) -> None:
     r.add_argument('bag', type=Path, help='bag directory')
     r.add_argument('--force', action='store_true',
                    help='recover even if the recording looks active (written < 5 s ago)')
+    r.add_argument('--compression', choices=COMPRESSIONS, default=DEFAULT_COMPRESSION,
+                   help='chunk compression of the salvaged MCAP files (default '
+                   f'{DEFAULT_COMPRESSION}; the complete files are kept as they are)')
     i = sub.add_parser('info', help='topics, counts, duration, and traces of a killed recording')
     i.add_argument('bag', type=Path, help='bag directory (or a .mcap/.db3 file)')
 
 
 def run_bag(args: argparse.Namespace) -> int:
     if args.bag_command == 'recover':
-        recover(args.bag, log=lambda s: print(s, file=sys.stderr), force=args.force)
+        recover(args.bag, log=lambda s: print(s, file=sys.stderr), force=args.force,
+                compression=args.compression)
         print(info(args.bag))
         return 0
     if args.bag_command == 'info':
