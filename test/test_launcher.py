@@ -145,6 +145,50 @@ def test_run_storage_sqlite3_records_a_bag_that_analyses(cli, tmp_path):
     assert json.loads(r.stdout)['per_joint'] == m['per_joint']
 
 
+@pytest.mark.slow
+@pytest.mark.dds
+@needs_recorder
+def test_run_with_zstd_chunks_records_the_same_run_in_a_smaller_bag(cli, tmp_path):
+    """``excavator run --compression zstd`` and ``--compression none`` of one lockstep
+    configuration: the same run (states, commands, metrics, ``excavator analyze``'s report)
+    in a bag of zstd chunks at least twice smaller; the summary says its size and rate."""
+    from excavator_control.analysis import load_run
+    runs = {}
+    for c in ('zstd', 'none'):
+        out = tmp_path / c
+        rc, text = cli('run', '--preset', 'paper_smc', '--no-progress', '--out', str(out),
+                       '--compression', c, '--set', 'loop.duration=1.0').wait(90)
+        assert rc == 0, text
+        s = _summary(out)
+        rec = s['recording']
+        assert rec['complete'] and rec['compression'] == c, rec
+        assert rec['bag_bytes'] == sum(p.stat().st_size for p in (out / 'bag').iterdir())
+        assert rec['bag_bytes_per_s'] == rec['bag_bytes'] / 1.0
+        assert rec['recorder_cpu_s'] > 0
+        assert f'kB/s, chunks {c})' in text
+        r = subprocess.run(EXCAVATOR + ['analyze', str(out / 'bag'), '--json'],
+                           capture_output=True, text=True, timeout=60, env=node_env(tmp_path))
+        assert r.returncode == 0, r.stderr
+        report = {k: v for k, v in json.loads(r.stdout).items() if k not in ('bag', 'label')}
+        runs[c] = (s, load_run(out / 'bag'), report)
+    (zs, zrun, zreport), (ns, nrun, nreport) = runs['zstd'], runs['none']
+    for f in ('t_ns', 'q', 'qd', 'tau', 'q_ref', 's', 'ks', 'soil'):
+        np.testing.assert_array_equal(getattr(zrun, f), getattr(nrun, f), err_msg=f)
+    assert zreport == nreport and zreport['n_states'] == 1001
+    assert zs['metrics'] == ns['metrics']
+    assert 2 * zs['recording']['bag_bytes'] < ns['recording']['bag_bytes']
+
+
+def test_compression_with_sqlite3_is_a_clear_error(tmp_path):
+    """``--compression zstd --storage sqlite3``: exit 2 and why, nothing started."""
+    r = subprocess.run(EXCAVATOR + ['run', '--preset', 'paper_smc', '--storage', 'sqlite3',
+                                    '--compression', 'zstd', '--out', str(tmp_path / 'x')],
+                       capture_output=True, text=True, timeout=60, env=node_env(tmp_path))
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert "compression 'zstd' compresses MCAP chunks; storage 'sqlite3' has none" in r.stderr
+    assert not (tmp_path / 'x').exists()
+
+
 def test_namespaced_commands_and_parameter_files():
     """--namespace: every node gets -r __ns:=/NS -r /clock:=clock, the recorder too, and the
     parameter files' node sections are renamed to the nodes' full names (rclpy applies a

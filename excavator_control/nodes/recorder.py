@@ -192,6 +192,8 @@ class Recorder(Node):
         storage = self.declare_parameter('storage', 'mcap').value
         topics = self.declare_parameter('topics', list(itf.RECORDED)).value
         split = self.declare_parameter('split_duration', 1.0).value
+        # '': the default of the storage (interfaces.bag_compression)
+        compression = self.declare_parameter('compression', '').value
         from .ros_params import warn_unknown_overrides
         warn_unknown_overrides(self)
         if not output:
@@ -201,6 +203,7 @@ class Recorder(Node):
             raise ValueError(f'storage must be one of {list(STORAGES)}, got {storage!r}')
         if split < 0:
             raise ValueError(f'split_duration must be >= 0, got {split}')
+        compression = itf.bag_compression(storage, compression or None)
         # resolved in our namespace: the bag holds the names the nodes publish on
         self.topics = {self.resolve_topic_name(t): m for t, m in
                        parse_topics(list(topics)).items()}
@@ -214,7 +217,7 @@ class Recorder(Node):
         # before the bag is open waits in _pending (see open_bag)
         self.bag: Any = None
         self.spin_guard: Any = None            # main(): the /clock messages rclpy refused
-        self._bag_args = (output, storage, float(split))
+        self._bag_args = (output, storage, float(split), compression)
         self._pending: list[tuple[str, int, bytes]] = []
         self.bag_error: Exception | None = None
         self.received = 0
@@ -277,11 +280,11 @@ class Recorder(Node):
         that import in a thread when it is built, after its subscriptions, so that it runs
         while the middleware discovers the other nodes and the plant waits for them."""
         bagio, split_writer = self._bag_import.result()
-        output, storage, split = self._bag_args
-        self.bag = split_writer(output, storage, self.topics, split)
+        output, storage, split, compression = self._bag_args
+        self.bag = split_writer(output, storage, self.topics, split, compression=compression)
         self.get_logger().info(
-            f'recording {len(self.topics)} topics to {output} ({storage}, splits of '
-            f'{split:g} s)')
+            f'recording {len(self.topics)} topics to {output} ({storage}, chunks '
+            f'{compression}, splits of {split:g} s)')
         pending, self._pending = self._pending, []
         for topic, t_ns, data in pending:
             self._write(topic, t_ns, data)
@@ -454,7 +457,8 @@ class Recorder(Node):
                 'files': len(self.bag.files) if self.bag is not None else 0,
                 'issues': self.issues, 'issues_total': self._issues_total,
                 'clock_rejected': self.spin_guard.count if self.spin_guard else 0,
-                'swept': self.swept}
+                'swept': self.swept, 'compression': self._bag_args[3],
+                'cpu_s': time.process_time()}
 
     def close(self) -> None:
         """Close the open split and the bag."""

@@ -16,7 +16,8 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
-from ..core.interfaces import normalize_namespace
+from ..core.interfaces import (COMPRESSIONS, DEFAULT_COMPRESSION, bag_compression,
+                               normalize_namespace)
 from ..core.params import ParameterError, RunConfig, load_preset, parse_set, yaml_load
 from ..nodes.rosenv import ros_env
 # fork_safe, bag_states: for the tests, with the rest of what a run is made of
@@ -69,9 +70,10 @@ def namespaced_params(text: str, namespace: str) -> str:
 
 def node_command(name: str, cfg: RunConfig, config: Path, extra: Path, out: Path,
                  python: str = sys.executable, storage: str = 'mcap',
-                 namespace: str = '') -> list[str]:
+                 namespace: str = '', compression: str | None = None) -> list[str]:
     """The command line of one node process (``config``, ``extra``: the parameter files the
-    node reads, namespaced when ``namespace`` is given: :func:`namespaced_params`)."""
+    node reads, namespaced when ``namespace`` is given: :func:`namespaced_params`;
+    ``compression``: the recorder's, None = its default for ``storage``)."""
     lockstep = cfg.loop.mode == 'lockstep'
     cmd = [python, '-m', NODE_MODULES[name], '--ros-args']
     ns = namespace_args(namespace)
@@ -79,7 +81,8 @@ def node_command(name: str, cfg: RunConfig, config: Path, extra: Path, out: Path
         # sim time in both modes: the recorder logs unstamped messages (the commands) at the
         # latest header stamp it has taken, before any at its clock's time: plant time too
         return cmd + ['-r', '__node:=recorder', *ns, '-p', f'output:={out / "bag"}', '-p',
-                      f'storage:={storage}', '-p', 'use_sim_time:=true']
+                      f'storage:={storage}', '-p', 'use_sim_time:=true',
+                      *(['-p', f'compression:={compression}'] if compression else [])]
     cmd += ['--params-file', str(config), '--params-file', str(extra), '-r', f'__node:={name}',
             *ns]
     if lockstep and name in SIM_TIME_NODES:
@@ -106,11 +109,14 @@ def run_loop(cfg: RunConfig, out: Path, record: bool = True, progress: bool = Tr
              timeout: float | None = None, rt_priority: int = 0,
              env: dict[str, str] | None = None, python: str = sys.executable,
              print_fn: Callable[[str], None] = print, storage: str = 'mcap',
-             namespace: str = '', live: int | None = None) -> dict[str, Any]:
+             namespace: str = '', live: int | None = None,
+             compression: str | None = None) -> dict[str, Any]:
     """Run ``cfg`` as four processes (in ``namespace``, '' = none); returns the summary
-    (also written to out/summary.json)."""
+    (also written to out/summary.json). ``compression``: of the bag's MCAP chunks (None:
+    the default for ``storage``, :func:`~..core.interfaces.bag_compression`)."""
     from ..nodes.ros_params import extra_params_yaml
     ns = normalize_namespace(namespace)
+    compression = bag_compression(storage, compression)
     t0 = time.perf_counter()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -172,7 +178,7 @@ def run_loop(cfg: RunConfig, out: Path, record: bool = True, progress: bool = Tr
         for name in names:
             e = rt_env if name == 'controller' else env
             procs.append(start(name, node_command(name, cfg, node_config, extra, out, python,
-                                                  storage, ns), e,
+                                                  storage, ns, compression), e,
                                logs / f'{name}.log'))
         if live is not None:     # the live view (nodes/live.py) on 127.0.0.1:live and live+1
             procs.append(start('live', [python, '-m', NODE_MODULES['live'], '--port', str(live),
@@ -292,7 +298,7 @@ def run_loop(cfg: RunConfig, out: Path, record: bool = True, progress: bool = Tr
         rec = next((p for p in procs if p.name == 'recorder'), None)
         summary['recording'] = recording_summary(
             out / 'bag', rec, codes.get('recorder'), plant_done.get('states'), recorder_died,
-            m, scan, ns)
+            m, scan, ns, compression, duration)
     (out / 'summary.json').write_text(json.dumps(summary, indent=2, default=str) + '\n')
     return summary
 
@@ -316,6 +322,9 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument('--no-record', action='store_true', help='do not start the recorder')
     p.add_argument('--storage', choices=('mcap', 'sqlite3'), default='mcap',
                    help="the bag's storage plugin (default mcap)")
+    p.add_argument('--compression', choices=COMPRESSIONS, default=None,
+                   help="compression of the MCAP bag's chunks (default "
+                   f"{DEFAULT_COMPRESSION}; none with --storage sqlite3)")
     p.add_argument('--namespace', default='', metavar='NS',
                    help='run the whole loop in the ROS namespace NS (topics /NS/joint_states, '
                    '..., its own /NS/clock): several loops on one ROS_DOMAIN_ID side by side')
@@ -341,7 +350,7 @@ def run_run(args: argparse.Namespace) -> int:
     out = args.out or Path('runs') / f'{cfg.preset}-{cfg.loop.mode}{tag}-{stamp}'
     s = run_loop(cfg, out, record=not args.no_record, progress=not args.no_progress,
                  timeout=args.timeout, rt_priority=args.rt_priority, storage=args.storage,
-                 namespace=ns, live=args.live)
+                 namespace=ns, live=args.live, compression=args.compression)
     print(format_summary(s))
     return exit_status(s)
 

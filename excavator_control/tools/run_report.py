@@ -83,9 +83,11 @@ def bag_states(bag: Path, namespace: str = '') -> int | None:
 def recording_summary(bag: Path, rec: Proc | None, exit_code: int | None,
                       published: int | None, died: dict[str, Any] | None,
                       m: dict[str, Any] | None, scan: 'RecordingScan | None',
-                      namespace: str = '') -> dict[str, Any]:
+                      namespace: str = '', compression: str | None = None,
+                      duration: float | None = None) -> dict[str, Any]:
     """``summary.json``'s ``recording``: how much the bag holds, whether the recorder
-    lived to the end, and the bad content it counted (its ``recorder: done`` line)."""
+    lived to the end, the bad content it counted and its CPU time (its ``recorder: done``
+    line), the bag's size in bytes and per second of the run's ``duration``."""
     done: dict[str, Any] = {}
     if rec is not None:
         try:
@@ -96,6 +98,7 @@ def recording_summary(bag: Path, rec: Proc | None, exit_code: int | None,
         except (OSError, json.JSONDecodeError):
             pass
     in_bag = bag_states(bag, namespace)
+    size = sum(p.stat().st_size for p in bag.rglob('*') if p.is_file()) if bag.is_dir() else 0
     out: dict[str, Any] = {
         'states_published': published, 'states_in_bag': in_bag,
         'states_analysed': m.get('n_states') if m else None,
@@ -104,7 +107,9 @@ def recording_summary(bag: Path, rec: Proc | None, exit_code: int | None,
         'recorder_exit_code': exit_code, 'recorder_died': died,
         'bad_content': done.get('issues_total'), 'bad_content_by_topic': done.get('issues'),
         'metrics_read': 'scan' if scan is not None and scan.used else 'bag',
-        'messages_read_during_run': scan.at_plant_end if scan is not None else 0}
+        'messages_read_during_run': scan.at_plant_end if scan is not None else 0,
+        'compression': done.get('compression', compression), 'recorder_cpu_s': done.get('cpu_s'),
+        'bag_bytes': size, 'bag_bytes_per_s': size / duration if size and duration else None}
     if died is not None:
         out['recover'] = f'excavator bag recover {bag}'
     return out
@@ -245,7 +250,10 @@ def format_summary(s: dict[str, Any]) -> str:
         lines.append(f'  recorder: {rec["bad_content"]} message(s) with bad content, by topic '
                      f'and reason: {rec.get("bad_content_by_topic")}')
     if s.get('bag'):
-        lines.append(f'  bag: {s["bag"]}')
+        size = (f' ({rec["bag_bytes"] / 1e6:.2f} MB, {rec["bag_bytes_per_s"] / 1e3:.0f} kB/s, '
+                f'chunks {rec.get("compression")})' if rec and rec.get('bag_bytes_per_s')
+                else '')
+        lines.append(f'  bag: {s["bag"]}{size}')
     lines.append(f'  summary: {Path(s["out"]) / "summary.json"}')
     return '\n'.join(lines)
 
