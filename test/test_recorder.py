@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -371,6 +372,23 @@ def test_output_not_empty_is_a_clear_error(ros_env: dict[str, str], tmp_path: Pa
     assert 'exists and is not an empty directory' in r.stderr
     assert 'Traceback' not in r.stderr + r.stdout
     assert sorted(p.name for p in bag.iterdir()) == ['other.txt']
+
+
+@pytest.mark.dds
+@pytest.mark.parametrize('params,why', [
+    (['compression:=gzip'], r"compression must be one of \['none', 'zstd', 'lz4'\], got 'gzip'"),
+    (['storage:=sqlite3', 'compression:=lz4'], "storage 'sqlite3' has none")])
+def test_a_compression_the_storage_cannot_hold_is_a_clear_error(
+        ros_env: dict[str, str], tmp_path: Path, params: list[str], why: str) -> None:
+    """A bad ``compression`` ends the recorder at once with exit code 2 and the reason."""
+    bag = tmp_path / 'bag'
+    r = subprocess.run([sys.executable, '-m', 'excavator_control.nodes.recorder', '--ros-args',
+                        '-p', f'output:={bag}', *[a for p in params for a in ('-p', p)]],
+                       env=ros_env, capture_output=True, text=True, timeout=60,
+                       start_new_session=True)
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert re.search(why, r.stderr), r.stderr
+    assert 'Traceback' not in r.stderr + r.stdout and not bag.exists()
 
 
 # -- content: log times and the CDR check (synthetic time, no DDS) ------------------------------
