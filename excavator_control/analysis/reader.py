@@ -240,7 +240,7 @@ class BagScan:
     """A bag read storage file by storage file as a recording grows: :meth:`poll` reads the
     splits ``metadata.yaml`` lists (the recorder lists a split once it is closed,
     :mod:`..messages.bagtools`) not read yet, :meth:`load` the rest, giving what
-    :func:`load_run` gives. Uncompressed bags only (what the recorder writes)."""
+    :func:`load_run` gives. MCAP chunk compression is read; rosbag2's file/message one not."""
 
     def __init__(self, bag: Path | str, label: str = '', namespace: str | None = None,
                  config: Any = None) -> None:

@@ -73,7 +73,7 @@ STREAM_DEPTH = 1000
 #: rosbag2's MCAP storage presets ``zstd_fast``/``zstd_small`` write it; metadata.yaml's
 #: ``compression_mode`` stays ''), which rosbags, ``ros2 bag`` and Foxglove read.
 COMPRESSIONS = ('none', 'zstd', 'lz4')
-#: The recorder's: ~4x smaller bags for ~3 ms CPU per MB (docs/RECORDER.md, "Compression").
+#: The recorder's: bags 2.9-3.4x smaller, no measurable CPU (docs/RECORDER.md, "Compression").
 DEFAULT_COMPRESSION = 'zstd'
 
 
