@@ -170,6 +170,7 @@ def test_run_with_zstd_chunks_records_the_same_run_in_a_smaller_bag(cli, tmp_pat
                            capture_output=True, text=True, timeout=60, env=node_env(tmp_path))
         assert r.returncode == 0, r.stderr
         report = {k: v for k, v in json.loads(r.stdout).items() if k not in ('bag', 'label')}
+        s['metrics'] = {k: v for k, v in s['metrics'].items() if k not in ('bag', 'label')}
         runs[c] = (s, load_run(out / 'bag'), report)
     (zs, zrun, zreport), (ns, nrun, nreport) = runs['zstd'], runs['none']
     for f in ('t_ns', 'q', 'qd', 'tau', 'q_ref', 's', 'ks', 'soil'):

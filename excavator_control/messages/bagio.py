@@ -193,7 +193,8 @@ class McapChunkWriter:
                 msgtype, 'ros2msg', msgdef.encode())
         qos = dump_qos_v9(list(offered_qos_profiles))
         cid = self._mcap.register_channel(topic, 'cdr', schema, {
-            'offered_qos_profiles': yaml.safe_dump(qos, default_flow_style=False).strip()})
+            'offered_qos_profiles': yaml.dump(qos, Dumper=_YAML_DUMPER, sort_keys=False,
+                                              default_flow_style=False).strip()})
         self._topics[cid] = (topic, msgtype, qos, typestore.hash_rihs01(msgtype))
         self._counts[cid] = 0
         return cid
