@@ -1529,7 +1529,10 @@ def test_recorder_sigkill_run_completes_bag_recovers(collector, excavator, tmp_p
     assert states == [k * period for k in range(len(states))], 'not every state up to the split'
     # the splits closed before the kill (split_duration 1 s of log time = plant time)
     assert len(states) >= (at / NS - 1.0) * NS / period, (len(states), at)
-    assert rec['states_in_bag'] <= len(states) <= rec['recorder_died']['states_taken'], rec
+    # recover only adds; the recorder's last printed count (at most 20 ms old when it was
+    # killed) bounds neither way what its complete chunks hold
+    assert rec['states_in_bag'] <= len(states) <= rec['states_published'], rec
+    assert rec['recorder_died']['states_taken'] > 0, rec
     log, _ = simulate(load_preset('paper_smc', {'loop.duration': DURATION}))
     got = bag_messages(run.out / 'bag')
     q = [p for _, _, _, p, _, _ in sorted((decode_joint_state(d) for _, d in
