@@ -32,8 +32,11 @@ demo: pyc
 	$(BIN)/excavator animate $(DEMO_OUT)/paper_smc/bag $(DEMO_OUT)/improved_asmc/bag \
 		--out $(DEMO_OUT)/dig.gif
 
+# everything: the tests that start no nodes on both cores (pytest-xdist), then the DDS tests
+# one at a time (realtime loops get the host's cores to themselves)
 test: pyc
-	$(BIN)/python -m pytest -q test
+	$(BIN)/python -m pytest -q -n 2 -m "not dds" test
+	$(BIN)/python -m pytest -q -m dds test
 
 # the tests that start no nodes and take under ~5 s each (markers dds and slow, setup.cfg)
 test-fast: pyc

@@ -408,7 +408,6 @@ def test_offline_bag_reads_back_exactly(offline_bag: tuple[Path, Any, RunConfig]
     assert _joint(m, 'ks_final_Nm') == pytest.approx(list(cfg.controller.ks))
 
 
-@pytest.mark.slow
 def test_bag_scan_of_a_growing_recording_equals_load_run(
         offline_bag: tuple[Path, Any, RunConfig], tmp_path: Path) -> None:
     """BagScan reads each closed split once, never the open one, and ends with load_run's Run."""
@@ -423,8 +422,10 @@ def test_bag_scan_of_a_growing_recording_equals_load_run(
     scan = BagScan(bag)
     assert scan.poll() == 0                          # nothing closed yet: no metadata.yaml
     polled = []
-    for topic, t, data in msgs:
+    for k, (topic, t, data) in enumerate(msgs):
         writer.write_raw(topic, t, data)
+        if k % 100:            # a poll every 100 messages: several in each split of 0.25 s
+            continue
         if scan.poll():
             polled.append(len(writer.files))
         assert scan.messages == sum(f.message_count for f in writer.files)
