@@ -612,8 +612,9 @@ def test_noisy_bridge_improved_asmc_is_smooth_where_paper_smc_chatters(
         procs, collector, tmp_path):
     """The example bridge with noisy sensors (5e-4 rad, 5e-3 rad/s: the upper level of the
     targets), realtime at 2 ms: paper_smc and improved_asmc, one after the other on the same
-    machine. 1–6 s after activation improved_asmc's torque varies at most 10 % as much as
-    paper_smc's on every joint (the noisy TV target) and tracks at least as well."""
+    machine, both close the loop and track. (How smooth the torque is depends on the host's
+    timing here: the noisy TV target is asserted on the same noise deterministically, in
+    test_targets.py.)"""
     from excavator_control.messages.codec import decode_answer
     from excavator_control.core.params import load_preset
     from rosfixtures import write_params
@@ -650,15 +651,6 @@ def test_noisy_bridge_improved_asmc_is_smooth_where_paper_smc_chatters(
     # both loops closed and tracked, whatever the host did
     for r in res.values():
         assert r['commands'] > 0 and np.all(r['rms_mrad'] < RECOVERED_MRAD), res
-    # the smoothness target is a property of a loop that keeps its period: judged on a run
-    # whose own timing shows it kept it (no gap, HOLD or late answer the host made: measured
-    # on a loaded host, improved_asmc's answers, half of them lost, varied as paper_smc's)
-    starved = any(r['gap_max_ms'] > STARVED_GAP_MS or r['holds'] or
-                  r['answer_delay_p90_ms'] > LATE_PERIODS * 1e3 * H for r in res.values())
-    smc, imp = res['paper_smc'], res['improved_asmc']
-    if not starved:
-        assert np.all(imp['tv_kNm_s'] <= 0.1 * smc['tv_kNm_s']), res
-        assert np.all(imp['rms_mrad'] <= smc['rms_mrad'] * 1.1), res
 
 
 @pytest.mark.slow

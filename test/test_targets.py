@@ -41,3 +41,25 @@ def test_delay_margin_is_the_last_bounded_delay_before_the_first_unbounded_one()
     assert r['metrics']['bounded'] and r['metrics']['rate_max'] <= 1.0
     assert not bounded_at('paper_smc', 0.01, 0.05, 0.02)['bounded']
     assert r['metrics'] == bounded_at('paper_smc', 0.01, 0.05, 0.01)
+
+
+def test_noisy_sensors_improved_asmc_torque_varies_a_tenth_of_paper_smcs_and_tracks_better():
+    """The noisy TV target on the example bridge's noise (5e-4 rad, 5e-3 rad/s) at 2 ms,
+    soil off, 1–6 s: improved_asmc's command total variation ≤ 10 % of paper_smc's on every
+    joint and its RMS error ≤ paper_smc's × 1.1 (deterministic: the offline run, the noise
+    from its seed)."""
+    import numpy as np
+
+    from excavator_control.core.params import load_preset
+    from excavator_control.sim.offline import simulate
+    res = {}
+    for preset in ('paper_smc', 'improved_asmc'):
+        log, _ = simulate(load_preset(preset, {
+            'loop.period': 0.002, 'soil.form': 'none', 'loop.duration': 6.0,
+            'plant.noise_q': 5e-4, 'plant.noise_qd': 5e-3, 'plant.noise_seed': 7}))
+        m = (log.t_ns >= 1_000_000_000) & (log.t_ns <= 6_000_000_000)
+        res[preset] = (np.sum(np.abs(np.diff(log.tau[m], axis=0)), axis=0),
+                       np.sqrt(np.mean((log.q_ref[m] - log.q[m]) ** 2, axis=0)))
+    (tv_smc, rms_smc), (tv_imp, rms_imp) = res['paper_smc'], res['improved_asmc']
+    assert np.all(tv_imp <= 0.1 * tv_smc), res
+    assert np.all(rms_imp <= 1.1 * rms_smc), res
