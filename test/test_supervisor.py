@@ -566,3 +566,89 @@ def test_the_default_guard_never_trips_on_the_paper_runs(preset, noise):
         now = T0 + k * MS
         assert sup.on_state(t, now, tuple(log.q[k]), tuple(log.qd[k])).action == Action.STEP
         assert sup.track(t, now, tuple(e[k]), tuple(log.qd[k])).action == Action.NONE, k
+
+
+# -- one commander per machine --------------------------------------------------------------
+ROGUE = ('/rogue',)
+
+
+def fresh(lockstep: bool) -> Supervisor:
+    return Supervisor(MS, 3, *LIMITS, lockstep=lockstep, lockstep_min=0.0, realtime_min=0.0)
+
+
+def test_realtime_another_commander_at_activation_refuses_it_naming_the_node():
+    sup = fresh(lockstep=False)
+    why = sup.activate(ROGUE)
+    assert why == 'activation refused: another commander: /rogue' and sup.refused == why
+    assert not sup.active and sup.refusals == 1
+    assert sup.on_commanders(T0, ()).reason == 'no other commander'
+    assert sup.activate(()) == '' and sup.active and sup.refused == ''
+
+
+def test_lockstep_another_commander_at_activation_is_noted_not_refused():
+    sup = fresh(lockstep=True)
+    assert sup.activate(ROGUE) == '' and sup.active and sup.others == ROGUE
+    run(sup, 0, 5)                                   # the law steps on: offline, bit for bit
+    assert sup.mode == Mode.RUN and sup.refusals == 0
+
+
+def test_realtime_another_commander_before_the_first_state_refuses_the_activation_after_all():
+    sup = make(lockstep=False)
+    d = sup.on_commanders(T0, ROGUE)
+    assert d.action == Action.DEACTIVATE and d.reason == 'activation refused: another ' \
+        'commander: /rogue' and sup.refusals == 1
+    assert sup.on_commanders(T0 + MS, ROGUE).action == Action.NONE     # said once
+
+
+def test_realtime_another_commander_while_running_holds_with_its_name():
+    sup = make(lockstep=False)
+    run(sup, 0, 3)
+    d = sup.on_commanders(T0 + 3 * MS, ROGUE)
+    assert d.entered and d.action == Action.HOLD_OUTPUT and d.t_ns == 3 * MS   # coasted
+    assert sup.mode == Mode.HOLD and sup.reason == 'another commander: /rogue'
+    assert d.event['reason'] == 'another commander: /rogue' and sup.commander_holds == 1
+    for k in (3, 4):                                 # answered with the hold torque
+        h = sup.on_state(k * MS, T0 + k * MS, Q, QD)
+        assert h.action == Action.HOLD and h.reason == 'another commander: /rogue'
+    assert sup.check(T0 + 4 * MS).action == Action.NONE    # a state answered: no output due
+    assert sup.check(T0 + 6 * MS).action == Action.HOLD_OUTPUT
+
+
+def test_run_again_resynced_once_no_other_commander_is_left():
+    sup = make(lockstep=False)
+    run(sup, 0, 3)
+    sup.on_commanders(T0 + 3 * MS, ROGUE)
+    assert sup.on_state(3 * MS, T0 + 3 * MS, Q, QD).action == Action.HOLD
+    d = sup.on_commanders(T0 + 500 * MS, ())
+    assert d.action == Action.NONE and d.reason == 'no other commander'
+    assert sup.mode == Mode.HOLD                     # until the next valid state
+    d = sup.on_state(4 * MS, T0 + 501 * MS, Q, QD)
+    assert d.action == Action.STEP and d.resumed and d.resync and d.held_ns == 498 * MS
+    assert sup.mode == Mode.RUN and sup.resumes == 1
+
+
+def test_another_commander_while_holding_changes_the_reason_only():
+    sup = make(lockstep=False)
+    run(sup, 0, 3)
+    sup.set_estop(True, T0 + 3 * MS)
+    d = sup.on_commanders(T0 + 4 * MS, ('/a', '/b'))
+    assert d.action == Action.NONE and not d.entered and d.reason == 'another commander: /a, /b'
+    assert sup.holds == 1 and sup.commander_holds == 0
+    sup.set_estop(False, T0 + 5 * MS)                # the other commanders hold on
+    assert sup.on_state(3 * MS, T0 + 6 * MS, Q, QD).reason == 'another commander: /a, /b'
+
+
+def test_lockstep_another_commander_while_running_holds_nothing():
+    sup = make(lockstep=True)
+    run(sup, 0, 3)
+    d = sup.on_commanders(T0 + 3 * MS, ROGUE)
+    assert d.action == Action.NONE and d.reason == 'another commander: /rogue'
+    run(sup, 3, 6)
+    assert sup.holds == sup.commander_holds == 0
+
+
+def test_an_inactive_controller_notes_other_commanders_only():
+    sup = fresh(lockstep=False)
+    d = sup.on_commanders(T0, ROGUE)
+    assert d.action == Action.NONE and sup.mode == Mode.WAITING and sup.others == ROGUE
+    assert sup.activate(sup.others).startswith('activation refused')

@@ -3,8 +3,9 @@
 :class:`Supervisor` is updated with time as an argument (``t_ns``: a state's stamp,
 ``now_ns``: a steady clock) and answers each event with a :class:`Decision`: step the law,
 answer with the hold torque, publish HOLD output, resync, restart, or reject, with the
-reason; its tracking guard holds when the law loses the arm. Its state is explicit and
-resettable; the rules are in docs/FAULTS.md.
+reason; its tracking guard holds when the law loses the arm, and another commander of the
+machine refuses the activation or holds. Its state is explicit and resettable; the rules are
+in docs/FAULTS.md.
 """
 from __future__ import annotations
 
@@ -117,6 +118,7 @@ class Action(str, Enum):
     STEP = 'step'                  # step the law (after start / resync when asked)
     HOLD = 'hold'                  # answer the state with the hold torque (law frozen)
     HOLD_OUTPUT = 'hold_output'    # publish HOLD output (no state to answer) at ``t_ns``
+    DEACTIVATE = 'deactivate'      # the activation is refused after all: back to inactive
 
 
 @dataclass(frozen=True)
@@ -156,8 +158,9 @@ class Supervisor:
     ``lockstep_min`` / ``realtime_min``: the watchdog's floor in each mode [s, within
     [0, 1]]. The node calls :meth:`on_state` for every state that passed the message checks
     (:meth:`reject` for those that did not), :meth:`check` at :meth:`wake_ns`,
-    :meth:`set_estop`, and the lifecycle methods; after each law step :meth:`track` with its
-    tracking error (the tracking guard: ``guard`` with ``velocity_max``, the plan's limits)."""
+    :meth:`set_estop`, :meth:`on_commanders` with the other publishers of the commands, and
+    the lifecycle methods; after each law step :meth:`track` with its tracking error (the
+    tracking guard: ``guard`` with ``velocity_max``, the plan's limits)."""
 
     def __init__(self, period_ns: int, stale_periods: int, position_min: Sequence[float],
                  position_max: Sequence[float], lockstep: bool, end_ns: int | None = None,
@@ -222,12 +225,25 @@ class Supervisor:
         self.guard_until_ns: int | None = None   # the guard's HOLD lasts until this stamp
         self.guard_reason = ''
         self.guard_holds = 0
+        self.others: tuple[str, ...] = ()   # the other commanders of the machine, by name
+        self.commander_holds = self.refusals = 0
+        self.refused = ''                   # why the last activation was refused ('' none)
 
     # -- lifecycle ----------------------------------------------------------------------
-    def activate(self) -> None:
-        """The next valid state starts the controller (realtime: the plan there)."""
+    def activate(self, others: Sequence[str] = ()) -> str:
+        """The next valid state starts the controller (realtime: the plan there); ``others``:
+        the other commanders of the machine now. Returns why the activation is refused ('':
+        active): realtime, another commander is there (lockstep: reported only, the plant
+        takes only the answer labelled with its state's stamp)."""
+        self.others = tuple(others)
+        if self.others and not self.lockstep:
+            self.refusals += 1
+            self.refused = f'activation refused: {self._commander_reason()}'
+            return self.refused
         self.active = True
         self.started = False
+        self.refused = ''
+        return ''
 
     def deactivate(self) -> None:
         """No commands, so no watchdog either."""
@@ -247,6 +263,34 @@ class Supervisor:
             self.unusable_since_ns = now_ns
         self.last_reject = f'{reason}: {detail}'
         return Decision(Action.REJECT, reason, detail)
+
+    def on_commanders(self, now_ns: int, others: Sequence[str]) -> Decision:
+        """``others``: the other publishers of the commands (node names; empty: none), polled
+        at a low rate. Realtime and active: one appearing before the first state since the
+        activation (nothing commanded yet) refuses the activation after all (DEACTIVATE); one
+        appearing later holds (HOLD output now, states answered with the hold torque) until
+        none is left (RUN again on the next valid state). Lockstep or inactive: only noted.
+        ``reason`` says the change (empty: none)."""
+        others = tuple(others)
+        if others == self.others:
+            return NOTHING
+        self.others = others
+        if not others:
+            return Decision(Action.NONE, 'no other commander')
+        why = self._commander_reason()
+        if self.lockstep or not self.active:
+            return Decision(Action.NONE, why)
+        if not self.started:
+            self.refusals += 1
+            self.refused = f'activation refused: {why}'
+            return Decision(Action.DEACTIVATE, self.refused)
+        if self._hold(why, now_ns):
+            self.commander_holds += 1
+            return self._hold_output(now_ns, entered=True)
+        return Decision(Action.NONE, why)                  # already holding: the reason now
+
+    def _commander_reason(self) -> str:
+        return 'another commander: ' + ', '.join(self.others)
 
     def limit_violation(self, q: Sequence[float]) -> str | None:
         for j, (lo, x, hi) in enumerate(zip(self.position_min, q, self.position_max)):
@@ -285,7 +329,8 @@ class Supervisor:
         self.armed = True
         if restart:
             self.guard_until_ns = None      # a new machine: the guard's HOLD is over
-        bad = 'emergency stop' if self.estop else self.limit_violation(q)
+        bad = ('emergency stop' if self.estop else self._commander_reason()
+               if self.others and not self.lockstep else self.limit_violation(q))
         if not bad and self.guard_until_ns is not None:
             if holding and t_ns < self.guard_until_ns:
                 bad = self.guard_reason     # the guard's HOLD goes on: braking the arm
