@@ -3,7 +3,8 @@
 A managed node that maps messages, timers and parameters onto
 :class:`~excavator_control.core.controller.ControllerCore` (the law) and
 :class:`~excavator_control.core.supervisor.Supervisor` (RUN / HOLD decisions). Topics,
-start-up and lifecycle: docs/BRIDGE.md; checks, HOLD and its reports: docs/FAULTS.md.
+start-up and lifecycle: docs/BRIDGE.md; checks, HOLD and its reports, one commander per
+machine: docs/FAULTS.md.
 """
 from __future__ import annotations
 
@@ -16,19 +17,18 @@ from rclpy.lifecycle import LifecycleNodeMixin, TransitionCallbackReturn
 
 from ..core import interfaces as itf
 from ..core.controller import build_controller, n_steps
-from ..core.supervisor import Action, Decision, Mode, Supervisor
+from ..core.supervisor import Action, Decision, Supervisor
 from ..core.trajectory import JointTrajectoryData
 from ..messages.codec import encode_trajectory, encoder
 from .common import (INPUT_QOS, LATCHED_QOS, SENSOR_QOS, SIGNAL_LATENCY_S, STREAM_QOS,
                      Counter, Diagnostics, LoopNode, reliable_qos, run_node)
-from .controller_io import (AnswerStats, HoldRecord, Rejected, StateReader, ThrottledLog,
-                            declare_extras, read_trajectory, start_up_wait, take_queued)
+from .controller_io import (AnswerStats, CommanderWatch, HoldRecord, Rejected, StateReader,
+                            ThrottledLog, controller_status, declare_extras, read_trajectory,
+                            start_up_wait, take_queued)
 from .ros_params import RosParams, warn_unknown_overrides
 
 NS = itf.NS_PER_S
 ESTOP, HOLD_LABEL = itf.ESTOP, itf.HOLD_LABEL
-DIAG_REJECTS = ('names', 'lengths', 'non_finite', 'stamp', 'stamp_jump', 'backwards',
-                'duplicate', 'malformed', 'error', 'trajectory', 'estop', 'clock')
 
 
 class ControllerNode(LifecycleNodeMixin, LoopNode):
@@ -62,6 +62,7 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
         self._log = ThrottledLog(self.get_logger())
 
         self.cmd_pub = self.create_publisher(Float64MultiArray, itf.COMMANDS, STREAM_QOS)
+        self.commanders = CommanderWatch(self)    # the other publishers of the commands
         self.ref_pub = self.create_publisher(JointState, itf.REFERENCE, STREAM_QOS)
         self.sl_pub = self.create_publisher(JointState, itf.SLIDING, STREAM_QOS)
         self.gn_pub = self.create_publisher(JointState, itf.GAINS, STREAM_QOS)
@@ -114,8 +115,9 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
         return TransitionCallbackReturn.SUCCESS
 
     def on_activate(self, state) -> TransitionCallbackReturn:
-        self.sup.activate()                   # the next valid state starts the controller
-        self.activations += 1
+        if not self.commanders.activate():    # another commander (realtime): refused
+            return TransitionCallbackReturn.FAILURE
+        self.activations += 1                 # the next valid state starts the controller
         self.get_logger().info('activated: commanding from the next valid state')
         return super().on_activate(state)
 
@@ -312,6 +314,7 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
                                                   self.gn_pub))
         if self._waiting:
             return
+        self.commanders.watch(now, force=True)    # the graph now, before any state
         from sensor_msgs.msg import JointState
         # lockstep: reliable (one state outstanding, none may be lost); realtime: best effort
         # (matches reliable and best-effort publishers; only the newest state matters)
@@ -327,7 +330,8 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
                 'lifecycle': 'active' if self.sup.active else 'inactive',
                 'activations': self.activations, 'inactive_states': self.inactive_states,
                 'rejected_total': self.rejected.total, 'trajectories': self.trajectories,
-                'last_stamp_ns': self.core.last_ns, **self.holds.report(self.sup)}
+                'last_stamp_ns': self.core.last_ns, **self.holds.report(self.sup),
+                **self.commanders.report()}
 
     def poll(self, now: float) -> float:
         if self.js_sub is None and now >= self._next_check:
@@ -337,6 +341,7 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
                 self._next_wait_log = now + 5.0
                 self.get_logger().info(f'not started: {self._waiting}')
         sup = self.sup
+        self.commanders.watch(now)            # every 0.5 s: other commanders on the graph
         wake = sup.wake_ns()
         now_ns = time.monotonic_ns()
         if wake is not None and now_ns >= wake:
@@ -365,23 +370,7 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
         return max(0.0, min(nxt - now, SIGNAL_LATENCY_S))
 
     def _diagnostics(self, now: float) -> None:
-        sup, active = self.sup, 'active' if self.sup.active else 'inactive'
-        hold = sup.mode == Mode.HOLD
-        values = {'state': self._waiting or ('inactive' if not self.sup.active else
-                                             'hold' if hold else 'running'),
-                  'mode': self.mode, 'lifecycle': active, 'inactive_states': self.inactive_states,
-                  **self.stats.diagnostics(), 'rejected_total': self.rejected.total,
-                  **{f'rejected_{k}': self.rejected.get(k, 0) for k in DIAG_REJECTS},
-                  'law': self.core.law.params.law, 'hold_output': self.core.law.params.hold_output,
-                  **self.holds.diagnostics(sup, now)}
-        if hold:
-            # after the run's final state (realtime) the plant stopping is expected: WARN
-            last = self.core.last_ns
-            done = sup.reason.startswith('no valid') and last is not None and last >= sup.end_ns
-            msg, level = f'HOLD: {sup.reason}', 1 if done else 2
-        else:
-            msg = self._waiting or f'{self.stats.answered} states answered'
-            level = 1 if self.rejected.total else 0
+        msg, values, level = controller_status(self, now)
         self.diag.publish(now, msg, values, level=level)
 
     def finish(self) -> None:

@@ -1,7 +1,7 @@
 """The controller node's ROS side: joint_states to (t, θ, θ̇) with the reason of each
 rejection, the HOLD output encoder, trajectories refused by their point count before they
-are deserialised, the start-up wait, and the HOLD/RUN log and reports (docs/FAULTS.md,
-docs/BRIDGE.md)."""
+are deserialised, the start-up wait, the HOLD/RUN log and reports, /diagnostics, and the
+graph's side of "one commander per machine" (docs/FAULTS.md, docs/BRIDGE.md)."""
 from __future__ import annotations
 
 import json
@@ -10,7 +10,7 @@ import time
 from typing import Any, Callable, Sequence
 
 from ..core import interfaces as itf
-from ..core.supervisor import LOCKSTEP_MIN_S, REALTIME_MIN_S, stamp_problem
+from ..core.supervisor import LOCKSTEP_MIN_S, REALTIME_MIN_S, Action, Mode, stamp_problem
 from ..messages.codec import CdrError, JointStateDecoder, decode_trajectory, trajectory_points
 from .common import EventLog, IntervalStats
 from .ros_params import declare_extra
@@ -31,6 +31,14 @@ EXTRA_PARAMETERS = (
     ('autostart', True, 'configure and activate at start (false: wait for the lifecycle '
      'ChangeState service)'),
 )
+
+
+#: the rejection counts on /diagnostics (``rejected_<reason>``)
+DIAG_REJECTS = ('names', 'lengths', 'non_finite', 'stamp', 'stamp_jump', 'backwards',
+                'duplicate', 'malformed', 'error', 'trajectory', 'estop', 'clock')
+#: how often the controller looks at the graph for other commanders [s]: in poll, never on a
+#: state's path (and at activation, and once before it subscribes to the states)
+COMMANDERS_PERIOD_S = 0.5
 
 
 def declare_extras(node: Any) -> dict[str, Any]:
@@ -223,7 +231,8 @@ class HoldRecord:
                 'stale_latency_max_ms': sup.stale_latency_max_ns / 1e6,
                 'hold_output_published': self.hold_output_published,
                 'hold_answered': sup.hold_answered, 'resumes': sup.resumes,
-                'restarts': sup.restarts, 'estops': sup.estops, 'guard_holds': sup.guard_holds}
+                'restarts': sup.restarts, 'estops': sup.estops, 'guard_holds': sup.guard_holds,
+                'commander_holds': sup.commander_holds, 'refusals': sup.refusals}
 
     def report(self, sup: Any) -> dict:
         return {'supervisor': sup.mode.value, 'reason': sup.reason,
@@ -287,3 +296,108 @@ class AnswerStats:
         w = self.intervals.window(time.perf_counter())
         return {'answered': self.answered, 'rate_hz': w['rate'], 'interval_mean_ms': w['mean_ms'],
                 'interval_std_ms': w['std_ms'], 'interval_max_ms': w['max_ms']}
+
+
+def other_commanders(node: Any, pub: Any) -> tuple[str, ...]:
+    """The publishers of ``pub``'s topic (resolved: in the node's namespace) that the graph
+    knows, but ``pub``, by their node's full name: ours is the one of this node's name and
+    namespace; a second node of the same full name is another commander too."""
+    me = node.get_fully_qualified_name()
+    names = sorted(f'{i.node_namespace.rstrip("/")}/{i.node_name}'
+                   for i in node.get_publishers_info_by_topic(pub.topic_name))
+    if me in names:
+        names.remove(me)
+    return tuple(f'{n} (another node of this name)' if n == me else n for n in names)
+
+
+class CommanderWatch:
+    """The graph's side of "one commander per machine" (docs/FAULTS.md): the other publishers
+    of the commands, looked up every :data:`COMMANDERS_PERIOD_S` (from ``poll``) and at
+    activation, handed to the supervisor; its decisions carried out on the node."""
+
+    def __init__(self, node: Any, period_s: float = COMMANDERS_PERIOD_S) -> None:
+        self.node, self.period_s = node, period_s
+        self._next = 0.0
+        self.lookups = 0
+        self.lookup_max_s = 0.0       # the longest graph lookup (wall time)
+
+    def others(self) -> tuple[str, ...]:
+        t0 = time.perf_counter()
+        out = other_commanders(self.node, self.node.cmd_pub)
+        self.lookups += 1
+        self.lookup_max_s = max(self.lookup_max_s, time.perf_counter() - t0)
+        return out
+
+    def activate(self) -> bool:
+        """The supervisor's activation with the graph of now; False: refused (logged)."""
+        node = self.node
+        why = node.sup.activate(self.others())
+        if why:
+            node.get_logger().error(f'{why}: one commander per machine; activate again once '
+                                    'it is gone (docs/FAULTS.md, "One commander per machine")')
+        elif node.sup.others:
+            self._noted(node.sup.others)
+        return not why
+
+    def _noted(self, others: tuple[str, ...]) -> None:
+        self.node.get_logger().warning(
+            f'another commander: {", ".join(others)} (lockstep: noted only; the plant takes only '
+            'the answer labelled with its state\'s stamp)' if self.node.lockstep else
+            f'another commander: {", ".join(others)} (inactive: an activation is refused)')
+
+    def watch(self, now: float, force: bool = False) -> None:
+        """Every ``period_s`` (``force``: now): the other commanders to the supervisor."""
+        if not force and now < self._next:
+            return
+        self._next = now + self.period_s
+        node, sup = self.node, self.node.sup
+        holding = sup.mode == Mode.HOLD and sup.reason.startswith('another commander')
+        d = sup.on_commanders(time.monotonic_ns(), self.others())
+        if not d.reason:
+            return
+        if d.action == Action.DEACTIVATE:     # nothing commanded since the activation
+            node.get_logger().error(f'{d.reason}: deactivating; activate again once it is '
+                                    'gone (docs/FAULTS.md, "One commander per machine")')
+            node.trigger_deactivate()
+        elif d.entered:
+            node._on_hold(d)                  # HOLD output now, the reason logged
+        elif not sup.others:
+            node._log('warning', now, 'no other commander' + (
+                ': RUN again on the next valid state' if holding else ''), force=True)
+        elif sup.mode == Mode.HOLD and sup.active and not node.lockstep:
+            node._log('error', now, f'HOLD: {d.reason}', force=True)
+        else:
+            self._noted(sup.others)
+        node._event_diag(now)
+
+    def report(self) -> dict:
+        sup = self.node.sup
+        return {'other_commanders': list(sup.others), 'activation_refused': sup.refused,
+                'graph_lookups': self.lookups,
+                'graph_lookup_max_ms': 1e3 * self.lookup_max_s}
+
+
+def controller_status(node: Any, now: float) -> tuple[str, dict, int]:
+    """The controller's /diagnostics: message, values, level."""
+    sup, active = node.sup, 'active' if node.sup.active else 'inactive'
+    hold = sup.mode == Mode.HOLD
+    values = {'state': node._waiting or ('inactive' if not sup.active else
+                                         'hold' if hold else 'running'),
+              'mode': node.mode, 'lifecycle': active, 'inactive_states': node.inactive_states,
+              **node.stats.diagnostics(), 'rejected_total': node.rejected.total,
+              **{f'rejected_{k}': node.rejected.get(k, 0) for k in DIAG_REJECTS},
+              'law': node.core.law.params.law, 'hold_output': node.core.law.params.hold_output,
+              **node.holds.diagnostics(sup, now), 'other_commanders': ', '.join(sup.others),
+              'activation_refused': sup.refused}
+    if hold:
+        # after the run's final state (realtime) the plant stopping is expected: WARN
+        last = node.core.last_ns
+        done = sup.reason.startswith('no valid') and last is not None and last >= sup.end_ns
+        return f'HOLD: {sup.reason}', values, 1 if done else 2
+    if sup.refused and not sup.active:
+        return f'inactive: {sup.refused}', values, 2
+    msg = node._waiting or f'{node.stats.answered} states answered'
+    level = 1 if node.rejected.total else 0
+    if sup.others:
+        msg, level = f'another commander: {", ".join(sup.others)}; {msg}', 1
+    return msg, values, level

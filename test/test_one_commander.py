@@ -1,0 +1,171 @@
+"""One commander per machine (docs/FAULTS.md), over DDS with real processes.
+
+Planner, controller and our plant in realtime (4 ms: a loaded 2-core host keeps it). A second
+controller of the same name (a launch file run twice) refuses to activate, saying who
+commands; the running one holds while the second is on the graph and runs again once it is
+gone. A third-party commander (test/clients/commander.py: plain rclpy, no import of the
+package) appearing mid-run holds the arm with the reason; once it leaves the graph the
+controller runs again.
+"""
+from __future__ import annotations
+
+import signal
+import time
+from pathlib import Path
+
+import pytest
+
+from rosfixtures import PYTHON, joint_states, write_params
+
+from excavator_control.core import interfaces as itf
+from excavator_control.core.params import load_preset
+from excavator_control.messages.codec import answer_stamp
+
+pytestmark = [pytest.mark.dds, pytest.mark.slow, pytest.mark.timeout(200)]
+
+NS = 1_000_000_000
+COMMANDER = str(Path(__file__).parent / 'clients' / 'commander.py')
+#: the graph is looked up every 0.5 s; discovery of a new participant on a loaded host takes
+#: up to a few seconds: the wait for each reaction
+REACT_S = 15.0
+
+
+def _loop(procs, collector, tmp_path):
+    """Planner, controller and our plant in realtime; the commands, states and /diagnostics
+    the test saw."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64MultiArray
+    cfg = load_preset('paper_smc', {'loop.mode': 'realtime', 'loop.period': 0.004,
+                                    'loop.duration': 60.0})
+    config, extra = write_params(tmp_path, cfg, recorders=())
+    cmds = collector.record(itf.COMMANDS, Float64MultiArray)
+    js = collector.record(itf.JOINT_STATES, JointState)
+    diags = collector.record_typed(itf.DIAGNOSTICS, DiagnosticArray)
+    collector.start()
+    nodes = {n: procs.node(n, cfg, config, extra) for n in ('planner', 'controller', 'plant')}
+    collector.wait_until(lambda: _answers(cmds) > 200, 60.0, 'the loop to run')
+    return cfg, config, extra, nodes, cmds, js, diags
+
+
+def _answers(cmds) -> int:
+    return sum(answer_stamp(c) is not None for c in list(cmds))
+
+
+def _status(diags, since: float = 0.0) -> list[tuple[int, str, dict]]:
+    """The controllers' /diagnostics (level, message, values) received after ``since``."""
+    out = []
+    for t, arr in list(diags):
+        for st in arr.status if t >= since else ():
+            if st.name == 'controller: loop':
+                level = st.level[0] if isinstance(st.level, bytes) else st.level
+                out.append((level, st.message, {kv.key: kv.value for kv in st.values}))
+    return out
+
+
+def _timed(diags):
+    """/diagnostics with the time each arrived (the collector keeps the messages only)."""
+    timed: list = []
+    n = 0
+
+    def update():
+        nonlocal n
+        new = list(diags)[n:]
+        n += len(new)
+        timed.extend((time.monotonic(), a) for a in new)
+        return timed
+    return update
+
+
+def _stop(procs, proc) -> dict:
+    proc.signal_group(signal.SIGINT)
+    proc.wait(10.0)
+    return proc.json_line('controller: done ')
+
+
+def test_a_second_controller_refuses_to_activate_and_the_first_holds_until_it_is_gone(
+        procs, collector, tmp_path):
+    """A second controller, the same name and namespace, started against a running loop:
+    its activation is refused naming the running one (log, /diagnostics, report: no answer);
+    the running controller holds while the second is on the graph and runs again once it is
+    stopped."""
+    from excavator_control.tools.launcher import node_command
+    cfg, config, extra, nodes, cmds, js, diags = _loop(procs, collector, tmp_path)
+    diag = _timed(diags)
+    second = procs.start('controller2', node_command('controller', cfg, config, extra,
+                                                     tmp_path))
+    why = 'activation refused: another commander: /controller (another node of this name)'
+    collector.wait_until(lambda: why in second.text(), REACT_S + 30.0,
+                         'the second controller to refuse')
+    collector.wait_until(lambda: any(v.get('activation_refused') == why and lvl == 2
+                                     and msg == f'inactive: {why}' for lvl, msg, v in
+                                     _status(diag())), REACT_S, 'the refusal on /diagnostics')
+    collector.wait_until(lambda: any(v.get('supervisor') == 'hold' and lvl == 2 and v['reason']
+                                     == 'another commander: /controller (another node of '
+                                     'this name)' for lvl, msg, v in _status(diag())),
+                         REACT_S, 'the running controller to hold')
+    assert nodes['controller'].returncode is None
+    rep2 = _stop(procs, second)
+    t_gone = time.monotonic()
+    assert rep2['answered'] == 0 and rep2['lifecycle'] == 'inactive', rep2
+    assert rep2['activation_refused'] == why and rep2['refusals'] == 1, rep2
+    at_activation = 'one commander per machine; activate' in second.text()
+    collector.wait_until(lambda: any(v.get('supervisor') == 'run' for t, arr in diag()
+                                     if t > t_gone for v in [_values(arr)] if v),
+                         REACT_S, 'the running controller to run again')
+    n = _answers(cmds)
+    collector.wait_until(lambda: _answers(cmds) > n + 200, 10.0, 'the loop to go on')
+    rep = _stop(procs, nodes['controller'])
+    assert rep['commander_holds'] == 1 and rep['resumes'] >= 1 and rep['refusals'] == 0, rep
+    assert rep['hold_answered'] > 0, rep
+    when = 'at activation' if at_activation else 'before its first state'
+    print(f'\nsecond controller refused {when}; the first: {rep["commander_holds"]} HOLD, resumed '
+          f'{rep["resume_events"][-1]["held_s"]:.2f} s later; graph lookups '
+          f'{rep["graph_lookups"]}, the longest {rep["graph_lookup_max_ms"]:.3f} ms')
+
+
+def _values(arr) -> dict:
+    for st in arr.status:
+        if st.name == 'controller: loop':
+            return {kv.key: kv.value for kv in st.values}
+    return {}
+
+
+def test_a_third_party_commander_mid_run_holds_the_arm_until_it_leaves_the_graph(
+        procs, collector, tmp_path):
+    """A plain rclpy node with a publisher of the commands for 2 s, mid-run: the controller
+    holds with the reason naming it (/diagnostics, ERROR), answers the states with the hold
+    torque and the arm stays put; once the node has left the graph the law runs again."""
+    cfg, config, extra, nodes, cmds, js, diags = _loop(procs, collector, tmp_path)
+    diag = _timed(diags)
+    rogue = procs.start('rogue', [PYTHON, COMMANDER, '--name', 'rogue', '--duration', '2'])
+    collector.wait_until(lambda: any(v.get('supervisor') == 'hold' and lvl == 2
+                                     and msg == 'HOLD: another commander: /rogue'
+                                     and v['reason'] == 'another commander: /rogue'
+                                     for lvl, msg, v in _status(diag())),
+                         REACT_S, 'HOLD with the reason on /diagnostics')
+    assert rogue.wait(30.0) == 0, rogue.text()[-2000:]
+    t_gone = time.monotonic()
+    collector.wait_until(lambda: any(v.get('supervisor') == 'run' for t, arr in diag()
+                                     if t > t_gone for v in [_values(arr)] if v),
+                         REACT_S, 'RUN again once the commander left the graph')
+    n = _answers(cmds)
+    collector.wait_until(lambda: _answers(cmds) > n + 200, 10.0, 'the law to answer again')
+    rep = _stop(procs, nodes['controller'])
+    assert rep['commander_holds'] == 1 and rep['holds'] >= 1 and rep['resumes'] >= 1, rep
+    hold = next(e for e in rep['hold_events'] if e['reason'] == 'another commander: /rogue')
+    resume = next(e for e in rep['resume_events'] if e['stamp_ns'] > hold['stamp_ns'])
+    assert rep['hold_answered'] > 0, rep
+    # held: from 0.5 s after the HOLD began to the resume, every joint nearly at rest
+    held = [s for s in joint_states(list(js))
+            if hold['stamp_ns'] + NS // 2 <= s[0] < resume['stamp_ns']]
+    assert len(held) > 50, (len(held), hold, resume)
+    rate = max(abs(x) for s in held for x in s[3])
+    drift = max(abs(a - b) for s in held for a, b in zip(s[2], held[0][2]))
+    print(f'\nHOLD {resume["held_s"]:.2f} s for the third-party commander: '
+          f'{rep["hold_answered"]} states answered with the hold torque; over the last '
+          f'{len(held)} states of it max |joint rate| {rate:.4f} rad/s, drift '
+          f'{1e3 * drift:.2f} mrad')
+    # the plan moves the joints at up to 0.37 rad/s; the bridge check's hold allows 20 mrad
+    # (measured here: 0.017 rad/s, 3.0 mrad)
+    assert rate < 0.05 and drift < 0.02, (rate, drift)
