@@ -134,7 +134,8 @@ def _rows(rec):
 def test_conforming_machine_passes_every_row():
     rows = _rows(_recording())
     assert [r.check for r in bc.judge(_recording())] == [
-        'publisher', 'qos /joint_states', 'qos commands', 'joint names', 'rate', 'jitter',
+        'publisher', 'no other commander', 'qos /joint_states', 'qos commands', 'joint names',
+        'rate', 'jitter',
         'stamps', 'hold', 'latency', 'response', 'commands stop', 'actuator']
     failed = {k: r.reason for k, r in rows.items() if r.ok is not True}
     assert not failed
@@ -217,6 +218,16 @@ def test_qos_and_publisher_faults_name_the_reason():
     rows = _rows(_recording(publishers=two))
     assert rows['publisher'].ok is False and 'joint_state_publisher' in rows['publisher'].reason
     assert 'realtime only' in rows['qos /joint_states'].measured
+
+
+def test_another_commander_fails_its_row_naming_it():
+    rows = _rows(_recording())
+    assert rows['no other commander'].ok and rows['no other commander'].measured == 'none'
+    rec = _recording()
+    rec.command_writers = ['/controller', '/ns/rogue']
+    row = _rows(rec)['no other commander']
+    assert row.ok is False and row.measured == '/controller, /ns/rogue'
+    assert row.reason.startswith('/controller, /ns/rogue also publish(es) effort_controller/')
 
 
 def test_command_reader_qos_compatibility_with_the_controller_writer():
@@ -768,6 +779,27 @@ def test_bridge_check_fails_naming_the_reason(
     # every other row that failed did so for timing or as a consequence
     assert set(failed) - {row} <= TIMING_ROWS | {'stamps', 'hold', 'latency', 'response',
                                                  'commands stop', 'actuator'}
+
+
+@pytest.mark.slow
+@pytest.mark.dds
+@pytest.mark.timeout(150)
+def test_bridge_check_fails_another_commander_naming_it_and_sends_nothing(procs, tmp_path):
+    """The example bridge and a third-party publisher of the commands (a plain rclpy node):
+    the check's 'no other commander' row fails naming it, and nothing is commanded."""
+    from rosfixtures import PYTHON
+    cfg = _cfg()
+    params_file = tmp_path / 'run.yaml'
+    params_file.write_text(cfg.to_ros_yaml())
+    _bridge(procs)
+    procs.start('rogue', [PYTHON, str(ROOT / 'test' / 'clients' / 'commander.py'), '--name',
+                          'rogue', '--duration', '60'])
+    rc, out = _check(tmp_path, params_file)
+    failed = _failed(out)
+    rows = {r['check']: r for r in out['rows']}
+    assert rc == 1 and rows['no other commander']['measured'] == '/rogue', failed
+    assert rows['publisher']['result'] == 'pass', rows['publisher']
+    assert out['commands_sent'] == 0 and 'also publishes' in failed['hold']
 
 
 #: the check's identification of the example bridge's actuator: the dead time within this

@@ -148,8 +148,13 @@ class _Probe:
              'problem': command_reader_problem(i.qos_profile, self.writer_qos)}
             for i in node.get_subscriptions_info_by_topic(itf.COMMANDS)
             if i.node_name != NODE_NAME]
-        rec.command_writers = sorted({i.node_name for i in node.get_publishers_info_by_topic(
-            itf.COMMANDS) if i.node_name != NODE_NAME})
+        # the commanders but the check's own publisher (its node's name and namespace)
+        writers = sorted(f'{i.node_namespace.rstrip("/")}/{i.node_name}'
+                         for i in node.get_publishers_info_by_topic(self.pub.topic_name))
+        me = node.get_fully_qualified_name()
+        if me in writers:
+            writers.remove(me)
+        rec.command_writers = writers
         rec.matched_readers = self.pub.get_subscription_count()
 
     def run(self, duration: float, timeout: float) -> Recording:
@@ -175,7 +180,7 @@ class _Probe:
             rec.commanded = 'not commanded: the states cannot be used (see joint names)'
         elif rec.command_writers:
             rec.commanded = (f'not commanded: {", ".join(rec.command_writers)} also publishes '
-                             f'{itf.COMMANDS}; stop the controller for the check')
+                             f'{itf.COMMANDS}; stop it (a controller too) for the check')
         else:
             self.spin_for(2.0, until=lambda: self.pub.get_subscription_count() > 0)
             rec.matched_readers = self.pub.get_subscription_count()

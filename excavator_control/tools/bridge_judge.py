@@ -246,6 +246,12 @@ def judge_publishers(rec: Recording) -> list[Row]:
     else:
         row = Row('publisher', True, names, 'exactly one')
     rows = [row]
+    # one commander per machine (docs/FAULTS.md): nothing else publishes the commands
+    others = ', '.join(rec.command_writers)
+    rows.append(Row('no other commander', not others, others or 'none', 'none but the check',
+                    f'{others} also publish(es) {itf.COMMANDS}: a controller refuses to '
+                    'activate, or holds, while another commander is on the graph'
+                    if others else ''))
     if pubs:
         q = ', '.join(f'{p["node"]}: {p["reliability"].lower()} {p["durability"].lower()}'
                       for p in pubs)
