@@ -1,11 +1,11 @@
 """One commander per machine (docs/FAULTS.md), over DDS with real processes.
 
 Planner, controller and our plant in realtime (4 ms: a loaded 2-core host keeps it). A second
-controller of the same name (a launch file run twice) refuses to activate, saying who
-commands; the running one holds while the second is on the graph and runs again once it is
-gone. A third-party commander (test/clients/commander.py: plain rclpy, no import of the
-package) appearing mid-run holds the arm with the reason; once it leaves the graph the
-controller runs again.
+controller refuses to activate, saying who commands; the running one holds while the second
+is on the graph and runs again once it is gone. A third-party commander
+(test/clients/commander.py: plain rclpy, no import of the package) appearing mid-run holds
+the arm with the reason; once it leaves the graph the controller runs again. And which
+publishers of the graph are other commanders.
 """
 from __future__ import annotations
 
@@ -21,7 +21,7 @@ from excavator_control.core import interfaces as itf
 from excavator_control.core.params import load_preset
 from excavator_control.messages.codec import answer_stamp
 
-pytestmark = [pytest.mark.dds, pytest.mark.slow, pytest.mark.timeout(200)]
+pytestmark = pytest.mark.timeout(200)
 
 NS = 1_000_000_000
 COMMANDER = str(Path(__file__).parent / 'clients' / 'commander.py')
@@ -52,12 +52,12 @@ def _answers(cmds) -> int:
     return sum(answer_stamp(c) is not None for c in list(cmds))
 
 
-def _status(diags, since: float = 0.0) -> list[tuple[int, str, dict]]:
-    """The controllers' /diagnostics (level, message, values) received after ``since``."""
+def _status(diags, node: str = 'controller') -> list[tuple[int, str, dict]]:
+    """The /diagnostics of ``node`` (level, message, values) among ``diags`` (timed)."""
     out = []
-    for t, arr in list(diags):
-        for st in arr.status if t >= since else ():
-            if st.name == 'controller: loop':
+    for _, arr in list(diags):
+        for st in arr.status:
+            if st.name == f'{node}: loop':
                 level = st.level[0] if isinstance(st.level, bytes) else st.level
                 out.append((level, st.message, {kv.key: kv.value for kv in st.values}))
     return out
@@ -83,33 +83,58 @@ def _stop(procs, proc) -> dict:
     return proc.json_line('controller: done ')
 
 
+def _change_state(collector, node: str, transition_id: int, timeout: float = 10.0) -> bool:
+    """lifecycle_msgs/ChangeState of ``node`` as ``ros2 lifecycle set`` calls it."""
+    from lifecycle_msgs.srv import ChangeState
+    client = collector.node.create_client(ChangeState, f'{node}/change_state')
+    assert client.wait_for_service(timeout_sec=timeout), f'{node}/change_state not offered'
+    req = ChangeState.Request()
+    req.transition.id = transition_id
+    future = client.call_async(req)
+    collector.wait_until(future.done, timeout, f'{node}/change_state to answer')
+    return future.result().success
+
+
+@pytest.mark.dds
+@pytest.mark.slow
 def test_a_second_controller_refuses_to_activate_and_the_first_holds_until_it_is_gone(
         procs, collector, tmp_path):
-    """A second controller, the same name and namespace, started against a running loop:
-    its activation is refused naming the running one (log, /diagnostics, report: no answer);
-    the running controller holds while the second is on the graph and runs again once it is
-    stopped."""
+    """A second controller (a second terminal: ``controller2``, inactive until armed) started
+    against a running loop: armed once it knows the running one, its activation fails,
+    naming it (log, /diagnostics ERROR, report: nothing answered); the running controller
+    holds while the second is on the graph and runs again once it is stopped."""
+    from lifecycle_msgs.msg import Transition
     from excavator_control.tools.launcher import node_command
     cfg, config, extra, nodes, cmds, js, diags = _loop(procs, collector, tmp_path)
     diag = _timed(diags)
-    second = procs.start('controller2', node_command('controller', cfg, config, extra,
-                                                     tmp_path))
-    why = 'activation refused: another commander: /controller (another node of this name)'
-    collector.wait_until(lambda: why in second.text(), REACT_S + 30.0,
-                         'the second controller to refuse')
+    # the same parameters under the name controller2
+    config2, extra2 = tmp_path / 'config2.yaml', tmp_path / 'nodes2.yaml'
+    config2.write_text(config.read_text().replace('\n/**/controller:', '\n/**/controller2:'))
+    extra2.write_text(extra.read_text().replace('\ncontroller:', '\ncontroller2:'))
+    cmd = node_command('controller', cfg, config2, extra2, tmp_path)
+    cmd[cmd.index('__node:=controller')] = '__node:=controller2'
+    second = procs.start('controller2', cmd + ['-p', 'autostart:=false'])
+    collector.wait_until(lambda: any(v.get('other_commanders') == '/controller' for lvl, msg, v
+                                     in _status(diag(), 'controller2')), REACT_S + 30.0,
+                         'the second controller to know the running one')
+    collector.wait_until(lambda: any(v.get('supervisor') == 'hold' and lvl == 2 and v['reason']
+                                     == 'another commander: /controller2'
+                                     for lvl, msg, v in _status(diag())),
+                         REACT_S, 'the running controller to hold')
+    assert _change_state(collector, '/controller2', Transition.TRANSITION_CONFIGURE)
+    assert not _change_state(collector, '/controller2', Transition.TRANSITION_ACTIVATE)
+    why = 'activation refused: another commander: /controller'
+    assert f'{why}: one commander per machine' in second.text(), second.text()[-3000:]
     collector.wait_until(lambda: any(v.get('activation_refused') == why and lvl == 2
                                      and msg == f'inactive: {why}' for lvl, msg, v in
-                                     _status(diag())), REACT_S, 'the refusal on /diagnostics')
-    collector.wait_until(lambda: any(v.get('supervisor') == 'hold' and lvl == 2 and v['reason']
-                                     == 'another commander: /controller (another node of '
-                                     'this name)' for lvl, msg, v in _status(diag())),
-                         REACT_S, 'the running controller to hold')
+                                     _status(diag(), 'controller2')), REACT_S,
+                         'the refusal on /diagnostics')
     assert nodes['controller'].returncode is None
     rep2 = _stop(procs, second)
     t_gone = time.monotonic()
     assert rep2['answered'] == 0 and rep2['lifecycle'] == 'inactive', rep2
     assert rep2['activation_refused'] == why and rep2['refusals'] == 1, rep2
-    at_activation = 'one commander per machine; activate' in second.text()
+    assert rep2['activations'] == 0, rep2
     collector.wait_until(lambda: any(v.get('supervisor') == 'run' for t, arr in diag()
                                      if t > t_gone for v in [_values(arr)] if v),
                          REACT_S, 'the running controller to run again')
@@ -118,10 +143,10 @@ def test_a_second_controller_refuses_to_activate_and_the_first_holds_until_it_is
     rep = _stop(procs, nodes['controller'])
     assert rep['commander_holds'] == 1 and rep['resumes'] >= 1 and rep['refusals'] == 0, rep
     assert rep['hold_answered'] > 0, rep
-    when = 'at activation' if at_activation else 'before its first state'
-    print(f'\nsecond controller refused {when}; the first: {rep["commander_holds"]} HOLD, resumed '
-          f'{rep["resume_events"][-1]["held_s"]:.2f} s later; graph lookups '
-          f'{rep["graph_lookups"]}, the longest {rep["graph_lookup_max_ms"]:.3f} ms')
+    print(f'\nthe second controller refused; the first held '
+          f'{rep["resume_events"][-1]["held_s"]:.2f} s ({rep["hold_answered"]} states answered '
+          f'with the hold torque); graph lookups {rep["graph_lookups"]}, the longest '
+          f'{rep["graph_lookup_max_ms"]:.3f} ms')
 
 
 def _values(arr) -> dict:
@@ -131,6 +156,8 @@ def _values(arr) -> dict:
     return {}
 
 
+@pytest.mark.dds
+@pytest.mark.slow
 def test_a_third_party_commander_mid_run_holds_the_arm_until_it_leaves_the_graph(
         procs, collector, tmp_path):
     """A plain rclpy node with a publisher of the commands for 2 s, mid-run: the controller
@@ -169,3 +196,27 @@ def test_a_third_party_commander_mid_run_holds_the_arm_until_it_leaves_the_graph
     # the plan moves the joints at up to 0.37 rad/s; the bridge check's hold allows 20 mrad
     # (measured here: 0.017 rad/s, 3.0 mrad)
     assert rate < 0.05 and drift < 0.02, (rate, drift)
+
+
+def test_other_commanders_are_every_publisher_but_ours_a_namesake_included():
+    from types import SimpleNamespace as Info
+    from excavator_control.nodes.controller_io import other_commanders
+
+    class Node:
+        def __init__(self, ns: str, pubs) -> None:
+            self.ns, self.pubs, self.asked = ns, pubs, None
+
+        def get_fully_qualified_name(self) -> str:
+            return f'{self.ns.rstrip("/")}/controller'
+
+        def get_publishers_info_by_topic(self, topic: str):
+            self.asked = topic
+            return [Info(node_name=n, node_namespace=s) for s, n in self.pubs]
+    pub = Info(topic_name='/ex1/effort_controller/commands')
+    node = Node('/ex1', [('/ex1', 'controller')])
+    assert other_commanders(node, pub) == () and node.asked == pub.topic_name
+    node = Node('/ex1', [('/ex1', 'controller'), ('/ex1', 'controller'), ('/', 'rogue'),
+                         ('_NODE_NAMESPACE_UNKNOWN_', '_NODE_NAME_UNKNOWN_')])
+    assert other_commanders(node, pub) == (
+        '/ex1/controller (another node of this name)', '/rogue', '<unknown node>')
+    assert other_commanders(Node('/', [('/', 'controller')]), pub) == ()

@@ -311,10 +311,9 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
     def _check_ready(self, now: float) -> None:
         """Subscribe to joint_states once a trajectory is there and the plant is connected."""
         self._waiting = start_up_wait(self, now, (self.cmd_pub, self.ref_pub, self.sl_pub,
-                                                  self.gn_pub))
+                                                  self.gn_pub)) or self.commanders.settle(now)
         if self._waiting:
             return
-        self.commanders.watch(now, force=True)    # the graph now, before any state
         from sensor_msgs.msg import JointState
         # lockstep: reliable (one state outstanding, none may be lost); realtime: best effort
         # (matches reliable and best-effort publishers; only the newest state matters)

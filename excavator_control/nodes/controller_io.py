@@ -37,8 +37,12 @@ EXTRA_PARAMETERS = (
 DIAG_REJECTS = ('names', 'lengths', 'non_finite', 'stamp', 'stamp_jump', 'backwards',
                 'duplicate', 'malformed', 'error', 'trajectory', 'estop', 'clock')
 #: how often the controller looks at the graph for other commanders [s]: in poll, never on a
-#: state's path (and at activation, and once before it subscribes to the states)
+#: state's path (and at activation)
 COMMANDERS_PERIOD_S = 0.5
+#: realtime: the graph is looked at (every start-up check) for this long once the start-up
+#: wait is over, before the states are subscribed to: discovery of the other participants
+#: takes its time (a second controller, loaded 2-CPU host: 0.5 s after it was ready) [s]
+COMMANDERS_SETTLE_S = 1.0
 
 
 def declare_extras(node: Any) -> dict[str, Any]:
@@ -303,7 +307,8 @@ def other_commanders(node: Any, pub: Any) -> tuple[str, ...]:
     knows, but ``pub``, by their node's full name: ours is the one of this node's name and
     namespace; a second node of the same full name is another commander too."""
     me = node.get_fully_qualified_name()
-    names = sorted(f'{i.node_namespace.rstrip("/")}/{i.node_name}'
+    names = sorted('<unknown node>' if i.node_name == '_NODE_NAME_UNKNOWN_' else
+                   f'{i.node_namespace.rstrip("/")}/{i.node_name}'
                    for i in node.get_publishers_info_by_topic(pub.topic_name))
     if me in names:
         names.remove(me)
@@ -318,6 +323,7 @@ class CommanderWatch:
     def __init__(self, node: Any, period_s: float = COMMANDERS_PERIOD_S) -> None:
         self.node, self.period_s = node, period_s
         self._next = 0.0
+        self._ready: float | None = None    # when the start-up wait was first over
         self.lookups = 0
         self.lookup_max_s = 0.0       # the longest graph lookup (wall time)
 
@@ -344,6 +350,19 @@ class CommanderWatch:
             f'another commander: {", ".join(others)} (lockstep: noted only; the plant takes only '
             'the answer labelled with its state\'s stamp)' if self.node.lockstep else
             f'another commander: {", ".join(others)} (inactive: an activation is refused)')
+
+    def settle(self, now: float) -> str:
+        """Realtime, once the start-up wait is over: why the states are not subscribed to
+        yet ('' once the graph was looked at for :data:`COMMANDERS_SETTLE_S`); another
+        commander found meanwhile refuses the activation before any state."""
+        if self.node.lockstep:
+            return ''
+        if self._ready is None:
+            self._ready = now
+        self.watch(now, force=True)
+        if now - self._ready < COMMANDERS_SETTLE_S:
+            return 'looking for other commanders of the machine on the graph'
+        return ''
 
     def watch(self, now: float, force: bool = False) -> None:
         """Every ``period_s`` (``force``: now): the other commanders to the supervisor."""
