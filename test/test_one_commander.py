@@ -180,7 +180,9 @@ def test_a_third_party_commander_mid_run_holds_the_arm_until_it_leaves_the_graph
     collector.wait_until(lambda: _answers(cmds) > n + 200, 10.0, 'the law to answer again')
     rep = _stop(procs, nodes['controller'])
     assert rep['commander_holds'] == 1 and rep['holds'] >= 1 and rep['resumes'] >= 1, rep
-    hold = next(e for e in rep['hold_events'] if e['reason'] == 'another commander: /rogue')
+    # entered as 'another commander: <unknown node>' when the graph knew the publisher
+    # before its node's name
+    hold = next(e for e in rep['hold_events'] if e['reason'].startswith('another commander: '))
     resume = next(e for e in rep['resume_events'] if e['stamp_ns'] > hold['stamp_ns'])
     assert rep['hold_answered'] > 0, rep
     # held: from 0.5 s after the HOLD began to the resume, every joint nearly at rest
@@ -209,12 +211,17 @@ def test_other_commanders_are_every_publisher_but_ours_a_namesake_included():
         def get_fully_qualified_name(self) -> str:
             return f'{self.ns.rstrip("/")}/controller'
 
+        def count_publishers(self, topic: str) -> int:
+            return len(self.pubs)
+
         def get_publishers_info_by_topic(self, topic: str):
             self.asked = topic
             return [Info(node_name=n, node_namespace=s) for s, n in self.pubs]
     pub = Info(topic_name='/ex1/effort_controller/commands')
     node = Node('/ex1', [('/ex1', 'controller')])
-    assert other_commanders(node, pub) == () and node.asked == pub.topic_name
+    assert other_commanders(node, pub) == () and node.asked is None     # counted only
+    node.pubs.append(('/ex1', 'rogue'))
+    assert other_commanders(node, pub) == ('/ex1/rogue',) and node.asked == pub.topic_name
     node = Node('/ex1', [('/ex1', 'controller'), ('/ex1', 'controller'), ('/', 'rogue'),
                          ('_NODE_NAMESPACE_UNKNOWN_', '_NODE_NAME_UNKNOWN_')])
     assert other_commanders(node, pub) == (

@@ -305,7 +305,10 @@ class AnswerStats:
 def other_commanders(node: Any, pub: Any) -> tuple[str, ...]:
     """The publishers of ``pub``'s topic (resolved: in the node's namespace) that the graph
     knows, but ``pub``, by their node's full name: ours is the one of this node's name and
-    namespace; a second node of the same full name is another commander too."""
+    namespace; a second node of the same full name is another commander too (the names are
+    looked up only when the graph counts more publishers than ours)."""
+    if node.count_publishers(pub.topic_name) <= 1:
+        return ()          # ours alone: the count is 15x cheaper than the names (0.04 ms)
     me = node.get_fully_qualified_name()
     names = sorted('<unknown node>' if i.node_name == '_NODE_NAME_UNKNOWN_' else
                    f'{i.node_namespace.rstrip("/")}/{i.node_name}'
