@@ -308,7 +308,7 @@ def other_commanders(node: Any, pub: Any) -> tuple[str, ...]:
     namespace; a second node of the same full name is another commander too (the names are
     looked up only when the graph counts more publishers than ours)."""
     if node.count_publishers(pub.topic_name) <= 1:
-        return ()          # ours alone: the count is 15x cheaper than the names (0.04 ms)
+        return ()          # ours alone: counted (median 0.04 ms; the names: 0.5 ms)
     me = node.get_fully_qualified_name()
     names = sorted('<unknown node>' if i.node_name == '_NODE_NAME_UNKNOWN_' else
                    f'{i.node_namespace.rstrip("/")}/{i.node_name}'
