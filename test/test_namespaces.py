@@ -598,8 +598,10 @@ def test_against_sim_on_a_realtime_bridge_bag_overlays_the_two(
     def recorded() -> bool:
         for p in (bridge, rec, ctrl):
             assert p.returncode is None, p.text()[-3000:]
-        return (recorder_states(rec.log) or 0) >= 2000          # 4 s of states
-    wait_for(recorded, 90.0, 'the recorder to take 2000 states', poll=0.1)
+        # 5 s of states: the realtime controller starts 1 s after it is ready (it looks for
+        # other commanders on the graph first), and the analysis takes the answered states
+        return (recorder_states(rec.log) or 0) >= 2500
+    wait_for(recorded, 90.0, 'the recorder to take 2500 states', poll=0.1)
     assert procs.stop(ctrl) == 0, ctrl.text()[-3000:]
     assert procs.stop(rec, timeout=20.0) == 0, rec.text()[-3000:]
     rep = tmp_path / 'rep'
