@@ -200,7 +200,9 @@ class FoxgloveOut:
             ch.log(msg, log_time=int(t_ns))
 
     def time(self, t_ns: int) -> None:
-        self.server.broadcast_time(int(t_ns))
+        """The server's time (to clients, if any subscribes: a call costs ~1 ms)."""
+        if any(ch.has_sinks() for ch in self.channels.values()):
+            self.server.broadcast_time(int(t_ns))
 
     def resend_latched(self, force: bool = False) -> None:
         """The latched messages again, when a client has subscribed since (or ``force``)."""
