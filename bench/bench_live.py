@@ -171,11 +171,18 @@ def in_run(duration: float, window: float, tmp: Path) -> dict:
     popen.wait(60)
     reader.join(5)
     rates: dict[bool, list[float]] = {True: [], False: []}
+    seq: list[tuple[bool, float]] = []
     for t0, t1, conn in phases[:-1]:          # the last one ends with the run
         inside = [(t, k) for t, k in samples if t0 + 0.5 <= t <= t1]
         if len(inside) >= 2 and inside[-1][0] > inside[0][0]:
-            rates[conn].append((inside[-1][1] - inside[0][1]) / (inside[-1][0] - inside[0][0]))
-    return {'connected': rates[True], 'disconnected': rates[False],
+            r = (inside[-1][1] - inside[0][1]) / (inside[-1][0] - inside[0][0])
+            rates[conn].append(r)
+            seq.append((conn, r))
+    # each connected window against the disconnected windows beside it (the host drifts)
+    ratios = [r / statistics.mean(x for c, x in seq[max(0, i - 1):i + 2] if not c)
+              for i, (conn, r) in enumerate(seq)
+              if conn and any(not c for c, _ in seq[max(0, i - 1):i + 2])]
+    return {'connected': rates[True], 'disconnected': rates[False], 'ratios': ratios,
             'code': popen.returncode}
 
 
@@ -207,8 +214,9 @@ def main(argv: list[str]) -> int:
     cpu = ', '.join(str(r.get('live_cpu_s')) for r in seen)
     walls = ', '.join(f"{r['wall_s']:.1f}" for r in seen)
     text = (f'`.venv/bin/python bench/bench_live.py --pairs {args.pairs} --duration '
-            f'{args.duration:g}` on {platform.machine()}, {os.cpu_count()} CPUs, load average '
-            f'{load:.1f} at the end, {time.strftime("%Y-%m-%d")}:\n\n'
+            f'{args.duration:g} --in-run {args.in_run:g}` on {platform.machine()}, '
+            f'{os.cpu_count()} CPUs, load average {load:.1f} at the end, '
+            f'{time.strftime("%Y-%m-%d")}:\n\n'
             f'| lockstep paper_smc {args.duration:g} s, recorded | steps/s (median of '
             f'{args.pairs}) | runs |\n|---|---|---|\n'
             f'| without the view | {m0:.0f} | {", ".join(f"{x:.0f}" for x in plain)} |\n'
@@ -220,13 +228,16 @@ def main(argv: list[str]) -> int:
             f'{", ".join(str(r.get("foxglove_messages")) for r in seen)} Foxglove messages and '
             f'{", ".join(str(r.get("page_frames")) for r in seen)} page frames; the view\'s '
             f'process used {cpu} s of CPU in runs of {walls} s.')
-    if r['connected'] and r['disconnected']:
+    if r['connected'] and r['disconnected'] and r['ratios']:
         c0, c1 = statistics.median(r['disconnected']), statistics.median(r['connected'])
         text += (f'\n\nIn one `excavator run --live` of {args.in_run:g} s, a viewer (the same '
                  f'two) connected and disconnected every {args.window:g} s: '
                  f'{c1:.0f} steps/s connected ({", ".join(f"{x:.0f}" for x in r["connected"])})'
                  f', {c0:.0f} disconnected ({", ".join(f"{x:.0f}" for x in r["disconnected"])})'
-                 f': {100 * (c1 / c0 - 1):+.1f} %.')
+                 f': {100 * (c1 / c0 - 1):+.1f} %; each connected window against the '
+                 f'disconnected ones beside it: median '
+                 f'{100 * (statistics.median(r["ratios"]) - 1):+.1f} % '
+                 f'({", ".join(f"{100 * (x - 1):+.0f}" for x in r["ratios"])} %).')
     print(text)
     if not args.no_write:
         print(f'wrote {write_section(MARK, text)}')
