@@ -25,7 +25,7 @@ from excavator_control.sim import batch
 from excavator_control.sim.batch import Scenario, simulate_batch
 from excavator_control.sim import offline
 from excavator_control.sim.offline import simulate
-from excavator_control.core.params import load_preset, parse_set
+from excavator_control.core.params import ParameterError, load_preset, parse_set
 
 PRESETS = ('paper_smc', 'paper_asmc', 'improved_asmc', 'improved_asmc_v1')
 DURATION = 2.5          # s: past the 2 s of the success metric; keeps the test short
@@ -67,6 +67,49 @@ def test_batch_equals_offline_simulate(preset: str) -> None:
             got, want = res.records[name][i], getattr(log, name)
             assert np.array_equal(got, want), (preset, i, name, float(np.max(np.abs(got - want))))
             assert np.array_equal(interp.records[name][i], got), (preset, i, name)
+
+
+#: one batch of machines with different actuators (and what the controller is told of each)
+ACTUATED = [
+    Scenario(actuator_delay=0.031, actuator_lag=0.047, told_delay=0.028, told_lag=0.052),
+    Scenario(soil_form='jacobian', mass_scale=(1.1, 0.9, 1.2)),
+    Scenario(actuator_delay=0.07, actuator_lag=0.0, told_delay=0.08, told_lag=0.0,
+             noise_q=1e-4, noise_qd=1e-3, noise_seed=5),
+    Scenario(actuator_delay=0.0, actuator_lag=0.09, told_delay=0.0, told_lag=0.075,
+             soil_scale=1.5),
+]
+
+
+@pytest.mark.parametrize('preset', ('paper_smc', 'improved_asmc'))
+def test_batch_of_different_actuators_equals_offline_runs(preset: str) -> None:
+    """Each scenario's actuator and told actuator reach the kernel within one batch: compiled
+    = interpreted = excavator offline of the replay overrides, bit for bit."""
+    base = load_preset(preset, {'loop.duration': 1.0, 'loop.period': 0.002})
+    res = simulate_batch(base, ACTUATED, record=True)
+    interp = simulate_batch(base, ACTUATED, record=True, compiled=False)
+    for i, sc in enumerate(ACTUATED):
+        cfg = _replay_cfg(preset, sc).with_overrides({'loop.duration': 1.0,
+                                                      'loop.period': 0.002})
+        if sc.actuator_delay is not None:
+            assert (cfg.plant.actuator_delay, cfg.plant.actuator_lag,
+                    cfg.controller.actuator_delay, cfg.controller.actuator_lag) == (
+                sc.actuator_delay, sc.actuator_lag, sc.told_delay, sc.told_lag)
+        log, _ = simulate(cfg)
+        for name in LOGGED:
+            got = res.records[name][i]
+            assert np.array_equal(got, getattr(log, name)), (preset, i, name)
+            assert np.array_equal(interp.records[name][i], got), (preset, i, name)
+    # the actuator acts: the same machine without one runs otherwise
+    assert not np.array_equal(res.records['tau'][0], simulate_batch(
+        base, [Scenario()], record=True).records['tau'][0])
+
+
+def test_actuator_out_of_bounds_is_refused_by_the_batch() -> None:
+    cfg = load_preset('paper_smc', {'loop.duration': 0.1})
+    with pytest.raises(ParameterError, match='actuator_delay'):
+        simulate_batch(cfg, [Scenario(), Scenario(actuator_delay=1.5)], compiled=False)
+    with pytest.raises(ParameterError, match='actuator_lag'):
+        simulate_batch(cfg, [Scenario(told_lag=-0.1)], compiled=False)
 
 
 def _scalar_loop(cfg, sc: Scenario, plan_):
@@ -208,6 +251,10 @@ def test_replay_arguments_read_back_exactly() -> None:
     assert cfg.loop.period == 0.0005
     assert cfg.plant.initial_position == sc.initial_position
     assert cfg.plant.noise_seed == 2**32 - 1
+    sc = Scenario(actuator_delay=0.01234, actuator_lag=1e-05, told_delay=0.0, told_lag=0.09876)
+    cfg = load_preset('improved_asmc', parse_set([a.split(' ', 1)[1] for a in sc.set_args()]))
+    assert (cfg.plant.actuator_delay, cfg.plant.actuator_lag) == (0.01234, 1e-05)
+    assert (cfg.controller.actuator_delay, cfg.controller.actuator_lag) == (0.0, 0.09876)
     assert batch.plant_machine(cfg.machine, sc.mass_scale, sc.inertia_scale) == \
         plant_mod.plant_machine(cfg.machine, cfg.plant)
 

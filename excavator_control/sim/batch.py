@@ -20,7 +20,11 @@ scale (plant only), the soil-torque form (plant and controller's nominal soil to
 alike), Gaussian sensor noise on θ and θ̇ (the controller sees the noisy state, the plant's
 state is true; the noise of scenario i is ``default_rng(noise_seed).normal(size=(N+1, 3))
 * noise_q`` then the same draw for θ̇, the sequence the offline loop draws), the initial
-pose and the control period (:func:`group_by_period`: one batch per period). Each scenario
+pose, the actuator's delay and lag (``plant.actuator_delay`` / ``_lag``; its limits and dead
+band are the base configuration's) and the delay and lag the controller is told
+(``controller.actuator_delay`` / ``_lag``), both per scenario within one batch (the kernel
+takes a law pack and an actuator pack per scenario), and the control period
+(:func:`group_by_period`: one batch per period). Each scenario
 converts to ``--set`` overrides of a :class:`RunConfig` (:meth:`Scenario.overrides`) that
 replay it as a single run.
 
@@ -46,7 +50,7 @@ import numpy as np
 
 from ..core import kernel as K
 from ..core.interfaces import seconds_ns
-from excavator_plant.plant import actuator_pack, measurement_noise
+from excavator_plant.plant import actuator_pack, measurement_noise, plant_actuator
 from ..core.controller import build_plan
 from ..core.params import MachineParams, ParameterError, RunConfig
 from ..core.trajectory import Plan, TrajectorySampler
@@ -92,6 +96,10 @@ class Scenario:
     noise_qd: float = 0.0
     noise_seed: int = 0
     period: float | None = None
+    actuator_delay: float | None = None     # plant.actuator_delay [s]
+    actuator_lag: float | None = None       # plant.actuator_lag [s]
+    told_delay: float | None = None         # controller.actuator_delay [s]
+    told_lag: float | None = None           # controller.actuator_lag [s]
     seed: int | None = None        # the seed this scenario was drawn from (bookkeeping only)
 
     def overrides(self) -> dict[str, Any]:
@@ -115,6 +123,12 @@ class Scenario:
             out['plant.noise_seed'] = self.noise_seed
         if self.period is not None:
             out['loop.period'] = self.period
+        for key, v in (('plant.actuator_delay', self.actuator_delay),
+                       ('plant.actuator_lag', self.actuator_lag),
+                       ('controller.actuator_delay', self.told_delay),
+                       ('controller.actuator_lag', self.told_lag)):
+            if v is not None:
+                out[key] = v
         return out
 
     def set_args(self) -> list[str]:
@@ -161,6 +175,47 @@ def _plant_pack(machine: MachineParams, mass_scale: Sequence[float],
         if not (d[k] > 0.0 and math.isfinite(d[k])):
             raise ParameterError(f'machine.{k}: the scaled value must be > 0, got {d[k]}')
     return K.machine_pack(SimpleNamespace(**d))
+
+
+def _actuator_rows(cfg: RunConfig, scenarios: Sequence[Scenario], h_ns: int,
+                   p: np.ndarray) -> tuple[np.ndarray, Callable[[Scenario], tuple]]:
+    """The base actuator pack and ``row(sc)``: the scenario's (law pack, actuator pack).
+
+    The plant's actuator is :func:`actuator_pack` of the plant with the scenario's delay and
+    lag, the law's is ``p`` with the delay and lag :func:`kernel.told_actuator` takes from the
+    controller told the scenario's. The bounds are checked once per batch, on the smallest
+    and the largest value of each (the parameters' own validation: a clear ParameterError).
+    """
+    pp, c = cfg.plant, cfg.controller
+    for key, field_ in (('plant.actuator_delay', 'actuator_delay'),
+                        ('plant.actuator_lag', 'actuator_lag'),
+                        ('controller.actuator_delay', 'told_delay'),
+                        ('controller.actuator_lag', 'told_lag')):
+        vals = [getattr(s, field_) for s in scenarios if getattr(s, field_) is not None]
+        for v in {min(vals), max(vals)} if vals else ():
+            cfg.with_overrides({key: v})
+    ap0 = np.array(actuator_pack(pp, h_ns))
+    _, _, rate, limit, dead = plant_actuator(pp)
+    h = h_ns / K.NS_PER_S
+
+    def row(sc: Scenario) -> tuple:
+        if (sc.actuator_delay, sc.actuator_lag, sc.told_delay, sc.told_lag) == (None,) * 4:
+            return p, ap0
+        ap = ap0
+        if sc.actuator_delay is not None or sc.actuator_lag is not None:
+            ap = K.actuator_pack(pp.actuator_delay if sc.actuator_delay is None
+                                 else sc.actuator_delay,
+                                 pp.actuator_lag if sc.actuator_lag is None else sc.actuator_lag,
+                                 rate, limit, dead, h)
+        law = p
+        if sc.told_delay is not None or sc.told_lag is not None:
+            law = p.copy()
+            law[K.P_ADEL:K.P_ALAG + 1] = K.told_actuator(SimpleNamespace(
+                law=c.law, slope_margin=c.slope_margin,
+                actuator_delay=c.actuator_delay if sc.told_delay is None else sc.told_delay,
+                actuator_lag=c.actuator_lag if sc.told_lag is None else sc.told_lag))
+        return law, ap
+    return ap0, row
 
 
 def scenario_config(cfg: RunConfig, sc: Scenario) -> RunConfig:
@@ -325,7 +380,7 @@ def simulate_batch(cfg: RunConfig, scenarios: Sequence[Scenario], plan_: Plan | 
     k_max = int(math.ceil(settle_max / period - 1e-9))
     geo = cfg.machine
     pp = cfg.plant
-    ap = np.array(actuator_pack(pp, h_ns))
+    ap0, law_row = _actuator_rows(cfg, scenarios, h_ns, p)
     run = None
     if compiled:
         from . import compiled as C
@@ -340,6 +395,8 @@ def simulate_batch(cfg: RunConfig, scenarios: Sequence[Scenario], plan_: Plan | 
         """The packs, initial states and noise of the block of scenarios b0 .. b1 − 1."""
         scs = scenarios[b0:b1]
         B = len(scs)
+        pb = np.empty((B, len(p)))
+        ab = np.empty((B, len(ap0)))
         mp = np.empty((B, K.M_LEN))
         sp = np.empty((B, K.S_C0 + len(cfg.soil.coeffs_kn)))
         sn = np.empty_like(sp)
@@ -348,6 +405,7 @@ def simulate_batch(cfg: RunConfig, scenarios: Sequence[Scenario], plan_: Plan | 
         draws = []
         for i, sc in enumerate(scs):
             form = sc.soil_form or cfg.soil.form
+            pb[i], ab[i] = law_row(sc)
             mp[i] = _plant_pack(geo, sc.mass_scale, sc.inertia_scale)
             scale = pp.soil_scale if sc.soil_scale is None else sc.soil_scale
             sp[i] = K.soil_pack(geo, cfg.soil, cfg.planner, scale, form)
@@ -372,7 +430,7 @@ def simulate_batch(cfg: RunConfig, scenarios: Sequence[Scenario], plan_: Plan | 
             elif noisy[i]:
                 sc = scs[i]
                 draw_noise_into(nzs[i], sc.noise_q, sc.noise_qd, sc.noise_seed, buf)
-        return B, mp, sp, sn, x0, noisy, nzs
+        return B, pb, ab, mp, sp, sn, x0, noisy, nzs
 
     # the next block's inputs (numpy's normal draws release the GIL) are made while the
     # kernel runs this one (the compiled kernel releases the GIL too); the first block is a
@@ -383,12 +441,12 @@ def simulate_batch(cfg: RunConfig, scenarios: Sequence[Scenario], plan_: Plan | 
     with ThreadPoolExecutor(1) as pool:
         nxt = pool.submit(inputs, 0, bounds[1])
         for bi, b0 in enumerate(bounds[:-1]):
-            B, mp, sp, sn, x0, noisy, nzs = nxt.result()
+            B, pb, ab, mp, sp, sn, x0, noisy, nzs = nxt.result()
             if bounds[bi + 1] < S:
                 nxt = pool.submit(inputs, bounds[bi + 1], bounds[bi + 2])
             rec = rec_all[b0:b0 + B] if record else np.zeros((B, 0, K.H_LEN))
             o = out[b0:b0 + B]
-            args = (p, mn, sn, mp, sp, ap, x0, ref, nzs, noisy, h_ns, pp.substeps, pp.max_rate,
+            args = (pb, mn, sn, mp, sp, ab, x0, ref, nzs, noisy, h_ns, pp.substeps, pp.max_rate,
                     geo.a1, geo.a2, geo.a3, geo.a4, k_rms, k_max)
             if run is not None:
                 run(*args, o, rec, states[b0:b0 + B])
@@ -411,9 +469,9 @@ def _run_interpreted(args: tuple, out: np.ndarray, rec: np.ndarray, states: np.n
     tup = lambda a: tuple(a.tolist())     # noqa: E731
     ref_l = ref.tolist()
     for i in range(len(x0)):
-        abuf = [0.0] * (3 * int(ap[K.A_ND]))
-        states[i] = K.run_closed_loop(tup(p), tup(mn), tup(sn[i]), tup(mp[i]), tup(sp[i]),
-                                      tup(ap), tup(x0[i]), ref_l, nzs[i].tolist(),
+        abuf = [0.0] * (3 * int(ap[i, K.A_ND]))
+        states[i] = K.run_closed_loop(tup(p[i]), tup(mn), tup(sn[i]), tup(mp[i]), tup(sp[i]),
+                                      tup(ap[i]), tup(x0[i]), ref_l, nzs[i].tolist(),
                                       bool(noisy[i]), *args[10:], abuf, out[i], rec[i])
 
 

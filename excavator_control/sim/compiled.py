@@ -44,11 +44,14 @@ def _run_range(i0, i1, p, mn, sn, mp, sp, ap, x0, ref, noise, noisy, h_ns, subst
     of scenarios that run at the same time on other threads share cache lines with it (false
     sharing at every step otherwise)."""
     acc = np.zeros(_R_LEN)
-    abuf = np.zeros(3 * int(ap[kernel.A_ND]))       # the actuator's delay queue
+    nd = 0
     for i in range(i0, i1):
-        states[i] = _run_closed_loop(p, mn, sn[i], mp[i], sp[i], ap, x0[i], ref, noise[i],
-                                     noisy[i] != 0, h_ns, substeps, max_rate, a1, a2, a3, a4,
-                                     k_rms, k_max, abuf, acc, rec[i])
+        nd = max(nd, int(ap[i, kernel.A_ND]))
+    abuf = np.zeros(3 * nd)       # the actuator's delay queue (the longest of these scenarios)
+    for i in range(i0, i1):
+        states[i] = _run_closed_loop(p[i], mn, sn[i], mp[i], sp[i], ap[i], x0[i], ref,
+                                     noise[i], noisy[i] != 0, h_ns, substeps, max_rate, a1, a2,
+                                     a3, a4, k_rms, k_max, abuf, acc, rec[i])
         for j in range(_R_LEN):
             out[i, j] = acc[j]
 
@@ -63,11 +66,12 @@ def _run_batch(p, mn, sn, mp, sp, ap, x0, ref, noise, noisy, h_ns, substeps, max
 
 def run_batch(p, mn, sn, mp, sp, ap, x0, ref, noise, noisy, h_ns, substeps, max_rate, a1, a2,
               a3, a4, k_rms, k_max, out, rec, states):
-    """:func:`kernel.run_closed_loop` of every scenario i (rows ``sn[i]``, ``mp[i]``,
-    ``sp[i]``, ``x0[i]``, ``noise[i]``, ``noisy[i]``, ``out[i]``, ``rec[i]``) in parallel;
-    ``states[i]``: the states it answered. The scenarios are handed to the threads one at a
-    time as each becomes free (chunks of 1: a thread that the machine's other work slows, or
-    that gets the longer runs, does not hold the others up at the end)."""
+    """:func:`kernel.run_closed_loop` of every scenario i (rows ``p[i]``, ``sn[i]``,
+    ``mp[i]``, ``sp[i]``, ``ap[i]``, ``x0[i]``, ``noise[i]``, ``noisy[i]``, ``out[i]``,
+    ``rec[i]``) in parallel; ``states[i]``: the states it answered. The scenarios are handed
+    to the threads one at a time as each becomes free (chunks of 1: a thread that the
+    machine's other work slows, or that gets the longer runs, does not hold the others up at
+    the end)."""
     prev = numba.set_parallel_chunksize(1)
     try:
         _run_batch(p, mn, sn, mp, sp, ap, x0, ref, noise, noisy, h_ns, substeps, max_rate, a1,
