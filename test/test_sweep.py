@@ -1,6 +1,7 @@
 """``excavator sweep``: outputs, statistics and replayable worst cases (small N)."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import shlex
@@ -36,14 +37,48 @@ def test_scenarios_are_seeded_and_replayable() -> None:
         assert max(abs(p - b) for p, b in zip(sc.initial_position, (0.1, -0.6, -1.2))) <= 0.01
         assert sc.noise_seed == sc.seed
     assert {sc.soil_form for sc in a} == {'paper', 'jacobian'}
+    assert all(sc.actuator_delay is None and sc.told_delay is None for sc in a)
+
+
+def test_actuators_are_drawn_after_the_other_draws_and_replayable() -> None:
+    """Delay and lag per scenario from its seed, the controller told each x U(0.7, 1.3);
+    the rest of the scenario is the one drawn without an actuator (paired comparisons)."""
+    opts = dict(mass_range=0.3, soil_range=[0.5, 2.0], forms=['paper', 'jacobian'],
+                periods=[0.002], pose_offset=0.01, base_pose=(0.1, -0.6, -1.2),
+                noise_q=1e-4, noise_qd=1e-3)
+    act = dict(opts, delays=[0.0, 0.1], lags=[0.02, 0.05], told_range=0.3)
+    seeds = [sweep.scenario_seed(1, i) for i in range(200)]
+    a = [sweep.draw_scenario(s, act) for s in seeds]
+    assert a == [sweep.draw_scenario(s, act) for s in seeds]
+    for sc, plain in zip(a, (sweep.draw_scenario(s, opts) for s in seeds)):
+        assert 0.0 <= sc.actuator_delay <= 0.1 and 0.02 <= sc.actuator_lag <= 0.05
+        assert 0.7 * sc.actuator_delay - 1e-5 <= sc.told_delay <= 1.3 * sc.actuator_delay + 1e-5
+        assert 0.7 * sc.actuator_lag - 1e-5 <= sc.told_lag <= 1.3 * sc.actuator_lag + 1e-5
+        assert dataclasses.replace(sc, actuator_delay=None, actuator_lag=None, told_delay=None,
+                                   told_lag=None) == plain
+        cfg = load_preset('improved_asmc', parse_set([x.split(' ', 1)[1]
+                                                      for x in sc.set_args()]))
+        assert (cfg.plant.actuator_delay, cfg.plant.actuator_lag, cfg.controller.actuator_delay,
+                cfg.controller.actuator_lag) == (sc.actuator_delay, sc.actuator_lag,
+                                                 sc.told_delay, sc.told_lag)
+    told = np.array([sc.told_delay / sc.actuator_delay for sc in a if sc.actuator_delay > 0.01])
+    assert told.min() < 0.8 and told.max() > 1.2
+    bands = sweep.delay_bands(0.0, 0.1, 4)
+    assert bands[0] == (0.0, 0.025) and bands[-1] == (0.075, 0.1)
+    counts = [sum(sweep.in_band(sc.actuator_delay, b, j == 3) for sc in a)
+              for j, b in enumerate(bands)]
+    assert sum(counts) == 200 and min(counts) > 30
+    assert sweep.in_band(0.1, bands[-1], True) and not sweep.in_band(0.025, bands[0], False)
 
 
 @pytest.mark.slow
-def test_sweep_cli_small(tmp_path, capsys) -> None:
+@pytest.mark.parametrize('actuator', ([], ['--delays', '0,0.1', '--lags', '0,0.1']),
+                         ids=('ideal', 'actuator'))
+def test_sweep_cli_small(tmp_path, capsys, actuator) -> None:
     out = tmp_path / 'sw'
     rc = cli.main(['sweep', '--n', '6', '--seed', '3', '--out', str(out), '--duration', '2.5',
                    '--periods', '0.002,0.005', '--workers', '2', '--worst', '2', '--quiet',
-                   '--controllers', 'paper_smc,improved_asmc'])
+                   '--controllers', 'paper_smc,improved_asmc'] + actuator)
     assert rc == 0
     text = capsys.readouterr().out
     assert 'paper_smc' in text and 'improved_asmc' in text
@@ -59,6 +94,18 @@ def test_sweep_cli_small(tmp_path, capsys) -> None:
         k = sum(sc['results'][c]['success'] for sc in doc['scenarios'])
         assert s['success'] == k and s['n'] == 6
         assert s['ci95'] == pytest.approx(list(sweep.wilson(k, 6)))
+        bands = s['by_delay']
+        assert len(bands) == (4 if actuator else 1)
+        assert sum(b['n'] for b in bands) == 6 and sum(b['success'] for b in bands) == k
+        for b in bands:
+            scs = [sc for sc in doc['scenarios']
+                   if b['delay_lo_s'] <= (sc['actuator_delay'] or 0.0) <= b['delay_hi_s']]
+            assert b['n'] <= len(scs)
+            assert b['ci95'] == (pytest.approx(list(sweep.wilson(b['success'], b['n'])))
+                                 if b['n'] else None)
+    assert ('Success rate by actuator delay' in md) == bool(actuator)
+    if actuator:
+        assert all(sc['actuator_delay'] is not None for sc in doc['scenarios'])
         for sc in doc['scenarios']:
             r = sc['results'][c]
             if r['success']:
@@ -75,6 +122,8 @@ def test_sweep_cli_small(tmp_path, capsys) -> None:
             sets = [argv[i + 1] for i, a in enumerate(argv) if a == '--set']
             cfg = load_preset(c, parse_set(sets))
             assert cfg.plant.noise_seed == w['seed']
+            assert cfg.plant.actuator_delay == (w['scenario']['actuator_delay'] or 0.0)
+            assert cfg.controller.actuator_lag == (w['scenario']['told_lag'] or 0.0)
             log, _ = simulate(cfg)
             sc = batch.Scenario(**{k: tuple(v) if isinstance(v, list) else v
                                    for k, v in w['scenario'].items()})

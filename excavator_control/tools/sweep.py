@@ -22,7 +22,12 @@ replay command is short and exact):
 * initial pose = preset pose + U(−0.01, 0.01) rad per joint, 6 decimals:
   ``plant.initial_position``;
 * sensor noise: Gaussian, std 1e-4 rad and 1e-3 rad/s, seeded with ``seed_i``:
-  ``plant.noise_q``, ``plant.noise_qd``, ``plant.noise_seed``.
+  ``plant.noise_q``, ``plant.noise_qd``, ``plant.noise_seed``;
+* the actuator: transport delay U(``--delays``), first-order lag U(``--lags``) [s], 5
+  decimals (default 0, 0: the ideal torque source): ``plant.actuator_delay``,
+  ``plant.actuator_lag``; the controller is told each × U(1 − t, 1 + t), t = ``--told-range``
+  = 0.3, 5 decimals: ``controller.actuator_delay``, ``controller.actuator_lag`` (the paper
+  presets ignore them). Delay and lag both 0: no actuator overrides at all.
 
 The controller's nominal model keeps the preset's machine and soil force (× 0.95 as in
 the paper); only the plant is perturbed.
@@ -52,10 +57,10 @@ from typing import Any, Sequence
 import numpy as np
 
 from ..core.params import load_preset, parse_set
+from .sweep_report import Z95, cpu_model as _cpu_model, markdown, plots, wilson  # noqa: F401
 
 DEFAULT_CONTROLLERS = 'paper_smc,paper_asmc,improved_asmc'
 DEFAULT_PERIODS = '0.0005,0.001,0.002,0.005,0.01'
-Z95 = 1.959963984540054
 
 
 # -- arguments ------------------------------------------------------------------------------------
@@ -82,6 +87,16 @@ def add_sweep_arguments(p: argparse.ArgumentParser) -> None:
                    help='soil-torque forms to draw from (default paper,jacobian)')
     p.add_argument('--pose-offset', type=float, default=0.01,
                    help='initial pose offset U(-d, d) rad per joint (default 0.01)')
+    p.add_argument('--delays', default='0,0', metavar='LO,HI',
+                   help='actuator transport delay [s] per scenario, U(lo, hi) (default 0,0: '
+                   'none; e.g. 0,0.1)')
+    p.add_argument('--lags', default='0,0', metavar='LO,HI',
+                   help='actuator lag time constant [s] per scenario, U(lo, hi) (default 0,0)')
+    p.add_argument('--told-range', type=float, default=0.3,
+                   help='the controller is told delay and lag x U(1-t, 1+t) each (default 0.3)')
+    p.add_argument('--delay-bands', type=int, default=4,
+                   help='success rates by delay in this many equal bands of --delays '
+                   '(default 4)')
     p.add_argument('--duration', type=float, default=None,
                    help='loop.duration [s] (default: the preset\'s, 7 s)')
     p.add_argument('--settle-rms', type=float, default=1.0,
@@ -168,20 +183,31 @@ def draw_scenario(seed_i: int, opts: dict[str, Any]):
     d = opts['pose_offset']
     off = rng.uniform(-d, d, 3)
     pose = tuple(round(float(b + o), 6) for b, o in zip(opts['base_pose'], off))
+    (dlo, dhi), (llo, lhi) = opts.get('delays', (0.0, 0.0)), opts.get('lags', (0.0, 0.0))
+    delay = round(float(rng.uniform(dlo, dhi)), 5)
+    lag = round(float(rng.uniform(llo, lhi)), 5)
+    t = opts.get('told_range', 0.3)
+    fd, fl = (float(x) for x in rng.uniform(1.0 - t, 1.0 + t, 2))
+    act: dict[str, Any] = {}
+    if delay or lag:
+        act = dict(actuator_delay=delay, actuator_lag=lag, told_delay=round(delay * fd, 5),
+                   told_lag=round(lag * fl, 5))
     return Scenario(mass_scale=ms, inertia_scale=js, soil_scale=soil, soil_form=form,
                     initial_position=pose, noise_q=opts['noise_q'], noise_qd=opts['noise_qd'],
-                    noise_seed=seed_i, period=period, seed=seed_i)
+                    noise_seed=seed_i, period=period, seed=seed_i, **act)
 
 
-def wilson(k: int, n: int, z: float = Z95) -> tuple[float, float]:
-    """Wilson score interval of a binomial proportion k / n."""
-    if n == 0:
-        return math.nan, math.nan
-    p = k / n
-    den = 1.0 + z * z / n
-    centre = (p + z * z / (2 * n)) / den
-    half = z * math.sqrt(p * (1.0 - p) / n + z * z / (4 * n * n)) / den
-    return max(0.0, centre - half), min(1.0, centre + half)
+def delay_bands(lo: float, hi: float, n: int) -> list[tuple[float, float]]:
+    """``n`` equal bands [a, b) of the delays drawn from U(lo, hi) (the last one closed; one
+    band when lo = hi; the inner edges rounded to 1e-12 s)."""
+    if hi <= lo or n <= 1:
+        return [(lo, hi)]
+    e = [lo] + [round(lo + (hi - lo) * j / n, 12) for j in range(1, n)] + [hi]
+    return list(zip(e[:-1], e[1:]))
+
+
+def in_band(delay: float, band: tuple[float, float], last: bool) -> bool:
+    return band[0] <= delay < band[1] or (last and delay == band[1])
 
 
 def replay_command(preset: str, sc, base_sets: Sequence[str], duration: float | None) -> str:
@@ -220,12 +246,21 @@ def run_sweep(args: argparse.Namespace) -> int:
     for f in forms:
         if f not in batch.FORMS:
             raise ValueError(f'--forms: unknown form {f!r}; known {list(batch.FORMS)}')
-    for p_ in periods:      # validate like loop.period would
-        next(iter(cfgs.values())).with_overrides({'loop.period': p_})
     first = next(iter(cfgs.values()))
+    for p_ in periods:      # validate like loop.period would
+        first.with_overrides({'loop.period': p_})
+    delays, lags = _range(args.delays, '--delays'), _range(args.lags, '--lags')
+    if not 0.0 <= args.told_range < 1.0:
+        raise ValueError('--told-range: expected 0 <= t < 1')
+    for key, (lo, hi) in (('actuator_delay', delays), ('actuator_lag', lags)):
+        # validate like the parameters would: the plant's range and what the controller is told
+        first.with_overrides({f'plant.{key}': hi,
+                              f'controller.{key}': hi * (1 + args.told_range)})
     opts = dict(mass_range=args.mass_range, soil_range=soil_range, forms=forms, periods=periods,
                 pose_offset=args.pose_offset, base_pose=first.plant.initial_position,
-                noise_q=args.noise_q, noise_qd=args.noise_qd)
+                noise_q=args.noise_q, noise_qd=args.noise_qd, delays=delays, lags=lags,
+                told_range=args.told_range)
+    bands = delay_bands(*delays, args.delay_bands)
     seeds = [scenario_seed(args.seed, i) for i in range(args.n)]
     scenarios = [draw_scenario(s, opts) for s in seeds]
     groups = batch.group_by_period(scenarios, args.chunk)
@@ -282,18 +317,18 @@ def run_sweep(args: argparse.Namespace) -> int:
             a = a[np.isfinite(a)]
             return float(np.percentile(a, p)) if len(a) else None
 
-        by_period = {}
-        for p_ in periods:
-            m = np.array([s.period == p_ for s in scenarios])
+        def rate_of(m: np.ndarray) -> dict[str, Any]:
             kk, nn = int(ok[m].sum()), int(m.sum())
-            by_period[p_] = dict(n=nn, success=kk, rate=kk / nn if nn else None,
-                                 ci95=wilson(kk, nn), diverged=int(d['diverged'][m].sum()))
-        by_form = {}
-        for f in forms:
-            m = np.array([s.soil_form == f for s in scenarios])
-            kk, nn = int(ok[m].sum()), int(m.sum())
-            by_form[f] = dict(n=nn, success=kk, rate=kk / nn if nn else None,
-                              ci95=wilson(kk, nn), diverged=int(d['diverged'][m].sum()))
+            return dict(n=nn, success=kk, rate=kk / nn if nn else None,
+                        ci95=wilson(kk, nn) if nn else None,
+                        diverged=int(d['diverged'][m].sum()))
+
+        by_period = {p_: rate_of(np.array([s.period == p_ for s in scenarios]))
+                     for p_ in periods}
+        by_form = {f: rate_of(np.array([s.soil_form == f for s in scenarios])) for f in forms}
+        by_delay = [dict(delay_lo_s=b[0], delay_hi_s=b[1], **rate_of(np.array(
+            [in_band(s.actuator_delay or 0.0, b, j == len(bands) - 1) for s in scenarios])))
+            for j, b in enumerate(bands)]
         badness = np.where(d['diverged'], np.inf, np.nan_to_num(d['tip_max_settled_cm'],
                                                                 nan=np.inf))
         worst_idx = list(np.argsort(-badness, kind='stable')[:args.worst])
@@ -317,7 +352,7 @@ def run_sweep(args: argparse.Namespace) -> int:
             torque_tv_rate_Nm_per_s=dict(median=[q(tv[:, j], 50) for j in range(3)],
                                          p95=[q(tv[:, j], 95) for j in range(3)]),
             by_period={str(k_): v for k_, v in by_period.items()},
-            by_form=by_form, worst=worst)
+            by_form=by_form, by_delay=by_delay, worst=worst)
     sc_steps = total
     meta = dict(
         command='excavator sweep ' + ' '.join(shlex.quote(a) for a in _argv(args)),
@@ -325,6 +360,7 @@ def run_sweep(args: argparse.Namespace) -> int:
         settle_rms_s=args.settle_rms, settle_max_s=args.settle_max,
         periods=periods, forms=forms, mass_range=args.mass_range, soil_range=soil_range,
         pose_offset_rad=args.pose_offset, noise_q=args.noise_q, noise_qd=args.noise_qd,
+        delays_s=delays, lags_s=lags, told_range=args.told_range,
         duration_s=first.loop.duration, base_sets=base_sets,
         workers=None if args.scheduler else workers, scheduler=args.scheduler,
         ran_on=where_run, elapsed_s=elapsed, scenario_steps=sc_steps,
@@ -335,8 +371,8 @@ def run_sweep(args: argparse.Namespace) -> int:
         dict(_scenario_dict(sc), results={c: _result_row(per[c], i) for c in controllers})
         for i, sc in enumerate(scenarios)])
     (out / 'sweep.json').write_text(json.dumps(doc, indent=1, allow_nan=False, default=_json))
-    pngs = [] if args.no_plots else _plots(out, controllers, per, scenarios, periods, thr, args)
-    (out / 'sweep.md').write_text(_markdown(meta, summary, controllers, pngs, args))
+    pngs = [] if args.no_plots else plots(out, controllers, per, scenarios, periods, thr, args)
+    (out / 'sweep.md').write_text(markdown(meta, summary, controllers, pngs, args))
     print(f'sweep: {len(controllers)} controllers x {args.n} scenarios, {sc_steps:.3g} '
           f'scenario-steps in {elapsed:.1f} s ({sc_steps / elapsed:.3g}/s, {where_run})')
     for c in controllers:
@@ -379,6 +415,13 @@ def _result_row(d: dict[str, np.ndarray], i: int) -> dict[str, Any]:
                 ks_final_Nm=[_f(x) for x in d['ks_final'][i]])
 
 
+def _range(text: str, name: str) -> list[float]:
+    r = _parse_list(text)
+    if len(r) != 2 or not 0.0 <= r[0] <= r[1] or not math.isfinite(r[1]):
+        raise ValueError(f'{name}: expected two numbers 0 <= lo <= hi [s]')
+    return r
+
+
 def _argv(args: argparse.Namespace) -> list[str]:
     out = [f'--n={args.n}', f'--seed={args.seed}', f'--controllers={args.controllers}',
            f'--out={args.out}', f'--threshold-cm={args.threshold_cm:g}',
@@ -387,198 +430,10 @@ def _argv(args: argparse.Namespace) -> list[str]:
     for name, default in (('mass_range', 0.3), ('soil_range', '0.5,2.0'),
                           ('forms', 'paper,jacobian'), ('pose_offset', 0.01),
                           ('duration', None), ('settle_rms', 1.0), ('settle_max', 2.0),
-                          ('scheduler', None)):
+                          ('delays', '0,0'), ('lags', '0,0'), ('told_range', 0.3),
+                          ('delay_bands', 4), ('scheduler', None)):
         v = getattr(args, name)
         if v != default:
             out.append(f'--{name.replace("_", "-")}={v}')
     out += [f'--set={s}' for s in args.set]
     return out
-
-
-def _cpu_model() -> str:
-    try:
-        for line in Path('/proc/cpuinfo').read_text().splitlines():
-            if line.startswith('model name'):
-                return line.split(':', 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
-def _fmt(v: float | None, spec: str = '.3g') -> str:
-    return '–' if v is None else format(v, spec)
-
-
-def _markdown(meta: dict, summary: dict, controllers: list[str], pngs: list[str],
-              args: argparse.Namespace) -> str:
-    L = ['# Monte Carlo robustness sweep', '',
-         f'`{meta["command"]}`', '',
-         f'{meta["n"]} scenarios per controller (the same scenarios for each), master seed '
-         f'{meta["seed"]}; loop.duration {meta["duration_s"]:g} s. Per scenario: masses and '
-         f'inertias of the plant × U({1 - meta["mass_range"]:g}, {1 + meta["mass_range"]:g}), '
-         f'soil force × log-U({meta["soil_range"][0]:g}, {meta["soil_range"][1]:g}) (plant '
-         f'only), soil-torque form from {{{", ".join(meta["forms"])}}}, control period from '
-         f'{{{", ".join(f"{1000 * p:g}" for p in meta["periods"])}}} ms, initial pose offset '
-         f'U(±{meta["pose_offset_rad"]:g}) rad per joint, sensor noise std '
-         f'{meta["noise_q"]:g} rad / {meta["noise_qd"]:g} rad/s.', '',
-         f'**Success**: no divergence and max tip error (true state) for t ≥ '
-         f'{meta["settle_max_s"]:g} s below {meta["threshold_cm"]:g} cm. 95 % confidence '
-         f'intervals: Wilson score.', '',
-         '| controller | success | rate | 95 % CI | diverged | max tip err ≥ '
-         f'{meta["settle_max_s"]:g} s, median / p95 [cm] | RMS tip err ≥ '
-         f'{meta["settle_rms_s"]:g} s, median / p95 [cm] | chattering Σ|Δτ|/T median '
-         '(boom, stick, bucket) [kN m/s] |',
-         '|---|---:|---:|---|---:|---|---|---|']
-    for c in controllers:
-        s = summary[c]
-        tv = s['torque_tv_rate_Nm_per_s']['median']
-        tvs = ', '.join('–' if x is None else f'{x / 1000:.3g}' for x in tv)
-        L.append(f'| {c} | {s["success"]}/{s["n"]} | {100 * s["rate"]:.1f} % | '
-                 f'{100 * s["ci95"][0]:.1f}–{100 * s["ci95"][1]:.1f} % | {s["diverged"]} | '
-                 f'{_fmt(s["tip_max_settled_cm"]["median"])} / '
-                 f'{_fmt(s["tip_max_settled_cm"]["p95"])} | '
-                 f'{_fmt(s["tip_rms_settled_cm"]["median"])} / '
-                 f'{_fmt(s["tip_rms_settled_cm"]["p95"])} | {tvs} |')
-    L += ['', '## Success rate by control period', '',
-          '| controller | ' + ' | '.join(f'{1000 * p:g} ms' for p in meta['periods']) + ' |',
-          '|---|' + '---:|' * len(meta['periods'])]
-    for c in controllers:
-        cells = []
-        for p in meta['periods']:
-            b = summary[c]['by_period'][str(p)]
-            cells.append('–' if not b['n'] else
-                         f'{100 * b["rate"]:.0f} % ({b["success"]}/{b["n"]}, '
-                         f'{b["diverged"]} div.)')
-        L.append(f'| {c} | ' + ' | '.join(cells) + ' |')
-    L += ['', '## Success rate by soil-torque form', '',
-          '| controller | ' + ' | '.join(meta['forms']) + ' |',
-          '|---|' + '---:|' * len(meta['forms'])]
-    for c in controllers:
-        cells = []
-        for f in meta['forms']:
-            b = summary[c]['by_form'][f]
-            cells.append('–' if not b['n'] else
-                         f'{100 * b["rate"]:.0f} % ({b["success"]}/{b["n"]})')
-        L.append(f'| {c} | ' + ' | '.join(cells) + ' |')
-    if pngs:
-        L += ['', '## Distributions', '']
-        L += [f'![{p}]({p})' for p in pngs]
-    L += ['', '## Worst cases', '',
-          'Each replays as a single run with the command shown (bit-identical to the batch; '
-          'its printed summary uses the recorded, noisy state and t ≥ 1 s).', '']
-    for c in controllers:
-        L += [f'### {c}', '']
-        for w in summary[c]['worst']:
-            what = (f'diverged at t = {w["diverged_at_s"]:.4g} s' if w['diverged'] else
-                    f'max tip error ≥ {meta["settle_max_s"]:g} s: '
-                    f'{_fmt(w["tip_max_settled_cm"])} cm')
-            sc = w['scenario']
-            L += [f'- seed {w["seed"]}: {what} — period {1000 * sc["period"]:g} ms, soil '
-                  f'{sc["soil_form"]} × {sc["soil_scale"]:g}, masses × {sc["mass_scale"]}, '
-                  f'inertias × {sc["inertia_scale"]}', '',
-                  '  ```', f'  {w["command"]}', '  ```']
-        L.append('')
-    m = meta['machine']
-    L += ['## Run', '',
-          f'{meta["scenario_steps"]:.4g} scenario-steps in {meta["elapsed_s"]:.1f} s '
-          f'({meta["scenario_steps_per_s"]:.3g}/s) on {meta["ran_on"]} (compiled kernel); '
-          f'{m["nproc"]} CPUs ({m["cpu"]}), Python {m["python"]}, numpy '
-          f'{m["numpy"]}.', '']
-    return '\n'.join(L)
-
-
-def _plots(out: Path, controllers: list[str], per: dict, scenarios: list, periods: list[float],
-           thr: float, args: argparse.Namespace) -> list[str]:
-    import matplotlib
-    matplotlib.use('Agg')
-    import matplotlib.pyplot as plt
-    files = []
-    colors = ['#1f77b4', '#ff7f0e', '#2ca02c', '#d62728', '#9467bd', '#8c564b']
-
-    def boxes(ax, data, labels, ylabel, title, hline=None):
-        pos = np.arange(1, len(data) + 1)
-        clean = [d[np.isfinite(d) & (d > 0)] for d in data]
-        bp = ax.boxplot([c if len(c) else [np.nan] for c in clean], positions=pos,
-                        widths=0.55, whis=(5, 95), showfliers=True, patch_artist=True,
-                        flierprops=dict(marker='.', markersize=3, alpha=0.4))
-        for i, b in enumerate(bp['boxes']):
-            b.set_facecolor(colors[i % len(colors)])
-            b.set_alpha(0.45)
-        ax.set_xticks(pos)
-        ax.set_xticklabels(labels, fontsize=9)
-        ax.set_yscale('log')
-        ax.set_ylabel(ylabel)
-        ax.set_title(title, fontsize=10)
-        ax.grid(True, which='both', axis='y', alpha=0.3)
-        if hline is not None:
-            ax.axhline(hline, color='k', ls='--', lw=1, label=f'threshold {hline:g} cm')
-            ax.legend(loc='lower left', fontsize=8)
-
-    def label(c: str) -> str:
-        n_div = int(per[c]['diverged'].sum())
-        return f'{c}\n({n_div} diverged)' if n_div else c
-
-    labels = [label(c) for c in controllers]
-    whisk = 'boxes: quartiles, whiskers: 5–95 %, dots: outliers; diverged runs excluded'
-    fig, ax = plt.subplots(figsize=(7, 4.5))
-    boxes(ax, [per[c]['tip_max_settled_cm'] for c in controllers], labels,
-          'max tip error [cm]', f'Max tip error for t ≥ {args.settle_max:g} s '
-          f'({args.n} scenarios)\n{whisk}', hline=thr)
-    fig.tight_layout()
-    fig.savefig(out / 'tip_max_error.png', dpi=110)
-    plt.close(fig)
-    files.append('tip_max_error.png')
-
-    fig, ax = plt.subplots(figsize=(7, 4.5))
-    boxes(ax, [per[c]['tip_rms_settled_cm'] for c in controllers], labels,
-          'RMS tip error [cm]', f'RMS tip error for t ≥ {args.settle_rms:g} s\n{whisk}')
-    fig.tight_layout()
-    fig.savefig(out / 'tip_rms_error.png', dpi=110)
-    plt.close(fig)
-    files.append('tip_rms_error.png')
-
-    fig, axes = plt.subplots(1, 3, figsize=(12, 4.5))
-    for j, (ax, name) in enumerate(zip(axes, ('boom', 'stick', 'bucket'))):
-        boxes(ax, [per[c]['torque_tv_rate'][:, j] / 1000.0 for c in controllers],
-              [c for c in controllers], 'Σ|Δτ| / T [kN m/s]', f'{name} joint')
-        ax.tick_params(axis='x', labelrotation=15)
-    fig.suptitle('Chattering: total variation rate of the torque (diverged runs excluded)',
-                 fontsize=11)
-    fig.tight_layout()
-    fig.savefig(out / 'chattering.png', dpi=110)
-    plt.close(fig)
-    files.append('chattering.png')
-
-    fig, ax = plt.subplots(figsize=(7, 4.5))
-    width = 0.8 / max(1, len(controllers))
-    xs = np.arange(len(periods))
-    for i, c in enumerate(controllers):
-        rates, los, his = [], [], []
-        for p in periods:
-            m = np.array([s.period == p for s in scenarios])
-            k, n = int(per[c]['success'][m].sum()), int(m.sum())
-            r = k / n if n else np.nan
-            lo, hi = wilson(k, n)
-            rates.append(100 * r)
-            los.append(max(0.0, 100 * (r - lo)) if n else 0.0)
-            his.append(max(0.0, 100 * (hi - r)) if n else 0.0)
-        x = xs + (i - (len(controllers) - 1) / 2) * width
-        ax.bar(x, rates, width, yerr=[los, his], capsize=3, label=c,
-               color=colors[i % len(colors)], alpha=0.8)
-        for xi, ri, up in zip(x, rates, his):
-            if np.isfinite(ri):
-                ax.text(xi, ri + up + 0.8, f'{ri:.0f}', ha='center', va='bottom', fontsize=7)
-    ax.set_xticks(xs)
-    ax.set_xticklabels([f'{1000 * p:g} ms' for p in periods])
-    ax.set_xlabel('control period')
-    ax.set_ylabel('success rate [%]')
-    ax.set_ylim(0, 110)
-    ax.set_title(f'Success rate by control period (tip error < {thr:g} cm after '
-                 f'{args.settle_max:g} s; bars: 95 % Wilson CI)', fontsize=10)
-    ax.legend(fontsize=8)
-    ax.grid(True, axis='y', alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(out / 'success_by_period.png', dpi=110)
-    plt.close(fig)
-    files.append('success_by_period.png')
-    return files
