@@ -41,3 +41,39 @@ def test_delay_margin_is_the_last_bounded_delay_before_the_first_unbounded_one()
     assert r['metrics']['bounded'] and r['metrics']['rate_max'] <= 1.0
     assert not bounded_at('paper_smc', 0.01, 0.05, 0.02)['bounded']
     assert r['metrics'] == bounded_at('paper_smc', 0.01, 0.05, 0.01)
+
+
+def test_targets_run_on_each_machine_of_lags_and_delays(tmp_path, capsys) -> None:
+    """--lags x --delays: the table on each machine, the controller told its actuator; the
+    ideal machine's rows are those of the run without an actuator."""
+    import json
+    from excavator_control.tools import cli
+    from excavator_control.tools.targets import evaluate
+    out = tmp_path / 'act'
+    rc = cli.main(['targets', '--mode', 'offline', '--periods', '0.01', '--lags', '0,0.05',
+                   '--delays', '0,0.02', '--set', 'loop.duration=1.0', '--out', str(out)])
+    assert rc == 0
+    rows = json.loads((out / 'targets.json').read_text())
+    machines = list(dict.fromkeys((r['lag'], r['delay']) for r in rows))
+    assert machines == [(0.0, 0.0), (0.0, 0.02), (0.05, 0.0), (0.05, 0.02)]
+    md = (out / 'targets.md').read_text()
+    assert md.count('## Actuator lag') == 4 and '--lags 0,0.05 --delays 0,0.02' in md
+    ideal = evaluate((0.01,), tmp_path / 'ideal', 'offline', {'loop.duration': 1.0},
+                     show=lambda *a: None)
+    assert [{k: v for k, v in r.items() if k not in ('lag', 'delay')}
+            for r in rows if (r['lag'], r['delay']) == (0.0, 0.0)] == json.loads(
+                json.dumps(ideal))
+    by = {m: [r['rms_imp'] for r in rows if (r['lag'], r['delay']) == m] for m in machines}
+    assert len(set(map(tuple, by.values()))) == 4
+    from excavator_control.analysis import load_run
+    cfg = load_run(out / 'lag50ms-delay20ms' / 'improved_asmc-10ms' / 'bag').cfg
+    assert (cfg.plant.actuator_lag, cfg.plant.actuator_delay) == (0.05, 0.02)
+    assert (cfg.controller.actuator_lag, cfg.controller.actuator_delay) == (0.05, 0.02)
+
+
+def test_targets_refuse_delays_with_the_delay_margin(tmp_path, capsys) -> None:
+    from excavator_control.tools import cli
+    assert cli.main(['targets', '--delay-margin', '--delays', '0.1', '--out',
+                     str(tmp_path)]) == 2
+    assert cli.main(['targets', '--lags', '2', '--out', str(tmp_path)]) == 2
+    assert 'within 0..1 s' in capsys.readouterr().out

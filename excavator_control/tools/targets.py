@@ -16,9 +16,11 @@ It also gives a lower bound no tracking controller can beat on the total variati
 TV rate of the *ideal* torque, the true inverse dynamics (true model, true soil) along the
 reference, sampled at the control period.
 
-On machines with an actuator: :func:`actuator_table` (each preset on one machine's delay and
-lag) and, with ``--delay-margin``, :func:`delay_margin_table` (per preset the largest delay it
-stays bounded at, lag 0 and 50 ms).
+On machines with an actuator: with ``--lags`` / ``--delays`` the table on each machine of
+their product (:func:`evaluate_machines`: ``plant.actuator_*``, the controller told the same,
+which improved_asmc uses and paper_smc ignores); :func:`actuator_table` (each preset on one
+machine's delay and lag) and, with ``--delay-margin``, :func:`delay_margin_table` (per preset
+the largest delay it stays bounded at, at each of ``--lags``, default 0 and 50 ms).
 """
 from __future__ import annotations
 
@@ -59,6 +61,16 @@ def ideal_torque_tv(cfg: RunConfig) -> np.ndarray:
     return np.abs(np.diff(arr, axis=0)).sum(axis=0) / cfg.loop.duration
 
 
+def machine_sets(lag: float, delay: float,
+                 told: tuple[float, float] | None = None) -> dict[str, Any]:
+    """The overrides of a machine whose actuator has ``lag``, ``delay`` [s], the controller
+    told ``told`` (lag, delay) or nothing."""
+    sets: dict[str, Any] = {'plant.actuator_lag': lag, 'plant.actuator_delay': delay}
+    if told is not None:
+        sets.update({'controller.actuator_lag': told[0], 'controller.actuator_delay': told[1]})
+    return sets
+
+
 def actuator_metrics(preset: str, period: float, noisy: bool, plant: tuple[float, float],
                      told: tuple[float, float] | None = None) -> dict[str, Any]:
     """``preset`` offline on a machine whose actuator has ``plant`` = (lag, delay) [s], the
@@ -67,12 +79,9 @@ def actuator_metrics(preset: str, period: float, noisy: bool, plant: tuple[float
     per joint, the fastest joint [rad/s] (measured state), or where the plant stopped."""
     from ..sim.offline import simulate
     from excavator_plant.plant import PlantDiverged
-    sets: dict[str, Any] = {'loop.period': period, 'plant.actuator_lag': plant[0],
-                            'plant.actuator_delay': plant[1]}
+    sets: dict[str, Any] = {'loop.period': period, **machine_sets(*plant, told)}
     if noisy:
         sets.update({'plant.noise_q': 1e-4, 'plant.noise_qd': 1e-3})
-    if told is not None:
-        sets.update({'controller.actuator_lag': told[0], 'controller.actuator_delay': told[1]})
     try:
         log, _ = simulate(load_preset(preset, sets))
     except PlantDiverged as exc:
@@ -262,6 +271,52 @@ def _evaluate_one(period: float, nq: float, nqd: float, out: Path, mode: str,
     return rows
 
 
+def machine_tag(lag: float, delay: float) -> str:
+    return f'lag{1e3 * lag:g}ms-delay{1e3 * delay:g}ms'
+
+
+def evaluate_machines(machines: tuple[tuple[float, float], ...], periods: tuple[float, ...],
+                      out: Path, mode: str, extra: dict[str, Any] | None = None, show=print,
+                      noise: tuple[tuple[float, float], ...] = ((0.0, 0.0),)
+                      ) -> list[dict[str, Any]]:
+    """:func:`evaluate` on each machine (lag, delay) [s] (:func:`machine_sets`, the
+    controller told the truth; ``extra`` over that), in ``out / machine_tag(...)``; each row
+    with its ``lag`` and ``delay``. A period where a run diverges (offline: the plant stops)
+    gives one row ``{'lag', 'delay', 'period_ms', 'noise_q', 'noise_qd', 'diverged'}``."""
+    from excavator_plant.plant import PlantDiverged
+    rows: list[dict[str, Any]] = []
+    for lag, delay in machines:
+        sets = {**machine_sets(lag, delay, (lag, delay)), **(extra or {})}
+        for nq, nqd in noise:
+            for period in periods:
+                try:
+                    got = evaluate((period,), out / machine_tag(lag, delay), mode, sets, show,
+                                   ((nq, nqd),))
+                except PlantDiverged as exc:
+                    show(f'lag {1e3 * lag:g} ms, delay {1e3 * delay:g} ms, '
+                         f'{1e3 * period:g} ms: {exc}')
+                    rows.append({'lag': lag, 'delay': delay, 'period_ms': 1e3 * period,
+                                 'noise_q': nq, 'noise_qd': nqd, 'diverged': str(exc)})
+                    continue
+                rows += [{'lag': lag, 'delay': delay, **r} for r in got]
+    return rows
+
+
+def machines_table(rows: list[dict[str, Any]]) -> str:
+    """The rows of :func:`evaluate_machines` as one :func:`table` per machine."""
+    parts = []
+    for lag, delay in dict.fromkeys((r['lag'], r['delay']) for r in rows):
+        mine = [r for r in rows if (r['lag'], r['delay']) == (lag, delay)]
+        ok = [r for r in mine if 'diverged' not in r]
+        text = f'## Actuator lag {1e3 * lag:g} ms, delay {1e3 * delay:g} ms\n\n'
+        text += table(ok) if ok else ''
+        for r in mine:
+            if 'diverged' in r:
+                text += f'\n{r["period_ms"]:g} ms: diverged ({r["diverged"]}).\n'
+        parts.append(text)
+    return '\n'.join(parts)
+
+
 def table(rows: list[dict[str, Any]]) -> str:
     def yes(b: bool) -> str:
         return 'yes' if b else '**no**'
@@ -304,10 +359,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument('--out', type=Path, default=Path('runs/targets'))
     p.add_argument('--set', action='append', default=[], metavar='KEY=VALUE',
                    help='extra overrides for both presets (e.g. plant.noise_seed=3)')
+    p.add_argument('--lags', default=None,
+                   help='actuator lag time constants [s], comma separated: the table on each '
+                        'machine of --lags x --delays (plant.actuator_*, the controller told '
+                        'the same; default: the ideal torque source)')
+    p.add_argument('--delays', default=None,
+                   help='actuator transport delays [s], comma separated (as --lags)')
     p.add_argument('--delay-margin', action='store_true',
-                   help='instead: the delay-margin table (per preset, lag 0 and 50 ms, the '
-                        '--periods given: the largest actuator delay with every joint '
-                        'below 1 rad/s, offline, improved_asmc told the actuator)')
+                   help='instead: the delay-margin table (per preset, at each of --lags '
+                        '(default 0,0.05) and the --periods given: the largest actuator delay '
+                        'with every joint below 1 rad/s, offline, improved_asmc told the '
+                        'actuator)')
 
 
 def noise_levels(noise_q: str, noise_qd: str) -> tuple[tuple[float, float], ...]:
@@ -325,8 +387,17 @@ def noise_levels(noise_q: str, noise_qd: str) -> tuple[tuple[float, float], ...]
 
 def run(args: argparse.Namespace) -> int:
     periods = tuple(float(x) for x in args.periods.split(','))
+    lags = _floats(args.lags) if args.lags else None
+    delays = _floats(args.delays) if args.delays else None
+    for x in (lags or ()) + (delays or ()):
+        if not 0.0 <= x <= 1.0:
+            print(f'excavator targets: --lags / --delays must be within 0..1 s, got {x}')
+            return 2
     if args.delay_margin:
-        md = delay_margin_table(periods=periods)
+        if delays is not None:
+            print('excavator targets: --delay-margin scans the delays itself; give --lags only')
+            return 2
+        md = delay_margin_table(periods=periods, lags=lags or (0.0, 0.05))
         args.out.mkdir(parents=True, exist_ok=True)
         (args.out / 'delay_margin.md').write_text(md)
         print(f'written {args.out / "delay_margin.md"}')
@@ -338,12 +409,20 @@ def run(args: argparse.Namespace) -> int:
         return 2
     noisy = any(q or qd for q, qd in noise)
     mode = args.mode or ('offline' if noisy else 'lockstep')
-    rows = evaluate(periods, args.out, mode, parse_set(args.set), noise=noise)
-    md = table(rows)
-    args.out.mkdir(parents=True, exist_ok=True)
     cmd = f'excavator targets --mode {mode} --periods {args.periods}'
     if noisy:
         cmd += f' --noise-q {args.noise_q} --noise-qd {args.noise_qd}'
+    if lags is None and delays is None:
+        rows = evaluate(periods, args.out, mode, parse_set(args.set), noise=noise)
+        md = table(rows)
+    else:
+        machines = tuple((lag, d) for lag in lags or (0.0,) for d in delays or (0.0,))
+        rows = evaluate_machines(machines, periods, args.out, mode, parse_set(args.set),
+                                 noise=noise)
+        md = machines_table(rows)
+        cmd += (f' --lags {args.lags}' if lags else '') + \
+            (f' --delays {args.delays}' if delays else '')
+    args.out.mkdir(parents=True, exist_ok=True)
     cmd += ''.join(f' --set {x}' for x in args.set)
     (args.out / 'targets.md').write_text(f'Produced by `{cmd}`.\n\n{md}')
     (args.out / 'targets.json').write_text(json.dumps(rows, indent=1))
