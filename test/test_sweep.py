@@ -146,6 +146,11 @@ def test_sweep_rejects_bad_arguments(tmp_path, capsys) -> None:
     rc = cli.main(['sweep', '--n', '2', '--out', str(tmp_path), '--forms', 'paper,bogus'])
     assert rc == 2
     assert 'bogus' in capsys.readouterr().err
+    assert cli.main(['sweep', '--n', '2', '--out', str(tmp_path), '--delays', '0.1,0']) == 2
+    assert '--delays' in capsys.readouterr().err
+    # what the controller would be told (1.3 x 0.9 s) is beyond controller.actuator_lag's bound
+    assert cli.main(['sweep', '--n', '2', '--out', str(tmp_path), '--lags', '0,0.9']) == 2
+    assert 'actuator_lag' in capsys.readouterr().err
 
 
 # -- on a Dask cluster ----------------------------------------------------------------------------
