@@ -122,6 +122,7 @@ def test_a_long_run_on_a_cold_cache_runs_interpreted(tmp_path: Path) -> None:
     assert run.stdout.split() == ['interpreted', 'interpreted', 'False']
 
 
+@pytest.mark.slow
 def test_warm_fills_the_cache_auto_looks_for(warm_cache: Path, tmp_path: Path) -> None:
     """``--warm`` on a warm cache loads it, says auto will use it, exits 0."""
     run = _excavator(['offline', '--warm'], _env(warm_cache), tmp_path)
