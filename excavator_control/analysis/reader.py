@@ -135,10 +135,9 @@ def resolve_bag(path: Path | str) -> Path:
     p = Path(path)
     if not p.exists():
         raise FileNotFoundError(f'{p}: no such bag')
-    if (p.is_dir() and not (p / 'metadata.yaml').exists()
-            and (p / 'bag' / 'metadata.yaml').exists()):
-        return p / 'bag'
     if p.is_dir() and not (p / 'metadata.yaml').exists():
+        if (p / 'bag' / 'metadata.yaml').exists():
+            return p / 'bag'
         raise BagError(f'{p}: not a rosbag2 bag (no metadata.yaml); if it is a killed '
                        f'recording, run `excavator bag recover {p}` first')
     return p
@@ -361,10 +360,18 @@ def run_config(path: Path, topics: dict[str, _Topic], ns: str,
     return None, NO_CONFIG, '', '', 0, notes
 
 
-def _unique(t_ns: np.ndarray) -> np.ndarray:
-    """Index of the first message of each distinct stamp, in stamp order."""
-    _, idx = np.unique(t_ns, return_index=True)
-    return idx
+def _at(stamps: np.ndarray, values: np.ndarray,
+        common: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The rows of ``values`` (the first of each stamp) at the sorted stamps ``common``, NaN
+    where a stamp has none, and the mask of the stamps that have one."""
+    _, u = np.unique(stamps, return_index=True)
+    out = np.full((len(common),) + values.shape[1:], np.nan)
+    if not len(u):
+        return out, np.zeros(len(common), dtype=bool)
+    pos = np.minimum(np.searchsorted(stamps[u], common), len(u) - 1)
+    hit = stamps[u][pos] == common
+    out[hit] = values[u][pos[hit]]
+    return out, hit
 
 
 def load_run(bag: Path | str, label: str = '', config: Any = None,
@@ -433,7 +440,7 @@ def _run_from_topics(path: Path, topics: dict[str, _Topic], label: str,
             what = ('position', 'velocity', 'effort')[k]
             raise BagError(f'{path}: topic {R(topic)} carries no {what} per joint')
     # states: stamps common to every stamped state topic
-    common = state.t_ns[_unique(state.t_ns)]
+    common = np.unique(state.t_ns)
     for other in (ref, sl, gn):
         if other is not None:
             common = np.intersect1d(common, other.t_ns, assume_unique=False)
@@ -447,9 +454,7 @@ def _run_from_topics(path: Path, topics: dict[str, _Topic], label: str,
     def pick(src: _JointStates | None, k: int) -> np.ndarray | None:
         if src is None or src.arrays[k] is None:
             return None
-        u = _unique(src.t_ns)
-        pos = np.searchsorted(src.t_ns[u], common)
-        return src.arrays[k][u][pos]       # every common stamp is present by construction
+        return _at(src.t_ns, src.arrays[k], common)[0]     # every common stamp is there
 
     if cfg is None:
         cfg = _inferred_config(common, joints)
@@ -484,28 +489,17 @@ def _run_from_topics(path: Path, topics: dict[str, _Topic], label: str,
             alignment = 'log_time'
             notes.append(f'{len(tp.raw)} commands for {len(ref.t_ns)} '
                          'references: commands aligned by log time')
-        if not len(cmd_t):
-            cmd_t = np.zeros(1, dtype=np.int64) - 1      # nothing pairs (stamps are >= 0)
-            cmd = np.full((1, len(joints)), np.nan)
-        u = _unique(cmd_t)
-        tau = np.full((len(common), len(joints)), np.nan)
-        pos = np.searchsorted(cmd_t[u], common)
-        pos_c = np.minimum(pos, len(u) - 1)
-        hit = cmd_t[u][pos_c] == common
-        tau[hit] = cmd[u][pos_c[hit]]
+        tau, hit = _at(cmd_t, cmd, common)
         if not hit.all():
             notes.append(f'{int((~hit).sum())} state(s) have no command (NaN)')
-        if alignment == 'answer' and len(u) < int(labelled.sum()):
-            notes.append(f'{int(labelled.sum()) - len(u)} answer(s) to a state answered before '
+        repeated = int(labelled.sum()) - len(np.unique(cmd_t))
+        if alignment == 'answer' and repeated > 0:
+            notes.append(f'{repeated} answer(s) to a state answered before '
                          '(a restarted plant): the first is used')
     soil = None
     if itf.SOIL in topics:
-        st, sv = _decode(R(itf.SOIL), codec.decode_vector3_stampeds, topics[itf.SOIL].raw)
-        u = _unique(st)
-        soil = np.full((len(common), 3), np.nan)
-        pos = np.minimum(np.searchsorted(st[u], common), len(u) - 1)
-        hit = st[u][pos] == common
-        soil[hit] = sv[u][pos[hit]]
+        soil, hit = _at(*_decode(R(itf.SOIL), codec.decode_vector3_stampeds,
+                                 topics[itf.SOIL].raw), common)
         bad = hit & ~np.all(np.isfinite(soil), axis=1)
         if bad.any():                     # validated before use: a non-finite force is unknown
             soil[bad] = np.nan
@@ -531,6 +525,8 @@ def _plan(topics: dict[str, _Topic], joints: Sequence[str], R: Any,
     """The plan of the time base: the first usable message of the plan in effect
     (controller/joint_trajectory: the plan as the controller placed it), else the last of
     planner/joint_trajectory; ``(plan, messages on its topic, topic)``."""
+    why = (f'joints {list(joints)} missing, no points, a non-finite value or an invalid '
+           'stamp')
     if itf.CONTROLLER_TRAJECTORY in topics:
         tr = topics[itf.CONTROLLER_TRAJECTORY]
         for k, raw in enumerate(tr.raw):
@@ -549,17 +545,15 @@ def _plan(topics: dict[str, _Topic], joints: Sequence[str], R: Any,
                                  f'{R(itf.CONTROLLER_TRAJECTORY)} (replacements): the run\'s '
                                  'time base is the first')
                 return traj, len(tr.raw), itf.CONTROLLER_TRAJECTORY
-        notes.append(f'{R(itf.CONTROLLER_TRAJECTORY)}: no usable message (joints '
-                     f'{list(joints)} missing, no points, a non-finite value or an invalid '
-                     f'stamp); the plan is taken from {R(itf.TRAJECTORY)}')
+        notes.append(f'{R(itf.CONTROLLER_TRAJECTORY)}: no usable message ({why}); the plan is '
+                     f'taken from {R(itf.TRAJECTORY)}')
     if itf.TRAJECTORY in topics:
         tr = topics[itf.TRAJECTORY]
         traj = _trajectory(_decode(R(itf.TRAJECTORY), rosmsg.deserialize, tr.raw[-1], tr.msgtype),
                            joints)
         if traj is None:
-            notes.append(f'{R(itf.TRAJECTORY)}: the last message is not usable (joints '
-                         f'{list(joints)} missing, no points, a non-finite value or an invalid '
-                         'stamp); the plan is taken from the configuration')
+            notes.append(f'{R(itf.TRAJECTORY)}: the last message is not usable ({why}); the '
+                         'plan is taken from the configuration')
             return None, len(tr.raw), ''
         if len(tr.raw) > 1:
             notes.append(f'{len(tr.raw)} messages on {R(itf.TRAJECTORY)}: the last one is the '
