@@ -199,5 +199,5 @@ def figure_tip(run: Run, sim: Run, path: Any) -> Any:
     ax.plot(desired[:, 0], desired[:, 1], ':', color='k', lw=1.0, label='desired (θd)')
     ax.plot(actual[:, 0], actual[:, 1], color='C0', lw=1.3, label=run_name(run))
     ax.plot(simulated[:, 0], simulated[:, 1], '--', color='C3', lw=1.1, label='simulation')
-    tip_axes(ax, 8)
+    tip_axes(ax)
     return _save(fig, path, f'Bucket tip: {run.label} against its simulation')

@@ -20,17 +20,17 @@ from .reader import Run
 DPI = 130
 TIME_LABEL = "time t [s] from the run's start"
 ZOOM_WIDTH_S = 0.1
-_JOINT_LABEL = {'boom_joint': 'boom θ₂', 'stick_joint': 'stick θ₃', 'bucket_joint': 'bucket θ₄'}
-_JOINT_SHORT = {'boom_joint': 'boom', 'stick_joint': 'stick', 'bucket_joint': 'bucket'}
+_JOINTS = {'boom_joint': ('boom', 'θ₂'), 'stick_joint': ('stick', 'θ₃'),
+           'bucket_joint': ('bucket', 'θ₄')}
 _SWITCH = {'smc': 'Ks·sign(s)', 'asmc': 'Ks·Φ(s)'}
 
 
 def joint_label(name: str) -> str:
-    return _JOINT_LABEL.get(name, name)
+    return ' '.join(_JOINTS.get(name, (name,)))
 
 
 def _short(name: str) -> str:
-    return _JOINT_SHORT.get(name, name)
+    return _JOINTS.get(name, (name,))[0]
 
 
 def _figure(width: float, height: float) -> Figure:
@@ -50,13 +50,19 @@ def _save(fig: Figure, path: Path, title: str = '', time_axes: Sequence[Any] = (
     return path
 
 
-def _legend(ax: Any, missing: str, **kw: Any) -> None:
-    """A legend, or a note that the data of this panel was not recorded."""
+def _note(ax: Any, text: str) -> None:
+    """``text`` in grey in the middle of an empty panel."""
+    ax.text(0.5, 0.5, text, transform=ax.transAxes, ha='center', va='center', color='0.4')
+
+
+def _finish(ax: Any, missing: str = '', loc: str = 'best', **kw: Any) -> None:
+    """Grid and legend of a panel; a panel without a line and with ``missing``: a note that
+    its data was not recorded."""
+    ax.grid(True, alpha=0.3)
     if ax.get_legend_handles_labels()[0]:
-        ax.legend(**kw)
-    else:
-        ax.text(0.5, 0.5, f'{missing} not recorded', transform=ax.transAxes, ha='center',
-                va='center', color='0.4')
+        ax.legend(loc=loc, fontsize=8, **kw)
+    elif missing:
+        _note(ax, f'{missing} not recorded')
 
 
 def _color(i: int) -> str:
@@ -92,13 +98,17 @@ def _law(run: Run) -> str:
     return _SWITCH.get(run.cfg.controller.law, 'switching term')
 
 
+def _plan_start(run: Run) -> float:
+    """The plan's start in the run's time [s]."""
+    tb = time_base(run)
+    return (tb.plan_start_ns - tb.origin_ns) / itf.NS_PER_S
+
+
 def zoom_window(runs: Sequence[Run], width: float = ZOOM_WIDTH_S) -> tuple[float, float]:
     """A ``width`` s window in the middle of the first run's dig."""
     t = run_time(runs[0])
-    task = runs[0].cfg.planner
-    tb = time_base(runs[0])
-    dig = task.duration if runs[0].has_config else t[-1] - t[0]
-    mid = (tb.plan_start_ns - tb.origin_ns) / itf.NS_PER_S + 0.5 * dig
+    dig = runs[0].cfg.planner.duration if runs[0].has_config else t[-1] - t[0]
+    mid = _plan_start(runs[0]) + 0.5 * dig
     if not (t[0] <= mid <= t[-1] - width):
         mid = 0.5 * (t[0] + t[-1])
     return mid, mid + width
@@ -128,9 +138,8 @@ def fig06_desired(runs: Sequence[Run], path: Path) -> Path:
                 ax_v.plot(t, v[:, j], style, color=_color(j), label=joint_label(name) + suffix)
     ax_q.set_ylabel('desired angle θd [rad]')
     ax_v.set_ylabel('desired rate θ̇d [rad/s]')
-    for ax in (ax_q, ax_v):
-        ax.grid(True, alpha=0.3)
-        ax.legend(loc='best', fontsize=8)
+    _finish(ax_q)
+    _finish(ax_v)
     slope = f'slope k = {runs[0].cfg.planner.slope:g}; ' if runs[0].has_config else ''
     return _save(fig, path, 'Desired joint trajectories of the straight-line dig '
                  f'({slope}cf. paper Fig. 6)', [ax_v])
@@ -152,8 +161,7 @@ def fig09_tracking(runs: Sequence[Run], path: Path) -> Path:
             ax.plot(*_gapped(run, run.q[:, j]), color=_color(i), lw=1.5,
                     label=f'θ {run_name(run)}')
         ax.set_ylabel(f'{joint_label(name)} [rad]')
-        ax.grid(True, alpha=0.3)
-        ax.legend(loc='best', fontsize=8)
+        _finish(ax)
     return _save(fig, path, 'Joint angle tracking: actual θ vs desired θd (cf. paper Fig. 9)',
                  axes[-1:])
 
@@ -176,15 +184,13 @@ def fig10_errors(runs: Sequence[Run], path: Path, settle: float = 1.0) -> Path:
             ax_log.plot(*_gapped(run, np.where(mag > 0, mag, np.nan)), color=_color(i), lw=1.0,
                         label=run_name(run))
         ax_log.set_yscale('log')
-        tb = time_base(runs[0])
-        t0 = (tb.plan_start_ns - tb.origin_ns) / itf.NS_PER_S
         for ax in (ax_all, ax_log):
-            ax.axvline(t0 + settle, color='0.4', lw=0.8, ls=':')
-            ax.grid(True, alpha=0.3)
+            ax.axvline(_plan_start(runs[0]) + settle, color='0.4', lw=0.8, ls=':')
+        ax_log.grid(True, alpha=0.3)
         ax_all.axhline(0.0, color='k', lw=0.5)
         ax_all.set_ylabel(f'{_short(name)} e [mrad]')
         ax_log.set_ylabel(f'{_short(name)} |e| [mrad]')
-        ax_all.legend(loc='best', fontsize=8)
+        _finish(ax_all)
     axes[0][0].set_title(f'e = θd − θ (dotted: {settle:g} s after the plan\'s start)')
     axes[0][1].set_title('|e| on a log scale')
     return _save(fig, path, 'Joint angle tracking errors (cf. paper Fig. 10)', axes[-1])
@@ -215,9 +221,8 @@ def fig11_torques(runs: Sequence[Run], path: Path,
                             max(run_time(r)[-1] for r in runs))
             ax_zoom.set_xlim(w0, w1)
         ax_all.set_ylabel(f'{_short(name)} τ [kN·m]')
-        for ax in (ax_all, ax_zoom):
-            ax.grid(True, alpha=0.3)
-        _legend(ax_all, itf.COMMANDS, loc='best', fontsize=8)
+        ax_zoom.grid(True, alpha=0.3)
+        _finish(ax_all, itf.COMMANDS)
     axes[0][0].set_title('whole run (grey band: zoom window)')
     axes[0][1].set_title(f'zoom {w0:.2f}–{w1:.2f} s (torque held over each period)')
     return _save(fig, path, 'Control input torque (cf. paper Fig. 11)', axes[-1])
@@ -246,8 +251,7 @@ def fig_compensation(runs: Sequence[Run], joint: int, path: Path, paper_fig: int
     axes = fig.subplots(len(runs), 1, sharex=True, squeeze=False)[:, 0]
     for i, (ax, run) in enumerate(zip(axes, runs)):
         if not run.has_config:
-            ax.text(0.5, 0.5, 'E skipped: no configuration (none recorded, none given)',
-                    transform=ax.transAxes, ha='center', va='center', color='0.4')
+            _note(ax, 'E skipped: no configuration (none recorded, none given)')
             ax.set_title(run_name(run), fontsize=10, loc='left')
             continue
         E = model_error(run)[:, joint] / 1e3
@@ -264,8 +268,7 @@ def fig_compensation(runs: Sequence[Run], joint: int, path: Path, paper_fig: int
         ax.set_ylabel(f'{_short(name)} [kN·m]')
         estimate = '' if e_source(run) == E_RECORDED else f' — E: {ESTIMATE_LABEL}'
         ax.set_title(run_name(run) + estimate, fontsize=10, loc='left')
-        ax.grid(True, alpha=0.3)
-        ax.legend(loc='upper right', fontsize=8, framealpha=0.9)
+        _finish(ax, loc='upper right', framealpha=0.9)
     recorded = [e_source(r) == E_RECORDED for r in runs if r.has_config]
     title = f'in the {_short(name)} (cf. paper Fig. {paper_fig})'
     if recorded and all(recorded):
@@ -288,8 +291,7 @@ def fig_ks(runs: Sequence[Run], path: Path) -> Path:
                 ax.plot(*_gapped(run, run.ks[:, j] / 1e3), color=_color(i), lw=1.3,
                         label=run_name(run))
         ax.set_ylabel(f'{_short(name)} Ks [kN·m]')
-        ax.grid(True, alpha=0.3)
-        _legend(ax, itf.GAINS, loc='best', fontsize=8)
+        _finish(ax, itf.GAINS)
         ax.set_ylim(bottom=0)
     return _save(fig, path, 'Switching gain Ks (ASMC: dKs/dt = Γ s Φ(s))', axes[-1:])
 
@@ -317,21 +319,18 @@ def fig_tip(runs: Sequence[Run], path: Path) -> Path:
         ax_p.plot([task.start_x, task.end_x], [task.start_z, task.end_z], color='0.6', lw=4,
                   alpha=0.4, solid_capstyle='round', label='task line')
     ax_p.set_title('tip path (circle: start; axes not to scale)')
-    tip_axes(ax_p, 8)
+    tip_axes(ax_p)
     ax_e.set_ylabel('tip error |K(θ) − K(θd)| [cm]')
     ax_e.set_title('tip position error')
-    ax_e.grid(True, alpha=0.3)
-    ax_e.legend(loc='best', fontsize=8)
+    _finish(ax_e)
     return _save(fig, path, 'Bucket tip K in the x₁–z₁ plane', [ax_e])
 
 
-def tip_axes(ax: Any, fontsize: float) -> None:
+def tip_axes(ax: Any) -> None:
     """Labels, grid and (where anything is drawn) the legend of a tip path panel (x–z)."""
     ax.set_xlabel('x₁ [m]')
     ax.set_ylabel('z₁ [m] (up)')
-    ax.grid(True, alpha=0.3)
-    if ax.get_legend_handles_labels()[0]:
-        ax.legend(loc='best', fontsize=fontsize)
+    _finish(ax)
 
 
 #: file name -> (title for the report, paper figure)
@@ -351,13 +350,12 @@ FIGURES: dict[str, tuple[str, str]] = {
 def all_figures(runs: Sequence[Run], out_dir: Path | str, settle: float = 1.0) -> list[Path]:
     """Every figure of :data:`FIGURES` into ``out_dir``; returns the paths."""
     out = Path(out_dir)
-    paths = [fig06_desired(runs, out / 'fig06_desired.png'),
-             fig09_tracking(runs, out / 'fig09_tracking.png'),
-             fig10_errors(runs, out / 'fig10_errors.png', settle),
-             fig11_torques(runs, out / 'fig11_torques.png')]
-    names = ['fig12_E_boom.png', 'fig13_E_stick.png', 'fig14_E_bucket.png']
-    for j in range(min(3, len(runs[0].joints))):
-        paths.append(fig_compensation(runs, j, out / names[j], 12 + j))
-    paths.append(fig_ks(runs, out / 'ks.png'))
-    paths.append(fig_tip(runs, out / 'tip_path.png'))
-    return paths
+    compensation = ['fig12_E_boom.png', 'fig13_E_stick.png', 'fig14_E_bucket.png']
+    return [fig06_desired(runs, out / 'fig06_desired.png'),
+            fig09_tracking(runs, out / 'fig09_tracking.png'),
+            fig10_errors(runs, out / 'fig10_errors.png', settle),
+            fig11_torques(runs, out / 'fig11_torques.png'),
+            *(fig_compensation(runs, j, out / compensation[j], 12 + j)
+              for j in range(min(3, len(runs[0].joints)))),
+            fig_ks(runs, out / 'ks.png'),
+            fig_tip(runs, out / 'tip_path.png')]
