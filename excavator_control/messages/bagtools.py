@@ -10,7 +10,7 @@ import re
 import shutil
 import sys
 import time
-from contextlib import suppress
+from contextlib import closing, suppress
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping
@@ -66,8 +66,7 @@ def open_storage(path: Path) -> Any:
 
 def summarize_file(path: Path) -> FileSummary:
     """Summary of one complete storage file (raises ReaderError if it does not open)."""
-    reader = open_storage(path)
-    try:
+    with closing(open_storage(path)) as reader:
         meta = reader.metadata
         count = int(meta.message_count)
         topics = [_topic_entry(c.topic, c.msgtype, c.ext.serialization_format,
@@ -76,8 +75,6 @@ def summarize_file(path: Path) -> FileSummary:
         start = int(meta.start_time) if count else 0
         end = int(meta.end_time) - 1 if count else 0
         return FileSummary(path.name, start, end, count, topics)
-    finally:
-        reader.close()
 
 
 def summary_from_split_metadata(meta_path: Path, file_name: str) -> FileSummary:
@@ -111,15 +108,12 @@ def write_metadata(bag: Path, files: list[FileSummary], storage: str) -> None:
 
 # -- the split writer -------------------------------------------------------------
 class SplitBagWriter:
-    """A rosbag2 bag written as closed split files of ``split_duration`` seconds each.
+    """A rosbag2 bag written as closed split files of ``split_duration`` seconds each
+    (<= 0: one file, closed at the end; docs/ANALYSIS.md, "The bag on disk").
 
-    ``write_raw(topic, t_ns, cdr)`` like :class:`bagio.BagWriter` (relative names resolved in
-    ``namespace``, the bag and :attr:`counts` hold the resolved ones); call :meth:`poll`
-    now and then (it closes a split whose wall-clock time is up even when no
-    message arrives) and :meth:`close` at the end. ``split_duration <= 0`` means
-    one file, closed at the end (a kill then loses all but the complete MCAP chunks).
-    ``compression``: of each split's MCAP chunks (:class:`bagio.BagWriter`).
-    """
+    ``write_raw`` like :class:`bagio.BagWriter` (relative names resolved in ``namespace``;
+    :attr:`counts` by resolved name); :meth:`poll` now and then closes a split whose
+    wall-clock time is up, :meth:`close` at the end."""
 
     def __init__(self, path: Path | str, storage: str = 'mcap',
                  topics: Mapping[str, str] | None = None, split_duration: float = 1.0,
@@ -252,11 +246,8 @@ class Salvage:
 
 
 def salvage_file(src: Path, dst: Path, compression: str = DEFAULT_COMPRESSION) -> Salvage:
-    """Make a complete storage file ``dst`` from ``src``: a complete file is moved; of a
-    truncated MCAP every message of every whole chunk is written, in chunks of
-    ``compression`` (topics of types outside the Jazzy type store dropped); a sqlite3 file
-    that does not open, or a file with no whole chunk, gives nothing (``status='empty'``,
-    ``dst`` not written)."""
+    """A complete storage file ``dst`` made of ``src`` (docs/ANALYSIS.md, "The bag on disk");
+    ``status='empty'`` and ``dst`` not written when nothing can be salvaged."""
     try:
         summarize_file(src)
     except Exception:  # noqa: BLE001
@@ -295,9 +286,8 @@ def split_index(name: str) -> int | None:
 
 
 def _order_key(s: FileSummary) -> tuple[int, int, int, str]:
-    """Files in the order they were recorded: by split index (never by name or by first
-    log time: ``bag_10`` follows ``bag_9``, and a split's first log time says little when
-    log times came from bad stamps); files without one after them, by first log time."""
+    """Files in the order they were recorded: by split index (``bag_10`` after ``bag_9``;
+    first log times may come from bad stamps), then files without one, by first log time."""
     i = split_index(s.path)
     if i is not None:
         return (0, i, 0, s.path)
@@ -412,7 +402,7 @@ def info(bag: Path | str) -> str:
         problems.append(f'not readable: {exc}')
         reader = None
     if reader is not None:
-        try:
+        with closing(reader):
             files, storage = [bag.name], bag.suffix
             if bag.is_dir():
                 doc = yaml_load((bag / METADATA).read_text())['rosbag2_bagfile_information']
@@ -434,8 +424,6 @@ def info(bag: Path | str) -> str:
             width = max((len(t) for t in reader.topics), default=0)
             for topic, ti in sorted(reader.topics.items()):
                 lines.append(f'  {topic:<{width}}  {ti.msgtype}  count: {ti.msgcount}')
-        finally:
-            reader.close()
     if problems:
         lines.append('Problems (run `excavator bag recover BAG`):')
         lines += [f'  - {p}' for p in problems]
@@ -460,13 +448,11 @@ def add_bag_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run_bag(args: argparse.Namespace) -> int:
+    """``recover`` (then the info of the recovered bag) or ``info`` (exit status 1 when the
+    bag shows problems)."""
     if args.bag_command == 'recover':
         recover(args.bag, log=lambda s: print(s, file=sys.stderr), force=args.force,
                 compression=args.compression)
-        print(info(args.bag))
-        return 0
-    if args.bag_command == 'info':
-        text = info(args.bag)
-        print(text)
-        return 1 if 'Problems' in text else 0
-    raise BagToolError(f'unknown bag action {args.bag_command!r}')  # pragma: no cover
+    text = info(args.bag)
+    print(text)
+    return 1 if args.bag_command == 'info' and 'Problems' in text else 0
