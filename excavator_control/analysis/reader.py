@@ -4,6 +4,7 @@ Which loop, configuration, pairing and time base: docs/ANALYSIS.md."""
 from __future__ import annotations
 
 import re
+from contextlib import closing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
@@ -173,15 +174,12 @@ def _read_topics(bag: Path) -> tuple[dict[str, _Topic], list[str]]:
         reader.open()
     except Exception as exc:  # noqa: BLE001 - rosbags raises several unrelated types
         raise BagError(f'{bag}: cannot open bag: {exc}') from exc
-    try:
-        every = sorted({c.topic for c in reader.connections})
-        raw: dict[str, list[bytes]] = {}
-        logs: dict[str, list[int]] = {}
-        types: dict[str, str] = {}
+    raw: dict[str, list[bytes]] = {}
+    logs: dict[str, list[int]] = {}
+    types: dict[str, str] = {}
+    with closing(reader):
         _take(reader, raw, logs, types)
-    finally:
-        reader.close()
-    return _sorted_topics(raw, logs, types), every
+        return _sorted_topics(raw, logs, types), sorted({c.topic for c in reader.connections})
 
 
 def _take(reader: Any, raw: dict[str, list[bytes]], logs: dict[str, list[int]],
@@ -281,10 +279,8 @@ class BagScan:
             reader = open_storage(path)
         except Exception as exc:  # noqa: BLE001 - rosbags raises several unrelated types
             raise BagError(f'{path}: cannot open storage file: {exc}') from exc
-        try:
+        with closing(reader):
             return _take(reader, self._raw, self._logs, self._types)
-        finally:
-            reader.close()
 
     def load(self) -> Run:
         """Read what is left and align it into a :class:`Run` (like :func:`load_run`)."""
