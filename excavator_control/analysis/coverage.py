@@ -44,10 +44,6 @@ class TimeBase:
     source: str             # 'trajectory', 'config' or 'first state'
     note: str = ''
 
-    @property
-    def plan_start(self) -> float:
-        return self.plan_start_ns / itf.NS_PER_S
-
 
 @cached
 def time_base(run: Run) -> TimeBase:
@@ -106,10 +102,6 @@ def sample_period(t: np.ndarray) -> float:
     return float(np.median(d)) if len(d) else math.nan
 
 
-def _count(span_ns: int, period_ns: int) -> int:
-    return int(round(span_ns / period_ns))
-
-
 def _inside(stamps: np.ndarray, lo: int, hi: int) -> int:
     """How many of the sorted ``stamps`` lie in [lo, hi]."""
     return int(np.searchsorted(stamps, hi, side='right') - np.searchsorted(stamps, lo))
@@ -138,20 +130,20 @@ def coverage(run: Run) -> dict[str, Any]:
     else:
         lead = int(inside[0]) - tb.origin_ns
         if lead > h / 2:
-            start = _range(run, tb.origin_ns, int(inside[0]) - h, max(1, _count(lead, h)))
+            start = _range(run, tb.origin_ns, int(inside[0]) - h, max(1, round(lead / h)))
         tail = tb.end_ns - int(inside[-1])
         if tail > h / 2:
-            end = _range(run, int(inside[-1]) + h, tb.end_ns, max(1, _count(tail, h)))
+            end = _range(run, int(inside[-1]) + h, tb.end_ns, max(1, round(tail / h)))
         steps = np.diff(inside)
         for k in np.flatnonzero(steps > GAP_PERIODS * h):
             a, b = int(inside[k]), int(inside[k + 1])
-            ranges.append(_range(run, a + h, b - h, max(1, _count(b - a, h) - 1)))
+            ranges.append(_range(run, a + h, b - h, max(1, round((b - a) / h) - 1)))
     median = sample_period(t) / itf.NS_PER_S
     out = {
         'period_s': h / itf.NS_PER_S,
         'origin_s': tb.origin_ns / itf.NS_PER_S,
         'end_s': tb.end_ns / itf.NS_PER_S,
-        'plan_start_s': tb.plan_start,
+        'plan_start_s': tb.plan_start_ns / itf.NS_PER_S,
         'plan_start_source': tb.source,
         'plan_topic': run.trajectory_topic or None,
         'namespace': run.namespace,
