@@ -71,12 +71,11 @@ def simulate_run(run: Run) -> tuple[Run, dict[str, Any]]:
     t_pts = np.array([tr.start_ns + x for x in tr.times_ns], dtype=np.int64)
     traj = Trajectory(t_pts / itf.NS_PER_S, np.asarray(tr.positions, dtype=float),
                       np.asarray(tr.velocities, dtype=float), int(t_pts[0]))
-    sim = Run(path=run.path, cfg=cfg, config_text='', joints=tuple(log.joints), t_ns=log.t_ns,
-              q=log.q, qd=log.qd, effort=log.effort, tau=log.tau, q_ref=log.q_ref,
-              qd_ref=log.qd_ref, qdd_ref=log.qdd_ref, s=log.s, integral=log.integral,
-              switching=log.switching, ks=log.ks, tau_m=log.tau_m, soil=log.soil,
-              trajectory=traj, tau_alignment='answer', recorded_t_ns=log.t_ns,
-              answered_t_ns=log.t_ns, label=f'{run.label} (simulation)',
+    arrays = ('t_ns', 'q', 'qd', 'effort', 'tau', 'q_ref', 'qd_ref', 'qdd_ref', 's', 'integral',
+              'switching', 'ks', 'tau_m', 'soil')
+    sim = Run(path=run.path, cfg=cfg, config_text='', joints=tuple(log.joints),
+              **{k: getattr(log, k) for k in arrays}, trajectory=traj, tau_alignment='answer',
+              recorded_t_ns=log.t_ns, answered_t_ns=log.t_ns, label=f'{run.label} (simulation)',
               config_source='simulation', plant_source='simulation', namespace=run.namespace,
               trajectory_topic='the simulation\'s plan')
     info = {'shift_ns': shift, 'activate': activate, 'states': int(len(log.t_ns)),
