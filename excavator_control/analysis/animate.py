@@ -248,8 +248,8 @@ def animate(runs: Sequence[Run], out: Path | str, *, fps: float = FPS,
     times = frame_times(runs, step)
     panels = [_panel(r) for r in runs]
     xlim, zlim = _limits(panels)
-    fmax = max((float(np.nanmax(np.abs(p.force_kn))) for p in panels
-                if p.force_kn is not None and np.isfinite(p.force_kn).any()), default=0.0)
+    forces = [p for p in panels if p.force_kn is not None and np.isfinite(p.force_kn).any()]
+    fmax = max((float(np.nanmax(np.abs(p.force_kn))) for p in forces), default=0.0)
     arrow_scale = ARROW_M / (1000.0 * fmax) if fmax > 0 else 0.0     # m per N
     fig, axes, zooms = _figure(len(panels), xlim, zlim)
     fig.set_dpi(dpi)
@@ -261,12 +261,9 @@ def animate(runs: Sequence[Run], out: Path | str, *, fps: float = FPS,
     fig.set_layout_engine('none')
     for a in artists:
         a.set_zoom_aspect()
-    # the palette of the GIF: the colours of the frame with the largest soil force arrow
-    probe = float(times[-1])
-    for p in panels:
-        if p.force_kn is not None and np.isfinite(p.force_kn).any():
-            probe = float(p.t[int(np.nanargmax(np.abs(p.force_kn)))])
-            break
+    # the palette of the GIF: the colours of the frame with the first run's largest soil force
+    probe = (float(forces[0].t[int(np.nanargmax(np.abs(forces[0].force_kn)))]) if forces
+             else float(times[-1]))
     for a in artists:
         a.update(probe)
     fig.canvas.draw()
