@@ -454,9 +454,7 @@ def _run_from_topics(path: Path, topics: dict[str, _Topic], label: str,
 
     if cfg is None:
         cfg = _inferred_config(common, joints)
-    tau = None
-    alignment = ''
-    holds = 0
+    tau, alignment, holds = None, '', 0
     if itf.COMMANDS in topics:
         tp = topics[itf.COMMANDS]
         keep = [i for i, b in enumerate(tp.raw) if not codec.is_hold_output(b)]
@@ -478,8 +476,7 @@ def _run_from_topics(path: Path, topics: dict[str, _Topic], label: str,
             cmd_t = ref_sorted
             alignment = 'index'
         else:
-            log = tp.log_ns
-            k = np.searchsorted(ref_sorted, log, side='right') - 1
+            k = np.searchsorted(ref_sorted, tp.log_ns, side='right') - 1
             ok = k >= 0
             cmd, cmd_t = cmd[ok], ref_sorted[k[ok]]
             alignment = 'log_time'
@@ -492,7 +489,7 @@ def _run_from_topics(path: Path, topics: dict[str, _Topic], label: str,
         if alignment == 'answer' and repeated > 0:
             notes.append(f'{repeated} answer(s) to a state answered before '
                          '(a restarted plant): the first is used')
-    soil = None
+    soil = None                           # the plant's soil force (F, Ft, Fn) at each state
     if itf.SOIL in topics:
         soil, hit = _at(*_decode(R(itf.SOIL), codec.decode_vector3_stampeds,
                                  topics[itf.SOIL].raw), common)
