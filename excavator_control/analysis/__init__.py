@@ -13,7 +13,10 @@ from .against_sim import against_sim
 from .coverage import coverage, time_base
 from .metrics import metrics, model_error, tip_error, tracking_error
 from .reader import BagError, BagScan, Run, load_run
-from .report import write_report
+# the function ``report(bags, out_dir, labels=None, settle=1.0, config=None, namespace=None,
+# against_sim=False)`` -> report.md's path; bound after the import of the submodule, which
+# binds the module under this name (it imports matplotlib only when it draws)
+from .report import write_report as report
 
 __all__ = ['BagError', 'BagScan', 'Run', 'against_sim', 'coverage', 'load_run', 'metrics',
            'metrics_for_bag', 'model_error', 'report', 'time_base', 'tip_error', 'tracking_error']
@@ -23,10 +26,3 @@ def metrics_for_bag(bag: Path | str, settle: float = 1.0, namespace: str | None 
                     config: Any = None) -> dict[str, Any]:
     """``metrics(load_run(bag, config=config, namespace=namespace), settle)``."""
     return metrics(load_run(bag, config=config, namespace=namespace), settle)
-
-
-#: ``report(bags, out_dir, labels=None, settle=1.0, config=None, namespace=None,
-#: against_sim=False)``: the figures, metrics.json and report.md comparing ``bags`` side by
-#: side; returns report.md's path. Bound after the submodule's import, which binds the module
-#: under this name (the submodule imports matplotlib only when it draws).
-report = write_report
