@@ -39,6 +39,13 @@ def _figure(width: float, height: float) -> Figure:
     return fig
 
 
+def _per_joint(runs: Sequence[Run], width: float, height: float,
+               cols: int = 1) -> tuple[Figure, Any]:
+    """A figure of one row of panels per joint, in ``cols`` columns sharing their x axis."""
+    fig = _figure(width, height)
+    return fig, fig.subplots(len(runs[0].joints), cols, sharex='col')
+
+
 def _save(fig: Figure, path: Path, title: str = '', time_axes: Sequence[Any] = ()) -> Path:
     """Label the time axes ``time_axes``, title the figure and write it to ``path``."""
     for ax in time_axes:
@@ -148,11 +155,9 @@ def fig06_desired(runs: Sequence[Run], path: Path) -> Path:
 # -- Fig. 9 / 10 ---------------------------------------------------------------------------
 def fig09_tracking(runs: Sequence[Run], path: Path) -> Path:
     """θ(t) of each run against θd(t), one panel per joint."""
-    joints = runs[0].joints
-    fig = _figure(8.0, 7.5)
-    axes = fig.subplots(len(joints), 1, sharex=True)
+    fig, axes = _per_joint(runs, 8.0, 7.5)
     same = _same_reference(runs)
-    for j, (ax, name) in enumerate(zip(axes, joints)):
+    for j, (ax, name) in enumerate(zip(axes, runs[0].joints)):
         for i, run in enumerate(runs):
             if i == 0 or not same:
                 ax.plot(*_gapped(run, run.q_ref[:, j]), '--', color='k', lw=1.1, zorder=3,
@@ -166,15 +171,9 @@ def fig09_tracking(runs: Sequence[Run], path: Path) -> Path:
                  axes[-1:])
 
 
-def _two_columns(runs: Sequence[Run]) -> tuple[Figure, Any]:
-    """A figure of two columns of panels, one row per joint."""
-    fig = _figure(11.0, 7.5)
-    return fig, fig.subplots(len(runs[0].joints), 2, sharex='col')
-
-
 def fig10_errors(runs: Sequence[Run], path: Path, settle: float = 1.0) -> Path:
     """e = θd − θ (left) and |e| on a log scale (right), which separates small errors."""
-    fig, axes = _two_columns(runs)
+    fig, axes = _per_joint(runs, 11.0, 7.5, 2)
     for j, name in enumerate(runs[0].joints):
         ax_all, ax_log = axes[j]
         for i, run in enumerate(runs):
@@ -201,7 +200,7 @@ def fig11_torques(runs: Sequence[Run], path: Path,
                   window: tuple[float, float] | None = None) -> Path:
     """Control torque τ: whole run (left) and a 0.1 s zoom showing chattering (right)."""
     w0, w1 = window or zoom_window(runs)
-    fig, axes = _two_columns(runs)
+    fig, axes = _per_joint(runs, 11.0, 7.5, 2)
     for j, name in enumerate(runs[0].joints):
         ax_all, ax_zoom = axes[j]
         for i, run in enumerate(runs):
@@ -282,10 +281,8 @@ def fig_compensation(runs: Sequence[Run], joint: int, path: Path, paper_fig: int
 # -- Ks, tip ------------------------------------------------------------------------------------
 def fig_ks(runs: Sequence[Run], path: Path) -> Path:
     """Switching gain Ks(t) per joint (constant for SMC, adapted for ASMC)."""
-    joints = runs[0].joints
-    fig = _figure(8.0, 7.0)
-    axes = fig.subplots(len(joints), 1, sharex=True)
-    for j, (ax, name) in enumerate(zip(axes, joints)):
+    fig, axes = _per_joint(runs, 8.0, 7.0)
+    for j, (ax, name) in enumerate(zip(axes, runs[0].joints)):
         for i, run in enumerate(runs):
             if run.ks is not None:
                 ax.plot(*_gapped(run, run.ks[:, j] / 1e3), color=_color(i), lw=1.3,
