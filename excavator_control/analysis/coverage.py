@@ -1,8 +1,6 @@
-"""Which of a run's expected states the analysis has: the run's time base (its window in the
-states' clock, from the plan's start and the configuration), a missing start, gaps, a missing
-end, as :func:`coverage`'s JSON-ready dict (``metrics()['states']``; docs/ANALYSIS.md).
-Stamps are in seconds of the states' clock; a span holds round(span / period) states.
-"""
+"""Which of a run's expected states the analysis has (:func:`time_base`: the run's window;
+:func:`coverage`: ``metrics()['states']``, a missing start, gaps, a missing end): docs/ANALYSIS.md,
+"The run's states and its time base"."""
 from __future__ import annotations
 
 import functools

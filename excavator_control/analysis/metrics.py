@@ -1,9 +1,5 @@
-"""Metrics of a recorded run (the paper's Section 5 comparisons) as a JSON-ready dict.
-
-The definitions, and how E (paper, after Eq. 4) is computed from the recording and its
-configuration, are in docs/ANALYSIS.md; without a configuration what needs the model is
-skipped (``skipped`` says what and why).
-"""
+"""Metrics of a recorded run (the paper's Section 5 comparisons) as a JSON-ready dict; the
+definitions and how E is computed: docs/ANALYSIS.md."""
 from __future__ import annotations
 
 import math

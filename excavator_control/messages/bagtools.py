@@ -217,9 +217,8 @@ class SplitBagWriter:
 def _mcap_contents(path: Path) -> tuple[dict[int, str], dict[int, Channel],
                                         list[tuple[str, int, bytes]]]:
     """Schema names, channels and ``(topic, log_time, data)`` messages of an MCAP file, in
-    order, up to the first record the file ends inside (mcap raises EndOfFile) or that does
-    not decode (a chunk's CRC, when set, checked): the whole records, and those of every
-    whole chunk, of a killed writer's file; nothing if the file does not open."""
+    order, up to the first record that is cut off or does not decode (a chunk's CRC checked
+    when set): what a killed writer's file holds whole."""
     schemas: dict[int, str] = {}
     channels: dict[int, Channel] = {}
     msgs: list[tuple[str, int, bytes]] = []
