@@ -96,15 +96,12 @@ def frame_times(runs: Sequence[Run], step: float) -> np.ndarray:
 
 
 def _limits(panels: Sequence[_Panel]) -> tuple[tuple[float, float], tuple[float, float]]:
-    xs, zs = [], []
-    for p in panels:
-        xs.append(p.points[p.ok, :, 0])
-        zs.append(p.points[p.ok, :, 1])
-        task = p.run.cfg.planner
-        xs.append(np.array([[task.start_x, task.end_x]]))
-        zs.append(np.array([[task.start_z, task.end_z]]))
-    x = np.concatenate([a.ravel() for a in xs])
-    z = np.concatenate([a.ravel() for a in zs])
+    """The x and z ranges of every panel: the arm's points and the task lines."""
+    tasks = [p.run.cfg.planner for p in panels]
+    x = np.concatenate([p.points[p.ok, :, 0].ravel() for p in panels]
+                       + [np.array([t.start_x, t.end_x]) for t in tasks])
+    z = np.concatenate([p.points[p.ok, :, 1].ravel() for p in panels]
+                       + [np.array([t.start_z, t.end_z]) for t in tasks])
     pad = 0.08 * max(np.ptp(x), np.ptp(z), 1.0)
     xlim = (float(x.min() - 2.2), float(x.max() + pad))      # room for the machine's body
     return xlim, (float(z.min() - pad - 0.4), float(z.max() + pad))
