@@ -125,12 +125,11 @@ def compare(run: Run, sim: Run, info: dict[str, Any]) -> dict[str, Any]:
             x = d[ok, i] if ok.any() else None
             per[j][f'{key}_max_diff_{unit}'] = None if x is None else _clean(np.max(np.abs(x)))
             per[j][f'{key}_rms_diff_{unit}'] = None if x is None else _clean(rms(x))
-    if 'E' in pairs:
-        a, s = pairs['E']
-        for i, j in enumerate(run.joints):
-            ka, ks = np.isfinite(a[:, i]) & inside, np.isfinite(s[:, i]) & inside
-            per[j]['E_rms_Nm'] = _clean(rms(a[ka, i])) if ka.any() else None
-            per[j]['E_rms_Nm_sim'] = _clean(rms(s[ks, i])) if ks.any() else None
+    a, s = pairs['E']                      # E is always known: both runs have the model
+    for i, j in enumerate(run.joints):
+        ka, ks = np.isfinite(a[:, i]) & inside, np.isfinite(s[:, i]) & inside
+        per[j]['E_rms_Nm'] = _clean(rms(a[ka, i])) if ka.any() else None
+        per[j]['E_rms_Nm_sim'] = _clean(rms(s[ks, i])) if ks.any() else None
     a, s = pairs['tip']
     dist = np.hypot(*(a - s).T) * 100.0
     ok = np.isfinite(dist) & inside
