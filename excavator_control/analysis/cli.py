@@ -60,15 +60,11 @@ def table(results: list[dict]) -> str:
         out.append(f'loop ({m["label"]}): namespace {m["namespace"]}, configuration from '
                    f'{m["config_source"] or "nowhere (none recorded, none given)"}, plant '
                    f'section from {m["plant_source"] or "nowhere (the configured machine)"}')
-        for line in coverage_lines(m['states']):
-            out.append(f'states ({m["label"]}): {line}')
+        out += [f'states ({m["label"]}): {line}' for line in coverage_lines(m['states'])]
         out.append(f'E ({m["label"]}): {e_cell(m)}')
-        for line in skipped_lines(m):
-            out.append(f'skipped ({m["label"]}): {line[len("skipped "):]}')
-        for line in against_sim_lines(m):
-            out.append(f'simulation ({m["label"]}): {line}')
-        for note in m['notes']:
-            out.append(f'note ({m["label"]}): {note}')
+        out += [f'skipped ({m["label"]}): {line[len("skipped "):]}' for line in skipped_lines(m)]
+        out += [f'simulation ({m["label"]}): {line}' for line in against_sim_lines(m)]
+        out += [f'note ({m["label"]}): {note}' for note in m['notes']]
     return '\n'.join(out)
 
 
