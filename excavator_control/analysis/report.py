@@ -178,9 +178,8 @@ def markdown(results: Sequence[dict[str, Any]], figures: Sequence[Path]) -> str:
                   'against_sim.py`); differences run − simulation at the same times.', '']
         for m in sims:
             a = m['against_sim']
-            head = against_sim_lines(m)[:2]
-            lines += [f"### {_md(m['label'])}", ''] + [f'- {_md(x)}' for x in head]
-            lines += [f'- {_md(x)}' for x in a['notes']]
+            lines += [f"### {_md(m['label'])}", '']
+            lines += [f'- {_md(x)}' for x in against_sim_lines(m)[:2] + a['notes']]
             lines += ['', '| | ' + ' | '.join(a['per_joint']) + ' |',
                       '|---|' + '---:|' * len(a['per_joint'])]
             for key, title, scale, spec in SIM_ROWS:
