@@ -160,11 +160,6 @@ def _sorted_topics(raw: dict[str, list[bytes]], logs: dict[str, list[int]],
     return topics
 
 
-def _wanted(topic: str) -> bool:
-    """A topic the analysis reads: one of :data:`WANTED` in any namespace."""
-    return itf.split_namespace(topic, WANTED) is not None
-
-
 def _read_topics(bag: Path) -> tuple[dict[str, _Topic], list[str]]:
     """The wanted topics (by resolved name) and every topic of the bag."""
     from rosbags.highlevel import AnyReader
@@ -185,7 +180,7 @@ def _read_topics(bag: Path) -> tuple[dict[str, _Topic], list[str]]:
 def _take(reader: Any, raw: dict[str, list[bytes]], logs: dict[str, list[int]],
           types: dict[str, str]) -> int:
     """Add the wanted topics' messages of an open rosbags reader; returns how many."""
-    conns = [c for c in reader.connections if _wanted(c.topic)]
+    conns = [c for c in reader.connections if itf.split_namespace(c.topic, WANTED) is not None]
     n = 0
     for c in conns:
         types.setdefault(c.topic, c.msgtype)
@@ -582,6 +577,4 @@ def _trajectory(msg: Any, joints: Sequence[str]) -> Trajectory | None:
 
 def default_label(path: Path, cfg: RunConfig) -> str:
     """The preset name, else the bag's directory name."""
-    if cfg.preset:
-        return cfg.preset
-    return path.parent.name if path.name == 'bag' else path.name
+    return cfg.preset or (path.parent.name if path.name == 'bag' else path.name)
