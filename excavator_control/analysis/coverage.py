@@ -119,8 +119,6 @@ def coverage(run: Run) -> dict[str, Any]:
     h = tb.period_ns
     t = run.t_ns
     inside = t[(t >= tb.origin_ns) & (t <= tb.end_ns)]
-    before = int(np.count_nonzero(t < tb.origin_ns))
-    after = int(np.count_nonzero(t > tb.end_ns))
     start = end = None
     ranges: list[dict[str, Any]] = []
     if len(inside) == 0:
@@ -132,8 +130,7 @@ def coverage(run: Run) -> dict[str, Any]:
         tail = tb.end_ns - int(inside[-1])
         if tail > h / 2:
             end = _range(run, int(inside[-1]) + h, tb.end_ns, max(1, round(tail / h)))
-        steps = np.diff(inside)
-        for k in np.flatnonzero(steps > GAP_PERIODS * h):
+        for k in np.flatnonzero(np.diff(inside) > GAP_PERIODS * h):
             a, b = int(inside[k]), int(inside[k + 1])
             ranges.append(_range(run, a + h, b - h, max(1, round((b - a) / h) - 1)))
     median = sample_period(t) / itf.NS_PER_S
@@ -150,8 +147,8 @@ def coverage(run: Run) -> dict[str, Any]:
         'answered': int(len(run.answered_t_ns)),
         'analysed': int(len(t)),
         'analysed_in_run': int(len(inside)),
-        'before_run': before,
-        'after_run': after,
+        'before_run': int(np.count_nonzero(t < tb.origin_ns)),
+        'after_run': int(np.count_nonzero(t > tb.end_ns)),
         'missing': tb.expected - int(len(inside)),
         'fraction_analysed': len(inside) / tb.expected,
         'missing_at_start': start,
@@ -170,18 +167,13 @@ def coverage(run: Run) -> dict[str, Any]:
     return out
 
 
-def _span(r: dict[str, Any], origin: float) -> str:
-    return f'{r["missing"]} (t = {r["first_s"] - origin:.3f}–{r["last_s"] - origin:.3f} s)'
-
-
-def _why(r: dict[str, Any], ns: str = '/') -> str:
-    """What the bag has of the missing states (recorded but not answered, or vice versa)."""
-    parts = []
-    if r['recorded']:
-        parts.append(f'{r["recorded"]} on {itf.resolve(itf.JOINT_STATES, ns)}')
-    if r['answered']:
-        parts.append(f'{r["answered"]} on {itf.resolve(itf.REFERENCE, ns)}')
-    return f' [{", ".join(parts)}]' if parts else ''
+def _span(r: dict[str, Any], origin: float, ns: str) -> str:
+    """A range of missing states, in the run's time, and what the bag has of them (recorded
+    but not answered, or vice versa)."""
+    parts = [f'{r[key]} on {itf.resolve(topic, ns)}' for key, topic in
+             (('recorded', itf.JOINT_STATES), ('answered', itf.REFERENCE)) if r[key]]
+    return (f'{r["missing"]} (t = {r["first_s"] - origin:.3f}–{r["last_s"] - origin:.3f} s)'
+            + (f' [{", ".join(parts)}]' if parts else ''))
 
 
 def coverage_lines(cov: dict[str, Any], max_ranges: int = 10) -> list[str]:
@@ -202,10 +194,10 @@ def coverage_lines(cov: dict[str, Any], max_ranges: int = 10) -> list[str]:
              f'{itf.resolve(itf.REFERENCE, ns)}, {cov["hold_outputs"]} HOLD outputs']
     if cov['missing_at_start']:
         r = cov['missing_at_start']
-        lines.append(f'missing at the start: {_span(r, t0)}{_why(r, ns)}')
+        lines.append(f'missing at the start: {_span(r, t0, ns)}')
     g = cov['gaps']
     if g['count']:
-        shown = ', '.join(_span(r, t0) + _why(r, ns) for r in g['ranges'][:max_ranges])
+        shown = ', '.join(_span(r, t0, ns) for r in g['ranges'][:max_ranges])
         more = g['count'] - min(g['count'], max_ranges)
         rest = f', and {more} more (all in the JSON)' if more else ''
         lines.append(f'{g["count"]} gap(s) inside the run, {g["missing"]} states in all: '
@@ -213,7 +205,7 @@ def coverage_lines(cov: dict[str, Any], max_ranges: int = 10) -> list[str]:
     if cov['missing_at_end']:
         r = cov['missing_at_end']
         lines.append(f'missing at the end (the recording covers less than the run): '
-                     f'{_span(r, t0)}{_why(r, ns)}')
+                     f'{_span(r, t0, ns)}')
     if cov['before_run'] or cov['after_run']:
         lines.append(f'also analysed: {cov["before_run"]} state(s) before the run\'s start and '
                      f'{cov["after_run"]} after its end')
