@@ -371,9 +371,7 @@ def chunks_line(paths: list[Path]) -> str:
     from mcap.reader import make_reader
     kinds: set[str] = set()
     n = packed = size = 0
-    for path in paths:
-        if path.suffix != '.mcap':
-            continue
+    for path in (p for p in paths if p.suffix == '.mcap'):
         with suppress(Exception), path.open('rb') as f:
             for c in make_reader(f).get_summary().chunk_indexes:
                 kinds.add(c.compression or 'none')
