@@ -202,7 +202,6 @@ def select_namespace(path: Path, topics: dict[str, _Topic], namespace: str | Non
         if hit is not None:
             per.setdefault(hit[0], {})[hit[1]] = tp
     loops = sorted(ns for ns, t in per.items() if all(r in t for r in REQUIRED))
-    has = sorted(every or topics)
     if namespace is not None:
         ns = itf.normalize_namespace(namespace)
     elif len(loops) == 1:
@@ -219,7 +218,7 @@ def select_namespace(path: Path, topics: dict[str, _Topic], namespace: str | Non
             where = f' (loops in the bag: {loops})' if loops else ''
             raise BagError(f'{path}: topic {itf.resolve(topic, ns)} is missing or empty; the '
                            f'analysis needs {[itf.resolve(t, ns) for t in REQUIRED]}{where}; '
-                           f'the bag has {has}')
+                           f'the bag has {sorted(every or topics)}')
     legacy = per.get('/', {}).get(itf.RUN_CONFIG)
     if itf.RUN_CONFIG not in chosen and legacy is not None:
         chosen[itf.RUN_CONFIG] = legacy           # older recorders wrote /run/config
