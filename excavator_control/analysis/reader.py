@@ -42,17 +42,11 @@ class Trajectory:
 
 @dataclass
 class Run:
-    """One run's arrays, one row per state (same names and meaning as ``offline.RunLog``).
-
-    ``tau``, ``s``, ``integral``, ``switching``, ``ks``, ``tau_m`` and ``soil`` are
-    ``None`` when their topic was not recorded; rows without a matching message are NaN.
-    ``recorded_t_ns`` and ``answered_t_ns`` are the distinct stamps of ``joint_states`` and
-    of ``controller/reference`` (sorted), ``hold_outputs`` the number of HOLD outputs on
-    the command topic and ``trajectories`` the number of trajectory messages (of
-    ``trajectory_topic``, where the plan came from). ``config_source`` says where ``cfg``
-    came from (:data:`NO_CONFIG`: nowhere; then ``cfg`` holds only the joints and the
-    period seen in the bag, see :attr:`has_config`), ``plant_source`` where its plant
-    section came from ('' = the dataclass default); ``namespace`` is the loop's."""
+    """One run's arrays, one row per state (same names and meaning as ``offline.RunLog``);
+    an optional array is None when its topic was not recorded, NaN in a row without a
+    matching message. ``config_source``, ``plant_source`` ('': the dataclass default):
+    docs/ANALYSIS.md; :data:`NO_CONFIG`: none, ``cfg`` then holds only the joints and the
+    period seen in the bag (:attr:`has_config`)."""
 
     path: Path
     cfg: RunConfig
@@ -73,17 +67,18 @@ class Run:
     tau_m: np.ndarray | None
     soil: np.ndarray | None
     trajectory: Trajectory | None = None
-    tau_alignment: str = ''        # 'index', 'log_time' or '' (no commands)
+    tau_alignment: str = ''        # 'answer', 'index', 'log_time' or '' (no commands)
+    # the distinct stamps (sorted) of joint_states and of controller/reference
     recorded_t_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     answered_t_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
-    hold_outputs: int = 0
-    trajectories: int = 0
+    hold_outputs: int = 0          # HOLD outputs on the command topic
+    trajectories: int = 0          # messages on trajectory_topic (where the plan came from)
     label: str = ''
     notes: list[str] = field(default_factory=list)
     cache: dict[str, Any] = field(default_factory=dict, repr=False)
     config_source: str = NO_CONFIG
     plant_source: str = ''
-    namespace: str = '/'
+    namespace: str = '/'           # the loop's
     trajectory_topic: str = ''
     configs: int = 0               # messages on the configuration topic used
 
