@@ -265,12 +265,9 @@ def animate(runs: Sequence[Run], out: Path | str, *, fps: float = FPS,
         a.update(probe)
     fig.canvas.draw()
     palette = _palette(np.asarray(fig.canvas.buffer_rgba())[:, :, :3])
-    held = int(round(hold * fps))
-    targets = [out]
-    if mp4 and out.suffix.lower() == '.gif':
-        targets.append(out.with_suffix('.mp4'))
+    also = [out.with_suffix('.mp4')] if mp4 and out.suffix.lower() == '.gif' else []
     written = []
-    for path in targets:
+    for path in [out, *also]:
         if path.suffix.lower() == '.mp4':
             if not animation.writers.is_available('ffmpeg'):
                 if path == out:
@@ -288,7 +285,7 @@ def animate(runs: Sequence[Run], out: Path | str, *, fps: float = FPS,
                 for a in artists:
                     a.update(float(t))
                 writer.grab_frame()
-            for _ in range(held):        # identical frames: a GIF stores them as one
+            for _ in range(int(round(hold * fps))):    # identical: a GIF stores them as one
                 writer.grab_frame()
         written.append(path)
     return written
