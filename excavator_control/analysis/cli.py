@@ -86,8 +86,6 @@ def run_analyze(args: argparse.Namespace) -> int:
         results = [metrics(r, args.settle) for r in runs]
         if args.against_sim:
             with_simulation(runs, results)
-    if args.json:
-        print(json.dumps(results[0] if len(results) == 1 else results, indent=2))
-    else:
-        print(table(results))
+    print(json.dumps(results[0] if len(results) == 1 else results, indent=2) if args.json
+          else table(results))
     return 0
