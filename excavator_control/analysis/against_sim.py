@@ -71,12 +71,11 @@ def simulate_run(run: Run) -> tuple[Run, dict[str, Any]]:
     t_pts = np.array([tr.start_ns + x for x in tr.times_ns], dtype=np.int64)
     traj = Trajectory(t_pts / itf.NS_PER_S, np.asarray(tr.positions, dtype=float),
                       np.asarray(tr.velocities, dtype=float), int(t_pts[0]))
-    sim = Run(path=run.path, cfg=cfg, config_text='', joints=tuple(log.joints), t_ns=log.t_ns,
-              q=log.q, qd=log.qd, effort=log.effort, tau=log.tau, q_ref=log.q_ref,
-              qd_ref=log.qd_ref, qdd_ref=log.qdd_ref, s=log.s, integral=log.integral,
-              switching=log.switching, ks=log.ks, tau_m=log.tau_m, soil=log.soil,
-              trajectory=traj, tau_alignment='answer', recorded_t_ns=log.t_ns,
-              answered_t_ns=log.t_ns, label=f'{run.label} (simulation)',
+    arrays = ('t_ns', 'q', 'qd', 'effort', 'tau', 'q_ref', 'qd_ref', 'qdd_ref', 's', 'integral',
+              'switching', 'ks', 'tau_m', 'soil')
+    sim = Run(path=run.path, cfg=cfg, config_text='', joints=tuple(log.joints),
+              **{k: getattr(log, k) for k in arrays}, trajectory=traj, tau_alignment='answer',
+              recorded_t_ns=log.t_ns, answered_t_ns=log.t_ns, label=f'{run.label} (simulation)',
               config_source='simulation', plant_source='simulation', namespace=run.namespace,
               trajectory_topic='the simulation\'s plan')
     info = {'shift_ns': shift, 'activate': activate, 'states': int(len(log.t_ns)),
@@ -126,12 +125,11 @@ def compare(run: Run, sim: Run, info: dict[str, Any]) -> dict[str, Any]:
             x = d[ok, i] if ok.any() else None
             per[j][f'{key}_max_diff_{unit}'] = None if x is None else _clean(np.max(np.abs(x)))
             per[j][f'{key}_rms_diff_{unit}'] = None if x is None else _clean(rms(x))
-    if 'E' in pairs:
-        a, s = pairs['E']
-        for i, j in enumerate(run.joints):
-            ka, ks = np.isfinite(a[:, i]) & inside, np.isfinite(s[:, i]) & inside
-            per[j]['E_rms_Nm'] = _clean(rms(a[ka, i])) if ka.any() else None
-            per[j]['E_rms_Nm_sim'] = _clean(rms(s[ks, i])) if ks.any() else None
+    a, s = pairs['E']                      # E is always known: both runs have the model
+    for i, j in enumerate(run.joints):
+        ka, ks = np.isfinite(a[:, i]) & inside, np.isfinite(s[:, i]) & inside
+        per[j]['E_rms_Nm'] = _clean(rms(a[ka, i])) if ka.any() else None
+        per[j]['E_rms_Nm_sim'] = _clean(rms(s[ks, i])) if ks.any() else None
     a, s = pairs['tip']
     dist = np.hypot(*(a - s).T) * 100.0
     ok = np.isfinite(dist) & inside
@@ -199,5 +197,5 @@ def figure_tip(run: Run, sim: Run, path: Any) -> Any:
     ax.plot(desired[:, 0], desired[:, 1], ':', color='k', lw=1.0, label='desired (θd)')
     ax.plot(actual[:, 0], actual[:, 1], color='C0', lw=1.3, label=run_name(run))
     ax.plot(simulated[:, 0], simulated[:, 1], '--', color='C3', lw=1.1, label='simulation')
-    tip_axes(ax, 8)
+    tip_axes(ax)
     return _save(fig, path, f'Bucket tip: {run.label} against its simulation')

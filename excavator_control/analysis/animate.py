@@ -96,15 +96,12 @@ def frame_times(runs: Sequence[Run], step: float) -> np.ndarray:
 
 
 def _limits(panels: Sequence[_Panel]) -> tuple[tuple[float, float], tuple[float, float]]:
-    xs, zs = [], []
-    for p in panels:
-        xs.append(p.points[p.ok, :, 0])
-        zs.append(p.points[p.ok, :, 1])
-        task = p.run.cfg.planner
-        xs.append(np.array([[task.start_x, task.end_x]]))
-        zs.append(np.array([[task.start_z, task.end_z]]))
-    x = np.concatenate([a.ravel() for a in xs])
-    z = np.concatenate([a.ravel() for a in zs])
+    """The x and z ranges of every panel: the arm's points and the task lines."""
+    tasks = [p.run.cfg.planner for p in panels]
+    x = np.concatenate([p.points[p.ok, :, 0].ravel() for p in panels]
+                       + [np.array([t.start_x, t.end_x]) for t in tasks])
+    z = np.concatenate([p.points[p.ok, :, 1].ravel() for p in panels]
+                       + [np.array([t.start_z, t.end_z]) for t in tasks])
     pad = 0.08 * max(np.ptp(x), np.ptp(z), 1.0)
     xlim = (float(x.min() - 2.2), float(x.max() + pad))      # room for the machine's body
     return xlim, (float(z.min() - pad - 0.4), float(z.max() + pad))
@@ -248,8 +245,8 @@ def animate(runs: Sequence[Run], out: Path | str, *, fps: float = FPS,
     times = frame_times(runs, step)
     panels = [_panel(r) for r in runs]
     xlim, zlim = _limits(panels)
-    fmax = max((float(np.nanmax(np.abs(p.force_kn))) for p in panels
-                if p.force_kn is not None and np.isfinite(p.force_kn).any()), default=0.0)
+    forces = [p for p in panels if p.force_kn is not None and np.isfinite(p.force_kn).any()]
+    fmax = max((float(np.nanmax(np.abs(p.force_kn))) for p in forces), default=0.0)
     arrow_scale = ARROW_M / (1000.0 * fmax) if fmax > 0 else 0.0     # m per N
     fig, axes, zooms = _figure(len(panels), xlim, zlim)
     fig.set_dpi(dpi)
@@ -261,22 +258,16 @@ def animate(runs: Sequence[Run], out: Path | str, *, fps: float = FPS,
     fig.set_layout_engine('none')
     for a in artists:
         a.set_zoom_aspect()
-    # the palette of the GIF: the colours of the frame with the largest soil force arrow
-    probe = float(times[-1])
-    for p in panels:
-        if p.force_kn is not None and np.isfinite(p.force_kn).any():
-            probe = float(p.t[int(np.nanargmax(np.abs(p.force_kn)))])
-            break
+    # the palette of the GIF: the colours of the frame with the first run's largest soil force
+    probe = (float(forces[0].t[int(np.nanargmax(np.abs(forces[0].force_kn)))]) if forces
+             else float(times[-1]))
     for a in artists:
         a.update(probe)
     fig.canvas.draw()
     palette = _palette(np.asarray(fig.canvas.buffer_rgba())[:, :, :3])
-    held = int(round(hold * fps))
-    targets = [out]
-    if mp4 and out.suffix.lower() == '.gif':
-        targets.append(out.with_suffix('.mp4'))
+    also = [out.with_suffix('.mp4')] if mp4 and out.suffix.lower() == '.gif' else []
     written = []
-    for path in targets:
+    for path in [out, *also]:
         if path.suffix.lower() == '.mp4':
             if not animation.writers.is_available('ffmpeg'):
                 if path == out:
@@ -294,7 +285,7 @@ def animate(runs: Sequence[Run], out: Path | str, *, fps: float = FPS,
                 for a in artists:
                     a.update(float(t))
                 writer.grab_frame()
-            for _ in range(held):        # identical frames: a GIF stores them as one
+            for _ in range(int(round(hold * fps))):    # identical: a GIF stores them as one
                 writer.grab_frame()
         written.append(path)
     return written

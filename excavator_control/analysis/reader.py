@@ -4,6 +4,7 @@ Which loop, configuration, pairing and time base: docs/ANALYSIS.md."""
 from __future__ import annotations
 
 import re
+from contextlib import closing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
@@ -41,17 +42,11 @@ class Trajectory:
 
 @dataclass
 class Run:
-    """One run's arrays, one row per state (same names and meaning as ``offline.RunLog``).
-
-    ``tau``, ``s``, ``integral``, ``switching``, ``ks``, ``tau_m`` and ``soil`` are
-    ``None`` when their topic was not recorded; rows without a matching message are NaN.
-    ``recorded_t_ns`` and ``answered_t_ns`` are the distinct stamps of ``joint_states`` and
-    of ``controller/reference`` (sorted), ``hold_outputs`` the number of HOLD outputs on
-    the command topic and ``trajectories`` the number of trajectory messages (of
-    ``trajectory_topic``, where the plan came from). ``config_source`` says where ``cfg``
-    came from (:data:`NO_CONFIG`: nowhere; then ``cfg`` holds only the joints and the
-    period seen in the bag, see :attr:`has_config`), ``plant_source`` where its plant
-    section came from ('' = the dataclass default); ``namespace`` is the loop's."""
+    """One run's arrays, one row per state (same names and meaning as ``offline.RunLog``);
+    an optional array is None when its topic was not recorded, NaN in a row without a
+    matching message. ``config_source``, ``plant_source`` ('': the dataclass default):
+    docs/ANALYSIS.md; :data:`NO_CONFIG`: none, ``cfg`` then holds only the joints and the
+    period seen in the bag (:attr:`has_config`)."""
 
     path: Path
     cfg: RunConfig
@@ -72,17 +67,18 @@ class Run:
     tau_m: np.ndarray | None
     soil: np.ndarray | None
     trajectory: Trajectory | None = None
-    tau_alignment: str = ''        # 'index', 'log_time' or '' (no commands)
+    tau_alignment: str = ''        # 'answer', 'index', 'log_time' or '' (no commands)
+    # the distinct stamps (sorted) of joint_states and of controller/reference
     recorded_t_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     answered_t_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
-    hold_outputs: int = 0
-    trajectories: int = 0
+    hold_outputs: int = 0          # HOLD outputs on the command topic
+    trajectories: int = 0          # messages on trajectory_topic (where the plan came from)
     label: str = ''
     notes: list[str] = field(default_factory=list)
     cache: dict[str, Any] = field(default_factory=dict, repr=False)
     config_source: str = NO_CONFIG
     plant_source: str = ''
-    namespace: str = '/'
+    namespace: str = '/'           # the loop's
     trajectory_topic: str = ''
     configs: int = 0               # messages on the configuration topic used
 
@@ -135,10 +131,9 @@ def resolve_bag(path: Path | str) -> Path:
     p = Path(path)
     if not p.exists():
         raise FileNotFoundError(f'{p}: no such bag')
-    if (p.is_dir() and not (p / 'metadata.yaml').exists()
-            and (p / 'bag' / 'metadata.yaml').exists()):
-        return p / 'bag'
     if p.is_dir() and not (p / 'metadata.yaml').exists():
+        if (p / 'bag' / 'metadata.yaml').exists():
+            return p / 'bag'
         raise BagError(f'{p}: not a rosbag2 bag (no metadata.yaml); if it is a killed '
                        f'recording, run `excavator bag recover {p}` first')
     return p
@@ -160,11 +155,6 @@ def _sorted_topics(raw: dict[str, list[bytes]], logs: dict[str, list[int]],
     return topics
 
 
-def _wanted(topic: str) -> bool:
-    """A topic the analysis reads: one of :data:`WANTED` in any namespace."""
-    return itf.split_namespace(topic, WANTED) is not None
-
-
 def _read_topics(bag: Path) -> tuple[dict[str, _Topic], list[str]]:
     """The wanted topics (by resolved name) and every topic of the bag."""
     from rosbags.highlevel import AnyReader
@@ -174,21 +164,18 @@ def _read_topics(bag: Path) -> tuple[dict[str, _Topic], list[str]]:
         reader.open()
     except Exception as exc:  # noqa: BLE001 - rosbags raises several unrelated types
         raise BagError(f'{bag}: cannot open bag: {exc}') from exc
-    try:
-        every = sorted({c.topic for c in reader.connections})
-        raw: dict[str, list[bytes]] = {}
-        logs: dict[str, list[int]] = {}
-        types: dict[str, str] = {}
+    raw: dict[str, list[bytes]] = {}
+    logs: dict[str, list[int]] = {}
+    types: dict[str, str] = {}
+    with closing(reader):
         _take(reader, raw, logs, types)
-    finally:
-        reader.close()
-    return _sorted_topics(raw, logs, types), every
+        return _sorted_topics(raw, logs, types), sorted({c.topic for c in reader.connections})
 
 
 def _take(reader: Any, raw: dict[str, list[bytes]], logs: dict[str, list[int]],
           types: dict[str, str]) -> int:
     """Add the wanted topics' messages of an open rosbags reader; returns how many."""
-    conns = [c for c in reader.connections if _wanted(c.topic)]
+    conns = [c for c in reader.connections if itf.split_namespace(c.topic, WANTED) is not None]
     n = 0
     for c in conns:
         types.setdefault(c.topic, c.msgtype)
@@ -210,7 +197,6 @@ def select_namespace(path: Path, topics: dict[str, _Topic], namespace: str | Non
         if hit is not None:
             per.setdefault(hit[0], {})[hit[1]] = tp
     loops = sorted(ns for ns, t in per.items() if all(r in t for r in REQUIRED))
-    has = sorted(every or topics)
     if namespace is not None:
         ns = itf.normalize_namespace(namespace)
     elif len(loops) == 1:
@@ -227,7 +213,7 @@ def select_namespace(path: Path, topics: dict[str, _Topic], namespace: str | Non
             where = f' (loops in the bag: {loops})' if loops else ''
             raise BagError(f'{path}: topic {itf.resolve(topic, ns)} is missing or empty; the '
                            f'analysis needs {[itf.resolve(t, ns) for t in REQUIRED]}{where}; '
-                           f'the bag has {has}')
+                           f'the bag has {sorted(every or topics)}')
     legacy = per.get('/', {}).get(itf.RUN_CONFIG)
     if itf.RUN_CONFIG not in chosen and legacy is not None:
         chosen[itf.RUN_CONFIG] = legacy           # older recorders wrote /run/config
@@ -282,10 +268,8 @@ class BagScan:
             reader = open_storage(path)
         except Exception as exc:  # noqa: BLE001 - rosbags raises several unrelated types
             raise BagError(f'{path}: cannot open storage file: {exc}') from exc
-        try:
+        with closing(reader):
             return _take(reader, self._raw, self._logs, self._types)
-        finally:
-            reader.close()
 
     def load(self) -> Run:
         """Read what is left and align it into a :class:`Run` (like :func:`load_run`)."""
@@ -361,10 +345,18 @@ def run_config(path: Path, topics: dict[str, _Topic], ns: str,
     return None, NO_CONFIG, '', '', 0, notes
 
 
-def _unique(t_ns: np.ndarray) -> np.ndarray:
-    """Index of the first message of each distinct stamp, in stamp order."""
-    _, idx = np.unique(t_ns, return_index=True)
-    return idx
+def _at(stamps: np.ndarray, values: np.ndarray,
+        common: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The rows of ``values`` (the first of each stamp) at the sorted stamps ``common``, NaN
+    where a stamp has none, and the mask of the stamps that have one."""
+    _, u = np.unique(stamps, return_index=True)
+    out = np.full((len(common),) + values.shape[1:], np.nan)
+    if not len(u):
+        return out, np.zeros(len(common), dtype=bool)
+    pos = np.minimum(np.searchsorted(stamps[u], common), len(u) - 1)
+    hit = stamps[u][pos] == common
+    out[hit] = values[u][pos[hit]]
+    return out, hit
 
 
 def load_run(bag: Path | str, label: str = '', config: Any = None,
@@ -433,7 +425,7 @@ def _run_from_topics(path: Path, topics: dict[str, _Topic], label: str,
             what = ('position', 'velocity', 'effort')[k]
             raise BagError(f'{path}: topic {R(topic)} carries no {what} per joint')
     # states: stamps common to every stamped state topic
-    common = state.t_ns[_unique(state.t_ns)]
+    common = np.unique(state.t_ns)
     for other in (ref, sl, gn):
         if other is not None:
             common = np.intersect1d(common, other.t_ns, assume_unique=False)
@@ -447,15 +439,11 @@ def _run_from_topics(path: Path, topics: dict[str, _Topic], label: str,
     def pick(src: _JointStates | None, k: int) -> np.ndarray | None:
         if src is None or src.arrays[k] is None:
             return None
-        u = _unique(src.t_ns)
-        pos = np.searchsorted(src.t_ns[u], common)
-        return src.arrays[k][u][pos]       # every common stamp is present by construction
+        return _at(src.t_ns, src.arrays[k], common)[0]     # every common stamp is there
 
     if cfg is None:
         cfg = _inferred_config(common, joints)
-    tau = None
-    alignment = ''
-    holds = 0
+    tau, alignment, holds = None, '', 0
     if itf.COMMANDS in topics:
         tp = topics[itf.COMMANDS]
         keep = [i for i, b in enumerate(tp.raw) if not codec.is_hold_output(b)]
@@ -477,35 +465,23 @@ def _run_from_topics(path: Path, topics: dict[str, _Topic], label: str,
             cmd_t = ref_sorted
             alignment = 'index'
         else:
-            log = tp.log_ns
-            k = np.searchsorted(ref_sorted, log, side='right') - 1
+            k = np.searchsorted(ref_sorted, tp.log_ns, side='right') - 1
             ok = k >= 0
             cmd, cmd_t = cmd[ok], ref_sorted[k[ok]]
             alignment = 'log_time'
             notes.append(f'{len(tp.raw)} commands for {len(ref.t_ns)} '
                          'references: commands aligned by log time')
-        if not len(cmd_t):
-            cmd_t = np.zeros(1, dtype=np.int64) - 1      # nothing pairs (stamps are >= 0)
-            cmd = np.full((1, len(joints)), np.nan)
-        u = _unique(cmd_t)
-        tau = np.full((len(common), len(joints)), np.nan)
-        pos = np.searchsorted(cmd_t[u], common)
-        pos_c = np.minimum(pos, len(u) - 1)
-        hit = cmd_t[u][pos_c] == common
-        tau[hit] = cmd[u][pos_c[hit]]
+        tau, hit = _at(cmd_t, cmd, common)
         if not hit.all():
             notes.append(f'{int((~hit).sum())} state(s) have no command (NaN)')
-        if alignment == 'answer' and len(u) < int(labelled.sum()):
-            notes.append(f'{int(labelled.sum()) - len(u)} answer(s) to a state answered before '
+        repeated = int(labelled.sum()) - len(np.unique(cmd_t))
+        if alignment == 'answer' and repeated > 0:
+            notes.append(f'{repeated} answer(s) to a state answered before '
                          '(a restarted plant): the first is used')
-    soil = None
+    soil = None                           # the plant's soil force (F, Ft, Fn) at each state
     if itf.SOIL in topics:
-        st, sv = _decode(R(itf.SOIL), codec.decode_vector3_stampeds, topics[itf.SOIL].raw)
-        u = _unique(st)
-        soil = np.full((len(common), 3), np.nan)
-        pos = np.minimum(np.searchsorted(st[u], common), len(u) - 1)
-        hit = st[u][pos] == common
-        soil[hit] = sv[u][pos[hit]]
+        soil, hit = _at(*_decode(R(itf.SOIL), codec.decode_vector3_stampeds,
+                                 topics[itf.SOIL].raw), common)
         bad = hit & ~np.all(np.isfinite(soil), axis=1)
         if bad.any():                     # validated before use: a non-finite force is unknown
             soil[bad] = np.nan
@@ -531,6 +507,8 @@ def _plan(topics: dict[str, _Topic], joints: Sequence[str], R: Any,
     """The plan of the time base: the first usable message of the plan in effect
     (controller/joint_trajectory: the plan as the controller placed it), else the last of
     planner/joint_trajectory; ``(plan, messages on its topic, topic)``."""
+    why = (f'joints {list(joints)} missing, no points, a non-finite value or an invalid '
+           'stamp')
     if itf.CONTROLLER_TRAJECTORY in topics:
         tr = topics[itf.CONTROLLER_TRAJECTORY]
         for k, raw in enumerate(tr.raw):
@@ -549,17 +527,15 @@ def _plan(topics: dict[str, _Topic], joints: Sequence[str], R: Any,
                                  f'{R(itf.CONTROLLER_TRAJECTORY)} (replacements): the run\'s '
                                  'time base is the first')
                 return traj, len(tr.raw), itf.CONTROLLER_TRAJECTORY
-        notes.append(f'{R(itf.CONTROLLER_TRAJECTORY)}: no usable message (joints '
-                     f'{list(joints)} missing, no points, a non-finite value or an invalid '
-                     f'stamp); the plan is taken from {R(itf.TRAJECTORY)}')
+        notes.append(f'{R(itf.CONTROLLER_TRAJECTORY)}: no usable message ({why}); the plan is '
+                     f'taken from {R(itf.TRAJECTORY)}')
     if itf.TRAJECTORY in topics:
         tr = topics[itf.TRAJECTORY]
         traj = _trajectory(_decode(R(itf.TRAJECTORY), rosmsg.deserialize, tr.raw[-1], tr.msgtype),
                            joints)
         if traj is None:
-            notes.append(f'{R(itf.TRAJECTORY)}: the last message is not usable (joints '
-                         f'{list(joints)} missing, no points, a non-finite value or an invalid '
-                         'stamp); the plan is taken from the configuration')
+            notes.append(f'{R(itf.TRAJECTORY)}: the last message is not usable ({why}); the '
+                         'plan is taken from the configuration')
             return None, len(tr.raw), ''
         if len(tr.raw) > 1:
             notes.append(f'{len(tr.raw)} messages on {R(itf.TRAJECTORY)}: the last one is the '
@@ -595,6 +571,4 @@ def _trajectory(msg: Any, joints: Sequence[str]) -> Trajectory | None:
 
 def default_label(path: Path, cfg: RunConfig) -> str:
     """The preset name, else the bag's directory name."""
-    if cfg.preset:
-        return cfg.preset
-    return path.parent.name if path.name == 'bag' else path.name
+    return cfg.preset or (path.parent.name if path.name == 'bag' else path.name)
