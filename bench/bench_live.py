@@ -51,6 +51,16 @@ def free_port() -> int:
                 continue
 
 
+#: run the viewers' threads at Linux SCHED_IDLE (--viewer-idle): what the view itself costs
+#: the loop, without the Python client's own CPU (a browser or the Foxglove app needs less)
+VIEWER_IDLE = {'on': False}
+
+
+def viewer_priority() -> None:
+    if VIEWER_IDLE['on']:
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))   # this thread only
+
+
 def viewers(port: int, popen: subprocess.Popen, got: dict,
             stop: Any = None) -> list[threading.Thread]:
     """A Foxglove client on every channel and a page's event stream, until ``popen`` ends
@@ -61,6 +71,7 @@ def viewers(port: int, popen: subprocess.Popen, got: dict,
         return popen.poll() is not None or (stop is not None and stop())
 
     def fox() -> None:
+        viewer_priority()
         try:
             c = FoxgloveClient(f'ws://127.0.0.1:{port}', timeout=60, decode=False)
             c.wait_advertised(['/joint_states', '/arm'])
@@ -73,6 +84,7 @@ def viewers(port: int, popen: subprocess.Popen, got: dict,
             got['foxglove_error'] = repr(exc)
 
     def page() -> None:
+        viewer_priority()
         n = 0
         t_end = time.monotonic() + 60
         while not ended() and time.monotonic() < t_end:
@@ -194,7 +206,10 @@ def main(argv: list[str]) -> int:
                     help='the run with the viewer connected and disconnected: D s sim')
     ap.add_argument('--window', type=float, default=4.0)
     ap.add_argument('--no-write', action='store_true', help='do not touch docs/BENCHMARKS.md')
+    ap.add_argument('--viewer-idle', action='store_true',
+                    help="the viewers' threads at SCHED_IDLE (the view's own cost)")
     args = ap.parse_args(argv)
+    VIEWER_IDLE['on'] = args.viewer_idle
     plain, live, seen = [], [], []
     with tempfile.TemporaryDirectory() as tmp:
         for k in range(args.pairs):
@@ -214,7 +229,8 @@ def main(argv: list[str]) -> int:
     cpu = ', '.join(str(r.get('live_cpu_s')) for r in seen)
     walls = ', '.join(f"{r['wall_s']:.1f}" for r in seen)
     text = (f'`.venv/bin/python bench/bench_live.py --pairs {args.pairs} --duration '
-            f'{args.duration:g} --in-run {args.in_run:g}` on {platform.machine()}, '
+            f'{args.duration:g} --in-run {args.in_run:g}{" --viewer-idle" * args.viewer_idle}` on '
+            f'{platform.machine()}, '
             f'{os.cpu_count()} CPUs, load average {load:.1f} at the end, '
             f'{time.strftime("%Y-%m-%d")}:\n\n'
             f'| lockstep paper_smc {args.duration:g} s, recorded | steps/s (median of '

@@ -32,8 +32,8 @@ DEFAULT_HOST = '127.0.0.1'
 READER_DEPTH = 1
 #: readers taken as CDR bytes (the package's decoders: no Python message per sample)
 RAW = frozenset({'js', 'plan'})
-#: the view's niceness beside a loop (its DDS and server threads too)
-NICE = 10
+#: the view's niceness where the idle policy is refused (its DDS and server threads too)
+NICE = 19
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -68,6 +68,20 @@ def _check(args: argparse.Namespace) -> None:
     if not (math.isfinite(args.rate) and 0.01 <= args.rate <= 1000.0):
         raise ValueError(f'--rate {args.rate}: must be 0.01..1000')
     itf.normalize_namespace(args.namespace)
+
+
+def idle() -> str:
+    """The loop first: this process runs only on CPU time no one else wants (Linux
+    SCHED_IDLE; else niceness :data:`NICE`); the policy it got."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+        return 'SCHED_IDLE'
+    except (AttributeError, OSError):
+        try:
+            os.nice(NICE)
+            return f'nice {NICE}'
+        except OSError:
+            return 'normal'
 
 
 def start_outputs(host: str, port: int, print_fn: Any = print) -> tuple[Any, Any]:
@@ -342,10 +356,7 @@ def serve(args: argparse.Namespace, ros_args: Sequence[str]) -> int:
             page.close()
             fox.close()
     from .common import run_node
-    try:
-        os.nice(NICE)         # the loop first: on a busy CPU the view waits, not the loop
-    except OSError:
-        pass
+    idle()                    # before any thread starts: its threads inherit it
     fox, page = start_outputs(args.host, args.port)
     try:
         return run_node(lambda: make_node(args, fox, page), 'live', ['live', *ros_args])
