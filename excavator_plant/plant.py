@@ -145,9 +145,15 @@ def build_plant(machine: MachineParams, soil: SoilParams, task: TaskParams,
                 params: PlantParams) -> PlantCore:
     """The simulated excavator of a run (the true machine: machine × plant scales)."""
     true = plant_machine(machine, params)
-    pm = PlantModel(ExcavatorModel(true), soil_load(true, soil, task, params.soil_scale))
+    pm = PlantModel(ExcavatorModel(true), plant_soil(machine, soil, task, params))
     return PlantCore(pm, params.initial_position, params.initial_velocity, params.substeps,
                      params.max_rate, actuator=plant_actuator(params))
+
+
+def plant_soil(machine: MachineParams, soil: SoilParams, task: TaskParams,
+               params: PlantParams) -> SoilLoad | None:
+    """The soil load the plant applies (on its true machine, times its soil scale)."""
+    return soil_load(plant_machine(machine, params), soil, task, params.soil_scale)
 
 
 def plant_actuator(params: PlantParams) -> tuple:

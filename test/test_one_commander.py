@@ -135,11 +135,7 @@ def test_a_second_controller_refuses_to_activate_and_the_first_holds_until_it_is
     assert rep2['answered'] == 0 and rep2['lifecycle'] == 'inactive', rep2
     assert rep2['activation_refused'] == why and rep2['refusals'] == 1, rep2
     assert rep2['activations'] == 0, rep2
-    collector.wait_until(lambda: any(v.get('supervisor') == 'run' for t, arr in diag()
-                                     if t > t_gone for v in [_values(arr)] if v),
-                         REACT_S, 'the running controller to run again')
-    n = _answers(cmds)
-    collector.wait_until(lambda: _answers(cmds) > n + 200, 10.0, 'the loop to go on')
+    _runs_again(collector, diag, cmds, t_gone, 'the running controller to run again')
     rep = _stop(procs, nodes['controller'])
     assert rep['commander_holds'] == 1 and rep['resumes'] >= 1 and rep['refusals'] == 0, rep
     assert rep['hold_answered'] > 0, rep
@@ -147,6 +143,15 @@ def test_a_second_controller_refuses_to_activate_and_the_first_holds_until_it_is
           f'{rep["resume_events"][-1]["held_s"]:.2f} s ({rep["hold_answered"]} states answered '
           f'with the hold torque); graph lookups {rep["graph_lookups"]}, the longest '
           f'{rep["graph_lookup_max_ms"]:.3f} ms')
+
+
+def _runs_again(collector, diag, cmds, t_gone: float, what: str) -> None:
+    """RUN on /diagnostics after ``t_gone``, then 200 more answers of the law."""
+    collector.wait_until(lambda: any(v.get('supervisor') == 'run' for t, arr in diag()
+                                     if t > t_gone for v in [_values(arr)] if v),
+                         REACT_S, what)
+    n = _answers(cmds)
+    collector.wait_until(lambda: _answers(cmds) > n + 200, 10.0, 'the law to answer again')
 
 
 def _values(arr) -> dict:
@@ -173,11 +178,7 @@ def test_a_third_party_commander_mid_run_holds_the_arm_until_it_leaves_the_graph
                          REACT_S, 'HOLD with the reason on /diagnostics')
     assert rogue.wait(30.0) == 0, rogue.text()[-2000:]
     t_gone = time.monotonic()
-    collector.wait_until(lambda: any(v.get('supervisor') == 'run' for t, arr in diag()
-                                     if t > t_gone for v in [_values(arr)] if v),
-                         REACT_S, 'RUN again once the commander left the graph')
-    n = _answers(cmds)
-    collector.wait_until(lambda: _answers(cmds) > n + 200, 10.0, 'the law to answer again')
+    _runs_again(collector, diag, cmds, t_gone, 'RUN again once the commander left the graph')
     rep = _stop(procs, nodes['controller'])
     assert rep['commander_holds'] == 1 and rep['holds'] >= 1 and rep['resumes'] >= 1, rep
     # entered as 'another commander: <unknown node>' when the graph knew the publisher

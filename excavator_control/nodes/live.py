@@ -120,9 +120,8 @@ def make_node(args: argparse.Namespace, fox: Any, page: Any) -> Any:
     from std_msgs.msg import String
     from trajectory_msgs.msg import JointTrajectory
 
-    from excavator_plant.plant import plant_machine
+    from excavator_plant.plant import plant_soil
 
-    from ..core.controller import soil_load
     from ..core.trajectory import TrajectorySampler
     from ..messages.codec import JointStateDecoder, decode_trajectory
     from ..messages.config_topics import config_from_texts
@@ -211,8 +210,7 @@ def make_node(args: argparse.Namespace, fox: Any, page: Any) -> Any:
             cfg, given = config_from_texts(self.texts)
             self.feed.set_machine(cfg.machine)
             if 'plant' in given:
-                self.soil_model = soil_load(plant_machine(cfg.machine, cfg.plant), cfg.soil,
-                                            cfg.planner, cfg.plant.soil_scale)
+                self.soil_model = plant_soil(cfg.machine, cfg.soil, cfg.planner, cfg.plant)
 
         def on_plan(self, msg: Any) -> None:
             traj = decode_trajectory(msg)

@@ -174,6 +174,8 @@ def run_loop(cfg: RunConfig, out: Path, record: bool = True, progress: bool = Tr
         # command, median of interleaved rounds, forked vs EXCAVATOR_SPAWN=exec: 5.05 s vs
         # 7.17 s wall (7 rounds, load 3-5), 4.32 s vs 5.26 s CPU (9 rounds, load 12-16; wall
         # 16.6 s vs 17.3 s there); 2026-12-22
+        def record_pids() -> None:    # for whoever cleans up after a killed launcher (tests)
+            (logs / 'pids.json').write_text(json.dumps({p.name: p.pid for p in procs}) + '\n')
         forked = python == sys.executable and prefork()
         start = fork_node if forked else spawn
         summary['spawn'] = 'fork' if forked else 'exec'
@@ -183,7 +185,7 @@ def run_loop(cfg: RunConfig, out: Path, record: bool = True, progress: bool = Tr
                                         '--ros-args', *namespace_args(ns)], env,
                                logs / 'live.log'))
             print_fn(f'live: Foxglove ws://127.0.0.1:{live}  page http://127.0.0.1:{live + 1}/')
-            (logs / 'pids.json').write_text(json.dumps({'live': procs[-1].pid}) + '\n')
+            record_pids()
             wait_ready(procs[-1], LIVE_READY, LIVE_START_S, print_fn)
         for name in names:
             e = rt_env if name == 'controller' else env
@@ -194,8 +196,7 @@ def run_loop(cfg: RunConfig, out: Path, record: bool = True, progress: bool = Tr
                                             namespace=ns), rt_env,
                       logs / 'plant.log', capture=True)
         procs.append(plant)
-        # for whoever has to clean up after a launcher that was killed (the tests do)
-        (logs / 'pids.json').write_text(json.dumps({p.name: p.pid for p in procs}) + '\n')
+        record_pids()
         if progress:
             bar = Progress(duration, f'{cfg.preset} {cfg.loop.mode}', print_fn)
 
