@@ -176,7 +176,7 @@ def test_told_law_estimates_the_hold_torque_acting_before_its_commands_arrive(to
     q, qd = (0.3, -1.2, -0.8), (0.0, 0.0, 0.0)
     ref = ((0.31, -1.21, -0.82), ZERO, ZERO)
     xk, st = K.estimator_init(p), (ZERO, (0.0,) * 3, ZERO)
-    tau, *_, xk = K.law_step(p, m, sp, 0.0, 0.0, q, qd, *ref, *st, xk, True)
+    tau, *_, xk = K.law_step(p, m, sp, 0.0, 0.0, q, qd, *ref, *st, xk, True, [0.0] * 60)
     g = K.terms(m, *xk[K.E_TH:K.E_TH + 3])[9:12]
     hold = tuple(p[K.P_KG] * a for a in g)
     y = xk[K.E_Y:K.E_Y + 3]

@@ -295,10 +295,15 @@ def test_compiled_functions_equal_interpreted() -> None:
                 xk = tuple(rng.uniform(-1e-2, 1e-2, K.E_LEN).tolist())
                 xk = (xk[:K.E_VQ] + (1e-7,) * 6 + (float(rng.choice([0.0, 2.0, 3.0])),)
                       + xk[K.E_Y:])
+                nu = 3 * K.predictor_steps(p, dt)
                 for x in (xk, K.estimator_init(p)):
                     for adapt in (True, False):
-                        want = K.law_step(p, m, sp, 2.0, dt, *args, *state, x, adapt)
-                        assert C.K.law_step(p, m, sp, 2.0, dt, *args, *state, x, adapt) == want
+                        ub = rng.uniform(-1e3, 1e3, nu)
+                        ubc = ub.copy()
+                        want = K.law_step(p, m, sp, 2.0, dt, *args, *state, x, adapt,
+                                          ub.tolist())
+                        assert C.K.law_step(p, m, sp, 2.0, dt, *args, *state, x, adapt,
+                                            ubc) == want
 
 
 def test_interpreted_paths_do_not_load_numba() -> None:
@@ -393,6 +398,7 @@ def test_the_compiled_cache_is_keyed_on_the_kernel_source():
     from excavator_control.sim import compiled as C
     sources = sorted(Path(kernel.__file__).parent.glob('kernel*.py'))
     assert [p.name for p in sources] == ['kernel.py', 'kernel_actuator.py', 'kernel_estimator.py',
+                                         'kernel_model.py', 'kernel_predictor.py',
                                          'kernel_slots.py', 'kernel_soil.py']
     h = hashlib.sha256(b''.join(p.read_bytes() for p in sources) + Path(C.__file__).read_bytes()
                        + C.numba.__version__.encode()).hexdigest()[:16]

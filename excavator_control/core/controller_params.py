@@ -62,6 +62,13 @@ class ControllerParams(_Params):
     actuator_lag: float = _f(0.0, "the time constant of the machine's torque lag behind its "
                              'delayed command, as the law is told it (as actuator_delay)',
                              lo=0.0, hi=1.0, unit='s')
+    predictor_bandwidth: float = _f(5.0, 'with an actuator told and the kalman estimator: the '
+                                    'bandwidth of the predictor law\'s PD (omega^2 e + 1.4 '
+                                    'omega de, at the state predicted through the commands in '
+                                    'flight; 5 rad/s: 44 degrees of phase margin behind a 50 '
+                                    'ms lag, docs/IMPROVED_ASMC.md; <= 50 rad/s)', lo=0.0,
+                                    lo_open=True,
+                                    hi=50.0, unit='rad/s')
     leakage: float = _f(0.0, 'sigma-modification: dKs/dt -= leakage*(Ks - ks0) (paper: 0; '
                         '<= 1000: leakage * dt > 2 makes the discrete Ks update diverge)',
                         lo=0.0, hi=RATE_HI, unit='1/s')

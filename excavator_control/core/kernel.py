@@ -27,16 +27,17 @@ from __future__ import annotations
 
 import math
 import types
-from math import copysign, cos, exp, sin, sqrt, tanh
+from math import copysign, cos, exp, floor, sin, sqrt, tanh  # noqa: F401 - for rebind
 
 from .kernel_slots import (  # noqa: F401 - re-exported: one namespace, kernel.X
     A_DEAD, A_DTAU, A_LAG, A_LEN, A_ND, A_ON, A_TLIM, E_A0, E_CNT, E_D, E_HQ1, E_HQ2, E_HQ3,
-    E_HV1, E_HV2, E_LEN, E_TH, E_V, E_VQ, E_VV, E_Y, H_EFF, H_INT, H_KS, H_LEN, H_Q, H_QD, H_S,
-    H_SW, H_TAU, H_TM, M_A1, M_A2, M_A23, M_A24, M_A2R3, M_A3, M_A34, M_A4, M_AL2, M_AL3, M_AL4,
+    E_HV1, E_HV2, E_K, E_LEN, E_TH, E_V, E_VQ, E_VV, E_Y, H_EFF, H_INT, H_KS, H_LEN, H_Q, H_QD,
+    H_S, H_SW, H_TAU, H_TM, M_A1, M_A2, M_A23, M_A24, M_A2R3, M_A3, M_A34, M_A4, M_AL2, M_AL3,
+    M_AL4,
     M_B2, M_B3, M_B4, M_D11C, M_D12C_D33, M_D22C, M_D33, M_G, M_GBO_R2, M_GBU_A2, M_GBU_A3,
     M_GBU_R4, M_GST_A2, M_GST_R3, M_LEN, M_MBO, M_MBU, M_MST, M_R2, M_R3, M_R4, NS_PER_S, P_ADEL,
     P_ALAG, P_ASMC, P_ATB, P_BUDGET, P_CW, P_DEAD, P_EGAIN, P_EST, P_EWIN, P_GAMMA, P_HALF,
-    P_ILIM, P_KB, P_KC, P_KD, P_KF, P_KFDT, P_KG, P_KI, P_KP, P_KS0, P_KSI, P_KSMAX, P_KSOIL,
+    P_ILIM, P_KB, P_KC, P_KD, P_KF, P_KFDT, P_KG, P_KI, P_KP, P_KS0, P_KSI, P_KSMAX, P_KSOIL, P_PW,
     P_LAM, P_LEAK, P_LEN, P_MARGIN, P_NA, P_NB, P_NTIME, P_TLIM, P_VQ0, P_VV0, R_DIVERGED,
     R_DIV_AT, R_E_MAX, R_E_SQ, R_KS, R_LEN, R_PEAK, R_TIP_MAX, R_TIP_MAX_LATE, R_TIP_SQ_LATE,
     R_TV, SOIL_FORMS, SOIL_JACOBIAN, SOIL_NONE, SOIL_PAPER, S_A2, S_A3, S_A4, S_C0, S_CD, S_CTB,
@@ -47,144 +48,13 @@ from .kernel_soil import (  # noqa: F401 - re-exported: one namespace, kernel.X
 from .kernel_estimator import (  # noqa: F401 - re-exported: one namespace, kernel.X
     _DESIGNS, _kf_joint, design_period, estimator_init, estimator_pack, estimator_restart,
     kalman_design)
+from .kernel_model import (  # noqa: F401 - re-exported: one namespace, kernel.X
+    coriolis_matrix, coriolis_times, effective_inertia, energy, forward, inverse_of,
+    machine_pack, solve_sym3, terms)
+from .kernel_predictor import (  # noqa: F401 - re-exported: one namespace, kernel.X
+    PREDICTOR_DAMPING, _clip, predictor_law, predictor_steps)
 from .kernel_actuator import (  # noqa: F401 - re-exported: one namespace, kernel.X
-    IDEAL, actuator_fill, actuator_joint, actuator_pack, actuator_step, ahead,
-    told_actuator)
-
-
-# -- machine pack -------------------------------------------------------------------------------
-def machine_pack(p) -> tuple:
-    """The constants of D, C, G, B for machine parameters ``p`` (any object with the fields
-    of :class:`~excavator_control.core.params.MachineParams`)."""
-    mbo, mst, mbu = p.m_boom, p.m_stick, p.m_bucket
-    a2, a3, r2, r3, r4 = p.a2, p.a3, p.r2, p.r3, p.r4
-    d33 = p.i_bucket + mbu * r4 * r4
-    d22c = d33 + p.i_stick + mst * r3 * r3 + mbu * a3 * a3
-    d11c = d22c + p.i_boom + mbo * r2 * r2 + mst * a2 * a2 + mbu * a2 * a2
-    d12c = d33 + p.i_stick + mst * r3 * r3 + mbu * a3 * a3
-    g_bu, g_st, g_bo = mbu * p.g, mst * p.g, mbo * p.g
-    return (float(d33), float(d22c), float(d11c), float(d12c - d33),
-            float(mbu * a3 * r4), float(mbu * a2 * r4), float(mbu * a2 * a3),
-            float(mst * a2 * r3),
-            float(g_bu * a2), float(g_st * a2), float(g_bu * a3), float(g_bu * r4),
-            float(g_st * r3), float(g_bo * r2),
-            float(p.alpha2), float(p.alpha3), float(p.alpha4),
-            float(p.b_boom), float(p.b_stick), float(p.b_bucket),
-            float(p.a1), float(a2), float(a3), float(p.a4), float(r2), float(r3), float(r4),
-            float(p.g), float(mbo), float(mst), float(mbu))
-
-
-# -- model: D, C, G, B and the 3x3 solve ----------------------------------------------------------
-def terms(m, q2, q3, q4):
-    """D(θ) entries, the Coriolis coefficients and G(θ):
-    ``(d11, d12, d13, d22, d23, d33, h, pp, q4c, g2, g3, g4)``; each sine and cosine once."""
-    x3a = q3 + m[M_AL3]
-    x4a = q4 + m[M_AL4]
-    x34a = q3 + x4a
-    c3 = cos(q3)
-    s3 = sin(q3)
-    c3a = cos(x3a)
-    s3a = sin(x3a)
-    c4a = cos(x4a)
-    s4a = sin(x4a)
-    c34a = cos(x34a)
-    s34a = sin(x34a)
-    a34 = m[M_A34]
-    a24 = m[M_A24]
-    a23 = m[M_A23]
-    a2r3 = m[M_A2R3]
-    d33 = m[M_D33]
-    d22 = m[M_D22C] + 2.0 * a34 * c4a
-    d11 = (m[M_D11C] + 2.0 * a34 * c4a + 2.0 * a2r3 * c3a + 2.0 * a23 * c3
-           + 2.0 * a24 * c34a)
-    d23 = d33 + a34 * c4a
-    d13 = d23 + a24 * c34a
-    # D12 = D13 + Ist + Mst(r3² + a2 r3 c3a) + Mbu(a3² + a2 a3 c3 + a3 r4 c4a)
-    d12 = d13 + m[M_D12C_D33] + a2r3 * c3a + a23 * c3 + a34 * c4a
-    h = a2r3 * s3a + a23 * s3 + a24 * s34a
-    pp = a24 * s34a + a34 * s4a
-    q4c = a34 * s4a
-    q23 = q2 + q3
-    c2 = cos(q2)
-    c23 = cos(q23)
-    g4 = m[M_GBU_R4] * cos(q23 + x4a)
-    g3 = m[M_GBU_A3] * c23 + g4 + m[M_GST_R3] * cos(q2 + x3a)
-    g2 = m[M_GBU_A2] * c2 + m[M_GST_A2] * c2 + g3 + m[M_GBO_R2] * cos(q2 + m[M_AL2])
-    return d11, d12, d13, d22, d23, d33, h, pp, q4c, g2, g3, g4
-
-
-def coriolis_times(h, pp, q4c, v2, v3, v4, w2, w3, w4):
-    """C(θ, v) w, C as printed (Christoffel form: Ḋ − 2C is skew-symmetric) from the
-    :func:`terms` coefficients h, pp, q4c (its zero entry C33 is left out of the sum)."""
-    v23 = v2 + v3
-    v234 = v23 + v4
-    return ((-h * v3 - pp * v4) * w2 + (-h * v23 - pp * v4) * w3 + (-pp * v234) * w4,
-            (h * v2 - q4c * v4) * w2 + (-q4c * v4) * w3 + (-q4c * v234) * w4,
-            (pp * v2 + q4c * v3) * w2 + (q4c * v23) * w3)
-
-
-def coriolis_matrix(h, pp, q4c, v2, v3, v4):
-    """C(θ, v) row by row: :func:`coriolis_times` of the unit vectors (its columns)."""
-    c11, c21, c31 = coriolis_times(h, pp, q4c, v2, v3, v4, 1.0, 0.0, 0.0)
-    c12, c22, c32 = coriolis_times(h, pp, q4c, v2, v3, v4, 0.0, 1.0, 0.0)
-    c13, c23, _ = coriolis_times(h, pp, q4c, v2, v3, v4, 0.0, 0.0, 1.0)
-    return c11, c12, c13, c21, c22, c23, c31, c32, 0.0
-
-
-def solve_sym3(d11, d12, d13, d22, d23, d33, r1, r2, r3):
-    """Solve the symmetric 3×3 system D x = r by cofactors (D positive definite)."""
-    c11 = d22 * d33 - d23 * d23
-    c12 = d13 * d23 - d12 * d33
-    c13 = d12 * d23 - d13 * d22
-    c22 = d11 * d33 - d13 * d13
-    c23 = d12 * d13 - d11 * d23
-    c33 = d11 * d22 - d12 * d12
-    det = d11 * c11 + d12 * c12 + d13 * c13
-    inv = 1.0 / det
-    return ((c11 * r1 + c12 * r2 + c13 * r3) * inv,
-            (c12 * r1 + c22 * r2 + c23 * r3) * inv,
-            (c13 * r1 + c23 * r2 + c33 * r3) * inv)
-
-
-def effective_inertia(d11, d12, d13, d22, d23, d33):
-    """1 / (D⁻¹)_jj: the inertia joint j sees with the other joints free."""
-    c11 = d22 * d33 - d23 * d23
-    c22 = d11 * d33 - d13 * d13
-    c33 = d11 * d22 - d12 * d12
-    det = d11 * c11 + d12 * (d13 * d23 - d12 * d33) + d13 * (d12 * d23 - d13 * d22)
-    return det / c11, det / c22, det / c33
-
-
-def inverse_of(m, tt, kd, kc, kg, kb, v2, v3, v4, w2, w3, w4, a2, a3, a4):
-    """kd·D a + kc·C(θ, v) w + kg·G + kb·B(v) from the :func:`terms` ``tt`` of θ
-    (kd = kc = kg = kb = 1: the model's own inverse dynamics, τ_L not included)."""
-    d11, d12, d13, d22, d23, d33, h, pp, q4c, g2, g3, g4 = tt
-    cw2, cw3, cw4 = coriolis_times(h, pp, q4c, v2, v3, v4, w2, w3, w4)
-    return (kd * (d11 * a2 + d12 * a3 + d13 * a4) + kc * cw2 + kg * g2 + kb * (m[M_B2] * v2),
-            kd * (d12 * a2 + d22 * a3 + d23 * a4) + kc * cw3 + kg * g3 + kb * (m[M_B3] * v3),
-            kd * (d13 * a2 + d23 * a3 + d33 * a4) + kc * cw4 + kg * g4 + kb * (m[M_B4] * v4))
-
-
-def forward(m, q2, q3, q4, v2, v3, v4, u2, u3, u4, l2, l3, l4):
-    """θ̈ = D⁻¹ (τ − τ_L − C θ̇ − G − B) for torque u and load torque l."""
-    d11, d12, d13, d22, d23, d33, h, pp, q4c, g2, g3, g4 = terms(m, q2, q3, q4)
-    cv2, cv3, cv4 = coriolis_times(h, pp, q4c, v2, v3, v4, v2, v3, v4)
-    r2 = u2 - l2 - cv2 - g2 - m[M_B2] * v2
-    r3 = u3 - l3 - cv3 - g3 - m[M_B3] * v3
-    r4 = u4 - l4 - cv4 - g4 - m[M_B4] * v4
-    return solve_sym3(d11, d12, d13, d22, d23, d33, r2, r3, r4)
-
-
-def energy(m, q2, q3, q4, v2, v3, v4):
-    """(kinetic, potential) energy; potential is zero at the boom pivot height."""
-    d11, d12, d13, d22, d23, d33 = terms(m, q2, q3, q4)[:6]
-    kin = 0.5 * (d11 * v2 * v2 + d22 * v3 * v3 + d33 * v4 * v4
-                 + 2.0 * (d12 * v2 * v3 + d13 * v2 * v4 + d23 * v3 * v4))
-    z_bo = m[M_R2] * sin(q2 + m[M_AL2])
-    z_st = m[M_A2] * sin(q2) + m[M_R3] * sin(q2 + q3 + m[M_AL3])
-    z_bu = m[M_A2] * sin(q2) + m[M_A3] * sin(q2 + q3) + m[M_R4] * sin(q2 + q3 + q4 + m[M_AL4])
-    pot = m[M_G] * (m[M_MBO] * z_bo + m[M_MST] * z_st + m[M_MBU] * z_bu)
-    return kin, pot
+    IDEAL, actuator_fill, actuator_joint, actuator_pack, actuator_step, told_actuator)
 
 
 # -- the laws: SMC, ASMC and its options ----------------------------------------------------------
@@ -203,7 +73,7 @@ def law_pack(c, period: float | None = None) -> tuple:
         c.nominal_g, c.nominal_b, c.nominal_soil, *ksi,
         1.0 if c.estimator == 'kalman' else 0.0, *c.noise_budget, c.estimate_damping,
         1.0 if c.estimate_at_bound else 0.0, c.noise_time, c.sensor_noise_q ** 2,
-        c.sensor_noise_qd ** 2, *(told_actuator(c))))
+        c.sensor_noise_qd ** 2, *(told_actuator(c)), c.predictor_bandwidth))
     if c.estimator != 'kalman' or not period:
         return head + (0.0,) * (P_LEN - P_KF)
     return head + estimator_pack(c, period)
@@ -272,7 +142,7 @@ def _noise_of_s(p, x, j):
     return sqrt(p[P_NA + j] * x[E_VQ + j] + p[P_NB + j] * x[E_VV + j])
 
 
-def law_step(p, m, sp, t, dt, q, qd, q_d, qd_d, qdd_d, integral, ks, est, xk, adapt):
+def law_step(p, m, sp, t, dt, q, qd, q_d, qd_d, qdd_d, integral, ks, est, xk, adapt, ub):
     """One step of SMC / ASMC at time ``t`` after a period ``dt`` (paper Section 4)::
 
         e = θd − θ,  s = ė + Λ e,  θ̇r = θ̇d + Λ e,  θ̈r = θ̈d + Λ ė
@@ -283,13 +153,11 @@ def law_step(p, m, sp, t, dt, q, qd, q_d, qd_d, qdd_d, integral, ks, est, xk, ad
     With ``estimator: kalman`` (θ, θ̇) are first replaced by the filter's estimate
     (:func:`_kf_joint`), the layer's slope is also limited by the noise budget, and after
     the torque the nominal acceleration D0(θ̂)⁻¹ (τ − C0 θ̂̇ − G0 − B0 − τ_L0) is kept for
-    the next prediction. With an actuator told (``actuator_delay`` + ``actuator_lag`` = c > 0,
-    a law with a discrete layer, :func:`told_actuator`) the filter predicts with ŷ, the
-    command through a first-order lag of c (the torque estimated to act; at the (re)start
-    the nominal hold torque G + τL0, what acts while the first commands are in flight), the
-    law is evaluated at the state c ahead (:func:`ahead`: θ̂ + c θ̂̇ + c² (a0 + d̂) / 2, a0 the
-    nominal acceleration under ŷ) against the plan c ahead (θd + c θ̇d + c² θ̈d / 2,
-    θ̇d + c θ̈d), and the layer is sized for a loop delay dt + c. ``p`` law pack, ``m`` the
+    the next prediction. With an actuator told (``actuator_delay`` + ``actuator_lag`` > 0,
+    a law with a discrete layer, :func:`told_actuator`) and the filter, the law is
+    :func:`predictor_law` at its estimate (``ub``: its queue of the commands in flight; ∫s,
+    Ks, Ê kept, the switching term τ − τm); without the filter the layer is sized for a loop
+    delay dt + delay + lag. ``p`` law pack, ``m`` the
     nominal model's machine pack, ``sp`` its soil pack; the state (∫s, Ks, Ê) and the
     estimator's ``xk`` (:data:`E_LEN`) come in and go out (``adapt=False`` freezes ∫s, Ks,
     Ê; the estimator runs on). Returns
@@ -312,21 +180,14 @@ def law_step(p, m, sp, t, dt, q, qd, q_d, qd_d, qdd_d, integral, ks, est, xk, ad
                q[0], q[1], q[2], xk[E_HQ1], xk[E_HQ1 + 1])
               + (xk[E_HQ1 + 2], xk[E_HQ2], xk[E_HQ2 + 1], xk[E_HQ2 + 2], qd[0], qd[1], qd[2],
                  xk[E_HV1], xk[E_HV1 + 1], xk[E_HV1 + 2], vq2, vq3, vq4, vv2, vv3, vv4, cnt)
-              + (xk[E_Y], xk[E_Y + 1], xk[E_Y + 2]))
+              + (xk[E_Y], xk[E_Y + 1], xk[E_Y + 2], xk[E_K]))
         q = (th2, th3, th4)
         qd = (v2, v3, v4)
-    qe, qde, st = q, qd, t
     hz = p[P_ADEL] + p[P_ALAG]
     if kalman and hz > 0.0:
-        # a predictor: the state and the plan hz ahead, where this command acts
-        q2, v2 = ahead(hz, q[0], qd[0], xk[E_A0] + xk[E_D])
-        q3, v3 = ahead(hz, q[1], qd[1], xk[E_A0 + 1] + xk[E_D + 1])
-        q4, v4 = ahead(hz, q[2], qd[2], xk[E_A0 + 2] + xk[E_D + 2])
-        q, qd, st = (q2, q3, q4), (v2, v3, v4), t + hz
-        h2 = 0.5 * hz * hz
-        q_d = (q_d[0] + hz * qd_d[0] + h2 * qdd_d[0], q_d[1] + hz * qd_d[1] + h2 * qdd_d[1],
-               q_d[2] + hz * qd_d[2] + h2 * qdd_d[2])
-        qd_d = (qd_d[0] + hz * qdd_d[0], qd_d[1] + hz * qdd_d[1], qd_d[2] + hz * qdd_d[2])
+        tau, e, s, tau_m, xk = predictor_law(p, m, sp, t, dt, q, qd, q_d, qd_d, qdd_d, xk, ub)
+        return (tau, e, s, integral, (tau[0] - tau_m[0], tau[1] - tau_m[1], tau[2] - tau_m[2]),
+                ks, tau_m, est, xk)
     e2, e3, e4 = q_d[0] - q[0], q_d[1] - q[1], q_d[2] - q[2]
     ed2, ed3, ed4 = qd_d[0] - qd[0], qd_d[1] - qd[1], qd_d[2] - qd[2]
     l2, l3, l4 = p[P_LAM], p[P_LAM + 1], p[P_LAM + 2]
@@ -338,7 +199,7 @@ def law_step(p, m, sp, t, dt, q, qd, q_d, qd_d, qdd_d, integral, ks, est, xk, ad
     k = p[P_KSOIL]
     tl2 = tl3 = tl4 = 0.0
     if sp[S_FORM] != SOIL_NONE and k != 0.0:
-        tl2, tl3, tl4 = soil_torque(sp, q[0], q[1], q[2], st)
+        tl2, tl3, tl4 = soil_torque(sp, q[0], q[1], q[2], t)
         tm2, tm3, tm4 = tm2 + k * tl2, tm3 + k * tl3, tm4 + k * tl4
     h2 = h3 = h4 = p[P_HALF]
     de2 = de3 = de4 = 1.0
@@ -359,24 +220,11 @@ def law_step(p, m, sp, t, dt, q, qd, q_d, qd_d, qdd_d, integral, ks, est, xk, ad
     t3, w3, i3, k3, x3 = _joint(p, 1, h3, s3, tm3, integral[1], ks[1], est[1], dt, adapt, de3)
     t4, w4, i4, k4, x4 = _joint(p, 2, h4, s4, tm4, integral[2], ks[2], est[2], dt, adapt, de4)
     if kalman:
-        # the nominal acceleration under the torque that acts over the next step (this one;
-        # with an actuator told, ŷ: the commands through a lag of delay + lag, from the
-        # nominal hold torque G + τL0 at the (re)start), for the next prediction
+        # the nominal acceleration under this torque (it acts over the next step), for the
+        # next prediction
         y2, y3, y4 = t2, t3, t4
-        if hz > 0.0:
-            tt = terms(m, qe[0], qe[1], qe[2])
-            tl2 = tl3 = tl4 = 0.0
-            if sp[S_FORM] != SOIL_NONE and k != 0.0:
-                tl2, tl3, tl4 = soil_torque(sp, qe[0], qe[1], qe[2], t)
-            if xk[E_CNT] > 1.0:
-                r = exp(-dt / hz)
-                y2, y3, y4 = (t2 + r * (xk[E_Y] - t2), t3 + r * (xk[E_Y + 1] - t3),
-                              t4 + r * (xk[E_Y + 2] - t4))
-            else:
-                y2, y3, y4 = (p[P_KG] * tt[9] + k * tl2, p[P_KG] * tt[10] + k * tl3,
-                              p[P_KG] * tt[11] + k * tl4)
-        c2, c3, c4 = inverse_of(m, tt, 0.0, p[P_KC], p[P_KG], p[P_KB], qde[0], qde[1], qde[2],
-                                qde[0], qde[1], qde[2], 0.0, 0.0, 0.0)
+        c2, c3, c4 = inverse_of(m, tt, 0.0, p[P_KC], p[P_KG], p[P_KB], qd[0], qd[1], qd[2],
+                                qd[0], qd[1], qd[2], 0.0, 0.0, 0.0)
         kd = p[P_KD]
         a2, a3, a4 = solve_sym3(tt[0], tt[1], tt[2], tt[3], tt[4], tt[5],
                                 y2 - c2 - k * tl2, y3 - c3 - k * tl3, y4 - c4 - k * tl4)
@@ -384,7 +232,7 @@ def law_step(p, m, sp, t, dt, q, qd, q_d, qd_d, qdd_d, integral, ks, est, xk, ad
                a2 / kd, a3 / kd, a4 / kd, xk[12], xk[13], xk[14], xk[15], xk[16])
               + (xk[17], xk[18], xk[19], xk[20], xk[21], xk[22], xk[23], xk[24], xk[25],
                  xk[26], xk[27], xk[28], xk[29], xk[30], xk[31], xk[32], xk[33])
-              + (y2, y3, y4))
+              + (y2, y3, y4, xk[E_K]))
     return ((t2, t3, t4), (e2, e3, e4), (s2, s3, s4), (i2, i3, i4), (w2, w3, w4),
             (k2, k3, k4), (tm2, tm3, tm4), (x2, x3, x4), xk)
 
@@ -449,13 +297,14 @@ def finite6(x):
 
 
 def run_closed_loop(p, mn, sn, mp, spp, ap, x0, ref, noise, noisy, h_ns, substeps, max_rate,
-                    a1, a2, a3, a4, k_rms, k_max, abuf, out, rec):
+                    a1, a2, a3, a4, k_rms, k_max, abuf, ubuf, out, rec):
     """One closed-loop run, state k = 0 .. n−1 answered (n = len(ref)) and the plant stepped
     n − 1 times, in the order of ``excavator offline``.
 
     ``p`` law pack, ``mn``/``sn`` the controller's machine and soil packs, ``mp``/``spp`` the
     plant's, ``ap`` its actuator's (:func:`actuator_pack`; ``abuf`` its queue, >= 3 nd
-    floats), ``x0`` the initial (θ, θ̇), ``ref`` (n, 11) per state θd, θ̇d, θ̈d and the
+    floats; ``ubuf`` the law's, >= 3 :func:`predictor_steps` floats), ``x0`` the initial
+    (θ, θ̇), ``ref`` (n, 11) per state θd, θ̇d, θ̈d and the
     reference tip (x, z), ``noise`` (n, 6) added to the measured θ, θ̇ where ``noisy``
     (else unused, e.g. an empty (0, 6) array). Metrics of the true state into ``out``
     (:data:`R_LEN`): the accumulators
@@ -497,7 +346,7 @@ def run_closed_loop(p, mn, sn, mp, spp, ap, x0, ref, noise, noisy, h_ns, substep
         r = ref[k]
         tau, e, s, integral, sw, ks, tau_m, est, xk = law_step(
             p, mn, sn, t, dt, q, qd, (r[0], r[1], r[2]), (r[3], r[4], r[5]),
-            (r[6], r[7], r[8]), integral, ks, est, xk, True)
+            (r[6], r[7], r[8]), integral, ks, est, xk, True, ubuf)
         # metrics of the true state
         kx, kz = tip(a1, a2, a3, a4, x[0], x[1], x[2])
         dx = kx - r[9]
@@ -552,8 +401,9 @@ COMPILED = ('terms', 'coriolis_times', 'coriolis_matrix', 'solve_sym3', 'effecti
             'inverse_of', 'forward', 'tip', 'tip_jacobian', 'soil_polynomial', 'soil_force',
             'tip_force', 'paper_soil', 'jacobian_soil', 'soil_torque_of_force', 'soil_torque',
             'sign', 'estimator_init', 'estimator_restart', '_kf_joint', '_joint', '_layer',
-            '_noise_of_s', 'law_step', 'dynamics', 'rk4_step', 'plant_period',
-            'actuator_fill', 'actuator_joint', 'actuator_step', 'actuator_hold', 'ahead',
+            '_noise_of_s', 'predictor_steps', '_clip', 'predictor_law', 'law_step',
+            'dynamics', 'rk4_step', 'plant_period',
+            'actuator_fill', 'actuator_joint', 'actuator_step', 'actuator_hold',
             'finite6', 'run_closed_loop')
 #: the branch-free functions :func:`vectorised` evaluates on arrays
 VECTORISED = ('terms', 'coriolis_times', 'coriolis_matrix', 'inverse_of', 'tip',

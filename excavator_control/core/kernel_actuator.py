@@ -85,9 +85,3 @@ def told_actuator(c) -> tuple:
     if c.law == 'asmc' and c.slope_margin > 0.0:
         return c.actuator_delay, c.actuator_lag
     return 0.0, 0.0
-
-
-def ahead(c, qj, vj, aj):
-    """θ, θ̇ of a joint c s ahead at its acceleration aj now (the commands in flight enter
-    through aj, the acceleration under the torque estimated to act)."""
-    return qj + c * vj + 0.5 * c * c * aj, vj + c * aj

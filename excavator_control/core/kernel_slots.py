@@ -25,21 +25,24 @@ P_KD, P_KC, P_KG, P_KB, P_KSOIL, P_KSI = 35, 36, 37, 38, 39, 40
 P_EST, P_BUDGET, P_CW, P_ATB, P_NTIME, P_VQ0, P_VV0 = 43, 44, 47, 48, 49, 50, 51
 #: the machine's actuator as the law is told it (zeros for a law without a discrete layer)
 P_ADEL, P_ALAG = 52, 53
+#: the predictor law's bandwidth (:func:`kernel_predictor.predictor_law`) [rad/s]
+P_PW = 54
 #: the estimator's design for one period (:func:`kalman_design`): per joint j the gain
 #: K (3×2, row-major) at ``P_KF + 6 j`` and the noise transfer (a, b) at ``P_NA + j``,
 #: ``P_NB + j``; ``P_KFDT``: the period it was designed for (0: none)
-P_KF, P_NA, P_NB, P_KFDT = 54, 72, 75, 78
-P_LEN = 79
+P_KF, P_NA, P_NB, P_KFDT = 55, 73, 76, 79
+P_LEN = 80
 
 # -- the estimator's state (:func:`kernel_estimator.estimator_init`) -----------------------------
 #: slots of the estimator's state (:func:`estimator_init`): θ̂, v̂, d̂, the nominal
 #: acceleration a0 of the last torque, θm of the last 3 steps, θ̇m of the last 2, the
 #: sensor-noise variance estimates V̂θ, V̂θ̇, the samples seen since (re)start (≤ 3); with an
-#: actuator told, the torque ŷ estimated to act over the next step
+#: actuator told, the torque ŷ estimated to act over the step that begins and the position
+#: of the oldest command in flight in the law's queue
 E_TH, E_V, E_D, E_A0, E_HQ1, E_HQ2, E_HQ3, E_HV1, E_HV2, E_VQ, E_VV, E_CNT = (
     0, 3, 6, 9, 12, 15, 18, 21, 24, 27, 30, 33)
-E_Y = 34
-E_LEN = 37
+E_Y, E_K = 34, 37
+E_LEN = 38
 
 # -- actuator pack (:func:`kernel_actuator.actuator_pack`) ---------------------------------------
 #: ``A_ON`` 0: the ideal torque source (the command acts as it is); the delay in plant steps,

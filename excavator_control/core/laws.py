@@ -85,6 +85,10 @@ class SlidingModeController:
         self._s = soil.s if soil is not None else K.NO_SOIL
         self.state = ControllerState()
         self.xk = K.estimator_init(self.pack)
+        #: the predictor law's queue of the commands in flight (:func:`kernel.predictor_law`):
+        #: room for the told delay at a 0.25 ms design period (a realtime 0.5 ms loop's
+        #: shortest design, :data:`DESIGN_GRID`)
+        self.ub = [0.0] * (3 * int(math.floor(K.told_actuator(params)[0] / 2.5e-4 + 0.5)))
         self.reset()
 
     def prepare(self, period: float, realtime: bool = False) -> None:
@@ -149,7 +153,7 @@ class SlidingModeController:
         st = self.state
         tau, e, s, integral, sw, ks, tau_m, est, self.xk = K.law_step(
             self.pack, self._m, self._s, t, dt, q, qd, q_d, qd_d, qdd_d, st.integral, st.ks,
-            st.estimate, self.xk, adapt)
+            st.estimate, self.xk, adapt, self.ub)
         st.integral = list(integral)
         st.ks = list(ks)
         st.estimate = list(est)

@@ -470,9 +470,10 @@ def _run_interpreted(args: tuple, out: np.ndarray, rec: np.ndarray, states: np.n
     ref_l = ref.tolist()
     for i in range(len(x0)):
         abuf = [0.0] * (3 * int(ap[i, K.A_ND]))
+        ubuf = [0.0] * (3 * K.predictor_steps(tup(p[i]), args[10] / K.NS_PER_S))
         states[i] = K.run_closed_loop(tup(p[i]), tup(mn), tup(sn[i]), tup(mp[i]), tup(sp[i]),
                                       tup(ap[i]), tup(x0[i]), ref_l, nzs[i].tolist(),
-                                      bool(noisy[i]), *args[10:], abuf, out[i], rec[i])
+                                      bool(noisy[i]), *args[10:], abuf, ubuf, out[i], rec[i])
 
 
 # -- where the batches run ----------------------------------------------------------------------

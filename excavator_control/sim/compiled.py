@@ -33,6 +33,7 @@ _jit_inline = numba.njit(cache=True, error_model='numpy', inline='always')
 K = kernel.rebind(kernel.COMPILED, {}, wrap=lambda f: (
     _jit if f.__name__ == 'run_closed_loop' else _jit_inline)(f))
 _run_closed_loop = K.run_closed_loop
+_predictor_steps = K.predictor_steps
 _R_LEN = kernel.R_LEN
 
 
@@ -48,10 +49,14 @@ def _run_range(i0, i1, p, mn, sn, mp, sp, ap, x0, ref, noise, noisy, h_ns, subst
     for i in range(i0, i1):
         nd = max(nd, int(ap[i, kernel.A_ND]))
     abuf = np.zeros(3 * nd)       # the actuator's delay queue (the longest of these scenarios)
+    nu = 0
+    for i in range(i0, i1):
+        nu = max(nu, _predictor_steps(p[i], h_ns / 1e9))
+    ubuf = np.zeros(3 * nu)       # the law's queue of the commands in flight
     for i in range(i0, i1):
         states[i] = _run_closed_loop(p[i], mn, sn[i], mp[i], sp[i], ap[i], x0[i], ref,
                                      noise[i], noisy[i] != 0, h_ns, substeps, max_rate, a1, a2,
-                                     a3, a4, k_rms, k_max, abuf, acc, rec[i])
+                                     a3, a4, k_rms, k_max, abuf, ubuf, acc, rec[i])
         for j in range(_R_LEN):
             out[i, j] = acc[j]
 
