@@ -161,6 +161,40 @@ def test_told_of_its_actuator_improved_asmc_stays_bounded_on_a_delayed_machine()
         simulate(load_preset('improved_asmc', sets))
 
 
+def _metrics(plant, told, period, noisy):
+    from excavator_control.tools.targets import actuator_metrics
+    m = actuator_metrics('improved_asmc', period, noisy, plant, told)
+    assert 'diverged' not in m, m
+    return m
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize('period', [0.002, 0.01])
+@pytest.mark.parametrize('noisy', [False, True])
+def test_told_improved_asmc_tracks_a_delayed_lagging_machine_within_5_mrad(period, noisy):
+    """50 ms lag + 40 ms delay, told: every joint below 1 rad/s, each joint's RMS error 1–6 s
+    within 5 mrad and below paper_smc's on the same machine (docs/IMPROVED_ASMC.md)."""
+    from excavator_control.tools.targets import actuator_metrics
+    plant = (0.05, 0.04)
+    m = _metrics(plant, plant, period, noisy)
+    smc = actuator_metrics('paper_smc', period, noisy, plant)
+    assert m['rate_max'] < 1.0
+    assert max(m['rms_mrad']) <= 5.0, m['rms_mrad']
+    assert all(a <= b for a, b in zip(m['rms_mrad'], smc['rms_mrad'])), (m, smc)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize('period', [0.002, 0.01])
+def test_told_improved_asmc_stays_bounded_on_a_machine_slower_than_told(period):
+    """The machine 1.5 times slower than told (75 ms lag, 60 ms delay; told 50 + 40 ms):
+    every joint below 1 rad/s, each RMS within 20 mrad; 100 ms + 100 ms told: each RMS
+    within 20 mrad (its start, before the first command acts, is the same for every law)."""
+    m = _metrics((0.075, 0.06), (0.05, 0.04), period, True)
+    assert m['rate_max'] < 1.0 and max(m['rms_mrad']) <= 20.0, m
+    m = _metrics((0.1, 0.1), (0.1, 0.1), period, True)
+    assert max(m['rms_mrad']) <= 20.0 and m['rate_max'] < 1.5, m
+
+
 @pytest.mark.parametrize('told, holds', [((0.04, 0.05), True), ((0.0, 0.0), False)])
 def test_told_law_estimates_the_hold_torque_acting_before_its_commands_arrive(told, holds):
     """Told of an actuator, the law's estimate of the acting torque starts at the nominal
@@ -186,11 +220,15 @@ def test_told_law_estimates_the_hold_torque_acting_before_its_commands_arrive(to
 
 @pytest.mark.dds
 @pytest.mark.timeout(150)
-def test_lockstep_with_an_actuator_equals_offline(procs, collector):
-    """Over DDS (real node processes): states, efforts and commands bit-identical."""
+@pytest.mark.parametrize('preset, extra', [
+    ('paper_smc', {}),
+    ('improved_asmc', {'controller.actuator_delay': 0.01, 'controller.actuator_lag': 0.03})])
+def test_lockstep_with_an_actuator_equals_offline(procs, collector, preset, extra):
+    """Over DDS (real node processes): states, efforts and commands bit-identical (also the
+    predictor law, told of the actuator)."""
     from test_nodes_integration import (_assert_matches_offline, _clean_states, _commands,
                                         _run_lockstep)
-    cfg = load_preset('paper_smc', {**ACTUATED, 'loop.duration': 0.5})
+    cfg = load_preset(preset, {**ACTUATED, **extra, 'loop.duration': 0.5})
     _, done, js, cmd, _ = _run_lockstep(cfg, procs, collector)
     assert done['status'] == 'ok'
     _assert_matches_offline(cfg, _clean_states(js), _commands(cmd))

@@ -62,10 +62,10 @@ class ControllerParams(_Params):
     actuator_lag: float = _f(0.0, "the time constant of the machine's torque lag behind its "
                              'delayed command, as the law is told it (as actuator_delay)',
                              lo=0.0, hi=1.0, unit='s')
-    predictor_bandwidth: float = _f(5.0, 'with an actuator told and the kalman estimator: the '
+    predictor_bandwidth: float = _f(4.5, 'with an actuator told and the kalman estimator: the '
                                     'bandwidth of the predictor law\'s PD (omega^2 e + 1.4 '
                                     'omega de, at the state predicted through the commands in '
-                                    'flight; 5 rad/s: 44 degrees of phase margin behind a 50 '
+                                    'flight; 4.5 rad/s: 46 degrees of phase margin behind a 50 '
                                     'ms lag, docs/IMPROVED_ASMC.md; <= 50 rad/s)', lo=0.0,
                                     lo_open=True,
                                     hi=50.0, unit='rad/s')
