@@ -664,6 +664,93 @@ def test_noisy_bridge_improved_asmc_is_smooth_where_paper_smc_chatters(
         assert r['commands'] > 0 and np.all(r['rms_mrad'] < RECOVERED_MRAD), res
 
 
+def _run_on_bridge(procs, collector, tmp_path, rec: tuple, preset: str, bridge: tuple,
+                   told=None, after: float = 6.5, extra: dict | None = None) -> dict:
+    """``preset`` in realtime at 2 ms against the example bridge whose actuator is ``bridge``
+    = (delay, lag) [s], the controller told ``told`` (delay, lag) or nothing; stopped after
+    ``after`` s of states past activation; ``rec``: the test's :func:`_record` (cleared).
+    Returns the RMS of plan − θ 1–6 s after activation [mrad], the fastest joint [rad/s],
+    the HOLDs of the controller's report and its log."""
+    from excavator_control.core.params import load_preset
+    from rosfixtures import write_params
+    sets = {'loop.mode': 'realtime', 'loop.period': H, 'soil.form': 'none',
+            'loop.duration': 30.0, **(extra or {})}
+    if told is not None:
+        sets.update({'controller.actuator_delay': told[0], 'controller.actuator_lag': told[1]})
+    cfg = load_preset(preset, sets)
+    tag = f'{preset}-{bridge[0]}-{bridge[1]}-{told}'
+    config, extra = write_params(tmp_path / tag, cfg, recorders=())
+    js, ref = rec
+    for buf in (js, ref, collector.plans, collector.state_at, collector.answer_at):
+        buf.clear()
+    br = _bridge(procs, f'delay:={bridge[0]}', f'lag:={bridge[1]}')
+    time.sleep(1.0)
+    planner = procs.node('planner', cfg, config, extra)
+    ctrl = procs.node('controller', cfg, config, extra)
+    t_a, start, states, _, sampler = _closed_loop(cfg, js, ref, collector, after=after)
+    report = _stop_controller(ctrl)
+    procs.stop(planner)
+    procs.stop(br)
+    shift = start - sampler.traj.start_ns
+    err = np.array([np.subtract(sampler.sample(t - shift)[0], states[t][0])
+                    for t in sorted(states) if t_a + NS <= t <= t_a + 6 * NS])
+    after_a = [t for t in sorted(states) if t >= t_a]
+    out = {'rms_mrad': (1e3 * np.sqrt(np.mean(err ** 2, axis=0))).tolist(),
+           'rate_max': float(max(abs(v) for t in after_a for v in states[t][1])),
+           'rate_end': float(max(abs(v) for t in after_a if t >= after_a[-1] - NS // 2
+                                 for v in states[t][1])),
+           'holds': report['holds'], 'answer_delay_p90_ms': _answer_delay_ms(collector)}
+    print(f'\n{tag}: {out}')
+    out['log'] = ctrl.text()
+    return out
+
+
+@pytest.mark.slow
+@pytest.mark.dds
+@pytest.mark.timeout(200)
+def test_told_improved_asmc_tracks_the_delayed_bridge_within_5_mrad(procs, collector, tmp_path):
+    """The example bridge with 40 ms delay and 50 ms lag, realtime at 2 ms: improved_asmc told
+    of them keeps every joint below 1 rad/s with each joint's RMS error 1–6 s within 5 mrad
+    and below paper_smc's on the same bridge (run one after the other)."""
+    machine, rec = (0.04, 0.05), _record(collector)
+    smc = _run_on_bridge(procs, collector, tmp_path, rec, 'paper_smc', machine)
+    imp = _run_on_bridge(procs, collector, tmp_path, rec, 'improved_asmc', machine, told=machine)
+    assert imp['rate_max'] < 1.0, imp
+    assert max(imp['rms_mrad']) <= 5.0, imp
+    assert all(a <= b for a, b in zip(imp['rms_mrad'], smc['rms_mrad'])), (imp, smc)
+
+
+@pytest.mark.slow
+@pytest.mark.dds
+@pytest.mark.timeout(200)
+@pytest.mark.parametrize('bridge, told, rate', [((0.06, 0.075), (0.04, 0.05), 1.0),
+                                                ((0.1, 0.1), (0.1, 0.1), 1.5)])
+def test_told_improved_asmc_stays_bounded_on_a_slower_bridge(bridge, told, rate, procs,
+                                                             collector, tmp_path):
+    """The bridge 1.5 times slower than told (60 ms delay, 75 ms lag; told 40 + 50 ms), and
+    100 ms + 100 ms told: each RMS within 20 mrad, the joints bounded (the first 1.5 times
+    slower below 1 rad/s)."""
+    out = _run_on_bridge(procs, collector, tmp_path, _record(collector), 'improved_asmc', bridge,
+                         told=told)
+    assert out['rate_max'] < rate and max(out['rms_mrad']) <= 20.0, out
+
+
+@pytest.mark.slow
+@pytest.mark.dds
+@pytest.mark.timeout(200)
+def test_untold_improved_asmc_is_held_by_its_guard_on_the_delayed_bridge(
+        procs, collector, tmp_path):
+    """Not told of the bridge's 40 ms delay and 50 ms lag, the law loses the arm: its tracking
+    guard holds it (the reason in the log), HOLD designed for ASSUMED_ACTUATOR; the second
+    guard HOLD lasts until deactivated, and the arm ends held (below 0.2 rad/s). (Its peak
+    rate before, 5.6-6.9 rad/s measured, is not bounded here: docs/FAULTS.md.)"""
+    out = _run_on_bridge(procs, collector, tmp_path, _record(collector), 'improved_asmc',
+                         (0.04, 0.05))
+    assert out['holds'] == 2 and 'tracking guard' in out['log'], out
+    assert 'held until deactivated' in out['log'], out['log'][-2000:]
+    assert out['rate_end'] < 0.2, out
+
+
 @pytest.mark.slow
 @pytest.mark.dds
 @pytest.mark.timeout(120)

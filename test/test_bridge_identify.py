@@ -16,7 +16,8 @@ import math
 import numpy as np
 import pytest
 
-from excavator_control.core.controller import (HOLD_MARGIN, build_controller, hold_gains)
+from excavator_control.core.controller import (ASSUMED_ACTUATOR, HOLD_MARGIN, build_controller,
+                                               hold_gains)
 from excavator_control.core.identify import fit_actuator
 from excavator_control.core.params import load_preset
 from excavator_control.tools import bridge_judge as bj
@@ -189,7 +190,7 @@ def test_hold_for_a_slower_actuator_holds_faster_machines_too():
     """The check's HOLD (designed for 50 ms + 100 ms, the machine's model as configured) on
     the ideal machine and the two delayed ones."""
     for delay, lag in ((0.0, 0.0), (0.04, 0.05), (0.02, 0.1)):
-        fast, dev, moved = run_hold(delay, lag, bj.ASSUMED_ACTUATOR, nominal=1.0)
+        fast, dev, moved = run_hold(delay, lag, ASSUMED_ACTUATOR, nominal=1.0)
         assert fast < 0.05 and dev < 0.02, (delay, lag, fast, dev)
         assert all(0.7 <= m <= 1.5 for m in moved), (delay, lag, moved)
 

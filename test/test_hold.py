@@ -9,6 +9,8 @@ each period is one call, no clock is read.
 """
 from __future__ import annotations
 
+import math
+
 import pytest
 
 from excavator_plant.plant import build_plant
@@ -187,3 +189,59 @@ def test_a_machine_20_ms_late_does_not_trip_the_guard(preset):
     nothing."""
     t_hold, err, _ = run_delayed(preset, 20, guard=True)
     assert t_hold is None, (t_hold, err)
+
+
+def run_hold_from_rest(told: tuple, assumed: tuple | None, soil: str,
+                       seconds: float = 3.0) -> tuple[float, float]:
+    """HOLD from t = 0 on the machine with 40 ms delay and 50 ms lag (2 ms, synthetic time),
+    the controller told ``told`` (delay, lag) and HOLD designed for ``assumed`` where it is
+    told of none: (fastest joint [rad/s], largest drift from the pose [rad]); inf where the
+    plant stops."""
+    from excavator_plant.plant import PlantDiverged
+    cfg = load_preset('improved_asmc', {
+        'loop.period': 0.002, 'plant.actuator_delay': 0.04, 'plant.actuator_lag': 0.05,
+        'soil.form': soil, 'controller.actuator_delay': told[0],
+        'controller.actuator_lag': told[1]})
+    ctrl = build_controller(cfg.machine, cfg.soil, cfg.planner, cfg.controller)
+    ctrl.set_trajectory(build_plan(cfg).trajectory)
+    plant = build_plant(cfg.machine, cfg.soil, cfg.planner, cfg.plant)
+    ctrl.hold_assumed = assumed
+    ctrl.hold_begin(plant.position, plant.velocity, None, 0)
+    q0, rate, drift = plant.position, 0.0, 0.0
+    try:
+        for _ in range(round(seconds / 0.002)):
+            t, q, qd = plant.t_ns, plant.position, plant.velocity
+            rate = max(rate, max(abs(x) for x in qd))
+            drift = max(drift, max(abs(a - b) for a, b in zip(q, q0)))
+            plant.step(ctrl.hold_torque(q, qd, t), period_ns(cfg))
+    except PlantDiverged:
+        return math.inf, math.inf
+    return rate, drift
+
+
+def test_hold_told_of_the_actuator_holds_the_delayed_arm_as_the_soil_load_grows():
+    """Told of the machine's delay and lag, HOLD (its PID, the soil's torque taken where the
+    output acts) keeps the arm below 0.5 rad/s within 0.5 rad of its pose over 3 s while the
+    soil load grows to 23 kN m on the bucket (0.39 rad/s, 0.42 rad measured: its integral
+    takes the nominal soil's and gravity's errors slowly); the stiff PD for an ideal
+    machine, told of nothing, loses it."""
+    rate, drift = run_hold_from_rest((0.04, 0.05), None, 'paper')
+    assert rate < 0.5 and drift < 0.5, (rate, drift)
+    assert run_hold_from_rest((0.0, 0.0), None, 'paper')[0] == math.inf
+
+
+def test_after_the_guard_hold_is_designed_for_the_assumed_actuator():
+    """The guard held a law told of no actuator: HOLD's PID is designed for
+    ASSUMED_ACTUATOR from then on, the law's learned terms reset; that HOLD holds the
+    40 + 50 ms arm (without soil) where the configured PD loses it."""
+    from excavator_control.core.controller import ASSUMED_ACTUATOR
+    cfg = load_preset('improved_asmc')
+    ctrl = build_controller(cfg.machine, cfg.soil, cfg.planner, cfg.controller)
+    ctrl.hold_begin(cfg.plant.initial_position, (0.0, 0.0, 0.0), None, None)
+    ctrl.law.state.estimate = [1e4, 1e3, 1e3]
+    assert ctrl.hold_pd() is None
+    ctrl.guard_held()
+    assert ctrl.hold_pd()[4] == ASSUMED_ACTUATOR and ctrl.law.state.estimate == [0.0] * 3
+    rate, drift = run_hold_from_rest((0.0, 0.0), ASSUMED_ACTUATOR, 'none')
+    assert rate < 0.1 and drift < 0.1, (rate, drift)
+    assert run_hold_from_rest((0.0, 0.0), None, 'none')[0] == math.inf

@@ -521,6 +521,29 @@ def test_a_guard_hold_lasts_hold_s_of_the_machines_time_then_resumes_resynced():
     assert d.action == Action.STEP and d.resumed and d.resync and g.action == Action.NONE
 
 
+def test_the_guards_max_holds_th_hold_lasts_until_the_next_activation():
+    """The second guard HOLD since activation (``max_holds`` 2) does not end after hold_s:
+    the law lost the arm again; activating again ends it."""
+    sup = guarded()
+    for k in range(5):
+        step(sup, k, FAR)                          # tripped at state 4
+    for k in range(5, 14):
+        step(sup, k)
+    d, _ = step(sup, 14)                           # resumed (as above)
+    assert d.resumed and sup.guard_trips == 1
+    for k in range(15, 19):
+        step(sup, k, FAR)
+    _, g = step(sup, 19, FAR)                      # the second trip
+    assert g.entered and sup.guard_trips == 2
+    assert g.reason.endswith('; held until deactivated (guard HOLD 2 since activation)')
+    for k in range(20, 200):                       # far beyond hold_s
+        d, _ = step(sup, k)
+        assert d.action == Action.HOLD and d.reason == g.reason
+    sup.activate()
+    d, _ = step(sup, 200)
+    assert d.action == Action.STEP and sup.guard_trips == 0
+
+
 def test_a_restarted_plant_ends_the_guards_hold():
     sup = guarded()
     for k in range(50, 55):

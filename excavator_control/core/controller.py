@@ -22,6 +22,12 @@ HOLD_ZERO = 3.0
 HOLD_INTEGRAL = 8.0
 #: the longest time between two HOLD outputs the integral takes [s] (a gap is not integrated)
 HOLD_INTEGRAL_DT = 0.1
+#: the actuator (delay, lag) [s] a HOLD is designed for where the controller is told of none
+#: and the machine may have one: a hydraulic machine's, up to 50 ms dead time and 100 ms lag
+#: (the HOLD PID keeps its phase margin on any machine at or below both): the bridge check's
+#: hold and step phases, and HOLD after the tracking guard held a law told of no actuator
+#: (it lost the arm: the machine is slower than the law assumes)
+ASSUMED_ACTUATOR = (0.05, 0.1)
 
 
 def hold_gains(delay: float, lag: float, w_max: float) -> tuple[float, float, float]:
@@ -71,6 +77,9 @@ class ControllerCore:
         self._hold_pd: tuple | None = None    # the HOLD PID at a pose (:meth:`hold_pd`)
         self._hold_i: tuple | None = None     # (t_ns, ∫(θh − θ) dt): the HOLD integral
         self._blend: tuple | None = None
+        #: the actuator HOLD is designed for when the controller is told of none (None: the
+        #: configured PD; :data:`ASSUMED_ACTUATOR` once the tracking guard held)
+        self.hold_assumed: tuple[float, float] | None = None
 
     def check_trajectory(self, traj: JointTrajectoryData) -> JointTrajectoryData:
         """``traj`` in the order of our joints, or ValueError: a point outside the joint
@@ -141,7 +150,7 @@ class ControllerCore:
         self._zero_stamped, self._placed, self.epoch_ns = (old._zero_stamped, old._placed,
                                                            old.epoch_ns)
         self.last_ns, self.hold_pose, self._hold_x = old.last_ns, old.hold_pose, old._hold_x
-        self._hold_i = old._hold_i
+        self._hold_i, self.hold_assumed = old._hold_i, old.hold_assumed
         self._blend = old._blend                  # a blend in progress goes on
         p, st = self.law.params, old.law.state
         ks = list(st.ks) if p.law == 'asmc' else list(p.ks)
@@ -160,6 +169,7 @@ class ControllerCore:
         self._blend = None
         self.hold_pose = None
         self._hold_i = None
+        self.hold_assumed = None
 
     def resync(self, t_ns: int, q: Sequence[float], qd: Sequence[float],
                blend: float | None = None) -> None:
@@ -315,12 +325,14 @@ class ControllerCore:
             return tau[0], tau[1], tau[2]
         if self.hold_pose is None:
             self.hold_pose = tuple(q)
+        pid = self.hold_pd()
         soil = self.law.soil
         if soil is not None and p.nominal_soil != 0.0 and t_ns is not None:
-            tl = soil.torque(q, ns_seconds(t_ns - self.epoch_ns))
+            # behind an actuator, the soil's torque where this output acts: delay + lag later
+            ahead = 0 if pid is None else seconds_ns(pid[4][0] + pid[4][1])
+            tl = soil.torque(q, ns_seconds(t_ns + ahead - self.epoch_ns))
             tau = [tau[j] + p.nominal_soil * tl[j] for j in range(3)]
         st = self.law.state        # the law's learned terms, frozen in HOLD: Ki ∫s dt + Ê
-        pid = self.hold_pd()
         if pid is None:
             pd = [p.hold_kp[j] * (self.hold_pose[j] - q[j]) - p.hold_kd[j] * qd[j]
                   for j in range(3)]
@@ -368,21 +380,32 @@ class ControllerCore:
                                                          for j in range(3)))
         self._hold_i = (None, tuple(acc))
 
+    def guard_held(self) -> None:
+        """The tracking guard held the law: told of no actuator, HOLD is designed from now on
+        for :data:`ASSUMED_ACTUATOR` (a law that lost the arm has a slower machine than it
+        assumes, and the configured PD, stiff for an ideal machine, would not hold it)."""
+        self.hold_assumed = ASSUMED_ACTUATOR
+        self.law.reset()
+
     def hold_pd(self) -> tuple | None:
         """The HOLD PID on a machine with the actuator the controller is told of
-        (``actuator_delay``/``_lag`` > 0): (pose, D0 at the pose, integral caps, (kp, kd,
-        ki) of :func:`hold_gains`, its crossover at most min_j hold_kd_j / D0_jj, the
-        configured PD's); None without one (the configured PD ``hold_kp``/``hold_kd``)."""
+        (``actuator_delay``/``_lag`` > 0), else of :attr:`hold_assumed`: (pose, D0 at the
+        pose, integral caps, (kp, kd, ki) of :func:`hold_gains`, its crossover at most
+        min_j hold_kd_j / D0_jj, the configured PD's, (delay, lag)); None without either
+        (the configured PD ``hold_kp``/``hold_kd``)."""
         p = self.law.params
-        if p.actuator_delay <= 0.0 and p.actuator_lag <= 0.0:
-            return None
+        act = (p.actuator_delay, p.actuator_lag)
+        if act[0] <= 0.0 and act[1] <= 0.0:
+            if self.hold_assumed is None:
+                return None
+            act = self.hold_assumed
         pose = self.hold_pose
-        if self._hold_pd is None or self._hold_pd[0] != pose:
+        if self._hold_pd is None or self._hold_pd[0] != pose or self._hold_pd[4] != act:
             d = self.law.nominal.inertia(pose)
             w_max = min(p.hold_kd[j] / d[j][j] for j in range(3))
-            gains = hold_gains(p.actuator_delay, p.actuator_lag, w_max)
+            gains = hold_gains(act[0], act[1], w_max)
             caps = tuple(p.torque_limit[j] / (d[j][j] * gains[2]) for j in range(3))
-            self._hold_pd = (pose, d, caps, gains)
+            self._hold_pd = (pose, d, caps, gains, act)
         return self._hold_pd
 
     def step(self, t_ns: int, q: Sequence[float], qd: Sequence[float],

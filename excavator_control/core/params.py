@@ -285,6 +285,9 @@ class GuardParams(_Params):
     hold_s: float = _f(0.5, 'the guard\'s HOLD lasts at least this long in the machine\'s '
                        'time (its stamps): the hold output brakes the arm before the law '
                        'resumes (<= 10 s)', lo=0.0, hi=10.0, unit='s')
+    max_holds: int = _f(2, 'the guard HOLD that is this many since activation lasts until the '
+                        'controller is activated again (the law lost the arm again: it will '
+                        'not track this machine; within [1, 100])', lo=1, hi=100)
 
 
 SECTIONS: dict[str, type[_Params]] = {

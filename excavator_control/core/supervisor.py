@@ -17,6 +17,8 @@ from typing import Sequence
 from .interfaces import NS_PER_S
 from .params import GuardParams, ParameterError
 
+#: the end of a latched guard HOLD: a stamp no machine reaches
+GUARD_LATCHED_NS = 2**63 - 1
 #: largest stamp of a builtin_interfaces/Time (int32 sec, nanosec < 1e9)
 MAX_STAMP_NS = (2**31 - 1) * NS_PER_S + NS_PER_S - 1
 #: default floor of the lockstep watchdog [s]: the lockstep plant's wall-clock pace is not
@@ -225,6 +227,7 @@ class Supervisor:
         self.guard_until_ns: int | None = None   # the guard's HOLD lasts until this stamp
         self.guard_reason = ''
         self.guard_holds = 0
+        self.guard_trips = 0                # guard HOLDs since activation (max_holds: latched)
         self.others: tuple[str, ...] = ()   # the other commanders of the machine, by name
         self.commander_holds = self.refusals = 0
         self.refused = ''                   # why the last activation was refused ('' none)
@@ -243,6 +246,8 @@ class Supervisor:
         self.active = True
         self.started = False
         self.refused = ''
+        self.guard_until_ns = None          # the operator decided: a latched guard HOLD ends
+        self.guard_trips = 0
         return ''
 
     def deactivate(self) -> None:
@@ -370,7 +375,8 @@ class Supervisor:
         """The tracking guard after a law step on the state ``t_ns`` (tracking error ``e``,
         measured rate ``qd``): HOLD (the state answered with the hold torque instead) when a
         joint was beyond ``error_max`` or ``velocity_factor * velocity_max`` for ``periods``
-        consecutive steps; the HOLD lasts ``hold_s`` of the machine's time at least."""
+        consecutive steps; the HOLD lasts ``hold_s`` of the machine's time at least, the
+        ``max_holds``-th since activation until the next activation."""
         g = self.guard
         if g is None or self.mode != Mode.RUN:
             return NOTHING
@@ -387,9 +393,15 @@ class Supervisor:
                        f'for {g.periods} periods')
         if why is None:
             return NOTHING
-        self._hold(why, now_ns)
         self.guard_holds += 1
-        self.guard_until_ns = t_ns + int(round(g.hold_s * NS_PER_S))
+        self.guard_trips += 1
+        until = t_ns + int(round(g.hold_s * NS_PER_S))
+        if self.guard_trips >= g.max_holds:
+            # the law lost the arm again: it will not track this machine
+            until = GUARD_LATCHED_NS
+            why += f'; held until deactivated (guard HOLD {self.guard_trips} since activation)'
+        self._hold(why, now_ns)
+        self.guard_until_ns = until
         self.guard_reason = why
         self.hold_answers += 1
         self.hold_answered += 1

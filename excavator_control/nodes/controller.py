@@ -189,6 +189,7 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
                 self._on_resume(d, out.tau)
             g = self.sup.track(t_ns, now_ns, out.e, qd)    # the tracking guard
             if g.entered:                     # this state too: answered with the hold torque
+                core.guard_held()
                 self._on_hold(g)
                 return self._answer_hold(t_ns, q, qd)
         except (ValueError, ArithmeticError) as exc:     # e.g. a state far outside the model

@@ -15,8 +15,9 @@ import time
 from typing import Any
 
 from ..core import interfaces as itf
+from ..core.controller import ASSUMED_ACTUATOR
 from ..core.params import RunConfig, load_preset, parse_set
-from .bridge_judge import (ASSUMED_ACTUATOR, BACK_S, HOLD_S, MAX_MOVE, MAX_RATE, NO_FLOW_S,
+from .bridge_judge import (BACK_S, HOLD_S, MAX_MOVE, MAX_RATE, NO_FLOW_S,
                            NODE_NAME, STEP_S, STOP_S, Recording, Sample, Sent, actuator_lines,
                            format_table, identify, judge, ms_text, our_values, report_json)
 

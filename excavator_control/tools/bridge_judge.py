@@ -14,10 +14,6 @@ from ..core.identify import DELAYS, ActuatorFit, fit_actuator
 NODE_NAME = 'bridge_check'
 #: phase lengths [s]: hold, step, back (to the held pose, with the identified actuator), stop
 HOLD_S, STEP_S, BACK_S, STOP_S = 1.0, 2.5, 1.5, 1.0
-#: the actuator the hold and step phases are designed for when the controller is told of none
-#: (controller.actuator_delay/_lag 0): a hydraulic machine's, up to 50 ms dead time and
-#: 100 ms lag (the HOLD keeps its phase margin on any machine at or below both)
-ASSUMED_ACTUATOR = (0.05, 0.1)
 #: the identification is taken when the model explains the torque to this share of its RMS
 #: variation (the effort; the motion's torque is noisier)
 FIT_RESIDUAL = {'effort': 0.2, 'motion': 0.5}
