@@ -1,7 +1,7 @@
 """The law on a machine whose actuator the controller is told of (:mod:`kernel`, which
 re-exports it): a Smith predictor through the commands in flight, a disturbance observer and
 a computed-torque PD, written once for the nodes, ``excavator offline`` and the compiled batch.
-The reasoning and its measurements: docs/IMPROVED_ASMC.md, "A machine with an actuator"."""
+The reasoning and its measurements: docs/IMPROVED_ASMC.md, "On a machine with an actuator"."""
 from __future__ import annotations
 
 from math import exp, floor
