@@ -232,3 +232,26 @@ def test_lockstep_with_an_actuator_equals_offline(procs, collector, preset, extr
     _, done, js, cmd, _ = _run_lockstep(cfg, procs, collector)
     assert done['status'] == 'ok'
     _assert_matches_offline(cfg, _clean_states(js), _commands(cmd))
+
+
+@pytest.mark.parametrize('scale', [0.5, 2.0])
+def test_told_improved_asmc_learns_the_soils_scale_on_a_delayed_machine(scale):
+    """Told of its actuator (50 ms lag + 40 ms delay), the law's estimate of the soil's scale
+    (``nominal_soil`` at reset) converges to the machine's (``plant.soil_scale``) within
+    10 % by 3 s, from the torque its model misses (docs/IMPROVED_ASMC.md)."""
+    from excavator_control.core import interfaces as itf
+    from excavator_control.sim.offline import build_controller, build_plan
+    cfg = load_preset('improved_asmc', {
+        'loop.period': 0.01, 'loop.duration': 3.0, 'plant.soil_scale': scale,
+        'plant.actuator_lag': 0.05, 'plant.actuator_delay': 0.04,
+        'controller.actuator_lag': 0.05, 'controller.actuator_delay': 0.04})
+    ctrl = build_controller(cfg.machine, cfg.soil, cfg.planner, cfg.controller)
+    ctrl.set_trajectory(build_plan(cfg).trajectory)
+    assert ctrl.law.xk[K.E_KS] == cfg.controller.nominal_soil
+    plant = build_plant(cfg.machine, cfg.soil, cfg.planner, cfg.plant)
+    for _ in range(300):
+        out, _ = ctrl.step(plant.t_ns, plant.position, plant.velocity)
+        plant.step(out.tau, itf.seconds_ns(0.01))
+    assert ctrl.law.xk[K.E_KS] == pytest.approx(scale, rel=0.1)
+    ctrl.law.reset()
+    assert ctrl.law.xk[K.E_KS] == cfg.controller.nominal_soil

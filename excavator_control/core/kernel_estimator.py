@@ -4,7 +4,7 @@ functions, compiled with the law)."""
 from __future__ import annotations
 
 from .kernel_slots import (E_A0, E_CNT, E_D, E_HQ1, E_HQ2, E_HQ3, E_HV1, E_HV2, E_TH, E_V,
-                           E_VQ, E_VV, P_KF, P_VQ0, P_VV0)
+                           E_VQ, E_VV, P_KF, P_KSOIL, P_VQ0, P_VV0)
 
 
 _DESIGNS: dict = {}
@@ -96,7 +96,7 @@ def estimator_init(p):
     # (two displays of at most 30 items: CPython builds longer ones through a list, which
     # numba does not compile)
     return ((z, z, z, z, z, z, z, z, z, z, z, z, z, z, z, z, z)
-            + (z, z, z, z, z, z, z, z, z, z, vq, vq, vq, vv, vv, vv, z) + (z, z, z, z))
+            + (z, z, z, z, z, z, z, z, z, z, vq, vq, vq, vv, vv, vv, z) + (z, z, z, z, p[P_KSOIL]))
 
 
 def estimator_restart(x):
@@ -105,7 +105,7 @@ def estimator_restart(x):
     z = 0.0
     return ((x[0], x[1], x[2], x[3], x[4], x[5], x[6], x[7], x[8], z, z, z, z, z, z, z, z)
             + (z, z, z, z, z, z, z, z, z, z, x[27], x[28], x[29], x[30], x[31], x[32], z)
-            + (z, z, z, z))
+            + (z, z, z, z, x[38]))
 
 
 def _kf_joint(p, j, x, dt, al, qj, qdj):

@@ -7,12 +7,20 @@ from __future__ import annotations
 from math import exp, floor
 
 from .kernel_model import inverse_of, solve_sym3, terms
-from .kernel_slots import (E_CNT, E_D, E_K, E_Y, P_ADEL, P_ALAG, P_KB, P_KC, P_KD,
+from .kernel_slots import (E_CNT, E_D, E_K, E_KS, E_Y, P_ADEL, P_ALAG, P_KB, P_KC, P_KD,
                            P_KFDT, P_KG, P_KSOIL, P_LAM, P_PW, P_TLIM, S_FORM, SOIL_NONE)
 from .kernel_soil import soil_torque
 
 #: the predictor law's damping ratio (of its PD in acceleration, ω² e + 2 ζ ω ė)
 PREDICTOR_DAMPING = 0.7
+#: the soil scale's estimate (the normalised gradient of the torque the model misses on the
+#: soil's torque): its rate [1/s] while the soil torque is far above the floor [N m], its
+#: bounds (0 and the maximum, × nominal), and the plan time [s] before which it is not
+#: adapted (the start's transient, while the first commands are in flight, is not soil)
+SOIL_RATE = 3.0
+SOIL_FLOOR = 1000.0
+SOIL_SCALE_MAX = 4.0
+SOIL_START = 0.5
 
 
 def predictor_steps(p, dt):
@@ -43,8 +51,8 @@ def predictor_law(p, m, sp, t, dt, q, qd, q_d, qd_d, qdd_d, xk, ub):
     ``(tau, e, s, tau_m, xk)``: ``s`` = ė + Λ e, ``tau_m`` the feedforward τ0;
     ``xk`` with ŷ of the step that begins (the next prediction's torque) and its nominal
     acceleration."""
-    k = p[P_KSOIL]
-    soil = sp[S_FORM] != SOIL_NONE and k != 0.0
+    k = xk[E_KS]
+    soil = sp[S_FORM] != SOIL_NONE and p[P_KSOIL] != 0.0
     kd = p[P_KD]
     nd = predictor_steps(p, dt)
     if 3 * nd > len(ub):
@@ -55,10 +63,11 @@ def predictor_law(p, m, sp, t, dt, q, qd, q_d, qd_d, qdd_d, xk, ub):
     tt = terms(m, q[0], q[1], q[2])
     l2 = l3 = l4 = 0.0
     n2 = n3 = n4 = 0.0
+    f2 = f3 = f4 = 0.0
     if soil:
-        l2, l3, l4 = soil_torque(sp, q[0], q[1], q[2], t)
+        f2, f3, f4 = soil_torque(sp, q[0], q[1], q[2], t)
         n2, n3, n4 = soil_torque(sp, q[0], q[1], q[2], t + nd * h)
-        l2, l3, l4 = k * l2, k * l3, k * l4
+        l2, l3, l4 = k * f2, k * f3, k * f4
         n2, n3, n4 = k * n2 - l2, k * n3 - l3, k * n4 - l4
     b2, b3, b4 = inverse_of(m, tt, 0.0, p[P_KC], p[P_KG], p[P_KB], qd[0], qd[1], qd[2],
                             qd[0], qd[1], qd[2], 0.0, 0.0, 0.0)
@@ -135,12 +144,24 @@ def predictor_law(p, m, sp, t, dt, q, qd, q_d, qd_d, qdd_d, xk, ub):
         pos = (pos + 1) % nd
     else:
         w2, w3, w4 = t2 + r * (w2 - t2), t3 + r * (w3 - t3), t4 + r * (w4 - t4)
+    if soil and not first and h > 0.0 and t > SOIL_START:
+        # the soil's scale: the torque the model misses, D0 d̂, against the soil's shape
+        m2_, m3_, m4_ = (kd * (tt[0] * d2 + tt[1] * d3 + tt[2] * d4),
+                         kd * (tt[1] * d2 + tt[3] * d3 + tt[4] * d4),
+                         kd * (tt[2] * d2 + tt[4] * d3 + tt[5] * d4))
+        num = m2_ * f2 + m3_ * f3 + m4_ * f4
+        den = f2 * f2 + f3 * f3 + f4 * f4 + SOIL_FLOOR * SOIL_FLOOR
+        k = k - SOIL_RATE * h * num / den
+        if k < 0.0:
+            k = 0.0
+        elif k > SOIL_SCALE_MAX:
+            k = SOIL_SCALE_MAX
     # the nominal acceleration under that torque, for the estimator's next prediction
     a2, a3, a4 = solve_sym3(tt[0], tt[1], tt[2], tt[3], tt[4], tt[5], w2 - b2, w3 - b3, w4 - b4)
     xk = ((xk[0], xk[1], xk[2], xk[3], xk[4], xk[5], xk[6], xk[7], xk[8],
            a2 / kd, a3 / kd, a4 / kd, xk[12], xk[13], xk[14], xk[15], xk[16])
           + (xk[17], xk[18], xk[19], xk[20], xk[21], xk[22], xk[23], xk[24], xk[25],
              xk[26], xk[27], xk[28], xk[29], xk[30], xk[31], xk[32], xk[33])
-          + (w2, w3, w4, float(pos)))
+          + (w2, w3, w4, float(pos), k))
     s = (ed2 + p[P_LAM] * e2, ed3 + p[P_LAM + 1] * e3, ed4 + p[P_LAM + 2] * e4)
     return (t2, t3, t4), (e2, e3, e4), s, (m2, m3, m4), xk
