@@ -83,6 +83,7 @@ class PlantCore:
         self.t_ns: int = self._t0
         self.applied: tuple[float, float, float] = (0.0, 0.0, 0.0)
         self._ap, self._ap_ns, self._queue, self._k = K.IDEAL, None, [], 0
+        self._lock = True           # at rest until the first command has crossed the delay
         act = self.actuator
         if act is not None and (act[0] != 0.0 or act[1] != 0.0):
             m, sp = self.model.packs
@@ -91,7 +92,7 @@ class PlantCore:
     def resume(self, old: 'PlantCore') -> None:
         """Go on from ``old``'s state: its time, pose, acting torque and, if the actuator is
         the same, the commands in its queue (else a new queue full of the acting torque)."""
-        self.x, self.t_ns, self.applied = old.x, old.t_ns, old.applied
+        self.x, self.t_ns, self.applied, self._lock = old.x, old.t_ns, old.applied, False
         if self.actuator == old.actuator:
             self._ap, self._ap_ns, self._queue, self._k = (old._ap, old._ap_ns, old._queue,
                                                            old._k)
@@ -106,6 +107,7 @@ class PlantCore:
             self._queue = [0.0] * (3 * int(self._ap[K.A_ND]))
             K.actuator_fill(self._ap, self._queue, *self.applied)
             self._k = 0
+            self._lock = self._lock and self.t_ns == self._t0     # only from the start
         return self._ap
 
     @property
@@ -121,10 +123,11 @@ class PlantCore:
         if len(tau) != 3 or not all(math.isfinite(v) for v in tau):
             raise ValueError(f'torque must be 3 finite values, got {list(tau)}')
         u = (float(tau[0]), float(tau[1]), float(tau[2]))
-        u = K.actuator_step(self._actuator(period_ns), self._queue, self._k, u, self.applied)
         try:
-            x = K.plant_period(self.model.packs, ns_seconds(self.t_ns), ns_seconds(period_ns),
-                               self.substeps, self.x, u)
+            x, u = K.machine_period(self.model.packs, self._actuator(period_ns), self._queue,
+                                    self._k, self._lock, ns_seconds(self.t_ns),
+                                    ns_seconds(period_ns), self.substeps, self.x, u,
+                                    self.applied)
         except (ValueError, OverflowError, ZeroDivisionError) as exc:   # inf into sin/cos
             raise PlantDiverged(f'integration failed at t = {ns_seconds(self.t_ns):.6f} s '
                                 f'under torque {list(u)}: {exc}') from exc

@@ -99,6 +99,33 @@ def test_plant_holds_the_arm_until_the_first_command_arrives_and_publishes_what_
     assert plant.applied == held and plant.t_ns == 0
 
 
+def test_plant_is_locked_at_rest_while_its_first_commands_are_in_flight():
+    """With the soil load growing, until the first command has crossed the delay the arm
+    stays exactly where it is, at rest, and the torque that holds it there (G + τL at each
+    step's end) acts and is published; then it moves. A plant that goes on from another
+    (a restarted plant node) is not locked."""
+    cfg = load_preset('paper_smc', {'plant.actuator_delay': 0.02, 'plant.actuator_lag': 0.03})
+    plant = build_plant(cfg.machine, cfg.soil, cfg.planner, cfg.plant)
+    m, sp = plant.model.packs
+    q0, held = plant.position, []
+    for _ in range(10):
+        plant.step(ZERO, H_NS)
+        assert plant.position == q0 and plant.velocity == ZERO
+        hold = K.actuator_hold(m, sp, plant.x, plant.t_ns / 1e9,
+                               *cfg.plant.actuator_torque_limit)
+        np.testing.assert_allclose(plant.applied, hold, rtol=1e-12)
+        held.append(plant.applied)
+    assert held[-1] != held[0]                  # the soil's torque grows
+    plant.step(ZERO, H_NS)
+    assert plant.velocity != ZERO
+    fresh = build_plant(cfg.machine, cfg.soil, cfg.planner, cfg.plant)
+    fresh.step(ZERO, H_NS)
+    resumed = build_plant(cfg.machine, cfg.soil, cfg.planner, cfg.plant)
+    resumed.resume(fresh)
+    resumed.step(ZERO, H_NS)
+    assert resumed.velocity != ZERO
+
+
 def test_plant_without_actuator_applies_the_command():
     cfg = load_preset('paper_smc')
     plant = build_plant(cfg.machine, cfg.soil, cfg.planner, cfg.plant)
@@ -187,12 +214,11 @@ def test_told_improved_asmc_tracks_a_delayed_lagging_machine_within_5_mrad(perio
 @pytest.mark.parametrize('period', [0.002, 0.01])
 def test_told_improved_asmc_stays_bounded_on_a_machine_slower_than_told(period):
     """The machine 1.5 times slower than told (75 ms lag, 60 ms delay; told 50 + 40 ms):
-    every joint below 1 rad/s, each RMS within 20 mrad; 100 ms + 100 ms told: each RMS
-    within 20 mrad (its start, before the first command acts, is the same for every law)."""
+    every joint below 1 rad/s, each RMS within 20 mrad; 100 ms + 100 ms told: the same."""
     m = _metrics((0.075, 0.06), (0.05, 0.04), period, True)
     assert m['rate_max'] < 1.0 and max(m['rms_mrad']) <= 20.0, m
     m = _metrics((0.1, 0.1), (0.1, 0.1), period, True)
-    assert max(m['rms_mrad']) <= 20.0 and m['rate_max'] < 1.5, m
+    assert m['rate_max'] < 1.0 and max(m['rms_mrad']) <= 20.0, m
 
 
 @pytest.mark.parametrize('told, holds', [((0.04, 0.05), True), ((0.0, 0.0), False)])

@@ -33,14 +33,14 @@ def test_noise_levels_are_checked(q: str, qd: str, match: str) -> None:
 
 
 def test_delay_margin_is_the_last_bounded_delay_before_the_first_unbounded_one() -> None:
-    """paper_smc at 10 ms on a 50 ms lag: 0 and 10 ms of delay keep every joint below
+    """paper_asmc at 10 ms on a 50 ms lag: 0 and 10 ms of delay keep every joint below
     1 rad/s, 20 ms does not; the scan stops there and reports 10 ms with its metrics."""
     from excavator_control.tools.targets import bounded_at, delay_margin
-    r = delay_margin('paper_smc', 0.01, 0.05)
+    r = delay_margin('paper_asmc', 0.01, 0.05)
     assert (r['delay'], r['first_unbounded'], r['runs']) == (0.01, 0.02, 3)
     assert r['metrics']['bounded'] and r['metrics']['rate_max'] <= 1.0
-    assert not bounded_at('paper_smc', 0.01, 0.05, 0.02)['bounded']
-    assert r['metrics'] == bounded_at('paper_smc', 0.01, 0.05, 0.01)
+    assert not bounded_at('paper_asmc', 0.01, 0.05, 0.02)['bounded']
+    assert r['metrics'] == bounded_at('paper_asmc', 0.01, 0.05, 0.01)
 
 
 def test_noisy_sensors_improved_asmc_torque_varies_a_tenth_of_paper_smcs_and_tracks_better():

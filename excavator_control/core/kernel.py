@@ -31,14 +31,14 @@ from math import copysign, cos, exp, floor, sin, sqrt, tanh  # noqa: F401 - for 
 
 from .kernel_slots import (  # noqa: F401 - re-exported: one namespace, kernel.X
     A_DEAD, A_DTAU, A_LAG, A_LEN, A_ND, A_ON, A_TLIM, E_A0, E_CNT, E_D, E_HQ1, E_HQ2, E_HQ3, E_HV1,
-    E_HV2, E_K, E_KS, E_LEN, E_TH, E_V, E_VQ, E_VV, E_Y, H_EFF, H_INT, H_KS, H_LEN, H_Q, H_QD, H_S,
-    H_SW, H_TAU, H_TM, M_A1, M_A2, M_A23, M_A24, M_A2R3, M_A3, M_A34, M_A4, M_AL2, M_AL3, M_AL4,
-    M_B2, M_B3, M_B4, M_D11C, M_D12C_D33, M_D22C, M_D33, M_G, M_GBO_R2, M_GBU_A2, M_GBU_A3,
-    M_GBU_R4, M_GST_A2, M_GST_R3, M_LEN, M_MBO, M_MBU, M_MST, M_R2, M_R3, M_R4, NS_PER_S, P_ADEL,
-    P_ALAG, P_ASMC, P_ATB, P_BUDGET, P_CW, P_DEAD, P_EGAIN, P_EST, P_EWIN, P_GAMMA, P_HALF, P_ILIM,
-    P_KB, P_KC, P_KD, P_KF, P_KFDT, P_KG, P_KI, P_KP, P_KS0, P_KSI, P_KSMAX, P_KSOIL, P_PW, P_LAM,
-    P_LEAK, P_LEN, P_MARGIN, P_NA, P_NB, P_NTIME, P_TLIM, P_VQ0, P_VV0, R_DIVERGED, R_DIV_AT,
-    R_E_MAX, R_E_SQ, R_KS, R_LEN, R_PEAK, R_TIP_MAX, R_TIP_MAX_LATE, R_TIP_SQ_LATE, R_TV,
+    E_HV2, E_K, E_KS, E_LEN, E_NS, E_TH, E_V, E_VQ, E_VV, E_Y, H_EFF, H_INT, H_KS, H_LEN, H_Q,
+    H_QD, H_S, H_SW, H_TAU, H_TM, M_A1, M_A2, M_A23, M_A24, M_A2R3, M_A3, M_A34, M_A4, M_AL2,
+    M_AL3, M_AL4, M_B2, M_B3, M_B4, M_D11C, M_D12C_D33, M_D22C, M_D33, M_G, M_GBO_R2, M_GBU_A2,
+    M_GBU_A3, M_GBU_R4, M_GST_A2, M_GST_R3, M_LEN, M_MBO, M_MBU, M_MST, M_R2, M_R3, M_R4, NS_PER_S,
+    P_ADEL, P_ALAG, P_ASMC, P_ATB, P_BUDGET, P_CW, P_DEAD, P_EGAIN, P_EST, P_EWIN, P_GAMMA, P_HALF,
+    P_ILIM, P_KB, P_KC, P_KD, P_KF, P_KFDT, P_KG, P_KI, P_KP, P_KS0, P_KSI, P_KSMAX, P_KSOIL, P_PW,
+    P_LAM, P_LEAK, P_LEN, P_MARGIN, P_NA, P_NB, P_NTIME, P_TLIM, P_VQ0, P_VV0, R_DIVERGED,
+    R_DIV_AT, R_E_MAX, R_E_SQ, R_KS, R_LEN, R_PEAK, R_TIP_MAX, R_TIP_MAX_LATE, R_TIP_SQ_LATE, R_TV,
     SOIL_FORMS, SOIL_JACOBIAN, SOIL_NONE, SOIL_PAPER, S_A2, S_A3, S_A4, S_C0, S_CD, S_CTB, S_DG,
     S_FORM, S_FXN, S_FXT, S_FZN, S_FZT, S_NC, S_SCALE, S_SD, S_STB, S_T0, S_T1)
 from .kernel_soil import (  # noqa: F401 - re-exported: one namespace, kernel.X
@@ -180,7 +180,7 @@ def law_step(p, m, sp, t, dt, q, qd, q_d, qd_d, qdd_d, integral, ks, est, xk, ad
                q[0], q[1], q[2], xk[E_HQ1], xk[E_HQ1 + 1])
               + (xk[E_HQ1 + 2], xk[E_HQ2], xk[E_HQ2 + 1], xk[E_HQ2 + 2], qd[0], qd[1], qd[2],
                  xk[E_HV1], xk[E_HV1 + 1], xk[E_HV1 + 2], vq2, vq3, vq4, vv2, vv3, vv4, cnt)
-              + (xk[E_Y], xk[E_Y + 1], xk[E_Y + 2], xk[E_K], xk[E_KS]))
+              + (xk[E_Y], xk[E_Y + 1], xk[E_Y + 2], xk[E_K], xk[E_KS], xk[E_NS]))
         q = (th2, th3, th4)
         qd = (v2, v3, v4)
     hz = p[P_ADEL] + p[P_ALAG]
@@ -232,7 +232,7 @@ def law_step(p, m, sp, t, dt, q, qd, q_d, qd_d, qdd_d, integral, ks, est, xk, ad
                a2 / kd, a3 / kd, a4 / kd, xk[12], xk[13], xk[14], xk[15], xk[16])
               + (xk[17], xk[18], xk[19], xk[20], xk[21], xk[22], xk[23], xk[24], xk[25],
                  xk[26], xk[27], xk[28], xk[29], xk[30], xk[31], xk[32], xk[33])
-              + (y2, y3, y4, xk[E_K], xk[E_KS]))
+              + (y2, y3, y4, xk[E_K], xk[E_KS], xk[E_NS]))
     return ((t2, t3, t4), (e2, e3, e4), (s2, s3, s4), (i2, i3, i4), (w2, w3, w4),
             (k2, k3, k4), (tm2, tm3, tm4), (x2, x3, x4), xk)
 
@@ -280,11 +280,26 @@ def plant_period(params, t, period, substeps, x, u):
 def actuator_hold(m, sp, x, t, lim2, lim3, lim4):
     """The torque that holds the arm at rest at pose x and time t, G + τ_L of the model
     (within the limits): what acts before the first command has crossed the actuator's
-    delay (a hydraulic machine's valves hold the pose until commanded)."""
+    delay, while a hydraulic machine's closed valves lock the arm (:func:`machine_period`)."""
     g = terms(m, x[0], x[1], x[2])
     l2, l3, l4 = soil_torque(sp, x[0], x[1], x[2], t)
     return (min(lim2, max(-lim2, g[9] + l2)), min(lim3, max(-lim3, g[10] + l3)),
             min(lim4, max(-lim4, g[11] + l4)))
+
+
+def machine_period(params, ap, abuf, k, lock, t, period, substeps, x, u, y):
+    """Plant step ``k`` behind the actuator ``ap`` from time ``t``: (the state at its end, the
+    torque that acted over it) under the command ``u``, ``y`` the torque acting over the
+    step before. While the machine's first commands are still in its delay (``lock``, steps
+    k < nd since the queue was filled at rest) its valves are closed: the oil in the
+    cylinders holds the arm where it is, at rest, and the torque that holds it there acts
+    (:func:`actuator_hold` at the step's end, where the first command's lag begins)."""
+    eff = actuator_step(ap, abuf, k, u, y)
+    if lock and ap[A_ON] != 0.0 and k < ap[A_ND]:
+        eff = actuator_hold(params[0], params[1], x, t + period, ap[A_TLIM], ap[A_TLIM + 1],
+                            ap[A_TLIM + 2])
+        return (x[0], x[1], x[2], 0.0, 0.0, 0.0), eff
+    return plant_period(params, t, period, substeps, x, eff), eff
 
 
 def finite6(x):
@@ -385,8 +400,8 @@ def run_closed_loop(p, mn, sn, mp, spp, ap, x0, ref, noise, noisy, h_ns, substep
             return n
         ok = math.isfinite(tau[0]) and math.isfinite(tau[1]) and math.isfinite(tau[2])
         if ok:
-            eff = actuator_step(ap, abuf, k, tau, eff)
-            x = plant_period(params, t, period, substeps, x, eff)
+            x, eff = machine_period(params, ap, abuf, k, True, t, period, substeps, x, tau,
+                                    eff)
             ok = finite6(x) and max(abs(x[3]), abs(x[4]), abs(x[5])) <= max_rate
         if not ok:
             out[R_DIVERGED] = 1.0
@@ -404,7 +419,7 @@ COMPILED = ('terms', 'coriolis_times', 'coriolis_matrix', 'solve_sym3', 'effecti
             '_noise_of_s', 'predictor_steps', '_clip', 'predictor_law', 'law_step',
             'dynamics', 'rk4_step', 'plant_period',
             'actuator_fill', 'actuator_joint', 'actuator_step', 'actuator_hold',
-            'finite6', 'run_closed_loop')
+            'machine_period', 'finite6', 'run_closed_loop')
 #: the branch-free functions :func:`vectorised` evaluates on arrays
 VECTORISED = ('terms', 'coriolis_times', 'coriolis_matrix', 'inverse_of', 'tip',
               'tip_jacobian', 'soil_polynomial', 'tip_force', 'paper_soil', 'jacobian_soil',

@@ -10,7 +10,8 @@ the command leaving it passes the dead band b (|u| <= b gives 0, else u − b si
 torque limit, then a first-order lag of time constant T, discretised exactly for a command
 held over the step (y ← u + a (y − u), a = exp(−h / T)), its change in one step bounded by
 the rate limit · h. The lag's value at the end of the step acts over the step. The queue
-starts full of the torque acting at the start (:func:`kernel.actuator_hold`). Delay and lag
+starts full of the torque acting at the start (:func:`kernel.actuator_hold`); while those
+are in flight the arm is locked at rest (:func:`kernel.machine_period`). Delay and lag
 both 0: the ideal torque source, the command acts as it is (no limits, no dead band).
 """
 from __future__ import annotations

@@ -96,7 +96,8 @@ def estimator_init(p):
     # (two displays of at most 30 items: CPython builds longer ones through a list, which
     # numba does not compile)
     return ((z, z, z, z, z, z, z, z, z, z, z, z, z, z, z, z, z)
-            + (z, z, z, z, z, z, z, z, z, z, vq, vq, vq, vv, vv, vv, z) + (z, z, z, z, p[P_KSOIL]))
+            + (z, z, z, z, z, z, z, z, z, z, vq, vq, vq, vv, vv, vv, z)
+            + (z, z, z, z, p[P_KSOIL], z))
 
 
 def estimator_restart(x):
@@ -105,7 +106,7 @@ def estimator_restart(x):
     z = 0.0
     return ((x[0], x[1], x[2], x[3], x[4], x[5], x[6], x[7], x[8], z, z, z, z, z, z, z, z)
             + (z, z, z, z, z, z, z, z, z, z, x[27], x[28], x[29], x[30], x[31], x[32], z)
-            + (z, z, z, z, x[38]))
+            + (z, z, z, z, x[38], z))
 
 
 def _kf_joint(p, j, x, dt, al, qj, qdj):

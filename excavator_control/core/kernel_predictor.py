@@ -7,7 +7,7 @@ from __future__ import annotations
 from math import exp, floor
 
 from .kernel_model import inverse_of, solve_sym3, terms
-from .kernel_slots import (E_CNT, E_D, E_K, E_KS, E_Y, P_ADEL, P_ALAG, P_KB, P_KC, P_KD,
+from .kernel_slots import (E_CNT, E_D, E_K, E_KS, E_NS, E_Y, P_ADEL, P_ALAG, P_KB, P_KC, P_KD,
                            P_KFDT, P_KG, P_KSOIL, P_LAM, P_PW, P_TLIM, S_FORM, SOIL_NONE)
 from .kernel_soil import soil_torque
 
@@ -83,21 +83,33 @@ def predictor_law(p, m, sp, t, dt, q, qd, q_d, qd_d, qdd_d, xk, ub):
             ub[3 * i + 2] = y4
         pos = 0
         nd = 0
+        ns = 0.0
     else:
         y2, y3, y4 = xk[E_Y], xk[E_Y + 1], xk[E_Y + 2]
         pos = int(xk[E_K]) % nd if nd > 0 else 0
+        ns = xk[E_NS]
+    # the commands in flight from before the (re)start hold the arm where it is (a machine
+    # starting from rest: its closed valves; a resume: HOLD's commands): the oldest nh
+    nh = nd - int(ns) if ns < nd else 0
     d2, d3, d4 = xk[E_D], xk[E_D + 1], xk[E_D + 2]
     q2, q3, q4, v2, v3, v4 = q[0], q[1], q[2], qd[0], qd[1], qd[2]
     w2, w3, w4 = y2, y3, y4             # the torque acting over the step that begins
     hh = 0.5 * h * h
     for i in range(nd):
+        f = (i + 0.5) / nd
+        if i < nh:
+            # held: at rest, under the torque that holds it
+            y2, y3, y4 = b2 + f * n2, b3 + f * n3, b4 + f * n4
+            if i == 0:
+                w2, w3, w4 = y2, y3, y4
+            v2 = v3 = v4 = 0.0
+            continue
         j = 3 * ((pos + i) % nd)
         y2 = ub[j] + r * (y2 - ub[j])
         y3 = ub[j + 1] + r * (y3 - ub[j + 1])
         y4 = ub[j + 2] + r * (y4 - ub[j + 2])
         if i == 0:
             w2, w3, w4 = y2, y3, y4
-        f = (i + 0.5) / nd
         a2, a3, a4 = solve_sym3(tt[0], tt[1], tt[2], tt[3], tt[4], tt[5], y2 - b2 - f * n2,
                                 y3 - b3 - f * n3, y4 - b4 - f * n4)
         a2, a3, a4 = a2 / kd + d2, a3 / kd + d3, a4 / kd + d4
@@ -162,6 +174,6 @@ def predictor_law(p, m, sp, t, dt, q, qd, q_d, qd_d, qdd_d, xk, ub):
            a2 / kd, a3 / kd, a4 / kd, xk[12], xk[13], xk[14], xk[15], xk[16])
           + (xk[17], xk[18], xk[19], xk[20], xk[21], xk[22], xk[23], xk[24], xk[25],
              xk[26], xk[27], xk[28], xk[29], xk[30], xk[31], xk[32], xk[33])
-          + (w2, w3, w4, float(pos), k))
+          + (w2, w3, w4, float(pos), k, ns + 1.0 if ns <= nd else ns))
     s = (ed2 + p[P_LAM] * e2, ed3 + p[P_LAM + 1] * e3, ed4 + p[P_LAM + 2] * e4)
     return (t2, t3, t4), (e2, e3, e4), s, (m2, m3, m4), xk
