@@ -221,6 +221,27 @@ def test_told_improved_asmc_stays_bounded_on_a_machine_slower_than_told(period):
     assert m['rate_max'] < 1.0 and max(m['rms_mrad']) <= 20.0, m
 
 
+def test_the_predictor_takes_the_commands_in_flight_as_held_only_after_its_restart():
+    """Told of 40 ms, the predictor law takes the commands in flight from before its
+    (re)start as holding the arm (at rest); it counts its steps past any queue, so a
+    realtime loop whose steps come in design periods of other queue lengths (nd 19, 20, 21
+    at 2 ms ± 5 %) never takes its own commands in flight for held ones."""
+    cfg = load_preset('improved_asmc', {'controller.actuator_delay': 0.04,
+                                        'controller.actuator_lag': 0.05})
+    packs = [K.law_pack(cfg.controller, dt) for dt in (0.0021, 0.002, 0.0019)]
+    assert [K.predictor_steps(p, 0.002) for p in packs] == [19, 20, 21]
+    m, sp = K.machine_pack(cfg.machine), K.NO_SOIL
+    q, qd = (0.3, -1.2, -0.8), (0.0, 0.0, 0.0)
+    ref = ((0.3, -1.2, -0.8), ZERO, ZERO)
+    xk, st, ub = K.estimator_init(packs[0]), (ZERO, (0.0,) * 3, ZERO), [0.0] * 300
+    for i in range(100):
+        p = packs[i % 3]
+        *_, xk = K.law_step(p, m, sp, 0.002 * i, 0.0 if i == 0 else 0.002, q, qd, *ref, *st,
+                            xk, True, ub)
+    assert xk[K.E_NS] == 100.0
+    assert K.estimator_restart(xk)[K.E_NS] == 0.0
+
+
 @pytest.mark.parametrize('told, holds', [((0.04, 0.05), True), ((0.0, 0.0), False)])
 def test_told_law_estimates_the_hold_torque_acting_before_its_commands_arrive(told, holds):
     """Told of an actuator, the law's estimate of the acting torque starts at the nominal

@@ -51,8 +51,8 @@ from .kernel_model import (  # noqa: F401 - re-exported: one namespace, kernel.X
     coriolis_matrix, coriolis_times, effective_inertia, energy, forward, inverse_of,
     machine_pack, solve_sym3, terms)
 from .kernel_predictor import (  # noqa: F401 - re-exported: one namespace, kernel.X
-    PREDICTOR_DAMPING, SOIL_FLOOR, SOIL_RATE, SOIL_SCALE_MAX, SOIL_START, _clip, predictor_law,
-    predictor_steps)
+    NS_MAX, PREDICTOR_DAMPING, SOIL_FLOOR, SOIL_RATE, SOIL_SCALE_MAX, SOIL_START, _clip,
+    predictor_law, predictor_steps)
 from .kernel_actuator import (  # noqa: F401 - re-exported: one namespace, kernel.X
     IDEAL, actuator_fill, actuator_joint, actuator_pack, actuator_step, told_actuator)
 

@@ -21,6 +21,9 @@ SOIL_RATE = 3.0
 SOIL_FLOOR = 1000.0
 SOIL_SCALE_MAX = 4.0
 SOIL_START = 0.5
+#: the steps since the (re)start counted up to this (beyond any queue: a realtime loop's nd
+#: varies with its step's design period, and the commands from before the restart are gone)
+NS_MAX = 1e6
 
 
 def predictor_steps(p, dt):
@@ -174,6 +177,6 @@ def predictor_law(p, m, sp, t, dt, q, qd, q_d, qd_d, qdd_d, xk, ub):
            a2 / kd, a3 / kd, a4 / kd, xk[12], xk[13], xk[14], xk[15], xk[16])
           + (xk[17], xk[18], xk[19], xk[20], xk[21], xk[22], xk[23], xk[24], xk[25],
              xk[26], xk[27], xk[28], xk[29], xk[30], xk[31], xk[32], xk[33])
-          + (w2, w3, w4, float(pos), k, ns + 1.0 if ns <= nd else ns))
+          + (w2, w3, w4, float(pos), k, ns + 1.0 if ns < NS_MAX else ns))
     s = (ed2 + p[P_LAM] * e2, ed3 + p[P_LAM + 1] * e3, ed4 + p[P_LAM + 2] * e4)
     return (t2, t3, t4), (e2, e3, e4), s, (m2, m3, m4), xk

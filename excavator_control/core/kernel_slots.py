@@ -39,7 +39,7 @@ P_LEN = 80
 #: sensor-noise variance estimates V̂θ, V̂θ̇, the samples seen since (re)start (≤ 3); with an
 #: actuator told, the torque ŷ estimated to act over the step that begins and the position
 #: of the oldest command in flight in the law's queue; the predictor law's estimate of the
-#: soil's scale (``nominal_soil`` at reset) and its steps since the (re)start (up to nd + 1)
+#: soil's scale (``nominal_soil`` at reset) and its steps since the (re)start
 E_TH, E_V, E_D, E_A0, E_HQ1, E_HQ2, E_HQ3, E_HV1, E_HV2, E_VQ, E_VV, E_CNT = (
     0, 3, 6, 9, 12, 15, 18, 21, 24, 27, 30, 33)
 E_Y, E_K, E_KS, E_NS = 34, 37, 38, 39
