@@ -155,9 +155,9 @@ def markdown(meta: dict, summary: dict, controllers: list[str], pngs: list[str],
 
 def plots(out: Path, controllers: list[str], per: dict, scenarios: list, periods: list[float],
           thr: float, args: argparse.Namespace) -> list[str]:
-    import matplotlib
-    matplotlib.use('Agg')
-    import matplotlib.pyplot as plt
+    # the object-oriented API without pyplot (its import alone is 0.4 s here), the figures
+    # drawn by Agg when saved
+    from matplotlib.figure import Figure
     files = []
     colors = ['#1f77b4', '#ff7f0e', '#2ca02c', '#d62728', '#9467bd', '#8c564b']
 
@@ -186,24 +186,25 @@ def plots(out: Path, controllers: list[str], per: dict, scenarios: list, periods
 
     labels = [label(c) for c in controllers]
     whisk = 'boxes: quartiles, whiskers: 5–95 %, dots: outliers; diverged runs excluded'
-    fig, ax = plt.subplots(figsize=(7, 4.5))
+    fig = Figure(figsize=(7, 4.5))
+    ax = fig.subplots()
     boxes(ax, [per[c]['tip_max_settled_cm'] for c in controllers], labels,
           'max tip error [cm]', f'Max tip error for t ≥ {args.settle_max:g} s '
           f'({args.n} scenarios)\n{whisk}', hline=thr)
     fig.tight_layout()
     fig.savefig(out / 'tip_max_error.png', dpi=110)
-    plt.close(fig)
     files.append('tip_max_error.png')
 
-    fig, ax = plt.subplots(figsize=(7, 4.5))
+    fig = Figure(figsize=(7, 4.5))
+    ax = fig.subplots()
     boxes(ax, [per[c]['tip_rms_settled_cm'] for c in controllers], labels,
           'RMS tip error [cm]', f'RMS tip error for t ≥ {args.settle_rms:g} s\n{whisk}')
     fig.tight_layout()
     fig.savefig(out / 'tip_rms_error.png', dpi=110)
-    plt.close(fig)
     files.append('tip_rms_error.png')
 
-    fig, axes = plt.subplots(1, 3, figsize=(12, 4.5))
+    fig = Figure(figsize=(12, 4.5))
+    axes = fig.subplots(1, 3)
     for j, (ax, name) in enumerate(zip(axes, ('boom', 'stick', 'bucket'))):
         boxes(ax, [per[c]['torque_tv_rate'][:, j] / 1000.0 for c in controllers],
               [c for c in controllers], 'Σ|Δτ| / T [kN m/s]', f'{name} joint')
@@ -212,10 +213,10 @@ def plots(out: Path, controllers: list[str], per: dict, scenarios: list, periods
                  fontsize=11)
     fig.tight_layout()
     fig.savefig(out / 'chattering.png', dpi=110)
-    plt.close(fig)
     files.append('chattering.png')
 
-    fig, ax = plt.subplots(figsize=(7, 4.5))
+    fig = Figure(figsize=(7, 4.5))
+    ax = fig.subplots()
     width = 0.8 / max(1, len(controllers))
     xs = np.arange(len(periods))
     for i, c in enumerate(controllers):
@@ -245,6 +246,5 @@ def plots(out: Path, controllers: list[str], per: dict, scenarios: list, periods
     ax.grid(True, axis='y', alpha=0.3)
     fig.tight_layout()
     fig.savefig(out / 'success_by_period.png', dpi=110)
-    plt.close(fig)
     files.append('success_by_period.png')
     return files
