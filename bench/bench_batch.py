@@ -130,6 +130,107 @@ def time_cluster(n: int) -> dict:
     return dict(n=n, threads=t_threads, cluster=t_dask, startup=t_up, same=same)
 
 
+def minimal_inputs(scs: list, duration: float) -> tuple:
+    """The packs, initial states and reference table of ``scs`` for paper_smc at 1 ms, as
+    the batch builds them (:func:`batch.simulate_batch`)."""
+    from excavator_control.core import kernel as K
+    cfg = load_preset('paper_smc', {'loop.duration': duration, 'loop.period': 0.001})
+    p, mn, ref, _ = batch._prepared(cfg, None)
+    geo, pp = cfg.machine, cfg.plant
+    mp = np.array([batch._plant_pack(geo, sc.mass_scale, sc.inertia_scale) for sc in scs])
+    sp = np.array([K.soil_pack(geo, cfg.soil, cfg.planner, sc.soil_scale, sc.soil_form)
+                   for sc in scs])
+    sn = np.array([K.soil_pack(geo, cfg.soil, cfg.planner, 1.0, sc.soil_form) for sc in scs])
+    x0 = np.array([list(sc.initial_position or pp.initial_position) + [0.0] * 3 for sc in scs])
+    return p, mn, sn, mp, sp, x0, np.ascontiguousarray(ref), 0.001
+
+
+def time_vs_minimal(n: int, repeat: int) -> dict:
+    """``excavator sweep --n N --controllers paper_smc --periods 0.001`` as a whole command
+    (a warm cache: run once before) and the minimal kernel (:mod:`minimal_kernel`) on the
+    same scenarios on 2 threads, alternately ``repeat`` times; the fastest of each, and
+    improved_asmc's whole command beside them."""
+    import minimal_kernel as mk
+    from excavator_control.sim import compiled
+    exe = str(Path(sys.executable).parent / 'excavator')
+    duration = 7.0
+    states = int(round(duration / 0.001)) + 1
+    scs = [sweep.draw_scenario(sweep.scenario_seed(0, i), dict(
+        mass_range=0.3, soil_range=[0.5, 2.0], forms=['paper', 'jacobian'], periods=[0.001],
+        pose_offset=0.01, base_pose=(0.1, -0.6, -1.2), noise_q=1e-4, noise_qd=1e-3))
+        for i in range(n)]
+    args = minimal_inputs(scs, duration)
+    compiled.set_threads(2)
+    mk.warm(*args)
+    out = np.zeros((n, 6))
+
+    def whole(preset: str) -> float:
+        with tempfile.TemporaryDirectory() as tmp:
+            t0 = time.perf_counter()
+            subprocess.run([exe, 'sweep', '--n', str(n), '--controllers', preset, '--periods',
+                            '0.001', '--quiet', '--out', tmp], check=True,
+                           stdout=subprocess.DEVNULL, cwd=ROOT)
+            return time.perf_counter() - t0
+
+    cfg = load_preset('paper_smc', {'loop.duration': duration, 'loop.period': 0.001})
+    batch.warm_kernel()
+    batch.simulate_batch(cfg, scs[:2])      # plan and reference table cached
+    given = batch.noise_arrays(states, 1e-4, 1e-3, 1)
+
+    def timed(f) -> float:
+        t0 = time.perf_counter()
+        f()
+        return time.perf_counter() - t0
+
+    whole('paper_smc')                      # the cache warm, the files in the page cache
+    runs: dict[str, list] = {k: [] for k in ('sweep', 'minimal', 'improved', 'batch',
+                                             'given', 'quiet')}
+    for _ in range(repeat):
+        runs['sweep'].append(whole('paper_smc'))
+        runs['minimal'].append(timed(lambda: mk.run_minimal(*args, out)))
+        runs['batch'].append(timed(lambda: batch.simulate_batch(cfg, scs)))
+        runs['given'].append(timed(lambda: batch.simulate_batch(cfg, scs, noise=[given] * n)))
+        runs['quiet'].append(timed(lambda: batch.simulate_batch(cfg, scs, noise=[None] * n)))
+        runs['improved'].append(whole('improved_asmc'))
+    steps = n * states
+    best = {k: min(v) for k, v in runs.items()}
+    return dict(n=n, steps=steps, runs=runs, best=best,
+                rate={k: steps / v for k, v in best.items()},
+                ratio=best['minimal'] / best['sweep'],
+                ratios=[m / s for m, s in zip(runs['minimal'], runs['sweep'])])
+
+
+def vs_minimal_section(r: dict, cmd: str, info: str) -> str:
+    rows = ['## A sweep against the minimal kernel (`bench/bench_batch.py --vs-minimal`)', '',
+            f'`{cmd}` — `excavator sweep --n {r["n"]} --controllers paper_smc --periods 0.001'
+            ' --quiet` as a whole command (process start, plan, compiled kernel loaded from a '
+            'warm cache, noise, metrics, report and plots) against `bench/minimal_kernel.py` '
+            '(the paper SMC and one RK4 step per scenario-step, nothing else, 2 threads) on '
+            f'the same {r["n"]} scenarios × 7001 states, run alternately; the fastest of each '
+            '(every run in the last column). Target: the sweep ≥ 75 % of the minimal kernel.',
+            '', '| what | time [s] | scenario-steps/s | all runs [s] |', '|---|---:|---:|---|']
+    names = {'sweep': '`excavator sweep`, paper_smc', 'minimal': 'minimal kernel',
+             'improved': '`excavator sweep`, improved_asmc',
+             'batch': 'in this process: `batch.simulate_batch` (the sweep\'s batch)',
+             'given': 'in this process: the same, one noise array given for all',
+             'quiet': 'in this process: the same without sensor noise'}
+    for k in ('sweep', 'batch', 'given', 'quiet', 'minimal', 'improved'):
+        rows.append(f'| {names[k]} | {r["best"][k]:.2f} | {r["rate"][k]:.3g} | '
+                    f'{", ".join(f"{x:.2f}" for x in r["runs"][k])} |')
+    met = 'met' if r['ratio'] >= 0.75 else 'not met'
+    b = r['best']
+    rows += ['', f'The sweep at {100 * r["ratio"]:.0f} % of the minimal kernel ({met}; run by '
+             f'run {", ".join(f"{100 * x:.0f}" for x in r["ratios"])} %). Where the sweep\'s '
+             f'time goes (fastest runs): the kernel with its metrics and checks '
+             f'{b["quiet"]:.2f} s against the minimal kernel\'s {b["minimal"]:.2f} s; reading '
+             f'the noise {b["given"] - b["quiet"]:+.2f} s; drawing it (numpy, a side thread '
+             f'beside the kernel\'s two) {b["batch"] - b["given"]:+.2f} s; the process '
+             f'around the batch (start-up, imports, the compiled kernel loaded, the report '
+             f'and its figures) {b["sweep"] - b["batch"]:+.2f} s. {info}; '
+             f'{time.strftime("%Y-%m-%d %H:%M")}.']
+    return '\n'.join(rows)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--n', type=int, default=1000)
@@ -141,11 +242,24 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--quick', action='store_true', help='n=200, duration 1 s, no cluster')
     ap.add_argument('--no-write', action='store_true', help='do not touch docs/BENCHMARKS.md')
     ap.add_argument('--out', type=Path, default=ROOT / 'docs' / 'BENCHMARKS.md')
+    ap.add_argument('--vs-minimal', type=int, default=0, metavar='N',
+                    help='instead: excavator sweep --n N (paper_smc, 1 ms) as a whole command '
+                    'against bench/minimal_kernel.py on the same scenarios (section '
+                    'bench_vs_minimal)')
     a = ap.parse_args(argv)
-    if a.quick:
-        a.n, a.duration, a.cluster_n = 200, 1.0, 0
     cmd = 'python bench/bench_batch.py' + ''.join(
         f' {x}' for x in (argv if argv is not None else sys.argv[1:]))
+    if a.vs_minimal:
+        info = machine_info()
+        print(info)
+        r = time_vs_minimal(a.vs_minimal, a.repeat)
+        body = vs_minimal_section(r, cmd.strip(), info)
+        print(body)
+        if not a.no_write:
+            write_section('bench_vs_minimal', body, a.out)
+        return 0
+    if a.quick:
+        a.n, a.duration, a.cluster_n = 200, 1.0, 0
     info = machine_info()
     print(info)
     ct = compile_times()

@@ -370,7 +370,8 @@ def run_sweep(args: argparse.Namespace) -> int:
     doc = dict(meta=meta, summary=summary, scenarios=[
         dict(_scenario_dict(sc), results={c: _result_row(per[c], i) for c in controllers})
         for i, sc in enumerate(scenarios)])
-    (out / 'sweep.json').write_text(json.dumps(doc, indent=1, allow_nan=False, default=_json))
+    # (json's C encoder, without indent: 3 times faster than the Python one for 2000 runs)
+    (out / 'sweep.json').write_text(json.dumps(doc, allow_nan=False, default=_json))
     pngs = [] if args.no_plots else plots(out, controllers, per, scenarios, periods, thr, args)
     (out / 'sweep.md').write_text(markdown(meta, summary, controllers, pngs, args))
     print(f'sweep: {len(controllers)} controllers x {args.n} scenarios, {sc_steps:.3g} '

@@ -153,6 +153,11 @@ def markdown(meta: dict, summary: dict, controllers: list[str], pngs: list[str],
     return '\n'.join(L)
 
 
+#: the figures' margins (fixed: tight_layout's measuring of every label costs 0.1 s a figure)
+MARGINS = dict(left=0.11, right=0.97, bottom=0.14, top=0.88)
+WIDE = dict(left=0.06, right=0.96, bottom=0.18, top=0.85, wspace=0.3)
+
+
 def plots(out: Path, controllers: list[str], per: dict, scenarios: list, periods: list[float],
           thr: float, args: argparse.Namespace) -> list[str]:
     # the object-oriented API without pyplot (its import alone is 0.4 s here), the figures
@@ -191,7 +196,7 @@ def plots(out: Path, controllers: list[str], per: dict, scenarios: list, periods
     boxes(ax, [per[c]['tip_max_settled_cm'] for c in controllers], labels,
           'max tip error [cm]', f'Max tip error for t ≥ {args.settle_max:g} s '
           f'({args.n} scenarios)\n{whisk}', hline=thr)
-    fig.tight_layout()
+    fig.subplots_adjust(**MARGINS)
     fig.savefig(out / 'tip_max_error.png', dpi=110)
     files.append('tip_max_error.png')
 
@@ -199,7 +204,7 @@ def plots(out: Path, controllers: list[str], per: dict, scenarios: list, periods
     ax = fig.subplots()
     boxes(ax, [per[c]['tip_rms_settled_cm'] for c in controllers], labels,
           'RMS tip error [cm]', f'RMS tip error for t ≥ {args.settle_rms:g} s\n{whisk}')
-    fig.tight_layout()
+    fig.subplots_adjust(**MARGINS)
     fig.savefig(out / 'tip_rms_error.png', dpi=110)
     files.append('tip_rms_error.png')
 
@@ -211,7 +216,7 @@ def plots(out: Path, controllers: list[str], per: dict, scenarios: list, periods
         ax.tick_params(axis='x', labelrotation=15)
     fig.suptitle('Chattering: total variation rate of the torque (diverged runs excluded)',
                  fontsize=11)
-    fig.tight_layout()
+    fig.subplots_adjust(**WIDE)
     fig.savefig(out / 'chattering.png', dpi=110)
     files.append('chattering.png')
 
@@ -244,7 +249,7 @@ def plots(out: Path, controllers: list[str], per: dict, scenarios: list, periods
                  f'{args.settle_max:g} s; bars: 95 % Wilson CI)', fontsize=10)
     ax.legend(fontsize=8)
     ax.grid(True, axis='y', alpha=0.3)
-    fig.tight_layout()
+    fig.subplots_adjust(**MARGINS)
     fig.savefig(out / 'success_by_period.png', dpi=110)
     files.append('success_by_period.png')
     return files
