@@ -175,7 +175,8 @@ def time_vs_minimal(n: int, repeat: int) -> dict:
     cfg = load_preset('paper_smc', {'loop.duration': duration, 'loop.period': 0.001})
     batch.warm_kernel()
     batch.simulate_batch(cfg, scs[:2])      # plan and reference table cached
-    given = batch.noise_arrays(states, 1e-4, 1e-3, 1)
+    import dataclasses
+    quiet = [dataclasses.replace(sc, noise_q=0.0, noise_qd=0.0) for sc in scs]
 
     def timed(f) -> float:
         t0 = time.perf_counter()
@@ -184,13 +185,12 @@ def time_vs_minimal(n: int, repeat: int) -> dict:
 
     whole('paper_smc')                      # the cache warm, the files in the page cache
     runs: dict[str, list] = {k: [] for k in ('sweep', 'minimal', 'improved', 'batch',
-                                             'given', 'quiet')}
+                                             'quiet')}
     for _ in range(repeat):
         runs['sweep'].append(whole('paper_smc'))
         runs['minimal'].append(timed(lambda: mk.run_minimal(*args, out)))
         runs['batch'].append(timed(lambda: batch.simulate_batch(cfg, scs)))
-        runs['given'].append(timed(lambda: batch.simulate_batch(cfg, scs, noise=[given] * n)))
-        runs['quiet'].append(timed(lambda: batch.simulate_batch(cfg, scs, noise=[None] * n)))
+        runs['quiet'].append(timed(lambda: batch.simulate_batch(cfg, quiet)))
         runs['improved'].append(whole('improved_asmc'))
     steps = n * states
     best = {k: min(v) for k, v in runs.items()}
@@ -212,9 +212,8 @@ def vs_minimal_section(r: dict, cmd: str, info: str) -> str:
     names = {'sweep': '`excavator sweep`, paper_smc', 'minimal': 'minimal kernel',
              'improved': '`excavator sweep`, improved_asmc',
              'batch': 'in this process: `batch.simulate_batch` (the sweep\'s batch)',
-             'given': 'in this process: the same, one noise array given for all',
-             'quiet': 'in this process: the same without sensor noise'}
-    for k in ('sweep', 'batch', 'given', 'quiet', 'minimal', 'improved'):
+             'quiet': 'in this process: the same scenarios without sensor noise'}
+    for k in ('sweep', 'batch', 'quiet', 'minimal', 'improved'):
         rows.append(f'| {names[k]} | {r["best"][k]:.2f} | {r["rate"][k]:.3g} | '
                     f'{", ".join(f"{x:.2f}" for x in r["runs"][k])} |')
     met = 'met' if r['ratio'] >= 0.75 else 'not met'
@@ -222,11 +221,11 @@ def vs_minimal_section(r: dict, cmd: str, info: str) -> str:
     rows += ['', f'The sweep at {100 * r["ratio"]:.0f} % of the minimal kernel ({met}; run by '
              f'run {", ".join(f"{100 * x:.0f}" for x in r["ratios"])} %). Where the sweep\'s '
              f'time goes (fastest runs): the kernel with its metrics and checks '
-             f'{b["quiet"]:.2f} s against the minimal kernel\'s {b["minimal"]:.2f} s; reading '
-             f'the noise {b["given"] - b["quiet"]:+.2f} s; drawing it (numpy, a side thread '
-             f'beside the kernel\'s two) {b["batch"] - b["given"]:+.2f} s; the process '
-             f'around the batch (start-up, imports, the compiled kernel loaded, the report '
-             f'and its figures) {b["sweep"] - b["batch"]:+.2f} s. {info}; '
+             f'{b["quiet"]:.2f} s against the minimal kernel\'s {b["minimal"]:.2f} s; the '
+             f'sensor noise (drawn in the kernel\'s threads by numba\'s numpy Generator, and '
+             f'read) {b["batch"] - b["quiet"]:+.2f} s; the process around the batch '
+             f'(start-up, imports, the compiled kernel loaded, the report and its figures)'
+             f' {b["sweep"] - b["batch"]:+.2f} s. {info}; '
              f'{time.strftime("%Y-%m-%d %H:%M")}.']
     return '\n'.join(rows)
 

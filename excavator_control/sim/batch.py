@@ -352,9 +352,11 @@ def simulate_batch(cfg: RunConfig, scenarios: Sequence[Scenario], plan_: Plan | 
     controller sees (default: drawn from each scenario's ``noise_seed`` like the offline
     loop, :func:`noise_arrays`). ``record=True`` keeps every state's history
     (:data:`RECORDS`). ``compiled=False`` runs the kernel interpreted (the same functions;
-    slow: tests), ``parallel=False`` compiled on this thread only. Scenarios go to the
-    kernel ``block`` at a time (the first block a quarter of that; the noise of a block is
-    drawn while the kernel runs the one before);
+    slow: tests), ``parallel=False`` compiled on this thread only. Compiled, parallel,
+    without ``noise`` or ``record`` (a sweep), each scenario's noise is drawn by the kernel
+    on numba's number of threads of this process (:func:`_run_drawn`); else scenarios go
+    to the kernel ``block`` at a time (the first block a quarter of that; the noise of a
+    block is drawn while the kernel runs the one before);
     ``progress(k)`` is called after each block with its scenario-steps (scenarios × states).
     """
     t_start = time.perf_counter()
@@ -391,8 +393,9 @@ def simulate_batch(cfg: RunConfig, scenarios: Sequence[Scenario], plan_: Plan | 
     rec_all = np.full((S, n, K.H_LEN), np.nan) if record else None
     states = np.zeros(S, dtype=np.int64)
 
-    def inputs(b0: int, b1: int) -> tuple:
-        """The packs, initial states and noise of the block of scenarios b0 .. b1 − 1."""
+    def inputs(b0: int, b1: int, draw: bool = True) -> tuple:
+        """The packs, initial states and noise of the block of scenarios b0 .. b1 − 1
+        (``draw=False``: no noise arrays; the kernel draws them)."""
         scs = scenarios[b0:b1]
         B = len(scs)
         pb = np.empty((B, len(p)))
@@ -421,7 +424,9 @@ def simulate_batch(cfg: RunConfig, scenarios: Sequence[Scenario], plan_: Plan | 
                 draws.append(noise[b0 + i])
                 noisy[i] = draws[-1] is not None
         # (the rows of scenarios without noise are not read)
-        nzs = np.empty((B, n if noisy.any() else 0, 6))
+        nzs = np.empty((B, n if noisy.any() and draw else 0, 6))
+        if not draw:
+            return B, pb, ab, mp, sp, sn, x0, noisy, nzs
         buf = np.empty((n, 3))
         for i, nz in enumerate(draws):
             if nz is not None:
@@ -432,6 +437,16 @@ def simulate_batch(cfg: RunConfig, scenarios: Sequence[Scenario], plan_: Plan | 
                 draw_noise_into(nzs[i], sc.noise_q, sc.noise_qd, sc.noise_seed, buf)
         return B, pb, ab, mp, sp, sn, x0, noisy, nzs
 
+    if run is not None and parallel and noise is None and not record:
+        # the sweep's case: each scenario's noise drawn by the kernel, on threads of ours
+        _, pb, ab, mp, sp, sn, x0, _, _ = inputs(0, S, draw=False)
+        args = (mn, ref, h_ns, pp.substeps, pp.max_rate, geo.a1, geo.a2, geo.a3, geo.a4,
+                k_rms, k_max)
+        _run_drawn(scenarios, (pb, sn, mp, sp, ab, x0), args, out, states, n, progress)
+        m = finish_metrics(out, n, period, k_rms, k_max)
+        return BatchResult(scenarios=scenarios, period=period, n_states=n,
+                           settle_rms=settle_rms, settle_max=settle_max,
+                           elapsed=time.perf_counter() - t_start, **m)
     # the next block's inputs (numpy's normal draws release the GIL) are made while the
     # kernel runs this one (the compiled kernel releases the GIL too); the first block is a
     # quarter of the others, so that the kernel starts sooner
@@ -461,6 +476,43 @@ def simulate_batch(cfg: RunConfig, scenarios: Sequence[Scenario], plan_: Plan | 
         for name, j in RECORDS.items():
             res.records[name] = rec_all[:, :, j:j + 3]
     return res
+
+
+def _run_drawn(scenarios: list, rows: tuple, args: tuple, out: np.ndarray, states: np.ndarray,
+               n: int, progress: Callable[[int], None] | None) -> None:
+    """:func:`compiled.run_drawn` of every scenario on as many threads as numba's (the
+    scenarios handed out one at a time as a thread becomes free); ``rows``: (law packs,
+    nominal soil packs, plant packs, soil packs, actuator packs, initial states), a row per
+    scenario; ``progress`` called after each scenario."""
+    import itertools
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
+    from . import compiled as C
+    pb, sn, mp, sp, ab, x0 = rows
+    mn, ref = args[0], args[1]
+    rest = args[2:]
+    take = itertools.count()            # next() on it is atomic under the GIL
+    lock = threading.Lock()
+
+    def work() -> None:
+        nz = np.empty((n, 6))
+        while True:
+            i = next(take)
+            if i >= len(scenarios):
+                return
+            sc = scenarios[i]
+            gen = np.random.default_rng(sc.noise_seed)
+            states[i] = C.run_drawn(gen, float(sc.noise_q), float(sc.noise_qd), nz, pb[i], mn,
+                                    sn[i], mp[i], sp[i], ab[i], x0[i], ref, *rest, out[i])
+            if progress is not None:
+                with lock:
+                    progress(n)
+
+    threads = max(1, min(C.numba.get_num_threads(), len(scenarios)))
+    with ThreadPoolExecutor(threads) as pool:
+        for f in [pool.submit(work) for _ in range(threads)]:
+            f.result()
 
 
 def _run_interpreted(args: tuple, out: np.ndarray, rec: np.ndarray, states: np.ndarray) -> None:

@@ -1,5 +1,6 @@
 """The kernel compiled by numba: :mod:`excavator_control.core.kernel`'s functions, unchanged, as
-``@njit`` machine code, and the batch of scenarios over them (``prange``).
+``@njit`` machine code, and the batch of scenarios over them (``prange``, or one scenario a
+call without the GIL, its noise drawn inside: :func:`run_drawn`).
 
 Imported only by the batch (``excavator sweep``, ``bench/bench_batch.py``): the nodes and
 single runs evaluate the same functions interpreted, without loading numba.
@@ -83,6 +84,34 @@ def run_batch(p, mn, sn, mp, sp, ap, x0, ref, noise, noisy, h_ns, substeps, max_
                    a2, a3, a4, k_rms, k_max, out, rec, states)
     finally:
         numba.set_parallel_chunksize(prev)
+
+
+@numba.njit(cache=True, nogil=True, error_model='numpy')
+def run_drawn(gen, std_q, std_qd, nz, p, mn, sn, mp, sp, ap, x0, ref, h_ns, substeps, max_rate,
+              a1, a2, a3, a4, k_rms, k_max, out):
+    """One scenario (the rows of :func:`run_batch`'s arrays), its sensor noise drawn here
+    from ``gen`` (its seed's ``numpy.random.Generator``) into the scratch ``nz`` (n, 6):
+    the draws of :func:`batch.draw_noise_into`, in its order and bit for bit (numba's
+    Generator is numpy's); ``out``: its metrics (copied at the end). Returns the states it
+    answered. Without the GIL: threads of the caller run scenarios side by side."""
+    noisy = std_q != 0.0 or std_qd != 0.0
+    if noisy:
+        n = nz.shape[0]
+        for k in range(n):
+            for j in range(3):
+                nz[k, j] = (gen.standard_normal() + 0.0) * std_q
+        for k in range(n):
+            for j in range(3):
+                nz[k, 3 + j] = (gen.standard_normal() + 0.0) * std_qd
+    acc = np.zeros(_R_LEN)
+    abuf = np.zeros(3 * int(ap[kernel.A_ND]))
+    ubuf = np.zeros(3 * _predictor_steps(p, h_ns / 1e9))
+    rec = np.zeros((0, kernel.H_LEN))
+    k = _run_closed_loop(p, mn, sn, mp, sp, ap, x0, ref, nz, noisy, h_ns, substeps, max_rate,
+                         a1, a2, a3, a4, k_rms, k_max, abuf, ubuf, acc, rec)
+    for j in range(_R_LEN):
+        out[j] = acc[j]
+    return k
 
 
 def set_threads(n: int | None) -> int:

@@ -49,6 +49,7 @@ import math
 import os
 import platform
 import shlex
+import threading
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -261,6 +262,9 @@ def run_sweep(args: argparse.Namespace) -> int:
                 noise_q=args.noise_q, noise_qd=args.noise_qd, delays=delays, lags=lags,
                 told_range=args.told_range)
     bands = delay_bands(*delays, args.delay_bands)
+    if not args.scheduler:
+        # the compiled kernel loaded (about a second) while the scenarios are drawn
+        threading.Thread(target=batch.warm_kernel, daemon=True).start()
     seeds = [scenario_seed(args.seed, i) for i in range(args.n)]
     scenarios = [draw_scenario(s, opts) for s in seeds]
     groups = batch.group_by_period(scenarios, args.chunk)
