@@ -403,3 +403,26 @@ def test_the_compiled_cache_is_keyed_on_the_kernel_source():
     h = hashlib.sha256(b''.join(p.read_bytes() for p in sources) + Path(C.__file__).read_bytes()
                        + C.numba.__version__.encode()).hexdigest()[:16]
     assert C.CACHE_DIR.name == f'kernel-{h}' and C.CACHE_DIR.parent == C.cache_dir()
+
+
+@pytest.mark.parametrize('preset', ['paper_smc', 'improved_asmc'])
+def test_the_noise_the_kernel_draws_is_the_offline_noise_bit_for_bit(preset: str) -> None:
+    """A sweep's batch (compiled, parallel, its noise drawn inside the kernel per scenario)
+    gives the metrics of the same scenarios with the offline loop's noise arrays given (the
+    block path) and of the serial kernel, bit for bit; with actuators and without noise too."""
+    from excavator_control.tools import sweep
+    opts = dict(mass_range=0.3, soil_range=[0.5, 2.0], forms=['paper', 'jacobian'],
+                periods=[0.002], pose_offset=0.01, base_pose=(0.1, -0.6, -1.2), noise_q=1e-4,
+                noise_qd=1e-3, delays=(0.0, 0.1), lags=(0.0, 0.1), told_range=0.3)
+    scs = [sweep.draw_scenario(sweep.scenario_seed(0, i), opts) for i in range(12)]
+    scs.append(Scenario(period=0.002, noise_q=0.0, noise_qd=0.0))
+    cfg = load_preset(preset, {'loop.duration': 1.0})
+    drawn = simulate_batch(cfg, scs)
+    given = simulate_batch(cfg, scs, noise=[
+        batch.noise_arrays(drawn.n_states, s.noise_q, s.noise_qd, s.noise_seed)
+        if s.noise_q or s.noise_qd else None for s in scs])
+    serial = simulate_batch(cfg, scs, parallel=False)
+    for k in ('tip_max_cm', 'tip_rms_settled_cm', 'joint_rms_settled', 'torque_tv_rate',
+              'torque_peak', 'ks_final', 'diverged'):
+        for other in (given, serial):
+            assert np.array_equal(getattr(drawn, k), getattr(other, k), equal_nan=True), k
