@@ -1,40 +1,14 @@
 """Many closed-loop runs at once: the kernel's whole run, compiled, in parallel over scenarios.
 
-:func:`simulate_batch` runs S scenarios that share one controller configuration, one task
-and one control period. Each scenario is :func:`excavator_control.core.kernel.run_closed_loop`
-— the functions ``excavator offline`` and the nodes run, in the same order (states
-k = 0..N answered with dt₀ = 0, the plant stepped N times) — compiled by numba
-(:mod:`excavator_control.sim.compiled`, ``prange`` over the scenarios) or, with
-``compiled=False``, interpreted. The results are bit-identical to the single run of the
-scenario's configuration (tests).
-
-The reference θd, θ̇d, θ̈d is sampled by the controller's own :class:`TrajectorySampler`
-at every state time (the same for all scenarios of one task and period); metrics are
-accumulated in the kernel (:data:`kernel.R_LEN` numbers per scenario), histories are
-kept only with ``record=True``.
-
-Per-scenario variation (:class:`Scenario`): the plant's masses and inertias
-(``plant.mass_scale`` / ``plant.inertia_scale``: the *plant's* model uses the perturbed
-machine, the controller's nominal model the unperturbed ``cfg.machine``), the soil force
-scale (plant only), the soil-torque form (plant and controller's nominal soil torque
-alike), Gaussian sensor noise on θ and θ̇ (the controller sees the noisy state, the plant's
-state is true; the noise of scenario i is ``default_rng(noise_seed).normal(size=(N+1, 3))
-* noise_q`` then the same draw for θ̇, the sequence the offline loop draws), the initial
-pose, the actuator's delay and lag (``plant.actuator_delay`` / ``_lag``; its limits and dead
-band are the base configuration's) and the delay and lag the controller is told
-(``controller.actuator_delay`` / ``_lag``), both per scenario within one batch (the kernel
-takes a law pack and an actuator pack per scenario), and the control period
-(:func:`group_by_period`: one batch per period). Each scenario
-converts to ``--set`` overrides of a :class:`RunConfig` (:meth:`Scenario.overrides`) that
-replay it as a single run.
-
-Divergence: where the single run's plant raises (non-finite torque or state, a joint rate
-above ``plant.max_rate``), the scenario is marked diverged at that state; its metrics are
-NaN, its recorded history ends there.
-
-Where the batches run (:func:`run_jobs`): in this process on numba's threads, or on a Dask
-cluster (``scheduler=ADDRESS``, a :class:`distributed.Client`), one task per chunk of
-scenarios; a chunk's result does not depend on where it ran.
+:func:`simulate_batch` runs S scenarios that share one controller configuration, task and
+control period: each is :func:`excavator_control.core.kernel.run_closed_loop`, the functions
+``excavator offline`` and the nodes run in the same order, compiled by numba
+(:mod:`excavator_control.sim.compiled`) or interpreted, bit-identical to the single run of the
+scenario's configuration (tests). A :class:`Scenario` varies the plant's masses and inertias,
+the soil's scale and form, the sensor noise (the offline loop's draws from its seed), the
+initial pose, the actuator and what the controller is told of it, and the period; it replays
+as a single run with ``--set`` (:meth:`Scenario.overrides`). A diverged scenario's metrics are
+NaN. :func:`run_jobs` runs batches in this process or on a Dask cluster (docs/sweep/CLUSTER.md).
 """
 from __future__ import annotations
 
@@ -354,7 +328,7 @@ def simulate_batch(cfg: RunConfig, scenarios: Sequence[Scenario], plan_: Plan | 
     (:data:`RECORDS`). ``compiled=False`` runs the kernel interpreted (the same functions;
     slow: tests), ``parallel=False`` compiled on this thread only. Compiled, parallel,
     without ``noise`` or ``record`` (a sweep), each scenario's noise is drawn by the kernel
-    on numba's number of threads of this process (:func:`_run_drawn`); else scenarios go
+    on as many threads as numba's (:func:`compiled.run_drawn_all`); else scenarios go
     to the kernel ``block`` at a time (the first block a quarter of that; the noise of a
     block is drawn while the kernel runs the one before);
     ``progress(k)`` is called after each block with its scenario-steps (scenarios × states).
@@ -442,7 +416,7 @@ def simulate_batch(cfg: RunConfig, scenarios: Sequence[Scenario], plan_: Plan | 
         _, pb, ab, mp, sp, sn, x0, _, _ = inputs(0, S, draw=False)
         args = (mn, ref, h_ns, pp.substeps, pp.max_rate, geo.a1, geo.a2, geo.a3, geo.a4,
                 k_rms, k_max)
-        _run_drawn(scenarios, (pb, sn, mp, sp, ab, x0), args, out, states, n, progress)
+        C.run_drawn_all(scenarios, (pb, sn, mp, sp, ab, x0), args, out, states, n, progress)
         m = finish_metrics(out, n, period, k_rms, k_max)
         return BatchResult(scenarios=scenarios, period=period, n_states=n,
                            settle_rms=settle_rms, settle_max=settle_max,
@@ -476,43 +450,6 @@ def simulate_batch(cfg: RunConfig, scenarios: Sequence[Scenario], plan_: Plan | 
         for name, j in RECORDS.items():
             res.records[name] = rec_all[:, :, j:j + 3]
     return res
-
-
-def _run_drawn(scenarios: list, rows: tuple, args: tuple, out: np.ndarray, states: np.ndarray,
-               n: int, progress: Callable[[int], None] | None) -> None:
-    """:func:`compiled.run_drawn` of every scenario on as many threads as numba's (the
-    scenarios handed out one at a time as a thread becomes free); ``rows``: (law packs,
-    nominal soil packs, plant packs, soil packs, actuator packs, initial states), a row per
-    scenario; ``progress`` called after each scenario."""
-    import itertools
-    import threading
-    from concurrent.futures import ThreadPoolExecutor
-
-    from . import compiled as C
-    pb, sn, mp, sp, ab, x0 = rows
-    mn, ref = args[0], args[1]
-    rest = args[2:]
-    take = itertools.count()            # next() on it is atomic under the GIL
-    lock = threading.Lock()
-
-    def work() -> None:
-        nz = np.empty((n, 6))
-        while True:
-            i = next(take)
-            if i >= len(scenarios):
-                return
-            sc = scenarios[i]
-            gen = np.random.default_rng(sc.noise_seed)
-            states[i] = C.run_drawn(gen, float(sc.noise_q), float(sc.noise_qd), nz, pb[i], mn,
-                                    sn[i], mp[i], sp[i], ab[i], x0[i], ref, *rest, out[i])
-            if progress is not None:
-                with lock:
-                    progress(n)
-
-    threads = max(1, min(C.numba.get_num_threads(), len(scenarios)))
-    with ThreadPoolExecutor(threads) as pool:
-        for f in [pool.submit(work) for _ in range(threads)]:
-            f.result()
 
 
 def _run_interpreted(args: tuple, out: np.ndarray, rec: np.ndarray, states: np.ndarray) -> None:

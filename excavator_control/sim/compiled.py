@@ -14,6 +14,10 @@ use on a machine compiles (tens of seconds), later processes load it (about a se
 """
 from __future__ import annotations
 
+import itertools
+import threading
+from concurrent.futures import ThreadPoolExecutor
+from typing import Callable
 
 import numba
 import numpy as np
@@ -128,3 +132,35 @@ def run_batch_serial(p, mn, sn, mp, sp, ap, x0, ref, noise, noisy, h_ns, substep
     numba's parallel pool must not be entered from several threads at once)."""
     _run_range(0, x0.shape[0], p, mn, sn, mp, sp, ap, x0, ref, noise, noisy, h_ns, substeps,
                max_rate, a1, a2, a3, a4, k_rms, k_max, out, rec, states)
+
+
+def run_drawn_all(scenarios: list, rows: tuple, args: tuple, out: np.ndarray,
+                  states: np.ndarray, n: int, progress: Callable[[int], None] | None) -> None:
+    """:func:`run_drawn` of every scenario on as many threads as numba's (the
+    scenarios handed out one at a time as a thread becomes free); ``rows``: (law packs,
+    nominal soil packs, plant packs, soil packs, actuator packs, initial states), a row per
+    scenario; ``progress`` called after each scenario."""
+    pb, sn, mp, sp, ab, x0 = rows
+    mn, ref = args[0], args[1]
+    rest = args[2:]
+    take = itertools.count()            # next() on it is atomic under the GIL
+    lock = threading.Lock()
+
+    def work() -> None:
+        nz = np.empty((n, 6))
+        while True:
+            i = next(take)
+            if i >= len(scenarios):
+                return
+            sc = scenarios[i]
+            gen = np.random.default_rng(sc.noise_seed)
+            states[i] = run_drawn(gen, float(sc.noise_q), float(sc.noise_qd), nz, pb[i], mn,
+                                  sn[i], mp[i], sp[i], ab[i], x0[i], ref, *rest, out[i])
+            if progress is not None:
+                with lock:
+                    progress(n)
+
+    threads = max(1, min(numba.get_num_threads(), len(scenarios)))
+    with ThreadPoolExecutor(threads) as pool:
+        for f in [pool.submit(work) for _ in range(threads)]:
+            f.result()
