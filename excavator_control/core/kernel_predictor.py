@@ -66,7 +66,7 @@ def predictor_law(p, m, sp, t, dt, q, qd, q_d, qd_d, qdd_d, xk, ub):
     tt = terms(m, q[0], q[1], q[2])
     l2 = l3 = l4 = 0.0
     n2 = n3 = n4 = 0.0
-    f2 = f3 = f4 = 0.0
+    f2 = f3 = f4 = 0.0                  # the soil's shape: its torque at scale 1
     if soil:
         f2, f3, f4 = soil_torque(sp, q[0], q[1], q[2], t)
         n2, n3, n4 = soil_torque(sp, q[0], q[1], q[2], t + nd * h)
@@ -103,16 +103,16 @@ def predictor_law(p, m, sp, t, dt, q, qd, q_d, qd_d, qdd_d, xk, ub):
         if i < nh:
             # held: at rest, under the torque that holds it
             y2, y3, y4 = b2 + f * n2, b3 + f * n3, b4 + f * n4
-            if i == 0:
-                w2, w3, w4 = y2, y3, y4
-            v2 = v3 = v4 = 0.0
-            continue
-        j = 3 * ((pos + i) % nd)
-        y2 = ub[j] + r * (y2 - ub[j])
-        y3 = ub[j + 1] + r * (y3 - ub[j + 1])
-        y4 = ub[j + 2] + r * (y4 - ub[j + 2])
+        else:
+            j = 3 * ((pos + i) % nd)
+            y2 = ub[j] + r * (y2 - ub[j])
+            y3 = ub[j + 1] + r * (y3 - ub[j + 1])
+            y4 = ub[j + 2] + r * (y4 - ub[j + 2])
         if i == 0:
             w2, w3, w4 = y2, y3, y4
+        if i < nh:
+            v2 = v3 = v4 = 0.0
+            continue
         a2, a3, a4 = solve_sym3(tt[0], tt[1], tt[2], tt[3], tt[4], tt[5], y2 - b2 - f * n2,
                                 y3 - b3 - f * n3, y4 - b4 - f * n4)
         a2, a3, a4 = a2 / kd + d2, a3 / kd + d3, a4 / kd + d4
@@ -128,9 +128,9 @@ def predictor_law(p, m, sp, t, dt, q, qd, q_d, qd_d, qdd_d, xk, ub):
     ed4 = qd_d[2] + c * qdd_d[2] - v4
     # the feedforward of the plan where the command's torque has risen through the lag
     cf = c + lag
-    f2 = 0.5 * cf * cf
-    fq2, fq3, fq4 = (q_d[0] + cf * qd_d[0] + f2 * qdd_d[0], q_d[1] + cf * qd_d[1]
-                     + f2 * qdd_d[1], q_d[2] + cf * qd_d[2] + f2 * qdd_d[2])
+    cf2 = 0.5 * cf * cf
+    fq2, fq3, fq4 = (q_d[0] + cf * qd_d[0] + cf2 * qdd_d[0], q_d[1] + cf * qd_d[1]
+                     + cf2 * qdd_d[1], q_d[2] + cf * qd_d[2] + cf2 * qdd_d[2])
     fv2, fv3, fv4 = qd_d[0] + cf * qdd_d[0], qd_d[1] + cf * qdd_d[1], qd_d[2] + cf * qdd_d[2]
     tf = terms(m, fq2, fq3, fq4)
     m2, m3, m4 = inverse_of(m, tf, kd, p[P_KC], p[P_KG], p[P_KB], fv2, fv3, fv4, fv2, fv3, fv4,
@@ -160,12 +160,13 @@ def predictor_law(p, m, sp, t, dt, q, qd, q_d, qd_d, qdd_d, xk, ub):
     else:
         w2, w3, w4 = t2 + r * (w2 - t2), t3 + r * (w3 - t3), t4 + r * (w4 - t4)
     if soil and not first and h > 0.0 and t > SOIL_START:
-        # the soil's scale: the torque the model misses, D0 d̂, against the soil's shape
-        m2_, m3_, m4_ = (kd * (tt[0] * d2 + tt[1] * d3 + tt[2] * d4),
-                         kd * (tt[1] * d2 + tt[3] * d3 + tt[4] * d4),
-                         kd * (tt[2] * d2 + tt[4] * d3 + tt[5] * d4))
-        num = m2_ * f2 + m3_ * f3 + m4_ * f4
-        den = f2 * f2 + f3 * f3 + f4 * f4 + SOIL_FLOOR * SOIL_FLOOR
+        # the soil's scale: the torque the model misses, D0 d̂, against the soil's shape on
+        # the stick and the bucket (the boom's is mostly its own mass and gravity errors:
+        # with it the bucket's RMS on 50 + 40 ms is 6.8 mrad, without 2.5)
+        m3_ = kd * (tt[1] * d2 + tt[3] * d3 + tt[4] * d4)
+        m4_ = kd * (tt[2] * d2 + tt[4] * d3 + tt[5] * d4)
+        num = m3_ * f3 + m4_ * f4
+        den = f3 * f3 + f4 * f4 + SOIL_FLOOR * SOIL_FLOOR
         k = k - SOIL_RATE * h * num / den
         if k < 0.0:
             k = 0.0

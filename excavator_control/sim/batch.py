@@ -331,7 +331,8 @@ def simulate_batch(cfg: RunConfig, scenarios: Sequence[Scenario], plan_: Plan | 
     on as many threads as numba's (:func:`compiled.run_drawn_all`); else scenarios go
     to the kernel ``block`` at a time (the first block a quarter of that; the noise of a
     block is drawn while the kernel runs the one before);
-    ``progress(k)`` is called after each block with its scenario-steps (scenarios × states).
+    ``progress(k)`` is called after each block (drawn in the kernel: each scenario) with its
+    scenario-steps (scenarios × states).
     """
     t_start = time.perf_counter()
     scenarios = list(scenarios)
