@@ -16,12 +16,12 @@ from excavator_control.messages.codec import CdrError, decode_answer, encoder, i
 from excavator_control.nodes.common import (CLOCK_QOS, INPUT_QOS, LATCHED_QOS, PROGRESS_QOS,
                                             RECORDER_LAG_MAX, STREAM_QOS, Counter,
                                             SIGNAL_LATENCY_S, Diagnostics, IntervalStats,
-                                            LoopNode, run_node)
+                                            LoopNode, per_minute, run_node)
 from excavator_control.core.interfaces import NS_PER_S as NS
 from excavator_control.core.params import ParameterError
 from excavator_control.nodes.ros_params import RosParams, declare_extra, warn_unknown_overrides
 
-from excavator_plant.plant import PlantDiverged, build_plant, measured, measurement_noise
+from excavator_plant.plant import PlantDiverged, build_plant, measured, noise_stream
 
 #: default ``clock_period``: /clock at 100 Hz of plant time (gazebo_ros publishes /clock at
 #: 10 Hz by default). Nothing in the loop needs it finer: the controller and the recorder
@@ -96,7 +96,7 @@ class PlantNode(LoopNode):
         self.period = self.h_ns / NS
         self.core = build_plant(v['machine'], v['soil'], v['planner'], v['plant'])
         # plant.noise_*: what states 0..N measure, as excavator_control.sim.offline adds it
-        self._noise = measurement_noise(v['plant'], self.n + 1)
+        self._noise = noise_stream(v['plant'], self.n + 1)
         self.joints = v['plant'].joints
         if not self.lockstep:
             _reduce_timer_slack()
@@ -140,6 +140,7 @@ class PlantNode(LoopNode):
         self.hold_commands = 0            # HOLD output of the controller (see _on_command)
         self.republished = 0
         self.late = 0
+        self.late_minutes: dict[int, int] = {}   # late commands per minute of sim time
         self.missed = 0
         self.received = 0
         self.busy = 0.0
@@ -354,6 +355,8 @@ class PlantNode(LoopNode):
             self.missed += 1
         if not self.fresh:
             self.late += 1
+            m = self.k // max(1, round(60.0 / self.period))   # as per_minute counts
+            self.late_minutes[m] = self.late_minutes.get(m, 0) + 1
         self.fresh = False
         if self.k >= self.n:
             self._finish('ok', 0)
@@ -369,7 +372,7 @@ class PlantNode(LoopNode):
         core.resume(old)
         self.core = core
         if 'plant' in new:
-            self._noise = measurement_noise(vals['plant'], self.n + 1)
+            self._noise = noise_stream(vals['plant'], self.n + 1)
             self._publish_config(vals['plant'])
 
     def _publish_config(self, plant) -> None:
@@ -441,6 +444,7 @@ class PlantNode(LoopNode):
         else:
             ticks = steps + (1 if self.finished else 0)
             out['on_time'] = 1.0 - self.late / ticks if ticks else 0.0
+            out['on_time_per_minute'] = per_minute(self.late_minutes, ticks, self.period)
             out['tick_lateness_mean_ms'] = 1e3 * self.lateness_sum / ticks if ticks else 0.0
             out['tick_lateness_max_ms'] = 1e3 * self.lateness_max
         return out

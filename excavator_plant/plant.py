@@ -181,7 +181,8 @@ def plant_machine(machine: MachineParams, params: PlantParams) -> MachineParams:
 
 
 def measurement_noise(params: PlantParams, n: int):
-    """Noise added to the measured (q, q̇) of states 0..n-1, or None: (n, 3) arrays."""
+    """Noise added to the measured (q, q̇) of states 0..n-1, or None: (n, 3) arrays, drawn
+    from one Generator seeded ``noise_seed``: q's n rows, then q̇'s."""
     if params.noise_q == 0.0 and params.noise_qd == 0.0:
         return None
     import numpy as np
@@ -191,12 +192,53 @@ def measurement_noise(params: PlantParams, n: int):
     return nq, nqd
 
 
-def measured(q: Sequence[float], qd: Sequence[float], noise, k: int
+class NoiseStream:
+    """Row k of :func:`measurement_noise` (bit for bit), drawn in blocks of ``block`` rows:
+    a loop of hours holds two blocks, not its whole run's noise (48 bytes per step)."""
+
+    def __init__(self, params: PlantParams, n: int, block: int = 4096) -> None:
+        import numpy as np
+        self.std = (params.noise_q, params.noise_qd)
+        self.n, self.block = n, block
+        self._seed = params.noise_seed
+        self._np = np
+        self._restart()
+
+    def _restart(self) -> None:
+        rng_q = self._np.random.default_rng(self._seed)
+        rng_qd = self._np.random.default_rng(self._seed)
+        for b in range(0, self.n, self.block):     # q̇'s rows follow q's n rows
+            rng_qd.normal(size=(min(self.block, self.n - b), 3))
+        self._rngs = (rng_q, rng_qd)
+        self._at = -1                                # index of the block in hand
+        self._rows: tuple = ()
+
+    def row(self, k: int) -> tuple:
+        """(noise on q, noise on q̇) of state k, 0 <= k < n."""
+        b = k // self.block
+        if b < self._at:                             # back to an earlier block: from the seed
+            self._restart()
+        while self._at < b:
+            self._at += 1
+            m = min(self.block, self.n - self._at * self.block)
+            self._rows = tuple(r.normal(size=(m, 3)) * s for r, s in zip(self._rngs, self.std))
+        j = k - b * self.block
+        return self._rows[0][j], self._rows[1][j]
+
+
+def noise_stream(params: PlantParams, n: int) -> NoiseStream | None:
+    """:class:`NoiseStream` of states 0..n-1, or None when ``params`` add no noise."""
+    if params.noise_q == 0.0 and params.noise_qd == 0.0:
+        return None
+    return NoiseStream(params, n)
+
+
+def measured(q: Sequence[float], qd: Sequence[float], noise: NoiseStream | None, k: int
              ) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
-    """State k's measured (q, q̇): the true ones plus row k of :func:`measurement_noise`
-    (``noise`` None: the true ones)."""
+    """State k's measured (q, q̇): the true ones plus row k of ``noise`` (None: the true
+    ones)."""
     if noise is None:
         return (q[0], q[1], q[2]), (qd[0], qd[1], qd[2])
-    nq, nqd = noise[0][k], noise[1][k]
+    nq, nqd = noise.row(k)
     return ((q[0] + float(nq[0]), q[1] + float(nq[1]), q[2] + float(nq[2])),
             (qd[0] + float(nqd[0]), qd[1] + float(nqd[1]), qd[2] + float(nqd[2])))

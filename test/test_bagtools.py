@@ -419,3 +419,29 @@ def test_salvage_ends_at_a_chunk_whose_crc_does_not_match(tmp_path: Path) -> Non
     got = [(c.topic, t, bytes(d)) for c, t, d in out.messages(list(out.connections))]
     out.close()
     assert got == msgs[:whole]
+
+
+def test_metadata_of_a_growing_bag_is_the_whole_documents_dump(tmp_path: Path) -> None:
+    import yaml
+    from excavator_control.messages.bagtools import BagMetadata, FileSummary, summarize_file
+    with SplitBagWriter(tmp_path / 'bag', topics=TOPICS, split_duration=0.5,
+                        wall_clock=FakeClock()) as w:
+        for topic, t, data in messages(120):              # 1.2 s: three splits
+            w.write_raw(topic, t, data)
+    files = [summarize_file(tmp_path / 'bag' / f.path) for f in w.files]
+    assert len(files) == 3
+    # the split writer's own metadata.yaml: these files, their topics summed
+    whole = BagMetadata('mcap')
+    for f in files:
+        whole.add(f)
+    assert yaml.safe_load((tmp_path / 'bag' / 'metadata.yaml').read_text()) == whole.doc()
+    # after each file, an empty one among them, the text is yaml's dump of the whole document
+    files.insert(1, FileSummary('bag_x.mcap', 0, 0, 0, []))
+    meta = BagMetadata('mcap')
+    assert meta.text() == bagio.metadata_text(meta.doc())          # no file yet
+    for f in files:
+        meta.add(f)
+        assert meta.text() == bagio.metadata_text(meta.doc())
+    info = yaml.safe_load(meta.text())['rosbag2_bagfile_information']
+    assert info['relative_file_paths'][1] == 'bag_x.mcap'
+    assert info['message_count'] == 240 and len(info['files']) == 4

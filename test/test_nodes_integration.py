@@ -403,6 +403,7 @@ def test_realtime_500hz(procs, collector):
     ticks = done['steps'] + 1
     assert 0 <= done['late'] <= ticks and 0 <= done['missed'] <= ticks
     assert done['on_time'] == pytest.approx(1.0 - done['late'] / ticks)
+    assert done['on_time_per_minute'] == [pytest.approx(done['on_time'], abs=1e-6)]
     assert 0 < done['commands'] and done['late'] < ticks, done
 
 

@@ -218,3 +218,26 @@ def test_diverged_on_rate_above_max_rate() -> None:
             plant.step((0.0, 0.0, 0.0), PERIOD_NS)
     assert max(abs(v) for v in plant.velocity) <= 0.05      # the bad state was not kept
     assert 0 < plant.t_ns < 1000 * PERIOD_NS
+
+
+def test_on_time_per_minute_counts_each_minute_of_ticks_and_a_partial_last_one():
+    from excavator_control.nodes.common import per_minute
+    # 1 kHz, 150 s of ticks: minutes of 60 000, 60 000 and 30 000 ticks
+    assert per_minute({0: 600, 2: 3}, 150_000, 0.001) == [0.99, 1.0, 0.9999]
+    assert per_minute({}, 1001, 0.002) == [1.0]
+    assert per_minute({}, 0, 0.001) == []
+    # the plant's index of a late tick k is k // round(60 / period): tick 59 999 is minute 0
+    assert per_minute({0: 1}, 60_000, 0.001) == [pytest.approx(1 - 1 / 60_000, abs=1e-6)]
+
+
+@pytest.mark.parametrize('n', [1, 4095, 4096, 10_001])
+def test_the_noise_drawn_in_blocks_is_the_whole_runs_noise_row_by_row(n):
+    from excavator_plant.plant import measurement_noise, noise_stream
+    p = PlantParams(noise_q=1e-4, noise_qd=1e-3, noise_seed=11)
+    nq, nqd = measurement_noise(p, n)
+    s = noise_stream(p, n)
+    order = list(range(n)) + [n - 1, 0, n // 2, n - 1]       # forwards, then anywhere
+    for k in order:
+        a, b = s.row(k)
+        assert np.array_equal(a, nq[k]) and np.array_equal(b, nqd[k]), k
+    assert noise_stream(PlantParams(), n) is None

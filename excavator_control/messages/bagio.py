@@ -146,10 +146,18 @@ def rosbag2_metadata(storage: str, files: Sequence[tuple[str, int, int, int]],
 _YAML_DUMPER = getattr(yaml, 'CSafeDumper', yaml.SafeDumper)
 
 
+def metadata_text(doc: dict[str, Any]) -> str:
+    """``doc`` as metadata.yaml's text (block style, keys in their order)."""
+    return yaml.dump(doc, Dumper=_YAML_DUMPER, sort_keys=False, default_flow_style=False)
+
+
 def write_metadata_doc(path: Path, doc: dict[str, Any]) -> None:
-    """Write ``doc`` to ``path`` (a metadata.yaml) atomically: a temporary file, then
-    ``os.replace``."""
-    text = yaml.dump(doc, Dumper=_YAML_DUMPER, sort_keys=False, default_flow_style=False)
+    """Write ``doc`` to ``path`` (a metadata.yaml) atomically."""
+    write_metadata_text(path, metadata_text(doc))
+
+
+def write_metadata_text(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` atomically: a temporary file, then ``os.replace``."""
     tmp = path.with_name(path.name + '.tmp')
     tmp.write_text(text, 'utf8')
     os.replace(tmp, path)

@@ -87,23 +87,67 @@ def summary_from_split_metadata(meta_path: Path, file_name: str) -> FileSummary:
     return FileSummary(file_name, start, end, count, list(info['topics_with_message_count']))
 
 
-def build_metadata(files: list[FileSummary], storage: str) -> dict[str, Any]:
-    """The rosbag2 (version 9) metadata of a bag made of ``files``, in that order."""
-    topics: dict[tuple[str, str], dict[str, Any]] = {}
-    for f in files:
+class BagMetadata:
+    """``metadata.yaml`` (rosbag2 version 9) of a bag that grows by whole storage files,
+    rewritten after each one. Each file's lines are serialised once, when it is added, and
+    its topic counts summed: after the 3600th split (an hour at 1 s) a rewrite took 10 ms,
+    a dump of the whole document 0.37 s, a third of the recorder's second
+    (``bench/bench_soak.py``, docs/BENCHMARKS.md). The text equals ``yaml.dump`` of
+    :meth:`doc`."""
+
+    _LISTS = ('relative_file_paths', 'files')
+
+    def __init__(self, storage: str) -> None:
+        self.storage = storage
+        self.files: list[tuple[str, int, int, int]] = []   # (name, first, last, messages)
+        self._topics: dict[tuple[str, str], dict[str, Any]] = {}
+        self._lines: dict[str, list[str]] = {k: [] for k in self._LISTS}
+
+    def add(self, f: FileSummary) -> None:
         for entry in f.topics:
             tm = entry['topic_metadata']
-            topic = topics.setdefault((tm['name'], tm['type']),
-                                      {'topic_metadata': dict(tm), 'message_count': 0})
+            topic = self._topics.setdefault((tm['name'], tm['type']),
+                                            {'topic_metadata': dict(tm), 'message_count': 0})
             topic['message_count'] += int(entry['message_count'])
-    return bagio.rosbag2_metadata(
-        storage, [(f.path, f.start_ns, f.end_ns, f.message_count) for f in files],
-        list(topics.values()))
+        row = (f.path, f.start_ns, f.end_ns, f.message_count)
+        self.files.append(row)
+        info = bagio.rosbag2_metadata(self.storage, [row], [])['rosbag2_bagfile_information']
+        one = bagio.metadata_text({'rosbag2_bagfile_information': {
+            k: info[k] for k in self._LISTS}}).splitlines(keepends=True)
+        at = [one.index(f'  {k}:\n') for k in self._LISTS] + [len(one)]
+        for i, k in enumerate(self._LISTS):
+            self._lines[k] += one[at[i] + 1:at[i + 1]]
+
+    def doc(self) -> dict[str, Any]:
+        """The metadata of the files added so far, in that order."""
+        return bagio.rosbag2_metadata(self.storage, self.files, list(self._topics.values()))
+
+    def text(self) -> str:
+        doc = self.doc()
+        info = doc['rosbag2_bagfile_information']
+        if not self.files:
+            return bagio.metadata_text(doc)
+        for k in self._LISTS:
+            info[k] = []
+        text = bagio.metadata_text(doc)
+        for k in self._LISTS:
+            empty = f'\n  {k}: []\n'
+            if text.count(empty) != 1:        # not the layout expected: the whole dump
+                return bagio.metadata_text(self.doc())
+            text = text.replace(empty, f'\n  {k}:\n{"".join(self._lines[k])}')
+        return text
+
+    def write(self, bag: Path) -> None:
+        """``bag/metadata.yaml``, atomically (a temporary file, then ``os.replace``)."""
+        bagio.write_metadata_text(bag / METADATA, self.text())
 
 
 def write_metadata(bag: Path, files: list[FileSummary], storage: str) -> None:
-    """Write ``bag/metadata.yaml`` atomically (temporary file, then ``os.replace``)."""
-    bagio.write_metadata_doc(bag / METADATA, build_metadata(files, storage))
+    """Write ``bag/metadata.yaml`` listing ``files`` in that order, atomically."""
+    meta = BagMetadata(storage)
+    for f in files:
+        meta.add(f)
+    meta.write(bag)
 
 
 # -- the split writer -------------------------------------------------------------
@@ -136,7 +180,8 @@ class SplitBagWriter:
         self._clock = wall_clock
         self.path.mkdir(parents=True, exist_ok=True)
         self.staging = self.path / STAGING
-        self.files: list[FileSummary] = []
+        self.files: list[FileSummary] = []        # the closed splits (without topics)
+        self._meta = BagMetadata(storage)
         self.counts: dict[str, int] = {t: 0 for t in self.topics}
         self._index = 0
         self._writer: bagio.BagWriter | None = None
@@ -167,8 +212,11 @@ class SplitBagWriter:
         writer.close()
         name = split_dir.name + SUFFIX[self.storage]
         os.replace(split_dir / name, self.path / name)
-        self.files.append(summary_from_split_metadata(split_dir / METADATA, name))
-        write_metadata(self.path, self.files, self.storage)
+        summary = summary_from_split_metadata(split_dir / METADATA, name)
+        self._meta.add(summary)
+        self._meta.write(self.path)
+        summary.topics = []
+        self.files.append(summary)
         shutil.rmtree(split_dir, ignore_errors=True)
 
     def write_raw(self, topic: str, t_ns: int, data: bytes | memoryview) -> None:

@@ -133,6 +133,18 @@ class IntervalStats:
         return out
 
 
+def per_minute(late: dict[int, int], ticks: int, period: float) -> list[float]:
+    """On-time share of each minute of sim time of a realtime loop of ``ticks`` ticks of
+    ``period`` s, given its late commands per minute (``{minute index: count}``); the last
+    minute may be partial."""
+    per = max(1, round(60.0 / period))
+    out = []
+    for m in range(-(-ticks // per)):
+        n = min(per, ticks - m * per)
+        out.append(round(1.0 - late.get(m, 0) / n, 6))
+    return out
+
+
 class Diagnostics:
     """/diagnostics publisher of one node, about once a second of wall time."""
 

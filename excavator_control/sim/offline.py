@@ -31,7 +31,7 @@ import numpy as np
 
 from ..core import interfaces as itf
 from . import kernel_cache
-from excavator_plant.plant import build_plant, measured, measurement_noise
+from excavator_plant.plant import build_plant, measured, noise_stream
 
 from ..core.controller import build_controller, build_plan, n_steps, period_ns
 from ..core.params import RunConfig
@@ -81,7 +81,7 @@ def simulate(cfg: RunConfig, plan_: Plan | None = None,
     soil = plant.model.soil
     n = n_steps(cfg) + 1
     h_ns = period_ns(cfg)
-    noise = measurement_noise(cfg.plant, n)
+    noise = noise_stream(cfg.plant, n)
     rows: list[tuple] = []
     for k in range(n):
         t_ns = plant.t_ns

@@ -295,6 +295,7 @@ def run_loop(cfg: RunConfig, out: Path, record: bool = True, progress: bool = Tr
         'late_steps': plant_done.get('late'),
         'missed_steps': plant_done.get('missed'),
         'on_time': plant_done.get('on_time'),
+        'on_time_per_minute': plant_done.get('on_time_per_minute'),
         'recorder_waits': plant_done.get('recorder_waits'),
         'recorder_wait_s': plant_done.get('recorder_wait_s'),
     }

@@ -130,6 +130,11 @@ def fork_node(name: str, cmd: Sequence[str], env: dict[str, str], log: Path,
             os.close(null)
             for sig in (signal.SIGINT, signal.SIGTERM):
                 signal.signal(sig, signal.SIG_DFL)
+            try:                            # ps, top: the node's name, not 'excavator'
+                with open('/proc/self/comm', 'w') as f:
+                    f.write(name[:15])
+            except OSError:
+                pass
             os.environ.clear()
             os.environ.update(env)
             sys.stdout = open(1, 'w', buffering=1, closefd=False)
