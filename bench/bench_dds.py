@@ -6,7 +6,8 @@ All in one run, on this machine, every process on loopback
 (``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` unless set) in a ROS_DOMAIN_ID of its own:
 
 1. bare DDS round trip of a JointState between two rclpy processes (EventsExecutor,
-   raw CDR echoed back): median and p99 over 5000 round trips;
+   raw CDR echoed back): median and p99 over 5000 round trips; the same with message
+   objects (rclpy serialising and deserialising); the lockstep rate of 2. against both;
 2. lockstep steps/s of planner + controller + plant (+ recorder if installed), paper_smc
    7 s at 1 ms, from the plant's own count (start-up excluded); median of ``--repeat``;
 3. the whole ``excavator run --preset paper_smc --set loop.duration=6.0`` (the 6 s dig,
@@ -46,7 +47,7 @@ N_RT = 5000
 
 
 # -- 1. round trip -----------------------------------------------------------------------------
-def pingpong(role: str, n: int) -> int:
+def pingpong(role: str, n: int, raw: bool = True) -> int:
     from excavator_control.nodes.common import setup_environment
     setup_environment()
     import rclpy
@@ -59,7 +60,7 @@ def pingpong(role: str, n: int) -> int:
     ex = EventsExecutor()
     if role == 'echo':
         pub = node.create_publisher(JointState, '/bench/pong', STREAM_QOS)
-        node.create_subscription(JointState, '/bench/ping', pub.publish, STREAM_QOS, raw=True)
+        node.create_subscription(JointState, '/bench/ping', pub.publish, STREAM_QOS, raw=raw)
         ex.add_node(node)
         try:
             while rclpy.ok():
@@ -74,7 +75,14 @@ def pingpong(role: str, n: int) -> int:
 
     def send() -> None:
         k = state['k']
-        data = enc.encode(k * 1_000_000, (0.1, -0.6, -1.2), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+        if raw:
+            data = enc.encode(k * 1_000_000, (0.1, -0.6, -1.2), (0.0, 0.0, 0.0),
+                              (0.0, 0.0, 0.0))
+        else:                             # a message object, as rclpy users write it
+            data = JointState(name=['boom_joint', 'stick_joint', 'bucket_joint'],
+                              position=[0.1, -0.6, -1.2], velocity=[0.0] * 3,
+                              effort=[0.0] * 3)
+            data.header.stamp.sec, data.header.stamp.nanosec = divmod(k * 1_000_000, 10**9)
         state['t0'] = time.perf_counter()
         pub.publish(data)
 
@@ -83,7 +91,7 @@ def pingpong(role: str, n: int) -> int:
         state['k'] += 1
         if state['k'] < n + 200:
             send()
-    node.create_subscription(JointState, '/bench/pong', on_pong, STREAM_QOS, raw=True)
+    node.create_subscription(JointState, '/bench/pong', on_pong, STREAM_QOS, raw=raw)
     ex.add_node(node)
     t_end = time.monotonic() + 30
     while not (pub.get_subscription_count() and node.count_publishers('/bench/pong')):
@@ -106,12 +114,14 @@ def pingpong(role: str, n: int) -> int:
     return 0
 
 
-def round_trip(env: dict[str, str]) -> dict:
+def round_trip(env: dict[str, str], raw: bool = True) -> dict:
     me = [sys.executable, str(Path(__file__).resolve())]
-    echo = subprocess.Popen(me + ['--pingpong', 'echo', '0'], env=env, start_new_session=True,
+    kind = [] if raw else ['--objects']
+    echo = subprocess.Popen(me + ['--pingpong', 'echo', '0', *kind], env=env,
+                            start_new_session=True,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
-        out = subprocess.run(me + ['--pingpong', 'ping', str(N_RT)], env=env, text=True,
+        out = subprocess.run(me + ['--pingpong', 'ping', str(N_RT), *kind], env=env, text=True,
                              capture_output=True, timeout=120, start_new_session=True)
         return json.loads(out.stdout.strip().splitlines()[-1])
     finally:
@@ -245,12 +255,13 @@ def main(argv: list[str]) -> int:
     ap.add_argument('--repeat', type=int, default=3)
     ap.add_argument('--no-write', action='store_true', help='do not touch docs/BENCHMARKS.md')
     ap.add_argument('--pingpong', nargs=2, metavar=('ROLE', 'N'), help=argparse.SUPPRESS)
+    ap.add_argument('--objects', action='store_true', help=argparse.SUPPRESS)
     ap.add_argument('--codec', action='store_true', help='only the codec per step, in process')
     ap.add_argument('--lockstep', action='store_true',
                     help='quick: only 2. (lockstep steps/s), printed; docs untouched')
     args = ap.parse_args(argv)
     if args.pingpong:
-        return pingpong(args.pingpong[0], int(args.pingpong[1]))
+        return pingpong(args.pingpong[0], int(args.pingpong[1]), raw=not args.objects)
     from excavator_control.nodes.rosenv import ros_env
     from excavator_control.tools.launcher import recorder_available
     env = ros_env()                      # LOCALHOST, own ROS_DOMAIN_ID, discovery profile
@@ -277,6 +288,9 @@ def main(argv: list[str]) -> int:
     rt = round_trip(env)
     print(f'1. JointState round trip: median {rt["median_us"]:.0f} us, p99 {rt["p99_us"]:.0f} us'
           f' ({rt["n"]} round trips, {rt["rate"]:.0f}/s)', flush=True)
+    rto = round_trip(env, raw=False)
+    print(f'1. the same with message objects: median {rto["median_us"]:.0f} us '
+          f'({rto["rate"]:.0f}/s)', flush=True)
 
     lock = []
     for _ in range(args.repeat):
@@ -338,9 +352,16 @@ def main(argv: list[str]) -> int:
         '|---|---:|---|',
         f'| JointState round trip, 2 processes (median / p99) | {rt["median_us"]:.0f} / '
         f'{rt["p99_us"]:.0f} us | |',
+        f'| the same, `sensor_msgs/JointState` objects (rclpy serialises) | '
+        f'{rto["median_us"]:.0f} us | |',
         f'| lockstep, paper_smc 7 s at 1 ms{", with recorder" if rec else ""} | '
         f'{lock_m:.0f} steps/s ({", ".join(f"{x:.0f}" for x in lock)}) | >= 2000: '
         f'{ok(lock_m >= 2000)} |',
+        f'| lockstep{", recorded," if rec else ""} against the round trips per second | '
+        f'{lock_m / rt["rate"]:.0%} of {rt["rate"]:.0f} (CDR bytes), '
+        f'{lock_m / rto["rate"]:.0%} of {rto["rate"]:.0f} (objects) | >= 80 %: '
+        f'{ok(lock_m >= 0.8 * rt["rate"])} (bytes), {ok(lock_m >= 0.8 * rto["rate"])} '
+        '(objects) |',
     ]
     if lock_nr:
         lines.append(f'| lockstep, without recorder | {med(lock_nr):.0f} steps/s '

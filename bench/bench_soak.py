@@ -104,13 +104,16 @@ def metadata_cost(counts: tuple[int, ...] = (60, 1800, 3600)) -> list[tuple[int,
     with tempfile.TemporaryDirectory() as d:
         for n in counts:
             meta = BagMetadata('mcap')
-            for i in range(n):
-                meta.add(FileSummary(f'bag_{i}.mcap', i * 10**9, i * 10**9 + 999_000_000,
-                                     6000, topics))
+            rows = [(f'bag_{i}.mcap', i * 10**9, i * 10**9 + 999_000_000, 6000)
+                    for i in range(n)]
+            for r in rows:
+                meta.add(FileSummary(*r, topics))
             t0 = time.perf_counter()
             meta.write(Path(d))
             t1 = time.perf_counter()
-            bagio.write_metadata_doc(Path(d) / 'whole.yaml', meta.doc())
+            whole = [dict(e, message_count=1000 * n) for e in topics]
+            bagio.write_metadata_doc(Path(d) / 'whole.yaml',
+                                     bagio.rosbag2_metadata('mcap', rows, whole))
             out.append((n, 1e3 * (t1 - t0), 1e3 * (time.perf_counter() - t1)))
     return out
 

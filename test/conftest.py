@@ -3,8 +3,8 @@
 * Environment, set before anything imports rclpy: DDS discovery on loopback
   (``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` unless the caller set it), the launcher's
   fast-discovery Fast DDS profile, and a ``ROS_DOMAIN_ID`` of this run (1..100, from the
-  pytest process id, skipping ids another of our runs holds by its lock file); every node
-  a test spawns inherits it.
+  pytest process id, skipping ids another of our runs holds by its lock file; one per
+  pytest-xdist worker); every node a test spawns inherits it.
 * Fixtures ``procs`` (node processes, reaped also when the test fails) and ``collector``
   (an rclpy node of the test); their classes and the other helpers are in rosfixtures.
 * Markers (registered in setup.cfg): ``dds`` (starts nodes, uses DDS, spawns rclpy
@@ -24,8 +24,11 @@ import pytest
 from excavator_control.nodes.rosenv import ensure_ros_env, reserve_domain_id
 
 ensure_ros_env(os.environ)        # LOCALHOST unless set; the fast discovery profile
-if 'EXCAVATOR_TEST_DOMAIN_ID' not in os.environ:
+# a domain of this run, unless the caller chose one; each pytest-xdist worker its own
+if 'EXCAVATOR_TEST_DOMAIN_ID' not in os.environ or (
+        os.environ.get('PYTEST_XDIST_WORKER') and os.environ.get('_EXCAVATOR_TEST_DOMAIN_AUTO')):
     os.environ['EXCAVATOR_TEST_DOMAIN_ID'] = str(reserve_domain_id(1, 100))
+    os.environ['_EXCAVATOR_TEST_DOMAIN_AUTO'] = '1'
 os.environ['ROS_DOMAIN_ID'] = os.environ['EXCAVATOR_TEST_DOMAIN_ID']
 
 import rosfixtures  # noqa: E402  (reads the environment set above)

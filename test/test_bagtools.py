@@ -421,6 +421,18 @@ def test_salvage_ends_at_a_chunk_whose_crc_does_not_match(tmp_path: Path) -> Non
     assert got == msgs[:whole]
 
 
+def whole_metadata(files) -> dict:
+    """The metadata of ``files`` as one document: their rows, their topics summed."""
+    topics: dict = {}
+    for f in files:
+        for e in f.topics:
+            tm = e['topic_metadata']
+            t = topics.setdefault(tm['name'], {'topic_metadata': tm, 'message_count': 0})
+            t['message_count'] += e['message_count']
+    return bagio.rosbag2_metadata('mcap', [(f.path, f.start_ns, f.end_ns, f.message_count)
+                                           for f in files], list(topics.values()))
+
+
 def test_metadata_of_a_growing_bag_is_the_whole_documents_dump(tmp_path: Path) -> None:
     import yaml
     from excavator_control.messages.bagtools import BagMetadata, FileSummary, summarize_file
@@ -431,17 +443,16 @@ def test_metadata_of_a_growing_bag_is_the_whole_documents_dump(tmp_path: Path) -
     files = [summarize_file(tmp_path / 'bag' / f.path) for f in w.files]
     assert len(files) == 3
     # the split writer's own metadata.yaml: these files, their topics summed
-    whole = BagMetadata('mcap')
-    for f in files:
-        whole.add(f)
-    assert yaml.safe_load((tmp_path / 'bag' / 'metadata.yaml').read_text()) == whole.doc()
-    # after each file, an empty one among them, the text is yaml's dump of the whole document
-    files.insert(1, FileSummary('bag_x.mcap', 0, 0, 0, []))
-    meta = BagMetadata('mcap')
-    assert meta.text() == bagio.metadata_text(meta.doc())          # no file yet
-    for f in files:
-        meta.add(f)
-        assert meta.text() == bagio.metadata_text(meta.doc())
+    written = yaml.safe_load((tmp_path / 'bag' / 'metadata.yaml').read_text())
+    assert written == whole_metadata(files)
+    # after each file, empty ones among them, the text is yaml's dump of the whole document
+    empty = FileSummary('bag_x.mcap', 0, 0, 0, [])
+    for order in ([empty] + files, files[:1] + [empty] + files[1:]):
+        meta = BagMetadata('mcap')
+        assert meta.text() == bagio.metadata_text(whole_metadata([]))
+        for i, f in enumerate(order):
+            meta.add(f)
+            assert meta.text() == bagio.metadata_text(whole_metadata(order[:i + 1]))
     info = yaml.safe_load(meta.text())['rosbag2_bagfile_information']
     assert info['relative_file_paths'][1] == 'bag_x.mcap'
     assert info['message_count'] == 240 and len(info['files']) == 4

@@ -225,6 +225,16 @@ def test_summary_says_when_the_loop_waited_for_the_recorder():
     assert 'waited' not in format_summary(s)
 
 
+def test_summary_names_the_worst_minute_of_a_long_realtime_run():
+    from excavator_control.tools.launcher import format_summary
+    s = {'preset': 'paper_smc', 'mode': 'realtime', 'period': 0.001, 'duration': 150.0,
+         'status': 'ok', 'out': 'runs/x',
+         'timing': {'on_time': 0.995, 'on_time_per_minute': [0.999, 0.985, 1.0]}}
+    assert 'on time 99.50% (worst minute 98.50%, minute 2 of 3)' in format_summary(s)
+    s['timing']['on_time_per_minute'] = [0.995]
+    assert 'worst' not in format_summary(s)
+
+
 def test_stop_escalates_and_the_summary_names_who_needed_it(tmp_path):
     """A process that ignores SIGINT gets SIGTERM after the first timeout; stop() says so,
     and the run's summary names it with its exit code and log."""

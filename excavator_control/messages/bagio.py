@@ -1,7 +1,7 @@
-"""rosbag2 writing with the ``rosbags`` library (no rclpy): the loop's topics, each with the
-QoS its publisher offers, ``ros_distro: jazzy``; MCAP by default (its chunks uncompressed,
-zstd- or lz4-compressed: :func:`~..core.interfaces.bag_compression`), sqlite3 optionally. The
-messages' CDR comes from :mod:`.rosmsg`.
+"""rosbag2 writing (no rclpy): the loop's topics, each with the QoS its publisher offers,
+``ros_distro: jazzy``; MCAP by default, with the ``mcap`` library (its chunks uncompressed,
+zstd- or lz4-compressed: :func:`~..core.interfaces.bag_compression`), sqlite3 with
+``rosbags``. The messages' CDR comes from :mod:`.rosmsg`.
 """
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 import yaml
-from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
+from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.rosbag2.metadata import (Qos, QosDurability, QosHistory, QosLiveliness,
                                       QosReliability, QosTime, dump_qos_v9)
 
@@ -164,11 +164,12 @@ def write_metadata_text(path: Path, text: str) -> None:
 
 
 class McapChunkWriter:
-    """One MCAP bag written with the ``mcap`` library's writer, for the chunk compression
-    rosbags' Writer does not write (lz4): the methods of rosbags' Writer that
-    :class:`BagWriter` calls, and the same bag: profile ``ros2``, a ``ros2msg`` schema per
-    type, channels with their ``offered_qos_profiles``, the ``rosbag2`` metadata record,
-    chunks of 1 MiB and ``metadata.yaml``."""
+    """One MCAP bag written with the ``mcap`` library's writer (chunks of 1 MiB, none, zstd
+    or lz4 compressed): the methods of rosbags' Writer that :class:`BagWriter` calls, and
+    the bag rosbags writes: profile ``ros2``, a ``ros2msg`` schema per type, channels with
+    their ``offered_qos_profiles``, the ``rosbag2`` metadata record and ``metadata.yaml``,
+    serialised with libyaml where rosbags' Writer uses ruamel.yaml (most of a split's
+    close; docs/RECORDER.md)."""
 
     def __init__(self, path: Path, compression: str) -> None:
         from mcap.writer import CompressionType
@@ -237,7 +238,8 @@ class BagWriter:
     ``ros_distro: jazzy`` (rosbags writes its own name there; rewritten at close unless
     ``distro=False``: the split writer writes the bag's metadata itself). ``compression``
     of the MCAP chunks (:func:`~..core.interfaces.bag_compression`; None: the default for
-    ``storage``): none and zstd with rosbags' Writer, lz4 with :class:`McapChunkWriter`."""
+    ``storage``). MCAP is written with :class:`McapChunkWriter`, sqlite3 with rosbags'
+    Writer."""
 
     def __init__(self, path: Path | str, storage: str = 'mcap',
                  topics: dict[str, str] | None = None,
@@ -248,14 +250,12 @@ class BagWriter:
         self.path = Path(path)
         self.compression = bag_compression(storage, compression)
         self._writer: Any
-        if self.compression == 'lz4':
+        if storage == 'mcap':
             if self.path.exists():
                 raise ValueError(f'{self.path} exists already, not overwriting.')
             self._writer = McapChunkWriter(self.path, self.compression)
         else:
             self._writer = Writer(self.path, version=9, storage_plugin=STORAGE[storage])
-            if self.compression == 'zstd':     # the chunks (rosbag2's storage compression)
-                self._writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
         self.namespace = namespace
         given = dict(TOPIC_TYPES if topics is None else topics)
         #: the name given -> the name in the bag

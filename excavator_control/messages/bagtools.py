@@ -38,7 +38,7 @@ class BagToolError(ValueError):
 
 
 # -- per-file summaries and metadata.yaml ---------------------------------------
-@dataclass
+@dataclass(slots=True)
 class FileSummary:
     """What metadata.yaml needs to know about one storage file."""
 
@@ -90,18 +90,19 @@ def summary_from_split_metadata(meta_path: Path, file_name: str) -> FileSummary:
 class BagMetadata:
     """``metadata.yaml`` (rosbag2 version 9) of a bag that grows by whole storage files,
     rewritten after each one. Each file's lines are serialised once, when it is added, and
-    its topic counts summed: after the 3600th split (an hour at 1 s) a rewrite took 10 ms,
-    a dump of the whole document 0.37 s, a third of the recorder's second
-    (``bench/bench_soak.py``, docs/BENCHMARKS.md). The text equals ``yaml.dump`` of
-    :meth:`doc`."""
+    its counts summed; what is kept per file is its text (~0.3 kB). After the 3600th split
+    (an hour at 1 s) a rewrite took milliseconds, a dump of the whole document 0.27-0.37 s
+    (``bench/bench_soak.py``, docs/BENCHMARKS.md). The text equals ``yaml.dump`` of the
+    whole document (:func:`bagio.rosbag2_metadata` of the files and their topics)."""
 
     _LISTS = ('relative_file_paths', 'files')
 
     def __init__(self, storage: str) -> None:
         self.storage = storage
-        self.files: list[tuple[str, int, int, int]] = []   # (name, first, last, messages)
+        self.n_files = 0
+        self._total = ('', 2**63 - 1, 0, 0)         # (-, first, last, messages) so far
         self._topics: dict[tuple[str, str], dict[str, Any]] = {}
-        self._lines: dict[str, list[str]] = {k: [] for k in self._LISTS}
+        self._text = {k: '' for k in self._LISTS}
 
     def add(self, f: FileSummary) -> None:
         for entry in f.topics:
@@ -110,31 +111,31 @@ class BagMetadata:
                                             {'topic_metadata': dict(tm), 'message_count': 0})
             topic['message_count'] += int(entry['message_count'])
         row = (f.path, f.start_ns, f.end_ns, f.message_count)
-        self.files.append(row)
+        _, t0, t1, n = self._total
+        if f.message_count:
+            self._total = ('', min(t0, f.start_ns), max(t1, f.end_ns), n + f.message_count)
+        self.n_files += 1
         info = bagio.rosbag2_metadata(self.storage, [row], [])['rosbag2_bagfile_information']
         one = bagio.metadata_text({'rosbag2_bagfile_information': {
             k: info[k] for k in self._LISTS}}).splitlines(keepends=True)
         at = [one.index(f'  {k}:\n') for k in self._LISTS] + [len(one)]
         for i, k in enumerate(self._LISTS):
-            self._lines[k] += one[at[i] + 1:at[i + 1]]
-
-    def doc(self) -> dict[str, Any]:
-        """The metadata of the files added so far, in that order."""
-        return bagio.rosbag2_metadata(self.storage, self.files, list(self._topics.values()))
+            self._text[k] += ''.join(one[at[i] + 1:at[i + 1]])
 
     def text(self) -> str:
-        doc = self.doc()
+        total = [self._total] if self._total[3] else []
+        doc = bagio.rosbag2_metadata(self.storage, total, list(self._topics.values()))
         info = doc['rosbag2_bagfile_information']
-        if not self.files:
-            return bagio.metadata_text(doc)
         for k in self._LISTS:
             info[k] = []
         text = bagio.metadata_text(doc)
+        if not self.n_files:
+            return text
         for k in self._LISTS:
             empty = f'\n  {k}: []\n'
-            if text.count(empty) != 1:        # not the layout expected: the whole dump
-                return bagio.metadata_text(self.doc())
-            text = text.replace(empty, f'\n  {k}:\n{"".join(self._lines[k])}')
+            if text.count(empty) != 1:
+                raise ValueError(f'metadata.yaml: {k} not where expected')
+            text = text.replace(empty, f'\n  {k}:\n{self._text[k]}')
         return text
 
     def write(self, bag: Path) -> None:

@@ -212,8 +212,11 @@ def format_summary(s: dict[str, Any]) -> str:
                  f'{f(t.get("loop_wall_s"), ".2f")} s, stop {f(t.get("stop_s"), ".2f")} s), '
                  f'real-time factor {f(t.get("rtf_total"), ".2f")} whole run / '
                  f'{f(t.get("rtf_loop"), ".2f")} loop, {f(t.get("steps_per_s"), ".0f")} steps/s')
+    minutes = t.get('on_time_per_minute') or []
+    worst = (f' (worst minute {min(minutes):.2%}, minute {minutes.index(min(minutes)) + 1} '
+             f'of {len(minutes)})' if len(minutes) > 1 else '')
     lines.append(f'  steps {t.get("steps")}, late {t.get("late_steps")}, missed '
-                 f'{t.get("missed_steps")}, on time {f(t.get("on_time"), ".2%")}')
+                 f'{t.get("missed_steps")}, on time {f(t.get("on_time"), ".2%")}{worst}')
     if t.get('recorder_waits'):
         n = t['recorder_waits']
         lines.append(f'  the loop waited for the recorder {n} time{"s" if n != 1 else ""} '
