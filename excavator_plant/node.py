@@ -16,7 +16,8 @@ from excavator_control.messages.codec import CdrError, decode_answer, encoder, i
 from excavator_control.nodes.common import (CLOCK_QOS, INPUT_QOS, LATCHED_QOS, PROGRESS_QOS,
                                             RECORDER_LAG_MAX, STREAM_QOS, Counter,
                                             SIGNAL_LATENCY_S, Diagnostics, IntervalStats,
-                                            LoopNode, per_minute, run_node)
+                                            LoopNode, minute_of, per_minute,
+                                            run_node)
 from excavator_control.core.interfaces import NS_PER_S as NS
 from excavator_control.core.params import ParameterError
 from excavator_control.nodes.ros_params import RosParams, declare_extra, warn_unknown_overrides
@@ -355,7 +356,7 @@ class PlantNode(LoopNode):
             self.missed += 1
         if not self.fresh:
             self.late += 1
-            m = self.k // max(1, round(60.0 / self.period))   # as per_minute counts
+            m = minute_of(self.k, max(1, round(60.0 / self.period)), self.n)
             self.late_minutes[m] = self.late_minutes.get(m, 0) + 1
         self.fresh = False
         if self.k >= self.n:
@@ -444,7 +445,7 @@ class PlantNode(LoopNode):
         else:
             ticks = steps + (1 if self.finished else 0)
             out['on_time'] = 1.0 - self.late / ticks if ticks else 0.0
-            out['on_time_per_minute'] = per_minute(self.late_minutes, ticks, self.period)
+            out['on_time_per_minute'] = per_minute(self.late_minutes, ticks, self.period, self.n)
             out['tick_lateness_mean_ms'] = 1e3 * self.lateness_sum / ticks if ticks else 0.0
             out['tick_lateness_max_ms'] = 1e3 * self.lateness_max
         return out

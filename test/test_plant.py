@@ -221,13 +221,18 @@ def test_diverged_on_rate_above_max_rate() -> None:
 
 
 def test_on_time_per_minute_counts_each_minute_of_ticks_and_a_partial_last_one():
-    from excavator_control.nodes.common import per_minute
+    from excavator_control.nodes.common import minute_of, per_minute
     # 1 kHz, 150 s of ticks: minutes of 60 000, 60 000 and 30 000 ticks
     assert per_minute({0: 600, 2: 3}, 150_000, 0.001) == [0.99, 1.0, 0.9999]
     assert per_minute({}, 1001, 0.002) == [1.0]
     assert per_minute({}, 0, 0.001) == []
     # the plant's index of a late tick k is k // round(60 / period): tick 59 999 is minute 0
     assert per_minute({0: 1}, 60_000, 0.001) == [pytest.approx(1 - 1 / 60_000, abs=1e-6)]
+    # a run of one minute: 60 001 ticks, the final one (the last state's) in minute 0
+    assert minute_of(60_000, 60_000, n=60_000) == 0 and minute_of(60_000, 60_000) == 1
+    assert per_minute({0: 1}, 60_001, 0.001, n=60_000) == [
+        pytest.approx(1 - 1 / 60_001, abs=1e-6)]
+    assert per_minute({1: 2}, 90_001, 0.001, n=90_000) == [1.0, pytest.approx(1 - 2 / 30_001)]
 
 
 @pytest.mark.parametrize('n', [1, 4095, 4096, 10_001])
