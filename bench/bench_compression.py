@@ -27,6 +27,15 @@ from excavator_control.messages import bagio  # noqa: E402
 from excavator_control.messages.bagtools import SplitBagWriter  # noqa: E402
 
 
+def write_as_recorder(out: Path, topics: dict[str, str], messages, compression: str) -> None:
+    """``messages`` (topic, log time, CDR), in order, written as the recorder writes them:
+    :class:`SplitBagWriter`, splits of 1 s of log time (no split by wall time)."""
+    with SplitBagWriter(out, topics=topics, split_duration=1.0, wall_clock=lambda: 0.0,
+                        compression=compression) as w:
+        for topic, t, data in messages:
+            w.write_raw(topic, t, data)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     ap.add_argument('bag', type=Path)
@@ -45,10 +54,7 @@ def main(argv: list[str] | None = None) -> int:
             for i in range(args.repeat):
                 out = Path(tmp) / f'{c}{i}'
                 t0 = time.process_time()
-                with SplitBagWriter(out, topics=topics, split_duration=1.0,
-                                    wall_clock=lambda: 0.0, compression=c) as w:
-                    for topic, t, data in msgs:
-                        w.write_raw(topic, t, data)
+                write_as_recorder(out, topics, msgs, c)
                 cpu.append(time.process_time() - t0)
                 sizes[c] = sum(p.stat().st_size for p in out.iterdir() if p.is_file())
                 shutil.rmtree(out)

@@ -80,16 +80,13 @@ def rss_kb(pid: int) -> int | None:
 
 
 def rewrite(bag: Path, out: Path, compression: str) -> None:
-    """The bag's messages, in order, written again as the recorder writes them."""
+    """The bag's messages, in order, written again as the recorder writes them (streamed)."""
     from rosbags.highlevel import AnyReader
+    from bench_compression import write_as_recorder
     from excavator_control.messages import bagio
-    from excavator_control.messages.bagtools import SplitBagWriter
     with AnyReader([bag], default_typestore=bagio.TYPESTORE) as r:
-        topics = {c.topic: c.msgtype for c in r.connections}
-        with SplitBagWriter(out, topics=topics, split_duration=1.0, wall_clock=lambda: 0.0,
-                            compression=compression) as w:
-            for c, t, data in r.messages():
-                w.write_raw(c.topic, t, bytes(data))
+        write_as_recorder(out, {c.topic: c.msgtype for c in r.connections},
+                          ((c.topic, t, bytes(d)) for c, t, d in r.messages()), compression)
 
 
 def metadata_cost(counts: tuple[int, ...] = (60, 1800, 3600)) -> list[tuple[int, float, float]]:

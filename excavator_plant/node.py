@@ -356,7 +356,7 @@ class PlantNode(LoopNode):
             self.missed += 1
         if not self.fresh:
             self.late += 1
-            m = minute_of(self.k, max(1, round(60.0 / self.period)), self.n)
+            m = minute_of(self.k, self.period, self.n)
             self.late_minutes[m] = self.late_minutes.get(m, 0) + 1
         self.fresh = False
         if self.k >= self.n:

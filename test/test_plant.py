@@ -229,7 +229,7 @@ def test_on_time_per_minute_counts_each_minute_of_ticks_and_a_partial_last_one()
     # the plant's index of a late tick k is k // round(60 / period): tick 59 999 is minute 0
     assert per_minute({0: 1}, 60_000, 0.001) == [pytest.approx(1 - 1 / 60_000, abs=1e-6)]
     # a run of one minute: 60 001 ticks, the final one (the last state's) in minute 0
-    assert minute_of(60_000, 60_000, n=60_000) == 0 and minute_of(60_000, 60_000) == 1
+    assert minute_of(60_000, 0.001, n=60_000) == 0 and minute_of(60_000, 0.001) == 1
     assert per_minute({0: 1}, 60_001, 0.001, n=60_000) == [
         pytest.approx(1 - 1 / 60_001, abs=1e-6)]
     assert per_minute({1: 2}, 90_001, 0.001, n=90_000) == [1.0, pytest.approx(1 - 2 / 30_001)]

@@ -235,7 +235,7 @@ class BagWriter:
     ``topics`` (default: :data:`interfaces.TOPIC_TYPES`) may be relative (resolved in
     ``namespace``) or absolute; ``write``/``write_raw`` take the same names. Each topic gets
     :func:`offered_qos` unless ``qos`` gives its profiles. ``metadata.yaml`` says
-    ``ros_distro: jazzy`` (rosbags writes its own name there; rewritten at close unless
+    ``ros_distro: jazzy`` (for sqlite3 rosbags writes its own name there; rewritten at close unless
     ``distro=False``: the split writer writes the bag's metadata itself). ``compression``
     of the MCAP chunks (:func:`~..core.interfaces.bag_compression`; None: the default for
     ``storage``). MCAP is written with :class:`McapChunkWriter`, sqlite3 with rosbags'
@@ -278,7 +278,7 @@ class BagWriter:
 
     def close(self) -> None:
         self._writer.close()
-        if self._distro:
+        if self._distro and isinstance(self._writer, Writer):   # McapChunkWriter: jazzy
             set_ros_distro(self.path / 'metadata.yaml')
 
     def write(self, topic: str, t_ns: int, msg: Any) -> None:

@@ -100,7 +100,7 @@ class BagMetadata:
     def __init__(self, storage: str) -> None:
         self.storage = storage
         self.n_files = 0
-        self._total = ('', 2**63 - 1, 0, 0)         # (-, first, last, messages) so far
+        self._first, self._last, self._count = 2**63 - 1, 0, 0   # of the files' messages
         self._topics: dict[tuple[str, str], dict[str, Any]] = {}
         self._text = {k: '' for k in self._LISTS}
 
@@ -110,11 +110,11 @@ class BagMetadata:
             topic = self._topics.setdefault((tm['name'], tm['type']),
                                             {'topic_metadata': dict(tm), 'message_count': 0})
             topic['message_count'] += int(entry['message_count'])
-        row = (f.path, f.start_ns, f.end_ns, f.message_count)
-        _, t0, t1, n = self._total
         if f.message_count:
-            self._total = ('', min(t0, f.start_ns), max(t1, f.end_ns), n + f.message_count)
+            self._first, self._last = min(self._first, f.start_ns), max(self._last, f.end_ns)
+            self._count += f.message_count
         self.n_files += 1
+        row = (f.path, f.start_ns, f.end_ns, f.message_count)
         info = bagio.rosbag2_metadata(self.storage, [row], [])['rosbag2_bagfile_information']
         one = bagio.metadata_text({'rosbag2_bagfile_information': {
             k: info[k] for k in self._LISTS}}).splitlines(keepends=True)
@@ -123,7 +123,8 @@ class BagMetadata:
             self._text[k] += ''.join(one[at[i] + 1:at[i + 1]])
 
     def text(self) -> str:
-        total = [self._total] if self._total[3] else []
+        # the totals as one file's, the lists spliced in from the text kept per file
+        total = [('', self._first, self._last, self._count)] if self._count else []
         doc = bagio.rosbag2_metadata(self.storage, total, list(self._topics.values()))
         info = doc['rosbag2_bagfile_information']
         for k in self._LISTS:

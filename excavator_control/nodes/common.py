@@ -133,25 +133,29 @@ class IntervalStats:
         return out
 
 
+def minute_ticks(period: float) -> int:
+    """Ticks of ``period`` s in a minute of sim time."""
+    return max(1, round(60.0 / period))
+
+
+def minute_of(k: int, period: float, n: int | None = None) -> int:
+    """The minute of sim time tick ``k`` counts in; ``n``: the run's steps, whose final tick
+    (index n, the last state's) counts with the minute before, so that a run of whole
+    minutes has as many."""
+    return (min(k, n - 1) if n else k) // minute_ticks(period)
+
+
 def per_minute(late: dict[int, int], ticks: int, period: float,
                n: int | None = None) -> list[float]:
     """On-time share of each minute of sim time of a realtime loop of ``ticks`` ticks of
-    ``period`` s, given its late commands per minute (``{minute index: count}``, as
-    :func:`minute_of` counts them); the last minute may be partial. ``n``: the run's steps;
-    its final tick (index n, the last state's) counts with the minute before, so that a run
-    of whole minutes has as many."""
-    per = max(1, round(60.0 / period))
+    ``period`` s and ``n`` steps, given its late commands per minute (``{minute: count}``,
+    the minutes of :func:`minute_of`); the last minute may be partial."""
     if ticks <= 0:
         return []
-    minutes = minute_of(ticks - 1, per, n) + 1
+    per = minute_ticks(period)
+    minutes = minute_of(ticks - 1, period, n) + 1
     sizes = [per] * (minutes - 1) + [ticks - (minutes - 1) * per]
     return [round(1.0 - late.get(m, 0) / size, 6) for m, size in enumerate(sizes)]
-
-
-def minute_of(k: int, per: int, n: int | None = None) -> int:
-    """The minute (of ``per`` ticks) tick ``k`` counts in; the final tick ``n`` with the
-    one before."""
-    return (min(k, n - 1) if n else k) // per
 
 
 class Diagnostics:
