@@ -136,9 +136,13 @@ def check_against_bag(client: FoxgloveClient, run, min_states: int = 5) -> None:
         assert [m['vector'][c] for c in 'xyz'] == run.soil[at(m)[1]].tolist()
     scenes = client.messages.get('/arm', [])
     assert scenes, 'no scene update'
+    plans = [m for _, m in scenes if [e['id'] for e in m['entities']] == ['planned_line']]
+    assert plans and len(plans[-1]['entities'][0]['lines'][0]['points']) >= 2
     for _, m in scenes:
         ents = {e['id']: e for e in m['entities']}
-        assert set(ents) == {'links', 'tip_trace', 'planned_line', 'soil_force'}
+        if m in plans:
+            continue
+        assert set(ents) == {'links', 'tip_trace', 'soil_force'}
         ts = ents['links']['timestamp']
         k = index[ts['sec'] * 1_000_000_000 + ts['nsec']]
         links = [(pt['x'], pt['z']) for pt in ents['links']['lines'][0]['points']]
@@ -147,7 +151,6 @@ def check_against_bag(client: FoxgloveClient, run, min_states: int = 5) -> None:
         trace = ents['tip_trace']['lines'][0]['points']
         assert (trace[-1]['x'], trace[-1]['z']) == pytest.approx(
             kinematics.tip(p, run.q[k].tolist()), abs=1e-12)
-        assert len(ents['planned_line']['lines'][0]['points']) >= 2
     tfs = client.messages.get('/tf', [])
     assert tfs
     _, m = tfs[-1]
@@ -354,7 +357,10 @@ def test_page_in_headless_chromium_shows_the_runs_joint_angle_and_hold_run(tmp_p
         Path(dest).write_bytes(shot)
 
 
-def test_live_node_counts_a_malformed_state_never_shows_it_and_shows_the_next_good_one():
+@pytest.mark.parametrize('topic', ['/controller/joint_states_throttle', '/joint_states'])
+def test_live_node_counts_a_malformed_state_never_shows_it_and_shows_the_next_good_one(topic):
+    """The controller's throttled states, or joint_states itself where no controller
+    publishes them."""
     import argparse
 
     import rclpy
@@ -368,10 +374,11 @@ def test_live_node_counts_a_malformed_state_never_shows_it_and_shows_the_next_go
     node = make_node(argparse.Namespace(rate_hz=50.0), None, None)
     src = rclpy.create_node('bad_source')
     try:
-        pub = src.create_publisher(JointState, '/joint_states', STREAM_QOS)
+        pub = src.create_publisher(JointState, topic, STREAM_QOS)
         t_end = time.monotonic() + 30
         while pub.get_subscription_count() < 1 and time.monotonic() < t_end:
             time.sleep(0.05)
+            node.poll(time.monotonic())     # joint_states: read once no throttle is seen
         names = ['boom_joint', 'stick_joint', 'bucket_joint']
 
         def until(cond) -> None:

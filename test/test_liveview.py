@@ -78,9 +78,27 @@ def test_trace_keeps_points_apart_bounded_and_clears_on_an_earlier_stamp():
     for k in range(2, 6):
         tr.add(k, (0.1 * k, 0.0))
     assert len(tr.points) == 3 and tr.points[-1] == (0.5, 0.0)
-    assert tr.with_last((0.55, 0.0))[-1] == (0.55, 0.0)
     assert tr.add(2, (1.0, 1.0))            # a new run
     assert list(tr.points) == [(1.0, 1.0)]
+    assert (tr.added, tr.clears) == (6, 1)
+
+
+def test_the_traces_text_is_the_json_of_its_points_ending_at_the_tip():
+    """live_out.TraceText against json.dumps of the whole trace, through clears, points
+    too close to keep, and more new points between two texts than the trace keeps."""
+    rng = np.random.default_rng(3)
+    tr = liveview.Trace(maxlen=5, min_step=0.01)
+    text = live_out.TraceText(tr)
+    t = 0
+    for _ in range(300):
+        for _ in range(int(rng.integers(0, 8))):
+            t = t - 50 if rng.random() < 0.05 else t + 1
+            tr.add(t, (float(rng.choice([0.0, rng.normal()])), float(rng.normal())))
+        tip = (float(rng.normal()), 0.5) if rng.random() < 0.5 else (
+            tr.points[-1] if tr.points else (0.0, 0.0))
+        pts = list(tr.points) + ([] if tr.points and tr.points[-1] == tip else [tip])
+        assert json.loads(text.text(tip)) == [{'x': x, 'y': 0.0, 'z': z} for x, z in pts]
+    assert tr.clears > 3
 
 
 def test_every_channel_has_a_schema_and_the_layout_reads_only_served_topics():
@@ -110,18 +128,25 @@ def test_page_needs_no_network_and_has_what_the_chromium_test_reads():
     assert live_out.urdf_text().startswith('<?xml')
 
 
-def test_scene_update_has_the_links_trace_plan_and_a_soil_arrow_at_the_tip():
+def test_scene_update_has_the_links_trace_and_a_soil_arrow_at_the_tip_and_the_plan_its_own():
     arm = [(0.0, 0.0), (0.05, 0.0), (4.0, 3.0), (6.0, 1.0), (6.5, -0.5)]
-    m = live_out.scene_update(1_500_000_000, arm, [(6.0, -0.4), (6.5, -0.5)],
-                              [(5.0, -0.5), (7.0, -0.5)], (2e4, 1e4, 5e3))
+    trace = [{'x': 6.0, 'y': 0.0, 'z': -0.4}, {'x': 6.5, 'y': 0.0, 'z': -0.5}]
+    m = json.loads(live_out.scene_update(1_500_000_000, arm, json.dumps(trace),
+                                         (2e4, 1e4, 5e3)))
     ents = {e['id']: e for e in m['entities']}
+    assert set(ents) == {'links', 'tip_trace', 'soil_force'}
     assert ents['links']['timestamp'] == {'sec': 1, 'nsec': 500_000_000}
     assert [(pt['x'], pt['z']) for pt in ents['links']['lines'][0]['points']] == arm
+    assert ents['tip_trace']['lines'][0]['points'] == trace
+    plan = live_out.plan_scene(0, [(5.0, -0.5), (7.0, -0.5)])['entities']
+    assert [e['id'] for e in plan] == ['planned_line']
+    points = plan[0]['lines'][0]['points']
+    assert [(pt['x'], pt['z']) for pt in points] == [(5.0, -0.5), (7.0, -0.5)]
     arrow = ents['soil_force']['arrows'][0]
     assert arrow['pose']['position'] == {'x': 6.5, 'y': 0.0, 'z': -0.5}
     o = arrow['pose']['orientation']
     assert -2 * math.atan2(o['y'], o['w']) == pytest.approx(math.atan2(5e3, 2e4))
-    nan = live_out.scene_update(0, arm, [], [], (math.nan, 0.0, 0.0))
+    nan = json.loads(live_out.scene_update(0, arm, '[]', (math.nan, 0.0, 0.0)))
     assert {e['id']: e for e in nan['entities']}['soil_force']['arrows'] == []
     assert live_out.joint_state(0, ['a'], [math.nan])['position'] == [None]
 

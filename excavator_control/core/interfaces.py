@@ -18,6 +18,9 @@ REFERENCE = 'controller/reference'             # JointState: position θd, veloc
 SLIDING = 'controller/sliding'
 # JointState: position Ks, effort τm (the nominal-model torque)
 GAINS = 'controller/gains'
+#: controller -> live view: sensor_msgs/JointState, the valid states it reads, as they came, at
+#: most ``view.rate_hz`` per second of their stamps (best effort, keep last 1; not recorded)
+JOINT_STATES_THROTTLE = 'controller/joint_states_throttle'
 SOIL = 'plant/soil_force'                      # geometry_msgs/Vector3Stamped: x F, y Ft, z Fn [N]
 #: std_msgs/String, latched, by the controller: its parameters as a ROS 2 parameter file (the
 #: machine, soil, loop, planner and controller sections, in the form of

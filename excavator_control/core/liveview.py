@@ -89,23 +89,20 @@ class Trace:
         self.points: deque[tuple[float, float]] = deque(maxlen=maxlen)
         self.min_step = min_step
         self.last_ns: int | None = None
+        self.added = self.clears = 0    # points appended and clears, ever (for a view that
+        # encodes each point once: live_out.TraceText)
 
     def add(self, t_ns: int, point: tuple[float, float]) -> bool:
         """Add ``point`` taken at ``t_ns``; True if the trace was cleared first."""
         cleared = self.last_ns is not None and t_ns < self.last_ns
         if cleared:
             self.points.clear()
+            self.clears += 1
         self.last_ns = t_ns
         if self.points:
             x, z = self.points[-1]
             if math.hypot(point[0] - x, point[1] - z) < self.min_step:
                 return cleared
         self.points.append(point)
+        self.added += 1
         return cleared
-
-    def with_last(self, point: tuple[float, float]) -> list[tuple[float, float]]:
-        """The trace ending exactly at ``point`` (the current tip)."""
-        pts = list(self.points)
-        if not pts or pts[-1] != point:
-            pts.append(point)
-        return pts

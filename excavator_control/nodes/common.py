@@ -78,6 +78,8 @@ SENSOR_QOS = best_effort_qos(10)
 #: planner/joint_trajectory, controller/config, plant/config, controller/joint_trajectory:
 #: latched (late joiners get the last one).
 LATCHED_QOS = reliable_qos(1, latched=True)
+#: the controller's states for the live view: the newest one only
+VIEW_QOS = best_effort_qos(1)
 #: /clock: reliable writer (matches reliable and best-effort readers), only the latest matters.
 CLOCK_QOS = reliable_qos(1)
 #: A recorder's progress (``/<name>/progress``): latched, a plant that matches late gets it.

@@ -21,10 +21,10 @@ from ..core.supervisor import Action, Decision, Supervisor
 from ..core.trajectory import JointTrajectoryData
 from ..messages.codec import encode_trajectory, encoder
 from .common import (INPUT_QOS, LATCHED_QOS, SENSOR_QOS, SIGNAL_LATENCY_S, STREAM_QOS,
-                     Counter, Diagnostics, LoopNode, reliable_qos, run_node)
+                     VIEW_QOS, Counter, Diagnostics, LoopNode, reliable_qos, run_node)
 from .controller_io import (AnswerStats, CommanderWatch, HoldRecord, Rejected, StateReader,
                             ThrottledLog, controller_status, declare_extras, read_trajectory,
-                            start_up_wait, take_queued)
+                            start_up_wait, take_queued, view_decimator)
 from .ros_params import RosParams, warn_unknown_overrides
 
 NS = itf.NS_PER_S
@@ -66,6 +66,8 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
         self.ref_pub = self.create_publisher(JointState, itf.REFERENCE, STREAM_QOS)
         self.sl_pub = self.create_publisher(JointState, itf.SLIDING, STREAM_QOS)
         self.gn_pub = self.create_publisher(JointState, itf.GAINS, STREAM_QOS)
+        self.view_pub = self.create_publisher(JointState, itf.JOINT_STATES_THROTTLE, VIEW_QOS)
+        self._view = view_decimator(x['view.rate_hz'])
         # latched: the configuration and the plan in effect travel with the loop
         self.config_pub = self.create_publisher(String, itf.CONTROLLER_CONFIG, LATCHED_QOS)
         self.plan_pub = self.create_publisher(JointTrajectory, itf.CONTROLLER_TRAJECTORY,
@@ -160,14 +162,19 @@ class ControllerNode(LifecycleNodeMixin, LoopNode):
         self.sup.reject(time.monotonic_ns(), reason, detail)
 
     def _on_state(self, data: bytes) -> None:
-        if not self.sup.active:
-            self.inactive_states += 1
-            return
         t_in, c_in = time.perf_counter(), time.thread_time()
         try:
             t_ns, q, qd = self._reader.read(data)
         except Rejected as exc:
-            self._reject(exc.reason, exc.detail)
+            if not self.sup.active:
+                self.inactive_states += 1
+            else:
+                self._reject(exc.reason, exc.detail)
+            return
+        if self._view is not None and self._view.due(t_ns):
+            self.view_pub.publish(data)           # the live view's (docs/LIVE.md)
+        if not self.sup.active:
+            self.inactive_states += 1
             return
         now_ns = time.monotonic_ns()
         d = self.sup.on_state(t_ns, now_ns, q, qd)

@@ -10,11 +10,14 @@ import time
 from typing import Any, Callable, Sequence
 
 from ..core import interfaces as itf
+from ..core.liveview import Decimator
 from ..core.supervisor import LOCKSTEP_MIN_S, REALTIME_MIN_S, Action, Mode, stamp_problem
 from ..messages.codec import CdrError, JointStateDecoder, decode_trajectory, trajectory_points
 from .common import EventLog, IntervalStats
 from .ros_params import declare_extra
 
+#: the live view's states per second of their stamps (``view.rate_hz``)
+VIEW_RATE_HZ = 50.0
 #: the controller node's parameters beyond its dataclasses: name, default, description
 EXTRA_PARAMETERS = (
     ('sync.plant', 'plant', f'start-up: the plant node; its {itf.COMMANDS} reader (matched) '
@@ -28,6 +31,9 @@ EXTRA_PARAMETERS = (
     ('watchdog.realtime_min', REALTIME_MIN_S, 'realtime: the watchdog holds after '
      'max(stale_periods * loop.period, this) without a valid state (a non-realtime host '
      'delays states by up to ~10 ms under load; 0 = stale_periods periods) [s]'),
+    ('view.rate_hz', VIEW_RATE_HZ, f'{itf.JOINT_STATES_THROTTLE}: the valid states read, as '
+     'they came, at most this many per second of their stamps, for the live view '
+     '(0 = none; <= 1000)'),
     ('autostart', True, 'configure and activate at start (false: wait for the lifecycle '
      'ChangeState service)'),
 )
@@ -47,8 +53,15 @@ COMMANDERS_SETTLE_S = 1.0
 
 def declare_extras(node: Any) -> dict[str, Any]:
     """Declare :data:`EXTRA_PARAMETERS` on ``node``; their values by name."""
-    return {name: declare_extra(node, name, default, doc)
-            for name, default, doc in EXTRA_PARAMETERS}
+    x = {name: declare_extra(node, name, default, doc) for name, default, doc in EXTRA_PARAMETERS}
+    if not 0.0 <= x['view.rate_hz'] <= 1000.0:
+        raise ValueError(f"view.rate_hz {x['view.rate_hz']}: must be 0..1000")
+    return x
+
+
+def view_decimator(rate_hz: float) -> Decimator | None:
+    """Which states go to :data:`~itf.JOINT_STATES_THROTTLE` (by their stamps, in ns)."""
+    return Decimator(itf.seconds_ns(1.0 / rate_hz)) if rate_hz > 0 else None
 
 
 class Rejected(Exception):

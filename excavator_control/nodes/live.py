@@ -6,10 +6,12 @@ for) and serves what it sees on a Foxglove WebSocket server (``ws://HOST:PORT``)
 for any browser (``http://HOST:PORT+1/``); ``--bag DIR [--rate R]`` plays a recording
 through the same servers. ``excavator run --live [PORT]`` starts it beside the loop.
 
-The node takes the newest state ``--rate-hz`` times a second (its reader's DDS cache keeps
-it; nothing runs per message) and hands one frame to :class:`live_feed.Feed`, with the
-reference of the latched plan and the soil force of the simulated plant's model at the
-state's stamp. What it reads and why: docs/LIVE.md.
+The node takes the newest of the controller's throttled states
+(``controller/joint_states_throttle``; ``joint_states`` where no controller publishes it)
+``--rate-hz`` times a second (its reader's DDS cache keeps it; nothing runs per message)
+and hands one frame to :class:`live_feed.Feed`, with the reference of the latched plan and
+the soil force of the simulated plant's model at the state's stamp. What it reads and why:
+docs/LIVE.md.
 """
 from __future__ import annotations
 
@@ -31,7 +33,9 @@ DEFAULT_HOST = '127.0.0.1'
 #: the states' reader keeps the newest state only (the one a frame shows)
 READER_DEPTH = 1
 #: readers taken as CDR bytes (the package's decoders: no Python message per sample)
-RAW = frozenset({'js', 'plan'})
+RAW = frozenset({'js', 'direct', 'plan'})
+#: joint_states is read itself after this long with no controller's throttled states [s]
+DIRECT_AFTER_S = 2.0
 #: the view's niceness where the idle policy is refused (its DDS and server threads too)
 NICE = 19
 
@@ -138,7 +142,7 @@ def make_node(args: argparse.Namespace, fox: Any, page: Any) -> Any:
             # reader at the loop's rate (each one costs the loop: docs/LIVE.md)
             self.tap = rclpy.create_node('live_tap', namespace=ns)
             topics = {
-                'js': (JointState, itf.JOINT_STATES, best_effort_qos(READER_DEPTH)),
+                'js': (JointState, itf.JOINT_STATES_THROTTLE, best_effort_qos(READER_DEPTH)),
                 'plan': (JointTrajectory, itf.CONTROLLER_TRAJECTORY, LATCHED_QOS),
                 'config': (String, itf.CONTROLLER_CONFIG, LATCHED_QOS),
                 'plant_config': (String, itf.PLANT_CONFIG, LATCHED_QOS),
@@ -146,6 +150,8 @@ def make_node(args: argparse.Namespace, fox: Any, page: Any) -> Any:
                 'life': (TransitionEvent, 'controller/transition_event', reliable_qos(10))}
             self.subs = {k: self.tap.create_subscription(t, name, lambda m: None, qos)
                          for k, (t, name, qos) in topics.items()}
+            self.direct: Any = None         # joint_states itself, without a controller's
+            self.next_graph, self.unthrottled_since = 0.0, None
             fqn = f'{ns.rstrip("/")}/controller'.lstrip('/')
             self.diag_name = f'{fqn}: loop'
             self.feed = Feed(fox, page)
@@ -161,8 +167,32 @@ def make_node(args: argparse.Namespace, fox: Any, page: Any) -> Any:
             self.js_dec = JointStateDecoder()
             print(itf.LIVE_READY, flush=True)
 
+        def watch_graph(self, now: float) -> None:
+            """Once a second: with a ``joint_states`` publisher but no controller publishing
+            its throttled states for :data:`DIRECT_AFTER_S`, read ``joint_states`` itself
+            (one more reader at the loop's rate), until a controller does."""
+            if now < self.next_graph:
+                return
+            self.next_graph = now + 1.0
+            tap, log = self.tap, self.get_logger()
+            throttled = tap.count_publishers(self.subs['js'].topic_name) > 0
+            if throttled or not tap.count_publishers(itf.JOINT_STATES):
+                self.unthrottled_since = None
+            elif self.unthrottled_since is None:
+                self.unthrottled_since = now
+            if self.direct is None and self.unthrottled_since is not None and (
+                    now - self.unthrottled_since >= DIRECT_AFTER_S):
+                self.direct = tap.create_subscription(
+                    JointState, itf.JOINT_STATES, lambda m: None, best_effort_qos(READER_DEPTH))
+                log.warning(f'no {itf.JOINT_STATES_THROTTLE} publisher: reading '
+                            f'{itf.JOINT_STATES} (a reader at the loop\'s rate)')
+            elif self.direct is not None and throttled:
+                tap.destroy_subscription(self.direct)
+                self.direct = None
+                log.info(f'reading {itf.JOINT_STATES_THROTTLE}')
+
         def take(self, key: str) -> list[Any]:
-            sub, out = self.subs[key], []
+            sub, out = self.subs[key] if key != 'direct' else self.direct, []
             raw = key in RAW
             while len(out) < 10_000:
                 with sub.handle:
@@ -176,15 +206,20 @@ def make_node(args: argparse.Namespace, fox: Any, page: Any) -> Any:
             if now < self.next:
                 return self.next - now
             self.next = max(self.next + self.period, now)
+            self.watch_graph(now)
             for key, handler in (('config', self.on_config),
                                  ('plant_config', self.on_plant_config),
                                  ('plan', self.on_plan), ('diag', self.on_diag),
-                                 ('life', self.on_life), ('js', self.on_state)):
+                                 ('life', self.on_life), ('js', self.on_state),
+                                 ('direct', self.on_state)):
+                if key == 'direct' and self.direct is None:
+                    continue
+                label = 'js' if key == 'direct' else key
                 for msg in self.take(key):
                     try:
                         handler(msg)
                     except Exception as exc:  # noqa: BLE001 - counted, never used
-                        self.rejected.reject(self.get_logger(), key, key, str(exc))
+                        self.rejected.reject(self.get_logger(), label, label, str(exc))
             try:
                 self.show(now)
             except Exception as exc:  # noqa: BLE001 - counted; the next frame is tried

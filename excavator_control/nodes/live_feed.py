@@ -22,6 +22,7 @@ class Feed:
         self.fox, self.page = fox, page
         self.machine = machine or MachineParams()
         self.trace = liveview.Trace()
+        self.trace_text = lo.TraceText(self.trace)
         self.plan: list[tuple[float, float]] = []
         self.scene_rate = liveview.Decimator(1.0 / lo.SCENE_HZ)
         # the server's time: 10 a second (broadcast_time blocked 7 ms a call, measured: profile
@@ -38,6 +39,8 @@ class Feed:
     def set_plan(self, positions: np.ndarray, t_ns: int = 0) -> None:
         """The planned joint positions (rows boom, stick, bucket): the tip's planned line."""
         self.plan = liveview.plan_line(self.machine, positions)
+        if self.fox is not None:
+            self.fox.log('/arm', lo.plan_scene(t_ns, self.plan), t_ns, latch=True)
         if self.page is not None:
             self.page.publish('plan', {'points': self.plan}, latch=True)
 
@@ -102,8 +105,8 @@ class Feed:
                     'header': {'stamp': lo.ros_time(t_ns), 'frame_id': liveview.FIXED_FRAME},
                     'vector': dict(zip('xyz', (lo._num(v) for v in soil)))}, t_ns)
             if self.scene_rate.due(now) and fox.wanted('/arm'):
-                fox.log('/arm', lo.scene_update(t_ns, arm, self.trace.with_last(tip),
-                                                self.plan, soil), t_ns)
+                fox.log('/arm', lo.scene_update(t_ns, arm, self.trace_text.text(tip), soil),
+                        t_ns)
             fox.resend_latched()
         if self.page is not None and self.page.wanted():
             def nums(v: Sequence[float] | None) -> list | None:

@@ -11,10 +11,12 @@ from __future__ import annotations
 import json
 import math
 import threading
+from collections import deque
+from itertools import islice
 from pathlib import Path
 from typing import Any, Sequence
 
-from ..core.liveview import FIXED_FRAME
+from ..core.liveview import FIXED_FRAME, Trace
 
 NUM, INT, STR, BOOL = ({'type': 'number'}, {'type': 'integer'}, {'type': 'string'},
                        {'type': 'boolean'})
@@ -121,14 +123,45 @@ def _line(points: Sequence[tuple[float, float]], rgba: tuple[float, ...],
             'color': {'r': r, 'g': g, 'b': b, 'a': a}, 'colors': [], 'indices': []}
 
 
-def scene_update(t_ns: int, arm: Sequence[tuple[float, float]],
-                 trace: Sequence[tuple[float, float]], plan: Sequence[tuple[float, float]],
-                 soil: Sequence[float] | None, soil_scale: float = 1e-5) -> dict[str, Any]:
-    """The arm's links, the tip's trace, the planned line and the soil force (an arrow at
-    the tip, ``soil_scale`` m per N; x F, z Fn of plant/soil_force) in the x-z plane."""
+def plan_scene(t_ns: int, plan: Sequence[tuple[float, float]]) -> dict[str, Any]:
+    """The planned line, an entity of its own: sent when the plan changes (and to a client
+    that subscribes), not with every update of the arm."""
+    return {'deletions': [], 'entities': [
+        _entity(t_ns, 'planned_line', lines=[_line(plan, (0.1, 0.4, 0.9, 1.0), 0.03)])]}
+
+
+class TraceText:
+    """The tip's trace (:class:`liveview.Trace`) as the JSON text of its points, each point
+    encoded once: the trace is most of a scene update (up to 2000 points, 10 a second)."""
+
+    def __init__(self, trace: Trace) -> None:
+        self.trace = trace
+        self.items: deque[str] = deque(maxlen=trace.points.maxlen)
+        self.added, self.clears = trace.added, trace.clears
+
+    def text(self, last: tuple[float, float]) -> str:
+        """The points, ending at ``last`` (the current tip), as a JSON array."""
+        tr = self.trace
+        new = min(tr.added - self.added, len(tr.points))
+        if tr.clears != self.clears:
+            self.items.clear()
+            new = len(tr.points)
+        for x, z in islice(tr.points, len(tr.points) - new, None):
+            self.items.append(json.dumps({'x': x, 'y': 0.0, 'z': z}))
+        self.added, self.clears = tr.added, tr.clears
+        tail = [] if tr.points and tr.points[-1] == last else [
+            json.dumps({'x': last[0], 'y': 0.0, 'z': last[1]})]
+        return '[' + ','.join([*self.items, *tail]) + ']'
+
+
+def scene_update(t_ns: int, arm: Sequence[tuple[float, float]], trace: str,
+                 soil: Sequence[float] | None, soil_scale: float = 1e-5) -> str:
+    """The arm's links, the tip's trace (:meth:`TraceText.text`) and the soil force (an
+    arrow at the tip, ``soil_scale`` m per N; x F, z Fn of plant/soil_force) in the x-z
+    plane, as JSON text."""
     ents = [_entity(t_ns, 'links', lines=[_line(arm, (0.95, 0.75, 0.1, 1.0), 0.08)]),
-            _entity(t_ns, 'tip_trace', lines=[_line(trace, (0.85, 0.1, 0.1, 1.0), 0.04)]),
-            _entity(t_ns, 'planned_line', lines=[_line(plan, (0.1, 0.4, 0.9, 1.0), 0.03)])]
+            _entity(t_ns, 'tip_trace', lines=[_line((), (0.85, 0.1, 0.1, 1.0), 0.04)])]
+    ents[1]['lines'][0]['points'] = _TRACE
     arrows = []
     if soil is not None and arm and all(math.isfinite(v) for v in soil):
         fx, fz = soil[0], soil[2]
@@ -142,7 +175,10 @@ def scene_update(t_ns: int, arm: Sequence[tuple[float, float]],
                 'head_length': 0.2 * length, 'head_diameter': 0.12,
                 'color': {'r': 0.2, 'g': 0.7, 'b': 0.2, 'a': 1.0}})
     ents.append(_entity(t_ns, 'soil_force', arrows=arrows))
-    return {'deletions': [], 'entities': ents}
+    return json.dumps({'deletions': [], 'entities': ents}).replace(json.dumps(_TRACE), trace, 1)
+
+
+_TRACE = '\x00trace'        # where the trace's text goes (no other string holds a NUL)
 
 
 def frame_transforms(t_ns: int, transforms: Sequence[Any]) -> dict[str, Any]:
