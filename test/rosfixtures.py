@@ -232,11 +232,12 @@ class Collector:
         self._deferred = None
         self.node.create_subscription(msg_type, itf.JOINT_STATES, cb, qos, raw=True)
 
-    def record(self, topic: str, msg_type: Any, depth: int = 20000) -> list[bytes]:
+    def record(self, topic: str, msg_type: Any, depth: int = 20000,
+               qos: Any = None) -> list[bytes]:
         from excavator_control.core import interfaces as itf
         from excavator_control.nodes.common import reliable_qos
         store = self.data.setdefault(topic, [])
-        qos = reliable_qos(depth)
+        qos = qos or reliable_qos(depth)
         if topic == itf.JOINT_STATES:
             self._deferred = (msg_type, store.append, qos)
         else:

@@ -229,11 +229,22 @@ def test_controller_maps_joint_states_by_name(context):
 @pytest.mark.dds
 def test_lockstep_paper_smc_equals_offline(procs, collector):
     """Full 7 s paper_smc run: states and commands bit-identical to the offline run."""
+    from sensor_msgs.msg import JointState
+
+    from excavator_control.nodes.common import best_effort_qos
     cfg = load_preset('paper_smc')
+    view = collector.record(itf.JOINT_STATES_THROTTLE, JointState, qos=best_effort_qos(1000))
     nodes, done, js, cmd, diags = _run_lockstep(cfg, procs, collector)
     assert done['status'] == 'ok' and done['steps'] == n_steps(cfg)
     assert done['rejected_total'] == 0 and done['ignored'] == 0
     _assert_matches_offline(cfg, _clean_states(js), _commands(cmd))
+    # the live view's states: the states themselves, as they came, one per 20 ms of stamps
+    by_stamp = {bytes(d[4:12]): bytes(d) for d in js}
+    assert len(view) >= 0.9 * n_steps(cfg) / 20 and all(
+        by_stamp[bytes(d[4:12])] == bytes(d) for d in view)
+    stamps = [int.from_bytes(d[4:8], 'little') * 10**9 + int.from_bytes(d[8:12], 'little')
+              for d in view]
+    assert all(b > a and (b - a) % 20_000_000 == 0 for a, b in zip(stamps, stamps[1:]))
     collector.wait_until(lambda: {'planner: loop', 'controller: loop', 'plant: loop'}
                          <= _diag_names(diags), 5.0, 'diagnostics of every node')
 
