@@ -1,6 +1,6 @@
 """``excavator live``: watch a running loop (or a bag) in Foxglove and in a browser.
 
-``excavator live [--port 8765] [--host 127.0.0.1] [--namespace NS] [--rate-hz 50]`` joins
+``excavator live [--port 8765] [--host 127.0.0.1] [--namespace NS] [--rate-hz 25]`` joins
 the loop in ``NS`` on this ROS domain as one more subscriber (best effort, never waited
 for) and serves what it sees on a Foxglove WebSocket server (``ws://HOST:PORT``) and a page
 for any browser (``http://HOST:PORT+1/``); ``--bag DIR [--rate R]`` plays a recording
@@ -30,6 +30,9 @@ ensure_ros_env(os.environ)     # as every node: DDS on this host unless the call
 
 DEFAULT_PORT = 8765
 DEFAULT_HOST = '127.0.0.1'
+#: frames a second: smooth on a screen, and each frame's work (about ten messages to the
+#: viewers) is taken from the loop's cores (docs/BENCHMARKS.md, bench_live)
+DEFAULT_RATE_HZ = 25.0
 #: the states' reader keeps the newest state only (the one a frame shows)
 READER_DEPTH = 1
 #: readers taken as CDR bytes (the package's decoders: no Python message per sample)
@@ -52,8 +55,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    'only; 0.0.0.0 serves every network the host is on)')
     p.add_argument('--namespace', default='', metavar='NS',
                    help="the loop's ROS namespace (default: none)")
-    p.add_argument('--rate-hz', type=float, default=50.0,
-                   help='frames per second sent to the viewers (default 50)')
+    p.add_argument('--rate-hz', type=float, default=DEFAULT_RATE_HZ,
+                   help=f'frames per second sent to the viewers (default {DEFAULT_RATE_HZ:g}; '
+                   'each frame costs the loop a little CPU, docs/LIVE.md)')
     p.add_argument('--bag', type=Path, default=None, metavar='DIR',
                    help='play this bag (ours, or one of `ros2 bag record`; mcap or sqlite3) '
                    'instead of joining a loop')
