@@ -81,6 +81,23 @@ def test_run_lockstep_no_record(cli, tmp_path, spawn):
         assert (out / 'logs' / f'{name}.log').exists()
 
 
+@pytest.mark.dds
+def test_profiled_run_writes_each_forked_nodes_profile(cli, tmp_path):
+    """EXCAVATOR_PROFILE=DIR: each forked node's main under cProfile, DIR/<node>.prof."""
+    import pstats
+    out, prof = tmp_path / 'run', tmp_path / 'prof'
+    prof.mkdir()
+    rc, text = cli('run', '--preset', 'paper_smc', '--no-record', '--no-progress', '--out',
+                   str(out), '--set', 'loop.duration=0.5',
+                   env={'EXCAVATOR_PROFILE': str(prof)}).wait(90)
+    assert rc == 0, text
+    assert _summary(out)['spawn'] == 'fork'
+    for name, callback in (('planner', '_publish'), ('controller', '_on_state'),
+                           ('plant', '_on_command')):
+        funcs = {f for _, _, f in pstats.Stats(str(prof / f'{name}.prof')).stats}
+        assert 'main' in funcs and callback in funcs, (name, sorted(funcs)[:20])
+
+
 @pytest.mark.slow
 @pytest.mark.dds
 @needs_recorder

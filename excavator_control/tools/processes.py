@@ -85,6 +85,11 @@ def fork_safe() -> bool:
             and not rclpy_initialised())
 
 
+#: a directory: each forked node runs under cProfile (timed by its main thread's CPU time)
+#: and writes ``DIR/<node>.prof`` at its exit (bench/bench_profile.py)
+PROFILE_ENV = 'EXCAVATOR_PROFILE'
+
+
 def fork_node(name: str, cmd: Sequence[str], env: dict[str, str], log: Path,
               capture: bool = False) -> Proc:
     """Start node ``name`` as a fork of this process that calls its module's ``main``
@@ -140,7 +145,17 @@ def fork_node(name: str, cmd: Sequence[str], env: dict[str, str], log: Path,
             sys.stdout = open(1, 'w', buffering=1, closefd=False)
             sys.stderr = open(2, 'w', buffering=1, closefd=False)
             sys.argv = list(argv)
-            code = importlib.import_module(module).main(list(argv))
+            main = importlib.import_module(module).main
+            if env.get(PROFILE_ENV):        # where each process's CPU goes (cProfile)
+                import cProfile
+                import time
+                prof = cProfile.Profile(time.thread_time)    # the main thread's CPU time
+                try:
+                    code = prof.runcall(main, list(argv))
+                finally:
+                    prof.dump_stats(os.path.join(env[PROFILE_ENV], f'{name}.prof'))
+            else:
+                code = main(list(argv))
         except SystemExit as exc:
             code = exc.code if isinstance(exc.code, int) else 1
         except BaseException:  # noqa: BLE001 - report, never return into the launcher
