@@ -9,6 +9,11 @@ Prints the result and writes it into docs/BENCHMARKS.md between the markers
 is left as it is; the file is created if needed).
 
     python bench/bench_analysis.py [--duration 7.0] [--repeat 5] [--no-write] [--one-by-one]
+    python bench/bench_analysis.py --long 1800 [--no-write]
+
+``--long D``: a run of D s (paper_smc, 1 kHz) analysed as a user does, ``excavator analyze
+BAG --json`` in a process of its own: its wall time and peak resident memory (section
+``bench_analysis_long``).
 
 ``--one-by-one`` decodes every message on its own (the codec's numpy path for messages of one
 layout off), to show what that path saves.
@@ -43,7 +48,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--no-write', action='store_true', help='do not update docs/BENCHMARKS.md')
     ap.add_argument('--one-by-one', action='store_true',
                     help='no batch decoding (compare; implies --no-write)')
+    ap.add_argument('--long', type=float, default=None, metavar='D',
+                    help='the whole `excavator analyze` of a D s run: time and peak memory')
     args = ap.parse_args(argv)
+    if args.long is not None:
+        return long_run(args.long, args.no_write)
     if args.one_by_one:
         from excavator_control.messages import cdr
         cdr.Layout.batch = lambda self, raw: None
@@ -93,6 +102,40 @@ def main(argv: list[str] | None = None) -> int:
         write_section(MARK, text)
         print(f'written to {ROOT / "docs" / "BENCHMARKS.md"}')
     return 0 if ok else 1
+
+
+def long_run(duration: float, no_write: bool) -> int:
+    import resource
+    import subprocess
+    from excavator_control.core.params import load_preset
+    from excavator_control.sim.offline import simulate, write_bag
+    cfg = load_preset('paper_smc', {'loop.duration': duration})
+    commit = subprocess.run(['git', 'rev-parse', '--short', 'HEAD'], cwd=ROOT,
+                            capture_output=True, text=True).stdout.strip() or '?'
+    with tempfile.TemporaryDirectory() as tmp:
+        bag = Path(tmp) / 'bag'
+        log, plan = simulate(cfg)
+        write_bag(bag, cfg, log, plan)
+        n = len(log.t_ns)
+        del log, plan
+        size_mb = sum(p.stat().st_size for p in bag.iterdir()) / 1e6
+        cmd = [str(Path(sys.executable).with_name('excavator')), 'analyze', str(bag), '--json',
+               '--out', str(Path(tmp) / 'report')]
+        t0 = time.perf_counter()
+        subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+        wall = time.perf_counter() - t0
+        rss_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+    text = (
+        '## Analysis of a long run (`bench/bench_analysis.py --long`)\n\n'
+        f'`python bench/bench_analysis.py --long {duration:g}` at {commit}: paper_smc at 1 kHz '
+        f'for {duration:g} s ({n} states, {6 * n + 2} messages, {size_mb:.0f} MB MCAP), '
+        f'`excavator analyze BAG --json` as a whole command: {wall:.1f} s, peak resident '
+        f'memory {rss_mb:.0f} MB. Python {platform.python_version()}, {platform.machine()}, '
+        f'{os.cpu_count()} CPU(s); {time.strftime("%Y-%m-%d %H:%M")}.\n')
+    print(text)
+    if not no_write:
+        write_section('bench_analysis_long', text)
+    return 0
 
 
 if __name__ == '__main__':

@@ -4,6 +4,7 @@ Which loop, configuration, pairing and time base: docs/ANALYSIS.md."""
 from __future__ import annotations
 
 import re
+from array import array
 from contextlib import closing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -101,13 +102,60 @@ class Run:
 
 
 # -- decoding (messages.codec) --------------------------------------------------------------
+#: the loop's per-step streams decoded in blocks of :data:`BLOCK` messages as they are read,
+#: by their type's block decoder (a decoded block keeps its values, not its CDR: a long bag's
+#: memory); the commands are kept as CDR (HOLD outputs and answers are told apart later)
+BLOCK_DECODERS = {('sensor_msgs/msg/JointState', t): codec.joint_state_block
+                  for t in (itf.JOINT_STATES, itf.REFERENCE, itf.SLIDING, itf.GAINS)}
+BLOCK_DECODERS[('geometry_msgs/msg/Vector3Stamped', itf.SOIL)] = codec.decode_vector3_stampeds
+BLOCK = 16384
+
+
 @dataclass
 class _Topic:
-    """Raw messages of one topic, in log-time order."""
+    """One topic's messages in log-time order: the CDR bytes (``raw``), or for a stream of
+    :data:`BLOCK_DECODERS` the blocks as read (``blocks``, in file order: what the decoder
+    gave, or the CDR where it could not; ``order``: the log-time order of their rows, None
+    if it is the file order)."""
 
     msgtype: str
     raw: list[bytes]
     log_ns: np.ndarray
+    blocks: list[Any] | None = None
+    order: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return len(self.log_ns)
+
+
+class _Acc:
+    """One topic's messages as they are read (see :class:`_Topic`)."""
+
+    __slots__ = ('msgtype', 'raw', 'logs', 'blocks', 'decode')
+
+    def __init__(self, msgtype: str, decode: Any = None) -> None:
+        self.msgtype, self.decode = msgtype, decode
+        self.raw: list[bytes] = []
+        self.logs = array('q')
+        self.blocks: list[Any] | None = [] if decode is not None else None
+
+    def add(self, t: int, data: bytes) -> None:
+        self.raw.append(data)
+        self.logs.append(t)
+        if self.blocks is not None and len(self.raw) >= BLOCK:
+            self.flush()
+
+    def flush(self) -> None:
+        """The pending CDR as a block (its columns if of one layout; else kept, and any
+        error is the decoder's, later, if the topic is used)."""
+        if self.blocks is None or not self.raw:
+            return
+        try:
+            block = self.decode(self.raw)
+        except ValueError:
+            block = None
+        self.blocks.append(self.raw if block is None else block)
+        self.raw = []
 
 
 @dataclass
@@ -139,19 +187,23 @@ def resolve_bag(path: Path | str) -> Path:
     return p
 
 
-def _sorted_topics(raw: dict[str, list[bytes]], logs: dict[str, list[int]],
-                   types: dict[str, str]) -> dict[str, _Topic]:
-    """Per topic, the raw messages in log-time order (stable: equal times keep file order)."""
+def _sorted_topics(acc: dict[str, _Acc]) -> dict[str, _Topic]:
+    """Per topic, the messages in log-time order (stable: equal times keep file order)."""
     topics: dict[str, _Topic] = {}
-    for topic, items in raw.items():
-        if not items:
+    for topic, a in acc.items():
+        a.flush()
+        if not a.logs:
             continue
-        log_ns = np.asarray(logs[topic], dtype=np.int64)
+        log_ns = np.asarray(a.logs, dtype=np.int64)
         order = np.argsort(log_ns, kind='stable')
-        if np.any(order != np.arange(len(order))):
-            items = [items[i] for i in order]
+        moved = bool(np.any(order != np.arange(len(order))))
+        items = a.raw
+        if moved:
             log_ns = log_ns[order]
-        topics[topic] = _Topic(types[topic], items, log_ns)
+            if a.blocks is None:
+                items = [items[i] for i in order]
+        topics[topic] = _Topic(a.msgtype, items if a.blocks is None else [], log_ns, a.blocks,
+                               order if moved and a.blocks is not None else None)
     return topics
 
 
@@ -164,24 +216,24 @@ def _read_topics(bag: Path) -> tuple[dict[str, _Topic], list[str]]:
         reader.open()
     except Exception as exc:  # noqa: BLE001 - rosbags raises several unrelated types
         raise BagError(f'{bag}: cannot open bag: {exc}') from exc
-    raw: dict[str, list[bytes]] = {}
-    logs: dict[str, list[int]] = {}
-    types: dict[str, str] = {}
+    acc: dict[str, _Acc] = {}
     with closing(reader):
-        _take(reader, raw, logs, types)
-        return _sorted_topics(raw, logs, types), sorted({c.topic for c in reader.connections})
+        _take(reader, acc)
+        return _sorted_topics(acc), sorted({c.topic for c in reader.connections})
 
 
-def _take(reader: Any, raw: dict[str, list[bytes]], logs: dict[str, list[int]],
-          types: dict[str, str]) -> int:
+def _take(reader: Any, acc: dict[str, _Acc]) -> int:
     """Add the wanted topics' messages of an open rosbags reader; returns how many."""
-    conns = [c for c in reader.connections if itf.split_namespace(c.topic, WANTED) is not None]
+    conns = []
+    for c in reader.connections:
+        hit = itf.split_namespace(c.topic, WANTED)
+        if hit is not None:
+            conns.append(c)
+            if c.topic not in acc:
+                acc[c.topic] = _Acc(c.msgtype, BLOCK_DECODERS.get((c.msgtype, hit[1])))
     n = 0
-    for c in conns:
-        types.setdefault(c.topic, c.msgtype)
     for c, t, data in reader.messages(connections=conns) if conns else ():
-        raw.setdefault(c.topic, []).append(bytes(data))
-        logs.setdefault(c.topic, []).append(t)
+        acc[c.topic].add(t, bytes(data))
         n += 1
     return n
 
@@ -234,9 +286,7 @@ class BagScan:
         self.config = config
         self.messages = 0
         self._done: set[str] = set()
-        self._raw: dict[str, list[bytes]] = {}
-        self._logs: dict[str, list[int]] = {}
-        self._types: dict[str, str] = {}
+        self._acc: dict[str, _Acc] = {}
 
     def _listed(self) -> list[str]:
         try:
@@ -269,12 +319,12 @@ class BagScan:
         except Exception as exc:  # noqa: BLE001 - rosbags raises several unrelated types
             raise BagError(f'{path}: cannot open storage file: {exc}') from exc
         with closing(reader):
-            return _take(reader, self._raw, self._logs, self._types)
+            return _take(reader, self._acc)
 
     def load(self) -> Run:
         """Read what is left and align it into a :class:`Run` (like :func:`load_run`)."""
         self.poll()
-        topics = _sorted_topics(self._raw, self._logs, self._types)
+        topics = _sorted_topics(self._acc)
         ns, chosen = select_namespace(self.path, topics, self.namespace)
         return _run_from_topics(self.path, chosen, self.label, ns, self.config)
 
@@ -345,17 +395,63 @@ def run_config(path: Path, topics: dict[str, _Topic], ns: str,
     return None, NO_CONFIG, '', '', 0, notes
 
 
+def _joint_states(name: str, tp: _Topic, joints: tuple[str, ...]) -> _JointStates:
+    """A JointState topic's stamps and position, velocity, effort in the order of
+    ``joints``, rows in log-time order (NaN in the rows of a field some blocks lack)."""
+    if tp.blocks is None:
+        return _JointStates(*_decode(name, codec.decode_joint_states, tp.raw, joints))
+    stamps, parts = [], []
+    for b in tp.blocks:
+        if isinstance(b, tuple):
+            names, t_ns, cols = b
+            idx = _decode(name, codec.joint_order, names, joints)
+            stamps.append(t_ns)
+            parts.append([None if c is None else c[:, idx] for c in cols])
+        else:
+            t_ns, arrs = _decode(name, codec.decode_joint_states, b, joints)
+            stamps.append(t_ns)
+            parts.append(arrs)
+    arrays: list[np.ndarray | None] = []
+    for k in range(3):
+        if all(p[k] is None for p in parts):
+            arrays.append(None)
+            continue
+        arrays.append(np.concatenate([np.full((len(t), len(joints)), np.nan) if p[k] is None
+                                      else p[k] for t, p in zip(stamps, parts)]))
+    t_all = np.concatenate(stamps)
+    if tp.order is not None:
+        t_all = t_all[tp.order]
+        arrays = [None if a is None else a[tp.order] for a in arrays]
+    return _JointStates(t_all, arrays)
+
+
+def _vector3s(name: str, tp: _Topic) -> tuple[np.ndarray, np.ndarray]:
+    """A Vector3Stamped topic's stamps and (n, 3) values, rows in log-time order."""
+    if tp.blocks is None:
+        return _decode(name, codec.decode_vector3_stampeds, tp.raw)
+    parts = [b if isinstance(b, tuple) else _decode(name, codec.decode_vector3_stampeds, b)
+             for b in tp.blocks]
+    t_ns, xyz = np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+    return (t_ns, xyz) if tp.order is None else (t_ns[tp.order], xyz[tp.order])
+
+
 def _at(stamps: np.ndarray, values: np.ndarray,
         common: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The rows of ``values`` (the first of each stamp) at the sorted stamps ``common``, NaN
     where a stamp has none, and the mask of the stamps that have one."""
     _, u = np.unique(stamps, return_index=True)
-    out = np.full((len(common),) + values.shape[1:], np.nan)
     if not len(u):
-        return out, np.zeros(len(common), dtype=bool)
-    pos = np.minimum(np.searchsorted(stamps[u], common), len(u) - 1)
-    hit = stamps[u][pos] == common
-    out[hit] = values[u][pos[hit]]
+        return (np.full((len(common),) + values.shape[1:], np.nan),
+                np.zeros(len(common), dtype=bool))
+    su = stamps[u]
+    pos = np.minimum(np.searchsorted(su, common), len(u) - 1)
+    hit = su[pos] == common
+    rows = u[pos[hit]]
+    if len(rows) == len(common):          # a row at every stamp: no NaN to fill
+        same = len(rows) == len(values) and bool(np.all(rows == np.arange(len(rows))))
+        return (values if same else values[rows]), hit
+    out = np.full((len(common),) + values.shape[1:], np.nan)
+    out[hit] = values[rows]
     return out, hit
 
 
@@ -372,8 +468,10 @@ def load_run(bag: Path | str, label: str = '', config: Any = None,
 
 def _reference_names(topics: dict[str, _Topic]) -> tuple[str, ...]:
     """The joints of a bag without configuration: the names on controller/reference."""
-    names = tuple(_decode(itf.REFERENCE, codec.decode_joint_state,
-                          topics[itf.REFERENCE].raw[0])[2])
+    tp = topics[itf.REFERENCE]
+    first = tp.blocks[0] if tp.blocks else tp.raw
+    names = tuple(first[0] if isinstance(first, tuple) else
+                  _decode(itf.REFERENCE, codec.decode_joint_state, first[0])[2])
     if not names or len(set(names)) != len(names):
         raise BagError(f'topic {itf.REFERENCE}: joint names {list(names)} cannot name the '
                        'joints (no configuration recorded or given)')
@@ -413,8 +511,7 @@ def _run_from_topics(path: Path, topics: dict[str, _Topic], label: str,
         return itf.resolve(topic, ns)
 
     def js(topic: str) -> _JointStates | None:
-        return _JointStates(*_decode(R(topic), codec.decode_joint_states, topics[topic].raw,
-                                     joints)) if topic in topics else None
+        return _joint_states(R(topic), topics[topic], joints) if topic in topics else None
 
     state, ref, sl, gn = js(itf.JOINT_STATES), js(itf.REFERENCE), js(itf.SLIDING), js(itf.GAINS)
     assert state is not None and ref is not None
@@ -480,8 +577,7 @@ def _run_from_topics(path: Path, topics: dict[str, _Topic], label: str,
                          '(a restarted plant): the first is used')
     soil = None                           # the plant's soil force (F, Ft, Fn) at each state
     if itf.SOIL in topics:
-        soil, hit = _at(*_decode(R(itf.SOIL), codec.decode_vector3_stampeds,
-                                 topics[itf.SOIL].raw), common)
+        soil, hit = _at(*_vector3s(R(itf.SOIL), topics[itf.SOIL]), common)
         bad = hit & ~np.all(np.isfinite(soil), axis=1)
         if bad.any():                     # validated before use: a non-finite force is unknown
             soil[bad] = np.nan

@@ -52,33 +52,49 @@ class JointStateDecoder(Cached):
         super().__init__(_walk_joint_state, _js_fast)
 
 
-def decode_joint_states(raw: Sequence[bytes], joints: Sequence[str]
-                        ) -> tuple[np.ndarray, list[np.ndarray | None]]:
-    """Many JointState CDR: ``t_ns (n,)`` and position, velocity, effort as (n, len(joints))
-    in the order of ``joints`` (found by name in each message; None for a field no message
-    fills), at once (numpy) if all share the first's layout; CdrError, ValueError for a
-    joint missing."""
-    def index(names: list[str]) -> list[int]:
-        missing = [j for j in joints if j not in names]
-        if missing:
-            raise ValueError(f'joint(s) {missing} missing (the messages name {names}; the run '
-                             f'configuration expects {list(joints)})')
-        return [names.index(j) for j in joints]
+def joint_order(names: Sequence[str], joints: Sequence[str]) -> list[int]:
+    """The index in ``names`` of each of ``joints``; ValueError naming any missing."""
+    missing = [j for j in joints if j not in names]
+    if missing:
+        raise ValueError(f'joint(s) {missing} missing (the messages name {list(names)}; the '
+                         f'run configuration expects {list(joints)})')
+    return [list(names).index(j) for j in joints]
+
+
+def joint_state_block(raw: Sequence[bytes]
+                      ) -> tuple[list[str], np.ndarray, list[np.ndarray | None]] | None:
+    """Many JointState CDR of the first's layout at once (numpy): its names, ``t_ns (n,)``
+    and position, velocity, effort as (n, len(names)) in the messages' order (None for a
+    field that does not hold one value per name); None if a message has another layout;
+    CdrError."""
     r = Reader(raw[0])
     names = _walk_joint_state(r)[2]
     lay = Layout(r)
     mat = lay.batch(raw)
-    if mat is not None:
-        idx = index(names)
-        return lay.stamps(mat), [lay.column(mat, o, 'f8', n)[:, idx] if n == len(names) and n
-                                 else None for o, n in lay.runs]
+    if mat is None:
+        return None
+    return names, lay.stamps(mat), [lay.column(mat, o, 'f8', n) if n == len(names) and n
+                                    else None for o, n in lay.runs]
+
+
+def decode_joint_states(raw: Sequence[bytes], joints: Sequence[str]
+                        ) -> tuple[np.ndarray, list[np.ndarray | None]]:
+    """Many JointState CDR: ``t_ns (n,)`` and position, velocity, effort as (n, len(joints))
+    in the order of ``joints`` (found by name in each message; None for a field no message
+    fills), at once (:func:`joint_state_block`) if all share the first's layout; CdrError,
+    ValueError for a joint missing."""
+    block = joint_state_block(raw)
+    if block is not None:
+        names, t_ns, cols = block
+        idx = joint_order(names, joints)
+        return t_ns, [None if c is None else c[:, idx] for c in cols]
     t_ns = np.empty(len(raw), dtype=np.int64)
     arrs = [np.full((len(raw), len(joints)), np.nan) for _ in range(3)]
     present = [False, False, False]
     for i, b in enumerate(raw):
         sec, nsec, names, *values = decode_joint_state(b)
         t_ns[i] = sec * NS + nsec
-        idx = index(names)
+        idx = joint_order(names, joints)
         for k, v in enumerate(values):
             if len(v) == len(names) and len(v):
                 arrs[k][i] = np.asarray(v, dtype=float)[idx]
