@@ -747,3 +747,34 @@ def test_model_error_uses_the_plants_masses(tmp_path: Path) -> None:
     assert np.abs(expected).max() > 100.0
     run = load_run(synthetic_bag(tmp_path / 'b', n, cfg=cfg, q=q))
     np.testing.assert_allclose(model_error(run), expected, rtol=1e-9, atol=1e-6)
+
+
+def test_a_long_series_is_drawn_as_the_envelope_of_its_bins_and_keeps_its_gaps():
+    """figures.envelope against the bins' least and greatest values computed one by one;
+    a NaN (a gap) breaks the line after its bin; a short series is left as it is."""
+    from excavator_control.analysis.figures import envelope
+    rng = np.random.default_rng(5)
+    n, most = 10_007, 1000
+    t = np.arange(n) * 1e-3
+    y = np.cumsum(rng.normal(size=(n, 2)), axis=0)
+    y[4321, 1] = np.nan
+    out_t, out_y = envelope(t, y, most)
+    k = -(-n // (most // 2))
+    bins = [slice(a, min(a + k, n)) for a in range(0, n, k)]
+    want_t, want_y = [], []
+    for b in bins:
+        want_t += [t[b].min(), t[b].max()]
+        want_y += [np.nanmin(y[b], axis=0), np.nanmax(y[b], axis=0)]
+        if np.isnan(y[b]).any():
+            want_t.append(np.nan)
+            want_y.append([np.nan, np.nan])
+    assert len(out_t) <= most + 1
+    np.testing.assert_array_equal(out_t, want_t)
+    np.testing.assert_array_equal(out_y, np.array(want_y))
+    one_t, one_y = envelope(t, y[:, 0], most)       # 1-D: as its column alone
+    col_t, col_y = envelope(t, y[:, :1], most)
+    np.testing.assert_array_equal(one_t, col_t)
+    np.testing.assert_array_equal(one_y, col_y[:, 0])
+    assert not np.isnan(one_y).any()
+    short = y[:most]
+    assert envelope(t[:most], short, most)[1] is short

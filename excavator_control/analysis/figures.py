@@ -20,6 +20,9 @@ from .reader import Run
 DPI = 130
 TIME_LABEL = "time t [s] from the run's start"
 ZOOM_WIDTH_S = 0.1
+#: the most points a line of a time series is drawn with (:func:`envelope`): a figure
+#: 1400 px wide shows no more, and a long run's lines stay small
+MAX_POINTS = 20_000
 _JOINTS = {'boom_joint': ('boom', 'θ₂'), 'stick_joint': ('stick', 'θ₃'),
            'bucket_joint': ('bucket', 'θ₄')}
 _SWITCH = {'smc': 'Ks·sign(s)', 'asmc': 'Ks·Φ(s)'}
@@ -84,12 +87,39 @@ def _same_reference(runs: Sequence[Run]) -> bool:
 
 def _gapped(run: Run, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(t, y) of a run's series with a NaN after each gap (:mod:`.coverage`), so that a
-    line is broken where states are missing instead of bridging them."""
+    line is broken where states are missing instead of bridging them; a long one as its
+    :func:`envelope`."""
     t = run_time(run)
     gap = np.flatnonzero(np.diff(run.t_ns) > GAP_PERIODS * time_base(run).period_ns) + 1
     if not len(gap):
+        return envelope(t, y)
+    return envelope(np.insert(t, gap, np.nan),
+                    np.insert(np.asarray(y, dtype=float), gap, np.nan, axis=0))
+
+
+def envelope(t: np.ndarray, y: np.ndarray, max_points: int = MAX_POINTS
+             ) -> tuple[np.ndarray, np.ndarray]:
+    """A series of more than ``max_points`` rows as what a figure can show of it: each bin
+    of k consecutive rows (k the fewest that gives at most ``max_points // 2`` bins) as two
+    points, its least value at its first time and its greatest at its last (per column of
+    a 2-D ``y``), and a NaN row after a bin that holds one (a gap stays a gap). Shorter
+    series are returned as they are."""
+    n = len(t)
+    if n <= max_points:
         return t, y
-    return np.insert(t, gap, np.nan), np.insert(np.asarray(y, dtype=float), gap, np.nan, axis=0)
+    k = -(-n // (max_points // 2))
+    pad = (-n) % k
+    ys = np.asarray(y, dtype=float)
+    flat = ys.reshape(n, -1)
+    tt = np.pad(np.asarray(t, dtype=float), (0, pad), mode='edge').reshape(-1, k)
+    yy = np.pad(flat, ((0, pad), (0, 0)), mode='edge').reshape(len(tt), k, flat.shape[1])
+    hole = np.isnan(yy).any(axis=(1, 2)) | np.isnan(tt).any(axis=1)
+    out_t = np.stack([np.fmin.reduce(tt, axis=1), np.fmax.reduce(tt, axis=1)], axis=1).ravel()
+    out_y = np.stack([np.fmin.reduce(yy, axis=1), np.fmax.reduce(yy, axis=1)],
+                     axis=1).reshape(2 * len(tt), flat.shape[1])
+    at = 2 * (np.flatnonzero(hole) + 1)
+    out_t, out_y = np.insert(out_t, at, np.nan), np.insert(out_y, at, np.nan, axis=0)
+    return out_t, (out_y[:, 0] if ys.ndim == 1 else out_y.reshape((-1,) + ys.shape[1:]))
 
 
 def run_name(run: Run) -> str:
@@ -304,10 +334,12 @@ def fig_tip(runs: Sequence[Run], path: Path) -> Path:
                       'configuration)')
             continue
         actual, desired = tip_positions(run)
+        desired = _thinned(desired)
         if i == 0 or not same:
             ax_p.plot(desired[:, 0], desired[:, 1], '--', color='k', lw=1.2,
                       label='desired (θd)' + ('' if same else f' {run.label}'))
-        ax_p.plot(actual[:, 0], actual[:, 1], color=_color(i), lw=1.3, label=run_name(run))
+        path_pts = _thinned(actual)
+        ax_p.plot(path_pts[:, 0], path_pts[:, 1], color=_color(i), lw=1.3, label=run_name(run))
         ax_p.plot(actual[0, 0], actual[0, 1], 'o', mfc='none', mec=_color(i), ms=6 + 3 * i)
         ax_e.plot(*_gapped(run, tip_error(run) * 100.0), color=_color(i), lw=1.2,
                   label=run_name(run))
@@ -321,6 +353,12 @@ def fig_tip(runs: Sequence[Run], path: Path) -> Path:
     ax_e.set_title('tip position error')
     _finish(ax_e)
     return _save(fig, path, 'Bucket tip K in the x₁–z₁ plane', [ax_e])
+
+
+def _thinned(points: np.ndarray) -> np.ndarray:
+    """A path of more than :data:`MAX_POINTS` points as every k-th one and the last."""
+    step = -(-len(points) // MAX_POINTS)
+    return np.vstack([points[::step], points[-1:]]) if step > 1 else points
 
 
 def tip_axes(ax: Any) -> None:
