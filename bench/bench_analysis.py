@@ -105,7 +105,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def long_run(duration: float, no_write: bool) -> int:
-    import resource
     import subprocess
     from excavator_control.core.params import load_preset
     from excavator_control.sim.offline import simulate, write_bag
@@ -122,9 +121,13 @@ def long_run(duration: float, no_write: bool) -> int:
         cmd = [str(Path(sys.executable).with_name('excavator')), 'analyze', str(bag), '--json',
                '--out', str(Path(tmp) / 'report')]
         t0 = time.perf_counter()
-        subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+        popen = subprocess.Popen(cmd, stdout=subprocess.DEVNULL)
+        _, status, usage = os.wait4(popen.pid, 0)      # this process's own peak, no other's
+        popen.returncode = os.waitstatus_to_exitcode(status)
         wall = time.perf_counter() - t0
-        rss_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+        if popen.returncode:
+            raise RuntimeError(f'{cmd} exited with {popen.returncode}')
+        rss_mb = usage.ru_maxrss / 1024
     text = (
         '## Analysis of a long run (`bench/bench_analysis.py --long`)\n\n'
         f'`python bench/bench_analysis.py --long {duration:g}` at {commit}: paper_smc at 1 kHz '

@@ -778,3 +778,45 @@ def test_a_long_series_is_drawn_as_the_envelope_of_its_bins_and_keeps_its_gaps()
     assert not np.isnan(one_y).any()
     short = y[:most]
     assert envelope(t[:most], short, most)[1] is short
+
+
+@pytest.mark.parametrize('block', [7, 64])
+def test_a_bag_read_in_blocks_is_the_bag_read_at_once(tmp_path: Path, monkeypatch, block) -> None:
+    """The per-step streams decoded block by block as they are read (a long bag's memory)
+    give the arrays one decode gives, bit for bit and in C order: blocks of one layout,
+    blocks whose joint order differs from the last one's, and log times out of file order."""
+    from excavator_control.analysis import reader
+    n = 300
+    q = _moving_q(n)
+    e = np.tile([0.01, 0.02, 0.03], (n, 1))
+    rev = list(reversed(JOINTS))
+    plain = synthetic_bag(tmp_path / 'a', n, q=q, e=e, soil=np.tile([1.0, 2.0, 3.0], (n, 1)))
+    mixed = synthetic_bag(tmp_path / 'b', n, q=q, e=e, names={itf.JOINT_STATES: rev})
+    once = {b: load_run(b) for b in (plain, mixed)}
+    monkeypatch.setattr(reader, 'BLOCK', block)
+    fields = ('t_ns', 'q', 'qd', 'effort', 'tau', 'q_ref', 'qd_ref', 'qdd_ref', 's',
+              'integral', 'switching', 'ks', 'tau_m', 'soil')
+    for bag, whole in once.items():
+        blocks = load_run(bag)
+        for f in fields:
+            a, b = getattr(whole, f), getattr(blocks, f)
+            assert (a is None) == (b is None), f
+            if a is not None:
+                np.testing.assert_array_equal(b, a, err_msg=f)
+                assert b.flags['C_CONTIGUOUS'], f
+        assert blocks.notes == whole.notes
+    # a stream whose log times are not in file order: its rows are put in log-time order
+    path = tmp_path / 'c'
+    cfg = RunConfig(preset='synthetic')
+    with bagio.BagWriter(path) as bag:
+        write_config(bag, cfg)
+        for i in range(n):
+            t = i * 1_000_000
+            log = t if i % 10 else t + 5_500_000          # every tenth logged late
+            bag.write(itf.JOINT_STATES, log, rosmsg.joint_state(t, JOINTS, q[i], q[i], q[i]))
+            bag.write(itf.REFERENCE, t, rosmsg.joint_state(t, JOINTS, q[i], q[i], q[i]))
+    late = load_run(path)
+    monkeypatch.setattr(reader, 'BLOCK', 10 ** 6)
+    at_once = load_run(path)
+    np.testing.assert_array_equal(late.t_ns, at_once.t_ns)
+    np.testing.assert_array_equal(late.q, at_once.q)

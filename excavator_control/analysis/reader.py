@@ -411,14 +411,19 @@ def _joint_states(name: str, tp: _Topic, joints: tuple[str, ...]) -> _JointState
             t_ns, arrs = _decode(name, codec.decode_joint_states, b, joints)
             stamps.append(t_ns)
             parts.append(arrs)
+    t_all = np.concatenate(stamps)
     arrays: list[np.ndarray | None] = []
-    for k in range(3):
+    for k in range(3):                    # filled block by block: C order, as one decode
         if all(p[k] is None for p in parts):
             arrays.append(None)
             continue
-        arrays.append(np.concatenate([np.full((len(t), len(joints)), np.nan) if p[k] is None
-                                      else p[k] for t, p in zip(stamps, parts)]))
-    t_all = np.concatenate(stamps)
+        out = np.full((len(t_all), len(joints)), np.nan)
+        at = 0
+        for t, p in zip(stamps, parts):
+            if p[k] is not None:
+                out[at:at + len(t)] = p[k]
+            at += len(t)
+        arrays.append(out)
     if tp.order is not None:
         t_all = t_all[tp.order]
         arrays = [None if a is None else a[tp.order] for a in arrays]
