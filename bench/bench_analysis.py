@@ -106,20 +106,18 @@ def main(argv: list[str] | None = None) -> int:
 
 def long_run(duration: float, no_write: bool) -> int:
     import subprocess
-    from excavator_control.core.params import load_preset
-    from excavator_control.sim.offline import simulate, write_bag
-    cfg = load_preset('paper_smc', {'loop.duration': duration})
     commit = subprocess.run(['git', 'rev-parse', '--short', 'HEAD'], cwd=ROOT,
                             capture_output=True, text=True).stdout.strip() or '?'
+    exe = str(Path(sys.executable).with_name('excavator'))
     with tempfile.TemporaryDirectory() as tmp:
+        # the bag written by another process: a child's peak memory starts from its parent's
+        subprocess.run([exe, 'offline', '--preset', 'paper_smc', '--set',
+                        f'loop.duration={duration}', '--out', tmp], check=True,
+                       stdout=subprocess.DEVNULL)
         bag = Path(tmp) / 'bag'
-        log, plan = simulate(cfg)
-        write_bag(bag, cfg, log, plan)
-        n = len(log.t_ns)
-        del log, plan
+        n = int(round(duration * 1000)) + 1
         size_mb = sum(p.stat().st_size for p in bag.iterdir()) / 1e6
-        cmd = [str(Path(sys.executable).with_name('excavator')), 'analyze', str(bag), '--json',
-               '--out', str(Path(tmp) / 'report')]
+        cmd = [exe, 'analyze', str(bag), '--json', '--out', str(Path(tmp) / 'report')]
         t0 = time.perf_counter()
         popen = subprocess.Popen(cmd, stdout=subprocess.DEVNULL)
         _, status, usage = os.wait4(popen.pid, 0)      # this process's own peak, no other's
