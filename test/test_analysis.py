@@ -785,7 +785,7 @@ def test_a_bag_read_in_blocks_is_the_bag_read_at_once(tmp_path: Path, monkeypatc
     """The per-step streams decoded block by block as they are read (a long bag's memory)
     give the arrays one decode gives, bit for bit and in C order: blocks of one layout,
     blocks whose joint order differs from the last one's, and log times out of file order."""
-    from excavator_control.analysis import reader
+    from excavator_control.analysis import streams
     n = 300
     q = _moving_q(n)
     e = np.tile([0.01, 0.02, 0.03], (n, 1))
@@ -793,7 +793,7 @@ def test_a_bag_read_in_blocks_is_the_bag_read_at_once(tmp_path: Path, monkeypatc
     plain = synthetic_bag(tmp_path / 'a', n, q=q, e=e, soil=np.tile([1.0, 2.0, 3.0], (n, 1)))
     mixed = synthetic_bag(tmp_path / 'b', n, q=q, e=e, names={itf.JOINT_STATES: rev})
     once = {b: load_run(b) for b in (plain, mixed)}
-    monkeypatch.setattr(reader, 'BLOCK', block)
+    monkeypatch.setattr(streams, 'BLOCK', block)
     fields = ('t_ns', 'q', 'qd', 'effort', 'tau', 'q_ref', 'qd_ref', 'qdd_ref', 's',
               'integral', 'switching', 'ks', 'tau_m', 'soil')
     for bag, whole in once.items():
@@ -816,7 +816,7 @@ def test_a_bag_read_in_blocks_is_the_bag_read_at_once(tmp_path: Path, monkeypatc
             bag.write(itf.JOINT_STATES, log, rosmsg.joint_state(t, JOINTS, q[i], q[i], q[i]))
             bag.write(itf.REFERENCE, t, rosmsg.joint_state(t, JOINTS, q[i], q[i], q[i]))
     late = load_run(path)
-    monkeypatch.setattr(reader, 'BLOCK', 10 ** 6)
+    monkeypatch.setattr(streams, 'BLOCK', 10 ** 6)
     at_once = load_run(path)
     np.testing.assert_array_equal(late.t_ns, at_once.t_ns)
     np.testing.assert_array_equal(late.q, at_once.q)

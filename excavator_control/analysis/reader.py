@@ -4,7 +4,6 @@ Which loop, configuration, pairing and time base: docs/ANALYSIS.md."""
 from __future__ import annotations
 
 import re
-from array import array
 from contextlib import closing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -16,18 +15,11 @@ import yaml
 from ..core import interfaces as itf
 from ..core.params import ParameterError, RunConfig, overrides_from_ros_yaml, yaml_load
 from ..messages import codec, rosmsg
+from . import streams as st
+from .streams import REQUIRED, WANTED, BagError, Topic
 
-REQUIRED = (itf.JOINT_STATES, itf.REFERENCE)
-OPTIONAL = (itf.COMMANDS, itf.SLIDING, itf.GAINS, itf.SOIL, itf.TRAJECTORY,
-            itf.CONTROLLER_TRAJECTORY, itf.CONTROLLER_CONFIG, itf.PLANT_CONFIG, itf.RUN_CONFIG)
-#: every topic the analysis reads (relative names)
-WANTED = REQUIRED + OPTIONAL
 #: :attr:`Run.config_source` when the bag holds no configuration and none was given
 NO_CONFIG = ''
-
-
-class BagError(ValueError):
-    """A bag cannot be analysed (missing topic or joint, unreadable file); names which."""
 
 
 @dataclass
@@ -101,78 +93,6 @@ class Run:
         return len(self.t_ns)
 
 
-# -- decoding (messages.codec) --------------------------------------------------------------
-#: the loop's per-step streams decoded in blocks of :data:`BLOCK` messages as they are read,
-#: by their type's block decoder (a decoded block keeps its values, not its CDR: a long bag's
-#: memory); the commands are kept as CDR (HOLD outputs and answers are told apart later)
-BLOCK_DECODERS = {('sensor_msgs/msg/JointState', t): codec.joint_state_block
-                  for t in (itf.JOINT_STATES, itf.REFERENCE, itf.SLIDING, itf.GAINS)}
-BLOCK_DECODERS[('geometry_msgs/msg/Vector3Stamped', itf.SOIL)] = codec.decode_vector3_stampeds
-BLOCK = 16384
-
-
-@dataclass
-class _Topic:
-    """One topic's messages in log-time order: the CDR bytes (``raw``), or for a stream of
-    :data:`BLOCK_DECODERS` the blocks as read (``blocks``, in file order: what the decoder
-    gave, or the CDR where it could not; ``order``: the log-time order of their rows, None
-    if it is the file order)."""
-
-    msgtype: str
-    raw: list[bytes]
-    log_ns: np.ndarray
-    blocks: list[Any] | None = None
-    order: np.ndarray | None = None
-
-    def __len__(self) -> int:
-        return len(self.log_ns)
-
-
-class _Acc:
-    """One topic's messages as they are read (see :class:`_Topic`)."""
-
-    __slots__ = ('msgtype', 'raw', 'logs', 'blocks', 'decode')
-
-    def __init__(self, msgtype: str, decode: Any = None) -> None:
-        self.msgtype, self.decode = msgtype, decode
-        self.raw: list[bytes] = []
-        self.logs = array('q')
-        self.blocks: list[Any] | None = [] if decode is not None else None
-
-    def add(self, t: int, data: bytes) -> None:
-        self.raw.append(data)
-        self.logs.append(t)
-        if self.blocks is not None and len(self.raw) >= BLOCK:
-            self.flush()
-
-    def flush(self) -> None:
-        """The pending CDR as a block (its columns if of one layout; else kept, and any
-        error is the decoder's, later, if the topic is used)."""
-        if self.blocks is None or not self.raw:
-            return
-        try:
-            block = self.decode(self.raw)
-        except ValueError:
-            block = None
-        self.blocks.append(self.raw if block is None else block)
-        self.raw = []
-
-
-@dataclass
-class _JointStates:
-    t_ns: np.ndarray
-    arrays: list[np.ndarray | None]     # position, velocity, effort: (n, joints) or None
-
-
-def _decode(topic: str, func: Any, *args: Any) -> Any:
-    """``func(*args)`` of :mod:`.codec` or :mod:`.rosmsg`, its error (CdrError, ValueError)
-    a BagError."""
-    try:
-        return func(*args)
-    except ValueError as exc:
-        raise BagError(f'topic {topic}: {exc}') from None
-
-
 # -- bag access --------------------------------------------------------------------------
 def resolve_bag(path: Path | str) -> Path:
     """A bag directory, a storage file, or a run directory holding ``bag/``."""
@@ -187,63 +107,12 @@ def resolve_bag(path: Path | str) -> Path:
     return p
 
 
-def _sorted_topics(acc: dict[str, _Acc]) -> dict[str, _Topic]:
-    """Per topic, the messages in log-time order (stable: equal times keep file order)."""
-    topics: dict[str, _Topic] = {}
-    for topic, a in acc.items():
-        a.flush()
-        if not a.logs:
-            continue
-        log_ns = np.asarray(a.logs, dtype=np.int64)
-        order = np.argsort(log_ns, kind='stable')
-        moved = bool(np.any(order != np.arange(len(order))))
-        items = a.raw
-        if moved:
-            log_ns = log_ns[order]
-            if a.blocks is None:
-                items = [items[i] for i in order]
-        topics[topic] = _Topic(a.msgtype, items if a.blocks is None else [], log_ns, a.blocks,
-                               order if moved and a.blocks is not None else None)
-    return topics
-
-
-def _read_topics(bag: Path) -> tuple[dict[str, _Topic], list[str]]:
-    """The wanted topics (by resolved name) and every topic of the bag."""
-    from rosbags.highlevel import AnyReader
-    from ..messages import bagio
-    try:
-        reader = AnyReader([bag], default_typestore=bagio.TYPESTORE)
-        reader.open()
-    except Exception as exc:  # noqa: BLE001 - rosbags raises several unrelated types
-        raise BagError(f'{bag}: cannot open bag: {exc}') from exc
-    acc: dict[str, _Acc] = {}
-    with closing(reader):
-        _take(reader, acc)
-        return _sorted_topics(acc), sorted({c.topic for c in reader.connections})
-
-
-def _take(reader: Any, acc: dict[str, _Acc]) -> int:
-    """Add the wanted topics' messages of an open rosbags reader; returns how many."""
-    conns = []
-    for c in reader.connections:
-        hit = itf.split_namespace(c.topic, WANTED)
-        if hit is not None:
-            conns.append(c)
-            if c.topic not in acc:
-                acc[c.topic] = _Acc(c.msgtype, BLOCK_DECODERS.get((c.msgtype, hit[1])))
-    n = 0
-    for c, t, data in reader.messages(connections=conns) if conns else ():
-        acc[c.topic].add(t, bytes(data))
-        n += 1
-    return n
-
-
-def select_namespace(path: Path, topics: dict[str, _Topic], namespace: str | None = None,
-                     every: Sequence[str] = ()) -> tuple[str, dict[str, _Topic]]:
+def select_namespace(path: Path, topics: dict[str, Topic], namespace: str | None = None,
+                     every: Sequence[str] = ()) -> tuple[str, dict[str, Topic]]:
     """The loop's namespace and its topics by relative name (see the module docstring);
     ``namespace`` None: the one namespace that holds a loop. BagError naming what is there
     when there is none, or several."""
-    per: dict[str, dict[str, _Topic]] = {}
+    per: dict[str, dict[str, Topic]] = {}
     for name, tp in topics.items():
         hit = itf.split_namespace(name, WANTED)
         if hit is not None:
@@ -286,7 +155,7 @@ class BagScan:
         self.config = config
         self.messages = 0
         self._done: set[str] = set()
-        self._acc: dict[str, _Acc] = {}
+        self._acc: dict[str, st.Acc] = {}
 
     def _listed(self) -> list[str]:
         try:
@@ -319,12 +188,12 @@ class BagScan:
         except Exception as exc:  # noqa: BLE001 - rosbags raises several unrelated types
             raise BagError(f'{path}: cannot open storage file: {exc}') from exc
         with closing(reader):
-            return _take(reader, self._acc)
+            return st.take(reader, self._acc)
 
     def load(self) -> Run:
         """Read what is left and align it into a :class:`Run` (like :func:`load_run`)."""
         self.poll()
-        topics = _sorted_topics(self._acc)
+        topics = st.sorted_topics(self._acc)
         ns, chosen = select_namespace(self.path, topics, self.namespace)
         return _run_from_topics(self.path, chosen, self.label, ns, self.config)
 
@@ -344,12 +213,12 @@ def parse_config(text: str, where: str = 'run/config') -> RunConfig:
         raise BagError(f'{where}: invalid run configuration: {exc}') from exc
 
 
-def _text(topics: dict[str, _Topic], topic: str, k: int = 0) -> str:
+def _text(topics: dict[str, Topic], topic: str, k: int = 0) -> str:
     tp = topics[topic]
-    return str(_decode(topic, rosmsg.deserialize, tp.raw[k], tp.msgtype).data)
+    return str(st.decode(topic, rosmsg.deserialize, tp.raw[k], tp.msgtype).data)
 
 
-def run_config(path: Path, topics: dict[str, _Topic], ns: str,
+def run_config(path: Path, topics: dict[str, Topic], ns: str,
                config: Any = None) -> tuple[RunConfig | None, str, str, str, int, list[str]]:
     """``(cfg, config_source, plant_source, text, messages, notes)`` of a run (the order:
     docs/ANALYSIS.md); cfg None when there is none. ``config``: a :class:`RunConfig` or the
@@ -395,51 +264,6 @@ def run_config(path: Path, topics: dict[str, _Topic], ns: str,
     return None, NO_CONFIG, '', '', 0, notes
 
 
-def _joint_states(name: str, tp: _Topic, joints: tuple[str, ...]) -> _JointStates:
-    """A JointState topic's stamps and position, velocity, effort in the order of
-    ``joints``, rows in log-time order (NaN in the rows of a field some blocks lack)."""
-    if tp.blocks is None:
-        return _JointStates(*_decode(name, codec.decode_joint_states, tp.raw, joints))
-    stamps, parts = [], []
-    for b in tp.blocks:
-        if isinstance(b, tuple):
-            names, t_ns, cols = b
-            idx = _decode(name, codec.joint_order, names, joints)
-            stamps.append(t_ns)
-            parts.append([None if c is None else c[:, idx] for c in cols])
-        else:
-            t_ns, arrs = _decode(name, codec.decode_joint_states, b, joints)
-            stamps.append(t_ns)
-            parts.append(arrs)
-    t_all = np.concatenate(stamps)
-    arrays: list[np.ndarray | None] = []
-    for k in range(3):                    # filled block by block: C order, as one decode
-        if all(p[k] is None for p in parts):
-            arrays.append(None)
-            continue
-        out = np.full((len(t_all), len(joints)), np.nan)
-        at = 0
-        for t, p in zip(stamps, parts):
-            if p[k] is not None:
-                out[at:at + len(t)] = p[k]
-            at += len(t)
-        arrays.append(out)
-    if tp.order is not None:
-        t_all = t_all[tp.order]
-        arrays = [None if a is None else a[tp.order] for a in arrays]
-    return _JointStates(t_all, arrays)
-
-
-def _vector3s(name: str, tp: _Topic) -> tuple[np.ndarray, np.ndarray]:
-    """A Vector3Stamped topic's stamps and (n, 3) values, rows in log-time order."""
-    if tp.blocks is None:
-        return _decode(name, codec.decode_vector3_stampeds, tp.raw)
-    parts = [b if isinstance(b, tuple) else _decode(name, codec.decode_vector3_stampeds, b)
-             for b in tp.blocks]
-    t_ns, xyz = np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
-    return (t_ns, xyz) if tp.order is None else (t_ns[tp.order], xyz[tp.order])
-
-
 def _at(stamps: np.ndarray, values: np.ndarray,
         common: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The rows of ``values`` (the first of each stamp) at the sorted stamps ``common``, NaN
@@ -466,17 +290,17 @@ def load_run(bag: Path | str, label: str = '', config: Any = None,
     (None: the one loop of the bag), with the configuration ``config`` (a RunConfig or a
     parameter file's path; None: the recorded one, if any)."""
     path = resolve_bag(bag)
-    topics, every = _read_topics(path)
+    topics, every = st.read_topics(path)
     ns, chosen = select_namespace(path, topics, namespace, every)
     return _run_from_topics(path, chosen, label, ns, config)
 
 
-def _reference_names(topics: dict[str, _Topic]) -> tuple[str, ...]:
+def _reference_names(topics: dict[str, Topic]) -> tuple[str, ...]:
     """The joints of a bag without configuration: the names on controller/reference."""
     tp = topics[itf.REFERENCE]
     first = tp.blocks[0] if tp.blocks else tp.raw
     names = tuple(first[0] if isinstance(first, tuple) else
-                  _decode(itf.REFERENCE, codec.decode_joint_state, first[0])[2])
+                  st.decode(itf.REFERENCE, codec.decode_joint_state, first[0])[2])
     if not names or len(set(names)) != len(names):
         raise BagError(f'topic {itf.REFERENCE}: joint names {list(names)} cannot name the '
                        'joints (no configuration recorded or given)')
@@ -498,7 +322,7 @@ def _inferred_config(state_t_ns: np.ndarray, joints: tuple[str, ...]) -> RunConf
                      controller=ControllerParams().replace(joints=joints))
 
 
-def _run_from_topics(path: Path, topics: dict[str, _Topic], label: str,
+def _run_from_topics(path: Path, topics: dict[str, Topic], label: str,
                      ns: str = '/', config: Any = None) -> Run:
     cfg, source, plant_source, text, n_cfg, notes = run_config(path, topics, ns, config)
     if cfg is None:
@@ -515,8 +339,8 @@ def _run_from_topics(path: Path, topics: dict[str, _Topic], label: str,
     def R(topic: str) -> str:
         return itf.resolve(topic, ns)
 
-    def js(topic: str) -> _JointStates | None:
-        return _joint_states(R(topic), topics[topic], joints) if topic in topics else None
+    def js(topic: str) -> st.JointStates | None:
+        return st.joint_states(R(topic), topics[topic], joints) if topic in topics else None
 
     state, ref, sl, gn = js(itf.JOINT_STATES), js(itf.REFERENCE), js(itf.SLIDING), js(itf.GAINS)
     assert state is not None and ref is not None
@@ -538,7 +362,7 @@ def _run_from_topics(path: Path, topics: dict[str, _Topic], label: str,
     if dropped:
         notes.append(f'{dropped} state(s) without a matching controller message were dropped')
 
-    def pick(src: _JointStates | None, k: int) -> np.ndarray | None:
+    def pick(src: st.JointStates | None, k: int) -> np.ndarray | None:
         if src is None or src.arrays[k] is None:
             return None
         return _at(src.t_ns, src.arrays[k], common)[0]     # every common stamp is there
@@ -552,9 +376,9 @@ def _run_from_topics(path: Path, topics: dict[str, _Topic], label: str,
         holds = len(tp.raw) - len(keep)
         if holds:                         # HOLD output answers no state: not a command to pair
             notes.append(f'{holds} HOLD outputs on {R(itf.COMMANDS)} skipped')
-            tp = _Topic(tp.msgtype, [tp.raw[i] for i in keep], tp.log_ns[keep])
+            tp = Topic(tp.msgtype, [tp.raw[i] for i in keep], tp.log_ns[keep])
         ref_sorted = np.sort(ref.t_ns, kind='stable')
-        cmd, answered = (_decode(R(itf.COMMANDS), codec.decode_answers, tp.raw, len(joints))
+        cmd, answered = (st.decode(R(itf.COMMANDS), codec.decode_answers, tp.raw, len(joints))
                          if tp.raw else (np.zeros((0, len(joints))), np.zeros(0, dtype=np.int64)))
         labelled = answered >= 0
         if labelled.any():                # answers: each names the state it answers
@@ -582,7 +406,7 @@ def _run_from_topics(path: Path, topics: dict[str, _Topic], label: str,
                          '(a restarted plant): the first is used')
     soil = None                           # the plant's soil force (F, Ft, Fn) at each state
     if itf.SOIL in topics:
-        soil, hit = _at(*_vector3s(R(itf.SOIL), topics[itf.SOIL]), common)
+        soil, hit = _at(*st.vector3s(R(itf.SOIL), topics[itf.SOIL]), common)
         bad = hit & ~np.all(np.isfinite(soil), axis=1)
         if bad.any():                     # validated before use: a non-finite force is unknown
             soil[bad] = np.nan
@@ -603,7 +427,7 @@ def _run_from_topics(path: Path, topics: dict[str, _Topic], label: str,
                trajectory_topic=R(traj_topic) if traj_topic else '', configs=n_cfg)
 
 
-def _plan(topics: dict[str, _Topic], joints: Sequence[str], R: Any,
+def _plan(topics: dict[str, Topic], joints: Sequence[str], R: Any,
           notes: list[str]) -> tuple[Trajectory | None, int, str]:
     """The plan of the time base: the first usable message of the plan in effect
     (controller/joint_trajectory: the plan as the controller placed it), else the last of
@@ -613,8 +437,8 @@ def _plan(topics: dict[str, _Topic], joints: Sequence[str], R: Any,
     if itf.CONTROLLER_TRAJECTORY in topics:
         tr = topics[itf.CONTROLLER_TRAJECTORY]
         for k, raw in enumerate(tr.raw):
-            traj = _trajectory(_decode(R(itf.CONTROLLER_TRAJECTORY), rosmsg.deserialize, raw,
-                                       tr.msgtype), joints)
+            traj = _trajectory(st.decode(R(itf.CONTROLLER_TRAJECTORY), rosmsg.deserialize,
+                                         raw, tr.msgtype), joints)
             if traj is not None:
                 try:                           # what its sampler reads (core.trajectory)
                     traj.plan = codec.decode_trajectory(raw)
@@ -632,8 +456,8 @@ def _plan(topics: dict[str, _Topic], joints: Sequence[str], R: Any,
                      f'taken from {R(itf.TRAJECTORY)}')
     if itf.TRAJECTORY in topics:
         tr = topics[itf.TRAJECTORY]
-        traj = _trajectory(_decode(R(itf.TRAJECTORY), rosmsg.deserialize, tr.raw[-1], tr.msgtype),
-                           joints)
+        traj = _trajectory(st.decode(R(itf.TRAJECTORY), rosmsg.deserialize, tr.raw[-1],
+                                     tr.msgtype), joints)
         if traj is None:
             notes.append(f'{R(itf.TRAJECTORY)}: the last message is not usable ({why}); the '
                          'plan is taken from the configuration')
