@@ -154,16 +154,11 @@ def joint_states(name: str, tp: Topic, joints: tuple[str, ...]) -> JointStates:
     if tp.blocks is None:
         return JointStates(*decode(name, codec.decode_joint_states, tp.raw, joints))
     stamps, parts = [], []
-    for b in tp.blocks:
-        if isinstance(b, tuple):
-            names, t_ns, cols = b
-            idx = decode(name, codec.joint_order, names, joints)
-            stamps.append(t_ns)
-            parts.append([None if c is None else c[:, idx] for c in cols])
-        else:
-            t_ns, arrs = decode(name, codec.decode_joint_states, b, joints)
-            stamps.append(t_ns)
-            parts.append(arrs)
+    for b in tp.blocks:             # decoded as read, or CDR of mixed layouts
+        t_ns, arrs = decode(name, codec.block_in_joints if isinstance(b, tuple)
+                            else codec.decode_joint_states, b, joints)
+        stamps.append(t_ns)
+        parts.append(arrs)
     t_all = np.concatenate(stamps)
     arrays: list[np.ndarray | None] = []
     for k in range(3):                    # filled block by block: C order, as one decode

@@ -77,6 +77,15 @@ def joint_state_block(raw: Sequence[bytes]
                                     else None for o, n in lay.runs]
 
 
+def block_in_joints(block: tuple[list[str], np.ndarray, list[np.ndarray | None]],
+                    joints: Sequence[str]) -> tuple[np.ndarray, list[np.ndarray | None]]:
+    """A :func:`joint_state_block`'s ``t_ns`` and columns in the order of ``joints``;
+    ValueError for a joint missing."""
+    names, t_ns, cols = block
+    idx = joint_order(names, joints)
+    return t_ns, [None if c is None else c[:, idx] for c in cols]
+
+
 def decode_joint_states(raw: Sequence[bytes], joints: Sequence[str]
                         ) -> tuple[np.ndarray, list[np.ndarray | None]]:
     """Many JointState CDR: ``t_ns (n,)`` and position, velocity, effort as (n, len(joints))
@@ -85,9 +94,7 @@ def decode_joint_states(raw: Sequence[bytes], joints: Sequence[str]
     ValueError for a joint missing."""
     block = joint_state_block(raw)
     if block is not None:
-        names, t_ns, cols = block
-        idx = joint_order(names, joints)
-        return t_ns, [None if c is None else c[:, idx] for c in cols]
+        return block_in_joints(block, joints)
     t_ns = np.empty(len(raw), dtype=np.int64)
     arrs = [np.full((len(raw), len(joints)), np.nan) for _ in range(3)]
     present = [False, False, False]

@@ -154,7 +154,6 @@ def make_node(args: argparse.Namespace, fox: Any, page: Any) -> Any:
                 'life': (TransitionEvent, 'controller/transition_event', reliable_qos(10))}
             self.subs = {k: self.tap.create_subscription(t, name, lambda m: None, qos)
                          for k, (t, name, qos) in topics.items()}
-            self.direct: Any = None         # joint_states itself, without a controller's
             self.next_graph, self.unthrottled_since = 0.0, None
             fqn = f'{ns.rstrip("/")}/controller'.lstrip('/')
             self.diag_name = f'{fqn}: loop'
@@ -184,19 +183,19 @@ def make_node(args: argparse.Namespace, fox: Any, page: Any) -> Any:
                 self.unthrottled_since = None
             elif self.unthrottled_since is None:
                 self.unthrottled_since = now
-            if self.direct is None and self.unthrottled_since is not None and (
+            direct = self.subs.get('direct')      # joint_states itself
+            if direct is None and self.unthrottled_since is not None and (
                     now - self.unthrottled_since >= DIRECT_AFTER_S):
-                self.direct = tap.create_subscription(
+                self.subs['direct'] = tap.create_subscription(
                     JointState, itf.JOINT_STATES, lambda m: None, best_effort_qos(READER_DEPTH))
                 log.warning(f'no {itf.JOINT_STATES_THROTTLE} publisher: reading '
                             f'{itf.JOINT_STATES} (a reader at the loop\'s rate)')
-            elif self.direct is not None and throttled:
-                tap.destroy_subscription(self.direct)
-                self.direct = None
+            elif direct is not None and throttled:
+                tap.destroy_subscription(self.subs.pop('direct'))
                 log.info(f'reading {itf.JOINT_STATES_THROTTLE}')
 
         def take(self, key: str) -> list[Any]:
-            sub, out = self.subs[key] if key != 'direct' else self.direct, []
+            sub, out = self.subs[key], []
             raw = key in RAW
             while len(out) < 10_000:
                 with sub.handle:
@@ -216,9 +215,9 @@ def make_node(args: argparse.Namespace, fox: Any, page: Any) -> Any:
                                  ('plan', self.on_plan), ('diag', self.on_diag),
                                  ('life', self.on_life), ('js', self.on_state),
                                  ('direct', self.on_state)):
-                if key == 'direct' and self.direct is None:
+                if key not in self.subs:
                     continue
-                label = 'js' if key == 'direct' else key
+                label = 'js' if key == 'direct' else key      # counted as one stream
                 for msg in self.take(key):
                     try:
                         handler(msg)
