@@ -33,6 +33,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+import sections  # noqa: E402
 from sections import write_section  # noqa: E402
 
 os.environ.setdefault('MPLBACKEND', 'Agg')
@@ -106,8 +107,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def long_run(duration: float, no_write: bool) -> int:
     import subprocess
-    commit = subprocess.run(['git', 'rev-parse', '--short', 'HEAD'], cwd=ROOT,
-                            capture_output=True, text=True).stdout.strip() or '?'
+    commit = sections.commit()
     exe = str(Path(sys.executable).with_name('excavator'))
     with tempfile.TemporaryDirectory() as tmp:
         # the bag written by another process: a child's peak memory starts from its parent's

@@ -26,6 +26,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / 'bench'))
+import sections  # noqa: E402
 from sections import write_section  # noqa: E402
 
 MARK = 'bench_profile'
@@ -125,8 +126,7 @@ def main(argv: list[str] | None = None) -> int:
             f'{g} {100 * v:.0f} %' for g, v in s['groups'].items() if v >= 0.01) + ' |')
         blocks.append(f'- {node}: ' + '; '.join(f'`{f}` {100 * v:.0f} %' for f, v in s['top']))
     stamp = time.strftime('%Y-%m-%d %H:%M')
-    commit = subprocess.run(['git', 'rev-parse', '--short', 'HEAD'], cwd=ROOT,
-                            capture_output=True, text=True).stdout.strip() or '?'
+    commit = sections.commit()
     body = '\n'.join([
         "## Where a lockstep step's CPU goes (`bench/bench_profile.py`)", '',
         f'`.venv/bin/python bench/bench_profile.py --preset {args.preset}` at {commit}, '

@@ -3,10 +3,17 @@
 from __future__ import annotations
 
 import os
+import subprocess
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 BENCHMARKS = ROOT / 'docs' / 'BENCHMARKS.md'
+
+
+def commit() -> str:
+    """The checkout's commit, short ('?' outside git): what a figure was measured at."""
+    return subprocess.run(['git', 'rev-parse', '--short', 'HEAD'], cwd=ROOT,
+                          capture_output=True, text=True).stdout.strip() or '?'
 
 
 def markers(mark: str) -> tuple[str, str]:
