@@ -15,6 +15,10 @@ All in one run, on this machine, every process on loopback
    6 s / wall time; median of ``--repeat``;
 4. realtime mode: fraction of steps whose command arrived in time at 500 Hz and 1 kHz
    (5 s each, recorded), and the same with ``--rt-priority 10`` (SCHED_FIFO) if allowed.
+5. the floor of recording: a bare rclpy reader (raw, EventsExecutor, the recorder's QoS,
+   a callback that only counts) of the six per-step messages (state, answer, reference,
+   sliding surface, gains, soil force) published by another process at 80 % of the object
+   round trips per second: its CPU per step, all threads (``--floor RATE``: only this).
 
 ``--lockstep`` runs only 2.; ``--codec`` only times the controller's per-step codec work (decode a
 state, encode reference, sliding, gains and the answer) with ``messages.codec`` and with
@@ -130,6 +134,90 @@ def round_trip(env: dict[str, str], raw: bool = True) -> dict:
             try:
                 os.killpg(echo.pid, sig)
                 echo.wait(3)
+            except (ProcessLookupError, subprocess.TimeoutExpired):
+                pass
+
+
+# -- the floor of recording ------------------------------------------------------------------
+#: the loop's per-step messages (name, encoder kind, sizes): the state, the answer, the
+#: reference, sliding surface and gains (JointState of 3 joints) and the soil force
+SINK_TOPICS = (('state', 'joint_state', (3, 3, 3)), ('command', 'answer', (3,)),
+               ('reference', 'joint_state', (3, 3, 3)), ('sliding', 'joint_state', (3, 3, 3)),
+               ('gains', 'joint_state', (3, 0, 3)), ('soil', 'vector3_stamped', (3,)))
+SINK_WARM = 500
+
+
+def sink(role: str, steps: int, rate: float) -> int:
+    """``source``: publishes the six per-step messages of :data:`SINK_TOPICS` at ``rate``
+    steps/s; ``sink``: a bare rclpy reader of them (raw CDR, EventsExecutor, the recorder's
+    QoS, a callback that only counts), printing its process's CPU per step (all threads) over
+    ``steps`` steps after :data:`SINK_WARM`."""
+    from excavator_control.nodes.common import RECORDER_QOS, STREAM_QOS, setup_environment
+    setup_environment()
+    import rclpy
+    from rclpy.experimental import EventsExecutor
+    from geometry_msgs.msg import Vector3Stamped
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64MultiArray
+    from excavator_control.messages.codec import encoder
+    cls = {'joint_state': JointState, 'answer': Float64MultiArray,
+           'vector3_stamped': Vector3Stamped}
+    rclpy.init()
+    node = rclpy.create_node(f'bench_{role}')
+    ex = EventsExecutor()
+    ex.add_node(node)
+    total = 6 * (steps + SINK_WARM)
+    t_end = time.monotonic() + 60
+    if role == 'source':
+        names = ('boom_joint', 'stick_joint', 'bucket_joint')
+        out = [(node.create_publisher(cls[k], f'/bench/{n}', STREAM_QOS),
+                encoder(k, names, z), k == 'joint_state') for n, k, z in SINK_TOPICS]
+        while not all(p.get_subscription_count() for p, _, _ in out):
+            ex.spin_once(timeout_sec=0.05)
+        time.sleep(0.5)
+        x = (0.1, -0.6, -1.2)
+        t0 = time.perf_counter()
+        for k in range(steps + SINK_WARM):
+            for pub, enc, js in out:
+                pub.publish(enc.encode(k * 1_000_000, x, x, x) if js else
+                            enc.encode(k * 1_000_000, x))
+            while time.perf_counter() < t0 + (k + 1) / rate:
+                pass
+        time.sleep(2.0)
+        return 0
+    got = {'n': 0, 'cpu0': 0.0, 't0': 0.0}
+
+    def on_message(_data: bytes) -> None:
+        got['n'] += 1
+        if got['n'] == 6 * SINK_WARM:
+            got['cpu0'], got['t0'] = time.process_time(), time.perf_counter()
+    for n, k, _ in SINK_TOPICS:
+        node.create_subscription(cls[k], f'/bench/{n}', on_message, RECORDER_QOS, raw=True)
+    while got['n'] < total and time.monotonic() < t_end:
+        ex.spin_once(timeout_sec=0.5)
+    cpu, wall = time.process_time() - got['cpu0'], time.perf_counter() - got['t0']
+    print(json.dumps({'received': got['n'], 'expected': total,
+                      'cpu_per_step_us': 1e6 * cpu / steps, 'rate': steps / wall}))
+    return 0
+
+
+def recording_floor(env: dict[str, str], rate: float, steps: int = 10000) -> dict:
+    """:func:`sink` fed by its source at ``rate`` steps/s, in two processes."""
+    me = [sys.executable, str(Path(__file__).resolve())]
+    source = subprocess.Popen(me + ['--sink-role', 'source', str(steps), str(rate)], env=env,
+                              start_new_session=True, stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL)
+    try:
+        out = subprocess.run(me + ['--sink-role', 'sink', str(steps), str(rate)], env=env,
+                             text=True, capture_output=True, timeout=120,
+                             start_new_session=True)
+        return json.loads(out.stdout.strip().splitlines()[-1])
+    finally:
+        import signal
+        for sig in (signal.SIGINT, signal.SIGKILL):
+            try:
+                os.killpg(source.pid, sig)
+                source.wait(3)
             except (ProcessLookupError, subprocess.TimeoutExpired):
                 pass
 
@@ -257,11 +345,18 @@ def main(argv: list[str]) -> int:
     ap.add_argument('--pingpong', nargs=2, metavar=('ROLE', 'N'), help=argparse.SUPPRESS)
     ap.add_argument('--objects', action='store_true', help=argparse.SUPPRESS)
     ap.add_argument('--codec', action='store_true', help='only the codec per step, in process')
+    ap.add_argument('--sink-role', nargs=3, metavar=('ROLE', 'STEPS', 'RATE'),
+                    help=argparse.SUPPRESS)
+    ap.add_argument('--floor', type=float, default=0.0, metavar='RATE',
+                    help='only the floor of recording: a bare rclpy reader of the six '
+                    'per-step messages at RATE steps/s, printed; docs untouched')
     ap.add_argument('--lockstep', action='store_true',
                     help='quick: only 2. (lockstep steps/s), printed; docs untouched')
     args = ap.parse_args(argv)
     if args.pingpong:
         return pingpong(args.pingpong[0], int(args.pingpong[1]), raw=not args.objects)
+    if args.sink_role:
+        return sink(args.sink_role[0], int(args.sink_role[1]), float(args.sink_role[2]))
     from excavator_control.nodes.rosenv import ros_env
     from excavator_control.tools.launcher import recorder_available
     env = ros_env()                      # LOCALHOST, own ROS_DOMAIN_ID, discovery profile
@@ -277,6 +372,12 @@ def main(argv: list[str]) -> int:
     if args.codec:
         codec_step()
         return 0
+    if args.floor:
+        f = recording_floor(env, args.floor)
+        print(f'5. floor of recording at {args.floor:.0f} steps/s: a bare reader of the six '
+              f'per-step messages uses {f["cpu_per_step_us"]:.0f} us of CPU per step '
+              f'({f["received"]} of {f["expected"]} messages, {f["rate"]:.0f} steps/s)')
+        return 0
     if args.lockstep:
         for record in ([True, False] if rec else [False]):
             rates = [loop_run('paper_smc', {}, record=record)['timing']['steps_per_s']
@@ -291,6 +392,12 @@ def main(argv: list[str]) -> int:
     rto = round_trip(env, raw=False)
     print(f'1. the same with message objects: median {rto["median_us"]:.0f} us '
           f'({rto["rate"]:.0f}/s)', flush=True)
+
+    floor_rate = 0.8 * rto['rate']
+    floor = recording_floor(env, floor_rate)
+    print(f'5. floor of recording at {floor_rate:.0f} steps/s (80 % of the object round '
+          f'trips): {floor["cpu_per_step_us"]:.0f} us CPU per step ({floor["received"]} of '
+          f'{floor["expected"]} messages)', flush=True)
 
     lock = []
     for _ in range(args.repeat):
@@ -363,6 +470,11 @@ def main(argv: list[str]) -> int:
         f'{ok(lock_m >= 0.8 * rt["rate"])} (bytes), {ok(lock_m >= 0.8 * rto["rate"])} '
         '(objects) |',
     ]
+    lines.append(f'| the floor of recording at {floor_rate:.0f} steps/s (80 % of the object '
+                 'round trips): a bare rclpy reader of the six per-step messages (raw, '
+                 'EventsExecutor, a callback that counts), its CPU per step, all threads | '
+                 f'{floor["cpu_per_step_us"]:.0f} us (of the {2e6 / floor_rate:.0f} us per '
+                 'step two cores give at that rate) | |')
     if lock_nr:
         lines.append(f'| lockstep, without recorder | {med(lock_nr):.0f} steps/s '
                      f'({", ".join(f"{x:.0f}" for x in lock_nr)}) | |')

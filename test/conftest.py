@@ -11,7 +11,10 @@
   processes) and ``slow`` (more than ~5 s). ``make test-fast`` runs neither; a test that
   uses a DDS fixture without the ``dds`` marker is a collection error, and the summary
   names tests that took over twice that without ``slow`` (a note, as a loaded host slows
-  everything).
+  everything); ``realtime`` (a loop on the wall clock whose pace the test judges: run one at
+  a time) implies ``dds``.
+* A DDS test that leaves a process of this run behind errors, naming it (the process is
+  killed).
 """
 from __future__ import annotations
 
@@ -84,3 +87,53 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     if unmarked:
         raise pytest.UsageError('tests that use a DDS fixture but are not marked dds:\n  '
                                 + '\n  '.join(unmarked))
+    loose = [item.nodeid for item in items
+             if item.get_closest_marker('realtime') and not item.get_closest_marker('dds')]
+    if loose:
+        raise pytest.UsageError('tests marked realtime but not dds:\n  ' + '\n  '.join(loose))
+
+
+#: how long a process a DDS test started may take to exit after the test's own clean-up [s]
+LEFT_GRACE_S = 5.0
+
+
+def processes_of_this_run() -> dict[int, str]:
+    """Processes on DDS (rclpy's libraries mapped) other than this one, started with this
+    run's test domain in their environment (by a test of this pytest process, directly or
+    through a node or the launcher): pid -> command line. (Helpers such as
+    multiprocessing's resource tracker live as long as this process and join no graph.)"""
+    key = f'EXCAVATOR_TEST_DOMAIN_ID={os.environ["EXCAVATOR_TEST_DOMAIN_ID"]}'.encode()
+    found = {}
+    for d in os.listdir('/proc'):
+        if not d.isdigit() or int(d) == os.getpid():
+            continue
+        try:
+            env = (Path('/proc') / d / 'environ').read_bytes().split(b'\0')
+            cmd = (Path('/proc') / d / 'cmdline').read_bytes()
+            on_dds = key in env and b'librcl' in (Path('/proc') / d / 'maps').read_bytes()
+        except OSError:                   # gone, or not ours to read
+            continue
+        if on_dds and cmd:                # (a zombie has no command line)
+            found[int(d)] = cmd.replace(b'\0', b' ').decode(errors='replace')[:200]
+    return found
+
+
+@pytest.fixture(autouse=True)
+def _no_process_left(request: pytest.FixtureRequest):
+    """A DDS test leaves no process behind: one still running after the test's clean-up
+    (and :data:`LEFT_GRACE_S`) would publish into the next test's graph. It is killed (it
+    carries this run's domain: ours) and the test errors naming it."""
+    yield
+    if request.node.get_closest_marker('dds') is None:
+        return
+    import signal
+    import time
+    t_end = time.monotonic() + LEFT_GRACE_S
+    while (left := processes_of_this_run()) and time.monotonic() < t_end:
+        time.sleep(0.1)
+    for pid in left:
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except OSError:
+            pass
+    assert not left, f'processes left running by the test (killed): {left}'

@@ -97,6 +97,7 @@ def _change_state(collector, node: str, transition_id: int, timeout: float = 10.
 
 @pytest.mark.dds
 @pytest.mark.slow
+@pytest.mark.realtime
 def test_a_second_controller_refuses_to_activate_and_the_first_holds_until_it_is_gone(
         procs, collector, tmp_path):
     """A second controller (a second terminal: ``controller2``, inactive until armed) started
@@ -163,6 +164,7 @@ def _values(arr) -> dict:
 
 @pytest.mark.dds
 @pytest.mark.slow
+@pytest.mark.realtime
 def test_a_third_party_commander_mid_run_holds_the_arm_until_it_leaves_the_graph(
         procs, collector, tmp_path):
     """A plain rclpy node with a publisher of the commands for 2 s, mid-run: the controller
@@ -198,7 +200,10 @@ def test_a_third_party_commander_mid_run_holds_the_arm_until_it_leaves_the_graph
           f'{1e3 * drift:.2f} mrad')
     # the plan moves the joints at up to 0.37 rad/s; the bridge check's hold allows 20 mrad
     # (measured here: 0.017 rad/s, 3.0 mrad)
-    assert rate < 0.05 and drift < 0.02, (rate, drift)
+    worst = max(range(len(held)), key=lambda i: max(abs(x) for x in held[i][3]))
+    assert rate < 0.05 and drift < 0.02, (   # the states around the fastest, if it fails
+        rate, drift, len(held), len({s[0] for s in held}), hold, resume,
+        [(s[0], s[2], s[3]) for s in held[max(0, worst - 3):worst + 3]])
 
 
 def test_other_commanders_are_every_publisher_but_ours_a_namesake_included():
