@@ -22,8 +22,8 @@ All in one run, on this machine, every process on loopback
 
 ``--lockstep`` runs only 2.; ``--codec`` only times the controller's per-step codec work (decode a
 state, encode reference, sliding, gains and the answer) with ``messages.codec`` and with
-rosbags' serialize_cdr/deserialize_cdr alone, and the recorder's check of a message, in
-process (CPU time).
+rosbags' serialize_cdr/deserialize_cdr alone, the recorder's check of a message and the
+``mcap`` writer's ``add_message``, in process (CPU time).
 
 Targets: >= 2000 steps/s lockstep; whole run >= 1.5x real time; realtime >= 99.5 % on time
 at 500 Hz and >= 98 % at 1 kHz. Prints every figure with the machine and the command and
@@ -259,6 +259,16 @@ def codec_step(n: int = 20000) -> None:
             f(state)
         print(f'recorder check of a JointState, {name}: '
               f'{1e6 * (time.process_time() - t0) / n:.1f} us CPU', flush=True)
+    import io
+    from mcap.writer import Writer
+    w = Writer(io.BytesIO())                          # the recorder's MCAP writer, in memory
+    w.start(profile='ros2', library='bench')
+    cid = w.register_channel('/joint_states', 'cdr', w.register_schema(types[0], 'ros2msg', b''))
+    t0 = time.process_time()
+    for k in range(n):
+        w.add_message(cid, k, state, k)
+    print(f'mcap writer, add_message of a JointState: '
+          f'{1e6 * (time.process_time() - t0) / n:.1f} us CPU', flush=True)
 
 
 # -- 2.-4. loops ---------------------------------------------------------------------------------
