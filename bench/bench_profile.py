@@ -5,15 +5,18 @@
 
 One ``excavator run --preset P`` (lockstep, recorded) with ``EXCAVATOR_PROFILE=DIR``: each
 forked node runs under cProfile timed by its main thread's CPU time and writes
-``DIR/<node>.prof``. Per process: the main thread's CPU per step (profiled: cProfile adds
-its own cost to every Python call) grouped by where the code lives (rclpy and its C
-extension, the mcap writer, the package's layers, numpy, the rest), and the functions with
-the most CPU of their own. Writes the section ``bench_profile`` of docs/BENCHMARKS.md.
+``DIR/<node>.prof``. Per process: its CPU per step over the whole run and over the loop's
+steps alone (the run less the same run stopped half-way); the main thread's CPU per step
+(profiled: cProfile adds its own cost to every Python call) grouped by where the code
+lives (rclpy and its C extension, the mcap writer, the package's layers, numpy, the rest),
+and the functions with the most CPU of their own. Writes the section ``bench_profile`` of
+docs/BENCHMARKS.md.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import platform
 import pstats
@@ -112,8 +115,14 @@ def main(argv: list[str] | None = None) -> int:
     load = os.getloadavg()
     plain_env = {k: v for k, v in env.items() if k != 'EXCAVATOR_PROFILE'}
     cpu = run_cpu(cmd[:-1] + [str(out / 'plain')], plain_env, out)
-    plain = json.loads((out / 'plain' / 'summary.json').read_text())['timing']
+    summary = json.loads((out / 'plain' / 'summary.json').read_text())
+    plain = summary['timing']
     steps = int(plain['steps'])
+    # the same run stopped half-way: the difference is the CPU of the loop's steps alone
+    # (start-up, connection and exit cancel out)
+    half = cmd[:-1] + [str(out / 'half'), '--set', f'loop.duration={summary["duration"] / 2:g}']
+    cpu_half = run_cpu(half, plain_env, out)
+    steps_half = int(json.loads((out / 'half' / 'summary.json').read_text())['timing']['steps'])
     subprocess.run(cmd, env=env, check=True, stdout=subprocess.DEVNULL)
     rate = json.loads((out / 'run' / 'summary.json').read_text())['timing']['steps_per_s']
     rows, blocks = [], []
@@ -122,8 +131,10 @@ def main(argv: list[str] | None = None) -> int:
         if not p.exists():
             continue
         s = summarise(p, args.top)
-        rows.append(f'| {node} | {1e6 * cpu.get(node, float("nan")) / steps:.0f} | ' + '; '.join(
-            f'{g} {100 * v:.0f} %' for g, v in s['groups'].items() if v >= 0.01) + ' |')
+        whole = cpu.get(node, math.nan)
+        marginal = (whole - cpu_half.get(node, math.nan)) / (steps - steps_half)
+        shares = '; '.join(f'{g} {100 * v:.0f} %' for g, v in s['groups'].items() if v >= 0.01)
+        rows.append(f'| {node} | {1e6 * whole / steps:.0f} | {1e6 * marginal:.0f} | {shares} |')
         blocks.append(f'- {node}: ' + '; '.join(f'`{f}` {100 * v:.0f} %' for f, v in s['top']))
     stamp = time.strftime('%Y-%m-%d %H:%M')
     commit = sections.commit()
@@ -134,14 +145,18 @@ def main(argv: list[str] | None = None) -> int:
         f'{load[0]:.2f}. CPU per step: one `excavator run --preset {args.preset}` (lockstep, '
         f'recorded, {steps} steps, {plain["steps_per_s"]:.0f} steps/s), each process\'s '
         'CPU time (all threads, start-up and exit included, /proc every 20 ms) over the '
-        'steps. Shares: a second run with `EXCAVATOR_PROFILE=DIR`, each node under cProfile '
+        f'steps. The loop\'s steps alone: the CPU of that run less the CPU of the same run '
+        f'stopped half-way ({steps_half} steps), over the steps between (the CPU of a step '
+        'grows as the loop slows: more wake-ups per message). Shares: a second run with '
+        '`EXCAVATOR_PROFILE=DIR`, each node under cProfile '
         f'timed by its main thread\'s CPU (the loop ran at {rate:.0f} steps/s under it: the '
         'profiler adds to every Python call, so many small calls weigh more than they do '
         'without it), by where the code lives; a built-in\'s time counts with its callers; '
         'the C++ work inside rclpy\'s calls (DDS take and write, the wait set) counts as '
         'rclpy; DDS\'s own threads are not in the shares.', '',
-        '| process | CPU per step [us] | main thread, by where the code lives |',
-        '|---|---:|---|', *rows, '',
+        '| process | CPU per step [us] | the loop\'s steps alone [us] | main thread, by where '
+        'the code lives |',
+        '|---|---:|---:|---|', *rows, '',
         'The functions with the most CPU of their own (share of the main thread\'s):', '',
         *blocks])
     print(body)
