@@ -118,24 +118,30 @@ def pingpong(role: str, n: int, raw: bool = True) -> int:
     return 0
 
 
-def round_trip(env: dict[str, str], raw: bool = True) -> dict:
+def two_processes(env: dict[str, str], background: list[str], foreground: list[str]) -> dict:
+    """This script with ``background`` arguments in one process and ``foreground`` in another;
+    the last line the foreground printed (JSON). The background is stopped at the end."""
     me = [sys.executable, str(Path(__file__).resolve())]
-    kind = [] if raw else ['--objects']
-    echo = subprocess.Popen(me + ['--pingpong', 'echo', '0', *kind], env=env,
-                            start_new_session=True,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    bg = subprocess.Popen(me + background, env=env, start_new_session=True,
+                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
-        out = subprocess.run(me + ['--pingpong', 'ping', str(N_RT), *kind], env=env, text=True,
-                             capture_output=True, timeout=120, start_new_session=True)
+        out = subprocess.run(me + foreground, env=env, text=True, capture_output=True,
+                             timeout=120, start_new_session=True)
         return json.loads(out.stdout.strip().splitlines()[-1])
     finally:
         import signal
         for sig in (signal.SIGINT, signal.SIGKILL):
             try:
-                os.killpg(echo.pid, sig)
-                echo.wait(3)
+                os.killpg(bg.pid, sig)
+                bg.wait(3)
             except (ProcessLookupError, subprocess.TimeoutExpired):
                 pass
+
+
+def round_trip(env: dict[str, str], raw: bool = True) -> dict:
+    kind = [] if raw else ['--objects']
+    return two_processes(env, ['--pingpong', 'echo', '0', *kind],
+                         ['--pingpong', 'ping', str(N_RT), *kind])
 
 
 # -- the floor of recording ------------------------------------------------------------------
@@ -203,23 +209,8 @@ def sink(role: str, steps: int, rate: float) -> int:
 
 def recording_floor(env: dict[str, str], rate: float, steps: int = 10000) -> dict:
     """:func:`sink` fed by its source at ``rate`` steps/s, in two processes."""
-    me = [sys.executable, str(Path(__file__).resolve())]
-    source = subprocess.Popen(me + ['--sink-role', 'source', str(steps), str(rate)], env=env,
-                              start_new_session=True, stdout=subprocess.DEVNULL,
-                              stderr=subprocess.DEVNULL)
-    try:
-        out = subprocess.run(me + ['--sink-role', 'sink', str(steps), str(rate)], env=env,
-                             text=True, capture_output=True, timeout=120,
-                             start_new_session=True)
-        return json.loads(out.stdout.strip().splitlines()[-1])
-    finally:
-        import signal
-        for sig in (signal.SIGINT, signal.SIGKILL):
-            try:
-                os.killpg(source.pid, sig)
-                source.wait(3)
-            except (ProcessLookupError, subprocess.TimeoutExpired):
-                pass
+    args = [str(steps), str(rate)]
+    return two_processes(env, ['--sink-role', 'source', *args], ['--sink-role', 'sink', *args])
 
 
 def codec_step(n: int = 20000) -> None:
