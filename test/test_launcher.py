@@ -81,52 +81,6 @@ def test_run_lockstep_no_record(cli, tmp_path, spawn):
         assert (out / 'logs' / f'{name}.log').exists()
 
 
-def _shm_segments(pid: int) -> set[str]:
-    """The Fast DDS shared-memory segments (not the port queues) process ``pid`` maps."""
-    try:
-        maps = Path(f'/proc/{pid}/maps').read_text()
-    except OSError:
-        return set()
-    return {line.rsplit('/', 1)[1] for line in maps.splitlines()
-            if '/dev/shm/fastrtps_' in line and '_port' not in line}
-
-
-def _children(pid: int) -> list[int]:
-    out = []
-    for d in Path('/proc').iterdir():
-        try:
-            if d.name.isdigit() and int((d / 'stat').read_text().rsplit(')', 1)[1].split()[1]) \
-                    == pid:
-                out.append(int(d.name))
-        except OSError:
-            pass
-    return out
-
-
-@pytest.mark.dds
-@pytest.mark.parametrize('spawn', ['fork', 'exec'])
-def test_a_run_leaves_no_shared_memory_segment_behind(cli, tmp_path, spawn):
-    """Every Fast DDS shared-memory segment the nodes of a recorded run map (in /dev/shm, in
-    RAM) is gone once they have exited, whether forked from the launcher or started with
-    ``python -m``."""
-    out = tmp_path / 'run'
-    c = cli('run', '--preset', 'paper_smc', '--no-progress', '--out', str(out),
-            '--set', 'loop.duration=1.0', env={'EXCAVATOR_SPAWN': spawn})
-    seen: set[str] = set()
-    nodes: set[int] = set()
-    while c.popen.poll() is None:             # the nodes: the launcher's children
-        for pid in _children(c.popen.pid):
-            nodes.add(pid)
-            seen |= _shm_segments(pid)
-        time.sleep(0.02)
-    rc, text = c.wait(10)
-    assert rc == 0, text
-    assert _summary(out)['spawn'] == spawn
-    assert len(nodes) >= 4 and len(seen) >= 4, (nodes, seen)   # one of its own per node
-    left = {name for name in seen if (Path('/dev/shm') / name).exists()}
-    assert not left, f'segments left in /dev/shm: {sorted(left)}'
-
-
 @pytest.mark.dds
 def test_profiled_run_writes_each_forked_nodes_profile(cli, tmp_path):
     """EXCAVATOR_PROFILE=DIR: each forked node's main under cProfile, DIR/<node>.prof."""

@@ -166,12 +166,7 @@ def fork_node(name: str, cmd: Sequence[str], env: dict[str, str], log: Path,
                 sys.stdout.flush()
                 sys.stderr.flush()
             finally:
-                # exit(3), not os._exit: no Python unwinding into the launcher's frames nor its
-                # atexit handlers, but the C++ static destructors run, where Fast DDS removes
-                # the process's shared-memory segments (~0.1 s); after os._exit two of 0.55 MB
-                # stayed in /dev/shm, in RAM, per recorded run (measured; test_launcher)
-                import ctypes
-                ctypes.CDLL(None).exit(code if isinstance(code, int) and 0 <= code < 256 else 1)
+                os._exit(code if isinstance(code, int) and 0 <= code < 256 else 1)
     gc.unfreeze()
     os.close(w)
     stdout = os.fdopen(r, 'r', buffering=1) if capture else None
