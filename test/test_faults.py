@@ -461,8 +461,8 @@ OBSERVED_S = 3.0
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize('mode', [pytest.param('realtime', marks=pytest.mark.realtime),
-                                  'lockstep'])
+@pytest.mark.parametrize('mode', ['realtime', 'lockstep'])
+@pytest.mark.realtime        # lockstep too: its watchdog is the plain 3-period wall-clock deadline
 def test_plant_killed_and_restarted(procs, collector, tmp_path, mode):
     """SIGKILL of the plant: HOLD within stale_periods periods (+ slack), gravity-compensation
     output within 0.2 s; a fresh plant (t = 0, initial pose): RUN again from its first state,
