@@ -187,8 +187,9 @@ def sink(role: str, steps: int, rate: float) -> int:
             for pub, enc, js in out:
                 pub.publish(enc.encode(k * 1_000_000, x, x, x) if js else
                             enc.encode(k * 1_000_000, x))
-            while time.perf_counter() < t0 + (k + 1) / rate:
-                pass
+            ahead = t0 + (k + 1) / rate - time.perf_counter()
+            if ahead > 0:                 # sleeping, as the loop's nodes wait: no core spun
+                time.sleep(ahead)
         time.sleep(2.0)
         return 0
     got = {'n': 0, 'cpu0': 0.0, 't0': 0.0}

@@ -192,7 +192,8 @@ def test_a_third_party_commander_mid_run_holds_the_arm_until_it_leaves_the_graph
     held = [s for s in joint_states(list(js))
             if hold['stamp_ns'] + NS // 2 <= s[0] < resume['stamp_ns']]
     assert len(held) > 50, (len(held), hold, resume)
-    rate = max(abs(x) for s in held for x in s[3])
+    worst = max(range(len(held)), key=lambda i: max(abs(x) for x in held[i][3]))
+    rate = max(abs(x) for x in held[worst][3])        # the fastest joint of the fastest state
     drift = max(abs(a - b) for s in held for a, b in zip(s[2], held[0][2]))
     print(f'\nHOLD {resume["held_s"]:.2f} s for the third-party commander: '
           f'{rep["hold_answered"]} states answered with the hold torque; over the last '
@@ -200,7 +201,6 @@ def test_a_third_party_commander_mid_run_holds_the_arm_until_it_leaves_the_graph
           f'{1e3 * drift:.2f} mrad')
     # the plan moves the joints at up to 0.37 rad/s; the bridge check's hold allows 20 mrad
     # (measured here: 0.017 rad/s, 3.0 mrad)
-    worst = max(range(len(held)), key=lambda i: max(abs(x) for x in held[i][3]))
     assert rate < 0.05 and drift < 0.02, (   # the states around the fastest, if it fails
         rate, drift, len(held), len({s[0] for s in held}), hold, resume,
         [(s[0], s[2], s[3]) for s in held[max(0, worst - 3):worst + 3]])
