@@ -32,12 +32,12 @@ demo: pyc
 	$(BIN)/excavator animate $(DEMO_OUT)/paper_smc/bag $(DEMO_OUT)/improved_asmc/bag \
 		--out $(DEMO_OUT)/dig.gif
 
-# everything: the tests whose results do not depend on the host's pace (pure, synthetic
-# time, lockstep loops over DDS) on both cores (pytest-xdist, a ROS domain per worker), then
-# the realtime loops one at a time (they get the host's cores to themselves)
+# everything: the tests that start no nodes on both cores (pytest-xdist), then the DDS tests
+# one at a time (realtime loops get the host's cores to themselves, and a lockstep loop's
+# wall-clock watchdog and repeats are not provoked by the suite's own load)
 test: pyc
-	$(BIN)/python -m pytest -q -n 2 -m "not realtime" test
-	$(BIN)/python -m pytest -q -m realtime test
+	$(BIN)/python -m pytest -q -n 2 -m "not dds" test
+	$(BIN)/python -m pytest -q -m dds test
 
 # the tests that start no nodes and take under ~5 s each (markers dds and slow, setup.cfg)
 test-fast: pyc

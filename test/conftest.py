@@ -11,8 +11,7 @@
   processes) and ``slow`` (more than ~5 s). ``make test-fast`` runs neither; a test that
   uses a DDS fixture without the ``dds`` marker is a collection error, and the summary
   names tests that took over twice that without ``slow`` (a note, as a loaded host slows
-  everything); ``realtime`` (a loop on the wall clock whose pace the test judges: run one at
-  a time) implies ``dds``.
+  everything).
 * A DDS test that leaves a process of this run behind errors, naming it (the process is
   killed).
 """
@@ -87,10 +86,6 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     if unmarked:
         raise pytest.UsageError('tests that use a DDS fixture but are not marked dds:\n  '
                                 + '\n  '.join(unmarked))
-    loose = [item.nodeid for item in items
-             if item.get_closest_marker('realtime') and not item.get_closest_marker('dds')]
-    if loose:
-        raise pytest.UsageError('tests marked realtime but not dds:\n  ' + '\n  '.join(loose))
 
 
 #: how long a process a DDS test started may take to exit after the test's own clean-up [s]

@@ -493,7 +493,6 @@ def _assert_tracks(cfg, t_a, start, states, answered, sampler, label: str,
 @pytest.mark.dds
 @pytest.mark.timeout(150)
 @pytest.mark.parametrize('order', ['bridge_first', 'controller_first', 'late_start'])
-@pytest.mark.realtime
 def test_example_bridge_closes_the_loop(order, procs, collector, tmp_path):
     """The example bridge (its own node name, wall-clock stamps, its
     own dynamics, no plant node) before the controller, after it, and with a plan whose
@@ -550,7 +549,6 @@ def _gap_and_recovery(cfg, t_a, start, states, sampler) -> tuple[dict, np.ndarra
 @pytest.mark.dds
 @pytest.mark.timeout(150)
 @pytest.mark.parametrize('pause', [0.1, 0.5])
-@pytest.mark.realtime
 def test_example_bridge_pause_holds_and_resumes(pause, procs, collector, tmp_path):
     """A machine that pauses: the example bridge stops publishing states for ``pause`` s
     2 s into the dig (it goes on applying commands). The controller holds (HOLD 'pose' on the
@@ -590,7 +588,6 @@ def test_example_bridge_pause_holds_and_resumes(pause, procs, collector, tmp_pat
 @pytest.mark.dds
 @pytest.mark.timeout(150)
 @pytest.mark.parametrize('stall', [0.05, 0.2])
-@pytest.mark.realtime
 def test_a_stopped_bridge_runs_blind_and_the_loop_recovers(
         stall, procs, collector, tmp_path):
     """The host stops the example bridge itself (SIGSTOP) for ``stall`` s, 2 s into the dig:
@@ -626,7 +623,6 @@ def test_a_stopped_bridge_runs_blind_and_the_loop_recovers(
 @pytest.mark.slow
 @pytest.mark.dds
 @pytest.mark.timeout(200)
-@pytest.mark.realtime
 def test_noisy_bridge_improved_asmc_is_smooth_where_paper_smc_chatters(
         procs, collector, tmp_path):
     """The example bridge with noisy sensors (5e-4 rad, 5e-3 rad/s: the upper level of the
@@ -716,7 +712,6 @@ def _run_on_bridge(procs, collector, tmp_path, rec: tuple, preset: str, bridge: 
 @pytest.mark.slow
 @pytest.mark.dds
 @pytest.mark.timeout(200)
-@pytest.mark.realtime
 def test_told_improved_asmc_tracks_the_delayed_bridge_within_5_mrad(procs, collector, tmp_path):
     """The example bridge with 40 ms delay and 50 ms lag, realtime at 2 ms: improved_asmc told
     of them keeps every joint below 1 rad/s with each joint's RMS error 1–6 s within 5 mrad
@@ -734,7 +729,6 @@ def test_told_improved_asmc_tracks_the_delayed_bridge_within_5_mrad(procs, colle
 @pytest.mark.timeout(200)
 @pytest.mark.parametrize('bridge, told, rate', [((0.06, 0.075), (0.04, 0.05), 1.0),
                                                 ((0.1, 0.1), (0.1, 0.1), 1.5)])
-@pytest.mark.realtime
 def test_told_improved_asmc_stays_bounded_on_a_slower_bridge(bridge, told, rate, procs,
                                                              collector, tmp_path):
     """The bridge 1.5 times slower than told (60 ms delay, 75 ms lag; told 40 + 50 ms), and
@@ -748,7 +742,6 @@ def test_told_improved_asmc_stays_bounded_on_a_slower_bridge(bridge, told, rate,
 @pytest.mark.slow
 @pytest.mark.dds
 @pytest.mark.timeout(200)
-@pytest.mark.realtime
 def test_untold_improved_asmc_is_held_by_its_guard_on_the_delayed_bridge(
         procs, collector, tmp_path):
     """Not told of the bridge's 40 ms delay and 50 ms lag, the law loses the arm: its tracking
@@ -765,7 +758,6 @@ def test_untold_improved_asmc_is_held_by_its_guard_on_the_delayed_bridge(
 @pytest.mark.slow
 @pytest.mark.dds
 @pytest.mark.timeout(120)
-@pytest.mark.realtime
 def test_extra_joint_reordered_names_best_effort_close_the_loop(
         procs, collector, tmp_path):
     """A fourth joint, the names in another order and a best-effort
@@ -816,7 +808,6 @@ def _failed(out) -> dict:
 @pytest.mark.slow
 @pytest.mark.dds
 @pytest.mark.timeout(150)
-@pytest.mark.realtime
 def test_bridge_check_passes_on_our_plant_in_realtime(procs, tmp_path):
     """The check passes on our plant in realtime at 2 ms, with the soil off (the
     check holds the arm without soil compensation), waiting for the check's commands. A
@@ -854,7 +845,6 @@ def test_bridge_check_passes_on_our_plant_in_realtime(procs, tmp_path):
      'my_machine: requests transient_local durability'),
     ('stamps in the past', ['clock_offset:=-0.5'], 'stamps', 'stamps in the past'),
 ])
-@pytest.mark.realtime
 def test_bridge_check_fails_naming_the_reason(
         fault, params, row, reason, procs, tmp_path):
     """The check fails on the example bridge with wrong names, a command
@@ -877,7 +867,6 @@ def test_bridge_check_fails_naming_the_reason(
 @pytest.mark.slow
 @pytest.mark.dds
 @pytest.mark.timeout(150)
-@pytest.mark.realtime
 def test_bridge_check_fails_another_commander_naming_it_and_sends_nothing(procs, tmp_path):
     """The example bridge and a third-party publisher of the commands (a plain rclpy node):
     the check's 'no other commander' row fails naming it, and nothing is commanded."""
@@ -905,7 +894,6 @@ DELAY_TOL, LAG_TOL = 0.010, 0.30
 @pytest.mark.dds
 @pytest.mark.timeout(240)
 @pytest.mark.parametrize('delay, lag', [(0.04, 0.05), (0.02, 0.1)])
-@pytest.mark.realtime
 def test_bridge_check_identifies_the_actuator_and_holds_the_delayed_arm(
         delay, lag, procs, tmp_path):
     """On the example bridge behind a dead time and a lag (the controller told of none), the
@@ -992,7 +980,6 @@ def _timing_only(table: str) -> bool:
 @pytest.mark.slow
 @pytest.mark.dds
 @pytest.mark.timeout(180)
-@pytest.mark.realtime
 def test_docs_steps_close_the_loop(procs, collector, tmp_path):
     """docs/BRIDGE.md's steps run as written (each long-running
     line in its own process, the others to completion), in a fresh directory holding the

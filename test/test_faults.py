@@ -264,7 +264,6 @@ def print_table(title: str, rows: list[tuple[str, str]]) -> None:
 
 
 # -- the controller alone, the test as its plant --------------------------------------------
-@pytest.mark.realtime
 def test_controller_input_faults_limits_estop_watchdog(procs, collector, tmp_path):
     """Exact inputs to a controller process: what is rejected, held, resumed, and when."""
     from rclpy.parameter import Parameter
@@ -462,7 +461,6 @@ OBSERVED_S = 3.0
 
 @pytest.mark.slow
 @pytest.mark.parametrize('mode', ['realtime', 'lockstep'])
-@pytest.mark.realtime        # lockstep too: its watchdog is the plain 3-period wall-clock deadline
 def test_plant_killed_and_restarted(procs, collector, tmp_path, mode):
     """SIGKILL of the plant: HOLD within stale_periods periods (+ slack), gravity-compensation
     output within 0.2 s; a fresh plant (t = 0, initial pose): RUN again from its first state,
@@ -800,7 +798,6 @@ def test_bad_input_into_running_loop(procs, collector):
 
 
 # -- the whole loop: emergency stop and bad parameters mid-run -----------------------------------
-@pytest.mark.realtime
 def test_estop_and_bad_parameters_mid_run(procs, collector):
     """Realtime loop: /emergency_stop true -> HOLD output at once and every state answered
     with the hold torque (law frozen); bad parameter sets refused with reasons meanwhile;
@@ -945,8 +942,7 @@ def _bag_counts(bag: Path) -> tuple[dict[str, int], int]:
 @pytest.mark.slow
 @pytest.mark.parametrize('sig, order, mode', [
     (signal.SIGINT, ('controller', 'plant', 'planner', 'recorder'), 'lockstep'),
-    pytest.param(signal.SIGTERM, ('plant', 'controller', 'planner', 'recorder'), 'realtime',
-                 marks=pytest.mark.realtime)],
+    (signal.SIGTERM, ('plant', 'controller', 'planner', 'recorder'), 'realtime')],
     ids=['SIGINT-lockstep', 'SIGTERM-realtime'])
 def test_signals_clean_exit_bag_readable(procs, tmp_path, sig, order, mode):
     """Each node stopped mid-run by a signal exits with its documented code, printing its
@@ -1334,7 +1330,6 @@ def _max_abs_command(bag: Path) -> np.ndarray:
     return np.abs(np.array(tau)).max(axis=0)
 
 
-@pytest.mark.realtime
 def test_future_stamps_rejected_realtime_torque_bounded(collector, excavator):
     """Realtime, 4 ms: a valid JointState stamped 1 s and 100 s ahead of the plant is
     rejected as 'stamp_jump' (beyond the wall time since the last state + stale_periods
@@ -1603,7 +1598,6 @@ def test_unbounded_parameters_refused_naming_the_bound(collector, excavator):
                  ('run', f'ok, {s["plant"]["steps"]} steps')])
 
 
-@pytest.mark.realtime
 def test_realtime_stamp_gap_does_not_lock_the_controller_out(
         procs, collector, tmp_path):
     """A realtime controller (4 ms, stale limit 3 periods) that gets a state 5 periods after the
@@ -1653,7 +1647,6 @@ def test_realtime_stamp_gap_does_not_lock_the_controller_out(
          else '-')])
 
 
-@pytest.mark.realtime
 def test_malformed_emergency_stop_counted(procs, collector, tmp_path):
     """Bytes on /emergency_stop that are no std_msgs/Bool (too short, a wrong encapsulation)
     are rejected and counted like any bad input (the node does not die and does not drop them
@@ -1735,7 +1728,6 @@ def trajectory_from_cdr(data: bytes):
     return decode_trajectory(data)
 
 
-@pytest.mark.realtime
 def test_hold_output_goes_on_after_a_parameter_change(procs, collector, tmp_path):
     """HOLD with no states (the machine silent): the HOLD output goes out every period, also
     after a valid runtime parameter change (the law is rebuilt between two outputs)."""
@@ -1843,8 +1835,7 @@ def test_old_state_in_hold_does_not_lock_the_lockstep_loop(
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize('mode,period', [
-    ('lockstep', 0.001), pytest.param('realtime', 0.002, marks=pytest.mark.realtime)])
+@pytest.mark.parametrize('mode,period', [('lockstep', 0.001), ('realtime', 0.002)])
 def test_estop_while_digging_holds_the_pose(collector, excavator, mode, period):
     """The emergency stop: paper_smc digging with the soil load on;
     /emergency_stop true at plant time 3.0 s for 0.5 s, then false. While held, the arm

@@ -83,8 +83,7 @@ def _states_in_bag(bag: Path, names: tuple[str, ...]) -> set[int]:
     return out
 
 
-@pytest.mark.parametrize('mode', ['lockstep',
-                                  pytest.param('realtime', marks=pytest.mark.realtime)])
+@pytest.mark.parametrize('mode', ['lockstep', 'realtime'])
 def test_fuzz_every_subscribed_topic(procs, tmp_path, mode):
     seed, count, fuzz_s = 13, 1500, 3.0
     topics = TOPICS

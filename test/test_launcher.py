@@ -304,7 +304,6 @@ def test_no_fork_once_numba_is_imported(tmp_path):
 
 
 @pytest.mark.dds
-@pytest.mark.realtime
 def test_run_realtime_reports_late_steps(cli, tmp_path):
     out = tmp_path / 'rt'
     rc, text = cli('run', '--preset', 'paper_smc', '--mode', 'realtime', '--no-record',
@@ -340,7 +339,6 @@ def test_run_node_failure_stops_everything(cli, tmp_path):
 
 
 @pytest.mark.dds
-@pytest.mark.realtime
 def test_run_sigint_stops_the_nodes(cli, tmp_path):
     out = tmp_path / 'int'
     c = cli('run', '--preset', 'paper_smc', '--mode', 'realtime', '--no-record',

@@ -43,7 +43,6 @@ def _state(node) -> str:
     return _call(node, GetState, '/controller/get_state', GetState.Request()).current_state.label
 
 
-@pytest.mark.realtime
 def test_controller_commands_only_while_active(procs, collector):
     from lifecycle_msgs.msg import Transition
     from std_msgs.msg import Float64MultiArray

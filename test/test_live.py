@@ -310,7 +310,6 @@ READ_DOM = '''JSON.stringify({t: document.getElementById('t').dataset.tns,
   conn: document.getElementById('conn').textContent})'''
 
 
-@pytest.mark.realtime
 def test_page_in_headless_chromium_shows_the_runs_joint_angle_and_hold_run(tmp_path):
     browser = chromium()
     if browser is None:

@@ -357,7 +357,6 @@ class Listener:
 
 
 @pytest.mark.dds
-@pytest.mark.realtime
 def test_controller_config_and_plan_in_effect_travel_with_the_loop(context) -> None:
     """A controller in a namespace publishes its parameters on <ns>/controller/config (again,
     with the new value, after a change), and, in realtime, the plan on
@@ -579,7 +578,6 @@ def test_against_sim_on_a_lockstep_bag_is_identical(
 @pytest.mark.slow
 @pytest.mark.dds
 @pytest.mark.timeout(240)
-@pytest.mark.realtime
 def test_against_sim_on_a_realtime_bridge_bag_overlays_the_two(
         procs, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """The example bridge (wall clock, its own dynamics, no plant node) in realtime at 2 ms,

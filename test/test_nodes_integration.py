@@ -388,7 +388,6 @@ def _clock_ns(data: bytes) -> int:
 
 @pytest.mark.slow
 @pytest.mark.dds
-@pytest.mark.realtime
 def test_realtime_500hz(procs, collector):
     cfg = load_preset('paper_smc', {'loop.mode': 'realtime', 'loop.period': 0.002,
                                     'loop.duration': 2.0})

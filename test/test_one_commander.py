@@ -97,7 +97,6 @@ def _change_state(collector, node: str, transition_id: int, timeout: float = 10.
 
 @pytest.mark.dds
 @pytest.mark.slow
-@pytest.mark.realtime
 def test_a_second_controller_refuses_to_activate_and_the_first_holds_until_it_is_gone(
         procs, collector, tmp_path):
     """A second controller (a second terminal: ``controller2``, inactive until armed) started
@@ -164,7 +163,6 @@ def _values(arr) -> dict:
 
 @pytest.mark.dds
 @pytest.mark.slow
-@pytest.mark.realtime
 def test_a_third_party_commander_mid_run_holds_the_arm_until_it_leaves_the_graph(
         procs, collector, tmp_path):
     """A plain rclpy node with a publisher of the commands for 2 s, mid-run: the controller

@@ -242,7 +242,6 @@ def test_signal_closes_a_complete_bag(procs: Processes, tmp_path: Path, sig: int
 
 
 @pytest.mark.dds
-@pytest.mark.realtime
 def test_sigkill_loses_at_most_the_open_split(procs: Processes, tmp_path: Path) -> None:
     split = 1.0
     rec, pub, bag, _ = _start(procs, tmp_path, n=4000, split=split, wall_stamps=True)
